@@ -1,0 +1,136 @@
+"""A ``torch.utils.data.Dataset`` of windows and the collation of scenes into padded batches."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, get_worker_info
+
+from .schema import NUM_KEYPOINTS, Recording
+from .transforms import Transform
+from .windows import Scene, WindowIndex, WindowSpec
+
+
+@dataclass
+class SceneBatch:
+    """A padded batch of scenes. ``T = num_hist + num_future``; NaN = missing; padding agents are all NaN.
+
+    The future steps of ``positions`` are ground truth: a model must only look at ``history()``.
+    """
+
+    positions: torch.Tensor  # [B, A, T, 2] metres
+    score_mask: torch.Tensor  # [B, A] bool: agents to score
+    num_hist: int
+    dt: float
+    keypoints: torch.Tensor | None = None  # [B, A, T, 33, 3]
+    head_yaw: torch.Tensor | None = None  # [B, A, T, 1] radians
+
+    @property
+    def num_future(self) -> int:
+        return self.positions.shape[2] - self.num_hist
+
+    @property
+    def agent_mask(self) -> torch.Tensor:
+        """[B, A] bool: real agents (not padding): observed at least once in the history."""
+        return torch.isfinite(self.history()).all(-1).any(-1)
+
+    def history(self) -> torch.Tensor:
+        return self.positions[:, :, : self.num_hist]  # [B, A, H, 2]
+
+    def future(self) -> torch.Tensor:
+        return self.positions[:, :, self.num_hist:]  # [B, A, F, 2]
+
+    def future_mask(self) -> torch.Tensor:
+        """[B, A, F] bool: future steps that count in a metric (scored agent and ground truth present)."""
+        return torch.isfinite(self.future()).all(-1) & self.score_mask[..., None]
+
+    def to(self, device: torch.device | str) -> SceneBatch:
+        moved = {f.name: getattr(self, f.name) for f in fields(self)}
+        for k, v in moved.items():
+            if isinstance(v, torch.Tensor):
+                moved[k] = v.to(device)
+        return SceneBatch(**moved)
+
+
+def _pad(arrays: list[np.ndarray], num_agents: int, fill: float | bool) -> np.ndarray:
+    first = arrays[0]
+    out = np.full((len(arrays), num_agents, *first.shape[1:]), fill, dtype=first.dtype)
+    for i, a in enumerate(arrays):
+        out[i, : len(a)] = a
+    return out
+
+
+def collate_scenes(scenes: Sequence[Scene]) -> SceneBatch:
+    """Stack scenes, padding each to the largest agent count with all-NaN agents (never scored)."""
+    if not scenes:
+        raise ValueError("cannot collate an empty list of scenes")
+    num_hist, dt, T = scenes[0].num_hist, scenes[0].dt, scenes[0].positions.shape[1]
+    for s in scenes:
+        if s.num_hist != num_hist or s.positions.shape[1] != T or not np.isclose(s.dt, dt):
+            raise ValueError("all scenes of a batch need the same num_hist, number of steps and dt")
+    A = max(s.num_agents for s in scenes)
+
+    def optional(name: str, shape: tuple[int, ...]) -> torch.Tensor | None:
+        if all(getattr(s, name) is None for s in scenes):
+            return None
+        arrs = [getattr(s, name) if getattr(s, name) is not None else
+                np.full((s.num_agents, T, *shape), np.nan, np.float32) for s in scenes]
+        return torch.from_numpy(_pad(arrs, A, np.nan))
+
+    return SceneBatch(
+        positions=torch.from_numpy(_pad([s.positions for s in scenes], A, np.nan)),
+        score_mask=torch.from_numpy(_pad([s.score_mask for s in scenes], A, False)),
+        num_hist=num_hist,
+        dt=float(dt),
+        keypoints=optional("keypoints", (NUM_KEYPOINTS, 3)),
+        head_yaw=optional("head_yaw", (1,)),
+    )
+
+
+class WindowDataset(Dataset):
+    """Windows of several recordings as one dataset of :class:`Scene` items.
+
+    ``transform`` is applied per item with the dataset's random generator (re-seeded per DataLoader
+    worker from ``seed`` and the worker id, so runs are reproducible).
+    """
+
+    def __init__(self, recordings: Sequence[Recording], spec: WindowSpec, transform: Transform | None = None,
+                 seed: int = 0) -> None:
+        self.spec, self.transform, self.seed = spec, transform, seed
+        self.indices = [WindowIndex(r, spec) for r in recordings]
+        self._cum = np.cumsum([0] + [len(ix) for ix in self.indices])
+        self.rng = np.random.default_rng(seed)
+        self._rng_worker: int | None = None
+        dts = {round(float(r.dt), 9) for r in recordings if len(r.tracks)}
+        if len(dts) > 1:
+            raise ValueError(f"recordings of one dataset need one dt; got {sorted(dts)}")
+
+    def __len__(self) -> int:
+        return int(self._cum[-1])
+
+    @property
+    def num_scored(self) -> int:
+        return sum(ix.num_scored for ix in self.indices)
+
+    def agent_counts(self) -> np.ndarray:
+        return np.concatenate([ix.agent_counts() for ix in self.indices]) if self.indices else np.zeros(0)
+
+    def scene(self, i: int) -> Scene:
+        """Window ``i`` without any transform."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"window {i} out of range [0, {len(self)})")
+        r = int(np.searchsorted(self._cum, i, side="right") - 1)
+        return self.indices[r].scene(i - int(self._cum[r]))
+
+    def __getitem__(self, i: int) -> Scene:
+        scene = self.scene(i)
+        if self.transform is not None:
+            worker = get_worker_info()
+            wid = None if worker is None else worker.id
+            if wid != self._rng_worker:  # fresh stream per worker process
+                self.rng, self._rng_worker = np.random.default_rng([self.seed, wid + 1]), wid
+            scene = self.transform(scene, self.rng)
+        return scene

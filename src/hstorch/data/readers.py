@@ -1,0 +1,295 @@
+"""Readers: every supported on-disk format becomes a canonical :class:`~hstorch.data.schema.Recording`.
+
+Formats
+-------
+``eth_ucy``
+    Whitespace-separated ``frame agent_id x y`` rows without a header (the standard ETH/UCY release).
+    Frames step by 10 per 0.4 s sample, so one frame number is 0.04 s; ``dt`` is inferred from the most
+    common frame step unless given.
+``table`` (generic CSV or Parquet)
+    Columns named as in the canonical schema: ``agent_id``, ``x``, ``y`` and ``timestamp`` (seconds),
+    optional ``frame``, ``z``, ``head_yaw`` and ``kp00_x`` .. ``kp32_z``. Aliases accepted:
+    ``id``/``track_id``/``ped_id`` for ``agent_id``, ``t``/``time`` for ``timestamp``, ``yaw`` for
+    ``head_yaw``. Without ``timestamp`` the table needs ``frame`` and an explicit ``dt``
+    (``timestamp = frame * dt``). Without ``frame``, the frame is the step index on the ``dt`` grid.
+
+Validation (all formats): a clear :class:`DataFormatError` naming the file, line (CSV/txt: the 1-based
+line in the file; Parquet: the 0-based row) and column for missing columns, non-numeric values,
+infinities, missing ids or times, duplicate (frame, agent) rows and time going backwards.
+
+Empty files: a file with no data rows (an empty ``eth_ucy`` file, or a table with only a header) reads as
+an empty recording, with a warning. ``dt`` is then the explicit one, or 0.4 s for ``eth_ucy`` and
+unknown (None) for tables; an empty recording yields no windows.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt
+
+log = logging.getLogger(__name__)
+
+ETH_UCY_SECONDS_PER_FRAME = 0.04  # frame step 10 = 0.4 s
+ETH_UCY_DEFAULT_DT = 0.4
+_ALIASES = {"id": "agent_id", "track_id": "agent_id", "ped_id": "agent_id", "t": "timestamp",
+            "time": "timestamp", "yaw": "head_yaw"}
+_FLOAT32 = set(KEYPOINT_COLUMNS)
+
+READERS: dict[str, Callable[..., Recording]] = {}
+
+
+def register_reader(name: str) -> Callable[[Callable[..., Recording]], Callable[..., Recording]]:
+    def deco(fn: Callable[..., Recording]) -> Callable[..., Recording]:
+        READERS[name] = fn
+        return fn
+    return deco
+
+
+def read_recording(path: str | Path, format: str = "auto", dt: float | None = None) -> Recording:
+    """Read one file of ``format`` (``auto``: ``.parquet``/``.csv`` -> table, ``.txt`` -> eth_ucy)."""
+    path = Path(path)
+    if format == "auto":
+        format = {".parquet": "table", ".pq": "table", ".csv": "table", ".txt": "eth_ucy"}.get(
+            path.suffix.lower(), "")
+        if not format:
+            raise DataFormatError(f"cannot tell the format from the suffix '{path.suffix}'; "
+                                  f"choose one of {sorted(READERS)}", path=path)
+    if format not in READERS:
+        raise ValueError(f"unknown format '{format}'; choose one of {sorted(READERS)}")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    return READERS[format](path, dt=dt)
+
+
+# ------------------------------------------------------------------------------------------------------
+# shared validation
+# ------------------------------------------------------------------------------------------------------
+class _Where:
+    """Maps a 0-based data row to where a user finds it: a file line (text) or a row number (Parquet)."""
+
+    def __init__(self, lines: np.ndarray | None) -> None:
+        self.lines = lines
+
+    def kw(self, i: int) -> dict:
+        return {"line": int(self.lines[i])} if self.lines is not None else {}
+
+    def suffix(self, i: int) -> str:
+        return "" if self.lines is not None else f" (row {i})"
+
+    def name(self, i: int) -> str:
+        return f"line {int(self.lines[i])}" if self.lines is not None else f"row {i}"
+
+
+def _data_line_numbers(path: Path) -> np.ndarray:
+    """1-based file line number of each non-blank line (pandas skips blank lines)."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        return np.array([i + 1 for i, line in enumerate(f) if line.strip()], np.int64)
+
+
+def _to_numeric(raw: pd.DataFrame, columns: list[str], path: Path, where: _Where) -> pd.DataFrame:
+    """Coerce ``columns`` to float, failing on the first value that is not a number or is infinite."""
+    out = {}
+    for col in columns:
+        s = raw[col]
+        if pd.api.types.is_numeric_dtype(s):
+            num = s.astype(np.float64)
+        else:
+            num = pd.to_numeric(s, errors="coerce")
+            text = s.astype("string").str.strip().fillna("")
+            bad = num.isna().to_numpy() & s.notna().to_numpy() & (text != "").to_numpy()
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise DataFormatError(f"non-numeric value {s.iloc[i]!r}{where.suffix(i)}",
+                                      path=path, column=col, **where.kw(i))
+            num = num.astype(np.float64)
+        inf = np.isinf(num.to_numpy())
+        if inf.any():
+            i = int(np.flatnonzero(inf)[0])
+            raise DataFormatError(f"infinite value {num.iloc[i]}{where.suffix(i)}",
+                                  path=path, column=col, **where.kw(i))
+        out[col] = num
+    return pd.DataFrame(out, index=raw.index)
+
+
+def _require(df: pd.DataFrame, col: str, path: Path, where: _Where, *, whole: bool = False) -> None:
+    """Fail on the first row where ``col`` is missing (or, with ``whole``, not a whole number)."""
+    v = df[col].to_numpy(np.float64)
+    miss = np.isnan(v)
+    if miss.any():
+        i = int(np.flatnonzero(miss)[0])
+        raise DataFormatError(f"missing value{where.suffix(i)}; '{col}' is required in every row",
+                              path=path, column=col, **where.kw(i))
+    if whole and (frac := np.mod(v, 1) != 0).any():
+        i = int(np.flatnonzero(frac)[0])
+        raise DataFormatError(f"{col} {v[i]} is not a whole number{where.suffix(i)}", path=path,
+                              column=col, **where.kw(i))
+
+
+def _check_order_and_duplicates(df: pd.DataFrame, path: Path, where: _Where) -> None:
+    t = df["timestamp"].to_numpy()
+    back = np.flatnonzero(np.diff(t) < 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise DataFormatError(f"time goes backwards: {t[i]} after {t[i - 1]}{where.suffix(i)}; "
+                              "rows must be in non-decreasing time order", path=path, column="timestamp",
+                              **where.kw(i))
+    dup = df.duplicated(subset=["frame", "agent_id"], keep=False).to_numpy()
+    if dup.any():
+        rows = np.flatnonzero(dup)
+        i = int(rows[0])
+        f, a = df["frame"].iloc[i], df["agent_id"].iloc[i]
+        same = rows[(df["frame"].to_numpy()[rows] == f) & (df["agent_id"].to_numpy()[rows] == a)]
+        j = int(same[1])
+        raise DataFormatError(f"duplicate row for frame {f}, agent {a} (first at {where.name(i)})"
+                              f"{where.suffix(j)}", path=path, column="agent_id", **where.kw(j))
+
+
+def _integral_ids(ids: pd.Series) -> pd.Series:
+    """Agent ids as int64 when every id is a whole number, else as strings."""
+    num = pd.to_numeric(ids, errors="coerce")
+    if num.notna().all() and np.all(np.mod(num.to_numpy(np.float64), 1) == 0):
+        return num.astype(np.int64)
+    return ids.astype(str)
+
+
+def _warn_empty(path: Path) -> None:
+    warnings.warn(f"{path}: no data rows; read as an empty recording", stacklevel=3)
+
+
+# ------------------------------------------------------------------------------------------------------
+# ETH/UCY
+# ------------------------------------------------------------------------------------------------------
+@register_reader("eth_ucy")
+def read_eth_ucy_file(path: str | Path, dt: float | None = None) -> Recording:
+    """Read one ETH/UCY ``frame id x y`` file. ``dt`` (s per sample) is inferred from the frame step."""
+    path = Path(path)
+    names = ["frame", "agent_id", "x", "y"]
+    try:
+        raw = pd.read_csv(path, sep=r"\s+", header=None, names=names, dtype=str, engine="python")
+    except pd.errors.EmptyDataError:
+        raw = pd.DataFrame(columns=names, dtype=str)
+    except pd.errors.ParserError as e:  # more than 4 fields on some line
+        raise DataFormatError(f"expected 4 fields 'frame id x y': {e}", path=path) from e
+    if len(raw) == 0:
+        _warn_empty(path)
+        dt = dt or ETH_UCY_DEFAULT_DT
+        return Recording(_empty_tracks(), dt=dt, name=path.stem, source=str(path),
+                         meta={"dt_source": "explicit" if dt else "ETH/UCY default (empty file)"})
+    where = _Where(_data_line_numbers(path))
+    raw.index = pd.RangeIndex(len(raw))
+    num = _to_numeric(raw, names, path, where)
+    for col in names:
+        _require(num, col, path, where, whole=col == "frame")
+    frame = num["frame"].to_numpy().astype(np.int64)
+    steps = np.diff(np.unique(frame))
+    frame_step = int(np.bincount(steps).argmax()) if steps.size else 10
+    if dt is None:
+        dt = frame_step * ETH_UCY_SECONDS_PER_FRAME
+        dt_source = f"inferred: frame step {frame_step} x {ETH_UCY_SECONDS_PER_FRAME} s per frame"
+    else:
+        dt_source = "explicit"
+    log.info("%s: dt = %.4g s (%s)", path, dt, dt_source)
+    df = pd.DataFrame({
+        "timestamp": frame * (dt / frame_step),
+        "frame": frame,
+        "agent_id": _integral_ids(num["agent_id"]),
+        "x": num["x"].to_numpy(),
+        "y": num["y"].to_numpy(),
+    })
+    _check_order_and_duplicates(df, path, where)
+    return Recording(df, dt=float(dt), name=path.stem, source=str(path),
+                     meta={"dt_source": dt_source, "frame_step": frame_step})
+
+
+def _empty_tracks() -> pd.DataFrame:
+    return pd.DataFrame({"timestamp": pd.Series(dtype=np.float64), "frame": pd.Series(dtype=np.int64),
+                         "agent_id": pd.Series(dtype=np.int64), "x": pd.Series(dtype=np.float64),
+                         "y": pd.Series(dtype=np.float64)})
+
+
+# ------------------------------------------------------------------------------------------------------
+# generic table (CSV / Parquet)
+# ------------------------------------------------------------------------------------------------------
+@register_reader("table")
+def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
+    """Read a generic CSV or Parquet track table (see the module docstring for its columns)."""
+    path = Path(path)
+    if path.suffix.lower() in (".parquet", ".pq"):
+        raw = pd.read_parquet(path)
+        where, header = _Where(None), {}
+    else:
+        try:
+            raw = pd.read_csv(path, dtype=str, skipinitialspace=True)
+        except pd.errors.EmptyDataError as e:
+            raise DataFormatError("empty file: a table needs at least a header line", path=path) from e
+        except pd.errors.ParserError as e:
+            raise DataFormatError(f"malformed CSV: {e}", path=path) from e
+        lines = _data_line_numbers(path)
+        where, header = _Where(lines[1:]), {"line": int(lines[0])}
+    raw = raw.rename(columns={c: _ALIASES.get(str(c).strip(), str(c).strip()) for c in raw.columns})
+    unknown = [c for c in raw.columns if c not in ALL_COLUMNS]
+    if unknown:
+        raise DataFormatError(f"unknown columns {unknown}; expected agent_id, x, y, timestamp and "
+                              "optionally frame, z, head_yaw, kp00_x..kp32_z", path=path, column=unknown[0],
+                              **header)
+    missing = [c for c in ("agent_id", "x", "y") if c not in raw.columns]
+    if "timestamp" not in raw.columns and "frame" not in raw.columns:
+        missing.append("timestamp")
+    if missing:
+        raise DataFormatError(f"missing required columns {missing}", path=path, column=missing[0], **header)
+    absent = [c for c in KEYPOINT_COLUMNS if c not in raw.columns]
+    if 0 < len(absent) < len(KEYPOINT_COLUMNS):
+        raise DataFormatError(f"keypoints need all 99 columns kp00_x..kp32_z; {len(absent)} are missing",
+                              path=path, column=absent[0], **header)
+    if len(raw) == 0:
+        _warn_empty(path)
+    raw.index = pd.RangeIndex(len(raw))
+    num = _to_numeric(raw, [c for c in raw.columns if c != "agent_id"], path, where)
+    ids = raw["agent_id"]
+    if not pd.api.types.is_numeric_dtype(ids):
+        ids = ids.astype("string").str.strip().replace("", pd.NA)
+    if (miss := ids.isna().to_numpy()).any():
+        i = int(np.flatnonzero(miss)[0])
+        raise DataFormatError(f"missing agent id{where.suffix(i)}", path=path, column="agent_id",
+                              **where.kw(i))
+    num["agent_id"] = _integral_ids(ids)
+    if "timestamp" not in num.columns:
+        if dt is None:
+            raise DataFormatError("no 'timestamp' column: pass dt explicitly to use timestamp = frame * dt",
+                                  path=path, column="timestamp")
+        _require(num, "frame", path, where, whole=True)
+        num["timestamp"] = num["frame"] * dt
+        dt_source = "explicit; timestamp = frame * dt"
+    else:
+        _require(num, "timestamp", path, where)
+        dt_source = "explicit"
+        if dt is None:
+            dt = infer_dt(num["timestamp"].to_numpy())
+            dt_source = "inferred: most common gap between timestamps"
+    if "frame" in num.columns:
+        _require(num, "frame", path, where, whole=True)
+        num["frame"] = num["frame"].astype(np.int64)
+    else:
+        t = num["timestamp"].to_numpy()
+        num["frame"] = np.rint((t - t.min()) / dt).astype(np.int64) if dt and t.size else 0
+    _check_order_and_duplicates(num, path, where)
+    for c in _FLOAT32.intersection(num.columns):
+        num[c] = num[c].astype(np.float32)
+    log.info("%s: dt = %s s (%s)", path, dt, dt_source)
+    tracks = num[[c for c in ALL_COLUMNS if c in num.columns]].reset_index(drop=True)
+    return Recording(tracks, dt=dt, name=path.stem, source=str(path), meta={"dt_source": dt_source})
+
+
+def write_table_csv(rec: Recording, path: str | Path) -> Path:
+    """Write a recording as a generic CSV table (the inverse of :func:`read_table_file`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec.tracks.to_csv(path, index=False, float_format="%.17g")
+    return path

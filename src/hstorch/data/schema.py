@@ -1,0 +1,147 @@
+"""The canonical track table: the one data form every reader converts into.
+
+A :class:`Recording` is one table with a row per agent per frame, plus the time step ``dt`` of its
+frame grid. Columns (NaN = missing):
+
+==============  =========  ========================================================================
+column          dtype      meaning
+==============  =========  ========================================================================
+``timestamp``   float64    seconds; every row lies on the grid ``t0 + k * dt``
+``frame``       int64      frame number as the source numbered it (kept for traceability)
+``agent_id``    int64/str  track id, unique per frame
+``x``, ``y``    float64    position in metres, world frame (NaN: position not observed)
+``z``           float64    optional; height in metres
+``head_yaw``    float64    optional; head orientation about +z in radians, world frame
+``kp00_x`` ...  float32    optional; the 33 BlazePose keypoints x/y/z (``kp00_x`` .. ``kp32_z``,
+                           99 columns) in metres, body-centred, axes aligned with the world frame
+==============  =========  ========================================================================
+
+Stored as Parquet; the recording's name, ``dt`` and source travel in the file's key-value metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+NUM_KEYPOINTS = 33
+REQUIRED_COLUMNS = ("timestamp", "frame", "agent_id", "x", "y")
+KEYPOINT_COLUMNS = tuple(f"kp{i:02d}_{c}" for i in range(NUM_KEYPOINTS) for c in "xyz")
+OPTIONAL_COLUMNS = ("z", "head_yaw", *KEYPOINT_COLUMNS)
+ALL_COLUMNS = (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS)
+_METADATA_KEY = b"hstorch"
+GRID_TOLERANCE = 1e-3  # fraction of dt a timestamp may sit off its grid point
+
+
+class DataFormatError(ValueError):
+    """Bad input data. The message names the file, line and column where it can."""
+
+    def __init__(self, message: str, *, path: str | Path | None = None, line: int | None = None,
+                 column: str | None = None) -> None:
+        where = []
+        if path is not None:
+            where.append(str(path))
+        if line is not None:
+            where.append(f"line {line}")
+        if column is not None:
+            where.append(f"column '{column}'")
+        super().__init__(f"{', '.join(where)}: {message}" if where else message)
+        self.path, self.line, self.column = path, line, column
+
+
+@dataclass
+class Recording:
+    """One recording in canonical form: ``tracks`` (see module docstring) and its frame step ``dt``."""
+
+    tracks: pd.DataFrame
+    dt: float | None
+    name: str = "recording"
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        missing = [c for c in REQUIRED_COLUMNS if c not in self.tracks.columns]
+        if missing:
+            raise DataFormatError(f"canonical table lacks columns {missing}", path=self.source or None)
+        unknown = [c for c in self.tracks.columns if c not in ALL_COLUMNS]
+        if unknown:
+            raise DataFormatError(f"unknown columns {unknown}; allowed: {list(REQUIRED_COLUMNS)} + "
+                                  "z, head_yaw, kp00_x..kp32_z", path=self.source or None)
+        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt}")
+
+    # -- views ---------------------------------------------------------------------------------------
+    @property
+    def num_rows(self) -> int:
+        return len(self.tracks)
+
+    @property
+    def has_keypoints(self) -> bool:
+        return KEYPOINT_COLUMNS[0] in self.tracks.columns
+
+    @property
+    def has_head_yaw(self) -> bool:
+        return "head_yaw" in self.tracks.columns
+
+    def agent_ids(self) -> np.ndarray:
+        return pd.unique(self.tracks["agent_id"])
+
+    def steps(self) -> np.ndarray:
+        """Integer step index of every row on the grid ``t0 + k * dt`` (``t0`` = first timestamp)."""
+        if self.dt is None:
+            raise ValueError(f"{self.name}: dt is unknown; pass dt explicitly")
+        t = self.tracks["timestamp"].to_numpy(np.float64)
+        if t.size == 0:
+            return np.zeros(0, np.int64)
+        k = (t - t.min()) / self.dt
+        steps = np.rint(k).astype(np.int64)
+        off = np.abs(k - steps) > GRID_TOLERANCE
+        if off.any():
+            i = int(np.flatnonzero(off)[0])
+            raise DataFormatError(f"timestamp {t[i]} is not on the dt={self.dt} s grid; resample first",
+                                  path=self.source or self.name, column="timestamp")
+        return steps
+
+    def keypoints(self) -> np.ndarray | None:
+        """Keypoints as ``[rows, 33, 3]`` float32, or None when the table has none."""
+        if not self.has_keypoints:
+            return None
+        return self.tracks[list(KEYPOINT_COLUMNS)].to_numpy(np.float32).reshape(-1, NUM_KEYPOINTS, 3)
+
+    # -- storage -------------------------------------------------------------------------------------
+    def to_parquet(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        table = pa.Table.from_pandas(self.tracks, preserve_index=False)
+        meta = {"name": self.name, "dt": self.dt, "source": self.source, "meta": self.meta}
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                               _METADATA_KEY: json.dumps(meta).encode()})
+        tmp = path.with_name(path.name + ".tmp")
+        pq.write_table(table, tmp)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_parquet(cls, path: str | Path) -> Recording:
+        table = pq.read_table(path)
+        raw = (table.schema.metadata or {}).get(_METADATA_KEY)
+        meta = json.loads(raw) if raw else {}
+        return cls(tracks=table.to_pandas(), dt=meta.get("dt"), name=meta.get("name", Path(path).stem),
+                   source=meta.get("source", str(path)), meta=meta.get("meta", {}))
+
+
+def infer_dt(timestamps: np.ndarray) -> float | None:
+    """The most common gap between consecutive distinct timestamps (None with fewer than two)."""
+    u = np.unique(np.asarray(timestamps, np.float64))
+    if u.size < 2:
+        return None
+    gaps = np.round(np.diff(u), 9)
+    values, counts = np.unique(gaps, return_counts=True)
+    return float(values[np.argmax(counts)])

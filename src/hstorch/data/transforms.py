@@ -1,0 +1,166 @@
+"""Training transforms on a :class:`~hstorch.data.windows.Scene`, and the focus-agent rule.
+
+Every transform is a callable ``(scene, rng) -> scene`` and they compose with :class:`Compose`.
+Geometry stays consistent across features: a rotation about z turns positions about a pivot, turns the
+body-centred keypoints about the body's own origin and adds the angle to the head yaw; a translation
+moves positions only (keypoints are body-centred, head yaw is a direction).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from .windows import Scene
+
+Transform = Callable[[Scene, np.random.Generator], Scene]
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def last_observed(positions: np.ndarray, num_hist: int) -> np.ndarray:
+    """Each agent's last observed history position, ``[A, 2]`` (NaN for an agent never observed)."""
+    hist = positions[:, :num_hist]  # [A, H, 2]
+    seen = np.isfinite(hist).all(-1)  # [A, H]
+    last = num_hist - 1 - np.argmax(seen[:, ::-1], axis=1)  # [A]
+    out = hist[np.arange(len(hist)), last]
+    out[~seen.any(1)] = np.nan
+    return out
+
+
+def scene_pivot(scene: Scene) -> np.ndarray:
+    """The mean of the agents' last observed positions: a natural centre to rotate about."""
+    last = last_observed(scene.positions, scene.num_hist)
+    if not np.isfinite(last).any():
+        return np.zeros(2, np.float32)
+    return np.nanmean(last, axis=0).astype(np.float32)
+
+
+def rotate(scene: Scene, angle: float, pivot: np.ndarray | None = None) -> Scene:
+    """Rotate the scene by ``angle`` radians about +z through ``pivot`` (default: the origin)."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, -s], [s, c]], np.float32)
+    p0 = np.zeros(2, np.float32) if pivot is None else np.asarray(pivot, np.float32)
+    pos = (scene.positions - p0) @ rot.T + p0
+    kp = scene.keypoints
+    if kp is not None:
+        kp = kp.copy()
+        kp[..., :2] = kp[..., :2] @ rot.T
+    yaw = scene.head_yaw
+    if yaw is not None:
+        yaw = wrap_angle(yaw + np.float32(angle)).astype(np.float32)
+    return replace(scene, positions=pos.astype(np.float32), keypoints=kp, head_yaw=yaw)
+
+
+def translate(scene: Scene, shift: np.ndarray) -> Scene:
+    """Move every position by ``shift`` (metres, ``[2]``); keypoints and yaw are unchanged."""
+    return replace(scene, positions=(scene.positions + np.asarray(shift, np.float32)).astype(np.float32))
+
+
+def truncate_history(scene: Scene, drop: int) -> Scene:
+    """Hide the first ``drop`` history steps of every agent and feature (set them to NaN)."""
+    if not 0 <= drop < scene.num_hist:
+        raise ValueError(f"drop must be in [0, {scene.num_hist - 1}], got {drop}")
+    pos = scene.positions.copy()
+    pos[:, :drop] = np.nan
+    kp, yaw = scene.keypoints, scene.head_yaw
+    if kp is not None:
+        kp = kp.copy()
+        kp[:, :drop] = np.nan
+    if yaw is not None:
+        yaw = yaw.copy()
+        yaw[:, :drop] = np.nan
+    # an agent left with no history can no longer be scored
+    still_seen = np.isfinite(pos[:, :scene.num_hist]).all(-1).any(1)
+    return replace(scene, positions=pos, keypoints=kp, head_yaw=yaw, score_mask=scene.score_mask & still_seen)
+
+
+class RandomRotation:
+    """Rotation by U(-max_angle, max_angle) about z through the scene pivot."""
+
+    def __init__(self, max_angle: float = math.pi) -> None:
+        self.max_angle = max_angle
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        return rotate(scene, float(rng.uniform(-self.max_angle, self.max_angle)), scene_pivot(scene))
+
+
+class RandomTranslation:
+    """Translation by U(-max_shift, max_shift) metres in x and y."""
+
+    def __init__(self, max_shift: float = 10.0) -> None:
+        self.max_shift = max_shift
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        return translate(scene, rng.uniform(-self.max_shift, self.max_shift, size=2))
+
+
+class RandomHistoryTruncation:
+    """Hide the first k history steps, k ~ U{0, ..., H - min_keep}."""
+
+    def __init__(self, min_keep: int = 1) -> None:
+        if min_keep < 1:
+            raise ValueError("min_keep must be >= 1")
+        self.min_keep = min_keep
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        hi = max(scene.num_hist - self.min_keep, 0)
+        return truncate_history(scene, int(rng.integers(0, hi + 1)))
+
+
+class FocusAgents:
+    """The paper's agent cap: a random scored focus agent plus its ``max_agents - 1`` closest agents.
+
+    Distance is between last observed history positions. Scenes with at most ``max_agents`` agents
+    pass unchanged.
+    """
+
+    def __init__(self, max_agents: int) -> None:
+        if max_agents < 1:
+            raise ValueError("max_agents must be >= 1")
+        self.max_agents = max_agents
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        if scene.num_agents <= self.max_agents:
+            return scene
+        candidates = np.flatnonzero(scene.score_mask)
+        if candidates.size == 0:
+            candidates = np.arange(scene.num_agents)
+        focus = int(rng.choice(candidates))
+        last = last_observed(scene.positions, scene.num_hist)
+        dist = np.linalg.norm(last - last[focus], axis=1)
+        dist = np.where(np.isfinite(dist), dist, np.inf)
+        dist[focus] = -1.0  # the focus agent always stays
+        keep = np.sort(np.argsort(dist, kind="stable")[: self.max_agents])
+        return scene.take(keep)
+
+
+class Compose:
+    def __init__(self, transforms: Sequence[Transform]) -> None:
+        self.transforms = list(transforms)
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        for t in self.transforms:
+            scene = t(scene, rng)
+        return scene
+
+
+def training_transforms(max_agents: int | None = None, rotation: bool = True, translation: float = 10.0,
+                        truncation: bool = True) -> Compose:
+    """The authors' training augmentation: focus agents, rotation, translation, history truncation."""
+    ts: list[Transform] = []
+    if max_agents:
+        ts.append(FocusAgents(max_agents))
+    if rotation:
+        ts.append(RandomRotation())
+    if translation:
+        ts.append(RandomTranslation(translation))
+    if truncation:
+        ts.append(RandomHistoryTruncation())
+    return Compose(ts)

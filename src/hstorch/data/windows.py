@@ -1,0 +1,146 @@
+"""Windows: cut a recording into model-ready scenes of H observed + F future steps.
+
+A window around current step ``c`` covers the grid steps ``c-H+1 .. c+F``. Its agents are every agent with
+an observed position in the H history steps (the context); which of them are scored follows
+:attr:`WindowSpec.score`. Construction is vectorised: one ``[agents, steps]`` lookup table of row indices
+and cumulative presence counts, no Python loop over agents or frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+
+from .schema import NUM_KEYPOINTS, Recording
+
+ScoreRule = Literal["full", "future"]
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    """How to cut windows.
+
+    num_hist: observed steps H, the current step included.
+    num_future: predicted steps F.
+    stride: steps between consecutive current steps (1: every frame is a possible current frame).
+    score: which agents are scored. ``full``: present at all H+F steps (the ETH/UCY protocol).
+        ``future``: observed at least once in the history and present at least once in the future
+        (for tracks with gaps; missing future steps are masked out of the metrics).
+    """
+
+    num_hist: int = 8
+    num_future: int = 12
+    stride: int = 1
+    score: ScoreRule = "full"
+
+    def __post_init__(self) -> None:
+        if self.num_hist < 1 or self.num_future < 1 or self.stride < 1:
+            raise ValueError(f"num_hist, num_future and stride must be >= 1, got {self}")
+        if self.score not in ("full", "future"):
+            raise ValueError(f"score must be 'full' or 'future', got {self.score!r}")
+
+    @property
+    def num_steps(self) -> int:
+        return self.num_hist + self.num_future
+
+
+@dataclass
+class Scene:
+    """One window in numpy. ``T = num_hist + num_future``; NaN = missing."""
+
+    positions: np.ndarray  # [A, T, 2] float32, metres
+    score_mask: np.ndarray  # [A] bool, agents the protocol scores
+    agent_ids: np.ndarray  # [A]
+    num_hist: int
+    dt: float
+    keypoints: np.ndarray | None = None  # [A, T, 33, 3] float32, body-centred
+    head_yaw: np.ndarray | None = None  # [A, T, 1] float32, radians
+    recording: str = ""
+    timestamp: float = 0.0  # time of the current step (index num_hist - 1)
+
+    @property
+    def num_agents(self) -> int:
+        return self.positions.shape[0]
+
+    def take(self, agents: np.ndarray) -> Scene:
+        """The same scene restricted to (and ordered by) ``agents``."""
+        return replace(self, positions=self.positions[agents], score_mask=self.score_mask[agents],
+                       agent_ids=self.agent_ids[agents],
+                       keypoints=None if self.keypoints is None else self.keypoints[agents],
+                       head_yaw=None if self.head_yaw is None else self.head_yaw[agents])
+
+
+class WindowIndex:
+    """All windows of one recording, as a compact index; :meth:`scene` gathers one on demand."""
+
+    def __init__(self, rec: Recording, spec: WindowSpec) -> None:
+        self.rec, self.spec = rec, spec
+        tracks = rec.tracks
+        n_rows = len(tracks)
+        xy = tracks[["x", "y"]].to_numpy(np.float32)
+        # features with a NaN row appended, so that row index -1 gathers "missing"
+        self._xy = np.vstack([xy, np.full((1, 2), np.nan, np.float32)])
+        kp = rec.keypoints()
+        self._kp = None if kp is None else np.concatenate(
+            [kp, np.full((1, NUM_KEYPOINTS, 3), np.nan, np.float32)])
+        self._yaw = None if not rec.has_head_yaw else np.append(
+            tracks["head_yaw"].to_numpy(np.float32), np.float32(np.nan))[:, None]
+        self._t0 = float(tracks["timestamp"].min()) if n_rows else 0.0
+
+        codes, self.agent_ids = pd.factorize(tracks["agent_id"], sort=True)
+        steps = rec.steps() if n_rows else np.zeros(0, np.int64)
+        n_agents, n_steps = len(self.agent_ids), int(steps.max()) + 1 if n_rows else 0
+        self.lookup = np.full((n_agents, n_steps), -1, np.int32)  # [N, S] row index, -1 = no row
+        self.lookup[codes, steps] = np.arange(n_rows, dtype=np.int32)
+        present = np.zeros((n_agents, n_steps), bool)
+        present[codes, steps] = np.isfinite(xy).all(axis=1)
+
+        H, T = spec.num_hist, spec.num_steps
+        starts = np.arange(0, max(n_steps - T + 1, 0), spec.stride)  # first step of each window
+        cum = np.zeros((n_agents, n_steps + 1), np.int32)
+        np.cumsum(present, axis=1, out=cum[:, 1:])
+        n_hist = cum[:, starts + H] - cum[:, starts]  # [N, W]
+        n_future = cum[:, starts + T] - cum[:, starts + H]  # [N, W]
+        context = n_hist > 0
+        scored = (n_hist + n_future == T) if spec.score == "full" else context & (n_future > 0)
+        keep = scored.any(axis=0)  # windows with nothing to score are dropped
+        self.starts = starts[keep]
+        context, scored = context[:, keep], scored[:, keep]
+        # CSR layout of the (window, agent) pairs, windows in order, agents by id
+        w_idx, a_idx = np.nonzero(context.T)
+        self._agents = a_idx.astype(np.int32)
+        self._scored = scored.T[w_idx, a_idx]
+        self._offsets = np.zeros(len(self.starts) + 1, np.int64)
+        np.cumsum(np.bincount(w_idx, minlength=len(self.starts)), out=self._offsets[1:])
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    @property
+    def num_scored(self) -> int:
+        """Scored agent-windows over the whole recording."""
+        return int(self._scored.sum())
+
+    def agent_counts(self) -> np.ndarray:
+        """Context agents of each window (for bucketing by size)."""
+        return np.diff(self._offsets)
+
+    def scene(self, i: int) -> Scene:
+        lo, hi = self._offsets[i], self._offsets[i + 1]
+        agents = self._agents[lo:hi]
+        s = int(self.starts[i])
+        rows = self.lookup[agents, s:s + self.spec.num_steps]  # [A, T]
+        return Scene(
+            positions=self._xy[rows],
+            score_mask=self._scored[lo:hi].copy(),
+            agent_ids=np.asarray(self.agent_ids[agents]),
+            num_hist=self.spec.num_hist,
+            dt=float(self.rec.dt),
+            keypoints=None if self._kp is None else self._kp[rows],
+            head_yaw=None if self._yaw is None else self._yaw[rows],
+            recording=self.rec.name,
+            timestamp=self._t0 + (s + self.spec.num_hist - 1) * float(self.rec.dt),
+        )
