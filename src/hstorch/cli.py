@@ -1,0 +1,183 @@
+"""The ``hst`` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+from . import create_model, list_models
+from .data import eth_ucy
+from .data.dataset import WindowDataset, collate_scenes
+from .data.readers import READERS, read_recording
+from .data.schema import DataFormatError
+from .data.synthetic import make_demo_recording
+from .data.windows import WindowSpec
+from .eval.runner import average_results, evaluate
+
+ETH_UCY_HORIZONS = (1.2, 2.4, 3.6, 4.8)
+TABLE_KEYS = ("min_ade", "min_fde", "ml_ade", "ml_fde", "nll")
+
+
+def _model_kwargs(args: argparse.Namespace) -> dict:
+    kw: dict = {}
+    if args.model == "constant-velocity-sampled":
+        kw["num_modes"] = args.num_modes
+        kw["seed"] = args.seed
+    return kw
+
+
+def _format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> str:
+    head = ["", "agents", *keys]
+    lines = [head]
+    for name, r in rows.items():
+        lines.append([name, str(r["num_agents_scored"]),
+                      *(f"{r[k]:.3f}" if isinstance(r.get(k), float) and math.isfinite(r[k]) else "-"
+                        for k in keys)])
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(
+        zip(line, widths, strict=True))) for line in lines)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    if args.dataset != "eth_ucy":
+        raise SystemExit(f"hst eval: unknown dataset '{args.dataset}' (supported: eth_ucy)")
+    root = Path(args.data_root)
+    if not root.is_dir():
+        raise SystemExit(f"hst eval: --data-root {root} is not a folder. Get the data with "
+                         "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
+    scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
+    model = create_model(args.model, **_model_kwargs(args))
+    results = {}
+    for scene in scenes:
+        ds = WindowDataset(eth_ucy.load_split(root, scene, args.split), eth_ucy.PROTOCOL)
+        results[scene] = evaluate(model, ds, ETH_UCY_HORIZONS, k=args.k, batch_size=args.batch_size,
+                                  desc=f"{scene}/{args.split}")
+    rows = dict(results)
+    if len(scenes) > 1:
+        rows["average"] = average_results(results)
+    k = next(iter(results.values()))["k"]
+    print(f"{args.model} on eth_ucy/{args.split} (k={k}, {eth_ucy.PROTOCOL.num_hist} observed -> "
+          f"{eth_ucy.PROTOCOL.num_future} predicted steps, dt=0.4 s)")
+    print(_format_table(rows))
+    if args.output_json:
+        out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
+        meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
+                "horizons_s": list(ETH_UCY_HORIZONS)}
+        path = Path(args.output_json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .viz import plot_predictions
+
+    out = Path(args.out)
+    rec = make_demo_recording(seed=args.seed)
+    spec = WindowSpec(num_hist=8, num_future=12, stride=1, score="full")
+    ds = WindowDataset([rec], spec)
+    models = {"constant-velocity": create_model("constant-velocity"),
+              "constant-velocity-sampled": create_model("constant-velocity-sampled", seed=args.seed)}
+    results = {name: evaluate(m, ds, (1.2, 4.8), batch_size=64, progress=False) for name, m in models.items()}
+    print(f"demo scene: {rec.tracks['agent_id'].nunique()} people, {len(ds)} windows, "
+          f"{ds.num_scored} scored agent-windows (8 observed -> 12 predicted steps, dt={rec.dt} s)")
+    print(_format_table(results))
+    # plot the window with the most scored agents
+    best = max(range(len(ds)), key=lambda i: int(ds.scene(i).score_mask.sum()))
+    batch = collate_scenes([ds.scene(best)])
+    png = plot_predictions(batch, {n: m.forecast(batch) for n, m in models.items()}, out / "demo.png",
+                           title="hst demo: synthetic crossing scene")
+    rec.to_parquet(out / "demo_recording.parquet")
+    (out / "demo_metrics.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {png}, {out / 'demo_metrics.json'} and {out / 'demo_recording.parquet'}")
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    src, out = Path(args.input), Path(args.out)
+    if src.is_dir():
+        suffixes = {"eth_ucy": (".txt",), "table": (".csv", ".parquet")}.get(args.format,
+                                                                          (".txt", ".csv", ".parquet"))
+        files = sorted(p for p in src.rglob("*") if p.suffix.lower() in suffixes)
+        if not files:
+            raise SystemExit(f"hst data convert: no {'/'.join(suffixes)} files under {src}")
+        targets = [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
+    elif src.is_file():
+        targets = [(src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet")]
+    else:
+        raise SystemExit(f"hst data convert: {src}: no such file or folder")
+    for path, dest in targets:
+        rec = read_recording(path, format=args.format, dt=args.dt)
+        rec.to_parquet(dest)
+        print(f"{path} -> {dest}: {rec.num_rows} rows, {rec.tracks['agent_id'].nunique()} agents, "
+              f"dt={rec.dt} s ({rec.meta.get('dt_source', '')})")
+    return 0
+
+
+def cmd_download(args: argparse.Namespace) -> int:
+    try:
+        dest = eth_ucy.download(args.to, base_url=args.base_url)
+    except ConnectionError as e:
+        print(f"hst data download: {e}", file=sys.stderr)
+        return 1
+    print(f"ETH/UCY files are in {dest}; use --data-root {dest}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hst", description="Human Scene Transformer toolkit")
+    p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="run the baselines on a bundled synthetic scene and plot them")
+    d.add_argument("--out", default="hst-demo", help="output folder (default: hst-demo)")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+
+    e = sub.add_parser("eval", help="evaluate a model with a benchmark protocol")
+    e.add_argument("--model", default="constant-velocity", choices=list_models())
+    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy"])
+    e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
+    e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
+    e.add_argument("--data-root", required=True, help="folder with <scene>/<train|val|test>/*.txt")
+    e.add_argument("--output-json", help="write the metrics to this JSON file")
+    e.add_argument("--k", type=int, help="best-of-k over the k most likely modes (default: all modes)")
+    e.add_argument("--num-modes", type=int, default=20, help="modes of constant-velocity-sampled")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--batch-size", type=int, default=64)
+    e.set_defaults(func=cmd_eval)
+
+    data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
+                                                                                  required=True)
+    c = data.add_parser("convert", help="convert a supported format into canonical Parquet")
+    c.add_argument("input", help="a file, or a folder converted recursively")
+    c.add_argument("--out", required=True, help="output folder (or a .parquet file for one input file)")
+    c.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)])
+    c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
+    c.set_defaults(func=cmd_convert)
+
+    dl = data.add_parser("download", help="fetch a public benchmark")
+    dl.add_argument("dataset", choices=["eth_ucy"])
+    dl.add_argument("--to", required=True, help="destination folder")
+    dl.add_argument("--base-url", default=eth_ucy.SOURCE_URL, help=argparse.SUPPRESS)
+    dl.set_defaults(func=cmd_download)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
+    try:
+        return args.func(args)
+    except (DataFormatError, FileNotFoundError, ValueError) as e:
+        print(f"hst {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

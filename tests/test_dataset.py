@@ -1,0 +1,65 @@
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from hstorch.data.dataset import WindowDataset, collate_scenes
+from hstorch.data.schema import Recording
+from hstorch.data.synthetic import make_demo_recording
+from hstorch.data.transforms import training_transforms
+from hstorch.data.windows import Scene, WindowSpec
+
+
+def scene(A: int, kp: bool = False) -> Scene:
+    pos = np.arange(A * 20 * 2, dtype=np.float32).reshape(A, 20, 2)
+    return Scene(pos, np.ones(A, bool), np.arange(A), 8, 0.4,
+                 keypoints=np.ones((A, 20, 33, 3), np.float32) if kp else None)
+
+
+def test_collate_pads_with_nan_agents():
+    b = collate_scenes([scene(2, kp=True), scene(5)])
+    assert b.positions.shape == (2, 5, 20, 2) and b.keypoints.shape == (2, 5, 20, 33, 3)
+    assert b.head_yaw is None
+    assert torch.isnan(b.positions[0, 2:]).all() and torch.isnan(b.keypoints[1]).all()
+    assert b.score_mask.tolist() == [[True, True, False, False, False], [True] * 5]
+    assert b.agent_mask.tolist() == b.score_mask.tolist()
+    assert b.num_future == 12 and b.history().shape == (2, 5, 8, 2) and b.future().shape == (2, 5, 12, 2)
+    assert b.future_mask().sum() == 7 * 12
+
+
+def test_collate_rejects_mixed_specs():
+    other = scene(2)
+    other.num_hist = 7
+    with pytest.raises(ValueError, match="same num_hist"):
+        collate_scenes([scene(2), other])
+    with pytest.raises(ValueError):
+        collate_scenes([])
+
+
+def test_dataset_with_loader_and_transforms():
+    rec = make_demo_recording(seed=1)
+    ds = WindowDataset([rec, make_demo_recording(seed=2)], WindowSpec(8, 12),
+                       transform=training_transforms(max_agents=4), seed=3)
+    assert len(ds) == len(ds.agent_counts()) > 0
+    batches = list(DataLoader(ds, batch_size=8, collate_fn=collate_scenes))
+    assert sum(b.positions.shape[0] for b in batches) == len(ds)
+    assert max(b.positions.shape[1] for b in batches) <= 4
+    again = list(DataLoader(WindowDataset([rec, make_demo_recording(seed=2)], WindowSpec(8, 12),
+                                          transform=training_transforms(max_agents=4), seed=3),
+                            batch_size=8, collate_fn=collate_scenes))
+    torch.testing.assert_close(batches[0].positions, again[0].positions, equal_nan=True)
+    with pytest.raises(IndexError):
+        ds.scene(len(ds))
+
+
+def test_dataset_rejects_mixed_dt():
+    df = make_demo_recording().tracks
+    with pytest.raises(ValueError, match="one dt"):
+        WindowDataset([Recording(df, dt=0.4), Recording(df.assign(timestamp=df.timestamp / 2), dt=0.2)],
+                      WindowSpec(8, 12))
+
+
+def test_synthetic_is_deterministic():
+    pd.testing.assert_frame_equal(make_demo_recording(seed=4).tracks, make_demo_recording(seed=4).tracks)
+    assert not make_demo_recording(seed=4).tracks.equals(make_demo_recording(seed=5).tracks)

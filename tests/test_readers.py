@@ -1,0 +1,171 @@
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.data.readers import read_eth_ucy_file, read_recording, read_table_file, write_table_csv
+from hstorch.data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt
+
+
+def write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_eth_ucy_reader_infers_dt_and_keeps_frames(tmp_path):
+    p = write(tmp_path, "a.txt", "780\t1.0\t8.46\t3.59\n790\t1.0\t9.57\t3.79\n790\t2.0\t1.0\t2.0\n")
+    rec = read_eth_ucy_file(p)
+    assert rec.dt == pytest.approx(0.4)
+    assert "frame step 10" in rec.meta["dt_source"]
+    assert rec.tracks["frame"].tolist() == [780, 790, 790]
+    assert rec.tracks["timestamp"].tolist() == pytest.approx([31.2, 31.6, 31.6])
+    assert rec.tracks["agent_id"].dtype == np.int64
+    assert rec.steps().tolist() == [0, 1, 1]
+
+
+def test_eth_ucy_reader_explicit_dt(tmp_path):
+    p = write(tmp_path, "a.txt", "0 1 0 0\n6 1 1 0\n12 1 2 0\n")
+    rec = read_eth_ucy_file(p, dt=0.5)
+    assert rec.dt == 0.5 and rec.meta["dt_source"] == "explicit"
+    assert rec.tracks["timestamp"].tolist() == pytest.approx([0.0, 0.5, 1.0])
+
+
+@pytest.mark.parametrize("text, line, column, words", [
+    ("0\t1\t1.0\t2.0\n10\t1\tabc\t2.0\n", 2, "x", "non-numeric"),
+    ("0\t1\t1.0\t2.0\n10\t1\tinf\t2.0\n", 2, "x", "infinite"),
+    ("0\t1\t1.0\t2.0\n10\t1\t1.0\n", 2, "y", "missing"),
+    ("0\t1\t1.0\t2.0\n0\t1\t1.5\t2.0\n", 2, "agent_id", "duplicate"),
+    ("10\t1\t1.0\t2.0\n0\t2\t1.5\t2.0\n", 2, "timestamp", "backwards"),
+    ("0\t1\t1.0\t2.0\n\n5.5\t1\t1.0\t2.0\n", 3, "frame", "whole number"),
+])
+def test_eth_ucy_reader_errors_name_file_line_column(tmp_path, text, line, column, words):
+    p = write(tmp_path, "bad.txt", text)
+    with pytest.raises(DataFormatError) as e:
+        read_eth_ucy_file(p)
+    msg = str(e.value)
+    assert str(p) in msg and f"line {line}" in msg and f"'{column}'" in msg and words in msg
+    assert e.value.line == line and e.value.column == column
+
+
+def test_eth_ucy_too_many_fields(tmp_path):
+    p = write(tmp_path, "bad.txt", "0 1 1 2\n10 1 1 2 9\n")
+    with pytest.raises(DataFormatError, match="4 fields"):
+        read_eth_ucy_file(p)
+
+
+def test_empty_files(tmp_path):
+    with pytest.warns(UserWarning, match="no data rows"):
+        rec = read_eth_ucy_file(write(tmp_path, "e.txt", ""))
+    assert rec.num_rows == 0 and rec.dt == 0.4
+    with pytest.warns(UserWarning, match="no data rows"):
+        rec = read_table_file(write(tmp_path, "e.csv", "timestamp,agent_id,x,y\n"))
+    assert rec.num_rows == 0 and rec.dt is None
+    with pytest.raises(DataFormatError, match="header"):
+        read_table_file(write(tmp_path, "e2.csv", ""))
+
+
+def test_table_reader_aliases_and_optional_columns(tmp_path):
+    p = write(tmp_path, "t.csv", "time,id,x,y,yaw\n0.0,a,1,2,0.5\n0.1,a,1.1,2,\n0.1,b,3,4,0.1\n")
+    rec = read_table_file(p)
+    assert rec.dt == pytest.approx(0.1)
+    assert rec.tracks["agent_id"].tolist() == ["a", "a", "b"]
+    assert rec.tracks["frame"].tolist() == [0, 1, 1]
+    assert math.isnan(rec.tracks["head_yaw"].iloc[1])
+    assert rec.has_head_yaw and not rec.has_keypoints
+
+
+def test_table_reader_frame_only_needs_dt(tmp_path):
+    p = write(tmp_path, "t.csv", "frame,agent_id,x,y\n0,1,0,0\n2,1,1,0\n")
+    with pytest.raises(DataFormatError, match="pass dt"):
+        read_table_file(p)
+    rec = read_table_file(p, dt=0.2)
+    assert rec.tracks["timestamp"].tolist() == pytest.approx([0.0, 0.4])
+
+
+@pytest.mark.parametrize("text, line, column, words", [
+    ("timestamp,agent_id,x\n0,1,2\n", 1, "y", "missing required"),
+    ("timestamp,agent_id,x,y,speed\n0,1,2,3,4\n", 1, "speed", "unknown columns"),
+    ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,1,2,x3\n", 3, "y", "non-numeric"),
+    ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,1,-inf,3\n", 3, "x", "infinite"),
+    ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,,2,3\n", 3, "agent_id", "missing agent id"),
+    ("timestamp,agent_id,x,y\n0,1,2,3\n,1,2,3\n", 3, "timestamp", "missing value"),
+    ("timestamp,agent_id,x,y\n0.1,1,2,3\n0.0,2,2,3\n", 3, "timestamp", "backwards"),
+    ("timestamp,agent_id,x,y\n0.1,1,2,3\n0.2,1,2,3\n0.2,1,2,4\n", 4, "agent_id", "duplicate"),
+])
+def test_table_reader_errors(tmp_path, text, line, column, words):
+    p = write(tmp_path, "bad.csv", text)
+    with pytest.raises(DataFormatError) as e:
+        read_table_file(p)
+    msg = str(e.value)
+    assert str(p) in msg and f"line {line}" in msg and f"'{column}'" in msg and words in msg
+
+
+def test_parquet_errors_name_rows(tmp_path):
+    df = pd.DataFrame({"timestamp": [0.0, 0.1], "agent_id": [1, 1], "x": [0.0, np.inf], "y": [0.0, 0.0]})
+    p = tmp_path / "bad.parquet"
+    df.to_parquet(p)
+    with pytest.raises(DataFormatError, match=r"infinite value inf \(row 1\)"):
+        read_recording(p)
+
+
+def test_partial_keypoint_columns_rejected(tmp_path):
+    p = write(tmp_path, "k.csv", "timestamp,agent_id,x,y,kp00_x\n0,1,0,0,1\n")
+    with pytest.raises(DataFormatError, match="99 columns"):
+        read_table_file(p)
+
+
+def test_parquet_roundtrip_keeps_metadata_and_keypoints(tmp_path):
+    rng = np.random.default_rng(0)
+    df = pd.DataFrame({"timestamp": [0.0, 0.0, 0.5], "frame": [0, 0, 1], "agent_id": [3, 4, 3],
+                       "x": [0.0, 1.0, np.nan], "y": [0.0, 1.0, 2.0]})
+    kp = pd.DataFrame(rng.normal(size=(3, 99)).astype(np.float32), columns=list(KEYPOINT_COLUMNS))
+    df = pd.concat([df, kp], axis=1)
+    rec = Recording(df, dt=0.5, name="r", meta={"note": "x"})
+    back = Recording.from_parquet(rec.to_parquet(tmp_path / "r.parquet"))
+    assert back.dt == 0.5 and back.name == "r" and back.meta == {"note": "x"}
+    pd.testing.assert_frame_equal(back.tracks, df)
+    assert back.keypoints().shape == (3, 33, 3)
+    # and the generic reader accepts the canonical Parquet it wrote
+    again = read_recording(tmp_path / "r.parquet")
+    np.testing.assert_array_equal(again.keypoints(), back.keypoints())
+
+
+def test_off_grid_timestamps_fail_at_windowing():
+    df = pd.DataFrame({"timestamp": [0.0, 0.4, 0.61], "frame": [0, 1, 2], "agent_id": [1, 1, 1],
+                       "x": [0.0, 1.0, 2.0], "y": [0.0, 0.0, 0.0]})
+    with pytest.raises(DataFormatError, match="not on the dt"):
+        Recording(df, dt=0.4).steps()
+
+
+def test_infer_dt_ignores_gaps():
+    assert infer_dt(np.array([0, 0.4, 0.8, 2.0, 2.4, 2.8])) == pytest.approx(0.4)
+    assert infer_dt(np.array([1.0])) is None
+
+
+tables = st.integers(1, 30).flatmap(lambda n: st.tuples(
+    st.lists(st.integers(0, 5), min_size=n, max_size=n),  # agent ids
+    st.lists(st.floats(-1e4, 1e4) | st.just(math.nan), min_size=2 * n, max_size=2 * n),
+    st.sampled_from([0.1, 0.4, 1 / 3, 1 / 15]),
+))
+
+
+@settings(max_examples=60, deadline=None)
+@given(tables)
+def test_csv_roundtrip_property(tmp_path_factory, table):
+    ids, xy, dt = table
+    steps, agents = [], []
+    for i, a in enumerate(ids):  # frames increase; one row per (frame, agent)
+        steps.append(i // 2)
+        agents.append(a + 10 * (i % 2))
+    df = pd.DataFrame({"timestamp": np.array(steps) * dt, "frame": steps, "agent_id": agents,
+                       "x": xy[0::2], "y": xy[1::2]}).astype({"frame": np.int64, "agent_id": np.int64})
+    rec = Recording(df, dt=dt)
+    path = write_table_csv(rec, tmp_path_factory.mktemp("rt") / "t.csv")
+    back = read_table_file(path)
+    pd.testing.assert_frame_equal(back.tracks, df)
+    if len(set(steps)) > 1:
+        assert back.dt == pytest.approx(dt)

@@ -1,0 +1,138 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.data.transforms import (
+    Compose,
+    FocusAgents,
+    RandomHistoryTruncation,
+    RandomRotation,
+    RandomTranslation,
+    last_observed,
+    rotate,
+    training_transforms,
+    translate,
+    truncate_history,
+    wrap_angle,
+)
+from hstorch.data.windows import Scene
+
+EARS, EYES = (7, 8), (2, 5)  # BlazePose indices
+
+
+def head_yaw_from_keypoints(kp: np.ndarray) -> np.ndarray:
+    """The paper's definition: from between the ears to between the eyes, in the ground plane."""
+    ears = kp[..., list(EARS), :2].mean(-2)
+    eyes = kp[..., list(EYES), :2].mean(-2)
+    d = eyes - ears
+    return np.arctan2(d[..., 1], d[..., 0])
+
+
+def make_scene(seed: int = 0, A: int = 4, T: int = 20, H: int = 8) -> Scene:
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(A, T, 2)).cumsum(1).astype(np.float32) + 5
+    yaw = rng.uniform(-math.pi, math.pi, size=(A, T)).astype(np.float32)
+    kp = rng.normal(scale=0.3, size=(A, T, 33, 3)).astype(np.float32)
+    # a head that looks along yaw: eyes 10 cm in front of the ears
+    fwd = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    for i in EARS:
+        kp[:, :, i, :2] = 0.0
+    for i in EYES:
+        kp[:, :, i, :2] = 0.1 * fwd
+    pos[0, 2] = np.nan
+    return Scene(positions=pos, score_mask=np.array([True] * (A - 1) + [False]), agent_ids=np.arange(A),
+                 num_hist=H, dt=0.4, keypoints=kp, head_yaw=yaw[..., None], recording="t")
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.integers(0, 1000))
+def test_rotation_is_consistent_across_features(angle, seed):
+    s = make_scene(seed)
+    pivot = np.array([1.0, -2.0], np.float32)
+    r = rotate(s, angle, pivot)
+    c, si = math.cos(angle), math.sin(angle)
+    R = np.array([[c, -si], [si, c]])
+    np.testing.assert_allclose(r.positions, (s.positions - pivot) @ R.T + pivot, atol=1e-4)
+    assert np.isnan(r.positions[0, 2]).all()  # missing stays missing
+    # keypoints turn about the body, z is untouched
+    np.testing.assert_allclose(r.keypoints[..., :2], s.keypoints[..., :2] @ R.T, atol=1e-5)
+    np.testing.assert_array_equal(r.keypoints[..., 2], s.keypoints[..., 2])
+    # head yaw turns by the angle and stays what the rotated keypoints say
+    np.testing.assert_allclose(np.cos(r.head_yaw[..., 0] - head_yaw_from_keypoints(r.keypoints)), 1, atol=1e-4)
+    d = wrap_angle(r.head_yaw - s.head_yaw - angle)
+    np.testing.assert_allclose(d, 0, atol=1e-5)
+    assert (r.head_yaw >= -math.pi).all() and (r.head_yaw < math.pi).all()
+
+
+def test_translation_moves_positions_only():
+    s = make_scene()
+    t = translate(s, np.array([3.0, -1.0]))
+    np.testing.assert_allclose(t.positions, s.positions + [3.0, -1.0], atol=1e-5)
+    np.testing.assert_array_equal(t.keypoints, s.keypoints)
+    np.testing.assert_array_equal(t.head_yaw, s.head_yaw)
+
+
+def test_random_rotation_keeps_distances():
+    s = make_scene()
+    r = RandomRotation()(s, np.random.default_rng(1))
+    d0 = np.linalg.norm(s.positions[1] - s.positions[2], axis=-1)
+    d1 = np.linalg.norm(r.positions[1] - r.positions[2], axis=-1)
+    np.testing.assert_allclose(d0, d1, atol=1e-4)
+    assert not np.allclose(r.positions[1], s.positions[1])
+
+
+def test_truncation_hides_history_start_and_unscores_empty_agents():
+    s = make_scene()
+    s.positions[1, 3:8] = np.nan  # agent 1 is only seen at steps 0..2 (and 2 is visible)
+    t = truncate_history(s, 3)
+    assert np.isnan(t.positions[:, :3]).all() and np.isnan(t.keypoints[:, :3]).all()
+    assert np.isnan(t.head_yaw[:, :3]).all()
+    np.testing.assert_array_equal(t.positions[2:, 3:], s.positions[2:, 3:])
+    assert t.score_mask.tolist() == [True, False, True, False]
+    with pytest.raises(ValueError):
+        truncate_history(s, 8)
+
+
+def test_random_truncation_keeps_the_current_step():
+    s = make_scene()
+    rng = np.random.default_rng(0)
+    drops = set()
+    for _ in range(200):
+        t = RandomHistoryTruncation()(s, rng)
+        drops.add(int(np.isnan(t.positions[3, :8, 0]).sum()))
+        assert np.isfinite(t.positions[3, 7]).all()
+    assert drops == set(range(8))
+
+
+def test_focus_agents_keeps_focus_and_nearest():
+    A = 10
+    pos = np.full((A, 20, 2), np.nan, np.float32)
+    pos[:, :, 0] = np.arange(A, dtype=np.float32)[:, None] ** 2  # agent i at x = i^2
+    pos[:, :, 1] = 0
+    s = Scene(pos, score_mask=np.eye(A, dtype=bool)[4], agent_ids=np.arange(A), num_hist=8, dt=0.4)
+    kept = FocusAgents(3)(s, np.random.default_rng(0))
+    assert kept.agent_ids.tolist() == [3, 4, 5]  # focus 4 (the only scored) at 16; 9 and 25 are nearest
+    assert kept.score_mask.tolist() == [False, True, False]
+    assert FocusAgents(20)(s, np.random.default_rng(0)) is s
+
+
+def test_last_observed():
+    pos = np.full((2, 5, 2), np.nan, np.float32)
+    pos[0, 1] = [1, 1]
+    pos[0, 3] = [3, 3]
+    out = last_observed(pos, num_hist=4)
+    np.testing.assert_array_equal(out[0], [3, 3])
+    assert np.isnan(out[1]).all()
+
+
+def test_compose_is_reproducible_by_seed():
+    s = make_scene()
+    aug = training_transforms(max_agents=3)
+    a = aug(s, np.random.default_rng(5))
+    b = aug(s, np.random.default_rng(5))
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert a.num_agents == 3
+    assert isinstance(Compose([RandomTranslation(1.0)])(s, np.random.default_rng(0)), Scene)

@@ -1,0 +1,130 @@
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.data import eth_ucy
+from hstorch.data.dataset import WindowDataset
+from hstorch.data.schema import KEYPOINT_COLUMNS, Recording
+from hstorch.data.windows import WindowIndex, WindowSpec
+
+
+def recording(presence: np.ndarray, dt: float = 0.4, keypoints: bool = False) -> Recording:
+    """Agent a at step t present where presence[a, t]; x = 100 a + t, y = -t."""
+    a, t = np.nonzero(presence)
+    order = np.lexsort((a, t))
+    a, t = a[order], t[order]
+    df = pd.DataFrame({"timestamp": t * dt, "frame": t * 10, "agent_id": a + 100,
+                       "x": 100.0 * a + t, "y": -t.astype(float)})
+    if keypoints:
+        kp = np.repeat((1000.0 * a + t)[:, None], 99, axis=1).astype(np.float32)
+        df = pd.concat([df, pd.DataFrame(kp, columns=list(KEYPOINT_COLUMNS))], axis=1)
+        df["head_yaw"] = 0.01 * t
+    return Recording(df, dt=dt)
+
+
+def test_hand_case():
+    p = np.zeros((3, 22), bool)
+    p[0, 0:20] = True  # full in window 0 only
+    p[1, 2:22] = True  # full in window 2 only
+    p[2, 5:9] = True  # seen in history of windows 0..2, never full
+    ix = WindowIndex(recording(p), WindowSpec(8, 12))
+    assert ix.starts.tolist() == [0, 2]  # window 1 has no agent present at all 20 steps
+    s0 = ix.scene(0)
+    assert s0.agent_ids.tolist() == [100, 101, 102] and s0.score_mask.tolist() == [True, False, False]
+    assert s0.positions.shape == (3, 20, 2)
+    np.testing.assert_array_equal(s0.positions[0, :, 0], np.arange(20))
+    assert np.isnan(s0.positions[1, :2]).all() and np.isfinite(s0.positions[1, 2:]).all()
+    assert s0.timestamp == pytest.approx(7 * 0.4)
+    assert ix.scene(1).score_mask.tolist() == [False, True, False]
+    assert ix.num_scored == 2
+
+
+def test_future_rule_scores_partial_futures():
+    p = np.zeros((3, 20), bool)
+    p[0, 3:10] = True  # history + 2 future steps
+    p[1, 0:5] = True  # history only
+    p[2, 19] = True  # future only: not even context; it keeps the recording 20 steps long
+    ix = WindowIndex(recording(p), WindowSpec(8, 12, score="future"))
+    assert len(ix) == 1
+    s = ix.scene(0)
+    assert s.agent_ids.tolist() == [100, 101] and s.score_mask.tolist() == [True, False]
+
+
+def test_keypoints_and_yaw_follow_rows():
+    p = np.zeros((2, 20), bool)
+    p[0, :] = True
+    p[1, 4:] = True
+    s = WindowIndex(recording(p, keypoints=True), WindowSpec(8, 12)).scene(0)
+    assert s.keypoints.shape == (2, 20, 33, 3) and s.head_yaw.shape == (2, 20, 1)
+    np.testing.assert_allclose(s.keypoints[1, 4:, 0, 0], 1000 + np.arange(4, 20))
+    assert np.isnan(s.keypoints[1, :4]).all() and np.isnan(s.head_yaw[1, :4]).all()
+    np.testing.assert_allclose(s.head_yaw[0, :, 0], 0.01 * np.arange(20), rtol=1e-6)
+
+
+def test_stride_and_empty():
+    p = np.ones((1, 30), bool)
+    assert WindowIndex(recording(p), WindowSpec(8, 12, stride=1)).starts.tolist() == list(range(11))
+    assert WindowIndex(recording(p), WindowSpec(8, 12, stride=5)).starts.tolist() == [0, 5, 10]
+    empty = Recording(recording(p).tracks.iloc[:0], dt=0.4)
+    assert len(WindowIndex(empty, WindowSpec(8, 12))) == 0
+
+
+def test_missing_position_rows_are_not_presence():
+    p = np.ones((1, 20), bool)
+    rec = recording(p)
+    rec.tracks.loc[5, "x"] = np.nan
+    ix = WindowIndex(rec, WindowSpec(8, 12))
+    assert len(ix) == 0  # no longer present at all 20 steps
+
+
+def naive_windows(presence, H, F, stride, rule):
+    out = []
+    N, S = presence.shape
+    for s in range(0, S - H - F + 1, stride):
+        agents, scored = [], []
+        for a in range(N):
+            h, f = presence[a, s:s + H].sum(), presence[a, s + H:s + H + F].sum()
+            if h > 0:
+                agents.append(a)
+                scored.append(bool(h + f == H + F) if rule == "full" else bool(f > 0))
+        if any(scored):
+            out.append((s, agents, scored))
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(1, 6), st.integers(5, 40), st.integers(1, 4), st.integers(1, 5), st.integers(1, 3),
+       st.sampled_from(["full", "future"]), st.integers(0, 2**31))
+def test_vectorised_windows_match_naive(n_agents, n_steps, H, F, stride, rule, seed):
+    rng = np.random.default_rng(seed)
+    p = rng.random((n_agents, n_steps)) < rng.uniform(0.3, 1.0)
+    p[0, [0, -1]] = True  # the recording spans all n_steps (the grid runs from the first to the last row)
+    ix = WindowIndex(recording(p), WindowSpec(H, F, stride, rule))
+    got = []
+    for i in range(len(ix)):
+        s = ix.scene(i)
+        got.append((int(ix.starts[i]), (s.agent_ids - 100).tolist(), s.score_mask.tolist()))
+    assert got == naive_windows(p, H, F, stride, rule)
+
+
+@pytest.mark.parametrize("scene, count", [("eth", 364), ("hotel", 1197), ("univ", 24334), ("zara1", 2356),
+                                          ("zara2", 5910)])
+def test_eth_ucy_protocol_counts(eth_ucy_root, scene, count):
+    ds = WindowDataset(eth_ucy.load_split(eth_ucy_root, scene, "test"), eth_ucy.PROTOCOL)
+    assert ds.num_scored == count
+
+
+def test_split_files_match_the_standard_layout(eth_ucy_root):
+    for scene in eth_ucy.SCENES:
+        for split, names in eth_ucy.split_files(scene).items():
+            on_disk = sorted(p.name for p in (eth_ucy_root / scene / split).glob("*.txt"))
+            assert sorted(names) == on_disk, (scene, split)
+
+
+def test_load_split_missing_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match="hst data download"):
+        eth_ucy.load_split(tmp_path, "eth", "test")
+    with pytest.raises(ValueError, match="unknown ETH/UCY scene"):
+        eth_ucy.load_split(tmp_path, "mars", "test")
