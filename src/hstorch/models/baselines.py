@@ -89,7 +89,7 @@ class SampledConstantVelocity:
     Defaults were chosen on the ETH/UCY validation splits (docs/baselines.md).
     """
 
-    def __init__(self, num_modes: int = 20, speed_std: float = 0.2, heading_std: float = 0.25,
+    def __init__(self, num_modes: int = 20, speed_std: float = 0.3, heading_std: float = 0.2,
                  sigma0: float = 0.05, sigma_rate: float = 0.15, seed: int = 0) -> None:
         if num_modes < 1:
             raise ValueError("num_modes must be >= 1")

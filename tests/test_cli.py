@@ -1,0 +1,76 @@
+import json
+
+import pandas as pd
+import pytest
+
+from hstorch.cli import main
+from hstorch.data.schema import Recording
+
+
+def test_demo_writes_plot_metrics_and_recording(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "constant-velocity-sampled" in out and "min_ade" in out
+    assert (tmp_path / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    metrics = json.loads((tmp_path / "demo_metrics.json").read_text())
+    # best-of-20 can only help on this scene
+    assert metrics["constant-velocity-sampled"]["min_ade"] < metrics["constant-velocity"]["min_ade"]
+    assert Recording.from_parquet(tmp_path / "demo_recording.parquet").num_rows > 100
+
+
+def test_eval_json(eth_ucy_root, tmp_path, capsys):
+    out = tmp_path / "cv.json"
+    assert main(["eval", "--model", "constant-velocity", "--dataset", "eth_ucy", "--scene", "eth",
+                 "--split", "test", "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["num_agents_scored"] == 364 and r["k"] == 1
+    assert r["min_ade"] == pytest.approx(1.075, abs=1e-3) and r["min_fde"] == pytest.approx(2.282, abs=1e-3)
+    assert {"ml_ade", "nll", "min_ade@1.2s", "min_fde@4.8s"} <= set(r)
+    assert "eth" in capsys.readouterr().out
+
+
+def test_eval_all_scenes_sampled(eth_ucy_root, tmp_path, capsys):
+    out = tmp_path / "all.json"
+    assert main(["eval", "--model", "constant-velocity-sampled", "--scene", "all", "--split", "val",
+                 "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["scenes"]) == {"eth", "hotel", "univ", "zara1", "zara2"} and r["average"]["k"] == 20
+    assert "average" in capsys.readouterr().out
+
+
+def test_eval_missing_root(tmp_path, capsys):
+    with pytest.raises(SystemExit, match="hst data download"):
+        main(["eval", "--data-root", str(tmp_path / "nope")])
+
+
+def test_convert_folder_and_file(eth_ucy_root, tmp_path, capsys):
+    assert main(["data", "convert", str(eth_ucy_root / "eth" / "test"), "--out", str(tmp_path / "o")]) == 0
+    rec = Recording.from_parquet(tmp_path / "o" / "biwi_eth.parquet")
+    assert rec.dt == pytest.approx(0.4) and rec.num_rows == 5492
+    csv = tmp_path / "t.csv"
+    pd.DataFrame({"timestamp": [0.0, 0.5], "agent_id": [1, 1], "x": [0, 1], "y": [0, 0]}).to_csv(csv, index=False)
+    assert main(["data", "convert", str(csv), "--out", str(tmp_path / "t.parquet")]) == 0
+    assert "dt=0.5" in capsys.readouterr().out
+
+
+def test_convert_reports_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0 1 1 2\n10 1 x 2\n")
+    assert main(["data", "convert", str(bad), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.txt, line 2, column 'x': non-numeric" in err
+
+
+def test_download_offline_names_url_and_data_root(tmp_path, capsys):
+    code = main(["data", "download", "eth_ucy", "--to", str(tmp_path), "--base-url", "http://127.0.0.1:9/x"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "http://127.0.0.1:9/x/eth/" in err and "--data-root" in err
+    assert not list(tmp_path.rglob("*.part"))
+
+
+def test_download_from_a_mirror(eth_ucy_root, tmp_path):
+    assert main(["data", "download", "eth_ucy", "--to", str(tmp_path),
+                 "--base-url", eth_ucy_root.resolve().as_uri()]) == 0
+    for f in eth_ucy_root.glob("*/*/*.txt"):
+        assert (tmp_path / f.relative_to(eth_ucy_root)).read_bytes() == f.read_bytes()

@@ -1,0 +1,173 @@
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.eval.metrics import MetricAccumulator, compute_metrics, gmm_nll, horizon_steps, top_k_modes
+from hstorch.prediction import Prediction
+
+
+def pred_from(means, logits=None, std=1.0):
+    means = torch.as_tensor(means, dtype=torch.float64)  # [B, A, F, M, 2]
+    B, A, F, M, _ = means.shape
+    tril = (std * torch.eye(2, dtype=torch.float64)).expand(B, A, F, M, 2, 2).clone()
+    logits = torch.zeros(B, M, dtype=torch.float64) if logits is None else torch.as_tensor(logits).double()
+    return Prediction(means, tril, logits)
+
+
+def one_agent_case():
+    gt = torch.tensor([[[[1.0, 0.0], [2.0, 0.0]]]], dtype=torch.float64)  # [1, 1, 2, 2]
+    m0 = [[1.0, 1.0], [2.0, 1.0]]  # errors 1, 1
+    m1 = [[1.0, 0.0], [2.0, 3.0]]  # errors 0, 3
+    means = torch.tensor([m0, m1], dtype=torch.float64).permute(1, 0, 2)[None, None]  # [1,1,2,2,2]
+    return pred_from(means, logits=[[0.0, 1.0]]), gt, torch.ones(1, 1, 2, dtype=torch.bool)
+
+
+def test_hand_case_min_and_most_likely():
+    pred, gt, mask = one_agent_case()
+    m = compute_metrics(pred, gt, mask, dt=0.5, horizons_s=(0.5, 1.0))
+    assert m["min_ade"].item() == pytest.approx(1.0)  # mode 0
+    assert m["min_fde"].item() == pytest.approx(1.0)  # mode 0 at the last step
+    assert m["ml_ade"].item() == pytest.approx(1.5)  # mode 1 has the larger weight
+    assert m["ml_fde"].item() == pytest.approx(3.0)
+    assert m["min_ade@0.5s"].item() == pytest.approx(0.0)  # step 1 only: mode 1 is exact
+    assert m["min_fde@0.5s"].item() == pytest.approx(0.0)
+    assert m["min_ade@1s"].item() == pytest.approx(1.0)
+    assert m["nll"].shape == (1, 1, 2)
+
+
+def test_joint_picks_one_mode_per_scene():
+    gt = torch.zeros(1, 2, 1, 2, dtype=torch.float64)
+    # agent 0: mode errors (0, 2); agent 1: mode errors (3, 0) -> marginal 0 and 0; joint: mode 1 (2+0 < 0+3)
+    means = torch.tensor([[[[[0.0, 0.0], [2.0, 0.0]]], [[[3.0, 0.0], [0.0, 0.0]]]]], dtype=torch.float64)
+    m = compute_metrics(pred_from(means), gt, torch.ones(1, 2, 1, dtype=torch.bool), dt=0.4)
+    assert m["min_ade"].tolist() == [[0.0, 0.0]]
+    assert m["joint_min_ade"].tolist() == [[2.0, 0.0]]
+    assert m["joint_min_fde"].tolist() == [[2.0, 0.0]]
+
+
+def test_masked_steps_are_ignored_even_when_nan():
+    pred, gt, mask = one_agent_case()
+    gt[0, 0, 1] = math.nan  # the second step is missing
+    mask[0, 0, 1] = False
+    m = compute_metrics(pred, gt, mask, dt=0.5, horizons_s=(0.5,))
+    assert m["min_ade"].item() == pytest.approx(0.0)  # only step 1: mode 1 exact
+    assert math.isnan(m["min_fde"].item())  # no ground truth at the final step -> no FDE
+    assert m["min_fde@0.5s"].item() == pytest.approx(0.0)
+    assert math.isnan(m["nll"][0, 0, 1].item()) and math.isfinite(m["nll"][0, 0, 0].item())
+
+
+def test_agent_without_valid_steps_has_no_values_and_accumulator_skips_it():
+    pred, gt, mask = one_agent_case()
+    pred2 = Prediction(pred.means.expand(1, 2, 2, 2, 2), pred.scale_tril.expand(1, 2, 2, 2, 2, 2), pred.logits)
+    gt2 = torch.cat([gt, torch.full_like(gt, math.nan)], 1)
+    mask2 = torch.tensor([[[True, True], [False, False]]])
+    m = compute_metrics(pred2, gt2, mask2, dt=0.5)
+    assert math.isnan(m["min_ade"][0, 1].item())
+    acc = MetricAccumulator()
+    acc.update(m)
+    acc.update(m)
+    r = acc.result()
+    assert r["min_ade"] == pytest.approx(1.0) and acc.counts["min_ade"] == 2 and acc.counts["nll"] == 4
+
+
+def test_single_mode_min_equals_most_likely():
+    means = torch.randn(3, 4, 5, 1, 2, dtype=torch.float64)
+    gt = torch.randn(3, 4, 5, 2, dtype=torch.float64)
+    m = compute_metrics(pred_from(means), gt, torch.ones(3, 4, 5, dtype=torch.bool), dt=0.4)
+    torch.testing.assert_close(m["min_ade"], m["ml_ade"])
+    torch.testing.assert_close(m["min_fde"], m["joint_min_fde"])
+
+
+def test_ties_take_the_first_mode():
+    pred, gt, mask = one_agent_case()
+    tied = Prediction(pred.means, pred.scale_tril, torch.zeros(1, 2, dtype=torch.float64))
+    assert tied.most_likely_mode().item() == 0
+    m = compute_metrics(tied, gt, mask, dt=0.5)
+    assert m["ml_ade"].item() == pytest.approx(1.0)
+    same = pred_from(pred.means[:, :, :, :1].expand(1, 1, 2, 2, 2))
+    assert compute_metrics(same, gt, mask, dt=0.5)["min_ade"].item() == pytest.approx(1.0)
+
+
+def test_horizons_are_exact():
+    assert horizon_steps(4.0, 1 / 3) == 12
+    assert horizon_steps(1.0, 1 / 3) == 3
+    assert horizon_steps(4.8, 0.4) == 12
+    assert horizon_steps(1.2, 0.4) == 3 and horizon_steps(4.8, 0.4) == 12
+    assert (int(1.2 / 0.4), int(4.8 / 0.4)) == (2, 11)  # the floating-point trap that rounding avoids
+    with pytest.raises(ValueError, match="whole number"):
+        horizon_steps(0.5, 0.4)
+    with pytest.raises(ValueError, match="exceeds"):
+        horizon_steps(5.2, 0.4, num_future=12)
+
+
+def test_horizon_metric_at_dt_third_uses_step_12():
+    F = 12
+    gt = torch.zeros(1, 1, F, 2, dtype=torch.float64)
+    means = torch.zeros(1, 1, F, 1, 2, dtype=torch.float64)
+    means[0, 0, 11, 0, 0] = 5.0  # only step 12 (index 11) is wrong
+    m = compute_metrics(pred_from(means), gt, torch.ones(1, 1, F, dtype=torch.bool), dt=1 / 3,
+                        horizons_s=(4.0,))
+    assert m["min_fde@4s"].item() == pytest.approx(5.0)
+
+
+def bivariate_normal_logpdf(x, mu, cov):
+    dx, dy = x[0] - mu[0], x[1] - mu[1]
+    a, b, d = cov[0][0], cov[0][1], cov[1][1]
+    det = a * d - b * b
+    q = (d * dx * dx - 2 * b * dx * dy + a * dy * dy) / det
+    return -0.5 * q - math.log(2 * math.pi) - 0.5 * math.log(det)
+
+
+def test_nll_matches_hand_written_bivariate_normal_mixture():
+    L = torch.tensor([[[1.0, 0.0], [0.5, 2.0]], [[0.3, 0.0], [-0.2, 0.7]]], dtype=torch.float64)  # [M, 2, 2]
+    mus = torch.tensor([[0.5, -1.0], [2.0, 1.0]], dtype=torch.float64)
+    logits = torch.tensor([[0.3, -0.4]], dtype=torch.float64)
+    pred = Prediction(mus[None, None, None], L[None, None, None], logits)
+    x = torch.tensor([[[[1.0, 0.5]]]], dtype=torch.float64)
+    got = gmm_nll(pred, x, torch.ones(1, 1, 1, dtype=torch.bool)).item()
+    w = torch.softmax(logits[0], 0).tolist()
+    covs = (L @ L.transpose(-1, -2)).tolist()
+    p = sum(wm * math.exp(bivariate_normal_logpdf([1.0, 0.5], mus[m].tolist(), covs[m]))
+            for m, wm in enumerate(w))
+    assert got == pytest.approx(-math.log(p), rel=1e-9)
+
+
+def test_top_k_keeps_most_likely_modes():
+    pred, gt, mask = one_agent_case()
+    top = top_k_modes(pred, 1)
+    assert top.num_modes == 1
+    torch.testing.assert_close(top.means[..., 0, :], pred.means[..., 1, :])
+    m = compute_metrics(pred, gt, mask, dt=0.5, k=1)
+    assert m["min_ade"].item() == pytest.approx(1.5)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 4), st.integers(1, 6), st.integers(1, 5), st.integers(0, 2**31))
+def test_metric_properties(B, A, F, M, seed):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(B, A, F, M, 2, generator=g, dtype=torch.float64)
+    gt = torch.randn(B, A, F, 2, generator=g, dtype=torch.float64)
+    mask = torch.rand(B, A, F, generator=g) < 0.7
+    pred = pred_from(means, logits=torch.randn(B, M, generator=g))
+    m = compute_metrics(pred, gt, mask, dt=0.4)
+    # min over modes <= joint <= ... and the most likely mode is never better than the best
+    ok = ~m["min_ade"].isnan()
+    assert (m["min_ade"][ok] <= m["joint_min_ade"][ok] + 1e-12).all()
+    assert (m["min_ade"][ok] <= m["ml_ade"][ok] + 1e-12).all()
+    # permuting the modes changes nothing
+    perm = torch.randperm(M, generator=g)
+    m2 = compute_metrics(Prediction(means[:, :, :, perm], pred.scale_tril, pred.logits[:, perm]), gt, mask, 0.4)
+    for k in ("min_ade", "min_fde", "ml_ade", "joint_min_ade", "nll"):
+        torch.testing.assert_close(m[k], m2[k], equal_nan=True)
+    # values under the mask do not matter
+    gt_noise = torch.where(mask[..., None], gt, torch.full_like(gt, 1e6))
+    m3 = compute_metrics(pred, gt_noise, mask, 0.4)
+    for k in ("min_ade", "min_fde", "nll"):
+        torch.testing.assert_close(m[k], m3[k], equal_nan=True)
+    # adding a mode can only lower minADE
+    extra = torch.randn(B, A, F, 1, 2, generator=g, dtype=torch.float64)
+    m4 = compute_metrics(pred_from(torch.cat([means, extra], 3)), gt, mask, 0.4)
+    assert (m4["min_ade"][ok] <= m["min_ade"][ok] + 1e-12).all()
