@@ -27,6 +27,10 @@ class SceneBatch:
     dt: float
     keypoints: torch.Tensor | None = None  # [B, A, T, 33, 3]
     head_yaw: torch.Tensor | None = None  # [B, A, T, 1] radians
+    scene_points: torch.Tensor | None = None  # [B, P, 2] metres, NaN = padding (e.g. walls at the current step)
+    grid: torch.Tensor | None = None  # [B, C, H, W] occupancy, row = y, column = x
+    grid_origin: torch.Tensor | None = None  # [B, 2] xy of the corner of grid cell (0, 0)
+    grid_resolution: float = 0.1  # metres per grid cell
 
     @property
     def num_future(self) -> int:
@@ -72,6 +76,7 @@ def collate_scenes(scenes: Sequence[Scene]) -> SceneBatch:
         if s.num_hist != num_hist or s.positions.shape[1] != T or not np.isclose(s.dt, dt):
             raise ValueError("all scenes of a batch need the same num_hist, number of steps and dt")
     A = max(s.num_agents for s in scenes)
+    P = max((len(s.scene_points) for s in scenes if s.scene_points is not None), default=0)
 
     def optional(name: str, shape: tuple[int, ...]) -> torch.Tensor | None:
         if all(getattr(s, name) is None for s in scenes):
@@ -87,6 +92,9 @@ def collate_scenes(scenes: Sequence[Scene]) -> SceneBatch:
         dt=float(dt),
         keypoints=optional("keypoints", (NUM_KEYPOINTS, 3)),
         head_yaw=optional("head_yaw", (1,)),
+        scene_points=None if not P else torch.from_numpy(_pad(
+            [s.scene_points if s.scene_points is not None else np.zeros((0, 2), np.float32) for s in scenes],
+            P, np.nan)),
     )
 
 

@@ -55,12 +55,17 @@ def rotate(scene: Scene, angle: float, pivot: np.ndarray | None = None) -> Scene
     yaw = scene.head_yaw
     if yaw is not None:
         yaw = wrap_angle(yaw + np.float32(angle)).astype(np.float32)
-    return replace(scene, positions=pos.astype(np.float32), keypoints=kp, head_yaw=yaw)
+    pts = scene.scene_points
+    if pts is not None:
+        pts = ((pts - p0) @ rot.T + p0).astype(np.float32)
+    return replace(scene, positions=pos.astype(np.float32), keypoints=kp, head_yaw=yaw, scene_points=pts)
 
 
 def translate(scene: Scene, shift: np.ndarray) -> Scene:
-    """Move every position by ``shift`` (metres, ``[2]``); keypoints and yaw are unchanged."""
-    return replace(scene, positions=(scene.positions + np.asarray(shift, np.float32)).astype(np.float32))
+    """Move every position and scene point by ``shift`` (metres, ``[2]``); keypoints and yaw are unchanged."""
+    shift = np.asarray(shift, np.float32)
+    pts = None if scene.scene_points is None else (scene.scene_points + shift).astype(np.float32)
+    return replace(scene, positions=(scene.positions + shift).astype(np.float32), scene_points=pts)
 
 
 def truncate_history(scene: Scene, drop: int) -> Scene:

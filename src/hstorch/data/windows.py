@@ -58,6 +58,7 @@ class Scene:
     dt: float
     keypoints: np.ndarray | None = None  # [A, T, 33, 3] float32, body-centred
     head_yaw: np.ndarray | None = None  # [A, T, 1] float32, radians
+    scene_points: np.ndarray | None = None  # [P, 2] float32, static scene points (e.g. walls), metres
     recording: str = ""
     timestamp: float = 0.0  # time of the current step (index num_hist - 1)
 

@@ -1,0 +1,70 @@
+"""The attention blocks of the stack, all on tokens ``[B, A, T, M, h]`` (M = 1 before multimodality).
+
+* :class:`FullSelfAttention`: every agent-timestep attends to every agent-timestep (per mode).
+* :class:`FactorizedSelfAttention`: a time-axis then an agent-axis layer, as in Scene Transformer.
+* :class:`ModeSelfAttention`: attention across the modes of each agent-timestep.
+
+Keys of agents with no observed history (padding) are masked everywhere. With ``interaction=False``
+an agent attends only to its own tokens.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import HSTConfig
+from .layers import TransformerLayer
+
+
+def _layer(cfg: HSTConfig) -> TransformerLayer:
+    return TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout)
+
+
+class FullSelfAttention(nn.Module):
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.layer = _layer(cfg)
+        self.interaction = cfg.interaction
+
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+        B, A, T, M, h = x.shape
+        seq = x.permute(0, 3, 1, 2, 4).reshape(B * M, A * T, h)  # [BM, AT, h]
+        keys = agent_mask.repeat_interleave(T, dim=1)  # [B, AT]
+        mask = keys[:, None, :]  # [B, 1, AT]
+        if not self.interaction:
+            agent = torch.arange(A, device=x.device).repeat_interleave(T)
+            mask = mask & (agent[:, None] == agent[None, :])  # [B, AT, AT]
+        mask = mask.repeat_interleave(M, dim=0)  # [BM, 1|AT, AT]
+        y = self.layer(seq, mask=mask)
+        return y.view(B, M, A, T, h).permute(0, 2, 3, 1, 4)
+
+
+class FactorizedSelfAttention(nn.Module):
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.time_layer = _layer(cfg)
+        self.agent_layer = _layer(cfg) if cfg.interaction else None
+
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+        B, A, T, M, h = x.shape
+        # time axis: each agent's own steps
+        seq = x.permute(0, 1, 3, 2, 4).reshape(B * A * M, T, h)  # [BAM, T, h]
+        x = self.time_layer(seq).view(B, A, M, T, h).permute(0, 1, 3, 2, 4)
+        if self.agent_layer is None:
+            return x
+        # agent axis: all agents at the same step
+        seq = x.permute(0, 2, 3, 1, 4).reshape(B * T * M, A, h)  # [BTM, A, h]
+        mask = agent_mask.repeat_interleave(T * M, dim=0)[:, None, :]  # [BTM, 1, A]
+        y = self.agent_layer(seq, mask=mask)
+        return y.view(B, T, M, A, h).permute(0, 3, 1, 2, 4)
+
+
+class ModeSelfAttention(nn.Module):
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.layer = _layer(cfg)
+
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+        B, A, T, M, h = x.shape
+        return self.layer(x.reshape(B * A * T, M, h)).view(B, A, T, M, h)

@@ -1,0 +1,182 @@
+"""HST configuration: one documented dataclass, presets matching the authors' configs, and validation."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+LAYER_KINDS = ("fsa", "scene", "mi", "mode")
+
+
+@dataclass(frozen=True)
+class HSTConfig:
+    """Every field of the Human Scene Transformer (defaults: the authors' JRDB config)."""
+
+    hidden: int = 128
+    """Token width h of every agent-timestep token."""
+    ff: int = 128
+    """Hidden width of the feed-forward blocks."""
+    heads: int = 4
+    """Attention heads of every attention layer."""
+    head_dim: int | None = None
+    """Width of one attention head in the attention stack; None: hidden // heads."""
+    feature_head_dim: int | None = None
+    """Width of one head in the feature attention; None: hidden (the authors' key_dim = hidden)."""
+    num_modes: int = 6
+    """Modes M of the scene-level mixture."""
+    dropout: float = 0.1
+    """Dropout on attention weights and feed-forward outputs."""
+    num_hist: int = 7
+    """Observed steps H (the current one included); shorter histories are padded with 'missing'."""
+    num_future: int = 12
+    """Predicted steps F."""
+    features: tuple[str, ...] = ("position", "keypoints")
+    """Agent features from the feature registry (position, keypoints, head_yaw). Time is always added."""
+    layers: tuple[str, ...] = ("fsa", "fsa", "mi", "fsa", "mode", "fsa", "mode")
+    """The attention stack: fsa (full self-attention over agents x time), scene (cross-attention to the
+    scene tokens), mi (multimodality induction, exactly once), mode (self-attention across modes)."""
+    attention: str = "full"
+    """'full': each fsa layer attends over agents x time; 'factorized': each fsa layer becomes a time-axis
+    then an agent-axis layer, as in Scene Transformer."""
+    self_alignment: bool = True
+    """Agent self-alignment after the feature attention (off for the Scene Transformer ablation)."""
+    interaction: bool = True
+    """False: every agent attends only to itself (the paper's no-interaction ablation)."""
+    scene_encoder: str | None = None
+    """None, 'points' (a point cloud, sinusoidally embedded) or 'grid' (an occupancy grid, conv encoder)."""
+    feature_id_dim: int = 8
+    """Width of the one-hot feature id appended to every feature token."""
+    pos_frequencies: int = 64
+    """Sinusoid frequencies per position coordinate (geometric from pos_max_freq down to pos_min_freq)."""
+    pos_max_freq: float = 4.0
+    pos_min_freq: float = 1.0 / 16
+    predict_offsets: bool = False
+    """False: the head predicts positions in the scene frame (the authors). True: offsets from each agent's
+    last observed position."""
+    min_std: float = 1e-2
+    """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
+    max_std: float = 1e2
+    """Upper bound of the Cholesky diagonal and of the off-diagonal magnitude (m)."""
+    grid_channels: int = 1
+    """Channels of the occupancy grid for scene_encoder='grid'."""
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+    """Free-form notes carried into checkpoints (not read by the model)."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def num_steps(self) -> int:
+        return self.num_hist + self.num_future
+
+    @property
+    def stack_head_dim(self) -> int:
+        return self.head_dim or self.hidden // self.heads
+
+    def replace(self, **changes: Any) -> HSTConfig:
+        return from_dict({**to_dict(self), **changes})
+
+
+def validate(c: HSTConfig) -> None:
+    def bad(msg: str) -> None:
+        raise ValueError(f"invalid HST config: {msg}")
+
+    for name in ("hidden", "ff", "heads", "num_modes", "num_hist", "num_future", "pos_frequencies"):
+        if not isinstance(getattr(c, name), int) or getattr(c, name) < 1:
+            bad(f"{name} must be a positive integer, got {getattr(c, name)!r}")
+    if c.head_dim is None and c.hidden % c.heads:
+        bad(f"hidden ({c.hidden}) must be divisible by heads ({c.heads}), or set head_dim")
+    if c.hidden <= c.feature_id_dim:
+        bad(f"hidden ({c.hidden}) must exceed feature_id_dim ({c.feature_id_dim})")
+    if c.scene_encoder == "points" and c.hidden % 4:
+        bad("hidden must be divisible by 4 for the point-cloud encoder")
+    if not 0 <= c.dropout < 1:
+        bad(f"dropout must be in [0, 1), got {c.dropout}")
+    unknown = [k for k in c.layers if k not in LAYER_KINDS]
+    if unknown:
+        bad(f"unknown layer kinds {unknown}; use {LAYER_KINDS}")
+    if list(c.layers).count("mi") != 1:
+        bad("the stack needs exactly one 'mi' (multimodality induction) layer")
+    if "mode" in c.layers[: list(c.layers).index("mi")]:
+        bad("'mode' layers must come after 'mi'")
+    if ("scene" in c.layers) != (c.scene_encoder is not None):
+        bad("a 'scene' layer needs scene_encoder, and scene_encoder needs a 'scene' layer")
+    if c.scene_encoder is not None and not c.interaction:
+        bad("the no-interaction ablation encodes every agent in its own frame and takes no scene encoder")
+    if c.scene_encoder not in (None, "points", "grid"):
+        bad(f"scene_encoder must be None, 'points' or 'grid', got {c.scene_encoder!r}")
+    if c.attention not in ("full", "factorized"):
+        bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
+    from .features import FEATURES  # late import: the registry imports this module
+
+    unknown = [f for f in c.features if f not in FEATURES]
+    if unknown or "position" not in c.features:
+        bad(f"features must include 'position' and come from {sorted(FEATURES)}; got {list(c.features)}")
+    if len(c.features) + 2 > c.feature_id_dim:  # position uses two ids, plus time
+        bad(f"feature_id_dim ({c.feature_id_dim}) is too small for {len(c.features)} features")
+    if not 0 < c.min_std < c.max_std:
+        bad("need 0 < min_std < max_std")
+
+
+def to_dict(c: HSTConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(c)
+    d["features"], d["layers"] = list(c.features), list(c.layers)
+    return d
+
+
+def from_dict(d: dict[str, Any]) -> HSTConfig:
+    names = {f.name for f in dataclasses.fields(HSTConfig)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"invalid HST config: unknown keys {unknown}; known keys: {sorted(names)}")
+    d = dict(d)
+    for k in ("features", "layers"):
+        if k in d:
+            d[k] = tuple(d[k])
+    return HSTConfig(**d)
+
+
+PRESETS: dict[str, HSTConfig] = {
+    # the authors' JRDB config: positions + keypoints, 6 modes
+    "jrdb": HSTConfig(),
+    # the JRDB challenge config: + point cloud, 4 modes
+    "jrdb_challenge": HSTConfig(num_modes=4, scene_encoder="points",
+                                layers=("fsa", "fsa", "scene", "mi", "fsa", "mode", "fsa", "mode")),
+    # the authors' ETH/UCY config: positions only, 20 modes
+    "eth_ucy": HSTConfig(hidden=64, ff=64, heads=4, num_modes=20, dropout=0.2, num_hist=8, num_future=12,
+                         features=("position",)),
+}
+
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "scene_transformer": {"attention": "factorized", "self_alignment": False},
+    "no_fsa": {"attention": "factorized"},
+    "no_interaction": {"interaction": False},
+}
+
+
+def load_config(spec: str | Path, ablation: str | None = None, **overrides: Any) -> HSTConfig:
+    """A preset name or a JSON file (a full config, or ``{"preset": NAME, ...overrides}``)."""
+    if str(spec) in PRESETS:
+        base = to_dict(PRESETS[str(spec)])
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(f"unknown config '{spec}': not a preset ({', '.join(PRESETS)}) nor a JSON file")
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON: {e}") from e
+        d = d.get("model", d)  # a checkpoint's config.json holds the model config under "model"
+        preset = d.pop("preset", None)
+        if preset is not None and preset not in PRESETS:
+            raise ValueError(f"{path}: unknown preset '{preset}'")
+        base = {**(to_dict(PRESETS[preset]) if preset else {}), **d}
+    if ablation:
+        if ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation '{ablation}'; choose from {', '.join(ABLATIONS)}")
+        base.update(ABLATIONS[ablation])
+    base.update(overrides)
+    return from_dict(base)

@@ -1,0 +1,171 @@
+"""Input embedding (Figure 3, blue box): one encoder per agent feature, and the feature attention that
+merges them into one agent-timestep token with a learned query.
+
+A feature is one small class in the ``FEATURES`` registry: it names the batch field it reads, says where it
+is present, and turns it into one or more tokens of width ``hidden - feature_id_dim``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import HSTConfig
+from .layers import FeedForward, MultiHeadAttention
+
+
+def sinusoidal(x: torch.Tensor, freqs: torch.Tensor) -> torch.Tensor:
+    """``[..., 2 * len(freqs)]``: sin(f x) || cos(f x) for every frequency."""
+    arg = x.unsqueeze(-1) * freqs
+    return torch.cat([arg.sin(), arg.cos()], -1)
+
+
+def geometric_frequencies(n: int, high: float, low: float) -> torch.Tensor:
+    return torch.tensor([high * (low / high) ** (i / max(n - 1, 1)) for i in range(n)])
+
+
+class Feature(nn.Module):
+    """Base class: ``tokens(values) -> [B, A, T, n_tokens, width]`` and ``present(values) -> [B, A, T]``."""
+
+    n_tokens = 1
+    field = ""
+
+    def __init__(self, cfg: HSTConfig, width: int) -> None:
+        super().__init__()
+        self.width = width
+
+    @staticmethod
+    def present(values: torch.Tensor) -> torch.Tensor:
+        return torch.isfinite(values).all(-1)
+
+
+FEATURES: dict[str, type[Feature]] = {}
+
+
+def register_feature(name: str):  # noqa: ANN201
+    def deco(cls: type[Feature]) -> type[Feature]:
+        FEATURES[name] = cls
+        return cls
+    return deco
+
+
+@register_feature("position")
+class PositionFeature(Feature):
+    """x and y: one token per coordinate, a 2 * pos_frequencies sinusoid each, then a linear map."""
+
+    n_tokens = 2
+    field = "positions"
+
+    def __init__(self, cfg: HSTConfig, width: int) -> None:
+        super().__init__(cfg, width)
+        self.register_buffer("freqs", geometric_frequencies(cfg.pos_frequencies, cfg.pos_max_freq,
+                                                            cfg.pos_min_freq), persistent=False)
+        self.proj = nn.ModuleList([nn.Linear(2 * cfg.pos_frequencies, width) for _ in range(2)])
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:  # [B, A, T, 2]
+        emb = sinusoidal(values, self.freqs)  # [B, A, T, 2, 2F]
+        return torch.stack([self.proj[i](emb[..., i, :]) for i in range(2)], -2)  # [B, A, T, 2, w]
+
+
+@register_feature("keypoints")
+class KeypointFeature(Feature):
+    """The 33 x 3 keypoints, flattened: Dense + ReLU, one token."""
+
+    field = "keypoints"
+
+    def __init__(self, cfg: HSTConfig, width: int) -> None:
+        super().__init__(cfg, width)
+        self.proj = nn.Sequential(nn.Linear(99, width), nn.ReLU())
+
+    @staticmethod
+    def present(values: torch.Tensor) -> torch.Tensor:  # [B, A, T, 33, 3]
+        return torch.isfinite(values).flatten(-2).all(-1)
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:
+        return self.proj(values.flatten(-2)).unsqueeze(-2)  # [B, A, T, 1, w]
+
+
+@register_feature("head_yaw")
+class HeadYawFeature(Feature):
+    """Head orientation: (sin, cos) of the yaw, Dense + ReLU, one token."""
+
+    field = "head_yaw"
+
+    def __init__(self, cfg: HSTConfig, width: int) -> None:
+        super().__init__(cfg, width)
+        self.proj = nn.Sequential(nn.Linear(2, width), nn.ReLU())
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:  # [B, A, T, 1]
+        return self.proj(torch.cat([values.sin(), values.cos()], -1)).unsqueeze(-2)
+
+
+class TimeFeature(nn.Module):
+    """The step index, sinusoidally embedded, then linear: one token, always present."""
+
+    def __init__(self, cfg: HSTConfig, width: int) -> None:
+        super().__init__()
+        self.register_buffer("freqs", geometric_frequencies(16, 1.0, 1.0 / 64), persistent=False)
+        self.proj = nn.Linear(32, width)
+
+    def forward(self, num_steps: int) -> torch.Tensor:
+        t = torch.arange(num_steps, dtype=self.freqs.dtype, device=self.freqs.device)
+        return self.proj(sinusoidal(t, self.freqs))  # [T, w]
+
+
+class FeatureEncoder(nn.Module):
+    """All feature tokens of every agent-timestep with their one-hot feature id, and where they are present."""
+
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.id_dim = cfg.feature_id_dim
+        width = cfg.hidden - cfg.feature_id_dim
+        self.features = nn.ModuleDict({name: FEATURES[name](cfg, width) for name in cfg.features})
+        self.time = TimeFeature(cfg, width)
+
+    def forward(self, inputs: dict[str, torch.Tensor], present: dict[str, torch.Tensor], num_steps: int
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """inputs: zero-filled features ``[B, A, T, ...]``; present: ``[B, A, T]`` per feature.
+
+        Returns tokens ``[B, A, T, K, hidden]`` and their presence ``[B, A, T, K]``.
+        """
+        toks, masks = [], []
+        for name, enc in self.features.items():
+            t = enc(inputs[name])  # [B, A, T, n, w]
+            toks.append(t)
+            masks.append(present[name].unsqueeze(-1).expand(*t.shape[:-1]))
+        B, A, T = toks[0].shape[:3]
+        toks.append(self.time(num_steps).expand(B, A, T, -1).unsqueeze(-2))  # [B, A, T, 1, w]
+        masks.append(torch.ones(B, A, T, 1, dtype=torch.bool, device=toks[0].device))
+        tokens = torch.cat(toks, -2)  # [B, A, T, K, w]
+        ids = torch.eye(self.id_dim, dtype=tokens.dtype, device=tokens.device)[: tokens.shape[-2]]  # [K, 8]
+        tokens = torch.cat([tokens, ids.expand(B, A, T, -1, -1)], -1)  # [B, A, T, K, hidden]
+        return tokens, torch.cat(masks, -1)
+
+
+class FeatureAttention(nn.Module):
+    """A learned query attends over the feature tokens of each agent-timestep (masked by presence);
+    then ``LN(y + dropout(FF(y)))``."""
+
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.query = nn.Parameter(torch.empty(1, 1, cfg.hidden).uniform_(-1, 1))
+        self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.feature_head_dim or cfg.hidden, cfg.dropout)
+        self.ff = FeedForward(cfg.hidden, cfg.ff)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.norm = nn.LayerNorm(cfg.hidden)
+
+    def forward(self, tokens: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        B, A, T, K, h = tokens.shape
+        kv = tokens.reshape(B * A * T, K, h)
+        q = self.query.expand(B * A * T, 1, h)
+        y = self.attn(q, kv, present.reshape(B * A * T, 1, K))  # [BAT, 1, h]
+        y = self.norm(y + self.drop(self.ff(y)))
+        return y.view(B, A, T, h)
+
+
+def count_tokens(cfg: HSTConfig) -> int:
+    return sum(FEATURES[f].n_tokens for f in cfg.features) + 1
+
+
+__all__ = ["FEATURES", "Feature", "FeatureAttention", "FeatureEncoder", "count_tokens", "register_feature",
+           "sinusoidal"]

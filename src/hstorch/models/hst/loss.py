@@ -1,0 +1,65 @@
+"""The HST loss: minimum-over-modes NLL of the positions plus a cross-entropy on the mixture logits.
+
+Two ways to choose the mode the loss trains:
+
+* ``"agent"`` (the authors' code): for each agent, the mode with the smallest NLL summed over its valid
+  future steps; the cross-entropy pushes the scene-level logits towards each agent's chosen mode.
+* ``"scene"`` (the paper's equations): one mode for the whole scene, the smallest NLL summed over all
+  agents and steps; the cross-entropy pushes the logits towards it.
+
+The position term is the NLL of the chosen mode averaged over valid agent-steps; the total is
+``position + ce_weight * ce``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch.distributions import MultivariateNormal
+
+from ...prediction import Prediction
+
+
+@dataclass
+class LossOutput:
+    total: torch.Tensor
+    position: torch.Tensor
+    ce: torch.Tensor
+    modes: torch.Tensor  # the chosen mode: [B, A] (agent) or [B] (scene)
+
+
+def component_nll(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[B, A, F, M] NLL of the ground truth under each mode's Gaussian; 0 where masked."""
+    means = pred.means.float()
+    safe = torch.where(mask[..., None], gt.float(), torch.zeros_like(gt, dtype=torch.float32))
+    safe = safe.unsqueeze(3).expand_as(means)
+    safe = torch.where(mask[..., None, None], safe, means.detach())  # finite, gradient-free stand-in
+    nll = -MultivariateNormal(means, scale_tril=pred.scale_tril.float()).log_prob(safe)
+    return torch.where(mask[..., None], nll, torch.zeros_like(nll))
+
+
+def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_selection: str = "agent",
+             ce_weight: float = 1.0) -> LossOutput:
+    """Loss for ``pred`` against ground truth ``gt`` ``[B, A, F, 2]`` on the valid steps ``mask`` ``[B, A, F]``."""
+    nll = component_nll(pred, gt, mask)  # [B, A, F, M]
+    steps = mask.sum().clamp(min=1)
+    logits = pred.logits.float()  # [B, M]
+    if mode_selection == "agent":
+        k = nll.sum(2).argmin(-1)  # [B, A]
+        chosen = nll.gather(3, k[:, :, None, None].expand(-1, -1, nll.shape[2], 1)).squeeze(3)  # [B, A, F]
+        has = mask.any(-1)  # [B, A]
+        B, A = k.shape
+        ce_all = F.cross_entropy(logits[:, None].expand(B, A, -1).reshape(B * A, -1), k.reshape(-1),
+                                 reduction="none").view(B, A)
+        ce = (ce_all * has).sum() / has.sum().clamp(min=1)
+    elif mode_selection == "scene":
+        k = nll.sum((1, 2)).argmin(-1)  # [B]
+        chosen = nll.gather(3, k[:, None, None, None].expand(*nll.shape[:3], 1)).squeeze(3)  # [B, A, F]
+        has = mask.flatten(1).any(-1)  # [B]
+        ce = (F.cross_entropy(logits, k, reduction="none") * has).sum() / has.sum().clamp(min=1)
+    else:
+        raise ValueError(f"mode_selection must be 'agent' or 'scene', got {mode_selection!r}")
+    position = chosen.sum() / steps
+    return LossOutput(position + ce_weight * ce, position, ce, k)

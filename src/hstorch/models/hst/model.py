@@ -1,0 +1,162 @@
+"""The Human Scene Transformer (Salzmann et al., RA-L 2023, Figure 3).
+
+    features -> feature attention -> agent self-alignment -> [FSA | scene XA | MI | mode SA]* -> head
+
+Shapes: B scenes, A agents, T = H + F steps, K feature tokens, M modes, h hidden width, P scene tokens.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ...data.dataset import SceneBatch
+from ...prediction import Prediction
+from ..registry import register_model
+from .alignment import AgentSelfAlignment
+from .attention import FactorizedSelfAttention, FullSelfAttention, ModeSelfAttention
+from .config import HSTConfig, load_config
+from .features import FeatureAttention, FeatureEncoder
+from .head import PredictionHead
+from .multimodality import MultimodalityInduction
+from .scene import GridEncoder, PointCloudEncoder, SceneCrossAttention
+
+
+class HumanSceneTransformer(nn.Module):
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.num_modes = cfg.num_modes
+        self.encoder = FeatureEncoder(cfg)
+        self.feature_attention = FeatureAttention(cfg)
+        self.self_alignment = AgentSelfAlignment(cfg) if cfg.self_alignment else None
+        self.scene_encoder = {"points": PointCloudEncoder, "grid": GridEncoder}[cfg.scene_encoder](cfg) \
+            if cfg.scene_encoder else None
+        fsa = FullSelfAttention if cfg.attention == "full" else FactorizedSelfAttention
+        blocks = {"fsa": fsa, "scene": SceneCrossAttention, "mi": MultimodalityInduction, "mode": ModeSelfAttention}
+        self.kinds = list(cfg.layers)
+        self.stack = nn.ModuleList([blocks[k](cfg) for k in self.kinds])
+        self.head = PredictionHead(cfg)
+
+    # ------------------------------------------------------------------------------------------------
+    def forward(self, batch: SceneBatch) -> Prediction:
+        """A prediction of the ``cfg.num_future`` steps after the batch's history, in the batch's frame."""
+        inputs, present, observed, agent_mask, origin, last = self.prepare(batch)
+        T = self.cfg.num_steps
+
+        # input embedding and feature attention
+        tokens, token_mask = self.encoder(inputs, present, T)  # [B, A, T, K, h], [B, A, T, K]
+        x = self.feature_attention(tokens, token_mask)  # [B, A, T, h]
+
+        # agent self-alignment: future tokens learn whose they are
+        if self.self_alignment is not None:
+            x = self.self_alignment(x, observed)  # [B, A, T, h]
+
+        # the attention stack; one mode until multimodality induction
+        x = x.unsqueeze(3)  # [B, A, T, 1, h]
+        scene = self.encode_scene(batch, origin[:, 0]) if self.scene_encoder is not None else None
+        logits = None
+        for kind, block in zip(self.kinds, self.stack, strict=True):
+            if kind == "mi":
+                x, logits = block(x, agent_mask)  # [B, A, T, M, h], [B, M]
+            elif kind == "scene":
+                x = block(x, *scene)  # [B, A, T, M, h]
+            else:
+                x = block(x, agent_mask)  # [B, A, T, M, h]
+
+        # prediction head, on the future steps only
+        H = self.cfg.num_hist
+        mean, tril = self.head(x[:, :, H:])  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
+        base = last if self.cfg.predict_offsets else torch.zeros_like(last)
+        mean = mean + (base + origin).float()[:, :, None, None]  # back to the caller's frame
+        return Prediction(mean, tril, logits.float())
+
+    # ------------------------------------------------------------------------------------------------
+    def prepare(self, batch: SceneBatch):  # noqa: ANN201
+        """Inputs zero-filled where missing or hidden, presence masks and the scene origin.
+
+        Returns inputs and present (dicts by feature, ``[B, A, T, ...]`` / ``[B, A, T]``), observed
+        ``[B, A, T]`` (any feature seen), agent_mask ``[B, A]`` (a position seen in the history),
+        origin ``[B, A, 2]`` (the frame each agent is encoded in: the mean of the agents' last observed
+        positions, or with ``interaction=False`` the agent's own) and last ``[B, A, 2]`` (each agent's last
+        observed position, relative to its origin).
+        """
+        cfg = self.cfg
+        H, T = cfg.num_hist, cfg.num_steps
+        dtype = self.head.proj.weight.dtype
+        raw = {"positions": batch.positions, "keypoints": batch.keypoints, "head_yaw": batch.head_yaw}
+
+        def history(t: torch.Tensor) -> torch.Tensor:
+            """The last H history steps, left-padded with NaN to H, then NaN for the F future steps."""
+            h = t[:, :, max(batch.num_hist - H, 0):batch.num_hist]
+            pad_front = H - h.shape[2]
+            shape = (*h.shape[:2], T - h.shape[2], *h.shape[3:])
+            nan = torch.full(shape, float("nan"), dtype=h.dtype, device=h.device)
+            return torch.cat([nan[:, :, :pad_front], h, nan[:, :, pad_front:]], 2)
+
+        pos = history(batch.positions)  # [B, A, T, 2]
+        seen = torch.isfinite(pos).all(-1)  # [B, A, T]
+        agent_mask = seen.any(-1)  # [B, A]
+        step = torch.arange(T, device=pos.device)
+        last_idx = torch.where(seen, step, -1).amax(-1).clamp(min=0)  # [B, A]
+        last = pos.gather(2, last_idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)  # [B, A, 2]
+        last = torch.where(agent_mask[..., None], last, torch.zeros_like(last))
+        if cfg.interaction:  # one scene frame: the mean of the agents' last observed positions
+            w = agent_mask.to(last.dtype)[..., None]
+            origin = ((last * w).sum(1) / w.sum(1).clamp(min=1))[:, None].expand_as(last)  # [B, A, 2]
+        else:  # every agent alone, in its own frame
+            origin = last
+        last = last - origin
+
+        inputs, present = {}, {}
+        for name, enc in self.encoder.features.items():
+            value = raw[enc.field]
+            if value is None:  # the batch lacks this feature: missing everywhere
+                shape = {"keypoints": (33, 3), "head_yaw": (1,)}[name]
+                value = torch.full((*pos.shape[:2], batch.positions.shape[2], *shape), float("nan"),
+                                   device=pos.device)
+            v = history(value)
+            if name == "position":
+                v = v - origin[:, :, None]
+            p = enc.present(v)  # [B, A, T]
+            inputs[name] = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v)).to(dtype)
+            present[name] = p
+        observed = torch.stack(list(present.values()), 0).any(0)  # [B, A, T]
+        return inputs, present, observed, agent_mask, origin, last
+
+    def encode_scene(self, batch: SceneBatch, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dtype = self.head.proj.weight.dtype
+        if isinstance(self.scene_encoder, PointCloudEncoder):
+            if batch.scene_points is None:
+                raise ValueError("this model needs scene_points [B, P, 2] in the batch")
+            tokens, mask = self.scene_encoder(batch.scene_points, origin)
+        else:
+            if batch.grid is None or batch.grid_origin is None:
+                raise ValueError("this model needs grid [B, C, H, W] and grid_origin [B, 2] in the batch")
+            tokens, mask = self.scene_encoder(batch.grid.to(dtype), batch.grid_origin, batch.grid_resolution, origin)
+        return tokens.to(dtype), mask
+
+    # ------------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def forecast(self, batch: SceneBatch) -> Prediction:
+        """The Forecaster interface: eval mode, no gradients, ``batch.num_future`` steps (all of the
+        model's steps when the batch holds history only)."""
+        was_training = self.training
+        self.eval()
+        try:
+            pred = self(batch)
+        finally:
+            self.train(was_training)
+        F = batch.num_future or self.cfg.num_future
+        if F > self.cfg.num_future:
+            raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
+        return Prediction(pred.means[:, :, :F], pred.scale_tril[:, :, :F], pred.logits)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+@register_model("hst")
+def create_hst(config: str | HSTConfig = "eth_ucy", **overrides: object) -> HumanSceneTransformer:
+    cfg = config if isinstance(config, HSTConfig) else load_config(config, **overrides)
+    return HumanSceneTransformer(cfg)

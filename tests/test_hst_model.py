@@ -1,0 +1,248 @@
+import math
+
+import pytest
+import torch
+
+from hstorch.data.dataset import SceneBatch
+from hstorch.models.hst import ABLATIONS, PRESETS, HSTConfig, HumanSceneTransformer, load_config
+from hstorch.models.hst.config import from_dict, to_dict
+from hstorch.models.hst.loss import hst_loss
+from hstorch.prediction import Prediction
+
+TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
+TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
+
+
+def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> SceneBatch:
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.randn(B, A, H + F, 2, generator=g).cumsum(2) * 0.3 + 3
+    if padding:
+        pos[0, -1] = math.nan  # a padding agent
+        pos[1, 1, :3] = math.nan  # a short history
+    kp = yaw = None
+    if keypoints:
+        kp = torch.randn(B, A, H + F, 33, 3, generator=g) * 0.2
+        kp[:, :, ::2] = math.nan  # keypoints at about half of the steps
+        yaw = torch.rand(B, A, H + F, 1, generator=g) * 6 - 3
+    score = torch.isfinite(pos).all(-1).any(-1)
+    return SceneBatch(pos, score, num_hist=H, dt=0.4, keypoints=kp, head_yaw=yaw)
+
+
+def model(cfg=TINY, seed=0) -> HumanSceneTransformer:
+    torch.manual_seed(seed)
+    return HumanSceneTransformer(cfg).eval()
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_shapes(name):
+    cfg = PRESETS[name]
+    b = make_batch(keypoints=True)
+    if cfg.scene_encoder == "points":
+        b.scene_points = torch.randn(2, 30, 2) * 5
+        b.scene_points[0, 20:] = math.nan
+    m = HumanSceneTransformer(cfg).eval()
+    with torch.no_grad():
+        p = m(b)
+    M, F = cfg.num_modes, cfg.num_future
+    assert p.means.shape == (2, 5, F, M, 2) and p.scale_tril.shape == (2, 5, F, M, 2, 2)
+    assert p.logits.shape == (2, M)
+    assert torch.isfinite(p.means).all() and torch.isfinite(p.scale_tril).all()
+    assert (p.scale_tril[..., 0, 1] == 0).all() and (p.scale_tril.diagonal(dim1=-2, dim2=-1) > 0).all()
+
+
+def test_parameter_counts_near_the_authors():
+    # the authors' JRDB model has about 1.15 M parameters
+    assert 1.10e6 < HumanSceneTransformer(PRESETS["jrdb"]).num_parameters() < 1.20e6
+
+
+def test_grid_scene_encoder():
+    cfg = TINY.replace(scene_encoder="grid", layers=["fsa", "scene", "mi", "fsa", "mode"])
+    b = make_batch()
+    b.grid = (torch.rand(2, 1, 32, 32) > 0.8).float()
+    b.grid_origin = torch.zeros(2, 2)
+    p = model(cfg)(b)
+    assert torch.isfinite(p.means).all()
+    with pytest.raises(ValueError, match="grid"):
+        model(cfg)(make_batch())
+
+
+def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
+    torch.testing.assert_close(p.means[:, agents], q.means[:, agents], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(p.scale_tril[:, agents], q.scale_tril[:, agents], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(p.logits, q.logits, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
+                                 TINY_KP.replace(interaction=False)], ids=["full", "factorized", "alone"])
+def test_hidden_and_missing_values_do_not_matter(cfg):
+    m = model(cfg)
+    b = make_batch(keypoints=True)
+    with torch.no_grad():
+        ref = m(b)
+        c = make_batch(keypoints=True)
+        c.positions[:, :, 8:] = torch.randn_like(c.positions[:, :, 8:]) * 100  # the hidden future
+        c.keypoints[:, :, 8:] = 7.0
+        c.head_yaw[:, :, 8:] = -1.0
+        # a keypoint set with one missing value counts as missing: its other values must not matter
+        c.keypoints[:, :, 0] = 5.0
+        c.keypoints[:, :, 0, 0, 0] = math.nan
+        b.keypoints[:, :, 0] = math.nan
+        assert_same(ref, m(b))  # sanity: b changed only at already-missing steps
+        assert_same(m(b), m(c))
+
+
+def test_padding_agents_do_not_change_real_agents():
+    m = model()
+    b = make_batch(A=4)
+    bigger = SceneBatch(torch.cat([b.positions, torch.full((2, 3, 20, 2), math.nan)], 1),
+                        torch.cat([b.score_mask, torch.zeros(2, 3, dtype=torch.bool)], 1), 8, 0.4)
+    with torch.no_grad():
+        assert_same(m(b), m(bigger), agents=slice(0, 4))
+
+
+@pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False)],
+                         ids=["hst", "scene_transformer"])
+def test_agent_permutation_equivariance(cfg):
+    m = model(cfg)
+    b = make_batch(A=6, keypoints=True)
+    perm = torch.tensor([3, 0, 5, 1, 4, 2])
+    pb = SceneBatch(b.positions[:, perm], b.score_mask[:, perm], 8, 0.4, keypoints=b.keypoints[:, perm],
+                    head_yaw=b.head_yaw[:, perm])
+    with torch.no_grad():
+        p, q = m(b), m(pb)
+    torch.testing.assert_close(p.means[:, perm], q.means, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(p.scale_tril[:, perm], q.scale_tril, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(p.logits, q.logits, atol=1e-4, rtol=1e-4)
+
+
+def test_agents_interact_unless_ablated():
+    b = make_batch(A=3)
+    moved = make_batch(A=3)
+    moved.positions[:, 2, :8] += 1.5  # move another agent's history
+    for cfg, changes in [(TINY, True), (TINY.replace(interaction=False), False)]:
+        m = model(cfg)
+        with torch.no_grad():
+            d = (m(b).means[1, 0] - m(moved).means[1, 0]).abs().max()
+        assert (d > 1e-4) == changes, cfg.interaction
+
+
+@pytest.mark.parametrize("A", [1, 60])
+def test_any_agent_count(A):
+    m = model()
+    b = make_batch(B=1, A=A, padding=False)
+    with torch.no_grad():
+        p = m(b)
+    assert p.means.shape[1] == A and torch.isfinite(p.means).all()
+
+
+def test_any_history_length_and_history_only_batches():
+    m = model()
+    b = make_batch()
+    short = SceneBatch(b.positions[:, :, 5:], b.score_mask, num_hist=3, dt=0.4)
+    assert m.forecast(short).means.shape == (2, 5, 12, 3, 2)
+    hist_only = SceneBatch(b.positions[:, :, :8], b.score_mask, num_hist=8, dt=0.4)
+    assert m.forecast(hist_only).means.shape[2] == 12
+    # a shorter history is the same as the full one with the early steps missing
+    masked = SceneBatch(torch.cat([torch.full_like(b.positions[:, :, :5], math.nan), b.positions[:, :, 5:]], 2),
+                        b.score_mask, 8, 0.4)
+    assert_same(m.forecast(short), m.forecast(masked))
+
+
+def test_forecast_in_caller_frame_follows_translation():
+    m = model()
+    b = make_batch()
+    shifted = SceneBatch(b.positions + torch.tensor([50.0, -20.0]), b.score_mask, 8, 0.4)
+    torch.testing.assert_close(m.forecast(shifted).means, m.forecast(b).means + torch.tensor([50.0, -20.0]),
+                               atol=1e-3, rtol=1e-4)
+
+
+def test_model_log_prob_matches_hand_written_bivariate_normal():
+    m = model()
+    p = m.forecast(make_batch())
+    x = torch.tensor([3.0, 2.5])
+    mu, L, w = p.means[0, 0, 4], p.scale_tril[0, 0, 4], p.probs[0]  # [M, 2], [M, 2, 2], [M]
+    dens = 0.0
+    for k in range(len(w)):
+        cov = L[k] @ L[k].T
+        d = x - mu[k]
+        q = d @ torch.linalg.inv(cov) @ d
+        dens += w[k] * torch.exp(-0.5 * q) / (2 * math.pi * torch.sqrt(torch.linalg.det(cov)))
+    lp = p.distribution().log_prob(x.expand(2, 5, 12, 2))[0, 0, 4]
+    assert lp.item() == pytest.approx(math.log(dens.item()), rel=1e-4)
+
+
+def test_loss_hand_case_agent_vs_scene():
+    # 1 scene, 2 agents, 1 step, 2 modes, unit covariances
+    gt = torch.zeros(1, 2, 1, 2)
+    means = torch.tensor([[[[[0.0, 0.0], [2.0, 0.0]]], [[[3.0, 0.0], [0.0, 0.0]]]]])  # [1, 2, 1, 2, 2]
+    pred = Prediction(means, torch.eye(2).expand(1, 2, 1, 2, 2, 2), torch.zeros(1, 2))
+    mask = torch.ones(1, 2, 1, dtype=torch.bool)
+    c = math.log(2 * math.pi)
+    per_agent = hst_loss(pred, gt, mask, "agent")
+    assert per_agent.modes.tolist() == [[0, 1]]
+    assert per_agent.position.item() == pytest.approx(c)  # both agents exact
+    assert per_agent.ce.item() == pytest.approx(math.log(2))
+    joint = hst_loss(pred, gt, mask, "scene")
+    assert joint.modes.tolist() == [1]  # 0.5 * (4 + 0) < 0.5 * (0 + 9)
+    assert joint.position.item() == pytest.approx(c + 0.5 * 4 / 2)
+    assert joint.total.item() == pytest.approx(joint.position.item() + math.log(2))
+    with pytest.raises(ValueError):
+        hst_loss(pred, gt, mask, "both")
+
+
+def test_loss_is_finite_for_far_ground_truth_and_masked_nan():
+    m = HumanSceneTransformer(TINY).train()
+    b = make_batch()
+    gt = b.positions[:, :, 8:].clone()
+    gt[0, 0] = 1e4  # 10 km away
+    mask = torch.isfinite(gt).all(-1) & b.score_mask[..., None]
+    for sel in ("agent", "scene"):
+        out = hst_loss(m(b), gt, mask, sel)
+        out.total.backward()
+        assert torch.isfinite(out.total)
+        assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+        m.zero_grad()
+
+
+def test_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    cfg = TINY.replace(num_modes=2, hidden=64, ff=64, predict_offsets=True)
+    m = HumanSceneTransformer(cfg).train()
+    t = torch.arange(20.0)
+    pos = torch.stack([torch.stack([0.3 * t, 0.1 * t], -1), torch.stack([5 - 0.2 * t, 1 + 0.25 * t], -1)])[None]
+    b = SceneBatch(pos, torch.ones(1, 2, dtype=torch.bool), 8, 0.4)
+    steps = 400
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / steps)))
+    mask = b.future_mask()
+    for _ in range(steps):
+        loss = hst_loss(m(b), b.future(), mask).total
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)
+        opt.step()
+        sched.step()
+    ade = (m.forecast(b).means - b.future()[:, :, :, None]).norm(dim=-1).mean(2).amin(-1)  # [1, 2]
+    assert ade.max() < 0.05, ade
+
+
+def test_config_validation_and_roundtrip(tmp_path):
+    with pytest.raises(ValueError, match="divisible by heads"):
+        HSTConfig(hidden=30, heads=4)
+    with pytest.raises(ValueError, match="unknown keys"):
+        from_dict({"hidden": 64, "hiden": 3})
+    with pytest.raises(ValueError, match="exactly one 'mi'"):
+        HSTConfig(layers=("fsa", "fsa"))
+    with pytest.raises(ValueError, match="'scene' layer"):
+        HSTConfig(scene_encoder="points")
+    with pytest.raises(ValueError, match="features"):
+        HSTConfig(features=("keypoints",))
+    cfg = PRESETS["jrdb_challenge"]
+    assert from_dict(to_dict(cfg)) == cfg
+    f = tmp_path / "c.json"
+    f.write_text('{"preset": "eth_ucy", "num_modes": 5}')
+    assert load_config(f).num_modes == 5 and load_config(f).hidden == 64
+    for name in ABLATIONS:
+        assert isinstance(load_config("eth_ucy", ablation=name), HSTConfig)
+    with pytest.raises(ValueError, match="unknown config"):
+        load_config("nope")
