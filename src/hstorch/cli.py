@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -43,34 +44,127 @@ def _format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> 
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    if args.dataset != "eth_ucy":
-        raise SystemExit(f"hst eval: unknown dataset '{args.dataset}' (supported: eth_ucy)")
-    root = Path(args.data_root)
-    if not root.is_dir():
-        raise SystemExit(f"hst eval: --data-root {root} is not a folder. Get the data with "
-                         "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
-    scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
-    model = create_model(args.model, **_model_kwargs(args))
+    model = None
+    if args.checkpoint:
+        from .train.checkpoint import load_model, resolve_checkpoint
+
+        model = load_model(args.checkpoint)
+        args.model = f"hst ({resolve_checkpoint(args.checkpoint)})"
+    else:
+        model = create_model(args.model, **_model_kwargs(args))
     results = {}
-    for scene in scenes:
-        ds = WindowDataset(eth_ucy.load_split(root, scene, args.split), eth_ucy.PROTOCOL)
-        results[scene] = evaluate(model, ds, ETH_UCY_HORIZONS, k=args.k, batch_size=args.batch_size,
-                                  desc=f"{scene}/{args.split}")
+    if args.dataset == "table":
+        if not args.files:
+            raise SystemExit("hst eval: --dataset table needs --files")
+        cfg = getattr(model, "cfg", None)
+        spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
+                          stride=1, score=args.score)
+        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], spec)
+        dt = ds.indices[0].rec.dt
+        horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
+        results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table")
+        scenes: tuple[str, ...] = ("table",)
+        protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt} s, score={spec.score}"
+    else:
+        root = Path(args.data_root or "")
+        if not args.data_root or not root.is_dir():
+            raise SystemExit(f"hst eval: --data-root {args.data_root} is not a folder. Get the data with "
+                             "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
+        scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
+        if args.checkpoint and len(scenes) > 1:
+            raise SystemExit("hst eval: a checkpoint is trained for one scene; pass --scene")
+        for scene in scenes:
+            ds = WindowDataset(eth_ucy.load_split(root, scene, args.split), eth_ucy.PROTOCOL)
+            results[scene] = evaluate(model, ds, ETH_UCY_HORIZONS, k=args.k, batch_size=args.batch_size,
+                                      desc=f"{scene}/{args.split}")
+        protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
+                    "dt=0.4 s")
     rows = dict(results)
     if len(scenes) > 1:
         rows["average"] = average_results(results)
     k = next(iter(results.values()))["k"]
-    print(f"{args.model} on eth_ucy/{args.split} (k={k}, {eth_ucy.PROTOCOL.num_hist} observed -> "
-          f"{eth_ucy.PROTOCOL.num_future} predicted steps, dt=0.4 s)")
+    where = "your recordings" if args.dataset == "table" else f"eth_ucy/{args.split}"
+    print(f"{args.model} on {where} (k={k}, {protocol})")
     print(_format_table(rows))
     if args.output_json:
         out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
         meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
-                "horizons_s": list(ETH_UCY_HORIZONS)}
+                "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else None}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
         print(f"wrote {path}")
+    return 0
+
+
+def _parse_sets(pairs: list[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ValueError(f"--set expects KEY=VALUE, got '{pair}'")
+        key, value = pair.split("=", 1)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from .models.hst import load_config
+    from .models.hst.config import from_dict
+    from .train.data import eth_ucy_datasets, table_datasets
+    from .train.trainer import TrainConfig, train, train_config_from_dict
+
+    if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
+        raise SystemExit(f"hst train: --scene must be one of {', '.join(eth_ucy.SCENES)}")
+    if args.dataset == "eth_ucy" and not args.data_root:
+        raise SystemExit("hst train: --dataset eth_ucy needs --data-root DIR")
+    if args.dataset == "table" and not args.train_files:
+        raise SystemExit("hst train: --dataset table needs --train-files")
+    out = Path(args.out)
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    sets = _parse_sets(args.set or [])
+    train_overrides = {k: v for k, v in sets.items() if k in train_fields}
+    model_overrides = {k: v for k, v in sets.items() if k not in train_fields}
+    for key, flag in (("max_steps", "max_steps"), ("max_minutes", "max_minutes"), ("batch_size", "batch_size"),
+                      ("lr", "lr"), ("seed", "seed"), ("mode_selection", "mode_selection"),
+                      ("num_workers", "num_workers"), ("val_every", "val_every"),
+                      ("checkpoint_minutes", "checkpoint_minutes")):
+        if getattr(args, flag) is not None:
+            train_overrides[key] = getattr(args, flag)
+    if args.bf16:
+        train_overrides["bf16"] = True
+    if args.resume:
+        saved = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
+        if saved is None:
+            raise SystemExit(f"hst train: --resume: {out}/run.json not found; nothing to resume")
+        model_cfg = from_dict(saved["model"])
+        budget = {k: train_overrides[k] for k in ("max_minutes",) if k in train_overrides}
+        cfg = train_config_from_dict({**saved["train"], **budget})
+    else:
+        file_train = {}
+        if Path(args.config).is_file():
+            file_train = json.loads(Path(args.config).read_text()).pop("train", {})
+        model_cfg = load_config(args.config, ablation=args.ablation, **model_overrides)
+        cfg = train_config_from_dict({**file_train, **train_overrides})
+    if args.dataset == "eth_ucy":
+        train_set, val_set = eth_ucy_datasets(args.data_root, args.scene, model_cfg, cfg)
+        where = f"eth_ucy/{args.scene}"
+    else:
+        train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt)
+        where = f"{len(args.train_files)} recording(s)"
+    print(f"training HST on {where}: {len(train_set)} train windows, "
+          f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of batch {cfg.batch_size}"
+          + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
+    summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
+                    info={"dataset": args.dataset, "scene": args.scene, "config": str(args.config),
+                          "ablation": args.ablation})
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"done: step {summary['step']}, best val {cfg.val_metric} {summary['best_val']:.4f}, "
+              f"{summary['elapsed_s'] / 60:.1f} min; checkpoints in {out / 'checkpoints'}")
     return 0
 
 
@@ -141,16 +235,47 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate a model with a benchmark protocol")
     e.add_argument("--model", default="constant-velocity", choices=list_models())
-    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy"])
+    e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"])
     e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
-    e.add_argument("--data-root", required=True, help="folder with <scene>/<train|val|test>/*.txt")
+    e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
+    e.add_argument("--files", nargs="+", help="recordings to evaluate on (--dataset table)")
+    e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
+    e.add_argument("--num-hist", type=int, default=8, help="observed steps for baselines (--dataset table)")
+    e.add_argument("--num-future", type=int, default=12, help="predicted steps for baselines (--dataset table)")
+    e.add_argument("--score", default="future", choices=["full", "future"], help="scoring rule (--dataset table)")
     e.add_argument("--output-json", help="write the metrics to this JSON file")
     e.add_argument("--k", type=int, help="best-of-k over the k most likely modes (default: all modes)")
     e.add_argument("--num-modes", type=int, default=20, help="modes of constant-velocity-sampled")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--batch-size", type=int, default=64)
     e.set_defaults(func=cmd_eval)
+
+    t = sub.add_parser("train", help="train an HST model")
+    t.add_argument("--config", default="eth_ucy", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file")
+    t.add_argument("--ablation", help="scene_transformer, no_fsa or no_interaction")
+    t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"],
+                   help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
+    t.add_argument("--scene", help="the held-out ETH/UCY scene")
+    t.add_argument("--data-root")
+    t.add_argument("--train-files", nargs="+", help="recordings to train on (--dataset table)")
+    t.add_argument("--val-files", nargs="+", help="recordings to validate on (--dataset table)")
+    t.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
+    t.add_argument("--out", required=True, help="run folder: checkpoints, logs, run.json")
+    t.add_argument("--max-steps", type=int, help="steps (also the length of the cosine schedule)")
+    t.add_argument("--max-minutes", type=float, help="wall-clock budget")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--mode-selection", choices=["agent", "scene"])
+    t.add_argument("--num-workers", type=int)
+    t.add_argument("--val-every", type=int)
+    t.add_argument("--checkpoint-minutes", type=float)
+    t.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a model or training field")
+    t.set_defaults(func=cmd_train)
 
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
                                                                                   required=True)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, get_worker_info
+from torch.utils.data import Dataset
 
 from .schema import NUM_KEYPOINTS, Recording
 from .transforms import Transform
@@ -101,20 +101,21 @@ def collate_scenes(scenes: Sequence[Scene]) -> SceneBatch:
 class WindowDataset(Dataset):
     """Windows of several recordings as one dataset of :class:`Scene` items.
 
-    ``transform`` is applied per item with the dataset's random generator (re-seeded per DataLoader
-    worker from ``seed`` and the worker id, so runs are reproducible).
+    ``transform`` gets a random generator seeded by ``(seed, epoch, index)``: an item's augmentation
+    depends only on those three, whatever the worker, the batch order or a resume.
     """
 
     def __init__(self, recordings: Sequence[Recording], spec: WindowSpec, transform: Transform | None = None,
                  seed: int = 0) -> None:
-        self.spec, self.transform, self.seed = spec, transform, seed
+        self.spec, self.transform, self.seed, self.epoch = spec, transform, seed, 0
         self.indices = [WindowIndex(r, spec) for r in recordings]
         self._cum = np.cumsum([0] + [len(ix) for ix in self.indices])
-        self.rng = np.random.default_rng(seed)
-        self._rng_worker: int | None = None
         dts = {round(float(r.dt), 9) for r in recordings if len(r.tracks)}
         if len(dts) > 1:
             raise ValueError(f"recordings of one dataset need one dt; got {sorted(dts)}")
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
 
     def __len__(self) -> int:
         return int(self._cum[-1])
@@ -136,9 +137,5 @@ class WindowDataset(Dataset):
     def __getitem__(self, i: int) -> Scene:
         scene = self.scene(i)
         if self.transform is not None:
-            worker = get_worker_info()
-            wid = None if worker is None else worker.id
-            if wid != self._rng_worker:  # fresh stream per worker process
-                self.rng, self._rng_worker = np.random.default_rng([self.seed, wid + 1]), wid
-            scene = self.transform(scene, self.rng)
+            scene = self.transform(scene, np.random.default_rng([self.seed, self.epoch, i]))
         return scene

@@ -36,7 +36,7 @@ def evaluate(model: Forecaster, dataset: WindowDataset, horizons_s: Sequence[flo
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
     loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(dataset.agent_counts(), batch_size),
-                        collate_fn=collate_scenes)
+                        collate_fn=collate_scenes, generator=torch.Generator().manual_seed(0))
     acc = MetricAccumulator()
     scored = 0
     for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):

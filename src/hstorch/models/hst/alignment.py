@@ -15,7 +15,7 @@ class AgentSelfAlignment(nn.Module):
     def __init__(self, cfg: HSTConfig) -> None:
         super().__init__()
         self.query = nn.Parameter(torch.empty(1, cfg.num_steps, cfg.hidden).uniform_(-1, 1))
-        self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.stack_head_dim, cfg.dropout)
+        self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.stack_head_dim, cfg.attn_dropout)
         self.norm1, self.norm2 = nn.LayerNorm(cfg.hidden), nn.LayerNorm(cfg.hidden)
         self.ff = FeedForward(cfg.hidden, cfg.ff)
         self.drop = nn.Dropout(cfg.dropout)

@@ -18,7 +18,8 @@ from .layers import TransformerLayer
 
 
 def _layer(cfg: HSTConfig) -> TransformerLayer:
-    return TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout)
+    return TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout,
+                            attn_dropout=cfg.attn_dropout)
 
 
 class FullSelfAttention(nn.Module):

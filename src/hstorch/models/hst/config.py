@@ -28,7 +28,10 @@ class HSTConfig:
     num_modes: int = 6
     """Modes M of the scene-level mixture."""
     dropout: float = 0.1
-    """Dropout on attention weights and feed-forward outputs."""
+    """Dropout on the attention and feed-forward outputs."""
+    attention_dropout: float | None = None
+    """Dropout on the attention weights; None: the same as ``dropout`` (the authors). On a CPU it costs
+    about 10x the attention time (benchmarks/train_speed.py)."""
     num_hist: int = 7
     """Observed steps H (the current one included); shorter histories are padded with 'missing'."""
     num_future: int = 12
@@ -73,6 +76,10 @@ class HSTConfig:
         return self.num_hist + self.num_future
 
     @property
+    def attn_dropout(self) -> float:
+        return self.dropout if self.attention_dropout is None else self.attention_dropout
+
+    @property
     def stack_head_dim(self) -> int:
         return self.head_dim or self.hidden // self.heads
 
@@ -93,8 +100,8 @@ def validate(c: HSTConfig) -> None:
         bad(f"hidden ({c.hidden}) must exceed feature_id_dim ({c.feature_id_dim})")
     if c.scene_encoder == "points" and c.hidden % 4:
         bad("hidden must be divisible by 4 for the point-cloud encoder")
-    if not 0 <= c.dropout < 1:
-        bad(f"dropout must be in [0, 1), got {c.dropout}")
+    if not 0 <= c.dropout < 1 or not 0 <= (c.attention_dropout or 0) < 1:
+        bad(f"dropout and attention_dropout must be in [0, 1), got {c.dropout}, {c.attention_dropout}")
     unknown = [k for k in c.layers if k not in LAYER_KINDS]
     if unknown:
         bad(f"unknown layer kinds {unknown}; use {LAYER_KINDS}")
@@ -158,7 +165,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 
 
 def load_config(spec: str | Path, ablation: str | None = None, **overrides: Any) -> HSTConfig:
-    """A preset name or a JSON file (a full config, or ``{"preset": NAME, ...overrides}``)."""
+    """A preset name or a JSON file (a full config, or ``{"preset": NAME, ...overrides}``, optionally with
+    a ``"train": {...}`` section for the trainer)."""
     if str(spec) in PRESETS:
         base = to_dict(PRESETS[str(spec)])
     else:
@@ -169,7 +177,8 @@ def load_config(spec: str | Path, ablation: str | None = None, **overrides: Any)
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"{path}: not valid JSON: {e}") from e
-        d = d.get("model", d)  # a checkpoint's config.json holds the model config under "model"
+        d = dict(d.get("model", d))  # a checkpoint's config.json holds the model config under "model"
+        d.pop("train", None)  # a training section is the trainer's
         preset = d.pop("preset", None)
         if preset is not None and preset not in PRESETS:
             raise ValueError(f"{path}: unknown preset '{preset}'")

@@ -149,7 +149,7 @@ class FeatureAttention(nn.Module):
     def __init__(self, cfg: HSTConfig) -> None:
         super().__init__()
         self.query = nn.Parameter(torch.empty(1, 1, cfg.hidden).uniform_(-1, 1))
-        self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.feature_head_dim or cfg.hidden, cfg.dropout)
+        self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.feature_head_dim or cfg.hidden, cfg.attn_dropout)
         self.ff = FeedForward(cfg.hidden, cfg.ff)
         self.drop = nn.Dropout(cfg.dropout)
         self.norm = nn.LayerNorm(cfg.hidden)

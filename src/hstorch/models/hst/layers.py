@@ -52,9 +52,9 @@ class TransformerLayer(nn.Module):
     """
 
     def __init__(self, dim: int, ff: int, heads: int, head_dim: int, dropout: float,
-                 kv_dim: int | None = None) -> None:
+                 kv_dim: int | None = None, attn_dropout: float | None = None) -> None:
         super().__init__()
-        self.attn = MultiHeadAttention(dim, heads, head_dim, dropout, kv_dim)
+        self.attn = MultiHeadAttention(dim, heads, head_dim, dropout if attn_dropout is None else attn_dropout, kv_dim)
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.ff = FeedForward(dim, ff)
         self.drop = nn.Dropout(dropout)

@@ -19,7 +19,7 @@ class MultimodalityInduction(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(cfg.hidden), nn.LayerNorm(cfg.hidden)
         self.ff = FeedForward(cfg.hidden, cfg.ff)
         self.drop = nn.Dropout(cfg.dropout)
-        self.logit_attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.stack_head_dim, cfg.dropout)
+        self.logit_attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.stack_head_dim, cfg.attn_dropout)
         self.logit_norm = nn.LayerNorm(cfg.hidden)
         self.logit_ff = FeedForward(cfg.hidden, cfg.ff, out=1)
 

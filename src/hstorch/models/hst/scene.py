@@ -59,7 +59,8 @@ class SceneCrossAttention(nn.Module):
 
     def __init__(self, cfg: HSTConfig) -> None:
         super().__init__()
-        self.layer = TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout)
+        self.layer = TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout,
+                                      attn_dropout=cfg.attn_dropout)
 
     def forward(self, x: torch.Tensor, scene: torch.Tensor, scene_mask: torch.Tensor) -> torch.Tensor:
         B, A, T, M, h = x.shape

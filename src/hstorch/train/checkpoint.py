@@ -1,0 +1,131 @@
+"""Checkpoints: safetensors for every tensor, JSON for everything else; never pickle.
+
+A checkpoint is a folder:
+
+* ``model.safetensors``: the weights, with the model config (JSON) in the file's metadata, so the file
+  alone rebuilds the model;
+* ``config.json``: ``{"model": ..., "train": ..., "step": ..., "metrics": ...}``;
+* ``optimizer.safetensors`` + ``state.json`` (training checkpoints only): optimiser moments, its
+  hyper-parameters, the RNG state and the loop position, for an exact ``--resume``.
+
+Writes are atomic: a new folder is written beside the old one, then swapped in.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from ..models.hst import HSTConfig, HumanSceneTransformer
+from ..models.hst.config import from_dict, to_dict
+
+MODEL_FILE, OPTIM_FILE, CONFIG_FILE, STATE_FILE = "model.safetensors", "optimizer.safetensors", "config.json", \
+    "state.json"
+
+
+def _atomic_dir(dest: Path, write) -> Path:  # noqa: ANN001
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        write(tmp)
+        old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+        if dest.exists():
+            os.replace(dest, old)
+        os.replace(tmp, dest)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dest
+
+
+def _unwrap(model: torch.nn.Module) -> HumanSceneTransformer:
+    return getattr(model, "module", model)
+
+
+def save_model_file(model: torch.nn.Module, path: Path, extra: dict[str, Any] | None = None) -> None:
+    m = _unwrap(model)
+    meta = {"hstorch_config": json.dumps(to_dict(m.cfg))}
+    if extra:
+        meta["hstorch_info"] = json.dumps(extra)
+    save_file({k: v.detach().contiguous().cpu() for k, v in m.state_dict().items()}, str(path), metadata=meta)
+
+
+def save_checkpoint(dest: Path, model: torch.nn.Module, info: dict[str, Any],
+                    optimizer: torch.optim.Optimizer | None = None, state: dict[str, Any] | None = None,
+                    rng: torch.Tensor | None = None) -> Path:
+    """Write a checkpoint folder atomically; with ``optimizer`` it can be resumed."""
+
+    def write(tmp: Path) -> None:
+        save_model_file(model, tmp / MODEL_FILE, extra={"step": info.get("step")})
+        (tmp / CONFIG_FILE).write_text(json.dumps({"model": to_dict(_unwrap(model).cfg), **info}, indent=2) + "\n")
+        if optimizer is not None:
+            sd = optimizer.state_dict()
+            tensors = {f"state.{pid}.{k}": v.contiguous().cpu() for pid, s in sd["state"].items()
+                       for k, v in s.items() if isinstance(v, torch.Tensor)}
+            if rng is not None:
+                tensors["rng.torch"] = rng
+            save_file(tensors, str(tmp / OPTIM_FILE))
+            scalars = {str(pid): {k: v for k, v in s.items() if not isinstance(v, torch.Tensor)}
+                       for pid, s in sd["state"].items()}
+            (tmp / STATE_FILE).write_text(json.dumps(
+                {"param_groups": sd["param_groups"], "scalars": scalars, **(state or {})}, indent=2) + "\n")
+
+    return _atomic_dir(dest, write)
+
+
+def load_optimizer_state(src: Path, optimizer: torch.optim.Optimizer) -> tuple[dict[str, Any], torch.Tensor | None]:
+    """Restore ``optimizer`` from a training checkpoint; returns the loop state and the saved torch RNG."""
+    src = Path(src)
+    if not (src / OPTIM_FILE).is_file():
+        raise FileNotFoundError(f"{src}: no {OPTIM_FILE}; this checkpoint cannot be resumed")
+    tensors = load_file(str(src / OPTIM_FILE))
+    state = json.loads((src / STATE_FILE).read_text())
+    per_param: dict[int, dict[str, Any]] = {}
+    for key, v in tensors.items():
+        if key.startswith("state."):
+            _, pid, name = key.split(".", 2)
+            per_param.setdefault(int(pid), {})[name] = v
+    for pid, s in state.pop("scalars").items():
+        per_param.setdefault(int(pid), {}).update(s)
+    optimizer.load_state_dict({"state": per_param, "param_groups": state.pop("param_groups")})
+    return state, tensors.get("rng.torch")
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A run folder (its best checkpoint, else its latest), a checkpoint folder, or a model file."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    for cand in (p / "checkpoints" / "best", p / "checkpoints" / "latest", p):
+        if (cand / MODEL_FILE).is_file():
+            return cand / MODEL_FILE
+    raise FileNotFoundError(f"{p}: no checkpoint found (expected {MODEL_FILE} in checkpoints/best, "
+                            "checkpoints/latest or the folder itself)")
+
+
+def read_model_config(model_file: Path) -> HSTConfig:
+    with safe_open(str(model_file), framework="pt") as f:
+        meta = f.metadata() or {}
+    if "hstorch_config" not in meta:
+        raise ValueError(f"{model_file}: no hstorch model config in the file's metadata")
+    return from_dict(json.loads(meta["hstorch_config"]))
+
+
+def load_model(path: str | Path, map_location: str = "cpu") -> HumanSceneTransformer:
+    """Rebuild a model from a run folder, a checkpoint folder or a ``model.safetensors`` file."""
+    f = resolve_checkpoint(path)
+    model = HumanSceneTransformer(read_model_config(f))
+    missing, unexpected = model.load_state_dict(load_file(str(f), device=map_location), strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{f}: weights do not match the config (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    return model.eval()

@@ -1,0 +1,43 @@
+"""Training and validation sets for a benchmark, from a model config and a training config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..data import eth_ucy
+from ..data.dataset import WindowDataset
+from ..data.readers import read_recording
+from ..data.transforms import training_transforms
+from ..data.windows import WindowSpec
+from ..models.hst import HSTConfig
+from .trainer import TrainConfig
+
+
+def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: TrainConfig
+                     ) -> tuple[WindowDataset, WindowDataset]:
+    """The leave-one-out train split (augmented, partial futures allowed) and the val split (the protocol)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--data-root {root} is not a folder; get the data with "
+                                "`hst data download eth_ucy --to DIR`")
+    p = eth_ucy.PROTOCOL
+    if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
+        raise ValueError(f"ETH/UCY needs num_hist={p.num_hist} and num_future={p.num_future}; the model config "
+                         f"has {model_cfg.num_hist} and {model_cfg.num_future}")
+    spec = WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future")
+    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    train_set = WindowDataset(eth_ucy.load_split(root, scene, "train"), spec, transform=aug, seed=cfg.seed)
+    val_set = WindowDataset(eth_ucy.load_split(root, scene, "val"), p)
+    return train_set, val_set
+
+
+def table_datasets(train_files: list[str | Path], val_files: list[str | Path], model_cfg: HSTConfig,
+                   cfg: TrainConfig, dt: float | None = None) -> tuple[WindowDataset, WindowDataset | None]:
+    """Your own recordings (any supported format): partial futures scored, the train set augmented."""
+    if not train_files:
+        raise ValueError("--train-files names no file")
+    spec = WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future")
+    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    train_set = WindowDataset([read_recording(f, dt=dt) for f in train_files], spec, transform=aug, seed=cfg.seed)
+    val_set = WindowDataset([read_recording(f, dt=dt) for f in val_files], spec) if val_files else None
+    return train_set, val_set

@@ -1,0 +1,306 @@
+"""Training: plain PyTorch with ``torch.distributed`` (see docs/training.md for why not a framework).
+
+One loop does it all: warm-up + cosine learning rate, gradient clipping, optional bf16 autocast on the
+CPU, validation on a schedule with the best checkpoint kept by the validation metric, atomic checkpoints
+every few minutes and at the end, exact ``--resume``, a progress bar, TensorBoard and CSV logs, and
+multi-process DDP when started by ``torchrun``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Sampler
+from tqdm import tqdm
+
+from ..data.dataset import WindowDataset, collate_scenes
+from ..eval.runner import evaluate
+from ..models.hst import HSTConfig, HumanSceneTransformer
+from ..models.hst.loss import hst_loss
+from .checkpoint import load_optimizer_state, save_checkpoint
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every training setting (defaults: the authors' ETH/UCY recipe, scaled to a CPU budget)."""
+
+    batch_size: int = 16
+    lr: float = 5e-4
+    """Peak learning rate after warm-up."""
+    warmup_steps: int = 1000
+    max_steps: int = 100_000
+    """Length of the cosine schedule and the step budget."""
+    max_minutes: float | None = None
+    """Wall-clock budget; training stops (and checkpoints) when it is spent."""
+    min_lr_ratio: float = 0.0
+    """The cosine decays to lr * min_lr_ratio."""
+    weight_decay: float = 0.0
+    grad_clip: float | None = 1.0
+    mode_selection: str = "agent"
+    """'agent' (the authors' code) or 'scene' (the paper's equations): see hstorch.models.hst.loss."""
+    ce_weight: float = 1.0
+    max_agents: int | None = 14
+    """Training agent cap with the focus-agent rule (the authors: 14 on ETH/UCY, 8 on JRDB)."""
+    rotation: bool = True
+    translation: float = 10.0
+    truncation: bool = True
+    bf16: bool = False
+    """bf16 autocast for the forward pass (CPU or GPU); the loss is always float32."""
+    seed: int = 0
+    num_workers: int = 0
+    bucket_by_agents: bool = True
+    """Batch windows of similar agent counts together (less padding)."""
+    val_every: int = 1000
+    """Validate every N steps (and at the end); 0: only at the end."""
+    val_metric: str = "min_ade"
+    checkpoint_minutes: float = 5.0
+    log_every: int = 20
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or self.max_steps < 1 or self.lr <= 0:
+            raise ValueError("batch_size and max_steps must be >= 1 and lr > 0")
+        if self.mode_selection not in ("agent", "scene"):
+            raise ValueError(f"mode_selection must be 'agent' or 'scene', got {self.mode_selection!r}")
+
+
+def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"invalid train config: unknown keys {unknown}; known keys: {sorted(names)}")
+    return TrainConfig(**d)
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to ``lr``, then cosine decay to ``lr * min_lr_ratio`` at ``max_steps``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = min((step - cfg.warmup_steps) / max(cfg.max_steps - cfg.warmup_steps, 1), 1.0)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+class EpochBatchSampler(Sampler[list[int]]):
+    """Shuffled fixed-size batches, a permutation per (seed, epoch); rank r of w takes batches r, r+w, ...
+
+    With ``sizes`` (agents per window), windows are grouped by size within pools of 64 batches before
+    the batches are shuffled, so that a batch pads little. ``start`` skips the first batches of this rank
+    (a resume in the middle of an epoch).
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, epoch: int, rank: int = 0, world: int = 1,
+                 start: int = 0, sizes: np.ndarray | None = None) -> None:
+        rng = np.random.default_rng([seed, epoch])
+        perm = rng.permutation(n)
+        full = n // batch_size
+        perm = perm[: full * batch_size]
+        if sizes is not None:
+            pool = 64 * batch_size
+            perm = np.concatenate([p[np.argsort(sizes[p], kind="stable")] for p in np.split(
+                perm, range(pool, len(perm), pool))]) if len(perm) else perm
+        batches = perm.reshape(full, batch_size)
+        if sizes is not None:
+            batches = batches[rng.permutation(full)]
+        per_rank = full // world
+        self.batches = [b.tolist() for b in batches[rank::world][:per_rank][start:]]
+
+    @staticmethod
+    def batches_per_epoch(n: int, batch_size: int, world: int = 1) -> int:
+        return (n // batch_size) // world
+
+    def __iter__(self):  # noqa: ANN204
+        return iter(self.batches)
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> DistInfo:
+    """Join the process group when started by torchrun (WORLD_SIZE > 1), with gloo on the CPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size())
+
+
+class _Logs:
+    """``metrics.csv`` (long format: step, name, value; appended) and TensorBoard, on the main rank.
+
+    A resume first drops the rows logged after the resumed step.
+    """
+
+    def __init__(self, out: Path, start_step: int, enabled: bool) -> None:
+        self.enabled, self.path, self.tb = enabled, out / "metrics.csv", None
+        if not enabled:
+            return
+        rows = []
+        if self.path.exists():
+            rows = [r for r in csv.reader(self.path.open()) if r and r[0] != "step" and int(r[0]) <= start_step]
+        with self.path.open("w", newline="") as f:
+            csv.writer(f).writerows([["step", "name", "value"], *rows])
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tensorboard"), purge_step=start_step + 1 if start_step else None)
+        except ImportError:  # tensorboard is a dependency; stay usable without it
+            self.tb = None
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerows([[step, k, f"{v:.6g}"] for k, v in values.items()])
+        if self.tb is not None:
+            for k, v in values.items():
+                self.tb.add_scalar(k, v, step)
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_set: WindowDataset | None,
+          out: str | Path, resume: bool = False, info: dict[str, Any] | None = None,
+          progress: bool = True) -> dict[str, Any]:
+    """Train an HST on ``train_set``; checkpoints under ``out/checkpoints/{latest,best}``."""
+    out = Path(out)
+    dist_info = init_distributed()
+    latest, best_dir = out / "checkpoints" / "latest", out / "checkpoints" / "best"
+    if dist_info.main:
+        out.mkdir(parents=True, exist_ok=True)
+    if len(train_set) < cfg.batch_size * dist_info.world:
+        raise ValueError(f"the training set has {len(train_set)} windows, fewer than one batch per process")
+
+    torch.manual_seed(cfg.seed)
+    model = HumanSceneTransformer(model_cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay \
+        else torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step, best, elapsed_before = 0, math.inf, 0.0
+    if resume:
+        if not (latest / "model.safetensors").is_file():
+            raise FileNotFoundError(f"{latest}: nothing to resume (start without --resume)")
+        from safetensors.torch import load_file
+
+        model.load_state_dict(load_file(str(latest / "model.safetensors")))
+        state, rng = load_optimizer_state(latest, opt)
+        step, best, elapsed_before = state["step"], state["best"], state["elapsed_s"]
+        if rng is not None:
+            torch.set_rng_state(rng)
+    else:
+        torch.manual_seed(cfg.seed + 1000 * dist_info.rank)  # dropout streams differ per rank
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if dist_info.world > 1 else model
+    per_epoch = EpochBatchSampler.batches_per_epoch(len(train_set), cfg.batch_size, dist_info.world)
+    sizes = None
+    if cfg.bucket_by_agents:
+        sizes = train_set.agent_counts()
+        sizes = np.minimum(sizes, cfg.max_agents) if cfg.max_agents else sizes
+    logs = _Logs(out, step, dist_info.main)
+    run_info = {"train": dataclasses.asdict(cfg), **(info or {})}
+    if dist_info.main:
+        (out / "run.json").write_text(json.dumps({"model": dataclasses.asdict(model_cfg) | {
+            "features": list(model_cfg.features), "layers": list(model_cfg.layers)}, **run_info}, indent=2) + "\n")
+
+    def checkpoint(metrics: dict[str, float]) -> None:
+        if dist_info.main:
+            save_checkpoint(latest, model, {**run_info, "step": step, "metrics": metrics}, opt,
+                            {"step": step, "best": best, "elapsed_s": elapsed_before + time.monotonic() - t0},
+                            torch.get_rng_state())
+
+    def validate() -> dict[str, float]:
+        nonlocal best
+        if val_set is None or not dist_info.main:
+            return {}
+        res = evaluate(model, val_set, k=None, batch_size=64, progress=False)
+        val = {f"val/{k}": float(v) for k, v in res.items() if isinstance(v, float)}
+        if res[cfg.val_metric] < best:
+            best = float(res[cfg.val_metric])
+            save_checkpoint(best_dir, model, {**run_info, "step": step, "metrics": val})
+        return val
+
+    t0 = time.monotonic()
+    last_ckpt = t0
+    bar = tqdm(total=cfg.max_steps, initial=step, desc="train", unit="step", disable=not (progress and
+                                                                                            dist_info.main))
+    model.train()
+    window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
+    stop = step >= cfg.max_steps
+    while not stop:
+        epoch, start = divmod(step, per_epoch)
+        train_set.set_epoch(epoch)
+        sampler = EpochBatchSampler(len(train_set), cfg.batch_size, cfg.seed, epoch, dist_info.rank,
+                                    dist_info.world, start, sizes=sizes)
+        loader = DataLoader(train_set, batch_sampler=sampler, collate_fn=collate_scenes, num_workers=cfg.num_workers,
+                            generator=torch.Generator().manual_seed(cfg.seed + epoch))
+        for batch in loader:
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                pred = ddp(batch)
+            loss = hst_loss(pred, batch.future(), batch.future_mask(), cfg.mode_selection, cfg.ce_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.total.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            window_loss += float(loss.total.detach())
+            window_n += 1
+            window_samples += batch.positions.shape[0] * dist_info.world
+            bar.update(1)
+            metrics: dict[str, float] = {}
+            if step % cfg.log_every == 0 or step == cfg.max_steps:
+                dt = time.monotonic() - window_t
+                metrics = {"train/loss": window_loss / window_n, "train/position": float(loss.position.detach()),
+                           "train/ce": float(loss.ce.detach()), "train/lr": lr_at(step - 1, cfg),
+                           "train/samples_per_s": window_samples / max(dt, 1e-9)}
+                bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
+                window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
+            done = step >= cfg.max_steps
+            out_of_time = cfg.max_minutes is not None and (time.monotonic() - t0) / 60 >= cfg.max_minutes
+            if dist_info.world > 1:  # every rank stops at the same step
+                flag = torch.tensor([float(out_of_time)])
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                out_of_time = bool(flag.item())
+            if (cfg.val_every and step % cfg.val_every == 0) or done or out_of_time:
+                metrics.update(validate())
+                model.train()
+            if metrics:
+                logs.log(step, metrics)
+            if done or out_of_time or (time.monotonic() - last_ckpt) / 60 >= cfg.checkpoint_minutes:
+                checkpoint(metrics)
+                last_ckpt = time.monotonic()
+            if dist_info.world > 1:
+                dist.barrier()
+            if done or out_of_time:
+                stop = True
+                break
+    bar.close()
+    logs.close()
+    summary = {"step": step, "best_val": best, "elapsed_s": elapsed_before + time.monotonic() - t0}
+    if dist_info.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return summary

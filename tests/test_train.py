@@ -1,0 +1,143 @@
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from hstorch.cli import main
+from hstorch.data.synthetic import make_demo_recording
+from hstorch.train.checkpoint import load_model, read_model_config, resolve_checkpoint
+from hstorch.train.trainer import EpochBatchSampler, TrainConfig, lr_at
+
+TINY = {"preset": "eth_ucy", "hidden": 16, "ff": 16, "num_modes": 2, "attention_dropout": 0.0, "dropout": 0.1,
+        "train": {"batch_size": 4, "warmup_steps": 2, "val_every": 4, "checkpoint_minutes": 0, "log_every": 1,
+                  "max_agents": 6}}
+
+
+@pytest.fixture()
+def files(tmp_path):
+    paths = []
+    for seed in range(3):
+        p = tmp_path / f"rec{seed}.parquet"
+        make_demo_recording(num_agents=8, num_steps=40, seed=seed).to_parquet(p)
+        paths.append(str(p))
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    return {"train": paths[:2], "val": paths[2:], "config": str(cfg)}
+
+
+def train_args(files, out, steps):
+    return ["train", "--config", files["config"], "--dataset", "table", "--train-files", *files["train"],
+            "--val-files", *files["val"], "--out", str(out), "--max-steps", str(steps)]
+
+
+def cli(args, **kw):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "hstorch.cli", *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def test_lr_schedule():
+    cfg = TrainConfig(lr=1.0, warmup_steps=10, max_steps=110)
+    assert lr_at(0, cfg) == pytest.approx(0.1) and lr_at(9, cfg) == pytest.approx(1.0)
+    assert lr_at(60, cfg) == pytest.approx(0.5) and lr_at(110, cfg) == pytest.approx(0.0, abs=1e-12)
+    assert lr_at(10, cfg) == pytest.approx(1.0)
+
+
+def test_sampler_is_seeded_sharded_and_buckets():
+    import numpy as np
+
+    sizes = np.arange(100) % 7
+    a = EpochBatchSampler(100, 8, seed=1, epoch=0, sizes=sizes).batches
+    assert a == EpochBatchSampler(100, 8, seed=1, epoch=0, sizes=sizes).batches
+    assert a != EpochBatchSampler(100, 8, seed=1, epoch=1, sizes=sizes).batches
+    assert len(a) == 12 and len({i for b in a for i in b}) == 96
+    spread = np.mean([np.ptp(sizes[b]) for b in a])
+    assert spread < np.mean([np.ptp(sizes[b]) for b in EpochBatchSampler(100, 8, 1, 0).batches])
+    r0, r1 = (EpochBatchSampler(100, 8, 1, 0, rank=r, world=2, sizes=sizes).batches for r in (0, 1))
+    assert r0 == a[0::2] and r1 == a[1::2]
+    assert EpochBatchSampler(100, 8, 1, 0, start=5, sizes=sizes).batches == a[5:]
+
+
+def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(train_args(files, out, 6)) == 0
+    ckpt = out / "checkpoints"
+    assert {p.name for p in (ckpt / "latest").iterdir()} == {"model.safetensors", "optimizer.safetensors",
+                                                             "config.json", "state.json"}
+    assert (ckpt / "best" / "model.safetensors").is_file()
+    info = json.loads((ckpt / "latest" / "config.json").read_text())
+    assert info["step"] == 6 and info["model"]["hidden"] == 16 and info["train"]["batch_size"] == 4
+    assert read_model_config(ckpt / "latest" / "model.safetensors").num_modes == 2  # config inside the weights
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert rows[0] == "step,name,value" and any(",val/min_ade," in r for r in rows)
+    assert list((out / "tensorboard").iterdir())
+    assert resolve_checkpoint(out) == ckpt / "best" / "model.safetensors"
+    assert load_model(out).cfg.hidden == 16
+    capsys.readouterr()
+    res = tmp_path / "eval.json"
+    assert main(["eval", "--checkpoint", str(out), "--dataset", "table", "--files", *files["val"],
+                 "--output-json", str(res)]) == 0
+    r = json.loads(res.read_text())
+    assert r["k"] == 2 and r["num_agents_scored"] > 0 and math.isfinite(r["nll"]) and "ml_ade" in r
+    assert "min_ade@4.8s" in r
+
+
+def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path):
+    steps = 40
+    full = cli(train_args(files, tmp_path / "a", steps))
+    assert full.wait(timeout=600) == 0, full.stdout.read()
+    killed = cli(train_args(files, tmp_path / "b", steps))
+    state = tmp_path / "b" / "checkpoints" / "latest" / "state.json"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if state.is_file():
+            try:
+                if json.loads(state.read_text())["step"] >= 3:
+                    break
+            except (json.JSONDecodeError, FileNotFoundError):
+                pass
+        time.sleep(0.005)
+    killed.kill()
+    killed.wait()
+    stopped_at = json.loads(state.read_text())["step"]
+    assert stopped_at < steps, "the run finished before it could be killed"
+    resumed = cli(["train", "--resume", "--dataset", "table", "--train-files", *files["train"], "--val-files",
+                   *files["val"], "--out", str(tmp_path / "b")])
+    assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
+    a = load_file(str(tmp_path / "a" / "checkpoints" / "latest" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "checkpoints" / "latest" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), f"weights differ after a resume from step {stopped_at}"
+
+
+def test_two_process_ddp(files, tmp_path):
+    out = tmp_path / "ddp"
+    p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                        "-m", "hstorch.cli", *train_args(files, out, 3)], capture_output=True, text=True,
+                       timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert json.loads((out / "checkpoints" / "latest" / "state.json").read_text())["step"] == 3
+    assert "done: step 3" in p.stdout
+
+
+def test_bad_configs_are_refused(files, tmp_path, capsys):
+    bad = Path(tmp_path / "bad.json")
+    bad.write_text(json.dumps({"preset": "eth_ucy", "hidden_size": 64}))
+    args = ["train", "--dataset", "table", "--train-files", *files["train"], "--out", str(tmp_path / "x")]
+    assert main([*args, "--config", str(bad)]) == 2
+    assert "unknown keys ['hidden_size']" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--set", "hidden=30"]) == 2
+    assert "divisible by heads" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--set", "batch_sz=3"]) == 2
+    assert "unknown keys ['batch_sz']" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="data-root"):
+        main(["train", "--scene", "eth", "--out", str(tmp_path / "y")])
+    assert main(["train", "--scene", "eth", "--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "y")]) == 2
+    assert "not a folder" in capsys.readouterr().err
