@@ -206,7 +206,7 @@ def test_loss_is_finite_for_far_ground_truth_and_masked_nan():
 
 def test_overfits_a_tiny_batch():
     torch.manual_seed(0)
-    cfg = TINY.replace(num_modes=2, hidden=64, ff=64, predict_offsets=True)
+    cfg = TINY.replace(num_modes=2, hidden=64, ff=64, anchor="last")
     m = HumanSceneTransformer(cfg).train()
     t = torch.arange(20.0)
     pos = torch.stack([torch.stack([0.3 * t, 0.1 * t], -1), torch.stack([5 - 0.2 * t, 1 + 0.25 * t], -1)])[None]
@@ -246,3 +246,28 @@ def test_config_validation_and_roundtrip(tmp_path):
         assert isinstance(load_config("eth_ucy", ablation=name), HSTConfig)
     with pytest.raises(ValueError, match="unknown config"):
         load_config("nope")
+
+
+def test_bf16_autocast_forward_and_backward():
+    m = HumanSceneTransformer(TINY).train()
+    b = make_batch()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pred = m(b)
+    assert pred.means.dtype == torch.float32  # the distribution is always float32
+    out = hst_loss(pred, b.future(), b.future_mask())
+    out.total.backward()
+    assert torch.isfinite(out.total)
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY.replace(attention="factorized"), TINY.replace(interaction=False),
+                                 TINY.replace(layers=["fsa", "fsa", "mi", "mode"])],
+                         ids=["full", "factorized", "alone", "mi-last"])
+def test_future_only_tail_is_exact(cfg):
+    """Carrying only the future tokens after the last global layer changes nothing."""
+    m = model(cfg)
+    b = make_batch()
+    with torch.no_grad():
+        fast = m(b)
+        m.last_global = len(m.kinds)  # never cut: every layer on every token
+        slow = m(b)
+    assert_same(fast, slow)

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
@@ -29,13 +29,15 @@ class BucketBatchSampler(Sampler[list[int]]):
 
 
 @torch.no_grad()
-def evaluate(model: Forecaster, dataset: WindowDataset, horizons_s: Sequence[float] = (),
+def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Sequence[float] = (),
              k: int | None = None, batch_size: int = 64, progress: bool = True,
              desc: str = "eval") -> dict[str, float]:
     """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
-    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(dataset.agent_counts(), batch_size),
+    counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
+        dataset.dataset.agent_counts()[dataset.indices]
+    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size),
                         collate_fn=collate_scenes, generator=torch.Generator().manual_seed(0))
     acc = MetricAccumulator()
     scored = 0

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
 from ..data.dataset import WindowDataset, collate_scenes
@@ -64,6 +64,9 @@ class TrainConfig:
     val_every: int = 1000
     """Validate every N steps (and at the end); 0: only at the end."""
     val_metric: str = "min_ade"
+    val_max_windows: int | None = None
+    """Validate on at most this many windows (an evenly spaced, fixed subset) during training; the final
+    validation always uses them all."""
     checkpoint_minutes: float = 5.0
     log_every: int = 20
 
@@ -229,11 +232,15 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                             {"step": step, "best": best, "elapsed_s": elapsed_before + time.monotonic() - t0},
                             torch.get_rng_state())
 
-    def validate() -> dict[str, float]:
+    val_subset = val_set
+    if val_set is not None and cfg.val_max_windows and len(val_set) > cfg.val_max_windows:
+        val_subset = Subset(val_set, np.linspace(0, len(val_set) - 1, cfg.val_max_windows).astype(int).tolist())
+
+    def validate(final: bool = False) -> dict[str, float]:
         nonlocal best
         if val_set is None or not dist_info.main:
             return {}
-        res = evaluate(model, val_set, k=None, batch_size=64, progress=False)
+        res = evaluate(model, val_set if final else val_subset, k=None, batch_size=64, progress=False)
         val = {f"val/{k}": float(v) for k, v in res.items() if isinstance(v, float)}
         if res[cfg.val_metric] < best:
             best = float(res[cfg.val_metric])
@@ -285,7 +292,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                 dist.all_reduce(flag, op=dist.ReduceOp.MAX)
                 out_of_time = bool(flag.item())
             if (cfg.val_every and step % cfg.val_every == 0) or done or out_of_time:
-                metrics.update(validate())
+                metrics.update(validate(final=done or out_of_time))
                 model.train()
             if metrics:
                 logs.log(step, metrics)

@@ -5,7 +5,8 @@
 * :class:`ModeSelfAttention`: attention across the modes of each agent-timestep.
 
 Keys of agents with no observed history (padding) are masked everywhere. With ``interaction=False``
-an agent attends only to its own tokens.
+an agent attends only to its own tokens. ``first_query`` lets the last layer that needs every token as a
+key compute its output for the future steps only (what the head needs).
 """
 
 from __future__ import annotations
@@ -28,17 +29,19 @@ class FullSelfAttention(nn.Module):
         self.layer = _layer(cfg)
         self.interaction = cfg.interaction
 
-    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0) -> torch.Tensor:
+        """x ``[B, A, T, M, h]``; only steps ``first_query..T-1`` are returned (all of them are keys)."""
         B, A, T, M, h = x.shape
-        seq = x.permute(0, 3, 1, 2, 4).reshape(B * M, A * T, h)  # [BM, AT, h]
-        keys = agent_mask.repeat_interleave(T, dim=1)  # [B, AT]
-        mask = keys[:, None, :]  # [B, 1, AT]
+        Tq = T - first_query
+        kv = x.permute(0, 3, 1, 2, 4).reshape(B * M, A * T, h)  # [BM, AT, h]
+        q = kv if not first_query else x[:, :, first_query:].permute(0, 3, 1, 2, 4).reshape(B * M, A * Tq, h)
+        mask = agent_mask.repeat_interleave(T, dim=1)[:, None, :]  # [B, 1, AT]
         if not self.interaction:
-            agent = torch.arange(A, device=x.device).repeat_interleave(T)
-            mask = mask & (agent[:, None] == agent[None, :])  # [B, AT, AT]
-        mask = mask.repeat_interleave(M, dim=0)  # [BM, 1|AT, AT]
-        y = self.layer(seq, mask=mask)
-        return y.view(B, M, A, T, h).permute(0, 2, 3, 1, 4)
+            agent = torch.arange(A, device=x.device)
+            mask = mask & (agent.repeat_interleave(Tq)[:, None] == agent.repeat_interleave(T)[None, :])
+        mask = mask.repeat_interleave(M, dim=0)  # [BM, 1|ATq, AT]
+        y = self.layer(q, kv, mask=mask)
+        return y.view(B, M, A, Tq, h).permute(0, 2, 3, 1, 4)
 
 
 class FactorizedSelfAttention(nn.Module):
@@ -47,18 +50,20 @@ class FactorizedSelfAttention(nn.Module):
         self.time_layer = _layer(cfg)
         self.agent_layer = _layer(cfg) if cfg.interaction else None
 
-    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0) -> torch.Tensor:
         B, A, T, M, h = x.shape
+        Tq = T - first_query
         # time axis: each agent's own steps
-        seq = x.permute(0, 1, 3, 2, 4).reshape(B * A * M, T, h)  # [BAM, T, h]
-        x = self.time_layer(seq).view(B, A, M, T, h).permute(0, 1, 3, 2, 4)
+        kv = x.permute(0, 1, 3, 2, 4).reshape(B * A * M, T, h)  # [BAM, T, h]
+        q = kv[:, first_query:]
+        x = self.time_layer(q, kv).view(B, A, M, Tq, h).permute(0, 1, 3, 2, 4)  # [B, A, Tq, M, h]
         if self.agent_layer is None:
             return x
         # agent axis: all agents at the same step
-        seq = x.permute(0, 2, 3, 1, 4).reshape(B * T * M, A, h)  # [BTM, A, h]
-        mask = agent_mask.repeat_interleave(T * M, dim=0)[:, None, :]  # [BTM, 1, A]
+        seq = x.permute(0, 2, 3, 1, 4).reshape(B * Tq * M, A, h)  # [BTM, A, h]
+        mask = agent_mask.repeat_interleave(Tq * M, dim=0)[:, None, :]  # [BTM, 1, A]
         y = self.agent_layer(seq, mask=mask)
-        return y.view(B, T, M, A, h).permute(0, 3, 1, 2, 4)
+        return y.view(B, Tq, M, A, h).permute(0, 3, 1, 2, 4)
 
 
 class ModeSelfAttention(nn.Module):

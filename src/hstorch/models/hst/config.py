@@ -56,9 +56,10 @@ class HSTConfig:
     """Sinusoid frequencies per position coordinate (geometric from pos_max_freq down to pos_min_freq)."""
     pos_max_freq: float = 4.0
     pos_min_freq: float = 1.0 / 16
-    predict_offsets: bool = False
-    """False: the head predicts positions in the scene frame (the authors). True: offsets from each agent's
-    last observed position."""
+    anchor: str = "origin"
+    """What the head's mean is added to. 'origin': nothing, positions in the scene frame (the authors);
+    'last': each agent's last observed position; 'velocity': the agent's constant-velocity extrapolation
+    (the head learns the deviation from constant velocity)."""
     min_std: float = 1e-2
     """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
     max_std: float = 1e2
@@ -115,6 +116,8 @@ def validate(c: HSTConfig) -> None:
         bad("the no-interaction ablation encodes every agent in its own frame and takes no scene encoder")
     if c.scene_encoder not in (None, "points", "grid"):
         bad(f"scene_encoder must be None, 'points' or 'grid', got {c.scene_encoder!r}")
+    if c.anchor not in ("origin", "last", "velocity"):
+        bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
     from .features import FEATURES  # late import: the registry imports this module

@@ -12,6 +12,7 @@ from torch import nn
 
 from ...data.dataset import SceneBatch
 from ...prediction import Prediction
+from ..baselines import last_two_observed, velocity_state
 from ..registry import register_model
 from .alignment import AgentSelfAlignment
 from .attention import FactorizedSelfAttention, FullSelfAttention, ModeSelfAttention
@@ -35,13 +36,14 @@ class HumanSceneTransformer(nn.Module):
         fsa = FullSelfAttention if cfg.attention == "full" else FactorizedSelfAttention
         blocks = {"fsa": fsa, "scene": SceneCrossAttention, "mi": MultimodalityInduction, "mode": ModeSelfAttention}
         self.kinds = list(cfg.layers)
+        self.last_global = max(i for i, k in enumerate(self.kinds) if k in ("fsa", "mi"))
         self.stack = nn.ModuleList([blocks[k](cfg) for k in self.kinds])
         self.head = PredictionHead(cfg)
 
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: SceneBatch) -> Prediction:
         """A prediction of the ``cfg.num_future`` steps after the batch's history, in the batch's frame."""
-        inputs, present, observed, agent_mask, origin, last = self.prepare(batch)
+        inputs, present, observed, agent_mask, origin = self.prepare(batch)
         T = self.cfg.num_steps
 
         # input embedding and feature attention
@@ -52,23 +54,29 @@ class HumanSceneTransformer(nn.Module):
         if self.self_alignment is not None:
             x = self.self_alignment(x, observed)  # [B, A, T, h]
 
-        # the attention stack; one mode until multimodality induction
+        # the attention stack; one mode until multimodality induction. After the last layer that needs
+        # every token (an FSA, or MI), only the future tokens the head reads are carried on.
         x = x.unsqueeze(3)  # [B, A, T, 1, h]
+        H = self.cfg.num_hist
         scene = self.encode_scene(batch, origin[:, 0]) if self.scene_encoder is not None else None
         logits = None
-        for kind, block in zip(self.kinds, self.stack, strict=True):
+        for i, (kind, block) in enumerate(zip(self.kinds, self.stack, strict=True)):
             if kind == "mi":
                 x, logits = block(x, agent_mask)  # [B, A, T, M, h], [B, M]
+                if i == self.last_global:
+                    x = x[:, :, H:]  # [B, A, F, M, h]
             elif kind == "scene":
-                x = block(x, *scene)  # [B, A, T, M, h]
+                x = block(x, *scene)  # [B, A, T|F, M, h]
+            elif kind == "fsa":
+                x = block(x, agent_mask, H if i == self.last_global else 0)  # [B, A, T|F, M, h]
             else:
-                x = block(x, agent_mask)  # [B, A, T, M, h]
+                x = block(x, agent_mask)  # [B, A, T|F, M, h]
 
-        # prediction head, on the future steps only
-        H = self.cfg.num_hist
-        mean, tril = self.head(x[:, :, H:])  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
-        base = last if self.cfg.predict_offsets else torch.zeros_like(last)
-        mean = mean + (base + origin).float()[:, :, None, None]  # back to the caller's frame
+        # prediction head on the future steps
+        if x.shape[2] == self.cfg.num_steps:
+            x = x[:, :, H:]
+        mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
+        mean = mean + self.anchor(batch, origin).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 
     # ------------------------------------------------------------------------------------------------
@@ -77,9 +85,8 @@ class HumanSceneTransformer(nn.Module):
 
         Returns inputs and present (dicts by feature, ``[B, A, T, ...]`` / ``[B, A, T]``), observed
         ``[B, A, T]`` (any feature seen), agent_mask ``[B, A]`` (a position seen in the history),
-        origin ``[B, A, 2]`` (the frame each agent is encoded in: the mean of the agents' last observed
-        positions, or with ``interaction=False`` the agent's own) and last ``[B, A, 2]`` (each agent's last
-        observed position, relative to its origin).
+        and origin ``[B, A, 2]`` (the frame each agent is encoded in: the mean of the agents' last observed
+        positions, or with ``interaction=False`` the agent's own).
         """
         cfg = self.cfg
         H, T = cfg.num_hist, cfg.num_steps
@@ -95,18 +102,13 @@ class HumanSceneTransformer(nn.Module):
             return torch.cat([nan[:, :, :pad_front], h, nan[:, :, pad_front:]], 2)
 
         pos = history(batch.positions)  # [B, A, T, 2]
-        seen = torch.isfinite(pos).all(-1)  # [B, A, T]
-        agent_mask = seen.any(-1)  # [B, A]
-        step = torch.arange(T, device=pos.device)
-        last_idx = torch.where(seen, step, -1).amax(-1).clamp(min=0)  # [B, A]
-        last = pos.gather(2, last_idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)  # [B, A, 2]
-        last = torch.where(agent_mask[..., None], last, torch.zeros_like(last))
+        agent_mask = torch.isfinite(pos).all(-1).any(-1)  # [B, A]
+        last = torch.nan_to_num(last_two_observed(batch.history()[:, :, -H:])[0])  # [B, A, 2]
         if cfg.interaction:  # one scene frame: the mean of the agents' last observed positions
             w = agent_mask.to(last.dtype)[..., None]
             origin = ((last * w).sum(1) / w.sum(1).clamp(min=1))[:, None].expand_as(last)  # [B, A, 2]
         else:  # every agent alone, in its own frame
             origin = last
-        last = last - origin
 
         inputs, present = {}, {}
         for name, enc in self.encoder.features.items():
@@ -122,7 +124,20 @@ class HumanSceneTransformer(nn.Module):
             inputs[name] = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v)).to(dtype)
             present[name] = p
         observed = torch.stack(list(present.values()), 0).any(0)  # [B, A, T]
-        return inputs, present, observed, agent_mask, origin, last
+        return inputs, present, observed, agent_mask, origin
+
+    def anchor(self, batch: SceneBatch, origin: torch.Tensor) -> torch.Tensor:
+        """[B, A, F, 2] what the head's means are added to (``cfg.anchor``), in the caller's frame."""
+        F = self.cfg.num_future
+        hist = batch.history()[:, :, -self.cfg.num_hist:]
+        if self.cfg.anchor == "velocity":
+            p_last, vel, ahead = velocity_state(hist, F)
+            out = p_last[:, :, None] + vel[:, :, None] * ahead[..., None]
+        elif self.cfg.anchor == "last":
+            out = last_two_observed(hist)[0][:, :, None].expand(-1, -1, F, -1)
+        else:
+            return origin[:, :, None].expand(-1, -1, F, -1)
+        return torch.nan_to_num(out)
 
     def encode_scene(self, batch: SceneBatch, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dtype = self.head.proj.weight.dtype
