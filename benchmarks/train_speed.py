@@ -25,9 +25,11 @@ def batch(B: int = 16, A: int = 14, seed: int = 0) -> SceneBatch:
     return SceneBatch(pos, torch.ones(B, A, dtype=torch.bool), num_hist=8, dt=0.4)
 
 
-def samples_per_s(cfg, steps: int, bf16: bool = False) -> float:  # noqa: ANN001
+def samples_per_s(cfg, steps: int, bf16: bool = False, full_tail: bool = False) -> float:  # noqa: ANN001
     torch.manual_seed(0)
     model = HumanSceneTransformer(cfg).train()
+    if full_tail:  # the first version: every layer on every token
+        model.last_global = len(model.kinds)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     b = batch()
     mask = b.future_mask()
@@ -53,16 +55,17 @@ def main() -> None:
     args = p.parse_args()
     base = PRESETS["eth_ucy"]
     variants = {
-        "eth_ucy preset (attention dropout 0.2)": (base, False),
-        "attention_dropout=0": (base.replace(attention_dropout=0.0), False),
-        "attention_dropout=0, bf16 autocast": (base.replace(attention_dropout=0.0), True),
+        "first version (preset, every layer on all tokens)": (base, False, True),
+        "+ future-only tail after the last FSA": (base, False, False),
+        "+ attention_dropout=0": (base.replace(attention_dropout=0.0), False, False),
+        "+ attention_dropout=0, bf16 autocast": (base.replace(attention_dropout=0.0), True, False),
     }
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 16, 14 agents, 20 steps")
     ref = None
-    for name, (cfg, bf16) in variants.items():
-        sps = samples_per_s(cfg, args.steps, bf16)
+    for name, (cfg, bf16, full_tail) in variants.items():
+        sps = samples_per_s(cfg, args.steps, bf16, full_tail)
         ref = ref or sps
-        print(f"{name:45s} {sps:8.2f} samples/s   x{sps / ref:5.2f} vs preset   "
+        print(f"{name:50s} {sps:8.2f} samples/s   x{sps / ref:5.2f} vs first   "
               f"x{sps / AUTHORS_TF_SAMPLES_PER_S:6.1f} vs authors' TF (0.37 samples/s)")
 
 

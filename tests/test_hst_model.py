@@ -271,3 +271,26 @@ def test_future_only_tail_is_exact(cfg):
         m.last_global = len(m.kinds)  # never cut: every layer on every token
         slow = m(b)
     assert_same(fast, slow)
+
+
+@pytest.mark.parametrize("anchor", ["origin", "last", "velocity"])
+def test_anchor_with_a_silent_head(anchor):
+    """With a zero head the means are exactly the anchor: the origin, the last position, or constant velocity."""
+    from hstorch.models.baselines import constant_velocity, last_two_observed
+
+    m = model(TINY.replace(anchor=anchor))
+    torch.nn.init.zeros_(m.head.proj.weight)
+    torch.nn.init.zeros_(m.head.proj.bias)
+    b = make_batch()
+    means = m.forecast(b).means  # [B, A, F, M, 2]
+    real = b.agent_mask
+    hist = b.history()
+    if anchor == "velocity":
+        want = constant_velocity(hist, 12)
+    elif anchor == "last":
+        want = last_two_observed(hist)[0][:, :, None].expand(-1, -1, 12, -1)
+    else:
+        last = last_two_observed(hist)[0]
+        centre = torch.stack([last[i][real[i]].mean(0) for i in range(2)])  # [B, 2]
+        want = centre[:, None, None].expand(-1, 5, 12, -1)
+    torch.testing.assert_close(means[real], want[real][:, :, None].expand(-1, -1, 3, -1), atol=1e-5, rtol=1e-5)
