@@ -13,8 +13,9 @@ def test_demo_writes_plot_metrics_and_recording(tmp_path, capsys):
     assert "constant-velocity-sampled" in out and "min_ade" in out
     assert (tmp_path / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     metrics = json.loads((tmp_path / "demo_metrics.json").read_text())
-    # best-of-20 can only help on this scene
+    # best-of-20 can only help on this scene, and the shipped HST model does better still
     assert metrics["constant-velocity-sampled"]["min_ade"] < metrics["constant-velocity"]["min_ade"]
+    assert metrics["hst (eth_ucy-zara1)"]["min_ade"] < metrics["constant-velocity-sampled"]["min_ade"]
     assert Recording.from_parquet(tmp_path / "demo_recording.parquet").num_rows > 100
 
 
@@ -36,6 +37,16 @@ def test_eval_all_scenes_sampled(eth_ucy_root, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert set(r["scenes"]) == {"eth", "hotel", "univ", "zara1", "zara2"} and r["average"]["k"] == 20
     assert "average" in capsys.readouterr().out
+
+
+def test_eval_pretrained(eth_ucy_root, tmp_path):
+    out = tmp_path / "p.json"
+    assert main(["eval", "--pretrained", "eth_ucy-zara1", "--scene", "zara1", "--split", "test",
+                 "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["num_agents_scored"] == 2356 and r["k"] == 20 and r["min_ade"] < 0.281  # CV-20 on this split
+    with pytest.raises(SystemExit, match="pass --scene"):
+        main(["eval", "--pretrained", "eth_ucy-zara1", "--scene", "all", "--data-root", str(eth_ucy_root)])
 
 
 def test_eval_missing_root(tmp_path, capsys):

@@ -44,8 +44,21 @@ def _format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> 
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from .models.hst.pretrained import load_pretrained
+
     model = None
-    if args.checkpoint:
+    per_scene_models: dict[str, object] = {}
+    if args.pretrained and args.checkpoint:
+        raise SystemExit("hst eval: pass --checkpoint or --pretrained, not both")
+    if args.pretrained:
+        if args.pretrained == "eth_ucy":  # one shipped model per held-out scene
+            scenes_wanted = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
+            per_scene_models = {s: load_pretrained(f"eth_ucy-{s}") for s in scenes_wanted}
+            model = next(iter(per_scene_models.values()))
+        else:
+            model = load_pretrained(args.pretrained)
+        args.model = f"hst (pretrained {args.pretrained})"
+    elif args.checkpoint:
         from .train.checkpoint import load_model, resolve_checkpoint
 
         model = load_model(args.checkpoint)
@@ -71,12 +84,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit(f"hst eval: --data-root {args.data_root} is not a folder. Get the data with "
                              "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
         scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
-        if args.checkpoint and len(scenes) > 1:
-            raise SystemExit("hst eval: a checkpoint is trained for one scene; pass --scene")
+        if (args.checkpoint or (args.pretrained and not per_scene_models)) and len(scenes) > 1:
+            raise SystemExit("hst eval: one model is trained for one held-out scene; pass --scene "
+                             "(or --pretrained eth_ucy for all five)")
         for scene in scenes:
             ds = WindowDataset(eth_ucy.load_split(root, scene, args.split), eth_ucy.PROTOCOL)
-            results[scene] = evaluate(model, ds, ETH_UCY_HORIZONS, k=args.k, batch_size=args.batch_size,
-                                      desc=f"{scene}/{args.split}")
+            results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
+                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}")
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
                     "dt=0.4 s")
     rows = dict(results)
@@ -175,7 +189,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec = make_demo_recording(seed=args.seed)
     spec = WindowSpec(num_hist=8, num_future=12, stride=1, score="full")
     ds = WindowDataset([rec], spec)
-    models = {"constant-velocity": create_model("constant-velocity"),
+    models = {f"hst ({args.pretrained})": create_model("hst", pretrained=args.pretrained),
+              "constant-velocity": create_model("constant-velocity"),
               "constant-velocity-sampled": create_model("constant-velocity-sampled", seed=args.seed)}
     results = {name: evaluate(m, ds, (1.2, 4.8), batch_size=64, progress=False) for name, m in models.items()}
     print(f"demo scene: {rec.tracks['agent_id'].nunique()} people, {len(ds)} windows, "
@@ -185,7 +200,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     best = max(range(len(ds)), key=lambda i: int(ds.scene(i).score_mask.sum()))
     batch = collate_scenes([ds.scene(best)])
     png = plot_predictions(batch, {n: m.forecast(batch) for n, m in models.items()}, out / "demo.png",
-                           title="hst demo: synthetic crossing scene")
+                           title="hst demo: synthetic crossing scene (history solid, ground truth dashed black, "
+                                 "modes thin, most likely mode thick)")
     rec.to_parquet(out / "demo_recording.parquet")
     (out / "demo_metrics.json").write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {png}, {out / 'demo_metrics.json'} and {out / 'demo_recording.parquet'}")
@@ -228,14 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="run the baselines on a bundled synthetic scene and plot them")
+    d = sub.add_parser("demo", help="run a shipped HST model and the baselines on a synthetic scene, and plot them")
     d.add_argument("--out", default="hst-demo", help="output folder (default: hst-demo)")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--pretrained", default="eth_ucy-zara1", help="the shipped HST model to run")
     d.set_defaults(func=cmd_demo)
 
     e = sub.add_parser("eval", help="evaluate a model with a benchmark protocol")
     e.add_argument("--model", default="constant-velocity", choices=list_models())
     e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
     e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"])
     e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)

@@ -172,6 +172,12 @@ class HumanSceneTransformer(nn.Module):
 
 
 @register_model("hst")
-def create_hst(config: str | HSTConfig = "eth_ucy", **overrides: object) -> HumanSceneTransformer:
+def create_hst(config: str | HSTConfig = "eth_ucy", pretrained: str | None = None,
+               **overrides: object) -> HumanSceneTransformer:
+    """An HST from a preset or config file, or with ``pretrained=NAME`` the shipped weights of that name."""
+    if pretrained:
+        from .pretrained import load_pretrained
+
+        return load_pretrained(pretrained)
     cfg = config if isinstance(config, HSTConfig) else load_config(config, **overrides)
     return HumanSceneTransformer(cfg)
