@@ -65,8 +65,8 @@ class TrainConfig:
     """Validate every N steps (and at the end); 0: only at the end."""
     val_metric: str = "min_ade"
     val_max_windows: int | None = None
-    """Validate on at most this many windows (an evenly spaced, fixed subset) during training; the final
-    validation always uses them all."""
+    """Validate on at most this many windows (an evenly spaced, fixed subset); the best checkpoint is chosen
+    on it, and the last validation also reports the whole split (``val_full/*``)."""
     checkpoint_minutes: float = 5.0
     log_every: int = 20
 
@@ -237,14 +237,19 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         val_subset = Subset(val_set, np.linspace(0, len(val_set) - 1, cfg.val_max_windows).astype(int).tolist())
 
     def validate(final: bool = False) -> dict[str, float]:
+        """Metrics on the validation subset (the same windows every time, so the best checkpoint is chosen
+        like for like); at the end also on the whole split, logged as ``val_full/*``."""
         nonlocal best
         if val_set is None or not dist_info.main:
             return {}
-        res = evaluate(model, val_set if final else val_subset, k=None, batch_size=64, progress=False)
+        res = evaluate(model, val_subset, k=None, batch_size=64, progress=False)
         val = {f"val/{k}": float(v) for k, v in res.items() if isinstance(v, float)}
         if res[cfg.val_metric] < best:
             best = float(res[cfg.val_metric])
             save_checkpoint(best_dir, model, {**run_info, "step": step, "metrics": val})
+        if final and val_subset is not val_set:
+            full = evaluate(model, val_set, k=None, batch_size=64, progress=False)
+            val.update({f"val_full/{k}": float(v) for k, v in full.items() if isinstance(v, float)})
         return val
 
     t0 = time.monotonic()
