@@ -27,6 +27,7 @@ from tqdm import tqdm
 from ..data.dataset import WindowDataset, collate_scenes
 from ..eval.runner import evaluate
 from ..models.hst import HSTConfig, HumanSceneTransformer
+from ..models.hst.config import to_dict
 from ..models.hst.loss import hst_loss
 from .checkpoint import load_optimizer_state, save_checkpoint
 
@@ -223,8 +224,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     logs = _Logs(out, step, dist_info.main)
     run_info = {"train": dataclasses.asdict(cfg), **(info or {})}
     if dist_info.main:
-        (out / "run.json").write_text(json.dumps({"model": dataclasses.asdict(model_cfg) | {
-            "features": list(model_cfg.features), "layers": list(model_cfg.layers)}, **run_info}, indent=2) + "\n")
+        (out / "run.json").write_text(json.dumps({"model": to_dict(model_cfg), **run_info}, indent=2) + "\n")
 
     def checkpoint(metrics: dict[str, float]) -> None:
         if dist_info.main:

@@ -163,9 +163,5 @@ class FeatureAttention(nn.Module):
         return y.view(B, A, T, h)
 
 
-def count_tokens(cfg: HSTConfig) -> int:
-    return sum(FEATURES[f].n_tokens for f in cfg.features) + 1
-
-
-__all__ = ["FEATURES", "Feature", "FeatureAttention", "FeatureEncoder", "count_tokens", "register_feature",
+__all__ = ["FEATURES", "Feature", "FeatureAttention", "FeatureEncoder", "register_feature",
            "sinusoidal"]
