@@ -1,19 +1,22 @@
 """Training-step speed of the authors' ETH/UCY preset (batch 16, 14 agents, 20 steps) and of variants,
-measured in the same run. Prints samples/s and the ratio to the first line (the preset as the authors
-configure it).
+measured in the same run, interleaved. Prints samples/s (median over rounds) and the ratio to the first
+line (the preset as the authors configure it, in our first version).
 
-    python benchmarks/train_speed.py [--steps 5]
+    python benchmarks/train_speed.py [--steps 2] [--rounds 5]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
+from collections.abc import Callable
 
 import torch
 
 from hstorch.data.dataset import SceneBatch
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
+from hstorch.models.hst.layers import Dropout
 from hstorch.models.hst.loss import hst_loss
 
 AUTHORS_TF_SAMPLES_PER_S = 0.37  # their TensorFlow step on a machine like ours (issue 4)
@@ -25,47 +28,68 @@ def batch(B: int = 16, A: int = 14, seed: int = 0) -> SceneBatch:
     return SceneBatch(pos, torch.ones(B, A, dtype=torch.bool), num_hist=8, dt=0.4)
 
 
-def samples_per_s(cfg, steps: int, bf16: bool = False, full_tail: bool = False) -> float:  # noqa: ANN001
+def torch_dropout(model: torch.nn.Module) -> None:
+    """Swap the byte-sampled dropout for torch.nn.Dropout (the first version)."""
+    for mod in list(model.modules()):
+        for child_name, child in list(mod.named_children()):
+            if isinstance(child, Dropout):
+                setattr(mod, child_name, torch.nn.Dropout(child.p))
+
+
+def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
+              first_dropout: bool = False) -> Callable[[], None]:
+    """One training step (forward, loss, backward, Adam) of a fresh model on the benchmark batch."""
     torch.manual_seed(0)
     model = HumanSceneTransformer(cfg).train()
     if full_tail:  # the first version: every layer on every token
         model.last_global = len(model.kinds)
+    if first_dropout:
+        torch_dropout(model)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     b = batch()
-    mask = b.future_mask()
+    gt, mask = b.future(), b.future_mask()
 
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             pred = model(b)
-        loss = hst_loss(pred, b.future(), mask).total
+        loss = hst_loss(pred, gt, mask).total
         opt.zero_grad()
         loss.backward()
         opt.step()
 
     step()  # warm-up
-    t = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return steps * b.positions.shape[0] / (time.perf_counter() - t)
+    return step
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--steps", type=int, default=2, help="steps per variant per round")
+    p.add_argument("--rounds", type=int, default=5, help="samples/s is the median over rounds")
     args = p.parse_args()
     base = PRESETS["eth_ucy"]
-    variants = {
-        "first version (preset, every layer on all tokens)": (base, False, True),
-        "+ future-only tail after the last FSA": (base, False, False),
-        "+ attention_dropout=0": (base.replace(attention_dropout=0.0), False, False),
-        "+ attention_dropout=0, bf16 autocast": (base.replace(attention_dropout=0.0), True, False),
+    fast = base.replace(attention_dropout=0.0)
+    variants = {  # name: (config, bf16, every layer on all tokens, torch.nn.Dropout)
+        "first version (preset, every layer on all tokens)": (base, False, True, True),
+        "+ future-only tail after the last FSA": (base, False, False, True),
+        "+ byte-sampled dropout": (base, False, False, False),
+        "+ attention_dropout=0 (the recipe's setting)": (fast, False, False, False),
+        "  same, with torch.nn.Dropout (ablation)": (fast, False, False, True),
+        "  same, bf16 autocast (not kept: slower)": (fast, True, False, False),
     }
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 16, 14 agents, 20 steps")
+    steps = {name: make_step(*v) for name, v in variants.items()}
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(args.rounds):  # interleaved, so that a noisy neighbour hits every variant alike
+        for name, step in steps.items():
+            t = time.perf_counter()
+            for _ in range(args.steps):
+                step()
+            times[name].append((time.perf_counter() - t) / args.steps)
     ref = None
-    for name, (cfg, bf16, full_tail) in variants.items():
-        sps = samples_per_s(cfg, args.steps, bf16, full_tail)
+    for name in variants:
+        sps = 16 / statistics.median(times[name])
         ref = ref or sps
-        print(f"{name:50s} {sps:8.2f} samples/s   x{sps / ref:5.2f} vs first   "
+        print(f"{name:46s} {sps:8.2f} samples/s   x{sps / ref:5.2f} vs first   "
               f"x{sps / AUTHORS_TF_SAMPLES_PER_S:6.1f} vs authors' TF (0.37 samples/s)")
 
 

@@ -294,3 +294,29 @@ def test_anchor_with_a_silent_head(anchor):
         centre = torch.stack([last[i][real[i]].mean(0) for i in range(2)])  # [B, 2]
         want = centre[:, None, None].expand(-1, 5, 12, -1)
     torch.testing.assert_close(means[real], want[real][:, :, None].expand(-1, -1, 3, -1), atol=1e-5, rtol=1e-5)
+
+
+def test_byte_dropout_rate_scale_and_seeding():
+    from hstorch.models.hst.layers import Dropout
+
+    drop = Dropout(0.2).train()
+    assert drop.p == 51 / 256  # rounded to a multiple of 1/256
+    x = torch.ones(200_000)
+    torch.manual_seed(3)
+    y = drop(x)
+    dropped = (y == 0).float().mean().item()
+    assert abs(dropped - drop.p) < 0.005
+    assert torch.allclose(y[y != 0], torch.full_like(y[y != 0], 1 / (1 - drop.p)))
+    assert abs(y.mean().item() - 1.0) < 0.01  # unbiased
+    torch.manual_seed(3)
+    assert torch.equal(drop(x), y)  # torch's generator drives it
+    assert not torch.equal(drop(x), y)
+    x = torch.randn(7, 5, requires_grad=True)  # odd sizes, gradient through the kept elements only
+    out = drop(x)
+    out.sum().backward()
+    assert torch.equal(x.grad == 0, out.detach() == 0)
+    drop.eval()
+    assert drop(x) is x
+    assert Dropout(0.0).train()(x) is x
+    with pytest.raises(ValueError, match="dropout probability"):
+        Dropout(1.0)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .config import HSTConfig
-from .layers import FeedForward, MultiHeadAttention
+from .layers import Dropout, FeedForward, MultiHeadAttention
 
 
 class AgentSelfAlignment(nn.Module):
@@ -18,7 +18,7 @@ class AgentSelfAlignment(nn.Module):
         self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.stack_head_dim, cfg.attn_dropout)
         self.norm1, self.norm2 = nn.LayerNorm(cfg.hidden), nn.LayerNorm(cfg.hidden)
         self.ff = FeedForward(cfg.hidden, cfg.ff)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
 
     def forward(self, x: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
         """x ``[B, A, T, h]``; observed ``[B, A, T]`` (keys: the agent's observed steps)."""

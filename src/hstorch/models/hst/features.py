@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from .config import HSTConfig
-from .layers import FeedForward, MultiHeadAttention
+from .layers import Dropout, FeedForward, MultiHeadAttention
 
 
 def sinusoidal(x: torch.Tensor, freqs: torch.Tensor) -> torch.Tensor:
@@ -151,7 +151,7 @@ class FeatureAttention(nn.Module):
         self.query = nn.Parameter(torch.empty(1, 1, cfg.hidden).uniform_(-1, 1))
         self.attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.feature_head_dim or cfg.hidden, cfg.attn_dropout)
         self.ff = FeedForward(cfg.hidden, cfg.ff)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.norm = nn.LayerNorm(cfg.hidden)
 
     def forward(self, tokens: torch.Tensor, present: torch.Tensor) -> torch.Tensor:

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .config import HSTConfig
-from .layers import FeedForward, MultiHeadAttention
+from .layers import Dropout, FeedForward, MultiHeadAttention
 
 
 class MultimodalityInduction(nn.Module):
@@ -18,7 +18,7 @@ class MultimodalityInduction(nn.Module):
         self.modes = nn.Parameter(torch.empty(cfg.num_modes, cfg.hidden).uniform_(-1, 1))  # [M, h]
         self.norm1, self.norm2 = nn.LayerNorm(cfg.hidden), nn.LayerNorm(cfg.hidden)
         self.ff = FeedForward(cfg.hidden, cfg.ff)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.logit_attn = MultiHeadAttention(cfg.hidden, cfg.heads, cfg.stack_head_dim, cfg.attn_dropout)
         self.logit_norm = nn.LayerNorm(cfg.hidden)
         self.logit_ff = FeedForward(cfg.hidden, cfg.ff, out=1)
