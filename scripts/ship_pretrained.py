@@ -30,7 +30,9 @@ index[args.name] = {"file": f"{args.name}.safetensors", "step": info.get("step")
                     "val": {k.removeprefix("val/"): round(v, 4) for k, v in info.get("metrics", {}).items()
                             if k.startswith("val/")},
                     "train": info.get("train", run.get("train")), "dataset": info.get("dataset"),
-                    "scene": info.get("scene"), "train_minutes": round(elapsed / 60, 1) if elapsed else None,
+                    "scene": info.get("scene"),
+                    "dt": info.get("dt", 0.4 if info.get("dataset") == "eth_ucy" else None),
+                    "train_minutes": round(elapsed / 60, 1) if elapsed else None,
                     "note": args.note}
 index_path.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
 print(f"{src} -> {DEST / (args.name + '.safetensors')} ({(DEST / (args.name + '.safetensors')).stat().st_size} bytes)")

@@ -3,12 +3,13 @@
 from .data.dataset import SceneBatch, WindowDataset, collate_scenes
 from .data.schema import DataFormatError, Recording
 from .data.windows import Scene, WindowSpec
+from .deploy import Detection, Predictor
 from .models import baselines as _baselines  # noqa: F401  (registers the baselines)
 from .models.hst import HSTConfig, HumanSceneTransformer  # registers "hst"
 from .models.registry import Forecaster, create_model, list_models, register_model
 from .prediction import Prediction
 
 __version__ = "0.1.0"
-__all__ = ["DataFormatError", "Forecaster", "HSTConfig", "HumanSceneTransformer", "Prediction", "Recording", "Scene",
-           "SceneBatch", "WindowDataset",
-           "WindowSpec", "collate_scenes", "create_model", "list_models", "register_model"]
+__all__ = ["DataFormatError", "Detection", "Forecaster", "HSTConfig", "HumanSceneTransformer", "Prediction",
+           "Predictor", "Recording", "Scene", "SceneBatch", "WindowDataset", "WindowSpec", "collate_scenes",
+           "create_model", "list_models", "register_model"]

@@ -175,7 +175,7 @@ def cmd_train(args: argparse.Namespace) -> int:
           + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene, "config": str(args.config),
-                          "ablation": args.ablation})
+                          "ablation": args.ablation, "dt": train_set.dt})
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: step {summary['step']}, best val {cfg.val_metric} {summary['best_val']:.4f}, "
               f"{summary['elapsed_s'] / 60:.1f} min; checkpoints in {out / 'checkpoints'}")

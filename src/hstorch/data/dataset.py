@@ -113,6 +113,8 @@ class WindowDataset(Dataset):
         dts = {round(float(r.dt), 9) for r in recordings if len(r.tracks)}
         if len(dts) > 1:
             raise ValueError(f"recordings of one dataset need one dt; got {sorted(dts)}")
+        self.dt: float | None = dts.pop() if dts else None
+        """Seconds per step (None for a dataset of empty recordings)."""
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch

@@ -1,0 +1,400 @@
+"""Online prediction for a robot: detections in, frame by frame; a mixture of futures per track out.
+
+    predictor = Predictor.from_pretrained("eth_ucy-zara1")
+    for t, frame in stream:                      # frame: {track_id: (x, y)} or a list of Detection
+        predictor.update(t, frame)
+        out = predictor.predict()                # out[track_id].most_likely: [F, 2] in your frame
+
+The predictor keeps the raw observations of every track in fixed-size, time-sorted ring buffers (one row
+per track, shifted in place, so an update allocates nothing per track). ``predict`` resamples them onto
+the model's time grid, ``t_now - (H-1) dt ... t_now``, all tracks at once: positions are interpolated
+linearly between observations at most ``max_gap`` apart, keypoints and head yaw take the nearest
+observation within ``dt / 2``; everything else is missing (NaN), as the model expects. A track that is
+not seen for longer than the history span is forgotten; one that comes back within it continues its
+history, with the gap missing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Hashable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.dataset import SceneBatch
+from ..models.registry import Forecaster
+from ..prediction import Prediction
+
+
+class DetectionError(ValueError):
+    """A detection passed to :meth:`Predictor.update` is malformed."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One tracked person at one timestamp, in the caller's frame (metres, radians)."""
+
+    track_id: Hashable
+    position: Sequence[float] | np.ndarray  # (2,)
+    keypoints: np.ndarray | None = None  # (33, 3), NaN = missing
+    head_yaw: float | None = None
+
+
+@dataclass(frozen=True)
+class TrackForecast:
+    """The forecast of one track: a Gaussian mixture per future step, weights shared by the scene."""
+
+    track_id: Hashable
+    times: np.ndarray  # [F] absolute timestamps of the future steps
+    means: np.ndarray  # [F, M, 2]
+    covariances: np.ndarray  # [F, M, 2, 2]
+    weights: np.ndarray  # [M], sums to 1
+    most_likely: np.ndarray  # [F, 2] the means of the most likely mode
+    last_seen: float  # timestamp of the track's newest observation
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """Everything :meth:`Predictor.predict` returns, as arrays over the predicted tracks ``A``."""
+
+    timestamp: float
+    times: np.ndarray  # [F]
+    track_ids: list[Hashable]  # [A]
+    means: np.ndarray  # [A, F, M, 2]
+    covariances: np.ndarray  # [A, F, M, 2, 2]
+    weights: np.ndarray  # [M]
+    most_likely: np.ndarray  # [A, F, 2]
+    last_seen: np.ndarray  # [A]
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+    def __iter__(self) -> Iterator[Hashable]:
+        return iter(self.track_ids)
+
+    def __contains__(self, track_id: object) -> bool:
+        return track_id in self.track_ids
+
+    def __getitem__(self, track_id: Hashable) -> TrackForecast:
+        try:
+            a = self.track_ids.index(track_id)
+        except ValueError:
+            raise KeyError(f"track {track_id!r} is not in this forecast") from None
+        return TrackForecast(track_id, self.times, self.means[a], self.covariances[a], self.weights,
+                             self.most_likely[a], float(self.last_seen[a]))
+
+    def items(self) -> Iterator[tuple[Hashable, TrackForecast]]:
+        for track_id in self.track_ids:
+            yield track_id, self[track_id]
+
+
+class Predictor:
+    """A stateful wrapper of any :class:`~hstorch.Forecaster` for streaming use.
+
+    Args:
+        model: an HST (or any forecaster).
+        dt: the model's step in seconds (the pretrained ETH/UCY models: 0.4).
+        num_hist: observed steps the model reads; default: the model's ``cfg.num_hist``.
+        num_future: steps to predict; default: the model's ``cfg.num_future``.
+        max_agents: at most this many tracks go into one prediction: those closest to the robot.
+        max_gap: positions are interpolated across gaps of at most this many seconds (default ``2 dt``).
+        buffer: observations kept per track; enough for the history span at your detection rate.
+        device: where the model runs.
+    """
+
+    def __init__(self, model: Forecaster, dt: float, *, num_hist: int | None = None, num_future: int | None = None,
+                 max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
+                 device: str | torch.device = "cpu") -> None:
+        cfg = getattr(model, "cfg", None)
+        self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
+        self.num_future = int(num_future or getattr(cfg, "num_future", 0) or 12)
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        if max_agents < 1 or buffer < 2:
+            raise ValueError("max_agents must be >= 1 and buffer >= 2")
+        self.model, self.dt, self.max_agents, self.buffer = model, float(dt), int(max_agents), int(buffer)
+        self.max_gap = 2 * self.dt if max_gap is None else float(max_gap)
+        self.device = torch.device(device)
+        if isinstance(model, torch.nn.Module):
+            model.to(self.device).eval()
+        self.wants_keypoints = "keypoints" in getattr(cfg, "features", ())
+        self.wants_head_yaw = "head_yaw" in getattr(cfg, "features", ())
+        self.robot_position = np.zeros(2)
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, name: str, **kwargs: Any) -> Predictor:
+        """A predictor around a shipped model (``hstorch.models.hst.list_pretrained()``)."""
+        from ..models.hst.pretrained import load_pretrained, pretrained_info
+
+        info = pretrained_info(name)
+        kwargs.setdefault("dt", info.get("dt", 0.4 if info.get("dataset") == "eth_ucy" else None))
+        if kwargs["dt"] is None:
+            raise ValueError(f"pretrained '{name}' records no dt; pass dt=")
+        return cls(load_pretrained(name), **kwargs)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, dt: float | None = None, **kwargs: Any) -> Predictor:
+        """A predictor around a trained checkpoint (a run folder, a checkpoint folder or a .safetensors
+        file). ``dt`` defaults to the one the run recorded."""
+        import json
+
+        from ..train.checkpoint import load_model, resolve_checkpoint
+
+        file = resolve_checkpoint(path)
+        if dt is None:
+            info = file.parent / "config.json"
+            dt = json.loads(info.read_text()).get("dt") if info.is_file() else None
+            if dt is None:
+                raise ValueError(f"{file}: the checkpoint records no dt; pass dt= (seconds per model step)")
+        return cls(load_model(file), dt=dt, **kwargs)
+
+    # ------------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every track."""
+        S, L = 16, self.buffer
+        self._times = np.full((S, L), -np.inf)  # [S, L] ascending; -inf = empty
+        self._xy = np.full((S, L, 2), np.nan)  # [S, L, 2] float64, the caller's frame
+        self._kp: np.ndarray | None = None  # [S, L, 33, 3] float32, made on first use
+        self._yaw: np.ndarray | None = None  # [S, L]
+        self._slot_of: dict[Hashable, int] = {}
+        self._id_of: list[Hashable | None] = [None] * S
+        self.timestamp: float | None = None
+
+    @property
+    def track_ids(self) -> list[Hashable]:
+        """The tracks held now (seen within the history span)."""
+        return list(self._slot_of)
+
+    def update(self, timestamp: float, detections: Mapping[Hashable, Any] | Sequence[Detection],
+               robot_position: Sequence[float] | None = None) -> None:
+        """Add one frame of detections taken at ``timestamp`` (seconds, strictly increasing).
+
+        ``detections``: ``{track_id: (x, y)}``, ``{track_id: Detection | dict(position=..., keypoints=...,
+        head_yaw=...)}`` or a list of :class:`Detection`. An empty frame is fine (nobody seen).
+        ``robot_position`` ``(x, y)`` in the same frame: who is closest when there are too many people.
+        """
+        t = float(timestamp)
+        if not math.isfinite(t):
+            raise DetectionError(f"timestamp {timestamp!r} is not a finite number")
+        if self.timestamp is not None and t <= self.timestamp:
+            raise DetectionError(f"time went backwards or stood still: timestamp {t} after {self.timestamp}")
+        rp = self.robot_position
+        if robot_position is not None:
+            rp = np.asarray(robot_position, dtype=np.float64)
+            if rp.shape != (2,) or not np.isfinite(rp).all():
+                raise DetectionError(f"robot_position must be a finite (x, y), got {robot_position!r}")
+        ids, xy, kp, yaw = self._parse(t, detections)  # a rejected frame changes nothing
+        self.timestamp, self.robot_position = t, rp
+        self._forget(t)
+        if not ids:
+            return
+        slots = np.array([self._slot(i) for i in ids])
+        # shift each seen track's row one place left and write the new observation at the end
+        self._times[slots, :-1] = self._times[slots, 1:]
+        self._times[slots, -1] = t
+        self._xy[slots, :-1] = self._xy[slots, 1:]
+        self._xy[slots, -1] = xy
+        if kp is not None and self._kp is None:
+            self._kp = np.full((*self._times.shape, 33, 3), np.nan, dtype=np.float32)
+        if self._kp is not None:
+            self._kp[slots, :-1] = self._kp[slots, 1:]
+            self._kp[slots, -1] = np.nan if kp is None else kp
+        if yaw is not None and self._yaw is None:
+            self._yaw = np.full(self._times.shape, np.nan, dtype=np.float32)
+        if self._yaw is not None:
+            self._yaw[slots, :-1] = self._yaw[slots, 1:]
+            self._yaw[slots, -1] = np.nan if yaw is None else yaw
+
+    def _parse(self, t: float, detections: Mapping[Hashable, Any] | Sequence[Detection]
+               ) -> tuple[list[Hashable], np.ndarray, np.ndarray | None, np.ndarray | None]:
+        if isinstance(detections, Mapping):
+            items = [(k, v) for k, v in detections.items()]
+        else:
+            items = []
+            for d in detections:
+                if not isinstance(d, Detection):
+                    raise DetectionError(f"at t={t}: a list of detections must hold Detection objects, got "
+                                         f"{type(d).__name__}; or pass a {{track_id: (x, y)}} mapping")
+                items.append((d.track_id, d))
+        ids: list[Hashable] = []
+        n = len(items)
+        xy = np.empty((n, 2))
+        kp = yaw = None
+        seen: set[Hashable] = set()
+        for j, (track_id, value) in enumerate(items):
+            if track_id in seen:
+                raise DetectionError(f"at t={t}: track {track_id!r} appears twice in one frame")
+            seen.add(track_id)
+            if isinstance(value, Detection):
+                pos, k, y = value.position, value.keypoints, value.head_yaw
+            elif isinstance(value, Mapping):
+                unknown = set(value) - {"position", "keypoints", "head_yaw"}
+                if unknown or "position" not in value:
+                    raise DetectionError(f"at t={t}, track {track_id!r}: a detection dict needs 'position' and "
+                                         f"may have 'keypoints' and 'head_yaw'; got {sorted(map(str, value))}")
+                pos, k, y = value["position"], value.get("keypoints"), value.get("head_yaw")
+            else:
+                pos, k, y = value, None, None
+            try:
+                p = np.asarray(pos, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise DetectionError(f"at t={t}, track {track_id!r}: position {pos!r} is not numeric") from None
+            if p.shape != (2,):
+                raise DetectionError(f"at t={t}, track {track_id!r}: position must be (x, y), got shape {p.shape}")
+            if not np.isfinite(p).all():
+                raise DetectionError(f"at t={t}, track {track_id!r}: position {p.tolist()} is not finite "
+                                     "(leave an unseen track out of the frame instead)")
+            xy[j] = p
+            if k is not None:
+                k = np.asarray(k, dtype=np.float32)
+                if k.shape != (33, 3):
+                    raise DetectionError(f"at t={t}, track {track_id!r}: keypoints must be [33, 3] (BlazePose), "
+                                         f"got shape {k.shape}")
+                if np.isinf(k).any():
+                    raise DetectionError(f"at t={t}, track {track_id!r}: keypoints hold inf (use NaN for missing)")
+                if kp is None:
+                    kp = np.full((n, 33, 3), np.nan, dtype=np.float32)
+                kp[j] = k
+            if y is not None:
+                y = float(y)
+                if math.isinf(y):
+                    raise DetectionError(f"at t={t}, track {track_id!r}: head_yaw is inf (use NaN for missing)")
+                if yaw is None:
+                    yaw = np.full(n, np.nan, dtype=np.float32)
+                yaw[j] = y
+            ids.append(track_id)
+        return ids, xy, kp, yaw
+
+    def _slot(self, track_id: Hashable) -> int:
+        slot = self._slot_of.get(track_id)
+        if slot is not None:
+            return slot
+        try:
+            slot = self._id_of.index(None)
+        except ValueError:  # full: double the capacity (amortised; rows keep their slots)
+            slot = len(self._id_of)
+            self._grow()
+        self._slot_of[track_id] = slot
+        self._id_of[slot] = track_id
+        return slot
+
+    def _grow(self) -> None:
+        S = len(self._id_of)
+
+        def more(a: np.ndarray | None, fill: float) -> np.ndarray | None:
+            return None if a is None else np.concatenate([a, np.full_like(a, fill)], 0)
+
+        self._times = more(self._times, -np.inf)
+        self._xy, self._kp, self._yaw = more(self._xy, np.nan), more(self._kp, np.nan), more(self._yaw, np.nan)
+        self._id_of += [None] * S
+
+    def _free(self, slots: np.ndarray) -> None:
+        for s in slots.tolist():
+            del self._slot_of[self._id_of[s]]
+            self._id_of[s] = None
+        self._times[slots] = -np.inf
+        self._xy[slots] = np.nan
+        if self._kp is not None:
+            self._kp[slots] = np.nan
+        if self._yaw is not None:
+            self._yaw[slots] = np.nan
+
+    def _forget(self, now: float) -> None:
+        """Free the tracks whose newest observation can no longer reach the history grid."""
+        horizon = now - (self.num_hist - 1) * self.dt - self.max_gap
+        newest = self._times[:, -1]
+        used = np.array([i is not None for i in self._id_of])
+        stale = np.flatnonzero(used & (newest < horizon))
+        if len(stale):
+            self._free(stale)
+
+    # ------------------------------------------------------------------------------------------------
+    def history(self) -> tuple[list[Hashable], np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """The tracks' histories on the model's grid: ids, positions ``[A, H, 2]`` (float64, the caller's
+        frame), keypoints ``[A, H, 33, 3]`` and head yaw ``[A, H, 1]`` (None when never given); NaN = missing.
+        At most ``max_agents`` tracks, the closest to the robot first."""
+        if self.timestamp is None:
+            return [], np.zeros((0, self.num_hist, 2)), None, None
+        H = self.num_hist
+        used = np.flatnonzero([i is not None for i in self._id_of])
+        grid = self.timestamp - self.dt * np.arange(H - 1, -1, -1)  # [H]
+        times = self._times[used]  # [S, L]
+        L = times.shape[1]
+        eps = 1e-6 * self.dt  # timestamps within eps of a grid time are on it (floating-point sums of dt)
+        hi = (times[:, :, None] <= grid + eps).sum(1)  # [S, H]: first observation after each grid time
+        lo = hi - 1
+        rows = np.arange(len(used))[:, None]
+        t_lo = np.where(lo >= 0, times[rows, lo.clip(0)], -np.inf)
+        t_hi = np.where(hi < L, times[rows, hi.clip(max=L - 1)], np.inf)
+        exact = np.abs(grid - t_lo) <= eps  # an observation on the grid time
+        bridge = np.isfinite(t_lo) & np.isfinite(t_hi) & (t_hi - t_lo <= self.max_gap + eps)
+        xy_lo = self._xy[used[:, None], lo.clip(0)]  # [S, H, 2]
+        xy_hi = self._xy[used[:, None], hi.clip(max=L - 1)]
+        w = np.where(bridge & ~exact, (grid - t_lo) / np.where(bridge, t_hi - t_lo, 1.0), 0.0)[..., None]
+        pos = np.where((exact | bridge)[..., None], xy_lo + w * (xy_hi - xy_lo), np.nan)  # [S, H, 2]
+
+        # keypoints and head yaw: the nearest observation that has them, within dt / 2
+        dist = np.abs(times[:, None, :] - grid[None, :, None])  # [S, H, L]
+        kp = yaw = None
+        if self._kp is not None:
+            kp = self._nearest(self._kp[used], np.isfinite(self._kp[used]).any((-1, -2)), dist)
+        if self._yaw is not None:
+            yaw = self._nearest(self._yaw[used], np.isfinite(self._yaw[used]), dist)[..., None]
+
+        # tracks with something on the grid; the closest to the robot when there are too many
+        keep = np.flatnonzero(np.isfinite(pos).all(-1).any(-1))
+        if len(keep) > self.max_agents:
+            last = self._xy[used[keep], -1]  # newest observation
+            order = np.argsort(np.linalg.norm(last - self.robot_position, axis=-1), kind="stable")
+            keep = np.sort(keep[order[: self.max_agents]])
+        ids = [self._id_of[s] for s in used[keep]]
+        self._last_slots = used[keep]
+        return (ids, pos[keep], None if kp is None else kp[keep], None if yaw is None else yaw[keep])
+
+    def _nearest(self, values: np.ndarray, valid: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        """values ``[S, L, ...]`` at the valid observation nearest each grid time -> ``[S, H, ...]``."""
+        d = np.where(valid[:, None, :], dist, np.inf)  # [S, H, L]
+        idx = d.argmin(-1)  # [S, H]
+        ok = np.take_along_axis(d, idx[..., None], -1)[..., 0] <= self.dt / 2 + 1e-6 * self.dt
+        picked = values[np.arange(len(values))[:, None], idx]  # [S, H, ...]
+        return np.where(ok.reshape(*ok.shape, *([1] * (picked.ndim - 2))), picked, np.nan)
+
+    @torch.no_grad()
+    def predict(self) -> Forecast:
+        """The forecast for every track with an observation in the history span (at most ``max_agents``)."""
+        if self.timestamp is None:
+            raise RuntimeError("predict() before any update(): there is nothing to predict from")
+        ids, pos, kp, yaw = self.history()
+        F = self.num_future
+        times = self.timestamp + self.dt * np.arange(1, F + 1)
+        M = getattr(self.model, "num_modes", 1)
+        if not ids:
+            return Forecast(self.timestamp, times, [], np.zeros((0, F, M, 2)), np.zeros((0, F, M, 2, 2)),
+                            np.full(M, 1.0 / M), np.zeros((0, F, 2)), np.zeros(0))
+        # work relative to a reference point in float64, so that large world coordinates keep their precision
+        ref = np.nanmean(pos[:, -1], 0) if np.isfinite(pos[:, -1]).any() else np.nanmean(pos.reshape(-1, 2), 0)
+        A, H = len(ids), self.num_hist
+
+        def tensor(a: np.ndarray, tail: tuple[int, ...]) -> torch.Tensor:
+            full = np.full((1, A, H + F, *tail), np.nan, dtype=np.float32)
+            full[0, :, :H] = a
+            return torch.from_numpy(full).to(self.device)
+
+        batch = SceneBatch(tensor(pos - ref, (2,)), torch.ones(1, A, dtype=torch.bool, device=self.device),
+                           num_hist=H, dt=self.dt,
+                           keypoints=tensor(kp, (33, 3)) if kp is not None and self.wants_keypoints else None,
+                           head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None)
+        pred: Prediction = self.model.forecast(batch)
+        means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
+        cov = pred.covariance[0].double().cpu().numpy()  # [A, F, M, 2, 2]
+        weights = pred.probs[0].double().cpu().numpy()
+        weights = weights / weights.sum()  # [M]
+        best = int(weights.argmax())
+        last_seen = self._times[self._last_slots, -1]
+        return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen)

@@ -1,0 +1,193 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch import Detection, Predictor, create_model
+from hstorch.data.dataset import SceneBatch
+from hstorch.deploy import DetectionError
+from hstorch.models.hst import PRESETS, HumanSceneTransformer
+
+TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
+TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
+
+
+def tiny(cfg=TINY) -> HumanSceneTransformer:
+    torch.manual_seed(0)
+    return HumanSceneTransformer(cfg).eval()
+
+
+def walk(k: int, i: int) -> tuple[float, float]:
+    """Person i at step k of a regular 0.4 s stream: a straight walk."""
+    return (0.5 * i + 1.1 * k * 0.4, 2.0 - 0.3 * i * k * 0.4)
+
+
+def test_predict_matches_the_model_on_the_same_history():
+    model = tiny()
+    p = Predictor(model, dt=0.4)
+    for k in range(8):
+        p.update(10 + 0.4 * k, {f"p{i}": walk(k, i) for i in range(3)})
+    out = p.predict()
+    assert out.track_ids == ["p0", "p1", "p2"]
+    pos = torch.tensor([[[walk(k, i) for k in range(8)] for i in range(3)]], dtype=torch.float32)
+    pos = torch.cat([pos, torch.full((1, 3, 12, 2), math.nan)], 2)
+    ref = model.forecast(SceneBatch(pos, torch.ones(1, 3, dtype=torch.bool), num_hist=8, dt=0.4))
+    assert out.means.shape == (3, 12, 3, 2) and out.covariances.shape == (3, 12, 3, 2, 2)
+    np.testing.assert_allclose(out.means, ref.means[0].double().numpy(), atol=1e-4)
+    np.testing.assert_allclose(out.covariances, ref.covariance[0].double().numpy(), atol=1e-4)
+    np.testing.assert_allclose(out.weights, ref.probs[0].double().numpy(), atol=1e-6)
+    assert out.weights.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(out.times, 10 + 0.4 * 7 + 0.4 * np.arange(1, 13))
+    t = out["p1"]
+    np.testing.assert_allclose(t.most_likely, t.means[:, int(np.argmax(t.weights))])
+    assert t.last_seen == pytest.approx(12.8)
+    assert dict(out.items()).keys() == {"p0", "p1", "p2"}
+    with pytest.raises(KeyError, match="nobody"):
+        out["nobody"]
+
+
+def test_caller_frame_far_from_the_origin_keeps_precision():
+    """The same scene 1000 km away predicts the same relative futures (the predictor works in float64
+    relative to the scene before the model sees float32)."""
+    outs = []
+    for offset in (0.0, 1e6):
+        p = Predictor(tiny(), dt=0.4)
+        for k in range(8):
+            p.update(0.4 * k, {i: np.add(walk(k, i), offset) for i in range(3)})
+        outs.append(p.predict().means - offset)
+    np.testing.assert_allclose(outs[1], outs[0], atol=1e-4)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(0.05, 0.35), min_size=12, max_size=40), st.floats(-2, 2), st.floats(-2, 2))
+def test_irregular_timestamps_resample_a_linear_walk_exactly(gaps, vx, vy):
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    times = np.cumsum([1.0, *gaps])
+    for t in times:
+        p.update(t, {"a": (3 + vx * t, -1 + vy * t)})
+    ids, pos, kp, yaw = p.history()
+    grid = times[-1] - 0.4 * np.arange(7, -1, -1)
+    expect = np.stack([3 + vx * grid, -1 + vy * grid], -1)
+    seen = grid >= times[0] - 1e-9
+    assert ids == ["a"] and kp is None and yaw is None
+    np.testing.assert_allclose(pos[0][seen], expect[seen], atol=1e-9)
+    assert np.isnan(pos[0][~seen]).all()
+
+
+def test_tracks_appear_vanish_and_reappear():
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(8):
+        frame = {"stay": walk(k, 0)}
+        if k in (0, 1, 5, 6, 7):  # away for three steps: a gap wider than max_gap (0.8 s)
+            frame["gap"] = walk(k, 1)
+        if k >= 6:
+            frame["new"] = walk(k, 2)
+        p.update(0.4 * k, frame)
+    ids, pos, _, _ = p.history()
+    assert set(ids) == {"stay", "gap", "new"}
+    gap = pos[ids.index("gap")]
+    assert np.isfinite(gap[[0, 1, 5, 6, 7]]).all() and np.isnan(gap[2:5]).all()
+    new = pos[ids.index("new")]
+    assert np.isnan(new[:6]).all() and np.isfinite(new[6:]).all()
+    # a one-step miss is bridged by interpolation
+    p.update(0.4 * 8, {"stay": walk(8, 0), "new": walk(8, 2)})
+    p.update(0.4 * 9, {"stay": walk(9, 0), "new": walk(9, 2), "gap": walk(9, 1)})
+    ids, pos, _, _ = p.history()
+    np.testing.assert_allclose(pos[ids.index("gap")][-2], walk(8, 1), atol=1e-9)
+    # a track not seen for longer than the history span is forgotten; the others remain
+    for k in range(10, 20):
+        p.update(0.4 * k, {"stay": walk(k, 0)})
+    assert p.track_ids == ["stay"]
+    out = p.predict()
+    assert out.track_ids == ["stay"]
+    assert np.isfinite(out.means).all()
+
+
+def test_a_track_missing_now_is_still_predicted_from_its_last_observations():
+    p = Predictor(tiny(), dt=0.4)
+    for k in range(8):
+        p.update(0.4 * k, {"a": walk(k, 0), **({"b": walk(k, 1)} if k < 6 else {})})
+    out = p.predict()
+    assert out.track_ids == ["a", "b"]
+    assert out["b"].last_seen == pytest.approx(0.4 * 5)
+    assert np.isfinite(out.means).all()
+
+
+def test_too_many_people_keeps_those_closest_to_the_robot():
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12, max_agents=3)
+    for k in range(8):
+        p.update(0.4 * k, {i: (float(i), 0.1 * k) for i in range(40)}, robot_position=(30.2, 0.0))
+    out = p.predict()
+    assert sorted(out.track_ids) == [29, 30, 31]
+    assert len(p.track_ids) == 40  # all are still tracked (more than the 16 initial slots)
+
+
+def test_keypoints_and_head_yaw_take_the_nearest_observation():
+    p = Predictor(tiny(TINY_KP), dt=0.4)
+    kp = np.ones((33, 3), dtype=np.float32)
+    for k in range(16):  # detections at 5 Hz; keypoints only on even detections
+        t = 0.2 * k
+        det = [Detection("a", (t, 0.0), keypoints=kp * k if k % 2 == 0 else None, head_yaw=0.1 * k),
+               Detection("b", (0.0, t))]
+        p.update(t, det)
+    ids, pos, kps, yaw = p.history()
+    assert ids == ["a", "b"]
+    assert kps.shape == (2, 8, 33, 3) and yaw.shape == (2, 8, 1)
+    # the grid is t = 0.2, 0.6, ..., 3.0: detections k = 1, 3, ..., 15, all odd: no keypoints on the grid
+    # time itself, but the even neighbours are 0.2 s away (<= dt / 2) and one of them is taken
+    assert np.isfinite(kps[0]).all()
+    assert set(np.unique(kps[0][:, 0, 0]).tolist()) <= {float(k) for k in range(0, 16, 2)}
+    np.testing.assert_allclose(yaw[0, :, 0], 0.1 * np.arange(1, 16, 2), atol=1e-6)
+    assert np.isnan(kps[1]).all() and np.isnan(yaw[1]).all()
+    out = p.predict()
+    assert np.isfinite(out.means).all()
+
+
+def test_bad_detections_fail_clearly():
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    with pytest.raises(RuntimeError, match="before any update"):
+        p.predict()
+    with pytest.raises(DetectionError, match="track 'x'.*not finite"):
+        p.update(0.0, {"x": (math.nan, 1.0)})
+    with pytest.raises(DetectionError, match="track 7 appears twice"):
+        p.update(0.0, [Detection(7, (0, 0)), Detection(7, (1, 1))])
+    with pytest.raises(DetectionError, match=r"position must be \(x, y\)"):
+        p.update(0.0, {"x": (1.0, 2.0, 3.0)})
+    with pytest.raises(DetectionError, match="keypoints must be"):
+        p.update(0.0, [Detection("x", (0, 0), keypoints=np.zeros((17, 2)))])
+    with pytest.raises(DetectionError, match="needs 'position'"):
+        p.update(0.0, {"x": {"pos": (0, 0)}})
+    with pytest.raises(DetectionError, match="Detection objects"):
+        p.update(0.0, [(0, 0)])
+    with pytest.raises(DetectionError, match="not numeric"):
+        p.update(0.0, {"x": ("a", "b")})
+    assert p.timestamp is None  # a rejected frame changes nothing
+    p.update(1.0, {"x": (0, 0)})
+    with pytest.raises(DetectionError, match="time went backwards"):
+        p.update(0.5, {"x": (0, 0)})
+    with pytest.raises(DetectionError, match="time went backwards or stood still"):
+        p.update(1.0, {"x": (0, 0)})
+    with pytest.raises(DetectionError, match="finite number"):
+        p.update(math.inf, {})
+    p.update(1.4, {})  # an empty frame is fine
+    assert p.predict().track_ids == ["x"]
+    with pytest.raises(ValueError, match="dt must be"):
+        Predictor(create_model("constant-velocity"), dt=0.0)
+
+
+def test_from_pretrained_and_from_checkpoint(tmp_path):
+    from hstorch.train.checkpoint import save_checkpoint
+
+    p = Predictor.from_pretrained("eth_ucy-zara1")
+    assert p.dt == 0.4 and p.num_hist == 8 and p.num_future == 12
+    model = tiny()
+    save_checkpoint(tmp_path / "ck", model, {"dt": 0.5})
+    q = Predictor.from_checkpoint(tmp_path / "ck")
+    assert q.dt == 0.5
+    save_checkpoint(tmp_path / "nodt", model, {})
+    with pytest.raises(ValueError, match="pass dt="):
+        Predictor.from_checkpoint(tmp_path / "nodt")
+    assert Predictor.from_checkpoint(tmp_path / "nodt", dt=0.25).dt == 0.25
