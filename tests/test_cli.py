@@ -85,3 +85,15 @@ def test_download_from_a_mirror(eth_ucy_root, tmp_path):
                  "--base-url", eth_ucy_root.resolve().as_uri()]) == 0
     for f in eth_ucy_root.glob("*/*/*.txt"):
         assert (tmp_path / f.relative_to(eth_ucy_root)).read_bytes() == f.read_bytes()
+
+
+def test_export_torchscript_from_pretrained(tmp_path, capsys):
+    import torch
+
+    out = tmp_path / "zara1.pt"
+    assert main(["export", "--pretrained", "eth_ucy-zara1", "--out", str(out)]) == 0
+    assert "torchscript" in capsys.readouterr().out
+    means, tril, logits = torch.jit.load(str(out))(torch.randn(1, 3, 8, 2).cumsum(2))
+    assert means.shape == (1, 3, 12, 20, 2) and logits.shape == (1, 20)
+    with pytest.raises(SystemExit, match="exactly one"):
+        main(["export", "--out", str(out)])

@@ -239,6 +239,22 @@ def cmd_download(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .deploy.export import export_onnx, export_torchscript
+    from .models.hst.pretrained import load_pretrained
+    from .train.checkpoint import load_model, resolve_checkpoint
+
+    if bool(args.pretrained) == bool(args.checkpoint):
+        raise SystemExit("hst export: pass exactly one of --checkpoint or --pretrained")
+    model = load_pretrained(args.pretrained) if args.pretrained else load_model(resolve_checkpoint(args.checkpoint))
+    fmt = args.format or ("onnx" if str(args.out).endswith(".onnx") else "torchscript")
+    path = export_onnx(model, args.out) if fmt == "onnx" else export_torchscript(model, args.out)
+    inputs = ", ".join(["history [B, A, H, 2]"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features])
+    print(f"{fmt}: {path} ({path.stat().st_size / 1e6:.1f} MB); inputs {inputs} (H = {model.cfg.num_hist}, "
+          f"NaN = missing); outputs means, scale_tril, logits (docs/deploy.md)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hst", description="Human Scene Transformer toolkit")
     p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
@@ -294,6 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a model or training field")
     t.set_defaults(func=cmd_train)
+
+    x = sub.add_parser("export", help="export an HST to TorchScript or ONNX (any number of agents)")
+    x.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    x.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
+    x.add_argument("--out", required=True, help="output file (.onnx for ONNX, e.g. .pt for TorchScript)")
+    x.add_argument("--format", choices=["torchscript", "onnx"], help="default: from the --out suffix")
+    x.set_defaults(func=cmd_export)
 
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
                                                                                   required=True)

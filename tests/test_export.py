@@ -1,0 +1,87 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
+from hstorch.models.hst import PRESETS, HumanSceneTransformer
+
+TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
+TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
+
+
+def tiny(cfg) -> HumanSceneTransformer:
+    torch.manual_seed(0)
+    return HumanSceneTransformer(cfg).eval()
+
+
+def inputs(wrapper: TensorForecaster, B: int, A: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """Walks with missing steps, a late-appearing agent, and a padding agent when A > 2."""
+    g = torch.Generator().manual_seed(seed)
+    H = wrapper.model.cfg.num_hist
+    history = torch.randn(B, A, H, 2, generator=g).cumsum(2) * 0.4 + 3
+    history[:, 0, :4] = math.nan
+    if A > 2:
+        history[:, -1] = math.nan
+    out = [history]
+    if "keypoints" in wrapper.input_names:
+        kp = torch.randn(B, A, H, 33, 3, generator=g) * 0.2
+        kp[:, :, ::2] = math.nan
+        out.append(kp)
+    if "head_yaw" in wrapper.input_names:
+        out.append(torch.rand(B, A, H, 1, generator=g) * 6 - 3)
+    return tuple(out)
+
+
+def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np.ndarray]:
+    with torch.no_grad():
+        return [t.numpy() for t in wrapper(*x)]
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY_KP], ids=["positions", "keypoints+yaw"])
+def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
+    model = tiny(cfg)
+    wrapper = TensorForecaster(model)
+    path = export_torchscript(model, tmp_path / "hst.pt")
+    loaded = torch.jit.load(str(path))
+    for B, A in [(1, 1), (1, 3), (2, 11), (1, 40)]:
+        x = inputs(wrapper, B, A, seed=A)
+        with torch.no_grad():
+            got = [t.numpy() for t in loaded(*x)]
+        for g, r in zip(got, reference(wrapper, x), strict=True):
+            assert g.shape == r.shape
+            np.testing.assert_allclose(g, r, atol=1e-5)
+
+
+def test_onnx_runtime_matches_pytorch_within_1e4(tmp_path):
+    ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
+    model = tiny(TINY_KP)
+    wrapper = TensorForecaster(model)
+    path = export_onnx(model, tmp_path / "hst.onnx")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["history", "keypoints", "head_yaw"]
+    assert [o.name for o in session.get_outputs()] == ["means", "scale_tril", "logits"]
+    for B, A in [(1, 1), (1, 4), (3, 9), (1, 33)]:
+        x = inputs(wrapper, B, A, seed=A)
+        got = session.run(None, {n: t.numpy() for n, t in zip(wrapper.input_names, x, strict=True)})
+        for g, r in zip(got, reference(wrapper, x), strict=True):
+            assert g.shape == r.shape
+            assert np.isfinite(g).all()
+            np.testing.assert_allclose(g, r, atol=1e-4)
+
+
+def test_exported_padding_agents_change_nothing(tmp_path):
+    """Dropping the padding agent (all NaN) from the input leaves the real agents' outputs as they were."""
+    model = tiny(TINY)
+    loaded = torch.jit.load(str(export_torchscript(model, tmp_path / "hst.pt")))
+    x = inputs(TensorForecaster(model), 1, 5, seed=0)[0]
+    assert torch.isnan(x[:, -1]).all()
+    with torch.no_grad():
+        full, cut = loaded(x), loaded(x[:, :-1])
+    torch.testing.assert_close(full[0][:, :-1], cut[0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(full[2], cut[2], atol=1e-5, rtol=0)
+    moved = x.clone()
+    moved[:, 1, 5] += 1.0  # an observed value does matter
+    with torch.no_grad():
+        assert not torch.allclose(loaded(moved)[0][:, 1], full[0][:, 1])
