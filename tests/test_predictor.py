@@ -191,3 +191,32 @@ def test_from_pretrained_and_from_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="pass dt="):
         Predictor.from_checkpoint(tmp_path / "nodt")
     assert Predictor.from_checkpoint(tmp_path / "nodt", dt=0.25).dt == 0.25
+
+
+def test_replay_writes_predictions_summary_and_gif(tmp_path):
+    import json
+
+    import pandas as pd
+    from PIL import Image
+
+    from hstorch.cli import main
+    from hstorch.data.synthetic import make_demo_recording
+
+    rec = make_demo_recording(num_agents=4, num_steps=14, seed=1)
+    rec.to_parquet(tmp_path / "rec.parquet")
+    out = tmp_path / "replay"
+    assert main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--pretrained", "eth_ucy-zara1",
+                 "--out", str(out), "--gif-frames", "3", "--every", "2"]) == 0
+    table = pd.read_parquet(out / "predictions.parquet")
+    summary = json.loads((out / "summary.json").read_text())
+    frames = sorted(rec.tracks["timestamp"].unique())
+    assert summary["frames"] == len(frames) and summary["predictions"] == (len(frames) + 1) // 2
+    assert set(table["timestamp"].unique()) <= set(frames[::2])
+    assert set(table["step"]) == set(range(1, 13)) and set(table["mode"]) == set(range(20))
+    assert table.groupby(["timestamp", "agent_id", "step"])["weight"].sum().round(5).eq(1.0).all()
+    assert table.groupby(["timestamp", "agent_id", "step"])["most_likely"].sum().eq(1).all()
+    assert (table["cov_xx"] > 0).all() and np.isfinite(table[["mean_x", "mean_y"]].to_numpy()).all()
+    # a track is predicted at a frame only once it has been seen
+    first_seen = rec.tracks.groupby("agent_id")["timestamp"].min()
+    assert (table["timestamp"].to_numpy() >= first_seen[table["agent_id"]].to_numpy() - 1e-9).all()
+    assert Image.open(out / "replay.gif").n_frames == 3

@@ -255,6 +255,26 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .deploy.predictor import Predictor
+    from .deploy.replay import replay
+
+    if bool(args.pretrained) == bool(args.checkpoint):
+        raise SystemExit("hst replay: pass exactly one of --checkpoint or --pretrained")
+    kw = {"max_agents": args.max_agents}
+    predictor = Predictor.from_pretrained(args.pretrained, **kw) if args.pretrained else \
+        Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+    rec = read_recording(args.recording, dt=args.dt)
+    res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames)
+    import numpy as np
+
+    ms = res.predict_ms
+    print(f"replayed {res.frames} frames of {rec.name} (dt {rec.dt:g} s; model dt {predictor.dt:g} s); "
+          f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms")
+    print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hst", description="Human Scene Transformer toolkit")
     p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
@@ -317,6 +337,18 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, help="output file (.onnx for ONNX, e.g. .pt for TorchScript)")
     x.add_argument("--format", choices=["torchscript", "onnx"], help="default: from the --out suffix")
     x.set_defaults(func=cmd_export)
+
+    r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")
+    r.add_argument("--recording", required=True, help="a recording in any supported format")
+    r.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
+    r.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    r.add_argument("--model-dt", type=float, help="the checkpoint's seconds per step (default: what it recorded)")
+    r.add_argument("--dt", type=float, help="seconds per step of the recording (default: inferred)")
+    r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
+    r.add_argument("--every", type=int, default=1, help="predict every N frames (default 1)")
+    r.add_argument("--gif-frames", type=int, default=60, help="frames in the GIF (0: none)")
+    r.add_argument("--max-agents", type=int, default=64, help="tracks per prediction, the closest first")
+    r.set_defaults(func=cmd_replay)
 
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
                                                                                   required=True)

@@ -12,6 +12,8 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
 from .data.dataset import SceneBatch  # noqa: E402
+from .data.schema import Recording  # noqa: E402
+from .deploy.predictor import Forecast  # noqa: E402
 from .prediction import Prediction  # noqa: E402
 
 
@@ -61,5 +63,67 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str | Path, num_hist: int = 8,
+                      dt: float = 0.4, fps: float = 4.0, max_modes: int = 20) -> Path:
+    """A GIF with one frame per forecast: each track's recent history (solid), what it really did next
+    (dashed grey), the predicted modes (thin, opacity by weight), the most likely one (thick) and its
+    1-sigma ellipses every few steps."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    df = recording.tracks[np.isfinite(recording.tracks["x"]) & np.isfinite(recording.tracks["y"])]
+    by_agent = {a: g.sort_values("timestamp")[["timestamp", "x", "y"]].to_numpy()
+                for a, g in df.groupby("agent_id", sort=False)}
+    xs = [df["x"].min(), df["x"].max()]
+    ys = [df["y"].min(), df["y"].max()]
+    for f in forecasts:
+        if len(f):
+            xs += [np.nanmin(f.means[..., 0]), np.nanmax(f.means[..., 0])]
+            ys += [np.nanmin(f.means[..., 1]), np.nanmax(f.means[..., 1])]
+    pad = 1.0
+    lim = (min(xs) - pad, max(xs) + pad), (min(ys) - pad, max(ys) + pad)
+    fig, ax = plt.subplots(figsize=(7, 7 * (lim[1][1] - lim[1][0]) / max(lim[0][1] - lim[0][0], 1e-6) * 0.9 + 0.7))
+    colors = plt.cm.tab10(np.linspace(0, 1, 10))
+    color_of = {a: colors[i % 10] for i, a in enumerate(by_agent)}  # stable across runs
+    horizon = len(forecasts[0].times) * dt if forecasts else 0.0
+
+    def draw(k: int) -> None:
+        ax.clear()
+        f = forecasts[k]
+        order = np.argsort(-f.weights)[:max_modes]
+        best = int(np.argmax(f.weights)) if len(f.weights) else 0
+        for a, track_id in enumerate(f.track_ids):
+            c = color_of.get(track_id, colors[a % 10])
+            obs = by_agent.get(track_id)
+            if obs is not None:
+                past = obs[(obs[:, 0] <= f.timestamp + 1e-9) & (obs[:, 0] >= f.timestamp - (num_hist - 1) * dt - 1e-9)]
+                future = obs[(obs[:, 0] >= f.timestamp - 1e-9) & (obs[:, 0] <= f.timestamp + horizon + 1e-9)]
+                ax.plot(past[:, 1], past[:, 2], "-", color=c, lw=2)
+                if len(past):
+                    ax.plot(past[-1, 1], past[-1, 2], "o", color=c, ms=5)
+                ax.plot(future[:, 1], future[:, 2], "--", color="0.4", lw=1)
+            for m in order:
+                ax.plot(f.means[a, :, m, 0], f.means[a, :, m, 1], "-", color=c, lw=0.7,
+                        alpha=0.15 + 0.6 * f.weights[m] / f.weights.max())
+            ax.plot(f.most_likely[a, :, 0], f.most_likely[a, :, 1], "-", color=c, lw=2.5)
+            for s in range(2, len(f.times), 3):
+                ax.add_patch(_ellipse(f.means[a, s, best], f.covariances[a, s, best], c, 0.12))
+        ax.set_xlim(*lim[0])
+        ax.set_ylim(*lim[1])
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{recording.name}  t = {f.timestamp:.1f} s  ({len(f)} tracks)\n"
+                     "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)",
+                     fontsize=9)
+
+    anim = FuncAnimation(fig, draw, frames=len(forecasts))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(str(path), writer=PillowWriter(fps=fps), dpi=80)
     plt.close(fig)
     return path

@@ -1,0 +1,156 @@
+"""Online latency of one forward pass (batch 1) at 1, 10, 20, 50 and 100 humans, for the authors' configs
+(JRDB with 1 and 6 modes, ETH/UCY with 20), eager, TorchScript, ONNX Runtime and torch.compile.
+
+    python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager torchscript onnx compiled]
+
+Prints ms (median of --repeats calls after warm-up) and Hz per backend, the ratio to eager measured in the
+same run, and the ratio to the authors' TensorFlow model timed on a machine like this one (the better of
+their two runs, issue 6). Also the FLOPs of one eager forward and the fraction of this CPU's fp32 peak it
+reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per core; an assumption).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
+from hstorch.models.hst import PRESETS, HSTConfig, HumanSceneTransformer
+
+COUNTS = (1, 10, 20, 50, 100)
+# The authors' TF 2.15 model, graph mode, batch 1, 2 cores (issue 6): the better of two runs, in Hz.
+AUTHORS_HZ = {
+    "jrdb, 1 mode": (140, 41, 20, 5.5, 1.5),
+    "jrdb, 6 modes": (106, 17.6, 4.5, 1.7, 0.48),
+    "eth_ucy, 20 modes": (128, 10, 2.0, 0.40, 0.13),
+}
+CONFIGS: dict[str, HSTConfig] = {
+    "jrdb, 1 mode": PRESETS["jrdb"].replace(num_modes=1),
+    "jrdb, 6 modes": PRESETS["jrdb"],
+    "eth_ucy, 20 modes": PRESETS["eth_ucy"],
+}
+
+
+def cpu_peak_gflops() -> float:
+    mhz = 0.0
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("cpu MHz"):
+            mhz = max(mhz, float(line.split(":")[1]))
+    return torch.get_num_threads() * mhz / 1000 * 64
+
+
+def inputs(wrapper: TensorForecaster, A: int) -> tuple[torch.Tensor, ...]:
+    """Walks; keypoints (for models that use them) at about half of the agent-timesteps."""
+    x = wrapper.example_inputs(A)
+    if len(x) > 1:
+        x[1][:, :, ::2] = float("nan")
+    return x
+
+
+def time_ms(fn: Callable[[], object], repeats: int, budget_s: float = 5.0) -> float:
+    for _ in range(2):
+        fn()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < repeats and (time.perf_counter() - start < budget_s or len(times) < 3):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1000
+
+
+def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: str
+             ) -> dict[str, Callable[[tuple[torch.Tensor, ...]], object]]:
+    wrapper = TensorForecaster(model)
+    out: dict[str, Callable[[tuple[torch.Tensor, ...]], object]] = {}
+
+    def eager(x: tuple[torch.Tensor, ...]) -> object:
+        with torch.inference_mode():
+            return wrapper(*x)
+
+    out["eager"] = eager
+    if "torchscript" in wanted:
+        ts = torch.jit.load(str(export_torchscript(model, tmp / f"{name}.pt"))).eval()
+        ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts))
+
+        def script(x: tuple[torch.Tensor, ...]) -> object:
+            with torch.inference_mode():
+                return ts(*x)
+
+        out["torchscript"] = script
+    if "onnx" in wanted:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = torch.get_num_threads()
+        opts.inter_op_num_threads = 1
+        session = ort.InferenceSession(str(export_onnx(model, tmp / f"{name}.onnx")), opts,
+                                       providers=["CPUExecutionProvider"])
+        names = wrapper.input_names
+
+        def onnx(x: tuple[torch.Tensor, ...]) -> object:
+            return session.run(None, {n: t.numpy() for n, t in zip(names, x, strict=True)})
+
+        out["onnx"] = onnx
+    if "compiled" in wanted:
+        compiled = torch.compile(wrapper, dynamic=True)
+
+        def comp(x: tuple[torch.Tensor, ...]) -> object:
+            with torch.inference_mode():
+                return compiled(*x)
+
+        out["compiled"] = comp
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
+    p.add_argument("--backends", nargs="+", default=["eager", "torchscript", "onnx", "compiled"],
+                   choices=["eager", "torchscript", "onnx", "compiled"])
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    p.add_argument("--repeats", type=int, default=30)
+    args = p.parse_args()
+    warnings.filterwarnings("ignore")
+    peak = cpu_peak_gflops()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
+          f"assumed fp32 peak {peak:.0f} GFLOP/s; batch 1")
+    with tempfile.TemporaryDirectory() as tmp:
+        for cname in args.configs:
+            torch.manual_seed(0)
+            model = HumanSceneTransformer(CONFIGS[cname]).eval()
+            t = time.perf_counter()
+            fns = backends(model, args.backends, Path(tmp), cname.replace(", ", "-").replace(" ", ""))
+            print(f"\n{cname}: hidden {model.cfg.hidden}, {model.num_parameters():,} parameters "
+                  f"(exports built in {time.perf_counter() - t:.0f} s)")
+            head = f"{'humans':>6} {'GFLOP':>7} " + " ".join(f"{b + ' ms':>15}" for b in fns) + \
+                f"  {'best Hz':>8} {'authors Hz':>10} {'x authors':>9}  {'% peak (best)':>13}"
+            print(head)
+            wrapper = TensorForecaster(model)
+            for A in args.counts:
+                x = inputs(wrapper, A)
+                with FlopCounterMode(display=False) as fc:  # (it needs autograd on)
+                    wrapper(*x)
+                gflop = fc.get_total_flops() / 1e9
+                ms = {b: time_ms(lambda f=f, x=x: f(x), args.repeats) for b, f in fns.items()}
+                best = min(ms.values())
+                authors = AUTHORS_HZ[cname][COUNTS.index(A)] if A in COUNTS else float("nan")
+                cells = " ".join(f"{v:8.2f} (x{ms['eager'] / v:4.1f})" for v in ms.values())
+                print(f"{A:6d} {gflop:7.3f} {cells}  {1000 / best:8.1f} {authors:10.2f} "
+                      f"{1000 / best / authors:9.1f}  {100 * gflop / (best / 1000) / peak:12.1f}%")
+    print("\n(x N) after each ms: speed-up over eager in this run. Hz and 'x authors' use the fastest backend.")
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    main()
