@@ -90,7 +90,7 @@ class HumanSceneTransformer(nn.Module):
         """
         cfg = self.cfg
         H, T = cfg.num_hist, cfg.num_steps
-        dtype = self.head.proj.weight.dtype
+        dtype = self.dtype
         raw = {"positions": batch.positions, "keypoints": batch.keypoints, "head_yaw": batch.head_yaw}
 
         def history(t: torch.Tensor) -> torch.Tensor:
@@ -140,7 +140,7 @@ class HumanSceneTransformer(nn.Module):
         return torch.nan_to_num(out)
 
     def encode_scene(self, batch: SceneBatch, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dtype = self.head.proj.weight.dtype
+        dtype = self.dtype
         if isinstance(self.scene_encoder, PointCloudEncoder):
             if batch.scene_points is None:
                 raise ValueError("this model needs scene_points [B, P, 2] in the batch")
@@ -166,6 +166,12 @@ class HumanSceneTransformer(nn.Module):
         if F > self.cfg.num_future:
             raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
         return Prediction(pred.means[:, :, :F], pred.scale_tril[:, :, :F], pred.logits)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The float type the model computes in (its LayerNorm weights': also right after int8 dynamic
+        quantisation of the linear layers)."""
+        return self.feature_attention.norm.weight.dtype
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

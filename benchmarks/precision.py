@@ -1,0 +1,96 @@
+"""Lower precision for inference: bf16 autocast and dynamic int8 linear layers against float32, on a shipped
+model. Accuracy on a validation split (never test) and eager latency at 20 humans, in the same run.
+
+    python benchmarks/precision.py --data-root ../shared/data/eth_ucy [--pretrained eth_ucy-zara1]
+
+Prints minADE20 / minFDE20, ML-ADE and NLL on the validation split of the model's scene for each variant,
+the change against float32, the largest change of any predicted mean, and ms per forward (batch 1, 20
+humans) with the ratio to float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch.ao.quantization import quantize_dynamic
+from torch.utils.data import Subset
+
+from hstorch.data import eth_ucy
+from hstorch.data.dataset import SceneBatch, WindowDataset
+from hstorch.deploy import TensorForecaster
+from hstorch.eval.runner import evaluate
+from hstorch.models.hst.pretrained import load_pretrained, pretrained_info
+from hstorch.prediction import Prediction
+
+
+class Autocast:
+    """A forecaster running another one under bf16 autocast."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model, self.num_modes = model, model.num_modes
+
+    def forecast(self, batch: SceneBatch) -> Prediction:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            p = self.model.forecast(batch)
+        return Prediction(p.means.float(), p.scale_tril.float(), p.logits.float())
+
+    def __call__(self, *x: torch.Tensor) -> object:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return TensorForecaster(self.model)(*x)
+
+
+def ms_per_call(fn: Callable[[], object], repeats: int = 30) -> float:
+    for _ in range(3):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1000
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--data-root", required=True)
+    p.add_argument("--pretrained", default="eth_ucy-zara1")
+    p.add_argument("--humans", type=int, default=20)
+    p.add_argument("--max-windows", type=int, default=400, help="an evenly spaced subset of the split (0: all)")
+    args = p.parse_args()
+    warnings.filterwarnings("ignore")
+    scene = pretrained_info(args.pretrained)["scene"]
+    val = WindowDataset(eth_ucy.load_split(args.data_root, scene, "val"), eth_ucy.PROTOCOL)
+    if args.max_windows and len(val) > args.max_windows:
+        val = Subset(val, np.linspace(0, len(val) - 1, args.max_windows).astype(int).tolist())
+    fp32 = load_pretrained(args.pretrained).eval()
+    int8 = quantize_dynamic(load_pretrained(args.pretrained).eval(), {torch.nn.Linear}, dtype=torch.qint8)
+    variants = {"float32": fp32, "bf16 autocast": Autocast(fp32), "int8 dynamic (linear layers)": int8}
+    x = TensorForecaster(fp32).example_inputs(args.humans)
+    ref_means = None
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.pretrained} on {scene} val "
+          f"({len(val)} windows); latency: batch 1, {args.humans} humans, eager")
+    print(f"{'variant':30s} {'minADE20':>9} {'minFDE20':>9} {'ML-ADE':>7} {'NLL':>7} {'max |d mean|':>12} "
+          f"{'ms':>7} {'x fp32':>7}")
+    base = None
+    for name, m in variants.items():
+        res = evaluate(m, val, k=None, batch_size=64, progress=False)
+        call = m if isinstance(m, Autocast) else TensorForecaster(m)
+        with torch.inference_mode():
+            means = call(*x)[0].float()
+            ms = ms_per_call(lambda call=call: call(*x))
+        ref_means = means if ref_means is None else ref_means
+        base = base or (res, ms)
+        d = (means - ref_means).abs().max().item()
+        print(f"{name:30s} {res['min_ade']:9.4f} {res['min_fde']:9.4f} {res['ml_ade']:7.3f} {res['nll']:7.3f} "
+              f"{d:12.4f} {ms:7.2f} {base[1] / ms:7.2f}")
+    print("max |d mean|: the largest change of a predicted mean (m) on the latency input, against float32.")
+
+
+if __name__ == "__main__":
+    main()
