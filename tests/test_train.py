@@ -80,6 +80,9 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
     assert list((out / "tensorboard").iterdir())
     assert resolve_checkpoint(out) == ckpt / "best" / "model.safetensors"
     assert load_model(out).cfg.hidden == 16
+    from hstorch import Predictor
+
+    assert info["dt"] == pytest.approx(Predictor.from_checkpoint(out).dt)  # the run records its dt
     capsys.readouterr()
     res = tmp_path / "eval.json"
     assert main(["eval", "--checkpoint", str(out), "--dataset", "table", "--files", *files["val"],
