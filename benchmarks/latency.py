@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
 from hstorch.models.hst import PRESETS, HSTConfig, HumanSceneTransformer
@@ -47,6 +47,11 @@ def cpu_peak_gflops() -> float:
         if line.startswith("cpu MHz"):
             mhz = max(mhz, float(line.split(":")[1]))
     return torch.get_num_threads() * mhz / 1000 * 64
+
+
+def cpu_sdpa_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN003
+    """FLOPs of the CPU flash-attention kernel: the same formula torch uses for its GPU kernels."""
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
 def inputs(wrapper: TensorForecaster, A: int) -> tuple[torch.Tensor, ...]:
@@ -139,7 +144,9 @@ def main() -> None:
             wrapper = TensorForecaster(model)
             for A in args.counts:
                 x = inputs(wrapper, A)
-                with FlopCounterMode(display=False) as fc:  # (it needs autograd on)
+                # torch's counter knows the GPU attention kernels only; count the CPU one the same way
+                cpu_sdpa = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_sdpa_flop}
+                with FlopCounterMode(display=False, custom_mapping=cpu_sdpa) as fc:  # (it needs autograd on)
                     wrapper(*x)
                 gflop = fc.get_total_flops() / 1e9
                 ms = {b: time_ms(lambda f=f, x=x: f(x), args.repeats) for b, f in fns.items()}

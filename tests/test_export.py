@@ -54,13 +54,15 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
             np.testing.assert_allclose(g, r, atol=1e-5)
 
 
-def test_onnx_runtime_matches_pytorch_within_1e4(tmp_path):
+@pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"])],
+                         ids=["keypoints+yaw", "keypoints (the JRDB preset's features)"])
+def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
-    model = tiny(TINY_KP)
+    model = tiny(cfg)
     wrapper = TensorForecaster(model)
     path = export_onnx(model, tmp_path / "hst.onnx")
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [i.name for i in session.get_inputs()] == ["history", "keypoints", "head_yaw"]
+    assert [i.name for i in session.get_inputs()] == ["history", *cfg.features[1:]]
     assert [o.name for o in session.get_outputs()] == ["means", "scale_tril", "logits"]
     for B, A in [(1, 1), (1, 4), (3, 9), (1, 33)]:
         x = inputs(wrapper, B, A, seed=A)

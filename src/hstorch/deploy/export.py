@@ -76,8 +76,7 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     wrapper = TensorForecaster(model)
     inputs = wrapper.example_inputs(batch_size=2)  # not 1: export would fix a size-1 axis
     batch, agents = torch.export.Dim("batch", min=1, max=4096), torch.export.Dim("agents", min=1, max=max_agents)
-    dynamic = {name: ({0: batch, 1: agents} if name in wrapper.input_names else None)
-               for name in ("history", "keypoints", "head_yaw")}
+    dynamic = {name: {0: batch, 1: agents} for name in wrapper.input_names}  # exactly the inputs given
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
