@@ -29,17 +29,26 @@ class FullSelfAttention(nn.Module):
         self.layer = _layer(cfg)
         self.interaction = cfg.interaction
 
-    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0) -> torch.Tensor:
-        """x ``[B, A, T, M, h]``; only steps ``first_query..T-1`` are returned (all of them are keys)."""
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0,
+                masks: dict | None = None) -> torch.Tensor:
+        """x ``[B, A, T, M, h]``; only steps ``first_query..T-1`` are returned (all of them are keys).
+
+        ``masks``: a dict shared by the layers of one forward pass; a mask is built once per shape.
+        """
         B, A, T, M, h = x.shape
         Tq = T - first_query
         kv = x.permute(0, 3, 1, 2, 4).reshape(B * M, A * T, h)  # [BM, AT, h]
         q = kv if not first_query else x[:, :, first_query:].permute(0, 3, 1, 2, 4).reshape(B * M, A * Tq, h)
-        mask = agent_mask.repeat_interleave(T, dim=1)[:, None, :]  # [B, 1, AT]
-        if not self.interaction:
-            agent = torch.arange(A, device=x.device)
-            mask = mask & (agent.repeat_interleave(Tq)[:, None] == agent.repeat_interleave(T)[None, :])
-        mask = mask.repeat_interleave(M, dim=0)  # [BM, 1|ATq, AT]
+        key = (T, M, Tq if not self.interaction else 0)
+        mask = None if masks is None else masks.get(key)
+        if mask is None:
+            mask = agent_mask.repeat_interleave(T, dim=1)[:, None, :]  # [B, 1, AT]
+            if not self.interaction:
+                agent = torch.arange(A, device=x.device)
+                mask = mask & (agent.repeat_interleave(Tq)[:, None] == agent.repeat_interleave(T)[None, :])
+            mask = mask.repeat_interleave(M, dim=0)  # [BM, 1|ATq, AT]
+            if masks is not None:
+                masks[key] = mask
         y = self.layer(q, kv, mask=mask)
         return y.view(B, M, A, Tq, h).permute(0, 2, 3, 1, 4)
 

@@ -59,7 +59,7 @@ class HumanSceneTransformer(nn.Module):
         x = x.unsqueeze(3)  # [B, A, T, 1, h]
         H = self.cfg.num_hist
         scene = self.encode_scene(batch, origin[:, 0]) if self.scene_encoder is not None else None
-        logits = None
+        logits, masks = None, {}  # attention masks, built once per shape for this pass
         for i, (kind, block) in enumerate(zip(self.kinds, self.stack, strict=True)):
             if kind == "mi":
                 x, logits = block(x, agent_mask)  # [B, A, T, M, h], [B, M]
@@ -67,6 +67,8 @@ class HumanSceneTransformer(nn.Module):
                     x = x[:, :, H:]  # [B, A, F, M, h]
             elif kind == "scene":
                 x = block(x, *scene)  # [B, A, T|F, M, h]
+            elif kind == "fsa" and isinstance(block, FullSelfAttention):
+                x = block(x, agent_mask, H if i == self.last_global else 0, masks)  # [B, A, T|F, M, h]
             elif kind == "fsa":
                 x = block(x, agent_mask, H if i == self.last_global else 0)  # [B, A, T|F, M, h]
             else:
