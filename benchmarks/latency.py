@@ -54,6 +54,14 @@ def cpu_sdpa_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
+def forward_gflop(wrapper: TensorForecaster, A: int) -> float:
+    # torch's counter knows the GPU attention kernels only; count the CPU one the same way
+    cpu_sdpa = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_sdpa_flop}
+    with FlopCounterMode(display=False, custom_mapping=cpu_sdpa) as fc:  # (it needs autograd on)
+        wrapper(*inputs(wrapper, A))
+    return fc.get_total_flops() / 1e9
+
+
 def inputs(wrapper: TensorForecaster, A: int) -> tuple[torch.Tensor, ...]:
     """Walks; keypoints (for models that use them) at about half of the agent-timesteps."""
     x = wrapper.example_inputs(A)
@@ -125,7 +133,14 @@ def main() -> None:
                    choices=["eager", "torchscript", "onnx", "compiled"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")
     args = p.parse_args()
+    if args.flops_only:
+        print(f"GFLOP per forward (batch 1): {', '.join(f'{A} humans' for A in args.counts)}")
+        for cname in args.configs:
+            wrapper = TensorForecaster(HumanSceneTransformer(CONFIGS[cname]).eval())
+            print(f"{cname:18s} " + " ".join(f"{forward_gflop(wrapper, A):8.3f}" for A in args.counts))
+        return
     warnings.filterwarnings("ignore")
     peak = cpu_peak_gflops()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
@@ -144,11 +159,7 @@ def main() -> None:
             wrapper = TensorForecaster(model)
             for A in args.counts:
                 x = inputs(wrapper, A)
-                # torch's counter knows the GPU attention kernels only; count the CPU one the same way
-                cpu_sdpa = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_sdpa_flop}
-                with FlopCounterMode(display=False, custom_mapping=cpu_sdpa) as fc:  # (it needs autograd on)
-                    wrapper(*x)
-                gflop = fc.get_total_flops() / 1e9
+                gflop = forward_gflop(wrapper, A)
                 ms = {b: time_ms(lambda f=f, x=x: f(x), args.repeats) for b, f in fns.items()}
                 best = min(ms.values())
                 authors = AUTHORS_HZ[cname][COUNTS.index(A)] if A in COUNTS else float("nan")
