@@ -1,0 +1,143 @@
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.data import jrdb
+from hstorch.data.schema import DataFormatError
+
+
+def box(cx=1.0, cy=2.0, cz=-0.2, l=0.5, w=0.6, h=1.7, rot_z=0.3):  # noqa: E741
+    return {"cx": cx, "cy": cy, "cz": cz, "l": l, "w": w, "h": h, "rot_z": rot_z}
+
+
+def write(tmp_path, name, obj) -> str:
+    p = tmp_path / name
+    p.write_text(json.dumps(obj) if not isinstance(obj, str) else obj)
+    return str(p)
+
+
+def test_labels_3d_rows_and_errors(tmp_path):
+    labels = {"labels": {
+        "000001.pcd": [{"label_id": "pedestrian:3", "box": box(), "attributes": {"distance": 2.2, "num_points": 9},
+                        "observation_angle": 1.0}],
+        "000000.pcd": [{"label_id": "pedestrian:3", "box": box(cx=0.5)}, {"label_id": "pedestrian:10", "box": box()}],
+    }}
+    df = jrdb.read_labels_3d(write(tmp_path, "s.json", labels))
+    assert df["frame"].tolist() == [0, 0, 1] and df["agent_id"].tolist()[2] == "pedestrian:3"
+    assert df["agent_id"].tolist()[:2] == ["pedestrian:10", "pedestrian:3"]  # sorted as strings, as the authors
+    assert df["cx"].tolist()[:2] == [1.0, 0.5] and df["distance"].iloc[2] == 2.2 and math.isnan(df["distance"].iloc[0])
+    bad = {"labels": {"000002.pcd": [{"label_id": "car", "box": box()}]}}
+    with pytest.raises(DataFormatError, match=r"bad\.json.*frame '000002.pcd', box 0: unknown label id 'car'"):
+        jrdb.read_labels_3d(write(tmp_path, "bad.json", bad))
+    bad = {"labels": {"7.pcd": [{"label_id": "pedestrian:1", "box": box(h=float("nan"))}]}}
+    with pytest.raises(DataFormatError, match="box field 'h' is nan"):
+        jrdb.read_labels_3d(write(tmp_path, "nan.json", bad))
+    bad = {"labels": {"x.pcd": []}}
+    with pytest.raises(DataFormatError, match="frame key 'x.pcd'"):
+        jrdb.read_labels_3d(write(tmp_path, "key.json", bad))
+    dup = {"labels": {"1.pcd": [{"label_id": "pedestrian:1", "box": box()}] * 2}}
+    with pytest.raises(DataFormatError, match="twice in one frame"):
+        jrdb.read_labels_3d(write(tmp_path, "dup.json", dup))
+    with pytest.raises(DataFormatError, match=r"trunc\.json, line 1: not valid JSON"):
+        jrdb.read_labels_3d(write(tmp_path, "trunc.json", '{"labels": {'))
+    with pytest.raises(DataFormatError, match="a 'labels' object"):
+        jrdb.read_labels_3d(write(tmp_path, "top.json", {"detections": {}}))
+
+
+def test_detections_3d(tmp_path):
+    det = {"detections": {"000004.pcd": [{"box": box(), "score": 0.9, "file_id": "x"}], "000001.pcd": []}}
+    df = jrdb.read_detections_3d(write(tmp_path, "d.json", det))
+    assert len(df) == 1 and df["frame"][0] == 4 and df["score"][0] == 0.9
+    with pytest.raises(DataFormatError, match="score 'high' is not a number"):
+        jrdb.read_detections_3d(write(tmp_path, "e.json", {"detections": {"1.pcd": [{"box": box(), "score": "high"}]}}))
+
+
+def tracker_line(frame=0, track=1, x=0.5, y=1.2, z=4.0, l=0.6, h=1.7, w=0.5, score=0.8) -> str:  # noqa: E741
+    return f"{frame} {track} Pedestrian 0 0 -1 -1 -1 -1 -1 {x} {y} {z} {l} {h} {w} 0.1 {score}"
+
+
+def test_tracker_txt_columns_and_errors(tmp_path):
+    p = tmp_path / "0003.txt"
+    p.write_text("\n".join([tracker_line(), tracker_line(1, 1, z=4.5), "", tracker_line(1, 2)]) + "\n")
+    df = jrdb.read_tracker_txt(p)
+    assert len(df) == 3 and df["l"][0] == 0.6 and df["h"][0] == 1.7 and df["w"][0] == 0.5  # l, h, w
+    assert df["score"].tolist() == [0.8] * 3
+    p.write_text(tracker_line() + "\n" + tracker_line(1, 1, x="abc") + "\n")
+    with pytest.raises(DataFormatError, match=r"0003\.txt, line 2, column 'x': 'abc' is not a number"):
+        jrdb.read_tracker_txt(p)
+    p.write_text("0 1 Pedestrian 0 0\n")
+    with pytest.raises(DataFormatError, match="line 1: expected 18"):
+        jrdb.read_tracker_txt(p)
+    p.write_text(tracker_line() + "\n" + tracker_line() + "\n")
+    with pytest.raises(DataFormatError, match="track 1 twice in frame 0"):
+        jrdb.read_tracker_txt(p)
+
+
+def test_camera_to_sensor_hand_case():
+    # 4 m ahead of the camera (z), 0.5 m to its right (x), box bottom 1.2 m below the camera axis (y down)
+    np.testing.assert_allclose(jrdb.camera_to_sensor([0.5, 1.2, 4.0]), [4.0, -0.5, -1.2 + 0.13511])
+
+
+def odometry(poses) -> dict:
+    return {"odometry": {f"{i:06d}.pcd": {"position": {"x": x, "y": y, "z": 0.0},
+                                          "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2),
+                                                          "w": math.cos(yaw / 2)}}
+                         for i, (x, y, yaw) in enumerate(poses)}}
+
+
+def test_odometry_contiguous_and_covering(tmp_path):
+    odo = odometry([(0, 0, 0), (1, 0, 0.1), (2, 0, 0.2)])
+    df = jrdb.read_odometry(write(tmp_path, "o.json", odo))
+    assert df["frame"].tolist() == [0, 1, 2]
+    np.testing.assert_allclose(jrdb.quaternion_yaw(df.qx, df.qy, df.qz, df.qw), [0, 0.1, 0.2], atol=1e-12)
+    gap = {"odometry": {k: v for k, v in odo["odometry"].items() if k != "000001.pcd"}}
+    with pytest.raises(DataFormatError, match="not contiguous from 0: frame 1 is missing"):
+        jrdb.read_odometry(write(tmp_path, "gap.json", gap))
+    with pytest.raises(DataFormatError, match="no odometry for frame 5 of the labels"):
+        jrdb.check_odometry_covers(df, np.array([0, 2, 5]), "o.json", "the labels")
+    odo["odometry"]["000000.pcd"]["orientation"]["w"] = 3.0
+    with pytest.raises(DataFormatError, match="not a unit quaternion"):
+        jrdb.read_odometry(write(tmp_path, "q.json", odo))
+
+
+def test_keypoints_nan_and_unknown_ids(tmp_path):
+    kp = [0.1] * 99
+    text = json.dumps({"labels": {"000000.pcd": [{"label_id": "pedestrian:1", "keypoints": kp}],
+                                  "000001.pcd": [{"label_id": "pedestrian:1", "keypoints": [float("nan")] * 99}]}})
+    assert "NaN" in text  # the bare NaN token, as Python's json writes and reads it
+    df = jrdb.read_keypoints(write(tmp_path, "k.json", text), known_ids={"pedestrian:1"})
+    assert df["keypoints"][0].shape == (33, 3) and np.isnan(df["keypoints"][1]).all()
+    with pytest.raises(DataFormatError, match="unknown label id 'pedestrian:1'"):
+        jrdb.read_keypoints(write(tmp_path, "k2.json", text), known_ids={"pedestrian:2"})
+    bad = {"labels": {"0.pcd": [{"label_id": "pedestrian:1", "keypoints": [0.0] * 98}]}}
+    with pytest.raises(DataFormatError, match="99 numbers, got 98"):
+        jrdb.read_keypoints(write(tmp_path, "k3.json", bad))
+
+
+def test_to_odometry_frame_hand_case(tmp_path):
+    # the robot drives 1 m along world x and turns left by 90 degrees
+    df = jrdb.read_odometry(write(tmp_path, "o.json", odometry([(5, 5, 0.3), (5 + math.cos(0.3), 5 + math.sin(0.3),
+                                                                                0.3 + math.pi / 2)])))
+    pts, kp = jrdb.to_odometry_frame(np.array([0, 1]), np.array([[2.0, 0, 0], [2.0, 0, 0]]), df,
+                                     keypoints=np.array([np.eye(3)[[0]].repeat(33, 0)] * 2))
+    # at frame 0 the odometry frame is the robot frame; at frame 1 "2 m ahead" is 2 m along the first +y
+    np.testing.assert_allclose(pts, [[2, 0, 0], [1, 2, 0]], atol=1e-9)
+    np.testing.assert_allclose(kp[1, 0], [0, 1, 0], atol=1e-6)  # rotated only, not translated
+    np.testing.assert_allclose(kp[0, 0], [1, 0, 0], atol=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.floats(-20, 20), st.floats(-20, 20))
+def test_odometry_frame_preserves_distances(yaw, x, y):
+    df = pd.DataFrame({"frame": [0, 1], "x": [0.0, x], "y": [0.0, y], "z": [0.0, 0.0], "qx": [0.0, 0.0],
+                       "qy": [0.0, 0.0], "qz": [0.0, math.sin(yaw / 2)], "qw": [1.0, math.cos(yaw / 2)]})
+    pts = np.array([[1.0, 2.0, 0.0], [-3.0, 0.5, 0.0]])
+    out, _ = jrdb.to_odometry_frame(np.array([1, 1]), pts, df)
+    assert np.linalg.norm(out[0] - out[1]) == pytest.approx(np.linalg.norm(pts[0] - pts[1]))
+    np.testing.assert_allclose(jrdb.to_odometry_frame(np.array([1]), np.zeros((1, 3)), df)[0][0], [x, y, 0],
+                               atol=1e-9)
