@@ -141,3 +141,55 @@ def test_odometry_frame_preserves_distances(yaw, x, y):
     assert np.linalg.norm(out[0] - out[1]) == pytest.approx(np.linalg.norm(pts[0] - pts[1]))
     np.testing.assert_allclose(jrdb.to_odometry_frame(np.array([1]), np.zeros((1, 3)), df)[0][0], [x, y, 0],
                                atol=1e-9)
+
+
+def test_bev_iou_hand_cases():
+    from hstorch.data.jrdb_prep import bev_iou
+
+    unit = [0, 0, 1, 1, 0]
+    assert bev_iou([unit], [unit])[0, 0] == pytest.approx(1)
+    assert bev_iou([unit], [[0.5, 0, 1, 1, 0]])[0, 0] == pytest.approx(1 / 3)  # half overlap: 0.5 / 1.5
+    assert bev_iou([unit], [[3, 0, 1, 1, 0]])[0, 0] == 0
+    assert bev_iou([unit], [[0, 0, 1, 1, math.pi / 2]])[0, 0] == pytest.approx(1)
+    # a 2 x 1 box against itself turned by 90 degrees: a 1 x 1 overlap, union 3
+    assert bev_iou([[0, 0, 2, 1, 0]], [[0, 0, 2, 1, math.pi / 2]])[0, 0] == pytest.approx(1 / 3)
+    # a unit square turned by 45 degrees inside the same square: overlap = the regular octagon
+    octagon = 2 * (math.sqrt(2) - 1)
+    assert bev_iou([unit], [[0, 0, 1, 1, math.pi / 4]])[0, 0] == pytest.approx(octagon / (2 - octagon))
+    assert bev_iou(np.zeros((0, 5)), [unit]).shape == (0, 1)
+
+
+def test_match_detections_hungarian_on_bev_iou():
+    from hstorch.data.jrdb_prep import bev_iou, match_detections
+
+    def boxes(xs):
+        return pd.DataFrame({"cx": xs, "cy": 0.0, "cz": 0.7, "l": 0.6, "w": 0.6, "h": 1.7, "rot_z": 0.0})
+
+    # frame 0: box 1 overlaps detection X most, but giving X to box 1 (greedy) leaves box 2 with Y only;
+    # the assignment with the larger total IoU gives Y to box 1 and X to box 2
+    labels = boxes([0.0, 0.15, 0.1]).assign(cz=0.0)
+    labels.insert(0, "agent_id", ["pedestrian:1", "pedestrian:2", "pedestrian:1"])
+    labels.insert(0, "frame", [0, 0, 1])
+    labels["distance"] = 0.0
+    det = boxes([0.03, -0.06, 9.0, 5.0])
+    det.insert(0, "frame", [0, 0, 0, 1])
+    det["score"] = [0.1, 0.9, 0.9, 0.9]
+    bev = ["cx", "cy", "l", "w", "rot_z"]
+    iou = bev_iou(labels[bev][:2].to_numpy(), det[bev][:2].to_numpy())
+    assert iou[0, 0] == iou.max()  # the greedy trap is real
+    m = match_detections(labels, det)
+    assert m["agent_id"].tolist() == ["pedestrian:1", "pedestrian:2"]  # frame 1's only detection does not overlap
+    np.testing.assert_allclose(m["cx"], [-0.06, 0.03])
+    np.testing.assert_allclose(m["cz"], 0.7 - 0.606982)
+    np.testing.assert_allclose(m["distance"], np.hypot([-0.06, 0.03], 0.7 - 0.606982))
+    assert (m["iou"] > 0.5).all()
+
+
+def test_distance_filter_and_phase_streams():
+    from hstorch.data.jrdb_prep import phase_streams, within_distance
+
+    df = pd.DataFrame({"distance": [3.0, 16.0, np.nan], "cx": [0, 0, 20.0], "cy": [0, 0, 0], "cz": [0, 0, 0]})
+    assert within_distance(df, 15.0)["distance"].tolist() == [3.0]
+    streams = phase_streams(np.arange(23), 5)
+    assert [s[:2].tolist() for s in streams] == [[0, 5], [1, 6], [2, 7], [3, 8], [4, 9]]
+    assert sorted(np.concatenate(streams).tolist()) == list(range(23))

@@ -1,0 +1,88 @@
+"""The HST authors' adaptation of JRDB for prediction, one documented function per step (docs/jrdb.md).
+
+1. :func:`match_detections`: training tracks from the 2019 detections, matched to the hand-labelled boxes
+   by Hungarian matching on 1 - bird's-eye-view IoU (the hand-labelled tracks are over-smoothed);
+2. :func:`~hstorch.data.jrdb.camera_to_sensor` for the test tracker's output;
+3. :func:`~hstorch.data.jrdb.to_odometry_frame`: everything into the fixed frame of the first robot pose;
+4. :func:`within_distance`: the 15 m preprocessing filter (the 7 m rule applies per window);
+5. :func:`phase_streams`: 15 Hz -> 3 Hz, all five phase offsets kept as separate streams.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import shapely
+from scipy.optimize import linear_sum_assignment
+
+from .jrdb import BOX_FIELDS, DETECTION_SENSOR_HEIGHT
+
+
+def bev_polygons(boxes: np.ndarray) -> np.ndarray:
+    """Rotated rectangles from ``[N, 5]`` boxes ``(cx, cy, l, w, rot_z)``: length along the box's x axis,
+    turned by ``rot_z`` about +z. Returns N shapely polygons."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    cx, cy, length, width, yaw = boxes.T
+    corners = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])  # [4, 2] in box units
+    local = corners[None] * np.stack([length, width], -1)[:, None]  # [N, 4, 2]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = c * local[..., 0] - s * local[..., 1] + cx[:, None]
+    y = s * local[..., 0] + c * local[..., 1] + cy[:, None]
+    return shapely.polygons(np.stack([x, y], -1))
+
+
+def bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``[N, M]`` intersection over union of rotated boxes ``a [N, 5]`` and ``b [M, 5]`` seen from above."""
+    pa, pb = bev_polygons(a), bev_polygons(b)
+    if len(pa) == 0 or len(pb) == 0:
+        return np.zeros((len(pa), len(pb)))
+    inter = shapely.area(shapely.intersection(pa[:, None], pb[None, :]))
+    union = shapely.area(pa)[:, None] + shapely.area(pb)[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def match_detections(labels: pd.DataFrame, detections: pd.DataFrame) -> pd.DataFrame:
+    """Training tracks from detections: in every frame that has hand-labelled boxes, each box is paired
+    with at most one detection by the Hungarian algorithm on ``1 - BEV IoU``; pairs that do not overlap
+    are dropped. A matched box keeps its ``agent_id`` and takes the detection's box, with ``cz`` moved
+    into the sensor frame (``- 0.606982``) and ``distance`` the norm of that centre, as the authors do.
+    All detections count, whatever their score."""
+    out = []
+    det_by_frame = dict(tuple(detections.groupby("frame", sort=False)))
+    for frame, gt in labels.groupby("frame", sort=True):
+        det = det_by_frame.get(frame)
+        if det is None or not len(det):
+            continue
+        iou = bev_iou(gt[["cx", "cy", "l", "w", "rot_z"]].to_numpy(), det[["cx", "cy", "l", "w", "rot_z"]].to_numpy())
+        rows, cols = linear_sum_assignment(1.0 - iou)
+        keep = iou[rows, cols] > 0
+        rows, cols = rows[keep], cols[keep]
+        matched = det.iloc[cols][list(BOX_FIELDS)].reset_index(drop=True)
+        matched["cz"] = matched["cz"] - DETECTION_SENSOR_HEIGHT
+        matched.insert(0, "agent_id", gt["agent_id"].to_numpy()[rows])
+        matched.insert(0, "frame", frame)
+        matched["distance"] = np.linalg.norm(matched[["cx", "cy", "cz"]].to_numpy(), axis=1)
+        matched["iou"] = iou[rows, cols]
+        out.append(matched)
+    cols = ["frame", "agent_id", *BOX_FIELDS, "distance", "iou"]
+    if not out:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(out, ignore_index=True).sort_values(["frame", "agent_id"], kind="stable")[cols] \
+        .reset_index(drop=True)
+
+
+def within_distance(df: pd.DataFrame, max_distance: float = 15.0) -> pd.DataFrame:
+    """Rows whose distance to the robot is at most ``max_distance`` m (the ``distance`` column where it is
+    given, else the norm of the box centre in the robot frame)."""
+    d = df["distance"].to_numpy(dtype=np.float64) if "distance" in df else np.full(len(df), np.nan)
+    centre = np.linalg.norm(df[["cx", "cy", "cz"]].to_numpy(dtype=np.float64), axis=1) \
+        if {"cx", "cy", "cz"} <= set(df.columns) else np.full(len(df), np.nan)
+    d = np.where(np.isfinite(d), d, centre)
+    return df[d <= max_distance].reset_index(drop=True)
+
+
+def phase_streams(frames: np.ndarray, subsample: int = 5) -> list[np.ndarray]:
+    """15 Hz -> 15/subsample Hz keeping every phase: stream ``k`` holds the frames ``f`` with
+    ``f % subsample == k``, in order. Each stream is a separate recording (the authors' offsets)."""
+    frames = np.unique(np.asarray(frames, dtype=np.int64))
+    return [frames[frames % subsample == k] for k in range(subsample)]
