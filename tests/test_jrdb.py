@@ -193,3 +193,70 @@ def test_distance_filter_and_phase_streams():
     streams = phase_streams(np.arange(23), 5)
     assert [s[:2].tolist() for s in streams] == [[0, 5], [1, 6], [2, 7], [3, 8], [4, 9]]
     assert sorted(np.concatenate(streams).tolist()) == list(range(23))
+
+
+def fixture_tree(tmp_path):
+    from hstorch.data.jrdb_convert import write_fixture
+    from hstorch.data.synthetic import make_demo_recording
+
+    rec = make_demo_recording(num_agents=5, num_steps=40, size=10.0, seed=3)
+    return write_fixture(rec, tmp_path / "jrdb"), tmp_path / "jrdb"
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_converted_positions_match_the_fixture_within_1e6(tmp_path, split):
+    from hstorch.data.jrdb_convert import convert_scene, test_scenes, train_scenes
+
+    truth, root = fixture_tree(tmp_path)
+    scene = (train_scenes(root) if split == "train" else test_scenes(root))[0]
+    recs = convert_scene(root, scene, split, from_detections=False, max_distance=6.0)
+    assert len(recs) == 5 and all(r.dt == pytest.approx(1 / 3) for r in recs)
+    table = pd.concat([r.tracks for r in recs], ignore_index=True)
+    assert [set(r.tracks["frame"] % 5) for r in recs] == [{k} for k in range(5)]  # one phase per stream
+    got = table.merge(truth["positions"], on=["frame", "agent_id"], suffixes=("", "_true"))
+    assert len(got) == len(table) > 0
+    np.testing.assert_allclose(got["x"], got["x_true"], atol=1e-6)
+    np.testing.assert_allclose(got["y"], got["y_true"], atol=1e-6)
+    # the distance filter (6 m here) removed exactly the rows farther than that from the robot
+    pos = truth["positions"]
+    robot = truth["robot_position"][pos["frame"]]
+    dist = np.hypot(np.hypot(pos["x"] - robot[:, 0], pos["y"] - robot[:, 1]), 0.2)  # boxes at z = -0.2
+    assert 0 < len(table) == int(np.sum(dist <= 6.0)) < len(pos)
+    # keypoints are rotated into the odometry frame (not translated); head yaw follows them
+    r0 = recs[0]
+    assert r0.has_keypoints and r0.has_head_yaw
+    kp = r0.keypoints()
+    assert 0.3 < np.isnan(kp[:, 0, 0]).mean() < 0.7
+    robot = r0.meta["robot"]
+    assert robot["x"][0] == pytest.approx(0) and robot["yaw"][0] == pytest.approx(0)
+    np.testing.assert_allclose(robot["x"][1:3], truth["robot_position"][[5, 10], 0], atol=1e-9)
+
+
+def test_train_tracks_from_matched_detections(tmp_path):
+    from hstorch.data.jrdb_convert import convert_scene
+
+    truth, root = fixture_tree(tmp_path)
+    table = pd.concat([r.tracks for r in convert_scene(root, "fixture-scene_0", "train")], ignore_index=True)
+    got = table.merge(truth["positions"], on=["frame", "agent_id"], suffixes=("", "_true"))
+    assert len(got) == len(table) > 0  # the spurious far detection matched nobody
+    err = np.hypot(got["x"] - got["x_true"], got["y"] - got["y_true"])
+    assert err.max() < 0.1 and err.mean() > 1e-4  # the detections' noise, not the labels
+
+
+def test_convert_fails_clearly_on_malformed_trees(tmp_path):
+    from hstorch.data.jrdb_convert import convert_scene
+
+    _, root = fixture_tree(tmp_path)
+    odo_path = root / "processed/odometry/train/fixture-scene_0.json"
+    odo = json.loads(odo_path.read_text())
+    last = sorted(odo["odometry"])[-1]
+    del odo["odometry"][last]
+    odo_path.write_text(json.dumps(odo))
+    with pytest.raises(DataFormatError, match="no odometry for frame"):
+        convert_scene(root, "fixture-scene_0", "train", from_detections=False)
+    lab_path = root / "train_dataset/labels/labels_3d/fixture-scene_0.json"
+    lab = json.loads(lab_path.read_text())
+    del lab["labels"]["000010.pcd"]
+    lab_path.write_text(json.dumps(lab))
+    with pytest.raises(DataFormatError, match="not contiguous"):
+        convert_scene(root, "fixture-scene_0", "train")

@@ -1,0 +1,196 @@
+"""JRDB folders -> canonical recordings, and a writer of small JRDB-layout fixture trees.
+
+:func:`convert_scene` runs the authors' adaptation (``jrdb_prep``) on one scene and returns one
+:class:`~hstorch.data.schema.Recording` per 3 Hz phase stream, in the fixed frame of the first robot pose,
+with keypoints (when the keypoints file is there), head yaw derived from them, and the robot's pose in
+``recording.meta["robot"]``. :func:`write_fixture` writes the same folder layout from any canonical
+recording, so the whole path can run without the real data.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import jrdb
+from .jrdb_prep import match_detections, phase_streams, within_distance
+from .schema import KEYPOINT_COLUMNS, DataFormatError, Recording
+
+RAW_HZ = 15.0
+EARS, EYES = (7, 8), (2, 5)  # BlazePose indices
+
+
+def layout(root: Path, scene: str, split: str, tracker: str = "ss3d_mot") -> dict[str, Path]:
+    """Where the files of one scene live (docs/jrdb.md, section 0)."""
+    p = root / "processed"
+    if split == "train":
+        return {"labels": root / "train_dataset/labels/labels_3d" / f"{scene}.json",
+                "detections": root / "train_dataset/detections/detections_3d" / f"{scene}.json",
+                "odometry": p / "odometry/train" / f"{scene}.json",
+                "keypoints": p / "labels/labels_3d_keypoints/train" / f"{scene}.json"}
+    index = test_scenes(root).index(scene)
+    return {"tracker": root / "test_dataset/labels" / tracker / f"{index:04d}.txt",
+            "odometry": p / "odometry/test" / f"{scene}.json",
+            "keypoints": p / "labels/labels_3d_keypoints/test" / tracker / f"{scene}.json"}
+
+
+def train_scenes(root: Path) -> list[str]:
+    return sorted(f.stem for f in (root / "train_dataset/labels/labels_3d").glob("*.json"))
+
+
+def test_scenes(root: Path) -> list[str]:
+    folder = root / "test_dataset/images/image_0"
+    return sorted(d.name for d in folder.iterdir() if d.is_dir()) if folder.is_dir() else []
+
+
+def head_yaw_from_keypoints(kp: np.ndarray) -> np.ndarray:
+    """[N, 33, 3] -> [N] yaw of the vector from between the ears to between the eyes (NaN if any missing)."""
+    ears = kp[:, list(EARS)].mean(1)
+    eyes = kp[:, list(EYES)].mean(1)
+    d = eyes - ears
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def _check_contiguous(frames: np.ndarray, path: Path) -> None:
+    u = np.unique(frames)
+    if len(u) and not np.array_equal(u, np.arange(u[0], u[0] + len(u))):
+        gap = int(u[np.flatnonzero(np.diff(u) > 1)[0]])
+        raise DataFormatError(f"frames are not contiguous: nothing between frame {gap} and the next "
+                              f"labelled frame", path=path, column="frame")
+
+
+def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: str = "ss3d_mot",
+                  from_detections: bool = True, max_distance: float = 15.0, subsample: int = 5,
+                  score_threshold: float = 0.0) -> list[Recording]:
+    """One JRDB scene -> ``subsample`` recordings (one per phase offset) at ``15 / subsample`` Hz."""
+    root = Path(root)
+    files = layout(root, scene, split, tracker)
+    if split == "train":
+        labels = jrdb.read_labels_3d(files["labels"])
+        _check_contiguous(labels["frame"].to_numpy(), files["labels"])
+        tracks = match_detections(labels, jrdb.read_detections_3d(files["detections"])) \
+            if from_detections and files["detections"].is_file() else labels
+        source = files["labels"]
+    else:
+        raw = jrdb.read_tracker_txt(files["tracker"])
+        raw = raw[raw["score"] >= score_threshold]
+        xyz = jrdb.camera_to_sensor(raw[["x", "y", "z"]].to_numpy())
+        ids = [f"pedestrian:{i}" for i in raw["track_id"]]
+        tracks = pd.DataFrame({"frame": raw["frame"].to_numpy(), "agent_id": ids, "cx": xyz[:, 0],
+                               "cy": xyz[:, 1], "cz": xyz[:, 2], "distance": np.linalg.norm(xyz, axis=1)})
+        source = files["tracker"]
+    known_ids = set(labels["agent_id"]) if split == "train" else set(tracks["agent_id"])
+    tracks = within_distance(tracks, max_distance)
+    odometry = jrdb.read_odometry(files["odometry"])
+    jrdb.check_odometry_covers(odometry, tracks["frame"].to_numpy(), files["odometry"], f"{source.name}")
+    frames = tracks["frame"].to_numpy()
+    kp = None
+    if files["keypoints"].is_file():
+        kp_df = jrdb.read_keypoints(files["keypoints"], known_ids=known_ids)
+        merged = tracks[["frame", "agent_id"]].merge(kp_df, on=["frame", "agent_id"], how="left")
+        kp = np.stack([k if isinstance(k, np.ndarray) else np.full((33, 3), np.nan, np.float32)
+                       for k in merged["keypoints"]]) if len(merged) else np.zeros((0, 33, 3), np.float32)
+    xyz, kp = jrdb.to_odometry_frame(frames, tracks[["cx", "cy", "cz"]].to_numpy(), odometry, kp)
+    robot_xyz, _ = jrdb.to_odometry_frame(odometry["frame"].to_numpy(), np.zeros((len(odometry), 3)), odometry)
+    robot_yaw = jrdb.quaternion_yaw(*(odometry[c].to_numpy() for c in ("qx", "qy", "qz", "qw")))
+    robot_yaw = robot_yaw - robot_yaw[0]
+
+    table = pd.DataFrame({"timestamp": frames / RAW_HZ, "frame": frames.astype(np.int64),
+                          "agent_id": tracks["agent_id"].to_numpy(), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
+    if kp is not None:
+        table["head_yaw"] = head_yaw_from_keypoints(kp)
+        table = pd.concat([table, pd.DataFrame(kp.reshape(len(kp), 99), columns=list(KEYPOINT_COLUMNS))], axis=1)
+    out = []
+    for k, keep in enumerate(phase_streams(odometry["frame"].to_numpy(), subsample)):
+        part = table[table["frame"].isin(keep)].sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
+        robot = {"timestamp": (keep / RAW_HZ).tolist(), "x": robot_xyz[keep, 0].tolist(),
+                 "y": robot_xyz[keep, 1].tolist(), "yaw": np.arctan2(np.sin(robot_yaw[keep]),
+                                                                      np.cos(robot_yaw[keep])).tolist()}
+        name = f"{scene}{'_test' if split == 'test' else ''}_p{k}"
+        out.append(Recording(part, dt=subsample / RAW_HZ, name=name, source=str(source),
+                             meta={"robot": robot, "scene": scene, "split": split, "phase": k}))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+def write_fixture(recording: Recording, root: str | Path, scene: str = "fixture-scene_0",
+                  test_scene: str = "fixture-test_0", tracker: str = "ss3d_mot", seed: int = 0,
+                  robot_speed: float = 0.3, robot_turn: float = 0.05) -> dict[str, object]:
+    """A JRDB-layout tree from a canonical recording at 15 Hz steps (``recording.dt`` is taken as 1/15 s
+    per frame): the same people as a train scene (hand labels, detections with noise and a spurious one)
+    and as a test scene (tracker txt). The robot drives a slow arc; positions are written in its frame.
+
+    Returns the ground truth: ``positions`` (a DataFrame frame, agent_id, x, y in the first robot frame,
+    which is the recording's own frame) and the keypoints given to every row."""
+    rng = np.random.default_rng(seed)
+    root = Path(root)
+    steps = recording.steps()
+    df = recording.tracks.assign(frame=steps)
+    df = df[np.isfinite(df["x"]) & np.isfinite(df["y"])].reset_index(drop=True)
+    n = int(steps.max()) + 1 if len(steps) else 0
+    yaw = robot_turn * np.arange(n) / RAW_HZ
+    heading = np.concatenate([[0.0], np.cumsum(np.diff(yaw))])
+    step = robot_speed / RAW_HZ
+    pos = np.stack([np.cumsum(step * np.cos(heading)), np.cumsum(step * np.sin(heading))], -1)
+    pos -= pos[0]
+    world_pose = (np.array([3.0, -2.0]), 0.4)  # the odometry frame is not the recording's frame
+    c0, s0 = math.cos(world_pose[1]), math.sin(world_pose[1])
+
+    def to_world(xy: np.ndarray) -> np.ndarray:
+        return xy @ np.array([[c0, s0], [-s0, c0]]) + world_pose[0]
+
+    robot_world = to_world(pos)
+    half = (yaw + world_pose[1]) / 2
+    odo = {"odometry": {f"{i:06d}.pcd": {
+        "position": {"x": float(robot_world[i, 0]), "y": float(robot_world[i, 1]), "z": 0.0},
+        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half[i]), "w": math.cos(half[i])}} for i in range(n)}}
+    # people in the robot frame of their frame
+    f = df["frame"].to_numpy()
+    rel = df[["x", "y"]].to_numpy() - pos[f]
+    c, s = np.cos(yaw[f]), np.sin(yaw[f])
+    local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
+    ids = {a: i + 1 for i, a in enumerate(pd.unique(df["agent_id"]))}
+    label = [f"pedestrian:{ids[a]}" for a in df["agent_id"]]
+    kp = rng.normal(0, 0.2, (len(df), 33, 3)).astype(np.float32)
+    kp[rng.random(len(df)) < 0.5] = np.nan  # keypoints at about half of the agent-timesteps
+
+    labels: dict[str, list] = {f"{i:06d}.pcd": [] for i in range(n)}
+    dets: dict[str, list] = {f"{i:06d}.pcd": [] for i in range(n)}
+    kps: dict[str, list] = {}
+    lines = []
+    for j in range(len(df)):
+        key = f"{f[j]:06d}.pcd"
+        x, y = float(local[j, 0]), float(local[j, 1])
+        b = {"cx": x, "cy": y, "cz": -0.2, "l": 0.5, "w": 0.6, "h": 1.7, "rot_z": 0.0}
+        labels[key].append({"label_id": label[j], "box": b, "attributes": {"distance": math.hypot(x, y)}})
+        dets[key].append({"box": {**b, "cx": x + rng.normal(0, 0.02), "cy": y + rng.normal(0, 0.02),
+                                  "cz": -0.2 + jrdb.DETECTION_SENSOR_HEIGHT}, "score": 0.9})
+        kps.setdefault(key, []).append({"label_id": label[j], "keypoints": kp[j].ravel().tolist()})
+        cam = (-y, 0.13511 - (-0.2), x)  # inverse of camera_to_sensor for z = -0.2
+        lines.append(f"{f[j]} {ids[df['agent_id'][j]]} Pedestrian 0 0 -1 -1 -1 -1 -1 "
+                     f"{cam[0]:.9f} {cam[1]:.9f} {cam[2]:.9f} 0.5 1.7 0.6 0.0 0.9")
+    for key in dets:
+        dets[key].append({"box": {"cx": 40.0, "cy": 40.0, "cz": 0.6, "l": 0.5, "w": 0.5, "h": 1.7, "rot_z": 0.0},
+                          "score": 0.2})  # far off: matched to nothing
+    labels = {k: v for k, v in labels.items() if v}
+
+    def dump(path: Path, obj: object) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(obj))
+
+    dump(root / "train_dataset/labels/labels_3d" / f"{scene}.json", {"labels": labels})
+    dump(root / "train_dataset/detections/detections_3d" / f"{scene}.json", {"detections": dets})
+    dump(root / "processed/odometry/train" / f"{scene}.json", odo)
+    dump(root / "processed/labels/labels_3d_keypoints/train" / f"{scene}.json", {"labels": kps})
+    (root / "test_dataset/images/image_0" / test_scene).mkdir(parents=True, exist_ok=True)
+    txt = root / "test_dataset/labels" / tracker / "0000.txt"
+    txt.parent.mkdir(parents=True, exist_ok=True)
+    txt.write_text("\n".join(lines) + "\n")
+    dump(root / "processed/odometry/test" / f"{test_scene}.json", odo)
+    dump(root / "processed/labels/labels_3d_keypoints/test" / tracker / f"{test_scene}.json", {"labels": kps})
+    truth = pd.DataFrame({"frame": f, "agent_id": label, "x": df["x"].to_numpy(), "y": df["y"].to_numpy()})
+    return {"positions": truth, "keypoints": kp, "robot_position": pos, "robot_yaw": yaw}
