@@ -260,3 +260,20 @@ def test_convert_fails_clearly_on_malformed_trees(tmp_path):
     lab_path.write_text(json.dumps(lab))
     with pytest.raises(DataFormatError, match="not contiguous"):
         convert_scene(root, "fixture-scene_0", "train")
+
+
+def test_cli_convert_jrdb_tree(tmp_path, capsys):
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+
+    _, root = fixture_tree(tmp_path)
+    out = tmp_path / "canonical"
+    assert main(["data", "convert", "--format", "jrdb", "--root", str(root), "--out", str(out)]) == 0
+    assert "1 train and 1 test scenes" in capsys.readouterr().out
+    files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.parquet"))
+    assert files == [f"test/fixture-test_0_test_p{k}.parquet" for k in range(5)] + \
+        [f"train/fixture-scene_0_p{k}.parquet" for k in range(5)]
+    rec = Recording.from_parquet(out / "train" / "fixture-scene_0_p2.parquet")
+    assert rec.dt == pytest.approx(1 / 3) and rec.meta["phase"] == 2 and len(rec.meta["robot"]["x"]) > 0
+    with pytest.raises(SystemExit, match="holds no train_dataset/labels"):
+        main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path / "none"), "--out", str(out)])

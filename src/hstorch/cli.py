@@ -208,7 +208,30 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_convert_jrdb(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .data.jrdb_convert import convert_scene, test_scenes, train_scenes
+
+    root, out = Path(args.root or args.input), Path(args.out)
+    scenes = [(s, "train") for s in train_scenes(root)] + [(s, "test") for s in test_scenes(root)]
+    if not scenes:
+        raise SystemExit(f"hst data convert --format jrdb: {root} holds no train_dataset/labels/labels_3d/*.json "
+                         "and no test_dataset/images/image_0/<scene>/ (see docs/jrdb.md for the layout)")
+    for scene, split in tqdm(scenes, desc="jrdb", unit="scene"):
+        for rec in convert_scene(root, scene, split, tracker=args.tracker, from_detections=not args.from_labels,
+                                 max_distance=args.max_distance):
+            rec.to_parquet(out / split / f"{rec.name}.parquet")
+    print(f"{root} -> {out}: {sum(s == 'train' for _, s in scenes)} train and {sum(s == 'test' for _, s in scenes)} "
+          "test scenes, 5 phase streams each at 3 Hz")
+    return 0
+
+
 def cmd_convert(args: argparse.Namespace) -> int:
+    if args.format == "jrdb":
+        return cmd_convert_jrdb(args)
+    if args.input is None:
+        raise SystemExit("hst data convert: name the file or folder to convert")
     src, out = Path(args.input), Path(args.out)
     if src.is_dir():
         suffixes = {"eth_ucy": (".txt",), "table": (".csv", ".parquet")}.get(args.format,
@@ -353,9 +376,14 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
                                                                                   required=True)
     c = data.add_parser("convert", help="convert a supported format into canonical Parquet")
-    c.add_argument("input", help="a file, or a folder converted recursively")
+    c.add_argument("input", nargs="?", help="a file, or a folder converted recursively")
     c.add_argument("--out", required=True, help="output folder (or a .parquet file for one input file)")
-    c.add_argument("--format", default="auto", choices=["auto", *sorted(READERS)])
+    c.add_argument("--format", default="auto", choices=["auto", *sorted(READERS), "jrdb"])
+    c.add_argument("--root", help="--format jrdb: the JRDB folder (train_dataset/, test_dataset/, processed/)")
+    c.add_argument("--tracker", default="ss3d_mot", help="--format jrdb: the tracker folder for the test scenes")
+    c.add_argument("--from-labels", action="store_true",
+                   help="--format jrdb: train tracks from the hand labels, not from matched detections")
+    c.add_argument("--max-distance", type=float, default=15.0, help="--format jrdb: metres from the robot")
     c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
     c.set_defaults(func=cmd_convert)
 
