@@ -277,3 +277,25 @@ def test_cli_convert_jrdb_tree(tmp_path, capsys):
     assert rec.dt == pytest.approx(1 / 3) and rec.meta["phase"] == 2 and len(rec.meta["robot"]["x"]) > 0
     with pytest.raises(SystemExit, match="holds no train_dataset/labels"):
         main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path / "none"), "--out", str(out)])
+
+
+def test_windows_carry_the_robot_and_the_7m_rule(tmp_path):
+    from hstorch.data.jrdb_convert import convert_scene
+    from hstorch.data.transforms import NearRobot, rotate, translate
+    from hstorch.data.windows import WindowIndex, WindowSpec
+
+    _, root = fixture_tree(tmp_path)
+    rec = convert_scene(root, "fixture-scene_0", "train", from_detections=False)[0]
+    scene = WindowIndex(rec, WindowSpec(num_hist=3, num_future=4, score="future")).scene(0)
+    robot = rec.meta["robot"]
+    t = scene.timestamp + rec.dt * np.arange(-2, 5)
+    k = np.searchsorted(np.round(robot["timestamp"], 6), np.round(t, 6))
+    np.testing.assert_allclose(scene.robot, np.stack([np.array(robot["x"])[k], np.array(robot["y"])[k]], -1),
+                               atol=1e-5)
+    d = np.nanmin(np.linalg.norm(scene.positions - scene.robot, axis=-1), axis=1)
+    assert scene.num_agents >= 2
+    limit = float(np.sort(d)[0] + np.sort(d)[1]) / 2  # between the two nearest agents
+    near = NearRobot(limit)(scene)
+    assert list(near.agent_ids) == list(scene.agent_ids[d <= limit]) and near.num_agents == 1
+    moved = translate(rotate(scene, 0.7, np.array([1.0, 2.0])), np.array([5.0, -3.0]))
+    assert list(NearRobot(limit)(moved).agent_ids) == list(near.agent_ids)  # rigid motions move the robot too

@@ -58,14 +58,17 @@ def rotate(scene: Scene, angle: float, pivot: np.ndarray | None = None) -> Scene
     pts = scene.scene_points
     if pts is not None:
         pts = ((pts - p0) @ rot.T + p0).astype(np.float32)
-    return replace(scene, positions=pos.astype(np.float32), keypoints=kp, head_yaw=yaw, scene_points=pts)
+    robot = None if scene.robot is None else ((scene.robot - p0) @ rot.T + p0).astype(np.float32)
+    return replace(scene, positions=pos.astype(np.float32), keypoints=kp, head_yaw=yaw, scene_points=pts,
+                   robot=robot)
 
 
 def translate(scene: Scene, shift: np.ndarray) -> Scene:
     """Move every position and scene point by ``shift`` (metres, ``[2]``); keypoints and yaw are unchanged."""
     shift = np.asarray(shift, np.float32)
     pts = None if scene.scene_points is None else (scene.scene_points + shift).astype(np.float32)
-    return replace(scene, positions=(scene.positions + shift).astype(np.float32), scene_points=pts)
+    robot = None if scene.robot is None else (scene.robot + shift).astype(np.float32)
+    return replace(scene, positions=(scene.positions + shift).astype(np.float32), scene_points=pts, robot=robot)
 
 
 def truncate_history(scene: Scene, drop: int) -> Scene:
@@ -84,6 +87,21 @@ def truncate_history(scene: Scene, drop: int) -> Scene:
     # an agent left with no history can no longer be scored
     still_seen = np.isfinite(pos[:, :scene.num_hist]).all(-1).any(1)
     return replace(scene, positions=pos, keypoints=kp, head_yaw=yaw, score_mask=scene.score_mask & still_seen)
+
+
+class NearRobot:
+    """Keep the agents that come within ``max_distance`` m of the robot at some step of the window (the
+    authors' JRDB rule, 7 m). A scene without robot positions is returned unchanged."""
+
+    def __init__(self, max_distance: float = 7.0) -> None:
+        self.max_distance = max_distance
+
+    def __call__(self, scene: Scene, rng: np.random.Generator | None = None) -> Scene:
+        if scene.robot is None:
+            return scene
+        d = np.linalg.norm(scene.positions - scene.robot[None], axis=-1)  # [A, T], NaN where unknown
+        near = (np.nan_to_num(d, nan=np.inf) <= self.max_distance).any(1)
+        return scene.take(np.flatnonzero(near))
 
 
 class RandomRotation:

@@ -59,6 +59,7 @@ class Scene:
     keypoints: np.ndarray | None = None  # [A, T, 33, 3] float32, body-centred
     head_yaw: np.ndarray | None = None  # [A, T, 1] float32, radians
     scene_points: np.ndarray | None = None  # [P, 2] float32, static scene points (e.g. walls), metres
+    robot: np.ndarray | None = None  # [T, 2] float32, the robot's position at each step (NaN = unknown)
     recording: str = ""
     timestamp: float = 0.0  # time of the current step (index num_hist - 1)
 
@@ -90,6 +91,7 @@ class WindowIndex:
         self._yaw = None if not rec.has_head_yaw else np.append(
             tracks["head_yaw"].to_numpy(np.float32), np.float32(np.nan))[:, None]
         self._t0 = float(tracks["timestamp"].min()) if n_rows else 0.0
+        robot = rec.meta.get("robot") if isinstance(rec.meta, dict) else None
 
         codes, self.agent_ids = pd.factorize(tracks["agent_id"], sort=True)
         steps = rec.steps() if n_rows else np.zeros(0, np.int64)
@@ -98,6 +100,12 @@ class WindowIndex:
         self.lookup[codes, steps] = np.arange(n_rows, dtype=np.int32)
         present = np.zeros((n_agents, n_steps), bool)
         present[codes, steps] = np.isfinite(xy).all(axis=1)
+        self._robot = None  # [S, 2] the robot's position on the step grid, from recording.meta["robot"]
+        if robot and n_rows:
+            k = np.rint((np.asarray(robot["timestamp"], np.float64) - self._t0) / rec.dt).astype(np.int64)
+            ok = (k >= 0) & (k < n_steps)
+            self._robot = np.full((n_steps, 2), np.nan, np.float32)
+            self._robot[k[ok]] = np.stack([np.asarray(robot["x"]), np.asarray(robot["y"])], -1)[ok]
 
         H, T = spec.num_hist, spec.num_steps
         starts = np.arange(0, max(n_steps - T + 1, 0), spec.stride)  # first step of each window
@@ -142,6 +150,7 @@ class WindowIndex:
             dt=float(self.rec.dt),
             keypoints=None if self._kp is None else self._kp[rows],
             head_yaw=None if self._yaw is None else self._yaw[rows],
+            robot=None if self._robot is None else self._robot[s:s + self.spec.num_steps].copy(),
             recording=self.rec.name,
             timestamp=self._t0 + (s + self.spec.num_hist - 1) * float(self.rec.dt),
         )
