@@ -299,3 +299,34 @@ def test_windows_carry_the_robot_and_the_7m_rule(tmp_path):
     assert list(near.agent_ids) == list(scene.agent_ids[d <= limit]) and near.num_agents == 1
     moved = translate(rotate(scene, 0.7, np.array([1.0, 2.0])), np.array([5.0, -3.0]))
     assert list(NearRobot(limit)(moved).agent_ids) == list(near.agent_ids)  # rigid motions move the robot too
+
+
+def test_jrdb_end_to_end_convert_train_eval(tmp_path, capsys):
+    """The whole path on a fixture tree: convert, a few training steps, then eval with per-horizon figures."""
+    from hstorch.cli import main
+    from hstorch.data.jrdb_convert import write_fixture
+    from hstorch.data.synthetic import make_demo_recording
+
+    write_fixture(make_demo_recording(num_agents=6, num_steps=300, dt=1 / 15, size=12.0, seed=4), tmp_path / "jrdb")
+    conv = tmp_path / "conv"
+    assert main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path / "jrdb"), "--out", str(conv)]) == 0
+    run = tmp_path / "run"
+    assert main(["train", "--config", "jrdb", "--dataset", "jrdb", "--data-root", str(conv), "--out", str(run),
+                 "--max-steps", "3", "--batch-size", "4", "--set", "hidden=32", "--set", "ff=32",
+                 "--set", "val_max_windows=8"]) == 0
+    info = json.loads((run / "run.json").read_text())
+    assert info["train"]["max_agents"] == 8 and info["model"]["features"] == ["position", "keypoints"]
+    assert info["dt"] == pytest.approx(1 / 3)
+    capsys.readouterr()
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--dataset", "jrdb", "--checkpoint", str(run), "--data-root", str(conv), "--split", "test",
+                 "--output-json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["k"] == 6 and res["num_agents_scored"] > 0
+    for h in ("1", "2", "3", "4"):
+        assert math.isfinite(res[f"min_ade@{h}s"]) and math.isfinite(res[f"nll@{h}s"])
+    assert math.isfinite(res["ml_ade"]) and math.isfinite(res["nll"])
+    assert main(["eval", "--dataset", "jrdb", "--checkpoint", str(run), "--data-root", str(conv), "--split", "test",
+                 "--keypoint-subset", "--output-json", str(out)]) == 0
+    sub = json.loads(out.read_text())
+    assert 0 < sub["num_agents_scored"] < res["num_agents_scored"]

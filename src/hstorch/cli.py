@@ -78,6 +78,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
         results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table")
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt} s, score={spec.score}"
+    elif args.dataset == "jrdb":
+        from .data import jrdb_protocol as jp
+
+        if not args.data_root:
+            raise SystemExit("hst eval --dataset jrdb: pass --data-root, the folder `hst data convert --format jrdb` "
+                             "wrote")
+        ds = WindowDataset(jp.load_split(args.data_root, args.split), jp.PROTOCOL,
+                           transform=jp.eval_transform(args.keypoint_subset))
+        name = "jrdb-keypoint-subset" if args.keypoint_subset else "jrdb"
+        results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name)
+        scenes = (name,)
+        protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot"
     else:
         root = Path(args.data_root or "")
         if not args.data_root or not root.is_dir():
@@ -97,13 +109,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if len(scenes) > 1:
         rows["average"] = average_results(results)
     k = next(iter(results.values()))["k"]
-    where = "your recordings" if args.dataset == "table" else f"eth_ucy/{args.split}"
+    where = "your recordings" if args.dataset == "table" else f"{args.dataset}/{args.split}"
     print(f"{args.model} on {where} (k={k}, {protocol})")
     print(_format_table(rows))
     if args.output_json:
         out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
         meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
-                "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else None}
+                "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
+                [1.0, 2.0, 3.0, 4.0] if args.dataset == "jrdb" else None}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
@@ -129,7 +142,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from .models.hst import load_config
     from .models.hst.config import from_dict
-    from .train.data import eth_ucy_datasets, table_datasets
+    from .train.data import eth_ucy_datasets, jrdb_datasets, table_datasets
     from .train.trainer import TrainConfig, train, train_config_from_dict
 
     if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
@@ -163,10 +176,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         if Path(args.config).is_file():
             file_train = json.loads(Path(args.config).read_text()).pop("train", {})
         model_cfg = load_config(args.config, ablation=args.ablation, **model_overrides)
+        if args.dataset == "jrdb":
+            file_train.setdefault("max_agents", 8)  # the authors' JRDB cap
         cfg = train_config_from_dict({**file_train, **train_overrides})
     if args.dataset == "eth_ucy":
         train_set, val_set = eth_ucy_datasets(args.data_root, args.scene, model_cfg, cfg)
         where = f"eth_ucy/{args.scene}"
+    elif args.dataset == "jrdb":
+        if not args.data_root:
+            raise SystemExit("hst train --dataset jrdb: pass --data-root, the folder `hst data convert --format "
+                             "jrdb` wrote")
+        train_set, val_set = jrdb_datasets(args.data_root, model_cfg, cfg)
+        where = f"jrdb ({args.data_root})"
     else:
         train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt)
         where = f"{len(args.train_files)} recording(s)"
@@ -313,7 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default="constant-velocity", choices=list_models())
     e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
-    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"])
+    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb"])
+    e.add_argument("--keypoint-subset", action="store_true",
+                   help="--dataset jrdb: score only agents with > 5 keypoint frames that moved > 0.5 m")
     e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
     e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
@@ -332,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train an HST model")
     t.add_argument("--config", default="eth_ucy", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file")
     t.add_argument("--ablation", help="scene_transformer, no_fsa or no_interaction")
-    t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"],
+    t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb"],
                    help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
     t.add_argument("--scene", help="the held-out ETH/UCY scene")
     t.add_argument("--data-root")

@@ -74,9 +74,10 @@ def read_labels_3d(path: str | Path) -> pd.DataFrame:
     """``labels_3d/<scene>.json`` (or the authors' ``labels_detections_3d``): one row per (frame, box), with
     ``frame``, ``agent_id`` (the whole label id), the box (``cx`` .. ``rot_z``) and ``distance``."""
     path = Path(path)
-    rows = []
+    rows, frames = [], []
     for key, entries in _load_json(path, "labels").items():
         frame = frame_number(key, path)
+        frames.append(frame)
         if not isinstance(entries, list):
             raise DataFormatError(f"frame '{key}': expected a list of boxes", path=path)
         seen: set[str] = set()
@@ -94,7 +95,9 @@ def read_labels_3d(path: str | Path) -> pd.DataFrame:
             rows.append((frame, label, *_box(e, path, where),
                          float(dist) if isinstance(dist, (int, float)) else math.nan))
     df = pd.DataFrame(rows, columns=["frame", "agent_id", *BOX_FIELDS, "distance"])
-    return df.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
+    df = df.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
+    df.attrs["frames"] = sorted(frames)  # every frame key of the file, empty ones included
+    return df
 
 
 def read_detections_3d(path: str | Path) -> pd.DataFrame:

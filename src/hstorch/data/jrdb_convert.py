@@ -59,8 +59,8 @@ def _check_contiguous(frames: np.ndarray, path: Path) -> None:
     u = np.unique(frames)
     if len(u) and not np.array_equal(u, np.arange(u[0], u[0] + len(u))):
         gap = int(u[np.flatnonzero(np.diff(u) > 1)[0]])
-        raise DataFormatError(f"frames are not contiguous: nothing between frame {gap} and the next "
-                              f"labelled frame", path=path, column="frame")
+        raise DataFormatError(f"frames are not contiguous: frame {gap + 1} is missing (the authors assert "
+                              "frames 0..T-1)", path=path, column="frame")
 
 
 def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: str = "ss3d_mot",
@@ -71,7 +71,7 @@ def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: s
     files = layout(root, scene, split, tracker)
     if split == "train":
         labels = jrdb.read_labels_3d(files["labels"])
-        _check_contiguous(labels["frame"].to_numpy(), files["labels"])
+        _check_contiguous(np.asarray(labels.attrs.get("frames", labels["frame"])), files["labels"])
         tracks = match_detections(labels, jrdb.read_detections_3d(files["detections"])) \
             if from_detections and files["detections"].is_file() else labels
         source = files["labels"]
@@ -176,7 +176,6 @@ def write_fixture(recording: Recording, root: str | Path, scene: str = "fixture-
     for key in dets:
         dets[key].append({"box": {"cx": 40.0, "cy": 40.0, "cz": 0.6, "l": 0.5, "w": 0.5, "h": 1.7, "rot_z": 0.0},
                           "score": 0.2})  # far off: matched to nothing
-    labels = {k: v for k, v in labels.items() if v}
 
     def dump(path: Path, obj: object) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)

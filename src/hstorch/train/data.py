@@ -31,6 +31,23 @@ def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: Tr
     return train_set, val_set
 
 
+def jrdb_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> tuple[WindowDataset, WindowDataset]:
+    """Converted JRDB (``hst data convert --format jrdb``): the train scenes with the 7 m rule and the
+    authors' augmentation (at most ``max_agents`` agents, 8 in their config), and the validation scenes."""
+    from ..data import jrdb_protocol as jp
+    from ..data.transforms import Compose, NearRobot
+
+    p = jp.PROTOCOL
+    if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
+        raise ValueError(f"JRDB needs num_hist={p.num_hist} and num_future={p.num_future} (the jrdb preset); "
+                         f"the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
+    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    train_set = WindowDataset(jp.load_split(root, "train"), p,
+                              transform=Compose([NearRobot(jp.NEAR_ROBOT_M), aug]), seed=cfg.seed)
+    val_set = WindowDataset(jp.load_split(root, "val"), p, transform=jp.eval_transform())
+    return train_set, val_set
+
+
 def table_datasets(train_files: list[str | Path], val_files: list[str | Path], model_cfg: HSTConfig,
                    cfg: TrainConfig, dt: float | None = None) -> tuple[WindowDataset, WindowDataset | None]:
     """Your own recordings (any supported format): partial futures scored, the train set augmented."""
