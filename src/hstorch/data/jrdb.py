@@ -56,6 +56,19 @@ def check_label_id(label_id: Any, path: Path, where: str) -> str:
     return label_id
 
 
+def _entries(path: Path, top: str, what: str):  # noqa: ANN202
+    """Every (frame, entry, where) of a ``{top: {frame_key: [entry, ...]}}`` file, checked to be objects."""
+    for key, entries in _load_json(path, top).items():
+        frame = frame_number(key, path)
+        if not isinstance(entries, list):
+            raise DataFormatError(f"frame '{key}': expected a list of {what}s", path=path)
+        for j, e in enumerate(entries):
+            where = f"frame '{key}', {what} {j}"
+            if not isinstance(e, dict):
+                raise DataFormatError(f"{where}: expected an object", path=path)
+            yield frame, e, where
+
+
 def _box(entry: dict, path: Path, where: str) -> list[float]:
     box = entry.get("box")
     if not isinstance(box, dict):
@@ -104,18 +117,11 @@ def read_detections_3d(path: str | Path) -> pd.DataFrame:
     """``detections_3d/<scene>.json`` (the JRDB 2019 train detections): ``frame``, the box, ``score``."""
     path = Path(path)
     rows = []
-    for key, entries in _load_json(path, "detections").items():
-        frame = frame_number(key, path)
-        if not isinstance(entries, list):
-            raise DataFormatError(f"frame '{key}': expected a list of detections", path=path)
-        for j, e in enumerate(entries):
-            where = f"frame '{key}', detection {j}"
-            if not isinstance(e, dict):
-                raise DataFormatError(f"{where}: expected an object", path=path)
-            score = e.get("score", math.nan)
-            if not isinstance(score, (int, float)):
-                raise DataFormatError(f"{where}: score {score!r} is not a number", path=path, column="score")
-            rows.append((frame, *_box(e, path, where), float(score)))
+    for frame, e, where in _entries(path, "detections", "detection"):
+        score = e.get("score", math.nan)
+        if not isinstance(score, (int, float)):
+            raise DataFormatError(f"{where}: score {score!r} is not a number", path=path, column="score")
+        rows.append((frame, *_box(e, path, where), float(score)))
     df = pd.DataFrame(rows, columns=["frame", *BOX_FIELDS, "score"])
     return df.sort_values("frame", kind="stable").reset_index(drop=True)
 
@@ -213,28 +219,23 @@ def read_keypoints(path: str | Path, known_ids: set[str] | None = None) -> pd.Da
     per row; NaN = missing). With ``known_ids``, a label id that is not among them is an error."""
     path = Path(path)
     rows = []
-    for key, entries in _load_json(path, "labels").items():
-        frame = frame_number(key, path)
-        if not isinstance(entries, list):
-            raise DataFormatError(f"frame '{key}': expected a list", path=path)
-        for j, e in enumerate(entries):
-            where = f"frame '{key}', entry {j}"
-            label = check_label_id((e or {}).get("label_id"), path, where)
-            if known_ids is not None and label not in known_ids:
-                raise DataFormatError(f"{where}: unknown label id '{label}' (not a track of this scene)",
-                                      path=path, column="label_id")
-            kp = e.get("keypoints")
-            try:
-                arr = np.array([math.nan if v is None else v for v in kp], dtype=np.float32)
-            except (TypeError, ValueError):
-                raise DataFormatError(f"{where}: keypoints must be 99 numbers (NaN = missing)", path=path,
-                                      column="keypoints") from None
-            if arr.shape != (99,):
-                raise DataFormatError(f"{where}: keypoints must be 99 numbers, got {arr.size}", path=path,
-                                      column="keypoints")
-            if np.isinf(arr).any():
-                raise DataFormatError(f"{where}: keypoints hold inf", path=path, column="keypoints")
-            rows.append((frame, label, arr.reshape(33, 3)))
+    for frame, e, where in _entries(path, "labels", "entry"):
+        label = check_label_id(e.get("label_id"), path, where)
+        if known_ids is not None and label not in known_ids:
+            raise DataFormatError(f"{where}: unknown label id '{label}' (not a track of this scene)",
+                                  path=path, column="label_id")
+        kp = e.get("keypoints")
+        try:
+            arr = np.array([math.nan if v is None else v for v in kp], dtype=np.float32)
+        except (TypeError, ValueError):
+            raise DataFormatError(f"{where}: keypoints must be 99 numbers (NaN = missing)", path=path,
+                                  column="keypoints") from None
+        if arr.shape != (99,):
+            raise DataFormatError(f"{where}: keypoints must be 99 numbers, got {arr.size}", path=path,
+                                  column="keypoints")
+        if np.isinf(arr).any():
+            raise DataFormatError(f"{where}: keypoints hold inf", path=path, column="keypoints")
+        rows.append((frame, label, arr.reshape(33, 3)))
     return pd.DataFrame(rows, columns=["frame", "agent_id", "keypoints"])
 
 
