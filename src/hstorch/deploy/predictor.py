@@ -164,6 +164,7 @@ class Predictor:
         self._yaw: np.ndarray | None = None  # [S, L]
         self._slot_of: dict[Hashable, int] = {}
         self._id_of: list[Hashable | None] = [None] * S
+        self._used = np.zeros(S, bool)  # [S] slots holding a track
         self.timestamp: float | None = None
 
     @property
@@ -275,13 +276,15 @@ class Predictor:
         slot = self._slot_of.get(track_id)
         if slot is not None:
             return slot
-        try:
-            slot = self._id_of.index(None)
-        except ValueError:  # full: double the capacity (amortised; rows keep their slots)
+        free = np.flatnonzero(~self._used)
+        if len(free):
+            slot = int(free[0])
+        else:  # full: double the capacity (amortised; rows keep their slots)
             slot = len(self._id_of)
             self._grow()
         self._slot_of[track_id] = slot
         self._id_of[slot] = track_id
+        self._used[slot] = True
         return slot
 
     def _grow(self) -> None:
@@ -293,11 +296,13 @@ class Predictor:
         self._times = more(self._times, -np.inf)
         self._xy, self._kp, self._yaw = more(self._xy, np.nan), more(self._kp, np.nan), more(self._yaw, np.nan)
         self._id_of += [None] * S
+        self._used = np.concatenate([self._used, np.zeros(S, bool)])
 
     def _free(self, slots: np.ndarray) -> None:
         for s in slots.tolist():
             del self._slot_of[self._id_of[s]]
             self._id_of[s] = None
+        self._used[slots] = False
         self._times[slots] = -np.inf
         self._xy[slots] = np.nan
         if self._kp is not None:
@@ -308,9 +313,7 @@ class Predictor:
     def _forget(self, now: float) -> None:
         """Free the tracks whose newest observation can no longer reach the history grid."""
         horizon = now - (self.num_hist - 1) * self.dt - self.max_gap
-        newest = self._times[:, -1]
-        used = np.array([i is not None for i in self._id_of])
-        stale = np.flatnonzero(used & (newest < horizon))
+        stale = np.flatnonzero(self._used & (self._times[:, -1] < horizon))
         if len(stale):
             self._free(stale)
 
@@ -322,7 +325,7 @@ class Predictor:
         if self.timestamp is None:
             return [], np.zeros((0, self.num_hist, 2)), None, None
         H = self.num_hist
-        used = np.flatnonzero([i is not None for i in self._id_of])
+        used = np.flatnonzero(self._used)
         grid = self.timestamp - self.dt * np.arange(H - 1, -1, -1)  # [H]
         times = self._times[used]  # [S, L]
         L = times.shape[1]
