@@ -59,7 +59,9 @@ class FactorizedSelfAttention(nn.Module):
         self.time_layer = _layer(cfg)
         self.agent_layer = _layer(cfg) if cfg.interaction else None
 
-    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0,
+                masks: dict | None = None) -> torch.Tensor:
+        """As :class:`FullSelfAttention`; its masks are cheap ``[BTM, 1, A]`` key masks, not cached."""
         B, A, T, M, h = x.shape
         Tq = T - first_query
         # time axis: each agent's own steps

@@ -67,10 +67,8 @@ class HumanSceneTransformer(nn.Module):
                     x = x[:, :, H:]  # [B, A, F, M, h]
             elif kind == "scene":
                 x = block(x, *scene)  # [B, A, T|F, M, h]
-            elif kind == "fsa" and isinstance(block, FullSelfAttention):
-                x = block(x, agent_mask, H if i == self.last_global else 0, masks)  # [B, A, T|F, M, h]
             elif kind == "fsa":
-                x = block(x, agent_mask, H if i == self.last_global else 0)  # [B, A, T|F, M, h]
+                x = block(x, agent_mask, H if i == self.last_global else 0, masks)  # [B, A, T|F, M, h]
             else:
                 x = block(x, agent_mask)  # [B, A, T|F, M, h]
 
