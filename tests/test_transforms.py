@@ -19,16 +19,7 @@ from hstorch.data.transforms import (
     wrap_angle,
 )
 from hstorch.data.windows import Scene
-
-EARS, EYES = (7, 8), (2, 5)  # BlazePose indices
-
-
-def head_yaw_from_keypoints(kp: np.ndarray) -> np.ndarray:
-    """The paper's definition: from between the ears to between the eyes, in the ground plane."""
-    ears = kp[..., list(EARS), :2].mean(-2)
-    eyes = kp[..., list(EYES), :2].mean(-2)
-    d = eyes - ears
-    return np.arctan2(d[..., 1], d[..., 0])
+from hstorch.pose import EARS, EYES, head_yaw_from_keypoints
 
 
 def make_scene(seed: int = 0, A: int = 4, T: int = 20, H: int = 8) -> Scene:

@@ -78,15 +78,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table")
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt} s, score={spec.score}"
-    elif args.dataset == "jrdb":
+    elif args.dataset in ("jrdb", "crowd"):
+        from .data import crowd
         from .data import jrdb_protocol as jp
 
         if not args.data_root:
-            raise SystemExit("hst eval --dataset jrdb: pass --data-root, the folder `hst data convert --format jrdb` "
-                             "wrote")
-        ds = WindowDataset(jp.load_split(args.data_root, args.split), jp.PROTOCOL,
+            made_by = "hst data convert --format jrdb" if args.dataset == "jrdb" else "hst data synth"
+            raise SystemExit(f"hst eval --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
+        load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
+        ds = WindowDataset(load(args.data_root, args.split), jp.PROTOCOL,
                            transform=jp.eval_transform(args.keypoint_subset))
-        name = "jrdb-keypoint-subset" if args.keypoint_subset else "jrdb"
+        name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name)
         scenes = (name,)
         protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot"
@@ -116,7 +118,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
         meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
                 "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
-                [1.0, 2.0, 3.0, 4.0] if args.dataset == "jrdb" else None}
+                [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
@@ -142,7 +144,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from .models.hst import load_config
     from .models.hst.config import from_dict
-    from .train.data import eth_ucy_datasets, jrdb_datasets, table_datasets
+    from .train.data import crowd_datasets, eth_ucy_datasets, jrdb_datasets, table_datasets
     from .train.trainer import TrainConfig, train, train_config_from_dict
 
     if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
@@ -176,7 +178,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if Path(args.config).is_file():
             file_train = json.loads(Path(args.config).read_text()).pop("train", {})
         model_cfg = load_config(args.config, ablation=args.ablation, **model_overrides)
-        if args.dataset == "jrdb":
+        if args.dataset in ("jrdb", "crowd"):
             file_train.setdefault("max_agents", 8)  # the authors' JRDB cap
         cfg = train_config_from_dict({**file_train, **train_overrides})
     if args.dataset == "eth_ucy":
@@ -188,6 +190,11 @@ def cmd_train(args: argparse.Namespace) -> int:
                              "jrdb` wrote")
         train_set, val_set = jrdb_datasets(args.data_root, model_cfg, cfg)
         where = f"jrdb ({args.data_root})"
+    elif args.dataset == "crowd":
+        if not args.data_root:
+            raise SystemExit("hst train --dataset crowd: pass --data-root, the folder `hst data synth` wrote")
+        train_set, val_set = crowd_datasets(args.data_root, model_cfg, cfg)
+        where = f"the synthetic crowd ({args.data_root})"
     else:
         train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt)
         where = f"{len(args.train_files)} recording(s)"
@@ -273,6 +280,89 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_synth(args: argparse.Namespace) -> int:
+    from .data.crowd import SPLITS, CrowdConfig, write_benchmark
+
+    splits = dict(SPLITS)
+    for name, n in (("train", args.train), ("val", args.val), ("test", args.test)):
+        if n is not None:
+            splits[name] = n
+    cfg = CrowdConfig(duration_s=args.minutes * 60.0)
+    written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
+    for split, files in written.items():
+        print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}")
+    print(f"train on it with `hst train --config jrdb --dataset crowd --data-root {args.out} --out RUN`")
+    return 0
+
+
+def _named_models(pairs: list[str]) -> dict[str, object]:
+    from .eval.studies import load_forecaster
+
+    out = {}
+    for pair in pairs:
+        name, _, spec = pair.rpartition("=")
+        out[name or spec] = load_forecaster(spec)
+    return out
+
+
+def _study_data(args: argparse.Namespace) -> tuple[list, WindowSpec, object]:
+    from .data import crowd
+    from .data import jrdb_protocol as jp
+
+    if not args.data_root:
+        raise SystemExit(f"hst study: --dataset {args.dataset} needs --data-root")
+    load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
+    return load(args.data_root, args.split), jp.PROTOCOL, jp.eval_transform(args.keypoint_subset)
+
+
+def cmd_study_history(args: argparse.Namespace) -> int:
+    from .eval.studies import history_study, study_table, write_history_study
+
+    models = _named_models(args.model)
+    recs, spec, base = _study_data(args)
+    results = history_study(models, recs, spec, base, horizons_s=(1.0, 2.0, 3.0, 4.0), batch_size=args.batch_size)
+    paths = write_history_study(results, args.out, dt=float(recs[0].dt), meta={
+        "dataset": args.dataset, "split": args.split, "data_root": str(args.data_root), "models": args.model})
+    print(study_table(results))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def cmd_study_modes(args: argparse.Namespace) -> int:
+    import torch
+
+    from .data.transforms import Compose, ObservedSteps
+    from .eval.studies import plot_modes
+
+    models = _named_models(args.model)
+    recs, spec, base = _study_data(args)
+    ts = Compose([base, *([ObservedSteps(args.observed)] if args.observed else [])])
+    ds = WindowDataset(recs, spec, transform=ts)
+    with torch.no_grad():
+        path = plot_modes(models, ds, args.out, index=args.window,
+                          title=f"{args.dataset}/{args.split}" + (f", {args.observed} observed step(s)"
+                                                                   if args.observed else ""))
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_pose(args: argparse.Namespace) -> int:
+    from .pose.extract import PoseUnavailableError
+
+    try:
+        from .pose.tracks import add_keypoints
+
+        rec = add_keypoints(args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence,
+                            dt=args.dt)
+    except PoseUnavailableError as e:
+        raise SystemExit(f"hst pose: {e}") from None
+    out = rec.to_parquet(args.out)
+    info = rec.meta["pose"]
+    print(f"{args.tracks}: keypoints for {info['found']} of {info['estimated']} crops "
+          f"({rec.num_rows} rows) -> {out}")
+    return 0
+
+
 def cmd_download(args: argparse.Namespace) -> int:
     try:
         dest = eth_ucy.download(args.to, base_url=args.base_url)
@@ -334,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default="constant-velocity", choices=list_models())
     e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
-    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb"])
+    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"])
     e.add_argument("--keypoint-subset", action="store_true",
                    help="--dataset jrdb: score only agents with > 5 keypoint frames that moved > 0.5 m")
     e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
@@ -355,7 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train an HST model")
     t.add_argument("--config", default="eth_ucy", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file")
     t.add_argument("--ablation", help="scene_transformer, no_fsa or no_interaction")
-    t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb"],
+    t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"],
                    help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
     t.add_argument("--scene", help="the held-out ETH/UCY scene")
     t.add_argument("--data-root")
@@ -410,11 +500,47 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
     c.set_defaults(func=cmd_convert)
 
+    sy = data.add_parser("synth", help="write the synthetic crowd benchmark with pose cues")
+    sy.add_argument("--out", required=True, help="output folder: train/, val/, test/ recordings")
+    sy.add_argument("--seed", type=int, default=0)
+    sy.add_argument("--minutes", type=float, default=3.0, help="length of each recording (default 3)")
+    sy.add_argument("--train", type=int, help="training recordings (default 10)")
+    sy.add_argument("--val", type=int, help="validation recordings (default 3)")
+    sy.add_argument("--test", type=int, help="test recordings (default 3)")
+    sy.set_defaults(func=cmd_synth)
+
     dl = data.add_parser("download", help="fetch a public benchmark")
     dl.add_argument("dataset", choices=["eth_ucy"])
     dl.add_argument("--to", required=True, help="destination folder")
     dl.add_argument("--base-url", default=eth_ucy.SOURCE_URL, help=argparse.SUPPRESS)
     dl.set_defaults(func=cmd_download)
+    po = sub.add_parser("pose", help="add 3-D keypoints and head yaw to a track table from images (pose extra)")
+    po.add_argument("--images", required=True, help="folder the table's 'image' column is relative to")
+    po.add_argument("--tracks", required=True, help="track table (.csv/.parquet) with image and box columns")
+    po.add_argument("--out", required=True, help="the canonical recording to write (.parquet)")
+    po.add_argument("--camera", help="JSON with intrinsics and camera_to_world (3 x 3 each)")
+    po.add_argument("--min-confidence", type=float, default=0.5, help="below this a pose becomes NaN")
+    po.add_argument("--dt", type=float, help="seconds per step (default: inferred)")
+    po.set_defaults(func=cmd_pose)
+
+    st = sub.add_parser("study", help="the paper's studies: error vs observed history, predicted modes").add_subparsers(
+        dest="study_command", required=True)
+    for name, fn, helptext in (("history", cmd_study_history,
+                                "error against the number of observed steps (Figure 7) and the feature table"),
+                               ("modes", cmd_study_modes, "plot the predicted modes of one window")):
+        q = st.add_parser(name, help=helptext)
+        q.add_argument("--model", action="append", required=True, metavar="NAME=MODEL",
+                       help="a named model: a run folder, pretrained:NAME or a baseline (repeat)")
+        q.add_argument("--dataset", default="crowd", choices=["crowd", "jrdb"])
+        q.add_argument("--data-root", help="the folder `hst data synth` or `hst data convert --format jrdb` wrote")
+        q.add_argument("--split", default="test", choices=["train", "val", "test"])
+        q.add_argument("--keypoint-subset", action="store_true", help="score the authors' keypoint subset only")
+        q.add_argument("--batch-size", type=int, default=64)
+        q.set_defaults(func=fn)
+    st.choices["history"].add_argument("--out", required=True, help="folder for history.{png,json,md}")
+    st.choices["modes"].add_argument("--out", required=True, help="the PNG to write")
+    st.choices["modes"].add_argument("--window", type=int, help="window index (default: the most agents)")
+    st.choices["modes"].add_argument("--observed", type=int, help="show only this many observed steps")
     return p
 
 

@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..pose.skeleton import head_yaw_from_keypoints
 from . import jrdb
 from .jrdb_prep import match_detections, phase_streams, within_distance
 from .schema import KEYPOINT_COLUMNS, DataFormatError, Recording
 
 RAW_HZ = 15.0
-EARS, EYES = (7, 8), (2, 5)  # BlazePose indices
 
 
 def layout(root: Path, scene: str, split: str, tracker: str = "ss3d_mot") -> dict[str, Path]:
@@ -45,14 +45,6 @@ def train_scenes(root: Path) -> list[str]:
 def test_scenes(root: Path) -> list[str]:
     folder = root / "test_dataset/images/image_0"
     return sorted(d.name for d in folder.iterdir() if d.is_dir()) if folder.is_dir() else []
-
-
-def head_yaw_from_keypoints(kp: np.ndarray) -> np.ndarray:
-    """[N, 33, 3] -> [N] yaw of the vector from between the ears to between the eyes (NaN if any missing)."""
-    ears = kp[:, list(EARS)].mean(1)
-    eyes = kp[:, list(EYES)].mean(1)
-    d = eyes - ears
-    return np.arctan2(d[:, 1], d[:, 0])
 
 
 def _check_contiguous(frames: np.ndarray, path: Path) -> None:

@@ -137,6 +137,24 @@ class RandomHistoryTruncation:
         return truncate_history(scene, int(rng.integers(0, hi + 1)))
 
 
+class ObservedSteps:
+    """Evaluation at exactly ``k`` observed steps: hide every feature before the last ``k`` history steps
+    and score only the agents whose position is observed at all of those ``k`` steps (the paper's
+    Figure 7: people who have just come into view)."""
+
+    def __init__(self, k: int) -> None:
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        self.k = k
+
+    def __call__(self, scene: Scene, rng: np.random.Generator | None = None) -> Scene:
+        if self.k > scene.num_hist:
+            raise ValueError(f"k={self.k} exceeds the {scene.num_hist} history steps")
+        out = truncate_history(scene, scene.num_hist - self.k)
+        full = np.isfinite(out.positions[:, scene.num_hist - self.k:scene.num_hist]).all((-1, -2))  # [A]
+        return replace(out, score_mask=out.score_mask & full)
+
+
 class FocusAgents:
     """The paper's agent cap: a random scored focus agent plus its ``max_agents - 1`` closest agents.
 

@@ -106,6 +106,9 @@ class WindowIndex:
             ok = (k >= 0) & (k < n_steps)
             self._robot = np.full((n_steps, 2), np.nan, np.float32)
             self._robot[k[ok]] = np.stack([np.asarray(robot["x"]), np.asarray(robot["y"])], -1)[ok]
+        points = rec.meta.get("scene_points") if isinstance(rec.meta, dict) else None
+        self._points = None if not points else np.stack(  # [P, 2] static scene points (walls)
+            [np.asarray(points["x"], np.float32), np.asarray(points["y"], np.float32)], -1)
 
         H, T = spec.num_hist, spec.num_steps
         starts = np.arange(0, max(n_steps - T + 1, 0), spec.stride)  # first step of each window
@@ -151,6 +154,7 @@ class WindowIndex:
             keypoints=None if self._kp is None else self._kp[rows],
             head_yaw=None if self._yaw is None else self._yaw[rows],
             robot=None if self._robot is None else self._robot[s:s + self.spec.num_steps].copy(),
+            scene_points=None if self._points is None else self._points.copy(),
             recording=self.rec.name,
             timestamp=self._t0 + (s + self.spec.num_hist - 1) * float(self.rec.dt),
         )

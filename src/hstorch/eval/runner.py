@@ -43,6 +43,8 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     scored = 0
     for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
         batch: SceneBatch
+        if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
+            continue
         pred = model.forecast(batch)
         if pred.means.shape[2] != batch.num_future:
             raise ValueError(f"model predicted {pred.means.shape[2]} steps, expected {batch.num_future}")

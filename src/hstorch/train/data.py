@@ -48,6 +48,23 @@ def jrdb_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> t
     return train_set, val_set
 
 
+def crowd_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> tuple[WindowDataset, WindowDataset]:
+    """The synthetic crowd (``hst data synth``), with the JRDB protocol: train (augmented, the 7 m rule) and val."""
+    from ..data import crowd
+    from ..data import jrdb_protocol as jp
+    from ..data.transforms import Compose, NearRobot
+
+    p = jp.PROTOCOL
+    if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
+        raise ValueError(f"the crowd benchmark needs num_hist={p.num_hist} and num_future={p.num_future} "
+                         f"(the jrdb preset); the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
+    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    train_set = WindowDataset(crowd.load_split(root, "train"), p,
+                              transform=Compose([NearRobot(jp.NEAR_ROBOT_M), aug]), seed=cfg.seed)
+    val_set = WindowDataset(crowd.load_split(root, "val"), p, transform=jp.eval_transform())
+    return train_set, val_set
+
+
 def table_datasets(train_files: list[str | Path], val_files: list[str | Path], model_cfg: HSTConfig,
                    cfg: TrainConfig, dt: float | None = None) -> tuple[WindowDataset, WindowDataset | None]:
     """Your own recordings (any supported format): partial futures scored, the train set augmented."""

@@ -267,6 +267,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         loader = DataLoader(train_set, batch_sampler=sampler, collate_fn=collate_scenes, num_workers=cfg.num_workers,
                             generator=torch.Generator().manual_seed(cfg.seed + epoch))
         for batch in loader:
+            if not batch.score_mask.any() and dist_info.world == 1:  # nothing to learn from (all filtered out)
+                continue
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):

@@ -1,0 +1,131 @@
+"""The paper's studies as functions: error against observed history (Figure 7), feature parity (Table III),
+and predicted modes of a scene (Figures 5 and 6).
+
+Every study takes named forecasters (an HST checkpoint, a shipped model or a baseline), so the same
+command runs on the synthetic crowd (``--dataset crowd``) and on converted JRDB (``--dataset jrdb``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ..data.dataset import WindowDataset, collate_scenes  # noqa: E402
+from ..data.schema import Recording  # noqa: E402
+from ..data.transforms import Compose, ObservedSteps, Transform  # noqa: E402
+from ..data.windows import WindowSpec  # noqa: E402
+from ..models.registry import Forecaster  # noqa: E402
+from .runner import evaluate  # noqa: E402
+
+STUDY_KEYS = ("min_ade", "min_fde", "ml_ade", "nll")
+
+
+def load_forecaster(spec: str) -> Forecaster:
+    """A registered baseline (``constant-velocity``), a shipped model (``pretrained:eth_ucy-zara1``) or an
+    HST run folder / checkpoint."""
+    from .. import create_model, list_models
+    from ..models.hst.pretrained import load_pretrained
+    from ..train.checkpoint import load_model
+
+    if spec in list_models() and spec != "hst":
+        return create_model(spec)
+    if spec.startswith("pretrained:"):
+        return load_pretrained(spec.split(":", 1)[1])
+    return load_model(spec)
+
+
+def history_study(models: dict[str, Forecaster], recordings: Sequence[Recording], spec: WindowSpec,
+                  base_transform: Transform | None = None, steps: Sequence[int] | None = None,
+                  horizons_s: Sequence[float] = (), batch_size: int = 64, progress: bool = True
+                  ) -> dict[str, dict[str, dict[str, float]]]:
+    """``{model: {"k": metrics}}`` for exactly k = 1..H observed steps, plus ``"all"`` (every scored agent
+    with the history it has)."""
+    steps = list(steps or range(1, spec.num_hist + 1))
+    out: dict[str, dict[str, dict[str, float]]] = {name: {} for name in models}
+    for k in [None, *steps]:
+        ts = [t for t in (base_transform, None if k is None else ObservedSteps(k)) if t is not None]
+        ds = WindowDataset(list(recordings), spec, transform=Compose(ts) if ts else None)
+        for name, model in models.items():
+            key = "all" if k is None else str(k)
+            out[name][key] = evaluate(model, ds, horizons_s, batch_size=batch_size, progress=progress,
+                                      desc=f"{name} k={key}")
+    return out
+
+
+def plot_history_study(results: dict[str, dict[str, dict[str, float]]], path: str | Path, dt: float,
+                       title: str = "") -> Path:
+    """minADE and minFDE against the number of observed steps, one line per model (Figure 7)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, key, label in zip(axes, ("min_ade", "min_fde"), ("minADE [m]", "minFDE [m]"), strict=True):
+        for name, per_k in results.items():
+            ks = sorted(int(k) for k in per_k if k != "all")
+            ys = [per_k[str(k)][key] for k in ks]
+            ax.plot(ks, ys, "o-", label=name)
+        ax.set_xlabel(f"observed steps (x {dt:.2f} s)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.set_xticks(ks)
+    axes[0].legend()
+    fig.suptitle(title or "error against the number of observed history steps")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def study_table(results: dict[str, dict[str, dict[str, float]]], keys: Sequence[str] = STUDY_KEYS) -> str:
+    """A Markdown table: each model with every agent ("all") and at exactly 1 observed step (Table III)."""
+    cols = [f"{k} ({w})" for w in ("all", "1 step") for k in keys]
+    lines = ["| model | agents (all / 1 step) | " + " | ".join(cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for name, per_k in results.items():
+        row = [f"{per_k['all']['num_agents_scored']} / {per_k.get('1', {}).get('num_agents_scored', '-')}"]
+        for w in ("all", "1"):
+            for k in keys:
+                v = per_k.get(w, {}).get(k)
+                row.append(f"{v:.3f}" if isinstance(v, float) and math.isfinite(v) else "-")
+        lines.append(f"| {name} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def write_history_study(results: dict, out: str | Path, dt: float, meta: dict | None = None) -> dict[str, Path]:
+    """history.json, history.png and history.md under ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "history.json", "png": out / "history.png", "md": out / "history.md"}
+    paths["json"].write_text(json.dumps({**(meta or {}), "results": results}, indent=2) + "\n")
+    plot_history_study(results, paths["png"], dt)
+    paths["md"].write_text(study_table(results) + "\n")
+    return paths
+
+
+def pick_window(dataset: WindowDataset, max_windows: int = 400) -> int:
+    """A window worth plotting: the most scored agents among the first ``max_windows`` windows."""
+    best, best_n = 0, -1
+    for i in range(min(len(dataset), max_windows)):
+        n = int(dataset[i].score_mask.sum())
+        if n > best_n:
+            best, best_n = i, n
+    return best
+
+
+def plot_modes(models: dict[str, Forecaster], dataset: WindowDataset, path: str | Path, index: int | None = None,
+               title: str = "") -> Path:
+    """Predicted modes and their 1-sigma ellipses of one window, one panel per model (Figures 5 and 6)."""
+    from ..viz import plot_predictions
+
+    i = pick_window(dataset) if index is None else index
+    if not 0 <= i < len(dataset):
+        raise ValueError(f"window {i} is out of range: the dataset has {len(dataset)} windows")
+    batch = collate_scenes([dataset[i]])
+    preds = {name: m.forecast(batch) for name, m in models.items()}
+    return plot_predictions(batch, preds, path, title=title or f"window {i}")

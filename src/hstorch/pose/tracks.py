@@ -1,0 +1,119 @@
+"""``hst pose``: add 3-D keypoints and head yaw to a track table from camera images.
+
+The input is a canonical track table (CSV or Parquet, see :mod:`hstorch.data.schema`) with extra columns
+that say where each row's person is in the images:
+
+=============================  ===============================================================
+``image``                      the image file, relative to ``--images`` (empty: no image, no pose)
+``box_u0 box_v0 box_u1 box_v1``  optional; the person's box in pixels (default: the whole image)
+=============================  ===============================================================
+
+An optional camera JSON holds ``intrinsics`` (3 x 3) and ``camera_to_world`` (3 x 3, the rotation of the
+optical frame into the world), see :mod:`hstorch.pose.extract`. The output is the canonical recording with
+the 99 keypoint columns and ``head_yaw`` filled where the pose estimator succeeded.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt
+from .extract import PoseEstimator
+
+BOX_COLUMNS = ("box_u0", "box_v0", "box_u1", "box_v1")
+
+
+def read_camera(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(intrinsics, camera_to_world)`` from a camera JSON (either may be absent)."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataFormatError(f"not valid JSON: {e}", path=path, line=e.lineno) from e
+    out = []
+    for key in ("intrinsics", "camera_to_world"):
+        if key not in d:
+            out.append(None)
+            continue
+        m = np.asarray(d[key], np.float64)
+        if m.shape != (3, 3) or not np.isfinite(m).all():
+            raise DataFormatError(f"must be a finite 3 x 3 matrix, got shape {m.shape}", path=path, column=key)
+        out.append(m)
+    return out[0], out[1]
+
+
+def _read_table(path: Path) -> pd.DataFrame:
+    if path.suffix.lower() == ".parquet":
+        return pd.read_parquet(path)
+    if path.suffix.lower() == ".csv":
+        return pd.read_csv(path, dtype={"image": "string"}, keep_default_na=True)
+    raise DataFormatError("expected a .csv or .parquet track table", path=path)
+
+
+def _load_crop(path: Path, box: np.ndarray | None, where: tuple[Path, int]) -> np.ndarray | None:
+    from PIL import Image
+
+    if not path.is_file():
+        raise DataFormatError(f"image {path} not found", path=where[0], line=where[1], column="image")
+    img = np.asarray(Image.open(path).convert("RGB"))
+    if box is None:
+        return img
+    u0, v0, u1, v1 = (int(round(b)) for b in box)
+    u0, v0 = max(u0, 0), max(v0, 0)
+    u1, v1 = min(u1, img.shape[1]), min(v1, img.shape[0])
+    if u1 - u0 < 8 or v1 - v0 < 8:
+        return None  # too small (or outside the image) to hold a person
+    return img[v0:v1, u0:u1]
+
+
+def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | None = None,
+                  min_confidence: float = 0.5, dt: float | None = None, progress: bool = True) -> Recording:
+    """The track table with keypoints and head yaw estimated from each row's image crop."""
+    tracks, images = Path(tracks), Path(images)
+    df = _read_table(tracks)
+    if "image" not in df.columns:
+        raise DataFormatError("the track table needs an 'image' column (file names relative to --images)",
+                              path=tracks, column="image")
+    has_box = [c for c in BOX_COLUMNS if c in df.columns]
+    if has_box and len(has_box) != 4:
+        raise DataFormatError(f"give all four box columns {list(BOX_COLUMNS)} or none", path=tracks,
+                              column=sorted(set(BOX_COLUMNS) - set(has_box))[0])
+    intrinsics, to_world = read_camera(camera) if camera else (None, None)
+    line0 = 2 if tracks.suffix.lower() == ".csv" else 1  # file line of row 0 (CSV: after the header)
+    crops, boxes, rows = [], [], []
+    for i, (name, box) in enumerate(zip(df["image"].tolist(), df[list(BOX_COLUMNS)].to_numpy(np.float64)
+                                        if has_box else [None] * len(df), strict=True)):
+        if name is None or (isinstance(name, float) and np.isnan(name)) or name is pd.NA or str(name) == "":
+            continue
+        if box is not None and not np.isfinite(box).all():
+            raise DataFormatError("box values must be finite numbers", path=tracks, line=line0 + i,
+                                  column="box_u0")
+        crop = _load_crop(images / str(name), box, (tracks, line0 + i))
+        if crop is None:
+            continue
+        crops.append(crop)
+        boxes.append(box)
+        rows.append(i)
+    kp = np.full((len(df), 33, 3), np.nan, np.float32)
+    if crops:
+        with PoseEstimator(min_confidence=min_confidence) as est:
+            use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
+            res = est.estimate(crops, boxes=boxes if use_rays else None, intrinsics=intrinsics if use_rays else None,
+                               camera_to_world=to_world, progress=progress)
+        kp[rows] = res.keypoints
+    from .skeleton import head_yaw_from_keypoints
+
+    out = df[[c for c in df.columns if c in ALL_COLUMNS and c not in KEYPOINT_COLUMNS]].copy()
+    out["head_yaw"] = head_yaw_from_keypoints(kp).astype(np.float64)
+    out = pd.concat([out.reset_index(drop=True),
+                     pd.DataFrame(kp.reshape(len(df), -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
+    if dt is None:
+        dt = infer_dt(out["timestamp"].to_numpy()) if "timestamp" in out.columns else None
+    return Recording(out, dt=dt, name=tracks.stem, source=str(tracks),
+                     meta={"pose": {"images": str(images), "camera": str(camera) if camera else None,
+                                    "min_confidence": min_confidence, "estimated": len(crops),
+                                    "found": int(np.isfinite(kp[:, 0, 0]).sum())}})

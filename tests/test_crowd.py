@@ -1,0 +1,198 @@
+"""The synthetic crowd with pose cues, the walking skeleton, and the studies built on them."""
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch import create_model
+from hstorch.cli import main
+from hstorch.data import crowd
+from hstorch.data import jrdb_protocol as jp
+from hstorch.data.dataset import WindowDataset
+from hstorch.data.schema import Recording
+from hstorch.data.transforms import ObservedSteps, wrap_angle
+from hstorch.eval.studies import history_study, plot_history_study, study_table
+from hstorch.pose import head_yaw_from_keypoints, walking_skeleton
+from hstorch.pose.skeleton import HIPS, SHOULDERS
+
+SHORT = crowd.CrowdConfig(duration_s=60.0)
+
+
+@pytest.fixture(scope="module")
+def rec() -> Recording:
+    return crowd.make_crowd_recording(3, SHORT)
+
+
+@pytest.fixture(scope="module")
+def truth(rec: Recording) -> pd.DataFrame:
+    return pd.DataFrame(rec.meta["truth"])
+
+
+# --- skeleton ---------------------------------------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.floats(-1.2, 1.2), st.floats(0, 2 * math.pi), st.floats(0, 2.0),
+       st.floats(1.5, 2.0), st.floats(-math.pi, math.pi))
+def test_skeleton_is_plausible_and_turns_with_the_body(body, head_rel, phase, speed, height, turn):
+    kp = walking_skeleton(body, body + head_rel, phase, speed, height)
+    assert kp.shape == (33, 3) and np.isfinite(kp).all()
+    np.testing.assert_allclose(kp[list(HIPS)].mean(0), 0, atol=1e-9)  # hip-centred
+    shoulders = np.linalg.norm(kp[SHOULDERS[0]] - kp[SHOULDERS[1]])
+    assert 0.3 * height / 1.75 < shoulders < 0.45 * height / 1.75
+    assert kp[0, 2] > 0.5 * height / 1.75  # the nose is well above the hips
+    assert kp[27:33, 2].max() < -0.7 * height / 1.75  # the feet are well below them
+    # head yaw read back from the keypoints is the head yaw put in (within 3 degrees: the upper body leans)
+    assert math.cos(head_yaw_from_keypoints(kp) - (body + head_rel)) > math.cos(math.radians(3))
+    # turning the body about z turns every keypoint about the hip centre
+    c, s = math.cos(turn), math.sin(turn)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    np.testing.assert_allclose(walking_skeleton(body + turn, body + head_rel + turn, phase, speed, height),
+                               kp @ R.T, atol=1e-9)
+
+
+def test_skeleton_gait_and_lean_follow_speed():
+    phases = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    slow = walking_skeleton(0.0, 0.0, phases, 0.3)
+    fast = walking_skeleton(0.0, 0.0, phases, 1.5)
+    step = lambda kp: np.ptp(kp[:, 27, 0] - kp[:, 28, 0])  # noqa: E731  ankle separation along x
+    assert step(fast) > 2 * step(slow)
+    assert fast[:, 0, 0].mean() > slow[:, 0, 0].mean() + 0.02  # the head leans forward with speed
+    standing = walking_skeleton(0.0, 0.0, phases, 0.0)
+    np.testing.assert_allclose(standing, standing[:1].repeat(32, 0), atol=1e-12)  # no swing standing still
+
+
+# --- the generator ------------------------------------------------------------------------------------------
+def test_deterministic_by_seed(rec):
+    again = crowd.make_crowd_recording(3, SHORT)
+    pd.testing.assert_frame_equal(rec.tracks, again.tracks)
+    other = crowd.make_crowd_recording(4, SHORT)
+    assert not rec.tracks[["x", "y"]].head(50).equals(other.tracks[["x", "y"]].head(50))
+
+
+def test_canonical_and_round_trips(rec, tmp_path):
+    assert rec.dt == pytest.approx(1 / 3) and rec.has_keypoints and rec.has_head_yaw
+    rec.steps()  # every row on the grid
+    assert not rec.tracks.duplicated(["frame", "agent_id"]).any()
+    back = Recording.from_parquet(rec.to_parquet(tmp_path / "c.parquet"))
+    pd.testing.assert_frame_equal(back.tracks, rec.tracks)
+    assert back.meta["robot"] == rec.meta["robot"] and back.meta["scene_points"] == rec.meta["scene_points"]
+
+
+def test_observations_match_the_truth_with_the_stated_noise(rec, truth):
+    seen = truth[truth.visible]
+    m = rec.tracks.merge(seen, on=["frame", "agent_id"], suffixes=("", "_true"))
+    assert len(m) == len(rec.tracks) == len(seen)  # exactly the visible people are observed
+    err = np.concatenate([m.x - m.x_true, m.y - m.y_true])
+    assert 0.02 < err.std() < 0.04 and abs(err.mean()) < 0.005
+    # head yaw from the (noisy) keypoints agrees with the true head yaw, closely for people nearby
+    robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])
+    near = (np.hypot(m.x - robot[0], m.y - robot[1]) < 4) & m.head_yaw.notna()
+    assert near.sum() > 50
+    assert np.median(np.abs(wrap_angle((m.head_yaw - m.head_yaw_true)[near].to_numpy()))) < 0.25
+
+
+def test_keypoints_drop_out_with_distance(rec):
+    t = rec.tracks
+    robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])
+    d = np.hypot(t.x - robot[0], t.y - robot[1])
+    has = np.isfinite(t.kp00_x.to_numpy())
+    assert has[d < 3].mean() > has[d > 7].mean() + 0.2
+    assert 0.35 < has[d < 7].mean() < 0.75  # about half within 7 m, as in the authors' data
+    assert np.array_equal(np.isfinite(t.head_yaw.to_numpy()), has)  # head yaw comes from the keypoints
+    kp = rec.keypoints()[has]
+    assert np.abs(kp[:, list(HIPS)].mean(1)).max() < 0.2  # body-centred
+
+
+def test_nobody_walks_through_a_wall(truth):
+    t = truth.sort_values(["agent_id", "frame"])
+    same = (t.agent_id.to_numpy()[1:] == t.agent_id.to_numpy()[:-1])
+    xy = t[["x", "y"]].to_numpy()
+    crossed = crowd.segments_intersect(xy[:-1][same], xy[1:][same])
+    assert not crossed.any()
+
+
+def test_people_appear_close_to_the_robot_and_stop(rec, truth):
+    robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])
+    first = rec.tracks.sort_values("frame").groupby("agent_id").first()
+    d0 = np.hypot(first.x - robot[0], first.y - robot[1])
+    assert (d0 < 5).sum() >= 2  # round a blind corner, already close
+    assert 0.05 < truth.standing.mean() < 0.5
+
+
+def test_the_head_turns_before_the_body(truth):
+    """Where the head points away from the body, the body turns that way in the next second."""
+    t = truth.sort_values(["agent_id", "frame"]).reset_index(drop=True)
+    ahead = t.groupby("agent_id").body_yaw.shift(-3)  # 1 s later
+    lead = wrap_angle((t.head_yaw - t.body_yaw).to_numpy())
+    turn = wrap_angle((ahead - t.body_yaw).to_numpy())
+    ok = np.isfinite(turn) & (np.abs(lead) > 0.2) & ~t.standing.to_numpy()
+    assert ok.sum() > 30
+    assert np.mean(np.sign(lead[ok]) == np.sign(turn[ok])) > 0.8
+
+
+def test_windows_carry_the_walls_and_the_robot(rec):
+    ds = WindowDataset([rec], jp.PROTOCOL)
+    s = ds[len(ds) // 2]
+    assert s.scene_points is not None and s.scene_points.shape[1] == 2 and len(s.scene_points) > 100
+    assert s.robot.shape == (19, 2) and np.isfinite(s.robot).all()
+
+
+def test_write_benchmark_and_load_split(tmp_path):
+    written = crowd.write_benchmark(tmp_path, seed=1, cfg=crowd.CrowdConfig(duration_s=20.0),
+                                    splits={"train": 2, "val": 1, "test": 1}, progress=False)
+    assert [len(written[s]) for s in ("train", "val", "test")] == [2, 1, 1]
+    recs = crowd.load_split(tmp_path, "train")
+    assert len(recs) == 2 and recs[0].meta["seed"] != recs[1].meta["seed"]
+    with pytest.raises(FileNotFoundError, match="hst data synth"):
+        crowd.load_split(tmp_path / "nothing", "val")
+
+
+# --- studies ------------------------------------------------------------------------------------------------
+def test_observed_steps_leaves_exactly_k(rec):
+    ds = WindowDataset([rec], jp.PROTOCOL)
+    for k in (1, 3, 7):
+        s = ObservedSteps(k)(ds[40])
+        H = s.num_hist
+        assert not np.isfinite(s.positions[:, :H - k]).any()
+        assert not np.isfinite(s.keypoints[:, :H - k]).any() and not np.isfinite(s.head_yaw[:, :H - k]).any()
+        scored = s.score_mask
+        assert np.isfinite(s.positions[scored, H - k:H]).all()
+    with pytest.raises(ValueError):
+        ObservedSteps(0)
+
+
+def test_history_study_and_its_outputs(rec, tmp_path):
+    models = {"cv": create_model("constant-velocity"), "cv-sampled": create_model("constant-velocity-sampled")}
+    res = history_study(models, [rec], jp.PROTOCOL, jp.eval_transform(), steps=[1, 2, 7], progress=False)
+    assert set(res) == {"cv", "cv-sampled"} and set(res["cv"]) == {"all", "1", "2", "7"}
+    # one observed step gives constant velocity nothing to extrapolate: it can only stand still
+    assert res["cv"]["1"]["min_ade"] > res["cv"]["2"]["min_ade"]
+    assert res["cv"]["1"]["num_agents_scored"] >= res["cv"]["7"]["num_agents_scored"]
+    png = plot_history_study(res, tmp_path / "h.png", dt=1 / 3)
+    assert png.stat().st_size > 10_000
+    table = study_table(res)
+    assert "| cv |" in table and "min_ade (1 step)" in table
+
+
+def test_synth_train_study_cli(tmp_path, capsys):
+    data = tmp_path / "crowd"
+    assert main(["data", "synth", "--out", str(data), "--seed", "2", "--minutes", "0.5", "--train", "1",
+                 "--val", "1", "--test", "1"]) == 0
+    run = tmp_path / "run"
+    assert main(["train", "--config", "jrdb", "--dataset", "crowd", "--data-root", str(data), "--out", str(run),
+                 "--max-steps", "2", "--batch-size", "4", "--set", "hidden=32", "--set", "ff=32",
+                 "--set", "val_max_windows=20"]) == 0
+    out = tmp_path / "study"
+    assert main(["study", "history", "--data-root", str(data), "--model", f"hst={run}",
+                 "--model", "cv=constant-velocity", "--out", str(out)]) == 0
+    saved = json.loads((out / "history.json").read_text())
+    assert set(saved["results"]) == {"hst", "cv"} and (out / "history.png").is_file()
+    assert main(["study", "modes", "--data-root", str(data), "--model", f"hst={run}", "--observed", "1",
+                 "--out", str(tmp_path / "modes.png")]) == 0
+    assert (tmp_path / "modes.png").stat().st_size > 10_000
+    assert main(["eval", "--dataset", "crowd", "--data-root", str(data), "--checkpoint", str(run)]) == 0
+    assert "crowd" in capsys.readouterr().out

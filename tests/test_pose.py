@@ -1,0 +1,108 @@
+"""3-D keypoints from a real photo with the bundled BlazePose model (the ``pose`` extra).
+
+The extra lives in its own environment (mediapipe 0.10.21 pins numpy<2); CI runs this file there with
+HSTORCH_REQUIRE_POSE=1, which turns the skip into a failure so that it never passes by skipping.
+"""
+
+import json
+import math
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from hstorch.pose.extract import LEVEL_CAMERA_TO_WORLD, PoseEstimator, ray_rotation
+
+try:
+    import mediapipe  # noqa: F401
+    from skimage import data as skdata
+except ImportError as e:
+    if os.environ.get("HSTORCH_REQUIRE_POSE") == "1":
+        raise RuntimeError(f"HSTORCH_REQUIRE_POSE=1 but the pose extra is missing: {e}") from e
+    pytest.skip(f"the pose extra is not installed here ({e}); `bash scripts/test-pose.sh` runs these tests",
+                allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def astronaut() -> np.ndarray:
+    return skdata.astronaut()  # a real photo of a person that ships inside scikit-image
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    with PoseEstimator() as est:
+        yield est
+
+
+def test_astronaut_landmarks_are_plausible(astronaut, estimator):
+    res = estimator.estimate([astronaut])
+    kp = res.keypoints[0]
+    assert kp.shape == (33, 3) and np.isfinite(kp).all() and res.confidence[0] >= 0.5
+    shoulders = np.linalg.norm(kp[11] - kp[12])
+    assert 0.25 < shoulders < 0.55  # metres
+    np.testing.assert_allclose(kp[[23, 24]].mean(0), 0, atol=0.05)  # hip-centred
+    assert kp[0, 2] - kp[[23, 24], 2].mean() > 0.3  # the head is above the hips (world z up)
+    assert kp[[11, 12], 2].mean() > kp[[23, 24], 2].mean() + 0.2  # and so are the shoulders
+    # she faces the camera, which looks along world +x: her head points back along -x
+    assert math.cos(float(res.head_yaw[0]) - math.pi) > math.cos(math.radians(45))
+
+
+def test_nothing_found_is_nan(estimator):
+    res = estimator.estimate([np.zeros((96, 96, 3), np.uint8), np.full((64, 80, 3), 255, np.uint8)])
+    assert np.isnan(res.keypoints).all() and (res.confidence == 0).all() and np.isnan(res.head_yaw).all()
+
+
+def test_low_confidence_becomes_nan(astronaut):
+    with PoseEstimator(min_confidence=0.99) as strict:
+        assert np.isnan(strict.estimate([astronaut]).keypoints).all()
+
+
+def test_batched_over_a_sequence_and_frames(astronaut, estimator):
+    crops = [astronaut, astronaut[:, ::-1].copy(), astronaut]
+    res = estimator.estimate(crops)
+    np.testing.assert_allclose(res.keypoints[0], res.keypoints[2], atol=1e-6)  # deterministic per crop
+    # a camera turned 90 degrees to the left (looking along world +y) turns the skeleton with it
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = estimator.estimate([astronaut], camera_to_world=turn @ LEVEL_CAMERA_TO_WORLD)
+    np.testing.assert_allclose(turned.keypoints[0], res.keypoints[0] @ turn.T, atol=1e-5)
+    # a centred box leaves the ray unchanged; an off-centre one turns it
+    K = np.array([[500.0, 0, 256], [0, 500.0, 256], [0, 0, 1]])
+    np.testing.assert_allclose(ray_rotation((0, 0, 512, 512), K), np.eye(3), atol=1e-12)
+    R = ray_rotation((400, 0, 512, 512), K)
+    d = R @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(d / d[2], [(456 - 256) / 500, 0, 1], atol=1e-9)
+    with pytest.raises(ValueError, match="RGB uint8"):
+        estimator.estimate([astronaut.astype(np.float32)])
+
+
+def test_hst_pose_adds_keypoints_to_a_track_table(astronaut, tmp_path, capsys):
+    from PIL import Image
+
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+
+    images = tmp_path / "images"
+    images.mkdir()
+    Image.fromarray(astronaut).save(images / "000000.png")
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(images / "000001.png")
+    pd.DataFrame({"timestamp": [0.0, 0.4, 0.8], "frame": [0, 1, 2], "agent_id": [7, 7, 7],
+                  "x": [1.0, 1.5, 2.0], "y": [0.0, 0.0, 0.0], "image": ["000000.png", "000001.png", ""],
+                  "box_u0": [0, 0, 0], "box_v0": [0, 0, 0], "box_u1": [512, 64, 64], "box_v1": [512, 64, 64]}
+                 ).to_csv(tmp_path / "tracks.csv", index=False)
+    (tmp_path / "camera.json").write_text(json.dumps({"intrinsics": [[500, 0, 256], [0, 500, 256], [0, 0, 1]]}))
+    out = tmp_path / "with_pose.parquet"
+    assert main(["pose", "--images", str(images), "--tracks", str(tmp_path / "tracks.csv"), "--out", str(out),
+                 "--camera", str(tmp_path / "camera.json")]) == 0
+    rec = Recording.from_parquet(out)
+    kp = rec.keypoints()
+    assert np.isfinite(kp[0]).all() and np.isnan(kp[1:]).all()
+    assert np.isfinite(rec.tracks.head_yaw[0]) and rec.tracks.head_yaw[1:].isna().all()
+    np.testing.assert_allclose(rec.tracks[["x", "y"]].to_numpy(), [[1, 0], [1.5, 0], [2, 0]])
+    # a missing image is named with its line in the table
+    pd.DataFrame({"timestamp": [0.0], "frame": [0], "agent_id": [1], "x": [0.0], "y": [0.0],
+                  "image": ["nope.png"]}).to_csv(tmp_path / "bad.csv", index=False)
+    assert main(["pose", "--images", str(images), "--tracks", str(tmp_path / "bad.csv"),
+                 "--out", str(tmp_path / "x.parquet")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.csv, line 2, column 'image'" in err and "nope.png" in err
