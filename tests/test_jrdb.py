@@ -330,3 +330,9 @@ def test_jrdb_end_to_end_convert_train_eval(tmp_path, capsys):
                  "--keypoint-subset", "--output-json", str(out)]) == 0
     sub = json.loads(out.read_text())
     assert 0 < sub["num_agents_scored"] < res["num_agents_scored"]
+    # the Figure 7 study runs on JRDB too
+    study = tmp_path / "study"
+    assert main(["study", "history", "--dataset", "jrdb", "--data-root", str(conv), "--model", f"hst={run}",
+                 "--model", "cv=constant-velocity", "--out", str(study)]) == 0
+    per_k = json.loads((study / "history.json").read_text())["results"]["hst"]
+    assert set(per_k) == {"all", *map(str, range(1, 8))} and per_k["1"]["num_agents_scored"] > 0

@@ -320,9 +320,11 @@ def cmd_study_history(args: argparse.Namespace) -> int:
 
     models = _named_models(args.model)
     recs, spec, base = _study_data(args)
-    results = history_study(models, recs, spec, base, horizons_s=(1.0, 2.0, 3.0, 4.0), batch_size=args.batch_size)
+    results = history_study(models, recs, spec, base, horizons_s=(1.0, 2.0, 3.0, 4.0), batch_size=args.batch_size,
+                            every=args.every)
     paths = write_history_study(results, args.out, dt=float(recs[0].dt), meta={
-        "dataset": args.dataset, "split": args.split, "data_root": str(args.data_root), "models": args.model})
+        "dataset": args.dataset, "split": args.split, "data_root": str(args.data_root), "models": args.model,
+        "every": args.every})
     print(study_table(results))
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
@@ -538,6 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--batch-size", type=int, default=64)
         q.set_defaults(func=fn)
     st.choices["history"].add_argument("--out", required=True, help="folder for history.{png,json,md}")
+    st.choices["history"].add_argument("--every", type=int, default=1, help="evaluate every n-th window only")
     st.choices["modes"].add_argument("--out", required=True, help="the PNG to write")
     st.choices["modes"].add_argument("--window", type=int, help="window index (default: the most agents)")
     st.choices["modes"].add_argument("--observed", type=int, help="show only this many observed steps")

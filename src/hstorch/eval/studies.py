@@ -43,15 +43,19 @@ def load_forecaster(spec: str) -> Forecaster:
 
 def history_study(models: dict[str, Forecaster], recordings: Sequence[Recording], spec: WindowSpec,
                   base_transform: Transform | None = None, steps: Sequence[int] | None = None,
-                  horizons_s: Sequence[float] = (), batch_size: int = 64, progress: bool = True
+                  horizons_s: Sequence[float] = (), batch_size: int = 64, every: int = 1, progress: bool = True
                   ) -> dict[str, dict[str, dict[str, float]]]:
     """``{model: {"k": metrics}}`` for exactly k = 1..H observed steps, plus ``"all"`` (every scored agent
-    with the history it has)."""
+    with the history it has). ``every``: evaluate every n-th window only (a fixed, data-blind thinning)."""
+    from torch.utils.data import Subset
+
     steps = list(steps or range(1, spec.num_hist + 1))
     out: dict[str, dict[str, dict[str, float]]] = {name: {} for name in models}
     for k in [None, *steps]:
         ts = [t for t in (base_transform, None if k is None else ObservedSteps(k)) if t is not None]
         ds = WindowDataset(list(recordings), spec, transform=Compose(ts) if ts else None)
+        if every > 1:
+            ds = Subset(ds, list(range(0, len(ds), every)))
         for name, model in models.items():
             key = "all" if k is None else str(k)
             out[name][key] = evaluate(model, ds, horizons_s, batch_size=batch_size, progress=progress,
