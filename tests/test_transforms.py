@@ -127,3 +127,24 @@ def test_compose_is_reproducible_by_seed():
     np.testing.assert_array_equal(a.positions, b.positions)
     assert a.num_agents == 3
     assert isinstance(Compose([RandomTranslation(1.0)])(s, np.random.default_rng(0)), Scene)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.5, 2.0), st.integers(0, 1000))
+def test_scale_stretches_positions_and_speeds_only(factor, seed):
+    from hstorch.data.transforms import RandomScale, scale
+
+    s = make_scene(seed)
+    pivot = np.array([3.0, -1.0], np.float32)
+    r = scale(s, factor, pivot)
+    np.testing.assert_allclose(r.positions, (s.positions - pivot) * factor + pivot, rtol=1e-5, atol=1e-4)
+    v, rv = np.diff(s.positions, axis=1), np.diff(r.positions, axis=1)
+    np.testing.assert_allclose(np.linalg.norm(rv, axis=-1), factor * np.linalg.norm(v, axis=-1), rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(r.keypoints, s.keypoints)
+    np.testing.assert_array_equal(r.head_yaw, s.head_yaw)
+    out = RandomScale(1.2, 1.2)(s, np.random.default_rng(0))
+    last = last_observed(s.positions, s.num_hist)
+    np.testing.assert_allclose(np.nanmean(last_observed(out.positions, s.num_hist), 0), np.nanmean(last, 0),
+                               atol=1e-4)  # about the scene's own centre
+    with pytest.raises(ValueError):
+        RandomScale(0.0, 1.0)

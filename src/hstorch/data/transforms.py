@@ -71,6 +71,19 @@ def translate(scene: Scene, shift: np.ndarray) -> Scene:
     return replace(scene, positions=(scene.positions + shift).astype(np.float32), scene_points=pts, robot=robot)
 
 
+def scale(scene: Scene, factor: float, pivot: np.ndarray | None = None) -> Scene:
+    """Stretch positions, the robot and scene points about ``pivot`` by ``factor`` (so speeds scale by it too);
+    keypoints (postures) and head yaw are unchanged."""
+    p0 = np.zeros(2, np.float32) if pivot is None else np.asarray(pivot, np.float32)
+    f = np.float32(factor)
+
+    def about(x: np.ndarray | None) -> np.ndarray | None:
+        return None if x is None else ((x - p0) * f + p0).astype(np.float32)
+
+    return replace(scene, positions=about(scene.positions), scene_points=about(scene.scene_points),
+                   robot=about(scene.robot))
+
+
 def truncate_history(scene: Scene, drop: int) -> Scene:
     """Hide the first ``drop`` history steps of every agent and feature (set them to NaN)."""
     if not 0 <= drop < scene.num_hist:
@@ -122,6 +135,18 @@ class RandomTranslation:
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
         return translate(scene, rng.uniform(-self.max_shift, self.max_shift, size=2))
+
+
+class RandomScale:
+    """Stretch the scene about its pivot by U(lo, hi): faster or slower walkers, wider or tighter crowds."""
+
+    def __init__(self, lo: float, hi: float) -> None:
+        if not 0 < lo <= hi:
+            raise ValueError(f"need 0 < lo <= hi, got {lo}, {hi}")
+        self.lo, self.hi = lo, hi
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        return scale(scene, float(rng.uniform(self.lo, self.hi)), scene_pivot(scene))
 
 
 class RandomHistoryTruncation:
@@ -193,11 +218,14 @@ class Compose:
 
 
 def training_transforms(max_agents: int | None = None, rotation: bool = True, translation: float = 10.0,
-                        truncation: bool = True) -> Compose:
-    """The authors' training augmentation: focus agents, rotation, translation, history truncation."""
+                        truncation: bool = True, scale_range: Sequence[float] | None = None) -> Compose:
+    """The authors' training augmentation: focus agents, rotation, translation, history truncation; and
+    optionally (ours) a random stretch by U(*scale_range)."""
     ts: list[Transform] = []
     if max_agents:
         ts.append(FocusAgents(max_agents))
+    if scale_range:
+        ts.append(RandomScale(*scale_range))
     if rotation:
         ts.append(RandomRotation())
     if translation:

@@ -7,10 +7,15 @@ from pathlib import Path
 from ..data import eth_ucy
 from ..data.dataset import WindowDataset
 from ..data.readers import read_recording
-from ..data.transforms import training_transforms
+from ..data.transforms import Transform, training_transforms
 from ..data.windows import WindowSpec
 from ..models.hst import HSTConfig
 from .trainer import TrainConfig
+
+
+def augmentation(cfg: TrainConfig) -> Transform:
+    """The training transforms a :class:`TrainConfig` asks for."""
+    return training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation, cfg.scale_range)
 
 
 def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: TrainConfig
@@ -25,7 +30,7 @@ def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: Tr
         raise ValueError(f"ETH/UCY needs num_hist={p.num_hist} and num_future={p.num_future}; the model config "
                          f"has {model_cfg.num_hist} and {model_cfg.num_future}")
     spec = WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future")
-    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    aug = augmentation(cfg)
     train_set = WindowDataset(eth_ucy.load_split(root, scene, "train"), spec, transform=aug, seed=cfg.seed)
     val_set = WindowDataset(eth_ucy.load_split(root, scene, "val"), p)
     return train_set, val_set
@@ -41,7 +46,7 @@ def jrdb_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> t
     if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
         raise ValueError(f"JRDB needs num_hist={p.num_hist} and num_future={p.num_future} (the jrdb preset); "
                          f"the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
-    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    aug = augmentation(cfg)
     train_set = WindowDataset(jp.load_split(root, "train"), p,
                               transform=Compose([NearRobot(jp.NEAR_ROBOT_M), aug]), seed=cfg.seed)
     val_set = WindowDataset(jp.load_split(root, "val"), p, transform=jp.eval_transform())
@@ -58,7 +63,7 @@ def crowd_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> 
     if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
         raise ValueError(f"the crowd benchmark needs num_hist={p.num_hist} and num_future={p.num_future} "
                          f"(the jrdb preset); the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
-    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    aug = augmentation(cfg)
     train_set = WindowDataset(crowd.load_split(root, "train"), p,
                               transform=Compose([NearRobot(jp.NEAR_ROBOT_M), aug]), seed=cfg.seed)
     val_set = WindowDataset(crowd.load_split(root, "val"), p, transform=jp.eval_transform())
@@ -71,7 +76,7 @@ def table_datasets(train_files: list[str | Path], val_files: list[str | Path], m
     if not train_files:
         raise ValueError("--train-files names no file")
     spec = WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future")
-    aug = training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation)
+    aug = augmentation(cfg)
     train_set = WindowDataset([read_recording(f, dt=dt) for f in train_files], spec, transform=aug, seed=cfg.seed)
     val_set = WindowDataset([read_recording(f, dt=dt) for f in val_files], spec) if val_files else None
     return train_set, val_set

@@ -56,6 +56,8 @@ class TrainConfig:
     rotation: bool = True
     translation: float = 10.0
     truncation: bool = True
+    scale_range: tuple[float, float] | None = None
+    """Stretch each training window about its centre by U(lo, hi) (positions and so speeds); None: off."""
     bf16: bool = False
     """bf16 autocast for the forward pass (CPU or GPU); the loss is always float32."""
     seed: int = 0
@@ -76,6 +78,9 @@ class TrainConfig:
             raise ValueError("batch_size and max_steps must be >= 1 and lr > 0")
         if self.mode_selection not in ("agent", "scene"):
             raise ValueError(f"mode_selection must be 'agent' or 'scene', got {self.mode_selection!r}")
+        sr = self.scale_range
+        if sr is not None and (len(sr) != 2 or not 0 < sr[0] <= sr[1]):
+            raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")
 
 
 def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:

@@ -1,0 +1,66 @@
+"""Put a recording on another time grid: ``resample(rec, dt)``.
+
+Positions are interpolated linearly within each track, across gaps of at most ``max_gap`` seconds (a
+longer gap stays a gap). Head yaw is interpolated along the shorter arc; keypoints are taken from the
+nearest original row within half of the old step (they are postures, not to be blended). The new grid
+starts at the recording's first timestamp.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from .schema import KEYPOINT_COLUMNS, Recording
+
+
+def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recording:
+    """``rec`` on the grid ``t0 + k * dt``; ``max_gap`` defaults to twice the old step."""
+    if rec.dt is None:
+        raise ValueError(f"{rec.name}: dt is unknown; the source grid is needed to resample")
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    old = float(rec.dt)
+    max_gap = 2 * old if max_gap is None else max_gap
+    t_all = rec.tracks["timestamp"].to_numpy(np.float64)
+    t0 = float(t_all.min()) if len(t_all) else 0.0
+    has_yaw, has_kp = rec.has_head_yaw, rec.has_keypoints
+    out = []
+    for agent, g in rec.tracks.groupby("agent_id", sort=False):
+        g = g[np.isfinite(g["x"].to_numpy()) & np.isfinite(g["y"].to_numpy())].sort_values("timestamp")
+        if g.empty:
+            continue
+        t = g["timestamp"].to_numpy(np.float64)
+        k0, k1 = int(np.ceil((t[0] - t0) / dt - 1e-9)), int(np.floor((t[-1] - t0) / dt + 1e-9))
+        if k1 < k0:
+            continue
+        tn = t0 + np.arange(k0, k1 + 1) * dt
+        j = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, len(t) - 1)  # the row at or before
+        j2 = np.minimum(j + 1, len(t) - 1)
+        span = t[j2] - t[j]
+        exact = np.abs(tn - t[j]) < 1e-9 * max(dt, 1.0)
+        ok = exact | ((span > 0) & (span <= max_gap + 1e-9))
+        w = np.where(span > 0, (tn - t[j]) / np.where(span > 0, span, 1.0), 0.0)
+        w = np.where(exact, 0.0, w)
+        cols = {"timestamp": tn, "frame": np.arange(k0, k1 + 1, dtype=np.int64), "agent_id": agent}
+        for c in ("x", "y", *(("z",) if "z" in g.columns else ())):
+            v = g[c].to_numpy(np.float64)
+            cols[c] = np.where(ok, v[j] + w * (v[j2] - v[j]), np.nan)
+        if has_yaw:
+            a = g["head_yaw"].to_numpy(np.float64)
+            d = (a[j2] - a[j] + np.pi) % (2 * np.pi) - np.pi
+            cols["head_yaw"] = np.where(ok, (a[j] + w * d + np.pi) % (2 * np.pi) - np.pi, np.nan)
+        frame = pd.DataFrame(cols)[ok]
+        if has_kp:
+            near = np.where(np.abs(tn - t[j]) <= np.abs(t[j2] - tn), j, j2)
+            close = np.abs(t[near] - tn) <= old / 2 + 1e-9
+            kp = g[list(KEYPOINT_COLUMNS)].to_numpy(np.float32)[near]
+            kp[~close] = np.nan
+            frame = pd.concat([frame.reset_index(drop=True),
+                               pd.DataFrame(kp[ok], columns=list(KEYPOINT_COLUMNS))], axis=1)
+        out.append(frame)
+    columns = [c for c in rec.tracks.columns]
+    table = (pd.concat(out, ignore_index=True) if out else rec.tracks.iloc[:0].copy())[columns]
+    table = table.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
+    meta = {**rec.meta, "resampled_from_dt": old}
+    return Recording(table, dt=dt, name=rec.name, source=rec.source, meta=meta)
