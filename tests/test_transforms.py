@@ -148,3 +148,15 @@ def test_scale_stretches_positions_and_speeds_only(factor, seed):
                                atol=1e-4)  # about the scene's own centre
     with pytest.raises(ValueError):
         RandomScale(0.0, 1.0)
+
+
+def test_history_truncation_one_step_share():
+    s = make_scene(1)
+    rng = np.random.default_rng(0)
+    kept = [int(np.isfinite(RandomHistoryTruncation(p_one=0.5)(s, rng).positions[1, :s.num_hist, 0]).sum())
+            for _ in range(400)]
+    share_one = np.mean(np.array(kept) == 1)
+    assert 0.5 < share_one < 0.65  # 0.5 forced plus 1/8 of the rest (the uniform draw can keep one step too)
+    assert max(kept) == s.num_hist  # the uniform part still keeps full histories
+    with pytest.raises(ValueError):
+        RandomHistoryTruncation(p_one=1.5)

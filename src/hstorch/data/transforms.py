@@ -150,16 +150,22 @@ class RandomScale:
 
 
 class RandomHistoryTruncation:
-    """Hide the first k history steps, k ~ U{0, ..., H - min_keep}."""
+    """Hide the first k history steps, k ~ U{0, ..., H - min_keep}; with probability ``p_one`` (ours, 0 for the
+    authors) keep only the current step instead: more practice for people who have just come into view."""
 
-    def __init__(self, min_keep: int = 1) -> None:
+    def __init__(self, min_keep: int = 1, p_one: float = 0.0) -> None:
         if min_keep < 1:
             raise ValueError("min_keep must be >= 1")
-        self.min_keep = min_keep
+        if not 0.0 <= p_one <= 1.0:
+            raise ValueError(f"p_one must be in [0, 1], got {p_one}")
+        self.min_keep, self.p_one = min_keep, p_one
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
         hi = max(scene.num_hist - self.min_keep, 0)
-        return truncate_history(scene, int(rng.integers(0, hi + 1)))
+        drop = int(rng.integers(0, hi + 1))
+        if self.p_one and rng.random() < self.p_one:
+            drop = scene.num_hist - 1
+        return truncate_history(scene, drop)
 
 
 class ObservedSteps:
@@ -218,7 +224,8 @@ class Compose:
 
 
 def training_transforms(max_agents: int | None = None, rotation: bool = True, translation: float = 10.0,
-                        truncation: bool = True, scale_range: Sequence[float] | None = None) -> Compose:
+                        truncation: bool = True, scale_range: Sequence[float] | None = None,
+                        one_step_share: float = 0.0) -> Compose:
     """The authors' training augmentation: focus agents, rotation, translation, history truncation; and
     optionally (ours) a random stretch by U(*scale_range)."""
     ts: list[Transform] = []
@@ -231,5 +238,5 @@ def training_transforms(max_agents: int | None = None, rotation: bool = True, tr
     if translation:
         ts.append(RandomTranslation(translation))
     if truncation:
-        ts.append(RandomHistoryTruncation())
+        ts.append(RandomHistoryTruncation(p_one=one_step_share))
     return Compose(ts)

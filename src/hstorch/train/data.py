@@ -15,7 +15,8 @@ from .trainer import TrainConfig
 
 def augmentation(cfg: TrainConfig) -> Transform:
     """The training transforms a :class:`TrainConfig` asks for."""
-    return training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation, cfg.scale_range)
+    return training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation, cfg.scale_range,
+                               cfg.one_step_share)
 
 
 def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: TrainConfig

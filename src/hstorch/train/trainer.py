@@ -56,6 +56,8 @@ class TrainConfig:
     rotation: bool = True
     translation: float = 10.0
     truncation: bool = True
+    one_step_share: float = 0.0
+    """With truncation: the share of training windows cut to the current step only (ours; 0 = the authors')."""
     scale_range: tuple[float, float] | None = None
     """Stretch each training window about its centre by U(lo, hi) (positions and so speeds); None: off."""
     bf16: bool = False
