@@ -59,10 +59,15 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
         ax.set_ylabel("y [m]")
         ax.grid(alpha=0.3)
     fig.suptitle(title or "history (solid), ground truth (dashed black), predictions (thin; thick = most likely)")
+    return save_figure(fig, path)
+
+
+def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Lay out, write (making the folder) and close a figure."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 

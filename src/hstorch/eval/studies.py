@@ -22,6 +22,7 @@ from ..data.schema import Recording  # noqa: E402
 from ..data.transforms import Compose, ObservedSteps, Transform  # noqa: E402
 from ..data.windows import WindowSpec  # noqa: E402
 from ..models.registry import Forecaster  # noqa: E402
+from ..viz import save_figure  # noqa: E402
 from .runner import evaluate  # noqa: E402
 
 STUDY_KEYS = ("min_ade", "min_fde", "ml_ade", "nll")
@@ -78,12 +79,7 @@ def plot_history_study(results: dict[str, dict[str, dict[str, float]]], path: st
         ax.set_xticks(ks)
     axes[0].legend()
     fig.suptitle(title or "error against the number of observed history steps")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def study_table(results: dict[str, dict[str, dict[str, float]]], keys: Sequence[str] = STUDY_KEYS) -> str:

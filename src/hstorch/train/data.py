@@ -37,38 +37,35 @@ def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: Tr
     return train_set, val_set
 
 
-def jrdb_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> tuple[WindowDataset, WindowDataset]:
-    """Converted JRDB (``hst data convert --format jrdb``): the train scenes with the 7 m rule and the
-    authors' augmentation (at most ``max_agents`` agents, 8 in their config), and the validation scenes."""
+def _near_robot_datasets(train_recs: list, val_recs: list, what: str, model_cfg: HSTConfig, cfg: TrainConfig
+                         ) -> tuple[WindowDataset, WindowDataset]:
+    """The JRDB protocol on training and validation recordings: the 7 m rule, the augmentation on train."""
     from ..data import jrdb_protocol as jp
     from ..data.transforms import Compose, NearRobot
 
     p = jp.PROTOCOL
     if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
-        raise ValueError(f"JRDB needs num_hist={p.num_hist} and num_future={p.num_future} (the jrdb preset); "
+        raise ValueError(f"{what} needs num_hist={p.num_hist} and num_future={p.num_future} (the jrdb preset); "
                          f"the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
-    aug = augmentation(cfg)
-    train_set = WindowDataset(jp.load_split(root, "train"), p,
-                              transform=Compose([NearRobot(jp.NEAR_ROBOT_M), aug]), seed=cfg.seed)
-    val_set = WindowDataset(jp.load_split(root, "val"), p, transform=jp.eval_transform())
-    return train_set, val_set
+    train_set = WindowDataset(train_recs, p, transform=Compose([NearRobot(jp.NEAR_ROBOT_M), augmentation(cfg)]),
+                              seed=cfg.seed)
+    return train_set, WindowDataset(val_recs, p, transform=jp.eval_transform())
+
+
+def jrdb_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> tuple[WindowDataset, WindowDataset]:
+    """Converted JRDB (``hst data convert --format jrdb``): the train scenes with the 7 m rule and the
+    authors' augmentation (at most ``max_agents`` agents, 8 in their config), and the validation scenes."""
+    from ..data import jrdb_protocol as jp
+
+    return _near_robot_datasets(jp.load_split(root, "train"), jp.load_split(root, "val"), "JRDB", model_cfg, cfg)
 
 
 def crowd_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> tuple[WindowDataset, WindowDataset]:
     """The synthetic crowd (``hst data synth``), with the JRDB protocol: train (augmented, the 7 m rule) and val."""
     from ..data import crowd
-    from ..data import jrdb_protocol as jp
-    from ..data.transforms import Compose, NearRobot
 
-    p = jp.PROTOCOL
-    if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
-        raise ValueError(f"the crowd benchmark needs num_hist={p.num_hist} and num_future={p.num_future} "
-                         f"(the jrdb preset); the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
-    aug = augmentation(cfg)
-    train_set = WindowDataset(crowd.load_split(root, "train"), p,
-                              transform=Compose([NearRobot(jp.NEAR_ROBOT_M), aug]), seed=cfg.seed)
-    val_set = WindowDataset(crowd.load_split(root, "val"), p, transform=jp.eval_transform())
-    return train_set, val_set
+    return _near_robot_datasets(crowd.load_split(root, "train"), crowd.load_split(root, "val"),
+                                "the crowd benchmark", model_cfg, cfg)
 
 
 def table_datasets(train_files: list[str | Path], val_files: list[str | Path], model_cfg: HSTConfig,
