@@ -42,6 +42,7 @@ import pandas as pd
 
 from ..pose.skeleton import head_yaw_from_keypoints, walking_skeleton
 from .schema import KEYPOINT_COLUMNS, Recording
+from .transforms import wrap_angle
 
 Segment = tuple[tuple[float, float], tuple[float, float]]
 
@@ -221,10 +222,6 @@ def wall_points(spacing: float = 0.25) -> np.ndarray:
     return np.unique(np.round(np.concatenate(out), 6), axis=0).astype(np.float32)
 
 
-def _wrap(a: np.ndarray | float) -> np.ndarray | float:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 # --- simulation -----------------------------------------------------------------------------------------
 class CrowdSimulator:
     """One recording's worth of people; :meth:`run` returns a :class:`~hstorch.data.schema.Recording`."""
@@ -332,7 +329,7 @@ class CrowdSimulator:
             p.pos, p.vel = pos[i], vel[i]
             if spd[i] > 0.15:  # the body follows the walking direction with a lag
                 want = math.atan2(vel[i, 1], vel[i, 0])
-                p.body_yaw = float(_wrap(p.body_yaw + _wrap(want - p.body_yaw) * min(1.0, h / 0.3)))
+                p.body_yaw = float(wrap_angle(p.body_yaw + wrap_angle(want - p.body_yaw) * min(1.0, h / 0.3)))
                 stride = 0.7 + 0.45 * spd[i]  # metres per gait cycle (two steps)
                 p.phase = float((p.phase + 2 * np.pi * spd[i] * h / stride) % (2 * np.pi))
             if not (-1.0 <= p.pos[0] <= HALL_W + 1.0 and -1.0 <= p.pos[1] <= HALL_H + 1.0):
@@ -341,8 +338,8 @@ class CrowdSimulator:
     def _head_yaw(self, p: _Person) -> float:
         tgt = self._look_target(p) - p.pos
         want = math.atan2(tgt[1], tgt[0]) if np.linalg.norm(tgt) > 1e-6 else p.body_yaw
-        rel = float(np.clip(_wrap(want - p.body_yaw), -1.2, 1.2))  # the neck turns at most ~70 degrees
-        return float(_wrap(p.body_yaw + rel))
+        rel = float(np.clip(wrap_angle(want - p.body_yaw), -1.2, 1.2))  # the neck turns at most ~70 degrees
+        return float(wrap_angle(p.body_yaw + rel))
 
     def _visible(self, pos: np.ndarray) -> np.ndarray:
         """[N, 2] true positions -> [N] seen by the robot (range, walls, people in between)."""

@@ -23,8 +23,10 @@ import pandas as pd
 
 from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt
 from .extract import PoseEstimator
+from .skeleton import head_yaw_from_keypoints
 
 BOX_COLUMNS = ("box_u0", "box_v0", "box_u1", "box_v1")
+CHUNK = 256  # crops per pose batch
 
 
 def read_camera(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -54,12 +56,7 @@ def _read_table(path: Path) -> pd.DataFrame:
     raise DataFormatError("expected a .csv or .parquet track table", path=path)
 
 
-def _load_crop(path: Path, box: np.ndarray | None, where: tuple[Path, int]) -> np.ndarray | None:
-    from PIL import Image
-
-    if not path.is_file():
-        raise DataFormatError(f"image {path} not found", path=where[0], line=where[1], column="image")
-    img = np.asarray(Image.open(path).convert("RGB"))
+def _crop(img: np.ndarray, box: np.ndarray | None) -> np.ndarray | None:
     if box is None:
         return img
     u0, v0, u1, v1 = (int(round(b)) for b in box)
@@ -84,7 +81,7 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                               column=sorted(set(BOX_COLUMNS) - set(has_box))[0])
     intrinsics, to_world = read_camera(camera) if camera else (None, None)
     line0 = 2 if tracks.suffix.lower() == ".csv" else 1  # file line of row 0 (CSV: after the header)
-    crops, boxes, rows = [], [], []
+    jobs = []  # (row, image path, box): every row with an image, checked before any pose is run
     for i, (name, box) in enumerate(zip(df["image"].tolist(), df[list(BOX_COLUMNS)].to_numpy(np.float64)
                                         if has_box else [None] * len(df), strict=True)):
         if name is None or (isinstance(name, float) and np.isnan(name)) or name is pd.NA or str(name) == "":
@@ -92,21 +89,36 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
         if box is not None and not np.isfinite(box).all():
             raise DataFormatError("box values must be finite numbers", path=tracks, line=line0 + i,
                                   column="box_u0")
-        crop = _load_crop(images / str(name), box, (tracks, line0 + i))
-        if crop is None:
-            continue
-        crops.append(crop)
-        boxes.append(box)
-        rows.append(i)
+        if not (images / str(name)).is_file():
+            raise DataFormatError(f"image {images / str(name)} not found", path=tracks, line=line0 + i,
+                                  column="image")
+        jobs.append((i, images / str(name), box))
     kp = np.full((len(df), 33, 3), np.nan, np.float32)
-    if crops:
-        with PoseEstimator(min_confidence=min_confidence) as est:
-            use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
-            res = est.estimate(crops, boxes=boxes if use_rays else None, intrinsics=intrinsics if use_rays else None,
-                               camera_to_world=to_world, progress=progress)
-        kp[rows] = res.keypoints
-    from .skeleton import head_yaw_from_keypoints
+    estimated = 0
+    if jobs:
+        from PIL import Image
+        from tqdm import tqdm
 
+        use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
+        cached: tuple[Path | None, np.ndarray | None] = (None, None)  # rows of one frame share its image
+        with PoseEstimator(min_confidence=min_confidence) as est, \
+                tqdm(total=len(jobs), desc="pose", unit="crop", disable=not progress) as bar:
+            for c in range(0, len(jobs), CHUNK):  # a chunk at a time: a long log never sits in memory whole
+                rows, crops, boxes = [], [], []
+                for i, path, box in jobs[c:c + CHUNK]:
+                    if cached[0] != path:
+                        cached = (path, np.asarray(Image.open(path).convert("RGB")))
+                    crop = _crop(cached[1], box)
+                    if crop is not None:
+                        rows.append(i)
+                        crops.append(crop)
+                        boxes.append(box)
+                if crops:
+                    res = est.estimate(crops, boxes=boxes if use_rays else None,
+                                       intrinsics=intrinsics if use_rays else None, camera_to_world=to_world)
+                    kp[rows] = res.keypoints
+                    estimated += len(crops)
+                bar.update(len(jobs[c:c + CHUNK]))
     out = df[[c for c in df.columns if c in ALL_COLUMNS and c not in KEYPOINT_COLUMNS]].copy()
     out["head_yaw"] = head_yaw_from_keypoints(kp).astype(np.float64)
     out = pd.concat([out.reset_index(drop=True),
@@ -115,5 +127,5 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
         dt = infer_dt(out["timestamp"].to_numpy()) if "timestamp" in out.columns else None
     return Recording(out, dt=dt, name=tracks.stem, source=str(tracks),
                      meta={"pose": {"images": str(images), "camera": str(camera) if camera else None,
-                                    "min_confidence": min_confidence, "estimated": len(crops),
+                                    "min_confidence": min_confidence, "estimated": estimated,
                                     "found": int(np.isfinite(kp[:, 0, 0]).sum())}})
