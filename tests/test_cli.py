@@ -97,3 +97,16 @@ def test_export_torchscript_from_pretrained(tmp_path, capsys):
     assert means.shape == (1, 3, 12, 20, 2) and logits.shape == (1, 20)
     with pytest.raises(SystemExit, match="exactly one"):
         main(["export", "--out", str(out)])
+
+
+def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):
+    runs = {}
+    for s in ("1", "1.667"):
+        out = tmp_path / f"cv{s}.json"
+        assert main(["eval", "--model", "constant-velocity", "--scene", "hotel", "--split", "val",
+                     "--time-scale", s, "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
+        runs[s] = json.loads(out.read_text())
+    assert runs["1.667"]["time_scale"] == 1.667
+    # fewer steps, so fewer scored agents, and 12 steps now span 1.67x the time: constant velocity errs more
+    assert runs["1.667"]["num_agents_scored"] < runs["1"]["num_agents_scored"]
+    assert runs["1.667"]["min_ade"] > 1.3 * runs["1"]["min_ade"]

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hstorch.data.resample import resample
+from hstorch.data.resample import resample, stretch_time
 from hstorch.data.schema import Recording
 
 
@@ -46,3 +46,25 @@ def test_same_step_is_identity_and_yaw_takes_the_short_arc():
     assert math.cos(mid - math.pi) > 0.999
     with pytest.raises(ValueError):
         resample(Recording(rec.tracks, dt=None), 0.2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(12, 40), st.floats(-2, 2), st.sampled_from([4 / 3, 5 / 3, 2.0]))
+def test_stretch_moves_people_farther_per_step_under_the_same_label(n, vx, f):
+    t = np.arange(n) * 0.4 + 8.0
+    tracks = track(t, 1.0, vx)
+    tracks["frame"] = np.arange(n) + 20
+    robot = {"timestamp": t.tolist(), "x": (0.1 * t).tolist(), "y": [0.0] * n}
+    rec = Recording(tracks, dt=0.4, meta={"robot": robot})
+    out = stretch_time(rec, f)
+    assert out.dt == 0.4 and out.meta["time_stretch"] == f
+    g = out.tracks.sort_values("frame")
+    np.testing.assert_allclose(np.diff(g.timestamp), 0.4)  # labelled with the old step ...
+    np.testing.assert_allclose(np.diff(g.x), vx * 0.4 * f, atol=1e-9)  # ... covering f times as much time
+    assert len(g) == int(np.floor((n - 1) / f + 1e-9)) + 1
+    # the robot's clock is relabelled the same way: at label time t', it is where it was at real 8 + (t'-8) f
+    rt = np.asarray(out.meta["robot"]["timestamp"])
+    np.testing.assert_allclose(np.asarray(out.meta["robot"]["x"]), 0.1 * (8.0 + (rt - 8.0) * f), atol=1e-9)
+    assert stretch_time(rec, 1.0) is rec
+    with pytest.raises(ValueError, match="positive"):
+        stretch_time(rec, 0.0)

@@ -144,3 +144,19 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
         main(["train", "--scene", "eth", "--out", str(tmp_path / "y")])
     assert main(["train", "--scene", "eth", "--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "y")]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_time_scales_add_stretched_copies_and_val_is_stretched(eth_ucy_root):
+    from hstorch.models.hst import PRESETS
+    from hstorch.train.data import eth_ucy_datasets
+
+    model_cfg = PRESETS["eth_ucy"]
+    base_train, base_val = eth_ucy_datasets(eth_ucy_root, "eth", model_cfg, TrainConfig())
+    train, val = eth_ucy_datasets(eth_ucy_root, "eth", model_cfg,
+                                  TrainConfig(time_scales=(1.0, 5 / 3), val_time_scale=5 / 3))
+    # the originals plus copies with 60% as many steps (so fewer, but still many, windows)
+    assert len(base_train) + 0.4 * len(base_train) < len(train) < 2 * len(base_train)
+    assert 0.3 * len(base_val) < len(val) < 0.7 * len(base_val)
+    assert {ix.rec.meta.get("time_stretch") for ix in val.indices} == {5 / 3}
+    with pytest.raises(ValueError, match="time_scales"):
+        TrainConfig(time_scales=(1.0, -1.0))

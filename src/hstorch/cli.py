@@ -44,6 +44,7 @@ def _format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> 
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from .data.resample import stretch_time
     from .models.hst.pretrained import load_pretrained
 
     model = None
@@ -102,11 +103,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit("hst eval: one model is trained for one held-out scene; pass --scene "
                              "(or --pretrained eth_ucy for all five)")
         for scene in scenes:
-            ds = WindowDataset(eth_ucy.load_split(root, scene, args.split), eth_ucy.PROTOCOL)
+            recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
+            ds = WindowDataset(recs, eth_ucy.PROTOCOL)
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
                                       batch_size=args.batch_size, desc=f"{scene}/{args.split}")
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
-                    "dt=0.4 s")
+                    "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else ""))
     rows = dict(results)
     if len(scenes) > 1:
         rows["average"] = average_results(results)
@@ -117,7 +119,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.output_json:
         out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
         meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
-                "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
+                "time_scale": args.time_scale, "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
                 [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -432,6 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
     e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
+    e.add_argument("--time-scale", type=float, default=1.0,
+                   help="eth_ucy: resample the split to steps of S x 0.4 s, still labelled 0.4 s (biwi_eth is "
+                        "about 1.67); default 1")
     e.add_argument("--files", nargs="+", help="recordings to evaluate on (--dataset table)")
     e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     e.add_argument("--num-hist", type=int, default=8, help="observed steps for baselines (--dataset table)")

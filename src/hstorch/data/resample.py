@@ -64,3 +64,27 @@ def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recordi
     table = table.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
     meta = {**rec.meta, "resampled_from_dt": old}
     return Recording(table, dt=dt, name=rec.name, source=rec.source, meta=meta)
+
+
+def stretch_time(rec: Recording, factor: float) -> Recording:
+    """``rec`` resampled to steps of ``factor * dt`` of real time but still labelled ``dt``.
+
+    This is what the standard ``biwi_eth`` file is (factor about 1.67: steps of 0.67 s labelled 0.4 s).
+    Per step, people then move ``factor`` times as far and turn about ``factor`` times as much. Used to
+    build a validation set shaped like such a test file, and as training augmentation (``time_scales``).
+    """
+    if not factor > 0:
+        raise ValueError(f"time stretch factor must be positive, got {factor}")
+    if factor == 1.0:
+        return rec
+    out = resample(rec, float(rec.dt) * factor)
+    t_all = rec.tracks["timestamp"].to_numpy(np.float64)
+    t0 = float(t_all.min()) if len(t_all) else 0.0
+    tracks = out.tracks.copy()
+    tracks["timestamp"] = t0 + tracks["frame"].to_numpy(np.float64) * float(rec.dt)  # real t0 + k f dt
+    meta = {**out.meta, "time_stretch": factor}
+    robot = meta.get("robot")
+    if robot:  # the robot's clock is relabelled the same way
+        meta["robot"] = {**robot, "timestamp": (t0 + (np.asarray(robot["timestamp"], np.float64) - t0) / factor
+                                                ).tolist()}
+    return Recording(tracks, dt=rec.dt, name=f"{rec.name}@x{factor:g}", source=rec.source, meta=meta)

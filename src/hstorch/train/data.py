@@ -7,6 +7,8 @@ from pathlib import Path
 from ..data import eth_ucy
 from ..data.dataset import WindowDataset
 from ..data.readers import read_recording
+from ..data.resample import stretch_time
+from ..data.schema import Recording
 from ..data.transforms import Transform, training_transforms
 from ..data.windows import WindowSpec
 from ..models.hst import HSTConfig
@@ -17,6 +19,13 @@ def augmentation(cfg: TrainConfig) -> Transform:
     """The training transforms a :class:`TrainConfig` asks for."""
     return training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation, cfg.scale_range,
                                cfg.one_step_share)
+
+
+def stretched(recs: list[Recording], cfg: TrainConfig, split: str) -> list[Recording]:
+    """The recordings a split trains or validates on: ``time_scales`` copies for train, one
+    ``val_time_scale`` copy for val."""
+    scales = (cfg.time_scales or (1.0,)) if split == "train" else (cfg.val_time_scale,)
+    return [stretch_time(r, float(s)) for s in scales for r in recs]
 
 
 def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: TrainConfig
@@ -32,8 +41,9 @@ def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: Tr
                          f"has {model_cfg.num_hist} and {model_cfg.num_future}")
     spec = WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future")
     aug = augmentation(cfg)
-    train_set = WindowDataset(eth_ucy.load_split(root, scene, "train"), spec, transform=aug, seed=cfg.seed)
-    val_set = WindowDataset(eth_ucy.load_split(root, scene, "val"), p)
+    train_set = WindowDataset(stretched(eth_ucy.load_split(root, scene, "train"), cfg, "train"), spec,
+                              transform=aug, seed=cfg.seed)
+    val_set = WindowDataset(stretched(eth_ucy.load_split(root, scene, "val"), cfg, "val"), p)
     return train_set, val_set
 
 
@@ -47,9 +57,9 @@ def _near_robot_datasets(train_recs: list, val_recs: list, what: str, model_cfg:
     if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
         raise ValueError(f"{what} needs num_hist={p.num_hist} and num_future={p.num_future} (the jrdb preset); "
                          f"the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
-    train_set = WindowDataset(train_recs, p, transform=Compose([NearRobot(jp.NEAR_ROBOT_M), augmentation(cfg)]),
-                              seed=cfg.seed)
-    return train_set, WindowDataset(val_recs, p, transform=jp.eval_transform())
+    train_set = WindowDataset(stretched(train_recs, cfg, "train"), p,
+                              transform=Compose([NearRobot(jp.NEAR_ROBOT_M), augmentation(cfg)]), seed=cfg.seed)
+    return train_set, WindowDataset(stretched(val_recs, cfg, "val"), p, transform=jp.eval_transform())
 
 
 def jrdb_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> tuple[WindowDataset, WindowDataset]:
@@ -75,6 +85,8 @@ def table_datasets(train_files: list[str | Path], val_files: list[str | Path], m
         raise ValueError("--train-files names no file")
     spec = WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future")
     aug = augmentation(cfg)
-    train_set = WindowDataset([read_recording(f, dt=dt) for f in train_files], spec, transform=aug, seed=cfg.seed)
-    val_set = WindowDataset([read_recording(f, dt=dt) for f in val_files], spec) if val_files else None
+    train_set = WindowDataset(stretched([read_recording(f, dt=dt) for f in train_files], cfg, "train"), spec,
+                              transform=aug, seed=cfg.seed)
+    val_set = (WindowDataset(stretched([read_recording(f, dt=dt) for f in val_files], cfg, "val"), spec)
+               if val_files else None)
     return train_set, val_set

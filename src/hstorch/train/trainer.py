@@ -60,6 +60,11 @@ class TrainConfig:
     """With truncation: the share of training windows cut to the current step only (ours; 0 = the authors')."""
     scale_range: tuple[float, float] | None = None
     """Stretch each training window about its centre by U(lo, hi) (positions and so speeds); None: off."""
+    time_scales: tuple[float, ...] | None = None
+    """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
+    None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
+    val_time_scale: float = 1.0
+    """Validate on the validation recordings stretched the same way (for a test file like biwi_eth, 1.67)."""
     bf16: bool = False
     """bf16 autocast for the forward pass (CPU or GPU); the loss is always float32."""
     seed: int = 0
@@ -83,6 +88,10 @@ class TrainConfig:
         sr = self.scale_range
         if sr is not None and (len(sr) != 2 or not 0 < sr[0] <= sr[1]):
             raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")
+        if self.time_scales is not None and (not self.time_scales or min(self.time_scales) <= 0):
+            raise ValueError(f"time_scales must list positive factors, got {self.time_scales!r}")
+        if not self.val_time_scale > 0:
+            raise ValueError(f"val_time_scale must be positive, got {self.val_time_scale!r}")
 
 
 def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
