@@ -336,3 +336,41 @@ def test_jrdb_end_to_end_convert_train_eval(tmp_path, capsys):
                  "--model", "cv=constant-velocity", "--out", str(study)]) == 0
     per_k = json.loads((study / "history.json").read_text())["results"]["hst"]
     assert set(per_k) == {"all", *map(str, range(1, 8))} and per_k["1"]["num_agents_scored"] > 0
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_point_clouds_become_the_static_scene_in_the_odometry_frame(tmp_path, split):
+    pytest.importorskip("pypcd4", reason="the jrdb extra (pypcd4) reads point clouds")
+    from hstorch.data.jrdb_convert import convert_scene, write_fixture
+    from hstorch.data.synthetic import make_demo_recording
+
+    rec = make_demo_recording(num_agents=5, num_steps=60, size=24.0, seed=3)
+    truth = write_fixture(rec, tmp_path / "jrdb", pointclouds=True)
+    scene = "fixture-scene_0" if split == "train" else "fixture-test_0"
+    recs = convert_scene(tmp_path / "jrdb", scene, split, from_detections=False, pointclouds=True,
+                         pointcloud_every=15)
+    pts = recs[0].meta["scene_points"]
+    assert all(r.meta["scene_points"] is pts for r in recs)  # one static set for the five streams
+    got = np.stack([pts["x"], pts["y"], pts["z"]], -1)
+    # only the wall points at z = 0 remain: those at 1 m are above the band, those on people are removed
+    np.testing.assert_allclose(got[:, 2], 0.0, atol=1e-3)
+    walls = truth["walls"]
+    d = np.linalg.norm(got[:, None, :2] - walls[None], axis=-1).min(axis=1)
+    assert d.max() < 2e-3  # in the fixed frame of the first robot pose (= the recording's), mm rounding
+    robot = truth["robot_position"][truth["scan_frames"]]
+    seen = (np.linalg.norm(walls[:, None] - robot[None], axis=-1) <= 10.0).any(axis=1)
+    assert len(got) == int(seen.sum()) > 0 and seen.mean() < 1  # every wall point within 10 m, no farther one
+
+
+def test_point_cloud_reader_fails_clearly(tmp_path):
+    pytest.importorskip("pypcd4", reason="the jrdb extra (pypcd4) reads point clouds")
+    from hstorch.data.jrdb import read_pcd
+    from hstorch.data.jrdb_convert import convert_scene
+
+    bad = tmp_path / "000000.pcd"
+    bad.write_text("VERSION 0.7\nFIELDS x y\nnonsense\n")
+    with pytest.raises(DataFormatError, match="000000.pcd"):
+        read_pcd(bad)
+    _, root = fixture_tree(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no .pcd scans"):
+        convert_scene(root, "fixture-scene_0", "train", pointclouds=True)

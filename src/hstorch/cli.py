@@ -250,7 +250,8 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
                          "and no test_dataset/images/image_0/<scene>/ (see docs/jrdb.md for the layout)")
     for scene, split in tqdm(scenes, desc="jrdb", unit="scene"):
         for rec in convert_scene(root, scene, split, tracker=args.tracker, from_detections=not args.from_labels,
-                                 max_distance=args.max_distance):
+                                 max_distance=args.max_distance, pointclouds=args.pointclouds,
+                                 pointcloud_every=args.pointcloud_every):
             rec.to_parquet(out / split / f"{rec.name}.parquet")
     print(f"{root} -> {out}: {sum(s == 'train' for _, s in scenes)} train and {sum(s == 'test' for _, s in scenes)} "
           "test scenes, 5 phase streams each at 3 Hz")
@@ -504,6 +505,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--from-labels", action="store_true",
                    help="--format jrdb: train tracks from the hand labels, not from matched detections")
     c.add_argument("--max-distance", type=float, default=15.0, help="--format jrdb: metres from the robot")
+    c.add_argument("--pointclouds", action="store_true",
+                   help="--format jrdb: also read pointclouds/lower_velodyne/ into each scene's static points "
+                        "(meta scene_points; needs the jrdb extra)")
+    c.add_argument("--pointcloud-every", type=int, default=15,
+                   help="--format jrdb --pointclouds: read every n-th scan (default 15, one per second)")
     c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
     c.set_defaults(func=cmd_convert)
 

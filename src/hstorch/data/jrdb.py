@@ -256,20 +256,46 @@ def quaternion_matrix(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.nda
     ], -2)
 
 
-def to_odometry_frame(frames: np.ndarray, xyz: np.ndarray, odometry: pd.DataFrame,
-                      keypoints: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Robot-frame points at the given frames -> the fixed frame of the first robot pose
-    (``T_or(t) = T_wr(0)^-1 T_wr(t)``). Keypoints (offsets, [..., 33, 3]) are rotated only."""
+def odometry_poses(frames: np.ndarray, odometry: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """``T_or(t) = T_wr(0)^-1 T_wr(t)`` at the given frames: rotations ``[N, 3, 3]`` and translations ``[N, 3]``
+    into the fixed frame of the first robot pose."""
     o = odometry.set_index("frame")
     p = o.loc[frames, ["x", "y", "z"]].to_numpy()
     R = quaternion_matrix(*(o.loc[frames, c].to_numpy() for c in ("qx", "qy", "qz", "qw")))
     first = odometry.iloc[0]
     R0 = quaternion_matrix(*(np.asarray(first[c]) for c in ("qx", "qy", "qz", "qw")))
     p0 = first[["x", "y", "z"]].to_numpy(dtype=np.float64)
-    R_or = R0.T @ R  # [N, 3, 3]
-    t_or = (R0.T @ (p - p0).T).T  # [N, 3]
+    return R0.T @ R, (R0.T @ (p - p0).T).T
+
+
+def to_odometry_frame(frames: np.ndarray, xyz: np.ndarray, odometry: pd.DataFrame,
+                      keypoints: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Robot-frame points at the given frames -> the fixed frame of the first robot pose
+    (``T_or(t) = T_wr(0)^-1 T_wr(t)``). Keypoints (offsets, [..., 33, 3]) are rotated only."""
+    R_or, t_or = odometry_poses(frames, odometry)  # [N, 3, 3], [N, 3]
     out = (R_or @ np.asarray(xyz, dtype=np.float64)[..., None])[..., 0] + t_or
     kp = None
     if keypoints is not None:
         kp = np.einsum("nij,nkj->nki", R_or, np.asarray(keypoints, dtype=np.float64)).astype(np.float32)
     return out, kp
+
+
+def read_pcd(path: str | Path) -> np.ndarray:
+    """A lidar scan (``pointclouds/lower_velodyne/<scene>/NNNNNN.pcd``; ascii, binary or binary_compressed)
+    -> ``[N, 3]`` float32 x, y, z in the sensor frame; points with a non-finite coordinate are dropped.
+    Needs the ``jrdb`` extra (pypcd4)."""
+    path = Path(path)
+    try:
+        from pypcd4 import PointCloud
+    except ImportError:
+        raise ImportError("reading JRDB point clouds needs pypcd4: pip install 'hstorch[jrdb]'") from None
+    try:
+        cloud = PointCloud.from_path(path)
+    except Exception as err:  # the library raises several kinds on a malformed header or body
+        raise DataFormatError(f"not a readable PCD file: {err}", path=path) from None
+    missing = [c for c in ("x", "y", "z") if c not in cloud.fields]
+    if missing:
+        raise DataFormatError(f"the point cloud has no field {missing[0]!r} (fields: {list(cloud.fields)})",
+                              path=path, column=missing[0])
+    xyz = np.asarray(cloud.numpy(("x", "y", "z")), dtype=np.float32).reshape(-1, 3)
+    return xyz[np.isfinite(xyz).all(axis=1)]

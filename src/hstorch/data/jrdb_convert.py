@@ -18,7 +18,7 @@ import pandas as pd
 
 from ..pose.skeleton import head_yaw_from_keypoints
 from . import jrdb
-from .jrdb_prep import match_detections, phase_streams, within_distance
+from .jrdb_prep import match_detections, phase_streams, scene_points, within_distance
 from .schema import KEYPOINT_COLUMNS, DataFormatError, Recording
 
 RAW_HZ = 15.0
@@ -27,13 +27,16 @@ RAW_HZ = 15.0
 def layout(root: Path, scene: str, split: str, tracker: str = "ss3d_mot") -> dict[str, Path]:
     """Where the files of one scene live (docs/jrdb.md, section 0)."""
     p = root / "processed"
+    clouds = root / f"{split}_dataset/pointclouds/lower_velodyne" / scene
     if split == "train":
-        return {"labels": root / "train_dataset/labels/labels_3d" / f"{scene}.json",
+        return {"pointclouds": clouds,
+                "labels": root / "train_dataset/labels/labels_3d" / f"{scene}.json",
                 "detections": root / "train_dataset/detections/detections_3d" / f"{scene}.json",
                 "odometry": p / "odometry/train" / f"{scene}.json",
                 "keypoints": p / "labels/labels_3d_keypoints/train" / f"{scene}.json"}
     index = test_scenes(root).index(scene)
-    return {"tracker": root / "test_dataset/labels" / tracker / f"{index:04d}.txt",
+    return {"pointclouds": clouds,
+            "tracker": root / "test_dataset/labels" / tracker / f"{index:04d}.txt",
             "odometry": p / "odometry/test" / f"{scene}.json",
             "keypoints": p / "labels/labels_3d_keypoints/test" / tracker / f"{scene}.json"}
 
@@ -57,8 +60,11 @@ def _check_contiguous(frames: np.ndarray, path: Path) -> None:
 
 def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: str = "ss3d_mot",
                   from_detections: bool = True, max_distance: float = 15.0, subsample: int = 5,
-                  score_threshold: float = 0.0) -> list[Recording]:
-    """One JRDB scene -> ``subsample`` recordings (one per phase offset) at ``15 / subsample`` Hz."""
+                  score_threshold: float = 0.0, pointclouds: bool = False, pointcloud_every: int = 15
+                  ) -> list[Recording]:
+    """One JRDB scene -> ``subsample`` recordings (one per phase offset) at ``15 / subsample`` Hz. With
+    ``pointclouds``, every ``pointcloud_every``-th lower-velodyne scan goes into ``meta["scene_points"]``
+    (:func:`~hstorch.data.jrdb_prep.scene_points`)."""
     root = Path(root)
     files = layout(root, scene, split, tracker)
     if split == "train":
@@ -73,9 +79,12 @@ def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: s
         xyz = jrdb.camera_to_sensor(raw[["x", "y", "z"]].to_numpy())
         ids = [f"pedestrian:{i}" for i in raw["track_id"]]
         tracks = pd.DataFrame({"frame": raw["frame"].to_numpy(), "agent_id": ids, "cx": xyz[:, 0],
-                               "cy": xyz[:, 1], "cz": xyz[:, 2], "distance": np.linalg.norm(xyz, axis=1)})
+                               "cy": xyz[:, 1], "cz": xyz[:, 2], "distance": np.linalg.norm(xyz, axis=1),
+                               "l": raw["l"].to_numpy(), "w": raw["w"].to_numpy(),
+                               "rot_z": -raw["rotation_y"].to_numpy()})  # KITTI yaw is about -z
         source = files["tracker"]
     known_ids = set(labels["agent_id"]) if split == "train" else set(tracks["agent_id"])
+    people_boxes = labels if split == "train" else tracks  # every box, before the distance filter
     tracks = within_distance(tracks, max_distance)
     odometry = jrdb.read_odometry(files["odometry"])
     jrdb.check_odometry_covers(odometry, tracks["frame"].to_numpy(), files["odometry"], f"{source.name}")
@@ -96,6 +105,10 @@ def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: s
     if kp is not None:
         table["head_yaw"] = head_yaw_from_keypoints(kp)
         table = pd.concat([table, pd.DataFrame(kp.reshape(len(kp), 99), columns=list(KEYPOINT_COLUMNS))], axis=1)
+    meta: dict[str, object] = {"scene": scene, "split": split}
+    if pointclouds:
+        meta["scene_points"] = _read_scene_points(files["pointclouds"], people_boxes, odometry, files["odometry"],
+                                                  pointcloud_every)
     out = []
     for k, keep in enumerate(phase_streams(odometry["frame"].to_numpy(), subsample)):
         part = table[table["frame"].isin(keep)].sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
@@ -104,20 +117,43 @@ def convert_scene(root: str | Path, scene: str, split: str = "train", tracker: s
                                                                       np.cos(robot_yaw[keep])).tolist()}
         name = f"{scene}{'_test' if split == 'test' else ''}_p{k}"
         out.append(Recording(part, dt=subsample / RAW_HZ, name=name, source=str(source),
-                             meta={"robot": robot, "scene": scene, "split": split, "phase": k}))
+                             meta={**meta, "robot": robot, "phase": k}))
     return out
+
+
+def _read_scene_points(folder: Path, boxes: pd.DataFrame, odometry: pd.DataFrame, odometry_path: Path,
+                       every: int) -> dict[str, list[float]]:
+    from tqdm import tqdm
+
+    if every < 1:
+        raise ValueError(f"pointcloud_every must be >= 1, got {every}")
+    files = sorted(folder.glob("*.pcd")) if folder.is_dir() else []
+    if not files:
+        raise FileNotFoundError(f"{folder}: no .pcd scans (expected <split>_dataset/pointclouds/lower_velodyne/"
+                                "<scene>/NNNNNN.pcd; leave out --pointclouds to convert without them)")
+    frames = {jrdb.frame_number(f.name, f): f for f in files}
+    chosen = sorted(k for k in frames if k % every == 0)
+    jrdb.check_odometry_covers(odometry, np.array(chosen, np.int64), odometry_path, f"the scans in {folder}")
+    scans = {k: jrdb.read_pcd(frames[k]) for k in tqdm(chosen, desc=folder.name, unit="scan", leave=False)}
+    pts = scene_points(scans, boxes, odometry)
+    return {c: np.round(pts[:, i].astype(np.float64), 3).tolist() for i, c in enumerate("xyz")}
 
 
 # ---------------------------------------------------------------------------------------------------
 def write_fixture(recording: Recording, root: str | Path, scene: str = "fixture-scene_0",
                   test_scene: str = "fixture-test_0", tracker: str = "ss3d_mot", seed: int = 0,
-                  robot_speed: float = 0.3, robot_turn: float = 0.05) -> dict[str, object]:
+                  robot_speed: float = 0.3, robot_turn: float = 0.05, pointclouds: bool = False
+                  ) -> dict[str, object]:
     """A JRDB-layout tree from a canonical recording at 15 Hz steps (``recording.dt`` is taken as 1/15 s
     per frame): the same people as a train scene (hand labels, detections with noise and a spurious one)
     and as a test scene (tracker txt). The robot drives a slow arc; positions are written in its frame.
+    With ``pointclouds``, lower-velodyne scans every 15 frames (binary PCD): the walls (the recording's
+    ``meta["scene_points"]``, or a rectangle around the people) at z = 0 and z = 1 m, plus points on
+    every person at z = 0.1 m.
 
     Returns the ground truth: ``positions`` (a DataFrame frame, agent_id, x, y in the first robot frame,
-    which is the recording's own frame) and the keypoints given to every row."""
+    which is the recording's own frame), the keypoints given to every row, the robot's path and, with
+    ``pointclouds``, ``walls`` ([W, 2] in the same frame) and ``scan_frames``."""
     rng = np.random.default_rng(seed)
     root = Path(root)
     steps = recording.steps()
@@ -184,4 +220,38 @@ def write_fixture(recording: Recording, root: str | Path, scene: str = "fixture-
     dump(root / "processed/odometry/test" / f"{test_scene}.json", odo)
     dump(root / "processed/labels/labels_3d_keypoints/test" / tracker / f"{test_scene}.json", {"labels": kps})
     truth = pd.DataFrame({"frame": f, "agent_id": label, "x": df["x"].to_numpy(), "y": df["y"].to_numpy()})
-    return {"positions": truth, "keypoints": kp, "robot_position": pos, "robot_yaw": yaw}
+    out: dict[str, object] = {"positions": truth, "keypoints": kp, "robot_position": pos, "robot_yaw": yaw}
+    if pointclouds:
+        walls = _fixture_walls(recording, df)
+        scan_frames = np.arange(0, n, 15)
+        for i in scan_frames:
+            people = df.loc[f == i, ["x", "y"]].to_numpy()
+            xy = np.concatenate([walls, walls, people])
+            z = np.concatenate([np.zeros(len(walls)), np.ones(len(walls)), np.full(len(people), 0.1)])
+            rel = xy - pos[i]
+            c, s = math.cos(yaw[i]), math.sin(yaw[i])
+            local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], z], -1)
+            for split, name in (("train", scene), ("test", test_scene)):
+                _write_pcd(root / f"{split}_dataset/pointclouds/lower_velodyne" / name / f"{i:06d}.pcd", local)
+        out.update(walls=walls, scan_frames=scan_frames)
+    return out
+
+
+def _fixture_walls(recording: Recording, df: pd.DataFrame) -> np.ndarray:
+    points = recording.meta.get("scene_points") if isinstance(recording.meta, dict) else None
+    if points:
+        return np.stack([np.asarray(points["x"], float), np.asarray(points["y"], float)], -1)
+    lo, hi = df[["x", "y"]].min().to_numpy() - 1.0, df[["x", "y"]].max().to_numpy() + 1.0
+    edges = []
+    for a, b in (((lo[0], lo[1]), (hi[0], lo[1])), ((hi[0], lo[1]), (hi[0], hi[1])),
+                 ((hi[0], hi[1]), (lo[0], hi[1])), ((lo[0], hi[1]), (lo[0], lo[1]))):
+        k = max(int(math.hypot(b[0] - a[0], b[1] - a[1]) / 0.25), 1)
+        edges.append(np.linspace(a, b, k, endpoint=False))
+    return np.concatenate(edges)
+
+
+def _write_pcd(path: Path, xyz: np.ndarray) -> None:
+    from pypcd4 import PointCloud
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    PointCloud.from_xyz_points(np.asarray(xyz, np.float32)).save(path)

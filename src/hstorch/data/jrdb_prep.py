@@ -5,7 +5,8 @@
 2. :func:`~hstorch.data.jrdb.camera_to_sensor` for the test tracker's output;
 3. :func:`~hstorch.data.jrdb.to_odometry_frame`: everything into the fixed frame of the first robot pose;
 4. :func:`within_distance`: the 15 m preprocessing filter (the 7 m rule applies per window);
-5. :func:`phase_streams`: 15 Hz -> 3 Hz, all five phase offsets kept as separate streams.
+5. :func:`phase_streams`: 15 Hz -> 3 Hz, all five phase offsets kept as separate streams;
+6. (optional) :func:`scene_points`: the lower-velodyne scans as one static point set per scene.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import pandas as pd
 import shapely
 from scipy.optimize import linear_sum_assignment
 
-from .jrdb import BOX_FIELDS, DETECTION_SENSOR_HEIGHT
+from .jrdb import BOX_FIELDS, DETECTION_SENSOR_HEIGHT, odometry_poses
 
 
 def bev_polygons(boxes: np.ndarray) -> np.ndarray:
@@ -86,3 +87,49 @@ def phase_streams(frames: np.ndarray, subsample: int = 5) -> list[np.ndarray]:
     ``f % subsample == k``, in order. Each stream is a separate recording (the authors' offsets)."""
     frames = np.unique(np.asarray(frames, dtype=np.int64))
     return [frames[frames % subsample == k] for k in range(subsample)]
+
+
+def inside_boxes(xy: np.ndarray, boxes: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """``[N]`` whether each point ``xy [N, 2]`` lies inside any box ``(cx, cy, l, w, rot_z) [M, 5]`` seen from
+    above, with length and width multiplied by ``scale``."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    if not len(boxes) or not len(xy):
+        return np.zeros(len(xy), bool)
+    d = xy[:, None] - boxes[None, :, :2]  # [N, M, 2]
+    c, s = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])  # into each box's axes: rotate by -rot_z
+    u, v = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    return ((np.abs(u) <= scale * boxes[:, 2] / 2) & (np.abs(v) <= scale * boxes[:, 3] / 2)).any(axis=1)
+
+
+def scene_points(clouds: dict[int, np.ndarray], boxes: pd.DataFrame, odometry: pd.DataFrame,
+                 max_distance: float = 10.0, z_range: tuple[float, float] = (-0.2, 0.5), box_scale: float = 1.5,
+                 voxel: float = 0.1, max_points: int | None = 20_000, seed: int = 0) -> np.ndarray:
+    """The static scene from lidar scans: ``[P, 3]`` points in the fixed odometry frame.
+
+    Per scan (``clouds``: frame -> ``[N, 3]`` sensor-frame points), as the authors do: drop the points inside
+    that frame's people boxes (``boxes``: ``frame, cx, cy, l, w, rot_z``) with length and width x1.5 (seen
+    from above), move the rest by the full pose ``T_or(t)``, keep odometry-frame ``z`` in ``z_range`` and
+    points within ``max_distance`` m of the robot. Then (ours) the scans are merged into one set (to the mm):
+    one point per ``voxel``-metre cell of the ground plane (the first seen), at most ``max_points`` (a seeded random
+    choice). The authors keep per-timestep clouds of 4096 points instead.
+    """
+    keep = []
+    by_frame = {f: g[["cx", "cy", "l", "w", "rot_z"]].to_numpy() for f, g in boxes.groupby("frame")}
+    for frame in sorted(clouds):
+        pts = np.asarray(clouds[frame], dtype=np.float64).reshape(-1, 3)
+        pts = pts[~inside_boxes(pts[:, :2], by_frame.get(frame, np.zeros((0, 5))), box_scale)]
+        if not len(pts):
+            continue
+        R, t = odometry_poses(np.array([frame]), odometry)  # [1, 3, 3], [1, 3]
+        world = pts @ R[0].T + t[0]  # [N, 3]; t is also where the robot is
+        near = np.linalg.norm(world[:, :2] - t[0, :2], axis=1) <= max_distance
+        band = (world[:, 2] > z_range[0]) & (world[:, 2] < z_range[1])
+        keep.append(world[near & band])
+    pts = np.round(np.concatenate(keep), 3) if keep else np.zeros((0, 3))  # mm: one scan's point = another's
+    if voxel and len(pts):
+        _, first = np.unique(np.floor(pts[:, :2] / voxel).astype(np.int64), axis=0, return_index=True)
+        pts = pts[np.sort(first)]
+    if max_points is not None and len(pts) > max_points:
+        pts = pts[np.sort(np.random.default_rng(seed).choice(len(pts), max_points, replace=False))]
+    return pts.astype(np.float32)
