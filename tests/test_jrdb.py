@@ -159,6 +159,16 @@ def test_bev_iou_hand_cases():
     assert bev_iou(np.zeros((0, 5)), [unit]).shape == (0, 1)
 
 
+def test_inside_boxes_hand_cases():
+    from hstorch.data.jrdb_prep import inside_boxes
+
+    box = np.array([[2.0, 1.0, 2.0, 0.5, np.pi / 2]])  # 2 m long along +y after the turn, 0.5 m wide along x
+    pts = np.array([[2.0, 1.9], [2.0, 2.1], [2.2, 1.0], [2.3, 1.0], [3.0, 1.0]])
+    assert inside_boxes(pts, box).tolist() == [True, False, True, False, False]
+    assert inside_boxes(pts, box, scale=1.5).tolist() == [True, True, True, True, False]  # 3 m x 0.75 m
+    assert inside_boxes(pts, np.zeros((0, 5))).tolist() == [False] * 5
+
+
 def test_match_detections_hungarian_on_bev_iou():
     from hstorch.data.jrdb_prep import bev_iou, match_detections
 
