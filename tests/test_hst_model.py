@@ -320,3 +320,25 @@ def test_byte_dropout_rate_scale_and_seeding():
     assert Dropout(0.0).train()(x) is x
     with pytest.raises(ValueError, match="dropout probability"):
         Dropout(1.0)
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY_KP, PRESETS["jrdb_challenge"].replace(hidden=32, ff=32)])
+def test_inference_fused_projections_match_the_training_path(cfg):
+    """Without autograd, q, k, v run as one stacked matmul; the result is the same, and a changed weight
+    is picked up (the stacked copy is rebuilt)."""
+    m = model(cfg)
+    b = make_batch(keypoints=True)
+    if cfg.scene_encoder:
+        b.scene_points = torch.randn(2, 40, 2) * 3
+    with torch.enable_grad():
+        slow = m(b)
+    with torch.no_grad():
+        fast = m(b)
+    assert_same(slow, fast)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(1.1)
+        fast = m(b)
+    with torch.enable_grad():
+        slow = m(b)
+    assert_same(slow, fast)

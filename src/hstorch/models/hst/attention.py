@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from .config import HSTConfig
-from .layers import TransformerLayer
+from .layers import TransformerLayer, attention_mask
 
 
 def _layer(cfg: HSTConfig) -> TransformerLayer:
@@ -46,7 +46,7 @@ class FullSelfAttention(nn.Module):
             if not self.interaction:
                 agent = torch.arange(A, device=x.device)
                 mask = mask & (agent.repeat_interleave(Tq)[:, None] == agent.repeat_interleave(T)[None, :])
-            mask = mask.repeat_interleave(M, dim=0)  # [BM, 1|ATq, AT]
+            mask = attention_mask(mask.repeat_interleave(M, dim=0))  # [BM, 1, 1|ATq, AT]
             if masks is not None:
                 masks[key] = mask
         y = self.layer(q, kv, mask=mask)

@@ -16,6 +16,12 @@ def safe_key_mask(mask: torch.Tensor) -> torch.Tensor:
     return mask | ~mask.any(-1, keepdim=True)
 
 
+def attention_mask(mask: torch.Tensor) -> torch.Tensor:
+    """``[N, 1|L, S]`` -> the safe ``[N, 1, 1|L, S]`` mask SDPA takes (one head axis; a key-only mask stays
+    unexpanded along the queries)."""
+    return safe_key_mask(mask).unsqueeze(1)
+
+
 class Dropout(nn.Module):
     """Inverted dropout drawing one random byte per element: ``p`` is rounded to a multiple of 1/256.
 
@@ -54,19 +60,45 @@ class MultiHeadAttention(nn.Module):
         self.k = nn.Linear(kv_dim, heads * head_dim)
         self.v = nn.Linear(kv_dim, heads * head_dim)
         self.out = nn.Linear(heads * head_dim, dim)
+        self._fused: tuple | None = None  # (versions, the stacked weights) for inference
+
+    def fused_qkv(self) -> tuple[torch.Tensor, ...]:
+        """The q, k and v projections stacked for inference: ``[3D, d]`` weight and ``[3D]`` bias (self-attention:
+        one matmul instead of three), and their k-v rows ``[2D, d]``, ``[2D]`` (cross-attention: two instead
+        of three). Rebuilt whenever a parameter changes."""
+        params = (self.q.weight, self.q.bias, self.k.weight, self.k.bias, self.v.weight, self.v.bias)
+        key = tuple((p._version, p.data_ptr()) for p in params)
+        if self._fused is None or self._fused[0] != key:
+            with torch.no_grad():
+                w, b = torch.cat(params[0::2]), torch.cat(params[1::2])
+                D = self.heads * self.head_dim
+                self._fused = (key, w, b, w[D:], b[D:])
+        return self._fused[1:]
 
     def forward(self, q: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """q ``[N, L, d]``, kv ``[N, S, d]``, mask broadcastable to ``[N, L, S]`` (True = attend)."""
+        """q ``[N, L, d]``, kv ``[N, S, d]``, mask broadcastable to ``[N, L, S]`` (True = attend), or one
+        already made safe and shaped ``[N, 1, 1|L, S]`` (:func:`attention_mask`, for masks built once)."""
         N, L, _ = q.shape
         S = kv.shape[1]
-        qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)  # [N, heads, L, hd]
-        kh = self.k(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
-        vh = self.v(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
-        if mask is not None:  # [N, 1|L, S]: a key-only mask stays unexpanded along the queries
-            mask = safe_key_mask(mask.expand(N, mask.shape[-2], S)).unsqueeze(1)  # [N, 1, 1|L, S]
+        D = self.heads * self.head_dim
+        if torch.is_grad_enabled() or q.shape[-1] != kv.shape[-1]:  # training: the three layers as they are
+            qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)  # [N, heads, L, hd]
+            kh = self.k(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
+            vh = self.v(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
+        else:  # inference: one matmul for q, k, v (self-attention) or for k, v (cross-attention)
+            w, b, w_kv, b_kv = self.fused_qkv()
+            if kv is q:
+                qkv = F.linear(q, w, b).view(N, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+                qh, kh, vh = qkv.unbind(0)  # [N, heads, L, hd] each
+            else:
+                qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)
+                kvh = F.linear(kv, w_kv, b_kv).view(N, S, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+                kh, vh = kvh.unbind(0)
+        if mask is not None and mask.dim() == 3:
+            mask = attention_mask(mask.expand(N, mask.shape[-2], S))
         y = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask,
                                            dropout_p=self.dropout if self.training else 0.0)
-        return self.out(y.transpose(1, 2).reshape(N, L, self.heads * self.head_dim))
+        return self.out(y.transpose(1, 2).reshape(N, L, D))
 
 
 class FeedForward(nn.Sequential):
