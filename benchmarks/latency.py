@@ -1,12 +1,15 @@
 """Online latency of one forward pass (batch 1) at 1, 10, 20, 50 and 100 humans, for the authors' configs
-(JRDB with 1 and 6 modes, ETH/UCY with 20), eager, TorchScript, ONNX Runtime and torch.compile.
+(JRDB with 1 and 6 modes, ETH/UCY with 20), eager, eager under bf16 autocast, TorchScript, ONNX Runtime and
+torch.compile.
 
-    python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager torchscript onnx compiled]
+    python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager unfused bf16 torchscript onnx compiled]
 
-Prints ms (median of --repeats calls after warm-up) and Hz per backend, the ratio to eager measured in the
-same run, and the ratio to the authors' TensorFlow model timed on a machine like this one (the better of
-their two runs, issue 6). Also the FLOPs of one eager forward and the fraction of this CPU's fp32 peak it
-reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per core; an assumption).
+"unfused" is eager with the q, k, v matmuls of inference run separately, as in training (the change that
+stacked them is measured against it). Prints ms (median of --repeats calls after warm-up) and Hz per
+backend, the ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed
+on a machine like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and
+the fraction of this CPU's fp32 peak it reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA
+units per core; an assumption).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
 from hstorch.models.hst import PRESETS, HSTConfig, HumanSceneTransformer
+from hstorch.models.hst.layers import MultiHeadAttention
 
 COUNTS = (1, 10, 20, 50, 100)
 # The authors' TF 2.15 model, graph mode, batch 1, 2 cores (issue 6): the better of two runs, in Hz.
@@ -92,6 +96,22 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
             return wrapper(*x)
 
     out["eager"] = eager
+    if "unfused" in wanted:
+        def unfused(x: tuple[torch.Tensor, ...]) -> object:
+            MultiHeadAttention.fuse_for_inference = False
+            try:
+                with torch.inference_mode():
+                    return wrapper(*x)
+            finally:
+                MultiHeadAttention.fuse_for_inference = True
+
+        out["unfused"] = unfused
+    if "bf16" in wanted:
+        def bf16(x: tuple[torch.Tensor, ...]) -> object:
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                return wrapper(*x)
+
+        out["bf16"] = bf16
     if "torchscript" in wanted:
         ts = torch.jit.load(str(export_torchscript(model, tmp / f"{name}.pt"))).eval()
         ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts))
@@ -129,8 +149,8 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
-    p.add_argument("--backends", nargs="+", default=["eager", "torchscript", "onnx", "compiled"],
-                   choices=["eager", "torchscript", "onnx", "compiled"])
+    p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
+                   choices=["eager", "unfused", "bf16", "torchscript", "onnx", "compiled"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")

@@ -52,6 +52,9 @@ class Dropout(nn.Module):
 
 
 class MultiHeadAttention(nn.Module):
+    fuse_for_inference = True
+    """Class switch: stack the q, k, v matmuls when autograd is off (benchmarks turn it off to compare)."""
+
     def __init__(self, dim: int, heads: int, head_dim: int, dropout: float, kv_dim: int | None = None) -> None:
         super().__init__()
         self.heads, self.head_dim, self.dropout = heads, head_dim, dropout
@@ -81,7 +84,7 @@ class MultiHeadAttention(nn.Module):
         N, L, _ = q.shape
         S = kv.shape[1]
         D = self.heads * self.head_dim
-        if torch.is_grad_enabled() or q.shape[-1] != kv.shape[-1]:  # training: the three layers as they are
+        if torch.is_grad_enabled() or not self.fuse_for_inference or q.shape[-1] != kv.shape[-1]:  # as they are
             qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)  # [N, heads, L, hd]
             kh = self.k(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
             vh = self.v(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
