@@ -2,6 +2,7 @@
 model. Accuracy on a validation split (never test) and eager latency at 20 humans, in the same run.
 
     python benchmarks/precision.py --data-root ../shared/data/eth_ucy [--pretrained eth_ucy-zara1]
+    python benchmarks/precision.py --dataset crowd --data-root CROWD --checkpoint RUN   # a jrdb-preset model
 
 Prints minADE20 / minFDE20, ML-ADE and NLL on the validation split of the model's scene for each variant,
 the change against float32, the largest change of any predicted mean, and ms per forward (batch 1, 20
@@ -60,22 +61,41 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--data-root", required=True)
     p.add_argument("--pretrained", default="eth_ucy-zara1")
+    p.add_argument("--checkpoint", help="a run folder instead of --pretrained (with --dataset crowd)")
+    p.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "crowd"],
+                   help="crowd: the validation split of `hst data synth` output, JRDB protocol")
     p.add_argument("--humans", type=int, default=20)
     p.add_argument("--max-windows", type=int, default=400, help="an evenly spaced subset of the split (0: all)")
     args = p.parse_args()
     warnings.filterwarnings("ignore")
-    scene = pretrained_info(args.pretrained)["scene"]
-    val = WindowDataset(eth_ucy.load_split(args.data_root, scene, "val"), eth_ucy.PROTOCOL)
+    if args.dataset == "crowd":
+        from hstorch.data import crowd
+        from hstorch.data import jrdb_protocol as jp
+        from hstorch.train.checkpoint import load_model
+
+        scene, name = "crowd", args.checkpoint or args.pretrained
+        val = WindowDataset(crowd.load_split(args.data_root, "val"), jp.PROTOCOL, transform=jp.eval_transform())
+
+        def load() -> torch.nn.Module:
+            return load_model(args.checkpoint) if args.checkpoint else load_pretrained(args.pretrained)
+    else:
+        scene, name = pretrained_info(args.pretrained)["scene"], args.pretrained
+        val = WindowDataset(eth_ucy.load_split(args.data_root, scene, "val"), eth_ucy.PROTOCOL)
+
+        def load() -> torch.nn.Module:
+            return load_pretrained(args.pretrained)
     if args.max_windows and len(val) > args.max_windows:
         val = Subset(val, np.linspace(0, len(val) - 1, args.max_windows).astype(int).tolist())
-    fp32 = load_pretrained(args.pretrained).eval()
-    int8 = quantize_dynamic(load_pretrained(args.pretrained).eval(), {torch.nn.Linear}, dtype=torch.qint8)
+    fp32 = load().eval()
+    int8 = quantize_dynamic(load().eval(), {torch.nn.Linear}, dtype=torch.qint8)
     variants = {"float32": fp32, "bf16 autocast": Autocast(fp32), "int8 dynamic (linear layers)": int8}
     x = TensorForecaster(fp32).example_inputs(args.humans)
+    if len(x) > 1:
+        x[1][:, :, ::2] = float("nan")  # keypoints at about half of the agent-timesteps
     ref_means = None
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.pretrained} on {scene} val "
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {name} on {scene} val "
           f"({len(val)} windows); latency: batch 1, {args.humans} humans, eager")
-    print(f"{'variant':30s} {'minADE20':>9} {'minFDE20':>9} {'ML-ADE':>7} {'NLL':>7} {'max |d mean|':>12} "
+    print(f"{'variant':30s} {'minADE':>9} {'minFDE':>9} {'ML-ADE':>7} {'NLL':>7} {'max |d mean|':>12} "
           f"{'ms':>7} {'x fp32':>7}")
     base = None
     for name, m in variants.items():

@@ -193,6 +193,19 @@ def test_from_pretrained_and_from_checkpoint(tmp_path):
     assert Predictor.from_checkpoint(tmp_path / "nodt", dt=0.25).dt == 0.25
 
 
+def test_bf16_predictions_stay_close_to_float32():
+    preds = []
+    for bf16 in (False, True):
+        p = Predictor.from_pretrained("eth_ucy-zara1", bf16=bf16)
+        for k in range(8):
+            p.update(0.4 * k, {i: walk(k, i) for i in range(6)})
+        preds.append(p.predict())
+    f32, b16 = preds
+    assert b16.means.dtype == np.float64 and np.isfinite(b16.means).all()
+    assert 0 < np.abs(b16.means - f32.means).max() < 0.1  # bf16 changes the numbers, by centimetres
+    np.testing.assert_allclose(b16.weights, f32.weights, atol=0.05)
+
+
 def test_replay_writes_predictions_summary_and_gif(tmp_path):
     import json
 

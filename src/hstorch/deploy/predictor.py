@@ -104,11 +104,13 @@ class Predictor:
         max_gap: positions are interpolated across gaps of at most this many seconds (default ``2 dt``).
         buffer: observations kept per track; enough for the history span at your detection rate.
         device: where the model runs.
+        bf16: run the forward pass under bf16 autocast (the head stays float32); faster on CPUs with
+            bf16 matrix units at larger scenes (docs/performance.md has the measured speed and accuracy).
     """
 
     def __init__(self, model: Forecaster, dt: float, *, num_hist: int | None = None, num_future: int | None = None,
                  max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", bf16: bool = False) -> None:
         cfg = getattr(model, "cfg", None)
         self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
         self.num_future = int(num_future or getattr(cfg, "num_future", 0) or 12)
@@ -119,6 +121,7 @@ class Predictor:
         self.model, self.dt, self.max_agents, self.buffer = model, float(dt), int(max_agents), int(buffer)
         self.max_gap = 2 * self.dt if max_gap is None else float(max_gap)
         self.device = torch.device(device)
+        self.bf16 = bool(bf16)
         if isinstance(model, torch.nn.Module):
             model.to(self.device).eval()
         self.wants_keypoints = "keypoints" in getattr(cfg, "features", ())
@@ -393,7 +396,8 @@ class Predictor:
                            num_hist=H, dt=self.dt,
                            keypoints=tensor(kp, (33, 3)) if kp is not None and self.wants_keypoints else None,
                            head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None)
-        pred: Prediction = self.model.forecast(batch)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            pred: Prediction = self.model.forecast(batch)
         means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
         cov = pred.covariance[0].double().cpu().numpy()  # [A, F, M, 2, 2]
         weights = pred.probs[0].double().cpu().numpy()

@@ -18,7 +18,8 @@ class PredictionHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x ``[..., h]`` -> mean ``[..., 2]`` and Cholesky factor ``[..., 2, 2]``."""
-        out = self.proj(x).float()  # the distribution is always built in float32
+        with torch.autocast(x.device.type, enabled=False):  # float32 even under bf16 autocast: metres need it
+            out = self.proj(x.float())
         mean = out[..., :2]
         d1, off, d2 = out[..., 2], out[..., 3], out[..., 4]
         d1 = (F.elu(d1) + 1 + 1e-6).clamp(self.min_std, self.max_std)
