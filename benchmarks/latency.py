@@ -5,11 +5,11 @@ torch.compile.
     python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager unfused bf16 torchscript onnx compiled]
 
 "unfused" is eager with the q, k, v matmuls of inference run separately, as in training (the change that
-stacked them is measured against it). Prints ms (median of --repeats calls after warm-up) and Hz per
-backend, the ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed
-on a machine like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and
-the fraction of this CPU's fp32 peak it reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA
-units per core; an assumption).
+stacked them is measured against it); "1thread" is eager on one thread (the others use all of them).
+Prints ms (median of --repeats calls after warm-up) and Hz per backend, the ratio to eager measured in the
+same run, and the ratio to the authors' TensorFlow model timed on a machine like this one (the better of
+their two runs, issue 6). Also the FLOPs of one eager forward and the fraction of this CPU's fp32 peak it
+reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per core; an assumption).
 """
 
 from __future__ import annotations
@@ -106,6 +106,17 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
                 MultiHeadAttention.fuse_for_inference = True
 
         out["unfused"] = unfused
+    if "1thread" in wanted:
+        def one_thread(x: tuple[torch.Tensor, ...]) -> object:
+            n = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                with torch.inference_mode():
+                    return wrapper(*x)
+            finally:
+                torch.set_num_threads(n)
+
+        out["1thread"] = one_thread
     if "bf16" in wanted:
         def bf16(x: tuple[torch.Tensor, ...]) -> object:
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
@@ -150,7 +161,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
     p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
-                   choices=["eager", "unfused", "bf16", "torchscript", "onnx", "compiled"])
+                   choices=["eager", "unfused", "1thread", "bf16", "torchscript", "onnx", "compiled"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")
