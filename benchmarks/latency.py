@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
@@ -64,6 +65,31 @@ def forward_gflop(wrapper: TensorForecaster, A: int) -> float:
     with FlopCounterMode(display=False, custom_mapping=cpu_sdpa) as fc:  # (it needs autograd on)
         wrapper(*inputs(wrapper, A))
     return fc.get_total_flops() / 1e9
+
+
+class OpCounter(TorchDispatchMode):
+    """Counts the ATen operators one call dispatches (below autograd: what the CPU kernels see)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
+        self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
+def forward_ops(wrapper: TensorForecaster, A: int, fused: bool = True) -> int:
+    x = inputs(wrapper, A)
+    MultiHeadAttention.fuse_for_inference = fused
+    try:
+        with torch.inference_mode():
+            wrapper(*x)  # the stacked projection weights are built on the first call
+            with OpCounter() as c:
+                wrapper(*x)
+    finally:
+        MultiHeadAttention.fuse_for_inference = True
+    return c.count
 
 
 def inputs(wrapper: TensorForecaster, A: int) -> tuple[torch.Tensor, ...]:
@@ -165,7 +191,16 @@ def main() -> None:
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")
+    p.add_argument("--ops-only", action="store_true",
+                   help="only count the ATen operators of one forward, unfused and fused (no timing)")
     args = p.parse_args()
+    if args.ops_only:
+        print("ATen operators per forward (batch 1), unfused -> fused: " + ", ".join(map(str, args.counts)) + " humans")
+        for cname in args.configs:
+            wrapper = TensorForecaster(HumanSceneTransformer(CONFIGS[cname]).eval())
+            print(f"{cname:18s} " + " ".join(f"{forward_ops(wrapper, A, False):5d} -> {forward_ops(wrapper, A):4d}"
+                                             for A in args.counts))
+        return
     if args.flops_only:
         print(f"GFLOP per forward (batch 1): {', '.join(f'{A} humans' for A in args.counts)}")
         for cname in args.configs:
@@ -185,17 +220,18 @@ def main() -> None:
             print(f"\n{cname}: hidden {model.cfg.hidden}, {model.num_parameters():,} parameters "
                   f"(exports built in {time.perf_counter() - t:.0f} s)")
             head = f"{'humans':>6} {'GFLOP':>7} " + " ".join(f"{b + ' ms':>15}" for b in fns) + \
-                f"  {'best Hz':>8} {'authors Hz':>10} {'x authors':>9}  {'% peak (best)':>13}"
+                f"  {'best Hz':>8} {'(backend)':>12} {'authors Hz':>10} {'x authors':>9}  {'% peak (best)':>13}"
             print(head)
             wrapper = TensorForecaster(model)
             for A in args.counts:
                 x = inputs(wrapper, A)
                 gflop = forward_gflop(wrapper, A)
                 ms = {b: time_ms(lambda f=f, x=x: f(x), args.repeats) for b, f in fns.items()}
-                best = min(ms.values())
+                winner = min(ms, key=ms.get)
+                best = ms[winner]
                 authors = AUTHORS_HZ[cname][COUNTS.index(A)] if A in COUNTS else float("nan")
                 cells = " ".join(f"{v:8.2f} (x{ms['eager'] / v:4.1f})" for v in ms.values())
-                print(f"{A:6d} {gflop:7.3f} {cells}  {1000 / best:8.1f} {authors:10.2f} "
+                print(f"{A:6d} {gflop:7.3f} {cells}  {1000 / best:8.1f} {winner:>12} {authors:10.2f} "
                       f"{1000 / best / authors:9.1f}  {100 * gflop / (best / 1000) / peak:12.1f}%")
     print("\n(x N) after each ms: speed-up over eager in this run. Hz and 'x authors' use the fastest backend.")
 
