@@ -342,3 +342,14 @@ def test_inference_fused_projections_match_the_training_path(cfg):
     with torch.enable_grad():
         slow = m(b)
     assert_same(slow, fast)
+
+
+def test_dynamic_int8_model_runs_the_unstacked_path():
+    from torch.ao.quantization import quantize_dynamic
+
+    m = model(TINY_KP)
+    q = quantize_dynamic(model(TINY_KP), {torch.nn.Linear}, dtype=torch.qint8)
+    b = make_batch(keypoints=True)
+    with torch.no_grad():
+        ref, got = m(b), q(b)
+    assert torch.isfinite(got.means).all() and (got.means - ref.means).abs().max() < 0.5

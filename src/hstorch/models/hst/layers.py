@@ -70,11 +70,14 @@ class MultiHeadAttention(nn.Module):
         one matmul instead of three), and their k-v rows ``[2D, d]``, ``[2D]`` (cross-attention: two instead
         of three). Rebuilt whenever a parameter changes."""
         params = (self.q.weight, self.q.bias, self.k.weight, self.k.bias, self.v.weight, self.v.bias)
+        D = self.heads * self.head_dim
+        if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.compiler.is_exporting():
+            w, b = torch.cat(params[0::2]), torch.cat(params[1::2])  # in the graph; frozen exports fold it
+            return w, b, w[D:], b[D:]
         key = tuple((p._version, p.data_ptr()) for p in params)
         if self._fused is None or self._fused[0] != key:
             with torch.no_grad():
                 w, b = torch.cat(params[0::2]), torch.cat(params[1::2])
-                D = self.heads * self.head_dim
                 self._fused = (key, w, b, w[D:], b[D:])
         return self._fused[1:]
 
@@ -84,7 +87,8 @@ class MultiHeadAttention(nn.Module):
         N, L, _ = q.shape
         S = kv.shape[1]
         D = self.heads * self.head_dim
-        if torch.is_grad_enabled() or not self.fuse_for_inference or q.shape[-1] != kv.shape[-1]:  # as they are
+        if (torch.is_grad_enabled() or not self.fuse_for_inference or q.shape[-1] != kv.shape[-1]
+                or not isinstance(self.q.weight, torch.Tensor)):  # the layers as they are (also: quantised)
             qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)  # [N, heads, L, hd]
             kh = self.k(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
             vh = self.v(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
