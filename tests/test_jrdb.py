@@ -384,3 +384,20 @@ def test_point_cloud_reader_fails_clearly(tmp_path):
     _, root = fixture_tree(tmp_path)
     with pytest.raises(FileNotFoundError, match="no .pcd scans"):
         convert_scene(root, "fixture-scene_0", "train", pointclouds=True)
+
+
+def test_cli_convert_with_pointclouds_keeps_the_scene_points(tmp_path):
+    pytest.importorskip("pypcd4", reason="the jrdb extra (pypcd4) reads point clouds")
+    from hstorch.cli import main
+    from hstorch.data.jrdb_convert import write_fixture
+    from hstorch.data.schema import Recording
+    from hstorch.data.synthetic import make_demo_recording
+
+    write_fixture(make_demo_recording(num_agents=4, num_steps=40, size=10.0, seed=2), tmp_path / "jrdb",
+                  pointclouds=True)
+    out = tmp_path / "conv"
+    assert main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path / "jrdb"), "--out", str(out),
+                 "--pointclouds", "--pointcloud-every", "15"]) == 0
+    rec = Recording.from_parquet(out / "test" / "fixture-test_0_test_p0.parquet")
+    pts = rec.meta["scene_points"]
+    assert len(pts["x"]) == len(pts["y"]) == len(pts["z"]) > 10
