@@ -116,14 +116,15 @@ def scene_points(clouds: dict[int, np.ndarray], boxes: pd.DataFrame, odometry: p
     """
     keep = []
     by_frame = {f: g[["cx", "cy", "l", "w", "rot_z"]].to_numpy() for f, g in boxes.groupby("frame")}
-    for frame in sorted(clouds):
+    frames = sorted(clouds)
+    R, t = odometry_poses(np.array(frames, np.int64), odometry)  # [F, 3, 3], [F, 3], one lookup for all scans
+    for i, frame in enumerate(frames):
         pts = np.asarray(clouds[frame], dtype=np.float64).reshape(-1, 3)
         pts = pts[~inside_boxes(pts[:, :2], by_frame.get(frame, np.zeros((0, 5))), box_scale)]
         if not len(pts):
             continue
-        R, t = odometry_poses(np.array([frame]), odometry)  # [1, 3, 3], [1, 3]
-        world = pts @ R[0].T + t[0]  # [N, 3]; t is also where the robot is
-        near = np.linalg.norm(world[:, :2] - t[0, :2], axis=1) <= max_distance
+        world = pts @ R[i].T + t[i]  # [N, 3]; t is also where the robot is
+        near = np.linalg.norm(world[:, :2] - t[i, :2], axis=1) <= max_distance
         band = (world[:, 2] > z_range[0]) & (world[:, 2] < z_range[1])
         keep.append(world[near & band])
     pts = np.round(np.concatenate(keep), 3) if keep else np.zeros((0, 3))  # mm: one scan's point = another's
