@@ -12,6 +12,7 @@ from safetensors.torch import load_file
 
 from hstorch.cli import main
 from hstorch.data.synthetic import make_demo_recording
+from hstorch.models.hst import HumanSceneTransformer
 from hstorch.train.checkpoint import load_model, read_model_config, resolve_checkpoint
 from hstorch.train.trainer import EpochBatchSampler, TrainConfig, lr_at
 
@@ -118,6 +119,31 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path):
     b = load_file(str(tmp_path / "b" / "checkpoints" / "latest" / "model.safetensors"))
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a), f"weights differ after a resume from step {stopped_at}"
+
+
+def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsys):
+    src = tmp_path / "src"
+    assert main(train_args(files, src, 3)) == 0
+    start = load_file(str(resolve_checkpoint(src)))
+    out = tmp_path / "finetune"
+    base = ["train", "--dataset", "table", "--train-files", *files["train"], "--val-files", *files["val"]]
+    # no --config: the weights' own architecture (hidden 16), with a --set model override on top
+    assert main([*base, "--init-from", str(src), "--out", str(out), "--max-steps", "1", "--lr", "1e-12",
+                 "--set", "dropout=0.0", "--set", "warmup_steps=1", "--set", "batch_size=4"]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["model"]["hidden"] == 16 and run["model"]["dropout"] == 0.0
+    assert run["train"]["init_from"] == str(src)
+    after = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))
+    assert all(torch.allclose(after[k], start[k], atol=1e-6) for k in start)  # lr ~ 0: the source weights
+    fresh = HumanSceneTransformer(read_model_config(resolve_checkpoint(src))).state_dict()
+    assert not all(torch.allclose(fresh[k], start[k]) for k in start)  # ...which are not a fresh init
+    capsys.readouterr()
+    assert main([*base, "--init-from", str(src), "--config", "eth_ucy", "--out", str(tmp_path / "m")]) == 2
+    assert "do not fit this model config" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="pretrained name"):
+        main([*base, "--init-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "n")])
+    with pytest.raises(SystemExit, match="--resume"):
+        main([*base, "--init-from", str(src), "--resume", "--out", str(out)])
 
 
 def test_two_process_ddp(files, tmp_path):

@@ -168,6 +168,22 @@ def cmd_train(args: argparse.Namespace) -> int:
             train_overrides[key] = getattr(args, flag)
     if args.bf16:
         train_overrides["bf16"] = True
+    if args.init_from:
+        if args.resume:
+            raise SystemExit("hst train: --init-from starts a new run; --resume continues one: pass one of them")
+        from .train.checkpoint import read_model_config, resolve_weights
+
+        try:
+            init_file = resolve_weights(args.init_from)
+        except FileNotFoundError as e:
+            raise SystemExit(f"hst train: --init-from: {e}") from None
+        train_overrides["init_from"] = str(args.init_from)
+        if args.config is None:  # the weights' own architecture, with any --set model overrides
+            from .models.hst.config import ABLATIONS, to_dict
+
+            init_cfg = to_dict(read_model_config(init_file))
+            if args.ablation:
+                init_cfg.update(ABLATIONS[args.ablation])
     if args.resume:
         saved = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
         if saved is None:
@@ -177,9 +193,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         cfg = train_config_from_dict({**saved["train"], **budget})
     else:
         file_train = {}
-        if Path(args.config).is_file():
+        if args.config is not None and Path(args.config).is_file():
             file_train = json.loads(Path(args.config).read_text()).pop("train", {})
-        model_cfg = load_config(args.config, ablation=args.ablation, **model_overrides)
+        if args.init_from and args.config is None:
+            model_cfg = from_dict({**init_cfg, **model_overrides})
+        else:
+            model_cfg = load_config(args.config or "eth_ucy", ablation=args.ablation, **model_overrides)
         if args.dataset in ("jrdb", "crowd"):
             file_train.setdefault("max_agents", 8)  # the authors' JRDB cap
         cfg = train_config_from_dict({**file_train, **train_overrides})
@@ -204,7 +223,8 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of batch {cfg.batch_size}"
           + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
-                    info={"dataset": args.dataset, "scene": args.scene, "config": str(args.config),
+                    info={"dataset": args.dataset, "scene": args.scene,
+                          "config": str(args.config or args.init_from or "eth_ucy"),
                           "ablation": args.ablation, "dt": train_set.dt})
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: step {summary['step']}, best val {cfg.val_metric} {summary['best_val']:.4f}, "
@@ -451,7 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_eval)
 
     t = sub.add_parser("train", help="train an HST model")
-    t.add_argument("--config", default="eth_ucy", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file")
+    t.add_argument("--config", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file (default: eth_ucy, "
+                   "or with --init-from the config of those weights)")
     t.add_argument("--ablation", help="scene_transformer, no_fsa or no_interaction")
     t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"],
                    help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
@@ -464,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-steps", type=int, help="steps (also the length of the cosine schedule)")
     t.add_argument("--max-minutes", type=float, help="wall-clock budget")
     t.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    t.add_argument("--init-from", metavar="WEIGHTS",
+                   help="start from these weights (pretrained name, run folder or model file) with a fresh "
+                        "optimiser and schedule, e.g. to fine-tune eth_ucy-zara1 on your recordings")
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)

@@ -113,6 +113,32 @@ def resolve_checkpoint(path: str | Path) -> Path:
                             "checkpoints/latest or the folder itself)")
 
 
+def resolve_weights(spec: str | Path) -> Path:
+    """A pretrained name (``eth_ucy-hotel``) or anything :func:`resolve_checkpoint` takes -> a model file."""
+    from ..models.hst.pretrained import list_pretrained, pretrained_path
+
+    if str(spec) in list_pretrained():
+        return pretrained_path(str(spec))
+    try:
+        return resolve_checkpoint(spec)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{e}; nor is '{spec}' a pretrained name ({', '.join(list_pretrained())})") from None
+
+
+def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
+    """Copy the weights of ``spec`` (see :func:`resolve_weights`) into ``model``; every tensor must match."""
+    f = resolve_weights(spec)
+    state = load_file(str(f))
+    own = model.state_dict()
+    bad = sorted(k for k in own.keys() & state.keys() if own[k].shape != state[k].shape)
+    missing, unexpected = sorted(own.keys() - state.keys()), sorted(state.keys() - own.keys())
+    if bad or missing or unexpected:
+        raise ValueError(f"{f}: its weights do not fit this model config (shape differs: {bad[:3]}, missing: "
+                         f"{missing[:3]}, unexpected: {unexpected[:3]}); train with the checkpoint's own config")
+    model.load_state_dict(state)
+    return f
+
+
 def read_model_config(model_file: Path) -> HSTConfig:
     with safe_open(str(model_file), framework="pt") as f:
         meta = f.metadata() or {}

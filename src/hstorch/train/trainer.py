@@ -68,6 +68,9 @@ class TrainConfig:
     bf16: bool = False
     """bf16 autocast for the forward pass (CPU or GPU); the loss is always float32."""
     seed: int = 0
+    init_from: str | None = None
+    """Start from these weights (a pretrained name, a run folder or a model file) with a fresh optimiser and
+    schedule: fine-tuning, or a second schedule on top of a finished run. The model config must match."""
     num_workers: int = 0
     bucket_by_agents: bool = True
     """Batch windows of similar agent counts together (less padding)."""
@@ -230,6 +233,10 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         if rng is not None:
             torch.set_rng_state(rng)
     else:
+        if cfg.init_from:
+            from .checkpoint import load_initial_weights
+
+            load_initial_weights(model, cfg.init_from)
         torch.manual_seed(cfg.seed + 1000 * dist_info.rank)  # dropout streams differ per rank
     ddp = torch.nn.parallel.DistributedDataParallel(model) if dist_info.world > 1 else model
     per_epoch = EpochBatchSampler.batches_per_epoch(len(train_set), cfg.batch_size, dist_info.world)
