@@ -353,3 +353,53 @@ def test_dynamic_int8_model_runs_the_unstacked_path():
     with torch.no_grad():
         ref, got = m(b), q(b)
     assert torch.isfinite(got.means).all() and (got.means - ref.means).abs().max() < 0.5
+
+
+@pytest.mark.parametrize(("heads", "head_dim", "L", "S"), [(4, 32, 1, 4), (4, 8, 3, 5), (2, 16, 6, 1)])
+def test_learned_query_attention_equals_plain_attention(heads, head_dim, L, S):
+    """The folded form of a learned query's attention (no key or value projection of the keys) gives the
+    plain attention's output and gradients, masked keys and a query with no valid key included."""
+    from hstorch.models.hst.layers import MultiHeadAttention
+
+    torch.manual_seed(0)
+    att = MultiHeadAttention(32, heads, head_dim, dropout=0.0)
+    query = torch.randn(L, 32, requires_grad=True)
+    kv = torch.randn(7, S, 32)
+    mask = torch.rand(7, 1, S) > 0.4
+    mask[0] = False  # a padding row: attends to every key, stays finite
+    params = [query, *att.parameters()]
+    plain = att(query.expand(7, L, 32), kv, mask)
+    folded = att.learned_query(query, kv, mask)
+    torch.testing.assert_close(folded, plain, atol=1e-5, rtol=1e-5)
+    for a, b in zip(torch.autograd.grad(plain.sum(), params), torch.autograd.grad(folded.sum(), params),
+                    strict=True):
+        torch.testing.assert_close(b, a, atol=1e-4, rtol=1e-4)
+    att.eval()
+    with torch.no_grad():  # the cached folded weights, then rebuilt after a weight change
+        torch.testing.assert_close(att.learned_query(query, kv, mask), att(query.expand(7, L, 32), kv, mask),
+                                   atol=1e-5, rtol=1e-5)
+        att.v.weight.mul_(2)
+        torch.testing.assert_close(att.learned_query(query, kv, mask), att(query.expand(7, L, 32), kv, mask),
+                                   atol=1e-5, rtol=1e-5)
+
+
+def test_one_key_attention_shortcut_equals_the_softmax():
+    """With one key (the mode attention of a 1-mode model) inference skips q, k and the softmax."""
+    from hstorch.models.hst.layers import MultiHeadAttention
+
+    torch.manual_seed(0)
+    att = MultiHeadAttention(32, 4, 8, dropout=0.0).eval()
+    x = torch.randn(9, 1, 32)
+    with torch.no_grad():
+        short = att(x, x)
+    att.train()  # the full path (training never takes the shortcut)
+    full = att(x, x)
+    torch.testing.assert_close(short, full, atol=1e-6, rtol=1e-6)
+    m1 = model(TINY.replace(num_modes=1))
+    b = make_batch()
+    with torch.no_grad():
+        fast = m1(b)
+    m1.stack.apply(lambda mod: mod.train() if isinstance(mod, MultiHeadAttention) else None)
+    with torch.no_grad():
+        slow = m1(b)  # dropout 0: train mode differs only by the shortcut
+    assert_same(slow, fast)

@@ -157,8 +157,7 @@ class FeatureAttention(nn.Module):
     def forward(self, tokens: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         B, A, T, K, h = tokens.shape
         kv = tokens.reshape(B * A * T, K, h)
-        q = self.query.expand(B * A * T, 1, h)
-        y = self.attn(q, kv, present.reshape(B * A * T, 1, K))  # [BAT, 1, h]
+        y = self.attn.learned_query(self.query.view(1, h), kv, present.reshape(B * A * T, 1, K))  # [BAT, 1, h]
         y = self.norm(y + self.drop(self.ff(y)))
         return y.view(B, A, T, h)
 

@@ -64,6 +64,62 @@ class MultiHeadAttention(nn.Module):
         self.v = nn.Linear(kv_dim, heads * head_dim)
         self.out = nn.Linear(heads * head_dim, dim)
         self._fused: tuple | None = None  # (versions, the stacked weights) for inference
+        self._folded: tuple | None = None  # (versions, the folded weights of learned_query) for inference
+
+    def _params_key(self, extra: tuple[torch.Tensor, ...] = ()) -> tuple:
+        params = (*extra, self.q.weight, self.q.bias, self.k.weight, self.k.bias, self.v.weight, self.v.bias,
+                  self.out.weight, self.out.bias)
+        return tuple((p._version, p.data_ptr()) for p in params)
+
+    def folded_weights(self, query: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """For a query that does not depend on the input (``[L, d]``, learned), fold the projections:
+
+        * ``u [L*heads, c]`` and ``u_b [L*heads]``: head h's scaled query moved through the key projection,
+          so the scores are ``kv @ u.T + u_b`` (``u_b``, from the key bias, is the same for every key and
+          cancels in the softmax; it is kept so that every parameter takes part in the graph);
+        * ``w_ov [dim, heads*c]`` and ``b_ov [dim]``: each head's value projection followed by its slice
+          of the output projection, applied to the attention-weighted mean of the raw keys (the weights
+          sum to one, so the value bias becomes a constant).
+        """
+        H, hd = self.heads, self.head_dim
+        qh = self.q(query).view(-1, H, hd) * hd ** -0.5  # [L, H, hd]
+        u = torch.einsum("lhe,hec->lhc", qh, self.k.weight.view(H, hd, -1)).flatten(0, 1)  # [L*H, c]
+        u_b = (qh * self.k.bias.view(H, hd)).sum(-1).flatten()  # [L*H]
+        w_ov = torch.einsum("dhe,hec->dhc", self.out.weight.view(-1, H, hd),
+                            self.v.weight.view(H, hd, -1)).flatten(1)  # [dim, H*c]
+        b_ov = self.out.weight @ self.v.bias + self.out.bias  # [dim]
+        return u, u_b, w_ov, b_ov
+
+    def learned_query(self, query: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+        """Attention of a learned query ``[L, d]`` (the same for all N) over ``kv [N, S, c]``; mask
+        broadcastable to ``[N, L, S]`` (True = attend). Equal to ``forward(query.expand(N, L, d), kv, mask)``
+        but computed in the key space: no key or value projection of the S keys, which is most of the
+        work when heads * head_dim is larger than c (the feature attention's heads are as wide as the
+        model). Quantised layers take the plain path."""
+        N, S, c = kv.shape
+        L = query.shape[0]
+        if not isinstance(self.q.weight, torch.Tensor):
+            return self(query.expand(N, L, query.shape[-1]), kv, mask)
+        if (torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling()
+                or torch.compiler.is_exporting()):
+            u, u_b, w_ov, b_ov = self.folded_weights(query)  # in the graph (exports fold it to constants)
+        else:
+            key = self._params_key((query,))
+            if self._folded is None or self._folded[0] != key:
+                with torch.no_grad():
+                    self._folded = (key, *self.folded_weights(query))
+            u, u_b, w_ov, b_ov = self._folded[1:]
+        H = self.heads
+        scores = F.linear(kv, u, u_b).view(N, S, L, H).permute(0, 3, 2, 1)  # [N, H, L, S]
+        if mask is not None:
+            keep = safe_key_mask(mask.expand(N, L, S)).unsqueeze(1)  # [N, 1, L, S]
+            scores = scores.masked_fill(~keep, float("-inf"))
+        p = torch.softmax(scores, -1)
+        if self.training and self.dropout > 0:
+            p = F.dropout(p, self.dropout)
+        mean_kv = (p.reshape(N, H * L, S) @ kv).view(N, H, L, c)  # [N, H, L, c] per head, the weighted keys
+        return F.linear(mean_kv.transpose(1, 2).reshape(N, L, H * c), w_ov, b_ov)  # [N, L, dim]
 
     def fused_qkv(self) -> tuple[torch.Tensor, ...]:
         """The q, k and v projections stacked for inference: ``[3D, d]`` weight and ``[3D]`` bias (self-attention:
@@ -87,6 +143,9 @@ class MultiHeadAttention(nn.Module):
         N, L, _ = q.shape
         S = kv.shape[1]
         D = self.heads * self.head_dim
+        if S == 1 and not self.training:  # one key (a 1-mode model's mode attention): every weight is 1
+            y = self.out(self.v(kv))  # [N, 1, dim]
+            return y if L == 1 else y.expand(N, L, y.shape[-1])
         if (torch.is_grad_enabled() or not self.fuse_for_inference or q.shape[-1] != kv.shape[-1]
                 or not isinstance(self.q.weight, torch.Tensor)):  # the layers as they are (also: quantised)
             qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)  # [N, heads, L, hd]

@@ -32,6 +32,9 @@ class MultimodalityInduction(nn.Module):
         y = self.norm2(rep + self.drop(self.ff(y)))  # [B, A, T, M, h]
         keys = y.reshape(B, A * T * M, h)
         mask = agent_mask.repeat_interleave(T * M, dim=1)[:, None, :]  # [B, 1, ATM]
-        z = self.logit_attn(self.modes.expand(B, M, h), keys, mask)  # [B, M, h]
+        if M * self.logit_attn.heads <= self.logit_attn.heads * self.logit_attn.head_dim:  # few modes: fold
+            z = self.logit_attn.learned_query(self.modes, keys, mask)  # [B, M, h]
+        else:
+            z = self.logit_attn(self.modes.expand(B, M, h), keys, mask)  # [B, M, h]
         logits = self.logit_ff(self.logit_norm(z)).squeeze(-1)  # [B, M]
         return y, logits
