@@ -1,8 +1,8 @@
 """Online latency of one forward pass (batch 1) at 1, 10, 20, 50 and 100 humans, for the authors' configs
-(JRDB with 1 and 6 modes, ETH/UCY with 20), eager, eager under bf16 autocast, TorchScript, ONNX Runtime and
-torch.compile.
+(JRDB with 1 and 6 modes, ETH/UCY with 20), eager, eager under bf16 autocast, TorchScript, ONNX Runtime,
+torch.compile and AOTInductor (the ``hst export --format aoti`` package).
 
-    python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager unfused bf16 torchscript onnx compiled]
+    python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager bf16 torchscript onnx compiled aoti]
 
 "unfused" is eager with the q, k, v matmuls of inference run separately, as in training (the change that
 stacked them is measured against it); "1thread" is eager on one thread (the others use all of them).
@@ -28,7 +28,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
-from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
+from hstorch.deploy import AOTIForecaster, TensorForecaster, export_aoti, export_onnx, export_torchscript
 from hstorch.models.hst import PRESETS, HSTConfig, HumanSceneTransformer
 from hstorch.models.hst.layers import MultiHeadAttention
 
@@ -180,6 +180,14 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
                 return compiled(*x)
 
         out["compiled"] = comp
+    if "aoti" in wanted:
+        aoti = AOTIForecaster(export_aoti(model, tmp / f"{name}.pt2"))
+
+        def aot(x: tuple[torch.Tensor, ...]) -> object:
+            with torch.inference_mode():
+                return aoti(*x)
+
+        out["aoti"] = aot
     return out
 
 
@@ -187,7 +195,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
     p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
-                   choices=["eager", "unfused", "1thread", "bf16", "torchscript", "onnx", "compiled"])
+                   choices=["eager", "unfused", "1thread", "bf16", "torchscript", "onnx", "compiled", "aoti"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")

@@ -398,16 +398,34 @@ def cmd_download(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recorded_dt(args: argparse.Namespace) -> float | None:
+    """The dt a pretrained model or a checkpoint's run recorded, if any."""
+    if args.pretrained:
+        from .models.hst.pretrained import pretrained_info
+
+        return pretrained_info(args.pretrained).get("dt")
+    from .train.checkpoint import resolve_checkpoint
+
+    info = resolve_checkpoint(args.checkpoint).parent / "config.json"
+    return json.loads(info.read_text()).get("dt") if info.is_file() else None
+
+
 def cmd_export(args: argparse.Namespace) -> int:
-    from .deploy.export import export_onnx, export_torchscript
+    from .deploy.export import export_aoti, export_onnx, export_torchscript
     from .models.hst.pretrained import load_pretrained
     from .train.checkpoint import load_model, resolve_checkpoint
 
     if bool(args.pretrained) == bool(args.checkpoint):
         raise SystemExit("hst export: pass exactly one of --checkpoint or --pretrained")
     model = load_pretrained(args.pretrained) if args.pretrained else load_model(resolve_checkpoint(args.checkpoint))
-    fmt = args.format or ("onnx" if str(args.out).endswith(".onnx") else "torchscript")
-    path = export_onnx(model, args.out) if fmt == "onnx" else export_torchscript(model, args.out)
+    suffix = Path(args.out).suffix
+    fmt = args.format or {".onnx": "onnx", ".pt2": "aoti"}.get(suffix, "torchscript")
+    if fmt == "aoti":
+        dt = _recorded_dt(args)
+        print(f"compiling with AOTInductor (a minute or two) -> {args.out}", file=sys.stderr)
+        path = export_aoti(model, args.out, dt=dt)
+    else:
+        path = export_onnx(model, args.out) if fmt == "onnx" else export_torchscript(model, args.out)
     inputs = ", ".join(["history [B, A, H, 2]"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features])
     print(f"{fmt}: {path} ({path.stat().st_size / 1e6:.1f} MB); inputs {inputs} (H = {model.cfg.num_hist}, "
           f"NaN = missing); outputs means, scale_tril, logits (docs/deploy.md)")
@@ -499,11 +517,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a model or training field")
     t.set_defaults(func=cmd_train)
 
-    x = sub.add_parser("export", help="export an HST to TorchScript or ONNX (any number of agents)")
+    x = sub.add_parser("export", help="export an HST to TorchScript, ONNX or a natively compiled .pt2 package "
+                                      "(AOTInductor; any number of agents)")
     x.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     x.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
-    x.add_argument("--out", required=True, help="output file (.onnx for ONNX, e.g. .pt for TorchScript)")
-    x.add_argument("--format", choices=["torchscript", "onnx"], help="default: from the --out suffix")
+    x.add_argument("--out", required=True, help="output file (.onnx: ONNX, .pt2: AOTInductor, else TorchScript)")
+    x.add_argument("--format", choices=["torchscript", "onnx", "aoti"], help="default: from the --out suffix")
     x.set_defaults(func=cmd_export)
 
     r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")

@@ -1,7 +1,8 @@
-"""Deployment: the streaming :class:`Predictor` for robots, and export to TorchScript and ONNX."""
+"""Deployment: the streaming :class:`Predictor` for robots; export to TorchScript and ONNX, and ahead-of-time
+compilation (AOTInductor)."""
 
-from .export import TensorForecaster, export_onnx, export_torchscript
+from .export import AOTIForecaster, TensorForecaster, export_aoti, export_onnx, export_torchscript
 from .predictor import Detection, DetectionError, Forecast, Predictor, TrackForecast
 
-__all__ = ["Detection", "DetectionError", "Forecast", "Predictor", "TensorForecaster", "TrackForecast", "export_onnx",
-           "export_torchscript"]
+__all__ = ["AOTIForecaster", "Detection", "DetectionError", "Forecast", "Predictor", "TensorForecaster",
+           "TrackForecast", "export_aoti", "export_onnx", "export_torchscript"]

@@ -1,4 +1,5 @@
-"""Export an HST for runtimes without hstorch: TorchScript and ONNX, with a dynamic number of agents.
+"""Export an HST for runtimes without hstorch: TorchScript and ONNX, with a dynamic number of agents; and
+ahead-of-time compilation (AOTInductor) to a native library, the fastest way to run it from Python or C++.
 
 The exported function takes plain tensors, NaN = missing, in any frame:
 
@@ -14,13 +15,16 @@ ONNX needs the optional extra: ``pip install "hstorch[export]"`` (onnx, onnxscri
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from ..data.dataset import SceneBatch
+from ..models.hst.config import HSTConfig, from_dict, to_dict
 from ..models.hst.model import HumanSceneTransformer
+from ..prediction import Prediction
 
 OUTPUT_NAMES = ("means", "scale_tril", "logits")
 
@@ -83,3 +87,76 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
         torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
                           input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
     return path
+
+
+def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024,
+                    dt: float | None = None) -> Path:
+    """Compile the model ahead of time with AOTInductor into a ``.pt2`` package (a native library and the
+    weights; batch and agent count dynamic, up to ``max_agents``). Needs a C++ compiler, and takes a minute
+    or two. The package records the model config (and ``dt`` if given), so
+    :class:`AOTIForecaster` and ``Predictor.from_aoti`` need nothing else. It runs on the torch
+    version and CPU kind it was built with: build it on the robot."""
+    wrapper = TensorForecaster(model)
+    inputs = wrapper.example_inputs(num_agents=3, batch_size=2)  # not 1: export would fix a size-1 axis
+    batch, agents = torch.export.Dim("batch", min=1, max=4096), torch.export.Dim("agents", min=1, max=max_agents)
+    dynamic = tuple({0: batch, 1: agents} for _ in inputs)
+    meta = {"hstorch_config": json.dumps(to_dict(model.cfg)), "hstorch_inputs": ",".join(wrapper.input_names)}
+    if dt is not None:
+        meta["hstorch_dt"] = repr(float(dt))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        program = torch.export.export(wrapper, inputs, dynamic_shapes=dynamic)
+        out = torch._inductor.aoti_compile_and_package(program, package_path=str(path),
+                                                       inductor_configs={"aot_inductor.metadata": meta})
+    return Path(out)
+
+
+class AOTIForecaster:
+    """A package from :func:`export_aoti` behind the Forecaster interface (``forecast(batch)``,
+    ``cfg``, ``num_modes``), so that the :class:`~hstorch.deploy.Predictor` and the evaluation can use it."""
+
+    def __init__(self, path: str | Path) -> None:
+        from torch._inductor import aoti_load_package
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such compiled model (make one with hst export --format aoti)")
+        try:
+            self.runner = aoti_load_package(str(path))
+        except Exception as e:  # noqa: BLE001  (the loader raises RuntimeError, ValueError, ...)
+            raise ValueError(f"{path}: not a loadable AOTInductor package ({type(e).__name__}: {e}); it runs "
+                             "only with the torch version and the kind of machine that built it") from e
+        meta = self.runner.get_metadata()
+        if "hstorch_config" not in meta:
+            raise ValueError(f"{path}: an AOTInductor package without an hstorch model config in its metadata")
+        self.path = path
+        self.cfg: HSTConfig = from_dict(json.loads(meta["hstorch_config"]))
+        self.num_modes = self.cfg.num_modes
+        self.dt = float(meta["hstorch_dt"]) if "hstorch_dt" in meta else None
+        self.input_names = meta["hstorch_inputs"].split(",")
+
+    def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The exported function: ``history [B, A, H, 2]`` (and keypoints, head_yaw) -> means, scale_tril, logits."""
+        return tuple(self.runner.loader.boxed_run([x.contiguous() for x in inputs]))
+
+    def forecast(self, batch: SceneBatch) -> Prediction:
+        H = self.cfg.num_hist
+        fields = {"history": batch.positions, "keypoints": batch.keypoints, "head_yaw": batch.head_yaw}
+        tails = {"history": (2,), "keypoints": (33, 3), "head_yaw": (1,)}
+        B, A = batch.positions.shape[:2]
+        inputs = []
+        for name in self.input_names:
+            value = fields[name]
+            if value is None:
+                value = torch.full((B, A, batch.num_hist, *tails[name]), float("nan"))
+            value = value[:, :, max(batch.num_hist - H, 0):batch.num_hist].float()
+            if value.shape[2] < H:  # a shorter history: missing at the start
+                pad = torch.full((B, A, H - value.shape[2], *tails[name]), float("nan"))
+                value = torch.cat([pad, value], 2)
+            inputs.append(value)
+        means, tril, logits = self(*inputs)
+        F = batch.num_future or self.cfg.num_future
+        if F > self.cfg.num_future:
+            raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
+        return Prediction(means[:, :, :F], tril[:, :, :F], logits)

@@ -157,6 +157,18 @@ class Predictor:
                 raise ValueError(f"{file}: the checkpoint records no dt; pass dt= (seconds per model step)")
         return cls(load_model(file), dt=dt, **kwargs)
 
+    @classmethod
+    def from_aoti(cls, path: str | Path, dt: float | None = None, **kwargs: Any) -> Predictor:
+        """A predictor around a model compiled ahead of time (``hst export --format aoti``, a ``.pt2``
+        package): the fastest on a CPU (docs/performance.md). ``dt`` defaults to the one the package records."""
+        from .export import AOTIForecaster
+
+        model = AOTIForecaster(path)
+        dt = model.dt if dt is None else dt
+        if dt is None:
+            raise ValueError(f"{path}: the package records no dt; pass dt= (seconds per model step)")
+        return cls(model, dt=dt, **kwargs)
+
     # ------------------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget every track."""
