@@ -12,3 +12,12 @@ def eth_ucy_root() -> Path:
     if not (ETH_UCY / "eth" / "test").is_dir():
         pytest.skip(f"ETH/UCY data not found at {ETH_UCY} (set HSTORCH_ETH_UCY to its folder)")
     return ETH_UCY
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist, split the cores between the workers instead of every worker using all of them."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        import torch
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))

@@ -171,3 +171,22 @@ def test_metric_properties(B, A, F, M, seed):
     extra = torch.randn(B, A, F, 1, 2, generator=g, dtype=torch.float64)
     m4 = compute_metrics(pred_from(torch.cat([means, extra], 3)), gt, mask, 0.4)
     assert (m4["min_ade"][ok] <= m["min_ade"][ok] + 1e-12).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, 80), min_size=1, max_size=200), st.integers(1, 64),
+       st.one_of(st.none(), st.integers(1, 600)))
+def test_eval_batches_cover_every_window_once_within_the_budget(counts, batch_size, budget):
+    import numpy as np
+
+    from hstorch.eval.runner import BucketBatchSampler
+
+    c = np.array(counts)
+    batches = BucketBatchSampler(c, batch_size, budget).batches
+    flat = [i for b in batches for i in b]
+    assert sorted(flat) == list(range(len(c)))  # every window exactly once
+    assert list(c[flat]) == sorted(c)  # ascending agent counts
+    for b in batches:
+        assert 1 <= len(b) <= batch_size
+        if budget is not None and len(b) > 1:  # a window bigger than the budget goes alone
+            assert len(b) * max(c[b].max(), 1) <= budget

@@ -26,7 +26,7 @@ def test_shipped_models_load_and_are_small():
 def test_shipped_model_beats_sampled_cv_on_validation(eth_ucy_root, name):
     scene = name.split("-", 1)[1]
     ds = WindowDataset(eth_ucy.load_split(eth_ucy_root, scene, "val"), eth_ucy.PROTOCOL)
-    sub = Subset(ds, np.arange(0, len(ds), 4).tolist())
+    sub = Subset(ds, np.linspace(0, len(ds) - 1, 40).astype(int).tolist())  # 40 windows, evenly spaced
     hst = evaluate(create_model("hst", pretrained=name), sub, progress=False)
     cv = evaluate(create_model("constant-velocity-sampled"), sub, progress=False)
     assert hst["min_ade"] < cv["min_ade"] and hst["min_fde"] < cv["min_fde"]

@@ -15,11 +15,25 @@ from .metrics import MetricAccumulator, compute_metrics
 
 
 class BucketBatchSampler(Sampler[list[int]]):
-    """Batches of windows with similar agent counts (less padding), in a deterministic order."""
+    """Batches of windows with similar agent counts, in a deterministic order (ascending count).
 
-    def __init__(self, agent_counts: np.ndarray, batch_size: int) -> None:
+    A batch holds at most ``batch_size`` windows and, padded to its largest window, at most
+    ``agent_budget`` agent rows: big scenes go in small batches, so that padding (whose attention cost
+    grows with the square of the padded agent count) stays small.
+    """
+
+    def __init__(self, agent_counts: np.ndarray, batch_size: int, agent_budget: int | None = None) -> None:
         order = np.argsort(agent_counts, kind="stable")
-        self.batches = [order[i:i + batch_size].tolist() for i in range(0, len(order), batch_size)]
+        counts = np.maximum(np.asarray(agent_counts)[order], 1)
+        self.batches: list[list[int]] = []
+        start = 0
+        while start < len(order):
+            end = min(start + batch_size, len(order))
+            if agent_budget is not None:  # ascending counts: the last window of a batch is its largest
+                fits = np.flatnonzero(counts[start:end] * np.arange(1, end - start + 1) <= agent_budget)
+                end = start + (int(fits[-1]) + 1 if len(fits) else 1)
+            self.batches.append(order[start:end].tolist())
+            start = end
 
     def __iter__(self):  # noqa: ANN204
         return iter(self.batches)
@@ -31,13 +45,14 @@ class BucketBatchSampler(Sampler[list[int]]):
 @torch.no_grad()
 def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Sequence[float] = (),
              k: int | None = None, batch_size: int = 64, progress: bool = True,
-             desc: str = "eval") -> dict[str, float]:
-    """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`)."""
+             desc: str = "eval", agent_budget: int | None = 256) -> dict[str, float]:
+    """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`). Batches hold
+    at most ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
     counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
         dataset.dataset.agent_counts()[dataset.indices]
-    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size),
+    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, agent_budget),
                         collate_fn=collate_scenes, generator=torch.Generator().manual_seed(0))
     acc = MetricAccumulator()
     scored = 0

@@ -1,0 +1,70 @@
+"""The AOTInductor package (``hst export --format aoti``): one build of a tiny model, checked against eager."""
+
+import numpy as np
+import pytest
+import torch
+from test_export import TINY_KP, inputs, reference, tiny
+
+from hstorch.deploy import TensorForecaster
+
+
+@pytest.fixture(scope="module")
+def aoti_package(tmp_path_factory):
+    """One AOTInductor build of a tiny model with keypoints and head yaw (about a minute on 2 cores)."""
+    from hstorch.deploy import export_aoti
+
+    model = tiny(TINY_KP)
+    return model, export_aoti(model, tmp_path_factory.mktemp("aoti") / "hst.pt2", dt=0.4)
+
+
+def test_aoti_package_matches_eager_at_any_agent_count(aoti_package):
+    from hstorch.deploy import AOTIForecaster
+
+    model, path = aoti_package
+    compiled = AOTIForecaster(path)
+    assert compiled.cfg == model.cfg and compiled.dt == 0.4 and compiled.num_modes == 3
+    assert compiled.input_names == ["history", "keypoints", "head_yaw"]
+    wrapper = TensorForecaster(model)
+    for B, A in [(1, 1), (1, 4), (2, 9), (1, 33)]:
+        x = inputs(wrapper, B, A, seed=A)
+        got = [t.numpy() for t in compiled(*x)]
+        for g, r in zip(got, reference(wrapper, x), strict=True):
+            assert g.shape == r.shape
+            np.testing.assert_allclose(g, r, atol=1e-4)
+
+
+def test_aoti_forecaster_and_predictor_equal_the_model(aoti_package):
+    from hstorch.data.dataset import SceneBatch
+    from hstorch.deploy import AOTIForecaster, Predictor
+
+    model, path = aoti_package
+    compiled = AOTIForecaster(path)
+    g = torch.Generator().manual_seed(3)
+    H = 5  # shorter than the model's 8 steps: padded as missing, like the model does
+    pos = torch.randn(1, 4, H + 12, 2, generator=g).cumsum(2) * 0.4
+    kp = torch.randn(1, 4, H + 12, 33, 3, generator=g) * 0.2
+    batch = SceneBatch(pos, torch.ones(1, 4, dtype=torch.bool), num_hist=H, dt=0.4, keypoints=kp)
+    a, b = model.forecast(batch), compiled.forecast(batch)
+    for x, y in ((a.means, b.means), (a.scale_tril, b.scale_tril), (a.logits, b.logits)):
+        torch.testing.assert_close(y, x, atol=1e-4, rtol=1e-4)
+
+    eager, fast = Predictor(model, dt=0.4), Predictor.from_aoti(path)
+    for k in range(6):
+        dets = {i: {"position": (0.3 * k + i, 0.1 * k * i)} for i in range(3 if k < 4 else 2)}
+        eager.update(0.4 * k, dets)
+        fast.update(0.4 * k, dets)
+    fe, ff = eager.predict(), fast.predict()
+    assert fe.track_ids == ff.track_ids
+    np.testing.assert_allclose(ff.means, fe.means, atol=1e-4)
+    np.testing.assert_allclose(ff.weights, fe.weights, atol=1e-5)
+
+
+def test_aoti_bad_files_fail_clearly(tmp_path):
+    from hstorch.deploy import AOTIForecaster
+
+    with pytest.raises(FileNotFoundError, match="hst export --format aoti"):
+        AOTIForecaster(tmp_path / "none.pt2")
+    junk = tmp_path / "junk.pt2"
+    junk.write_bytes(b"not a package")
+    with pytest.raises(ValueError, match="junk.pt2: not a loadable AOTInductor package"):
+        AOTIForecaster(junk)
