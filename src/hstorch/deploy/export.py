@@ -90,7 +90,7 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
 
 
 def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024,
-                    dt: float | None = None) -> Path:
+                dt: float | None = None) -> Path:
     """Compile the model ahead of time with AOTInductor into a ``.pt2`` package (a native library and the
     weights; batch and agent count dynamic, up to ``max_agents``). Needs a C++ compiler, and takes a minute
     or two. The package records the model config (and ``dt`` if given), so
@@ -138,6 +138,9 @@ class AOTIForecaster:
 
     def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The exported function: ``history [B, A, H, 2]`` (and keypoints, head_yaw) -> means, scale_tril, logits."""
+        if len(inputs) != len(self.input_names):
+            raise ValueError(f"{self.path.name} takes {len(self.input_names)} tensors ({', '.join(self.input_names)}),"
+                             f" got {len(inputs)}")
         return tuple(self.runner.loader.boxed_run([x.contiguous() for x in inputs]))
 
     def forecast(self, batch: SceneBatch) -> Prediction:
