@@ -54,6 +54,22 @@ def cpu_peak_gflops() -> float:
     return torch.get_num_threads() * mhz / 1000 * 64
 
 
+def machine_probe() -> str:
+    """How fast this shared machine is right now, to compare tables made at different times: fp32 matmul
+    throughput (512 x 512 x 512) and the cost of one tiny operator (an add on 16 floats)."""
+    a, b = torch.randn(512, 512), torch.randn(512, 512)
+    mm = time_ms(lambda: a @ b, 50, budget_s=2.0)
+    x = torch.zeros(16)
+
+    def chain() -> None:
+        y = x
+        for _ in range(100):
+            y = y + 1.0
+
+    op = time_ms(chain, 50, budget_s=2.0) * 10  # us per operator
+    return f"machine now: {2 * 512 ** 3 / mm / 1e6:.0f} GFLOP/s fp32 matmul (512^3), {op:.1f} us per tiny operator"
+
+
 def cpu_sdpa_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN003
     """FLOPs of the CPU flash-attention kernel: the same formula torch uses for its GPU kernels."""
     return sdpa_flop_count(query_shape, key_shape, value_shape)
@@ -219,6 +235,7 @@ def main() -> None:
     peak = cpu_peak_gflops()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
           f"assumed fp32 peak {peak:.0f} GFLOP/s; batch 1")
+    print(machine_probe())
     with tempfile.TemporaryDirectory() as tmp:
         for cname in args.configs:
             torch.manual_seed(0)
