@@ -67,6 +67,7 @@ class MultiHeadAttention(nn.Module):
         self._folded: tuple | None = None  # (versions, the folded weights of learned_query) for inference
 
     def _params_key(self, extra: tuple[torch.Tensor, ...] = ()) -> tuple:
+        """Changes whenever a projection parameter (or one of ``extra``) is modified or moved."""
         params = (*extra, self.q.weight, self.q.bias, self.k.weight, self.k.bias, self.v.weight, self.v.bias,
                   self.out.weight, self.out.bias)
         return tuple((p._version, p.data_ptr()) for p in params)
@@ -130,7 +131,7 @@ class MultiHeadAttention(nn.Module):
         if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.compiler.is_exporting():
             w, b = torch.cat(params[0::2]), torch.cat(params[1::2])  # in the graph; frozen exports fold it
             return w, b, w[D:], b[D:]
-        key = tuple((p._version, p.data_ptr()) for p in params)
+        key = self._params_key()
         if self._fused is None or self._fused[0] != key:
             with torch.no_grad():
                 w, b = torch.cat(params[0::2]), torch.cat(params[1::2])
