@@ -398,22 +398,10 @@ def cmd_download(args: argparse.Namespace) -> int:
     return 0
 
 
-def _recorded_dt(args: argparse.Namespace) -> float | None:
-    """The dt a pretrained model or a checkpoint's run recorded, if any."""
-    if args.pretrained:
-        from .models.hst.pretrained import pretrained_info
-
-        return pretrained_info(args.pretrained).get("dt")
-    from .train.checkpoint import resolve_checkpoint
-
-    info = resolve_checkpoint(args.checkpoint).parent / "config.json"
-    return json.loads(info.read_text()).get("dt") if info.is_file() else None
-
-
 def cmd_export(args: argparse.Namespace) -> int:
     from .deploy.export import export_aoti, export_onnx, export_torchscript
-    from .models.hst.pretrained import load_pretrained
-    from .train.checkpoint import load_model, resolve_checkpoint
+    from .models.hst.pretrained import load_pretrained, pretrained_dt
+    from .train.checkpoint import load_model, recorded_dt, resolve_checkpoint
 
     if bool(args.pretrained) == bool(args.checkpoint):
         raise SystemExit("hst export: pass exactly one of --checkpoint or --pretrained")
@@ -421,7 +409,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     suffix = Path(args.out).suffix
     fmt = args.format or {".onnx": "onnx", ".pt2": "aoti"}.get(suffix, "torchscript")
     if fmt == "aoti":
-        dt = _recorded_dt(args)
+        dt = pretrained_dt(args.pretrained) if args.pretrained else recorded_dt(resolve_checkpoint(args.checkpoint))
         print(f"compiling with AOTInductor (a minute or two) -> {args.out}", file=sys.stderr)
         path = export_aoti(model, args.out, dt=dt)
     else:

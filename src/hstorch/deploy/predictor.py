@@ -133,10 +133,9 @@ class Predictor:
     @classmethod
     def from_pretrained(cls, name: str, **kwargs: Any) -> Predictor:
         """A predictor around a shipped model (``hstorch.models.hst.list_pretrained()``)."""
-        from ..models.hst.pretrained import load_pretrained, pretrained_info
+        from ..models.hst.pretrained import load_pretrained, pretrained_dt
 
-        info = pretrained_info(name)
-        kwargs.setdefault("dt", info.get("dt", 0.4 if info.get("dataset") == "eth_ucy" else None))
+        kwargs.setdefault("dt", pretrained_dt(name))
         if kwargs["dt"] is None:
             raise ValueError(f"pretrained '{name}' records no dt; pass dt=")
         return cls(load_pretrained(name), **kwargs)
@@ -145,14 +144,11 @@ class Predictor:
     def from_checkpoint(cls, path: str | Path, dt: float | None = None, **kwargs: Any) -> Predictor:
         """A predictor around a trained checkpoint (a run folder, a checkpoint folder or a .safetensors
         file). ``dt`` defaults to the one the run recorded."""
-        import json
-
-        from ..train.checkpoint import load_model, resolve_checkpoint
+        from ..train.checkpoint import load_model, recorded_dt, resolve_checkpoint
 
         file = resolve_checkpoint(path)
         if dt is None:
-            info = file.parent / "config.json"
-            dt = json.loads(info.read_text()).get("dt") if info.is_file() else None
+            dt = recorded_dt(file)
             if dt is None:
                 raise ValueError(f"{file}: the checkpoint records no dt; pass dt= (seconds per model step)")
         return cls(load_model(file), dt=dt, **kwargs)

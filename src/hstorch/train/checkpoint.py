@@ -139,6 +139,12 @@ def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
     return f
 
 
+def recorded_dt(model_file: Path) -> float | None:
+    """The dt the training run recorded beside a checkpoint's model file (its ``config.json``), if any."""
+    info = Path(model_file).parent / CONFIG_FILE
+    return json.loads(info.read_text()).get("dt") if info.is_file() else None
+
+
 def read_model_config(model_file: Path) -> HSTConfig:
     with safe_open(str(model_file), framework="pt") as f:
         meta = f.metadata() or {}

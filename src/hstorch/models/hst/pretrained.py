@@ -31,6 +31,12 @@ def pretrained_info(name: str) -> dict:
     return index[name]
 
 
+def pretrained_dt(name: str) -> float | None:
+    """Seconds per model step of a shipped model (the ETH/UCY models: 0.4)."""
+    info = pretrained_info(name)
+    return info.get("dt", 0.4 if info.get("dataset") == "eth_ucy" else None)
+
+
 def pretrained_path(name: str) -> Path:
     info = pretrained_info(name)
     path = Path(str(resources.files(_PACKAGE) / info["file"]))
