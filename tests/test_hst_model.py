@@ -6,7 +6,7 @@ import torch
 from hstorch.data.dataset import SceneBatch
 from hstorch.models.hst import ABLATIONS, PRESETS, HSTConfig, HumanSceneTransformer, load_config
 from hstorch.models.hst.config import from_dict, to_dict
-from hstorch.models.hst.loss import hst_loss
+from hstorch.models.hst.loss import component_nll, hst_loss
 from hstorch.prediction import Prediction
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
@@ -190,13 +190,35 @@ def test_loss_hand_case_agent_vs_scene():
         hst_loss(pred, gt, mask, "both")
 
 
+def test_loss_agent_ade_picks_the_closest_mean_not_the_widest_mode():
+    # 1 scene, 2 agents, 2 steps, 2 modes; agent 0: mode 0 is close and tight, mode 1 farther but wide
+    gt = torch.zeros(1, 2, 2, 2)
+    means = torch.zeros(1, 2, 2, 2, 2)
+    means[0, 0, :, 0] = torch.tensor([1.0, 0.0])
+    means[0, 0, :, 1] = torch.tensor([2.0, 0.0])
+    means[0, 1, :, 0] = torch.tensor([0.0, 5.0])  # agent 1: mode 1 is exact
+    tril = torch.eye(2).repeat(1, 2, 2, 2, 1, 1)
+    tril[0, 0, :, 0] *= 0.1
+    tril[0, 0, :, 1] *= 10.0
+    pred = Prediction(means, tril, torch.zeros(1, 2))
+    mask = torch.ones(1, 2, 2, dtype=torch.bool)
+    mask[0, 1, 1] = False
+    gt[0, 1, 1] = float("nan")  # hidden ground truth never counts
+    assert hst_loss(pred, gt, mask, "agent").modes.tolist() == [[1, 1]]  # NLL: the wide mode
+    ade = hst_loss(pred, gt, mask, "agent_ade")
+    assert ade.modes.tolist() == [[0, 1]]  # distance: the close one
+    nll = component_nll(pred, gt, mask)
+    assert ade.position.item() == pytest.approx((nll[0, 0, :, 0].sum() + nll[0, 1, 0, 1]).item() / 3)
+    assert torch.isfinite(ade.total)
+
+
 def test_loss_is_finite_for_far_ground_truth_and_masked_nan():
     m = HumanSceneTransformer(TINY).train()
     b = make_batch()
     gt = b.positions[:, :, 8:].clone()
     gt[0, 0] = 1e4  # 10 km away
     mask = torch.isfinite(gt).all(-1) & b.score_mask[..., None]
-    for sel in ("agent", "scene"):
+    for sel in ("agent", "scene", "agent_ade"):
         out = hst_loss(m(b), gt, mask, sel)
         out.total.backward()
         assert torch.isfinite(out.total)

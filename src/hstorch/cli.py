@@ -497,7 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
-    t.add_argument("--mode-selection", choices=["agent", "scene"])
+    t.add_argument("--mode-selection", choices=["agent", "scene", "agent_ade"],
+                   help="the mode the loss trains: per agent by NLL (the authors), per scene, or per agent by "
+                   "the closest mean")
     t.add_argument("--num-workers", type=int)
     t.add_argument("--val-every", type=int)
     t.add_argument("--checkpoint-minutes", type=float)

@@ -28,7 +28,7 @@ from ..data.dataset import WindowDataset, collate_scenes
 from ..eval.runner import evaluate
 from ..models.hst import HSTConfig, HumanSceneTransformer
 from ..models.hst.config import to_dict
-from ..models.hst.loss import hst_loss
+from ..models.hst.loss import MODE_SELECTIONS, hst_loss
 from .checkpoint import load_optimizer_state, save_checkpoint
 
 
@@ -49,7 +49,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     grad_clip: float | None = 1.0
     mode_selection: str = "agent"
-    """'agent' (the authors' code) or 'scene' (the paper's equations): see hstorch.models.hst.loss."""
+    """'agent' (the authors' code), 'scene' (the paper's equations) or 'agent_ade' (per agent, the closest
+    mean): see hstorch.models.hst.loss."""
     ce_weight: float = 1.0
     max_agents: int | None = 14
     """Training agent cap with the focus-agent rule (the authors: 14 on ETH/UCY, 8 on JRDB)."""
@@ -86,8 +87,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.max_steps < 1 or self.lr <= 0:
             raise ValueError("batch_size and max_steps must be >= 1 and lr > 0")
-        if self.mode_selection not in ("agent", "scene"):
-            raise ValueError(f"mode_selection must be 'agent' or 'scene', got {self.mode_selection!r}")
+        if self.mode_selection not in MODE_SELECTIONS:
+            raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {self.mode_selection!r}")
         sr = self.scale_range
         if sr is not None and (len(sr) != 2 or not 0 < sr[0] <= sr[1]):
             raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")

@@ -6,6 +6,9 @@ Two ways to choose the mode the loss trains:
   future steps; the cross-entropy pushes the scene-level logits towards each agent's chosen mode.
 * ``"scene"`` (the paper's equations): one mode for the whole scene, the smallest NLL summed over all
   agents and steps; the cross-entropy pushes the logits towards it.
+* ``"agent_ade"``: as ``"agent"``, but the mode whose mean is closest to the ground truth (the smallest
+  summed Euclidean distance over the agent's valid steps: the criterion of minADE) rather than the one of
+  smallest NLL, which can favour a wide mode over a close one.
 
 The position term is the NLL of the chosen mode averaged over valid agent-steps; the total is
 ``position + ce_weight * ce``.
@@ -20,6 +23,8 @@ import torch.nn.functional as F
 from torch.distributions import MultivariateNormal
 
 from ...prediction import Prediction
+
+MODE_SELECTIONS = ("agent", "scene", "agent_ade")
 
 
 @dataclass
@@ -40,14 +45,25 @@ def component_nll(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> tor
     return torch.where(mask[..., None], nll, torch.zeros_like(nll))
 
 
+def mode_distance(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[B, A, M] summed Euclidean distance of each mode's mean to the ground truth over the valid steps
+    (no gradient: it only chooses)."""
+    with torch.no_grad():
+        d = (pred.means.float() - torch.nan_to_num(gt.float())[:, :, :, None]).norm(dim=-1)  # [B, A, F, M]
+        return torch.where(mask[..., None], d, torch.zeros_like(d)).sum(2)
+
+
 def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_selection: str = "agent",
              ce_weight: float = 1.0) -> LossOutput:
     """Loss for ``pred`` against ground truth ``gt`` ``[B, A, F, 2]`` on the valid steps ``mask`` ``[B, A, F]``."""
     nll = component_nll(pred, gt, mask)  # [B, A, F, M]
     steps = mask.sum().clamp(min=1)
     logits = pred.logits.float()  # [B, M]
-    if mode_selection == "agent":
-        k = nll.sum(2).argmin(-1)  # [B, A]
+    if mode_selection in ("agent", "agent_ade"):
+        if mode_selection == "agent":
+            k = nll.sum(2).argmin(-1)  # [B, A]
+        else:
+            k = mode_distance(pred, gt, mask).argmin(-1)  # [B, A]
         chosen = nll.gather(3, k[:, :, None, None].expand(-1, -1, nll.shape[2], 1)).squeeze(3)  # [B, A, F]
         has = mask.any(-1)  # [B, A]
         B, A = k.shape
@@ -60,6 +76,6 @@ def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_select
         has = mask.flatten(1).any(-1)  # [B]
         ce = (F.cross_entropy(logits, k, reduction="none") * has).sum() / has.sum().clamp(min=1)
     else:
-        raise ValueError(f"mode_selection must be 'agent' or 'scene', got {mode_selection!r}")
+        raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {mode_selection!r}")
     position = chosen.sum() / steps
     return LossOutput(position + ce_weight * ce, position, ce, k)
