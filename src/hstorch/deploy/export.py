@@ -90,12 +90,15 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
 
 
 def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024,
-                dt: float | None = None) -> Path:
+                dt: float | None = None, options: dict[str, object] | None = None) -> Path:
     """Compile the model ahead of time with AOTInductor into a ``.pt2`` package (a native library and the
     weights; batch and agent count dynamic, up to ``max_agents``). Needs a C++ compiler, and takes a minute
     or two. The package records the model config (and ``dt`` if given), so
     :class:`AOTIForecaster` and ``Predictor.from_aoti`` need nothing else. It runs on the torch
-    version and CPU kind it was built with: build it on the robot."""
+    version and CPU kind it was built with: build it on the robot.
+
+    ``options``: further Inductor settings (for example ``{"max_autotune": True}``; what they do here is
+    measured by ``benchmarks/aoti_options.py``)."""
     wrapper = TensorForecaster(model)
     inputs = wrapper.example_inputs(num_agents=3, batch_size=2)  # not 1: export would fix a size-1 axis
     batch, agents = torch.export.Dim("batch", min=1, max=4096), torch.export.Dim("agents", min=1, max=max_agents)
@@ -107,8 +110,8 @@ def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
         program = torch.export.export(wrapper, inputs, dynamic_shapes=dynamic)
-        out = torch._inductor.aoti_compile_and_package(program, package_path=str(path),
-                                                       inductor_configs={"aot_inductor.metadata": meta})
+        out = torch._inductor.aoti_compile_and_package(
+            program, package_path=str(path), inductor_configs={**(options or {}), "aot_inductor.metadata": meta})
     return Path(out)
 
 
