@@ -16,7 +16,7 @@ import torch
 
 from hstorch.data.dataset import SceneBatch
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
-from hstorch.models.hst.layers import Dropout
+from hstorch.models.hst.layers import Dropout, MultiHeadAttention
 from hstorch.models.hst.loss import hst_loss
 
 AUTHORS_TF_SAMPLES_PER_S = 0.37  # their TensorFlow step on a machine like ours (issue 4)
@@ -37,8 +37,9 @@ def torch_dropout(model: torch.nn.Module) -> None:
 
 
 def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
-              first_dropout: bool = False) -> Callable[[], None]:
-    """One training step (forward, loss, backward, Adam) of a fresh model on the benchmark batch."""
+              first_dropout: bool = False, fold: bool = True) -> Callable[[], None]:
+    """One training step (forward, loss, backward, Adam) of a fresh model on the benchmark batch.
+    ``fold=False``: learned queries attend through the full projections (the first version)."""
     torch.manual_seed(0)
     model = HumanSceneTransformer(cfg).train()
     if full_tail:  # the first version: every layer on every token
@@ -50,8 +51,12 @@ def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
     gt, mask = b.future(), b.future_mask()
 
     def step() -> None:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            pred = model(b)
+        MultiHeadAttention.fold_learned_queries = fold
+        try:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                pred = model(b)
+        finally:
+            MultiHeadAttention.fold_learned_queries = True
         loss = hst_loss(pred, gt, mask).total
         opt.zero_grad()
         loss.backward()
@@ -68,13 +73,14 @@ def main() -> None:
     args = p.parse_args()
     base = PRESETS["eth_ucy"]
     fast = base.replace(attention_dropout=0.0)
-    variants = {  # name: (config, bf16, every layer on all tokens, torch.nn.Dropout)
-        "first version (preset, every layer on all tokens)": (base, False, True, True),
-        "+ future-only tail after the last FSA": (base, False, False, True),
-        "+ byte-sampled dropout": (base, False, False, False),
-        "+ attention_dropout=0 (the recipe's setting)": (fast, False, False, False),
-        "  same, with torch.nn.Dropout (ablation)": (fast, False, False, True),
-        "  same, bf16 autocast (not kept: slower)": (fast, True, False, False),
+    variants = {  # name: (config, bf16, every layer on all tokens, torch.nn.Dropout, learned queries folded)
+        "first version (preset, every layer on all tokens)": (base, False, True, True, False),
+        "+ future-only tail after the last FSA": (base, False, False, True, False),
+        "+ byte-sampled dropout": (base, False, False, False, False),
+        "+ attention_dropout=0 (the recipe's setting)": (fast, False, False, False, False),
+        "+ learned queries in the key space": (fast, False, False, False, True),
+        "  same, with torch.nn.Dropout (ablation)": (fast, False, False, True, True),
+        "  same, bf16 autocast (not kept: slower)": (fast, True, False, False, True),
     }
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 16, 14 agents, 20 steps")
     steps = {name: make_step(*v) for name, v in variants.items()}

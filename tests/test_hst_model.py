@@ -405,6 +405,21 @@ def test_learned_query_attention_equals_plain_attention(heads, head_dim, L, S):
                                    atol=1e-5, rtol=1e-5)
 
 
+def test_model_is_the_same_with_learned_queries_unfolded():
+    """The benchmarks' switch back to the full projections changes the work, not the prediction."""
+    from hstorch.models.hst.layers import MultiHeadAttention
+
+    m, b = model(TINY.replace(num_modes=2)), make_batch()
+    folded = m(b)
+    MultiHeadAttention.fold_learned_queries = False
+    try:
+        plain = m(b)
+    finally:
+        MultiHeadAttention.fold_learned_queries = True
+    for x, y in ((folded.means, plain.means), (folded.scale_tril, plain.scale_tril), (folded.logits, plain.logits)):
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5)
+
+
 def test_one_key_attention_shortcut_equals_the_softmax():
     """With one key (the mode attention of a 1-mode model) inference skips q, k and the softmax."""
     from hstorch.models.hst.layers import MultiHeadAttention

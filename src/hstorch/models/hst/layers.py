@@ -54,6 +54,8 @@ class Dropout(nn.Module):
 class MultiHeadAttention(nn.Module):
     fuse_for_inference = True
     """Class switch: stack the q, k, v matmuls when autograd is off (benchmarks turn it off to compare)."""
+    fold_learned_queries = True
+    """Class switch: :meth:`learned_query` in the key space (benchmarks turn it off to compare)."""
 
     def __init__(self, dim: int, heads: int, head_dim: int, dropout: float, kv_dim: int | None = None) -> None:
         super().__init__()
@@ -100,7 +102,7 @@ class MultiHeadAttention(nn.Module):
         model). Quantised layers take the plain path."""
         N, S, c = kv.shape
         L = query.shape[0]
-        if not isinstance(self.q.weight, torch.Tensor):
+        if not isinstance(self.q.weight, torch.Tensor) or not self.fold_learned_queries:
             return self(query.expand(N, L, query.shape[-1]), kv, mask)
         if (torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling()
                 or torch.compiler.is_exporting()):
