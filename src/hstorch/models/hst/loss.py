@@ -60,10 +60,8 @@ def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_select
     steps = mask.sum().clamp(min=1)
     logits = pred.logits.float()  # [B, M]
     if mode_selection in ("agent", "agent_ade"):
-        if mode_selection == "agent":
-            k = nll.sum(2).argmin(-1)  # [B, A]
-        else:
-            k = mode_distance(pred, gt, mask).argmin(-1)  # [B, A]
+        cost = nll.sum(2) if mode_selection == "agent" else mode_distance(pred, gt, mask)  # [B, A, M]
+        k = cost.argmin(-1)  # [B, A]
         chosen = nll.gather(3, k[:, :, None, None].expand(-1, -1, nll.shape[2], 1)).squeeze(3)  # [B, A, F]
         has = mask.any(-1)  # [B, A]
         B, A = k.shape
