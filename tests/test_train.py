@@ -14,7 +14,7 @@ from hstorch.cli import main
 from hstorch.data.synthetic import make_demo_recording
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.train.checkpoint import load_model, read_model_config, resolve_checkpoint
-from hstorch.train.trainer import EpochBatchSampler, TrainConfig, lr_at
+from hstorch.train.trainer import EpochBatchSampler, TrainConfig, ema_model, lr_at
 
 TINY = {"preset": "eth_ucy", "hidden": 16, "ff": 16, "num_modes": 2, "attention_dropout": 0.0, "dropout": 0.1,
         "train": {"batch_size": 4, "warmup_steps": 2, "val_every": 4, "checkpoint_minutes": 0, "log_every": 1,
@@ -93,11 +93,12 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
     assert "min_ade@4.8s" in r
 
 
-def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path):
+@pytest.mark.parametrize("extra", [[], ["--set", "ema_decay=0.9"]], ids=["plain", "ema"])
+def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
     steps = 40
-    full = cli(train_args(files, tmp_path / "a", steps))
+    full = cli(train_args(files, tmp_path / "a", steps) + extra)
     assert full.wait(timeout=600) == 0, full.stdout.read()
-    killed = cli(train_args(files, tmp_path / "b", steps))
+    killed = cli(train_args(files, tmp_path / "b", steps) + extra)
     state = tmp_path / "b" / "checkpoints" / "latest" / "state.json"
     deadline = time.time() + 300
     while time.time() < deadline:
@@ -115,10 +116,39 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path):
     resumed = cli(["train", "--resume", "--dataset", "table", "--train-files", *files["train"], "--val-files",
                    *files["val"], "--out", str(tmp_path / "b")])
     assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
-    a = load_file(str(tmp_path / "a" / "checkpoints" / "latest" / "model.safetensors"))
-    b = load_file(str(tmp_path / "b" / "checkpoints" / "latest" / "model.safetensors"))
-    assert a.keys() == b.keys()
-    assert all(torch.equal(a[k], b[k]) for k in a), f"weights differ after a resume from step {stopped_at}"
+    names = ["model.safetensors", "ema.safetensors"] if extra else ["model.safetensors"]
+    for name in names:
+        a = load_file(str(tmp_path / "a" / "checkpoints" / "latest" / name))
+        b = load_file(str(tmp_path / "b" / "checkpoints" / "latest" / name))
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a), f"{name} differs after a resume from step {stopped_at}"
+
+
+def test_ema_average_follows_its_formula():
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    ema = ema_model(model, decay=0.9)
+    expected = model.weight.detach().clone()
+    for n in range(30):
+        with torch.no_grad():
+            model.weight.add_(torch.randn_like(model.weight))
+        ema.update_parameters(model)
+        d = 0.0 if n == 0 else min(0.9, (1 + n) / (10 + n))  # the first update copies
+        expected = d * expected + (1 - d) * model.weight.detach()
+        assert torch.allclose(ema.module.weight, expected, atol=1e-6), n
+    assert not torch.allclose(ema.module.weight, model.weight)
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
+def test_ema_run_validates_and_keeps_the_averaged_weights(files, tmp_path):
+    out = tmp_path / "run"
+    assert main([*train_args(files, out, 4), "--set", "ema_decay=0.5"]) == 0  # one validation, at step 4
+    ckpt = out / "checkpoints"
+    best, ema = (load_file(str(p)) for p in (ckpt / "best" / "model.safetensors", ckpt / "latest" / "ema.safetensors"))
+    raw = load_file(str(ckpt / "latest" / "model.safetensors"))
+    assert all(torch.equal(best[k], ema[k]) for k in best)  # the best checkpoint holds the average
+    assert any(not torch.equal(raw[k], ema[k]) for k in raw)  # ... which is not the raw weights
 
 
 def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsys):

@@ -6,7 +6,9 @@ A checkpoint is a folder:
   alone rebuilds the model;
 * ``config.json``: ``{"model": ..., "train": ..., "step": ..., "metrics": ...}``;
 * ``optimizer.safetensors`` + ``state.json`` (training checkpoints only): optimiser moments, its
-  hyper-parameters, the RNG state and the loop position, for an exact ``--resume``.
+  hyper-parameters, the RNG state and the loop position, for an exact ``--resume``;
+* ``ema.safetensors`` (training checkpoints of runs with ``ema_decay``): the averaged weights and, in
+  its metadata, how many updates they hold.
 
 Writes are atomic: a new folder is written beside the old one, then swapped in.
 """
@@ -29,6 +31,7 @@ from ..models.hst.config import from_dict, to_dict
 
 MODEL_FILE, OPTIM_FILE, CONFIG_FILE, STATE_FILE = "model.safetensors", "optimizer.safetensors", "config.json", \
     "state.json"
+EMA_FILE = "ema.safetensors"
 
 
 def _atomic_dir(dest: Path, write) -> Path:  # noqa: ANN001
@@ -62,8 +65,9 @@ def save_model_file(model: torch.nn.Module, path: Path, extra: dict[str, Any] | 
 
 def save_checkpoint(dest: Path, model: torch.nn.Module, info: dict[str, Any],
                     optimizer: torch.optim.Optimizer | None = None, state: dict[str, Any] | None = None,
-                    rng: torch.Tensor | None = None) -> Path:
-    """Write a checkpoint folder atomically; with ``optimizer`` it can be resumed."""
+                    rng: torch.Tensor | None = None, ema: torch.optim.swa_utils.AveragedModel | None = None) -> Path:
+    """Write a checkpoint folder atomically; with ``optimizer`` (and ``ema``, if the run keeps one) it can be
+    resumed."""
 
     def write(tmp: Path) -> None:
         save_model_file(model, tmp / MODEL_FILE, extra={"step": info.get("step")})
@@ -79,6 +83,9 @@ def save_checkpoint(dest: Path, model: torch.nn.Module, info: dict[str, Any],
                        for pid, s in sd["state"].items()}
             (tmp / STATE_FILE).write_text(json.dumps(
                 {"param_groups": sd["param_groups"], "scalars": scalars, **(state or {})}, indent=2) + "\n")
+        if ema is not None:
+            save_file({k: v.detach().contiguous().cpu() for k, v in ema.module.state_dict().items()},
+                      str(tmp / EMA_FILE), metadata={"updates": str(int(ema.n_averaged))})
 
     return _atomic_dir(dest, write)
 
@@ -99,6 +106,17 @@ def load_optimizer_state(src: Path, optimizer: torch.optim.Optimizer) -> tuple[d
         per_param.setdefault(int(pid), {}).update(s)
     optimizer.load_state_dict({"state": per_param, "param_groups": state.pop("param_groups")})
     return state, tensors.get("rng.torch")
+
+
+def load_ema_state(src: Path, ema: torch.optim.swa_utils.AveragedModel) -> None:
+    """Restore the averaged weights of a run with ``ema_decay`` from its training checkpoint."""
+    f = Path(src) / EMA_FILE
+    if not f.is_file():
+        raise FileNotFoundError(f"{f}: missing; this run was started without ema_decay (resume it without it)")
+    with safe_open(str(f), framework="pt") as h:
+        updates = int((h.metadata() or {}).get("updates", "0"))
+    ema.module.load_state_dict(load_file(str(f)))
+    ema.n_averaged.fill_(updates)
 
 
 def resolve_checkpoint(path: str | Path) -> Path:

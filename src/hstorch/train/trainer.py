@@ -81,6 +81,10 @@ class TrainConfig:
     val_max_windows: int | None = None
     """Validate on at most this many windows (an evenly spaced, fixed subset); the best checkpoint is chosen
     on it, and the last validation also reports the whole split (``val_full/*``)."""
+    ema_decay: float | None = None
+    """Validate, keep and ship an exponential moving average of the weights with this decay per step (e.g.
+    0.995; ours, None: off). The decay starts low, min(ema_decay, (1 + n) / (10 + n)) after n updates, so
+    the average does not remember the initial weights. Training itself uses the raw weights."""
     checkpoint_minutes: float = 5.0
     log_every: int = 20
 
@@ -96,6 +100,8 @@ class TrainConfig:
             raise ValueError(f"time_scales must list positive factors, got {self.time_scales!r}")
         if not self.val_time_scale > 0:
             raise ValueError(f"val_time_scale must be positive, got {self.val_time_scale!r}")
+        if self.ema_decay is not None and not 0 < self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in (0, 1) or null, got {self.ema_decay!r}")
 
 
 def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
@@ -104,6 +110,16 @@ def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
     if unknown:
         raise ValueError(f"invalid train config: unknown keys {unknown}; known keys: {sorted(names)}")
     return TrainConfig(**d)
+
+
+def ema_model(model: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel:
+    """An exponential moving average of ``model``'s parameters (buffers are constants here and copied)."""
+
+    def update(averaged: list[torch.Tensor], current: list[torch.Tensor], n: torch.Tensor) -> None:
+        n_done = float(n)
+        torch._foreach_lerp_(averaged, current, 1.0 - min(decay, (1.0 + n_done) / (10.0 + n_done)))
+
+    return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=update)
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -239,7 +255,13 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
 
             load_initial_weights(model, cfg.init_from)
         torch.manual_seed(cfg.seed + 1000 * dist_info.rank)  # dropout streams differ per rank
+    ema = ema_model(model, cfg.ema_decay) if cfg.ema_decay else None
+    if ema is not None and resume:
+        from .checkpoint import load_ema_state
+
+        load_ema_state(latest, ema)
     ddp = torch.nn.parallel.DistributedDataParallel(model) if dist_info.world > 1 else model
+    scored = model if ema is None else ema.module  # the weights that are validated, kept as best and shipped
     per_epoch = EpochBatchSampler.batches_per_epoch(len(train_set), cfg.batch_size, dist_info.world)
     sizes = None
     if cfg.bucket_by_agents:
@@ -254,7 +276,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         if dist_info.main:
             save_checkpoint(latest, model, {**run_info, "step": step, "metrics": metrics}, opt,
                             {"step": step, "best": best, "elapsed_s": elapsed_before + time.monotonic() - t0},
-                            torch.get_rng_state())
+                            torch.get_rng_state(), ema=ema)
 
     val_subset = val_set
     if val_set is not None and cfg.val_max_windows and len(val_set) > cfg.val_max_windows:
@@ -266,13 +288,13 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         nonlocal best
         if val_set is None or not dist_info.main:
             return {}
-        res = evaluate(model, val_subset, k=None, batch_size=64, progress=False)
+        res = evaluate(scored, val_subset, k=None, batch_size=64, progress=False)
         val = {f"val/{k}": float(v) for k, v in res.items() if isinstance(v, float)}
         if res[cfg.val_metric] < best:
             best = float(res[cfg.val_metric])
-            save_checkpoint(best_dir, model, {**run_info, "step": step, "metrics": val})
+            save_checkpoint(best_dir, scored, {**run_info, "step": step, "metrics": val})
         if final and val_subset is not val_set:
-            full = evaluate(model, val_set, k=None, batch_size=64, progress=False)
+            full = evaluate(scored, val_set, k=None, batch_size=64, progress=False)
             val.update({f"val_full/{k}": float(v) for k, v in full.items() if isinstance(v, float)})
         return val
 
@@ -303,6 +325,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
             window_loss += float(loss.total.detach())
             window_n += 1
