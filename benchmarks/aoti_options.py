@@ -49,9 +49,12 @@ def main() -> None:
     p.add_argument("--counts", type=int, nargs="+", default=[1, 10, 20, 50])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--example-agents", type=int, default=3, help="the agent count each build traces (and tunes) at")
+    p.add_argument("--max-agents", type=int, default=1024, help="the largest agent count each build accepts")
     args = p.parse_args()
     warnings.filterwarnings("ignore")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.config}; batch 1")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.config}; batch 1; builds traced at "
+          f"{args.example_agents} agents, up to {args.max_agents}")
     print(machine_probe())
     print(f"one addmm [19, 128] x [128, 128]: {addmm_us(19):.1f} us; [380, 128] x [128, 128]: {addmm_us(380):.1f} us")
     torch.manual_seed(0)
@@ -62,7 +65,8 @@ def main() -> None:
         for name in args.variants:
             t = time.perf_counter()
             built[name] = AOTIForecaster(export_aoti(model, Path(tmp) / f"{name.replace('+', '_')}.pt2",
-                                                     options=VARIANTS[name]))
+                                                     max_agents=args.max_agents, options=VARIANTS[name],
+                                                     example_agents=args.example_agents))
             print(f"{name}: built in {time.perf_counter() - t:.0f} s", flush=True)
         print(f"{'humans':>6} {'eager ms':>9} " + " ".join(f"{n + ' ms':>24}" for n in built) + "  max |d| vs eager")
         for A in args.counts:

@@ -90,7 +90,7 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
 
 
 def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024,
-                dt: float | None = None, options: dict[str, object] | None = None) -> Path:
+                dt: float | None = None, options: dict[str, object] | None = None, example_agents: int = 3) -> Path:
     """Compile the model ahead of time with AOTInductor into a ``.pt2`` package (a native library and the
     weights; batch and agent count dynamic, up to ``max_agents``). Needs a C++ compiler, and takes a minute
     or two. The package records the model config (and ``dt`` if given), so
@@ -98,12 +98,17 @@ def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     version and CPU kind it was built with: build it on the robot.
 
     ``options``: further Inductor settings (for example ``{"max_autotune": True}``; what they do here is
-    measured by ``benchmarks/aoti_options.py``)."""
+    measured by ``benchmarks/aoti_options.py``). ``example_agents``: the agent count the build traces with,
+    where options that time kernels (``max_autotune``) choose them."""
+    if not 2 <= example_agents <= max_agents:
+        raise ValueError(f"example_agents must be in [2, max_agents={max_agents}], got {example_agents}")
     wrapper = TensorForecaster(model)
-    inputs = wrapper.example_inputs(num_agents=3, batch_size=2)  # not 1: export would fix a size-1 axis
+    # batch 2, agents >= 2: export would fix a size-1 axis
+    inputs = wrapper.example_inputs(num_agents=example_agents, batch_size=2)
     batch, agents = torch.export.Dim("batch", min=1, max=4096), torch.export.Dim("agents", min=1, max=max_agents)
     dynamic = tuple({0: batch, 1: agents} for _ in inputs)
-    meta = {"hstorch_config": json.dumps(to_dict(model.cfg)), "hstorch_inputs": ",".join(wrapper.input_names)}
+    meta = {"hstorch_config": json.dumps(to_dict(model.cfg)), "hstorch_inputs": ",".join(wrapper.input_names),
+            "hstorch_max_agents": str(int(max_agents))}
     if dt is not None:
         meta["hstorch_dt"] = repr(float(dt))
     path = Path(path)
