@@ -68,3 +68,12 @@ def test_aoti_bad_files_fail_clearly(tmp_path):
     junk.write_bytes(b"not a package")
     with pytest.raises(ValueError, match="junk.pt2: not a loadable AOTInductor package"):
         AOTIForecaster(junk)
+
+
+def test_aoti_export_refuses_an_example_count_it_cannot_trace(tmp_path):
+    from hstorch.deploy import export_aoti
+
+    for n, limit in [(1, 1024), (9, 8)]:  # a size-1 axis would be fixed; more than the package accepts
+        with pytest.raises(ValueError, match="example_agents"):
+            export_aoti(tiny(TINY_KP), tmp_path / "x.pt2", max_agents=limit, example_agents=n)
+    assert not (tmp_path / "x.pt2").exists()
