@@ -24,6 +24,10 @@ def test_aoti_package_matches_eager_at_any_agent_count(aoti_package):
     compiled = AOTIForecaster(path)
     assert compiled.cfg == model.cfg and compiled.dt == 0.4 and compiled.num_modes == 3
     assert compiled.input_names == ["history", "keypoints", "head_yaw"]
+    assert compiled.max_agents == 1024
+    too_many = [torch.zeros(1, 1025, 8, *tail) for tail in ((2,), (33, 3), (1,))]
+    with pytest.raises(ValueError, match="at most 1024 agents"):
+        compiled(*too_many)
     wrapper = TensorForecaster(model)
     for B, A in [(1, 1), (1, 4), (2, 9), (1, 33)]:
         x = inputs(wrapper, B, A, seed=A)

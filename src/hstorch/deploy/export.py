@@ -143,12 +143,16 @@ class AOTIForecaster:
         self.num_modes = self.cfg.num_modes
         self.dt = float(meta["hstorch_dt"]) if "hstorch_dt" in meta else None
         self.input_names = meta["hstorch_inputs"].split(",")
+        self.max_agents = int(meta.get("hstorch_max_agents", "1024"))  # packages built before it was recorded
 
     def __call__(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The exported function: ``history [B, A, H, 2]`` (and keypoints, head_yaw) -> means, scale_tril, logits."""
         if len(inputs) != len(self.input_names):
             raise ValueError(f"{self.path.name} takes {len(self.input_names)} tensors ({', '.join(self.input_names)}),"
                              f" got {len(inputs)}")
+        if inputs[0].shape[1] > self.max_agents:
+            raise ValueError(f"{self.path.name} was built for at most {self.max_agents} agents, got "
+                             f"{inputs[0].shape[1]}; export again with a larger max_agents (or pass fewer people)")
         return tuple(self.runner.loader.boxed_run([x.contiguous() for x in inputs]))
 
     def forecast(self, batch: SceneBatch) -> Prediction:
