@@ -2,10 +2,15 @@
 (JRDB with 1 and 6 modes, ETH/UCY with 20), eager, eager under bf16 autocast, TorchScript, ONNX Runtime,
 torch.compile and AOTInductor (the ``hst export --format aoti`` package).
 
-    python benchmarks/latency.py [--counts 1 10 20 50 100] [--backends eager bf16 torchscript onnx compiled aoti]
+    python benchmarks/latency.py [--counts 1 10 20 50 100] \
+        [--backends eager bf16 bf16w torchscript onnx compiled aoti aoti-bf16]
 
+"bf16" is eager under bf16 autocast; "bf16w" eager with the weights in bf16 (``model.to_bfloat16()``: no
+casts per call, the head float32), and "aoti-bf16" the AOTInductor package of that model.
 "unfused" is eager with the q, k, v matmuls of inference run separately, as in training (the change that
-stacked them is measured against it); "1thread" is eager on one thread (the others use all of them).
+stacked them is measured against it); "strided" is eager with the stack's strided views of one scene
+passed to the linear layers as they are (before the layers made them contiguous); "1thread" is eager on
+one thread (the others use all of them).
 Prints ms (median of --repeats calls after warm-up) and Hz per backend, the ratio to eager measured in the
 same run, and the ratio to the authors' TensorFlow model timed on a machine like this one (the better of
 their two runs, issue 6). Also the FLOPs of one eager forward and the fraction of this CPU's fp32 peak it
@@ -15,6 +20,7 @@ reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per cor
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import statistics
 import tempfile
@@ -30,7 +36,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from hstorch.deploy import AOTIForecaster, TensorForecaster, export_aoti, export_onnx, export_torchscript
 from hstorch.models.hst import PRESETS, HSTConfig, HumanSceneTransformer
-from hstorch.models.hst.layers import MultiHeadAttention
+from hstorch.models.hst.layers import MultiHeadAttention, TransformerLayer
 
 COUNTS = (1, 10, 20, 50, 100)
 # The authors' TF 2.15 model, graph mode, batch 1, 2 cores (issue 6): the better of two runs, in Hz.
@@ -148,6 +154,16 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
                 MultiHeadAttention.fuse_for_inference = True
 
         out["unfused"] = unfused
+    if "strided" in wanted:
+        def strided(x: tuple[torch.Tensor, ...]) -> object:
+            TransformerLayer.dense_rows = False
+            try:
+                with torch.inference_mode():
+                    return wrapper(*x)
+            finally:
+                TransformerLayer.dense_rows = True
+
+        out["strided"] = strided
     if "1thread" in wanted:
         def one_thread(x: tuple[torch.Tensor, ...]) -> object:
             n = torch.get_num_threads()
@@ -165,6 +181,16 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
                 return wrapper(*x)
 
         out["bf16"] = bf16
+    if "bf16w" in wanted or "aoti-bf16" in wanted:
+        model16 = copy.deepcopy(model).to_bfloat16()
+        wrapper16 = TensorForecaster(model16)
+
+        def bf16w(x: tuple[torch.Tensor, ...]) -> object:
+            with torch.inference_mode():
+                return wrapper16(*x)
+
+        if "bf16w" in wanted:
+            out["bf16w"] = bf16w
     if "torchscript" in wanted:
         ts = torch.jit.load(str(export_torchscript(model, tmp / f"{name}.pt"))).eval()
         ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts))
@@ -204,6 +230,14 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
                 return aoti(*x)
 
         out["aoti"] = aot
+    if "aoti-bf16" in wanted:
+        aoti16 = AOTIForecaster(export_aoti(model16, tmp / f"{name}-bf16.pt2"))
+
+        def aot16(x: tuple[torch.Tensor, ...]) -> object:
+            with torch.inference_mode():
+                return aoti16(*x)
+
+        out["aoti-bf16"] = aot16
     return out
 
 
@@ -211,7 +245,8 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
     p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
-                   choices=["eager", "unfused", "1thread", "bf16", "torchscript", "onnx", "compiled", "aoti"])
+                   choices=["eager", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript", "onnx",
+                            "compiled", "aoti", "aoti-bf16"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")

@@ -281,6 +281,29 @@ def test_bf16_autocast_forward_and_backward():
     assert torch.isfinite(out.total)
 
 
+
+@pytest.mark.parametrize("cfg", [TINY_KP, PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2)],
+                         ids=["keypoints", "points"])
+def test_bf16_weights_for_inference(cfg):
+    """``to_bfloat16``: bf16 weights, a float32 head and float32 sinusoid frequencies; the means stay within
+    a few centimetres of the float32 ones, also a kilometre from the origin."""
+    m32, m16 = model(cfg), model(cfg).to_bfloat16()
+    assert m16.dtype == torch.bfloat16 and m16.head.proj.weight.dtype == torch.float32
+    for (name, a), (_, b) in zip(m32.named_buffers(), m16.named_buffers(), strict=True):
+        if name.endswith("freqs"):
+            assert b.dtype == torch.float32 and torch.equal(a, b)
+    b = make_batch(keypoints=True)
+    if cfg.scene_encoder:
+        b.scene_points = torch.randn(2, 40, 2) * 3 + 3
+    far = SceneBatch(b.positions + 1000.0, b.score_mask, num_hist=b.num_hist, dt=b.dt, keypoints=b.keypoints,
+                     head_yaw=b.head_yaw,
+                     scene_points=None if b.scene_points is None else b.scene_points + 1000.0)
+    ref, got, got_far = m32.forecast(b), m16.forecast(b), m16.forecast(far)
+    ok = torch.isfinite(ref.means)
+    assert got.means.dtype == torch.float32 and got.logits.dtype == torch.float32
+    assert (got.means - ref.means)[ok].abs().max() < 0.05
+    assert (got_far.means - 1000.0 - ref.means)[ok].abs().max() < 0.05
+
 @pytest.mark.parametrize("cfg", [TINY, TINY.replace(attention="factorized"), TINY.replace(interaction=False),
                                  TINY.replace(layers=["fsa", "fsa", "mi", "mode"])],
                          ids=["full", "factorized", "alone", "mi-last"])

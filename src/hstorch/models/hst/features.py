@@ -20,6 +20,12 @@ def sinusoidal(x: torch.Tensor, freqs: torch.Tensor) -> torch.Tensor:
     return torch.cat([arg.sin(), arg.cos()], -1)
 
 
+def weight_dtype(layer: nn.Module) -> torch.dtype:
+    """The float type a linear layer takes (float32 for a dynamically quantised one)."""
+    w = getattr(layer, "weight", None)
+    return w.dtype if isinstance(w, torch.Tensor) else torch.float32
+
+
 def geometric_frequencies(n: int, high: float, low: float) -> torch.Tensor:
     return torch.tensor([high * (low / high) ** (i / max(n - 1, 1)) for i in range(n)])
 
@@ -63,7 +69,8 @@ class PositionFeature(Feature):
         self.proj = nn.ModuleList([nn.Linear(2 * cfg.pos_frequencies, width) for _ in range(2)])
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:  # [B, A, T, 2]
-        emb = sinusoidal(values, self.freqs)  # [B, A, T, 2, 2F]
+        # float32 sinusoids whatever the weights' type: metres times 4 rad/m need the precision
+        emb = sinusoidal(values.float(), self.freqs.float()).to(weight_dtype(self.proj[0]))  # [B, A, T, 2, 2F]
         return torch.stack([self.proj[i](emb[..., i, :]) for i in range(2)], -2)  # [B, A, T, 2, w]
 
 
@@ -108,8 +115,8 @@ class TimeFeature(nn.Module):
         self.proj = nn.Linear(32, width)
 
     def forward(self, num_steps: int) -> torch.Tensor:
-        t = torch.arange(num_steps, dtype=self.freqs.dtype, device=self.freqs.device)
-        return self.proj(sinusoidal(t, self.freqs))  # [T, w]
+        t = torch.arange(num_steps, dtype=torch.float32, device=self.freqs.device)
+        return self.proj(sinusoidal(t, self.freqs.float()).to(weight_dtype(self.proj)))  # [T, w]
 
 
 class FeatureEncoder(nn.Module):

@@ -181,6 +181,9 @@ class TransformerLayer(nn.Module):
     Self-attention (SA) when ``kv`` is ``q``; cross-attention (XA) otherwise.
     """
 
+    dense_rows = True
+    """Class switch: make strided inputs contiguous first (benchmarks turn it off to compare)."""
+
     def __init__(self, dim: int, ff: int, heads: int, head_dim: int, dropout: float,
                  kv_dim: int | None = None, attn_dropout: float | None = None) -> None:
         super().__init__()
@@ -191,5 +194,14 @@ class TransformerLayer(nn.Module):
 
     def forward(self, q: torch.Tensor, kv: torch.Tensor | None = None, mask: torch.Tensor | None = None
                 ) -> torch.Tensor:
-        x = self.norm1(q + self.drop(self.attn(q, q if kv is None else kv, mask)))
+        # Dense rows for the linear layers: with one scene, the stack's permuted views ([M, A*T] of
+        # [A, T, M] tokens) stay strided, and a linear layer on a strided 3-D input becomes a batched matmul
+        # over a broadcast weight (about 2x slower in float32; in bfloat16 it copies the weight per row).
+        if not self.dense_rows:
+            kv = q if kv is None else kv
+        elif kv is None or kv is q:  # self-attention
+            q = kv = q.contiguous()
+        else:
+            q, kv = q.contiguous(), kv.contiguous()
+        x = self.norm1(q + self.drop(self.attn(q, kv, mask)))
         return self.norm2(x + self.drop(self.ff(x)))

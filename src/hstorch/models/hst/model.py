@@ -121,7 +121,8 @@ class HumanSceneTransformer(nn.Module):
             if name == "position":
                 v = v - origin[:, :, None]
             p = enc.present(v)  # [B, A, T]
-            inputs[name] = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v)).to(dtype)
+            v = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v))
+            inputs[name] = v if name == "position" else v.to(dtype)  # positions: float32 into the sinusoids
             present[name] = p
         observed = torch.stack(list(present.values()), 0).any(0)  # [B, A, T]
         return inputs, present, observed, agent_mask, origin
@@ -166,6 +167,18 @@ class HumanSceneTransformer(nn.Module):
         if F > self.cfg.num_future:
             raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
         return Prediction(pred.means[:, :, :F], pred.scale_tril[:, :, :F], pred.logits)
+
+    def to_bfloat16(self) -> HumanSceneTransformer:
+        """For inference on CPUs with bf16 matrix units: every weight in bfloat16 except the prediction
+        head's, so positions, sinusoid frequencies and the predicted metres stay float32. In place; returns
+        the model. (Not for training: the optimiser would update bf16 weights.)"""
+        freqs = {n: b for n, b in self.named_buffers() if n.split(".")[-1] == "freqs"}
+        self.bfloat16()
+        self.head.float()
+        for name, buf in freqs.items():  # the float32 originals, not bf16 roundings
+            owner, _, attr = name.rpartition(".")
+            setattr(self.get_submodule(owner), attr, buf)
+        return self
 
     @property
     def dtype(self) -> torch.dtype:

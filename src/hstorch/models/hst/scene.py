@@ -26,7 +26,7 @@ class PointCloudEncoder(nn.Module):
         """points ``[B, P, 2]`` (NaN = padding), origin ``[B, 2]`` -> tokens ``[B, P, h]``, mask ``[B, P]``."""
         valid = torch.isfinite(points).all(-1)
         xy = torch.where(valid[..., None], points - origin[:, None], torch.zeros_like(points))
-        return sinusoidal(xy, self.freqs).flatten(-2), valid  # [B, P, 2, h/2] -> [B, P, h]
+        return sinusoidal(xy.float(), self.freqs.float()).flatten(-2), valid  # [B, P, 2, h/2] -> [B, P, h]
 
 
 class GridEncoder(nn.Module):
@@ -49,8 +49,8 @@ class GridEncoder(nn.Module):
         ys, xs = torch.meshgrid(torch.arange(Hp, device=grid.device), torch.arange(Wp, device=grid.device),
                                 indexing="ij")
         centres = torch.stack([(xs + 0.5) * cell[0], (ys + 0.5) * cell[1]], -1).reshape(1, Hp * Wp, 2)
-        centres = centres.to(grid.dtype) + grid_origin[:, None] - origin[:, None]  # [B, H'W', 2]
-        tokens = feat.flatten(2).transpose(1, 2) + sinusoidal(centres, self.freqs).flatten(-2)
+        centres = centres.float() + grid_origin[:, None].float() - origin[:, None].float()  # [B, H'W', 2]
+        tokens = feat.flatten(2).transpose(1, 2) + sinusoidal(centres, self.freqs.float()).flatten(-2).to(feat.dtype)
         return tokens, torch.ones(B, Hp * Wp, dtype=torch.bool, device=grid.device)
 
 
