@@ -2,9 +2,12 @@
 bucketing scenes by agent count saves, measured in the same run.
 
     python benchmarks/train_loop.py --data-root ../shared/data/eth_ucy [--scene zara1] [--batches 30]
+    python benchmarks/train_loop.py --data-root ../shared/data/eth_ucy --batch-sizes 4 8 16 32
 
 Prints samples/s of each variant and its ratio to the unbucketed loop, plus the share of the time spent
 making batches (augmentation + collation, in the main process as the trainer does with num_workers=0).
+With ``--batch-sizes``, the bucketed loop at each batch size instead (the same number of samples each, about
+``--batches`` x 16), against batch 16: how the rate per sample depends on the batch size.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ def main() -> None:
     p.add_argument("--scene", default="zara1")
     p.add_argument("--batches", type=int, default=30, help="batches per variant per round")
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--batch-sizes", type=int, nargs="+", help="compare these batch sizes (bucketed)")
     args = p.parse_args()
     model_cfg = PRESETS["eth_ucy"].replace(attention_dropout=0.0)
     cfg = TrainConfig()
@@ -38,11 +42,11 @@ def main() -> None:
     model = HumanSceneTransformer(model_cfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
-    def run(bucket: bool, epoch: int) -> tuple[float, float, int, float]:
-        sampler = EpochBatchSampler(len(train_set), cfg.batch_size, 0, epoch, sizes=sizes if bucket else None)
+    def run(bucket: bool, epoch: int, batch_size: int = cfg.batch_size) -> tuple[float, float, int, float]:
+        sampler = EpochBatchSampler(len(train_set), batch_size, 0, epoch, sizes=sizes if bucket else None)
         data_s = step_s = 0.0
         samples, agents = 0, []
-        for idx in sampler.batches[: args.batches]:
+        for idx in sampler.batches[: max(1, args.batches * cfg.batch_size // batch_size)]:
             t = time.perf_counter()
             batch = collate_scenes([train_set[i] for i in idx])
             t2 = time.perf_counter()
@@ -58,10 +62,16 @@ def main() -> None:
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.scene} train, "
           f"{len(train_set)} windows, batch {cfg.batch_size}, at most {cfg.max_agents} agents")
-    results: dict[str, list[tuple[float, float, int, float]]] = {"unbucketed": [], "bucketed by agent count": []}
-    for r in range(args.rounds):
-        for name in results:
-            results[name].append(run(name != "unbucketed", epoch=r))
+    results: dict[str, list[tuple[float, float, int, float]]] = {}
+    if args.batch_sizes:
+        sizes_wanted = [cfg.batch_size] + [b for b in args.batch_sizes if b != cfg.batch_size]
+        for r in range(args.rounds):
+            for bs in sizes_wanted:
+                results.setdefault(f"bucketed, batch {bs}", []).append(run(True, epoch=r, batch_size=bs))
+    else:
+        for r in range(args.rounds):
+            for name in ("unbucketed", "bucketed by agent count"):
+                results.setdefault(name, []).append(run(name != "unbucketed", epoch=r))
     ref = None
     for name, rs in results.items():
         sps = statistics.median(x[0] for x in rs)
