@@ -11,10 +11,11 @@ casts per call, the head float32), and "aoti-bf16" the AOTInductor package of th
 stacked them is measured against it); "strided" is eager with the stack's strided views of one scene
 passed to the linear layers as they are (before the layers made them contiguous); "1thread" is eager on
 one thread (the others use all of them).
-Prints ms (median of --repeats calls after warm-up) and Hz per backend, the ratio to eager measured in the
-same run, and the ratio to the authors' TensorFlow model timed on a machine like this one (the better of
-their two runs, issue 6). Also the FLOPs of one eager forward and the fraction of this CPU's fp32 peak it
-reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per core; an assumption).
+Prints ms (median of --repeats calls after warm-up, the backends called in turn) and Hz per backend, the
+ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed on a machine
+like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and the fraction
+of this CPU's fp32 peak it reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per
+core; an assumption).
 """
 
 from __future__ import annotations
@@ -132,6 +133,24 @@ def time_ms(fn: Callable[[], object], repeats: int, budget_s: float = 5.0) -> fl
         fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times) * 1000
+
+
+def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, budget_s: float = 10.0) -> dict[str, float]:
+    """Median ms of each function, called in turn (one call of each per round) so that a change in the
+    shared machine's speed hits every backend alike."""
+    for f in fns.values():
+        for _ in range(2):
+            f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    start = time.perf_counter()
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+        if time.perf_counter() - start > budget_s and len(times[k]) >= 3:
+            break
+    return {k: statistics.median(v) * 1000 for k, v in times.items()}
 
 
 def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: str
@@ -286,7 +305,7 @@ def main() -> None:
             for A in args.counts:
                 x = inputs(wrapper, A)
                 gflop = forward_gflop(wrapper, A)
-                ms = {b: time_ms(lambda f=f, x=x: f(x), args.repeats) for b, f in fns.items()}
+                ms = time_interleaved({b: lambda f=f, x=x: f(x) for b, f in fns.items()}, args.repeats)
                 winner = min(ms, key=ms.get)
                 best = ms[winner]
                 authors = AUTHORS_HZ[cname][COUNTS.index(A)] if A in COUNTS else float("nan")
