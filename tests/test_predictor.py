@@ -204,6 +204,10 @@ def test_bf16_predictions_stay_close_to_float32():
     assert b16.means.dtype == np.float64 and np.isfinite(b16.means).all()
     assert 0 < np.abs(b16.means - f32.means).max() < 0.1  # bf16 changes the numbers, by centimetres
     np.testing.assert_allclose(b16.weights, f32.weights, atol=0.05)
+    # an HST runs as a bf16 copy; the caller's model stays float32
+    model = Predictor.from_pretrained("eth_ucy-zara1").model
+    p = Predictor(model, dt=0.4, bf16=True)
+    assert p.model is not model and p.model.dtype == torch.bfloat16 and model.dtype == torch.float32
 
 
 def test_replay_writes_predictions_summary_and_gif(tmp_path):

@@ -16,6 +16,7 @@ history, with the gap missing.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -104,8 +105,10 @@ class Predictor:
         max_gap: positions are interpolated across gaps of at most this many seconds (default ``2 dt``).
         buffer: observations kept per track; enough for the history span at your detection rate.
         device: where the model runs.
-        bf16: run the forward pass under bf16 autocast (the head stays float32); faster on CPUs with
-            bf16 matrix units at larger scenes (docs/performance.md has the measured speed and accuracy).
+        bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
+            (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
+            under bf16 autocast. Faster on CPUs with bf16 matrix units from about ten people on, slower
+            for a few (docs/performance.md has the measured speed and accuracy).
     """
 
     def __init__(self, model: Forecaster, dt: float, *, num_hist: int | None = None, num_future: int | None = None,
@@ -122,8 +125,12 @@ class Predictor:
         self.max_gap = 2 * self.dt if max_gap is None else float(max_gap)
         self.device = torch.device(device)
         self.bf16 = bool(bf16)
+        self._autocast = self.bf16
         if isinstance(model, torch.nn.Module):
             model.to(self.device).eval()
+            if self.bf16 and hasattr(model, "to_bfloat16"):  # an HST: bf16 weights, no casts per call
+                self.model = copy.deepcopy(model).to_bfloat16()
+                self._autocast = False
         self.wants_keypoints = "keypoints" in getattr(cfg, "features", ())
         self.wants_head_yaw = "head_yaw" in getattr(cfg, "features", ())
         self.robot_position = np.zeros(2)
@@ -404,7 +411,7 @@ class Predictor:
                            num_hist=H, dt=self.dt,
                            keypoints=tensor(kp, (33, 3)) if kp is not None and self.wants_keypoints else None,
                            head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._autocast):
             pred: Prediction = self.model.forecast(batch)
         means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
         cov = pred.covariance[0].double().cpu().numpy()  # [A, F, M, 2, 2]
