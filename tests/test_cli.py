@@ -97,6 +97,14 @@ def test_export_torchscript_from_pretrained(tmp_path, capsys):
     assert means.shape == (1, 3, 12, 20, 2) and logits.shape == (1, 20)
     with pytest.raises(SystemExit, match="exactly one"):
         main(["export", "--out", str(out)])
+    # bf16 weights: float32 outputs within centimetres of the float32 export; not for ONNX
+    out16 = tmp_path / "zara1-bf16.pt"
+    assert main(["export", "--pretrained", "eth_ucy-zara1", "--out", str(out16), "--bf16"]) == 0
+    x = torch.randn(1, 3, 8, 2).cumsum(2)
+    ref, got = torch.jit.load(str(out))(x)[0], torch.jit.load(str(out16))(x)[0]
+    assert got.dtype == torch.float32 and 0 < (got - ref).abs().max() < 0.1
+    with pytest.raises(SystemExit, match="stays float32"):
+        main(["export", "--pretrained", "eth_ucy-zara1", "--out", str(tmp_path / "m.onnx"), "--bf16"])
 
 
 def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):

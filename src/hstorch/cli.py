@@ -408,6 +408,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     model = load_pretrained(args.pretrained) if args.pretrained else load_model(resolve_checkpoint(args.checkpoint))
     suffix = Path(args.out).suffix
     fmt = args.format or {".onnx": "onnx", ".pt2": "aoti"}.get(suffix, "torchscript")
+    if args.bf16:
+        if fmt == "onnx":
+            raise SystemExit("hst export: --bf16 is for --format torchscript or aoti; the ONNX export "
+                             "stays float32")
+        model.to_bfloat16()
     if fmt == "aoti":
         dt = pretrained_dt(args.pretrained) if args.pretrained else recorded_dt(resolve_checkpoint(args.checkpoint))
         print(f"compiling with AOTInductor (a minute or two) -> {args.out}", file=sys.stderr)
@@ -513,6 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
     x.add_argument("--out", required=True, help="output file (.onnx: ONNX, .pt2: AOTInductor, else TorchScript)")
     x.add_argument("--format", choices=["torchscript", "onnx", "aoti"], help="default: from the --out suffix")
+    x.add_argument("--bf16", action="store_true",
+                   help="bf16 weights (the head stays float32): faster from about ten people on, on CPUs with "
+                        "bf16 matrix units (docs/performance.md)")
     x.set_defaults(func=cmd_export)
 
     r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")
