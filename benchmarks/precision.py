@@ -1,5 +1,6 @@
-"""Lower precision for inference: bf16 autocast and dynamic int8 linear layers against float32, on a shipped
-model. Accuracy on a validation split (never test) and eager latency at 20 humans, in the same run.
+"""Lower precision for inference: bf16 autocast, bf16 weights (``model.to_bfloat16()``) and dynamic int8
+linear layers against float32, on a shipped model. Accuracy on a validation split (never test) and eager
+latency at 20 humans, in the same run.
 
     python benchmarks/precision.py --data-root ../shared/data/eth_ucy [--pretrained eth_ucy-zara1]
     python benchmarks/precision.py --dataset crowd --data-root CROWD --checkpoint RUN   # a jrdb-preset model
@@ -88,7 +89,9 @@ def main() -> None:
         val = Subset(val, np.linspace(0, len(val) - 1, args.max_windows).astype(int).tolist())
     fp32 = load().eval()
     int8 = quantize_dynamic(load().eval(), {torch.nn.Linear}, dtype=torch.qint8)
-    variants = {"float32": fp32, "bf16 autocast": Autocast(fp32), "int8 dynamic (linear layers)": int8}
+    bf16 = load().eval().to_bfloat16()
+    variants = {"float32": fp32, "bf16 autocast": Autocast(fp32), "bf16 weights (to_bfloat16)": bf16,
+                "int8 dynamic (linear layers)": int8}
     x = TensorForecaster(fp32).example_inputs(args.humans)
     if len(x) > 1:
         x[1][:, :, ::2] = float("nan")  # keypoints at about half of the agent-timesteps
