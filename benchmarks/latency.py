@@ -153,36 +153,35 @@ def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, budget_
     return {k: statistics.median(v) * 1000 for k, v in times.items()}
 
 
+def inference(fn: Callable[..., object]) -> Callable[[tuple[torch.Tensor, ...]], object]:
+    """A backend: ``fn(*inputs)`` under ``torch.inference_mode``."""
+    def run(x: tuple[torch.Tensor, ...]) -> object:
+        with torch.inference_mode():
+            return fn(*x)
+    return run
+
+
 def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: str
              ) -> dict[str, Callable[[tuple[torch.Tensor, ...]], object]]:
     wrapper = TensorForecaster(model)
     out: dict[str, Callable[[tuple[torch.Tensor, ...]], object]] = {}
 
-    def eager(x: tuple[torch.Tensor, ...]) -> object:
-        with torch.inference_mode():
-            return wrapper(*x)
+    out["eager"] = inference(wrapper)
+    def switched_off(cls: type, switch: str) -> Callable[[tuple[torch.Tensor, ...]], object]:
+        """Eager with one of the model's class switches off (the change it stands for, undone)."""
+        def run(x: tuple[torch.Tensor, ...]) -> object:
+            setattr(cls, switch, False)
+            try:
+                with torch.inference_mode():
+                    return wrapper(*x)
+            finally:
+                setattr(cls, switch, True)
+        return run
 
-    out["eager"] = eager
     if "unfused" in wanted:
-        def unfused(x: tuple[torch.Tensor, ...]) -> object:
-            MultiHeadAttention.fuse_for_inference = False
-            try:
-                with torch.inference_mode():
-                    return wrapper(*x)
-            finally:
-                MultiHeadAttention.fuse_for_inference = True
-
-        out["unfused"] = unfused
+        out["unfused"] = switched_off(MultiHeadAttention, "fuse_for_inference")
     if "strided" in wanted:
-        def strided(x: tuple[torch.Tensor, ...]) -> object:
-            TransformerLayer.dense_rows = False
-            try:
-                with torch.inference_mode():
-                    return wrapper(*x)
-            finally:
-                TransformerLayer.dense_rows = True
-
-        out["strided"] = strided
+        out["strided"] = switched_off(TransformerLayer, "dense_rows")
     if "1thread" in wanted:
         def one_thread(x: tuple[torch.Tensor, ...]) -> object:
             n = torch.get_num_threads()
@@ -202,14 +201,8 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
         out["bf16"] = bf16
     if "bf16w" in wanted or "aoti-bf16" in wanted:
         model16 = copy.deepcopy(model).to_bfloat16()
-        wrapper16 = TensorForecaster(model16)
-
-        def bf16w(x: tuple[torch.Tensor, ...]) -> object:
-            with torch.inference_mode():
-                return wrapper16(*x)
-
         if "bf16w" in wanted:
-            out["bf16w"] = bf16w
+            out["bf16w"] = inference(TensorForecaster(model16))
     if "torchscript" in wanted:
         ts = torch.jit.load(str(export_torchscript(model, tmp / f"{name}.pt"))).eval()
         ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts))
@@ -234,29 +227,11 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
 
         out["onnx"] = onnx
     if "compiled" in wanted:
-        compiled = torch.compile(wrapper, dynamic=True)
-
-        def comp(x: tuple[torch.Tensor, ...]) -> object:
-            with torch.inference_mode():
-                return compiled(*x)
-
-        out["compiled"] = comp
+        out["compiled"] = inference(torch.compile(wrapper, dynamic=True))
     if "aoti" in wanted:
-        aoti = AOTIForecaster(export_aoti(model, tmp / f"{name}.pt2"))
-
-        def aot(x: tuple[torch.Tensor, ...]) -> object:
-            with torch.inference_mode():
-                return aoti(*x)
-
-        out["aoti"] = aot
+        out["aoti"] = inference(AOTIForecaster(export_aoti(model, tmp / f"{name}.pt2")))
     if "aoti-bf16" in wanted:
-        aoti16 = AOTIForecaster(export_aoti(model16, tmp / f"{name}-bf16.pt2"))
-
-        def aot16(x: tuple[torch.Tensor, ...]) -> object:
-            with torch.inference_mode():
-                return aoti16(*x)
-
-        out["aoti-bf16"] = aot16
+        out["aoti-bf16"] = inference(AOTIForecaster(export_aoti(model16, tmp / f"{name}-bf16.pt2")))
     return out
 
 
