@@ -196,7 +196,7 @@ class TransformerLayer(nn.Module):
                 ) -> torch.Tensor:
         # Dense rows for the linear layers: with one scene, the stack's permuted views ([M, A*T] of
         # [A, T, M] tokens) stay strided, and a linear layer on a strided 3-D input becomes a batched matmul
-        # over a broadcast weight (about 2x slower in float32; in bfloat16 it copies the weight per row).
+        # over a broadcast weight (in bfloat16 it copies the weight per row; docs/performance.md).
         if not self.dense_rows:
             kv = q if kv is None else kv
         elif kv is None or kv is q:  # self-attention
