@@ -61,6 +61,12 @@ def test_aoti_forecaster_and_predictor_equal_the_model(aoti_package):
     assert fe.track_ids == ff.track_ids
     np.testing.assert_allclose(ff.means, fe.means, atol=1e-4)
     np.testing.assert_allclose(ff.weights, fe.weights, atol=1e-5)
+    # a second package for crowds (here the same one): the predictor switches by the scene's size
+    both = Predictor.from_aoti(path, crowd_path=path, crowd_from=3)
+    assert both.dt == 0.4 and both.model.crowd_from == 3
+    for k in range(6):
+        both.update(0.4 * k, {i: {"position": (0.3 * k + i, 0.1 * k * i)} for i in range(3 if k < 4 else 2)})
+    np.testing.assert_allclose(both.predict().means, fe.means, atol=1e-4)
 
 
 def test_aoti_bad_files_fail_clearly(tmp_path):

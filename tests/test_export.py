@@ -88,3 +88,28 @@ def test_exported_padding_agents_change_nothing(tmp_path):
     with torch.no_grad():
         assert not torch.allclose(loaded(moved)[0][:, 1], full[0][:, 1])
 
+
+
+def test_size_switch_picks_the_build_by_agent_count():
+    import copy
+
+    from hstorch.data.dataset import SceneBatch
+    from hstorch.deploy import Predictor, SizeSwitch
+
+    few = tiny(TINY)
+    crowd = copy.deepcopy(few).to_bfloat16()
+    switch = SizeSwitch(few, crowd, crowd_from=10)
+    assert switch.cfg == few.cfg and switch.num_modes == 3
+    g = torch.Generator().manual_seed(0)
+    for A, expected in ((3, few), (9, few), (10, crowd), (12, crowd)):
+        pos = torch.randn(1, A, 20, 2, generator=g).cumsum(2) * 0.3
+        batch = SceneBatch(pos, torch.ones(1, A, dtype=torch.bool), num_hist=8, dt=0.4)
+        torch.testing.assert_close(switch.forecast(batch).means, expected.forecast(batch).means, atol=0, rtol=0)
+    p = Predictor(switch, dt=0.4)
+    for k in range(4):
+        p.update(0.4 * k, {i: (0.3 * k + i, 0.0) for i in range(11)})
+    assert np.isfinite(p.predict().means).all()
+    with pytest.raises(ValueError, match="same model"):
+        SizeSwitch(few, tiny(TINY.replace(num_modes=2)))
+    with pytest.raises(ValueError, match="at least 2"):
+        SizeSwitch(few, crowd, crowd_from=1)

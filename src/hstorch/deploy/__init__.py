@@ -1,8 +1,8 @@
 """Deployment: the streaming :class:`Predictor` for robots; export to TorchScript and ONNX, and ahead-of-time
 compilation (AOTInductor)."""
 
-from .export import AOTIForecaster, TensorForecaster, export_aoti, export_onnx, export_torchscript
+from .export import AOTIForecaster, SizeSwitch, TensorForecaster, export_aoti, export_onnx, export_torchscript
 from .predictor import Detection, DetectionError, Forecast, Predictor, TrackForecast
 
-__all__ = ["AOTIForecaster", "Detection", "DetectionError", "Forecast", "Predictor", "TensorForecaster",
+__all__ = ["AOTIForecaster", "Detection", "DetectionError", "Forecast", "Predictor", "SizeSwitch", "TensorForecaster",
            "TrackForecast", "export_aoti", "export_onnx", "export_torchscript"]

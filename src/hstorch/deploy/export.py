@@ -175,3 +175,24 @@ class AOTIForecaster:
         if F > self.cfg.num_future:
             raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
         return Prediction(means[:, :, :F], tril[:, :, :F], logits)
+
+
+class SizeSwitch:
+    """Two builds of one model behind the Forecaster interface, chosen per call by the scene's agent count:
+    ``few`` below ``crowd_from`` agents, ``crowd`` from there on. For example the float32 AOTInductor package,
+    fastest for a few people, and the bf16 one (``hst export --bf16``), fastest in crowds
+    (docs/performance.md)."""
+
+    def __init__(self, few: object, crowd: object, crowd_from: int = 10) -> None:
+        if crowd_from < 2:
+            raise ValueError(f"crowd_from must be at least 2 agents, got {crowd_from}")
+        cfgs = [getattr(f, "cfg", None) for f in (few, crowd)]
+        if None in cfgs or to_dict(cfgs[0]) != to_dict(cfgs[1]):
+            raise ValueError("SizeSwitch needs two builds of the same model (their configs differ or are unknown)")
+        self.few, self.crowd, self.crowd_from = few, crowd, int(crowd_from)
+        self.cfg: HSTConfig = cfgs[0]
+        self.num_modes = self.cfg.num_modes
+        self.dt = getattr(few, "dt", None)
+
+    def forecast(self, batch: SceneBatch) -> Prediction:
+        return (self.few if batch.positions.shape[1] < self.crowd_from else self.crowd).forecast(batch)

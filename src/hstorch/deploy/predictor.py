@@ -161,12 +161,17 @@ class Predictor:
         return cls(load_model(file), dt=dt, **kwargs)
 
     @classmethod
-    def from_aoti(cls, path: str | Path, dt: float | None = None, **kwargs: Any) -> Predictor:
+    def from_aoti(cls, path: str | Path, dt: float | None = None, *, crowd_path: str | Path | None = None,
+                  crowd_from: int = 10, **kwargs: Any) -> Predictor:
         """A predictor around a model compiled ahead of time (``hst export --format aoti``, a ``.pt2``
-        package): the fastest on a CPU (docs/performance.md). ``dt`` defaults to the one the package records."""
-        from .export import AOTIForecaster
+        package): the fastest on a CPU (docs/performance.md). ``dt`` defaults to the one the package records.
+        ``crowd_path``: a second package of the same model (e.g. ``hst export --bf16``) used for scenes of
+        ``crowd_from`` or more people (:class:`~hstorch.deploy.SizeSwitch`)."""
+        from .export import AOTIForecaster, SizeSwitch
 
         model = AOTIForecaster(path)
+        if crowd_path is not None:
+            model = SizeSwitch(model, AOTIForecaster(crowd_path), crowd_from)
         dt = model.dt if dt is None else dt
         if dt is None:
             raise ValueError(f"{path}: the package records no dt; pass dt= (seconds per model step)")
