@@ -3,14 +3,17 @@
 torch.compile and AOTInductor (the ``hst export --format aoti`` package).
 
     python benchmarks/latency.py [--counts 1 10 20 50 100] \
-        [--backends eager bf16 bf16w torchscript onnx compiled aoti aoti-bf16]
+        [--backends eager baked bf16 bf16w torchscript torchscript-unbaked onnx compiled aoti aoti-unbaked aoti-bf16]
 
 "bf16" is eager under bf16 autocast; "bf16w" eager with the weights in bf16 (``model.to_bfloat16()``: no
 casts per call, the head float32), and "aoti-bf16" the AOTInductor package of that model.
 "unfused" is eager with the q, k, v matmuls of inference run separately, as in training (the change that
 stacked them is measured against it); "strided" is eager with the stack's strided views of one scene
 passed to the linear layers as they are (before the layers made them contiguous); "1thread" is eager on
-one thread (the others use all of them).
+one thread (the others use all of them). "baked" is eager on ``model.baked()`` (linear layers stored
+transposed, attention projections stacked and folded once). "torchscript" and "aoti" are what
+``export_torchscript`` and ``export_aoti`` build (from the baked model); "torchscript-unbaked" and
+"aoti-unbaked" are built from the model as it is (how the exports were built before).
 Prints ms (median of --repeats calls after warm-up, the backends called in turn) and Hz per backend, the
 ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed on a machine
 like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and the fraction
@@ -178,6 +181,8 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
                 setattr(cls, switch, True)
         return run
 
+    if "baked" in wanted:
+        out["baked"] = inference(TensorForecaster(model.baked()))
     if "unfused" in wanted:
         out["unfused"] = switched_off(MultiHeadAttention, "fuse_for_inference")
     if "strided" in wanted:
@@ -203,15 +208,10 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
         model16 = copy.deepcopy(model).to_bfloat16()
         if "bf16w" in wanted:
             out["bf16w"] = inference(TensorForecaster(model16))
-    if "torchscript" in wanted:
-        ts = torch.jit.load(str(export_torchscript(model, tmp / f"{name}.pt"))).eval()
-        ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts))
-
-        def script(x: tuple[torch.Tensor, ...]) -> object:
-            with torch.inference_mode():
-                return ts(*x)
-
-        out["torchscript"] = script
+    for ts_name, bake in (("torchscript", True), ("torchscript-unbaked", False)):
+        if ts_name in wanted:
+            ts = torch.jit.load(str(export_torchscript(model, tmp / f"{name}-{ts_name}.pt", baked=bake))).eval()
+            out[ts_name] = inference(torch.jit.optimize_for_inference(torch.jit.freeze(ts)))
     if "onnx" in wanted:
         import onnxruntime as ort
 
@@ -230,6 +230,8 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
         out["compiled"] = inference(torch.compile(wrapper, dynamic=True))
     if "aoti" in wanted:
         out["aoti"] = inference(AOTIForecaster(export_aoti(model, tmp / f"{name}.pt2")))
+    if "aoti-unbaked" in wanted:  # the package as built before export_aoti baked the model
+        out["aoti-unbaked"] = inference(AOTIForecaster(export_aoti(model, tmp / f"{name}-unbaked.pt2", baked=False)))
     if "aoti-bf16" in wanted:
         out["aoti-bf16"] = inference(AOTIForecaster(export_aoti(model16, tmp / f"{name}-bf16.pt2")))
     return out
@@ -239,8 +241,8 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
     p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
-                   choices=["eager", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript", "onnx",
-                            "compiled", "aoti", "aoti-bf16"])
+                   choices=["eager", "baked", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript",
+                            "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked", "aoti-bf16"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")

@@ -463,3 +463,49 @@ def test_one_key_attention_shortcut_equals_the_softmax():
     with torch.no_grad():
         slow = m1(b)  # dropout 0: train mode differs only by the shortcut
     assert_same(slow, fast)
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
+                                 PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2)],
+                         ids=["positions", "keypoints", "one-mode", "points"])
+@pytest.mark.parametrize("A", [1, 5])
+def test_baked_copy_predicts_the_same(cfg, A):
+    """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the
+    prediction equals the model's, for one agent or several with gaps and padding, and the model itself
+    is left as it was (trainable)."""
+    from hstorch.models.hst.layers import BakedLinear
+
+    m = model(cfg)
+    n_params = sum(p.numel() for p in m.parameters())
+    baked = m.baked()
+    assert not list(baked.parameters()) and not any(type(x) is torch.nn.Linear for x in baked.modules())
+    assert any(isinstance(x, BakedLinear) for x in baked.modules())
+    assert sum(p.numel() for p in m.parameters()) == n_params and not any(
+        isinstance(x, BakedLinear) for x in m.modules())
+    b = make_batch(A=A, keypoints=True, padding=A > 1)
+    if cfg.scene_encoder:
+        b.scene_points = torch.randn(2, 40, 2) * 3 + 3
+    ref, got = m.forecast(b), baked.forecast(b)
+    for x, y in ((ref.means, got.means), (ref.scale_tril, got.scale_tril), (ref.logits, got.logits)):
+        assert torch.isfinite(y).all()
+        torch.testing.assert_close(y, x, atol=1e-5, rtol=1e-5)
+    # the baked copy is fixed: a change to the model afterwards is not in it
+    with torch.no_grad():
+        m.head.proj.weight.mul_(2)
+    assert not torch.allclose(m.forecast(b).means, baked.forecast(b).means)
+
+
+def test_baked_bf16_copy_keeps_the_float32_head():
+    """Baked after ``to_bfloat16``: bf16 layers, the float32 head, and means as close to float32's as the
+    unbaked bf16 model's (a few centimetres)."""
+    m32 = model(TINY_KP)
+    m16 = model(TINY_KP).to_bfloat16()
+    baked = m16.baked()
+    assert baked.dtype == torch.bfloat16 and baked.head.proj.weight.dtype == torch.float32
+    assert baked.head.proj.weight_t.dtype == torch.float32
+    b = make_batch(keypoints=True)
+    ref = m32.forecast(b).means
+    ok = torch.isfinite(ref)
+    got = baked.forecast(b).means
+    assert got.dtype == torch.float32
+    assert (got - ref)[ok].abs().max() < 0.05

@@ -56,11 +56,12 @@ class TensorForecaster(nn.Module):
                            for n in self.input_names[1:]])
 
 
-def export_torchscript(model: HumanSceneTransformer, path: str | Path) -> Path:
-    """Trace the model to a TorchScript file (``torch.jit.load(path)(history)``); any agent count."""
+def export_torchscript(model: HumanSceneTransformer, path: str | Path, baked: bool = True) -> Path:
+    """Trace the model to a TorchScript file (``torch.jit.load(path)(history)``); any agent count. Traced
+    from ``model.baked()`` (as :func:`export_aoti`) unless ``baked=False``."""
     import warnings
 
-    wrapper = TensorForecaster(model)
+    wrapper = TensorForecaster(model.baked() if baked else model)
     with torch.no_grad(), warnings.catch_warnings():
         # the traced shape checks only involve the fixed numbers of steps, never the agent count
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
@@ -90,7 +91,8 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
 
 
 def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024,
-                dt: float | None = None, options: dict[str, object] | None = None, example_agents: int = 3) -> Path:
+                dt: float | None = None, options: dict[str, object] | None = None, example_agents: int = 3,
+                baked: bool = True) -> Path:
     """Compile the model ahead of time with AOTInductor into a ``.pt2`` package (a native library and the
     weights; batch and agent count dynamic, up to ``max_agents``). Needs a C++ compiler, and takes a minute
     or two. The package records the model config (and ``dt`` if given), so
@@ -99,9 +101,15 @@ def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int 
 
     ``options``: further Inductor settings (for example ``{"max_autotune": True}``; what they do here is
     measured by ``benchmarks/aoti_options.py``). ``example_agents``: the agent count the build traces with,
-    where options that time kernels (``max_autotune``) choose them."""
+    where options that time kernels (``max_autotune``) choose them.
+
+    The package is built from ``model.baked()`` (the same function, with the weights inference derives
+    from the parameters computed once, and the linear layers stored transposed), so it holds those weights
+    as constants; ``baked=False`` builds from the model as it is (to compare: docs/performance.md)."""
     if not 2 <= example_agents <= max_agents:
         raise ValueError(f"example_agents must be in [2, max_agents={max_agents}], got {example_agents}")
+    if baked:
+        model = model.baked()
     wrapper = TensorForecaster(model)
     # batch 2, agents >= 2: export would fix a size-1 axis
     inputs = wrapper.example_inputs(num_agents=example_agents, batch_size=2)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
+from functools import partial
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -51,6 +55,35 @@ class Dropout(nn.Module):
         return f"p={self.p}"
 
 
+class BakedLinear(nn.Module):
+    """``x @ W.T + b`` for inference builds, with ``W`` stored transposed (``[in, out]``, contiguous) as a
+    buffer: the matrix library then multiplies two row-major operands, which costs fewer microseconds per
+    call with a few rows (docs/performance.md), and the bias add is left for a compiler to fuse into what
+    follows. No parameters: a baked model is for inference only (:meth:`HumanSceneTransformer.baked`)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None) -> None:
+        super().__init__()
+        self.out_features, self.in_features = weight.shape
+        self.register_buffer("weight_t", weight.detach().t().contiguous())
+        self.register_buffer("bias", None if bias is None else bias.detach().clone())
+
+    @classmethod
+    def from_linear(cls, layer: nn.Linear) -> BakedLinear:
+        return cls(layer.weight, layer.bias)
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """``[out, in]``, as :class:`torch.nn.Linear` has it (a view)."""
+        return self.weight_t.t()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.matmul(x, self.weight_t)
+        return y if self.bias is None else y + self.bias
+
+    def extra_repr(self) -> str:
+        return f"in_features={self.in_features}, out_features={self.out_features}, bias={self.bias is not None}"
+
+
 class MultiHeadAttention(nn.Module):
     fuse_for_inference = True
     """Class switch: stack the q, k, v matmuls when autograd is off (benchmarks turn it off to compare)."""
@@ -67,6 +100,37 @@ class MultiHeadAttention(nn.Module):
         self.out = nn.Linear(heads * head_dim, dim)
         self._fused: tuple | None = None  # (versions, the stacked weights) for inference
         self._folded: tuple | None = None  # (versions, the folded weights of learned_query) for inference
+        # set by bake(): the stacked and folded projections as fixed layers, for inference builds
+        self.baked_qkv: BakedLinear | None = None
+        self.baked_kv: BakedLinear | None = None
+        self.baked_ov: BakedLinear | None = None
+        self.baked_scores: BakedLinear | None = None
+        self.baked_mean: BakedLinear | None = None
+
+    def bake(self, query: torch.Tensor | None = None) -> None:
+        """Fix the inference-time projections as :class:`BakedLinear` layers, so that an export holds them
+        as constants instead of rebuilding them on every call: q, k, v stacked (and k, v), the value and
+        output projections of one key multiplied into one layer, and with ``query`` (a learned query,
+        ``[L, d]``) the folded weights of :meth:`learned_query`. For a copy that only infers
+        (:meth:`HumanSceneTransformer.baked`): later changes to the parameters are not seen."""
+        if not isinstance(self.q.weight, torch.Tensor):  # quantised layers: nothing to stack
+            return
+        dtype = self.q.weight.dtype
+        f32 = copy.deepcopy(self).float()  # products in float32, rounded once to the weights' type
+
+        def baked(w: torch.Tensor, b: torch.Tensor) -> BakedLinear:
+            return BakedLinear(w.to(dtype), b.to(dtype))
+
+        with torch.no_grad():
+            D = self.heads * self.head_dim
+            q, k, v, out = f32.q, f32.k, f32.v, f32.out
+            if q.in_features == k.in_features:  # self-attention is possible: stack q, k, v
+                w, b = torch.cat([q.weight, k.weight, v.weight]), torch.cat([q.bias, k.bias, v.bias])
+                self.baked_qkv, self.baked_kv = baked(w, b), baked(w[D:], b[D:])
+            self.baked_ov = baked(out.weight @ v.weight, out.weight @ v.bias + out.bias)
+            if query is not None:
+                u, u_b, w_ov, b_ov = f32.folded_weights(query.float())
+                self.baked_scores, self.baked_mean = baked(u, u_b), baked(w_ov, b_ov)
 
     def _params_key(self, extra: tuple[torch.Tensor, ...] = ()) -> tuple:
         """Changes whenever a projection parameter (or one of ``extra``) is modified or moved."""
@@ -104,17 +168,9 @@ class MultiHeadAttention(nn.Module):
         L = query.shape[0]
         if not isinstance(self.q.weight, torch.Tensor) or not self.fold_learned_queries:
             return self(query.expand(N, L, query.shape[-1]), kv, mask)
-        if (torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling()
-                or torch.compiler.is_exporting()):
-            u, u_b, w_ov, b_ov = self.folded_weights(query)  # in the graph (exports fold it to constants)
-        else:
-            key = self._params_key((query,))
-            if self._folded is None or self._folded[0] != key:
-                with torch.no_grad():
-                    self._folded = (key, *self.folded_weights(query))
-            u, u_b, w_ov, b_ov = self._folded[1:]
         H = self.heads
-        scores = F.linear(kv, u, u_b).view(N, S, L, H).permute(0, 3, 2, 1)  # [N, H, L, S]
+        score_layer, mean_layer = self.folded_layers(query)
+        scores = score_layer(kv).view(N, S, L, H).permute(0, 3, 2, 1)  # [N, H, L, S]
         if mask is not None:
             keep = safe_key_mask(mask.expand(N, L, S)).unsqueeze(1)  # [N, 1, L, S]
             scores = scores.masked_fill(~keep, float("-inf"))
@@ -122,7 +178,30 @@ class MultiHeadAttention(nn.Module):
         if self.training and self.dropout > 0:
             p = F.dropout(p, self.dropout)
         mean_kv = (p.reshape(N, H * L, S) @ kv).view(N, H, L, c)  # [N, H, L, c] per head, the weighted keys
-        return F.linear(mean_kv.transpose(1, 2).reshape(N, L, H * c), w_ov, b_ov)  # [N, L, dim]
+        return mean_layer(mean_kv.transpose(1, 2).reshape(N, L, H * c))  # [N, L, dim]
+
+    def folded_layers(self, query: torch.Tensor) -> tuple[Callable[[torch.Tensor], torch.Tensor], ...]:
+        """:meth:`learned_query`'s two maps, key tokens -> scores and weighted keys -> output: the baked
+        layers, or the folded weights (built in the graph with autograd or while tracing, else cached)."""
+        if self.baked_scores is not None and self.baked_mean is not None and not self.training:
+            return self.baked_scores, self.baked_mean
+        if (torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling()
+                or torch.compiler.is_exporting()):
+            u, u_b, w_ov, b_ov = self.folded_weights(query)  # in the graph
+        else:
+            key = self._params_key((query,))
+            if self._folded is None or self._folded[0] != key:
+                with torch.no_grad():
+                    self._folded = (key, *self.folded_weights(query))
+            u, u_b, w_ov, b_ov = self._folded[1:]
+        return partial(F.linear, weight=u, bias=u_b), partial(F.linear, weight=w_ov, bias=b_ov)
+
+    def fused_layers(self) -> tuple[Callable[[torch.Tensor], torch.Tensor], ...]:
+        """The stacked q-k-v and k-v maps of inference (:meth:`fused_qkv`), or the baked layers."""
+        if self.baked_qkv is not None and self.baked_kv is not None:
+            return self.baked_qkv, self.baked_kv
+        w, b, w_kv, b_kv = self.fused_qkv()
+        return partial(F.linear, weight=w, bias=b), partial(F.linear, weight=w_kv, bias=b_kv)
 
     def fused_qkv(self) -> tuple[torch.Tensor, ...]:
         """The q, k and v projections stacked for inference: ``[3D, d]`` weight and ``[3D]`` bias (self-attention:
@@ -147,7 +226,7 @@ class MultiHeadAttention(nn.Module):
         S = kv.shape[1]
         D = self.heads * self.head_dim
         if S == 1 and not self.training:  # one key (a 1-mode model's mode attention): every weight is 1
-            y = self.out(self.v(kv))  # [N, 1, dim]
+            y = self.baked_ov(kv) if self.baked_ov is not None else self.out(self.v(kv))  # [N, 1, dim]
             return y if L == 1 else y.expand(N, L, y.shape[-1])
         if (torch.is_grad_enabled() or not self.fuse_for_inference or q.shape[-1] != kv.shape[-1]
                 or not isinstance(self.q.weight, torch.Tensor)):  # the layers as they are (also: quantised)
@@ -155,13 +234,13 @@ class MultiHeadAttention(nn.Module):
             kh = self.k(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
             vh = self.v(kv).view(N, S, self.heads, self.head_dim).transpose(1, 2)
         else:  # inference: one matmul for q, k, v (self-attention) or for k, v (cross-attention)
-            w, b, w_kv, b_kv = self.fused_qkv()
+            qkv_layer, kv_layer = self.fused_layers()
             if kv is q:
-                qkv = F.linear(q, w, b).view(N, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+                qkv = qkv_layer(q).view(N, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
                 qh, kh, vh = qkv.unbind(0)  # [N, heads, L, hd] each
             else:
                 qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)
-                kvh = F.linear(kv, w_kv, b_kv).view(N, S, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+                kvh = kv_layer(kv).view(N, S, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
                 kh, vh = kvh.unbind(0)
         if mask is not None and mask.dim() == 3:
             mask = attention_mask(mask.expand(N, mask.shape[-2], S))

@@ -7,6 +7,8 @@ Shapes: B scenes, A agents, T = H + F steps, K feature tokens, M modes, h hidden
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
@@ -19,6 +21,7 @@ from .attention import FactorizedSelfAttention, FullSelfAttention, ModeSelfAtten
 from .config import HSTConfig, load_config
 from .features import FeatureAttention, FeatureEncoder
 from .head import PredictionHead
+from .layers import BakedLinear, MultiHeadAttention
 from .multimodality import MultimodalityInduction
 from .scene import GridEncoder, PointCloudEncoder, SceneCrossAttention
 
@@ -167,6 +170,31 @@ class HumanSceneTransformer(nn.Module):
         if F > self.cfg.num_future:
             raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
         return Prediction(pred.means[:, :, :F], pred.scale_tril[:, :, :F], pred.logits)
+
+    def baked(self) -> HumanSceneTransformer:
+        """An inference-only copy with every weight that inference derives from the parameters computed
+        once: linear layers stored transposed (:class:`~.layers.BakedLinear`), the attention projections
+        stacked or folded (:meth:`~.layers.MultiHeadAttention.bake`). The same function as the model's
+        eval mode; an export of it holds those weights as constants instead of rebuilding them per call.
+        It has no parameters (buffers only), so it cannot be trained. Bake after ``to_bfloat16``."""
+        m = copy.deepcopy(self).eval()
+        for mod in list(m.modules()):
+            for name, child in list(mod.named_children()):
+                if type(child) is nn.Linear:
+                    setattr(mod, name, BakedLinear.from_linear(child))
+        for mod in m.modules():
+            if isinstance(mod, MultiHeadAttention):
+                mod.bake()
+        m.feature_attention.attn.bake(query=m.feature_attention.query.view(1, -1))
+        for block in m.stack:
+            if isinstance(block, MultimodalityInduction):
+                block.logit_attn.bake(query=block.modes)
+        for name, p in list(m.named_parameters()):  # the rest (queries, LayerNorms, ...) as buffers
+            owner, _, attr = name.rpartition(".")
+            mod = m.get_submodule(owner)
+            delattr(mod, attr)
+            mod.register_buffer(attr, p.detach())
+        return m
 
     def to_bfloat16(self) -> HumanSceneTransformer:
         """For inference on CPUs with bf16 matrix units: every weight in bfloat16 except the prediction
