@@ -87,34 +87,3 @@ def test_aoti_export_refuses_an_example_count_it_cannot_trace(tmp_path):
         with pytest.raises(ValueError, match="example_agents"):
             export_aoti(tiny(TINY_KP), tmp_path / "x.pt2", max_agents=limit, example_agents=n)
     assert not (tmp_path / "x.pt2").exists()
-
-
-def test_aoti_small_scenes_run_on_one_thread(aoti_package):
-    """One or two agents run on one thread (``one_thread_below=3``), bigger scenes on all of torch's
-    threads; the thread count is restored afterwards and the outputs are the same either way."""
-    from types import SimpleNamespace
-
-    from hstorch.deploy import AOTIForecaster
-
-    model, path = aoti_package
-    compiled, plain = AOTIForecaster(path), AOTIForecaster(path, one_thread_below=0)
-    real = compiled.runner.loader.boxed_run
-    seen: list[int] = []
-
-    def boxed_run(xs):
-        seen.append(torch.get_num_threads())
-        return real(xs)
-
-    compiled.runner = SimpleNamespace(loader=SimpleNamespace(boxed_run=boxed_run))
-    wrapper = TensorForecaster(model)
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        for B, A in [(1, 1), (1, 2), (1, 3), (2, 2)]:
-            x = inputs(wrapper, B, A, seed=A)
-            for g, r in zip(compiled(*x), plain(*x), strict=True):
-                torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-5)
-            assert torch.get_num_threads() == 2
-    finally:
-        torch.set_num_threads(before)
-    assert seen == [1, 1, 2, 2]

@@ -132,13 +132,9 @@ class AOTIForecaster:
     """A package from :func:`export_aoti` behind the Forecaster interface (``forecast(batch)``,
     ``cfg``, ``num_modes``), so that the :class:`~hstorch.deploy.Predictor` and the evaluation can use it."""
 
-    def __init__(self, path: str | Path, one_thread_below: int = 3) -> None:
-        """``one_thread_below``: scenes with fewer agents (batch x agents) than this run on one thread, the
-        others on all of torch's threads. With one or two people the kernels are so small that splitting
-        them across cores costs more than it saves (docs/performance.md); 0 or 1 switches this off."""
+    def __init__(self, path: str | Path) -> None:
         from torch._inductor import aoti_load_package
 
-        self.one_thread_below = int(one_thread_below)
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such compiled model (make one with hst export --format aoti)")
@@ -165,14 +161,7 @@ class AOTIForecaster:
         if inputs[0].shape[1] > self.max_agents:
             raise ValueError(f"{self.path.name} was built for at most {self.max_agents} agents, got "
                              f"{inputs[0].shape[1]}; export again with a larger max_agents (or pass fewer people)")
-        threads = torch.get_num_threads()
-        if threads == 1 or inputs[0].shape[0] * inputs[0].shape[1] >= self.one_thread_below:
-            return tuple(self.runner.loader.boxed_run([x.contiguous() for x in inputs]))
-        torch.set_num_threads(1)
-        try:
-            return tuple(self.runner.loader.boxed_run([x.contiguous() for x in inputs]))
-        finally:
-            torch.set_num_threads(threads)
+        return tuple(self.runner.loader.boxed_run([x.contiguous() for x in inputs]))
 
     def forecast(self, batch: SceneBatch) -> Prediction:
         H = self.cfg.num_hist

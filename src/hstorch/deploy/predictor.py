@@ -162,17 +162,16 @@ class Predictor:
 
     @classmethod
     def from_aoti(cls, path: str | Path, dt: float | None = None, *, crowd_path: str | Path | None = None,
-                  crowd_from: int = 10, one_thread_below: int = 3, **kwargs: Any) -> Predictor:
+                  crowd_from: int = 10, **kwargs: Any) -> Predictor:
         """A predictor around a model compiled ahead of time (``hst export --format aoti``, a ``.pt2``
         package): the fastest on a CPU (docs/performance.md). ``dt`` defaults to the one the package records.
         ``crowd_path``: a second package of the same model (e.g. ``hst export --bf16``) used for scenes of
-        ``crowd_from`` or more people (:class:`~hstorch.deploy.SizeSwitch`). ``one_thread_below``: scenes of
-        fewer people run on one thread (:class:`~hstorch.deploy.AOTIForecaster`)."""
+        ``crowd_from`` or more people (:class:`~hstorch.deploy.SizeSwitch`)."""
         from .export import AOTIForecaster, SizeSwitch
 
-        model = AOTIForecaster(path, one_thread_below)
+        model = AOTIForecaster(path)
         if crowd_path is not None:
-            model = SizeSwitch(model, AOTIForecaster(crowd_path, one_thread_below), crowd_from)
+            model = SizeSwitch(model, AOTIForecaster(crowd_path), crowd_from)
         dt = model.dt if dt is None else dt
         if dt is None:
             raise ValueError(f"{path}: the package records no dt; pass dt= (seconds per model step)")
