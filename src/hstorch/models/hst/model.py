@@ -182,13 +182,11 @@ class HumanSceneTransformer(nn.Module):
             for name, child in list(mod.named_children()):
                 if type(child) is nn.Linear:
                     setattr(mod, name, BakedLinear.from_linear(child))
+        queries = {id(m.feature_attention.attn): m.feature_attention.query.view(1, -1)}  # learned queries
+        queries.update({id(b.logit_attn): b.modes for b in m.stack if isinstance(b, MultimodalityInduction)})
         for mod in m.modules():
             if isinstance(mod, MultiHeadAttention):
-                mod.bake()
-        m.feature_attention.attn.bake(query=m.feature_attention.query.view(1, -1))
-        for block in m.stack:
-            if isinstance(block, MultimodalityInduction):
-                block.logit_attn.bake(query=block.modes)
+                mod.bake(queries.get(id(mod)))
         for name, p in list(m.named_parameters()):  # the rest (queries, LayerNorms, ...) as buffers
             owner, _, attr = name.rpartition(".")
             mod = m.get_submodule(owner)
