@@ -3,7 +3,8 @@
 torch.compile and AOTInductor (the ``hst export --format aoti`` package).
 
     python benchmarks/latency.py [--counts 1 10 20 50 100] \
-        [--backends eager baked bf16 bf16w torchscript torchscript-unbaked onnx compiled aoti aoti-unbaked aoti-bf16]
+        [--backends eager baked bf16 bf16w torchscript torchscript-unbaked onnx compiled aoti aoti-unbaked aoti-bf16
+                    aoti-flash]
 
 "bf16" is eager under bf16 autocast; "bf16w" eager with the weights in bf16 (``model.to_bfloat16()``: no
 casts per call, the head float32), and "aoti-bf16" the AOTInductor package of that model.
@@ -13,7 +14,8 @@ passed to the linear layers as they are (before the layers made them contiguous)
 one thread (the others use all of them). "baked" is eager on ``model.baked()`` (linear layers stored
 transposed, attention projections stacked and folded once). "torchscript" and "aoti" are what
 ``export_torchscript`` and ``export_aoti`` build (from the baked model); "torchscript-unbaked" and
-"aoti-unbaked" are built from the model as it is (how the exports were built before).
+"aoti-unbaked" are built from the model as it is (how the exports were built before); "aoti-flash" is the
+package with the attention across modes on the flash kernel (before ``few_key_attention``).
 Prints ms (median of --repeats calls after warm-up, the backends called in turn) and Hz per backend, the
 ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed on a machine
 like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and the fraction
@@ -234,6 +236,12 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
         out["aoti-unbaked"] = inference(AOTIForecaster(export_aoti(model, tmp / f"{name}-unbaked.pt2", baked=False)))
     if "aoti-bf16" in wanted:
         out["aoti-bf16"] = inference(AOTIForecaster(export_aoti(model16, tmp / f"{name}-bf16.pt2")))
+    if "aoti-flash" in wanted:  # the package as built before the mode attention left the flash kernel
+        MultiHeadAttention.few_key_forms = False
+        try:
+            out["aoti-flash"] = inference(AOTIForecaster(export_aoti(model, tmp / f"{name}-flash.pt2")))
+        finally:
+            MultiHeadAttention.few_key_forms = True
     return out
 
 
@@ -242,7 +250,8 @@ def main() -> None:
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
     p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
                    choices=["eager", "baked", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript",
-                            "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked", "aoti-bf16"])
+                            "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked", "aoti-bf16",
+                            "aoti-flash"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")

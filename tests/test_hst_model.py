@@ -443,6 +443,48 @@ def test_model_is_the_same_with_learned_queries_unfolded():
         torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize(("L", "S", "d"), [(6, 6, 32), (20, 20, 16), (3, 5, 8)])
+def test_few_key_attention_forms_equal_the_flash_kernel(L, S, d):
+    """The forms of the mode attention under torch.export (a broadcast multiply-and-sum for up to 8 keys,
+    batched matmuls for more) give the flash kernel's output; eager, with and without autograd, it is the
+    flash kernel."""
+    import torch.nn.functional as F
+
+    from hstorch.models.hst.layers import few_key_attention
+
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(7, 4, n, d, requires_grad=True) for n in (L, S, S))
+    ref = F.scaled_dot_product_attention(q, k, v)
+    got = few_key_attention(q, k, v)
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad(ref, (q, k, v), g), torch.autograd.grad(got, (q, k, v), g), strict=True):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        torch.testing.assert_close(few_key_attention(q, k, v), ref, atol=1e-5, rtol=1e-5)
+
+    class Attend(torch.nn.Module):
+        def forward(self, q, k, v):  # noqa: ANN001, ANN202
+            return few_key_attention(q, k, v)
+
+    with torch.no_grad():
+        exported = torch.export.export(Attend(), (q.detach(), k.detach(), v.detach())).module()
+        torch.testing.assert_close(exported(q, k, v), ref, atol=1e-5, rtol=1e-5)
+        ops = {str(n.target) for n in exported.graph.nodes if n.op == "call_function"}
+    flash = any("scaled_dot_product" in o for o in ops)
+    assert not flash and (S <= 8) == ("aten.sum.dim_IntList" in ops), ops
+
+
+def test_mode_attention_uses_the_few_key_form():
+    """Only the layers across modes (a few keys, no mask) leave the flash kernel."""
+    from hstorch.models.hst.layers import MultiHeadAttention
+
+    m = model(TINY)
+    few = {name for name, mod in m.named_modules() if isinstance(mod, MultiHeadAttention) and mod.few_keys}
+    modes = {f"stack.{i}.layer.attn" for i, kind in enumerate(m.kinds) if kind == "mode"}
+    assert few == modes and modes
+
+
 def test_one_key_attention_shortcut_equals_the_softmax():
     """With one key (the mode attention of a 1-mode model) inference skips q, k and the softmax."""
     from hstorch.models.hst.layers import MultiHeadAttention

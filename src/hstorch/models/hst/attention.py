@@ -18,9 +18,9 @@ from .config import HSTConfig
 from .layers import TransformerLayer, attention_mask
 
 
-def _layer(cfg: HSTConfig) -> TransformerLayer:
+def _layer(cfg: HSTConfig, few_keys: bool = False) -> TransformerLayer:
     return TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout,
-                            attn_dropout=cfg.attn_dropout)
+                            attn_dropout=cfg.attn_dropout, few_keys=few_keys)
 
 
 class FullSelfAttention(nn.Module):
@@ -80,7 +80,7 @@ class FactorizedSelfAttention(nn.Module):
 class ModeSelfAttention(nn.Module):
     def __init__(self, cfg: HSTConfig) -> None:
         super().__init__()
-        self.layer = _layer(cfg)
+        self.layer = _layer(cfg, few_keys=True)  # the keys are the M modes
 
     def forward(self, x: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
         B, A, T, M, h = x.shape

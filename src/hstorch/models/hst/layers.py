@@ -55,6 +55,24 @@ class Dropout(nn.Module):
         return f"p={self.p}"
 
 
+def few_key_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: float = 0.0) -> torch.Tensor:
+    """Softmax attention of ``q [N, heads, L, d]`` over a few keys ``k, v [N, heads, S, d]`` (no mask), for the
+    mode attention, whose keys are the handful of modes. The CPU flash kernel sets up every (sequence, head)
+    pair for a few dozen multiply-adds, so under a compiler (``torch.compile``, ``torch.export``: the
+    AOTInductor package) this computes it in other forms (docs/performance.md, "Few keys"): with at most 8
+    keys a broadcast multiply-and-sum, which Inductor fuses into a few elementwise kernels, with more a
+    softmax between two batched matmuls. Eager and in training the flash kernel stays: on the strided
+    heads the projections give, the other forms were no faster there."""
+    compiling = torch.compiler.is_compiling() or torch.compiler.is_exporting()
+    if not compiling or dropout_p:
+        return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
+    scale = q.shape[-1] ** -0.5
+    if k.shape[-2] <= 8:
+        s = (q.unsqueeze(-2) * (k * scale).unsqueeze(-3)).sum(-1)  # [N, heads, L, S]
+        return (torch.softmax(s, -1).unsqueeze(-1) * v.unsqueeze(-3)).sum(-2)  # [N, heads, L, d]
+    return torch.softmax((q * scale) @ k.transpose(-1, -2), -1) @ v
+
+
 class BakedLinear(nn.Module):
     """``x @ W.T + b`` for inference builds, with ``W`` stored transposed (``[in, out]``, contiguous) as a
     buffer: the matrix library then multiplies two row-major operands, which costs fewer microseconds per
@@ -89,10 +107,14 @@ class MultiHeadAttention(nn.Module):
     """Class switch: stack the q, k, v matmuls when autograd is off (benchmarks turn it off to compare)."""
     fold_learned_queries = True
     """Class switch: :meth:`learned_query` in the key space (benchmarks turn it off to compare)."""
+    few_key_forms = True
+    """Class switch: :func:`few_key_attention` for layers made with ``few_keys`` (benchmarks turn it off)."""
 
-    def __init__(self, dim: int, heads: int, head_dim: int, dropout: float, kv_dim: int | None = None) -> None:
+    def __init__(self, dim: int, heads: int, head_dim: int, dropout: float, kv_dim: int | None = None,
+                 few_keys: bool = False) -> None:
         super().__init__()
         self.heads, self.head_dim, self.dropout = heads, head_dim, dropout
+        self.few_keys = few_keys  # the keys are a few modes: few_key_attention, not the flash kernel
         kv_dim = kv_dim or dim
         self.q = nn.Linear(dim, heads * head_dim)
         self.k = nn.Linear(kv_dim, heads * head_dim)
@@ -242,10 +264,13 @@ class MultiHeadAttention(nn.Module):
                 qh = self.q(q).view(N, L, self.heads, self.head_dim).transpose(1, 2)
                 kvh = kv_layer(kv).view(N, S, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
                 kh, vh = kvh.unbind(0)
-        if mask is not None and mask.dim() == 3:
-            mask = attention_mask(mask.expand(N, mask.shape[-2], S))
-        y = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        dropout_p = self.dropout if self.training else 0.0
+        if self.few_keys and self.few_key_forms and mask is None:
+            y = few_key_attention(qh, kh, vh, dropout_p)  # [N, heads, L, hd]
+        else:
+            if mask is not None and mask.dim() == 3:
+                mask = attention_mask(mask.expand(N, mask.shape[-2], S))
+            y = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask, dropout_p=dropout_p)
         return self.out(y.transpose(1, 2).reshape(N, L, D))
 
 
@@ -264,9 +289,10 @@ class TransformerLayer(nn.Module):
     """Class switch: make strided inputs contiguous first (benchmarks turn it off to compare)."""
 
     def __init__(self, dim: int, ff: int, heads: int, head_dim: int, dropout: float,
-                 kv_dim: int | None = None, attn_dropout: float | None = None) -> None:
+                 kv_dim: int | None = None, attn_dropout: float | None = None, few_keys: bool = False) -> None:
         super().__init__()
-        self.attn = MultiHeadAttention(dim, heads, head_dim, dropout if attn_dropout is None else attn_dropout, kv_dim)
+        self.attn = MultiHeadAttention(dim, heads, head_dim, dropout if attn_dropout is None else attn_dropout, kv_dim,
+                                       few_keys=few_keys)
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.ff = FeedForward(dim, ff)
         self.drop = Dropout(dropout)
