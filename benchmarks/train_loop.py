@@ -7,7 +7,11 @@ bucketing scenes by agent count saves, measured in the same run.
 Prints samples/s of each variant and its ratio to the unbucketed loop, plus the share of the time spent
 making batches (augmentation + collation, in the main process as the trainer does with num_workers=0).
 With ``--batch-sizes``, the bucketed loop at each batch size instead (the same number of samples each, about
-``--batches`` x 16), against batch 16: how the rate per sample depends on the batch size.
+``--batches`` x 16), against batch 16: how the rate per sample depends on the batch size. With
+``--max-agents``, the bucketed loop with at most that many agents per training window (the focus agent and
+its closest neighbours; ``--set max_agents=N`` in ``hst train``), against the default 14.
+
+    python benchmarks/train_loop.py --data-root ../shared/data/eth_ucy --max-agents 14 8
 """
 
 from __future__ import annotations
@@ -33,16 +37,23 @@ def main() -> None:
     p.add_argument("--batches", type=int, default=30, help="batches per variant per round")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--batch-sizes", type=int, nargs="+", help="compare these batch sizes (bucketed)")
+    p.add_argument("--max-agents", type=int, nargs="+", help="compare these agent limits per window (bucketed)")
     args = p.parse_args()
     model_cfg = PRESETS["eth_ucy"].replace(attention_dropout=0.0)
     cfg = TrainConfig()
-    train_set, _ = eth_ucy_datasets(args.data_root, args.scene, model_cfg, cfg)
-    sizes = np.minimum(train_set.agent_counts(), cfg.max_agents)
+    limits = [cfg.max_agents] + [m for m in args.max_agents or () if m != cfg.max_agents]
+    datasets = {}
+    for m in limits:
+        train_set = eth_ucy_datasets(args.data_root, args.scene, model_cfg, TrainConfig(max_agents=m))[0]
+        datasets[m] = (train_set, np.minimum(train_set.agent_counts(), m))
+    train_set, sizes = datasets[cfg.max_agents]
     torch.manual_seed(0)
     model = HumanSceneTransformer(model_cfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
-    def run(bucket: bool, epoch: int, batch_size: int = cfg.batch_size) -> tuple[float, float, int, float]:
+    def run(bucket: bool, epoch: int, batch_size: int = cfg.batch_size, max_agents: int = cfg.max_agents
+            ) -> tuple[float, float, int, float]:
+        train_set, sizes = datasets[max_agents]
         sampler = EpochBatchSampler(len(train_set), batch_size, 0, epoch, sizes=sizes if bucket else None)
         data_s = step_s = 0.0
         samples, agents = 0, []
@@ -63,7 +74,11 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.scene} train, "
           f"{len(train_set)} windows, batch {cfg.batch_size}, at most {cfg.max_agents} agents")
     results: dict[str, list[tuple[float, float, int, float]]] = {}
-    if args.batch_sizes:
+    if args.max_agents:
+        for r in range(args.rounds):
+            for m in limits:
+                results.setdefault(f"bucketed, at most {m} agents", []).append(run(True, epoch=r, max_agents=m))
+    elif args.batch_sizes:
         sizes_wanted = [cfg.batch_size] + [b for b in args.batch_sizes if b != cfg.batch_size]
         for r in range(args.rounds):
             for bs in sizes_wanted:
