@@ -16,7 +16,8 @@ transposed, attention projections stacked and folded once). "torchscript" and "a
 ``export_torchscript`` and ``export_aoti`` build (from the baked model); "torchscript-unbaked" and
 "aoti-unbaked" are built from the model as it is (how the exports were built before); "aoti-flash" is the
 package with the attention across modes on the flash kernel (before ``few_key_attention``).
-Prints ms (median of --repeats calls after warm-up, the backends called in turn) and Hz per backend, the
+Prints ms (median of --repeats calls after warm-up, the backends called in turn; with ``--block N``, N calls
+of each backend in a row per turn, the first of them left out: back-to-back calls) and Hz per backend, the
 ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed on a machine
 like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and the fraction
 of this CPU's fp32 peak it reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per
@@ -140,9 +141,13 @@ def time_ms(fn: Callable[[], object], repeats: int, budget_s: float = 5.0) -> fl
     return statistics.median(times) * 1000
 
 
-def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, budget_s: float = 10.0) -> dict[str, float]:
-    """Median ms of each function, called in turn (one call of each per round) so that a change in the
-    shared machine's speed hits every backend alike."""
+def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, budget_s: float = 10.0,
+                     block: int = 1) -> dict[str, float]:
+    """Median ms of each function, called in turn so that a change in the shared machine's speed hits every
+    backend alike: ``block`` calls of one, then of the next, for ``repeats`` rounds. With ``block=1`` every
+    call follows another backend's (whose weights then fill the caches); with more, the first call of each
+    block is left out and the rest are back-to-back calls of one model, as a robot calling one predictor
+    every frame, or a benchmark timing one model alone, would see them."""
     for f in fns.values():
         for _ in range(2):
             f()
@@ -150,9 +155,11 @@ def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int, budget_
     start = time.perf_counter()
     for _ in range(repeats):
         for k, f in fns.items():
-            t = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t)
+            for i in range(block):
+                t = time.perf_counter()
+                f()
+                if i or block == 1:
+                    times[k].append(time.perf_counter() - t)
         if time.perf_counter() - start > budget_s and len(times[k]) >= 3:
             break
     return {k: statistics.median(v) * 1000 for k, v in times.items()}
@@ -254,6 +261,8 @@ def main() -> None:
                             "aoti-flash"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--block", type=int, default=1,
+                   help="calls of one backend in a row per round (the first left out); 1: strictly interleaved")
     p.add_argument("--flops-only", action="store_true", help="only count the FLOPs of one forward (no timing)")
     p.add_argument("--ops-only", action="store_true",
                    help="only count the ATen operators of one forward, unfused and fused (no timing)")
@@ -274,7 +283,9 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     peak = cpu_peak_gflops()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
-          f"assumed fp32 peak {peak:.0f} GFLOP/s; batch 1")
+          f"assumed fp32 peak {peak:.0f} GFLOP/s; batch 1; "
+          + ("each call after another backend's" if args.block == 1 else
+             f"{args.block} calls of a backend in a row, the first left out"))
     print(machine_probe())
     with tempfile.TemporaryDirectory() as tmp:
         for cname in args.configs:
@@ -291,7 +302,8 @@ def main() -> None:
             for A in args.counts:
                 x = inputs(wrapper, A)
                 gflop = forward_gflop(wrapper, A)
-                ms = time_interleaved({b: lambda f=f, x=x: f(x) for b, f in fns.items()}, args.repeats)
+                ms = time_interleaved({b: lambda f=f, x=x: f(x) for b, f in fns.items()}, args.repeats,
+                                      block=args.block)
                 winner = min(ms, key=ms.get)
                 best = ms[winner]
                 authors = AUTHORS_HZ[cname][COUNTS.index(A)] if A in COUNTS else float("nan")
