@@ -58,9 +58,16 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
+    from unittest import mock
+
+    from hstorch.models.hst.layers import MultiHeadAttention
+
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
-    path = export_onnx(model, tmp_path / "hst.onnx")
+    # the mode attention stays one attention op in ONNX (ONNX Runtime runs the compiler forms slower)
+    with mock.patch("hstorch.models.hst.layers.few_key_attention", side_effect=AssertionError("not for ONNX")):
+        path = export_onnx(model, tmp_path / "hst.onnx")
+    assert MultiHeadAttention.few_key_forms  # switched back on for the other exports
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["history", *cfg.features[1:]]
     assert [o.name for o in session.get_outputs()] == ["means", "scale_tril", "logits"]

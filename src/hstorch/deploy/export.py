@@ -23,6 +23,7 @@ from torch import nn
 
 from ..data.dataset import SceneBatch
 from ..models.hst.config import HSTConfig, from_dict, to_dict
+from ..models.hst.layers import MultiHeadAttention
 from ..models.hst.model import HumanSceneTransformer
 from ..prediction import Prediction
 
@@ -73,7 +74,9 @@ def export_torchscript(model: HumanSceneTransformer, path: str | Path, baked: bo
 
 
 def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024) -> Path:
-    """Export to ONNX with the batch and agent axes dynamic (up to ``max_agents`` agents)."""
+    """Export to ONNX with the batch and agent axes dynamic (up to ``max_agents`` agents). The mode attention
+    stays one attention op here: ONNX Runtime ran the compiler forms of ``few_key_attention`` 0.92x to 1.0x as
+    fast (docs/performance.md)."""
     try:
         import onnxscript  # noqa: F401  (the exporter needs it)
     except ImportError as e:
@@ -84,9 +87,14 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     dynamic = {name: {0: batch, 1: agents} for name in wrapper.input_names}  # exactly the inputs given
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad():
-        torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
-                          input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
+    few_key_forms = MultiHeadAttention.few_key_forms
+    MultiHeadAttention.few_key_forms = False
+    try:
+        with torch.no_grad():
+            torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
+                              input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
+    finally:
+        MultiHeadAttention.few_key_forms = few_key_forms
     return path
 
 
