@@ -59,10 +59,11 @@ def few_key_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout
     """Softmax attention of ``q [N, heads, L, d]`` over a few keys ``k, v [N, heads, S, d]`` (no mask), for the
     mode attention, whose keys are the handful of modes. The CPU flash kernel sets up every (sequence, head)
     pair for a few dozen multiply-adds, so under a compiler (``torch.compile``, ``torch.export``: the
-    AOTInductor package, ONNX) this computes it in other forms (docs/performance.md, "Mode attention off the
-    flash kernel"): with at most 8 keys a broadcast multiply-and-sum, which Inductor fuses into a few
-    elementwise kernels, with more a softmax between two batched matmuls. Eager and in training the flash
-    kernel stays: on the strided heads the projections give, the other forms were no faster there."""
+    AOTInductor package) this computes it in other forms (docs/performance.md, "Mode attention off the flash
+    kernel"): with at most 8 keys a broadcast multiply-and-sum, which Inductor fuses into a few elementwise
+    kernels, with more a softmax between two batched matmuls. Eager and in training the flash kernel stays
+    (on the strided heads the projections give, the other forms were no faster there), and the ONNX export
+    turns the forms off (``MultiHeadAttention.few_key_forms``)."""
     compiling = torch.compiler.is_compiling() or torch.compiler.is_exporting()
     if not compiling or dropout_p:
         return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
