@@ -244,11 +244,8 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
     if "aoti-bf16" in wanted:
         out["aoti-bf16"] = inference(AOTIForecaster(export_aoti(model16, tmp / f"{name}-bf16.pt2")))
     if "aoti-flash" in wanted:  # the package as built before the mode attention left the flash kernel
-        MultiHeadAttention.few_key_forms = False
-        try:
+        with MultiHeadAttention.flash_for_modes():
             out["aoti-flash"] = inference(AOTIForecaster(export_aoti(model, tmp / f"{name}-flash.pt2")))
-        finally:
-            MultiHeadAttention.few_key_forms = True
     return out
 
 

@@ -87,14 +87,9 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     dynamic = {name: {0: batch, 1: agents} for name in wrapper.input_names}  # exactly the inputs given
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    few_key_forms = MultiHeadAttention.few_key_forms
-    MultiHeadAttention.few_key_forms = False
-    try:
-        with torch.no_grad():
-            torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
-                              input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
-    finally:
-        MultiHeadAttention.few_key_forms = few_key_forms
+    with torch.no_grad(), MultiHeadAttention.flash_for_modes():
+        torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
+                          input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
     return path
 
 

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import partial
 
 import torch
@@ -129,6 +130,18 @@ class MultiHeadAttention(nn.Module):
         self.baked_ov: BakedLinear | None = None
         self.baked_scores: BakedLinear | None = None
         self.baked_mean: BakedLinear | None = None
+
+    @classmethod
+    @contextmanager
+    def flash_for_modes(cls) -> Iterator[None]:
+        """Within this block every layer takes the flash kernel, the mode attention too (``few_key_forms`` off,
+        then back as it was): for exports whose runtime runs the flash graph faster, and for benchmarks."""
+        before = cls.few_key_forms
+        cls.few_key_forms = False
+        try:
+            yield
+        finally:
+            cls.few_key_forms = before
 
     def bake(self, query: torch.Tensor | None = None) -> None:
         """Fix the inference-time projections as :class:`BakedLinear` layers, so that an export holds them
