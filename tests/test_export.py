@@ -9,6 +9,7 @@ from hstorch.models.hst import PRESETS, HumanSceneTransformer
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
+TINY_HEADING = TINY.replace(anchor="velocity", head_frame="heading")  # the shipped ETH/UCY models' head
 
 
 def tiny(cfg) -> HumanSceneTransformer:
@@ -39,7 +40,7 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
         return [t.numpy() for t in wrapper(*x)]
 
 
-@pytest.mark.parametrize("cfg", [TINY, TINY_KP], ids=["positions", "keypoints+yaw"])
+@pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING], ids=["positions", "keypoints+yaw", "heading frame"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -54,8 +55,8 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
             np.testing.assert_allclose(g, r, atol=1e-5)
 
 
-@pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"])],
-                         ids=["keypoints+yaw", "keypoints (the JRDB preset's features)"])
+@pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING],
+                         ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

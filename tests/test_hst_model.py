@@ -2,6 +2,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hstorch.data.dataset import SceneBatch
 from hstorch.models.hst import ABLATIONS, PRESETS, HSTConfig, HumanSceneTransformer, load_config
@@ -259,6 +261,8 @@ def test_config_validation_and_roundtrip(tmp_path):
         HSTConfig(scene_encoder="points")
     with pytest.raises(ValueError, match="features"):
         HSTConfig(features=("keypoints",))
+    with pytest.raises(ValueError, match="head_frame must be 'scene' or 'heading', got 'agent'"):
+        HSTConfig(head_frame="agent")
     cfg = PRESETS["jrdb_challenge"]
     assert from_dict(to_dict(cfg)) == cfg
     f = tmp_path / "c.json"
@@ -339,6 +343,52 @@ def test_anchor_with_a_silent_head(anchor):
         centre = torch.stack([last[i][real[i]].mean(0) for i in range(2)])  # [B, 2]
         want = centre[:, None, None].expand(-1, 5, 12, -1)
     torch.testing.assert_close(means[real], want[real][:, :, None].expand(-1, -1, 3, -1), atol=1e-5, rtol=1e-5)
+
+
+def _rotation(theta: torch.Tensor) -> torch.Tensor:
+    """[..., 2, 2] rotations by theta."""
+    c, s = theta.cos(), theta.sin()
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
+    """Same weights, head_frame 'heading' vs 'scene': the deviation from the anchor and the covariance are
+    those of the scene-frame model turned by each agent's last observed direction of travel."""
+    b = make_batch()
+    b.positions[0, 2, 5:8] = b.positions[0, 2, 4]  # an agent standing still: no direction, no turn
+    cfg = TINY.replace(anchor="velocity")
+    scene, heading = model(cfg), model(cfg.replace(head_frame="heading"))
+    ps, ph = scene.forecast(b), heading.forecast(b)
+    anchor = scene.anchor(b, scene.prepare(b)[-1])[:, :, :, None]  # [B, A, F, 1, 2]
+    hist = b.history()
+    step = hist[:, :, -1] - hist[:, :, -2]  # every real agent is seen at the last two steps
+    R = _rotation(torch.atan2(step[..., 1], step[..., 0]))[:, :, None, None]  # [B, A, 1, 1, 2, 2]
+    real = b.agent_mask
+    want = (R @ (ps.means - anchor)[..., None])[..., 0] + anchor
+    torch.testing.assert_close(ph.means[real], want[real], atol=1e-5, rtol=1e-5)
+    cov = lambda L: L @ L.transpose(-1, -2)  # noqa: E731
+    torch.testing.assert_close(cov(ph.scale_tril)[real], (R @ cov(ps.scale_tril) @ R.transpose(-1, -2))[real],
+                               atol=1e-5, rtol=1e-5)
+    assert torch.equal(ph.scale_tril[..., 0, 1], torch.zeros_like(ph.scale_tril[..., 0, 1]))  # still lower-triangular
+    torch.testing.assert_close(ph.means[0, 2], ps.means[0, 2])  # the standing agent keeps the scene frame
+    torch.testing.assert_close(ph.logits, ps.logits)
+    assert not torch.allclose(ph.means[real], ps.means[real], atol=1e-3)  # the others did turn
+
+
+@settings(max_examples=60, deadline=None)
+@given(theta=st.floats(-math.pi, math.pi), d1=st.floats(1e-2, 1e2), d2=st.floats(1e-2, 1e2),
+       off=st.floats(-1e2, 1e2), mx=st.floats(-50, 50), my=st.floats(-50, 50))
+def test_rotated_gaussians_are_the_cholesky_of_the_rotated_covariance(theta, d1, d2, off, mx, my):
+    from hstorch.models.hst.head import rotate_gaussians
+
+    L = torch.tensor([[d1, 0.0], [off, d2]], dtype=torch.float64).view(1, 1, 1, 1, 2, 2)
+    mean = torch.tensor([mx, my], dtype=torch.float64).view(1, 1, 1, 1, 2)
+    t = torch.tensor(theta, dtype=torch.float64)
+    m2, L2 = rotate_gaussians(mean, L, torch.stack([t.cos(), t.sin()]).view(1, 1, 2))
+    R = _rotation(t)
+    torch.testing.assert_close(m2[0, 0, 0, 0], R @ mean[0, 0, 0, 0])
+    want = torch.linalg.cholesky(R @ L[0, 0, 0, 0] @ L[0, 0, 0, 0].T @ R.T)
+    torch.testing.assert_close(L2[0, 0, 0, 0], want, rtol=1e-7, atol=1e-9 * (d1 + d2 + abs(off)))
 
 
 def test_byte_dropout_rate_scale_and_seeding():

@@ -60,6 +60,13 @@ class HSTConfig:
     """What the head's mean is added to. 'origin': nothing, positions in the scene frame (the authors);
     'last': each agent's last observed position; 'velocity': the agent's constant-velocity extrapolation
     (the head learns the deviation from constant velocity)."""
+    head_frame: str = "scene"
+    """The frame the head's means and covariances are predicted in. 'scene': the scene frame (the
+    authors); 'heading': each agent's heading frame, x along its last observed velocity (the direction
+    of the last two observed positions; the scene frame where it has not moved), rotated back into the
+    scene frame after the head. The modes then name deviations relative to the direction of travel
+    ("veer left", "slow down") that every heading shares, where in the scene frame the network must learn
+    to turn them with the agent."""
     min_std: float = 1e-2
     """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
     max_std: float = 1e2
@@ -118,6 +125,8 @@ def validate(c: HSTConfig) -> None:
         bad(f"scene_encoder must be None, 'points' or 'grid', got {c.scene_encoder!r}")
     if c.anchor not in ("origin", "last", "velocity"):
         bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
+    if c.head_frame not in ("scene", "heading"):
+        bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
     from .features import FEATURES  # late import: the registry imports this module

@@ -1,5 +1,6 @@
 """Prediction head: one linear layer per (agent, step, mode) to a 2-D mean and a lower-triangular 2 x 2
-Cholesky factor whose diagonal is ``elu(x) + 1 + 1e-6``, bounded to [min_std, max_std]."""
+Cholesky factor whose diagonal is ``elu(x) + 1 + 1e-6``, bounded to [min_std, max_std]; and the rotation
+of such Gaussians out of an agent's heading frame (``head_frame='heading'``)."""
 
 from __future__ import annotations
 
@@ -28,3 +29,26 @@ class PredictionHead(nn.Module):
         zero = torch.zeros_like(d1)
         tril = torch.stack([torch.stack([d1, zero], -1), torch.stack([off, d2], -1)], -2)
         return mean, tril
+
+
+def rotate_gaussians(mean: torch.Tensor, tril: torch.Tensor,
+                     direction: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gaussians given in frames whose x axis points along ``direction``, in the outer frame.
+
+    mean ``[B, A, F, M, 2]``, tril ``[B, A, F, M, 2, 2]`` (lower-triangular Cholesky factors), direction
+    ``[B, A, 2]`` unit vectors (cos, sin). Returns the rotated means and the lower-triangular Cholesky
+    factor of the rotated covariance R L L^T R^T, in closed form: for N = R L, l11 = |row 0 of N|,
+    l21 = <row 1, row 0> / l11, l22 = det(L) / l11.
+    """
+    c, s = (direction[:, :, None, None, i] for i in (0, 1))  # [B, A, 1, 1]
+    mx, my = mean[..., 0], mean[..., 1]
+    mean = torch.stack([c * mx - s * my, s * mx + c * my], -1)
+    d1, off, d2 = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]
+    n00, n01 = c * d1 - s * off, -s * d2  # N = R L
+    n10, n11 = s * d1 + c * off, c * d2
+    l11 = torch.sqrt(n00 * n00 + n01 * n01)
+    l21 = (n10 * n00 + n11 * n01) / l11
+    l22 = d1 * d2 / l11
+    zero = torch.zeros_like(l11)
+    tril = torch.stack([torch.stack([l11, zero], -1), torch.stack([l21, l22], -1)], -2)
+    return mean, tril

@@ -20,7 +20,7 @@ from .alignment import AgentSelfAlignment
 from .attention import FactorizedSelfAttention, FullSelfAttention, ModeSelfAttention
 from .config import HSTConfig, load_config
 from .features import FeatureAttention, FeatureEncoder
-from .head import PredictionHead
+from .head import PredictionHead, rotate_gaussians
 from .layers import BakedLinear, MultiHeadAttention
 from .multimodality import MultimodalityInduction
 from .scene import GridEncoder, PointCloudEncoder, SceneCrossAttention
@@ -79,6 +79,8 @@ class HumanSceneTransformer(nn.Module):
         if x.shape[2] == self.cfg.num_steps:
             x = x[:, :, H:]
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
+        if self.cfg.head_frame == "heading":  # out of each agent's heading frame
+            mean, tril = rotate_gaussians(mean, tril, self.heading(batch))
         mean = mean + self.anchor(batch, origin).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 
@@ -142,6 +144,14 @@ class HumanSceneTransformer(nn.Module):
         else:
             return origin[:, :, None].expand(-1, -1, F, -1)
         return torch.nan_to_num(out)
+
+    def heading(self, batch: SceneBatch) -> torch.Tensor:
+        """[B, A, 2] each agent's direction of travel (cos, sin): its last observed velocity, normalised;
+        (1, 0) where it is under 1e-4 m per step or unknown."""
+        vel = velocity_state(batch.history()[:, :, -self.cfg.num_hist:], 1)[1].float()  # [B, A, 2]
+        speed = torch.linalg.vector_norm(torch.nan_to_num(vel), dim=-1, keepdim=True)  # [B, A, 1]
+        east = torch.cat([torch.ones_like(speed), torch.zeros_like(speed)], -1)
+        return torch.where(speed > 1e-4, torch.nan_to_num(vel) / speed.clamp(min=1e-4), east)
 
     def encode_scene(self, batch: SceneBatch, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dtype = self.dtype
