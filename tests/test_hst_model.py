@@ -263,6 +263,10 @@ def test_config_validation_and_roundtrip(tmp_path):
         HSTConfig(features=("keypoints",))
     with pytest.raises(ValueError, match="head_frame must be 'scene' or 'heading', got 'agent'"):
         HSTConfig(head_frame="agent")
+    with pytest.raises(ValueError, match="input_frame must be 'scene' or 'canonical'"):
+        HSTConfig(input_frame="agent")
+    with pytest.raises(ValueError, match="turns positions only"):
+        HSTConfig(input_frame="canonical")  # the JRDB default features include keypoints
     cfg = PRESETS["jrdb_challenge"]
     assert from_dict(to_dict(cfg)) == cfg
     f = tmp_path / "c.json"
@@ -359,7 +363,7 @@ def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
     cfg = TINY.replace(anchor="velocity")
     scene, heading = model(cfg), model(cfg.replace(head_frame="heading"))
     ps, ph = scene.forecast(b), heading.forecast(b)
-    anchor = scene.anchor(b, scene.prepare(b)[-1])[:, :, :, None]  # [B, A, F, 1, 2]
+    anchor = scene.anchor(b, scene.prepare(b)[4])[:, :, :, None]  # [B, A, F, 1, 2]
     hist = b.history()
     step = hist[:, :, -1] - hist[:, :, -2]  # every real agent is seen at the last two steps
     R = _rotation(torch.atan2(step[..., 1], step[..., 0]))[:, :, None, None]  # [B, A, 1, 1, 2, 2]
@@ -373,6 +377,29 @@ def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
     torch.testing.assert_close(ph.means[0, 2], ps.means[0, 2])  # the standing agent keeps the scene frame
     torch.testing.assert_close(ph.logits, ps.logits)
     assert not torch.allclose(ph.means[real], ps.means[real], atol=1e-3)  # the others did turn
+
+
+@pytest.mark.parametrize("head_frame", ["scene", "heading"])
+@pytest.mark.parametrize("interaction", [True, False])
+def test_canonical_input_frame_makes_predictions_turn_with_the_scene(head_frame, interaction):
+    """input_frame='canonical': a scene turned by any angle (and moved) gets the same mixture, turned."""
+    cfg = TINY.replace(anchor="velocity", input_frame="canonical", head_frame=head_frame, interaction=interaction)
+    m = model(cfg)
+    b = make_batch()
+    p = m.forecast(b)
+    real, shift = b.agent_mask, torch.tensor([5.0, -3.0])
+    cov = lambda L: L @ L.mT  # noqa: E731
+    for phi in (0.7, -2.4, math.pi):
+        R = _rotation(torch.tensor(phi))
+        q = m.forecast(SceneBatch(b.positions @ R.T + shift, b.score_mask, num_hist=b.num_hist, dt=b.dt))
+        torch.testing.assert_close(q.means[real], (p.means @ R.T + shift)[real], atol=2e-4, rtol=1e-4)
+        torch.testing.assert_close(cov(q.scale_tril)[real], (R @ cov(p.scale_tril) @ R.T)[real], atol=2e-4, rtol=1e-4)
+        torch.testing.assert_close(q.logits, p.logits, atol=1e-4, rtol=1e-4)
+    # the scene frame's model is not rotation-equivariant: the test above can tell
+    plain = model(cfg.replace(input_frame="scene"))
+    R = _rotation(torch.tensor(0.7))
+    q = plain.forecast(SceneBatch(b.positions @ R.T, b.score_mask, num_hist=b.num_hist, dt=b.dt))
+    assert not torch.allclose(q.means[real], (plain.forecast(b).means @ R.T)[real], atol=1e-2)
 
 
 @settings(max_examples=60, deadline=None)

@@ -60,6 +60,13 @@ class HSTConfig:
     """What the head's mean is added to. 'origin': nothing, positions in the scene frame (the authors);
     'last': each agent's last observed position; 'velocity': the agent's constant-velocity extrapolation
     (the head learns the deviation from constant velocity)."""
+    input_frame: str = "scene"
+    """How the positions are turned before encoding. 'scene': not at all (the authors; their training
+    rotates scenes at random so that the network learns every direction); 'canonical': the scene is turned
+    so that the sum of the agents' last observed velocities points along x (with ``interaction=False``,
+    each agent alone by its own velocity; not turned where nothing moves), and the predictions are turned
+    back. A rotated input then gives the same encoding and rotated predictions, so the network need not
+    learn each direction. Positions only (keypoints and head yaw are not turned yet)."""
     head_frame: str = "scene"
     """The frame the head's means and covariances are predicted in. 'scene': the scene frame (the
     authors); 'heading': each agent's heading frame, x along its last observed velocity (the direction
@@ -125,6 +132,10 @@ def validate(c: HSTConfig) -> None:
         bad(f"scene_encoder must be None, 'points' or 'grid', got {c.scene_encoder!r}")
     if c.anchor not in ("origin", "last", "velocity"):
         bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
+    if c.input_frame not in ("scene", "canonical"):
+        bad(f"input_frame must be 'scene' or 'canonical', got {c.input_frame!r}")
+    if c.input_frame == "canonical" and (tuple(c.features) != ("position",) or c.scene_encoder is not None):
+        bad("input_frame='canonical' turns positions only: it takes features=['position'] and no scene encoder")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
     if c.attention not in ("full", "factorized"):

@@ -46,7 +46,7 @@ class HumanSceneTransformer(nn.Module):
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: SceneBatch) -> Prediction:
         """A prediction of the ``cfg.num_future`` steps after the batch's history, in the batch's frame."""
-        inputs, present, observed, agent_mask, origin = self.prepare(batch)
+        inputs, present, observed, agent_mask, origin, turn = self.prepare(batch)
         T = self.cfg.num_steps
 
         # input embedding and feature attention
@@ -81,6 +81,8 @@ class HumanSceneTransformer(nn.Module):
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
             mean, tril = rotate_gaussians(mean, tril, self.heading(batch))
+        elif turn is not None:  # out of the canonical frame the inputs were turned into
+            mean, tril = rotate_gaussians(mean, tril, turn)
         mean = mean + self.anchor(batch, origin).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 
@@ -90,8 +92,9 @@ class HumanSceneTransformer(nn.Module):
 
         Returns inputs and present (dicts by feature, ``[B, A, T, ...]`` / ``[B, A, T]``), observed
         ``[B, A, T]`` (any feature seen), agent_mask ``[B, A]`` (a position seen in the history),
-        and origin ``[B, A, 2]`` (the frame each agent is encoded in: the mean of the agents' last observed
-        positions, or with ``interaction=False`` the agent's own).
+        origin ``[B, A, 2]`` (the frame each agent is encoded in: the mean of the agents' last observed
+        positions, or with ``interaction=False`` the agent's own), and with ``input_frame='canonical'`` turn
+        ``[B, A, 2]``, the direction (cos, sin) of that frame's x axis (else None).
         """
         cfg = self.cfg
         H, T = cfg.num_hist, cfg.num_steps
@@ -114,6 +117,12 @@ class HumanSceneTransformer(nn.Module):
             origin = ((last * w).sum(1) / w.sum(1).clamp(min=1))[:, None].expand_as(last)  # [B, A, 2]
         else:  # every agent alone, in its own frame
             origin = last
+        turn = None
+        if cfg.input_frame == "canonical":  # x along the summed last velocities (each agent's own, alone)
+            vel = self.heading(batch, unit=False)  # [B, A, 2]
+            if cfg.interaction:
+                vel = (vel * agent_mask[..., None]).sum(1, keepdim=True).expand_as(vel)
+            turn = unit_or_east(vel)  # [B, A, 2]
 
         inputs, present = {}, {}
         for name, enc in self.encoder.features.items():
@@ -125,12 +134,15 @@ class HumanSceneTransformer(nn.Module):
             v = history(value)
             if name == "position":
                 v = v - origin[:, :, None]
+                if turn is not None:  # by minus the frame's angle: [x, y] R
+                    c, sn = turn[:, :, None, :1], turn[:, :, None, 1:]
+                    v = torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
             p = enc.present(v)  # [B, A, T]
             v = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v))
             inputs[name] = v if name == "position" else v.to(dtype)  # positions: float32 into the sinusoids
             present[name] = p
         observed = torch.stack(list(present.values()), 0).any(0)  # [B, A, T]
-        return inputs, present, observed, agent_mask, origin
+        return inputs, present, observed, agent_mask, origin, turn
 
     def anchor(self, batch: SceneBatch, origin: torch.Tensor) -> torch.Tensor:
         """[B, A, F, 2] what the head's means are added to (``cfg.anchor``), in the caller's frame."""
@@ -145,13 +157,13 @@ class HumanSceneTransformer(nn.Module):
             return origin[:, :, None].expand(-1, -1, F, -1)
         return torch.nan_to_num(out)
 
-    def heading(self, batch: SceneBatch) -> torch.Tensor:
+    def heading(self, batch: SceneBatch, unit: bool = True) -> torch.Tensor:
         """[B, A, 2] each agent's direction of travel (cos, sin): its last observed velocity, normalised;
-        (1, 0) where it is under 1e-4 m per step or unknown."""
+        (1, 0) where it is under 1e-4 m per step or unknown. ``unit=False``: the velocity itself (0 where
+        unknown)."""
         vel = velocity_state(batch.history()[:, :, -self.cfg.num_hist:], 1)[1].float()  # [B, A, 2]
-        speed = torch.linalg.vector_norm(torch.nan_to_num(vel), dim=-1, keepdim=True)  # [B, A, 1]
-        east = torch.cat([torch.ones_like(speed), torch.zeros_like(speed)], -1)
-        return torch.where(speed > 1e-4, torch.nan_to_num(vel) / speed.clamp(min=1e-4), east)
+        vel = torch.nan_to_num(vel)
+        return unit_or_east(vel) if unit else vel
 
     def encode_scene(self, batch: SceneBatch, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dtype = self.dtype
@@ -224,6 +236,13 @@ class HumanSceneTransformer(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def unit_or_east(v: torch.Tensor) -> torch.Tensor:
+    """``v`` ``[..., 2]`` scaled to unit length; (1, 0) where it is shorter than 1e-4."""
+    norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    east = torch.cat([torch.ones_like(norm), torch.zeros_like(norm)], -1)
+    return torch.where(norm > 1e-4, v / norm.clamp(min=1e-4), east)
 
 
 @register_model("hst")
