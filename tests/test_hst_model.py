@@ -379,22 +379,6 @@ def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
     assert not torch.allclose(ph.means[real], ps.means[real], atol=1e-3)  # the others did turn
 
 
-def test_speed_scale_multiplies_the_deviations_and_spreads_by_speed_plus_s():
-    b = make_batch()
-    cfg = TINY.replace(anchor="velocity", head_frame="heading")
-    plain, scaled = model(cfg), model(cfg.replace(speed_scale=0.25))
-    p, q = plain.forecast(b), scaled.forecast(b)
-    anchor = plain.anchor(b, plain.prepare(b)[4])[:, :, :, None]  # [B, A, F, 1, 2]
-    hist = b.history()
-    k = ((hist[:, :, -1] - hist[:, :, -2]).norm(dim=-1) + 0.25)[:, :, None, None]  # [B, A, 1, 1]
-    real = b.agent_mask
-    torch.testing.assert_close((q.means - anchor)[real], ((p.means - anchor) * k[..., None])[real],
-                               atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(q.scale_tril[real], (p.scale_tril * k[..., None, None])[real], atol=1e-5, rtol=1e-5)
-    with pytest.raises(ValueError, match="speed_scale must be None or > 0"):
-        cfg.replace(speed_scale=0.0)
-
-
 @pytest.mark.parametrize("head_frame", ["scene", "heading"])
 @pytest.mark.parametrize("interaction", [True, False])
 def test_canonical_input_frame_makes_predictions_turn_with_the_scene(head_frame, interaction):

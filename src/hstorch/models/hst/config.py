@@ -74,10 +74,6 @@ class HSTConfig:
     scene frame after the head. The modes then name deviations relative to the direction of travel
     ("veer left", "slow down") that every heading shares, where in the scene frame the network must learn
     to turn them with the agent."""
-    speed_scale: float | None = None
-    """None: off. s (m per step): the head's means (the deviations from the anchor) and Cholesky factors are
-    multiplied by the agent's last observed speed in m per step plus s, so a slow walker's modes fan out
-    less than a fast one's in metres for the same network output."""
     min_std: float = 1e-2
     """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
     max_std: float = 1e2
@@ -140,8 +136,6 @@ def validate(c: HSTConfig) -> None:
         bad(f"input_frame must be 'scene' or 'canonical', got {c.input_frame!r}")
     if c.input_frame == "canonical" and (tuple(c.features) != ("position",) or c.scene_encoder is not None):
         bad("input_frame='canonical' turns positions only: it takes features=['position'] and no scene encoder")
-    if c.speed_scale is not None and not c.speed_scale > 0:
-        bad(f"speed_scale must be None or > 0 (m per step), got {c.speed_scale!r}")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
     if c.attention not in ("full", "factorized"):

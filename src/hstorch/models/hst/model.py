@@ -79,10 +79,6 @@ class HumanSceneTransformer(nn.Module):
         if x.shape[2] == self.cfg.num_steps:
             x = x[:, :, H:]
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
-        if self.cfg.speed_scale is not None:  # in units of the agent's speed (plus speed_scale)
-            speed = torch.linalg.vector_norm(self.heading(batch, unit=False), dim=-1)  # [B, A]
-            k = (speed + self.cfg.speed_scale)[:, :, None, None]  # [B, A, 1, 1]
-            mean, tril = mean * k[..., None], tril * k[..., None, None]
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
             mean, tril = rotate_gaussians(mean, tril, self.heading(batch))
         elif turn is not None:  # out of the canonical frame the inputs were turned into
