@@ -14,7 +14,7 @@ from torch import nn
 
 from ...data.dataset import SceneBatch
 from ...prediction import Prediction
-from ..baselines import last_two_observed, velocity_state
+from ..baselines import velocity_state
 from ..registry import register_model
 from .alignment import AgentSelfAlignment
 from .attention import FactorizedSelfAttention, FullSelfAttention, ModeSelfAttention
@@ -46,7 +46,8 @@ class HumanSceneTransformer(nn.Module):
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: SceneBatch) -> Prediction:
         """A prediction of the ``cfg.num_future`` steps after the batch's history, in the batch's frame."""
-        inputs, present, observed, agent_mask, origin, turn = self.prepare(batch)
+        motion = self.motion(batch)  # last observed position, velocity, steps ahead: [B, A, 2] x2, [B, A, F]
+        inputs, present, observed, agent_mask, origin, turn = self.prepare(batch, motion)
         T = self.cfg.num_steps
 
         # input embedding and feature attention
@@ -80,15 +81,16 @@ class HumanSceneTransformer(nn.Module):
             x = x[:, :, H:]
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
-            mean, tril = rotate_gaussians(mean, tril, self.heading(batch))
+            mean, tril = rotate_gaussians(mean, tril, self.heading(batch, motion=motion))
         elif turn is not None:  # out of the canonical frame the inputs were turned into
             mean, tril = rotate_gaussians(mean, tril, turn)
-        mean = mean + self.anchor(batch, origin).float()[:, :, :, None]  # back to the caller's frame
+        mean = mean + self.anchor(batch, origin, motion).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 
     # ------------------------------------------------------------------------------------------------
-    def prepare(self, batch: SceneBatch):  # noqa: ANN201
-        """Inputs zero-filled where missing or hidden, presence masks and the scene origin.
+    def prepare(self, batch: SceneBatch, motion: tuple[torch.Tensor, ...] | None = None):  # noqa: ANN201
+        """Inputs zero-filled where missing or hidden, presence masks and the scene origin (``motion``:
+        :meth:`motion`'s result, computed here when not given).
 
         Returns inputs and present (dicts by feature, ``[B, A, T, ...]`` / ``[B, A, T]``), observed
         ``[B, A, T]`` (any feature seen), agent_mask ``[B, A]`` (a position seen in the history),
@@ -111,7 +113,9 @@ class HumanSceneTransformer(nn.Module):
 
         pos = history(batch.positions)  # [B, A, T, 2]
         agent_mask = torch.isfinite(pos).all(-1).any(-1)  # [B, A]
-        last = torch.nan_to_num(last_two_observed(batch.history()[:, :, -H:])[0])  # [B, A, 2]
+        if motion is None:
+            motion = self.motion(batch)
+        last = torch.nan_to_num(motion[0])  # [B, A, 2] the last observed positions
         if cfg.interaction:  # one scene frame: the mean of the agents' last observed positions
             w = agent_mask.to(last.dtype)[..., None]
             origin = ((last * w).sum(1) / w.sum(1).clamp(min=1))[:, None].expand_as(last)  # [B, A, 2]
@@ -119,7 +123,7 @@ class HumanSceneTransformer(nn.Module):
             origin = last
         turn = None
         if cfg.input_frame == "canonical":  # x along the summed last velocities (each agent's own, alone)
-            vel = self.heading(batch, unit=False)  # [B, A, 2]
+            vel = self.heading(batch, unit=False, motion=motion)  # [B, A, 2]
             if cfg.interaction:
                 vel = (vel * agent_mask[..., None]).sum(1, keepdim=True).expand_as(vel)
             turn = unit_or_east(vel)  # [B, A, 2]
@@ -144,24 +148,34 @@ class HumanSceneTransformer(nn.Module):
         observed = torch.stack(list(present.values()), 0).any(0)  # [B, A, T]
         return inputs, present, observed, agent_mask, origin, turn
 
-    def anchor(self, batch: SceneBatch, origin: torch.Tensor) -> torch.Tensor:
-        """[B, A, F, 2] what the head's means are added to (``cfg.anchor``), in the caller's frame."""
+    def motion(self, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each agent's constant-velocity state over the model's history: last observed position
+        ``[B, A, 2]`` (NaN where never observed), velocity per step ``[B, A, 2]`` and steps ahead of that
+        position for each future step ``[B, A, F]`` (``velocity_state``). One forward computes it once for
+        the anchor, the heading frame and the canonical input frame."""
+        return velocity_state(batch.history()[:, :, -self.cfg.num_hist:], self.cfg.num_future)
+
+    def anchor(self, batch: SceneBatch, origin: torch.Tensor,
+               motion: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        """[B, A, F, 2] what the head's means are added to (``cfg.anchor``), in the caller's frame
+        (``motion``: :meth:`motion`'s result, computed here when not given)."""
         F = self.cfg.num_future
-        hist = batch.history()[:, :, -self.cfg.num_hist:]
         if self.cfg.anchor == "velocity":
-            p_last, vel, ahead = velocity_state(hist, F)
+            p_last, vel, ahead = motion if motion is not None else self.motion(batch)
             out = p_last[:, :, None] + vel[:, :, None] * ahead[..., None]
         elif self.cfg.anchor == "last":
-            out = last_two_observed(hist)[0][:, :, None].expand(-1, -1, F, -1)
+            p_last = motion[0] if motion is not None else self.motion(batch)[0]
+            out = p_last[:, :, None].expand(-1, -1, F, -1)
         else:
             return origin[:, :, None].expand(-1, -1, F, -1)
         return torch.nan_to_num(out)
 
-    def heading(self, batch: SceneBatch, unit: bool = True) -> torch.Tensor:
+    def heading(self, batch: SceneBatch, unit: bool = True,
+                motion: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """[B, A, 2] each agent's direction of travel (cos, sin): its last observed velocity, normalised;
         (1, 0) where it is under 1e-4 m per step or unknown. ``unit=False``: the velocity itself (0 where
-        unknown)."""
-        vel = velocity_state(batch.history()[:, :, -self.cfg.num_hist:], 1)[1].float()  # [B, A, 2]
+        unknown). ``motion``: :meth:`motion`'s result, computed here when not given."""
+        vel = (motion if motion is not None else self.motion(batch))[1].float()  # [B, A, 2]
         vel = torch.nan_to_num(vel)
         return unit_or_east(vel) if unit else vel
 
