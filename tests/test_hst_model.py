@@ -267,6 +267,10 @@ def test_config_validation_and_roundtrip(tmp_path):
         HSTConfig(input_frame="agent")
     with pytest.raises(ValueError, match="turns positions only"):
         HSTConfig(input_frame="canonical")  # the JRDB default features include keypoints
+    with pytest.raises(ValueError, match="mode_spread must be a positive number, got 0"):
+        HSTConfig(anchor="velocity", mode_spread=0)
+    with pytest.raises(ValueError, match="needs anchor='last' or 'velocity'"):
+        HSTConfig(mode_spread=0.8)  # the authors' anchor: positions in the scene frame, nothing to scale about
     cfg = PRESETS["jrdb_challenge"]
     assert from_dict(to_dict(cfg)) == cfg
     f = tmp_path / "c.json"
@@ -628,3 +632,18 @@ def test_baked_bf16_copy_keeps_the_float32_head():
     got = baked.forecast(b).means
     assert got.dtype == torch.float32
     assert (got - ref)[ok].abs().max() < 0.05
+
+
+@pytest.mark.parametrize("head_frame", ["scene", "heading"])
+def test_mode_spread_scales_the_deviations_from_the_anchor(head_frame):
+    """Same weights, mode_spread 0.7 vs 1: means = anchor + 0.7 (means_1 - anchor); covariances, weights and
+    the padding agent unchanged."""
+    b = make_batch()
+    cfg = TINY.replace(anchor="velocity", head_frame=head_frame)
+    plain, narrow = model(cfg), model(cfg.replace(mode_spread=0.7))
+    p1, p2 = plain.forecast(b), narrow.forecast(b)
+    anchor = plain.anchor(b, plain.prepare(b)[4])[:, :, :, None]  # [B, A, F, 1, 2]
+    torch.testing.assert_close(p2.means, anchor + 0.7 * (p1.means - anchor), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(p2.means, p1.means, atol=1e-3)
+    torch.testing.assert_close(p2.scale_tril, p1.scale_tril)
+    torch.testing.assert_close(p2.logits, p1.logits)

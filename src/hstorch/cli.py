@@ -445,6 +445,64 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from torch.utils.data import Subset
+
+    from .data.resample import stretch_time
+    from .eval.calibrate import DEFAULT_GRID, choose_spread, spread_scan
+    from .models.hst.pretrained import pretrained_info, pretrained_path
+    from .train.checkpoint import CONFIG_FILE, load_model, resolve_checkpoint, write_with_config
+
+    if bool(args.pretrained) == bool(args.checkpoint):
+        raise SystemExit("hst calibrate: pass --checkpoint or --pretrained (one of them)")
+    if args.pretrained:  # how it was trained: the package's index, or the run's config.json
+        src, record = pretrained_path(args.pretrained), pretrained_info(args.pretrained)
+    else:
+        src = resolve_checkpoint(args.checkpoint)
+        info = src.parent / CONFIG_FILE
+        record = json.loads(info.read_text()) if info.is_file() else {}
+    train_cfg = record.get("train") or {}
+    model = load_model(src)
+    if args.dataset == "table":
+        if not args.files:
+            raise SystemExit("hst calibrate --dataset table: pass --files, your validation recordings")
+        spec = WindowSpec(model.cfg.num_hist, model.cfg.num_future, stride=1, score="future")
+        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], spec)
+        where = f"{len(args.files)} recording(s)"
+    else:
+        root = Path(args.data_root or "")
+        if not args.data_root or not root.is_dir():
+            raise SystemExit(f"hst calibrate: --data-root {args.data_root} is not a folder with "
+                             "<scene>/<train|val|test>/*.txt")
+        scene = args.scene or record.get("scene")
+        if scene is None:
+            raise SystemExit("hst calibrate: pass --scene, the held-out scene the model was trained for")
+        ts = args.time_scale if args.time_scale is not None else float(train_cfg.get("val_time_scale", 1.0))
+        ds = WindowDataset([stretch_time(r, ts) for r in eth_ucy.load_split(root, scene, args.split)],
+                           eth_ucy.PROTOCOL)
+        where = f"eth_ucy/{scene}/{args.split}" + (f", stretched x{ts:g} in time" if ts != 1.0 else "")
+    if args.every > 1:
+        ds = Subset(ds, range(0, len(ds), args.every))
+        where += f", every {args.every}th window"
+    keep = model.cfg.mode_spread
+    grid = sorted({float(s) for s in (args.grid or DEFAULT_GRID)} | {keep})
+    scan = spread_scan(model, ds, grid, batch_size=args.batch_size)
+    best = choose_spread(scan, keep=keep, tolerance=args.tolerance)
+    print(f"mode spread of {src} on {where} ({next(iter(scan.values()))['num_agents_scored']} agents scored; "
+          f"the model's own spread: {keep:g})")
+    print(f"{'spread':>7}  {'minADE':>7}  {'minFDE':>7}")
+    for s, r in scan.items():
+        mark = "  <- chosen" if s == best else ("  (the model's)" if s == keep else "")
+        print(f"{s:7.3g}  {r['min_ade']:7.4f}  {r['min_fde']:7.4f}{mark}")
+    if args.output_json:
+        Path(args.output_json).write_text(json.dumps({"model": str(src), "data": where, "chosen": best,
+                                                      "scan": {str(s): r for s, r in scan.items()}}, indent=2) + "\n")
+    if args.write:
+        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best))
+        print(f"wrote {out} (mode_spread {best:g})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hst", description="Human Scene Transformer toolkit")
     p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
@@ -480,6 +538,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--batch-size", type=int, default=64)
     e.set_defaults(func=cmd_eval)
+
+    cal = sub.add_parser("calibrate", help="choose an HST's mode spread on a validation split")
+    cal.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    cal.add_argument("--pretrained", help="a shipped model, eth_ucy-<scene>")
+    cal.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"])
+    cal.add_argument("--scene", choices=eth_ucy.SCENES, help="the held-out scene (default: the one trained for)")
+    cal.add_argument("--split", default="val", choices=["val", "train"],
+                     help="never test: a setting chosen on a test split is not a result (default: val)")
+    cal.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
+    cal.add_argument("--time-scale", type=float,
+                     help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
+    cal.add_argument("--files", nargs="+", help="validation recordings (--dataset table)")
+    cal.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
+    cal.add_argument("--grid", type=float, nargs="+", help="spreads to try (default: 0.5 to 1.5 by 0.05)")
+    cal.add_argument("--tolerance", type=float, default=1e-3,
+                     help="keep the model's spread unless another is this much better in minADE (m)")
+    cal.add_argument("--write", help="write the model file with the chosen spread here")
+    cal.add_argument("--output-json", help="write the scan to this JSON file")
+    cal.add_argument("--every", type=int, default=1, help="use every n-th window only (a quicker, rougher scan)")
+    cal.add_argument("--batch-size", type=int, default=64)
+    cal.set_defaults(func=cmd_calibrate)
 
     t = sub.add_parser("train", help="train an HST model")
     t.add_argument("--config", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file (default: eth_ucy, "

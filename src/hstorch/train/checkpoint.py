@@ -171,6 +171,22 @@ def read_model_config(model_file: Path) -> HSTConfig:
     return from_dict(json.loads(meta["hstorch_config"]))
 
 
+def write_with_config(src: Path, dest: Path, cfg: HSTConfig) -> Path:
+    """A copy of the model file ``src`` at ``dest`` (which may be ``src``) with ``cfg`` as its model config;
+    the weights and the rest of the metadata unchanged. ``cfg`` must fit the weights."""
+    with safe_open(str(src), framework="pt") as f:
+        meta = dict(f.metadata() or {})
+    state = load_file(str(src))
+    HumanSceneTransformer(cfg).load_state_dict(state)  # it must fit
+    meta["hstorch_config"] = json.dumps(to_dict(cfg))
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".tmp")
+    save_file(state, str(tmp), metadata=meta)
+    tmp.replace(dest)
+    return dest
+
+
 def load_model(path: str | Path, map_location: str = "cpu") -> HumanSceneTransformer:
     """Rebuild a model from a run folder, a checkpoint folder or a ``model.safetensors`` file."""
     f = resolve_checkpoint(path)

@@ -74,6 +74,11 @@ class HSTConfig:
     scene frame after the head. The modes then name deviations relative to the direction of travel
     ("veer left", "slow down") that every heading shares, where in the scene frame the network must learn
     to turn them with the agent."""
+    mode_spread: float = 1.0
+    """The mode means' deviations from the anchor are multiplied by this after the head (covariances
+    unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
+    trained for the NLL, or on sped-up copies of its data, can spread its modes wider or narrower than
+    best-of-K scores best."""
     min_std: float = 1e-2
     """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
     max_std: float = 1e2
@@ -138,6 +143,10 @@ def validate(c: HSTConfig) -> None:
         bad("input_frame='canonical' turns positions only: it takes features=['position'] and no scene encoder")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
+    if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
+        bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
+    if c.mode_spread != 1 and c.anchor == "origin":
+        bad("mode_spread scales deviations from an anchor: it needs anchor='last' or 'velocity'")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
     from .features import FEATURES  # late import: the registry imports this module

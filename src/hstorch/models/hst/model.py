@@ -84,6 +84,8 @@ class HumanSceneTransformer(nn.Module):
             mean, tril = rotate_gaussians(mean, tril, self.heading(batch, motion=motion))
         elif turn is not None:  # out of the canonical frame the inputs were turned into
             mean, tril = rotate_gaussians(mean, tril, turn)
+        if self.cfg.mode_spread != 1:  # the deviations from the anchor, as calibrated on validation
+            mean = mean * self.cfg.mode_spread
         mean = mean + self.anchor(batch, origin, motion).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 

@@ -1,0 +1,72 @@
+"""Choose an HST's mode spread on a validation set.
+
+A model trained for the NLL (or for the closest mode, under augmentation) need not place its mode means
+where best-of-K scores them best: their deviations from the anchor can be too wide or too narrow.
+``HSTConfig.mode_spread`` scales those deviations after the head. :func:`spread_scan` measures minADE /
+minFDE on a dataset for a grid of spreads with one forward pass per batch, and :func:`choose_spread`
+picks one. Run it on a validation split only: a setting chosen on a test split is not a result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
+
+from ..data.dataset import WindowDataset, collate_scenes
+from ..models.hst import HumanSceneTransformer
+from .metrics import ade_per_mode, best_of, fde_per_mode
+from .runner import BucketBatchSampler
+
+DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
+
+
+@torch.no_grad()
+def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid: Sequence[float] = DEFAULT_GRID,
+                batch_size: int = 64, progress: bool = True) -> dict[float, dict[str, float]]:
+    """minADE / minFDE over all modes (mean over scored agents) on ``dataset`` for each mode spread in
+    ``grid``: the model's mode means with their deviations from its anchor rescaled to that spread (the
+    model's own spread included, so the entry for ``model.cfg.mode_spread`` is its plain prediction)."""
+    if model.cfg.anchor == "origin":
+        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
+    if any(s <= 0 for s in grid) or not grid:
+        raise ValueError(f"the spreads must be positive numbers, got {list(grid)}")
+    if len(dataset) == 0:
+        raise ValueError("the dataset has no windows to calibrate on")
+    counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
+        dataset.dataset.agent_counts()[dataset.indices]
+    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, 256),
+                        collate_fn=collate_scenes)
+    sums = {float(s): torch.zeros(2, dtype=torch.float64) for s in grid}
+    scored, with_last = 0, 0  # agents scored; those with the last step (minFDE's count)
+    model.eval()
+    for batch in tqdm(loader, desc="spread", unit="batch", disable=not progress, leave=False):
+        if not batch.score_mask.any():
+            continue
+        pred = model.forecast(batch)
+        F = pred.means.shape[2]
+        anchor = model.anchor(batch, model.prepare(batch)[4])[:, :, :F, None].float()  # [B, A, F, 1, 2]
+        unit = (pred.means - anchor) / model.cfg.mode_spread  # [B, A, F, M, 2] deviations at spread 1
+        gt, mask, sel = batch.future(), batch.future_mask(), batch.score_mask
+        for s, acc in sums.items():
+            means = anchor + s * unit
+            acc[0] += best_of(ade_per_mode(means, gt, mask))[sel].double().sum()
+            acc[1] += best_of(fde_per_mode(means, gt, mask))[sel].nan_to_num().double().sum()
+        scored += int(sel.sum())
+        with_last += int((sel & mask[:, :, -1]).sum())
+    if scored == 0:
+        raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
+    return {s: {"min_ade": float(a[0]) / scored, "min_fde": float(a[1]) / max(with_last, 1),
+                "num_agents_scored": scored}
+            for s, a in sums.items()}
+
+
+def choose_spread(scan: dict[float, dict[str, float]], keep: float = 1.0, tolerance: float = 1e-3) -> float:
+    """The spread of least minADE, unless ``keep``'s (the model's current spread, when scanned) is within
+    ``tolerance`` metres of it: a change must be worth more than the scan's noise."""
+    best = min(scan, key=lambda s: (scan[s]["min_ade"], abs(s - keep)))
+    if keep in scan and scan[keep]["min_ade"] - scan[best]["min_ade"] <= tolerance:
+        return keep
+    return best

@@ -1,0 +1,143 @@
+import json
+
+import pandas as pd
+import pytest
+import torch
+
+from hstorch.cli import main
+from hstorch.data.dataset import WindowDataset
+from hstorch.data.schema import Recording
+from hstorch.data.windows import WindowSpec
+from hstorch.eval.calibrate import choose_spread, spread_scan
+from hstorch.eval.runner import evaluate
+from hstorch.models.hst import HumanSceneTransformer
+from hstorch.models.hst.config import PRESETS
+from hstorch.train.checkpoint import read_model_config, save_model_file, write_with_config
+
+TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity")
+
+
+def recording(seed=0, agents=4, frames=40) -> Recording:
+    """Walkers that curve: the constant-velocity anchor is off, so the spread matters."""
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for a in range(agents):
+        p, v = torch.rand(2, generator=g) * 6, torch.randn(2, generator=g) * 0.4
+        turn = float(torch.randn(1, generator=g)) * 0.1
+        for t in range(frames):
+            c, s = torch.cos(torch.tensor(turn)), torch.sin(torch.tensor(turn))
+            v = torch.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+            p = p + v
+            rows.append({"timestamp": t * 0.4, "frame": t, "agent_id": a, "x": float(p[0]), "y": float(p[1])})
+    return Recording(pd.DataFrame(rows).sort_values(["frame", "agent_id"], ignore_index=True), dt=0.4,
+                     name=f"curves{seed}")
+
+
+def dataset(seed=0) -> WindowDataset:
+    return WindowDataset([recording(seed)], WindowSpec(8, 12, stride=2, score="future"))
+
+
+def test_spread_scan_entry_at_the_models_spread_is_its_plain_prediction():
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY.replace(mode_spread=1.3)).eval()
+    ds = dataset()
+    scan = spread_scan(m, ds, [0.5, 1.3, 2.0], progress=False)
+    plain = evaluate(m, ds, progress=False)
+    assert scan[1.3]["min_ade"] == pytest.approx(plain["min_ade"], rel=1e-5)
+    assert scan[1.3]["min_fde"] == pytest.approx(plain["min_fde"], rel=1e-5)
+    assert scan[1.3]["num_agents_scored"] == plain["num_agents_scored"] > 0
+    assert len({round(r["min_ade"], 6) for r in scan.values()}) == 3  # the spread changes the score
+
+
+def test_spread_scan_finds_the_spread_that_undoes_a_known_overshoot():
+    """A model whose head is silenced except for one mode that predicts exactly 3x the true deviation from
+    constant velocity is best at spread 1/3."""
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY).eval()
+    ds = dataset()
+
+    class Overshoot(torch.nn.Module):  # the head: the truth's deviation from the anchor, times 3
+        def forward(self, x):
+            B, A, F, M, _ = x.shape
+            return torch.zeros(B, A, F, M, 2), torch.eye(2).expand(B, A, F, M, 2, 2) * 0.1
+
+    m.head = Overshoot()
+    truth: dict = {}
+
+    def forward_hook(module, args, out):
+        mean, tril = out
+        return mean + truth["dev"][:, :, :, None] * 3, tril
+
+    m.head.register_forward_hook(forward_hook)
+    orig = m.forecast
+
+    def forecast(batch):
+        truth["dev"] = torch.nan_to_num(batch.future() - m.anchor(batch, m.prepare(batch)[4]))
+        return orig(batch)
+
+    m.forecast = forecast
+    scan = spread_scan(m, ds, [0.25, 1 / 3, 0.5, 1.0], progress=False)
+    assert min(scan, key=lambda s: scan[s]["min_ade"]) == pytest.approx(1 / 3)
+    assert scan[1 / 3]["min_ade"] < 1e-4 < scan[1.0]["min_ade"]
+
+
+def test_choose_spread_keeps_the_models_own_within_tolerance():
+    scan = {s: {"min_ade": a} for s, a in [(0.8, 0.2005), (1.0, 0.2010), (1.2, 0.2030)]}
+    assert choose_spread(scan, keep=1.0, tolerance=1e-3) == 1.0
+    assert choose_spread(scan, keep=1.0, tolerance=1e-4) == 0.8
+    assert choose_spread(scan, keep=1.2, tolerance=1e-3) == 0.8
+
+
+def test_spread_scan_refuses_what_it_cannot_scale():
+    with pytest.raises(ValueError, match="anchor='origin'"):
+        spread_scan(HumanSceneTransformer(TINY.replace(anchor="origin")), dataset(), [1.0])
+    with pytest.raises(ValueError, match="positive"):
+        spread_scan(HumanSceneTransformer(TINY), dataset(), [0.0, 1.0])
+
+
+def test_write_with_config_keeps_weights_and_metadata(tmp_path):
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY).eval()
+    src = tmp_path / "m.safetensors"
+    save_model_file(m, src, extra={"step": 7})
+    dest = write_with_config(src, tmp_path / "out" / "m.safetensors", m.cfg.replace(mode_spread=0.8))
+    assert read_model_config(dest).mode_spread == 0.8 and read_model_config(src).mode_spread == 1.0
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(dest), framework="pt") as f:
+        assert json.loads(f.metadata()["hstorch_info"]) == {"step": 7}
+    a, b = load_file(str(src)), load_file(str(dest))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(RuntimeError):  # a config that does not fit the weights
+        write_with_config(src, tmp_path / "bad.safetensors", m.cfg.replace(hidden=64, ff=64))
+    assert not (tmp_path / "bad.safetensors").exists()
+
+
+def test_cli_calibrate_on_recordings_writes_the_chosen_spread(tmp_path, capsys):
+    torch.manual_seed(0)
+    src = tmp_path / "m.safetensors"
+    save_model_file(HumanSceneTransformer(TINY).eval(), src)
+    rec = tmp_path / "val.parquet"
+    recording(1).to_parquet(rec)
+    out, js = tmp_path / "cal.safetensors", tmp_path / "scan.json"
+    assert main(["calibrate", "--checkpoint", str(src), "--dataset", "table", "--files", str(rec),
+                 "--grid", "0.5", "2.0", "--write", str(out), "--output-json", str(js)]) == 0
+    text = capsys.readouterr().out
+    scan = json.loads(js.read_text())
+    assert set(scan["scan"]) == {"0.5", "1.0", "2.0"} and "<- chosen" in text
+    best = min(scan["scan"], key=lambda s: scan["scan"][s]["min_ade"])
+    assert scan["chosen"] == float(best) == read_model_config(out).mode_spread
+
+
+def test_cli_calibrate_refuses_the_test_split(capsys):
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--split", "test", "--data-root", "."])
+    assert "invalid choice: 'test'" in capsys.readouterr().err
+
+
+def test_cli_calibrate_pretrained_on_eth_ucy_val(eth_ucy_root, capsys):
+    """The scene and the validation time stretch come from the package's record of the training run."""
+    assert main(["calibrate", "--pretrained", "eth_ucy-eth", "--data-root", str(eth_ucy_root),
+                 "--grid", "1.0", "--every", "20"]) == 0
+    assert "eth_ucy/eth/val, stretched x1.667 in time, every 20th window" in capsys.readouterr().out
