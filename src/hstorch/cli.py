@@ -495,7 +495,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         mark = "  <- chosen" if s == best else ("  (the model's)" if s == keep else "")
         print(f"{s:7.3g}  {r['min_ade']:7.4f}  {r['min_fde']:7.4f}{mark}")
     if args.output_json:
-        Path(args.output_json).write_text(json.dumps({"model": str(src), "data": where, "chosen": best,
+        Path(args.output_json).write_text(json.dumps({"model": str(src), "data": where, "own": keep, "chosen": best,
                                                       "scan": {str(s): r for s, r in scan.items()}}, indent=2) + "\n")
     if args.write:
         out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best))
