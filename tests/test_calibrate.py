@@ -72,7 +72,7 @@ def test_spread_scan_finds_the_spread_that_undoes_a_known_overshoot():
     orig = m.forecast
 
     def forecast(batch):
-        truth["dev"] = torch.nan_to_num(batch.future() - m.anchor(batch, m.prepare(batch)[4]))
+        truth["dev"] = torch.nan_to_num(batch.future() - m.anchor(batch))
         return orig(batch)
 
     m.forecast = forecast
@@ -140,4 +140,4 @@ def test_cli_calibrate_pretrained_on_eth_ucy_val(eth_ucy_root, capsys):
     """The scene and the validation time stretch come from the package's record of the training run."""
     assert main(["calibrate", "--pretrained", "eth_ucy-eth", "--data-root", str(eth_ucy_root),
                  "--grid", "1.0", "--every", "20"]) == 0
-    assert "eth_ucy/eth/val, stretched x1.667 in time, every 20th window" in capsys.readouterr().out
+    assert "eth_ucy/eth/val, stretched x1.667 in time, one window in 20" in capsys.readouterr().out

@@ -351,6 +351,7 @@ def test_anchor_with_a_silent_head(anchor):
         centre = torch.stack([last[i][real[i]].mean(0) for i in range(2)])  # [B, 2]
         want = centre[:, None, None].expand(-1, 5, 12, -1)
     torch.testing.assert_close(means[real], want[real][:, :, None].expand(-1, -1, 3, -1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(m.anchor(b)[real], want[real], atol=1e-5, rtol=1e-5)  # computes what it needs
 
 
 def _rotation(theta: torch.Tensor) -> torch.Tensor:
@@ -642,7 +643,7 @@ def test_mode_spread_scales_the_deviations_from_the_anchor(head_frame):
     cfg = TINY.replace(anchor="velocity", head_frame=head_frame)
     plain, narrow = model(cfg), model(cfg.replace(mode_spread=0.7))
     p1, p2 = plain.forecast(b), narrow.forecast(b)
-    anchor = plain.anchor(b, plain.prepare(b)[4])[:, :, :, None]  # [B, A, F, 1, 2]
+    anchor = plain.anchor(b)[:, :, :, None]  # [B, A, F, 1, 2]
     torch.testing.assert_close(p2.means, anchor + 0.7 * (p1.means - anchor), atol=1e-5, rtol=1e-5)
     assert not torch.allclose(p2.means, p1.means, atol=1e-3)
     torch.testing.assert_close(p2.scale_tril, p1.scale_tril)

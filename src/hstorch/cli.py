@@ -483,7 +483,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         where = f"eth_ucy/{scene}/{args.split}" + (f", stretched x{ts:g} in time" if ts != 1.0 else "")
     if args.every > 1:
         ds = Subset(ds, range(0, len(ds), args.every))
-        where += f", every {args.every}th window"
+        where += f", one window in {args.every}"
     keep = model.cfg.mode_spread
     grid = sorted({float(s) for s in (args.grid or DEFAULT_GRID)} | {keep})
     scan = spread_scan(model, ds, grid, batch_size=args.batch_size)

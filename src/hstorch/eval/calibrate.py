@@ -12,13 +12,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import Subset
 from tqdm import tqdm
 
-from ..data.dataset import WindowDataset, collate_scenes
+from ..data.dataset import WindowDataset
 from ..models.hst import HumanSceneTransformer
 from .metrics import ade_per_mode, best_of, fde_per_mode
-from .runner import BucketBatchSampler
+from .runner import bucketed_loader
 
 DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
 
@@ -35,10 +35,7 @@ def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, g
         raise ValueError(f"the spreads must be positive numbers, got {list(grid)}")
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to calibrate on")
-    counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
-        dataset.dataset.agent_counts()[dataset.indices]
-    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, 256),
-                        collate_fn=collate_scenes)
+    loader = bucketed_loader(dataset, batch_size)
     sums = {float(s): torch.zeros(2, dtype=torch.float64) for s in grid}
     scored, with_last = 0, 0  # agents scored; those with the last step (minFDE's count)
     model.eval()
@@ -47,7 +44,7 @@ def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, g
             continue
         pred = model.forecast(batch)
         F = pred.means.shape[2]
-        anchor = model.anchor(batch, model.prepare(batch)[4])[:, :, :F, None].float()  # [B, A, F, 1, 2]
+        anchor = model.anchor(batch)[:, :, :F, None].float()  # [B, A, F, 1, 2]
         unit = (pred.means - anchor) / model.cfg.mode_spread  # [B, A, F, M, 2] deviations at spread 1
         gt, mask, sel = batch.future(), batch.future_mask(), batch.score_mask
         for s, acc in sums.items():

@@ -42,6 +42,15 @@ class BucketBatchSampler(Sampler[list[int]]):
         return len(self.batches)
 
 
+def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256
+                    ) -> DataLoader:
+    """Batches of windows with similar agent counts (:class:`BucketBatchSampler`), in a fixed order."""
+    counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
+        dataset.dataset.agent_counts()[dataset.indices]
+    return DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, agent_budget),
+                      collate_fn=collate_scenes, generator=torch.Generator().manual_seed(0))
+
+
 @torch.no_grad()
 def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Sequence[float] = (),
              k: int | None = None, batch_size: int = 64, progress: bool = True,
@@ -50,10 +59,7 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     at most ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
-    counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
-        dataset.dataset.agent_counts()[dataset.indices]
-    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, agent_budget),
-                        collate_fn=collate_scenes, generator=torch.Generator().manual_seed(0))
+    loader = bucketed_loader(dataset, batch_size, agent_budget)
     acc = MetricAccumulator()
     scored = 0
     for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):

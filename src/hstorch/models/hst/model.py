@@ -157,10 +157,11 @@ class HumanSceneTransformer(nn.Module):
         the anchor, the heading frame and the canonical input frame."""
         return velocity_state(batch.history()[:, :, -self.cfg.num_hist:], self.cfg.num_future)
 
-    def anchor(self, batch: SceneBatch, origin: torch.Tensor,
+    def anchor(self, batch: SceneBatch, origin: torch.Tensor | None = None,
                motion: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """[B, A, F, 2] what the head's means are added to (``cfg.anchor``), in the caller's frame
-        (``motion``: :meth:`motion`'s result, computed here when not given)."""
+        (``origin``: :meth:`prepare`'s, computed here when needed and not given; ``motion``: :meth:`motion`'s
+        result, computed here when not given)."""
         F = self.cfg.num_future
         if self.cfg.anchor == "velocity":
             p_last, vel, ahead = motion if motion is not None else self.motion(batch)
@@ -169,6 +170,8 @@ class HumanSceneTransformer(nn.Module):
             p_last = motion[0] if motion is not None else self.motion(batch)[0]
             out = p_last[:, :, None].expand(-1, -1, F, -1)
         else:
+            if origin is None:
+                origin = self.prepare(batch, motion)[4]
             return origin[:, :, None].expand(-1, -1, F, -1)
         return torch.nan_to_num(out)
 
