@@ -12,7 +12,7 @@ from hstorch.eval.calibrate import choose_spread, spread_scan
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.models.hst.config import PRESETS
-from hstorch.train.checkpoint import read_model_config, save_model_file, write_with_config
+from hstorch.train.checkpoint import read_model_config, recorded_dt, save_model_file, write_with_config
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity")
 
@@ -128,6 +128,25 @@ def test_cli_calibrate_on_recordings_writes_the_chosen_spread(tmp_path, capsys):
     assert set(scan["scan"]) == {"0.5", "1.0", "2.0"} and "<- chosen" in text
     best = min(scan["scan"], key=lambda s: scan["scan"][s]["min_ade"])
     assert scan["chosen"] == float(best) == read_model_config(out).mode_spread
+    assert recorded_dt(out) is None  # a bare model file records no dt; one from a run does (below)
+
+
+def test_calibrated_file_of_a_run_stands_alone(tmp_path):
+    """--write from a run's checkpoint: the written file carries the run's dt, so a Predictor needs no dt=."""
+    from hstorch.deploy import Predictor
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "run" / "checkpoints" / "best"
+    ckpt.mkdir(parents=True)
+    save_model_file(HumanSceneTransformer(TINY).eval(), ckpt / "model.safetensors")
+    (ckpt / "config.json").write_text(json.dumps({"dt": 0.4, "scene": "zara1", "train": {}}))
+    rec = tmp_path / "val.parquet"
+    recording(2).to_parquet(rec)
+    out = tmp_path / "calibrated.safetensors"
+    assert main(["calibrate", "--checkpoint", str(tmp_path / "run"), "--dataset", "table", "--files", str(rec),
+                 "--grid", "0.5", "--tolerance", "0", "--write", str(out)]) == 0
+    assert recorded_dt(out) == 0.4
+    assert Predictor.from_checkpoint(out).dt == 0.4
 
 
 def test_cli_calibrate_refuses_the_test_split(capsys):

@@ -498,7 +498,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         Path(args.output_json).write_text(json.dumps({"model": str(src), "data": where, "own": keep, "chosen": best,
                                                       "scan": {str(s): r for s, r in scan.items()}}, indent=2) + "\n")
     if args.write:
-        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best))
+        dt = record.get("dt")
+        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best),
+                                {"dt": dt, "calibrated_on": where} if dt else {"calibrated_on": where})
         print(f"wrote {out} (mode_spread {best:g})")
     return 0
 

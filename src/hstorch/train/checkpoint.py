@@ -158,9 +158,13 @@ def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
 
 
 def recorded_dt(model_file: Path) -> float | None:
-    """The dt the training run recorded beside a checkpoint's model file (its ``config.json``), if any."""
+    """The dt the training run recorded beside a checkpoint's model file (its ``config.json``), else in the
+    file's own info metadata (a file written by ``hst calibrate --write``), if any."""
     info = Path(model_file).parent / CONFIG_FILE
-    return json.loads(info.read_text()).get("dt") if info.is_file() else None
+    if info.is_file():
+        return json.loads(info.read_text()).get("dt")
+    with safe_open(str(model_file), framework="pt") as f:
+        return json.loads((f.metadata() or {}).get("hstorch_info", "{}")).get("dt")
 
 
 def read_model_config(model_file: Path) -> HSTConfig:
@@ -171,14 +175,17 @@ def read_model_config(model_file: Path) -> HSTConfig:
     return from_dict(json.loads(meta["hstorch_config"]))
 
 
-def write_with_config(src: Path, dest: Path, cfg: HSTConfig) -> Path:
-    """A copy of the model file ``src`` at ``dest`` (which may be ``src``) with ``cfg`` as its model config;
-    the weights and the rest of the metadata unchanged. ``cfg`` must fit the weights."""
+def write_with_config(src: Path, dest: Path, cfg: HSTConfig, info: dict[str, Any] | None = None) -> Path:
+    """A copy of the model file ``src`` at ``dest`` (which may be ``src``) with ``cfg`` as its model config
+    and ``info`` added to its info metadata (e.g. the run's ``dt``, so that the file stands alone); the
+    weights and the rest of the metadata unchanged. ``cfg`` must fit the weights."""
     with safe_open(str(src), framework="pt") as f:
         meta = dict(f.metadata() or {})
     state = load_file(str(src))
     HumanSceneTransformer(cfg).load_state_dict(state)  # it must fit
     meta["hstorch_config"] = json.dumps(to_dict(cfg))
+    if info:
+        meta["hstorch_info"] = json.dumps({**json.loads(meta.get("hstorch_info", "{}")), **info})
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(dest.name + ".tmp")
