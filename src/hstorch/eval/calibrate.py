@@ -38,7 +38,6 @@ def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, g
     loader = bucketed_loader(dataset, batch_size)
     sums = {float(s): torch.zeros(2, dtype=torch.float64) for s in grid}
     scored, with_last = 0, 0  # agents scored; those with the last step (minFDE's count)
-    model.eval()
     for batch in tqdm(loader, desc="spread", unit="batch", disable=not progress, leave=False):
         if not batch.score_mask.any():
             continue
