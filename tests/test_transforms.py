@@ -9,9 +9,11 @@ from hstorch.data.transforms import (
     Compose,
     FocusAgents,
     RandomHistoryTruncation,
+    RandomMirror,
     RandomRotation,
     RandomTranslation,
     last_observed,
+    mirror,
     rotate,
     training_transforms,
     translate,
@@ -20,6 +22,7 @@ from hstorch.data.transforms import (
 )
 from hstorch.data.windows import Scene
 from hstorch.pose import EARS, EYES, head_yaw_from_keypoints
+from hstorch.pose.skeleton import INDEX, walking_skeleton
 
 
 def make_scene(seed: int = 0, A: int = 4, T: int = 20, H: int = 8) -> Scene:
@@ -160,3 +163,72 @@ def test_history_truncation_one_step_share():
     assert max(kept) == s.num_hist  # the uniform part still keeps full histories
     with pytest.raises(ValueError):
         RandomHistoryTruncation(p_one=1.5)
+
+
+def _turn(p: np.ndarray) -> np.ndarray:
+    """The signed turn (z of the cross product) between consecutive steps of each track, [A, T-2]."""
+    d = np.diff(p, axis=1)
+    return d[:, :-1, 0] * d[:, 1:, 1] - d[:, :-1, 1] * d[:, 1:, 0]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 1000), st.floats(-5, 5))
+def test_mirror_reflects_every_feature_consistently(seed, py):
+    s = make_scene(seed)
+    pivot = np.array([3.0, py], np.float32)
+    m = mirror(s, pivot)
+    np.testing.assert_allclose(m.positions[..., 0], s.positions[..., 0])
+    np.testing.assert_allclose(m.positions[..., 1], 2 * py - s.positions[..., 1], atol=1e-5)
+    assert np.isnan(m.positions[0, 2]).all()  # missing stays missing
+    # distances and speeds are kept, every turn changes its sign
+    d0 = np.linalg.norm(s.positions[:, None] - s.positions[None], axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(m.positions[:, None] - m.positions[None], axis=-1), d0, atol=1e-4)
+    np.testing.assert_allclose(_turn(m.positions), -_turn(s.positions), atol=1e-3)
+    # the head yaw changes sign and still agrees with the mirrored keypoints
+    np.testing.assert_allclose(np.cos(m.head_yaw[..., 0] - head_yaw_from_keypoints(m.keypoints)), 1, atol=1e-4)
+    np.testing.assert_allclose(np.cos(m.head_yaw + s.head_yaw), 1, atol=1e-5)
+    # twice is the identity
+    mm = mirror(m, pivot)
+    np.testing.assert_allclose(mm.positions, s.positions, atol=1e-5)
+    np.testing.assert_allclose(mm.keypoints, s.keypoints, atol=1e-6)
+    np.testing.assert_allclose(np.cos(mm.head_yaw - s.head_yaw), 1, atol=1e-5)
+    np.testing.assert_array_equal(mm.score_mask, s.score_mask)
+
+
+def test_mirror_keeps_a_left_hand_on_the_left():
+    # a walker heading +x at yaw 0 has its left wrist at +y; heading +x in the mirror image it must still be
+    # the left wrist that is on the walker's left (+y), though the landmark that was there is the right one
+    kp = walking_skeleton(np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1))[None, :, None].repeat(20, 2)
+    kp = kp[0].astype(np.float32)  # [1, 20, 33, 3]
+    s = make_scene(0, A=1)
+    s = Scene(positions=s.positions, score_mask=np.ones(1, bool), agent_ids=np.arange(1), num_hist=8, dt=0.4,
+              keypoints=kp, head_yaw=np.zeros((1, 20, 1), np.float32), recording="t")
+    lw, rw = INDEX["left_wrist"], INDEX["right_wrist"]
+    assert (s.keypoints[..., lw, 1] > 0).all() and (s.keypoints[..., rw, 1] < 0).all()
+    m = mirror(s)
+    assert (m.keypoints[..., lw, 1] > 0).all() and (m.keypoints[..., rw, 1] < 0).all()
+    np.testing.assert_allclose(m.keypoints[..., lw, :], s.keypoints[..., rw, :] * np.array([1, -1, 1]), atol=1e-6)
+
+
+def test_random_mirror_probability_and_composition():
+    s = make_scene(1)
+    rng = np.random.default_rng(0)
+    assert RandomMirror(0.0)(s, rng) is s
+    flipped = RandomMirror(1.0)(s, rng)
+    assert not np.allclose(np.nan_to_num(flipped.positions), np.nan_to_num(s.positions))
+    hits = sum(RandomMirror(0.5)(s, rng) is not s for _ in range(400))
+    assert 150 < hits < 250
+    with pytest.raises(ValueError, match="p must be"):
+        RandomMirror(1.5)
+    names = [type(t).__name__ for t in training_transforms(14, mirror=True).transforms]
+    assert names.index("RandomMirror") < names.index("RandomRotation")
+    assert "RandomMirror" not in [type(t).__name__ for t in training_transforms(14).transforms]
+
+
+def test_train_config_switches_the_mirror_on():
+    from hstorch.train.data import augmentation
+    from hstorch.train.trainer import TrainConfig
+
+    on = [type(t).__name__ for t in augmentation(TrainConfig(mirror=True)).transforms]
+    off = [type(t).__name__ for t in augmentation(TrainConfig()).transforms]
+    assert "RandomMirror" in on and "RandomMirror" not in off

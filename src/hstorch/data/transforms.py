@@ -3,7 +3,9 @@
 Every transform is a callable ``(scene, rng) -> scene`` and they compose with :class:`Compose`.
 Geometry stays consistent across features: a rotation about z turns positions about a pivot, turns the
 body-centred keypoints about the body's own origin and adds the angle to the head yaw; a translation
-moves positions only (keypoints are body-centred, head yaw is a direction).
+moves positions only (keypoints are body-centred, head yaw is a direction); a mirror image reflects
+positions across a line, keypoints across the body's own plane (left and right landmarks swap names) and
+negates the head yaw.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..pose.skeleton import LANDMARKS
 from .windows import Scene
 
 Transform = Callable[[Scene, np.random.Generator], Scene]
@@ -61,6 +64,37 @@ def rotate(scene: Scene, angle: float, pivot: np.ndarray | None = None) -> Scene
     robot = None if scene.robot is None else ((scene.robot - p0) @ rot.T + p0).astype(np.float32)
     return replace(scene, positions=pos.astype(np.float32), keypoints=kp, head_yaw=yaw, scene_points=pts,
                    robot=robot)
+
+
+def _swap_side(name: str) -> str:
+    return name.replace("left", "\0").replace("right", "left").replace("\0", "right")
+
+
+MIRRORED_LANDMARKS = np.array([LANDMARKS.index(_swap_side(n)) for n in LANDMARKS])
+"""Landmark order of a mirror image: entry i is the landmark that becomes landmark i (left <-> right)."""
+
+
+def mirror(scene: Scene, pivot: np.ndarray | None = None) -> Scene:
+    """The scene's mirror image across the line through ``pivot`` (default: the origin) parallel to x:
+    y -> 2 pivot_y - y for positions, scene points and the robot; keypoints y -> -y with left and right
+    landmarks swapped (so a left hand stays a left hand); head yaw -> -yaw. Combined with a random rotation
+    it reflects across a line of any direction."""
+    py = np.float32(0.0 if pivot is None else np.asarray(pivot, np.float32)[1])
+
+    def flip(x: np.ndarray | None) -> np.ndarray | None:
+        if x is None:
+            return None
+        out = x.astype(np.float32, copy=True)
+        out[..., 1] = 2 * py - out[..., 1]
+        return out
+
+    kp = scene.keypoints
+    if kp is not None:
+        kp = kp[:, :, MIRRORED_LANDMARKS].copy()
+        kp[..., 1] = -kp[..., 1]
+    yaw = None if scene.head_yaw is None else wrap_angle(-scene.head_yaw).astype(np.float32)
+    return replace(scene, positions=flip(scene.positions), keypoints=kp, head_yaw=yaw,
+                   scene_points=flip(scene.scene_points), robot=flip(scene.robot))
 
 
 def translate(scene: Scene, shift: np.ndarray) -> Scene:
@@ -125,6 +159,18 @@ class RandomRotation:
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
         return rotate(scene, float(rng.uniform(-self.max_angle, self.max_angle)), scene_pivot(scene))
+
+
+class RandomMirror:
+    """With probability ``p``, the scene's mirror image across a line through its pivot (:func:`mirror`)."""
+
+    def __init__(self, p: float = 0.5) -> None:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"p must be in [0, 1], got {p}")
+        self.p = p
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        return mirror(scene, scene_pivot(scene)) if rng.random() < self.p else scene
 
 
 class RandomTranslation:
@@ -225,14 +271,16 @@ class Compose:
 
 def training_transforms(max_agents: int | None = None, rotation: bool = True, translation: float = 10.0,
                         truncation: bool = True, scale_range: Sequence[float] | None = None,
-                        one_step_share: float = 0.0) -> Compose:
+                        one_step_share: float = 0.0, mirror: bool = False) -> Compose:
     """The authors' training augmentation: focus agents, rotation, translation, history truncation; and
-    optionally (ours) a random stretch by U(*scale_range)."""
+    optionally (ours) a random stretch by U(*scale_range) and a mirror image half of the time."""
     ts: list[Transform] = []
     if max_agents:
         ts.append(FocusAgents(max_agents))
     if scale_range:
         ts.append(RandomScale(*scale_range))
+    if mirror:
+        ts.append(RandomMirror())
     if rotation:
         ts.append(RandomRotation())
     if translation:

@@ -18,7 +18,7 @@ from .trainer import TrainConfig
 def augmentation(cfg: TrainConfig) -> Transform:
     """The training transforms a :class:`TrainConfig` asks for."""
     return training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation, cfg.scale_range,
-                               cfg.one_step_share)
+                               cfg.one_step_share, cfg.mirror)
 
 
 def stretched(recs: list[Recording], cfg: TrainConfig, split: str) -> list[Recording]:

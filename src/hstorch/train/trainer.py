@@ -61,6 +61,9 @@ class TrainConfig:
     """With truncation: the share of training windows cut to the current step only (ours; 0 = the authors')."""
     scale_range: tuple[float, float] | None = None
     """Stretch each training window about its centre by U(lo, hi) (positions and so speeds); None: off."""
+    mirror: bool = False
+    """Train on the mirror image of half the windows (ours; False: the authors'): with the random rotation,
+    reflections across lines of every direction. Keypoints swap left and right, head yaw changes sign."""
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
