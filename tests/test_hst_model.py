@@ -214,6 +214,37 @@ def test_loss_agent_ade_picks_the_closest_mean_not_the_widest_mode():
     assert torch.isfinite(ade.total)
 
 
+def test_loss_displacement_term_is_the_chosen_means_distance():
+    # the case above: agent 0 chooses mode 0 (distance 1 at both steps) by distance, mode 1 (distance 2)
+    # by NLL; agent 1 chooses the exact mode 1 at its one valid step (distance 0)
+    gt = torch.zeros(1, 2, 2, 2)
+    means = torch.zeros(1, 2, 2, 2, 2, requires_grad=True)
+    with torch.no_grad():
+        means[0, 0, :, 0] = torch.tensor([1.0, 0.0])
+        means[0, 0, :, 1] = torch.tensor([2.0, 0.0])
+        means[0, 1, :, 0] = torch.tensor([0.0, 5.0])
+    tril = torch.eye(2).repeat(1, 2, 2, 2, 1, 1)
+    tril[0, 0, :, 0] *= 0.1
+    tril[0, 0, :, 1] *= 10.0
+    pred = Prediction(means, tril, torch.zeros(1, 2))
+    mask = torch.ones(1, 2, 2, dtype=torch.bool)
+    mask[0, 1, 1] = False
+    gt[0, 1, 1] = float("nan")
+    by_ade = hst_loss(pred, gt, mask, "agent_ade", ade_weight=0.5)
+    assert by_ade.displacement.item() == pytest.approx((1 + 1 + 0) / 3, abs=1e-5)
+    plain = hst_loss(pred, gt, mask, "agent_ade")
+    assert by_ade.total.item() == pytest.approx(plain.total.item() + 0.5 * by_ade.displacement.item(), abs=1e-5)
+    assert hst_loss(pred, gt, mask, "agent").displacement.item() == pytest.approx((2 + 2 + 0) / 3, abs=1e-5)
+    scene = hst_loss(pred, gt, mask, "scene", ade_weight=1.0)  # one mode for both agents
+    d = {0: (1 + 1 + 5) / 3, 1: (2 + 2 + 0) / 3}[int(scene.modes)]
+    assert scene.displacement.item() == pytest.approx(d, abs=1e-5)
+    # the gradient reaches the chosen means only, and stays finite at the exact (zero-distance) step
+    (g,) = torch.autograd.grad(by_ade.displacement, means)
+    assert torch.isfinite(g).all()
+    assert g[0, 0, :, 0].abs().sum() > 0 and g[0, 0, :, 1].abs().sum() == 0 and g[0, 1, 1].abs().sum() == 0
+    assert g[0, 1, 0, 1].abs().sum() == 0  # exact: no pull
+
+
 def test_loss_is_finite_for_far_ground_truth_and_masked_nan():
     m = HumanSceneTransformer(TINY).train()
     b = make_batch()

@@ -52,6 +52,8 @@ class TrainConfig:
     """'agent' (the authors' code), 'scene' (the paper's equations) or 'agent_ade' (per agent, the closest
     mean): see hstorch.models.hst.loss."""
     ce_weight: float = 1.0
+    ade_weight: float = 0.0
+    """Weight of the chosen mode's mean distance to the ground truth in the loss (ours; 0: the authors' loss)."""
     max_agents: int | None = 14
     """Training agent cap with the focus-agent rule (the authors: 14 on ETH/UCY, 8 on JRDB)."""
     rotation: bool = True
@@ -322,7 +324,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                 g["lr"] = lr_at(step, cfg)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 pred = ddp(batch)
-            loss = hst_loss(pred, batch.future(), batch.future_mask(), cfg.mode_selection, cfg.ce_weight)
+            loss = hst_loss(pred, batch.future(), batch.future_mask(), cfg.mode_selection, cfg.ce_weight,
+                            cfg.ade_weight)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
             if cfg.grad_clip:

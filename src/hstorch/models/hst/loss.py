@@ -11,7 +11,10 @@ Two ways to choose the mode the loss trains:
   smallest NLL, which can favour a wide mode over a close one.
 
 The position term is the NLL of the chosen mode averaged over valid agent-steps; the total is
-``position + ce_weight * ce``.
+``position + ce_weight * ce + ade_weight * displacement``, where the displacement term (ours, off by
+default) is the Euclidean distance of the chosen mode's mean to the ground truth averaged over the same
+steps: the quantity minADE scores, with the same weight for every step, where the NLL weights a mean's
+error by the inverse of its own covariance.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ class LossOutput:
     position: torch.Tensor
     ce: torch.Tensor
     modes: torch.Tensor  # the chosen mode: [B, A] (agent) or [B] (scene)
+    displacement: torch.Tensor  # mean distance of the chosen mode's mean to the ground truth, metres
 
 
 def component_nll(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -54,7 +58,7 @@ def mode_distance(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> tor
 
 
 def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_selection: str = "agent",
-             ce_weight: float = 1.0) -> LossOutput:
+             ce_weight: float = 1.0, ade_weight: float = 0.0) -> LossOutput:
     """Loss for ``pred`` against ground truth ``gt`` ``[B, A, F, 2]`` on the valid steps ``mask`` ``[B, A, F]``."""
     nll = component_nll(pred, gt, mask)  # [B, A, F, M]
     steps = mask.sum().clamp(min=1)
@@ -62,7 +66,8 @@ def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_select
     if mode_selection in ("agent", "agent_ade"):
         cost = nll.sum(2) if mode_selection == "agent" else mode_distance(pred, gt, mask)  # [B, A, M]
         k = cost.argmin(-1)  # [B, A]
-        chosen = nll.gather(3, k[:, :, None, None].expand(-1, -1, nll.shape[2], 1)).squeeze(3)  # [B, A, F]
+        pick = k[:, :, None, None].expand(-1, -1, nll.shape[2], 1)  # [B, A, F, 1]
+        chosen = nll.gather(3, pick).squeeze(3)  # [B, A, F]
         has = mask.any(-1)  # [B, A]
         B, A = k.shape
         ce_all = F.cross_entropy(logits[:, None].expand(B, A, -1).reshape(B * A, -1), k.reshape(-1),
@@ -70,10 +75,16 @@ def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_select
         ce = (ce_all * has).sum() / has.sum().clamp(min=1)
     elif mode_selection == "scene":
         k = nll.sum((1, 2)).argmin(-1)  # [B]
-        chosen = nll.gather(3, k[:, None, None, None].expand(*nll.shape[:3], 1)).squeeze(3)  # [B, A, F]
+        pick = k[:, None, None, None].expand(*nll.shape[:3], 1)  # [B, A, F, 1]
+        chosen = nll.gather(3, pick).squeeze(3)  # [B, A, F]
         has = mask.flatten(1).any(-1)  # [B]
         ce = (F.cross_entropy(logits, k, reduction="none") * has).sum() / has.sum().clamp(min=1)
     else:
         raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {mode_selection!r}")
     position = chosen.sum() / steps
-    return LossOutput(position + ce_weight * ce, position, ce, k)
+    mean = pred.means.float().gather(3, pick[..., None].expand(-1, -1, -1, 1, 2)).squeeze(3)  # [B, A, F, 2]
+    err = torch.where(mask[..., None], mean - torch.nan_to_num(gt.float()), torch.zeros_like(mean))
+    dist = (err.square().sum(-1) + 1e-12).sqrt() * mask  # [B, A, F]; finite gradient at a perfect step
+    displacement = dist.sum() / steps
+    total = position + ce_weight * ce + (ade_weight * displacement if ade_weight else 0.0)
+    return LossOutput(total, position, ce, k, displacement)
