@@ -68,3 +68,25 @@ def test_stretch_moves_people_farther_per_step_under_the_same_label(n, vx, f):
     assert stretch_time(rec, 1.0) is rec
     with pytest.raises(ValueError, match="positive"):
         stretch_time(rec, 0.0)
+
+
+def test_retime_resamples_only_the_named_recordings_in_train_and_val():
+    from hstorch.train.data import stretched
+    from hstorch.train.trainer import TrainConfig
+
+    t = np.arange(30) * 0.4
+    fast = Recording(track(t, 0.0, 2.5), dt=0.4, name="biwi_eth_train")
+    other = Recording(track(t, 0.0, 1.0), dt=0.4, name="crowds_zara01_train")
+    cfg = TrainConfig(retime={"biwi_eth": 0.6}, time_scales=(1.0, 2.0))
+    train = stretched([fast, other], cfg, "train")
+    assert [r.name for r in train] == ["biwi_eth_train@x0.6", "crowds_zara01_train",
+                                       "biwi_eth_train@x0.6@x2", "crowds_zara01_train@x2"]
+    step = np.diff(train[0].tracks.x.to_numpy())
+    np.testing.assert_allclose(step, 2.5 * 0.4 * 0.6, atol=1e-9)  # per labelled step: 0.6 of the distance
+    assert train[1] is other  # not named: untouched
+    val = stretched([fast, other], cfg, "val")  # val: retimed too, no time-scale copies
+    assert [r.name for r in val] == ["biwi_eth_train@x0.6", "crowds_zara01_train"]
+    assert stretched([fast], TrainConfig(), "val")[0] is fast
+    for bad in ({"biwi_eth": 0}, {"biwi_eth": -1.0}, ["biwi_eth"], {1: 0.6}):
+        with pytest.raises(ValueError, match="retime"):
+            TrainConfig(retime=bad)

@@ -22,10 +22,19 @@ def augmentation(cfg: TrainConfig) -> Transform:
 
 
 def stretched(recs: list[Recording], cfg: TrainConfig, split: str) -> list[Recording]:
-    """The recordings a split trains or validates on: ``time_scales`` copies for train, one
-    ``val_time_scale`` copy for val."""
+    """The recordings a split trains or validates on: first each one ``retime`` names resampled, then
+    ``time_scales`` copies for train, one ``val_time_scale`` copy for val."""
+    recs = [retimed(r, cfg.retime) for r in recs]
     scales = (cfg.time_scales or (1.0,)) if split == "train" else (cfg.val_time_scale,)
     return [stretch_time(r, float(s)) for s in scales for r in recs]
+
+
+def retimed(rec: Recording, retime: dict[str, float] | None) -> Recording:
+    """``rec`` stretched in time by the factor of the first ``retime`` key its name starts with, else as is."""
+    for prefix, factor in (retime or {}).items():
+        if rec.name.startswith(prefix):
+            return stretch_time(rec, float(factor))
+    return rec
 
 
 def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: TrainConfig

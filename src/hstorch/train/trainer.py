@@ -69,6 +69,10 @@ class TrainConfig:
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
+    retime: dict[str, float] | None = None
+    """Resample the recordings whose name starts with a key to steps of value x dt (still labelled dt),
+    before everything else, in train and val: e.g. {"biwi_eth": 0.6} undoes the standard biwi_eth files'
+    0.67 s steps labelled 0.4 s where they are training or validation data (ours; None: as published)."""
     val_time_scale: float = 1.0
     """Validate on the validation recordings stretched the same way (for a test file like biwi_eth, 1.67)."""
     bf16: bool = False
@@ -103,6 +107,9 @@ class TrainConfig:
             raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")
         if self.time_scales is not None and (not self.time_scales or min(self.time_scales) <= 0):
             raise ValueError(f"time_scales must list positive factors, got {self.time_scales!r}")
+        if self.retime is not None and (not isinstance(self.retime, dict) or not all(
+                isinstance(k, str) and isinstance(v, int | float) and v > 0 for k, v in self.retime.items())):
+            raise ValueError(f"retime must map recording-name prefixes to positive factors, got {self.retime!r}")
         if not self.val_time_scale > 0:
             raise ValueError(f"val_time_scale must be positive, got {self.val_time_scale!r}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
