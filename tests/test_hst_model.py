@@ -192,20 +192,26 @@ def test_loss_hand_case_agent_vs_scene():
         hst_loss(pred, gt, mask, "both")
 
 
-def test_loss_agent_ade_picks_the_closest_mean_not_the_widest_mode():
-    # 1 scene, 2 agents, 2 steps, 2 modes; agent 0: mode 0 is close and tight, mode 1 farther but wide
+def two_agent_case(requires_grad: bool = False) -> tuple[Prediction, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """1 scene, 2 agents, 2 steps, 2 modes, ground truth at 0; agent 0: mode 0 is close (1 m) and tight, mode
+    1 farther (2 m) but wide; agent 1: mode 1 is exact at its one valid step. Returns pred, gt, mask, means."""
     gt = torch.zeros(1, 2, 2, 2)
     means = torch.zeros(1, 2, 2, 2, 2)
     means[0, 0, :, 0] = torch.tensor([1.0, 0.0])
     means[0, 0, :, 1] = torch.tensor([2.0, 0.0])
-    means[0, 1, :, 0] = torch.tensor([0.0, 5.0])  # agent 1: mode 1 is exact
+    means[0, 1, :, 0] = torch.tensor([0.0, 5.0])
+    means.requires_grad_(requires_grad)
     tril = torch.eye(2).repeat(1, 2, 2, 2, 1, 1)
     tril[0, 0, :, 0] *= 0.1
     tril[0, 0, :, 1] *= 10.0
-    pred = Prediction(means, tril, torch.zeros(1, 2))
     mask = torch.ones(1, 2, 2, dtype=torch.bool)
     mask[0, 1, 1] = False
     gt[0, 1, 1] = float("nan")  # hidden ground truth never counts
+    return Prediction(means, tril, torch.zeros(1, 2)), gt, mask, means
+
+
+def test_loss_agent_ade_picks_the_closest_mean_not_the_widest_mode():
+    pred, gt, mask, _ = two_agent_case()
     assert hst_loss(pred, gt, mask, "agent").modes.tolist() == [[1, 1]]  # NLL: the wide mode
     ade = hst_loss(pred, gt, mask, "agent_ade")
     assert ade.modes.tolist() == [[0, 1]]  # distance: the close one
@@ -217,19 +223,7 @@ def test_loss_agent_ade_picks_the_closest_mean_not_the_widest_mode():
 def test_loss_displacement_term_is_the_chosen_means_distance():
     # the case above: agent 0 chooses mode 0 (distance 1 at both steps) by distance, mode 1 (distance 2)
     # by NLL; agent 1 chooses the exact mode 1 at its one valid step (distance 0)
-    gt = torch.zeros(1, 2, 2, 2)
-    means = torch.zeros(1, 2, 2, 2, 2, requires_grad=True)
-    with torch.no_grad():
-        means[0, 0, :, 0] = torch.tensor([1.0, 0.0])
-        means[0, 0, :, 1] = torch.tensor([2.0, 0.0])
-        means[0, 1, :, 0] = torch.tensor([0.0, 5.0])
-    tril = torch.eye(2).repeat(1, 2, 2, 2, 1, 1)
-    tril[0, 0, :, 0] *= 0.1
-    tril[0, 0, :, 1] *= 10.0
-    pred = Prediction(means, tril, torch.zeros(1, 2))
-    mask = torch.ones(1, 2, 2, dtype=torch.bool)
-    mask[0, 1, 1] = False
-    gt[0, 1, 1] = float("nan")
+    pred, gt, mask, means = two_agent_case(requires_grad=True)
     by_ade = hst_loss(pred, gt, mask, "agent_ade", ade_weight=0.5)
     assert by_ade.displacement.item() == pytest.approx((1 + 1 + 0) / 3, abs=1e-5)
     plain = hst_loss(pred, gt, mask, "agent_ade")
