@@ -228,7 +228,9 @@ def test_loss_displacement_term_is_the_chosen_means_distance():
     assert by_ade.displacement.item() == pytest.approx((1 + 1 + 0) / 3, abs=1e-5)
     plain = hst_loss(pred, gt, mask, "agent_ade")
     assert by_ade.total.item() == pytest.approx(plain.total.item() + 0.5 * by_ade.displacement.item(), abs=1e-5)
-    assert hst_loss(pred, gt, mask, "agent").displacement.item() == pytest.approx((2 + 2 + 0) / 3, abs=1e-5)
+    by_nll = hst_loss(pred, gt, mask, "agent")  # weight 0: reported, not trained
+    assert by_nll.displacement.item() == pytest.approx((2 + 2 + 0) / 3, abs=1e-5)
+    assert not by_nll.displacement.requires_grad and by_ade.displacement.requires_grad
     scene = hst_loss(pred, gt, mask, "scene", ade_weight=1.0)  # one mode for both agents
     d = {0: (1 + 1 + 5) / 3, 1: (2 + 2 + 0) / 3}[int(scene.modes)]
     assert scene.displacement.item() == pytest.approx(d, abs=1e-5)

@@ -350,6 +350,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                 dt = time.monotonic() - window_t
                 metrics = {"train/loss": window_loss / window_n, "train/position": float(loss.position.detach()),
                            "train/ce": float(loss.ce.detach()), "train/lr": lr_at(step - 1, cfg),
+                           "train/displacement": float(loss.displacement.detach()),
                            "train/samples_per_s": window_samples / max(dt, 1e-9)}
                 bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
                 window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0

@@ -82,9 +82,10 @@ def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_select
     else:
         raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {mode_selection!r}")
     position = chosen.sum() / steps
-    mean = pred.means.float().gather(3, pick[..., None].expand(-1, -1, -1, 1, 2)).squeeze(3)  # [B, A, F, 2]
-    err = torch.where(mask[..., None], mean - torch.nan_to_num(gt.float()), torch.zeros_like(mean))
-    dist = (err.square().sum(-1) + 1e-12).sqrt() * mask  # [B, A, F]; finite gradient at a perfect step
-    displacement = dist.sum() / steps
+    with torch.set_grad_enabled(bool(ade_weight) and torch.is_grad_enabled()):  # else only reported
+        mean = pred.means.float().gather(3, pick[..., None].expand(-1, -1, -1, 1, 2)).squeeze(3)  # [B, A, F, 2]
+        err = torch.where(mask[..., None], mean - torch.nan_to_num(gt.float()), torch.zeros_like(mean))
+        dist = (err.square().sum(-1) + 1e-12).sqrt() * mask  # [B, A, F]; finite gradient at a perfect step
+        displacement = dist.sum() / steps
     total = position + ce_weight * ce + (ade_weight * displacement if ade_weight else 0.0)
     return LossOutput(total, position, ce, k, displacement)
