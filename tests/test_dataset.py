@@ -63,3 +63,16 @@ def test_dataset_rejects_mixed_dt():
 def test_synthetic_is_deterministic():
     pd.testing.assert_frame_equal(make_demo_recording(seed=4).tracks, make_demo_recording(seed=4).tracks)
     assert not make_demo_recording(seed=4).tracks.equals(make_demo_recording(seed=5).tracks)
+
+
+def test_collate_keeps_an_empty_point_set_as_one_padding_point():
+    """Scenes whose scene memory is still empty give a [B, 1, 2] all-NaN set, not None (which a points
+    model refuses); a batch without any point set has none."""
+    a, b = scene(2), scene(3)
+    a.scene_points = b.scene_points = np.zeros((0, 2), np.float32)
+    pts = collate_scenes([a, b]).scene_points
+    assert pts.shape == (2, 1, 2) and torch.isnan(pts).all()
+    b.scene_points = np.array([[1.0, 2.0], [3.0, 4.0]], np.float32)
+    pts = collate_scenes([a, b]).scene_points
+    assert pts.shape == (2, 2, 2) and torch.isnan(pts[0]).all() and pts[1].tolist() == [[1, 2], [3, 4]]
+    assert collate_scenes([scene(2)]).scene_points is None

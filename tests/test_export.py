@@ -121,3 +121,10 @@ def test_size_switch_picks_the_build_by_agent_count():
         SizeSwitch(few, tiny(TINY.replace(num_modes=2)))
     with pytest.raises(ValueError, match="at least 2"):
         SizeSwitch(few, crowd, crowd_from=1)
+
+
+def test_models_with_a_scene_encoder_are_refused_with_the_reason(tmp_path):
+    cfg = PRESETS["eth_ucy"].replace(hidden=16, ff=16, num_modes=2, anchor="velocity", scene_encoder="points",
+                                     layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5)
+    with pytest.raises(ValueError, match="scene encoder \\('points', a scene memory\\).*Predictor.from_checkpoint"):
+        export_torchscript(HumanSceneTransformer(cfg), tmp_path / "m.pt")

@@ -662,6 +662,25 @@ def test_baked_bf16_copy_keeps_the_float32_head():
     assert (got - ref)[ok].abs().max() < 0.05
 
 
+def test_scene_memory_config_and_the_windows_it_asks_for():
+    """scene_memory needs a points encoder; model_spec cuts the windows with the model's memory (and leaves
+    the spec alone for a model without one, or a baseline without a config)."""
+    from hstorch.data import eth_ucy
+    from hstorch.eval.runner import model_spec
+
+    with pytest.raises(ValueError, match="scene_memory gives the model scene points"):
+        TINY.replace(scene_memory=0.5)
+    with pytest.raises(ValueError, match="scene_memory must be >= 0"):
+        TINY.replace(scene_memory=-0.5)
+    cfg = TINY.replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5,
+                       scene_memory_points=32)
+    spec = model_spec(model(cfg), eth_ucy.PROTOCOL)
+    assert (spec.memory_cell, spec.memory_points) == (0.5, 32)
+    assert (spec.num_hist, spec.num_future, spec.score) == (8, 12, "full")
+    assert model_spec(model(TINY), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
+    assert model_spec(object(), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
+
+
 @pytest.mark.parametrize("head_frame", ["scene", "heading"])
 def test_mode_spread_scales_the_deviations_from_the_anchor(head_frame):
     """Same weights, mode_spread 0.7 vs 1: means = anchor + 0.7 (means_1 - anchor); covariances, weights and

@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hstorch import Detection, Predictor, create_model
+from hstorch.data import eth_ucy
 from hstorch.data.dataset import SceneBatch
 from hstorch.deploy import DetectionError
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
@@ -237,3 +238,38 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path):
     first_seen = rec.tracks.groupby("agent_id")["timestamp"].min()
     assert (table["timestamp"].to_numpy() >= first_seen[table["agent_id"]].to_numpy() - 1e-9).all()
     assert Image.open(out / "replay.gif").n_frames == 3
+
+
+def test_scene_memory_matches_the_windows_the_model_was_trained_on():
+    """A model with a scene memory: the Predictor fed a recording frame by frame remembers the same cells
+    as the training windows (anyone seen before the history span, the nearest first) and predicts what the
+    model predicts on that window."""
+    import pandas as pd
+
+    from hstorch.data.dataset import collate_scenes
+    from hstorch.data.schema import Recording
+    from hstorch.data.windows import WindowIndex
+    from hstorch.eval.runner import model_spec
+
+    cfg = TINY.replace(anchor="velocity", scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"),
+                       scene_memory=0.5, scene_memory_points=16)
+    model = tiny(cfg)
+    n, K = 3, 24
+    rows = [(0.4 * k, k * 10, i, *walk(k, i)) for k in range(K) for i in range(n)]
+    rec = Recording(pd.DataFrame(rows, columns=["timestamp", "frame", "agent_id", "x", "y"]), dt=0.4)
+    index = WindowIndex(rec, model_spec(model, eth_ucy.PROTOCOL))
+    p = Predictor(model, dt=0.4)
+    for c in range(K - 12):
+        p.update(0.4 * c, {i: walk(c, i) for i in range(n)})
+    scene = index.scene(c - 7)  # the window whose current step is c
+    assert int(index.starts[c - 7]) == c - 7 and 0 < len(scene.scene_points) <= 16
+    centre = np.array([walk(c, i) for i in range(n)]).mean(0)
+    np.testing.assert_allclose(p.memory(centre), scene.scene_points, atol=1e-5)
+    early = np.floor(np.array([walk(k, i) for k in range(c - 7) for i in range(n)]) / 0.5)
+    assert {tuple(q) for q in np.floor(p.memory(centre) / 0.5)} <= {tuple(q) for q in early}  # only the past
+    out = p.predict()
+    ref = model.forecast(collate_scenes([scene]))
+    np.testing.assert_allclose(out.means, ref.means[0].double().numpy(), atol=1e-4)
+    p.reset()
+    p.update(0.0, {0: (1.0, 1.0)})
+    assert p.memory(np.zeros(2)).shape == (0, 2) and np.isfinite(p.predict().means).all()  # nothing remembered yet

@@ -128,3 +128,65 @@ def test_load_split_missing_folder(tmp_path):
         eth_ucy.load_split(tmp_path, "eth", "test")
     with pytest.raises(ValueError, match="unknown ETH/UCY scene"):
         eth_ucy.load_split(tmp_path, "mars", "test")
+
+
+def naive_memory(p: np.ndarray, xy: np.ndarray, start: int, cell: float) -> np.ndarray:
+    """The centres of the cells anyone was seen in before ``start``, by brute force."""
+    a, t = np.nonzero(p)
+    seen = {tuple(np.floor(xy[i, j] / cell).astype(int)) for i, j in zip(a, t, strict=True) if j < start}
+    return (np.array(sorted(seen), float).reshape(-1, 2) + 0.5) * cell
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 5), st.integers(6, 40), st.sampled_from([0.25, 0.5, 2.0]), st.integers(1, 30),
+       st.integers(0, 2**31))
+def test_scene_memory_holds_only_the_past_nearest_first(n_agents, n_steps, cell, P, seed):
+    """Each window's memory points are the centres of the cells anyone was seen in before the window's
+    first step, the P nearest to the agents' mean last observed position, nearest first; nothing from the
+    window itself or its future."""
+    rng = np.random.default_rng(seed)
+    p = rng.random((n_agents, n_steps)) < rng.uniform(0.3, 1.0)
+    p[0, [0, -1]] = True
+    rec = recording(p)
+    rec.tracks["x"] = rng.normal(0, 3, len(rec.tracks))
+    rec.tracks["y"] = rng.normal(0, 3, len(rec.tracks))
+    xy = np.full((n_agents, n_steps, 2), np.nan)
+    xy[rec.tracks["agent_id"].to_numpy() - 100, rec.steps()] = rec.tracks[["x", "y"]].to_numpy()
+    spec = WindowSpec(3, 2, 1, "future").with_memory(cell, P)
+    ix = WindowIndex(rec, spec)
+    for i in range(len(ix)):
+        s, start = ix.scene(i), int(ix.starts[i])
+        hist = s.positions[:, :3]
+        last = np.array([h[np.isfinite(h).all(1)][-1] for h in hist if np.isfinite(h).all(1).any()])
+        past = naive_memory(p, xy, start, cell)
+        centre = last.mean(0)
+        got = s.scene_points
+        assert got.shape == (min(P, len(past)), 2)
+        assert all(np.abs(past - q).max(1).min() < 1e-4 for q in got)  # each one a cell of the past
+        d = ((got - centre) ** 2).sum(1)
+        np.testing.assert_allclose(d, np.sort(((past - centre) ** 2).sum(1))[:len(got)], atol=1e-3)  # the nearest
+        assert np.all(np.diff(d) >= -1e-4)  # nearest first
+
+
+def test_scene_memory_ignores_the_future_and_keeps_static_points():
+    """Moving every position from the window's first step on leaves its memory as it was; static scene
+    points come first."""
+    p = np.ones((2, 30), bool)
+    rec = recording(p)
+    rec.meta = {"scene_points": {"x": [1.0, 2.0], "y": [3.0, 4.0]}}
+    spec = eth_ucy.PROTOCOL.with_memory(0.5, 64)
+    ix = WindowIndex(rec, spec)
+    i = 5
+    start = int(ix.starts[i])
+    moved = rec.tracks.copy()
+    later = rec.steps() >= start
+    moved.loc[later, "x"] += 7.3
+    ix2 = WindowIndex(Recording(moved, dt=rec.dt, meta=rec.meta), spec)
+    a, b = ix.scene(i).scene_points, ix2.scene(i).scene_points
+    np.testing.assert_array_equal(a[:2], [[1, 3], [2, 4]])
+    assert len(a) == 2 + min(64, 2 * start) > 2  # each agent walks a new 0.5 m cell every step
+    np.testing.assert_allclose(np.sort(a[2:], 0), np.sort(b[2:], 0))  # the same cells (only the centre moved)
+    first = ix.scene(0).scene_points
+    assert len(first) == 2  # the first window has no past
+    with pytest.raises(ValueError, match="memory_cell must be >= 0"):
+        WindowSpec(memory_cell=-1)

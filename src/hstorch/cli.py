@@ -17,7 +17,7 @@ from .data.readers import READERS, read_recording
 from .data.schema import DataFormatError
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
-from .eval.runner import average_results, evaluate
+from .eval.runner import average_results, evaluate, model_spec
 
 ETH_UCY_HORIZONS = (1.2, 2.4, 3.6, 4.8)
 TABLE_KEYS = ("min_ade", "min_fde", "ml_ade", "ml_fde", "nll")
@@ -73,7 +73,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = getattr(model, "cfg", None)
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
                           stride=1, score=args.score)
-        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], spec)
+        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
         dt = ds.indices[0].rec.dt
         horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
         results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table")
@@ -87,7 +87,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             made_by = "hst data convert --format jrdb" if args.dataset == "jrdb" else "hst data synth"
             raise SystemExit(f"hst eval --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
         load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
-        ds = WindowDataset(load(args.data_root, args.split), jp.PROTOCOL,
+        ds = WindowDataset(load(args.data_root, args.split), model_spec(model, jp.PROTOCOL),
                            transform=jp.eval_transform(args.keypoint_subset))
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name)
@@ -104,7 +104,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                              "(or --pretrained eth_ucy for all five)")
         for scene in scenes:
             recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
-            ds = WindowDataset(recs, eth_ucy.PROTOCOL)
+            ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), eth_ucy.PROTOCOL))
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
                                       batch_size=args.batch_size, desc=f"{scene}/{args.split}")
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
@@ -467,7 +467,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if not args.files:
             raise SystemExit("hst calibrate --dataset table: pass --files, your validation recordings")
         spec = WindowSpec(model.cfg.num_hist, model.cfg.num_future, stride=1, score="future")
-        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], spec)
+        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
         where = f"{len(args.files)} recording(s)"
     else:
         root = Path(args.data_root or "")
@@ -479,7 +479,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             raise SystemExit("hst calibrate: pass --scene, the held-out scene the model was trained for")
         ts = args.time_scale if args.time_scale is not None else float(train_cfg.get("val_time_scale", 1.0))
         ds = WindowDataset([stretch_time(r, ts) for r in eth_ucy.load_split(root, scene, args.split)],
-                           eth_ucy.PROTOCOL)
+                           model_spec(model, eth_ucy.PROTOCOL))
         where = f"eth_ucy/{scene}/{args.split}" + (f", stretched x{ts:g} in time" if ts != 1.0 else "")
     if args.every > 1:
         ds = Subset(ds, range(0, len(ds), args.every))

@@ -77,6 +77,8 @@ def collate_scenes(scenes: Sequence[Scene]) -> SceneBatch:
             raise ValueError("all scenes of a batch need the same num_hist, number of steps and dt")
     A = max(s.num_agents for s in scenes)
     P = max((len(s.scene_points) for s in scenes if s.scene_points is not None), default=0)
+    if any(s.scene_points is not None for s in scenes):
+        P = max(P, 1)  # scenes with no point yet (an empty scene memory) still give the model a padded set
 
     def optional(name: str, shape: tuple[int, ...]) -> torch.Tensor | None:
         if all(getattr(s, name) is None for s in scenes):

@@ -29,18 +29,30 @@ class WindowSpec:
     score: which agents are scored. ``full``: present at all H+F steps (the ETH/UCY protocol).
         ``future``: observed at least once in the history and present at least once in the future
         (for tracks with gaps; missing future steps are masked out of the metrics).
+    memory_cell: 0, or the cell size (m) of a scene memory: each window's ``scene_points`` (after any static
+        ones) are the centres of the cells of a ``memory_cell`` grid where anyone was seen in the recording
+        before the window's first step, the ``memory_points`` nearest to the mean of the agents' last
+        observed positions. Only the past, as a robot that has watched the place would know it.
     """
 
     num_hist: int = 8
     num_future: int = 12
     stride: int = 1
     score: ScoreRule = "full"
+    memory_cell: float = 0.0
+    memory_points: int = 256
 
     def __post_init__(self) -> None:
         if self.num_hist < 1 or self.num_future < 1 or self.stride < 1:
             raise ValueError(f"num_hist, num_future and stride must be >= 1, got {self}")
         if self.score not in ("full", "future"):
             raise ValueError(f"score must be 'full' or 'future', got {self.score!r}")
+        if self.memory_cell < 0 or self.memory_points < 1:
+            raise ValueError(f"memory_cell must be >= 0 and memory_points >= 1, got {self}")
+
+    def with_memory(self, cell: float, points: int) -> WindowSpec:
+        """The same spec with a scene memory of ``cell``-metre cells, the ``points`` nearest (0: none)."""
+        return replace(self, memory_cell=float(cell), memory_points=int(points))
 
     @property
     def num_steps(self) -> int:
@@ -110,6 +122,16 @@ class WindowIndex:
         self._points = None if not points else np.stack(  # [P, 2] static scene points (walls)
             [np.asarray(points["x"], np.float32), np.asarray(points["y"], np.float32)], -1)
 
+        self._memory = None  # ([C] first step each memory cell was visited, sorted; [C, 2] its centre)
+        if spec.memory_cell > 0 and n_rows:
+            ok = np.isfinite(xy).all(axis=1)
+            cells = np.floor(xy[ok] / spec.memory_cell).astype(np.int64)  # [R, 2]
+            keys, inv = np.unique(cells, axis=0, return_inverse=True)
+            first = np.full(len(keys), np.iinfo(np.int64).max)
+            np.minimum.at(first, inv.reshape(-1), steps[ok])
+            order = np.argsort(first, kind="stable")
+            self._memory = (first[order], ((keys[order] + 0.5) * spec.memory_cell).astype(np.float32))
+
         H, T = spec.num_hist, spec.num_steps
         starts = np.arange(0, max(n_steps - T + 1, 0), spec.stride)  # first step of each window
         cum = np.zeros((n_agents, n_steps + 1), np.int32)
@@ -145,8 +167,13 @@ class WindowIndex:
         agents = self._agents[lo:hi]
         s = int(self.starts[i])
         rows = self.lookup[agents, s:s + self.spec.num_steps]  # [A, T]
+        positions = self._xy[rows]
+        points = None if self._points is None else self._points.copy()
+        if self._memory is not None:
+            points = self._remembered(positions, s) if points is None else \
+                np.concatenate([points, self._remembered(positions, s)])
         return Scene(
-            positions=self._xy[rows],
+            positions=positions,
             score_mask=self._scored[lo:hi].copy(),
             agent_ids=np.asarray(self.agent_ids[agents]),
             num_hist=self.spec.num_hist,
@@ -154,7 +181,22 @@ class WindowIndex:
             keypoints=None if self._kp is None else self._kp[rows],
             head_yaw=None if self._yaw is None else self._yaw[rows],
             robot=None if self._robot is None else self._robot[s:s + self.spec.num_steps].copy(),
-            scene_points=None if self._points is None else self._points.copy(),
+            scene_points=points,
             recording=self.rec.name,
             timestamp=self._t0 + (s + self.spec.num_hist - 1) * float(self.rec.dt),
         )
+
+    def _remembered(self, positions: np.ndarray, start: int) -> np.ndarray:
+        """[P, 2] the memory cells visited before step ``start``, the nearest to the agents' mean last
+        observed position first (at most ``memory_points``)."""
+        first, centres = self._memory
+        past = centres[:np.searchsorted(first, start, side="left")]
+        P = self.spec.memory_points
+        hist = positions[:, :self.spec.num_hist]  # [A, H, 2]
+        seen = np.isfinite(hist).all(-1)  # [A, H]
+        last = hist[np.arange(len(hist)), seen.shape[1] - 1 - np.argmax(seen[:, ::-1], axis=1)]  # [A, 2]
+        centre = last[seen.any(1)].mean(0)
+        d = ((past - centre) ** 2).sum(-1)
+        pick = np.argsort(d, kind="stable") if len(past) <= P else np.argpartition(d, P - 1)[:P]
+        pick = pick[np.argsort(d[pick], kind="stable")]
+        return past[pick]

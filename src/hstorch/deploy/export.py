@@ -35,6 +35,11 @@ class TensorForecaster(nn.Module):
 
     def __init__(self, model: HumanSceneTransformer) -> None:
         super().__init__()
+        if model.cfg.scene_encoder is not None:
+            memory = ", a scene memory" if model.cfg.scene_memory else ""
+            raise ValueError(f"the exports take history, keypoints and head yaw only; this model has a scene "
+                             f"encoder ({model.cfg.scene_encoder!r}{memory}): run it in PyTorch "
+                             "(Predictor.from_checkpoint)")
         self.model = model.eval()
         self.input_names = ["history"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features]
 

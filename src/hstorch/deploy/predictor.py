@@ -133,6 +133,9 @@ class Predictor:
                 self._autocast = False
         self.wants_keypoints = "keypoints" in getattr(cfg, "features", ())
         self.wants_head_yaw = "head_yaw" in getattr(cfg, "features", ())
+        # a model with a scene memory (HSTConfig.scene_memory): the cells anyone was seen in, kept here
+        self.memory_cell = float(getattr(cfg, "scene_memory", 0.0) or 0.0)
+        self.memory_points = int(getattr(cfg, "scene_memory_points", 256))
         self.robot_position = np.zeros(2)
         self.reset()
 
@@ -188,6 +191,8 @@ class Predictor:
         self._slot_of: dict[Hashable, int] = {}
         self._id_of: list[Hashable | None] = [None] * S
         self._used = np.zeros(S, bool)  # [S] slots holding a track
+        self._mem_cells = np.zeros((0, 2), np.int64)  # [C, 2] scene-memory cells, in the order first seen
+        self._mem_times = np.zeros(0)  # [C] when each was first seen
         self.timestamp: float | None = None
 
     @property
@@ -219,6 +224,8 @@ class Predictor:
         if not ids:
             return
         slots = np.array([self._slot(i) for i in ids])
+        if self.memory_cell:
+            self._remember(t, xy)
         # shift each seen track's row one place left and write the new observation at the end
         self._times[slots, :-1] = self._times[slots, 1:]
         self._times[slots, -1] = t
@@ -333,6 +340,27 @@ class Predictor:
         if self._yaw is not None:
             self._yaw[slots] = np.nan
 
+    MEMORY_LIMIT = 1 << 16
+    """Scene-memory cells kept at most; the longest-known are dropped first beyond it."""
+
+    def _remember(self, t: float, xy: np.ndarray) -> None:
+        cells = np.unique(np.floor(xy / self.memory_cell).astype(np.int64), axis=0)  # [N, 2]
+        cells = cells[~np.isin(cells[:, 0] * (1 << 32) + cells[:, 1],
+                               self._mem_cells[:, 0] * (1 << 32) + self._mem_cells[:, 1])]  # the new ones
+        if len(cells):
+            self._mem_cells = np.concatenate([self._mem_cells, cells])[-self.MEMORY_LIMIT:]
+            self._mem_times = np.concatenate([self._mem_times, np.full(len(cells), t)])[-self.MEMORY_LIMIT:]
+
+    def memory(self, centre: np.ndarray) -> np.ndarray:
+        """[P, 2] the scene memory a prediction now gets (the caller's frame): the centres of the cells where
+        anyone was seen before the history span, the ``memory_points`` nearest to ``centre`` first."""
+        start = self.timestamp - (self.num_hist - 1) * self.dt - 0.5 * self.dt
+        past = (self._mem_cells[self._mem_times < start] + 0.5) * self.memory_cell  # [C, 2]
+        d = ((past - centre) ** 2).sum(-1)
+        P = self.memory_points
+        pick = np.argsort(d, kind="stable") if len(past) <= P else np.argpartition(d, P - 1)[:P]
+        return past[pick[np.argsort(d[pick], kind="stable")]]
+
     def _forget(self, now: float) -> None:
         """Free the tracks whose newest observation can no longer reach the history grid."""
         horizon = now - (self.num_hist - 1) * self.dt - self.max_gap
@@ -412,10 +440,18 @@ class Predictor:
             full[0, :, :H] = a
             return torch.from_numpy(full).to(self.device)
 
+        points = None
+        if self.memory_cell:  # the scene memory around the agents' mean last observed position
+            seen = np.isfinite(pos).all(-1)  # [A, H]
+            last = pos[np.arange(A), H - 1 - np.argmax(seen[:, ::-1], axis=1)]  # [A, 2]
+            mem = self.memory(last[seen.any(1)].mean(0)) - ref
+            points = torch.full((1, max(len(mem), 1), 2), float("nan"), device=self.device)
+            points[0, :len(mem)] = torch.from_numpy(mem.astype(np.float32))
         batch = SceneBatch(tensor(pos - ref, (2,)), torch.ones(1, A, dtype=torch.bool, device=self.device),
                            num_hist=H, dt=self.dt,
                            keypoints=tensor(kp, (33, 3)) if kp is not None and self.wants_keypoints else None,
-                           head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None)
+                           head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None,
+                           scene_points=points)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._autocast):
             pred: Prediction = self.model.forecast(batch)
         means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]

@@ -10,6 +10,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
+from ..data.windows import WindowSpec
 from ..models.registry import Forecaster
 from .metrics import MetricAccumulator, compute_metrics
 
@@ -40,6 +41,13 @@ class BucketBatchSampler(Sampler[list[int]]):
 
     def __len__(self) -> int:
         return len(self.batches)
+
+
+def model_spec(model: object, spec: WindowSpec) -> WindowSpec:
+    """``spec`` as ``model`` needs its windows cut: with its scene memory (``HSTConfig.scene_memory``), if any."""
+    cfg = getattr(model, "cfg", None)
+    cell = getattr(cfg, "scene_memory", 0.0)
+    return spec.with_memory(cell, cfg.scene_memory_points) if cell else spec
 
 
 def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256

@@ -50,6 +50,12 @@ class HSTConfig:
     """False: every agent attends only to itself (the paper's no-interaction ablation)."""
     scene_encoder: str | None = None
     """None, 'points' (a point cloud, sinusoidally embedded) or 'grid' (an occupancy grid, conv encoder)."""
+    scene_memory: float = 0.0
+    """0: off. A cell size (m): the scene points are a memory of where people were seen before each window
+    (``WindowSpec.memory_cell``; the datasets of training and evaluation are cut with it), for
+    scene_encoder='points'."""
+    scene_memory_points: int = 256
+    """How many memory cells, the nearest to the scene's centre, each window gets."""
     feature_id_dim: int = 8
     """Width of the one-hot feature id appended to every feature token."""
     pos_frequencies: int = 64
@@ -147,6 +153,10 @@ def validate(c: HSTConfig) -> None:
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
     if c.mode_spread != 1 and c.anchor == "origin":
         bad("mode_spread scales deviations from an anchor: it needs anchor='last' or 'velocity'")
+    if c.scene_memory < 0 or c.scene_memory_points < 1:
+        bad("scene_memory must be >= 0 (0: off) and scene_memory_points >= 1")
+    if c.scene_memory and c.scene_encoder != "points":
+        bad("scene_memory gives the model scene points: it needs scene_encoder='points' and a 'scene' layer")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
     from .features import FEATURES  # late import: the registry imports this module
