@@ -191,12 +191,18 @@ class WindowIndex:
         observed position first (at most ``memory_points``)."""
         first, centres = self._memory
         past = centres[:np.searchsorted(first, start, side="left")]
-        P = self.spec.memory_points
-        hist = positions[:, :self.spec.num_hist]  # [A, H, 2]
-        seen = np.isfinite(hist).all(-1)  # [A, H]
-        last = hist[np.arange(len(hist)), seen.shape[1] - 1 - np.argmax(seen[:, ::-1], axis=1)]  # [A, 2]
-        centre = last[seen.any(1)].mean(0)
-        d = ((past - centre) ** 2).sum(-1)
-        pick = np.argsort(d, kind="stable") if len(past) <= P else np.argpartition(d, P - 1)[:P]
-        pick = pick[np.argsort(d[pick], kind="stable")]
-        return past[pick]
+        return nearest_first(past, memory_centre(positions[:, :self.spec.num_hist]), self.spec.memory_points)
+
+
+def memory_centre(history: np.ndarray) -> np.ndarray:
+    """[2] the mean of the agents' last observed positions (history ``[A, H, 2]``, NaN = missing)."""
+    seen = np.isfinite(history).all(-1)  # [A, H]
+    last = history[np.arange(len(history)), history.shape[1] - 1 - np.argmax(seen[:, ::-1], axis=1)]  # [A, 2]
+    return last[seen.any(1)].mean(0)
+
+
+def nearest_first(points: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:
+    """The (at most) ``k`` of ``points`` ``[N, 2]`` nearest to ``centre``, nearest first (stable on ties)."""
+    d = ((points - centre) ** 2).sum(-1)
+    pick = np.argsort(d, kind="stable") if len(points) <= k else np.argpartition(d, k - 1)[:k]
+    return points[pick[np.argsort(d[pick], kind="stable")]]

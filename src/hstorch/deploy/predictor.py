@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from ..data.dataset import SceneBatch
+from ..data.windows import memory_centre, nearest_first
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 
@@ -356,10 +357,7 @@ class Predictor:
         anyone was seen before the history span, the ``memory_points`` nearest to ``centre`` first."""
         start = self.timestamp - (self.num_hist - 1) * self.dt - 0.5 * self.dt
         past = (self._mem_cells[self._mem_times < start] + 0.5) * self.memory_cell  # [C, 2]
-        d = ((past - centre) ** 2).sum(-1)
-        P = self.memory_points
-        pick = np.argsort(d, kind="stable") if len(past) <= P else np.argpartition(d, P - 1)[:P]
-        return past[pick[np.argsort(d[pick], kind="stable")]]
+        return nearest_first(past, centre, self.memory_points)
 
     def _forget(self, now: float) -> None:
         """Free the tracks whose newest observation can no longer reach the history grid."""
@@ -442,9 +440,7 @@ class Predictor:
 
         points = None
         if self.memory_cell:  # the scene memory around the agents' mean last observed position
-            seen = np.isfinite(pos).all(-1)  # [A, H]
-            last = pos[np.arange(A), H - 1 - np.argmax(seen[:, ::-1], axis=1)]  # [A, 2]
-            mem = self.memory(last[seen.any(1)].mean(0)) - ref
+            mem = self.memory(memory_centre(pos)) - ref
             points = torch.full((1, max(len(mem), 1), 2), float("nan"), device=self.device)
             points[0, :len(mem)] = torch.from_numpy(mem.astype(np.float32))
         batch = SceneBatch(tensor(pos - ref, (2,)), torch.ones(1, A, dtype=torch.bool, device=self.device),
