@@ -677,6 +677,7 @@ def test_scene_memory_config_and_the_windows_it_asks_for():
     spec = model_spec(model(cfg), eth_ucy.PROTOCOL)
     assert (spec.memory_cell, spec.memory_points) == (0.5, 32)
     assert (spec.num_hist, spec.num_future, spec.score) == (8, 12, "full")
+    assert model_spec(cfg, eth_ucy.PROTOCOL) == spec  # a config does as well as its model
     assert model_spec(model(TINY), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
     assert model_spec(object(), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
 

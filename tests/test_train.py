@@ -216,3 +216,21 @@ def test_time_scales_add_stretched_copies_and_val_is_stretched(eth_ucy_root):
     assert {ix.rec.meta.get("time_stretch") for ix in val.indices} == {5 / 3}
     with pytest.raises(ValueError, match="time_scales"):
         TrainConfig(time_scales=(1.0, -1.0))
+
+
+def test_eth_ucy_datasets_carry_the_models_scene_memory(eth_ucy_root):
+    """A model with a scene memory trains and validates on windows that carry it (train windows through the
+    augmentation); a model without one gets none."""
+    from hstorch.models.hst import PRESETS
+    from hstorch.train.data import eth_ucy_datasets
+
+    base = PRESETS["eth_ucy"].replace(anchor="velocity")
+    cfg = base.replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5,
+                       scene_memory_points=64)
+    train_set, val_set = eth_ucy_datasets(eth_ucy_root, "hotel", cfg, TrainConfig())
+    for ds in (train_set, val_set):
+        assert ds.spec.memory_cell == 0.5 and ds.spec.memory_points == 64
+        pts = [ds[i].scene_points for i in range(len(ds) - 5, len(ds))]  # late windows: a past to remember
+        assert all(p is not None and p.shape[1] == 2 for p in pts) and max(len(p) for p in pts) == 64
+    plain, _ = eth_ucy_datasets(eth_ucy_root, "hotel", base, TrainConfig())
+    assert plain.spec.memory_cell == 0 and plain[len(plain) - 1].scene_points is None

@@ -44,8 +44,9 @@ class BucketBatchSampler(Sampler[list[int]]):
 
 
 def model_spec(model: object, spec: WindowSpec) -> WindowSpec:
-    """``spec`` as ``model`` needs its windows cut: with its scene memory (``HSTConfig.scene_memory``), if any."""
-    cfg = getattr(model, "cfg", None)
+    """``spec`` as ``model`` (a forecaster, or an HST's config) needs its windows cut: with its scene memory
+    (``HSTConfig.scene_memory``), if any."""
+    cfg = getattr(model, "cfg", model)
     cell = getattr(cfg, "scene_memory", 0.0)
     return spec.with_memory(cell, cfg.scene_memory_points) if cell else spec
 

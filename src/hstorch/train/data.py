@@ -11,6 +11,7 @@ from ..data.resample import stretch_time
 from ..data.schema import Recording
 from ..data.transforms import Transform, training_transforms
 from ..data.windows import WindowSpec
+from ..eval.runner import model_spec
 from ..models.hst import HSTConfig
 from .trainer import TrainConfig
 
@@ -37,11 +38,6 @@ def retimed(rec: Recording, retime: dict[str, float] | None) -> Recording:
     return rec
 
 
-def memory(spec: WindowSpec, model_cfg: HSTConfig) -> WindowSpec:
-    """``spec`` with the model's scene memory (``HSTConfig.scene_memory``; unchanged without one)."""
-    return spec.with_memory(model_cfg.scene_memory, model_cfg.scene_memory_points)
-
-
 def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: TrainConfig
                      ) -> tuple[WindowDataset, WindowDataset]:
     """The leave-one-out train split (augmented, partial futures allowed) and the val split (the protocol)."""
@@ -53,8 +49,8 @@ def eth_ucy_datasets(root: str | Path, scene: str, model_cfg: HSTConfig, cfg: Tr
     if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
         raise ValueError(f"ETH/UCY needs num_hist={p.num_hist} and num_future={p.num_future}; the model config "
                          f"has {model_cfg.num_hist} and {model_cfg.num_future}")
-    spec, p = (memory(x, model_cfg) for x in (WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1,
-                                                         score="future"), p))
+    spec = model_spec(model_cfg, WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future"))
+    p = model_spec(model_cfg, p)
     aug = augmentation(cfg)
     train_set = WindowDataset(stretched(eth_ucy.load_split(root, scene, "train"), cfg, "train"), spec,
                               transform=aug, seed=cfg.seed)
@@ -68,7 +64,7 @@ def _near_robot_datasets(train_recs: list, val_recs: list, what: str, model_cfg:
     from ..data import jrdb_protocol as jp
     from ..data.transforms import Compose, NearRobot
 
-    p = memory(jp.PROTOCOL, model_cfg)
+    p = model_spec(model_cfg, jp.PROTOCOL)
     if (model_cfg.num_hist, model_cfg.num_future) != (p.num_hist, p.num_future):
         raise ValueError(f"{what} needs num_hist={p.num_hist} and num_future={p.num_future} (the jrdb preset); "
                          f"the model config has {model_cfg.num_hist} and {model_cfg.num_future}")
@@ -98,7 +94,7 @@ def table_datasets(train_files: list[str | Path], val_files: list[str | Path], m
     """Your own recordings (any supported format): partial futures scored, the train set augmented."""
     if not train_files:
         raise ValueError("--train-files names no file")
-    spec = memory(WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future"), model_cfg)
+    spec = model_spec(model_cfg, WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future"))
     aug = augmentation(cfg)
     train_set = WindowDataset(stretched([read_recording(f, dt=dt) for f in train_files], cfg, "train"), spec,
                               transform=aug, seed=cfg.seed)
