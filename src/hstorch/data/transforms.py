@@ -17,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..pose.skeleton import LANDMARKS
-from .windows import Scene
+from .windows import Scene, centre_of, last_observed
 
 Transform = Callable[[Scene, np.random.Generator], Scene]
 
@@ -27,22 +27,9 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def last_observed(positions: np.ndarray, num_hist: int) -> np.ndarray:
-    """Each agent's last observed history position, ``[A, 2]`` (NaN for an agent never observed)."""
-    hist = positions[:, :num_hist]  # [A, H, 2]
-    seen = np.isfinite(hist).all(-1)  # [A, H]
-    last = num_hist - 1 - np.argmax(seen[:, ::-1], axis=1)  # [A]
-    out = hist[np.arange(len(hist)), last]
-    out[~seen.any(1)] = np.nan
-    return out
-
-
 def scene_pivot(scene: Scene) -> np.ndarray:
     """The mean of the agents' last observed positions: a natural centre to rotate about."""
-    last = last_observed(scene.positions, scene.num_hist)
-    if not np.isfinite(last).any():
-        return np.zeros(2, np.float32)
-    return np.nanmean(last, axis=0).astype(np.float32)
+    return centre_of(scene.positions, scene.num_hist).astype(np.float32)
 
 
 def rotate(scene: Scene, angle: float, pivot: np.ndarray | None = None) -> Scene:

@@ -191,14 +191,26 @@ class WindowIndex:
         observed position first (at most ``memory_points``)."""
         first, centres = self._memory
         past = centres[:np.searchsorted(first, start, side="left")]
-        return nearest_first(past, memory_centre(positions[:, :self.spec.num_hist]), self.spec.memory_points)
+        return nearest_first(past, centre_of(positions, self.spec.num_hist), self.spec.memory_points)
 
 
-def memory_centre(history: np.ndarray) -> np.ndarray:
-    """[2] the mean of the agents' last observed positions (history ``[A, H, 2]``, NaN = missing)."""
-    seen = np.isfinite(history).all(-1)  # [A, H]
-    last = history[np.arange(len(history)), history.shape[1] - 1 - np.argmax(seen[:, ::-1], axis=1)]  # [A, 2]
-    return last[seen.any(1)].mean(0)
+def last_observed(positions: np.ndarray, num_hist: int) -> np.ndarray:
+    """Each agent's last observed history position, ``[A, 2]`` (NaN for an agent never observed)."""
+    hist = positions[:, :num_hist]  # [A, H, 2]
+    seen = np.isfinite(hist).all(-1)  # [A, H]
+    last = num_hist - 1 - np.argmax(seen[:, ::-1], axis=1)  # [A]
+    out = hist[np.arange(len(hist)), last]
+    out[~seen.any(1)] = np.nan
+    return out
+
+
+def centre_of(positions: np.ndarray, num_hist: int) -> np.ndarray:
+    """[2] the mean of the agents' last observed history positions, in their dtype (the origin if nobody
+    was observed)."""
+    last = last_observed(positions, num_hist)
+    if not np.isfinite(last).any():
+        return np.zeros(2, positions.dtype)
+    return np.nanmean(last, axis=0)
 
 
 def nearest_first(points: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:

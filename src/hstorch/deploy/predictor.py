@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from ..data.dataset import SceneBatch
-from ..data.windows import memory_centre, nearest_first
+from ..data.windows import centre_of, nearest_first
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 
@@ -440,7 +440,7 @@ class Predictor:
 
         points = None
         if self.memory_cell:  # the scene memory around the agents' mean last observed position
-            mem = self.memory(memory_centre(pos)) - ref
+            mem = self.memory(centre_of(pos, H)) - ref
             points = torch.full((1, max(len(mem), 1), 2), float("nan"), device=self.device)
             points[0, :len(mem)] = torch.from_numpy(mem.astype(np.float32))
         batch = SceneBatch(tensor(pos - ref, (2,)), torch.ones(1, A, dtype=torch.bool, device=self.device),
