@@ -4,7 +4,11 @@ torch.compile and AOTInductor (the ``hst export --format aoti`` package).
 
     python benchmarks/latency.py [--counts 1 10 20 50 100] \
         [--backends eager baked bf16 bf16w torchscript torchscript-unbaked onnx compiled aoti aoti-unbaked aoti-bf16
-                    aoti-flash]
+                    aoti-flash] [--configs ...]
+
+``--configs`` also takes "jrdb, 6 modes, future-only modes" and "eth_ucy, 20 modes, future-only modes":
+the same presets with ``future_only_modes=True`` (the layers after multimodality induction on the future
+steps only; not the authors' model), set against the same authors' figures.
 
 "bf16" is eager under bf16 autocast; "bf16w" eager with the weights in bf16 (``model.to_bfloat16()``: no
 casts per call, the head float32), and "aoti-bf16" the AOTInductor package of that model.
@@ -57,6 +61,11 @@ CONFIGS: dict[str, HSTConfig] = {
     "jrdb, 6 modes": PRESETS["jrdb"],
     "eth_ucy, 20 modes": PRESETS["eth_ucy"],
 }
+# Not the authors' model: the layers after multimodality induction on the future steps only
+# (``HSTConfig.future_only_modes``). Timed against the same authors' figures, opt in with --configs.
+VARIANTS = {f"{name}, future-only modes": cfg.replace(future_only_modes=True) for name, cfg in CONFIGS.items()
+            if cfg.num_modes > 1}
+AUTHORS_HZ.update({name: AUTHORS_HZ[name.rsplit(", future-only", 1)[0]] for name in VARIANTS})
 
 
 def cpu_peak_gflops() -> float:
@@ -256,7 +265,7 @@ def main() -> None:
                    choices=["eager", "baked", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript",
                             "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked", "aoti-bf16",
                             "aoti-flash"])
-    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS) + list(VARIANTS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--block", type=int, default=1,
                    help="calls of one backend in a row per round (the first left out); 1: strictly interleaved")
@@ -267,14 +276,14 @@ def main() -> None:
     if args.ops_only:
         print("ATen operators per forward (batch 1), unfused -> fused: " + ", ".join(map(str, args.counts)) + " humans")
         for cname in args.configs:
-            wrapper = TensorForecaster(HumanSceneTransformer(CONFIGS[cname]).eval())
+            wrapper = TensorForecaster(HumanSceneTransformer({**CONFIGS, **VARIANTS}[cname]).eval())
             print(f"{cname:18s} " + " ".join(f"{forward_ops(wrapper, A, False):5d} -> {forward_ops(wrapper, A):4d}"
                                              for A in args.counts))
         return
     if args.flops_only:
         print(f"GFLOP per forward (batch 1): {', '.join(f'{A} humans' for A in args.counts)}")
         for cname in args.configs:
-            wrapper = TensorForecaster(HumanSceneTransformer(CONFIGS[cname]).eval())
+            wrapper = TensorForecaster(HumanSceneTransformer({**CONFIGS, **VARIANTS}[cname]).eval())
             print(f"{cname:18s} " + " ".join(f"{forward_gflop(wrapper, A):8.3f}" for A in args.counts))
         return
     warnings.filterwarnings("ignore")
@@ -287,7 +296,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for cname in args.configs:
             torch.manual_seed(0)
-            model = HumanSceneTransformer(CONFIGS[cname]).eval()
+            model = HumanSceneTransformer({**CONFIGS, **VARIANTS}[cname]).eval()
             t = time.perf_counter()
             fns = backends(model, args.backends, Path(tmp), cname.replace(", ", "-").replace(" ", ""))
             print(f"\n{cname}: hidden {model.cfg.hidden}, {model.num_parameters():,} parameters "

@@ -81,6 +81,8 @@ def main() -> None:
         "+ learned queries in the key space": (fast, False, False, False, True),
         "  same, with torch.nn.Dropout (ablation)": (fast, False, False, True, True),
         "  same, bf16 autocast (not kept: slower)": (fast, True, False, False, True),
+        "  same, future_only_modes=True (not the paper's)": (fast.replace(future_only_modes=True), False, False,
+                                                              False, True),
     }
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 16, 14 agents, 20 steps")
     steps = {name: make_step(*v) for name, v in variants.items()}

@@ -40,7 +40,8 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
         return [t.numpy() for t in wrapper(*x)]
 
 
-@pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING], ids=["positions", "keypoints+yaw", "heading frame"])
+@pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING, TINY.replace(future_only_modes=True)],
+                         ids=["positions", "keypoints+yaw", "heading frame", "future-only modes"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -55,8 +56,10 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
             np.testing.assert_allclose(g, r, atol=1e-5)
 
 
-@pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING],
-                         ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame"])
+@pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
+                                 TINY.replace(future_only_modes=True)],
+                         ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
+                              "future-only modes"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

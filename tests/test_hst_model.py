@@ -75,7 +75,8 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
-                                 TINY_KP.replace(interaction=False)], ids=["full", "factorized", "alone"])
+                                 TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True)],
+                         ids=["full", "factorized", "alone", "future-only-modes"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -102,8 +103,9 @@ def test_padding_agents_do_not_change_real_agents():
         assert_same(m(b), m(bigger), agents=slice(0, 4))
 
 
-@pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False)],
-                         ids=["hst", "scene_transformer"])
+@pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
+                                 TINY_KP.replace(future_only_modes=True)],
+                         ids=["hst", "scene_transformer", "future-only-modes"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -355,6 +357,35 @@ def test_future_only_tail_is_exact(cfg):
         m.last_global = len(m.kinds)  # never cut: every layer on every token
         slow = m(b)
     assert_same(fast, slow)
+
+
+@pytest.mark.parametrize("layers", [None, ["fsa", "fsa", "scene", "mi", "fsa", "scene", "mode", "fsa", "mode"]])
+def test_future_only_modes_run_the_layers_after_mi_on_the_future_steps(layers):
+    """``future_only_modes``: every block after multimodality induction sees F steps, none H + F; the
+    history steps reach it only through the layers before (moving another agent's history still changes
+    an agent's prediction); the default model's blocks after MI see H + F steps where they need them."""
+    base = TINY if layers is None else PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2,
+                                                                           features=["position"], layers=layers)
+    seen: dict[bool, list[int]] = {}
+    for flag in (False, True):
+        m = model(base.replace(future_only_modes=flag))
+        after = m.stack[m.kinds.index("mi") + 1:]
+        steps: list[int] = []
+        hooks = [blk.register_forward_pre_hook(lambda _mod, args, out=steps: out.append(args[0].shape[2]))
+                 for blk in after]
+        b, moved = make_batch(A=3), make_batch(A=3)
+        moved.positions[:, 2, :8] += 1.5
+        if base.scene_encoder:
+            b.scene_points = moved.scene_points = torch.randn(2, 30, 2) * 3
+        with torch.no_grad():
+            p, q = m(b), m(moved)
+        for h in hooks:
+            h.remove()
+        assert p.means.shape == (2, 3, 12, base.num_modes, 2) and torch.isfinite(p.means[:, :2]).all()
+        assert (p.means[1, 0] - q.means[1, 0]).abs().max() > 1e-4
+        seen[flag] = steps[:len(after)]
+    assert set(seen[True]) == {base.num_future}
+    assert seen[False][0] == base.num_steps
 
 
 @pytest.mark.parametrize("anchor", ["origin", "last", "velocity"])
@@ -617,8 +648,9 @@ def test_one_key_attention_shortcut_equals_the_softmax():
 
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
-                                 PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2)],
-                         ids=["positions", "keypoints", "one-mode", "points"])
+                                 PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2),
+                                 TINY.replace(future_only_modes=True)],
+                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes"])
 @pytest.mark.parametrize("A", [1, 5])
 def test_baked_copy_predicts_the_same(cfg, A):
     """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the

@@ -41,6 +41,11 @@ class HSTConfig:
     layers: tuple[str, ...] = ("fsa", "fsa", "mi", "fsa", "mode", "fsa", "mode")
     """The attention stack: fsa (full self-attention over agents x time), scene (cross-attention to the
     scene tokens), mi (multimodality induction, exactly once), mode (self-attention across modes)."""
+    future_only_modes: bool = False
+    """False (the authors): after multimodality induction every step's tokens go on through the stack,
+    the history's as keys. True: only the future steps' tokens do (queries and keys), so the per-mode
+    layers run on F instead of H + F steps; the history reaches them through the layers before
+    multimodality induction. Cheaper by about (H + F) / F in the layers after it; not the paper's model."""
     attention: str = "full"
     """'full': each fsa layer attends over agents x time; 'factorized': each fsa layer becomes a time-axis
     then an agent-axis layer, as in Scene Transformer."""

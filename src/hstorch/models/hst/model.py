@@ -39,7 +39,9 @@ class HumanSceneTransformer(nn.Module):
         fsa = FullSelfAttention if cfg.attention == "full" else FactorizedSelfAttention
         blocks = {"fsa": fsa, "scene": SceneCrossAttention, "mi": MultimodalityInduction, "mode": ModeSelfAttention}
         self.kinds = list(cfg.layers)
-        self.last_global = max(i for i, k in enumerate(self.kinds) if k in ("fsa", "mi"))
+        # the last layer that needs every step's tokens; after it only the future steps go on
+        self.last_global = self.kinds.index("mi") if cfg.future_only_modes else \
+            max(i for i, k in enumerate(self.kinds) if k in ("fsa", "mi"))
         self.stack = nn.ModuleList([blocks[k](cfg) for k in self.kinds])
         self.head = PredictionHead(cfg)
 
@@ -59,7 +61,8 @@ class HumanSceneTransformer(nn.Module):
             x = self.self_alignment(x, observed)  # [B, A, T, h]
 
         # the attention stack; one mode until multimodality induction. After the last layer that needs
-        # every token (an FSA, or MI), only the future tokens the head reads are carried on.
+        # every step's tokens (an FSA, or MI; MI itself with cfg.future_only_modes), only the future
+        # tokens go on.
         x = x.unsqueeze(3)  # [B, A, T, 1, h]
         H = self.cfg.num_hist
         scene = self.encode_scene(batch, origin[:, 0]) if self.scene_encoder is not None else None
