@@ -66,6 +66,7 @@ CONFIGS: dict[str, HSTConfig] = {
 VARIANTS = {f"{name}, future-only modes": cfg.replace(future_only_modes=True) for name, cfg in CONFIGS.items()
             if cfg.num_modes > 1}
 AUTHORS_HZ.update({name: AUTHORS_HZ[name.rsplit(", future-only", 1)[0]] for name in VARIANTS})
+ALL_CONFIGS = {**CONFIGS, **VARIANTS}
 
 
 def cpu_peak_gflops() -> float:
@@ -265,7 +266,7 @@ def main() -> None:
                    choices=["eager", "baked", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript",
                             "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked", "aoti-bf16",
                             "aoti-flash"])
-    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS) + list(VARIANTS))
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(ALL_CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--block", type=int, default=1,
                    help="calls of one backend in a row per round (the first left out); 1: strictly interleaved")
@@ -276,14 +277,14 @@ def main() -> None:
     if args.ops_only:
         print("ATen operators per forward (batch 1), unfused -> fused: " + ", ".join(map(str, args.counts)) + " humans")
         for cname in args.configs:
-            wrapper = TensorForecaster(HumanSceneTransformer({**CONFIGS, **VARIANTS}[cname]).eval())
+            wrapper = TensorForecaster(HumanSceneTransformer(ALL_CONFIGS[cname]).eval())
             print(f"{cname:18s} " + " ".join(f"{forward_ops(wrapper, A, False):5d} -> {forward_ops(wrapper, A):4d}"
                                              for A in args.counts))
         return
     if args.flops_only:
         print(f"GFLOP per forward (batch 1): {', '.join(f'{A} humans' for A in args.counts)}")
         for cname in args.configs:
-            wrapper = TensorForecaster(HumanSceneTransformer({**CONFIGS, **VARIANTS}[cname]).eval())
+            wrapper = TensorForecaster(HumanSceneTransformer(ALL_CONFIGS[cname]).eval())
             print(f"{cname:18s} " + " ".join(f"{forward_gflop(wrapper, A):8.3f}" for A in args.counts))
         return
     warnings.filterwarnings("ignore")
@@ -296,7 +297,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for cname in args.configs:
             torch.manual_seed(0)
-            model = HumanSceneTransformer({**CONFIGS, **VARIANTS}[cname]).eval()
+            model = HumanSceneTransformer(ALL_CONFIGS[cname]).eval()
             t = time.perf_counter()
             fns = backends(model, args.backends, Path(tmp), cname.replace(", ", "-").replace(" ", ""))
             print(f"\n{cname}: hidden {model.cfg.hidden}, {model.num_parameters():,} parameters "
