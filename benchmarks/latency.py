@@ -63,9 +63,9 @@ CONFIGS: dict[str, HSTConfig] = {
 }
 # Not the authors' model: the layers after multimodality induction on the future steps only
 # (``HSTConfig.future_only_modes``). Timed against the same authors' figures, opt in with --configs.
-VARIANTS = {f"{name}, future-only modes": cfg.replace(future_only_modes=True) for name, cfg in CONFIGS.items()
-            if cfg.num_modes > 1}
-AUTHORS_HZ.update({name: AUTHORS_HZ[name.rsplit(", future-only", 1)[0]] for name in VARIANTS})
+VARIANT_OF = {f"{name}, future-only modes": name for name, cfg in CONFIGS.items() if cfg.num_modes > 1}
+VARIANTS = {v: CONFIGS[name].replace(future_only_modes=True) for v, name in VARIANT_OF.items()}
+AUTHORS_HZ.update({v: AUTHORS_HZ[name] for v, name in VARIANT_OF.items()})
 ALL_CONFIGS = {**CONFIGS, **VARIANTS}
 
 
