@@ -13,6 +13,7 @@ from hstorch.prediction import Prediction
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
+TINY_VEL = TINY.replace(features=["position", "velocity"])
 
 
 def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> SceneBatch:
@@ -75,8 +76,9 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
-                                 TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True)],
-                         ids=["full", "factorized", "alone", "future-only-modes"])
+                                 TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
+                                 TINY_KP.replace(features=["position", "velocity", "keypoints", "head_yaw"])],
+                         ids=["full", "factorized", "alone", "future-only-modes", "velocity"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -94,6 +96,30 @@ def test_hidden_and_missing_values_do_not_matter(cfg):
         assert_same(m(b), m(c))
 
 
+def test_velocity_feature_is_each_observed_steps_displacement():
+    """features 'velocity': the step from the step before, in the encoded frame, present only where both
+    steps are observed (never at the first step, next to a gap or in the hidden future), and it does
+    change the prediction."""
+    m = model(TINY_VEL)
+    b = make_batch(A=3, padding=False)
+    b.positions[0, 1, 4] = math.nan  # a gap in the history
+    inputs, present = m.prepare(b)[:2]
+    pos, vel, ok = b.positions[:, :, :8], inputs["velocity"], present["velocity"]  # [B, A, T, 2], [B, A, T]
+    expect = torch.isfinite(pos).all(-1)
+    expect = torch.cat([torch.zeros_like(expect[:, :, :1]), expect[:, :, 1:] & expect[:, :, :-1]], 2)
+    assert torch.equal(ok[:, :, :8], expect) and not ok[:, :, 8:].any()
+    assert not ok[0, 1, 4] and not ok[0, 1, 5] and ok[0, 1, 6]
+    diff = pos[:, :, 1:] - pos[:, :, :-1]
+    torch.testing.assert_close(vel[:, :, 1:8][expect[:, :, 1:]], diff[expect[:, :, 1:]])
+    assert (vel[~ok] == 0).all()  # zero-filled where absent
+    # the same positions with the velocity token's weights changed: another prediction
+    other = model(TINY_VEL)
+    other.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        other.encoder.features["velocity"].proj.weight.mul_(3)
+        assert not torch.allclose(m(b).means, other(b).means, atol=1e-4)
+
+
 def test_padding_agents_do_not_change_real_agents():
     m = model()
     b = make_batch(A=4)
@@ -104,8 +130,9 @@ def test_padding_agents_do_not_change_real_agents():
 
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
-                                 TINY_KP.replace(future_only_modes=True)],
-                         ids=["hst", "scene_transformer", "future-only-modes"])
+                                 TINY_KP.replace(future_only_modes=True),
+                                 TINY_KP.replace(features=["position", "keypoints", "velocity"])],
+                         ids=["hst", "scene_transformer", "future-only-modes", "velocity"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -443,10 +470,12 @@ def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
 
 
 @pytest.mark.parametrize("head_frame", ["scene", "heading"])
-@pytest.mark.parametrize("interaction", [True, False])
-def test_canonical_input_frame_makes_predictions_turn_with_the_scene(head_frame, interaction):
+@pytest.mark.parametrize(("interaction", "features"), [(True, ["position"]), (False, ["position"]),
+                                                       (True, ["position", "velocity"])])
+def test_canonical_input_frame_makes_predictions_turn_with_the_scene(head_frame, interaction, features):
     """input_frame='canonical': a scene turned by any angle (and moved) gets the same mixture, turned."""
-    cfg = TINY.replace(anchor="velocity", input_frame="canonical", head_frame=head_frame, interaction=interaction)
+    cfg = TINY.replace(anchor="velocity", input_frame="canonical", head_frame=head_frame, interaction=interaction,
+                       features=features)
     m = model(cfg)
     b = make_batch()
     p = m.forecast(b)
@@ -649,8 +678,8 @@ def test_one_key_attention_shortcut_equals_the_softmax():
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
                                  PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2),
-                                 TINY.replace(future_only_modes=True)],
-                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes"])
+                                 TINY.replace(future_only_modes=True), TINY_VEL],
+                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "velocity"])
 @pytest.mark.parametrize("A", [1, 5])
 def test_baked_copy_predicts_the_same(cfg, A):
     """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the

@@ -37,7 +37,8 @@ class HSTConfig:
     num_future: int = 12
     """Predicted steps F."""
     features: tuple[str, ...] = ("position", "keypoints")
-    """Agent features from the feature registry (position, keypoints, head_yaw). Time is always added."""
+    """Agent features from the feature registry (position, keypoints, head_yaw, velocity: each step's
+    displacement, computed from the positions). Time is always added."""
     layers: tuple[str, ...] = ("fsa", "fsa", "mi", "fsa", "mode", "fsa", "mode")
     """The attention stack: fsa (full self-attention over agents x time), scene (cross-attention to the
     scene tokens), mi (multimodality induction, exactly once), mode (self-attention across modes)."""
@@ -150,8 +151,10 @@ def validate(c: HSTConfig) -> None:
         bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
     if c.input_frame not in ("scene", "canonical"):
         bad(f"input_frame must be 'scene' or 'canonical', got {c.input_frame!r}")
-    if c.input_frame == "canonical" and (tuple(c.features) != ("position",) or c.scene_encoder is not None):
-        bad("input_frame='canonical' turns positions only: it takes features=['position'] and no scene encoder")
+    if c.input_frame == "canonical" and (not set(c.features) <= {"position", "velocity"}
+                                         or c.scene_encoder is not None):
+        bad("input_frame='canonical' turns positions only: it takes features from ['position', 'velocity'] "
+            "and no scene encoder")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):

@@ -74,6 +74,24 @@ class PositionFeature(Feature):
         return torch.stack([self.proj[i](emb[..., i, :]) for i in range(2)], -2)  # [B, A, T, 2, w]
 
 
+@register_feature("velocity")
+class VelocityFeature(Feature):
+    """Each step's displacement from the step before (metres per step; absent where either step is):
+    both coordinates as 32-frequency sinusoids (16 rad/m down to 1/4), then one linear map. Not in the
+    authors' configs, where the network has to difference the position tokens itself."""
+
+    field = "positions"
+
+    def __init__(self, cfg: HSTConfig, width: int) -> None:
+        super().__init__(cfg, width)
+        self.register_buffer("freqs", geometric_frequencies(32, 16.0, 0.25), persistent=False)
+        self.proj = nn.Linear(4 * 32, width)
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:  # [B, A, T, 2]
+        emb = sinusoidal(values.float(), self.freqs.float()).flatten(-2)  # [B, A, T, 128]
+        return self.proj(emb.to(weight_dtype(self.proj))).unsqueeze(-2)  # [B, A, T, 1, w]
+
+
 @register_feature("keypoints")
 class KeypointFeature(Feature):
     """The 33 x 3 keypoints, flattened: Dense + ReLU, one token."""

@@ -141,14 +141,16 @@ class HumanSceneTransformer(nn.Module):
                 value = torch.full((*pos.shape[:2], batch.positions.shape[2], *shape), float("nan"),
                                    device=pos.device)
             v = history(value)
-            if name == "position":
+            if name in ("position", "velocity"):
                 v = v - origin[:, :, None]
                 if turn is not None:  # by minus the frame's angle: [x, y] R
                     c, sn = turn[:, :, None, :1], turn[:, :, None, 1:]
                     v = torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
+            if name == "velocity":  # the step from the step before: NaN at the first step and next to gaps
+                v = torch.cat([torch.full_like(v[:, :, :1], float("nan")), v[:, :, 1:] - v[:, :, :-1]], 2)
             p = enc.present(v)  # [B, A, T]
             v = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v))
-            inputs[name] = v if name == "position" else v.to(dtype)  # positions: float32 into the sinusoids
+            inputs[name] = v if enc.field == "positions" else v.to(dtype)  # positions: float32 into the sinusoids
             present[name] = p
         observed = torch.stack(list(present.values()), 0).any(0)  # [B, A, T]
         return inputs, present, observed, agent_mask, origin, turn
