@@ -41,8 +41,8 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
 
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING, TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=["position", "velocity"])],
-                         ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "velocity"])
+                                 TINY_HEADING.replace(features=["position", "velocity", "track", "track_velocity"])],
+                         ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "derived"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -59,9 +59,9 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=["position", "velocity"])],
+                                 TINY_HEADING.replace(features=["position", "velocity", "track", "track_velocity"])],
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "velocity"])
+                              "future-only modes", "derived"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock
@@ -75,7 +75,7 @@ def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
         path = export_onnx(model, tmp_path / "hst.onnx")
     assert MultiHeadAttention.few_key_forms  # switched back on for the other exports
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    extra = [f for f in cfg.features if f in ("keypoints", "head_yaw")]  # velocity comes from the history
+    extra = [f for f in cfg.features if f in ("keypoints", "head_yaw")]  # velocity and track come from the history
     assert [i.name for i in session.get_inputs()] == ["history", *extra]
     assert [o.name for o in session.get_outputs()] == ["means", "scale_tril", "logits"]
     for B, A in [(1, 1), (1, 4), (3, 9), (1, 33)]:

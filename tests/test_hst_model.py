@@ -14,6 +14,8 @@ from hstorch.prediction import Prediction
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
 TINY_VEL = TINY.replace(features=["position", "velocity"])
+DERIVED = ["position", "velocity", "track", "track_velocity"]  # every feature computed from the positions
+TINY_DERIVED = TINY.replace(features=DERIVED)
 
 
 def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> SceneBatch:
@@ -77,8 +79,8 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
-                                 TINY_KP.replace(features=["position", "velocity", "keypoints", "head_yaw"])],
-                         ids=["full", "factorized", "alone", "future-only-modes", "velocity"])
+                                 TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"])],
+                         ids=["full", "factorized", "alone", "future-only-modes", "derived"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -120,6 +122,48 @@ def test_velocity_feature_is_each_observed_steps_displacement():
         assert not torch.allclose(m(b).means, other(b).means, atol=1e-4)
 
 
+def test_track_features_are_each_agents_own_path_in_its_heading_frame():
+    """features 'track' / 'track_velocity': each observed position minus the agent's last observed one,
+    and each step, turned into the agent's heading frame (x along its last observed step); present only
+    where observed (the step also needs the step before); the same for an agent moved and turned alone."""
+    m = model(TINY_DERIVED)
+    b = make_batch(A=3, padding=False)
+    b.positions[0, 1, 4] = math.nan  # a gap in the history
+    inputs, present = m.prepare(b)[:2]
+    pos = b.positions[:, :, :8]  # [B, A, 8, 2]
+    last, step = pos[:, :, -1], pos[:, :, -1] - pos[:, :, -2]
+    ux = step / step.norm(dim=-1, keepdim=True)  # heading [B, A, 2]
+    uy = torch.stack([-ux[..., 1], ux[..., 0]], -1)
+    rel = pos - last[:, :, None]
+    expect = torch.stack([(rel * ux[:, :, None]).sum(-1), (rel * uy[:, :, None]).sum(-1)], -1)
+    seen = torch.isfinite(pos).all(-1)
+    assert torch.equal(present["track"][:, :, :8], seen) and not present["track"][:, :, 8:].any()
+    torch.testing.assert_close(inputs["track"][:, :, :8][seen], expect[seen])
+    torch.testing.assert_close(inputs["track"][:, :, 7], torch.zeros(2, 3, 2))  # the last position itself
+    both = torch.cat([torch.zeros_like(seen[:, :, :1]), seen[:, :, 1:] & seen[:, :, :-1]], 2)
+    assert torch.equal(present["track_velocity"][:, :, :8], both) and not present["track_velocity"][:, :, 8:].any()
+    d = expect[:, :, 1:] - expect[:, :, :-1]
+    torch.testing.assert_close(inputs["track_velocity"][:, :, 1:8][both[:, :, 1:]], d[both[:, :, 1:]])
+    # the last step points along x: (speed, 0)
+    torch.testing.assert_close(inputs["track_velocity"][:, :, 7], torch.stack([step.norm(dim=-1),
+                                                                               torch.zeros(2, 3)], -1))
+    # agent 0 of scene 1 moved and turned alone: its own tokens stay, the scene-frame ones do not
+    c = make_batch(A=3, padding=False)
+    c.positions[0, 1, 4] = math.nan
+    R = _rotation(torch.tensor(1.1))
+    c.positions[1, 0] = c.positions[1, 0] @ R.T + torch.tensor([4.0, -2.0])
+    moved = m.prepare(c)[0]
+    for name in ("track", "track_velocity"):
+        torch.testing.assert_close(moved[name], inputs[name], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(moved["velocity"][1, 0], inputs["velocity"][1, 0], atol=1e-3)
+    # and the tokens change the prediction
+    other = model(TINY_DERIVED)
+    other.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        other.encoder.features["track"].proj.weight.mul_(3)
+        assert not torch.allclose(m(b).means, other(b).means, atol=1e-4)
+
+
 def test_padding_agents_do_not_change_real_agents():
     m = model()
     b = make_batch(A=4)
@@ -131,8 +175,8 @@ def test_padding_agents_do_not_change_real_agents():
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
                                  TINY_KP.replace(future_only_modes=True),
-                                 TINY_KP.replace(features=["position", "keypoints", "velocity"])],
-                         ids=["hst", "scene_transformer", "future-only-modes", "velocity"])
+                                 TINY_KP.replace(features=[*DERIVED, "keypoints"])],
+                         ids=["hst", "scene_transformer", "future-only-modes", "derived"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -471,7 +515,7 @@ def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
 
 @pytest.mark.parametrize("head_frame", ["scene", "heading"])
 @pytest.mark.parametrize(("interaction", "features"), [(True, ["position"]), (False, ["position"]),
-                                                       (True, ["position", "velocity"])])
+                                                       (True, DERIVED), (False, DERIVED)])
 def test_canonical_input_frame_makes_predictions_turn_with_the_scene(head_frame, interaction, features):
     """input_frame='canonical': a scene turned by any angle (and moved) gets the same mixture, turned."""
     cfg = TINY.replace(anchor="velocity", input_frame="canonical", head_frame=head_frame, interaction=interaction,
@@ -678,8 +722,8 @@ def test_one_key_attention_shortcut_equals_the_softmax():
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
                                  PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2),
-                                 TINY.replace(future_only_modes=True), TINY_VEL],
-                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "velocity"])
+                                 TINY.replace(future_only_modes=True), TINY_DERIVED],
+                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "derived"])
 @pytest.mark.parametrize("A", [1, 5])
 def test_baked_copy_predicts_the_same(cfg, A):
     """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the

@@ -37,8 +37,9 @@ class HSTConfig:
     num_future: int = 12
     """Predicted steps F."""
     features: tuple[str, ...] = ("position", "keypoints")
-    """Agent features from the feature registry (position, keypoints, head_yaw, velocity: each step's
-    displacement, computed from the positions). Time is always added."""
+    """Agent features from the feature registry (position, keypoints, head_yaw; computed from the positions:
+    velocity, each step's displacement; track and track_velocity, the agent's positions relative to its
+    last observed one and its steps, in its heading frame). Time is always added."""
     layers: tuple[str, ...] = ("fsa", "fsa", "mi", "fsa", "mode", "fsa", "mode")
     """The attention stack: fsa (full self-attention over agents x time), scene (cross-attention to the
     scene tokens), mi (multimodality induction, exactly once), mode (self-attention across modes)."""
@@ -151,9 +152,9 @@ def validate(c: HSTConfig) -> None:
         bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
     if c.input_frame not in ("scene", "canonical"):
         bad(f"input_frame must be 'scene' or 'canonical', got {c.input_frame!r}")
-    if c.input_frame == "canonical" and (not set(c.features) <= {"position", "velocity"}
-                                         or c.scene_encoder is not None):
-        bad("input_frame='canonical' turns positions only: it takes features from ['position', 'velocity'] "
+    frame_free = {"position", "velocity", "track", "track_velocity"}  # turned, or in each agent's own frame
+    if c.input_frame == "canonical" and (not set(c.features) <= frame_free or c.scene_encoder is not None):
+        bad(f"input_frame='canonical' turns positions only: it takes features from {sorted(frame_free)} "
             "and no scene encoder")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")

@@ -74,22 +74,43 @@ class PositionFeature(Feature):
         return torch.stack([self.proj[i](emb[..., i, :]) for i in range(2)], -2)  # [B, A, T, 2, w]
 
 
-@register_feature("velocity")
-class VelocityFeature(Feature):
-    """Each step's displacement from the step before (metres per step; absent where either step is):
-    both coordinates as 32-frequency sinusoids (16 rad/m down to 1/4), then one linear map. Not in the
-    authors' configs, where the network has to difference the position tokens itself."""
+class PlaneVectorFeature(Feature):
+    """A 2-D vector the model derives from the positions: both coordinates as 32-frequency sinusoids
+    (``high`` rad/m down to ``low``), then one linear map; one token."""
 
     field = "positions"
+    high, low = 16.0, 0.25
 
     def __init__(self, cfg: HSTConfig, width: int) -> None:
         super().__init__(cfg, width)
-        self.register_buffer("freqs", geometric_frequencies(32, 16.0, 0.25), persistent=False)
+        self.register_buffer("freqs", geometric_frequencies(32, self.high, self.low), persistent=False)
         self.proj = nn.Linear(4 * 32, width)
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:  # [B, A, T, 2]
         emb = sinusoidal(values.float(), self.freqs.float()).flatten(-2)  # [B, A, T, 128]
         return self.proj(emb.to(weight_dtype(self.proj))).unsqueeze(-2)  # [B, A, T, 1, w]
+
+
+@register_feature("velocity")
+class VelocityFeature(PlaneVectorFeature):
+    """Each step's displacement from the step before (metres per step; absent where either step is), in
+    the encoded frame: 16 rad/m down to 1/4. Not in the authors' configs, where the network has to
+    difference the position tokens itself."""
+
+
+@register_feature("track")
+class TrackFeature(PlaneVectorFeature):
+    """Each observed position relative to the agent's last observed one, in the agent's heading frame (x
+    along its last observed step): the agent's own path, the same whatever its place and direction in the
+    scene. 8 rad/m down to 1/16 (a history spans up to about 15 m). Ours, not the authors'."""
+
+    high, low = 8.0, 1.0 / 16
+
+
+@register_feature("track_velocity")
+class TrackVelocityFeature(PlaneVectorFeature):
+    """Each step's displacement from the step before in the agent's heading frame (absent where either step
+    is): speed and turning, the same for every direction of travel. Ours, not the authors'."""
 
 
 @register_feature("keypoints")

@@ -133,6 +133,8 @@ class HumanSceneTransformer(nn.Module):
                 vel = (vel * agent_mask[..., None]).sum(1, keepdim=True).expand_as(vel)
             turn = unit_or_east(vel)  # [B, A, 2]
 
+        own_heading = self.heading(batch, motion=motion) if {"track", "track_velocity"} & set(cfg.features) \
+            else None  # [B, A, 2]
         inputs, present = {}, {}
         for name, enc in self.encoder.features.items():
             value = raw[enc.field]
@@ -146,7 +148,11 @@ class HumanSceneTransformer(nn.Module):
                 if turn is not None:  # by minus the frame's angle: [x, y] R
                     c, sn = turn[:, :, None, :1], turn[:, :, None, 1:]
                     v = torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
-            if name == "velocity":  # the step from the step before: NaN at the first step and next to gaps
+            elif name in ("track", "track_velocity"):  # the agent's own path, in its heading frame
+                v = v - last[:, :, None]
+                c, sn = own_heading[:, :, None, :1], own_heading[:, :, None, 1:]
+                v = torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
+            if name in ("velocity", "track_velocity"):  # the step from the step before: NaN at the first
                 v = torch.cat([torch.full_like(v[:, :, :1], float("nan")), v[:, :, 1:] - v[:, :, :-1]], 2)
             p = enc.present(v)  # [B, A, T]
             v = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v))
