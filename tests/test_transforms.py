@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from hstorch.data.transforms import (
     Compose,
     FocusAgents,
+    HistoryNoise,
     RandomHistoryTruncation,
     RandomMirror,
     RandomRotation,
@@ -232,3 +233,33 @@ def test_train_config_switches_the_mirror_on():
     on = [type(t).__name__ for t in augmentation(TrainConfig(mirror=True)).transforms]
     off = [type(t).__name__ for t in augmentation(TrainConfig()).transforms]
     assert "RandomMirror" in on and "RandomMirror" not in off
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), std=st.floats(0.01, 0.5))
+def test_history_noise_moves_observed_history_only(seed, std):
+    """history_noise: Gaussian noise on every observed history position, of about the asked std; the
+    future (what the loss scores), missing positions and the other features stay as they were."""
+    s = make_scene(seed % 7, A=6, T=20, H=8)
+    out = HistoryNoise(std)(s, np.random.default_rng(seed))
+    H = s.num_hist
+    assert np.array_equal(np.isnan(out.positions), np.isnan(s.positions))  # missing stays missing
+    np.testing.assert_array_equal(out.positions[:, H:], s.positions[:, H:])
+    d = (out.positions[:, :H] - s.positions[:, :H])[np.isfinite(s.positions[:, :H])]
+    assert d.size and (d != 0).all()
+    assert 0.4 * std < d.std() < 1.8 * std and abs(d.mean()) < 3 * std / math.sqrt(d.size) + 1e-6
+    assert out.keypoints is s.keypoints and out.head_yaw is s.head_yaw
+    assert np.array_equal(out.score_mask, s.score_mask)
+
+
+def test_history_noise_is_off_by_default_and_checked():
+    from hstorch.train.data import augmentation
+    from hstorch.train.trainer import TrainConfig
+
+    assert "HistoryNoise" not in [type(t).__name__ for t in augmentation(TrainConfig()).transforms]
+    on = augmentation(TrainConfig(history_noise=0.05)).transforms
+    assert [t.std for t in on if isinstance(t, HistoryNoise)] == [0.05]
+    with pytest.raises(ValueError, match="std must be positive"):
+        HistoryNoise(0.0)
+    with pytest.raises(ValueError, match="history_noise"):
+        TrainConfig(history_noise=-0.1)

@@ -105,6 +105,15 @@ def scale(scene: Scene, factor: float, pivot: np.ndarray | None = None) -> Scene
                    robot=about(scene.robot))
 
 
+def jitter_history(scene: Scene, std: float, rng: np.random.Generator) -> Scene:
+    """Gaussian noise of ``std`` metres on every observed history position (x and y independently); the
+    future, what the loss scores, stays as recorded. Missing positions stay missing."""
+    pos = scene.positions.copy()
+    H = scene.num_hist
+    pos[:, :H] += rng.normal(0.0, std, size=pos[:, :H].shape).astype(np.float32)
+    return replace(scene, positions=pos)
+
+
 def truncate_history(scene: Scene, drop: int) -> Scene:
     """Hide the first ``drop`` history steps of every agent and feature (set them to NaN)."""
     if not 0 <= drop < scene.num_hist:
@@ -180,6 +189,19 @@ class RandomScale:
 
     def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
         return scale(scene, float(rng.uniform(self.lo, self.hi)), scene_pivot(scene))
+
+
+class HistoryNoise:
+    """Noise on the observed history positions (:func:`jitter_history`): tracks as noisy as a detector's,
+    futures as clean as the labels."""
+
+    def __init__(self, std: float) -> None:
+        if not std > 0:
+            raise ValueError(f"std must be positive, got {std}")
+        self.std = std
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        return jitter_history(scene, self.std, rng)
 
 
 class RandomHistoryTruncation:
@@ -258,9 +280,10 @@ class Compose:
 
 def training_transforms(max_agents: int | None = None, rotation: bool = True, translation: float = 10.0,
                         truncation: bool = True, scale_range: Sequence[float] | None = None,
-                        one_step_share: float = 0.0, mirror: bool = False) -> Compose:
+                        one_step_share: float = 0.0, mirror: bool = False, history_noise: float = 0.0) -> Compose:
     """The authors' training augmentation: focus agents, rotation, translation, history truncation; and
-    optionally (ours) a random stretch by U(*scale_range) and a mirror image half of the time."""
+    optionally (ours) a random stretch by U(*scale_range), a mirror image half of the time and Gaussian
+    noise of ``history_noise`` metres on the observed history positions."""
     ts: list[Transform] = []
     if max_agents:
         ts.append(FocusAgents(max_agents))
@@ -274,4 +297,6 @@ def training_transforms(max_agents: int | None = None, rotation: bool = True, tr
         ts.append(RandomTranslation(translation))
     if truncation:
         ts.append(RandomHistoryTruncation(p_one=one_step_share))
+    if history_noise:
+        ts.append(HistoryNoise(history_noise))
     return Compose(ts)

@@ -66,6 +66,9 @@ class TrainConfig:
     mirror: bool = False
     """Train on the mirror image of half the windows (ours; False: the authors'): with the random rotation,
     reflections across lines of every direction. Keypoints swap left and right, head yaw changes sign."""
+    history_noise: float = 0.0
+    """Gaussian noise of this many metres on every observed history position of a training window (ours; 0:
+    off, the authors'); the future the loss scores stays as recorded."""
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
@@ -105,6 +108,8 @@ class TrainConfig:
         sr = self.scale_range
         if sr is not None and (len(sr) != 2 or not 0 < sr[0] <= sr[1]):
             raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")
+        if not (isinstance(self.history_noise, int | float) and self.history_noise >= 0):
+            raise ValueError(f"history_noise must be a number of metres >= 0, got {self.history_noise!r}")
         if self.time_scales is not None and (not self.time_scales or min(self.time_scales) <= 0):
             raise ValueError(f"time_scales must list positive factors, got {self.time_scales!r}")
         if self.retime is not None and (not isinstance(self.retime, dict) or not all(
