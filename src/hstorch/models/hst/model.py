@@ -135,6 +135,11 @@ class HumanSceneTransformer(nn.Module):
 
         own_heading = self.heading(batch, motion=motion) if {"track", "track_velocity"} & set(cfg.features) \
             else None  # [B, A, 2]
+        def into_frame(v: torch.Tensor, x_axis: torch.Tensor) -> torch.Tensor:
+            """[B, A, T, 2] turned by minus the angle of ``x_axis`` ([B, A, 2], unit): [x, y] R."""
+            c, sn = x_axis[:, :, None, :1], x_axis[:, :, None, 1:]
+            return torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
+
         inputs, present = {}, {}
         for name, enc in self.encoder.features.items():
             value = raw[enc.field]
@@ -145,13 +150,10 @@ class HumanSceneTransformer(nn.Module):
             v = history(value)
             if name in ("position", "velocity"):
                 v = v - origin[:, :, None]
-                if turn is not None:  # by minus the frame's angle: [x, y] R
-                    c, sn = turn[:, :, None, :1], turn[:, :, None, 1:]
-                    v = torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
+                if turn is not None:
+                    v = into_frame(v, turn)
             elif name in ("track", "track_velocity"):  # the agent's own path, in its heading frame
-                v = v - last[:, :, None]
-                c, sn = own_heading[:, :, None, :1], own_heading[:, :, None, 1:]
-                v = torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
+                v = into_frame(v - last[:, :, None], own_heading)
             if name in ("velocity", "track_velocity"):  # the step from the step before: NaN at the first
                 v = torch.cat([torch.full_like(v[:, :, :1], float("nan")), v[:, :, 1:] - v[:, :, :-1]], 2)
             p = enc.present(v)  # [B, A, T]
