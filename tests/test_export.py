@@ -10,6 +10,7 @@ from hstorch.models.hst import PRESETS, HumanSceneTransformer
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
 TINY_HEADING = TINY.replace(anchor="velocity", head_frame="heading", mode_spread=0.8)  # shipped head, calibrated
+DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 
 
 def tiny(cfg) -> HumanSceneTransformer:
@@ -41,7 +42,7 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
 
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING, TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=["position", "velocity", "track", "track_velocity"])],
+                                 TINY_HEADING.replace(features=DERIVED)],
                          ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "derived"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
@@ -59,7 +60,7 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=["position", "velocity", "track", "track_velocity"])],
+                                 TINY_HEADING.replace(features=DERIVED)],
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
                               "future-only modes", "derived"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):

@@ -14,7 +14,7 @@ from hstorch.prediction import Prediction
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
 TINY_VEL = TINY.replace(features=["position", "velocity"])
-DERIVED = ["position", "velocity", "track", "track_velocity"]  # every feature computed from the positions
+DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 TINY_DERIVED = TINY.replace(features=DERIVED)
 
 
@@ -79,7 +79,7 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
-                                 TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"])],
+                                 TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9)],
                          ids=["full", "factorized", "alone", "future-only-modes", "derived"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
@@ -119,6 +119,33 @@ def test_velocity_feature_is_each_observed_steps_displacement():
     other.load_state_dict(m.state_dict())
     with torch.no_grad():
         other.encoder.features["velocity"].proj.weight.mul_(3)
+        assert not torch.allclose(m(b).means, other(b).means, atol=1e-4)
+
+
+def test_acceleration_feature_is_each_steps_change_from_the_step_before():
+    """features 'acceleration': the second backward difference of the positions, in the encoded frame,
+    present only where three steps in a row are observed (never at the first two steps, next to a gap
+    or in the hidden future), the same for a scene moved as a whole, and it changes the prediction."""
+    m = model(TINY_DERIVED)
+    b = make_batch(A=3, padding=False)
+    b.positions[0, 1, 4] = math.nan  # a gap in the history
+    inputs, present = m.prepare(b)[:2]
+    pos, acc, ok = b.positions[:, :, :8], inputs["acceleration"], present["acceleration"]
+    seen = torch.isfinite(pos).all(-1)  # [B, A, 8]
+    three = seen[:, :, 2:] & seen[:, :, 1:-1] & seen[:, :, :-2]
+    assert torch.equal(ok[:, :, :8], torch.cat([torch.zeros_like(seen[:, :, :2]), three], 2))
+    assert not ok[:, :, 8:].any() and not ok[0, 1, 4:7].any() and ok[0, 1, 7]
+    expect = pos[:, :, 2:] - 2 * pos[:, :, 1:-1] + pos[:, :, :-2]
+    torch.testing.assert_close(acc[:, :, 2:8][three], expect[three])
+    assert (acc[~ok] == 0).all()
+    c = make_batch(A=3, padding=False)
+    c.positions[0, 1, 4] = math.nan
+    c.positions += torch.tensor([7.0, -4.0])  # the whole scene moved: the same changes
+    torch.testing.assert_close(m.prepare(c)[0]["acceleration"], acc, atol=1e-4, rtol=1e-4)
+    other = model(TINY_DERIVED)
+    other.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        other.encoder.features["acceleration"].proj.weight.mul_(3)
         assert not torch.allclose(m(b).means, other(b).means, atol=1e-4)
 
 

@@ -38,8 +38,9 @@ class HSTConfig:
     """Predicted steps F."""
     features: tuple[str, ...] = ("position", "keypoints")
     """Agent features from the feature registry (position, keypoints, head_yaw; computed from the positions:
-    velocity, each step's displacement; track and track_velocity, the agent's positions relative to its
-    last observed one and its steps, in its heading frame). Time is always added."""
+    velocity, each step's displacement; acceleration, each step's change; track and track_velocity, the
+    agent's positions relative to its last observed one and its steps, in its heading frame). Time is
+    always added."""
     layers: tuple[str, ...] = ("fsa", "fsa", "mi", "fsa", "mode", "fsa", "mode")
     """The attention stack: fsa (full self-attention over agents x time), scene (cross-attention to the
     scene tokens), mi (multimodality induction, exactly once), mode (self-attention across modes)."""
@@ -152,7 +153,7 @@ def validate(c: HSTConfig) -> None:
         bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
     if c.input_frame not in ("scene", "canonical"):
         bad(f"input_frame must be 'scene' or 'canonical', got {c.input_frame!r}")
-    frame_free = {"position", "velocity", "track", "track_velocity"}  # turned, or in each agent's own frame
+    frame_free = {"position", "velocity", "acceleration", "track", "track_velocity"}  # turned, or own frame
     if c.input_frame == "canonical" and (not set(c.features) <= frame_free or c.scene_encoder is not None):
         bad(f"input_frame='canonical' turns positions only: it takes features from {sorted(frame_free)} "
             "and no scene encoder")

@@ -35,6 +35,11 @@ class Feature(nn.Module):
 
     n_tokens = 1
     field = ""
+    frame = "scene"
+    """Features of the positions: 'scene', in the frame the model encodes (the scene's, or the canonical
+    one), or 'heading', each agent's own path in its heading frame."""
+    differences = 0
+    """Features of the positions: backward differences taken along time (1: each step, 2: its change)."""
 
     def __init__(self, cfg: HSTConfig, width: int) -> None:
         super().__init__()
@@ -97,6 +102,18 @@ class VelocityFeature(PlaneVectorFeature):
     the encoded frame: 16 rad/m down to 1/4. Not in the authors' configs, where the network has to
     difference the position tokens itself."""
 
+    differences = 1
+
+
+@register_feature("acceleration")
+class AccelerationFeature(PlaneVectorFeature):
+    """Each step's change from the step before (metres per step per step; absent unless three steps in a
+    row are observed), in the encoded frame: 32 rad/m down to 1/2, for changes of centimetres. Ours, not
+    the authors'."""
+
+    differences = 2
+    high, low = 32.0, 0.5
+
 
 @register_feature("track")
 class TrackFeature(PlaneVectorFeature):
@@ -104,6 +121,7 @@ class TrackFeature(PlaneVectorFeature):
     along its last observed step): the agent's own path, the same whatever its place and direction in the
     scene. 8 rad/m down to 1/16 (a history spans up to about 15 m). Ours, not the authors'."""
 
+    frame = "heading"
     high, low = 8.0, 1.0 / 16
 
 
@@ -111,6 +129,8 @@ class TrackFeature(PlaneVectorFeature):
 class TrackVelocityFeature(PlaneVectorFeature):
     """Each step's displacement from the step before in the agent's heading frame (absent where either step
     is): speed and turning, the same for every direction of travel. Ours, not the authors'."""
+
+    frame, differences = "heading", 1
 
 
 @register_feature("keypoints")

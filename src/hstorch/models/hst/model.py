@@ -133,7 +133,8 @@ class HumanSceneTransformer(nn.Module):
                 vel = (vel * agent_mask[..., None]).sum(1, keepdim=True).expand_as(vel)
             turn = unit_or_east(vel)  # [B, A, 2]
 
-        own_heading = self.heading(batch, motion=motion) if {"track", "track_velocity"} & set(cfg.features) \
+        feats = self.encoder.features
+        own_heading = self.heading(batch, motion=motion) if any(f.frame == "heading" for f in feats.values()) \
             else None  # [B, A, 2]
         def into_frame(v: torch.Tensor, x_axis: torch.Tensor) -> torch.Tensor:
             """[B, A, T, 2] turned by minus the angle of ``x_axis`` ([B, A, 2], unit): [x, y] R."""
@@ -141,21 +142,22 @@ class HumanSceneTransformer(nn.Module):
             return torch.cat([c * v[..., :1] + sn * v[..., 1:], c * v[..., 1:] - sn * v[..., :1]], -1)
 
         inputs, present = {}, {}
-        for name, enc in self.encoder.features.items():
+        for name, enc in feats.items():
             value = raw[enc.field]
             if value is None:  # the batch lacks this feature: missing everywhere
                 shape = {"keypoints": (33, 3), "head_yaw": (1,)}[name]
                 value = torch.full((*pos.shape[:2], batch.positions.shape[2], *shape), float("nan"),
                                    device=pos.device)
             v = history(value)
-            if name in ("position", "velocity"):
-                v = v - origin[:, :, None]
-                if turn is not None:
-                    v = into_frame(v, turn)
-            elif name in ("track", "track_velocity"):  # the agent's own path, in its heading frame
-                v = into_frame(v - last[:, :, None], own_heading)
-            if name in ("velocity", "track_velocity"):  # the step from the step before: NaN at the first
-                v = torch.cat([torch.full_like(v[:, :, :1], float("nan")), v[:, :, 1:] - v[:, :, :-1]], 2)
+            if enc.field == "positions":
+                if enc.frame == "heading":  # the agent's own path, in its heading frame
+                    v = into_frame(v - last[:, :, None], own_heading)
+                else:
+                    v = v - origin[:, :, None]
+                    if turn is not None:
+                        v = into_frame(v, turn)
+                for _ in range(enc.differences):  # the step from the step before: NaN at the first
+                    v = torch.cat([torch.full_like(v[:, :, :1], float("nan")), v[:, :, 1:] - v[:, :, :-1]], 2)
             p = enc.present(v)  # [B, A, T]
             v = torch.where(p.view(*p.shape, *([1] * (v.dim() - 3))), v, torch.zeros_like(v))
             inputs[name] = v if enc.field == "positions" else v.to(dtype)  # positions: float32 into the sinusoids
