@@ -153,7 +153,9 @@ def validate(c: HSTConfig) -> None:
         bad(f"anchor must be 'origin', 'last' or 'velocity', got {c.anchor!r}")
     if c.input_frame not in ("scene", "canonical"):
         bad(f"input_frame must be 'scene' or 'canonical', got {c.input_frame!r}")
-    frame_free = {"position", "velocity", "acceleration", "track", "track_velocity"}  # turned, or own frame
+    from .features import FEATURES  # late import: the registry imports this module
+
+    frame_free = {n for n, f in FEATURES.items() if f.field == "positions"}  # turned, or in the agent's own frame
     if c.input_frame == "canonical" and (not set(c.features) <= frame_free or c.scene_encoder is not None):
         bad(f"input_frame='canonical' turns positions only: it takes features from {sorted(frame_free)} "
             "and no scene encoder")
@@ -169,8 +171,6 @@ def validate(c: HSTConfig) -> None:
         bad("scene_memory gives the model scene points: it needs scene_encoder='points' and a 'scene' layer")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
-    from .features import FEATURES  # late import: the registry imports this module
-
     unknown = [f for f in c.features if f not in FEATURES]
     if unknown or "position" not in c.features:
         bad(f"features must include 'position' and come from {sorted(FEATURES)}; got {list(c.features)}")
