@@ -15,7 +15,10 @@ DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  #
 
 def tiny(cfg) -> HumanSceneTransformer:
     torch.manual_seed(0)
-    return HumanSceneTransformer(cfg).eval()
+    m = HumanSceneTransformer(cfg).eval()
+    if m.head.mode_anchors is not None:  # as if fitted: a trajectory per mode
+        m.head.mode_anchors.normal_()
+    return m
 
 
 def inputs(wrapper: TensorForecaster, B: int, A: int, seed: int) -> tuple[torch.Tensor, ...]:
@@ -42,8 +45,9 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
 
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING, TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=DERIVED)],
-                         ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "derived"])
+                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True)],
+                         ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "derived",
+                              "mode anchors"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -60,9 +64,9 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=DERIVED)],
+                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True)],
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "derived"])
+                              "future-only modes", "derived", "mode anchors"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

@@ -16,6 +16,7 @@ TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
 TINY_VEL = TINY.replace(features=["position", "velocity"])
 DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 TINY_DERIVED = TINY.replace(features=DERIVED)
+ANCHORED = {"anchor": "velocity", "head_frame": "heading", "mode_anchors": True}  # each mode its own trajectory
 
 
 def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> SceneBatch:
@@ -35,7 +36,10 @@ def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> Sc
 
 def model(cfg=TINY, seed=0) -> HumanSceneTransformer:
     torch.manual_seed(seed)
-    return HumanSceneTransformer(cfg).eval()
+    m = HumanSceneTransformer(cfg).eval()
+    if m.head.mode_anchors is not None:  # as if fitted: a trajectory per mode
+        m.head.mode_anchors.normal_()
+    return m
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -79,8 +83,9 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
-                                 TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9)],
-                         ids=["full", "factorized", "alone", "future-only-modes", "derived"])
+                                 TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9),
+                                 TINY_KP.replace(**ANCHORED)],
+                         ids=["full", "factorized", "alone", "future-only-modes", "derived", "mode-anchors"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -202,8 +207,8 @@ def test_padding_agents_do_not_change_real_agents():
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
                                  TINY_KP.replace(future_only_modes=True),
-                                 TINY_KP.replace(features=[*DERIVED, "keypoints"])],
-                         ids=["hst", "scene_transformer", "future-only-modes", "derived"])
+                                 TINY_KP.replace(features=[*DERIVED, "keypoints"]), TINY_KP.replace(**ANCHORED)],
+                         ids=["hst", "scene_transformer", "future-only-modes", "derived", "mode-anchors"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -749,8 +754,9 @@ def test_one_key_attention_shortcut_equals_the_softmax():
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
                                  PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2),
-                                 TINY.replace(future_only_modes=True), TINY_DERIVED],
-                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "derived"])
+                                 TINY.replace(future_only_modes=True), TINY_DERIVED, TINY.replace(**ANCHORED)],
+                         ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "derived",
+                              "mode-anchors"])
 @pytest.mark.parametrize("A", [1, 5])
 def test_baked_copy_predicts_the_same(cfg, A):
     """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the

@@ -176,6 +176,24 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
         main([*base, "--init-from", str(src), "--resume", "--out", str(out)])
 
 
+def test_mode_anchors_are_fitted_on_the_training_set_before_the_first_step(files, tmp_path):
+    """A run with ``mode_anchors`` fits them from its own (augmented) training windows before training,
+    keeps them fixed, and its checkpoints carry them: the same fit from the same data gives them back."""
+    from hstorch.train.anchors import fit_mode_anchors
+    from hstorch.train.data import table_datasets
+
+    out = tmp_path / "anchored"
+    assert main([*train_args(files, out, 3), "--set", "anchor=velocity", "--set", "head_frame=heading",
+                 "--set", "mode_anchors=true"]) == 0
+    saved = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))["head.mode_anchors"]
+    assert saved.shape == (12, 2, 2) and saved.abs().sum() > 0
+    m = load_model(out)
+    torch.testing.assert_close(m.head.mode_anchors, saved, atol=0, rtol=0)  # best (step 3 of 3) = latest
+    train_set, _ = table_datasets(files["train"], files["val"], m.cfg, TrainConfig(max_agents=6))
+    fresh = HumanSceneTransformer(m.cfg)
+    torch.testing.assert_close(fit_mode_anchors(fresh, train_set, progress=False), saved, atol=0, rtol=0)
+
+
 def test_two_process_ddp(files, tmp_path):
     out = tmp_path / "ddp"
     p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",

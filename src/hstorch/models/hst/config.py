@@ -88,6 +88,13 @@ class HSTConfig:
     scene frame after the head. The modes then name deviations relative to the direction of travel
     ("veer left", "slow down") that every heading shares, where in the scene frame the network must learn
     to turn them with the agent."""
+    mode_anchors: bool = False
+    """False (the authors): the modes differ only by their learned identifiers. True: mode k's mean is
+    also offset by a fixed trajectory of its own (a buffer ``[F, M, 2]`` in the heading frame, in metres
+    from the anchor), fitted before training as the k-means centres of the training futures' deviations
+    from the anchor (``hstorch.train.anchors``), so the modes start spread over the ways people deviate
+    from walking straight on; the head learns the offsets from them. Needs head_frame='heading' and an
+    anchor ('last' or 'velocity'). Not the paper's model."""
     mode_spread: float = 1.0
     """The mode means' deviations from the anchor are multiplied by this after the head (covariances
     unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
@@ -161,6 +168,9 @@ def validate(c: HSTConfig) -> None:
             "and no scene encoder")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
+    if c.mode_anchors and (c.head_frame != "heading" or c.anchor == "origin"):
+        bad("mode_anchors are deviations from an anchor in the heading frame: they need head_frame='heading' "
+            "and anchor='last' or 'velocity'")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
     if c.mode_spread != 1 and c.anchor == "origin":

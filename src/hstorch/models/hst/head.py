@@ -1,6 +1,7 @@
 """Prediction head: one linear layer per (agent, step, mode) to a 2-D mean and a lower-triangular 2 x 2
-Cholesky factor whose diagonal is ``elu(x) + 1 + 1e-6``, bounded to [min_std, max_std]; and the rotation
-of such Gaussians out of an agent's heading frame (``head_frame='heading'``)."""
+Cholesky factor whose diagonal is ``elu(x) + 1 + 1e-6``, bounded to [min_std, max_std], with each mode's
+fixed trajectory added to its means (``mode_anchors``); and the rotation of such Gaussians out of an
+agent's heading frame (``head_frame='heading'``)."""
 
 from __future__ import annotations
 
@@ -16,12 +17,18 @@ class PredictionHead(nn.Module):
         super().__init__()
         self.proj = nn.Linear(cfg.hidden, 5)
         self.min_std, self.max_std = cfg.min_std, cfg.max_std
+        # each mode's own trajectory [F, M, 2] (hstorch.train.anchors fits it before training), or none
+        self.mode_anchors: torch.Tensor | None
+        self.register_buffer("mode_anchors", torch.zeros(cfg.num_future, cfg.num_modes, 2)
+                             if cfg.mode_anchors else None)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x ``[..., h]`` -> mean ``[..., 2]`` and Cholesky factor ``[..., 2, 2]``."""
+        """x ``[B, A, F, M, h]`` -> mean ``[B, A, F, M, 2]`` and Cholesky factor ``[B, A, F, M, 2, 2]``."""
         with torch.autocast(x.device.type, enabled=False):  # float32 even under bf16 autocast: metres need it
             out = self.proj(x.float())
         mean = out[..., :2]
+        if self.mode_anchors is not None:
+            mean = mean + self.mode_anchors  # [B, A, F, M, 2] + [F, M, 2]
         d1, off, d2 = out[..., 2], out[..., 3], out[..., 4]
         d1 = (F.elu(d1) + 1 + 1e-6).clamp(self.min_std, self.max_std)
         d2 = (F.elu(d2) + 1 + 1e-6).clamp(self.min_std, self.max_std)

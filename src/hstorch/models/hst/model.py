@@ -252,12 +252,12 @@ class HumanSceneTransformer(nn.Module):
 
     def to_bfloat16(self) -> HumanSceneTransformer:
         """For inference on CPUs with bf16 matrix units: every weight in bfloat16 except the prediction
-        head's, so positions, sinusoid frequencies and the predicted metres stay float32. In place; returns
-        the model. (Not for training: the optimiser would update bf16 weights.)"""
-        freqs = {n: b for n, b in self.named_buffers() if n.split(".")[-1] == "freqs"}
+        head's, so positions, sinusoid frequencies, the mode anchors and the predicted metres stay float32. In
+        place; returns the model. (Not for training: the optimiser would update bf16 weights.)"""
+        keep = {n: b for n, b in self.named_buffers() if n.split(".")[-1] in ("freqs", "mode_anchors")}
         self.bfloat16()
         self.head.float()
-        for name, buf in freqs.items():  # the float32 originals, not bf16 roundings
+        for name, buf in keep.items():  # the float32 originals, not bf16 roundings
             owner, _, attr = name.rpartition(".")
             setattr(self.get_submodule(owner), attr, buf)
         return self
