@@ -1,7 +1,8 @@
 """Mode anchors (``HSTConfig.mode_anchors``): one fixed trajectory per mode, fitted before training.
 
-Each training agent with a whole history and future (as the protocol scores) gives its deviation from the model's anchor (constant velocity,
-or its last position), turned into its heading frame: ``[F, 2]`` metres. The k-means centres of those
+Each training agent with a whole history and future (as the protocol scores) gives its deviation from
+the model's anchor (constant velocity, or its last position), turned into its heading frame: ``[F, 2]``
+metres. The k-means centres of those
 deviations (``scipy.cluster.vq.kmeans2``, k-means++ seeding) become the modes' anchors, so that at the
 first step the modes already spread over the ways people turn, speed up and slow down, and the loss's
 mode choice sends each agent to the mode nearest its path. The farthest 5% of the deviations (by their
