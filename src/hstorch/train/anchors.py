@@ -2,12 +2,11 @@
 
 Each training agent with a whole history and future (as the protocol scores) gives its deviation from
 the model's anchor (constant velocity, or its last position), turned into its heading frame: ``[F, 2]``
-metres. The k-means centres of those
-deviations (``scipy.cluster.vq.kmeans2``, k-means++ seeding) become the modes' anchors, so that at the
-first step the modes already spread over the ways people turn, speed up and slow down, and the loss's
-mode choice sends each agent to the mode nearest its path. The farthest 5% of the deviations (by their
-largest step) are left out of the fit: the recordings hold a few tracks that jump by 10 m and more,
-which k-means++ seeding would otherwise give modes of their own.
+metres. The k-means centres of those deviations (``scipy.cluster.vq.kmeans2``, k-means++ seeding) become
+the modes' anchors, so that at the first step the modes already spread over the ways people turn, speed
+up and slow down, and the loss's mode choice sends each agent to the mode nearest its path. The farthest
+5% of the deviations (by their largest step) are left out of the fit: the recordings hold a few tracks
+that jump by 10 m and more, which k-means++ seeding would otherwise give modes of their own.
 """
 
 from __future__ import annotations
