@@ -267,7 +267,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         if rng is not None:
             torch.set_rng_state(rng)
     else:
-        if model_cfg.mode_anchors:  # each mode's fixed trajectory, from the training futures (before init_from)
+        if model_cfg.mode_anchors and not cfg.init_from:  # each mode's fixed trajectory, from the training
+            # futures (init_from's weights hold their own: load_initial_weights needs every tensor)
             from .anchors import fit_mode_anchors
 
             fit_mode_anchors(model, train_set, seed=cfg.seed, progress=progress and dist_info.main)
