@@ -255,6 +255,20 @@ def test_any_history_length_and_history_only_batches():
     assert_same(m.forecast(short), m.forecast(masked))
 
 
+def test_forecast_is_eval_mode_and_keeps_the_models_mode():
+    m = model(TINY.replace(dropout=0.5))
+    b = make_batch()
+    m.train()
+    got = m.forecast(b)  # dropout off inside, training mode back afterwards
+    assert m.training and all(x.training for x in m.modules())
+    m.eval()
+    with torch.no_grad():
+        ref = m(b)
+    assert_same(got, m.forecast(b))
+    torch.testing.assert_close(got.means[:, :, :12], ref.means[:, :, :12])
+    assert not any(x.training for x in m.modules())
+
+
 def test_forecast_in_caller_frame_follows_translation():
     m = model()
     b = make_batch()

@@ -216,12 +216,14 @@ class HumanSceneTransformer(nn.Module):
     def forecast(self, batch: SceneBatch) -> Prediction:
         """The Forecaster interface: eval mode, no gradients, ``batch.num_future`` steps (all of the
         model's steps when the batch holds history only)."""
-        was_training = self.training
-        self.eval()
-        try:
+        if self.training:  # switched only when needed: train() walks every submodule (about 0.4 ms)
+            self.eval()
+            try:
+                pred = self(batch)
+            finally:
+                self.train()
+        else:
             pred = self(batch)
-        finally:
-            self.train(was_training)
         F = batch.num_future or self.cfg.num_future
         if F > self.cfg.num_future:
             raise ValueError(f"the batch asks for {F} future steps; this model predicts {self.cfg.num_future}")
