@@ -448,7 +448,8 @@ class Predictor:
                            keypoints=tensor(kp, (33, 3)) if kp is not None and self.wants_keypoints else None,
                            head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None,
                            scene_points=points)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._autocast):
+        # inference mode (the outputs go straight to numpy): about 10% faster than no_grad for a few people
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._autocast):
             pred: Prediction = self.model.forecast(batch)
         means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
         cov = pred.covariance[0].double().cpu().numpy()  # [A, F, M, 2, 2]
