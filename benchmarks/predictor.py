@@ -2,11 +2,14 @@
 the model's own forward pass on the same batch, interleaved in the same run, for a pretrained model and
 1 to 100 people walking at random.
 
-    python benchmarks/predictor.py [--pretrained eth_ucy-zara1] [--counts 1 10 20 50 100] [--repeats 50]
-                                   [--threads 2]
+    python benchmarks/predictor.py [--pretrained eth_ucy-zara1 | --aoti hst.pt2] [--counts 1 10 20 50 100]
+                                   [--repeats 50] [--threads 2]
 
-Columns: the model's forward (ms), `update` and `predict` (ms), the Predictor's own work (update + predict
-- forward, ms) and the whole frame as a multiple of the forward ("x forward"). Medians over the repeats.
+``--aoti``: a package from ``hst export --format aoti`` (``Predictor.from_aoti``) instead of the eager model.
+
+Columns: the model's forward (``model.forecast`` on the batch ``predict()`` built, ms), `update` and
+`predict` (ms), the Predictor's own work (update + predict - forward, ms) and the whole frame as a multiple
+of the forward ("x forward"). Medians over the repeats.
 """
 
 from __future__ import annotations
@@ -45,14 +48,18 @@ def batch_of(pred: Predictor) -> SceneBatch:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pretrained", default="eth_ucy-zara1")
+    p.add_argument("--aoti", help="an AOTInductor package (.pt2) to run instead of the eager pretrained model")
     p.add_argument("--counts", type=int, nargs="+", default=[1, 10, 20, 50, 100])
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    pred = Predictor.from_pretrained(args.pretrained, max_agents=max(args.counts))
+    if args.aoti:
+        pred = Predictor.from_aoti(args.aoti, max_agents=max(args.counts))
+    else:
+        pred = Predictor.from_pretrained(args.pretrained, max_agents=max(args.counts))
     model = pred.model
-    print(f"{args.pretrained}, torch {torch.__version__}, {torch.get_num_threads()} threads; "
+    print(f"{args.aoti or args.pretrained}, torch {torch.__version__}, {torch.get_num_threads()} threads; "
           f"medians of {args.repeats} frames")
     print(f"{'humans':>6} {'forward ms':>11} {'update ms':>10} {'predict ms':>11} {'own ms':>8} {'x forward':>10}")
     for n in args.counts:
@@ -71,7 +78,7 @@ def main() -> None:
             pred.predict()
             c = time.perf_counter()
             with torch.inference_mode():
-                model(batch)
+                model.forecast(batch)
             d = time.perf_counter()
             upd.append(b - a)
             prd.append(c - b)
