@@ -267,6 +267,11 @@ def test_forecast_is_eval_mode_and_keeps_the_models_mode():
     assert_same(got, m.forecast(b))
     torch.testing.assert_close(got.means[:, :, :12], ref.means[:, :, :12])
     assert not any(x.training for x in m.modules())
+    m.train()
+    m.head.eval()  # a mixed state: eval inside, and each block's own mode back afterwards
+    modes = [x.training for x in m.modules()]
+    assert_same(got, m.forecast(b))
+    assert [x.training for x in m.modules()] == modes and not m.head.training
 
 
 def test_forecast_in_caller_frame_follows_translation():

@@ -215,13 +215,17 @@ class HumanSceneTransformer(nn.Module):
     @torch.no_grad()
     def forecast(self, batch: SceneBatch) -> Prediction:
         """The Forecaster interface: eval mode, no gradients, ``batch.num_future`` steps (all of the
-        model's steps when the batch holds history only)."""
-        if self.training:  # switched only when needed: train() walks every submodule (about 0.4 ms)
+        model's steps when the batch holds history only). A model in training mode is switched to eval
+        mode for the call and back; a model in eval mode runs as it is (so a block the caller put back in
+        training mode, e.g. dropout for Monte Carlo samples, stays so)."""
+        if self.training:  # switched only then: walking the modules costs about 0.4 ms per call
+            modes = [m.training for m in self.modules()]
             self.eval()
             try:
                 pred = self(batch)
             finally:
-                self.train()
+                for m, mode in zip(self.modules(), modes, strict=True):
+                    m.training = mode  # each module's own mode back
         else:
             pred = self(batch)
         F = batch.num_future or self.cfg.num_future
