@@ -78,6 +78,84 @@ def test_irregular_timestamps_resample_a_linear_walk_exactly(gaps, vx, vy):
     assert np.isnan(pos[0][~seen]).all()
 
 
+def reference_history(obs: dict, now: float, dt: float, H: int, max_gap: float) -> dict:
+    """Per track, one grid time at a time: what ``Predictor.history`` promises (module docstring)."""
+    eps = 1e-6 * dt
+    grid = now - dt * np.arange(H - 1, -1, -1)
+    out = {}
+    for tid, rows in obs.items():
+        ts = [r[0] for r in rows]
+        pos = np.full((H, 2), np.nan)
+        kp = np.full((H, 33, 3), np.nan, dtype=np.float32)
+        for h, g in enumerate(grid):
+            on = [r for r in rows if abs(r[0] - g) <= eps]
+            before = [r for r in rows if r[0] <= g + eps]
+            after = [r for r in rows if r[0] > g + eps]
+            if on:
+                pos[h] = on[-1][1]
+            elif before and after and after[0][0] - before[-1][0] <= max_gap + eps:
+                (t0, p0, _), (t1, p1, _) = before[-1], after[0]
+                pos[h] = p0 + (g - t0) / (t1 - t0) * (p1 - p0)
+            best = None  # the nearest observation with keypoints, the earliest on a tie
+            for t, _, k in rows:
+                if k is not None and abs(t - g) <= dt / 2 + eps and (best is None or abs(t - g) < abs(best[0] - g)):
+                    best = (t, k)
+            if best is not None:
+                kp[h] = best[1]
+        if np.isfinite(pos).any() and ts:
+            out[tid] = (pos, kp)
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.03, 0.6), st.sets(st.integers(0, 4), max_size=5), st.booleans()),
+                min_size=8, max_size=60))
+def test_history_matches_a_per_track_reference(frames):
+    """Irregular rates, gaps shorter and longer than max_gap, tracks that come, go and come back, keypoints
+    on some detections: the vectorised resampling equals the plain per-track one."""
+    dt, H = 0.4, 8
+    p = Predictor(create_model("constant-velocity"), dt=dt, num_hist=H, num_future=12, buffer=32)
+    obs: dict = {}
+    t = 0.0
+    for step, (gap, ids, with_kp) in enumerate(frames):
+        t += gap
+        # forget as the predictor does: a track whose newest observation can no longer reach the grid
+        horizon = t - (H - 1) * dt - p.max_gap
+        obs = {i: rows for i, rows in obs.items() if rows[-1][0] >= horizon}
+        frame = {}
+        for i in sorted(ids):
+            xy = np.array([i + 0.7 * t, -0.2 * i * t + math.sin(step)])
+            k = np.full((33, 3), step + 0.1 * i, dtype=np.float32) if with_kp and i % 2 == 0 else None
+            frame[i] = Detection(i, xy, keypoints=k)
+            obs.setdefault(i, []).append((t, xy, k))
+        p.update(t, list(frame.values()))
+        obs = {i: rows[-32:] for i, rows in obs.items()}  # the ring buffer keeps the newest 32
+    ids, pos, kp, _ = p.history()
+    ref = reference_history(obs, t, dt, H, p.max_gap)
+    assert sorted(ids) == sorted(ref)
+    for j, i in enumerate(ids):
+        np.testing.assert_allclose(pos[j], ref[i][0], atol=1e-9)
+        if kp is not None:
+            np.testing.assert_array_equal(kp[j], ref[i][1])
+        else:
+            assert np.isnan(ref[i][1]).all()
+
+
+def test_keypoints_just_before_the_history_span_are_still_the_nearest():
+    """The resampling reads only the newest columns of its buffers; an observation with keypoints a little
+    more than the last one before the span's start, but within dt / 2 of it, is still found."""
+    p = Predictor(tiny(TINY_KP), dt=0.4)
+    kp = np.full((33, 3), 7.0, dtype=np.float32)
+    now = 10.0
+    start = now - 0.4 * 7  # the first grid time
+    p.update(start - 0.18, [Detection("a", (0.0, 0.0), keypoints=kp)])
+    p.update(start - 0.08, [Detection("a", (0.1, 0.0))])
+    for k in range(8):
+        p.update(start + 0.4 * k, [Detection("a", (0.2 + 0.4 * k, 0.0))])
+    _, _, kps, _ = p.history()
+    assert (kps[0, 0] == 7.0).all() and np.isnan(kps[0, 1:]).all()
+
+
 def test_tracks_appear_vanish_and_reappear():
     p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
     for k in range(8):

@@ -376,31 +376,43 @@ class Predictor:
         H = self.num_hist
         used = np.flatnonzero(self._used)
         grid = self.timestamp - self.dt * np.arange(H - 1, -1, -1)  # [H]
+        eps = 1e-6 * self.dt  # timestamps within eps of a grid time are on it (floating-point sums of dt)
+        # only the newest columns can reach the grid (rows are ascending, newest last; -inf = empty): from
+        # the last observation more than dt / 2 before its start (an interpolation's left end, or a
+        # keypoint's nearest observation, is never earlier) for every track
         times = self._times[used]  # [S, L]
         L = times.shape[1]
-        eps = 1e-6 * self.dt  # timestamps within eps of a grid time are on it (floating-point sums of dt)
+        first = int((times < grid[0] - 0.5 * self.dt - eps).sum(1).min(initial=L))
+        c0 = max(first - 1, 0)
+        times = np.ascontiguousarray(times[:, c0:])  # [S, W]
+        S, W = times.shape
         hi = (times[:, :, None] <= grid + eps).sum(1)  # [S, H]: first observation after each grid time
         lo = hi - 1
-        rows = np.arange(len(used))[:, None]
-        t_lo = np.where(lo >= 0, times[rows, lo.clip(0)], -np.inf)
-        t_hi = np.where(hi < L, times[rows, hi.clip(max=L - 1)], np.inf)
+        row = (np.arange(S) * W)[:, None]  # flat indices into [S, W] (fancy indexing of tiny arrays costs less)
+        i_lo, i_hi = row + lo.clip(0), row + hi.clip(max=W - 1)
+        t_lo = np.where(lo >= 0, times.ravel()[i_lo], -np.inf)
+        t_hi = np.where(hi < W, times.ravel()[i_hi], np.inf)
         exact = np.abs(grid - t_lo) <= eps  # an observation on the grid time
-        bridge = np.isfinite(t_lo) & np.isfinite(t_hi) & (t_hi - t_lo <= self.max_gap + eps)
-        xy_lo = self._xy[used[:, None], lo.clip(0)]  # [S, H, 2]
-        xy_hi = self._xy[used[:, None], hi.clip(max=L - 1)]
-        w = np.where(bridge & ~exact, (grid - t_lo) / np.where(bridge, t_hi - t_lo, 1.0), 0.0)[..., None]
-        pos = np.where((exact | bridge)[..., None], xy_lo + w * (xy_hi - xy_lo), np.nan)  # [S, H, 2]
+        bridge = (t_hi - t_lo <= self.max_gap + eps) & np.isfinite(t_lo)  # both finite: inf - x > max_gap
+        on_grid = exact | bridge  # [S, H] a position there
+        xy = self._xy[used, c0:].reshape(-1, 2)  # [S * W, 2]
+        xy_lo, xy_hi = xy[i_lo], xy[i_hi]  # [S, H, 2]
+        w = np.divide(grid - t_lo, t_hi - t_lo, out=np.zeros_like(t_lo), where=bridge & ~exact)[..., None]
+        pos = np.where(on_grid[..., None], xy_lo + w * (xy_hi - xy_lo), np.nan)  # [S, H, 2]
 
         # keypoints and head yaw: the nearest observation that has them, within dt / 2
-        dist = np.abs(times[:, None, :] - grid[None, :, None])  # [S, H, L]
         kp = yaw = None
-        if self._kp is not None:
-            kp = self._nearest(self._kp[used], np.isfinite(self._kp[used]).any((-1, -2)), dist)
-        if self._yaw is not None:
-            yaw = self._nearest(self._yaw[used], np.isfinite(self._yaw[used]), dist)[..., None]
+        if self._kp is not None or self._yaw is not None:
+            dist = np.abs(times[:, None, :] - grid[None, :, None])  # [S, H, W]
+            if self._kp is not None:
+                k = self._kp[used, c0:]
+                kp = self._nearest(k, np.isfinite(k).any((-1, -2)), dist)
+            if self._yaw is not None:
+                y = self._yaw[used, c0:]
+                yaw = self._nearest(y, np.isfinite(y), dist)[..., None]
 
         # tracks with something on the grid; the closest to the robot when there are too many
-        keep = np.flatnonzero(np.isfinite(pos).all(-1).any(-1))
+        keep = np.flatnonzero(on_grid.any(1))
         if len(keep) > self.max_agents:
             last = self._xy[used[keep], -1]  # newest observation
             order = np.argsort(np.linalg.norm(last - self.robot_position, axis=-1), kind="stable")
@@ -430,7 +442,9 @@ class Predictor:
             return Forecast(self.timestamp, times, [], np.zeros((0, F, M, 2)), np.zeros((0, F, M, 2, 2)),
                             np.full(M, 1.0 / M), np.zeros((0, F, 2)), np.zeros(0))
         # work relative to a reference point in float64, so that large world coordinates keep their precision
-        ref = np.nanmean(pos[:, -1], 0) if np.isfinite(pos[:, -1]).any() else np.nanmean(pos.reshape(-1, 2), 0)
+        seen = np.isfinite(pos[:, -1, 0])  # [A] positions are finite in both coordinates or neither
+        n_seen = int(seen.sum())
+        ref = pos[seen, -1].sum(0) / n_seen if n_seen else np.nanmean(pos.reshape(-1, 2), 0)
         A, H = len(ids), self.num_hist
 
         def tensor(a: np.ndarray, tail: tuple[int, ...]) -> torch.Tensor:
@@ -449,12 +463,22 @@ class Predictor:
                            head_yaw=tensor(yaw, (1,)) if yaw is not None and self.wants_head_yaw else None,
                            scene_points=points)
         # inference mode (the outputs go straight to numpy): about 10% faster than no_grad for a few people
-        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._autocast):
-            pred: Prediction = self.model.forecast(batch)
-        means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
-        cov = pred.covariance[0].double().cpu().numpy()  # [A, F, M, 2, 2]
-        weights = pred.probs[0].double().cpu().numpy()
-        weights = weights / weights.sum()  # [M]
+        with torch.inference_mode():
+            if self._autocast:
+                with torch.autocast(self.device.type, dtype=torch.bfloat16):
+                    pred: Prediction = self.model.forecast(batch)
+            else:
+                pred = self.model.forecast(batch)
+        means = pred.means[0].cpu().numpy().astype(np.float64) + ref  # [A, F, M, 2]
+        tril = pred.scale_tril[0].cpu().numpy().astype(np.float64)  # [A, F, M, 2, 2]
+        a, c, d = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]  # L = [[a, 0], [c, d]]: L L^T in closed form
+        cov = np.empty_like(tril)  # [A, F, M, 2, 2]
+        cov[..., 0, 0] = a * a
+        cov[..., 0, 1] = cov[..., 1, 0] = a * c
+        cov[..., 1, 1] = c * c + d * d
+        logits = pred.logits[0].cpu().numpy().astype(np.float64)
+        weights = np.exp(logits - logits.max())
+        weights /= weights.sum()  # [M]
         best = int(weights.argmax())
         last_seen = self._times[self._last_slots, -1]
         return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen)
