@@ -37,9 +37,10 @@ def torch_dropout(model: torch.nn.Module) -> None:
 
 
 def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
-              first_dropout: bool = False, fold: bool = True) -> Callable[[], None]:
+              first_dropout: bool = False, fold: bool = True, flash_modes: bool = False) -> Callable[[], None]:
     """One training step (forward, loss, backward, Adam) of a fresh model on the benchmark batch.
-    ``fold=False``: learned queries attend through the full projections (the first version)."""
+    ``fold=False``: learned queries attend through the full projections (the first version).
+    ``flash_modes``: the attention across modes on the flash kernel (before the twenty-first session)."""
     torch.manual_seed(0)
     model = HumanSceneTransformer(cfg).train()
     if full_tail:  # the first version: every layer on every token
@@ -52,14 +53,16 @@ def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
 
     def step() -> None:
         MultiHeadAttention.fold_learned_queries = fold
+        MultiHeadAttention.few_key_forms = not flash_modes
         try:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 pred = model(b)
+            loss = hst_loss(pred, gt, mask).total
+            opt.zero_grad()
+            loss.backward()
         finally:
             MultiHeadAttention.fold_learned_queries = True
-        loss = hst_loss(pred, gt, mask).total
-        opt.zero_grad()
-        loss.backward()
+            MultiHeadAttention.few_key_forms = True
         opt.step()
 
     step()  # warm-up
@@ -73,19 +76,22 @@ def main() -> None:
     args = p.parse_args()
     base = PRESETS["eth_ucy"]
     fast = base.replace(attention_dropout=0.0)
-    variants = {  # name: (config, bf16, every layer on all tokens, torch.nn.Dropout, learned queries folded)
-        "first version (preset, every layer on all tokens)": (base, False, True, True, False),
-        "+ future-only tail after the last FSA": (base, False, False, True, False),
-        "+ byte-sampled dropout": (base, False, False, False, False),
-        "+ attention_dropout=0 (the recipe's setting)": (fast, False, False, False, False),
-        "+ learned queries in the key space": (fast, False, False, False, True),
-        "  same, with torch.nn.Dropout (ablation)": (fast, False, False, True, True),
-        "  same, bf16 autocast (not kept: slower)": (fast, True, False, False, True),
-        "  same, future_only_modes=True (not the paper's)": (fast.replace(future_only_modes=True), False, False,
-                                                              False, True),
+    F = {"flash_modes": True}  # the steps before the mode attention left the flash kernel
+    variants = {  # name: make_step's arguments
+        "first version (preset, every layer on all tokens)": dict(cfg=base, full_tail=True, first_dropout=True,
+                                                                   fold=False, **F),
+        "+ future-only tail after the last FSA": dict(cfg=base, first_dropout=True, fold=False, **F),
+        "+ byte-sampled dropout": dict(cfg=base, fold=False, **F),
+        "+ attention_dropout=0 (the recipe's setting)": dict(cfg=fast, fold=False, **F),
+        "+ learned queries in the key space": dict(cfg=fast, **F),
+        "+ mode attention as batched matmuls": dict(cfg=fast),
+        "  same, with torch.nn.Dropout (ablation)": dict(cfg=fast, first_dropout=True),
+        "  same, bf16 autocast (not kept: slower)": dict(cfg=fast, bf16=True),
+        "  same, future_only_modes=True (not the paper's)": dict(cfg=fast.replace(future_only_modes=True)),
+        "  future_only_modes, modes on the flash kernel": dict(cfg=fast.replace(future_only_modes=True), **F),
     }
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 16, 14 agents, 20 steps")
-    steps = {name: make_step(*v) for name, v in variants.items()}
+    steps = {name: make_step(**v) for name, v in variants.items()}
     times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(args.rounds):  # interleaved, so that a noisy neighbour hits every variant alike
         for name, step in steps.items():

@@ -601,8 +601,15 @@ def test_rotated_gaussians_are_the_cholesky_of_the_rotated_covariance(theta, d1,
     m2, L2 = rotate_gaussians(mean, L, torch.stack([t.cos(), t.sin()]).view(1, 1, 2))
     R = _rotation(t)
     torch.testing.assert_close(m2[0, 0, 0, 0], R @ mean[0, 0, 0, 0])
-    want = torch.linalg.cholesky(R @ L[0, 0, 0, 0] @ L[0, 0, 0, 0].T @ R.T)
-    torch.testing.assert_close(L2[0, 0, 0, 0], want, rtol=1e-7, atol=1e-9 * (d1 + d2 + abs(off)))
+    # a Cholesky factor is the unique lower-triangular root with a positive diagonal. It is checked as
+    # such, not against torch.linalg.cholesky of the rotated covariance: for a nearly singular one
+    # (d1, d2 ~ 1e-2, off ~ 1e2) that loses l22 to cancellation, which the closed form does not
+    got = L2[0, 0, 0, 0]
+    cov = R @ L[0, 0, 0, 0] @ L[0, 0, 0, 0].T @ R.T
+    scale = (d1 + d2 + abs(off)) ** 2
+    torch.testing.assert_close(got @ got.T, cov, rtol=1e-9, atol=1e-12 * scale)
+    assert got[0, 1] == 0 and got[0, 0] > 0 and got[1, 1] > 0
+    torch.testing.assert_close(got[0, 0] * got[1, 1], torch.tensor(d1 * d2, dtype=torch.float64), rtol=1e-12, atol=0)
 
 
 def test_byte_dropout_rate_scale_and_seeding():
@@ -710,8 +717,10 @@ def test_model_is_the_same_with_learned_queries_unfolded():
 @pytest.mark.parametrize(("L", "S", "d"), [(6, 6, 32), (20, 20, 16), (3, 5, 8)])
 def test_few_key_attention_forms_equal_the_flash_kernel(L, S, d):
     """The forms of the mode attention under torch.export (a broadcast multiply-and-sum for up to 8 keys,
-    batched matmuls for more) give the flash kernel's output; eager, with and without autograd, it is the
-    flash kernel."""
+    batched matmuls for more) give the flash kernel's output, and so does the eager form (batched matmuls,
+    gradients included); with dropout on the weights it is the flash kernel."""
+    from unittest import mock
+
     import torch.nn.functional as F
 
     from hstorch.models.hst.layers import few_key_attention
@@ -719,7 +728,11 @@ def test_few_key_attention_forms_equal_the_flash_kernel(L, S, d):
     torch.manual_seed(0)
     q, k, v = (torch.randn(7, 4, n, d, requires_grad=True) for n in (L, S, S))
     ref = F.scaled_dot_product_attention(q, k, v)
-    got = few_key_attention(q, k, v)
+    with mock.patch("torch.nn.functional.scaled_dot_product_attention", side_effect=AssertionError("flash")):
+        got = few_key_attention(q, k, v)
+    with mock.patch("torch.nn.functional.scaled_dot_product_attention", return_value=ref) as flash:
+        few_key_attention(q, k, v, dropout_p=0.1)
+    assert flash.call_count == 1
     torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
     g = torch.randn_like(ref)
     for a, b in zip(torch.autograd.grad(ref, (q, k, v), g), torch.autograd.grad(got, (q, k, v), g), strict=True):

@@ -59,17 +59,16 @@ class Dropout(nn.Module):
 def few_key_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: float = 0.0) -> torch.Tensor:
     """Softmax attention of ``q [N, heads, L, d]`` over a few keys ``k, v [N, heads, S, d]`` (no mask), for the
     mode attention, whose keys are the handful of modes. The CPU flash kernel sets up every (sequence, head)
-    pair for a few dozen multiply-adds, so under a compiler (``torch.compile``, ``torch.export``: the
-    AOTInductor package) this computes it in other forms (docs/performance.md, "Mode attention off the flash
-    kernel"): with at most 8 keys a broadcast multiply-and-sum, which Inductor fuses into a few elementwise
-    kernels, with more a softmax between two batched matmuls. Eager and in training the flash kernel stays
-    (on the strided heads the projections give, the other forms were no faster there), and the ONNX export
-    turns the forms off (``MultiHeadAttention.few_key_forms``)."""
-    compiling = torch.compiler.is_compiling() or torch.compiler.is_exporting()
-    if not compiling or dropout_p:
+    pair for a few dozen multiply-adds, so this computes it in other forms (docs/performance.md, "Mode
+    attention off the flash kernel"): a softmax between two batched matmuls, eager, in training and under a
+    compiler, and under a compiler (``torch.compile``, ``torch.export``: the AOTInductor package) with at
+    most 8 keys a broadcast multiply-and-sum, which Inductor fuses into a few elementwise kernels. Dropout
+    on the attention weights keeps the flash kernel, and the ONNX export turns the forms off
+    (``MultiHeadAttention.few_key_forms``)."""
+    if dropout_p:
         return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
     scale = q.shape[-1] ** -0.5
-    if k.shape[-2] <= 8:
+    if k.shape[-2] <= 8 and (torch.compiler.is_compiling() or torch.compiler.is_exporting()):
         s = (q.unsqueeze(-2) * (k * scale).unsqueeze(-3)).sum(-1)  # [N, heads, L, S]
         return (torch.softmax(s, -1).unsqueeze(-1) * v.unsqueeze(-3)).sum(-2)  # [N, heads, L, d]
     return torch.softmax((q * scale) @ k.transpose(-1, -2), -1) @ v
