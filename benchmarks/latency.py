@@ -3,8 +3,8 @@
 torch.compile and AOTInductor (the ``hst export --format aoti`` package).
 
     python benchmarks/latency.py [--counts 1 10 20 50 100] \
-        [--backends eager baked bf16 bf16w torchscript torchscript-unbaked onnx compiled aoti aoti-unbaked aoti-bf16
-                    aoti-flash] [--configs ...]
+        [--backends eager eager-flash baked bf16 bf16w torchscript torchscript-unbaked onnx compiled aoti
+                    aoti-unbaked aoti-bf16 aoti-flash] [--configs ...]
 
 ``--configs`` also takes "jrdb, 6 modes, future-only modes" and "eth_ucy, 20 modes, future-only modes":
 the same presets with ``future_only_modes=True`` (the layers after multimodality induction on the future
@@ -19,7 +19,8 @@ one thread (the others use all of them). "baked" is eager on ``model.baked()`` (
 transposed, attention projections stacked and folded once). "torchscript" and "aoti" are what
 ``export_torchscript`` and ``export_aoti`` build (from the baked model); "torchscript-unbaked" and
 "aoti-unbaked" are built from the model as it is (how the exports were built before); "aoti-flash" is the
-package with the attention across modes on the flash kernel (before ``few_key_attention``).
+package with the attention across modes on the flash kernel (before ``few_key_attention``), and
+"eager-flash" eager with it there (as eager ran until the twenty-first session).
 Prints ms (median of --repeats calls after warm-up, the backends called in turn; with ``--block N``, N calls
 of each backend in a row per turn, the first of them left out: back-to-back calls) and Hz per backend, the
 ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed on a machine
@@ -206,6 +207,8 @@ def backends(model: HumanSceneTransformer, wanted: list[str], tmp: Path, name: s
         out["unfused"] = switched_off(MultiHeadAttention, "fuse_for_inference")
     if "strided" in wanted:
         out["strided"] = switched_off(TransformerLayer, "dense_rows")
+    if "eager-flash" in wanted:
+        out["eager-flash"] = switched_off(MultiHeadAttention, "few_key_forms")
     if "1thread" in wanted:
         def one_thread(x: tuple[torch.Tensor, ...]) -> object:
             n = torch.get_num_threads()
@@ -263,9 +266,9 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
     p.add_argument("--backends", nargs="+", default=["eager", "bf16", "torchscript", "onnx", "compiled"],
-                   choices=["eager", "baked", "unfused", "strided", "1thread", "bf16", "bf16w", "torchscript",
-                            "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked", "aoti-bf16",
-                            "aoti-flash"])
+                   choices=["eager", "eager-flash", "baked", "unfused", "strided", "1thread", "bf16", "bf16w",
+                            "torchscript", "torchscript-unbaked", "onnx", "compiled", "aoti", "aoti-unbaked",
+                            "aoti-bf16", "aoti-flash"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(ALL_CONFIGS))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--block", type=int, default=1,
