@@ -469,14 +469,14 @@ class Predictor:
                     pred: Prediction = self.model.forecast(batch)
             else:
                 pred = self.model.forecast(batch)
-        means = pred.means[0].cpu().numpy().astype(np.float64) + ref  # [A, F, M, 2]
-        tril = pred.scale_tril[0].cpu().numpy().astype(np.float64)  # [A, F, M, 2, 2]
+        means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
+        tril = pred.scale_tril[0].double().cpu().numpy()  # [A, F, M, 2, 2]
         a, c, d = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]  # L = [[a, 0], [c, d]]: L L^T in closed form
         cov = np.empty_like(tril)  # [A, F, M, 2, 2]
         cov[..., 0, 0] = a * a
         cov[..., 0, 1] = cov[..., 1, 0] = a * c
         cov[..., 1, 1] = c * c + d * d
-        logits = pred.logits[0].cpu().numpy().astype(np.float64)
+        logits = pred.logits[0].double().cpu().numpy()
         weights = np.exp(logits - logits.max())
         weights /= weights.sum()  # [M]
         best = int(weights.argmax())
