@@ -76,19 +76,19 @@ def main() -> None:
     args = p.parse_args()
     base = PRESETS["eth_ucy"]
     fast = base.replace(attention_dropout=0.0)
-    F = {"flash_modes": True}  # the steps before the mode attention left the flash kernel
+    old_modes = {"flash_modes": True}  # the steps before the mode attention left the flash kernel
     variants = {  # name: make_step's arguments
         "first version (preset, every layer on all tokens)": dict(cfg=base, full_tail=True, first_dropout=True,
-                                                                   fold=False, **F),
-        "+ future-only tail after the last FSA": dict(cfg=base, first_dropout=True, fold=False, **F),
-        "+ byte-sampled dropout": dict(cfg=base, fold=False, **F),
-        "+ attention_dropout=0 (the recipe's setting)": dict(cfg=fast, fold=False, **F),
-        "+ learned queries in the key space": dict(cfg=fast, **F),
+                                                                   fold=False, **old_modes),
+        "+ future-only tail after the last FSA": dict(cfg=base, first_dropout=True, fold=False, **old_modes),
+        "+ byte-sampled dropout": dict(cfg=base, fold=False, **old_modes),
+        "+ attention_dropout=0 (the recipe's setting)": dict(cfg=fast, fold=False, **old_modes),
+        "+ learned queries in the key space": dict(cfg=fast, **old_modes),
         "+ mode attention as batched matmuls": dict(cfg=fast),
         "  same, with torch.nn.Dropout (ablation)": dict(cfg=fast, first_dropout=True),
         "  same, bf16 autocast (not kept: slower)": dict(cfg=fast, bf16=True),
         "  same, future_only_modes=True (not the paper's)": dict(cfg=fast.replace(future_only_modes=True)),
-        "  future_only_modes, modes on the flash kernel": dict(cfg=fast.replace(future_only_modes=True), **F),
+        "  future_only_modes, modes on the flash kernel": dict(cfg=fast.replace(future_only_modes=True), **old_modes),
     }
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 16, 14 agents, 20 steps")
     steps = {name: make_step(**v) for name, v in variants.items()}

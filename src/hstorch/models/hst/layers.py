@@ -59,12 +59,11 @@ class Dropout(nn.Module):
 def few_key_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: float = 0.0) -> torch.Tensor:
     """Softmax attention of ``q [N, heads, L, d]`` over a few keys ``k, v [N, heads, S, d]`` (no mask), for the
     mode attention, whose keys are the handful of modes. The CPU flash kernel sets up every (sequence, head)
-    pair for a few dozen multiply-adds, so this computes it in other forms (docs/performance.md, "Mode
-    attention off the flash kernel"): a softmax between two batched matmuls, eager, in training and under a
-    compiler, and under a compiler (``torch.compile``, ``torch.export``: the AOTInductor package) with at
-    most 8 keys a broadcast multiply-and-sum, which Inductor fuses into a few elementwise kernels. Dropout
-    on the attention weights keeps the flash kernel, and the ONNX export turns the forms off
-    (``MultiHeadAttention.few_key_forms``)."""
+    pair for a few dozen multiply-adds, so this computes it as a softmax between two batched matmuls
+    (docs/performance.md, "Mode attention off the flash kernel"); under a compiler (``torch.compile``,
+    ``torch.export``: the AOTInductor package) with at most 8 keys as a broadcast multiply-and-sum instead,
+    which Inductor fuses into a few elementwise kernels. Dropout on the attention weights keeps the flash
+    kernel, and the ONNX export turns the forms off (``MultiHeadAttention.few_key_forms``)."""
     if dropout_p:
         return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
     scale = q.shape[-1] ** -0.5
