@@ -64,9 +64,10 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True)],
+                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True),
+                                 TINY.replace(norm_first=True)],
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "derived", "mode anchors"])
+                              "future-only modes", "derived", "mode anchors", "pre-ln"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

@@ -84,8 +84,9 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
                                  TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9),
-                                 TINY_KP.replace(**ANCHORED)],
-                         ids=["full", "factorized", "alone", "future-only-modes", "derived", "mode-anchors"])
+                                 TINY_KP.replace(**ANCHORED), TINY_KP.replace(norm_first=True)],
+                         ids=["full", "factorized", "alone", "future-only-modes", "derived", "mode-anchors",
+                              "pre-ln"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -207,8 +208,9 @@ def test_padding_agents_do_not_change_real_agents():
 
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
                                  TINY_KP.replace(future_only_modes=True),
-                                 TINY_KP.replace(features=[*DERIVED, "keypoints"]), TINY_KP.replace(**ANCHORED)],
-                         ids=["hst", "scene_transformer", "future-only-modes", "derived", "mode-anchors"])
+                                 TINY_KP.replace(features=[*DERIVED, "keypoints"]), TINY_KP.replace(**ANCHORED),
+                                 TINY_KP.replace(norm_first=True)],
+                         ids=["hst", "scene_transformer", "future-only-modes", "derived", "mode-anchors", "pre-ln"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -786,9 +788,10 @@ def test_one_key_attention_shortcut_equals_the_softmax():
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
                                  PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2),
-                                 TINY.replace(future_only_modes=True), TINY_DERIVED, TINY.replace(**ANCHORED)],
+                                 TINY.replace(future_only_modes=True), TINY_DERIVED, TINY.replace(**ANCHORED),
+                                 TINY.replace(norm_first=True)],
                          ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "derived",
-                              "mode-anchors"])
+                              "mode-anchors", "pre-ln"])
 @pytest.mark.parametrize("A", [1, 5])
 def test_baked_copy_predicts_the_same(cfg, A):
     """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the
@@ -865,3 +868,31 @@ def test_mode_spread_scales_the_deviations_from_the_anchor(head_frame):
     assert not torch.allclose(p2.means, p1.means, atol=1e-3)
     torch.testing.assert_close(p2.scale_tril, p1.scale_tril)
     torch.testing.assert_close(p2.logits, p1.logits)
+
+
+@pytest.mark.parametrize("kv_is_q", [True, False])
+def test_pre_ln_layer_keeps_the_residual_path_unnormalised(kv_is_q):
+    """``norm_first``: with its attention and feed-forward outputs zeroed a pre-LN layer is the identity
+    (the residual path has no LayerNorm), a post-LN one normalises."""
+    from hstorch.models.hst.layers import TransformerLayer
+
+    torch.manual_seed(0)
+    q = torch.randn(3, 5, 16) * 4 + 2
+    kv = q if kv_is_q else torch.randn(3, 7, 16) * 3
+    pre, post = (TransformerLayer(16, 32, 2, 8, 0.0, norm_first=f).eval() for f in (True, False))
+    for layer in (pre, post):
+        for lin in (layer.attn.out, layer.ff[2]):
+            torch.nn.init.zeros_(lin.weight)
+            torch.nn.init.zeros_(lin.bias)
+    with torch.no_grad():
+        torch.testing.assert_close(pre(q, kv), q)
+        torch.testing.assert_close(post(q, kv), torch.nn.functional.layer_norm(q, (16,)), atol=1e-5, rtol=1e-5)
+
+
+def test_pre_ln_model_has_a_final_norm_and_predicts():
+    m = model(TINY.replace(norm_first=True))
+    assert m.final_norm is not None and model(TINY).final_norm is None
+    assert all(layer.norm_first for layer in m.modules() if type(layer).__name__ == "TransformerLayer")
+    with torch.no_grad():
+        p = m(make_batch())
+    assert torch.isfinite(p.means).all()

@@ -78,6 +78,8 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
     assert read_model_config(ckpt / "latest" / "model.safetensors").num_modes == 2  # config inside the weights
     rows = (out / "metrics.csv").read_text().splitlines()
     assert rows[0] == "step,name,value" and any(",val/min_ade," in r for r in rows)
+    norms = [float(r.split(",")[2]) for r in rows if ",train/grad_norm," in r]  # before clipping
+    assert norms and all(math.isfinite(n) and n > 0 for n in norms)
     assert list((out / "tensorboard").iterdir())
     assert resolve_checkpoint(out) == ckpt / "best" / "model.safetensors"
     assert load_model(out).cfg.hidden == 16

@@ -345,8 +345,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                             cfg.ade_weight)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip else None
             opt.step()
             if ema is not None:
                 ema.update_parameters(model)
@@ -362,6 +361,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                            "train/ce": float(loss.ce.detach()), "train/lr": lr_at(step - 1, cfg),
                            "train/displacement": float(loss.displacement.detach()),
                            "train/samples_per_s": window_samples / max(dt, 1e-9)}
+                if grad_norm is not None:  # before clipping: how often the clip binds
+                    metrics["train/grad_norm"] = float(grad_norm)
                 bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
                 window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
             done = step >= cfg.max_steps

@@ -20,7 +20,7 @@ from .layers import TransformerLayer, attention_mask
 
 def _layer(cfg: HSTConfig, few_keys: bool = False) -> TransformerLayer:
     return TransformerLayer(cfg.hidden, cfg.ff, cfg.heads, cfg.stack_head_dim, cfg.dropout,
-                            attn_dropout=cfg.attn_dropout, few_keys=few_keys)
+                            attn_dropout=cfg.attn_dropout, few_keys=few_keys, norm_first=cfg.norm_first)
 
 
 class FullSelfAttention(nn.Module):

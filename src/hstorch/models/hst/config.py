@@ -49,6 +49,12 @@ class HSTConfig:
     the history's as keys. True: only the future steps' tokens do (queries and keys), so the per-mode
     layers run on F instead of H + F steps; the history reaches them through the layers before
     multimodality induction. Cheaper by about (H + F) / F in the layers after it; not the paper's model."""
+    norm_first: bool = False
+    """False (the authors): post-LN layers in the attention stack, ``x = LN(x + f(x))``. True: pre-LN,
+    ``x = x + f(LN(x))``, with one more LayerNorm before the prediction head; often quicker to train, and
+    the residual path from the feature attention to the head carries no normalisation. The stack's
+    self-attention layers only (feature attention, self-alignment, multimodality induction and the scene
+    cross-attention stay post-LN). Not the paper's model."""
     attention: str = "full"
     """'full': each fsa layer attends over agents x time; 'factorized': each fsa layer becomes a time-axis
     then an agent-axis layer, as in Scene Transformer."""

@@ -292,7 +292,8 @@ class FeedForward(nn.Sequential):
 
 
 class TransformerLayer(nn.Module):
-    """Post-LN Transformer layer: ``x = LN(q + MHA(q, kv)); x = LN(x + FF(x))``, dropout on both branches.
+    """Post-LN Transformer layer: ``x = LN(q + MHA(q, kv)); x = LN(x + FF(x))``, dropout on both branches;
+    with ``norm_first``, pre-LN: ``x = q + MHA(LN(q), LN(kv)); x = x + FF(LN(x))``.
 
     Self-attention (SA) when ``kv`` is ``q``; cross-attention (XA) otherwise.
     """
@@ -301,8 +302,12 @@ class TransformerLayer(nn.Module):
     """Class switch: make strided inputs contiguous first (benchmarks turn it off to compare)."""
 
     def __init__(self, dim: int, ff: int, heads: int, head_dim: int, dropout: float,
-                 kv_dim: int | None = None, attn_dropout: float | None = None, few_keys: bool = False) -> None:
+                 kv_dim: int | None = None, attn_dropout: float | None = None, few_keys: bool = False,
+                 norm_first: bool = False) -> None:
         super().__init__()
+        if norm_first and kv_dim not in (None, dim):
+            raise ValueError("a pre-LN layer normalises its keys with its queries' LayerNorm: kv_dim must be dim")
+        self.norm_first = norm_first
         self.attn = MultiHeadAttention(dim, heads, head_dim, dropout if attn_dropout is None else attn_dropout, kv_dim,
                                        few_keys=few_keys)
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
@@ -320,5 +325,9 @@ class TransformerLayer(nn.Module):
             q = kv = q.contiguous()
         else:
             q, kv = q.contiguous(), kv.contiguous()
+        if self.norm_first:
+            qn = self.norm1(q)
+            x = q + self.drop(self.attn(qn, qn if kv is q else self.norm1(kv), mask))
+            return x + self.drop(self.ff(self.norm2(x)))
         x = self.norm1(q + self.drop(self.attn(q, kv, mask)))
         return self.norm2(x + self.drop(self.ff(x)))

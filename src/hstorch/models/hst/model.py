@@ -43,6 +43,8 @@ class HumanSceneTransformer(nn.Module):
         self.last_global = self.kinds.index("mi") if cfg.future_only_modes else \
             max(i for i, k in enumerate(self.kinds) if k in ("fsa", "mi"))
         self.stack = nn.ModuleList([blocks[k](cfg) for k in self.kinds])
+        # pre-LN stacks leave the residual stream unnormalised: one LayerNorm before the head
+        self.final_norm = nn.LayerNorm(cfg.hidden) if cfg.norm_first else None
         self.head = PredictionHead(cfg)
 
     # ------------------------------------------------------------------------------------------------
@@ -82,6 +84,8 @@ class HumanSceneTransformer(nn.Module):
         # prediction head on the future steps
         if x.shape[2] == self.cfg.num_steps:
             x = x[:, :, H:]
+        if self.final_norm is not None:
+            x = self.final_norm(x)
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
             mean, tril = rotate_gaussians(mean, tril, self.heading(batch, motion=motion))
