@@ -51,8 +51,8 @@ class HSTConfig:
     multimodality induction. Cheaper by about (H + F) / F in the layers after it; not the paper's model."""
     norm_first: bool = False
     """False (the authors): post-LN layers in the attention stack, ``x = LN(x + f(x))``. True: pre-LN,
-    ``x = x + f(LN(x))``, with one more LayerNorm before the prediction head; often quicker to train, and
-    the residual path from the feature attention to the head carries no normalisation. The stack's
+    ``x = x + f(LN(x))``, with one more LayerNorm before the prediction head, so the residual path from the
+    feature attention to the head carries no normalisation (on ETH/UCY no better: docs/results.md). The stack's
     self-attention layers only (feature attention, self-alignment, multimodality induction and the scene
     cross-attention stay post-LN). Not the paper's model."""
     attention: str = "full"
