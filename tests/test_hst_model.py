@@ -855,6 +855,58 @@ def test_scene_memory_config_and_the_windows_it_asks_for():
     assert model_spec(object(), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
 
 
+FLOW = TINY.replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5,
+                    scene_memory_points=8, scene_memory_flow=1.5)
+
+
+def flow_batch(P: int = 8) -> SceneBatch:
+    """make_batch() with a flow-field memory of P arrows per scene (the second scene's last three padding)."""
+    b = make_batch()
+    g = torch.Generator().manual_seed(3)
+    tails = torch.randn(2, P, 2, generator=g) * 3
+    heads = tails + torch.randn(2, P, 2, generator=g) * 1.5
+    tails[1, -3:] = heads[1, -3:] = math.nan
+    b.scene_points = torch.cat([tails, heads], 1)  # [B, 2P, 2]
+    return b
+
+
+def test_flow_memory_config_encoder_and_invariances():
+    """scene_memory_flow needs a memory and reaches the windows; the encoder's tokens are the tails'
+    sinusoids plus a learned embedding of each arrow's velocity; the arrows' heads change the prediction,
+    padded arrows and the order of the arrows do not."""
+    from hstorch.data import eth_ucy
+    from hstorch.eval.runner import model_spec
+    from hstorch.models.hst.features import sinusoidal
+
+    with pytest.raises(ValueError, match="scene_memory_flow must be >= 0"):
+        TINY.replace(scene_memory_flow=1.0)
+    assert model_spec(FLOW, eth_ucy.PROTOCOL).memory_flow == 1.5
+    m = model(FLOW)
+    b = flow_batch()
+    origin = torch.randn(2, 2)
+    enc = m.scene_encoder
+    tokens, mask = enc(b.scene_points, origin)  # [B, P, h], [B, P]
+    tails, heads = b.scene_points.chunk(2, 1)
+    assert tokens.shape == (2, 8, 32) and mask.sum() == 13 and not mask[1, -3:].any()
+    with torch.no_grad():
+        expect = sinusoidal(tails - origin[:, None], enc.freqs).flatten(-2) + enc.flow((heads - tails) / 1.5)
+    torch.testing.assert_close(tokens[mask], expect[mask])
+    with pytest.raises(ValueError, match="2P, 2"):
+        enc(b.scene_points[:, :-1], origin)
+    with torch.no_grad():
+        ref = m(b)
+        c = flow_batch()
+        c.scene_points[1, 8 + 5:] = torch.tensor([2.0, -1.0])  # values at the padded arrows' heads
+        assert_same(ref, m(c))
+        perm = torch.tensor([4, 0, 7, 1, 6, 2, 5, 3])
+        d = flow_batch()
+        d.scene_points = torch.cat([d.scene_points[:, perm], d.scene_points[:, 8 + perm]], 1)
+        assert_same(ref, m(d))
+        e = flow_batch()
+        e.scene_points[:, 8:] += 0.7  # longer arrows: another prediction
+        assert (m(e).means - ref.means)[torch.isfinite(ref.means)].abs().max() > 1e-4
+
+
 @pytest.mark.parametrize("head_frame", ["scene", "heading"])
 def test_mode_spread_scales_the_deviations_from_the_anchor(head_frame):
     """Same weights, mode_spread 0.7 vs 1: means = anchor + 0.7 (means_1 - anchor); covariances, weights and

@@ -351,3 +351,10 @@ def test_scene_memory_matches_the_windows_the_model_was_trained_on():
     p.reset()
     p.update(0.0, {0: (1.0, 1.0)})
     assert p.memory(np.zeros(2)).shape == (0, 2) and np.isfinite(p.predict().means).all()  # nothing remembered yet
+
+
+def test_a_flow_field_memory_model_is_refused_with_a_reason():
+    cfg = TINY.replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5,
+                       scene_memory_flow=1.0)
+    with pytest.raises(ValueError, match="flow-field memory"):
+        Predictor(tiny(cfg), dt=0.4)

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -166,6 +168,77 @@ def test_scene_memory_holds_only_the_past_nearest_first(n_agents, n_steps, cell,
         d = ((got - centre) ** 2).sum(1)
         np.testing.assert_allclose(d, np.sort(((past - centre) ** 2).sum(1))[:len(got)], atol=1e-3)  # the nearest
         assert np.all(np.diff(d) >= -1e-4)  # nearest first
+
+
+def naive_flow(p: np.ndarray, xy: np.ndarray, start: int, cell: float, dt: float) -> dict:
+    """(cell centre x, cell centre y, quadrant) -> the mean velocity of the consecutive observation pairs
+    whose second step is before ``start``, by brute force."""
+    seen: dict = {}
+    for i, j in zip(*np.nonzero(p[:, :-1] & p[:, 1:]), strict=True):
+        if j + 1 < start:
+            v = (xy[i, j + 1] - xy[i, j]) / dt
+            q = min(int((math.atan2(v[1], v[0]) + math.pi) // (math.pi / 2)), 3)
+            c = (np.floor(xy[i, j] / cell) + 0.5) * cell
+            seen.setdefault((c[0], c[1], q), []).append(v)
+    return {k: np.mean(v, 0) for k, v in seen.items()}
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 5), st.integers(6, 40), st.sampled_from([0.5, 1.0, 3.0]), st.integers(1, 30),
+       st.sampled_from([0.5, 2.0]), st.integers(0, 2**31))
+def test_flow_memory_holds_the_past_mean_velocity_per_cell_and_heading(n_agents, n_steps, cell, P, flow, seed):
+    """With ``memory_flow`` each window's scene points are ``[2 P, 2]``: the cell centres of the P (cell,
+    heading quadrant) units nearest to the agents' mean last observed position, nearest first, then the same
+    centres moved by the unit's mean velocity before the window's first step times ``flow``; NaN-padded."""
+    rng = np.random.default_rng(seed)
+    p = rng.random((n_agents, n_steps)) < rng.uniform(0.3, 1.0)
+    p[0, [0, -1]] = True
+    rec = recording(p)
+    rec.tracks["x"] = rng.normal(0, 3, len(rec.tracks))
+    rec.tracks["y"] = rng.normal(0, 3, len(rec.tracks))
+    xy = np.full((n_agents, n_steps, 2), np.nan)
+    xy[rec.tracks["agent_id"].to_numpy() - 100, rec.steps()] = rec.tracks[["x", "y"]].to_numpy()
+    ix = WindowIndex(rec, WindowSpec(3, 2, 1, "future").with_memory(cell, P, flow))
+    for i in range(len(ix)):
+        s, start = ix.scene(i), int(ix.starts[i])
+        expect = naive_flow(p, xy, start, cell, rec.dt)
+        got = s.scene_points
+        n = min(P, len(expect))
+        assert got.shape == (2 * P, 2)
+        assert np.isnan(got[n:P]).all() and np.isnan(got[P + n:]).all() and np.isfinite(got[:n]).all()
+        tails, vel = got[:n], (got[P:P + n] - got[:n]) / flow
+        matched = set()
+        for t, v in zip(tails, vel, strict=True):  # each arrow is one unit of the past, with its mean velocity
+            hits = [k for k, m in expect.items() if abs(k[0] - t[0]) < 1e-4 and abs(k[1] - t[1]) < 1e-4
+                    and np.abs(m - v).max() < 1e-3 and k not in matched]
+            assert hits, (t, v)
+            matched.add(hits[0])
+        hist = s.positions[:, :3]
+        centre = np.array([h[np.isfinite(h).all(1)][-1] for h in hist if np.isfinite(h).all(1).any()]).mean(0)
+        d = ((tails - centre) ** 2).sum(1)
+        every = np.sort([(k[0] - centre[0]) ** 2 + (k[1] - centre[1]) ** 2 for k in expect])
+        np.testing.assert_allclose(d, every[:n], atol=1e-3)  # the nearest, nearest first
+        assert np.all(np.diff(d) >= -1e-4)
+
+
+def test_flow_memory_keeps_opposite_directions_apart_and_refuses_static_points():
+    """Two people crossing the same cells in opposite directions leave two arrows per cell, one each way,
+    each as fast as its walker; static scene points and a flow field do not mix."""
+    n = 30
+    rows = [(0.4 * k, 10 * k, a, x, 0.1) for k in range(n) for a, x in ((0, 0.05 * k), (1, 1.5 - 0.1 * k))]
+    rec = Recording(pd.DataFrame(rows, columns=["timestamp", "frame", "agent_id", "x", "y"]), dt=0.4)
+    ix = WindowIndex(rec, eth_ucy.PROTOCOL.with_memory(0.5, 64, 1.0))
+    pts = ix.scene(len(ix) - 1).scene_points
+    k = np.isfinite(pts[:64, 0]).sum()
+    vel = pts[64:64 + k] - pts[:k]
+    np.testing.assert_allclose(sorted(set(np.round(vel[:, 0], 4))), [-0.25, 0.125], atol=1e-4)
+    np.testing.assert_allclose(vel[:, 1], 0, atol=1e-5)
+    assert k == np.unique(np.round(np.c_[pts[:k], np.sign(vel[:, 0])], 4), axis=0).shape[0]  # no unit twice
+    rec.meta = {"scene_points": {"x": [1.0], "y": [3.0]}}
+    with pytest.raises(ValueError, match="flow-field memory"):
+        WindowIndex(rec, eth_ucy.PROTOCOL.with_memory(0.5, 64, 1.0)).scene(3)
+    with pytest.raises(ValueError, match="memory_flow must be >= 0 and needs memory_cell"):
+        WindowSpec(memory_flow=1.0)
 
 
 def test_scene_memory_ignores_the_future_and_keeps_static_points():

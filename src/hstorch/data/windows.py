@@ -33,6 +33,13 @@ class WindowSpec:
         ones) are the centres of the cells of a ``memory_cell`` grid where anyone was seen in the recording
         before the window's first step, the ``memory_points`` nearest to the mean of the agents' last
         observed positions. Only the past, as a robot that has watched the place would know it.
+    memory_flow: 0, or (with a memory) a look-ahead in seconds: the memory becomes a flow field. Its units
+        are (cell, heading quadrant) pairs: where people were seen walking out of a cell in one of four
+        90-degree quadrants of direction, with their mean velocity up to the window's first step.
+        ``scene_points`` are then ``[2 P, 2]``: the ``P = memory_points`` units' cell centres, nearest first,
+        and after them the same centres moved by their mean velocity times ``memory_flow`` (arrow heads),
+        both halves padded with NaN to ``P`` rows, so every transform of the points turns, moves, mirrors
+        or stretches the arrows with the scene.
     """
 
     num_hist: int = 8
@@ -41,6 +48,7 @@ class WindowSpec:
     score: ScoreRule = "full"
     memory_cell: float = 0.0
     memory_points: int = 256
+    memory_flow: float = 0.0
 
     def __post_init__(self) -> None:
         if self.num_hist < 1 or self.num_future < 1 or self.stride < 1:
@@ -49,10 +57,13 @@ class WindowSpec:
             raise ValueError(f"score must be 'full' or 'future', got {self.score!r}")
         if self.memory_cell < 0 or self.memory_points < 1:
             raise ValueError(f"memory_cell must be >= 0 and memory_points >= 1, got {self}")
+        if self.memory_flow < 0 or (self.memory_flow and not self.memory_cell):
+            raise ValueError(f"memory_flow must be >= 0 and needs memory_cell > 0, got {self}")
 
-    def with_memory(self, cell: float, points: int) -> WindowSpec:
-        """The same spec with a scene memory of ``cell``-metre cells, the ``points`` nearest (0: none)."""
-        return replace(self, memory_cell=float(cell), memory_points=int(points))
+    def with_memory(self, cell: float, points: int, flow: float = 0.0) -> WindowSpec:
+        """The same spec with a scene memory of ``cell``-metre cells, the ``points`` nearest (0: none), as a
+        flow field with arrows ``flow`` seconds long if ``flow`` > 0."""
+        return replace(self, memory_cell=float(cell), memory_points=int(points), memory_flow=float(flow))
 
     @property
     def num_steps(self) -> int:
@@ -131,6 +142,9 @@ class WindowIndex:
             np.minimum.at(first, inv.reshape(-1), steps[ok])
             order = np.argsort(first, kind="stable")
             self._memory = (first[order], ((keys[order] + 0.5) * spec.memory_cell).astype(np.float32))
+        self._flow = None
+        if spec.memory_flow > 0 and n_rows:
+            self._flow = _FlowMemory(self._xy, self.lookup, spec.memory_cell, float(rec.dt))
 
         H, T = spec.num_hist, spec.num_steps
         starts = np.arange(0, max(n_steps - T + 1, 0), spec.stride)  # first step of each window
@@ -169,7 +183,13 @@ class WindowIndex:
         rows = self.lookup[agents, s:s + self.spec.num_steps]  # [A, T]
         positions = self._xy[rows]
         points = None if self._points is None else self._points.copy()
-        if self._memory is not None:
+        if self._flow is not None:
+            if points is not None:
+                raise ValueError(f"{self.rec.name}: a flow-field memory (memory_flow) cannot be combined with "
+                                 "static scene points (meta scene_points)")
+            points = self._flow.arrows(centre_of(positions, self.spec.num_hist), s, self.spec.memory_points,
+                                       self.spec.memory_flow)
+        elif self._memory is not None:
             points = self._remembered(positions, s) if points is None else \
                 np.concatenate([points, self._remembered(positions, s)])
         return Scene(
@@ -213,8 +233,71 @@ def centre_of(positions: np.ndarray, num_hist: int) -> np.ndarray:
     return np.nanmean(last, axis=0)
 
 
-def nearest_first(points: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:
-    """The (at most) ``k`` of ``points`` ``[N, 2]`` nearest to ``centre``, nearest first (stable on ties)."""
+def nearest_order(points: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the (at most) ``k`` of ``points`` ``[N, 2]`` nearest to ``centre``, nearest first (stable on
+    ties)."""
     d = ((points - centre) ** 2).sum(-1)
     pick = np.argsort(d, kind="stable") if len(points) <= k else np.argpartition(d, k - 1)[:k]
-    return points[pick[np.argsort(d[pick], kind="stable")]]
+    return pick[np.argsort(d[pick], kind="stable")]
+
+
+def nearest_first(points: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:
+    """The (at most) ``k`` of ``points`` ``[N, 2]`` nearest to ``centre``, nearest first (stable on ties)."""
+    return points[nearest_order(points, centre, k)]
+
+
+QUADRANTS = 4
+"""Heading bins of a flow-field memory: people crossing a cell in opposite directions keep separate arrows."""
+
+
+def flow_arrows(centres: np.ndarray, velocity: np.ndarray, points: int, seconds: float) -> np.ndarray:
+    """``[2 points, 2]``: ``centres`` and ``centres + velocity * seconds`` (``[N, 2]`` each, N <= points), each
+    half padded with NaN to ``points`` rows."""
+    out = np.full((2 * points, 2), np.nan, np.float32)
+    n = len(centres)
+    out[:n] = centres
+    out[points:points + n] = centres + velocity * seconds
+    return out
+
+
+def heading_quadrant(velocity: np.ndarray) -> np.ndarray:
+    """``[N]`` which of :data:`QUADRANTS` equal bins of direction each velocity ``[N, 2]`` points in."""
+    q = np.floor((np.arctan2(velocity[:, 1], velocity[:, 0]) + np.pi) / (2 * np.pi / QUADRANTS)).astype(np.int64)
+    return np.minimum(q, QUADRANTS - 1)
+
+
+class _FlowMemory:
+    """Per (cell, heading quadrant) unit, the running mean velocity of the people who walked out of that cell
+    in that quadrant, queryable at any step: the velocity of a pair of consecutive observations counts from
+    the step of its second one. Vectorised: one sort of all pairs and cumulative sums."""
+
+    def __init__(self, xy: np.ndarray, lookup: np.ndarray, cell: float, dt: float) -> None:
+        a, b = lookup[:, :-1], lookup[:, 1:]  # [N, S-1] rows of consecutive steps (-1: none)
+        ok = (a >= 0) & (b >= 0)
+        ok[ok] = np.isfinite(xy[a[ok]]).all(-1) & np.isfinite(xy[b[ok]]).all(-1)
+        ra, rb = a[ok], b[ok]
+        step = np.nonzero(ok)[1] + 1  # the step of each pair's second observation
+        vel = (xy[rb] - xy[ra]).astype(np.float64) / dt  # [R, 2] m/s
+        units = np.concatenate([np.floor(xy[ra] / cell).astype(np.int64), heading_quadrant(vel)[:, None]], 1)
+        keys, unit = np.unique(units, axis=0, return_inverse=True)  # [U, 3], [R]
+        unit = unit.reshape(-1)
+        self._n_steps = n_steps = lookup.shape[1] + 1
+        order = np.lexsort((step, unit))  # by unit, then step
+        self._key = unit[order] * n_steps + step[order]  # sorted
+        self._csum = np.zeros((len(order) + 1, 2))
+        np.cumsum(vel[order], axis=0, out=self._csum[1:])
+        self._begin = np.searchsorted(self._key, np.arange(len(keys)) * n_steps)  # [U] each unit's first pair
+        first = step[order][self._begin] if len(order) else np.zeros(0, np.int64)  # [U] step it becomes known
+        self._units = np.argsort(first, kind="stable")  # unit ids, by the step each becomes known
+        self._first = first[self._units]
+        self._centres = ((keys[:, :2] + 0.5) * cell).astype(np.float32)  # [U, 2]
+
+    def arrows(self, centre: np.ndarray, start: int, points: int, seconds: float) -> np.ndarray:
+        """The flow field known before step ``start``, the ``points`` units nearest to ``centre``, as
+        :func:`flow_arrows`."""
+        known = self._units[:np.searchsorted(self._first, start, side="left")]  # [K] unit ids
+        pick = known[nearest_order(self._centres[known], centre, points)]
+        lo = self._begin[pick]
+        hi = np.searchsorted(self._key, pick * self._n_steps + start, side="left")  # its pairs before start
+        mean = (self._csum[hi] - self._csum[lo]) / (hi - lo)[:, None]
+        return flow_arrows(self._centres[pick], mean.astype(np.float32), points, seconds)

@@ -137,6 +137,9 @@ class Predictor:
         # a model with a scene memory (HSTConfig.scene_memory): the cells anyone was seen in, kept here
         self.memory_cell = float(getattr(cfg, "scene_memory", 0.0) or 0.0)
         self.memory_points = int(getattr(cfg, "scene_memory_points", 256))
+        if getattr(cfg, "scene_memory_flow", 0.0):
+            raise ValueError("the Predictor does not keep a flow-field memory (HSTConfig.scene_memory_flow) yet: "
+                             "evaluate such a model with `hst eval`, which builds it from the recordings")
         self.robot_position = np.zeros(2)
         self.reset()
 

@@ -45,10 +45,10 @@ class BucketBatchSampler(Sampler[list[int]]):
 
 def model_spec(model: object, spec: WindowSpec) -> WindowSpec:
     """``spec`` as ``model`` (a forecaster, or an HST's config) needs its windows cut: with its scene memory
-    (``HSTConfig.scene_memory``), if any."""
+    (``HSTConfig.scene_memory``, as a flow field with ``scene_memory_flow``), if any."""
     cfg = getattr(model, "cfg", model)
     cell = getattr(cfg, "scene_memory", 0.0)
-    return spec.with_memory(cell, cfg.scene_memory_points) if cell else spec
+    return spec.with_memory(cell, cfg.scene_memory_points, getattr(cfg, "scene_memory_flow", 0.0)) if cell else spec
 
 
 def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256

@@ -70,6 +70,11 @@ class HSTConfig:
     scene_encoder='points'."""
     scene_memory_points: int = 256
     """How many memory cells, the nearest to the scene's centre, each window gets."""
+    scene_memory_flow: float = 0.0
+    """0: off. With a scene memory, a look-ahead (s) that makes it a flow field
+    (``WindowSpec.memory_flow``): ``scene_memory_points`` (cell, heading quadrant) units, each with the mean
+    velocity of the people seen walking out of that cell that way; the point-cloud encoder adds an embedding
+    of each unit's velocity to its cell's."""
     feature_id_dim: int = 8
     """Width of the one-hot feature id appended to every feature token."""
     pos_frequencies: int = 64
@@ -185,6 +190,8 @@ def validate(c: HSTConfig) -> None:
         bad("scene_memory must be >= 0 (0: off) and scene_memory_points >= 1")
     if c.scene_memory and c.scene_encoder != "points":
         bad("scene_memory gives the model scene points: it needs scene_encoder='points' and a 'scene' layer")
+    if c.scene_memory_flow < 0 or (c.scene_memory_flow and not c.scene_memory):
+        bad("scene_memory_flow must be >= 0 (0: off) and needs scene_memory > 0")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
     unknown = [f for f in c.features if f not in FEATURES]

@@ -1,7 +1,9 @@
 """Scene encoders (Figure 3, scene context) and the cross-attention of agent tokens to them.
 
 * :class:`PointCloudEncoder`: the xy of each point (scene frame, centred like the agents), every
-  coordinate sinusoidally embedded; no learned weights; one token per point. NaN points are padding.
+  coordinate sinusoidally embedded; no learned weights; one token per point. NaN points are padding. For a
+  flow-field memory (``HSTConfig.scene_memory_flow``) the points are arrows, tails then heads, and a small
+  learned layer adds each arrow's velocity to its tail's token.
 * :class:`GridEncoder`: an occupancy grid ``[B, C, H, W]`` through a small conv stack; one token per
   output cell, plus a sinusoid of the cell centre's xy.
 """
@@ -21,12 +23,25 @@ class PointCloudEncoder(nn.Module):
         super().__init__()
         self.register_buffer("freqs", geometric_frequencies(cfg.hidden // 4, cfg.pos_max_freq, cfg.pos_min_freq),
                              persistent=False)
+        self.flow_seconds = float(cfg.scene_memory_flow)
+        self.flow = nn.Sequential(nn.Linear(2, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden)) \
+            if self.flow_seconds else None
 
     def forward(self, points: torch.Tensor, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """points ``[B, P, 2]`` (NaN = padding), origin ``[B, 2]`` -> tokens ``[B, P, h]``, mask ``[B, P]``."""
+        """points ``[B, P, 2]`` (NaN = padding; with a flow field ``[B, 2P, 2]``, tails then heads), origin
+        ``[B, 2]`` -> tokens ``[B, P, h]``, mask ``[B, P]``."""
+        heads = None
+        if self.flow is not None:
+            if points.shape[1] % 2:
+                raise ValueError(f"a flow-field memory comes as [B, 2P, 2] arrows, got {tuple(points.shape)}")
+            points, heads = points.chunk(2, dim=1)  # [B, P, 2] each
         valid = torch.isfinite(points).all(-1)
         xy = torch.where(valid[..., None], points - origin[:, None], torch.zeros_like(points))
-        return sinusoidal(xy.float(), self.freqs.float()).flatten(-2), valid  # [B, P, 2, h/2] -> [B, P, h]
+        tokens = sinusoidal(xy.float(), self.freqs.float()).flatten(-2)  # [B, P, 2, h/2] -> [B, P, h]
+        if heads is not None:  # each arrow's velocity (m/s; 0 where unknown)
+            arrow = torch.nan_to_num(torch.where(valid[..., None], heads - points, 0.0)) / self.flow_seconds
+            tokens = tokens + self.flow(arrow.float())  # [B, P, h]
+        return tokens, valid
 
 
 class GridEncoder(nn.Module):
