@@ -84,9 +84,10 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized"),
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
                                  TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9),
-                                 TINY_KP.replace(**ANCHORED), TINY_KP.replace(norm_first=True)],
+                                 TINY_KP.replace(**ANCHORED), TINY_KP.replace(norm_first=True),
+                                 TINY_KP.replace(distance_bias=True)],
                          ids=["full", "factorized", "alone", "future-only-modes", "derived", "mode-anchors",
-                              "pre-ln"])
+                              "pre-ln", "distance-bias"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -209,8 +210,9 @@ def test_padding_agents_do_not_change_real_agents():
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
                                  TINY_KP.replace(future_only_modes=True),
                                  TINY_KP.replace(features=[*DERIVED, "keypoints"]), TINY_KP.replace(**ANCHORED),
-                                 TINY_KP.replace(norm_first=True)],
-                         ids=["hst", "scene_transformer", "future-only-modes", "derived", "mode-anchors", "pre-ln"])
+                                 TINY_KP.replace(norm_first=True), TINY_KP.replace(distance_bias=True)],
+                         ids=["hst", "scene_transformer", "future-only-modes", "derived", "mode-anchors", "pre-ln",
+                              "distance-bias"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -853,6 +855,28 @@ def test_scene_memory_config_and_the_windows_it_asks_for():
     assert model_spec(cfg, eth_ucy.PROTOCOL) == spec  # a config does as well as its model
     assert model_spec(model(TINY), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
     assert model_spec(object(), eth_ucy.PROTOCOL) == eth_ucy.PROTOCOL
+
+
+def test_distance_bias_starts_as_the_model_without_it_and_then_acts():
+    """distance_bias: zero weights give exactly the model without it (same other weights); learned weights
+    change the prediction, and each head's bias is its mix of exp(-d / s) over the agents' distances; it
+    needs the full self-attention."""
+    with pytest.raises(ValueError, match="distance_bias biases the full self-attention"):
+        TINY.replace(distance_bias=True, attention="factorized")
+    plain, biased = model(TINY), model(TINY.replace(distance_bias=True))
+    missing = biased.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing == ["distance_bias.mix.weight"] and not biased.distance_bias.mix.weight.any()
+    b = make_batch()
+    with torch.no_grad():
+        assert_same(plain(b), biased(b))
+        biased.distance_bias.mix.weight.normal_()
+        assert (biased(b).means - plain(b).means).nan_to_num().abs().max() > 1e-3
+        last = torch.tensor([[[0.0, 0.0], [3.0, 4.0]]])
+        got = biased.distance_bias(last)  # [1, heads, 2, 2]
+        w = biased.distance_bias.mix.weight  # [heads, scales]
+        scales = torch.tensor(biased.distance_bias.SCALES)
+        torch.testing.assert_close(got[0, :, 0, 1], w @ torch.exp(-5.0 / scales))
+        torch.testing.assert_close(got[0, :, 1, 1], w.sum(1))
 
 
 FLOW = TINY.replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5,

@@ -3,6 +3,7 @@
 * :class:`FullSelfAttention`: every agent-timestep attends to every agent-timestep (per mode).
 * :class:`FactorizedSelfAttention`: a time-axis then an agent-axis layer, as in Scene Transformer.
 * :class:`ModeSelfAttention`: attention across the modes of each agent-timestep.
+* :class:`DistanceBias`: a learned score bias per head from the distances between agents (optional).
 
 Keys of agents with no observed history (padding) are masked everywhere. With ``interaction=False``
 an agent attends only to its own tokens. ``first_query`` lets the last layer that needs every token as a
@@ -30,16 +31,17 @@ class FullSelfAttention(nn.Module):
         self.interaction = cfg.interaction
 
     def forward(self, x: torch.Tensor, agent_mask: torch.Tensor, first_query: int = 0,
-                masks: dict | None = None) -> torch.Tensor:
+                masks: dict | None = None, bias: torch.Tensor | None = None) -> torch.Tensor:
         """x ``[B, A, T, M, h]``; only steps ``first_query..T-1`` are returned (all of them are keys).
 
         ``masks``: a dict shared by the layers of one forward pass; a mask is built once per shape.
+        ``bias``: ``[B, heads, A, A]`` added to the scores between agents' tokens (:class:`DistanceBias`).
         """
         B, A, T, M, h = x.shape
         Tq = T - first_query
         kv = x.permute(0, 3, 1, 2, 4).reshape(B * M, A * T, h)  # [BM, AT, h]
         q = kv if not first_query else x[:, :, first_query:].permute(0, 3, 1, 2, 4).reshape(B * M, A * Tq, h)
-        key = (T, M, Tq if not self.interaction else 0)
+        key = (T, M, Tq if not self.interaction else 0, bias is not None)
         mask = None if masks is None else masks.get(key)
         if mask is None:
             mask = agent_mask.repeat_interleave(T, dim=1)[:, None, :]  # [B, 1, AT]
@@ -47,10 +49,33 @@ class FullSelfAttention(nn.Module):
                 agent = torch.arange(A, device=x.device)
                 mask = mask & (agent.repeat_interleave(Tq)[:, None] == agent.repeat_interleave(T)[None, :])
             mask = attention_mask(mask.repeat_interleave(M, dim=0))  # [BM, 1, 1|ATq, AT]
+            if bias is not None:  # scores + bias where attended, -inf elsewhere
+                scores = bias.repeat_interleave(Tq, dim=2).repeat_interleave(T, dim=3)  # [B, heads, ATq, AT]
+                scores = scores.repeat_interleave(M, dim=0).to(x.dtype)  # [BM, heads, ATq, AT]
+                mask = scores.masked_fill(~mask, float("-inf"))
             if masks is not None:
                 masks[key] = mask
         y = self.layer(q, kv, mask=mask)
         return y.view(B, M, A, Tq, h).permute(0, 2, 3, 1, 4)
+
+
+class DistanceBias(nn.Module):
+    """``[B, heads, A, A]`` score biases from the distances between the agents' last observed positions:
+    per head, a learned mix of ``exp(-d / s)`` for a few scales ``s`` (metres). The weights start at zero,
+    so a new model attends as one without it."""
+
+    SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+
+    def __init__(self, cfg: HSTConfig) -> None:
+        super().__init__()
+        self.register_buffer("scales", torch.tensor(self.SCALES), persistent=False)
+        self.mix = nn.Linear(len(self.SCALES), cfg.heads, bias=False)
+        nn.init.zeros_(self.mix.weight)
+
+    def forward(self, last: torch.Tensor) -> torch.Tensor:
+        """last ``[B, A, 2]`` (NaN for an agent never observed: its keys are masked anyway)."""
+        d = torch.cdist(torch.nan_to_num(last.float()), torch.nan_to_num(last.float()))  # [B, A, A]
+        return self.mix(torch.exp(-d[..., None] / self.scales)).permute(0, 3, 1, 2)  # [B, heads, A, A]
 
 
 class FactorizedSelfAttention(nn.Module):

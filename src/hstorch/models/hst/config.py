@@ -55,6 +55,11 @@ class HSTConfig:
     feature attention to the head carries no normalisation (on ETH/UCY no better: docs/results.md). The stack's
     self-attention layers only (feature attention, self-alignment, multimodality induction and the scene
     cross-attention stay post-LN). Not the paper's model."""
+    distance_bias: bool = False
+    """False (the authors). True: the full self-attention layers before multimodality induction add to
+    every score between two agents' tokens a learned function of the distance between the two agents' last
+    observed positions (a few exponential decays, one weight each per head, zero at the start), so who is
+    near whom is given, not inferred from the tokens. Needs ``attention='full'``. Not the paper's model."""
     attention: str = "full"
     """'full': each fsa layer attends over agents x time; 'factorized': each fsa layer becomes a time-axis
     then an agent-axis layer, as in Scene Transformer."""
@@ -194,6 +199,8 @@ def validate(c: HSTConfig) -> None:
         bad("scene_memory_flow must be >= 0 (0: off) and needs scene_memory > 0")
     if c.attention not in ("full", "factorized"):
         bad(f"attention must be 'full' or 'factorized', got {c.attention!r}")
+    if c.distance_bias and c.attention != "full":
+        bad("distance_bias biases the full self-attention: it needs attention='full'")
     unknown = [f for f in c.features if f not in FEATURES]
     if unknown or "position" not in c.features:
         bad(f"features must include 'position' and come from {sorted(FEATURES)}; got {list(c.features)}")

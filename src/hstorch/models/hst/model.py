@@ -17,7 +17,7 @@ from ...prediction import Prediction
 from ..baselines import velocity_state
 from ..registry import register_model
 from .alignment import AgentSelfAlignment
-from .attention import FactorizedSelfAttention, FullSelfAttention, ModeSelfAttention
+from .attention import DistanceBias, FactorizedSelfAttention, FullSelfAttention, ModeSelfAttention
 from .config import HSTConfig, load_config
 from .features import FeatureAttention, FeatureEncoder
 from .head import PredictionHead, rotate_gaussians
@@ -43,6 +43,7 @@ class HumanSceneTransformer(nn.Module):
         self.last_global = self.kinds.index("mi") if cfg.future_only_modes else \
             max(i for i, k in enumerate(self.kinds) if k in ("fsa", "mi"))
         self.stack = nn.ModuleList([blocks[k](cfg) for k in self.kinds])
+        self.distance_bias = DistanceBias(cfg) if cfg.distance_bias else None
         # pre-LN stacks leave the residual stream unnormalised: one LayerNorm before the head
         self.final_norm = nn.LayerNorm(cfg.hidden) if cfg.norm_first else None
         self.head = PredictionHead(cfg)
@@ -69,6 +70,8 @@ class HumanSceneTransformer(nn.Module):
         H = self.cfg.num_hist
         scene = self.encode_scene(batch, origin[:, 0]) if self.scene_encoder is not None else None
         logits, masks = None, {}  # attention masks, built once per shape for this pass
+        # who is near whom, for the self-attention before multimodality induction (cfg.distance_bias)
+        near = self.distance_bias(motion[0]) if self.distance_bias is not None else None  # [B, heads, A, A]
         for i, (kind, block) in enumerate(zip(self.kinds, self.stack, strict=True)):
             if kind == "mi":
                 x, logits = block(x, agent_mask)  # [B, A, T, M, h], [B, M]
@@ -77,7 +80,8 @@ class HumanSceneTransformer(nn.Module):
             elif kind == "scene":
                 x = block(x, *scene)  # [B, A, T|F, M, h]
             elif kind == "fsa":
-                x = block(x, agent_mask, H if i == self.last_global else 0, masks)  # [B, A, T|F, M, h]
+                extra = {"bias": near} if near is not None and logits is None else {}  # before MI only
+                x = block(x, agent_mask, H if i == self.last_global else 0, masks, **extra)  # [B, A, T|F, M, h]
             else:
                 x = block(x, agent_mask)  # [B, A, T|F, M, h]
 
