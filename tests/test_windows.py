@@ -132,6 +132,20 @@ def test_load_split_missing_folder(tmp_path):
         eth_ucy.load_split(tmp_path, "mars", "test")
 
 
+def random_walkers(n_agents: int, n_steps: int, seed: int) -> tuple[np.ndarray, Recording, np.ndarray]:
+    """A random presence pattern [N, S], its recording with random positions, and those positions
+    ``[N, S, 2]`` (NaN where absent)."""
+    rng = np.random.default_rng(seed)
+    p = rng.random((n_agents, n_steps)) < rng.uniform(0.3, 1.0)
+    p[0, [0, -1]] = True
+    rec = recording(p)
+    rec.tracks["x"] = rng.normal(0, 3, len(rec.tracks))
+    rec.tracks["y"] = rng.normal(0, 3, len(rec.tracks))
+    xy = np.full((n_agents, n_steps, 2), np.nan)
+    xy[rec.tracks["agent_id"].to_numpy() - 100, rec.steps()] = rec.tracks[["x", "y"]].to_numpy()
+    return p, rec, xy
+
+
 def naive_memory(p: np.ndarray, xy: np.ndarray, start: int, cell: float) -> np.ndarray:
     """The centres of the cells anyone was seen in before ``start``, by brute force."""
     a, t = np.nonzero(p)
@@ -146,14 +160,7 @@ def test_scene_memory_holds_only_the_past_nearest_first(n_agents, n_steps, cell,
     """Each window's memory points are the centres of the cells anyone was seen in before the window's
     first step, the P nearest to the agents' mean last observed position, nearest first; nothing from the
     window itself or its future."""
-    rng = np.random.default_rng(seed)
-    p = rng.random((n_agents, n_steps)) < rng.uniform(0.3, 1.0)
-    p[0, [0, -1]] = True
-    rec = recording(p)
-    rec.tracks["x"] = rng.normal(0, 3, len(rec.tracks))
-    rec.tracks["y"] = rng.normal(0, 3, len(rec.tracks))
-    xy = np.full((n_agents, n_steps, 2), np.nan)
-    xy[rec.tracks["agent_id"].to_numpy() - 100, rec.steps()] = rec.tracks[["x", "y"]].to_numpy()
+    p, rec, xy = random_walkers(n_agents, n_steps, seed)
     spec = WindowSpec(3, 2, 1, "future").with_memory(cell, P)
     ix = WindowIndex(rec, spec)
     for i in range(len(ix)):
@@ -190,14 +197,7 @@ def test_flow_memory_holds_the_past_mean_velocity_per_cell_and_heading(n_agents,
     """With ``memory_flow`` each window's scene points are ``[2 P, 2]``: the cell centres of the P (cell,
     heading quadrant) units nearest to the agents' mean last observed position, nearest first, then the same
     centres moved by the unit's mean velocity before the window's first step times ``flow``; NaN-padded."""
-    rng = np.random.default_rng(seed)
-    p = rng.random((n_agents, n_steps)) < rng.uniform(0.3, 1.0)
-    p[0, [0, -1]] = True
-    rec = recording(p)
-    rec.tracks["x"] = rng.normal(0, 3, len(rec.tracks))
-    rec.tracks["y"] = rng.normal(0, 3, len(rec.tracks))
-    xy = np.full((n_agents, n_steps, 2), np.nan)
-    xy[rec.tracks["agent_id"].to_numpy() - 100, rec.steps()] = rec.tracks[["x", "y"]].to_numpy()
+    p, rec, xy = random_walkers(n_agents, n_steps, seed)
     ix = WindowIndex(rec, WindowSpec(3, 2, 1, "future").with_memory(cell, P, flow))
     for i in range(len(ix)):
         s, start = ix.scene(i), int(ix.starts[i])
