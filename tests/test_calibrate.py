@@ -8,7 +8,7 @@ from hstorch.cli import main
 from hstorch.data.dataset import WindowDataset
 from hstorch.data.schema import Recording
 from hstorch.data.windows import WindowSpec
-from hstorch.eval.calibrate import choose_spread, spread_scan
+from hstorch.eval.calibrate import DEFAULT_GRID, choose_spread, spread_scan, widen_scan
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.models.hst.config import PRESETS
@@ -79,6 +79,47 @@ def test_spread_scan_finds_the_spread_that_undoes_a_known_overshoot():
     scan = spread_scan(m, ds, [0.25, 1 / 3, 0.5, 1.0], progress=False)
     assert min(scan, key=lambda s: scan[s]["min_ade"]) == pytest.approx(1 / 3)
     assert scan[1 / 3]["min_ade"] < 1e-4 < scan[1.0]["min_ade"]
+
+
+@pytest.mark.parametrize(("true_best", "passes"), [(2.3, 3), (0.2, 2), (1.0, 1), (6.0, 6)])
+def test_widen_scan_goes_past_an_edge_until_the_best_is_inside(true_best, passes):
+    """The default range, 0.5 to 1.5, widened while its best is at an edge: a best of 2.3 or 0.2 is found
+    (to the grid's 0.05), one inside the range leaves it as it was, and the range stops at ``most``."""
+    calls: list[list[float]] = []
+
+    def scan_fn(grid):
+        calls.append(list(grid))
+        return {float(s): {"min_ade": (s - true_best) ** 2} for s in grid}
+
+    scan, widened = widen_scan(scan_fn, DEFAULT_GRID)
+    best = min(scan, key=lambda s: scan[s]["min_ade"])
+    assert list(scan) == sorted(scan) and set(DEFAULT_GRID) <= set(scan)
+    if true_best <= 4.0:
+        assert best == pytest.approx(true_best, abs=0.026) and min(scan) < best < max(scan)
+    else:
+        assert best == max(scan) == pytest.approx(4.0)
+    assert widened == (true_best != 1.0) and len(calls) == passes  # ten more spreads a pass
+    assert all(len(c) <= 10 for c in calls[1:])
+
+
+def test_cli_calibrate_widens_the_default_range(tmp_path, capsys):
+    """A model whose every mode overshoots the constant-velocity anchor's deviation needs a spread under
+    0.5: the default scan goes below its range and says so."""
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY).eval()
+    with torch.no_grad():
+        m.head.proj.weight.mul_(40)
+    src = tmp_path / "m.safetensors"
+    save_model_file(m, src)
+    rec = tmp_path / "val.parquet"
+    recording(1).to_parquet(rec)
+    js = tmp_path / "scan.json"
+    assert main(["calibrate", "--checkpoint", str(src), "--dataset", "table", "--files", str(rec),
+                 "--output-json", str(js)]) == 0
+    text = capsys.readouterr().out
+    scan = json.loads(js.read_text())
+    assert "was at the range's edge" in text and min(map(float, scan["scan"])) < 0.5
+    assert scan["chosen"] < 0.5
 
 
 def test_choose_spread_keeps_the_models_own_within_tolerance():

@@ -449,7 +449,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from torch.utils.data import Subset
 
     from .data.resample import stretch_time
-    from .eval.calibrate import DEFAULT_GRID, choose_spread, spread_scan
+    from .eval.calibrate import DEFAULT_GRID, choose_spread, spread_scan, widen_scan
     from .models.hst.pretrained import pretrained_info, pretrained_path
     from .train.checkpoint import CONFIG_FILE, load_model, resolve_checkpoint, write_with_config
 
@@ -486,10 +486,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         where += f", one window in {args.every}"
     keep = model.cfg.mode_spread
     grid = sorted({float(s) for s in (args.grid or DEFAULT_GRID)} | {keep})
-    scan = spread_scan(model, ds, grid, batch_size=args.batch_size)
+    if args.grid:  # the caller's spreads, as given
+        scan, widened = spread_scan(model, ds, grid, batch_size=args.batch_size), False
+    else:  # the default range, widened while its best is at an edge
+        scan, widened = widen_scan(lambda g: spread_scan(model, ds, g, batch_size=args.batch_size), grid)
     best = choose_spread(scan, keep=keep, tolerance=args.tolerance)
     print(f"mode spread of {src} on {where} ({next(iter(scan.values()))['num_agents_scored']} agents scored; "
           f"the model's own spread: {keep:g})")
+    if widened:
+        print(f"(the best of {DEFAULT_GRID[0]:g} to {DEFAULT_GRID[-1]:g} was at the range's edge: scanned "
+              f"{min(scan):g} to {max(scan):g})")
     print(f"{'spread':>7}  {'minADE':>7}  {'minFDE':>7}")
     for s, r in scan.items():
         mark = "  <- chosen" if s == best else ("  (the model's)" if s == keep else "")
@@ -553,7 +559,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
     cal.add_argument("--files", nargs="+", help="validation recordings (--dataset table)")
     cal.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
-    cal.add_argument("--grid", type=float, nargs="+", help="spreads to try (default: 0.5 to 1.5 by 0.05)")
+    cal.add_argument("--grid", type=float, nargs="+",
+                     help="spreads to try (default: 0.5 to 1.5 by 0.05, widened while the best is at an edge)")
     cal.add_argument("--tolerance", type=float, default=1e-3,
                      help="keep the model's spread unless another is this much better in minADE (m)")
     cal.add_argument("--write", help="write the model file with the chosen spread here")

@@ -9,7 +9,7 @@ picks one. Run it on a validation split only: a setting chosen on a test split i
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch.utils.data import Subset
@@ -57,6 +57,27 @@ def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, g
     return {s: {"min_ade": float(a[0]) / scored, "min_fde": float(a[1]) / max(with_last, 1),
                 "num_agents_scored": scored}
             for s, a in sums.items()}
+
+
+def widen_scan(scan_fn: Callable[[Sequence[float]], dict[float, dict[str, float]]], grid: Sequence[float],
+               step: float = 0.05, most: float = 4.0, count: int = 10) -> tuple[dict[float, dict[str, float]], bool]:
+    """``scan_fn(grid)``, then, while the least minADE sits at the scanned range's top (or bottom) and the
+    range can grow, ``scan_fn`` of the next ``count`` spreads beyond it, ``step`` apart (up to ``most``, down
+    to just above 0): a scan whose best is at its edge has not found the best. Returns the whole scan, by
+    spread, and whether it was widened."""
+    scan = dict(scan_fn(sorted(grid)))
+    widened = False
+    while True:
+        best = min(scan, key=lambda s: scan[s]["min_ade"])
+        lo, hi = min(scan), max(scan)
+        if best == hi and hi + step <= most + 1e-9:
+            more = [round(hi + step * i, 4) for i in range(1, count + 1) if hi + step * i <= most + 1e-9]
+        elif best == lo and lo - step > 1e-9:
+            more = [round(lo - step * i, 4) for i in range(1, count + 1) if lo - step * i > 1e-9]
+        else:
+            return dict(sorted(scan.items())), widened
+        scan.update(scan_fn(more))
+        widened = True
 
 
 def choose_spread(scan: dict[float, dict[str, float]], keep: float = 1.0, tolerance: float = 1e-3) -> float:
