@@ -18,6 +18,8 @@ def tiny(cfg) -> HumanSceneTransformer:
     m = HumanSceneTransformer(cfg).eval()
     if m.head.mode_anchors is not None:  # as if fitted: a trajectory per mode
         m.head.mode_anchors.normal_()
+    if m.distance_bias is not None:  # as if trained: the bias acts (it starts at zero)
+        torch.nn.init.normal_(m.distance_bias.mix.weight)
     return m
 
 
@@ -65,9 +67,9 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True),
                                  TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True),
-                                 TINY.replace(norm_first=True)],
+                                 TINY.replace(norm_first=True), TINY.replace(distance_bias=True)],
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "derived", "mode anchors", "pre-ln"])
+                              "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

@@ -39,6 +39,8 @@ def model(cfg=TINY, seed=0) -> HumanSceneTransformer:
     m = HumanSceneTransformer(cfg).eval()
     if m.head.mode_anchors is not None:  # as if fitted: a trajectory per mode
         m.head.mode_anchors.normal_()
+    if m.distance_bias is not None:  # as if trained: the bias acts (it starts at zero)
+        torch.nn.init.normal_(m.distance_bias.mix.weight)
     return m
 
 
@@ -863,7 +865,8 @@ def test_distance_bias_starts_as_the_model_without_it_and_then_acts():
     needs the full self-attention."""
     with pytest.raises(ValueError, match="distance_bias biases the full self-attention"):
         TINY.replace(distance_bias=True, attention="factorized")
-    plain, biased = model(TINY), model(TINY.replace(distance_bias=True))
+    plain = model(TINY)
+    biased = HumanSceneTransformer(TINY.replace(distance_bias=True)).eval()
     missing = biased.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert missing == ["distance_bias.mix.weight"] and not biased.distance_bias.mix.weight.any()
     b = make_batch()

@@ -74,8 +74,10 @@ class DistanceBias(nn.Module):
 
     def forward(self, last: torch.Tensor) -> torch.Tensor:
         """last ``[B, A, 2]`` (NaN for an agent never observed: its keys are masked anyway)."""
-        d = torch.cdist(torch.nan_to_num(last.float()), torch.nan_to_num(last.float()))  # [B, A, A]
-        return self.mix(torch.exp(-d[..., None] / self.scales)).permute(0, 3, 1, 2)  # [B, heads, A, A]
+        p = torch.nan_to_num(last.float())
+        d = ((p[:, :, None] - p[:, None]).square().sum(-1) + 1e-12).sqrt()  # [B, A, A]; exportable, unlike cdist
+        near = torch.exp(-d[..., None] / self.scales).to(self.mix.weight.dtype)  # [B, A, A, scales]
+        return self.mix(near).permute(0, 3, 1, 2).float()  # [B, heads, A, A]
 
 
 class FactorizedSelfAttention(nn.Module):
