@@ -134,7 +134,7 @@ class WindowIndex:
             [np.asarray(points["x"], np.float32), np.asarray(points["y"], np.float32)], -1)
 
         self._memory = None  # ([C] first step each memory cell was visited, sorted; [C, 2] its centre)
-        if spec.memory_cell > 0 and n_rows:
+        if spec.memory_cell > 0 and not spec.memory_flow and n_rows:  # a flow field replaces the plain memory
             ok = np.isfinite(xy).all(axis=1)
             cells = np.floor(xy[ok] / spec.memory_cell).astype(np.int64)  # [R, 2]
             keys, inv = np.unique(cells, axis=0, return_inverse=True)
@@ -142,7 +142,7 @@ class WindowIndex:
             np.minimum.at(first, inv.reshape(-1), steps[ok])
             order = np.argsort(first, kind="stable")
             self._memory = (first[order], ((keys[order] + 0.5) * spec.memory_cell).astype(np.float32))
-        self._flow = None
+        self._flow = None  # the flow-field memory (spec.memory_flow)
         if spec.memory_flow > 0 and n_rows:
             self._flow = _FlowMemory(self._xy, self.lookup, spec.memory_cell, float(rec.dt))
 
