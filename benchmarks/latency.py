@@ -25,8 +25,8 @@ Prints ms (median of --repeats calls after warm-up, the backends called in turn;
 of each backend in a row per turn, the first of them left out: back-to-back calls) and Hz per backend, the
 ratio to eager measured in the same run, and the ratio to the authors' TensorFlow model timed on a machine
 like this one (the better of their two runs, issue 6). Also the FLOPs of one eager forward and the fraction
-of this CPU's fp32 peak it reaches (peak: cores x clock x 64 FLOP/cycle, i.e. two AVX-512 FMA units per
-core; an assumption).
+of this CPU's fp32 peak it reaches (peak: threads x clock x 64 FLOP/cycle with AVX-512, two 16-wide FMA
+units per core, else 32; an assumption).
 """
 
 from __future__ import annotations
@@ -71,11 +71,14 @@ ALL_CONFIGS = {**CONFIGS, **VARIANTS}
 
 
 def cpu_peak_gflops() -> float:
-    mhz = 0.0
+    """threads x clock x FLOP per cycle: 64 with AVX-512 (two 16-wide FMA units), else 32 (two 8-wide)."""
+    mhz, wide = 0.0, False
     for line in Path("/proc/cpuinfo").read_text().splitlines():
         if line.startswith("cpu MHz"):
             mhz = max(mhz, float(line.split(":")[1]))
-    return torch.get_num_threads() * mhz / 1000 * 64
+        elif line.startswith("flags"):
+            wide = wide or "avx512f" in line.split()
+    return torch.get_num_threads() * mhz / 1000 * (64 if wide else 32)
 
 
 def machine_probe() -> str:

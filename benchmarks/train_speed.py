@@ -1,8 +1,10 @@
 """Training-step speed of the authors' ETH/UCY preset (batch 16, 14 agents, 20 steps) and of variants,
 measured in the same run, interleaved. Prints samples/s (median over rounds) and the ratio to the first
-line (the preset as the authors configure it, in our first version).
+line (the preset as the authors configure it, in our first version). Then, for the recipe's step and the
+future-only variant, the FLOPs of one step (forward and backward, matmuls and attention) and the most
+samples/s this machine could give if every one of them ran at its 512^3 matmul rate: the ceiling.
 
-    python benchmarks/train_speed.py [--steps 2] [--rounds 5]
+    python benchmarks/train_speed.py [--steps 2] [--rounds 5] [--flops-only]
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import time
 from collections.abc import Callable
 
 import torch
+from latency import cpu_peak_gflops, machine_probe  # benchmarks/latency.py, beside this script
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from hstorch.data.dataset import SceneBatch
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
@@ -69,13 +73,56 @@ def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
     return step
 
 
+def _cpu_sdpa(q, k, v, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN002, ANN003
+    return sdpa_flop_count(q, k, v)
+
+
+def _cpu_sdpa_backward(grad_out, q, k, v, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN002, ANN003
+    return sdpa_backward_flop_count(grad_out, q, k, v)
+
+
+def step_gflop(cfg) -> float:  # noqa: ANN001
+    """FLOPs of one training step on the benchmark batch: every matmul and the attention kernels, forward
+    and backward (torch's counter knows only the GPU attention kernels; the CPU ones get the same formulas).
+    Adam's elementwise update is not counted."""
+    ops = torch.ops.aten
+    mapping = {ops._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa,
+               ops._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward}
+    torch.manual_seed(0)
+    model = HumanSceneTransformer(cfg).train()
+    b = batch()
+    with FlopCounterMode(display=False, custom_mapping=mapping) as fc:
+        hst_loss(model(b), b.future(), b.future_mask()).total.backward()
+    return fc.get_total_flops() / 1e9
+
+
+def ceiling(cfgs: dict[str, object]) -> None:
+    """GFLOP per step and the samples/s they would allow at this machine's matmul rate right now, and at
+    its fp32 peak."""
+    probe = machine_probe()
+    rate = float(probe.split("machine now: ")[1].split(" GFLOP/s")[0])
+    peak = cpu_peak_gflops()
+    print(f"\n{probe}; fp32 peak {peak:.0f} GFLOP/s ({torch.get_num_threads()} threads)")
+    print(f"{'':46s} {'GFLOP/step':>10} {'at the matmul rate':>20} {'at the peak':>20}   (samples/s, x authors)")
+    for name, cfg in cfgs.items():
+        g = step_gflop(cfg)
+        cells = [f"{16 * r / g:8.1f} (x{16 * r / g / AUTHORS_TF_SAMPLES_PER_S:4.0f})" for r in (rate, peak)]
+        print(f"{name:46s} {g:10.1f} {cells[0]:>20} {cells[1]:>20}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--steps", type=int, default=2, help="steps per variant per round")
     p.add_argument("--rounds", type=int, default=5, help="samples/s is the median over rounds")
+    p.add_argument("--flops-only", action="store_true", help="only the FLOPs and the ceiling (no timing)")
     args = p.parse_args()
     base = PRESETS["eth_ucy"]
     fast = base.replace(attention_dropout=0.0)
+    ceilings = {"recipe's step (attention_dropout=0)": fast,
+                "  future_only_modes=True (not the paper's)": fast.replace(future_only_modes=True)}
+    if args.flops_only:
+        ceiling(ceilings)
+        return
     old_modes = {"flash_modes": True}  # the steps before the mode attention left the flash kernel
     variants = {  # name: make_step's arguments
         "first version (preset, every layer on all tokens)": dict(cfg=base, full_tail=True, first_dropout=True,
@@ -105,6 +152,7 @@ def main() -> None:
         ref = ref or sps
         print(f"{name:46s} {sps:8.2f} samples/s   x{sps / ref:5.2f} vs first   "
               f"x{sps / AUTHORS_TF_SAMPLES_PER_S:6.1f} vs authors' TF (0.37 samples/s)")
+    ceiling(ceilings)
 
 
 if __name__ == "__main__":

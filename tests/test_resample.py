@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hstorch.data.resample import resample, stretch_time
+from hstorch.data.resample import resample, reverse_time, stretch_time
 from hstorch.data.schema import Recording
 
 
@@ -90,3 +90,48 @@ def test_retime_resamples_only_the_named_recordings_in_train_and_val():
     for bad in ({"biwi_eth": 0}, {"biwi_eth": -1.0}, ["biwi_eth"], {1: 0.6}):
         with pytest.raises(ValueError, match="retime"):
             TrainConfig(retime=bad)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 30), st.floats(-9, 9), st.floats(-9, 9)),
+                min_size=1, max_size=60, unique_by=lambda r: r[:2]), st.floats(-100, 100))
+def test_reverse_plays_every_track_backwards_on_the_same_grid(rows, t_start):
+    a, k, x, y = (np.array(c) for c in zip(*rows, strict=True))
+    tracks = pd.DataFrame({"timestamp": t_start + 0.4 * k, "frame": 10 * k + 7, "agent_id": a, "x": x, "y": y,
+                           "head_yaw": 0.5})
+    robot = {"timestamp": (t_start + 0.4 * np.arange(31)).tolist(), "x": np.arange(31.0).tolist(), "y": [0.0] * 31}
+    rec = Recording(tracks, dt=0.4, name="r", meta={"robot": robot, "truth": {"frame": [1]}})
+    out = reverse_time(rec)
+    assert out.name == "r@reversed" and out.dt == 0.4 and out.meta["time_reversed"]
+    assert "head_yaw" not in out.tracks.columns and "truth" not in out.meta  # positions only
+    k0, k1 = k.min(), k.max()
+    want = {(ai, k0 + k1 - ki): (xi, yi) for ai, ki, xi, yi in rows}  # step k -> step k0 + k1 - k
+    steps = out.steps() + k0
+    got = {(ai, si): (xi, yi) for ai, si, xi, yi in zip(out.tracks.agent_id, steps, out.tracks.x, out.tracks.y,
+                                                          strict=True)}
+    assert got == want
+    assert (np.diff(out.tracks.frame.to_numpy()) >= 0).all()  # sorted by frame again
+    np.testing.assert_allclose(out.tracks.timestamp.min(), tracks.timestamp.min())  # the same span
+    np.testing.assert_allclose(out.tracks.timestamp.max(), tracks.timestamp.max())
+    # the robot's clock is mirrored about the tracks' span, its positions follow their times
+    rt, rx = np.asarray(out.meta["robot"]["timestamp"]), np.asarray(out.meta["robot"]["x"])
+    assert (np.diff(rt) > 0).all()
+    np.testing.assert_allclose(t_start + 0.4 * rx, tracks.timestamp.min() + tracks.timestamp.max() - rt, atol=1e-6)
+    back = reverse_time(out)  # twice is the original
+    cols = ["timestamp", "frame", "agent_id", "x", "y"]
+    pd.testing.assert_frame_equal(back.tracks[cols].reset_index(drop=True),
+                                  tracks.sort_values(["frame", "agent_id"], kind="stable")[cols].reset_index(drop=True),
+                                  check_exact=False, atol=1e-9)
+
+
+def test_time_reverse_adds_a_backwards_copy_of_every_training_recording_only():
+    from hstorch.train.data import stretched
+    from hstorch.train.trainer import TrainConfig
+
+    t = np.arange(30) * 0.4
+    rec = Recording(track(t, 0.0, 1.0), dt=0.4, name="z")
+    cfg = TrainConfig(time_reverse=True, time_scales=(1.0, 2.0))
+    train = stretched([rec], cfg, "train")
+    assert [r.name for r in train] == ["z", "z@x2", "z@reversed", "z@x2@reversed"]
+    np.testing.assert_allclose(np.diff(train[2].tracks.x.to_numpy()), -0.4, atol=1e-9)  # walking the other way
+    assert [r.name for r in stretched([rec], cfg, "val")] == ["z"]

@@ -88,3 +88,33 @@ def stretch_time(rec: Recording, factor: float) -> Recording:
         meta["robot"] = {**robot, "timestamp": (t0 + (np.asarray(robot["timestamp"], np.float64) - t0) / factor
                                                 ).tolist()}
     return Recording(tracks, dt=rec.dt, name=f"{rec.name}@x{factor:g}", source=rec.source, meta=meta)
+
+
+def reverse_time(rec: Recording) -> Recording:
+    """``rec`` played backwards: the row at time ``t`` moves to ``t0 + t1 - t`` on the same grid.
+
+    Every path is walked the other way, on the same ground, at the same speeds: arrivals become
+    departures, slowing down becomes speeding up. Used as training augmentation (``time_reverse``).
+    Only the positions are kept: keypoints and head yaw are dropped, since a walk played backwards is a
+    walk backwards (the body faces away from where it goes). The robot's clock in ``meta["robot"]`` is
+    mirrored the same way; a simulator's per-frame ``meta["truth"]`` is dropped.
+    """
+    t_all = rec.tracks["timestamp"].to_numpy(np.float64)
+    if not len(t_all):
+        return rec
+    t0, t1 = float(t_all.min()), float(t_all.max())
+    f_all = rec.tracks["frame"].to_numpy(np.int64)
+    f0, f1 = int(f_all.min()), int(f_all.max())
+    tracks = rec.tracks.drop(columns=[c for c in ("head_yaw", *KEYPOINT_COLUMNS) if c in rec.tracks.columns])
+    tracks = tracks.assign(timestamp=t0 + t1 - t_all, frame=f0 + f1 - f_all)
+    tracks = tracks.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
+    meta = {k: v for k, v in rec.meta.items() if k != "truth"}  # a simulator's per-frame truth no longer fits
+    meta["time_reversed"] = True
+    robot = meta.get("robot")
+    if robot:
+        ts = t0 + t1 - np.asarray(robot["timestamp"], np.float64)
+        order = np.argsort(ts, kind="stable")
+        meta["robot"] = {k: (np.asarray(v)[order].tolist() if isinstance(v, list | tuple | np.ndarray)
+                             and len(v) == len(ts) else v) for k, v in robot.items()}
+        meta["robot"]["timestamp"] = ts[order].tolist()
+    return Recording(tracks, dt=rec.dt, name=f"{rec.name}@reversed", source=rec.source, meta=meta)

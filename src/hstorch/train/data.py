@@ -7,7 +7,7 @@ from pathlib import Path
 from ..data import eth_ucy
 from ..data.dataset import WindowDataset
 from ..data.readers import read_recording
-from ..data.resample import stretch_time
+from ..data.resample import reverse_time, stretch_time
 from ..data.schema import Recording
 from ..data.transforms import Transform, training_transforms
 from ..data.windows import WindowSpec
@@ -24,10 +24,14 @@ def augmentation(cfg: TrainConfig) -> Transform:
 
 def stretched(recs: list[Recording], cfg: TrainConfig, split: str) -> list[Recording]:
     """The recordings a split trains or validates on: first each one ``retime`` names resampled, then
-    ``time_scales`` copies for train, one ``val_time_scale`` copy for val."""
+    ``time_scales`` copies for train (each also played backwards with ``time_reverse``), one
+    ``val_time_scale`` copy for val."""
     recs = [retimed(r, cfg.retime) for r in recs]
     scales = (cfg.time_scales or (1.0,)) if split == "train" else (cfg.val_time_scale,)
-    return [stretch_time(r, float(s)) for s in scales for r in recs]
+    out = [stretch_time(r, float(s)) for s in scales for r in recs]
+    if split == "train" and cfg.time_reverse:
+        out += [reverse_time(r) for r in out]
+    return out
 
 
 def retimed(rec: Recording, retime: dict[str, float] | None) -> Recording:

@@ -72,6 +72,9 @@ class TrainConfig:
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
+    time_reverse: bool = False
+    """Also train on every training recording played backwards (ours; False: the authors'): twice the
+    paths, walked the other way. Positions only; see data.resample.reverse_time."""
     retime: dict[str, float] | None = None
     """Resample the recordings whose name starts with a key to steps of value x dt (still labelled dt),
     before everything else, in train and val: e.g. {"biwi_eth": 0.6} undoes the standard biwi_eth files'
