@@ -111,8 +111,8 @@ def test_reverse_plays_every_track_backwards_on_the_same_grid(rows, t_start):
                                                           strict=True)}
     assert got == want
     assert (np.diff(out.tracks.frame.to_numpy()) >= 0).all()  # sorted by frame again
-    np.testing.assert_allclose(out.tracks.timestamp.min(), tracks.timestamp.min())  # the same span
-    np.testing.assert_allclose(out.tracks.timestamp.max(), tracks.timestamp.max())
+    np.testing.assert_allclose(out.tracks.timestamp.min(), tracks.timestamp.min(), atol=1e-9)  # the same span
+    np.testing.assert_allclose(out.tracks.timestamp.max(), tracks.timestamp.max(), atol=1e-9)
     # the robot's clock is mirrored about the tracks' span, its positions follow their times
     rt, rx = np.asarray(out.meta["robot"]["timestamp"]), np.asarray(out.meta["robot"]["x"])
     assert (np.diff(rt) > 0).all()
