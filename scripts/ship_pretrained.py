@@ -36,7 +36,7 @@ def calibration(src: Path) -> dict | None:
     if Path(cal["model"]).resolve() != src.resolve():
         raise SystemExit(f"{args.calibration} calibrated {cal['model']}, not {src}")
     own, chosen = cal["scan"][str(float(cal["own"]))], cal["scan"][str(float(cal["chosen"]))]
-    return {"mode_spread": cal["chosen"], "data": cal["data"],
+    return {"mode_spread": cal["chosen"], "own_spread": cal["own"], "data": cal["data"],
             "min_ade": {"own": round(own["min_ade"], 4), "chosen": round(chosen["min_ade"], 4)},
             "min_fde": {"own": round(own["min_fde"], 4), "chosen": round(chosen["min_fde"], 4)}}
 

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 from torch.utils.data import Subset
@@ -30,3 +32,69 @@ def test_shipped_model_beats_sampled_cv_on_validation(eth_ucy_root, name):
     hst = evaluate(create_model("hst", pretrained=name), sub, progress=False)
     cv = evaluate(create_model("constant-velocity-sampled"), sub, progress=False)
     assert hst["min_ade"] < cv["min_ade"] and hst["min_fde"] < cv["min_fde"]
+
+
+def _same(a, b) -> bool:  # JSON lists against config tuples
+    def norm(v):
+        return list(v) if isinstance(v, list | tuple) else v
+
+    return norm(a) == norm(b)
+
+
+@pytest.mark.parametrize("name", list_pretrained())
+def test_recipe_gives_back_the_shipped_runs_configs(name):
+    import dataclasses
+
+    from hstorch.models.hst.config import to_dict
+    from hstorch.train.checkpoint import read_model_config
+    from hstorch.train.recipe import recipe
+
+    info, shipped = pretrained_info(name), to_dict(read_model_config(pretrained_path(name)))
+    r = recipe(name)
+    model, train = to_dict(r.model), dataclasses.asdict(r.train)
+    assert r.scene == info["scene"] and r.dataset == info["dataset"]
+    assert model["mode_spread"] == 1.0 != shipped["mode_spread"]  # the spread it trained with, not the calibrated one
+    assert {k: v for k, v in model.items() if k != "mode_spread"} == {k: v for k, v in shipped.items()
+                                                                     if k != "mode_spread"}
+    assert all(_same(train[k], v) for k, v in info["train"].items()), name
+    changed = recipe(name, {"dropout": 0.3}, {"max_steps": 7, "seed": 5})
+    assert (changed.model.dropout, changed.train.max_steps, changed.train.seed) == (0.3, 7, 5)
+    assert changed.model.hidden == r.model.hidden and changed.train.lr == r.train.lr
+    with pytest.raises(ValueError, match="unknown"):
+        recipe(name, train_overrides={"no_such_field": 1})
+
+
+def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
+    import hstorch.train.data as train_data
+    import hstorch.train.trainer as trainer
+    from hstorch.cli import main
+    from hstorch.train.recipe import recipe
+
+    seen = {}
+
+    class Empty:
+        num_scored, dt = 0, 0.4
+
+        def __len__(self) -> int:
+            return 0
+
+    def datasets(root, scene, model_cfg, cfg):
+        seen.update(scene=scene, model=model_cfg, train=cfg)
+        return Empty(), Empty()
+
+    monkeypatch.setattr(train_data, "eth_ucy_datasets", datasets)
+    monkeypatch.setattr(trainer, "train", lambda *a, **k: {"step": 0, "best_val": math.nan, "elapsed_s": 0.0})
+    out = str(tmp_path / "run")
+    assert main(["train", "--recipe", "eth_ucy-zara1", "--data-root", str(tmp_path), "--out", out,
+                 "--max-steps", "3", "--set", "dropout=0.2"]) == 0
+    want = recipe("eth_ucy-zara1", {"dropout": 0.2}, {"max_steps": 3})
+    assert seen == {"scene": "zara1", "model": want.model, "train": want.train}
+    assert "the recipe of eth_ucy-zara1: 3 steps" in capsys.readouterr().out
+    assert main(["train", "--recipe", "eth_ucy-zara1", "--scene", "eth", "--data-root", str(tmp_path),
+                 "--out", out]) == 0 and seen["scene"] == "eth"  # another held-out scene, the same recipe
+    for extra, match in ((["--config", "eth_ucy"], "drop --config"), (["--resume"], "drop --resume"),
+                         (["--dataset", "table"], "not --dataset table")):
+        with pytest.raises(SystemExit, match=match):
+            main(["train", "--recipe", "eth_ucy-zara1", "--data-root", str(tmp_path), "--out", out, *extra])
+    with pytest.raises(SystemExit, match="unknown pretrained"):
+        main(["train", "--recipe", "eth_ucy-mars", "--data-root", str(tmp_path), "--out", out])

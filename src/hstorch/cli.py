@@ -149,6 +149,23 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .train.data import crowd_datasets, eth_ucy_datasets, jrdb_datasets, table_datasets
     from .train.trainer import TrainConfig, train, train_config_from_dict
 
+    if args.recipe:
+        from .models.hst.pretrained import pretrained_info
+
+        clash = [flag for flag, v in (("--config", args.config), ("--init-from", args.init_from),
+                                      ("--resume", args.resume), ("--ablation", args.ablation)) if v]
+        if clash:
+            raise SystemExit(f"hst train --recipe: the recipe sets the model and the schedule; drop {', '.join(clash)}"
+                             " (change single fields with --set KEY=VALUE)")
+        try:
+            info = pretrained_info(args.recipe)
+        except ValueError as e:
+            raise SystemExit(f"hst train --recipe: {e}") from None
+        if args.dataset != info.get("dataset", "eth_ucy"):
+            raise SystemExit(f"hst train --recipe {args.recipe}: it trains on {info.get('dataset')}, not "
+                             f"--dataset {args.dataset}")
+        if args.scene is None:
+            args.scene = info.get("scene")
     if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
         raise SystemExit(f"hst train: --scene must be one of {', '.join(eth_ucy.SCENES)}")
     if args.dataset == "eth_ucy" and not args.data_root:
@@ -184,7 +201,19 @@ def cmd_train(args: argparse.Namespace) -> int:
             init_cfg = to_dict(read_model_config(init_file))
             if args.ablation:
                 init_cfg.update(ABLATIONS[args.ablation])
-    if args.resume:
+    if args.recipe:  # a shipped model's configs, then the command line's changes
+        from .train.recipe import recipe
+
+        try:
+            rcp = recipe(args.recipe, model_overrides, train_overrides)
+        except ValueError as e:
+            raise SystemExit(f"hst train --recipe: {e}") from None
+        model_cfg, cfg = rcp.model, rcp.train
+        print(f"the recipe of {args.recipe}: {cfg.max_steps} steps"
+              + (f" or {cfg.max_minutes:g} min" if cfg.max_minutes else "") + f", seed {cfg.seed}; afterwards "
+              f"`hst calibrate --checkpoint {out} --data-root ...` chooses the spread on validation, as for "
+              "the shipped model")
+    elif args.resume:
         saved = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
         if saved is None:
             raise SystemExit(f"hst train: --resume: {out}/run.json not found; nothing to resume")
@@ -224,7 +253,8 @@ def cmd_train(args: argparse.Namespace) -> int:
           + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene,
-                          "config": str(args.config or args.init_from or "eth_ucy"),
+                          "config": str(args.config or args.init_from or
+                                        (f"recipe:{args.recipe}" if args.recipe else "eth_ucy")),
                           "ablation": args.ablation, "dt": train_set.dt})
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: step {summary['step']}, best val {cfg.val_metric} {summary['best_val']:.4f}, "
@@ -573,6 +603,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file (default: eth_ucy, "
                    "or with --init-from the config of those weights)")
     t.add_argument("--ablation", help="scene_transformer, no_fsa or no_interaction")
+    t.add_argument("--recipe", metavar="PRETRAINED",
+                   help="repeat how a shipped model was trained (its model config, schedule, augmentation and seed; "
+                        "its scene unless --scene), e.g. eth_ucy-zara1; --set and the flags change single fields")
     t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"],
                    help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
     t.add_argument("--scene", help="the held-out ETH/UCY scene")
