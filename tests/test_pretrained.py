@@ -53,7 +53,8 @@ def test_recipe_gives_back_the_shipped_runs_configs(name):
     r = recipe(name)
     model, train = to_dict(r.model), dataclasses.asdict(r.train)
     assert r.scene == info["scene"] and r.dataset == info["dataset"]
-    assert model["mode_spread"] == 1.0 != shipped["mode_spread"]  # the spread it trained with, not the calibrated one
+    assert shipped["mode_spread"] == info["calibration"]["mode_spread"]  # the spread hst calibrate chose ...
+    assert model["mode_spread"] == 1.0  # ... and, in the recipe, the one every shipped run trained with
     assert {k: v for k, v in model.items() if k != "mode_spread"} == {k: v for k, v in shipped.items()
                                                                      if k != "mode_spread"}
     assert all(_same(train[k], v) for k, v in info["train"].items()), name
@@ -62,6 +63,15 @@ def test_recipe_gives_back_the_shipped_runs_configs(name):
     assert changed.model.hidden == r.model.hidden and changed.train.lr == r.train.lr
     with pytest.raises(ValueError, match="unknown"):
         recipe(name, train_overrides={"no_such_field": 1})
+
+
+def test_recipes_undo_the_calibrated_spread():
+    from hstorch.train.recipe import recipe
+
+    spreads = {n: pretrained_info(n)["calibration"]["mode_spread"] for n in list_pretrained()}
+    calibrated = [n for n, s in spreads.items() if s != 1.0]
+    assert calibrated, spreads  # at least one shipped model whose spread the recipe must put back
+    assert all(recipe(n).model.mode_spread == 1.0 for n in calibrated)
 
 
 def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
