@@ -81,11 +81,17 @@ def cpu_peak_gflops() -> float:
     return torch.get_num_threads() * mhz / 1000 * (64 if wide else 32)
 
 
-def machine_probe() -> str:
-    """How fast this shared machine is right now, to compare tables made at different times: fp32 matmul
-    throughput (512 x 512 x 512) and the cost of one tiny operator (an add on 16 floats)."""
+def matmul_gflops() -> float:
+    """This machine's fp32 matmul throughput right now (512 x 512 x 512), GFLOP/s."""
     a, b = torch.randn(512, 512), torch.randn(512, 512)
-    mm = time_ms(lambda: a @ b, 50, budget_s=2.0)
+    return 2 * 512 ** 3 / time_ms(lambda: a @ b, 50, budget_s=2.0) / 1e6
+
+
+def machine_probe(mm_gflops: float | None = None) -> str:
+    """How fast this shared machine is right now, to compare tables made at different times: fp32 matmul
+    throughput (512 x 512 x 512; ``mm_gflops`` if measured already) and the cost of one tiny operator (an add
+    on 16 floats)."""
+    mm_gflops = matmul_gflops() if mm_gflops is None else mm_gflops
     x = torch.zeros(16)
 
     def chain() -> None:
@@ -94,7 +100,7 @@ def machine_probe() -> str:
             y = y + 1.0
 
     op = time_ms(chain, 50, budget_s=2.0) * 10  # us per operator
-    return f"machine now: {2 * 512 ** 3 / mm / 1e6:.0f} GFLOP/s fp32 matmul (512^3), {op:.1f} us per tiny operator"
+    return f"machine now: {mm_gflops:.0f} GFLOP/s fp32 matmul (512^3), {op:.1f} us per tiny operator"
 
 
 def cpu_sdpa_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN003

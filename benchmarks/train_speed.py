@@ -15,8 +15,8 @@ import time
 from collections.abc import Callable
 
 import torch
-from latency import cpu_peak_gflops, machine_probe  # benchmarks/latency.py, beside this script
-from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
+from latency import cpu_peak_gflops, cpu_sdpa_flop, machine_probe, matmul_gflops  # benchmarks/latency.py
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count
 
 from hstorch.data.dataset import SceneBatch
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
@@ -73,10 +73,6 @@ def make_step(cfg, bf16: bool = False, full_tail: bool = False,  # noqa: ANN001
     return step
 
 
-def _cpu_sdpa(q, k, v, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN002, ANN003
-    return sdpa_flop_count(q, k, v)
-
-
 def _cpu_sdpa_backward(grad_out, q, k, v, *args, out_shape=None, **kwargs) -> int:  # noqa: ANN001, ANN002, ANN003
     return sdpa_backward_flop_count(grad_out, q, k, v)
 
@@ -86,7 +82,7 @@ def step_gflop(cfg) -> float:  # noqa: ANN001
     and backward (torch's counter knows only the GPU attention kernels; the CPU ones get the same formulas).
     Adam's elementwise update is not counted."""
     ops = torch.ops.aten
-    mapping = {ops._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa,
+    mapping = {ops._scaled_dot_product_flash_attention_for_cpu: cpu_sdpa_flop,
                ops._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward}
     torch.manual_seed(0)
     model = HumanSceneTransformer(cfg).train()
@@ -99,10 +95,8 @@ def step_gflop(cfg) -> float:  # noqa: ANN001
 def ceiling(cfgs: dict[str, object]) -> None:
     """GFLOP per step and the samples/s they would allow at this machine's matmul rate right now, and at
     its fp32 peak."""
-    probe = machine_probe()
-    rate = float(probe.split("machine now: ")[1].split(" GFLOP/s")[0])
-    peak = cpu_peak_gflops()
-    print(f"\n{probe}; fp32 peak {peak:.0f} GFLOP/s ({torch.get_num_threads()} threads)")
+    rate, peak = matmul_gflops(), cpu_peak_gflops()
+    print(f"\n{machine_probe(rate)}; fp32 peak {peak:.0f} GFLOP/s ({torch.get_num_threads()} threads)")
     print(f"{'':46s} {'GFLOP/step':>10} {'at the matmul rate':>20} {'at the peak':>20}   (samples/s, x authors)")
     for name, cfg in cfgs.items():
         g = step_gflop(cfg)
