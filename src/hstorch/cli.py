@@ -149,29 +149,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .train.data import crowd_datasets, eth_ucy_datasets, jrdb_datasets, table_datasets
     from .train.trainer import TrainConfig, train, train_config_from_dict
 
-    if args.recipe:
-        from .models.hst.pretrained import pretrained_info
-
-        clash = [flag for flag, v in (("--config", args.config), ("--init-from", args.init_from),
-                                      ("--resume", args.resume), ("--ablation", args.ablation)) if v]
-        if clash:
-            raise SystemExit(f"hst train --recipe: the recipe sets the model and the schedule; drop {', '.join(clash)}"
-                             " (change single fields with --set KEY=VALUE)")
-        try:
-            info = pretrained_info(args.recipe)
-        except ValueError as e:
-            raise SystemExit(f"hst train --recipe: {e}") from None
-        if args.dataset != info.get("dataset", "eth_ucy"):
-            raise SystemExit(f"hst train --recipe {args.recipe}: it trains on {info.get('dataset')}, not "
-                             f"--dataset {args.dataset}")
-        if args.scene is None:
-            args.scene = info.get("scene")
-    if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
-        raise SystemExit(f"hst train: --scene must be one of {', '.join(eth_ucy.SCENES)}")
-    if args.dataset == "eth_ucy" and not args.data_root:
-        raise SystemExit("hst train: --dataset eth_ucy needs --data-root DIR")
-    if args.dataset == "table" and not args.train_files:
-        raise SystemExit("hst train: --dataset table needs --train-files")
     out = Path(args.out)
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     sets = _parse_sets(args.set or [])
@@ -185,6 +162,30 @@ def cmd_train(args: argparse.Namespace) -> int:
             train_overrides[key] = getattr(args, flag)
     if args.bf16:
         train_overrides["bf16"] = True
+    rcp = None
+    if args.recipe:  # a shipped model's configs, then the command line's changes
+        from .train.recipe import recipe
+
+        clash = [flag for flag, v in (("--config", args.config), ("--init-from", args.init_from),
+                                      ("--resume", args.resume), ("--ablation", args.ablation)) if v]
+        if clash:
+            raise SystemExit(f"hst train --recipe: the recipe sets the model and the schedule; drop {', '.join(clash)}"
+                             " (change single fields with --set KEY=VALUE)")
+        try:
+            rcp = recipe(args.recipe, model_overrides, train_overrides)
+        except ValueError as e:
+            raise SystemExit(f"hst train --recipe: {e}") from None
+        if args.dataset != rcp.dataset:
+            raise SystemExit(f"hst train --recipe {args.recipe}: it trains on {rcp.dataset}, not "
+                             f"--dataset {args.dataset}")
+        if args.scene is None:
+            args.scene = rcp.scene
+    if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
+        raise SystemExit(f"hst train: --scene must be one of {', '.join(eth_ucy.SCENES)}")
+    if args.dataset == "eth_ucy" and not args.data_root:
+        raise SystemExit("hst train: --dataset eth_ucy needs --data-root DIR")
+    if args.dataset == "table" and not args.train_files:
+        raise SystemExit("hst train: --dataset table needs --train-files")
     if args.init_from:
         if args.resume:
             raise SystemExit("hst train: --init-from starts a new run; --resume continues one: pass one of them")
@@ -201,13 +202,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             init_cfg = to_dict(read_model_config(init_file))
             if args.ablation:
                 init_cfg.update(ABLATIONS[args.ablation])
-    if args.recipe:  # a shipped model's configs, then the command line's changes
-        from .train.recipe import recipe
-
-        try:
-            rcp = recipe(args.recipe, model_overrides, train_overrides)
-        except ValueError as e:
-            raise SystemExit(f"hst train --recipe: {e}") from None
+    if rcp is not None:
         model_cfg, cfg = rcp.model, rcp.train
         print(f"the recipe of {args.recipe}: {cfg.max_steps} steps"
               + (f" or {cfg.max_minutes:g} min" if cfg.max_minutes else "") + f", seed {cfg.seed}; afterwards "
