@@ -20,6 +20,8 @@ def tiny(cfg) -> HumanSceneTransformer:
         m.head.mode_anchors.normal_()
     if m.distance_bias is not None:  # as if trained: the bias acts (it starts at zero)
         torch.nn.init.normal_(m.distance_bias.mix.weight)
+    if m.prior is not None:  # as if trained: the head's means act too (they start at zero)
+        torch.nn.init.normal_(m.head.proj.weight, std=0.1)
     return m
 
 
@@ -47,9 +49,10 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
 
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING, TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True)],
+                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True),
+                                 TINY_HEADING.replace(motion_prior=True, prior_width=32)],
                          ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "derived",
-                              "mode anchors"])
+                              "mode anchors", "motion prior"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -67,9 +70,11 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True),
                                  TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True),
-                                 TINY.replace(norm_first=True), TINY.replace(distance_bias=True)],
+                                 TINY.replace(norm_first=True), TINY.replace(distance_bias=True),
+                                 TINY_HEADING.replace(motion_prior=True, prior_width=32)],
                          ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias"])
+                              "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias",
+                              "motion prior"])
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

@@ -17,6 +17,7 @@ TINY_VEL = TINY.replace(features=["position", "velocity"])
 DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 TINY_DERIVED = TINY.replace(features=DERIVED)
 ANCHORED = {"anchor": "velocity", "head_frame": "heading", "mode_anchors": True}  # each mode its own trajectory
+PRIOR = {"anchor": "velocity", "head_frame": "heading", "motion_prior": True, "prior_width": 32}  # each agent's own
 
 
 def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> SceneBatch:
@@ -41,6 +42,8 @@ def model(cfg=TINY, seed=0) -> HumanSceneTransformer:
         m.head.mode_anchors.normal_()
     if m.distance_bias is not None:  # as if trained: the bias acts (it starts at zero)
         torch.nn.init.normal_(m.distance_bias.mix.weight)
+    if m.prior is not None:  # as if trained: the head's means act too (they start at zero)
+        torch.nn.init.normal_(m.head.proj.weight, std=0.1)
     return m
 
 
@@ -87,9 +90,9 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
                                  TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9),
                                  TINY_KP.replace(**ANCHORED), TINY_KP.replace(norm_first=True),
-                                 TINY_KP.replace(distance_bias=True)],
+                                 TINY_KP.replace(distance_bias=True), TINY_KP.replace(**PRIOR)],
                          ids=["full", "factorized", "alone", "future-only-modes", "derived", "mode-anchors",
-                              "pre-ln", "distance-bias"])
+                              "pre-ln", "distance-bias", "motion-prior"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -212,9 +215,10 @@ def test_padding_agents_do_not_change_real_agents():
 @pytest.mark.parametrize("cfg", [TINY_KP, TINY_KP.replace(attention="factorized", self_alignment=False),
                                  TINY_KP.replace(future_only_modes=True),
                                  TINY_KP.replace(features=[*DERIVED, "keypoints"]), TINY_KP.replace(**ANCHORED),
-                                 TINY_KP.replace(norm_first=True), TINY_KP.replace(distance_bias=True)],
+                                 TINY_KP.replace(norm_first=True), TINY_KP.replace(distance_bias=True),
+                                 TINY_KP.replace(**PRIOR)],
                          ids=["hst", "scene_transformer", "future-only-modes", "derived", "mode-anchors", "pre-ln",
-                              "distance-bias"])
+                              "distance-bias", "motion-prior"])
 def test_agent_permutation_equivariance(cfg):
     m = model(cfg)
     b = make_batch(A=6, keypoints=True)
@@ -793,9 +797,9 @@ def test_one_key_attention_shortcut_equals_the_softmax():
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(num_modes=1),
                                  PRESETS["jrdb_challenge"].replace(hidden=32, ff=32, num_modes=2),
                                  TINY.replace(future_only_modes=True), TINY_DERIVED, TINY.replace(**ANCHORED),
-                                 TINY.replace(norm_first=True)],
+                                 TINY.replace(norm_first=True), TINY.replace(**PRIOR)],
                          ids=["positions", "keypoints", "one-mode", "points", "future-only-modes", "derived",
-                              "mode-anchors", "pre-ln"])
+                              "mode-anchors", "pre-ln", "motion-prior"])
 @pytest.mark.parametrize("A", [1, 5])
 def test_baked_copy_predicts_the_same(cfg, A):
     """``baked()``: linear layers stored transposed, attention projections stacked and folded once; the

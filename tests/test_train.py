@@ -95,7 +95,10 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
     assert "min_ade@4.8s" in r
 
 
-@pytest.mark.parametrize("extra", [[], ["--set", "ema_decay=0.9"]], ids=["plain", "ema"])
+@pytest.mark.parametrize("extra", [[], ["--set", "ema_decay=0.9"],
+                                   ["--set", "anchor=velocity", "--set", "head_frame=heading", "--set",
+                                    "motion_prior=true", "--set", "prior_width=16", "--set", "prior_steps=30"]],
+                         ids=["plain", "ema", "motion-prior"])
 def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
     steps = 40
     full = cli(train_args(files, tmp_path / "a", steps) + extra)
@@ -118,7 +121,7 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
     resumed = cli(["train", "--resume", "--dataset", "table", "--train-files", *files["train"], "--val-files",
                    *files["val"], "--out", str(tmp_path / "b")])
     assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
-    names = ["model.safetensors", "ema.safetensors"] if extra else ["model.safetensors"]
+    names = ["model.safetensors", "ema.safetensors"] if "ema_decay=0.9" in extra else ["model.safetensors"]
     for name in names:
         a = load_file(str(tmp_path / "a" / "checkpoints" / "latest" / name))
         b = load_file(str(tmp_path / "b" / "checkpoints" / "latest" / name))
@@ -194,6 +197,30 @@ def test_mode_anchors_are_fitted_on_the_training_set_before_the_first_step(files
     train_set, _ = table_datasets(files["train"], files["val"], m.cfg, TrainConfig(max_agents=6))
     fresh = HumanSceneTransformer(m.cfg)
     torch.testing.assert_close(fit_mode_anchors(fresh, train_set, progress=False), saved, atol=0, rtol=0)
+
+
+def test_the_motion_prior_is_fitted_before_the_first_step_and_kept_on_resume(files, tmp_path):
+    """A run with ``motion_prior`` fits it on its own training windows before training: its checkpoints
+    carry the fitted prior, and the same fit from the same data gives the same weights (a resumed run
+    keeps them: test_kill_and_resume_matches_an_uninterrupted_run)."""
+    from hstorch.train.data import table_datasets
+    from hstorch.train.prior import fit_motion_prior
+
+    out = tmp_path / "prior"
+    args = [*train_args(files, out, 2), "--set", "anchor=velocity", "--set", "head_frame=heading",
+            "--set", "motion_prior=true", "--set", "prior_width=16", "--set", "prior_steps=30"]
+    assert main(args) == 0
+    saved = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))
+    prior = {k: v for k, v in saved.items() if k.startswith("prior.")}
+    assert prior and all(torch.isfinite(v).all() for v in prior.values())
+    m = load_model(out)
+    train_set, _ = table_datasets(files["train"], files["val"], m.cfg, TrainConfig(max_agents=6))
+    fresh = HumanSceneTransformer(m.cfg)
+    untrained = {k: v.clone() for k, v in fresh.prior.state_dict().items()}
+    fit_motion_prior(fresh, train_set, steps=30, progress=False)
+    for k, v in fresh.prior.state_dict().items():
+        torch.testing.assert_close(v, prior["prior." + k], atol=0, rtol=0)
+        assert not torch.equal(v, untrained[k])
 
 
 def test_two_process_ddp(files, tmp_path):

@@ -100,12 +100,17 @@ class TrainConfig:
     """Validate, keep and ship an exponential moving average of the weights with this decay per step (e.g.
     0.995; ours, None: off). The decay starts low, min(ema_decay, (1 + n) / (10 + n)) after n updates, so
     the average does not remember the initial weights. Training itself uses the raw weights."""
+    prior_steps: int = 3000
+    """With a motion prior (``HSTConfig.motion_prior``): the steps of its fit before training (batches of
+    512 agents, hstorch.train.prior)."""
     checkpoint_minutes: float = 5.0
     log_every: int = 20
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.max_steps < 1 or self.lr <= 0:
             raise ValueError("batch_size and max_steps must be >= 1 and lr > 0")
+        if self.prior_steps < 1:
+            raise ValueError(f"prior_steps must be >= 1, got {self.prior_steps!r}")
         if self.mode_selection not in MODE_SELECTIONS:
             raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {self.mode_selection!r}")
         sr = self.scale_range
@@ -275,6 +280,11 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
             from .anchors import fit_mode_anchors
 
             fit_mode_anchors(model, train_set, seed=cfg.seed, progress=progress and dist_info.main)
+        if model_cfg.motion_prior and not cfg.init_from:  # each agent's own fan, from the training futures
+            from .prior import fit_motion_prior
+
+            fit_motion_prior(model, train_set, steps=cfg.prior_steps, seed=cfg.seed,
+                             progress=progress and dist_info.main)
         if cfg.init_from:
             from .checkpoint import load_initial_weights
 

@@ -111,6 +111,16 @@ class HSTConfig:
     from the anchor (``hstorch.train.anchors``), so the modes start spread over the ways people deviate
     from walking straight on; the head learns the offsets from them. Needs head_frame='heading' and an
     anchor ('last' or 'velocity'). Not the paper's model."""
+    motion_prior: bool = False
+    """False (the authors): off. True: a learned motion prior (``hstorch.models.hst.prior``): a small MLP
+    of width ``prior_width`` on each agent's own observed history (in its heading frame) gives every mode a
+    trajectory of its own per agent, added to the head's means in the heading frame; ``hst train`` fits it
+    on the training split before the first step (``hstorch.train.prior``) and holds it fixed after, so the
+    network learns each mode's correction for what one agent's history cannot tell. Needs
+    head_frame='heading' and an anchor ('last' or 'velocity'); not with mode_anchors. Not the paper's
+    model."""
+    prior_width: int = 256
+    """Width of the motion prior's two hidden layers."""
     mode_spread: float = 1.0
     """The mode means' deviations from the anchor are multiplied by this after the head (covariances
     unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
@@ -187,6 +197,11 @@ def validate(c: HSTConfig) -> None:
     if c.mode_anchors and (c.head_frame != "heading" or c.anchor == "origin"):
         bad("mode_anchors are deviations from an anchor in the heading frame: they need head_frame='heading' "
             "and anchor='last' or 'velocity'")
+    if c.motion_prior and (c.head_frame != "heading" or c.anchor == "origin" or c.mode_anchors):
+        bad("motion_prior gives deviations from an anchor in the heading frame: it needs head_frame='heading', "
+            "anchor='last' or 'velocity', and mode_anchors off")
+    if c.prior_width < 1:
+        bad(f"prior_width must be >= 1, got {c.prior_width!r}")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
     if c.mode_spread != 1 and c.anchor == "origin":

@@ -16,6 +16,10 @@ class PredictionHead(nn.Module):
     def __init__(self, cfg: HSTConfig) -> None:
         super().__init__()
         self.proj = nn.Linear(cfg.hidden, 5)
+        if cfg.motion_prior:  # the means start as the motion prior's trajectories, unchanged
+            with torch.no_grad():
+                self.proj.weight[:2].zero_()
+                self.proj.bias[:2].zero_()
         self.min_std, self.max_std = cfg.min_std, cfg.max_std
         # each mode's own trajectory [F, M, 2] (hstorch.train.anchors fits it before training), or none
         self.mode_anchors: torch.Tensor | None

@@ -23,6 +23,7 @@ from .features import FeatureAttention, FeatureEncoder
 from .head import PredictionHead, rotate_gaussians
 from .layers import BakedLinear, MultiHeadAttention
 from .multimodality import MultimodalityInduction
+from .prior import MotionPrior
 from .scene import GridEncoder, PointCloudEncoder, SceneCrossAttention
 
 
@@ -47,6 +48,7 @@ class HumanSceneTransformer(nn.Module):
         # pre-LN stacks leave the residual stream unnormalised: one LayerNorm before the head
         self.final_norm = nn.LayerNorm(cfg.hidden) if cfg.norm_first else None
         self.head = PredictionHead(cfg)
+        self.prior = MotionPrior(cfg) if cfg.motion_prior else None  # each agent's own fan of modes
 
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: SceneBatch) -> Prediction:
@@ -92,7 +94,10 @@ class HumanSceneTransformer(nn.Module):
             x = self.final_norm(x)
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
-            mean, tril = rotate_gaussians(mean, tril, self.heading(batch, motion=motion))
+            direction = self.heading(batch, motion=motion)  # [B, A, 2]
+            if self.prior is not None:  # each mode's trajectory from the agent's own history
+                mean = mean + self.prior(batch.history()[:, :, -H:], motion[0], direction)  # [B, A, F, M, 2]
+            mean, tril = rotate_gaussians(mean, tril, direction)
         elif turn is not None:  # out of the canonical frame the inputs were turned into
             mean, tril = rotate_gaussians(mean, tril, turn)
         if self.cfg.mode_spread != 1:  # the deviations from the anchor, as calibrated on validation
@@ -266,11 +271,14 @@ class HumanSceneTransformer(nn.Module):
 
     def to_bfloat16(self) -> HumanSceneTransformer:
         """For inference on CPUs with bf16 matrix units: every weight in bfloat16 except the prediction
-        head's, so positions, sinusoid frequencies, the mode anchors and the predicted metres stay float32. In
-        place; returns the model. (Not for training: the optimiser would update bf16 weights.)"""
+        head's and the motion prior's, so positions, sinusoid frequencies, the mode anchors and the predicted
+        metres stay float32. In place; returns the model. (Not for training: the optimiser would update bf16
+        weights.)"""
         keep = {n: b for n, b in self.named_buffers() if n.split(".")[-1] in ("freqs", "mode_anchors")}
         self.bfloat16()
         self.head.float()
+        if self.prior is not None:
+            self.prior.float()
         for name, buf in keep.items():  # the float32 originals, not bf16 roundings
             owner, _, attr = name.rpartition(".")
             setattr(self.get_submodule(owner), attr, buf)

@@ -1,0 +1,138 @@
+"""Motion prior (``HSTConfig.motion_prior``): the config rules, its place in the model, its fit, training."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.data.dataset import SceneBatch
+from hstorch.data.windows import Scene
+from hstorch.models.hst import PRESETS, HumanSceneTransformer
+from hstorch.models.hst.head import rotate_gaussians
+from hstorch.models.hst.loss import hst_loss
+from hstorch.models.hst.prior import MotionPrior
+from hstorch.train.prior import fit_motion_prior, prior_examples
+
+PRIOR = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity",
+                                   head_frame="heading", motion_prior=True, prior_width=64)
+H, F = 8, 12
+
+
+def walks(B: int, A: int, seed: int) -> SceneBatch:
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.randn(B, A, H + F, 2, generator=g).cumsum(2) * 0.3 + 2
+    pos[0, -1] = math.nan  # a padding agent
+    pos[-1, 0, :3] = math.nan  # a short history
+    return SceneBatch(pos, torch.isfinite(pos).all(-1).any(-1), H, 0.4)
+
+
+def test_config_needs_the_heading_frame_an_anchor_and_no_mode_anchors():
+    for bad in ({"head_frame": "scene"}, {"anchor": "origin"}, {"mode_anchors": True}, {"prior_width": 0}):
+        with pytest.raises(ValueError, match="prior"):
+            PRIOR.replace(**bad)
+    assert PRIOR.replace(anchor="last").motion_prior
+    assert HumanSceneTransformer(PRIOR.replace(motion_prior=False)).prior is None
+
+
+def test_a_fresh_model_predicts_the_anchor_plus_the_prior_and_training_leaves_the_prior_alone():
+    """The head's means start at zero, so a fresh model's means are the anchor plus each mode's prior
+    trajectory turned out of the heading frame; a training step changes the head, never the prior."""
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(PRIOR)
+    assert not any(p.requires_grad for p in m.prior.parameters())
+    b = walks(2, 4, seed=1)
+    m.eval()
+    with torch.no_grad():
+        pred = m(b)
+        motion = m.motion(b)
+        direction = m.heading(b, motion=motion)
+        own = m.prior(b.history(), motion[0], direction)  # [B, A, F, M, 2]
+        turned, _ = rotate_gaussians(own, torch.eye(2).expand(*own.shape[:-1], 2, 2), direction)
+        want = m.anchor(b, motion=motion)[:, :, :, None] + turned
+    torch.testing.assert_close(pred.means, want, atol=1e-5, rtol=1e-5)
+    before = {k: v.clone() for k, v in m.prior.state_dict().items()}
+    m.train()
+    opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+    head_before = m.head.proj.weight.detach().clone()
+    for _ in range(2):
+        out = m(b)
+        loss = hst_loss(out, torch.nan_to_num(b.future()), b.future_mask()).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert not torch.equal(m.head.proj.weight, head_before)
+    for k, v in m.prior.state_dict().items():
+        torch.testing.assert_close(v, before[k], atol=0, rtol=0)
+
+
+@settings(max_examples=10, deadline=None)
+@given(theta=st.floats(-math.pi, math.pi), dx=st.floats(-50, 50), dy=st.floats(-50, 50), seed=st.integers(0, 999))
+def test_the_prior_turns_and_moves_with_the_scene(theta, dx, dy, seed):
+    """The prior reads each agent's history in its own heading frame: turning and moving the whole scene
+    gives it the same inputs, and the model's means turn and move with the scene."""
+    torch.manual_seed(seed)
+    m = HumanSceneTransformer(PRIOR).eval()
+    with torch.no_grad():
+        for layer in m.prior.net:  # as if fitted: a prior that bends the paths
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.normal_(0, 0.3)
+    b = walks(1, 3, seed)
+    R = torch.tensor([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    t = torch.tensor([dx, dy])
+    moved = SceneBatch(b.positions @ R.T + t, b.score_mask, H, 0.4)
+    x = [MotionPrior.inputs(s.history(), m.motion(s)[0], m.heading(s)) for s in (b, moved)]
+    torch.testing.assert_close(x[1], x[0], atol=1e-4, rtol=1e-4)
+    with torch.no_grad():
+        ref, got = m.prior(b.history(), m.motion(b)[0], m.heading(b)), \
+            m.prior(moved.history(), m.motion(moved)[0], m.heading(moved))
+    torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
+    assert ref.abs().max() > 0.1  # the prior does act
+
+
+def curve(kind: str, rng: np.random.Generator) -> np.ndarray:
+    """[H + F, 2]: a walk at 1 m per step whose future follows from its history: on straight ('straight'),
+    on round a circle it was already turning on ('turn', 0.15 rad per step to the left), or slowing to a
+    stop at the rate it was already slowing ('slow')."""
+    heading, start = rng.uniform(-math.pi, math.pi), rng.uniform(-5, 5, 2)
+    rate = {"straight": 0.0, "turn": 0.15, "slow": 0.0}[kind]
+    speeds = np.maximum(1.0 - 0.08 * np.arange(H + F), 0.0) if kind == "slow" else np.ones(H + F)
+    angles = heading + rate * np.arange(H + F)
+    steps = np.stack([np.cos(angles), np.sin(angles)], -1) * speeds[:, None]
+    return (start + np.cumsum(steps, 0)).astype(np.float32)
+
+
+def curve_scenes(n: int, seed: int) -> list[Scene]:
+    rng = np.random.default_rng(seed)
+    return [Scene(curve(["straight", "turn", "slow"][i % 3], rng)[None], np.ones(1, bool), np.arange(1), H, 0.4)
+            for i in range(n)]
+
+
+def test_fit_learns_what_the_history_says_about_the_future():
+    """With one mode, no fixed trajectory can be right for walks that go on straight, turning or slowing;
+    the fitted prior, which reads the history, is right for each of them."""
+    one = PRIOR.replace(num_modes=1)
+    m = HumanSceneTransformer(one)
+    x, y = prior_examples(m, curve_scenes(90, seed=0), windows=90, progress=False)  # [N, 3H], [N, F, 2]
+    assert x.shape == (90, 3 * H) and y.shape == (90, F, 2)
+    fixed = (y - y.mean(0)).norm(dim=-1).mean()  # the best single fixed trajectory's error (roughly)
+    fit_motion_prior(m, curve_scenes(90, seed=0), windows=90, steps=400, batch_size=90, lr=3e-3, progress=False)
+    held_out = curve_scenes(30, seed=1)
+    x, y = prior_examples(m, held_out, windows=30, progress=False)
+    with torch.no_grad():
+        err = (m.prior.net(x).view(len(x), F, 2) - y).norm(dim=-1).mean(-1)  # [N] ADE of the one mode
+    assert fixed > 1.0 and float(err.max()) < 0.25 * float(fixed)
+    with pytest.raises(ValueError, match="too few"):
+        fit_motion_prior(HumanSceneTransformer(PRIOR), curve_scenes(2, seed=0), windows=2, progress=False)
+    with pytest.raises(ValueError, match="no motion prior"):
+        fit_motion_prior(HumanSceneTransformer(PRIOR.replace(motion_prior=False)), curve_scenes(5, 0),
+                         progress=False)
+
+
+def test_the_prior_stays_float32_in_a_bf16_model():
+    m = HumanSceneTransformer(PRIOR).eval()
+    m.to_bfloat16()
+    assert all(p.dtype == torch.float32 for p in m.prior.parameters())
+    assert torch.isfinite(m(walks(1, 2, seed=0)).means).all()
