@@ -264,6 +264,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay \
         else torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, best, elapsed_before = 0, math.inf, 0.0
+    t0 = time.monotonic()  # the run's clock (max_minutes, elapsed_s) counts fits before the first step too
     if resume:
         if not (latest / "model.safetensors").is_file():
             raise FileNotFoundError(f"{latest}: nothing to resume (start without --resume)")
@@ -333,8 +334,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
             val.update({f"val_full/{k}": float(v) for k, v in full.items() if isinstance(v, float)})
         return val
 
-    t0 = time.monotonic()
-    last_ckpt = t0
+    last_ckpt = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc="train", unit="step", disable=not (progress and
                                                                                             dist_info.main))
     model.train()
