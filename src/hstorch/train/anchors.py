@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from ..data.dataset import collate_scenes
 from ..models.hst import HumanSceneTransformer
+from ..models.hst.prior import heading_turn
 
 
 @torch.no_grad()
@@ -40,9 +41,7 @@ def heading_deviations(model: HumanSceneTransformer, dataset: Dataset, windows: 
         seen = torch.isfinite(batch.history()[:, :, -model.cfg.num_hist:]).all(-1).all(-1)  # [B, A]
         whole = torch.isfinite(gt).all(-1).all(-1) & seen  # [B, A] the agents the protocol scores
         dev = gt - model.anchor(batch, motion=motion).float()  # [B, A, F, 2]
-        c, s = model.heading(batch, motion=motion).unbind(-1)  # [B, A] each
-        c, s = c[..., None], s[..., None]
-        turned = torch.stack([c * dev[..., 0] + s * dev[..., 1], c * dev[..., 1] - s * dev[..., 0]], -1)
+        turned = heading_turn(dev, model.heading(batch, motion=motion))  # [B, A, F, 2]
         out.append(turned[whole])  # [n, F, 2]
     return torch.cat(out) if out else torch.zeros(0, F, 2)
 
