@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hstorch.data.dataset import SceneBatch
+from hstorch.data.transforms import RandomHistoryTruncation
 from hstorch.data.windows import Scene
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
 from hstorch.models.hst.head import rotate_gaussians
@@ -129,6 +130,40 @@ def test_fit_learns_what_the_history_says_about_the_future():
     with pytest.raises(ValueError, match="no motion prior"):
         fit_motion_prior(HumanSceneTransformer(PRIOR.replace(motion_prior=False)), curve_scenes(5, 0),
                          progress=False)
+
+
+class Drawn(torch.utils.data.Dataset):
+    """Scenes whose history is cut short at random, a new draw per epoch (as a WindowDataset's transforms)."""
+
+    def __init__(self, scenes: list[Scene]) -> None:
+        self.scenes, self.epoch, self.cut = scenes, 0, RandomHistoryTruncation()
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def __getitem__(self, i: int) -> Scene:
+        return self.cut(self.scenes[i], np.random.default_rng([0, self.epoch, i]))
+
+
+def test_examples_come_from_every_window_and_each_pass_draws_the_transforms_anew():
+    m = HumanSceneTransformer(PRIOR)
+    data = Drawn(curve_scenes(40, seed=0))
+    data.set_epoch(5)
+    x1, y1 = prior_examples(m, data, windows=None, progress=False)  # every window, the epoch-0 draw
+    assert data.epoch == 5 and x1.shape == (40, 3 * H) and y1.shape == (40, F, 2)
+    assert x1[:, 2 * H:].sum(-1).min() < H  # cut histories (the presence flags)
+    x3, y3 = prior_examples(m, data, windows=None, progress=False, passes=3)
+    assert data.epoch == 5 and x3.shape == (120, 3 * H)
+    torch.testing.assert_close(x3[:40], x1, atol=0, rtol=0)
+    assert not torch.equal(x3[40:80, 2 * H:], x1[:, 2 * H:])  # the same windows with other cuts
+    assert len(prior_examples(m, data, windows=10, progress=False)[0]) == 10
+    with pytest.raises(ValueError, match="set_epoch"):
+        prior_examples(m, curve_scenes(5, seed=0), progress=False, passes=2)
+    with pytest.raises(ValueError, match="passes"):
+        prior_examples(m, data, progress=False, passes=0)
 
 
 def test_the_prior_stays_float32_in_a_bf16_model():

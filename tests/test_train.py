@@ -208,7 +208,8 @@ def test_the_motion_prior_is_fitted_before_the_first_step_and_kept_on_resume(fil
 
     out = tmp_path / "prior"
     args = [*train_args(files, out, 2), "--set", "anchor=velocity", "--set", "head_frame=heading",
-            "--set", "motion_prior=true", "--set", "prior_width=16", "--set", "prior_steps=30"]
+            "--set", "motion_prior=true", "--set", "prior_width=16", "--set", "prior_steps=30",
+            "--set", "prior_windows=0", "--set", "prior_passes=2"]
     assert main(args) == 0
     saved = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))
     prior = {k: v for k, v in saved.items() if k.startswith("prior.")}
@@ -217,7 +218,7 @@ def test_the_motion_prior_is_fitted_before_the_first_step_and_kept_on_resume(fil
     train_set, _ = table_datasets(files["train"], files["val"], m.cfg, TrainConfig(max_agents=6))
     fresh = HumanSceneTransformer(m.cfg)
     untrained = {k: v.clone() for k, v in fresh.prior.state_dict().items()}
-    fit_motion_prior(fresh, train_set, steps=30, progress=False)
+    fit_motion_prior(fresh, train_set, windows=None, steps=30, passes=2, progress=False)
     for k, v in fresh.prior.state_dict().items():
         torch.testing.assert_close(v, prior["prior." + k], atol=0, rtol=0)
         assert not torch.equal(v, untrained[k])
@@ -243,6 +244,8 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
     assert "divisible by heads" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "batch_sz=3"]) == 2
     assert "unknown keys ['batch_sz']" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--set", "prior_passes=0"]) == 2
+    assert "prior_passes must be >= 1" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="data-root"):
         main(["train", "--scene", "eth", "--out", str(tmp_path / "y")])
     assert main(["train", "--scene", "eth", "--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "y")]) == 2

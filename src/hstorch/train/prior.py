@@ -1,7 +1,8 @@
 """Fitting the motion prior (``HSTConfig.motion_prior``) before training.
 
-Every agent of up to ``windows`` training windows (drawn at random, with the training transforms, so
-histories come cut short as in training) whose F future steps are all known gives one example: its
+Every agent of up to ``windows`` training windows (drawn at random; ``None``: every window), each drawn
+``passes`` times with the training transforms (a new draw per pass, as a new epoch of training would draw
+them: histories come cut short as in training), whose F future steps are all known gives one example: its
 observed history and its future's deviation from the model's anchor, both in its heading frame. The
 prior's MLP is trained on them winner-takes-all: for each example the loss is the mean distance over the
 future steps of the nearest of the M trajectories, the quantity minADE scores, so the M trajectories
@@ -25,17 +26,42 @@ from ..models.hst.prior import MotionPrior, heading_turn
 
 
 @torch.no_grad()
-def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int = 4000, seed: int = 0,
-                   batch_size: int = 64, progress: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int | None = 4000, seed: int = 0,
+                   batch_size: int = 64, progress: bool = True, passes: int = 1
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """``[N, 3H]`` prior inputs and ``[N, F, 2]`` deviations from the anchor in the heading frame, of every
     agent with a whole future and at least one observed position in up to ``windows`` windows of
-    ``dataset``."""
+    ``dataset`` (``None``: all), each drawn ``passes`` times (epochs ``0 .. passes - 1`` of a dataset with
+    ``set_epoch``; its epoch is restored after)."""
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes!r}")
     n = len(dataset)
-    pick = np.sort(np.random.default_rng(seed).choice(n, size=min(windows, n), replace=False))
+    size = n if windows is None else min(windows, n)
+    pick = np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False))
     loader = DataLoader(Subset(dataset, pick.tolist()), batch_size=batch_size, collate_fn=collate_scenes)
+    set_epoch = getattr(dataset, "set_epoch", None)
+    if passes > 1 and set_epoch is None:
+        raise ValueError("passes > 1 needs a dataset with set_epoch (a new draw of its transforms per pass)")
+    epoch_before = getattr(dataset, "epoch", 0)
     H, F = model.cfg.num_hist, model.cfg.num_future
     xs, ys = [], []
-    for batch in tqdm(loader, desc="motion prior: examples", unit="batch", disable=not progress, leave=False):
+    try:
+        for p in range(passes):
+            if set_epoch is not None:
+                set_epoch(p)
+            desc = "motion prior: examples" + (f", pass {p + 1}/{passes}" if passes > 1 else "")
+            _examples_of(model, loader, H, F, xs, ys, progress, desc)
+    finally:
+        if set_epoch is not None:
+            set_epoch(epoch_before)
+    if not xs:
+        return torch.zeros(0, 3 * H), torch.zeros(0, F, 2)
+    return torch.cat(xs), torch.cat(ys)
+
+
+def _examples_of(model: HumanSceneTransformer, loader: DataLoader, H: int, F: int, xs: list, ys: list,
+                 progress: bool, desc: str) -> None:
+    for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
         motion = model.motion(batch)
         gt = batch.future()[:, :, :F].float()  # [B, A, F, 2]
         if gt.shape[2] < F:
@@ -46,20 +72,19 @@ def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int 
         dev = heading_turn(gt - model.anchor(batch, motion=motion).float(), direction)  # [B, A, F, 2]
         xs.append(MotionPrior.inputs(history, motion[0], direction)[keep])
         ys.append(dev[keep])
-    if not xs:
-        return torch.zeros(0, 3 * H), torch.zeros(0, F, 2)
-    return torch.cat(xs), torch.cat(ys)
 
 
-def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: int = 4000, steps: int = 3000,
-                     batch_size: int = 512, lr: float = 1e-3, seed: int = 0, progress: bool = True) -> float:
+def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: int | None = 4000, steps: int = 3000,
+                     batch_size: int = 512, lr: float = 1e-3, seed: int = 0, progress: bool = True,
+                     passes: int = 1) -> float:
     """Fit ``model.prior`` in place (module docstring); returns the last batch's loss (metres)."""
     if model.prior is None:
         raise ValueError("this model has no motion prior (HSTConfig.motion_prior=False)")
-    x, y = prior_examples(model, dataset, windows, seed, progress=progress)
+    x, y = prior_examples(model, dataset, windows, seed, progress=progress, passes=passes)
+    used = len(dataset) if windows is None else min(windows, len(dataset))
     M, H = model.cfg.num_modes, model.cfg.num_hist
     if len(x) < M:
-        raise ValueError(f"{len(x)} agents with a whole future in {min(windows, len(dataset))} windows: too few "
+        raise ValueError(f"{len(x)} agents with a whole future in {used} windows: too few "
                          f"to fit a motion prior of {M} modes")
     g = torch.Generator().manual_seed(seed)
     prior = MotionPrior(model.cfg).requires_grad_(True)

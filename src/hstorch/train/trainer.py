@@ -103,6 +103,11 @@ class TrainConfig:
     prior_steps: int = 3000
     """With a motion prior (``HSTConfig.motion_prior``): the steps of its fit before training (batches of
     512 agents, hstorch.train.prior)."""
+    prior_windows: int = 4000
+    """With a motion prior: the training windows its examples come from, drawn at random (0: every window)."""
+    prior_passes: int = 1
+    """With a motion prior: how many times each of those windows is drawn with the training transforms (a
+    new draw per pass)."""
     checkpoint_minutes: float = 5.0
     log_every: int = 20
 
@@ -111,6 +116,10 @@ class TrainConfig:
             raise ValueError("batch_size and max_steps must be >= 1 and lr > 0")
         if self.prior_steps < 1:
             raise ValueError(f"prior_steps must be >= 1, got {self.prior_steps!r}")
+        if self.prior_windows < 0:
+            raise ValueError(f"prior_windows must be >= 0 (0: every window), got {self.prior_windows!r}")
+        if self.prior_passes < 1:
+            raise ValueError(f"prior_passes must be >= 1, got {self.prior_passes!r}")
         if self.mode_selection not in MODE_SELECTIONS:
             raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {self.mode_selection!r}")
         sr = self.scale_range
@@ -284,8 +293,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         if model_cfg.motion_prior and not cfg.init_from:  # each agent's own fan, from the training futures
             from .prior import fit_motion_prior
 
-            fit_motion_prior(model, train_set, steps=cfg.prior_steps, seed=cfg.seed,
-                             progress=progress and dist_info.main)
+            fit_motion_prior(model, train_set, windows=cfg.prior_windows or None, steps=cfg.prior_steps,
+                             seed=cfg.seed, passes=cfg.prior_passes, progress=progress and dist_info.main)
         if cfg.init_from:
             from .checkpoint import load_initial_weights
 
