@@ -14,6 +14,7 @@ weights are copied into the model's prior, which the network's training leaves a
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -50,7 +51,9 @@ def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int 
             if set_epoch is not None:
                 set_epoch(p)
             desc = "motion prior: examples" + (f", pass {p + 1}/{passes}" if passes > 1 else "")
-            _examples_of(model, loader, H, F, xs, ys, progress, desc)
+            for x, y in _examples_of(model, loader, progress, desc):
+                xs.append(x)
+                ys.append(y)
     finally:
         if set_epoch is not None:
             set_epoch(epoch_before)
@@ -59,8 +62,10 @@ def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int 
     return torch.cat(xs), torch.cat(ys)
 
 
-def _examples_of(model: HumanSceneTransformer, loader: DataLoader, H: int, F: int, xs: list, ys: list,
-                 progress: bool, desc: str) -> None:
+def _examples_of(model: HumanSceneTransformer, loader: DataLoader, progress: bool, desc: str
+                 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """One pass over ``loader``: per batch, the kept agents' prior inputs and deviations."""
+    H, F = model.cfg.num_hist, model.cfg.num_future
     for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
         motion = model.motion(batch)
         gt = batch.future()[:, :, :F].float()  # [B, A, F, 2]
@@ -70,8 +75,7 @@ def _examples_of(model: HumanSceneTransformer, loader: DataLoader, H: int, F: in
         keep = torch.isfinite(gt).all(-1).all(-1) & torch.isfinite(history).all(-1).any(-1)  # [B, A]
         direction = model.heading(batch, motion=motion)  # [B, A, 2]
         dev = heading_turn(gt - model.anchor(batch, motion=motion).float(), direction)  # [B, A, F, 2]
-        xs.append(MotionPrior.inputs(history, motion[0], direction)[keep])
-        ys.append(dev[keep])
+        yield MotionPrior.inputs(history, motion[0], direction)[keep], dev[keep]
 
 
 def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: int | None = 4000, steps: int = 3000,
