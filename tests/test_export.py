@@ -48,11 +48,14 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
         return [t.numpy() for t in wrapper(*x)]
 
 
-@pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY_HEADING, TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True),
+@pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
+                                 TINY.replace(future_only_modes=True), TINY_HEADING.replace(features=DERIVED),
+                                 TINY_HEADING.replace(mode_anchors=True), TINY.replace(norm_first=True),
+                                 TINY.replace(distance_bias=True),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32)],
-                         ids=["positions", "keypoints+yaw", "heading frame", "future-only modes", "derived",
-                              "mode anchors", "motion prior"])
+                         ids=["positions", "keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
+                              "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias",
+                              "motion prior"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -67,14 +70,19 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
             np.testing.assert_allclose(g, r, atol=1e-5)
 
 
-@pytest.mark.parametrize("cfg", [TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
-                                 TINY.replace(future_only_modes=True),
-                                 TINY_HEADING.replace(features=DERIVED), TINY_HEADING.replace(mode_anchors=True),
-                                 TINY.replace(norm_first=True), TINY.replace(distance_bias=True),
-                                 TINY_HEADING.replace(motion_prior=True, prior_width=32)],
-                         ids=["keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias",
-                              "motion prior"])
+# Each ONNX export takes 30-70 s on a CI core, so the options are grouped into three models (each option
+# on its own is checked against eager by the TorchScript test above, which is quick).
+ONNX_CASES = {
+    "every option of the shipped head": TINY_HEADING.replace(
+        features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=10, norm_first=True, distance_bias=True,
+        motion_prior=True, prior_width=32),
+    "the JRDB preset's features, mode anchors": TINY_HEADING.replace(features=["position", "keypoints"],
+                                                                     mode_anchors=True),
+    "keypoints+yaw in the scene frame, future-only modes": TINY_KP.replace(future_only_modes=True),
+}
+
+
+@pytest.mark.parametrize("cfg", list(ONNX_CASES.values()), ids=list(ONNX_CASES))
 def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
     from unittest import mock

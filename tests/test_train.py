@@ -95,10 +95,10 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
     assert "min_ade@4.8s" in r
 
 
-@pytest.mark.parametrize("extra", [[], ["--set", "ema_decay=0.9"],
-                                   ["--set", "anchor=velocity", "--set", "head_frame=heading", "--set",
-                                    "motion_prior=true", "--set", "prior_width=16", "--set", "prior_steps=30"]],
-                         ids=["plain", "ema", "motion-prior"])
+@pytest.mark.parametrize("extra", [[], ["--set", "ema_decay=0.9", "--set", "anchor=velocity", "--set",
+                                        "head_frame=heading", "--set", "motion_prior=true", "--set",
+                                        "prior_width=16", "--set", "prior_steps=30"]],
+                         ids=["plain", "ema and motion prior"])  # each case: three runs of about 30 s
 def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
     steps = 40
     full = cli(train_args(files, tmp_path / "a", steps) + extra)
