@@ -70,10 +70,10 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
             np.testing.assert_allclose(g, r, atol=1e-5)
 
 
-# Each ONNX export takes 30-70 s on a CI core, so the options are grouped into three models (each option
-# on its own is checked against eager by the TorchScript test above, which is quick).
+# Each ONNX export takes about a minute on a CI core, so the options are grouped into three models (each
+# option on its own is checked against eager by the TorchScript test above, which is quick).
 ONNX_CASES = {
-    "every option of the shipped head": TINY_HEADING.replace(
+    "heading frame, derived features, keypoints+yaw, pre-ln, distance bias, motion prior": TINY_HEADING.replace(
         features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=10, norm_first=True, distance_bias=True,
         motion_prior=True, prior_width=32),
     "the JRDB preset's features, mode anchors": TINY_HEADING.replace(features=["position", "keypoints"],
