@@ -17,7 +17,8 @@ TINY_VEL = TINY.replace(features=["position", "velocity"])
 DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 TINY_DERIVED = TINY.replace(features=DERIVED)
 ANCHORED = {"anchor": "velocity", "head_frame": "heading", "mode_anchors": True}  # each mode its own trajectory
-PRIOR = {"anchor": "velocity", "head_frame": "heading", "motion_prior": True, "prior_width": 32}  # each agent's own
+PRIOR = {"anchor": "velocity", "head_frame": "heading", "motion_prior": True, "prior_width": 32,
+         "prior_neighbours": 3}  # each agent's own fan, from its history and its three nearest neighbours
 
 
 def make_batch(B=2, A=5, H=8, F=12, seed=0, keypoints=False, padding=True) -> SceneBatch:

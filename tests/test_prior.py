@@ -14,7 +14,6 @@ from hstorch.data.windows import Scene
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
 from hstorch.models.hst.head import rotate_gaussians
 from hstorch.models.hst.loss import hst_loss
-from hstorch.models.hst.prior import MotionPrior
 from hstorch.train.prior import fit_motion_prior, prior_examples
 
 PRIOR = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity",
@@ -31,18 +30,20 @@ def walks(B: int, A: int, seed: int) -> SceneBatch:
 
 
 def test_config_needs_the_heading_frame_an_anchor_and_no_mode_anchors():
-    for bad in ({"head_frame": "scene"}, {"anchor": "origin"}, {"mode_anchors": True}, {"prior_width": 0}):
+    for bad in ({"head_frame": "scene"}, {"anchor": "origin"}, {"mode_anchors": True}, {"prior_width": 0},
+                {"prior_neighbours": -1}):
         with pytest.raises(ValueError, match="prior"):
             PRIOR.replace(**bad)
     assert PRIOR.replace(anchor="last").motion_prior
     assert HumanSceneTransformer(PRIOR.replace(motion_prior=False)).prior is None
 
 
-def test_a_fresh_model_predicts_the_anchor_plus_the_prior_and_training_leaves_the_prior_alone():
+@pytest.mark.parametrize("neighbours", [0, 2], ids=["own history", "two neighbours"])
+def test_a_fresh_model_predicts_the_anchor_plus_the_prior_and_training_leaves_the_prior_alone(neighbours):
     """The head's means start at zero, so a fresh model's means are the anchor plus each mode's prior
     trajectory turned out of the heading frame; a training step changes the head, never the prior."""
     torch.manual_seed(0)
-    m = HumanSceneTransformer(PRIOR)
+    m = HumanSceneTransformer(PRIOR.replace(prior_neighbours=neighbours))
     assert not any(p.requires_grad for p in m.prior.parameters())
     b = walks(2, 4, seed=1)
     m.eval()
@@ -50,7 +51,7 @@ def test_a_fresh_model_predicts_the_anchor_plus_the_prior_and_training_leaves_th
         pred = m(b)
         motion = m.motion(b)
         direction = m.heading(b, motion=motion)
-        own = m.prior(b.history(), motion[0], direction)  # [B, A, F, M, 2]
+        own = m.prior(b.history(), motion[0], direction, motion[1])  # [B, A, F, M, 2]
         turned, _ = rotate_gaussians(own, torch.eye(2).expand(*own.shape[:-1], 2, 2), direction)
         want = m.anchor(b, motion=motion)[:, :, :, None] + turned
     torch.testing.assert_close(pred.means, want, atol=1e-5, rtol=1e-5)
@@ -70,12 +71,13 @@ def test_a_fresh_model_predicts_the_anchor_plus_the_prior_and_training_leaves_th
 
 
 @settings(max_examples=10, deadline=None)
-@given(theta=st.floats(-math.pi, math.pi), dx=st.floats(-50, 50), dy=st.floats(-50, 50), seed=st.integers(0, 999))
-def test_the_prior_turns_and_moves_with_the_scene(theta, dx, dy, seed):
-    """The prior reads each agent's history in its own heading frame: turning and moving the whole scene
-    gives it the same inputs, and the model's means turn and move with the scene."""
+@given(theta=st.floats(-math.pi, math.pi), dx=st.floats(-50, 50), dy=st.floats(-50, 50), seed=st.integers(0, 999),
+       neighbours=st.sampled_from([0, 1, 4]))
+def test_the_prior_turns_and_moves_with_the_scene(theta, dx, dy, seed, neighbours):
+    """The prior reads each agent's history (and its neighbours) in its own heading frame: turning and
+    moving the whole scene gives it the same inputs, and the model's means turn and move with the scene."""
     torch.manual_seed(seed)
-    m = HumanSceneTransformer(PRIOR).eval()
+    m = HumanSceneTransformer(PRIOR.replace(prior_neighbours=neighbours)).eval()
     with torch.no_grad():
         for layer in m.prior.net:  # as if fitted: a prior that bends the paths
             if isinstance(layer, torch.nn.Linear):
@@ -84,13 +86,46 @@ def test_the_prior_turns_and_moves_with_the_scene(theta, dx, dy, seed):
     R = torch.tensor([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
     t = torch.tensor([dx, dy])
     moved = SceneBatch(b.positions @ R.T + t, b.score_mask, H, 0.4)
-    x = [MotionPrior.inputs(s.history(), m.motion(s)[0], m.heading(s)) for s in (b, moved)]
+    x = [m.prior.inputs(s.history(), *m.motion(s)[:1], m.heading(s), m.motion(s)[1]) for s in (b, moved)]
     torch.testing.assert_close(x[1], x[0], atol=1e-4, rtol=1e-4)
     with torch.no_grad():
-        ref, got = m.prior(b.history(), m.motion(b)[0], m.heading(b)), \
-            m.prior(moved.history(), m.motion(moved)[0], m.heading(moved))
+        ref, got = (m.prior(s.history(), m.motion(s)[0], m.heading(s), m.motion(s)[1]) for s in (b, moved))
     torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
     assert ref.abs().max() > 0.1  # the prior does act
+
+
+def test_neighbours_are_the_nearest_others_in_the_agents_heading_frame_nearest_first():
+    """Agent 0 walks north (heading frame: x north, y west); agent 1 is 3 m east of it walking west, agent 2
+    is 1 m north of it standing, agent 3 30 m away and agent 4 never seen. With K = 4: agent 2, agent 1,
+    agent 3 (clipped to 20 m), then zeros; they permute with the agents."""
+    from hstorch.models.hst.prior import nearest_neighbours
+
+    last = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [0.0, 1.0], [30.0, 0.0], [math.nan, math.nan]]])  # [1, 5, 2]
+    vel = torch.tensor([[[0.0, 0.5], [-0.4, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    north = torch.tensor([[[0.0, 1.0]] + [[1.0, 0.0]] * 4])
+    got = nearest_neighbours(last, vel, north, 4)[0, 0]  # [4, 5]
+    want = torch.tensor([[1.0, 0.0, -0.5, 0.0, 1.0],  # 1 m ahead, standing: 0.5 m per step slower
+                         [0.0, -3.0, -0.5, 0.4, 1.0],  # 3 m to the right (east), coming from the right
+                         [0.0, -20.0, -0.5, 0.0, 1.0],  # 30 m to the right, clipped
+                         [0.0, 0.0, 0.0, 0.0, 0.0]])  # nobody
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    assert nearest_neighbours(last, vel, north, 4)[0, 4].abs().sum() == 0  # the unseen agent has none
+    perm = torch.tensor([3, 0, 4, 2, 1])
+    torch.testing.assert_close(nearest_neighbours(last[:, perm], vel[:, perm], north[:, perm], 4),
+                               nearest_neighbours(last, vel, north, 4)[:, perm], atol=0, rtol=0)
+    assert nearest_neighbours(last[:, :1], vel[:, :1], north[:, :1], 2).abs().sum() == 0  # alone: zeros
+
+
+def test_the_mirror_sign_is_the_inputs_of_the_mirrored_scene():
+    """The fit mirrors each example across its heading; the mirrored inputs must be those of the scene
+    mirrored (so that a left turn past a neighbour on the left is as likely as a right one past one on the right)."""
+    m = HumanSceneTransformer(PRIOR.replace(prior_neighbours=3))
+    b = walks(2, 5, seed=3)
+    flip = torch.tensor([1.0, -1.0])
+    mirrored = SceneBatch(b.positions * flip, b.score_mask, H, 0.4)
+    x = [m.prior.inputs(s.history(), m.motion(s)[0], m.heading(s), m.motion(s)[1]) for s in (b, mirrored)]
+    assert x[0].shape[-1] == 3 * H + 5 * 3
+    torch.testing.assert_close(x[1], x[0] * m.prior.mirror_sign, atol=1e-5, rtol=1e-5)
 
 
 def curve(kind: str, rng: np.random.Generator) -> np.ndarray:

@@ -3,10 +3,10 @@
 Every agent of up to ``windows`` training windows (drawn at random; ``None``: every window), each drawn
 ``passes`` times with the training transforms (a new draw per pass, as a new epoch of training would draw
 them: histories come cut short as in training), whose F future steps are all known gives one example: its
-observed history and its future's deviation from the model's anchor, both in its heading frame. The
-prior's MLP is trained on them winner-takes-all: for each example the loss is the mean distance over the
-future steps of the nearest of the M trajectories, the quantity minADE scores, so the M trajectories
-spread over the ways an agent with that history goes on. Each batch is also mirrored across the heading
+observed history (and, with ``prior_neighbours``, its nearest agents) and its future's deviation from the
+model's anchor, both in its heading frame. The prior's MLP is trained on them winner-takes-all: for
+each example the loss is the mean distance over the future steps of the nearest of the M trajectories,
+the quantity minADE scores, so the M trajectories spread over the ways an agent with that history goes on. Each batch is also mirrored across the heading
 at random (a left turn is as likely as a right one). Adam, a cosine decay over ``steps``. Then the
 weights are copied into the model's prior, which the network's training leaves as it is.
 """
@@ -30,10 +30,11 @@ from ..models.hst.prior import MotionPrior, heading_turn
 def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int | None = 4000, seed: int = 0,
                    batch_size: int = 64, progress: bool = True, passes: int = 1
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``[N, 3H]`` prior inputs and ``[N, F, 2]`` deviations from the anchor in the heading frame, of every
-    agent with a whole future and at least one observed position in up to ``windows`` windows of
-    ``dataset`` (``None``: all), each drawn ``passes`` times (epochs ``0 .. passes - 1`` of a dataset with
-    ``set_epoch``; its epoch is restored after)."""
+    """``[N, 3H]`` prior inputs (``MotionPrior.inputs``; ``[N, 3H + 5K]`` with ``prior_neighbours`` K) and
+    ``[N, F, 2]`` deviations from the anchor in the heading frame, of every agent with a whole future and
+    at least one observed position in up to ``windows`` windows of ``dataset`` (``None``: all), each drawn
+    ``passes`` times (epochs ``0 .. passes - 1`` of a dataset with ``set_epoch``; its epoch is restored
+    after)."""
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes!r}")
     n = len(dataset)
@@ -44,7 +45,7 @@ def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int 
     if passes > 1 and set_epoch is None:
         raise ValueError("passes > 1 needs a dataset with set_epoch (a new draw of its transforms per pass)")
     epoch_before = getattr(dataset, "epoch", 0)
-    H, F = model.cfg.num_hist, model.cfg.num_future
+    F = model.cfg.num_future
     xs, ys = [], []
     try:
         for p in range(passes):
@@ -58,7 +59,7 @@ def prior_examples(model: HumanSceneTransformer, dataset: Dataset, windows: int 
         if set_epoch is not None:
             set_epoch(epoch_before)
     if not xs:
-        return torch.zeros(0, 3 * H), torch.zeros(0, F, 2)
+        return torch.zeros(0, model.prior.net[0].in_features), torch.zeros(0, F, 2)
     return torch.cat(xs), torch.cat(ys)
 
 
@@ -75,7 +76,7 @@ def _examples_of(model: HumanSceneTransformer, loader: DataLoader, progress: boo
         keep = torch.isfinite(gt).all(-1).all(-1) & torch.isfinite(history).all(-1).any(-1)  # [B, A]
         direction = model.heading(batch, motion=motion)  # [B, A, 2]
         dev = heading_turn(gt - model.anchor(batch, motion=motion).float(), direction)  # [B, A, F, 2]
-        yield MotionPrior.inputs(history, motion[0], direction)[keep], dev[keep]
+        yield model.prior.inputs(history, motion[0], direction, motion[1].float())[keep], dev[keep]
 
 
 def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: int | None = 4000, steps: int = 3000,
@@ -86,7 +87,7 @@ def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: in
         raise ValueError("this model has no motion prior (HSTConfig.motion_prior=False)")
     x, y = prior_examples(model, dataset, windows, seed, progress=progress, passes=passes)
     used = len(dataset) if windows is None else min(windows, len(dataset))
-    M, H = model.cfg.num_modes, model.cfg.num_hist
+    M = model.cfg.num_modes
     if len(x) < M:
         raise ValueError(f"{len(x)} agents with a whole future in {used} windows: too few "
                          f"to fit a motion prior of {M} modes")
@@ -99,8 +100,7 @@ def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: in
                 layer.reset_parameters()
     opt = torch.optim.Adam(prior.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s / steps, 1.0))))
-    # mirroring across the heading flips the y of every position (and leaves the presence flags)
-    flip_x = torch.cat([torch.tensor([1.0, -1.0]).repeat(H), torch.ones(H)])  # [3H]
+    flip_x = prior.mirror_sign  # [3H + 5K]: mirroring across the heading flips every y
     flip_y = torch.tensor([1.0, -1.0])
     loss = torch.tensor(math.nan)
     bar = tqdm(range(steps), desc="motion prior: fit", unit="step", disable=not progress, leave=False)
@@ -108,7 +108,7 @@ def fit_motion_prior(model: HumanSceneTransformer, dataset: Dataset, windows: in
         for _ in bar:
             i = torch.randint(len(x), (min(batch_size, len(x)),), generator=g)
             mirror = (torch.rand(len(i), generator=g) < 0.5)[:, None]
-            xb = torch.where(mirror, x[i] * flip_x, x[i])  # [n, 3H]
+            xb = torch.where(mirror, x[i] * flip_x, x[i])  # [n, 3H + 5K]
             yb = torch.where(mirror[..., None], y[i] * flip_y, y[i])  # [n, F, 2]
             pred = prior.net(xb).view(len(i), M, -1, 2)  # [n, M, F, 2]
             loss = (pred - yb[:, None]).norm(dim=-1).mean(-1).amin(-1).mean()

@@ -121,6 +121,10 @@ class HSTConfig:
     model."""
     prior_width: int = 256
     """Width of the motion prior's two hidden layers."""
+    prior_neighbours: int = 0
+    """With a motion prior: how many of the agents nearest to each agent (at their last observed positions)
+    its MLP also reads, each as its position and velocity relative to the agent's in the agent's heading
+    frame (``hstorch.models.hst.prior``). 0: the agent's own history only."""
     mode_spread: float = 1.0
     """The mode means' deviations from the anchor are multiplied by this after the head (covariances
     unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
@@ -202,6 +206,8 @@ def validate(c: HSTConfig) -> None:
             "anchor='last' or 'velocity', and mode_anchors off")
     if c.prior_width < 1:
         bad(f"prior_width must be >= 1, got {c.prior_width!r}")
+    if c.prior_neighbours < 0:
+        bad(f"prior_neighbours must be >= 0, got {c.prior_neighbours!r}")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
     if c.mode_spread != 1 and c.anchor == "origin":

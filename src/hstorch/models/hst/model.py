@@ -96,7 +96,7 @@ class HumanSceneTransformer(nn.Module):
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
             direction = self.heading(batch, motion=motion)  # [B, A, 2]
             if self.prior is not None:  # each mode's trajectory from the agent's own history
-                mean = mean + self.prior(batch.history()[:, :, -H:], motion[0], direction)  # [B, A, F, M, 2]
+                mean = mean + self.prior(batch.history()[:, :, -H:], motion[0], direction, motion[1])  # [B, A, F, M, 2]
             mean, tril = rotate_gaussians(mean, tril, direction)
         elif turn is not None:  # out of the canonical frame the inputs were turned into
             mean, tril = rotate_gaussians(mean, tril, turn)
