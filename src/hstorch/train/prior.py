@@ -6,9 +6,10 @@ them: histories come cut short as in training), whose F future steps are all kno
 observed history (and, with ``prior_neighbours``, its nearest agents) and its future's deviation from the
 model's anchor, both in its heading frame. The prior's MLP is trained on them winner-takes-all: for
 each example the loss is the mean distance over the future steps of the nearest of the M trajectories,
-the quantity minADE scores, so the M trajectories spread over the ways an agent with that history goes on. Each batch is also mirrored across the heading
-at random (a left turn is as likely as a right one). Adam, a cosine decay over ``steps``. Then the
-weights are copied into the model's prior, which the network's training leaves as it is.
+the quantity minADE scores, so the M trajectories spread over the ways an agent with that history goes
+on. Each batch is also mirrored across the heading at random (a left turn is as likely as a right one).
+Adam, a cosine decay over ``steps``. Then the weights are copied into the model's prior, which the
+network's training leaves as it is.
 """
 
 from __future__ import annotations
