@@ -95,7 +95,7 @@ class HumanSceneTransformer(nn.Module):
         mean, tril = self.head(x)  # [B, A, F, M, 2], [B, A, F, M, 2, 2]
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
             direction = self.heading(batch, motion=motion)  # [B, A, 2]
-            if self.prior is not None:  # each mode's trajectory from the agent's own history
+            if self.prior is not None:  # each mode's trajectory from the agent's history (and neighbours)
                 mean = mean + self.prior(batch.history()[:, :, -H:], motion[0], direction, motion[1])  # [B, A, F, M, 2]
             mean, tril = rotate_gaussians(mean, tril, direction)
         elif turn is not None:  # out of the canonical frame the inputs were turned into
