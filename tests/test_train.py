@@ -224,6 +224,23 @@ def test_the_motion_prior_is_fitted_before_the_first_step_and_kept_on_resume(fil
         assert not torch.equal(v, untrained[k])
 
 
+def test_prior_means_only_trains_the_weights_and_covariances_and_leaves_the_means_to_the_prior(files, tmp_path):
+    out = tmp_path / "means"
+    prior = ["--set", "anchor=velocity", "--set", "head_frame=heading", "--set", "motion_prior=true",
+             "--set", "prior_width=16", "--set", "prior_steps=30"]
+    assert main([*train_args(files, out, 3), *prior, "--set", "prior_means_only=true"]) == 0
+    saved = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))
+    torch.manual_seed(0)  # the run's seed: its weights before the first step
+    fresh = HumanSceneTransformer(load_model(out).cfg)
+    w, b = saved["head.proj.weight"], saved["head.proj.bias"]
+    assert w[:2].abs().sum() == 0 and b[:2].abs().sum() == 0  # the means: the anchor plus the prior
+    assert not torch.equal(w[2:], fresh.head.proj.weight[2:])  # the covariances were trained
+    assert main([*train_args(files, tmp_path / "both", 3), *prior]) == 0  # without: the means are corrected
+    assert load_file(str(tmp_path / "both" / "checkpoints" / "latest" / "model.safetensors"))[
+        "head.proj.weight"][:2].abs().sum() > 0
+    assert main([*train_args(files, tmp_path / "no", 1), "--set", "prior_means_only=true"]) == 2
+
+
 def test_two_process_ddp(files, tmp_path):
     out = tmp_path / "ddp"
     p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",

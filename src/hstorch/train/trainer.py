@@ -108,6 +108,10 @@ class TrainConfig:
     prior_passes: int = 1
     """With a motion prior: how many times each of those windows is drawn with the training transforms (a
     new draw per pass)."""
+    prior_means_only: bool = False
+    """With a motion prior: the head's mean corrections stay at zero (their gradients are zeroed), so every
+    mode's mean is the anchor plus the prior's trajectory and the network learns only the mode weights and
+    covariances around them (ours; False: the network corrects the means too)."""
     checkpoint_minutes: float = 5.0
     log_every: int = 20
 
@@ -256,6 +260,21 @@ class _Logs:
             self.tb.close()
 
 
+def keep_prior_means(model: HumanSceneTransformer) -> None:
+    """``TrainConfig.prior_means_only``: zero the head's mean rows and every gradient that reaches them, so
+    that Adam (and weight decay, and the EMA) leaves them at zero and the means stay the prior's."""
+    if model.prior is None:
+        raise ValueError("prior_means_only keeps the motion prior's means: it needs motion_prior=true")
+    proj = model.head.proj
+    with torch.no_grad():
+        proj.weight[:2].zero_()
+        proj.bias[:2].zero_()
+    for p in (proj.weight, proj.bias):
+        rows = torch.ones(p.shape[0], *([1] * (p.dim() - 1)))
+        rows[:2] = 0  # the mean's two outputs
+        p.register_hook(lambda g, rows=rows: g * rows.to(g.device, g.dtype))
+
+
 def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_set: WindowDataset | None,
           out: str | Path, resume: bool = False, info: dict[str, Any] | None = None,
           progress: bool = True) -> dict[str, Any]:
@@ -270,6 +289,8 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
 
     torch.manual_seed(cfg.seed)
     model = HumanSceneTransformer(model_cfg)
+    if cfg.prior_means_only:
+        keep_prior_means(model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay) if cfg.weight_decay \
         else torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, best, elapsed_before = 0, math.inf, 0.0
