@@ -63,6 +63,12 @@ def test_recipe_gives_back_the_shipped_runs_configs(name):
     assert changed.model.hidden == r.model.hidden and changed.train.lr == r.train.lr
     with pytest.raises(ValueError, match="unknown"):
         recipe(name, train_overrides={"no_such_field": 1})
+    # holding the means, the recipe's minADE (a metric of the means alone) gives way to the held-means default
+    assert recipe(name, train_overrides={"prior_means_only": True}).train.val_metric == "nll"
+    assert recipe(name, train_overrides={"prior_means_only": True, "val_metric": "ml_ade"}).train.val_metric \
+        == "ml_ade"
+    with pytest.raises(ValueError, match="means alone"):
+        recipe(name, train_overrides={"prior_means_only": True, "val_metric": "min_ade"})
 
 
 def test_recipes_undo_the_calibrated_spread():

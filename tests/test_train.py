@@ -239,6 +239,8 @@ def test_prior_means_only_trains_the_weights_and_covariances_and_leaves_the_mean
     assert load_file(str(tmp_path / "both" / "checkpoints" / "latest" / "model.safetensors"))[
         "head.proj.weight"][:2].abs().sum() > 0
     assert main([*train_args(files, tmp_path / "no", 1), "--set", "prior_means_only=true"]) == 2
+    # the best checkpoint is chosen by a metric the held means do not fix: NLL unless told otherwise
+    assert json.loads((out / "run.json").read_text())["train"]["val_metric"] == "nll"
 
 
 def test_two_process_ddp(files, tmp_path):
@@ -263,6 +265,10 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
     assert "unknown keys ['batch_sz']" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "prior_passes=0"]) == 2
     assert "prior_passes must be >= 1" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--set", "val_metric=min_ad"]) == 2
+    assert "val_metric must be one of" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--set", "prior_means_only=true", "--set", "val_metric=min_fde"]) == 2
+    assert "depends on the means alone" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="data-root"):
         main(["train", "--scene", "eth", "--out", str(tmp_path / "y")])
     assert main(["train", "--scene", "eth", "--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "y")]) == 2

@@ -100,6 +100,12 @@ def top_k_modes(pred: Prediction, k: int) -> Prediction:
     return Prediction(means, tril, pred.logits.gather(1, idx))
 
 
+METRIC_KEYS = ("min_ade", "min_fde", "joint_min_ade", "joint_min_fde", "ml_ade", "ml_fde", "nll")
+"""The metrics :func:`compute_metrics` returns (each lower is better)."""
+MEANS_ONLY_KEYS = METRIC_KEYS[:4]
+"""Those of them that depend on the modes' means alone (not on their weights or covariances)."""
+
+
 def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: float,
                     horizons_s: Sequence[float] = (), k: int | None = None) -> dict[str, torch.Tensor]:
     """Per-agent ``[B, A]`` metrics (NaN: no value) and per-step ``[B, A, F]`` NLL (key ``nll``).

@@ -48,5 +48,8 @@ def recipe(name: str, model_overrides: dict[str, Any] | None = None,
     if calibration:  # back to the spread it trained with (every shipped run: the default)
         model["mode_spread"] = calibration.get("own_spread", _default_spread())
     model_cfg = from_dict({**model, **(model_overrides or {})})
-    train_cfg = train_config_from_dict({**saved_train, **(train_overrides or {})})
+    train_overrides = dict(train_overrides or {})
+    if "prior_means_only" in train_overrides and "val_metric" not in train_overrides:
+        saved_train = {k: v for k, v in saved_train.items() if k != "val_metric"}  # its default follows
+    train_cfg = train_config_from_dict({**saved_train, **train_overrides})
     return Recipe(name, model_cfg, train_cfg, info.get("dataset", "eth_ucy"), info.get("scene"))

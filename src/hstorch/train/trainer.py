@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
 from ..data.dataset import WindowDataset, collate_scenes
+from ..eval.metrics import MEANS_ONLY_KEYS, METRIC_KEYS
 from ..eval.runner import evaluate
 from ..models.hst import HSTConfig, HumanSceneTransformer
 from ..models.hst.config import to_dict
@@ -92,7 +93,10 @@ class TrainConfig:
     """Batch windows of similar agent counts together (less padding)."""
     val_every: int = 1000
     """Validate every N steps (and at the end); 0: only at the end."""
-    val_metric: str = "min_ade"
+    val_metric: str | None = None
+    """The validation metric (lower is better) that picks the best checkpoint, one of
+    ``hstorch.eval.metrics.METRIC_KEYS``; None: ``nll`` with ``prior_means_only`` (whose means, and so
+    minADE/minFDE, do not change), else ``min_ade``."""
     val_max_windows: int | None = None
     """Validate on at most this many windows (an evenly spaced, fixed subset); the best checkpoint is chosen
     on it, and the last validation also reports the whole split (``val_full/*``)."""
@@ -124,6 +128,13 @@ class TrainConfig:
             raise ValueError(f"prior_windows must be >= 0 (0: every window), got {self.prior_windows!r}")
         if self.prior_passes < 1:
             raise ValueError(f"prior_passes must be >= 1, got {self.prior_passes!r}")
+        if self.val_metric is None:
+            object.__setattr__(self, "val_metric", "nll" if self.prior_means_only else "min_ade")  # (frozen)
+        if self.val_metric not in METRIC_KEYS:
+            raise ValueError(f"val_metric must be one of {METRIC_KEYS}, got {self.val_metric!r}")
+        if self.prior_means_only and self.val_metric in MEANS_ONLY_KEYS:
+            raise ValueError(f"val_metric {self.val_metric!r} depends on the means alone, which prior_means_only "
+                             "holds fixed: it could not choose a checkpoint (use nll, ml_ade or ml_fde)")
         if self.mode_selection not in MODE_SELECTIONS:
             raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {self.mode_selection!r}")
         sr = self.scale_range
