@@ -33,7 +33,9 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
     H = batch.num_hist
     real = np.isfinite(pos[:, :H]).all(-1).any(-1)
     scored = batch.score_mask[index].numpy()
-    fig, axes = plt.subplots(1, len(predictions), figsize=(6 * len(predictions), 6), squeeze=False)
+    # one scale for every panel, so that the models' fans compare at a glance
+    fig, axes = plt.subplots(1, len(predictions), figsize=(6 * len(predictions), 6), squeeze=False, sharex=True,
+                             sharey=True)
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     for ax, (name, pred) in zip(axes[0], predictions.items(), strict=True):
         means = pred.means[index].numpy()  # [A, F, M, 2]
@@ -54,10 +56,13 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
                 ax.add_patch(_ellipse(means[a, -1, m], cov[a, -1, m], c, 0.08))
             ax.plot(*np.vstack([pos[a, H - 1], means[a, :, ml]]).T, "-", color=c, lw=2.5)
         ax.set_title(f"{name} ({pred.num_modes} mode{'s' if pred.num_modes > 1 else ''})")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.grid(alpha=0.3)
+        ax.yaxis.set_tick_params(labelleft=True)
+    (x0, x1), (y0, y1) = axes[0, 0].get_xlim(), axes[0, 0].get_ylim()  # the shared limits: a height to fit them
+    fig.set_size_inches(6 * len(predictions), min(max(6 * (y1 - y0) / max(x1 - x0, 1e-6), 3.0), 12.0) + 1.0)
     fig.suptitle(title or "history (solid), ground truth (dashed black), predictions (thin; thick = most likely)")
     return save_figure(fig, path)
 

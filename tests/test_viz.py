@@ -1,0 +1,62 @@
+import math
+
+import numpy as np
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import hstorch.viz as viz
+from hstorch.data.dataset import SceneBatch
+from hstorch.prediction import Prediction
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.05, 5.0), st.floats(0.05, 5.0), st.floats(-math.pi, math.pi))
+def test_the_one_sigma_ellipse_has_the_covariances_axes(s1, s2, theta):
+    big, small = max(s1, s2), min(s1, s2)
+    rot = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    cov = rot @ np.diag([big ** 2, small ** 2]) @ rot.T
+    e = viz._ellipse(np.array([1.0, -2.0]), cov, "C0", 0.1)
+    assert np.allclose(e.center, [1.0, -2.0])
+    assert math.isclose(e.width, 2 * big, rel_tol=1e-6) and math.isclose(e.height, 2 * small, rel_tol=1e-6)
+    if big > small * 1.01:  # the major axis along theta (an ellipse's angle is defined modulo 180 degrees)
+        d = (e.angle - math.degrees(theta)) % 180.0
+        assert min(d, 180.0 - d) < 1e-4
+
+
+def scene(num_hist: int = 8, num_future: int = 12) -> SceneBatch:
+    t = torch.arange(num_hist + num_future, dtype=torch.float32) * 0.4
+    pos = torch.stack([torch.stack([t, 0 * t], -1), torch.stack([0 * t, 5 - t], -1),
+                       torch.full((len(t), 2), float("nan"))])  # two walkers and a padding agent
+    return SceneBatch(pos[None], torch.tensor([[True, True, False]]), num_hist=num_hist, dt=0.4)
+
+
+def prediction(batch: SceneBatch, offset: float, modes: int) -> Prediction:
+    B, A, F = 1, batch.positions.shape[1], batch.num_future
+    means = batch.positions[:, :, batch.num_hist:, None, :].repeat(1, 1, 1, modes, 1) + offset  # [B, A, F, M, 2]
+    means = torch.nan_to_num(means)
+    tril = 0.3 * torch.eye(2).expand(B, A, F, modes, 2, 2).clone()
+    return Prediction(means, tril, torch.zeros(B, modes))
+
+
+def test_the_panels_share_one_scale_that_holds_every_models_predictions(monkeypatch, tmp_path):
+    batch = scene()
+    preds = {"near": prediction(batch, 0.0, 3), "far": prediction(batch, 40.0, 1)}
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    viz.plot_predictions(batch, preds, tmp_path / "p.png")
+    (fig,) = figures
+    axes = fig.axes
+    assert [ax.get_title() for ax in axes] == ["near (3 modes)", "far (1 mode)"]
+    assert len({ax.get_xlim() for ax in axes}) == 1 and len({ax.get_ylim() for ax in axes}) == 1
+    (x0, x1), (y0, y1) = axes[0].get_xlim(), axes[0].get_ylim()
+    for p in preds.values():
+        m = p.means[0, :2].numpy()  # the two real agents
+        assert x0 <= m[..., 0].min() and m[..., 0].max() <= x1
+        assert y0 <= m[..., 1].min() and m[..., 1].max() <= y1
+
+
+def test_a_prediction_plot_is_written(tmp_path):
+    batch = scene()
+    out = viz.plot_predictions(batch, {"hst": prediction(batch, 0.5, 4)}, tmp_path / "sub" / "p.png")
+    assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
