@@ -54,6 +54,7 @@ def test_the_panels_share_one_scale_that_holds_every_models_predictions(monkeypa
         m = p.means[0, :2].numpy()  # the two real agents
         assert x0 <= m[..., 0].min() and m[..., 0].max() <= x1
         assert y0 <= m[..., 1].min() and m[..., 1].max() <= y1
+    viz.plt.close(fig)
 
 
 def test_a_prediction_plot_is_written(tmp_path):
