@@ -118,3 +118,17 @@ def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):
     # fewer steps, so fewer scored agents, and 12 steps now span 1.67x the time: constant velocity errs more
     assert runs["1.667"]["num_agents_scored"] < runs["1"]["num_agents_scored"]
     assert runs["1.667"]["min_ade"] > 1.3 * runs["1"]["min_ade"]
+
+
+def test_eval_score_short_scores_the_people_just_come_into_view(eth_ucy_root, tmp_path):
+    """--score short on ETH/UCY: agents with a whole future and a history seen at 1..7 steps, none of the
+    protocol's; constant velocity knows less of them (one observed step: no velocity), so it errs more."""
+    runs = {}
+    for score in ("full", "short"):
+        out = tmp_path / f"{score}.json"
+        assert main(["eval", "--model", "constant-velocity", "--scene", "zara1", "--split", "val",
+                     "--score", score, "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
+        runs[score] = json.loads(out.read_text())
+    assert runs["full"]["score"] == "full" and runs["short"]["score"] == "short"
+    assert runs["short"]["num_agents_scored"] == 1812 and runs["full"]["num_agents_scored"] > 1812
+    assert runs["short"]["min_ade"] > runs["full"]["min_ade"]

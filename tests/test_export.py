@@ -53,10 +53,13 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
                                  TINY_HEADING.replace(mode_anchors=True), TINY.replace(norm_first=True),
                                  TINY.replace(distance_bias=True),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32),
-                                 TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4)],
+                                 TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4),
+                                 TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4,
+                                                      prior_neighbours_max_seen=4)],
                          ids=["positions", "keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
                               "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias",
-                              "motion prior", "motion prior with neighbours"])
+                              "motion prior", "motion prior with neighbours",
+                              "motion prior with neighbours for short histories"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -74,9 +77,11 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 # Each ONNX export takes about a minute on a CI core, so the options are grouped into three models (each
 # option on its own is checked against eager by the TorchScript test above, which is quick).
 ONNX_CASES = {
-    "heading frame, derived features, keypoints+yaw, pre-ln, distance bias, motion prior with neighbours":
+    "heading frame, derived features, keypoints+yaw, pre-ln, distance bias, motion prior with neighbours "
+    "for short histories":
         TINY_HEADING.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=10, norm_first=True,
-                             distance_bias=True, motion_prior=True, prior_width=32, prior_neighbours=4),
+                             distance_bias=True, motion_prior=True, prior_width=32, prior_neighbours=4,
+                             prior_neighbours_max_seen=4),
     "the JRDB preset's features, mode anchors": TINY_HEADING.replace(features=["position", "keypoints"],
                                                                      mode_anchors=True),
     "keypoints+yaw in the scene frame, future-only modes": TINY_KP.replace(future_only_modes=True),

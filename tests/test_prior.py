@@ -31,7 +31,9 @@ def walks(B: int, A: int, seed: int) -> SceneBatch:
 
 def test_config_needs_the_heading_frame_an_anchor_and_no_mode_anchors():
     for bad in ({"head_frame": "scene"}, {"anchor": "origin"}, {"mode_anchors": True}, {"prior_width": 0},
-                {"prior_neighbours": -1}):
+                {"prior_neighbours": -1}, {"prior_neighbours_max_seen": 7},
+                {"prior_neighbours": 2, "prior_neighbours_max_seen": 0},
+                {"prior_neighbours": 2, "prior_neighbours_max_seen": 9}):
         with pytest.raises(ValueError, match="prior"):
             PRIOR.replace(**bad)
     assert PRIOR.replace(anchor="last").motion_prior
@@ -114,6 +116,36 @@ def test_neighbours_are_the_nearest_others_in_the_agents_heading_frame_nearest_f
     torch.testing.assert_close(nearest_neighbours(last[:, perm], vel[:, perm], north[:, perm], 4),
                                nearest_neighbours(last, vel, north, 4)[:, perm], atol=0, rtol=0)
     assert nearest_neighbours(last[:, :1], vel[:, :1], north[:, :1], 2).abs().sum() == 0  # alone: zeros
+
+
+def test_with_max_seen_only_agents_with_short_histories_read_their_neighbours():
+    """prior_neighbours_max_seen=7: an agent seen at all 8 history steps gets the inputs (and the prior's
+    trajectories) of a prior without neighbours, wherever the others are; one seen at fewer reads them."""
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(PRIOR.replace(prior_neighbours=3, prior_neighbours_max_seen=7)).eval()
+    with torch.no_grad():
+        for layer in m.prior.net:
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.normal_(0, 0.3)
+    b = walks(2, 5, seed=4)  # batch 1, agent 0 has a short history (3 of 8 steps missing)
+    moved = b.positions.clone()
+    moved[:, 2:] += 1.5  # the other agents elsewhere
+    c = SceneBatch(moved, b.score_mask, H, 0.4)
+
+    def prior_of(s: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        motion = m.motion(s)
+        direction = m.heading(s, motion=motion)
+        args = (s.history(), motion[0], direction, motion[1])
+        return m.prior.inputs(*args), m.prior(*args)
+
+    (xb, pb), (_, pc) = prior_of(b), prior_of(c)
+    whole = torch.isfinite(b.history()).all(-1).all(-1)  # [B, A]
+    assert whole[0, :2].all() and not whole[1, 0]
+    nb = slice(3 * H, None)  # the neighbour block
+    assert xb[whole][:, nb].abs().sum() == 0  # whole histories: no neighbours read
+    torch.testing.assert_close(pc[0, :2], pb[0, :2], atol=0, rtol=0)  # agents 0, 1 of batch 0 do not move
+    assert xb[1, 0, nb].abs().sum() > 0  # the short history reads them
+    assert not torch.allclose(pc[1, 0], pb[1, 0])  # and its trajectories follow where they are
 
 
 def test_the_mirror_sign_is_the_inputs_of_the_mirrored_scene():

@@ -54,6 +54,41 @@ def test_future_rule_scores_partial_futures():
     assert s.agent_ids.tolist() == [100, 101] and s.score_mask.tolist() == [True, False]
 
 
+def test_short_rule_scores_whole_futures_after_short_histories():
+    p = np.zeros((4, 20), bool)
+    p[0, :] = True  # seen throughout: the protocol's, not short
+    p[1, 5:] = True  # come into view 3 steps before the current step, then a whole future
+    p[2, [2, 6, 7]] = True  # a gap in the history
+    p[2, 8:] = True
+    p[3, 4:15] = True  # short history, future cut short: not scored
+    s = WindowIndex(recording(p), WindowSpec(8, 12, score="short")).scene(0)
+    assert s.agent_ids.tolist() == [100, 101, 102, 103]
+    assert s.score_mask.tolist() == [False, True, True, False]
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), agents=st.integers(1, 6), steps=st.integers(20, 30))
+def test_full_and_short_split_the_agents_with_a_whole_future(seed, agents, steps):
+    """Per window, 'short' scores exactly the agents seen at 1..H-1 history steps and all F future steps,
+    'full' those seen at all H + F: disjoint, and together every agent with a whole future that was seen."""
+    H, F = 8, 12
+    p = np.random.default_rng(seed).random((agents, steps)) < 0.8
+    p[0, [0, -1]] = True  # keeps the recording `steps` long, from step 0
+    rec = recording(p)
+    for rule in ("full", "short"):
+        ix = WindowIndex(rec, WindowSpec(H, F, score=rule))
+        want = {}
+        for t0 in range(steps - H - F + 1):
+            n_hist, whole_future = p[:, t0:t0 + H].sum(1), p[:, t0 + H:t0 + H + F].all(1)
+            scored = whole_future & ((n_hist == H) if rule == "full" else (n_hist > 0) & (n_hist < H))
+            if scored.any():
+                want[t0] = sorted(100 + np.flatnonzero(scored))
+        assert ix.starts.tolist() == list(want)
+        for i, t0 in enumerate(ix.starts):
+            s = ix.scene(i)
+            assert sorted(s.agent_ids[s.score_mask].tolist()) == want[t0]
+
+
 def test_keypoints_and_yaw_follow_rows():
     p = np.zeros((2, 20), bool)
     p[0, :] = True

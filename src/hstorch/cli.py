@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from . import create_model, list_models
@@ -72,7 +73,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit("hst eval: --dataset table needs --files")
         cfg = getattr(model, "cfg", None)
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
-                          stride=1, score=args.score)
+                          stride=1, score=args.score or "future")
         ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
         dt = ds.indices[0].rec.dt
         horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
@@ -87,12 +88,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
             made_by = "hst data convert --format jrdb" if args.dataset == "jrdb" else "hst data synth"
             raise SystemExit(f"hst eval --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
         load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
-        ds = WindowDataset(load(args.data_root, args.split), model_spec(model, jp.PROTOCOL),
+        spec = replace(jp.PROTOCOL, score=args.score or jp.PROTOCOL.score)
+        ds = WindowDataset(load(args.data_root, args.split), model_spec(model, spec),
                            transform=jp.eval_transform(args.keypoint_subset))
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name)
         scenes = (name,)
-        protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot"
+        protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot" + (
+            f", score={spec.score}" if spec.score != jp.PROTOCOL.score else "")
     else:
         root = Path(args.data_root or "")
         if not args.data_root or not root.is_dir():
@@ -104,11 +107,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
                              "(or --pretrained eth_ucy for all five)")
         for scene in scenes:
             recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
-            ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), eth_ucy.PROTOCOL))
+            spec = replace(eth_ucy.PROTOCOL, score=args.score or eth_ucy.PROTOCOL.score)
+            ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), spec))
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
                                       batch_size=args.batch_size, desc=f"{scene}/{args.split}")
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
-                    "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else ""))
+                    "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else "")
+                    + (f", score={args.score}" if args.score not in (None, eth_ucy.PROTOCOL.score) else ""))
     rows = dict(results)
     if len(scenes) > 1:
         rows["average"] = average_results(results)
@@ -118,9 +123,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(_format_table(rows))
     if args.output_json:
         out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
+        horizons_s = (list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
+                      [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None)
         meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
-                "time_scale": args.time_scale, "horizons_s": list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
-                [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None}
+                "score": spec.score, "time_scale": args.time_scale, "horizons_s": horizons_s}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
@@ -564,7 +570,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     e.add_argument("--num-hist", type=int, default=8, help="observed steps for baselines (--dataset table)")
     e.add_argument("--num-future", type=int, default=12, help="predicted steps for baselines (--dataset table)")
-    e.add_argument("--score", default="future", choices=["full", "future"], help="scoring rule (--dataset table)")
+    e.add_argument("--score", choices=["full", "future", "short"],
+                   help="which agents are scored: full (present at every step; eth_ucy's protocol), future (seen "
+                        "in the history and in the future; the default for table, jrdb and crowd) or short (a "
+                        "whole future after a history seen at some steps only: people just come into view)")
     e.add_argument("--output-json", help="write the metrics to this JSON file")
     e.add_argument("--k", type=int, help="best-of-k over the k most likely modes (default: all modes)")
     e.add_argument("--num-modes", type=int, default=20, help="modes of constant-velocity-sampled")

@@ -16,7 +16,7 @@ import pandas as pd
 
 from .schema import NUM_KEYPOINTS, Recording
 
-ScoreRule = Literal["full", "future"]
+ScoreRule = Literal["full", "future", "short"]
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,9 @@ class WindowSpec:
     stride: steps between consecutive current steps (1: every frame is a possible current frame).
     score: which agents are scored. ``full``: present at all H+F steps (the ETH/UCY protocol).
         ``future``: observed at least once in the history and present at least once in the future
-        (for tracks with gaps; missing future steps are masked out of the metrics).
+        (for tracks with gaps; missing future steps are masked out of the metrics). ``short``: present at
+        all F future steps and observed at some but not all H history steps (people just come into view,
+        or back; the agents ``full`` leaves out for their history).
     memory_cell: 0, or the cell size (m) of a scene memory: each window's ``scene_points`` (after any static
         ones) are the centres of the cells of a ``memory_cell`` grid where anyone was seen in the recording
         before the window's first step, the ``memory_points`` nearest to the mean of the agents' last
@@ -53,8 +55,8 @@ class WindowSpec:
     def __post_init__(self) -> None:
         if self.num_hist < 1 or self.num_future < 1 or self.stride < 1:
             raise ValueError(f"num_hist, num_future and stride must be >= 1, got {self}")
-        if self.score not in ("full", "future"):
-            raise ValueError(f"score must be 'full' or 'future', got {self.score!r}")
+        if self.score not in ("full", "future", "short"):
+            raise ValueError(f"score must be 'full', 'future' or 'short', got {self.score!r}")
         if self.memory_cell < 0 or self.memory_points < 1:
             raise ValueError(f"memory_cell must be >= 0 and memory_points >= 1, got {self}")
         if self.memory_flow < 0 or (self.memory_flow and not self.memory_cell):
@@ -153,7 +155,12 @@ class WindowIndex:
         n_hist = cum[:, starts + H] - cum[:, starts]  # [N, W]
         n_future = cum[:, starts + T] - cum[:, starts + H]  # [N, W]
         context = n_hist > 0
-        scored = (n_hist + n_future == T) if spec.score == "full" else context & (n_future > 0)
+        if spec.score == "full":
+            scored = n_hist + n_future == T
+        elif spec.score == "short":
+            scored = context & (n_hist < H) & (n_future == T - H)
+        else:
+            scored = context & (n_future > 0)
         keep = scored.any(axis=0)  # windows with nothing to score are dropped
         self.starts = starts[keep]
         context, scored = context[:, keep], scored[:, keep]

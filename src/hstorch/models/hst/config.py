@@ -125,6 +125,10 @@ class HSTConfig:
     """With a motion prior: how many of the agents nearest to each agent (at their last observed positions)
     its MLP also reads, each as its position and velocity relative to the agent's in the agent's heading
     frame (``hstorch.models.hst.prior``). 0: the agent's own history only."""
+    prior_neighbours_max_seen: int | None = None
+    """With ``prior_neighbours`` K > 0: the prior reads the neighbours only for agents with at most this many
+    observed history steps (people just come into view, whose own track tells little); the others see
+    zeros in their place, as with no neighbours. None: every agent reads them."""
     mode_spread: float = 1.0
     """The mode means' deviations from the anchor are multiplied by this after the head (covariances
     unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
@@ -208,6 +212,11 @@ def validate(c: HSTConfig) -> None:
         bad(f"prior_width must be >= 1, got {c.prior_width!r}")
     if c.prior_neighbours < 0:
         bad(f"prior_neighbours must be >= 0, got {c.prior_neighbours!r}")
+    if c.prior_neighbours_max_seen is not None and (
+            c.prior_neighbours < 1 or not isinstance(c.prior_neighbours_max_seen, int)
+            or not 1 <= c.prior_neighbours_max_seen <= c.num_hist):
+        bad(f"prior_neighbours_max_seen must be None or an integer in 1..num_hist ({c.num_hist}), with "
+            f"prior_neighbours > 0; got {c.prior_neighbours_max_seen!r} with prior_neighbours={c.prior_neighbours}")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
     if c.mode_spread != 1 and c.anchor == "origin":

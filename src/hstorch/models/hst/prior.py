@@ -9,7 +9,9 @@ the scene), and the mode weights. Where the fixed mode anchors give every agent 
 deviate from walking straight on, the prior bends, stretches and turns the fan with the agent's own
 recent motion. With ``prior_neighbours`` K > 0 it also reads the K agents nearest to the agent at their
 last observed positions: each one's position and velocity relative to the agent's, in the agent's heading
-frame (clipped to +-20 m and +-20 m per step), and a flag that it is there (fewer agents than K leave zeros).
+frame (clipped to +-20 m and +-20 m per step), and a flag that it is there (fewer agents than K leave zeros);
+with ``prior_neighbours_max_seen`` n, only agents with at most n observed history steps read them (zeros
+for the others), so that a whole history is read as without neighbours.
 Not the paper's model.
 """
 
@@ -65,6 +67,7 @@ class MotionPrior(nn.Module):
         super().__init__()
         H, F, M, w = cfg.num_hist, cfg.num_future, cfg.num_modes, cfg.prior_width
         self.num_future, self.num_modes, self.neighbours = F, M, cfg.prior_neighbours
+        self.neighbours_max_seen = cfg.prior_neighbours_max_seen
         self.net = nn.Sequential(nn.Linear(3 * H + 5 * self.neighbours, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
                                  nn.Linear(w, F * M * 2))
         self.requires_grad_(False)  # fitted before training (hstorch.train.prior), then held fixed
@@ -76,13 +79,18 @@ class MotionPrior(nn.Module):
                velocity: torch.Tensor) -> torch.Tensor:
         """``[B, A, 3H + 5K]``: the observed positions ``history`` ``[B, A, H, 2]`` relative to ``last``
         ``[B, A, 2]`` in the heading frame ``direction`` ``[B, A, 2]``, zero where missing, then each step's
-        presence, then the K nearest agents (:func:`nearest_neighbours`; ``velocity`` ``[B, A, 2]`` per step)."""
+        presence, then the K nearest agents (:func:`nearest_neighbours`; ``velocity`` ``[B, A, 2]`` per step;
+        zeros for agents with more than ``prior_neighbours_max_seen`` observed steps)."""
         seen = torch.isfinite(history).all(-1)  # [B, A, H]
         rel = heading_turn(torch.nan_to_num(history - torch.nan_to_num(last)[:, :, None]), direction)
         rel = torch.where(seen[..., None], rel, torch.zeros_like(rel))  # [B, A, H, 2]
         parts = [rel.flatten(2), seen.to(rel.dtype)]
         if self.neighbours:
-            parts.append(nearest_neighbours(last, velocity, direction, self.neighbours).flatten(2))  # [B, A, 5K]
+            near = nearest_neighbours(last, velocity, direction, self.neighbours)  # [B, A, K, 5]
+            if self.neighbours_max_seen is not None:  # only people with short histories read them
+                short = seen.sum(-1) <= self.neighbours_max_seen  # [B, A]
+                near = torch.where(short[..., None, None], near, torch.zeros_like(near))
+            parts.append(near.flatten(2))  # [B, A, 5K]
         return torch.cat(parts, -1)
 
     def forward(self, history: torch.Tensor, last: torch.Tensor, direction: torch.Tensor,
