@@ -107,13 +107,19 @@ def test_export_torchscript_from_pretrained(tmp_path, capsys):
         main(["export", "--pretrained", "eth_ucy-zara1", "--out", str(tmp_path / "m.onnx"), "--bf16"])
 
 
-def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):
+def _cv_val(root, tmp_path, scene: str, flag: str, values: tuple[str, ...]) -> dict[str, dict]:
+    """Constant velocity on SCENE's validation split once per value of FLAG: {value: the --output-json}."""
     runs = {}
-    for s in ("1", "1.667"):
-        out = tmp_path / f"cv{s}.json"
-        assert main(["eval", "--model", "constant-velocity", "--scene", "hotel", "--split", "val",
-                     "--time-scale", s, "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
-        runs[s] = json.loads(out.read_text())
+    for v in values:
+        out = tmp_path / f"cv-{v}.json"
+        assert main(["eval", "--model", "constant-velocity", "--scene", scene, "--split", "val",
+                     flag, v, "--data-root", str(root), "--output-json", str(out)]) == 0
+        runs[v] = json.loads(out.read_text())
+    return runs
+
+
+def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):
+    runs = _cv_val(eth_ucy_root, tmp_path, "hotel", "--time-scale", ("1", "1.667"))
     assert runs["1.667"]["time_scale"] == 1.667
     # fewer steps, so fewer scored agents, and 12 steps now span 1.67x the time: constant velocity errs more
     assert runs["1.667"]["num_agents_scored"] < runs["1"]["num_agents_scored"]
@@ -123,12 +129,7 @@ def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):
 def test_eval_score_short_scores_the_people_just_come_into_view(eth_ucy_root, tmp_path):
     """--score short on ETH/UCY: agents with a whole future and a history seen at 1..7 steps, none of the
     protocol's; constant velocity knows less of them (one observed step: no velocity), so it errs more."""
-    runs = {}
-    for score in ("full", "short"):
-        out = tmp_path / f"{score}.json"
-        assert main(["eval", "--model", "constant-velocity", "--scene", "zara1", "--split", "val",
-                     "--score", score, "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
-        runs[score] = json.loads(out.read_text())
+    runs = _cv_val(eth_ucy_root, tmp_path, "zara1", "--score", ("full", "short"))
     assert runs["full"]["score"] == "full" and runs["short"]["score"] == "short"
     assert runs["short"]["num_agents_scored"] == 1812 and runs["full"]["num_agents_scored"] > 1812
     assert runs["short"]["min_ade"] > runs["full"]["min_ade"]

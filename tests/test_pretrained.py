@@ -71,13 +71,28 @@ def test_recipe_gives_back_the_shipped_runs_configs(name):
         recipe(name, train_overrides={"prior_means_only": True, "val_metric": "min_ade"})
 
 
-def test_recipes_undo_the_calibrated_spread():
+def test_recipes_undo_the_calibrated_spread(monkeypatch, tmp_path):
+    """A shipped file holds the spread hst calibrate chose; its recipe trains at the spread the run had."""
+    import copy
+
+    import hstorch.models.hst.pretrained as pretrained
+    from hstorch.train.checkpoint import read_model_config, write_with_config
     from hstorch.train.recipe import recipe
 
-    spreads = {n: pretrained_info(n)["calibration"]["mode_spread"] for n in list_pretrained()}
-    calibrated = [n for n, s in spreads.items() if s != 1.0]
-    assert calibrated, spreads  # at least one shipped model whose spread the recipe must put back
-    assert all(recipe(n).model.mode_spread == 1.0 for n in calibrated)
+    assert all(recipe(n).model.mode_spread == 1.0 for n in list_pretrained())  # every shipped run trained at 1
+    name = "eth_ucy-zara1"
+    src = pretrained_path(name)
+    calibrated = write_with_config(src, tmp_path / "calibrated.safetensors",
+                                   read_model_config(src).replace(mode_spread=1.3))
+    info = copy.deepcopy(pretrained_info(name))
+    info["calibration"].update(mode_spread=1.3, own_spread=1.0)
+    real_info = pretrained.pretrained_info
+    monkeypatch.setattr(pretrained, "pretrained_info", lambda n: info if n == name else real_info(n))
+    monkeypatch.setattr(pretrained, "pretrained_path", lambda n: calibrated)
+    assert read_model_config(pretrained.pretrained_path(name)).mode_spread == 1.3
+    assert recipe(name).model.mode_spread == 1.0
+    info["calibration"]["own_spread"] = 0.9  # a run that trained at another spread gets that one back
+    assert recipe(name).model.mode_spread == 0.9
 
 
 def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
