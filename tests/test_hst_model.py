@@ -355,6 +355,25 @@ def test_loss_agent_ade_picks_the_closest_mean_not_the_widest_mode():
     assert torch.isfinite(ade.total)
 
 
+def test_loss_ce_nearest_share_mixes_the_two_targets():
+    # agent 0: smallest NLL is mode 1, closest mean mode 0; agent 1: mode 1 both ways
+    pred, gt, mask, _ = two_agent_case()
+    pred = Prediction(pred.means, pred.scale_tril, torch.tensor([[1.0, -1.0]]))
+    ce0, ce1 = math.log(1 + math.exp(-2)), math.log(1 + math.exp(2))  # CE of target 0 / 1 at logits [1, -1]
+    plain = hst_loss(pred, gt, mask, "agent")
+    assert plain.ce.item() == pytest.approx(ce1, abs=1e-5)
+    for s in (0.25, 1.0):
+        mixed = hst_loss(pred, gt, mask, "agent", ce_nearest_share=s)
+        want = ((1 - s) * ce1 + s * ce0 + ce1) / 2  # agent 0 mixed, agent 1 the same target either way
+        assert mixed.ce.item() == pytest.approx(want, abs=1e-5)
+        assert mixed.modes.tolist() == plain.modes.tolist()  # the position term keeps the NLL's mode
+        assert mixed.position.item() == pytest.approx(plain.position.item())
+    with pytest.raises(ValueError, match="ce_nearest_share"):
+        hst_loss(pred, gt, mask, "agent_ade", ce_nearest_share=0.5)
+    with pytest.raises(ValueError, match="ce_nearest_share"):
+        hst_loss(pred, gt, mask, "agent", ce_nearest_share=1.5)
+
+
 def test_loss_displacement_term_is_the_chosen_means_distance():
     # the case above: agent 0 chooses mode 0 (distance 1 at both steps) by distance, mode 1 (distance 2)
     # by NLL; agent 1 chooses the exact mode 1 at its one valid step (distance 0)

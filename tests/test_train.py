@@ -238,6 +238,13 @@ def test_prior_means_only_trains_the_weights_and_covariances_and_leaves_the_mean
     assert main([*train_args(files, tmp_path / "both", 3), *prior]) == 0  # without: the means are corrected
     assert load_file(str(tmp_path / "both" / "checkpoints" / "latest" / "model.safetensors"))[
         "head.proj.weight"][:2].abs().sum() > 0
+    # the closest mean as the cross-entropy's target: the same run trains other mode weights
+    near = tmp_path / "near"
+    assert main([*train_args(files, near, 3), *prior, "--set", "prior_means_only=true",
+                 "--set", "ce_nearest_share=1.0"]) == 0
+    near_sd = load_file(str(near / "checkpoints" / "latest" / "model.safetensors"))
+    assert near_sd["head.proj.weight"][:2].abs().sum() == 0  # the means still held
+    assert any(not torch.equal(near_sd[k], saved[k]) for k in saved)
     assert main([*train_args(files, tmp_path / "no", 1), "--set", "prior_means_only=true"]) == 2
     # the best checkpoint is chosen by a metric the held means do not fix: NLL unless told otherwise
     assert json.loads((out / "run.json").read_text())["train"]["val_metric"] == "nll"
@@ -269,6 +276,10 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
     assert "val_metric must be one of" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "prior_means_only=true", "--set", "val_metric=min_fde"]) == 2
     assert "depends on the means alone" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--mode-selection", "agent_ade", "--set", "ce_nearest_share=0.5"]) == 2
+    assert "needs mode_selection 'agent'" in capsys.readouterr().err
+    assert main([*args, "--config", "eth_ucy", "--set", "ce_nearest_share=2"]) == 2
+    assert "ce_nearest_share must be in [0, 1]" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="data-root"):
         main(["train", "--scene", "eth", "--out", str(tmp_path / "y")])
     assert main(["train", "--scene", "eth", "--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "y")]) == 2

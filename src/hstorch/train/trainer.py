@@ -53,6 +53,9 @@ class TrainConfig:
     """'agent' (the authors' code), 'scene' (the paper's equations) or 'agent_ade' (per agent, the closest
     mean): see hstorch.models.hst.loss."""
     ce_weight: float = 1.0
+    ce_nearest_share: float = 0.0
+    """With mode_selection 'agent': the share of the cross-entropy whose target is each agent's closest mean
+    rather than its smallest-NLL mode (ours; 0: the authors' loss). See hstorch.models.hst.loss."""
     ade_weight: float = 0.0
     """Weight of the chosen mode's mean distance to the ground truth in the loss (ours; 0: the authors' loss)."""
     max_agents: int | None = 14
@@ -137,6 +140,11 @@ class TrainConfig:
                              "holds fixed: it could not choose a checkpoint (use nll, ml_ade or ml_fde)")
         if self.mode_selection not in MODE_SELECTIONS:
             raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {self.mode_selection!r}")
+        if not 0 <= self.ce_nearest_share <= 1:
+            raise ValueError(f"ce_nearest_share must be in [0, 1], got {self.ce_nearest_share!r}")
+        if self.ce_nearest_share and self.mode_selection != "agent":
+            raise ValueError(f"ce_nearest_share needs mode_selection 'agent' (it mixes that choice with the "
+                             f"closest mean), got {self.mode_selection!r}")
         sr = self.scale_range
         if sr is not None and (len(sr) != 2 or not 0 < sr[0] <= sr[1]):
             raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")
@@ -396,7 +404,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 pred = ddp(batch)
             loss = hst_loss(pred, batch.future(), batch.future_mask(), cfg.mode_selection, cfg.ce_weight,
-                            cfg.ade_weight)
+                            cfg.ade_weight, cfg.ce_nearest_share)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip else None

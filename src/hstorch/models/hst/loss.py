@@ -10,6 +10,11 @@ Two ways to choose the mode the loss trains:
   summed Euclidean distance over the agent's valid steps: the criterion of minADE) rather than the one of
   smallest NLL, which can favour a wide mode over a close one.
 
+With ``"agent"``, ``ce_nearest_share`` s (ours, 0 by default) splits the cross-entropy between the two
+choices: ``(1 - s) * CE(mode of smallest NLL) + s * CE(mode of the closest mean)``; the position term keeps
+the NLL's mode. The weights then rank the closest mean higher (the most likely mode's ADE) while the
+covariances are trained as before.
+
 The position term is the NLL of the chosen mode averaged over valid agent-steps; the total is
 ``position + ce_weight * ce + ade_weight * displacement``, where the displacement term (ours, off by
 default) is the Euclidean distance of the chosen mode's mean to the ground truth averaged over the same
@@ -58,8 +63,13 @@ def mode_distance(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> tor
 
 
 def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_selection: str = "agent",
-             ce_weight: float = 1.0, ade_weight: float = 0.0) -> LossOutput:
+             ce_weight: float = 1.0, ade_weight: float = 0.0, ce_nearest_share: float = 0.0) -> LossOutput:
     """Loss for ``pred`` against ground truth ``gt`` ``[B, A, F, 2]`` on the valid steps ``mask`` ``[B, A, F]``."""
+    if not 0.0 <= ce_nearest_share <= 1.0:
+        raise ValueError(f"ce_nearest_share must be in [0, 1], got {ce_nearest_share!r}")
+    if ce_nearest_share and mode_selection != "agent":
+        raise ValueError(f"ce_nearest_share mixes the NLL's mode with the closest mean's, so it needs "
+                         f"mode_selection 'agent', got {mode_selection!r}")
     nll = component_nll(pred, gt, mask)  # [B, A, F, M]
     steps = mask.sum().clamp(min=1)
     logits = pred.logits.float()  # [B, M]
@@ -70,8 +80,12 @@ def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_select
         chosen = nll.gather(3, pick).squeeze(3)  # [B, A, F]
         has = mask.any(-1)  # [B, A]
         B, A = k.shape
-        ce_all = F.cross_entropy(logits[:, None].expand(B, A, -1).reshape(B * A, -1), k.reshape(-1),
-                                 reduction="none").view(B, A)
+        flat = logits[:, None].expand(B, A, -1).reshape(B * A, -1)  # [B * A, M]
+        ce_all = F.cross_entropy(flat, k.reshape(-1), reduction="none").view(B, A)
+        if ce_nearest_share:
+            near = mode_distance(pred, gt, mask).argmin(-1)  # [B, A]
+            ce_near = F.cross_entropy(flat, near.reshape(-1), reduction="none").view(B, A)
+            ce_all = (1 - ce_nearest_share) * ce_all + ce_nearest_share * ce_near
         ce = (ce_all * has).sum() / has.sum().clamp(min=1)
     elif mode_selection == "scene":
         k = nll.sum((1, 2)).argmin(-1)  # [B]
