@@ -29,7 +29,7 @@ from ..eval.metrics import MEANS_ONLY_KEYS, METRIC_KEYS
 from ..eval.runner import evaluate
 from ..models.hst import HSTConfig, HumanSceneTransformer
 from ..models.hst.config import to_dict
-from ..models.hst.loss import MODE_SELECTIONS, hst_loss
+from ..models.hst.loss import MODE_SELECTIONS, check_ce_nearest_share, hst_loss
 from .checkpoint import load_optimizer_state, save_checkpoint
 
 
@@ -140,11 +140,7 @@ class TrainConfig:
                              "holds fixed: it could not choose a checkpoint (use nll, ml_ade or ml_fde)")
         if self.mode_selection not in MODE_SELECTIONS:
             raise ValueError(f"mode_selection must be one of {MODE_SELECTIONS}, got {self.mode_selection!r}")
-        if not 0 <= self.ce_nearest_share <= 1:
-            raise ValueError(f"ce_nearest_share must be in [0, 1], got {self.ce_nearest_share!r}")
-        if self.ce_nearest_share and self.mode_selection != "agent":
-            raise ValueError(f"ce_nearest_share needs mode_selection 'agent' (it mixes that choice with the "
-                             f"closest mean), got {self.mode_selection!r}")
+        check_ce_nearest_share(self.ce_nearest_share, self.mode_selection)
         sr = self.scale_range
         if sr is not None and (len(sr) != 2 or not 0 < sr[0] <= sr[1]):
             raise ValueError(f"scale_range must be [lo, hi] with 0 < lo <= hi, got {self.scale_range!r}")

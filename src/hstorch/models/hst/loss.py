@@ -62,14 +62,19 @@ def mode_distance(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> tor
         return torch.where(mask[..., None], d, torch.zeros_like(d)).sum(2)
 
 
+def check_ce_nearest_share(share: float, mode_selection: str) -> None:
+    """Refuse a ``ce_nearest_share`` outside [0, 1], or one given with a mode choice other than ``"agent"``."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"ce_nearest_share must be in [0, 1], got {share!r}")
+    if share and mode_selection != "agent":
+        raise ValueError(f"ce_nearest_share needs mode_selection 'agent' (it mixes that choice with the "
+                         f"closest mean), got {mode_selection!r}")
+
+
 def hst_loss(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, mode_selection: str = "agent",
              ce_weight: float = 1.0, ade_weight: float = 0.0, ce_nearest_share: float = 0.0) -> LossOutput:
     """Loss for ``pred`` against ground truth ``gt`` ``[B, A, F, 2]`` on the valid steps ``mask`` ``[B, A, F]``."""
-    if not 0.0 <= ce_nearest_share <= 1.0:
-        raise ValueError(f"ce_nearest_share must be in [0, 1], got {ce_nearest_share!r}")
-    if ce_nearest_share and mode_selection != "agent":
-        raise ValueError(f"ce_nearest_share mixes the NLL's mode with the closest mean's, so it needs "
-                         f"mode_selection 'agent', got {mode_selection!r}")
+    check_ce_nearest_share(ce_nearest_share, mode_selection)
     nll = component_nll(pred, gt, mask)  # [B, A, F, M]
     steps = mask.sum().clamp(min=1)
     logits = pred.logits.float()  # [B, M]
