@@ -4,8 +4,8 @@
     python scripts/ship_pretrained.py --recalibrate NAME --calibration CAL.json [--note TEXT]
 
 ``--calibration`` takes the ``--output-json`` of ``hst calibrate`` run on the same model (the run's best
-checkpoint, or the shipped NAME for ``--recalibrate``) and ships the model with the spread it chose,
-recording the scan's validation figures beside the training ones.
+checkpoint, or the shipped NAME for ``--recalibrate``) and ships the model with the spread and
+covariance scale it chose, recording the scans' validation figures beside the training ones.
 """
 
 import argparse
@@ -36,9 +36,14 @@ def calibration(src: Path) -> dict | None:
     if Path(cal["model"]).resolve() != src.resolve():
         raise SystemExit(f"{args.calibration} calibrated {cal['model']}, not {src}")
     own, chosen = cal["scan"][str(float(cal["own"]))], cal["scan"][str(float(cal["chosen"]))]
-    return {"mode_spread": cal["chosen"], "own_spread": cal["own"], "data": cal["data"],
-            "min_ade": {"own": round(own["min_ade"], 4), "chosen": round(chosen["min_ade"], 4)},
-            "min_fde": {"own": round(own["min_fde"], 4), "chosen": round(chosen["min_fde"], 4)}}
+    out = {"mode_spread": cal["chosen"], "own_spread": cal["own"], "data": cal["data"],
+           "min_ade": {"own": round(own["min_ade"], 4), "chosen": round(chosen["min_ade"], 4)},
+           "min_fde": {"own": round(own["min_fde"], 4), "chosen": round(chosen["min_fde"], 4)}}
+    if "cov_scan" in cal:  # hst calibrate's covariance scale (by the NLL at the chosen spread)
+        c_own, c_chosen = cal["cov_scan"][str(float(cal["cov_own"]))], cal["cov_scan"][str(float(cal["cov_chosen"]))]
+        out |= {"cov_scale": cal["cov_chosen"], "own_cov_scale": cal["cov_own"],
+                "nll": {"own": round(c_own["nll"], 4), "chosen": round(c_chosen["nll"], 4)}}
+    return out
 
 
 def ship(src: Path, dest: Path, cal: dict | None) -> None:
@@ -46,9 +51,12 @@ def ship(src: Path, dest: Path, cal: dict | None) -> None:
         if src != dest:
             shutil.copyfile(src, dest)
     else:
-        write_with_config(src, dest, read_model_config(src).replace(mode_spread=cal["mode_spread"]))
+        cfg = read_model_config(src)
+        write_with_config(src, dest, cfg.replace(mode_spread=cal["mode_spread"],
+                                                 cov_scale=cal.get("cov_scale", cfg.cov_scale)))
     load_model(dest)  # it must load
-    print(f"{src} -> {dest} ({dest.stat().st_size} bytes)" + (f", mode_spread {cal['mode_spread']}" if cal else ""))
+    print(f"{src} -> {dest} ({dest.stat().st_size} bytes)" + (
+        f", mode_spread {cal['mode_spread']}, cov_scale {cal.get('cov_scale', 'as trained')}" if cal else ""))
 
 
 if args.recalibrate:

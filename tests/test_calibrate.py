@@ -8,11 +8,11 @@ from hstorch.cli import main
 from hstorch.data.dataset import WindowDataset
 from hstorch.data.schema import Recording
 from hstorch.data.windows import WindowSpec
-from hstorch.eval.calibrate import DEFAULT_GRID, choose_spread, spread_scan, widen_scan
+from hstorch.eval.calibrate import DEFAULT_GRID, choose_spread, cov_scan, spread_scan, widen_scan
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.models.hst.config import PRESETS
-from hstorch.train.checkpoint import read_model_config, recorded_dt, save_model_file, write_with_config
+from hstorch.train.checkpoint import load_model, read_model_config, recorded_dt, save_model_file, write_with_config
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity")
 
@@ -129,6 +129,54 @@ def test_choose_spread_keeps_the_models_own_within_tolerance():
     assert choose_spread(scan, keep=1.2, tolerance=1e-3) == 0.8
 
 
+def test_cov_scan_entry_at_the_models_scale_is_its_plain_nll():
+    """The scale the model has gives evaluate's NLL; at another spread, the NLL of the model built with it."""
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY.replace(cov_scale=1.2)).eval()
+    ds = dataset()
+    scan = cov_scan(m, ds, [0.5, 1.2, 2.0], progress=False)
+    assert scan[1.2]["nll"] == pytest.approx(evaluate(m, ds, progress=False)["nll"], rel=1e-5)
+    assert len({round(r["nll"], 6) for r in scan.values()}) == 3  # the scale changes the NLL
+    wide = HumanSceneTransformer(TINY.replace(cov_scale=1.2, mode_spread=1.4)).eval()
+    wide.load_state_dict(m.state_dict())
+    at_spread = cov_scan(m, ds, [1.2], spread=1.4, progress=False)[1.2]["nll"]
+    assert at_spread == pytest.approx(evaluate(wide, ds, progress=False)["nll"], rel=1e-5)
+    assert at_spread != pytest.approx(scan[1.2]["nll"], rel=1e-3)
+
+
+def test_cov_scan_finds_the_scale_of_a_known_error():
+    """Every mode misses the truth by exactly 0.3 m along x with sigma 0.1: a 2-D Gaussian's NLL,
+    log(2 pi s^2) + e^2 / (2 s^2), is least at s = e / sqrt(2), so at scale 0.3 / (0.1 sqrt(2))."""
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY).eval()
+    ds = dataset()
+
+    class Exact(torch.nn.Module):  # the head: silent, sigma 0.1 (its output is replaced below)
+        def forward(self, x):
+            B, A, F, M, _ = x.shape
+            return torch.zeros(B, A, F, M, 2), torch.eye(2).expand(B, A, F, M, 2, 2) * 0.1
+
+    m.head = Exact()
+    truth: dict = {}
+    m.head.register_forward_hook(lambda module, args, out: (
+        out[0] + truth["dev"][:, :, :, None] + torch.tensor([0.3, 0.0]), out[1]))
+    orig = m.forecast
+
+    def forecast(batch):
+        truth["dev"] = torch.nan_to_num(batch.future() - m.anchor(batch))
+        return orig(batch)
+
+    m.forecast = forecast
+    best = 0.3 / (0.1 * 2 ** 0.5)
+    scan = cov_scan(m, ds, [1.0, 2.0, best, 2.5], progress=False)
+    assert min(scan, key=lambda s: scan[s]["nll"]) == pytest.approx(best)
+    expected = torch.log(torch.tensor(2 * torch.pi * (0.1 * best) ** 2)) + 0.09 / (2 * (0.1 * best) ** 2)
+    assert scan[best]["nll"] == pytest.approx(float(expected), abs=1e-4)
+    assert choose_spread(scan, keep=1.0, tolerance=1e-2, key="nll") == pytest.approx(best)
+    with pytest.raises(ValueError, match="positive"):
+        cov_scan(m, ds, [0.0, 1.0])
+
+
 def test_spread_scan_refuses_what_it_cannot_scale():
     with pytest.raises(ValueError, match="anchor='origin'"):
         spread_scan(HumanSceneTransformer(TINY.replace(anchor="origin")), dataset(), [1.0])
@@ -163,12 +211,20 @@ def test_cli_calibrate_on_recordings_writes_the_chosen_spread(tmp_path, capsys):
     recording(1).to_parquet(rec)
     out, js = tmp_path / "cal.safetensors", tmp_path / "scan.json"
     assert main(["calibrate", "--checkpoint", str(src), "--dataset", "table", "--files", str(rec),
-                 "--grid", "0.5", "2.0", "--write", str(out), "--output-json", str(js)]) == 0
+                 "--grid", "0.5", "2.0", "--cov-grid", "0.25", "4.0", "--cov-tolerance", "0",
+                 "--write", str(out), "--output-json", str(js)]) == 0
     text = capsys.readouterr().out
     scan = json.loads(js.read_text())
     assert set(scan["scan"]) == {"0.5", "1.0", "2.0"} and "<- chosen" in text
     best = min(scan["scan"], key=lambda s: scan["scan"][s]["min_ade"])
     assert scan["chosen"] == float(best) == read_model_config(out).mode_spread
+    # the covariance scale: by the NLL, at the chosen spread
+    assert set(scan["cov_scan"]) == {"0.25", "1.0", "4.0"} and scan["cov_own"] == 1.0
+    cbest = min(scan["cov_scan"], key=lambda s: scan["cov_scan"][s]["nll"])
+    assert scan["cov_chosen"] == float(cbest) == read_model_config(out).cov_scale
+    ds = WindowDataset([recording(1)], WindowSpec(8, 12, stride=1, score="future"))  # the CLI's windows
+    direct = cov_scan(load_model(src), ds, [float(cbest)], spread=float(best), progress=False)
+    assert scan["cov_scan"][cbest]["nll"] == pytest.approx(direct[float(cbest)]["nll"], rel=1e-6)
     assert recorded_dt(out) is None  # a bare model file records no dt; one from a run does (below)
 
 

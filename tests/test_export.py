@@ -9,7 +9,8 @@ from hstorch.models.hst import PRESETS, HumanSceneTransformer
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
-TINY_HEADING = TINY.replace(anchor="velocity", head_frame="heading", mode_spread=0.8)  # shipped head, calibrated
+TINY_HEADING = TINY.replace(anchor="velocity", head_frame="heading", mode_spread=0.8,
+                            cov_scale=0.9)  # the shipped head, calibrated
 DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 
 

@@ -452,6 +452,9 @@ def test_config_validation_and_roundtrip(tmp_path):
         HSTConfig(anchor="velocity", mode_spread=0)
     with pytest.raises(ValueError, match="needs anchor='last' or 'velocity'"):
         HSTConfig(mode_spread=0.8)  # the authors' anchor: positions in the scene frame, nothing to scale about
+    for bad in (0, -1.0, float("nan"), float("inf"), "1"):
+        with pytest.raises(ValueError, match="cov_scale must be a positive number"):
+            HSTConfig(cov_scale=bad)
     cfg = PRESETS["jrdb_challenge"]
     assert from_dict(to_dict(cfg)) == cfg
     f = tmp_path / "c.json"
@@ -971,6 +974,25 @@ def test_mode_spread_scales_the_deviations_from_the_anchor(head_frame):
     assert not torch.allclose(p2.means, p1.means, atol=1e-3)
     torch.testing.assert_close(p2.scale_tril, p1.scale_tril)
     torch.testing.assert_close(p2.logits, p1.logits)
+
+
+@pytest.mark.parametrize("head_frame", ["scene", "heading"])
+def test_cov_scale_scales_every_modes_cholesky_factor(head_frame):
+    """Same weights, cov_scale 0.8 vs 1: every Cholesky factor times 0.8 (covariances times 0.64); means,
+    weights and the padding agent unchanged; the NLL of the truth moves."""
+    from hstorch.eval.metrics import gmm_nll
+
+    b = make_batch()
+    cfg = TINY.replace(anchor="velocity", head_frame=head_frame)
+    plain, tight = model(cfg), model(cfg.replace(cov_scale=0.8))
+    p1, p2 = plain.forecast(b), tight.forecast(b)
+    torch.testing.assert_close(p2.scale_tril, 0.8 * p1.scale_tril)
+    torch.testing.assert_close(p2.covariance, 0.64 * p1.covariance)
+    torch.testing.assert_close(p2.means, p1.means, equal_nan=True)
+    torch.testing.assert_close(p2.logits, p1.logits)
+    mask = b.future_mask()
+    assert mask.any()
+    assert not torch.allclose(gmm_nll(p2, b.future(), mask)[mask], gmm_nll(p1, b.future(), mask)[mask])
 
 
 @pytest.mark.parametrize("kv_is_q", [True, False])

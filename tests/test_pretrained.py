@@ -54,9 +54,11 @@ def test_recipe_gives_back_the_shipped_runs_configs(name):
     model, train = to_dict(r.model), dataclasses.asdict(r.train)
     assert r.scene == info["scene"] and r.dataset == info["dataset"]
     assert shipped["mode_spread"] == info["calibration"]["mode_spread"]  # the spread hst calibrate chose ...
-    assert model["mode_spread"] == 1.0  # ... and, in the recipe, the one every shipped run trained with
-    assert {k: v for k, v in model.items() if k != "mode_spread"} == {k: v for k, v in shipped.items()
-                                                                     if k != "mode_spread"}
+    assert shipped["cov_scale"] == info["calibration"].get("cov_scale", 1.0)  # ... and covariance scale ...
+    assert model["mode_spread"] == model["cov_scale"] == 1.0  # ... and, in the recipe, what every run trained with
+    calibrated = {"mode_spread", "cov_scale"}
+    assert {k: v for k, v in model.items() if k not in calibrated} == {k: v for k, v in shipped.items()
+                                                                       if k not in calibrated}
     assert all(_same(train[k], v) for k, v in info["train"].items()), name
     changed = recipe(name, {"dropout": 0.3}, {"max_steps": 7, "seed": 5})
     assert (changed.model.dropout, changed.train.max_steps, changed.train.seed) == (0.3, 7, 5)
@@ -72,7 +74,8 @@ def test_recipe_gives_back_the_shipped_runs_configs(name):
 
 
 def test_recipes_undo_the_calibrated_spread(monkeypatch, tmp_path):
-    """A shipped file holds the spread hst calibrate chose; its recipe trains at the spread the run had."""
+    """A shipped file holds the spread and covariance scale hst calibrate chose; its recipe trains at those
+    the run had."""
     import copy
 
     import hstorch.models.hst.pretrained as pretrained
@@ -83,16 +86,17 @@ def test_recipes_undo_the_calibrated_spread(monkeypatch, tmp_path):
     name = "eth_ucy-zara1"
     src = pretrained_path(name)
     calibrated = write_with_config(src, tmp_path / "calibrated.safetensors",
-                                   read_model_config(src).replace(mode_spread=1.3))
+                                   read_model_config(src).replace(mode_spread=1.3, cov_scale=0.8))
     info = copy.deepcopy(pretrained_info(name))
-    info["calibration"].update(mode_spread=1.3, own_spread=1.0)
+    info["calibration"].update(mode_spread=1.3, own_spread=1.0, cov_scale=0.8, own_cov_scale=1.0)
     real_info = pretrained.pretrained_info
     monkeypatch.setattr(pretrained, "pretrained_info", lambda n: info if n == name else real_info(n))
     monkeypatch.setattr(pretrained, "pretrained_path", lambda n: calibrated)
     assert read_model_config(pretrained.pretrained_path(name)).mode_spread == 1.3
-    assert recipe(name).model.mode_spread == 1.0
-    info["calibration"]["own_spread"] = 0.9  # a run that trained at another spread gets that one back
-    assert recipe(name).model.mode_spread == 0.9
+    assert read_model_config(pretrained.pretrained_path(name)).cov_scale == 0.8
+    assert recipe(name).model.mode_spread == 1.0 and recipe(name).model.cov_scale == 1.0
+    info["calibration"].update(own_spread=0.9, own_cov_scale=1.2)  # a run trained otherwise gets its own back
+    assert recipe(name).model.mode_spread == 0.9 and recipe(name).model.cov_scale == 1.2
 
 
 def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):

@@ -480,7 +480,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from torch.utils.data import Subset
 
     from .data.resample import stretch_time
-    from .eval.calibrate import DEFAULT_GRID, choose_spread, spread_scan, widen_scan
+    from .eval.calibrate import DEFAULT_GRID, choose_spread, cov_scan, spread_scan, widen_scan
     from .models.hst.pretrained import pretrained_info, pretrained_path
     from .train.checkpoint import CONFIG_FILE, load_model, resolve_checkpoint, write_with_config
 
@@ -531,14 +531,35 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     for s, r in scan.items():
         mark = "  <- chosen" if s == best else ("  (the model's)" if s == keep else "")
         print(f"{s:7.3g}  {r['min_ade']:7.4f}  {r['min_fde']:7.4f}{mark}")
+    # then the covariances, by the NLL, with the means at the chosen spread
+    keep_cov = model.cfg.cov_scale
+    cov_grid = sorted({float(s) for s in (args.cov_grid or DEFAULT_GRID)} | {keep_cov})
+
+    def scan_cov(g):  # noqa: ANN001, ANN202
+        return cov_scan(model, ds, g, spread=best, batch_size=args.batch_size)
+
+    cscan, cwidened = (scan_cov(cov_grid), False) if args.cov_grid else widen_scan(scan_cov, cov_grid, key="nll")
+    cbest = choose_spread(cscan, keep=keep_cov, tolerance=args.cov_tolerance, key="nll")
+    print(f"covariance scale at spread {best:g} ({next(iter(cscan.values()))['num_steps_scored']} agent-steps "
+          f"scored; the model's own scale: {keep_cov:g})")
+    if cwidened:
+        print(f"(the best of {DEFAULT_GRID[0]:g} to {DEFAULT_GRID[-1]:g} was at the range's edge: scanned "
+              f"{min(cscan):g} to {max(cscan):g})")
+    print(f"{'scale':>7}  {'NLL':>7}")
+    for s, r in cscan.items():
+        mark = "  <- chosen" if s == cbest else ("  (the model's)" if s == keep_cov else "")
+        print(f"{s:7.3g}  {r['nll']:7.4f}{mark}")
     if args.output_json:
-        Path(args.output_json).write_text(json.dumps({"model": str(src), "data": where, "own": keep, "chosen": best,
-                                                      "scan": {str(s): r for s, r in scan.items()}}, indent=2) + "\n")
+        Path(args.output_json).write_text(json.dumps(
+            {"model": str(src), "data": where, "own": keep, "chosen": best,
+             "scan": {str(s): r for s, r in scan.items()},
+             "cov_own": keep_cov, "cov_chosen": cbest, "cov_scan": {str(s): r for s, r in cscan.items()}},
+            indent=2) + "\n")
     if args.write:
         dt = record.get("dt")
-        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best),
+        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best, cov_scale=cbest),
                                 {"dt": dt, "calibrated_on": where} if dt else {"calibrated_on": where})
-        print(f"wrote {out} (mode_spread {best:g})")
+        print(f"wrote {out} (mode_spread {best:g}, cov_scale {cbest:g})")
     return 0
 
 
@@ -581,7 +602,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--batch-size", type=int, default=64)
     e.set_defaults(func=cmd_eval)
 
-    cal = sub.add_parser("calibrate", help="choose an HST's mode spread on a validation split")
+    cal = sub.add_parser("calibrate", help="choose an HST's mode spread (by minADE) and covariance scale (by NLL) "
+                                           "on a validation split")
     cal.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     cal.add_argument("--pretrained", help="a shipped model, eth_ucy-<scene>")
     cal.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"])
@@ -597,7 +619,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="spreads to try (default: 0.5 to 1.5 by 0.05, widened while the best is at an edge)")
     cal.add_argument("--tolerance", type=float, default=1e-3,
                      help="keep the model's spread unless another is this much better in minADE (m)")
-    cal.add_argument("--write", help="write the model file with the chosen spread here")
+    cal.add_argument("--cov-grid", type=float, nargs="+",
+                     help="covariance scales to try, by the NLL at the chosen spread (default: 0.5 to 1.5 by 0.05, "
+                          "widened while the best is at an edge; the model's own scale alone keeps it)")
+    cal.add_argument("--cov-tolerance", type=float, default=1e-2,
+                     help="keep the model's covariance scale unless another is this much better in NLL (nats)")
+    cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
     cal.add_argument("--every", type=int, default=1, help="use every n-th window only (a quicker, rougher scan)")
     cal.add_argument("--batch-size", type=int, default=64)

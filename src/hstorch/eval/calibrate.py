@@ -4,7 +4,10 @@ A model trained for the NLL (or for the closest mode, under augmentation) need n
 where best-of-K scores them best: their deviations from the anchor can be too wide or too narrow.
 ``HSTConfig.mode_spread`` scales those deviations after the head. :func:`spread_scan` measures minADE /
 minFDE on a dataset for a grid of spreads with one forward pass per batch, and :func:`choose_spread`
-picks one. Run it on a validation split only: a setting chosen on a test split is not a result.
+picks one. Likewise its covariances can be wider or narrower than the agents it is scored on call for
+(trained on histories cut short, say): ``HSTConfig.cov_scale`` scales every mode's Cholesky factor, and
+:func:`cov_scan` measures the NLL for a grid of scales (``choose_spread(scan, key="nll")`` picks one).
+Run them on a validation split only: a setting chosen on a test split is not a result.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from tqdm import tqdm
 
 from ..data.dataset import WindowDataset
 from ..models.hst import HumanSceneTransformer
-from .metrics import ade_per_mode, best_of, fde_per_mode
+from ..prediction import Prediction
+from .metrics import ade_per_mode, best_of, fde_per_mode, gmm_nll
 from .runner import bucketed_loader
 
 DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
@@ -60,15 +64,16 @@ def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, g
 
 
 def widen_scan(scan_fn: Callable[[Sequence[float]], dict[float, dict[str, float]]], grid: Sequence[float],
-               step: float = 0.05, most: float = 4.0, count: int = 10) -> tuple[dict[float, dict[str, float]], bool]:
-    """``scan_fn(grid)``, then, while the least minADE sits at the scanned range's top (or bottom) and the
-    range can grow, ``scan_fn`` of the next ``count`` spreads beyond it, ``step`` apart (up to ``most``, down
-    to just above 0): a scan whose best is at its edge has not found the best. Returns the whole scan, by
-    spread, and whether it was widened."""
+               step: float = 0.05, most: float = 4.0, count: int = 10, key: str = "min_ade"
+               ) -> tuple[dict[float, dict[str, float]], bool]:
+    """``scan_fn(grid)``, then, while the least ``key`` (minADE) sits at the scanned range's top (or bottom)
+    and the range can grow, ``scan_fn`` of the next ``count`` values beyond it, ``step`` apart (up to
+    ``most``, down to just above 0): a scan whose best is at its edge has not found the best. Returns the
+    whole scan, by value, and whether it was widened."""
     scan = dict(scan_fn(sorted(grid)))
     widened = False
     while True:
-        best = min(scan, key=lambda s: scan[s]["min_ade"])
+        best = min(scan, key=lambda s: scan[s][key])
         lo, hi = min(scan), max(scan)
         if best == hi and hi + step <= most + 1e-9:
             more = [round(hi + step * i, 4) for i in range(1, count + 1) if hi + step * i <= most + 1e-9]
@@ -80,10 +85,48 @@ def widen_scan(scan_fn: Callable[[Sequence[float]], dict[float, dict[str, float]
         widened = True
 
 
-def choose_spread(scan: dict[float, dict[str, float]], keep: float = 1.0, tolerance: float = 1e-3) -> float:
-    """The spread of least minADE, unless ``keep``'s (the model's current spread, when scanned) is within
-    ``tolerance`` metres of it: a change must be worth more than the scan's noise."""
-    best = min(scan, key=lambda s: (scan[s]["min_ade"], abs(s - keep)))
-    if keep in scan and scan[keep]["min_ade"] - scan[best]["min_ade"] <= tolerance:
+def choose_spread(scan: dict[float, dict[str, float]], keep: float = 1.0, tolerance: float = 1e-3,
+                  key: str = "min_ade") -> float:
+    """The value of least ``key`` (minADE, in metres; ``"nll"`` for a :func:`cov_scan`), unless ``keep``'s
+    (the model's current value, when scanned) is within ``tolerance`` of it: a change must be worth more
+    than the scan's noise."""
+    best = min(scan, key=lambda s: (scan[s][key], abs(s - keep)))
+    if keep in scan and scan[keep][key] - scan[best][key] <= tolerance:
         return keep
     return best
+
+
+@torch.no_grad()
+def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid: Sequence[float] = DEFAULT_GRID,
+             spread: float | None = None, batch_size: int = 64, progress: bool = True) -> dict[float, dict[str, float]]:
+    """NLL on ``dataset`` (mean over the scored agents' known future steps, as :func:`~.runner.evaluate`
+    averages it) for each covariance scale in ``grid``: every mode's Cholesky factor rescaled to that
+    ``cov_scale`` (the model's own included, whose entry is its plain prediction at spread 1 or the
+    model's), with the means at mode spread ``spread`` (None: the model's own)."""
+    if any(s <= 0 for s in grid) or not grid:
+        raise ValueError(f"the covariance scales must be positive numbers, got {list(grid)}")
+    if spread is not None and spread <= 0:
+        raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
+    if spread not in (None, model.cfg.mode_spread) and model.cfg.anchor == "origin":
+        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
+    if len(dataset) == 0:
+        raise ValueError("the dataset has no windows to calibrate on")
+    loader = bucketed_loader(dataset, batch_size)
+    sums = {float(s): torch.zeros((), dtype=torch.float64) for s in grid}
+    steps = 0
+    for batch in tqdm(loader, desc="covariance", unit="batch", disable=not progress, leave=False):
+        if not batch.score_mask.any():
+            continue
+        pred = model.forecast(batch)
+        means = pred.means
+        if spread not in (None, model.cfg.mode_spread):
+            anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
+            means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
+        unit = pred.scale_tril / model.cfg.cov_scale  # [B, A, F, M, 2, 2] at scale 1
+        gt, mask = batch.future(), batch.future_mask()
+        for s, acc in sums.items():
+            acc += gmm_nll(Prediction(means, unit * s, pred.logits), gt, mask)[mask].double().sum()
+        steps += int(mask.sum())
+    if steps == 0:
+        raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
+    return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in sums.items()}

@@ -26,8 +26,8 @@ class Recipe:
     scene: str | None
 
 
-def _default_spread() -> float:
-    return next(f.default for f in dataclasses.fields(HSTConfig) if f.name == "mode_spread")
+def _default(name: str) -> float:
+    return next(f.default for f in dataclasses.fields(HSTConfig) if f.name == name)
 
 
 def recipe(name: str, model_overrides: dict[str, Any] | None = None,
@@ -45,8 +45,9 @@ def recipe(name: str, model_overrides: dict[str, Any] | None = None,
                          "run first and pass it as --init-from")
     model = to_dict(read_model_config(pretrained_path(name)))
     calibration = info.get("calibration") or {}
-    if calibration:  # back to the spread it trained with (every shipped run: the default)
-        model["mode_spread"] = calibration.get("own_spread", _default_spread())
+    if calibration:  # back to the spread and covariance scale it trained with (every shipped run: the defaults)
+        model["mode_spread"] = calibration.get("own_spread", _default("mode_spread"))
+        model["cov_scale"] = calibration.get("own_cov_scale", _default("cov_scale"))
     model_cfg = from_dict({**model, **(model_overrides or {})})
     train_overrides = dict(train_overrides or {})
     if "prior_means_only" in train_overrides and "val_metric" not in train_overrides:

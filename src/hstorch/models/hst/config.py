@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,6 +135,11 @@ class HSTConfig:
     unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
     trained for the NLL, or on sped-up copies of its data, can spread its modes wider or narrower than
     best-of-K scores best."""
+    cov_scale: float = 1.0
+    """Every mode's Cholesky factor is multiplied by this after the head (its covariance by the square;
+    means and weights unchanged). 1: as trained. Chosen after training on a validation split by the NLL
+    (``hst calibrate``): a model trained under augmentation (histories cut short) can be more or less
+    certain than the agents a protocol scores call for."""
     min_std: float = 1e-2
     """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
     max_std: float = 1e2
@@ -219,6 +225,8 @@ def validate(c: HSTConfig) -> None:
             f"prior_neighbours > 0; got {c.prior_neighbours_max_seen!r} with prior_neighbours={c.prior_neighbours}")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
+    if not (isinstance(c.cov_scale, int | float) and math.isfinite(c.cov_scale) and c.cov_scale > 0):
+        bad(f"cov_scale must be a positive number, got {c.cov_scale!r}")
     if c.mode_spread != 1 and c.anchor == "origin":
         bad("mode_spread scales deviations from an anchor: it needs anchor='last' or 'velocity'")
     if c.scene_memory < 0 or c.scene_memory_points < 1:

@@ -102,6 +102,8 @@ class HumanSceneTransformer(nn.Module):
             mean, tril = rotate_gaussians(mean, tril, turn)
         if self.cfg.mode_spread != 1:  # the deviations from the anchor, as calibrated on validation
             mean = mean * self.cfg.mode_spread
+        if self.cfg.cov_scale != 1:  # every mode's covariance, as calibrated on validation
+            tril = tril * self.cfg.cov_scale
         mean = mean + self.anchor(batch, origin, motion).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 
