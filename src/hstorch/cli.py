@@ -515,40 +515,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.every > 1:
         ds = Subset(ds, range(0, len(ds), args.every))
         where += f", one window in {args.every}"
-    keep = model.cfg.mode_spread
-    grid = sorted({float(s) for s in (args.grid or DEFAULT_GRID)} | {keep})
-    if args.grid:  # the caller's spreads, as given
-        scan, widened = spread_scan(model, ds, grid, batch_size=args.batch_size), False
-    else:  # the default range, widened while its best is at an edge
-        scan, widened = widen_scan(lambda g: spread_scan(model, ds, g, batch_size=args.batch_size), grid)
-    best = choose_spread(scan, keep=keep, tolerance=args.tolerance)
-    print(f"mode spread of {src} on {where} ({next(iter(scan.values()))['num_agents_scored']} agents scored; "
-          f"the model's own spread: {keep:g})")
-    if widened:
-        print(f"(the best of {DEFAULT_GRID[0]:g} to {DEFAULT_GRID[-1]:g} was at the range's edge: scanned "
-              f"{min(scan):g} to {max(scan):g})")
-    print(f"{'spread':>7}  {'minADE':>7}  {'minFDE':>7}")
-    for s, r in scan.items():
-        mark = "  <- chosen" if s == best else ("  (the model's)" if s == keep else "")
-        print(f"{s:7.3g}  {r['min_ade']:7.4f}  {r['min_fde']:7.4f}{mark}")
+    def calibrate(scan_fn, user_grid, keep, tolerance, key, what, label, columns):  # noqa: ANN001, ANN202
+        """Scan (the caller's grid, or the default one widened at an edge), choose, print the table."""
+        grid = sorted({float(s) for s in (user_grid or DEFAULT_GRID)} | {keep})
+        scan, widened = (scan_fn(grid), False) if user_grid else widen_scan(scan_fn, grid, key=key)
+        best = choose_spread(scan, keep=keep, tolerance=tolerance, key=key)
+        print(what(next(iter(scan.values()))))
+        if widened:
+            print(f"(the best of {DEFAULT_GRID[0]:g} to {DEFAULT_GRID[-1]:g} was at the range's edge: scanned "
+                  f"{min(scan):g} to {max(scan):g})")
+        print("  ".join(f"{c:>7}" for c in (label, *columns)))
+        for s, r in scan.items():
+            mark = "  <- chosen" if s == best else ("  (the model's)" if s == keep else "")
+            print(f"{s:7.3g}  " + "  ".join(f"{r[k]:7.4f}" for k in columns.values()) + mark)
+        return scan, best
+
+    keep, keep_cov = model.cfg.mode_spread, model.cfg.cov_scale
+    scan, best = calibrate(
+        lambda g: spread_scan(model, ds, g, batch_size=args.batch_size), args.grid, keep, args.tolerance, "min_ade",
+        lambda r: f"mode spread of {src} on {where} ({r['num_agents_scored']} agents scored; the model's own "
+                  f"spread: {keep:g})", "spread", {"minADE": "min_ade", "minFDE": "min_fde"})
     # then the covariances, by the NLL, with the means at the chosen spread
-    keep_cov = model.cfg.cov_scale
-    cov_grid = sorted({float(s) for s in (args.cov_grid or DEFAULT_GRID)} | {keep_cov})
-
-    def scan_cov(g):  # noqa: ANN001, ANN202
-        return cov_scan(model, ds, g, spread=best, batch_size=args.batch_size)
-
-    cscan, cwidened = (scan_cov(cov_grid), False) if args.cov_grid else widen_scan(scan_cov, cov_grid, key="nll")
-    cbest = choose_spread(cscan, keep=keep_cov, tolerance=args.cov_tolerance, key="nll")
-    print(f"covariance scale at spread {best:g} ({next(iter(cscan.values()))['num_steps_scored']} agent-steps "
-          f"scored; the model's own scale: {keep_cov:g})")
-    if cwidened:
-        print(f"(the best of {DEFAULT_GRID[0]:g} to {DEFAULT_GRID[-1]:g} was at the range's edge: scanned "
-              f"{min(cscan):g} to {max(cscan):g})")
-    print(f"{'scale':>7}  {'NLL':>7}")
-    for s, r in cscan.items():
-        mark = "  <- chosen" if s == cbest else ("  (the model's)" if s == keep_cov else "")
-        print(f"{s:7.3g}  {r['nll']:7.4f}{mark}")
+    cscan, cbest = calibrate(
+        lambda g: cov_scan(model, ds, g, spread=best, batch_size=args.batch_size), args.cov_grid, keep_cov,
+        args.cov_tolerance, "nll",
+        lambda r: f"covariance scale at spread {best:g} ({r['num_steps_scored']} agent-steps scored; the model's "
+                  f"own scale: {keep_cov:g})", "scale", {"NLL": "nll"})
     if args.output_json:
         Path(args.output_json).write_text(json.dumps(
             {"model": str(src), "data": where, "own": keep, "chosen": best,
