@@ -101,8 +101,8 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
              spread: float | None = None, batch_size: int = 64, progress: bool = True) -> dict[float, dict[str, float]]:
     """NLL on ``dataset`` (mean over the scored agents' known future steps, as :func:`~.runner.evaluate`
     averages it) for each covariance scale in ``grid``: every mode's Cholesky factor rescaled to that
-    ``cov_scale`` (the model's own included, whose entry is its plain prediction at spread 1 or the
-    model's), with the means at mode spread ``spread`` (None: the model's own)."""
+    ``cov_scale``, with the means at mode spread ``spread`` (None: the model's own). With the model's own
+    spread, the entry at the model's own scale is its plain NLL."""
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the covariance scales must be positive numbers, got {list(grid)}")
     if spread is not None and spread <= 0:
