@@ -46,6 +46,20 @@ def split_files(scene: str) -> dict[str, list[str]]:
     return files
 
 
+def place_files(place: str, split_scene: str) -> list[str]:
+    """The validation files, in ``<root>/<split_scene>/val/``, of the recordings that are ``place``'s test
+    scene (eth: ``biwi_eth_val.txt``; univ: ``students001_val.txt`` and ``students003_val.txt``): the place
+    that ``place``'s own model never saw, inside another split's validation set."""
+    check_scene(place)
+    if place == split_scene:
+        raise ValueError(f"the {place} split's validation folder has no files of {place} (its test scene)")
+    names = [f"{name}_val.txt" for name, test_scene in _RECORDINGS.items() if test_scene == place]
+    missing = [n for n in names if n not in split_files(split_scene)["val"]]
+    if missing:
+        raise ValueError(f"the {split_scene} split has no validation file {', '.join(missing)}")
+    return names
+
+
 def check_scene(scene: str) -> None:
     if scene not in SCENES:
         raise ValueError(f"unknown ETH/UCY scene '{scene}'; choose one of {', '.join(SCENES)} or 'all'")

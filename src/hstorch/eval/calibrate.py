@@ -12,7 +12,7 @@ Run them on a validation split only: a setting chosen on a test split is not a r
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch.utils.data import Subset
@@ -130,3 +130,19 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
     if steps == 0:
         raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
     return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in sums.items()}
+
+
+def shared_ratio(curves: Mapping[str, Mapping[float, float]], exclude: str | None = None, tolerance: float = 0.01
+                 ) -> tuple[float, dict[float, float]]:
+    """One factor for several models' covariance scales: ``curves`` maps a name to the NLL at each factor
+    ``r`` (each model's own scale times ``r``); the factor of least mean NLL over the curves but
+    ``exclude``'s, on the factors every one of them scanned, unless the mean at 1 is within ``tolerance``
+    of it. Returns the factor and the mean curve."""
+    used = {name: c for name, c in curves.items() if name != exclude}
+    if not used:
+        raise ValueError(f"no curve to choose from: {sorted(curves)} less {exclude!r}")
+    common = set.intersection(*(set(map(float, c)) for c in used.values()))
+    if 1.0 not in common:
+        raise ValueError("every curve must have the factor 1 (the scales as they are)")
+    mean = {r: sum(c[r] for c in used.values()) / len(used) for r in sorted(common)}
+    return choose_spread({r: {"nll": v} for r, v in mean.items()}, keep=1.0, tolerance=tolerance, key="nll"), mean
