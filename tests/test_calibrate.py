@@ -3,12 +3,14 @@ import json
 import pandas as pd
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from hstorch.cli import main
 from hstorch.data.dataset import WindowDataset
 from hstorch.data.schema import Recording
 from hstorch.data.windows import WindowSpec
-from hstorch.eval.calibrate import DEFAULT_GRID, choose_spread, cov_scan, spread_scan, widen_scan
+from hstorch.eval.calibrate import DEFAULT_GRID, choose_spread, cov_scan, shared_ratio, spread_scan, widen_scan
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.models.hst.config import PRESETS
@@ -127,6 +129,33 @@ def test_choose_spread_keeps_the_models_own_within_tolerance():
     assert choose_spread(scan, keep=1.0, tolerance=1e-3) == 1.0
     assert choose_spread(scan, keep=1.0, tolerance=1e-4) == 0.8
     assert choose_spread(scan, keep=1.2, tolerance=1e-3) == 0.8
+
+
+@given(st.dictionaries(st.sampled_from("abcde"), st.floats(0.5, 2.0), min_size=2, max_size=5),
+       st.floats(0.0, 0.05))
+def test_shared_ratio_minimises_the_mean_of_the_other_curves(bests, tolerance):
+    """Parabolas of known least: the factor is the grid point of least mean over every curve but the
+    excluded one (1 within the tolerance), on the grid points all of them share."""
+    grid = [round(0.5 + 0.05 * i, 2) for i in range(31)]
+    curves = {k: {r: (r - b) ** 2 for r in grid[i % 3:]} for i, (k, b) in enumerate(bests.items())}
+    exclude = sorted(bests)[0]
+    r, mean = shared_ratio(curves, exclude=exclude, tolerance=tolerance)
+    shared = [x for x in grid if all(x in c for k, c in curves.items() if k != exclude)]
+    assert sorted(mean) == shared
+    target = sum(b for k, b in bests.items() if k != exclude) / (len(bests) - 1)  # a mean of parabolas
+    best = min(shared, key=lambda x: (x - target) ** 2)
+    assert mean[best] == pytest.approx(min(mean.values()), abs=1e-12)
+    if mean[1.0] - mean[best] > tolerance + 1e-12:
+        assert mean[r] == pytest.approx(mean[best], abs=1e-12)  # the least (either of two on a tie)
+    elif mean[1.0] - mean[best] < tolerance - 1e-12:
+        assert r == 1.0
+
+
+def test_shared_ratio_refuses_curves_without_the_plain_scale():
+    with pytest.raises(ValueError, match="factor 1"):
+        shared_ratio({"a": {0.9: 1.0, 1.1: 0.5}, "b": {0.9: 1.0, 1.0: 0.2, 1.1: 0.5}})
+    with pytest.raises(ValueError, match="no curve"):
+        shared_ratio({"a": {1.0: 0.0}}, exclude="a")
 
 
 def test_cov_scan_entry_at_the_models_scale_is_its_plain_nll():

@@ -160,6 +160,24 @@ def test_split_files_match_the_standard_layout(eth_ucy_root):
             assert sorted(names) == on_disk, (scene, split)
 
 
+def test_place_files_are_the_val_part_of_the_places_test_recordings(eth_ucy_root):
+    """A place's files in another split's val folder: the same recordings as its test split, their
+    validation part; never the held-out scene's own split, and byte-identical in every split."""
+    for place in eth_ucy.SCENES:
+        tests = sorted(n.removesuffix(".txt") for n in eth_ucy.split_files(place)["test"])
+        holders = [s for s in eth_ucy.SCENES if s != place]
+        for split in holders:
+            names = eth_ucy.place_files(place, split)
+            assert sorted(n.removesuffix("_val.txt") for n in names) == tests
+            assert set(names) <= set(eth_ucy.split_files(split)["val"])
+            assert [(eth_ucy_root / split / "val" / n).read_bytes() for n in names] == \
+                [(eth_ucy_root / holders[0] / "val" / n).read_bytes() for n in names]
+        with pytest.raises(ValueError, match="its test scene"):
+            eth_ucy.place_files(place, place)
+    with pytest.raises(ValueError, match="unknown ETH/UCY scene"):
+        eth_ucy.place_files("mars", "eth")
+
+
 def test_load_split_missing_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="hst data download"):
         eth_ucy.load_split(tmp_path, "eth", "test")
