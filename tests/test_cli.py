@@ -2,6 +2,7 @@ import json
 
 import pandas as pd
 import pytest
+from test_calibrate import recording
 
 from hstorch.cli import main
 from hstorch.data.schema import Recording
@@ -133,3 +134,22 @@ def test_eval_score_short_scores_the_people_just_come_into_view(eth_ucy_root, tm
     assert runs["full"]["score"] == "full" and runs["short"]["score"] == "short"
     assert runs["short"]["num_agents_scored"] == 1812 and runs["full"]["num_agents_scored"] > 1812
     assert runs["short"]["min_ade"] > runs["full"]["min_ade"]
+
+
+def test_eval_reliability_plot_and_coverage(tmp_path, capsys):
+    """--reliability-plot implies --coverage: the JSON holds coverage_5 .. coverage_95, rising with the
+    region's mass, the table prints coverage_50 and coverage_90, and the plot is written; without either
+    flag nothing of it appears."""
+    rec = tmp_path / "walk.parquet"
+    recording(3, agents=5, frames=50).to_parquet(rec)
+    base = ["eval", "--model", "constant-velocity-sampled", "--dataset", "table", "--files", str(rec)]
+    plot, js = tmp_path / "rel.png", tmp_path / "c.json"
+    assert main([*base, "--reliability-plot", str(plot), "--output-json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "coverage_50" in out and "coverage_90" in out
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = json.loads(js.read_text())
+    cover = [res[f"coverage_{p}"] for p in range(5, 100, 5)]
+    assert all(0 <= c <= 1 for c in cover) and cover == sorted(cover) and cover[-1] > cover[0]
+    assert main([*base, "--output-json", str(tmp_path / "plain.json")]) == 0
+    assert not any(k.startswith("coverage") for k in json.loads((tmp_path / "plain.json").read_text()))

@@ -5,7 +5,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hstorch.eval.metrics import MetricAccumulator, compute_metrics, gmm_nll, horizon_steps, top_k_modes
+from hstorch.eval.metrics import MetricAccumulator, compute_metrics, gmm_nll, hdr_level, horizon_steps, top_k_modes
 from hstorch.prediction import Prediction
 
 
@@ -190,3 +190,68 @@ def test_eval_batches_cover_every_window_once_within_the_budget(counts, batch_si
         assert 1 <= len(b) <= batch_size
         if budget is not None and len(b) > 1:  # a window bigger than the budget goes alone
             assert len(b) * max(c[b].max(), 1) <= budget
+
+
+def random_mixture(B, A, F, M, seed):
+    g = torch.Generator().manual_seed(seed)
+    means = 3 * torch.randn(B, A, F, M, 2, generator=g)
+    L = torch.randn(B, A, F, M, 2, 2, generator=g) * 0.5
+    tril = torch.linalg.cholesky(L @ L.transpose(-1, -2) + 0.05 * torch.eye(2))
+    return Prediction(means, tril, torch.randn(B, M, generator=g))
+
+
+@settings(deadline=None, max_examples=10)
+@given(st.integers(1, 4), st.integers(0, 10_000))
+def test_truth_drawn_from_the_mixture_lands_in_each_region_as_often_as_its_mass(M, seed):
+    """Truths drawn from the predicted mixture itself: the P% highest-density region holds about P% of them
+    (3,000 draws: within 5 binomial standard errors and the level's own sampling error)."""
+    pred = random_mixture(1, 3000, 1, M, seed)
+    # one mode per agent (Prediction.sample draws one per scene): independent truths
+    modes = torch.multinomial(pred.probs[0], 3000, replacement=True, generator=torch.Generator().manual_seed(seed + 2))
+    eps = torch.randn(3000, 2, 1, generator=torch.Generator().manual_seed(seed + 3))
+    a = torch.arange(3000)
+    gt = (pred.means[0, a, 0, modes] + (pred.scale_tril[0, a, 0, modes] @ eps).squeeze(-1))[None, :, None]
+    m = compute_metrics(pred, gt, torch.ones(1, 3000, 1, dtype=torch.bool), dt=0.4, coverage=(0.2, 0.5, 0.9))
+    for p in (0.2, 0.5, 0.9):
+        got = m[f"coverage_{round(100 * p)}"].mean().item()
+        assert abs(got - p) < 5 * math.sqrt(p * (1 - p) / 3000) + 0.02, (p, got)
+
+
+def test_hdr_level_of_one_gaussian_is_its_chi_square_cdf():
+    """One mode: the region through a point at Mahalanobis distance d holds 1 - exp(-d^2 / 2)."""
+    d = torch.tensor([0.0, 0.5, 1.0, 1.5, 2.0, 3.0])
+    std = torch.tensor([[1.0, 0.0], [0.6, 0.5]])  # a correlated Gaussian: x = mean + L z
+    z = torch.stack([torch.zeros_like(d), d], -1)  # points at distance d along one whitened axis
+    means = torch.zeros(1, len(d), 1, 1, 2)
+    pred = Prediction(means, std.expand(1, len(d), 1, 1, 2, 2).clone(), torch.zeros(1, 1))
+    gt = (std @ z[..., None]).squeeze(-1)[None, :, None]  # [1, A, 1, 2]
+    level = hdr_level(pred, gt, torch.ones(1, len(d), 1, dtype=torch.bool), num_samples=20_000)[0, :, 0]
+    assert torch.allclose(level, 1 - torch.exp(-d ** 2 / 2), atol=0.015)
+
+
+def test_hdr_level_ignores_masked_steps_and_their_values():
+    pred = random_mixture(2, 3, 4, 3, seed=0)
+    gt = torch.randn(2, 3, 4, 2)
+    mask = torch.rand(2, 3, 4, generator=torch.Generator().manual_seed(1)) < 0.6
+    level = hdr_level(pred, gt, mask)
+    assert level[~mask].isnan().all() and level[mask].isfinite().all()
+    assert ((level[mask] >= 0) & (level[mask] <= 1)).all()
+    gt2 = torch.where(mask[..., None], gt, torch.full_like(gt, math.nan))
+    means2 = torch.where(mask[..., None, None], pred.means, torch.full_like(pred.means, 1e6))
+    again = hdr_level(Prediction(means2, pred.scale_tril, pred.logits), gt2, mask)
+    assert torch.equal(level[mask], again[mask])  # seeded, and blind to what lies under the mask
+    with pytest.raises(ValueError, match="coverage levels"):
+        compute_metrics(pred, gt, mask, dt=0.4, coverage=(1.5,))
+
+
+def test_hdr_level_ranks_by_density_not_by_distance_to_a_mode():
+    """Two modes of equal weight, a narrow one (sd 0.1) and a wide one (sd 1) far apart: the wide mode's
+    centre is less dense than nearly all of the narrow mode's mass, so the region through it holds about
+    half the mixture (the narrow mode's part within 3 sd: 0.5 x 0.989); the narrow centre's holds none."""
+    means = torch.tensor([[0.0, 0.0], [10.0, 0.0]]).expand(1, 2, 1, 2, 2).clone()
+    tril = torch.stack([0.1 * torch.eye(2), torch.eye(2)]).expand(1, 2, 1, 2, 2, 2).clone()
+    pred = Prediction(means, tril, torch.zeros(1, 2))
+    gt = torch.tensor([[10.0, 0.0], [0.0, 0.0]])[None, :, None]  # agent 0 at the wide centre, 1 at the narrow
+    level = hdr_level(pred, gt, torch.ones(1, 2, 1, dtype=torch.bool), num_samples=20_000)[0, :, 0]
+    assert level[0].item() == pytest.approx(0.5 * (1 - math.exp(-math.log(100))), abs=0.015)
+    assert level[1].item() < 0.01

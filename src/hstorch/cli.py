@@ -18,6 +18,7 @@ from .data.readers import READERS, read_recording
 from .data.schema import DataFormatError
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
+from .eval.metrics import COVERAGE_LEVELS
 from .eval.runner import average_results, evaluate, model_spec
 
 ETH_UCY_HORIZONS = (1.2, 2.4, 3.6, 4.8)
@@ -67,6 +68,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.model = f"hst ({resolve_checkpoint(args.checkpoint)})"
     else:
         model = create_model(args.model, **_model_kwargs(args))
+    coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
     results = {}
     if args.dataset == "table":
         if not args.files:
@@ -77,7 +79,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
         dt = ds.indices[0].rec.dt
         horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
-        results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table")
+        results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
+                                    coverage=coverage)
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt} s, score={spec.score}"
     elif args.dataset in ("jrdb", "crowd"):
@@ -92,7 +95,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         ds = WindowDataset(load(args.data_root, args.split), model_spec(model, spec),
                            transform=jp.eval_transform(args.keypoint_subset))
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
-        results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name)
+        results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
+                                 coverage=coverage)
         scenes = (name,)
         protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot" + (
             f", score={spec.score}" if spec.score != jp.PROTOCOL.score else "")
@@ -110,7 +114,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             spec = replace(eth_ucy.PROTOCOL, score=args.score or eth_ucy.PROTOCOL.score)
             ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), spec))
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
-                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}")
+                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage)
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
                     "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else "")
                     + (f", score={args.score}" if args.score not in (None, eth_ucy.PROTOCOL.score) else ""))
@@ -120,7 +124,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     k = next(iter(results.values()))["k"]
     where = "your recordings" if args.dataset == "table" else f"{args.dataset}/{args.split}"
     print(f"{args.model} on {where} (k={k}, {protocol})")
-    print(_format_table(rows))
+    print(_format_table(rows, TABLE_KEYS + (("coverage_50", "coverage_90") if coverage else ())))
+    if args.reliability_plot:
+        from .viz import plot_reliability
+
+        plot_reliability(rows, args.reliability_plot, title=f"{args.model} on {where}")
+        print(f"wrote {args.reliability_plot}")
     if args.output_json:
         out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
         horizons_s = (list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
@@ -588,6 +597,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "in the history and in the future; the default for table, jrdb and crowd) or short (a "
                         "whole future after a history seen at some steps only: people just come into view)")
     e.add_argument("--output-json", help="write the metrics to this JSON file")
+    e.add_argument("--coverage", action="store_true",
+                   help="also report how often the truth lies inside the mixture's 5%%..95%% highest-density "
+                        "regions (coverage_5 .. coverage_95; calibrated: coverage_P = P%%)")
+    e.add_argument("--reliability-plot", metavar="PNG",
+                   help="plot that coverage against the regions' mass, one line per scene (implies --coverage)")
     e.add_argument("--k", type=int, help="best-of-k over the k most likely modes (default: all modes)")
     e.add_argument("--num-modes", type=int, default=20, help="modes of constant-velocity-sampled")
     e.add_argument("--seed", type=int, default=0)

@@ -67,6 +67,37 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
     return save_figure(fig, path)
 
 
+def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title: str = "") -> Path:
+    """Coverage against the mass of the mixture's highest-density region, one line per entry of ``rows``
+    (``hst eval``'s results: keys ``coverage_5`` .. ``coverage_95``; an ``average`` entry is dashed). On the
+    diagonal the uncertainty is calibrated; below it the regions are too small (over-confident), above it
+    too large."""
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    ax.plot([0, 100], [0, 100], ":", color="k", lw=1, label="calibrated")
+    drawn = 0
+    for name, r in rows.items():
+        pts = sorted((int(k.removeprefix("coverage_")), 100 * v) for k, v in r.items()
+                     if k.startswith("coverage_") and isinstance(v, float) and np.isfinite(v))
+        if not pts:
+            continue
+        x, y = zip(*pts, strict=True)
+        ax.plot([0, *x, 100], [0, *y, 100], "--" if name == "average" else "-o", ms=3, lw=1.5, label=name)
+        drawn += 1
+    if not drawn:
+        plt.close(fig)
+        raise ValueError("no coverage_* figures to plot: evaluate with coverage levels (hst eval --coverage)")
+    ax.set_xlabel("mass of the highest-density region [%]")
+    ax.set_ylabel("true positions inside it [%]")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 100)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title or "calibration of the predicted uncertainty", fontsize=9)
+    ax.text(98, 2, "below the diagonal: over-confident", ha="right", va="bottom", fontsize=7, color="0.4")
+    return save_figure(fig, path)
+
+
 def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
     """Lay out, write (making the folder) and close a figure."""
     fig.tight_layout()

@@ -13,6 +13,8 @@ Conventions
   under it. ML metrics use the most likely mode (largest scene-level weight; first on ties).
 * ``k`` < M restricts best-of-k to the k most likely modes.
 * Aggregates: ADE/FDE-type figures average over agents; NLL averages over valid agent-steps.
+* Coverage (optional): ``coverage_P`` is the share of valid agent-steps whose true position lies inside the
+  mixture's P% highest-density region (:func:`hdr_level`); a calibrated model has ``coverage_P`` = P%.
 """
 
 from __future__ import annotations
@@ -89,6 +91,57 @@ def gmm_nll(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor) -> torch.Ten
     return torch.where(mask, nll, torch.full_like(nll, math.nan))
 
 
+def _log_density(x: torch.Tensor, means: torch.Tensor, tril: torch.Tensor, log_w: torch.Tensor) -> torch.Tensor:
+    """``[n, S]`` log density, up to a constant, of the 2-D mixtures ``means`` ``[n, M, 2]``, lower
+    Cholesky factors ``tril`` ``[n, M, 2, 2]`` and log weights ``log_w`` ``[n, M]`` at ``x`` ``[n, S, 2]``.
+    The 2 x 2 triangular solve written out: a tenth of ``MultivariateNormal.log_prob``'s time here."""
+    a, b, c = (tril[:, None, :, i, j] for i, j in ((0, 0), (1, 0), (1, 1)))  # [n, 1, M]
+    d = x[:, :, None] - means[:, None]  # [n, S, M, 2]
+    z1 = d[..., 0] / a
+    z2 = (d[..., 1] - b * z1) / c
+    return torch.logsumexp(log_w[:, None] - 0.5 * (z1 * z1 + z2 * z2) - torch.log(a * c), -1)
+
+
+def hdr_level(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, num_samples: int = 100, seed: int = 0,
+              chunk: int = 2048) -> torch.Tensor:
+    """``[B, A, F]``: per agent and step, the mass of the smallest region of its mixture that holds the true
+    position (the mixture's highest-density region through it), estimated as the share of ``num_samples``
+    draws from the mixture denser there than the truth; NaN where masked. For a calibrated model the
+    levels are uniform on [0, 1]: the truth lies in the P% region P% of the time (seeded: the same
+    prediction gives the same levels)."""
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples!r}")
+    out = torch.full(mask.shape, math.nan, dtype=torch.float32, device=mask.device)
+    idx = mask.nonzero(as_tuple=True)
+    if not len(idx[0]):
+        return out
+    means = pred.means[idx].float()  # [N, M, 2]
+    tril = pred.scale_tril[idx].float()  # [N, M, 2, 2]
+    log_w = pred.logits.float().log_softmax(-1)[idx[0]]  # [N, M]: the scene's weights, per agent-step
+    truth = gt[idx].float()[:, None]  # [N, 1, 2]
+    g = torch.Generator(device=means.device).manual_seed(seed)
+    levels = []
+    for lo in range(0, len(means), chunk):
+        m, t, w = means[lo:lo + chunk], tril[lo:lo + chunk], log_w[lo:lo + chunk]
+        n = len(m)
+        comp = torch.multinomial(w.exp(), num_samples, replacement=True, generator=g)  # [n, S]
+        eps = torch.randn(n, num_samples, 2, 1, generator=g, device=m.device)
+        pick = comp[..., None].expand(n, num_samples, 2)
+        draw = m.gather(1, pick) + (t.gather(1, pick[..., None].expand(n, num_samples, 2, 2)) @ eps).squeeze(-1)
+        denser = _log_density(draw, m, t, w) > _log_density(truth[lo:lo + chunk], m, t, w)  # [n, S]
+        levels.append(denser.float().mean(-1))
+    out[idx] = torch.cat(levels)
+    return out
+
+
+def coverage_key(level: float) -> str:
+    """``coverage_50`` for the 50% region."""
+    return f"coverage_{round(100 * level):d}"
+
+
+COVERAGE_LEVELS = tuple(round(0.05 * i, 2) for i in range(1, 20))  # 5% .. 95%
+
+
 def top_k_modes(pred: Prediction, k: int) -> Prediction:
     """The ``k`` most likely modes of ``pred`` (weights renormalised by the softmax)."""
     if k >= pred.num_modes:
@@ -107,11 +160,14 @@ MEANS_ONLY_KEYS = METRIC_KEYS[:4]
 
 
 def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: float,
-                    horizons_s: Sequence[float] = (), k: int | None = None) -> dict[str, torch.Tensor]:
+                    horizons_s: Sequence[float] = (), k: int | None = None, coverage: Sequence[float] = ()
+                    ) -> dict[str, torch.Tensor]:
     """Per-agent ``[B, A]`` metrics (NaN: no value) and per-step ``[B, A, F]`` NLL (key ``nll``).
 
     Keys: ``min_ade``, ``min_fde``, ``ml_ade``, ``ml_fde``, ``joint_min_ade``, ``joint_min_fde``,
-    ``nll``, and ``<key>@<h>s`` for each horizon (NLL at a horizon is the NLL of that step).
+    ``nll``, and ``<key>@<h>s`` for each horizon (NLL at a horizon is the NLL of that step); for each level
+    P of ``coverage`` (in (0, 1)), ``coverage_<100 P>``: per step, 1 where the truth lies inside the
+    mixture's P highest-density region (:func:`hdr_level`), else 0.
     """
     F = gt.shape[2]
     ml = pred.most_likely_mode()
@@ -130,6 +186,12 @@ def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: 
         out["ml_ade" + suffix] = of_mode(ade_all, ml)
         out["ml_fde" + suffix] = of_mode(fde_all, ml)
         out["nll" + suffix] = full_nll if not suffix else full_nll[:, :, steps - 1:steps]
+    if coverage:
+        if not all(0 < c < 1 for c in coverage):
+            raise ValueError(f"coverage levels must lie in (0, 1), got {list(coverage)}")
+        level = hdr_level(pred, gt, mask)  # [B, A, F]
+        for c in coverage:
+            out[coverage_key(c)] = torch.where(mask, (level <= c).float(), torch.full_like(level, math.nan))
     return out
 
 

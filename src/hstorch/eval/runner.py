@@ -63,9 +63,10 @@ def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent
 @torch.no_grad()
 def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Sequence[float] = (),
              k: int | None = None, batch_size: int = 64, progress: bool = True,
-             desc: str = "eval", agent_budget: int | None = 256) -> dict[str, float]:
-    """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`). Batches hold
-    at most ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`)."""
+             desc: str = "eval", agent_budget: int | None = 256, coverage: Sequence[float] = ()) -> dict[str, float]:
+    """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`; ``coverage``:
+    the levels of the highest-density regions to report coverage for). Batches hold at most
+    ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
     loader = bucketed_loader(dataset, batch_size, agent_budget)
@@ -79,7 +80,7 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
         if pred.means.shape[2] != batch.num_future:
             raise ValueError(f"model predicted {pred.means.shape[2]} steps, expected {batch.num_future}")
         mask = batch.future_mask()
-        acc.update(compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k))
+        acc.update(compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage))
         scored += int(batch.score_mask.sum())
     res = acc.result()
     res["num_agents_scored"] = scored
