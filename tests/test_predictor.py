@@ -10,6 +10,7 @@ from hstorch import Detection, Predictor, create_model
 from hstorch.data import eth_ucy
 from hstorch.data.dataset import SceneBatch
 from hstorch.deploy import DetectionError
+from hstorch.deploy.predictor import mixture_density
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
@@ -358,3 +359,38 @@ def test_a_flow_field_memory_model_is_refused_with_a_reason():
                        scene_memory_flow=1.0)
     with pytest.raises(ValueError, match="flow-field memory"):
         Predictor(tiny(cfg), dt=0.4)
+
+
+def test_density_is_the_mixture_and_occupancy_counts_the_people():
+    """A track's density equals torch.distributions' mixture at the same points; the occupancy grid,
+    summed over a grid that holds the predictions, integrates to the number of tracks at every step."""
+    model = tiny()
+    p = Predictor(model, dt=0.4)
+    for k in range(8):
+        p.update(0.4 * k, {f"p{i}": walk(k, i) for i in range(3)})
+    out = p.predict()
+    t = out["p2"]
+    pts = np.random.default_rng(0).normal(t.means[5, 0], 1.0, size=(50, 2))
+    mix = torch.distributions.MixtureSameFamily(
+        torch.distributions.Categorical(probs=torch.tensor(t.weights)),
+        torch.distributions.MultivariateNormal(torch.tensor(t.means), covariance_matrix=torch.tensor(t.covariances)))
+    ref = mix.log_prob(torch.tensor(pts)[:, None]).exp().T.numpy()  # [F, N]
+    np.testing.assert_allclose(t.density(pts), ref, rtol=1e-6)
+    lo = out.means.reshape(-1, 2).min(0) - 6 * np.sqrt(out.covariances.max())
+    hi = out.means.reshape(-1, 2).max(0) + 6 * np.sqrt(out.covariances.max())
+    xs, ys = np.linspace(lo[0], hi[0], 300), np.linspace(lo[1], hi[1], 280)
+    occ = out.occupancy(xs, ys)
+    assert occ.shape == (12, 280, 300) and (occ >= 0).all()
+    cell = (xs[1] - xs[0]) * (ys[1] - ys[0])
+    np.testing.assert_allclose(occ.sum((1, 2)) * cell, 3.0, rtol=0.02)
+    coarse_x, coarse_y = np.arange(lo[0], hi[0], 0.5), np.arange(lo[1], hi[1], 0.5)  # cells wider than the modes
+    coarse = out.occupancy(coarse_x, coarse_y)
+    np.testing.assert_allclose(coarse.sum((1, 2)) * 0.25, 3.0, rtol=0.02)  # the cells keep the count
+    np.testing.assert_array_equal(out.occupancy(coarse_x, coarse_y, steps=[11, 0]), coarse[[11, 0]])
+    plain = out.occupancy(coarse_x, coarse_y, cells=False)
+    np.testing.assert_allclose(plain[0].ravel(), sum(out[k].density(np.stack(np.meshgrid(coarse_x, coarse_y), -1)
+                                                                      .reshape(-1, 2))[0] for k in out), rtol=1e-9)
+    off = np.array([5.0e5, 4.2e6])  # UTM-sized coordinates lose nothing
+    np.testing.assert_allclose(mixture_density(pts + off, t.means + off, t.covariances, t.weights), ref, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"\[N, 2\]"):
+        t.density(np.zeros(3))

@@ -46,6 +46,38 @@ class Detection:
     head_yaw: float | None = None
 
 
+def mixture_density(points: np.ndarray, means: np.ndarray, covariances: np.ndarray, weights: np.ndarray
+                    ) -> np.ndarray:
+    """``[S, N]`` density (per square metre) at ``points`` ``[N, 2]`` of the ``S`` 2-D mixtures ``means``
+    ``[S, K, 2]``, ``covariances`` ``[S, K, 2, 2]`` with weights ``weights`` ``[K]`` or ``[S, K]`` (which need
+    not sum to 1: a sum of several people's mixtures is one).
+
+    Each component's quadratic form is a polynomial in the point's ``x^2, xy, y^2, x, y, 1``, so all
+    ``K x N`` forms of a mixture are one matrix product (float64, about the points' centre, so that large
+    coordinates lose nothing), then one ``exp`` and one weighted sum."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"points must be [N, 2], got shape {pts.shape}")
+    centre = pts.mean(0) if len(pts) else np.zeros(2)
+    x = torch.as_tensor(pts - centre)
+    mu = torch.as_tensor(np.asarray(means, dtype=np.float64) - centre)  # [S, K, 2]
+    cov = torch.as_tensor(np.asarray(covariances, dtype=np.float64))  # [S, K, 2, 2]
+    w = torch.as_tensor(np.asarray(weights, dtype=np.float64)).expand(mu.shape[:2])  # [S, K]
+    det = cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] ** 2  # [S, K]
+    a, b, c = cov[..., 1, 1] / det, -cov[..., 0, 1] / det, cov[..., 0, 0] / det  # the inverse: [[a, b], [b, c]]
+    mx, my = mu[..., 0], mu[..., 1]
+    # q = a (x - mx)^2 + 2 b (x - mx)(y - my) + c (y - my)^2, by the powers of x and y
+    poly = torch.stack([a, 2 * b, c, -2 * (a * mx + b * my), -2 * (b * mx + c * my),
+                        a * mx * mx + 2 * b * mx * my + c * my * my], -1)  # [S, K, 6]
+    feats = torch.stack([x[:, 0] ** 2, x[:, 0] * x[:, 1], x[:, 1] ** 2, x[:, 0], x[:, 1], torch.ones(len(x),
+                        dtype=x.dtype)], 0)  # [6, N]
+    coef = w / (2 * math.pi * det.sqrt())  # [S, K]
+    out = torch.empty(mu.shape[0], len(pts), dtype=torch.float64)
+    for i in range(mu.shape[0]):  # one mixture at a time: [K, N] at most in memory
+        out[i] = coef[i] @ torch.exp(-0.5 * (poly[i] @ feats).clamp(min=0))  # rounding can dip under 0
+    return out.numpy()
+
+
 @dataclass(frozen=True)
 class TrackForecast:
     """The forecast of one track: a Gaussian mixture per future step, weights shared by the scene."""
@@ -57,6 +89,11 @@ class TrackForecast:
     weights: np.ndarray  # [M], sums to 1
     most_likely: np.ndarray  # [F, 2] the means of the most likely mode
     last_seen: float  # timestamp of the track's newest observation
+
+    def density(self, points: np.ndarray) -> np.ndarray:
+        """``[F, N]``: the probability density (per square metre) of this person's position at each future
+        step, at ``points`` ``[N, 2]`` in the caller's frame."""
+        return mixture_density(points, self.means, self.covariances, self.weights)  # [F, N]
 
 
 @dataclass(frozen=True)
@@ -92,6 +129,33 @@ class Forecast:
     def items(self) -> Iterator[tuple[Hashable, TrackForecast]]:
         for track_id in self.track_ids:
             yield track_id, self[track_id]
+
+    def occupancy(self, xs: np.ndarray, ys: np.ndarray, cells: bool = True,
+                  steps: Sequence[int] | None = None) -> np.ndarray:
+        """``[F, len(ys), len(xs)]`` (F: the future steps, or the indices ``steps`` of them, in that order):
+        the expected number of people per square metre around each point of
+        the grid ``xs`` x ``ys`` (evenly spaced, metres, the caller's frame) at each future step, summed over
+        the tracks: a cost map for a planner; times the cell area, the people expected in each cell.
+
+        ``cells``: each mode's standard deviation along each axis made at least half a cell (its variance
+        plus spacing^2 / 4), so that the grid's sum keeps the count of people even where a mode is far
+        narrower than a cell (the first steps are a few centimetres wide): a blur of half a cell at most;
+        ``False``: the density itself at the points."""
+        xs, ys = np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64)
+        gx, gy = np.meshgrid(xs, ys)
+        grid = np.stack([gx.ravel(), gy.ravel()], -1)  # [Ny * Nx, 2]
+        pick = np.arange(len(self.times)) if steps is None else np.asarray(steps, dtype=np.int64)
+        F = len(pick)
+        if not len(self.track_ids):
+            return np.zeros((F, *gx.shape))
+        A, M = len(self.track_ids), len(self.weights)
+        means = self.means[:, pick].transpose(1, 0, 2, 3).reshape(F, A * M, 2)  # every person's modes, per step
+        cov = self.covariances[:, pick].transpose(1, 0, 2, 3, 4).reshape(F, A * M, 2, 2)
+        if cells:
+            step = [float(np.diff(v).mean()) if len(v) > 1 else 0.0 for v in (xs, ys)]
+            cov = cov + np.diag(np.square(step) / 4)
+        dens = mixture_density(grid, means, cov, np.tile(self.weights, A))  # [F, Ny * Nx]
+        return dens.reshape(F, *gx.shape)
 
 
 class Predictor:

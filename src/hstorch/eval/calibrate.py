@@ -6,7 +6,9 @@ where best-of-K scores them best: their deviations from the anchor can be too wi
 minFDE on a dataset for a grid of spreads with one forward pass per batch, and :func:`choose_spread`
 picks one. Likewise its covariances can be wider or narrower than the agents it is scored on call for
 (trained on histories cut short, say): ``HSTConfig.cov_scale`` scales every mode's Cholesky factor, and
-:func:`cov_scan` measures the NLL for a grid of scales (``choose_spread(scan, key="nll")`` picks one).
+:func:`cov_scan` measures the NLL for a grid of scales (``choose_spread(scan, key="nll")`` picks one);
+:func:`shared_ratio` picks one factor for several models' scales from their NLL curves (the ETH/UCY
+models on the places they never saw: ``scripts/unseen_cov_scale.py``).
 Run them on a validation split only: a setting chosen on a test split is not a result.
 """
 
