@@ -290,7 +290,7 @@ def test_bf16_predictions_stay_close_to_float32():
     assert p.model is not model and p.model.dtype == torch.bfloat16 and model.dtype == torch.float32
 
 
-def test_replay_writes_predictions_summary_and_gif(tmp_path):
+def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     import json
 
     import pandas as pd
@@ -317,6 +317,15 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path):
     first_seen = rec.tracks.groupby("agent_id")["timestamp"].min()
     assert (table["timestamp"].to_numpy() >= first_seen[table["agent_id"]].to_numpy() - 1e-9).all()
     assert Image.open(out / "replay.gif").n_frames == 3
+    # the cost map beneath: the same frames, darker where people are expected
+    shaded = tmp_path / "shaded"
+    assert main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--pretrained", "eth_ucy-zara1",
+                 "--out", str(shaded), "--gif-frames", "3", "--every", "2", "--occupancy", "0.3"]) == 0
+    plain, grey = (np.asarray(Image.open(d / "replay.gif").convert("L"), dtype=float) for d in (out, shaded))
+    assert plain.shape == grey.shape and grey.mean() < plain.mean() - 1.0
+    assert main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--pretrained", "eth_ucy-zara1",
+                 "--out", str(tmp_path / "bad"), "--gif-frames", "2", "--occupancy", "0"]) == 2
+    assert "cell size in metres" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
 def test_scene_memory_matches_the_windows_the_model_was_trained_on():

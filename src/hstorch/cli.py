@@ -475,7 +475,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     predictor = Predictor.from_pretrained(args.pretrained, **kw) if args.pretrained else \
         Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
     rec = read_recording(args.recording, dt=args.dt)
-    res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames)
+    res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy)
     import numpy as np
 
     ms = res.predict_ms
@@ -690,6 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
     r.add_argument("--every", type=int, default=1, help="predict every N frames (default 1)")
     r.add_argument("--gif-frames", type=int, default=60, help="frames in the GIF (0: none)")
+    r.add_argument("--occupancy", type=float, metavar="CELL_M",
+                   help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
+                        "on cells of this size in metres (0.25, say)")
     r.add_argument("--max-agents", type=int, default=64, help="tracks per prediction, the closest first")
     r.set_defaults(func=cmd_replay)
 

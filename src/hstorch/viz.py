@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import PowerNorm  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
 from .data.dataset import SceneBatch  # noqa: E402
@@ -109,10 +110,12 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
 
 
 def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str | Path, num_hist: int = 8,
-                      dt: float = 0.4, fps: float = 4.0, max_modes: int = 20) -> Path:
+                      dt: float = 0.4, fps: float = 4.0, max_modes: int = 20, occupancy: float | None = None) -> Path:
     """A GIF with one frame per forecast: each track's recent history (solid), what it really did next
     (dashed grey), the predicted modes (thin, opacity by weight), the most likely one (thick) and its
-    1-sigma ellipses every few steps."""
+    1-sigma ellipses every few steps. ``occupancy``: a cell size in metres, to draw beneath them the
+    people per square metre over the whole horizon (``Forecast.occupancy`` averaged over the future
+    steps), the cost map a planner would read."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     df = recording.tracks[np.isfinite(recording.tracks["x"]) & np.isfinite(recording.tracks["y"])]
@@ -130,10 +133,20 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     color_of = {a: colors[i % 10] for i, a in enumerate(by_agent)}  # stable across runs
     horizon = len(forecasts[0].times) * dt if forecasts else 0.0
+    if occupancy is not None and occupancy <= 0:
+        raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
+    gx = np.arange(lim[0][0], lim[0][1] + occupancy, occupancy) if occupancy else None
+    gy = np.arange(lim[1][0], lim[1][1] + occupancy, occupancy) if occupancy else None
 
     def draw(k: int) -> None:
         ax.clear()
         f = forecasts[k]
+        if occupancy and len(f):
+            cost = f.occupancy(gx, gy).mean(0)  # [Ny, Nx] people per m^2, over the horizon
+            # a power scale: the first steps' narrow peaks would leave the rest of the horizon white
+            ax.imshow(cost, origin="lower", extent=(gx[0], gx[-1], gy[0], gy[-1]), cmap="Greys",
+                      norm=PowerNorm(0.3, vmin=0, vmax=max(float(cost.max()), 1e-9)), alpha=0.85,
+                      interpolation="bilinear")
         order = np.argsort(-f.weights)[:max_modes]
         best = int(np.argmax(f.weights)) if len(f.weights) else 0
         for a, track_id in enumerate(f.track_ids):
@@ -159,8 +172,8 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_title(f"{recording.name}  t = {f.timestamp:.1f} s  ({len(f)} tracks)\n"
-                     "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)",
-                     fontsize=9)
+                     "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)"
+                     + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
 
     anim = FuncAnimation(fig, draw, frames=len(forecasts))
     path = Path(path)

@@ -67,12 +67,15 @@ def forecast_rows(f: Forecast) -> pd.DataFrame:
 
 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
-           progress: bool = True) -> ReplayResult:
+           progress: bool = True, occupancy: float | None = None) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, a prediction every ``every``
     frames) and write ``out/predictions.parquet``, ``out/summary.json`` and ``out/replay.gif``
-    (``gif_frames`` evenly spaced predictions; 0: no GIF)."""
+    (``gif_frames`` evenly spaced predictions; 0: no GIF; ``occupancy``: a cell size in metres, to draw
+    the predicted people per square metre beneath them)."""
     if every < 1:
         raise ValueError("every must be >= 1")
+    if occupancy is not None and occupancy <= 0:  # before the replay, not after it
+        raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictor.reset()
@@ -102,7 +105,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
 
         pick = np.unique(np.linspace(0, len(forecasts) - 1, min(gif_frames, len(forecasts))).astype(int))
         gif = animate_forecasts(recording, [forecasts[i] for i in pick], out / "replay.gif",
-                                num_hist=predictor.num_hist, dt=predictor.dt)
+                                num_hist=predictor.num_hist, dt=predictor.dt, occupancy=occupancy)
     summary = {
         "recording": recording.name, "frames": len(stream), "predictions": len(forecasts),
         "dt_model": predictor.dt, "dt_recording": recording.dt,
