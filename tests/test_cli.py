@@ -153,3 +153,10 @@ def test_eval_reliability_plot_and_coverage(tmp_path, capsys):
     assert all(0 <= c <= 1 for c in cover) and cover == sorted(cover) and cover[-1] > cover[0]
     assert main([*base, "--output-json", str(tmp_path / "plain.json")]) == 0
     assert not any(k.startswith("coverage") for k in json.loads((tmp_path / "plain.json").read_text()))
+
+
+def test_eval_on_recordings_too_short_names_them(tmp_path, capsys):
+    rec = tmp_path / "short.parquet"
+    recording(0, agents=3, frames=12).to_parquet(rec)  # 12 frames: no window of 8 + 12 steps
+    with pytest.raises(SystemExit, match=r"no window of 20 steps .*short\.parquet"):
+        main(["eval", "--model", "constant-velocity", "--dataset", "table", "--files", str(rec)])

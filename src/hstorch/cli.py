@@ -77,6 +77,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
                           stride=1, score=args.score or "future")
         ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
+        if len(ds) == 0:
+            raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
+                             f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "
+                             "short or their tracks too broken")
         dt = ds.indices[0].rec.dt
         horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
         results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
