@@ -10,7 +10,15 @@ from hstorch.cli import main
 from hstorch.data.dataset import WindowDataset
 from hstorch.data.schema import Recording
 from hstorch.data.windows import WindowSpec
-from hstorch.eval.calibrate import DEFAULT_GRID, choose_spread, cov_scan, shared_ratio, spread_scan, widen_scan
+from hstorch.eval.calibrate import (
+    DEFAULT_GRID,
+    choose_spread,
+    cov_scan,
+    median_ratio,
+    shared_ratio,
+    spread_scan,
+    widen_scan,
+)
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.models.hst.config import PRESETS
@@ -149,6 +157,25 @@ def test_shared_ratio_minimises_the_mean_of_the_other_curves(bests, tolerance):
         assert mean[r] == pytest.approx(mean[best], abs=1e-12)  # the least (either of two on a tie)
     elif mean[1.0] - mean[best] < tolerance - 1e-12:
         assert r == 1.0
+
+
+def test_median_ratio_follows_the_middle_curves_not_an_outlier():
+    """Best factors 1.1, 1.1, 1.2 and an outlier 2.0: the median (1.15) wins, not the mean (1.35); the excluded
+    curve takes no part; a gain under min_gain keeps 1."""
+    grid = [round(0.8 + 0.05 * i, 2) for i in range(30)]
+
+    def parabola(best, depth):
+        return {r: 0.2 * (1 + depth * (r - best) ** 2) for r in grid}
+    curves = {"a": parabola(1.1, 1.0), "b": parabola(1.1, 1.0), "c": parabola(1.2, 1.0), "d": parabola(2.0, 1.0),
+              "e": parabola(0.8, 50.0)}
+    r, mean = median_ratio(curves, exclude="e")
+    assert r == pytest.approx(1.15) and mean[1.0] == pytest.approx(1.0)
+    assert mean[r] == pytest.approx(sum(c[r] / c[1.0] for k, c in curves.items() if k != "e") / 4)
+    r_a, mean_a = median_ratio(curves, exclude="a")  # "e" in: the median stays 1.15, but "e" loses so much there
+    assert r_a == 1.0 and mean_a[1.15] > 1.0  # that the four get worse on average: 1 is kept
+    assert median_ratio(curves, exclude="e", min_gain=0.5)[0] == 1.0
+    flat = {k: {x: 0.2 for x in grid} for k in "ab"}
+    assert median_ratio(flat)[0] == 1.0
 
 
 def test_shared_ratio_refuses_curves_without_the_plain_scale():

@@ -8,12 +8,14 @@ picks one. Likewise its covariances can be wider or narrower than the agents it 
 (trained on histories cut short, say): ``HSTConfig.cov_scale`` scales every mode's Cholesky factor, and
 :func:`cov_scan` measures the NLL for a grid of scales (``choose_spread(scan, key="nll")`` picks one);
 :func:`shared_ratio` picks one factor for several models' scales from their NLL curves (the ETH/UCY
-models on the places they never saw: ``scripts/unseen_cov_scale.py``).
+models on the places they never saw: ``scripts/unseen_calibration.py``), and :func:`median_ratio` one
+for their mode spreads by minADE.
 Run them on a validation split only: a setting chosen on a test split is not a result.
 """
 
 from __future__ import annotations
 
+import statistics
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -148,3 +150,22 @@ def shared_ratio(curves: Mapping[str, Mapping[float, float]], exclude: str | Non
         raise ValueError("every curve must have the factor 1 (the scales as they are)")
     mean = {r: sum(c[r] for c in used.values()) / len(used) for r in sorted(common)}
     return choose_spread({r: {"nll": v} for r, v in mean.items()}, keep=1.0, tolerance=tolerance, key="nll"), mean
+
+
+def median_ratio(curves: Mapping[str, Mapping[float, float]], exclude: str | None = None, min_gain: float = 0.005
+                 ) -> tuple[float, dict[float, float]]:
+    """One factor for several models' mode spreads: ``curves`` maps a name to the minADE at each factor
+    ``r`` (each model's own spread times ``r``); the factor, among those every curve but ``exclude``'s
+    scanned, nearest the median of those curves' best factors (robust to one curve far from the rest),
+    unless it leaves their minADE, each relative to its own at 1 and then averaged, less than ``min_gain``
+    better. Returns the factor and that mean relative curve."""
+    used = {name: c for name, c in curves.items() if name != exclude}
+    if not used:
+        raise ValueError(f"no curve to choose from: {sorted(curves)} less {exclude!r}")
+    common = sorted(set.intersection(*(set(map(float, c)) for c in used.values())))
+    if 1.0 not in common:
+        raise ValueError("every curve must have the factor 1 (the spreads as they are)")
+    mid = statistics.median(min(c, key=c.get) for c in used.values())
+    r = min(common, key=lambda x: (abs(x - mid), abs(x - 1.0)))
+    mean = {x: sum(c[x] / c[1.0] for c in used.values()) / len(used) for x in common}
+    return (r if mean[r] <= 1 - min_gain else 1.0), mean

@@ -1,0 +1,135 @@
+"""Calibrate the shipped ETH/UCY models for a place they have never seen: covariance scale or mode spread.
+
+    python scripts/unseen_calibration.py --data-root ../shared/data/eth_ucy [--scan cov|spread]
+        [--output-json F] [--write]
+
+``hst calibrate`` chooses each model's covariance scale and mode spread on its validation split, whose
+files come from the very places the model was trained on; a held-out scene is a new place. Every shipped
+model X has a place it never saw, its own test scene, and the validation files of that place sit in every
+other split's validation folder (``hstorch.data.eth_ucy.place_files``). So for each model X this script
+measures, on those files of X's place (as they are, no time stretch), its NLL for its covariance scale
+times a factor r (``--scan cov``) or its minADE for its mode spread times r (``--scan spread``): its
+curve. Split S then gets a factor from the other four models' curves; only files of S's own validation
+folder are read for S, and neither model S nor scene S takes part.
+
+- cov: the factor of least mean NLL over the four curves, 1 unless 0.01 nats better
+  (``hstorch.eval.calibrate.shared_ratio``); grid 0.8 .. 2.5.
+- spread: the grid factor nearest the median of the four curves' best factors, adopted only if it makes
+  the four places' minADE 0.5% better on average (``hstorch.eval.calibrate.median_ratio``); grid 0.8 .. 1.5.
+
+The factor multiplies the validation-chosen value (``val_cov_scale`` / ``val_mode_spread`` in the index,
+recorded here the first time a model is changed). ``--write`` re-ships every model whose value changes and
+records the choice in ``index.json``.
+"""
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+
+from hstorch.data import eth_ucy
+from hstorch.data.dataset import WindowDataset
+from hstorch.data.readers import read_eth_ucy_file
+from hstorch.eval.calibrate import cov_scan, median_ratio, shared_ratio, spread_scan, widen_scan
+from hstorch.eval.runner import model_spec
+from hstorch.models.hst.pretrained import load_pretrained, pretrained_path
+from hstorch.train.checkpoint import load_model, read_model_config, write_with_config
+
+INDEX = Path(__file__).resolve().parents[1] / "src" / "hstorch" / "pretrained" / "index.json"
+SCANS = {  # what is scanned: the config field, its index entry, the metric, the grid of factors
+    "cov": ("cov_scale", "nll", tuple(round(0.8 + 0.05 * i, 2) for i in range(35))),  # 0.8 .. 2.5
+    "spread": ("mode_spread", "min_ade", tuple(round(0.8 + 0.05 * i, 2) for i in range(15))),  # 0.8 .. 1.5
+}
+
+p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+p.add_argument("--data-root", required=True)
+p.add_argument("--scan", choices=list(SCANS), default="cov")
+p.add_argument("--output-json")
+p.add_argument("--write", action="store_true", help="re-ship the models whose value changes")
+p.add_argument("--batch-size", type=int, default=64)
+args = p.parse_args()
+root = Path(args.data_root)
+index = json.loads(INDEX.read_text())
+field, key, grid = SCANS[args.scan]
+
+
+def base_value(scene: str) -> float:
+    """The model's validation-chosen value (before any factor of this script)."""
+    cal = index[f"eth_ucy-{scene}"].get("calibration") or {}
+    return float(cal.get(f"val_{field}", cal.get(field, 1.0)))
+
+
+def place_recordings(place: str) -> tuple[list, list[str]]:
+    """The place's validation recordings, read from the first split that has them; the same bytes must be
+    in every split that has them (so each split's own folder gives the same curve)."""
+    holders = [s for s in eth_ucy.SCENES if s != place]
+    names = eth_ucy.place_files(place, holders[0])
+    for name in names:
+        digests = {s: hashlib.sha256((root / s / "val" / name).read_bytes()).hexdigest() for s in holders}
+        if len(set(digests.values())) != 1:
+            raise SystemExit(f"{name} differs between the splits' val folders: {digests}")
+    return [read_eth_ucy_file(root / holders[0] / "val" / n) for n in names], names
+
+
+def scan(model, ds, values):  # noqa: ANN001, ANN201
+    if args.scan == "cov":
+        return cov_scan(model, ds, values, batch_size=args.batch_size)
+    return spread_scan(model, ds, values, batch_size=args.batch_size)
+
+
+curves, files = {}, {}
+for place in eth_ucy.SCENES:
+    model = load_pretrained(f"eth_ucy-{place}").eval()
+    base = base_value(place)
+    recs, files[place] = place_recordings(place)
+    ds = WindowDataset(recs, model_spec(model, eth_ucy.PROTOCOL))
+
+    def scan_fn(rs, model=model, ds=ds, base=base):  # noqa: ANN001, ANN202
+        out = scan(model, ds, [r * base for r in rs])
+        return {float(r): out[float(r * base)] for r in rs}
+
+    with torch.inference_mode():
+        result, _ = widen_scan(scan_fn, grid, key=key)
+    curves[place] = {r: v[key] for r, v in result.items()}
+    best = min(curves[place], key=curves[place].get)
+    print(f"{place:6s} model on its own place ({', '.join(files[place])}; {len(ds)} windows), {field} {base} x r: "
+          f"{key} {curves[place][1.0]:.4f} at r = 1, least {curves[place][best]:.4f} at r = {best}")
+
+choice = {}
+for split in eth_ucy.SCENES:
+    if args.scan == "cov":
+        r, mean = shared_ratio(curves, exclude=split)
+        how = f"mean NLL {mean[r]:.4f} vs {mean[1.0]:.4f} at 1"
+    else:
+        r, mean = median_ratio(curves, exclude=split)
+        how = f"the four places' minADE x {mean[r]:.4f} of theirs at 1"
+    base = base_value(split)
+    new = round(r * base, 2)
+    choice[split] = {"ratio": r, f"val_{field}": base, field: new,
+                     "mean": {"at_1": round(mean[1.0], 4), "chosen": round(mean[r], 4)},
+                     "places": {x: files[x] for x in eth_ucy.SCENES if x != split}}
+    print(f"split {split:6s}: factor {r} from the other four places ({how}): {field} {base} -> {new}")
+
+if args.output_json:
+    Path(args.output_json).write_text(json.dumps(
+        {"scan": args.scan, "curves": {x: {str(r): v for r, v in c.items()} for x, c in curves.items()},
+         "choice": choice}, indent=2) + "\n")
+
+if args.write:
+    for split, c in choice.items():
+        name = f"eth_ucy-{split}"
+        path = pretrained_path(name)
+        cfg = read_model_config(path)
+        if c[field] == getattr(cfg, field):
+            print(f"{name}: keeps {field} {getattr(cfg, field)}")
+            continue
+        write_with_config(path, path, cfg.replace(**{field: c[field]}))
+        load_model(path)  # it must load
+        cal = index[name].setdefault("calibration", {})
+        cal[f"val_{field}"] = c[f"val_{field}"]
+        cal[field] = c[field]
+        cal[f"unseen_place_{args.scan}"] = {k: v for k, v in c.items() if k not in (field, f"val_{field}")}
+        print(f"{name}: {field} {getattr(cfg, field)} -> {c[field]}")
+    INDEX.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
