@@ -2,13 +2,17 @@ import os
 from pathlib import Path
 
 import pytest
-from hypothesis import settings
 
-# CI runs the same examples every time (a red run must mean a change broke something, not a draw);
-# elsewhere hypothesis explores new ones on every run.
-settings.register_profile("ci", derandomize=True)
-if os.environ.get("CI"):
-    settings.load_profile("ci")
+try:  # the pose tests run in an environment of their own, without the dev extras
+    from hypothesis import settings
+except ImportError:
+    settings = None
+if settings is not None:
+    # CI runs the same examples every time (a red run must mean a change broke something, not a draw);
+    # elsewhere hypothesis explores new ones on every run.
+    settings.register_profile("ci", derandomize=True)
+    if os.environ.get("CI"):
+        settings.load_profile("ci")
 
 REPO = Path(__file__).resolve().parents[1]
 ETH_UCY = Path(os.environ.get("HSTORCH_ETH_UCY", REPO.parent / "shared" / "data" / "eth_ucy"))
