@@ -10,7 +10,7 @@ from hstorch import Detection, Predictor, create_model
 from hstorch.data import eth_ucy
 from hstorch.data.dataset import SceneBatch
 from hstorch.deploy import DetectionError
-from hstorch.deploy.predictor import mixture_density
+from hstorch.deploy.predictor import grid_density, mixture_density
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
@@ -403,3 +403,33 @@ def test_density_is_the_mixture_and_occupancy_counts_the_people():
     np.testing.assert_allclose(mixture_density(pts + off, t.means + off, t.covariances, t.weights), ref, rtol=1e-6)
     with pytest.raises(ValueError, match=r"\[N, 2\]"):
         t.density(np.zeros(3))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 40), st.integers(1, 40), st.floats(0.05, 1.0), st.booleans())
+def test_grid_density_equals_the_dense_sum_everywhere(seed, nx, ny, cell, descending):
+    """Boxed per component or dense, the grid holds the same densities (to exp(-20) of a component's peak):
+    modes far narrower and far wider than a cell, inside, astride and outside the grid, correlated."""
+    rng = np.random.default_rng(seed)
+    xs = 100.0 + cell * np.arange(nx)
+    ys = -50.0 + cell * np.arange(ny)
+    if descending:
+        ys = ys[::-1].copy()
+    S, K = 3, 12
+    means = np.stack([rng.uniform(xs.min() - 3, xs.max() + 3, (S, K)),
+                      rng.uniform(ys.min() - 3, ys.max() + 3, (S, K))], -1)
+    L = rng.normal(size=(S, K, 2, 2)) * np.exp(rng.uniform(np.log(0.01), np.log(5.0), (S, K, 1, 1)))
+    cov = L @ np.swapaxes(L, -1, -2) + 1e-6 * np.eye(2)
+    w = rng.uniform(0.1, 1.0, (S, K))
+    gx, gy = np.meshgrid(xs, ys)
+    dense = mixture_density(np.stack([gx.ravel(), gy.ravel()], -1), means, cov, w).reshape(S, ny, nx)
+    boxed = grid_density(xs, ys, means, cov, w)
+    peak = (w / (2 * np.pi * np.sqrt(np.linalg.det(cov)))).sum(-1)  # [S] a bound on any value
+    assert (np.abs(boxed - dense) <= 1e-7 * dense + 3e-9 * peak[:, None, None]).all()
+
+
+def test_grid_density_refuses_uneven_grids():
+    with pytest.raises(ValueError, match="evenly spaced"):
+        grid_density(np.array([0.0, 1.0, 3.0]), np.arange(3.0), np.zeros((1, 1, 2)), np.eye(2)[None, None], np.ones(1))
+    with pytest.raises(ValueError, match="non-empty"):
+        grid_density(np.array([]), np.arange(3.0), np.zeros((1, 1, 2)), np.eye(2)[None, None], np.ones(1))

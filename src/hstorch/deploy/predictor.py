@@ -78,6 +78,60 @@ def mixture_density(points: np.ndarray, means: np.ndarray, covariances: np.ndarr
     return out.numpy()
 
 
+GRID_TAIL = 40.0  # components are summed where their quadratic form is below this: exp(-20) of their peak
+
+
+def grid_density(xs: np.ndarray, ys: np.ndarray, means: np.ndarray, covariances: np.ndarray, weights: np.ndarray
+                 ) -> np.ndarray:
+    """``[S, len(ys), len(xs)]``: :func:`mixture_density` on the evenly spaced grid ``xs`` x ``ys``, each
+    component summed only over the cells of its box (the box around its ellipse of quadratic form
+    ``GRID_TAIL``, outside which it is below exp(-20) of its peak). The components are grouped by box
+    size (rounded up to a power of two), so each group is one batched evaluation and one scatter-add;
+    a box as large as the grid falls back to the dense product."""
+    xs, ys = np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64)
+    for name, v in (("xs", xs), ("ys", ys)):
+        if v.ndim != 1 or not len(v):
+            raise ValueError(f"{name} must be a non-empty 1-D array of grid coordinates, got shape {v.shape}")
+        if len(v) > 1 and not np.allclose(np.diff(v), v[1] - v[0], rtol=1e-6, atol=1e-9 * max(1.0, abs(v).max())):
+            raise ValueError(f"{name} must be evenly spaced")
+    nx, ny = len(xs), len(ys)
+    dx = xs[1] - xs[0] if nx > 1 else 1.0
+    dy = ys[1] - ys[0] if ny > 1 else 1.0
+    mu = np.asarray(means, dtype=np.float64)  # [S, K, 2]
+    cov = np.asarray(covariances, dtype=np.float64)  # [S, K, 2, 2]
+    w = np.broadcast_to(np.asarray(weights, dtype=np.float64), mu.shape[:2])  # [S, K]
+    out = np.zeros((mu.shape[0], ny * nx))
+    root = np.sqrt(GRID_TAIL)
+    bx = np.ceil(root * np.sqrt(cov[..., 0, 0]) / abs(dx)).astype(np.int64)  # [S, K] half-box in cells
+    by = np.ceil(root * np.sqrt(cov[..., 1, 1]) / abs(dy)).astype(np.int64)
+    # rounded up to a power of two: a few sizes, so a few batched evaluations
+    bx, by = ((2 ** np.ceil(np.log2(np.maximum(b, 1)))).astype(np.int64) for b in (bx, by))
+    cx = np.rint((mu[..., 0] - xs[0]) / dx).astype(np.int64)  # [S, K] the cell nearest each mean
+    cy = np.rint((mu[..., 1] - ys[0]) / dy).astype(np.int64)
+    inside = (cx + bx >= 0) & (cx - bx < nx) & (cy + by >= 0) & (cy - by < ny)  # the box meets the grid
+    for s in range(mu.shape[0]):
+        for hx, hy in set(zip(bx[s][inside[s]].tolist(), by[s][inside[s]].tolist(), strict=True)):
+            k = np.flatnonzero(inside[s] & (bx[s] == hx) & (by[s] == hy))
+            if (2 * hx + 1) * (2 * hy + 1) >= nx * ny:  # as large as the grid: every cell, densely
+                gx, gy = np.meshgrid(xs, ys)
+                out[s] += mixture_density(np.stack([gx.ravel(), gy.ravel()], -1), mu[s, k][None], cov[s, k][None],
+                                          w[s, k][None])[0]
+                continue
+            ix = cx[s, k][:, None, None] + np.arange(-hx, hx + 1)[None, None, :]  # [k, 1, 2hx + 1]
+            iy = cy[s, k][:, None, None] + np.arange(-hy, hy + 1)[None, :, None]  # [k, 2hy + 1, 1]
+            ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)  # [k, 2hy + 1, 2hx + 1]
+            ddx = xs[np.clip(ix, 0, nx - 1)] - mu[s, k, 0][:, None, None]
+            ddy = ys[np.clip(iy, 0, ny - 1)] - mu[s, k, 1][:, None, None]
+            c = cov[s, k]
+            det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] ** 2  # [k]
+            q = (c[:, 1, 1, None, None] * ddx ** 2 - 2 * c[:, 0, 1, None, None] * ddx * ddy
+                 + c[:, 0, 0, None, None] * ddy ** 2) / det[:, None, None]
+            dens = (w[s, k] / (2 * np.pi * np.sqrt(det)))[:, None, None] * np.exp(-0.5 * q)
+            flat = np.clip(iy, 0, ny - 1) * nx + np.clip(ix, 0, nx - 1)  # [k, 2hy + 1, 2hx + 1]
+            np.add.at(out[s], flat[ok], dens[ok])
+    return out.reshape(mu.shape[0], ny, nx)
+
+
 @dataclass(frozen=True)
 class TrackForecast:
     """The forecast of one track: a Gaussian mixture per future step, weights shared by the scene."""
@@ -142,20 +196,17 @@ class Forecast:
         narrower than a cell (the first steps are a few centimetres wide): a blur of half a cell at most;
         ``False``: the density itself at the points."""
         xs, ys = np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64)
-        gx, gy = np.meshgrid(xs, ys)
-        grid = np.stack([gx.ravel(), gy.ravel()], -1)  # [Ny * Nx, 2]
         pick = np.arange(len(self.times)) if steps is None else np.asarray(steps, dtype=np.int64)
         F = len(pick)
         if not len(self.track_ids):
-            return np.zeros((F, *gx.shape))
+            return np.zeros((F, len(ys), len(xs)))
         A, M = len(self.track_ids), len(self.weights)
         means = self.means[:, pick].transpose(1, 0, 2, 3).reshape(F, A * M, 2)  # every person's modes, per step
         cov = self.covariances[:, pick].transpose(1, 0, 2, 3, 4).reshape(F, A * M, 2, 2)
         if cells:
             step = [float(np.diff(v).mean()) if len(v) > 1 else 0.0 for v in (xs, ys)]
             cov = cov + np.diag(np.square(step) / 4)
-        dens = mixture_density(grid, means, cov, np.tile(self.weights, A))  # [F, Ny * Nx]
-        return dens.reshape(F, *gx.shape)
+        return grid_density(xs, ys, means, cov, np.tile(self.weights, A))  # [F, Ny, Nx]
 
 
 class Predictor:
