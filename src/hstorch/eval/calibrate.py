@@ -136,19 +136,26 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
     return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in sums.items()}
 
 
+def _shared_factors(curves: Mapping[str, Mapping[float, float]], exclude: str | None
+                    ) -> tuple[dict[str, Mapping[float, float]], list[float]]:
+    """The curves but ``exclude``'s, and the factors every one of them scanned (1 among them), ascending."""
+    used = {name: c for name, c in curves.items() if name != exclude}
+    if not used:
+        raise ValueError(f"no curve to choose from: {sorted(curves)} less {exclude!r}")
+    common = sorted(set.intersection(*(set(map(float, c)) for c in used.values())))
+    if 1.0 not in common:
+        raise ValueError("every curve must have the factor 1 (the values as they are)")
+    return used, common
+
+
 def shared_ratio(curves: Mapping[str, Mapping[float, float]], exclude: str | None = None, tolerance: float = 0.01
                  ) -> tuple[float, dict[float, float]]:
     """One factor for several models' covariance scales: ``curves`` maps a name to the NLL at each factor
     ``r`` (each model's own scale times ``r``); the factor of least mean NLL over the curves but
     ``exclude``'s, on the factors every one of them scanned, unless the mean at 1 is within ``tolerance``
     of it. Returns the factor and the mean curve."""
-    used = {name: c for name, c in curves.items() if name != exclude}
-    if not used:
-        raise ValueError(f"no curve to choose from: {sorted(curves)} less {exclude!r}")
-    common = set.intersection(*(set(map(float, c)) for c in used.values()))
-    if 1.0 not in common:
-        raise ValueError("every curve must have the factor 1 (the scales as they are)")
-    mean = {r: sum(c[r] for c in used.values()) / len(used) for r in sorted(common)}
+    used, common = _shared_factors(curves, exclude)
+    mean = {r: sum(c[r] for c in used.values()) / len(used) for r in common}
     return choose_spread({r: {"nll": v} for r, v in mean.items()}, keep=1.0, tolerance=tolerance, key="nll"), mean
 
 
@@ -159,12 +166,7 @@ def median_ratio(curves: Mapping[str, Mapping[float, float]], exclude: str | Non
     scanned, nearest the median of those curves' best factors (robust to one curve far from the rest),
     unless it leaves their minADE, each relative to its own at 1 and then averaged, less than ``min_gain``
     better. Returns the factor and that mean relative curve."""
-    used = {name: c for name, c in curves.items() if name != exclude}
-    if not used:
-        raise ValueError(f"no curve to choose from: {sorted(curves)} less {exclude!r}")
-    common = sorted(set.intersection(*(set(map(float, c)) for c in used.values())))
-    if 1.0 not in common:
-        raise ValueError("every curve must have the factor 1 (the spreads as they are)")
+    used, common = _shared_factors(curves, exclude)
     mid = statistics.median(min(c, key=c.get) for c in used.values())
     r = min(common, key=lambda x: (abs(x - mid), abs(x - 1.0)))
     mean = {x: sum(c[x] / c[1.0] for c in used.values()) / len(used) for x in common}
