@@ -187,9 +187,10 @@ class Forecast:
     def occupancy(self, xs: np.ndarray, ys: np.ndarray, cells: bool = True,
                   steps: Sequence[int] | None = None) -> np.ndarray:
         """``[F, len(ys), len(xs)]`` (F: the future steps, or the indices ``steps`` of them, in that order):
-        the expected number of people per square metre around each point of
-        the grid ``xs`` x ``ys`` (evenly spaced, metres, the caller's frame) at each future step, summed over
-        the tracks: a cost map for a planner; times the cell area, the people expected in each cell.
+        the expected number of people per square metre around each point of the grid ``xs`` x ``ys``
+        (evenly spaced, metres, the caller's frame) at each future step, summed over the tracks (each
+        mode on its own box of cells, :func:`grid_density`): a cost map for a planner; times the cell
+        area, the people expected in each cell.
 
         ``cells``: each mode's standard deviation along each axis made at least half a cell (its variance
         plus spacing^2 / 4), so that the grid's sum keeps the count of people even where a mode is far
