@@ -160,3 +160,38 @@ def test_eval_on_recordings_too_short_names_them(tmp_path, capsys):
     recording(0, agents=3, frames=12).to_parquet(rec)  # 12 frames: no window of 8 + 12 steps
     with pytest.raises(SystemExit, match=r"no window of 20 steps .*short\.parquet"):
         main(["eval", "--model", "constant-velocity", "--dataset", "table", "--files", str(rec)])
+
+
+def test_eval_puts_a_table_on_the_models_own_grid(tmp_path, capsys):
+    """A 0.4 s model on a 10 Hz log: the windows are cut on 0.4 s steps (as on the log resampled by hand),
+    never on the log's own 0.1 s steps; --resample may not ask for another step than the model's."""
+    from hstorch.data.resample import to_grid
+
+    fine = recording(2, agents=4, frames=100)
+    fine = Recording(fine.tracks.assign(timestamp=fine.tracks.timestamp / 4), dt=0.1, name="fast")
+    fine.to_parquet(tmp_path / "fast.parquet")
+    to_grid(fine, 0.4).to_parquet(tmp_path / "slow.parquet")
+    runs = {}
+    for name in ("fast", "slow"):
+        js = tmp_path / f"{name}.json"
+        assert main(["eval", "--pretrained", "eth_ucy-zara1", "--dataset", "table", "--files",
+                     str(tmp_path / f"{name}.parquet"), "--output-json", str(js)]) == 0
+        assert "dt=0.4 s" in capsys.readouterr().out
+        runs[name] = json.loads(js.read_text())
+    assert runs["fast"] == runs["slow"]
+    with pytest.raises(SystemExit, match="predicts steps of 0.4 s"):
+        main(["eval", "--pretrained", "eth_ucy-zara1", "--dataset", "table", "--files",
+              str(tmp_path / "fast.parquet"), "--resample", "0.1"])
+
+
+def test_convert_puts_a_log_with_no_grid_on_one(tmp_path, capsys):
+    from test_resample import jittered_log
+
+    jittered_log(3, 40, 0.1, 0.01, seed=2).drop(columns="frame").to_csv(tmp_path / "log.csv", index=False)
+    assert main(["data", "convert", str(tmp_path / "log.csv"), "--out", str(tmp_path / "a.parquet")]) == 0
+    assert "dt=0.1 s (resampled from 0.1 s)" in capsys.readouterr().out
+    assert Recording.from_parquet(tmp_path / "a.parquet").on_grid()
+    assert main(["data", "convert", str(tmp_path / "log.csv"), "--out", str(tmp_path / "b.parquet"),
+                 "--resample", "0.4"]) == 0
+    b = Recording.from_parquet(tmp_path / "b.parquet")
+    assert b.dt == 0.4 and b.on_grid() and 3 <= b.num_rows <= 3 * 11

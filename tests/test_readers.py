@@ -169,3 +169,46 @@ def test_csv_roundtrip_property(tmp_path_factory, table):
     pd.testing.assert_frame_equal(back.tracks, df)
     if len(set(steps)) > 1:
         assert back.dt == pytest.approx(dt)
+
+
+def test_table_with_timestamps_on_no_grid_reads_with_its_median_step(tmp_path):
+    """A robot log timestamped detection by detection: no common grid, so dt is the median gap within
+    tracks (not the tiny gap between two tracks' times); frames number the distinct timestamps, so two
+    detections close in time are not taken for duplicates; cutting windows from it names the fix."""
+    from test_resample import jittered_log
+
+    df = jittered_log(4, 30, 0.1, 0.01, seed=3).drop(columns="frame")
+    path = tmp_path / "robot.csv"
+    df.to_csv(path, index=False)
+    rec = read_table_file(path)
+    assert rec.dt == pytest.approx(0.1) and "no grid" in rec.meta["dt_source"]
+    assert not rec.on_grid() and not rec.tracks.duplicated(["frame", "agent_id"]).any()
+    assert infer_dt(df.timestamp.to_numpy()) < 0.01  # what the gap between distinct timestamps says
+    with pytest.raises(DataFormatError, match=r"robot\.csv.*--resample 0\.1"):
+        rec.steps()
+    regular = tmp_path / "regular.csv"
+    pd.DataFrame({"timestamp": [0.0, 0.4, 0.8, 0.8], "agent_id": [1, 1, 1, 2], "x": 0.0, "y": 0.0}).to_csv(
+        regular, index=False)
+    rec = read_table_file(regular)
+    assert rec.dt == pytest.approx(0.4) and rec.on_grid() and "most common gap" in rec.meta["dt_source"]
+
+
+def test_read_on_grid_resamples_what_is_off_the_grid_and_says_so(tmp_path, caplog):
+    from test_resample import jittered_log
+
+    from hstorch.data.readers import read_on_grid
+
+    jittered_log(3, 30, 0.1, 0.01, seed=1).drop(columns="frame").to_csv(tmp_path / "log.csv", index=False)
+    grid = pd.DataFrame({"timestamp": np.repeat(np.arange(40) * 0.1, 2), "agent_id": np.tile([1, 2], 40),
+                         "x": np.repeat(np.arange(40) * 0.1, 2), "y": 0.0})
+    grid.to_csv(tmp_path / "grid.csv", index=False)
+    files = [tmp_path / "log.csv", tmp_path / "grid.csv"]
+    with caplog.at_level("WARNING"):
+        log_rec, grid_rec = read_on_grid(files)
+    assert log_rec.on_grid() and log_rec.dt == pytest.approx(0.1) and grid_rec.num_rows == 80
+    assert [r.message.split(":")[0] for r in caplog.records] == [str(files[0])]  # only the log changed
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        coarse = read_on_grid(files, resample=0.4)
+    assert all(r.dt == 0.4 and r.on_grid() for r in coarse) and len(caplog.records) == 2
+    np.testing.assert_allclose(coarse[1].tracks.x, coarse[1].tracks.timestamp, atol=1e-9)

@@ -135,3 +135,56 @@ def test_time_reverse_adds_a_backwards_copy_of_every_training_recording_only():
     assert [r.name for r in train] == ["z", "z@x2", "z@reversed", "z@x2@reversed"]
     np.testing.assert_allclose(np.diff(train[2].tracks.x.to_numpy()), -0.4, atol=1e-9)  # walking the other way
     assert [r.name for r in stretched([rec], cfg, "val")] == ["z"]
+
+
+def jittered_log(n_agents, steps, step, jitter, seed, vx=0.7):
+    """A robot log timestamped detection by detection: each track at its own times, ``step`` apart give or
+    take ``jitter``, walking straight on (x = x0 + vx t); rows in time order, as a logger writes them."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for a in range(n_agents):
+        start = rng.uniform(0, 3)
+        t = start + np.arange(steps) * step + rng.uniform(-jitter, jitter, steps)
+        rows.append(pd.DataFrame({"timestamp": t, "frame": 0, "agent_id": a, "x": a + vx * t, "y": -vx * t}))
+    df = pd.concat(rows).sort_values("timestamp", kind="stable", ignore_index=True)
+    df["frame"] = np.arange(len(df))
+    return df
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 5), st.integers(3, 40), st.sampled_from([1 / 15, 0.1, 0.25]), st.floats(0, 0.3),
+       st.sampled_from([0.1, 0.4, 0.5]), st.integers(0, 10 ** 6))
+def test_to_grid_puts_a_log_with_no_grid_on_one(n_agents, steps, step, jitter, dt, seed):
+    """Tracks timestamped one by one (no common grid) land on the ``dt`` grid: every row on it, positions on
+    each straight walk exactly, and no grid time inside a gap wider than ``max(2 x step, dt)``."""
+    from hstorch.data.resample import to_grid
+    from hstorch.data.schema import track_step
+
+    df = jittered_log(n_agents, steps, step, jitter * step, seed)
+    src = track_step(df)
+    out = to_grid(Recording(df, dt=src), dt)
+    assert out.dt == dt and out.on_grid()
+    out.steps()
+    t, x = out.tracks.timestamp.to_numpy(), out.tracks.x.to_numpy()
+    a = out.tracks.agent_id.to_numpy()
+    np.testing.assert_allclose(x, a + 0.7 * t, atol=1e-9)
+    np.testing.assert_allclose(out.tracks.y, -0.7 * t, atol=1e-9)
+    assert not out.tracks.duplicated(["frame", "agent_id"]).any()
+    for agent, g in df.groupby("agent_id"):
+        s = g.timestamp.to_numpy()
+        for ti in t[a == agent]:
+            i = np.searchsorted(s, ti + 1e-9) - 1
+            assert abs(ti - s[i]) < 1e-9 or s[i + 1] - s[i] <= max(2 * src, dt) + 1e-9
+
+
+def test_to_grid_keeps_a_recording_already_on_its_grid():
+    from hstorch.data.resample import to_grid
+
+    rec = Recording(track([0.0, 0.4, 0.8, 1.2], 1.0, 1.0), dt=0.4)
+    assert to_grid(rec) is rec and to_grid(rec, 0.4) is rec
+    half = to_grid(rec, 0.2)
+    assert half is not rec and half.dt == 0.2 and len(half.tracks) == 7
+    off = Recording(track([0.0, 0.4, 0.9], 1.0, 1.0), dt=0.4)  # one timestamp off the grid
+    assert not off.on_grid() and to_grid(off).on_grid()
+    with pytest.raises(ValueError, match="dt is unknown"):
+        to_grid(Recording(rec.tracks, dt=None))

@@ -181,6 +181,29 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
         main([*base, "--init-from", str(src), "--resume", "--out", str(out)])
 
 
+def test_fine_tuning_on_a_table_at_another_rate_trains_on_the_weights_own_grid(files, tmp_path, capsys):
+    """--init-from weights trained on 0.4 s steps, a log at 0.2 s: the run resamples it to 0.4 s (as many
+    windows as the 0.4 s original gives) and records 0.4; --resample 0.2 trains on 0.2 s steps instead."""
+    from hstorch.data.resample import to_grid
+    from hstorch.data.schema import Recording
+    from hstorch.train.checkpoint import recorded_dt
+
+    src = tmp_path / "src"
+    assert main(train_args(files, src, 1)) == 0
+    fine = tmp_path / "fine.parquet"
+    to_grid(Recording.from_parquet(files["train"][0]), 0.2).to_parquet(fine)
+    windows = {}
+    for name, train_files, extra in (("orig", files["train"][:1], []), ("fine", [str(fine)], []),
+                                     ("own", [str(fine)], ["--resample", "0.2"])):
+        capsys.readouterr()
+        assert main(["train", "--dataset", "table", "--train-files", *train_files, "--init-from", str(src),
+                     "--out", str(tmp_path / name), "--max-steps", "1", *extra]) == 0
+        windows[name] = int(capsys.readouterr().out.split(" train windows")[0].rsplit(" ", 1)[1])
+        windows[name + "_dt"] = recorded_dt(resolve_checkpoint(tmp_path / name))
+    assert windows["fine"] == windows["orig"] and windows["fine_dt"] == windows["orig_dt"] == 0.4
+    assert windows["own_dt"] == 0.2 and windows["own"] > windows["orig"]
+
+
 def test_mode_anchors_are_fitted_on_the_training_set_before_the_first_step(files, tmp_path):
     """A run with ``mode_anchors`` fits them from its own (augmented) training windows before training,
     keeps them fixed, and its checkpoints carry them: the same fit from the same data gives them back."""

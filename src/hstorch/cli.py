@@ -14,7 +14,7 @@ from pathlib import Path
 from . import create_model, list_models
 from .data import eth_ucy
 from .data.dataset import WindowDataset, collate_scenes
-from .data.readers import READERS, read_recording
+from .data.readers import READERS, read_on_grid, read_recording
 from .data.schema import DataFormatError
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
@@ -43,6 +43,32 @@ def _format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> 
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(
         zip(line, widths, strict=True))) for line in lines)
+
+
+def _table_grid(args: argparse.Namespace, model_dt: float | None, command: str) -> float | None:
+    """The step to put table recordings on: the model's own (``--resample`` may only repeat it), else
+    ``--resample``, else each file's own."""
+    want = getattr(args, "resample", None)
+    if model_dt is None:
+        return want
+    if want is not None and not math.isclose(want, model_dt, rel_tol=1e-9):
+        raise SystemExit(f"hst {command}: --resample {want:g}: the model predicts steps of {model_dt:g} s, and "
+                         "its windows are cut on that grid; drop --resample (the recordings are resampled to "
+                         f"{model_dt:g} s)")
+    return float(model_dt)
+
+
+def _weights_dt(spec: str | None) -> float | None:
+    """Seconds per step of a shipped model (``eth_ucy``: the five of them) or of a checkpoint, as its training
+    recorded (None: unknown, or no weights)."""
+    from .models.hst.pretrained import list_pretrained, pretrained_dt
+    from .train.checkpoint import recorded_dt, resolve_weights
+
+    if spec is None:
+        return None
+    if spec == "eth_ucy" or spec in list_pretrained():
+        return pretrained_dt("eth_ucy-zara1" if spec == "eth_ucy" else spec)
+    return recorded_dt(resolve_weights(spec))
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -76,7 +102,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = getattr(model, "cfg", None)
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
                           stride=1, score=args.score or "future")
-        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
+        grid = _table_grid(args, _weights_dt(args.pretrained or args.checkpoint), "eval")
+        ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
         if len(ds) == 0:
             raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
                              f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "
@@ -260,7 +287,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         train_set, val_set = crowd_datasets(args.data_root, model_cfg, cfg)
         where = f"the synthetic crowd ({args.data_root})"
     else:
-        train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt)
+        # fine-tuning: by default on the grid the weights were trained on
+        grid = args.resample if args.resample is not None or not args.init_from else _weights_dt(args.init_from)
+        train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt, grid)
         where = f"{len(args.train_files)} recording(s)"
     print(f"training HST on {where}: {len(train_set)} train windows, "
           f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of batch {cfg.batch_size}"
@@ -341,6 +370,11 @@ def cmd_convert(args: argparse.Namespace) -> int:
         raise SystemExit(f"hst data convert: {src}: no such file or folder")
     for path, dest in targets:
         rec = read_recording(path, format=args.format, dt=args.dt)
+        if args.resample is not None or (rec.num_rows and not rec.on_grid()):
+            from .data.resample import to_grid
+
+            rec = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
+            rec.meta["dt_source"] = f"resampled from {rec.meta['resampled_from_dt']:g} s"
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {rec.num_rows} rows, {rec.tracks['agent_id'].nunique()} agents, "
               f"dt={rec.dt} s ({rec.meta.get('dt_source', '')})")
@@ -511,7 +545,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if not args.files:
             raise SystemExit("hst calibrate --dataset table: pass --files, your validation recordings")
         spec = WindowSpec(model.cfg.num_hist, model.cfg.num_future, stride=1, score="future")
-        ds = WindowDataset([read_recording(f, dt=args.dt) for f in args.files], model_spec(model, spec))
+        grid = _table_grid(args, _weights_dt(args.pretrained or args.checkpoint), "calibrate")
+        ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
         where = f"{len(args.files)} recording(s)"
     else:
         root = Path(args.data_root or "")
@@ -594,6 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "about 1.67); default 1")
     e.add_argument("--files", nargs="+", help="recordings to evaluate on (--dataset table)")
     e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
+    e.add_argument("--resample", type=float, metavar="DT",
+                   help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
+                        "own step, else each file's; logs with timestamps on no grid are always resampled)")
     e.add_argument("--num-hist", type=int, default=8, help="observed steps for baselines (--dataset table)")
     e.add_argument("--num-future", type=int, default=12, help="predicted steps for baselines (--dataset table)")
     e.add_argument("--score", choices=["full", "future", "short"],
@@ -625,6 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
     cal.add_argument("--files", nargs="+", help="validation recordings (--dataset table)")
     cal.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
+    cal.add_argument("--resample", type=float, metavar="DT",
+                     help="--dataset table: the model's step (the default; the recordings are resampled to it)")
     cal.add_argument("--grid", type=float, nargs="+",
                      help="spreads to try (default: 0.5 to 1.5 by 0.05, widened while the best is at an edge)")
     cal.add_argument("--tolerance", type=float, default=1e-3,
@@ -654,6 +694,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--train-files", nargs="+", help="recordings to train on (--dataset table)")
     t.add_argument("--val-files", nargs="+", help="recordings to validate on (--dataset table)")
     t.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
+    t.add_argument("--resample", type=float, metavar="DT",
+                   help="--dataset table: put the recordings on a grid of DT seconds, the model's step (default: "
+                        "the --init-from model's step, else each file's own; logs with timestamps on no grid "
+                        "are resampled to their median gap within tracks)")
     t.add_argument("--out", required=True, help="run folder: checkpoints, logs, run.json")
     t.add_argument("--max-steps", type=int, help="steps (also the length of the cosine schedule)")
     t.add_argument("--max-minutes", type=float, help="wall-clock budget")
@@ -717,6 +761,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--pointcloud-every", type=int, default=15,
                    help="--format jrdb --pointclouds: read every n-th scan (default 15, one per second)")
     c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
+    c.add_argument("--resample", type=float, metavar="DT",
+                   help="write the recordings on a grid of DT seconds (positions interpolated within tracks; "
+                        "files whose timestamps lie on no grid are resampled to their median gap by default)")
     c.set_defaults(func=cmd_convert)
 
     sy = data.add_parser("synth", help="write the synthetic crowd benchmark with pose cues")

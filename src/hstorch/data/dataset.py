@@ -114,7 +114,8 @@ class WindowDataset(Dataset):
         self._cum = np.cumsum([0] + [len(ix) for ix in self.indices])
         dts = {round(float(r.dt), 9) for r in recordings if len(r.tracks)}
         if len(dts) > 1:
-            raise ValueError(f"recordings of one dataset need one dt; got {sorted(dts)}")
+            raise ValueError(f"recordings of one dataset need one dt; got {sorted(dts)} (put them on one grid: "
+                             "--resample DT, or hstorch.data.resample.to_grid)")
         self.dt: float | None = dts.pop() if dts else None
         """Seconds per step (None for a dataset of empty recordings)."""
 

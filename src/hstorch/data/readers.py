@@ -12,6 +12,8 @@ Formats
     ``id``/``track_id``/``ped_id`` for ``agent_id``, ``t``/``time`` for ``timestamp``, ``yaw`` for
     ``head_yaw``. Without ``timestamp`` the table needs ``frame`` and an explicit ``dt``
     (``timestamp = frame * dt``). Without ``frame``, the frame is the step index on the ``dt`` grid.
+    Timestamps on no common grid (a log stamped detection by detection): ``dt`` is the median gap within
+    tracks and the frame the index of the distinct timestamp; :func:`read_on_grid` resamples such files.
 
 Validation (all formats): a clear :class:`DataFormatError` naming the file, line (CSV/txt: the 1-based
 line in the file; Parquet: the 0-based row) and column for missing columns, non-numeric values,
@@ -26,13 +28,13 @@ from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt
+from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt, on_grid, track_step
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +68,25 @@ def read_recording(path: str | Path, format: str = "auto", dt: float | None = No
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     return READERS[format](path, dt=dt)
+
+
+def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample: float | None = None
+                 ) -> list[Recording]:
+    """Read recordings and put each on a time grid, ready to cut windows from: of ``resample`` seconds when
+    given (a model's step, or one step for logs of several rates), else of the file's own ``dt``. A file
+    already on that grid is kept as it is; any other (a log timestamped detection by detection, or another
+    rate) is resampled (:func:`hstorch.data.resample.to_grid`), with a warning that says so."""
+    from .resample import to_grid
+
+    out = []
+    for path in paths:
+        rec = read_recording(path, dt=dt)
+        if rec.num_rows and (grid := to_grid(rec, resample)) is not rec:
+            log.warning("%s: resampled %s onto a %g s grid", path, f"from a {rec.dt:g} s grid" if rec.on_grid()
+                        else f"from timestamps on no grid (median gap within tracks {rec.dt:g} s)", grid.dt)
+            rec = grid
+        out.append(rec)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -260,6 +281,7 @@ def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
         raise DataFormatError(f"missing agent id{where.suffix(i)}", path=path, column="agent_id",
                               **where.kw(i))
     num["agent_id"] = _integral_ids(ids)
+    irregular = False  # timestamps off the dt grid
     if "timestamp" not in num.columns:
         if dt is None:
             raise DataFormatError("no 'timestamp' column: pass dt explicitly to use timestamp = frame * dt",
@@ -273,12 +295,21 @@ def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
         if dt is None:
             dt = infer_dt(num["timestamp"].to_numpy())
             dt_source = "inferred: most common gap between timestamps"
+            if dt is not None and not on_grid(num["timestamp"].to_numpy(), dt):
+                step = track_step(num)  # a log timestamped detection by detection
+                dt = float(f"{step:.2g}") if step else dt  # two digits: 0.1 for jittered 10 Hz
+                dt_source = (f"inferred: the timestamps lie on no grid; {dt:g} s is the median gap within tracks "
+                             "(resample before cutting windows: --resample DT)")
+        irregular = dt is not None and not on_grid(num["timestamp"].to_numpy(), dt)
     if "frame" in num.columns:
         _require(num, "frame", path, where, whole=True)
         num["frame"] = num["frame"].astype(np.int64)
     else:
         t = num["timestamp"].to_numpy()
-        num["frame"] = np.rint((t - t.min()) / dt).astype(np.int64) if dt and t.size else 0
+        if irregular:  # off any grid: the frame is the index of the row's distinct timestamp
+            num["frame"] = np.unique(t, return_inverse=True)[1].astype(np.int64)
+        else:
+            num["frame"] = np.rint((t - t.min()) / dt).astype(np.int64) if dt and t.size else 0
     _check_order_and_duplicates(num, path, where)
     for c in _FLOAT32.intersection(num.columns):
         num[c] = num[c].astype(np.float32)

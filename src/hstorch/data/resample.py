@@ -1,4 +1,5 @@
-"""Put a recording on another time grid: ``resample(rec, dt)``.
+"""Put a recording on another time grid: ``resample(rec, dt)``, or ``to_grid(rec, dt)`` (also for a log with
+no grid of its own, and a no-op for a recording already on the grid).
 
 Positions are interpolated linearly within each track, across gaps of at most ``max_gap`` seconds (a
 longer gap stays a gap). Head yaw is interpolated along the shorter arc; keypoints are taken from the
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .schema import KEYPOINT_COLUMNS, Recording
+from .schema import KEYPOINT_COLUMNS, Recording, track_step
 
 
 def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recording:
@@ -64,6 +65,24 @@ def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recordi
     table = table.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
     meta = {**rec.meta, "resampled_from_dt": old}
     return Recording(table, dt=dt, name=rec.name, source=rec.source, meta=meta)
+
+
+def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = None) -> Recording:
+    """``rec`` on a grid of ``dt`` seconds (default: its own ``dt``): ``rec`` itself when it already lies on
+    that grid, else resampled onto it (:func:`resample`). A log timestamped detection by detection (no common grid; the
+    ``table`` reader then sets ``dt`` to the median gap within tracks) is resampled the same way. Gaps in
+    a track of at most ``max_gap`` seconds are bridged, by default up to twice the source step or one new
+    step, whichever is longer (downsampling bridges the dropouts shorter than a new step)."""
+    new = rec.dt if dt is None else float(dt)
+    if new is None:
+        raise ValueError(f"{rec.name}: dt is unknown; pass the grid's dt")
+    if rec.dt is not None and np.isclose(rec.dt, new, rtol=1e-9, atol=0.0) and rec.on_grid():
+        return rec
+    old = rec.dt if rec.dt is not None else track_step(rec.tracks)
+    if old is None:  # one observation per track: nothing to interpolate, every row snaps to the grid
+        old = new
+    gap = max(2 * old, new) if max_gap is None else max_gap
+    return resample(Recording(rec.tracks, dt=old, name=rec.name, source=rec.source, meta=rec.meta), new, gap)
 
 
 def stretch_time(rec: Recording, factor: float) -> Recording:

@@ -6,7 +6,7 @@ frame grid. Columns (NaN = missing):
 ==============  =========  ========================================================================
 column          dtype      meaning
 ==============  =========  ========================================================================
-``timestamp``   float64    seconds; every row lies on the grid ``t0 + k * dt``
+``timestamp``   float64    seconds; on the grid ``t0 + k * dt`` to cut windows (``resample.to_grid``)
 ``frame``       int64      frame number as the source numbered it (kept for traceability)
 ``agent_id``    int64/str  track id, unique per frame
 ``x``, ``y``    float64    position in metres, world frame (NaN: position not observed)
@@ -105,9 +105,16 @@ class Recording:
         off = np.abs(k - steps) > GRID_TOLERANCE
         if off.any():
             i = int(np.flatnonzero(off)[0])
-            raise DataFormatError(f"timestamp {t[i]} is not on the dt={self.dt} s grid; resample first",
-                                  path=self.source or self.name, column="timestamp")
+            raise DataFormatError(
+                f"timestamp {t[i]} is not on the dt={self.dt:g} s grid; put the recording on one: "
+                f"`hst data convert {self.source or self.name} --resample {self.dt:g}`, `--resample DT` of hst "
+                "train / eval / calibrate, or hstorch.data.resample.to_grid",
+                path=self.source or self.name, column="timestamp")
         return steps
+
+    def on_grid(self) -> bool:
+        """Whether every timestamp lies on the grid ``t0 + k * dt`` (False when ``dt`` is unknown)."""
+        return self.dt is not None and on_grid(self.tracks["timestamp"].to_numpy(np.float64), self.dt)
 
     def keypoints(self) -> np.ndarray | None:
         """Keypoints as ``[rows, 33, 3]`` float32, or None when the table has none."""
@@ -135,6 +142,27 @@ class Recording:
         meta = json.loads(raw) if raw else {}
         return cls(tracks=table.to_pandas(), dt=meta.get("dt"), name=meta.get("name", Path(path).stem),
                    source=meta.get("source", str(path)), meta=meta.get("meta", {}))
+
+
+def on_grid(timestamps: np.ndarray, dt: float) -> bool:
+    """Whether every timestamp lies on ``t0 + k * dt`` (``t0`` the first), within ``GRID_TOLERANCE * dt``."""
+    t = np.asarray(timestamps, np.float64)
+    if t.size == 0:
+        return True
+    k = (t - t.min()) / dt
+    return bool(np.all(np.abs(k - np.rint(k)) <= GRID_TOLERANCE))
+
+
+def track_step(tracks: pd.DataFrame) -> float | None:
+    """The median gap between consecutive observations of one track, over all tracks: the step of a log
+    whose tracks are timestamped one by one (None when no track has two distinct timestamps)."""
+    t = tracks["timestamp"].to_numpy(np.float64)
+    ids = pd.factorize(tracks["agent_id"])[0]
+    order = np.lexsort((t, ids))
+    t, ids = t[order], ids[order]
+    gaps = np.diff(t)[(np.diff(ids) == 0)]
+    gaps = gaps[gaps > 0]
+    return float(np.median(gaps)) if gaps.size else None
 
 
 def infer_dt(timestamps: np.ndarray) -> float | None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..data import eth_ucy
 from ..data.dataset import WindowDataset
-from ..data.readers import read_recording
+from ..data.readers import read_on_grid
 from ..data.resample import reverse_time, stretch_time
 from ..data.schema import Recording
 from ..data.transforms import Transform, training_transforms
@@ -94,14 +94,17 @@ def crowd_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> 
 
 
 def table_datasets(train_files: list[str | Path], val_files: list[str | Path], model_cfg: HSTConfig,
-                   cfg: TrainConfig, dt: float | None = None) -> tuple[WindowDataset, WindowDataset | None]:
-    """Your own recordings (any supported format): partial futures scored, the train set augmented."""
+                   cfg: TrainConfig, dt: float | None = None, resample: float | None = None
+                   ) -> tuple[WindowDataset, WindowDataset | None]:
+    """Your own recordings (any supported format): partial futures scored, the train set augmented. Each
+    goes on a grid of ``resample`` seconds, else of its own ``dt`` (:func:`~hstorch.data.readers.read_on_grid`:
+    logs timestamped detection by detection are resampled)."""
     if not train_files:
         raise ValueError("--train-files names no file")
     spec = model_spec(model_cfg, WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future"))
     aug = augmentation(cfg)
-    train_set = WindowDataset(stretched([read_recording(f, dt=dt) for f in train_files], cfg, "train"), spec,
+    train_set = WindowDataset(stretched(read_on_grid(train_files, dt, resample), cfg, "train"), spec,
                               transform=aug, seed=cfg.seed)
-    val_set = (WindowDataset(stretched([read_recording(f, dt=dt) for f in val_files], cfg, "val"), spec)
+    val_set = (WindowDataset(stretched(read_on_grid(val_files, dt, resample), cfg, "val"), spec)
                if val_files else None)
     return train_set, val_set
