@@ -1,4 +1,3 @@
-import math
 
 import numpy as np
 import pandas as pd
@@ -36,14 +35,12 @@ def test_linear_motion_stays_exact_and_gaps_stay_gaps(steps, x0, vx, new_dt):
         assert abs(ti - s[i]) < 1e-9 or s[i + 1] - s[i] <= 0.8 + 1e-9
 
 
-def test_same_step_is_identity_and_yaw_takes_the_short_arc():
+def test_same_step_is_identity_and_a_dt_is_needed():
     yaw = np.array([3.0, -3.0, -2.9])
     rec = Recording(track([0.0, 0.4, 0.8], 1.0, 1.0, yaw=yaw), dt=0.4)
     same = resample(rec, 0.4)
-    pd.testing.assert_frame_equal(same.tracks[["timestamp", "x", "y"]], rec.tracks[["timestamp", "x", "y"]])
-    half = resample(rec, 0.2)
-    mid = half.tracks.head_yaw[1]  # between 3.0 and -3.0 the short way is through pi
-    assert math.cos(mid - math.pi) > 0.999
+    pd.testing.assert_frame_equal(same.tracks[["timestamp", "x", "y", "head_yaw"]],
+                                  rec.tracks[["timestamp", "x", "y", "head_yaw"]])
     with pytest.raises(ValueError):
         resample(Recording(rec.tracks, dt=None), 0.2)
 
@@ -188,3 +185,35 @@ def test_to_grid_keeps_a_recording_already_on_its_grid():
     assert not off.on_grid() and to_grid(off).on_grid()
     with pytest.raises(ValueError, match="dt is unknown"):
         to_grid(Recording(rec.tracks, dt=None))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 3), st.booleans(), st.booleans()), min_size=1, max_size=25),
+       st.sampled_from([0.05, 0.1, 0.4]))
+def test_keypoints_and_yaw_come_from_the_nearest_observation_that_has_them(obs, dt):
+    """A log with postures and head yaw on some detections: each grid row takes them from the nearest
+    detection that has them within half a new step (NaN if none), as the Predictor reads them online;
+    whole postures, never a blend of two. Checked against a brute-force search."""
+    from hstorch.data.resample import to_grid
+    from hstorch.data.schema import KEYPOINT_COLUMNS
+
+    t = np.unique(np.round([o[0] for o in obs], 3))
+    has = {round(o[0], 3): o[1:] for o in obs}
+    kp_on = np.array([has[ti][0] for ti in t])
+    yaw_on = np.array([has[ti][1] for ti in t])
+    df = track(t, 0.0, 1.0, yaw=np.where(yaw_on, np.arange(len(t)) * 0.1, np.nan))
+    kp = np.repeat(np.arange(len(t), dtype=np.float32)[:, None], len(KEYPOINT_COLUMNS), 1)  # detection i: all i
+    kp[~kp_on] = np.nan
+    df = pd.concat([df, pd.DataFrame(kp, columns=list(KEYPOINT_COLUMNS))], axis=1)
+    out = to_grid(Recording(df, dt=0.1), dt, max_gap=10.0)
+    tn = out.tracks.timestamp.to_numpy()
+    np.testing.assert_allclose(out.tracks.x, tn, atol=1e-9)  # positions interpolate
+    for got, on, scale in ((out.tracks[list(KEYPOINT_COLUMNS)].to_numpy(), kp_on, 1.0),
+                           (out.tracks[["head_yaw"]].to_numpy(), yaw_on, 0.1)):
+        for row, ti in zip(got, tn, strict=True):
+            d = np.where(on, np.abs(t - ti), np.inf)
+            i = int(np.argmin(d))  # the earlier on a tie
+            if d[i] <= dt / 2 + 1e-9:
+                np.testing.assert_allclose(row, i * scale, atol=1e-6)
+            else:
+                assert np.all(np.isnan(row)), (ti, row[:3])

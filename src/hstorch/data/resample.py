@@ -2,9 +2,10 @@
 no grid of its own, and a no-op for a recording already on the grid).
 
 Positions are interpolated linearly within each track, across gaps of at most ``max_gap`` seconds (a
-longer gap stays a gap). Head yaw is interpolated along the shorter arc; keypoints are taken from the
-nearest original row within half of the old step (they are postures, not to be blended). The new grid
-starts at the recording's first timestamp.
+longer gap stays a gap). Keypoints and head yaw come from the nearest observation of the track that has
+them, within half a new step (postures are not blended), as :class:`hstorch.Predictor` reads them online:
+a model trained on resampled logs sees them as often as it will on the robot. The new grid starts at the
+recording's first timestamp.
 """
 
 from __future__ import annotations
@@ -49,14 +50,11 @@ def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recordi
             cols[c] = np.where(ok, v[j] + w * (v[j2] - v[j]), np.nan)
         if has_yaw:
             a = g["head_yaw"].to_numpy(np.float64)
-            d = (a[j2] - a[j] + np.pi) % (2 * np.pi) - np.pi
-            cols["head_yaw"] = np.where(ok, (a[j] + w * d + np.pi) % (2 * np.pi) - np.pi, np.nan)
+            cols["head_yaw"] = _nearest_within(t, a, np.isfinite(a), tn, dt / 2)
         frame = pd.DataFrame(cols)[ok]
         if has_kp:
-            near = np.where(np.abs(tn - t[j]) <= np.abs(t[j2] - tn), j, j2)
-            close = np.abs(t[near] - tn) <= old / 2 + 1e-9
-            kp = g[list(KEYPOINT_COLUMNS)].to_numpy(np.float32)[near]
-            kp[~close] = np.nan
+            k = g[list(KEYPOINT_COLUMNS)].to_numpy(np.float32)
+            kp = _nearest_within(t, k, np.isfinite(k).any(1), tn, dt / 2)
             frame = pd.concat([frame.reset_index(drop=True),
                                pd.DataFrame(kp[ok], columns=list(KEYPOINT_COLUMNS))], axis=1)
         out.append(frame)
@@ -65,6 +63,22 @@ def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recordi
     table = table.sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
     meta = {**rec.meta, "resampled_from_dt": old}
     return Recording(table, dt=dt, name=rec.name, source=rec.source, meta=meta)
+
+
+def _nearest_within(t: np.ndarray, values: np.ndarray, valid: np.ndarray, tn: np.ndarray, reach: float
+                    ) -> np.ndarray:
+    """``values`` (rows at sorted times ``t``) at the valid row nearest each time ``tn``, NaN where none
+    lies within ``reach`` seconds (the earlier row on a tie)."""
+    out = np.full((len(tn), *values.shape[1:]), np.nan, values.dtype)
+    tv, vv = t[valid], values[valid]
+    if not len(tv):
+        return out
+    right = np.clip(np.searchsorted(tv, tn), 0, len(tv) - 1)
+    left = np.maximum(right - 1, 0)
+    near = np.where(np.abs(tn - tv[left]) <= np.abs(tv[right] - tn), left, right)
+    close = np.abs(tv[near] - tn) <= reach * (1 + 1e-6)
+    out[close] = vv[near[close]]
+    return out
 
 
 def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = None) -> Recording:
