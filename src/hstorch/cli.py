@@ -291,6 +291,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         grid = args.resample if args.resample is not None or not args.init_from else _weights_dt(args.init_from)
         train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt, grid)
         where = f"{len(args.train_files)} recording(s)"
+    if train_set.dt:  # what the windows span: the step decides it, and a log's own step may surprise
+        where += (f", steps of {train_set.dt:g} s ({model_cfg.num_hist} observed -> {model_cfg.num_future} "
+                  f"predicted: {model_cfg.num_hist * train_set.dt:g} s -> {model_cfg.num_future * train_set.dt:g} s)")
     print(f"training HST on {where}: {len(train_set)} train windows, "
           f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of batch {cfg.batch_size}"
           + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
