@@ -1,6 +1,6 @@
 """Lower precision for inference: bf16 autocast, bf16 weights (``model.to_bfloat16()``) and dynamic int8
 linear layers against float32, on a shipped model. Accuracy on a validation split (never test) and eager
-latency at 20 humans, in the same run.
+latency at 20 humans, the variants timed in turn in the same run.
 
     python benchmarks/precision.py --data-root ../shared/data/eth_ucy [--pretrained eth_ucy-zara1]
     python benchmarks/precision.py --dataset crowd --data-root CROWD --checkpoint RUN   # a jrdb-preset model
@@ -13,13 +13,11 @@ humans) with the ratio to float32.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 import warnings
-from collections.abc import Callable
 
 import numpy as np
 import torch
+from latency import time_interleaved  # benchmarks/latency.py, beside this script
 from torch.ao.quantization import quantize_dynamic
 from torch.utils.data import Subset
 
@@ -47,17 +45,6 @@ class Autocast:
             return TensorForecaster(self.model)(*x)
 
 
-def ms_per_call(fn: Callable[[], object], repeats: int = 30) -> float:
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1000
-
-
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--data-root", required=True)
@@ -67,6 +54,7 @@ def main() -> None:
                    help="crowd: the validation split of `hst data synth` output, JRDB protocol")
     p.add_argument("--humans", type=int, default=20)
     p.add_argument("--max-windows", type=int, default=400, help="an evenly spaced subset of the split (0: all)")
+    p.add_argument("--repeats", type=int, default=40, help="timed calls of each variant")
     args = p.parse_args()
     warnings.filterwarnings("ignore")
     if args.dataset == "crowd":
@@ -100,19 +88,21 @@ def main() -> None:
           f"({len(val)} windows); latency: batch 1, {args.humans} humans, eager")
     print(f"{'variant':30s} {'minADE':>9} {'minFDE':>9} {'ML-ADE':>7} {'NLL':>7} {'max |d mean|':>12} "
           f"{'ms':>7} {'x fp32':>7}")
-    base = None
+    calls = {name: m if isinstance(m, Autocast) else TensorForecaster(m) for name, m in variants.items()}
+    rows = {}
     for name, m in variants.items():
         res = evaluate(m, val, k=None, batch_size=64, progress=False)
-        call = m if isinstance(m, Autocast) else TensorForecaster(m)
         with torch.inference_mode():
-            means = call(*x)[0].float()
-            ms = ms_per_call(lambda call=call: call(*x))
+            means = calls[name](*x)[0].float()
         ref_means = means if ref_means is None else ref_means
-        base = base or (res, ms)
-        d = (means - ref_means).abs().max().item()
+        rows[name] = (res, (means - ref_means).abs().max().item())
+    with torch.inference_mode():  # the variants called in turn, so that the machine's drift hits all alike
+        ms = time_interleaved({name: (lambda c=c: c(*x)) for name, c in calls.items()}, repeats=args.repeats)
+    for name, (res, d) in rows.items():
         print(f"{name:30s} {res['min_ade']:9.4f} {res['min_fde']:9.4f} {res['ml_ade']:7.3f} {res['nll']:7.3f} "
-              f"{d:12.4f} {ms:7.2f} {base[1] / ms:7.2f}")
-    print("max |d mean|: the largest change of a predicted mean (m) on the latency input, against float32.")
+              f"{d:12.4f} {ms[name]:7.2f} {ms['float32'] / ms[name]:7.2f}")
+    print("max |d mean|: the largest change of a predicted mean (m) on the latency input, against float32; ms: "
+          f"median of {args.repeats} calls of each variant, the variants in turn.")
 
 
 if __name__ == "__main__":

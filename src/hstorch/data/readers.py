@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt, on_grid, track_step
+from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_step, on_grid
 
 log = logging.getLogger(__name__)
 
@@ -293,13 +293,7 @@ def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
         _require(num, "timestamp", path, where)
         dt_source = "explicit"
         if dt is None:
-            dt = infer_dt(num["timestamp"].to_numpy())
-            dt_source = "inferred: most common gap between timestamps"
-            if dt is not None and not on_grid(num["timestamp"].to_numpy(), dt):
-                step = track_step(num)  # a log timestamped detection by detection
-                dt = float(f"{step:.2g}") if step else dt  # two digits: 0.1 for jittered 10 Hz
-                dt_source = (f"inferred: the timestamps lie on no grid; {dt:g} s is the median gap within tracks "
-                             "(resample before cutting windows: --resample DT)")
+            dt, dt_source = infer_step(num)
         irregular = dt is not None and not on_grid(num["timestamp"].to_numpy(), dt)
     if "frame" in num.columns:
         _require(num, "frame", path, where, whole=True)

@@ -165,6 +165,20 @@ def track_step(tracks: pd.DataFrame) -> float | None:
     return float(np.median(gaps)) if gaps.size else None
 
 
+def infer_step(tracks: pd.DataFrame) -> tuple[float | None, str]:
+    """The ``dt`` of a track table, and how it was found: the most common gap between timestamps when
+    every row lies on that grid; else (a log stamped detection by detection) the median gap within
+    tracks, to two digits (0.1 for a jittered 10 Hz log)."""
+    t = tracks["timestamp"].to_numpy(np.float64)
+    dt = infer_dt(t)
+    if dt is None or on_grid(t, dt):
+        return dt, "inferred: most common gap between timestamps"
+    step = track_step(tracks)
+    dt = float(f"{step:.2g}") if step else dt
+    return dt, (f"inferred: the timestamps lie on no grid; {dt:g} s is the median gap within tracks (resample "
+                "before cutting windows: --resample DT)")
+
+
 def infer_dt(timestamps: np.ndarray) -> float | None:
     """The most common gap between consecutive distinct timestamps (None with fewer than two)."""
     u = np.unique(np.asarray(timestamps, np.float64))

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_dt
+from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_step
 from .extract import PoseEstimator
 from .skeleton import head_yaw_from_keypoints
 
@@ -124,7 +124,7 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
     out = pd.concat([out.reset_index(drop=True),
                      pd.DataFrame(kp.reshape(len(df), -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
     if dt is None:
-        dt = infer_dt(out["timestamp"].to_numpy()) if "timestamp" in out.columns else None
+        dt = infer_step(out)[0] if "timestamp" in out.columns else None
     return Recording(out, dt=dt, name=tracks.stem, source=str(tracks),
                      meta={"pose": {"images": str(images), "camera": str(camera) if camera else None,
                                     "min_confidence": min_confidence, "estimated": estimated,
