@@ -328,6 +328,33 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     assert "cell size in metres" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.parametrize("ids", ["int", "str"])
+def test_replay_writes_its_table_a_row_group_at_a_time(tmp_path, monkeypatch, ids):
+    """The predictions go to disk in row groups (a long log does not pile up in memory): the table is the
+    same whatever the group size, every forecast's rows in order, with the recording's id type."""
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    from hstorch.data.schema import Recording
+    from hstorch.data.synthetic import make_demo_recording
+    from hstorch.deploy import replay as rp
+
+    rec = make_demo_recording(num_agents=3, num_steps=12, seed=2)
+    if ids == "str":
+        rec = Recording(rec.tracks.assign(agent_id="p" + rec.tracks["agent_id"].astype(str)), dt=rec.dt,
+                        name=rec.name)
+    predictor = Predictor.from_pretrained("eth_ucy-zara1")
+    whole = rp.replay(rec, predictor, tmp_path / "whole", gif_frames=0, progress=False)
+    monkeypatch.setattr(rp, "CHUNK_ROWS", 500)
+    parts = rp.replay(rec, predictor, tmp_path / "parts", gif_frames=2, progress=False)
+    a, b = pd.read_parquet(whole.predictions), pd.read_parquet(parts.predictions)
+    pd.testing.assert_frame_equal(a, b)
+    assert pq.ParquetFile(parts.predictions).num_row_groups > 1 == pq.ParquetFile(whole.predictions).num_row_groups
+    assert a["agent_id"].map(type).eq(str if ids == "str" else int).all()
+    assert list(a["timestamp"]) == sorted(a["timestamp"]) and parts.animation is not None
+    assert not list((tmp_path / "parts").glob("*.tmp"))
+
+
 def test_scene_memory_matches_the_windows_the_model_was_trained_on():
     """A model with a scene memory: the Predictor fed a recording frame by frame remembers the same cells
     as the training windows (anyone seen before the history span, the nearest first) and predicts what the

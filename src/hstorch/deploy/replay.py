@@ -10,10 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ..data.schema import KEYPOINT_COLUMNS, Recording
 from .predictor import Forecast, Predictor
+
+CHUNK_ROWS = 1 << 20  # prediction rows held before they go to disk as one row group (about 60 MB)
 
 
 @dataclass
@@ -82,35 +86,66 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     stream = frames_of(recording)
     if not stream:
         raise ValueError(f"recording '{recording.name}' has no observed positions to replay")
-    rows, forecasts, ms = [], [], []
-    for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
-        predictor.update(t, dets)
-        if k % every:
-            continue
-        t0 = time.perf_counter()
-        f = predictor.predict()
-        ms.append((time.perf_counter() - t0) * 1000)
-        forecasts.append(f)
-        rows.append(forecast_rows(f))
-    table = pd.concat([r for r in rows if len(r)], ignore_index=True) if any(len(r) for r in rows) else \
-        pd.DataFrame()
-    if len(table):
-        table["agent_id"] = table["agent_id"].astype(recording.tracks["agent_id"].dtype)
+    n_pred = (len(stream) + every - 1) // every
+    pick = set(np.linspace(0, n_pred - 1, min(gif_frames, n_pred)).astype(int).tolist()) if gif_frames else set()
     pred_path = out / "predictions.parquet"
-    table.to_parquet(pred_path, index=False)
+    tmp = pred_path.with_name(pred_path.name + ".tmp")
+    # the table goes to disk a row group at a time, and only the GIF's forecasts stay in memory: an hour of
+    # a busy log is gigabytes of rows
+    writer: pq.ParquetWriter | None = None
+    pending: list[pd.DataFrame] = []
+    held = 0
+    id_dtype = recording.tracks["agent_id"].dtype
+
+    def flush() -> None:
+        nonlocal writer, held
+        if not pending:
+            return
+        table = pd.concat(pending, ignore_index=True)
+        table["agent_id"] = table["agent_id"].astype(id_dtype)
+        arrow = pa.Table.from_pandas(table, preserve_index=False)
+        if writer is None:
+            writer = pq.ParquetWriter(tmp, arrow.schema)
+        writer.write_table(arrow.cast(writer.schema))
+        pending.clear()
+        held = 0
+
+    shown, ms, tracks = [], [], []
+    try:
+        for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
+            predictor.update(t, dets)
+            if k % every:
+                continue
+            t0 = time.perf_counter()
+            f = predictor.predict()
+            ms.append((time.perf_counter() - t0) * 1000)
+            tracks.append(len(f))
+            if k // every in pick:
+                shown.append(f)
+            rows = forecast_rows(f)
+            if len(rows):
+                pending.append(rows)
+                held += len(rows)
+                if held >= CHUNK_ROWS:
+                    flush()
+        flush()
+    finally:
+        if writer is not None:
+            writer.close()
+    if writer is None:  # nobody was ever predicted
+        pd.DataFrame().to_parquet(tmp, index=False)
+    tmp.replace(pred_path)
     predict_ms = np.asarray(ms)
     gif = None
     if gif_frames:
         from ..viz import animate_forecasts
 
-        pick = np.unique(np.linspace(0, len(forecasts) - 1, min(gif_frames, len(forecasts))).astype(int))
-        gif = animate_forecasts(recording, [forecasts[i] for i in pick], out / "replay.gif",
-                                num_hist=predictor.num_hist, dt=predictor.dt, occupancy=occupancy)
+        gif = animate_forecasts(recording, shown, out / "replay.gif", num_hist=predictor.num_hist,
+                                dt=predictor.dt, occupancy=occupancy)
     summary = {
-        "recording": recording.name, "frames": len(stream), "predictions": len(forecasts),
+        "recording": recording.name, "frames": len(stream), "predictions": len(ms),
         "dt_model": predictor.dt, "dt_recording": recording.dt,
-        "tracks_per_prediction": {"mean": float(np.mean([len(f) for f in forecasts])),
-                                  "max": int(max(len(f) for f in forecasts))},
+        "tracks_per_prediction": {"mean": float(np.mean(tracks)), "max": int(max(tracks))},
         "predict_ms": {"median": float(np.median(predict_ms)), "p95": float(np.percentile(predict_ms, 95)),
                        "max": float(predict_ms.max())},
     }
