@@ -195,3 +195,8 @@ def test_convert_puts_a_log_with_no_grid_on_one(tmp_path, capsys):
                  "--resample", "0.4"]) == 0
     b = Recording.from_parquet(tmp_path / "b.parquet")
     assert b.dt == 0.4 and b.on_grid() and 3 <= b.num_rows <= 3 * 11
+    capsys.readouterr()  # a file already on the grid asked for is written as it is
+    assert main(["data", "convert", str(tmp_path / "b.parquet"), "--out", str(tmp_path / "c.parquet"),
+                 "--resample", "0.4"]) == 0
+    assert "resampled" not in capsys.readouterr().out
+    pd.testing.assert_frame_equal(Recording.from_parquet(tmp_path / "c.parquet").tracks, b.tracks)

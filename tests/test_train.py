@@ -202,6 +202,10 @@ def test_fine_tuning_on_a_table_at_another_rate_trains_on_the_weights_own_grid(f
         windows[name + "_dt"] = recorded_dt(resolve_checkpoint(tmp_path / name))
     assert windows["fine"] == windows["orig"] and windows["fine_dt"] == windows["orig_dt"] == 0.4
     assert windows["own_dt"] == 0.2 and windows["own"] > windows["orig"]
+    capsys.readouterr()  # a resumed run keeps its grid
+    assert main(["train", "--resume", "--dataset", "table", "--train-files", str(fine), "--out",
+                 str(tmp_path / "fine")]) == 0
+    assert f"{windows['fine']} train windows" in capsys.readouterr().out
 
 
 def test_mode_anchors_are_fitted_on_the_training_set_before_the_first_step(files, tmp_path):

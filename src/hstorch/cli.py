@@ -287,8 +287,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         train_set, val_set = crowd_datasets(args.data_root, model_cfg, cfg)
         where = f"the synthetic crowd ({args.data_root})"
     else:
-        # fine-tuning: by default on the grid the weights were trained on
-        grid = args.resample if args.resample is not None or not args.init_from else _weights_dt(args.init_from)
+        # by default on the grid the weights were trained on: fine-tuning, or a run resumed
+        grid = args.resample
+        if grid is None and args.init_from:
+            grid = _weights_dt(args.init_from)
+        elif grid is None and args.resume:
+            grid = saved.get("dt")
         train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt, grid)
         where = f"{len(args.train_files)} recording(s)"
     if train_set.dt:  # what the windows span: the step decides it, and a log's own step may surprise
@@ -376,8 +380,10 @@ def cmd_convert(args: argparse.Namespace) -> int:
         if args.resample is not None or (rec.num_rows and not rec.on_grid()):
             from .data.resample import to_grid
 
-            rec = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
-            rec.meta["dt_source"] = f"resampled from {rec.meta['resampled_from_dt']:g} s"
+            grid = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
+            if grid is not rec:
+                rec = grid
+                rec.meta["dt_source"] = f"resampled from {rec.meta['resampled_from_dt']:g} s"
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {rec.num_rows} rows, {rec.tracks['agent_id'].nunique()} agents, "
               f"dt={rec.dt} s ({rec.meta.get('dt_source', '')})")
