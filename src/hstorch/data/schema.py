@@ -102,7 +102,7 @@ class Recording:
             return np.zeros(0, np.int64)
         k = (t - t.min()) / self.dt
         steps = np.rint(k).astype(np.int64)
-        off = np.abs(k - steps) > GRID_TOLERANCE
+        off = _off_grid(t, self.dt)
         if off.any():
             i = int(np.flatnonzero(off)[0])
             raise DataFormatError(
@@ -144,13 +144,17 @@ class Recording:
                    source=meta.get("source", str(path)), meta=meta.get("meta", {}))
 
 
+def _off_grid(t: np.ndarray, dt: float) -> np.ndarray:
+    """Which timestamps lie off ``t0 + k * dt`` (``t0`` the first) by more than ``GRID_TOLERANCE * dt``."""
+    if t.size == 0:
+        return np.zeros(0, bool)
+    k = (t - t.min()) / dt
+    return np.abs(k - np.rint(k)) > GRID_TOLERANCE
+
+
 def on_grid(timestamps: np.ndarray, dt: float) -> bool:
     """Whether every timestamp lies on ``t0 + k * dt`` (``t0`` the first), within ``GRID_TOLERANCE * dt``."""
-    t = np.asarray(timestamps, np.float64)
-    if t.size == 0:
-        return True
-    k = (t - t.min()) / dt
-    return bool(np.all(np.abs(k - np.rint(k)) <= GRID_TOLERANCE))
+    return not _off_grid(np.asarray(timestamps, np.float64), dt).any()
 
 
 def track_step(tracks: pd.DataFrame) -> float | None:
