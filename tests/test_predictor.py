@@ -353,6 +353,19 @@ def test_replay_writes_its_table_a_row_group_at_a_time(tmp_path, monkeypatch, id
     assert a["agent_id"].map(type).eq(str if ids == "str" else int).all()
     assert list(a["timestamp"]) == sorted(a["timestamp"]) and parts.animation is not None
     assert not list((tmp_path / "parts").glob("*.tmp"))
+    calls = {"n": 0}
+    predict = predictor.predict
+
+    def failing():  # the model fails half-way through: no table, whole or half, is left behind
+        calls["n"] += 1
+        if calls["n"] > 6:
+            raise RuntimeError("out of memory")
+        return predict()
+
+    monkeypatch.setattr(predictor, "predict", failing)
+    with pytest.raises(RuntimeError, match="out of memory"):
+        rp.replay(rec, predictor, tmp_path / "failed", gif_frames=0, progress=False)
+    assert list((tmp_path / "failed").iterdir()) == []
 
 
 def test_scene_memory_matches_the_windows_the_model_was_trained_on():

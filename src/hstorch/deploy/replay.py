@@ -17,7 +17,7 @@ from tqdm import tqdm
 from ..data.schema import KEYPOINT_COLUMNS, Recording
 from .predictor import Forecast, Predictor
 
-CHUNK_ROWS = 1 << 20  # prediction rows held before they go to disk as one row group (about 60 MB)
+CHUNK_ROWS = 1 << 20  # prediction rows held before they go to disk as one row group (about 80 MB)
 
 
 @dataclass
@@ -129,11 +129,15 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
                 if held >= CHUNK_ROWS:
                     flush()
         flush()
-    finally:
+    except BaseException:
         if writer is not None:
             writer.close()
+        tmp.unlink(missing_ok=True)  # no half-written table left behind
+        raise
     if writer is None:  # nobody was ever predicted
         pd.DataFrame().to_parquet(tmp, index=False)
+    else:
+        writer.close()
     tmp.replace(pred_path)
     predict_ms = np.asarray(ms)
     gif = None
