@@ -69,6 +69,35 @@ def test_aoti_forecaster_and_predictor_equal_the_model(aoti_package):
     np.testing.assert_allclose(both.predict().means, fe.means, atol=1e-4)
 
 
+def test_replay_runs_the_compiled_package(aoti_package, tmp_path, capsys):
+    """`hst replay --aoti PKG` replays what the robot runs: the same predictions as the eager model."""
+    import pandas as pd
+
+    from hstorch.cli import main
+    from hstorch.data.synthetic import make_demo_recording
+    from hstorch.deploy import Predictor
+    from hstorch.deploy.replay import replay
+
+    model, path = aoti_package
+    rec = make_demo_recording(num_agents=3, num_steps=12, seed=4)
+    rec.to_parquet(tmp_path / "rec.parquet")
+    assert main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--aoti", str(path), "--out",
+                 str(tmp_path / "fast"), "--gif-frames", "0"]) == 0
+    assert "model dt 0.4 s" in capsys.readouterr().out
+    eager = replay(rec, Predictor(model, dt=0.4), tmp_path / "eager", gif_frames=0, progress=False)
+    a, b = pd.read_parquet(eager.predictions), pd.read_parquet(tmp_path / "fast" / "predictions.parquet")
+    pd.testing.assert_frame_equal(a.drop(columns=["mean_x", "mean_y", "cov_xx", "cov_xy", "cov_yy", "weight"]),
+                                  b.drop(columns=["mean_x", "mean_y", "cov_xx", "cov_xy", "cov_yy", "weight"]))
+    np.testing.assert_allclose(b[["mean_x", "mean_y"]].to_numpy(), a[["mean_x", "mean_y"]].to_numpy(), atol=1e-4)
+    np.testing.assert_allclose(b["weight"].to_numpy(), a["weight"].to_numpy(), atol=1e-5)
+    with pytest.raises(SystemExit, match="exactly one of"):
+        main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--aoti", str(path), "--pretrained",
+              "eth_ucy-zara1", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="hst replay --aoti: .*none.pt2"):
+        main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--aoti", str(tmp_path / "none.pt2"),
+              "--out", str(tmp_path / "y")])
+
+
 def test_aoti_bad_files_fail_clearly(tmp_path):
     from hstorch.deploy import AOTIForecaster
 

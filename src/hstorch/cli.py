@@ -516,11 +516,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from .deploy.predictor import Predictor
     from .deploy.replay import replay
 
-    if bool(args.pretrained) == bool(args.checkpoint):
-        raise SystemExit("hst replay: pass exactly one of --checkpoint or --pretrained")
+    if sum(map(bool, (args.pretrained, args.checkpoint, args.aoti))) != 1:
+        raise SystemExit("hst replay: pass exactly one of --checkpoint, --pretrained or --aoti")
     kw = {"max_agents": args.max_agents}
-    predictor = Predictor.from_pretrained(args.pretrained, **kw) if args.pretrained else \
-        Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+    if args.aoti:  # what the robot runs: the compiled package
+        try:
+            predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
+        except (FileNotFoundError, ValueError, RuntimeError) as e:
+            raise SystemExit(f"hst replay --aoti: {e}") from None
+    elif args.pretrained:
+        predictor = Predictor.from_pretrained(args.pretrained, **kw)
+    else:
+        predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy)
     import numpy as np
@@ -742,7 +749,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--recording", required=True, help="a recording in any supported format")
     r.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
     r.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
-    r.add_argument("--model-dt", type=float, help="the checkpoint's seconds per step (default: what it recorded)")
+    r.add_argument("--aoti", metavar="PKG", help="a compiled package (`hst export --out hst.pt2`): replay what the "
+                   "robot runs, with its latency")
+    r.add_argument("--model-dt", type=float,
+                   help="the checkpoint's or package's seconds per step (default: what it recorded)")
     r.add_argument("--dt", type=float, help="seconds per step of the recording (default: inferred)")
     r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
     r.add_argument("--every", type=int, default=1, help="predict every N frames (default 1)")
