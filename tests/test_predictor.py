@@ -328,6 +328,44 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     assert "cell size in metres" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(0, 20), min_size=1, max_size=60), st.floats(0.05, 2.0))
+def test_prediction_frames_follow_the_period(times, period):
+    """With a period: the first frame, then each first frame at least a period after the last prediction;
+    no frame skipped that would have been due."""
+    from hstorch.deploy.replay import prediction_frames
+
+    t = np.sort(np.asarray(times))
+    k = prediction_frames(t, period=period)
+    assert k[0] == 0 and np.all(np.diff(t[k]) >= period * (1 - 1e-9))
+    for a, b in zip(k, [*k[1:], len(t)], strict=True):  # the frames between two predictions were not due
+        assert np.all(t[a + 1:b] - t[a] < period)
+    np.testing.assert_array_equal(prediction_frames(t, every=3), np.arange(0, len(t), 3))
+
+
+def test_replay_with_a_period_predicts_at_a_robots_cycle(tmp_path, capsys):
+    """A log stamped detection by detection (each distinct timestamp a frame): --period 0.4 predicts about
+    every 0.4 s, not at each of the hundreds of stamps; --every and --period together are refused."""
+    import json
+
+    from test_resample import jittered_log
+
+    from hstorch.cli import main
+
+    jittered_log(4, 60, 0.1, 0.01, seed=5).drop(columns="frame").to_csv(tmp_path / "log.csv", index=False)
+    assert main(["replay", "--recording", str(tmp_path / "log.csv"), "--pretrained", "eth_ucy-zara1", "--out",
+                 str(tmp_path / "r"), "--gif-frames", "0", "--period", "0.4"]) == 0
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    span = 60 * 0.1 + 3  # the tracks start within 3 s and last 6 s
+    assert summary["frames"] > 200 and 6 / 0.4 <= summary["predictions"] <= span / 0.4 + 1
+    capsys.readouterr()
+    assert main(["replay", "--recording", str(tmp_path / "log.csv"), "--pretrained", "eth_ucy-zara1", "--out",
+                 str(tmp_path / "bad"), "--period", "0"]) == 2
+    with pytest.raises(SystemExit, match="--every or --period"):
+        main(["replay", "--recording", str(tmp_path / "log.csv"), "--pretrained", "eth_ucy-zara1", "--out",
+              str(tmp_path / "bad2"), "--period", "0.4", "--every", "2"])
+
+
 @pytest.mark.parametrize("ids", ["int", "str"])
 def test_replay_writes_its_table_a_row_group_at_a_time(tmp_path, monkeypatch, ids):
     """The predictions go to disk in row groups (a long log does not pile up in memory): the table is the

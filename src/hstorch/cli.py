@@ -529,7 +529,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
     rec = read_recording(args.recording, dt=args.dt)
-    res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy)
+    if args.period is not None and args.every != 1:
+        raise SystemExit("hst replay: pass --every or --period, not both")
+    res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
+                 period=args.period)
     import numpy as np
 
     ms = res.predict_ms
@@ -756,6 +759,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dt", type=float, help="seconds per step of the recording (default: inferred)")
     r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
     r.add_argument("--every", type=int, default=1, help="predict every N frames (default 1)")
+    r.add_argument("--period", type=float, metavar="S",
+                   help="predict at most every S seconds instead (a robot's planning cycle; for logs stamped "
+                        "detection by detection, where every distinct timestamp is a frame)")
     r.add_argument("--gif-frames", type=int, default=60, help="frames in the GIF (0: none)")
     r.add_argument("--occupancy", type=float, metavar="CELL_M",
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "

@@ -70,14 +70,31 @@ def forecast_rows(f: Forecast) -> pd.DataFrame:
     })
 
 
+def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = None) -> np.ndarray:
+    """Indices of the frames (at sorted ``times``) to predict at: every ``every``-th frame, or, with
+    ``period``, the first frame and then the first one at least ``period`` seconds after the last
+    prediction (a robot's planning cycle, for a log stamped detection by detection)."""
+    if period is None:
+        return np.arange(0, len(times), every)
+    out, last = [], -np.inf
+    for k, t in enumerate(times):
+        if t - last >= period * (1 - 1e-9):
+            out.append(k)
+            last = t
+    return np.asarray(out, dtype=np.int64)
+
+
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
-           progress: bool = True, occupancy: float | None = None) -> ReplayResult:
+           progress: bool = True, occupancy: float | None = None, period: float | None = None) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, a prediction every ``every``
-    frames) and write ``out/predictions.parquet``, ``out/summary.json`` and ``out/replay.gif``
-    (``gif_frames`` evenly spaced predictions; 0: no GIF; ``occupancy``: a cell size in metres, to draw
-    the predicted people per square metre beneath them)."""
+    frames, or every ``period`` seconds: :func:`prediction_frames`) and write ``out/predictions.parquet``,
+    ``out/summary.json`` and ``out/replay.gif`` (``gif_frames`` evenly spaced predictions; 0: no GIF;
+    ``occupancy``: a cell size in metres, to draw the predicted people per square metre beneath them)."""
     if every < 1:
         raise ValueError("every must be >= 1")
+    if period is not None and (not period > 0 or every != 1):
+        raise ValueError(f"period is seconds between predictions, > 0, instead of every; got {period!r}, "
+                         f"every={every}")
     if occupancy is not None and occupancy <= 0:  # before the replay, not after it
         raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
     out = Path(out)
@@ -86,8 +103,11 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     stream = frames_of(recording)
     if not stream:
         raise ValueError(f"recording '{recording.name}' has no observed positions to replay")
-    n_pred = (len(stream) + every - 1) // every
+    predict_at = prediction_frames(np.array([t for t, _ in stream]), every, period)
+    n_pred = len(predict_at)
     pick = set(np.linspace(0, n_pred - 1, min(gif_frames, n_pred)).astype(int).tolist()) if gif_frames else set()
+    todo = iter(predict_at.tolist() + [-1])
+    next_k, done = next(todo), 0
     pred_path = out / "predictions.parquet"
     tmp = pred_path.with_name(pred_path.name + ".tmp")
     # the table goes to disk a row group at a time, and only the GIF's forecasts stay in memory: an hour of
@@ -114,14 +134,16 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     try:
         for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
             predictor.update(t, dets)
-            if k % every:
+            if k != next_k:
                 continue
+            next_k = next(todo)
             t0 = time.perf_counter()
             f = predictor.predict()
             ms.append((time.perf_counter() - t0) * 1000)
             tracks.append(len(f))
-            if k // every in pick:
+            if done in pick:
                 shown.append(f)
+            done += 1
             rows = forecast_rows(f)
             if len(rows):
                 pending.append(rows)
