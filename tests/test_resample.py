@@ -179,6 +179,8 @@ def test_to_grid_keeps_a_recording_already_on_its_grid():
 
     rec = Recording(track([0.0, 0.4, 0.8, 1.2], 1.0, 1.0), dt=0.4)
     assert to_grid(rec) is rec and to_grid(rec, 0.4) is rec
+    near = to_grid(rec, 0.4 + 1e-12)  # a step that differs in its last bits: the same rows, relabelled
+    assert near.tracks is rec.tracks and near.dt == 0.4 + 1e-12
     half = to_grid(rec, 0.2)
     assert half is not rec and half.dt == 0.2 and len(half.tracks) == 7
     off = Recording(track([0.0, 0.4, 0.9], 1.0, 1.0), dt=0.4)  # one timestamp off the grid
@@ -197,8 +199,8 @@ def test_keypoints_and_yaw_come_from_the_nearest_observation_that_has_them(obs, 
     from hstorch.data.resample import to_grid
     from hstorch.data.schema import KEYPOINT_COLUMNS
 
-    t = np.unique(np.round([o[0] for o in obs], 3))
-    has = {round(o[0], 3): o[1:] for o in obs}
+    has = {round(o[0], 3): o[1:] for o in obs}  # one detection per millisecond at most
+    t = np.array(sorted(has))
     kp_on = np.array([has[ti][0] for ti in t])
     yaw_on = np.array([has[ti][1] for ti in t])
     df = track(t, 0.0, 1.0, yaw=np.where(yaw_on, np.arange(len(t)) * 0.1, np.nan))

@@ -381,9 +381,9 @@ def cmd_convert(args: argparse.Namespace) -> int:
             from .data.resample import to_grid
 
             grid = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
-            if grid is not rec:
-                rec = grid
-                rec.meta["dt_source"] = f"resampled from {rec.meta['resampled_from_dt']:g} s"
+            if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
+                grid.meta["dt_source"] = f"resampled from {grid.meta['resampled_from_dt']:g} s"
+            rec = grid
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {rec.num_rows} rows, {rec.tracks['agent_id'].nunique()} agents, "
               f"dt={rec.dt} s ({rec.meta.get('dt_source', '')})")

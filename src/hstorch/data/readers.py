@@ -81,11 +81,11 @@ def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample:
     out = []
     for path in paths:
         rec = read_recording(path, dt=dt)
-        if rec.num_rows and (grid := to_grid(rec, resample)) is not rec:
+        grid = to_grid(rec, resample) if rec.num_rows else rec
+        if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
             log.warning("%s: resampled %s onto a %g s grid", path, f"from a {rec.dt:g} s grid" if rec.on_grid()
                         else f"from timestamps on no grid (median gap within tracks {rec.dt:g} s)", grid.dt)
-            rec = grid
-        out.append(rec)
+        out.append(grid)
     return out
 
 

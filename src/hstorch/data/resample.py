@@ -92,7 +92,9 @@ def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = Non
     if new is None:
         raise ValueError(f"{rec.name}: dt is unknown; pass the grid's dt")
     if rec.dt is not None and np.isclose(rec.dt, new, rtol=1e-9, atol=0.0) and rec.on_grid():
-        return rec
+        # already there; a dt that differs in its last bits is relabelled (the same rows)
+        return rec if rec.dt == new else Recording(rec.tracks, dt=new, name=rec.name, source=rec.source,
+                                                   meta=rec.meta)
     old = rec.dt if rec.dt is not None else track_step(rec.tracks)
     if old is None:  # one observation per track: nothing to interpolate, every row snaps to the grid
         old = new
