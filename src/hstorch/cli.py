@@ -518,6 +518,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if sum(map(bool, (args.pretrained, args.checkpoint, args.aoti))) != 1:
         raise SystemExit("hst replay: pass exactly one of --checkpoint, --pretrained or --aoti")
+    if args.period is not None and args.every != 1:  # before loading anything
+        raise SystemExit("hst replay: pass --every or --period, not both")
     kw = {"max_agents": args.max_agents}
     if args.aoti:  # what the robot runs: the compiled package
         try:
@@ -529,8 +531,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
     rec = read_recording(args.recording, dt=args.dt)
-    if args.period is not None and args.every != 1:
-        raise SystemExit("hst replay: pass --every or --period, not both")
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
                  period=args.period)
     import numpy as np

@@ -106,8 +106,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     predict_at = prediction_frames(np.array([t for t, _ in stream]), every, period)
     n_pred = len(predict_at)
     pick = set(np.linspace(0, n_pred - 1, min(gif_frames, n_pred)).astype(int).tolist()) if gif_frames else set()
-    todo = iter(predict_at.tolist() + [-1])
-    next_k, done = next(todo), 0
+    order = {k: i for i, k in enumerate(predict_at.tolist())}  # frame -> its prediction's index
     pred_path = out / "predictions.parquet"
     tmp = pred_path.with_name(pred_path.name + ".tmp")
     # the table goes to disk a row group at a time, and only the GIF's forecasts stay in memory: an hour of
@@ -134,16 +133,15 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     try:
         for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
             predictor.update(t, dets)
-            if k != next_k:
+            i = order.get(k)
+            if i is None:
                 continue
-            next_k = next(todo)
             t0 = time.perf_counter()
             f = predictor.predict()
             ms.append((time.perf_counter() - t0) * 1000)
             tracks.append(len(f))
-            if done in pick:
+            if i in pick:
                 shown.append(f)
-            done += 1
             rows = forecast_rows(f)
             if len(rows):
                 pending.append(rows)
