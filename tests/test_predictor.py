@@ -129,8 +129,7 @@ def test_history_matches_a_per_track_reference(frames):
             k = np.full((33, 3), step + 0.1 * i, dtype=np.float32) if with_kp and i % 2 == 0 else None
             frame[i] = Detection(i, xy, keypoints=k)
             obs.setdefault(i, []).append((t, xy, k))
-        p.update(t, list(frame.values()))
-        obs = {i: rows[-32:] for i, rows in obs.items()}  # the ring buffer keeps the newest 32
+        p.update(t, list(frame.values()))  # the buffer starts at 32 observations and grows: none is lost
     ids, pos, kp, _ = p.history()
     ref = reference_history(obs, t, dt, H, p.max_gap)
     assert sorted(ids) == sorted(ref)
@@ -140,6 +139,40 @@ def test_history_matches_a_per_track_reference(frames):
             np.testing.assert_array_equal(kp[j], ref[i][1])
         else:
             assert np.isnan(ref[i][1]).all()
+
+
+@pytest.mark.parametrize("hz", [60, 100, 250])
+def test_a_fast_tracker_keeps_its_whole_history(hz):
+    """At a detection rate whose history span holds more observations than the buffer, the buffer grows:
+    every grid step is seen, with the keypoints and yaw of the nearest observation, as with a buffer that
+    never needed to grow."""
+    small = Predictor(tiny(TINY_KP), dt=0.4, buffer=16)
+    big = Predictor(tiny(TINY_KP), dt=0.4, buffer=4096)
+    for k in range(int(6 * hz)):
+        t = k / hz
+        frame = [Detection("a", (t, 0.5 * t), keypoints=np.full((33, 3), k, np.float32) if k % 7 == 0 else None,
+                           head_yaw=0.01 * k if k % 5 == 0 else None), Detection("b", (-t, 1.0))]
+        small.update(t, frame)
+        big.update(t, frame)
+    assert small.buffer > 16
+    (ids, pos, kp, yaw), ref = small.history(), big.history()
+    assert ids == ref[0] and np.isfinite(pos).all()
+    np.testing.assert_array_equal(pos, ref[1])
+    np.testing.assert_array_equal(kp, ref[2])
+    np.testing.assert_array_equal(yaw, ref[3])
+    assert np.isfinite(kp[0, :, 0, 0]).all() and np.isfinite(yaw[0]).all()
+
+
+def test_forecast_is_a_mapping_of_tracks():
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(3):
+        p.update(0.4 * k, {"a": walk(k, 0), 7: walk(k, 1)})
+    f = p.predict()
+    assert list(f.keys()) == ["a", 7] and f.get("nobody") is None and 7 in f and "b" not in f
+    assert [v.track_id for v in f.values()] == ["a", 7]
+    np.testing.assert_array_equal(dict(f.items())[7].most_likely, f.most_likely[1])
+    with pytest.raises(KeyError, match="not in this forecast"):
+        f["b"]
 
 
 def test_keypoints_just_before_the_history_span_are_still_the_nearest():

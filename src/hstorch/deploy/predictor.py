@@ -5,8 +5,9 @@
         predictor.update(t, frame)
         out = predictor.predict()                # out[track_id].most_likely: [F, 2] in your frame
 
-The predictor keeps the raw observations of every track in fixed-size, time-sorted ring buffers (one row
-per track, shifted in place, so an update allocates nothing per track). ``predict`` resamples them onto
+The predictor keeps the raw observations of every track in time-sorted ring buffers (one row per track,
+shifted in place, so an update allocates nothing per track; rows and columns are doubled when more tracks
+or a faster detection rate need them). ``predict`` resamples them onto
 the model's time grid, ``t_now - (H-1) dt ... t_now``, all tracks at once: positions are interpolated
 linearly between observations at most ``max_gap`` apart, keypoints and head yaw take the nearest
 observation within ``dt / 2``; everything else is missing (NaN), as the model expects. A track that is
@@ -150,9 +151,10 @@ class TrackForecast:
         return mixture_density(points, self.means, self.covariances, self.weights)  # [F, N]
 
 
-@dataclass(frozen=True)
-class Forecast:
-    """Everything :meth:`Predictor.predict` returns, as arrays over the predicted tracks ``A``."""
+@dataclass(frozen=True, eq=False)
+class Forecast(Mapping[Hashable, TrackForecast]):
+    """Everything :meth:`Predictor.predict` returns, as arrays over the predicted tracks ``A``; also a
+    read-only mapping ``track_id -> TrackForecast`` (``forecast[i]``, ``keys()``, ``items()``, ``get(i)``)."""
 
     timestamp: float
     times: np.ndarray  # [F]
@@ -179,10 +181,6 @@ class Forecast:
             raise KeyError(f"track {track_id!r} is not in this forecast") from None
         return TrackForecast(track_id, self.times, self.means[a], self.covariances[a], self.weights,
                              self.most_likely[a], float(self.last_seen[a]))
-
-    def items(self) -> Iterator[tuple[Hashable, TrackForecast]]:
-        for track_id in self.track_ids:
-            yield track_id, self[track_id]
 
     def occupancy(self, xs: np.ndarray, ys: np.ndarray, cells: bool = True,
                   steps: Sequence[int] | None = None) -> np.ndarray:
@@ -220,7 +218,8 @@ class Predictor:
         num_future: steps to predict; default: the model's ``cfg.num_future``.
         max_agents: at most this many tracks go into one prediction: those closest to the robot.
         max_gap: positions are interpolated across gaps of at most this many seconds (default ``2 dt``).
-        buffer: observations kept per track; enough for the history span at your detection rate.
+        buffer: observations kept per track at first; doubled whenever a track's history span (plus
+            ``max_gap``) holds more, so that a fast tracker loses no history.
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -344,6 +343,9 @@ class Predictor:
         if not ids:
             return
         slots = np.array([self._slot(i) for i in ids])
+        # a track seen faster than the buffer holds its history span (a 100 Hz tracker): more columns first
+        if (self._times[slots, 0] >= t - self.num_hist * self.dt - self.max_gap).any():
+            self._widen()
         if self.memory_cell:
             self._remember(t, xy)
         # shift each seen track's row one place left and write the new observation at the end
@@ -447,6 +449,17 @@ class Predictor:
         self._xy, self._kp, self._yaw = more(self._xy, np.nan), more(self._kp, np.nan), more(self._yaw, np.nan)
         self._id_of += [None] * S
         self._used = np.concatenate([self._used, np.zeros(S, bool)])
+
+    def _widen(self) -> None:
+        """Double the observations kept per track: empty columns on the left (the old end of each row)."""
+        L = self._times.shape[1]
+
+        def wider(a: np.ndarray | None, fill: float) -> np.ndarray | None:
+            return None if a is None else np.concatenate([np.full_like(a[:, :L], fill), a], 1)
+
+        self._times = wider(self._times, -np.inf)
+        self._xy, self._kp, self._yaw = wider(self._xy, np.nan), wider(self._kp, np.nan), wider(self._yaw, np.nan)
+        self.buffer = 2 * L
 
     def _free(self, slots: np.ndarray) -> None:
         for s in slots.tolist():
