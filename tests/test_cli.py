@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 from test_calibrate import recording
@@ -200,3 +201,22 @@ def test_convert_puts_a_log_with_no_grid_on_one(tmp_path, capsys):
                  "--resample", "0.4"]) == 0
     assert "resampled" not in capsys.readouterr().out
     pd.testing.assert_frame_equal(Recording.from_parquet(tmp_path / "c.parquet").tracks, b.tracks)
+
+
+def test_hst_pose_names_an_unreadable_image_and_a_box_turned_round(tmp_path, capsys):
+    """Checked before any pose is run (so without the pose extra too): the file, line and column."""
+    from PIL import Image
+
+    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / "ok.png")
+    (tmp_path / "broken.png").write_bytes(b"not an image")
+    base = {"timestamp": [0.0, 0.4], "frame": [0, 1], "agent_id": [1, 1], "x": [0.0, 0.4], "y": [0.0, 0.0]}
+    pd.DataFrame({**base, "image": ["ok.png", "broken.png"]}).to_csv(tmp_path / "a.csv", index=False)
+    pd.DataFrame({**base, "image": ["ok.png", "ok.png"], "box_u0": [0, 0], "box_v0": [0, 20], "box_u1": [30, 30],
+                  "box_v1": [30, 10]}).to_csv(tmp_path / "b.csv", index=False)
+    for table, where, what in (("a.csv", "line 3, column 'image'", "broken.png"),
+                               ("b.csv", "line 3, column 'box_v1'", "must be greater than box_v0")):
+        assert main(["pose", "--images", str(tmp_path), "--tracks", str(tmp_path / table),
+                     "--out", str(tmp_path / "o.parquet")]) == 2
+        err = capsys.readouterr().err
+        assert f"{table}, {where}" in err and what in err
+    assert not (tmp_path / "o.parquet").exists()

@@ -106,3 +106,29 @@ def test_hst_pose_adds_keypoints_to_a_track_table(astronaut, tmp_path, capsys):
                  "--out", str(tmp_path / "x.parquet")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv, line 2, column 'image'" in err and "nope.png" in err
+
+
+def test_hst_pose_keeps_the_tables_own_values_where_it_estimates_nothing(astronaut, tmp_path):
+    """A row with no image, or whose crop shows nobody, keeps the head yaw and keypoints the table had."""
+    from PIL import Image
+
+    from hstorch.data.schema import KEYPOINT_COLUMNS, Recording
+    from hstorch.pose.tracks import add_keypoints
+
+    Image.fromarray(astronaut).save(tmp_path / "a.png")
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(tmp_path / "empty.png")
+    own = np.arange(99, dtype=np.float64) / 100
+    df = pd.DataFrame({"timestamp": [0.0, 0.4, 0.8, 1.2], "frame": [0, 1, 2, 3], "agent_id": [3] * 4,
+                       "x": [0.0, 0.4, 0.8, 1.2], "y": [0.0] * 4, "image": ["a.png", "", "empty.png", ""],
+                       "head_yaw": [0.5, 0.6, 0.7, np.nan]})
+    df = pd.concat([df, pd.DataFrame([own, own, own, [np.nan] * 99], columns=list(KEYPOINT_COLUMNS))], axis=1)
+    df.to_csv(tmp_path / "t.csv", index=False)
+    rec = add_keypoints(tmp_path / "t.csv", tmp_path, progress=False)
+    yaw, kp = rec.tracks.head_yaw.to_numpy(), rec.keypoints()
+    assert rec.meta["pose"]["found"] == 1 and rec.meta["pose"]["kept"] == 2
+    assert yaw[0] != 0.5 and np.isfinite(yaw[0]) and not np.allclose(kp[0].ravel(), own)  # estimated
+    np.testing.assert_allclose(yaw[1:3], [0.6, 0.7])  # no image; nobody in the crop: the table's own
+    np.testing.assert_allclose(kp[1].ravel(), own, rtol=1e-6)
+    np.testing.assert_allclose(kp[2].ravel(), own, rtol=1e-6)
+    assert np.isnan(yaw[3]) and np.isnan(kp[3]).all()
+    assert isinstance(rec, Recording)

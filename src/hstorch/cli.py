@@ -470,8 +470,10 @@ def cmd_pose(args: argparse.Namespace) -> int:
         raise SystemExit(f"hst pose: {e}") from None
     out = rec.to_parquet(args.out)
     info = rec.meta["pose"]
+    n = info["kept"]
+    kept = f"; the table's own keypoints or head yaw kept at {n} other row{'s' * (n != 1)}" if n else ""
     print(f"{args.tracks}: keypoints for {info['found']} of {info['estimated']} crops "
-          f"({rec.num_rows} rows) -> {out}")
+          f"({rec.num_rows} rows{kept}) -> {out}")
     return 0
 
 

@@ -10,7 +10,8 @@ that say where each row's person is in the images:
 
 An optional camera JSON holds ``intrinsics`` (3 x 3) and ``camera_to_world`` (3 x 3, the rotation of the
 optical frame into the world), see :mod:`hstorch.pose.extract`. The output is the canonical recording with
-the 99 keypoint columns and ``head_yaw`` filled where the pose estimator succeeded.
+the 99 keypoint columns and ``head_yaw`` filled where the pose estimator succeeded; where it gave nothing
+(no image, no person found, low confidence) the table's own keypoints and head yaw, if it has them, are kept.
 """
 
 from __future__ import annotations
@@ -86,9 +87,15 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                                         if has_box else [None] * len(df), strict=True)):
         if name is None or (isinstance(name, float) and np.isnan(name)) or name is pd.NA or str(name) == "":
             continue
-        if box is not None and not np.isfinite(box).all():
-            raise DataFormatError("box values must be finite numbers", path=tracks, line=line0 + i,
-                                  column="box_u0")
+        if box is not None:
+            if not np.isfinite(box).all():
+                raise DataFormatError("box values must be finite numbers", path=tracks, line=line0 + i,
+                                      column=BOX_COLUMNS[int(np.flatnonzero(~np.isfinite(box))[0])])
+            for lo, hi in ((0, 2), (1, 3)):
+                if box[hi] <= box[lo]:
+                    raise DataFormatError(f"{BOX_COLUMNS[hi]} ({box[hi]:g}) must be greater than {BOX_COLUMNS[lo]} "
+                                          f"({box[lo]:g}): a box is (u0, v0) top left to (u1, v1) bottom right",
+                                          path=tracks, line=line0 + i, column=BOX_COLUMNS[hi])
         if not (images / str(name)).is_file():
             raise DataFormatError(f"image {images / str(name)} not found", path=tracks, line=line0 + i,
                                   column="image")
@@ -99,6 +106,24 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
         from PIL import Image
         from tqdm import tqdm
 
+        def load(i: int, path: Path) -> np.ndarray:
+            try:
+                with Image.open(path) as im:
+                    return np.asarray(im.convert("RGB"))
+            except (OSError, ValueError) as e:  # PIL's UnidentifiedImageError is an OSError
+                raise DataFormatError(f"image {path} cannot be read: {e}", path=tracks, line=line0 + i,
+                                      column="image") from None
+
+        checked: set[Path] = set()
+        for i, path, _ in jobs:  # every file's header, before any pose is run
+            if path not in checked:
+                checked.add(path)
+                try:
+                    Image.open(path).close()
+                except (OSError, ValueError) as e:
+                    raise DataFormatError(f"image {path} is not an image PIL can read: {e}", path=tracks,
+                                          line=line0 + i, column="image") from None
+
         use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
         cached: tuple[Path | None, np.ndarray | None] = (None, None)  # rows of one frame share its image
         with PoseEstimator(min_confidence=min_confidence) as est, \
@@ -107,7 +132,7 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                 rows, crops, boxes = [], [], []
                 for i, path, box in jobs[c:c + CHUNK]:
                     if cached[0] != path:
-                        cached = (path, np.asarray(Image.open(path).convert("RGB")))
+                        cached = (path, load(i, path))
                     crop = _crop(cached[1], box)
                     if crop is not None:
                         rows.append(i)
@@ -119,8 +144,20 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                     kp[rows] = res.keypoints
                     estimated += len(crops)
                 bar.update(len(jobs[c:c + CHUNK]))
+    found = np.isfinite(kp[:, 0, 0])  # [N] rows with an estimated pose
+    yaw = head_yaw_from_keypoints(kp).astype(np.float64)
+    # where nothing was estimated, the table's own keypoints and head yaw stay (no data lost)
+    kept = np.zeros(len(df), bool)
+    if all(c in df.columns for c in KEYPOINT_COLUMNS):
+        own = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float32).reshape(len(df), 33, 3)
+        kept |= ~found & np.isfinite(own).all((1, 2))
+        kp[~found] = own[~found]
+    if "head_yaw" in df.columns:
+        own_yaw = df["head_yaw"].to_numpy(np.float64)
+        kept |= ~found & np.isfinite(own_yaw)
+        yaw = np.where(found, yaw, own_yaw)
     out = df[[c for c in df.columns if c in ALL_COLUMNS and c not in KEYPOINT_COLUMNS]].copy()
-    out["head_yaw"] = head_yaw_from_keypoints(kp).astype(np.float64)
+    out["head_yaw"] = yaw
     out = pd.concat([out.reset_index(drop=True),
                      pd.DataFrame(kp.reshape(len(df), -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
     if dt is None:
@@ -128,4 +165,4 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
     return Recording(out, dt=dt, name=tracks.stem, source=str(tracks),
                      meta={"pose": {"images": str(images), "camera": str(camera) if camera else None,
                                     "min_confidence": min_confidence, "estimated": estimated,
-                                    "found": int(np.isfinite(kp[:, 0, 0]).sum())}})
+                                    "found": int(found.sum()), "kept": int(kept.sum())}})
