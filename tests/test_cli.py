@@ -220,3 +220,56 @@ def test_hst_pose_names_an_unreadable_image_and_a_box_turned_round(tmp_path, cap
         err = capsys.readouterr().err
         assert f"{table}, {where}" in err and what in err
     assert not (tmp_path / "o.parquet").exists()
+
+
+def test_study_history_on_your_own_table_matches_hst_eval(tmp_path, capsys):
+    """`hst study history --dataset table`: its "all" row is `hst eval --dataset table` on the same files,
+    both on the model's own step (a 0.2 s log is resampled to the model's 0.4 s)."""
+    import torch
+
+    from hstorch.data.resample import to_grid
+    from hstorch.models.hst import HumanSceneTransformer
+    from hstorch.models.hst.config import PRESETS
+    from hstorch.train.checkpoint import save_model_file
+
+    torch.manual_seed(0)
+    model = HumanSceneTransformer(PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)).eval()
+    save_model_file(model, tmp_path / "m.safetensors", extra={"dt": 0.4})
+    fine = to_grid(recording(seed=3, agents=5, frames=40), 0.2)  # the same walkers, stamped every 0.2 s
+    fine.to_parquet(tmp_path / "log.parquet")
+    model_arg = str(tmp_path / "m.safetensors")
+    assert main(["eval", "--dataset", "table", "--files", str(tmp_path / "log.parquet"), "--checkpoint", model_arg,
+                 "--output-json", str(tmp_path / "e.json")]) == 0
+    assert main(["study", "history", "--dataset", "table", "--files", str(tmp_path / "log.parquet"),
+                 "--model", f"hst={model_arg}", "--model", "cv=constant-velocity", "--out", str(tmp_path / "s")]) == 0
+    ev = json.loads((tmp_path / "e.json").read_text())
+    st = json.loads((tmp_path / "s" / "history.json").read_text())
+    hst_all = st["results"]["hst"]["all"]
+    for key in ("min_ade", "min_fde", "nll", "num_agents_scored"):
+        assert hst_all[key] == pytest.approx(ev[key], rel=1e-6), key
+    per_k = st["results"]["hst"]
+    assert sorted(k for k in per_k if k != "all") == [str(k) for k in range(1, 9)]
+    assert (tmp_path / "s" / "history.png").is_file()
+    capsys.readouterr()
+    # a baseline's window is --num-hist / --num-future, on the file's own step
+    assert main(["study", "history", "--dataset", "table", "--files", str(tmp_path / "log.parquet"), "--model",
+                 "constant-velocity", "--num-hist", "3", "--num-future", "5", "--out", str(tmp_path / "b")]) == 0
+    st = json.loads((tmp_path / "b" / "history.json").read_text())
+    per_k = st["results"]["constant-velocity"]
+    assert sorted(k for k in per_k if k != "all") == ["1", "2", "3"]
+    with pytest.raises(SystemExit, match="predicts steps of 0.4 s"):
+        main(["study", "history", "--dataset", "table", "--files", str(tmp_path / "log.parquet"), "--model",
+              model_arg, "--resample", "0.2", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="pass --files"):
+        main(["study", "modes", "--dataset", "table", "--model", model_arg, "--out", str(tmp_path / "m.png")])
+
+
+def test_study_history_on_an_eth_ucy_split(eth_ucy_root, tmp_path):
+    assert main(["study", "history", "--dataset", "eth_ucy", "--scene", "hotel", "--split", "val", "--data-root",
+                 str(eth_ucy_root), "--model", "cv=constant-velocity", "--every", "50", "--out", str(tmp_path)]) == 0
+    st = json.loads((tmp_path / "history.json").read_text())
+    assert st["scene"] == "hotel" and st["dataset"] == "eth_ucy" and st["split"] == "val"
+    assert set(st["results"]["cv"]) == {"all", *map(str, range(1, 9))}
+    with pytest.raises(SystemExit, match="pass --scene"):
+        main(["study", "history", "--dataset", "eth_ucy", "--data-root", str(eth_ucy_root), "--model",
+              "constant-velocity", "--out", str(tmp_path)])

@@ -405,36 +405,69 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _named_models(pairs: list[str]) -> dict[str, object]:
-    from .eval.studies import load_forecaster
-
+def _model_specs(pairs: list[str]) -> dict[str, str]:
+    """``NAME=MODEL`` pairs (or bare ``MODEL``, named by itself) as ``{name: model spec}``."""
     out = {}
     for pair in pairs:
         name, _, spec = pair.rpartition("=")
-        out[name or spec] = load_forecaster(spec)
+        out[name or spec] = spec
     return out
 
 
-def _study_data(args: argparse.Namespace) -> tuple[list, WindowSpec, object]:
+def _named_models(pairs: list[str]) -> dict[str, object]:
+    from .eval.studies import load_forecaster
+
+    return {name: load_forecaster(spec) for name, spec in _model_specs(pairs).items()}
+
+
+def _study_data(args: argparse.Namespace, models: dict[str, object]
+                ) -> tuple[list, WindowSpec, object, tuple[float, ...]]:
+    """Recordings, window spec, base transform and scored horizons (s) of a study's dataset."""
     from .data import crowd
     from .data import jrdb_protocol as jp
+    from .eval.studies import model_dt
 
+    if args.dataset == "table":
+        if not args.files:
+            raise SystemExit("hst study --dataset table: pass --files, your recordings")
+        hst = {name: m.cfg for name, m in models.items() if getattr(m, "cfg", None) is not None}
+        steps = {(c.num_hist, c.num_future) for c in hst.values()}
+        dts = {name: dt for name, dt in ((n, model_dt(spec)) for n, spec in _model_specs(args.model).items())
+               if dt is not None}
+        if len(steps) > 1 or len({round(d, 9) for d in dts.values()}) > 1:
+            raise SystemExit("hst study: the HST models read different windows (" + ", ".join(
+                f"{n}: {c.num_hist} + {c.num_future} steps of {dts.get(n, '?')} s" for n, c in hst.items())
+                + "); compare models of one step and window on one table")
+        H, F = steps.pop() if steps else (args.num_hist, args.num_future)
+        grid = _table_grid(args, next(iter(dts.values()), None), "study")
+        recs = read_on_grid(args.files, resample=grid)
+        dt = float(recs[0].dt)
+        return recs, WindowSpec(H, F, stride=1, score="future"), None, tuple(h * dt for h in (3, 6, 9, 12) if h <= F)
     if not args.data_root:
-        raise SystemExit(f"hst study: --dataset {args.dataset} needs --data-root")
+        made_by = {"jrdb": "hst data convert --format jrdb", "crowd": "hst data synth",
+                   "eth_ucy": "hst data download eth_ucy"}[args.dataset]
+        raise SystemExit(f"hst study --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
+    if args.dataset == "eth_ucy":
+        if not args.scene:
+            raise SystemExit(f"hst study --dataset eth_ucy: pass --scene ({', '.join(eth_ucy.SCENES)}), the "
+                             "held-out scene whose split to study")
+        return eth_ucy.load_split(args.data_root, args.scene, args.split), eth_ucy.PROTOCOL, None, ETH_UCY_HORIZONS
     load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
-    return load(args.data_root, args.split), jp.PROTOCOL, jp.eval_transform(args.keypoint_subset)
+    return load(args.data_root, args.split), jp.PROTOCOL, jp.eval_transform(args.keypoint_subset), jp.HORIZONS_S
 
 
 def cmd_study_history(args: argparse.Namespace) -> int:
     from .eval.studies import history_study, study_table, write_history_study
 
     models = _named_models(args.model)
-    recs, spec, base = _study_data(args)
-    results = history_study(models, recs, spec, base, horizons_s=(1.0, 2.0, 3.0, 4.0), batch_size=args.batch_size,
+    recs, spec, base, horizons = _study_data(args, models)
+    results = history_study(models, recs, spec, base, horizons_s=horizons, batch_size=args.batch_size,
                             every=args.every)
     paths = write_history_study(results, args.out, dt=float(recs[0].dt), meta={
-        "dataset": args.dataset, "split": args.split, "data_root": str(args.data_root), "models": args.model,
-        "every": args.every})
+        "dataset": args.dataset, "models": args.model, "every": args.every,
+        **({"files": [str(f) for f in args.files]} if args.dataset == "table" else
+           {"split": args.split, "data_root": str(args.data_root)}),
+        **({"scene": args.scene} if args.dataset == "eth_ucy" else {})})
     print(study_table(results))
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
@@ -447,13 +480,14 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
     from .eval.studies import plot_modes
 
     models = _named_models(args.model)
-    recs, spec, base = _study_data(args)
-    ts = Compose([base, *([ObservedSteps(args.observed)] if args.observed else [])])
+    recs, spec, base, _ = _study_data(args, models)
+    ts = Compose([t for t in (base, ObservedSteps(args.observed) if args.observed else None) if t is not None])
     ds = WindowDataset(recs, spec, transform=ts)
     with torch.no_grad():
         path = plot_modes(models, ds, args.out, index=args.window,
-                          title=f"{args.dataset}/{args.split}" + (f", {args.observed} observed step(s)"
-                                                                   if args.observed else ""))
+                          title=(", ".join(Path(f).name for f in args.files) if args.dataset == "table" else
+                                 f"{args.dataset}/{args.scene + '/' if args.dataset == 'eth_ucy' else ''}{args.split}")
+                          + (f", {args.observed} observed step(s)" if args.observed else ""))
     print(f"wrote {path}")
     return 0
 
@@ -824,9 +858,17 @@ def build_parser() -> argparse.ArgumentParser:
         q = st.add_parser(name, help=helptext)
         q.add_argument("--model", action="append", required=True, metavar="NAME=MODEL",
                        help="a named model: a run folder, pretrained:NAME or a baseline (repeat)")
-        q.add_argument("--dataset", default="crowd", choices=["crowd", "jrdb"])
-        q.add_argument("--data-root", help="the folder `hst data synth` or `hst data convert --format jrdb` wrote")
+        q.add_argument("--dataset", default="crowd", choices=["crowd", "jrdb", "eth_ucy", "table"])
+        q.add_argument("--data-root", help="the folder `hst data synth`, `hst data convert --format jrdb` or "
+                       "`hst data download eth_ucy` wrote")
         q.add_argument("--split", default="test", choices=["train", "val", "test"])
+        q.add_argument("--scene", choices=eth_ucy.SCENES, help="--dataset eth_ucy: the held-out scene")
+        q.add_argument("--files", nargs="+", help="--dataset table: your recordings (CSV or Parquet)")
+        q.add_argument("--resample", type=float, metavar="DT",
+                       help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
+                       "own step; with baselines only, each file's own)")
+        q.add_argument("--num-hist", type=int, default=8, help="--dataset table, baselines only: observed steps")
+        q.add_argument("--num-future", type=int, default=12, help="--dataset table, baselines only: predicted steps")
         q.add_argument("--keypoint-subset", action="store_true", help="score the authors' keypoint subset only")
         q.add_argument("--batch-size", type=int, default=64)
         q.set_defaults(func=fn)

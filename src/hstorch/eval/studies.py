@@ -2,7 +2,8 @@
 and predicted modes of a scene (Figures 5 and 6).
 
 Every study takes named forecasters (an HST checkpoint, a shipped model or a baseline), so the same
-command runs on the synthetic crowd (``--dataset crowd``) and on converted JRDB (``--dataset jrdb``).
+command runs on the synthetic crowd (``--dataset crowd``), converted JRDB (``--dataset jrdb``), an ETH/UCY
+split (``--dataset eth_ucy``) and your own recordings (``--dataset table``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,20 @@ def load_forecaster(spec: str) -> Forecaster:
     if spec.startswith("pretrained:"):
         return load_pretrained(spec.split(":", 1)[1])
     return load_model(spec)
+
+
+def model_dt(spec: str) -> float | None:
+    """Seconds per step of the model :func:`load_forecaster` loads from ``spec``, as its training recorded
+    (None for a baseline, or when unknown)."""
+    from .. import list_models
+    from ..models.hst.pretrained import pretrained_dt
+    from ..train.checkpoint import recorded_dt, resolve_weights
+
+    if spec in list_models() and spec != "hst":
+        return None
+    if spec.startswith("pretrained:"):
+        return pretrained_dt(spec.split(":", 1)[1])
+    return recorded_dt(resolve_weights(spec))
 
 
 def history_study(models: dict[str, Forecaster], recordings: Sequence[Recording], spec: WindowSpec,
