@@ -212,3 +212,72 @@ def test_read_on_grid_resamples_what_is_off_the_grid_and_says_so(tmp_path, caplo
         coarse = read_on_grid(files, resample=0.4)
     assert all(r.dt == 0.4 and r.on_grid() for r in coarse) and len(caplog.records) == 2
     np.testing.assert_allclose(coarse[1].tracks.x, coarse[1].tracks.timestamp, atol=1e-9)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.sampled_from([0.0, 3.5e3, 1.7e9]), st.sampled_from([0.1, 0.4, 1 / 3, 1 / 15, 0.05, 1 / 30]),
+       st.integers(2, 30000), st.integers(0, 20))
+def test_a_regular_log_is_on_its_grid_whatever_its_epoch(t0, dt, n, skip):
+    """Timestamps since the epoch carry about 2e-7 s, so one gap of a 10 Hz log reads 0.0999999 or 0.1000001;
+    the step is still found to 1e-9 from the span, and every timestamp lies on its grid (no resampling)."""
+    k = np.arange(n)
+    k = k[(k % 7 != 3) | (k < skip)]  # gaps in the log
+    t = t0 + dt * k
+    found = infer_dt(t)
+    assert abs(found - dt) * k[-1] < 1e-4 * dt  # over the whole log, a tenth of the grid's tolerance
+    if k[-1] >= 1000:
+        assert found == pytest.approx(dt, rel=1e-8)
+    df = pd.DataFrame({"timestamp": t, "frame": k, "agent_id": 1, "x": 0.1 * k, "y": 0.0})
+    assert Recording(df, dt=found).on_grid()
+
+
+def test_an_epoch_stamped_10hz_log_reads_on_its_grid(tmp_path):
+    k = np.arange(12000)  # 20 minutes
+    pd.DataFrame({"timestamp": 1.7e9 + 0.1 * k, "agent_id": k // 600, "x": 0.12 * k, "y": 0.0}).to_csv(
+        tmp_path / "log.csv", index=False)
+    rec = read_table_file(tmp_path / "log.csv")
+    assert rec.dt == 0.1 and rec.on_grid() and "no grid" not in rec.meta["dt_source"]
+    np.testing.assert_array_equal(rec.tracks.frame, k)
+
+
+@pytest.mark.parametrize("unit, factor", [("ms", 1e3), ("us", 1e6), ("ns", 1e9)])
+def test_timestamps_in_another_unit_are_refused_with_the_fix_and_converted_by_time_unit(tmp_path, unit, factor):
+    k = np.arange(50)
+    seconds = 1.7e9 + 0.4 * k
+    df = pd.DataFrame({"timestamp": np.rint(seconds * factor).astype(np.int64), "agent_id": k % 2,
+                       "x": 0.5 * k, "y": 1.0})
+    df.to_csv(tmp_path / "log.csv", index=False)
+    with pytest.raises(DataFormatError, match=rf"log.csv, line 1, column 'timestamp'.*--time-unit {unit}\b"):
+        read_table_file(tmp_path / "log.csv")
+    rec = read_recording(tmp_path / "log.csv", time_unit=unit)
+    assert rec.dt == pytest.approx(0.4) and rec.on_grid()
+    np.testing.assert_allclose(rec.tracks.timestamp, seconds, rtol=0, atol=1e-6)
+    assert read_table_file(tmp_path / "log.csv", dt=400.0 * factor / 1e3).dt == 400.0 * factor / 1e3  # explicit
+    with pytest.raises(ValueError, match="time_unit"):
+        read_recording(tmp_path / "log.csv", time_unit="min")
+
+
+def test_semicolons_tabs_decimal_commas_and_header_case(tmp_path):
+    df = pd.DataFrame({"timestamp": [0.0, 0.4, 0.8], "agent_id": ["a", "a", "b"], "x": [1.25, 1.5, -2.0],
+                       "y": [0.0, 0.5, 3.75]})
+    df.to_csv(tmp_path / "comma.csv", index=False)
+    (tmp_path / "semi.csv").write_text("Timestamp;Agent_ID;X;Y\n0;a;1,25;0\n0,4;a;1,5;0,5\n0,8;b;-2;3,75\n")
+    (tmp_path / "tab.csv").write_text("timestamp\tagent_id\tx\ty\n0\ta\t1.25\t0\n0.4\ta\t1.5\t0.5\n0.8\tb\t-2\t3.75\n")
+    ref = read_table_file(tmp_path / "comma.csv").tracks
+    for name in ("semi.csv", "tab.csv"):
+        pd.testing.assert_frame_equal(read_table_file(tmp_path / name).tracks, ref)
+    (tmp_path / "bad.csv").write_text("timestamp;agent_id;x;y\n0;a;1,2,5;0\n")
+    with pytest.raises(DataFormatError, match=r"bad.csv, line 2, column 'x'"):
+        read_table_file(tmp_path / "bad.csv")
+
+
+def test_positions_in_millimetres_are_warned_about(tmp_path, caplog):
+    k = np.arange(30)
+    for name, scale in (("m.csv", 1.0), ("mm.csv", 1000.0)):
+        pd.DataFrame({"timestamp": 0.4 * k, "agent_id": 1, "x": 0.5 * k * scale, "y": 0.0}).to_csv(
+            tmp_path / name, index=False)
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        read_table_file(tmp_path / "m.csv")
+        assert not caplog.records
+        read_table_file(tmp_path / "mm.csv")
+    assert "mm.csv" in caplog.text and "1.25e+03 m/s" in caplog.text and "millimetres" in caplog.text

@@ -376,7 +376,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     else:
         raise SystemExit(f"hst data convert: {src}: no such file or folder")
     for path, dest in targets:
-        rec = read_recording(path, format=args.format, dt=args.dt)
+        rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
         if args.resample is not None or (rec.num_rows and not rec.on_grid()):
             from .data.resample import to_grid
 
@@ -822,6 +822,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--pointcloud-every", type=int, default=15,
                    help="--format jrdb --pointclouds: read every n-th scan (default 15, one per second)")
     c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
+    c.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"],
+                   help="the unit of a table's timestamps (written as seconds)")
     c.add_argument("--resample", type=float, metavar="DT",
                    help="write the recordings on a grid of DT seconds (positions interpolated within tracks; "
                         "files whose timestamps lie on no grid are resampled to their median gap by default)")

@@ -10,8 +10,12 @@ Formats
     Columns named as in the canonical schema: ``agent_id``, ``x``, ``y`` and ``timestamp`` (seconds),
     optional ``frame``, ``z``, ``head_yaw`` and ``kp00_x`` .. ``kp32_z``. Aliases accepted:
     ``id``/``track_id``/``ped_id`` for ``agent_id``, ``t``/``time`` for ``timestamp``, ``yaw`` for
-    ``head_yaw``. Without ``timestamp`` the table needs ``frame`` and an explicit ``dt``
-    (``timestamp = frame * dt``). Without ``frame``, the frame is the step index on the ``dt`` grid.
+    ``head_yaw``; names are matched regardless of case. Fields may be separated by ``,``, ``;`` (then
+    decimals may be written with ``,``) or tabs. Timestamps are seconds (``time_unit`` converts ms, us or
+    ns; an inferred step over 10 s is refused as another unit). A median speed over 15 m/s between a
+    track's observations is warned about (positions must be metres). Without ``timestamp`` the table
+    needs ``frame`` and an explicit ``dt`` (``timestamp = frame * dt``). Without ``frame``, the frame is
+    the step index on the ``dt`` grid.
     Timestamps on no common grid (a log stamped detection by detection): ``dt`` is the median gap within
     tracks and the frame the index of the distinct timestamp; :func:`read_on_grid` resamples such files.
 
@@ -34,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_step, on_grid
+from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_step, median_speed, on_grid
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +47,9 @@ ETH_UCY_DEFAULT_DT = 0.4
 _ALIASES = {"id": "agent_id", "track_id": "agent_id", "ped_id": "agent_id", "t": "timestamp",
             "time": "timestamp", "yaw": "head_yaw"}
 _FLOAT32 = set(KEYPOINT_COLUMNS)
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}  # seconds per unit of a table's timestamps
+MAX_INFERRED_STEP = 10.0  # s: an inferred step longer than this means timestamps in another unit
+MAX_MEDIAN_SPEED = 15.0  # m/s: people walk at 1-2 m/s; faster than this means positions in another unit
 
 READERS: dict[str, Callable[..., Recording]] = {}
 
@@ -54,8 +61,10 @@ def register_reader(name: str) -> Callable[[Callable[..., Recording]], Callable[
     return deco
 
 
-def read_recording(path: str | Path, format: str = "auto", dt: float | None = None) -> Recording:
-    """Read one file of ``format`` (``auto``: ``.parquet``/``.csv`` -> table, ``.txt`` -> eth_ucy)."""
+def read_recording(path: str | Path, format: str = "auto", dt: float | None = None, time_unit: str = "s"
+                   ) -> Recording:
+    """Read one file of ``format`` (``auto``: ``.parquet``/``.csv`` -> table, ``.txt`` -> eth_ucy).
+    ``time_unit``: of a table's timestamps (``s``, ``ms``, ``us``, ``ns``; the recording is in seconds)."""
     path = Path(path)
     if format == "auto":
         format = {".parquet": "table", ".pq": "table", ".csv": "table", ".txt": "eth_ucy"}.get(
@@ -67,6 +76,10 @@ def read_recording(path: str | Path, format: str = "auto", dt: float | None = No
         raise ValueError(f"unknown format '{format}'; choose one of {sorted(READERS)}")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
+    if time_unit != "s":
+        if format != "table":
+            raise ValueError(f"time_unit is for tables with a timestamp column, not the {format} format")
+        return READERS[format](path, dt=dt, time_unit=time_unit)
     return READERS[format](path, dt=dt)
 
 
@@ -238,23 +251,45 @@ def _empty_tracks() -> pd.DataFrame:
 # ------------------------------------------------------------------------------------------------------
 # generic table (CSV / Parquet)
 # ------------------------------------------------------------------------------------------------------
+def _column_name(column: object) -> str:
+    """A header's canonical name: aliases resolved, case and surrounding spaces ignored (``X`` is ``x``)."""
+    name = str(column).strip()
+    low = name.lower()
+    low = _ALIASES.get(low, low)
+    return low if low in ALL_COLUMNS else name
+
+
+def _separator(path: Path) -> str:
+    """The CSV's field separator: ',' unless the header line has none and has ';' or tabs."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        head = f.readline()
+    if "," in head or not any(c in head for c in ";\t"):
+        return ","
+    return max(";\t", key=head.count)
+
+
 @register_reader("table")
-def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
-    """Read a generic CSV or Parquet track table (see the module docstring for its columns)."""
+def read_table_file(path: str | Path, dt: float | None = None, time_unit: str = "s") -> Recording:
+    """Read a generic CSV or Parquet track table (see the module docstring for its columns); ``time_unit``:
+    of its timestamps (``s``, ``ms``, ``us``, ``ns``), converted to seconds."""
     path = Path(path)
+    if time_unit not in TIME_UNITS:
+        raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
+    sep = ","
     if path.suffix.lower() in (".parquet", ".pq"):
         raw = pd.read_parquet(path)
         where, header = _Where(None), {}
     else:
+        sep = _separator(path)
         try:
-            raw = pd.read_csv(path, dtype=str, skipinitialspace=True)
+            raw = pd.read_csv(path, dtype=str, skipinitialspace=True, sep=sep)
         except pd.errors.EmptyDataError as e:
             raise DataFormatError("empty file: a table needs at least a header line", path=path) from e
         except pd.errors.ParserError as e:
             raise DataFormatError(f"malformed CSV: {e}", path=path) from e
         lines = _data_line_numbers(path)
         where, header = _Where(lines[1:]), {"line": int(lines[0])}
-    raw = raw.rename(columns={c: _ALIASES.get(str(c).strip(), str(c).strip()) for c in raw.columns})
+    raw = raw.rename(columns={c: _column_name(c) for c in raw.columns})
     unknown = [c for c in raw.columns if c not in ALL_COLUMNS]
     if unknown:
         raise DataFormatError(f"unknown columns {unknown}; expected agent_id, x, y, timestamp and "
@@ -272,7 +307,13 @@ def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
     if len(raw) == 0:
         _warn_empty(path)
     raw.index = pd.RangeIndex(len(raw))
+    if sep == ";":  # a table written with ';' between fields may write its decimals with ',' (1,25)
+        for c in raw.columns:
+            if c != "agent_id" and not pd.api.types.is_numeric_dtype(raw[c]):
+                raw[c] = raw[c].str.replace(",", ".", regex=False)
     num = _to_numeric(raw, [c for c in raw.columns if c != "agent_id"], path, where)
+    if "timestamp" in num.columns and time_unit != "s":
+        num["timestamp"] = num["timestamp"] * TIME_UNITS[time_unit]
     ids = raw["agent_id"]
     if not pd.api.types.is_numeric_dtype(ids):
         ids = ids.astype("string").str.strip().replace("", pd.NA)
@@ -294,6 +335,8 @@ def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
         dt_source = "explicit"
         if dt is None:
             dt, dt_source = infer_step(num)
+            if dt is not None and dt > MAX_INFERRED_STEP:
+                _refuse_long_step(dt, path, **header)
         irregular = dt is not None and not on_grid(num["timestamp"].to_numpy(), dt)
     if "frame" in num.columns:
         _require(num, "frame", path, where, whole=True)
@@ -309,7 +352,19 @@ def read_table_file(path: str | Path, dt: float | None = None) -> Recording:
         num[c] = num[c].astype(np.float32)
     log.info("%s: dt = %s s (%s)", path, dt, dt_source)
     tracks = num[[c for c in ALL_COLUMNS if c in num.columns]].reset_index(drop=True)
+    if (speed := median_speed(tracks)) > MAX_MEDIAN_SPEED:
+        log.warning("%s: the median speed between a track's observations is %.3g m/s (people walk at 1-2 m/s): "
+                    "x and y must be metres; are they millimetres or centimetres?", path, speed)
     return Recording(tracks, dt=dt, name=path.stem, source=str(path), meta={"dt_source": dt_source})
+
+
+def _refuse_long_step(dt: float, path: Path, **where: int) -> None:
+    """An inferred step of minutes or more: the timestamps are in another unit than seconds."""
+    unit = next((u for u, f in list(TIME_UNITS.items())[1:] if dt * f <= MAX_INFERRED_STEP), "ns")
+    raise DataFormatError(f"the step between timestamps is {dt:g} s, longer than any people tracker's: timestamps "
+                          f"must be seconds. If they are {unit} ({dt * TIME_UNITS[unit]:g} s steps), convert the "
+                          f"file once with `hst data convert {path} --out DIR --time-unit {unit}`; if the step "
+                          "really is that long, pass dt explicitly (--dt)", path=path, column="timestamp", **where)
 
 
 def write_table_csv(rec: Recording, path: str | Path) -> Path:

@@ -157,16 +157,31 @@ def on_grid(timestamps: np.ndarray, dt: float) -> bool:
     return not _off_grid(np.asarray(timestamps, np.float64), dt).any()
 
 
-def track_step(tracks: pd.DataFrame) -> float | None:
-    """The median gap between consecutive observations of one track, over all tracks: the step of a log
-    whose tracks are timestamped one by one (None when no track has two distinct timestamps)."""
+def _track_steps(tracks: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Time gaps ``[K]`` and displacements ``[K, 2]`` between consecutive observations of one track at
+    distinct times, over all tracks."""
     t = tracks["timestamp"].to_numpy(np.float64)
     ids = pd.factorize(tracks["agent_id"])[0]
     order = np.lexsort((t, ids))
     t, ids = t[order], ids[order]
-    gaps = np.diff(t)[(np.diff(ids) == 0)]
-    gaps = gaps[gaps > 0]
+    gaps = np.diff(t)
+    same = (np.diff(ids) == 0) & (gaps > 0)
+    return gaps[same], np.diff(tracks[["x", "y"]].to_numpy(np.float64)[order], axis=0)[same]
+
+
+def track_step(tracks: pd.DataFrame) -> float | None:
+    """The median gap between consecutive observations of one track, over all tracks: the step of a log
+    whose tracks are timestamped one by one (None when no track has two distinct timestamps)."""
+    gaps, _ = _track_steps(tracks)
     return float(np.median(gaps)) if gaps.size else None
+
+
+def median_speed(tracks: pd.DataFrame) -> float:
+    """The median speed (m/s) between consecutive observations of one track, over all tracks (0 when no
+    track has two observations at distinct times)."""
+    gaps, moves = _track_steps(tracks)
+    speed = np.hypot(moves[:, 0], moves[:, 1]) / gaps
+    return float(np.nanmedian(speed)) if np.isfinite(speed).any() else 0.0
 
 
 def infer_step(tracks: pd.DataFrame) -> tuple[float | None, str]:
@@ -184,10 +199,18 @@ def infer_step(tracks: pd.DataFrame) -> tuple[float | None, str]:
 
 
 def infer_dt(timestamps: np.ndarray) -> float | None:
-    """The most common gap between consecutive distinct timestamps (None with fewer than two)."""
+    """The most common gap between consecutive distinct timestamps (None with fewer than two), made precise
+    by the whole span: timestamps since the epoch (1.7e9 s) carry only about 2e-7 s, so one gap of a 10 Hz
+    log reads 0.0999999 or 0.1000001, while the span over its n steps gives 0.1 to 1e-9."""
     u = np.unique(np.asarray(timestamps, np.float64))
     if u.size < 2:
         return None
     gaps = np.round(np.diff(u), 9)
     values, counts = np.unique(gaps, return_counts=True)
-    return float(values[np.argmax(counts)])
+    gap = float(values[np.argmax(counts)])
+    span = float(u[-1] - u[0])
+    n = max(round(span / gap), 1)
+    # the digits the span can tell: its ends are good to about a float's spacing at their magnitude
+    resolution = 4 * float(np.spacing(max(abs(u[0]), abs(u[-1])))) / n
+    fine = round(span / n, int(np.clip(np.floor(-np.log10(resolution)), 0, 12)))
+    return fine if abs(fine - gap) <= GRID_TOLERANCE * gap else gap
