@@ -42,6 +42,7 @@ class TensorForecaster(nn.Module):
                              "(Predictor.from_checkpoint)")
         self.model = model.eval()
         self.input_names = ["history"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features]
+        self.eval()  # the wrapper too: the exporters check its own flag
 
     def forward(self, history: torch.Tensor, keypoints: torch.Tensor | None = None,
                 head_yaw: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
