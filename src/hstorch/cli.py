@@ -301,14 +301,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"training HST on {where}: {len(train_set)} train windows, "
           f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of batch {cfg.batch_size}"
           + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
+    if val_set is None or not val_set.num_scored:
+        print("no validation windows: the model will be the last checkpoint (validation recordings, "
+              "--val-files for tables, choose the best one)")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene,
                           "config": str(args.config or args.init_from or
                                         (f"recipe:{args.recipe}" if args.recipe else "eth_ucy")),
                           "ablation": args.ablation, "dt": train_set.dt})
     if int(os.environ.get("RANK", "0")) == 0:
-        print(f"done: step {summary['step']}, best val {cfg.val_metric} {summary['best_val']:.4f}, "
-              f"{summary['elapsed_s'] / 60:.1f} min; checkpoints in {out / 'checkpoints'}")
+        best = summary["best_val"]
+        val = f"best val {cfg.val_metric} {best:.4f}" if math.isfinite(best) else "no validation"
+        print(f"done: step {summary['step']}, {val}, {summary['elapsed_s'] / 60:.1f} min; checkpoints in "
+              f"{out / 'checkpoints'}")
     return 0
 
 
