@@ -304,6 +304,18 @@ def test_from_pretrained_and_from_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="pass dt="):
         Predictor.from_checkpoint(tmp_path / "nodt")
     assert Predictor.from_checkpoint(tmp_path / "nodt", dt=0.25).dt == 0.25
+    # dt is the model's step, not the detection rate: another one is refused, the same one accepted
+    for make in (lambda **kw: Predictor.from_pretrained("eth_ucy-zara1", **kw),
+                 lambda **kw: Predictor.from_checkpoint(tmp_path / "ck", **kw)):
+        with pytest.raises(ValueError, match="trained on steps of 0.[45] s.*any rate"):
+            make(dt=0.1)
+    assert Predictor.from_checkpoint(tmp_path / "ck", dt=0.5).dt == 0.5
+    # the steps the model reads and predicts are its own
+    with pytest.raises(ValueError, match="num_hist=3: this model reads 8 history steps"):
+        Predictor(model, dt=0.4, num_hist=3)
+    with pytest.raises(ValueError, match="num_future=20: this model predicts 12 steps"):
+        Predictor(model, dt=0.4, num_future=20)
+    assert Predictor(model, dt=0.4, num_future=6).num_future == 6
 
 
 def test_bf16_predictions_stay_close_to_float32():

@@ -208,6 +208,19 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         return grid_density(xs, ys, means, cov, np.tile(self.weights, A))  # [F, Ny, Nx]
 
 
+def _model_step(dt: float | None, recorded: float | None, what: str) -> float:
+    """The model's step: the one its training recorded; ``dt`` may only repeat it (it is not the rate of the
+    detections, which may come at any rate), or give it where none was recorded."""
+    if dt is None:
+        if recorded is None:
+            raise ValueError(f"{what} records no dt; pass dt= (seconds per model step)")
+        return float(recorded)
+    if recorded is not None and not math.isclose(dt, recorded, rel_tol=1e-6):
+        raise ValueError(f"dt={dt:g}: {what} was trained on steps of {recorded:g} s, and dt is that step, not the "
+                         "rate of your detections (update() takes them at any rate and resamples); leave dt out")
+    return float(dt)
+
+
 class Predictor:
     """A stateful wrapper of any :class:`~hstorch.Forecaster` for streaming use.
 
@@ -233,6 +246,11 @@ class Predictor:
         cfg = getattr(model, "cfg", None)
         self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
         self.num_future = int(num_future or getattr(cfg, "num_future", 0) or 12)
+        if cfg is not None and self.num_hist != cfg.num_hist:
+            raise ValueError(f"num_hist={self.num_hist}: this model reads {cfg.num_hist} history steps of dt; leave "
+                             "num_hist out")
+        if cfg is not None and self.num_future > cfg.num_future:
+            raise ValueError(f"num_future={self.num_future}: this model predicts {cfg.num_future} steps")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
         if max_agents < 1 or buffer < 2:
@@ -264,9 +282,8 @@ class Predictor:
         """A predictor around a shipped model (``hstorch.models.hst.list_pretrained()``)."""
         from ..models.hst.pretrained import load_pretrained, pretrained_dt
 
-        kwargs.setdefault("dt", pretrained_dt(name))
-        if kwargs["dt"] is None:
-            raise ValueError(f"pretrained '{name}' records no dt; pass dt=")
+        own = pretrained_dt(name)
+        kwargs["dt"] = _model_step(kwargs.get("dt"), own, f"pretrained '{name}'")
         return cls(load_pretrained(name), **kwargs)
 
     @classmethod
@@ -276,11 +293,7 @@ class Predictor:
         from ..train.checkpoint import load_model, recorded_dt, resolve_checkpoint
 
         file = resolve_checkpoint(path)
-        if dt is None:
-            dt = recorded_dt(file)
-            if dt is None:
-                raise ValueError(f"{file}: the checkpoint records no dt; pass dt= (seconds per model step)")
-        return cls(load_model(file), dt=dt, **kwargs)
+        return cls(load_model(file), dt=_model_step(dt, recorded_dt(file), str(file)), **kwargs)
 
     @classmethod
     def from_aoti(cls, path: str | Path, dt: float | None = None, *, crowd_path: str | Path | None = None,
@@ -294,10 +307,7 @@ class Predictor:
         model = AOTIForecaster(path)
         if crowd_path is not None:
             model = SizeSwitch(model, AOTIForecaster(crowd_path), crowd_from)
-        dt = model.dt if dt is None else dt
-        if dt is None:
-            raise ValueError(f"{path}: the package records no dt; pass dt= (seconds per model step)")
-        return cls(model, dt=dt, **kwargs)
+        return cls(model, dt=_model_step(dt, model.dt, str(path)), **kwargs)
 
     # ------------------------------------------------------------------------------------------------
     def reset(self) -> None:
