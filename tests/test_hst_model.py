@@ -253,8 +253,9 @@ def test_any_agent_count(A):
     assert p.means.shape[1] == A and torch.isfinite(p.means).all()
 
 
-def test_any_history_length_and_history_only_batches():
-    m = model()
+@pytest.mark.parametrize("cfg", [TINY, TINY.replace(**PRIOR)], ids=["plain", "motion prior"])
+def test_any_history_length_and_history_only_batches(cfg):
+    m = model(cfg)
     b = make_batch()
     short = SceneBatch(b.positions[:, :, 5:], b.score_mask, num_hist=3, dt=0.4)
     assert m.forecast(short).means.shape == (2, 5, 12, 3, 2)

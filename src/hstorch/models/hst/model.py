@@ -96,7 +96,7 @@ class HumanSceneTransformer(nn.Module):
         if self.cfg.head_frame == "heading":  # out of each agent's heading frame
             direction = self.heading(batch, motion=motion)  # [B, A, 2]
             if self.prior is not None:  # each mode's trajectory from the agent's history (and neighbours)
-                mean = mean + self.prior(batch.history()[:, :, -H:], motion[0], direction, motion[1])  # [B, A, F, M, 2]
+                mean = mean + self.prior(self.own_history(batch), motion[0], direction, motion[1])  # [B, A, F, M, 2]
             mean, tril = rotate_gaussians(mean, tril, direction)
         elif turn is not None:  # out of the canonical frame the inputs were turned into
             mean, tril = rotate_gaussians(mean, tril, turn)
@@ -185,7 +185,16 @@ class HumanSceneTransformer(nn.Module):
         ``[B, A, 2]`` (NaN where never observed), velocity per step ``[B, A, 2]`` and steps ahead of that
         position for each future step ``[B, A, F]`` (``velocity_state``). One forward computes it once for
         the anchor, the heading frame and the canonical input frame."""
-        return velocity_state(batch.history()[:, :, -self.cfg.num_hist:], self.cfg.num_future)
+        return velocity_state(self.own_history(batch), self.cfg.num_future)
+
+    def own_history(self, batch: SceneBatch) -> torch.Tensor:
+        """``[B, A, H, 2]`` the last ``cfg.num_hist`` observed positions of the batch, a shorter history
+        left-padded with NaN (missing) to H."""
+        h = batch.history()[:, :, -self.cfg.num_hist:]  # [B, A, <=H, 2]
+        short = self.cfg.num_hist - h.shape[2]
+        if short:
+            h = torch.cat([torch.full((*h.shape[:2], short, 2), float("nan"), dtype=h.dtype, device=h.device), h], 2)
+        return h
 
     def anchor(self, batch: SceneBatch, origin: torch.Tensor | None = None,
                motion: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
