@@ -316,3 +316,28 @@ def test_scene_memory_ignores_the_future_and_keeps_static_points():
     assert len(first) == 2  # the first window has no past
     with pytest.raises(ValueError, match="memory_cell must be >= 0"):
         WindowSpec(memory_cell=-1)
+
+
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (5.0e5, 4.0e6), (-3.2e5, 1.0e3)])
+@pytest.mark.parametrize("cell", [0.0, 0.3])
+def test_windows_far_from_the_origin_keep_centimetres(shift, cell):
+    """UTM-sized coordinates: float32 alone keeps 0.25-0.5 m there. The windows are cut relative to a round
+    offset, so that they keep millimetres, and a scene memory's cells stay those of the caller's frame."""
+    p, rec, xy = random_walkers(4, 30, seed=3)
+    moved = Recording(rec.tracks.assign(x=rec.tracks.x + shift[0], y=rec.tracks.y + shift[1]), dt=rec.dt)
+    spec = WindowSpec(8, 12, 1, "future")
+    if cell:
+        spec = spec.with_memory(cell, 16)
+    ix, ref = WindowIndex(moved, spec), WindowIndex(rec, spec)
+    assert (ix.offset == 0).all() == (shift == (0.0, 0.0)) and (ref.offset == 0).all()
+    truth = xy + np.array(shift)  # float64
+    for i in range(len(ix)):
+        s, r = ix.scene(i), ref.scene(i)
+        start = int(ix.starts[i])
+        rows = truth[s.agent_ids - 100, start:start + 20]
+        np.testing.assert_allclose(s.positions + ix.offset, rows, atol=1e-3)
+        np.testing.assert_allclose(s.positions - s.positions[:1, 7:8], r.positions - r.positions[:1, 7:8], atol=1e-3)
+        if cell:  # the memory: cells of the caller's frame, shifted like the positions
+            past = naive_memory(p, truth, start, cell)
+            assert len(s.scene_points) == min(16, len(past))
+            assert all(np.abs(past - (q + ix.offset)).max(1).min() < 1e-3 for q in s.scene_points)

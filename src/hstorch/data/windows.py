@@ -100,6 +100,17 @@ class Scene:
                        head_yaw=None if self.head_yaw is None else self.head_yaw[agents])
 
 
+def frame_offset(xy: np.ndarray, cell: float = 0.0) -> np.ndarray:
+    """``[2]`` float64: a round point near the median of positions ``xy`` ``[N, 2]`` (a multiple of 1024
+    cells of ``cell`` metres, or of 1024 m), so that positions relative to it keep centimetres in float32;
+    zero for data within about 500 m of the origin. A multiple of the cell keeps the scene memory's grid."""
+    finite = xy[np.isfinite(xy).all(1)]
+    if not len(finite):
+        return np.zeros(2)
+    unit = 1024.0 * (cell if cell > 0 else 1.0)
+    return np.round(np.median(finite, 0) / unit) * unit
+
+
 class WindowIndex:
     """All windows of one recording, as a compact index; :meth:`scene` gathers one on demand."""
 
@@ -107,7 +118,11 @@ class WindowIndex:
         self.rec, self.spec = rec, spec
         tracks = rec.tracks
         n_rows = len(tracks)
-        xy = tracks[["x", "y"]].to_numpy(np.float32)
+        # far from the origin (UTM: 4e6 m) float32 keeps only 0.25-0.5 m: windows are cut in a frame shifted
+        # by a round offset (0 for data within about 500 m of the origin), metrics do not change with it
+        xy64 = tracks[["x", "y"]].to_numpy(np.float64)
+        self.offset = frame_offset(xy64, spec.memory_cell)  # [2] float64: add to a scene's positions
+        xy = (xy64 - self.offset).astype(np.float32)
         # features with a NaN row appended, so that row index -1 gathers "missing"
         self._xy = np.vstack([xy, np.full((1, 2), np.nan, np.float32)])
         kp = rec.keypoints()
@@ -130,10 +145,11 @@ class WindowIndex:
             k = np.rint((np.asarray(robot["timestamp"], np.float64) - self._t0) / rec.dt).astype(np.int64)
             ok = (k >= 0) & (k < n_steps)
             self._robot = np.full((n_steps, 2), np.nan, np.float32)
-            self._robot[k[ok]] = np.stack([np.asarray(robot["x"]), np.asarray(robot["y"])], -1)[ok]
+            self._robot[k[ok]] = np.stack([np.asarray(robot["x"]), np.asarray(robot["y"])], -1)[ok] - self.offset
         points = rec.meta.get("scene_points") if isinstance(rec.meta, dict) else None
-        self._points = None if not points else np.stack(  # [P, 2] static scene points (walls)
-            [np.asarray(points["x"], np.float32), np.asarray(points["y"], np.float32)], -1)
+        self._points = None if not points else (np.stack(  # [P, 2] static scene points (walls)
+            [np.asarray(points["x"], np.float64), np.asarray(points["y"], np.float64)], -1) - self.offset
+        ).astype(np.float32)
 
         self._memory = None  # ([C] first step each memory cell was visited, sorted; [C, 2] its centre)
         if spec.memory_cell > 0 and not spec.memory_flow and n_rows:  # a flow field replaces the plain memory
