@@ -281,3 +281,35 @@ def test_positions_in_millimetres_are_warned_about(tmp_path, caplog):
         assert not caplog.records
         read_table_file(tmp_path / "mm.csv")
     assert "mm.csv" in caplog.text and "1.25e+03 m/s" in caplog.text and "millimetres" in caplog.text
+
+
+def test_folders_stand_for_the_recordings_under_them(tmp_path):
+    from hstorch.data.readers import read_on_grid, recording_files
+
+    k = np.arange(30)
+    for sub, name in (("b", "2.csv"), ("a", "1.parquet"), ("a/deep", "3.csv")):
+        (tmp_path / sub).mkdir(parents=True, exist_ok=True)
+        df = pd.DataFrame({"timestamp": 0.4 * k, "agent_id": 1, "x": 0.3 * k, "y": float(len(name))})
+        (df.to_parquet if name.endswith("parquet") else df.to_csv)(tmp_path / sub / name, index=False)
+    (tmp_path / "a" / "notes.md").write_text("not a recording")
+    files = recording_files([tmp_path])
+    assert [f.relative_to(tmp_path).as_posix() for f in files] == ["a/1.parquet", "a/deep/3.csv", "b/2.csv"]
+    assert recording_files([tmp_path / "b" / "2.csv", tmp_path / "a" / "deep"]) == [
+        tmp_path / "b" / "2.csv", tmp_path / "a" / "deep" / "3.csv"]
+    assert [r.name for r in read_on_grid([tmp_path])] == ["1", "3", "2"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="empty: a folder with no"):
+        recording_files([tmp_path / "empty"])
+    with pytest.raises(DataFormatError, match="a folder, not a recording"):
+        read_recording(tmp_path / "a")
+
+
+def test_a_canonical_parquet_keeps_the_dt_it_records(tmp_path):
+    k = np.arange(40)
+    df = pd.DataFrame({"timestamp": k / 3, "frame": k, "agent_id": 1, "x": 0.3 * k, "y": 0.0})
+    Recording(df, dt=1 / 3).to_parquet(tmp_path / "rec.parquet")
+    rec = read_table_file(tmp_path / "rec.parquet")
+    assert rec.dt == 1 / 3 and rec.meta["dt_source"] == "recorded in the file"
+    Recording(df.assign(timestamp=0.5 * k), dt=1 / 3).to_parquet(tmp_path / "edited.parquet")  # no longer fits
+    rec = read_table_file(tmp_path / "edited.parquet")
+    assert rec.dt == 0.5 and rec.meta["dt_source"].startswith("inferred")

@@ -14,7 +14,7 @@ from pathlib import Path
 from . import create_model, list_models
 from .data import eth_ucy
 from .data.dataset import WindowDataset, collate_scenes
-from .data.readers import READERS, read_on_grid, read_recording
+from .data.readers import READERS, read_on_grid, read_recording, recording_files
 from .data.schema import DataFormatError
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
@@ -370,11 +370,10 @@ def cmd_convert(args: argparse.Namespace) -> int:
         raise SystemExit("hst data convert: name the file or folder to convert")
     src, out = Path(args.input), Path(args.out)
     if src.is_dir():
-        suffixes = {"eth_ucy": (".txt",), "table": (".csv", ".parquet")}.get(args.format,
-                                                                          (".txt", ".csv", ".parquet"))
-        files = sorted(p for p in src.rglob("*") if p.suffix.lower() in suffixes)
-        if not files:
-            raise SystemExit(f"hst data convert: no {'/'.join(suffixes)} files under {src}")
+        try:
+            files = recording_files([src], args.format)
+        except FileNotFoundError as e:
+            raise SystemExit(f"hst data convert: {e}") from None
         targets = [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
     elif src.is_file():
         targets = [(src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet")]
@@ -687,7 +686,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--time-scale", type=float, default=1.0,
                    help="eth_ucy: resample the split to steps of S x 0.4 s, still labelled 0.4 s (biwi_eth is "
                         "about 1.67); default 1")
-    e.add_argument("--files", nargs="+", help="recordings to evaluate on (--dataset table)")
+    e.add_argument("--files", nargs="+", help="recordings to evaluate on, files or folders (--dataset table)")
     e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     e.add_argument("--resample", type=float, metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
@@ -721,7 +720,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
     cal.add_argument("--time-scale", type=float,
                      help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
-    cal.add_argument("--files", nargs="+", help="validation recordings (--dataset table)")
+    cal.add_argument("--files", nargs="+", help="validation recordings, files or folders (--dataset table)")
     cal.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     cal.add_argument("--resample", type=float, metavar="DT",
                      help="--dataset table: the model's step (the default; the recordings are resampled to it)")
@@ -751,8 +750,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
     t.add_argument("--scene", help="the held-out ETH/UCY scene")
     t.add_argument("--data-root")
-    t.add_argument("--train-files", nargs="+", help="recordings to train on (--dataset table)")
-    t.add_argument("--val-files", nargs="+", help="recordings to validate on (--dataset table)")
+    t.add_argument("--train-files", nargs="+", help="recordings to train on, files or folders (--dataset table)")
+    t.add_argument("--val-files", nargs="+", help="recordings to validate on, files or folders (--dataset table)")
     t.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     t.add_argument("--resample", type=float, metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds, the model's step (default: "
@@ -870,7 +869,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "`hst data download eth_ucy` wrote")
         q.add_argument("--split", default="test", choices=["train", "val", "test"])
         q.add_argument("--scene", choices=eth_ucy.SCENES, help="--dataset eth_ucy: the held-out scene")
-        q.add_argument("--files", nargs="+", help="--dataset table: your recordings (CSV or Parquet)")
+        q.add_argument("--files", nargs="+", help="--dataset table: your recordings (CSV or Parquet files, or folders)")
         q.add_argument("--resample", type=float, metavar="DT",
                        help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
                        "own step; with baselines only, each file's own)")

@@ -66,9 +66,10 @@ def read_recording(path: str | Path, format: str = "auto", dt: float | None = No
     """Read one file of ``format`` (``auto``: ``.parquet``/``.csv`` -> table, ``.txt`` -> eth_ucy).
     ``time_unit``: of a table's timestamps (``s``, ``ms``, ``us``, ``ns``; the recording is in seconds)."""
     path = Path(path)
+    if path.is_dir():
+        raise DataFormatError("a folder, not a recording: name one of its files", path=path)
     if format == "auto":
-        format = {".parquet": "table", ".pq": "table", ".csv": "table", ".txt": "eth_ucy"}.get(
-            path.suffix.lower(), "")
+        format = {x: fmt for fmt, xs in RECORDING_SUFFIXES.items() for x in xs}.get(path.suffix.lower(), "")
         if not format:
             raise DataFormatError(f"cannot tell the format from the suffix '{path.suffix}'; "
                                   f"choose one of {sorted(READERS)}", path=path)
@@ -83,16 +84,36 @@ def read_recording(path: str | Path, format: str = "auto", dt: float | None = No
     return READERS[format](path, dt=dt)
 
 
+RECORDING_SUFFIXES = {"eth_ucy": (".txt",), "table": (".csv", ".parquet", ".pq")}
+
+
+def recording_files(paths: Iterable[str | Path], format: str = "auto") -> list[Path]:
+    """``paths`` with every folder replaced by the recordings under it (recursively, sorted): the files of
+    ``format``'s suffixes (``auto``: every format's)."""
+    suffixes = RECORDING_SUFFIXES.get(format) or tuple(x for v in RECORDING_SUFFIXES.values() for x in v)
+    out: list[Path] = []
+    for path in map(Path, paths):
+        if not path.is_dir():
+            out.append(path)
+            continue
+        found = sorted(f for f in path.rglob("*") if f.is_file() and f.suffix.lower() in suffixes)
+        if not found:
+            raise FileNotFoundError(f"{path}: a folder with no {'/'.join(suffixes)} recordings in it")
+        out.extend(found)
+    return out
+
+
 def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample: float | None = None
                  ) -> list[Recording]:
-    """Read recordings and put each on a time grid, ready to cut windows from: of ``resample`` seconds when
+    """Read recordings (a folder: every recording under it) and put each on a time grid, ready to cut
+    windows from: of ``resample`` seconds when
     given (a model's step, or one step for logs of several rates), else of the file's own ``dt``. A file
     already on that grid is kept as it is; any other (a log timestamped detection by detection, or another
     rate) is resampled (:func:`hstorch.data.resample.to_grid`), with a warning that says so."""
     from .resample import to_grid
 
     out = []
-    for path in paths:
+    for path in recording_files(paths):
         rec = read_recording(path, dt=dt)
         grid = to_grid(rec, resample) if rec.num_rows else rec
         if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
@@ -275,10 +296,11 @@ def read_table_file(path: str | Path, dt: float | None = None, time_unit: str = 
     path = Path(path)
     if time_unit not in TIME_UNITS:
         raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
-    sep = ","
+    sep, recorded = ",", None  # recorded: the dt a canonical Parquet file (Recording.to_parquet) carries
     if path.suffix.lower() in (".parquet", ".pq"):
         raw = pd.read_parquet(path)
         where, header = _Where(None), {}
+        recorded = Recording.recorded_dt(path)
     else:
         sep = _separator(path)
         try:
@@ -333,7 +355,9 @@ def read_table_file(path: str | Path, dt: float | None = None, time_unit: str = 
     else:
         _require(num, "timestamp", path, where)
         dt_source = "explicit"
-        if dt is None:
+        if dt is None and recorded is not None and on_grid(num["timestamp"].to_numpy(), recorded):
+            dt, dt_source = recorded, "recorded in the file"
+        elif dt is None:
             dt, dt_source = infer_step(num)
             if dt is not None and dt > MAX_INFERRED_STEP:
                 _refuse_long_step(dt, path, **header)

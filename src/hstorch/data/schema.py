@@ -135,6 +135,13 @@ class Recording:
         tmp.replace(path)
         return path
 
+    @staticmethod
+    def recorded_dt(path: str | Path) -> float | None:
+        """The ``dt`` a Parquet file written by :meth:`to_parquet` records (None for any other file)."""
+        raw = (pq.read_schema(path).metadata or {}).get(_METADATA_KEY)
+        dt = json.loads(raw).get("dt") if raw else None
+        return float(dt) if isinstance(dt, int | float) and dt > 0 else None
+
     @classmethod
     def from_parquet(cls, path: str | Path) -> Recording:
         table = pq.read_table(path)
