@@ -273,3 +273,29 @@ def test_study_history_on_an_eth_ucy_split(eth_ucy_root, tmp_path):
     with pytest.raises(SystemExit, match="pass --scene"):
         main(["study", "history", "--dataset", "eth_ucy", "--data-root", str(eth_ucy_root), "--model",
               "constant-velocity", "--out", str(tmp_path)])
+
+
+def test_eval_of_several_tables_gives_a_row_per_recording_and_all_pooled(tmp_path, capsys):
+    """Each recording's row is `hst eval` of that file alone; the pooled row is one evaluation of every
+    window (agents weighted alike, not files)."""
+    files = []
+    for seed, frames in ((1, 40), (2, 60), (3, 10)):  # the third too short for a window of 20 steps
+        files.append(tmp_path / f"log{seed}.parquet")
+        recording(seed=seed, agents=3 + seed, frames=frames).to_parquet(files[-1])
+    model = ["--model", "constant-velocity"]
+    assert main(["eval", "--dataset", "table", "--files", *map(str, files), *model,
+                 "--output-json", str(tmp_path / "all.json")]) == 0
+    out = capsys.readouterr().out
+    assert "no window to score in 1 of the 3 recordings: log3" in out and "all (pooled)" in out
+    got = json.loads((tmp_path / "all.json").read_text())
+    assert sorted(got["files"]) == ["log1", "log2"]
+    for f, name in zip(files[:2], ("log1", "log2"), strict=True):
+        assert main(["eval", "--dataset", "table", "--files", str(f), *model,
+                     "--output-json", str(tmp_path / "1.json")]) == 0
+        one = json.loads((tmp_path / "1.json").read_text())
+        for key in ("min_ade", "min_fde", "nll", "num_agents_scored", "num_windows"):
+            assert got["files"][name][key] == pytest.approx(one[key], rel=1e-9), key
+    n = [got["files"][c]["num_agents_scored"] for c in ("log1", "log2")]
+    assert got["num_agents_scored"] == sum(n)
+    assert got["min_ade"] == pytest.approx(sum(got["files"][c]["min_ade"] * w for c, w in
+                                               zip(("log1", "log2"), n, strict=True)) / sum(n), rel=1e-9)

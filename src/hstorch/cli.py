@@ -19,7 +19,7 @@ from .data.schema import DataFormatError
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
 from .eval.metrics import COVERAGE_LEVELS
-from .eval.runner import average_results, evaluate, model_spec
+from .eval.runner import average_results, evaluate, evaluate_parts, model_spec
 
 ETH_UCY_HORIZONS = (1.2, 2.4, 3.6, 4.8)
 TABLE_KEYS = ("min_ade", "min_fde", "ml_ade", "ml_fde", "nll")
@@ -56,6 +56,12 @@ def _table_grid(args: argparse.Namespace, model_dt: float | None, command: str) 
                          "its windows are cut on that grid; drop --resample (the recordings are resampled to "
                          f"{model_dt:g} s)")
     return float(model_dt)
+
+
+def _unique_names(recs: list, paths: list[Path]) -> list[str]:
+    """A row label per recording: its name, or its path where two recordings share a name."""
+    names = [r.name for r in recs]
+    return [str(p) if names.count(n) > 1 else n for n, p in zip(names, paths, strict=True)]
 
 
 def _weights_dt(spec: str | None) -> float | None:
@@ -103,15 +109,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
                           stride=1, score=args.score or "future")
         grid = _table_grid(args, _weights_dt(args.pretrained or args.checkpoint), "eval")
-        ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
+        recs = read_on_grid(args.files, dt=args.dt, resample=grid)
+        ds = WindowDataset(recs, model_spec(model, spec))  # checks that the recordings share one dt
         if len(ds) == 0:
             raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
                              f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "
                              "short or their tracks too broken")
         dt = ds.indices[0].rec.dt
         horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
-        results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
-                                    coverage=coverage)
+        if len(recs) > 1:  # a row per recording, then all of them pooled
+            names = _unique_names(recs, recording_files(args.files))
+            per_file, results["table"] = evaluate_parts(
+                model, {n: WindowDataset([r], model_spec(model, spec)) for n, r in zip(names, recs, strict=True)},
+                horizons, k=args.k, batch_size=args.batch_size, coverage=coverage)
+            if len(per_file) < len(recs):
+                print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "
+                      + ", ".join(n for n in names if n not in per_file))
+        else:
+            per_file = {}
+            results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
+                                        coverage=coverage)
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt} s, score={spec.score}"
     elif args.dataset in ("jrdb", "crowd"):
@@ -152,6 +169,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     rows = dict(results)
     if len(scenes) > 1:
         rows["average"] = average_results(results)
+    if args.dataset == "table" and per_file:
+        rows = {**per_file, "all (pooled)": rows["table"]}
     k = next(iter(results.values()))["k"]
     where = "your recordings" if args.dataset == "table" else f"{args.dataset}/{args.split}"
     print(f"{args.model} on {where} (k={k}, {protocol})")
@@ -162,7 +181,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         plot_reliability(rows, args.reliability_plot, title=f"{args.model} on {where}")
         print(f"wrote {args.reliability_plot}")
     if args.output_json:
-        out = rows[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
+        out = results[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
+        if args.dataset == "table" and per_file:
+            out = {**out, "files": per_file}
         horizons_s = (list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
                       [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None)
         meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,

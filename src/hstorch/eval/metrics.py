@@ -208,5 +208,11 @@ class MetricAccumulator:
             self.sums[key] = self.sums.get(key, 0.0) + float(v[valid].double().sum())
             self.counts[key] = self.counts.get(key, 0) + int(valid.sum())
 
+    def merge(self, other: MetricAccumulator) -> None:
+        """Add another accumulator's sums and counts (the metrics of other windows)."""
+        for key, v in other.sums.items():
+            self.sums[key] = self.sums.get(key, 0.0) + v
+            self.counts[key] = self.counts.get(key, 0) + other.counts[key]
+
     def result(self) -> dict[str, float]:
         return {k: (self.sums[k] / self.counts[k] if self.counts[k] else math.nan) for k in self.sums}

@@ -69,10 +69,37 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
-    loader = bucketed_loader(dataset, batch_size, agent_budget)
     acc = MetricAccumulator()
+    scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage)
+    return _result(acc, scored, len(dataset), model, k)
+
+
+def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset], horizons_s: Sequence[float] = (),
+                   k: int | None = None, batch_size: int = 64, progress: bool = True, agent_budget: int | None = 256,
+                   coverage: Sequence[float] = ()) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+    """:func:`evaluate` of each part (a recording, say) and of all of them pooled (every scored agent counts
+    once, as one :func:`evaluate` of all their windows would count it), in one pass over the windows.
+    Parts without windows are left out."""
+    parts = {name: ds for name, ds in parts.items() if len(ds)}
+    if not parts:
+        raise ValueError("the dataset has no windows to evaluate")
+    total, per, scored_all = MetricAccumulator(), {}, 0
+    for name, ds in parts.items():
+        acc = MetricAccumulator()
+        scored = _accumulate(acc, model, ds, horizons_s, k, batch_size, progress, name, agent_budget, coverage)
+        per[name] = _result(acc, scored, len(ds), model, k)
+        total.merge(acc)
+        scored_all += scored
+    return per, _result(total, scored_all, sum(len(ds) for ds in parts.values()), model, k)
+
+
+def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDataset | Subset,
+                horizons_s: Sequence[float], k: int | None, batch_size: int, progress: bool, desc: str,
+                agent_budget: int | None, coverage: Sequence[float]) -> int:
+    """Add the metrics of every window of ``dataset`` to ``acc``; the number of agents scored."""
     scored = 0
-    for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
+    for batch in tqdm(bucketed_loader(dataset, batch_size, agent_budget), desc=desc, unit="batch",
+                      disable=not progress, leave=False):
         batch: SceneBatch
         if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
             continue
@@ -82,9 +109,13 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
         mask = batch.future_mask()
         acc.update(compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage))
         scored += int(batch.score_mask.sum())
+    return scored
+
+
+def _result(acc: MetricAccumulator, scored: int, windows: int, model: Forecaster, k: int | None) -> dict[str, float]:
     res = acc.result()
     res["num_agents_scored"] = scored
-    res["num_windows"] = len(dataset)
+    res["num_windows"] = windows
     res["k"] = min(k or model.num_modes, model.num_modes)
     return res
 
