@@ -299,3 +299,16 @@ def test_eval_of_several_tables_gives_a_row_per_recording_and_all_pooled(tmp_pat
     assert got["num_agents_scored"] == sum(n)
     assert got["min_ade"] == pytest.approx(sum(got["files"][c]["min_ade"] * w for c, w in
                                                zip(("log1", "log2"), n, strict=True)) / sum(n), rel=1e-9)
+
+
+def test_untrained_hst_and_non_positive_counts_are_refused(tmp_path, capsys):
+    recording(seed=1).to_parquet(tmp_path / "log.parquet")
+    with pytest.raises(SystemExit, match="untrained network"):
+        main(["eval", "--dataset", "table", "--files", str(tmp_path / "log.parquet"), "--model", "hst"])
+    for argv in (["eval", "--batch-size", "0"], ["data", "synth", "--out", str(tmp_path), "--minutes", "0"],
+                 ["study", "history", "--model", "constant-velocity", "--out", str(tmp_path), "--every", "-2"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert "must be above zero" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "log.parquet" / "x")]) == 2  # a file where a folder should be
+    assert "hst demo: error:" in capsys.readouterr().err

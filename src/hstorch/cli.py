@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -58,6 +59,20 @@ def _table_grid(args: argparse.Namespace, model_dt: float | None, command: str) 
     return float(model_dt)
 
 
+def _positive(kind: type) -> Callable[[str], int | float]:
+    """An argparse type: a number of ``kind`` above zero."""
+    def parse(text: str) -> int | float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be above zero, got {text}")
+        return value
+    parse.__name__ = f"positive {kind.__name__}"
+    return parse
+
+
 def _unique_names(recs: list, paths: list[Path]) -> list[str]:
     """A row label per recording: its name, or its path where two recordings share a name."""
     names = [r.name for r in recs]
@@ -99,6 +114,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         model = load_model(args.checkpoint)
         args.model = f"hst ({resolve_checkpoint(args.checkpoint)})"
     else:
+        if args.model == "hst":
+            raise SystemExit("hst eval: --model hst alone is an untrained network; pass its weights with "
+                             "--checkpoint RUN or --pretrained NAME")
         model = create_model(args.model, **_model_kwargs(args))
     coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
     results = {}
@@ -151,7 +169,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         root = Path(args.data_root or "")
         if not args.data_root or not root.is_dir():
-            raise SystemExit(f"hst eval: --data-root {args.data_root} is not a folder. Get the data with "
+            what = "is not a folder" if args.data_root else "(the ETH/UCY files) is needed"
+            raise SystemExit(f"hst eval: --data-root {args.data_root or 'DIR'} {what}. Get the data with "
                              "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
         scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
         if (args.checkpoint or (args.pretrained and not per_scene_models)) and len(scenes) > 1:
@@ -369,6 +388,9 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
 
     from .data.jrdb_convert import convert_scene, test_scenes, train_scenes
 
+    if not (args.root or args.input):
+        raise SystemExit("hst data convert --format jrdb: pass --root, the JRDB folder (train_dataset/, "
+                         "test_dataset/; see docs/jrdb.md)")
     root, out = Path(args.root or args.input), Path(args.out)
     scenes = [(s, "train") for s in train_scenes(root)] + [(s, "test") for s in test_scenes(root)]
     if not scenes:
@@ -631,7 +653,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:
         root = Path(args.data_root or "")
         if not args.data_root or not root.is_dir():
-            raise SystemExit(f"hst calibrate: --data-root {args.data_root} is not a folder with "
+            what = "is not" if args.data_root else "is needed:"
+            raise SystemExit(f"hst calibrate: --data-root {args.data_root or 'DIR'} {what} a folder with "
                              "<scene>/<train|val|test>/*.txt")
         scene = args.scene or record.get("scene")
         if scene is None:
@@ -724,10 +747,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "regions (coverage_5 .. coverage_95; calibrated: coverage_P = P%%)")
     e.add_argument("--reliability-plot", metavar="PNG",
                    help="plot that coverage against the regions' mass, one line per scene (implies --coverage)")
-    e.add_argument("--k", type=int, help="best-of-k over the k most likely modes (default: all modes)")
+    e.add_argument("--k", type=_positive(int), help="best-of-k over the k most likely modes (default: all modes)")
     e.add_argument("--num-modes", type=int, default=20, help="modes of constant-velocity-sampled")
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--batch-size", type=int, default=64)
+    e.add_argument("--batch-size", type=_positive(int), default=64)
     e.set_defaults(func=cmd_eval)
 
     cal = sub.add_parser("calibrate", help="choose an HST's mode spread (by minADE) and covariance scale (by NLL) "
@@ -756,8 +779,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="keep the model's covariance scale unless another is this much better in NLL (nats)")
     cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
-    cal.add_argument("--every", type=int, default=1, help="use every n-th window only (a quicker, rougher scan)")
-    cal.add_argument("--batch-size", type=int, default=64)
+    cal.add_argument("--every", type=_positive(int), default=1,
+                     help="use every n-th window only (a quicker, rougher scan)")
+    cal.add_argument("--batch-size", type=_positive(int), default=64)
     cal.set_defaults(func=cmd_calibrate)
 
     t = sub.add_parser("train", help="train an HST model")
@@ -785,7 +809,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init-from", metavar="WEIGHTS",
                    help="start from these weights (pretrained name, run folder or model file) with a fresh "
                         "optimiser and schedule, e.g. to fine-tune eth_ucy-zara1 on your recordings")
-    t.add_argument("--batch-size", type=int)
+    t.add_argument("--batch-size", type=_positive(int))
     t.add_argument("--lr", type=float)
     t.add_argument("--seed", type=int)
     t.add_argument("--mode-selection", choices=["agent", "scene", "agent_ade"],
@@ -827,7 +851,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--occupancy", type=float, metavar="CELL_M",
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")
-    r.add_argument("--max-agents", type=int, default=64, help="tracks per prediction, the closest first")
+    r.add_argument("--max-agents", type=_positive(int), default=64, help="tracks per prediction, the closest first")
     r.set_defaults(func=cmd_replay)
 
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
@@ -857,7 +881,7 @@ def build_parser() -> argparse.ArgumentParser:
     sy = data.add_parser("synth", help="write the synthetic crowd benchmark with pose cues")
     sy.add_argument("--out", required=True, help="output folder: train/, val/, test/ recordings")
     sy.add_argument("--seed", type=int, default=0)
-    sy.add_argument("--minutes", type=float, default=3.0, help="length of each recording (default 3)")
+    sy.add_argument("--minutes", type=_positive(float), default=3.0, help="length of each recording (default 3)")
     sy.add_argument("--train", type=int, help="training recordings (default 10)")
     sy.add_argument("--val", type=int, help="validation recordings (default 3)")
     sy.add_argument("--test", type=int, help="test recordings (default 3)")
@@ -897,10 +921,11 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--num-hist", type=int, default=8, help="--dataset table, baselines only: observed steps")
         q.add_argument("--num-future", type=int, default=12, help="--dataset table, baselines only: predicted steps")
         q.add_argument("--keypoint-subset", action="store_true", help="score the authors' keypoint subset only")
-        q.add_argument("--batch-size", type=int, default=64)
+        q.add_argument("--batch-size", type=_positive(int), default=64)
         q.set_defaults(func=fn)
     st.choices["history"].add_argument("--out", required=True, help="folder for history.{png,json,md}")
-    st.choices["history"].add_argument("--every", type=int, default=1, help="evaluate every n-th window only")
+    st.choices["history"].add_argument("--every", type=_positive(int), default=1,
+                                       help="evaluate every n-th window only")
     st.choices["modes"].add_argument("--out", required=True, help="the PNG to write")
     st.choices["modes"].add_argument("--window", type=int, help="window index (default: the most agents)")
     st.choices["modes"].add_argument("--observed", type=int, help="show only this many observed steps")
@@ -912,7 +937,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
     try:
         return args.func(args)
-    except (DataFormatError, FileNotFoundError, ValueError) as e:
+    except (DataFormatError, OSError, ValueError) as e:  # OSError: a file or folder that is missing or unwritable
         print(f"hst {args.command}: error: {e}", file=sys.stderr)
         return 2
 
