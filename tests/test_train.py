@@ -345,3 +345,14 @@ def test_eth_ucy_datasets_carry_the_models_scene_memory(eth_ucy_root):
         assert all(p is not None and p.shape[1] == 2 for p in pts) and max(len(p) for p in pts) == 64
     plain, _ = eth_ucy_datasets(eth_ucy_root, "hotel", base, TrainConfig())
     assert plain.spec.memory_cell == 0 and plain[len(plain) - 1].scene_points is None
+
+
+def test_a_file_that_is_not_safetensors_is_named(tmp_path):
+    from hstorch.train.checkpoint import load_model
+
+    bad = tmp_path / "model.safetensors"
+    bad.write_bytes(b"not a model" * 8)
+    with pytest.raises(ValueError, match=r"model.safetensors: not a safetensors model file"):
+        load_model(bad)
+    with pytest.raises(ValueError, match="not a safetensors model file"):
+        load_model(tmp_path)  # the folder holding it

@@ -146,6 +146,7 @@ def resolve_weights(spec: str | Path) -> Path:
 def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
     """Copy the weights of ``spec`` (see :func:`resolve_weights`) into ``model``; every tensor must match."""
     f = resolve_weights(spec)
+    file_metadata(f)  # a file that is not safetensors, named
     state = load_file(str(f))
     own = model.state_dict()
     bad = sorted(k for k in own.keys() & state.keys() if own[k].shape != state[k].shape)
@@ -157,19 +158,28 @@ def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
     return f
 
 
+def file_metadata(model_file: str | Path) -> dict[str, str]:
+    """The metadata of a safetensors file; a file that is not one is a ValueError that names it."""
+    from safetensors import SafetensorError
+
+    try:
+        with safe_open(str(model_file), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except SafetensorError as e:
+        raise ValueError(f"{model_file}: not a safetensors model file ({e})") from None
+
+
 def recorded_dt(model_file: Path) -> float | None:
     """The dt the training run recorded beside a checkpoint's model file (its ``config.json``), else in the
     file's own info metadata (a file written by ``hst calibrate --write``), if any."""
     info = Path(model_file).parent / CONFIG_FILE
     if info.is_file():
         return json.loads(info.read_text()).get("dt")
-    with safe_open(str(model_file), framework="pt") as f:
-        return json.loads((f.metadata() or {}).get("hstorch_info", "{}")).get("dt")
+    return json.loads(file_metadata(model_file).get("hstorch_info", "{}")).get("dt")
 
 
 def read_model_config(model_file: Path) -> HSTConfig:
-    with safe_open(str(model_file), framework="pt") as f:
-        meta = f.metadata() or {}
+    meta = file_metadata(model_file)
     if "hstorch_config" not in meta:
         raise ValueError(f"{model_file}: no hstorch model config in the file's metadata")
     return from_dict(json.loads(meta["hstorch_config"]))
@@ -179,8 +189,7 @@ def write_with_config(src: Path, dest: Path, cfg: HSTConfig, info: dict[str, Any
     """A copy of the model file ``src`` at ``dest`` (which may be ``src``) with ``cfg`` as its model config
     and ``info`` added to its info metadata (e.g. the run's ``dt``, so that the file stands alone); the
     weights and the rest of the metadata unchanged. ``cfg`` must fit the weights."""
-    with safe_open(str(src), framework="pt") as f:
-        meta = dict(f.metadata() or {})
+    meta = file_metadata(src)
     state = load_file(str(src))
     HumanSceneTransformer(cfg).load_state_dict(state)  # it must fit
     meta["hstorch_config"] = json.dumps(to_dict(cfg))
