@@ -348,8 +348,6 @@ def test_eth_ucy_datasets_carry_the_models_scene_memory(eth_ucy_root):
 
 
 def test_a_file_that_is_not_safetensors_is_named(tmp_path):
-    from hstorch.train.checkpoint import load_model
-
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"not a model" * 8)
     with pytest.raises(ValueError, match=r"model.safetensors: not a safetensors model file"):
