@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -61,3 +62,32 @@ def test_a_prediction_plot_is_written(tmp_path):
     batch = scene()
     out = viz.plot_predictions(batch, {"hst": prediction(batch, 0.5, 4)}, tmp_path / "sub" / "p.png")
     assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_forecast_plot_holds_its_histories_and_modes(monkeypatch, tmp_path):
+    """plot_forecast: the axes hold every track's history and every mode (UTM-sized coordinates too);
+    one line per history, per mode and per most likely trajectory."""
+    from hstorch import Predictor, create_model
+
+    p = Predictor(create_model("constant-velocity-sampled"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(8):
+        p.update(0.4 * k, {"a": (5e5 + 0.5 * k, 4e6), "b": (5e5 + 3.0, 4e6 - 0.3 * k)})
+    f = p.predict()
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    viz.plot_forecast(f, tmp_path / "f.png", history=p.history(), occupancy=0.5)
+    (fig,) = figures
+    ax = fig.axes[0]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    _, hist, _, _ = p.history()
+    for xy in (f.means.reshape(-1, 2), hist.reshape(-1, 2)):
+        assert x0 <= xy[:, 0].min() and xy[:, 0].max() <= x1 and y0 <= xy[:, 1].min() and xy[:, 1].max() <= y1
+    M = len(f.weights)
+    assert len(ax.lines) == 2 * (1 + 1 + M + 1)  # per track: history, its last point, M modes, most likely
+    assert len(ax.images) == 1  # the occupancy
+    viz.plt.close(fig)
+    monkeypatch.undo()
+    out = viz.plot_forecast(f, tmp_path / "g.png", history={"a": hist[0]})
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="occupancy"):
+        viz.plot_forecast(f, tmp_path / "h.png", occupancy=0)

@@ -109,6 +109,74 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
+def _draw_forecast(ax: plt.Axes, f: Forecast, paths: dict, color_of: dict, lim: tuple, occupancy: float | None,
+                   max_modes: int) -> None:
+    """One forecast on ``ax``: each track's ``paths[track_id] = (past [P, 2], future [Q, 2] or None)``
+    (solid, and dashed grey), the modes (thin, opacity by weight), the most likely one (thick) with its
+    1-sigma ellipses every third step, and beneath them, with ``occupancy`` (a cell size in metres), the
+    people per square metre over the horizon."""
+    colors = plt.cm.tab10(np.linspace(0, 1, 10))
+    if occupancy and len(f):
+        gx = np.arange(lim[0][0], lim[0][1] + occupancy, occupancy)
+        gy = np.arange(lim[1][0], lim[1][1] + occupancy, occupancy)
+        cost = f.occupancy(gx, gy).mean(0)  # [Ny, Nx] people per m^2, over the horizon
+        # a power scale: the first steps' narrow peaks would leave the rest of the horizon white
+        ax.imshow(cost, origin="lower", extent=(gx[0], gx[-1], gy[0], gy[-1]), cmap="Greys",
+                  norm=PowerNorm(0.3, vmin=0, vmax=max(float(cost.max()), 1e-9)), alpha=0.85,
+                  interpolation="bilinear")
+    order = np.argsort(-f.weights)[:max_modes]
+    best = int(np.argmax(f.weights)) if len(f.weights) else 0
+    for a, track_id in enumerate(f.track_ids):
+        c = color_of.get(track_id, colors[a % 10])
+        past, future = paths.get(track_id, (None, None))
+        if past is not None and len(past):
+            ax.plot(past[:, 0], past[:, 1], "-", color=c, lw=2)
+            ax.plot(past[-1, 0], past[-1, 1], "o", color=c, ms=5)
+        if future is not None:
+            ax.plot(future[:, 0], future[:, 1], "--", color="0.4", lw=1)
+        for m in order:
+            ax.plot(f.means[a, :, m, 0], f.means[a, :, m, 1], "-", color=c, lw=0.7,
+                    alpha=0.15 + 0.6 * f.weights[m] / f.weights.max())
+        ax.plot(f.most_likely[a, :, 0], f.most_likely[a, :, 1], "-", color=c, lw=2.5)
+        for step in range(2, len(f.times), 3):
+            ax.add_patch(_ellipse(f.means[a, step, best], f.covariances[a, step, best], c, 0.12))
+    ax.set_xlim(*lim[0])
+    ax.set_ylim(*lim[1])
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def plot_forecast(forecast: Forecast, path: str | Path, history: tuple | dict | None = None,
+                  occupancy: float | None = None, max_modes: int = 20, title: str = "") -> Path:
+    """One forecast of :meth:`Predictor.predict <hstorch.Predictor.predict>` as a PNG, in the caller's frame:
+    each track's history (solid; ``history`` as :meth:`Predictor.history` returns it, or ``{track_id: [H,
+    2]}``), the modes (thin, opacity by weight), the most likely one (thick) with 1-sigma ellipses, and
+    with ``occupancy`` (a cell size in metres) the people per square metre over the horizon beneath."""
+    if occupancy is not None and occupancy <= 0:
+        raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
+    if isinstance(history, tuple):  # Predictor.history(): ids, positions [A, H, 2], ...
+        history = dict(zip(history[0], history[1], strict=True))
+    paths = {}
+    for track_id, xy in (history or {}).items():
+        xy = np.asarray(xy, np.float64)
+        paths[track_id] = (xy[np.isfinite(xy).all(-1)], None)
+    pts = [forecast.means.reshape(-1, 2)] + [p for p, _ in paths.values()]
+    pts = np.concatenate(pts) if len(forecast) or paths else np.zeros((1, 2))
+    pts = pts[np.isfinite(pts).all(-1)] if np.isfinite(pts).any() else np.zeros((1, 2))
+    pad = 1.0
+    lim = (pts[:, 0].min() - pad, pts[:, 0].max() + pad), (pts[:, 1].min() - pad, pts[:, 1].max() + pad)
+    fig, ax = plt.subplots(figsize=(7, 7 * (lim[1][1] - lim[1][0]) / max(lim[0][1] - lim[0][0], 1e-6) * 0.9 + 0.7))
+    colors = plt.cm.tab10(np.linspace(0, 1, 10))
+    _draw_forecast(ax, forecast, paths, {t: colors[i % 10] for i, t in enumerate(forecast.track_ids)}, lim,
+                   occupancy, max_modes)
+    ax.set_title((title + "\n" if title else "") + f"t = {forecast.timestamp:.2f} s, {len(forecast)} tracks: "
+                 "history (solid), modes (thin), most likely (thick, 1-sigma)"
+                 + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
+    return save_figure(fig, path)
+
+
 def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str | Path, num_hist: int = 8,
                       dt: float = 0.4, fps: float = 4.0, max_modes: int = 20, occupancy: float | None = None) -> Path:
     """A GIF with one frame per forecast: each track's recent history (solid), what it really did next
@@ -135,42 +203,18 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
     horizon = len(forecasts[0].times) * dt if forecasts else 0.0
     if occupancy is not None and occupancy <= 0:
         raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
-    gx = np.arange(lim[0][0], lim[0][1] + occupancy, occupancy) if occupancy else None
-    gy = np.arange(lim[1][0], lim[1][1] + occupancy, occupancy) if occupancy else None
 
     def draw(k: int) -> None:
         ax.clear()
         f = forecasts[k]
-        if occupancy and len(f):
-            cost = f.occupancy(gx, gy).mean(0)  # [Ny, Nx] people per m^2, over the horizon
-            # a power scale: the first steps' narrow peaks would leave the rest of the horizon white
-            ax.imshow(cost, origin="lower", extent=(gx[0], gx[-1], gy[0], gy[-1]), cmap="Greys",
-                      norm=PowerNorm(0.3, vmin=0, vmax=max(float(cost.max()), 1e-9)), alpha=0.85,
-                      interpolation="bilinear")
-        order = np.argsort(-f.weights)[:max_modes]
-        best = int(np.argmax(f.weights)) if len(f.weights) else 0
-        for a, track_id in enumerate(f.track_ids):
-            c = color_of.get(track_id, colors[a % 10])
+        paths = {}
+        for track_id in f.track_ids:
             obs = by_agent.get(track_id)
             if obs is not None:
                 past = obs[(obs[:, 0] <= f.timestamp + 1e-9) & (obs[:, 0] >= f.timestamp - (num_hist - 1) * dt - 1e-9)]
                 future = obs[(obs[:, 0] >= f.timestamp - 1e-9) & (obs[:, 0] <= f.timestamp + horizon + 1e-9)]
-                ax.plot(past[:, 1], past[:, 2], "-", color=c, lw=2)
-                if len(past):
-                    ax.plot(past[-1, 1], past[-1, 2], "o", color=c, ms=5)
-                ax.plot(future[:, 1], future[:, 2], "--", color="0.4", lw=1)
-            for m in order:
-                ax.plot(f.means[a, :, m, 0], f.means[a, :, m, 1], "-", color=c, lw=0.7,
-                        alpha=0.15 + 0.6 * f.weights[m] / f.weights.max())
-            ax.plot(f.most_likely[a, :, 0], f.most_likely[a, :, 1], "-", color=c, lw=2.5)
-            for s in range(2, len(f.times), 3):
-                ax.add_patch(_ellipse(f.means[a, s, best], f.covariances[a, s, best], c, 0.12))
-        ax.set_xlim(*lim[0])
-        ax.set_ylim(*lim[1])
-        ax.set_aspect("equal")
-        ax.grid(alpha=0.3)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
+                paths[track_id] = (past[:, 1:], future[:, 1:])
+        _draw_forecast(ax, f, paths, color_of, lim, occupancy, max_modes)
         ax.set_title(f"{recording.name}  t = {f.timestamp:.1f} s  ({len(f)} tracks)\n"
                      "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)"
                      + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
