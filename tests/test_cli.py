@@ -312,3 +312,18 @@ def test_untrained_hst_and_non_positive_counts_are_refused(tmp_path, capsys):
         assert "must be above zero" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path / "log.parquet" / "x")]) == 2  # a file where a folder should be
     assert "hst demo: error:" in capsys.readouterr().err
+
+
+def test_hst_pose_reads_its_table_as_every_reader_does(tmp_path):
+    """Aliases, header case and ';' separators as in `hst data convert`, checked before any pose is run;
+    rows without an image keep what they had."""
+    (tmp_path / "t.csv").write_text("Time;Track_ID;X;Y;image\n0;7;1,5;0;\n0,4;7;1,9;0;\n0,8;7;2,3;0,25;\n")
+    assert main(["pose", "--images", str(tmp_path), "--tracks", str(tmp_path / "t.csv"),
+                 "--out", str(tmp_path / "o.parquet")]) == 0
+    rec = Recording.from_parquet(tmp_path / "o.parquet")
+    np.testing.assert_allclose(rec.tracks[["timestamp", "x", "y"]].to_numpy(), [[0, 1.5, 0], [0.4, 1.9, 0],
+                                                                              [0.8, 2.3, 0.25]])
+    assert rec.dt == pytest.approx(0.4) and (rec.tracks.agent_id == 7).all() and np.isnan(rec.keypoints()).all()
+    (tmp_path / "ms.csv").write_text("timestamp,agent_id,x,y,image\n0,7,1.5,0,\n400,7,1.9,0,\n")
+    assert main(["pose", "--images", str(tmp_path), "--tracks", str(tmp_path / "ms.csv"),
+                 "--out", str(tmp_path / "o.parquet")]) == 2  # milliseconds: refused with the fix

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -293,6 +293,14 @@ def _separator(path: Path) -> str:
 def read_table_file(path: str | Path, dt: float | None = None, time_unit: str = "s") -> Recording:
     """Read a generic CSV or Parquet track table (see the module docstring for its columns); ``time_unit``:
     of its timestamps (``s``, ``ms``, ``us``, ``ns``), converted to seconds."""
+    return read_table_with(path, (), dt, time_unit)[0]
+
+
+def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = None, time_unit: str = "s"
+                    ) -> tuple[Recording, pd.DataFrame]:
+    """:func:`read_table_file` of a table that also holds the columns ``extra`` (e.g. ``hst pose``'s image
+    names), which may be absent: the recording, and those columns as read (CSV: strings; NaN where
+    empty), row for row with ``recording.tracks``."""
     path = Path(path)
     if time_unit not in TIME_UNITS:
         raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
@@ -311,7 +319,9 @@ def read_table_file(path: str | Path, dt: float | None = None, time_unit: str = 
             raise DataFormatError(f"malformed CSV: {e}", path=path) from e
         lines = _data_line_numbers(path)
         where, header = _Where(lines[1:]), {"line": int(lines[0])}
-    raw = raw.rename(columns={c: _column_name(c) for c in raw.columns})
+    raw = raw.rename(columns={c: str(c).strip() if str(c).strip() in extra else _column_name(c) for c in raw.columns})
+    extras = raw[[c for c in raw.columns if c in extra]].reset_index(drop=True)
+    raw = raw.drop(columns=list(extras.columns))
     unknown = [c for c in raw.columns if c not in ALL_COLUMNS]
     if unknown:
         raise DataFormatError(f"unknown columns {unknown}; expected agent_id, x, y, timestamp and "
@@ -379,7 +389,8 @@ def read_table_file(path: str | Path, dt: float | None = None, time_unit: str = 
     if (speed := median_speed(tracks)) > MAX_MEDIAN_SPEED:
         log.warning("%s: the median speed between a track's observations is %.3g m/s (people walk at 1-2 m/s): "
                     "x and y must be metres; are they millimetres or centimetres?", path, speed)
-    return Recording(tracks, dt=dt, name=path.stem, source=str(path), meta={"dt_source": dt_source})
+    rec = Recording(tracks, dt=dt, name=path.stem, source=str(path), meta={"dt_source": dt_source})
+    return rec, extras
 
 
 def _refuse_long_step(dt: float, path: Path, **where: int) -> None:

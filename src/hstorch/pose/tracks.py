@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_step
+from ..data.readers import read_table_with
+from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording
 from .extract import PoseEstimator
 from .skeleton import head_yaw_from_keypoints
 
@@ -49,14 +50,6 @@ def read_camera(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]
     return out[0], out[1]
 
 
-def _read_table(path: Path) -> pd.DataFrame:
-    if path.suffix.lower() == ".parquet":
-        return pd.read_parquet(path)
-    if path.suffix.lower() == ".csv":
-        return pd.read_csv(path, dtype={"image": "string"}, keep_default_na=True)
-    raise DataFormatError("expected a .csv or .parquet track table", path=path)
-
-
 def _crop(img: np.ndarray, box: np.ndarray | None) -> np.ndarray | None:
     if box is None:
         return img
@@ -72,19 +65,24 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                   min_confidence: float = 0.5, dt: float | None = None, progress: bool = True) -> Recording:
     """The track table with keypoints and head yaw estimated from each row's image crop."""
     tracks, images = Path(tracks), Path(images)
-    df = _read_table(tracks)
-    if "image" not in df.columns:
+    if tracks.suffix.lower() not in (".csv", ".parquet", ".pq"):
+        raise DataFormatError("expected a .csv or .parquet track table", path=tracks)
+    # the canonical columns read and checked as every table is (aliases, separators, units), first
+    rec, extra = read_table_with(tracks, ("image", *BOX_COLUMNS), dt=dt)
+    df = rec.tracks
+    if "image" not in extra.columns:
         raise DataFormatError("the track table needs an 'image' column (file names relative to --images)",
                               path=tracks, column="image")
-    has_box = [c for c in BOX_COLUMNS if c in df.columns]
+    has_box = [c for c in BOX_COLUMNS if c in extra.columns]
     if has_box and len(has_box) != 4:
         raise DataFormatError(f"give all four box columns {list(BOX_COLUMNS)} or none", path=tracks,
                               column=sorted(set(BOX_COLUMNS) - set(has_box))[0])
     intrinsics, to_world = read_camera(camera) if camera else (None, None)
     line0 = 2 if tracks.suffix.lower() == ".csv" else 1  # file line of row 0 (CSV: after the header)
+    boxes_in = extra[list(BOX_COLUMNS)].apply(pd.to_numeric, errors="coerce").to_numpy(np.float64) if has_box \
+        else [None] * len(df)
     jobs = []  # (row, image path, box): every row with an image, checked before any pose is run
-    for i, (name, box) in enumerate(zip(df["image"].tolist(), df[list(BOX_COLUMNS)].to_numpy(np.float64)
-                                        if has_box else [None] * len(df), strict=True)):
+    for i, (name, box) in enumerate(zip(extra["image"].tolist(), boxes_in, strict=True)):
         if name is None or (isinstance(name, float) and np.isnan(name)) or name is pd.NA or str(name) == "":
             continue
         if box is not None:
@@ -160,9 +158,7 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
     out["head_yaw"] = yaw
     out = pd.concat([out.reset_index(drop=True),
                      pd.DataFrame(kp.reshape(len(df), -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
-    if dt is None:
-        dt = infer_step(out)[0] if "timestamp" in out.columns else None
-    return Recording(out, dt=dt, name=tracks.stem, source=str(tracks),
+    return Recording(out, dt=rec.dt, name=tracks.stem, source=str(tracks),
                      meta={"pose": {"images": str(images), "camera": str(camera) if camera else None,
                                     "min_confidence": min_confidence, "estimated": estimated,
                                     "found": int(found.sum()), "kept": int(kept.sum())}})
