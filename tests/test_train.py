@@ -354,3 +354,20 @@ def test_a_file_that_is_not_safetensors_is_named(tmp_path):
         load_model(bad)
     with pytest.raises(ValueError, match="not a safetensors model file"):
         load_model(tmp_path)  # the folder holding it
+
+
+def test_validation_files_of_another_rate_are_cut_on_the_training_step(files, tmp_path):
+    """Train on 0.4 s files, validate on a 0.2 s one: the validation windows are 0.4 s windows of it (it
+    was chosen on 0.2 s windows, whose 20 steps span half the time)."""
+    from hstorch.data.readers import read_recording
+    from hstorch.data.resample import to_grid
+    from hstorch.models.hst.config import PRESETS
+    from hstorch.train.data import table_datasets
+
+    fine = tmp_path / "val_02.parquet"
+    to_grid(read_recording(files["val"][0]), 0.2).to_parquet(fine)
+    m = HumanSceneTransformer(PRESETS["eth_ucy"].replace(hidden=16, ff=16, num_modes=2))
+    train_set, val_set = table_datasets(files["train"], [str(fine)], m.cfg, TrainConfig(max_agents=6))
+    assert train_set.dt == pytest.approx(0.4) and val_set.dt == pytest.approx(0.4)
+    _, same = table_datasets(files["train"], files["val"], m.cfg, TrainConfig(max_agents=6))
+    assert len(val_set) == len(same)

@@ -98,13 +98,15 @@ def table_datasets(train_files: list[str | Path], val_files: list[str | Path], m
                    ) -> tuple[WindowDataset, WindowDataset | None]:
     """Your own recordings (any supported format): partial futures scored, the train set augmented. Each
     goes on a grid of ``resample`` seconds, else of its own ``dt`` (:func:`~hstorch.data.readers.read_on_grid`:
-    logs timestamped detection by detection are resampled)."""
+    logs timestamped detection by detection are resampled); the validation files go on the training step."""
     if not train_files:
         raise ValueError("--train-files names no file")
     spec = model_spec(model_cfg, WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future"))
     aug = augmentation(cfg)
     train_set = WindowDataset(stretched(read_on_grid(train_files, dt, resample), cfg, "train"), spec,
                               transform=aug, seed=cfg.seed)
-    val_set = (WindowDataset(stretched(read_on_grid(val_files, dt, resample), cfg, "val"), spec)
+    # the validation windows on the training step, whatever the validation files' own
+    val_grid = resample if resample is not None else train_set.dt
+    val_set = (WindowDataset(stretched(read_on_grid(val_files, dt, val_grid), cfg, "val"), spec)
                if val_files else None)
     return train_set, val_set
