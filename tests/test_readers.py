@@ -93,7 +93,8 @@ def test_table_reader_frame_only_needs_dt(tmp_path):
     ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,1,-inf,3\n", 3, "x", "infinite"),
     ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,,2,3\n", 3, "agent_id", "missing agent id"),
     ("timestamp,agent_id,x,y\n0,1,2,3\n,1,2,3\n", 3, "timestamp", "missing value"),
-    ("timestamp,agent_id,x,y\n0.1,1,2,3\n0.0,2,2,3\n", 3, "timestamp", "backwards"),
+    ("timestamp,agent_id,x,y\n0.1,1,2,3\n0.0,1,2,3\n", 3, "timestamp", "backwards for agent 1"),
+    ("timestamp,agent_id,x,y\n0.0,2,0,0\n0.4,2,0,0\n0.0,1,2,3\n0.4,1,2,3\n0.4,1,2,4\n", 6, "agent_id", "duplicate"),
     ("timestamp,agent_id,x,y\n0.1,1,2,3\n0.2,1,2,3\n0.2,1,2,4\n", 4, "agent_id", "duplicate"),
 ])
 def test_table_reader_errors(tmp_path, text, line, column, words):
@@ -313,3 +314,29 @@ def test_a_canonical_parquet_keeps_the_dt_it_records(tmp_path):
     Recording(df.assign(timestamp=0.5 * k), dt=1 / 3).to_parquet(tmp_path / "edited.parquet")  # no longer fits
     rec = read_table_file(tmp_path / "edited.parquet")
     assert rec.dt == 0.5 and rec.meta["dt_source"].startswith("inferred")
+
+
+def test_a_table_written_track_by_track_is_sorted_by_time(tmp_path):
+    """Rows in blocks per track (each in time order): sorted by time, stably, with nothing lost; the extra
+    columns of read_table_with follow their rows."""
+    from hstorch.data.readers import read_table_with
+
+    by_time = pd.DataFrame({"timestamp": [0.0, 0.0, 0.4, 0.4, 0.8], "agent_id": [1, 2, 1, 2, 2],
+                            "x": [0.0, 5.0, 0.4, 5.4, 5.8], "y": 0.0, "image": ["a", "b", "c", "d", "e"]})
+    blocks = by_time.iloc[[1, 3, 4, 0, 2]]  # track 2's rows, then track 1's
+    for name, write_table in (("t.csv", lambda d, f: d.to_csv(f, index=False)),
+                              ("t.parquet", lambda d, f: d.to_parquet(f, index=False))):
+        write_table(by_time.drop(columns="image"), tmp_path / ("ref_" + name))
+        write_table(blocks, tmp_path / name)
+        rec, extra = read_table_with(tmp_path / name, ("image",))
+        ref = read_table_file(tmp_path / ("ref_" + name))
+        assert (np.diff(rec.tracks.timestamp) >= 0).all()
+
+        def canon(d: pd.DataFrame) -> pd.DataFrame:
+            return d.sort_values(["timestamp", "agent_id"], ignore_index=True)
+
+        pd.testing.assert_frame_equal(canon(rec.tracks), canon(ref.tracks))
+        assert extra["image"].tolist() == ["b", "a", "d", "c", "e"]  # stable: within a time, file order
+    blocks.iloc[[0, 1, 2, 3, 3]].drop(columns="image").to_parquet(tmp_path / "dup.parquet", index=False)
+    with pytest.raises(DataFormatError, match=r"duplicate row for frame 0, agent 1 \(first at row 3\) \(row 4\)"):
+        read_table_file(tmp_path / "dup.parquet")

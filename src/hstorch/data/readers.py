@@ -21,7 +21,8 @@ Formats
 
 Validation (all formats): a clear :class:`DataFormatError` naming the file, line (CSV/txt: the 1-based
 line in the file; Parquet: the 0-based row) and column for missing columns, non-numeric values,
-infinities, missing ids or times, duplicate (frame, agent) rows and time going backwards.
+infinities, missing ids or times, duplicate (frame, agent) rows and time going backwards (within a track,
+for tables: a table written track by track is sorted by time).
 
 Empty files: a file with no data rows (an empty ``eth_ucy`` file, or a table with only a header) reads as
 an empty recording, with a warning. ``dt`` is then the explicit one, or 0.4 s for ``eth_ucy`` and
@@ -129,17 +130,26 @@ def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample:
 class _Where:
     """Maps a 0-based data row to where a user finds it: a file line (text) or a row number (Parquet)."""
 
-    def __init__(self, lines: np.ndarray | None) -> None:
-        self.lines = lines
+    def __init__(self, lines: np.ndarray | None, rows: np.ndarray | None = None) -> None:
+        self.lines, self.rows = lines, rows  # rows: the file's row of each data row, once they are reordered
+
+    def permuted(self, order: np.ndarray) -> _Where:
+        """The same places for the data rows taken in ``order``."""
+        if self.lines is not None:
+            return _Where(self.lines[order])
+        return _Where(None, order if self.rows is None else self.rows[order])
+
+    def _row(self, i: int) -> int:
+        return int(self.rows[i]) if self.rows is not None else i
 
     def kw(self, i: int) -> dict:
         return {"line": int(self.lines[i])} if self.lines is not None else {}
 
     def suffix(self, i: int) -> str:
-        return "" if self.lines is not None else f" (row {i})"
+        return "" if self.lines is not None else f" (row {self._row(i)})"
 
     def name(self, i: int) -> str:
-        return f"line {int(self.lines[i])}" if self.lines is not None else f"row {i}"
+        return f"line {int(self.lines[i])}" if self.lines is not None else f"row {self._row(i)}"
 
 
 def _data_line_numbers(path: Path) -> np.ndarray:
@@ -204,6 +214,27 @@ def _check_order_and_duplicates(df: pd.DataFrame, path: Path, where: _Where) -> 
         j = int(same[1])
         raise DataFormatError(f"duplicate row for frame {f}, agent {a} (first at {where.name(i)})"
                               f"{where.suffix(j)}", path=path, column="agent_id", **where.kw(j))
+
+
+def _in_time_order(df: pd.DataFrame, path: Path, where: _Where) -> tuple[pd.DataFrame, _Where, np.ndarray | None]:
+    """The rows in time order: a table written track by track (each track's rows in time order, one
+    block after another) is sorted by time, stably (None: already in order); a track whose own time goes
+    backwards is an error."""
+    t = df["timestamp"].to_numpy()
+    if not (np.diff(t) < 0).any():
+        return df, where, None
+    codes = pd.factorize(df["agent_id"])[0]
+    by_track = np.lexsort((np.arange(len(t)), codes))  # each track's rows, in file order
+    back = (np.diff(t[by_track]) < 0) & (np.diff(codes[by_track]) == 0)
+    if back.any():
+        k = int(np.flatnonzero(back)[0])
+        i, j = int(by_track[k]), int(by_track[k + 1])
+        raise DataFormatError(f"time goes backwards for agent {df['agent_id'].iloc[j]}: {t[j]} after {t[i]} "
+                              f"({where.name(i)}){where.suffix(j)}; each track's rows must be in time order",
+                              path=path, column="timestamp", **where.kw(j))
+    order = np.argsort(t, kind="stable")
+    log.info("%s: rows sorted by time (the table lists its tracks one after another)", path)
+    return df.iloc[order].reset_index(drop=True), where.permuted(order), order
 
 
 def _integral_ids(ids: pd.Series) -> pd.Series:
@@ -381,6 +412,9 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
             num["frame"] = np.unique(t, return_inverse=True)[1].astype(np.int64)
         else:
             num["frame"] = np.rint((t - t.min()) / dt).astype(np.int64) if dt and t.size else 0
+    num, where, order = _in_time_order(num, path, where)
+    if order is not None:
+        extras = extras.iloc[order].reset_index(drop=True)
     _check_order_and_duplicates(num, path, where)
     for c in _FLOAT32.intersection(num.columns):
         num[c] = num[c].astype(np.float32)
