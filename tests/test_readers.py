@@ -340,3 +340,16 @@ def test_a_table_written_track_by_track_is_sorted_by_time(tmp_path):
     blocks.iloc[[0, 1, 2, 3, 3]].drop(columns="image").to_parquet(tmp_path / "dup.parquet", index=False)
     with pytest.raises(DataFormatError, match=r"duplicate row for frame 0, agent 1 \(first at row 3\) \(row 4\)"):
         read_table_file(tmp_path / "dup.parquet")
+
+
+def test_a_table_in_memory_reads_as_its_file_does(tmp_path):
+    from hstorch.data.readers import recording_from_table
+
+    k = np.arange(12)
+    df = pd.DataFrame({"Time": 1.7e9 + 0.1 * k, "track_id": k % 3, "X": 0.2 * k, "Y": -0.1 * k})
+    df.to_csv(tmp_path / "t.csv", index=False)
+    rec, ref = recording_from_table(df, name="mine"), read_table_file(tmp_path / "t.csv")
+    pd.testing.assert_frame_equal(rec.tracks, ref.tracks)
+    assert rec.dt == ref.dt == 0.1 and rec.name == "mine"
+    with pytest.raises(DataFormatError, match=r"mine, column 'x': non-numeric value 'a' \(row 2\)"):
+        recording_from_table(df.assign(X=[0.0, 0.1, "a", *[0.0] * 9]), name="mine")

@@ -350,6 +350,23 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
             raise DataFormatError(f"malformed CSV: {e}", path=path) from e
         lines = _data_line_numbers(path)
         where, header = _Where(lines[1:]), {"line": int(lines[0])}
+    return _table(raw, path, where, header, sep, recorded, extra, dt, time_unit, path.stem, str(path))
+
+
+def recording_from_table(df: pd.DataFrame, dt: float | None = None, time_unit: str = "s", name: str = "table"
+                         ) -> Recording:
+    """A recording from a track table in memory (a DataFrame with the columns a table file has: aliases,
+    any case, ``frame`` optional), read and checked as :func:`read_table_file` reads a file; errors name
+    ``name`` and the 0-based row."""
+    if time_unit not in TIME_UNITS:
+        raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
+    return _table(df.copy(), Path(name), _Where(None), {}, ",", None, (), dt, time_unit, name, name)[0]
+
+
+def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str, recorded: float | None,
+           extra: Sequence[str], dt: float | None, time_unit: str, name: str, source: str
+           ) -> tuple[Recording, pd.DataFrame]:
+    """The canonical recording of a raw table (and its ``extra`` columns), checked."""
     raw = raw.rename(columns={c: str(c).strip() if str(c).strip() in extra else _column_name(c) for c in raw.columns})
     extras = raw[[c for c in raw.columns if c in extra]].reset_index(drop=True)
     raw = raw.drop(columns=list(extras.columns))
@@ -423,7 +440,7 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
     if (speed := median_speed(tracks)) > MAX_MEDIAN_SPEED:
         log.warning("%s: the median speed between a track's observations is %.3g m/s (people walk at 1-2 m/s): "
                     "x and y must be metres; are they millimetres or centimetres?", path, speed)
-    rec = Recording(tracks, dt=dt, name=path.stem, source=str(path), meta={"dt_source": dt_source})
+    rec = Recording(tracks, dt=dt, name=name, source=source, meta={"dt_source": dt_source})
     return rec, extras
 
 
