@@ -333,8 +333,6 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
     names), which may be absent: the recording, and those columns as read (CSV: strings; NaN where
     empty), row for row with ``recording.tracks``."""
     path = Path(path)
-    if time_unit not in TIME_UNITS:
-        raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
     sep, recorded = ",", None  # recorded: the dt a canonical Parquet file (Recording.to_parquet) carries
     if path.suffix.lower() in (".parquet", ".pq"):
         raw = pd.read_parquet(path)
@@ -358,8 +356,6 @@ def recording_from_table(df: pd.DataFrame, dt: float | None = None, time_unit: s
     """A recording from a track table in memory (a DataFrame with the columns a table file has: aliases,
     any case, ``frame`` optional), read and checked as :func:`read_table_file` reads a file; errors name
     ``name`` and the 0-based row."""
-    if time_unit not in TIME_UNITS:
-        raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
     return _table(df.copy(), Path(name), _Where(None), {}, ",", None, (), dt, time_unit, name, name)[0]
 
 
@@ -367,6 +363,8 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
            extra: Sequence[str], dt: float | None, time_unit: str, name: str, source: str
            ) -> tuple[Recording, pd.DataFrame]:
     """The canonical recording of a raw table (and its ``extra`` columns), checked."""
+    if time_unit not in TIME_UNITS:
+        raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
     raw = raw.rename(columns={c: str(c).strip() if str(c).strip() in extra else _column_name(c) for c in raw.columns})
     extras = raw[[c for c in raw.columns if c in extra]].reset_index(drop=True)
     raw = raw.drop(columns=list(extras.columns))
