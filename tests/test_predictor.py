@@ -556,3 +556,26 @@ def test_grid_density_refuses_uneven_grids():
         grid_density(np.array([0.0, 1.0, 3.0]), np.arange(3.0), np.zeros((1, 1, 2)), np.eye(2)[None, None], np.ones(1))
     with pytest.raises(ValueError, match="non-empty"):
         grid_density(np.array([]), np.arange(3.0), np.zeros((1, 1, 2)), np.eye(2)[None, None], np.ones(1))
+
+
+def test_timestamps_may_be_datetimes():
+    """datetime, numpy datetime64 and pandas Timestamp are seconds since the epoch: the same forecast."""
+    import datetime
+
+    import pandas as pd
+
+    t0 = datetime.datetime(2026, 12, 21, 10, 0, tzinfo=datetime.UTC)
+    stamps = [t0 + datetime.timedelta(seconds=0.4 * k) for k in range(8)]
+    kinds = [stamps, [np.datetime64(s.replace(tzinfo=None), "ns") for s in stamps], [pd.Timestamp(s) for s in stamps],
+             [s.timestamp() for s in stamps]]
+    out = []
+    for ts in kinds:
+        p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+        for k, t in enumerate(ts):
+            p.update(t, {"a": walk(k, 0)})
+        out.append(p.predict())
+    for f in out:
+        assert f.timestamp == pytest.approx(t0.timestamp() + 2.8, abs=1e-6)
+        np.testing.assert_allclose(f.means, out[-1].means, atol=1e-9)
+    with pytest.raises(DetectionError, match="neither seconds"):
+        Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12).update(None, {})

@@ -18,6 +18,7 @@ history, with the gap missing.
 from __future__ import annotations
 
 import copy
+import datetime
 import math
 from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -208,6 +209,19 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         return grid_density(xs, ys, means, cov, np.tile(self.weights, A))  # [F, Ny, Nx]
 
 
+def _seconds(timestamp: Any) -> float:
+    """A detection time as seconds: a number, or a ``datetime`` / ``numpy.datetime64`` / pandas
+    ``Timestamp`` (seconds since the epoch)."""
+    if isinstance(timestamp, datetime.datetime):  # pandas' Timestamp too
+        return timestamp.timestamp()
+    if isinstance(timestamp, np.datetime64):
+        return float(timestamp.astype("datetime64[ns]").astype(np.int64)) / 1e9
+    try:
+        return float(timestamp)
+    except (TypeError, ValueError):
+        raise DetectionError(f"timestamp {timestamp!r} is neither seconds (a number) nor a datetime") from None
+
+
 def _model_step(dt: float | None, recorded: float | None, what: str) -> float:
     """The model's step: the one its training recorded; ``dt`` may only repeat it (it is not the rate of the
     detections, which may come at any rate), or give it where none was recorded."""
@@ -331,13 +345,14 @@ class Predictor:
 
     def update(self, timestamp: float, detections: Mapping[Hashable, Any] | Sequence[Detection],
                robot_position: Sequence[float] | None = None) -> None:
-        """Add one frame of detections taken at ``timestamp`` (seconds, strictly increasing).
+        """Add one frame of detections taken at ``timestamp`` (seconds, strictly increasing; or a datetime,
+        as seconds since the epoch).
 
         ``detections``: ``{track_id: (x, y)}``, ``{track_id: Detection | dict(position=..., keypoints=...,
         head_yaw=...)}`` or a list of :class:`Detection`. An empty frame is fine (nobody seen).
         ``robot_position`` ``(x, y)`` in the same frame: who is closest when there are too many people.
         """
-        t = float(timestamp)
+        t = _seconds(timestamp)
         if not math.isfinite(t):
             raise DetectionError(f"timestamp {timestamp!r} is not a finite number")
         if self.timestamp is not None and t <= self.timestamp:
