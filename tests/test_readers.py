@@ -353,3 +353,23 @@ def test_a_table_in_memory_reads_as_its_file_does(tmp_path):
     assert rec.dt == ref.dt == 0.1 and rec.name == "mine"
     with pytest.raises(DataFormatError, match=r"mine, column 'x': non-numeric value 'a' \(row 2\)"):
         recording_from_table(df.assign(X=[0.0, 0.1, "a", *[0.0] * 9]), name="mine")
+
+
+def test_date_time_timestamps_are_seconds_since_the_epoch(tmp_path):
+    """ISO 8601 text (UTC without a zone) and datetime columns read as seconds since the Unix epoch."""
+    k = np.arange(20)
+    stamps = pd.Timestamp("2026-12-21T10:00:00", tz="UTC") + pd.to_timedelta(0.4 * k, unit="s")
+    seconds = (stamps - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
+    df = pd.DataFrame({"timestamp": stamps, "agent_id": 1, "x": 0.3 * k, "y": 0.0})
+    df.assign(timestamp=[s.isoformat() for s in stamps.tz_localize(None)]).to_csv(tmp_path / "iso.csv", index=False)
+    df.to_parquet(tmp_path / "aware.parquet")
+    df.assign(timestamp=stamps.tz_localize(None)).to_parquet(tmp_path / "naive.parquet")
+    for name in ("iso.csv", "aware.parquet", "naive.parquet"):
+        rec = read_table_file(tmp_path / name)
+        np.testing.assert_allclose(rec.tracks.timestamp, seconds, rtol=0, atol=1e-6)
+        assert rec.dt == pytest.approx(0.4) and rec.on_grid()
+    text = [s.isoformat() for s in stamps.tz_localize(None)]
+    text[4] = "soon"
+    df.assign(timestamp=text).to_csv(tmp_path / "bad.csv", index=False)
+    with pytest.raises(DataFormatError, match=r"bad.csv, line 6, column 'timestamp': timestamp 'soon' is not an ISO"):
+        read_table_file(tmp_path / "bad.csv")

@@ -12,7 +12,8 @@ Formats
     ``id``/``track_id``/``ped_id`` for ``agent_id``, ``t``/``time`` for ``timestamp``, ``yaw`` for
     ``head_yaw``; names are matched regardless of case. Fields may be separated by ``,``, ``;`` (then
     decimals may be written with ``,``) or tabs. Timestamps are seconds (``time_unit`` converts ms, us or
-    ns; an inferred step over 10 s is refused as another unit). A median speed over 15 m/s between a
+    ns; an inferred step over 10 s is refused as another unit), or date-times (ISO 8601 text or a datetime
+    column: seconds since the Unix epoch). A median speed over 15 m/s between a
     track's observations is warned about (positions must be metres). Without ``timestamp`` the table
     needs ``frame`` and an explicit ``dt`` (``timestamp = frame * dt``). Without ``frame``, the frame is
     the step index on the ``dt`` grid.
@@ -385,6 +386,8 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     if len(raw) == 0:
         _warn_empty(path)
     raw.index = pd.RangeIndex(len(raw))
+    if "timestamp" in raw.columns:  # date-times (ISO 8601 text, or a datetime column) as seconds since the epoch
+        raw["timestamp"] = _datetimes_as_seconds(raw["timestamp"], path, where)
     if sep == ";":  # a table written with ';' between fields may write its decimals with ',' (1,25)
         for c in raw.columns:
             if c != "agent_id" and not pd.api.types.is_numeric_dtype(raw[c]):
@@ -440,6 +443,29 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
                     "x and y must be metres; are they millimetres or centimetres?", path, speed)
     rec = Recording(tracks, dt=dt, name=name, source=source, meta={"dt_source": dt_source})
     return rec, extras
+
+
+def _datetimes_as_seconds(ts: pd.Series, path: Path, where: _Where) -> pd.Series:
+    """A timestamp column of date-times (a datetime dtype, or ISO 8601 text such as
+    ``2026-12-21T10:00:00.400``; without a zone, UTC) as float seconds since the Unix epoch; any other
+    column as it is."""
+    if not pd.api.types.is_datetime64_any_dtype(ts):
+        if pd.api.types.is_numeric_dtype(ts):
+            return ts
+        text = ts.astype("string").str.strip()
+        given = text.notna() & (text != "")
+        if not given.any() or not text[given].iloc[0][:10].count("-") == 2:  # numbers (or a typo: _to_numeric)
+            return ts
+        parsed = pd.to_datetime(text.where(given), format="ISO8601", utc=True, errors="coerce")
+        if (bad := (parsed.isna() & given).to_numpy()).any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DataFormatError(f"timestamp {ts.iloc[i]!r} is not an ISO 8601 date-time like the column's first "
+                                  f"value {text[given].iloc[0]!r}{where.suffix(i)}", path=path, column="timestamp",
+                                  **where.kw(i))
+        ts = parsed
+    elif ts.dt.tz is None:
+        ts = ts.dt.tz_localize("UTC")
+    return (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
 
 
 def _refuse_long_step(dt: float, path: Path, **where: int) -> None:
