@@ -579,3 +579,29 @@ def test_timestamps_may_be_datetimes():
         np.testing.assert_allclose(f.means, out[-1].means, atol=1e-9)
     with pytest.raises(DetectionError, match="neither seconds"):
         Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12).update(None, {})
+
+
+def test_a_frame_may_be_a_table_of_its_rows():
+    """A DataFrame of one frame's rows (a track table's columns, aliases and case as the readers take them)
+    gives the same history as the mapping of the same detections."""
+    import pandas as pd
+
+    from hstorch.data.schema import KEYPOINT_COLUMNS
+
+    a, b = Predictor(tiny(TINY_KP), dt=0.4), Predictor(tiny(TINY_KP), dt=0.4)
+    for k in range(8):
+        kp = np.full((33, 3), 0.1 * k, np.float32)
+        rows = pd.DataFrame({"Track_ID": ["p", "q"], "X": [0.4 * k, 3.0], "y": [0.0, -0.3 * k],
+                             "head_yaw": [0.1 * k, np.nan]})
+        rows = pd.concat([rows, pd.DataFrame(np.stack([kp.ravel(), np.full(99, np.nan)]),
+                                             columns=list(KEYPOINT_COLUMNS))], axis=1)
+        a.update(0.4 * k, rows)
+        b.update(0.4 * k, {"p": {"position": (0.4 * k, 0.0), "keypoints": kp, "head_yaw": 0.1 * k},
+                           "q": (3.0, -0.3 * k)})
+    for x, y in zip(a.history(), b.history(), strict=True):
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y)
+        else:
+            assert x == y
+    with pytest.raises(DetectionError, match="needs the columns agent_id, x and y"):
+        a.update(4.0, pd.DataFrame({"agent_id": [1], "x": [0.0]}))

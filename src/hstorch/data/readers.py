@@ -304,7 +304,7 @@ def _empty_tracks() -> pd.DataFrame:
 # ------------------------------------------------------------------------------------------------------
 # generic table (CSV / Parquet)
 # ------------------------------------------------------------------------------------------------------
-def _column_name(column: object) -> str:
+def canonical_column(column: object) -> str:
     """A header's canonical name: aliases resolved, case and surrounding spaces ignored (``X`` is ``x``)."""
     name = str(column).strip()
     low = name.lower()
@@ -366,7 +366,8 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     """The canonical recording of a raw table (and its ``extra`` columns), checked."""
     if time_unit not in TIME_UNITS:
         raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
-    raw = raw.rename(columns={c: str(c).strip() if str(c).strip() in extra else _column_name(c) for c in raw.columns})
+    raw = raw.rename(columns={c: str(c).strip() if str(c).strip() in extra else canonical_column(c)
+                              for c in raw.columns})
     extras = raw[[c for c in raw.columns if c in extra]].reset_index(drop=True)
     raw = raw.drop(columns=list(extras.columns))
     unknown = [c for c in raw.columns if c not in ALL_COLUMNS]

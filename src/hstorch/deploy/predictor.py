@@ -26,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch
 
 from ..data.dataset import SceneBatch
+from ..data.readers import canonical_column
+from ..data.schema import KEYPOINT_COLUMNS
 from ..data.windows import centre_of, nearest_first
 from ..models.registry import Forecaster
 from ..prediction import Prediction
@@ -209,6 +212,23 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         return grid_density(xs, ys, means, cov, np.tile(self.weights, A))  # [F, Ny, Nx]
 
 
+def _frame_items(t: float, frame: pd.DataFrame) -> list[tuple[Hashable, Detection]]:
+    """The rows of one frame's table (the columns of a track table: ``agent_id`` or an alias, ``x``, ``y``,
+    optionally ``head_yaw`` and the 99 keypoint columns) as detections."""
+    df = frame.rename(columns={c: canonical_column(c) for c in frame.columns})
+    missing = [c for c in ("agent_id", "x", "y") if c not in df.columns]
+    if missing:
+        raise DetectionError(f"at t={t}: a frame's table needs the columns agent_id, x and y; {missing} missing "
+                             f"(got {list(frame.columns)})")
+    kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float32).reshape(-1, 33, 3) \
+        if all(c in df.columns for c in KEYPOINT_COLUMNS) else None
+    yaw = df["head_yaw"].to_numpy(np.float64) if "head_yaw" in df.columns else None
+    xy = df[["x", "y"]].to_numpy(np.float64)
+    return [(i, Detection(i, xy[j], None if kp is None or np.isnan(kp[j]).all() else kp[j],
+                          None if yaw is None or np.isnan(yaw[j]) else float(yaw[j])))
+            for j, i in enumerate(df["agent_id"].tolist())]
+
+
 def _seconds(timestamp: Any) -> float:
     """A detection time as seconds: a number, or a ``datetime`` / ``numpy.datetime64`` / pandas
     ``Timestamp`` (seconds since the epoch)."""
@@ -343,13 +363,15 @@ class Predictor:
         """The tracks held now (seen within the history span)."""
         return list(self._slot_of)
 
-    def update(self, timestamp: float, detections: Mapping[Hashable, Any] | Sequence[Detection],
+    def update(self, timestamp: float, detections: Mapping[Hashable, Any] | Sequence[Detection] | pd.DataFrame,
                robot_position: Sequence[float] | None = None) -> None:
         """Add one frame of detections taken at ``timestamp`` (seconds, strictly increasing; or a datetime,
         as seconds since the epoch).
 
         ``detections``: ``{track_id: (x, y)}``, ``{track_id: Detection | dict(position=..., keypoints=...,
-        head_yaw=...)}`` or a list of :class:`Detection`. An empty frame is fine (nobody seen).
+        head_yaw=...)}``, a list of :class:`Detection`, or a DataFrame of the frame's rows with the columns
+        of a track table (``agent_id``, ``x``, ``y``, optionally ``head_yaw`` and ``kp00_x`` ..
+        ``kp32_z``). An empty frame is fine (nobody seen).
         ``robot_position`` ``(x, y)`` in the same frame: who is closest when there are too many people.
         """
         t = _seconds(timestamp)
@@ -389,9 +411,11 @@ class Predictor:
             self._yaw[slots, :-1] = self._yaw[slots, 1:]
             self._yaw[slots, -1] = np.nan if yaw is None else yaw
 
-    def _parse(self, t: float, detections: Mapping[Hashable, Any] | Sequence[Detection]
+    def _parse(self, t: float, detections: Mapping[Hashable, Any] | Sequence[Detection] | pd.DataFrame
                ) -> tuple[list[Hashable], np.ndarray, np.ndarray | None, np.ndarray | None]:
-        if isinstance(detections, Mapping):
+        if isinstance(detections, pd.DataFrame):
+            items = _frame_items(t, detections)
+        elif isinstance(detections, Mapping):
             items = [(k, v) for k, v in detections.items()]
         else:
             items = []
