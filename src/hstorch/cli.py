@@ -82,14 +82,11 @@ def _unique_names(recs: list, paths: list[Path]) -> list[str]:
 def _weights_dt(spec: str | None) -> float | None:
     """Seconds per step of a shipped model (``eth_ucy``: the five of them) or of a checkpoint, as its training
     recorded (None: unknown, or no weights)."""
-    from .models.hst.pretrained import list_pretrained, pretrained_dt
-    from .train.checkpoint import recorded_dt, resolve_weights
+    from .train.checkpoint import weights_dt
 
     if spec is None:
         return None
-    if spec == "eth_ucy" or spec in list_pretrained():
-        return pretrained_dt("eth_ucy-zara1" if spec == "eth_ucy" else spec)
-    return recorded_dt(resolve_weights(spec))
+    return weights_dt("eth_ucy-zara1" if spec == "eth_ucy" else spec)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -136,9 +133,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         dt = ds.indices[0].rec.dt
         horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
         if len(recs) > 1:  # a row per recording, then all of them pooled
+            from torch.utils.data import Subset
+
             names = _unique_names(recs, recording_files(args.files))
             per_file, results["table"] = evaluate_parts(
-                model, {n: WindowDataset([r], model_spec(model, spec)) for n, r in zip(names, recs, strict=True)},
+                model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
                 horizons, k=args.k, batch_size=args.batch_size, coverage=coverage)
             if len(per_file) < len(recs):
                 print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "

@@ -129,6 +129,10 @@ class WindowDataset(Dataset):
     def num_scored(self) -> int:
         return sum(ix.num_scored for ix in self.indices)
 
+    def windows_of(self, r: int) -> range:
+        """The indices of recording ``r``'s windows in this dataset."""
+        return range(int(self._cum[r]), int(self._cum[r + 1]))
+
     def agent_counts(self) -> np.ndarray:
         return np.concatenate([ix.agent_counts() for ix in self.indices]) if self.indices else np.zeros(0)
 

@@ -74,7 +74,7 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     return _result(acc, scored, len(dataset), model, k)
 
 
-def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset], horizons_s: Sequence[float] = (),
+def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], horizons_s: Sequence[float] = (),
                    k: int | None = None, batch_size: int = 64, progress: bool = True, agent_budget: int | None = 256,
                    coverage: Sequence[float] = ()) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
     """:func:`evaluate` of each part (a recording, say) and of all of them pooled (every scored agent counts

@@ -47,14 +47,11 @@ def model_dt(spec: str) -> float | None:
     """Seconds per step of the model :func:`load_forecaster` loads from ``spec``, as its training recorded
     (None for a baseline, or when unknown)."""
     from .. import list_models
-    from ..models.hst.pretrained import pretrained_dt
-    from ..train.checkpoint import recorded_dt, resolve_weights
+    from ..train.checkpoint import weights_dt
 
     if spec in list_models() and spec != "hst":
         return None
-    if spec.startswith("pretrained:"):
-        return pretrained_dt(spec.split(":", 1)[1])
-    return recorded_dt(resolve_weights(spec))
+    return weights_dt(spec.removeprefix("pretrained:"))
 
 
 def history_study(models: dict[str, Forecaster], recordings: Sequence[Recording], spec: WindowSpec,

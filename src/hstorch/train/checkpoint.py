@@ -143,6 +143,16 @@ def resolve_weights(spec: str | Path) -> Path:
         raise FileNotFoundError(f"{e}; nor is '{spec}' a pretrained name ({', '.join(list_pretrained())})") from None
 
 
+def weights_dt(spec: str | Path) -> float | None:
+    """Seconds per step of the weights :func:`resolve_weights` finds for ``spec`` (a pretrained name or a
+    checkpoint), as their training recorded (None: unknown)."""
+    from ..models.hst.pretrained import list_pretrained, pretrained_dt
+
+    if str(spec) in list_pretrained():
+        return pretrained_dt(str(spec))
+    return recorded_dt(resolve_weights(spec))
+
+
 def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
     """Copy the weights of ``spec`` (see :func:`resolve_weights`) into ``model``; every tensor must match."""
     f = resolve_weights(spec)
