@@ -51,6 +51,31 @@ def test_lr_schedule():
     assert lr_at(10, cfg) == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("steps", [1, 7, 60, 500, 9_999, 100_000])
+def test_default_warmup_fits_the_run(steps):
+    """A short run (a fine-tune of a few hundred steps) still reaches its peak learning rate and decays."""
+    cfg = TrainConfig(lr=1.0, max_steps=steps)
+    assert 1 <= cfg.warmup_steps <= min(1000, max(1, steps // 10))
+    peak = max(lr_at(s, cfg) for s in range(steps))
+    assert peak == pytest.approx(1.0)
+    if steps >= 10:
+        assert lr_at(steps - 1, cfg) < 0.01
+    assert TrainConfig(max_steps=steps, warmup_steps=3).warmup_steps == 3  # an explicit one is kept
+
+
+def test_a_warmup_as_long_as_the_run_warns(files, tmp_path, caplog):
+    args = train_args(files, tmp_path / "run", 3) + ["--set", "warmup_steps=50"]
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        assert main(args) == 0
+    assert "warmup_steps 50 is not shorter than the run's 3 steps" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        assert main(train_args(files, tmp_path / "run2", 3)) == 0
+    assert "warmup_steps" not in caplog.text
+    with pytest.raises(ValueError, match="warmup_steps must be >= 0"):
+        TrainConfig(warmup_steps=-1)
+
+
 def test_sampler_is_seeded_sharded_and_buckets():
     import numpy as np
 

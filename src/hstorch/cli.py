@@ -333,7 +333,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         elif grid is None and args.resume:
             grid = saved.get("dt")
         train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt, grid)
-        where = f"{len(args.train_files)} recording(s)"
+        where = f"{len(recording_files(args.train_files))} recording(s)"
+        if args.val_files:
+            where += f" ({len(recording_files(args.val_files))} to validate on)"
     if train_set.dt:  # what the windows span: the step decides it, and a log's own step may surprise
         where += (f", steps of {train_set.dt:g} s ({model_cfg.num_hist} observed -> {model_cfg.num_future} "
                   f"predicted: {model_cfg.num_hist * train_set.dt:g} s -> {model_cfg.num_future * train_set.dt:g} s)")
@@ -648,7 +650,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         spec = WindowSpec(model.cfg.num_hist, model.cfg.num_future, stride=1, score="future")
         grid = _table_grid(args, _weights_dt(args.pretrained or args.checkpoint), "calibrate")
         ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
-        where = f"{len(args.files)} recording(s)"
+        where = f"{len(recording_files(args.files))} recording(s)"
     else:
         root = Path(args.data_root or "")
         if not args.data_root or not root.is_dir():

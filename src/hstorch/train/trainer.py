@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import math
 import os
 import time
@@ -32,6 +33,8 @@ from ..models.hst.config import to_dict
 from ..models.hst.loss import MODE_SELECTIONS, check_ce_nearest_share, hst_loss
 from .checkpoint import load_optimizer_state, save_checkpoint
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -40,7 +43,9 @@ class TrainConfig:
     batch_size: int = 16
     lr: float = 5e-4
     """Peak learning rate after warm-up."""
-    warmup_steps: int = 1000
+    warmup_steps: int | None = None
+    """Steps of linear warm-up to ``lr``; None: a tenth of ``max_steps``, at most 1000 (the authors' 1000 at
+    their run lengths; a short run or fine-tune still gets its peak learning rate and its cosine)."""
     max_steps: int = 100_000
     """Length of the cosine schedule and the step budget."""
     max_minutes: float | None = None
@@ -131,6 +136,10 @@ class TrainConfig:
             raise ValueError(f"prior_windows must be >= 0 (0: every window), got {self.prior_windows!r}")
         if self.prior_passes < 1:
             raise ValueError(f"prior_passes must be >= 1, got {self.prior_passes!r}")
+        if self.warmup_steps is None:
+            object.__setattr__(self, "warmup_steps", min(1000, max(1, self.max_steps // 10)))  # (frozen)
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps!r}")
         if self.val_metric is None:
             object.__setattr__(self, "val_metric", "nll" if self.prior_means_only else "min_ade")  # (frozen)
         if self.val_metric not in METRIC_KEYS:
@@ -302,6 +311,10 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     if len(train_set) < cfg.batch_size * dist_info.world:
         raise ValueError(f"the training set has {len(train_set)} windows, fewer than one batch per process")
 
+    if dist_info.main and cfg.warmup_steps >= cfg.max_steps:
+        log.warning("warmup_steps %d is not shorter than the run's %d steps: the learning rate never reaches "
+                    "lr %g (at most %.3g) and never decays; set a shorter warm-up (--set warmup_steps=N)",
+                    cfg.warmup_steps, cfg.max_steps, cfg.lr, lr_at(cfg.max_steps - 1, cfg))
     torch.manual_seed(cfg.seed)
     model = HumanSceneTransformer(model_cfg)
     if cfg.prior_means_only:
