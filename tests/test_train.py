@@ -76,6 +76,17 @@ def test_a_warmup_as_long_as_the_run_warns(files, tmp_path, caplog):
         TrainConfig(warmup_steps=-1)
 
 
+def test_table_run_counts_the_recordings_in_folders(files, tmp_path, capsys):
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    for p in files["train"]:
+        Path(p).rename(folder / Path(p).name)
+    args = ["train", "--config", files["config"], "--dataset", "table", "--train-files", str(folder),
+            "--val-files", *files["val"], "--out", str(tmp_path / "run"), "--max-steps", "1"]
+    assert main(args) == 0
+    assert "training HST on 2 recording(s) (1 to validate on)" in capsys.readouterr().out
+
+
 def test_sampler_is_seeded_sharded_and_buckets():
     import numpy as np
 
