@@ -14,7 +14,7 @@ from hstorch.cli import main
 from hstorch.data.synthetic import make_demo_recording
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.train.checkpoint import load_model, read_model_config, resolve_checkpoint
-from hstorch.train.trainer import EpochBatchSampler, TrainConfig, ema_model, lr_at
+from hstorch.train.trainer import EpochBatchSampler, TrainConfig, _warn_if_budget_cuts_schedule, ema_model, lr_at
 
 TINY = {"preset": "eth_ucy", "hidden": 16, "ff": 16, "num_modes": 2, "attention_dropout": 0.0, "dropout": 0.1,
         "train": {"batch_size": 4, "warmup_steps": 2, "val_every": 4, "checkpoint_minutes": 0, "log_every": 1,
@@ -74,6 +74,25 @@ def test_a_warmup_as_long_as_the_run_warns(files, tmp_path, caplog):
     assert "warmup_steps" not in caplog.text
     with pytest.raises(ValueError, match="warmup_steps must be >= 0"):
         TrainConfig(warmup_steps=-1)
+
+
+def test_a_budget_that_cuts_the_schedule_short_warns(caplog):
+    cfg = TrainConfig(max_steps=20_000, max_minutes=60)
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        _warn_if_budget_cuts_schedule(cfg, 50, 1.2, 3540.0)  # 1.2 s per step: about 3000 steps in the hour
+    assert "ends near step 3000 of 20000" in caplog.text and "--max-steps 3000" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        _warn_if_budget_cuts_schedule(cfg, 50, 0.15, 3540.0)  # 23,600 steps fit: the whole schedule runs
+    assert caplog.text == ""
+
+
+def test_a_run_stopped_by_its_budget_says_so(files, tmp_path, capsys, caplog):
+    args = train_args(files, tmp_path / "run", 100_000) + ["--max-minutes", "0.1", "--set", "val_every=0"]
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        assert main(args) == 0
+    assert "of 100000 (the --max-minutes budget)" in capsys.readouterr().out
+    assert "minute budget ends near step" in caplog.text
 
 
 def test_table_run_counts_the_recordings_in_folders(files, tmp_path, capsys):

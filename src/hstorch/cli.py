@@ -353,7 +353,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         best = summary["best_val"]
         val = f"best val {cfg.val_metric} {best:.4f}" if math.isfinite(best) else "no validation"
-        print(f"done: step {summary['step']}, {val}, {summary['elapsed_s'] / 60:.1f} min; checkpoints in "
+        cut = f" of {cfg.max_steps} (the --max-minutes budget)" if summary["step"] < cfg.max_steps else ""
+        print(f"done: step {summary['step']}{cut}, {val}, {summary['elapsed_s'] / 60:.1f} min; checkpoints in "
               f"{out / 'checkpoints'}")
     return 0
 

@@ -184,6 +184,22 @@ def ema_model(model: torch.nn.Module, decay: float) -> torch.optim.swa_utils.Ave
     return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=update)
 
 
+BUDGET_PROBE_STEPS = 50
+"""Steps timed before ``train`` judges whether ``max_minutes`` ends the run long before ``max_steps``."""
+
+
+def _warn_if_budget_cuts_schedule(cfg: TrainConfig, step: int, seconds_per_step: float,
+                                  seconds_left: float) -> None:
+    """Warn when the time budget will stop the run well short of ``max_steps``: the cosine would then never
+    bring the learning rate down, and the model is the one of a schedule's middle."""
+    reach = step + int(max(seconds_left, 0.0) / max(seconds_per_step, 1e-9))
+    if reach < 0.8 * cfg.max_steps:
+        log.warning("at %.2f s per step the %g-minute budget ends near step %d of %d: the learning rate will "
+                    "still be %.2g of its peak then (no decay); for the whole schedule in that time pass "
+                    "--max-steps %d", seconds_per_step, cfg.max_minutes, reach, cfg.max_steps,
+                    lr_at(reach, cfg) / cfg.lr, reach)
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warm-up to ``lr``, then cosine decay to ``lr * min_lr_ratio`` at ``max_steps``."""
     if step < cfg.warmup_steps:
@@ -398,6 +414,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     model.train()
     window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
     stop = step >= cfg.max_steps
+    first_step, loop_t0 = step, time.monotonic()
     while not stop:
         epoch, start = divmod(step, per_epoch)
         train_set.set_epoch(epoch)
@@ -436,6 +453,9 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                     metrics["train/grad_norm"] = float(grad_norm)
                 bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
                 window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
+            if step - first_step == BUDGET_PROBE_STEPS and cfg.max_minutes is not None and dist_info.main:
+                _warn_if_budget_cuts_schedule(cfg, step, (time.monotonic() - loop_t0) / BUDGET_PROBE_STEPS,
+                                              cfg.max_minutes * 60 - (time.monotonic() - t0))
             done = step >= cfg.max_steps
             out_of_time = cfg.max_minutes is not None and (time.monotonic() - t0) / 60 >= cfg.max_minutes
             if dist_info.world > 1:  # every rank stops at the same step
