@@ -184,6 +184,21 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
         assert all(torch.equal(a[k], b[k]) for k in a), f"{name} differs after a resume from step {stopped_at}"
 
 
+def test_resume_refuses_changes_it_would_ignore(files, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(train_args(files, out, 2)) == 0
+    again = train_args(files, out, 2) + ["--resume"]  # the same command line again, resumed: accepted
+    assert main(again + ["--max-minutes", "5", "--checkpoint-minutes", "1"]) == 0
+    for change, said in ((["--max-steps", "9"], "max_steps=9 (the run's: 2)"),
+                         (["--set", "dropout=0.3"], "dropout=0.3 (the run's: 0.1)"),
+                         (["--lr", "0.1"], "lr=0.1")):
+        with pytest.raises(SystemExit, match="cannot change") as e:
+            main(["train", "--resume", "--dataset", "table", "--train-files", *files["train"], "--out", str(out),
+                  *change])
+        assert said in str(e.value) and "--init-from" in str(e.value)
+    capsys.readouterr()
+
+
 def test_ema_average_follows_its_formula():
     torch.manual_seed(0)
     model = torch.nn.Linear(3, 2)

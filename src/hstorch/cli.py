@@ -226,6 +226,10 @@ def _parse_sets(pairs: list[str]) -> dict[str, object]:
     return out
 
 
+RESUME_MAY_CHANGE = ("max_minutes", "num_workers", "checkpoint_minutes")
+"""What ``hst train --resume`` may set anew: the budget and how it runs, nothing that changes the weights."""
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -297,8 +301,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         saved = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
         if saved is None:
             raise SystemExit(f"hst train: --resume: {out}/run.json not found; nothing to resume")
+        changed = [f"{k}={v!r} (the run's: {saved[part].get(k)!r})"
+                   for part, given in (("train", train_overrides), ("model", model_overrides))
+                   for k, v in given.items() if k not in RESUME_MAY_CHANGE
+                   and json.loads(json.dumps(v)) != saved[part].get(k)]
+        if changed:
+            raise SystemExit(f"hst train --resume continues {out} as it was configured; it cannot change "
+                             f"{', '.join(changed)}. Drop them, or start a new run from its weights: --init-from "
+                             f"{out} --out NEW_RUN")
         model_cfg = from_dict(saved["model"])
-        budget = {k: train_overrides[k] for k in ("max_minutes",) if k in train_overrides}
+        budget = {k: train_overrides[k] for k in RESUME_MAY_CHANGE if k in train_overrides}
         cfg = train_config_from_dict({**saved["train"], **budget})
     else:
         file_train = {}

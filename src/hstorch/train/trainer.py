@@ -327,7 +327,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     if len(train_set) < cfg.batch_size * dist_info.world:
         raise ValueError(f"the training set has {len(train_set)} windows, fewer than one batch per process")
 
-    if dist_info.main and cfg.warmup_steps >= cfg.max_steps:
+    if dist_info.main and not resume and cfg.warmup_steps >= cfg.max_steps:  # (said at the run's start)
         log.warning("warmup_steps %d is not shorter than the run's %d steps: the learning rate never reaches "
                     "lr %g (at most %.3g) and never decays; set a shorter warm-up (--set warmup_steps=N)",
                     cfg.warmup_steps, cfg.max_steps, cfg.lr, lr_at(cfg.max_steps - 1, cfg))
