@@ -605,3 +605,19 @@ def test_a_frame_may_be_a_table_of_its_rows():
             assert x == y
     with pytest.raises(DetectionError, match="needs the columns agent_id, x and y"):
         a.update(4.0, pd.DataFrame({"agent_id": [1], "x": [0.0]}))
+
+
+def test_reprs_are_one_line_summaries():
+    p = Predictor(tiny(), dt=0.4)
+    assert repr(p).startswith("Predictor(HumanSceneTransformer, dt 0.4 s, 8 observed -> 12 predicted")
+    for k in range(3):
+        p.update(10 + 0.4 * k, {f"p{i}": walk(k, i) for i in range(12)})
+    out = p.predict()
+    for text in (repr(p), repr(out), repr(out["p1"])):
+        assert "\n" not in text and len(text) < 300, text  # never the arrays (thousands of lines)
+    assert "12 track(s) ['p0', 'p1'," in repr(p) and ", ...]" in repr(p) and "last update at 10.8 s" in repr(p)
+    assert repr(out) == "Forecast(at 10.8 s, 12 track(s) ['p0', 'p1', 'p2', 'p3', 'p4', 'p5', 'p6', 'p7', ...], " \
+                        "12 steps to 15.6 s, 3 modes)"
+    end = out["p1"].most_likely[-1]
+    assert repr(out["p1"]) == (f"TrackForecast(track 'p1', last seen 10.8 s, 12 steps to 15.6 s, 3 modes, most "
+                               f"likely ends at ({end[0]:.2f}, {end[1]:.2f}) m)")

@@ -154,6 +154,20 @@ class TrackForecast:
         step, at ``points`` ``[N, 2]`` in the caller's frame."""
         return mixture_density(points, self.means, self.covariances, self.weights)  # [F, N]
 
+    def __repr__(self) -> str:  # a line, not the arrays
+        end = self.most_likely[-1] if len(self.most_likely) else (math.nan, math.nan)
+        return (f"TrackForecast(track {self.track_id!r}, last seen {self.last_seen:g} s, {_steps(self.times)}, "
+                f"{len(self.weights)} modes, most likely ends at ({end[0]:.2f}, {end[1]:.2f}) m)")
+
+
+def _steps(times: np.ndarray) -> str:
+    return f"{len(times)} steps to {times[-1]:g} s" if len(times) else "no steps"
+
+
+def _ids(ids: Sequence[Hashable], most: int = 8) -> str:
+    shown = ", ".join(map(repr, ids[:most]))
+    return f"[{shown}{', ...' if len(ids) > most else ''}]"
+
 
 @dataclass(frozen=True, eq=False)
 class Forecast(Mapping[Hashable, TrackForecast]):
@@ -171,6 +185,10 @@ class Forecast(Mapping[Hashable, TrackForecast]):
 
     def __len__(self) -> int:
         return len(self.track_ids)
+
+    def __repr__(self) -> str:  # a line, not the arrays
+        return (f"Forecast(at {self.timestamp:g} s, {len(self)} track(s) {_ids(self.track_ids)}, "
+                f"{_steps(self.times)}, {len(self.weights)} modes)")
 
     def __iter__(self) -> Iterator[Hashable]:
         return iter(self.track_ids)
@@ -309,6 +327,13 @@ class Predictor:
                              "evaluate such a model with `hst eval`, which builds it from the recordings")
         self.robot_position = np.zeros(2)
         self.reset()
+
+    def __repr__(self) -> str:
+        features = "+".join(getattr(getattr(self.model, "cfg", None), "features", ()) or ("position",))
+        at = "no update yet" if self.timestamp is None else f"last update at {self.timestamp:g} s"
+        return (f"Predictor({type(self.model).__name__}, dt {self.dt:g} s, {self.num_hist} observed -> "
+                f"{self.num_future} predicted, features {features}, {len(self._slot_of)} track(s) "
+                f"{_ids(list(self._slot_of))}, {at})")
 
     # ------------------------------------------------------------------------------------------------
     @classmethod
