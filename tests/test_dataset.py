@@ -76,3 +76,23 @@ def test_collate_keeps_an_empty_point_set_as_one_padding_point():
     pts = collate_scenes([a, b]).scene_points
     assert pts.shape == (2, 2, 2) and torch.isnan(pts[0]).all() and pts[1].tolist() == [[1, 2], [3, 4]]
     assert collate_scenes([scene(2)]).scene_points is None
+
+
+def test_containers_print_their_shapes_not_their_numbers():
+    from hstorch.models.baselines import ConstantVelocity
+
+    rec = make_demo_recording(num_agents=6, num_steps=40, seed=0)
+    ds = WindowDataset([rec], WindowSpec(8, 12), transform=training_transforms(max_agents=4))
+    batch = collate_scenes([ds.scene(0), ds.scene(1)])
+    pred = ConstantVelocity().forecast(batch)
+    A = batch.positions.shape[1]
+    texts = {"rec": repr(rec), "ds": repr(ds), "scene": repr(ds.scene(0)), "batch": repr(batch),
+             "pred": repr(pred)}
+    for name, text in texts.items():
+        assert "\n" not in text and len(text) < 400, (name, text)
+    assert texts["rec"].startswith(f"Recording({rec.name!r}, dt 0.4 s, {len(rec.tracks)} rows, 6 tracks")
+    assert texts["ds"] == (f"WindowDataset(1 recording(s), {len(ds)} windows, {ds.num_scored} scored agents, "
+                           "8 observed -> 12 predicted, dt 0.4 s, augmented)")
+    assert f"positions=[2, {A}, 20, 2] float32" in texts["batch"] and "keypoints" not in texts["batch"]
+    assert texts["pred"].startswith(f"Prediction(means=[2, {A}, 12, 1, 2] float32, scale_tril=[2, {A}, 12, 1, 2, 2]")
+    assert "positions=[" in texts["scene"] and "score_mask=[" in texts["scene"]

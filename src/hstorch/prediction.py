@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import torch
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
+from ._summary import shapes_repr
+
 
 @dataclass
 class Prediction:
@@ -30,6 +32,9 @@ class Prediction:
     @property
     def num_modes(self) -> int:
         return self.means.shape[3]
+
+    def __repr__(self) -> str:
+        return shapes_repr(self)
 
     @property
     def probs(self) -> torch.Tensor:

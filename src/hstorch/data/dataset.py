@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from .._summary import shapes_repr
 from .schema import NUM_KEYPOINTS, Recording
 from .transforms import Transform
 from .windows import Scene, WindowIndex, WindowSpec
@@ -35,6 +36,9 @@ class SceneBatch:
     @property
     def num_future(self) -> int:
         return self.positions.shape[2] - self.num_hist
+
+    def __repr__(self) -> str:
+        return shapes_repr(self)
 
     @property
     def agent_mask(self) -> torch.Tensor:
@@ -121,6 +125,12 @@ class WindowDataset(Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
+
+    def __repr__(self) -> str:
+        dt = "" if self.dt is None else f", dt {self.dt:g} s"
+        return (f"WindowDataset({len(self.indices)} recording(s), {len(self)} windows, {self.num_scored} scored "
+                f"agents, {self.spec.num_hist} observed -> {self.spec.num_future} predicted{dt}"
+                + (", augmented" if self.transform is not None else "") + ")")
 
     def __len__(self) -> int:
         return int(self._cum[-1])

@@ -77,6 +77,15 @@ class Recording:
         if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {self.dt}")
 
+    def __repr__(self) -> str:  # a line, not the table
+        t = self.tracks["timestamp"]
+        span = f", {float(t.max() - t.min()):g} s" if len(t) else ""
+        extras = "".join(f", {what}" for what, has in (("keypoints", self.has_keypoints),
+                                                       ("head_yaw", self.has_head_yaw)) if has)
+        dt = "dt unknown" if self.dt is None else f"dt {self.dt:g} s"
+        return (f"Recording({self.name!r}, {dt}, {len(self.tracks)} rows, {self.tracks['agent_id'].nunique()} "
+                f"tracks{span}{extras}" + (f", from {self.source!r}" if self.source else "") + ")")
+
     # -- views ---------------------------------------------------------------------------------------
     @property
     def num_rows(self) -> int:

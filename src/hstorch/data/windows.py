@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
+from .._summary import shapes_repr
 from .schema import NUM_KEYPOINTS, Recording
 
 ScoreRule = Literal["full", "future", "short"]
@@ -91,6 +92,9 @@ class Scene:
     @property
     def num_agents(self) -> int:
         return self.positions.shape[0]
+
+    def __repr__(self) -> str:
+        return shapes_repr(self)
 
     def take(self, agents: np.ndarray) -> Scene:
         """The same scene restricted to (and ordered by) ``agents``."""
