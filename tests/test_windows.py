@@ -341,3 +341,26 @@ def test_windows_far_from_the_origin_keep_centimetres(shift, cell):
             past = naive_memory(p, truth, start, cell)
             assert len(s.scene_points) == min(16, len(past))
             assert all(np.abs(past - (q + ix.offset)).max(1).min() < 1e-3 for q in s.scene_points)
+
+
+def test_a_long_log_with_many_track_ids_indexes_in_little_memory():
+    """A tracker that gives every person a new id: a day of it is tens of thousands of ids over a million
+    steps. The index grows with the rows, not with ids x steps (2,000 ids x 40,000 steps here: 80 million
+    cells, more than 1 GB for one int32 table of them)."""
+    import tracemalloc
+
+    n_ids, life = 2000, 20
+    a = np.repeat(np.arange(n_ids), life)
+    t = a * life + np.tile(np.arange(life), n_ids)  # one person after another, 20 steps each
+    df = pd.DataFrame({"timestamp": t * 0.1, "frame": t, "agent_id": a, "x": t * 0.1, "y": a * 0.0})
+    rec = Recording(df, 0.1)
+    tracemalloc.start()
+    ix = WindowIndex(rec, WindowSpec(8, 12, score="future"))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 50e6, f"{peak / 1e6:.0f} MB"
+    # each person is scored in the 19 windows whose history sees them and whose future is not empty (starts
+    # p - 7 .. p + 11), but the recording's first misses 7 of them and its last 11
+    assert ix.num_scored == n_ids * (life - 1) - 7 - 11
+    s = ix.scene(len(ix) // 2)
+    assert s.positions.shape[1] == 20 and s.num_agents == 1

@@ -3,7 +3,8 @@
 A window around current step ``c`` covers the grid steps ``c-H+1 .. c+F``. Its agents are every agent with
 an observed position in the H history steps (the context); which of them are scored follows
 :attr:`WindowSpec.score`. Construction is vectorised: one ``[agents, steps]`` lookup table of row indices
-and cumulative presence counts, no Python loop over agents or frames.
+and cumulative presence counts over each agent's own span of steps (so memory and work grow with the rows,
+not with agents x steps), no Python loop over agents or frames.
 """
 
 from __future__ import annotations
@@ -140,10 +141,25 @@ class WindowIndex:
         codes, self.agent_ids = pd.factorize(tracks["agent_id"], sort=True)
         steps = rec.steps() if n_rows else np.zeros(0, np.int64)
         n_agents, n_steps = len(self.agent_ids), int(steps.max()) + 1 if n_rows else 0
-        self.lookup = np.full((n_agents, n_steps), -1, np.int32)  # [N, S] row index, -1 = no row
-        self.lookup[codes, steps] = np.arange(n_rows, dtype=np.int32)
-        present = np.zeros((n_agents, n_steps), bool)
-        present[codes, steps] = np.isfinite(xy).all(axis=1)
+        H, T = spec.num_hist, spec.num_steps
+        # each agent's row indices on its own span of steps, with T empty steps either side, the agents one
+        # after another in one flat array (-1 = no row): a day's log of a tracker that hands out a new id to
+        # every person is thousands of ids, and an [agents, steps] table of it would not fit in memory
+        span_first = np.full(n_agents, np.iinfo(np.int64).max)
+        np.minimum.at(span_first, codes, steps)
+        span_last = np.full(n_agents, -1, np.int64)
+        np.maximum.at(span_last, codes, steps)
+        self._base = np.zeros(n_agents + 1, np.int64)  # [N + 1] where each agent's cells begin
+        np.cumsum(span_last - span_first + 1 + 2 * T, out=self._base[1:])
+        # [N] where step 0 of each agent would be: step k is cell _cell0 + k (its first cell: step first - T)
+        self._cell0 = self._base[:-1] - (span_first - T)
+        cell = self._cell0[codes] + steps  # [R] each row's cell
+        self._rows = np.full(max(int(self._base[-1]), T), -1, np.int32)  # [cells] row index (>= T: a view below)
+        self._rows[cell] = np.arange(n_rows, dtype=np.int32)
+        present = np.zeros(len(self._rows), bool)
+        present[cell] = np.isfinite(xy).all(axis=1)
+        # [cells - T + 1, T] a view: row c holds the rows of T steps from cell c on (no copy)
+        self._row_windows = np.lib.stride_tricks.sliding_window_view(self._rows, T)
         self._robot = None  # [S, 2] the robot's position on the step grid, from recording.meta["robot"]
         if robot and n_rows:
             k = np.rint((np.asarray(robot["timestamp"], np.float64) - self._t0) / rec.dt).astype(np.int64)
@@ -166,14 +182,23 @@ class WindowIndex:
             self._memory = (first[order], ((keys[order] + 0.5) * spec.memory_cell).astype(np.float32))
         self._flow = None  # the flow-field memory (spec.memory_flow)
         if spec.memory_flow > 0 and n_rows:
-            self._flow = _FlowMemory(self._xy, self.lookup, spec.memory_cell, float(rec.dt))
+            self._flow = _FlowMemory(self._xy, self._rows, self._base, self._cell0, n_steps, spec.memory_cell,
+                                     float(rec.dt))
 
-        H, T = spec.num_hist, spec.num_steps
-        starts = np.arange(0, max(n_steps - T + 1, 0), spec.stride)  # first step of each window
-        cum = np.zeros((n_agents, n_steps + 1), np.int32)
-        np.cumsum(present, axis=1, out=cum[:, 1:])
-        n_hist = cum[:, starts + H] - cum[:, starts]  # [N, W]
-        n_future = cum[:, starts + T] - cum[:, starts + H]  # [N, W]
+        stride = spec.stride
+        starts = np.arange(0, max(n_steps - T + 1, 0), stride)  # first step of each window
+        cum = np.zeros(len(present) + 1, np.int32)
+        np.cumsum(present, out=cum[1:])
+        # the (agent, window) pairs whose window overlaps the agent's span: the only ones it can be in
+        lo = np.maximum(span_first - T + 1, 0)
+        lo = -(-lo // stride) * stride  # [N] the first window start on the grid
+        hi = np.minimum(span_last, int(starts[-1]) if len(starts) else -1)  # [N] the last (inclusive)
+        count = np.where(hi >= lo, (hi - lo) // stride + 1, 0)
+        agent = np.repeat(np.arange(n_agents), count)  # [P]
+        start = lo[agent] + (np.arange(len(agent)) - np.repeat(np.cumsum(count) - count, count)) * stride  # [P]
+        at = self._cell0[agent] + start  # [P] the window's first cell
+        n_hist = cum[at + H] - cum[at]  # [P]
+        n_future = cum[at + T] - cum[at + H]  # [P]
         context = n_hist > 0
         if spec.score == "full":
             scored = n_hist + n_future == T
@@ -181,13 +206,15 @@ class WindowIndex:
             scored = context & (n_hist < H) & (n_future == T - H)
         else:
             scored = context & (n_future > 0)
-        keep = scored.any(axis=0)  # windows with nothing to score are dropped
+        window = start // stride  # [P] index into starts
+        keep = np.zeros(len(starts), bool)
+        keep[window[scored]] = True  # windows with nothing to score are dropped
         self.starts = starts[keep]
-        context, scored = context[:, keep], scored[:, keep]
-        # CSR layout of the (window, agent) pairs, windows in order, agents by id
-        w_idx, a_idx = np.nonzero(context.T)
-        self._agents = a_idx.astype(np.int32)
-        self._scored = scored.T[w_idx, a_idx]
+        pick = context & keep[window]
+        order = np.lexsort((agent[pick], window[pick]))  # CSR layout: windows in order, agents by id
+        w_idx = (np.cumsum(keep) - 1)[window[pick][order]]
+        self._agents = agent[pick][order].astype(np.int32)
+        self._scored = scored[pick][order]
         self._offsets = np.zeros(len(self.starts) + 1, np.int64)
         np.cumsum(np.bincount(w_idx, minlength=len(self.starts)), out=self._offsets[1:])
 
@@ -207,7 +234,7 @@ class WindowIndex:
         lo, hi = self._offsets[i], self._offsets[i + 1]
         agents = self._agents[lo:hi]
         s = int(self.starts[i])
-        rows = self.lookup[agents, s:s + self.spec.num_steps]  # [A, T]
+        rows = self._row_windows[self._cell0[agents] + s]  # [A, T]
         positions = self._xy[rows]
         points = None if self._points is None else self._points.copy()
         if self._flow is not None:
@@ -298,17 +325,21 @@ class _FlowMemory:
     in that quadrant, queryable at any step: the velocity of a pair of consecutive observations counts from
     the step of its second one. Vectorised: one sort of all pairs and cumulative sums."""
 
-    def __init__(self, xy: np.ndarray, lookup: np.ndarray, cell: float, dt: float) -> None:
-        a, b = lookup[:, :-1], lookup[:, 1:]  # [N, S-1] rows of consecutive steps (-1: none)
+    def __init__(self, xy: np.ndarray, rows: np.ndarray, base: np.ndarray, cell0: np.ndarray, n_steps: int,
+                 cell: float, dt: float) -> None:
+        # rows: each agent's row indices on its own span of steps, one agent after another (WindowIndex)
+        a, b = rows[:-1], rows[1:]  # rows of consecutive cells (-1: none; agents end in empty cells)
         ok = (a >= 0) & (b >= 0)
         ok[ok] = np.isfinite(xy[a[ok]]).all(-1) & np.isfinite(xy[b[ok]]).all(-1)
         ra, rb = a[ok], b[ok]
-        step = np.nonzero(ok)[1] + 1  # the step of each pair's second observation
+        j = np.nonzero(ok)[0]
+        agent = np.searchsorted(base, j, side="right") - 1
+        step = j + 1 - cell0[agent]  # the step of each pair's second observation
         vel = (xy[rb] - xy[ra]).astype(np.float64) / dt  # [R, 2] m/s
         units = np.concatenate([np.floor(xy[ra] / cell).astype(np.int64), heading_quadrant(vel)[:, None]], 1)
         keys, unit = np.unique(units, axis=0, return_inverse=True)  # [U, 3], [R]
         unit = unit.reshape(-1)
-        self._n_steps = n_steps = lookup.shape[1] + 1
+        self._n_steps = n_steps = n_steps + 1
         order = np.lexsort((step, unit))  # by unit, then step
         self._key = unit[order] * n_steps + step[order]  # sorted
         self._csum = np.zeros((len(order) + 1, 2))
