@@ -289,6 +289,7 @@ def test_eval_of_several_tables_gives_a_row_per_recording_and_all_pooled(tmp_pat
     assert "no window to score in 1 of the 3 recordings: log3" in out and "all (pooled)" in out
     got = json.loads((tmp_path / "all.json").read_text())
     assert sorted(got["files"]) == ["log1", "log2"]
+    assert got["paths"] == list(map(str, files)) and "split" not in got and "scene" not in got  # a table has none
     for f, name in zip(files[:2], ("log1", "log2"), strict=True):
         assert main(["eval", "--dataset", "table", "--files", str(f), *model,
                      "--output-json", str(tmp_path / "1.json")]) == 0

@@ -204,8 +204,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             out = {**out, "files": per_file}
         horizons_s = (list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
                       [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None)
-        meta = {"model": args.model, "dataset": args.dataset, "scene": args.scene, "split": args.split,
-                "score": spec.score, "time_scale": args.time_scale, "horizons_s": horizons_s}
+        where_from = ({"scene": args.scene, "split": args.split} if args.dataset == "eth_ucy" else
+                      {"paths": [str(p) for p in recording_files(args.files)]} if args.dataset == "table" else
+                      {"split": args.split})  # a table has neither scene nor split
+        meta = {"model": args.model, "dataset": args.dataset, **where_from, "score": spec.score,
+                "time_scale": args.time_scale, "horizons_s": horizons_s}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
