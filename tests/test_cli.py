@@ -328,3 +328,18 @@ def test_hst_pose_reads_its_table_as_every_reader_does(tmp_path):
     (tmp_path / "ms.csv").write_text("timestamp,agent_id,x,y,image\n0,7,1.5,0,\n400,7,1.9,0,\n")
     assert main(["pose", "--images", str(tmp_path), "--tracks", str(tmp_path / "ms.csv"),
                  "--out", str(tmp_path / "o.parquet")]) == 2  # milliseconds: refused with the fix
+
+
+def test_version_names_the_package_torch_and_python(capsys):
+    import platform
+
+    import torch
+
+    import hstorch
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert hstorch.__version__ != "unknown" and f"hst (hstorch) {hstorch.__version__}" in out
+    assert f"torch {torch.__version__}" in out and platform.python_version() in out

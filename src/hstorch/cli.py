@@ -216,6 +216,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _versions() -> str:
+    import platform
+
+    import torch
+
+    from . import __version__
+
+    return f"hst (hstorch) {__version__}, torch {torch.__version__}, Python {platform.python_version()}"
+
+
 def _parse_sets(pairs: list[str]) -> dict[str, object]:
     out: dict[str, object] = {}
     for pair in pairs:
@@ -726,6 +736,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hst", description="Human Scene Transformer toolkit")
     p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
+    p.add_argument("--version", action="version", version=_versions())
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="run a shipped HST model and the baselines on a synthetic scene, and plot them")
