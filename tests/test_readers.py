@@ -105,6 +105,27 @@ def test_table_reader_errors(tmp_path, text, line, column, words):
     assert str(p) in msg and f"line {line}" in msg and f"'{column}'" in msg and words in msg
 
 
+@pytest.mark.parametrize("last", ["0.8,1,2.2", "0.8,1", "0.8"])
+def test_a_line_cut_short_is_refused_but_empty_fields_are_missing_values(tmp_path, last):
+    good = "timestamp,agent_id,x,y\n0.0,1,2,3\n\n0.4,1,,\n"  # a blank line, then a missing observation
+    rec = read_table_file(write(tmp_path, "ok.csv", good + "0.8,1,2.4,3\n"))
+    assert rec.num_rows == 3 and np.isnan(rec.tracks["x"].iloc[1])
+    with pytest.raises(DataFormatError) as e:
+        read_table_file(write(tmp_path, "cut.csv", good + last + "\n"))
+    n = last.count(",") + 1
+    assert f"cut.csv, line 5: {n} fields where the header has 4 (timestamp, agent_id, x, y)" in str(e.value)
+    quoted = 'timestamp,agent_id,x,y\n0.0,"a,b",2,3\n'  # a separator inside quotes is no field of its own
+    assert read_table_file(write(tmp_path, "q.csv", quoted)).tracks["agent_id"].tolist() == ["a,b"]
+
+
+def test_half_a_position_is_a_missing_observation_with_a_warning(tmp_path, caplog):
+    p = write(tmp_path, "h.csv", "timestamp;agent_id;x;y\n0.0;1;2;3\n0.4;1;;3,5\n0.8;1;2,5;\n1.2;1;3;3\n")
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        rec = read_table_file(p)
+    assert "h.csv: 2 row(s) with one coordinate and not the other, e.g. y 3.5 without x (line 3)" in caplog.text
+    assert rec.num_rows == 4 and np.isnan(rec.tracks["x"].iloc[1]) and np.isnan(rec.tracks["y"].iloc[2])
+
+
 def test_parquet_errors_name_rows(tmp_path):
     df = pd.DataFrame({"timestamp": [0.0, 0.1], "agent_id": [1, 1], "x": [0.0, np.inf], "y": [0.0, 0.0]})
     p = tmp_path / "bad.parquet"

@@ -20,3 +20,8 @@ def shapes_repr(obj: Any) -> str:
     parts = [f"{f.name}={_value(v)}" for f in dataclasses.fields(obj)
              if f.repr and (v := getattr(obj, f.name)) is not None]
     return f"{type(obj).__name__}({', '.join(parts)})"
+
+
+def count(n: int, noun: str) -> str:
+    """``1 track``, ``2 tracks``."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")

@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import PowerNorm  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
+from ._summary import count  # noqa: E402
 from .data.dataset import SceneBatch  # noqa: E402
 from .data.schema import Recording  # noqa: E402
 from .deploy.predictor import Forecast  # noqa: E402
@@ -171,7 +172,7 @@ def plot_forecast(forecast: Forecast, path: str | Path, history: tuple | dict | 
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     _draw_forecast(ax, forecast, paths, {t: colors[i % 10] for i, t in enumerate(forecast.track_ids)}, lim,
                    occupancy, max_modes)
-    ax.set_title((title + "\n" if title else "") + f"t = {forecast.timestamp:.2f} s, {_count(len(forecast), 'track')}: "
+    ax.set_title((title + "\n" if title else "") + f"t = {forecast.timestamp:.2f} s, {count(len(forecast), 'track')}: "
                  "history (solid), modes (thin), most likely (thick, 1-sigma)"
                  + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
     return save_figure(fig, path)
@@ -215,7 +216,7 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
                 future = obs[(obs[:, 0] >= f.timestamp - 1e-9) & (obs[:, 0] <= f.timestamp + horizon + 1e-9)]
                 paths[track_id] = (past[:, 1:], future[:, 1:])
         _draw_forecast(ax, f, paths, color_of, lim, occupancy, max_modes)
-        ax.set_title(f"{recording.name}  t = {f.timestamp:.1f} s  ({_count(len(f), 'track')})\n"
+        ax.set_title(f"{recording.name}  t = {f.timestamp:.1f} s  ({count(len(f), 'track')})\n"
                      "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)"
                      + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
 
@@ -225,7 +226,3 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
     anim.save(str(path), writer=PillowWriter(fps=fps), dpi=80)
     plt.close(fig)
     return path
-
-
-def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}" + ("" if n == 1 else "s")

@@ -153,10 +153,32 @@ class _Where:
         return f"line {int(self.lines[i])}" if self.lines is not None else f"row {self._row(i)}"
 
 
-def _data_line_numbers(path: Path) -> np.ndarray:
-    """1-based file line number of each non-blank line (pandas skips blank lines)."""
+def _data_line_numbers(path: Path, sep: str | None = None) -> np.ndarray:
+    """1-based file line number of each non-blank line (pandas skips blank lines). With ``sep``, also
+    refuse a data line with fewer fields than the header: pandas reads missing fields as empty, so a row
+    cut short (a log written while the robot lost power) would pass as a missing position."""
+    numbers, counts = [], []
     with open(path, encoding="utf-8", errors="replace") as f:
-        return np.array([i + 1 for i, line in enumerate(f) if line.strip()], np.int64)
+        for i, line in enumerate(f):
+            if line.strip():
+                numbers.append(i + 1)
+                if sep is not None:
+                    counts.append(line.count(sep))
+    if sep is not None and counts and (short := [j for j, n in enumerate(counts) if n < counts[0]]):
+        _refuse_short_line(path, sep, numbers[0], numbers[short[0]])
+    return np.array(numbers, np.int64)
+
+
+def _refuse_short_line(path: Path, sep: str, header_line: int, line: int) -> None:
+    """Count the fields of the two lines again with ``csv`` (quoted separators) and refuse a short one."""
+    import csv
+
+    with open(path, encoding="utf-8", errors="replace") as f:
+        text = {i + 1: t for i, t in enumerate(f) if i + 1 in (header_line, line)}
+    header, row = (next(csv.reader([text[n]], delimiter=sep, skipinitialspace=True)) for n in (header_line, line))
+    if len(row) < len(header):
+        raise DataFormatError(f"{len(row)} fields where the header has {len(header)} ({', '.join(header)}): "
+                              "a line cut short", path=path, line=line)
 
 
 def _to_numeric(raw: pd.DataFrame, columns: list[str], path: Path, where: _Where) -> pd.DataFrame:
@@ -347,7 +369,7 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
             raise DataFormatError("empty file: a table needs at least a header line", path=path) from e
         except pd.errors.ParserError as e:
             raise DataFormatError(f"malformed CSV: {e}", path=path) from e
-        lines = _data_line_numbers(path)
+        lines = _data_line_numbers(path, sep)
         where, header = _Where(lines[1:]), {"line": int(lines[0])}
     return _table(raw, path, where, header, sep, recorded, extra, dt, time_unit, path.stem, str(path))
 
@@ -394,6 +416,12 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
             if c != "agent_id" and not pd.api.types.is_numeric_dtype(raw[c]):
                 raw[c] = raw[c].str.replace(",", ".", regex=False)
     num = _to_numeric(raw, [c for c in raw.columns if c != "agent_id"], path, where)
+    half = num["x"].isna().to_numpy() != num["y"].isna().to_numpy()
+    if half.any():  # NaN in both is a missing observation; in one of them, likely a defect of the log
+        i = int(np.flatnonzero(half)[0])
+        given, lost = ("x", "y") if np.isnan(num["y"].iloc[i]) else ("y", "x")
+        log.warning("%s: %d row(s) with one coordinate and not the other, e.g. %s %g without %s (%s): they count "
+                    "as missing observations", path, int(half.sum()), given, num[given].iloc[i], lost, where.name(i))
     if "timestamp" in num.columns and time_unit != "s":
         num["timestamp"] = num["timestamp"] * TIME_UNITS[time_unit]
     ids = raw["agent_id"]

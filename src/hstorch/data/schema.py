@@ -31,6 +31,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .._summary import count
+
 NUM_KEYPOINTS = 33
 REQUIRED_COLUMNS = ("timestamp", "frame", "agent_id", "x", "y")
 KEYPOINT_COLUMNS = tuple(f"kp{i:02d}_{c}" for i in range(NUM_KEYPOINTS) for c in "xyz")
@@ -83,8 +85,9 @@ class Recording:
         extras = "".join(f", {what}" for what, has in (("keypoints", self.has_keypoints),
                                                        ("head_yaw", self.has_head_yaw)) if has)
         dt = "dt unknown" if self.dt is None else f"dt {self.dt:g} s"
-        return (f"Recording({self.name!r}, {dt}, {len(self.tracks)} rows, {self.tracks['agent_id'].nunique()} "
-                f"tracks{span}{extras}" + (f", from {self.source!r}" if self.source else "") + ")")
+        return (f"Recording({self.name!r}, {dt}, {count(len(self.tracks), 'row')}, "
+                f"{count(self.tracks['agent_id'].nunique(), 'track')}{span}{extras}"
+                + (f", from {self.source!r}" if self.source else "") + ")")
 
     # -- views ---------------------------------------------------------------------------------------
     @property
