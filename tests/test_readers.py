@@ -88,7 +88,8 @@ def test_table_reader_frame_only_needs_dt(tmp_path):
 
 @pytest.mark.parametrize("text, line, column, words", [
     ("timestamp,agent_id,x\n0,1,2\n", 1, "y", "missing required"),
-    ("timestamp,agent_id,x,y,speed\n0,1,2,3,4\n", 1, "speed", "unknown columns"),
+    ("timestamp,agent_id,x,y,head_yw\n0,1,2,3,4\n", 1, "head_yw", "did you mean 'head_yaw'?"),
+    ("timestap,agent_id,x,y\n0,1,2,3\n", 1, "timestap", "did you mean 'timestamp'?"),
     ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,1,2,x3\n", 3, "y", "non-numeric"),
     ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,1,-inf,3\n", 3, "x", "infinite"),
     ("timestamp,agent_id,x,y\n0,1,2,3\n0.1,,2,3\n", 3, "agent_id", "missing agent id"),
@@ -116,6 +117,15 @@ def test_a_line_cut_short_is_refused_but_empty_fields_are_missing_values(tmp_pat
     assert f"cut.csv, line 5: {n} fields where the header has 4 (timestamp, agent_id, x, y)" in str(e.value)
     quoted = 'timestamp,agent_id,x,y\n0.0,"a,b",2,3\n'  # a separator inside quotes is no field of its own
     assert read_table_file(write(tmp_path, "q.csv", quoted)).tracks["agent_id"].tolist() == ["a,b"]
+
+
+def test_a_trackers_own_columns_are_dropped_with_a_warning(tmp_path, caplog):
+    p = write(tmp_path, "own.csv", "timestamp,track_id,x,y,vx,vy,confidence,class\n0,1,2,3,1,0,0.9,person\n"
+                                   "0.1,1,2.1,3,1,0,0.8,person\n")
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        rec = read_table_file(p)
+    assert "own.csv: ignoring column(s) 'vx', 'vy', 'confidence', 'class'" in caplog.text
+    assert list(rec.tracks.columns) == ["timestamp", "frame", "agent_id", "x", "y"] and rec.num_rows == 2
 
 
 def test_half_a_position_is_a_missing_observation_with_a_warning(tmp_path, caplog):
