@@ -179,6 +179,7 @@ def test_eval_puts_a_table_on_the_models_own_grid(tmp_path, capsys):
                      str(tmp_path / f"{name}.parquet"), "--output-json", str(js)]) == 0
         assert "dt=0.4 s" in capsys.readouterr().out
         runs[name] = json.loads(js.read_text())
+        assert runs[name].pop("paths") == [str(tmp_path / f"{name}.parquet")]
     assert runs["fast"] == runs["slow"]
     with pytest.raises(SystemExit, match="predicts steps of 0.4 s"):
         main(["eval", "--pretrained", "eth_ucy-zara1", "--dataset", "table", "--files",
