@@ -344,3 +344,18 @@ def test_version_names_the_package_torch_and_python(capsys):
     out = capsys.readouterr().out
     assert hstorch.__version__ != "unknown" and f"hst (hstorch) {hstorch.__version__}" in out
     assert f"torch {torch.__version__}" in out and platform.python_version() in out
+
+
+def test_models_lists_the_registry_and_every_shipped_model(capsys):
+    from hstorch.models.hst.pretrained import list_pretrained, pretrained_info
+
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    assert "constant-velocity, constant-velocity-sampled, hst" in out
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith("  eth_ucy-")}
+    assert sorted(rows) == list_pretrained()
+    for name, row in rows.items():
+        info = pretrained_info(name)
+        assert row[1:6] == [info["dataset"], info["scene"], "0.4", "8->12", "20"]
+        cal = info["calibration"]  # the shipped weights on the whole validation split
+        assert row[8] == f"{cal['min_ade']['chosen']:.3f}/{cal['min_fde']['chosen']:.3f}"

@@ -410,6 +410,38 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_models(args: argparse.Namespace) -> int:
+    """The registered models, then each shipped HST with what it was trained for and its validation figures."""
+    from safetensors import safe_open
+
+    from .models.hst.pretrained import list_pretrained, pretrained_info, pretrained_path
+    from .train.checkpoint import read_model_config
+
+    print(f"models (hst eval --model NAME): {', '.join(list_models())}")
+    rows = []
+    for name in list_pretrained():
+        info, path = pretrained_info(name), pretrained_path(name)
+        cfg = read_model_config(path)
+        with safe_open(str(path), framework="pt") as f:
+            numbers = sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys())  # weights and buffers
+        cal = info.get("calibration") or {}  # the shipped weights on the whole validation split
+        val = {k: cal[k]["chosen"] for k in ("min_ade", "min_fde") if isinstance(cal.get(k), dict)} \
+            or info.get("val") or {}
+        rows.append((name, info.get("dataset", ""), info.get("scene") or "", f"{info.get('dt', 0):g}",
+                     f"{cfg.num_hist}->{cfg.num_future}", str(cfg.num_modes), f"{numbers / 1e3:.0f}k",
+                     f"{path.stat().st_size / 1e6:.1f}",
+                     f"{val['min_ade']:.3f}/{val['min_fde']:.3f}" if "min_ade" in val else "",
+                     f"{info['train_minutes']:g}" if "train_minutes" in info else ""))
+    head = ("pretrained", "dataset", "held out", "dt s", "steps", "modes", "numbers", "MB", "val minADE/FDE",
+            "train min")
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    print("\nshipped weights (hst eval --pretrained NAME, Predictor.from_pretrained(NAME); test figures and "
+          "how they were trained: docs/results.md):")
+    for r in [head, *rows]:
+        print("  " + "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+    return 0
+
+
 def cmd_convert_jrdb(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -744,6 +776,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--pretrained", default="eth_ucy-zara1", help="the shipped HST model to run")
     d.set_defaults(func=cmd_demo)
+
+    m = sub.add_parser("models", help="list the models and the trained weights shipped in the package")
+    m.set_defaults(func=cmd_models)
 
     e = sub.add_parser("eval", help="evaluate a model with a benchmark protocol")
     e.add_argument("--model", default="constant-velocity", choices=list_models())
