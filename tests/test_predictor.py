@@ -300,6 +300,10 @@ def test_from_pretrained_and_from_checkpoint(tmp_path):
     save_checkpoint(tmp_path / "ck", model, {"dt": 0.5})
     q = Predictor.from_checkpoint(tmp_path / "ck")
     assert q.dt == 0.5
+    lone = tmp_path / "robot" / "hst.safetensors"  # the model file alone, copied onto a robot
+    lone.parent.mkdir()
+    lone.write_bytes((tmp_path / "ck" / "model.safetensors").read_bytes())
+    assert Predictor.from_checkpoint(lone).dt == 0.5
     save_checkpoint(tmp_path / "nodt", model, {})
     with pytest.raises(ValueError, match="pass dt="):
         Predictor.from_checkpoint(tmp_path / "nodt")

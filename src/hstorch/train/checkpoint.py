@@ -70,7 +70,8 @@ def save_checkpoint(dest: Path, model: torch.nn.Module, info: dict[str, Any],
     resumed."""
 
     def write(tmp: Path) -> None:
-        save_model_file(model, tmp / MODEL_FILE, extra={"step": info.get("step")})
+        # the step and the run's dt in the file itself: a model file copied onto a robot stands alone
+        save_model_file(model, tmp / MODEL_FILE, extra={k: info.get(k) for k in ("step", "dt") if k in info})
         (tmp / CONFIG_FILE).write_text(json.dumps({"model": to_dict(_unwrap(model).cfg), **info}, indent=2) + "\n")
         if optimizer is not None:
             sd = optimizer.state_dict()
