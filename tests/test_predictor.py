@@ -277,6 +277,11 @@ def test_bad_detections_fail_clearly():
         p.update(0.0, [(0, 0)])
     with pytest.raises(DetectionError, match="not numeric"):
         p.update(0.0, {"x": ("a", "b")})
+    with pytest.raises(DetectionError, match="track 'x': keypoints are not numeric"):
+        p.update(0.0, {"x": {"position": (0, 0), "keypoints": [["a"] * 3] * 33}})
+    for yaw in ("north", np.array([0.1, 0.2])):
+        with pytest.raises(DetectionError, match=r"track 'x': head_yaw must be one number \(radians\)"):
+            p.update(0.0, {"x": {"position": (0, 0), "head_yaw": yaw}})
     assert p.timestamp is None  # a rejected frame changes nothing
     p.update(1.0, {"x": (0, 0)})
     with pytest.raises(DetectionError, match="time went backwards"):
@@ -286,6 +291,7 @@ def test_bad_detections_fail_clearly():
     with pytest.raises(DetectionError, match="finite number"):
         p.update(math.inf, {})
     p.update(1.4, {})  # an empty frame is fine
+    p.update(1.8, {"x": {"position": (0, 0), "head_yaw": np.array([0.5])}})  # an array of one number is one
     assert p.predict().track_ids == ["x"]
     with pytest.raises(ValueError, match="dt must be"):
         Predictor(create_model("constant-velocity"), dt=0.0)

@@ -479,7 +479,10 @@ class Predictor:
                                      "(leave an unseen track out of the frame instead)")
             xy[j] = p
             if k is not None:
-                k = np.asarray(k, dtype=np.float32)
+                try:
+                    k = np.asarray(k, dtype=np.float32)
+                except (TypeError, ValueError):
+                    raise DetectionError(f"at t={t}, track {track_id!r}: keypoints are not numeric") from None
                 if k.shape != (33, 3):
                     raise DetectionError(f"at t={t}, track {track_id!r}: keypoints must be [33, 3] (BlazePose), "
                                          f"got shape {k.shape}")
@@ -489,7 +492,11 @@ class Predictor:
                     kp = np.full((n, 33, 3), np.nan, dtype=np.float32)
                 kp[j] = k
             if y is not None:
-                y = float(y)
+                try:
+                    y = float(np.asarray(y, dtype=np.float64).item())  # a number, or an array of one
+                except (TypeError, ValueError):
+                    raise DetectionError(f"at t={t}, track {track_id!r}: head_yaw must be one number (radians), "
+                                         f"got {y!r}") from None
                 if math.isinf(y):
                     raise DetectionError(f"at t={t}, track {track_id!r}: head_yaw is inf (use NaN for missing)")
                 if yaw is None:
