@@ -371,7 +371,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         print("no validation windows: the model will be the last checkpoint (validation recordings, "
               "--val-files for tables, choose the best one)")
     if model_cfg.attn_dropout > 0 and not args.resume:
-        print(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}, the authors') keeps attention off "
+        whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
+        print(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
               "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
               "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
