@@ -95,6 +95,13 @@ def test_a_run_stopped_by_its_budget_says_so(files, tmp_path, capsys, caplog):
     assert "minute budget ends near step" in caplog.text
 
 
+def test_attention_dropout_is_noted_for_its_cost(files, tmp_path, capsys):
+    assert main(train_args(files, tmp_path / "a", 1)) == 0  # TINY: attention_dropout 0
+    assert "note: attention-weight dropout" not in capsys.readouterr().out
+    assert main(train_args(files, tmp_path / "b", 1) + ["--set", "attention_dropout=0.1"]) == 0
+    assert "note: attention-weight dropout (0.1) keeps attention off PyTorch's fused kernels" in capsys.readouterr().out
+
+
 def test_table_run_counts_the_recordings_in_folders(files, tmp_path, capsys):
     folder = tmp_path / "logs"
     folder.mkdir()
