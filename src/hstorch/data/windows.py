@@ -2,9 +2,9 @@
 
 A window around current step ``c`` covers the grid steps ``c-H+1 .. c+F``. Its agents are every agent with
 an observed position in the H history steps (the context); which of them are scored follows
-:attr:`WindowSpec.score`. Construction is vectorised: one ``[agents, steps]`` lookup table of row indices
-and cumulative presence counts over each agent's own span of steps (so memory and work grow with the rows,
-not with agents x steps), no Python loop over agents or frames.
+:attr:`WindowSpec.score`. Construction is vectorised: each agent's row indices and cumulative presence
+counts on its own span of steps, the agents one after another in one flat array (so memory and work grow
+with the rows, not with agents x steps), no Python loop over agents or frames.
 """
 
 from __future__ import annotations
