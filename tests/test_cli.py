@@ -359,3 +359,24 @@ def test_models_lists_the_registry_and_every_shipped_model(capsys):
         assert row[1:6] == [info["dataset"], info["scene"], "0.4", "8->12", "20"]
         cal = info["calibration"]  # the shipped weights on the whole validation split
         assert row[8] == f"{cal['min_ade']['chosen']:.3f}/{cal['min_fde']['chosen']:.3f}"
+
+
+def test_a_model_of_another_step_is_refused_on_a_benchmark(eth_ucy_root, tmp_path):
+    """A 1/3 s model on ETH/UCY's 0.4 s windows would be scored on other seconds than it learnt."""
+    import torch
+
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+    from hstorch.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    model = HumanSceneTransformer(PRESETS["eth_ucy"].replace(hidden=16, ff=16, num_modes=2))
+    save_checkpoint(tmp_path / "third", model, {"dt": 1 / 3})
+    save_checkpoint(tmp_path / "fourth", model, {"dt": 0.4})
+    root = ["--data-root", str(eth_ucy_root), "--scene", "zara1"]
+    for cmd in (["eval", "--checkpoint"], ["calibrate", "--checkpoint"]):
+        with pytest.raises(SystemExit, match=r"predicts steps of 0.333333 s, and eth_ucy/zara1/\w+ has steps of 0.4 s"):
+            main([*cmd, str(tmp_path / "third"), *root])
+    with pytest.raises(SystemExit, match="a predicts steps of 0.333333 s"):
+        main(["study", "history", "--dataset", "eth_ucy", *root, "--model", f"a={tmp_path / 'third'}",
+              "--out", str(tmp_path / "s")])
+    assert main(["eval", "--checkpoint", str(tmp_path / "fourth"), *root, "--k", "2"]) == 0  # its own step

@@ -79,6 +79,16 @@ def _unique_names(recs: list, paths: list[Path]) -> list[str]:
     return [str(p) if names.count(n) > 1 else n for n, p in zip(names, paths, strict=True)]
 
 
+def _same_step(command: str, model_dts: dict[str, float | None], data_dt: float | None, where: str) -> None:
+    """Refuse models trained on another step than a benchmark's recordings: their windows would span other
+    seconds than the model learnt, and its scores would mean nothing (a table is resampled instead)."""
+    for name, dt in model_dts.items():
+        if dt is not None and data_dt is not None and not math.isclose(dt, data_dt, rel_tol=1e-6):
+            raise SystemExit(f"hst {command}: {name} predicts steps of {dt:g} s, and {where} has steps of "
+                             f"{data_dt:g} s; evaluate it on recordings of its own step (--dataset table resamples "
+                             "them), or train one on this step")
+
+
 def _weights_dt(spec: str | None) -> float | None:
     """Seconds per step of a shipped model (``eth_ucy``: the five of them) or of a checkpoint, as its training
     recorded (None: unknown, or no weights)."""
@@ -159,6 +169,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         spec = replace(jp.PROTOCOL, score=args.score or jp.PROTOCOL.score)
         ds = WindowDataset(load(args.data_root, args.split), model_spec(model, spec),
                            transform=jp.eval_transform(args.keypoint_subset))
+        _same_step("eval", {args.model: _weights_dt(args.pretrained or args.checkpoint)}, ds.dt,
+                   f"{args.dataset}/{args.split}")
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
                                  coverage=coverage)
@@ -179,6 +191,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
             spec = replace(eth_ucy.PROTOCOL, score=args.score or eth_ucy.PROTOCOL.score)
             ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), spec))
+            _same_step("eval", {args.model: _weights_dt(args.pretrained or args.checkpoint)}, ds.dt,
+                       f"eth_ucy/{scene}/{args.split}")
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
                                       batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage)
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
@@ -558,13 +572,18 @@ def _study_data(args: argparse.Namespace, models: dict[str, object]
         made_by = {"jrdb": "hst data convert --format jrdb", "crowd": "hst data synth",
                    "eth_ucy": "hst data download eth_ucy"}[args.dataset]
         raise SystemExit(f"hst study --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
+    dts = {name: model_dt(spec) for name, spec in _model_specs(args.model).items()}
     if args.dataset == "eth_ucy":
         if not args.scene:
             raise SystemExit(f"hst study --dataset eth_ucy: pass --scene ({', '.join(eth_ucy.SCENES)}), the "
                              "held-out scene whose split to study")
-        return eth_ucy.load_split(args.data_root, args.scene, args.split), eth_ucy.PROTOCOL, None, ETH_UCY_HORIZONS
+        recs = eth_ucy.load_split(args.data_root, args.scene, args.split)
+        _same_step("study", dts, recs[0].dt if recs else None, f"eth_ucy/{args.scene}/{args.split}")
+        return recs, eth_ucy.PROTOCOL, None, ETH_UCY_HORIZONS
     load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
-    return load(args.data_root, args.split), jp.PROTOCOL, jp.eval_transform(args.keypoint_subset), jp.HORIZONS_S
+    recs = load(args.data_root, args.split)
+    _same_step("study", dts, next((float(r.dt) for r in recs if len(r.tracks)), None), f"{args.dataset}/{args.split}")
+    return recs, jp.PROTOCOL, jp.eval_transform(args.keypoint_subset), jp.HORIZONS_S
 
 
 def cmd_study_history(args: argparse.Namespace) -> int:
@@ -726,6 +745,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         ts = args.time_scale if args.time_scale is not None else float(train_cfg.get("val_time_scale", 1.0))
         ds = WindowDataset([stretch_time(r, ts) for r in eth_ucy.load_split(root, scene, args.split)],
                            model_spec(model, eth_ucy.PROTOCOL))
+        _same_step("calibrate", {str(args.pretrained or args.checkpoint): _weights_dt(args.pretrained or
+                                                                                      args.checkpoint)},
+                   ds.dt, f"eth_ucy/{scene}/{args.split}")
         where = f"eth_ucy/{scene}/{args.split}" + (f", stretched x{ts:g} in time" if ts != 1.0 else "")
     if args.every > 1:
         ds = Subset(ds, range(0, len(ds), args.every))
