@@ -91,7 +91,7 @@ def test_containers_print_their_shapes_not_their_numbers():
     for name, text in texts.items():
         assert "\n" not in text and len(text) < 400, (name, text)
     assert texts["rec"].startswith(f"Recording({rec.name!r}, dt 0.4 s, {len(rec.tracks)} rows, 6 tracks")
-    assert texts["ds"] == (f"WindowDataset(1 recording(s), {len(ds)} windows, {ds.num_scored} scored agents, "
+    assert texts["ds"] == (f"WindowDataset(1 recording, {len(ds)} windows, {ds.num_scored} scored agents, "
                            "8 observed -> 12 predicted, dt 0.4 s, augmented)")
     assert f"positions=[2, {A}, 20, 2] float32" in texts["batch"] and "keypoints" not in texts["batch"]
     assert texts["pred"].startswith(f"Prediction(means=[2, {A}, 12, 1, 2] float32, scale_tril=[2, {A}, 12, 1, 2, 2]")

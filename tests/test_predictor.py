@@ -625,8 +625,8 @@ def test_reprs_are_one_line_summaries():
     out = p.predict()
     for text in (repr(p), repr(out), repr(out["p1"])):
         assert "\n" not in text and len(text) < 300, text  # never the arrays (thousands of lines)
-    assert "12 track(s) ['p0', 'p1'," in repr(p) and ", ...]" in repr(p) and "last update at 10.8 s" in repr(p)
-    assert repr(out) == "Forecast(at 10.8 s, 12 track(s) ['p0', 'p1', 'p2', 'p3', 'p4', 'p5', 'p6', 'p7', ...], " \
+    assert "12 tracks ['p0', 'p1'," in repr(p) and ", ...]" in repr(p) and "last update at 10.8 s" in repr(p)
+    assert repr(out) == "Forecast(at 10.8 s, 12 tracks ['p0', 'p1', 'p2', 'p3', 'p4', 'p5', 'p6', 'p7', ...], " \
                         "12 steps to 15.6 s, 3 modes)"
     end = out["p1"].most_likely[-1]
     assert repr(out["p1"]) == (f"TrackForecast(track 'p1', last seen 10.8 s, 12 steps to 15.6 s, 3 modes, most "

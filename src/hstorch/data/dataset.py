@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .._summary import shapes_repr
+from .._summary import count, shapes_repr
 from .schema import NUM_KEYPOINTS, Recording
 from .transforms import Transform
 from .windows import Scene, WindowIndex, WindowSpec
@@ -128,8 +128,9 @@ class WindowDataset(Dataset):
 
     def __repr__(self) -> str:
         dt = "" if self.dt is None else f", dt {self.dt:g} s"
-        return (f"WindowDataset({len(self.indices)} recording(s), {len(self)} windows, {self.num_scored} scored "
-                f"agents, {self.spec.num_hist} observed -> {self.spec.num_future} predicted{dt}"
+        return (f"WindowDataset({count(len(self.indices), 'recording')}, {count(len(self), 'window')}, "
+                f"{count(self.num_scored, 'scored agent')}, {self.spec.num_hist} observed -> {self.spec.num_future} "
+                f"predicted{dt}"
                 + (", augmented" if self.transform is not None else "") + ")")
 
     def __len__(self) -> int:

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from .._summary import count
 from ..data.dataset import SceneBatch
 from ..data.readers import canonical_column
 from ..data.schema import KEYPOINT_COLUMNS
@@ -187,7 +188,7 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         return len(self.track_ids)
 
     def __repr__(self) -> str:  # a line, not the arrays
-        return (f"Forecast(at {self.timestamp:g} s, {len(self)} track(s) {_ids(self.track_ids)}, "
+        return (f"Forecast(at {self.timestamp:g} s, {count(len(self), 'track')} {_ids(self.track_ids)}, "
                 f"{_steps(self.times)}, {len(self.weights)} modes)")
 
     def __iter__(self) -> Iterator[Hashable]:
@@ -332,7 +333,7 @@ class Predictor:
         features = "+".join(getattr(getattr(self.model, "cfg", None), "features", ()) or ("position",))
         at = "no update yet" if self.timestamp is None else f"last update at {self.timestamp:g} s"
         return (f"Predictor({type(self.model).__name__}, dt {self.dt:g} s, {self.num_hist} observed -> "
-                f"{self.num_future} predicted, features {features}, {len(self._slot_of)} track(s) "
+                f"{self.num_future} predicted, features {features}, {count(len(self._slot_of), 'track')} "
                 f"{_ids(list(self._slot_of))}, {at})")
 
     # ------------------------------------------------------------------------------------------------
@@ -493,7 +494,8 @@ class Predictor:
                 kp[j] = k
             if y is not None:
                 try:
-                    y = float(np.asarray(y, dtype=np.float64).item())  # a number, or an array of one
+                    y = float(y) if isinstance(y, (int, float, np.number)) else \
+                        float(np.asarray(y, dtype=np.float64).item())  # a number, or an array of one
                 except (TypeError, ValueError):
                     raise DetectionError(f"at t={t}, track {track_id!r}: head_yaw must be one number (radians), "
                                          f"got {y!r}") from None
