@@ -290,6 +290,8 @@ def test_bad_detections_fail_clearly():
         p.update(1.0, {"x": (0, 0)})
     with pytest.raises(DetectionError, match="finite number"):
         p.update(math.inf, {})
+    with pytest.raises(DetectionError, match="is a float32, which there resolves only 128 s"):
+        p.update(np.float32(1.7e9), {})
     p.update(1.4, {})  # an empty frame is fine
     p.update(1.8, {"x": {"position": (0, 0), "head_yaw": np.array([0.5])}})  # an array of one number is one
     assert p.predict().track_ids == ["x"]

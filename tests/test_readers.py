@@ -136,6 +136,17 @@ def test_half_a_position_is_a_missing_observation_with_a_warning(tmp_path, caplo
     assert rec.num_rows == 4 and np.isnan(rec.tracks["x"].iloc[1]) and np.isnan(rec.tracks["y"].iloc[2])
 
 
+def test_float32_epoch_timestamps_are_refused(tmp_path):
+    """Seconds since the epoch in float32 are 128 s apart: every row of a minute would share one time."""
+    t = np.arange(20) * 0.1
+    df = pd.DataFrame({"timestamp": (1.7e9 + t).astype(np.float32), "agent_id": 1, "x": t, "y": 0.0})
+    df.to_parquet(tmp_path / "epoch32.parquet")
+    with pytest.raises(DataFormatError, match=r"timestamps are float32, which near 1.7e\+09 s resolve only 128 s"):
+        read_recording(tmp_path / "epoch32.parquet")
+    df.assign(timestamp=t.astype(np.float32)).to_parquet(tmp_path / "short32.parquet")  # fine near 0
+    assert read_recording(tmp_path / "short32.parquet").dt == pytest.approx(0.1)
+
+
 def test_parquet_errors_name_rows(tmp_path):
     df = pd.DataFrame({"timestamp": [0.0, 0.1], "agent_id": [1, 1], "x": [0.0, np.inf], "y": [0.0, 0.0]})
     p = tmp_path / "bad.parquet"

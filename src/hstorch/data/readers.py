@@ -415,6 +415,11 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     if len(raw) == 0:
         _warn_empty(path)
     raw.index = pd.RangeIndex(len(raw))
+    if "timestamp" in raw.columns and raw["timestamp"].dtype == np.float32 and raw["timestamp"].notna().any():
+        big = np.float32(np.nanmax(np.abs(raw["timestamp"].to_numpy())))
+        if (step := float(np.spacing(big))) > 1e-3:  # epoch seconds in float32 are 128 s apart
+            raise DataFormatError(f"timestamps are float32, which near {float(big):.6g} s resolve only {step:g} s: "
+                                  "write them as float64 (or as date-times)", path=path, column="timestamp")
     if "timestamp" in raw.columns:  # date-times (ISO 8601 text, or a datetime column) as seconds since the epoch
         raw["timestamp"] = _datetimes_as_seconds(raw["timestamp"], path, where)
     if sep == ";":  # a table written with ';' between fields may write its decimals with ',' (1,25)

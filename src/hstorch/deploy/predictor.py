@@ -255,6 +255,9 @@ def _seconds(timestamp: Any) -> float:
         return timestamp.timestamp()
     if isinstance(timestamp, np.datetime64):
         return float(timestamp.astype("datetime64[ns]").astype(np.int64)) / 1e9
+    if isinstance(timestamp, np.float32) and (step := float(np.spacing(abs(timestamp)))) > 1e-3:
+        raise DetectionError(f"timestamp {timestamp!r} is a float32, which there resolves only {step:g} s: pass "
+                             "float64 seconds (or a datetime)")
     try:
         return float(timestamp)
     except (TypeError, ValueError):
