@@ -147,6 +147,21 @@ def test_float32_epoch_timestamps_are_refused(tmp_path):
     assert read_recording(tmp_path / "short32.parquet").dt == pytest.approx(0.1)
 
 
+def test_float32_utm_positions_warn(tmp_path, caplog):
+    t = np.arange(20) * 0.1
+    df = pd.DataFrame({"timestamp": t, "agent_id": 1, "x": (5e5 + t).astype(np.float32),
+                       "y": (4e6 + t).astype(np.float32)})
+    df.to_parquet(tmp_path / "utm32.parquet")
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        read_recording(tmp_path / "utm32.parquet")
+    assert "column 'y' is float32, which near 4e+06 m resolves only 0.25 m" in caplog.text
+    assert "column 'x' is float32, which near 500002 m resolves only 0.03125 m" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        read_recording(write(tmp_path, "local.csv", "timestamp,agent_id,x,y\n0,1,2,3\n0.1,1,2.1,3\n"))
+    assert "float32" not in caplog.text
+
+
 def test_parquet_errors_name_rows(tmp_path):
     df = pd.DataFrame({"timestamp": [0.0, 0.1], "agent_id": [1, 1], "x": [0.0, np.inf], "y": [0.0, 0.0]})
     p = tmp_path / "bad.parquet"

@@ -415,6 +415,12 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     if len(raw) == 0:
         _warn_empty(path)
     raw.index = pd.RangeIndex(len(raw))
+    for c in ("x", "y"):  # map or UTM coordinates stored as float32 have lost their centimetres already
+        if c in raw.columns and raw[c].dtype == np.float32 and raw[c].notna().any():
+            big = np.float32(np.nanmax(np.abs(raw[c].to_numpy())))
+            if (step := float(np.spacing(big))) > 0.01:
+                log.warning("%s: column %r is float32, which near %.6g m resolves only %g m: positions are that "
+                            "coarse; write them as float64", path, c, float(big), step)
     if "timestamp" in raw.columns and raw["timestamp"].dtype == np.float32 and raw["timestamp"].notna().any():
         big = np.float32(np.nanmax(np.abs(raw["timestamp"].to_numpy())))
         if (step := float(np.spacing(big))) > 1e-3:  # epoch seconds in float32 are 128 s apart
