@@ -87,8 +87,9 @@ def test_a_budget_that_cuts_the_schedule_short_warns(caplog):
     assert caplog.text == ""
 
 
-def test_a_run_stopped_by_its_budget_says_so(files, tmp_path, capsys, caplog):
-    args = train_args(files, tmp_path / "run", 100_000) + ["--max-minutes", "0.1", "--set", "val_every=0"]
+def test_a_run_stopped_by_its_budget_says_so(files, tmp_path, capsys, caplog, monkeypatch):
+    monkeypatch.setattr("hstorch.train.trainer.BUDGET_PROBE_STEPS", 2)  # judged early, however slow the host
+    args = train_args(files, tmp_path / "run", 100_000) + ["--max-minutes", "0.2", "--set", "val_every=0"]
     with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
         assert main(args) == 0
     assert "of 100000 (the --max-minutes budget)" in capsys.readouterr().out
