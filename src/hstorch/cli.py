@@ -126,6 +126,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                              "--checkpoint RUN or --pretrained NAME")
         model = create_model(args.model, **_model_kwargs(args))
     coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
+    model_dt = _weights_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}
     if args.dataset == "table":
         if not args.files:
@@ -133,7 +134,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = getattr(model, "cfg", None)
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
                           stride=1, score=args.score or "future")
-        grid = _table_grid(args, _weights_dt(args.pretrained or args.checkpoint), "eval")
+        grid = _table_grid(args, model_dt, "eval")
         recs = read_on_grid(args.files, dt=args.dt, resample=grid)
         ds = WindowDataset(recs, model_spec(model, spec))  # checks that the recordings share one dt
         if len(ds) == 0:
@@ -169,7 +170,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         spec = replace(jp.PROTOCOL, score=args.score or jp.PROTOCOL.score)
         ds = WindowDataset(load(args.data_root, args.split), model_spec(model, spec),
                            transform=jp.eval_transform(args.keypoint_subset))
-        _same_step("eval", {args.model: _weights_dt(args.pretrained or args.checkpoint)}, ds.dt,
+        _same_step("eval", {args.model: model_dt}, ds.dt,
                    f"{args.dataset}/{args.split}")
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
@@ -191,7 +192,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
             spec = replace(eth_ucy.PROTOCOL, score=args.score or eth_ucy.PROTOCOL.score)
             ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), spec))
-            _same_step("eval", {args.model: _weights_dt(args.pretrained or args.checkpoint)}, ds.dt,
+            _same_step("eval", {args.model: model_dt}, ds.dt,
                        f"eth_ucy/{scene}/{args.split}")
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
                                       batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage)
@@ -726,11 +727,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         record = json.loads(info.read_text()) if info.is_file() else {}
     train_cfg = record.get("train") or {}
     model = load_model(src)
+    model_dt = _weights_dt(args.pretrained or args.checkpoint)
     if args.dataset == "table":
         if not args.files:
             raise SystemExit("hst calibrate --dataset table: pass --files, your validation recordings")
         spec = WindowSpec(model.cfg.num_hist, model.cfg.num_future, stride=1, score="future")
-        grid = _table_grid(args, _weights_dt(args.pretrained or args.checkpoint), "calibrate")
+        grid = _table_grid(args, model_dt, "calibrate")
         ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
         where = f"{len(recording_files(args.files))} recording(s)"
     else:
@@ -745,9 +747,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         ts = args.time_scale if args.time_scale is not None else float(train_cfg.get("val_time_scale", 1.0))
         ds = WindowDataset([stretch_time(r, ts) for r in eth_ucy.load_split(root, scene, args.split)],
                            model_spec(model, eth_ucy.PROTOCOL))
-        _same_step("calibrate", {str(args.pretrained or args.checkpoint): _weights_dt(args.pretrained or
-                                                                                      args.checkpoint)},
-                   ds.dt, f"eth_ucy/{scene}/{args.split}")
+        _same_step("calibrate", {str(args.pretrained or args.checkpoint): model_dt}, ds.dt,
+                   f"eth_ucy/{scene}/{args.split}")
         where = f"eth_ucy/{scene}/{args.split}" + (f", stretched x{ts:g} in time" if ts != 1.0 else "")
     if args.every > 1:
         ds = Subset(ds, range(0, len(ds), args.every))
