@@ -127,7 +127,7 @@ def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
     assert "the recipe of eth_ucy-zara1: 3 steps" in capsys.readouterr().out
     assert main(["train", "--recipe", "eth_ucy-zara1", "--scene", "eth", "--data-root", str(tmp_path),
                  "--out", out]) == 0 and seen["scene"] == "eth"  # another held-out scene, the same recipe
-    for extra, match in ((["--config", "eth_ucy"], "drop --config"), (["--resume"], "drop --resume"),
+    for extra, match in ((["--config", "eth_ucy"], "drop --config"), (["--resume"], "--recipe starts a new run"),
                          (["--dataset", "table"], "not --dataset table")):
         with pytest.raises(SystemExit, match=match):
             main(["train", "--recipe", "eth_ucy-zara1", "--data-root", str(tmp_path), "--out", out, *extra])

@@ -181,8 +181,7 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
     killed.wait()
     stopped_at = json.loads(state.read_text())["step"]
     assert stopped_at < steps, "the run finished before it could be killed"
-    resumed = cli(["train", "--resume", "--dataset", "table", "--train-files", *files["train"], "--val-files",
-                   *files["val"], "--out", str(tmp_path / "b")])
+    resumed = cli(["train", "--resume", "--out", str(tmp_path / "b")])  # the data flags: the run's own
     assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
     names = ["model.safetensors", "ema.safetensors"] if "ema_decay=0.9" in extra else ["model.safetensors"]
     for name in names:
@@ -204,6 +203,14 @@ def test_resume_refuses_changes_it_would_ignore(files, tmp_path, capsys):
             main(["train", "--resume", "--dataset", "table", "--train-files", *files["train"], "--out", str(out),
                   *change])
         assert said in str(e.value) and "--init-from" in str(e.value)
+    # the run's data, unless told otherwise; another dataset, scene or step is refused, not trained on
+    for change, said in ((["--dataset", "eth_ucy", "--scene", "eth"], "--dataset eth_ucy (the run's: table)"),
+                         (["--resample", "0.2"], "--resample 0.2 (the run's: 0.4)")):
+        with pytest.raises(SystemExit, match="on the data it started on") as e:
+            main(["train", "--resume", "--out", str(out), *change])
+        assert said in str(e.value)
+    run = json.loads((out / "run.json").read_text())
+    assert run["dataset"] == "table" and run["data"]["train_files"] == [str(Path(f).resolve()) for f in files["train"]]
     capsys.readouterr()
 
 
@@ -357,12 +364,21 @@ def test_prior_means_only_trains_the_weights_and_covariances_and_leaves_the_mean
 
 def test_two_process_ddp(files, tmp_path):
     out = tmp_path / "ddp"
-    p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                        "-m", "hstorch.cli", *train_args(files, out, 3)], capture_output=True, text=True,
-                       timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert p.returncode == 0, p.stdout + p.stderr
+
+    def torchrun(*args: str) -> subprocess.CompletedProcess:
+        p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                            "-m", "hstorch.cli", *args], capture_output=True, text=True,
+                           timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        assert p.returncode == 0, p.stdout + p.stderr
+        return p
+
+    p = torchrun(*train_args(files, out, 3), "--max-minutes", "0.0001")  # out of time after its first step
+    assert p.stdout.count("training HST on") == 1  # one process speaks for both
+    assert "3 steps of batch 4 on each of 2 processes (8 a step)" in p.stdout
+    assert "done: step 1 of 3 (the --max-minutes budget)" in p.stdout
+    p = torchrun("train", "--resume", "--out", str(out), "--max-minutes", "10")  # both processes resume
     assert json.loads((out / "checkpoints" / "latest" / "state.json").read_text())["step"] == 3
-    assert "done: step 3" in p.stdout
+    assert p.stdout.count("done: step 3,") == 1
 
 
 def test_bad_configs_are_refused(files, tmp_path, capsys):

@@ -257,6 +257,39 @@ def _parse_sets(pairs: list[str]) -> dict[str, object]:
 RESUME_MAY_CHANGE = ("max_minutes", "num_workers", "checkpoint_minutes")
 """What ``hst train --resume`` may set anew: the budget and how it runs, nothing that changes the weights."""
 
+RUN_DATA_ARGS = ("dataset", "scene", "data_root", "train_files", "val_files", "dt", "resample")
+"""The ``hst train`` flags that choose the data, kept in ``run.json`` so that ``--resume`` trains on the same."""
+RESUME_DATA_FIXED = ("dataset", "scene", "dt", "resample")
+"""Of those, what ``--resume`` refuses to change (the paths may move: another machine, a copied folder)."""
+
+
+def _run_data(args: argparse.Namespace) -> dict[str, object]:
+    """The data flags of a run for its run.json beside its dataset and scene, paths made absolute (a resume
+    may start in another folder)."""
+    def absolute(p: str) -> str:
+        return str(Path(p).resolve())
+
+    return {"data_root": absolute(args.data_root) if args.data_root else None,
+            "train_files": [absolute(f) for f in args.train_files] if args.train_files else None,
+            "val_files": [absolute(f) for f in args.val_files] if args.val_files else None,
+            "dt": args.dt, "resample": args.resample}
+
+
+def _resume_data(args: argparse.Namespace, saved: dict) -> None:
+    """``hst train --resume``: the data flags not given come from the run; one that would change which
+    windows it trains on (another dataset, scene or step) is refused."""
+    was = {"dataset": saved.get("dataset"), "scene": saved.get("scene"), **saved.get("data", {})}
+    fixed = {**was, "resample": saved.get("dt")}  # the grid the windows were cut on, resampled or not
+    clash = [f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {fixed[k]})" for k in RESUME_DATA_FIXED
+             if getattr(args, k) is not None and fixed.get(k) is not None and getattr(args, k) != fixed[k]]
+    if clash:
+        raise SystemExit(f"hst train --resume continues {args.out} on the data it started on; it cannot change "
+                         f"{', '.join(clash)}. Drop them, or start a new run from its weights: --init-from "
+                         f"{args.out} --out NEW_RUN")
+    for k in RUN_DATA_ARGS:
+        if getattr(args, k) is None and was.get(k) is not None:
+            setattr(args, k, was[k])
+
 
 def cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
@@ -267,6 +300,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .train.trainer import TrainConfig, train, train_config_from_dict
 
     out = Path(args.out)
+    main_rank = int(os.environ.get("RANK", "0")) == 0  # under torchrun, one process speaks for all
+    say = print if main_rank else (lambda *a, **k: None)
+    if not main_rank:
+        logging.getLogger("hstorch").setLevel(logging.ERROR)
+    saved = None
+    if args.resume:
+        if args.recipe or args.init_from:
+            what = "--recipe" if args.recipe else "--init-from"
+            raise SystemExit(f"hst train: {what} starts a new run; --resume continues one: pass one of them")
+        saved = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
+        if saved is None:
+            raise SystemExit(f"hst train: --resume: {out}/run.json not found; nothing to resume")
+        _resume_data(args, saved)
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     sets = _parse_sets(args.set or [])
     train_overrides = {k: v for k, v in sets.items() if k in train_fields}
@@ -284,7 +330,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         from .train.recipe import recipe
 
         clash = [flag for flag, v in (("--config", args.config), ("--init-from", args.init_from),
-                                      ("--resume", args.resume), ("--ablation", args.ablation)) if v]
+                                      ("--ablation", args.ablation)) if v]
         if clash:
             raise SystemExit(f"hst train --recipe: the recipe sets the model and the schedule; drop {', '.join(clash)}"
                              " (change single fields with --set KEY=VALUE)")
@@ -292,11 +338,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             rcp = recipe(args.recipe, model_overrides, train_overrides)
         except ValueError as e:
             raise SystemExit(f"hst train --recipe: {e}") from None
-        if args.dataset != rcp.dataset:
+        if args.dataset is None:
+            args.dataset = rcp.dataset
+        elif args.dataset != rcp.dataset:
             raise SystemExit(f"hst train --recipe {args.recipe}: it trains on {rcp.dataset}, not "
                              f"--dataset {args.dataset}")
         if args.scene is None:
             args.scene = rcp.scene
+    args.dataset = args.dataset or "eth_ucy"
     if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
         raise SystemExit(f"hst train: --scene must be one of {', '.join(eth_ucy.SCENES)}")
     if args.dataset == "eth_ucy" and not args.data_root:
@@ -304,8 +353,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dataset == "table" and not args.train_files:
         raise SystemExit("hst train: --dataset table needs --train-files")
     if args.init_from:
-        if args.resume:
-            raise SystemExit("hst train: --init-from starts a new run; --resume continues one: pass one of them")
         from .train.checkpoint import read_model_config, resolve_weights
 
         try:
@@ -321,14 +368,11 @@ def cmd_train(args: argparse.Namespace) -> int:
                 init_cfg.update(ABLATIONS[args.ablation])
     if rcp is not None:
         model_cfg, cfg = rcp.model, rcp.train
-        print(f"the recipe of {args.recipe}: {cfg.max_steps} steps"
+        say(f"the recipe of {args.recipe}: {cfg.max_steps} steps"
               + (f" or {cfg.max_minutes:g} min" if cfg.max_minutes else "") + f", seed {cfg.seed}; afterwards "
               f"`hst calibrate --checkpoint {out} --data-root ...` chooses the spread on validation, as for "
               "the shipped model")
-    elif args.resume:
-        saved = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else None
-        if saved is None:
-            raise SystemExit(f"hst train: --resume: {out}/run.json not found; nothing to resume")
+    elif saved is not None:
         changed = [f"{k}={v!r} (the run's: {saved[part].get(k)!r})"
                    for part, given in (("train", train_overrides), ("model", model_overrides))
                    for k, v in given.items() if k not in RESUME_MAY_CHANGE
@@ -379,23 +423,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     if train_set.dt:  # what the windows span: the step decides it, and a log's own step may surprise
         where += (f", steps of {train_set.dt:g} s ({model_cfg.num_hist} observed -> {model_cfg.num_future} "
                   f"predicted: {model_cfg.num_hist * train_set.dt:g} s -> {model_cfg.num_future * train_set.dt:g} s)")
-    print(f"training HST on {where}: {len(train_set)} train windows, "
-          f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of batch {cfg.batch_size}"
-          + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    batch = f"batch {cfg.batch_size}" + (f" on each of {world} processes ({cfg.batch_size * world} a step)"
+                                         if world > 1 else "")
+    say(f"training HST on {where}: {len(train_set)} train windows, "
+        f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of {batch}"
+        + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
     if val_set is None or not val_set.num_scored:
-        print("no validation windows: the model will be the last checkpoint (validation recordings, "
+        say("no validation windows: the model will be the last checkpoint (validation recordings, "
               "--val-files for tables, choose the best one)")
     if model_cfg.attn_dropout > 0 and not args.resume:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
-        print(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
+        say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
               "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
               "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene,
                           "config": str(args.config or args.init_from or
                                         (f"recipe:{args.recipe}" if args.recipe else "eth_ucy")),
-                          "ablation": args.ablation, "dt": train_set.dt})
-    if int(os.environ.get("RANK", "0")) == 0:
+                          "ablation": args.ablation, "dt": train_set.dt, "data": _run_data(args)})
+    if main_rank:
         best = summary["best_val"]
         val = f"best val {cfg.val_metric} {best:.4f}" if math.isfinite(best) else "no validation"
         cut = f" of {cfg.max_steps} (the --max-minutes budget)" if summary["step"] < cfg.max_steps else ""
@@ -882,8 +929,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--recipe", metavar="PRETRAINED",
                    help="repeat how a shipped model was trained (its model config, schedule, augmentation and seed; "
                         "its scene unless --scene), e.g. eth_ucy-zara1; --set and the flags change single fields")
-    t.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"],
-                   help="eth_ucy (leave-one-out) or table (your recordings: --train-files, --val-files)")
+    t.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
+                   help="eth_ucy (leave-one-out; the default) or table (your recordings: --train-files, "
+                        "--val-files); --resume takes the run's own, as it does --scene, --data-root, the files "
+                        "and --dt / --resample")
     t.add_argument("--scene", help="the held-out ETH/UCY scene")
     t.add_argument("--data-root")
     t.add_argument("--train-files", nargs="+", help="recordings to train on, files or folders (--dataset table)")

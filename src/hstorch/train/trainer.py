@@ -347,8 +347,10 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
         model.load_state_dict(load_file(str(latest / "model.safetensors")))
         state, rng = load_optimizer_state(latest, opt)
         step, best, elapsed_before = state["step"], state["best"], state["elapsed_s"]
-        if rng is not None:
+        if rng is not None and dist_info.main:
             torch.set_rng_state(rng)
+        elif dist_info.world > 1:  # the saved stream is rank 0's: the others take streams of their own again
+            torch.manual_seed(cfg.seed + 1000 * dist_info.rank + step)
     else:
         if model_cfg.mode_anchors and not cfg.init_from:  # each mode's fixed trajectory, from the training
             # futures (init_from's weights hold their own: load_initial_weights needs every tensor)
