@@ -265,6 +265,23 @@ def test_study_history_on_your_own_table_matches_hst_eval(tmp_path, capsys):
         main(["study", "modes", "--dataset", "table", "--model", model_arg, "--out", str(tmp_path / "m.png")])
 
 
+def test_study_model_specs_are_resolved_or_refused_with_a_suggestion(tmp_path, monkeypatch):
+    from hstorch.eval.studies import _resolve, model_dt
+
+    monkeypatch.chdir(tmp_path)
+    assert _resolve("constant-velocity") == ("baseline", "constant-velocity") and model_dt("constant-velocity") is None
+    assert _resolve("pretrained:eth_ucy-zara1") == _resolve("eth_ucy-zara1") == ("pretrained", "eth_ucy-zara1")
+    assert model_dt("eth_ucy-zara1") == pytest.approx(0.4)
+    (tmp_path / "eth_ucy-zara1").mkdir()  # a run folder of that name here wins over the shipped model
+    assert _resolve("eth_ucy-zara1") == ("path", "eth_ucy-zara1")
+    for typo, meant in (("constant_velocity", "'constant-velocity'"), ("eth_ucy_hotel", "'pretrained:eth_ucy-hotel'")):
+        with pytest.raises(FileNotFoundError, match=f"did you mean {meant}"):
+            _resolve(typo)
+    with pytest.raises(FileNotFoundError, match="no such run folder") as e:
+        _resolve("runs/nothing")
+    assert "did you mean" not in str(e.value)
+
+
 def test_study_history_on_an_eth_ucy_split(eth_ucy_root, tmp_path):
     assert main(["study", "history", "--dataset", "eth_ucy", "--scene", "hotel", "--split", "val", "--data-root",
                  str(eth_ucy_root), "--model", "cv=constant-velocity", "--every", "50", "--out", str(tmp_path)]) == 0

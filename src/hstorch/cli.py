@@ -1048,7 +1048,8 @@ def build_parser() -> argparse.ArgumentParser:
                                ("modes", cmd_study_modes, "plot the predicted modes of one window")):
         q = st.add_parser(name, help=helptext)
         q.add_argument("--model", action="append", required=True, metavar="NAME=MODEL",
-                       help="a named model: a run folder, pretrained:NAME or a baseline (repeat)")
+                       help="a named model: a run folder, a shipped model (pretrained:NAME or NAME) or a "
+                            "baseline (repeat)")
         q.add_argument("--dataset", default="crowd", choices=["crowd", "jrdb", "eth_ucy", "table"])
         q.add_argument("--data-root", help="the folder `hst data synth`, `hst data convert --format jrdb` or "
                        "`hst data download eth_ucy` wrote")

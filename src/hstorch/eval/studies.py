@@ -29,29 +29,52 @@ from .runner import evaluate  # noqa: E402
 STUDY_KEYS = ("min_ade", "min_fde", "ml_ade", "nll")
 
 
+def _resolve(spec: str) -> tuple[str, str]:
+    """``("baseline" | "pretrained" | "path", name)`` for a study's model spec; a spec that is none of them
+    (no such file either) is refused with the names it could have meant."""
+    import difflib
+
+    from .. import list_models
+    from ..models.hst.pretrained import list_pretrained
+
+    baselines = [m for m in list_models() if m != "hst"]
+    if spec in baselines:
+        return "baseline", spec
+    if spec.startswith("pretrained:"):
+        return "pretrained", spec.split(":", 1)[1]
+    if Path(spec).exists():
+        return "path", spec
+    if spec in list_pretrained():  # a shipped model's bare name, with no file of that name here
+        return "pretrained", spec
+    known = baselines + [f"pretrained:{n}" for n in list_pretrained()]
+    close = difflib.get_close_matches(spec, known, n=1, cutoff=0.6)
+    raise FileNotFoundError(f"{spec}: no such run folder or model file, and not a baseline ({', '.join(baselines)}) "
+                            f"or a shipped model (pretrained:NAME, `hst models`)"
+                            + (f"; did you mean {close[0]!r}?" if close else ""))
+
+
 def load_forecaster(spec: str) -> Forecaster:
-    """A registered baseline (``constant-velocity``), a shipped model (``pretrained:eth_ucy-zara1``) or an
-    HST run folder / checkpoint."""
-    from .. import create_model, list_models
+    """A registered baseline (``constant-velocity``), a shipped model (``pretrained:eth_ucy-zara1``, or its bare
+    name) or an HST run folder / checkpoint."""
+    from .. import create_model
     from ..models.hst.pretrained import load_pretrained
     from ..train.checkpoint import load_model
 
-    if spec in list_models() and spec != "hst":
-        return create_model(spec)
-    if spec.startswith("pretrained:"):
-        return load_pretrained(spec.split(":", 1)[1])
-    return load_model(spec)
+    kind, name = _resolve(spec)
+    if kind == "baseline":
+        return create_model(name)
+    if kind == "pretrained":
+        return load_pretrained(name)
+    return load_model(name)
 
 
 def model_dt(spec: str) -> float | None:
     """Seconds per step of the model :func:`load_forecaster` loads from ``spec``, as its training recorded
     (None for a baseline, or when unknown)."""
-    from .. import list_models
     from ..train.checkpoint import weights_dt
 
-    if spec in list_models() and spec != "hst":
-        return None
-    return weights_dt(spec.removeprefix("pretrained:"))
+    kind, name = _resolve(spec)
+    return None if kind == "baseline" else weights_dt(name)
 
 
 def history_study(models: dict[str, Forecaster], recordings: Sequence[Recording], spec: WindowSpec,
