@@ -108,6 +108,25 @@ def test_hst_pose_adds_keypoints_to_a_track_table(astronaut, tmp_path, capsys):
     assert "bad.csv, line 2, column 'image'" in err and "nope.png" in err
 
 
+def test_a_box_past_the_image_edge_is_seen_through_its_clipped_crop(astronaut, tmp_path):
+    """A tracker's box of someone at the edge reaches past the image: the crop is clipped, and the viewing
+    ray goes through the clipped crop's centre (the box's own centre lies off what the estimator saw)."""
+    from PIL import Image
+
+    from hstorch.pose.tracks import add_keypoints
+
+    Image.fromarray(astronaut).save(tmp_path / "a.png")
+    (tmp_path / "camera.json").write_text(json.dumps({"intrinsics": [[300, 0, 256], [0, 300, 256], [0, 0, 1]]}))
+    for name, u1 in (("inside", 512), ("past", 900)):
+        pd.DataFrame({"timestamp": [0.0], "frame": [0], "agent_id": [1], "x": [0.0], "y": [0.0], "image": ["a.png"],
+                      "box_u0": [0], "box_v0": [0], "box_u1": [u1], "box_v1": [512]}).to_csv(tmp_path / f"{name}.csv",
+                                                                                           index=False)
+    inside, past = (add_keypoints(tmp_path / f"{n}.csv", tmp_path, tmp_path / "camera.json", progress=False)
+                    for n in ("inside", "past"))
+    assert np.isfinite(inside.keypoints()).all()
+    np.testing.assert_allclose(past.keypoints(), inside.keypoints(), atol=1e-6)
+
+
 def test_hst_pose_keeps_the_tables_own_values_where_it_estimates_nothing(astronaut, tmp_path):
     """A row with no image, or whose crop shows nobody, keeps the head yaw and keypoints the table had."""
     from PIL import Image

@@ -50,15 +50,18 @@ def read_camera(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]
     return out[0], out[1]
 
 
-def _crop(img: np.ndarray, box: np.ndarray | None) -> np.ndarray | None:
+def _crop(img: np.ndarray, box: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """The crop of ``box`` (u0, v0, u1, v1 pixels) clipped to the image, and the clipped box: the crop's
+    centre is what its viewing ray goes through (a tracker's box of someone at the image's edge reaches
+    past it). None when too little of it is left to hold a person."""
     if box is None:
-        return img
+        return img, None
     u0, v0, u1, v1 = (int(round(b)) for b in box)
     u0, v0 = max(u0, 0), max(v0, 0)
     u1, v1 = min(u1, img.shape[1]), min(v1, img.shape[0])
     if u1 - u0 < 8 or v1 - v0 < 8:
         return None  # too small (or outside the image) to hold a person
-    return img[v0:v1, u0:u1]
+    return img[v0:v1, u0:u1], np.array([u0, v0, u1, v1], np.float64)
 
 
 def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | None = None,
@@ -131,11 +134,11 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                 for i, path, box in jobs[c:c + CHUNK]:
                     if cached[0] != path:
                         cached = (path, load(i, path))
-                    crop = _crop(cached[1], box)
-                    if crop is not None:
+                    cut = _crop(cached[1], box)
+                    if cut is not None:
                         rows.append(i)
-                        crops.append(crop)
-                        boxes.append(box)
+                        crops.append(cut[0])
+                        boxes.append(cut[1])
                 if crops:
                     res = est.estimate(crops, boxes=boxes if use_rays else None,
                                        intrinsics=intrinsics if use_rays else None, camera_to_world=to_world)
