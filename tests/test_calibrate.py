@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -300,6 +301,36 @@ def test_calibrated_file_of_a_run_stands_alone(tmp_path):
                  "--grid", "0.5", "--tolerance", "0", "--write", str(out)]) == 0
     assert recorded_dt(out) == 0.4
     assert Predictor.from_checkpoint(out).dt == 0.4
+
+
+def test_cli_calibrate_on_a_table_run_takes_its_own_recordings(tmp_path, capsys):
+    """``hst calibrate --checkpoint RUN`` of an ``hst train --dataset table`` run: its validation files (its
+    training files with --split train), the same scan as naming them."""
+    files = []
+    for seed in (1, 2):
+        files.append(str(tmp_path / f"r{seed}.parquet"))
+        recording(seed, agents=5, frames=60).to_parquet(files[-1])
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"preset": "eth_ucy", "hidden": 16, "ff": 16, "num_modes": 2, "attention_dropout": 0.0,
+                               "anchor": "velocity", "train": {"batch_size": 4, "warmup_steps": 0}}))
+    run = str(tmp_path / "run")
+    assert main(["train", "--config", str(cfg), "--dataset", "table", "--train-files", files[0], "--val-files",
+                 files[1], "--out", run, "--max-steps", "1"]) == 0
+    grids = ["--grid", "0.5", "--cov-grid", "0.5"]
+    for split, named in (("val", files[1]), ("train", files[0])):
+        capsys.readouterr()
+        assert main(["calibrate", "--checkpoint", run, "--split", split, *grids,
+                     "--output-json", str(tmp_path / "own.json")]) == 0
+        assert f"on the run's {'validation' if split == 'val' else 'training'} recordings: " \
+               f"{Path(named).name}" in capsys.readouterr().out
+        assert main(["calibrate", "--checkpoint", run, "--dataset", "table", "--files", named, *grids,
+                     "--output-json", str(tmp_path / "named.json")]) == 0
+        own, given = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("own", "named"))
+        assert own["scan"] == given["scan"] and own["cov_scan"] == given["cov_scan"]
+    config = Path(run) / "checkpoints" / "best" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "dataset": "crowd"}))
+    with pytest.raises(SystemExit, match="trained on --dataset crowd"):
+        main(["calibrate", "--checkpoint", run])
 
 
 def test_cli_calibrate_refuses_the_test_split(capsys):

@@ -756,6 +756,27 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_data_defaults(args: argparse.Namespace, record: dict) -> None:
+    """``hst calibrate`` on a run of ``hst train``: the dataset, data folder and validation (or, with
+    ``--split train``, training) recordings it trained on, where the command line names none."""
+    data, trained_on = record.get("data") or {}, record.get("dataset")
+    if args.dataset is None:
+        if trained_on not in (None, "eth_ucy", "table"):
+            raise SystemExit(f"hst calibrate: the model trained on --dataset {trained_on}; calibrate chooses on "
+                             "eth_ucy or on tables (--dataset table --files ...)")
+        args.dataset = trained_on or "eth_ucy"
+    if args.dataset == trained_on == "table" and not args.files:
+        files = data.get("val_files" if args.split == "val" else "train_files")
+        if files:
+            print(f"on the run's {'validation' if args.split == 'val' else 'training'} recordings: "
+                  f"{', '.join(Path(f).name for f in files)}")
+            args.files = files
+    if args.dataset == trained_on and args.dt is None:
+        args.dt = data.get("dt")
+    if args.dataset == trained_on == "eth_ucy" and not args.data_root:
+        args.data_root = data.get("data_root")
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from torch.utils.data import Subset
 
@@ -773,6 +794,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         info = src.parent / CONFIG_FILE
         record = json.loads(info.read_text()) if info.is_file() else {}
     train_cfg = record.get("train") or {}
+    _run_data_defaults(args, record)
     model = load_model(src)
     model_dt = _weights_dt(args.pretrained or args.checkpoint)
     if args.dataset == "table":
@@ -895,14 +917,17 @@ def build_parser() -> argparse.ArgumentParser:
                                            "on a validation split")
     cal.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     cal.add_argument("--pretrained", help="a shipped model, eth_ucy-<scene>")
-    cal.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table"])
+    cal.add_argument("--dataset", choices=["eth_ucy", "table"],
+                     help="default: the run's (a run of hst train also gives its --data-root, or its validation "
+                          "files for --files), else eth_ucy")
     cal.add_argument("--scene", choices=eth_ucy.SCENES, help="the held-out scene (default: the one trained for)")
     cal.add_argument("--split", default="val", choices=["val", "train"],
                      help="never test: a setting chosen on a test split is not a result (default: val)")
     cal.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
     cal.add_argument("--time-scale", type=float,
                      help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
-    cal.add_argument("--files", nargs="+", help="validation recordings, files or folders (--dataset table)")
+    cal.add_argument("--files", nargs="+", help="validation recordings, files or folders (--dataset table; "
+                                                "default: the run's --val-files)")
     cal.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     cal.add_argument("--resample", type=float, metavar="DT",
                      help="--dataset table: the model's step (the default; the recordings are resampled to it)")
