@@ -266,20 +266,55 @@ def test_study_history_on_your_own_table_matches_hst_eval(tmp_path, capsys):
 
 
 def test_study_model_specs_are_resolved_or_refused_with_a_suggestion(tmp_path, monkeypatch):
-    from hstorch.eval.studies import _resolve, model_dt
+    from hstorch.eval.studies import model_dt, resolve_spec
 
     monkeypatch.chdir(tmp_path)
-    assert _resolve("constant-velocity") == ("baseline", "constant-velocity") and model_dt("constant-velocity") is None
-    assert _resolve("pretrained:eth_ucy-zara1") == _resolve("eth_ucy-zara1") == ("pretrained", "eth_ucy-zara1")
+    assert resolve_spec("constant-velocity") == ("baseline", "constant-velocity")
+    assert model_dt("constant-velocity") is None
+    assert resolve_spec("pretrained:eth_ucy-zara1") == resolve_spec("eth_ucy-zara1") == ("pretrained", "eth_ucy-zara1")
     assert model_dt("eth_ucy-zara1") == pytest.approx(0.4)
-    (tmp_path / "eth_ucy-zara1").mkdir()  # a run folder of that name here wins over the shipped model
-    assert _resolve("eth_ucy-zara1") == ("path", "eth_ucy-zara1")
+    (tmp_path / "eth_ucy-zara1").mkdir()  # a run folder of that name here: which one is meant must be said
+    with pytest.raises(FileNotFoundError, match="say which: pretrained:eth_ucy-zara1 or ./eth_ucy-zara1"):
+        resolve_spec("eth_ucy-zara1")
+    assert resolve_spec("./eth_ucy-zara1") == ("path", "./eth_ucy-zara1")
     for typo, meant in (("constant_velocity", "'constant-velocity'"), ("eth_ucy_hotel", "'pretrained:eth_ucy-hotel'")):
         with pytest.raises(FileNotFoundError, match=f"did you mean {meant}"):
-            _resolve(typo)
+            resolve_spec(typo)
     with pytest.raises(FileNotFoundError, match="no such run folder") as e:
-        _resolve("runs/nothing")
+        resolve_spec("runs/nothing")
     assert "did you mean" not in str(e.value)
+
+
+def test_a_model_is_not_scored_on_a_scene_it_trained_on(eth_ucy_root, tmp_path):
+    """Leave-one-out: a zara1 model trained on the other scenes' recordings; eval, calibrate and study
+    refuse it on them (eth's test file holds what zara1/train took from it)."""
+    root = ["--data-root", str(eth_ucy_root)]
+    for argv in (["eval", "--pretrained", "eth_ucy-zara1", "--scene", "eth", *root],
+                 ["calibrate", "--pretrained", "eth_ucy-zara1", "--scene", "hotel", *root],
+                 ["study", "history", "--dataset", "eth_ucy", "--scene", "univ", "--model", "hst=eth_ucy-zara1",
+                  "--model", "cv=constant-velocity", "--out", str(tmp_path), *root]):
+        with pytest.raises(SystemExit, match="trained with zara1 held out") as e:
+            main(argv)
+        assert "--pretrained eth_ucy-" in str(e.value)
+
+
+def test_a_checkpoint_knows_its_held_out_scene_even_as_a_file_alone(tmp_path):
+    import shutil
+
+    import torch
+
+    from hstorch.models.hst import HumanSceneTransformer
+    from hstorch.models.hst.config import PRESETS
+    from hstorch.train.checkpoint import held_out_scene, save_checkpoint
+
+    torch.manual_seed(0)
+    model = HumanSceneTransformer(PRESETS["eth_ucy"].replace(hidden=16, ff=16, num_modes=2))
+    save_checkpoint(tmp_path / "run" / "checkpoints" / "best", model, {"dataset": "eth_ucy", "scene": "hotel",
+                                                                       "dt": 0.4, "step": 3})
+    save_checkpoint(tmp_path / "mine" / "checkpoints" / "best", model, {"dataset": "table", "scene": None, "dt": 0.4})
+    shutil.copy(tmp_path / "run" / "checkpoints" / "best" / "model.safetensors", tmp_path / "alone.safetensors")
+    assert held_out_scene(tmp_path / "run") == held_out_scene(tmp_path / "alone.safetensors") == "hotel"
+    assert held_out_scene(tmp_path / "mine") is None and held_out_scene("eth_ucy-univ") == "univ"
 
 
 def test_study_history_on_an_eth_ucy_split(eth_ucy_root, tmp_path):

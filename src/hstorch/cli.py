@@ -89,6 +89,21 @@ def _same_step(command: str, model_dts: dict[str, float | None], data_dt: float 
                              "them), or train one on this step")
 
 
+def _same_scene(command: str, specs: dict[str, str], scene: str) -> None:
+    """Refuse weights trained with another ETH/UCY scene held out: under leave-one-out, ``scene``'s
+    recordings are among their training data, so no split of it is held out from them."""
+    from .train.checkpoint import held_out_scene
+
+    for name, spec in specs.items():
+        held = held_out_scene(spec)
+        if held is not None and held != scene:
+            raise SystemExit(f"hst {command}: {name} was trained with {held} held out, so the recordings of "
+                             f"eth_ucy/{scene} are among its training data (eth_ucy/{held}/train holds them): "
+                             f"its figures there would not be held-out results. Pass --scene {held}, or a model "
+                             f"trained with {scene} held out (--pretrained eth_ucy-{scene}; --pretrained eth_ucy "
+                             "for each scene's own)")
+
+
 def _weights_dt(spec: str | None) -> float | None:
     """Seconds per step of a shipped model (``eth_ucy``: the five of them) or of a checkpoint, as its training
     recorded (None: unknown, or no weights)."""
@@ -188,6 +203,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if (args.checkpoint or (args.pretrained and not per_scene_models)) and len(scenes) > 1:
             raise SystemExit("hst eval: one model is trained for one held-out scene; pass --scene "
                              "(or --pretrained eth_ucy for all five)")
+        if args.checkpoint or (args.pretrained and not per_scene_models):
+            _same_scene("eval", {args.model: args.pretrained or args.checkpoint}, scenes[0])
         for scene in scenes:
             recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
             spec = replace(eth_ucy.PROTOCOL, score=args.score or eth_ucy.PROTOCOL.score)
@@ -625,6 +642,11 @@ def _study_data(args: argparse.Namespace, models: dict[str, object]
         if not args.scene:
             raise SystemExit(f"hst study --dataset eth_ucy: pass --scene ({', '.join(eth_ucy.SCENES)}), the "
                              "held-out scene whose split to study")
+        from .eval.studies import resolve_spec
+
+        weights = {n: r[1] for n, r in ((n, resolve_spec(spec)) for n, spec in _model_specs(args.model).items())
+                   if r[0] != "baseline"}
+        _same_scene("study", weights, args.scene)
         recs = eth_ucy.load_split(args.data_root, args.scene, args.split)
         _same_step("study", dts, recs[0].dt if recs else None, f"eth_ucy/{args.scene}/{args.split}")
         return recs, eth_ucy.PROTOCOL, None, ETH_UCY_HORIZONS
@@ -813,6 +835,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         scene = args.scene or record.get("scene")
         if scene is None:
             raise SystemExit("hst calibrate: pass --scene, the held-out scene the model was trained for")
+        _same_scene("calibrate", {str(args.pretrained or args.checkpoint): args.pretrained or args.checkpoint},
+                    scene)
         ts = args.time_scale if args.time_scale is not None else float(train_cfg.get("val_time_scale", 1.0))
         ds = WindowDataset([stretch_time(r, ts) for r in eth_ucy.load_split(root, scene, args.split)],
                            model_spec(model, eth_ucy.PROTOCOL))

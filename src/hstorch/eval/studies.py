@@ -29,7 +29,7 @@ from .runner import evaluate  # noqa: E402
 STUDY_KEYS = ("min_ade", "min_fde", "ml_ade", "nll")
 
 
-def _resolve(spec: str) -> tuple[str, str]:
+def resolve_spec(spec: str) -> tuple[str, str]:
     """``("baseline" | "pretrained" | "path", name)`` for a study's model spec; a spec that is none of them
     (no such file either) is refused with the names it could have meant."""
     import difflib
@@ -42,10 +42,13 @@ def _resolve(spec: str) -> tuple[str, str]:
         return "baseline", spec
     if spec.startswith("pretrained:"):
         return "pretrained", spec.split(":", 1)[1]
+    if spec in list_pretrained():  # a shipped model's bare name
+        if Path(spec).exists():
+            raise FileNotFoundError(f"{spec}: both a shipped model and a file or folder here; say which: "
+                                    f"pretrained:{spec} or ./{spec}")
+        return "pretrained", spec
     if Path(spec).exists():
         return "path", spec
-    if spec in list_pretrained():  # a shipped model's bare name, with no file of that name here
-        return "pretrained", spec
     known = baselines + [f"pretrained:{n}" for n in list_pretrained()]
     close = difflib.get_close_matches(spec, known, n=1, cutoff=0.6)
     raise FileNotFoundError(f"{spec}: no such run folder or model file, and not a baseline ({', '.join(baselines)}) "
@@ -60,7 +63,7 @@ def load_forecaster(spec: str) -> Forecaster:
     from ..models.hst.pretrained import load_pretrained
     from ..train.checkpoint import load_model
 
-    kind, name = _resolve(spec)
+    kind, name = resolve_spec(spec)
     if kind == "baseline":
         return create_model(name)
     if kind == "pretrained":
@@ -73,7 +76,7 @@ def model_dt(spec: str) -> float | None:
     (None for a baseline, or when unknown)."""
     from ..train.checkpoint import weights_dt
 
-    kind, name = _resolve(spec)
+    kind, name = resolve_spec(spec)
     return None if kind == "baseline" else weights_dt(name)
 
 

@@ -70,8 +70,9 @@ def save_checkpoint(dest: Path, model: torch.nn.Module, info: dict[str, Any],
     resumed."""
 
     def write(tmp: Path) -> None:
-        # the step and the run's dt in the file itself: a model file copied onto a robot stands alone
-        save_model_file(model, tmp / MODEL_FILE, extra={k: info.get(k) for k in ("step", "dt") if k in info})
+        # the step, the run's dt and its data in the file itself: a model file copied alone stands alone
+        save_model_file(model, tmp / MODEL_FILE,
+                        extra={k: info.get(k) for k in ("step", "dt", "dataset", "scene") if k in info})
         (tmp / CONFIG_FILE).write_text(json.dumps({"model": to_dict(_unwrap(model).cfg), **info}, indent=2) + "\n")
         if optimizer is not None:
             sd = optimizer.state_dict()
@@ -154,6 +155,16 @@ def weights_dt(spec: str | Path) -> float | None:
     return recorded_dt(resolve_weights(spec))
 
 
+def held_out_scene(spec: str | Path) -> str | None:
+    """The ETH/UCY scene the weights of ``spec`` (a pretrained name or a checkpoint) were trained without
+    (leave-one-out: every other scene's recordings are among their training data); None for weights of
+    another dataset, or when unknown."""
+    from ..models.hst.pretrained import list_pretrained, pretrained_info
+
+    info = pretrained_info(str(spec)) if str(spec) in list_pretrained() else recorded_info(resolve_weights(spec))
+    return info.get("scene") if info.get("dataset") == "eth_ucy" else None
+
+
 def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:
     """Copy the weights of ``spec`` (see :func:`resolve_weights`) into ``model``; every tensor must match."""
     f = resolve_weights(spec)
@@ -180,13 +191,18 @@ def file_metadata(model_file: str | Path) -> dict[str, str]:
         raise ValueError(f"{model_file}: not a safetensors model file ({e})") from None
 
 
-def recorded_dt(model_file: Path) -> float | None:
-    """The dt the training run recorded beside a checkpoint's model file (its ``config.json``), else in the
-    file's own info metadata (a file written by ``hst calibrate --write``), if any."""
+def recorded_info(model_file: Path) -> dict[str, Any]:
+    """What the training run recorded beside a checkpoint's model file (its ``config.json``), else in the
+    file's own info metadata (a file copied alone, or written by ``hst calibrate --write``)."""
     info = Path(model_file).parent / CONFIG_FILE
     if info.is_file():
-        return json.loads(info.read_text()).get("dt")
-    return json.loads(file_metadata(model_file).get("hstorch_info", "{}")).get("dt")
+        return json.loads(info.read_text())
+    return json.loads(file_metadata(model_file).get("hstorch_info", "{}"))
+
+
+def recorded_dt(model_file: Path) -> float | None:
+    """The dt the training run recorded for a model file (:func:`recorded_info`), if any."""
+    return recorded_info(model_file).get("dt")
 
 
 def read_model_config(model_file: Path) -> HSTConfig:
