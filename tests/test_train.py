@@ -264,6 +264,12 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
         main([*base, "--init-from", str(tmp_path / "nowhere"), "--out", str(tmp_path / "n")])
     with pytest.raises(SystemExit, match="--resume"):
         main([*base, "--init-from", str(src), "--resume", "--out", str(out)])
+    # weights that have seen a scene's recordings do not start a model for that scene held out (checked
+    # before any data is read); fine-tuning for their own scene, or on tables, is fine
+    with pytest.raises(SystemExit, match="trained with zara1 held out, so its weights have seen the recordings of "
+                                         "eth"):
+        main(["train", "--init-from", "eth_ucy-zara1", "--scene", "eth", "--data-root", str(tmp_path),
+              "--out", str(tmp_path / "leak")])
 
 
 def test_fine_tuning_on_a_table_at_another_rate_trains_on_the_weights_own_grid(files, tmp_path, capsys):

@@ -370,12 +370,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dataset == "table" and not args.train_files:
         raise SystemExit("hst train: --dataset table needs --train-files")
     if args.init_from:
-        from .train.checkpoint import read_model_config, resolve_weights
+        from .train.checkpoint import held_out_scene, read_model_config, resolve_weights
 
         try:
             init_file = resolve_weights(args.init_from)
         except FileNotFoundError as e:
             raise SystemExit(f"hst train: --init-from: {e}") from None
+        held = held_out_scene(args.init_from)
+        if args.dataset == "eth_ucy" and held is not None and held != args.scene:
+            raise SystemExit(f"hst train: --init-from {args.init_from} was trained with {held} held out, so its "
+                             f"weights have seen the recordings of {args.scene}; a model for --scene {args.scene} "
+                             "that starts from them would be scored on data it learnt from. Start from weights "
+                             f"trained with {args.scene} held out (eth_ucy-{args.scene}), or from scratch")
         train_overrides["init_from"] = str(args.init_from)
         if args.config is None:  # the weights' own architecture, with any --set model overrides
             from .models.hst.config import ABLATIONS, to_dict
