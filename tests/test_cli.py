@@ -43,10 +43,11 @@ def test_eval_all_scenes_sampled(eth_ucy_root, tmp_path, capsys):
 
 def test_eval_pretrained(eth_ucy_root, tmp_path):
     out = tmp_path / "p.json"
-    assert main(["eval", "--pretrained", "eth_ucy-zara1", "--scene", "zara1", "--split", "test",
+    assert main(["eval", "--pretrained", "eth_ucy-zara1", "--split", "test",  # its own held-out scene
                  "--data-root", str(eth_ucy_root), "--output-json", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert r["num_agents_scored"] == 2356 and r["k"] == 20 and r["min_ade"] < 0.281  # CV-20 on this split
+    assert r["scene"] == "zara1" and r["num_agents_scored"] == 2356 and r["k"] == 20
+    assert r["min_ade"] < 0.281  # CV-20 on this split
     with pytest.raises(SystemExit, match="pass --scene"):
         main(["eval", "--pretrained", "eth_ucy-zara1", "--scene", "all", "--data-root", str(eth_ucy_root)])
 

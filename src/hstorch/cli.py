@@ -122,6 +122,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     per_scene_models: dict[str, object] = {}
     if args.pretrained and args.checkpoint:
         raise SystemExit("hst eval: pass --checkpoint or --pretrained, not both")
+    if args.scene is None:  # one model's own held-out scene; every scene for baselines and the five shipped
+        from .train.checkpoint import held_out_scene
+
+        single = args.checkpoint or (args.pretrained if args.pretrained != "eth_ucy" else None)
+        args.scene = (held_out_scene(single) if single and args.dataset == "eth_ucy" else None) or "all"
     if args.pretrained:
         if args.pretrained == "eth_ucy":  # one shipped model per held-out scene
             scenes_wanted = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
@@ -914,7 +919,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"])
     e.add_argument("--keypoint-subset", action="store_true",
                    help="--dataset jrdb: score only agents with > 5 keypoint frames that moved > 0.5 m")
-    e.add_argument("--scene", default="all", choices=[*eth_ucy.SCENES, "all"])
+    e.add_argument("--scene", choices=[*eth_ucy.SCENES, "all"],
+                   help="default: the scene a single model was trained without, else all")
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
     e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
     e.add_argument("--time-scale", type=float, default=1.0,
