@@ -297,6 +297,10 @@ def test_a_model_is_not_scored_on_a_scene_it_trained_on(eth_ucy_root, tmp_path):
         with pytest.raises(SystemExit, match="trained with zara1 held out") as e:
             main(argv)
         assert "--pretrained eth_ucy-" in str(e.value)
+    # without --scene: the models' own
+    assert main(["study", "history", "--dataset", "eth_ucy", "--split", "val", "--model", "hst=eth_ucy-zara1",
+                 "--every", "500", "--out", str(tmp_path / "own"), *root]) == 0
+    assert json.loads((tmp_path / "own" / "history.json").read_text())["scene"] == "zara1"
 
 
 def test_a_checkpoint_knows_its_held_out_scene_even_as_a_file_alone(tmp_path):

@@ -650,13 +650,17 @@ def _study_data(args: argparse.Namespace, models: dict[str, object]
         raise SystemExit(f"hst study --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
     dts = {name: model_dt(spec) for name, spec in _model_specs(args.model).items()}
     if args.dataset == "eth_ucy":
-        if not args.scene:
-            raise SystemExit(f"hst study --dataset eth_ucy: pass --scene ({', '.join(eth_ucy.SCENES)}), the "
-                             "held-out scene whose split to study")
         from .eval.studies import resolve_spec
+        from .train.checkpoint import held_out_scene
 
         weights = {n: r[1] for n, r in ((n, resolve_spec(spec)) for n, spec in _model_specs(args.model).items())
                    if r[0] != "baseline"}
+        held = {held_out_scene(w) for w in weights.values()} - {None}
+        if not args.scene and len(held) == 1:  # the models' own held-out scene
+            args.scene = held.pop()
+        if not args.scene:
+            raise SystemExit(f"hst study --dataset eth_ucy: pass --scene ({', '.join(eth_ucy.SCENES)}), the "
+                             "held-out scene whose split to study")
         _same_scene("study", weights, args.scene)
         recs = eth_ucy.load_split(args.data_root, args.scene, args.split)
         _same_step("study", dts, recs[0].dt if recs else None, f"eth_ucy/{args.scene}/{args.split}")
@@ -1115,7 +1119,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--data-root", help="the folder `hst data synth`, `hst data convert --format jrdb` or "
                        "`hst data download eth_ucy` wrote")
         q.add_argument("--split", default="test", choices=["train", "val", "test"])
-        q.add_argument("--scene", choices=eth_ucy.SCENES, help="--dataset eth_ucy: the held-out scene")
+        q.add_argument("--scene", choices=eth_ucy.SCENES,
+                       help="--dataset eth_ucy: the held-out scene (default: the one the HST models were trained "
+                            "without)")
         q.add_argument("--files", nargs="+", help="--dataset table: your recordings (CSV or Parquet files, or folders)")
         q.add_argument("--resample", type=float, metavar="DT",
                        help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
