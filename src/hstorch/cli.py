@@ -397,9 +397,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if rcp is not None:
         model_cfg, cfg = rcp.model, rcp.train
         say(f"the recipe of {args.recipe}: {cfg.max_steps} steps"
-              + (f" or {cfg.max_minutes:g} min" if cfg.max_minutes else "") + f", seed {cfg.seed}; afterwards "
-              f"`hst calibrate --checkpoint {out} --data-root ...` chooses the spread on validation, as for "
-              "the shipped model")
+            + (f" or {cfg.max_minutes:g} min" if cfg.max_minutes else "") + f", seed {cfg.seed}; afterwards "
+            f"`hst calibrate --checkpoint {out}` chooses the spread on validation, as for the shipped model")
     elif saved is not None:
         changed = [f"{k}={v!r} (the run's: {saved[part].get(k)!r})"
                    for part, given in (("train", train_overrides), ("model", model_overrides))
@@ -459,12 +458,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
     if val_set is None or not val_set.num_scored:
         say("no validation windows: the model will be the last checkpoint (validation recordings, "
-              "--val-files for tables, choose the best one)")
+            "--val-files for tables, choose the best one)")
     if model_cfg.attn_dropout > 0 and not args.resume:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
-              "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
-              "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0")
+            "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
+            "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0")
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene,
                           "config": str(args.config or args.init_from or
