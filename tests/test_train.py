@@ -103,6 +103,18 @@ def test_attention_dropout_is_noted_for_its_cost(files, tmp_path, capsys):
     assert "note: attention-weight dropout (0.1) keeps attention off PyTorch's fused kernels" in capsys.readouterr().out
 
 
+def test_validating_on_training_recordings_warns(files, tmp_path, caplog):
+    args = ["train", "--config", files["config"], "--dataset", "table", "--train-files", *files["train"],
+            "--max-steps", "1"]
+    with caplog.at_level("WARNING"):
+        assert main([*args, "--val-files", files["train"][1], "--out", str(tmp_path / "a")]) == 0
+    assert f"{Path(files['train'][1]).resolve()}: among both the training and the validation" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert main([*args, "--val-files", *files["val"], "--out", str(tmp_path / "b")]) == 0
+    assert "among both" not in caplog.text
+
+
 def test_table_run_counts_the_recordings_in_folders(files, tmp_path, capsys):
     folder = tmp_path / "logs"
     folder.mkdir()

@@ -447,6 +447,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         where = f"{len(recording_files(args.train_files))} recording(s)"
         if args.val_files:
             where += f" ({len(recording_files(args.val_files))} to validate on)"
+            both = sorted({f.resolve() for f in recording_files(args.train_files)}
+                          & {f.resolve() for f in recording_files(args.val_files)})
+            if both:
+                logging.getLogger("hstorch.train").warning(
+                    "%s: among both the training and the validation recordings: the best checkpoint would be "
+                    "chosen on data it trained on; validate on other recordings", ", ".join(map(str, both)))
     if train_set.dt:  # what the windows span: the step decides it, and a log's own step may surprise
         where += (f", steps of {train_set.dt:g} s ({model_cfg.num_hist} observed -> {model_cfg.num_future} "
                   f"predicted: {model_cfg.num_hist * train_set.dt:g} s -> {model_cfg.num_future * train_set.dt:g} s)")
