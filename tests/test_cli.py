@@ -127,6 +127,9 @@ def test_eval_time_scale_stretches_the_split(eth_ucy_root, tmp_path):
     # fewer steps, so fewer scored agents, and 12 steps now span 1.67x the time: constant velocity errs more
     assert runs["1.667"]["num_agents_scored"] < runs["1"]["num_agents_scored"]
     assert runs["1.667"]["min_ade"] > 1.3 * runs["1"]["min_ade"]
+    with pytest.raises(SystemExit, match="the test split is scored as released"):  # a protocol change at test time
+        main(["eval", "--model", "constant-velocity", "--scene", "hotel", "--time-scale", "1.667",
+              "--data-root", str(eth_ucy_root)])
 
 
 def test_eval_score_short_scores_the_people_just_come_into_view(eth_ucy_root, tmp_path):

@@ -204,6 +204,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             what = "is not a folder" if args.data_root else "(the ETH/UCY files) is needed"
             raise SystemExit(f"hst eval: --data-root {args.data_root or 'DIR'} {what}. Get the data with "
                              "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
+        if args.time_scale != 1.0 and args.split == "test":
+            raise SystemExit("hst eval: --time-scale stretches the recordings, a change of the protocol at test "
+                             "time; the test split is scored as released. Use it on --split val (or train)")
         scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
         if (args.checkpoint or (args.pretrained and not per_scene_models)) and len(scenes) > 1:
             raise SystemExit("hst eval: one model is trained for one held-out scene; pass --scene "
@@ -933,8 +936,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
     e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
     e.add_argument("--time-scale", type=float, default=1.0,
-                   help="eth_ucy: resample the split to steps of S x 0.4 s, still labelled 0.4 s (biwi_eth is "
-                        "about 1.67); default 1")
+                   help="eth_ucy, --split val or train: resample the split to steps of S x 0.4 s, still labelled "
+                        "0.4 s (biwi_eth is about 1.67); default 1")
     e.add_argument("--files", nargs="+", help="recordings to evaluate on, files or folders (--dataset table)")
     e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
     e.add_argument("--resample", type=float, metavar="DT",
