@@ -287,6 +287,20 @@ def test_cli_convert_jrdb_tree(tmp_path, capsys):
     assert rec.dt == pytest.approx(1 / 3) and rec.meta["phase"] == 2 and len(rec.meta["robot"]["x"]) > 0
     with pytest.raises(SystemExit, match="holds no train_dataset/labels"):
         main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path / "none"), "--out", str(out)])
+    # optional files missing: converted, with a note each; required ones: refused before any scene is written
+    (root / "processed/labels/labels_3d_keypoints/test/ss3d_mot/fixture-test_0.json").unlink()
+    (root / "train_dataset/detections/detections_3d/fixture-scene_0.json").unlink()
+    capsys.readouterr()
+    assert main(["data", "convert", "--format", "jrdb", "--root", str(root), "--out", str(tmp_path / "c2")]) == 0
+    said = capsys.readouterr().out
+    assert "1 of 2 scene(s) have no keypoints file" in said and "their tracks are the hand labels" in said
+    assert not Recording.from_parquet(tmp_path / "c2" / "test" / "fixture-test_0_test_p0.parquet").has_keypoints
+    (root / "processed/odometry/train/fixture-scene_0.json").unlink()
+    (root / "test_dataset/labels/ss3d_mot/0000.txt").unlink()
+    assert main(["data", "convert", "--format", "jrdb", "--root", str(root), "--out", str(tmp_path / "c3")]) == 2
+    err = capsys.readouterr().err
+    assert "2 required file(s) missing" in err and "fixture-scene_0.json" in err and "0000.txt" in err
+    assert "HST authors' release" in err and not (tmp_path / "c3").exists()
 
 
 def test_windows_carry_the_robot_and_the_7m_rule(tmp_path):

@@ -548,7 +548,7 @@ def cmd_models(args: argparse.Namespace) -> int:
 def cmd_convert_jrdb(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .data.jrdb_convert import convert_scene, test_scenes, train_scenes
+    from .data.jrdb_convert import check_files, convert_scene, test_scenes, train_scenes
 
     if not (args.root or args.input):
         raise SystemExit("hst data convert --format jrdb: pass --root, the JRDB folder (train_dataset/, "
@@ -558,6 +558,8 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
     if not scenes:
         raise SystemExit(f"hst data convert --format jrdb: {root} holds no train_dataset/labels/labels_3d/*.json "
                          "and no test_dataset/images/image_0/<scene>/ (see docs/jrdb.md for the layout)")
+    for note in check_files(root, scenes, args.tracker, from_detections=not args.from_labels):
+        print(f"note: {note}")
     for scene, split in tqdm(scenes, desc="jrdb", unit="scene"):
         for rec in convert_scene(root, scene, split, tracker=args.tracker, from_detections=not args.from_labels,
                                  max_distance=args.max_distance, pointclouds=args.pointclouds,

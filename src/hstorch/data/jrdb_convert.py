@@ -50,6 +50,40 @@ def test_scenes(root: Path) -> list[str]:
     return sorted(d.name for d in folder.iterdir() if d.is_dir()) if folder.is_dir() else []
 
 
+def check_files(root: str | Path, scenes: list[tuple[str, str]], tracker: str = "ss3d_mot",
+                from_detections: bool = True) -> list[str]:
+    """Before any scene is converted: every scene's required files (its labels or tracker output, the robot
+    odometry) must be there, else one :class:`DataFormatError` lists what is missing. Returns notes on what
+    is optional and missing (keypoints; the detections the train tracks are matched from)."""
+    root = Path(root)
+    missing: list[Path] = []
+    no_keypoints: list[str] = []
+    no_detections: list[str] = []
+    for scene, split in scenes:
+        files = layout(root, scene, split, tracker)
+        need = ["odometry", "labels" if split == "train" else "tracker"]
+        missing += [files[k] for k in need if not files[k].is_file()]
+        if not files["keypoints"].is_file():
+            no_keypoints.append(scene)
+        if split == "train" and from_detections and not files["detections"].is_file():
+            no_detections.append(scene)
+    if missing:
+        odo = any("odometry" in f.parts for f in missing)
+        raise DataFormatError(
+            f"{len(missing)} required file(s) missing, e.g. {', '.join(str(f) for f in missing[:3])}"
+            + ("; the robot odometry comes with the HST authors' release (processed/odometry/, extracted from "
+               "the JRDB rosbags)" if odo else "") + " (docs/jrdb.md lists the layout)", path=root)
+    notes = []
+    if no_keypoints:
+        notes.append(f"{len(no_keypoints)} of {len(scenes)} scene(s) have no keypoints file and are converted "
+                     f"without keypoints, e.g. {no_keypoints[0]}")
+    if no_detections:
+        notes.append(f"{len(no_detections)} train scene(s) have no detections_3d file: their tracks are the hand "
+                     f"labels, not matched detections as the authors' (e.g. {no_detections[0]}; --from-labels "
+                     "takes the labels for every scene)")
+    return notes
+
+
 def _check_contiguous(frames: np.ndarray, path: Path) -> None:
     u = np.unique(frames)
     if len(u) and not np.array_equal(u, np.arange(u[0], u[0] + len(u))):
