@@ -103,6 +103,15 @@ def test_attention_dropout_is_noted_for_its_cost(files, tmp_path, capsys):
     assert "note: attention-weight dropout (0.1) keeps attention off PyTorch's fused kernels" in capsys.readouterr().out
 
 
+def test_data_loader_workers_leave_the_weights_as_they_are(files, tmp_path):
+    """--num-workers may change on --resume: each window's augmentation depends on (seed, epoch, window)
+    only, so the weights are the same bit for bit with or without worker processes."""
+    for n in (0, 2):
+        assert main([*train_args(files, tmp_path / f"w{n}", 4), "--num-workers", str(n)]) == 0
+    a, b = (load_file(str(tmp_path / f"w{n}" / "checkpoints" / "latest" / "model.safetensors")) for n in (0, 2))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_validating_on_training_recordings_warns(files, tmp_path, caplog):
     args = ["train", "--config", files["config"], "--dataset", "table", "--train-files", *files["train"],
             "--max-steps", "1"]
