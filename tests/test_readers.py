@@ -329,6 +329,36 @@ def test_semicolons_tabs_decimal_commas_and_header_case(tmp_path):
         read_table_file(tmp_path / "bad.csv")
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.sampled_from(["# exported by tracker v2", "#", "", "  # frame_id: map"]), max_size=4),
+       st.booleans(), st.booleans(), st.sampled_from([",", ";"]))
+def test_comment_lines_before_the_header_and_trailing_separators(tmp_path_factory, preamble, trailing, bom, sep):
+    """A logger's '#' lines before the header are skipped, as is an unnamed empty column (a separator at
+    every line's end); the errors still name the file's own line."""
+    tmp = tmp_path_factory.mktemp("pre")
+    end = sep if trailing else ""
+    body = [f"timestamp{sep}agent_id{sep}x{sep}y{end}"] + [
+        f"{t * 0.4:.1f}{sep}{a}{sep}{t + a}{sep}0{end}" for t in range(5) for a in (1, 2)]
+    text = "\n".join([*preamble, *body]) + "\n"
+    (tmp / "log.csv").write_text(("\ufeff" if bom else "") + text, encoding="utf-8")
+    ref = pd.DataFrame({"timestamp": [t * 0.4 for t in range(5) for _ in (1, 2)], "agent_id": [1, 2] * 5,
+                        "x": [float(t + a) for t in range(5) for a in (1, 2)], "y": [0.0] * 10})
+    got = read_table_file(tmp / "log.csv")
+    pd.testing.assert_frame_equal(got.tracks[["timestamp", "agent_id", "x", "y"]], ref, check_dtype=False)
+    assert got.dt == pytest.approx(0.4)
+    bad = text.replace(f"0.8{sep}2{sep}4{sep}", f"0.8{sep}2{sep}zz{sep}")
+    (tmp / "bad.csv").write_text(bad, encoding="utf-8")
+    line = bad.splitlines().index(next(x for x in bad.splitlines() if "zz" in x)) + 1
+    with pytest.raises(DataFormatError, match=rf"bad.csv, line {line}, column 'x': non-numeric value 'zz'"):
+        read_table_file(tmp / "bad.csv")
+
+
+def test_a_file_of_comments_only_is_an_empty_file(tmp_path):
+    (tmp_path / "c.csv").write_text("# nothing logged\n# yet\n")
+    with pytest.raises(DataFormatError, match="empty file: a table needs at least a header line"):
+        read_table_file(tmp_path / "c.csv")
+
+
 def test_positions_in_millimetres_are_warned_about(tmp_path, caplog):
     k = np.arange(30)
     for name, scale in (("m.csv", 1.0), ("mm.csv", 1000.0)):

@@ -154,14 +154,14 @@ class _Where:
         return f"line {int(self.lines[i])}" if self.lines is not None else f"row {self._row(i)}"
 
 
-def _data_line_numbers(path: Path, sep: str | None = None) -> np.ndarray:
-    """1-based file line number of each non-blank line (pandas skips blank lines). With ``sep``, also
-    refuse a data line with fewer fields than the header: pandas reads missing fields as empty, so a row
-    cut short (a log written while the robot lost power) would pass as a missing position."""
+def _data_line_numbers(path: Path, sep: str | None = None, skip: int = 0) -> np.ndarray:
+    """1-based file line number of each non-blank line after the first ``skip`` (pandas skips blank lines).
+    With ``sep``, also refuse a data line with fewer fields than the header: pandas reads missing fields as
+    empty, so a row cut short (a log written while the robot lost power) would pass as a missing position."""
     numbers, counts = [], []
     with open(path, encoding="utf-8", errors="replace") as f:
         for i, line in enumerate(f):
-            if line.strip():
+            if i >= skip and line.strip():
                 numbers.append(i + 1)
                 if sep is not None:
                     counts.append(line.count(sep))
@@ -335,10 +335,19 @@ def canonical_column(column: object) -> str:
     return low if low in ALL_COLUMNS else name
 
 
-def _separator(path: Path) -> str:
+def _preamble(path: Path) -> tuple[int, str]:
+    """The lines before a CSV's header that are blank or comments (``# exported by ...``, as loggers write
+    them), and the header line."""
+    n = 0
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
+        for n, line in enumerate(f):
+            if line.strip() and not line.lstrip().startswith("#"):
+                return n, line
+    return n + 1 if n else 0, ""  # comments only: no header either
+
+
+def _separator(head: str) -> str:
     """The CSV's field separator: ',' unless the header line has none and has ';' or tabs."""
-    with open(path, encoding="utf-8", errors="replace") as f:
-        head = f.readline()
     if "," in head or not any(c in head for c in ";\t"):
         return ","
     return max(";\t", key=head.count)
@@ -363,14 +372,15 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
         where, header = _Where(None), {}
         recorded = Recording.recorded_dt(path)
     else:
-        sep = _separator(path)
+        skip, head = _preamble(path)
+        sep = _separator(head)
         try:
-            raw = pd.read_csv(path, dtype=str, skipinitialspace=True, sep=sep)
+            raw = pd.read_csv(path, dtype=str, skipinitialspace=True, sep=sep, skiprows=skip)
         except pd.errors.EmptyDataError as e:
             raise DataFormatError("empty file: a table needs at least a header line", path=path) from e
         except pd.errors.ParserError as e:
             raise DataFormatError(f"malformed CSV: {e}", path=path) from e
-        lines = _data_line_numbers(path, sep)
+        lines = _data_line_numbers(path, sep, skip)
         where, header = _Where(lines[1:]), {"line": int(lines[0])}
     return _table(raw, path, where, header, sep, recorded, extra, dt, time_unit, path.stem, str(path))
 
@@ -389,6 +399,8 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     """The canonical recording of a raw table (and its ``extra`` columns), checked."""
     if time_unit not in TIME_UNITS:
         raise ValueError(f"time_unit must be one of {list(TIME_UNITS)}, got {time_unit!r}")
+    trailing = [c for c in raw.columns if str(c).startswith("Unnamed: ") and raw[c].isna().all()]
+    raw = raw.drop(columns=trailing)  # a header without a name over nothing: a separator at the lines' ends
     raw = raw.rename(columns={c: str(c).strip() if str(c).strip() in extra else canonical_column(c)
                               for c in raw.columns})
     extras = raw[[c for c in raw.columns if c in extra]].reset_index(drop=True)
