@@ -87,6 +87,26 @@ def test_a_budget_that_cuts_the_schedule_short_warns(caplog):
     assert caplog.text == ""
 
 
+def test_a_long_run_without_a_budget_warns(caplog):
+    from hstorch.train.trainer import _warn_if_schedule_is_long
+
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        _warn_if_schedule_is_long(TrainConfig(), 50, 1.3)  # the default 100,000 steps at 1.3 s
+    assert "the 99950 steps left take about 36 hours" in caplog.text and "--max-minutes" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        _warn_if_schedule_is_long(TrainConfig(max_steps=1000), 50, 1.3)  # 21 minutes: nothing to say
+    assert caplog.text == ""
+
+
+def test_a_run_without_a_budget_is_judged_after_its_probe(files, tmp_path, caplog, monkeypatch):
+    monkeypatch.setattr("hstorch.train.trainer.BUDGET_PROBE_STEPS", 2)
+    monkeypatch.setattr("hstorch.train.trainer.LONG_RUN_HOURS", 0.0)  # any run is "long"
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        assert main(train_args(files, tmp_path / "run", 4)) == 0
+    assert "the 2 steps left take about" in caplog.text and "no time budget" in caplog.text
+
+
 def test_a_run_stopped_by_its_budget_says_so(files, tmp_path, capsys, caplog, monkeypatch):
     monkeypatch.setattr("hstorch.train.trainer.BUDGET_PROBE_STEPS", 2)  # judged early, however slow the host
     args = train_args(files, tmp_path / "run", 100_000) + ["--max-minutes", "0.2", "--set", "val_every=0"]

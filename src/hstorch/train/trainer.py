@@ -200,6 +200,20 @@ def _warn_if_budget_cuts_schedule(cfg: TrainConfig, step: int, seconds_per_step:
                     lr_at(reach, cfg) / cfg.lr, reach)
 
 
+LONG_RUN_HOURS = 2.0
+"""A run without ``max_minutes`` whose steps left would take longer than this is warned about."""
+
+
+def _warn_if_schedule_is_long(cfg: TrainConfig, step: int, seconds_per_step: float) -> None:
+    """Warn when, with no time budget, the steps left would take hours (the default ``max_steps`` is
+    100,000: one to several days of a CPU)."""
+    hours = (cfg.max_steps - step) * seconds_per_step / 3600
+    if hours > LONG_RUN_HOURS:
+        log.warning("at %.2f s per step the %d steps left take about %.0f hours, and the run has no time budget: "
+                    "--max-steps or --max-minutes bounds it (it checkpoints every %g minutes; --resume continues "
+                    "it)", seconds_per_step, cfg.max_steps - step, hours, cfg.checkpoint_minutes)
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warm-up to ``lr``, then cosine decay to ``lr * min_lr_ratio`` at ``max_steps``."""
     if step < cfg.warmup_steps:
@@ -455,9 +469,12 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
                     metrics["train/grad_norm"] = float(grad_norm)
                 bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
                 window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
-            if step - first_step == BUDGET_PROBE_STEPS and cfg.max_minutes is not None and dist_info.main:
-                _warn_if_budget_cuts_schedule(cfg, step, (time.monotonic() - loop_t0) / BUDGET_PROBE_STEPS,
-                                              cfg.max_minutes * 60 - (time.monotonic() - t0))
+            if step - first_step == BUDGET_PROBE_STEPS and dist_info.main:
+                per_step = (time.monotonic() - loop_t0) / BUDGET_PROBE_STEPS
+                if cfg.max_minutes is not None:
+                    _warn_if_budget_cuts_schedule(cfg, step, per_step, cfg.max_minutes * 60 - (time.monotonic() - t0))
+                else:
+                    _warn_if_schedule_is_long(cfg, step, per_step)
             done = step >= cfg.max_steps
             out_of_time = cfg.max_minutes is not None and (time.monotonic() - t0) / 60 >= cfg.max_minutes
             if dist_info.world > 1:  # every rank stops at the same step
