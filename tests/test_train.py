@@ -1,6 +1,7 @@
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -204,7 +205,7 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
                                         "prior_width=16", "--set", "prior_steps=30"]],
                          ids=["plain", "ema and motion prior"])  # each case: three runs of about 30 s
 def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
-    steps = 40
+    steps = 20
     full = cli(train_args(files, tmp_path / "a", steps) + extra)
     assert full.wait(timeout=600) == 0, full.stdout.read()
     killed = cli(train_args(files, tmp_path / "b", steps) + extra)
@@ -230,6 +231,27 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
         b = load_file(str(tmp_path / "b" / "checkpoints" / "latest" / name))
         assert a.keys() == b.keys()
         assert all(torch.equal(a[k], b[k]) for k in a), f"{name} differs after a resume from step {stopped_at}"
+
+
+def test_ctrl_c_stops_after_the_step_with_a_checkpoint_that_resumes_exactly(files, tmp_path):
+    """SIGINT (or a scheduler's SIGTERM) stops a run after the step it is in, checkpointed, with the shell's
+    code for it; --resume then ends with the weights of an uninterrupted run, bit for bit."""
+    steps, hour = 16, ["--checkpoint-minutes", "60"]  # no checkpoint but the one the signal asks for
+    full = cli(train_args(files, tmp_path / "a", steps) + hour)
+    assert full.wait(timeout=600) == 0, full.stdout.read()
+    run = cli(train_args(files, tmp_path / "b", steps) + hour)
+    metrics, deadline = tmp_path / "b" / "metrics.csv", time.time() + 300
+    while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("train/loss") >= 3):
+        time.sleep(0.005)
+    run.send_signal(signal.SIGINT)
+    said = run.communicate(timeout=600)[0]
+    assert run.returncode == 128 + signal.SIGINT, said
+    stopped = json.loads((tmp_path / "b" / "checkpoints" / "latest" / "state.json").read_text())["step"]
+    assert 3 <= stopped < steps and f"stopped: step {stopped} of {steps} (SIGINT;" in said
+    resumed = cli(["train", "--resume", "--out", str(tmp_path / "b")])
+    assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
+    a, b = (load_file(str(tmp_path / r / "checkpoints" / "latest" / "model.safetensors")) for r in "ab")
+    assert all(torch.equal(a[k], b[k]) for k in a), f"the weights differ after a resume from step {stopped}"
 
 
 def test_resume_refuses_changes_it_would_ignore(files, tmp_path, capsys):

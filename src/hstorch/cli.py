@@ -7,6 +7,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import replace
@@ -481,9 +482,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     if main_rank:
         best = summary["best_val"]
         val = f"best val {cfg.val_metric} {best:.4f}" if math.isfinite(best) else "no validation"
-        cut = f" of {cfg.max_steps} (the --max-minutes budget)" if summary["step"] < cfg.max_steps else ""
-        print(f"done: step {summary['step']}{cut}, {val}, {summary['elapsed_s'] / 60:.1f} min; checkpoints in "
-              f"{out / 'checkpoints'}")
+        by = summary.get("stopped_by")
+        cut = "" if summary["step"] >= cfg.max_steps else \
+            f" of {cfg.max_steps} ({by}; `hst train --resume --out {out}` continues it)" if by else \
+            f" of {cfg.max_steps} (the --max-minutes budget)"
+        print(f"{'stopped' if by else 'done'}: step {summary['step']}{cut}, {val}, {summary['elapsed_s'] / 60:.1f} "
+              f"min; checkpoints in {out / 'checkpoints'}")
+        if by:  # the shell's code for a process a signal stopped
+            return 128 + int(getattr(signal, by))
     return 0
 
 
