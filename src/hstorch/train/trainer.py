@@ -305,7 +305,7 @@ def init_distributed() -> DistInfo:
     if world <= 1:
         return DistInfo()
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group("gloo")  # training runs on the CPU (NCCL would want CUDA tensors)
     return DistInfo(dist.get_rank(), dist.get_world_size())
 
 
