@@ -238,6 +238,46 @@ def test_too_many_people_keeps_those_closest_to_the_robot():
     assert len(p.track_ids) == 40  # all are still tracked (more than the 16 initial slots)
 
 
+@settings(max_examples=20, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-3.1, 3.1), st.floats(-0.5, 0.5))
+def test_detections_in_the_robots_frame_with_its_pose_equal_those_in_the_fixed_frame(x0, y0, yaw0, turn):
+    """robot_pose: a tracker's base_link detections of a robot driving an arc, turned into the fixed frame,
+    give the histories and forecast of the same people given in that frame (with robot_position)."""
+    rng = np.random.default_rng(0)
+    start, vel = rng.uniform(-6, 6, (4, 2)), rng.normal(0, 1, (4, 2))
+    kp, yaw = rng.normal(0, 0.3, (4, 33, 3)).astype(np.float32), rng.uniform(-3, 3, 4)
+    fixed, robot = Predictor(tiny(TINY_KP), dt=0.4, max_agents=3), Predictor(tiny(TINY_KP), dt=0.4, max_agents=3)
+    for k in range(10):
+        t = 0.4 * k
+        th = yaw0 + turn * t  # the robot's pose in the fixed frame
+        rx, ry = x0 + 0.8 * t * math.cos(th), y0 + 0.8 * t * math.sin(th)
+        c, s = math.cos(th), math.sin(th)
+        world = start + vel * t + np.array([x0, y0])
+        kp_world = kp.copy()
+        kp_world[..., :2] = kp[..., :2] @ np.array([[c, s], [-s, c]], np.float32)
+        fixed.update(t, [Detection(i, world[i], kp_world[i], (yaw[i] + th + math.pi) % (2 * math.pi) - math.pi)
+                         for i in range(4)], robot_position=(rx, ry))
+        rel = world - (rx, ry)  # the same people as the robot's tracker reports them
+        local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
+        robot.update(t, [Detection(i, local[i], kp[i], yaw[i]) for i in range(4)], robot_pose=(rx, ry, th))
+    a, b = fixed.history(), robot.history()
+    assert a[0] == b[0] and len(a[0]) == 3  # the same three closest to the robot
+    np.testing.assert_allclose(b[1], a[1], atol=1e-9)
+    np.testing.assert_allclose(b[2], a[2], atol=1e-5)
+    np.testing.assert_allclose(np.cos(b[3]), np.cos(a[3]), atol=1e-5)
+    np.testing.assert_allclose(robot.predict().means, fixed.predict().means, atol=1e-3)
+
+
+def test_robot_pose_is_checked():
+    p = Predictor(tiny(), dt=0.4)
+    with pytest.raises(DetectionError, match="not both"):
+        p.update(0.0, {1: (0.0, 0.0)}, robot_position=(0, 0), robot_pose=(0, 0, 0))
+    for bad in ((0.0, 0.0), (0.0, math.nan, 1.0), "north"):
+        with pytest.raises(DetectionError, match="robot_pose must be a finite"):
+            p.update(0.0, {1: (0.0, 0.0)}, robot_pose=bad)
+    assert p.timestamp is None  # a rejected frame changes nothing
+
+
 def test_keypoints_and_head_yaw_take_the_nearest_observation():
     p = Predictor(tiny(TINY_KP), dt=0.4)
     kp = np.ones((33, 3), dtype=np.float32)

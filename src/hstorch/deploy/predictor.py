@@ -277,6 +277,20 @@ def _model_step(dt: float | None, recorded: float | None, what: str) -> float:
     return float(dt)
 
 
+def _from_robot_frame(pose: np.ndarray, xy: np.ndarray, kp: np.ndarray | None, yaw: np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Detections in the frame of a robot at ``pose`` (x, y, yaw) -> the fixed frame the pose is in."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    turn = np.array([[c, s], [-s, c]])  # row vectors times R^T
+    xy = xy @ turn + pose[:2]
+    if kp is not None:
+        kp = kp.copy()
+        kp[..., :2] = kp[..., :2] @ turn.astype(np.float32)
+    if yaw is not None:
+        yaw = ((yaw + pose[2] + math.pi) % (2 * math.pi) - math.pi).astype(yaw.dtype)
+    return xy, kp, yaw
+
+
 class Predictor:
     """A stateful wrapper of any :class:`~hstorch.Forecaster` for streaming use.
 
@@ -393,7 +407,7 @@ class Predictor:
         return list(self._slot_of)
 
     def update(self, timestamp: float, detections: Mapping[Hashable, Any] | Sequence[Detection] | pd.DataFrame,
-               robot_position: Sequence[float] | None = None) -> None:
+               robot_position: Sequence[float] | None = None, robot_pose: Sequence[float] | None = None) -> None:
         """Add one frame of detections taken at ``timestamp`` (seconds, strictly increasing; or a datetime,
         as seconds since the epoch).
 
@@ -402,6 +416,10 @@ class Predictor:
         of a track table (``agent_id``, ``x``, ``y``, optionally ``head_yaw`` and ``kp00_x`` ..
         ``kp32_z``). An empty frame is fine (nobody seen).
         ``robot_position`` ``(x, y)`` in the same frame: who is closest when there are too many people.
+        ``robot_pose`` ``(x, y, yaw)``, in place of it: the detections are in the robot's own frame (x
+        forward, y left: a tracker's ``base_link``) and this is the robot's pose at ``timestamp`` in a fixed
+        frame (odometry, map); positions, head yaw and keypoints are turned into that frame, which the
+        forecast then comes back in.
         """
         t = _seconds(timestamp)
         if not math.isfinite(t):
@@ -409,11 +427,24 @@ class Predictor:
         if self.timestamp is not None and t <= self.timestamp:
             raise DetectionError(f"time went backwards or stood still: timestamp {t} after {self.timestamp}")
         rp = self.robot_position
+        if robot_position is not None and robot_pose is not None:
+            raise DetectionError("pass robot_position (detections in a fixed frame) or robot_pose (detections in "
+                                 "the robot's frame), not both")
         if robot_position is not None:
             rp = np.asarray(robot_position, dtype=np.float64)
             if rp.shape != (2,) or not np.isfinite(rp).all():
                 raise DetectionError(f"robot_position must be a finite (x, y), got {robot_position!r}")
+        if robot_pose is not None:
+            try:
+                pose = np.asarray(robot_pose, dtype=np.float64)
+            except (TypeError, ValueError):
+                pose = np.empty(0)
+            if pose.shape != (3,) or not np.isfinite(pose).all():
+                raise DetectionError(f"robot_pose must be a finite (x, y, yaw), got {robot_pose!r}")
+            rp = pose[:2]
         ids, xy, kp, yaw = self._parse(t, detections)  # a rejected frame changes nothing
+        if robot_pose is not None:
+            xy, kp, yaw = _from_robot_frame(pose, xy, kp, yaw)
         self.timestamp, self.robot_position = t, rp
         self._forget(t)
         if not ids:
