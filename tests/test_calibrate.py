@@ -23,7 +23,14 @@ from hstorch.eval.calibrate import (
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
 from hstorch.models.hst.config import PRESETS
-from hstorch.train.checkpoint import load_model, read_model_config, recorded_dt, save_model_file, write_with_config
+from hstorch.train.checkpoint import (
+    held_out_scene,
+    load_model,
+    read_model_config,
+    recorded_dt,
+    save_model_file,
+    write_with_config,
+)
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity")
 
@@ -301,6 +308,12 @@ def test_calibrated_file_of_a_run_stands_alone(tmp_path):
                  "--grid", "0.5", "--tolerance", "0", "--write", str(out)]) == 0
     assert recorded_dt(out) == 0.4
     assert Predictor.from_checkpoint(out).dt == 0.4
+    assert held_out_scene(out) is None  # the run recorded a scene but no dataset: nothing to say
+    info = json.loads((ckpt / "config.json").read_text())
+    (ckpt / "config.json").write_text(json.dumps({**info, "dataset": "eth_ucy"}))
+    assert main(["calibrate", "--checkpoint", str(tmp_path / "run"), "--dataset", "table", "--files", str(rec),
+                 "--grid", "0.5", "--tolerance", "0", "--write", str(out)]) == 0
+    assert held_out_scene(out) == "zara1"  # the written file knows the scene its run held out
 
 
 def test_cli_calibrate_on_a_table_run_takes_its_own_recordings(tmp_path, capsys):

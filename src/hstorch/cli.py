@@ -910,9 +910,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
              "cov_own": keep_cov, "cov_chosen": cbest, "cov_scan": {str(s): r for s, r in cscan.items()}},
             indent=2) + "\n")
     if args.write:
-        dt = record.get("dt")
+        kept = {k: record[k] for k in ("dt", "dataset", "scene") if record.get(k) is not None}  # stands alone
         out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best, cov_scale=cbest),
-                                {"dt": dt, "calibrated_on": where} if dt else {"calibrated_on": where})
+                                {**kept, "calibrated_on": where})
         print(f"wrote {out} (mode_spread {best:g}, cov_scale {cbest:g})")
     return 0
 
