@@ -425,6 +425,26 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     assert "cell size in metres" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
+def test_replay_keeps_those_closest_to_the_robot_on_the_path_the_recording_carries(tmp_path):
+    import pandas as pd
+
+    from hstorch.data.schema import Recording
+    from hstorch.deploy.replay import replay
+
+    n, steps = 12, 10  # people standing 1 m apart on a line; the robot drives along it at 1 m per step
+    t = np.repeat(0.4 * np.arange(steps), n)
+    rec = Recording(pd.DataFrame({"timestamp": t, "frame": np.repeat(np.arange(steps), n),
+                                  "agent_id": np.tile(np.arange(n), steps), "x": np.tile(np.arange(n) * 1.0, steps),
+                                  "y": 0.0}), dt=0.4, name="line",
+                    meta={"robot": {"timestamp": [0.0, 3.6], "x": [0.3, 9.3], "y": [1.0, 1.0]}})
+    pred = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12, max_agents=3)
+    res = replay(rec, pred, tmp_path / "r", gif_frames=0, progress=False)
+    table = pd.read_parquet(res.predictions)
+    for ts, rows in table.groupby("timestamp"):
+        robot_x = 0.3 + 2.5 * ts  # 9 m in 3.6 s
+        assert set(rows["agent_id"]) == set(np.argsort(np.abs(np.arange(n) - robot_x))[:3]), ts
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(0, 20), min_size=1, max_size=60), st.floats(0.05, 2.0))
 def test_prediction_frames_follow_the_period(times, period):

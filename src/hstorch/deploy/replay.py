@@ -52,6 +52,17 @@ def frames_of(recording: Recording) -> list[tuple[float, dict]]:
     return out
 
 
+def robot_positions(recording: Recording, times: np.ndarray) -> np.ndarray | None:
+    """``[len(times), 2]``: the robot's position at each time, interpolated linearly on the path the
+    recording carries (``meta["robot"]``: timestamps, x, y; held at its ends); None without one."""
+    robot = recording.meta.get("robot") if isinstance(recording.meta, dict) else None
+    if not robot or not len(robot.get("timestamp", ())):
+        return None
+    rt = np.asarray(robot["timestamp"], np.float64)
+    order = np.argsort(rt, kind="stable")
+    return np.stack([np.interp(times, rt[order], np.asarray(robot[c], np.float64)[order]) for c in ("x", "y")], -1)
+
+
 def forecast_rows(f: Forecast) -> pd.DataFrame:
     """One row per (track, future step, mode) of one forecast."""
     A, F, M = f.means.shape[:3]
@@ -86,8 +97,9 @@ def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = 
 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
            progress: bool = True, occupancy: float | None = None, period: float | None = None) -> ReplayResult:
-    """Stream ``recording`` through ``predictor`` (an update per frame, a prediction every ``every``
-    frames, or every ``period`` seconds: :func:`prediction_frames`) and write ``out/predictions.parquet``,
+    """Stream ``recording`` through ``predictor`` (an update per frame, with the robot's position where the
+    recording carries its path, a prediction every ``every`` frames, or every ``period`` seconds:
+    :func:`prediction_frames`) and write ``out/predictions.parquet``,
     ``out/summary.json`` and ``out/replay.gif`` (``gif_frames`` evenly spaced predictions; 0: no GIF;
     ``occupancy``: a cell size in metres, to draw the predicted people per square metre beneath them)."""
     if every < 1:
@@ -103,7 +115,9 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     stream = frames_of(recording)
     if not stream:
         raise ValueError(f"recording '{recording.name}' has no observed positions to replay")
-    predict_at = prediction_frames(np.array([t for t, _ in stream]), every, period)
+    times = np.array([t for t, _ in stream])
+    predict_at = prediction_frames(times, every, period)
+    robot = robot_positions(recording, times)  # who is closest, as on the robot, when a path comes with it
     n_pred = len(predict_at)
     pick = set(np.linspace(0, n_pred - 1, min(gif_frames, n_pred)).astype(int).tolist()) if gif_frames else set()
     order = {k: i for i, k in enumerate(predict_at.tolist())}  # frame -> its prediction's index
@@ -132,7 +146,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     shown, ms, tracks = [], [], []
     try:
         for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
-            predictor.update(t, dets)
+            predictor.update(t, dets, robot_position=None if robot is None else robot[k])
             i = order.get(k)
             if i is None:
                 continue
