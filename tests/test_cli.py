@@ -363,6 +363,28 @@ def test_eval_of_several_tables_gives_a_row_per_recording_and_all_pooled(tmp_pat
                                                zip(("log1", "log2"), n, strict=True)) / sum(n), rel=1e-9)
 
 
+def test_naming_recordings_means_a_table_without_dataset_table(tmp_path, capsys):
+    """--files / --train-files with no --dataset: the recordings named, not the eth_ucy default's
+    'needs --data-root'."""
+    log, val = tmp_path / "log.parquet", tmp_path / "val.parquet"
+    recording(1, agents=5, frames=60).to_parquet(log)
+    recording(2, agents=5, frames=60).to_parquet(val)
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"preset": "eth_ucy", "hidden": 16, "ff": 16, "num_modes": 2, "attention_dropout": 0.0,
+                               "anchor": "velocity", "train": {"batch_size": 4, "warmup_steps": 0}}))
+    run = str(tmp_path / "run")
+    assert main(["train", "--config", str(cfg), "--train-files", str(log), "--val-files", str(val), "--out", run,
+                 "--max-steps", "1"]) == 0
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["dataset"] == "table"
+    assert main(["eval", "--checkpoint", run, "--files", str(val), "--output-json", str(tmp_path / "e.json")]) == 0
+    assert json.loads((tmp_path / "e.json").read_text())["dataset"] == "table"
+    assert main(["calibrate", "--checkpoint", run, "--files", str(val), "--grid", "1", "--cov-grid", "1"]) == 0
+    assert main(["study", "history", "--files", str(val), "--model", "cv=constant-velocity", "--num-hist", "3",
+                 "--num-future", "5", "--out", str(tmp_path / "s")]) == 0
+    assert json.loads((tmp_path / "s" / "history.json").read_text())["dataset"] == "table"
+    capsys.readouterr()
+
+
 def test_untrained_hst_and_non_positive_counts_are_refused(tmp_path, capsys):
     recording(seed=1).to_parquet(tmp_path / "log.parquet")
     with pytest.raises(SystemExit, match="untrained network"):

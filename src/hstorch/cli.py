@@ -123,6 +123,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     per_scene_models: dict[str, object] = {}
     if args.pretrained and args.checkpoint:
         raise SystemExit("hst eval: pass --checkpoint or --pretrained, not both")
+    args.dataset = args.dataset or ("table" if args.files else "eth_ucy")
     if args.scene is None:  # one model's own held-out scene; every scene for baselines and the five shipped
         from .train.checkpoint import held_out_scene
 
@@ -371,7 +372,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                              f"--dataset {args.dataset}")
         if args.scene is None:
             args.scene = rcp.scene
-    args.dataset = args.dataset or "eth_ucy"
+    args.dataset = args.dataset or ("table" if args.train_files else "eth_ucy")  # recordings named: a table
     if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
         raise SystemExit(f"hst train: --scene must be one of {', '.join(eth_ucy.SCENES)}")
     if args.dataset == "eth_ucy" and not args.data_root:
@@ -640,6 +641,7 @@ def _named_models(pairs: list[str]) -> dict[str, object]:
 def _study_data(args: argparse.Namespace, models: dict[str, object]
                 ) -> tuple[list, WindowSpec, object, tuple[float, ...]]:
     """Recordings, window spec, base transform and scored horizons (s) of a study's dataset."""
+    args.dataset = args.dataset or ("table" if args.files else "crowd")
     from .data import crowd
     from .data import jrdb_protocol as jp
     from .eval.studies import model_dt
@@ -813,6 +815,8 @@ def _run_data_defaults(args: argparse.Namespace, record: dict) -> None:
     """``hst calibrate`` on a run of ``hst train``: the dataset, data folder and validation (or, with
     ``--split train``, training) recordings it trained on, where the command line names none."""
     data, trained_on = record.get("data") or {}, record.get("dataset")
+    if args.dataset is None and args.files:
+        args.dataset = "table"
     if args.dataset is None:
         if trained_on not in (None, "eth_ucy", "table"):
             raise SystemExit(f"hst calibrate: the model trained on --dataset {trained_on}; calibrate chooses on "
@@ -936,7 +940,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default="constant-velocity", choices=list_models())
     e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
-    e.add_argument("--dataset", default="eth_ucy", choices=["eth_ucy", "table", "jrdb", "crowd"])
+    e.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
+                   help="default: table with --files, else eth_ucy")
     e.add_argument("--keypoint-subset", action="store_true",
                    help="--dataset jrdb: score only agents with > 5 keypoint frames that moved > 0.5 m")
     e.add_argument("--scene", choices=[*eth_ucy.SCENES, "all"],
@@ -1131,7 +1136,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--model", action="append", required=True, metavar="NAME=MODEL",
                        help="a named model: a run folder, a shipped model (pretrained:NAME or NAME) or a "
                             "baseline (repeat)")
-        q.add_argument("--dataset", default="crowd", choices=["crowd", "jrdb", "eth_ucy", "table"])
+        q.add_argument("--dataset", choices=["crowd", "jrdb", "eth_ucy", "table"],
+                       help="default: table with --files, else crowd")
         q.add_argument("--data-root", help="the folder `hst data synth`, `hst data convert --format jrdb` or "
                        "`hst data download eth_ucy` wrote")
         q.add_argument("--split", default="test", choices=["train", "val", "test"])
