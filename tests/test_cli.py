@@ -383,6 +383,8 @@ def test_naming_recordings_means_a_table_without_dataset_table(tmp_path, capsys)
                  "--num-future", "5", "--out", str(tmp_path / "s")]) == 0
     assert json.loads((tmp_path / "s" / "history.json").read_text())["dataset"] == "table"
     capsys.readouterr()
+    with pytest.raises(SystemExit, match="five models, one per held-out ETH/UCY scene"):  # not eth's alone
+        main(["eval", "--pretrained", "eth_ucy", "--files", str(val)])
 
 
 def test_untrained_hst_and_non_positive_counts_are_refused(tmp_path, capsys):

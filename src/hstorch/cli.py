@@ -124,6 +124,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.pretrained and args.checkpoint:
         raise SystemExit("hst eval: pass --checkpoint or --pretrained, not both")
     args.dataset = args.dataset or ("table" if args.files else "eth_ucy")
+    if args.pretrained == "eth_ucy" and args.dataset != "eth_ucy":
+        raise SystemExit(f"hst eval: --pretrained eth_ucy is five models, one per held-out ETH/UCY scene; on "
+                         f"--dataset {args.dataset} name one of them, e.g. --pretrained eth_ucy-zara1 (`hst models`)")
     if args.scene is None:  # one model's own held-out scene; every scene for baselines and the five shipped
         from .train.checkpoint import held_out_scene
 
