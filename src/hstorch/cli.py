@@ -473,6 +473,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if val_set is None or not val_set.num_scored:
         say("no validation windows: the model will be the last checkpoint (validation recordings, "
             "--val-files for tables, choose the best one)")
+    import torch
+
+    if torch.cuda.is_available():
+        say("note: hst train runs on the CPU; this machine's GPU is not used")
     if model_cfg.attn_dropout > 0 and not args.resume:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
