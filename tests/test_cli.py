@@ -392,10 +392,14 @@ def test_untrained_hst_and_non_positive_counts_are_refused(tmp_path, capsys):
     with pytest.raises(SystemExit, match="untrained network"):
         main(["eval", "--dataset", "table", "--files", str(tmp_path / "log.parquet"), "--model", "hst"])
     for argv in (["eval", "--batch-size", "0"], ["data", "synth", "--out", str(tmp_path), "--minutes", "0"],
-                 ["study", "history", "--model", "constant-velocity", "--out", str(tmp_path), "--every", "-2"]):
+                 ["study", "history", "--model", "constant-velocity", "--out", str(tmp_path), "--every", "-2"],
+                 ["study", "modes", "--model", "constant-velocity", "--out", str(tmp_path), "--observed", "0"]):
         with pytest.raises(SystemExit):
             main(argv)
         assert "must be above zero" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--observed 9: the windows observe 8 steps"):  # more than there are
+        main(["study", "modes", "--files", str(tmp_path / "log.parquet"), "--model", "hst=eth_ucy-zara1",
+              "--observed", "9", "--out", str(tmp_path / "m.png")])
     assert main(["demo", "--out", str(tmp_path / "log.parquet" / "x")]) == 2  # a file where a folder should be
     assert "hst demo: error:" in capsys.readouterr().err
 

@@ -721,6 +721,8 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
 
     models = _named_models(args.model)
     recs, spec, base, _ = _study_data(args, models)
+    if args.observed is not None and args.observed > spec.num_hist:
+        raise SystemExit(f"hst study modes: --observed {args.observed}: the windows observe {spec.num_hist} steps")
     ts = Compose([t for t in (base, ObservedSteps(args.observed) if args.observed else None) if t is not None])
     ds = WindowDataset(recs, spec, transform=ts)
     with torch.no_grad():
@@ -1165,7 +1167,8 @@ def build_parser() -> argparse.ArgumentParser:
                                        help="evaluate every n-th window only")
     st.choices["modes"].add_argument("--out", required=True, help="the PNG to write")
     st.choices["modes"].add_argument("--window", type=int, help="window index (default: the most agents)")
-    st.choices["modes"].add_argument("--observed", type=int, help="show only this many observed steps")
+    st.choices["modes"].add_argument("--observed", type=_positive(int),
+                                     help="show only this many observed steps (1 .. the history's)")
     return p
 
 
