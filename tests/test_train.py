@@ -470,6 +470,16 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
     assert "needs mode_selection 'agent'" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "ce_nearest_share=2"]) == 2
     assert "ce_nearest_share must be in [0, 1]" in capsys.readouterr().err
+    # refused before the data are read, not at the first step (or, for a budget, taken as spent)
+    for flag, said in ((["--num-workers", "-1"], "num_workers must be a number >= 0"),
+                       (["--seed", "-3"], "seed must be a number >= 0"),
+                       (["--max-minutes", "-1"], "max_minutes must be > 0"),
+                       (["--val-every", "-1"], "val_every must be a number >= 0"),
+                       (["--checkpoint-minutes", "-1"], "checkpoint_minutes must be a number >= 0"),
+                       (["--set", "one_step_share=1.5"], "shares in [0, 1]")):
+        assert main([*args, "--config", "eth_ucy", *flag]) == 2
+        assert said in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
     with pytest.raises(SystemExit, match="data-root"):
         main(["train", "--scene", "eth", "--out", str(tmp_path / "y")])
     assert main(["train", "--scene", "eth", "--data-root", str(tmp_path / "none"), "--out", str(tmp_path / "y")]) == 2

@@ -168,6 +168,22 @@ class TrainConfig:
             raise ValueError(f"val_time_scale must be positive, got {self.val_time_scale!r}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in (0, 1) or null, got {self.ema_decay!r}")
+        # checked here, before data are read and priors fitted, not at the first step
+        at_least = {"seed": 0, "num_workers": 0, "val_every": 0, "checkpoint_minutes": 0, "log_every": 1,
+                    "weight_decay": 0, "ce_weight": 0, "ade_weight": 0, "translation": 0, "one_step_share": 0,
+                    "min_lr_ratio": 0}
+        for name, lo in at_least.items():
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not v >= lo:
+                raise ValueError(f"{name} must be a number >= {lo}, got {v!r}")
+        for name, lo in (("max_minutes", None), ("grad_clip", 0), ("max_agents", 0), ("val_max_windows", 0)):
+            v = getattr(self, name)  # None: no limit (and 0 too where a limit of nothing means none)
+            if v is not None and (not isinstance(v, int | float) or isinstance(v, bool)
+                                  or not (v > 0 if lo is None else v >= lo)):
+                raise ValueError(f"{name} must be {'> 0' if lo is None else '>= 0'} (or null: no limit), got {v!r}")
+        if not 0 <= self.one_step_share <= 1 or not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError("one_step_share and min_lr_ratio are shares in [0, 1], got "
+                             f"{self.one_step_share!r} and {self.min_lr_ratio!r}")
 
 
 def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
