@@ -234,29 +234,39 @@ def _warn_if_schedule_is_long(cfg: TrainConfig, step: int, seconds_per_step: flo
                     "it)", seconds_per_step, cfg.max_steps - step, hours, cfg.checkpoint_minutes)
 
 
-@contextmanager
-def stop_requests() -> Iterator[list[str]]:
-    """While training: Ctrl-C (SIGINT) or a scheduler's SIGTERM asks the run to stop after the step it is in,
-    with a checkpoint, so that ``--resume`` continues it exactly (a second one stops it at once). Yields
-    the list the names of the signals received go into."""
-    got: list[str] = []
-    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
-        yield got
-        return
+@dataclass
+class StopRequests:
+    """The stop signals a run has received (their names, in order); ``armed`` once its steps run: before,
+    a signal interrupts at once, as it would without these handlers."""
 
+    got: list[str] = dataclasses.field(default_factory=list)
+    armed: bool = False
+
+    def __bool__(self) -> bool:
+        return bool(self.got)
+
+
+@contextmanager
+def stop_requests() -> Iterator[StopRequests]:
+    """While training: Ctrl-C (SIGINT) or a scheduler's SIGTERM asks the run to stop after the step it is in,
+    with a checkpoint, so that ``--resume`` continues it exactly (a second one stops it at once)."""
+    stops = StopRequests()
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield stops
+        return
     pid = os.getpid()
 
     def request(signum: int, frame: object) -> None:
         if os.getpid() != pid:  # a data-loader worker forked with this handler: the main process decides
             return
-        if got:
+        if stops.got or not stops.armed:
             raise KeyboardInterrupt
-        got.append(signal.Signals(signum).name)
-        log.warning("%s: stopping after this step with a checkpoint (send it again to stop at once)", got[0])
+        stops.got.append(signal.Signals(signum).name)
+        log.warning("%s: stopping after this step with a checkpoint (send it again to stop at once)", stops.got[0])
 
     before = {sig: signal.signal(sig, request) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield got
+        yield stops
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
@@ -380,8 +390,15 @@ def keep_prior_means(model: HumanSceneTransformer) -> None:
 def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_set: WindowDataset | None,
           out: str | Path, resume: bool = False, info: dict[str, Any] | None = None,
           progress: bool = True) -> dict[str, Any]:
-    """Train an HST on ``train_set``; checkpoints under ``out/checkpoints/{latest,best}``."""
-    out = Path(out)
+    """Train an HST on ``train_set``; checkpoints under ``out/checkpoints/{latest,best}``. Ctrl-C or SIGTERM
+    during the steps stops the run after the step it is in, checkpointed (:func:`stop_requests`)."""
+    with stop_requests() as stops:
+        return _train(model_cfg, cfg, train_set, val_set, Path(out), resume, info, progress, stops)
+
+
+def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_set: WindowDataset | None,
+           out: Path, resume: bool, info: dict[str, Any] | None, progress: bool, stops: StopRequests
+           ) -> dict[str, Any]:
     dist_info = init_distributed()
     latest, best_dir = out / "checkpoints" / "latest", out / "checkpoints" / "best"
     if dist_info.main:
@@ -479,76 +496,76 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
     stop = step >= cfg.max_steps
     first_step, loop_t0 = step, time.monotonic()
-    with stop_requests() as stops:
-        while not stop:
-            epoch, start = divmod(step, per_epoch)
-            train_set.set_epoch(epoch)
-            sampler = EpochBatchSampler(len(train_set), cfg.batch_size, cfg.seed, epoch, dist_info.rank,
-                                        dist_info.world, start, sizes=sizes)
-            loader = DataLoader(train_set, batch_sampler=sampler, collate_fn=collate_scenes,
-                                num_workers=cfg.num_workers, generator=torch.Generator().manual_seed(cfg.seed + epoch))
-            for batch in loader:
-                if not batch.score_mask.any() and dist_info.world == 1:  # nothing to learn from (all filtered out)
-                    continue
-                for g in opt.param_groups:
-                    g["lr"] = lr_at(step, cfg)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    pred = ddp(batch)
-                loss = hst_loss(pred, batch.future(), batch.future_mask(), cfg.mode_selection, cfg.ce_weight,
-                                cfg.ade_weight, cfg.ce_nearest_share)
-                opt.zero_grad(set_to_none=True)
-                loss.total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip else None
-                opt.step()
-                if ema is not None:
-                    ema.update_parameters(model)
-                step += 1
-                window_loss += float(loss.total.detach())
-                window_n += 1
-                window_samples += batch.positions.shape[0] * dist_info.world
-                bar.update(1)
-                metrics: dict[str, float] = {}
-                if step % cfg.log_every == 0 or step == cfg.max_steps:
-                    dt = time.monotonic() - window_t
-                    metrics = {"train/loss": window_loss / window_n, "train/position": float(loss.position.detach()),
-                               "train/ce": float(loss.ce.detach()), "train/lr": lr_at(step - 1, cfg),
-                               "train/displacement": float(loss.displacement.detach()),
-                               "train/samples_per_s": window_samples / max(dt, 1e-9)}
-                    if grad_norm is not None:  # before clipping: how often the clip binds
-                        metrics["train/grad_norm"] = float(grad_norm)
-                    bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
-                    window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
-                if step - first_step == BUDGET_PROBE_STEPS and dist_info.main:
-                    per_step = (time.monotonic() - loop_t0) / BUDGET_PROBE_STEPS
-                    if cfg.max_minutes is not None:
-                        left = cfg.max_minutes * 60 - (time.monotonic() - t0)
-                        _warn_if_budget_cuts_schedule(cfg, step, per_step, left)
-                    else:
-                        _warn_if_schedule_is_long(cfg, step, per_step)
-                done = step >= cfg.max_steps
-                out_of_time = cfg.max_minutes is not None and (time.monotonic() - t0) / 60 >= cfg.max_minutes
-                asked = bool(stops)  # Ctrl-C or SIGTERM: a checkpoint at this step, then stop
-                if dist_info.world > 1:  # every rank stops at the same step
-                    flag = torch.tensor([float(out_of_time), float(asked)])
-                    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-                    out_of_time, asked = bool(flag[0].item()), bool(flag[1].item())
-                if (cfg.val_every and step % cfg.val_every == 0 and not asked) or done or out_of_time:
-                    metrics.update(validate(final=done or out_of_time))
-                    model.train()
-                if metrics:
-                    logs.log(step, metrics)
-                if done or out_of_time or asked or (time.monotonic() - last_ckpt) / 60 >= cfg.checkpoint_minutes:
-                    checkpoint(metrics)
-                    last_ckpt = time.monotonic()
-                if dist_info.world > 1:
-                    dist.barrier()
-                if done or out_of_time or asked:
-                    stop = True
-                    break
+    stops.armed = True  # from here a stop signal waits for the step's end
+    while not stop:
+        epoch, start = divmod(step, per_epoch)
+        train_set.set_epoch(epoch)
+        sampler = EpochBatchSampler(len(train_set), cfg.batch_size, cfg.seed, epoch, dist_info.rank,
+                                    dist_info.world, start, sizes=sizes)
+        loader = DataLoader(train_set, batch_sampler=sampler, collate_fn=collate_scenes,
+                            num_workers=cfg.num_workers, generator=torch.Generator().manual_seed(cfg.seed + epoch))
+        for batch in loader:
+            if not batch.score_mask.any() and dist_info.world == 1:  # nothing to learn from (all filtered out)
+                continue
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                pred = ddp(batch)
+            loss = hst_loss(pred, batch.future(), batch.future_mask(), cfg.mode_selection, cfg.ce_weight,
+                            cfg.ade_weight, cfg.ce_nearest_share)
+            opt.zero_grad(set_to_none=True)
+            loss.total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip else None
+            opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
+            step += 1
+            window_loss += float(loss.total.detach())
+            window_n += 1
+            window_samples += batch.positions.shape[0] * dist_info.world
+            bar.update(1)
+            metrics: dict[str, float] = {}
+            if step % cfg.log_every == 0 or step == cfg.max_steps:
+                dt = time.monotonic() - window_t
+                metrics = {"train/loss": window_loss / window_n, "train/position": float(loss.position.detach()),
+                           "train/ce": float(loss.ce.detach()), "train/lr": lr_at(step - 1, cfg),
+                           "train/displacement": float(loss.displacement.detach()),
+                           "train/samples_per_s": window_samples / max(dt, 1e-9)}
+                if grad_norm is not None:  # before clipping: how often the clip binds
+                    metrics["train/grad_norm"] = float(grad_norm)
+                bar.set_postfix(loss=f"{metrics['train/loss']:.3f}")
+                window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
+            if step - first_step == BUDGET_PROBE_STEPS and dist_info.main:
+                per_step = (time.monotonic() - loop_t0) / BUDGET_PROBE_STEPS
+                if cfg.max_minutes is not None:
+                    left = cfg.max_minutes * 60 - (time.monotonic() - t0)
+                    _warn_if_budget_cuts_schedule(cfg, step, per_step, left)
+                else:
+                    _warn_if_schedule_is_long(cfg, step, per_step)
+            done = step >= cfg.max_steps
+            out_of_time = cfg.max_minutes is not None and (time.monotonic() - t0) / 60 >= cfg.max_minutes
+            asked = bool(stops)  # Ctrl-C or SIGTERM: a checkpoint at this step, then stop
+            if dist_info.world > 1:  # every rank stops at the same step
+                flag = torch.tensor([float(out_of_time), float(asked)])
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                out_of_time, asked = bool(flag[0].item()), bool(flag[1].item())
+            if (cfg.val_every and step % cfg.val_every == 0 and not asked) or done or out_of_time:
+                metrics.update(validate(final=done or out_of_time))
+                model.train()
+            if metrics:
+                logs.log(step, metrics)
+            if done or out_of_time or asked or (time.monotonic() - last_ckpt) / 60 >= cfg.checkpoint_minutes:
+                checkpoint(metrics)
+                last_ckpt = time.monotonic()
+            if dist_info.world > 1:
+                dist.barrier()
+            if done or out_of_time or asked:
+                stop = True
+                break
     bar.close()
     logs.close()
     summary = {"step": step, "best_val": best, "elapsed_s": elapsed_before + time.monotonic() - t0,
-               "stopped_by": stops[0] if stops else None}
+               "stopped_by": stops.got[0] if stops else None}
     if dist_info.world > 1:
         dist.barrier()
         dist.destroy_process_group()
