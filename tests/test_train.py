@@ -254,6 +254,22 @@ def test_ctrl_c_stops_after_the_step_with_a_checkpoint_that_resumes_exactly(file
     assert all(torch.equal(a[k], b[k]) for k in a), f"the weights differ after a resume from step {stopped}"
 
 
+def test_a_second_run_on_the_same_folder_is_refused_while_the_first_goes(files, tmp_path, capsys):
+    from hstorch.train.trainer import LOCK_FILE
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / LOCK_FILE).write_text(f"{os.getpid()}\n")  # this test's own process: a run that is going
+    assert main(train_args(files, out, 1)) == 2
+    assert f"another hst train (process {os.getpid()}) is writing this run" in capsys.readouterr().err
+    assert not (out / "checkpoints").exists()
+    gone = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)
+    (out / LOCK_FILE).write_text(f"{gone}\n")  # left by a run that was killed: taken over
+    assert main(train_args(files, out, 1)) == 0
+    assert (out / "checkpoints" / "latest").is_dir() and not (out / LOCK_FILE).exists()
+
+
 def test_resume_refuses_changes_it_would_ignore(files, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(train_args(files, out, 2)) == 0

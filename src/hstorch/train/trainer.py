@@ -391,9 +391,57 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
           out: str | Path, resume: bool = False, info: dict[str, Any] | None = None,
           progress: bool = True) -> dict[str, Any]:
     """Train an HST on ``train_set``; checkpoints under ``out/checkpoints/{latest,best}``. Ctrl-C or SIGTERM
-    during the steps stops the run after the step it is in, checkpointed (:func:`stop_requests`)."""
-    with stop_requests() as stops:
+    during the steps stops the run after the step it is in, checkpointed (:func:`stop_requests`); a second
+    run on the same folder while one is going is refused (:func:`run_lock`)."""
+    with run_lock(Path(out)), stop_requests() as stops:
         return _train(model_cfg, cfg, train_set, val_set, Path(out), resume, info, progress, stops)
+
+
+LOCK_FILE = ".hst-train.lock"
+
+
+@contextmanager
+def run_lock(out: Path) -> Iterator[None]:
+    """``out/.hst-train.lock`` (the process id) while a run writes ``out``: a second ``hst train`` on the same
+    folder (the same command started twice, a resume while the run still goes) would write its checkpoints
+    and logs in turn with it. A lock whose process is gone is taken over. Under torchrun, rank 0 holds it."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        yield
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    lock = out / LOCK_FILE
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid > 0 and _alive(pid):
+                raise FileExistsError(f"{out}: another hst train (process {pid}) is writing this run; wait for "
+                                      "it, stop it, or train into another --out (if no such run is going, delete "
+                                      f"{lock})") from None
+            lock.unlink(missing_ok=True)  # its process is gone: a run killed before it could tidy up
+    else:
+        raise FileExistsError(f"{lock}: could not take the run's lock")
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{os.getpid()}\n")
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
 
 
 def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_set: WindowDataset | None,
