@@ -160,6 +160,21 @@ def test_eval_reliability_plot_and_coverage(tmp_path, capsys):
     assert not any(k.startswith("coverage") for k in json.loads((tmp_path / "plain.json").read_text()))
 
 
+def test_eval_k_above_the_models_modes_says_it_scores_all_of_them(tmp_path, capsys):
+    """`--k 50` on a 20-mode model is best-of-20: said on stderr, and the JSON's k is 20; a k within the
+    modes says nothing."""
+    rec = tmp_path / "walk.parquet"
+    recording(3, agents=5, frames=50).to_parquet(rec)
+    base = ["eval", "--model", "constant-velocity-sampled", "--num-modes", "4", "--files", str(rec)]
+    assert main([*base, "--k", "9", "--output-json", str(tmp_path / "k9.json")]) == 0
+    err = capsys.readouterr().err
+    assert "--k 9 is more than the model's 4 modes" in err
+    assert json.loads((tmp_path / "k9.json").read_text())["k"] == 4
+    assert main([*base, "--k", "3", "--output-json", str(tmp_path / "k3.json")]) == 0
+    assert "more than the model's" not in capsys.readouterr().err
+    assert json.loads((tmp_path / "k3.json").read_text())["k"] == 3
+
+
 def test_eval_on_recordings_too_short_names_them(tmp_path, capsys):
     rec = tmp_path / "short.parquet"
     recording(0, agents=3, frames=12).to_parquet(rec)  # 12 frames: no window of 8 + 12 steps

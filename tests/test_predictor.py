@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -217,6 +218,28 @@ def test_tracks_appear_vanish_and_reappear():
     out = p.predict()
     assert out.track_ids == ["stay"]
     assert np.isfinite(out.means).all()
+
+
+def test_frames_further_apart_than_max_gap_warn_once_and_the_advice_fills_the_history():
+    """A 1 Hz detector for a 0.4 s model (max_gap 0.8 s): most history steps stay missing, and the
+    predictor says so once, with the max_gap that bridges its frames; with that, every step is filled.
+    Frames at the model's rate, or faster, say nothing."""
+    def stream(p, period, n=10):
+        for k in range(n):
+            p.update(period * k, {"a": (1.3 * period * k, -0.2 * period * k)})
+        return p.history()[1][0]
+
+    model = create_model("constant-velocity")
+    with pytest.warns(UserWarning, match=r"every 1 s .* max_gap=0\.8 s.* about 2\.5 times .*\(here 2\.5\)") as got:
+        pos = stream(Predictor(model, dt=0.4, num_hist=8, num_future=12), 1.0)
+    assert len(got) == 1 and np.isnan(pos).all(-1).sum() >= 5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pos = stream(Predictor(model, dt=0.4, num_hist=8, num_future=12, max_gap=2.5), 1.0)
+        assert np.isfinite(pos).all()
+        np.testing.assert_allclose(pos[-1] - pos[-2], [1.3 * 0.4, -0.2 * 0.4], atol=1e-9)  # a straight walk
+        for period in (0.4, 0.1, 0.75):
+            stream(Predictor(model, dt=0.4, num_hist=8, num_future=12), period, n=30)
 
 
 def test_a_track_missing_now_is_still_predicted_from_its_last_observations():

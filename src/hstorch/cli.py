@@ -150,6 +150,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit("hst eval: --model hst alone is an untrained network; pass its weights with "
                              "--checkpoint RUN or --pretrained NAME")
         model = create_model(args.model, **_model_kwargs(args))
+    if args.k and args.k > model.num_modes:
+        print(f"hst eval: --k {args.k} is more than the model's {model.num_modes} modes; scoring the best of "
+              f"all {model.num_modes} (the table says k={model.num_modes})", file=sys.stderr)
     coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
     model_dt = _weights_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}

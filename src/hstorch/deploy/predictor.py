@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import datetime
 import math
+import warnings
 from collections.abc import Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -400,6 +401,7 @@ class Predictor:
         self._mem_cells = np.zeros((0, 2), np.int64)  # [C, 2] scene-memory cells, in the order first seen
         self._mem_times = np.zeros(0)  # [C] when each was first seen
         self.timestamp: float | None = None
+        self._frames, self._first_frame = 0, 0.0  # update() calls and the first one's time (the frame rate)
 
     @property
     def track_ids(self) -> list[Hashable]:
@@ -445,6 +447,7 @@ class Predictor:
         ids, xy, kp, yaw = self._parse(t, detections)  # a rejected frame changes nothing
         if robot_pose is not None:
             xy, kp, yaw = _from_robot_frame(pose, xy, kp, yaw)
+        self._check_frame_rate(t)
         self.timestamp, self.robot_position = t, rp
         self._forget(t)
         if not ids:
@@ -470,6 +473,24 @@ class Predictor:
         if self._yaw is not None:
             self._yaw[slots, :-1] = self._yaw[slots, 1:]
             self._yaw[slots, -1] = np.nan if yaw is None else yaw
+
+    def _check_frame_rate(self, t: float) -> None:
+        """Warn once when frames come further apart than ``max_gap`` (over the first ``RATE_FRAMES``): then
+        no position is interpolated between two frames, and most of each track's history is missing."""
+        self._frames += 1
+        if self._frames == 1:
+            self._first_frame = t
+        elif self._frames == self.RATE_FRAMES:
+            period = (t - self._first_frame) / (self._frames - 1)
+            if period > self.max_gap:
+                warnings.warn(f"update() came every {period:.3g} s on average over its first {self._frames} "
+                              f"frames, more than max_gap={self.max_gap:g} s: no position is interpolated "
+                              f"between two frames, so most of the model's {self.num_hist} history steps of "
+                              f"{self.dt:g} s stay missing; pass max_gap= about 2.5 times your frame period "
+                              f"(here {2.5 * period:.2g})", stacklevel=3)
+
+    RATE_FRAMES = 8
+    """Frames over which :meth:`update` measures the detection rate once."""
 
     def _parse(self, t: float, detections: Mapping[Hashable, Any] | Sequence[Detection] | pd.DataFrame
                ) -> tuple[list[Hashable], np.ndarray, np.ndarray | None, np.ndarray | None]:
