@@ -67,6 +67,36 @@ def test_convert_folder_and_file(eth_ucy_root, tmp_path, capsys):
     assert "dt=0.5" in capsys.readouterr().out
 
 
+def test_convert_never_overwrites_an_input_or_writes_one_output_twice(tmp_path, capsys):
+    """An output folder inside the input folder is no input on the next run; a file written over itself,
+    two inputs with one output (log.csv and log.txt) and a folder into one .parquet are refused before
+    anything is written; an --out that is some other file is refused by name."""
+    src = tmp_path / "logs"
+    for sub in ("a", "b"):
+        (src / sub).mkdir(parents=True)
+        recording(1, agents=2, frames=25).to_parquet(src / sub / "log.parquet")
+    out = src / "converted"
+    for _ in range(2):
+        assert main(["data", "convert", str(src), "--out", str(out)]) == 0
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.parquet")) == ["a/log.parquet", "b/log.parquet"]
+    converted = [line.split(" -> ")[0] for line in capsys.readouterr().out.splitlines()]
+    assert sorted(converted) == sorted(2 * [str(src / "a" / "log.parquet"), str(src / "b" / "log.parquet")])
+    with pytest.raises(SystemExit, match="a/log.parquet would be written over itself"):
+        main(["data", "convert", str(src / "a" / "log.parquet"), "--out", str(src / "a" / "log.parquet")])
+    with pytest.raises(SystemExit, match="would be written over itself"):
+        main(["data", "convert", str(src / "a"), "--out", str(src / "a")])
+    pd.DataFrame({"timestamp": [0.0, 0.4], "agent_id": [1, 1], "x": [0, 1], "y": [0, 0]}).to_csv(
+        src / "b" / "log.csv", index=False)
+    before = (src / "b" / "log.parquet").read_bytes()
+    with pytest.raises(SystemExit, match=r"log\.csv and .*log\.parquet would both be written to"):
+        main(["data", "convert", str(src / "b"), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists() and (src / "b" / "log.parquet").read_bytes() == before
+    with pytest.raises(SystemExit, match="is a folder; --out names the folder"):
+        main(["data", "convert", str(src / "a"), "--out", str(tmp_path / "one.parquet")])
+    with pytest.raises(SystemExit, match=r"--out .*log\.csv is a file"):
+        main(["data", "convert", str(src / "a" / "log.parquet"), "--out", str(src / "b" / "log.csv")])
+
+
 def test_convert_reports_bad_input(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("0 1 1 2\n10 1 x 2\n")

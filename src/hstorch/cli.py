@@ -593,16 +593,30 @@ def cmd_convert(args: argparse.Namespace) -> int:
     if args.input is None:
         raise SystemExit("hst data convert: name the file or folder to convert")
     src, out = Path(args.input), Path(args.out)
+    if out.is_file() and out.suffix != ".parquet":
+        raise SystemExit(f"hst data convert: --out {out} is a file; name a folder, or a .parquet file for one input")
     if src.is_dir():
+        if out.suffix == ".parquet":
+            raise SystemExit(f"hst data convert: {src} is a folder; --out names the folder its Parquet files go to")
         try:
             files = recording_files([src], args.format)
         except FileNotFoundError as e:
             raise SystemExit(f"hst data convert: {e}") from None
+        # an output folder inside the input folder: what an earlier run wrote there is no input
+        files = [p for p in files if not p.resolve().is_relative_to(out.resolve())] or files
         targets = [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
     elif src.is_file():
         targets = [(src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet")]
     else:
         raise SystemExit(f"hst data convert: {src}: no such file or folder")
+    sources: dict[Path, Path] = {}
+    for path, dest in targets:  # before anything is written: no input overwritten, no output written twice
+        if dest.resolve() == path.resolve():
+            raise SystemExit(f"hst data convert: {path} would be written over itself; pass another --out")
+        if dest.resolve() in sources:
+            raise SystemExit(f"hst data convert: {sources[dest.resolve()]} and {path} would both be written to "
+                             f"{dest}; convert them to separate --out folders")
+        sources[dest.resolve()] = path
     for path, dest in targets:
         rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
         if args.resample is not None or (rec.num_rows and not rec.on_grid()):
