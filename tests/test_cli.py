@@ -7,6 +7,7 @@ from test_calibrate import recording
 
 from hstorch.cli import main
 from hstorch.data.schema import Recording
+from hstorch.models.hst.pretrained import pretrained_path
 
 
 def test_demo_writes_plot_metrics_and_recording(tmp_path, capsys):
@@ -95,6 +96,20 @@ def test_convert_never_overwrites_an_input_or_writes_one_output_twice(tmp_path, 
         main(["data", "convert", str(src / "a"), "--out", str(tmp_path / "one.parquet")])
     with pytest.raises(SystemExit, match=r"--out .*log\.csv is a file"):
         main(["data", "convert", str(src / "a" / "log.parquet"), "--out", str(src / "b" / "log.csv")])
+
+
+def test_pose_and_export_refuse_to_write_over_their_input(tmp_path):
+    tracks = tmp_path / "tracks.csv"
+    tracks.write_text("timestamp,agent_id,image,u0,v0,u1,v1\n0.0,1,f0.png,0,0,10,20\n")
+    before = tracks.read_bytes()
+    with pytest.raises(SystemExit, match=r"--out .*tracks\.csv is the input file itself"):
+        main(["pose", "--images", str(tmp_path), "--tracks", str(tracks), "--out", str(tracks)])
+    assert tracks.read_bytes() == before
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(pretrained_path("eth_ucy-zara1").read_bytes())
+    with pytest.raises(SystemExit, match="is the input file itself"):
+        main(["export", "--checkpoint", str(weights), "--out", str(weights)])
+    assert weights.read_bytes() == pretrained_path("eth_ucy-zara1").read_bytes()
 
 
 def test_convert_reports_bad_input(tmp_path, capsys):

@@ -751,7 +751,14 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _not_over_input(cmd: str, source: str | Path, out: str | Path) -> None:
+    """Refuse an output path that is the command's input file (it would be lost)."""
+    if Path(out).resolve() == Path(source).resolve():
+        raise SystemExit(f"hst {cmd}: --out {out} is the input file itself, which would be lost; name another file")
+
+
 def cmd_pose(args: argparse.Namespace) -> int:
+    _not_over_input("pose", args.tracks, args.out)
     from .pose.extract import PoseUnavailableError
 
     try:
@@ -787,6 +794,8 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     if bool(args.pretrained) == bool(args.checkpoint):
         raise SystemExit("hst export: pass exactly one of --checkpoint or --pretrained")
+    if args.checkpoint:
+        _not_over_input("export", resolve_checkpoint(args.checkpoint), args.out)
     model = load_pretrained(args.pretrained) if args.pretrained else load_model(resolve_checkpoint(args.checkpoint))
     suffix = Path(args.out).suffix
     fmt = args.format or {".onnx": "onnx", ".pt2": "aoti"}.get(suffix, "torchscript")
