@@ -82,6 +82,11 @@ def test_a_budget_that_cuts_the_schedule_short_warns(caplog):
     with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
         _warn_if_budget_cuts_schedule(cfg, 50, 1.2, 3540.0)  # 1.2 s per step: about 3000 steps in the hour
     assert "ends near step 3000 of 20000" in caplog.text and "--max-steps 3000" in caplog.text
+    assert "(not decayed)" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        _warn_if_budget_cuts_schedule(cfg, 50, 1.2, 60.0)  # a minute: step 100, inside the 1000 warm-up steps
+    assert "near step 100 of 20000" in caplog.text and "0.1 of its peak (still warming up)" in caplog.text
     caplog.clear()
     with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
         _warn_if_budget_cuts_schedule(cfg, 50, 0.15, 3540.0)  # 23,600 steps fit: the whole schedule runs

@@ -28,6 +28,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..data.dataset import WindowDataset, collate_scenes
 from ..eval.metrics import MEANS_ONLY_KEYS, METRIC_KEYS
@@ -214,10 +215,11 @@ def _warn_if_budget_cuts_schedule(cfg: TrainConfig, step: int, seconds_per_step:
     bring the learning rate down, and the model is the one of a schedule's middle."""
     reach = step + int(max(seconds_left, 0.0) / max(seconds_per_step, 1e-9))
     if reach < 0.8 * cfg.max_steps:
+        where = "still warming up" if reach < cfg.warmup_steps else "not decayed"
         log.warning("at %.2f s per step the %g-minute budget ends near step %d of %d: the learning rate will "
-                    "still be %.2g of its peak then (no decay); for the whole schedule in that time pass "
-                    "--max-steps %d", seconds_per_step, cfg.max_minutes, reach, cfg.max_steps,
-                    lr_at(reach, cfg) / cfg.lr, reach)
+                    "then be %.2g of its peak (%s); for the whole schedule in that time pass --max-steps %d",
+                    seconds_per_step, cfg.max_minutes, reach, cfg.max_steps, lr_at(reach, cfg) / cfg.lr, where,
+                    reach)
 
 
 LONG_RUN_HOURS = 2.0
@@ -393,7 +395,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     """Train an HST on ``train_set``; checkpoints under ``out/checkpoints/{latest,best}``. Ctrl-C or SIGTERM
     during the steps stops the run after the step it is in, checkpointed (:func:`stop_requests`); a second
     run on the same folder while one is going is refused (:func:`run_lock`)."""
-    with run_lock(Path(out)), stop_requests() as stops:
+    with run_lock(Path(out)), stop_requests() as stops, logging_redirect_tqdm():  # warnings above the bar
         return _train(model_cfg, cfg, train_set, val_set, Path(out), resume, info, progress, stops)
 
 
