@@ -91,3 +91,19 @@ def test_a_forecast_plot_holds_its_histories_and_modes(monkeypatch, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="occupancy"):
         viz.plot_forecast(f, tmp_path / "h.png", occupancy=0)
+
+
+@pytest.mark.parametrize(("t", "label"), [(12.4, "t = 12.40 s"), (0.0, "t = 0.00 s"),
+                                          (1797847200.4, "2026-12-21 10:00:00.40 UTC")])
+def test_forecast_titles_show_epoch_timestamps_as_utc_dates(t, label, monkeypatch, tmp_path):
+    from hstorch import Predictor, create_model
+
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(3):
+        p.update(t - 0.4 * (2 - k), {"a": (0.5 * k, 0.0)})
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    viz.plot_forecast(p.predict(), tmp_path / "f.png")
+    (fig,) = figures
+    assert fig.axes[0].get_title().startswith(f"{label}, 1 track:")
+    viz.plt.close(fig)

@@ -110,6 +110,16 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
+def _time_label(t: float) -> str:
+    """``t = 12.40 s``; seconds since the Unix epoch (a robot's log, after 2001) as a UTC date and time."""
+    if t > 1e9:
+        import datetime
+
+        stamp = datetime.datetime.fromtimestamp(t, datetime.UTC)
+        return f"{stamp:%Y-%m-%d %H:%M:%S}.{stamp.microsecond // 10000:02d} UTC"
+    return f"t = {t:.2f} s"
+
+
 def _draw_forecast(ax: plt.Axes, f: Forecast, paths: dict, color_of: dict, lim: tuple, occupancy: float | None,
                    max_modes: int) -> None:
     """One forecast on ``ax``: each track's ``paths[track_id] = (past [P, 2], future [Q, 2] or None)``
@@ -172,7 +182,8 @@ def plot_forecast(forecast: Forecast, path: str | Path, history: tuple | dict | 
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     _draw_forecast(ax, forecast, paths, {t: colors[i % 10] for i, t in enumerate(forecast.track_ids)}, lim,
                    occupancy, max_modes)
-    ax.set_title((title + "\n" if title else "") + f"t = {forecast.timestamp:.2f} s, {count(len(forecast), 'track')}: "
+    ax.set_title((title + "\n" if title else "")
+                 + f"{_time_label(forecast.timestamp)}, {count(len(forecast), 'track')}: "
                  "history (solid), modes (thin), most likely (thick, 1-sigma)"
                  + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
     return save_figure(fig, path)
@@ -216,7 +227,7 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
                 future = obs[(obs[:, 0] >= f.timestamp - 1e-9) & (obs[:, 0] <= f.timestamp + horizon + 1e-9)]
                 paths[track_id] = (past[:, 1:], future[:, 1:])
         _draw_forecast(ax, f, paths, color_of, lim, occupancy, max_modes)
-        ax.set_title(f"{recording.name}  t = {f.timestamp:.1f} s  ({count(len(f), 'track')})\n"
+        ax.set_title(f"{recording.name}  {_time_label(f.timestamp)}  ({count(len(f), 'track')})\n"
                      "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)"
                      + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
 
