@@ -423,6 +423,24 @@ def test_eval_of_several_tables_gives_a_row_per_recording_and_all_pooled(tmp_pat
                                                zip(("log1", "log2"), n, strict=True)) / sum(n), rel=1e-9)
 
 
+def test_train_on_recordings_too_short_names_them_before_making_the_run(tmp_path, capsys):
+    """Training files with no window are refused by name before the run's folder is made; validation
+    files with none are named in the note that the last checkpoint will be the model."""
+    short, log = tmp_path / "short.parquet", tmp_path / "log.parquet"
+    recording(1, agents=3, frames=12).to_parquet(short)  # no window of 8 + 12 steps
+    recording(2, agents=5, frames=60).to_parquet(log)
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"preset": "eth_ucy", "hidden": 16, "ff": 16, "num_modes": 2, "attention_dropout": 0.0,
+                               "train": {"batch_size": 4, "warmup_steps": 0}}))
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit, match=r"0 training windows of 20 steps in .*short\.parquet, fewer than one batch"):
+        main(["train", "--config", str(cfg), "--train-files", str(short), "--out", str(run), "--max-steps", "1"])
+    assert not run.exists()
+    assert main(["train", "--config", str(cfg), "--train-files", str(log), "--val-files", str(short),
+                 "--out", str(run), "--max-steps", "1"]) == 0
+    assert f"no validation windows (20 steps) in {short}: the model will be the last" in capsys.readouterr().out
+
+
 def test_naming_recordings_means_a_table_without_dataset_table(tmp_path, capsys):
     """--files / --train-files with no --dataset: the recordings named, not the eth_ucy default's
     'needs --data-root'."""

@@ -473,8 +473,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     say(f"training HST on {where}: {len(train_set)} train windows, "
         f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of {batch}"
         + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
+    steps = model_cfg.num_hist + model_cfg.num_future
+    if len(train_set) < cfg.batch_size * world:  # before the run's folder is made
+        named = f" in {', '.join(map(str, args.train_files))}" if args.dataset == "table" else ""
+        raise SystemExit(f"hst train: {len(train_set)} training windows of {steps} steps{named}, fewer than one "
+                         f"batch ({cfg.batch_size * world}): the recordings are too short or their tracks too broken "
+                         "(a window needs an agent seen in its history and at one future step)")
     if val_set is None or not val_set.num_scored:
-        say("no validation windows: the model will be the last checkpoint (validation recordings, "
+        named = f" ({steps} steps) in {', '.join(map(str, args.val_files))}" if args.val_files else ""
+        say(f"no validation windows{named}: the model will be the last checkpoint (validation recordings, "
             "--val-files for tables, choose the best one)")
     import torch
 

@@ -450,6 +450,8 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
            out: Path, resume: bool, info: dict[str, Any] | None, progress: bool, stops: StopRequests
            ) -> dict[str, Any]:
     dist_info = init_distributed()
+    if val_set is not None and len(val_set) == 0:  # validation recordings too short for a window: none
+        val_set = None
     latest, best_dir = out / "checkpoints" / "latest", out / "checkpoints" / "best"
     if dist_info.main:
         out.mkdir(parents=True, exist_ok=True)
