@@ -292,6 +292,29 @@ def test_cli_calibrate_on_recordings_writes_the_chosen_spread(tmp_path, capsys):
     assert recorded_dt(out) is None  # a bare model file records no dt; one from a run does (below)
 
 
+def test_cli_calibrate_of_a_model_without_an_anchor_scans_the_covariances_only(tmp_path, capsys):
+    """anchor='origin' (the presets' default): no spread to choose, the covariance scale is still
+    chosen and written; --grid is refused; recordings with no window are refused by name."""
+    torch.manual_seed(0)
+    src = tmp_path / "m.safetensors"
+    save_model_file(HumanSceneTransformer(TINY.replace(anchor="origin")).eval(), src)
+    rec, short = tmp_path / "val.parquet", tmp_path / "short.parquet"
+    recording(1).to_parquet(rec)
+    recording(2, frames=12).to_parquet(short)
+    out, js = tmp_path / "cal.safetensors", tmp_path / "scan.json"
+    assert main(["calibrate", "--checkpoint", str(src), "--files", str(rec), "--cov-grid", "0.25", "4.0",
+                 "--cov-tolerance", "0", "--write", str(out), "--output-json", str(js)]) == 0
+    assert "no mode spread to choose (it stays 1)" in capsys.readouterr().out
+    scan = json.loads(js.read_text())
+    assert scan["scan"] == {} and scan["chosen"] == 1.0 == read_model_config(out).mode_spread
+    cbest = min(scan["cov_scan"], key=lambda s: scan["cov_scan"][s]["nll"])
+    assert set(scan["cov_scan"]) == {"0.25", "1.0", "4.0"} and float(cbest) == read_model_config(out).cov_scale
+    with pytest.raises(SystemExit, match="--grid scans the mode spread"):
+        main(["calibrate", "--checkpoint", str(src), "--files", str(rec), "--grid", "0.5"])
+    with pytest.raises(SystemExit, match=r"no window of 20 steps to calibrate on .*short\.parquet"):
+        main(["calibrate", "--checkpoint", str(src), "--files", str(short)])
+
+
 def test_calibrated_file_of_a_run_stands_alone(tmp_path):
     """--write from a run's checkpoint: the written file carries the run's dt, so a Predictor needs no dt=."""
     from hstorch.deploy import Predictor

@@ -938,11 +938,22 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             print(f"{s:7.3g}  " + "  ".join(f"{r[k]:7.4f}" for k in columns.values()) + mark)
         return scan, best
 
+    if len(ds) == 0:
+        raise SystemExit(f"hst calibrate: no window of {model.cfg.num_hist + model.cfg.num_future} steps to "
+                         f"calibrate on in {where}{': ' + ', '.join(map(str, args.files)) if args.files else ''}")
     keep, keep_cov = model.cfg.mode_spread, model.cfg.cov_scale
-    scan, best = calibrate(
-        lambda g: spread_scan(model, ds, g, batch_size=args.batch_size), args.grid, keep, args.tolerance, "min_ade",
-        lambda r: f"mode spread of {src} on {where} ({r['num_agents_scored']} agents scored; the model's own "
-                  f"spread: {keep:g})", "spread", {"minADE": "min_ade", "minFDE": "min_fde"})
+    if model.cfg.anchor == "origin":  # its means are no offsets from an anchor: nothing for a spread to scale
+        if args.grid:
+            raise SystemExit("hst calibrate: --grid scans the mode spread, which scales the modes' offsets from "
+                             "an anchor; this model has anchor='origin' (no anchor). Leave --grid out")
+        print(f"{src}: anchor='origin', so there is no mode spread to choose (it stays {keep:g}); the "
+              "covariance scale only")
+        scan, best = {}, keep
+    else:
+        scan, best = calibrate(
+            lambda g: spread_scan(model, ds, g, batch_size=args.batch_size), args.grid, keep, args.tolerance,
+            "min_ade", lambda r: f"mode spread of {src} on {where} ({r['num_agents_scored']} agents scored; the "
+                                 f"model's own spread: {keep:g})", "spread", {"minADE": "min_ade", "minFDE": "min_fde"})
     # then the covariances, by the NLL, with the means at the chosen spread
     cscan, cbest = calibrate(
         lambda g: cov_scan(model, ds, g, spread=best, batch_size=args.batch_size), args.cov_grid, keep_cov,
