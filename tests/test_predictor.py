@@ -2,6 +2,7 @@ import math
 import warnings
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from hypothesis import given, settings
@@ -345,18 +346,26 @@ def test_bad_detections_fail_clearly():
     for yaw in ("north", np.array([0.1, 0.2])):
         with pytest.raises(DetectionError, match=r"track 'x': head_yaw must be one number \(radians\)"):
             p.update(0.0, {"x": {"position": (0, 0), "head_yaw": yaw}})
+    for missing in (None, math.nan, np.float64("nan")):
+        with pytest.raises(DetectionError, match="a detection with no track id"):
+            p.update(0.0, {missing: (0, 0), "y": (1, 1)})
+    with pytest.raises(DetectionError, match="no track id"):  # a table's row with an empty agent_id
+        p.update(0.0, pd.DataFrame({"agent_id": [1.0, math.nan], "x": [0.0, 1.0], "y": [0.0, 1.0]}))
     assert p.timestamp is None  # a rejected frame changes nothing
     p.update(1.0, {"x": (0, 0)})
     with pytest.raises(DetectionError, match="time went backwards"):
         p.update(0.5, {"x": (0, 0)})
     with pytest.raises(DetectionError, match="time went backwards or stood still"):
         p.update(1.0, {"x": (0, 0)})
+    p.update(3.2, {"x": (0, 0)})
+    with pytest.raises(DetectionError, match=r"^at t=3\.6: track 'x' appears twice"):  # not 3.5999999999999996
+        p.update(1.2 * 3, [Detection("x", (0, 0)), Detection("x", (1, 1))])
     with pytest.raises(DetectionError, match="finite number"):
         p.update(math.inf, {})
     with pytest.raises(DetectionError, match="is a float32, which there resolves only 128 s"):
         p.update(np.float32(1.7e9), {})
-    p.update(1.4, {})  # an empty frame is fine
-    p.update(1.8, {"x": {"position": (0, 0), "head_yaw": np.array([0.5])}})  # an array of one number is one
+    p.update(3.7, {})  # an empty frame is fine
+    p.update(3.8, {"x": {"position": (0, 0), "head_yaw": np.array([0.5])}})  # an array of one number is one
     assert p.predict().track_ids == ["x"]
     with pytest.raises(ValueError, match="dt must be"):
         Predictor(create_model("constant-velocity"), dt=0.0)

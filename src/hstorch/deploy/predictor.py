@@ -238,7 +238,7 @@ def _frame_items(t: float, frame: pd.DataFrame) -> list[tuple[Hashable, Detectio
     df = frame.rename(columns={c: canonical_column(c) for c in frame.columns})
     missing = [c for c in ("agent_id", "x", "y") if c not in df.columns]
     if missing:
-        raise DetectionError(f"at t={t}: a frame's table needs the columns agent_id, x and y; {missing} missing "
+        raise DetectionError(f"at t={t:.15g}: a frame's table needs the columns agent_id, x and y; {missing} missing "
                              f"(got {list(frame.columns)})")
     kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float32).reshape(-1, 33, 3) \
         if all(c in df.columns for c in KEYPOINT_COLUMNS) else None
@@ -502,7 +502,7 @@ class Predictor:
             items = []
             for d in detections:
                 if not isinstance(d, Detection):
-                    raise DetectionError(f"at t={t}: a list of detections must hold Detection objects, got "
+                    raise DetectionError(f"at t={t:.15g}: a list of detections must hold Detection objects, got "
                                          f"{type(d).__name__}; or pass a {{track_id: (x, y)}} mapping")
                 items.append((d.track_id, d))
         ids: list[Hashable] = []
@@ -511,15 +511,18 @@ class Predictor:
         kp = yaw = None
         seen: set[Hashable] = set()
         for j, (track_id, value) in enumerate(items):
+            if track_id is None or (isinstance(track_id, float | np.floating) and math.isnan(track_id)):
+                raise DetectionError(f"at t={t:.15g}: a detection with no track id ({track_id!r}); every detection "
+                                     "needs the id of its track (leave unassigned ones out)")
             if track_id in seen:
-                raise DetectionError(f"at t={t}: track {track_id!r} appears twice in one frame")
+                raise DetectionError(f"at t={t:.15g}: track {track_id!r} appears twice in one frame")
             seen.add(track_id)
             if isinstance(value, Detection):
                 pos, k, y = value.position, value.keypoints, value.head_yaw
             elif isinstance(value, Mapping):
                 unknown = set(value) - {"position", "keypoints", "head_yaw"}
                 if unknown or "position" not in value:
-                    raise DetectionError(f"at t={t}, track {track_id!r}: a detection dict needs 'position' and "
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: a detection dict needs 'position' and "
                                          f"may have 'keypoints' and 'head_yaw'; got {sorted(map(str, value))}")
                 pos, k, y = value["position"], value.get("keypoints"), value.get("head_yaw")
             else:
@@ -527,23 +530,23 @@ class Predictor:
             try:
                 p = np.asarray(pos, dtype=np.float64)
             except (TypeError, ValueError):
-                raise DetectionError(f"at t={t}, track {track_id!r}: position {pos!r} is not numeric") from None
+                raise DetectionError(f"at t={t:.15g}, track {track_id!r}: position {pos!r} is not numeric") from None
             if p.shape != (2,):
-                raise DetectionError(f"at t={t}, track {track_id!r}: position must be (x, y), got shape {p.shape}")
+                raise DetectionError(f"at t={t:.15g}, track {track_id!r}: position must be (x, y), got shape {p.shape}")
             if not np.isfinite(p).all():
-                raise DetectionError(f"at t={t}, track {track_id!r}: position {p.tolist()} is not finite "
+                raise DetectionError(f"at t={t:.15g}, track {track_id!r}: position {p.tolist()} is not finite "
                                      "(leave an unseen track out of the frame instead)")
             xy[j] = p
             if k is not None:
                 try:
                     k = np.asarray(k, dtype=np.float32)
                 except (TypeError, ValueError):
-                    raise DetectionError(f"at t={t}, track {track_id!r}: keypoints are not numeric") from None
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: keypoints are not numeric") from None
                 if k.shape != (33, 3):
-                    raise DetectionError(f"at t={t}, track {track_id!r}: keypoints must be [33, 3] (BlazePose), "
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: keypoints must be [33, 3] (BlazePose), "
                                          f"got shape {k.shape}")
                 if np.isinf(k).any():
-                    raise DetectionError(f"at t={t}, track {track_id!r}: keypoints hold inf (use NaN for missing)")
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: keypoints hold inf (use NaN for missing)")
                 if kp is None:
                     kp = np.full((n, 33, 3), np.nan, dtype=np.float32)
                 kp[j] = k
@@ -552,10 +555,10 @@ class Predictor:
                     y = float(y) if isinstance(y, (int, float, np.number)) else \
                         float(np.asarray(y, dtype=np.float64).item())  # a number, or an array of one
                 except (TypeError, ValueError):
-                    raise DetectionError(f"at t={t}, track {track_id!r}: head_yaw must be one number (radians), "
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: head_yaw must be one number (radians), "
                                          f"got {y!r}") from None
                 if math.isinf(y):
-                    raise DetectionError(f"at t={t}, track {track_id!r}: head_yaw is inf (use NaN for missing)")
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: head_yaw is inf (use NaN for missing)")
                 if yaw is None:
                     yaw = np.full(n, np.nan, dtype=np.float32)
                 yaw[j] = y
