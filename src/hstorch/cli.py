@@ -650,7 +650,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
     for split, files in written.items():
         print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}")
-    print(f"train on it with `hst train --config jrdb --dataset crowd --data-root {args.out} --out RUN`")
+    print(f"train on it with `hst train --config jrdb --dataset crowd --data-root {args.out} --out RUN "
+          "--max-steps 1600 --max-minutes 40` (docs/crowd.md has the settings of its results)")
     return 0
 
 
