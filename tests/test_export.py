@@ -100,8 +100,11 @@ def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     wrapper = TensorForecaster(model)
     # the mode attention stays one attention op in ONNX (ONNX Runtime runs the compiler forms slower)
     with mock.patch("hstorch.models.hst.layers.few_key_attention", side_effect=AssertionError("not for ONNX")):
-        path = export_onnx(model, tmp_path / "hst.onnx")
+        path = export_onnx(model, tmp_path / "build" / "hst.onnx")
     assert MultiHeadAttention.few_key_forms  # switched back on for the other exports
+    assert [f.name for f in path.parent.iterdir()] == ["hst.onnx"]  # one file, the weights inside
+    (tmp_path / "robot").mkdir()
+    path = path.rename(tmp_path / "robot" / "hst.onnx")  # copied alone to where it runs
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     extra = [f for f in cfg.features if f in ("keypoints", "head_yaw")]  # velocity and track come from the history
     assert [i.name for i in session.get_inputs()] == ["history", *extra]

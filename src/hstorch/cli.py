@@ -962,6 +962,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         lambda r: f"covariance scale at spread {best:g} ({r['num_steps_scored']} agent-steps scored; the model's "
                   f"own scale: {keep_cov:g})", "scale", {"NLL": "nll"})
     if args.output_json:
+        Path(args.output_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.output_json).write_text(json.dumps(
             {"model": str(src), "data": where, "own": keep, "chosen": best,
              "scan": {str(s): r for s, r in scan.items()},

@@ -94,7 +94,8 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad(), MultiHeadAttention.flash_for_modes():
-        torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
+        # the weights inside the one file (a few MB, far below protobuf's 2 GB): it can be copied alone
+        torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic, external_data=False,
                           input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
     return path
 
