@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -354,6 +355,28 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
                                          "eth"):
         main(["train", "--init-from", "eth_ucy-zara1", "--scene", "eth", "--data-root", str(tmp_path),
               "--out", str(tmp_path / "leak")])
+
+
+def test_fine_tuning_validates_the_starting_weights_and_keeps_them_if_nothing_beats_them(files, tmp_path, capsys):
+    """--init-from: the starting weights are scored at step 0 (logged), so the best checkpoint is never
+    worse than them; a run that only makes them worse (lr 10) keeps them, and says so."""
+    src = tmp_path / "src"
+    assert main(train_args(files, src, 3)) == 0
+    start = load_file(str(resolve_checkpoint(src)))
+    out = tmp_path / "ruined"
+    capsys.readouterr()
+    assert main(["train", "--dataset", "table", "--train-files", *files["train"], "--val-files", *files["val"],
+                 "--init-from", str(src), "--out", str(out), "--max-steps", "2", "--lr", "10",
+                 "--set", "warmup_steps=0", "--set", "batch_size=4"]) == 0
+    assert "no step beat the starting weights" in capsys.readouterr().out
+    log = pd.read_csv(out / "metrics.csv")
+    val = log[log.name == "val/min_ade"].set_index("step").value
+    assert list(val.index) == [0, 2] and val[2] > val[0]
+    assert main(["eval", "--checkpoint", str(src), "--files", *files["val"], "--output-json",
+                 str(tmp_path / "src.json")]) == 0
+    assert val[0] == pytest.approx(json.loads((tmp_path / "src.json").read_text())["min_ade"], rel=1e-4)
+    best = load_file(str(out / "checkpoints" / "best" / "model.safetensors"))
+    assert all(torch.equal(best[k], start[k]) for k in start)
 
 
 def test_fine_tuning_on_a_table_at_another_rate_trains_on_the_weights_own_grid(files, tmp_path, capsys):

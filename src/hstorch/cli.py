@@ -506,6 +506,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             f" of {cfg.max_steps} (the --max-minutes budget)"
         print(f"{'stopped' if by else 'done'}: step {summary['step']}{cut}, {val}, {summary['elapsed_s'] / 60:.1f} "
               f"min; checkpoints in {out / 'checkpoints'}")
+        from .train.checkpoint import MODEL_FILE, recorded_info
+
+        best_file = out / "checkpoints" / "best" / MODEL_FILE
+        if cfg.init_from and best_file.is_file() and recorded_info(best_file).get("step") == 0:
+            print(f"note: no step beat the starting weights ({cfg.init_from}) on validation, so the best "
+                  "checkpoint holds them unchanged; a lower --lr, fewer steps or more data may help")
         if by:  # the shell's code for a process a signal stopped
             return 128 + int(getattr(signal, by))
     return 0

@@ -544,6 +544,8 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
     last_ckpt = time.monotonic()
     bar = tqdm(total=cfg.max_steps, initial=step, desc="train", unit="step", disable=not (progress and
                                                                                             dist_info.main))
+    if cfg.init_from and not resume and step == 0:  # the starting weights' score: fine-tuning must beat it
+        logs.log(0, validate())
     model.train()
     window_loss, window_n, window_t, window_samples = 0.0, 0, time.monotonic(), 0
     stop = step >= cfg.max_steps
