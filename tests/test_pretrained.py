@@ -107,11 +107,11 @@ def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
 
     seen = {}
 
-    class Empty:
+    class Empty:  # windows enough for a batch, none read
         num_scored, dt = 0, 0.4
 
         def __len__(self) -> int:
-            return 0
+            return 1000
 
     def datasets(root, scene, model_cfg, cfg):
         seen.update(scene=scene, model=model_cfg, train=cfg)
