@@ -531,6 +531,7 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
         nonlocal best
         if val_set is None or not dist_info.main:
             return {}
+        bar.set_description("train (validating)")  # the steps pause meanwhile: say why
         res = evaluate(scored, val_subset, k=None, batch_size=64, progress=False)
         val = {f"val/{k}": float(v) for k, v in res.items() if isinstance(v, float)}
         if res[cfg.val_metric] < best:
@@ -539,6 +540,7 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
         if final and val_subset is not val_set:
             full = evaluate(scored, val_set, k=None, batch_size=64, progress=False)
             val.update({f"val_full/{k}": float(v) for k, v in full.items() if isinstance(v, float)})
+        bar.set_description("train")
         return val
 
     last_ckpt = time.monotonic()
