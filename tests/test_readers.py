@@ -37,7 +37,6 @@ def test_eth_ucy_reader_explicit_dt(tmp_path):
 @pytest.mark.parametrize("text, line, column, words", [
     ("0\t1\t1.0\t2.0\n10\t1\tabc\t2.0\n", 2, "x", "non-numeric"),
     ("0\t1\t1.0\t2.0\n10\t1\tinf\t2.0\n", 2, "x", "infinite"),
-    ("0\t1\t1.0\t2.0\n10\t1\t1.0\n", 2, "y", "missing"),
     ("0\t1\t1.0\t2.0\n0\t1\t1.5\t2.0\n", 2, "agent_id", "duplicate"),
     ("10\t1\t1.0\t2.0\n0\t2\t1.5\t2.0\n", 2, "timestamp", "backwards"),
     ("0\t1\t1.0\t2.0\n\n5.5\t1\t1.0\t2.0\n", 3, "frame", "whole number"),
@@ -51,10 +50,19 @@ def test_eth_ucy_reader_errors_name_file_line_column(tmp_path, text, line, colum
     assert e.value.line == line and e.value.column == column
 
 
-def test_eth_ucy_too_many_fields(tmp_path):
-    p = write(tmp_path, "bad.txt", "0 1 1 2\n10 1 1 2 9\n")
-    with pytest.raises(DataFormatError, match="4 fields"):
+@pytest.mark.parametrize("text, line, fields", [
+    ("0 1 1 2\n10 1 1 2 9\n", 2, 5),  # a later line longer
+    ("0 1 1 2\n\n10 1 1\n", 3, 3),  # a later line cut short
+    ("780 1 8 3 0\n790 1 8 3 0\n", 1, 5),  # every line longer: pandas took the first field for an index
+    ("780 1 8.45 0 3.58 0.1 0 0.2\n", 1, 8),  # a BIWI obsmat.txt
+    ("780 1 8.45\n790 1 8.5\n", 1, 3),
+])
+def test_eth_ucy_lines_of_other_than_four_fields_are_refused_by_line(tmp_path, text, line, fields):
+    p = write(tmp_path, "bad.txt", text)
+    with pytest.raises(DataFormatError, match=f"{fields} fields; the eth_ucy format has 4") as e:
         read_eth_ucy_file(p)
+    assert e.value.line == line and str(p) in str(e.value)
+    assert ("obsmat" in str(e.value)) == (fields == 8)
 
 
 def test_empty_files(tmp_path):

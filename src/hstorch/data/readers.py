@@ -281,12 +281,15 @@ def read_eth_ucy_file(path: str | Path, dt: float | None = None) -> Recording:
     """Read one ETH/UCY ``frame id x y`` file. ``dt`` (s per sample) is inferred from the frame step."""
     path = Path(path)
     names = ["frame", "agent_id", "x", "y"]
-    try:
-        raw = pd.read_csv(path, sep=r"\s+", header=None, names=names, dtype=str, engine="python")
+    try:  # no names: with fewer names than fields pandas would take the first fields for an index
+        raw = pd.read_csv(path, sep=r"\s+", header=None, dtype=str, engine="python")
     except pd.errors.EmptyDataError:
         raw = pd.DataFrame(columns=names, dtype=str)
-    except pd.errors.ParserError as e:  # more than 4 fields on some line
-        raise DataFormatError(f"expected 4 fields 'frame id x y': {e}", path=path) from e
+    except pd.errors.ParserError:  # more fields on some line than on the first
+        raw = None
+    if raw is None or raw.shape[1] != len(names) or raw.isna().any().any():  # NaN: maybe a line cut short
+        _refuse_eth_ucy_field_counts(path)
+    raw.columns = names
     if len(raw) == 0:
         _warn_empty(path)
         dt = dt or ETH_UCY_DEFAULT_DT
@@ -316,6 +319,17 @@ def read_eth_ucy_file(path: str | Path, dt: float | None = None) -> Recording:
     _check_order_and_duplicates(df, path, where)
     return Recording(df, dt=float(dt), name=path.stem, source=str(path),
                      meta={"dt_source": dt_source, "frame_step": frame_step})
+
+
+def _refuse_eth_ucy_field_counts(path: Path) -> None:
+    """Raise for the first line of ``path`` that has other than the 4 fields of the eth_ucy format."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for i, text in enumerate(f):
+            if (n := len(text.split())) and n != 4:
+                hint = (" (a BIWI obsmat.txt, whose columns are frame, id, x, z, y, vx, vz, vy? keep the 1st, "
+                        "2nd, 3rd and 5th)" if n == 8 else "")
+                raise DataFormatError(f"{n} fields; the eth_ucy format has 4, 'frame id x y', separated by "
+                                      f"spaces or tabs{hint}", path=path, line=i + 1)
 
 
 def _empty_tracks() -> pd.DataFrame:
