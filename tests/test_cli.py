@@ -1,4 +1,5 @@
 import json
+import types
 
 import numpy as np
 import pandas as pd
@@ -285,6 +286,66 @@ def test_hst_pose_names_an_unreadable_image_and_a_box_turned_round(tmp_path, cap
         err = capsys.readouterr().err
         assert f"{table}, {where}" in err and what in err
     assert not (tmp_path / "o.parquet").exists()
+
+
+def test_hst_pose_stopped_part_way_goes_on_where_it_stopped(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during `hst pose` keeps the crops estimated so far (OUT.partial.npz); the same command then
+    estimates only the others, and its output is the uninterrupted run's; the file goes once the output is
+    written. Another table (other crops) does not take it over. (A stand-in estimator: no pose extra needed.)"""
+    from PIL import Image
+
+    import hstorch.pose.tracks as tracks
+
+    calls = []
+
+    class Fake:  # keypoints that tell each crop's image apart
+        def __init__(self, min_confidence):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+        def estimate(self, crops, boxes=None, intrinsics=None, camera_to_world=None):
+            calls.append(len(crops))
+            if stop_after and sum(calls) > stop_after:
+                raise KeyboardInterrupt
+            kp = np.stack([np.full((33, 3), float(c.mean()), np.float32) for c in crops])
+            kp[:, :, 2] += np.arange(33, dtype=np.float32)  # a skeleton with some depth, for the head yaw
+            return types.SimpleNamespace(keypoints=kp)
+
+    monkeypatch.setattr(tracks, "PoseEstimator", Fake)
+    monkeypatch.setattr(tracks, "CHUNK", 2)
+    for k in range(6):
+        Image.fromarray(np.full((32, 32, 3), 10 * k, np.uint8)).save(tmp_path / f"f{k}.png")
+    table = pd.DataFrame({"timestamp": 0.4 * np.arange(6), "agent_id": 1, "x": 0.1 * np.arange(6), "y": 0.0,
+                          "image": [f"f{k}.png" for k in range(6)]})
+    table.to_csv(tmp_path / "t.csv", index=False)
+    args = ["pose", "--images", str(tmp_path), "--tracks", str(tmp_path / "t.csv")]
+    stop_after = 0
+    assert main([*args, "--out", str(tmp_path / "whole.parquet")]) == 0
+    whole = Recording.from_parquet(tmp_path / "whole.parquet").tracks
+    calls.clear()
+    stop_after = 4  # the third chunk is interrupted
+    out, partial = tmp_path / "o.parquet", tmp_path / "o.parquet.partial.npz"
+    assert main([*args, "--out", str(out)]) == 130
+    assert partial.is_file() and not out.exists() and "goes on from there" in capsys.readouterr().err
+    calls.clear()
+    stop_after = 0
+    assert main([*args, "--out", str(out)]) == 0
+    assert calls == [2] and "resuming: 4 of 6 crops" in capsys.readouterr().out
+    pd.testing.assert_frame_equal(Recording.from_parquet(out).tracks, whole)
+    assert not partial.exists()
+    # a resume file of other crops is not taken over
+    stop_after = 4
+    assert main([*args, "--out", str(out)]) == 130
+    table.assign(image=table.image[::-1].tolist()).to_csv(tmp_path / "t.csv", index=False)
+    calls.clear()
+    stop_after = 0
+    assert main([*args, "--out", str(out)]) == 0
+    assert sum(calls) == 6
 
 
 def test_study_history_on_your_own_table_matches_hst_eval(tmp_path, capsys):

@@ -775,14 +775,21 @@ def cmd_pose(args: argparse.Namespace) -> int:
     _not_over_input("pose", args.tracks, args.out)
     from .pose.extract import PoseUnavailableError
 
+    partial = Path(f"{args.out}.partial.npz")  # what a run stopped part way estimated: the next one goes on
     try:
         from .pose.tracks import add_keypoints
 
         rec = add_keypoints(args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence,
-                            dt=args.dt)
+                            dt=args.dt, resume=partial)
     except PoseUnavailableError as e:
         raise SystemExit(f"hst pose: {e}") from None
+    except KeyboardInterrupt:
+        if partial.is_file():
+            print(f"\nhst pose: stopped; the crops estimated so far are kept in {partial}: the same command "
+                  "goes on from there", file=sys.stderr)
+        return 130
     out = rec.to_parquet(args.out)
+    partial.unlink(missing_ok=True)
     info = rec.meta["pose"]
     n = info["kept"]
     kept = f"; the table's own keypoints or head yaw kept at {n} other row{'s' * (n != 1)}" if n else ""

@@ -16,7 +16,10 @@ the 99 keypoint columns and ``head_yaw`` filled where the pose estimator succeed
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +32,7 @@ from .skeleton import head_yaw_from_keypoints
 
 BOX_COLUMNS = ("box_u0", "box_v0", "box_u1", "box_v1")
 CHUNK = 256  # crops per pose batch
+SAVE_SECONDS = 60.0  # how often a long run writes what it has estimated to its resume file
 
 
 def read_camera(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -64,9 +68,46 @@ def _crop(img: np.ndarray, box: np.ndarray | None) -> tuple[np.ndarray, np.ndarr
     return img[v0:v1, u0:u1], np.array([u0, v0, u1, v1], np.float64)
 
 
+def _fingerprint(jobs: list, min_confidence: float, intrinsics: np.ndarray | None,
+                 to_world: np.ndarray | None) -> str:
+    """What a run estimates (its crops, their order and the settings): a resume file is used only for the
+    same."""
+    h = hashlib.sha256(json.dumps([[str(p), None if b is None else np.asarray(b).tolist()] for _, p, b in jobs]
+                                  + [min_confidence]).encode())
+    for m in (intrinsics, to_world):
+        h.update(b"-" if m is None else np.ascontiguousarray(m, np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _load_progress(resume: Path | None, fingerprint: str, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(done [J], sent [J], keypoints [J, 33, 3])`` of an earlier run of the same jobs (``sent``: the crop
+    went to the estimator), else nothing done."""
+    done, sent, kp = np.zeros(n, bool), np.zeros(n, bool), np.full((n, 33, 3), np.nan, np.float32)
+    if resume is not None and resume.is_file():
+        try:
+            with np.load(resume) as z:
+                if str(z["fingerprint"]) == fingerprint and z["done"].shape == (n,):
+                    done, sent, kp = z["done"].copy(), z["sent"].copy(), z["keypoints"].copy()
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable (cut while written): start over
+    return done, sent, kp
+
+
+def _save_progress(resume: Path, fingerprint: str, done: np.ndarray, sent: np.ndarray, kp: np.ndarray) -> None:
+    tmp = resume.with_name(resume.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, fingerprint=np.array(fingerprint), done=done, sent=sent, keypoints=kp)
+    os.replace(tmp, resume)  # atomic: a run killed while writing leaves the last whole file
+
+
 def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | None = None,
-                  min_confidence: float = 0.5, dt: float | None = None, progress: bool = True) -> Recording:
-    """The track table with keypoints and head yaw estimated from each row's image crop."""
+                  min_confidence: float = 0.5, dt: float | None = None, progress: bool = True,
+                  resume: str | Path | None = None) -> Recording:
+    """The track table with keypoints and head yaw estimated from each row's image crop.
+
+    ``resume``: a file where the estimates made so far are kept (every ``SAVE_SECONDS``, and when the run is
+    interrupted); a later call with the same table, images and settings starts where it stopped. The caller
+    removes it once the output is written."""
     tracks, images = Path(tracks), Path(images)
     if tracks.suffix.lower() not in (".csv", ".parquet", ".pq"):
         raise DataFormatError("expected a .csv or .parquet track table", path=tracks)
@@ -126,25 +167,46 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                                           line=line0 + i, column="image") from None
 
         use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
+        resume = Path(resume) if resume is not None else None
+        fingerprint = _fingerprint(jobs, min_confidence, intrinsics, to_world)
+        done, sent, job_kp = _load_progress(resume, fingerprint, len(jobs))  # [J], [J], [J, 33, 3]
+        if done.any() and progress:
+            print(f"resuming: {int(done.sum())} of {len(jobs)} crops were estimated by an earlier run ({resume})")
         cached: tuple[Path | None, np.ndarray | None] = (None, None)  # rows of one frame share its image
-        with PoseEstimator(min_confidence=min_confidence) as est, \
-                tqdm(total=len(jobs), desc="pose", unit="crop", disable=not progress) as bar:
-            for c in range(0, len(jobs), CHUNK):  # a chunk at a time: a long log never sits in memory whole
-                rows, crops, boxes = [], [], []
-                for i, path, box in jobs[c:c + CHUNK]:
-                    if cached[0] != path:
-                        cached = (path, load(i, path))
-                    cut = _crop(cached[1], box)
-                    if cut is not None:
-                        rows.append(i)
-                        crops.append(cut[0])
-                        boxes.append(cut[1])
-                if crops:
-                    res = est.estimate(crops, boxes=boxes if use_rays else None,
-                                       intrinsics=intrinsics if use_rays else None, camera_to_world=to_world)
-                    kp[rows] = res.keypoints
-                    estimated += len(crops)
-                bar.update(len(jobs[c:c + CHUNK]))
+        saved = time.monotonic()
+        try:
+            with PoseEstimator(min_confidence=min_confidence) as est, \
+                    tqdm(total=len(jobs), initial=int(done.sum()), desc="pose", unit="crop",
+                         disable=not progress) as bar:
+                for c in range(0, len(jobs), CHUNK):  # a chunk at a time: a long log never sits in memory whole
+                    if done[c:c + CHUNK].all():
+                        continue
+                    picked, crops, boxes = [], [], []
+                    for j in range(c, min(c + CHUNK, len(jobs))):
+                        i, path, box = jobs[j]
+                        if cached[0] != path:
+                            cached = (path, load(i, path))
+                        cut = _crop(cached[1], box)
+                        if cut is not None:
+                            picked.append(j)
+                            crops.append(cut[0])
+                            boxes.append(cut[1])
+                    if crops:
+                        res = est.estimate(crops, boxes=boxes if use_rays else None,
+                                           intrinsics=intrinsics if use_rays else None, camera_to_world=to_world)
+                        job_kp[picked] = res.keypoints
+                        sent[picked] = True
+                    done[c:c + CHUNK] = True
+                    bar.update(len(jobs[c:c + CHUNK]))
+                    if resume is not None and time.monotonic() - saved > SAVE_SECONDS:
+                        _save_progress(resume, fingerprint, done, sent, job_kp)
+                        saved = time.monotonic()
+        except BaseException:  # Ctrl-C, a crash: keep what was estimated for the next run
+            if resume is not None and done.any():
+                _save_progress(resume, fingerprint, done, sent, job_kp)
+            raise
+        kp[[i for i, _, _ in jobs]] = job_kp
+        estimated = int(sent.sum())
     found = np.isfinite(kp[:, 0, 0])  # [N] rows with an estimated pose
     yaw = head_yaw_from_keypoints(kp).astype(np.float64)
     # where nothing was estimated, the table's own keypoints and head yaw stay (no data lost)
