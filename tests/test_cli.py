@@ -348,6 +348,19 @@ def test_hst_pose_stopped_part_way_goes_on_where_it_stopped(tmp_path, monkeypatc
     assert sum(calls) == 6
 
 
+def test_box_margin_widens_the_crop_within_the_image():
+    from hstorch.pose.tracks import _crop, add_keypoints
+
+    img = np.arange(100 * 200 * 3, dtype=np.uint8).reshape(100, 200, 3)
+    crop, box = _crop(img, np.array([50.0, 20.0, 90.0, 80.0]), 0.25)  # 40 x 60 px, 10 and 15 px more a side
+    assert box.tolist() == [40, 5, 100, 95] and np.array_equal(crop, img[5:95, 40:100])
+    crop, box = _crop(img, np.array([10.0, 10.0, 50.0, 90.0]), 0.5)  # past the top, left and bottom: clipped
+    assert box.tolist() == [0, 0, 70, 100] and crop.shape == (100, 70, 3)
+    assert _crop(img, np.array([50.0, 20.0, 90.0, 80.0]))[1].tolist() == [50, 20, 90, 80]  # no margin
+    with pytest.raises(ValueError, match="box_margin"):
+        add_keypoints("t.csv", ".", box_margin=-0.1)
+
+
 def test_study_history_on_your_own_table_matches_hst_eval(tmp_path, capsys):
     """`hst study history --dataset table`: its "all" row is `hst eval --dataset table` on the same files,
     both on the model's own step (a 0.2 s log is resampled to the model's 0.4 s)."""

@@ -780,7 +780,7 @@ def cmd_pose(args: argparse.Namespace) -> int:
         from .pose.tracks import add_keypoints
 
         rec = add_keypoints(args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence,
-                            dt=args.dt, resume=partial)
+                            dt=args.dt, resume=partial, box_margin=args.box_margin)
     except PoseUnavailableError as e:
         raise SystemExit(f"hst pose: {e}") from None
     except KeyboardInterrupt:
@@ -1192,6 +1192,8 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("--out", required=True, help="the canonical recording to write (.parquet)")
     po.add_argument("--camera", help="JSON with intrinsics and camera_to_world (3 x 3 each)")
     po.add_argument("--min-confidence", type=float, default=0.5, help="below this a pose becomes NaN")
+    po.add_argument("--box-margin", type=float, default=0.0,
+                    help="widen each box by this fraction of its size on each side before cropping (default 0)")
     po.add_argument("--dt", type=float, help="seconds per step (default: inferred)")
     po.set_defaults(func=cmd_pose)
 

@@ -54,12 +54,16 @@ def read_camera(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]
     return out[0], out[1]
 
 
-def _crop(img: np.ndarray, box: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None] | None:
-    """The crop of ``box`` (u0, v0, u1, v1 pixels) clipped to the image, and the clipped box: the crop's
-    centre is what its viewing ray goes through (a tracker's box of someone at the image's edge reaches
-    past it). None when too little of it is left to hold a person."""
+def _crop(img: np.ndarray, box: np.ndarray | None, margin: float = 0.0
+          ) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """The crop of ``box`` (u0, v0, u1, v1 pixels), widened by ``margin`` of its width and height on each
+    side, clipped to the image, and the clipped box: the crop's centre is what its viewing ray goes through
+    (a tracker's box of someone at the image's edge reaches past it). None when too little of it is left
+    to hold a person."""
     if box is None:
         return img, None
+    w, h = box[2] - box[0], box[3] - box[1]
+    box = (box[0] - margin * w, box[1] - margin * h, box[2] + margin * w, box[3] + margin * h)
     u0, v0, u1, v1 = (int(round(b)) for b in box)
     u0, v0 = max(u0, 0), max(v0, 0)
     u1, v1 = min(u1, img.shape[1]), min(v1, img.shape[0])
@@ -68,12 +72,12 @@ def _crop(img: np.ndarray, box: np.ndarray | None) -> tuple[np.ndarray, np.ndarr
     return img[v0:v1, u0:u1], np.array([u0, v0, u1, v1], np.float64)
 
 
-def _fingerprint(jobs: list, min_confidence: float, intrinsics: np.ndarray | None,
+def _fingerprint(jobs: list, settings: list[float], intrinsics: np.ndarray | None,
                  to_world: np.ndarray | None) -> str:
     """What a run estimates (its crops, their order and the settings): a resume file is used only for the
     same."""
     h = hashlib.sha256(json.dumps([[str(p), None if b is None else np.asarray(b).tolist()] for _, p, b in jobs]
-                                  + [min_confidence]).encode())
+                                  + settings).encode())
     for m in (intrinsics, to_world):
         h.update(b"-" if m is None else np.ascontiguousarray(m, np.float64).tobytes())
     return h.hexdigest()
@@ -102,12 +106,15 @@ def _save_progress(resume: Path, fingerprint: str, done: np.ndarray, sent: np.nd
 
 def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | None = None,
                   min_confidence: float = 0.5, dt: float | None = None, progress: bool = True,
-                  resume: str | Path | None = None) -> Recording:
+                  resume: str | Path | None = None, box_margin: float = 0.0) -> Recording:
     """The track table with keypoints and head yaw estimated from each row's image crop.
 
     ``resume``: a file where the estimates made so far are kept (every ``SAVE_SECONDS``, and when the run is
     interrupted); a later call with the same table, images and settings starts where it stopped. The caller
-    removes it once the output is written."""
+    removes it once the output is written. ``box_margin``: each box widened by this fraction of its width and
+    height on each side before it is cropped (for a tracker whose boxes are tight; docs/pose.md)."""
+    if not 0 <= box_margin <= 1:
+        raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
     tracks, images = Path(tracks), Path(images)
     if tracks.suffix.lower() not in (".csv", ".parquet", ".pq"):
         raise DataFormatError("expected a .csv or .parquet track table", path=tracks)
@@ -168,7 +175,7 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
 
         use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
         resume = Path(resume) if resume is not None else None
-        fingerprint = _fingerprint(jobs, min_confidence, intrinsics, to_world)
+        fingerprint = _fingerprint(jobs, [min_confidence, box_margin], intrinsics, to_world)
         done, sent, job_kp = _load_progress(resume, fingerprint, len(jobs))  # [J], [J], [J, 33, 3]
         if done.any() and progress:
             print(f"resuming: {int(done.sum())} of {len(jobs)} crops were estimated by an earlier run ({resume})")
@@ -186,7 +193,7 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                         i, path, box = jobs[j]
                         if cached[0] != path:
                             cached = (path, load(i, path))
-                        cut = _crop(cached[1], box)
+                        cut = _crop(cached[1], box, box_margin)
                         if cut is not None:
                             picked.append(j)
                             crops.append(cut[0])
