@@ -57,6 +57,10 @@ def test_eval_pretrained(eth_ucy_root, tmp_path):
 def test_eval_missing_root(tmp_path, capsys):
     with pytest.raises(SystemExit, match="hst data download"):
         main(["eval", "--data-root", str(tmp_path / "nope")])
+    for split in ("train", "val", "test"):  # one scene's folder passed for the root
+        (tmp_path / "zara1" / split).mkdir(parents=True)
+    assert main(["eval", "--data-root", str(tmp_path / "zara1"), "--scene", "zara1"]) == 2
+    assert f"looks like one scene's folder: pass the folder above it, --data-root {tmp_path}" in capsys.readouterr().err
 
 
 def test_convert_folder_and_file(eth_ucy_root, tmp_path, capsys):

@@ -72,6 +72,9 @@ def load_split(root: str | Path, scene: str, split: str, dt: float | None = None
         raise ValueError(f"unknown split '{split}'; choose one of {', '.join(SPLITS)}")
     folder = Path(root) / scene / split
     if not folder.is_dir():
+        if (Path(root) / split).is_dir() and Path(root).name in SCENES:  # a scene's own folder
+            raise FileNotFoundError(f"{folder}: no such folder; {root} looks like one scene's folder: pass the "
+                                    f"folder above it, --data-root {Path(root).parent}")
         raise FileNotFoundError(
             f"{folder}: no such folder. --data-root must hold <scene>/<train|val|test>/*.txt; "
             f"get the files with `hst data download eth_ucy --to DIR`")
