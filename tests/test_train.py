@@ -502,8 +502,11 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
     assert "unknown keys ['hidden_size']" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "hidden=30"]) == 2
     assert "divisible by heads" in capsys.readouterr().err
-    assert main([*args, "--config", "eth_ucy", "--set", "batch_sz=3"]) == 2
-    assert "unknown keys ['batch_sz']" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--set batch_sz: no model or training field of that name; did you mean "
+                                         "'batch_size'"):
+        main([*args, "--config", "eth_ucy", "--set", "batch_sz=3"])
+    with pytest.raises(SystemExit, match="--set colour: no model or training field of that name \\(the fields"):
+        main([*args, "--config", "eth_ucy", "--set", "colour=3"])
     assert main([*args, "--config", "eth_ucy", "--set", "prior_passes=0"]) == 2
     assert "prior_passes must be >= 1" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "val_metric=min_ad"]) == 2

@@ -348,6 +348,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         _resume_data(args, saved)
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     sets = _parse_sets(args.set or [])
+    from .models.hst.config import HSTConfig
+
+    known = train_fields | {f.name for f in dataclasses.fields(HSTConfig)} - {"extra"}
+    for key in sets:
+        if key not in known:
+            import difflib
+
+            close = difflib.get_close_matches(key, sorted(known), n=3)
+            raise SystemExit(f"hst train: --set {key}: no model or training field of that name"
+                             + (f"; did you mean {' or '.join(map(repr, close))}?" if close else
+                                " (the fields: docs/model.md and docs/training.md)"))
     train_overrides = {k: v for k, v in sets.items() if k in train_fields}
     model_overrides = {k: v for k, v in sets.items() if k not in train_fields}
     for key, flag in (("max_steps", "max_steps"), ("max_minutes", "max_minutes"), ("batch_size", "batch_size"),
