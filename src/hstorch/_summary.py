@@ -1,8 +1,11 @@
-"""One-line reprs for the containers of arrays (a default dataclass repr prints every number)."""
+"""Small text helpers: one-line reprs for the containers of arrays (a default dataclass repr prints every
+number), counts, name suggestions."""
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+from collections.abc import Iterable
 from typing import Any
 
 
@@ -25,3 +28,12 @@ def shapes_repr(obj: Any) -> str:
 def count(n: int, noun: str) -> str:
     """``1 track``, ``2 tracks``."""
     return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def did_you_mean(names: Iterable[str], known: Iterable[str]) -> str:
+    """``"; did you mean 'hidden'?"`` for the first of ``names`` with a close match in ``known``, else ``""``."""
+    known = sorted(known)
+    for name in names:
+        if close := difflib.get_close_matches(name, known, n=2):
+            return f"; did you mean {' or '.join(map(repr, close))}?"
+    return ""

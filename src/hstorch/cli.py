@@ -14,6 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from . import create_model, list_models
+from ._summary import did_you_mean
 from .data import eth_ucy
 from .data.dataset import WindowDataset, collate_scenes
 from .data.readers import READERS, read_on_grid, read_recording, recording_files
@@ -353,12 +354,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     known = train_fields | {f.name for f in dataclasses.fields(HSTConfig)} - {"extra"}
     for key in sets:
         if key not in known:
-            import difflib
-
-            close = difflib.get_close_matches(key, sorted(known), n=3)
             raise SystemExit(f"hst train: --set {key}: no model or training field of that name"
-                             + (f"; did you mean {' or '.join(map(repr, close))}?" if close else
-                                " (the fields: docs/model.md and docs/training.md)"))
+                             + (did_you_mean([key], known) or " (the fields: docs/model.md and docs/training.md)"))
     train_overrides = {k: v for k, v in sets.items() if k in train_fields}
     model_overrides = {k: v for k, v in sets.items() if k not in train_fields}
     for key, flag in (("max_steps", "max_steps"), ("max_minutes", "max_minutes"), ("batch_size", "batch_size"),

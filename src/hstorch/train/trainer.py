@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from .._summary import did_you_mean
 from ..data.dataset import WindowDataset, collate_scenes
 from ..eval.metrics import MEANS_ONLY_KEYS, METRIC_KEYS
 from ..eval.runner import evaluate
@@ -191,7 +192,8 @@ def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(d) - names)
     if unknown:
-        raise ValueError(f"invalid train config: unknown keys {unknown}; known keys: {sorted(names)}")
+        raise ValueError(f"invalid train config: unknown keys {unknown}{did_you_mean(unknown, names)} (known keys: "
+                         f"{sorted(names)})")
     return TrainConfig(**d)
 
 

@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..._summary import did_you_mean
+
 LAYER_KINDS = ("fsa", "scene", "mi", "mode")
 
 
@@ -258,7 +260,8 @@ def from_dict(d: dict[str, Any]) -> HSTConfig:
     names = {f.name for f in dataclasses.fields(HSTConfig)}
     unknown = sorted(set(d) - names)
     if unknown:
-        raise ValueError(f"invalid HST config: unknown keys {unknown}; known keys: {sorted(names)}")
+        raise ValueError(f"invalid HST config: unknown keys {unknown}{did_you_mean(unknown, names)} (known keys: "
+                         f"{sorted(names)})")
     d = dict(d)
     for k in ("features", "layers"):
         if k in d:
