@@ -499,7 +499,7 @@ def test_bad_configs_are_refused(files, tmp_path, capsys):
     bad.write_text(json.dumps({"preset": "eth_ucy", "hidden_size": 64}))
     args = ["train", "--dataset", "table", "--train-files", *files["train"], "--out", str(tmp_path / "x")]
     assert main([*args, "--config", str(bad)]) == 2
-    assert "unknown keys ['hidden_size']" in capsys.readouterr().err
+    assert "unknown keys ['hidden_size']; did you mean 'hidden'?" in capsys.readouterr().err
     assert main([*args, "--config", "eth_ucy", "--set", "hidden=30"]) == 2
     assert "divisible by heads" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="--set batch_sz: no model or training field of that name; did you mean "
