@@ -63,6 +63,15 @@ def test_eval_missing_root(tmp_path, capsys):
     assert f"looks like one scene's folder: pass the folder above it, --data-root {tmp_path}" in capsys.readouterr().err
 
 
+def test_a_benchmark_file_scored_as_a_table_says_which_command_is_the_benchmark(eth_ucy_root, capsys):
+    zara = str(eth_ucy_root / "zara1" / "test" / "crowds_zara01.txt")
+    assert main(["eval", "--model", "constant-velocity", "--files", zara]) == 0
+    assert f"benchmark's protocol (score=full): hst eval --dataset eth_ucy --scene zara1 --split test --data-root " \
+           f"{eth_ucy_root}" in capsys.readouterr().err
+    assert main(["eval", "--model", "constant-velocity", "--files", zara, "--score", "full"]) == 0  # the same rule
+    assert "benchmark" not in capsys.readouterr().err
+
+
 def test_convert_folder_and_file(eth_ucy_root, tmp_path, capsys):
     assert main(["data", "convert", str(eth_ucy_root / "eth" / "test"), "--out", str(tmp_path / "o")]) == 0
     rec = Recording.from_parquet(tmp_path / "o" / "biwi_eth.parquet")

@@ -166,6 +166,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         grid = _table_grid(args, model_dt, "eval")
         recs = read_on_grid(args.files, dt=args.dt, resample=grid)
         ds = WindowDataset(recs, model_spec(model, spec))  # checks that the recordings share one dt
+        bench = [f for f in recording_files(args.files) if f.suffix == ".txt" and f.parent.name in eth_ucy.SPLITS
+                 and f.parent.parent.name in eth_ucy.SCENES]
+        if bench and spec.score != eth_ucy.PROTOCOL.score:  # a figure that is not the benchmark's
+            scene, split = bench[0].parent.parent.name, bench[0].parent.name
+            print(f"note: {bench[0]} is an ETH/UCY benchmark file, scored here as your own recording (score="
+                  f"{spec.score}: every agent with a future step). The benchmark's protocol (score="
+                  f"{eth_ucy.PROTOCOL.score}): hst eval --dataset eth_ucy --scene {scene} --split {split} "
+                  f"--data-root {bench[0].parent.parent.parent}", file=sys.stderr)
         if len(ds) == 0:
             raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
                              f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "
