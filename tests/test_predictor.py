@@ -419,6 +419,21 @@ def test_bf16_predictions_stay_close_to_float32():
     assert p.model is not model and p.model.dtype == torch.bfloat16 and model.dtype == torch.float32
 
 
+def test_replay_of_a_single_frame_and_of_nothing(tmp_path, capsys):
+    """One frame: replayed, its step said to be unknown (it crashed formatting None); no rows: refused."""
+    from hstorch.cli import main
+
+    (tmp_path / "one.csv").write_text("timestamp,agent_id,x,y\n0.0,1,0.5,0.5\n")
+    assert main(["replay", "--recording", str(tmp_path / "one.csv"), "--pretrained", "eth_ucy-zara1",
+                 "--out", str(tmp_path / "r1"), "--gif-frames", "1"]) == 0
+    assert "replayed 1 frames of one (dt unknown: a single frame" in capsys.readouterr().out
+    (tmp_path / "none.csv").write_text("timestamp,agent_id,x,y\n")
+    with pytest.warns(UserWarning, match="no data rows"):
+        assert main(["replay", "--recording", str(tmp_path / "none.csv"), "--pretrained", "eth_ucy-zara1",
+                     "--out", str(tmp_path / "r0")]) == 2
+    assert "recording 'none' has no observed positions to replay" in capsys.readouterr().err
+
+
 def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     import json
 

@@ -185,7 +185,7 @@ def test_to_grid_keeps_a_recording_already_on_its_grid():
     assert half is not rec and half.dt == 0.2 and len(half.tracks) == 7
     off = Recording(track([0.0, 0.4, 0.9], 1.0, 1.0), dt=0.4)  # one timestamp off the grid
     assert not off.on_grid() and to_grid(off).on_grid()
-    with pytest.raises(ValueError, match="dt is unknown"):
+    with pytest.raises(ValueError, match=r"its step \(dt\) is unknown: .*pass --dt"):
         to_grid(Recording(rec.tracks, dt=None))
 
 

@@ -9,6 +9,7 @@ import math
 import os
 import signal
 import sys
+import warnings
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -877,7 +878,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     import numpy as np
 
     ms = res.predict_ms
-    print(f"replayed {res.frames} frames of {rec.name} (dt {rec.dt:g} s; model dt {predictor.dt:g} s); "
+    step = f"{rec.dt:g} s" if rec.dt else "unknown: a single frame"
+    print(f"replayed {res.frames} frames of {rec.name} (dt {step}; model dt {predictor.dt:g} s); "
           f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms")
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
     return 0
@@ -1249,9 +1251,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  line: str | None = None) -> str:
+    """A warning as the CLI prints it: its message (no source file, no code line)."""
+    return f"warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
+    warnings.formatwarning = _warning_line
     try:
         return args.func(args)
     except (DataFormatError, OSError, ValueError) as e:  # OSError: a file or folder that is missing or unwritable

@@ -13,13 +13,13 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .schema import KEYPOINT_COLUMNS, Recording, track_step
+from .schema import KEYPOINT_COLUMNS, Recording, track_step, unknown_dt
 
 
 def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recording:
     """``rec`` on the grid ``t0 + k * dt``; ``max_gap`` defaults to twice the old step."""
     if rec.dt is None:
-        raise ValueError(f"{rec.name}: dt is unknown; the source grid is needed to resample")
+        raise unknown_dt(rec)
     if not dt > 0:
         raise ValueError(f"dt must be positive, got {dt}")
     old = float(rec.dt)
@@ -90,7 +90,7 @@ def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = Non
     new step)."""
     new = rec.dt if dt is None else float(dt)
     if new is None:
-        raise ValueError(f"{rec.name}: dt is unknown; pass the grid's dt")
+        raise unknown_dt(rec)
     if rec.dt is not None and np.isclose(rec.dt, new, rtol=1e-9, atol=0.0) and rec.on_grid():
         # already there; a dt that differs in its last bits is relabelled (the same rows)
         return rec if rec.dt == new else Recording(rec.tracks, dt=new, name=rec.name, source=rec.source,

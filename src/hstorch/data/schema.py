@@ -58,6 +58,12 @@ class DataFormatError(ValueError):
         self.path, self.line, self.column = path, line, column
 
 
+
+def unknown_dt(rec: Recording) -> ValueError:
+    """The error for a recording whose step could not be inferred (fewer than two timestamps)."""
+    return ValueError(f"{rec.source or rec.name}: its step (dt) is unknown: it has fewer than two timestamps to "
+                      "infer it from; pass --dt SECONDS (in Python: read_recording(..., dt=...))")
+
 @dataclass
 class Recording:
     """One recording in canonical form: ``tracks`` (see module docstring) and its frame step ``dt``."""
@@ -108,7 +114,7 @@ class Recording:
     def steps(self) -> np.ndarray:
         """Integer step index of every row on the grid ``t0 + k * dt`` (``t0`` = first timestamp)."""
         if self.dt is None:
-            raise ValueError(f"{self.name}: dt is unknown; pass dt explicitly")
+            raise unknown_dt(self)
         t = self.tracks["timestamp"].to_numpy(np.float64)
         if t.size == 0:
             return np.zeros(0, np.int64)
