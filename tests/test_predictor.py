@@ -177,6 +177,25 @@ def test_forecast_is_a_mapping_of_tracks():
         f["b"]
 
 
+def test_a_forecast_as_a_table_holds_every_track_step_and_mode():
+    p = Predictor(tiny(), dt=0.4)
+    for k in range(3):
+        p.update(0.4 * k, {"a": walk(k, 0), 7: walk(k, 1)})
+    f = p.predict()
+    df = f.to_frame()
+    A, F, M = f.means.shape[:3]
+    assert len(df) == A * F * M and df.agent_id.tolist()[:: F * M] == ["a", 7]
+    assert (df.future_time.to_numpy() == np.tile(np.repeat(f.times, M), A)).all()
+    for a, track in enumerate(f.track_ids):
+        mine = df[df.agent_id == track]
+        np.testing.assert_allclose(mine[["mean_x", "mean_y"]].to_numpy().reshape(F, M, 2), f.means[a])
+        np.testing.assert_allclose(mine[mine.most_likely][["mean_x", "mean_y"]].to_numpy(), f.most_likely[a])
+        np.testing.assert_allclose(mine.cov_xy.to_numpy().reshape(F, M), f.covariances[a, :, :, 0, 1], rtol=1e-6)
+    np.testing.assert_allclose(df.weight.to_numpy()[:M], f.weights)
+    p.update(10.0, {})  # everyone forgotten
+    assert p.predict().to_frame().empty
+
+
 def test_keypoints_just_before_the_history_span_are_still_the_nearest():
     """The resampling reads only the newest columns of its buffers; an observation with keypoints a little
     more than the last one before the span's start, but within dt / 2 of it, is still found."""

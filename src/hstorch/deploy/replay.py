@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ..data.schema import KEYPOINT_COLUMNS, Recording
-from .predictor import Forecast, Predictor
+from .predictor import Predictor
 
 CHUNK_ROWS = 1 << 20  # prediction rows held before they go to disk as one row group (about 80 MB)
 
@@ -61,24 +61,6 @@ def robot_positions(recording: Recording, times: np.ndarray) -> np.ndarray | Non
     rt = np.asarray(robot["timestamp"], np.float64)
     order = np.argsort(rt, kind="stable")
     return np.stack([np.interp(times, rt[order], np.asarray(robot[c], np.float64)[order]) for c in ("x", "y")], -1)
-
-
-def forecast_rows(f: Forecast) -> pd.DataFrame:
-    """One row per (track, future step, mode) of one forecast."""
-    A, F, M = f.means.shape[:3]
-    if A == 0:
-        return pd.DataFrame()
-    best = int(np.argmax(f.weights))
-    a, s, m = np.meshgrid(np.arange(A), np.arange(F), np.arange(M), indexing="ij")
-    a, s, m = a.ravel(), s.ravel(), m.ravel()
-    cov = f.covariances.reshape(-1, 2, 2)
-    return pd.DataFrame({
-        "timestamp": f.timestamp, "agent_id": np.asarray(f.track_ids, dtype=object)[a], "step": s + 1,
-        "future_time": f.times[s], "mode": m, "weight": f.weights[m], "most_likely": m == best,
-        "mean_x": f.means.reshape(-1, 2)[:, 0], "mean_y": f.means.reshape(-1, 2)[:, 1],
-        "cov_xx": cov[:, 0, 0].astype(np.float32), "cov_xy": cov[:, 0, 1].astype(np.float32),
-        "cov_yy": cov[:, 1, 1].astype(np.float32),
-    })
 
 
 def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = None) -> np.ndarray:
@@ -156,7 +138,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             tracks.append(len(f))
             if i in pick:
                 shown.append(f)
-            rows = forecast_rows(f)
+            rows = f.to_frame()
             if len(rows):
                 pending.append(rows)
                 held += len(rows)
