@@ -453,6 +453,23 @@ def test_replay_of_a_single_frame_and_of_nothing(tmp_path, capsys):
     assert "recording 'none' has no observed positions to replay" in capsys.readouterr().err
 
 
+def test_replay_of_a_slow_log_warns_and_max_gap_bridges_its_frames(tmp_path):
+    """A 1 Hz log for a 0.4 s model: `hst replay` passes on the predictor's warning, and --max-gap 2.5
+    bridges the frames (no warning)."""
+    import pandas as pd
+
+    from hstorch.cli import main
+
+    rows = [(float(k), i, 1.2 * k, 2.0 * i) for k in range(12) for i in range(3)]
+    pd.DataFrame(rows, columns=["timestamp", "agent_id", "x", "y"]).to_csv(tmp_path / "slow.csv", index=False)
+    base = ["replay", "--recording", str(tmp_path / "slow.csv"), "--pretrained", "eth_ucy-zara1", "--gif-frames", "0"]
+    with pytest.warns(UserWarning, match=r"more than max_gap=0\.8 s.*--max-gap"):
+        assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main([*base, "--out", str(tmp_path / "b"), "--max-gap", "2.5"]) == 0
+
+
 def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     import json
 

@@ -862,7 +862,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SystemExit("hst replay: pass exactly one of --checkpoint, --pretrained or --aoti")
     if args.period is not None and args.every != 1:  # before loading anything
         raise SystemExit("hst replay: pass --every or --period, not both")
-    kw = {"max_agents": args.max_agents}
+    kw = {"max_agents": args.max_agents, "max_gap": args.max_gap}
     if args.aoti:  # what the robot runs: the compiled package
         try:
             predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
@@ -1164,6 +1164,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")
     r.add_argument("--max-agents", type=_positive(int), default=64, help="tracks per prediction, the closest first")
+    r.add_argument("--max-gap", type=_positive(float), metavar="S",
+                   help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
     r.set_defaults(func=cmd_replay)
 
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",

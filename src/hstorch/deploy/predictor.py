@@ -505,8 +505,8 @@ class Predictor:
                 warnings.warn(f"update() came every {period:.3g} s on average over its first {self._frames} "
                               f"frames, more than max_gap={self.max_gap:g} s: no position is interpolated "
                               f"between two frames, so most of the model's {self.num_hist} history steps of "
-                              f"{self.dt:g} s stay missing; pass max_gap= about 2.5 times your frame period "
-                              f"(here {2.5 * period:.2g})", stacklevel=3)
+                              f"{self.dt:g} s stay missing; pass max_gap= (hst replay: --max-gap) about 2.5 "
+                              f"times your frame period (here {2.5 * period:.2g})", stacklevel=3)
 
     RATE_FRAMES = 8
     """Frames over which :meth:`update` measures the detection rate once."""
