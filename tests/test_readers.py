@@ -361,6 +361,22 @@ def test_comment_lines_before_the_header_and_trailing_separators(tmp_path_factor
         read_table_file(tmp / "bad.csv")
 
 
+@pytest.mark.parametrize("sep", [",", ";", "\t"])
+def test_a_spreadsheets_sep_line_names_the_separator(tmp_path, sep):
+    """Excel writes `sep=;` above the header of a CSV it exports; the separator it names is used, decimal
+    commas with ';' too, and errors still name the file's own lines."""
+    dec = (lambda v: v.replace(".", ",")) if sep == ";" else (lambda v: v)
+    lines = [f"sep={sep}", sep.join(["timestamp", "agent_id", "x", "y"]),
+             *(sep.join([dec(f"{0.4 * k:.1f}"), "7", dec(f"{0.5 * k:.2f}"), "1"]) for k in range(4))]
+    p = write(tmp_path, "sheet.csv", "\n".join(lines) + "\n")
+    rec = read_table_file(p)
+    assert rec.dt == pytest.approx(0.4) and rec.tracks["x"].tolist() == pytest.approx([0.0, 0.5, 1.0, 1.5])
+    bad = write(tmp_path, "bad.csv", "\n".join([*lines, sep.join(["1.6", "7", "oops", "1"])]) + "\n")
+    with pytest.raises(DataFormatError) as e:
+        read_table_file(bad)
+    assert e.value.line == 7 and e.value.column == "x"
+
+
 def test_a_file_of_comments_only_is_an_empty_file(tmp_path):
     (tmp_path / "c.csv").write_text("# nothing logged\n# yet\n")
     with pytest.raises(DataFormatError, match="empty file: a table needs at least a header line"):

@@ -349,19 +349,25 @@ def canonical_column(column: object) -> str:
     return low if low in ALL_COLUMNS else name
 
 
-def _preamble(path: Path) -> tuple[int, str]:
+def _preamble(path: Path) -> tuple[int, str, str | None]:
     """The lines before a CSV's header that are blank or comments (``# exported by ...``, as loggers write
-    them), and the header line."""
-    n = 0
+    them) or a spreadsheet's ``sep=;`` line, the header line, and the separator that line names."""
+    n, named = 0, None
     with open(path, encoding="utf-8-sig", errors="replace") as f:
         for n, line in enumerate(f):
-            if line.strip() and not line.lstrip().startswith("#"):
-                return n, line
-    return n + 1 if n else 0, ""  # comments only: no header either
+            text, bare = line.strip(), line.rstrip("\r\n")
+            if named is None and len(bare) == 5 and bare.lower().startswith("sep="):  # Excel's hint (sep=\t too)
+                named = bare[4]
+            elif text and not text.startswith("#"):
+                return n, line, named
+    return n + 1 if n else 0, "", named  # comments only: no header either
 
 
-def _separator(head: str) -> str:
-    """The CSV's field separator: ',' unless the header line has none and has ';' or tabs."""
+def _separator(head: str, named: str | None = None) -> str:
+    """The CSV's field separator: the one a ``sep=`` line names; else ',' unless the header line has none
+    and has ';' or tabs."""
+    if named:
+        return named
     if "," in head or not any(c in head for c in ";\t"):
         return ","
     return max(";\t", key=head.count)
@@ -386,8 +392,8 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
         where, header = _Where(None), {}
         recorded = Recording.recorded_dt(path)
     else:
-        skip, head = _preamble(path)
-        sep = _separator(head)
+        skip, head, named = _preamble(path)
+        sep = _separator(head, named)
         try:
             raw = pd.read_csv(path, dtype=str, skipinitialspace=True, sep=sep, skiprows=skip)
         except pd.errors.EmptyDataError as e:
