@@ -357,6 +357,18 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
               "--out", str(tmp_path / "leak")])
 
 
+def test_resuming_a_finished_run_says_so_and_how_to_go_on(files, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(train_args(files, out, 2)) == 0
+    before = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))
+    capsys.readouterr()
+    assert main(["train", "--resume", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"{out} had finished already (2 steps)" in said and f"--init-from {out} --out NEW_RUN" in said
+    after = load_file(str(out / "checkpoints" / "latest" / "model.safetensors"))
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
 def test_fine_tuning_validates_the_starting_weights_and_keeps_them_if_nothing_beats_them(files, tmp_path, capsys):
     """--init-from: the starting weights are scored at step 0 (logged), so the best checkpoint is never
     worse than them; a run that only makes them worse (lr 10) keeps them, and says so."""

@@ -521,6 +521,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         cut = "" if summary["step"] >= cfg.max_steps else \
             f" of {cfg.max_steps} ({by}; `hst train --resume --out {out}` continues it)" if by else \
             f" of {cfg.max_steps} (the --max-minutes budget)"
+        if args.resume and not summary.get("steps_run") and summary["step"] >= cfg.max_steps:
+            print(f"{out} had finished already ({cfg.max_steps} steps); to train it further start a new run from "
+                  f"its weights: hst train --init-from {out} --out NEW_RUN")
         print(f"{'stopped' if by else 'done'}: step {summary['step']}{cut}, {val}, {summary['elapsed_s'] / 60:.1f} "
               f"min; checkpoints in {out / 'checkpoints'}")
         from .train.checkpoint import MODEL_FILE, recorded_info

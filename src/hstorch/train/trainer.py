@@ -623,7 +623,7 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
     bar.close()
     logs.close()
     summary = {"step": step, "best_val": best, "elapsed_s": elapsed_before + time.monotonic() - t0,
-               "stopped_by": stops.got[0] if stops else None}
+               "stopped_by": stops.got[0] if stops else None, "steps_run": step - first_step}
     if dist_info.world > 1:
         dist.barrier()
         dist.destroy_process_group()
