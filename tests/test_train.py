@@ -357,6 +357,26 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
               "--out", str(tmp_path / "leak")])
 
 
+def test_a_new_run_in_a_folder_that_holds_one_is_refused_unless_overwrite(files, tmp_path, capsys):
+    """The same command twice: refused (the first run's best checkpoint would have stayed beside the
+    second's, or been lost); --overwrite deletes the old run first, so a new run without validation leaves
+    no best checkpoint of the old one behind; --init-from weights inside the folder are refused with it."""
+    out = tmp_path / "run"
+    assert main(train_args(files, out, 2)) == 0
+    assert (out / "checkpoints" / "best").is_dir()
+    before = (out / "run.json").read_text()
+    with pytest.raises(SystemExit, match=r"holds a run already \(run.json, checkpoints, metrics.csv"):
+        main(train_args(files, out, 2))
+    assert (out / "run.json").read_text() == before
+    with pytest.raises(SystemExit, match="lies in .*which --overwrite would delete"):
+        main([*train_args(files, out, 2), "--overwrite", "--init-from", str(out)])
+    no_val = [a for a in train_args(files, out, 1) if a not in ("--val-files", *files["val"])]
+    assert main([*no_val, "--overwrite"]) == 0
+    assert not (out / "checkpoints" / "best").exists() and json.loads((out / "run.json").read_text())["train"][
+        "max_steps"] == 1
+    assert pd.read_csv(out / "metrics.csv").step.max() <= 1
+
+
 def test_resuming_a_finished_run_says_so_and_how_to_go_on(files, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(train_args(files, out, 2)) == 0

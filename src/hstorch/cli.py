@@ -334,6 +334,31 @@ def _resume_data(args: argparse.Namespace, saved: dict) -> None:
             setattr(args, k, was[k])
 
 
+RUN_FILES = ("run.json", "checkpoints", "metrics.csv", "tensorboard")
+"""What a training run writes in its folder (besides its lock)."""
+
+
+def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> None:
+    """A new run (not ``--resume``) in a folder that holds one is refused: its best checkpoint and logs would
+    be mixed with the new run's, or lost; ``--overwrite`` deletes them first (rank 0 under torchrun)."""
+    held = [n for n in RUN_FILES if (out / n).exists()]
+    if args.resume or not held:
+        return
+    if not args.overwrite:
+        raise SystemExit(f"hst train: {out} holds a run already ({', '.join(held)}): `hst train --resume --out "
+                         f"{out}` continues it, `--init-from {out} --out NEW_RUN` starts a new run from its "
+                         "weights, and --overwrite deletes it and starts afresh")
+    src = Path(args.init_from).resolve() if args.init_from and Path(args.init_from).exists() else None
+    if src is not None and (src == out.resolve() or out.resolve() in src.parents):
+        raise SystemExit(f"hst train: --init-from {args.init_from} lies in {out}, which --overwrite would delete "
+                         "first; pass another --out")
+    if main_rank:
+        import shutil
+
+        for name in held:
+            (shutil.rmtree if (out / name).is_dir() else Path.unlink)(out / name)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -347,6 +372,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     say = print if main_rank else (lambda *a, **k: None)
     if not main_rank:
         logging.getLogger("hstorch").setLevel(logging.ERROR)
+    _new_run_folder(args, out, main_rank)
     saved = None
     if args.resume:
         if args.recipe or args.init_from:
@@ -1121,6 +1147,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-steps", type=int, help="steps (also the length of the cosine schedule)")
     t.add_argument("--max-minutes", type=float, help="wall-clock budget")
     t.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    t.add_argument("--overwrite", action="store_true",
+                   help="start a new run in an --out that holds one, deleting its checkpoints and logs first")
     t.add_argument("--init-from", metavar="WEIGHTS",
                    help="start from these weights (pretrained name, run folder or model file) with a fresh "
                         "optimiser and schedule, e.g. to fine-tune eth_ucy-zara1 on your recordings")
