@@ -154,8 +154,13 @@ def test_export_torchscript_from_pretrained(tmp_path, capsys):
 
     out = tmp_path / "zara1.pt"
     assert main(["export", "--pretrained", "eth_ucy-zara1", "--out", str(out)]) == 0
-    assert "torchscript" in capsys.readouterr().out
-    means, tril, logits = torch.jit.load(str(out))(torch.randn(1, 3, 8, 2).cumsum(2))
+    said = capsys.readouterr().out
+    assert "torchscript" in said and "H = 8 steps of 0.4 s" in said
+    extra = {"hstorch.json": ""}  # what the file records beside the graph: config, inputs, the model's step
+    means, tril, logits = torch.jit.load(str(out), _extra_files=extra)(torch.randn(1, 3, 8, 2).cumsum(2))
+    meta = json.loads(extra["hstorch.json"])
+    assert float(meta["hstorch_dt"]) == 0.4 and meta["hstorch_inputs"] == "history"
+    assert json.loads(meta["hstorch_config"])["num_modes"] == 20
     assert means.shape == (1, 3, 12, 20, 2) and logits.shape == (1, 20)
     with pytest.raises(SystemExit, match="exactly one"):
         main(["export", "--out", str(out)])

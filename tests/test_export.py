@@ -1,3 +1,4 @@
+import json
 import math
 
 import numpy as np
@@ -6,6 +7,7 @@ import torch
 
 from hstorch.deploy import TensorForecaster, export_onnx, export_torchscript
 from hstorch.models.hst import PRESETS, HumanSceneTransformer
+from hstorch.models.hst.config import from_dict
 
 TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
@@ -106,6 +108,9 @@ def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     (tmp_path / "robot").mkdir()
     path = path.rename(tmp_path / "robot" / "hst.onnx")  # copied alone to where it runs
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    meta = session.get_modelmeta().custom_metadata_map  # the model config and inputs travel in the file
+    assert from_dict(json.loads(meta["hstorch_config"])) == cfg and meta["hstorch_max_agents"] == "1024"
+    assert meta["hstorch_inputs"] == ",".join(wrapper.input_names) and "hstorch_dt" not in meta  # no dt given
     extra = [f for f in cfg.features if f in ("keypoints", "head_yaw")]  # velocity and track come from the history
     assert [i.name for i in session.get_inputs()] == ["history", *extra]
     assert [o.name for o in session.get_outputs()] == ["means", "scale_tril", "logits"]

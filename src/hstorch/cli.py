@@ -871,15 +871,16 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise SystemExit("hst export: --bf16 is for --format torchscript or aoti; the ONNX export "
                              "stays float32")
         model.to_bfloat16()
+    dt = pretrained_dt(args.pretrained) if args.pretrained else recorded_dt(resolve_checkpoint(args.checkpoint))
     if fmt == "aoti":
-        dt = pretrained_dt(args.pretrained) if args.pretrained else recorded_dt(resolve_checkpoint(args.checkpoint))
         print(f"compiling with AOTInductor (a minute or two) -> {args.out}", file=sys.stderr)
         path = export_aoti(model, args.out, dt=dt)
     else:
-        path = export_onnx(model, args.out) if fmt == "onnx" else export_torchscript(model, args.out)
+        path = export_onnx(model, args.out, dt=dt) if fmt == "onnx" else export_torchscript(model, args.out, dt=dt)
     inputs = ", ".join(["history [B, A, H, 2]"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features])
-    print(f"{fmt}: {path} ({path.stat().st_size / 1e6:.1f} MB); inputs {inputs} (H = {model.cfg.num_hist}, "
-          f"NaN = missing); outputs means, scale_tril, logits (docs/deploy.md)")
+    steps = f"H = {model.cfg.num_hist} steps" + (f" of {dt:g} s" if dt else " (the model's step is not recorded)")
+    print(f"{fmt}: {path} ({path.stat().st_size / 1e6:.1f} MB); inputs {inputs} ({steps}, the last one now, NaN "
+          f"= missing); outputs means, scale_tril, logits of {model.cfg.num_future} steps (docs/deploy.md)")
     return 0
 
 

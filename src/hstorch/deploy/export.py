@@ -63,9 +63,24 @@ class TensorForecaster(nn.Module):
                            for n in self.input_names[1:]])
 
 
-def export_torchscript(model: HumanSceneTransformer, path: str | Path, baked: bool = True) -> Path:
+def export_metadata(model: HumanSceneTransformer, dt: float | None = None,
+                    max_agents: int | None = None) -> dict[str, str]:
+    """What every export records beside its graph: the model config, the input names, the model's step
+    ``dt`` (seconds; when known) and, where there is one, the agent limit."""
+    wrapper = TensorForecaster(model)
+    meta = {"hstorch_config": json.dumps(to_dict(model.cfg)), "hstorch_inputs": ",".join(wrapper.input_names)}
+    if max_agents is not None:
+        meta["hstorch_max_agents"] = str(int(max_agents))
+    if dt is not None:
+        meta["hstorch_dt"] = repr(float(dt))
+    return meta
+
+
+def export_torchscript(model: HumanSceneTransformer, path: str | Path, baked: bool = True,
+                       dt: float | None = None) -> Path:
     """Trace the model to a TorchScript file (``torch.jit.load(path)(history)``); any agent count. Traced
-    from ``model.baked()`` (as :func:`export_aoti`) unless ``baked=False``."""
+    from ``model.baked()`` (as :func:`export_aoti`) unless ``baked=False``. The file holds
+    :func:`export_metadata` as the extra file ``hstorch.json`` (``torch.jit.load(path, _extra_files=...)``)."""
     import warnings
 
     wrapper = TensorForecaster(model.baked() if baked else model)
@@ -75,14 +90,15 @@ def export_torchscript(model: HumanSceneTransformer, path: str | Path, baked: bo
         traced = torch.jit.trace(wrapper, wrapper.example_inputs(), check_trace=False)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    traced.save(str(path))
+    traced.save(str(path), _extra_files={"hstorch.json": json.dumps(export_metadata(model, dt))})
     return path
 
 
-def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024) -> Path:
+def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int = 1024,
+                dt: float | None = None) -> Path:
     """Export to ONNX with the batch and agent axes dynamic (up to ``max_agents`` agents). The mode attention
     stays one attention op here: ONNX Runtime ran the compiler forms of ``few_key_attention`` 0.92x to 1.0x as
-    fast (docs/performance.md)."""
+    fast (docs/performance.md). The model's ``metadata_props`` hold :func:`export_metadata`."""
     try:
         import onnxscript  # noqa: F401  (the exporter needs it)
     except ImportError as e:
@@ -93,10 +109,25 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     dynamic = {name: {0: batch, 1: agents} for name in wrapper.input_names}  # exactly the inputs given
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad(), MultiHeadAttention.flash_for_modes():
-        # the weights inside the one file (a few MB, far below protobuf's 2 GB): it can be copied alone
-        torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic, external_data=False,
-                          input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
+    import logging
+    import warnings
+
+    quiet = logging.getLogger("torch.onnx")  # the exporter's notes on torchvision ops this model never uses
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with torch.no_grad(), MultiHeadAttention.flash_for_modes(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*treespec.*LeafSpec")  # torch's own deprecation
+            # the weights inside the one file (a few MB, far below protobuf's 2 GB): it can be copied alone
+            torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic, external_data=False,
+                              input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
+    finally:
+        quiet.setLevel(level)
+    import onnx
+
+    proto = onnx.load(str(path))
+    onnx.helper.set_model_props(proto, export_metadata(model, dt, max_agents))
+    onnx.save(proto, str(path))
     return path
 
 
@@ -125,10 +156,7 @@ def export_aoti(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     inputs = wrapper.example_inputs(num_agents=example_agents, batch_size=2)
     batch, agents = torch.export.Dim("batch", min=1, max=4096), torch.export.Dim("agents", min=1, max=max_agents)
     dynamic = tuple({0: batch, 1: agents} for _ in inputs)
-    meta = {"hstorch_config": json.dumps(to_dict(model.cfg)), "hstorch_inputs": ",".join(wrapper.input_names),
-            "hstorch_max_agents": str(int(max_agents))}
-    if dt is not None:
-        meta["hstorch_dt"] = repr(float(dt))
+    meta = export_metadata(model, dt, max_agents)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
