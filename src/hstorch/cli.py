@@ -508,8 +508,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                     "%s: among both the training and the validation recordings: the best checkpoint would be "
                     "chosen on data it trained on; validate on other recordings", ", ".join(map(str, both)))
     if train_set.dt:  # what the windows span: the step decides it, and a log's own step may surprise
-        where += (f", steps of {train_set.dt:g} s ({model_cfg.num_hist} observed -> {model_cfg.num_future} "
-                  f"predicted: {model_cfg.num_hist * train_set.dt:g} s -> {model_cfg.num_future * train_set.dt:g} s)")
+        span = model_cfg.num_hist * train_set.dt, model_cfg.num_future * train_set.dt
+        where += (f", steps of {train_set.dt:.4g} s ({model_cfg.num_hist} observed -> {model_cfg.num_future} "
+                  f"predicted: {span[0]:.3g} s -> {span[1]:.3g} s)")
     world = int(os.environ.get("WORLD_SIZE", "1"))
     batch = f"batch {cfg.batch_size}" + (f" on each of {world} processes ({cfg.batch_size * world} a step)"
                                          if world > 1 else "")
