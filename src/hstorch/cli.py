@@ -15,7 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from . import create_model, list_models
-from ._summary import did_you_mean
+from ._summary import count, did_you_mean
 from .data import eth_ucy
 from .data.dataset import WindowDataset, collate_scenes
 from .data.readers import READERS, read_on_grid, read_recording, recording_files
@@ -515,7 +515,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     batch = f"batch {cfg.batch_size}" + (f" on each of {world} processes ({cfg.batch_size * world} a step)"
                                          if world > 1 else "")
     say(f"training HST on {where}: {len(train_set)} train windows, "
-        f"{val_set.num_scored if val_set else 0} val agents; {cfg.max_steps} steps of {batch}"
+        f"{val_set.num_scored if val_set else 0} val agents; {count(cfg.max_steps, 'step')} of {batch}"
         + (f", at most {cfg.max_minutes} min" if cfg.max_minutes else "") + f" -> {out}")
     steps = model_cfg.num_hist + model_cfg.num_future
     if len(train_set) < cfg.batch_size * world:  # before the run's folder is made
