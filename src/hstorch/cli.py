@@ -340,9 +340,10 @@ RUN_FILES = ("run.json", "checkpoints", "metrics.csv", "tensorboard")
 
 def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> None:
     """A new run (not ``--resume``) in a folder that holds one is refused: its best checkpoint and logs would
-    be mixed with the new run's, or lost; ``--overwrite`` deletes them first (rank 0 under torchrun)."""
+    be mixed with the new run's, or lost; ``--overwrite`` deletes them first. Under torchrun rank 0 alone
+    looks (the others could see what rank 0 has begun to write), and its refusal stops them all."""
     held = [n for n in RUN_FILES if (out / n).exists()]
-    if args.resume or not held:
+    if args.resume or not held or not main_rank:
         return
     if not args.overwrite:
         raise SystemExit(f"hst train: {out} holds a run already ({', '.join(held)}): `hst train --resume --out "
@@ -352,11 +353,10 @@ def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> Non
     if src is not None and (src == out.resolve() or out.resolve() in src.parents):
         raise SystemExit(f"hst train: --init-from {args.init_from} lies in {out}, which --overwrite would delete "
                          "first; pass another --out")
-    if main_rank:
-        import shutil
+    import shutil
 
-        for name in held:
-            (shutil.rmtree if (out / name).is_dir() else Path.unlink)(out / name)
+    for name in held:
+        (shutil.rmtree if (out / name).is_dir() else Path.unlink)(out / name)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
