@@ -1295,12 +1295,14 @@ def _warning_line(message: Warning | str, category: type[Warning], filename: str
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
-    warnings.formatwarning = _warning_line
+    shown, warnings.formatwarning = warnings.formatwarning, _warning_line
     try:
         return args.func(args)
     except (DataFormatError, OSError, ValueError) as e:  # OSError: a file or folder that is missing or unwritable
         print(f"hst {args.command}: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        warnings.formatwarning = shown  # main() called from Python (tests, notebooks) leaves it as it was
 
 
 if __name__ == "__main__":
