@@ -342,6 +342,8 @@ def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> Non
     """A new run (not ``--resume``) in a folder that holds one is refused: its best checkpoint and logs would
     be mixed with the new run's, or lost; ``--overwrite`` deletes them first. Under torchrun rank 0 alone
     looks (the others could see what rank 0 has begun to write), and its refusal stops them all."""
+    if args.resume and args.overwrite:
+        raise SystemExit("hst train: --resume continues the run in --out, --overwrite deletes it: pass one of them")
     held = [n for n in RUN_FILES if (out / n).exists()]
     if args.resume or not held or not main_rank:
         return
