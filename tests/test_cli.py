@@ -347,7 +347,7 @@ def test_hst_pose_stopped_part_way_goes_on_where_it_stopped(tmp_path, monkeypatc
     whole = Recording.from_parquet(tmp_path / "whole.parquet").tracks
     calls.clear()
     stop_after = 4  # the third chunk is interrupted
-    out, partial = tmp_path / "o.parquet", tmp_path / "o.parquet.partial.npz"
+    out, partial = tmp_path / "new" / "o.parquet", tmp_path / "new" / "o.parquet.partial.npz"  # a folder to make
     assert main([*args, "--out", str(out)]) == 130
     assert partial.is_file() and not out.exists() and "goes on from there" in capsys.readouterr().err
     calls.clear()

@@ -99,6 +99,7 @@ def _load_progress(resume: Path | None, fingerprint: str, n: int) -> tuple[np.nd
 
 def _save_progress(resume: Path, fingerprint: str, done: np.ndarray, sent: np.ndarray, kp: np.ndarray) -> None:
     tmp = resume.with_name(resume.name + ".tmp")
+    resume.parent.mkdir(parents=True, exist_ok=True)  # the output's folder, made before the output is
     with open(tmp, "wb") as f:
         np.savez(f, fingerprint=np.array(fingerprint), done=done, sent=sent, keypoints=kp)
     os.replace(tmp, resume)  # atomic: a run killed while writing leaves the last whole file
