@@ -463,8 +463,11 @@ def test_replay_of_a_slow_log_warns_and_max_gap_bridges_its_frames(tmp_path):
     rows = [(float(k), i, 1.2 * k, 2.0 * i) for k in range(12) for i in range(3)]
     pd.DataFrame(rows, columns=["timestamp", "agent_id", "x", "y"]).to_csv(tmp_path / "slow.csv", index=False)
     base = ["replay", "--recording", str(tmp_path / "slow.csv"), "--pretrained", "eth_ucy-zara1", "--gif-frames", "0"]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "replay.gif").write_bytes(b"GIF89a, an earlier replay's")
     with pytest.warns(UserWarning, match=r"more than max_gap=0\.8 s.*--max-gap"):
         assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert not (tmp_path / "a" / "replay.gif").exists()  # --gif-frames 0: no stale GIF left beside the table
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert main([*base, "--out", str(tmp_path / "b"), "--max-gap", "2.5"]) == 0

@@ -162,6 +162,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
 
         gif = animate_forecasts(recording, shown, out / "replay.gif", num_hist=predictor.num_hist,
                                 dt=predictor.dt, occupancy=occupancy)
+    else:  # no GIF this time: an earlier replay's in the same folder would pass for this one's
+        (out / "replay.gif").unlink(missing_ok=True)
     summary = {
         "recording": recording.name, "frames": len(stream), "predictions": len(ms),
         "dt_model": predictor.dt, "dt_recording": recording.dt,
