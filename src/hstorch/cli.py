@@ -344,6 +344,8 @@ def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> Non
     looks (the others could see what rank 0 has begun to write), and its refusal stops them all."""
     if args.resume and args.overwrite:
         raise SystemExit("hst train: --resume continues the run in --out, --overwrite deletes it: pass one of them")
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"hst train: --out {out} is a file; name the run's folder")
     held = [n for n in RUN_FILES if (out / n).exists()]
     if args.resume or not held or not main_rank:
         return
