@@ -107,3 +107,41 @@ def test_forecast_titles_show_epoch_timestamps_as_utc_dates(t, label, monkeypatc
     (fig,) = figures
     assert fig.axes[0].get_title().startswith(f"{label}, 1 track:")
     viz.plt.close(fig)
+
+
+def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_path(monkeypatch, tmp_path):
+    import matplotlib.animation
+    import pandas as pd
+
+    from hstorch import Predictor, create_model
+    from hstorch.data.schema import Recording
+
+    rec = Recording(pd.DataFrame({"timestamp": np.repeat(0.4 * np.arange(4), 2), "frame": np.repeat(np.arange(4), 2),
+                                  "agent_id": np.tile([1, 2], 4), "x": np.tile([0.0, 3.0], 4), "y": 1.0}),
+                    dt=0.4, name="r", meta={"robot": {"timestamp": [0.0, 1.2], "x": [-5.0, 7.0], "y": [0.0, 0.0]}})
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    forecasts = []
+    for k in range(4):
+        p.update(0.4 * k, {1: (0.0, 1.0), 2: (3.0, 1.0)})
+        forecasts.append(p.predict())
+    seen = []
+
+    class Frames:  # draws every frame and notes the robot's marker, instead of writing a GIF
+        def __init__(self, fig, draw, frames):
+            self.fig, self.draw, self.frames = fig, draw, frames
+
+        def save(self, path, writer=None, dpi=None):
+            for k in range(self.frames):
+                self.draw(k)
+                marks = [line for line in self.fig.axes[0].lines if line.get_label() == "robot"]
+                seen.append((float(marks[0].get_xdata()[0]), float(marks[0].get_ydata()[0])) if marks else None)
+                if marks:
+                    (x0, x1) = self.fig.axes[0].get_xlim()
+                    assert x0 <= -5.0 and 7.0 <= x1  # its whole path in view
+
+    monkeypatch.setattr(matplotlib.animation, "FuncAnimation", Frames)
+    viz.animate_forecasts(rec, forecasts, tmp_path / "a.gif")
+    assert seen == [(-5.0, 0.0), (-1.0, 0.0), (3.0, 0.0), (7.0, 0.0)]  # 10 m/s along its path
+    seen.clear()
+    viz.animate_forecasts(Recording(rec.tracks, dt=0.4, name="r"), forecasts, tmp_path / "b.gif")
+    assert seen == [None] * 4  # no path, no robot

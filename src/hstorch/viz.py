@@ -193,7 +193,8 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
                       dt: float = 0.4, fps: float = 4.0, max_modes: int = 20, occupancy: float | None = None) -> Path:
     """A GIF with one frame per forecast: each track's recent history (solid), what it really did next
     (dashed grey), the predicted modes (thin, opacity by weight), the most likely one (thick) and its
-    1-sigma ellipses every few steps. ``occupancy``: a cell size in metres, to draw beneath them the
+    1-sigma ellipses every few steps, and the robot (a black square) where the recording carries its path
+    (``meta["robot"]``). ``occupancy``: a cell size in metres, to draw beneath them the
     people per square metre over the whole horizon (``Forecast.occupancy`` averaged over the future
     steps), the cost map a planner would read."""
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -207,6 +208,12 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
         if len(f):
             xs += [np.nanmin(f.means[..., 0]), np.nanmax(f.means[..., 0])]
             ys += [np.nanmin(f.means[..., 1]), np.nanmax(f.means[..., 1])]
+    from .deploy.replay import robot_positions
+
+    robot = robot_positions(recording, np.array([f.timestamp for f in forecasts], np.float64))  # [K, 2] or None
+    if robot is not None and len(robot):
+        xs += [robot[:, 0].min(), robot[:, 0].max()]
+        ys += [robot[:, 1].min(), robot[:, 1].max()]
     pad = 1.0
     lim = (min(xs) - pad, max(xs) + pad), (min(ys) - pad, max(ys) + pad)
     fig, ax = plt.subplots(figsize=(7, 7 * (lim[1][1] - lim[1][0]) / max(lim[0][1] - lim[0][0], 1e-6) * 0.9 + 0.7))
@@ -227,6 +234,9 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
                 future = obs[(obs[:, 0] >= f.timestamp - 1e-9) & (obs[:, 0] <= f.timestamp + horizon + 1e-9)]
                 paths[track_id] = (past[:, 1:], future[:, 1:])
         _draw_forecast(ax, f, paths, color_of, lim, occupancy, max_modes)
+        if robot is not None:  # where the robot is (the path the recording carries): who it sees, how near
+            ax.plot(robot[k, 0], robot[k, 1], "s", color="k", ms=8, label="robot")
+            ax.legend(loc="upper right", fontsize=7)
         ax.set_title(f"{recording.name}  {_time_label(f.timestamp)}  ({count(len(f), 'track')})\n"
                      "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)"
                      + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
