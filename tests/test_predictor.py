@@ -525,10 +525,16 @@ def test_replay_keeps_those_closest_to_the_robot_on_the_path_the_recording_carri
                     meta={"robot": {"timestamp": [0.0, 3.6], "x": [0.3, 9.3], "y": [1.0, 1.0]}})
     pred = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12, max_agents=3)
     res = replay(rec, pred, tmp_path / "r", gif_frames=0, progress=False)
-    table = pd.read_parquet(res.predictions)
-    for ts, rows in table.groupby("timestamp"):
-        robot_x = 0.3 + 2.5 * ts  # 9 m in 3.6 s
-        assert set(rows["agent_id"]) == set(np.argsort(np.abs(np.arange(n) - robot_x))[:3]), ts
+    # and from the file, as `hst replay` reads it (the path travels in the Parquet file's metadata)
+    from hstorch.cli import main
+
+    rec.to_parquet(tmp_path / "line.parquet")
+    assert main(["replay", "--recording", str(tmp_path / "line.parquet"), "--pretrained", "eth_ucy-zara1",
+                 "--max-agents", "3", "--gif-frames", "0", "--out", str(tmp_path / "cli")]) == 0
+    for table in (pd.read_parquet(res.predictions), pd.read_parquet(tmp_path / "cli" / "predictions.parquet")):
+        for ts, rows in table.groupby("timestamp"):
+            robot_x = 0.3 + 2.5 * ts  # 9 m in 3.6 s
+            assert set(rows["agent_id"]) == set(np.argsort(np.abs(np.arange(n) - robot_x))[:3]), ts
 
 
 @settings(max_examples=50, deadline=None)

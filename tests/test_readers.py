@@ -425,6 +425,15 @@ def test_a_canonical_parquet_keeps_the_dt_it_records(tmp_path):
     Recording(df.assign(timestamp=0.5 * k), dt=1 / 3).to_parquet(tmp_path / "edited.parquet")  # no longer fits
     rec = read_table_file(tmp_path / "edited.parquet")
     assert rec.dt == 0.5 and rec.meta["dt_source"].startswith("inferred")
+    # and its meta: the robot's path and scene points of a JRDB conversion or a synthetic crowd
+    robot = {"timestamp": [0.0, 13.0], "x": [0.0, 5.0], "y": [1.0, 1.0]}
+    Recording(df, dt=1 / 3, meta={"robot": robot, "scene_points": {"x": [1.0], "y": [2.0]},
+                                  "dt_source": "old"}).to_parquet(tmp_path / "robot.parquet")
+    rec = read_recording(tmp_path / "robot.parquet")
+    assert rec.meta["robot"] == robot and rec.meta["scene_points"] == {"x": [1.0], "y": [2.0]}
+    assert rec.meta["dt_source"] == "recorded in the file"  # the reader's own, not the file's
+    df.to_parquet(tmp_path / "plain.parquet")  # a Parquet file of someone else's: no meta
+    assert set(read_recording(tmp_path / "plain.parquet").meta) == {"dt_source"}
 
 
 def test_a_table_written_track_by_track_is_sorted_by_time(tmp_path):

@@ -386,11 +386,11 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
     names), which may be absent: the recording, and those columns as read (CSV: strings; NaN where
     empty), row for row with ``recording.tracks``."""
     path = Path(path)
-    sep, recorded = ",", None  # recorded: the dt a canonical Parquet file (Recording.to_parquet) carries
+    sep, recorded, kept = ",", None, {}  # the dt and meta a canonical Parquet file (Recording.to_parquet) carries
     if path.suffix.lower() in (".parquet", ".pq"):
         raw = pd.read_parquet(path)
         where, header = _Where(None), {}
-        recorded = Recording.recorded_dt(path)
+        recorded, kept = Recording.recorded_dt(path), Recording.recorded_meta(path)
     else:
         skip, head, named = _preamble(path)
         sep = _separator(head, named)
@@ -402,7 +402,10 @@ def read_table_with(path: str | Path, extra: Sequence[str], dt: float | None = N
             raise DataFormatError(f"malformed CSV: {e}", path=path) from e
         lines = _data_line_numbers(path, sep, skip)
         where, header = _Where(lines[1:]), {"line": int(lines[0])}
-    return _table(raw, path, where, header, sep, recorded, extra, dt, time_unit, path.stem, str(path))
+    rec, extras = _table(raw, path, where, header, sep, recorded, extra, dt, time_unit, path.stem, str(path))
+    # the robot's path, scene points, ... of a converted or synthetic recording (hst replay, the 7 m rule)
+    rec.meta = {**{k: v for k, v in kept.items() if k != "dt_source"}, **rec.meta}
+    return rec, extras
 
 
 def recording_from_table(df: pd.DataFrame, dt: float | None = None, time_unit: str = "s", name: str = "table"

@@ -25,6 +25,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -159,6 +160,14 @@ class Recording:
         raw = (pq.read_schema(path).metadata or {}).get(_METADATA_KEY)
         dt = json.loads(raw).get("dt") if raw else None
         return float(dt) if isinstance(dt, int | float) and dt > 0 else None
+
+    @staticmethod
+    def recorded_meta(path: str | Path) -> dict[str, Any]:
+        """The ``meta`` a Parquet file written by :meth:`to_parquet` records (the robot's path, scene points,
+        ...; empty for any other file)."""
+        raw = (pq.read_schema(path).metadata or {}).get(_METADATA_KEY)
+        meta = json.loads(raw).get("meta") if raw else None
+        return meta if isinstance(meta, dict) else {}
 
     @classmethod
     def from_parquet(cls, path: str | Path) -> Recording:
