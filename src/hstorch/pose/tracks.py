@@ -232,6 +232,6 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
     out = pd.concat([out.reset_index(drop=True),
                      pd.DataFrame(kp.reshape(len(df), -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
     return Recording(out, dt=rec.dt, name=tracks.stem, source=str(tracks),
-                     meta={"pose": {"images": str(images), "camera": str(camera) if camera else None,
+                     meta={**rec.meta, "pose": {"images": str(images), "camera": str(camera) if camera else None,
                                     "min_confidence": min_confidence, "estimated": estimated,
                                     "found": int(found.sum()), "kept": int(kept.sum())}})
