@@ -59,11 +59,11 @@ class DataFormatError(ValueError):
         self.path, self.line, self.column = path, line, column
 
 
-
 def unknown_dt(rec: Recording) -> ValueError:
     """The error for a recording whose step could not be inferred (fewer than two timestamps)."""
     return ValueError(f"{rec.source or rec.name}: its step (dt) is unknown: it has fewer than two timestamps to "
                       "infer it from; pass --dt SECONDS (in Python: read_recording(..., dt=...))")
+
 
 @dataclass
 class Recording:
