@@ -196,7 +196,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
                                         coverage=coverage)
         scenes: tuple[str, ...] = ("table",)
-        protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt} s, score={spec.score}"
+        protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt:.4g} s, score={spec.score}"
     elif args.dataset in ("jrdb", "crowd"):
         from .data import crowd
         from .data import jrdb_protocol as jp
@@ -692,7 +692,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
             rec = grid
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {rec.num_rows} rows, {rec.tracks['agent_id'].nunique()} agents, "
-              f"dt={rec.dt} s ({rec.meta.get('dt_source', '')})")
+              f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})")
     return 0
 
 
@@ -913,7 +913,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     import numpy as np
 
     ms = res.predict_ms
-    step = f"{rec.dt:g} s" if rec.dt else "unknown: a single frame"
+    step = f"{rec.dt:.4g} s" if rec.dt else "unknown: a single frame"
     print(f"replayed {res.frames} frames of {rec.name} (dt {step}; model dt {predictor.dt:g} s); "
           f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms")
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
