@@ -126,6 +126,15 @@ def test_pose_and_export_refuse_to_write_over_their_input(tmp_path):
     assert weights.read_bytes() == pretrained_path("eth_ucy-zara1").read_bytes()
 
 
+def test_synth_refuses_negative_counts_and_nothing_to_write(tmp_path, capsys):
+    out = str(tmp_path / "crowd")
+    with pytest.raises(SystemExit):  # argparse: "must be 0 or more" (it crashed in zip())
+        main(["data", "synth", "--out", out, "--train", "-1"])
+    assert "--train: must be 0 or more, got -1" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="all 0: nothing to write"):
+        main(["data", "synth", "--out", out, "--train", "0", "--val", "0", "--test", "0"])
+
+
 def test_convert_reports_bad_input(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("0 1 1 2\n10 1 x 2\n")

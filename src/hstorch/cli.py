@@ -62,6 +62,17 @@ def _table_grid(args: argparse.Namespace, model_dt: float | None, command: str) 
     return float(model_dt)
 
 
+def _count(text: str) -> int:
+    """An argparse type: a whole number >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
+    return value
+
+
 def _positive(kind: type) -> Callable[[str], int | float]:
     """An argparse type: a number of ``kind`` above zero."""
     def parse(text: str) -> int | float:
@@ -703,6 +714,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     for name, n in (("train", args.train), ("val", args.val), ("test", args.test)):
         if n is not None:
             splits[name] = n
+    if not sum(splits.values()):
+        raise SystemExit("hst data synth: --train, --val and --test are all 0: nothing to write")
     cfg = CrowdConfig(duration_s=args.minutes * 60.0)
     written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
     for split, files in written.items():
@@ -1233,9 +1246,9 @@ def build_parser() -> argparse.ArgumentParser:
     sy.add_argument("--out", required=True, help="output folder: train/, val/, test/ recordings")
     sy.add_argument("--seed", type=int, default=0)
     sy.add_argument("--minutes", type=_positive(float), default=3.0, help="length of each recording (default 3)")
-    sy.add_argument("--train", type=int, help="training recordings (default 10)")
-    sy.add_argument("--val", type=int, help="validation recordings (default 3)")
-    sy.add_argument("--test", type=int, help="test recordings (default 3)")
+    sy.add_argument("--train", type=_count, help="training recordings (default 10)")
+    sy.add_argument("--val", type=_count, help="validation recordings (default 3)")
+    sy.add_argument("--test", type=_count, help="test recordings (default 3)")
     sy.set_defaults(func=cmd_synth)
 
     dl = data.add_parser("download", help="fetch a public benchmark")
