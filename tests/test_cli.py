@@ -135,6 +135,21 @@ def test_synth_refuses_negative_counts_and_nothing_to_write(tmp_path, capsys):
         main(["data", "synth", "--out", out, "--train", "0", "--val", "0", "--test", "0"])
 
 
+@pytest.mark.parametrize("args, said", [
+    (["eval", "--model", "constant-velocity", "--files", "x.csv", "--dt", "-1"], "--dt: must be above zero"),
+    (["eval", "--model", "constant-velocity", "--files", "x.csv", "--resample", "0"], "--resample: must be above zero"),
+    (["eval", "--model", "constant-velocity", "--files", "x.csv", "--num-hist", "0"], "--num-hist: must be above zero"),
+    (["replay", "--pretrained", "eth_ucy-zara1", "--recording", "x.csv", "--out", "o", "--gif-frames", "-1"],
+     "--gif-frames: must be 0 or more"),
+    (["train", "--files", "x.csv", "--out", "o", "--lr", "-0.1"], "--lr: must be above zero"),
+])
+def test_numbers_out_of_range_are_refused_by_the_flag_that_took_them(args, said, capsys):
+    """(--dt -1 read as "time goes backwards"; --gif-frames -1 failed in numpy.)"""
+    with pytest.raises(SystemExit):
+        main(args)
+    assert said in capsys.readouterr().err
+
+
 def test_convert_reports_bad_input(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("0 1 1 2\n10 1 x 2\n")

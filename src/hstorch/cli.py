@@ -1082,16 +1082,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: the scene a single model was trained without, else all")
     e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
     e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
-    e.add_argument("--time-scale", type=float, default=1.0,
+    e.add_argument("--time-scale", type=_positive(float), default=1.0,
                    help="eth_ucy, --split val or train: resample the split to steps of S x 0.4 s, still labelled "
                         "0.4 s (biwi_eth is about 1.67); default 1")
     e.add_argument("--files", nargs="+", help="recordings to evaluate on, files or folders (--dataset table)")
-    e.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
-    e.add_argument("--resample", type=float, metavar="DT",
+    e.add_argument("--dt", type=_positive(float), help="seconds per step of the recordings (default: inferred)")
+    e.add_argument("--resample", type=_positive(float), metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
                         "own step, else each file's; logs with timestamps on no grid are always resampled)")
-    e.add_argument("--num-hist", type=int, default=8, help="observed steps for baselines (--dataset table)")
-    e.add_argument("--num-future", type=int, default=12, help="predicted steps for baselines (--dataset table)")
+    e.add_argument("--num-hist", type=_positive(int), default=8,
+                   help="observed steps for baselines (--dataset table)")
+    e.add_argument("--num-future", type=_positive(int), default=12,
+                   help="predicted steps for baselines (--dataset table)")
     e.add_argument("--score", choices=["full", "future", "short"],
                    help="which agents are scored: full (present at every step; eth_ucy's protocol), future (seen "
                         "in the history and in the future; the default for table, jrdb and crowd) or short (a "
@@ -1103,7 +1105,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--reliability-plot", metavar="PNG",
                    help="plot that coverage against the regions' mass, one line per scene (implies --coverage)")
     e.add_argument("--k", type=_positive(int), help="best-of-k over the k most likely modes (default: all modes)")
-    e.add_argument("--num-modes", type=int, default=20, help="modes of constant-velocity-sampled")
+    e.add_argument("--num-modes", type=_positive(int), default=20, help="modes of constant-velocity-sampled")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--batch-size", type=_positive(int), default=64)
     e.set_defaults(func=cmd_eval)
@@ -1119,12 +1121,12 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--split", default="val", choices=["val", "train"],
                      help="never test: a setting chosen on a test split is not a result (default: val)")
     cal.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
-    cal.add_argument("--time-scale", type=float,
+    cal.add_argument("--time-scale", type=_positive(float),
                      help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
     cal.add_argument("--files", nargs="+", help="validation recordings, files or folders (--dataset table; "
                                                 "default: the run's --val-files)")
-    cal.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
-    cal.add_argument("--resample", type=float, metavar="DT",
+    cal.add_argument("--dt", type=_positive(float), help="seconds per step of the recordings (default: inferred)")
+    cal.add_argument("--resample", type=_positive(float), metavar="DT",
                      help="--dataset table: the model's step (the default; the recordings are resampled to it)")
     cal.add_argument("--grid", type=float, nargs="+",
                      help="spreads to try (default: 0.5 to 1.5 by 0.05, widened while the best is at an edge)")
@@ -1157,13 +1159,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data-root")
     t.add_argument("--train-files", nargs="+", help="recordings to train on, files or folders (--dataset table)")
     t.add_argument("--val-files", nargs="+", help="recordings to validate on, files or folders (--dataset table)")
-    t.add_argument("--dt", type=float, help="seconds per step of the recordings (default: inferred)")
-    t.add_argument("--resample", type=float, metavar="DT",
+    t.add_argument("--dt", type=_positive(float), help="seconds per step of the recordings (default: inferred)")
+    t.add_argument("--resample", type=_positive(float), metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds, the model's step (default: "
                         "the --init-from model's step, else each file's own; logs with timestamps on no grid "
                         "are resampled to their median gap within tracks)")
     t.add_argument("--out", required=True, help="run folder: checkpoints, logs, run.json")
-    t.add_argument("--max-steps", type=int, help="steps (also the length of the cosine schedule)")
+    t.add_argument("--max-steps", type=_positive(int), help="steps (also the length of the cosine schedule)")
     t.add_argument("--max-minutes", type=float, help="wall-clock budget")
     t.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     t.add_argument("--overwrite", action="store_true",
@@ -1172,7 +1174,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from these weights (pretrained name, run folder or model file) with a fresh "
                         "optimiser and schedule, e.g. to fine-tune eth_ucy-zara1 on your recordings")
     t.add_argument("--batch-size", type=_positive(int))
-    t.add_argument("--lr", type=float)
+    t.add_argument("--lr", type=_positive(float))
     t.add_argument("--seed", type=int)
     t.add_argument("--mode-selection", choices=["agent", "scene", "agent_ade"],
                    help="the mode the loss trains: per agent by NLL (the authors), per scene, or per agent by "
@@ -1201,15 +1203,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     r.add_argument("--aoti", metavar="PKG", help="a compiled package (`hst export --out hst.pt2`): replay what the "
                    "robot runs, with its latency")
-    r.add_argument("--model-dt", type=float,
+    r.add_argument("--model-dt", type=_positive(float),
                    help="the checkpoint's or package's seconds per step (default: what it recorded)")
-    r.add_argument("--dt", type=float, help="seconds per step of the recording (default: inferred)")
+    r.add_argument("--dt", type=_positive(float), help="seconds per step of the recording (default: inferred)")
     r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
-    r.add_argument("--every", type=int, default=1, help="predict every N frames (default 1)")
+    r.add_argument("--every", type=_positive(int), default=1, help="predict every N frames (default 1)")
     r.add_argument("--period", type=float, metavar="S",
                    help="predict at most every S seconds instead (a robot's planning cycle; for logs stamped "
                         "detection by detection, where every distinct timestamp is a frame)")
-    r.add_argument("--gif-frames", type=int, default=60, help="frames in the GIF (0: none)")
+    r.add_argument("--gif-frames", type=_count, default=60, help="frames in the GIF (0: none)")
     r.add_argument("--occupancy", type=float, metavar="CELL_M",
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")
@@ -1228,16 +1230,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--tracker", default="ss3d_mot", help="--format jrdb: the tracker folder for the test scenes")
     c.add_argument("--from-labels", action="store_true",
                    help="--format jrdb: train tracks from the hand labels, not from matched detections")
-    c.add_argument("--max-distance", type=float, default=15.0, help="--format jrdb: metres from the robot")
+    c.add_argument("--max-distance", type=_positive(float), default=15.0, help="--format jrdb: metres from the robot")
     c.add_argument("--pointclouds", action="store_true",
                    help="--format jrdb: also read pointclouds/lower_velodyne/ into each scene's static points "
                         "(meta scene_points; needs the jrdb extra)")
-    c.add_argument("--pointcloud-every", type=int, default=15,
+    c.add_argument("--pointcloud-every", type=_positive(int), default=15,
                    help="--format jrdb --pointclouds: read every n-th scan (default 15, one per second)")
-    c.add_argument("--dt", type=float, help="seconds per step (default: inferred and reported)")
+    c.add_argument("--dt", type=_positive(float), help="seconds per step (default: inferred and reported)")
     c.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"],
                    help="the unit of a table's timestamps (written as seconds)")
-    c.add_argument("--resample", type=float, metavar="DT",
+    c.add_argument("--resample", type=_positive(float), metavar="DT",
                    help="write the recordings on a grid of DT seconds (positions interpolated within tracks; "
                         "files whose timestamps lie on no grid are resampled to their median gap by default)")
     c.set_defaults(func=cmd_convert)
@@ -1264,7 +1266,7 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("--min-confidence", type=float, default=0.5, help="below this a pose becomes NaN")
     po.add_argument("--box-margin", type=float, default=0.0,
                     help="widen each box by this fraction of its size on each side before cropping (default 0)")
-    po.add_argument("--dt", type=float, help="seconds per step (default: inferred)")
+    po.add_argument("--dt", type=_positive(float), help="seconds per step (default: inferred)")
     po.set_defaults(func=cmd_pose)
 
     st = sub.add_parser("study", help="the paper's studies: error vs observed history, predicted modes").add_subparsers(
@@ -1285,11 +1287,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="--dataset eth_ucy: the held-out scene (default: the one the HST models were trained "
                             "without)")
         q.add_argument("--files", nargs="+", help="--dataset table: your recordings (CSV or Parquet files, or folders)")
-        q.add_argument("--resample", type=float, metavar="DT",
+        q.add_argument("--resample", type=_positive(float), metavar="DT",
                        help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
                        "own step; with baselines only, each file's own)")
-        q.add_argument("--num-hist", type=int, default=8, help="--dataset table, baselines only: observed steps")
-        q.add_argument("--num-future", type=int, default=12, help="--dataset table, baselines only: predicted steps")
+        q.add_argument("--num-hist", type=_positive(int), default=8,
+                       help="--dataset table, baselines only: observed steps")
+        q.add_argument("--num-future", type=_positive(int), default=12,
+                       help="--dataset table, baselines only: predicted steps")
         q.add_argument("--keypoint-subset", action="store_true", help="score the authors' keypoint subset only")
         q.add_argument("--batch-size", type=_positive(int), default=64)
         q.set_defaults(func=fn)
