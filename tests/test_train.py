@@ -274,6 +274,11 @@ def test_a_second_run_on_the_same_folder_is_refused_while_the_first_goes(files, 
     (out / LOCK_FILE).write_text(f"{gone}\n")  # left by a run that was killed: taken over
     assert main(train_args(files, out, 1)) == 0
     assert (out / "checkpoints" / "latest").is_dir() and not (out / LOCK_FILE).exists()
+    # --overwrite deletes nothing under a run that is going
+    (out / LOCK_FILE).write_text(f"{os.getpid()}\n")
+    with pytest.raises(SystemExit, match=f"another hst train \\(process {os.getpid()}\\).*--overwrite would delete"):
+        main([*train_args(files, out, 1), "--overwrite"])
+    assert (out / "checkpoints" / "latest").is_dir() and (out / "run.json").is_file()
 
 
 def test_resume_refuses_changes_it_would_ignore(files, tmp_path, capsys):

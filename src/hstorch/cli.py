@@ -364,6 +364,11 @@ def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> Non
         raise SystemExit(f"hst train: {out} holds a run already ({', '.join(held)}): `hst train --resume --out "
                          f"{out}` continues it, `--init-from {out} --out NEW_RUN` starts a new run from its "
                          "weights, and --overwrite deletes it and starts afresh")
+    from .train.trainer import lock_holder
+
+    if pid := lock_holder(out):  # not while a run writes it
+        raise SystemExit(f"hst train: {out}: another hst train (process {pid}) is writing this run; --overwrite "
+                         "would delete it under that run: wait for it, or stop it first")
     src = Path(args.init_from).resolve() if args.init_from and Path(args.init_from).exists() else None
     if src is not None and (src == out.resolve() or out.resolve() in src.parents):
         raise SystemExit(f"hst train: --init-from {args.init_from} lies in {out}, which --overwrite would delete "

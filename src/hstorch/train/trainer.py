@@ -419,11 +419,7 @@ def run_lock(out: Path) -> Iterator[None]:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
             break
         except FileExistsError:
-            try:
-                pid = int(lock.read_text().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid > 0 and _alive(pid):
+            if pid := lock_holder(out):
                 raise FileExistsError(f"{out}: another hst train (process {pid}) is writing this run; wait for "
                                       "it, stop it, or train into another --out (if no such run is going, delete "
                                       f"{lock})") from None
@@ -436,6 +432,15 @@ def run_lock(out: Path) -> Iterator[None]:
         yield
     finally:
         lock.unlink(missing_ok=True)
+
+
+def lock_holder(out: Path) -> int | None:
+    """The process id of the run that holds ``out``'s lock and still runs, else None."""
+    try:
+        pid = int((Path(out) / LOCK_FILE).read_text().strip() or 0)
+    except (OSError, ValueError):
+        return None
+    return pid if pid > 0 and _alive(pid) else None
 
 
 def _alive(pid: int) -> bool:
