@@ -379,6 +379,9 @@ def test_a_new_run_in_a_folder_that_holds_one_is_refused_unless_overwrite(files,
         main(["train", "--resume", "--overwrite", "--out", str(out)])
     with pytest.raises(SystemExit, match="is a file; name the run's folder"):
         main(train_args(files, out / "run.json", 2))
+    with pytest.raises(SystemExit, match="--set hiden"):  # a mistake refused before anything is deleted
+        main([*train_args(files, out, 2), "--overwrite", "--set", "hiden=8"])
+    assert (out / "run.json").read_text() == before and (out / "checkpoints" / "best").is_dir()
     no_val = [a for a in train_args(files, out, 1) if a not in ("--val-files", *files["val"])]
     assert main([*no_val, "--overwrite"]) == 0
     assert not (out / "checkpoints" / "best").exists() and json.loads((out / "run.json").read_text())["train"][

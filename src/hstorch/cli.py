@@ -349,17 +349,18 @@ RUN_FILES = ("run.json", "checkpoints", "metrics.csv", "tensorboard")
 """What a training run writes in its folder (besides its lock)."""
 
 
-def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> None:
+def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> list[str]:
     """A new run (not ``--resume``) in a folder that holds one is refused: its best checkpoint and logs would
-    be mixed with the new run's, or lost; ``--overwrite`` deletes them first. Under torchrun rank 0 alone
-    looks (the others could see what rank 0 has begun to write), and its refusal stops them all."""
+    be mixed with the new run's, or lost; with ``--overwrite`` the run's files to delete before training
+    (:func:`_clear_run`, once every other check has passed). Under torchrun rank 0 alone looks (the others
+    could see what rank 0 has begun to write), and its refusal stops them all."""
     if args.resume and args.overwrite:
         raise SystemExit("hst train: --resume continues the run in --out, --overwrite deletes it: pass one of them")
     if out.exists() and not out.is_dir():
         raise SystemExit(f"hst train: --out {out} is a file; name the run's folder")
     held = [n for n in RUN_FILES if (out / n).exists()]
     if args.resume or not held or not main_rank:
-        return
+        return []
     if not args.overwrite:
         raise SystemExit(f"hst train: {out} holds a run already ({', '.join(held)}): `hst train --resume --out "
                          f"{out}` continues it, `--init-from {out} --out NEW_RUN` starts a new run from its "
@@ -373,9 +374,14 @@ def _new_run_folder(args: argparse.Namespace, out: Path, main_rank: bool) -> Non
     if src is not None and (src == out.resolve() or out.resolve() in src.parents):
         raise SystemExit(f"hst train: --init-from {args.init_from} lies in {out}, which --overwrite would delete "
                          "first; pass another --out")
+    return held
+
+
+def _clear_run(out: Path, names: list[str]) -> None:
+    """Delete an old run's files (``--overwrite``), just before the new run starts."""
     import shutil
 
-    for name in held:
+    for name in names:
         (shutil.rmtree if (out / name).is_dir() else Path.unlink)(out / name)
 
 
@@ -392,7 +398,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     say = print if main_rank else (lambda *a, **k: None)
     if not main_rank:
         logging.getLogger("hstorch").setLevel(logging.ERROR)
-    _new_run_folder(args, out, main_rank)
+    doomed = _new_run_folder(args, out, main_rank)  # deleted only once the configs and data have passed
     saved = None
     if args.resume:
         if args.recipe or args.init_from:
@@ -556,6 +562,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
             "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
             "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0")
+    _clear_run(out, doomed)
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene,
                           "config": str(args.config or args.init_from or
