@@ -32,9 +32,8 @@ STUDY_KEYS = ("min_ade", "min_fde", "ml_ade", "nll")
 def resolve_spec(spec: str) -> tuple[str, str]:
     """``("baseline" | "pretrained" | "path", name)`` for a study's model spec; a spec that is none of them
     (no such file either) is refused with the names it could have meant."""
-    import difflib
-
     from .. import list_models
+    from .._summary import did_you_mean
     from ..models.hst.pretrained import list_pretrained
 
     baselines = [m for m in list_models() if m != "hst"]
@@ -50,10 +49,8 @@ def resolve_spec(spec: str) -> tuple[str, str]:
     if Path(spec).exists():
         return "path", spec
     known = baselines + [f"pretrained:{n}" for n in list_pretrained()]
-    close = difflib.get_close_matches(spec, known, n=1, cutoff=0.6)
     raise FileNotFoundError(f"{spec}: no such run folder or model file, and not a baseline ({', '.join(baselines)}) "
-                            f"or a shipped model (pretrained:NAME, `hst models`)"
-                            + (f"; did you mean {close[0]!r}?" if close else ""))
+                            f"or a shipped model (pretrained:NAME, `hst models`){did_you_mean([spec], known)}")
 
 
 def load_forecaster(spec: str) -> Forecaster:
