@@ -4,7 +4,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from hstorch.data.dataset import WindowDataset, collate_scenes
+from hstorch.data.dataset import SceneBatch, WindowDataset, collate_scenes
 from hstorch.data.schema import Recording
 from hstorch.data.synthetic import make_demo_recording
 from hstorch.data.transforms import training_transforms
@@ -96,3 +96,29 @@ def test_containers_print_their_shapes_not_their_numbers():
     assert f"positions=[2, {A}, 20, 2] float32" in texts["batch"] and "keypoints" not in texts["batch"]
     assert texts["pred"].startswith(f"Prediction(means=[2, {A}, 12, 1, 2] float32, scale_tril=[2, {A}, 12, 1, 2, 2]")
     assert "positions=[" in texts["scene"] and "score_mask=[" in texts["scene"]
+
+
+@pytest.mark.parametrize(("field", "value", "match"), [
+    ("positions", torch.zeros(1, 3, 20), r"positions: want a float tensor \[B, A, T, 2\]"),
+    ("positions", torch.zeros(1, 3, 20, 3), r"positions.*got \(1, 3, 20, 3\)"),
+    ("positions", torch.zeros(1, 3, 20, 2, dtype=torch.long), "positions.*int64"),
+    ("score_mask", torch.ones(1, 4, dtype=torch.bool), r"score_mask: want a bool tensor \[B, A\] = \[1, 3\]"),
+    ("score_mask", torch.ones(1, 3), "score_mask.*float32"),
+    ("num_hist", 0, "num_hist: want an int from 1 to the 20 steps"),
+    ("num_hist", 21, "num_hist"),
+    ("num_hist", 8.0, "num_hist"),
+    ("dt", 0.0, "dt: want a positive number"),
+    ("dt", float("nan"), "dt"),
+    ("keypoints", torch.zeros(1, 3, 20, 17, 3), r"keypoints: want \[1, 3, 20, 33, 3\].*got \(1, 3, 20, 17, 3\)"),
+    ("head_yaw", torch.zeros(1, 3, 20), r"head_yaw: want \[1, 3, 20, 1\]"),
+    ("scene_points", torch.zeros(2, 5, 2), r"scene_points: want \[B=1, P, 2\]"),
+    ("grid", torch.zeros(1, 8, 8), "grid: want"),
+    ("grid_origin", torch.zeros(2), r"grid_origin: want \[B=1, 2\]"),
+])
+def test_scene_batch_refuses_wrong_shapes_by_field(field, value, match):
+    good = dict(positions=torch.zeros(1, 3, 20, 2), score_mask=torch.ones(1, 3, dtype=torch.bool), num_hist=8,
+                dt=0.4, keypoints=torch.zeros(1, 3, 20, 33, 3), head_yaw=torch.zeros(1, 3, 20, 1),
+                scene_points=torch.zeros(1, 5, 2), grid=torch.zeros(1, 1, 8, 8), grid_origin=torch.zeros(1, 2))
+    SceneBatch(**good)  # the shapes the model reads
+    with pytest.raises(ValueError, match=match):
+        SceneBatch(**{**good, field: value})

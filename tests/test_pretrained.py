@@ -133,3 +133,31 @@ def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
             main(["train", "--recipe", "eth_ucy-zara1", "--data-root", str(tmp_path), "--out", out, *extra])
     with pytest.raises(SystemExit, match="unknown pretrained"):
         main(["train", "--recipe", "eth_ucy-mars", "--data-root", str(tmp_path), "--out", out])
+
+
+def test_a_loaded_model_refuses_a_batch_of_other_steps():
+    """The README's Python example with a 10 Hz recording gave 0.1 s windows to a 0.4 s model, predicted
+    wrong in silence."""
+    import torch
+
+    from hstorch import Predictor, SceneBatch
+
+    m = create_model("hst", pretrained="eth_ucy-zara1")
+    assert m.dt == 0.4
+    walk = torch.arange(8.0)[None, None, :, None].expand(1, 2, 8, 2) * 0.5
+
+    def batch(dt: float) -> SceneBatch:
+        return SceneBatch(walk.clone(), torch.ones(1, 2, dtype=torch.bool), num_hist=8, dt=dt)
+
+    assert m.forecast(batch(0.4)).means.shape == (1, 2, 12, 20, 2)
+    with pytest.raises(ValueError, match=r"steps are 0.1 s; this model was trained on steps of 0.4 s.*resample"):
+        m.forecast(batch(0.1))
+    with pytest.raises(ValueError, match="trained on steps of 0.4 s"):
+        m(batch(0.1))  # the module call too
+    assert Predictor(m).dt == 0.4  # a Predictor takes the model's step
+    with pytest.raises(ValueError, match="dt=0.1: this model was trained on steps of 0.4 s"):
+        Predictor(m, dt=0.1)
+    m.dt = None  # the caller's word that it is meant
+    assert m.forecast(batch(0.1)).means.isfinite().all()
+    with pytest.raises(ValueError, match="records no dt; pass dt="):
+        Predictor(m)

@@ -197,6 +197,7 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
     from hstorch import Predictor
 
     assert info["dt"] == pytest.approx(Predictor.from_checkpoint(out).dt)  # the run records its dt
+    assert load_model(out).dt == pytest.approx(info["dt"])  # and the model loaded from it knows it
     capsys.readouterr()
     res = tmp_path / "eval.json"
     assert main(["eval", "--checkpoint", str(out), "--dataset", "table", "--files", *files["val"],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
@@ -36,6 +37,50 @@ class SceneBatch:
     @property
     def num_future(self) -> int:
         return self.positions.shape[2] - self.num_hist
+
+    def __post_init__(self) -> None:
+        if torch.jit.is_tracing() or torch.compiler.is_compiling():  # an export: shapes are the tracer's
+            return
+        self.validate()
+
+    def validate(self) -> None:
+        """Refuse tensors of the wrong shape, naming the field: a model fed a ``[B, A, T, 3]`` position
+        or 17 keypoints would otherwise fail deep inside, or not at all."""
+        p = self.positions
+        if not isinstance(p, torch.Tensor) or p.dim() != 4 or p.shape[-1] != 2 or not p.is_floating_point():
+            got = f"{tuple(p.shape)} {p.dtype}" if isinstance(p, torch.Tensor) else type(p).__name__
+            raise ValueError(f"SceneBatch.positions: want a float tensor [B, A, T, 2] (metres), got {got}")
+        B, A, T = p.shape[:3]
+        m = self.score_mask
+        if not isinstance(m, torch.Tensor) or tuple(m.shape) != (B, A) or m.dtype != torch.bool:
+            got = f"{tuple(m.shape)} {m.dtype}" if isinstance(m, torch.Tensor) else type(m).__name__
+            raise ValueError(f"SceneBatch.score_mask: want a bool tensor [B, A] = {[B, A]}, got {got}")
+        if isinstance(self.num_hist, bool) or not isinstance(self.num_hist, int) or not 1 <= self.num_hist <= T:
+            raise ValueError(f"SceneBatch.num_hist: want an int from 1 to the {T} steps of positions, "
+                             f"got {self.num_hist!r}")
+        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"SceneBatch.dt: want a positive number of seconds per step, got {self.dt!r}")
+        wants = {"keypoints": (B, A, T, NUM_KEYPOINTS, 3), "head_yaw": (B, A, T, 1)}
+        for name, want in wants.items():
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, torch.Tensor) or tuple(v.shape) != want):
+                got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+                raise ValueError(f"SceneBatch.{name}: want {list(want)} (the positions' [B, A, T]"
+                                 f"{', 33 BlazePose keypoints, xyz' if name == 'keypoints' else ', radians'}), "
+                                 f"got {got}")
+        sp = self.scene_points
+        if sp is not None and (not isinstance(sp, torch.Tensor) or sp.dim() != 3 or sp.shape[0] != B
+                               or sp.shape[-1] != 2):
+            got = tuple(sp.shape) if isinstance(sp, torch.Tensor) else type(sp).__name__
+            raise ValueError(f"SceneBatch.scene_points: want [B={B}, P, 2] (metres), got {got}")
+        g = self.grid
+        if g is not None and (not isinstance(g, torch.Tensor) or g.dim() != 4 or g.shape[0] != B):
+            got = tuple(g.shape) if isinstance(g, torch.Tensor) else type(g).__name__
+            raise ValueError(f"SceneBatch.grid: want [B={B}, C, H, W], got {got}")
+        go = self.grid_origin
+        if go is not None and (not isinstance(go, torch.Tensor) or tuple(go.shape) != (B, 2)):
+            got = tuple(go.shape) if isinstance(go, torch.Tensor) else type(go).__name__
+            raise ValueError(f"SceneBatch.grid_origin: want [B={B}, 2] (metres), got {got}")
 
     def __repr__(self) -> str:
         return shapes_repr(self)

@@ -48,7 +48,7 @@ class TensorForecaster(nn.Module):
                 head_yaw: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         B, A, H = history.shape[:3]
         batch = SceneBatch(history, torch.ones(B, A, dtype=torch.bool, device=history.device), num_hist=H,
-                           dt=0.0, keypoints=keypoints, head_yaw=head_yaw)
+                           dt=self.model.dt or 1.0, keypoints=keypoints, head_yaw=head_yaw)
         pred = self.model(batch)
         return pred.means, pred.scale_tril, pred.logits
 

@@ -316,7 +316,8 @@ class Predictor:
 
     Args:
         model: an HST (or any forecaster).
-        dt: the model's step in seconds (the pretrained ETH/UCY models: 0.4).
+        dt: the model's step in seconds (the pretrained ETH/UCY models: 0.4); default: the one a loaded
+            model records (``model.dt``), which dt may only repeat.
         num_hist: observed steps the model reads; default: the model's ``cfg.num_hist``.
         num_future: steps to predict; default: the model's ``cfg.num_future``.
         max_agents: at most this many tracks go into one prediction: those closest to the robot.
@@ -330,8 +331,8 @@ class Predictor:
             for a few (docs/performance.md has the measured speed and accuracy).
     """
 
-    def __init__(self, model: Forecaster, dt: float, *, num_hist: int | None = None, num_future: int | None = None,
-                 max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
+    def __init__(self, model: Forecaster, dt: float | None = None, *, num_hist: int | None = None,
+                 num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
                  device: str | torch.device = "cpu", bf16: bool = False) -> None:
         cfg = getattr(model, "cfg", None)
         self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
@@ -341,8 +342,9 @@ class Predictor:
                              "num_hist out")
         if cfg is not None and self.num_future > cfg.num_future:
             raise ValueError(f"num_future={self.num_future}: this model predicts {cfg.num_future} steps")
-        if not (dt > 0 and math.isfinite(dt)):
+        if dt is not None and not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        dt = _model_step(dt, getattr(model, "dt", None), "this model")  # a loaded model knows its step
         if max_agents < 1 or buffer < 2:
             raise ValueError("max_agents must be >= 1 and buffer >= 2")
         self.model, self.dt, self.max_agents, self.buffer = model, float(dt), int(max_agents), int(buffer)

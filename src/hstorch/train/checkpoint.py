@@ -237,4 +237,5 @@ def load_model(path: str | Path, map_location: str = "cpu") -> HumanSceneTransfo
     missing, unexpected = model.load_state_dict(load_file(str(f), device=map_location), strict=False)
     if missing or unexpected:
         raise ValueError(f"{f}: weights do not match the config (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.dt = recorded_dt(f)  # forecast() then refuses batches of other steps
     return model.eval()

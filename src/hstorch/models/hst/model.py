@@ -8,6 +8,7 @@ Shapes: B scenes, A agents, T = H + F steps, K feature tokens, M modes, h hidden
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 from torch import nn
@@ -32,6 +33,9 @@ class HumanSceneTransformer(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.num_modes = cfg.num_modes
+        # seconds per step of the data the weights were trained on (set by load_model from the file; None for
+        # a fresh model): forward() refuses a batch of other steps, which would be predicted wrong in silence
+        self.dt: float | None = None
         self.encoder = FeatureEncoder(cfg)
         self.feature_attention = FeatureAttention(cfg)
         self.self_alignment = AgentSelfAlignment(cfg) if cfg.self_alignment else None
@@ -53,6 +57,11 @@ class HumanSceneTransformer(nn.Module):
     # ------------------------------------------------------------------------------------------------
     def forward(self, batch: SceneBatch) -> Prediction:
         """A prediction of the ``cfg.num_future`` steps after the batch's history, in the batch's frame."""
+        if self.dt is not None and not math.isclose(batch.dt, self.dt, rel_tol=1e-6):
+            raise ValueError(f"the batch's steps are {batch.dt:.6g} s; this model was trained on steps of "
+                             f"{self.dt:.6g} s, and its predictions at other steps would be wrong: resample the "
+                             f"recordings first (hstorch.data.resample.resample(recording, {self.dt:.6g})), or "
+                             "set model.dt = None to run it anyway")
         motion = self.motion(batch)  # last observed position, velocity, steps ahead: [B, A, 2] x2, [B, A, F]
         inputs, present, observed, agent_mask, origin, turn = self.prepare(batch, motion)
         T = self.cfg.num_steps

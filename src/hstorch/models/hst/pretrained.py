@@ -48,4 +48,6 @@ def pretrained_path(name: str) -> Path:
 def load_pretrained(name: str) -> HumanSceneTransformer:
     from ...train.checkpoint import load_model  # late import: checkpoint imports the model package
 
-    return load_model(pretrained_path(name))
+    model = load_model(pretrained_path(name))
+    model.dt = pretrained_dt(name)
+    return model
