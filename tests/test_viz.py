@@ -145,3 +145,51 @@ def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_pa
     seen.clear()
     viz.animate_forecasts(Recording(rec.tracks, dt=0.4, name="r"), forecasts, tmp_path / "b.gif")
     assert seen == [None] * 4  # no path, no robot
+
+
+@pytest.mark.parametrize("far", [(0.0, 300.0), (300.0, 0.0), (2.0, 1.0)])
+def test_a_forecast_plot_of_people_far_apart_keeps_a_sane_shape(far, monkeypatch, tmp_path):
+    """Two walkers 300 m apart on one line made a figure 40 times as tall as wide (770 x 31469 pixels): the
+    map now widens its short side, so neither is more than twice the other, and still holds everyone."""
+    from hstorch import Predictor, create_model
+
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(8):
+        p.update(0.4 * k, {"a": (0.0, 0.5 * k), "b": (far[0], far[1] + 0.5 * k)})
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    viz.plot_forecast(p.predict(), tmp_path / "f.png", history=p.history())
+    (fig,) = figures
+    w, h = fig.get_size_inches()
+    assert 0.4 <= h / w <= 2.1
+    (x0, x1), (y0, y1) = fig.axes[0].get_xlim(), fig.axes[0].get_ylim()
+    assert 1 / 2.01 <= (y1 - y0) / (x1 - x0) <= 2.01
+    pts = np.concatenate([p.predict().means.reshape(-1, 2), p.history()[1].reshape(-1, 2)])
+    assert x0 <= pts[:, 0].min() and pts[:, 0].max() <= x1 and y0 <= pts[:, 1].min() and pts[:, 1].max() <= y1
+    viz.plt.close(fig)
+
+
+def test_an_image_path_is_a_file_of_a_format_matplotlib_writes(tmp_path):
+    """A folder as the image path wrote DIR.png beside it, and the returned path named the folder."""
+    batch = scene()
+    preds = {"hst": prediction(batch, 0.5, 2)}
+    with pytest.raises(ValueError, match="is a folder: name the image file"):
+        viz.plot_predictions(batch, preds, tmp_path)
+    assert not (tmp_path.parent / f"{tmp_path.name}.png").exists()
+    out = viz.plot_predictions(batch, preds, tmp_path / "noext")
+    assert out == tmp_path / "noext.png" and out.is_file()
+    assert viz.plot_predictions(batch, preds, tmp_path / "p.svg").read_text().lstrip().startswith("<?xml")
+    with pytest.raises(ValueError, match=r"writes no '\.xyz' images; use one of .*\.png"):
+        viz.plot_predictions(batch, preds, tmp_path / "p.xyz")
+    assert not viz.plt.get_fignums()  # the figures are closed, refused or not
+
+
+def test_commands_refuse_a_bad_image_path_before_the_work(tmp_path, capsys):
+    from hstorch.cli import main
+
+    with pytest.raises(SystemExit, match="eval --reliability-plot: .* is a folder"):
+        main(["eval", "--model", "constant-velocity", "--dataset", "eth_ucy", "--data-root",
+              str(tmp_path / "none"), "--reliability-plot", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"study modes --out: .*writes no '\.txt' images"):
+        main(["study", "modes", "--model", "cv=constant-velocity", "--dataset", "eth_ucy", "--data-root",
+              str(tmp_path / "none"), "--out", str(tmp_path / "m.txt")])

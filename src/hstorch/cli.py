@@ -167,6 +167,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"hst eval: --k {args.k} is more than the model's {model.num_modes} modes; scoring the best of "
               f"all {model.num_modes} (the table says k={model.num_modes})", file=sys.stderr)
     coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
+    if args.reliability_plot:  # a bad image path refused now, not after the evaluation
+        args.reliability_plot = _image_out("eval --reliability-plot", args.reliability_plot)
     model_dt = _weights_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}
     if args.dataset == "table":
@@ -826,6 +828,7 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
     from .data.transforms import Compose, ObservedSteps
     from .eval.studies import plot_modes
 
+    out = _image_out("study modes --out", args.out)
     models = _named_models(args.model)
     recs, spec, base, _ = _study_data(args, models)
     if args.observed is not None and args.observed > spec.num_hist:
@@ -833,12 +836,22 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
     ts = Compose([t for t in (base, ObservedSteps(args.observed) if args.observed else None) if t is not None])
     ds = WindowDataset(recs, spec, transform=ts)
     with torch.no_grad():
-        path = plot_modes(models, ds, args.out, index=args.window,
+        path = plot_modes(models, ds, out, index=args.window,
                           title=(", ".join(Path(f).name for f in args.files) if args.dataset == "table" else
                                  f"{args.dataset}/{args.scene + '/' if args.dataset == 'eth_ucy' else ''}{args.split}")
                           + (f", {args.observed} observed step(s)" if args.observed else ""))
     print(f"wrote {path}")
     return 0
+
+
+def _image_out(what: str, path: str | Path) -> Path:
+    """An image file to write (:func:`hstorch.viz.image_path`), or the command's refusal."""
+    from .viz import image_path
+
+    try:
+        return image_path(path)
+    except ValueError as e:
+        raise SystemExit(f"hst {what}: {e}") from None
 
 
 def _not_over_input(cmd: str, source: str | Path, out: str | Path) -> None:

@@ -100,13 +100,56 @@ def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title:
     return save_figure(fig, path)
 
 
-def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
-    """Lay out, write (making the folder) and close a figure."""
-    fig.tight_layout()
+def _fit_aspect(xr: tuple[float, float], yr: tuple[float, float], pad: float = 1.0, most: float = 2.0
+                ) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Map limits around the x and y ranges, ``pad`` metres beyond them, the shorter side widened about its
+    centre so that neither side is more than ``most`` times the other (people along one line 300 m long
+    made a figure 40 times as tall as wide)."""
+    (x0, x1), (y0, y1) = (xr[0] - pad, xr[1] + pad), (yr[0] - pad, yr[1] + pad)
+    w, h = x1 - x0, y1 - y0
+    if h > most * w:
+        c, w = (x0 + x1) / 2, h / most
+        x0, x1 = c - w / 2, c + w / 2
+    elif w > most * h:
+        c, h = (y0 + y1) / 2, w / most
+        y0, y1 = c - h / 2, c + h / 2
+    return (float(x0), float(x1)), (float(y0), float(y1))
+
+
+def _map_size(lim: tuple[tuple[float, float], tuple[float, float]], width: float = 7.0) -> tuple[float, float]:
+    """Figure inches for a map of these limits at equal scale: ``width`` wide, the height to match (plus the
+    title's room)."""
+    (x0, x1), (y0, y1) = lim
+    return width, width * (y1 - y0) / max(x1 - x0, 1e-6) * 0.9 + 0.7
+
+
+def image_path(path: str | Path) -> Path:
+    """The file an image is written to: a path without a suffix gets ``.png``; a folder, or a suffix
+    matplotlib cannot write, is refused (a folder became ``DIR.png`` beside it). Commands check their
+    ``--out`` with it before the work, not after."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder: name the image file, e.g. {path / 'plot.png'}")
+    if not path.suffix:
+        path = path.with_suffix(".png")
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    if path.suffix[1:].lower() not in kinds:
+        raise ValueError(f"{path}: matplotlib writes no '{path.suffix}' images; use one of "
+                         f"{', '.join('.' + k for k in sorted(kinds))}")
+    return path
+
+
+def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Lay out, write (making the folder) and close a figure; returns the file (:func:`image_path`)."""
+    try:
+        path = image_path(path)
+        fig.tight_layout()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=dpi)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -176,9 +219,8 @@ def plot_forecast(forecast: Forecast, path: str | Path, history: tuple | dict | 
     pts = [forecast.means.reshape(-1, 2)] + [p for p, _ in paths.values()]
     pts = np.concatenate(pts) if len(forecast) or paths else np.zeros((1, 2))
     pts = pts[np.isfinite(pts).all(-1)] if np.isfinite(pts).any() else np.zeros((1, 2))
-    pad = 1.0
-    lim = (pts[:, 0].min() - pad, pts[:, 0].max() + pad), (pts[:, 1].min() - pad, pts[:, 1].max() + pad)
-    fig, ax = plt.subplots(figsize=(7, 7 * (lim[1][1] - lim[1][0]) / max(lim[0][1] - lim[0][0], 1e-6) * 0.9 + 0.7))
+    lim = _fit_aspect((pts[:, 0].min(), pts[:, 0].max()), (pts[:, 1].min(), pts[:, 1].max()))
+    fig, ax = plt.subplots(figsize=_map_size(lim))
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     _draw_forecast(ax, forecast, paths, {t: colors[i % 10] for i, t in enumerate(forecast.track_ids)}, lim,
                    occupancy, max_modes)
@@ -214,9 +256,8 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
     if robot is not None and len(robot):
         xs += [robot[:, 0].min(), robot[:, 0].max()]
         ys += [robot[:, 1].min(), robot[:, 1].max()]
-    pad = 1.0
-    lim = (min(xs) - pad, max(xs) + pad), (min(ys) - pad, max(ys) + pad)
-    fig, ax = plt.subplots(figsize=(7, 7 * (lim[1][1] - lim[1][0]) / max(lim[0][1] - lim[0][0], 1e-6) * 0.9 + 0.7))
+    lim = _fit_aspect((min(xs), max(xs)), (min(ys), max(ys)))
+    fig, ax = plt.subplots(figsize=_map_size(lim))
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     color_of = {a: colors[i % 10] for i, a in enumerate(by_agent)}  # stable across runs
     horizon = len(forecasts[0].times) * dt if forecasts else 0.0
