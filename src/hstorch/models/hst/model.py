@@ -60,7 +60,7 @@ class HumanSceneTransformer(nn.Module):
         if self.dt is not None and not math.isclose(batch.dt, self.dt, rel_tol=1e-6):
             raise ValueError(f"the batch's steps are {batch.dt:.6g} s; this model was trained on steps of "
                              f"{self.dt:.6g} s, and its predictions at other steps would be wrong: resample the "
-                             f"recordings first (hstorch.data.resample.resample(recording, {self.dt:.6g})), or "
+                             f"recordings first (hstorch.data.resample.to_grid(recording, {self.dt:.6g})), or "
                              "set model.dt = None to run it anyway")
         motion = self.motion(batch)  # last observed position, velocity, steps ahead: [B, A, 2] x2, [B, A, F]
         inputs, present, observed, agent_mask, origin, turn = self.prepare(batch, motion)
