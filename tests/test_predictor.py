@@ -785,3 +785,21 @@ def test_reprs_are_one_line_summaries():
     end = out["p1"].most_likely[-1]
     assert repr(out["p1"]) == (f"TrackForecast(track 'p1', last seen 10.8 s, 12 steps to 15.6 s, 3 modes, most "
                                f"likely ends at ({end[0]:.2f}, {end[1]:.2f}) m)")
+
+
+def test_a_placeholder_detection_is_refused_and_the_frame_changes_nothing():
+    """One detection at a tracker's 1e9 (a lost track) moved another person's 4.8 s prediction by metres: the
+    model works in float32 about the scene's mean position."""
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(4):
+        p.update(0.4 * k, {"a": (5e5 + 0.5 * k, 4e6), "b": (5e5, 4e6 + 0.4 * k), "c": (5e5 + 9e4, 4e6)})
+    before = p.history()
+    with pytest.raises(DetectionError, match=r"at t=1.6, track 'c': position \[1000000000.0, 1000000000.0\] is "
+                                             r"1.4\d+e\+09 m from the median of this frame's 3 detections"):
+        p.update(1.6, {"a": (5e5 + 2.0, 4e6), "b": (5e5, 4e6 + 1.6), "c": (1e9, 1e9)})
+    with pytest.raises(DetectionError, match=r"tracks 'a' at .* and 'c' at \[-1000000000.0, 0.0\] are 1e\+09 m apart"):
+        p.update(1.6, {"a": (0.0, 0.0), "c": (-1e9, 0.0)})  # two: the frame cannot tell which is wrong
+    after = p.history()
+    assert p.timestamp == pytest.approx(1.2) and before[0] == after[0]
+    assert np.array_equal(before[1], after[1], equal_nan=True)
+    p.update(1.6, {"a": (5e5 + 2.0, 4e6), "b": (5e5, 4e6 + 1.6)})  # 'c' left out of the frame: fine

@@ -493,3 +493,37 @@ def test_date_time_timestamps_are_seconds_since_the_epoch(tmp_path):
     df.assign(timestamp=text).to_csv(tmp_path / "bad.csv", index=False)
     with pytest.raises(DataFormatError, match=r"bad.csv, line 6, column 'timestamp': timestamp 'soon' is not an ISO"):
         read_table_file(tmp_path / "bad.csv")
+
+
+@pytest.mark.parametrize("fmt", ["table", "eth_ucy"])
+def test_a_placeholder_position_for_a_lost_track_is_refused_by_line(fmt, tmp_path):
+    """A tracker's 1e9 for a lost track read as a position: in float32 about the scene's mean it took every
+    other person's precision in each window it was in. Positions at UTM scale stay fine."""
+    n = 12
+    rows = [(10 * i, a, x0 + 0.5 * i * (a == 1), y0 + 0.4 * i * (a == 2)) for i in range(n) for a in (1, 2)
+            for x0, y0 in [(5e5, 4e6)]]  # two walkers at UTM coordinates
+
+    def write(rs: list) -> str:
+        f = tmp_path / ("t.csv" if fmt == "table" else "t.txt")
+        if fmt == "table":
+            f.write_text("frame,agent_id,x,y\n" + "".join(f"{r[0]},{r[1]},{r[2]!r},{r[3]!r}\n" for r in rs))
+        else:
+            f.write_text("".join(f"{r[0]}\t{r[1]}\t{r[2]!r}\t{r[3]!r}\n" for r in rs))
+        return str(f)
+
+    def read(path: str) -> Recording:
+        return read_recording(path, format=fmt, dt=0.4 if fmt == "table" else None)
+
+    assert len(read(write(rows)).tracks) == 2 * n
+    head = 1 if fmt == "table" else 0
+    bad = list(rows)
+    bad[11] = (bad[11][0], bad[11][1], 1e9, 1e9)  # agent 2's 6th row
+    with pytest.raises(DataFormatError, match=rf"line {12 + head}, column 'x': position \(1e\+09, 1e\+09\) is "
+                                              rf"1.\d+e\+09 m from the same track's observation before "
+                                              rf"\(line {10 + head}\).*placeholder"):
+        read(write(bad))
+    lost = rows + [(10 * i, 3, -1e9, -1e9) for i in range(n)]  # a track that is all placeholder
+    lost.sort(key=lambda r: r[0])
+    with pytest.raises(DataFormatError, match=rf"line {3 + head}, .*position \(-1e\+09, -1e\+09\) is 1.\d+e\+09 m "
+                                              "from the median of its frame's rows"):
+        read(write(lost))

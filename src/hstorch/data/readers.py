@@ -41,7 +41,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording, infer_step, median_speed, on_grid
+from .schema import (
+    ALL_COLUMNS,
+    FAR_APART,
+    KEYPOINT_COLUMNS,
+    DataFormatError,
+    Recording,
+    infer_step,
+    median_speed,
+    on_grid,
+)
 
 log = logging.getLogger(__name__)
 
@@ -240,6 +249,37 @@ def _check_order_and_duplicates(df: pd.DataFrame, path: Path, where: _Where) -> 
                               f"{where.suffix(j)}", path=path, column="agent_id", **where.kw(j))
 
 
+def _refuse_far_apart(df: pd.DataFrame, path: Path, where: _Where) -> None:
+    """Refuse a row more than ``FAR_APART`` metres from the median position of its frame's rows, or from the
+    same track's observation before: a tracker's placeholder for a lost track (1e9) or another unit, which
+    would take the float32 precision of everyone's prediction in every window it is in."""
+    xy = df[["x", "y"]].to_numpy(np.float64)
+    seen = np.isfinite(xy).all(1)
+    if seen.sum() < 2:
+        return
+    rows = np.flatnonzero(seen)
+    frame = pd.Series(df["frame"].to_numpy()[rows])
+    med = pd.DataFrame(xy[rows], columns=["x", "y"]).groupby(frame.to_numpy()).transform("median").to_numpy()
+    d = np.hypot(*(xy[rows] - med).T)
+    far = np.flatnonzero(d > FAR_APART)
+    ids, t = df["agent_id"].to_numpy()[rows], df["timestamp"].to_numpy(np.float64)[rows]
+    order = np.lexsort((t, pd.factorize(ids)[0]))  # each track's observations in time order
+    jump = np.hypot(*np.diff(xy[rows][order], axis=0).T)
+    jumps = np.flatnonzero((jump > FAR_APART) & (ids[order][1:] == ids[order][:-1]))
+    if not far.size and not jumps.size:
+        return
+    if jumps.size:  # first: it names the track's odd row where a frame of two rows could not tell which
+        k = int(jumps[0])
+        i, before = int(rows[order[k + 1]]), int(rows[order[k]])
+        what = f"{jump[k]:.3g} m from the same track's observation before ({where.name(before)})"
+    else:
+        i = int(rows[far[0]])
+        what = f"{d[far[0]]:.3g} m from the median of its frame's rows"
+    raise DataFormatError(f"position ({xy[i, 0]:.6g}, {xy[i, 1]:.6g}) is {what}{where.suffix(i)}: a tracker's "
+                          "placeholder for a lost track? x and y must be metres; leave both empty where the "
+                          "person was not seen", path=path, column="x", **where.kw(i))
+
+
 def _in_time_order(df: pd.DataFrame, path: Path, where: _Where) -> tuple[pd.DataFrame, _Where, np.ndarray | None]:
     """The rows in time order: a table written track by track (each track's rows in time order, one
     block after another) is sorted by time, stably (None: already in order); a track whose own time goes
@@ -317,6 +357,7 @@ def read_eth_ucy_file(path: str | Path, dt: float | None = None) -> Recording:
         "y": num["y"].to_numpy(),
     })
     _check_order_and_duplicates(df, path, where)
+    _refuse_far_apart(df, path, where)
     return Recording(df, dt=float(dt), name=path.stem, source=str(path),
                      meta={"dt_source": dt_source, "frame_step": frame_step})
 
@@ -515,6 +556,7 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     if order is not None:
         extras = extras.iloc[order].reset_index(drop=True)
     _check_order_and_duplicates(num, path, where)
+    _refuse_far_apart(num, path, where)
     for c in _FLOAT32.intersection(num.columns):
         num[c] = num[c].astype(np.float32)
     log.info("%s: dt = %s s (%s)", path, dt, dt_source)

@@ -203,6 +203,12 @@ def _track_steps(tracks: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return gaps[same], np.diff(tracks[["x", "y"]].to_numpy(np.float64)[order], axis=0)[same]
 
 
+FAR_APART = 1e5
+"""Metres: people seen at one time further apart than this are an error (a tracker's placeholder such as 1e9
+for a lost track, or another unit). The model works in float32 about the scene's mean position, so one such
+agent takes the precision of every other's prediction."""
+
+
 def track_step(tracks: pd.DataFrame) -> float | None:
     """The median gap between consecutive observations of one track, over all tracks: the step of a log
     whose tracks are timestamped one by one (None when no track has two distinct timestamps)."""

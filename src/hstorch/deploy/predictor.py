@@ -33,7 +33,7 @@ import torch
 from .._summary import count
 from ..data.dataset import SceneBatch
 from ..data.readers import canonical_column
-from ..data.schema import KEYPOINT_COLUMNS
+from ..data.schema import FAR_APART, KEYPOINT_COLUMNS
 from ..data.windows import centre_of, nearest_first
 from ..models.registry import Forecaster
 from ..prediction import Prediction
@@ -297,6 +297,26 @@ def _model_step(dt: float | None, recorded: float | None, what: str) -> float:
     return float(dt)
 
 
+def _refuse_far_apart(t: float, ids: list, xy: np.ndarray) -> None:
+    """Refuse a frame with a detection more than ``FAR_APART`` metres from the median of the frame's
+    detections: a tracker's placeholder for a lost track (1e9), or another unit. The model works in
+    float32 about the scene's mean position, so one such detection takes every other track's precision
+    (a person at 1e8 m moved another's 4.8 s prediction by 19 m)."""
+    if len(xy) < 2:
+        return
+    med = np.median(xy, 0)
+    d = np.hypot(*(xy - med).T)
+    j = int(np.argmax(d))
+    if len(xy) == 2 and d[j] > FAR_APART / 2:  # which of the two is wrong, the frame cannot tell
+        raise DetectionError(f"at t={t:.15g}: tracks {ids[0]!r} at {xy[0].tolist()} and {ids[1]!r} at "
+                             f"{xy[1].tolist()} are {2 * d[j]:.3g} m apart: a tracker's placeholder for a lost "
+                             "track? Positions are metres; leave an unseen track out")
+    if d[j] > FAR_APART:
+        raise DetectionError(f"at t={t:.15g}, track {ids[j]!r}: position {xy[j].tolist()} is {d[j]:.3g} m from the "
+                             f"median of this frame's {len(xy)} detections ({med.tolist()}): a tracker's "
+                             "placeholder for a lost track? Positions are metres; leave an unseen track out")
+
+
 def _from_robot_frame(pose: np.ndarray, xy: np.ndarray, kp: np.ndarray | None, yaw: np.ndarray | None
                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Detections in the frame of a robot at ``pose`` (x, y, yaw) -> the fixed frame the pose is in."""
@@ -466,6 +486,7 @@ class Predictor:
                 raise DetectionError(f"robot_pose must be a finite (x, y, yaw), got {robot_pose!r}")
             rp = pose[:2]
         ids, xy, kp, yaw = self._parse(t, detections)  # a rejected frame changes nothing
+        _refuse_far_apart(t, ids, xy)
         if robot_pose is not None:
             xy, kp, yaw = _from_robot_frame(pose, xy, kp, yaw)
         self._check_frame_rate(t)
