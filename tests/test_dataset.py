@@ -107,6 +107,7 @@ def test_containers_print_their_shapes_not_their_numbers():
     ("num_hist", 0, "num_hist: want an int from 1 to the 20 steps"),
     ("num_hist", 21, "num_hist"),
     ("num_hist", 8.0, "num_hist"),
+    ("dt", True, "dt"),
     ("dt", 0.0, "dt: want a positive number"),
     ("dt", float("nan"), "dt"),
     ("keypoints", torch.zeros(1, 3, 20, 17, 3), r"keypoints: want \[1, 3, 20, 33, 3\].*got \(1, 3, 20, 17, 3\)"),
@@ -120,5 +121,6 @@ def test_scene_batch_refuses_wrong_shapes_by_field(field, value, match):
                 dt=0.4, keypoints=torch.zeros(1, 3, 20, 33, 3), head_yaw=torch.zeros(1, 3, 20, 1),
                 scene_points=torch.zeros(1, 5, 2), grid=torch.zeros(1, 1, 8, 8), grid_origin=torch.zeros(1, 2))
     SceneBatch(**good)  # the shapes the model reads
+    SceneBatch(**{**good, "num_hist": np.int64(8), "dt": np.float32(0.4)})  # numpy scalars are numbers too
     with pytest.raises(ValueError, match=match):
         SceneBatch(**{**good, field: value})

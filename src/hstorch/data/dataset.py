@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from numbers import Integral, Real
 
 import numpy as np
 import torch
@@ -55,10 +56,10 @@ class SceneBatch:
         if not isinstance(m, torch.Tensor) or tuple(m.shape) != (B, A) or m.dtype != torch.bool:
             got = f"{tuple(m.shape)} {m.dtype}" if isinstance(m, torch.Tensor) else type(m).__name__
             raise ValueError(f"SceneBatch.score_mask: want a bool tensor [B, A] = {[B, A]}, got {got}")
-        if isinstance(self.num_hist, bool) or not isinstance(self.num_hist, int) or not 1 <= self.num_hist <= T:
+        if isinstance(self.num_hist, bool) or not isinstance(self.num_hist, Integral) or not 1 <= self.num_hist <= T:
             raise ValueError(f"SceneBatch.num_hist: want an int from 1 to the {T} steps of positions, "
                              f"got {self.num_hist!r}")
-        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
+        if isinstance(self.dt, bool) or not (isinstance(self.dt, Real) and math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"SceneBatch.dt: want a positive number of seconds per step, got {self.dt!r}")
         wants = {"keypoints": (B, A, T, NUM_KEYPOINTS, 3), "head_yaw": (B, A, T, 1)}
         for name, want in wants.items():
