@@ -1,5 +1,6 @@
 import math
 
+import pandas as pd
 import pytest
 import torch
 from hypothesis import given, settings
@@ -255,3 +256,47 @@ def test_hdr_level_ranks_by_density_not_by_distance_to_a_mode():
     level = hdr_level(pred, gt, torch.ones(1, 2, 1, dtype=torch.bool), num_samples=20_000)[0, :, 0]
     assert level[0].item() == pytest.approx(0.5 * (1 - math.exp(-math.log(100))), abs=0.015)
     assert level[1].item() < 0.01
+
+
+class _LastSeen:
+    """A forecaster of one's own: everyone stays where last seen, so padding agents (all NaN) get NaN."""
+
+    num_modes = 1
+
+    def __init__(self, modes: int = 1, nan_scored: bool = False) -> None:
+        self.modes, self.nan_scored = modes, nan_scored
+
+    def forecast(self, batch):
+        last = batch.history()[:, :, -1]  # [B, A, 2] NaN for padding
+        B, A = last.shape[:2]
+        means = last[:, :, None, None].expand(B, A, batch.num_future, self.modes, 2).clone()
+        if self.nan_scored:
+            b, a = (int(i) for i in torch.nonzero(batch.score_mask)[0])
+            means[b, a, 3] = float("nan")
+        tril = 0.5 * torch.eye(2).expand(B, A, batch.num_future, self.modes, 2, 2)
+        return Prediction(means, tril, torch.zeros(B, self.modes))
+
+
+def test_evaluate_takes_a_forecaster_that_predicts_nan_for_agents_it_does_not_score():
+    """A model that copies its NaN history for padding agents failed inside torch.distributions; its
+    padding agents are never scored, so it is scored as any other, and NaN for a scored agent is named."""
+    import numpy as np
+
+    from hstorch.data.dataset import WindowDataset
+    from hstorch.data.schema import Recording
+    from hstorch.data.windows import WindowSpec
+    from hstorch.eval.runner import evaluate
+
+    rows = [(0.4 * f, a, 0.5 * f * (a == 0), 1.0 * a) for f in range(25) for a in range(2)]  # walks, stands
+    rows += [(0.4 * f, 2, 3.0, 0.5 * f) for f in range(10)]  # a third who leaves at frame 10: context only
+    df = pd.DataFrame(rows, columns=["timestamp", "agent_id", "x", "y"])
+    df["frame"] = np.rint(df["timestamp"] / 0.4).astype(int)
+    ds = WindowDataset([Recording(df, dt=0.4)], WindowSpec(num_hist=8, num_future=12))
+    assert len(ds) == 6  # windows 3 to 5: the third person is in the history but not at its last step
+    res = evaluate(_LastSeen(), ds, batch_size=4, progress=False)
+    assert res["num_agents_scored"] == 12 and math.isfinite(res["nll"])
+    assert res["min_ade"] == pytest.approx(np.mean([0.5 * np.mean(np.arange(1, 13)), 0.0]), rel=1e-5)
+    with pytest.raises(ValueError, match=r"non-finite means or Cholesky factors for 1 scored agent\(s\)"):
+        evaluate(_LastSeen(nan_scored=True), ds, progress=False)
+    with pytest.raises(ValueError, match="predicted 3 modes, and its num_modes says 1"):
+        evaluate(_LastSeen(modes=3), ds, progress=False)

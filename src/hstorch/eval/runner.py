@@ -12,6 +12,7 @@ from tqdm import tqdm
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
 from ..data.windows import WindowSpec
 from ..models.registry import Forecaster
+from ..prediction import Prediction
 from .metrics import MetricAccumulator, compute_metrics
 
 
@@ -103,13 +104,40 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
         batch: SceneBatch
         if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
             continue
-        pred = model.forecast(batch)
-        if pred.means.shape[2] != batch.num_future:
-            raise ValueError(f"model predicted {pred.means.shape[2]} steps, expected {batch.num_future}")
+        pred = checked_prediction(model.forecast(batch), batch, model)
         mask = batch.future_mask()
         acc.update(compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage))
         scored += int(batch.score_mask.sum())
     return scored
+
+
+def checked_prediction(pred: Prediction, batch: SceneBatch, model: Forecaster) -> Prediction:
+    """A forecaster's prediction checked against its batch, with the values of agents that are not scored
+    (padding, context) made finite: nobody reads them, but torch.distributions checks every value, and a
+    model of one's own that predicts NaN for a padding agent (copying its NaN history) failed deep inside
+    it. Non-finite values for a scored agent are refused, naming it."""
+    B, A = batch.positions.shape[:2]
+    if tuple(pred.means.shape[:2]) != (B, A):
+        raise ValueError(f"the model predicted for {tuple(pred.means.shape[:2])} (scenes, agents); the batch "
+                         f"holds {(B, A)}")
+    if pred.means.shape[2] != batch.num_future:
+        raise ValueError(f"model predicted {pred.means.shape[2]} steps, expected {batch.num_future}")
+    if pred.num_modes != model.num_modes:
+        raise ValueError(f"the model predicted {pred.num_modes} modes, and its num_modes says {model.num_modes}")
+    if torch.isnan(pred.logits).any() or (pred.logits == float("inf")).any():
+        raise ValueError("the model's mixture logits hold NaN or +inf")
+    finite = torch.isfinite(pred.means).all(-1) & torch.isfinite(pred.scale_tril).flatten(-2).all(-1)  # [B,A,F,M]
+    bad = ~finite.flatten(2).all(-1) & batch.score_mask  # [B, A]
+    if bad.any():
+        b, a = (int(i) for i in torch.nonzero(bad)[0])
+        raise ValueError(f"the model predicted non-finite means or Cholesky factors for {int(bad.sum())} scored "
+                         f"agent(s) (first: scene {b} of the batch, agent {a})")
+    if finite.all():
+        return pred
+    keep = batch.score_mask[:, :, None, None].to(pred.means.device)  # [B, A, 1, 1]
+    eye = torch.eye(2, dtype=pred.scale_tril.dtype, device=pred.scale_tril.device)
+    return Prediction(torch.where(keep[..., None], pred.means, torch.zeros_like(pred.means)),
+                      torch.where(keep[..., None, None], pred.scale_tril, eye), pred.logits)
 
 
 def _result(acc: MetricAccumulator, scored: int, windows: int, model: Forecaster, k: int | None) -> dict[str, float]:
