@@ -636,3 +636,29 @@ def test_validation_files_of_another_rate_are_cut_on_the_training_step(files, tm
     assert train_set.dt == pytest.approx(0.4) and val_set.dt == pytest.approx(0.4)
     _, same = table_datasets(files["train"], files["val"], m.cfg, TrainConfig(max_agents=6))
     assert len(val_set) == len(same)
+
+
+def test_a_model_that_reads_keypoints_warns_when_the_training_data_hold_none(files, tmp_path, caplog):
+    """Its keypoint layers stay as initialised; keypoints given to it later (a robot's hst pose) fed it noise."""
+    import numpy as np
+
+    from hstorch.data.schema import KEYPOINT_COLUMNS, Recording
+
+    kp_args = ["--set", 'features=["position","keypoints"]']
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        assert main(train_args(files, tmp_path / "run", 1) + kp_args) == 0
+    assert "reads keypoints (features ['position', 'keypoints']) but the training recordings hold none" in caplog.text
+    assert """--set 'features=["position"]'""" in caplog.text
+    caplog.clear()
+    rec = Recording.from_parquet(files["train"][0])  # the same log with keypoints at some rows
+    tracks = rec.tracks.copy()
+    some = np.arange(len(tracks)) % 3 == 0
+    for c in KEYPOINT_COLUMNS:
+        tracks[c] = np.where(some, 0.1, np.nan).astype(np.float32)
+    with_kp = tmp_path / "kp.parquet"
+    Recording(tracks, dt=rec.dt).to_parquet(with_kp)
+    args = train_args({**files, "train": [str(with_kp), files["train"][1]]}, tmp_path / "run2", 1) + kp_args
+    with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
+        assert main(args) == 0
+        assert main(train_args(files, tmp_path / "run3", 1)) == 0  # positions only: nothing to say
+    assert "training recordings hold none" not in caplog.text

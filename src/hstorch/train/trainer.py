@@ -32,6 +32,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from .._summary import did_you_mean
 from ..data.dataset import WindowDataset, collate_scenes
+from ..data.schema import KEYPOINT_COLUMNS
 from ..eval.metrics import MEANS_ONLY_KEYS, METRIC_KEYS
 from ..eval.runner import evaluate
 from ..models.hst import HSTConfig, HumanSceneTransformer
@@ -443,6 +444,22 @@ def lock_holder(out: Path) -> int | None:
     return pid if pid > 0 and _alive(pid) else None
 
 
+def _warn_unseen_features(model_cfg: HSTConfig, train_set: WindowDataset) -> None:
+    """Warn when the model reads keypoints or head yaw and no training recording holds any: those layers
+    stay as initialised, and the keypoints a robot gives the model later (the Predictor, hst eval) would feed
+    it noise."""
+    columns = {"keypoints": KEYPOINT_COLUMNS[0], "head_yaw": "head_yaw"}
+    for feature in (f for f in ("keypoints", "head_yaw") if f in model_cfg.features):
+        c = columns[feature]
+        if not any(c in ix.rec.tracks.columns and np.isfinite(ix.rec.tracks[c].to_numpy(np.float64)).any()
+                   for ix in train_set.indices):
+            keep = [f for f in model_cfg.features if f != feature]
+            log.warning("the model reads %s (features %s) but the training recordings hold none: its %s layers "
+                        "will learn nothing, and %s given to it later (Predictor, hst eval) would feed it noise. "
+                        "Train without them: --set 'features=%s'", feature, list(model_cfg.features),
+                        {"keypoints": "keypoint", "head_yaw": "head-yaw"}[feature], feature, json.dumps(keep))
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -469,6 +486,8 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
         log.warning("warmup_steps %d is not shorter than the run's %d steps: the learning rate never reaches "
                     "lr %g (at most %.3g) and never decays; set a shorter warm-up (--set warmup_steps=N)",
                     cfg.warmup_steps, cfg.max_steps, cfg.lr, lr_at(cfg.max_steps - 1, cfg))
+    if dist_info.main and not resume:
+        _warn_unseen_features(model_cfg, train_set)
     torch.manual_seed(cfg.seed)
     model = HumanSceneTransformer(model_cfg)
     if cfg.prior_means_only:
