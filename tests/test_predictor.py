@@ -370,7 +370,11 @@ def test_bad_detections_fail_clearly():
             p.update(0.0, {missing: (0, 0), "y": (1, 1)})
     with pytest.raises(DetectionError, match="no track id"):  # a table's row with an empty agent_id
         p.update(0.0, pd.DataFrame({"agent_id": [1.0, math.nan], "x": [0.0, 1.0], "y": [0.0, 1.0]}))
+    with pytest.raises(DetectionError, match="the key 'a' holds a Detection of track 'b'"):
+        p.update(0.0, {"a": Detection("b", (0.0, 0.0))})  # the key said one track, the detection another
     assert p.timestamp is None  # a rejected frame changes nothing
+    p.update(0.5, {"a": Detection("a", (0.0, 0.0))})
+    p.reset()
     p.update(1.0, {"x": (0, 0)})
     with pytest.raises(DetectionError, match="time went backwards"):
         p.update(0.5, {"x": (0, 0)})

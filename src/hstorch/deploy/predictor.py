@@ -560,6 +560,9 @@ class Predictor:
                 raise DetectionError(f"at t={t:.15g}: track {track_id!r} appears twice in one frame")
             seen.add(track_id)
             if isinstance(value, Detection):
+                if value.track_id != track_id:  # a mapping's key and its Detection disagree: which is it?
+                    raise DetectionError(f"at t={t:.15g}: the key {track_id!r} holds a Detection of track "
+                                         f"{value.track_id!r}; pass a list of Detections, or key them by their id")
                 pos, k, y = value.position, value.keypoints, value.head_yaw
             elif isinstance(value, Mapping):
                 unknown = set(value) - {"position", "keypoints", "head_yaw"}
