@@ -370,6 +370,9 @@ def test_bad_detections_fail_clearly():
             p.update(0.0, {missing: (0, 0), "y": (1, 1)})
     with pytest.raises(DetectionError, match="no track id"):  # a table's row with an empty agent_id
         p.update(0.0, pd.DataFrame({"agent_id": [1.0, math.nan], "x": [0.0, 1.0], "y": [0.0, 1.0]}))
+    log = pd.DataFrame({"t": [0.0, 0.0, 0.1], "id": [1, 2, 1], "x": [0.0, 1.0, 0.1], "y": [0.0, 0.0, 0.0]})
+    with pytest.raises(DetectionError, match="the frame's table holds 2 timestamps; update.. takes one frame"):
+        p.update(0.0, log)  # a whole log in one call
     with pytest.raises(DetectionError, match="the key 'a' holds a Detection of track 'b'"):
         p.update(0.0, {"a": Detection("b", (0.0, 0.0))})  # the key said one track, the detection another
     assert p.timestamp is None  # a rejected frame changes nothing

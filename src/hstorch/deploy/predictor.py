@@ -259,6 +259,9 @@ def _frame_items(t: float, frame: pd.DataFrame) -> list[tuple[Hashable, Detectio
     if missing:
         raise DetectionError(f"at t={t:.15g}: a frame's table needs the columns agent_id, x and y; {missing} missing "
                              f"(got {list(frame.columns)})")
+    if "timestamp" in df.columns and (n := df["timestamp"].nunique()) > 1:
+        raise DetectionError(f"at t={t:.15g}: the frame's table holds {n} timestamps; update() takes one frame "
+                             "at a time (df.groupby('timestamp'); hst replay streams a whole log)")
     kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float32).reshape(-1, 33, 3) \
         if all(c in df.columns for c in KEYPOINT_COLUMNS) else None
     yaw = df["head_yaw"].to_numpy(np.float64) if "head_yaw" in df.columns else None
