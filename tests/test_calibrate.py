@@ -365,8 +365,8 @@ def test_cli_calibrate_on_a_table_run_takes_its_own_recordings(tmp_path, capsys)
         assert own["scan"] == given["scan"] and own["cov_scan"] == given["cov_scan"]
     config = Path(run) / "checkpoints" / "best" / "config.json"
     config.write_text(json.dumps({**json.loads(config.read_text()), "dataset": "crowd"}))
-    with pytest.raises(SystemExit, match="trained on --dataset crowd"):
-        main(["calibrate", "--checkpoint", run])
+    with pytest.raises(SystemExit, match="calibrate --dataset crowd: pass --data-root, the folder `hst data synth`"):
+        main(["calibrate", "--checkpoint", run])  # a crowd run (its data root is the table run's: none)
 
 
 def test_cli_calibrate_refuses_the_test_split(capsys):

@@ -185,7 +185,7 @@ def test_synth_train_study_cli(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--config", "jrdb", "--dataset", "crowd", "--data-root", str(data), "--out", str(run),
                  "--max-steps", "2", "--batch-size", "4", "--set", "hidden=32", "--set", "ff=32",
-                 "--set", "val_max_windows=20"]) == 0
+                 "--set", "val_max_windows=20", "--set", "anchor=velocity"]) == 0  # the crowd recipe's anchor
     out = tmp_path / "study"
     assert main(["study", "history", "--data-root", str(data), "--model", f"hst={run}",
                  "--model", "cv=constant-velocity", "--out", str(out)]) == 0
@@ -196,3 +196,18 @@ def test_synth_train_study_cli(tmp_path, capsys):
     assert (tmp_path / "modes.png").stat().st_size > 10_000
     assert main(["eval", "--dataset", "crowd", "--data-root", str(data), "--checkpoint", str(run)]) == 0
     assert "crowd" in capsys.readouterr().out
+    # calibrate on the run's own validation split (dataset and data root from the run), as eval scores it
+    assert main(["eval", "--dataset", "crowd", "--data-root", str(data), "--checkpoint", str(run), "--split", "val",
+                 "--output-json", str(tmp_path / "val.json")]) == 0
+    assert main(["calibrate", "--checkpoint", str(run), "--grid", "0.8", "--tolerance", "100", "--cov-grid", "1.5",
+                 "--output-json", str(tmp_path / "cal.json")]) == 0
+    assert "on crowd/val" in capsys.readouterr().out
+    cal, val = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("cal", "val"))
+    own = cal["scan"][str(cal["own"])]
+    assert set(cal["scan"]) == {"0.8", str(cal["own"])}
+    assert own["num_agents_scored"] == val["num_agents_scored"]
+    assert own["min_ade"] == pytest.approx(val["min_ade"], rel=1e-5)
+    assert cal["chosen"] == cal["own"]  # kept within the tolerance: the covariances scanned at its own spread
+    assert cal["cov_scan"][str(cal["cov_own"])]["nll"] == pytest.approx(val["nll"], rel=1e-4)
+    with pytest.raises(SystemExit, match="pass --data-root, the folder `hst data convert --format jrdb`"):
+        main(["calibrate", "--checkpoint", str(run), "--dataset", "jrdb"])

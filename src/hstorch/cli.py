@@ -103,6 +103,25 @@ def _same_step(command: str, model_dts: dict[str, float | None], data_dt: float 
                              "them), or train one on this step")
 
 
+def _near_robot_split(command: str, args: argparse.Namespace, model: object, spec: WindowSpec,
+                      model_dts: dict[str, float | None], time_scale: float = 1.0) -> WindowDataset:
+    """A split of converted JRDB or of the synthetic crowd (``args.dataset``) under the JRDB protocol (the
+    7 m rule; the authors' keypoint subset with ``args.keypoint_subset``), checked against the models' step."""
+    from .data import crowd
+    from .data import jrdb_protocol as jp
+    from .data.resample import stretch_time
+
+    if not args.data_root:
+        made_by = "hst data convert --format jrdb" if args.dataset == "jrdb" else "hst data synth"
+        raise SystemExit(f"hst {command} --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
+    load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
+    recs = [stretch_time(r, time_scale) for r in load(args.data_root, args.split)]
+    ds = WindowDataset(recs, model_spec(model, spec),
+                       transform=jp.eval_transform(getattr(args, "keypoint_subset", False)))
+    _same_step(command, model_dts, ds.dt, f"{args.dataset}/{args.split}")
+    return ds
+
+
 def _same_scene(command: str, specs: dict[str, str], scene: str) -> None:
     """Refuse weights trained with another ETH/UCY scene held out: under leave-one-out, ``scene``'s
     recordings are among their training data, so no split of it is held out from them."""
@@ -211,18 +230,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt:.4g} s, score={spec.score}"
     elif args.dataset in ("jrdb", "crowd"):
-        from .data import crowd
         from .data import jrdb_protocol as jp
 
-        if not args.data_root:
-            made_by = "hst data convert --format jrdb" if args.dataset == "jrdb" else "hst data synth"
-            raise SystemExit(f"hst eval --dataset {args.dataset}: pass --data-root, the folder `{made_by}` wrote")
-        load = jp.load_split if args.dataset == "jrdb" else crowd.load_split
         spec = replace(jp.PROTOCOL, score=args.score or jp.PROTOCOL.score)
-        ds = WindowDataset(load(args.data_root, args.split), model_spec(model, spec),
-                           transform=jp.eval_transform(args.keypoint_subset))
-        _same_step("eval", {args.model: model_dt}, ds.dt,
-                   f"{args.dataset}/{args.split}")
+        ds = _near_robot_split("eval", args, model, spec, {args.model: model_dt})
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
                                  coverage=coverage)
@@ -965,9 +976,6 @@ def _run_data_defaults(args: argparse.Namespace, record: dict) -> None:
     if args.dataset is None and args.files:
         args.dataset = "table"
     if args.dataset is None:
-        if trained_on not in (None, "eth_ucy", "table"):
-            raise SystemExit(f"hst calibrate: the model trained on --dataset {trained_on}; calibrate chooses on "
-                             "eth_ucy or on tables (--dataset table --files ...)")
         args.dataset = trained_on or "eth_ucy"
     if args.dataset == trained_on == "table" and not args.files:
         files = data.get("val_files" if args.split == "val" else "train_files")
@@ -977,7 +985,7 @@ def _run_data_defaults(args: argparse.Namespace, record: dict) -> None:
             args.files = files
     if args.dataset == trained_on and args.dt is None:
         args.dt = data.get("dt")
-    if args.dataset == trained_on == "eth_ucy" and not args.data_root:
+    if args.dataset == trained_on and args.dataset in ("eth_ucy", "jrdb", "crowd") and not args.data_root:
         args.data_root = data.get("data_root")
 
 
@@ -1008,6 +1016,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         grid = _table_grid(args, model_dt, "calibrate")
         ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
         where = f"{len(recording_files(args.files))} recording(s)"
+    elif args.dataset in ("jrdb", "crowd"):
+        from .data import jrdb_protocol as jp
+
+        ts = args.time_scale if args.time_scale is not None else float(train_cfg.get("val_time_scale", 1.0))
+        ds = _near_robot_split("calibrate", args, model, jp.PROTOCOL,
+                               {str(args.pretrained or args.checkpoint): model_dt}, ts)
+        where = f"{args.dataset}/{args.split}" + (f", stretched x{ts:g} in time" if ts != 1.0 else "")
     else:
         root = Path(args.data_root or "")
         if not args.data_root or not root.is_dir():
@@ -1139,13 +1154,14 @@ def build_parser() -> argparse.ArgumentParser:
                                            "on a validation split")
     cal.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     cal.add_argument("--pretrained", help="a shipped model, eth_ucy-<scene>")
-    cal.add_argument("--dataset", choices=["eth_ucy", "table"],
+    cal.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
                      help="default: the run's (a run of hst train also gives its --data-root, or its validation "
-                          "files for --files), else eth_ucy")
+                          "files for --files), else eth_ucy; jrdb and crowd under the JRDB protocol")
     cal.add_argument("--scene", choices=eth_ucy.SCENES, help="the held-out scene (default: the one trained for)")
     cal.add_argument("--split", default="val", choices=["val", "train"],
                      help="never test: a setting chosen on a test split is not a result (default: val)")
-    cal.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
+    cal.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt (eth_ucy), or the folder "
+                                         "hst data convert --format jrdb or hst data synth wrote")
     cal.add_argument("--time-scale", type=_positive(float),
                      help="stretch the recordings in time (default: the run's val_time_scale, else 1)")
     cal.add_argument("--files", nargs="+", help="validation recordings, files or folders (--dataset table; "
