@@ -527,3 +527,19 @@ def test_a_placeholder_position_for_a_lost_track_is_refused_by_line(fmt, tmp_pat
     with pytest.raises(DataFormatError, match=rf"line {3 + head}, .*position \(-1e\+09, -1e\+09\) is 1.\d+e\+09 m "
                                               "from the median of its frame's rows"):
         read(write(lost))
+
+
+def test_extra_columns_are_named_in_the_readers_column_messages(tmp_path, caplog):
+    """``hst pose`` reads its box columns beside the track columns: a typo of one is caught with the right
+    name, and columns it ignores are told what it would have read."""
+    from hstorch.data.readers import read_table_with
+
+    boxes = ("image", "box_u0", "box_v0", "box_u1", "box_v1")
+    (tmp_path / "typo.csv").write_text("frame,agent_id,x,y,image,box_u0,box_v0,box_u1,boxv1\n0,1,0,0,a.png,0,0,9,9\n")
+    with pytest.raises(DataFormatError, match=r"typo.csv, line 1, column 'boxv1': .*did you mean 'box_v1'\?"):
+        read_table_with(tmp_path / "typo.csv", boxes, dt=0.4)
+    (tmp_path / "other.csv").write_text("frame,agent_id,x,y,image,left,top\n0,1,0,0,a.png,0,0\n")
+    with caplog.at_level("WARNING"):
+        rec, extra = read_table_with(tmp_path / "other.csv", boxes, dt=0.4)
+    assert "ignoring column(s) 'left', 'top'" in caplog.text and "also image, box_u0, box_v0" in caplog.text
+    assert list(extra.columns) == ["image"] and len(rec.tracks) == 1

@@ -470,14 +470,14 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     extras = raw[[c for c in raw.columns if c in extra]].reset_index(drop=True)
     raw = raw.drop(columns=list(extras.columns))
     unknown = [c for c in raw.columns if c not in ALL_COLUMNS]
+    known = ("the track columns: agent_id, x, y, timestamp and optionally frame, z, head_yaw, kp00_x..kp32_z"
+             + (f"; and here also {', '.join(extra)}" if extra else ""))
     for c in unknown:  # a typo of a track column is an error; any other column (a tracker's own) is dropped
-        if near := difflib.get_close_matches(str(c).lower(), [*ALL_COLUMNS, *_ALIASES], n=1, cutoff=0.8):
-            raise DataFormatError(f"unknown column {c!r}: did you mean {near[0]!r}? (the track columns: agent_id, "
-                                  "x, y, timestamp and optionally frame, z, head_yaw, kp00_x..kp32_z)", path=path,
+        if near := difflib.get_close_matches(str(c).lower(), [*ALL_COLUMNS, *_ALIASES, *extra], n=1, cutoff=0.8):
+            raise DataFormatError(f"unknown column {c!r}: did you mean {near[0]!r}? ({known})", path=path,
                                   column=str(c), **header)
     if unknown:
-        log.warning("%s: ignoring column(s) %s (not track columns: agent_id, x, y, timestamp and optionally frame, "
-                    "z, head_yaw, kp00_x..kp32_z)", path, ", ".join(map(repr, unknown)))
+        log.warning("%s: ignoring column(s) %s (not %s)", path, ", ".join(map(repr, unknown)), known)
         raw = raw.drop(columns=unknown)
     missing = [c for c in ("agent_id", "x", "y") if c not in raw.columns]
     if "timestamp" not in raw.columns and "frame" not in raw.columns:
