@@ -7,6 +7,7 @@ import pytest
 from test_calibrate import recording
 
 from hstorch.cli import main
+from hstorch.data.readers import read_recording
 from hstorch.data.schema import Recording
 from hstorch.models.hst.pretrained import pretrained_path
 
@@ -156,6 +157,24 @@ def test_convert_reports_bad_input(tmp_path, capsys):
     assert main(["data", "convert", str(bad), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "bad.txt, line 2, column 'x': non-numeric" in err
+
+
+def test_convert_of_a_folder_converts_every_good_file_and_names_the_bad_ones(tmp_path, capsys):
+    """One unreadable log among many: the others are converted, each error is printed, and the run fails
+    naming the files left out."""
+    src = tmp_path / "in"
+    (src / "sub").mkdir(parents=True)
+    for name in ("a.csv", "sub/c.csv"):
+        (src / name).write_text("timestamp,agent_id,x,y\n0,1,0,0\n0.4,1,0.4,0\n0.8,2,1,1\n")
+    (src / "b.csv").write_text("timestamp,agent_id,x,y\n0,1,0,0\n0.4,1,abc,0\n")
+    with pytest.raises(SystemExit, match=r"converted 2 of 3 files; 1 could not be read .*b\.csv"):
+        main(["data", "convert", str(src), "--out", str(tmp_path / "out")])
+    out, err = capsys.readouterr()
+    assert "b.csv, line 3, column 'x': non-numeric value 'abc'" in err
+    assert "3 rows, 2 agents" in out
+    assert sorted(p.relative_to(tmp_path / "out").as_posix() for p in (tmp_path / "out").rglob("*.parquet")) == [
+        "a.parquet", "sub/c.parquet"]
+    assert len(read_recording(tmp_path / "out" / "sub" / "c.parquet").tracks) == 3
 
 
 def test_download_offline_names_url_and_data_root(tmp_path, capsys):

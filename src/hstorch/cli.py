@@ -717,18 +717,30 @@ def cmd_convert(args: argparse.Namespace) -> int:
             raise SystemExit(f"hst data convert: {sources[dest.resolve()]} and {path} would both be written to "
                              f"{dest}; convert them to separate --out folders")
         sources[dest.resolve()] = path
+    failed: list[Path] = []
     for path, dest in targets:
-        rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
-        if args.resample is not None or (rec.num_rows and not rec.on_grid()):
-            from .data.resample import to_grid
+        try:
+            rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
+            if args.resample is not None or (rec.num_rows and not rec.on_grid()):
+                from .data.resample import to_grid
 
-            grid = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
-            if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
-                grid.meta["dt_source"] = f"resampled from {grid.meta['resampled_from_dt']:g} s"
-            rec = grid
+                grid = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
+                if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
+                    grid.meta["dt_source"] = f"resampled from {grid.meta['resampled_from_dt']:g} s"
+                rec = grid
+        except (DataFormatError, ValueError) as e:  # one bad log of a folder: the others are still converted
+            if len(targets) == 1:
+                raise
+            print(f"hst data convert: error: {e}", file=sys.stderr)
+            failed.append(path)
+            continue
         rec.to_parquet(dest)
-        print(f"{path} -> {dest}: {rec.num_rows} rows, {rec.tracks['agent_id'].nunique()} agents, "
+        print(f"{path} -> {dest}: {count(rec.num_rows, 'row')}, {count(rec.tracks['agent_id'].nunique(), 'agent')}, "
               f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})")
+    if failed:
+        raise SystemExit(f"hst data convert: converted {len(targets) - len(failed)} of {count(len(targets), 'file')}; "
+                         f"{len(failed)} could not be read (the errors above), nothing written for them: "
+                         + ", ".join(map(str, failed)))
     return 0
 
 
