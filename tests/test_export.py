@@ -1,5 +1,6 @@
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -101,8 +102,11 @@ def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
     # the mode attention stays one attention op in ONNX (ONNX Runtime runs the compiler forms slower)
-    with mock.patch("hstorch.models.hst.layers.few_key_attention", side_effect=AssertionError("not for ONNX")):
+    with mock.patch("hstorch.models.hst.layers.few_key_attention", side_effect=AssertionError("not for ONNX")), \
+            warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
         path = export_onnx(model, tmp_path / "build" / "hst.onnx")
+    assert not [w for w in said if "axis name" in str(w.message)]  # the shared axes of several inputs are meant
     assert MultiHeadAttention.few_key_forms  # switched back on for the other exports
     assert [f.name for f in path.parent.iterdir()] == ["hst.onnx"]  # one file, the weights inside
     (tmp_path / "robot").mkdir()

@@ -118,6 +118,8 @@ def export_onnx(model: HumanSceneTransformer, path: str | Path, max_agents: int 
     try:
         with torch.no_grad(), MultiHeadAttention.flash_for_modes(), warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*treespec.*LeafSpec")  # torch's own deprecation
+            # every input shares the batch and agent axes on purpose: the exporter's note on it says nothing
+            warnings.filterwarnings("ignore", message=r".*The axis name: \w+ will not be used, since it shares")
             # the weights inside the one file (a few MB, far below protobuf's 2 GB): it can be copied alone
             torch.onnx.export(wrapper, inputs, str(path), dynamo=True, dynamic_shapes=dynamic, external_data=False,
                               input_names=wrapper.input_names, output_names=list(OUTPUT_NAMES), verbose=False)
