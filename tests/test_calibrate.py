@@ -138,6 +138,10 @@ def test_cli_calibrate_widens_the_default_range(tmp_path, capsys):
     scan = json.loads(js.read_text())
     assert "was at the range's edge" in text and min(map(float, scan["scan"])) < 0.5
     assert scan["chosen"] < 0.5
+    # without --write nothing is saved, and the last line says so and how to keep the choice
+    last = text.strip().splitlines()[-1]
+    assert last.startswith(f"chosen: mode_spread {scan['chosen']:g}, cov_scale {scan['cov_chosen']:g}")
+    assert "--write FILE" in last and sorted(tmp_path.glob("*.safetensors")) == [src]
 
 
 def test_choose_spread_keeps_the_models_own_within_tolerance():
@@ -280,6 +284,7 @@ def test_cli_calibrate_on_recordings_writes_the_chosen_spread(tmp_path, capsys):
     text = capsys.readouterr().out
     scan = json.loads(js.read_text())
     assert set(scan["scan"]) == {"0.5", "1.0", "2.0"} and "<- chosen" in text
+    assert "Nothing was written" not in text and f"wrote {out}" in text
     best = min(scan["scan"], key=lambda s: scan["scan"][s]["min_ade"])
     assert scan["chosen"] == float(best) == read_model_config(out).mode_spread
     # the covariance scale: by the NLL, at the chosen spread

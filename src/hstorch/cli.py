@@ -1104,6 +1104,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best, cov_scale=cbest),
                                 {**kept, "calibrated_on": where})
         print(f"wrote {out} (mode_spread {best:g}, cov_scale {cbest:g})")
+    else:  # the scan alone changes nothing: say how to use what it chose
+        print(f"chosen: mode_spread {best:g}, cov_scale {cbest:g}. Nothing was written: pass --write FILE for a "
+              "model file with them (for hst eval --checkpoint FILE, hst export and the Predictor)")
     return 0
 
 
