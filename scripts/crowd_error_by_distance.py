@@ -1,5 +1,7 @@
-"""minADE of HST runs per scored agent, grouped by the agent's distance from the scene frame's origin (the
-mean of the agents' last observed positions) and by the window's agent count, on a crowd or JRDB split.
+"""minADE of HST runs per scored agent, grouped by the agent's distance from the scene frame's origin and
+by the window's agent count, on a crowd or JRDB split. Only agents seen at the current step are counted,
+and the origin is the mean of their current positions (the model's own origin also counts agents last
+seen earlier, at their last position).
 
     python scripts/crowd_error_by_distance.py --data-root data/crowd --split val runs/full-0 runs/no_interaction-0
 
