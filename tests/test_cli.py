@@ -558,6 +558,37 @@ def test_eval_of_several_tables_gives_a_row_per_recording_and_all_pooled(tmp_pat
                                                zip(("log1", "log2"), n, strict=True)) / sum(n), rel=1e-9)
 
 
+def test_eval_says_how_many_agents_the_fdes_count_when_tracks_end_early(tmp_path, capsys):
+    """score=future scores an agent whose track ends inside the future; it has an ADE and no FDE. The
+    table and JSON say how many scored agents are seen at the last step (counted here from the windows),
+    and a protocol where every scored agent is seen to the end shows no such column."""
+    from hstorch.data.dataset import WindowDataset, collate_scenes
+    from hstorch.data.windows import WindowSpec
+
+    rec = recording(seed=4, agents=4, frames=40)
+    t = rec.tracks
+    t = t[~((t.agent_id == 0) & (t.frame > 25)) & ~((t.agent_id == 1) & (t.frame > 30))]  # two end early
+    Recording(t.reset_index(drop=True), dt=0.4, name="ends").to_parquet(tmp_path / "ends.parquet")
+    ds = WindowDataset([read_recording(tmp_path / "ends.parquet")], WindowSpec(8, 12, stride=1, score="future"))
+    batch = collate_scenes([ds.scene(i) for i in range(len(ds))])
+    scored, at_end = int(batch.score_mask.sum()), int(batch.future_mask()[..., -1].sum())
+    assert 0 < at_end < scored
+    js = tmp_path / "ends.json"
+    assert main(["eval", "--model", "constant-velocity", "--dataset", "table", "--files",
+                 str(tmp_path / "ends.parquet"), "--output-json", str(js)]) == 0
+    out = capsys.readouterr().out
+    got = json.loads(js.read_text())
+    assert (got["num_agents_scored"], got["num_agents_final"]) == (scored, at_end)
+    head, row = (line.split() for line in out.splitlines()[1:3])
+    assert head[:3] == ["agents", "at", "end"] and row[1:3] == [str(scored), str(at_end)]
+    assert "the only ones min_fde and ml_fde count" in out
+    assert main(["eval", "--model", "constant-velocity", "--dataset", "table", "--files",
+                 str(tmp_path / "ends.parquet"), "--score", "full", "--output-json", str(js)]) == 0
+    out = capsys.readouterr().out
+    got = json.loads(js.read_text())
+    assert got["num_agents_final"] == got["num_agents_scored"] and "at end" not in out
+
+
 def test_train_on_recordings_too_short_names_them_before_making_the_run(tmp_path, capsys):
     """Training files with no window are refused by name before the run's folder is made; validation
     files with none are named in the note that the last checkpoint will be the model."""

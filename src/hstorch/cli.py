@@ -38,15 +38,24 @@ def _model_kwargs(args: argparse.Namespace) -> dict:
 
 
 def _format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> str:
-    head = ["", "agents", *keys]
+    """The metrics table; where some scored agents are not seen at the last predicted step (tracks that
+    end early under score=future), an "at end" column says how many the FDEs count, and a line says why."""
+    final = any(r.get("num_agents_final", r["num_agents_scored"]) != r["num_agents_scored"] for r in rows.values())
+    head = ["", "agents", *(["at end"] if final else []), *keys]
     lines = [head]
     for name, r in rows.items():
         lines.append([name, str(r["num_agents_scored"]),
+                      *([str(r.get("num_agents_final", r["num_agents_scored"]))] if final else []),
                       *(f"{r[k]:.3f}" if isinstance(r.get(k), float) and math.isfinite(r[k]) else "-"
                         for k in keys)])
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
-    return "\n".join("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(
+    table = "\n".join("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(
         zip(line, widths, strict=True))) for line in lines)
+    if final:
+        fdes = " and ".join(k for k in keys if k.endswith("_fde")) or "the FDEs"
+        table += (f"\nat end: the scored agents seen at the last predicted step, the only ones {fdes} count"
+                  "\n(score=future: a scored agent's missing future steps are left out of the ADEs and NLL)")
+    return table
 
 
 def _table_grid(args: argparse.Namespace, model_dt: float | None, command: str) -> float | None:

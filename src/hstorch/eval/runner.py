@@ -143,6 +143,9 @@ def checked_prediction(pred: Prediction, batch: SceneBatch, model: Forecaster) -
 def _result(acc: MetricAccumulator, scored: int, windows: int, model: Forecaster, k: int | None) -> dict[str, float]:
     res = acc.result()
     res["num_agents_scored"] = scored
+    # those of them seen at the last predicted step: the only ones min_fde and ml_fde count (score="future"
+    # masks a scored agent's missing future steps, so a track that ends early has an ADE and no FDE)
+    res["num_agents_final"] = acc.counts.get("min_fde", 0)
     res["num_windows"] = windows
     res["k"] = min(k or model.num_modes, model.num_modes)
     return res
@@ -152,7 +155,8 @@ def average_results(per_scene: dict[str, dict[str, float]]) -> dict[str, float]:
     """Unweighted mean over scenes of every float metric (the ETH/UCY convention for the 'Avg' column)."""
     keys = [k for k, v in next(iter(per_scene.values())).items() if isinstance(v, float)]
     out = {k: float(np.mean([r[k] for r in per_scene.values()])) for k in keys}
-    out["num_agents_scored"] = int(sum(r["num_agents_scored"] for r in per_scene.values()))
+    for key in ("num_agents_scored", "num_agents_final"):
+        out[key] = int(sum(r.get(key, 0) for r in per_scene.values()))
     out["num_windows"] = int(sum(r["num_windows"] for r in per_scene.values()))
     out["k"] = next(iter(per_scene.values()))["k"]
     return out
