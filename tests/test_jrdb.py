@@ -117,6 +117,10 @@ def test_keypoints_nan_and_unknown_ids(tmp_path):
     bad = {"labels": {"0.pcd": [{"label_id": "pedestrian:1", "keypoints": [0.0] * 98}]}}
     with pytest.raises(DataFormatError, match="99 numbers, got 98"):
         jrdb.read_keypoints(write(tmp_path, "k3.json", bad))
+    world = {"labels": {"0.pcd": [{"label_id": "pedestrian:1", "keypoints": [0.1] * 96 + [6.0, 2.0, 1.1]}]}}
+    with pytest.raises(DataFormatError, match=r"keypoint kp32 \(right_foot_index\) is at \(6, 2, 1.1\), 6.42 m from "
+                                              "the body centre"):
+        jrdb.read_keypoints(write(tmp_path, "k4.json", world))  # robot-frame coordinates, not body-centred
 
 
 def test_to_odometry_frame_hand_case(tmp_path):

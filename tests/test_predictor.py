@@ -128,7 +128,8 @@ def test_history_matches_a_per_track_reference(frames):
         frame = {}
         for i in sorted(ids):
             xy = np.array([i + 0.7 * t, -0.2 * i * t + math.sin(step)])
-            k = np.full((33, 3), step + 0.1 * i, dtype=np.float32) if with_kp and i % 2 == 0 else None
+            # a marker per detection, within a body's reach of its centre (metres)
+            k = np.full((33, 3), 0.02 * step + 0.001 * i, dtype=np.float32) if with_kp and i % 2 == 0 else None
             frame[i] = Detection(i, xy, keypoints=k)
             obs.setdefault(i, []).append((t, xy, k))
         p.update(t, list(frame.values()))  # the buffer starts at 32 observations and grows: none is lost
@@ -152,7 +153,7 @@ def test_a_fast_tracker_keeps_its_whole_history(hz):
     big = Predictor(tiny(TINY_KP), dt=0.4, buffer=4096)
     for k in range(int(6 * hz)):
         t = k / hz
-        frame = [Detection("a", (t, 0.5 * t), keypoints=np.full((33, 3), k, np.float32) if k % 7 == 0 else None,
+        frame = [Detection("a", (t, 0.5 * t), keypoints=np.full((33, 3), k / 1024, np.float32) if k % 7 == 0 else None,
                            head_yaw=0.01 * k if k % 5 == 0 else None), Detection("b", (-t, 1.0))]
         small.update(t, frame)
         big.update(t, frame)
@@ -200,7 +201,7 @@ def test_keypoints_just_before_the_history_span_are_still_the_nearest():
     """The resampling reads only the newest columns of its buffers; an observation with keypoints a little
     more than the last one before the span's start, but within dt / 2 of it, is still found."""
     p = Predictor(tiny(TINY_KP), dt=0.4)
-    kp = np.full((33, 3), 7.0, dtype=np.float32)
+    kp = np.full((33, 3), 0.7, dtype=np.float32)
     now = 10.0
     start = now - 0.4 * 7  # the first grid time
     p.update(start - 0.18, [Detection("a", (0.0, 0.0), keypoints=kp)])
@@ -208,7 +209,7 @@ def test_keypoints_just_before_the_history_span_are_still_the_nearest():
     for k in range(8):
         p.update(start + 0.4 * k, [Detection("a", (0.2 + 0.4 * k, 0.0))])
     _, _, kps, _ = p.history()
-    assert (kps[0, 0] == 7.0).all() and np.isnan(kps[0, 1:]).all()
+    assert (kps[0, 0] == np.float32(0.7)).all() and np.isnan(kps[0, 1:]).all()
 
 
 def test_tracks_appear_vanish_and_reappear():
@@ -326,7 +327,7 @@ def test_keypoints_and_head_yaw_take_the_nearest_observation():
     kp = np.ones((33, 3), dtype=np.float32)
     for k in range(16):  # detections at 5 Hz; keypoints only on even detections
         t = 0.2 * k
-        det = [Detection("a", (t, 0.0), keypoints=kp * k if k % 2 == 0 else None, head_yaw=0.1 * k),
+        det = [Detection("a", (t, 0.0), keypoints=kp * (k / 16) if k % 2 == 0 else None, head_yaw=0.1 * k),
                Detection("b", (0.0, t))]
         p.update(t, det)
     ids, pos, kps, yaw = p.history()
@@ -335,7 +336,7 @@ def test_keypoints_and_head_yaw_take_the_nearest_observation():
     # the grid is t = 0.2, 0.6, ..., 3.0: detections k = 1, 3, ..., 15, all odd: no keypoints on the grid
     # time itself, but the even neighbours are 0.2 s away (<= dt / 2) and one of them is taken
     assert np.isfinite(kps[0]).all()
-    assert set(np.unique(kps[0][:, 0, 0]).tolist()) <= {float(k) for k in range(0, 16, 2)}
+    assert set(np.unique(kps[0][:, 0, 0]).tolist()) <= {k / 16 for k in range(0, 16, 2)}
     np.testing.assert_allclose(yaw[0, :, 0], 0.1 * np.arange(1, 16, 2), atol=1e-6)
     assert np.isnan(kps[1]).all() and np.isnan(yaw[1]).all()
     out = p.predict()
@@ -362,6 +363,11 @@ def test_bad_detections_fail_clearly():
         p.update(0.0, {"x": ("a", "b")})
     with pytest.raises(DetectionError, match="track 'x': keypoints are not numeric"):
         p.update(0.0, {"x": {"position": (0, 0), "keypoints": [["a"] * 3] * 33}})
+    mm = np.zeros((33, 3))
+    mm[16] = (420.0, -35.0, 310.0)  # a right wrist in millimetres
+    with pytest.raises(DetectionError, match=r"track 'x': keypoint kp16 \(right_wrist\) is at \(420, -35, 310\), "
+                                             r"523 m from the body centre.*no body reaches 3 m.*Millimetres"):
+        p.update(0.0, {"x": {"position": (0, 0), "keypoints": mm}})
     for yaw in ("north", np.array([0.1, 0.2])):
         with pytest.raises(DetectionError, match=r"track 'x': head_yaw must be one number \(radians\)"):
             p.update(0.0, {"x": {"position": (0, 0), "head_yaw": yaw}})

@@ -188,7 +188,7 @@ def test_parquet_roundtrip_keeps_metadata_and_keypoints(tmp_path):
     rng = np.random.default_rng(0)
     df = pd.DataFrame({"timestamp": [0.0, 0.0, 0.5], "frame": [0, 0, 1], "agent_id": [3, 4, 3],
                        "x": [0.0, 1.0, np.nan], "y": [0.0, 1.0, 2.0]})
-    kp = pd.DataFrame(rng.normal(size=(3, 99)).astype(np.float32), columns=list(KEYPOINT_COLUMNS))
+    kp = pd.DataFrame(rng.normal(0, 0.3, size=(3, 99)).astype(np.float32), columns=list(KEYPOINT_COLUMNS))
     df = pd.concat([df, kp], axis=1)
     rec = Recording(df, dt=0.5, name="r", meta={"note": "x"})
     back = Recording.from_parquet(rec.to_parquet(tmp_path / "r.parquet"))
@@ -198,6 +198,28 @@ def test_parquet_roundtrip_keeps_metadata_and_keypoints(tmp_path):
     # and the generic reader accepts the canonical Parquet it wrote
     again = read_recording(tmp_path / "r.parquet")
     np.testing.assert_array_equal(again.keypoints(), back.keypoints())
+
+
+@pytest.mark.parametrize("suffix", ["csv", "parquet"])
+def test_keypoints_out_of_a_bodys_reach_are_refused_by_line_and_column(tmp_path, suffix):
+    """Keypoints are metres about the mid-hip point. A table in millimetres or in world coordinates was
+    read as it was and fed to the model as a posture; it is refused, naming the row and the column."""
+    rng = np.random.default_rng(1)
+    df = pd.DataFrame({"timestamp": [0.0, 0.0, 0.4, 0.4], "agent_id": [1, 2, 1, 2], "x": [0.0, 5.0, 0.5, 5.0],
+                       "y": [0.0, 1.0, 0.0, 1.2]})
+    kp = pd.DataFrame(rng.uniform(-0.9, 0.9, size=(4, 99)), columns=list(KEYPOINT_COLUMNS))
+    good = pd.concat([df, kp], axis=1)
+    path = tmp_path / f"t.{suffix}"
+    write = (lambda d: d.to_csv(path, index=False)) if suffix == "csv" else (lambda d: d.to_parquet(path))
+    write(good)
+    assert read_recording(path, dt=0.4).has_keypoints
+    bad = good.copy()
+    bad.loc[2, ["kp00_x", "kp00_y", "kp00_z"]] = (5.0, 0.4, 1.6)  # agent 1's nose at its world position
+    write(bad)
+    where, row = ("line 4, column 'kp00_x'", "") if suffix == "csv" else ("column 'kp00_x'", r" \(row 2\)")
+    with pytest.raises(DataFormatError, match=rf"{where}: keypoint kp00 \(nose\) is at \(5, 0.4, 1.6\), 5.26 m from "
+                                              rf"the body centre{row}, and no body reaches 3 m.*Subtract the mid-hip"):
+        read_recording(path, dt=0.4)
 
 
 def test_off_grid_timestamps_fail_at_windowing():

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .schema import DataFormatError
+from .schema import DataFormatError, keypoint_reach_message, keypoints_out_of_reach
 
 LOWER_VELODYNE_BELOW_BASE = 0.13511  # m, the JRDB calibration
 DETECTION_SENSOR_HEIGHT = 0.606982  # m: the authors shift detection boxes by this into the sensor frame
@@ -235,6 +235,10 @@ def read_keypoints(path: str | Path, known_ids: set[str] | None = None) -> pd.Da
                                   column="keypoints")
         if np.isinf(arr).any():
             raise DataFormatError(f"{where}: keypoints hold inf", path=path, column="keypoints")
+        if (bad := keypoints_out_of_reach(arr.reshape(1, 33, 3))) is not None:
+            _, lm, dist = bad
+            raise DataFormatError(f"{where}: {keypoint_reach_message(lm, arr.reshape(33, 3)[lm], dist)}", path=path,
+                                  column="keypoints")
         rows.append((frame, label, arr.reshape(33, 3)))
     return pd.DataFrame(rows, columns=["frame", "agent_id", "keypoints"])
 

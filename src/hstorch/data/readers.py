@@ -48,6 +48,8 @@ from .schema import (
     DataFormatError,
     Recording,
     infer_step,
+    keypoint_reach_message,
+    keypoints_out_of_reach,
     median_speed,
     on_grid,
 )
@@ -278,6 +280,19 @@ def _refuse_far_apart(df: pd.DataFrame, path: Path, where: _Where) -> None:
     raise DataFormatError(f"position ({xy[i, 0]:.6g}, {xy[i, 1]:.6g}) is {what}{where.suffix(i)}: a tracker's "
                           "placeholder for a lost track? x and y must be metres; leave both empty where the "
                           "person was not seen", path=path, column="x", **where.kw(i))
+
+
+def _refuse_keypoints_out_of_reach(df: pd.DataFrame, path: Path, where: _Where) -> None:
+    """Refuse a row with a keypoint ``KEYPOINT_REACH`` metres or more from the body centre: keypoints in
+    another frame or unit, which the model would read as a posture (it takes them as they are)."""
+    if KEYPOINT_COLUMNS[0] not in df.columns:
+        return
+    kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float64).reshape(len(df), 33, 3)
+    if (bad := keypoints_out_of_reach(kp)) is None:
+        return
+    i, lm, dist = bad
+    raise DataFormatError(keypoint_reach_message(lm, kp[i, lm], dist, where.suffix(i)), path=path,
+                          column=KEYPOINT_COLUMNS[3 * lm], **where.kw(i))
 
 
 def _in_time_order(df: pd.DataFrame, path: Path, where: _Where) -> tuple[pd.DataFrame, _Where, np.ndarray | None]:
@@ -557,6 +572,7 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
         extras = extras.iloc[order].reset_index(drop=True)
     _check_order_and_duplicates(num, path, where)
     _refuse_far_apart(num, path, where)
+    _refuse_keypoints_out_of_reach(num, path, where)
     for c in _FLOAT32.intersection(num.columns):
         num[c] = num[c].astype(np.float32)
     log.info("%s: dt = %s s (%s)", path, dt, dt_source)

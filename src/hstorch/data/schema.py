@@ -209,6 +209,34 @@ for a lost track, or another unit). The model works in float32 about the scene's
 agent takes the precision of every other's prediction."""
 
 
+KEYPOINT_REACH = 3.0
+"""Metres: no keypoint of a body lies this far from its mid-hip centre (a raised hand is about 1.4 m from
+it). A keypoint further out is in another frame or unit: world or camera coordinates, millimetres, pixels."""
+
+
+def keypoints_out_of_reach(keypoints: np.ndarray) -> tuple[int, int, float] | None:
+    """The first ``(row, landmark, distance)`` of ``keypoints`` ``[N, 33, 3]`` (NaN = missing) more than
+    ``KEYPOINT_REACH`` metres from the body centre, or None."""
+    d = np.linalg.norm(np.nan_to_num(np.asarray(keypoints, dtype=np.float64), nan=0.0), axis=-1)  # [N, 33]
+    far = np.argwhere(d > KEYPOINT_REACH)
+    if not len(far):
+        return None
+    row, lm = (int(v) for v in far[0])
+    return row, lm, float(d[row, lm])
+
+
+def keypoint_reach_message(landmark: int, point: np.ndarray, distance: float, where: str = "") -> str:
+    """Why a keypoint ``KEYPOINT_REACH`` or more from the body centre is refused, naming it (and ``where``,
+    e.g. " (row 2)", after the finding)."""
+    from ..pose.skeleton import LANDMARKS
+
+    x, y, z = (float(v) for v in point)
+    return (f"keypoint kp{landmark:02d} ({LANDMARKS[landmark]}) is at ({x:.4g}, {y:.4g}, {z:.4g}), {distance:.3g} m "
+            f"from the body centre{where}, and no body reaches {KEYPOINT_REACH:g} m: keypoints are metres centred on "
+            "the mid-hip point, in the world's axes (docs/pose.md). World or camera coordinates? Subtract the "
+            "mid-hip point. Millimetres or pixels? Give metres")
+
+
 def track_step(tracks: pd.DataFrame) -> float | None:
     """The median gap between consecutive observations of one track, over all tracks: the step of a log
     whose tracks are timestamped one by one (None when no track has two distinct timestamps)."""

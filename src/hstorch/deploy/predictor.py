@@ -33,7 +33,7 @@ import torch
 from .._summary import count
 from ..data.dataset import SceneBatch
 from ..data.readers import canonical_column
-from ..data.schema import FAR_APART, KEYPOINT_COLUMNS
+from ..data.schema import FAR_APART, KEYPOINT_COLUMNS, keypoint_reach_message, keypoints_out_of_reach
 from ..data.windows import centre_of, nearest_first
 from ..models.registry import Forecaster
 from ..prediction import Prediction
@@ -595,6 +595,10 @@ class Predictor:
                                          f"got shape {k.shape}")
                 if np.isinf(k).any():
                     raise DetectionError(f"at t={t:.15g}, track {track_id!r}: keypoints hold inf (use NaN for missing)")
+                if (bad := keypoints_out_of_reach(k[None])) is not None:
+                    _, lm, dist = bad
+                    why = keypoint_reach_message(lm, k[lm], dist)
+                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: {why}")
                 if kp is None:
                     kp = np.full((n, 33, 3), np.nan, dtype=np.float32)
                 kp[j] = k
