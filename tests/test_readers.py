@@ -136,6 +136,24 @@ def test_a_trackers_own_columns_are_dropped_with_a_warning(tmp_path, caplog):
     assert list(rec.tracks.columns) == ["timestamp", "frame", "agent_id", "x", "y"] and rec.num_rows == 2
 
 
+def test_head_yaw_in_degrees_gets_a_warning_and_radians_none(tmp_path, caplog):
+    """90 degrees read as 90 rad points another way; the model reads yaw through its sine and cosine, so an
+    unwrapped yaw beyond 2 pi (a person turning round) is fine and gets no warning."""
+    t = np.arange(40) * 0.4
+    deg = np.linspace(-170.0, 175.0, 40)
+    df = pd.DataFrame({"timestamp": t, "agent_id": 1, "x": 0.5 * t, "y": 0.0, "head_yaw": deg})
+    for name, yaw, warned in (("deg", deg, True), ("rad", np.deg2rad(deg), False),
+                              ("unwrapped", np.linspace(0.0, 4 * np.pi, 40), False)):
+        df.assign(head_yaw=yaw).to_csv(tmp_path / f"{name}.csv", index=False)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+            rec = read_recording(tmp_path / f"{name}.csv")
+        np.testing.assert_allclose(rec.tracks.head_yaw, yaw, rtol=1e-6)  # read as given either way
+        assert (f"{name}.csv: head_yaw looks like degrees (" in caplog.text) is warned, name
+        if warned:
+            assert "up to 175): it must be radians; convert with numpy.deg2rad" in caplog.text
+
+
 def test_half_a_position_is_a_missing_observation_with_a_warning(tmp_path, caplog):
     p = write(tmp_path, "h.csv", "timestamp;agent_id;x;y\n0.0;1;2;3\n0.4;1;;3,5\n0.8;1;2,5;\n1.2;1;3;3\n")
     with caplog.at_level("WARNING", logger="hstorch.data.readers"):

@@ -580,8 +580,20 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     if (speed := median_speed(tracks)) > MAX_MEDIAN_SPEED:
         log.warning("%s: the median speed between a track's observations is %.3g m/s (people walk at 1-2 m/s): "
                     "x and y must be metres; are they millimetres or centimetres?", path, speed)
+    if "head_yaw" in tracks.columns:
+        _warn_yaw_in_degrees(tracks["head_yaw"].to_numpy(np.float64), path)
     rec = Recording(tracks, dt=dt, name=name, source=source, meta={"dt_source": dt_source})
     return rec, extras
+
+
+def _warn_yaw_in_degrees(yaw: np.ndarray, path: Path) -> None:
+    """Warn when head yaw looks like degrees: most values beyond one turn (2 pi) and some beyond four. The
+    model reads radians through their sine and cosine, so 90 degrees passed as 90 rad points another way; a
+    yaw unwrapped over a turn or two (a person turning round) is fine."""
+    yaw = np.abs(yaw[np.isfinite(yaw)])
+    if yaw.size >= 5 and yaw.max() > 8 * np.pi and (beyond := float(np.mean(yaw > 2 * np.pi))) >= 0.5:
+        log.warning("%s: head_yaw looks like degrees (%.0f%% of its values beyond one turn, 2 pi, up to %.4g): it "
+                    "must be radians; convert with numpy.deg2rad", path, 100 * beyond, float(yaw.max()))
 
 
 def _datetimes_as_seconds(ts: pd.Series, path: Path, where: _Where) -> pd.Series:
