@@ -240,6 +240,25 @@ def test_keypoints_out_of_a_bodys_reach_are_refused_by_line_and_column(tmp_path,
         read_recording(path, dt=0.4)
 
 
+def test_the_pose_estimator_drops_a_result_out_of_a_bodys_reach():
+    """What hst pose writes, the readers read: a BlazePose result with a landmark more than 3 m from the
+    body centre becomes NaN (a failed estimate), as a low-confidence one does. (A stand-in for mediapipe.)"""
+    from hstorch.pose.extract import PoseEstimator
+
+    class Stub(PoseEstimator):
+        def __init__(self) -> None:  # no mediapipe: estimate_one gives the result to filter
+            self.min_confidence = 0.5
+
+        def estimate_one(self, image):
+            pts = np.random.default_rng(int(image[0, 0, 0])).uniform(-0.5, 0.5, (33, 3))
+            pts[31, 1] = 3.2 if image[0, 0, 0] == 1 else pts[31, 1]  # a foot 3.2 m below the hips
+            return pts, np.ones(33)
+
+    crops = [np.full((4, 4, 3), i, np.uint8) for i in range(3)]
+    kp = Stub().estimate(crops).keypoints
+    assert np.isnan(kp[1]).all() and np.isfinite(kp[[0, 2]]).all()
+
+
 def test_off_grid_timestamps_fail_at_windowing():
     df = pd.DataFrame({"timestamp": [0.0, 0.4, 0.61], "frame": [0, 1, 2], "agent_id": [1, 1, 1],
                        "x": [0.0, 1.0, 2.0], "y": [0.0, 0.0, 0.0]})
