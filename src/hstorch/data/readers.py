@@ -283,7 +283,7 @@ def _refuse_far_apart(df: pd.DataFrame, path: Path, where: _Where) -> None:
 
 
 def _refuse_keypoints_out_of_reach(df: pd.DataFrame, path: Path, where: _Where) -> None:
-    """Refuse a row with a keypoint ``KEYPOINT_REACH`` metres or more from the body centre: keypoints in
+    """Refuse a row with a keypoint more than ``KEYPOINT_REACH`` metres from the body centre: keypoints in
     another frame or unit, which the model would read as a posture (it takes them as they are)."""
     if KEYPOINT_COLUMNS[0] not in df.columns:
         return

@@ -226,7 +226,7 @@ def keypoints_out_of_reach(keypoints: np.ndarray) -> tuple[int, int, float] | No
 
 
 def keypoint_reach_message(landmark: int, point: np.ndarray, distance: float, where: str = "") -> str:
-    """Why a keypoint ``KEYPOINT_REACH`` or more from the body centre is refused, naming it (and ``where``,
+    """Why a keypoint more than ``KEYPOINT_REACH`` from the body centre is refused, naming it (and ``where``,
     e.g. " (row 2)", after the finding)."""
     from ..pose.skeleton import LANDMARKS
 
