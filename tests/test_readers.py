@@ -240,6 +240,20 @@ def test_keypoints_out_of_a_bodys_reach_are_refused_by_line_and_column(tmp_path,
         read_recording(path, dt=0.4)
 
 
+def test_keypoints_out_of_reach_past_the_first_block_of_rows_name_their_row(tmp_path):
+    """The check reads the keypoints in blocks of 65,536 rows (a whole table's may be gigabytes): a bad row
+    in a later block is named by its own row and the coordinate that is out of reach."""
+    n = 70_000
+    t = np.repeat(np.arange(n // 2) * 0.4, 2)
+    df = pd.DataFrame({"timestamp": t, "agent_id": np.tile([1, 2], n // 2), "x": 0.5 * t,
+                       "y": np.tile([0.0, 3.0], n // 2)})
+    kp = np.random.default_rng(2).uniform(-0.8, 0.8, size=(n, 99)).astype(np.float32)
+    kp[66_001, 3 * 25 + 2] = -480.0  # the left knee's z in millimetres
+    pd.concat([df, pd.DataFrame(kp, columns=list(KEYPOINT_COLUMNS))], axis=1).to_parquet(tmp_path / "long.parquet")
+    with pytest.raises(DataFormatError, match=r"column 'kp25_z': keypoint kp25 \(left_knee\) .* \(row 66001\)"):
+        read_recording(tmp_path / "long.parquet", dt=0.4)
+
+
 def test_the_pose_estimator_drops_a_result_out_of_a_bodys_reach():
     """What hst pose writes, the readers read: a BlazePose result with a landmark more than 3 m from the
     body centre becomes NaN (a failed estimate), as a low-confidence one does. (A stand-in for mediapipe.)"""

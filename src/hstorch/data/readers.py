@@ -287,12 +287,15 @@ def _refuse_keypoints_out_of_reach(df: pd.DataFrame, path: Path, where: _Where) 
     another frame or unit, which the model would read as a posture (it takes them as they are)."""
     if KEYPOINT_COLUMNS[0] not in df.columns:
         return
-    kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float64).reshape(len(df), 33, 3)
-    if (bad := keypoints_out_of_reach(kp)) is None:
-        return
-    i, lm, dist = bad
-    raise DataFormatError(keypoint_reach_message(lm, kp[i, lm], dist, where.suffix(i)), path=path,
-                          column=KEYPOINT_COLUMNS[3 * lm], **where.kw(i))
+    cols = [df.columns.get_loc(c) for c in KEYPOINT_COLUMNS]
+    for start in range(0, len(df), 1 << 16):  # in blocks of rows: a whole table's keypoints may be gigabytes
+        kp = df.iloc[start:start + (1 << 16), cols].to_numpy(np.float32).reshape(-1, 33, 3)
+        if (bad := keypoints_out_of_reach(kp)) is not None:
+            j, lm, dist = bad
+            i = start + j
+            raise DataFormatError(keypoint_reach_message(lm, kp[j, lm], dist, where.suffix(i)), path=path,
+                                  column=KEYPOINT_COLUMNS[3 * lm + int(np.nanargmax(np.abs(kp[j, lm])))],
+                                  **where.kw(i))
 
 
 def _in_time_order(df: pd.DataFrame, path: Path, where: _Where) -> tuple[pd.DataFrame, _Where, np.ndarray | None]:

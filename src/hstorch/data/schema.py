@@ -217,12 +217,13 @@ it). A keypoint further out is in another frame or unit: world or camera coordin
 def keypoints_out_of_reach(keypoints: np.ndarray) -> tuple[int, int, float] | None:
     """The first ``(row, landmark, distance)`` of ``keypoints`` ``[N, 33, 3]`` (NaN = missing) more than
     ``KEYPOINT_REACH`` metres from the body centre, or None."""
-    d = np.linalg.norm(np.nan_to_num(np.asarray(keypoints, dtype=np.float64), nan=0.0), axis=-1)  # [N, 33]
-    far = np.argwhere(d > KEYPOINT_REACH)
+    kp = np.asarray(keypoints, dtype=np.float32)
+    d2 = np.einsum("nkc,nkc->nk", kp, kp)  # [N, 33] squared distances; NaN where missing, never counted
+    far = np.argwhere(d2 > KEYPOINT_REACH**2)
     if not len(far):
         return None
     row, lm = (int(v) for v in far[0])
-    return row, lm, float(d[row, lm])
+    return row, lm, float(np.linalg.norm(kp[row, lm].astype(np.float64)))
 
 
 def keypoint_reach_message(landmark: int, point: np.ndarray, distance: float, where: str = "") -> str:

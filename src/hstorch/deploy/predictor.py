@@ -595,10 +595,6 @@ class Predictor:
                                          f"got shape {k.shape}")
                 if np.isinf(k).any():
                     raise DetectionError(f"at t={t:.15g}, track {track_id!r}: keypoints hold inf (use NaN for missing)")
-                if (bad := keypoints_out_of_reach(k[None])) is not None:
-                    _, lm, dist = bad
-                    why = keypoint_reach_message(lm, k[lm], dist)
-                    raise DetectionError(f"at t={t:.15g}, track {track_id!r}: {why}")
                 if kp is None:
                     kp = np.full((n, 33, 3), np.nan, dtype=np.float32)
                 kp[j] = k
@@ -615,6 +611,9 @@ class Predictor:
                     yaw = np.full(n, np.nan, dtype=np.float32)
                 yaw[j] = y
             ids.append(track_id)
+        if kp is not None and (bad := keypoints_out_of_reach(kp)) is not None:  # one check for the frame
+            j, lm, dist = bad
+            raise DetectionError(f"at t={t:.15g}, track {ids[j]!r}: {keypoint_reach_message(lm, kp[j, lm], dist)}")
         return ids, xy, kp, yaw
 
     def _slot(self, track_id: Hashable) -> int:
