@@ -214,12 +214,18 @@ KEYPOINT_REACH = 3.0
 it). A keypoint further out is in another frame or unit: world or camera coordinates, millimetres, pixels."""
 
 
+def beyond_reach(keypoints: np.ndarray) -> np.ndarray:
+    """``[N, 33]`` bool: which keypoints of ``[N, 33, 3]`` (NaN = missing, never beyond) lie more than
+    ``KEYPOINT_REACH`` metres from the body centre."""
+    kp = np.asarray(keypoints, dtype=np.float32)
+    return np.einsum("nkc,nkc->nk", kp, kp) > KEYPOINT_REACH**2  # squared distances; NaN compares False
+
+
 def keypoints_out_of_reach(keypoints: np.ndarray) -> tuple[int, int, float] | None:
     """The first ``(row, landmark, distance)`` of ``keypoints`` ``[N, 33, 3]`` (NaN = missing) more than
     ``KEYPOINT_REACH`` metres from the body centre, or None."""
     kp = np.asarray(keypoints, dtype=np.float32)
-    d2 = np.einsum("nkc,nkc->nk", kp, kp)  # [N, 33] squared distances; NaN where missing, never counted
-    far = np.argwhere(d2 > KEYPOINT_REACH**2)
+    far = np.argwhere(beyond_reach(kp))
     if not len(far):
         return None
     row, lm = (int(v) for v in far[0])

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..data.schema import KEYPOINT_REACH
+from ..data.schema import beyond_reach
 from .skeleton import NUM_LANDMARKS, head_yaw_from_keypoints
 
 # the optical frame (x right, y down, z forward) of a level camera looking along world +x
@@ -82,7 +82,7 @@ class PoseEstimator:
 
     ``min_confidence``: a result whose mean visibility over the nose, shoulders and hips is lower
     becomes NaN (the pose estimator "failed" for that agent-timestep), as does one with a landmark more
-    than ``KEYPOINT_REACH`` (3 m) from the body centre, which the readers would refuse.
+    than ``hstorch.data.schema.KEYPOINT_REACH`` (3 m) from the body centre, which the readers would refuse.
     """
 
     def __init__(self, min_confidence: float = 0.5, min_detection_confidence: float = 0.5) -> None:
@@ -137,5 +137,5 @@ class PoseEstimator:
         conf = np.nan_to_num(vis[:, list(CONFIDENCE_LANDMARKS)].mean(1), nan=0.0)
         kp[conf < self.min_confidence] = np.nan
         # a landmark out of a body's reach of its centre is no pose: the readers would refuse the table
-        kp[np.linalg.norm(np.nan_to_num(kp), axis=-1).max(-1) > KEYPOINT_REACH] = np.nan
+        kp[beyond_reach(kp).any(-1)] = np.nan
         return PoseResult(kp.astype(np.float32), vis, conf)
