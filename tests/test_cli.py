@@ -712,3 +712,24 @@ def test_a_model_of_another_step_is_refused_on_a_benchmark(eth_ucy_root, tmp_pat
         main(["study", "history", "--dataset", "eth_ucy", *root, "--model", f"a={tmp_path / 'third'}",
               "--out", str(tmp_path / "s")])
     assert main(["eval", "--checkpoint", str(tmp_path / "fourth"), *root, "--k", "2"]) == 0  # its own step
+
+
+def test_convert_split_jumps_cuts_a_track_at_an_id_switch(tmp_path, capsys, caplog):
+    t = np.arange(12) * 0.4
+    pd.DataFrame({"timestamp": np.r_[t, t], "agent_id": np.r_[[3] * 12, [4] * 12],
+                  "x": np.r_[np.where(t > 2.0, t + 25.0, t), -t], "y": 0.0}).sort_values(
+        "timestamp", kind="stable").to_csv(tmp_path / "log.csv", index=False)
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        assert main(["data", "convert", str(tmp_path / "log.csv"), "--out", str(tmp_path / "a.parquet")]) == 0
+    assert "1 jump(s) faster than anyone walks" in caplog.text
+    assert Recording.from_parquet(tmp_path / "a.parquet").tracks["agent_id"].nunique() == 2
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        assert main(["data", "convert", str(tmp_path / "log.csv"), "--out", str(tmp_path / "b.parquet"),
+                     "--split-jumps"]) == 0
+    assert "faster than anyone walks" not in caplog.text  # cut, and said so below
+    assert "1 track cut at a jump (new ids <id>~1, <id>~2, ...)" in capsys.readouterr().out
+    b = Recording.from_parquet(tmp_path / "b.parquet").tracks
+    assert sorted(b["agent_id"].unique()) == ["3", "3~1", "4"]
+    assert (b.loc[b.agent_id == "3~1", "timestamp"] > 2.0).all()
+    assert (b.loc[b.agent_id == "3", "timestamp"] <= 2.0).all()

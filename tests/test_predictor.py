@@ -816,3 +816,34 @@ def test_a_placeholder_detection_is_refused_and_the_frame_changes_nothing():
     assert p.timestamp == pytest.approx(1.2) and before[0] == after[0]
     assert np.array_equal(before[1], after[1], equal_nan=True)
     p.update(1.6, {"a": (5e5 + 2.0, 4e6), "b": (5e5, 4e6 + 1.6)})  # 'c' left out of the frame: fine
+
+
+def test_a_track_that_jumps_starts_a_new_history():
+    """An id switch: the track's history starts again at its new position (warned once, counted); a person
+    back after a long gap at walking speed, or people standing still while the robot turns under them, keep
+    theirs."""
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(8):
+        p.update(0.4 * k, {"a": (0.5 * k, 0.0), "b": (0.0, 0.5 * k)} if k < 5 else {"a": (0.5 * k, 0.0)})
+    with pytest.warns(UserWarning, match=r"track 'a' moved 16.5 m in 0.4 s, faster than anyone walks"):
+        p.update(3.2, {"a": (20.0, 0.0), "b": (0.0, 4.0)})  # a jumps; b is back after 1.6 s, 2 m on
+    ids, pos, _, _ = p.history()
+    assert p.jumps == 1
+    np.testing.assert_array_equal(pos[ids.index("a"), :-1], np.nan)
+    assert pos[ids.index("a"), -1].tolist() == [20.0, 0.0]
+    assert np.isfinite(pos[ids.index("b")]).sum() >= 6
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # later jumps restart quietly
+        p.update(3.6, {"a": (0.0, 30.0), "b": (0.0, 4.2)})
+    assert p.jumps == 2
+    keep = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12, restart_on_jump=False)
+    robot = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for k in range(9):
+            keep.update(0.4 * k, {"a": (0.5 * k + (20.0 if k == 8 else 0.0), 0.0)})
+            yaw = 1.5 * k  # the robot spins: people 10 m away sweep 15 m through its frame per step
+            c, s = math.cos(yaw), math.sin(yaw)
+            robot.update(0.4 * k, {"p": (c * 10.0, -s * 10.0)}, robot_pose=(0.0, 0.0, yaw))
+    assert keep.jumps == 0 and np.isfinite(keep.history()[1][0]).all()
+    assert robot.jumps == 0 and np.isfinite(robot.history()[1][0]).all()

@@ -92,7 +92,9 @@ def test_the_prior_turns_and_moves_with_the_scene(theta, dx, dy, seed, neighbour
     torch.testing.assert_close(x[1], x[0], atol=1e-4, rtol=1e-4)
     with torch.no_grad():
         ref, got = (m.prior(s.history(), m.motion(s)[0], m.heading(s), m.motion(s)[1]) for s in (b, moved))
-    torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
+    # float32 inputs equal to 1e-4 (positions 50 m out); the bent prior's layers of N(0, 0.3) weights and
+    # width 256 amplify that about 5x each (theta=-0.5, dy=15, seed 807: 2.3e-4 m): 1e-3 m of metres-sized means
+    torch.testing.assert_close(got, ref, atol=1e-3, rtol=1e-3)
     assert ref.abs().max() > 0.1  # the prior does act
 
 

@@ -616,3 +616,59 @@ def test_extra_columns_are_named_in_the_readers_column_messages(tmp_path, caplog
         rec, extra = read_table_with(tmp_path / "other.csv", boxes, dt=0.4)
     assert "ignoring column(s) 'left', 'top'" in caplog.text and "also image, box_u0, box_v0" in caplog.text
     assert list(extra.columns) == ["image"] and len(rec.tracks) == 1
+
+
+def test_a_track_that_jumps_gets_a_warning_naming_its_lines(tmp_path, caplog):
+    """An id switch (one id, two people 20 m apart) would reach the model as a walk at 50 m/s; a brisk
+    walk across a gap and a noisy step over a short gap are people and get no warning."""
+    t = np.arange(10) * 0.4
+    walk = pd.DataFrame({"timestamp": t, "agent_id": 7, "x": 1.4 * t, "y": 0.0})
+    jump = walk.assign(x=np.where(t > 1.8, 1.4 * t + 20.0, 1.4 * t))
+    gap = walk.drop(index=[3, 4, 5]).assign(x=lambda d: np.where(d.timestamp > 1.8, 1.4 * d.timestamp + 4.0,
+                                                               1.4 * d.timestamp))  # 4 m more in 1.6 s
+    noisy = pd.DataFrame({"timestamp": np.arange(20) / 15, "agent_id": 1,
+                          "x": 0.9 * (np.arange(20) % 2), "y": 0.0})  # 0.9 m in 1/15 s: 13.5 m/s, under 1.5 m
+    for name, df, warned in (("jump", jump, True), ("walk", walk, False), ("gap", gap, False),
+                             ("noisy", noisy, False)):
+        df.to_csv(tmp_path / f"{name}.csv", index=False)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+            rec = read_recording(tmp_path / f"{name}.csv")
+        np.testing.assert_allclose(rec.tracks.x, df.x)  # read as given either way
+        assert ("faster than anyone walks" in caplog.text) is warned, name
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        read_recording(tmp_path / "jump.csv")
+    assert ("jump.csv: 1 jump(s) faster than anyone walks or runs, the first by agent 7: 20.6 m in 0.4 s (51.4 m/s) "
+            "from line 6 to line 7") in caplog.text
+    (tmp_path / "jump.txt").write_text("".join(f"{10 * k}\t7\t{x:.3f}\t0.0\n" for k, x in enumerate(jump.x)))
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        read_recording(tmp_path / "jump.txt")  # the ETH/UCY format too
+    assert "jump.txt: 1 jump(s) faster than anyone walks or runs" in caplog.text and "to line 6" in caplog.text
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 12), st.booleans(), st.booleans()), min_size=1,
+                max_size=60, unique_by=lambda r: (r[0], r[1])))
+def test_split_at_jumps_cuts_every_jump_and_nothing_else(rows):
+    """Rows (track, step, jump here, seen): after the cut no track jumps, every row keeps its place and
+    values, each new track lies within one old one, and there is one new track per cut."""
+    from hstorch.data.schema import split_at_jumps, track_jumps
+
+    rows = sorted(rows, key=lambda r: (r[1], r[0]))
+    shift = {}
+    data = []
+    for a, k, jumps, seen in rows:
+        shift[a] = shift.get(a, 0.0) + (30.0 if jumps else 0.0)
+        data.append((0.4 * k, a, 0.5 * k + shift[a] if seen else np.nan, float(a)))
+    df = pd.DataFrame(data, columns=["timestamp", "agent_id", "x", "y"])
+    out, cuts = split_at_jumps(df)
+    assert cuts == track_jumps(df)[0].size
+    assert not track_jumps(out)[0].size
+    pd.testing.assert_frame_equal(out.drop(columns="agent_id"), df.drop(columns="agent_id"))
+    old = df["agent_id"].astype(str)
+    assert (out["agent_id"].astype(str).str.split("~").str[0] == old).all()
+    assert out["agent_id"].nunique() == df["agent_id"].nunique() + cuts
+    if not cuts:
+        assert out is df

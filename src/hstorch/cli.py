@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -10,7 +11,7 @@ import os
 import signal
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from ._summary import count, did_you_mean
 from .data import eth_ucy
 from .data.dataset import WindowDataset, collate_scenes
 from .data.readers import READERS, read_on_grid, read_recording, recording_files
-from .data.schema import DataFormatError
+from .data.schema import DataFormatError, split_at_jumps
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
 from .eval.metrics import COVERAGE_LEVELS
@@ -696,6 +697,22 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _quiet_jump_warning(quiet: bool) -> Iterator[None]:
+    """Drop the readers' warning about tracks that jump (while ``quiet``)."""
+    readers_log = logging.getLogger("hstorch.data.readers")
+
+    def keep(record: logging.LogRecord) -> bool:
+        return "faster than anyone walks" not in str(record.msg)
+
+    if quiet:
+        readers_log.addFilter(keep)
+    try:
+        yield
+    finally:
+        readers_log.removeFilter(keep)
+
+
 def cmd_convert(args: argparse.Namespace) -> int:
     if args.format == "jrdb":
         return cmd_convert_jrdb(args)
@@ -729,7 +746,12 @@ def cmd_convert(args: argparse.Namespace) -> int:
     failed: list[Path] = []
     for path, dest in targets:
         try:
-            rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
+            with _quiet_jump_warning(args.split_jumps):  # the jumps are cut below and counted
+                rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
+            cuts = 0
+            if args.split_jumps:  # before resampling, which would interpolate across a jump
+                tracks, cuts = split_at_jumps(rec.tracks)
+                rec = replace(rec, tracks=tracks)
             if args.resample is not None or (rec.num_rows and not rec.on_grid()):
                 from .data.resample import to_grid
 
@@ -745,7 +767,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
             continue
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {count(rec.num_rows, 'row')}, {count(rec.tracks['agent_id'].nunique(), 'agent')}, "
-              f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})")
+              f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})"
+              + (f"; {count(cuts, 'track')} cut at a jump (new ids <id>~1, <id>~2, ...)" if cuts else ""))
     if failed:
         raise SystemExit(f"hst data convert: converted {len(targets) - len(failed)} of {count(len(targets), 'file')}; "
                          f"{len(failed)} could not be read (the errors above), nothing written for them: "
@@ -985,7 +1008,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     ms = res.predict_ms
     step = f"{rec.dt:.4g} s" if rec.dt else "unknown: a single frame"
     print(f"replayed {res.frames} frames of {rec.name} (dt {step}; model dt {predictor.dt:g} s); "
-          f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms")
+          f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms"
+          + (f"; {count(predictor.jumps, 'track')} jumped (id switches?) and started a new history there"
+             if predictor.jumps else ""))
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
     return 0
 
@@ -1307,6 +1332,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--resample", type=_positive(float), metavar="DT",
                    help="write the recordings on a grid of DT seconds (positions interpolated within tracks; "
                         "files whose timestamps lie on no grid are resampled to their median gap by default)")
+    c.add_argument("--split-jumps", action="store_true",
+                   help="cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: a "
+                        "tracker's id switch); the rows after the k-th jump get the id <id>~k")
     c.set_defaults(func=cmd_convert)
 
     sy = data.add_parser("synth", help="write the synthetic crowd benchmark with pose cues")

@@ -52,6 +52,7 @@ from .schema import (
     keypoints_out_of_reach,
     median_speed,
     on_grid,
+    track_jumps,
 )
 
 log = logging.getLogger(__name__)
@@ -376,6 +377,7 @@ def read_eth_ucy_file(path: str | Path, dt: float | None = None) -> Recording:
     })
     _check_order_and_duplicates(df, path, where)
     _refuse_far_apart(df, path, where)
+    _warn_jumps(df, path, where)
     return Recording(df, dt=float(dt), name=path.stem, source=str(path),
                      meta={"dt_source": dt_source, "frame_step": frame_step})
 
@@ -583,10 +585,28 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     if (speed := median_speed(tracks)) > MAX_MEDIAN_SPEED:
         log.warning("%s: the median speed between a track's observations is %.3g m/s (people walk at 1-2 m/s): "
                     "x and y must be metres; are they millimetres or centimetres?", path, speed)
+    _warn_jumps(tracks, path, where)
     if "head_yaw" in tracks.columns:
         _warn_yaw_in_degrees(tracks["head_yaw"].to_numpy(np.float64), path)
     rec = Recording(tracks, dt=dt, name=name, source=source, meta={"dt_source": dt_source})
     return rec, extras
+
+
+def _warn_jumps(tracks: pd.DataFrame, path: Path, where: _Where) -> None:
+    """Warn when a track jumps (``track_jumps``: further than anyone walks or runs between two of its
+    observations), naming the first jump's lines: the model would read it as a walk at that speed."""
+    before, after = track_jumps(tracks)
+    if not after.size:
+        return
+    i, j = int(before[0]), int(after[0])
+    xy = tracks[["x", "y"]].to_numpy(np.float64)
+    t = tracks["timestamp"].to_numpy(np.float64)
+    dist, gap = float(np.hypot(*(xy[j] - xy[i]))), float(t[j] - t[i])
+    log.warning("%s: %d jump(s) faster than anyone walks or runs, the first by agent %s: %.3g m in %.3g s (%.3g m/s) "
+                "from %s to %s. A tracker's id switch? Training and evaluation windows read it as a walk at that "
+                "speed (the online Predictor starts a new history there): give the track a new id from there, "
+                "or convert with `hst data convert --split-jumps`, which does",
+                path, after.size, tracks["agent_id"].iloc[j], dist, gap, dist / gap, where.name(i), where.name(j))
 
 
 def _warn_yaw_in_degrees(yaw: np.ndarray, path: Path) -> None:

@@ -209,6 +209,58 @@ for a lost track, or another unit). The model works in float32 about the scene's
 agent takes the precision of every other's prediction."""
 
 
+JUMP_SPEED = 10.0
+"""m/s: no one walks or runs faster than this between two observations (the ETH/UCY files peak at 6.5)."""
+
+JUMP_DISTANCE = 1.5
+"""Metres: a track that moves further than this between two of its observations, faster than ``JUMP_SPEED``,
+jumps: a tracker's id switch (the id passed to another person) or a lost track taken up elsewhere. Below
+this distance a fast step is detection noise over a short gap (0.5 m in 1/15 s is 7.5 m/s)."""
+
+
+def track_jumps(tracks: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices ``(before, after)`` ``[K]`` of each jump of ``tracks``: consecutive observations (finite
+    positions, distinct times) of one track more than ``JUMP_DISTANCE`` metres apart at more than
+    ``JUMP_SPEED``, in the order of their ``after`` rows."""
+    xy = tracks[["x", "y"]].to_numpy(np.float64)
+    rows = np.flatnonzero(np.isfinite(xy).all(1))
+    t = tracks["timestamp"].to_numpy(np.float64)[rows]
+    ids = pd.factorize(tracks["agent_id"].to_numpy()[rows])[0]
+    order = rows[np.lexsort((t, ids))]  # each track's observations in time order
+    same = np.diff(pd.factorize(tracks["agent_id"].to_numpy()[order])[0]) == 0
+    gap = np.diff(tracks["timestamp"].to_numpy(np.float64)[order])
+    dist = np.hypot(*np.diff(xy[order], axis=0).T)
+    jump = same & (gap > 0) & (dist > JUMP_DISTANCE) & (dist > JUMP_SPEED * gap)
+    before, after = order[:-1][jump], order[1:][jump]
+    first = np.argsort(after, kind="stable")
+    return before[first], after[first]
+
+
+def split_at_jumps(tracks: pd.DataFrame) -> tuple[pd.DataFrame, int]:
+    """``tracks`` with each track cut at its jumps (``track_jumps``): the rows from the k-th jump on get the
+    id ``"<id>~k"`` (ids become strings when any track is cut), and the number of cuts. Rows keep their
+    order; a table without jumps comes back as it is."""
+    _, after = track_jumps(tracks)
+    if not after.size:
+        return tracks, 0
+    ids = tracks["agent_id"].to_numpy()
+    t = tracks["timestamp"].to_numpy(np.float64)
+    codes = pd.factorize(ids)[0]
+    order = np.lexsort((np.arange(len(t)), t, codes))  # each track's rows in time order
+    starts = np.zeros(len(t), np.int64)
+    starts[after] = 1
+    cut = starts[order]
+    new_track = np.r_[True, codes[order][1:] != codes[order][:-1]]
+    total = np.cumsum(cut)
+    base = np.maximum.accumulate(np.where(new_track, np.arange(len(t)), 0))  # first position of each track
+    k = np.empty(len(t), np.int64)
+    k[order] = total - total[base] + cut[base]  # cuts so far within the track
+    names = pd.Series(ids).astype(str)
+    out = tracks.copy()
+    out["agent_id"] = np.where(k > 0, names + "~" + pd.Series(k).astype(str), names)
+    return out, int(after.size)
+
+
 KEYPOINT_REACH = 3.0
 """Metres: no keypoint of a body lies this far from its mid-hip centre (a raised hand is about 1.4 m from
 it). A keypoint further out is in another frame or unit: world or camera coordinates, millimetres, pixels."""

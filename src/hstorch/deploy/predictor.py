@@ -33,7 +33,14 @@ import torch
 from .._summary import count
 from ..data.dataset import SceneBatch
 from ..data.readers import canonical_column
-from ..data.schema import FAR_APART, KEYPOINT_COLUMNS, keypoint_reach_message, keypoints_out_of_reach
+from ..data.schema import (
+    FAR_APART,
+    JUMP_DISTANCE,
+    JUMP_SPEED,
+    KEYPOINT_COLUMNS,
+    keypoint_reach_message,
+    keypoints_out_of_reach,
+)
 from ..data.windows import centre_of, nearest_first
 from ..models.registry import Forecaster
 from ..prediction import Prediction
@@ -347,6 +354,10 @@ class Predictor:
         max_gap: positions are interpolated across gaps of at most this many seconds (default ``2 dt``).
         buffer: observations kept per track at first; doubled whenever a track's history span (plus
             ``max_gap``) holds more, so that a fast tracker loses no history.
+        restart_on_jump: a track that jumps (further than ``JUMP_DISTANCE`` since its last observation,
+            faster than ``JUMP_SPEED``: a tracker's id switch) starts a new history there, as a person
+            just come into view, instead of handing the model a walk at hundreds of m/s; ``jumps`` counts
+            them. False: keep every history as it comes.
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -356,7 +367,7 @@ class Predictor:
 
     def __init__(self, model: Forecaster, dt: float | None = None, *, num_hist: int | None = None,
                  num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
-                 device: str | torch.device = "cpu", bf16: bool = False) -> None:
+                 restart_on_jump: bool = True, device: str | torch.device = "cpu", bf16: bool = False) -> None:
         cfg = getattr(model, "cfg", None)
         self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
         self.num_future = int(num_future or getattr(cfg, "num_future", 0) or 12)
@@ -372,6 +383,7 @@ class Predictor:
             raise ValueError("max_agents must be >= 1 and buffer >= 2")
         self.model, self.dt, self.max_agents, self.buffer = model, float(dt), int(max_agents), int(buffer)
         self.max_gap = 2 * self.dt if max_gap is None else float(max_gap)
+        self.restart_on_jump = bool(restart_on_jump)
         self.device = torch.device(device)
         self.bf16 = bool(bf16)
         self._autocast = self.bf16
@@ -446,6 +458,7 @@ class Predictor:
         self._mem_times = np.zeros(0)  # [C] when each was first seen
         self.timestamp: float | None = None
         self._frames, self._first_frame = 0, 0.0  # update() calls and the first one's time (the frame rate)
+        self.jumps = 0  # histories restarted at a jump (restart_on_jump)
 
     @property
     def track_ids(self) -> list[Hashable]:
@@ -498,6 +511,8 @@ class Predictor:
         if not ids:
             return
         slots = np.array([self._slot(i) for i in ids])
+        if self.restart_on_jump:
+            self._restart_jumps(slots, t, xy, ids)
         # a track seen faster than the buffer holds its history span (a 100 Hz tracker): more columns first
         if (self._times[slots, 0] >= t - self.num_hist * self.dt - self.max_gap).any():
             self._widen()
@@ -518,6 +533,23 @@ class Predictor:
         if self._yaw is not None:
             self._yaw[slots, :-1] = self._yaw[slots, 1:]
             self._yaw[slots, -1] = np.nan if yaw is None else yaw
+
+    def _restart_jumps(self, slots: np.ndarray, t: float, xy: np.ndarray, ids: list[Hashable]) -> None:
+        """Forget the history of each of ``slots`` whose new position ``xy`` jumps from its last observation
+        (warned about once)."""
+        dist = np.hypot(*(xy - self._xy[slots, -1]).T)  # NaN for a new track
+        jump = (dist > JUMP_DISTANCE) & (dist > JUMP_SPEED * (t - self._times[slots, -1]))
+        if not jump.any():
+            return
+        if not self.jumps:
+            j = int(np.flatnonzero(jump)[0])
+            warnings.warn(f"at t={t:.15g}, track {ids[j]!r} moved {dist[j]:.3g} m in "
+                          f"{t - self._times[slots[j], -1]:.3g} s, faster than anyone walks or runs (a tracker's id "
+                          "switch?): its history starts again here, as a person just come into view (later jumps "
+                          "restart quietly; Predictor.jumps counts them; restart_on_jump=False keeps them)",
+                          stacklevel=3)
+        self.jumps += int(jump.sum())
+        self._clear(slots[jump])
 
     def _check_frame_rate(self, t: float) -> None:
         """Warn once when frames come further apart than ``max_gap`` (over the first ``RATE_FRAMES``): then
@@ -658,6 +690,10 @@ class Predictor:
             del self._slot_of[self._id_of[s]]
             self._id_of[s] = None
         self._used[slots] = False
+        self._clear(slots)
+
+    def _clear(self, slots: np.ndarray) -> None:
+        """Empty the observations of ``slots``."""
         self._times[slots] = -np.inf
         self._xy[slots] = np.nan
         if self._kp is not None:

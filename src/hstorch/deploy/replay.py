@@ -170,6 +170,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         "tracks_per_prediction": {"mean": float(np.mean(tracks)), "max": int(max(tracks))},
         "predict_ms": {"median": float(np.median(predict_ms)), "p95": float(np.percentile(predict_ms, 95)),
                        "max": float(predict_ms.max())},
+        "jumps": predictor.jumps,  # histories restarted where a track jumped (Predictor.restart_on_jump)
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
