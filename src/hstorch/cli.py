@@ -230,6 +230,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
             per_file, results["table"] = evaluate_parts(
                 model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
                 horizons, k=args.k, batch_size=args.batch_size, coverage=coverage)
+            if args.online_cov_scale:  # each recording a robot's own, then pooled over scored positions
+                online = {n: _online(args, model, WindowDataset([rec], ds.spec), n)
+                          for rec, n in zip(recs, names, strict=True) if n in per_file}
+                for n, o in online.items():
+                    per_file[n].update(o)
+                results["table"].update(_pooled_online(list(online.values())))
             if len(per_file) < len(recs):
                 print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "
                       + ", ".join(n for n in names if n not in per_file))
@@ -237,6 +243,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             per_file = {}
             results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
                                         coverage=coverage)
+            if args.online_cov_scale:
+                results["table"].update(_online(args, model, ds, "table"))
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt:.4g} s, score={spec.score}"
     elif args.dataset in ("jrdb", "crowd"):
@@ -247,6 +255,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
                                  coverage=coverage)
+        if args.online_cov_scale:
+            results[name].update(_online(args, model, ds, name))
         scenes = (name,)
         protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot" + (
             f", score={spec.score}" if spec.score != jp.PROTOCOL.score else "")
@@ -273,6 +283,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                        f"eth_ucy/{scene}/{args.split}")
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
                                       batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage)
+            if args.online_cov_scale:
+                results[scene].update(_online(args, per_scene_models.get(scene, model), ds, f"{scene}/{args.split}"))
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
                     "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else "")
                     + (f", score={args.score}" if args.score not in (None, eth_ucy.PROTOCOL.score) else ""))
@@ -284,7 +296,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     k = next(iter(results.values()))["k"]
     where = "your recordings" if args.dataset == "table" else f"{args.dataset}/{args.split}"
     print(f"{args.model} on {where} (k={k}, {protocol})")
-    print(_format_table(rows, TABLE_KEYS + (("coverage_50", "coverage_90") if coverage else ())))
+    print(_format_table(rows, TABLE_KEYS + (("coverage_50", "coverage_90") if coverage else ())
+                        + (ONLINE_KEYS if args.online_cov_scale else ())))
+    if args.online_cov_scale:
+        print("nll_online: the NLL with every mode's covariances scaled by the factor that fitted the model's\n"
+              "own earlier forecasts of the recording best (replayed in time order: each window gets what the\n"
+              "futures over by its current step told; not the benchmark's protocol); cov_scale_online: that\n"
+              "factor at the recording's end (Predictor(..., online_cov_scale=True) serves it on a robot)")
     if args.reliability_plot:
         from .viz import plot_reliability
 
@@ -306,6 +324,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
         print(f"wrote {path}")
     return 0
+
+
+ONLINE_KEYS = ("nll_online", "cov_scale_online")
+
+
+def _online(args: argparse.Namespace, model: object, ds: WindowDataset, desc: str) -> dict[str, float]:
+    """``hst eval --online-cov-scale``: the NLL with the online covariance scale (``hstorch.eval.online``)."""
+    from .eval.online import online_nll
+
+    res = online_nll(model, ds, batch_size=args.batch_size, desc=f"{desc} (online)")
+    return {"nll_online": res["nll_online"], "cov_scale_online": res["cov_scale_online_final"],
+            "cov_scale_online_mean": res["cov_scale_online_mean"], "num_positions": res["num_positions"]}
+
+
+def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:
+    """The online figures of several recordings pooled: the NLL over all their scored positions."""
+    n = sum(p["num_positions"] for p in parts)
+    return {"nll_online": sum(p["nll_online"] * p["num_positions"] for p in parts) / n,
+            "cov_scale_online": sum(p["cov_scale_online"] for p in parts) / len(parts),
+            "cov_scale_online_mean": sum(p["cov_scale_online_mean"] * p["num_positions"] for p in parts) / n,
+            "num_positions": n}
 
 
 def _versions() -> str:
@@ -990,7 +1029,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SystemExit("hst replay: pass exactly one of --checkpoint, --pretrained or --aoti")
     if args.period is not None and args.every != 1:  # before loading anything
         raise SystemExit("hst replay: pass --every or --period, not both")
-    kw = {"max_agents": args.max_agents, "max_gap": args.max_gap}
+    kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale}
     if args.aoti:  # what the robot runs: the compiled package
         try:
             predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
@@ -1010,7 +1049,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"replayed {res.frames} frames of {rec.name} (dt {step}; model dt {predictor.dt:g} s); "
           f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms"
           + (f"; {count(predictor.jumps, 'track')} jumped (id switches?) and started a new history there"
-             if predictor.jumps else ""))
+             if predictor.jumps else "")
+          + (f"; online covariance scale at the end {predictor.calibration.scale:.3g} (from "
+             f"{predictor.calibration.points:.0f} scored positions)" if predictor.calibration else ""))
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
     return 0
 
@@ -1188,6 +1229,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "in the history and in the future; the default for table, jrdb and crowd) or short (a "
                         "whole future after a history seen at some steps only: people just come into view)")
     e.add_argument("--output-json", help="write the metrics to this JSON file")
+    e.add_argument("--online-cov-scale", action="store_true",
+                   help="also report the NLL with the online covariance scale a Predictor(online_cov_scale=True) "
+                        "would serve: each recording replayed in time order, every window's covariances scaled "
+                        "by the factor that fitted the model's forecasts whose futures were over by then "
+                        "(nll_online, cov_scale_online: the factor at the end; not the benchmark's protocol)")
     e.add_argument("--coverage", action="store_true",
                    help="also report how often the truth lies inside the mixture's 5%%..95%% highest-density "
                         "regions (coverage_5 .. coverage_95; calibrated: coverage_P = P%%)")
@@ -1306,6 +1352,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")
     r.add_argument("--max-agents", type=_positive(int), default=64, help="tracks per prediction, the closest first")
+    r.add_argument("--online-cov-scale", action="store_true",
+                   help="scale the covariances by the factor that fitted the replay's own earlier forecasts best "
+                        "(Predictor(online_cov_scale=True)); summary.json records it")
     r.add_argument("--max-gap", type=_positive(float), metavar="S",
                    help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
     r.set_defaults(func=cmd_replay)

@@ -42,6 +42,7 @@ from ..data.schema import (
     keypoints_out_of_reach,
 )
 from ..data.windows import centre_of, nearest_first
+from ..eval.online import OnlineCovScale
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 
@@ -358,6 +359,12 @@ class Predictor:
             faster than ``JUMP_SPEED``: a tracker's id switch) starts a new history there, as a person
             just come into view, instead of handing the model a walk at hundreds of m/s; ``jumps`` counts
             them. False: keep every history as it comes.
+        online_cov_scale: scale every mode's covariances by the factor that has fitted this predictor's
+            own past forecasts best (:class:`~hstorch.eval.online.OnlineCovScale`, or pass one with other
+            settings): each forecast (at most one per ``dt``) is scored once its steps are past, against
+            the positions seen since, and the forecasts after it get the scale of highest likelihood so
+            far. The means and weights stay as predicted. ``calibration`` holds it; ``reset()`` keeps it
+            (a new place calls for a new one: ``calibration.reset()``).
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -367,7 +374,8 @@ class Predictor:
 
     def __init__(self, model: Forecaster, dt: float | None = None, *, num_hist: int | None = None,
                  num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
-                 restart_on_jump: bool = True, device: str | torch.device = "cpu", bf16: bool = False) -> None:
+                 restart_on_jump: bool = True, online_cov_scale: bool | OnlineCovScale = False,
+                 device: str | torch.device = "cpu", bf16: bool = False) -> None:
         cfg = getattr(model, "cfg", None)
         self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
         self.num_future = int(num_future or getattr(cfg, "num_future", 0) or 12)
@@ -384,6 +392,9 @@ class Predictor:
         self.model, self.dt, self.max_agents, self.buffer = model, float(dt), int(max_agents), int(buffer)
         self.max_gap = 2 * self.dt if max_gap is None else float(max_gap)
         self.restart_on_jump = bool(restart_on_jump)
+        self.calibration: OnlineCovScale | None = (
+            online_cov_scale if isinstance(online_cov_scale, OnlineCovScale)
+            else OnlineCovScale() if online_cov_scale else None)
         self.device = torch.device(device)
         self.bf16 = bool(bf16)
         self._autocast = self.bf16
@@ -459,6 +470,7 @@ class Predictor:
         self.timestamp: float | None = None
         self._frames, self._first_frame = 0, 0.0  # update() calls and the first one's time (the frame rate)
         self.jumps = 0  # histories restarted at a jump (restart_on_jump)
+        self._pending: list[_Pending] = []  # forecasts kept for the online calibration, oldest first
 
     @property
     def track_ids(self) -> list[Hashable]:
@@ -745,20 +757,8 @@ class Predictor:
         first = int((times < grid[0] - 0.5 * self.dt - eps).sum(1).min(initial=L))
         c0 = max(first - 1, 0)
         times = np.ascontiguousarray(times[:, c0:])  # [S, W]
-        S, W = times.shape
-        hi = (times[:, :, None] <= grid + eps).sum(1)  # [S, H]: first observation after each grid time
-        lo = hi - 1
-        row = (np.arange(S) * W)[:, None]  # flat indices into [S, W] (fancy indexing of tiny arrays costs less)
-        i_lo, i_hi = row + lo.clip(0), row + hi.clip(max=W - 1)
-        t_lo = np.where(lo >= 0, times.ravel()[i_lo], -np.inf)
-        t_hi = np.where(hi < W, times.ravel()[i_hi], np.inf)
-        exact = np.abs(grid - t_lo) <= eps  # an observation on the grid time
-        bridge = (t_hi - t_lo <= self.max_gap + eps) & np.isfinite(t_lo)  # both finite: inf - x > max_gap
-        on_grid = exact | bridge  # [S, H] a position there
-        xy = self._xy[used, c0:].reshape(-1, 2)  # [S * W, 2]
-        xy_lo, xy_hi = xy[i_lo], xy[i_hi]  # [S, H, 2]
-        w = np.divide(grid - t_lo, t_hi - t_lo, out=np.zeros_like(t_lo), where=bridge & ~exact)[..., None]
-        pos = np.where(on_grid[..., None], xy_lo + w * (xy_hi - xy_lo), np.nan)  # [S, H, 2]
+        pos = self._interpolate(times, self._xy[used, c0:], grid)  # [S, H, 2]
+        on_grid = np.isfinite(pos[..., 0])  # [S, H] a position there
 
         # keypoints and head yaw: the nearest observation that has them, within dt / 2
         kp = yaw = None
@@ -780,6 +780,26 @@ class Predictor:
         ids = [self._id_of[s] for s in used[keep]]
         self._last_slots = used[keep]
         return (ids, pos[keep], None if kp is None else kp[keep], None if yaw is None else yaw[keep])
+
+    def _interpolate(self, times: np.ndarray, xy: np.ndarray, grid: np.ndarray) -> np.ndarray:
+        """Positions ``[S, G, 2]`` of tracks observed at ``times`` ``[S, W]`` (ascending, -inf = empty) at
+        ``xy`` ``[S, W, 2]``, at the times ``grid`` ``[G]`` (or ``[S, G]``): an observation there, or a linear
+        interpolation between observations at most ``max_gap`` apart; NaN elsewhere."""
+        eps = 1e-6 * self.dt  # timestamps within eps of a grid time are on it (floating-point sums of dt)
+        S, W = times.shape
+        g = grid[None, :] if grid.ndim == 1 else grid  # [S or 1, G]
+        hi = (times[:, :, None] <= g[:, None, :] + eps).sum(1)  # [S, G]: first observation after each time
+        lo = hi - 1
+        row = (np.arange(S) * W)[:, None]  # flat indices into [S, W] (fancy indexing of tiny arrays costs less)
+        i_lo, i_hi = row + lo.clip(0), row + hi.clip(max=W - 1)
+        t_lo = np.where(lo >= 0, times.ravel()[i_lo], -np.inf)
+        t_hi = np.where(hi < W, times.ravel()[i_hi], np.inf)
+        exact = np.abs(g - t_lo) <= eps  # an observation on the grid time
+        bridge = (t_hi - t_lo <= self.max_gap + eps) & np.isfinite(t_lo)  # both finite: inf - x > max_gap
+        flat = xy.reshape(-1, 2)  # [S * W, 2]
+        xy_lo, xy_hi = flat[i_lo], flat[i_hi]  # [S, G, 2]
+        w = np.divide(g - t_lo, t_hi - t_lo, out=np.zeros_like(t_lo), where=bridge & ~exact)[..., None]
+        return np.where((exact | bridge)[..., None], xy_lo + w * (xy_hi - xy_lo), np.nan)
 
     def _nearest(self, values: np.ndarray, valid: np.ndarray, dist: np.ndarray) -> np.ndarray:
         """values ``[S, L, ...]`` at the valid observation nearest each grid time -> ``[S, H, ...]``."""
@@ -831,14 +851,76 @@ class Predictor:
                 pred = self.model.forecast(batch)
         means = pred.means[0].double().cpu().numpy() + ref  # [A, F, M, 2]
         tril = pred.scale_tril[0].double().cpu().numpy()  # [A, F, M, 2, 2]
+        logits = pred.logits[0].double().cpu().numpy()
+        if self.calibration is not None:
+            self._keep(ids, times, means, tril, logits)
+            tril = tril * self.calibration.scale
         a, c, d = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]  # L = [[a, 0], [c, d]]: L L^T in closed form
         cov = np.empty_like(tril)  # [A, F, M, 2, 2]
         cov[..., 0, 0] = a * a
         cov[..., 0, 1] = cov[..., 1, 0] = a * c
         cov[..., 1, 1] = c * c + d * d
-        logits = pred.logits[0].double().cpu().numpy()
         weights = np.exp(logits - logits.max())
         weights /= weights.sum()  # [M]
         best = int(weights.argmax())
         last_seen = self._times[self._last_slots, -1]
         return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen)
+
+    def _keep(self, ids: list[Hashable], times: np.ndarray, means: np.ndarray, tril: np.ndarray,
+              logits: np.ndarray) -> None:
+        """Keep this forecast (unscaled) to score it when its steps are past, and score the kept ones' steps
+        that are past: both at most once per ``dt``."""
+        if self._pending and self.timestamp - self._pending[-1].made < self.dt * (1 - 1e-6):
+            return
+        self._score_pending()
+        log_w = logits - np.logaddexp.reduce(logits)
+        self._pending.append(_Pending(self.timestamp, list(ids), self._last_slots.copy(), times, means, tril,
+                                      log_w))
+
+    def _score_pending(self) -> None:
+        """Score the kept forecasts' steps that are past (an observation after them can no longer change the
+        position there: ``max_gap`` ago) against the positions seen, in the online calibration: one
+        interpolation and one likelihood for all of them."""
+        due_by = self.timestamp - self.max_gap
+        kept, parts = [], []
+        for p in self._pending:
+            due = np.flatnonzero((p.times <= due_by) & ~p.scored)  # [G]
+            if len(due):
+                p.scored[due] = True
+                alive = np.flatnonzero([self._id_of[s] == i for s, i in zip(p.slots, p.ids, strict=True)])
+                if len(alive):  # tracks whose slot still holds them: each with each due step
+                    parts.append((p, np.repeat(alive, len(due)), np.tile(due, len(alive))))
+            if not p.scored.all():
+                kept.append(p)
+        self._pending = kept
+        if not parts:
+            return
+        slots = np.concatenate([p.slots[a] for p, a, _ in parts])  # [K]
+        when = np.concatenate([p.times[f] for p, _, f in parts])  # [K]
+        times = self._times[slots]  # [K, L]; only the columns from just before the earliest due time matter
+        c0 = max(int((times < when.min() - self.max_gap - 1e-6 * self.dt).sum(1).min()) - 1, 0)
+        truth = self._interpolate(np.ascontiguousarray(times[:, c0:]), self._xy[slots, c0:], when[:, None])[:, 0]
+        seen = np.isfinite(truth[:, 0])  # [K]
+        if seen.any():
+            means = np.concatenate([p.means[a, f] for p, a, f in parts])[seen]
+            tril = np.concatenate([p.tril[a, f] for p, a, f in parts])[seen]
+            log_w = np.concatenate([np.broadcast_to(p.log_w, (len(a), len(p.log_w))) for p, a, _ in parts])[seen]
+            self.calibration.observe(due_by, *(torch.from_numpy(x) for x in (truth[seen], means, tril, log_w)))
+
+
+@dataclass
+class _Pending:
+    """A forecast kept for the online calibration (:meth:`Predictor._keep`)."""
+
+    made: float
+    ids: list[Hashable]  # [A]
+    slots: np.ndarray  # [A] their slots then (a slot that holds another id now is not scored)
+    times: np.ndarray  # [F]
+    means: np.ndarray  # [A, F, M, 2]
+    tril: np.ndarray  # [A, F, M, 2, 2] as predicted, before the online scale
+    log_w: np.ndarray  # [M]
+    scored: np.ndarray = None  # [F] bool: steps scored already
+
+    def __post_init__(self) -> None:
+        if self.scored is None:
+            self.scored = np.zeros(len(self.times), bool)

@@ -1,0 +1,187 @@
+"""Online covariance calibration: one scale for every mode's covariances, chosen as a robot goes from how
+its own past forecasts came out.
+
+A model's spreads are fitted to the places it was trained on, and a new place can be far more or far less
+predictable: on the ETH/UCY validation files of the places each shipped model never saw, the scale of least
+NLL runs from 0.5 to 2.2 (docs/results.md, "A covariance scale for a place the model never saw"), and no
+scale chosen offline suits them all. A robot does not need to guess: a forecast made at time t is scored
+once its horizon has passed, by the positions the tracker has seen since. :class:`OnlineCovScale` keeps,
+for each scale of a fixed grid, the summed log-likelihood of every scored future position under the
+mixture with every Cholesky factor times that scale (the means and weights as predicted), and serves the
+scale of the highest sum. It uses the past only: what a forecast at time t gets was learnt from positions
+seen before t.
+
+:meth:`hstorch.Predictor.predict` applies it with ``Predictor(..., online_cov_scale=True)``;
+:func:`online_nll` replays a benchmark's windows in time order to measure what it gives (``hst eval
+--online-cov-scale``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..data.dataset import WindowDataset, collate_scenes
+from ..models.registry import Forecaster
+from .runner import BucketBatchSampler, checked_prediction
+
+SCALES: tuple[float, ...] = tuple(float(s) for s in np.exp(np.linspace(math.log(0.25), math.log(4.0), 49)))
+"""The scales tried: 0.25 to 4, 49 of them evenly spaced in log (about 6% apart); 1 is among them."""
+
+MIN_POINTS = 240.0
+"""Scored future positions (agents times steps, 20 people's whole futures) needed before the scale leaves 1."""
+
+HALF_LIFE = 600.0
+"""Seconds after which a scored position counts half: a robot that moves on to another place forgets the
+last one in tens of minutes."""
+
+
+def scale_log_likelihood(points: torch.Tensor, means: torch.Tensor, tril: torch.Tensor, log_w: torch.Tensor,
+                         scales: Sequence[float] = SCALES) -> torch.Tensor:
+    """``[N, S]`` log density of ``points`` ``[N, 2]`` under 2-D mixtures of ``means`` ``[N, M, 2]``, lower
+    Cholesky factors ``tril`` ``[N, M, 2, 2]`` and log weights ``log_w`` ``[N, M]`` (normalised), with every
+    Cholesky factor times each of ``scales``: ``log sum_m w_m N(x; mu_m, s^2 Sigma_m)``."""
+    a, b, c = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]  # [N, M]
+    d = points[:, None] - means  # [N, M, 2]
+    z1 = d[..., 0] / a
+    z2 = (d[..., 1] - b * z1) / c
+    q = z1 * z1 + z2 * z2  # [N, M] squared Mahalanobis distance at scale 1
+    base = log_w - torch.log(a * c) - math.log(2 * math.pi)  # [N, M]
+    s = torch.as_tensor(scales, dtype=q.dtype, device=q.device)  # [S]
+    return torch.logsumexp(base[:, None] - 2 * torch.log(s)[None, :, None]
+                           - 0.5 * q[:, None] / (s * s)[None, :, None], -1)  # [N, S]
+
+
+class OnlineCovScale:
+    """The covariance scale of highest log-likelihood over the scored positions seen so far (each counting
+    ``0.5 ** (age / half_life)``); 1 until ``min_points`` of them (in that count) are in."""
+
+    def __init__(self, scales: Sequence[float] = SCALES, min_points: float = MIN_POINTS,
+                 half_life: float | None = HALF_LIFE) -> None:
+        if not scales or min(scales) <= 0:
+            raise ValueError(f"scales must be positive numbers, got {scales!r}")
+        if half_life is not None and not half_life > 0:
+            raise ValueError(f"half_life must be positive seconds or None, got {half_life!r}")
+        self.scales = np.asarray(scales, dtype=np.float64)
+        self.min_points, self.half_life = float(min_points), half_life
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every scored position."""
+        self.log_likelihood = np.zeros(len(self.scales))  # [S] summed (decayed) over the scored positions
+        self.points = 0.0  # their (decayed) count
+        self.time: float | None = None
+
+    def __repr__(self) -> str:
+        return f"OnlineCovScale(scale {self.scale:.3g}, from {self.points:.0f} scored positions)"
+
+    def decay_to(self, t: float) -> None:
+        """Age the sums to time ``t`` (seconds; never backwards)."""
+        if self.time is not None and self.half_life is not None and t > self.time:
+            f = 0.5 ** ((t - self.time) / self.half_life)
+            self.log_likelihood *= f
+            self.points *= f
+        self.time = t if self.time is None else max(self.time, t)
+
+    def add(self, t: float, log_likelihood: np.ndarray, points: float) -> None:
+        """Add, at time ``t``, the summed log-likelihood ``[S]`` of ``points`` scored positions."""
+        self.decay_to(t)
+        self.log_likelihood += np.asarray(log_likelihood, dtype=np.float64)
+        self.points += float(points)
+
+    def observe(self, t: float, points: torch.Tensor, means: torch.Tensor, tril: torch.Tensor,
+                log_w: torch.Tensor) -> None:
+        """Score the positions ``points`` ``[N, 2]`` seen at (or by) time ``t`` against their forecasts
+        (:func:`scale_log_likelihood`'s arguments)."""
+        if len(points):
+            ll = scale_log_likelihood(points.double(), means.double(), tril.double(), log_w.double(), self.scales)
+            self.add(t, ll.sum(0).cpu().numpy(), len(points))
+
+    @property
+    def index(self) -> int:
+        """The index of the scale served now in ``scales``."""
+        if self.points < self.min_points:
+            return int(np.argmin(np.abs(np.log(self.scales))))
+        return int(np.argmax(self.log_likelihood))
+
+    @property
+    def scale(self) -> float:
+        """The scale to multiply every mode's Cholesky factor by now (its covariance by the square)."""
+        return float(self.scales[self.index])
+
+
+def served_scales(calib: OnlineCovScale, log_likelihood: np.ndarray, points: np.ndarray, now: np.ndarray,
+                  known: np.ndarray) -> np.ndarray:
+    """``[W]`` the index (in ``calib.scales``) of the scale each window is served, replayed in time order:
+    window w, made at time ``now[w]``, gets the scale learnt from the windows whose futures were over by
+    then (``known[v] <= now[w]``, each adding its summed log-likelihood ``[S]`` and its ``points`` scored
+    positions at ``known[v]``). ``calib`` ends with all of them in."""
+    by_known = np.argsort(known, kind="stable")
+    out = np.empty(len(now), np.int64)
+    j = 0
+    for w in np.argsort(now, kind="stable"):
+        while j < len(by_known) and known[by_known[j]] <= now[w]:  # futures over by now: known to the robot
+            v = by_known[j]
+            calib.add(float(known[v]), log_likelihood[v], points[v])
+            j += 1
+        calib.decay_to(float(now[w]))
+        out[w] = calib.index
+    for v in by_known[j:]:
+        calib.add(float(known[v]), log_likelihood[v], points[v])
+    return out
+
+
+@torch.no_grad()
+def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, agent_budget: int | None = 256,
+               progress: bool = True, desc: str = "online", scales: Sequence[float] = SCALES,
+               min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE) -> dict[str, float]:
+    """The NLL of ``model`` over ``dataset`` (per scored agent-step, as ``evaluate``'s ``nll``) with the
+    covariance scale :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
+    the window whose current step is k gets the scale learnt from the windows whose futures ended by step
+    k. Returns ``nll`` (scale 1, the protocol's figure), ``nll_online``, ``cov_scale_online_final`` (the
+    pooled recordings' last scales, mean) and ``cov_scale_online_mean`` (the scales served, mean over
+    windows)."""
+    H, T = dataset.spec.num_hist, dataset.spec.num_steps
+    dt = float(dataset.dt or 1.0)
+    one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
+    total, total_one, count, served, finals = 0.0, 0.0, 0, [], []
+    bar = tqdm(total=len(dataset), desc=desc, unit="window", disable=not progress, leave=False)
+    for r, index in enumerate(dataset.indices):
+        windows = dataset.windows_of(r)
+        if not len(windows):
+            continue
+        ll = np.zeros((len(windows), len(scales)))  # [W, S] summed over each window's scored agent-steps
+        n = np.zeros(len(windows))  # [W]
+        counts = np.asarray(index.agent_counts())
+        for idx in BucketBatchSampler(counts, batch_size, agent_budget):
+            batch = collate_scenes([dataset[windows[i]] for i in idx])
+            bar.update(len(idx))
+            if not batch.score_mask.any():
+                continue
+            pred = checked_prediction(model.forecast(batch), batch, model)
+            mask = batch.future_mask()  # [B, A, F]
+            b, a, f = torch.nonzero(mask, as_tuple=True)
+            curve = scale_log_likelihood(batch.future()[b, a, f].double(), pred.means[b, a, f].double(),
+                                         pred.scale_tril[b, a, f].double(),
+                                         torch.log_softmax(pred.logits.double(), -1)[b], scales)  # [K, S]
+            ll_b = torch.zeros(len(idx), len(scales), dtype=torch.float64).index_add_(0, b, curve)
+            ll[idx] = ll_b.numpy()
+            n[idx] = torch.bincount(b, minlength=len(idx)).numpy()
+        calib = OnlineCovScale(scales, min_points, half_life)
+        starts = np.asarray(index.starts)
+        k = served_scales(calib, ll, n, (starts + H - 1) * dt, (starts + T - 1) * dt)  # [W]
+        seen = n > 0
+        total += float(ll[seen, k[seen]].sum())
+        total_one += float(ll[seen, one].sum())
+        count += int(n.sum())
+        served.extend(calib.scales[k[seen]])
+        finals.append(calib.scale)
+    bar.close()
+    if not count:
+        raise ValueError("the dataset has no scored future positions")
+    return {"nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
+            "cov_scale_online_final": float(np.mean(finals)), "cov_scale_online_mean": float(np.mean(served))}
