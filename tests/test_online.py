@@ -49,6 +49,16 @@ def test_the_scale_stays_1_until_enough_positions_then_follows_the_likelihood_an
     assert c.points == pytest.approx((60 * 0.5 ** 0.1 + 60) / 2) and c.scale == 1.0
     with pytest.raises(ValueError, match="half_life"):
         OnlineCovScale(half_life=0)
+    import json
+
+    again = OnlineCovScale()  # a robot restarting in the same place
+    again.load_state_dict(json.loads(json.dumps(c.state_dict())))
+    assert again.points == c.points and again.half_life == 10.0 and again.time == 11.0
+    again.add(12.0, curve, 200)
+    c.add(12.0, curve, 200)
+    assert again.scale == c.scale == pytest.approx(2.0, rel=0.04)
+    with pytest.raises(ValueError, match="other scales"):
+        OnlineCovScale(scales=(0.5, 1.0, 2.0)).load_state_dict(c.state_dict())
 
 
 @settings(max_examples=60, deadline=None)

@@ -79,6 +79,24 @@ class OnlineCovScale:
     def __repr__(self) -> str:
         return f"OnlineCovScale(scale {self.scale:.3g}, from {self.points:.0f} scored positions)"
 
+    def state_dict(self) -> dict:
+        """What it has learnt, as plain numbers (``json.dumps`` takes it): a robot that restarts in the
+        same place picks up where it stopped with :meth:`load_state_dict`."""
+        return {"scales": self.scales.tolist(), "log_likelihood": self.log_likelihood.tolist(),
+                "points": self.points, "time": self.time, "min_points": self.min_points,
+                "half_life": self.half_life}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Take up a :meth:`state_dict`; its scales must be this one's."""
+        saved = np.asarray(state["scales"], dtype=np.float64)
+        if saved.shape != self.scales.shape or not np.allclose(saved, self.scales, rtol=1e-9, atol=0):
+            raise ValueError("the saved calibration was learnt over other scales: "
+                             f"{len(state['scales'])} from {state['scales'][0]:g} to {state['scales'][-1]:g}, "
+                             f"here {len(self.scales)} from {self.scales[0]:g} to {self.scales[-1]:g}")
+        self.log_likelihood = np.asarray(state["log_likelihood"], dtype=np.float64)
+        self.points, self.time = float(state["points"]), state["time"]
+        self.min_points, self.half_life = float(state["min_points"]), state["half_life"]
+
     def decay_to(self, t: float) -> None:
         """Age the sums to time ``t`` (seconds; never backwards)."""
         if self.time is not None and self.half_life is not None and t > self.time:
