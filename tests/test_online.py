@@ -38,27 +38,34 @@ def test_scale_log_likelihood_is_the_mixture_log_density_with_scaled_factors(n, 
         torch.testing.assert_close(got[:, j], mix.log_prob(x))
 
 
-def test_the_scale_stays_1_until_enough_positions_then_follows_the_likelihood_and_ages():
-    c = OnlineCovScale(min_points=100, half_life=10.0)
-    curve = -((np.log(c.scales) - math.log(2.0)) ** 2)  # highest at 2
-    c.add(0.0, curve, 60)
-    assert c.scale == 1.0  # 60 < 100 positions
-    c.add(1.0, curve, 60)
-    assert c.scale == pytest.approx(2.0, rel=0.04) and c.points == pytest.approx(60 * 0.5 ** 0.1 + 60)
+def test_each_step_keeps_1_until_enough_positions_then_follows_its_likelihood_and_ages():
+    c = OnlineCovScale(steps=2, min_points=100, half_life=10.0)
+    logs = np.log(c.scales)
+    curve = np.stack([-((logs - math.log(2.0)) ** 2), -((logs - math.log(0.5)) ** 2)])  # [2, S]: best 2, 0.5
+    c.add(0.0, curve, [60, 60])
+    assert c.scale.tolist() == [1.0, 1.0]  # 60 < 100 positions at each step
+    c.add(1.0, curve, [60, 30])
+    assert c.scale == pytest.approx([2.0, 1.0], rel=0.04)  # the second step has 90 only
+    assert c.points == pytest.approx([60 * 0.5 ** 0.1 + 60, 60 * 0.5 ** 0.1 + 30])
+    c.add(1.0, curve, [0, 40])
+    assert c.scale == pytest.approx([2.0, 0.5], rel=0.04)
     c.decay_to(11.0)  # ten seconds on: half of them
-    assert c.points == pytest.approx((60 * 0.5 ** 0.1 + 60) / 2) and c.scale == 1.0
+    assert c.points == pytest.approx([(60 * 0.5 ** 0.1 + 60) / 2, (60 * 0.5 ** 0.1 + 70) / 2])
+    assert c.scale.tolist() == [1.0, 1.0]
     with pytest.raises(ValueError, match="half_life"):
         OnlineCovScale(half_life=0)
     import json
 
-    again = OnlineCovScale()  # a robot restarting in the same place
+    again = OnlineCovScale(steps=2)  # a robot restarting in the same place
     again.load_state_dict(json.loads(json.dumps(c.state_dict())))
-    assert again.points == c.points and again.half_life == 10.0 and again.time == 11.0
-    again.add(12.0, curve, 200)
-    c.add(12.0, curve, 200)
-    assert again.scale == c.scale == pytest.approx(2.0, rel=0.04)
+    assert again.points.tolist() == c.points.tolist() and again.half_life == 10.0 and again.time == 11.0
+    again.add(12.0, curve, [200, 200])
+    c.add(12.0, curve, [200, 200])
+    assert again.scale.tolist() == c.scale.tolist() and c.scale == pytest.approx([2.0, 0.5], rel=0.04)
     with pytest.raises(ValueError, match="other scales"):
-        OnlineCovScale(scales=(0.5, 1.0, 2.0)).load_state_dict(c.state_dict())
+        OnlineCovScale(steps=2, scales=(0.5, 1.0, 2.0)).load_state_dict(c.state_dict())
+    with pytest.raises(ValueError, match="for 2 future steps, this one for 12"):
+        OnlineCovScale(steps=12).load_state_dict(c.state_dict())
 
 
 @settings(max_examples=60, deadline=None)
@@ -70,13 +77,14 @@ def test_a_window_is_served_only_what_was_over_before_it(windows, seed):
     known = now + 12
     best = np.array([w[1] for w in windows])
     points = np.array([w[2] for w in windows], float)
-    ll = -(np.arange(len(SCALES))[None, :] - best[:, None]) ** 2 * points[:, None]  # [W, S]
-    served = served_scales(OnlineCovScale(min_points=20), ll, points, now, known)
+    ll = (-(np.arange(len(SCALES))[None, :] - best[:, None]) ** 2 * points[:, None])[:, None]  # [W, 1, S]
+    points = points[:, None]  # [W, 1]
+    served = served_scales(OnlineCovScale(min_points=20), ll, points, now, known)[:, 0]
     rng = np.random.default_rng(seed)
     for w in range(len(windows)):
         later = known > now[w]
-        changed = np.where(later[:, None], rng.normal(size=ll.shape) * 100, ll)
-        again = served_scales(OnlineCovScale(min_points=20), changed, points, now, known)
+        changed = np.where(later[:, None, None], rng.normal(size=ll.shape) * 100, ll)
+        again = served_scales(OnlineCovScale(min_points=20), changed, points, now, known)[:, 0]
         assert again[w] == served[w]
         if points[~later].sum() < 20:
             assert served[w] == ONE  # too little known: the model's own scale
@@ -113,7 +121,8 @@ def test_online_nll_finds_the_scale_a_misplaced_spread_calls_for_and_scores_the_
     model = NoisyOracle(true_std=0.3, model_std=0.1)
     res = online_nll(model, ds, progress=False, min_points=200)
     assert res["nll"] == pytest.approx(evaluate(model, ds, progress=False)["nll"], abs=1e-6)
-    assert res["cov_scale_online_final"] == pytest.approx(3.0, rel=0.07)
+    assert res["cov_scale_online_steps"] == pytest.approx([3.0] * 12, rel=0.07)  # every step alike here
+    assert res["cov_scale_online"] == pytest.approx(3.0, rel=0.07)
     assert res["nll_online"] < res["nll"] - 1.0  # at a 3x spread the NLL at scale 1 is far off
     assert res["num_positions"] == ds.num_scored * 12
 
@@ -136,23 +145,27 @@ def test_the_predictor_learns_the_scale_from_its_own_past_forecasts():
     1 until 240 scored positions are in, and the covariances come out times its square."""
     rng = np.random.default_rng(0)
     home = rng.uniform(-5, 5, (10, 2))
-    p = Predictor(StandStill(), dt=0.4, num_hist=8, num_future=12, online_cov_scale=OnlineCovScale(half_life=None),
-                  restart_on_jump=False)
+    p = Predictor(StandStill(), dt=0.4, num_hist=8, num_future=12,
+                  online_cov_scale=OnlineCovScale(12, half_life=None), restart_on_jump=False)
     early = None
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for k in range(300):
             p.update(0.4 * k, {i: tuple(home[i] + rng.normal(0, 0.2, 2)) for i in range(10)})
             f = p.predict()
-            if k == 4:  # at 1.6 s: the steps up to 0.8 s ago of the first two forecasts, 30 positions, are in
-                early = (p.calibration.scale, p.calibration.points, f.covariances[0, 0, 0, 0, 0])
-    assert early == (1.0, pytest.approx(30, rel=1e-3), pytest.approx(0.01))
-    assert p.calibration.scale == pytest.approx(2 ** 0.5 * 2, rel=0.07)
-    assert f.covariances[0, 0, 0, 0, 0] == pytest.approx(0.01 * p.calibration.scale ** 2)
+            if k == 3:  # at 1.2 s: the first forecast's first step (0.4 s, 0.8 s ago), 10 positions, is in
+                early = (p.calibration.scale.tolist(), p.calibration.points.tolist(), f.covariances[0, :, 0, 0, 0])
+    assert early[0] == [1.0] * 12 and early[1] == [10] + [0] * 11 and early[2] == pytest.approx([0.01] * 12)
+    assert p.calibration.scale == pytest.approx([2 ** 0.5 * 2] * 12, rel=0.08)
+    assert f.covariances[0, :, 0, 0, 0] == pytest.approx(0.01 * p.calibration.scale ** 2)
     # 10 people, one forecast kept per 0.4 s, each step scored once it is max_gap (0.8 s) past: at 119.6 s the
     # forecasts of 0 .. 114 s (286) all 12 steps, those of 114.4 .. 118.4 s 11 .. 1 of theirs
-    assert p.calibration.points == 10 * (286 * 12 + 66)
-    assert Predictor(StandStill(), dt=0.4, online_cov_scale=True).calibration.half_life == 600.0
+    assert p.calibration.points.tolist() == [10 * (286 + 11 - f) for f in range(12)]  # step f+1: 11 - f more
+    assert p.calibration.points.sum() == 10 * (286 * 12 + 66)
+    default = Predictor(StandStill(), dt=0.4, online_cov_scale=True).calibration
+    assert default.half_life == 600.0 and default.steps == 12
+    with pytest.raises(ValueError, match="learns 6 steps; this predictor predicts 12"):
+        Predictor(StandStill(), dt=0.4, online_cov_scale=OnlineCovScale(6))
     off = Predictor(StandStill(), dt=0.4, num_hist=8, num_future=12)
     off.update(0.0, {0: (0.0, 0.0)})
     assert off.calibration is None and off.predict().covariances[0, 0, 0, 0, 0] == pytest.approx(0.01)
@@ -172,16 +185,17 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     assert main(["eval", "--model", "constant-velocity-sampled", "--files", *map(str, files), "--online-cov-scale",
                  "--output-json", str(tmp_path / "e.json")]) == 0
     out = capsys.readouterr().out
-    assert "nll_online" in out and "cov_scale_online" in out and "not the benchmark's protocol" in out
+    assert "nll_online" in out and "cov_scale_online" in out and "not the benchmark's" in out
     res = json.loads((tmp_path / "e.json").read_text())
     per = [res["files"][f"rec{s}"] for s in (1, 2)]
     n = [p["num_positions"] for p in per]
     assert res["num_positions"] == sum(n)
     assert res["nll_online"] == pytest.approx((per[0]["nll_online"] * n[0] + per[1]["nll_online"] * n[1]) / sum(n))
     for p in per:  # the per-agent-step NLL, scored per file as the plain NLL is
-        assert math.isfinite(p["nll_online"]) and min(abs(np.log(p["cov_scale_online"] / np.array(SCALES)))) < 1e-9
+        assert math.isfinite(p["nll_online"]) and len(p["cov_scale_online_steps"]) == 12
+        assert all(min(abs(np.log(x / np.array(SCALES)))) < 1e-9 for x in p["cov_scale_online_steps"])
     assert main(["replay", "--recording", str(files[0]), "--pretrained", "eth_ucy-zara1", "--out",
                  str(tmp_path / "r"), "--gif-frames", "0", "--online-cov-scale"]) == 0
     assert "online covariance scale at the end" in capsys.readouterr().out
-    scale = json.loads((tmp_path / "r" / "summary.json").read_text())["cov_scale_online"]
-    assert min(abs(np.log(scale / np.array(SCALES)))) < 1e-9
+    scales = json.loads((tmp_path / "r" / "summary.json").read_text())["cov_scale_online"]
+    assert len(scales) == 12 and all(min(abs(np.log(x / np.array(SCALES)))) < 1e-9 for x in scales)

@@ -299,10 +299,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(_format_table(rows, TABLE_KEYS + (("coverage_50", "coverage_90") if coverage else ())
                         + (ONLINE_KEYS if args.online_cov_scale else ())))
     if args.online_cov_scale:
-        print("nll_online: the NLL with every mode's covariances scaled by the factor that fitted the model's\n"
-              "own earlier forecasts of the recording best (replayed in time order: each window gets what the\n"
-              "futures over by its current step told; not the benchmark's protocol); cov_scale_online: that\n"
-              "factor at the recording's end (Predictor(..., online_cov_scale=True) serves it on a robot)")
+        print("nll_online: the NLL with every mode's covariances at each future step scaled by the factor that\n"
+              "fitted the model's own earlier forecasts of the recording at that step best (replayed in time\n"
+              "order: each window gets what the futures over by its current step told; not the benchmark's\n"
+              "protocol); cov_scale_online: those factors at the recording's end, their geometric mean (the\n"
+              "JSON has each step's); Predictor(..., online_cov_scale=True) serves them on a robot")
     if args.reliability_plot:
         from .viz import plot_reliability
 
@@ -334,17 +335,24 @@ def _online(args: argparse.Namespace, model: object, ds: WindowDataset, desc: st
     from .eval.online import online_nll
 
     res = online_nll(model, ds, batch_size=args.batch_size, desc=f"{desc} (online)")
-    return {"nll_online": res["nll_online"], "cov_scale_online": res["cov_scale_online_final"],
-            "cov_scale_online_mean": res["cov_scale_online_mean"], "num_positions": res["num_positions"]}
+    return {k: res[k] for k in ("nll_online", "cov_scale_online", "cov_scale_online_steps", "num_positions")}
 
 
 def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:
     """The online figures of several recordings pooled: the NLL over all their scored positions."""
+    import numpy as np
+
     n = sum(p["num_positions"] for p in parts)
+    steps = np.exp(np.mean([np.log(p["cov_scale_online_steps"]) for p in parts], 0))  # geometric means
     return {"nll_online": sum(p["nll_online"] * p["num_positions"] for p in parts) / n,
-            "cov_scale_online": sum(p["cov_scale_online"] for p in parts) / len(parts),
-            "cov_scale_online_mean": sum(p["cov_scale_online_mean"] * p["num_positions"] for p in parts) / n,
+            "cov_scale_online": float(np.exp(np.mean(np.log(steps)))), "cov_scale_online_steps": steps.tolist(),
             "num_positions": n}
+
+
+def _steps_range(scales: object) -> str:
+    """Per-step scales as "a at the first step .. b at the last"."""
+    sc = list(scales)
+    return f"{sc[0]:.3g}" if len(sc) == 1 else f"{sc[0]:.3g} at the first step .. {sc[-1]:.3g} at the last"
 
 
 def _versions() -> str:
@@ -1050,8 +1058,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
           f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms"
           + (f"; {count(predictor.jumps, 'track')} jumped (id switches?) and started a new history there"
              if predictor.jumps else "")
-          + (f"; online covariance scale at the end {predictor.calibration.scale:.3g} (from "
-             f"{predictor.calibration.points:.0f} scored positions)" if predictor.calibration else ""))
+          + (f"; online covariance scale at the end {_steps_range(predictor.calibration.scale)} (from "
+             f"{predictor.calibration.points.sum():.0f} scored positions)" if predictor.calibration else ""))
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
     return 0
 

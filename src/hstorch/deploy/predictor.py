@@ -359,12 +359,13 @@ class Predictor:
             faster than ``JUMP_SPEED``: a tracker's id switch) starts a new history there, as a person
             just come into view, instead of handing the model a walk at hundreds of m/s; ``jumps`` counts
             them. False: keep every history as it comes.
-        online_cov_scale: scale every mode's covariances by the factor that has fitted this predictor's
-            own past forecasts best (:class:`~hstorch.eval.online.OnlineCovScale`, or pass one with other
-            settings): each forecast (at most one per ``dt``) is scored once its steps are past, against
-            the positions seen since, and the forecasts after it get the scale of highest likelihood so
-            far. The means and weights stay as predicted. ``calibration`` holds it; ``reset()`` keeps it
-            (a new place calls for a new one: ``calibration.reset()``).
+        online_cov_scale: scale every mode's covariances at each future step by the factor that has fitted
+            this predictor's own past forecasts at that step best (:class:`~hstorch.eval.online.OnlineCovScale`
+            over ``num_future`` steps, or pass one with other settings): each forecast (at most one per
+            ``dt``) is scored once its steps are past, against the positions seen since, and the forecasts
+            after it get the scales of highest likelihood so far. The means and weights stay as
+            predicted. ``calibration`` holds it; ``reset()`` keeps it (a new place calls for a new one:
+            ``calibration.reset()``).
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -394,7 +395,10 @@ class Predictor:
         self.restart_on_jump = bool(restart_on_jump)
         self.calibration: OnlineCovScale | None = (
             online_cov_scale if isinstance(online_cov_scale, OnlineCovScale)
-            else OnlineCovScale() if online_cov_scale else None)
+            else OnlineCovScale(self.num_future) if online_cov_scale else None)
+        if self.calibration is not None and self.calibration.steps not in (1, self.num_future):
+            raise ValueError(f"online_cov_scale learns {self.calibration.steps} steps; this predictor predicts "
+                             f"{self.num_future}: give it OnlineCovScale({self.num_future}) (or 1 for one scale)")
         self.device = torch.device(device)
         self.bf16 = bool(bf16)
         self._autocast = self.bf16
@@ -854,7 +858,7 @@ class Predictor:
         logits = pred.logits[0].double().cpu().numpy()
         if self.calibration is not None:
             self._keep(ids, times, means, tril, logits)
-            tril = tril * self.calibration.scale
+            tril = tril * self._online_scale()[None, :, None, None, None]
         a, c, d = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]  # L = [[a, 0], [c, d]]: L L^T in closed form
         cov = np.empty_like(tril)  # [A, F, M, 2, 2]
         cov[..., 0, 0] = a * a
@@ -905,7 +909,15 @@ class Predictor:
             means = np.concatenate([p.means[a, f] for p, a, f in parts])[seen]
             tril = np.concatenate([p.tril[a, f] for p, a, f in parts])[seen]
             log_w = np.concatenate([np.broadcast_to(p.log_w, (len(a), len(p.log_w))) for p, a, _ in parts])[seen]
-            self.calibration.observe(due_by, *(torch.from_numpy(x) for x in (truth[seen], means, tril, log_w)))
+            step = np.concatenate([f for _, _, f in parts])[seen]
+            if self.calibration.steps == 1:
+                step = np.zeros_like(step)
+            self.calibration.observe(due_by, *(torch.from_numpy(x) for x in (truth[seen], means, tril, log_w, step)))
+
+    def _online_scale(self) -> np.ndarray:
+        """``[F]`` the online covariance scale of each predicted step now."""
+        sc = self.calibration.scale
+        return np.broadcast_to(sc, self.num_future) if len(sc) == 1 else sc[:self.num_future]
 
 
 @dataclass

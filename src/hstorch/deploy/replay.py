@@ -171,7 +171,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         "predict_ms": {"median": float(np.median(predict_ms)), "p95": float(np.percentile(predict_ms, 95)),
                        "max": float(predict_ms.max())},
         "jumps": predictor.jumps,  # histories restarted where a track jumped (Predictor.restart_on_jump)
-        "cov_scale_online": None if predictor.calibration is None else predictor.calibration.scale,
+        # the online covariance scale of each future step at the end (Predictor(online_cov_scale=True))
+        "cov_scale_online": None if predictor.calibration is None else predictor.calibration.scale.tolist(),
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")

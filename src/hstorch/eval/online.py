@@ -1,15 +1,15 @@
-"""Online covariance calibration: one scale for every mode's covariances, chosen as a robot goes from how
-its own past forecasts came out.
+"""Online covariance calibration: a scale for every mode's covariances at each future step, chosen as a
+robot goes from how its own past forecasts came out.
 
 A model's spreads are fitted to the places it was trained on, and a new place can be far more or far less
 predictable: on the ETH/UCY validation files of the places each shipped model never saw, the scale of least
 NLL runs from 0.5 to 2.2 (docs/results.md, "A covariance scale for a place the model never saw"), and no
 scale chosen offline suits them all. A robot does not need to guess: a forecast made at time t is scored
 once its horizon has passed, by the positions the tracker has seen since. :class:`OnlineCovScale` keeps,
-for each scale of a fixed grid, the summed log-likelihood of every scored future position under the
-mixture with every Cholesky factor times that scale (the means and weights as predicted), and serves the
-scale of the highest sum. It uses the past only: what a forecast at time t gets was learnt from positions
-seen before t.
+for each future step and each scale of a fixed grid, the summed log-likelihood of every scored position
+at that step under the mixture with every Cholesky factor times that scale (the means and weights as
+predicted), and serves each step the scale of the highest sum. It uses the past only: what a forecast at
+time t gets was learnt from positions seen before t.
 
 :meth:`hstorch.Predictor.predict` applies it with ``Predictor(..., online_cov_scale=True)``;
 :func:`online_nll` replays a benchmark's windows in time order to measure what it gives (``hst eval
@@ -32,8 +32,8 @@ from .runner import BucketBatchSampler, checked_prediction
 SCALES: tuple[float, ...] = tuple(float(s) for s in np.exp(np.linspace(math.log(0.25), math.log(4.0), 49)))
 """The scales tried: 0.25 to 4, 49 of them evenly spaced in log (about 6% apart); 1 is among them."""
 
-MIN_POINTS = 240.0
-"""Scored future positions (agents times steps, 20 people's whole futures) needed before the scale leaves 1."""
+MIN_POINTS = 20.0
+"""Scored positions at a future step (20 people's) needed before that step's scale leaves 1."""
 
 HALF_LIFE = 600.0
 """Seconds after which a scored position counts half: a robot that moves on to another place forgets the
@@ -57,45 +57,54 @@ def scale_log_likelihood(points: torch.Tensor, means: torch.Tensor, tril: torch.
 
 
 class OnlineCovScale:
-    """The covariance scale of highest log-likelihood over the scored positions seen so far (each counting
-    ``0.5 ** (age / half_life)``); 1 until ``min_points`` of them (in that count) are in."""
+    """For each of ``steps`` future steps, the covariance scale of highest log-likelihood over the scored
+    positions at that step seen so far (each counting ``0.5 ** (age / half_life)``); 1 at a step until
+    ``min_points`` of them (in that count) are in. The steps get scales of their own: a model can be too
+    sure of the next second and not sure enough of the fifth (on the ETH/UCY validation splits one scale
+    per step gave 0.04 to 0.08 nats more than one for all, docs/results.md)."""
 
-    def __init__(self, scales: Sequence[float] = SCALES, min_points: float = MIN_POINTS,
+    def __init__(self, steps: int = 1, scales: Sequence[float] = SCALES, min_points: float = MIN_POINTS,
                  half_life: float | None = HALF_LIFE) -> None:
         if not scales or min(scales) <= 0:
             raise ValueError(f"scales must be positive numbers, got {scales!r}")
         if half_life is not None and not half_life > 0:
             raise ValueError(f"half_life must be positive seconds or None, got {half_life!r}")
-        self.scales = np.asarray(scales, dtype=np.float64)
+        if not (isinstance(steps, int) and steps >= 1):
+            raise ValueError(f"steps must be a whole number >= 1, got {steps!r}")
+        self.steps, self.scales = steps, np.asarray(scales, dtype=np.float64)
         self.min_points, self.half_life = float(min_points), half_life
         self.reset()
 
     def reset(self) -> None:
         """Forget every scored position."""
-        self.log_likelihood = np.zeros(len(self.scales))  # [S] summed (decayed) over the scored positions
-        self.points = 0.0  # their (decayed) count
+        self.log_likelihood = np.zeros((self.steps, len(self.scales)))  # [F, S] summed (decayed) per step
+        self.points = np.zeros(self.steps)  # [F] their (decayed) counts
         self.time: float | None = None
 
     def __repr__(self) -> str:
-        return f"OnlineCovScale(scale {self.scale:.3g}, from {self.points:.0f} scored positions)"
+        sc = self.scale
+        return (f"OnlineCovScale({self.steps} step(s), scale {sc[0]:.3g}" + (f" .. {sc[-1]:.3g}" if self.steps > 1
+                else "") + f", from {self.points.sum():.0f} scored positions)")
 
     def state_dict(self) -> dict:
         """What it has learnt, as plain numbers (``json.dumps`` takes it): a robot that restarts in the
         same place picks up where it stopped with :meth:`load_state_dict`."""
-        return {"scales": self.scales.tolist(), "log_likelihood": self.log_likelihood.tolist(),
-                "points": self.points, "time": self.time, "min_points": self.min_points,
+        return {"steps": self.steps, "scales": self.scales.tolist(), "log_likelihood": self.log_likelihood.tolist(),
+                "points": self.points.tolist(), "time": self.time, "min_points": self.min_points,
                 "half_life": self.half_life}
 
     def load_state_dict(self, state: dict) -> None:
-        """Take up a :meth:`state_dict`; its scales must be this one's."""
+        """Take up a :meth:`state_dict`; its steps and scales must be this one's."""
         saved = np.asarray(state["scales"], dtype=np.float64)
         if saved.shape != self.scales.shape or not np.allclose(saved, self.scales, rtol=1e-9, atol=0):
             raise ValueError("the saved calibration was learnt over other scales: "
-                             f"{len(state['scales'])} from {state['scales'][0]:g} to {state['scales'][-1]:g}, "
+                             f"{len(saved)} from {saved[0]:g} to {saved[-1]:g}, "
                              f"here {len(self.scales)} from {self.scales[0]:g} to {self.scales[-1]:g}")
-        self.log_likelihood = np.asarray(state["log_likelihood"], dtype=np.float64)
-        self.points, self.time = float(state["points"]), state["time"]
-        self.min_points, self.half_life = float(state["min_points"]), state["half_life"]
+        if state["steps"] != self.steps:
+            raise ValueError(f"the saved calibration is for {state['steps']} future steps, this one for {self.steps}")
+        self.log_likelihood = np.asarray(state["log_likelihood"], dtype=np.float64).reshape(self.steps, -1)
+        self.points = np.asarray(state["points"], dtype=np.float64)
+        self.time, self.min_points, self.half_life = state["time"], float(state["min_points"]), state["half_life"]
 
     def decay_to(self, t: float) -> None:
         """Age the sums to time ``t`` (seconds; never backwards)."""
@@ -105,41 +114,44 @@ class OnlineCovScale:
             self.points *= f
         self.time = t if self.time is None else max(self.time, t)
 
-    def add(self, t: float, log_likelihood: np.ndarray, points: float) -> None:
-        """Add, at time ``t``, the summed log-likelihood ``[S]`` of ``points`` scored positions."""
+    def add(self, t: float, log_likelihood: np.ndarray, points: np.ndarray) -> None:
+        """Add, at time ``t``, the summed log-likelihoods ``[F, S]`` of ``points`` ``[F]`` scored positions
+        at each step."""
         self.decay_to(t)
-        self.log_likelihood += np.asarray(log_likelihood, dtype=np.float64)
-        self.points += float(points)
+        self.log_likelihood += np.asarray(log_likelihood, dtype=np.float64).reshape(self.steps, -1)
+        self.points += np.asarray(points, dtype=np.float64).reshape(self.steps)
 
     def observe(self, t: float, points: torch.Tensor, means: torch.Tensor, tril: torch.Tensor,
-                log_w: torch.Tensor) -> None:
+                log_w: torch.Tensor, step: torch.Tensor) -> None:
         """Score the positions ``points`` ``[N, 2]`` seen at (or by) time ``t`` against their forecasts
-        (:func:`scale_log_likelihood`'s arguments)."""
+        (:func:`scale_log_likelihood`'s arguments), each at its future ``step`` ``[N]`` (0-based)."""
         if len(points):
             ll = scale_log_likelihood(points.double(), means.double(), tril.double(), log_w.double(), self.scales)
-            self.add(t, ll.sum(0).cpu().numpy(), len(points))
+            step = step.long()
+            sums = torch.zeros(self.steps, len(self.scales), dtype=torch.float64).index_add_(0, step, ll)
+            self.add(t, sums.numpy(), torch.bincount(step, minlength=self.steps).numpy())
 
     @property
-    def index(self) -> int:
-        """The index of the scale served now in ``scales``."""
-        if self.points < self.min_points:
-            return int(np.argmin(np.abs(np.log(self.scales))))
-        return int(np.argmax(self.log_likelihood))
+    def index(self) -> np.ndarray:
+        """``[F]`` the index in ``scales`` of the scale served now at each step."""
+        one = int(np.argmin(np.abs(np.log(self.scales))))
+        return np.where(self.points >= self.min_points, self.log_likelihood.argmax(-1), one)
 
     @property
-    def scale(self) -> float:
-        """The scale to multiply every mode's Cholesky factor by now (its covariance by the square)."""
-        return float(self.scales[self.index])
+    def scale(self) -> np.ndarray:
+        """``[F]`` the scale to multiply every mode's Cholesky factor by at each step now (its covariance by
+        the square)."""
+        return self.scales[self.index]
 
 
 def served_scales(calib: OnlineCovScale, log_likelihood: np.ndarray, points: np.ndarray, now: np.ndarray,
                   known: np.ndarray) -> np.ndarray:
-    """``[W]`` the index (in ``calib.scales``) of the scale each window is served, replayed in time order:
-    window w, made at time ``now[w]``, gets the scale learnt from the windows whose futures were over by
-    then (``known[v] <= now[w]``, each adding its summed log-likelihood ``[S]`` and its ``points`` scored
-    positions at ``known[v]``). ``calib`` ends with all of them in."""
+    """``[W, F]`` the index (in ``calib.scales``) of the scale each window is served at each step, replayed
+    in time order: window w, made at time ``now[w]``, gets the scales learnt from the windows whose futures
+    were over by then (``known[v] <= now[w]``, each adding its summed log-likelihoods ``[F, S]`` and its
+    ``points`` ``[F]`` at ``known[v]``). ``calib`` ends with all of them in."""
     by_known = np.argsort(known, kind="stable")
-    out = np.empty(len(now), np.int64)
+    out = np.empty((len(now), calib.steps), np.int64)
     j = 0
     for w in np.argsort(now, kind="stable"):
         while j < len(by_known) and known[by_known[j]] <= now[w]:  # futures over by now: known to the robot
@@ -156,50 +168,48 @@ def served_scales(calib: OnlineCovScale, log_likelihood: np.ndarray, points: np.
 @torch.no_grad()
 def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, agent_budget: int | None = 256,
                progress: bool = True, desc: str = "online", scales: Sequence[float] = SCALES,
-               min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE) -> dict[str, float]:
+               min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE) -> dict:
     """The NLL of ``model`` over ``dataset`` (per scored agent-step, as ``evaluate``'s ``nll``) with the
-    covariance scale :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
-    the window whose current step is k gets the scale learnt from the windows whose futures ended by step
-    k. Returns ``nll`` (scale 1, the protocol's figure), ``nll_online``, ``cov_scale_online_final`` (the
-    pooled recordings' last scales, mean) and ``cov_scale_online_mean`` (the scales served, mean over
-    windows)."""
-    H, T = dataset.spec.num_hist, dataset.spec.num_steps
+    covariance scales :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
+    the window whose current step is k gets the scales learnt from the windows whose futures ended by
+    step k. Returns ``nll`` (scale 1, the protocol's figure), ``nll_online``, ``num_positions`` (the scored
+    agent-steps both average over), ``cov_scale_online_steps`` (``[F]``, each step's last scale, the
+    geometric mean over recordings) and ``cov_scale_online`` (their geometric mean over the steps)."""
+    H, T, F = dataset.spec.num_hist, dataset.spec.num_steps, dataset.spec.num_future
     dt = float(dataset.dt or 1.0)
     one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
-    total, total_one, count, served, finals = 0.0, 0.0, 0, [], []
+    total, total_one, count, finals = 0.0, 0.0, 0, []
     bar = tqdm(total=len(dataset), desc=desc, unit="window", disable=not progress, leave=False)
     for r, index in enumerate(dataset.indices):
         windows = dataset.windows_of(r)
         if not len(windows):
             continue
-        ll = np.zeros((len(windows), len(scales)))  # [W, S] summed over each window's scored agent-steps
-        n = np.zeros(len(windows))  # [W]
-        counts = np.asarray(index.agent_counts())
-        for idx in BucketBatchSampler(counts, batch_size, agent_budget):
+        ll = np.zeros((len(windows), F, len(scales)))  # [W, F, S] summed over each window's scored agents
+        n = np.zeros((len(windows), F))  # [W, F]
+        for idx in BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget):
             batch = collate_scenes([dataset[windows[i]] for i in idx])
             bar.update(len(idx))
             if not batch.score_mask.any():
                 continue
             pred = checked_prediction(model.forecast(batch), batch, model)
-            mask = batch.future_mask()  # [B, A, F]
-            b, a, f = torch.nonzero(mask, as_tuple=True)
+            b, a, f = torch.nonzero(batch.future_mask(), as_tuple=True)  # scored and seen
             curve = scale_log_likelihood(batch.future()[b, a, f].double(), pred.means[b, a, f].double(),
                                          pred.scale_tril[b, a, f].double(),
                                          torch.log_softmax(pred.logits.double(), -1)[b], scales)  # [K, S]
-            ll_b = torch.zeros(len(idx), len(scales), dtype=torch.float64).index_add_(0, b, curve)
-            ll[idx] = ll_b.numpy()
-            n[idx] = torch.bincount(b, minlength=len(idx)).numpy()
-        calib = OnlineCovScale(scales, min_points, half_life)
+            cell = b * F + f
+            sums = torch.zeros(len(idx) * F, len(scales), dtype=torch.float64).index_add_(0, cell, curve)
+            ll[idx] = sums.view(len(idx), F, -1).numpy()
+            n[idx] = torch.bincount(cell, minlength=len(idx) * F).view(len(idx), F).numpy()
+        calib = OnlineCovScale(F, scales, min_points, half_life)
         starts = np.asarray(index.starts)
-        k = served_scales(calib, ll, n, (starts + H - 1) * dt, (starts + T - 1) * dt)  # [W]
-        seen = n > 0
-        total += float(ll[seen, k[seen]].sum())
-        total_one += float(ll[seen, one].sum())
+        k = served_scales(calib, ll, n, (starts + H - 1) * dt, (starts + T - 1) * dt)  # [W, F]
+        total += float(np.take_along_axis(ll, k[..., None], -1).sum())
+        total_one += float(ll[..., one].sum())
         count += int(n.sum())
-        served.extend(calib.scales[k[seen]])
         finals.append(calib.scale)
     bar.close()
     if not count:
         raise ValueError("the dataset has no scored future positions")
+    steps = np.exp(np.mean(np.log(finals), 0))  # [F]
     return {"nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
-            "cov_scale_online_final": float(np.mean(finals)), "cov_scale_online_mean": float(np.mean(served))}
+            "cov_scale_online_steps": steps.tolist(), "cov_scale_online": float(np.exp(np.mean(np.log(steps))))}
