@@ -199,3 +199,20 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     assert "online covariance scale at the end" in capsys.readouterr().out
     scales = json.loads((tmp_path / "r" / "summary.json").read_text())["cov_scale_online"]
     assert len(scales) == 12 and all(min(abs(np.log(x / np.array(SCALES)))) < 1e-9 for x in scales)
+
+
+def test_forecasts_of_a_track_that_jumped_or_was_forgotten_are_not_scored():
+    """An id switch hands the id to someone 30 m away: the forecasts made for the one before are not
+    scored against the other (they would drive every scale to the top of the grid); nor are those of a
+    track forgotten whose id comes back later."""
+    rng = np.random.default_rng(1)
+    home = rng.uniform(-5, 5, (10, 2))
+    p = Predictor(StandStill(), dt=0.4, num_hist=8, num_future=12, online_cov_scale=True)
+    with pytest.warns(UserWarning, match="faster than anyone walks"):
+        for k in range(200):
+            frame = {i: tuple(home[i] + rng.normal(0, 0.2, 2) + (30.0 if i == 0 and k >= 100 else 0.0))
+                     for i in range(10) if not (i == 1 and 120 <= k < 140)}  # track 1 gone 8 s, then back
+            p.update(0.4 * k, frame)
+            p.predict()
+    assert p.jumps == 1
+    assert p.calibration.scale == pytest.approx([2 ** 0.5 * 2] * 12, rel=0.08)

@@ -117,7 +117,10 @@ def test_history_matches_a_per_track_reference(frames):
     """Irregular rates, gaps shorter and longer than max_gap, tracks that come, go and come back, keypoints
     on some detections: the vectorised resampling equals the plain per-track one."""
     dt, H = 0.4, 8
-    p = Predictor(create_model("constant-velocity"), dt=dt, num_hist=H, num_future=12, buffer=32)
+    # the paths wiggle by up to 2 m between frames 1/16 s apart, faster than anyone moves: the jump rule
+    # (tested on its own) would restart them, which the reference does not model
+    p = Predictor(create_model("constant-velocity"), dt=dt, num_hist=H, num_future=12, buffer=32,
+                  restart_on_jump=False)
     obs: dict = {}
     t = 0.0
     for step, (gap, ids, with_kp) in enumerate(frames):

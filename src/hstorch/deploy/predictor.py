@@ -22,7 +22,7 @@ import datetime
 import math
 import warnings
 from collections.abc import Hashable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -469,6 +469,7 @@ class Predictor:
         self._slot_of: dict[Hashable, int] = {}
         self._id_of: list[Hashable | None] = [None] * S
         self._used = np.zeros(S, bool)  # [S] slots holding a track
+        self._gen = np.zeros(S, np.int64)  # [S] bumped whenever a slot's observations are emptied
         self._mem_cells = np.zeros((0, 2), np.int64)  # [C, 2] scene-memory cells, in the order first seen
         self._mem_times = np.zeros(0)  # [C] when each was first seen
         self.timestamp: float | None = None
@@ -689,6 +690,7 @@ class Predictor:
         self._xy, self._kp, self._yaw = more(self._xy, np.nan), more(self._kp, np.nan), more(self._yaw, np.nan)
         self._id_of += [None] * S
         self._used = np.concatenate([self._used, np.zeros(S, bool)])
+        self._gen = np.concatenate([self._gen, np.zeros(S, np.int64)])
 
     def _widen(self) -> None:
         """Double the observations kept per track: empty columns on the left (the old end of each row)."""
@@ -709,7 +711,8 @@ class Predictor:
         self._clear(slots)
 
     def _clear(self, slots: np.ndarray) -> None:
-        """Empty the observations of ``slots``."""
+        """Empty the observations of ``slots`` (a track forgotten, or restarted at a jump)."""
+        self._gen[slots] += 1  # what was kept about them (the online calibration's forecasts) is another's
         self._times[slots] = -np.inf
         self._xy[slots] = np.nan
         if self._kp is not None:
@@ -857,7 +860,7 @@ class Predictor:
         tril = pred.scale_tril[0].double().cpu().numpy()  # [A, F, M, 2, 2]
         logits = pred.logits[0].double().cpu().numpy()
         if self.calibration is not None:
-            self._keep(ids, times, means, tril, logits)
+            self._keep(times, means, tril, logits)
             tril = tril * self._online_scale()[None, :, None, None, None]
         a, c, d = tril[..., 0, 0], tril[..., 1, 0], tril[..., 1, 1]  # L = [[a, 0], [c, d]]: L L^T in closed form
         cov = np.empty_like(tril)  # [A, F, M, 2, 2]
@@ -870,16 +873,15 @@ class Predictor:
         last_seen = self._times[self._last_slots, -1]
         return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen)
 
-    def _keep(self, ids: list[Hashable], times: np.ndarray, means: np.ndarray, tril: np.ndarray,
-              logits: np.ndarray) -> None:
+    def _keep(self, times: np.ndarray, means: np.ndarray, tril: np.ndarray, logits: np.ndarray) -> None:
         """Keep this forecast (unscaled) to score it when its steps are past, and score the kept ones' steps
         that are past: both at most once per ``dt``."""
         if self._pending and self.timestamp - self._pending[-1].made < self.dt * (1 - 1e-6):
             return
         self._score_pending()
         log_w = logits - np.logaddexp.reduce(logits)
-        self._pending.append(_Pending(self.timestamp, list(ids), self._last_slots.copy(), times, means, tril,
-                                      log_w))
+        slots = self._last_slots.copy()
+        self._pending.append(_Pending(self.timestamp, slots, self._gen[slots], times, means, tril, log_w))
 
     def _score_pending(self) -> None:
         """Score the kept forecasts' steps that are past (an observation after them can no longer change the
@@ -891,8 +893,8 @@ class Predictor:
             due = np.flatnonzero((p.times <= due_by) & ~p.scored)  # [G]
             if len(due):
                 p.scored[due] = True
-                alive = np.flatnonzero([self._id_of[s] == i for s, i in zip(p.slots, p.ids, strict=True)])
-                if len(alive):  # tracks whose slot still holds them: each with each due step
+                alive = np.flatnonzero(self._gen[p.slots] == p.gens)
+                if len(alive):  # tracks still as they were (not forgotten, no jump): each with each due step
                     parts.append((p, np.repeat(alive, len(due)), np.tile(due, len(alive))))
             if not p.scored.all():
                 kept.append(p)
@@ -925,14 +927,13 @@ class _Pending:
     """A forecast kept for the online calibration (:meth:`Predictor._keep`)."""
 
     made: float
-    ids: list[Hashable]  # [A]
-    slots: np.ndarray  # [A] their slots then (a slot that holds another id now is not scored)
+    slots: np.ndarray  # [A] the tracks' slots then
+    gens: np.ndarray  # [A] and their generations: a slot emptied since holds another track, not scored
     times: np.ndarray  # [F]
     means: np.ndarray  # [A, F, M, 2]
     tril: np.ndarray  # [A, F, M, 2, 2] as predicted, before the online scale
     log_w: np.ndarray  # [M]
-    scored: np.ndarray = None  # [F] bool: steps scored already
+    scored: np.ndarray = field(init=False)  # [F] bool: steps scored already
 
     def __post_init__(self) -> None:
-        if self.scored is None:
-            self.scored = np.zeros(len(self.times), bool)
+        self.scored = np.zeros(len(self.times), bool)
