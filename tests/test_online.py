@@ -117,10 +117,16 @@ def walkers(n: int = 12, steps: int = 120, dt: float = 0.4) -> Recording:
 
 
 def test_online_nll_finds_the_scale_a_misplaced_spread_calls_for_and_scores_the_protocol_nll_too():
-    ds = WindowDataset([walkers()], WindowSpec(8, 12, stride=1, score="full"))
+    ds = WindowDataset([walkers(n=6, steps=400)], WindowSpec(8, 12, stride=1, score="full"))
     model = NoisyOracle(true_std=0.3, model_std=0.1)
-    res = online_nll(model, ds, progress=False, min_points=200)
-    assert res["nll"] == pytest.approx(evaluate(model, ds, progress=False)["nll"], abs=1e-6)
+    res = online_nll(model, ds, progress=False, min_points=50, coverage=(0.5, 0.9))
+    plain = evaluate(model, ds, progress=False, coverage=(0.5, 0.9))
+    assert res["nll"] == pytest.approx(plain["nll"], abs=1e-6)
+    # a spread 3x too narrow holds the truth in its 50% region 7% of the time; at the scales served it is
+    # close to right (the first 28 of 381 windows, before 50 positions a step are in, are served scale 1)
+    assert plain["coverage_50"] < 0.1 and plain["coverage_90"] < 0.3
+    assert res["coverage_50_online"] == pytest.approx(0.5, abs=0.06)
+    assert res["coverage_90_online"] == pytest.approx(0.9, abs=0.06)
     assert res["cov_scale_online_steps"] == pytest.approx([3.0] * 12, rel=0.07)  # every step alike here
     assert res["cov_scale_online"] == pytest.approx(3.0, rel=0.07)
     assert res["nll_online"] < res["nll"] - 1.0  # at a 3x spread the NLL at scale 1 is far off
@@ -183,14 +189,16 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
         files.append(tmp_path / f"rec{seed}.parquet")
         rec.to_parquet(files[-1])
     assert main(["eval", "--model", "constant-velocity-sampled", "--files", *map(str, files), "--online-cov-scale",
-                 "--output-json", str(tmp_path / "e.json")]) == 0
+                 "--coverage", "--output-json", str(tmp_path / "e.json")]) == 0
     out = capsys.readouterr().out
     assert "nll_online" in out and "cov_scale_online" in out and "not the benchmark's" in out
     res = json.loads((tmp_path / "e.json").read_text())
     per = [res["files"][f"rec{s}"] for s in (1, 2)]
     n = [p["num_positions"] for p in per]
     assert res["num_positions"] == sum(n)
-    assert res["nll_online"] == pytest.approx((per[0]["nll_online"] * n[0] + per[1]["nll_online"] * n[1]) / sum(n))
+    for key in ("nll_online", "coverage_50_online", "coverage_90_online"):  # pooled over scored positions
+        assert res[key] == pytest.approx((per[0][key] * n[0] + per[1][key] * n[1]) / sum(n))
+    assert 0 <= res["coverage_50_online"] <= res["coverage_90_online"] <= 1
     for p in per:  # the per-agent-step NLL, scored per file as the plain NLL is
         assert math.isfinite(p["nll_online"]) and len(p["cov_scale_online_steps"]) == 12
         assert all(min(abs(np.log(x / np.array(SCALES)))) < 1e-9 for x in p["cov_scale_online_steps"])

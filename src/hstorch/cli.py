@@ -297,7 +297,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     where = "your recordings" if args.dataset == "table" else f"{args.dataset}/{args.split}"
     print(f"{args.model} on {where} (k={k}, {protocol})")
     print(_format_table(rows, TABLE_KEYS + (("coverage_50", "coverage_90") if coverage else ())
-                        + (ONLINE_KEYS if args.online_cov_scale else ())))
+                        + (ONLINE_KEYS if args.online_cov_scale else ())
+                        + (("coverage_50_online", "coverage_90_online") if coverage and args.online_cov_scale
+                           else ())))
     if args.online_cov_scale:
         print("nll_online: the NLL with every mode's covariances at each future step scaled by the factor that\n"
               "fitted the model's own earlier forecasts of the recording at that step best (replayed in time\n"
@@ -334,8 +336,9 @@ def _online(args: argparse.Namespace, model: object, ds: WindowDataset, desc: st
     """``hst eval --online-cov-scale``: the NLL with the online covariance scale (``hstorch.eval.online``)."""
     from .eval.online import online_nll
 
-    res = online_nll(model, ds, batch_size=args.batch_size, desc=f"{desc} (online)")
-    return {k: res[k] for k in ("nll_online", "cov_scale_online", "cov_scale_online_steps", "num_positions")}
+    coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
+    res = online_nll(model, ds, batch_size=args.batch_size, desc=f"{desc} (online)", coverage=coverage)
+    return {k: v for k, v in res.items() if k != "nll"}
 
 
 def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:
@@ -344,7 +347,8 @@ def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:
 
     n = sum(p["num_positions"] for p in parts)
     steps = np.exp(np.mean([np.log(p["cov_scale_online_steps"]) for p in parts], 0))  # geometric means
-    return {"nll_online": sum(p["nll_online"] * p["num_positions"] for p in parts) / n,
+    pooled = [k for k in parts[0] if k == "nll_online" or k.startswith("coverage_")]  # per scored position
+    return {**{k: sum(p[k] * p["num_positions"] for p in parts) / n for k in pooled},
             "cov_scale_online": float(np.exp(np.mean(np.log(steps)))), "cov_scale_online_steps": steps.tolist(),
             "num_positions": n}
 

@@ -19,14 +19,16 @@ time t gets was learnt from positions seen before t.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..data.dataset import WindowDataset, collate_scenes
+from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
 from ..models.registry import Forecaster
+from ..prediction import Prediction
+from .metrics import coverage_key, hdr_level
 from .runner import BucketBatchSampler, checked_prediction
 
 SCALES: tuple[float, ...] = tuple(float(s) for s in np.exp(np.linspace(math.log(0.25), math.log(4.0), 49)))
@@ -168,17 +170,21 @@ def served_scales(calib: OnlineCovScale, log_likelihood: np.ndarray, points: np.
 @torch.no_grad()
 def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, agent_budget: int | None = 256,
                progress: bool = True, desc: str = "online", scales: Sequence[float] = SCALES,
-               min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE) -> dict:
+               min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE,
+               coverage: Sequence[float] = ()) -> dict:
     """The NLL of ``model`` over ``dataset`` (per scored agent-step, as ``evaluate``'s ``nll``) with the
     covariance scales :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
     the window whose current step is k gets the scales learnt from the windows whose futures ended by
     step k. Returns ``nll`` (scale 1, the protocol's figure), ``nll_online``, ``num_positions`` (the scored
     agent-steps both average over), ``cov_scale_online_steps`` (``[F]``, each step's last scale, the
-    geometric mean over recordings) and ``cov_scale_online`` (their geometric mean over the steps)."""
+    geometric mean over recordings) and ``cov_scale_online`` (their geometric mean over the steps); for
+    each level P of ``coverage``, ``coverage_<100 P>_online``: how often the truth lies inside the P
+    highest-density region of the mixture at the scales served (a second pass over the windows)."""
     H, T, F = dataset.spec.num_hist, dataset.spec.num_steps, dataset.spec.num_future
     dt = float(dataset.dt or 1.0)
     one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
     total, total_one, count, finals = 0.0, 0.0, 0, []
+    inside = np.zeros(len(coverage))  # [P] scored positions inside each region
     bar = tqdm(total=len(dataset), desc=desc, unit="window", disable=not progress, leave=False)
     for r, index in enumerate(dataset.indices):
         windows = dataset.windows_of(r)
@@ -186,12 +192,8 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
             continue
         ll = np.zeros((len(windows), F, len(scales)))  # [W, F, S] summed over each window's scored agents
         n = np.zeros((len(windows), F))  # [W, F]
-        for idx in BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget):
-            batch = collate_scenes([dataset[windows[i]] for i in idx])
-            bar.update(len(idx))
-            if not batch.score_mask.any():
-                continue
-            pred = checked_prediction(model.forecast(batch), batch, model)
+        batches = BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget)
+        for idx, batch, pred in _predictions(model, dataset, windows, batches, bar):
             b, a, f = torch.nonzero(batch.future_mask(), as_tuple=True)  # scored and seen
             curve = scale_log_likelihood(batch.future()[b, a, f].double(), pred.means[b, a, f].double(),
                                          pred.scale_tril[b, a, f].double(),
@@ -207,9 +209,29 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         total_one += float(ll[..., one].sum())
         count += int(n.sum())
         finals.append(calib.scale)
+        if coverage:  # the windows again, each step's Cholesky factors times the scale it was served
+            for idx, batch, pred in _predictions(model, dataset, windows, batches, None):
+                factor = torch.as_tensor(calib.scales[k[idx]], dtype=pred.scale_tril.dtype)  # [B, F]
+                scaled = Prediction(pred.means, pred.scale_tril * factor[:, None, :, None, None, None], pred.logits)
+                mask = batch.future_mask()
+                level = hdr_level(scaled, batch.future(), mask)[mask]  # [K]
+                inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
     bar.close()
     if not count:
         raise ValueError("the dataset has no scored future positions")
     steps = np.exp(np.mean(np.log(finals), 0))  # [F]
     return {"nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
-            "cov_scale_online_steps": steps.tolist(), "cov_scale_online": float(np.exp(np.mean(np.log(steps))))}
+            "cov_scale_online_steps": steps.tolist(), "cov_scale_online": float(np.exp(np.mean(np.log(steps)))),
+            **{f"{coverage_key(c)}_online": float(i / count) for c, i in zip(coverage, inside, strict=True)}}
+
+
+def _predictions(model: Forecaster, dataset: WindowDataset, windows: range, batches: BucketBatchSampler,
+                 bar: tqdm | None) -> Iterator[tuple[list[int], SceneBatch, Prediction]]:
+    """Each batch of ``windows`` (their indices among them, the batch, the model's checked prediction),
+    those with nobody to score left out."""
+    for idx in batches:
+        batch = collate_scenes([dataset[windows[i]] for i in idx])
+        if bar is not None:
+            bar.update(len(idx))
+        if batch.score_mask.any():
+            yield idx, batch, checked_prediction(model.forecast(batch), batch, model)
