@@ -224,3 +224,25 @@ def test_forecasts_of_a_track_that_jumped_or_was_forgotten_are_not_scored():
             p.predict()
     assert p.jumps == 1
     assert p.calibration.scale == pytest.approx([2 ** 0.5 * 2] * 12, rel=0.08)
+
+
+def test_the_reliability_plot_gets_a_panel_for_the_online_scales(tmp_path):
+    """Rows with coverage_<P>_online keys (hst eval --online-cov-scale --reliability-plot) drew nothing but a
+    crash (int("50_online")); now a second panel, twice as wide a figure."""
+    from PIL import Image
+
+    from hstorch.cli import main
+    from hstorch.data.synthetic import make_demo_recording
+    from hstorch.viz import plot_reliability
+
+    rows = {"a": {f"coverage_{p}": p / 100 for p in range(5, 100, 5)}}
+    one = plot_reliability(rows, tmp_path / "one.png")
+    online = {f"coverage_{p}_online": (p / 100) ** 0.5 for p in range(5, 100, 5)}
+    both = plot_reliability({"a": {**rows["a"], **online}}, tmp_path / "both.png")
+    (w1, h1), (w2, h2) = Image.open(one).size, Image.open(both).size
+    assert h1 == h2 and w2 > 1.8 * w1
+    rec = make_demo_recording(num_agents=6, num_steps=60, seed=1)
+    rec.to_parquet(tmp_path / "rec.parquet")
+    assert main(["eval", "--model", "constant-velocity-sampled", "--files", str(tmp_path / "rec.parquet"),
+                 "--online-cov-scale", "--reliability-plot", str(tmp_path / "rel.png")]) == 0
+    assert Image.open(tmp_path / "rel.png").size == (w2, h2)

@@ -73,31 +73,40 @@ def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title:
     """Coverage against the mass of the mixture's highest-density region, one line per entry of ``rows``
     (``hst eval``'s results: keys ``coverage_5`` .. ``coverage_95``; an ``average`` entry is dashed). On the
     diagonal the uncertainty is calibrated; below it the regions are too small (over-confident), above it
-    too large."""
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    ax.plot([0, 100], [0, 100], ":", color="k", lw=1, label="calibrated")
-    drawn = 0
-    for name, r in rows.items():
-        pts = sorted((int(k.removeprefix("coverage_")), 100 * v) for k, v in r.items()
-                     if k.startswith("coverage_") and isinstance(v, float) and np.isfinite(v))
-        if not pts:
-            continue
-        x, y = zip(*pts, strict=True)
-        ax.plot([0, *x, 100], [0, *y, 100], "--" if name == "average" else "-o", ms=3, lw=1.5, label=name)
-        drawn += 1
-    if not drawn:
-        plt.close(fig)
+    too large. Rows with ``coverage_5_online`` .. (``hst eval --online-cov-scale --coverage``) get a second
+    panel: the same at the covariance scales learnt online."""
+    panels = [(suffix, label) for suffix, label in (("", "as predicted"), ("_online", "scales learnt online"))
+              if any(_coverage_points(r, suffix) for r in rows.values())]
+    if not panels:
         raise ValueError("no coverage_* figures to plot: evaluate with coverage levels (hst eval --coverage)")
-    ax.set_xlabel("mass of the highest-density region [%]")
-    ax.set_ylabel("true positions inside it [%]")
-    ax.set_xlim(0, 100)
-    ax.set_ylim(0, 100)
-    ax.set_aspect("equal")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(title or "calibration of the predicted uncertainty", fontsize=9)
-    ax.text(98, 2, "below the diagonal: over-confident", ha="right", va="bottom", fontsize=7, color="0.4")
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 5.5), squeeze=False)
+    for ax, (suffix, label) in zip(axes[0], panels, strict=True):
+        ax.plot([0, 100], [0, 100], ":", color="k", lw=1, label="calibrated")
+        for name, r in rows.items():
+            if pts := _coverage_points(r, suffix):
+                x, y = zip(*pts, strict=True)
+                ax.plot([0, *x, 100], [0, *y, 100], "--" if name == "average" else "-o", ms=3, lw=1.5, label=name)
+        ax.set_xlabel("mass of the highest-density region [%]")
+        ax.set_ylabel("true positions inside it [%]")
+        ax.set_xlim(0, 100)
+        ax.set_ylim(0, 100)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+        head = title or "calibration of the predicted uncertainty"
+        ax.set_title(head if len(panels) == 1 else f"{head}\n{label}", fontsize=9)
+        ax.text(98, 2, "below the diagonal: over-confident", ha="right", va="bottom", fontsize=7, color="0.4")
     return save_figure(fig, path)
+
+
+def _coverage_points(r: dict[str, float], suffix: str) -> list[tuple[int, float]]:
+    """``(level %, coverage %)`` of the keys ``coverage_<level><suffix>`` of one row, by level."""
+    pts = []
+    for k, v in r.items():
+        level = k.removeprefix("coverage_").removesuffix(suffix) if k.startswith("coverage_") else ""
+        if level.isdigit() and k.endswith(suffix) and isinstance(v, float) and np.isfinite(v):
+            pts.append((int(level), 100 * v))
+    return sorted(pts)
 
 
 def _fit_aspect(xr: tuple[float, float], yr: tuple[float, float], pad: float = 1.0, most: float = 2.0
