@@ -728,8 +728,30 @@ def test_convert_split_jumps_cuts_a_track_at_an_id_switch(tmp_path, capsys, capl
         assert main(["data", "convert", str(tmp_path / "log.csv"), "--out", str(tmp_path / "b.parquet"),
                      "--split-jumps"]) == 0
     assert "faster than anyone walks" not in caplog.text  # cut, and said so below
-    assert "1 track cut at a jump (new ids <id>~1, <id>~2, ...)" in capsys.readouterr().out
+    assert "cut 1 jump (a track's rows from its k-th jump on: id <id>~k)" in capsys.readouterr().out
     b = Recording.from_parquet(tmp_path / "b.parquet").tracks
     assert sorted(b["agent_id"].unique()) == ["3", "3~1", "4"]
     assert (b.loc[b.agent_id == "3~1", "timestamp"] > 2.0).all()
     assert (b.loc[b.agent_id == "3", "timestamp"] <= 2.0).all()
+
+
+def test_split_jumps_on_the_commands_that_read_tables(tmp_path, capsys, caplog):
+    """hst eval / train --split-jumps cut an id switch as hst data convert --split-jumps does: the jump is no
+    longer scored as a walk at 60 m/s, and a resumed run keeps the flag."""
+    t = np.arange(40) * 0.4
+    pd.DataFrame({"timestamp": np.r_[t, t], "agent_id": np.r_[[3] * 40, [4] * 40],
+                  "x": np.r_[np.where(t > 8.0, t + 25.0, t), -t], "y": 0.0}).sort_values(
+        "timestamp", kind="stable").to_csv(tmp_path / "log.csv", index=False)
+    base = ["eval", "--model", "constant-velocity", "--files", str(tmp_path / "log.csv")]
+    assert main([*base, "--output-json", str(tmp_path / "raw.json")]) == 0
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="hstorch.data.readers"):
+        assert main([*base, "--split-jumps", "--output-json", str(tmp_path / "cut.json")]) == 0
+    assert "log.csv: cut 1 jump(s)" in caplog.text and "faster than anyone walks" not in caplog.text
+    raw, cut = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("raw", "cut"))
+    assert raw["min_ade"] > 1.0 and cut["min_ade"] < 0.1  # straight walks once cut (a new track starts unknown)
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", "table", "--train-files", str(tmp_path / "log.csv"), "--split-jumps",
+                 "--out", str(run), "--max-steps", "1", "--val-every", "1", "--set", "hidden=16", "--set", "ff=16",
+                 "--set", "num_modes=2"]) == 0
+    assert json.loads((run / "run.json").read_text())["data"]["split_jumps"] is True

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import math
@@ -11,7 +10,7 @@ import os
 import signal
 import sys
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from . import create_model, list_models
 from ._summary import count, did_you_mean
 from .data import eth_ucy
 from .data.dataset import WindowDataset, collate_scenes
-from .data.readers import READERS, read_on_grid, read_recording, recording_files
+from .data.readers import READERS, quiet_jump_warning, read_on_grid, read_recording, recording_files
 from .data.schema import DataFormatError, split_at_jumps
 from .data.synthetic import make_demo_recording
 from .data.windows import WindowSpec
@@ -207,7 +206,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
                           stride=1, score=args.score or "future")
         grid = _table_grid(args, model_dt, "eval")
-        recs = read_on_grid(args.files, dt=args.dt, resample=grid)
+        recs = read_on_grid(args.files, dt=args.dt, resample=grid, split_jumps=args.split_jumps)
         ds = WindowDataset(recs, model_spec(model, spec))  # checks that the recordings share one dt
         bench = [f for f in recording_files(args.files) if f.suffix == ".txt" and f.parent.name in eth_ucy.SPLITS
                  and f.parent.parent.name in eth_ucy.SCENES]
@@ -385,9 +384,9 @@ def _parse_sets(pairs: list[str]) -> dict[str, object]:
 RESUME_MAY_CHANGE = ("max_minutes", "num_workers", "checkpoint_minutes")
 """What ``hst train --resume`` may set anew: the budget and how it runs, nothing that changes the weights."""
 
-RUN_DATA_ARGS = ("dataset", "scene", "data_root", "train_files", "val_files", "dt", "resample")
+RUN_DATA_ARGS = ("dataset", "scene", "data_root", "train_files", "val_files", "dt", "resample", "split_jumps")
 """The ``hst train`` flags that choose the data, kept in ``run.json`` so that ``--resume`` trains on the same."""
-RESUME_DATA_FIXED = ("dataset", "scene", "dt", "resample")
+RESUME_DATA_FIXED = ("dataset", "scene", "dt", "resample", "split_jumps")
 """Of those, what ``--resume`` refuses to change (the paths may move: another machine, a copied folder)."""
 
 
@@ -400,7 +399,7 @@ def _run_data(args: argparse.Namespace) -> dict[str, object]:
     return {"data_root": absolute(args.data_root) if args.data_root else None,
             "train_files": [absolute(f) for f in args.train_files] if args.train_files else None,
             "val_files": [absolute(f) for f in args.val_files] if args.val_files else None,
-            "dt": args.dt, "resample": args.resample}
+            "dt": args.dt, "resample": args.resample, "split_jumps": args.split_jumps}
 
 
 def _resume_data(args: argparse.Namespace, saved: dict) -> None:
@@ -597,7 +596,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             grid = _weights_dt(args.init_from)
         elif grid is None and args.resume:
             grid = saved.get("dt")
-        train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt, grid)
+        train_set, val_set = table_datasets(args.train_files, args.val_files or [], model_cfg, cfg, args.dt, grid,
+                                            split_jumps=bool(args.split_jumps))
         where = f"{len(recording_files(args.train_files))} recording(s)"
         if args.val_files:
             where += f" ({len(recording_files(args.val_files))} to validate on)"
@@ -748,22 +748,6 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
     return 0
 
 
-@contextlib.contextmanager
-def _quiet_jump_warning(quiet: bool) -> Iterator[None]:
-    """Drop the readers' warning about tracks that jump (while ``quiet``)."""
-    readers_log = logging.getLogger("hstorch.data.readers")
-
-    def keep(record: logging.LogRecord) -> bool:
-        return "faster than anyone walks" not in str(record.msg)
-
-    if quiet:
-        readers_log.addFilter(keep)
-    try:
-        yield
-    finally:
-        readers_log.removeFilter(keep)
-
-
 def cmd_convert(args: argparse.Namespace) -> int:
     if args.format == "jrdb":
         return cmd_convert_jrdb(args)
@@ -797,7 +781,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     failed: list[Path] = []
     for path, dest in targets:
         try:
-            with _quiet_jump_warning(args.split_jumps):  # the jumps are cut below and counted
+            with quiet_jump_warning(args.split_jumps):  # the jumps are cut below and counted
                 rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
             cuts = 0
             if args.split_jumps:  # before resampling, which would interpolate across a jump
@@ -819,7 +803,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {count(rec.num_rows, 'row')}, {count(rec.tracks['agent_id'].nunique(), 'agent')}, "
               f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})"
-              + (f"; {count(cuts, 'track')} cut at a jump (new ids <id>~1, <id>~2, ...)" if cuts else ""))
+              + (f"; cut {count(cuts, 'jump')} (a track's rows from its k-th jump on: id <id>~k)" if cuts else ""))
     if failed:
         raise SystemExit(f"hst data convert: converted {len(targets) - len(failed)} of {count(len(targets), 'file')}; "
                          f"{len(failed)} could not be read (the errors above), nothing written for them: "
@@ -881,7 +865,7 @@ def _study_data(args: argparse.Namespace, models: dict[str, object]
                 + "); compare models of one step and window on one table")
         H, F = steps.pop() if steps else (args.num_hist, args.num_future)
         grid = _table_grid(args, next(iter(dts.values()), None), "study")
-        recs = read_on_grid(args.files, resample=grid)
+        recs = read_on_grid(args.files, resample=grid, split_jumps=args.split_jumps)
         dt = float(recs[0].dt)
         return recs, WindowSpec(H, F, stride=1, score="future"), None, tuple(h * dt for h in (3, 6, 9, 12) if h <= F)
     if not args.data_root:
@@ -1113,7 +1097,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             raise SystemExit("hst calibrate --dataset table: pass --files, your validation recordings")
         spec = WindowSpec(model.cfg.num_hist, model.cfg.num_future, stride=1, score="future")
         grid = _table_grid(args, model_dt, "calibrate")
-        ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid), model_spec(model, spec))
+        ds = WindowDataset(read_on_grid(args.files, dt=args.dt, resample=grid, split_jumps=args.split_jumps),
+                           model_spec(model, spec))
         where = f"{len(recording_files(args.files))} recording(s)"
     elif args.dataset in ("jrdb", "crowd"):
         from .data import jrdb_protocol as jp
@@ -1197,6 +1182,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+SPLIT_JUMPS_HELP = ("--dataset table: cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: "
+                    "a tracker's id switch), as `hst data convert --split-jumps` does")
+
+
+def _split_jumps_flag(parser: argparse.ArgumentParser) -> None:
+    """``--split-jumps`` (None when not given: a resumed run takes its own)."""
+    parser.add_argument("--split-jumps", action="store_true", default=None, help=SPLIT_JUMPS_HELP)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hst", description="Human Scene Transformer toolkit")
     p.add_argument("-v", "--verbose", action="store_true", help="log what readers infer (dt, ...)")
@@ -1229,6 +1223,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "0.4 s (biwi_eth is about 1.67); default 1")
     e.add_argument("--files", nargs="+", help="recordings to evaluate on, files or folders (--dataset table)")
     e.add_argument("--dt", type=_positive(float), help="seconds per step of the recordings (default: inferred)")
+    _split_jumps_flag(e)
     e.add_argument("--resample", type=_positive(float), metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
                         "own step, else each file's; logs with timestamps on no grid are always resampled)")
@@ -1274,6 +1269,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--files", nargs="+", help="validation recordings, files or folders (--dataset table; "
                                                 "default: the run's --val-files)")
     cal.add_argument("--dt", type=_positive(float), help="seconds per step of the recordings (default: inferred)")
+    _split_jumps_flag(cal)
     cal.add_argument("--resample", type=_positive(float), metavar="DT",
                      help="--dataset table: the model's step (the default; the recordings are resampled to it)")
     cal.add_argument("--grid", type=float, nargs="+",
@@ -1308,6 +1304,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--train-files", nargs="+", help="recordings to train on, files or folders (--dataset table)")
     t.add_argument("--val-files", nargs="+", help="recordings to validate on, files or folders (--dataset table)")
     t.add_argument("--dt", type=_positive(float), help="seconds per step of the recordings (default: inferred)")
+    _split_jumps_flag(t)
     t.add_argument("--resample", type=_positive(float), metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds, the model's step (default: "
                         "the --init-from model's step, else each file's own; logs with timestamps on no grid "
@@ -1441,6 +1438,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="--dataset eth_ucy: the held-out scene (default: the one the HST models were trained "
                             "without)")
         q.add_argument("--files", nargs="+", help="--dataset table: your recordings (CSV or Parquet files, or folders)")
+        _split_jumps_flag(q)
         q.add_argument("--resample", type=_positive(float), metavar="DT",
                        help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
                        "own step; with baselines only, each file's own)")

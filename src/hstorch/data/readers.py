@@ -32,10 +32,12 @@ unknown (None) for tables; an empty recording yields no windows.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import logging
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +54,7 @@ from .schema import (
     keypoints_out_of_reach,
     median_speed,
     on_grid,
+    split_at_jumps,
     track_jumps,
 )
 
@@ -118,18 +121,25 @@ def recording_files(paths: Iterable[str | Path], format: str = "auto") -> list[P
     return out
 
 
-def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample: float | None = None
-                 ) -> list[Recording]:
+def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample: float | None = None,
+                 split_jumps: bool = False) -> list[Recording]:
     """Read recordings (a folder: every recording under it) and put each on a time grid, ready to cut
     windows from: of ``resample`` seconds when
     given (a model's step, or one step for logs of several rates), else of the file's own ``dt``. A file
     already on that grid is kept as it is; any other (a log timestamped detection by detection, or another
-    rate) is resampled (:func:`hstorch.data.resample.to_grid`), with a warning that says so."""
+    rate) is resampled (:func:`hstorch.data.resample.to_grid`), with a warning that says so. With
+    ``split_jumps``, tracks are first cut where they jump (:func:`~hstorch.data.schema.split_at_jumps`; a
+    tracker's id switch), with a warning that counts the cuts."""
     from .resample import to_grid
 
     out = []
     for path in recording_files(paths):
-        rec = read_recording(path, dt=dt)
+        with quiet_jump_warning(split_jumps):  # cut below and counted
+            rec = read_recording(path, dt=dt)
+        if split_jumps and (cut := split_at_jumps(rec.tracks))[1]:
+            rec = replace(rec, tracks=cut[0])
+            log.warning("%s: cut %d jump(s) (tracks faster than anyone moves): a track's rows from its k-th jump "
+                        "on go on as the track <id>~k", path, cut[1])
         grid = to_grid(rec, resample) if rec.num_rows else rec
         if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
             log.warning("%s: resampled %s onto a %g s grid", path, f"from a {rec.dt:g} s grid" if rec.on_grid()
@@ -592,6 +602,24 @@ def _table(raw: pd.DataFrame, path: Path, where: _Where, header: dict, sep: str,
     return rec, extras
 
 
+JUMP_WARNING = "faster than anyone walks or runs"
+"""Words of the readers' warning about tracks that jump (:func:`quiet_jump_warning` drops it)."""
+
+
+@contextlib.contextmanager
+def quiet_jump_warning(quiet: bool = True) -> Iterator[None]:
+    """Drop the readers' warning about tracks that jump while ``quiet`` (for a caller that cuts them)."""
+    def keep(record: logging.LogRecord) -> bool:
+        return JUMP_WARNING not in str(record.msg)
+
+    if quiet:
+        log.addFilter(keep)
+    try:
+        yield
+    finally:
+        log.removeFilter(keep)
+
+
 def _warn_jumps(tracks: pd.DataFrame, path: Path, where: _Where) -> None:
     """Warn when a track jumps (``track_jumps``: further than anyone walks or runs between two of its
     observations), naming the first jump's lines: the model would read it as a walk at that speed."""
@@ -602,10 +630,10 @@ def _warn_jumps(tracks: pd.DataFrame, path: Path, where: _Where) -> None:
     xy = tracks[["x", "y"]].to_numpy(np.float64)
     t = tracks["timestamp"].to_numpy(np.float64)
     dist, gap = float(np.hypot(*(xy[j] - xy[i]))), float(t[j] - t[i])
-    log.warning("%s: %d jump(s) faster than anyone walks or runs, the first by agent %s: %.3g m in %.3g s (%.3g m/s) "
+    log.warning("%s: %d jump(s) " + JUMP_WARNING + ", the first by agent %s: %.3g m in %.3g s (%.3g m/s) "
                 "from %s to %s. A tracker's id switch? Training and evaluation windows read it as a walk at that "
                 "speed (the online Predictor starts a new history there): give the track a new id from there, "
-                "or convert with `hst data convert --split-jumps`, which does",
+                "or pass --split-jumps (hst train, eval, calibrate, study, data convert), which cuts it there",
                 path, after.size, tracks["agent_id"].iloc[j], dist, gap, dist / gap, where.name(i), where.name(j))
 
 

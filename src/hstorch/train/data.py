@@ -94,19 +94,20 @@ def crowd_datasets(root: str | Path, model_cfg: HSTConfig, cfg: TrainConfig) -> 
 
 
 def table_datasets(train_files: list[str | Path], val_files: list[str | Path], model_cfg: HSTConfig,
-                   cfg: TrainConfig, dt: float | None = None, resample: float | None = None
-                   ) -> tuple[WindowDataset, WindowDataset | None]:
+                   cfg: TrainConfig, dt: float | None = None, resample: float | None = None,
+                   split_jumps: bool = False) -> tuple[WindowDataset, WindowDataset | None]:
     """Your own recordings (any supported format): partial futures scored, the train set augmented. Each
     goes on a grid of ``resample`` seconds, else of its own ``dt`` (:func:`~hstorch.data.readers.read_on_grid`:
-    logs timestamped detection by detection are resampled); the validation files go on the training step."""
+    logs timestamped detection by detection are resampled; ``split_jumps``: tracks cut where they jump, a
+    tracker's id switch); the validation files go on the training step."""
     if not train_files:
         raise ValueError("--train-files names no file")
     spec = model_spec(model_cfg, WindowSpec(model_cfg.num_hist, model_cfg.num_future, stride=1, score="future"))
     aug = augmentation(cfg)
-    train_set = WindowDataset(stretched(read_on_grid(train_files, dt, resample), cfg, "train"), spec,
+    train_set = WindowDataset(stretched(read_on_grid(train_files, dt, resample, split_jumps), cfg, "train"), spec,
                               transform=aug, seed=cfg.seed)
     # the validation windows on the training step, whatever the validation files' own
     val_grid = resample if resample is not None else train_set.dt
-    val_set = (WindowDataset(stretched(read_on_grid(val_files, dt, val_grid), cfg, "val"), spec)
+    val_set = (WindowDataset(stretched(read_on_grid(val_files, dt, val_grid, split_jumps), cfg, "val"), spec)
                if val_files else None)
     return train_set, val_set
