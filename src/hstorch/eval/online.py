@@ -185,7 +185,8 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
     one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
     total, total_one, count, finals = 0.0, 0.0, 0, []
     inside = np.zeros(len(coverage))  # [P] scored positions inside each region
-    bar = tqdm(total=len(dataset), desc=desc, unit="window", disable=not progress, leave=False)
+    bar = tqdm(total=len(dataset) * (2 if coverage else 1), desc=desc, unit="window", disable=not progress,
+               leave=False)  # with coverage each window twice
     for r, index in enumerate(dataset.indices):
         windows = dataset.windows_of(r)
         if not len(windows):
@@ -210,7 +211,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         count += int(n.sum())
         finals.append(calib.scale)
         if coverage:  # the windows again, each step's Cholesky factors times the scale it was served
-            for idx, batch, pred in _predictions(model, dataset, windows, batches, None):
+            for idx, batch, pred in _predictions(model, dataset, windows, batches, bar):
                 factor = torch.as_tensor(calib.scales[k[idx]], dtype=pred.scale_tril.dtype)  # [B, F]
                 scaled = Prediction(pred.means, pred.scale_tril * factor[:, None, :, None, None, None], pred.logits)
                 mask = batch.future_mask()
@@ -226,12 +227,11 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
 
 
 def _predictions(model: Forecaster, dataset: WindowDataset, windows: range, batches: BucketBatchSampler,
-                 bar: tqdm | None) -> Iterator[tuple[list[int], SceneBatch, Prediction]]:
+                 bar: tqdm) -> Iterator[tuple[list[int], SceneBatch, Prediction]]:
     """Each batch of ``windows`` (their indices among them, the batch, the model's checked prediction),
     those with nobody to score left out."""
     for idx in batches:
         batch = collate_scenes([dataset[windows[i]] for i in idx])
-        if bar is not None:
-            bar.update(len(idx))
+        bar.update(len(idx))
         if batch.score_mask.any():
             yield idx, batch, checked_prediction(model.forecast(batch), batch, model)
