@@ -1237,10 +1237,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "whole future after a history seen at some steps only: people just come into view)")
     e.add_argument("--output-json", help="write the metrics to this JSON file")
     e.add_argument("--online-cov-scale", action="store_true",
-                   help="also report the NLL with the online covariance scale a Predictor(online_cov_scale=True) "
-                        "would serve: each recording replayed in time order, every window's covariances scaled "
-                        "by the factor that fitted the model's forecasts whose futures were over by then "
-                        "(nll_online, cov_scale_online: the factor at the end; not the benchmark's protocol)")
+                   help="also report the NLL with the online covariance scales a Predictor(online_cov_scale=True) "
+                        "would serve: each recording replayed in time order, every window's covariances at each "
+                        "future step scaled by the factor that fitted that step of the model's forecasts whose "
+                        "futures were over by then (nll_online; cov_scale_online: the factors at the end, their "
+                        "geometric mean; not the benchmark's protocol)")
     e.add_argument("--coverage", action="store_true",
                    help="also report how often the truth lies inside the mixture's 5%%..95%% highest-density "
                         "regions (coverage_5 .. coverage_95; calibrated: coverage_P = P%%)")
@@ -1362,8 +1363,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "on cells of this size in metres (0.25, say)")
     r.add_argument("--max-agents", type=_positive(int), default=64, help="tracks per prediction, the closest first")
     r.add_argument("--online-cov-scale", action="store_true",
-                   help="scale the covariances by the factor that fitted the replay's own earlier forecasts best "
-                        "(Predictor(online_cov_scale=True)); summary.json records it")
+                   help="scale the covariances at each future step by the factor that fitted that step of the "
+                        "replay's own earlier forecasts best (Predictor(online_cov_scale=True)); summary.json "
+                        "records the factors at the end")
     r.add_argument("--max-gap", type=_positive(float), metavar="S",
                    help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
     r.set_defaults(func=cmd_replay)
