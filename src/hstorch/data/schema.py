@@ -223,12 +223,12 @@ def track_jumps(tracks: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     positions, distinct times) of one track more than ``JUMP_DISTANCE`` metres apart at more than
     ``JUMP_SPEED``, in the order of their ``after`` rows."""
     xy = tracks[["x", "y"]].to_numpy(np.float64)
+    t = tracks["timestamp"].to_numpy(np.float64)
+    codes = pd.factorize(tracks["agent_id"])[0]
     rows = np.flatnonzero(np.isfinite(xy).all(1))
-    t = tracks["timestamp"].to_numpy(np.float64)[rows]
-    ids = pd.factorize(tracks["agent_id"].to_numpy()[rows])[0]
-    order = rows[np.lexsort((t, ids))]  # each track's observations in time order
-    same = np.diff(pd.factorize(tracks["agent_id"].to_numpy()[order])[0]) == 0
-    gap = np.diff(tracks["timestamp"].to_numpy(np.float64)[order])
+    order = rows[np.lexsort((t[rows], codes[rows]))]  # each track's observations in time order
+    same = np.diff(codes[order]) == 0
+    gap = np.diff(t[order])
     dist = np.hypot(*np.diff(xy[order], axis=0).T)
     jump = same & (gap > 0) & (dist > JUMP_DISTANCE) & (dist > JUMP_SPEED * gap)
     before, after = order[:-1][jump], order[1:][jump]
@@ -243,21 +243,16 @@ def split_at_jumps(tracks: pd.DataFrame) -> tuple[pd.DataFrame, int]:
     _, after = track_jumps(tracks)
     if not after.size:
         return tracks, 0
-    ids = tracks["agent_id"].to_numpy()
     t = tracks["timestamp"].to_numpy(np.float64)
-    codes = pd.factorize(ids)[0]
+    codes = pd.factorize(tracks["agent_id"])[0]
     order = np.lexsort((np.arange(len(t)), t, codes))  # each track's rows in time order
     starts = np.zeros(len(t), np.int64)
     starts[after] = 1
-    cut = starts[order]
-    new_track = np.r_[True, codes[order][1:] != codes[order][:-1]]
-    total = np.cumsum(cut)
-    base = np.maximum.accumulate(np.where(new_track, np.arange(len(t)), 0))  # first position of each track
     k = np.empty(len(t), np.int64)
-    k[order] = total - total[base] + cut[base]  # cuts so far within the track
-    names = pd.Series(ids).astype(str)
+    k[order] = pd.Series(starts[order]).groupby(codes[order]).cumsum().to_numpy()  # cuts so far in the track
+    names = tracks["agent_id"].astype(str)
     out = tracks.copy()
-    out["agent_id"] = np.where(k > 0, names + "~" + pd.Series(k).astype(str), names)
+    out["agent_id"] = names.where(k == 0, names + "~" + pd.Series(k, index=names.index).astype(str))
     return out, int(after.size)
 
 
