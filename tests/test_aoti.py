@@ -3,17 +3,18 @@
 import numpy as np
 import pytest
 import torch
-from test_export import TINY_KP, inputs, reference, tiny
+from test_export import STEP_SCALES, TINY_KP, inputs, reference, tiny
 
 from hstorch.deploy import TensorForecaster
 
 
 @pytest.fixture(scope="module")
 def aoti_package(tmp_path_factory):
-    """One AOTInductor build of a tiny model with keypoints and head yaw (about a minute on 2 cores)."""
+    """One AOTInductor build of a tiny model with keypoints, head yaw and a covariance scale per future step
+    (about a minute on 2 cores)."""
     from hstorch.deploy import export_aoti
 
-    model = tiny(TINY_KP)
+    model = tiny(TINY_KP.replace(cov_scale=STEP_SCALES))
     return model, export_aoti(model, tmp_path_factory.mktemp("aoti") / "hst.pt2", dt=0.4)
 
 

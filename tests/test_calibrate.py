@@ -15,7 +15,9 @@ from hstorch.eval.calibrate import (
     DEFAULT_GRID,
     choose_spread,
     cov_scan,
+    cov_step_scan,
     median_ratio,
+    per_step_scales,
     shared_ratio,
     spread_scan,
     widen_scan,
@@ -245,6 +247,68 @@ def test_cov_scan_finds_the_scale_of_a_known_error():
         cov_scan(m, ds, [0.0, 1.0])
 
 
+def test_cov_step_scan_finds_each_steps_scale_of_a_known_error():
+    """Every mode misses the truth along x by e_f at step f, sigma 0.1: each step's NLL is least at scale
+    e_f / (0.1 sqrt(2)), which per_step_scales gives back at the level of least NLL, and the ratios of those
+    at any other level; at factor 1 over all steps the scan is cov_scan's at the model's own scale."""
+    import numpy as np
+
+    from hstorch.eval.online import SCALES
+
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY).eval()
+    ds = dataset()
+    k = [12 + 2 * f for f in range(12)]  # each step's best factor, on the grid: 0.5 .. 3.2
+    miss = torch.tensor([SCALES[i] * 0.1 * 2 ** 0.5 for i in k])  # [F]
+
+    class Exact(torch.nn.Module):  # the head: silent, sigma 0.1 (its output is replaced below)
+        def forward(self, x):
+            B, A, F, M, _ = x.shape
+            return torch.zeros(B, A, F, M, 2), torch.eye(2).expand(B, A, F, M, 2, 2) * 0.1
+
+    m.head = Exact()
+    truth: dict = {}
+    off = torch.stack([miss, torch.zeros(12)], -1)[None, None, :, None]  # [1, 1, F, 1, 2]
+    m.head.register_forward_hook(lambda module, args, out: (out[0] + truth["dev"][:, :, :, None] + off, out[1]))
+    orig = m.forecast
+
+    def forecast(batch):
+        truth["dev"] = torch.nan_to_num(batch.future() - m.anchor(batch))
+        return orig(batch)
+
+    m.forecast = forecast
+    sums, counts = cov_step_scan(m, ds, SCALES, progress=False)
+    at_one = cov_scan(m, ds, [1.0], progress=False)[1.0]
+    assert sums.shape == (12, len(SCALES)) and (counts > 0).all() and counts.sum() == at_one["num_steps_scored"]
+    assert sums.argmax(1).tolist() == k
+    one = SCALES.index(1.0)
+    assert -sums[:, one].sum() / counts.sum() == pytest.approx(at_one["nll"], rel=1e-5)
+    c = int(sums.sum(0).argmax())
+    best, b, cc = per_step_scales(sums, (1.0,) * 12, SCALES[c])
+    assert best == pytest.approx([SCALES[i] for i in k]) and b.tolist() == k and int(cc) == c
+    kept, _, _ = per_step_scales(sums, (1.0,) * 12, 1.0)  # the model's own level: the ratios only
+    assert np.asarray(kept) == pytest.approx(np.asarray(best) / SCALES[c])
+    with pytest.raises(ValueError, match="positive"):
+        cov_step_scan(m, ds, [0.0, 1.0])
+
+
+def test_cov_scan_of_a_model_with_a_scale_per_step_keeps_its_ratios():
+    """Levels for a per-step model: at its own (the geometric mean of its scales) the plain NLL, and level L
+    is the model with its scales times L over that mean."""
+    import math
+
+    torch.manual_seed(0)
+    steps = tuple(0.6 + 0.08 * f for f in range(12))
+    m = HumanSceneTransformer(TINY.replace(cov_scale=steps)).eval()
+    ds = dataset()
+    own = math.exp(sum(map(math.log, steps)) / 12)
+    scan = cov_scan(m, ds, [own, 1.5], progress=False)
+    assert scan[own]["nll"] == pytest.approx(evaluate(m, ds, progress=False)["nll"], rel=1e-5)
+    wider = HumanSceneTransformer(TINY.replace(cov_scale=tuple(s * 1.5 / own for s in steps))).eval()
+    wider.load_state_dict(m.state_dict())
+    assert scan[1.5]["nll"] == pytest.approx(evaluate(wider, ds, progress=False)["nll"], rel=1e-5)
+
+
 def test_spread_scan_refuses_what_it_cannot_scale():
     with pytest.raises(ValueError, match="anchor='origin'"):
         spread_scan(HumanSceneTransformer(TINY.replace(anchor="origin")), dataset(), [1.0])
@@ -295,6 +359,50 @@ def test_cli_calibrate_on_recordings_writes_the_chosen_spread(tmp_path, capsys):
     direct = cov_scan(load_model(src), ds, [float(cbest)], spread=float(best), progress=False)
     assert scan["cov_scan"][cbest]["nll"] == pytest.approx(direct[float(cbest)]["nll"], rel=1e-6)
     assert recorded_dt(out) is None  # a bare model file records no dt; one from a run does (below)
+
+
+def test_cli_calibrate_per_step_writes_a_scale_per_future_step(tmp_path, capsys):
+    """--cov-per-step: twelve scales written, the JSON's NLL after is the written model's plain NLL and
+    the NLL before the input's; --cov-keep-level takes the model's own level; without --cov-per-step a
+    per-step model keeps its ratios; --cov-keep-level alone is refused."""
+    import numpy as np
+
+    from hstorch.eval.calibrate import per_step_scales
+    from hstorch.eval.online import SCALES
+
+    torch.manual_seed(0)
+    src = tmp_path / "m.safetensors"
+    save_model_file(HumanSceneTransformer(TINY.replace(cov_scale=0.9)).eval(), src)
+    rec = tmp_path / "val.parquet"
+    recording(1).to_parquet(rec)
+    ds = WindowDataset([recording(1)], WindowSpec(8, 12, stride=1, score="future"))  # the CLI's windows
+    out, js = tmp_path / "cal.safetensors", tmp_path / "scan.json"
+    assert main(["calibrate", "--checkpoint", str(src), "--files", str(rec), "--grid", "1.0", "--cov-per-step",
+                 "--cov-keep-level", "--write", str(out), "--output-json", str(js)]) == 0
+    text = capsys.readouterr().out
+    assert "covariance level kept: 0.9" in text and "per step" in text
+    scan = json.loads(js.read_text())
+    written = read_model_config(out).cov_scale
+    assert isinstance(written, tuple) and len(written) == 12 and list(written) == scan["cov_steps"]["scales"]
+    sums, _ = cov_step_scan(load_model(src), ds, SCALES, progress=False)
+    assert written == pytest.approx(per_step_scales(sums, (0.9,) * 12, 0.9)[0])  # the model's level, new ratios
+    assert scan["cov_steps"]["nll_all"] == pytest.approx(evaluate(load_model(out), ds, progress=False)["nll"],
+                                                         rel=1e-5)
+    assert scan["cov_steps"]["nll_all_own"] == pytest.approx(evaluate(load_model(src), ds, progress=False)["nll"],
+                                                             rel=1e-5)
+    # calibrated again without --cov-per-step: a level for the per-step model, its ratios kept
+    far = write_with_config(out, tmp_path / "far.safetensors",
+                            read_model_config(out).replace(cov_scale=tuple(5 * s for s in written)))
+    again, js2 = tmp_path / "again.safetensors", tmp_path / "again.json"
+    assert main(["calibrate", "--checkpoint", str(far), "--files", str(rec), "--grid", "1.0",
+                 "--cov-tolerance", "0", "--write", str(again), "--output-json", str(js2)]) == 0
+    level = json.loads(js2.read_text())["cov_chosen"]
+    assert level != pytest.approx(5 * np.exp(np.log(written).mean())) and "level" in capsys.readouterr().out
+    ratios = np.asarray(read_model_config(again).cov_scale) / np.asarray(written)
+    assert ratios == pytest.approx(np.full(12, ratios[0])) and np.exp(np.log(read_model_config(again).cov_scale)
+                                                                      .mean()) == pytest.approx(level)
+    with pytest.raises(SystemExit, match="needs --cov-per-step"):
+        main(["calibrate", "--checkpoint", str(src), "--files", str(rec), "--cov-keep-level"])
 
 
 def test_cli_calibrate_of_a_model_without_an_anchor_scans_the_covariances_only(tmp_path, capsys):

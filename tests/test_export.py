@@ -14,6 +14,7 @@ TINY = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0)
 TINY_KP = TINY.replace(features=["position", "keypoints", "head_yaw"])
 TINY_HEADING = TINY.replace(anchor="velocity", head_frame="heading", mode_spread=0.8,
                             cov_scale=0.9)  # the shipped head, calibrated
+STEP_SCALES = tuple(0.4 + 0.07 * f for f in range(12))  # a covariance scale per future step (hst calibrate)
 DERIVED = ["position", "velocity", "acceleration", "track", "track_velocity"]  # all computed from the positions
 
 
@@ -59,11 +60,11 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4,
-                                                      prior_neighbours_max_seen=4)],
+                                                      prior_neighbours_max_seen=4, cov_scale=STEP_SCALES)],
                          ids=["positions", "keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
                               "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias",
                               "motion prior", "motion prior with neighbours",
-                              "motion prior with neighbours for short histories"])
+                              "motion prior with neighbours for short histories, a covariance scale per step"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
     model = tiny(cfg)
     wrapper = TensorForecaster(model)
@@ -82,10 +83,10 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 # option on its own is checked against eager by the TorchScript test above, which is quick).
 ONNX_CASES = {
     "heading frame, derived features, keypoints+yaw, pre-ln, distance bias, motion prior with neighbours "
-    "for short histories":
+    "for short histories, a covariance scale per step":
         TINY_HEADING.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=10, norm_first=True,
                              distance_bias=True, motion_prior=True, prior_width=32, prior_neighbours=4,
-                             prior_neighbours_max_seen=4),
+                             prior_neighbours_max_seen=4, cov_scale=STEP_SCALES),
     "the JRDB preset's features, mode anchors": TINY_HEADING.replace(features=["position", "keypoints"],
                                                                      mode_anchors=True),
     "keypoints+yaw in the scene frame, future-only modes": TINY_KP.replace(future_only_modes=True),

@@ -1,5 +1,7 @@
+import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -453,9 +455,12 @@ def test_config_validation_and_roundtrip(tmp_path):
         HSTConfig(anchor="velocity", mode_spread=0)
     with pytest.raises(ValueError, match="needs anchor='last' or 'velocity'"):
         HSTConfig(mode_spread=0.8)  # the authors' anchor: positions in the scene frame, nothing to scale about
-    for bad in (0, -1.0, float("nan"), float("inf"), "1"):
+    for bad in (0, -1.0, float("nan"), float("inf"), "1", True, (1.0,) * 11, (1.0,) * 11 + (0.0,), (1.0,) * 13):
         with pytest.raises(ValueError, match="cov_scale must be a positive number"):
-            HSTConfig(cov_scale=bad)
+            HSTConfig(cov_scale=bad)  # the JRDB preset: 12 future steps
+    steps = HSTConfig(cov_scale=[0.5] * 6 + [1.5] * 6)  # a list, as JSON gives it, becomes a tuple
+    assert steps.cov_scale == (0.5,) * 6 + (1.5,) * 6 and from_dict(to_dict(steps)) == steps
+    assert json.loads(json.dumps(to_dict(steps)))["cov_scale"] == [0.5] * 6 + [1.5] * 6
     cfg = PRESETS["jrdb_challenge"]
     assert from_dict(to_dict(cfg)) == cfg
     f = tmp_path / "c.json"
@@ -994,6 +999,25 @@ def test_cov_scale_scales_every_modes_cholesky_factor(head_frame):
     mask = b.future_mask()
     assert mask.any()
     assert not torch.allclose(gmm_nll(p2, b.future(), mask)[mask], gmm_nll(p1, b.future(), mask)[mask])
+
+
+def test_cov_scale_per_step_scales_each_steps_cholesky_factors():
+    """A cov_scale per future step: each step's Cholesky factors times its own number, the means and weights
+    as with one number; the level and the per-step numbers of either form."""
+    from hstorch.models.hst.config import cov_level, cov_scales
+
+    b = make_batch()
+    cfg = TINY.replace(anchor="velocity", head_frame="heading")
+    per_step = tuple(0.5 + 0.1 * f for f in range(cfg.num_future))
+    plain, stepped = model(cfg), model(cfg.replace(cov_scale=per_step))
+    p1, p2 = plain.forecast(b), stepped.forecast(b)
+    factor = torch.tensor(per_step).view(1, 1, -1, 1, 1, 1)
+    torch.testing.assert_close(p2.scale_tril, factor * p1.scale_tril)
+    torch.testing.assert_close(p2.means, p1.means, equal_nan=True)
+    torch.testing.assert_close(p2.logits, p1.logits)
+    assert cov_scales(stepped.cfg) == per_step and cov_scales(cfg.replace(cov_scale=0.8)) == (0.8,) * cfg.num_future
+    assert cov_level(stepped.cfg) == pytest.approx(math.exp(np.mean(np.log(per_step))))
+    assert cov_level(cfg.replace(cov_scale=0.8)) == pytest.approx(0.8)
 
 
 @pytest.mark.parametrize("kv_is_q", [True, False])

@@ -1077,6 +1077,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     from .data.resample import stretch_time
     from .eval.calibrate import DEFAULT_GRID, choose_spread, cov_scan, spread_scan, widen_scan
+    from .models.hst.config import cov_level, cov_scales
     from .models.hst.pretrained import pretrained_info, pretrained_path
     from .train.checkpoint import CONFIG_FILE, load_model, resolve_checkpoint, write_with_config
 
@@ -1145,7 +1146,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if len(ds) == 0:
         raise SystemExit(f"hst calibrate: no window of {model.cfg.num_hist + model.cfg.num_future} steps to "
                          f"calibrate on in {where}{': ' + ', '.join(map(str, args.files)) if args.files else ''}")
-    keep, keep_cov = model.cfg.mode_spread, model.cfg.cov_scale
+    if args.cov_keep_level and not args.cov_per_step:
+        raise SystemExit("hst calibrate: --cov-keep-level keeps the covariances' level and changes their shape "
+                         "per future step: it needs --cov-per-step")
+    keep, keep_cov = model.cfg.mode_spread, cov_level(model.cfg)  # a scale per step: their geometric mean
     if model.cfg.anchor == "origin":  # its means are no offsets from an anchor: nothing for a spread to scale
         if args.grid:
             raise SystemExit("hst calibrate: --grid scans the mode spread, which scales the modes' offsets from "
@@ -1158,28 +1162,83 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             lambda g: spread_scan(model, ds, g, batch_size=args.batch_size), args.grid, keep, args.tolerance,
             "min_ade", lambda r: f"mode spread of {src} on {where} ({r['num_agents_scored']} agents scored; the "
                                  f"model's own spread: {keep:g})", "spread", {"minADE": "min_ade", "minFDE": "min_fde"})
-    # then the covariances, by the NLL, with the means at the chosen spread
-    cscan, cbest = calibrate(
-        lambda g: cov_scan(model, ds, g, spread=best, batch_size=args.batch_size), args.cov_grid, keep_cov,
-        args.cov_tolerance, "nll",
-        lambda r: f"covariance scale at spread {best:g} ({r['num_steps_scored']} agent-steps scored; the model's "
-                  f"own scale: {keep_cov:g})", "scale", {"NLL": "nll"})
+    # then the covariances, by the NLL, with the means at the chosen spread: their level (one scale for all
+    # steps; a model with one per step keeps their ratios), then with --cov-per-step each step's
+    stepped = isinstance(model.cfg.cov_scale, tuple)
+    own_scales = cov_scales(model.cfg)
+    if args.cov_keep_level:
+        cscan, cbest = {}, keep_cov
+        print(f"covariance level kept: {keep_cov:g} (--cov-keep-level)")
+    else:
+        cscan, cbest = calibrate(
+            lambda g: cov_scan(model, ds, g, spread=best, batch_size=args.batch_size), args.cov_grid, keep_cov,
+            args.cov_tolerance, "nll",
+            lambda r: f"covariance {'level' if stepped else 'scale'} at spread {best:g} ({r['num_steps_scored']} "
+                      f"agent-steps scored; the model's own: {keep_cov:g}"
+                      + (", the geometric mean of its scales per step" if stepped else "") + ")",
+            "level" if stepped else "scale", {"NLL": "nll"})
+    chosen_cov: float | tuple[float, ...] = (
+        tuple(cbest * s / keep_cov for s in own_scales) if stepped else cbest)
+    steps_json = None
+    if args.cov_per_step:
+        chosen_cov, steps_json = _calibrate_per_step(model, ds, best, cbest, own_scales, args.batch_size)
     if args.output_json:
         Path(args.output_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.output_json).write_text(json.dumps(
             {"model": str(src), "data": where, "own": keep, "chosen": best,
              "scan": {str(s): r for s, r in scan.items()},
-             "cov_own": keep_cov, "cov_chosen": cbest, "cov_scan": {str(s): r for s, r in cscan.items()}},
+             "cov_own": keep_cov, "cov_chosen": cbest, "cov_scan": {str(s): r for s, r in cscan.items()},
+             **({"cov_steps": steps_json} if steps_json else {})},
             indent=2) + "\n")
+    said = f"mode_spread {best:g}, cov_scale {_cov_text(chosen_cov)}"
     if args.write:
         kept = {k: record[k] for k in ("dt", "dataset", "scene") if record.get(k) is not None}  # stands alone
-        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best, cov_scale=cbest),
+        out = write_with_config(src, Path(args.write), model.cfg.replace(mode_spread=best, cov_scale=chosen_cov),
                                 {**kept, "calibrated_on": where})
-        print(f"wrote {out} (mode_spread {best:g}, cov_scale {cbest:g})")
+        print(f"wrote {out} ({said})")
     else:  # the scan alone changes nothing: say how to use what it chose
-        print(f"chosen: mode_spread {best:g}, cov_scale {cbest:g}. Nothing was written: pass --write FILE for a "
+        print(f"chosen: {said}. Nothing was written: pass --write FILE for a "
               "model file with them (for hst eval --checkpoint FILE, hst export and the Predictor)")
     return 0
+
+
+def _cov_text(cov: float | tuple[float, ...]) -> str:
+    """A covariance scale as the command prints it: the number, or the per-step numbers."""
+    return f"{cov:g}" if not isinstance(cov, tuple) else "per step " + " ".join(f"{s:.3g}" for s in cov)
+
+
+def _calibrate_per_step(model, ds, spread: float, level: float, own: tuple[float, ...],  # noqa: ANN001
+                        batch_size: int) -> tuple[tuple[float, ...], dict]:
+    """``hst calibrate --cov-per-step``: each future step's covariance scale by the NLL at that step, at the
+    covariance level ``level``; prints each step's, with the NLL before and after (a second pass at the
+    chosen scales, exact). Returns the scales and the JSON record."""
+    import copy
+
+    import numpy as np
+
+    from .eval.calibrate import cov_step_scan, per_step_scales
+    from .eval.online import SCALES
+
+    sums, counts = cov_step_scan(model, ds, SCALES, spread=spread, batch_size=batch_size)
+    scales, b, c = per_step_scales(sums, own, level, SCALES)
+    k1 = int(np.argmin(np.abs(np.log(SCALES))))
+    nll_own = -sums[:, k1] / np.maximum(counts, 1)
+    tuned = copy.deepcopy(model)  # the same model at the new scales
+    tuned.cfg = model.cfg.replace(cov_scale=scales)
+    after, _ = cov_step_scan(tuned, ds, (1.0,), spread=spread, batch_size=batch_size)
+    nll_new = -after[:, 0] / np.maximum(counts, 1)
+    print(f"covariance scale per future step at spread {spread:g}: {level:g} times the step's factor of least NLL "
+          f"over the one factor of least NLL for all steps ({SCALES[int(c)]:.3g}), on the model's own scales")
+    print(f"{'step':>5}  {'positions':>9}  {'own':>6}  {'chosen':>6}  {'NLL own':>8}  {'NLL':>8}")
+    for f in range(len(scales)):
+        if counts[f]:
+            print(f"{f + 1:5d}  {int(counts[f]):9d}  {own[f]:6.3g}  {scales[f]:6.3g}  {nll_own[f]:8.4f}  "
+                  f"{nll_new[f]:8.4f}")
+    n = max(int(counts.sum()), 1)
+    total_own, total = float(-sums[:, k1].sum() / n), float(-after[:, 0].sum() / n)
+    print(f"{'all':>5}  {int(counts.sum()):9d}  {'':>6}  {'':>6}  {total_own:8.4f}  {total:8.4f}")
+    return scales, {"scales": list(scales), "own": list(own), "positions": counts.tolist(),
+                    "nll_own": nll_own.tolist(), "nll": nll_new.tolist(), "nll_all_own": total_own, "nll_all": total}
 
 
 SPLIT_JUMPS_HELP = ("--dataset table: cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: "
@@ -1282,6 +1341,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "widened while the best is at an edge; the model's own scale alone keeps it)")
     cal.add_argument("--cov-tolerance", type=float, default=1e-2,
                      help="keep the model's covariance scale unless another is this much better in NLL (nats)")
+    cal.add_argument("--cov-per-step", action="store_true",
+                     help="then give each future step a covariance scale of its own, by the NLL at that step "
+                          "(the ratios between steps; their level the one chosen above)")
+    cal.add_argument("--cov-keep-level", action="store_true",
+                     help="with --cov-per-step: the ratios between steps apply to the model's own covariance "
+                          "level (its scale, or the geometric mean of its scales per step), not to the one chosen")
     cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
     cal.add_argument("--every", type=_positive(int), default=1,

@@ -7,6 +7,8 @@ minFDE on a dataset for a grid of spreads with one forward pass per batch, and :
 picks one. Likewise its covariances can be wider or narrower than the agents it is scored on call for
 (trained on histories cut short, say): ``HSTConfig.cov_scale`` scales every mode's Cholesky factor, and
 :func:`cov_scan` measures the NLL for a grid of scales (``choose_spread(scan, key="nll")`` picks one);
+:func:`cov_step_scan` measures it per future step, and :func:`per_step_scales` gives each step a scale of
+its own (on the ETH/UCY validation splits the first steps want about half the scale of the middle ones);
 :func:`shared_ratio` picks one factor for several models' scales from their NLL curves (the ETH/UCY
 models on the places they never saw: ``scripts/unseen_calibration.py``), and :func:`median_ratio` one
 for their mode spreads by minADE.
@@ -15,17 +17,21 @@ Run them on a validation split only: a setting chosen on a test split is not a r
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections.abc import Callable, Mapping, Sequence
 
+import numpy as np
 import torch
 from torch.utils.data import Subset
 from tqdm import tqdm
 
 from ..data.dataset import WindowDataset
 from ..models.hst import HumanSceneTransformer
+from ..models.hst.config import cov_level
 from ..prediction import Prediction
 from .metrics import ade_per_mode, best_of, fde_per_mode, gmm_nll
+from .online import SCALES, scale_log_likelihood
 from .runner import bucketed_loader
 
 DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
@@ -106,7 +112,9 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
     """NLL on ``dataset`` (mean over the scored agents' known future steps, as :func:`~.runner.evaluate`
     averages it) for each covariance scale in ``grid``: every mode's Cholesky factor rescaled to that
     ``cov_scale``, with the means at mode spread ``spread`` (None: the model's own). With the model's own
-    spread, the entry at the model's own scale is its plain NLL."""
+    spread, the entry at the model's own scale is its plain NLL. For a model with a scale per future step
+    the grid holds levels (:func:`~hstorch.models.hst.config.cov_level`): each keeps the steps' ratios,
+    its scales the model's own times the level over theirs."""
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the covariance scales must be positive numbers, got {list(grid)}")
     if spread is not None and spread <= 0:
@@ -116,6 +124,7 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to calibrate on")
     loader = bucketed_loader(dataset, batch_size)
+    to_unit = 1 / cov_level(model.cfg)  # the model's own scales over their level: at level 1
     sums = {float(s): torch.zeros((), dtype=torch.float64) for s in grid}
     steps = 0
     for batch in tqdm(loader, desc="covariance", unit="batch", disable=not progress, leave=False):
@@ -126,7 +135,7 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
         if spread not in (None, model.cfg.mode_spread):
             anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
             means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
-        unit = pred.scale_tril / model.cfg.cov_scale  # [B, A, F, M, 2, 2] at scale 1
+        unit = pred.scale_tril * to_unit  # [B, A, F, M, 2, 2] at level 1
         gt, mask = batch.future(), batch.future_mask()
         for s, acc in sums.items():
             acc += gmm_nll(Prediction(means, unit * s, pred.logits), gt, mask)[mask].double().sum()
@@ -134,6 +143,63 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
     if steps == 0:
         raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
     return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in sums.items()}
+
+
+@torch.no_grad()
+def cov_step_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, factors: Sequence[float] = SCALES,
+                  spread: float | None = None, batch_size: int = 64, progress: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per future step, the log-likelihood of the scored agents' known positions under the mixture with
+    every mode's Cholesky factors times each of ``factors`` (on the model's own scales), the means at mode
+    spread ``spread`` (None: the model's own). Returns the sums ``[F, len(factors)]`` and the positions
+    counted at each step ``[F]``: the NLL at factor 1 over all steps, ``-sums[:, k1].sum() / counts.sum()``,
+    is :func:`cov_scan`'s at the model's own scale."""
+    if not factors or min(factors) <= 0:
+        raise ValueError(f"the covariance factors must be positive numbers, got {list(factors)}")
+    if spread is not None and spread <= 0:
+        raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
+    if spread not in (None, model.cfg.mode_spread) and model.cfg.anchor == "origin":
+        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
+    if len(dataset) == 0:
+        raise ValueError("the dataset has no windows to calibrate on")
+    F = model.cfg.num_future
+    sums, counts = np.zeros((F, len(factors))), np.zeros(F, dtype=np.int64)
+    for batch in tqdm(bucketed_loader(dataset, batch_size), desc="covariance per step", unit="batch",
+                      disable=not progress, leave=False):
+        if not batch.score_mask.any():
+            continue
+        pred = model.forecast(batch)
+        means = pred.means
+        if spread not in (None, model.cfg.mode_spread):
+            anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
+            means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
+        mask = batch.future_mask()  # [B, A, F]
+        b, a, f = mask.nonzero(as_tuple=True)
+        log_w = torch.log_softmax(pred.logits.double(), -1)[b]  # [N, M]
+        ll = scale_log_likelihood(batch.future()[b, a, f].double(), means[b, a, f].double(),
+                                  pred.scale_tril[b, a, f].double(), log_w, factors)  # [N, S]
+        np.add.at(sums, f.numpy(), ll.numpy())
+        counts += np.bincount(f.numpy(), minlength=F)
+    if counts.sum() == 0:
+        raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
+    return sums, counts
+
+
+def per_step_scales(sums: np.ndarray, cfg_scales: Sequence[float], level: float,
+                    factors: Sequence[float] = SCALES) -> tuple[tuple[float, ...], np.ndarray, np.ndarray]:
+    """Each future step's covariance scale from :func:`cov_step_scan`'s ``sums`` ``[F, S]`` over ``factors``
+    on the model's own scales ``cfg_scales`` ``[F]``: the steps' ratios from the factors of greatest
+    likelihood at each step (``b``) over the one factor of greatest likelihood for all steps (``c``), applied
+    to ``level``: step f's scale is ``level * b_f / c`` (times the model's own ratios between steps, for a
+    model with a scale per step). With the level of least NLL that is each step's best scale; with the
+    model's own level its overall spread is kept and only the ratios between steps change. Returns the
+    scales and the indices ``b``, ``c``."""
+    sums = np.asarray(sums)
+    best, one = sums.argmax(1), sums.sum(0).argmax()  # [F], a scalar
+    ratio = np.asarray(factors)[best] / factors[one]
+    own = np.asarray(cfg_scales, dtype=float)
+    own_level = math.exp(np.log(own).mean())
+    return tuple(float(x) for x in level * (own / own_level) * ratio), best, np.asarray(one)
 
 
 def _shared_factors(curves: Mapping[str, Mapping[float, float]], exclude: str | None

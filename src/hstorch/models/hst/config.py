@@ -137,11 +137,12 @@ class HSTConfig:
     unchanged). 1: as trained. Chosen after training on a validation split (``hst calibrate``): a model
     trained for the NLL, or on sped-up copies of its data, can spread its modes wider or narrower than
     best-of-K scores best."""
-    cov_scale: float = 1.0
+    cov_scale: float | tuple[float, ...] = 1.0
     """Every mode's Cholesky factor is multiplied by this after the head (its covariance by the square;
-    means and weights unchanged). 1: as trained. Chosen after training on a validation split by the NLL
-    (``hst calibrate``): a model trained under augmentation (histories cut short) can be more or less
-    certain than the agents a protocol scores call for."""
+    means and weights unchanged); a tuple of ``num_future`` numbers gives each future step its own. 1: as
+    trained. Chosen after training on a validation split by the NLL (``hst calibrate``; ``--cov-per-step``
+    for one per step): a model trained under augmentation (histories cut short) can be more or less
+    certain than the agents a protocol scores call for, and more so at some steps than at others."""
     min_std: float = 1e-2
     """Lower bound of the Cholesky diagonal (m): keeps the NLL finite for any ground truth."""
     max_std: float = 1e2
@@ -152,6 +153,8 @@ class HSTConfig:
     """Free-form notes carried into checkpoints (not read by the model)."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.cov_scale, list):  # one per future step, as JSON or a caller writes it
+            object.__setattr__(self, "cov_scale", tuple(self.cov_scale))
         validate(self)
 
     @property
@@ -227,8 +230,11 @@ def validate(c: HSTConfig) -> None:
             f"prior_neighbours > 0; got {c.prior_neighbours_max_seen!r} with prior_neighbours={c.prior_neighbours}")
     if not (isinstance(c.mode_spread, int | float) and c.mode_spread > 0):
         bad(f"mode_spread must be a positive number, got {c.mode_spread!r}")
-    if not (isinstance(c.cov_scale, int | float) and math.isfinite(c.cov_scale) and c.cov_scale > 0):
-        bad(f"cov_scale must be a positive number, got {c.cov_scale!r}")
+    scales = c.cov_scale if isinstance(c.cov_scale, tuple) else (c.cov_scale,)
+    if not all(isinstance(s, int | float) and not isinstance(s, bool) and math.isfinite(s) and s > 0
+               for s in scales) or (isinstance(c.cov_scale, tuple) and len(scales) != c.num_future):
+        bad(f"cov_scale must be a positive number, or a tuple of num_future ({c.num_future}) positive numbers, "
+            f"one per future step; got {c.cov_scale!r}")
     if c.mode_spread != 1 and c.anchor == "origin":
         bad("mode_spread scales deviations from an anchor: it needs anchor='last' or 'velocity'")
     if c.scene_memory < 0 or c.scene_memory_points < 1:
@@ -253,6 +259,8 @@ def validate(c: HSTConfig) -> None:
 def to_dict(c: HSTConfig) -> dict[str, Any]:
     d = dataclasses.asdict(c)
     d["features"], d["layers"] = list(c.features), list(c.layers)
+    if isinstance(c.cov_scale, tuple):
+        d["cov_scale"] = list(c.cov_scale)
     return d
 
 
@@ -267,6 +275,16 @@ def from_dict(d: dict[str, Any]) -> HSTConfig:
         if k in d:
             d[k] = tuple(d[k])
     return HSTConfig(**d)
+
+
+def cov_scales(c: HSTConfig) -> tuple[float, ...]:
+    """``cov_scale`` as one number per future step."""
+    return tuple(map(float, c.cov_scale)) if isinstance(c.cov_scale, tuple) else (float(c.cov_scale),) * c.num_future
+
+
+def cov_level(c: HSTConfig) -> float:
+    """The level of ``cov_scale``: the number, or the geometric mean of the per-step numbers."""
+    return float(math.exp(sum(map(math.log, cov_scales(c))) / c.num_future))
 
 
 PRESETS: dict[str, HSTConfig] = {

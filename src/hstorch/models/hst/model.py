@@ -112,7 +112,7 @@ class HumanSceneTransformer(nn.Module):
         if self.cfg.mode_spread != 1:  # the deviations from the anchor, as calibrated on validation
             mean = mean * self.cfg.mode_spread
         if self.cfg.cov_scale != 1:  # every mode's covariance, as calibrated on validation
-            tril = tril * self.cfg.cov_scale
+            tril = tril * cov_factor(self.cfg, tril)
         mean = mean + self.anchor(batch, origin, motion).float()[:, :, :, None]  # back to the caller's frame
         return Prediction(mean, tril, logits.float())
 
@@ -312,6 +312,14 @@ class HumanSceneTransformer(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def cov_factor(cfg: HSTConfig, tril: torch.Tensor) -> float | torch.Tensor:
+    """What ``cfg.cov_scale`` multiplies the Cholesky factors ``tril`` ``[B, A, F, M, 2, 2]`` by: the number,
+    or one per future step as ``[F, 1, 1, 1]``."""
+    if not isinstance(cfg.cov_scale, tuple):
+        return cfg.cov_scale
+    return tril.new_tensor(cfg.cov_scale).view(-1, 1, 1, 1)
 
 
 def unit_or_east(v: torch.Tensor) -> torch.Tensor:
