@@ -207,6 +207,17 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     assert "online covariance scale at the end" in capsys.readouterr().out
     scales = json.loads((tmp_path / "r" / "summary.json").read_text())["cov_scale_online"]
     assert len(scales) == 12 and all(min(abs(np.log(x / np.array(SCALES)))) < 1e-9 for x in scales)
+    # each prediction's scales: a table and its plot; the last prediction's are the summary's
+    table = pd.read_csv(tmp_path / "r" / "cov_scales.csv")
+    predictions = pd.read_parquet(tmp_path / "r" / "predictions.parquet")["timestamp"].nunique()
+    assert len(table) == 12 * predictions and list(table.columns) == ["timestamp", "step", "horizon_s", "scale",
+                                                                      "positions"]
+    last = table[table.timestamp == table.timestamp.max()].sort_values("step")
+    assert last.scale.tolist() == pytest.approx(scales) and (table.scale.iloc[:12] == 1).all()  # 1 until scored
+    assert (tmp_path / "r" / "cov_scales.png").stat().st_size > 0
+    assert main(["replay", "--recording", str(files[0]), "--pretrained", "eth_ucy-zara1", "--out",
+                 str(tmp_path / "r"), "--gif-frames", "0"]) == 0  # without: no stale scales left from before
+    assert not (tmp_path / "r" / "cov_scales.csv").exists() and not (tmp_path / "r" / "cov_scales.png").exists()
 
 
 def test_forecasts_of_a_track_that_jumped_or_was_forgotten_are_not_scored():
@@ -246,3 +257,13 @@ def test_the_reliability_plot_gets_a_panel_for_the_online_scales(tmp_path):
     assert main(["eval", "--model", "constant-velocity-sampled", "--files", str(tmp_path / "rec.parquet"),
                  "--online-cov-scale", "--reliability-plot", str(tmp_path / "rel.png")]) == 0
     assert Image.open(tmp_path / "rel.png").size == (w2, h2)
+
+
+def test_plot_of_the_online_scales_refuses_mismatched_shapes(tmp_path):
+    from hstorch.viz import plot_cov_scales
+
+    times, scales = np.arange(5) * 0.4, np.exp(np.random.default_rng(0).normal(0, 0.3, (5, 12)))
+    assert plot_cov_scales(times, scales, tmp_path / "s.png").stat().st_size > 0
+    for t, s in ((times[:4], scales), (times, scales[:, 0]), (times[:0], scales[:0])):
+        with pytest.raises(ValueError, match=r"need scales \[P, F\]"):
+            plot_cov_scales(t, s, tmp_path / "bad.png")

@@ -1048,7 +1048,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
              if predictor.jumps else "")
           + (f"; online covariance scale at the end {_steps_range(predictor.calibration.scale)} (from "
              f"{predictor.calibration.points.sum():.0f} scored positions)" if predictor.calibration else ""))
-    print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else ""))
+    print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else "")
+          + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else ""))
     return 0
 
 
@@ -1430,7 +1431,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--online-cov-scale", action="store_true",
                    help="scale the covariances at each future step by the factor that fitted that step of the "
                         "replay's own earlier forecasts best (Predictor(online_cov_scale=True)); summary.json "
-                        "records the factors at the end")
+                        "records the factors at the end, cov_scales.csv and cov_scales.png each prediction's")
     r.add_argument("--max-gap", type=_positive(float), metavar="S",
                    help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
     r.set_defaults(func=cmd_replay)

@@ -99,6 +99,37 @@ def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title:
     return save_figure(fig, path)
 
 
+def plot_cov_scales(times: np.ndarray, scales: np.ndarray, path: str | Path, dt: float = 0.4,
+                    title: str = "") -> Path:
+    """The covariance scale served at each future step over a replay (``Predictor(online_cov_scale=True)``,
+    ``hst replay --online-cov-scale``): ``scales`` ``[P, F]`` at ``times`` ``[P]`` (seconds), one line per
+    step coloured by its horizon (step f is ``f * dt`` ahead), on a log axis around 1 (as predicted)."""
+    times, scales = np.asarray(times, dtype=float), np.asarray(scales, dtype=float)
+    if scales.ndim != 2 or len(times) != len(scales) or not len(times):
+        raise ValueError(f"need scales [P, F] at P times, got {scales.shape} and {times.shape}")
+    F = scales.shape[1]
+    minutes = (times - times[0]) / 60
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    ax.axhline(1.0, color="k", lw=1, ls=":", label="as predicted")
+    colors = plt.cm.viridis(np.linspace(0, 0.9, F))
+    for f in range(F):
+        label = f"{(f + 1) * dt:.1f} s ahead" if f in (0, F // 2 - 1, F - 1) or F <= 4 else None
+        ax.step(minutes, scales[:, f], where="post", color=colors[f], lw=1.3, label=label)
+    ax.set_yscale("log")
+    lo, hi = min(scales.min(), 1.0) / 1.2, max(scales.max(), 1.0) * 1.2
+    ax.set_ylim(lo, hi)
+    ax.set_yticks([t for t in (0.25, 0.35, 0.5, 0.7, 1, 1.4, 2, 2.8, 4) if lo <= t <= hi])
+    ax.yaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(plt.NullFormatter())
+    ax.set_xlabel("minutes into the replay")
+    ax.set_ylabel("covariance scale (times the Cholesky factor)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title or "online covariance scale per future step (1: as predicted, until enough is seen)",
+                 fontsize=9)
+    return save_figure(fig, path)
+
+
 def _coverage_points(r: dict[str, float], suffix: str) -> list[tuple[int, float]]:
     """``(level %, coverage %)`` of the keys ``coverage_<level><suffix>`` of one row, by level."""
     pts = []

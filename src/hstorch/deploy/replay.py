@@ -27,6 +27,8 @@ class ReplayResult:
     animation: Path | None  # GIF
     frames: int
     predict_ms: np.ndarray  # [frames] wall time of each predict() call
+    cov_scales: Path | None = None  # CSV: the online covariance scale of each future step at each prediction
+    cov_scale_plot: Path | None = None  # PNG: those scales over the replay
 
 
 def frames_of(recording: Recording) -> list[tuple[float, dict]]:
@@ -126,6 +128,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         held = 0
 
     shown, ms, tracks = [], [], []
+    scale_log: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, scales [F], positions [F]) a prediction
     try:
         for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
             predictor.update(t, dets, robot_position=None if robot is None else robot[k])
@@ -136,6 +139,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             f = predictor.predict()
             ms.append((time.perf_counter() - t0) * 1000)
             tracks.append(len(f))
+            if predictor.calibration is not None:  # the scales this prediction was served
+                scale_log.append((t, predictor.calibration.scale.copy(), predictor.calibration.points.copy()))
             if i in pick:
                 shown.append(f)
             rows = f.to_frame()
@@ -164,6 +169,12 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
                                 dt=predictor.dt, occupancy=occupancy)
     else:  # no GIF this time: an earlier replay's in the same folder would pass for this one's
         (out / "replay.gif").unlink(missing_ok=True)
+    scales_csv = scales_png = None
+    if scale_log:
+        scales_csv, scales_png = _write_scales(scale_log, out, predictor.dt)
+    else:  # likewise an earlier replay's scales
+        for name in ("cov_scales.csv", "cov_scales.png"):
+            (out / name).unlink(missing_ok=True)
     summary = {
         "recording": recording.name, "frames": len(stream), "predictions": len(ms),
         "dt_model": predictor.dt, "dt_recording": recording.dt,
@@ -176,4 +187,20 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
-    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms)
+    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png)
+
+
+def _write_scales(log: list[tuple[float, np.ndarray, np.ndarray]], out: Path, dt: float) -> tuple[Path, Path]:
+    """``out/cov_scales.csv`` (a row per prediction and future step: ``timestamp``, ``step``, ``horizon_s``,
+    ``scale``, ``positions``, the scored positions behind it) and its plot, ``out/cov_scales.png``."""
+    from ..viz import plot_cov_scales
+
+    times = np.array([t for t, _, _ in log])
+    scales, points = np.stack([s for _, s, _ in log]), np.stack([p for _, _, p in log])  # [P, F]
+    P, F = scales.shape
+    table = pd.DataFrame({"timestamp": np.repeat(times, F), "step": np.tile(np.arange(1, F + 1), P),
+                          "horizon_s": np.tile(np.arange(1, F + 1) * dt, P), "scale": scales.ravel(),
+                          "positions": points.ravel()})
+    csv = out / "cov_scales.csv"
+    table.to_csv(csv, index=False)
+    return csv, plot_cov_scales(times, scales, out / "cov_scales.png", dt=dt)
