@@ -39,10 +39,15 @@ def calibration(src: Path) -> dict | None:
     out = {"mode_spread": cal["chosen"], "own_spread": cal["own"], "data": cal["data"],
            "min_ade": {"own": round(own["min_ade"], 4), "chosen": round(chosen["min_ade"], 4)},
            "min_fde": {"own": round(own["min_fde"], 4), "chosen": round(chosen["min_fde"], 4)}}
-    if "cov_scan" in cal:  # hst calibrate's covariance scale (by the NLL at the chosen spread)
+    if cal.get("cov_scan"):  # hst calibrate's covariance scale (by the NLL; none with --cov-keep-level)
         c_own, c_chosen = cal["cov_scan"][str(float(cal["cov_own"]))], cal["cov_scan"][str(float(cal["cov_chosen"]))]
         out |= {"cov_scale": cal["cov_chosen"], "own_cov_scale": cal["cov_own"],
                 "nll": {"own": round(c_own["nll"], 4), "chosen": round(c_chosen["nll"], 4)}}
+    if "cov_steps" in cal:  # hst calibrate --cov-per-step: a scale per future step
+        steps = cal["cov_steps"]
+        out |= {"cov_scale": steps["scales"], "cov_level": cal["cov_chosen"],
+                "cov_per_step": {"nll": {"one_scale": round(steps["nll_all_own"], 4),
+                                         "per_step": round(steps["nll_all"], 4)}}}
     return out
 
 

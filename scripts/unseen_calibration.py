@@ -34,6 +34,7 @@ from hstorch.data.dataset import WindowDataset
 from hstorch.data.readers import read_eth_ucy_file
 from hstorch.eval.calibrate import cov_scan, median_ratio, shared_ratio, spread_scan, widen_scan
 from hstorch.eval.runner import model_spec
+from hstorch.models.hst.config import cov_level
 from hstorch.models.hst.pretrained import load_pretrained, pretrained_path
 from hstorch.train.checkpoint import load_model, read_model_config, write_with_config
 
@@ -56,8 +57,12 @@ field, key, grid = SCANS[args.scan]
 
 
 def base_value(scene: str) -> float:
-    """The model's validation-chosen value (before any factor of this script)."""
+    """The model's validation-chosen value (before any factor of this script); for the covariances their
+    level (a model with a scale per future step: the geometric mean; the scan keeps their ratios)."""
     cal = index[f"eth_ucy-{scene}"].get("calibration") or {}
+    if field == "cov_scale":
+        level = cov_level(read_model_config(pretrained_path(f"eth_ucy-{scene}")))
+        return round(level / float((cal.get("unseen_place_cov") or {}).get("ratio", 1.0)), 6)
     return float(cal.get(f"val_{field}", cal.get(field, 1.0)))
 
 
@@ -122,9 +127,12 @@ if args.write:
         name = f"eth_ucy-{split}"
         path = pretrained_path(name)
         cfg = read_model_config(path)
-        if c[field] == getattr(cfg, field):
+        old = cov_level(cfg) if field == "cov_scale" else getattr(cfg, field)
+        if c[field] == old:
             print(f"{name}: keeps {field} {getattr(cfg, field)}")
             continue
+        if field == "cov_scale" and isinstance(cfg.cov_scale, tuple):  # a scale per step: the new level, same ratios
+            c[field] = [round(x * c[field] / old, 4) for x in cfg.cov_scale]
         write_with_config(path, path, cfg.replace(**{field: c[field]}))
         load_model(path)  # it must load
         cal = index[name].setdefault("calibration", {})
