@@ -19,14 +19,14 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
 from torch.utils.data import Subset
 from tqdm import tqdm
 
-from ..data.dataset import WindowDataset
+from ..data.dataset import SceneBatch, WindowDataset
 from ..models.hst import HumanSceneTransformer
 from ..models.hst.config import cov_level
 from ..prediction import Prediction
@@ -106,6 +106,29 @@ def choose_spread(scan: dict[float, dict[str, float]], keep: float = 1.0, tolera
     return best
 
 
+def _at_spread(model: HumanSceneTransformer, dataset: WindowDataset | Subset, spread: float | None,
+               batch_size: int, progress: bool, desc: str) -> Iterator[tuple[SceneBatch, Prediction, torch.Tensor]]:
+    """The batches of ``dataset`` with an agent scored, the model's prediction for each, and its means
+    ``[B, A, F, M, 2]`` with their deviations from the anchor at mode spread ``spread`` (None: the model's
+    own); the arguments checked first."""
+    if spread is not None and spread <= 0:
+        raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
+    if spread not in (None, model.cfg.mode_spread) and model.cfg.anchor == "origin":
+        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
+    if len(dataset) == 0:
+        raise ValueError("the dataset has no windows to calibrate on")
+    for batch in tqdm(bucketed_loader(dataset, batch_size), desc=desc, unit="batch", disable=not progress,
+                      leave=False):
+        if not batch.score_mask.any():
+            continue
+        pred = model.forecast(batch)
+        means = pred.means
+        if spread not in (None, model.cfg.mode_spread):
+            anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
+            means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
+        yield batch, pred, means
+
+
 @torch.no_grad()
 def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid: Sequence[float] = DEFAULT_GRID,
              spread: float | None = None, batch_size: int = 64, progress: bool = True) -> dict[float, dict[str, float]]:
@@ -117,24 +140,10 @@ def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid
     its scales the model's own times the level over theirs."""
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the covariance scales must be positive numbers, got {list(grid)}")
-    if spread is not None and spread <= 0:
-        raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
-    if spread not in (None, model.cfg.mode_spread) and model.cfg.anchor == "origin":
-        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
-    if len(dataset) == 0:
-        raise ValueError("the dataset has no windows to calibrate on")
-    loader = bucketed_loader(dataset, batch_size)
-    to_unit = 1 / cov_level(model.cfg)  # the model's own scales over their level: at level 1
+    to_unit = 1 / cov_level(model.cfg)  # the model's covariances, their level taken out (their ratios kept)
     sums = {float(s): torch.zeros((), dtype=torch.float64) for s in grid}
     steps = 0
-    for batch in tqdm(loader, desc="covariance", unit="batch", disable=not progress, leave=False):
-        if not batch.score_mask.any():
-            continue
-        pred = model.forecast(batch)
-        means = pred.means
-        if spread not in (None, model.cfg.mode_spread):
-            anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
-            means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
+    for batch, pred, means in _at_spread(model, dataset, spread, batch_size, progress, "covariance"):
         unit = pred.scale_tril * to_unit  # [B, A, F, M, 2, 2] at level 1
         gt, mask = batch.future(), batch.future_mask()
         for s, acc in sums.items():
@@ -156,23 +165,9 @@ def cov_step_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset,
     is :func:`cov_scan`'s at the model's own scale."""
     if not factors or min(factors) <= 0:
         raise ValueError(f"the covariance factors must be positive numbers, got {list(factors)}")
-    if spread is not None and spread <= 0:
-        raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
-    if spread not in (None, model.cfg.mode_spread) and model.cfg.anchor == "origin":
-        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
-    if len(dataset) == 0:
-        raise ValueError("the dataset has no windows to calibrate on")
     F = model.cfg.num_future
     sums, counts = np.zeros((F, len(factors))), np.zeros(F, dtype=np.int64)
-    for batch in tqdm(bucketed_loader(dataset, batch_size), desc="covariance per step", unit="batch",
-                      disable=not progress, leave=False):
-        if not batch.score_mask.any():
-            continue
-        pred = model.forecast(batch)
-        means = pred.means
-        if spread not in (None, model.cfg.mode_spread):
-            anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
-            means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
+    for batch, pred, means in _at_spread(model, dataset, spread, batch_size, progress, "covariance per step"):
         mask = batch.future_mask()  # [B, A, F]
         b, a, f = mask.nonzero(as_tuple=True)
         log_w = torch.log_softmax(pred.logits.double(), -1)[b]  # [N, M]
