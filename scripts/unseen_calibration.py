@@ -25,6 +25,7 @@ records the choice in ``index.json``.
 import argparse
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -128,7 +129,7 @@ if args.write:
         path = pretrained_path(name)
         cfg = read_model_config(path)
         old = cov_level(cfg) if field == "cov_scale" else getattr(cfg, field)
-        if c[field] == old:
+        if math.isclose(c[field], old, rel_tol=0.01):  # the same but for rounding (a level per step: 0.748)
             print(f"{name}: keeps {field} {getattr(cfg, field)}")
             continue
         if field == "cov_scale" and isinstance(cfg.cov_scale, tuple):  # a scale per step: the new level, same ratios
