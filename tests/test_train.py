@@ -451,6 +451,22 @@ def test_fine_tuning_on_a_table_at_another_rate_trains_on_the_weights_own_grid(f
     assert f"{windows['fine']} train windows" in capsys.readouterr().out
 
 
+def test_a_log_whose_own_step_looks_under_two_seconds_ahead_gets_a_note(files, tmp_path, capsys):
+    """A fresh run on a 10 Hz table trains on its 0.1 s steps (12 of them: 1.2 s ahead) and says how to look
+    4.8 s ahead; with --resample 0.4 it does, and says nothing."""
+    from hstorch.data.resample import to_grid
+    from hstorch.data.schema import Recording
+
+    fast = tmp_path / "fast.parquet"
+    to_grid(Recording.from_parquet(files["train"][0]), 0.1).to_parquet(fast)
+    for extra, noted in (([], True), (["--resample", "0.4"], False)):
+        capsys.readouterr()
+        assert main(["train", "--dataset", "table", "--train-files", str(fast), "--out", str(tmp_path / str(noted)),
+                     "--max-steps", "1", "--set", "hidden=16", "--set", "ff=16", *extra]) == 0
+        out = capsys.readouterr().out
+        assert ("12 future steps of 0.1 s look 1.2 s ahead; --resample 0.4 looks 4.8 s ahead" in out) == noted
+
+
 def test_mode_anchors_are_fitted_on_the_training_set_before_the_first_step(files, tmp_path):
     """A run with ``mode_anchors`` fits them from its own (augmented) training windows before training,
     keeps them fixed, and its checkpoints carry them: the same fit from the same data gives them back."""

@@ -631,6 +631,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if torch.cuda.is_available():
         say("note: hst train runs on the CPU; this machine's GPU is not used")
+    if (args.dataset == "table" and train_set.dt and model_cfg.num_future * train_set.dt < 2.0 and not args.resume
+            and args.resample is None):  # a 15 Hz log's own step: a horizon of under a second
+        say(f"note: {model_cfg.num_future} future steps of {train_set.dt:.4g} s look "
+            f"{model_cfg.num_future * train_set.dt:.3g} s ahead; --resample 0.4 looks "
+            f"{model_cfg.num_future * 0.4:.3g} s ahead, as the ETH/UCY protocol and the shipped models do")
     if model_cfg.attn_dropout > 0 and not args.resume:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
