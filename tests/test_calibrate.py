@@ -214,12 +214,11 @@ def test_cov_scan_entry_at_the_models_scale_is_its_plain_nll():
     assert at_spread != pytest.approx(scan[1.2]["nll"], rel=1e-3)
 
 
-def test_cov_scan_finds_the_scale_of_a_known_error():
-    """Every mode misses the truth by exactly 0.3 m along x with sigma 0.1: a 2-D Gaussian's NLL,
-    log(2 pi s^2) + e^2 / (2 s^2), is least at s = e / sqrt(2), so at scale 0.3 / (0.1 sqrt(2))."""
+def missing_by(offset: torch.Tensor) -> HumanSceneTransformer:
+    """A model whose every mode misses the truth by ``offset`` (broadcast to ``[B, A, F, M, 2]``) with a
+    Cholesky factor of 0.1 m (its head replaced by one that reads the truth)."""
     torch.manual_seed(0)
     m = HumanSceneTransformer(TINY).eval()
-    ds = dataset()
 
     class Exact(torch.nn.Module):  # the head: silent, sigma 0.1 (its output is replaced below)
         def forward(self, x):
@@ -228,8 +227,7 @@ def test_cov_scan_finds_the_scale_of_a_known_error():
 
     m.head = Exact()
     truth: dict = {}
-    m.head.register_forward_hook(lambda module, args, out: (
-        out[0] + truth["dev"][:, :, :, None] + torch.tensor([0.3, 0.0]), out[1]))
+    m.head.register_forward_hook(lambda module, args, out: (out[0] + truth["dev"][:, :, :, None] + offset, out[1]))
     orig = m.forecast
 
     def forecast(batch):
@@ -237,6 +235,13 @@ def test_cov_scan_finds_the_scale_of_a_known_error():
         return orig(batch)
 
     m.forecast = forecast
+    return m
+
+
+def test_cov_scan_finds_the_scale_of_a_known_error():
+    """Every mode misses the truth by exactly 0.3 m along x with sigma 0.1: a 2-D Gaussian's NLL,
+    log(2 pi s^2) + e^2 / (2 s^2), is least at s = e / sqrt(2), so at scale 0.3 / (0.1 sqrt(2))."""
+    m, ds = missing_by(torch.tensor([0.3, 0.0])), dataset()
     best = 0.3 / (0.1 * 2 ** 0.5)
     scan = cov_scan(m, ds, [1.0, 2.0, best, 2.5], progress=False)
     assert min(scan, key=lambda s: scan[s]["nll"]) == pytest.approx(best)
@@ -255,28 +260,9 @@ def test_cov_step_scan_finds_each_steps_scale_of_a_known_error():
 
     from hstorch.eval.online import SCALES
 
-    torch.manual_seed(0)
-    m = HumanSceneTransformer(TINY).eval()
-    ds = dataset()
     k = [12 + 2 * f for f in range(12)]  # each step's best factor, on the grid: 0.5 .. 3.2
     miss = torch.tensor([SCALES[i] * 0.1 * 2 ** 0.5 for i in k])  # [F]
-
-    class Exact(torch.nn.Module):  # the head: silent, sigma 0.1 (its output is replaced below)
-        def forward(self, x):
-            B, A, F, M, _ = x.shape
-            return torch.zeros(B, A, F, M, 2), torch.eye(2).expand(B, A, F, M, 2, 2) * 0.1
-
-    m.head = Exact()
-    truth: dict = {}
-    off = torch.stack([miss, torch.zeros(12)], -1)[None, None, :, None]  # [1, 1, F, 1, 2]
-    m.head.register_forward_hook(lambda module, args, out: (out[0] + truth["dev"][:, :, :, None] + off, out[1]))
-    orig = m.forecast
-
-    def forecast(batch):
-        truth["dev"] = torch.nan_to_num(batch.future() - m.anchor(batch))
-        return orig(batch)
-
-    m.forecast = forecast
+    m, ds = missing_by(torch.stack([miss, torch.zeros(12)], -1)[:, None]), dataset()  # off by [F, 1, 2]
     sums, counts = cov_step_scan(m, ds, SCALES, progress=False)
     at_one = cov_scan(m, ds, [1.0], progress=False)[1.0]
     assert sums.shape == (12, len(SCALES)) and (counts > 0).all() and counts.sum() == at_one["num_steps_scored"]
