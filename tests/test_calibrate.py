@@ -274,6 +274,12 @@ def test_cov_step_scan_finds_each_steps_scale_of_a_known_error():
     assert best == pytest.approx([SCALES[i] for i in k]) and b.tolist() == k and int(cc) == c
     kept, _, _ = per_step_scales(sums, (1.0,) * 12, 1.0)  # the model's own level: the ratios only
     assert np.asarray(kept) == pytest.approx(np.asarray(best) / SCALES[c])
+    few = counts.copy()
+    few[-3:] = [19, 0, 0]  # the last steps of a short log: too few positions to go by, the factor for all
+    short = np.where(few[:, None] > 0, sums, 0.0)
+    sparse, b_few, c_few = per_step_scales(short, (1.0,) * 12, 1.0, counts=few)
+    assert int(c_few) == int(short.sum(0).argmax()) and b_few.tolist() == k[:-3] + [int(c_few)] * 3
+    assert sparse[-3:] == pytest.approx([1.0] * 3) and sparse[0] == pytest.approx(SCALES[k[0]] / SCALES[int(c_few)])
     with pytest.raises(ValueError, match="positive"):
         cov_step_scan(m, ds, [0.0, 1.0])
 

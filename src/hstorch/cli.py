@@ -1223,10 +1223,10 @@ def _calibrate_per_step(model, ds, spread: float, level: float, own: tuple[float
     import numpy as np
 
     from .eval.calibrate import cov_step_scan, per_step_scales
-    from .eval.online import SCALES
+    from .eval.online import MIN_POINTS, SCALES
 
     sums, counts = cov_step_scan(model, ds, SCALES, spread=spread, batch_size=batch_size)
-    scales, b, c = per_step_scales(sums, own, level, SCALES)
+    scales, b, c = per_step_scales(sums, own, level, SCALES, counts)
     k1 = int(np.argmin(np.abs(np.log(SCALES))))
     nll_own = -sums[:, k1] / np.maximum(counts, 1)
     tuned = copy.deepcopy(model)  # the same model at the new scales
@@ -1237,9 +1237,9 @@ def _calibrate_per_step(model, ds, spread: float, level: float, own: tuple[float
           f"over the one factor of least NLL for all steps ({SCALES[int(c)]:.3g}), on the model's own scales")
     print(f"{'step':>5}  {'positions':>9}  {'own':>6}  {'chosen':>6}  {'NLL own':>8}  {'NLL':>8}")
     for f in range(len(scales)):
-        if counts[f]:
-            print(f"{f + 1:5d}  {int(counts[f]):9d}  {own[f]:6.3g}  {scales[f]:6.3g}  {nll_own[f]:8.4f}  "
-                  f"{nll_new[f]:8.4f}")
+        few = f"  (fewer than {MIN_POINTS} positions: the factor for all steps)" if counts[f] < MIN_POINTS else ""
+        nlls = f"{nll_own[f]:8.4f}  {nll_new[f]:8.4f}" if counts[f] else f"{'-':>8}  {'-':>8}"
+        print(f"{f + 1:5d}  {int(counts[f]):9d}  {own[f]:6.3g}  {scales[f]:6.3g}  {nlls}{few}")
     n = max(int(counts.sum()), 1)
     total_own, total = float(-sums[:, k1].sum() / n), float(-after[:, 0].sum() / n)
     print(f"{'all':>5}  {int(counts.sum()):9d}  {'':>6}  {'':>6}  {total_own:8.4f}  {total:8.4f}")

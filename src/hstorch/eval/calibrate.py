@@ -31,7 +31,7 @@ from ..models.hst import HumanSceneTransformer
 from ..models.hst.config import cov_level
 from ..prediction import Prediction
 from .metrics import ade_per_mode, best_of, fde_per_mode, gmm_nll
-from .online import SCALES, scale_log_likelihood
+from .online import MIN_POINTS, SCALES, scale_log_likelihood
 from .runner import bucketed_loader
 
 DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
@@ -181,16 +181,20 @@ def cov_step_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset,
 
 
 def per_step_scales(sums: np.ndarray, cfg_scales: Sequence[float], level: float,
-                    factors: Sequence[float] = SCALES) -> tuple[tuple[float, ...], np.ndarray, np.ndarray]:
+                    factors: Sequence[float] = SCALES, counts: np.ndarray | None = None,
+                    min_positions: int = MIN_POINTS) -> tuple[tuple[float, ...], np.ndarray, np.ndarray]:
     """Each future step's covariance scale from :func:`cov_step_scan`'s ``sums`` ``[F, S]`` over ``factors``
     on the model's own scales ``cfg_scales`` ``[F]``: the steps' ratios from the factors of greatest
     likelihood at each step (``b``) over the one factor of greatest likelihood for all steps (``c``), applied
     to ``level``: step f's scale is ``level * b_f / c`` (times the model's own ratios between steps, for a
     model with a scale per step). With the level of least NLL that is each step's best scale; with the
-    model's own level its overall spread is kept and only the ratios between steps change. Returns the
-    scales and the indices ``b``, ``c``."""
+    model's own level its overall spread is kept and only the ratios between steps change. A step with
+    fewer than ``min_positions`` of :func:`cov_step_scan`'s ``counts`` scored (a short log's last steps)
+    takes ``c``. Returns the scales and the indices ``b``, ``c``."""
     sums = np.asarray(sums)
     best, one = sums.argmax(1), sums.sum(0).argmax()  # [F], a scalar
+    if counts is not None:
+        best = np.where(np.asarray(counts) >= min_positions, best, one)
     ratio = np.asarray(factors)[best] / factors[one]
     own = np.asarray(cfg_scales, dtype=float)
     own_level = math.exp(np.log(own).mean())
