@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hstorch import Predictor
-from hstorch.data.dataset import SceneBatch, WindowDataset
+from hstorch.data.dataset import SceneBatch, WindowDataset, collate_scenes
+from hstorch.data.eth_ucy import PROTOCOL
 from hstorch.data.schema import Recording
 from hstorch.data.windows import WindowSpec
 from hstorch.eval.online import SCALES, OnlineCovScale, online_nll, scale_log_likelihood, served_scales
@@ -215,9 +216,36 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     last = table[table.timestamp == table.timestamp.max()].sort_values("step")
     assert last.scale.tolist() == pytest.approx(scales) and (table.scale.iloc[:12] == 1).all()  # 1 until scored
     assert (tmp_path / "r" / "cov_scales.png").stat().st_size > 0
+    # baked into the model file: its scales are the shipped ones times the factors learnt, so an export carries them
+    from hstorch.models.hst.config import cov_scales
+    from hstorch.models.hst.pretrained import load_pretrained
+    from hstorch.train.checkpoint import load_model
+
+    baked = tmp_path / "baked.safetensors"
+    assert main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "r" / "summary.json"),
+                 "--write", str(baked)]) == 0
+    assert f"wrote {baked}" in capsys.readouterr().out
+    shipped, mine = load_pretrained("eth_ucy-zara1"), load_model(baked)
+    assert cov_scales(mine.cfg) == pytest.approx([s * x for s, x in zip(cov_scales(shipped.cfg), scales, strict=True)],
+                                                  rel=1e-5)
+    batch = collate_scenes([WindowDataset([Recording.from_parquet(files[0])], PROTOCOL)[0]])
+    a, b = shipped.forecast(batch), mine.forecast(batch)
+    torch.testing.assert_close(b.scale_tril, a.scale_tril * torch.tensor(scales, dtype=torch.float32).view(-1, 1, 1, 1))
+    torch.testing.assert_close(b.means, a.means, equal_nan=True)
+    with pytest.raises(SystemExit, match="scores no data: drop --files"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "r" / "summary.json"),
+              "--files", str(files[0]), "--write", str(baked)])
+    state = OnlineCovScale(6).state_dict()
+    (tmp_path / "six.json").write_text(json.dumps(state))
+    with pytest.raises(SystemExit, match="gives 6 factors .* predicts 12 steps"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "six.json"),
+              "--write", str(baked)])
     assert main(["replay", "--recording", str(files[0]), "--pretrained", "eth_ucy-zara1", "--out",
                  str(tmp_path / "r"), "--gif-frames", "0"]) == 0  # without: no stale scales left from before
     assert not (tmp_path / "r" / "cov_scales.csv").exists() and not (tmp_path / "r" / "cov_scales.png").exists()
+    with pytest.raises(SystemExit, match="without online scales: replay with --online-cov-scale"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "r" / "summary.json"),
+              "--write", str(baked)])
 
 
 def test_forecasts_of_a_track_that_jumped_or_was_forgotten_are_not_scored():

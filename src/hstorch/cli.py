@@ -1096,6 +1096,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         info = src.parent / CONFIG_FILE
         record = json.loads(info.read_text()) if info.is_file() else {}
     train_cfg = record.get("train") or {}
+    if args.from_online:
+        return _bake_online_scales(args, src, record)
     _run_data_defaults(args, record)
     model = load_model(src)
     model_dt = _weights_dt(args.pretrained or args.checkpoint)
@@ -1205,6 +1207,63 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:  # the scan alone changes nothing: say how to use what it chose
         print(f"chosen: {said}. Nothing was written: pass --write FILE for a "
               "model file with them (for hst eval --checkpoint FILE, hst export and the Predictor)")
+    return 0
+
+
+def _bake_online_scales(args: argparse.Namespace, src: Path, record: dict) -> int:
+    """``hst calibrate --from-online FILE``: the model's covariance scales times the factors a Predictor
+    learnt online (``hst replay --online-cov-scale``'s summary.json, or an ``OnlineCovScale.state_dict()``
+    saved as JSON), written with ``--write``: an export of it (ONNX, AOTInductor) carries the place's scales."""
+    import numpy as np
+
+    from .eval.online import OnlineCovScale
+    from .models.hst.config import cov_scales
+    from .train.checkpoint import read_model_config, write_with_config
+
+    chosen = [a for a in ("files", "data_root", "grid", "cov_grid", "split_jumps") if getattr(args, a, None)]
+    chosen += [f for f in ("cov_per_step", "cov_keep_level") if getattr(args, f)]
+    if chosen:
+        raise SystemExit(f"hst calibrate --from-online takes the factors from the file and scores no data: drop "
+                         f"{', '.join('--' + c.replace('_', '-') for c in chosen)}")
+    if not args.write:
+        raise SystemExit("hst calibrate --from-online: pass --write FILE, the model file to write")
+    path = Path(args.from_online)
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"hst calibrate --from-online: cannot read {path}: {e}") from None
+    cfg = read_model_config(src)
+    F = cfg.num_future
+    if isinstance(saved, dict) and "log_likelihood" in saved:  # OnlineCovScale.state_dict()
+        learnt = OnlineCovScale(int(saved["steps"]), saved["scales"])
+        try:
+            learnt.load_state_dict(saved)
+        except (KeyError, ValueError) as e:
+            raise SystemExit(f"hst calibrate --from-online: {path}: {e}") from None
+        factors, seen = learnt.scale, float(learnt.points.sum())
+    elif isinstance(saved, dict) and "cov_scale_online" in saved:  # hst replay's summary.json
+        if saved["cov_scale_online"] is None:
+            raise SystemExit(f"hst calibrate --from-online: {path} is a replay's summary without online scales: "
+                             "replay with --online-cov-scale")
+        factors, seen = np.asarray(saved["cov_scale_online"], dtype=float), None
+    else:
+        raise SystemExit(f"hst calibrate --from-online: {path} holds neither a replay's summary.json (with "
+                         "'cov_scale_online') nor an OnlineCovScale.state_dict()")
+    factors = np.broadcast_to(factors, (F,)) if factors.size == 1 else factors
+    if factors.shape != (F,) or not (np.isfinite(factors).all() and (factors > 0).all()):
+        raise SystemExit(f"hst calibrate --from-online: {path} gives {factors.size} factors "
+                         f"({', '.join(f'{x:g}' for x in factors.ravel()[:12])}); this model predicts {F} steps and "
+                         "needs one positive factor per step (or one for all)")
+    scales = tuple(float(round(s * f, 6)) for s, f in zip(cov_scales(cfg), factors, strict=True))
+    kept = {k: record[k] for k in ("dt", "dataset", "scene") if record.get(k) is not None}
+    out = write_with_config(src, Path(args.write), cfg.replace(cov_scale=scales),
+                            {**kept, "calibrated_on": f"online factors from {path}"})
+    print("the model's covariance scales times the factors learnt online"
+          + (f" (from {seen:.0f} scored positions)" if seen is not None else "") + ":")
+    print(f"{'step':>5}  {'own':>6}  {'factor':>6}  {'scale':>6}")
+    for f, (own, x, s) in enumerate(zip(cov_scales(cfg), factors, scales, strict=True)):
+        print(f"{f + 1:5d}  {own:6.3g}  {x:6.3g}  {s:6.3g}")
+    print(f"wrote {out} (cov_scale {_cov_text(scales)})")
     return 0
 
 
@@ -1353,6 +1412,10 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--cov-keep-level", action="store_true",
                      help="with --cov-per-step: the ratios between steps apply to the model's own covariance "
                           "level (its scale, or the geometric mean of its scales per step), not to the one chosen")
+    cal.add_argument("--from-online", metavar="FILE",
+                     help="no scan: multiply the model's covariance scales by the factors a Predictor learnt "
+                          "online (hst replay --online-cov-scale's summary.json, or OnlineCovScale.state_dict() "
+                          "as JSON) and --write the result, for an export that carries them")
     cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
     cal.add_argument("--every", type=_positive(int), default=1,
