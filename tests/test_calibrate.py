@@ -284,6 +284,32 @@ def test_cov_step_scan_finds_each_steps_scale_of_a_known_error():
         cov_step_scan(m, ds, [0.0, 1.0])
 
 
+def test_held_out_check_scores_each_halfs_ratios_on_the_other():
+    """recording_halves splits by recording (even, odd), through a Subset too; held_out_step_gain fits b and c
+    on one half and scores them on the other: on halves that want the same per-step factors the gain is the
+    per-step gain, on halves that want opposite ones it is negative."""
+    import numpy as np
+    from torch.utils.data import Subset
+
+    from hstorch.eval.calibrate import held_out_step_gain, recording_halves
+
+    ds = WindowDataset([recording(s) for s in range(3)], WindowSpec(8, 12, stride=2, score="future"))
+    a, b = recording_halves(ds)
+    assert a.indices == [*ds.windows_of(0), *ds.windows_of(2)] and b.indices == list(ds.windows_of(1))
+    sub_a, sub_b = recording_halves(Subset(ds, list(range(0, len(ds), 2))))
+    assert sub_a.indices == [i for i in range(0, len(ds), 2) if i not in ds.windows_of(1)]
+    assert recording_halves(WindowDataset([recording(0)], WindowSpec(8, 12))) is None
+    factors = (0.5, 1.0, 2.0)
+    want = np.array([[0.0, -1.0, -3.0], [-3.0, -1.0, 0.0]])  # step 1 wants 0.5, step 2 wants 2; together 1
+    counts = np.array([100, 100])
+    same = held_out_step_gain([(want, counts), (want, counts)], factors)
+    assert same == pytest.approx((1.0 + 1.0) * 2 / 400)  # each way: 0 - (-1) at both steps, over 200 positions
+    opposite = held_out_step_gain([(want, counts), (want[:, ::-1].copy(), counts)], factors)
+    assert opposite == pytest.approx(2 * (-3.0 - 3.0 - (-1.0 - 1.0)) / 400)  # each way: b scores -6, c -2
+    assert held_out_step_gain([(want, np.array([5, 5])), (want, counts)], factors) == pytest.approx(
+        (0.0 + 2.0) / 210)  # too few positions on the first half: its factor for all steps, no gain that way
+
+
 def test_cov_scan_of_a_model_with_a_scale_per_step_keeps_its_ratios():
     """Levels for a per-step model: at its own (the geometric mean of its scales) the plain NLL, and level L
     is the model with its scales times L over that mean."""
@@ -372,8 +398,9 @@ def test_cli_calibrate_per_step_writes_a_scale_per_future_step(tmp_path, capsys)
     assert main(["calibrate", "--checkpoint", str(src), "--files", str(rec), "--grid", "1.0", "--cov-per-step",
                  "--cov-keep-level", "--write", str(out), "--output-json", str(js)]) == 0
     text = capsys.readouterr().out
-    assert "covariance level kept: 0.9" in text and "per step" in text
+    assert "covariance level kept: 0.9" in text and "per step" in text and "one recording" in text
     scan = json.loads(js.read_text())
+    assert scan["cov_steps"]["held_out_gain"] is None
     written = read_model_config(out).cov_scale
     assert isinstance(written, tuple) and len(written) == 12 and list(written) == scan["cov_steps"]["scales"]
     sums, _ = cov_step_scan(load_model(src), ds, SCALES, progress=False)

@@ -1281,10 +1281,13 @@ def _calibrate_per_step(model, ds, spread: float, level: float, own: tuple[float
 
     import numpy as np
 
-    from .eval.calibrate import cov_step_scan, per_step_scales
+    from .eval.calibrate import cov_step_scan, held_out_step_gain, per_step_scales, recording_halves
     from .eval.online import MIN_POINTS, SCALES
 
-    sums, counts = cov_step_scan(model, ds, SCALES, spread=spread, batch_size=batch_size)
+    halves = recording_halves(ds)  # scanned apart, for a held-out check of the steps' ratios at no extra cost
+    parts = [cov_step_scan(model, h, SCALES, spread=spread, batch_size=batch_size) for h in (halves or [ds])]
+    sums, counts = sum(p[0] for p in parts), sum(p[1] for p in parts)
+    gain = held_out_step_gain(parts) if len(parts) == 2 and all(p[1].sum() for p in parts) else None
     scales, b, c = per_step_scales(sums, own, level, SCALES, counts)
     k1 = int(np.argmin(np.abs(np.log(SCALES))))
     nll_own = -sums[:, k1] / np.maximum(counts, 1)
@@ -1302,8 +1305,16 @@ def _calibrate_per_step(model, ds, spread: float, level: float, own: tuple[float
     n = max(int(counts.sum()), 1)
     total_own, total = float(-sums[:, k1].sum() / n), float(-after[:, 0].sum() / n)
     print(f"{'all':>5}  {int(counts.sum()):9d}  {'':>6}  {'':>6}  {total_own:8.4f}  {total:8.4f}")
+    if gain is None:
+        print("held out: one recording (or one with scored agents), so no check on recordings the ratios were "
+              "not chosen on")
+    else:
+        print(f"held out: the ratios chosen on half the recordings (even, odd) gain {gain:+.4f} nats per position "
+              "over one factor for all steps on the other half, both ways"
+              + ("" if gain > 0 else ": they do not carry between your recordings; one scale may serve better"))
     return scales, {"scales": list(scales), "own": list(own), "positions": counts.tolist(),
-                    "nll_own": nll_own.tolist(), "nll": nll_new.tolist(), "nll_all_own": total_own, "nll_all": total}
+                    "nll_own": nll_own.tolist(), "nll": nll_new.tolist(), "nll_all_own": total_own, "nll_all": total,
+                    "held_out_gain": gain}
 
 
 SPLIT_JUMPS_HELP = ("--dataset table: cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: "

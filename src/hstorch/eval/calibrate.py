@@ -201,6 +201,32 @@ def per_step_scales(sums: np.ndarray, cfg_scales: Sequence[float], level: float,
     return tuple(float(x) for x in level * (own / own_level) * ratio), best, np.asarray(one)
 
 
+def recording_halves(dataset: WindowDataset | Subset) -> tuple[Subset, Subset] | None:
+    """The windows of ``dataset`` in two halves by recording (even and odd in its order), for a held-out
+    check; None unless both halves have windows."""
+    base, idx = (dataset.dataset, np.asarray(dataset.indices)) if isinstance(dataset, Subset) else (
+        dataset, np.arange(len(dataset)))
+    if not isinstance(base, WindowDataset):
+        return None
+    rec = np.searchsorted(base._cum, idx, side="right") - 1  # each window's recording
+    halves = tuple(Subset(base, idx[rec % 2 == k].tolist()) for k in (0, 1))
+    return halves if all(len(h) for h in halves) else None
+
+
+def held_out_step_gain(halves: Sequence[tuple[np.ndarray, np.ndarray]], factors: Sequence[float] = SCALES,
+                       min_positions: int = MIN_POINTS) -> float:
+    """How much better per-step factors do than one factor for all steps on data they were not chosen on:
+    ``halves`` is :func:`cov_step_scan`'s ``(sums, counts)`` on each of two halves; the factors of each half
+    (:func:`per_step_scales`' ``b`` and ``c``) scored on the other, the NLL at ``c`` less that at ``b``, summed
+    both ways, per scored position (nats; positive: the steps' ratios carry over)."""
+    gain, n = 0.0, 0
+    for (fit, fit_n), (score, score_n) in ((halves[0], halves[1]), (halves[1], halves[0])):
+        _, b, c = per_step_scales(fit, np.ones(len(fit)), 1.0, factors, fit_n, min_positions)
+        gain += float(score[np.arange(len(b)), b].sum() - score[:, int(c)].sum())
+        n += int(np.sum(score_n))
+    return gain / max(n, 1)
+
+
 def _shared_factors(curves: Mapping[str, Mapping[float, float]], exclude: str | None
                     ) -> tuple[dict[str, Mapping[float, float]], list[float]]:
     """The curves but ``exclude``'s, and the factors every one of them scanned (1 among them), ascending."""
