@@ -196,6 +196,14 @@ def test_a_forecast_as_a_table_holds_every_track_step_and_mode():
         np.testing.assert_allclose(mine[mine.most_likely][["mean_x", "mean_y"]].to_numpy(), f.most_likely[a])
         np.testing.assert_allclose(mine.cov_xy.to_numpy().reshape(F, M), f.covariances[a, :, :, 0, 1], rtol=1e-6)
     np.testing.assert_allclose(df.weight.to_numpy()[:M], f.weights)
+    top = f.to_frame(modes=2)  # the two most likely modes' rows only, as they are in the whole table
+    kept = sorted(np.argsort(-f.weights)[:2].tolist())
+    assert len(top) == A * F * 2 and sorted(top["mode"].unique().tolist()) == kept
+    assert int(np.argmax(f.weights)) in kept and top.most_likely.sum() == A * F
+    pd.testing.assert_frame_equal(top, df[df["mode"].isin(kept)].reset_index(drop=True))
+    assert len(f.to_frame(modes=M + 5)) == len(df)
+    with pytest.raises(ValueError, match="modes must be >= 1"):
+        f.to_frame(modes=0)
     p.update(10.0, {})  # everyone forgotten
     assert p.predict().to_frame().empty
 
@@ -583,6 +591,15 @@ def test_replay_with_a_period_predicts_at_a_robots_cycle(tmp_path, capsys):
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     span = 60 * 0.1 + 3  # the tracks start within 3 s and last 6 s
     assert summary["frames"] > 200 and 6 / 0.4 <= summary["predictions"] <= span / 0.4 + 1
+    every_mode = pd.read_parquet(tmp_path / "r" / "predictions.parquet")
+    assert main(["replay", "--recording", str(tmp_path / "log.csv"), "--pretrained", "eth_ucy-zara1", "--out",
+                 str(tmp_path / "r3"), "--gif-frames", "0", "--period", "0.4", "--modes", "3"]) == 0
+    three = pd.read_parquet(tmp_path / "r3" / "predictions.parquet")  # the three most likely modes' rows
+    assert len(three) * 20 == len(every_mode) * 3 and three.groupby("timestamp")["mode"].nunique().eq(3).all()
+    weights = every_mode.drop_duplicates(["timestamp", "mode"]).sort_values(["timestamp", "weight"],
+                                                                           ascending=[True, False])
+    top = every_mode.merge(weights.groupby("timestamp").head(3)[["timestamp", "mode"]], on=["timestamp", "mode"])
+    pd.testing.assert_frame_equal(three, top)
     capsys.readouterr()
     assert main(["replay", "--recording", str(tmp_path / "log.csv"), "--pretrained", "eth_ucy-zara1", "--out",
                  str(tmp_path / "bad"), "--period", "0"]) == 2

@@ -1042,7 +1042,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
-                 period=args.period)
+                 period=args.period, modes=args.modes)
     import numpy as np
 
     ms = res.predict_ms
@@ -1507,6 +1507,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")
     r.add_argument("--max-agents", type=_positive(int), default=64, help="tracks per prediction, the closest first")
+    r.add_argument("--modes", type=_positive(int), metavar="K",
+                   help="predictions.parquet keeps each prediction's K most likely modes only (default: all; "
+                        "20 modes are 240 rows per track and prediction)")
     r.add_argument("--online-cov-scale", action="store_true",
                    help="scale the covariances at each future step by the factor that fitted that step of the "
                         "replay's own earlier forecasts best (Predictor(online_cov_scale=True)); summary.json "

@@ -214,21 +214,27 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         return TrackForecast(track_id, self.times, self.means[a], self.covariances[a], self.weights,
                              self.most_likely[a], float(self.last_seen[a]))
 
-    def to_frame(self) -> pd.DataFrame:
+    def to_frame(self, modes: int | None = None) -> pd.DataFrame:
         """The forecast as a table, one row per (track, future step, mode), to log or to save (what ``hst
         replay`` writes): ``timestamp``, ``agent_id``, ``step`` (1..F), ``future_time``, ``mode``, ``weight``,
         ``most_likely`` (the mode of the largest weight), ``mean_x``, ``mean_y``, ``cov_xx``, ``cov_xy``,
-        ``cov_yy``. Empty without tracks."""
+        ``cov_yy``. ``modes``: only the rows of the ``modes`` most likely modes (the weights are the scene's,
+        so the same modes for every track; their weights as predicted, not renormalised). Empty without
+        tracks."""
         A, F, M = self.means.shape[:3]
+        if modes is not None and modes < 1:
+            raise ValueError(f"modes must be >= 1 (or None: all), got {modes!r}")
         if A == 0:
             return pd.DataFrame()
         best = int(np.argmax(self.weights))
-        a, s, m = (i.ravel() for i in np.meshgrid(np.arange(A), np.arange(F), np.arange(M), indexing="ij"))
-        cov = self.covariances.reshape(-1, 2, 2)
+        keep = (np.arange(M) if modes is None or modes >= M
+                else np.sort(np.argsort(-self.weights, kind="stable")[:modes]))  # the most likely, in mode order
+        a, s, m = (i.ravel() for i in np.meshgrid(np.arange(A), np.arange(F), keep, indexing="ij"))
+        means, cov = self.means[a, s, m], self.covariances[a, s, m]  # [N, 2], [N, 2, 2]
         return pd.DataFrame({
             "timestamp": self.timestamp, "agent_id": np.asarray(self.track_ids, dtype=object)[a], "step": s + 1,
             "future_time": self.times[s], "mode": m, "weight": self.weights[m], "most_likely": m == best,
-            "mean_x": self.means.reshape(-1, 2)[:, 0], "mean_y": self.means.reshape(-1, 2)[:, 1],
+            "mean_x": means[:, 0], "mean_y": means[:, 1],
             "cov_xx": cov[:, 0, 0].astype(np.float32), "cov_xy": cov[:, 0, 1].astype(np.float32),
             "cov_yy": cov[:, 1, 1].astype(np.float32),
         })

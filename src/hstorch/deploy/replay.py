@@ -80,17 +80,22 @@ def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = 
 
 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
-           progress: bool = True, occupancy: float | None = None, period: float | None = None) -> ReplayResult:
+           progress: bool = True, occupancy: float | None = None, period: float | None = None,
+           modes: int | None = None) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, with the robot's position where the
     recording carries its path, a prediction every ``every`` frames, or every ``period`` seconds:
     :func:`prediction_frames`) and write ``out/predictions.parquet``,
     ``out/summary.json`` and ``out/replay.gif`` (``gif_frames`` evenly spaced predictions; 0: no GIF;
-    ``occupancy``: a cell size in metres, to draw the predicted people per square metre beneath them)."""
+    ``occupancy``: a cell size in metres, to draw the predicted people per square metre beneath them;
+    ``modes``: the table keeps the rows of each prediction's ``modes`` most likely modes only, a smaller
+    file; the GIF and the summary still see every mode)."""
     if every < 1:
         raise ValueError("every must be >= 1")
     if period is not None and (not period > 0 or every != 1):
         raise ValueError(f"period is seconds between predictions, > 0, instead of every; got {period!r}, "
                          f"every={every}")
+    if modes is not None and modes < 1:
+        raise ValueError(f"modes must be >= 1 (or None: all), got {modes!r}")
     if occupancy is not None and occupancy <= 0:  # before the replay, not after it
         raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
     out = Path(out)
@@ -143,7 +148,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
                 scale_log.append((t, predictor.calibration.scale.copy(), predictor.calibration.points.copy()))
             if i in pick:
                 shown.append(f)
-            rows = f.to_frame()
+            rows = f.to_frame(modes)
             if len(rows):
                 pending.append(rows)
                 held += len(rows)
