@@ -755,3 +755,17 @@ def test_split_jumps_on_the_commands_that_read_tables(tmp_path, capsys, caplog):
                  "--out", str(run), "--max-steps", "1", "--val-every", "1", "--set", "hidden=16", "--set", "ff=16",
                  "--set", "num_modes=2"]) == 0
     assert json.loads((run / "run.json").read_text())["data"]["split_jumps"] is True
+
+
+def test_eval_on_a_log_whose_own_step_looks_under_two_seconds_ahead_says_so(tmp_path, capsys):
+    """A baseline on a 0.1 s table is scored on 0.1 s steps (1.2 s ahead): a note names --resample 0.4;
+    with it, 4.8 s ahead and no note."""
+    from hstorch.data.resample import to_grid
+
+    to_grid(recording(1, agents=3, frames=30), 0.1).to_parquet(tmp_path / "fast.parquet")
+    for extra, noted in (([], True), (["--resample", "0.4"], False)):
+        capsys.readouterr()
+        assert main(["eval", "--model", "constant-velocity", "--files", str(tmp_path / "fast.parquet"), *extra]) == 0
+        out = capsys.readouterr()
+        assert ("12 future steps of 0.1 s look 1.2 s ahead; --resample 0.4 looks 4.8 s ahead" in out.err) == noted
+        assert ("dt=0.1 s" if noted else "dt=0.4 s") in out.out

@@ -216,6 +216,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                   f"{spec.score}: every agent with a future step). The benchmark's protocol (score="
                   f"{eth_ucy.PROTOCOL.score}): hst eval --dataset eth_ucy --scene {scene} --split {split} "
                   f"--data-root {bench[0].parent.parent.parent}", file=sys.stderr)
+        if ds.dt and args.resample is None and (note := _short_horizon(spec.num_future, ds.dt)):
+            print(note, file=sys.stderr)
         if len(ds) == 0:
             raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
                              f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "
@@ -631,11 +633,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if torch.cuda.is_available():
         say("note: hst train runs on the CPU; this machine's GPU is not used")
-    if (args.dataset == "table" and train_set.dt and model_cfg.num_future * train_set.dt < 2.0 and not args.resume
-            and args.resample is None):  # a 15 Hz log's own step: a horizon of under a second
-        say(f"note: {model_cfg.num_future} future steps of {train_set.dt:.4g} s look "
-            f"{model_cfg.num_future * train_set.dt:.3g} s ahead; --resample 0.4 looks "
-            f"{model_cfg.num_future * 0.4:.3g} s ahead, as the ETH/UCY protocol and the shipped models do")
+    if (args.dataset == "table" and train_set.dt and not args.resume and args.resample is None
+            and (note := _short_horizon(model_cfg.num_future, train_set.dt))):
+        say(note)
     if model_cfg.attn_dropout > 0 and not args.resume:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
@@ -1265,6 +1265,15 @@ def _bake_online_scales(args: argparse.Namespace, src: Path, record: dict) -> in
         print(f"{f + 1:5d}  {own:6.3g}  {x:6.3g}  {s:6.3g}")
     print(f"wrote {out} (cov_scale {_cov_text(scales)})")
     return 0
+
+
+def _short_horizon(num_future: int, dt: float) -> str | None:
+    """A note when a log's own step looks under 2 s ahead (a 15 Hz log's 12 steps: 0.8 s), naming the
+    resampling that looks as far as the ETH/UCY protocol; None otherwise."""
+    if num_future * dt >= 2.0:
+        return None
+    return (f"note: {num_future} future steps of {dt:.4g} s look {num_future * dt:.3g} s ahead; --resample 0.4 "
+            f"looks {num_future * 0.4:.3g} s ahead, as the ETH/UCY protocol and the shipped models do")
 
 
 def _cov_text(cov: float | tuple[float, ...]) -> str:
