@@ -216,8 +216,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
                   f"{spec.score}: every agent with a future step). The benchmark's protocol (score="
                   f"{eth_ucy.PROTOCOL.score}): hst eval --dataset eth_ucy --scene {scene} --split {split} "
                   f"--data-root {bench[0].parent.parent.parent}", file=sys.stderr)
-        if ds.dt and args.resample is None and (note := _short_horizon(spec.num_future, ds.dt)):
-            print(note, file=sys.stderr)
+        if ds.dt and model_dt is None and args.resample is None and (note := _short_horizon(spec.num_future,
+                                                                                              ds.dt)):
+            print(note, file=sys.stderr)  # a baseline, with no step of its own (a model's is its own)
         if len(ds) == 0:
             raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
                              f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "

@@ -284,7 +284,9 @@ def cov_scales(c: HSTConfig) -> tuple[float, ...]:
 
 def cov_level(c: HSTConfig) -> float:
     """The level of ``cov_scale``: the number, or the geometric mean of the per-step numbers."""
-    return float(math.exp(sum(map(math.log, cov_scales(c))) / c.num_future))
+    if not isinstance(c.cov_scale, tuple):
+        return float(c.cov_scale)
+    return float(math.exp(sum(map(math.log, c.cov_scale)) / c.num_future))
 
 
 PRESETS: dict[str, HSTConfig] = {
