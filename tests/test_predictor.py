@@ -867,3 +867,18 @@ def test_a_track_that_jumps_starts_a_new_history():
             robot.update(0.4 * k, {"p": (c * 10.0, -s * 10.0)}, robot_pose=(0.0, 0.0, yaw))
     assert keep.jumps == 0 and np.isfinite(keep.history()[1][0]).all()
     assert robot.jumps == 0 and np.isfinite(robot.history()[1][0]).all()
+
+
+def test_keypoints_and_head_yaw_given_to_a_model_that_does_not_read_them_are_warned_about_once():
+    kp = np.zeros((33, 3), dtype=np.float32)
+    det = {"position": (1.0, 2.0), "keypoints": kp, "head_yaw": 0.3}
+    p = Predictor(tiny(), dt=0.4)  # positions only
+    with pytest.warns(UserWarning, match=r"reads position: the keypoints and head yaw of the detections are not used"):
+        p.update(0.0, {1: det})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        p.update(0.4, {1: det})  # once is enough
+        Predictor(tiny(TINY_KP), dt=0.4).update(0.0, {1: det})  # a model that reads both: nothing to say
+    only_yaw = Predictor(tiny(TINY.replace(features=["position", "keypoints"])), dt=0.4)
+    with pytest.warns(UserWarning, match=r"reads position, keypoints: the head yaw of the detections is not used"):
+        only_yaw.update(0.0, {1: det})

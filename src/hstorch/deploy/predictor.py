@@ -422,6 +422,7 @@ class Predictor:
             raise ValueError("the Predictor does not keep a flow-field memory (HSTConfig.scene_memory_flow) yet: "
                              "evaluate such a model with `hst eval`, which builds it from the recordings")
         self.robot_position = np.zeros(2)
+        self._unread_told: set[str] = set()  # inputs given that the model does not read, warned about once
         self.reset()
 
     def __repr__(self) -> str:
@@ -526,6 +527,7 @@ class Predictor:
             rp = pose[:2]
         ids, xy, kp, yaw = self._parse(t, detections)  # a rejected frame changes nothing
         _refuse_far_apart(t, ids, xy)
+        self._tell_unread(kp, yaw)
         if robot_pose is not None:
             xy, kp, yaw = _from_robot_frame(pose, xy, kp, yaw)
         self._check_frame_rate(t)
@@ -556,6 +558,19 @@ class Predictor:
         if self._yaw is not None:
             self._yaw[slots, :-1] = self._yaw[slots, 1:]
             self._yaw[slots, -1] = np.nan if yaw is None else yaw
+
+    def _tell_unread(self, kp: np.ndarray | None, yaw: np.ndarray | None) -> None:
+        """Warn once for keypoints, and once for head yaw, given to a model that does not read them."""
+        unread = [name for name, given, read in (("keypoints", kp, self.wants_keypoints),
+                                                  ("head yaw", yaw, self.wants_head_yaw))
+                  if given is not None and not read and name not in self._unread_told]
+        if unread:
+            self._unread_told.update(unread)
+            features = ", ".join(getattr(getattr(self.model, "cfg", None), "features", ()) or ("position",))
+            warnings.warn(f"this model reads {features}: the {' and '.join(unread)} of the detections "
+                          f"{'are' if len(unread) > 1 else 'is'} not used "
+                          "(a model trained with them reads them: HSTConfig.features, hst train --config jrdb)",
+                          stacklevel=3)
 
     def _restart_jumps(self, slots: np.ndarray, t: float, xy: np.ndarray, ids: list[Hashable]) -> None:
         """Forget the history of each of ``slots`` whose new position ``xy`` jumps from its last observation
