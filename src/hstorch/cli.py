@@ -1221,7 +1221,8 @@ def _bake_online_scales(args: argparse.Namespace, src: Path, record: dict) -> in
     from .models.hst.config import cov_scales
     from .train.checkpoint import read_model_config, write_with_config
 
-    chosen = [a for a in ("files", "data_root", "grid", "cov_grid", "split_jumps") if getattr(args, a, None)]
+    chosen = [a for a in ("dataset", "scene", "files", "data_root", "time_scale", "dt", "resample", "grid",
+                          "cov_grid", "split_jumps", "output_json") if getattr(args, a, None)]
     chosen += [f for f in ("cov_per_step", "cov_keep_level") if getattr(args, f)]
     if chosen:
         raise SystemExit(f"hst calibrate --from-online takes the factors from the file and scores no data: drop "
