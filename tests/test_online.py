@@ -206,8 +206,13 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     assert main(["replay", "--recording", str(files[0]), "--pretrained", "eth_ucy-zara1", "--out",
                  str(tmp_path / "r"), "--gif-frames", "0", "--online-cov-scale"]) == 0
     assert "online covariance scale at the end" in capsys.readouterr().out
-    scales = json.loads((tmp_path / "r" / "summary.json").read_text())["cov_scale_online"]
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    scales = summary["cov_scale_online"]
     assert len(scales) == 12 and all(min(abs(np.log(x / np.array(SCALES)))) < 1e-9 for x in scales)
+    assert summary["model"] == "eth_ucy-zara1"
+    resumed = OnlineCovScale(12)  # all it learnt: a robot restarting in the place picks it up
+    resumed.load_state_dict(summary["cov_scale_online_state"])
+    assert resumed.scale.tolist() == scales
     # each prediction's scales: a table and its plot; the last prediction's are the summary's
     table = pd.read_csv(tmp_path / "r" / "cov_scales.csv")
     predictions = pd.read_parquet(tmp_path / "r" / "predictions.parquet")["timestamp"].nunique()
@@ -224,7 +229,8 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     baked = tmp_path / "baked.safetensors"
     assert main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "r" / "summary.json"),
                  "--write", str(baked)]) == 0
-    assert f"wrote {baked}" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert f"wrote {baked}" in said and "scored positions)" in said and "note: the replay ran" not in said
     shipped, mine = load_pretrained("eth_ucy-zara1"), load_model(baked)
     assert cov_scales(mine.cfg) == pytest.approx([s * x for s, x in zip(cov_scales(shipped.cfg), scales, strict=True)],
                                                   rel=1e-5)
@@ -235,6 +241,10 @@ def test_hst_eval_and_replay_report_the_online_scale(tmp_path, capsys):
     with pytest.raises(SystemExit, match="scores no data: drop --files"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "r" / "summary.json"),
               "--files", str(files[0]), "--write", str(baked)])
+    (tmp_path / "other.json").write_text(json.dumps({"scales": [1.0]}))
+    with pytest.raises(SystemExit, match="holds neither a replay's summary.json"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--from-online", str(tmp_path / "other.json"),
+              "--write", str(baked)])
     state = OnlineCovScale(6).state_dict()
     (tmp_path / "six.json").write_text(json.dumps(state))
     with pytest.raises(SystemExit, match="gives 6 factors .* predicts 12 steps"):

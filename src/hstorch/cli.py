@@ -1043,7 +1043,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
-                 period=args.period, modes=args.modes)
+                 period=args.period, modes=args.modes,
+                 model_name=str(args.pretrained or args.checkpoint or args.aoti))
     import numpy as np
 
     ms = res.predict_ms
@@ -1236,19 +1237,26 @@ def _bake_online_scales(args: argparse.Namespace, src: Path, record: dict) -> in
         raise SystemExit(f"hst calibrate --from-online: cannot read {path}: {e}") from None
     cfg = read_model_config(src)
     F = cfg.num_future
-    if isinstance(saved, dict) and "log_likelihood" in saved:  # OnlineCovScale.state_dict()
-        learnt = OnlineCovScale(int(saved["steps"]), saved["scales"])
-        try:
-            learnt.load_state_dict(saved)
-        except (KeyError, ValueError) as e:
-            raise SystemExit(f"hst calibrate --from-online: {path}: {e}") from None
-        factors, seen = learnt.scale, float(learnt.points.sum())
-    elif isinstance(saved, dict) and "cov_scale_online" in saved:  # hst replay's summary.json
+    if isinstance(saved, dict) and "cov_scale_online" in saved:  # hst replay's summary.json
         if saved["cov_scale_online"] is None:
             raise SystemExit(f"hst calibrate --from-online: {path} is a replay's summary without online scales: "
                              "replay with --online-cov-scale")
+        given = str(args.pretrained or args.checkpoint)
+        if saved.get("model") and saved["model"] != given:  # an export of the same model is fine; say it
+            print(f"note: the replay ran {saved['model']}, and its factors go onto {given}: they fit the model "
+                  "they were learnt on")
+        state = saved.get("cov_scale_online_state")  # replays before 2026-12-23 kept the factors alone
         factors, seen = np.asarray(saved["cov_scale_online"], dtype=float), None
     else:
+        state = saved
+    if isinstance(state, dict) and "log_likelihood" in state:  # OnlineCovScale.state_dict()
+        try:
+            learnt = OnlineCovScale(int(state["steps"]), state["scales"])
+            learnt.load_state_dict(state)
+        except (KeyError, TypeError, ValueError) as e:
+            raise SystemExit(f"hst calibrate --from-online: {path}: not an OnlineCovScale state ({e})") from None
+        factors, seen = learnt.scale, float(learnt.points.sum())
+    elif state is saved:
         raise SystemExit(f"hst calibrate --from-online: {path} holds neither a replay's summary.json (with "
                          "'cov_scale_online') nor an OnlineCovScale.state_dict()")
     factors = np.broadcast_to(factors, (F,)) if factors.size == 1 else factors

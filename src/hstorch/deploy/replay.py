@@ -81,14 +81,14 @@ def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = 
 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
            progress: bool = True, occupancy: float | None = None, period: float | None = None,
-           modes: int | None = None) -> ReplayResult:
+           modes: int | None = None, model_name: str | None = None) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, with the robot's position where the
     recording carries its path, a prediction every ``every`` frames, or every ``period`` seconds:
     :func:`prediction_frames`) and write ``out/predictions.parquet``,
     ``out/summary.json`` and ``out/replay.gif`` (``gif_frames`` evenly spaced predictions; 0: no GIF;
     ``occupancy``: a cell size in metres, to draw the predicted people per square metre beneath them;
     ``modes``: the table keeps the rows of each prediction's ``modes`` most likely modes only, a smaller
-    file; the GIF and the summary still see every mode)."""
+    file; the GIF and the summary still see every mode; ``model_name``: what the summary says ran)."""
     if every < 1:
         raise ValueError("every must be >= 1")
     if period is not None and (not period > 0 or every != 1):
@@ -181,7 +181,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         for name in ("cov_scales.csv", "cov_scales.png"):
             (out / name).unlink(missing_ok=True)
     summary = {
-        "recording": recording.name, "frames": len(stream), "predictions": len(ms),
+        "recording": recording.name, "model": model_name, "frames": len(stream), "predictions": len(ms),
         "dt_model": predictor.dt, "dt_recording": recording.dt,
         "tracks_per_prediction": {"mean": float(np.mean(tracks)), "max": int(max(tracks))},
         "predict_ms": {"median": float(np.median(predict_ms)), "p95": float(np.percentile(predict_ms, 95)),
@@ -189,6 +189,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         "jumps": predictor.jumps,  # histories restarted where a track jumped (Predictor.restart_on_jump)
         # the online covariance scale of each future step at the end (Predictor(online_cov_scale=True))
         "cov_scale_online": None if predictor.calibration is None else predictor.calibration.scale.tolist(),
+        # all it learnt (OnlineCovScale.load_state_dict picks it up; hst calibrate --from-online bakes it in)
+        "cov_scale_online_state": None if predictor.calibration is None else predictor.calibration.state_dict(),
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
