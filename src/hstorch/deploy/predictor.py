@@ -563,7 +563,7 @@ class Predictor:
         """Warn once for keypoints, and once for head yaw, given to a model that does not read them."""
         unread = [name for name, given, read in (("keypoints", kp, self.wants_keypoints),
                                                   ("head yaw", yaw, self.wants_head_yaw))
-                  if given is not None and not read and name not in self._unread_told]
+                  if not read and name not in self._unread_told and given is not None and np.isfinite(given).any()]
         if unread:
             self._unread_told.update(unread)
             features = ", ".join(getattr(getattr(self.model, "cfg", None), "features", ()) or ("position",))
