@@ -209,5 +209,11 @@ def test_synth_train_study_cli(tmp_path, capsys):
     assert own["min_ade"] == pytest.approx(val["min_ade"], rel=1e-5)
     assert cal["chosen"] == cal["own"]  # kept within the tolerance: the covariances scanned at its own spread
     assert cal["cov_scan"][str(cal["cov_own"])]["nll"] == pytest.approx(val["nll"], rel=1e-4)
+    # a scale per future step under the JRDB protocol: the NLL before it is eval's, the steps are its 12
+    assert main(["calibrate", "--checkpoint", str(run), "--grid", "1.0", "--cov-per-step", "--cov-keep-level",
+                 "--output-json", str(tmp_path / "steps.json")]) == 0
+    steps = json.loads((tmp_path / "steps.json").read_text())["cov_steps"]
+    assert len(steps["scales"]) == 12 and steps["nll_all_own"] == pytest.approx(val["nll"], rel=1e-4)
+    assert "held out:" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="pass --data-root, the folder `hst data convert --format jrdb`"):
         main(["calibrate", "--checkpoint", str(run), "--dataset", "jrdb"])
