@@ -179,14 +179,14 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
     agent-steps both average over), ``cov_scale_online_steps`` (``[F]``, each step's last scale, the
     geometric mean over recordings) and ``cov_scale_online`` (their geometric mean over the steps); for
     each level P of ``coverage``, ``coverage_<100 P>_online``: how often the truth lies inside the P
-    highest-density region of the mixture at the scales served (a second pass over the windows)."""
+    highest-density region of the mixture at the scales served (once a recording's scales are known, from
+    its predictions kept in memory: one recording's at a time)."""
     H, T, F = dataset.spec.num_hist, dataset.spec.num_steps, dataset.spec.num_future
     dt = float(dataset.dt or 1.0)
     one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
     total, total_one, count, finals = 0.0, 0.0, 0, []
     inside = np.zeros(len(coverage))  # [P] scored positions inside each region
-    bar = tqdm(total=len(dataset) * (2 if coverage else 1), desc=desc, unit="window", disable=not progress,
-               leave=False)  # with coverage each window twice
+    bar = tqdm(total=len(dataset), desc=desc, unit="window", disable=not progress, leave=False)
     for r, index in enumerate(dataset.indices):
         windows = dataset.windows_of(r)
         if not len(windows):
@@ -194,7 +194,10 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         ll = np.zeros((len(windows), F, len(scales)))  # [W, F, S] summed over each window's scored agents
         n = np.zeros((len(windows), F))  # [W, F]
         batches = BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget)
+        kept: list[tuple[list[int], torch.Tensor, torch.Tensor, Prediction]] = []  # for the coverage, below
         for idx, batch, pred in _predictions(model, dataset, windows, batches, bar):
+            if coverage:
+                kept.append((idx, batch.future(), batch.future_mask(), pred))
             b, a, f = torch.nonzero(batch.future_mask(), as_tuple=True)  # scored and seen
             curve = scale_log_likelihood(batch.future()[b, a, f].double(), pred.means[b, a, f].double(),
                                          pred.scale_tril[b, a, f].double(),
@@ -210,13 +213,11 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         total_one += float(ll[..., one].sum())
         count += int(n.sum())
         finals.append(calib.scale)
-        if coverage:  # the windows again, each step's Cholesky factors times the scale it was served
-            for idx, batch, pred in _predictions(model, dataset, windows, batches, bar):
-                factor = torch.as_tensor(calib.scales[k[idx]], dtype=pred.scale_tril.dtype)  # [B, F]
-                scaled = Prediction(pred.means, pred.scale_tril * factor[:, None, :, None, None, None], pred.logits)
-                mask = batch.future_mask()
-                level = hdr_level(scaled, batch.future(), mask)[mask]  # [K]
-                inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
+        for idx, future, mask, pred in kept:  # each step's Cholesky factors times the scale it was served
+            factor = torch.as_tensor(calib.scales[k[idx]], dtype=pred.scale_tril.dtype)  # [B, F]
+            scaled = Prediction(pred.means, pred.scale_tril * factor[:, None, :, None, None, None], pred.logits)
+            level = hdr_level(scaled, future, mask)[mask]  # [K]
+            inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
     bar.close()
     if not count:
         raise ValueError("the dataset has no scored future positions")
