@@ -196,10 +196,11 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         batches = BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget)
         kept: list[tuple[list[int], torch.Tensor, torch.Tensor, Prediction]] = []  # for the coverage, below
         for idx, batch, pred in _predictions(model, dataset, windows, batches, bar):
+            future, mask = batch.future(), batch.future_mask()
             if coverage:
-                kept.append((idx, batch.future(), batch.future_mask(), pred))
-            b, a, f = torch.nonzero(batch.future_mask(), as_tuple=True)  # scored and seen
-            curve = scale_log_likelihood(batch.future()[b, a, f].double(), pred.means[b, a, f].double(),
+                kept.append((idx, future, mask, pred))
+            b, a, f = torch.nonzero(mask, as_tuple=True)  # scored and seen
+            curve = scale_log_likelihood(future[b, a, f].double(), pred.means[b, a, f].double(),
                                          pred.scale_tril[b, a, f].double(),
                                          torch.log_softmax(pred.logits.double(), -1)[b], scales)  # [K, S]
             cell = b * F + f
