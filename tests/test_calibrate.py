@@ -310,6 +310,33 @@ def test_held_out_check_scores_each_halfs_ratios_on_the_other():
         (0.0 + 2.0) / 210)  # too few positions on the first half: its factor for all steps, no gain that way
 
 
+def test_pooled_parts_weigh_the_same_and_each_is_scored_on_the_others_fit():
+    """pool_steps adds the parts' sums each over its own positions (a part with ten times the positions does
+    not outvote the others); held_out_part_gains fits b and c on all parts but one and scores the one left
+    out: a part that wants what the others want gains, one that wants the opposite loses."""
+    import numpy as np
+
+    from hstorch.eval.calibrate import held_out_part_gains, pool_steps
+
+    factors = (0.5, 1.0, 2.0)
+    want = np.array([[0.0, -1.0, -3.0], [-3.0, -1.0, 0.0]])  # step 1 wants 0.5, step 2 wants 2; together 1
+    other = want[:, ::-1].copy()  # step 1 wants 2, step 2 wants 0.5
+    counts = np.array([50, 50])
+    sums, n = pool_steps([(want * 10, counts * 10), (other, counts)])  # ten times the positions, the same weight
+    assert n.tolist() == [550, 550] and sums == pytest.approx(want / 100 + other / 100)
+    with pytest.raises(ValueError, match="nothing"):
+        pool_steps([])
+    flat = np.zeros((2, 3))  # no factor better than another
+    gains = held_out_part_gains({"a": (want, counts), "b": (want, counts), "flat": (flat, counts)}, factors)
+    assert gains["a"] == pytest.approx(2.0 / 100)  # fitted on b (and flat): 0 - (-1) at both steps
+    assert gains["flat"] == 0.0
+    gains = held_out_part_gains({"a": (want, counts), "b": (want, counts), "c": (other * 2, counts * 2)}, factors)
+    assert gains["c"] == pytest.approx(2 * (-3.0 - 3.0 - (-1.0 - 1.0)) / 200)  # fitted on a and b: the opposite
+    assert gains["a"] == 0.0  # fitted on b and c, which weigh the same and cancel: 1 at every step
+    with pytest.raises(ValueError, match="two parts"):
+        held_out_part_gains({"a": (want, counts)}, factors)
+
+
 def test_cov_scan_of_a_model_with_a_scale_per_step_keeps_its_ratios():
     """Levels for a per-step model: at its own (the geometric mean of its scales) the plain NLL, and level L
     is the model with its scales times L over that mean."""

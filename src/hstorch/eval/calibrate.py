@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -221,10 +221,41 @@ def held_out_step_gain(halves: Sequence[tuple[np.ndarray, np.ndarray]], factors:
     both ways, per scored position (nats; positive: the steps' ratios carry over)."""
     gain, n = 0.0, 0
     for (fit, fit_n), (score, score_n) in ((halves[0], halves[1]), (halves[1], halves[0])):
-        _, b, c = per_step_scales(fit, np.ones(len(fit)), 1.0, factors, fit_n, min_positions)
-        gain += float(score[np.arange(len(b)), b].sum() - score[:, int(c)].sum())
+        gain += _step_gain(fit, fit_n, score, factors, min_positions)
         n += int(np.sum(score_n))
     return gain / max(n, 1)
+
+
+def _step_gain(fit: np.ndarray, fit_n: np.ndarray, score: np.ndarray, factors: Sequence[float],
+               min_positions: int) -> float:
+    """The log-likelihood ``score`` (a :func:`cov_step_scan`'s sums) gains at the per-step factors fitted on
+    ``fit`` over the one factor fitted there for all steps."""
+    _, b, c = per_step_scales(fit, np.ones(len(fit)), 1.0, factors, fit_n, min_positions)
+    return float(score[np.arange(len(b)), b].sum() - score[:, int(c)].sum())
+
+
+def pool_steps(parts: Iterable[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Several :func:`cov_step_scan` results ``(sums, counts)`` as one, each weighing the same: its sums over
+    its number of scored positions, added up, and the counts added up (for :func:`per_step_scales`)."""
+    parts = list(parts)
+    if not parts:
+        raise ValueError("nothing to pool")
+    sums = sum(np.asarray(s, dtype=float) / max(int(np.sum(n)), 1) for s, n in parts)
+    return sums, sum(np.asarray(n) for _, n in parts)
+
+
+def held_out_part_gains(parts: Mapping[str, tuple[np.ndarray, np.ndarray]], factors: Sequence[float] = SCALES,
+                        min_positions: int = MIN_POINTS) -> dict[str, float]:
+    """Leave one out: for each named :func:`cov_step_scan` result, the per-step factors and the one factor
+    for all steps fitted on the others (:func:`pool_steps`), and how much better the former do on it, per
+    scored position (nats; positive: the steps' ratios carry over to it). Needs two parts or more."""
+    if len(parts) < 2:
+        raise ValueError(f"a held-out check needs two parts or more, got {sorted(parts)}")
+    gains = {}
+    for name, (score, n) in parts.items():
+        fit, fit_n = pool_steps(p for k, p in parts.items() if k != name)
+        gains[name] = _step_gain(fit, fit_n, np.asarray(score), factors, min_positions) / max(int(np.sum(n)), 1)
+    return gains
 
 
 def _shared_factors(curves: Mapping[str, Mapping[float, float]], exclude: str | None
