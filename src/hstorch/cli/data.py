@@ -1,0 +1,175 @@
+"""``hst data``: convert, synthesise or download data."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from .._summary import count
+from ..data import eth_ucy
+from ..data.readers import READERS, quiet_jump_warning, read_recording, recording_files
+from ..data.schema import DataFormatError, split_at_jumps
+from ._common import positive, whole_number
+
+
+def cmd_convert_jrdb(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ..data.jrdb_convert import check_files, convert_scene, test_scenes, train_scenes
+
+    if not (args.root or args.input):
+        raise SystemExit("hst data convert --format jrdb: pass --root, the JRDB folder (train_dataset/, "
+                         "test_dataset/; see docs/jrdb.md)")
+    root, out = Path(args.root or args.input), Path(args.out)
+    scenes = [(s, "train") for s in train_scenes(root)] + [(s, "test") for s in test_scenes(root)]
+    if not scenes:
+        raise SystemExit(f"hst data convert --format jrdb: {root} holds no train_dataset/labels/labels_3d/*.json "
+                         "and no test_dataset/images/image_0/<scene>/ (see docs/jrdb.md for the layout)")
+    for note in check_files(root, scenes, args.tracker, from_detections=not args.from_labels):
+        print(f"note: {note}")
+    for scene, split in tqdm(scenes, desc="jrdb", unit="scene"):
+        for rec in convert_scene(root, scene, split, tracker=args.tracker, from_detections=not args.from_labels,
+                                 max_distance=args.max_distance, pointclouds=args.pointclouds,
+                                 pointcloud_every=args.pointcloud_every):
+            rec.to_parquet(out / split / f"{rec.name}.parquet")
+    print(f"{root} -> {out}: {sum(s == 'train' for _, s in scenes)} train and {sum(s == 'test' for _, s in scenes)} "
+          "test scenes, 5 phase streams each at 3 Hz")
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    if args.format == "jrdb":
+        return cmd_convert_jrdb(args)
+    if args.input is None:
+        raise SystemExit("hst data convert: name the file or folder to convert")
+    src, out = Path(args.input), Path(args.out)
+    if out.is_file() and out.suffix != ".parquet":
+        raise SystemExit(f"hst data convert: --out {out} is a file; name a folder, or a .parquet file for one input")
+    if src.is_dir():
+        if out.suffix == ".parquet":
+            raise SystemExit(f"hst data convert: {src} is a folder; --out names the folder its Parquet files go to")
+        try:
+            files = recording_files([src], args.format)
+        except FileNotFoundError as e:
+            raise SystemExit(f"hst data convert: {e}") from None
+        # an output folder inside the input folder: what an earlier run wrote there is no input
+        files = [p for p in files if not p.resolve().is_relative_to(out.resolve())] or files
+        targets = [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
+    elif src.is_file():
+        targets = [(src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet")]
+    else:
+        raise SystemExit(f"hst data convert: {src}: no such file or folder")
+    sources: dict[Path, Path] = {}
+    for path, dest in targets:  # before anything is written: no input overwritten, no output written twice
+        if dest.resolve() == path.resolve():
+            raise SystemExit(f"hst data convert: {path} would be written over itself; pass another --out")
+        if dest.resolve() in sources:
+            raise SystemExit(f"hst data convert: {sources[dest.resolve()]} and {path} would both be written to "
+                             f"{dest}; convert them to separate --out folders")
+        sources[dest.resolve()] = path
+    failed: list[Path] = []
+    for path, dest in targets:
+        try:
+            with quiet_jump_warning(args.split_jumps):  # the jumps are cut below and counted
+                rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
+            cuts = 0
+            if args.split_jumps:  # before resampling, which would interpolate across a jump
+                tracks, cuts = split_at_jumps(rec.tracks)
+                rec = replace(rec, tracks=tracks)
+            if args.resample is not None or (rec.num_rows and not rec.on_grid()):
+                from ..data.resample import to_grid
+
+                grid = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
+                if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
+                    grid.meta["dt_source"] = f"resampled from {grid.meta['resampled_from_dt']:g} s"
+                rec = grid
+        except (DataFormatError, ValueError) as e:  # one bad log of a folder: the others are still converted
+            if len(targets) == 1:
+                raise
+            print(f"hst data convert: error: {e}", file=sys.stderr)
+            failed.append(path)
+            continue
+        rec.to_parquet(dest)
+        print(f"{path} -> {dest}: {count(rec.num_rows, 'row')}, {count(rec.tracks['agent_id'].nunique(), 'agent')}, "
+              f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})"
+              + (f"; cut {count(cuts, 'jump')} (a track's rows from its k-th jump on: id <id>~k)" if cuts else ""))
+    if failed:
+        raise SystemExit(f"hst data convert: converted {len(targets) - len(failed)} of {count(len(targets), 'file')}; "
+                         f"{len(failed)} could not be read (the errors above), nothing written for them: "
+                         + ", ".join(map(str, failed)))
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from ..data.crowd import SPLITS, CrowdConfig, write_benchmark
+
+    splits = dict(SPLITS)
+    for name, n in (("train", args.train), ("val", args.val), ("test", args.test)):
+        if n is not None:
+            splits[name] = n
+    if not sum(splits.values()):
+        raise SystemExit("hst data synth: --train, --val and --test are all 0: nothing to write")
+    cfg = CrowdConfig(duration_s=args.minutes * 60.0)
+    written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
+    for split, files in written.items():
+        print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}")
+    print(f"train on it with `hst train --config jrdb --dataset crowd --data-root {args.out} --out RUN "
+          "--max-steps 1600 --max-minutes 40` (docs/crowd.md has the settings of its results)")
+    return 0
+
+
+def cmd_download(args: argparse.Namespace) -> int:
+    try:
+        dest = eth_ucy.download(args.to, base_url=args.base_url)
+    except ConnectionError as e:
+        print(f"hst data download: {e}", file=sys.stderr)
+        return 1
+    print(f"ETH/UCY files are in {dest}; use --data-root {dest}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
+    data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
+                                                                                  required=True)
+    c = data.add_parser("convert", help="convert a supported format into canonical Parquet")
+    c.add_argument("input", nargs="?", help="a file, or a folder converted recursively")
+    c.add_argument("--out", required=True, help="output folder (or a .parquet file for one input file)")
+    c.add_argument("--format", default="auto", choices=["auto", *sorted(READERS), "jrdb"])
+    c.add_argument("--root", help="--format jrdb: the JRDB folder (train_dataset/, test_dataset/, processed/)")
+    c.add_argument("--tracker", default="ss3d_mot", help="--format jrdb: the tracker folder for the test scenes")
+    c.add_argument("--from-labels", action="store_true",
+                   help="--format jrdb: train tracks from the hand labels, not from matched detections")
+    c.add_argument("--max-distance", type=positive(float), default=15.0, help="--format jrdb: metres from the robot")
+    c.add_argument("--pointclouds", action="store_true",
+                   help="--format jrdb: also read pointclouds/lower_velodyne/ into each scene's static points "
+                        "(meta scene_points; needs the jrdb extra)")
+    c.add_argument("--pointcloud-every", type=positive(int), default=15,
+                   help="--format jrdb --pointclouds: read every n-th scan (default 15, one per second)")
+    c.add_argument("--dt", type=positive(float), help="seconds per step (default: inferred and reported)")
+    c.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"],
+                   help="the unit of a table's timestamps (written as seconds)")
+    c.add_argument("--resample", type=positive(float), metavar="DT",
+                   help="write the recordings on a grid of DT seconds (positions interpolated within tracks; "
+                        "files whose timestamps lie on no grid are resampled to their median gap by default)")
+    c.add_argument("--split-jumps", action="store_true",
+                   help="cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: a "
+                        "tracker's id switch); the rows after the k-th jump get the id <id>~k")
+    c.set_defaults(func=cmd_convert)
+
+    sy = data.add_parser("synth", help="write the synthetic crowd benchmark with pose cues")
+    sy.add_argument("--out", required=True, help="output folder: train/, val/, test/ recordings")
+    sy.add_argument("--seed", type=int, default=0)
+    sy.add_argument("--minutes", type=positive(float), default=3.0, help="length of each recording (default 3)")
+    sy.add_argument("--train", type=whole_number, help="training recordings (default 10)")
+    sy.add_argument("--val", type=whole_number, help="validation recordings (default 3)")
+    sy.add_argument("--test", type=whole_number, help="test recordings (default 3)")
+    sy.set_defaults(func=cmd_synth)
+
+    dl = data.add_parser("download", help="fetch a public benchmark")
+    dl.add_argument("dataset", choices=["eth_ucy"])
+    dl.add_argument("--to", required=True, help="destination folder")
+    dl.add_argument("--base-url", default=eth_ucy.SOURCE_URL, help=argparse.SUPPRESS)
+    dl.set_defaults(func=cmd_download)

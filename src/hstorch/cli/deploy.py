@@ -1,0 +1,127 @@
+"""``hst export`` and ``hst replay``: a model for a robot."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .._summary import count
+from ..data.readers import read_recording
+from ._common import not_over_input, positive, whole_number
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from ..deploy.export import export_aoti, export_onnx, export_torchscript
+    from ..models.hst.pretrained import load_pretrained, pretrained_dt
+    from ..train.checkpoint import load_model, recorded_dt, resolve_checkpoint
+
+    if bool(args.pretrained) == bool(args.checkpoint):
+        raise SystemExit("hst export: pass exactly one of --checkpoint or --pretrained")
+    if args.checkpoint:
+        not_over_input("export", resolve_checkpoint(args.checkpoint), args.out)
+    model = load_pretrained(args.pretrained) if args.pretrained else load_model(resolve_checkpoint(args.checkpoint))
+    suffix = Path(args.out).suffix
+    fmt = args.format or {".onnx": "onnx", ".pt2": "aoti"}.get(suffix, "torchscript")
+    if args.bf16:
+        if fmt == "onnx":
+            raise SystemExit("hst export: --bf16 is for --format torchscript or aoti; the ONNX export "
+                             "stays float32")
+        model.to_bfloat16()
+    dt = pretrained_dt(args.pretrained) if args.pretrained else recorded_dt(resolve_checkpoint(args.checkpoint))
+    if fmt == "aoti":
+        print(f"compiling with AOTInductor (a minute or two) -> {args.out}", file=sys.stderr)
+        path = export_aoti(model, args.out, dt=dt)
+    else:
+        path = export_onnx(model, args.out, dt=dt) if fmt == "onnx" else export_torchscript(model, args.out, dt=dt)
+    inputs = ", ".join(["history [B, A, H, 2]"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features])
+    steps = f"H = {model.cfg.num_hist} steps" + (f" of {dt:g} s" if dt else " (the model's step is not recorded)")
+    print(f"{fmt}: {path} ({path.stat().st_size / 1e6:.1f} MB); inputs {inputs} ({steps}, the last one now, NaN "
+          f"= missing); outputs means, scale_tril, logits of {model.cfg.num_future} steps (docs/deploy.md)")
+    return 0
+
+
+def _steps_range(scales: object) -> str:
+    """Per-step scales as "a at the first step .. b at the last"."""
+    sc = list(scales)
+    return f"{sc[0]:.3g}" if len(sc) == 1 else f"{sc[0]:.3g} at the first step .. {sc[-1]:.3g} at the last"
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from ..deploy.predictor import Predictor
+    from ..deploy.replay import replay
+
+    if sum(map(bool, (args.pretrained, args.checkpoint, args.aoti))) != 1:
+        raise SystemExit("hst replay: pass exactly one of --checkpoint, --pretrained or --aoti")
+    if args.period is not None and args.every != 1:  # before loading anything
+        raise SystemExit("hst replay: pass --every or --period, not both")
+    kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale}
+    if args.aoti:  # what the robot runs: the compiled package
+        try:
+            predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
+        except (FileNotFoundError, ValueError, RuntimeError) as e:
+            raise SystemExit(f"hst replay --aoti: {e}") from None
+    elif args.pretrained:
+        predictor = Predictor.from_pretrained(args.pretrained, **kw)
+    else:
+        predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+    rec = read_recording(args.recording, dt=args.dt)
+    res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
+                 period=args.period, modes=args.modes,
+                 model_name=str(args.pretrained or args.checkpoint or args.aoti))
+    import numpy as np
+
+    ms = res.predict_ms
+    step = f"{rec.dt:.4g} s" if rec.dt else "unknown: a single frame"
+    print(f"replayed {res.frames} frames of {rec.name} (dt {step}; model dt {predictor.dt:g} s); "
+          f"{len(ms)} predictions, predict() median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms"
+          + (f"; {count(predictor.jumps, 'track')} jumped (id switches?) and started a new history there"
+             if predictor.jumps else "")
+          + (f"; online covariance scale at the end {_steps_range(predictor.calibration.scale)} (from "
+             f"{predictor.calibration.points.sum():.0f} scored positions)" if predictor.calibration else ""))
+    print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else "")
+          + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else ""))
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
+    x = sub.add_parser("export", help="export an HST to TorchScript, ONNX or a natively compiled .pt2 package "
+                                      "(AOTInductor; any number of agents)")
+    x.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    x.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
+    x.add_argument("--out", required=True, help="output file (.onnx: ONNX, .pt2: AOTInductor, else TorchScript)")
+    x.add_argument("--format", choices=["torchscript", "onnx", "aoti"], help="default: from the --out suffix")
+    x.add_argument("--bf16", action="store_true",
+                   help="bf16 weights (the head stays float32): faster from about ten people on, on CPUs with "
+                        "bf16 matrix units (docs/performance.md)")
+    x.set_defaults(func=cmd_export)
+    r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")
+    r.add_argument("--recording", required=True, help="a recording in any supported format")
+    r.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
+    r.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    r.add_argument("--aoti", metavar="PKG", help="a compiled package (`hst export --out hst.pt2`): replay what the "
+                   "robot runs, with its latency")
+    r.add_argument("--model-dt", type=positive(float),
+                   help="the checkpoint's or package's seconds per step (default: what it recorded)")
+    r.add_argument("--dt", type=positive(float), help="seconds per step of the recording (default: inferred)")
+    r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
+    r.add_argument("--every", type=positive(int), default=1, help="predict every N frames (default 1)")
+    r.add_argument("--period", type=float, metavar="S",
+                   help="predict at most every S seconds instead (a robot's planning cycle; for logs stamped "
+                        "detection by detection, where every distinct timestamp is a frame)")
+    r.add_argument("--gif-frames", type=whole_number, default=60, help="frames in the GIF (0: none)")
+    r.add_argument("--occupancy", type=float, metavar="CELL_M",
+                   help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
+                        "on cells of this size in metres (0.25, say)")
+    r.add_argument("--max-agents", type=positive(int), default=64, help="tracks per prediction, the closest first")
+    r.add_argument("--modes", type=positive(int), metavar="K",
+                   help="predictions.parquet keeps each prediction's K most likely modes only (default: all; "
+                        "20 modes are 240 rows per track and prediction)")
+    r.add_argument("--online-cov-scale", action="store_true",
+                   help="scale the covariances at each future step by the factor that fitted that step of the "
+                        "replay's own earlier forecasts best (Predictor(online_cov_scale=True)); summary.json "
+                        "records the factors at the end, cov_scales.csv and cov_scales.png each prediction's")
+    r.add_argument("--max-gap", type=positive(float), metavar="S",
+                   help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
+    r.set_defaults(func=cmd_replay)

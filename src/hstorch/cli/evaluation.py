@@ -1,0 +1,278 @@
+"""``hst eval``: a model scored with a benchmark protocol."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from .. import create_model, list_models
+from ..data import eth_ucy
+from ..data.dataset import WindowDataset
+from ..data.readers import read_on_grid, recording_files
+from ..data.windows import WindowSpec
+from ..eval.metrics import COVERAGE_LEVELS
+from ..eval.runner import average_results, evaluate, evaluate_parts, model_spec
+from ._common import (
+    ETH_UCY_HORIZONS,
+    TABLE_KEYS,
+    eth_ucy_root,
+    format_table,
+    image_out,
+    model_kwargs,
+    near_robot_split,
+    positive,
+    same_scene,
+    same_step,
+    short_horizon,
+    spec_dt,
+    split_jumps_flag,
+    table_grid,
+    unique_names,
+)
+
+ONLINE_KEYS = ("nll_online", "cov_scale_online")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ..data.resample import stretch_time
+    from ..models.hst.pretrained import load_pretrained
+
+    model = None
+    per_scene_models: dict[str, object] = {}
+    if args.pretrained and args.checkpoint:
+        raise SystemExit("hst eval: pass --checkpoint or --pretrained, not both")
+    args.dataset = args.dataset or ("table" if args.files else "eth_ucy")
+    if args.pretrained == "eth_ucy" and args.dataset != "eth_ucy":
+        raise SystemExit(f"hst eval: --pretrained eth_ucy is five models, one per held-out ETH/UCY scene; on "
+                         f"--dataset {args.dataset} name one of them, e.g. --pretrained eth_ucy-zara1 (`hst models`)")
+    if args.scene is None:  # one model's own held-out scene; every scene for baselines and the five shipped
+        from ..train.checkpoint import held_out_scene
+
+        single = args.checkpoint or (args.pretrained if args.pretrained != "eth_ucy" else None)
+        args.scene = (held_out_scene(single) if single and args.dataset == "eth_ucy" else None) or "all"
+    if args.pretrained:
+        if args.pretrained == "eth_ucy":  # one shipped model per held-out scene
+            scenes_wanted = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
+            per_scene_models = {s: load_pretrained(f"eth_ucy-{s}") for s in scenes_wanted}
+            model = next(iter(per_scene_models.values()))
+        else:
+            model = load_pretrained(args.pretrained)
+        args.model = f"hst (pretrained {args.pretrained})"
+    elif args.checkpoint:
+        from ..train.checkpoint import load_model, resolve_checkpoint
+
+        model = load_model(args.checkpoint)
+        args.model = f"hst ({resolve_checkpoint(args.checkpoint)})"
+    else:
+        if args.model == "hst":
+            raise SystemExit("hst eval: --model hst alone is an untrained network; pass its weights with "
+                             "--checkpoint RUN or --pretrained NAME")
+        model = create_model(args.model, **model_kwargs(args))
+    if args.k and args.k > model.num_modes:
+        print(f"hst eval: --k {args.k} is more than the model's {model.num_modes} modes; scoring the best of "
+              f"all {model.num_modes} (the table says k={model.num_modes})", file=sys.stderr)
+    coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
+    if args.reliability_plot:  # a bad image path refused now, not after the evaluation
+        args.reliability_plot = image_out("eval --reliability-plot", args.reliability_plot)
+    model_dt = spec_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
+    results = {}
+    if args.dataset == "table":
+        if not args.files:
+            raise SystemExit("hst eval: --dataset table needs --files")
+        cfg = getattr(model, "cfg", None)
+        spec = WindowSpec(cfg.num_hist if cfg else args.num_hist, cfg.num_future if cfg else args.num_future,
+                          stride=1, score=args.score or "future")
+        grid = table_grid(args, model_dt, "eval")
+        recs = read_on_grid(args.files, dt=args.dt, resample=grid, split_jumps=args.split_jumps)
+        ds = WindowDataset(recs, model_spec(model, spec))  # checks that the recordings share one dt
+        bench = [f for f in recording_files(args.files) if f.suffix == ".txt" and f.parent.name in eth_ucy.SPLITS
+                 and f.parent.parent.name in eth_ucy.SCENES]
+        if bench and spec.score != eth_ucy.PROTOCOL.score:  # a figure that is not the benchmark's
+            scene, split = bench[0].parent.parent.name, bench[0].parent.name
+            print(f"note: {bench[0]} is an ETH/UCY benchmark file, scored here as your own recording (score="
+                  f"{spec.score}: every agent with a future step). The benchmark's protocol (score="
+                  f"{eth_ucy.PROTOCOL.score}): hst eval --dataset eth_ucy --scene {scene} --split {split} "
+                  f"--data-root {bench[0].parent.parent.parent}", file=sys.stderr)
+        if ds.dt and model_dt is None and args.resample is None and (note := short_horizon(spec.num_future,
+                                                                                              ds.dt)):
+            print(note, file=sys.stderr)  # a baseline, with no step of its own (a model's is its own)
+        if len(ds) == 0:
+            raise SystemExit(f"hst eval: no window of {spec.num_hist + spec.num_future} steps with an agent to score "
+                             f"(score={spec.score}) in {', '.join(map(str, args.files))}: the recordings are too "
+                             "short or their tracks too broken")
+        dt = ds.indices[0].rec.dt
+        horizons = [h * dt for h in (3, 6, 9, 12) if h <= spec.num_future]
+        if len(recs) > 1:  # a row per recording, then all of them pooled
+            from torch.utils.data import Subset
+
+            names = unique_names(recs, recording_files(args.files))
+            per_file, results["table"] = evaluate_parts(
+                model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
+                horizons, k=args.k, batch_size=args.batch_size, coverage=coverage)
+            if args.online_cov_scale:  # each recording a robot's own, then pooled over scored positions
+                online = {n: _online(args, model, WindowDataset([rec], ds.spec), n)
+                          for rec, n in zip(recs, names, strict=True) if n in per_file}
+                for n, o in online.items():
+                    per_file[n].update(o)
+                results["table"].update(_pooled_online(list(online.values())))
+            if len(per_file) < len(recs):
+                print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "
+                      + ", ".join(n for n in names if n not in per_file))
+        else:
+            per_file = {}
+            results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
+                                        coverage=coverage)
+            if args.online_cov_scale:
+                results["table"].update(_online(args, model, ds, "table"))
+        scenes: tuple[str, ...] = ("table",)
+        protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt:.4g} s, score={spec.score}"
+    elif args.dataset in ("jrdb", "crowd"):
+        from ..data import jrdb_protocol as jp
+
+        spec = replace(jp.PROTOCOL, score=args.score or jp.PROTOCOL.score)
+        ds = near_robot_split("eval", args, model, spec, {args.model: model_dt})
+        name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
+        results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
+                                 coverage=coverage)
+        if args.online_cov_scale:
+            results[name].update(_online(args, model, ds, name))
+        scenes = (name,)
+        protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot" + (
+            f", score={spec.score}" if spec.score != jp.PROTOCOL.score else "")
+    else:
+        root = eth_ucy_root(args.data_root, "eval")
+        if args.time_scale != 1.0 and args.split == "test":
+            raise SystemExit("hst eval: --time-scale stretches the recordings, a change of the protocol at test "
+                             "time; the test split is scored as released. Use it on --split val (or train)")
+        scenes = eth_ucy.SCENES if args.scene == "all" else (args.scene,)
+        if (args.checkpoint or (args.pretrained and not per_scene_models)) and len(scenes) > 1:
+            raise SystemExit("hst eval: one model is trained for one held-out scene; pass --scene "
+                             "(or --pretrained eth_ucy for all five)")
+        if args.checkpoint or (args.pretrained and not per_scene_models):
+            same_scene("eval", {args.model: args.pretrained or args.checkpoint}, scenes[0])
+        for scene in scenes:
+            recs = [stretch_time(r, args.time_scale) for r in eth_ucy.load_split(root, scene, args.split)]
+            spec = replace(eth_ucy.PROTOCOL, score=args.score or eth_ucy.PROTOCOL.score)
+            ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), spec))
+            same_step("eval", {args.model: model_dt}, ds.dt,
+                       f"eth_ucy/{scene}/{args.split}")
+            results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
+                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage)
+            if args.online_cov_scale:
+                results[scene].update(_online(args, per_scene_models.get(scene, model), ds, f"{scene}/{args.split}"))
+        protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
+                    "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else "")
+                    + (f", score={args.score}" if args.score not in (None, eth_ucy.PROTOCOL.score) else ""))
+    rows = dict(results)
+    if len(scenes) > 1:
+        rows["average"] = average_results(results)
+    if args.dataset == "table" and per_file:
+        rows = {**per_file, "all (pooled)": rows["table"]}
+    k = next(iter(results.values()))["k"]
+    where = "your recordings" if args.dataset == "table" else f"{args.dataset}/{args.split}"
+    print(f"{args.model} on {where} (k={k}, {protocol})")
+    print(format_table(rows, TABLE_KEYS + (("coverage_50", "coverage_90") if coverage else ())
+                        + (ONLINE_KEYS if args.online_cov_scale else ())
+                        + (("coverage_50_online", "coverage_90_online") if coverage and args.online_cov_scale
+                           else ())))
+    if args.online_cov_scale:
+        print("nll_online: the NLL with every mode's covariances at each future step scaled by the factor that\n"
+              "fitted the model's own earlier forecasts of the recording at that step best (replayed in time\n"
+              "order: each window gets what the futures over by its current step told; not the benchmark's\n"
+              "protocol); cov_scale_online: those factors at the recording's end, their geometric mean (the\n"
+              "JSON has each step's); Predictor(..., online_cov_scale=True) serves them on a robot")
+    if args.reliability_plot:
+        from ..viz import plot_reliability
+
+        plot_reliability(rows, args.reliability_plot, title=f"{args.model} on {where}")
+        print(f"wrote {args.reliability_plot}")
+    if args.output_json:
+        out = results[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
+        if args.dataset == "table" and per_file:
+            out = {**out, "files": per_file}
+        horizons_s = (list(ETH_UCY_HORIZONS) if args.dataset == "eth_ucy" else
+                      [1.0, 2.0, 3.0, 4.0] if args.dataset in ("jrdb", "crowd") else None)
+        where_from = ({"scene": args.scene, "split": args.split} if args.dataset == "eth_ucy" else
+                      {"paths": [str(p) for p in recording_files(args.files)]} if args.dataset == "table" else
+                      {"split": args.split})  # a table has neither scene nor split
+        meta = {"model": args.model, "dataset": args.dataset, **where_from, "score": spec.score,
+                "time_scale": args.time_scale, "horizons_s": horizons_s}
+        path = Path(args.output_json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+def _online(args: argparse.Namespace, model: object, ds: WindowDataset, desc: str) -> dict[str, float]:
+    """``hst eval --online-cov-scale``: the NLL with the online covariance scale (``hstorch.eval.online``)."""
+    from ..eval.online import online_nll
+
+    coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
+    res = online_nll(model, ds, batch_size=args.batch_size, desc=f"{desc} (online)", coverage=coverage)
+    return {k: v for k, v in res.items() if k != "nll"}
+
+
+def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:
+    """The online figures of several recordings pooled: the NLL over all their scored positions."""
+    import numpy as np
+
+    n = sum(p["num_positions"] for p in parts)
+    steps = np.exp(np.mean([np.log(p["cov_scale_online_steps"]) for p in parts], 0))  # geometric means
+    pooled = [k for k in parts[0] if k == "nll_online" or k.startswith("coverage_")]  # per scored position
+    return {**{k: sum(p[k] * p["num_positions"] for p in parts) / n for k in pooled},
+            "cov_scale_online": float(np.exp(np.mean(np.log(steps)))), "cov_scale_online_steps": steps.tolist(),
+            "num_positions": n}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
+    e = sub.add_parser("eval", help="evaluate a model with a benchmark protocol")
+    e.add_argument("--model", default="constant-velocity", choices=list_models())
+    e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
+    e.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
+                   help="default: table with --files, else eth_ucy")
+    e.add_argument("--keypoint-subset", action="store_true",
+                   help="--dataset jrdb: score only agents with > 5 keypoint frames that moved > 0.5 m")
+    e.add_argument("--scene", choices=[*eth_ucy.SCENES, "all"],
+                   help="default: the scene a single model was trained without, else all")
+    e.add_argument("--split", default="test", choices=eth_ucy.SPLITS)
+    e.add_argument("--data-root", help="folder with <scene>/<train|val|test>/*.txt")
+    e.add_argument("--time-scale", type=positive(float), default=1.0,
+                   help="eth_ucy, --split val or train: resample the split to steps of S x 0.4 s, still labelled "
+                        "0.4 s (biwi_eth is about 1.67); default 1")
+    e.add_argument("--files", nargs="+", help="recordings to evaluate on, files or folders (--dataset table)")
+    e.add_argument("--dt", type=positive(float), help="seconds per step of the recordings (default: inferred)")
+    split_jumps_flag(e)
+    e.add_argument("--resample", type=positive(float), metavar="DT",
+                   help="--dataset table: put the recordings on a grid of DT seconds (default: an HST model's "
+                        "own step, else each file's; logs with timestamps on no grid are always resampled)")
+    e.add_argument("--num-hist", type=positive(int), default=8,
+                   help="observed steps for baselines (--dataset table)")
+    e.add_argument("--num-future", type=positive(int), default=12,
+                   help="predicted steps for baselines (--dataset table)")
+    e.add_argument("--score", choices=["full", "future", "short"],
+                   help="which agents are scored: full (present at every step; eth_ucy's protocol), future (seen "
+                        "in the history and in the future; the default for table, jrdb and crowd) or short (a "
+                        "whole future after a history seen at some steps only: people just come into view)")
+    e.add_argument("--output-json", help="write the metrics to this JSON file")
+    e.add_argument("--online-cov-scale", action="store_true",
+                   help="also report the NLL with the online covariance scales a Predictor(online_cov_scale=True) "
+                        "would serve: each recording replayed in time order, every window's covariances at each "
+                        "future step scaled by the factor that fitted that step of the model's forecasts whose "
+                        "futures were over by then (nll_online; cov_scale_online: the factors at the end, their "
+                        "geometric mean; not the benchmark's protocol)")
+    e.add_argument("--coverage", action="store_true",
+                   help="also report how often the truth lies inside the mixture's 5%%..95%% highest-density "
+                        "regions (coverage_5 .. coverage_95; calibrated: coverage_P = P%%)")
+    e.add_argument("--reliability-plot", metavar="PNG",
+                   help="plot that coverage against the regions' mass, one line per scene (implies --coverage)")
+    e.add_argument("--k", type=positive(int), help="best-of-k over the k most likely modes (default: all modes)")
+    e.add_argument("--num-modes", type=positive(int), default=20, help="modes of constant-velocity-sampled")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--batch-size", type=positive(int), default=64)
+    e.set_defaults(func=cmd_eval)
