@@ -472,6 +472,49 @@ def test_config_validation_and_roundtrip(tmp_path):
         load_config("nope")
 
 
+SCENE_LAYERS = ("fsa", "scene", "mi", "fsa", "mode")
+
+
+@pytest.mark.parametrize(("fields", "message"), [
+    ({"hidden": 0}, "hidden must be a positive integer, got 0"),
+    ({"num_modes": 2.5}, "num_modes must be a positive integer, got 2.5"),
+    ({"hidden": 16, "feature_id_dim": 16}, r"hidden \(16\) must exceed feature_id_dim \(16\)"),
+    ({"hidden": 66, "head_dim": 16, "scene_encoder": "points", "layers": SCENE_LAYERS}, "divisible by 4"),
+    ({"dropout": 1.0}, r"dropout and attention_dropout must be in \[0, 1\), got 1.0"),
+    ({"attention_dropout": -0.1}, "dropout and attention_dropout must be in"),
+    ({"layers": ("fsa", "mi", "cross")}, "unknown layer kinds \\['cross'\\]"),
+    ({"layers": ("mode", "mi", "fsa")}, "'mode' layers must come after 'mi'"),
+    ({"scene_encoder": "points", "layers": SCENE_LAYERS, "interaction": False}, "no-interaction ablation"),
+    ({"scene_encoder": "voxels", "layers": SCENE_LAYERS}, "scene_encoder must be None, 'points' or 'grid'"),
+    ({"anchor": "first"}, "anchor must be 'origin', 'last' or 'velocity', got 'first'"),
+    ({"scene_memory": 2}, "scene_memory gives the model scene points"),
+    ({"scene_memory": -1}, "scene_memory must be >= 0"),
+    ({"attention": "sparse"}, "attention must be 'full' or 'factorized'"),
+    ({"distance_bias": True, "attention": "factorized"}, "distance_bias biases the full self-attention"),
+    ({"features": ("position",), "feature_id_dim": 2}, r"feature_id_dim \(2\) is too small"),
+    ({"min_std": 0.0}, "need 0 < min_std < max_std"),
+])
+def test_config_refuses_what_it_cannot_build(fields, message):
+    """Every check of a config names the field and what it got (the JRDB preset's other fields)."""
+    with pytest.raises(ValueError, match=f"invalid HST config: .*{message}"):
+        HSTConfig(**fields)
+
+
+def test_config_files_with_errors_name_the_file(tmp_path):
+    bad = tmp_path / "broken.json"
+    bad.write_text('{"hidden": 64,')
+    with pytest.raises(ValueError, match="broken.json: not valid JSON"):
+        load_config(bad)
+    bad.write_text('{"preset": "eth_ucyy"}')
+    with pytest.raises(ValueError, match="broken.json: unknown preset 'eth_ucyy'"):
+        load_config(bad)
+    run = tmp_path / "config.json"  # a checkpoint's: the model under "model", the trainer's settings beside it
+    run.write_text('{"model": {"preset": "eth_ucy", "num_modes": 6}, "train": {"lr": 0.001}}')
+    assert load_config(run).num_modes == 6
+    with pytest.raises(ValueError, match="unknown ablation 'no_pose'; choose from"):
+        load_config("eth_ucy", ablation="no_pose")
+
+
 def test_bf16_autocast_forward_and_backward():
     m = HumanSceneTransformer(TINY).train()
     b = make_batch()
