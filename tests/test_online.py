@@ -280,6 +280,10 @@ def test_the_reliability_plot_gets_a_panel_for_the_online_scales(tmp_path):
     crash (int("50_online")); now a second panel, twice as wide a figure."""
     from PIL import Image
 
+    def image_size(path):  # noqa: ANN001, ANN202
+        with Image.open(path) as im:
+            return im.size
+
     from hstorch.cli import main
     from hstorch.data.synthetic import make_demo_recording
     from hstorch.viz import plot_reliability
@@ -288,13 +292,13 @@ def test_the_reliability_plot_gets_a_panel_for_the_online_scales(tmp_path):
     one = plot_reliability(rows, tmp_path / "one.png")
     online = {f"coverage_{p}_online": (p / 100) ** 0.5 for p in range(5, 100, 5)}
     both = plot_reliability({"a": {**rows["a"], **online}}, tmp_path / "both.png")
-    (w1, h1), (w2, h2) = Image.open(one).size, Image.open(both).size
+    (w1, h1), (w2, h2) = image_size(one), image_size(both)
     assert h1 == h2 and w2 > 1.8 * w1
     rec = make_demo_recording(num_agents=6, num_steps=60, seed=1)
     rec.to_parquet(tmp_path / "rec.parquet")
     assert main(["eval", "--model", "constant-velocity-sampled", "--files", str(tmp_path / "rec.parquet"),
                  "--online-cov-scale", "--reliability-plot", str(tmp_path / "rel.png")]) == 0
-    assert Image.open(tmp_path / "rel.png").size == (w2, h2)
+    assert image_size(tmp_path / "rel.png") == (w2, h2)
 
 
 def test_plot_of_the_online_scales_refuses_mismatched_shapes(tmp_path):

@@ -504,6 +504,10 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     from PIL import Image
 
     from hstorch.cli import main
+
+    def grey_image(path):  # noqa: ANN001, ANN202
+        with Image.open(path) as im:
+            return np.asarray(im.convert("L"), dtype=float)
     from hstorch.data.synthetic import make_demo_recording
 
     rec = make_demo_recording(num_agents=4, num_steps=14, seed=1)
@@ -523,12 +527,13 @@ def test_replay_writes_predictions_summary_and_gif(tmp_path, capsys):
     # a track is predicted at a frame only once it has been seen
     first_seen = rec.tracks.groupby("agent_id")["timestamp"].min()
     assert (table["timestamp"].to_numpy() >= first_seen[table["agent_id"]].to_numpy() - 1e-9).all()
-    assert Image.open(out / "replay.gif").n_frames == 3
+    with Image.open(out / "replay.gif") as gif:
+        assert gif.n_frames == 3
     # the cost map beneath: the same frames, darker where people are expected
     shaded = tmp_path / "shaded"
     assert main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--pretrained", "eth_ucy-zara1",
                  "--out", str(shaded), "--gif-frames", "3", "--every", "2", "--occupancy", "0.3"]) == 0
-    plain, grey = (np.asarray(Image.open(d / "replay.gif").convert("L"), dtype=float) for d in (out, shaded))
+    plain, grey = (grey_image(d / "replay.gif") for d in (out, shaded))
     assert plain.shape == grey.shape and grey.mean() < plain.mean() - 1.0
     assert main(["replay", "--recording", str(tmp_path / "rec.parquet"), "--pretrained", "eth_ucy-zara1",
                  "--out", str(tmp_path / "bad"), "--gif-frames", "2", "--occupancy", "0"]) == 2
@@ -882,3 +887,6 @@ def test_keypoints_and_head_yaw_given_to_a_model_that_does_not_read_them_are_war
     only_yaw = Predictor(tiny(TINY.replace(features=["position", "keypoints"])), dt=0.4)
     with pytest.warns(UserWarning, match=r"reads position, keypoints: the head yaw of the detections is not used"):
         only_yaw.update(0.0, {1: det})
+    only_kp = Predictor(tiny(), dt=0.4)
+    with pytest.warns(UserWarning, match=r"reads position: the keypoints of the detections are not used"):
+        only_kp.update(0.0, {1: {"position": (1.0, 2.0), "keypoints": kp}})

@@ -352,7 +352,8 @@ class _Logs:
             return
         rows = []
         if self.path.exists():
-            rows = [r for r in csv.reader(self.path.open()) if r and r[0] != "step" and int(r[0]) <= start_step]
+            with self.path.open(newline="") as f:
+                rows = [r for r in csv.reader(f) if r and r[0] != "step" and int(r[0]) <= start_step]
         with self.path.open("w", newline="") as f:
             csv.writer(f).writerows([["step", "name", "value"], *rows])
         try:
