@@ -46,6 +46,13 @@ def cli(args, **kw):
                             stderr=subprocess.STDOUT, text=True, **kw)
 
 
+def finished(proc, timeout=600):
+    """A ``cli`` process run to its end: its exit code and what it printed (read as it goes, so that a full
+    pipe cannot stall it; the pipe closed)."""
+    said = proc.communicate(timeout=timeout)[0]
+    return proc.returncode, said
+
+
 def test_lr_schedule():
     cfg = TrainConfig(lr=1.0, warmup_steps=10, max_steps=110)
     assert lr_at(0, cfg) == pytest.approx(0.1) and lr_at(9, cfg) == pytest.approx(1.0)
@@ -214,7 +221,8 @@ def test_train_writes_checkpoints_logs_and_evaluates(files, tmp_path, capsys):
 def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
     steps = 20
     full = cli(train_args(files, tmp_path / "a", steps) + extra)
-    assert full.wait(timeout=600) == 0, full.stdout.read()
+    code, said = finished(full)
+    assert code == 0, said
     killed = cli(train_args(files, tmp_path / "b", steps) + extra)
     state = tmp_path / "b" / "checkpoints" / "latest" / "state.json"
     deadline = time.time() + 300
@@ -227,11 +235,12 @@ def test_kill_and_resume_matches_an_uninterrupted_run(files, tmp_path, extra):
                 pass
         time.sleep(0.005)
     killed.kill()
-    killed.wait()
+    finished(killed)
     stopped_at = json.loads(state.read_text())["step"]
     assert stopped_at < steps, "the run finished before it could be killed"
     resumed = cli(["train", "--resume", "--out", str(tmp_path / "b")])  # the data flags: the run's own
-    assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
+    code, said = finished(resumed)
+    assert code == 0, said
     names = ["model.safetensors", "ema.safetensors"] if "ema_decay=0.9" in extra else ["model.safetensors"]
     for name in names:
         a = load_file(str(tmp_path / "a" / "checkpoints" / "latest" / name))
@@ -245,7 +254,8 @@ def test_ctrl_c_stops_after_the_step_with_a_checkpoint_that_resumes_exactly(file
     code for it; --resume then ends with the weights of an uninterrupted run, bit for bit."""
     steps, hour = 16, ["--checkpoint-minutes", "60"]  # no checkpoint but the one the signal asks for
     full = cli(train_args(files, tmp_path / "a", steps) + hour)
-    assert full.wait(timeout=600) == 0, full.stdout.read()
+    code, said = finished(full)
+    assert code == 0, said
     run = cli(train_args(files, tmp_path / "b", steps) + hour)
     metrics, deadline = tmp_path / "b" / "metrics.csv", time.time() + 300
     while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("train/loss") >= 3):
@@ -256,7 +266,8 @@ def test_ctrl_c_stops_after_the_step_with_a_checkpoint_that_resumes_exactly(file
     stopped = json.loads((tmp_path / "b" / "checkpoints" / "latest" / "state.json").read_text())["step"]
     assert 3 <= stopped < steps and f"stopped: step {stopped} of {steps} (SIGINT;" in said
     resumed = cli(["train", "--resume", "--out", str(tmp_path / "b")])
-    assert resumed.wait(timeout=600) == 0, resumed.stdout.read()
+    code, said = finished(resumed)
+    assert code == 0, said
     a, b = (load_file(str(tmp_path / r / "checkpoints" / "latest" / "model.safetensors")) for r in "ab")
     assert all(torch.equal(a[k], b[k]) for k in a), f"the weights differ after a resume from step {stopped}"
 
