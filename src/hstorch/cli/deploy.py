@@ -96,6 +96,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="bf16 weights (the head stays float32): faster from about ten people on, on CPUs with "
                         "bf16 matrix units (docs/performance.md)")
     x.set_defaults(func=cmd_export)
+
     r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")
     r.add_argument("--recording", required=True, help="a recording in any supported format")
     r.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
