@@ -567,9 +567,9 @@ class Predictor:
         if unread:
             self._unread_told.update(unread)
             features = ", ".join(getattr(getattr(self.model, "cfg", None), "features", ()) or ("position",))
-            plural = len(unread) > 1 or unread == ["keypoints"]
+            verb = "is" if unread == ["head yaw"] else "are"  # "keypoints" is a plural
             warnings.warn(f"this model reads {features}: the {' and '.join(unread)} of the detections "
-                          f"{'are' if plural else 'is'} not used "
+                          f"{verb} not used "
                           "(a model trained with them reads them: HSTConfig.features, hst train --config jrdb)",
                           stacklevel=3)
 
