@@ -769,3 +769,53 @@ def test_eval_on_a_log_whose_own_step_looks_under_two_seconds_ahead_says_so(tmp_
         out = capsys.readouterr()
         assert ("12 future steps of 0.1 s look 1.2 s ahead; --resample 0.4 looks 4.8 s ahead" in out.err) == noted
         assert ("dt=0.1 s" if noted else "dt=0.4 s") in out.out
+
+
+def test_eval_per_agent_rows_add_up_to_the_table_and_pair_up_between_models(tmp_path):
+    """--per-agent: a row per scored agent and window whose means are the JSON's figures (the FDEs over the
+    agents seen at the end, the NLL weighted by known steps), keyed by scene, recording, timestamp and
+    agent id; two models' rows pair up one to one; CSV or Parquet by the name."""
+    import numpy as np
+    import pandas as pd
+
+    files = []
+    for seed in (1, 2):
+        rec = recording(seed=seed, agents=4, frames=40)
+        t = rec.tracks
+        rec.tracks = t[~((t.agent_id == 0) & (t.frame > 30))].reset_index(drop=True)  # one track ends early
+        files.append(tmp_path / f"log{seed}.parquet")
+        rec.to_parquet(files[-1])
+    tables = {}
+    for name, model, out in (("cv", "constant-velocity", "cv.csv"), ("cvs", "constant-velocity-sampled", "s.parquet")):
+        assert main(["eval", "--model", model, "--files", *map(str, files), "--per-agent", str(tmp_path / out),
+                     "--output-json", str(tmp_path / f"{name}.json")]) == 0
+        got = json.loads((tmp_path / f"{name}.json").read_text())
+        rows = pd.read_csv(tmp_path / out) if out.endswith(".csv") else pd.read_parquet(tmp_path / out)
+        assert list(rows.columns[:4]) == ["scene", "recording", "timestamp", "agent_id"]
+        assert len(rows) == got["num_agents_scored"] and set(rows["recording"]) == {"log1", "log2"}
+        assert not rows.duplicated(["scene", "recording", "timestamp", "agent_id"]).any()
+        for key in ("min_ade", "ml_ade", "joint_min_ade", "min_fde", "ml_fde"):
+            assert rows[key].mean() == pytest.approx(got[key], rel=1e-6), key  # NaN FDEs left out, as there
+        assert rows["min_fde"].notna().sum() == got["num_agents_final"] < len(rows)
+        assert np.average(rows["nll"], weights=rows["future_steps"]) == pytest.approx(got["nll"], rel=1e-5)
+        for f, stem in zip(files, ("log1", "log2"), strict=True):  # each row's agent is in its file
+            ids = set(pd.read_parquet(f)["agent_id"])
+            assert set(rows.loc[rows["recording"] == stem, "agent_id"]) <= ids
+        assert rows["observed"].between(1, 8).all() and rows["future_steps"].between(1, 12).all()
+        tables[name] = rows
+    keys = ["scene", "recording", "timestamp", "agent_id"]
+    paired = tables["cv"].merge(tables["cvs"], on=keys, suffixes=("_cv", "_cvs"), validate="one_to_one")
+    assert len(paired) == len(tables["cv"])
+    assert (paired["min_ade_cvs"] <= paired["ml_ade_cvs"] + 1e-6).all()  # the best of 20 beats its likeliest
+
+
+def test_eval_per_agent_on_the_benchmark_has_each_scenes_agents(eth_ucy_root, tmp_path):
+    import pandas as pd
+
+    out = tmp_path / "rows.parquet"
+    assert main(["eval", "--model", "constant-velocity", "--scene", "all", "--split", "test", "--data-root",
+                 str(eth_ucy_root), "--per-agent", str(out), "--output-json", str(tmp_path / "cv.json")]) == 0
+    got = json.loads((tmp_path / "cv.json").read_text())["scenes"]
+    counts = pd.read_parquet(out)["scene"].value_counts().to_dict()
+    assert counts == {s: got[s]["num_agents_scored"] for s in got}
+    assert counts == {"eth": 364, "hotel": 1197, "univ": 24334, "zara1": 2356, "zara2": 5910}  # the protocol's

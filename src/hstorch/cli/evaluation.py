@@ -79,6 +79,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.reliability_plot = image_out("eval --reliability-plot", args.reliability_plot)
     model_dt = spec_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}
+    per_agent: dict[str, list] = {}  # --per-agent: each scene's tables of scored agents
+
+    def rows_of(scene: str) -> list | None:
+        return per_agent.setdefault(scene, []) if args.per_agent else None
     if args.dataset == "table":
         if not args.files:
             raise SystemExit("hst eval: --dataset table needs --files")
@@ -111,7 +115,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             names = unique_names(recs, recording_files(args.files))
             per_file, results["table"] = evaluate_parts(
                 model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
-                horizons, k=args.k, batch_size=args.batch_size, coverage=coverage)
+                horizons, k=args.k, batch_size=args.batch_size, coverage=coverage, per_agent=rows_of("table"))
             if args.online_cov_scale:  # each recording a robot's own, then pooled over scored positions
                 online = {n: _online(args, model, WindowDataset([rec], ds.spec), n)
                           for rec, n in zip(recs, names, strict=True) if n in per_file}
@@ -124,7 +128,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         else:
             per_file = {}
             results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
-                                        coverage=coverage)
+                                        coverage=coverage, per_agent=rows_of("table"))
             if args.online_cov_scale:
                 results["table"].update(_online(args, model, ds, "table"))
         scenes: tuple[str, ...] = ("table",)
@@ -136,7 +140,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         ds = near_robot_split("eval", args, model, spec, {args.model: model_dt})
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
         results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
-                                 coverage=coverage)
+                                 coverage=coverage, per_agent=rows_of(name))
         if args.online_cov_scale:
             results[name].update(_online(args, model, ds, name))
         scenes = (name,)
@@ -160,7 +164,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             same_step("eval", {args.model: model_dt}, ds.dt,
                        f"eth_ucy/{scene}/{args.split}")
             results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
-                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage)
+                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage,
+                                      per_agent=rows_of(scene))
             if args.online_cov_scale:
                 results[scene].update(_online(args, per_scene_models.get(scene, model), ds, f"{scene}/{args.split}"))
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
@@ -189,6 +194,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         plot_reliability(rows, args.reliability_plot, title=f"{args.model} on {where}")
         print(f"wrote {args.reliability_plot}")
+    if args.per_agent:
+        _write_per_agent(args.per_agent, per_agent)
     if args.output_json:
         out = results[scenes[0]] if len(scenes) == 1 else {"scenes": results, "average": rows["average"]}
         if args.dataset == "table" and per_file:
@@ -205,6 +212,25 @@ def cmd_eval(args: argparse.Namespace) -> int:
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
         print(f"wrote {path}")
     return 0
+
+
+def _write_per_agent(path: str, parts: dict[str, list]) -> None:
+    """``hst eval --per-agent``: every scored agent's row (``hstorch.eval.runner.agent_rows``), a ``scene``
+    column first; Parquet for a ``.parquet`` name, else CSV."""
+    import pandas as pd
+
+    table = pd.concat([pd.concat(rows, ignore_index=True).assign(scene=scene) for scene, rows in parts.items()
+                       if rows], ignore_index=True)
+    table = table[["scene", *(c for c in table.columns if c != "scene")]]
+    if table["agent_id"].map(type).nunique() > 1:  # ids of several kinds (numbers in one file, names in another)
+        table["agent_id"] = table["agent_id"].astype(str)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix == ".parquet":
+        table.to_parquet(out, index=False)
+    else:
+        table.to_csv(out, index=False, float_format="%.7g")
+    print(f"wrote {out} ({len(table)} rows, one per scored agent and window)")
 
 
 def _online(args: argparse.Namespace, model: object, ds: WindowDataset, desc: str) -> dict[str, float]:
@@ -260,6 +286,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "in the history and in the future; the default for table, jrdb and crowd) or short (a "
                         "whole future after a history seen at some steps only: people just come into view)")
     e.add_argument("--output-json", help="write the metrics to this JSON file")
+    e.add_argument("--per-agent", metavar="FILE",
+                   help="write a row per scored agent and window (.parquet, else CSV): scene, recording, "
+                        "timestamp, agent_id, observed and future steps, its minADE/minFDE, ML-ADE/FDE, joint "
+                        "figures and NLL; two models' files pair up on scene, recording, timestamp, agent_id")
     e.add_argument("--online-cov-scale", action="store_true",
                    help="also report the NLL with the online covariance scales a Predictor(online_cov_scale=True) "
                         "would serve: each recording replayed in time order, every window's covariances at each "

@@ -193,12 +193,23 @@ class WindowDataset(Dataset):
     def agent_counts(self) -> np.ndarray:
         return np.concatenate([ix.agent_counts() for ix in self.indices]) if self.indices else np.zeros(0)
 
-    def scene(self, i: int) -> Scene:
-        """Window ``i`` without any transform."""
+    def _locate(self, i: int) -> tuple[int, int]:
+        """Window ``i``'s recording and its index there."""
         if not 0 <= i < len(self):
             raise IndexError(f"window {i} out of range [0, {len(self)})")
         r = int(np.searchsorted(self._cum, i, side="right") - 1)
-        return self.indices[r].scene(i - int(self._cum[r]))
+        return r, i - int(self._cum[r])
+
+    def scene(self, i: int) -> Scene:
+        """Window ``i`` without any transform."""
+        r, j = self._locate(i)
+        return self.indices[r].scene(j)
+
+    def who(self, i: int) -> tuple[str, float, np.ndarray]:
+        """Window ``i``'s recording name, current time (s) and agent ids, as :meth:`scene` gives them,
+        without gathering the window."""
+        r, j = self._locate(i)
+        return (self.indices[r].rec.name, *self.indices[r].who(j))
 
     def __getitem__(self, i: int) -> Scene:
         scene = self.scene(i)

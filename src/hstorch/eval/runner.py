@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import pandas as pd
 import torch
 from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
@@ -64,30 +65,36 @@ def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent
 @torch.no_grad()
 def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Sequence[float] = (),
              k: int | None = None, batch_size: int = 64, progress: bool = True,
-             desc: str = "eval", agent_budget: int | None = 256, coverage: Sequence[float] = ()) -> dict[str, float]:
+             desc: str = "eval", agent_budget: int | None = 256, coverage: Sequence[float] = (),
+             per_agent: list[pd.DataFrame] | None = None) -> dict[str, float]:
     """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`; ``coverage``:
     the levels of the highest-density regions to report coverage for). Batches hold at most
-    ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`)."""
+    ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`). With a
+    list ``per_agent``, a table of every scored agent's own figures is appended to it per batch
+    (:func:`agent_rows`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
     acc = MetricAccumulator()
-    scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage)
+    scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage,
+                         per_agent)
     return _result(acc, scored, len(dataset), model, k)
 
 
 def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], horizons_s: Sequence[float] = (),
                    k: int | None = None, batch_size: int = 64, progress: bool = True, agent_budget: int | None = 256,
-                   coverage: Sequence[float] = ()) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+                   coverage: Sequence[float] = (), per_agent: list[pd.DataFrame] | None = None
+                   ) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
     """:func:`evaluate` of each part (a recording, say) and of all of them pooled (every scored agent counts
     once, as one :func:`evaluate` of all their windows would count it), in one pass over the windows.
-    Parts without windows are left out."""
+    Parts without windows are left out. ``per_agent``: as :func:`evaluate`'s."""
     parts = {name: ds for name, ds in parts.items() if len(ds)}
     if not parts:
         raise ValueError("the dataset has no windows to evaluate")
     total, per, scored_all = MetricAccumulator(), {}, 0
     for name, ds in parts.items():
         acc = MetricAccumulator()
-        scored = _accumulate(acc, model, ds, horizons_s, k, batch_size, progress, name, agent_budget, coverage)
+        scored = _accumulate(acc, model, ds, horizons_s, k, batch_size, progress, name, agent_budget, coverage,
+                             per_agent)
         per[name] = _result(acc, scored, len(ds), model, k)
         total.merge(acc)
         scored_all += scored
@@ -96,19 +103,52 @@ def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], 
 
 def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDataset | Subset,
                 horizons_s: Sequence[float], k: int | None, batch_size: int, progress: bool, desc: str,
-                agent_budget: int | None, coverage: Sequence[float]) -> int:
-    """Add the metrics of every window of ``dataset`` to ``acc``; the number of agents scored."""
+                agent_budget: int | None, coverage: Sequence[float], per_agent: list[pd.DataFrame] | None = None
+                ) -> int:
+    """Add the metrics of every window of ``dataset`` to ``acc`` (and a table of its scored agents to
+    ``per_agent``); the number of agents scored."""
     scored = 0
-    for batch in tqdm(bucketed_loader(dataset, batch_size, agent_budget), desc=desc, unit="batch",
-                      disable=not progress, leave=False):
+    loader = bucketed_loader(dataset, batch_size, agent_budget)
+    for windows, batch in zip(loader.batch_sampler.batches, tqdm(loader, desc=desc, unit="batch",
+                                                               disable=not progress, leave=False), strict=True):
         batch: SceneBatch
         if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
             continue
         pred = checked_prediction(model.forecast(batch), batch, model)
         mask = batch.future_mask()
-        acc.update(compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage))
+        metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage)
+        acc.update(metrics)
+        if per_agent is not None:
+            per_agent.append(agent_rows(dataset, windows, batch, metrics))
         scored += int(batch.score_mask.sum())
     return scored
+
+
+AGENT_KEYS = ("min_ade", "min_fde", "ml_ade", "ml_fde", "joint_min_ade", "joint_min_fde")
+
+
+def agent_rows(dataset: WindowDataset | Subset, windows: Sequence[int], batch: SceneBatch,
+               metrics: dict[str, torch.Tensor]) -> pd.DataFrame:
+    """A row per scored agent of ``batch``, the windows ``windows`` of ``dataset`` (in batch order), with
+    :func:`~.metrics.compute_metrics`' ``metrics`` of it: ``recording``, ``timestamp`` (the window's current
+    step, s), ``agent_id``, ``observed`` (history steps it was seen at), ``future_steps`` (future steps
+    known, which the NLL averages over), the per-agent figures of :data:`AGENT_KEYS` (the FDEs NaN for an
+    agent not seen at the last step) and ``nll`` (its mean over the known steps). The dataset's figures
+    are their means over the rows (the NLL weighted by ``future_steps``): rows of two models on the same
+    windows pair up on ``recording``, ``timestamp`` and ``agent_id``."""
+    base, idx = (dataset.dataset, [dataset.indices[w] for w in windows]) if isinstance(dataset, Subset) else (
+        dataset, list(windows))
+    b, a = (t.numpy() for t in torch.nonzero(batch.score_mask, as_tuple=True))
+    who = [base.who(i) for i in idx]
+    mask = batch.future_mask()[b, a]  # [N, F]
+    nll = torch.where(mask, metrics["nll"][b, a], torch.zeros(())).sum(-1) / mask.sum(-1).clamp(min=1)
+    rows = {"recording": [who[i][0] for i in b], "timestamp": [round(who[i][1], 6) for i in b],
+            "agent_id": [who[i][2][j] for i, j in zip(b, a, strict=True)],
+            "observed": torch.isfinite(batch.history()[b, a]).all(-1).sum(-1).numpy(),
+            "future_steps": mask.sum(-1).numpy()}
+    rows.update({key: metrics[key][b, a].double().numpy() for key in AGENT_KEYS})
+    rows["nll"] = nll.double().numpy()
+    return pd.DataFrame(rows)
 
 
 def checked_prediction(pred: Prediction, batch: SceneBatch, model: Forecaster) -> Prediction:
