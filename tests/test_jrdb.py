@@ -348,9 +348,21 @@ def test_jrdb_end_to_end_convert_train_eval(tmp_path, capsys):
     capsys.readouterr()
     out = tmp_path / "eval.json"
     assert main(["eval", "--dataset", "jrdb", "--checkpoint", str(run), "--data-root", str(conv), "--split", "test",
-                 "--output-json", str(out)]) == 0
+                 "--output-json", str(out), "--per-agent", str(tmp_path / "rows.csv")]) == 0
     res = json.loads(out.read_text())
     assert res["k"] == 6 and res["num_agents_scored"] > 0
+    # the rows name the agents the 7 m rule kept, in each window of the protocol
+    import pandas as pd
+
+    from hstorch.data import jrdb_protocol as jp
+    from hstorch.data.dataset import WindowDataset
+
+    rows = pd.read_csv(tmp_path / "rows.csv")
+    assert len(rows) == res["num_agents_scored"] and rows["min_ade"].mean() == pytest.approx(res["min_ade"], rel=1e-6)
+    ds = WindowDataset(jp.load_split(conv, "test"), jp.PROTOCOL, transform=jp.eval_transform())
+    want = sorted((s.recording, round(s.timestamp, 6), str(a)) for s in (ds[i] for i in range(len(ds)))
+                  for a in s.agent_ids[s.score_mask])
+    assert sorted(zip(rows["recording"], rows["timestamp"].round(6), rows["agent_id"].astype(str), strict=True)) == want
     for h in ("1", "2", "3", "4"):
         assert math.isfinite(res[f"min_ade@{h}s"]) and math.isfinite(res[f"nll@{h}s"])
     assert math.isfinite(res["ml_ade"]) and math.isfinite(res["nll"])

@@ -229,7 +229,7 @@ def _write_per_agent(path: str, parts: dict[str, list]) -> None:
     if out.suffix == ".parquet":
         table.to_parquet(out, index=False)
     else:
-        table.to_csv(out, index=False, float_format="%.7g")
+        table.to_csv(out, index=False)
     print(f"wrote {out} ({len(table)} rows, one per scored agent and window)")
 
 

@@ -206,9 +206,13 @@ class WindowDataset(Dataset):
         return self.indices[r].scene(j)
 
     def who(self, i: int) -> tuple[str, float, np.ndarray]:
-        """Window ``i``'s recording name, current time (s) and agent ids, as :meth:`scene` gives them,
-        without gathering the window."""
+        """Window ``i``'s recording name, current time (s) and agent ids, in the order of the item
+        ``self[i]``: without gathering the window, unless a transform may drop or reorder its agents (the
+        JRDB protocol's 7 m rule), in which case they are the transformed item's."""
         r, j = self._locate(i)
+        if self.transform is not None:
+            item = self[i]
+            return item.recording, item.timestamp, item.agent_ids
         return (self.indices[r].rec.name, *self.indices[r].who(j))
 
     def __getitem__(self, i: int) -> Scene:
