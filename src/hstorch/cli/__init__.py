@@ -9,7 +9,7 @@ import sys
 import warnings
 
 from ..data.schema import DataFormatError
-from . import calibrate, data, demo, deploy, evaluation, pose, study, train
+from . import calibrate, compare, data, demo, deploy, evaluation, pose, study, train
 
 
 def _versions() -> str:
@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo.add_parser(sub)
     evaluation.add_parser(sub)
+    compare.add_parser(sub)
     calibrate.add_parser(sub)
     train.add_parser(sub)
     deploy.add_parser(sub)

@@ -1,0 +1,61 @@
+"""``hst compare``: two models' ``hst eval --per-agent`` files, paired agent by agent."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..eval.compare import pair_rows, paired_difference, read_rows
+from ._common import positive
+
+
+def _named(spec: str) -> tuple[str, str]:
+    """``NAME=FILE`` or ``FILE`` (named by its stem)."""
+    name, sep, path = spec.partition("=")
+    return (name, path) if sep and name else (Path(spec).stem, spec)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    (name_a, path_a), (name_b, path_b) = _named(args.first), _named(args.second)
+    if name_a == name_b:
+        name_a, name_b = f"{name_a} (1)", f"{name_b} (2)"
+    pair = pair_rows(read_rows(path_a), read_rows(path_b), args.metric, (name_a, name_b))
+    res = paired_difference(pair, args.metric, (name_a, name_b), resamples=args.resamples, seed=args.seed,
+                            level=args.level)
+    print(f"{args.metric}: {name_b} - {name_a}, over the agent-windows both score (negative: {name_b} lower); "
+          f"{args.level:.0%} interval from {args.resamples} draws of each scene's people")
+    head = ["", "agent-windows", "people", name_a, name_b, "difference", "interval", f"{name_b} lower in"]
+    table = [head] + [[scene, f"{r['rows']:,}", f"{r['people']:,}", f"{r[name_a]:.3f}", f"{r[name_b]:.3f}",
+                       f"{r['difference']:+.3f}", f"[{r['low']:+.3f}, {r['high']:+.3f}]", f"{r['lower_share']:.0%}"]
+                      for scene, r in res.items()]
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    for row in table:
+        print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths,
+                                                                                          strict=True))).rstrip())
+    if "average" in res:
+        print("average: the mean of the scenes' figures (the benchmark's), its interval from the same draws")
+    if args.output_json:
+        out = Path(args.output_json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"metric": args.metric, "first": {"name": name_a, "path": path_a},
+                                   "second": {"name": name_b, "path": path_b}, "resamples": args.resamples,
+                                   "seed": args.seed, "level": args.level, "scenes": res}, indent=2) + "\n")
+        print(f"wrote {out}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
+    c = sub.add_parser("compare", help="two models' hst eval --per-agent files, paired agent by agent: the "
+                                       "difference of a metric, with an interval by people")
+    c.add_argument("first", metavar="[NAME=]FILE", help="the first model's hst eval --per-agent file")
+    c.add_argument("second", metavar="[NAME=]FILE", help="the second's, of the same windows")
+    c.add_argument("--metric", default="min_ade",
+                   help="a column of the files: min_ade (default), min_fde, ml_ade, ml_fde, joint_min_ade, "
+                        "joint_min_fde, nll")
+    c.add_argument("--resamples", type=positive(int), default=1000, help="bootstrap draws of people (default 1000)")
+    c.add_argument("--level", type=float, default=0.95, help="the interval's level (default 0.95)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--output-json", help="write the figures to this JSON file")
+    c.set_defaults(func=cmd_compare)

@@ -1,0 +1,108 @@
+"""Two models compared agent by agent: the rows of ``hst eval --per-agent``, paired, and the difference of a
+metric with a confidence interval that resamples people.
+
+A person is in up to ``num_future + num_hist`` overlapping windows, whose errors go together, so a bootstrap
+over rows would give intervals far too narrow: :func:`paired_difference` draws people (a scene's
+``recording`` and ``agent_id``) with replacement, each with all its windows.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..data.schema import DataFormatError
+
+KEYS = ("scene", "recording", "timestamp", "agent_id")
+PERSON = ("recording", "agent_id")
+
+
+def read_rows(path: str | Path) -> pd.DataFrame:
+    """A file of ``hst eval --per-agent`` (Parquet for a ``.parquet`` name, else CSV), its key columns
+    checked."""
+    path = Path(path)
+    rows = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    missing = [c for c in KEYS if c not in rows.columns]
+    if missing:
+        raise DataFormatError(f"no column {', '.join(map(repr, missing))}: not a file of hst eval --per-agent",
+                              path=path)
+    rows["agent_id"] = _id_text(rows["agent_id"])
+    rows["timestamp"] = rows["timestamp"].astype(float).round(6)
+    dup = rows.duplicated(list(KEYS))
+    if dup.any():
+        raise DataFormatError(f"{int(dup.sum())} rows repeat a scene, recording, timestamp and agent_id (first: "
+                              f"{_key_text(rows[dup].iloc[0])})", path=path)
+    return rows
+
+
+def _key_text(row: pd.Series) -> str:
+    return f"scene {row['scene']}, recording {row['recording']}, {row['timestamp']:g} s, agent {row['agent_id']}"
+
+
+def _id_text(ids: pd.Series) -> pd.Series:
+    """Track ids as text, whole numbers without a decimal point: a CSV reads numeric ids back as numbers,
+    a Parquet file keeps what was written (8, 8.0 and "8" are one id)."""
+    num = pd.to_numeric(ids, errors="coerce")
+    if num.notna().all() and (num == num.round()).all():
+        return num.astype("int64").astype(str)
+    return ids.astype(str)
+
+
+def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b")) -> pd.DataFrame:
+    """The rows of ``a`` and ``b`` side by side (``metric`` as ``<metric>_<name>``), refused unless both score
+    the same agent-windows (models evaluated on other windows, splits or protocols cannot be paired)."""
+    if names[0] == names[1]:
+        raise ValueError(f"the two models need two names, got {names[0]!r} twice")
+    for rows, name in ((a, names[0]), (b, names[1])):
+        if metric not in rows.columns:
+            metrics = sorted(set(rows.columns) - {*KEYS, "observed", "future_steps"})
+            raise ValueError(f"{name}: no column {metric!r} (its metrics: {', '.join(metrics)})")
+    pair = a[[*KEYS, metric]].merge(b[[*KEYS, metric]], on=list(KEYS), how="outer", suffixes=[f"_{n}" for n in names],
+                                     indicator=True)
+    for side, name, other in (("left_only", names[0], names[1]), ("right_only", names[1], names[0])):
+        only = pair[pair["_merge"] == side]
+        if len(only):
+            raise ValueError(f"{len(only)} agent-windows of {name} are not in {other} (first: "
+                             f"{_key_text(only.iloc[0])}): compare evaluations of the same windows "
+                             "(the same data, split, --score and model step)")
+    return pair.drop(columns="_merge")
+
+
+def paired_difference(pair: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b"), resamples: int = 1000,
+                      seed: int = 0, level: float = 0.95) -> dict[str, dict[str, float]]:
+    """Per scene of :func:`pair_rows`' ``pair``: the mean of ``metric`` for each model and of the difference
+    second minus first over the agent-windows where both have a value (an FDE has none for an agent not seen
+    at the last step), its ``level`` interval from ``resamples`` draws of the scene's people, and the share of
+    agent-windows where the second is lower. With several scenes also ``average``: the mean of the scenes'
+    means (the benchmark's average), its interval from the same draws, every scene drawn on its own."""
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    a, b = (f"{metric}_{n}" for n in names)
+    pair = pair[pair[a].notna() & pair[b].notna()]
+    if pair.empty:
+        raise ValueError(f"no agent-window has {metric} in both")
+    rng = np.random.default_rng(seed)
+    tails = [50 * (1 - level), 100 - 50 * (1 - level)]
+    out, draws = {}, []
+    for scene, rows in pair.groupby("scene", sort=False):
+        diff = rows[b] - rows[a]
+        person = diff.groupby([rows[c] for c in PERSON]).agg(["sum", "count"])
+        pick = rng.integers(0, len(person), (resamples, len(person)))  # [R, people]
+        means = person["sum"].to_numpy()[pick].sum(1) / person["count"].to_numpy()[pick].sum(1)  # [R]
+        draws.append(means)
+        lo, hi = np.percentile(means, tails)
+        out[str(scene)] = {"rows": len(rows), "people": len(person), names[0]: float(rows[a].mean()),
+                           names[1]: float(rows[b].mean()), "difference": float(diff.mean()), "low": float(lo),
+                           "high": float(hi), "lower_share": float((diff < 0).mean())}
+    if len(out) > 1:
+        lo, hi = np.percentile(np.mean(draws, 0), tails)
+        out["average"] = {"rows": int(sum(r["rows"] for r in out.values())),
+                          "people": int(sum(r["people"] for r in out.values())),
+                          **{k: float(np.mean([r[k] for r in out.values()])) for k in (*names, "difference")},
+                          "low": float(lo), "high": float(hi),
+                          "lower_share": float(np.mean([r["lower_share"] for r in out.values()]))}
+    return out

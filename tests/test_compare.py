@@ -1,0 +1,117 @@
+"""hst compare: two models' per-agent rows paired, the difference with an interval by people."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hstorch.cli import main
+from hstorch.eval.compare import pair_rows, paired_difference, read_rows
+
+
+def rows(people=10, windows=20, scenes=("s1",), seed=0, spread=0.0):
+    """Per-agent rows: each person in ``windows`` windows; min_ade a person's level plus ``spread`` noise."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for scene in scenes:
+        for p in range(people):
+            level = rng.uniform(0.1, 1.0)
+            for w in range(windows):
+                out.append((scene, "rec", 0.4 * (w + p), p, level + spread * rng.normal()))
+    return pd.DataFrame(out, columns=["scene", "recording", "timestamp", "agent_id", "min_ade"])
+
+
+def compared(a, b, **kw):
+    return paired_difference(pair_rows(a, b, "min_ade", ("a", "b")), "min_ade", ("a", "b"), **kw)
+
+
+def test_the_same_rows_differ_by_nothing_and_rows_lower_by_c_by_exactly_c():
+    a = rows()
+    same = compared(a, a.copy())["s1"]
+    assert (same["difference"], same["low"], same["high"], same["lower_share"]) == (0.0, 0.0, 0.0, 0.0)
+    b = a.assign(min_ade=a["min_ade"] - 0.1)
+    lower = compared(a, b)["s1"]
+    assert lower["difference"] == pytest.approx(-0.1) and lower["low"] == pytest.approx(-0.1)
+    assert lower["high"] == pytest.approx(-0.1) and lower["lower_share"] == 1.0
+    assert (lower["rows"], lower["people"]) == (200, 10)
+    assert lower["a"] == pytest.approx(a["min_ade"].mean()) and lower["b"] == pytest.approx(b["min_ade"].mean())
+
+
+def test_the_interval_resamples_people_not_rows():
+    """Each person's windows go together: a difference that is a person's own (the same in all 20 of its
+    windows) is as uncertain as 10 draws, not 200; an interval over rows would be about sqrt(20) narrower."""
+    a = rows(people=10, windows=20, seed=1)
+    person_effect = np.random.default_rng(2).normal(0, 0.1, 10)
+    b = a.assign(min_ade=a["min_ade"] + person_effect[a["agent_id"]])
+    r = compared(a, b, resamples=4000)["s1"]
+    d = person_effect - person_effect.mean()
+    want = 2 * 1.96 * np.sqrt((d ** 2).mean() / 10)  # the normal interval of a mean of 10 people
+    assert 0.75 * want < r["high"] - r["low"] < 1.25 * want
+
+
+@settings(max_examples=25, deadline=None)
+@given(shift=st.floats(-1.0, 1.0), seed=st.integers(0, 1000), scenes=st.integers(1, 3))
+def test_shifting_the_second_model_shifts_the_difference_and_its_interval(shift, seed, scenes):
+    a = rows(people=6, windows=5, scenes=tuple(f"s{k}" for k in range(scenes)), seed=seed)
+    b = rows(people=6, windows=5, scenes=tuple(f"s{k}" for k in range(scenes)), seed=seed + 1, spread=0.2)
+    base, moved = compared(a, b, seed=3), compared(a, b.assign(min_ade=b["min_ade"] + shift), seed=3)
+    assert set(base) == {f"s{k}" for k in range(scenes)} | ({"average"} if scenes > 1 else set())
+    for key in base:
+        for f in ("difference", "low", "high"):
+            assert moved[key][f] == pytest.approx(base[key][f] + shift, abs=1e-9)
+        assert base[key]["low"] <= base[key]["high"]
+    if scenes > 1:
+        assert base["average"]["difference"] == pytest.approx(np.mean([base[f"s{k}"]["difference"]
+                                                                       for k in range(scenes)]))
+
+
+def test_only_the_same_windows_pair_up_and_missing_values_are_left_out():
+    a = rows()
+    first = r"1 agent-windows of a are not in b \(first: scene s1, recording rec, 0 s, agent 0\)"
+    with pytest.raises(ValueError, match=first):
+        pair_rows(a, a.iloc[1:], "min_ade", ("a", "b"))
+    with pytest.raises(ValueError, match="a: no column 'min_fde' \\(its metrics: min_ade\\)"):
+        pair_rows(a, a, "min_fde", ("a", "b"))
+    with pytest.raises(ValueError, match="two names"):
+        pair_rows(a, a, "min_ade", ("a", "a"))
+    b = a.copy()
+    b.loc[:49, "min_ade"] = np.nan  # an FDE of agents not seen at the end: no value
+    assert compared(a, b)["s1"]["rows"] == 150
+
+
+def test_read_rows_takes_csv_and_parquet_alike_and_names_a_wrong_file(tmp_path):
+    a = rows().assign(agent_id=lambda r: r["agent_id"].astype(float))  # ids written as 3.0 in Parquet
+    a.to_parquet(tmp_path / "a.parquet")
+    a.assign(agent_id=lambda r: r["agent_id"].astype(int)).to_csv(tmp_path / "a.csv", index=False)
+    pq, csv = read_rows(tmp_path / "a.parquet"), read_rows(tmp_path / "a.csv")
+    assert len(pair_rows(pq, csv, "min_ade", ("pq", "csv"))) == len(a)  # 3.0 and 3 are one id
+    a.drop(columns="recording").to_csv(tmp_path / "bad.csv", index=False)
+    with pytest.raises(ValueError, match=r"bad.csv.*no column 'recording'"):
+        read_rows(tmp_path / "bad.csv")
+    pd.concat([a, a.iloc[:1]]).to_csv(tmp_path / "twice.csv", index=False)
+    with pytest.raises(ValueError, match="twice.csv.*1 rows repeat"):
+        read_rows(tmp_path / "twice.csv")
+
+
+def test_hst_compare_of_two_evaluations(tmp_path, capsys):
+    from test_calibrate import recording
+
+    recording(seed=1, agents=5, frames=50).to_parquet(tmp_path / "log.parquet")
+    for model, out in (("constant-velocity", "cv.csv"), ("constant-velocity-sampled", "cvs.parquet")):
+        assert main(["eval", "--model", model, "--files", str(tmp_path / "log.parquet"), "--per-agent",
+                     str(tmp_path / out), "--output-json", str(tmp_path / f"{out}.json")]) == 0
+    capsys.readouterr()
+    assert main(["compare", f"cv={tmp_path / 'cv.csv'}", str(tmp_path / "cvs.parquet"), "--metric", "ml_ade",
+                 "--output-json", str(tmp_path / "c.json")]) == 0
+    said = capsys.readouterr().out
+    assert "ml_ade: cvs - cv" in said and "table" in said
+    got = json.loads((tmp_path / "c.json").read_text())
+    r = got["scenes"]["table"]
+    cv, cvs = (json.loads((tmp_path / f"{f}.json").read_text())["ml_ade"] for f in ("cv.csv", "cvs.parquet"))
+    assert (r["cv"], r["cvs"]) == (pytest.approx(cv), pytest.approx(cvs))
+    assert r["difference"] == pytest.approx(cvs - cv) and r["low"] <= r["difference"] <= r["high"]
+    assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.parquet"), "--metric", "speed"]) == 2
+    assert "no column 'speed'" in capsys.readouterr().err
