@@ -99,7 +99,9 @@ def test_read_rows_takes_csv_and_parquet_alike_and_names_a_wrong_file(tmp_path):
 def test_hst_compare_of_two_evaluations(tmp_path, capsys):
     from test_calibrate import recording
 
-    recording(seed=1, agents=5, frames=50).to_parquet(tmp_path / "log.parquet")
+    rec = recording(seed=1, agents=5, frames=50)
+    rec.tracks = rec.tracks[~((rec.tracks.agent_id == 0) & (rec.tracks.frame > 35))].reset_index(drop=True)
+    rec.to_parquet(tmp_path / "log.parquet")  # a track that ends early: windows with fewer known steps
     for model, out in (("constant-velocity", "cv.csv"), ("constant-velocity-sampled", "cvs.parquet")):
         assert main(["eval", "--model", model, "--files", str(tmp_path / "log.parquet"), "--per-agent",
                      str(tmp_path / out), "--output-json", str(tmp_path / f"{out}.json")]) == 0
@@ -113,5 +115,11 @@ def test_hst_compare_of_two_evaluations(tmp_path, capsys):
     cv, cvs = (json.loads((tmp_path / f"{f}.json").read_text())["ml_ade"] for f in ("cv.csv", "cvs.parquet"))
     assert (r["cv"], r["cvs"]) == (pytest.approx(cv), pytest.approx(cvs))
     assert r["difference"] == pytest.approx(cvs - cv) and r["low"] <= r["difference"] <= r["high"]
+    # the NLL weighs agent-steps, as the table's does
+    assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.parquet"), "--metric", "nll",
+                 "--output-json", str(tmp_path / "n.json")]) == 0
+    r = json.loads((tmp_path / "n.json").read_text())["scenes"]["table"]
+    cv, cvs = (json.loads((tmp_path / f"{f}.json").read_text())["nll"] for f in ("cv.csv", "cvs.parquet"))
+    assert (r["cv"], r["cvs"], r["difference"]) == (pytest.approx(cv), pytest.approx(cvs), pytest.approx(cvs - cv))
     assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.parquet"), "--metric", "speed"]) == 2
     assert "no column 'speed'" in capsys.readouterr().err

@@ -52,7 +52,9 @@ def _id_text(ids: pd.Series) -> pd.Series:
 
 def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b")) -> pd.DataFrame:
     """The rows of ``a`` and ``b`` side by side (``metric`` as ``<metric>_<name>``), refused unless both score
-    the same agent-windows (models evaluated on other windows, splits or protocols cannot be paired)."""
+    the same agent-windows (models evaluated on other windows, splits or protocols cannot be paired), and
+    each row's ``weight`` in a mean: its known future steps for an NLL (the table's NLL averages over
+    agent-steps), else 1."""
     if names[0] == names[1]:
         raise ValueError(f"the two models need two names, got {names[0]!r} twice")
     for rows, name in ((a, names[0]), (b, names[1])):
@@ -67,7 +69,10 @@ def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, s
             raise ValueError(f"{len(only)} agent-windows of {name} are not in {other} (first: "
                              f"{_key_text(only.iloc[0])}): compare evaluations of the same windows "
                              "(the same data, split, --score and model step)")
-    return pair.drop(columns="_merge")
+    steps = metric.startswith("nll") and "future_steps" in a.columns and not metric.partition("@")[2]
+    weight = a.set_index(list(KEYS))["future_steps"].reindex(pd.MultiIndex.from_frame(pair[list(KEYS)])) if steps \
+        else 1.0
+    return pair.drop(columns="_merge").assign(weight=np.asarray(weight, dtype=float))
 
 
 def paired_difference(pair: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b"), resamples: int = 1000,
@@ -76,7 +81,8 @@ def paired_difference(pair: pd.DataFrame, metric: str, names: tuple[str, str] = 
     second minus first over the agent-windows where both have a value (an FDE has none for an agent not seen
     at the last step), its ``level`` interval from ``resamples`` draws of the scene's people, and the share of
     agent-windows where the second is lower. With several scenes also ``average``: the mean of the scenes'
-    means (the benchmark's average), its interval from the same draws, every scene drawn on its own."""
+    means (the benchmark's average), its interval from the same draws, every scene drawn on its own. Means
+    are weighted by the pair's ``weight`` (known steps, for the NLL)."""
     if resamples < 1:
         raise ValueError(f"resamples must be >= 1, got {resamples}")
     if not 0 < level < 1:
@@ -89,15 +95,17 @@ def paired_difference(pair: pd.DataFrame, metric: str, names: tuple[str, str] = 
     tails = [50 * (1 - level), 100 - 50 * (1 - level)]
     out, draws = {}, []
     for scene, rows in pair.groupby("scene", sort=False):
+        w = rows["weight"]
         diff = rows[b] - rows[a]
-        person = diff.groupby([rows[c] for c in PERSON]).agg(["sum", "count"])
+        person = pd.DataFrame({"sum": diff * w, "weight": w}).groupby([rows[c] for c in PERSON]).sum()
         pick = rng.integers(0, len(person), (resamples, len(person)))  # [R, people]
-        means = person["sum"].to_numpy()[pick].sum(1) / person["count"].to_numpy()[pick].sum(1)  # [R]
+        means = person["sum"].to_numpy()[pick].sum(1) / person["weight"].to_numpy()[pick].sum(1)  # [R]
         draws.append(means)
         lo, hi = np.percentile(means, tails)
-        out[str(scene)] = {"rows": len(rows), "people": len(person), names[0]: float(rows[a].mean()),
-                           names[1]: float(rows[b].mean()), "difference": float(diff.mean()), "low": float(lo),
-                           "high": float(hi), "lower_share": float((diff < 0).mean())}
+        out[str(scene)] = {"rows": len(rows), "people": len(person), names[0]: float(np.average(rows[a], weights=w)),
+                           names[1]: float(np.average(rows[b], weights=w)),
+                           "difference": float(np.average(diff, weights=w)), "low": float(lo), "high": float(hi),
+                           "lower_share": float((diff < 0).mean())}
     if len(out) > 1:
         lo, hi = np.percentile(np.mean(draws, 0), tails)
         out["average"] = {"rows": int(sum(r["rows"] for r in out.values())),
