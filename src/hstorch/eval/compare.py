@@ -61,18 +61,17 @@ def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, s
         if metric not in rows.columns:
             metrics = sorted(set(rows.columns) - {*KEYS, "observed", "future_steps"})
             raise ValueError(f"{name}: no column {metric!r} (its metrics: {', '.join(metrics)})")
-    pair = a[[*KEYS, metric]].merge(b[[*KEYS, metric]], on=list(KEYS), how="outer", suffixes=[f"_{n}" for n in names],
-                                     indicator=True)
+    by_steps = metric == "nll" and "future_steps" in a.columns  # the table's NLL: a mean over agent-steps
+    pair = a[[*KEYS, metric, *(["future_steps"] if by_steps else [])]].merge(
+        b[[*KEYS, metric]], on=list(KEYS), how="outer", suffixes=[f"_{n}" for n in names], indicator=True)
     for side, name, other in (("left_only", names[0], names[1]), ("right_only", names[1], names[0])):
         only = pair[pair["_merge"] == side]
         if len(only):
             raise ValueError(f"{len(only)} agent-windows of {name} are not in {other} (first: "
                              f"{_key_text(only.iloc[0])}): compare evaluations of the same windows "
                              "(the same data, split, --score and model step)")
-    steps = metric.startswith("nll") and "future_steps" in a.columns and not metric.partition("@")[2]
-    weight = a.set_index(list(KEYS))["future_steps"].reindex(pd.MultiIndex.from_frame(pair[list(KEYS)])) if steps \
-        else 1.0
-    return pair.drop(columns="_merge").assign(weight=np.asarray(weight, dtype=float))
+    weight = pair.pop("future_steps").astype(float) if by_steps else 1.0
+    return pair.drop(columns="_merge").assign(weight=weight)
 
 
 def paired_difference(pair: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b"), resamples: int = 1000,
