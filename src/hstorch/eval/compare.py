@@ -1,9 +1,10 @@
 """Two models compared agent by agent: the rows of ``hst eval --per-agent``, paired, and the difference of a
 metric with a confidence interval that resamples people.
 
-A person is in up to ``num_future + num_hist`` overlapping windows, whose errors go together, so a bootstrap
-over rows would give intervals far too narrow: :func:`paired_difference` draws people (a scene's
-``recording`` and ``agent_id``) with replacement, each with all its windows.
+A person is scored in every window its track spans, windows a step apart share all but one of their steps,
+and its errors in them go together, so a bootstrap over rows would give intervals far too narrow:
+:func:`paired_difference` draws people (a scene's ``recording`` and ``agent_id``) with replacement, each with
+all its windows.
 """
 
 from __future__ import annotations
