@@ -819,3 +819,33 @@ def test_eval_per_agent_on_the_benchmark_has_each_scenes_agents(eth_ucy_root, tm
     counts = pd.read_parquet(out)["scene"].value_counts().to_dict()
     assert counts == {s: got[s]["num_agents_scored"] for s in got}
     assert counts == {"eth": 364, "hotel": 1197, "univ": 24334, "zara1": 2356, "zara2": 5910}  # the protocol's
+
+
+def test_per_agent_rows_name_the_agents_a_transform_left_in_their_order():
+    """The rows come with the items the loader made: a transform that drops and reorders agents (as the
+    JRDB protocol's 7 m rule drops them) leaves its agents' ids on their rows."""
+    import numpy as np
+    import pandas as pd
+
+    from hstorch import create_model
+    from hstorch.data.dataset import WindowDataset
+    from hstorch.data.synthetic import make_demo_recording
+    from hstorch.data.windows import WindowSpec
+    from hstorch.eval.runner import evaluate
+
+    rec = make_demo_recording(num_agents=6, num_steps=40, seed=3)
+    ds = WindowDataset([rec], WindowSpec(8, 12, stride=3, score="future"),
+                       transform=lambda s, rng: s.take(np.arange(s.num_agents)[::-1][:-1]))  # reversed, one gone
+    rows = []
+    res = evaluate(create_model("constant-velocity"), ds, progress=False, per_agent=rows)
+    got = {(r.recording, r.timestamp, r.agent_id): r.min_ade for r in pd.concat(rows).itertuples()}
+    want = {}
+    for i in range(len(ds)):
+        s = ds[i]
+        for a in np.flatnonzero(s.score_mask):
+            p = s.positions[a]
+            pred = p[7] + (p[7] - p[6]) * np.arange(1, 13)[:, None]  # constant velocity
+            key = (s.recording, round(s.timestamp, 6), s.agent_ids[a])
+            want[key] = np.nanmean(np.linalg.norm(pred - p[8:], axis=-1))
+    assert len(got) == res["num_agents_scored"] and got.keys() == want.keys()
+    assert [got[k] for k in want] == pytest.approx(list(want.values()), rel=1e-5)

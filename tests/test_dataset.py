@@ -125,19 +125,3 @@ def test_scene_batch_refuses_wrong_shapes_by_field(field, value, match):
     with pytest.raises(ValueError, match=match):
         SceneBatch(**{**good, field: value})
 
-
-def test_who_names_each_windows_recording_time_and_agents_in_the_items_order():
-    """WindowDataset.who(i) without a transform reads the index (no window gathered) and agrees with the
-    scene; with a transform that drops agents (as the JRDB protocol's 7 m rule does) it gives the item's."""
-    rec = make_demo_recording(num_agents=6, num_steps=40, seed=3)
-    plain = WindowDataset([rec], WindowSpec(8, 12, stride=3, score="future"))
-    for i in range(len(plain)):
-        name, t, ids = plain.who(i)
-        s = plain.scene(i)
-        assert (name, t) == (s.recording, s.timestamp) and ids.tolist() == s.agent_ids.tolist()
-    last_first = WindowDataset([rec], plain.spec, transform=lambda s, rng: s.take(np.arange(s.num_agents)[::-1][:-1]))
-    for i in range(len(plain)):
-        ids = last_first.who(i)[2]
-        assert ids.tolist() == last_first[i].agent_ids.tolist() == plain.scene(i).agent_ids[::-1][:-1].tolist()
-    with pytest.raises(IndexError, match="out of range"):
-        plain.who(len(plain))

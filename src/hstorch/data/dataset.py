@@ -193,27 +193,12 @@ class WindowDataset(Dataset):
     def agent_counts(self) -> np.ndarray:
         return np.concatenate([ix.agent_counts() for ix in self.indices]) if self.indices else np.zeros(0)
 
-    def _locate(self, i: int) -> tuple[int, int]:
-        """Window ``i``'s recording and its index there."""
+    def scene(self, i: int) -> Scene:
+        """Window ``i`` without any transform."""
         if not 0 <= i < len(self):
             raise IndexError(f"window {i} out of range [0, {len(self)})")
         r = int(np.searchsorted(self._cum, i, side="right") - 1)
-        return r, i - int(self._cum[r])
-
-    def scene(self, i: int) -> Scene:
-        """Window ``i`` without any transform."""
-        r, j = self._locate(i)
-        return self.indices[r].scene(j)
-
-    def who(self, i: int) -> tuple[str, float, np.ndarray]:
-        """Window ``i``'s recording name, current time (s) and agent ids, in the order of the item
-        ``self[i]``: without gathering the window, unless a transform may drop or reorder its agents (the
-        JRDB protocol's 7 m rule), in which case they are the transformed item's."""
-        r, j = self._locate(i)
-        if self.transform is not None:
-            item = self[i]
-            return item.recording, item.timestamp, item.agent_ids
-        return (self.indices[r].rec.name, *self.indices[r].who(j))
+        return self.indices[r].scene(i - int(self._cum[r]))
 
     def __getitem__(self, i: int) -> Scene:
         scene = self.scene(i)

@@ -230,18 +230,10 @@ class WindowIndex:
         """Context agents of each window (for bucketing by size)."""
         return np.diff(self._offsets)
 
-    def who(self, i: int) -> tuple[float, np.ndarray]:
-        """Window ``i``'s current time (s, the step ``num_hist - 1``) and its agents' ids, in the order of
-        :meth:`scene`, without gathering the window."""
-        agents = self._agents[self._offsets[i]:self._offsets[i + 1]]
-        now = self._t0 + (int(self.starts[i]) + self.spec.num_hist - 1) * float(self.rec.dt)
-        return now, np.asarray(self.agent_ids[agents])
-
     def scene(self, i: int) -> Scene:
         lo, hi = self._offsets[i], self._offsets[i + 1]
         agents = self._agents[lo:hi]
         s = int(self.starts[i])
-        now, ids = self.who(i)
         rows = self._row_windows[self._cell0[agents] + s]  # [A, T]
         positions = self._xy[rows]
         points = None if self._points is None else self._points.copy()
@@ -257,7 +249,7 @@ class WindowIndex:
         return Scene(
             positions=positions,
             score_mask=self._scored[lo:hi].copy(),
-            agent_ids=ids,
+            agent_ids=np.asarray(self.agent_ids[agents]),
             num_hist=self.spec.num_hist,
             dt=float(self.rec.dt),
             keypoints=None if self._kp is None else self._kp[rows],
@@ -265,7 +257,7 @@ class WindowIndex:
             robot=None if self._robot is None else self._robot[s:s + self.spec.num_steps].copy(),
             scene_points=points,
             recording=self.rec.name,
-            timestamp=now,
+            timestamp=self._t0 + (s + self.spec.num_hist - 1) * float(self.rec.dt),
         )
 
     def _remembered(self, positions: np.ndarray, start: int) -> np.ndarray:

@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
-from ..data.windows import WindowSpec
+from ..data.windows import Scene, WindowSpec
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 from .metrics import MetricAccumulator, compute_metrics
@@ -53,13 +53,19 @@ def model_spec(model: object, spec: WindowSpec) -> WindowSpec:
     return spec.with_memory(cell, cfg.scene_memory_points, getattr(cfg, "scene_memory_flow", 0.0)) if cell else spec
 
 
-def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256
-                    ) -> DataLoader:
-    """Batches of windows with similar agent counts (:class:`BucketBatchSampler`), in a fixed order."""
+def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256,
+                    with_keys: bool = False) -> DataLoader:
+    """Batches of windows with similar agent counts (:class:`BucketBatchSampler`), in a fixed order; with
+    ``with_keys``, each batch with its windows' ``(recording, timestamp, agent_ids)``, in batch order."""
     counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
         dataset.dataset.agent_counts()[dataset.indices]
     return DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, agent_budget),
-                      collate_fn=collate_scenes, generator=torch.Generator().manual_seed(0))
+                      collate_fn=_collate_with_keys if with_keys else collate_scenes,
+                      generator=torch.Generator().manual_seed(0))
+
+
+def _collate_with_keys(scenes: Sequence[Scene]) -> tuple[SceneBatch, list[tuple[str, float, np.ndarray]]]:
+    return collate_scenes(scenes), [(s.recording, s.timestamp, s.agent_ids) for s in scenes]
 
 
 @torch.no_grad()
@@ -108,9 +114,9 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
     """Add the metrics of every window of ``dataset`` to ``acc`` (and a table of its scored agents to
     ``per_agent``); the number of agents scored."""
     scored = 0
-    loader = bucketed_loader(dataset, batch_size, agent_budget)
-    for windows, batch in zip(loader.batch_sampler.batches, tqdm(loader, desc=desc, unit="batch",
-                                                               disable=not progress, leave=False), strict=True):
+    for item in tqdm(bucketed_loader(dataset, batch_size, agent_budget, with_keys=per_agent is not None),
+                     desc=desc, unit="batch", disable=not progress, leave=False):
+        batch, keys = item if per_agent is not None else (item, None)
         batch: SceneBatch
         if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
             continue
@@ -119,7 +125,7 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
         metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage)
         acc.update(metrics)
         if per_agent is not None:
-            per_agent.append(agent_rows(dataset, windows, batch, metrics))
+            per_agent.append(agent_rows(keys, batch, mask, metrics))
         scored += int(batch.score_mask.sum())
     return scored
 
@@ -127,23 +133,21 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
 AGENT_KEYS = ("min_ade", "min_fde", "ml_ade", "ml_fde", "joint_min_ade", "joint_min_fde")
 
 
-def agent_rows(dataset: WindowDataset | Subset, windows: Sequence[int], batch: SceneBatch,
+def agent_rows(keys: Sequence[tuple[str, float, np.ndarray]], batch: SceneBatch, mask: torch.Tensor,
                metrics: dict[str, torch.Tensor]) -> pd.DataFrame:
-    """A row per scored agent of ``batch``, the windows ``windows`` of ``dataset`` (in batch order), with
+    """A row per scored agent of ``batch``, whose windows are ``keys`` (each ``(recording, timestamp,
+    agent_ids)``, as :func:`bucketed_loader` gives them), with its future mask ``[B, A, F]`` and
     :func:`~.metrics.compute_metrics`' ``metrics`` of it: ``recording``, ``timestamp`` (the window's current
     step, s), ``agent_id``, ``observed`` (history steps it was seen at), ``future_steps`` (future steps
     known, which the NLL averages over), the per-agent figures of :data:`AGENT_KEYS` (the FDEs NaN for an
     agent not seen at the last step) and ``nll`` (its mean over the known steps). The dataset's figures
     are their means over the rows (the NLL weighted by ``future_steps``): rows of two models on the same
     windows pair up on ``recording``, ``timestamp`` and ``agent_id``."""
-    base, idx = (dataset.dataset, [dataset.indices[w] for w in windows]) if isinstance(dataset, Subset) else (
-        dataset, list(windows))
     b, a = (t.numpy() for t in torch.nonzero(batch.score_mask, as_tuple=True))
-    who = [base.who(i) for i in idx]
-    mask = batch.future_mask()[b, a]  # [N, F]
+    mask = mask[b, a]  # [N, F]
     nll = torch.where(mask, metrics["nll"][b, a], torch.zeros(())).sum(-1) / mask.sum(-1).clamp(min=1)
-    rows = {"recording": [who[i][0] for i in b], "timestamp": [round(who[i][1], 6) for i in b],
-            "agent_id": [who[i][2][j] for i, j in zip(b, a, strict=True)],
+    rows = {"recording": [keys[i][0] for i in b], "timestamp": [round(keys[i][1], 6) for i in b],
+            "agent_id": [keys[i][2][j] for i, j in zip(b, a, strict=True)],
             "observed": torch.isfinite(batch.history()[b, a]).all(-1).sum(-1).numpy(),
             "future_steps": mask.sum(-1).numpy()}
     rows.update({key: metrics[key][b, a].double().numpy() for key in AGENT_KEYS})
