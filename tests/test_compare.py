@@ -107,9 +107,13 @@ def test_hst_compare_of_two_evaluations(tmp_path, capsys):
                      str(tmp_path / out), "--output-json", str(tmp_path / f"{out}.json")]) == 0
     capsys.readouterr()
     assert main(["compare", f"cv={tmp_path / 'cv.csv'}", str(tmp_path / "cvs.parquet"), "--metric", "ml_ade",
-                 "--output-json", str(tmp_path / "c.json")]) == 0
+                 "--output-json", str(tmp_path / "c.json"), "--plot", str(tmp_path / "c.png")]) == 0
     said = capsys.readouterr().out
     assert "ml_ade: cvs - cv" in said and "table" in said
+    from PIL import Image
+
+    with Image.open(tmp_path / "c.png") as im:
+        assert im.size[0] > 400 and im.size[1] > 80  # a bar for the one scene
     got = json.loads((tmp_path / "c.json").read_text())
     r = got["scenes"]["table"]
     cv, cvs = (json.loads((tmp_path / f"{f}.json").read_text())["ml_ade"] for f in ("cv.csv", "cvs.parquet"))

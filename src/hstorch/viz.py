@@ -99,6 +99,27 @@ def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title:
     return save_figure(fig, path)
 
 
+def plot_paired_difference(results: dict[str, dict[str, float]], path: str | Path, metric: str,
+                           names: tuple[str, str], level: float = 0.95) -> Path:
+    """:func:`hstorch.eval.compare.paired_difference`'s ``results``: per scene (and ``average``, last) the
+    difference second minus first with its interval as a bar, and zero, where the two are level."""
+    if not results:
+        raise ValueError("no scene to plot")
+    scenes = list(results)[::-1]  # the first scene on top
+    fig, ax = plt.subplots(figsize=(6.5, 0.9 + 0.45 * len(scenes)))
+    for y, scene in enumerate(scenes):
+        r = results[scene]
+        color = "C0" if r["high"] < 0 else "C3" if r["low"] > 0 else "0.5"  # lower, higher, level
+        ax.plot([r["low"], r["high"]], [y, y], color=color, lw=2.5, solid_capstyle="butt")
+        ax.plot(r["difference"], y, "D" if scene == "average" else "o", color=color, ms=6)
+    ax.axvline(0, color="k", lw=1, ls=":")
+    ax.set_yticks(range(len(scenes)), [f"{s} ({results[s]['people']:,} people)" for s in scenes], fontsize=8)
+    ax.set_xlabel(f"{metric}: {names[1]} - {names[0]}  (mean, {level:.0%} interval by people)")
+    ax.set_title(f"{names[1]} against {names[0]}: left of the line, {names[1]} is lower", fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    return save_figure(fig, path)
+
+
 def plot_cov_scales(times: np.ndarray, scales: np.ndarray, path: str | Path, dt: float = 0.4,
                     title: str = "") -> Path:
     """The covariance scale served at each future step over a replay (``Predictor(online_cov_scale=True)``,

@@ -35,6 +35,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                                                                           strict=True))).rstrip())
     if "average" in res:
         print("average: the mean of the scenes' figures (the benchmark's), its interval from the same draws")
+    if args.plot:
+        from ..viz import plot_paired_difference
+
+        print(f"wrote {plot_paired_difference(res, args.plot, args.metric, (name_a, name_b), args.level)}")
     if args.output_json:
         out = Path(args.output_json)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -58,4 +62,5 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--level", type=float, default=0.95, help="the interval's level (default 0.95)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--output-json", help="write the figures to this JSON file")
+    c.add_argument("--plot", metavar="PNG", help="draw each scene's difference and interval")
     c.set_defaults(func=cmd_compare)
