@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -45,9 +46,43 @@ def test_sampled_is_seeded_and_reduces_to_cv_without_noise():
     a2 = create_model("constant-velocity-sampled", seed=3).forecast(b).means
     torch.testing.assert_close(a1, a2)
     assert a1.shape == (2, 3, 3, 20, 2) and a1.std(3).sum() > 0
+    assert not torch.equal(create_model("constant-velocity-sampled", seed=4).forecast(b).means, a1)
     quiet = create_model("constant-velocity-sampled", num_modes=4, speed_std=0.0, heading_std=0.0)
     cv = create_model("constant-velocity").forecast(b).means
     torch.testing.assert_close(quiet.forecast(b).means, cv.expand(-1, -1, -1, 4, -1))
+
+
+def test_sampled_draws_are_the_agent_windows_own_whatever_the_batch():
+    """An agent-window's modes depend on its own track and the seed, not on what shares its batch: a
+    figure of the baseline does not change with --batch-size or bucketing."""
+    g = torch.Generator().manual_seed(0)
+    hist = torch.randn(3, 5, 4, 2, generator=g).cumsum(2)
+    hist[1, 4] = float("nan")  # a padding agent
+    hist[2, 0, :2] = float("nan")  # seen from step 2 on
+    model = create_model("constant-velocity-sampled")
+    whole = model.forecast(batch_from(hist)).means
+    again = model.forecast(batch_from(hist)).means  # a second call draws the same, not the next numbers
+    torch.testing.assert_close(whole, again)
+    alone = model.forecast(batch_from(hist[2:3, :2])).means  # one window, fewer agents
+    torch.testing.assert_close(alone, whole[2:3, :2])
+    flipped = model.forecast(batch_from(hist.flip(0).flip(1))).means  # batches and agents in reverse
+    torch.testing.assert_close(flipped.flip(0).flip(1)[:, 1:], whole[:, 1:])  # (agent 4 of window 1 pads)
+    modes = whole[0, 0, -1]  # [M, 2] one agent's 20 modes are 20 different draws
+    assert torch.cdist(modes, modes).add(torch.eye(20)).min() > 1e-4
+
+
+def test_keyed_normals_are_standard_normal_and_independent():
+    from scipy import stats
+
+    from hstorch.models.baselines import keyed_normals
+
+    hist = torch.randn(100, 100, 8, 2, generator=torch.Generator().manual_seed(1))
+    e = keyed_normals(hist, 20, seed=0)  # [2, B, A, M]
+    assert e.shape == (2, 100, 100, 20)
+    assert stats.kstest(e.flatten().numpy(), "norm").pvalue > 1e-3
+    assert abs(float(np.corrcoef(e[0].flatten(), e[1].flatten())[0, 1])) < 0.01  # 5 sd of 200,000 pairs
+    assert abs(float(np.corrcoef(e[0, :, :, 0].flatten(), e[0, :, :, 1].flatten())[0, 1])) < 0.05  # modes: 5 sd
+    assert not torch.equal(keyed_normals(hist, 20, seed=-1), e)
 
 
 def test_registry():

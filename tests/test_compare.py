@@ -88,6 +88,15 @@ def test_read_rows_takes_csv_and_parquet_alike_and_names_a_wrong_file(tmp_path):
     a.assign(agent_id=lambda r: r["agent_id"].astype(int)).to_csv(tmp_path / "a.csv", index=False)
     pq, csv = read_rows(tmp_path / "a.parquet"), read_rows(tmp_path / "a.csv")
     assert len(pair_rows(pq, csv, "min_ade", ("pq", "csv"))) == len(a)  # 3.0 and 3 are one id
+    a.assign(agent_id=lambda r: r["agent_id"].map("{:.1f}".format)).to_csv(tmp_path / "b.csv", index=False)
+    assert len(pair_rows(pq, read_rows(tmp_path / "b.csv"), "min_ade", ("pq", "b"))) == len(a)  # "3.0" too
+    # ids as written: "007" and "7" are two people, in a CSV file as in a Parquet one
+    z = rows(people=2, windows=1).assign(agent_id=["007", "7"], recording="0042")
+    z.to_csv(tmp_path / "z.csv", index=False)
+    z.to_parquet(tmp_path / "z.parquet")
+    for f in ("z.csv", "z.parquet"):
+        got = read_rows(tmp_path / f)
+        assert list(got["agent_id"]) == ["007", "7"] and set(got["recording"]) == {"0042"}
     a.drop(columns="recording").to_csv(tmp_path / "bad.csv", index=False)
     with pytest.raises(ValueError, match=r"bad.csv.*no column 'recording'"):
         read_rows(tmp_path / "bad.csv")
@@ -127,3 +136,63 @@ def test_hst_compare_of_two_evaluations(tmp_path, capsys):
     assert (r["cv"], r["cvs"], r["difference"]) == (pytest.approx(cv), pytest.approx(cvs), pytest.approx(cvs - cv))
     assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.parquet"), "--metric", "speed"]) == 2
     assert "no column 'speed'" in capsys.readouterr().err
+
+
+def test_the_extreme_cases_one_per_person_and_their_plot(tmp_path, capsys, monkeypatch):
+    """hst compare --cases names the people where the second model is furthest from the first, and hst study
+    modes plots the window a row names, with that agent's own figures in the title."""
+    from test_calibrate import recording
+
+    import hstorch.viz as viz
+
+    recording(seed=2, agents=6, frames=60).to_parquet(tmp_path / "log.parquet")
+    for model, out in (("constant-velocity", "cv.csv"), ("constant-velocity-sampled", "cvs.csv")):
+        assert main(["eval", "--model", model, "--files", str(tmp_path / "log.parquet"), "--per-agent",
+                     str(tmp_path / out)]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--cases", "2",
+                 "--output-json", str(tmp_path / "c.json")]) == 0
+    said = capsys.readouterr().out
+    assert "the 2 people for whom cvs is furthest above cv" in said and "to plot one: hst study modes" in said
+    cases = json.loads((tmp_path / "c.json").read_text())["cases"]
+    a, b = read_rows(tmp_path / "cv.csv"), read_rows(tmp_path / "cvs.csv")
+    diff = pair_rows(a, b, "min_ade", ("cv", "cvs")).eval("min_ade_cvs - min_ade_cv")
+    worse, better = cases["worse"], cases["better"]
+    assert worse[0]["difference"] == pytest.approx(diff.max()) and better[0]["difference"] == pytest.approx(diff.min())
+    assert worse[0]["difference"] >= worse[1]["difference"] and len({c["agent_id"] for c in worse}) == 2
+
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    case = better[0]
+    assert main(["study", "modes", "--files", str(tmp_path / "log.parquet"), "--model", "cv=constant-velocity",
+                 "--model", "cvs=constant-velocity-sampled", "--recording", case["recording"], "--timestamp",
+                 str(case["timestamp"]), "--agent", str(case["agent_id"]), "--out", str(tmp_path / "m.png")]) == 0
+    (fig,) = figures
+    titles = [ax.get_title() for ax in fig.axes]
+    # the sampled baseline draws the same modes for this agent-window as in the evaluation
+    assert titles[0].startswith(f"cv (1 mode)\nminADE {case['min_ade_cv']:.2f} m")
+    assert titles[1].startswith(f"cvs (20 modes)\nminADE {case['min_ade_cvs']:.2f} m")
+    assert f"at {case['timestamp']:g} s, agent {case['agent_id']}" in fig._suptitle.get_text()
+    viz.plt.close(fig)
+    base = ["study", "modes", "--files", str(tmp_path / "log.parquet"), "--model", "constant-velocity",
+            "--out", str(tmp_path / "m.png")]
+    for extra, match in ((["--window", "0", "--timestamp", "4"], "not both"),
+                         (["--recording", case["recording"]], "--recording needs --timestamp"),
+                         (["--timestamp", "-50"], "has no window at -50 s"),
+                         (["--window", "0", "--agent", "no-one"], "agent no-one is not in window 0")):
+        with pytest.raises(SystemExit, match=match):
+            main(base + extra)
+
+
+def test_hst_compare_of_some_scenes_only(tmp_path, capsys):
+    a = rows(scenes=("s1", "s2"), seed=3)
+    b = a.assign(min_ade=a["min_ade"] + np.where(a["scene"] == "s2", 0.5, 0.1))
+    a.to_csv(tmp_path / "a.csv", index=False)
+    b.to_csv(tmp_path / "b.csv", index=False)
+    assert main(["compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--scene", "s2", "--cases", "1",
+                 "--output-json", str(tmp_path / "c.json")]) == 0
+    got = json.loads((tmp_path / "c.json").read_text())
+    assert list(got["scenes"]) == ["s2"] and got["scenes"]["s2"]["difference"] == pytest.approx(0.5)
+    assert {c["scene"] for side in got["cases"].values() for c in side} == {"s2"}
+    with pytest.raises(SystemExit, match=r"a.csv \(a\) has no scene 'eth' \(its scenes: s1, s2\)"):
+        main(["compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--scene", "s1", "eth"])

@@ -53,6 +53,22 @@ def test_dataset_with_loader_and_transforms():
         ds.scene(len(ds))
 
 
+def test_a_window_is_found_by_its_recording_and_the_time_of_its_current_step():
+    recs = [make_demo_recording(seed=1), make_demo_recording(seed=2)]
+    ds = WindowDataset(recs, WindowSpec(8, 12))
+    for i in (0, 7, len(ds) - 1):
+        s = ds.scene(i)
+        assert ds.find(s.recording, s.timestamp) == i
+        assert ds.find(s.recording, s.timestamp + 0.15) == i  # within half a step
+    r = 1
+    times = ds.indices[r].timestamps()
+    assert list(times) == [ds.scene(i).timestamp for i in ds.windows_of(r)]
+    with pytest.raises(KeyError, match=r"no recording 'nope' here \(recordings: demo-seed1, demo-seed2\)"):
+        ds.find("nope", 0.0)
+    with pytest.raises(KeyError, match=r"demo-seed2' has no window at 0.1 s .*nearest to it: .*in all"):
+        ds.find("demo-seed2", 0.1)
+
+
 def test_dataset_rejects_mixed_dt():
     df = make_demo_recording().tracks
     with pytest.raises(ValueError, match="one dt"):

@@ -40,6 +40,34 @@ def prediction(batch: SceneBatch, offset: float, modes: int) -> Prediction:
     return Prediction(means, tril, torch.zeros(B, modes))
 
 
+def test_one_agents_modes_zoomed_with_its_errors_in_the_titles(monkeypatch, tmp_path):
+    batch = scene()
+    batch.positions[0, 1, 10:12] = float("nan")  # two future steps of agent 1 unknown
+    preds = {"near": prediction(batch, 0.0, 3), "off": prediction(batch, 0.3, 2)}
+    preds["off"].means[0, 1, :, 1] += 0.4  # agent 1's second mode (0.7, 0.7) off, the most likely one
+    preds["off"].logits[0] = torch.tensor([0.0, 1.0])
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    viz.plot_predictions(batch, preds, tmp_path / "p.png", agent=1)
+    (fig,) = figures
+    titles = [ax.get_title() for ax in fig.axes]
+    # the best mode 0.3 m off on both axes: 0.42 m; the known steps only; the last step known, so an FDE
+    assert titles == ["near (3 modes)\nminADE 0.00 m, minFDE 0.00 m, ML-ADE 0.00 m",
+                      "off (2 modes)\nminADE 0.42 m, minFDE 0.42 m, ML-ADE 0.99 m"]
+    batch.positions[0, 1, -1] = float("nan")  # the last step unknown: no FDE
+    viz.plot_predictions(batch, preds, tmp_path / "p.png", agent=1)
+    assert figures[1].axes[1].get_title() == "off (2 modes)\nminADE 0.42 m, ML-ADE 0.99 m"
+    viz.plt.close(figures[1])
+    (x0, x1), (y0, y1) = fig.axes[0].get_xlim(), fig.axes[0].get_ylim()
+    pos = batch.positions[0, 1].numpy()
+    assert x0 <= np.nanmin(pos[:, 0]) and np.nanmax(pos[:, 0]) <= x1 and x1 - x0 < 6  # zoomed onto agent 1
+    assert y0 <= np.nanmin(pos[:, 1]) and np.nanmax(pos[:, 1]) <= y1
+    assert x1 < np.nanmax(batch.positions[0, 0, :, 0].numpy())  # agent 0 walks out of the view
+    viz.plt.close(fig)
+    with pytest.raises(ValueError, match="agent row 2 is not an agent seen"):  # the padding agent
+        viz.plot_predictions(batch, preds, tmp_path / "p.png", agent=2)
+
+
 def test_the_panels_share_one_scale_that_holds_every_models_predictions(monkeypatch, tmp_path):
     batch = scene()
     preds = {"near": prediction(batch, 0.0, 3), "far": prediction(batch, 40.0, 1)}

@@ -28,17 +28,23 @@ def _ellipse(mean: np.ndarray, cov: np.ndarray, color: str, alpha: float) -> Ell
 
 
 def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path: str | Path,
-                     index: int = 0, max_modes: int = 20, title: str = "") -> Path:
+                     index: int = 0, max_modes: int = 20, title: str = "", agent: int | None = None) -> Path:
     """One panel per model for scene ``index`` of ``batch``: history (solid), ground truth (dashed),
-    modes (thin, opacity by weight), the most likely mode (thick) and 1-sigma ellipses at the last step."""
+    modes (thin, opacity by weight), the most likely mode (thick) and 1-sigma ellipses at the last step.
+
+    ``agent`` (an agent's row in the scene) draws that agent's modes only, the others as grey context, zooms
+    onto it and names its minADE / minFDE in each panel's title."""
     pos = batch.positions[index].numpy()  # [A, T, 2]
     H = batch.num_hist
     real = np.isfinite(pos[:, :H]).all(-1).any(-1)
     scored = batch.score_mask[index].numpy()
+    if agent is not None and not (0 <= agent < len(pos) and real[agent]):
+        raise ValueError(f"agent row {agent} is not an agent seen in this scene's history")
     # one scale for every panel, so that the models' fans compare at a glance
     fig, axes = plt.subplots(1, len(predictions), figsize=(6 * len(predictions), 6), squeeze=False, sharex=True,
                              sharey=True)
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
+    zoom = []  # with ``agent``: the points the panels must show
     for ax, (name, pred) in zip(axes[0], predictions.items(), strict=True):
         means = pred.means[index].numpy()  # [A, F, M, 2]
         cov = pred.covariance[index].numpy()  # [A, F, M, 2, 2]
@@ -46,27 +52,55 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
         ml = int(pred.most_likely_mode()[index])
         order = np.argsort(-w)[:max_modes]
         for a in np.flatnonzero(real):
-            c = colors[a % 10]
+            c = colors[a % 10] if agent is None else colors[0]
+            if agent is not None and a != agent:  # context
+                ax.plot(*pos[a, :H].T, "-", color="0.55", lw=1.2)
+                ax.plot(*pos[a, H - 1], "o", color="0.55", ms=3)
+                ax.plot(*pos[a, H - 1:].T, "--", color="0.55", lw=0.8, alpha=0.6)
+                continue
             ax.plot(*pos[a, :H].T, "-", color=c, lw=2)
             ax.plot(*pos[a, H - 1], "o", color=c, ms=4)
             ax.plot(*pos[a, H - 1:].T, "--", color="k", lw=1, alpha=0.6)
-            if not scored[a]:
+            if not scored[a] and agent is None:
                 continue
             for m in order:
                 track = np.vstack([pos[a, H - 1], means[a, :, m]])
                 ax.plot(*track.T, "-", color=c, lw=0.8, alpha=0.25 + 0.75 * w[m] / w.max())
                 ax.add_patch(_ellipse(means[a, -1, m], cov[a, -1, m], c, 0.08))
             ax.plot(*np.vstack([pos[a, H - 1], means[a, :, ml]]).T, "-", color=c, lw=2.5)
-        ax.set_title(f"{name} ({pred.num_modes} mode{'s' if pred.num_modes > 1 else ''})")
+        label = f"{name} ({pred.num_modes} mode{'s' if pred.num_modes > 1 else ''})"
+        if agent is not None:
+            zoom += [pos[agent], means[agent][:, order].reshape(-1, 2)]
+            label += "\n" + _agent_errors(pos[agent, H:], means[agent], means[agent, :, ml])
+        ax.set_title(label)
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.grid(alpha=0.3)
         ax.yaxis.set_tick_params(labelleft=True)
+    if zoom:  # the agent, its truth and its modes, with a margin
+        pts = np.concatenate(zoom)
+        pts = pts[np.isfinite(pts).all(-1)]
+        (x0, y0), (x1, y1) = pts.min(0) - 1.5, pts.max(0) + 1.5
+        axes[0, 0].set_xlim(x0, x1)
+        axes[0, 0].set_ylim(y0, y1)
     (x0, x1), (y0, y1) = axes[0, 0].get_xlim(), axes[0, 0].get_ylim()  # the shared limits: a height to fit them
     fig.set_size_inches(6 * len(predictions), min(max(6 * (y1 - y0) / max(x1 - x0, 1e-6), 3.0), 12.0) + 1.0)
     fig.suptitle(title or "history (solid), ground truth (dashed black), predictions (thin; thick = most likely)")
     return save_figure(fig, path)
+
+
+def _agent_errors(truth: np.ndarray, modes: np.ndarray, likely: np.ndarray) -> str:
+    """One agent's minADE / minFDE over ``modes`` ``[F, M, 2]`` and the most likely mode's ADE ``likely``
+    ``[F, 2]``, against ``truth`` ``[F, 2]`` (NaN = unknown) as a line of text."""
+    known = np.isfinite(truth).all(-1)  # [F]
+    if not known.any():
+        return "no future step known"
+    err = np.linalg.norm(modes[known] - truth[known, None], axis=-1)  # [F', M]
+    text = f"minADE {err.mean(0).min():.2f} m"
+    if known[-1]:
+        text += f", minFDE {np.linalg.norm(modes[-1] - truth[-1], axis=-1).min():.2f} m"
+    return text + f", ML-ADE {np.linalg.norm(likely[known] - truth[known], axis=-1).mean():.2f} m"
 
 
 def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title: str = "") -> Path:

@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from ..eval.compare import pair_rows, paired_difference, read_rows
+from ..data import eth_ucy
+from ..eval.compare import extreme_cases, pair_rows, paired_difference, read_rows
 from ._common import positive
 
 
@@ -20,7 +21,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     (name_a, path_a), (name_b, path_b) = _named(args.first), _named(args.second)
     if name_a == name_b:
         name_a, name_b = f"{name_a} (1)", f"{name_b} (2)"
-    pair = pair_rows(read_rows(path_a), read_rows(path_b), args.metric, (name_a, name_b))
+    a, b = read_rows(path_a), read_rows(path_b)
+    if args.scene:  # the scenes asked for, in both files
+        for rows, name, path in ((a, name_a, path_a), (b, name_b, path_b)):
+            unknown = sorted(set(args.scene) - set(rows["scene"].astype(str)))
+            if unknown:
+                raise SystemExit(f"hst compare: {path} ({name}) has no scene {', '.join(map(repr, unknown))} (its "
+                                 f"scenes: {', '.join(map(str, rows['scene'].unique()))})")
+        a, b = (r[r["scene"].astype(str).isin(args.scene)] for r in (a, b))
+    pair = pair_rows(a, b, args.metric, (name_a, name_b))
     res = paired_difference(pair, args.metric, (name_a, name_b), resamples=args.resamples, seed=args.seed,
                             level=args.level)
     print(f"{args.metric}: {name_b} - {name_a}, over the agent-windows both score (negative: {name_b} lower); "
@@ -35,6 +44,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                                                                           strict=True))).rstrip())
     if "average" in res:
         print("average: the mean of the scenes' figures (the benchmark's), its interval from the same draws")
+    cases = extreme_cases(pair, args.metric, (name_a, name_b), args.cases) if args.cases else {}
+    for side, rows in cases.items():
+        print(f"\nthe {len(rows)} {'person' if len(rows) == 1 else 'people'} for whom {name_b} is "
+              f"{'furthest above' if side == 'worse' else 'furthest below'} {name_a}, each in its most extreme window:")
+        shown = rows.assign(timestamp=rows["timestamp"].map("{:g}".format))
+        print(shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    if cases:
+        top = cases["worse"].iloc[0]
+        data = (f"--dataset eth_ucy --scene {top['scene']} --data-root DIR" if top["scene"] in eth_ucy.SCENES
+                else "--dataset ... --data-root DIR")
+        print(f"to plot one: hst study modes --model {name_a}=... --model {name_b}=... {data} --recording "
+              f"{top['recording']} --timestamp {top['timestamp']:g} --agent {top['agent_id']} --out case.png")
     if args.plot:
         from ..viz import plot_paired_difference
 
@@ -44,7 +65,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"metric": args.metric, "first": {"name": name_a, "path": path_a},
                                    "second": {"name": name_b, "path": path_b}, "resamples": args.resamples,
-                                   "seed": args.seed, "level": args.level, "scenes": res}, indent=2) + "\n")
+                                   "seed": args.seed, "level": args.level, "scenes": res,
+                                   **({"cases": {side: rows.to_dict(orient="records")
+                                                 for side, rows in cases.items()}} if cases else {})},
+                                  indent=2) + "\n")
         print(f"wrote {out}")
     return 0
 
@@ -63,4 +87,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--output-json", help="write the figures to this JSON file")
     c.add_argument("--plot", metavar="PNG", help="draw each scene's difference and interval")
+    c.add_argument("--scene", nargs="+", metavar="SCENE",
+                   help="these scenes of the files only (the 'scene' column: eth, hotel, ... or table)")
+    c.add_argument("--cases", type=positive(int), metavar="N",
+                   help="also list the N agent-windows where the second is furthest above the first and the N "
+                        "where it is furthest below (to plot with hst study modes --recording --timestamp --agent)")
     c.set_defaults(func=cmd_compare)

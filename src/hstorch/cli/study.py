@@ -108,11 +108,33 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
         raise SystemExit(f"hst study modes: --observed {args.observed}: the windows observe {spec.num_hist} steps")
     ts = Compose([t for t in (base, ObservedSteps(args.observed) if args.observed else None) if t is not None])
     ds = WindowDataset(recs, spec, transform=ts)
-    with torch.no_grad():
-        path = plot_modes(models, ds, out, index=args.window,
-                          title=(", ".join(Path(f).name for f in args.files) if args.dataset == "table" else
-                                 f"{args.dataset}/{args.scene + '/' if args.dataset == 'eth_ucy' else ''}{args.split}")
-                          + (f", {args.observed} observed step(s)" if args.observed else ""))
+    index = args.window
+    if args.recording is not None or args.timestamp is not None:  # the window a --per-agent row names
+        if args.window is not None:
+            raise SystemExit("hst study modes: pass --window or --recording and --timestamp, not both")
+        if args.timestamp is None:
+            raise SystemExit("hst study modes: --recording needs --timestamp, the window's current step (s)")
+        if args.recording is None and len(ds.indices) != 1:
+            raise SystemExit(f"hst study modes: --timestamp needs --recording here ({len(ds.indices)} recordings: "
+                             + ", ".join(ix.rec.name for ix in ds.indices[:8]) + ")")
+        name = args.recording if args.recording is not None else ds.indices[0].rec.name
+        try:
+            index = ds.find(name, args.timestamp)
+        except KeyError as e:
+            raise SystemExit(f"hst study modes: {e.args[0]}") from None
+    where = (", ".join(Path(f).name for f in args.files) if args.dataset == "table" else
+             f"{args.dataset}/{args.scene + '/' if args.dataset == 'eth_ucy' else ''}{args.split}")
+    if index is not None and 0 <= index < len(ds):
+        s = ds.scene(index)
+        where += f": {s.recording} at {s.timestamp:g} s"
+    if args.agent is not None:
+        where += f", agent {args.agent}"
+    try:
+        with torch.no_grad():
+            path = plot_modes(models, ds, out, index=index, agent_id=args.agent,
+                              title=where + (f", {args.observed} observed step(s)" if args.observed else ""))
+    except ValueError as e:
+        raise SystemExit(f"hst study modes: {e}") from None
     print(f"wrote {path}")
     return 0
 
@@ -153,5 +175,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                        help="evaluate every n-th window only")
     st.choices["modes"].add_argument("--out", required=True, help="the PNG to write")
     st.choices["modes"].add_argument("--window", type=int, help="window index (default: the most agents)")
+    st.choices["modes"].add_argument("--recording", help="the window of this recording (a --per-agent file's "
+                                     "'recording'; with --timestamp)")
+    st.choices["modes"].add_argument("--timestamp", type=float, metavar="S",
+                                     help="... whose current step is at S seconds (a --per-agent file's 'timestamp')")
+    st.choices["modes"].add_argument("--agent", metavar="ID",
+                                     help="draw this agent's modes only and zoom onto it (its track id, a "
+                                          "--per-agent file's 'agent_id')")
     st.choices["modes"].add_argument("--observed", type=positive(int),
                                      help="show only this many observed steps (1 .. the history's)")

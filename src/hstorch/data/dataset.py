@@ -190,6 +190,24 @@ class WindowDataset(Dataset):
         """The indices of recording ``r``'s windows in this dataset."""
         return range(int(self._cum[r]), int(self._cum[r + 1]))
 
+    def find(self, recording: str, timestamp: float) -> int:
+        """The index of the window of ``recording`` (a :class:`Recording`'s name, as ``hst eval
+        --per-agent`` writes it) whose current step is at ``timestamp`` seconds (within half a step)."""
+        names = [ix.rec.name for ix in self.indices]
+        if recording not in names:
+            shown = ", ".join(names[:8]) + (f", ... ({len(names)} in all)" if len(names) > 8 else "")
+            raise KeyError(f"no recording {recording!r} here (recordings: {shown or 'none'})")
+        r = names.index(recording)
+        times = self.indices[r].timestamps()  # [windows]
+        if not len(times):
+            raise KeyError(f"recording {recording!r} has no window here")
+        k = int(np.argmin(np.abs(times - timestamp)))
+        if abs(times[k] - timestamp) > 0.5 * float(self.indices[r].rec.dt):
+            near = ", ".join(f"{t:g}" for t in times[max(k - 2, 0):k + 3])
+            raise KeyError(f"recording {recording!r} has no window at {timestamp:g} s (its windows' current "
+                           f"steps nearest to it: {near} s; {times[0]:g} .. {times[-1]:g} in all)")
+        return int(self._cum[r]) + k
+
     def agent_counts(self) -> np.ndarray:
         return np.concatenate([ix.agent_counts() for ix in self.indices]) if self.indices else np.zeros(0)
 

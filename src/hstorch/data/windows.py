@@ -226,6 +226,10 @@ class WindowIndex:
         """Scored agent-windows over the whole recording."""
         return int(self._scored.sum())
 
+    def timestamps(self) -> np.ndarray:
+        """The time of each window's current step (s), as :meth:`scene` gives it."""
+        return self._t0 + (self.starts + self.spec.num_hist - 1) * float(self.rec.dt)
+
     def agent_counts(self) -> np.ndarray:
         """Context agents of each window (for bucketing by size)."""
         return np.diff(self._offsets)

@@ -24,12 +24,13 @@ def read_rows(path: str | Path) -> pd.DataFrame:
     """A file of ``hst eval --per-agent`` (Parquet for a ``.parquet`` name, else CSV), its key columns
     checked."""
     path = Path(path)
-    rows = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    text = {c: str for c in ("scene", "recording", "agent_id")}  # ids as written ("007" is not 7)
+    rows = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, dtype=text)
     missing = [c for c in KEYS if c not in rows.columns]
     if missing:
         raise DataFormatError(f"no column {', '.join(map(repr, missing))}: not a file of hst eval --per-agent",
                               path=path)
-    rows["agent_id"] = _id_text(rows["agent_id"])
+    rows["agent_id"] = id_text(rows["agent_id"])
     rows["timestamp"] = rows["timestamp"].astype(float).round(6)
     dup = rows.duplicated(list(KEYS))
     if dup.any():
@@ -42,13 +43,17 @@ def _key_text(row: pd.Series) -> str:
     return f"scene {row['scene']}, recording {row['recording']}, {row['timestamp']:g} s, agent {row['agent_id']}"
 
 
-def _id_text(ids: pd.Series) -> pd.Series:
-    """Track ids as text, whole numbers without a decimal point: a CSV reads numeric ids back as numbers,
-    a Parquet file keeps what was written (8, 8.0 and "8" are one id)."""
-    num = pd.to_numeric(ids, errors="coerce")
-    if num.notna().all() and (num == num.round()).all():
-        return num.astype("int64").astype(str)
-    return ids.astype(str)
+def id_text(ids: pd.Series) -> pd.Series:
+    """Track ids as text, a whole number in a float's form without its decimal point: a Parquet file keeps
+    the type that was written, a CSV file is read as text, and 8, 8.0, "8" and "8.0" are one id ("007" and
+    "7" are two)."""
+    if pd.api.types.is_numeric_dtype(ids):
+        num = ids.astype(float)
+        if (num == num.round()).all():
+            return num.astype("int64").astype(str)
+        return ids.astype(str)
+    text = ids.astype(str)
+    return text.str.replace(r"^([+-]?\d+)\.0*$", r"\1", regex=True)
 
 
 def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b")) -> pd.DataFrame:
@@ -114,3 +119,19 @@ def paired_difference(pair: pd.DataFrame, metric: str, names: tuple[str, str] = 
                           "low": float(lo), "high": float(hi),
                           "lower_share": float(np.mean([r["lower_share"] for r in out.values()]))}
     return out
+
+
+def extreme_cases(pair: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b"), n: int = 5
+                  ) -> dict[str, pd.DataFrame]:
+    """The ``n`` people of :func:`pair_rows`' ``pair`` for whom the second model's ``metric`` is furthest
+    above the first's (``"worse"``, largest difference first) and furthest below (``"better"``), each in
+    the window where it is so (windows a step apart are nearly one case: one per person), with its keys,
+    both values and the ``difference`` (second minus first)."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    a, b = (f"{metric}_{m}" for m in names)
+    rows = pair[pair[a].notna() & pair[b].notna()][[*KEYS, a, b]]
+    rows = rows.assign(difference=rows[b] - rows[a])
+    person = ["scene", *PERSON]
+    return {side: rows.sort_values("difference", ascending=side == "better", kind="stable")
+            .drop_duplicates(person).head(n).reset_index(drop=True) for side in ("worse", "better")}

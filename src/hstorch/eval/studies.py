@@ -17,6 +17,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
 
 from ..data.dataset import WindowDataset, collate_scenes  # noqa: E402
 from ..data.schema import Recording  # noqa: E402
@@ -154,13 +155,25 @@ def pick_window(dataset: WindowDataset, max_windows: int = 400) -> int:
 
 
 def plot_modes(models: dict[str, Forecaster], dataset: WindowDataset, path: str | Path, index: int | None = None,
-               title: str = "") -> Path:
-    """Predicted modes and their 1-sigma ellipses of one window, one panel per model (Figures 5 and 6)."""
+               title: str = "", agent_id: object = None) -> Path:
+    """Predicted modes and their 1-sigma ellipses of one window, one panel per model (Figures 5 and 6);
+    with ``agent_id`` that agent's alone (an id of the window's, compared as text: 8, 8.0 and "8" alike)."""
     from ..viz import plot_predictions
+    from .compare import id_text
 
     i = pick_window(dataset) if index is None else index
     if not 0 <= i < len(dataset):
         raise ValueError(f"window {i} is out of range: the dataset has {len(dataset)} windows")
-    batch = collate_scenes([dataset[i]])
+    scene = dataset[i]
+    row = None
+    if agent_id is not None:
+        ids = list(id_text(pd.Series(scene.agent_ids)))
+        want = id_text(pd.Series([agent_id]))[0]
+        if want not in ids:
+            shown = ", ".join(ids[:12]) + (f", ... ({len(ids)} in all)" if len(ids) > 12 else "")
+            raise ValueError(f"agent {agent_id} is not in window {i} ({scene.recording}, {scene.timestamp:g} s; "
+                             f"its agents: {shown})")
+        row = ids.index(want)
+    batch = collate_scenes([scene])
     preds = {name: m.forecast(batch) for name, m in models.items()}
-    return plot_predictions(batch, preds, path, title=title or f"window {i}")
+    return plot_predictions(batch, preds, path, agent=row, title=title or f"window {i}")

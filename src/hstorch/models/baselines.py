@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..data.dataset import SceneBatch
@@ -43,6 +44,32 @@ def velocity_state(history: torch.Tensor, num_future: int) -> tuple[torch.Tensor
     ahead = (H - 1 - last)[..., None] + torch.arange(1, num_future + 1, device=history.device)
     p_last = torch.where((last >= 0)[..., None], p_last, torch.full_like(p_last, math.nan))
     return p_last, vel, ahead.to(history.dtype)
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """The splitmix64 finaliser on ``uint64`` values (wrapping arithmetic): nearby keys, far-apart outputs."""
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def keyed_normals(history: torch.Tensor, num_modes: int, seed: int = 0) -> torch.Tensor:
+    """Two standard normal draws per agent and mode, ``[2, B, A, M]`` float64, that are a function of ``seed``
+    and the agent's own ``history`` ``[B, A, H, 2]`` (its float32 values, NaN included) alone: a counter-based
+    generator keyed by a hash of the track, so that the same agent-window gets the same draws in any batch."""
+    with np.errstate(over="ignore"):
+        bits = np.ascontiguousarray(history.detach().float().cpu().numpy()).view(np.uint32).astype(np.uint64)
+        key = np.full(bits.shape[:2], _mix(np.asarray([seed % 2**64], np.uint64) + _GOLDEN)[0], np.uint64)  # [B, A]
+        for v in bits.reshape(*bits.shape[:2], -1).transpose(2, 0, 1):  # each of the H * 2 values
+            key = _mix(key ^ (v + _GOLDEN))
+        counter = key[..., None] + (np.arange(1, num_modes + 1, dtype=np.uint64) * _GOLDEN)  # [B, A, M]
+        u1, u2 = ((((_mix(counter ^ np.uint64(k)) >> np.uint64(11)) + np.uint64(1)) * 2.0 ** -53)
+                  for k in (0x5851F42D4C957F2D, 0x14057B7EF767814F))  # uniforms in (0, 1]
+    r = np.sqrt(-2.0 * np.log(u1))  # Box-Muller: two independent normals from two uniforms
+    return torch.from_numpy(np.stack([r * np.cos(2 * np.pi * u2), r * np.sin(2 * np.pi * u2)]))
 
 
 def constant_velocity(history: torch.Tensor, num_future: int) -> torch.Tensor:
@@ -85,8 +112,9 @@ class SampledConstantVelocity:
     """Constant velocity with sampled speed and heading noise: ``num_modes`` equally weighted modes.
 
     Mode m of agent a moves at ``speed * max(0, 1 + speed_std * e1)`` in the direction turned by
-    ``heading_std * e2`` (e1, e2 standard normal, drawn per agent and mode from a seeded generator).
-    Defaults were chosen on the ETH/UCY validation splits (docs/baselines.md).
+    ``heading_std * e2`` (e1, e2 standard normal per agent and mode, :func:`keyed_normals` of ``seed`` and
+    the agent's observed history: an agent-window gets the same draws whatever its batch, its batch's size
+    and order or the padding). Defaults were chosen on the ETH/UCY validation splits (docs/baselines.md).
     """
 
     def __init__(self, num_modes: int = 20, speed_std: float = 0.3, heading_std: float = 0.2,
@@ -95,14 +123,14 @@ class SampledConstantVelocity:
             raise ValueError("num_modes must be >= 1")
         self.num_modes, self.speed_std, self.heading_std = num_modes, speed_std, heading_std
         self.sigma0, self.sigma_rate = sigma0, sigma_rate
-        self.generator = torch.Generator().manual_seed(seed)
+        self.seed = seed
 
     def forecast(self, batch: SceneBatch) -> Prediction:
         hist = batch.history()
         B, A, H, _ = hist.shape
         F, M = batch.num_future, self.num_modes
         p_last, vel, ahead = velocity_state(hist, F)  # [B, A, 2], [B, A, 2], [B, A, F]
-        e = torch.randn(2, B, A, M, generator=self.generator).to(hist)
+        e = keyed_normals(hist, M, self.seed).to(hist)  # [2, B, A, M]
         scale = (1 + self.speed_std * e[0]).clamp(min=0)  # [B, A, M]
         ang = self.heading_std * e[1]
         c, s = torch.cos(ang), torch.sin(ang)
