@@ -111,6 +111,21 @@ def test_convert_never_overwrites_an_input_or_writes_one_output_twice(tmp_path, 
         main(["data", "convert", str(src / "a"), "--out", str(tmp_path / "one.parquet")])
     with pytest.raises(SystemExit, match=r"--out .*log\.csv is a file"):
         main(["data", "convert", str(src / "a" / "log.parquet"), "--out", str(src / "b" / "log.csv")])
+    # several inputs at once: files and folders into one folder, and the same refusals across them
+    recording(2, agents=2, frames=25).to_parquet(tmp_path / "day2.parquet")
+    capsys.readouterr()
+    assert main(["data", "convert", str(tmp_path / "day2.parquet"), str(src / "a"), "--out", str(tmp_path / "m")]) == 0
+    assert sorted(p.name for p in (tmp_path / "m").glob("*.parquet")) == ["day2.parquet", "log.parquet"]
+    assert len(capsys.readouterr().out.splitlines()) == 2
+    with pytest.raises(SystemExit, match=r"a/log\.parquet and .*b/log\.parquet would both be written to"):
+        main(["data", "convert", str(src / "a"), str(src / "b" / "log.parquet"), "--out", str(tmp_path / "m2")])
+    assert not (tmp_path / "m2").exists()
+    with pytest.raises(SystemExit, match=r"one \.parquet file for 2 inputs"):
+        main(["data", "convert", str(tmp_path / "day2.parquet"), str(src / "a"), "--out", str(tmp_path / "x.parquet")])
+    with pytest.raises(SystemExit, match=r"nope: no such file or folder"):
+        main(["data", "convert", str(tmp_path / "day2.parquet"), str(tmp_path / "nope"), "--out", str(tmp_path / "m3")])
+    with pytest.raises(SystemExit, match="name the files or folders to convert"):
+        main(["data", "convert", "--out", str(tmp_path / "m3")])
 
 
 def test_pose_and_export_refuse_to_write_over_their_input(tmp_path):

@@ -42,25 +42,31 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
 def cmd_convert(args: argparse.Namespace) -> int:
     if args.format == "jrdb":
         return cmd_convert_jrdb(args)
-    if args.input is None:
-        raise SystemExit("hst data convert: name the file or folder to convert")
-    src, out = Path(args.input), Path(args.out)
+    if not args.input:
+        raise SystemExit("hst data convert: name the files or folders to convert")
+    out = Path(args.out)
     if out.is_file() and out.suffix != ".parquet":
         raise SystemExit(f"hst data convert: --out {out} is a file; name a folder, or a .parquet file for one input")
-    if src.is_dir():
-        if out.suffix == ".parquet":
-            raise SystemExit(f"hst data convert: {src} is a folder; --out names the folder its Parquet files go to")
-        try:
-            files = recording_files([src], args.format)
-        except FileNotFoundError as e:
-            raise SystemExit(f"hst data convert: {e}") from None
-        # an output folder inside the input folder: what an earlier run wrote there is no input
-        files = [p for p in files if not p.resolve().is_relative_to(out.resolve())] or files
-        targets = [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
-    elif src.is_file():
-        targets = [(src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet")]
-    else:
-        raise SystemExit(f"hst data convert: {src}: no such file or folder")
+    if out.suffix == ".parquet" and len(args.input) > 1:
+        raise SystemExit(f"hst data convert: --out {out} is one .parquet file for {len(args.input)} inputs; name a "
+                         "folder")
+    targets: list[tuple[Path, Path]] = []
+    for src in map(Path, args.input):
+        if src.is_dir():
+            if out.suffix == ".parquet":
+                raise SystemExit(f"hst data convert: {src} is a folder; --out names the folder its Parquet files go "
+                                 "to")
+            try:
+                files = recording_files([src], args.format)
+            except FileNotFoundError as e:
+                raise SystemExit(f"hst data convert: {e}") from None
+            # an output folder inside the input folder: what an earlier run wrote there is no input
+            files = [p for p in files if not p.resolve().is_relative_to(out.resolve())] or files
+            targets += [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
+        elif src.is_file():
+            targets.append((src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet"))
+        else:
+            raise SystemExit(f"hst data convert: {src}: no such file or folder")
     sources: dict[Path, Path] = {}
     for path, dest in targets:  # before anything is written: no input overwritten, no output written twice
         if dest.resolve() == path.resolve():
@@ -135,7 +141,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     data = sub.add_parser("data", help="convert or download data").add_subparsers(dest="data_command",
                                                                                   required=True)
     c = data.add_parser("convert", help="convert a supported format into canonical Parquet")
-    c.add_argument("input", nargs="?", help="a file, or a folder converted recursively")
+    c.add_argument("input", nargs="*", help="files, or folders converted recursively")
     c.add_argument("--out", required=True, help="output folder (or a .parquet file for one input file)")
     c.add_argument("--format", default="auto", choices=["auto", *sorted(READERS), "jrdb"])
     c.add_argument("--root", help="--format jrdb: the JRDB folder (train_dataset/, test_dataset/, processed/)")
