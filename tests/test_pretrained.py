@@ -161,3 +161,15 @@ def test_a_loaded_model_refuses_a_batch_of_other_steps():
     assert m.forecast(batch(0.1)).means.isfinite().all()
     with pytest.raises(ValueError, match="records no dt; pass dt="):
         Predictor(m)
+
+
+def test_a_misspelt_pretrained_name_is_refused_with_the_names_and_a_suggestion(tmp_path, monkeypatch):
+    from hstorch.train.checkpoint import resolve_weights
+
+    monkeypatch.chdir(tmp_path)  # no run folder of that name here
+    with pytest.raises(FileNotFoundError, match=r"nor is 'eth_ucy-zar1' a pretrained name \(eth_ucy-eth, .*\); "
+                                                r"did you mean 'eth_ucy-zara1'"):
+        resolve_weights("eth_ucy-zar1")
+    with pytest.raises(FileNotFoundError) as e:
+        resolve_weights("xyzzy")
+    assert "did you mean" not in str(e.value)

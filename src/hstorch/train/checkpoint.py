@@ -142,7 +142,11 @@ def resolve_weights(spec: str | Path) -> Path:
     try:
         return resolve_checkpoint(spec)
     except FileNotFoundError as e:
-        raise FileNotFoundError(f"{e}; nor is '{spec}' a pretrained name ({', '.join(list_pretrained())})") from None
+        from .._summary import did_you_mean
+
+        names = list_pretrained()
+        raise FileNotFoundError(f"{e}; nor is '{spec}' a pretrained name ({', '.join(names)})"
+                                f"{did_you_mean([str(spec)], names)}") from None
 
 
 def weights_dt(spec: str | Path) -> float | None:
