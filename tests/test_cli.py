@@ -853,14 +853,27 @@ def test_per_agent_rows_name_the_agents_a_transform_left_in_their_order():
                        transform=lambda s, rng: s.take(np.arange(s.num_agents)[::-1][:-1]))  # reversed, one gone
     rows = []
     res = evaluate(create_model("constant-velocity"), ds, progress=False, per_agent=rows)
-    got = {(r.recording, r.timestamp, r.agent_id): r.min_ade for r in pd.concat(rows).itertuples()}
-    want = {}
+    table = pd.concat(rows)
+    got = {(r.recording, r.timestamp, r.agent_id): r.min_ade for r in table.itertuples()}
+    speed = {(r.recording, r.timestamp, r.agent_id): r.speed for r in table.itertuples()}
+    want, want_speed = {}, {}
     for i in range(len(ds)):
         s = ds[i]
         for a in np.flatnonzero(s.score_mask):
             p = s.positions[a]
-            pred = p[7] + (p[7] - p[6]) * np.arange(1, 13)[:, None]  # constant velocity
+            seen = np.flatnonzero(np.isfinite(p[:8]).all(-1))
             key = (s.recording, round(s.timestamp, 6), s.agent_ids[a])
+            i0, i1 = (seen[-2], seen[-1]) if len(seen) > 1 else (seen[-1], seen[-1])
+            pred = p[i1] + (p[i1] - p[i0]) / max(i1 - i0, 1) * (np.arange(8, 20) - i1)[:, None]  # constant velocity
             want[key] = np.nanmean(np.linalg.norm(pred - p[8:], axis=-1))
+            want_speed[key] = np.linalg.norm(p[i1] - p[i0]) / ((i1 - i0) * s.dt) if len(seen) > 1 else np.nan
     assert len(got) == res["num_agents_scored"] and got.keys() == want.keys()
     assert [got[k] for k in want] == pytest.approx(list(want.values()), rel=1e-5)
+    assert [speed[k] for k in want] == pytest.approx(list(want_speed.values()), rel=1e-5, nan_ok=True)
+    assert table["speed"].notna().all()
+    from hstorch.data.transforms import ObservedSteps
+
+    once = []  # each agent seen at its current step alone: no speed
+    evaluate(create_model("constant-velocity"), WindowDataset([rec], ds.spec, transform=ObservedSteps(1)),
+             progress=False, per_agent=once)
+    assert pd.concat(once)["speed"].isna().all() and (pd.concat(once)["observed"] == 1).all()

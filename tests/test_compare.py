@@ -1,6 +1,7 @@
 """hst compare: two models' per-agent rows paired, the difference with an interval by people."""
 
 import json
+import math
 
 import numpy as np
 import pandas as pd
@@ -9,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hstorch.cli import main
-from hstorch.eval.compare import pair_rows, paired_difference, read_rows
+from hstorch.eval.compare import group_labels, pair_rows, paired_by_group, paired_difference, read_rows
 
 
 def rows(people=10, windows=20, scenes=("s1",), seed=0, spread=0.0):
@@ -134,8 +135,10 @@ def test_hst_compare_of_two_evaluations(tmp_path, capsys):
     r = json.loads((tmp_path / "n.json").read_text())["scenes"]["table"]
     cv, cvs = (json.loads((tmp_path / f"{f}.json").read_text())["nll"] for f in ("cv.csv", "cvs.parquet"))
     assert (r["cv"], r["cvs"], r["difference"]) == (pytest.approx(cv), pytest.approx(cvs), pytest.approx(cvs - cv))
+    assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.parquet"), "--metric", "speedy"]) == 2
+    assert "no column 'speedy'" in capsys.readouterr().err
     assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.parquet"), "--metric", "speed"]) == 2
-    assert "no column 'speed'" in capsys.readouterr().err
+    assert "speed describes the windows, it does not score them: group by it with --by speed" in capsys.readouterr().err
 
 
 def test_the_extreme_cases_one_per_person_and_their_plot(tmp_path, capsys, monkeypatch):
@@ -196,3 +199,71 @@ def test_hst_compare_of_some_scenes_only(tmp_path, capsys):
     assert {c["scene"] for side in got["cases"].values() for c in side} == {"s2"}
     with pytest.raises(SystemExit, match=r"a.csv \(a\) has no scene 'eth' \(its scenes: s1, s2\)"):
         main(["compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--scene", "s1", "eth"])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.floats(-1, 5), st.just(float("nan"))), min_size=1, max_size=60),
+       st.lists(st.floats(0, 3), min_size=1, max_size=5, unique=True))
+def test_group_labels_put_every_value_in_the_one_bin_that_holds_it(values, edges):
+    v = pd.Series(values, name="speed")
+    g = group_labels(v, edges)
+    e = sorted(edges)
+    ends = [-math.inf, *e, math.inf]
+    for x, label in zip(values, g, strict=True):
+        if np.isnan(x):
+            assert label == "unknown"
+            continue
+        lo, hi = (float(t) for t in label[1:-1].split(", "))  # "[0.1, 0.3)", "(-inf, 0)", "[1.5, inf)"
+        k = ends.index(lo)
+        assert ends[k + 1] == hi and lo <= x < hi and label[0] == ("(" if lo == -math.inf else "[")
+    assert list(g.cat.categories) == [c for c in g.cat.categories if (g == c).any()]  # no empty group
+    assert g.cat.ordered
+
+
+def test_groups_without_bins_are_the_values_and_too_many_are_refused():
+    g = group_labels(pd.Series([8, 3, 8, 1], name="observed"))
+    assert list(g) == ["8", "3", "8", "1"] and list(g.cat.categories) == ["1", "3", "8"]
+    with pytest.raises(ValueError, match="speed: 100 distinct values; group it into bins"):
+        group_labels(pd.Series(np.linspace(0, 1, 100), name="speed"))
+
+
+def test_the_difference_within_groups_is_each_groups_own():
+    a = rows(people=30, windows=10, scenes=("s1", "s2"), seed=5)
+    a["speed"] = np.where(a["agent_id"] % 2 == 0, 0.05, 1.2)  # standing and walking people
+    b = a.assign(min_ade=a["min_ade"] + np.where(a["speed"] < 0.1, 0.3, -0.1))
+    got = paired_by_group(pair_rows(a, b, "min_ade", ("a", "b"), keep=["speed"]), "min_ade", "speed",
+                          ("a", "b"), edges=(0.0, 0.1, 1.0), resamples=200)
+    assert list(got) == ["[0, 0.1)", "[1, inf)"]  # no one between 0.1 and 1 m/s
+    for label, shift in (("[0, 0.1)", 0.3), ("[1, inf)", -0.1)):
+        assert set(got[label]) == {"s1", "s2", "average"}
+        for r in got[label].values():
+            assert r["difference"] == pytest.approx(shift) and r["low"] == pytest.approx(shift)
+        assert got[label]["s1"]["people"] == 15
+    with pytest.raises(ValueError, match="a: no column 'speed' .*evaluate again"):
+        pair_rows(a.drop(columns="speed"), b, "min_ade", ("a", "b"), keep=["speed"])
+
+
+def test_hst_compare_by_speed_and_by_observed(tmp_path, capsys):
+    from test_calibrate import recording
+
+    rec = recording(seed=3, agents=6, frames=60)
+    rec.tracks = rec.tracks[~((rec.tracks.agent_id == 0) & (rec.tracks.frame < 30))].reset_index(drop=True)
+    rec.to_parquet(tmp_path / "log.parquet")  # agent 0 comes into view: windows with fewer observed steps
+    for model, out in (("constant-velocity", "cv.csv"), ("constant-velocity-sampled", "cvs.csv")):
+        assert main(["eval", "--model", model, "--files", str(tmp_path / "log.parquet"), "--score", "future",
+                     "--per-agent", str(tmp_path / out)]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--by", "speed", "--output-json",
+                 str(tmp_path / "c.json")]) == 0
+    assert "by speed (m/s, between the last two observed positions)" in capsys.readouterr().out
+    got = json.loads((tmp_path / "c.json").read_text())
+    a = read_rows(tmp_path / "cv.csv")
+    labels = group_labels(a["speed"], (0.0, 0.1, 0.3, 0.6, 1.0, 1.5))
+    assert got["by"] == "speed" and list(got["groups"]) == [c for c in labels.cat.categories if (labels == c).any()]
+    assert sum(g["table"]["rows"] for g in got["groups"].values()) == len(a)
+    assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--by", "observed",
+                 "--output-json", str(tmp_path / "o.json")]) == 0
+    groups = json.loads((tmp_path / "o.json").read_text())["groups"]
+    assert set(groups) == {f"{k}" for k in a["observed"].unique()} and "1" in groups  # --score future: from 1 step
+    with pytest.raises(SystemExit, match="--bins groups the --by column"):
+        main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--bins", "0", "1"])

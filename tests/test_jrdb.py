@@ -363,6 +363,12 @@ def test_jrdb_end_to_end_convert_train_eval(tmp_path, capsys):
     want = sorted((s.recording, round(s.timestamp, 6), str(a)) for s in (ds[i] for i in range(len(ds)))
                   for a in s.agent_ids[s.score_mask])
     assert sorted(zip(rows["recording"], rows["timestamp"].round(6), rows["agent_id"].astype(str), strict=True)) == want
+    # each row's history steps with a pose, as the windows hold them
+    poses = {(s.recording, round(s.timestamp, 6), str(a)): int(np.isfinite(s.keypoints[j, :s.num_hist]).all(-1)
+                                                               .any(-1).sum())
+             for s in (ds[i] for i in range(len(ds))) for j, a in enumerate(s.agent_ids) if s.score_mask[j]}
+    got = {(r.recording, round(r.timestamp, 6), str(r.agent_id)): r.keypoint_steps for r in rows.itertuples()}
+    assert got == poses and 0 < rows["keypoint_steps"].mean() < rows["observed"].mean()  # poses at some steps
     for h in ("1", "2", "3", "4"):
         assert math.isfinite(res[f"min_ade@{h}s"]) and math.isfinite(res[f"nll@{h}s"])
     assert math.isfinite(res["ml_ade"]) and math.isfinite(res["nll"])

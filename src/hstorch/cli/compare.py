@@ -7,7 +7,15 @@ import json
 from pathlib import Path
 
 from ..data import eth_ucy
-from ..eval.compare import extreme_cases, pair_rows, paired_difference, read_rows
+from ..eval.compare import (
+    DESCRIPTORS,
+    SPEED_BINS,
+    extreme_cases,
+    pair_rows,
+    paired_by_group,
+    paired_difference,
+    read_rows,
+)
 from ._common import positive
 
 
@@ -17,7 +25,21 @@ def _named(spec: str) -> tuple[str, str]:
     return (name, path) if sep and name else (Path(spec).stem, spec)
 
 
+def _print_table(res: dict, name_a: str, name_b: str, first: tuple[str, ...] = ("",)) -> None:
+    """:func:`paired_difference`'s figures as a text table, a row per key (a scene, or a tuple of labels)."""
+    head = [*first, "agent-windows", "people", name_a, name_b, "difference", "interval", f"{name_b} lower in"]
+    table = [head] + [[*(key if isinstance(key, tuple) else (key,)), f"{r['rows']:,}", f"{r['people']:,}",
+                       f"{r[name_a]:.3f}", f"{r[name_b]:.3f}", f"{r['difference']:+.3f}",
+                       f"[{r['low']:+.3f}, {r['high']:+.3f}]", f"{r['lower_share']:.0%}"] for key, r in res.items()]
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    for row in table:
+        print("  ".join(c.ljust(w) if i < len(first) else c.rjust(w)
+                        for i, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip())
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
+    if args.bins is not None and not args.by:
+        raise SystemExit("hst compare: --bins groups the --by column; pass --by too")
     (name_a, path_a), (name_b, path_b) = _named(args.first), _named(args.second)
     if name_a == name_b:
         name_a, name_b = f"{name_a} (1)", f"{name_b} (2)"
@@ -29,21 +51,23 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 raise SystemExit(f"hst compare: {path} ({name}) has no scene {', '.join(map(repr, unknown))} (its "
                                  f"scenes: {', '.join(map(str, rows['scene'].unique()))})")
         a, b = (r[r["scene"].astype(str).isin(args.scene)] for r in (a, b))
-    pair = pair_rows(a, b, args.metric, (name_a, name_b))
+    pair = pair_rows(a, b, args.metric, (name_a, name_b), keep=[args.by] if args.by else [])
     res = paired_difference(pair, args.metric, (name_a, name_b), resamples=args.resamples, seed=args.seed,
                             level=args.level)
     print(f"{args.metric}: {name_b} - {name_a}, over the agent-windows both score (negative: {name_b} lower); "
           f"{args.level:.0%} interval from {args.resamples} draws of each scene's people")
-    head = ["", "agent-windows", "people", name_a, name_b, "difference", "interval", f"{name_b} lower in"]
-    table = [head] + [[scene, f"{r['rows']:,}", f"{r['people']:,}", f"{r[name_a]:.3f}", f"{r[name_b]:.3f}",
-                       f"{r['difference']:+.3f}", f"[{r['low']:+.3f}, {r['high']:+.3f}]", f"{r['lower_share']:.0%}"]
-                      for scene, r in res.items()]
-    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
-    for row in table:
-        print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths,
-                                                                                          strict=True))).rstrip())
+    _print_table(res, name_a, name_b)
     if "average" in res:
         print("average: the mean of the scenes' figures (the benchmark's), its interval from the same draws")
+    groups = {}
+    if args.by:
+        edges = args.bins if args.bins is not None else (SPEED_BINS if args.by == "speed" else None)
+        groups = paired_by_group(pair, args.metric, args.by, (name_a, name_b), edges=edges,
+                                 resamples=args.resamples, seed=args.seed, level=args.level)
+        unit = " (m/s, between the last two observed positions)" if args.by == "speed" else ""
+        print(f"\nby {args.by}{unit}: each group's people drawn on their own")
+        _print_table({(label, scene): r for label, part in groups.items() for scene, r in part.items()},
+                     name_a, name_b, first=(args.by, "scene"))
     cases = extreme_cases(pair, args.metric, (name_a, name_b), args.cases) if args.cases else {}
     for side, rows in cases.items():
         print(f"\nthe {len(rows)} {'person' if len(rows) == 1 else 'people'} for whom {name_b} is "
@@ -66,6 +90,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         out.write_text(json.dumps({"metric": args.metric, "first": {"name": name_a, "path": path_a},
                                    "second": {"name": name_b, "path": path_b}, "resamples": args.resamples,
                                    "seed": args.seed, "level": args.level, "scenes": res,
+                                   **({"by": args.by, "groups": groups} if args.by else {}),
                                    **({"cases": {side: rows.to_dict(orient="records")
                                                  for side, rows in cases.items()}} if cases else {})},
                                   indent=2) + "\n")
@@ -89,6 +114,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--plot", metavar="PNG", help="draw each scene's difference and interval")
     c.add_argument("--scene", nargs="+", metavar="SCENE",
                    help="these scenes of the files only (the 'scene' column: eth, hotel, ... or table)")
+    c.add_argument("--by", choices=list(DESCRIPTORS),
+                   help="also the difference within groups of this column: speed (m/s between the last two "
+                        "observed positions, in bins), observed (history steps seen), keypoint_steps (history "
+                        "steps with a pose) or future_steps")
+    c.add_argument("--bins", type=float, nargs="+", metavar="EDGE",
+                   help="--by: the groups' edges (default for speed: " + " ".join(f"{e:g}" for e in SPEED_BINS)
+                        + "; for the others each value its own group)")
     c.add_argument("--cases", type=positive(int), metavar="N",
                    help="also list the N agent-windows where the second is furthest above the first and the N "
                         "where it is furthest below (to plot with hst study modes --recording --timestamp --agent)")

@@ -9,6 +9,7 @@ all its windows.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,10 @@ from ..data.schema import DataFormatError
 
 KEYS = ("scene", "recording", "timestamp", "agent_id")
 PERSON = ("recording", "agent_id")
+DESCRIPTORS = ("observed", "keypoint_steps", "speed", "future_steps")
+"""The columns of ``hst eval --per-agent`` that describe an agent-window rather than score it."""
+SPEED_BINS = (0.0, 0.1, 0.3, 0.6, 1.0, 1.5)
+"""Default edges (m/s) of ``hst compare --by speed``: standing, shuffling, slow, walking, brisk, fast."""
 
 
 def read_rows(path: str | Path) -> pd.DataFrame:
@@ -56,19 +61,29 @@ def id_text(ids: pd.Series) -> pd.Series:
     return text.str.replace(r"^([+-]?\d+)\.0*$", r"\1", regex=True)
 
 
-def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b")) -> pd.DataFrame:
+def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, str] = ("a", "b"),
+              keep: Sequence[str] = ()) -> pd.DataFrame:
     """The rows of ``a`` and ``b`` side by side (``metric`` as ``<metric>_<name>``), refused unless both score
     the same agent-windows (models evaluated on other windows, splits or protocols cannot be paired), and
     each row's ``weight`` in a mean: its known future steps for an NLL (the table's NLL averages over
-    agent-steps), else 1."""
+    agent-steps), else 1. ``keep``: columns that describe the windows (``speed``, ``observed``), taken from
+    ``a``."""
     if names[0] == names[1]:
         raise ValueError(f"the two models need two names, got {names[0]!r} twice")
+    if metric in DESCRIPTORS or metric in KEYS:
+        raise ValueError(f"{metric} describes the windows, it does not score them: group by it with --by {metric}"
+                         if metric in DESCRIPTORS else f"{metric} is a key of the rows, not a metric")
     for rows, name in ((a, names[0]), (b, names[1])):
         if metric not in rows.columns:
-            metrics = sorted(set(rows.columns) - {*KEYS, "observed", "future_steps"})
+            metrics = sorted(set(rows.columns) - {*KEYS, *DESCRIPTORS})
             raise ValueError(f"{name}: no column {metric!r} (its metrics: {', '.join(metrics)})")
+    missing = [c for c in keep if c not in a.columns]
+    if missing:
+        raise ValueError(f"{names[0]}: no column {', '.join(map(repr, missing))} (a file of an older hst eval "
+                         "--per-agent? evaluate again)")
     by_steps = metric == "nll" and "future_steps" in a.columns  # the table's NLL: a mean over agent-steps
-    pair = a[[*KEYS, metric, *(["future_steps"] if by_steps else [])]].merge(
+    cols = list(dict.fromkeys([*KEYS, metric, *(["future_steps"] if by_steps else []), *keep]))
+    pair = a[cols].merge(
         b[[*KEYS, metric]], on=list(KEYS), how="outer", suffixes=[f"_{n}" for n in names], indicator=True)
     for side, name, other in (("left_only", names[0], names[1]), ("right_only", names[1], names[0])):
         only = pair[pair["_merge"] == side]
@@ -76,7 +91,9 @@ def pair_rows(a: pd.DataFrame, b: pd.DataFrame, metric: str, names: tuple[str, s
             raise ValueError(f"{len(only)} agent-windows of {name} are not in {other} (first: "
                              f"{_key_text(only.iloc[0])}): compare evaluations of the same windows "
                              "(the same data, split, --score and model step)")
-    weight = pair.pop("future_steps").astype(float) if by_steps else 1.0
+    weight = pair["future_steps"].astype(float) if by_steps else 1.0
+    if by_steps and "future_steps" not in keep:
+        pair = pair.drop(columns="future_steps")
     return pair.drop(columns="_merge").assign(weight=weight)
 
 
@@ -135,3 +152,50 @@ def extreme_cases(pair: pd.DataFrame, metric: str, names: tuple[str, str] = ("a"
     person = ["scene", *PERSON]
     return {side: rows.sort_values("difference", ascending=side == "better", kind="stable")
             .drop_duplicates(person).head(n).reset_index(drop=True) for side in ("worse", "better")}
+
+
+def group_labels(values: pd.Series, edges: Sequence[float] | None = None) -> pd.Series:
+    """Each value's group as an ordered categorical: the bin of ``edges`` it falls in (``"[0.1, 0.3)"``,
+    ``"[1.5, inf)"``, ``"(-inf, 0)"``), or with no ``edges`` the value itself (at most 24 distinct values: a
+    column such as ``observed``); ``"unknown"`` for NaN (the speed of an agent seen once)."""
+    known = values.notna()
+    if edges is None:
+        distinct = np.sort(values[known].unique())
+        if len(distinct) > 24:
+            raise ValueError(f"{values.name}: {len(distinct)} distinct values; group it into bins (--bins)")
+        labels = [_num(v) if isinstance(v, (int, float, np.number)) else str(v) for v in distinct]
+        out = values.map(dict(zip(distinct, labels, strict=True)))
+    else:
+        e = np.asarray(sorted(set(map(float, edges))))
+        if not len(e):
+            raise ValueError("bins: give at least one edge")
+        ends = [-np.inf, *e, np.inf]
+        labels = [f"{'(' if lo == -np.inf else '['}{_num(lo)}, {_num(hi)})" for lo, hi in zip(ends[:-1], ends[1:],
+                                                                                              strict=True)]
+        idx = np.searchsorted(e, values.to_numpy(float), side="right")  # 0: below the first edge
+        out = pd.Series(np.asarray(labels, dtype=object)[np.clip(idx, 0, len(labels) - 1)], index=values.index)
+        used = set(out[known])
+        labels = [lab for lab in labels if lab in used]
+    out = out.where(known, "unknown")
+    order = labels + (["unknown"] if (~known).any() else [])
+    return pd.Series(pd.Categorical(out, categories=order, ordered=True), index=values.index, name=values.name)
+
+
+def _num(x: float) -> str:
+    """``x`` as the shortest text that reads back as it (``0.1``, ``1``, ``inf``)."""
+    text = repr(float(x))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def paired_by_group(pair: pd.DataFrame, metric: str, column: str, names: tuple[str, str] = ("a", "b"),
+                    edges: Sequence[float] | None = None, **kwargs: object) -> dict[str, dict[str, dict[str, float]]]:
+    """:func:`paired_difference` within each group of ``column`` (:func:`group_labels` with ``edges``): per
+    group, per scene and their average, the difference and its interval by people, in the groups' order."""
+    groups = group_labels(pair[column], edges)
+    out = {}
+    for label in groups.cat.categories:
+        rows = pair[(groups == label).to_numpy()]
+        a, b = (f"{metric}_{n}" for n in names)
+        if (rows[a].notna() & rows[b].notna()).any():
+            out[str(label)] = paired_difference(rows, metric, names, **kwargs)
+    return out

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
 from ..data.windows import Scene, WindowSpec
+from ..models.baselines import last_two_observed
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 from .metrics import MetricAccumulator, compute_metrics
@@ -138,17 +139,26 @@ def agent_rows(keys: Sequence[tuple[str, float, np.ndarray]], batch: SceneBatch,
     """A row per scored agent of ``batch``, whose windows are ``keys`` (each ``(recording, timestamp,
     agent_ids)``, as :func:`bucketed_loader` gives them), with its future mask ``[B, A, F]`` and
     :func:`~.metrics.compute_metrics`' ``metrics`` of it: ``recording``, ``timestamp`` (the window's current
-    step, s), ``agent_id``, ``observed`` (history steps it was seen at), ``future_steps`` (future steps
-    known, which the NLL averages over), the per-agent figures of :data:`AGENT_KEYS` (the FDEs NaN for an
+    step, s), ``agent_id``, ``observed`` (history steps it was seen at), ``keypoint_steps`` (history steps
+    with any keypoint, 0 without keypoints), ``speed`` (m/s between its last
+    two observed positions; NaN when seen once), ``future_steps`` (future steps known, which the NLL
+    averages over), the per-agent figures of :data:`AGENT_KEYS` (the FDEs NaN for an
     agent not seen at the last step) and ``nll`` (its mean over the known steps). The dataset's figures
     are their means over the rows (the NLL weighted by ``future_steps``): rows of two models on the same
     windows pair up on ``recording``, ``timestamp`` and ``agent_id``."""
     b, a = (t.numpy() for t in torch.nonzero(batch.score_mask, as_tuple=True))
     mask = mask[b, a]  # [N, F]
     nll = torch.where(mask, metrics["nll"][b, a], torch.zeros(())).sum(-1) / mask.sum(-1).clamp(min=1)
+    hist = batch.history()[b, a]  # [N, H, 2]
+    p_last, p_prev, last, prev = last_two_observed(hist[None])  # [1, N, 2] x 2, [1, N] x 2
+    gap = ((last - prev).clamp(min=1) * batch.dt).to(hist.dtype)  # [1, N] seconds between the two
+    speed = torch.where(prev >= 0, torch.linalg.vector_norm(p_last - p_prev, dim=-1) / gap, torch.nan)[0]
     rows = {"recording": [keys[i][0] for i in b], "timestamp": [round(keys[i][1], 6) for i in b],
             "agent_id": [keys[i][2][j] for i, j in zip(b, a, strict=True)],
-            "observed": torch.isfinite(batch.history()[b, a]).all(-1).sum(-1).numpy(),
+            "observed": torch.isfinite(hist).all(-1).sum(-1).numpy(),
+            "keypoint_steps": (np.zeros(len(b), np.int64) if batch.keypoints is None else  # [N] steps with a pose
+                               torch.isfinite(batch.keypoints[b, a, :batch.num_hist]).all(-1).any(-1).sum(-1).numpy()),
+            "speed": speed.double().numpy(),
             "future_steps": mask.sum(-1).numpy()}
     rows.update({key: metrics[key][b, a].double().numpy() for key in AGENT_KEYS})
     rows["nll"] = nll.double().numpy()
