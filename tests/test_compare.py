@@ -254,8 +254,14 @@ def test_hst_compare_by_speed_and_by_observed(tmp_path, capsys):
                      "--per-agent", str(tmp_path / out)]) == 0
     capsys.readouterr()
     assert main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--by", "speed", "--output-json",
-                 str(tmp_path / "c.json")]) == 0
-    assert "by speed (m/s, between the last two observed positions)" in capsys.readouterr().out
+                 str(tmp_path / "c.json"), "--plot", str(tmp_path / "p.png")]) == 0
+    said = capsys.readouterr().out
+    assert "by speed (m/s, between the last two observed positions)" in said and "p-by-speed.png" in said
+    from PIL import Image
+
+    for f in ("p.png", "p-by-speed.png"):
+        with Image.open(tmp_path / f) as im:
+            assert im.size[0] > 300 and im.size[1] > 80
     got = json.loads((tmp_path / "c.json").read_text())
     a = read_rows(tmp_path / "cv.csv")
     labels = group_labels(a["speed"], (0.0, 0.1, 0.3, 0.6, 1.0, 1.5))
@@ -265,5 +271,7 @@ def test_hst_compare_by_speed_and_by_observed(tmp_path, capsys):
                  "--output-json", str(tmp_path / "o.json")]) == 0
     groups = json.loads((tmp_path / "o.json").read_text())["groups"]
     assert set(groups) == {f"{k}" for k in a["observed"].unique()} and "1" in groups  # --score future: from 1 step
+    with pytest.raises(SystemExit, match=r"compare --plot: .*writes no '\.txt' images"):
+        main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--plot", str(tmp_path / "p.txt")])
     with pytest.raises(SystemExit, match="--bins groups the --by column"):
         main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--bins", "0", "1"])

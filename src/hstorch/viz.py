@@ -139,19 +139,48 @@ def plot_paired_difference(results: dict[str, dict[str, float]], path: str | Pat
     difference second minus first with its interval as a bar, and zero, where the two are level."""
     if not results:
         raise ValueError("no scene to plot")
-    scenes = list(results)[::-1]  # the first scene on top
-    fig, ax = plt.subplots(figsize=(6.5, 0.9 + 0.45 * len(scenes)))
-    for y, scene in enumerate(scenes):
-        r = results[scene]
-        color = "C0" if r["high"] < 0 else "C3" if r["low"] > 0 else "0.5"  # lower, higher, level
-        ax.plot([r["low"], r["high"]], [y, y], color=color, lw=2.5, solid_capstyle="butt")
-        ax.plot(r["difference"], y, "D" if scene == "average" else "o", color=color, ms=6)
-    ax.axvline(0, color="k", lw=1, ls=":")
-    ax.set_yticks(range(len(scenes)), [f"{s} ({results[s]['people']:,} people)" for s in scenes], fontsize=8)
+    fig, ax = plt.subplots(figsize=(6.5, 0.9 + 0.45 * len(results)))
+    _forest(ax, results)
     ax.set_xlabel(f"{metric}: {names[1]} - {names[0]}  (mean, {level:.0%} interval by people)")
     ax.set_title(f"{names[1]} against {names[0]}: left of the line, {names[1]} is lower", fontsize=9)
-    ax.grid(axis="x", alpha=0.3)
     return save_figure(fig, path)
+
+
+def plot_grouped_difference(groups: dict[str, dict[str, dict[str, float]]], path: str | Path, metric: str,
+                            names: tuple[str, str], by: str, level: float = 0.95) -> Path:
+    """:func:`hstorch.eval.compare.paired_by_group`'s ``groups``: a panel per scene (and ``average``), in
+    each the difference second minus first and its interval for every group of ``by``."""
+    scenes = list(dict.fromkeys(scene for part in groups.values() for scene in part))
+    if not scenes:
+        raise ValueError("no group to plot")
+    cols = min(len(scenes), 3)
+    rows = -(-len(scenes) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 0.9 + 0.42 * len(groups) * rows), squeeze=False,
+                             sharex=True)
+    for ax, scene in zip(axes.flat, scenes, strict=False):
+        _forest(ax, {label: part[scene] for label, part in groups.items() if scene in part})
+        ax.set_title(scene, fontsize=9)
+    for ax in list(axes.flat)[len(scenes):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel(f"{metric}: {names[1]} - {names[0]}", fontsize=8)
+    fig.suptitle(f"{names[1]} against {names[0]} by {by} (mean, {level:.0%} interval by people; left of the "
+                 f"dotted line, {names[1]} is lower)", fontsize=9)
+    return save_figure(fig, path)
+
+
+def _forest(ax: plt.Axes, results: dict[str, dict[str, float]]) -> None:
+    """Rows of a difference and its interval, the first on top: blue where the second model is lower
+    beyond the interval, red where higher, grey where the interval holds zero."""
+    labels = list(results)[::-1]
+    for y, label in enumerate(labels):
+        r = results[label]
+        color = "C0" if r["high"] < 0 else "C3" if r["low"] > 0 else "0.5"  # lower, higher, level
+        ax.plot([r["low"], r["high"]], [y, y], color=color, lw=2.5, solid_capstyle="butt")
+        ax.plot(r["difference"], y, "D" if label == "average" else "o", color=color, ms=6)
+    ax.axvline(0, color="k", lw=1, ls=":")
+    ax.set_yticks(range(len(labels)), [f"{s} ({results[s]['people']:,} people)" for s in labels], fontsize=8)
+    ax.grid(axis="x", alpha=0.3)
 
 
 def plot_cov_scales(times: np.ndarray, scales: np.ndarray, path: str | Path, dt: float = 0.4,

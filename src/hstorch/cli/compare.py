@@ -16,7 +16,7 @@ from ..eval.compare import (
     paired_difference,
     read_rows,
 )
-from ._common import positive
+from ._common import image_out, positive
 
 
 def _named(spec: str) -> tuple[str, str]:
@@ -40,6 +40,7 @@ def _print_table(res: dict, name_a: str, name_b: str, first: tuple[str, ...] = (
 def cmd_compare(args: argparse.Namespace) -> int:
     if args.bins is not None and not args.by:
         raise SystemExit("hst compare: --bins groups the --by column; pass --by too")
+    plot = image_out("compare --plot", args.plot) if args.plot else None  # a bad path refused before the work
     (name_a, path_a), (name_b, path_b) = _named(args.first), _named(args.second)
     if name_a == name_b:
         name_a, name_b = f"{name_a} (1)", f"{name_b} (2)"
@@ -80,10 +81,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 else "--dataset ... --data-root DIR")
         print(f"to plot one: hst study modes --model {name_a}=... --model {name_b}=... {data} --recording "
               f"{top['recording']} --timestamp {top['timestamp']:g} --agent {top['agent_id']} --out case.png")
-    if args.plot:
-        from ..viz import plot_paired_difference
+    if plot:
+        from ..viz import plot_grouped_difference, plot_paired_difference
 
-        print(f"wrote {plot_paired_difference(res, args.plot, args.metric, (name_a, name_b), args.level)}")
+        print(f"wrote {plot_paired_difference(res, plot, args.metric, (name_a, name_b), args.level)}")
+        if groups:  # beside it: <name>-by-<column>.png
+            path = plot_grouped_difference(groups, plot.with_name(f"{plot.stem}-by-{args.by}{plot.suffix}"),
+                                           args.metric, (name_a, name_b), args.by, args.level)
+            print(f"wrote {path}")
     if args.output_json:
         out = Path(args.output_json)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -111,7 +116,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--level", type=float, default=0.95, help="the interval's level (default 0.95)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--output-json", help="write the figures to this JSON file")
-    c.add_argument("--plot", metavar="PNG", help="draw each scene's difference and interval")
+    c.add_argument("--plot", metavar="PNG", help="draw each scene's difference and interval (with --by, also "
+                                                 "each group's, beside it as PNG's name with -by-<column>)")
     c.add_argument("--scene", nargs="+", metavar="SCENE",
                    help="these scenes of the files only (the 'scene' column: eth, hotel, ... or table)")
     c.add_argument("--by", choices=list(DESCRIPTORS),
