@@ -182,9 +182,15 @@ def test_the_extreme_cases_one_per_person_and_their_plot(tmp_path, capsys, monke
     for extra, match in ((["--window", "0", "--timestamp", "4"], "not both"),
                          (["--recording", case["recording"]], "--recording needs --timestamp"),
                          (["--timestamp", "-50"], "has no window at -50 s"),
-                         (["--window", "0", "--agent", "no-one"], "agent no-one is not in window 0")):
+                         (["--window", "0", "--agent", "no-one"], "agent no-one is not in window 0"),
+                         (["--agent", "no-one"], "agent no-one is scored in no window of any recording")):
         with pytest.raises(SystemExit, match=match):
             main(base + extra)
+    capsys.readouterr()
+    assert main(base + ["--agent", str(case["agent_id"])]) == 0  # the agent alone: its first scored window
+    first = a[a["agent_id"] == str(case["agent_id"])]["timestamp"].min()
+    assert f"agent {case['agent_id']}: its first scored window, {case['recording']} at {first:g} s" in \
+        capsys.readouterr().out
 
 
 def test_hst_compare_of_some_scenes_only(tmp_path, capsys):

@@ -109,11 +109,17 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
     ts = Compose([t for t in (base, ObservedSteps(args.observed) if args.observed else None) if t is not None])
     ds = WindowDataset(recs, spec, transform=ts)
     index = args.window
-    if args.recording is not None or args.timestamp is not None:  # the window a --per-agent row names
+    if args.agent is not None and args.window is None and args.timestamp is None:  # the agent's first window
+        index = _first_window_of(ds, args.agent, args.recording)
+        s = ds.scene(index)
+        print(f"agent {args.agent}: its first scored window, {s.recording} at {s.timestamp:g} s (--timestamp for "
+              "another)")
+    elif args.recording is not None or args.timestamp is not None:  # the window a --per-agent row names
         if args.window is not None:
             raise SystemExit("hst study modes: pass --window or --recording and --timestamp, not both")
         if args.timestamp is None:
-            raise SystemExit("hst study modes: --recording needs --timestamp, the window's current step (s)")
+            raise SystemExit("hst study modes: --recording needs --timestamp, the window's current step (s), or "
+                             "--agent")
         if args.recording is None and len(ds.indices) != 1:
             raise SystemExit(f"hst study modes: --timestamp needs --recording here ({len(ds.indices)} recordings: "
                              + ", ".join(ix.rec.name for ix in ds.indices[:8]) + ")")
@@ -137,6 +143,27 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
         raise SystemExit(f"hst study modes: {e}") from None
     print(f"wrote {path}")
     return 0
+
+
+def _first_window_of(ds: WindowDataset, agent: str, recording: str | None) -> int:
+    """The first window of ``ds`` (of ``recording`` only, if given) where track ``agent`` is scored."""
+    import pandas as pd
+
+    from ..eval.compare import id_text
+
+    names = [ix.rec.name for ix in ds.indices]
+    if recording is not None and recording not in names:
+        raise SystemExit(f"hst study modes: no recording {recording!r} here (recordings: {', '.join(names[:8])})")
+    want = id_text(pd.Series([agent]))[0]
+    for r, name in enumerate(names):
+        if recording is not None and name != recording:
+            continue
+        for i in ds.windows_of(r):
+            s = ds.scene(i)
+            if want in set(id_text(pd.Series(s.agent_ids[s.score_mask]))):
+                return i
+    where = f"recording {recording!r}" if recording is not None else "any recording here"
+    raise SystemExit(f"hst study modes: agent {agent} is scored in no window of {where}")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -181,6 +208,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                      help="... whose current step is at S seconds (a --per-agent file's 'timestamp')")
     st.choices["modes"].add_argument("--agent", metavar="ID",
                                      help="draw this agent's modes only and zoom onto it (its track id, a "
-                                          "--per-agent file's 'agent_id')")
+                                          "--per-agent file's 'agent_id'; without --window or --timestamp, in "
+                                          "its first scored window)")
     st.choices["modes"].add_argument("--observed", type=positive(int),
                                      help="show only this many observed steps (1 .. the history's)")
