@@ -678,10 +678,10 @@ def test_a_model_that_reads_keypoints_warns_when_the_training_data_hold_none(fil
     assert """--set 'features=["position"]'""" in caplog.text
     caplog.clear()
     rec = Recording.from_parquet(files["train"][0])  # the same log with keypoints at some rows
-    tracks = rec.tracks.copy()
-    some = np.arange(len(tracks)) % 3 == 0
-    for c in KEYPOINT_COLUMNS:
-        tracks[c] = np.where(some, 0.1, np.nan).astype(np.float32)
+    some = np.arange(len(rec.tracks)) % 3 == 0
+    kp = np.where(some, 0.1, np.nan).astype(np.float32)
+    tracks = pd.concat([rec.tracks.drop(columns=[c for c in KEYPOINT_COLUMNS if c in rec.tracks]),
+                        pd.DataFrame({c: kp for c in KEYPOINT_COLUMNS}, index=rec.tracks.index)], axis=1)
     with_kp = tmp_path / "kp.parquet"
     Recording(tracks, dt=rec.dt).to_parquet(with_kp)
     args = train_args({**files, "train": [str(with_kp), files["train"][1]]}, tmp_path / "run2", 1) + kp_args
