@@ -1,14 +1,18 @@
-"""``hst export`` and ``hst replay``: a model for a robot."""
+"""``hst export``, ``hst replay`` and ``hst serve``: a model for a robot."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .._summary import count
 from ..data.readers import read_recording
 from ._common import not_over_input, positive, whole_number
+
+if TYPE_CHECKING:
+    from ..deploy.predictor import Predictor
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -47,24 +51,61 @@ def _steps_range(scales: object) -> str:
     return f"{sc[0]:.3g}" if len(sc) == 1 else f"{sc[0]:.3g} at the first step .. {sc[-1]:.3g} at the last"
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
+def _predictor(args: argparse.Namespace, cmd: str) -> Predictor:
+    """The Predictor of ``--pretrained``, ``--checkpoint`` or ``--aoti`` (exactly one) and its options."""
     from ..deploy.predictor import Predictor
-    from ..deploy.replay import replay
 
     if sum(map(bool, (args.pretrained, args.checkpoint, args.aoti))) != 1:
-        raise SystemExit("hst replay: pass exactly one of --checkpoint, --pretrained or --aoti")
-    if args.period is not None and args.every != 1:  # before loading anything
-        raise SystemExit("hst replay: pass --every or --period, not both")
+        raise SystemExit(f"hst {cmd}: pass exactly one of --checkpoint, --pretrained or --aoti")
     kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale}
     if args.aoti:  # what the robot runs: the compiled package
         try:
-            predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
+            return Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
         except (FileNotFoundError, ValueError, RuntimeError) as e:
-            raise SystemExit(f"hst replay --aoti: {e}") from None
-    elif args.pretrained:
-        predictor = Predictor.from_pretrained(args.pretrained, **kw)
-    else:
-        predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+            raise SystemExit(f"hst {cmd} --aoti: {e}") from None
+    if args.pretrained:
+        return Predictor.from_pretrained(args.pretrained, **kw)
+    return Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import sys
+
+    from ..deploy.serve import serve_lines, tcp_server
+
+    predictor = _predictor(args, "serve")  # loaded once: a bad model fails here, before any line is read
+    if args.port is None:
+        def write(text: str) -> None:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+
+        errors = serve_lines(predictor, sys.stdin, write, modes=args.modes, covariances=not args.no_cov)
+        print(f"hst serve: end of input; {count(errors, 'line')} answered with an error", file=sys.stderr)
+        return 0
+    first = [predictor]
+
+    def fresh() -> Predictor:  # the first connection takes the one loaded, each later one a new one
+        return first.pop() if first else _predictor(args, "serve")
+
+    server = tcp_server(fresh, args.host, args.port, modes=args.modes, covariances=not args.no_cov)
+    host, port = server.server_address[:2]
+    print(f"hst serve: listening on {host}:{port} (one client at a time; a JSON object per line)", file=sys.stderr,
+          flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from ..deploy.replay import replay
+
+    if args.period is not None and args.every != 1:  # before loading anything
+        raise SystemExit("hst replay: pass --every or --period, not both")
+    predictor = _predictor(args, "replay")
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
                  period=args.period, modes=args.modes,
@@ -84,6 +125,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model_flags(p: argparse.ArgumentParser, aoti_use: str) -> None:
+    """The Predictor's model and its options, for ``replay`` and ``serve``."""
+    p.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
+    p.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
+    p.add_argument("--aoti", metavar="PKG", help=f"a compiled package (`hst export --out hst.pt2`): {aoti_use}")
+    p.add_argument("--model-dt", type=positive(float),
+                   help="the checkpoint's or package's seconds per step (default: what it recorded)")
+    p.add_argument("--max-agents", type=positive(int), default=64, help="tracks per prediction, the closest first")
+    p.add_argument("--max-gap", type=positive(float), metavar="S",
+                   help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
     x = sub.add_parser("export", help="export an HST to TorchScript, ONNX or a natively compiled .pt2 package "
@@ -99,12 +152,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")
     r.add_argument("--recording", required=True, help="a recording in any supported format")
-    r.add_argument("--pretrained", help="a shipped model, e.g. eth_ucy-zara1")
-    r.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
-    r.add_argument("--aoti", metavar="PKG", help="a compiled package (`hst export --out hst.pt2`): replay what the "
-                   "robot runs, with its latency")
-    r.add_argument("--model-dt", type=positive(float),
-                   help="the checkpoint's or package's seconds per step (default: what it recorded)")
+    _model_flags(r, "replay what the robot runs, with its latency")
     r.add_argument("--dt", type=positive(float), help="seconds per step of the recording (default: inferred)")
     r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
     r.add_argument("--every", type=positive(int), default=1, help="predict every N frames (default 1)")
@@ -115,7 +163,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--occupancy", type=float, metavar="CELL_M",
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")
-    r.add_argument("--max-agents", type=positive(int), default=64, help="tracks per prediction, the closest first")
     r.add_argument("--modes", type=positive(int), metavar="K",
                    help="predictions.parquet keeps each prediction's K most likely modes only (default: all; "
                         "20 modes are 240 rows per track and prediction)")
@@ -123,6 +170,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="scale the covariances at each future step by the factor that fitted that step of the "
                         "replay's own earlier forecasts best (Predictor(online_cov_scale=True)); summary.json "
                         "records the factors at the end, cov_scales.csv and cov_scales.png each prediction's")
-    r.add_argument("--max-gap", type=positive(float), metavar="S",
-                   help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
     r.set_defaults(func=cmd_replay)
+
+    v = sub.add_parser("serve", help="the online Predictor for a robot stack in any language: a JSON object per "
+                                     "line in (a frame of detections), a forecast per line out (docs/deploy.md)")
+    _model_flags(v, "serve what the robot runs, with its latency")
+    v.add_argument("--modes", type=positive(int), metavar="K", help="send the K most likely modes only (default all)")
+    v.add_argument("--no-cov", action="store_true", help="leave the covariances out of the answers")
+    v.add_argument("--port", type=whole_number, metavar="P",
+                   help="listen for TCP connections on this port (0: a free one, printed) instead of reading stdin "
+                        "and writing stdout; each connection gets its own tracks")
+    v.add_argument("--host", default="127.0.0.1", help="--port: the address to listen on (default 127.0.0.1)")
+    v.add_argument("--online-cov-scale", action="store_true",
+                   help="scale the covariances at each future step by the factor that fitted that step of the "
+                        "earlier forecasts of this stream best (Predictor(online_cov_scale=True))")
+    v.set_defaults(func=cmd_serve)

@@ -1,0 +1,185 @@
+"""The :class:`~hstorch.deploy.predictor.Predictor` behind a line protocol, for a robot stack in any language
+(``hst serve``): one JSON object per line in, one per line out, over stdin/stdout or a TCP connection.
+
+In, one line per frame::
+
+    {"timestamp": 12.3, "detections": {"7": [1.5, 2.0], "8": {"position": [0.2, 4.1], "head_yaw": 0.3,
+     "keypoints": [[x, y, z], ... 33 of them]}}, "robot_pose": [x, y, yaw]}
+
+``detections`` maps each track id to its position ``[x, y]`` (metres) or to an object with ``position`` and
+optionally ``keypoints`` (33 x 3, BlazePose order, null where unseen) and ``head_yaw`` (radians);
+``robot_pose`` (detections in the robot's frame, the pose in a fixed one) or ``robot_position`` (detections
+in a fixed frame) are optional, as in :meth:`Predictor.update`; ``"predict": false`` adds the frame without
+a forecast. ``{"reset": true}`` forgets every track.
+
+Out, one line per line in::
+
+    {"timestamp": 12.3, "times": [12.7, ...], "weights": [...], "tracks": {"7": {"most_likely": [[x, y], ...],
+     "means": [[[x, y], ... per mode], ... per step], "cov": [[[xx, xy, yy], ... per mode], ... per step],
+     "last_seen": 12.3}}, "ms": 3.1}
+
+``weights`` are the mixture's (shared by the scene), in the order of the modes of ``means`` and ``cov``;
+with ``modes`` set, the K most likely only (their weights as predicted, not renormalised). A line that
+cannot be used gets ``{"line": N, "error": "..."}`` (and its ``timestamp`` where it has one); the
+predictor's state is as it was before that line, and the next line is read.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socketserver
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from .predictor import Forecast, Predictor
+
+DIGITS = 4
+"""Decimals of the numbers written (0.1 mm, 0.1 ms)."""
+
+
+def _round(a: np.ndarray) -> list:
+    return np.round(np.asarray(a, dtype=np.float64), DIGITS).tolist()
+
+
+def forecast_message(forecast: Forecast, modes: int | None = None, covariances: bool = True) -> dict[str, Any]:
+    """``forecast`` as the JSON object of a line out (``modes``: the K most likely modes only)."""
+    M = len(forecast.weights)
+    keep = (np.arange(M) if modes is None or modes >= M
+            else np.sort(np.argsort(-forecast.weights, kind="stable")[:modes]))  # the most likely, in mode order
+    tracks = {}
+    for a, track_id in enumerate(forecast.track_ids):
+        t = {"most_likely": _round(forecast.most_likely[a]), "means": _round(forecast.means[a][:, keep]),
+             "last_seen": round(float(forecast.last_seen[a]), 6)}
+        if covariances:
+            c = forecast.covariances[a][:, keep]  # [F, K, 2, 2]
+            t["cov"] = _round(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], -1))  # [F, K, 3]
+        tracks[str(track_id)] = t
+    return {"timestamp": forecast.timestamp, "times": _round(forecast.times),
+            "weights": _round(forecast.weights[keep]), "tracks": tracks}
+
+
+def _detections(raw: object) -> dict[str, Any]:
+    """A line's ``detections`` as :meth:`Predictor.update` takes them (lists made arrays, null keypoints NaN)."""
+    if not isinstance(raw, dict):
+        raise ValueError(f"'detections' must be an object {{track_id: [x, y] or {{position, ...}}}}, got "
+                         f"{type(raw).__name__}")
+    out: dict[str, Any] = {}
+    for track_id, value in raw.items():
+        if isinstance(value, dict):
+            unknown = set(value) - {"position", "keypoints", "head_yaw"}
+            if unknown:
+                raise ValueError(f"track {track_id!r}: unknown field(s) {', '.join(sorted(map(repr, unknown)))} "
+                                 "(known: position, keypoints, head_yaw)")
+            if "position" not in value:
+                raise ValueError(f"track {track_id!r}: no 'position'")
+            d: dict[str, Any] = {"position": _numbers(value["position"], f"track {track_id!r}: position")}
+            if value.get("keypoints") is not None:
+                d["keypoints"] = _numbers(value["keypoints"], f"track {track_id!r}: keypoints")
+            if value.get("head_yaw") is not None:
+                d["head_yaw"] = _numbers(value["head_yaw"], f"track {track_id!r}: head_yaw")
+            out[track_id] = d
+        else:
+            out[track_id] = _numbers(value, f"track {track_id!r}: position")
+    return out
+
+
+def _numbers(value: object, what: str) -> np.ndarray:
+    """``value`` (a number or nested lists of them, null for unknown) as a float array."""
+    def nan_for_null(v: object) -> object:
+        return math.nan if v is None else [nan_for_null(x) for x in v] if isinstance(v, list) else v
+
+    try:
+        return np.asarray(nan_for_null(value), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: numbers expected, got {json.dumps(value)[:80]}") from None
+
+
+def _once_each(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object whose keys are all different (``json.loads`` would keep the last of two silently)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"{key!r} appears twice in one object (a track detected twice in one frame?)")
+        out[key] = value
+    return out
+
+
+def handle_line(predictor: Predictor, line: str, number: int, modes: int | None = None,
+                covariances: bool = True) -> dict[str, Any] | None:
+    """The answer to one line in (None for a blank line)."""
+    if not line.strip():
+        return None
+    try:
+        msg = json.loads(line, object_pairs_hook=_once_each)
+    except json.JSONDecodeError as e:
+        return {"line": number, "error": f"not JSON: {e}"}
+    except ValueError as e:  # a key twice in one object (a track detected twice in one frame)
+        return {"line": number, "error": str(e)}
+    if not isinstance(msg, dict):
+        return {"line": number, "error": f"a line must be a JSON object, got {type(msg).__name__}"}
+    stamp = msg.get("timestamp")
+    answer: dict[str, Any] = {"line": number, **({"timestamp": stamp} if stamp is not None else {})}
+    if msg.get("reset"):
+        predictor.reset()
+        return {**answer, "reset": True}
+    unknown = set(msg) - {"timestamp", "detections", "robot_pose", "robot_position", "predict"}
+    try:
+        if unknown:
+            raise ValueError(f"unknown field(s) {', '.join(sorted(map(repr, unknown)))} (known: timestamp, "
+                             "detections, robot_pose, robot_position, predict, reset)")
+        if stamp is None:
+            raise ValueError("no 'timestamp' (seconds)")
+        if not isinstance(stamp, int | float) or isinstance(stamp, bool):
+            raise ValueError(f"'timestamp' must be a number of seconds, got {json.dumps(stamp)}")
+        start = time.perf_counter()
+        predictor.update(float(stamp), _detections(msg.get("detections", {})),
+                         robot_position=msg.get("robot_position"), robot_pose=msg.get("robot_pose"))
+        if msg.get("predict", True) is False:
+            return {**answer, "ok": True}
+        out = forecast_message(predictor.predict(), modes, covariances)
+        out["ms"] = round((time.perf_counter() - start) * 1e3, 1)
+        return {"line": number, **out}
+    except (ValueError, TypeError, RuntimeError) as e:  # DetectionError is a ValueError
+        return {**answer, "error": str(e)}
+
+
+def serve_lines(predictor: Predictor, lines: Iterable[str], write: Callable[[str], None], modes: int | None = None,
+                covariances: bool = True) -> int:
+    """Answer every line of ``lines`` through ``write`` (a line of JSON each, newline included); the number
+    of lines answered with an error."""
+    errors = 0
+    for number, line in enumerate(lines, 1):
+        answer = handle_line(predictor, line, number, modes, covariances)
+        if answer is None:
+            continue
+        try:
+            text = json.dumps(answer, allow_nan=False, separators=(",", ":"))
+        except ValueError:  # a number JSON cannot hold: say so rather than write what no reader takes
+            answer = {"line": number, "error": "the forecast holds a value that is not finite"}
+            text = json.dumps(answer)
+        errors += "error" in answer
+        write(text + "\n")
+    return errors
+
+
+def tcp_server(make_predictor: Callable[[], Predictor], host: str, port: int, modes: int | None = None,
+               covariances: bool = True) -> socketserver.TCPServer:
+    """A TCP server (one client at a time) that answers each connection's lines with a fresh Predictor;
+    ``port`` 0 picks a free one (``server.server_address``). Run it with ``serve_forever()``."""
+
+    class Handler(socketserver.StreamRequestHandler):
+        def handle(self) -> None:
+            predictor = make_predictor()
+
+            def write(text: str) -> None:
+                self.wfile.write(text.encode())
+                self.wfile.flush()
+
+            serve_lines(predictor, (raw.decode("utf-8", "replace") for raw in self.rfile), write, modes, covariances)
+
+    socketserver.TCPServer.allow_reuse_address = True
+    return socketserver.TCPServer((host, port), Handler)

@@ -1,0 +1,126 @@
+"""hst serve: the Predictor behind a JSON-lines protocol (stdin/stdout or TCP)."""
+
+import io
+import json
+import socket
+import threading
+
+import numpy as np
+import pytest
+
+from hstorch import create_model
+from hstorch.cli import main
+from hstorch.deploy.predictor import Predictor
+from hstorch.deploy.serve import forecast_message, serve_lines, tcp_server
+
+# person 8's head yaw reaches models that do not read it: the Predictor says so once, as it should
+pytestmark = pytest.mark.filterwarnings("ignore:this model reads position")
+
+
+def predictor(modes: int = 20) -> Predictor:
+    return Predictor(create_model("constant-velocity-sampled", num_modes=modes), dt=0.4, num_hist=8, num_future=12)
+
+
+def frames(n: int = 5) -> list[dict]:
+    """Two people walking, one frame every 0.4 s."""
+    return [{"timestamp": 0.4 * k, "detections": {"7": [0.5 * k, 0.0], "8": {"position": [3.0, 1.0 + 0.3 * k],
+                                                                            "head_yaw": 1.57}}} for k in range(n)]
+
+
+def answers(p: Predictor, lines: list[str], **kw) -> list[dict]:
+    out: list[str] = []
+    serve_lines(p, lines, out.append, **kw)
+    assert all(o.endswith("\n") and "\n" not in o[:-1] for o in out)  # one line each
+    return [json.loads(o) for o in out]
+
+
+def test_each_frame_gets_the_predictors_own_forecast():
+    got = answers(predictor(), [json.dumps(f) for f in frames()])
+    ref = predictor()
+    for f in frames():
+        ref.update(f["timestamp"], {k: v if isinstance(v, list) else v["position"] for k, v in f["detections"].items()})
+    want = ref.predict()
+    last = got[-1]
+    assert [a["line"] for a in got] == [1, 2, 3, 4, 5] and last["timestamp"] == pytest.approx(1.6)
+    assert set(last["tracks"]) == {"7", "8"} and last["ms"] >= 0
+    np.testing.assert_allclose(last["times"], want.times, atol=1e-4)
+    np.testing.assert_allclose(last["weights"], want.weights, atol=1e-4)
+    for a, track in enumerate(want.track_ids):
+        t = last["tracks"][str(track)]
+        np.testing.assert_allclose(t["means"], want.means[a], atol=1e-4)  # [F, M, 2]
+        np.testing.assert_allclose(t["most_likely"], want.most_likely[a], atol=1e-4)
+        cov = np.asarray(t["cov"])  # [F, M, 3]: xx, xy, yy
+        np.testing.assert_allclose(cov, want.covariances[a].reshape(12, 20, 4)[..., [0, 1, 3]], atol=1e-4)
+
+
+def test_bad_lines_are_answered_with_their_error_and_change_nothing():
+    good = [json.dumps(f) for f in frames(3)]
+    bad = ["not json", "[1, 2]", json.dumps({"timestamp": 0.9, "detections": {"7": [1, 0]}, "speed": 3}),
+           json.dumps({"detections": {}}), json.dumps({"timestamp": True}),
+           json.dumps({"timestamp": 0.1, "detections": {}}),  # back in time
+           json.dumps({"timestamp": 0.9, "detections": {"7": [None, 0.0]}}),  # a NaN position
+           json.dumps({"timestamp": 0.9, "detections": {"7": {"position": [1, 0], "pose": 1}}}),
+           json.dumps({"timestamp": 0.9, "detections": {"7": {"head_yaw": 1}}}),
+           json.dumps({"timestamp": 0.9, "detections": {"7": ["a", 0]}}),
+           json.dumps({"timestamp": 0.9, "detections": [[1, 0]]}),
+           json.dumps({"timestamp": 0.9, "detections": {"7": [1, 0]}, "robot_pose": [0, 0]}),
+           '{"timestamp": 0.9, "detections": {"7": [1, 0], "7": [2, 0]}}', ""]
+    got = answers(predictor(), good[:2] + bad + good[2:])
+    errors = [a for a in got if "error" in a]
+    assert len(errors) == len(bad) - 1  # the blank line gets no answer
+    said = [e["error"] for e in errors]
+    for i, match in enumerate(["not JSON", "a line must be a JSON object, got list", "unknown field(s) 'speed'",
+                               "no 'timestamp'", "'timestamp' must be a number", "time went backwards",
+                               "position", "unknown field(s) 'pose'", "no 'position'", "numbers expected",
+                               "'detections' must be an object", "robot_pose must be a finite",
+                               "'7' appears twice in one object"]):
+        assert match in said[i], (match, said[i])
+    assert errors[0]["line"] == 3 and errors[5]["timestamp"] == 0.1
+    # the state is as if the bad lines had never come: the last forecast is the one of the good frames alone
+    assert got[-1]["tracks"] == answers(predictor(), good)[-1]["tracks"]
+
+
+def test_fewer_modes_no_covariances_and_a_reset():
+    lines = [json.dumps(f) for f in frames(3)]
+    full = answers(predictor(), lines)[-1]
+    few = answers(predictor(), lines, modes=3, covariances=False)[-1]
+    w = np.asarray(full["weights"])
+    keep = np.sort(np.argsort(-w, kind="stable")[:3])
+    assert few["weights"] == [full["weights"][k] for k in keep]
+    assert "cov" not in few["tracks"]["7"]
+    np.testing.assert_allclose(few["tracks"]["7"]["means"], np.asarray(full["tracks"]["7"]["means"])[:, keep])
+    got = answers(predictor(), lines + [json.dumps({"reset": True})] + lines[:1])  # back to t = 0 after a reset
+    assert got[3]["reset"] is True and "error" not in got[4] and got[4]["timestamp"] == 0.0
+    p = predictor()
+    p.update(0.0, {"7": (0.0, 0.0)})
+    assert forecast_message(p.predict(), modes=50)["weights"] == pytest.approx([0.05] * 20)  # K above M: all
+
+
+def test_tcp_connections_each_get_their_own_tracks():
+    server = tcp_server(predictor, "127.0.0.1", 0, modes=1, covariances=False)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        port = server.server_address[1]
+        for _ in range(2):  # the second connection starts at t = 0 again: no "time went backwards"
+            with socket.create_connection(("127.0.0.1", port), timeout=20) as s:
+                s.sendall(("\n".join(json.dumps(f) for f in frames(2)) + "\n").encode())
+                s.shutdown(socket.SHUT_WR)
+                got = [json.loads(line) for line in s.makefile().read().splitlines()]
+            assert [a["line"] for a in got] == [1, 2] and all("error" not in a for a in got)
+            assert len(got[1]["weights"]) == 1 and set(got[1]["tracks"]) == {"7", "8"}
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def test_hst_serve_on_stdin(monkeypatch, capsys):
+    lines = [json.dumps(f) for f in frames(3)] + ["oops"]
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
+    assert main(["serve", "--pretrained", "eth_ucy-zara1", "--modes", "2", "--no-cov"]) == 0
+    out = capsys.readouterr()
+    got = [json.loads(line) for line in out.out.splitlines()]
+    assert len(got) == 4 and "error" in got[3] and len(got[2]["weights"]) == 2
+    assert np.asarray(got[2]["tracks"]["8"]["means"]).shape == (12, 2, 2)
+    assert "1 line answered with an error" in out.err
+    with pytest.raises(SystemExit, match="pass exactly one of --checkpoint, --pretrained or --aoti"):
+        main(["serve"])
