@@ -204,7 +204,10 @@ def test_hst_compare_of_some_scenes_only(tmp_path, capsys):
     assert list(got["scenes"]) == ["s2"] and got["scenes"]["s2"]["difference"] == pytest.approx(0.5)
     assert {c["scene"] for side in got["cases"].values() for c in side} == {"s2"}
     with pytest.raises(SystemExit, match=r"a.csv \(a\) has no scene 'eth' \(its scenes: s1, s2\)"):
-        main(["compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--scene", "s1", "eth"])
+        main(["compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--scene", "s1,eth"])
+    assert main(["compare", "--scene", "s1", "--scene", "s2", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"),
+                 "--output-json", str(tmp_path / "d.json")]) == 0  # before the files, and repeated
+    assert list(json.loads((tmp_path / "d.json").read_text())["scenes"]) == ["s1", "s2", "average"]
 
 
 @settings(max_examples=60, deadline=None)
@@ -281,3 +284,26 @@ def test_hst_compare_by_speed_and_by_observed(tmp_path, capsys):
         main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--plot", str(tmp_path / "p.txt")])
     with pytest.raises(SystemExit, match="--bins groups the --by column"):
         main(["compare", str(tmp_path / "cv.csv"), str(tmp_path / "cvs.csv"), "--bins", "0", "1"])
+
+
+def test_several_models_each_against_the_first(tmp_path, capsys):
+    """hst compare FULL A B: each later model against the first (an ablation table), one plot each."""
+    full = rows(scenes=("s1", "s2"), seed=4)
+    full.to_csv(tmp_path / "full.csv", index=False)
+    for name, shift in (("no_fsa", 0.05), ("no interaction", -0.02)):
+        full.assign(min_ade=full["min_ade"] + shift).to_csv(tmp_path / f"{name}.csv", index=False)
+    assert main(["compare", str(tmp_path / "full.csv"), str(tmp_path / "no_fsa.csv"),
+                 f"noint={tmp_path / 'no interaction.csv'}", "--output-json", str(tmp_path / "c.json"),
+                 "--plot", str(tmp_path / "p.png")]) == 0
+    said = capsys.readouterr().out
+    assert "== no_fsa against full ==" in said and "== noint against full ==" in said
+    got = json.loads((tmp_path / "c.json").read_text())
+    assert got["first"]["name"] == "full" and [c["second"]["name"] for c in got["comparisons"]] == ["no_fsa", "noint"]
+    for c, shift in zip(got["comparisons"], (0.05, -0.02), strict=True):
+        assert c["scenes"]["average"]["difference"] == pytest.approx(shift)
+    assert (tmp_path / "p-no_fsa.png").is_file() and (tmp_path / "p-noint.png").is_file()
+    assert not (tmp_path / "p.png").exists()
+    # two files: the JSON of one pair, as before
+    assert main(["compare", str(tmp_path / "full.csv"), str(tmp_path / "no_fsa.csv"), "--output-json",
+                 str(tmp_path / "two.json")]) == 0
+    assert json.loads((tmp_path / "two.json").read_text())["second"]["name"] == "no_fsa"

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+import pandas as pd
+
 from ..data import eth_ucy
 from ..eval.compare import (
     DESCRIPTORS,
@@ -41,20 +43,53 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.bins is not None and not args.by:
         raise SystemExit("hst compare: --bins groups the --by column; pass --by too")
     plot = image_out("compare --plot", args.plot) if args.plot else None  # a bad path refused before the work
-    (name_a, path_a), (name_b, path_b) = _named(args.first), _named(args.second)
-    if name_a == name_b:
-        name_a, name_b = f"{name_a} (1)", f"{name_b} (2)"
-    a, b = read_rows(path_a), read_rows(path_b)
-    if args.scene:  # the scenes asked for, in both files
-        for rows, name, path in ((a, name_a, path_a), (b, name_b, path_b)):
+    named = [_named(spec) for spec in (args.first, *args.others)]
+    names = [n for n, _ in named]
+    if len(set(names)) < len(names):  # the same stem twice: number them
+        names = [f"{n} ({i + 1})" if names.count(n) > 1 else n for i, n in enumerate(names)]
+    if args.scene:
+        args.scene = [x for part in args.scene for x in part.split(",") if x]
+    tables = []
+    for name, (_, path) in zip(names, named, strict=True):
+        rows = read_rows(path)
+        if args.scene:  # the scenes asked for, in every file
             unknown = sorted(set(args.scene) - set(rows["scene"].astype(str)))
             if unknown:
                 raise SystemExit(f"hst compare: {path} ({name}) has no scene {', '.join(map(repr, unknown))} (its "
                                  f"scenes: {', '.join(map(str, rows['scene'].unique()))})")
-        a, b = (r[r["scene"].astype(str).isin(args.scene)] for r in (a, b))
-    pair = pair_rows(a, b, args.metric, (name_a, name_b), keep=[args.by] if args.by else [])
-    res = paired_difference(pair, args.metric, (name_a, name_b), resamples=args.resamples, seed=args.seed,
-                            level=args.level)
+            rows = rows[rows["scene"].astype(str).isin(args.scene)]
+        tables.append(rows)
+    several = len(named) > 2
+    results = []
+    for k in range(1, len(named)):  # each later model against the first
+        pair_plot = plot
+        if several:
+            print(("\n" if k > 1 else "") + f"== {names[k]} against {names[0]} ==")
+            if plot is not None:
+                pair_plot = plot.with_name(f"{plot.stem}-{_slug(names[k])}{plot.suffix}")
+        results.append(_compare_pair(args, tables[0], tables[k], (names[0], names[k]),
+                                     (named[0][1], named[k][1]), pair_plot))
+    if args.output_json:
+        out = Path(args.output_json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        doc = results[0] if not several else {"metric": args.metric, "first": results[0]["first"],
+                                              "comparisons": results}
+        out.write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {out}")
+    return 0
+
+
+def _slug(name: str) -> str:
+    """``name`` as a piece of a file name."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def _compare_pair(args: argparse.Namespace, a: pd.DataFrame, b: pd.DataFrame, names: tuple[str, str],
+                  paths: tuple[str, str], plot: Path | None) -> dict:
+    """One pair's tables, groups, cases and plots, printed; its figures as the JSON document of one pair."""
+    name_a, name_b = names
+    pair = pair_rows(a, b, args.metric, names, keep=[args.by] if args.by else [])
+    res = paired_difference(pair, args.metric, names, resamples=args.resamples, seed=args.seed, level=args.level)
     print(f"{args.metric}: {name_b} - {name_a}, over the agent-windows both score (negative: {name_b} lower); "
           f"{args.level:.0%} interval from {args.resamples} draws of each scene's people")
     _print_table(res, name_a, name_b)
@@ -63,13 +98,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
     groups = {}
     if args.by:
         edges = args.bins if args.bins is not None else (SPEED_BINS if args.by == "speed" else None)
-        groups = paired_by_group(pair, args.metric, args.by, (name_a, name_b), edges=edges,
-                                 resamples=args.resamples, seed=args.seed, level=args.level)
+        groups = paired_by_group(pair, args.metric, args.by, names, edges=edges, resamples=args.resamples,
+                                 seed=args.seed, level=args.level)
         unit = " (m/s, between the last two observed positions)" if args.by == "speed" else ""
         print(f"\nby {args.by}{unit}: each group's people drawn on their own")
         _print_table({(label, scene): r for label, part in groups.items() for scene, r in part.items()},
                      name_a, name_b, first=(args.by, "scene"))
-    cases = extreme_cases(pair, args.metric, (name_a, name_b), args.cases) if args.cases else {}
+    cases = extreme_cases(pair, args.metric, names, args.cases) if args.cases else {}
     for side, rows in cases.items():
         print(f"\nthe {len(rows)} {'person' if len(rows) == 1 else 'people'} for whom {name_b} is "
               f"{'furthest above' if side == 'worse' else 'furthest below'} {name_a}, each in its most extreme window:")
@@ -84,23 +119,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if plot:
         from ..viz import plot_grouped_difference, plot_paired_difference
 
-        print(f"wrote {plot_paired_difference(res, plot, args.metric, (name_a, name_b), args.level)}")
+        print(f"wrote {plot_paired_difference(res, plot, args.metric, names, args.level)}")
         if groups:  # beside it: <name>-by-<column>.png
             path = plot_grouped_difference(groups, plot.with_name(f"{plot.stem}-by-{args.by}{plot.suffix}"),
-                                           args.metric, (name_a, name_b), args.by, args.level)
+                                           args.metric, names, args.by, args.level)
             print(f"wrote {path}")
-    if args.output_json:
-        out = Path(args.output_json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"metric": args.metric, "first": {"name": name_a, "path": path_a},
-                                   "second": {"name": name_b, "path": path_b}, "resamples": args.resamples,
-                                   "seed": args.seed, "level": args.level, "scenes": res,
-                                   **({"by": args.by, "groups": groups} if args.by else {}),
-                                   **({"cases": {side: rows.to_dict(orient="records")
-                                                 for side, rows in cases.items()}} if cases else {})},
-                                  indent=2) + "\n")
-        print(f"wrote {out}")
-    return 0
+    return {"metric": args.metric, "first": {"name": name_a, "path": paths[0]},
+            "second": {"name": name_b, "path": paths[1]}, "resamples": args.resamples, "seed": args.seed,
+            "level": args.level, "scenes": res, **({"by": args.by, "groups": groups} if args.by else {}),
+            **({"cases": {side: rows.to_dict(orient="records") for side, rows in cases.items()}} if cases else {})}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -108,7 +135,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("compare", help="two models' hst eval --per-agent files, paired agent by agent: the "
                                        "difference of a metric, with an interval by people")
     c.add_argument("first", metavar="[NAME=]FILE", help="the first model's hst eval --per-agent file")
-    c.add_argument("second", metavar="[NAME=]FILE", help="the second's, of the same windows")
+    c.add_argument("others", nargs="+", metavar="[NAME=]FILE",
+                   help="the second's, of the same windows (or several: each compared with the first, as "
+                        "ablations with the full model; --plot then writes one per model, named after it)")
     c.add_argument("--metric", default="min_ade",
                    help="a column of the files: min_ade (default), min_fde, ml_ade, ml_fde, joint_min_ade, "
                         "joint_min_fde, nll")
@@ -118,8 +147,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--output-json", help="write the figures to this JSON file")
     c.add_argument("--plot", metavar="PNG", help="draw each scene's difference and interval (with --by, also "
                                                  "each group's, beside it as PNG's name with -by-<column>)")
-    c.add_argument("--scene", nargs="+", metavar="SCENE",
-                   help="these scenes of the files only (the 'scene' column: eth, hotel, ... or table)")
+    c.add_argument("--scene", action="append", metavar="SCENE[,SCENE]",
+                   help="these scenes of the files only (the 'scene' column: eth, hotel, ... or table; repeat, or "
+                        "separate by commas)")
     c.add_argument("--by", choices=list(DESCRIPTORS),
                    help="also the difference within groups of this column: speed (m/s between the last two "
                         "observed positions, in bins), observed (history steps seen), keypoint_steps (history "
