@@ -181,5 +181,7 @@ def tcp_server(make_predictor: Callable[[], Predictor], host: str, port: int, mo
 
             serve_lines(predictor, (raw.decode("utf-8", "replace") for raw in self.rfile), write, modes, covariances)
 
-    socketserver.TCPServer.allow_reuse_address = True
-    return socketserver.TCPServer((host, port), Handler)
+    class Server(socketserver.TCPServer):
+        allow_reuse_address = True  # a restarted server takes its port back at once
+
+    return Server((host, port), Handler)
