@@ -111,7 +111,7 @@ def cmd_study_modes(args: argparse.Namespace) -> int:
     index = args.window
     if args.agent is not None and args.window is None and args.timestamp is None:  # the agent's first window
         index = _first_window_of(ds, args.agent, args.recording)
-        s = ds.scene(index)
+        s = ds[index]
         print(f"agent {args.agent}: its first scored window, {s.recording} at {s.timestamp:g} s (--timestamp for "
               "another)")
     elif args.recording is not None or args.timestamp is not None:  # the window a --per-agent row names
@@ -159,7 +159,7 @@ def _first_window_of(ds: WindowDataset, agent: str, recording: str | None) -> in
         if recording is not None and name != recording:
             continue
         for i in ds.windows_of(r):
-            s = ds.scene(i)
+            s = ds[i]  # as plotted: the transforms (JRDB's 7 m rule) leave out some agents
             if want in set(id_text(pd.Series(s.agent_ids[s.score_mask]))):
                 return i
     where = f"recording {recording!r}" if recording is not None else "any recording here"
