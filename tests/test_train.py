@@ -564,6 +564,7 @@ def test_two_process_ddp(files, tmp_path):
     p = torchrun("train", "--resume", "--out", str(out), "--max-minutes", "10")  # both processes resume
     assert json.loads((out / "checkpoints" / "latest" / "state.json").read_text())["step"] == 3
     assert p.stdout.count("done: step 3,") == 1
+    assert p.stdout.count(f"next: hst calibrate --checkpoint {out} --cov-per-step") == 1  # once, as done
 
 
 def test_bad_configs_are_refused(files, tmp_path, capsys):

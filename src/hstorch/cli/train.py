@@ -312,7 +312,22 @@ def cmd_train(args: argparse.Namespace) -> int:
                   "checkpoint holds them unchanged; a lower --lr, fewer steps or more data may help")
         if by:  # the shell's code for a process a signal stopped
             return 128 + int(getattr(signal, by))
+        print(_next_steps(args, out))
     return 0
+
+
+def _next_steps(args: argparse.Namespace, out: Path) -> str:
+    """What to run on a finished run: calibrate on its validation data (calibrate reads them from the run),
+    then evaluate on held-out data."""
+    if args.dataset == "table":
+        ev = "--dataset table --files TEST_FILES"
+    elif args.dataset == "eth_ucy":
+        ev = f"--scene {args.scene} --split test --data-root {args.data_root}"
+    else:
+        ev = f"--dataset {args.dataset} --split test --data-root {args.data_root}"
+    cal = out / "calibrated.safetensors"
+    return (f"next: hst calibrate --checkpoint {out} --cov-per-step --write {cal}   # on the run's validation data"
+            f"\n      hst eval --checkpoint {cal} {ev}")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
