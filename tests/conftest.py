@@ -11,6 +11,8 @@ if settings is not None:
     # CI runs the same examples every time (a red run must mean a change broke something, not a draw);
     # elsewhere hypothesis explores new ones on every run.
     settings.register_profile("ci", derandomize=True)
+    # `pytest --hypothesis-profile deep`: ten times the examples, to look for what the usual runs miss
+    settings.register_profile("deep", max_examples=1000, deadline=None)
     if os.environ.get("CI"):
         settings.load_profile("ci")
 

@@ -7,6 +7,8 @@ import threading
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hstorch import create_model
 from hstorch.cli import main
@@ -124,3 +126,25 @@ def test_hst_serve_on_stdin(monkeypatch, capsys):
     assert "1 line answered with an error" in out.err
     with pytest.raises(SystemExit, match="pass exactly one of --checkpoint, --pretrained or --aoti"):
         main(["serve"])
+
+
+BAD = ["{", "null", json.dumps({"timestamp": "soon", "detections": {}}),
+       json.dumps({"timestamp": 99.0, "detections": {"7": [float("nan"), 0]}}),
+       json.dumps({"timestamp": 99.0, "detections": {"7": [1, 2, 3]}}),
+       json.dumps({"timestamp": 99.0, "detections": {"7": {"position": [1, 0], "keypoints": [[0, 0]]}}}),
+       json.dumps({"timestamp": -1.0, "detections": {"7": [0, 0]}}),
+       json.dumps({"timestamp": 99.0, "detections": {"7": [0, 0]}, "robot_position": [0, 0], "robot_pose": [0, 0, 0]}),
+       json.dumps({"timestamp": 99.0, "detections": {"7": [0, 0]}, "extra": 1})]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.sampled_from(BAD), max_size=12), st.randoms(use_true_random=False))
+def test_any_bad_lines_among_the_good_ones_leave_the_forecast_of_the_good_ones(bad, rnd):
+    good = [json.dumps(f) for f in frames(4)]
+    mixed = list(good)
+    for line in bad:  # each bad line somewhere after the first good one (before it, time -1 would be fine)
+        mixed.insert(rnd.randint(1, len(mixed)), line)
+    got = answers(predictor(), mixed)
+    assert sum("error" in a for a in got) == len(bad)
+    ok = [a for a in got if "error" not in a]
+    assert len(ok) == len(good) and ok[-1]["tracks"] == answers(predictor(), good)[-1]["tracks"]
