@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 from matplotlib.colors import PowerNorm  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
@@ -71,7 +72,7 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
         label = f"{name} ({pred.num_modes} mode{'s' if pred.num_modes > 1 else ''})"
         if agent is not None:
             zoom += [pos[agent], means[agent][:, order].reshape(-1, 2)]
-            label += "\n" + _agent_errors(pos[agent, H:], means[agent], means[agent, :, ml])
+            label += "\n" + _agent_errors(batch, pred, index, agent)
         ax.set_title(label)
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x [m]")
@@ -90,17 +91,17 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
     return save_figure(fig, path)
 
 
-def _agent_errors(truth: np.ndarray, modes: np.ndarray, likely: np.ndarray) -> str:
-    """One agent's minADE / minFDE over ``modes`` ``[F, M, 2]`` and the most likely mode's ADE ``likely``
-    ``[F, 2]``, against ``truth`` ``[F, 2]`` (NaN = unknown) as a line of text."""
-    known = np.isfinite(truth).all(-1)  # [F]
-    if not known.any():
+def _agent_errors(batch: SceneBatch, pred: Prediction, index: int, agent: int) -> str:
+    """The minADE / minFDE / ML-ADE of agent row ``agent`` of scene ``index`` (as the evaluation computes
+    them, over its known future steps, scored or not) as a line of text."""
+    from .eval.metrics import compute_metrics
+
+    gt = batch.future()  # [B, A, F, 2]
+    m = compute_metrics(pred, gt, torch.isfinite(gt).all(-1), batch.dt)
+    ade, fde, ml = (float(m[k][index, agent]) for k in ("min_ade", "min_fde", "ml_ade"))
+    if not np.isfinite(ade):
         return "no future step known"
-    err = np.linalg.norm(modes[known] - truth[known, None], axis=-1)  # [F', M]
-    text = f"minADE {err.mean(0).min():.2f} m"
-    if known[-1]:
-        text += f", minFDE {np.linalg.norm(modes[-1] - truth[-1], axis=-1).min():.2f} m"
-    return text + f", ML-ADE {np.linalg.norm(likely[known] - truth[known], axis=-1).mean():.2f} m"
+    return f"minADE {ade:.2f} m" + (f", minFDE {fde:.2f} m" if np.isfinite(fde) else "") + f", ML-ADE {ml:.2f} m"
 
 
 def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title: str = "") -> Path:
