@@ -83,6 +83,13 @@ def test_keyed_normals_are_standard_normal_and_independent():
     assert abs(float(np.corrcoef(e[0].flatten(), e[1].flatten())[0, 1])) < 0.01  # 5 sd of 200,000 pairs
     assert abs(float(np.corrcoef(e[0, :, :, 0].flatten(), e[0, :, :, 1].flatten())[0, 1])) < 0.05  # modes: 5 sd
     assert not torch.equal(keyed_normals(hist, 20, seed=-1), e)
+    # what "missing" and "zero" are does not hang on bits: a NaN of any sign or payload, -0.0 for 0.0
+    h = torch.zeros(1, 2, 3, 2)
+    h[0, :, 0] = float("nan")
+    other = h.clone()
+    other[0, 1, 0] = -other[0, 1, 0]  # -nan
+    other[0, 1, 1] = -0.0
+    torch.testing.assert_close(keyed_normals(other, 4), keyed_normals(h, 4))
 
 
 def test_registry():

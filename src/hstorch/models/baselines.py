@@ -60,8 +60,10 @@ def keyed_normals(history: torch.Tensor, num_modes: int, seed: int = 0) -> torch
     """Two standard normal draws per agent and mode, ``[2, B, A, M]`` float64, that are a function of ``seed``
     and the agent's own ``history`` ``[B, A, H, 2]`` (its float32 values, NaN included) alone: a counter-based
     generator keyed by a hash of the track, so that the same agent-window gets the same draws in any batch."""
+    x = history.detach().float().cpu()
+    x = torch.where(torch.isnan(x), torch.full_like(x, math.nan), x + 0.0)  # one NaN, and -0.0 is 0.0
     with np.errstate(over="ignore"):
-        bits = np.ascontiguousarray(history.detach().float().cpu().numpy()).view(np.uint32).astype(np.uint64)
+        bits = np.ascontiguousarray(x.numpy()).view(np.uint32).astype(np.uint64)
         key = np.full(bits.shape[:2], _mix(np.asarray([seed % 2**64], np.uint64) + _GOLDEN)[0], np.uint64)  # [B, A]
         for v in bits.reshape(*bits.shape[:2], -1).transpose(2, 0, 1):  # each of the H * 2 values
             key = _mix(key ^ (v + _GOLDEN))
