@@ -79,7 +79,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
             sys.stdout.write(text)
             sys.stdout.flush()
 
-        errors = serve_lines(predictor, sys.stdin, write, modes=args.modes, covariances=not args.no_cov)
+        try:
+            errors = serve_lines(predictor, sys.stdin, write, modes=args.modes, covariances=not args.no_cov)
+        except KeyboardInterrupt:
+            print("hst serve: stopped (Ctrl-C)", file=sys.stderr)
+            return 130
+        except BrokenPipeError:  # whoever read the answers went away: nothing left to answer to
+            print("hst serve: the reader of the answers closed its end; stopped", file=sys.stderr)
+            return 0
         print(f"hst serve: end of input; {count(errors, 'line')} answered with an error", file=sys.stderr)
         return 0
     first = [predictor]
