@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -148,3 +149,30 @@ def test_any_bad_lines_among_the_good_ones_leave_the_forecast_of_the_good_ones(b
     assert sum("error" in a for a in got) == len(bad)
     ok = [a for a in got if "error" not in a]
     assert len(ok) == len(good) and ok[-1]["tracks"] == answers(predictor(), good)[-1]["tracks"]
+
+
+def test_keypoints_and_head_yaw_reach_a_model_that_reads_them():
+    """A frame's keypoints (null where a joint was not seen) and head yaw arrive as the Predictor's own
+    update() would take them: the same forecast as a Predictor fed the arrays directly."""
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0,
+                                     features=["position", "keypoints", "head_yaw"])
+    model = HumanSceneTransformer(cfg).eval()
+    rng = np.random.default_rng(0)
+    served, direct = (Predictor(model, dt=0.4) for _ in range(2))
+    lines = []
+    for k in range(6):
+        kp = rng.normal(0, 0.3, (33, 3))
+        kp[::4] = np.nan  # joints not seen
+        det = {"position": [0.4 * k, 1.0], "keypoints": [[None if np.isnan(v) else float(v) for v in joint]
+                                                          for joint in kp], "head_yaw": 0.1 * k}
+        lines.append(json.dumps({"timestamp": 0.4 * k, "detections": {"p": det, "q": [2.0, 0.3 * k]}}))
+        direct.update(0.4 * k, {"p": {"position": (0.4 * k, 1.0), "keypoints": kp, "head_yaw": 0.1 * k},
+                                "q": (2.0, 0.3 * k)})
+    got = answers(served, lines)
+    assert all("error" not in a for a in got)
+    want = direct.predict()
+    np.testing.assert_allclose(got[-1]["tracks"]["p"]["means"], want.means[want.track_ids.index("p")], atol=1e-4)
+    assert direct.history()[2] is not None and np.isfinite(direct.history()[2]).any()  # the poses were kept
