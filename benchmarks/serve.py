@@ -6,12 +6,14 @@ Predictors of one model fed the same frames, interleaved in the same run, for 1 
                                [--modes K] [--no-cov] [--threads 2]
 
 Columns: the Predictor's frame (ms), the served frame (ms: parse, update, predict, encode), their ratio,
-and the answer's size (kB). Medians over the repeats.
+and the answer's size (kB). Medians over the repeats. As ``hst serve`` does, the garbage collector is
+frozen after the models are loaded (``--no-freeze``: not), which both Predictors then share.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import time
 
@@ -30,16 +32,21 @@ def main() -> None:
     p.add_argument("--modes", type=int, help="send the K most likely modes only")
     p.add_argument("--no-cov", action="store_true")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-freeze", action="store_true",
+                   help="leave out the gc.freeze() that hst serve makes after loading the model")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads; {args.pretrained}; modes sent: "
-          f"{args.modes or 'all'}, covariances {'no' if args.no_cov else 'yes'}")
+          f"{args.modes or 'all'}, covariances {'no' if args.no_cov else 'yes'}; gc.freeze() "
+          f"{'no' if args.no_freeze else 'yes'}")
     print(f"{'people':>6} {'predictor ms':>13} {'served ms':>10} {'x':>6} {'answer kB':>10}")
     for n in args.counts:
         rng = np.random.default_rng(n)
         start, vel = rng.uniform(-8, 8, (n, 2)), rng.normal(0, 0.6, (n, 2))
         direct = Predictor.from_pretrained(args.pretrained, max_agents=max(args.counts))
         served = Predictor.from_pretrained(args.pretrained, max_agents=max(args.counts))
+        if not args.no_freeze:
+            gc.freeze()
         dt = direct.dt
         plain, line_ms, sizes = [], [], []
         for k in range(8 + args.repeats):  # the first 8 frames fill the history

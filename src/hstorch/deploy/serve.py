@@ -50,14 +50,18 @@ def forecast_message(forecast: Forecast, modes: int | None = None, covariances: 
     M = len(forecast.weights)
     keep = (np.arange(M) if modes is None or modes >= M
             else np.sort(np.argsort(-forecast.weights, kind="stable")[:modes]))  # the most likely, in mode order
+    # every track at once: a few array operations and one tolist() each, not a dozen per track
+    means = _round(forecast.means[:, :, keep])  # [A][F][K][2]
+    likely = _round(forecast.most_likely)  # [A][F][2]
+    seen = np.round(np.asarray(forecast.last_seen, dtype=np.float64), 6).tolist()  # [A]
+    cov = None
+    if covariances:
+        c = forecast.covariances[:, :, keep]  # [A, F, K, 2, 2]
+        cov = _round(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], -1))  # [A][F][K][3]: xx, xy, yy
     tracks = {}
     for a, track_id in enumerate(forecast.track_ids):
-        t = {"most_likely": _round(forecast.most_likely[a]), "means": _round(forecast.means[a][:, keep]),
-             "last_seen": round(float(forecast.last_seen[a]), 6)}
-        if covariances:
-            c = forecast.covariances[a][:, keep]  # [F, K, 2, 2]
-            t["cov"] = _round(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], -1))  # [F, K, 3]
-        tracks[str(track_id)] = t
+        tracks[str(track_id)] = {"most_likely": likely[a], "means": means[a], "last_seen": seen[a],
+                                 **({"cov": cov[a]} if cov is not None else {})}
     return {"timestamp": forecast.timestamp, "times": _round(forecast.times),
             "weights": _round(forecast.weights[keep]), "tracks": tracks}
 
