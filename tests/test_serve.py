@@ -99,6 +99,23 @@ def test_fewer_modes_no_covariances_and_a_reset():
     assert forecast_message(p.predict(), modes=50)["weights"] == pytest.approx([0.05] * 20)  # K above M: all
 
 
+def test_two_clients_at_once_are_both_answered():
+    server = tcp_server(predictor, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        port = server.server_address[1]
+        with socket.create_connection(("127.0.0.1", port), timeout=20) as one, \
+                socket.create_connection(("127.0.0.1", port), timeout=20) as two:
+            one.sendall((json.dumps(frames(1)[0]) + "\n").encode())  # the first stays connected ...
+            first = json.loads(one.makefile().readline())
+            two.sendall((json.dumps(frames(1)[0]) + "\n").encode())  # ... and the second is answered meanwhile
+            second = json.loads(two.makefile().readline())
+        assert first["tracks"] == second["tracks"] and first["line"] == second["line"] == 1
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
 def test_tcp_connections_each_get_their_own_tracks():
     server = tcp_server(predictor, "127.0.0.1", 0, modes=1, covariances=False)
     threading.Thread(target=server.serve_forever, daemon=True).start()
@@ -176,3 +193,27 @@ def test_keypoints_and_head_yaw_reach_a_model_that_reads_them():
     want = direct.predict()
     np.testing.assert_allclose(got[-1]["tracks"]["p"]["means"], want.means[want.track_ids.index("p")], atol=1e-4)
     assert direct.history()[2] is not None and np.isfinite(direct.history()[2]).any()  # the poses were kept
+
+
+def test_hst_serve_on_a_port():
+    """The command as a robot starts it: a free port, printed; two connections one after the other, each
+    with its own tracks (the second starts at t = 0 again); stopped by a signal."""
+    import re
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "hstorch.cli", "serve", "--pretrained", "eth_ucy-zara1", "--port", "0",
+                          "--modes", "1", "--no-cov"], stderr=subprocess.PIPE, text=True)
+    try:
+        said = p.stderr.readline()
+        port = int(re.search(r"listening on 127\.0\.0\.1:(\d+)", said).group(1))
+        for _ in range(2):
+            with socket.create_connection(("127.0.0.1", port), timeout=60) as s:
+                s.sendall(("\n".join(json.dumps(f) for f in frames(2)) + "\n").encode())
+                s.shutdown(socket.SHUT_WR)
+                got = [json.loads(line) for line in s.makefile().read().splitlines()]
+            assert [a["line"] for a in got] == [1, 2] and all("error" not in a for a in got), got
+    finally:
+        p.terminate()
+        p.wait(timeout=30)
+        p.stderr.close()

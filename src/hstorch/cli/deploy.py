@@ -70,6 +70,7 @@ def _predictor(args: argparse.Namespace, cmd: str) -> Predictor:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     import sys
+    import threading
 
     from ..deploy.serve import serve_lines, tcp_server
 
@@ -92,15 +93,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
             return 0
         print(f"hst serve: end of input; {count(errors, 'line')} answered with an error", file=sys.stderr)
         return 0
-    first = [predictor]
+    first, lock = [predictor], threading.Lock()
 
-    def fresh() -> Predictor:  # the first connection takes the one loaded, each later one a new one
-        return first.pop() if first else _predictor(args, "serve")
+    def fresh() -> Predictor:  # the first connection takes the one loaded, each later one its own (a copy of
+        with lock:             # the model too: connections in threads of their own share nothing)
+            return first.pop() if first else _predictor(args, "serve")
 
     server = tcp_server(fresh, args.host, args.port, modes=args.modes, covariances=not args.no_cov)
     host, port = server.server_address[:2]
-    print(f"hst serve: listening on {host}:{port} (one client at a time; a JSON object per line)", file=sys.stderr,
-          flush=True)
+    print(f"hst serve: listening on {host}:{port} (each connection its own tracks; a JSON object per line)",
+          file=sys.stderr, flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:

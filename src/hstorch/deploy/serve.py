@@ -172,8 +172,10 @@ def serve_lines(predictor: Predictor, lines: Iterable[str], write: Callable[[str
 
 def tcp_server(make_predictor: Callable[[], Predictor], host: str, port: int, modes: int | None = None,
                covariances: bool = True) -> socketserver.TCPServer:
-    """A TCP server (one client at a time) that answers each connection's lines with a fresh Predictor;
-    ``port`` 0 picks a free one (``server.server_address``). Run it with ``serve_forever()``."""
+    """A TCP server that answers each connection's lines with a Predictor of its own (``make_predictor()``),
+    each connection in a thread of its own, so that a second client (a planner beside a viewer) is not
+    kept waiting by the first; ``port`` 0 picks a free one (``server.server_address``). Run it with
+    ``serve_forever()``."""
 
     class Handler(socketserver.StreamRequestHandler):
         def handle(self) -> None:
@@ -185,7 +187,8 @@ def tcp_server(make_predictor: Callable[[], Predictor], host: str, port: int, mo
 
             serve_lines(predictor, (raw.decode("utf-8", "replace") for raw in self.rfile), write, modes, covariances)
 
-    class Server(socketserver.TCPServer):
+    class Server(socketserver.ThreadingTCPServer):
         allow_reuse_address = True  # a restarted server takes its port back at once
+        daemon_threads = True  # a client still connected does not keep the process from ending
 
     return Server((host, port), Handler)
