@@ -118,6 +118,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.period is not None and args.every != 1:  # before loading anything
         raise SystemExit("hst replay: pass --every or --period, not both")
     predictor = _predictor(args, "replay")
+    import gc
+
+    gc.freeze()  # as a robot process would (docs/deploy.md): no collection walking torch's objects mid-frame
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
                  period=args.period, modes=args.modes,
