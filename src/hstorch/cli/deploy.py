@@ -77,6 +77,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     predictor = _predictor(args, "serve")  # loaded once: a bad model fails here, before any line is read
     import gc
 
+    gc.collect()  # what is garbage now is not kept for good
     gc.freeze()  # the collector leaves the model's and torch's objects alone: a frame's answer 8x cheaper to build
     if args.port is None:
         def write(text: str) -> None:
@@ -120,6 +121,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     predictor = _predictor(args, "replay")
     import gc
 
+    gc.collect()  # what is garbage now is not kept for good
     gc.freeze()  # as a robot process would (docs/deploy.md): no collection walking torch's objects mid-frame
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
