@@ -83,6 +83,23 @@ def test_bad_lines_are_answered_with_their_error_and_change_nothing():
     assert got[-1]["tracks"] == answers(predictor(), good)[-1]["tracks"]
 
 
+def test_a_forecast_json_cannot_hold_is_an_error_not_a_null():
+    """A model that predicts NaN: the line is answered with an error (orjson would write NaN as null)."""
+    cv = create_model("constant-velocity")
+
+    class Broken:
+        num_modes = 1
+
+        def forecast(self, batch):
+            p = cv.forecast(batch)
+            p.means[:] = float("nan")
+            return p
+
+    got = answers(Predictor(Broken(), dt=0.4, num_hist=8, num_future=12),
+                  [json.dumps({"timestamp": 0.0, "detections": {"7": [0, 0]}})])
+    assert got == [{"line": 1, "timestamp": 0.0, "error": "the forecast holds a value that is not finite"}]
+
+
 def test_fewer_modes_no_covariances_and_a_reset():
     lines = [json.dumps(f) for f in frames(3)]
     full = answers(predictor(), lines)[-1]
@@ -96,7 +113,7 @@ def test_fewer_modes_no_covariances_and_a_reset():
     assert got[3]["reset"] is True and "error" not in got[4] and got[4]["timestamp"] == 0.0
     p = predictor()
     p.update(0.0, {"7": (0.0, 0.0)})
-    assert forecast_message(p.predict(), modes=50)["weights"] == pytest.approx([0.05] * 20)  # K above M: all
+    assert forecast_message(p.predict(), modes=50)["weights"].tolist() == pytest.approx([0.05] * 20)  # K above M
 
 
 def test_two_clients_at_once_are_both_answered():

@@ -34,6 +34,7 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
+import orjson
 
 from .predictor import Forecast, Predictor
 
@@ -41,23 +42,27 @@ DIGITS = 4
 """Decimals of the numbers written (0.1 mm, 0.1 ms)."""
 
 
-def _round(a: np.ndarray) -> list:
-    return np.round(np.asarray(a, dtype=np.float64), DIGITS).tolist()
+def _round(a: np.ndarray) -> np.ndarray:
+    """``a`` rounded to :data:`DIGITS`, refused where a number is not finite (JSON holds none)."""
+    a = np.round(np.asarray(a, dtype=np.float64), DIGITS)
+    if not np.isfinite(a).all():
+        raise ValueError("the forecast holds a value that is not finite")
+    return a
 
 
 def forecast_message(forecast: Forecast, modes: int | None = None, covariances: bool = True) -> dict[str, Any]:
-    """``forecast`` as the JSON object of a line out (``modes``: the K most likely modes only)."""
+    """``forecast`` as the JSON object of a line out (``modes``: the K most likely modes only), its arrays
+    as numpy arrays (orjson writes them as nested lists)."""
     M = len(forecast.weights)
     keep = (np.arange(M) if modes is None or modes >= M
             else np.sort(np.argsort(-forecast.weights, kind="stable")[:modes]))  # the most likely, in mode order
-    # every track at once: a few array operations and one tolist() each, not a dozen per track
-    means = _round(forecast.means[:, :, keep])  # [A][F][K][2]
-    likely = _round(forecast.most_likely)  # [A][F][2]
+    means = _round(forecast.means[:, :, keep])  # [A, F, K, 2]
+    likely = _round(forecast.most_likely)  # [A, F, 2]
     seen = np.round(np.asarray(forecast.last_seen, dtype=np.float64), 6).tolist()  # [A]
     cov = None
     if covariances:
         c = forecast.covariances[:, :, keep]  # [A, F, K, 2, 2]
-        cov = _round(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], -1))  # [A][F][K][3]: xx, xy, yy
+        cov = _round(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], -1))  # [A, F, K, 3]: xx, xy, yy
     tracks = {}
     for a, track_id in enumerate(forecast.track_ids):
         tracks[str(track_id)] = {"most_likely": likely[a], "means": means[a], "last_seen": seen[a],
@@ -160,13 +165,8 @@ def serve_lines(predictor: Predictor, lines: Iterable[str], write: Callable[[str
         answer = handle_line(predictor, line, number, modes, covariances)
         if answer is None:
             continue
-        try:
-            text = json.dumps(answer, allow_nan=False, separators=(",", ":"))
-        except ValueError:  # a number JSON cannot hold: say so rather than write what no reader takes
-            answer = {"line": number, "error": "the forecast holds a value that is not finite"}
-            text = json.dumps(answer)
         errors += "error" in answer
-        write(text + "\n")
+        write(orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_APPEND_NEWLINE).decode())
     return errors
 
 
