@@ -214,6 +214,14 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         return TrackForecast(track_id, self.times, self.means[a], self.covariances[a], self.weights,
                              self.most_likely[a], float(self.last_seen[a]))
 
+    def likeliest_modes(self, k: int | None = None) -> np.ndarray:
+        """The indices of the ``k`` most likely modes (the weights are the scene's), in mode order; all of
+        them for ``k`` None or at least M."""
+        M = len(self.weights)
+        if k is None or k >= M:
+            return np.arange(M)
+        return np.sort(np.argsort(-self.weights, kind="stable")[:k])
+
     def to_frame(self, modes: int | None = None) -> pd.DataFrame:
         """The forecast as a table, one row per (track, future step, mode), to log or to save (what ``hst
         replay`` writes): ``timestamp``, ``agent_id``, ``step`` (1..F), ``future_time``, ``mode``, ``weight``,
@@ -227,8 +235,7 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         if A == 0:
             return pd.DataFrame()
         best = int(np.argmax(self.weights))
-        keep = (np.arange(M) if modes is None or modes >= M
-                else np.sort(np.argsort(-self.weights, kind="stable")[:modes]))  # the most likely, in mode order
+        keep = self.likeliest_modes(modes)
         a, s, m = (i.ravel() for i in np.meshgrid(np.arange(A), np.arange(F), keep, indexing="ij"))
         means, cov = self.means[a, s, m], self.covariances[a, s, m]  # [N, 2], [N, 2, 2]
         return pd.DataFrame({

@@ -53,9 +53,7 @@ def _round(a: np.ndarray) -> np.ndarray:
 def forecast_message(forecast: Forecast, modes: int | None = None, covariances: bool = True) -> dict[str, Any]:
     """``forecast`` as the JSON object of a line out (``modes``: the K most likely modes only), its arrays
     as numpy arrays (orjson writes them as nested lists)."""
-    M = len(forecast.weights)
-    keep = (np.arange(M) if modes is None or modes >= M
-            else np.sort(np.argsort(-forecast.weights, kind="stable")[:modes]))  # the most likely, in mode order
+    keep = forecast.likeliest_modes(modes)
     means = _round(forecast.means[:, :, keep])  # [A, F, K, 2]
     likely = _round(forecast.most_likely)  # [A, F, 2]
     seen = np.round(np.asarray(forecast.last_seen, dtype=np.float64), 6).tolist()  # [A]
