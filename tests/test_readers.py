@@ -332,6 +332,38 @@ def test_table_with_timestamps_on_no_grid_reads_with_its_median_step(tmp_path):
     assert rec.dt == pytest.approx(0.4) and rec.on_grid() and "most common gap" in rec.meta["dt_source"]
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from([1.0, 2.5, 3.0, 7.5, 10.0, 12.0, 15.0, 30.0]), st.floats(0.0, 0.45), st.floats(0.0, 0.03),
+       st.integers(0, 10 ** 6))
+def test_a_log_with_no_grid_reads_with_its_rate_despite_missed_detections(hz, dropped, jitter, seed):
+    """A tracker's log at a common rate, each detection stamped with its own time (jitter up to 3% of a
+    step), with up to 45% of its detections missing: dt is that rate's step, exactly, not the median of
+    all gaps (which missed detections pull up: a 3 Hz log with a fifth of them missing read 0.34 s)."""
+    from test_resample import jittered_log
+
+    from hstorch.data.schema import infer_step, track_step
+
+    step = 1.0 / hz
+    df = jittered_log(6, 60, step, jitter * step, seed)
+    keep = np.random.default_rng(seed + 1).random(len(df)) >= dropped
+    keep[df.groupby("agent_id").head(2).index] = True  # every track keeps two detections
+    df = df[keep].reset_index(drop=True)
+    dt, source = infer_step(df)
+    assert dt == pytest.approx(step, rel=1e-12, abs=0.0), (dt, step)
+    assert "no grid" in source and f"{hz:g} Hz" in source
+    assert track_step(df) == pytest.approx(step, rel=0.03)
+
+
+def test_round_step_keeps_steps_that_are_no_round_rate():
+    from hstorch.data.schema import round_step
+
+    assert round_step(0.34) == 0.34 and round_step(0.4) == 0.4 and round_step(2.5) == 2.5
+    assert round_step(0.0667) == pytest.approx(1 / 15) and round_step(0.1332) == pytest.approx(1 / 7.5)
+    assert round_step(0.1003) == 0.1 and round_step(0.012) == 0.012
+    with pytest.raises(ValueError, match="positive"):
+        round_step(0.0)
+
+
 def test_read_on_grid_resamples_what_is_off_the_grid_and_says_so(tmp_path, caplog):
     from test_resample import jittered_log
 

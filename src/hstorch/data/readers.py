@@ -143,7 +143,7 @@ def read_on_grid(paths: Iterable[str | Path], dt: float | None = None, resample:
         grid = to_grid(rec, resample) if rec.num_rows else rec
         if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
             log.warning("%s: resampled %s onto a %g s grid", path, f"from a {rec.dt:g} s grid" if rec.on_grid()
-                        else f"from timestamps on no grid (median gap within tracks {rec.dt:g} s)", grid.dt)
+                        else f"from timestamps on no grid (a {rec.dt:g} s step, {1 / rec.dt:g} Hz)", grid.dt)
         out.append(grid)
     return out
 

@@ -292,10 +292,39 @@ def keypoint_reach_message(landmark: int, point: np.ndarray, distance: float, wh
 
 
 def track_step(tracks: pd.DataFrame) -> float | None:
-    """The median gap between consecutive observations of one track, over all tracks: the step of a log
-    whose tracks are timestamped one by one (None when no track has two distinct timestamps)."""
+    """The step of a log whose tracks are timestamped one by one: the median gap between consecutive
+    observations of one track, over all tracks, taken over the gaps of a single step only (None when no
+    track has two distinct timestamps).
+
+    A tracker that misses detections leaves gaps of two or three steps, which pull the plain median up
+    (a 3 Hz log with a fifth of its detections dropped reads 0.34 s): the median is taken again over the
+    gaps under 1.5 times the last one until it settles, which keeps one step's gaps alone while at most
+    about half the detections are missing."""
     gaps, _ = _track_steps(tracks)
-    return float(np.median(gaps)) if gaps.size else None
+    if not gaps.size:
+        return None
+    step = float(np.median(gaps))
+    for _ in range(20):
+        single = gaps[gaps < 1.5 * step]
+        new = float(np.median(single)) if single.size else step
+        if new == step:
+            break
+        step = new
+    return step
+
+
+def round_step(step: float) -> float:
+    """A measured step (seconds) put on the round value it stands for: whichever is nearest of ``step``
+    to two significant digits (0.1 for 0.1003) and the step of a whole or half rate in Hz (1/15 s for
+    0.0667, 1/3 s for 0.334, 1/7.5 s for 0.1332), so that a jittered 15 Hz log gets 15 Hz, not 0.067 s."""
+    if not step > 0:
+        raise ValueError(f"a step must be positive, got {step}")
+    candidates = [float(f"{step:.2g}")]
+    for per_hz in (1, 2):  # whole and half rates
+        n = round(per_hz / step)
+        if n >= 1:
+            candidates.append(per_hz / n)
+    return min(candidates, key=lambda c: (abs(c - step), c))
 
 
 def median_speed(tracks: pd.DataFrame) -> float:
@@ -309,14 +338,16 @@ def median_speed(tracks: pd.DataFrame) -> float:
 def infer_step(tracks: pd.DataFrame) -> tuple[float | None, str]:
     """The ``dt`` of a track table, and how it was found: the most common gap between timestamps when
     every row lies on that grid; else (a log stamped detection by detection) the median gap within
-    tracks, to two digits (0.1 for a jittered 10 Hz log)."""
+    tracks (:func:`track_step`) on its round value (:func:`round_step`: 0.1 for a jittered 10 Hz log,
+    1/15 s for a 15 Hz one)."""
     t = tracks["timestamp"].to_numpy(np.float64)
     dt = infer_dt(t)
     if dt is None or on_grid(t, dt):
         return dt, "inferred: most common gap between timestamps"
     step = track_step(tracks)
-    dt = float(f"{step:.2g}") if step else dt
-    return dt, (f"inferred: the timestamps lie on no grid; {dt:g} s is the median gap within tracks (resample "
+    dt = round_step(step) if step else dt
+    return dt, (f"inferred: the timestamps lie on no grid; {dt:g} s ({1 / dt:g} Hz) is the median gap within "
+                f"tracks (of one step), {step:.4g} s, on its round value (resample "
                 "before cutting windows: --resample DT)")
 
 
