@@ -359,7 +359,8 @@ def test_round_step_keeps_steps_that_are_no_round_rate():
 
     assert round_step(0.34) == 0.34 and round_step(0.4) == 0.4 and round_step(2.5) == 2.5
     assert round_step(0.0667) == pytest.approx(1 / 15) and round_step(0.1332) == pytest.approx(1 / 7.5)
-    assert round_step(0.1003) == 0.1 and round_step(0.012) == 0.012
+    assert round_step(0.1003) == 0.1 and round_step(0.012) == 0.012 and round_step(0.335) == pytest.approx(1 / 3)
+    assert round_step(5.0) == 5.0 and round_step(1 / 30 * 1.008) == pytest.approx(1 / 30)
     with pytest.raises(ValueError, match="positive"):
         round_step(0.0)
 

@@ -174,6 +174,36 @@ def test_to_grid_puts_a_log_with_no_grid_on_one(n_agents, steps, step, jitter, d
             assert abs(ti - s[i]) < 1e-9 or s[i + 1] - s[i] <= max(2 * src, dt) + 1e-9
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from([1 / 15, 0.1, 1 / 3]), st.floats(0, 0.2), st.floats(0, 0.4), st.integers(0, 10 ** 6))
+def test_to_grid_bridges_one_missed_detection_of_a_jittered_log(step, jitter, dropped, seed):
+    """A jittered log (up to a fifth of a step) with single detections missing, put on its own step: every
+    grid time within each track's span is there (no rows lost), positions on the straight walk."""
+    from hstorch.data.resample import to_grid
+    from hstorch.data.schema import infer_step
+
+    df = jittered_log(4, 40, step, jitter * step, seed)
+    rng = np.random.default_rng(seed + 1)
+    drop = np.zeros(len(df), bool)
+    for _, rows in df.groupby("agent_id").groups.items():
+        rows = np.asarray(rows)
+        pick = rng.random(len(rows)) < dropped
+        pick[[0, -1]] = False
+        pick[1:] &= ~pick[:-1]  # never two in a row
+        drop[rows] = pick
+    df = df[~drop].reset_index(drop=True)
+    dt, _ = infer_step(df)
+    assert dt == pytest.approx(step, rel=1e-12)
+    out = to_grid(Recording(df, dt=dt), dt)
+    t0 = df.timestamp.min()
+    for agent, g in df.groupby("agent_id"):
+        k0 = np.ceil((g.timestamp.min() - t0) / dt - 1e-9)
+        k1 = np.floor((g.timestamp.max() - t0) / dt + 1e-9)
+        got = out.tracks[out.tracks.agent_id == agent]
+        assert len(got) == k1 - k0 + 1, (agent, len(got), k1 - k0 + 1, len(g))
+        np.testing.assert_allclose(got.x, agent + 0.7 * got.timestamp, atol=1e-9)
+
+
 def test_to_grid_keeps_a_recording_already_on_its_grid():
     from hstorch.data.resample import to_grid
 

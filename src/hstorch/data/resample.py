@@ -87,7 +87,10 @@ def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = Non
     common grid; the ``table`` reader then sets ``dt`` to the median gap within tracks) is resampled the
     same way. Gaps in a track of at most ``max_gap`` seconds are bridged, by default up to twice the
     source step or one new step, whichever is longer (downsampling bridges the dropouts shorter than a
-    new step)."""
+    new step); for a log with no grid, half a source step more, so that one missed detection is bridged
+    whatever the jitter of the two around it (up to a quarter step each: before 2026-12-23 half of
+    them were not, and a jittered 3 Hz log with a fifth of its detections missing came out with fewer
+    rows than it went in with)."""
     new = rec.dt if dt is None else float(dt)
     if new is None:
         raise unknown_dt(rec)
@@ -98,7 +101,8 @@ def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = Non
     old = rec.dt if rec.dt is not None else track_step(rec.tracks)
     if old is None:  # one observation per track: nothing to interpolate, every row snaps to the grid
         old = new
-    gap = max(2 * old, new) if max_gap is None else max_gap
+    jitter = 0.0 if rec.dt is not None and rec.on_grid() else 0.5 * old
+    gap = max(2 * old, new) + jitter if max_gap is None else max_gap
     return resample(Recording(rec.tracks, dt=old, name=rec.name, source=rec.source, meta=rec.meta), new, gap)
 
 

@@ -299,7 +299,8 @@ def track_step(tracks: pd.DataFrame) -> float | None:
     A tracker that misses detections leaves gaps of two or three steps, which pull the plain median up
     (a 3 Hz log with a fifth of its detections dropped reads 0.34 s): the median is taken again over the
     gaps under 1.5 times the last one until it settles, which keeps one step's gaps alone while at most
-    about half the detections are missing."""
+    about half the detections are missing; then the sum of the gaps of one to four steps over their
+    number of steps."""
     gaps, _ = _track_steps(tracks)
     if not gaps.size:
         return None
@@ -310,21 +311,28 @@ def track_step(tracks: pd.DataFrame) -> float | None:
         if new == step:
             break
         step = new
+    # then made precise by the gaps of one to four steps together: consecutive gaps share a timestamp, so
+    # their sum over a track is good to two stamps' jitter, where the median of n gaps is good to 1/sqrt(n)
+    # of one gap's (1/15 s against 0.066 s with a fifth of a step's jitter and a quarter missed)
+    for _ in range(2):
+        k = np.round(gaps / step)
+        use = (k >= 1) & (k <= 4)  # not chosen by how near a whole step each is: that would bias the sum
+        if not use.any():
+            break
+        step = float(gaps[use].sum() / k[use].sum())
     return step
 
 
 def round_step(step: float) -> float:
-    """A measured step (seconds) put on the round value it stands for: whichever is nearest of ``step``
-    to two significant digits (0.1 for 0.1003) and the step of a whole or half rate in Hz (1/15 s for
-    0.0667, 1/3 s for 0.334, 1/7.5 s for 0.1332), so that a jittered 15 Hz log gets 15 Hz, not 0.067 s."""
+    """A measured step (seconds) put on the round value it stands for: the step of a whole or half rate
+    in Hz up to 60 Hz when one lies within 1% of it (1/15 s for 0.0667, 1/3 s for 0.334, 1/7.5 s for
+    0.1332), else ``step`` to two significant digits (0.34, 0.012), so that a jittered 15 Hz log gets
+    15 Hz, not 0.067 s."""
     if not step > 0:
         raise ValueError(f"a step must be positive, got {step}")
-    candidates = [float(f"{step:.2g}")]
-    for per_hz in (1, 2):  # whole and half rates
-        n = round(per_hz / step)
-        if n >= 1:
-            candidates.append(per_hz / n)
-    return min(candidates, key=lambda c: (abs(c - step), c))
+    rates = [n / 2 for n in range(1, 121)]  # 0.5 .. 60 Hz by halves
+    rate = min(rates, key=lambda r: abs(1 / r - step))
+    return 1 / rate if abs(1 / rate - step) <= 0.01 * step else float(f"{step:.2g}")
 
 
 def median_speed(tracks: pd.DataFrame) -> float:
