@@ -128,11 +128,26 @@ def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
     assert main(["train", "--recipe", "eth_ucy-zara1", "--scene", "eth", "--data-root", str(tmp_path),
                  "--out", out]) == 0 and seen["scene"] == "eth"  # another held-out scene, the same recipe
     for extra, match in ((["--config", "eth_ucy"], "drop --config"), (["--resume"], "--recipe starts a new run"),
-                         (["--dataset", "table"], "not --dataset table")):
+                         (["--dataset", "table"], "needs --train-files"),
+                         (["--dataset", "jrdb"], "not --dataset jrdb")):
         with pytest.raises(SystemExit, match=match):
             main(["train", "--recipe", "eth_ucy-zara1", "--data-root", str(tmp_path), "--out", out, *extra])
     with pytest.raises(SystemExit, match="unknown pretrained"):
         main(["train", "--recipe", "eth_ucy-mars", "--data-root", str(tmp_path), "--out", out])
+
+    def tables(train_files, val_files, model_cfg, cfg, dt, grid, split_jumps=False):
+        seen.update(files=(list(train_files), list(val_files)), model=model_cfg, train=cfg)
+        return Empty(), Empty()
+
+    monkeypatch.setattr(train_data, "table_datasets", tables)
+    capsys.readouterr()
+    assert main(["train", "--recipe", "eth_ucy-zara1", "--train-files", "a.csv", "--out", out, "--overwrite",
+                 "--max-steps", "3"]) == 0  # the recipe on your recordings
+    want = recipe("eth_ucy-zara1", None, {"max_steps": 3})
+    assert seen["files"] == (["a.csv"], []) and seen["model"] == want.model and seen["train"] == want.train
+    said = capsys.readouterr().out
+    assert "the recipe of eth_ucy-zara1 (a model of eth_ucy) on your recordings: 3 steps" in said
+    assert "--files VAL_FILES" in said  # no validation recordings of its own to calibrate on
 
 
 def test_a_loaded_model_refuses_a_batch_of_other_steps():

@@ -160,12 +160,13 @@ def cmd_train(args: argparse.Namespace) -> int:
             rcp = recipe(args.recipe, model_overrides, train_overrides)
         except ValueError as e:
             raise SystemExit(f"hst train --recipe: {e}") from None
-        if args.dataset is None:
-            args.dataset = rcp.dataset
-        elif args.dataset != rcp.dataset:
+        if args.dataset is None:  # recordings named: the recipe's model and schedule on them
+            args.dataset = "table" if args.train_files else rcp.dataset
+        elif args.dataset not in (rcp.dataset, "table"):
             raise SystemExit(f"hst train --recipe {args.recipe}: it trains on {rcp.dataset}, not "
-                             f"--dataset {args.dataset}")
-        if args.scene is None:
+                             f"--dataset {args.dataset} (a recipe may also train on your recordings: "
+                             "--train-files)")
+        if args.scene is None and args.dataset == rcp.dataset:
             args.scene = rcp.scene
     args.dataset = args.dataset or ("table" if args.train_files else "eth_ucy")  # recordings named: a table
     if args.dataset == "eth_ucy" and args.scene not in eth_ucy.SCENES:
@@ -196,9 +197,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                 init_cfg.update(ABLATIONS[args.ablation])
     if rcp is not None:
         model_cfg, cfg = rcp.model, rcp.train
-        say(f"the recipe of {args.recipe}: {cfg.max_steps} steps"
+        on = f" (a model of {rcp.dataset}) on your recordings" if args.dataset != rcp.dataset else ""
+        say(f"the recipe of {args.recipe}{on}: {cfg.max_steps} steps"
             + (f" or {cfg.max_minutes:g} min" if cfg.max_minutes else "") + f", seed {cfg.seed}; afterwards "
-            f"`hst calibrate --checkpoint {out}` chooses the spread on validation, as for the shipped model")
+            f"`hst calibrate` chooses the spread on validation, as for the shipped model")
     elif saved is not None:
         changed = [f"{k}={v!r} (the run's: {saved[part].get(k)!r})"
                    for part, given in (("train", train_overrides), ("model", model_overrides))
@@ -326,8 +328,13 @@ def _next_steps(args: argparse.Namespace, out: Path) -> str:
     else:
         ev = f"--dataset {args.dataset} --split test --data-root {args.data_root}"
     cal = out / "calibrated.safetensors"
-    return (f"next: hst calibrate --checkpoint {out} --cov-per-step --write {cal}   # on the run's validation data"
-            f"\n      hst eval --checkpoint {cal} {ev}")
+    if args.dataset == "table" and not args.val_files:  # nothing of the run's own to calibrate on
+        calibrate = (f"next: hst calibrate --checkpoint {out} --files VAL_FILES --cov-per-step --write {cal}"
+                     "   # on recordings it did not train on")
+    else:
+        calibrate = (f"next: hst calibrate --checkpoint {out} --cov-per-step --write {cal}"
+                     "   # on the run's validation data")
+    return f"{calibrate}\n      hst eval --checkpoint {cal} {ev}"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
