@@ -10,6 +10,7 @@ from pathlib import Path
 from .._summary import count
 from ..data import eth_ucy
 from ..data.readers import READERS, quiet_jump_warning, read_recording, recording_files
+from ..data.rosbag import is_rosbag, read_rosbag
 from ..data.schema import DataFormatError, split_at_jumps
 from ._common import positive, whole_number
 
@@ -52,7 +53,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
                          "folder")
     targets: list[tuple[Path, Path]] = []
     for src in map(Path, args.input):
-        if src.is_dir():
+        if src.is_dir() and not is_rosbag(src):
             if out.suffix == ".parquet":
                 raise SystemExit(f"hst data convert: {src} is a folder; --out names the folder its Parquet files go "
                                  "to")
@@ -62,8 +63,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
                 raise SystemExit(f"hst data convert: {e}") from None
             # an output folder inside the input folder: what an earlier run wrote there is no input
             files = [p for p in files if not p.resolve().is_relative_to(out.resolve())] or files
-            targets += [(p, out / p.relative_to(src).with_suffix(".parquet")) for p in files]
-        elif src.is_file():
+            targets += [(p, out / p.relative_to(src).with_name(f"{p.stem}.parquet")) for p in files]
+        elif src.exists():
             targets.append((src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet"))
         else:
             raise SystemExit(f"hst data convert: {src}: no such file or folder")
@@ -79,7 +80,11 @@ def cmd_convert(args: argparse.Namespace) -> int:
     for path, dest in targets:
         try:
             with quiet_jump_warning(args.split_jumps):  # the jumps are cut below and counted
-                rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
+                if args.format == "rosbag" or (args.format == "auto" and is_rosbag(path)):
+                    rec = read_rosbag(path, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
+                                      marker_ns=args.marker_ns, dt=args.dt)
+                else:
+                    rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
             cuts = 0
             if args.split_jumps:  # before resampling, which would interpolate across a jump
                 tracks, cuts = split_at_jumps(rec.tracks)
@@ -91,6 +96,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
                 if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
                     grid.meta["dt_source"] = f"resampled from {grid.meta['resampled_from_dt']:g} s"
                 rec = grid
+        except ImportError as e:  # the ros extra
+            raise SystemExit(f"hst data convert: {path}: {e}") from None
         except (DataFormatError, ValueError) as e:  # one bad log of a folder: the others are still converted
             if len(targets) == 1:
                 raise
@@ -154,6 +161,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "(meta scene_points; needs the jrdb extra)")
     c.add_argument("--pointcloud-every", type=positive(int), default=15,
                    help="--format jrdb --pointclouds: read every n-th scan (default 15, one per second)")
+    c.add_argument("--topic", help="ROS bags: the topic of tracked people (default: the one whose messages hold a "
+                                   "list of people)")
+    c.add_argument("--frame", help="ROS bags: the fixed frame to put the people in through /tf (default: the tf "
+                                   "tree's root when their own frame moves in it, such as odom or map)")
+    c.add_argument("--robot-frame", help="ROS bags: the robot's frame, whose path is kept with the recording "
+                                         "(default: base_footprint or base_link)")
+    c.add_argument("--marker-ns", help="ROS bags of visualization_msgs/MarkerArray: the namespace of the markers "
+                                       "that are the people")
     c.add_argument("--dt", type=positive(float), help="seconds per step (default: inferred and reported)")
     c.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"],
                    help="the unit of a table's timestamps (written as seconds)")

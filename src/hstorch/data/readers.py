@@ -81,10 +81,15 @@ def register_reader(name: str) -> Callable[[Callable[..., Recording]], Callable[
 
 def read_recording(path: str | Path, format: str = "auto", dt: float | None = None, time_unit: str = "s"
                    ) -> Recording:
-    """Read one file of ``format`` (``auto``: ``.parquet``/``.csv`` -> table, ``.txt`` -> eth_ucy).
+    """Read one file of ``format`` (``auto``: ``.parquet``/``.csv`` -> table, ``.txt`` -> eth_ucy, ``.bag`` or a
+    ROS 2 bag folder -> rosbag).
     ``time_unit``: of a table's timestamps (``s``, ``ms``, ``us``, ``ns``; the recording is in seconds)."""
+    from .rosbag import is_rosbag
+
     path = Path(path)
-    if path.is_dir():
+    if format == "auto" and is_rosbag(path):
+        format = "rosbag"
+    if path.is_dir() and format != "rosbag":
         raise DataFormatError("a folder, not a recording: name one of its files", path=path)
     if format == "auto":
         format = {x: fmt for fmt, xs in RECORDING_SUFFIXES.items() for x in xs}.get(path.suffix.lower(), "")
@@ -93,7 +98,7 @@ def read_recording(path: str | Path, format: str = "auto", dt: float | None = No
                                   f"choose one of {sorted(READERS)}", path=path)
     if format not in READERS:
         raise ValueError(f"unknown format '{format}'; choose one of {sorted(READERS)}")
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     if time_unit != "s":
         if format != "table":
@@ -102,19 +107,24 @@ def read_recording(path: str | Path, format: str = "auto", dt: float | None = No
     return READERS[format](path, dt=dt)
 
 
-RECORDING_SUFFIXES = {"eth_ucy": (".txt",), "table": (".csv", ".parquet", ".pq")}
+RECORDING_SUFFIXES = {"eth_ucy": (".txt",), "table": (".csv", ".parquet", ".pq"), "rosbag": (".bag",)}
 
 
 def recording_files(paths: Iterable[str | Path], format: str = "auto") -> list[Path]:
     """``paths`` with every folder replaced by the recordings under it (recursively, sorted): the files of
     ``format``'s suffixes (``auto``: every format's)."""
+    from .rosbag import is_rosbag
+
     suffixes = RECORDING_SUFFIXES.get(format) or tuple(x for v in RECORDING_SUFFIXES.values() for x in v)
+    bags = format in ("auto", "rosbag")
     out: list[Path] = []
     for path in map(Path, paths):
-        if not path.is_dir():
+        if not path.is_dir() or (bags and is_rosbag(path)):
             out.append(path)
             continue
-        found = sorted(f for f in path.rglob("*") if f.is_file() and f.suffix.lower() in suffixes)
+        folders = sorted(m.parent for m in path.rglob("metadata.yaml") if is_rosbag(m.parent)) if bags else []
+        found = sorted([*(f for f in path.rglob("*") if f.is_file() and f.suffix.lower() in suffixes
+                          and not any(f.is_relative_to(b) for b in folders)), *folders])
         if not found:
             raise FileNotFoundError(f"{path}: a folder with no {'/'.join(suffixes)} recordings in it")
         out.extend(found)
@@ -442,6 +452,15 @@ def _separator(head: str, named: str | None = None) -> str:
     if "," in head or not any(c in head for c in ";\t"):
         return ","
     return max(";\t", key=head.count)
+
+
+@register_reader("rosbag")
+def read_rosbag_file(path: str | Path, dt: float | None = None) -> Recording:
+    """A ROS 1 bag or ROS 2 bag folder of tracked people, with the defaults of
+    :func:`hstorch.data.rosbag.read_rosbag` (its one topic of people, in the tf tree's fixed frame)."""
+    from .rosbag import read_rosbag
+
+    return read_rosbag(path, dt=dt)
 
 
 @register_reader("table")

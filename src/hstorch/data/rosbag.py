@@ -1,0 +1,410 @@
+"""Robot logs: the people a tracker published, read from a ROS 1 bag or a ROS 2 bag folder.
+
+``read_rosbag(path)`` turns one topic of tracked people into a canonical :class:`Recording` (one row per
+person per message), in a fixed frame, with the robot's own path in ``meta["robot"]``. It needs the
+``ros`` extra (``pip install 'hstorch[ros]'``: the pure-Python `rosbags` library; no ROS install).
+
+Which messages: any type that holds a list of people (a field ``people``, ``persons``, ``tracks``,
+``agents``, ``detections``, ``objects`` or ``markers``), each with an id (``track_id``, ``tracking_id``,
+``object_id``, ``id`` or ``name``) and a position (``position``, ``pos``, ``pose.position``,
+``pose.pose.position``, ``bbox.center.position`` or ``center.position``): ``people_msgs/People``,
+spencer's ``TrackedPersons``, ``visualization_msgs/MarkerArray`` (markers other than ADD are skipped,
+ids are ``ns/id``), ``derived_object_msgs/ObjectArray``, ``vision_msgs/Detection3DArray`` and the like.
+A ROS 1 bag carries its message definitions, and so does a ROS 2 bag written since Iron; for an older
+ROS 2 bag the types must be among the standard ones.
+
+Times are the messages' header stamps (the bag's receive time where a stamp is zero). Frames: positions
+are put into ``frame`` through the bag's ``/tf`` and ``/tf_static`` (interpolated between transforms, a
+detection more than ``TF_REACH`` seconds from any transform of a moving link is left out, with a count);
+by default the root of the tf tree when the detections' frame moves in it (``map`` or ``odom``: a track
+in ``base_link`` would carry the robot's own motion), else the detections' own frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .schema import DataFormatError, Recording
+
+log = logging.getLogger(__name__)
+
+LIST_FIELDS = ("people", "persons", "tracks", "agents", "detections", "objects", "markers")
+ID_FIELDS = ("track_id", "tracking_id", "object_id", "id", "name")
+POSITION_PATHS = (("position",), ("pos",), ("pose", "position"), ("pose", "pose", "position"),
+                  ("bbox", "center", "position"), ("center", "position"))
+ROBOT_FRAMES = ("base_footprint", "base_link")
+TF_REACH = 0.5
+"""Seconds: how far from a moving link's nearest transform a detection may lie and still be put through it."""
+
+
+def is_rosbag(path: str | Path) -> bool:
+    """A ROS 1 bag file (``.bag``) or a ROS 2 bag folder (one with a ``metadata.yaml``)."""
+    path = Path(path)
+    return (path.is_file() and path.suffix.lower() == ".bag") or (path.is_dir() and (path / "metadata.yaml").is_file())
+
+
+def _any_reader():  # noqa: ANN202
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError:
+        raise ImportError("reading ROS bags needs the ros extra: pip install 'hstorch[ros]' (the rosbags "
+                          "library, pure Python; no ROS install)") from None
+    return AnyReader
+
+
+# ------------------------------------------------------------------------------------------------ messages
+def _get(obj: Any, path: tuple[str, ...]) -> Any:
+    for name in path:
+        obj = getattr(obj, name, None)
+        if obj is None:
+            return None
+    return obj
+
+
+def _stamp(header: Any) -> float:
+    """Seconds of a header's stamp (0 when unset or absent)."""
+    stamp = getattr(header, "stamp", None)
+    return 0.0 if stamp is None else float(stamp.sec) + float(stamp.nanosec) * 1e-9
+
+
+def _frame(header: Any) -> str:
+    return str(getattr(header, "frame_id", "") or "").lstrip("/")
+
+
+def people_list(msg: Any) -> list | None:
+    """The message's list of people, or None when it has none of ``LIST_FIELDS``."""
+    for name in LIST_FIELDS:
+        items = getattr(msg, name, None)
+        if isinstance(items, list | tuple):
+            return list(items)
+    return None
+
+
+def _person(item: Any) -> tuple[str | int, str | None, tuple[float, float, float]] | None:
+    """``(id, marker namespace or None, (x, y, z))`` of one element of the list; None for a marker that is
+    not an ADD (a deletion)."""
+    marker = hasattr(item, "ns") and hasattr(item, "action")
+    if marker and item.action != 0:
+        return None
+    ident = next((v for f in ID_FIELDS if (v := getattr(item, f, None)) is not None and not isinstance(v, bytes)),
+                 None)
+    if ident is None or ident == "":
+        raise ValueError(f"an element of type {type(item).__name__} has no id: none of {', '.join(ID_FIELDS)}")
+    if isinstance(ident, np.integer):
+        ident = int(ident)
+    elif not isinstance(ident, int | str):
+        ident = str(ident)
+    pos = next((p for path in POSITION_PATHS if (p := _get(item, path)) is not None and hasattr(p, "x")), None)
+    if pos is None:
+        raise ValueError(f"an element of type {type(item).__name__} has no position: none of "
+                         + ", ".join(".".join(p) for p in POSITION_PATHS))
+    return ident, (str(item.ns) if marker else None), (float(pos.x), float(pos.y), float(getattr(pos, "z", 0.0) or 0.0))
+
+
+@dataclass
+class _Detections:
+    time: list[float] = field(default_factory=list)  # per row
+    frame: list[str] = field(default_factory=list)
+    ident: list[Any] = field(default_factory=list)
+    ns: list[str | None] = field(default_factory=list)  # markers' namespaces
+    xyz: list[tuple[float, float, float]] = field(default_factory=list)
+    message: list[int] = field(default_factory=list)  # 0-based message index, for errors
+
+
+# ------------------------------------------------------------------------------------------------ transforms
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """``[N, 3, 3]`` rotation matrices of unit quaternions ``[N, 4]`` (x, y, z, w)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+@dataclass
+class _Edge:
+    parent: str
+    static: bool
+    times: list[float] = field(default_factory=list)
+    trans: list[tuple[float, float, float]] = field(default_factory=list)
+    quat: list[tuple[float, float, float, float]] = field(default_factory=list)
+
+
+class TfTree:
+    """The transforms of a bag's ``/tf`` and ``/tf_static``: each frame's pose in its parent over time."""
+
+    def __init__(self) -> None:
+        self.edges: dict[str, _Edge] = {}
+
+    def add(self, parent: str, child: str, t: float, trans: tuple, quat: tuple, static: bool) -> None:
+        edge = self.edges.get(child)
+        if edge is None:
+            edge = self.edges[child] = _Edge(parent, static)
+        elif edge.parent != parent:
+            raise ValueError(f"frame {child!r} has two parents in /tf: {edge.parent!r} and {parent!r}")
+        edge.static = edge.static and static
+        edge.times.append(t)
+        edge.trans.append(trans)
+        edge.quat.append(quat)
+
+    def __contains__(self, frame: str) -> bool:
+        return frame in self.edges or any(e.parent == frame for e in self.edges.values())
+
+    def chain(self, frame: str) -> list[str]:
+        """``frame``, its parent, ..., the root of its tree."""
+        out = [frame]
+        while out[-1] in self.edges:
+            out.append(self.edges[out[-1]].parent)
+            if len(out) > 64:
+                raise ValueError(f"the /tf parents of {frame!r} loop: {' -> '.join(out[:8])} ...")
+        return out
+
+    def moves(self, frame: str) -> bool:
+        """Whether a link between ``frame`` and its root is a moving one (``/tf``, not ``/tf_static``)."""
+        return any(not self.edges[f].static for f in self.chain(frame)[:-1])
+
+    def _edge_at(self, child: str, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pose of ``child`` in its parent at ``times``: rotations ``[N, 3, 3]``, translations
+        ``[N, 3]`` and whether a transform lies within reach ``[N]``."""
+        e = self.edges[child]
+        t = np.asarray(e.times)
+        order = np.argsort(t, kind="stable")
+        t, p, q = t[order], np.asarray(e.trans)[order], np.asarray(e.quat)[order]
+        if e.static or len(t) == 1:
+            n = len(times)
+            ok = np.ones(n, bool) if e.static else np.abs(times - t[0]) <= TF_REACH
+            return np.repeat(_quat_to_matrix(q[-1:]), n, 0), np.repeat(p[-1:], n, 0), ok
+        hi = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
+        lo = hi - 1
+        span = t[hi] - t[lo]
+        w = np.clip(np.where(span > 0, (times - t[lo]) / np.where(span > 0, span, 1.0), 0.0), 0.0, 1.0)[:, None]
+        q_hi = np.where((np.sum(q[lo] * q[hi], -1) < 0)[:, None], -q[hi], q[hi])  # the shorter way round
+        quat = (1 - w) * q[lo] + w * q_hi  # normalised lerp: transforms come a few ms apart
+        trans = (1 - w) * p[lo] + w * p[hi]
+        near = np.minimum(np.abs(times - t[lo]), np.abs(times - t[hi]))  # past either end: held, if near it
+        return _quat_to_matrix(quat), trans, near <= TF_REACH
+
+    def to_root(self, frame: str, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pose of ``frame`` in its root at ``times``: ``[N, 3, 3]``, ``[N, 3]``, ok ``[N]``."""
+        n = len(times)
+        R, p, ok = np.repeat(np.eye(3)[None], n, 0), np.zeros((n, 3)), np.ones(n, bool)
+        for child in self.chain(frame)[:-1]:
+            r_e, p_e, ok_e = self._edge_at(child, times)
+            R, p, ok = r_e @ R, np.einsum("nij,nj->ni", r_e, p) + p_e, ok & ok_e
+        return R, p, ok
+
+    def transform(self, frame: str, target: str, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pose of ``frame`` in ``target`` at ``times`` (both in one tree)."""
+        if frame == target:
+            n = len(times)
+            return np.repeat(np.eye(3)[None], n, 0), np.zeros((n, 3)), np.ones(n, bool)
+        root_a, root_b = self.chain(frame)[-1], self.chain(target)[-1]
+        if root_a != root_b:
+            raise ValueError(f"no transform from {frame!r} to {target!r} in the bag's /tf and /tf_static (their "
+                             f"trees' roots are {root_a!r} and {root_b!r})")
+        Ra, pa, oka = self.to_root(frame, times)
+        Rb, pb, okb = self.to_root(target, times)
+        Rbt = np.transpose(Rb, (0, 2, 1))
+        return Rbt @ Ra, np.einsum("nij,nj->ni", Rbt, pa - pb), oka & okb
+
+
+# ------------------------------------------------------------------------------------------------ reading
+def _tf_messages(reader: Any) -> TfTree:
+    tree = TfTree()
+    conns = [c for c in reader.connections if c.msgtype.endswith("TFMessage")]
+    if not conns:  # (no connections to messages() means all of them)
+        return tree
+    for con, t_ns, raw in reader.messages(connections=conns):
+        msg = reader.deserialize(raw, con.msgtype)
+        static = con.topic.rstrip("/").endswith("tf_static")
+        for tf in msg.transforms:
+            t = _stamp(tf.header) or t_ns * 1e-9
+            tr, ro = tf.transform.translation, tf.transform.rotation
+            tree.add(_frame(tf.header), str(tf.child_frame_id).lstrip("/"), t, (tr.x, tr.y, tr.z),
+                     (ro.x, ro.y, ro.z, ro.w), static)
+    return tree
+
+
+def people_topics(reader: Any) -> list[tuple[str, str]]:
+    """``(topic, type)`` of each topic whose first message holds a list of people."""
+    out = []
+    for con in reader.connections:
+        if con.msgtype.endswith("TFMessage"):
+            continue
+        first = next(reader.messages(connections=[con]), None)
+        if first is None:
+            continue
+        try:
+            msg = reader.deserialize(first[2], con.msgtype)
+        except Exception:  # noqa: BLE001 - a type the bag holds no definition of: not ours to read
+            continue
+        if people_list(msg) is not None:
+            out.append((con.topic, con.msgtype))
+    return sorted(set(out))
+
+
+def _read_people(reader: Any, path: Path, topic: str) -> _Detections:
+    conns = [c for c in reader.connections if c.topic == topic]
+    det = _Detections()
+    for k, (con, t_ns, raw) in enumerate(_progress(reader.messages(connections=conns), reader, conns, path)):
+        msg = reader.deserialize(raw, con.msgtype)
+        items = people_list(msg)
+        if items is None:
+            raise DataFormatError(f"topic {topic} ({con.msgtype}) holds no list of people: none of the fields "
+                                  f"{', '.join(LIST_FIELDS)}", path=path)
+        header = getattr(msg, "header", None)
+        t_msg, frame_msg = _stamp(header) or t_ns * 1e-9, _frame(header)
+        for item in items:
+            try:
+                person = _person(item)
+            except ValueError as e:
+                raise DataFormatError(f"topic {topic}, message {k} ({con.msgtype}): {e}", path=path) from None
+            if person is None:
+                continue
+            own = getattr(item, "header", None)
+            det.time.append(_stamp(own) or t_msg)
+            det.frame.append(_frame(own) or frame_msg)
+            det.ident.append(person[0])
+            det.ns.append(person[1])
+            det.xyz.append(person[2])
+            det.message.append(k)
+    return det
+
+
+def _progress(messages: Iterable, reader: Any, conns: list, path: Path) -> Iterator:
+    from tqdm import tqdm
+
+    total = sum(c.msgcount for c in conns)
+    yield from tqdm(messages, total=total, desc=path.name, unit="msg", disable=total < 2000, leave=False)
+
+
+def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = None,
+                robot_frame: str | None = None, marker_ns: str | None = None, dt: float | None = None,
+                name: str | None = None) -> Recording:
+    """The people on ``topic`` of the bag at ``path`` as a canonical recording (see the module docstring).
+
+    ``topic``: by default the one topic whose messages hold a list of people (an error names them when
+    there are several). ``frame``: the fixed frame to put positions in (default: the tf tree's root when
+    the detections' frame moves in it, else their own). ``robot_frame``: the robot's frame, whose origin
+    becomes ``meta["robot"]`` (default: ``base_footprint`` or ``base_link`` when the tf tree has one).
+    ``marker_ns``: for a ``MarkerArray`` whose markers come in several namespaces (a sphere and a label
+    per person), the one whose markers are the people (an error names them when not given).
+    ``dt``: as the table reader's (default: inferred from the stamps; a tracker's stamps lie on no grid,
+    so resample before cutting windows: ``hst data convert`` does).
+    """
+    from .readers import recording_from_table
+
+    path = Path(path)
+    if not is_rosbag(path):
+        raise DataFormatError("not a ROS bag: a ROS 1 .bag file or a ROS 2 bag folder (with metadata.yaml)",
+                              path=path)
+    AnyReader = _any_reader()
+    try:
+        reader_cm = AnyReader([path])
+        reader = reader_cm.__enter__()
+    except Exception as e:  # noqa: BLE001 - rosbags' own errors: a damaged or unknown bag
+        raise DataFormatError(f"cannot open the bag: {e}", path=path) from None
+    try:
+        if topic is None:
+            found = people_topics(reader)
+            if not found:
+                topics = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections) or "none"
+                raise DataFormatError(f"no topic holds a list of people (fields {', '.join(LIST_FIELDS)}); its "
+                                      f"topics: {topics}. Name one with --topic", path=path)
+            if len(found) > 1:
+                raise DataFormatError("several topics hold people: " + ", ".join(f"{t} ({m})" for t, m in found)
+                                      + "; name one with --topic", path=path)
+            topic = found[0][0]
+        elif topic not in {c.topic for c in reader.connections}:
+            topics = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
+            raise DataFormatError(f"no topic {topic} in the bag; its topics: {topics}", path=path)
+        det = _read_people(reader, path, topic)
+        tree = _tf_messages(reader)
+    finally:
+        reader_cm.__exit__(None, None, None)
+    if not det.time:
+        raise DataFormatError(f"topic {topic} holds no people (every message's list is empty)", path=path)
+    spaces = sorted({n for n in det.ns if n is not None})
+    if marker_ns is not None or len(spaces) > 1:  # markers of several kinds per person (spheres, labels, ...)
+        if marker_ns not in spaces:
+            counts = pd.Series([n for n in det.ns if n is not None]).value_counts().sort_index()
+            raise DataFormatError(f"topic {topic}'s markers come in namespaces "
+                                  + ", ".join(f"{n!r} ({c} markers)" for n, c in counts.items())
+                                  + (f", not {marker_ns!r}" if marker_ns is not None else "")
+                                  + ": name the one that marks the people's positions with --marker-ns", path=path)
+        keep = [i for i, n in enumerate(det.ns) if n == marker_ns]
+        det = _Detections(*([getattr(det, f)[i] for i in keep] for f in ("time", "frame", "ident", "ns", "xyz",
+                                                                             "message")))
+
+    times, xyz = np.asarray(det.time, np.float64), np.asarray(det.xyz, np.float64)
+    frames = np.asarray(det.frame, object)
+    own = sorted(set(frames))
+    if frame is None:
+        moving = [f for f in own if f in tree and tree.moves(f)]
+        frame = tree.chain(moving[0])[-1] if moving else (own[0] if len(own) == 1 else None)
+        if frame is None:
+            raise DataFormatError(f"the people of {topic} come in several frames ({', '.join(own)}) and /tf puts "
+                                  "them in no common one; name one with --frame", path=path)
+        if moving:
+            log.info("%s: %s is in %s, which moves in /tf: positions put in %s", path, topic, moving[0], frame)
+    elif frame not in tree and any(f != frame for f in own):
+        raise DataFormatError(f"--frame {frame}: not a frame of the bag's /tf (its people are in "
+                              f"{', '.join(own)})", path=path)
+    ok = np.ones(len(times), bool)
+    for f in own:
+        rows = frames == f
+        if f == frame:
+            continue
+        if f not in tree:
+            raise DataFormatError(f"{topic}'s people are in frame {f!r}, which the bag's /tf does not know; "
+                                  f"cannot put them in {frame!r}", path=path)
+        try:
+            R, p, good = tree.transform(f, frame, times[rows])
+        except ValueError as e:
+            raise DataFormatError(str(e), path=path) from None
+        xyz[rows] = np.einsum("nij,nj->ni", R, xyz[rows]) + p
+        ok[rows] = good
+    if not ok.all():
+        log.warning("%s: %d of %d detections left out: no transform into %s within %g s of them", path,
+                    int((~ok).sum()), len(ok), frame, TF_REACH)
+    if frame in ROBOT_FRAMES or (not tree.edges and own and any(f in ROBOT_FRAMES for f in own)):
+        log.warning("%s: %s's people are in %s, a frame that moves with the robot, and the bag's /tf cannot put "
+                    "them in a fixed one: their tracks carry the robot's own motion", path, topic, frame)
+
+    ids = [det.ident[i] for i in np.flatnonzero(ok)]
+    if ids and not all(isinstance(v, int | np.integer) for v in ids):
+        ids = [str(v) for v in ids]
+    df = pd.DataFrame({"timestamp": times[ok], "agent_id": ids, "x": xyz[ok, 0], "y": xyz[ok, 1]})
+    messages = np.asarray(det.message)[ok]
+    dup = df.duplicated(["timestamp", "agent_id"], keep=False)
+    if dup.any():
+        same = df[dup].duplicated(keep=False)  # the very same row twice (a message republished): one is kept
+        if not same.all():
+            i = int(np.flatnonzero(dup.to_numpy() & ~same.reindex(df.index, fill_value=False).to_numpy())[0])
+            raise DataFormatError(f"topic {topic}, message {messages[i]}: person {df.agent_id.iloc[i]!r} twice at "
+                                  f"{df.timestamp.iloc[i]:.3f} s at two places", path=path)
+        log.warning("%s: %d detections repeated at the same stamp (a message republished?): kept once", path,
+                    int(df.duplicated(["timestamp", "agent_id"]).sum()))
+        df = df.drop_duplicates(["timestamp", "agent_id"]).reset_index(drop=True)
+    rec = recording_from_table(df, dt=dt, name=name or path.stem)
+    meta = {**rec.meta, "topic": topic, "frame": frame}
+    robot = robot_frame or next((f for f in ROBOT_FRAMES if f in tree), None)
+    if robot is not None:
+        if robot not in tree:
+            raise DataFormatError(f"--robot-frame {robot}: not a frame of the bag's /tf", path=path)
+        stamps = np.unique(df.timestamp.to_numpy())
+        try:
+            _, p, good = tree.transform(robot, frame, stamps)
+        except ValueError as e:
+            raise DataFormatError(f"the robot's frame: {e}", path=path) from None
+        meta["robot"] = {"timestamp": stamps[good].tolist(), "x": p[good, 0].tolist(), "y": p[good, 1].tolist()}
+    return Recording(rec.tracks, dt=rec.dt, name=rec.name, source=str(path), meta=meta)

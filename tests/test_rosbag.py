@@ -1,0 +1,284 @@
+"""ROS bags: tracked people read into the canonical form, put in a fixed frame through /tf."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+
+from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
+from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
+
+from hstorch.data.rosbag import TF_REACH, is_rosbag, read_rosbag  # noqa: E402
+from hstorch.data.schema import DataFormatError  # noqa: E402
+
+PERSON = """string name
+geometry_msgs/Point position
+geometry_msgs/Point velocity
+float64 reliability
+string[] tagnames
+string[] tags
+"""
+PEOPLE = """std_msgs/Header header
+people_msgs/Person[] people
+"""
+
+
+def typestore(ros1: bool):  # noqa: ANN201
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    ts.register({**get_types_from_msg(PERSON, "people_msgs/msg/Person"),
+                 **get_types_from_msg(PEOPLE, "people_msgs/msg/People"),
+                 **({} if "tf2_msgs/msg/TFMessage" in ts.fielddefs else  # not in the ROS 1 store
+                    get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))})
+    return ts
+
+
+def walker(i: int, t: float) -> tuple[float, float]:
+    """Person i's true position in the world (odom) frame at time t."""
+    return (-3.0 + i + 0.8 * t, 2.0 * i - 0.3 * t)
+
+
+def robot_pose(t: float) -> tuple[float, float, float]:
+    """The robot's x, y, yaw in odom: driving a curve."""
+    return (0.5 * t, 0.1 * t * t, 0.3 * t)
+
+
+LASER = (0.2, -0.1, 0.4, 0.5)  # x, y, z and yaw of the laser on the robot (/tf_static)
+
+
+def in_frame(xy: tuple[float, float], pose: tuple[float, float, float]) -> tuple[float, float]:
+    """A world point seen from a frame at ``pose`` (x, y, yaw)."""
+    dx, dy = xy[0] - pose[0], xy[1] - pose[1]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return (c * dx + s * dy, -s * dx + c * dy)
+
+
+class Bag:
+    """Writes a bag of people (and /tf) with rosbags: ROS 1 or ROS 2."""
+
+    def __init__(self, path, ros1: bool) -> None:
+        self.ros1, self.ts = ros1, typestore(ros1)
+        self.w = Writer1(path) if ros1 else Writer2(path, version=9)
+        self.w.open()
+        self.conns: dict[str, object] = {}
+        self.seq = 0
+
+    def T(self, name):  # noqa: ANN001, ANN201, N802
+        return self.ts.types[name]
+
+    def header(self, t: float, frame: str):  # noqa: ANN201
+        Time = self.T("builtin_interfaces/msg/Time")
+        sec = math.floor(t)
+        extra = {"seq": self.seq} if self.ros1 else {}
+        self.seq += 1
+        return self.T("std_msgs/msg/Header")(stamp=Time(sec=sec, nanosec=round((t - sec) * 1e9)), frame_id=frame,
+                                             **extra)
+
+    def write(self, topic: str, typ: str, msg, t: float) -> None:  # noqa: ANN001
+        if topic not in self.conns:
+            self.conns[topic] = self.w.add_connection(topic, typ, typestore=self.ts)
+        data = (self.ts.serialize_ros1 if self.ros1 else self.ts.serialize_cdr)(msg, typ)
+        self.w.write(self.conns[topic], round(t * 1e9), data)
+
+    def people(self, topic: str, t: float, frame: str, people: list[tuple[object, tuple[float, float]]]) -> None:
+        P, Point = self.T("people_msgs/msg/Person"), self.T("geometry_msgs/msg/Point")
+        items = [P(name=str(i), position=Point(x=x, y=y, z=0.0), velocity=Point(x=0.0, y=0.0, z=0.0), reliability=1.0,
+                   tagnames=[], tags=[]) for i, (x, y) in people]
+        self.write(topic, "people_msgs/msg/People", self.T("people_msgs/msg/People")(header=self.header(t, frame),
+                                                                                     people=items), t)
+
+    def tf(self, t: float, parent: str, child: str, pose: tuple[float, ...], static: bool = False) -> None:
+        x, y, z, yaw = pose if len(pose) == 4 else (pose[0], pose[1], 0.0, pose[2])
+        V, Q = self.T("geometry_msgs/msg/Vector3"), self.T("geometry_msgs/msg/Quaternion")
+        tr = self.T("geometry_msgs/msg/Transform")(translation=V(x=x, y=y, z=z),
+                                                   rotation=Q(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+        ts = self.T("geometry_msgs/msg/TransformStamped")(header=self.header(t, parent), child_frame_id=child,
+                                                          transform=tr)
+        self.write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage",
+                   self.T("tf2_msgs/msg/TFMessage")(transforms=[ts]), t)
+
+    def close(self) -> None:
+        self.w.close()
+
+
+T0 = 1.7e9  # stamps since the epoch, as a robot's are
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_people_in_a_fixed_frame_read_as_tracks(tmp_path, ros1):
+    """people_msgs/People in odom, stamped with jitter at 10 Hz: one row per person per message, ids as
+    text, positions as published, the step 0.1 s; no /tf, so no robot path."""
+    path = tmp_path / ("log.bag" if ros1 else "log")
+    bag = Bag(path, ros1)
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        t = T0 + 0.1 * k + rng.uniform(-0.004, 0.004)
+        bag.people("/people", t, "odom", [(i, walker(i, t - T0)) for i in range(3) if not (i == 2 and k < 10)])
+    bag.close()
+    assert is_rosbag(path)
+    rec = read_rosbag(path)
+    assert rec.dt == pytest.approx(0.1) and rec.meta["topic"] == "/people" and rec.meta["frame"] == "odom"
+    assert "robot" not in rec.meta and rec.num_rows == 3 * 40 - 10
+    t = rec.tracks.timestamp.to_numpy()
+    want = np.array([walker(int(i), s - T0) for i, s in zip(rec.tracks.agent_id, t, strict=True)])
+    np.testing.assert_allclose(rec.tracks[["x", "y"]].to_numpy(), want, atol=1e-6)
+    assert set(rec.tracks.agent_id) == {0, 1, 2}  # names that are numbers read as numbers, as in a table
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_people_seen_by_a_moving_robot_land_in_odom_through_tf(tmp_path, ros1):
+    """People published in the laser frame of a robot that drives and turns: /tf (odom -> base_link, 50 Hz)
+    and /tf_static (base_link -> laser) put them back where they walk in odom, to a micrometre, and the
+    robot's path becomes meta['robot']; detections outside the transforms' reach are left out. (Within 1e-4
+    m: the transforms are interpolated linearly between the 50 Hz samples of a curve.)"""
+    path = tmp_path / ("log.bag" if ros1 else "log")
+    bag = Bag(path, ros1)
+    bag.tf(T0, "base_link", "laser", LASER, static=True)
+    for k in range(0, 201):  # 4 s of odometry at 50 Hz
+        t = 0.02 * k
+        bag.tf(T0 + t, "odom", "base_link", robot_pose(t))
+    for k in range(50):  # 5 s of people at 10 Hz: the last second has no odometry
+        t = 0.1 * k + 0.013
+        pose = robot_pose(t)
+        laser_pose = (pose[0] + math.cos(pose[2]) * LASER[0] - math.sin(pose[2]) * LASER[1],
+                      pose[1] + math.sin(pose[2]) * LASER[0] + math.cos(pose[2]) * LASER[1], pose[2] + LASER[3])
+        bag.people("/tracked", T0 + t, "laser", [(i, in_frame(walker(i, t), laser_pose)) for i in range(2)])
+    bag.close()
+    rec = read_rosbag(path)
+    assert rec.meta["frame"] == "odom"
+    t = rec.tracks.timestamp.to_numpy() - T0
+    assert t.max() < 4.0 + TF_REACH + 1e-6 and t.max() > 4.0  # held up to TF_REACH past the last transform
+    want = np.array([walker(int(i), s) for i, s in zip(rec.tracks.agent_id, t, strict=True)])
+    held = t > 4.0  # past the odometry's end the robot's last pose is held: no longer exact
+    np.testing.assert_allclose(rec.tracks[["x", "y"]].to_numpy()[~held], want[~held], atol=1e-4)
+    robot = rec.meta["robot"]
+    rt = np.asarray(robot["timestamp"]) - T0
+    exact = rt <= 4.0
+    np.testing.assert_allclose(np.asarray(robot["x"])[exact], [robot_pose(s)[0] for s in rt[exact]], atol=2e-4)
+    np.testing.assert_allclose(np.asarray(robot["y"])[exact], [robot_pose(s)[1] for s in rt[exact]], atol=2e-4)
+    # in the robot's own frame instead, as asked for: the people move with it
+    own = read_rosbag(path, frame="base_link")
+    assert own.meta["frame"] == "base_link"
+    assert not np.allclose(own.tracks[["x", "y"]].to_numpy(), rec.tracks[["x", "y"]].to_numpy(), atol=0.1)
+
+
+def test_errors_name_the_bag_and_what_to_pass(tmp_path):
+    path = tmp_path / "two.bag"
+    bag = Bag(path, True)
+    for k in range(5):
+        bag.people("/people", T0 + 0.1 * k, "odom", [(0, (0.1 * k, 0.0))])
+        bag.people("/people_filtered", T0 + 0.1 * k, "odom", [(0, (0.1 * k, 0.0))])
+    bag.close()
+    with pytest.raises(DataFormatError, match=r"two\.bag.*several topics hold people: /people .*--topic"):
+        read_rosbag(path)
+    assert read_rosbag(path, topic="/people_filtered").num_rows == 5
+    with pytest.raises(DataFormatError, match="no topic /persons in the bag; its topics: /people, /people_filtered"):
+        read_rosbag(path, topic="/persons")
+    with pytest.raises(DataFormatError, match="--frame map: not a frame of the bag's /tf"):
+        read_rosbag(path, topic="/people", frame="map")
+    with pytest.raises(DataFormatError, match="not a ROS bag"):
+        read_rosbag(tmp_path / "log.csv")
+    for people, match in (([(0, (0.0, 0.0)), ("", (1.0, 0.0))], r"/people, message 2 .*has no id"),
+                          ([(0, (0.0, 0.0)), (0, (1.0, 0.0))], r"message 2: person '0' twice at 1700000000.200 s")):
+        path = tmp_path / "bad.bag"
+        bag = Bag(path, True)
+        for k in range(4):
+            bag.people("/people", T0 + 0.1 * k, "odom", people if k == 2 else people[:1])
+        bag.close()
+        with pytest.raises(DataFormatError, match=match):
+            read_rosbag(path)
+        path.unlink()
+
+
+def test_markers_of_several_namespaces_need_one_named(tmp_path):
+    """A tracker's MarkerArray with a sphere and a text label per person: the namespaces are named in the
+    error, and --marker-ns picks the one; deletions are skipped."""
+    path = tmp_path / "markers"
+    bag = Bag(path, False)
+    ts = bag.ts
+    M, MA = ts.types["visualization_msgs/msg/Marker"], ts.types["visualization_msgs/msg/MarkerArray"]
+    Pose, Point, Q = (ts.types[f"geometry_msgs/msg/{n}"] for n in ("Pose", "Point", "Quaternion"))
+    V, C = ts.types["geometry_msgs/msg/Vector3"], ts.types["std_msgs/msg/ColorRGBA"]
+    Dur = ts.types["builtin_interfaces/msg/Duration"]
+
+    Image, Mesh = ts.types["sensor_msgs/msg/CompressedImage"], ts.types["visualization_msgs/msg/MeshFile"]
+    nothing = np.zeros(0, np.uint8)
+
+    def marker(ns: str, i: int, x: float, t: float, action: int = 0):  # noqa: ANN202
+        return M(header=bag.header(t, "odom"), ns=ns, id=i, type=2, action=action,
+                 pose=Pose(position=Point(x=x, y=float(i), z=0.0), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0)),
+                 scale=V(x=1.0, y=1.0, z=1.0), color=C(r=1.0, g=0.0, b=0.0, a=1.0), lifetime=Dur(sec=0, nanosec=0),
+                 frame_locked=False, points=[], colors=[], texture_resource="",
+                 texture=Image(header=bag.header(t, ""), format="", data=nothing), uv_coordinates=[], text="",
+                 mesh_resource="", mesh_file=Mesh(filename="", data=nothing), mesh_use_embedded_materials=False)
+
+    for k in range(6):
+        t = T0 + 0.2 * k
+        ms = [marker(ns, i, 0.2 * k + i, t) for i in range(2) for ns in ("people", "labels")]
+        ms.append(marker("people", 7, 0.0, t, action=2))  # a deletion
+        bag.write("/viz", "visualization_msgs/msg/MarkerArray", MA(markers=ms), t)
+    bag.close()
+    with pytest.raises(DataFormatError,
+                       match=r"namespaces 'labels' \(12 markers\), 'people' \(12 markers\).*--marker-ns"):
+        read_rosbag(path)
+    rec = read_rosbag(path, marker_ns="people")
+    assert rec.num_rows == 12 and sorted(set(rec.tracks.agent_id)) == [0, 1]
+    np.testing.assert_allclose(rec.tracks.y, rec.tracks.agent_id.astype(float))
+
+
+def test_convert_writes_parquet_with_the_robot_path(tmp_path, capsys):
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+
+    path = tmp_path / "drive.bag"
+    bag = Bag(path, True)
+    for k in range(60):
+        t = 0.1 * k + 0.002 * (k % 3)
+        bag.tf(T0 + t, "odom", "base_link", robot_pose(t))
+        bag.people("/people", T0 + t, "base_link", [(i, in_frame(walker(i, t), robot_pose(t))) for i in range(2)])
+    bag.close()
+    assert main(["data", "convert", str(path), "--out", str(tmp_path / "out")]) == 0
+    said = capsys.readouterr().out
+    assert "drive.parquet" in said and "dt=0.1 s" in said
+    rec = Recording.from_parquet(tmp_path / "out" / "drive.parquet")
+    assert rec.on_grid() and rec.dt == pytest.approx(0.1) and rec.meta["frame"] == "odom"
+    assert len(rec.meta["robot"]["x"]) == 60
+    truth = pd.DataFrame([walker(int(i), s - T0) for i, s in zip(rec.tracks.agent_id, rec.tracks.timestamp,
+                                                                 strict=True)], columns=["x", "y"])
+    np.testing.assert_allclose(rec.tracks[["x", "y"]].to_numpy(), truth.to_numpy(), atol=1e-3)  # resampled
+
+
+def test_without_the_ros_extra_convert_names_it(tmp_path, monkeypatch):
+    from hstorch.cli import main
+    from hstorch.data import rosbag
+
+    path = tmp_path / "log.bag"
+    bag = Bag(path, True)
+    bag.people("/people", T0, "odom", [(0, (0.0, 0.0))])
+    bag.close()
+
+    def missing():  # noqa: ANN202
+        raise ImportError("reading ROS bags needs the ros extra: pip install 'hstorch[ros]'")
+
+    monkeypatch.setattr(rosbag, "_any_reader", missing)
+    with pytest.raises(SystemExit, match=r"log\.bag: reading ROS bags needs the ros extra"):
+        main(["data", "convert", str(path), "--out", str(tmp_path / "out")])
+
+
+def test_folders_of_bags_are_recordings(tmp_path):
+    """A folder holding a ROS 1 bag and a ROS 2 bag folder stands for both (the ROS 2 bag's own files are
+    not taken for recordings), so --files and --train-files take folders of bags."""
+    from hstorch.data.readers import read_recording, recording_files
+
+    (tmp_path / "logs").mkdir()
+    for name, ros1 in (("a.bag", True), ("b", False)):
+        bag = Bag(tmp_path / "logs" / name, ros1)
+        for k in range(5):
+            bag.people("/people", T0 + 0.1 * k, "odom", [(0, (0.1 * k, 0.0))])
+        bag.close()
+    files = recording_files([tmp_path / "logs"])
+    assert [f.name for f in files] == ["a.bag", "b"]
+    assert [read_recording(f).num_rows for f in files] == [5, 5]
