@@ -282,3 +282,39 @@ def test_folders_of_bags_are_recordings(tmp_path):
     files = recording_files([tmp_path / "logs"])
     assert [f.name for f in files] == ["a.bag", "b"]
     assert [read_recording(f).num_rows for f in files] == [5, 5]
+
+
+def test_spencer_tracks_skip_the_occluded(tmp_path):
+    """spencer_tracking_msgs/TrackedPersons: ids are uint64 track ids, positions under pose.pose.position,
+    and a track the tracker marks occluded (its own extrapolation) is not read as an observation."""
+    ts = typestore(True)
+    ts.register({**get_types_from_msg("uint64 track_id\nbool is_occluded\nbool is_matched\nuint64 detection_id\n"
+                                      "duration age\ngeometry_msgs/PoseWithCovariance pose\n"
+                                      "geometry_msgs/TwistWithCovariance twist",
+                                      "spencer_tracking_msgs/msg/TrackedPerson"),
+                 **get_types_from_msg("std_msgs/Header header\nspencer_tracking_msgs/TrackedPerson[] tracks",
+                                      "spencer_tracking_msgs/msg/TrackedPersons")})
+    path = tmp_path / "spencer.bag"
+    bag = Bag(path, True)
+    bag.ts = ts
+    T = ts.types
+    Pose, Point, Q = T["geometry_msgs/msg/Pose"], T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
+    V, Twist = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Twist"]
+    cov = np.zeros(36)
+    for k in range(10):
+        tracks = [T["spencer_tracking_msgs/msg/TrackedPerson"](
+            track_id=i, is_occluded=(i == 12 and 3 <= k < 6), is_matched=True, detection_id=0,
+            age=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0),
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](
+                pose=Pose(position=Point(x=0.1 * k, y=float(i), z=0.0), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0)),
+                covariance=cov),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                twist=Twist(linear=V(x=0.0, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.0)), covariance=cov))
+            for i in (5, 12)]
+        msg = T["spencer_tracking_msgs/msg/TrackedPersons"](header=bag.header(T0 + 0.1 * k, "odom"), tracks=tracks)
+        bag.write("/spencer/perception/tracked_persons", "spencer_tracking_msgs/msg/TrackedPersons", msg, T0 + 0.1 * k)
+    bag.close()
+    rec = read_rosbag(path)
+    counts = rec.tracks.agent_id.value_counts()
+    assert counts[5] == 10 and counts[12] == 7
+    np.testing.assert_allclose(rec.tracks.y, rec.tracks.agent_id.astype(float))

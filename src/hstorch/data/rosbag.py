@@ -89,9 +89,10 @@ def people_list(msg: Any) -> list | None:
 
 def _person(item: Any) -> tuple[str | int, str | None, tuple[float, float, float]] | None:
     """``(id, marker namespace or None, (x, y, z))`` of one element of the list; None for a marker that is
-    not an ADD (a deletion)."""
+    not an ADD (a deletion) and for a track the tracker marks occluded (``is_occluded``: where it was not
+    seen, its position is the tracker's own extrapolation, not an observation)."""
     marker = hasattr(item, "ns") and hasattr(item, "action")
-    if marker and item.action != 0:
+    if (marker and item.action != 0) or getattr(item, "is_occluded", False):
         return None
     ident = next((v for f in ID_FIELDS if (v := getattr(item, f, None)) is not None and not isinstance(v, bytes)),
                  None)
@@ -116,6 +117,7 @@ class _Detections:
     ns: list[str | None] = field(default_factory=list)  # markers' namespaces
     xyz: list[tuple[float, float, float]] = field(default_factory=list)
     message: list[int] = field(default_factory=list)  # 0-based message index, for errors
+    skipped: int = 0  # deletions and occluded tracks
 
 
 # ------------------------------------------------------------------------------------------------ transforms
@@ -269,6 +271,7 @@ def _read_people(reader: Any, path: Path, topic: str) -> _Detections:
             except ValueError as e:
                 raise DataFormatError(f"topic {topic}, message {k} ({con.msgtype}): {e}", path=path) from None
             if person is None:
+                det.skipped += 1
                 continue
             own = getattr(item, "header", None)
             det.time.append(_stamp(own) or t_msg)
@@ -343,7 +346,9 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
                                   + ": name the one that marks the people's positions with --marker-ns", path=path)
         keep = [i for i, n in enumerate(det.ns) if n == marker_ns]
         det = _Detections(*([getattr(det, f)[i] for i in keep] for f in ("time", "frame", "ident", "ns", "xyz",
-                                                                             "message")))
+                                                                             "message")), det.skipped)
+    if det.skipped:
+        log.info("%s: %d elements of %s skipped (marker deletions, tracks marked occluded)", path, det.skipped, topic)
 
     times, xyz = np.asarray(det.time, np.float64), np.asarray(det.xyz, np.float64)
     frames = np.asarray(det.frame, object)
