@@ -318,3 +318,14 @@ def test_spencer_tracks_skip_the_occluded(tmp_path):
     counts = rec.tracks.agent_id.value_counts()
     assert counts[5] == 10 and counts[12] == 7
     np.testing.assert_allclose(rec.tracks.y, rec.tracks.agent_id.astype(float))
+
+
+def test_people_in_the_robot_frame_without_tf_are_read_with_a_warning(tmp_path, caplog):
+    path = tmp_path / "nolocal.bag"
+    bag = Bag(path, True)
+    for k in range(5):
+        bag.people("/people", T0 + 0.1 * k, "base_link", [(0, (1.0, 0.0))])
+    bag.close()
+    with caplog.at_level("WARNING", logger="hstorch"):
+        rec = read_rosbag(path)
+    assert rec.meta["frame"] == "base_link" and "carry the robot's own motion" in caplog.text

@@ -353,6 +353,7 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
     times, xyz = np.asarray(det.time, np.float64), np.asarray(det.xyz, np.float64)
     frames = np.asarray(det.frame, object)
     own = sorted(set(frames))
+    asked = frame is not None
     if frame is None:
         moving = [f for f in own if f in tree and tree.moves(f)]
         frame = tree.chain(moving[0])[-1] if moving else (own[0] if len(own) == 1 else None)
@@ -381,7 +382,7 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
     if not ok.all():
         log.warning("%s: %d of %d detections left out: no transform into %s within %g s of them", path,
                     int((~ok).sum()), len(ok), frame, TF_REACH)
-    if frame in ROBOT_FRAMES or (not tree.edges and own and any(f in ROBOT_FRAMES for f in own)):
+    if not asked and frame in ROBOT_FRAMES and not tree.moves(frame):
         log.warning("%s: %s's people are in %s, a frame that moves with the robot, and the bag's /tf cannot put "
                     "them in a fixed one: their tracks carry the robot's own motion", path, topic, frame)
 
