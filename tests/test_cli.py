@@ -345,6 +345,18 @@ def test_convert_puts_a_log_with_no_grid_on_one(tmp_path, capsys):
     pd.testing.assert_frame_equal(Recording.from_parquet(tmp_path / "c.parquet").tracks, b.tracks)
 
 
+def test_data_info_describes_a_recording(tmp_path, capsys):
+    from test_resample import jittered_log
+
+    jittered_log(3, 40, 0.1, 0.01, seed=2).drop(columns="frame").to_csv(tmp_path / "log.csv", index=False)
+    assert main(["data", "info", str(tmp_path / "log.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "120 rows, 3 agents" in out and "dt 0.1 s" in out and "not on a common grid" in out
+    assert "rows per agent: median 40, max 40" in out
+    with pytest.raises(SystemExit, match="nope.csv: no such file"):
+        main(["data", "info", str(tmp_path / "nope.csv")])
+
+
 def test_hst_pose_names_an_unreadable_image_and_a_box_turned_round(tmp_path, capsys):
     """Checked before any pose is run (so without the pose extra too): the file, line and column."""
     from PIL import Image

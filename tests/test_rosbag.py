@@ -329,3 +329,24 @@ def test_people_in_the_robot_frame_without_tf_are_read_with_a_warning(tmp_path, 
     with caplog.at_level("WARNING", logger="hstorch"):
         rec = read_rosbag(path)
     assert rec.meta["frame"] == "base_link" and "carry the robot's own motion" in caplog.text
+
+
+def test_info_lists_topics_people_and_the_tf_tree(tmp_path, capsys):
+    from hstorch.cli import main
+
+    path = tmp_path / "drive.bag"
+    bag = Bag(path, True)
+    bag.tf(T0, "base_link", "laser", LASER, static=True)
+    for k in range(20):
+        t = 0.1 * k
+        bag.tf(T0 + t, "odom", "base_link", robot_pose(t))
+        bag.people("/people", T0 + t, "laser", [(i, (1.0 + i, 0.0)) for i in range(3)])
+    bag.close()
+    assert main(["data", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "/people" in out and "people_msgs/msg/People  people: 3.0 a message, in laser" in out
+    assert "odom -> base_link (moving, 10.0 Hz)" in out and "base_link -> laser (static)" in out
+    assert f"hst data convert {path} --out DIR" in out
+    assert main(["data", "info", str(path), "--read"]) == 0
+    out = capsys.readouterr().out
+    assert "60 rows, 3 agents" in out and "in frame odom" in out and "the robot's path: 20 positions" in out

@@ -115,6 +115,78 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_info(args: argparse.Namespace) -> int:
+    """What each recording or bag holds."""
+    from ..data.rosbag import describe_bag
+
+    for i, src in enumerate(map(Path, args.input)):
+        if i:
+            print()
+        try:
+            if is_rosbag(src) and not args.read:
+                _print_bag(describe_bag(src))
+                continue
+            if is_rosbag(src):
+                rec = read_rosbag(src, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
+                                  marker_ns=args.marker_ns)
+            else:
+                rec = read_recording(src)
+        except ImportError as e:
+            raise SystemExit(f"hst data info: {src}: {e}") from None
+        except FileNotFoundError as e:
+            raise SystemExit(f"hst data info: {e}") from None
+        _print_recording(src, rec)
+    return 0
+
+
+def _print_bag(info: dict) -> None:
+    print(f"{info['path']}: {info['seconds']:.1f} s, {count(info['messages'], 'message')}")
+    width = max((len(t["topic"]) for t in info["topics"]), default=5)
+    for t in info["topics"]:
+        rate = f"{t['rate_hz']:7.2f} Hz" if t["rate_hz"] is not None else "      - Hz"
+        people = (f"  people: {t['people_per_message']:.1f} a message, in {', '.join(t['frames']) or '(no frame)'}"
+                  if "frames" in t else "")
+        print(f"  {t['topic']:<{width}}  {t['messages']:>7}  {rate}  {t['type']}{people}")
+    if info["tf"]:
+        print("  tf:")
+        for e in info["tf"]:
+            kind = f"moving, {e['rate_hz']:.1f} Hz" if e["moving"] and e["rate_hz"] else ("moving" if e["moving"]
+                                                                                          else "static")
+            print(f"    {e['parent']} -> {e['frame']} ({kind})")
+    found = [t for t in info["topics"] if "frames" in t]
+    if not found:
+        print("  no topic holds a list of people (docs/data.md, \"ROS bags\")")
+    else:
+        topic = "" if len(found) == 1 else f" --topic {found[0]['topic']}"
+        print(f"  convert: hst data convert {info['path']}{topic} --out DIR   (the people in the tf tree's fixed "
+              "frame; --frame F to choose)")
+
+
+def _print_recording(src: Path, rec) -> None:  # noqa: ANN001
+    t = rec.tracks
+    span = float(t.timestamp.max() - t.timestamp.min()) if len(t) else 0.0
+    dt = f"{rec.dt:.6g} s" if rec.dt else "unknown"
+    print(f"{src}: {count(rec.num_rows, 'row')}, {count(t['agent_id'].nunique(), 'agent')}, {span:.1f} s; dt {dt} "
+          f"({rec.meta.get('dt_source', '')}); {'on' if rec.on_grid() else 'not on'} a common grid")
+    if len(t):
+        per_agent = t.groupby("agent_id").size()
+        print(f"  rows per agent: median {per_agent.median():g}, max {per_agent.max()}; at most "
+              f"{t.groupby('timestamp').size().max()} agents at one time")
+    if rec.has_keypoints:
+        from ..data.schema import KEYPOINT_COLUMNS
+
+        print(f"  keypoints at {t[list(KEYPOINT_COLUMNS)].notna().all(axis=1).mean():.0%} of the rows")
+    if rec.has_head_yaw:
+        print(f"  head yaw at {t['head_yaw'].notna().mean():.0%} of the rows")
+    meta = rec.meta if isinstance(rec.meta, dict) else {}
+    if meta.get("frame") or meta.get("topic"):
+        print(f"  from topic {meta.get('topic')}, in frame {meta.get('frame')}")
+    if meta.get("robot"):
+        print(f"  the robot's path: {count(len(meta['robot']['timestamp']), 'position')}")
+    if meta.get("scene_points"):
+        print(f"  static scene points: {len(meta['scene_points']['x'])}")
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from ..data.crowd import SPLITS, CrowdConfig, write_benchmark
 
@@ -179,6 +251,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: a "
                         "tracker's id switch); the rows after the k-th jump get the id <id>~k")
     c.set_defaults(func=cmd_convert)
+
+    i = data.add_parser("info", help="what recordings and ROS bags hold (for a bag: its topics, which hold "
+                                     "people, and its tf tree)")
+    i.add_argument("input", nargs="+", help="recordings or bags")
+    i.add_argument("--read", action="store_true", help="for a bag: read its people as hst data convert would "
+                                                       "and describe that recording")
+    for flag in ("--topic", "--frame", "--robot-frame", "--marker-ns"):
+        i.add_argument(flag, help=f"with --read: as hst data convert {flag}")
+    i.set_defaults(func=cmd_info)
 
     sy = data.add_parser("synth", help="write the synthetic crowd benchmark with pose cues")
     sy.add_argument("--out", required=True, help="output folder: train/, val/, test/ recordings")

@@ -254,6 +254,41 @@ def people_topics(reader: Any) -> list[tuple[str, str]]:
     return sorted(set(out))
 
 
+def describe_bag(path: str | Path) -> dict[str, Any]:
+    """What a bag holds, to choose ``--topic`` and ``--frame``: its span, each topic (type, messages, rate,
+    whether it holds people: their frame and the mean count per message of its first 50 messages) and the
+    tf tree (each frame's parent, moving or static, and its transforms' rate)."""
+    path = Path(path)
+    if not is_rosbag(path):
+        raise DataFormatError("not a ROS bag: a ROS 1 .bag file or a ROS 2 bag folder (with metadata.yaml)",
+                              path=path)
+    AnyReader = _any_reader()
+    with AnyReader([path]) as reader:
+        span = (reader.end_time - reader.start_time) * 1e-9 if reader.message_count else 0.0
+        topics = []
+        people = dict(people_topics(reader))
+        for con in sorted(reader.connections, key=lambda c: c.topic):
+            row: dict[str, Any] = {"topic": con.topic, "type": con.msgtype, "messages": con.msgcount,
+                                   "rate_hz": con.msgcount / span if span > 0 else None}
+            if con.topic in people:
+                counts, frames = [], set()
+                for k, (_, _, raw) in enumerate(reader.messages(connections=[con])):
+                    msg = reader.deserialize(raw, con.msgtype)
+                    counts.append(len(people_list(msg) or []))
+                    frames.add(_frame(getattr(msg, "header", None)))
+                    if k >= 49:
+                        break
+                row["people_per_message"] = float(np.mean(counts)) if counts else 0.0
+                row["frames"] = sorted(frames)
+            topics.append(row)
+        tree = _tf_messages(reader)
+    tf = [{"frame": child, "parent": e.parent, "moving": not e.static,
+           "rate_hz": (len(e.times) - 1) / (max(e.times) - min(e.times)) if len(e.times) > 1 and max(e.times) > min(
+               e.times) else None} for child, e in sorted(tree.edges.items())]
+    return {"path": str(path), "seconds": span, "messages": sum(t["messages"] for t in topics), "topics": topics,
+            "tf": tf}
+
+
 def _read_people(reader: Any, path: Path, topic: str) -> _Detections:
     conns = [c for c in reader.connections if c.topic == topic]
     det = _Detections()
