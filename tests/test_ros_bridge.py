@@ -1,0 +1,100 @@
+"""The Predictor behind ROS messages (hstorch.deploy.ros), on messages of the rosbags library and marker
+classes shaped like rclpy's (no ROS on CI)."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+
+from test_rosbag import T0, typestore, walker  # noqa: E402
+
+from hstorch import Predictor  # noqa: E402
+from hstorch.deploy.ros import DELETEALL, LINE_STRIP, SPHERE, MessageTypes, RosBridge, yaw_of  # noqa: E402
+
+
+class Msg(SimpleNamespace):
+    """A message class as rclpy's: every field has a default, nested messages included."""
+
+
+def marker() -> Msg:
+    return Msg(header=Msg(frame_id="", stamp=None), ns="", id=0, type=0, action=0,
+               pose=Msg(position=Msg(x=0.0, y=0.0, z=0.0), orientation=Msg(x=0.0, y=0.0, z=0.0, w=0.0)),
+               scale=Msg(x=0.0, y=0.0, z=0.0), color=Msg(r=0.0, g=0.0, b=0.0, a=0.0), points=[])
+
+
+TYPES = MessageTypes(Marker=marker, MarkerArray=lambda: Msg(markers=None), Point=lambda: Msg(x=0.0, y=0.0, z=0.0))
+
+
+def people(ts, t: float, frame: str, positions: dict):  # noqa: ANN001, ANN201
+    T = ts.types
+    sec = math.floor(t)
+    header = T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](
+        sec=sec, nanosec=round((t - sec) * 1e9)), frame_id=frame)
+    Point = T["geometry_msgs/msg/Point"]
+    return T["people_msgs/msg/People"](header=header, people=[
+        T["people_msgs/msg/Person"](name=str(i), position=Point(x=x, y=y, z=0.0), velocity=Point(x=0.0, y=0.0, z=0.0),
+                                    reliability=1.0, tagnames=[], tags=[]) for i, (x, y) in positions.items()])
+
+
+def test_people_messages_in_forecast_markers_out():
+    """Three people walking, fed message by message at 2.5 Hz: the forecast has them all, and the markers
+    are a DELETEALL, a line strip per drawn mode through its means and a sphere at the most likely end,
+    in the messages' frame, with ids stable from one forecast to the next."""
+    ts = typestore(True)
+    bridge = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"), modes=3)
+    for k in range(8):
+        t = 0.4 * k
+        assert bridge.on_people(people(ts, T0 + t, "odom", {i: walker(i, t) for i in range(3)})) == pytest.approx(
+            T0 + t, abs=1e-6)
+    forecast = bridge.predictor.predict()
+    assert sorted(forecast.track_ids) == ["0", "1", "2"]  # the names, as published
+    arr = bridge.markers(forecast, TYPES, stamp="now")
+    kinds = [(m.type, m.action) for m in arr.markers]
+    assert kinds[0][1] == DELETEALL and kinds.count((LINE_STRIP, 0)) == 9 and kinds.count((SPHERE, 0)) == 3
+    assert all(m.header.frame_id == "odom" and m.header.stamp == "now" for m in arr.markers)
+    lines = [m for m in arr.markers if m.type == LINE_STRIP]
+    modes = forecast.likeliest_modes(3)
+    for m in lines:
+        a, j = divmod(m.id, 3)
+        np.testing.assert_allclose([(p.x, p.y) for p in m.points], forecast.means[a, :, modes[j]], atol=1e-6)
+        assert 0.25 <= m.color.a <= 1.0
+    spheres = {m.id: (m.pose.position.x, m.pose.position.y) for m in arr.markers if m.type == SPHERE}
+    np.testing.assert_allclose([spheres[a] for a in range(3)], forecast.most_likely[:, -1], atol=1e-6)
+    again = bridge.markers(forecast, TYPES)
+    assert [(m.ns, m.id) for m in again.markers] == [(m.ns, m.id) for m in arr.markers]
+
+
+def test_people_in_the_robot_frame_come_out_in_the_fixed_frame():
+    """With the robot's pose (a tf lookup in a node) the people, published in base_link, are predicted in
+    odom: the same forecast as for the same people published in odom."""
+    ts = typestore(True)
+    fixed, local = (RosBridge(Predictor.from_pretrained("eth_ucy-zara1")) for _ in range(2))
+    for k in range(8):
+        t = 0.4 * k
+        pose = (0.3 * t, 0.1 * t, 0.2 * t)
+        world = {i: walker(i, t) for i in range(2)}
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        seen = {i: (c * (x - pose[0]) + s * (y - pose[1]), -s * (x - pose[0]) + c * (y - pose[1]))
+                for i, (x, y) in world.items()}
+        fixed.on_people(people(ts, T0 + t, "odom", world))
+        local.on_people(people(ts, T0 + t, "base_link", seen), robot_pose=pose, fixed_frame="odom")
+    a, b = fixed.predictor.predict(), local.predictor.predict()
+    np.testing.assert_allclose(b.means, a.means, atol=1e-4)
+    assert local.frame_id == "odom"
+
+
+def test_bad_messages_are_refused():
+    ts = typestore(True)
+    bridge = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"))
+    with pytest.raises(ValueError, match="no list of people"):
+        bridge.on_people(ts.types["std_msgs/msg/Header"](seq=0, stamp=ts.types["builtin_interfaces/msg/Time"](
+            sec=1, nanosec=0), frame_id="odom"))
+    with pytest.raises(ValueError, match="no header stamp"):
+        bridge.on_people(people(ts, 0.0, "odom", {0: (0.0, 0.0)}))
+    with pytest.raises(ValueError, match="at least 1"):
+        RosBridge(bridge.predictor, modes=0)
+    q = ts.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(0.35), w=math.cos(0.35))
+    assert yaw_of(q) == pytest.approx(0.7)
