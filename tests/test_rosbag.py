@@ -59,9 +59,12 @@ def in_frame(xy: tuple[float, float], pose: tuple[float, float, float]) -> tuple
 class Bag:
     """Writes a bag of people (and /tf) with rosbags: ROS 1 or ROS 2."""
 
-    def __init__(self, path, ros1: bool) -> None:
+    def __init__(self, path, ros1: bool, mcap: bool = False) -> None:
+        from rosbags.rosbag2 import StoragePlugin
+
         self.ros1, self.ts = ros1, typestore(ros1)
-        self.w = Writer1(path) if ros1 else Writer2(path, version=9)
+        self.w = Writer1(path) if ros1 else Writer2(path, version=9, storage_plugin=(
+            StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3))
         self.w.open()
         self.conns: dict[str, object] = {}
         self.seq = 0
@@ -128,14 +131,14 @@ def test_people_in_a_fixed_frame_read_as_tracks(tmp_path, ros1):
     assert set(rec.tracks.agent_id) == {0, 1, 2}  # names that are numbers read as numbers, as in a table
 
 
-@pytest.mark.parametrize("ros1", [True, False])
-def test_people_seen_by_a_moving_robot_land_in_odom_through_tf(tmp_path, ros1):
+@pytest.mark.parametrize("ros1, mcap", [(True, False), (False, False), (False, True)])
+def test_people_seen_by_a_moving_robot_land_in_odom_through_tf(tmp_path, ros1, mcap):
     """People published in the laser frame of a robot that drives and turns: /tf (odom -> base_link, 50 Hz)
     and /tf_static (base_link -> laser) put them back where they walk in odom, to a micrometre, and the
     robot's path becomes meta['robot']; detections outside the transforms' reach are left out. (Within 1e-4
     m: the transforms are interpolated linearly between the 50 Hz samples of a curve.)"""
     path = tmp_path / ("log.bag" if ros1 else "log")
-    bag = Bag(path, ros1)
+    bag = Bag(path, ros1, mcap)
     bag.tf(T0, "base_link", "laser", LASER, static=True)
     for k in range(0, 201):  # 4 s of odometry at 50 Hz
         t = 0.02 * k
