@@ -355,6 +355,32 @@ def test_data_info_describes_a_recording(tmp_path, capsys):
     assert "rows per agent: median 40, max 40" in out
     with pytest.raises(SystemExit, match="nope.csv: no such file"):
         main(["data", "info", str(tmp_path / "nope.csv")])
+    (tmp_path / "more").mkdir()
+    (tmp_path / "log.csv").rename(tmp_path / "more" / "log.csv")
+    assert main(["data", "info", str(tmp_path)]) == 0  # a folder: the recordings under it
+    assert "log.csv: 120 rows" in capsys.readouterr().out
+
+
+def test_output_piped_into_head_ends_quietly(tmp_path, monkeypatch, capsys):
+    """`hst data info ... | head -1`: the pipe closed under a command is no error (exit code 0, nothing on
+    stderr), and the exit's flush goes nowhere."""
+    import io
+    import sys
+
+    from test_resample import jittered_log
+
+    from hstorch.cli import data as cli_data
+
+    jittered_log(2, 10, 0.1, 0.01, seed=0).drop(columns="frame").to_csv(tmp_path / "log.csv", index=False)
+
+    def closed(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli_data, "_print_recording", closed)
+    monkeypatch.setattr(sys, "stdout", io.StringIO())  # put back after the test, whatever main() sets
+    assert main(["data", "info", str(tmp_path / "log.csv")]) == 0
+    assert sys.stdout.name == "/dev/null" and capsys.readouterr().err == ""
+    sys.stdout.close()
 
 
 def test_hst_pose_names_an_unreadable_image_and_a_box_turned_round(tmp_path, capsys):

@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import sys
 import warnings
 
@@ -52,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     shown, warnings.formatwarning = warnings.formatwarning, _warning_line
     try:
         return args.func(args)
+    except BrokenPipeError:  # `hst ... | head`: the reader has what it wanted
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - so that the exit's flush does not fail again
+        return 0
     except (DataFormatError, OSError, ValueError) as e:  # OSError: a file or folder that is missing or unwritable
         print(f"hst {args.command}: error: {e}", file=sys.stderr)
         return 2

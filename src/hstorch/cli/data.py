@@ -119,7 +119,11 @@ def cmd_info(args: argparse.Namespace) -> int:
     """What each recording or bag holds."""
     from ..data.rosbag import describe_bag
 
-    for i, src in enumerate(map(Path, args.input)):
+    try:
+        inputs = recording_files(args.input)  # a folder: the recordings and bags under it
+    except FileNotFoundError as e:
+        raise SystemExit(f"hst data info: {e}") from None
+    for i, src in enumerate(inputs):
         if i:
             print()
         try:
