@@ -40,6 +40,7 @@ ID_FIELDS = ("track_id", "tracking_id", "object_id", "id", "name")
 POSITION_PATHS = (("position",), ("pos",), ("pose", "position"), ("pose", "pose", "position"),
                   ("bbox", "center", "position"), ("center", "position"))
 ROBOT_FRAMES = ("base_footprint", "base_link")
+TOPIC_HINT = "hst data convert BAG --topic T (read_rosbag(topic=...))"
 TF_REACH = 0.5
 """Seconds: how far from a moving link's nearest transform a detection may lie and still be put through it."""
 
@@ -357,10 +358,10 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
             if not found:
                 topics = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections) or "none"
                 raise DataFormatError(f"no topic holds a list of people (fields {', '.join(LIST_FIELDS)}); its "
-                                      f"topics: {topics}. Name one with --topic", path=path)
+                                      f"topics: {topics}. Name one: {TOPIC_HINT}", path=path)
             if len(found) > 1:
                 raise DataFormatError("several topics hold people: " + ", ".join(f"{t} ({m})" for t, m in found)
-                                      + "; name one with --topic", path=path)
+                                      + f"; name one: {TOPIC_HINT}", path=path)
             topic = found[0][0]
         elif topic not in {c.topic for c in reader.connections}:
             topics = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
@@ -378,7 +379,8 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
             raise DataFormatError(f"topic {topic}'s markers come in namespaces "
                                   + ", ".join(f"{n!r} ({c} markers)" for n, c in counts.items())
                                   + (f", not {marker_ns!r}" if marker_ns is not None else "")
-                                  + ": name the one that marks the people's positions with --marker-ns", path=path)
+                                  + ": name the one that marks the people's positions: hst data convert BAG "
+                                  "--marker-ns NS (read_rosbag(marker_ns=...))", path=path)
         keep = [i for i, n in enumerate(det.ns) if n == marker_ns]
         det = _Detections(*([getattr(det, f)[i] for i in keep] for f in ("time", "frame", "ident", "ns", "xyz",
                                                                              "message")), det.skipped)
@@ -394,7 +396,7 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
         frame = tree.chain(moving[0])[-1] if moving else (own[0] if len(own) == 1 else None)
         if frame is None:
             raise DataFormatError(f"the people of {topic} come in several frames ({', '.join(own)}) and /tf puts "
-                                  "them in no common one; name one with --frame", path=path)
+                                  "them in no common one; name one: hst data convert BAG --frame F", path=path)
         if moving:
             log.info("%s: %s is in %s, which moves in /tf: positions put in %s", path, topic, moving[0], frame)
     elif frame not in tree and any(f != frame for f in own):
