@@ -134,7 +134,9 @@ def test_attention_dropout_is_noted_for_its_cost(files, tmp_path, capsys):
     assert main(train_args(files, tmp_path / "a", 1)) == 0  # TINY: attention_dropout 0
     assert "note: attention-weight dropout" not in capsys.readouterr().out
     assert main(train_args(files, tmp_path / "b", 1) + ["--set", "attention_dropout=0.1"]) == 0
-    assert "note: attention-weight dropout (0.1) keeps attention off PyTorch's fused kernels" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "note: attention-weight dropout (0.1) keeps attention off PyTorch's fused kernels" in said
+    assert "--recipe eth_ucy-zara1 trains your recordings the way they were trained" in said  # table data
 
 
 def test_data_loader_workers_leave_the_weights_as_they_are(files, tmp_path):

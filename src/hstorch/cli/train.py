@@ -287,7 +287,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
             "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
-            "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0")
+            "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0"
+            + ("; --recipe eth_ucy-zara1 trains your recordings the way they were trained (the motion prior, "
+               "docs/training.md)" if args.dataset == "table" and rcp is None and not args.init_from else ""))
     _clear_run(out, doomed)
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
                     info={"dataset": args.dataset, "scene": args.scene,
