@@ -804,7 +804,7 @@ def test_split_jumps_on_the_commands_that_read_tables(tmp_path, capsys, caplog):
     raw, cut = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("raw", "cut"))
     assert raw["min_ade"] > 1.0 and cut["min_ade"] < 0.1  # straight walks once cut (a new track starts unknown)
     run = tmp_path / "run"
-    assert main(["train", "--dataset", "table", "--train-files", str(tmp_path / "log.csv"), "--split-jumps",
+    assert main(["train", "--config", "eth_ucy", "--train-files", str(tmp_path / "log.csv"), "--split-jumps",
                  "--out", str(run), "--max-steps", "1", "--val-every", "1", "--set", "hidden=16", "--set", "ff=16",
                  "--set", "num_modes=2"]) == 0
     assert json.loads((run / "run.json").read_text())["data"]["split_jumps"] is True

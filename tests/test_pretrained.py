@@ -148,6 +148,13 @@ def test_train_recipe_on_the_command_line(monkeypatch, tmp_path, capsys):
     said = capsys.readouterr().out
     assert "the recipe of eth_ucy-zara1 (a model of eth_ucy) on your recordings: 3 steps" in said
     assert "--files VAL_FILES" in said  # no validation recordings of its own to calibrate on
+    # your recordings with no model named: that recipe, said so; --config names the authors' preset instead
+    assert main(["train", "--train-files", "a.csv", "--out", out, "--overwrite", "--max-steps", "3"]) == 0
+    assert seen["model"] == want.model and seen["train"] == want.train
+    assert "no --config: trained with --recipe eth_ucy-zara1" in capsys.readouterr().out
+    assert main(["train", "--config", "eth_ucy", "--train-files", "a.csv", "--out", out, "--overwrite",
+                 "--max-steps", "3"]) == 0
+    assert seen["model"] != want.model and "--recipe" not in capsys.readouterr().out.split("note:")[0]
 
 
 def test_a_loaded_model_refuses_a_batch_of_other_steps():

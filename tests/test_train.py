@@ -474,7 +474,7 @@ def test_a_log_whose_own_step_looks_under_two_seconds_ahead_gets_a_note(files, t
     to_grid(Recording.from_parquet(files["train"][0]), 0.1).to_parquet(fast)
     for extra, noted in (([], True), (["--resample", "0.4"], False)):
         capsys.readouterr()
-        assert main(["train", "--dataset", "table", "--train-files", str(fast), "--out", str(tmp_path / str(noted)),
+        assert main(["train", "--config", "eth_ucy", "--train-files", str(fast), "--out", str(tmp_path / str(noted)),
                      "--max-steps", "1", "--set", "hidden=16", "--set", "ff=16", *extra]) == 0
         out = capsys.readouterr().out
         assert ("12 future steps of 0.1 s look 1.2 s ahead; --resample 0.4 looks 4.8 s ahead" in out) == noted

@@ -105,6 +105,10 @@ def _clear_run(out: Path, names: list[str]) -> None:
         (shutil.rmtree if (out / name).is_dir() else Path.unlink)(out / name)
 
 
+TABLE_RECIPE = "eth_ucy-zara1"
+"""How ``hst train --train-files`` trains when no model is named (no --config, --recipe or --init-from)."""
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -148,6 +152,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.bf16:
         train_overrides["bf16"] = True
     rcp = None
+    if (not args.recipe and args.config is None and not args.init_from and not args.resume and not args.ablation
+            and args.train_files and args.dataset in (None, "table")):
+        # your recordings with no model named: the shipped models' way, not the authors' preset, which in
+        # the same minutes trains far worse (docs/training.md, "Your own recordings")
+        args.recipe = TABLE_RECIPE
+        say(f"your recordings, no --config: trained with --recipe {TABLE_RECIPE} (--config eth_ucy for the "
+            "authors' preset)")
     if args.recipe:  # a shipped model's configs, then the command line's changes
         from ..train.recipe import recipe
 
@@ -288,7 +299,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
             "PyTorch's fused kernels: about 4x slower steps on a CPU and far more memory "
             "(benchmarks/train_speed.py); the shipped models trained with --set attention_dropout=0"
-            + ("; --recipe eth_ucy-zara1 trains your recordings the way they were trained (the motion prior, "
+            + (f"; --recipe {TABLE_RECIPE} trains your recordings the way they were trained (the motion prior, "
                "docs/training.md)" if args.dataset == "table" and rcp is None and not args.init_from else ""))
     _clear_run(out, doomed)
     summary = train(model_cfg, cfg, train_set, val_set, out, resume=args.resume,
@@ -342,8 +353,8 @@ def _next_steps(args: argparse.Namespace, out: Path) -> str:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
     t = sub.add_parser("train", help="train an HST model")
-    t.add_argument("--config", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file (default: eth_ucy, "
-                   "or with --init-from the config of those weights)")
+    t.add_argument("--config", help="a preset (jrdb, jrdb_challenge, eth_ucy) or a JSON file (default: eth_ucy; "
+                   f"with --train-files, --recipe {TABLE_RECIPE}; with --init-from the config of those weights)")
     t.add_argument("--ablation", help="scene_transformer, no_fsa or no_interaction")
     t.add_argument("--recipe", metavar="PRETRAINED",
                    help="repeat how a shipped model was trained (its model config, schedule, augmentation and seed; "
