@@ -139,6 +139,20 @@ def test_attention_dropout_is_noted_for_its_cost(files, tmp_path, capsys):
     assert "--recipe eth_ucy-zara1 trains your recordings the way they were trained" in said  # table data
 
 
+def test_pose_the_model_does_not_read_is_noted(files, tmp_path, capsys):
+    from hstorch.data.schema import Recording
+
+    rec = Recording.from_parquet(files["train"][0])
+    rec.tracks["head_yaw"] = 0.25
+    with_yaw = tmp_path / "yaw.parquet"
+    rec.to_parquet(with_yaw)
+    assert main(["train", "--config", files["config"], "--train-files", str(with_yaw), "--out", str(tmp_path / "a"),
+                 "--max-steps", "1"]) == 0
+    assert "note: your recordings carry head_yaw, which this model does not read" in capsys.readouterr().out
+    assert main(train_args(files, tmp_path / "b", 1)) == 0  # positions only: nothing to say
+    assert "which this model does not read" not in capsys.readouterr().out
+
+
 def test_data_loader_workers_leave_the_weights_as_they_are(files, tmp_path):
     """--num-workers may change on --resume: each window's augmentation depends on (seed, epoch, window)
     only, so the weights are the same bit for bit with or without worker processes."""

@@ -294,6 +294,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     if (args.dataset == "table" and train_set.dt and not args.resume and args.resample is None
             and (note := short_horizon(model_cfg.num_future, train_set.dt))):
         say(note)
+    if args.dataset == "table" and not args.resume and hasattr(train_set, "indices"):
+        carried = [name for name, has in (("keypoints", any(ix.rec.has_keypoints for ix in train_set.indices)),
+                                          ("head_yaw", any(ix.rec.has_head_yaw for ix in train_set.indices)))
+                   if has and name not in model_cfg.features]
+        if carried:
+            say(f"note: your recordings carry {' and '.join(carried)}, which this model does not read (its "
+                f"features: {', '.join(model_cfg.features)}); --config jrdb reads keypoints, and --set "
+                "'features=[\"position\",\"keypoints\",\"head_yaw\"]' all three (docs/pose.md)")
     if model_cfg.attn_dropout > 0 and not args.resume:
         whose = ", the authors' setting" if model_cfg.attention_dropout is None else ""
         say(f"note: attention-weight dropout ({model_cfg.attn_dropout:g}{whose}) keeps attention off "
