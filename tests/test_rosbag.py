@@ -353,3 +353,37 @@ def test_info_lists_topics_people_and_the_tf_tree(tmp_path, capsys):
     assert main(["data", "info", str(path), "--read"]) == 0
     out = capsys.readouterr().out
     assert "60 rows, 3 agents" in out and "in frame odom" in out and "the robot's path: 20 positions" in out
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_a_recording_written_as_a_bag_reads_back(tmp_path, ros1):
+    """The synthetic crowd as a robot logs it (people in base_link, /tf from its path): read_rosbag gives
+    back its positions and the robot's path."""
+    from hstorch.data.crowd import CrowdConfig, make_crowd_recording
+    from hstorch.data.rosbag import write_rosbag
+
+    rec = make_crowd_recording(3, CrowdConfig(duration_s=20.0), name="c")
+    path = write_rosbag(rec, tmp_path / ("c.bag" if ros1 else "c"), ros1=ros1)
+    back = read_rosbag(path)
+    assert back.meta["frame"] == "odom" and back.num_rows == int(rec.tracks[["x", "y"]].notna().all(axis=1).sum())
+    a = rec.tracks.dropna(subset=["x", "y"]).sort_values(["timestamp", "agent_id"]).reset_index(drop=True)
+    b = back.tracks.sort_values(["timestamp", "agent_id"]).reset_index(drop=True)
+    np.testing.assert_allclose(b.timestamp, a.timestamp, atol=1e-9)
+    np.testing.assert_array_equal(b.agent_id.astype(str), a.agent_id.astype(str))
+    np.testing.assert_allclose(b[["x", "y"]].to_numpy(), a[["x", "y"]].to_numpy(), atol=1e-6)
+    robot = back.meta["robot"]
+    want = np.stack([np.interp(robot["timestamp"], rec.meta["robot"]["timestamp"], rec.meta["robot"][c])
+                     for c in ("x", "y")], -1)
+    np.testing.assert_allclose(np.stack([robot["x"], robot["y"]], -1), want, atol=1e-6)
+    with pytest.raises(FileExistsError):
+        write_rosbag(rec, path)
+
+
+def test_synth_writes_bags_too(tmp_path, capsys):
+    from hstorch.cli import main
+
+    assert main(["data", "synth", "--out", str(tmp_path / "crowd"), "--minutes", "0.2", "--train", "1", "--val", "0",
+                 "--test", "0", "--rosbag", str(tmp_path / "bags")]) == 0
+    assert "as ROS 1 bags" in capsys.readouterr().out
+    bag = tmp_path / "bags" / "train" / "train-00.bag"
+    assert read_rosbag(bag).meta["frame"] == "odom"

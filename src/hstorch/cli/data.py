@@ -204,6 +204,18 @@ def cmd_synth(args: argparse.Namespace) -> int:
     written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
     for split, files in written.items():
         print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}")
+    if args.rosbag:  # the same recordings as a robot logs them, to try the bag workflow (docs/data.md)
+        from ..data.rosbag import write_rosbag
+        from ..data.schema import Recording
+
+        for split, files in written.items():
+            for f in files:
+                try:
+                    write_rosbag(Recording.from_parquet(f), Path(args.rosbag) / split / f"{f.stem}.bag")
+                except (ImportError, FileExistsError) as e:
+                    raise SystemExit(f"hst data synth --rosbag: {e}") from None
+        print(f"and as ROS 1 bags (people_msgs/People in base_link, /tf odom -> base_link) in {args.rosbag}/"
+              "<split>/: try `hst data info` and `hst data convert` on them")
     print(f"train on it with `hst train --config jrdb --dataset crowd --data-root {args.out} --out RUN "
           "--max-steps 1600 --max-minutes 40` (docs/crowd.md has the settings of its results)")
     return 0
@@ -272,6 +284,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sy.add_argument("--train", type=whole_number, help="training recordings (default 10)")
     sy.add_argument("--val", type=whole_number, help="validation recordings (default 3)")
     sy.add_argument("--test", type=whole_number, help="test recordings (default 3)")
+    sy.add_argument("--rosbag", metavar="DIR", help="also write each recording as a ROS 1 bag under DIR/<split>/, "
+                                                    "as a robot would log it (the ros extra)")
     sy.set_defaults(func=cmd_synth)
 
     dl = data.add_parser("download", help="fetch a public benchmark")

@@ -23,6 +23,7 @@ in ``base_link`` would carry the robot's own motion), else the detections' own f
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -451,3 +452,104 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
             raise DataFormatError(f"the robot's frame: {e}", path=path) from None
         meta["robot"] = {"timestamp": stamps[good].tolist(), "x": p[good, 0].tolist(), "y": p[good, 1].tolist()}
     return Recording(rec.tracks, dt=rec.dt, name=rec.name, source=str(path), meta=meta)
+
+
+# ------------------------------------------------------------------------------------------------ writing
+PERSON_MSG = """string name
+geometry_msgs/Point position
+geometry_msgs/Point velocity
+float64 reliability
+string[] tagnames
+string[] tags
+"""
+PEOPLE_MSG = """std_msgs/Header header
+people_msgs/Person[] people
+"""
+
+
+def _robot_poses(rec: Recording, times: np.ndarray) -> np.ndarray | None:
+    """``[len(times), 3]``: the robot's x, y and heading at ``times`` from ``meta["robot"]`` (heading: the
+    direction of its motion, held while it stands still), None without a path."""
+    robot = rec.meta.get("robot") if isinstance(rec.meta, dict) else None
+    if not robot or not len(robot.get("timestamp", ())):
+        return None
+    rt = np.asarray(robot["timestamp"], np.float64)
+    order = np.argsort(rt, kind="stable")
+    rt, rx, ry = rt[order], np.asarray(robot["x"], np.float64)[order], np.asarray(robot["y"], np.float64)[order]
+    step = np.hypot(np.diff(rx), np.diff(ry))
+    yaw = np.zeros(len(rt))
+    heading = 0.0
+    for k in range(1, len(rt)):  # the heading of each move; a robot standing keeps the last one
+        if step[k - 1] > 1e-3:
+            heading = math.atan2(ry[k] - ry[k - 1], rx[k] - rx[k - 1])
+        yaw[k] = heading
+    yaw[0] = yaw[1] if len(rt) > 1 else 0.0
+    yaw = np.unwrap(yaw)
+    return np.stack([np.interp(times, rt, v) for v in (rx, ry, yaw)], -1)
+
+
+def write_rosbag(rec: Recording, path: str | Path, topic: str = "/people", fixed_frame: str = "odom",
+                 robot_frame: str = "base_link", ros1: bool = True) -> Path:
+    """``rec`` as a bag of ``people_msgs/People`` on ``topic``, one message per timestamp, as a robot
+    logs them: with a robot path (``meta["robot"]``), the people in ``robot_frame`` and ``/tf``
+    ``fixed_frame -> robot_frame`` at each stamp (its heading the direction of its motion); without one,
+    the people in ``fixed_frame``. Positions only (people_msgs has no keypoints). A ROS 1 ``.bag`` file
+    by default, else a ROS 2 bag folder. :func:`read_rosbag` reads it back into ``rec``'s positions and
+    robot path."""
+    try:
+        from rosbags.rosbag1 import Writer as Writer1
+        from rosbags.rosbag2 import Writer as Writer2
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    except ImportError:
+        raise ImportError("writing ROS bags needs the ros extra: pip install 'hstorch[ros]'") from None
+    path = Path(path)
+    if path.exists():
+        raise FileExistsError(f"{path} exists; write the bag to a new path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    types = {**get_types_from_msg(PERSON_MSG, "people_msgs/msg/Person"),
+             **get_types_from_msg(PEOPLE_MSG, "people_msgs/msg/People")}
+    if "tf2_msgs/msg/TFMessage" not in ts.fielddefs:  # not in the ROS 1 store
+        types.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    ts.register(types)
+    T = ts.types
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    tracks = rec.tracks[np.isfinite(rec.tracks["x"].to_numpy()) & np.isfinite(rec.tracks["y"].to_numpy())]
+    times = np.unique(tracks["timestamp"].to_numpy(np.float64))
+    poses = _robot_poses(rec, times)
+    frame = robot_frame if poses is not None else fixed_frame
+    seq = iter(range(1 << 62))
+
+    def header(t: float, frame_id: str) -> Any:
+        sec = math.floor(t)
+        nsec = min(round((t - sec) * 1e9), 999_999_999)
+        extra = {"seq": next(seq)} if ros1 else {}
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                        frame_id=frame_id, **extra)
+
+    zero = T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0)
+    writer = Writer1(path) if ros1 else Writer2(path, version=9)
+    with writer as w:
+        people = w.add_connection(topic, "people_msgs/msg/People", typestore=ts)
+        tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts) if poses is not None else None
+        groups = tracks.groupby("timestamp", sort=True)
+        for k, (t, rows) in enumerate(groups):
+            xy = rows[["x", "y"]].to_numpy(np.float64)
+            stamp_ns = round(float(t) * 1e9)
+            if poses is not None:
+                x, y, yaw = poses[k]
+                c, s = math.cos(yaw), math.sin(yaw)
+                d = xy - [x, y]
+                xy = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)  # in the robot's frame
+                transform = T["geometry_msgs/msg/Transform"](
+                    translation=T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=0.0),
+                    rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+                msg = T["tf2_msgs/msg/TFMessage"](transforms=[T["geometry_msgs/msg/TransformStamped"](
+                    header=header(float(t), fixed_frame), child_frame_id=robot_frame, transform=transform)])
+                w.write(tf, stamp_ns, serialize(msg, "tf2_msgs/msg/TFMessage"))
+            persons = [T["people_msgs/msg/Person"](name=str(i), position=T["geometry_msgs/msg/Point"](
+                x=float(px), y=float(py), z=0.0), velocity=zero, reliability=1.0, tagnames=[], tags=[])
+                for i, (px, py) in zip(rows["agent_id"], xy, strict=True)]
+            msg = T["people_msgs/msg/People"](header=header(float(t), frame), people=persons)
+            w.write(people, stamp_ns, serialize(msg, "people_msgs/msg/People"))
+    return path
