@@ -76,6 +76,21 @@ def test_dataset_rejects_mixed_dt():
                       WindowSpec(8, 12))
 
 
+def test_dataset_keeps_its_recordings_step_to_the_last_digit(tmp_path, caplog):
+    """A 1/3 s step inferred from stamps as 0.333333333334 stays that (it was rounded to 0.333333333, and
+    validation files of that very grid were then resampled onto the rounded one, with a warning)."""
+    from hstorch.data.readers import read_on_grid
+
+    step = 0.333333333334
+    df = make_demo_recording().tracks
+    rec = Recording(df.assign(timestamp=df.frame * step), dt=step)
+    assert WindowDataset([rec], WindowSpec(8, 12)).dt == step
+    rec.to_parquet(tmp_path / "a.parquet")
+    with caplog.at_level("WARNING", logger="hstorch"):
+        back, = read_on_grid([tmp_path / "a.parquet"], resample=WindowDataset([rec], WindowSpec(8, 12)).dt)
+    assert "resampled" not in caplog.text and back.tracks is not None and back.dt == step
+
+
 def test_synthetic_is_deterministic():
     pd.testing.assert_frame_equal(make_demo_recording(seed=4).tracks, make_demo_recording(seed=4).tracks)
     assert not make_demo_recording(seed=4).tracks.equals(make_demo_recording(seed=5).tracks)

@@ -162,12 +162,13 @@ class WindowDataset(Dataset):
         self.spec, self.transform, self.seed, self.epoch = spec, transform, seed, 0
         self.indices = [WindowIndex(r, spec) for r in recordings]
         self._cum = np.cumsum([0] + [len(ix) for ix in self.indices])
-        dts = {round(float(r.dt), 9) for r in recordings if len(r.tracks)}
-        if len(dts) > 1:
-            raise ValueError(f"recordings of one dataset need one dt; got {sorted(dts)} (put them on one grid: "
-                             "--resample DT, or hstorch.data.resample.to_grid)")
-        self.dt: float | None = dts.pop() if dts else None
-        """Seconds per step (None for a dataset of empty recordings)."""
+        dts = [float(r.dt) for r in recordings if len(r.tracks)]
+        if len({round(d, 9) for d in dts}) > 1:
+            raise ValueError(f"recordings of one dataset need one dt; got {sorted({round(d, 9) for d in dts})} (put "
+                             "them on one grid: --resample DT, or hstorch.data.resample.to_grid)")
+        self.dt: float | None = dts[0] if dts else None
+        """Seconds per step (None for a dataset of empty recordings): the first recording's, to its last digit
+        (rounded, a 1/3 s step inferred as 0.333333333334 read as another grid than its own files')."""
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
