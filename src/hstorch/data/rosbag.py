@@ -222,12 +222,13 @@ class TfTree:
 
 
 # ------------------------------------------------------------------------------------------------ reading
-def _tf_messages(reader: Any) -> TfTree:
+def _tf_messages(reader: Any, path: Path | None = None) -> TfTree:
     tree = TfTree()
     conns = [c for c in reader.connections if c.msgtype.endswith("TFMessage")]
     if not conns:  # (no connections to messages() means all of them)
         return tree
-    for con, t_ns, raw in reader.messages(connections=conns):
+    messages = reader.messages(connections=conns)
+    for con, t_ns, raw in (_progress(messages, conns, path, "tf") if path is not None else messages):
         msg = reader.deserialize(raw, con.msgtype)
         static = con.topic.rstrip("/").endswith("tf_static")
         for tf in msg.transforms:
@@ -283,7 +284,7 @@ def describe_bag(path: str | Path) -> dict[str, Any]:
                 row["people_per_message"] = float(np.mean(counts)) if counts else 0.0
                 row["frames"] = sorted(frames)
             topics.append(row)
-        tree = _tf_messages(reader)
+        tree = _tf_messages(reader, path)
     tf = [{"frame": child, "parent": e.parent, "moving": not e.static,
            "rate_hz": (len(e.times) - 1) / (max(e.times) - min(e.times)) if len(e.times) > 1 and max(e.times) > min(
                e.times) else None} for child, e in sorted(tree.edges.items())]
@@ -294,7 +295,7 @@ def describe_bag(path: str | Path) -> dict[str, Any]:
 def _read_people(reader: Any, path: Path, topic: str) -> _Detections:
     conns = [c for c in reader.connections if c.topic == topic]
     det = _Detections()
-    for k, (con, t_ns, raw) in enumerate(_progress(reader.messages(connections=conns), reader, conns, path)):
+    for k, (con, t_ns, raw) in enumerate(_progress(reader.messages(connections=conns), conns, path, "people")):
         msg = reader.deserialize(raw, con.msgtype)
         items = people_list(msg)
         if items is None:
@@ -320,11 +321,12 @@ def _read_people(reader: Any, path: Path, topic: str) -> _Detections:
     return det
 
 
-def _progress(messages: Iterable, reader: Any, conns: list, path: Path) -> Iterator:
+def _progress(messages: Iterable, conns: list, path: Path, what: str = "") -> Iterator:
     from tqdm import tqdm
 
     total = sum(c.msgcount for c in conns)
-    yield from tqdm(messages, total=total, desc=path.name, unit="msg", disable=total < 2000, leave=False)
+    yield from tqdm(messages, total=total, desc=f"{path.name} {what}".strip(), unit="msg", disable=total < 2000,
+                    leave=False)
 
 
 def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = None,
@@ -368,7 +370,7 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
             topics = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
             raise DataFormatError(f"no topic {topic} in the bag; its topics: {topics}", path=path)
         det = _read_people(reader, path, topic)
-        tree = _tf_messages(reader)
+        tree = _tf_messages(reader, path)
     finally:
         reader_cm.__exit__(None, None, None)
     if not det.time:
