@@ -68,6 +68,7 @@ class Bag:
         self.w.open()
         self.conns: dict[str, object] = {}
         self.seq = 0
+        self.tf_type = "tf2_msgs/msg/TFMessage"
 
     def T(self, name):  # noqa: ANN001, ANN201, N802
         return self.ts.types[name]
@@ -100,8 +101,7 @@ class Bag:
                                                    rotation=Q(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
         ts = self.T("geometry_msgs/msg/TransformStamped")(header=self.header(t, parent), child_frame_id=child,
                                                           transform=tr)
-        self.write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage",
-                   self.T("tf2_msgs/msg/TFMessage")(transforms=[ts]), t)
+        self.write("/tf_static" if static else "/tf", self.tf_type, self.T(self.tf_type)(transforms=[ts]), t)
 
     def close(self) -> None:
         self.w.close()
@@ -387,3 +387,36 @@ def test_synth_writes_bags_too(tmp_path, capsys):
     assert "as ROS 1 bags" in capsys.readouterr().out
     bag = tmp_path / "bags" / "train" / "train-00.bag"
     assert read_rosbag(bag).meta["frame"] == "odom"
+
+
+def test_a_robot_frame_in_another_tree_leaves_the_people_as_they_are(tmp_path, caplog):
+    """People in map, /tf only odom -> base_link (no map -> odom): the people are read in map, the robot's
+    path is left out with a warning; named with --robot-frame, it is an error."""
+    path = tmp_path / "map.bag"
+    bag = Bag(path, True)
+    for k in range(5):
+        bag.tf(T0 + 0.1 * k, "odom", "base_link", robot_pose(0.1 * k))
+        bag.people("/people", T0 + 0.1 * k, "map", [(0, (0.1 * k, 0.0))])
+    bag.close()
+    with caplog.at_level("WARNING", logger="hstorch"):
+        rec = read_rosbag(path)
+    assert rec.meta["frame"] == "map" and "robot" not in rec.meta and "robot's path is not kept" in caplog.text
+    with pytest.raises(DataFormatError, match="the robot's frame: no transform from 'base_link' to 'map'"):
+        read_rosbag(path, robot_frame="base_link")
+
+
+def test_old_ros1_tf_messages_are_read_too(tmp_path):
+    """A ROS 1 bag whose /tf is the older tf/tfMessage, not tf2_msgs/TFMessage."""
+    path = tmp_path / "old.bag"
+    bag = Bag(path, True)
+    bag.ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf/msg/tfMessage"))
+    bag.tf_type = "tf/msg/tfMessage"
+    for k in range(5):
+        t = 0.1 * k
+        bag.tf(T0 + t, "odom", "base_link", robot_pose(t))
+        bag.people("/people", T0 + t, "base_link", [(0, in_frame(walker(0, t), robot_pose(t)))])
+    bag.close()
+    rec = read_rosbag(path)
+    assert rec.meta["frame"] == "odom" and len(rec.meta["robot"]["x"]) == 5
+    want = [walker(0, s - T0) for s in rec.tracks.timestamp]
+    np.testing.assert_allclose(rec.tracks[["x", "y"]].to_numpy(), want, atol=1e-6)

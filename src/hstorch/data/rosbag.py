@@ -224,7 +224,7 @@ class TfTree:
 # ------------------------------------------------------------------------------------------------ reading
 def _tf_messages(reader: Any, path: Path | None = None) -> TfTree:
     tree = TfTree()
-    conns = [c for c in reader.connections if c.msgtype.endswith("TFMessage")]
+    conns = [c for c in reader.connections if c.msgtype.lower().endswith("tfmessage")]
     if not conns:  # (no connections to messages() means all of them)
         return tree
     messages = reader.messages(connections=conns)
@@ -243,7 +243,7 @@ def people_topics(reader: Any) -> list[tuple[str, str]]:
     """``(topic, type)`` of each topic whose first message holds a list of people."""
     out = []
     for con in reader.connections:
-        if con.msgtype.endswith("TFMessage"):
+        if con.msgtype.lower().endswith("tfmessage"):
             continue
         first = next(reader.messages(connections=[con]), None)
         if first is None:
@@ -451,8 +451,12 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
         try:
             _, p, good = tree.transform(robot, frame, stamps)
         except ValueError as e:
-            raise DataFormatError(f"the robot's frame: {e}", path=path) from None
-        meta["robot"] = {"timestamp": stamps[good].tolist(), "x": p[good, 0].tolist(), "y": p[good, 1].tolist()}
+            if robot_frame is not None:
+                raise DataFormatError(f"the robot's frame: {e}", path=path) from None
+            log.warning("%s: the robot's path is not kept (%s)", path, e)  # the default frame: the people still
+        else:
+            meta["robot"] = {"timestamp": stamps[good].tolist(), "x": p[good, 0].tolist(),
+                             "y": p[good, 1].tolist()}
     return Recording(rec.tracks, dt=rec.dt, name=rec.name, source=str(path), meta=meta)
 
 
