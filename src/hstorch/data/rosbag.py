@@ -99,7 +99,8 @@ def _person(item: Any) -> tuple[str | int, str | None, tuple[float, float, float
     ident = next((v for f in ID_FIELDS if (v := getattr(item, f, None)) is not None and not isinstance(v, bytes)),
                  None)
     if ident is None or ident == "":
-        raise ValueError(f"an element of type {type(item).__name__} has no id: none of {', '.join(ID_FIELDS)}")
+        raise ValueError(f"an element of type {type(item).__name__} has no id: none of {', '.join(ID_FIELDS)} "
+                         "is set (detections a tracker has not yet given track ids? HST reads tracks)")
     if isinstance(ident, np.integer):
         ident = int(ident)
     elif not isinstance(ident, int | str):
