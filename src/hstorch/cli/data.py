@@ -80,11 +80,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     for path, dest in targets:
         try:
             with quiet_jump_warning(args.split_jumps):  # the jumps are cut below and counted
-                if args.format == "rosbag" or (args.format == "auto" and is_rosbag(path)):
-                    rec = read_rosbag(path, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
-                                      marker_ns=args.marker_ns, dt=args.dt)
-                else:
-                    rec = read_recording(path, format=args.format, dt=args.dt, time_unit=args.time_unit)
+                rec = _read(path, args, format=args.format, dt=args.dt, time_unit=args.time_unit)
             cuts = 0
             if args.split_jumps:  # before resampling, which would interpolate across a jump
                 tracks, cuts = split_at_jumps(rec.tracks)
@@ -115,6 +111,14 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read(path: Path, args: argparse.Namespace, format: str = "auto", **kwargs):  # noqa: ANN202, A002
+    """One recording; a ROS bag with the command's --topic, --frame, --robot-frame and --marker-ns."""
+    if format == "rosbag" or (format == "auto" and is_rosbag(path)):
+        return read_rosbag(path, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
+                           marker_ns=args.marker_ns, dt=kwargs.get("dt"))
+    return read_recording(path, format=format, **kwargs)
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     """What each recording or bag holds."""
     from ..data.rosbag import describe_bag
@@ -130,11 +134,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             if is_rosbag(src) and not args.read:
                 _print_bag(describe_bag(src))
                 continue
-            if is_rosbag(src):
-                rec = read_rosbag(src, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
-                                  marker_ns=args.marker_ns)
-            else:
-                rec = read_recording(src)
+            rec = _read(src, args)
         except ImportError as e:
             raise SystemExit(f"hst data info: {src}: {e}") from None
         except FileNotFoundError as e:
