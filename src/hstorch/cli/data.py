@@ -88,7 +88,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
             if args.resample is not None or (rec.num_rows and not rec.on_grid()):
                 from ..data.resample import to_grid
 
-                grid = to_grid(rec, args.resample)  # irregular timestamps: onto the median gap within tracks
+                grid = to_grid(rec, args.resample)  # irregular timestamps: onto the log's own step
                 if grid.tracks is not rec.tracks:  # resampled, not kept or relabelled
                     grid.meta["dt_source"] = f"resampled from {grid.meta['resampled_from_dt']:g} s"
                 rec = grid
@@ -262,7 +262,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the unit of a table's timestamps (written as seconds)")
     c.add_argument("--resample", type=positive(float), metavar="DT",
                    help="write the recordings on a grid of DT seconds (positions interpolated within tracks; "
-                        "files whose timestamps lie on no grid are resampled to their median gap by default)")
+                        "files whose timestamps lie on no grid are resampled to their own step by default)")
     c.add_argument("--split-jumps", action="store_true",
                    help="cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: a "
                         "tracker's id switch); the rows after the k-th jump get the id <id>~k")

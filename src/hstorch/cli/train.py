@@ -380,7 +380,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--resample", type=positive(float), metavar="DT",
                    help="--dataset table: put the recordings on a grid of DT seconds, the model's step (default: "
                         "the --init-from model's step, else each file's own; logs with timestamps on no grid "
-                        "are resampled to their median gap within tracks)")
+                        "are resampled to their own step)")
     t.add_argument("--out", required=True, help="run folder: checkpoints, logs, run.json")
     t.add_argument("--max-steps", type=positive(int), help="steps (also the length of the cosine schedule)")
     t.add_argument("--max-minutes", type=float, help="wall-clock budget")

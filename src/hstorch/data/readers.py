@@ -17,8 +17,9 @@ Formats
     track's observations is warned about (positions must be metres). Without ``timestamp`` the table
     needs ``frame`` and an explicit ``dt`` (``timestamp = frame * dt``). Without ``frame``, the frame is
     the step index on the ``dt`` grid.
-    Timestamps on no common grid (a log stamped detection by detection): ``dt`` is the median gap within
-    tracks and the frame the index of the distinct timestamp; :func:`read_on_grid` resamples such files.
+    Timestamps on no common grid (a log stamped detection by detection): ``dt`` is the log's step
+    (:func:`~hstorch.data.schema.infer_step`) and the frame the index of the distinct timestamp;
+    :func:`read_on_grid` resamples such files.
 
 Validation (all formats): a clear :class:`DataFormatError` naming the file, line (CSV/txt: the 1-based
 line in the file; Parquet: the 0-based row) and column for missing columns, non-numeric values,

@@ -84,7 +84,7 @@ def _nearest_within(t: np.ndarray, values: np.ndarray, valid: np.ndarray, tn: np
 def to_grid(rec: Recording, dt: float | None = None, max_gap: float | None = None) -> Recording:
     """``rec`` on a grid of ``dt`` seconds (default: its own ``dt``): ``rec`` itself when it already lies
     on that grid, else resampled onto it (:func:`resample`). A log timestamped detection by detection (no
-    common grid; the ``table`` reader then sets ``dt`` to the median gap within tracks) is resampled the
+    common grid; the ``table`` reader then sets ``dt`` to the log's step, ``schema.infer_step``) is resampled the
     same way. Gaps in a track of at most ``max_gap`` seconds are bridged, by default up to twice the
     source step or one new step, whichever is longer (downsampling bridges the dropouts shorter than a
     new step); for a log with no grid, half a source step more, so that one missed detection is bridged

@@ -9,7 +9,9 @@ and the tests, which run it on messages of the `rosbags` library.
 
 from __future__ import annotations
 
+import colorsys
 import math
+import zlib
 from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Any
@@ -128,10 +130,7 @@ def _point(types: MessageTypes, x: float, y: float) -> Any:
 
 def _colour(track: Hashable) -> tuple[float, float, float]:
     """A colour of its own for each track id, the same on every frame."""
-    h = (sum(map(ord, str(track))) * 0.618033988749895) % 1.0
-    i, f = int(h * 6), h * 6 - int(h * 6)
-    q, t = 1 - f, f
-    return [(1, t, 0), (q, 1, 0), (0, 1, t), (0, q, 1), (t, 0, 1), (1, 0, q)][i % 6]
+    return colorsys.hsv_to_rgb((zlib.crc32(str(track).encode()) % 360) / 360.0, 0.85, 1.0)
 
 
 def yaw_of(q: Any) -> float:
