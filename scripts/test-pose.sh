@@ -5,6 +5,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv-pose
 .venv-pose/bin/pip install -q torch==2.13.0
-.venv-pose/bin/pip install -q -e ".[pose]"
+.venv-pose/bin/pip install -q -e ".[pose,ros]"
 # -o addopts: the project's addopts ask for pytest-xdist, which this environment does not need
 HSTORCH_REQUIRE_POSE=1 .venv-pose/bin/python -m pytest -q -p no:cacheprovider -o addopts=-ra tests/test_pose.py

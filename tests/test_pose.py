@@ -151,3 +151,43 @@ def test_hst_pose_keeps_the_tables_own_values_where_it_estimates_nothing(astrona
     np.testing.assert_allclose(kp[2].ravel(), own, rtol=1e-6)
     assert np.isnan(yaw[3]) and np.isnan(kp[3]).all()
     assert isinstance(rec, Recording)
+
+
+def test_hst_pose_bag_finds_a_person_in_a_robots_camera(astronaut, tmp_path, capsys):
+    """A ROS bag (the ros extra, installed with the pose extra by scripts/test-pose.sh): a robot turned to
+    face world +y, its camera 0.9 m up; a person 6 m ahead, where the astronaut photo is pasted into the
+    camera's JPEG images (at the box of a person 1.8 m wide, so that the photo keeps its shape). The real
+    estimator finds her in every image, and her head yaw points back at the robot (along world -y), through
+    the camera's /tf."""
+    from bag_writer import T0, Bag
+    from PIL import Image
+
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+    from hstorch.pose.bag import person_boxes
+
+    k = np.array([[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]])
+    yaw = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # base_footprint in odom: facing +y
+    cam_rot, cam_pos = yaw @ LEVEL_CAMERA_TO_WORLD, np.array([0.0, 0.0, 0.9])
+    box, why = person_boxes(np.array([[0.0, 6.0]]), 0.0, cam_rot, cam_pos, k, (1280, 960), radius=0.9)
+    assert why[0] == ""
+    u0, v0, u1, v1 = (int(round(b)) for b in box[0])
+    frame = np.zeros((960, 1280, 3), np.uint8)
+    frame[v0:v1, u0:u1] = np.asarray(Image.fromarray(astronaut).resize((u1 - u0, v1 - v0)))
+    path = tmp_path / "robot.bag"
+    bag = Bag(path, True)
+    bag.transform(T0, "odom", "base_footprint", (0.0, 0.0, 0.0), yaw, static=True)
+    bag.transform(T0, "base_footprint", "camera", (0.0, 0.0, 0.9), LEVEL_CAMERA_TO_WORLD, static=True)
+    for j in range(3):
+        t = T0 + 0.1 * j
+        bag.people("/people", t, "odom", [(1, (0.0, 6.0))])
+        bag.camera_info("/camera/camera_info", t, "camera", k, (1280, 960))
+        bag.image("/camera/image_raw/compressed", t + 0.01, "camera", frame, compressed="jpeg")
+    bag.close()
+    out = tmp_path / "pose.parquet"
+    assert main(["pose", "--bag", str(path), "--image-topic", "/camera/image_raw/compressed", "--out", str(out)]) == 0
+    assert "keypoints at 3 of 3 rows from 3 crops of 3 images" in capsys.readouterr().out
+    rec = Recording.from_parquet(out)  # the default box (0.3 m wide) crops the middle of her photo: still found
+    assert rec.has_keypoints and rec.meta["pose"]["found"] == 3
+    for h in rec.tracks["head_yaw"]:
+        assert math.cos(float(h) + math.pi / 2) > math.cos(math.radians(45))

@@ -8,32 +8,11 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
 
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
+from bag_writer import T0, Bag, typestore  # noqa: E402
+from rosbags.typesys import get_types_from_msg  # noqa: E402
 
 from hstorch.data.rosbag import TF_REACH, is_rosbag, read_rosbag  # noqa: E402
 from hstorch.data.schema import DataFormatError  # noqa: E402
-
-PERSON = """string name
-geometry_msgs/Point position
-geometry_msgs/Point velocity
-float64 reliability
-string[] tagnames
-string[] tags
-"""
-PEOPLE = """std_msgs/Header header
-people_msgs/Person[] people
-"""
-
-
-def typestore(ros1: bool):  # noqa: ANN201
-    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    ts.register({**get_types_from_msg(PERSON, "people_msgs/msg/Person"),
-                 **get_types_from_msg(PEOPLE, "people_msgs/msg/People"),
-                 **({} if "tf2_msgs/msg/TFMessage" in ts.fielddefs else  # not in the ROS 1 store
-                    get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))})
-    return ts
 
 
 def walker(i: int, t: float) -> tuple[float, float]:
@@ -56,58 +35,6 @@ def in_frame(xy: tuple[float, float], pose: tuple[float, float, float]) -> tuple
     return (c * dx + s * dy, -s * dx + c * dy)
 
 
-class Bag:
-    """Writes a bag of people (and /tf) with rosbags: ROS 1 or ROS 2."""
-
-    def __init__(self, path, ros1: bool, mcap: bool = False) -> None:
-        from rosbags.rosbag2 import StoragePlugin
-
-        self.ros1, self.ts = ros1, typestore(ros1)
-        self.w = Writer1(path) if ros1 else Writer2(path, version=9, storage_plugin=(
-            StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3))
-        self.w.open()
-        self.conns: dict[str, object] = {}
-        self.seq = 0
-        self.tf_type = "tf2_msgs/msg/TFMessage"
-
-    def T(self, name):  # noqa: ANN001, ANN201, N802
-        return self.ts.types[name]
-
-    def header(self, t: float, frame: str):  # noqa: ANN201
-        Time = self.T("builtin_interfaces/msg/Time")
-        sec = math.floor(t)
-        extra = {"seq": self.seq} if self.ros1 else {}
-        self.seq += 1
-        return self.T("std_msgs/msg/Header")(stamp=Time(sec=sec, nanosec=round((t - sec) * 1e9)), frame_id=frame,
-                                             **extra)
-
-    def write(self, topic: str, typ: str, msg, t: float) -> None:  # noqa: ANN001
-        if topic not in self.conns:
-            self.conns[topic] = self.w.add_connection(topic, typ, typestore=self.ts)
-        data = (self.ts.serialize_ros1 if self.ros1 else self.ts.serialize_cdr)(msg, typ)
-        self.w.write(self.conns[topic], round(t * 1e9), data)
-
-    def people(self, topic: str, t: float, frame: str, people: list[tuple[object, tuple[float, float]]]) -> None:
-        P, Point = self.T("people_msgs/msg/Person"), self.T("geometry_msgs/msg/Point")
-        items = [P(name=str(i), position=Point(x=x, y=y, z=0.0), velocity=Point(x=0.0, y=0.0, z=0.0), reliability=1.0,
-                   tagnames=[], tags=[]) for i, (x, y) in people]
-        self.write(topic, "people_msgs/msg/People", self.T("people_msgs/msg/People")(header=self.header(t, frame),
-                                                                                     people=items), t)
-
-    def tf(self, t: float, parent: str, child: str, pose: tuple[float, ...], static: bool = False) -> None:
-        x, y, z, yaw = pose if len(pose) == 4 else (pose[0], pose[1], 0.0, pose[2])
-        V, Q = self.T("geometry_msgs/msg/Vector3"), self.T("geometry_msgs/msg/Quaternion")
-        tr = self.T("geometry_msgs/msg/Transform")(translation=V(x=x, y=y, z=z),
-                                                   rotation=Q(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
-        ts = self.T("geometry_msgs/msg/TransformStamped")(header=self.header(t, parent), child_frame_id=child,
-                                                          transform=tr)
-        self.write("/tf_static" if static else "/tf", self.tf_type, self.T(self.tf_type)(transforms=[ts]), t)
-
-    def close(self) -> None:
-        self.w.close()
-
-
-T0 = 1.7e9  # stamps since the epoch, as a robot's are
 
 
 @pytest.mark.parametrize("ros1", [True, False])

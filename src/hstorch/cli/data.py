@@ -164,6 +164,11 @@ def _print_bag(info: dict) -> None:
         topic = "" if len(found) == 1 else f" --topic {found[0]['topic']}"
         print(f"  convert: hst data convert {info['path']}{topic} --out DIR   (the people in the tf tree's fixed "
               "frame; --frame F to choose)")
+        cameras = [t["topic"] for t in info["topics"] if t["type"] in ("sensor_msgs/msg/Image",
+                                                                         "sensor_msgs/msg/CompressedImage")]
+        if cameras:
+            print(f"  keypoints: hst pose --bag {info['path']}{topic} --image-topic {cameras[0]} --out OUT.parquet   "
+                  "(the people found in the camera's images; the pose extra, docs/pose.md)")
 
 
 def _print_recording(src: Path, rec) -> None:  # noqa: ANN001

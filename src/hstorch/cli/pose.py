@@ -10,16 +10,46 @@ from ._common import not_over_input, positive
 
 
 def cmd_pose(args: argparse.Namespace) -> int:
-    not_over_input("pose", args.tracks, args.out)
+    if args.bag is not None:
+        if args.tracks is not None or args.images is not None:
+            raise SystemExit("hst pose: give --bag (the people and the images of a ROS bag) or --tracks and "
+                             "--images (a track table and its image files), not both")
+        if args.image_topic is None:
+            raise SystemExit("hst pose --bag: name the camera's image topic, --image-topic T (hst data info BAG "
+                             "lists the bag's topics)")
+        source = args.bag
+    else:
+        missing = [f for f, v in (("--tracks", args.tracks), ("--images", args.images)) if v is None]
+        if missing:
+            raise SystemExit(f"hst pose: {' and '.join(missing)} missing: give a track table and its images "
+                             "(--tracks, --images) or a ROS bag (--bag, --image-topic)")
+        stray = [f for f, v in (("--image-topic", args.image_topic), ("--camera-info-topic", args.camera_info_topic),
+                                ("--topic", args.topic), ("--frame", args.frame), ("--robot-frame", args.robot_frame),
+                                ("--marker-ns", args.marker_ns)) if v is not None]
+        if stray:
+            raise SystemExit(f"hst pose: {', '.join(stray)} go with --bag")
+        source = args.tracks
+    not_over_input("pose", source, args.out)
     from ..pose.extract import PoseUnavailableError
 
     partial = Path(f"{args.out}.partial.npz")  # what a run stopped part way estimated: the next one goes on
     try:
-        from ..pose.tracks import add_keypoints
+        if args.bag is not None:
+            from ..pose.bag import add_keypoints_from_bag
 
-        rec = add_keypoints(args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence,
-                            dt=args.dt, resume=partial, box_margin=args.box_margin)
+            rec = add_keypoints_from_bag(
+                args.bag, args.image_topic, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
+                marker_ns=args.marker_ns, camera_info_topic=args.camera_info_topic, camera=args.camera,
+                min_confidence=args.min_confidence, box_margin=0.1 if args.box_margin is None else args.box_margin,
+                person_height=args.person_height, max_offset=args.max_offset, resume=partial)
+        else:
+            from ..pose.tracks import add_keypoints
+
+            rec = add_keypoints(args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence,
+                                dt=args.dt, resume=partial, box_margin=args.box_margin or 0.0)
     except PoseUnavailableError as e:
+        raise SystemExit(f"hst pose: {e}") from None
+    except ImportError as e:  # the ros extra
         raise SystemExit(f"hst pose: {e}") from None
     except KeyboardInterrupt:
         if partial.is_file():
@@ -29,6 +59,16 @@ def cmd_pose(args: argparse.Namespace) -> int:
     out = rec.to_parquet(args.out)
     partial.unlink(missing_ok=True)
     info = rec.meta["pose"]
+    if args.bag is not None:
+        why = info["without_crop"]
+        said = {"no image": f"no image within {args.max_offset:g} s", "no tf": "no camera pose in /tf",
+                "behind": "behind the camera", "outside": "out of its view", "small": "too far (box under 40 px)",
+                "occluded": "occluded by a nearer person"}
+        parts = [f"{n} {said[k]}" for k, n in why.items() if n]
+        print(f"{args.bag}: keypoints at {info['found']} of {info['rows']} rows from {info['crops']} crops of "
+              f"{info['images']} images on {info['image_topic']}" + (f"; no crop: {', '.join(parts)}" if parts else "")
+              + f" -> {out}")
+        return 0
     n = info["kept"]
     kept = f"; the table's own keypoints or head yaw kept at {n} other row{'s' * (n != 1)}" if n else ""
     print(f"{args.tracks}: keypoints for {info['found']} of {info['estimated']} crops "
@@ -38,13 +78,29 @@ def cmd_pose(args: argparse.Namespace) -> int:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
-    po = sub.add_parser("pose", help="add 3-D keypoints and head yaw to a track table from images (pose extra)")
-    po.add_argument("--images", required=True, help="folder the table's 'image' column is relative to")
-    po.add_argument("--tracks", required=True, help="track table (.csv/.parquet) with image and box columns")
+    po = sub.add_parser("pose", help="add 3-D keypoints and head yaw to a track table from images, or to a ROS "
+                                     "bag's people from its camera (pose extra)")
+    po.add_argument("--images", help="folder the table's 'image' column is relative to")
+    po.add_argument("--tracks", help="track table (.csv/.parquet) with image and box columns")
+    po.add_argument("--bag", help="a ROS bag (ROS 1 .bag or ROS 2 folder; the ros extra too): its tracked people, "
+                                  "found in its camera images through /tf (docs/pose.md)")
     po.add_argument("--out", required=True, help="the canonical recording to write (.parquet)")
-    po.add_argument("--camera", help="JSON with intrinsics and camera_to_world (3 x 3 each)")
+    po.add_argument("--camera", help="JSON with intrinsics and camera_to_world (3 x 3 each); with --bag, "
+                                     "intrinsics only (for a bag without CameraInfo)")
     po.add_argument("--min-confidence", type=float, default=0.5, help="below this a pose becomes NaN")
-    po.add_argument("--box-margin", type=float, default=0.0,
-                    help="widen each box by this fraction of its size on each side before cropping (default 0)")
+    po.add_argument("--box-margin", type=float,
+                    help="widen each box by this fraction of its size on each side before cropping (default 0; "
+                         "0.1 with --bag)")
     po.add_argument("--dt", type=positive(float), help="seconds per step (default: inferred)")
+    bag = po.add_argument_group("ROS bags (--bag)")
+    bag.add_argument("--image-topic", help="the camera's sensor_msgs/Image or CompressedImage topic")
+    bag.add_argument("--camera-info-topic", help="its CameraInfo (default: the image topic's sibling camera_info)")
+    bag.add_argument("--topic", help="the tracked people (default: the one topic whose messages hold people)")
+    bag.add_argument("--frame", help="the fixed frame (default: as hst data convert)")
+    bag.add_argument("--robot-frame", help="the robot's frame (default: base_footprint or base_link)")
+    bag.add_argument("--marker-ns", help="for a MarkerArray: the namespace of the markers that are the people")
+    bag.add_argument("--person-height", type=positive(float), default=1.8,
+                     help="metres: the height of the box a person's position is projected to (default 1.8)")
+    bag.add_argument("--max-offset", type=positive(float), default=0.1,
+                     help="seconds between a row's stamp and its image at most (default 0.1)")
     po.set_defaults(func=cmd_pose)

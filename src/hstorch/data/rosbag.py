@@ -344,6 +344,13 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
     ``dt``: as the table reader's (default: inferred from the stamps; a tracker's stamps lie on no grid,
     so resample before cutting windows: ``hst data convert`` does).
     """
+    return read_rosbag_tf(path, topic, frame, robot_frame, marker_ns, dt, name)[0]
+
+
+def read_rosbag_tf(path: str | Path, topic: str | None = None, frame: str | None = None,
+                   robot_frame: str | None = None, marker_ns: str | None = None, dt: float | None = None,
+                   name: str | None = None) -> tuple[Recording, TfTree]:
+    """:func:`read_rosbag`'s recording and the bag's tf tree (to put other sensors, a camera, in its frame)."""
     from .readers import recording_from_table
 
     path = Path(path)
@@ -458,7 +465,7 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
         else:
             meta["robot"] = {"timestamp": stamps[good].tolist(), "x": p[good, 0].tolist(),
                              "y": p[good, 1].tolist()}
-    return Recording(rec.tracks, dt=rec.dt, name=rec.name, source=str(path), meta=meta)
+    return Recording(rec.tracks, dt=rec.dt, name=rec.name, source=str(path), meta=meta), tree
 
 
 # ------------------------------------------------------------------------------------------------ writing

@@ -20,6 +20,10 @@ import hashlib
 import json
 import os
 import time
+from collections.abc import Callable, Iterable
+from contextlib import nullcontext
+from dataclasses import dataclass
+from itertools import groupby
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +31,7 @@ import pandas as pd
 
 from ..data.readers import read_table_with
 from ..data.schema import ALL_COLUMNS, KEYPOINT_COLUMNS, DataFormatError, Recording
-from .extract import PoseEstimator
+from .extract import LEVEL_CAMERA_TO_WORLD, PoseEstimator, ray_rotation
 from .skeleton import head_yaw_from_keypoints
 
 BOX_COLUMNS = ("box_u0", "box_v0", "box_u1", "box_v1")
@@ -105,6 +109,78 @@ def _save_progress(resume: Path, fingerprint: str, done: np.ndarray, sent: np.nd
     os.replace(tmp, resume)  # atomic: a run killed while writing leaves the last whole file
 
 
+@dataclass
+class PoseFrame:
+    """One image's crops for :func:`run_pose`: the jobs (indices) they are, their boxes (None: the whole
+    image), how to load the image, and its camera."""
+
+    jobs: list[int]
+    boxes: list[np.ndarray | None]
+    load: Callable[[], np.ndarray]  # -> RGB uint8 [H, W, 3]
+    to_world: np.ndarray | None = None  # [3, 3] the optical frame's rotation into the world (None: level)
+    intrinsics: np.ndarray | None = None  # [3, 3]; with a box, the crop's viewing ray
+
+
+def run_pose(frames: Iterable[PoseFrame], num_jobs: int, fingerprint: str, min_confidence: float = 0.5,
+             box_margin: float = 0.0, resume: Path | None = None, progress: bool = True,
+             estimator: PoseEstimator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints for every job of ``frames`` (in the world axes): ``([num_jobs, 33, 3]`` NaN where no pose,
+    ``[num_jobs]`` whether a crop went to the estimator). An image is loaded only when one of its jobs is
+    not yet done; ``resume`` keeps what was estimated (every ``SAVE_SECONDS``, and when interrupted) for a
+    later call with the same ``fingerprint``. ``estimator``: default a :class:`PoseEstimator`."""
+    from tqdm import tqdm
+
+    done, sent, job_kp = _load_progress(resume, fingerprint, num_jobs)  # [J], [J], [J, 33, 3]
+    if done.any() and progress:
+        print(f"resuming: {int(done.sum())} of {num_jobs} crops were estimated by an earlier run ({resume})")
+    picked: list[int] = []
+    crops: list[np.ndarray] = []
+    rotations: list[np.ndarray] = []
+    pending: list[int] = []
+    saved = time.monotonic()
+    try:
+        with PoseEstimator(min_confidence=min_confidence) if estimator is None else nullcontext(estimator) as est, \
+                tqdm(total=num_jobs, initial=int(done.sum()), desc="pose", unit="crop", disable=not progress) as bar:
+
+            def flush() -> None:
+                nonlocal saved
+                if crops:
+                    res = est.estimate(crops, camera_to_world=np.stack(rotations))
+                    job_kp[picked] = res.keypoints
+                    sent[picked] = True
+                done[pending] = True
+                bar.update(len(pending))
+                for x in (picked, crops, rotations, pending):
+                    x.clear()
+                if resume is not None and time.monotonic() - saved > SAVE_SECONDS:
+                    _save_progress(resume, fingerprint, done, sent, job_kp)
+                    saved = time.monotonic()
+
+            for fr in frames:  # a chunk of crops at a time: a long log never sits in memory whole
+                todo = [k for k, j in enumerate(fr.jobs) if not done[j]]
+                if not todo:
+                    continue
+                image = fr.load()
+                to_world = LEVEL_CAMERA_TO_WORLD if fr.to_world is None else fr.to_world
+                for k in todo:
+                    cut = _crop(image, fr.boxes[k], box_margin)
+                    if cut is not None:
+                        picked.append(fr.jobs[k])
+                        crops.append(cut[0])
+                        ray = np.eye(3) if cut[1] is None or fr.intrinsics is None else ray_rotation(cut[1],
+                                                                                                     fr.intrinsics)
+                        rotations.append(to_world @ ray)
+                    pending.append(fr.jobs[k])
+                if len(pending) >= CHUNK:
+                    flush()
+            flush()
+    except BaseException:  # Ctrl-C, a crash: keep what was estimated for the next run
+        if resume is not None and done.any():
+            _save_progress(resume, fingerprint, done, sent, job_kp)
+        raise
+    return job_kp, sent
+
+
 def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | None = None,
                   min_confidence: float = 0.5, dt: float | None = None, progress: bool = True,
                   resume: str | Path | None = None, box_margin: float = 0.0) -> Recording:
@@ -154,7 +230,6 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
     estimated = 0
     if jobs:
         from PIL import Image
-        from tqdm import tqdm
 
         def load(i: int, path: Path) -> np.ndarray:
             try:
@@ -175,44 +250,14 @@ def add_keypoints(tracks: str | Path, images: str | Path, camera: str | Path | N
                                           line=line0 + i, column="image") from None
 
         use_rays = has_box and intrinsics is not None  # boxes without intrinsics: crops seen straight on
-        resume = Path(resume) if resume is not None else None
-        fingerprint = _fingerprint(jobs, [min_confidence, box_margin], intrinsics, to_world)
-        done, sent, job_kp = _load_progress(resume, fingerprint, len(jobs))  # [J], [J], [J, 33, 3]
-        if done.any() and progress:
-            print(f"resuming: {int(done.sum())} of {len(jobs)} crops were estimated by an earlier run ({resume})")
-        cached: tuple[Path | None, np.ndarray | None] = (None, None)  # rows of one frame share its image
-        saved = time.monotonic()
-        try:
-            with PoseEstimator(min_confidence=min_confidence) as est, \
-                    tqdm(total=len(jobs), initial=int(done.sum()), desc="pose", unit="crop",
-                         disable=not progress) as bar:
-                for c in range(0, len(jobs), CHUNK):  # a chunk at a time: a long log never sits in memory whole
-                    if done[c:c + CHUNK].all():
-                        continue
-                    picked, crops, boxes = [], [], []
-                    for j in range(c, min(c + CHUNK, len(jobs))):
-                        i, path, box = jobs[j]
-                        if cached[0] != path:
-                            cached = (path, load(i, path))
-                        cut = _crop(cached[1], box, box_margin)
-                        if cut is not None:
-                            picked.append(j)
-                            crops.append(cut[0])
-                            boxes.append(cut[1])
-                    if crops:
-                        res = est.estimate(crops, boxes=boxes if use_rays else None,
-                                           intrinsics=intrinsics if use_rays else None, camera_to_world=to_world)
-                        job_kp[picked] = res.keypoints
-                        sent[picked] = True
-                    done[c:c + CHUNK] = True
-                    bar.update(len(jobs[c:c + CHUNK]))
-                    if resume is not None and time.monotonic() - saved > SAVE_SECONDS:
-                        _save_progress(resume, fingerprint, done, sent, job_kp)
-                        saved = time.monotonic()
-        except BaseException:  # Ctrl-C, a crash: keep what was estimated for the next run
-            if resume is not None and done.any():
-                _save_progress(resume, fingerprint, done, sent, job_kp)
-            raise
+        frames = [PoseFrame(jobs=[j for j, _ in run], boxes=[jobs[j][2] for j, _ in run],
+                            load=lambda i=run[0][1][0], path=path: load(i, path), to_world=to_world,
+                            intrinsics=intrinsics if use_rays else None)
+                  for path, run in ((p, list(g)) for p, g in groupby(enumerate(jobs), key=lambda e: e[1][1]))]
+        job_kp, sent = run_pose(frames, len(jobs), _fingerprint(jobs, [min_confidence, box_margin], intrinsics,
+                                                                 to_world),
+                                min_confidence=min_confidence, box_margin=box_margin,
+                                resume=Path(resume) if resume is not None else None, progress=progress)
         kp[[i for i, _, _ in jobs]] = job_kp
         estimated = int(sent.sum())
     found = np.isfinite(kp[:, 0, 0])  # [N] rows with an estimated pose

@@ -1,0 +1,341 @@
+"""Keypoints from a robot's own camera: the people of a ROS bag, seen in its images (``hst pose --bag``).
+
+A robot that tracks people with a laser or a depth camera rarely logs a box per person, but it does log
+its camera (``sensor_msgs/Image`` or ``CompressedImage``, with ``CameraInfo``) and ``/tf``. That is enough
+to find each tracked person in an image:
+
+1. The people are read as :func:`hstorch.data.rosbag.read_rosbag` reads them (positions in the fixed
+   frame, one row per person per message); each row takes the image nearest its stamp, within
+   ``max_offset`` seconds.
+2. The camera's pose at the image's stamp comes from ``/tf`` (the image's ``frame_id`` is its optical
+   frame: x right, y down, z forward, as REP 103 has it). Each person is an upright cylinder
+   (``person_height`` tall, ``person_radius`` wide) standing on the ground (the z of ``base_footprint``
+   when the tree has one, else the fixed frame's z = 0); its outline projected with the camera matrix
+   is the person's box.
+3. A person behind the camera, with less than ``MIN_IN_VIEW`` of the box in the image, a box under
+   ``min_box_height`` pixels tall (too far for the estimator), or a box covered more than ``OCCLUDED``
+   by a nearer person's box (whose pose that would be) gets no crop.
+4. BlazePose runs on the crops (:mod:`hstorch.pose.extract`), each turned onto its viewing ray and into
+   the fixed frame with the camera's rotation at that image's stamp.
+
+The projection uses the camera matrix alone (no lens distortion: boxes of a raw, distorted image are a
+few pixels off at its edges, which the box margin covers).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..data.rosbag import TF_REACH, _any_reader, _frame, _progress, _stamp, read_rosbag_tf
+from ..data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording
+from .skeleton import head_yaw_from_keypoints
+from .tracks import PoseFrame, read_camera, run_pose
+
+log = logging.getLogger(__name__)
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+MIN_IN_VIEW = 0.6
+"""The fraction of a person's box that must lie in the image for a crop."""
+OCCLUDED = 0.5
+"""A box covered by more than this fraction by a nearer person's box gets no crop (the pose would be theirs)."""
+CHANNELS = {"rgb8": (3, [0, 1, 2]), "bgr8": (3, [2, 1, 0]), "rgba8": (4, [0, 1, 2]), "bgra8": (4, [2, 1, 0]),
+            "8uc3": (3, [2, 1, 0]), "8uc4": (4, [2, 1, 0]), "mono8": (1, [0, 0, 0]), "8uc1": (1, [0, 0, 0])}
+"""Raw encodings read: channels per pixel and which make R, G, B (8UCn as OpenCV writes them: BGR)."""
+
+
+def decode_image(msg: Any, msgtype: str) -> np.ndarray:
+    """A ``sensor_msgs/Image`` (8-bit colour or mono) or ``CompressedImage`` (JPEG, PNG) as RGB uint8
+    ``[H, W, 3]``; ValueError for what it is not (depth, 16-bit, Bayer, YUV)."""
+    if msgtype.endswith("CompressedImage"):
+        from PIL import Image
+
+        try:
+            with Image.open(io.BytesIO(bytes(msg.data))) as im:
+                return np.asarray(im.convert("RGB"))
+        except (OSError, ValueError) as e:
+            raise ValueError(f"a compressed image ({msg.format!r}) PIL cannot read: {e}") from None
+    enc = str(msg.encoding).lower()
+    if enc not in CHANNELS:
+        raise ValueError(f"image encoding {msg.encoding!r} is not read (a depth or 16-bit image? name the colour "
+                         f"topic); encodings read: {', '.join(sorted(CHANNELS))}, and compressed images")
+    c, order = CHANNELS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, np.uint8)
+    if step < w * c or data.size < h * step:
+        raise ValueError(f"a {w} x {h} {enc} image needs {h} rows of at least {w * c} bytes; it has step {step} "
+                         f"and {data.size} bytes")
+    pixels = data[:h * step].reshape(h, step)[:, :w * c].reshape(h, w, c)
+    return np.ascontiguousarray(pixels[:, :, order])
+
+
+def camera_matrix(info: Any) -> np.ndarray | None:
+    """The 3 x 3 camera matrix of a ``CameraInfo`` (ROS 1 ``K`` or ROS 2 ``k``); None when unset (zeros)."""
+    k = getattr(info, "k", None)
+    if k is None:
+        k = getattr(info, "K", None)
+    if k is None:
+        return None
+    k = np.asarray(k, np.float64).reshape(3, 3)
+    return k if k[0, 0] > 0 and k[1, 1] > 0 and np.isfinite(k).all() else None
+
+
+def info_topic(image_topic: str) -> str:
+    """Where a driver puts an image topic's ``CameraInfo``: ``/cam/color/image_raw[/compressed]`` ->
+    ``/cam/color/camera_info``."""
+    base = image_topic.rstrip("/")
+    if base.endswith("/compressed"):
+        base = base[: -len("/compressed")]
+    return base.rsplit("/", 1)[0] + "/camera_info"
+
+
+def person_boxes(xy: np.ndarray, ground: float, cam_rot: np.ndarray, cam_pos: np.ndarray, intrinsics: np.ndarray,
+                 size: tuple[int, int], height: float = 1.8, radius: float = 0.3,
+                 min_box_height: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
+    """The image boxes of people standing at ``xy`` ``[P, 2]`` (fixed frame, on the ground at z ``ground``),
+    seen by a camera whose optical frame has rotation ``cam_rot`` [3, 3] and origin ``cam_pos`` [3] in the
+    fixed frame: ``(boxes [P, 4]`` (u0, v0, u1, v1, clipped to the ``size`` = (width, height) image),
+    ``why [P]``), ``why`` "" for a person to crop, else "behind", "outside", "small" or "occluded"."""
+    p = len(xy)
+    ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    ring = np.stack([radius * np.cos(ang), radius * np.sin(ang)], -1)  # [16, 2]
+    pts = np.concatenate([
+        np.concatenate([xy[:, None] + ring[None], np.full((p, 16, 1), z)], -1) for z in (ground, ground + height)
+    ], 1)  # [P, 32, 3] the cylinder's outline in the fixed frame
+    cam = (pts - cam_pos) @ cam_rot  # [P, 32, 3] in the optical frame (rows: R^T (x - t))
+    why = np.full(p, "", object)
+    behind = (cam[..., 2] < 0.1).any(1)
+    why[behind] = "behind"
+    z = np.where(cam[..., 2:3] > 0.1, cam[..., 2:3], 1.0)
+    uv = (cam[..., :2] / z) @ intrinsics[:2, :2].T + intrinsics[:2, 2]  # [P, 32, 2] pixels
+    box = np.concatenate([uv.min(1), uv.max(1)], -1)  # [P, 4]
+    w, h = size
+    clipped = np.stack([np.clip(box[:, 0], 0, w), np.clip(box[:, 1], 0, h), np.clip(box[:, 2], 0, w),
+                        np.clip(box[:, 3], 0, h)], -1)
+    area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])
+    seen = (clipped[:, 2] - clipped[:, 0]) * (clipped[:, 3] - clipped[:, 1])
+    why[(why == "") & (seen < MIN_IN_VIEW * np.maximum(area, 1e-9))] = "outside"
+    why[(why == "") & (clipped[:, 3] - clipped[:, 1] < min_box_height)] = "small"
+    depth = np.linalg.norm(xy - cam_pos[:2], axis=-1)  # [P] along the ground
+    in_view = why != "outside"  # a nearer person in front hides one whatever else is wrong with their own box
+    for i in np.flatnonzero(why == ""):
+        for j in np.flatnonzero(in_view & ~behind & (depth < depth[i])):
+            iw = min(clipped[i, 2], clipped[j, 2]) - max(clipped[i, 0], clipped[j, 0])
+            ih = min(clipped[i, 3], clipped[j, 3]) - max(clipped[i, 1], clipped[j, 1])
+            if iw > 0 and ih > 0 and iw * ih > OCCLUDED * seen[i]:
+                why[i] = "occluded"
+                break
+    return clipped, why
+
+
+@dataclass
+class _Images:
+    """The image topic's messages: bag order, header stamps, frames."""
+
+    msgtype: str
+    stamps: np.ndarray  # [I] seconds, in bag order
+    frames: list[str]
+    sizes: list[tuple[int, int]]  # (width, height); (0, 0) for a compressed image PIL cannot read
+
+
+def _image_index(reader: Any, path: Path, topic: str) -> _Images:
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        images = [f"{c.topic} ({c.msgtype})" for c in reader.connections if c.msgtype in IMAGE_TYPES]
+        raise DataFormatError(f"no topic {topic} in the bag; its image topics: {', '.join(images) or 'none'}",
+                              path=path)
+    msgtype = conns[0].msgtype
+    if msgtype not in IMAGE_TYPES:
+        raise DataFormatError(f"topic {topic} holds {msgtype}, not images ({' or '.join(IMAGE_TYPES)})", path=path)
+    stamps, frames, sizes = [], [], []
+    for con, t_ns, raw in _progress(reader.messages(connections=conns), conns, path, "images"):
+        msg = reader.deserialize(raw, con.msgtype)
+        stamps.append(_stamp(msg.header) or t_ns * 1e-9)
+        frames.append(_frame(msg.header))
+        if msgtype.endswith("CompressedImage"):  # the size from the file's header, without decoding it
+            from PIL import Image
+
+            try:
+                with Image.open(io.BytesIO(bytes(msg.data))) as im:
+                    sizes.append(im.size)
+            except (OSError, ValueError):
+                sizes.append((0, 0))  # said when it is decoded
+        else:
+            sizes.append((int(msg.width), int(msg.height)))
+    return _Images(msgtype, np.asarray(stamps, np.float64), frames, sizes)
+
+
+def _intrinsics(reader: Any, path: Path, topic: str | None, image_topic: str) -> np.ndarray | None:
+    """The first set camera matrix on the camera-info topic (named, or the image topic's sibling)."""
+    name = topic or info_topic(image_topic)
+    conns = [c for c in reader.connections if c.topic == name and c.msgtype == INFO_TYPE]
+    if not conns:
+        if topic is not None:
+            raise DataFormatError(f"no CameraInfo topic {topic} in the bag", path=path)
+        return None
+    first, varies = None, False
+    for con, _, raw in reader.messages(connections=conns):
+        k = camera_matrix(reader.deserialize(raw, con.msgtype))
+        if k is None:
+            continue
+        if first is None:
+            first = k
+        elif not np.allclose(k, first, rtol=1e-4):
+            varies = True
+            break
+    if varies:
+        log.warning("%s: the camera matrix on %s changes during the bag; its first one is used", path, name)
+    return first
+
+
+def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None = None, frame: str | None = None,
+                           robot_frame: str | None = None, marker_ns: str | None = None,
+                           camera_info_topic: str | None = None, camera: str | Path | None = None,
+                           min_confidence: float = 0.5, box_margin: float = 0.1, person_height: float = 1.8,
+                           person_radius: float = 0.3, min_box_height: float = 40.0, max_offset: float = 0.1,
+                           progress: bool = True, resume: str | Path | None = None,
+                           estimator: Any = None) -> Recording:
+    """The bag's people (as :func:`hstorch.data.rosbag.read_rosbag` reads them) with keypoints and head yaw
+    estimated from the images on ``image_topic`` (see the module docstring).
+
+    ``camera_info_topic``: default the image topic's sibling ``camera_info``; ``camera``: a camera JSON
+    whose ``intrinsics`` stand in for (or override) it. ``max_offset``: seconds between a row's stamp and
+    its image at most. ``resume`` and ``estimator`` as :func:`hstorch.pose.tracks.run_pose` has them.
+    ``meta["pose"]`` counts the rows with a crop, a pose, and without a crop by reason."""
+    path = Path(path)
+    if not 0 <= box_margin <= 1:
+        raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
+    if max_offset <= 0 or person_height <= 0 or person_radius <= 0:
+        raise ValueError("max_offset, person_height and person_radius must be positive")
+    own_k = None
+    if camera is not None:
+        own_k, to_world = read_camera(camera)
+        if to_world is not None:
+            raise DataFormatError("for a bag the camera's pose comes from /tf: give only 'intrinsics'", path=camera,
+                                  column="camera_to_world")
+    rec, tree = read_rosbag_tf(path, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns)
+    fixed = rec.meta["frame"]
+    AnyReader = _any_reader()
+    with AnyReader([path]) as reader:
+        images = _image_index(reader, path, image_topic)
+        k = own_k if own_k is not None else _intrinsics(reader, path, camera_info_topic, image_topic)
+    if k is None:
+        raise DataFormatError(f"no camera matrix for {image_topic}: the bag has no CameraInfo on "
+                              f"{camera_info_topic or info_topic(image_topic)}; name its topic "
+                              "(--camera-info-topic) or give one: --camera camera.json with 'intrinsics'", path=path)
+    if not len(images.stamps):
+        raise DataFormatError(f"topic {image_topic} holds no images", path=path)
+    cam_frames = sorted(set(images.frames))
+    for f in cam_frames:
+        if f != fixed and f not in tree:
+            raise DataFormatError(f"the images of {image_topic} are in frame {f!r}, which the bag's /tf does not "
+                                  f"know: the camera's pose in {fixed!r} is needed (record /tf_static too)", path=path)
+
+    df = rec.tracks
+    n = len(df)
+    t_row = df["timestamp"].to_numpy(np.float64)
+    xy_row = df[["x", "y"]].to_numpy(np.float64)
+    order = np.argsort(images.stamps, kind="stable")
+    sorted_t = images.stamps[order]
+    hi = np.clip(np.searchsorted(sorted_t, t_row), 1, max(len(sorted_t) - 1, 1))
+    lo = hi - 1 if len(sorted_t) > 1 else np.zeros_like(hi)
+    hi = np.minimum(hi, len(sorted_t) - 1)
+    nearest = np.where(np.abs(sorted_t[hi] - t_row) < np.abs(sorted_t[lo] - t_row), hi, lo)
+    image_of = np.where(np.abs(sorted_t[nearest] - t_row) <= max_offset, order[nearest], -1)  # [N] bag index
+
+    # the camera's pose at each used image's stamp, in the fixed frame
+    used = np.unique(image_of[image_of >= 0])
+    cam_rot = np.full((len(images.stamps), 3, 3), np.nan)
+    cam_pos = np.full((len(images.stamps), 3), np.nan)
+    for f in cam_frames:
+        idx = used[[images.frames[i] == f for i in used]]
+        if len(idx):
+            R, p, ok = tree.transform(f, fixed, images.stamps[idx])
+            cam_rot[idx[ok]], cam_pos[idx[ok]] = R[ok], p[ok]
+    ground = np.zeros(len(images.stamps))
+    if "base_footprint" in tree and tree.chain("base_footprint")[-1] == tree.chain(fixed)[-1] and len(used):
+        _, p, ok = tree.transform("base_footprint", fixed, images.stamps[used])
+        ground[used[ok]] = p[ok, 2]
+
+    why = np.full(n, "", object)
+    why[image_of < 0] = "no image"
+    boxes = np.full((n, 4), np.nan)
+    copy_of = np.arange(n)  # a row whose person already has a crop in that image takes its pose
+    rows_of: dict[int, list[int]] = {}
+    for i in used:
+        rows = np.flatnonzero(image_of == i)
+        if not np.isfinite(cam_rot[i]).all():
+            why[rows] = "no tf"
+            continue
+        # one crop per person per image: the row nearest the image's stamp
+        ids = df["agent_id"].to_numpy()[rows]
+        best = pd.Series(np.abs(t_row[rows] - images.stamps[i])).groupby(ids).idxmin().to_numpy()
+        keep = rows[best]
+        for r in rows:
+            copy_of[r] = keep[np.flatnonzero(ids[best] == df["agent_id"].iat[r])[0]]
+        b, reason = person_boxes(xy_row[keep], ground[i], cam_rot[i], cam_pos[i], k, images.sizes[i], person_height,
+                                 person_radius, min_box_height)
+        boxes[keep], why[keep] = b, reason
+        rows_of[int(i)] = [int(r) for r in keep[reason == ""]]
+    for r in np.flatnonzero(copy_of != np.arange(n)):
+        why[r] = why[copy_of[r]]
+
+    jobs = [r for i in sorted(rows_of) for r in rows_of[i]]  # rows with a crop, in bag order of their images
+    job_of = {r: j for j, r in enumerate(jobs)}
+    fingerprint = hashlib.sha256(json.dumps([str(path.resolve()), image_topic, jobs, np.round(boxes[jobs], 3).tolist(),
+                                             k.tolist(), min_confidence, box_margin]).encode()).hexdigest()
+
+    def frames() -> Iterator[PoseFrame]:
+        with AnyReader([path]) as reader:
+            conns = [c for c in reader.connections if c.topic == image_topic]
+            for b, (con, _, raw) in enumerate(reader.messages(connections=conns)):
+                rows = rows_of.get(b)
+                if not rows:
+                    continue
+
+                def load(raw: bytes = raw, b: int = b, msgtype: str = con.msgtype) -> np.ndarray:
+                    try:
+                        return decode_image(reader.deserialize(raw, msgtype), msgtype)
+                    except ValueError as e:
+                        raise DataFormatError(f"topic {image_topic}, image {b}: {e}", path=path) from None
+
+                yield PoseFrame(jobs=[job_of[r] for r in rows], boxes=[boxes[r] for r in rows], load=load,
+                                to_world=cam_rot[b], intrinsics=k)
+
+    kp = np.full((n, 33, 3), np.nan, np.float32)
+    sent = np.zeros(0, bool)
+    if jobs:
+        job_kp, sent = run_pose(frames(), len(jobs), fingerprint, min_confidence=min_confidence,
+                                box_margin=box_margin, resume=Path(resume) if resume is not None else None,
+                                progress=progress, estimator=estimator)
+        kp[jobs] = job_kp
+        kp = kp[copy_of]
+    found = np.isfinite(kp[:, 0, 0])
+    out = df.drop(columns=[c for c in (*KEYPOINT_COLUMNS, "head_yaw") if c in df.columns]).reset_index(drop=True)
+    out["head_yaw"] = head_yaw_from_keypoints(kp).astype(np.float64)
+    out = pd.concat([out, pd.DataFrame(kp.reshape(n, -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
+    skipped = {r: int((why == r).sum()) for r in ("no image", "no tf", "behind", "outside", "small", "occluded")}
+    meta = {**rec.meta, "pose": {"image_topic": image_topic, "images": len(used), "crops": int(sent.sum()),
+                                 "rows": n, "found": int(found.sum()), "without_crop": skipped,
+                                 "min_confidence": min_confidence, "max_offset": max_offset, "tf_reach": TF_REACH}}
+    return Recording(out, dt=rec.dt, name=rec.name, source=str(path), meta=meta)
+
+
+def image_topics(path: str | Path) -> list[tuple[str, str, int]]:
+    """``(topic, type, messages)`` of the bag's image topics."""
+    AnyReader = _any_reader()
+    with AnyReader([Path(path)]) as reader:
+        return sorted((c.topic, c.msgtype, c.msgcount) for c in reader.connections if c.msgtype in IMAGE_TYPES)
+
+
+__all__ = ["add_keypoints_from_bag", "camera_matrix", "decode_image", "image_topics", "info_topic", "person_boxes"]

@@ -1,0 +1,266 @@
+"""`hst pose --bag`: the bag's tracked people found in its camera images through /tf, one crop each.
+
+The images are drawn here: each person a block of grey level 40 * id where a pinhole camera, posed from the
+robot's true path (not from the bag's /tf), sees their body. A stand-in estimator reads the grey level at
+the centre of each crop and returns a skeleton facing the camera whose size tells that id: the person found
+in a crop must be the row's own, and the head yaw (after the crop's ray and the camera's rotation from /tf)
+must point back at the camera. No pose extra needed.
+"""
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+
+from bag_writer import T0, Bag  # noqa: E402
+
+from hstorch.cli import main  # noqa: E402
+from hstorch.data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording  # noqa: E402
+from hstorch.pose.bag import add_keypoints_from_bag, decode_image, info_topic, person_boxes  # noqa: E402
+from hstorch.pose.extract import LEVEL_CAMERA_TO_WORLD, PoseEstimator  # noqa: E402
+
+K = np.array([[350.0, 0.0, 320.0], [0.0, 350.0, 240.0], [0.0, 0.0, 1.0]])
+SIZE = (640, 480)
+PITCH = 0.15  # the camera looks down this much (rad)
+MOUNT = (0.2, 0.0, 1.3)  # camera_link on base_footprint
+OPTICAL = LEVEL_CAMERA_TO_WORLD  # camera_link -> its optical frame (x right, y down, z forward)
+
+
+def robot(t: float) -> tuple[float, float, float]:
+    """x, y, yaw of base_footprint in odom: driving and swaying."""
+    return (0.5 * t, 0.0, 0.3 * math.sin(0.5 * t))
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def camera(t: float) -> tuple[np.ndarray, np.ndarray]:
+    """The optical frame's rotation and origin in odom at ``t``, from the robot's true path."""
+    x, y, yaw = robot(t)
+    r_base = rot_z(yaw)
+    return r_base @ rot_y(PITCH) @ OPTICAL, np.array([x, y, 0.0]) + r_base @ np.array(MOUNT)
+
+
+def people(t: float) -> dict[int, tuple[float, float]]:
+    """Where each person stands in odom at ``t``: 1 and 6 ahead in view, 2 straight behind 1 as the camera
+    sees it (hidden), 3 behind the robot, 4 off to the side (out of view), 5 far away (too small)."""
+    _, c = camera(t)
+    p1 = np.array([5.0 + 0.3 * t, 1.2 - 0.2 * t])
+    p2 = c[:2] + 1.6 * (p1 - c[:2])
+    return {1: tuple(p1), 2: tuple(p2), 3: (0.5 * t - 3.0, 0.3), 4: (0.5 * t + 2.0, 6.0), 5: (45.0, -1.0),
+            6: (6.0 + 0.2 * t, -1.4)}
+
+
+def draw(t: float) -> np.ndarray:
+    """The camera's image at ``t``: far people first, so a nearer one covers them."""
+    img = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
+    r, c = camera(t)
+    ps = people(t)
+    for i in sorted(ps, key=lambda i: -np.hypot(*(np.array(ps[i]) - c[:2]))):
+        x, y = ps[i]
+        pts = np.array([[x, y, z] for z in (0.3, 1.5)])  # the body's axis, knees to shoulders
+        cam = (pts - c) @ r
+        if (cam[:, 2] < 0.5).any():
+            continue
+        uv = cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
+        half = 0.15 * K[0, 0] / cam[:, 2].mean()
+        u0, u1 = int(max(uv[:, 0].mean() - half, 0)), int(min(uv[:, 0].mean() + half, SIZE[0]))
+        v0, v1 = int(max(uv[:, 1].min(), 0)), int(min(uv[:, 1].max(), SIZE[1]))
+        if u1 > u0 and v1 > v0:
+            img[v0:v1, u0:u1] = 40 * i
+    return img
+
+
+class StandIn(PoseEstimator):
+    """BlazePose's place: the crop's centre grey level tells the id; the skeleton faces the camera."""
+
+    def __init__(self, min_confidence: float = 0.5) -> None:  # no mediapipe
+        self.min_confidence = min_confidence
+        self.seen: list[int] = []
+
+    def close(self) -> None:
+        pass
+
+    def estimate_one(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ident = int(round(image[image.shape[0] // 2, image.shape[1] // 2, 0] / 40))
+        self.seen.append(ident)
+        if ident == 0:
+            return np.full((33, 3), np.nan), np.full(33, np.nan)
+        pts = np.zeros((33, 3))  # the crop's camera frame: x right, y down, z away from the camera
+        pts[7], pts[8] = (0.08, -0.6, 0.0), (-0.08, -0.6, 0.0)  # ears
+        pts[2], pts[5] = (0.03, -0.62, -0.08), (-0.03, -0.62, -0.08)  # eyes: towards the camera
+        pts[32] = (0.0, 0.5 + 0.05 * ident, 0.0)  # its length tells the id (rotations keep lengths)
+        return pts, np.ones(33)
+
+
+def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str | None = None,
+              images_until: float = 6.0, info: bool = True) -> None:
+    bag = Bag(path, ros1)
+    bag.transform(T0, "base_footprint", "camera_link", MOUNT, rot_y(PITCH), static=True)
+    bag.transform(T0, "camera_link", "camera_color_optical_frame", (0.0, 0.0, 0.0), OPTICAL, static=True)
+    for k in range(0, 8 * 50 + 1):  # /tf at 50 Hz
+        t = k / 50
+        x, y, yaw = robot(t)
+        bag.transform(T0 + t, "odom", "base_footprint", (x, y, 0.0), rot_z(yaw))
+    for k in range(0, 8 * 10):  # people at 10 Hz, 3 ms off the 0.1 s grid
+        t = 0.1 * k + 0.003
+        bag.people("/people", T0 + t, "odom", list(people(t).items()))
+    for k in range(0, int(images_until * 15)):  # the camera at 15 Hz
+        t = k / 15 + 0.011
+        if info:
+            bag.camera_info("/camera/color/camera_info", T0 + t, "camera_color_optical_frame", K, SIZE)
+        bag.image("/camera/color/image_raw" + ("/compressed" if compressed else ""), T0 + t,
+                  "camera_color_optical_frame", draw(t), encoding=encoding, compressed=compressed)
+    bag.close()
+
+
+def check(rec: Recording, est: StandIn) -> pd.DataFrame:
+    """Every pose found is the row's own person's, facing the camera; returns the rows with their result."""
+    df = rec.tracks.copy()
+    kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float64).reshape(len(df), 33, 3)
+    df["found"] = np.isfinite(kp).all((1, 2))
+    ident = (np.linalg.norm(kp[:, 32], axis=-1) - 0.5) / 0.05
+    f = df["found"].to_numpy()
+    np.testing.assert_allclose(ident[f], df["agent_id"].to_numpy(np.float64)[f], atol=1e-6)
+    # the head yaw points from the person back at the camera (the camera at the row's stamp)
+    t = df["timestamp"].to_numpy() - T0
+    towards = np.array([math.atan2(*(camera(s)[1][:2] - (x, y))[::-1])
+                        for s, x, y in zip(t, df["x"], df["y"], strict=True)])
+    err = np.angle(np.exp(1j * (df["head_yaw"].to_numpy() - towards)))
+    assert np.abs(err[f]).max() < math.radians(3)
+    assert np.isnan(df["head_yaw"].to_numpy()[~f]).all()
+    assert 0 not in est.seen  # no crop missed its person
+    return df
+
+
+@pytest.mark.parametrize(("ros1", "encoding", "compressed"), [(True, "rgb8", None), (False, "bgr8", None),
+                                                              (False, "rgb8", "png")])
+def test_people_get_their_own_pose_from_a_moving_camera(tmp_path, ros1, encoding, compressed):
+    path = tmp_path / ("drive.bag" if ros1 else "drive")
+    write_bag(path, ros1, encoding, compressed)
+    est = StandIn()
+    topic = "/camera/color/image_raw" + ("/compressed" if compressed else "")
+    rec = add_keypoints_from_bag(path, topic, progress=False, estimator=est)
+    df = check(rec, est)
+    found = df.groupby("agent_id")["found"].mean()
+    no_image = df["timestamp"] - T0 > 6.0 + 1 / 15  # the camera stopped at 6 s
+    assert df.loc[~no_image].groupby("agent_id")["found"].mean()[[1, 6]].min() > 0.95
+    assert found[[2, 3, 4, 5]].max() == 0 and not df.loc[no_image, "found"].any()
+    why = rec.meta["pose"]["without_crop"]
+    assert why["no image"] == no_image.sum()
+    assert why["behind"] >= 50 and why["outside"] >= 50 and why["small"] >= 50 and why["occluded"] >= 50
+    assert rec.meta["pose"]["crops"] == len(est.seen) == df["found"].sum()
+    assert rec.meta["frame"] == "odom" and len(rec.meta["robot"]["x"]) > 0
+
+
+def test_hst_pose_bag_writes_the_recording_and_says_what_it_skipped(tmp_path, monkeypatch, capsys):
+    import hstorch.pose.tracks as tracks
+
+    path = tmp_path / "drive.bag"
+    write_bag(path)
+    monkeypatch.setattr(tracks, "PoseEstimator", StandIn)
+    out = tmp_path / "pose.parquet"
+    assert main(["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    rec = Recording.from_parquet(out)
+    assert rec.has_keypoints and np.isfinite(rec.tracks["head_yaw"]).sum() == rec.meta["pose"]["found"] > 0
+    assert "occluded" in text and "behind the camera" in text and str(out) in text
+    check(rec, StandIn())
+    # `hst data info` names the command, with the camera's topic
+    assert main(["data", "info", str(path)]) == 0
+    assert f"hst pose --bag {path} --image-topic /camera/color/image_raw --out" in capsys.readouterr().out
+    # the same rows and positions as the bag's reader gives
+    from hstorch.data.rosbag import read_rosbag
+
+    pd.testing.assert_frame_equal(read_rosbag(path).tracks[["timestamp", "agent_id", "x", "y"]],
+                                  rec.tracks[["timestamp", "agent_id", "x", "y"]])
+
+
+def test_missing_camera_info_or_tf_is_named(tmp_path):
+    path = tmp_path / "noinfo.bag"
+    write_bag(path, info=False, images_until=1.0)
+    with pytest.raises(DataFormatError, match="camera-info-topic"):
+        add_keypoints_from_bag(path, "/camera/color/image_raw", progress=False, estimator=StandIn())
+    (tmp_path / "cam.json").write_text(json.dumps({"intrinsics": K.tolist()}))
+    rec = add_keypoints_from_bag(path, "/camera/color/image_raw", camera=tmp_path / "cam.json", progress=False,
+                                 estimator=StandIn())
+    assert rec.meta["pose"]["found"] > 0
+    (tmp_path / "pose.json").write_text(json.dumps({"intrinsics": K.tolist(), "camera_to_world": np.eye(3).tolist()}))
+    with pytest.raises(DataFormatError, match="from /tf"):
+        add_keypoints_from_bag(path, "/camera/color/image_raw", camera=tmp_path / "pose.json", estimator=StandIn())
+    with pytest.raises(DataFormatError, match="image topics: /camera/color/image_raw"):
+        add_keypoints_from_bag(path, "/camera/image", estimator=StandIn())
+    with pytest.raises(DataFormatError, match="not images"):
+        add_keypoints_from_bag(path, "/people", estimator=StandIn())
+    # images in a frame /tf does not know
+    bag = Bag(tmp_path / "notf.bag", True)
+    bag.people("/people", T0, "odom", [(1, (3.0, 0.0))])
+    bag.camera_info("/cam/camera_info", T0, "cam", K, SIZE)
+    bag.image("/cam/image_raw", T0, "cam", np.zeros((480, 640, 3), np.uint8))
+    bag.close()
+    with pytest.raises(DataFormatError, match="frame 'cam'.*record /tf_static"):
+        add_keypoints_from_bag(tmp_path / "notf.bag", "/cam/image_raw", estimator=StandIn())
+
+
+def test_decode_image_reads_encodings_and_padded_rows():
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (5, 7, 3), dtype=np.uint8)
+
+    def msg(px, enc, pad=3):
+        h, w = px.shape[:2]
+        c = px.shape[2] if px.ndim == 3 else 1
+        data = np.zeros((h, w * c + pad), np.uint8)
+        data[:, :w * c] = px.reshape(h, -1)
+        return SimpleNamespace(height=h, width=w, encoding=enc, step=w * c + pad, data=data.reshape(-1))
+
+    assert np.array_equal(decode_image(msg(rgb, "rgb8"), "sensor_msgs/msg/Image"), rgb)
+    assert np.array_equal(decode_image(msg(rgb[..., ::-1], "bgr8"), "sensor_msgs/msg/Image"), rgb)
+    rgba = np.concatenate([rgb, np.zeros_like(rgb[..., :1])], -1)
+    assert np.array_equal(decode_image(msg(rgba, "rgba8"), "sensor_msgs/msg/Image"), rgb)
+    grey = decode_image(msg(rgb[..., 0], "mono8"), "sensor_msgs/msg/Image")
+    assert grey.shape == (5, 7, 3) and np.array_equal(grey[..., 2], rgb[..., 0])
+    with pytest.raises(ValueError, match="16UC1.*depth"):
+        decode_image(msg(rgb[..., 0], "16UC1"), "sensor_msgs/msg/Image")
+    short = msg(rgb, "rgb8")
+    short.data = short.data[:-10]
+    with pytest.raises(ValueError, match="bytes"):
+        decode_image(short, "sensor_msgs/msg/Image")
+
+
+def test_person_boxes_geometry():
+    """A person 5 m straight ahead of a level camera 1 m up: a box 1.8 m * f / 5 m tall, centred across;
+    behind, beside and far people and one hidden by a nearer one are told apart."""
+    r = LEVEL_CAMERA_TO_WORLD
+    xy = np.array([[5.0, 0.0], [-3.0, 0.0], [1.0, 6.0], [80.0, 0.0], [9.0, 0.1]])
+    boxes, why = person_boxes(xy, 0.0, r, np.array([0.0, 0.0, 1.0]), K, SIZE, height=1.8, radius=0.3)
+    assert why.tolist() == ["", "behind", "outside", "small", "occluded"]
+    u0, v0, u1, v1 = boxes[0]
+    assert (u0 + u1) / 2 == pytest.approx(320, abs=0.5)
+    # the top and bottom: the cylinder's near edge (4.7 m) sets them
+    assert v1 == pytest.approx(240 + 350 * 1.0 / 4.7, abs=0.5) and v0 == pytest.approx(240 - 350 * 0.8 / 4.7, abs=0.5)
+    assert info_topic("/cam/color/image_raw/compressed") == "/cam/color/camera_info"
+
+
+def test_hst_pose_says_which_inputs_go_together(tmp_path):
+    bag = str(tmp_path / "drive.bag")
+    cases = [(["--bag", bag, "--tracks", "t.csv", "--images", "."], "not both"),
+             (["--bag", bag], "--image-topic T"),
+             (["--images", "."], "--tracks missing"),
+             ([], "--tracks and --images missing"),
+             (["--tracks", "t.csv", "--images", ".", "--image-topic", "/cam"], "--image-topic go with --bag")]
+    for extra, said in cases:
+        with pytest.raises(SystemExit, match=said):
+            main(["pose", *extra, "--out", str(tmp_path / "o.parquet")])
