@@ -105,7 +105,7 @@ class StandIn(PoseEstimator):
 
 
 def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str | None = None,
-              images_until: float = 6.0, info: bool = True) -> None:
+              images_until: float = 6.0, info: bool = True, camera_hz: float = 15.0) -> None:
     bag = Bag(path, ros1)
     bag.transform(T0, "base_footprint", "camera_link", MOUNT, rot_y(PITCH), static=True)
     bag.transform(T0, "camera_link", "camera_color_optical_frame", (0.0, 0.0, 0.0), OPTICAL, static=True)
@@ -116,8 +116,8 @@ def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str |
     for k in range(0, 8 * 10):  # people at 10 Hz, 3 ms off the 0.1 s grid
         t = 0.1 * k + 0.003
         bag.people("/people", T0 + t, "odom", list(people(t).items()))
-    for k in range(0, int(images_until * 15)):  # the camera at 15 Hz
-        t = k / 15 + 0.011
+    for k in range(0, int(images_until * camera_hz)):  # the camera
+        t = k / camera_hz + 0.011
         if info:
             bag.camera_info("/camera/color/camera_info", T0 + t, "camera_color_optical_frame", K, SIZE)
         bag.image("/camera/color/image_raw" + ("/compressed" if compressed else ""), T0 + t,
@@ -162,6 +162,20 @@ def test_people_get_their_own_pose_from_a_moving_camera(tmp_path, ros1, encoding
     assert why["behind"] >= 50 and why["outside"] >= 50 and why["small"] >= 50 and why["occluded"] >= 50
     assert rec.meta["pose"]["crops"] == len(est.seen) == df["found"].sum()
     assert rec.meta["frame"] == "odom" and len(rec.meta["robot"]["x"]) > 0
+
+
+def test_a_slower_camera_gives_its_crop_to_the_rows_near_it(tmp_path):
+    """A 5 Hz camera and people at 10 Hz: a person gets one crop per image, and the rows within
+    ``max_offset`` of that image share its pose."""
+    write_bag(tmp_path / "slow.bag", camera_hz=5.0)
+    est = StandIn()
+    rec = add_keypoints_from_bag(tmp_path / "slow.bag", "/camera/color/image_raw", progress=False, estimator=est)
+    df = check(rec, est)
+    assert rec.meta["pose"]["crops"] == 2 * rec.meta["pose"]["images"] == len(est.seen)
+    assert df["found"].sum() > 1.5 * rec.meta["pose"]["crops"]
+    near = add_keypoints_from_bag(tmp_path / "slow.bag", "/camera/color/image_raw", max_offset=0.05, progress=False,
+                                  estimator=StandIn())
+    assert near.meta["pose"]["found"] == near.meta["pose"]["crops"] == rec.meta["pose"]["crops"]
 
 
 def test_hst_pose_bag_writes_the_recording_and_says_what_it_skipped(tmp_path, monkeypatch, capsys):
