@@ -201,6 +201,35 @@ def test_hst_pose_bag_writes_the_recording_and_says_what_it_skipped(tmp_path, mo
                                   rec.tracks[["timestamp", "agent_id", "x", "y"]])
 
 
+def test_hst_pose_bag_preview_draws_the_boxes_without_the_pose_extra(tmp_path, capsys):
+    """--preview without --out: the boxes on some images, to check the camera and /tf before a long run;
+    no estimator is made (the pose extra is not installed in this environment)."""
+    from PIL import Image
+
+    path = tmp_path / "drive.bag"
+    write_bag(path)
+    args = ["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw", "--preview", str(tmp_path / "p")]
+    assert main([*args, "--preview-count", "4"]) == 0
+    text = capsys.readouterr().out
+    pics = sorted((tmp_path / "p").glob("image-*.png"))
+    assert len(pics) == 4 and "4 pictures of the boxes" in text and "Add --out" in text
+    assert "122 crops of 61 images" in text and "61 occluded by a nearer person" in text
+    with Image.open(pics[0]) as im:
+        assert im.size[0] > 600
+    # with --out too, the pictures come after the estimates (a stand-in for BlazePose)
+    import hstorch.pose.tracks as tracks
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(tracks, "PoseEstimator", StandIn)
+    try:
+        assert main([*args, "--out", str(tmp_path / "o.parquet"), "--preview", str(tmp_path / "q")]) == 0
+    finally:
+        mp.undo()
+    assert len(list((tmp_path / "q").glob("image-*.png"))) == 6 and "6 pictures" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--out .* or --preview"):
+        main(["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw"])
+
+
 def test_missing_camera_info_or_tf_is_named(tmp_path):
     path = tmp_path / "noinfo.bag"
     write_bag(path, info=False, images_until=1.0)
@@ -274,7 +303,10 @@ def test_hst_pose_says_which_inputs_go_together(tmp_path):
              (["--bag", bag], "--image-topic T"),
              (["--images", "."], "--tracks missing"),
              ([], "--tracks and --images missing"),
-             (["--tracks", "t.csv", "--images", ".", "--image-topic", "/cam"], "--image-topic go with --bag")]
+             (["--tracks", "t.csv", "--images", ".", "--image-topic", "/cam"], "--image-topic go with --bag"),
+             (["--tracks", "t.csv", "--images", ".", "--preview", "p"], "--preview go with --bag")]
     for extra, said in cases:
         with pytest.raises(SystemExit, match=said):
             main(["pose", *extra, "--out", str(tmp_path / "o.parquet")])
+    with pytest.raises(SystemExit, match="--out missing"):
+        main(["pose", "--tracks", "t.csv", "--images", "."])

@@ -278,6 +278,34 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
+BOX_STYLES = {"crop": ("lime", "-"), "pose": ("lime", "-"), "no pose": ("red", "-"), "occluded": ("orange", "--"),
+              "small": ("deepskyblue", ":"), "outside": ("0.6", "--")}
+
+
+def plot_image_boxes(image: np.ndarray, boxes: list[tuple[np.ndarray, str, str]], path: str | Path,
+                     title: str = "") -> Path:
+    """An RGB image with boxes ``(u0, v0, u1, v1)``, each labelled and styled by its kind (``BOX_STYLES``:
+    a crop, a pose found or not, occluded, too small, partly out of view)."""
+    h, w = image.shape[:2]
+    fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / max(w, 1) + 0.6))
+    ax.imshow(image)
+    seen = set()
+    for (u0, v0, u1, v1), label, kind in boxes:
+        color, style = BOX_STYLES.get(kind, ("white", "-"))
+        ax.add_patch(plt.Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, edgecolor=color, linestyle=style,
+                                   linewidth=1.6, label=None if kind in seen else kind))
+        seen.add(kind)
+        ax.text(u0 + 2, v0 + 2, label, color="black", fontsize=7, va="top",
+                bbox={"facecolor": color, "edgecolor": "none", "pad": 1})
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_axis_off()
+    if seen:
+        ax.legend(loc="lower right", fontsize=7, framealpha=0.8)
+    ax.set_title(title, fontsize=8)
+    return save_figure(fig, path)
+
+
 def _time_label(t: float) -> str:
     """``t = 12.40 s``; seconds since the Unix epoch (a robot's log, after 2001) as a UTC date and time."""
     if t > 1e9:

@@ -1,11 +1,14 @@
-"""``hst pose``: keypoints and head yaw for a track table, from images."""
+"""``hst pose``: keypoints and head yaw for a track table from its images, or for a ROS bag's people from its
+camera."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
+from ..data.schema import KEYPOINT_COLUMNS, Recording
 from ._common import not_over_input, positive
 
 
@@ -17,62 +20,101 @@ def cmd_pose(args: argparse.Namespace) -> int:
         if args.image_topic is None:
             raise SystemExit("hst pose --bag: name the camera's image topic, --image-topic T (hst data info BAG "
                              "lists the bag's topics)")
+        if args.out is None and args.preview is None:
+            raise SystemExit("hst pose --bag: give --out (the recording to write) or --preview DIR (pictures of "
+                             "the boxes, to check the camera and /tf first), or both")
         source = args.bag
     else:
         missing = [f for f, v in (("--tracks", args.tracks), ("--images", args.images)) if v is None]
         if missing:
             raise SystemExit(f"hst pose: {' and '.join(missing)} missing: give a track table and its images "
                              "(--tracks, --images) or a ROS bag (--bag, --image-topic)")
+        if args.out is None:
+            raise SystemExit("hst pose: --out missing: the recording to write (.parquet)")
         stray = [f for f, v in (("--image-topic", args.image_topic), ("--camera-info-topic", args.camera_info_topic),
+                                ("--preview", args.preview),
                                 ("--topic", args.topic), ("--frame", args.frame), ("--robot-frame", args.robot_frame),
                                 ("--marker-ns", args.marker_ns)) if v is not None]
         if stray:
             raise SystemExit(f"hst pose: {', '.join(stray)} go with --bag")
         source = args.tracks
-    not_over_input("pose", source, args.out)
+    if args.out is not None:
+        not_over_input("pose", source, args.out)
     from ..pose.extract import PoseUnavailableError
 
-    partial = Path(f"{args.out}.partial.npz")  # what a run stopped part way estimated: the next one goes on
+    if args.bag is not None:
+        try:
+            return _pose_bag(args)
+        except ImportError as e:  # the ros extra, or the pose extra
+            raise SystemExit(f"hst pose: {e}") from None
+
+    from ..pose.tracks import add_keypoints
+
     try:
-        if args.bag is not None:
-            from ..pose.bag import add_keypoints_from_bag
-
-            rec = add_keypoints_from_bag(
-                args.bag, args.image_topic, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
-                marker_ns=args.marker_ns, camera_info_topic=args.camera_info_topic, camera=args.camera,
-                min_confidence=args.min_confidence, box_margin=0.1 if args.box_margin is None else args.box_margin,
-                person_height=args.person_height, max_offset=args.max_offset, resume=partial)
-        else:
-            from ..pose.tracks import add_keypoints
-
-            rec = add_keypoints(args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence,
-                                dt=args.dt, resume=partial, box_margin=args.box_margin or 0.0)
+        done = _estimate(args, lambda partial: add_keypoints(
+            args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence, dt=args.dt,
+            resume=partial, box_margin=args.box_margin or 0.0))
     except PoseUnavailableError as e:
         raise SystemExit(f"hst pose: {e}") from None
-    except ImportError as e:  # the ros extra
-        raise SystemExit(f"hst pose: {e}") from None
-    except KeyboardInterrupt:
-        if partial.is_file():
-            print(f"\nhst pose: stopped; the crops estimated so far are kept in {partial}: the same command "
-                  "goes on from there", file=sys.stderr)
+    if done is None:
         return 130
-    out = rec.to_parquet(args.out)
-    partial.unlink(missing_ok=True)
+    rec, out = done
     info = rec.meta["pose"]
-    if args.bag is not None:
-        why = info["without_crop"]
-        said = {"no image": f"no image within {args.max_offset:g} s", "no tf": "no camera pose in /tf",
-                "behind": "behind the camera", "outside": "out of its view", "small": "too far (box under 40 px)",
-                "occluded": "occluded by a nearer person"}
-        parts = [f"{n} {said[k]}" for k, n in why.items() if n]
-        print(f"{args.bag}: keypoints at {info['found']} of {info['rows']} rows from {info['crops']} crops of "
-              f"{info['images']} images on {info['image_topic']}" + (f"; no crop: {', '.join(parts)}" if parts else "")
-              + f" -> {out}")
-        return 0
     n = info["kept"]
     kept = f"; the table's own keypoints or head yaw kept at {n} other row{'s' * (n != 1)}" if n else ""
     print(f"{args.tracks}: keypoints for {info['found']} of {info['estimated']} crops "
           f"({rec.num_rows} rows{kept}) -> {out}")
+    return 0
+
+
+def _estimate(args: argparse.Namespace, run: Callable[[Path], Recording]) -> tuple[Recording, Path] | None:
+    """``run(partial)`` written to ``--out``, with ``OUT.partial.npz`` for what a run stopped part way
+    estimated (the next run goes on from it; removed once the output is written). None on Ctrl-C."""
+    partial = Path(f"{args.out}.partial.npz")
+    try:
+        rec = run(partial)
+    except KeyboardInterrupt:
+        if partial.is_file():
+            print(f"\nhst pose: stopped; the crops estimated so far are kept in {partial}: the same command "
+                  "goes on from there", file=sys.stderr)
+        return None
+    out = rec.to_parquet(args.out)
+    partial.unlink(missing_ok=True)
+    return rec, out
+
+
+def _pose_bag(args: argparse.Namespace) -> int:
+    """``hst pose --bag``: plan the crops, draw the preview, run the estimator (with --out)."""
+    from ..pose.bag import add_keypoints_from_bag, plan_crops, preview_crops
+
+    plan = plan_crops(args.bag, args.image_topic, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
+                      marker_ns=args.marker_ns, camera_info_topic=args.camera_info_topic, camera=args.camera,
+                      person_height=args.person_height, max_offset=args.max_offset, dt=args.dt)
+    said = {"no image": f"no image within {args.max_offset:g} s", "no tf": "no camera pose in /tf",
+            "behind": "behind the camera", "outside": "out of its view", "small": "too far (box under 40 px)",
+            "occluded": "occluded by a nearer person"}
+    parts = [f"{n} {said[k]}" for k, n in plan.without_crop().items() if n]
+    no_crop = f"; no crop: {', '.join(parts)}" if parts else ""
+    if args.out is None:
+        pics = preview_crops(plan, args.preview, count=args.preview_count)
+        print(f"{args.bag}: {len(plan.jobs)} crops of {sum(1 for r in plan.rows_of.values() if r)} images on "
+              f"{args.image_topic} for {plan.rec.num_rows} rows{no_crop}; {len(pics)} pictures of the boxes in "
+              f"{args.preview}/ (green: a crop; they should sit on the people). Add --out OUT.parquet to estimate")
+        return 0
+    done = _estimate(args, lambda partial: add_keypoints_from_bag(
+        args.bag, args.image_topic, min_confidence=args.min_confidence,
+        box_margin=0.1 if args.box_margin is None else args.box_margin, resume=partial, plan=plan))
+    if done is None:
+        return 130
+    rec, out = done
+    info = rec.meta["pose"]
+    pics = ""
+    if args.preview is not None:
+        found = rec.tracks[list(KEYPOINT_COLUMNS[:1])].notna().to_numpy()[:, 0]
+        n = len(preview_crops(plan, args.preview, count=args.preview_count, found=found))
+        pics = f"; {n} pictures of the boxes in {args.preview}/"
+    print(f"{args.bag}: keypoints at {info['found']} of {info['rows']} rows from {info['crops']} crops of "
+          f"{info['images']} images on {info['image_topic']}{no_crop} -> {out}{pics}")
     return 0
 
 
@@ -84,7 +126,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     po.add_argument("--tracks", help="track table (.csv/.parquet) with image and box columns")
     po.add_argument("--bag", help="a ROS bag (ROS 1 .bag or ROS 2 folder; the ros extra too): its tracked people, "
                                   "found in its camera images through /tf (docs/pose.md)")
-    po.add_argument("--out", required=True, help="the canonical recording to write (.parquet)")
+    po.add_argument("--out", help="the canonical recording to write (.parquet)")
     po.add_argument("--camera", help="JSON with intrinsics and camera_to_world (3 x 3 each); with --bag, "
                                      "intrinsics only (for a bag without CameraInfo)")
     po.add_argument("--min-confidence", type=float, default=0.5, help="below this a pose becomes NaN")
@@ -101,6 +143,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     bag.add_argument("--marker-ns", help="for a MarkerArray: the namespace of the markers that are the people")
     bag.add_argument("--person-height", type=positive(float), default=1.8,
                      help="metres: the height of the box a person's position is projected to (default 1.8)")
+    bag.add_argument("--preview", metavar="DIR",
+                     help="draw each person's box on some of the images (PNGs in DIR), to check the camera and "
+                          "/tf; without --out, only that (no pose extra needed)")
+    bag.add_argument("--preview-count", type=positive(int), default=6, help="how many images --preview draws")
     bag.add_argument("--max-offset", type=positive(float), default=0.1,
                      help="seconds between a row's stamp and its image at most (default 0.1)")
     po.set_defaults(func=cmd_pose)

@@ -28,7 +28,7 @@ import hashlib
 import io
 import json
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -198,23 +198,39 @@ def _intrinsics(reader: Any, path: Path, topic: str | None, image_topic: str) ->
     return first
 
 
-def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None = None, frame: str | None = None,
-                           robot_frame: str | None = None, marker_ns: str | None = None,
-                           camera_info_topic: str | None = None, camera: str | Path | None = None,
-                           min_confidence: float = 0.5, box_margin: float = 0.1, person_height: float = 1.8,
-                           person_radius: float = 0.3, min_box_height: float = 40.0, max_offset: float = 0.1,
-                           progress: bool = True, resume: str | Path | None = None,
-                           estimator: Any = None) -> Recording:
-    """The bag's people (as :func:`hstorch.data.rosbag.read_rosbag` reads them) with keypoints and head yaw
-    estimated from the images on ``image_topic`` (see the module docstring).
+@dataclass
+class CropPlan:
+    """Where each row of a bag's people is cropped: :func:`plan_crops`' answer, before any pose is run."""
 
-    ``camera_info_topic``: default the image topic's sibling ``camera_info``; ``camera``: a camera JSON
-    whose ``intrinsics`` stand in for (or override) it. ``max_offset``: seconds between a row's stamp and
-    its image at most. ``resume`` and ``estimator`` as :func:`hstorch.pose.tracks.run_pose` has them.
-    ``meta["pose"]`` counts the rows with a crop, a pose, and without a crop by reason."""
+    path: Path
+    image_topic: str
+    rec: Recording  # the bag's people
+    images: _Images
+    intrinsics: np.ndarray  # [3, 3]
+    cam_rot: np.ndarray  # [I, 3, 3] the optical frame in the fixed frame at each image (NaN: unused or no tf)
+    image_of: np.ndarray  # [N] bag index of each row's image (-1: none within max_offset)
+    boxes: np.ndarray  # [N, 4] u0, v0, u1, v1 clipped to the image (NaN: none)
+    why: np.ndarray  # [N] "" for a row with a crop (or sharing one), else why not
+    copy_of: np.ndarray  # [N] the row whose crop a row shares (itself for most)
+    rows_of: dict[int, list[int]]  # bag index of an image -> the rows cropped from it
+    settings: dict[str, float]
+
+    @property
+    def jobs(self) -> list[int]:
+        """The rows with a crop, in the bag order of their images."""
+        return [r for i in sorted(self.rows_of) for r in self.rows_of[i]]
+
+    def without_crop(self) -> dict[str, int]:
+        return {r: int((self.why == r).sum()) for r in ("no image", "no tf", "behind", "outside", "small", "occluded")}
+
+
+def plan_crops(path: str | Path, image_topic: str, topic: str | None = None, frame: str | None = None,
+               robot_frame: str | None = None, marker_ns: str | None = None, camera_info_topic: str | None = None,
+               camera: str | Path | None = None, person_height: float = 1.8, person_radius: float = 0.3,
+               min_box_height: float = 40.0, max_offset: float = 0.1, dt: float | None = None) -> CropPlan:
+    """Each row's image and box (steps 1 to 3 of the module docstring); the arguments as
+    :func:`add_keypoints_from_bag` has them. Needs only the ros extra."""
     path = Path(path)
-    if not 0 <= box_margin <= 1:
-        raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
     if max_offset <= 0 or person_height <= 0 or person_radius <= 0:
         raise ValueError("max_offset, person_height and person_radius must be positive")
     own_k = None
@@ -223,7 +239,7 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None
         if to_world is not None:
             raise DataFormatError("for a bag the camera's pose comes from /tf: give only 'intrinsics'", path=camera,
                                   column="camera_to_world")
-    rec, tree = read_rosbag_tf(path, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns)
+    rec, tree = read_rosbag_tf(path, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns, dt=dt)
     fixed = rec.meta["frame"]
     AnyReader = _any_reader()
     with AnyReader([path]) as reader:
@@ -290,27 +306,100 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None
     for r in np.flatnonzero(copy_of != np.arange(n)):
         why[r] = why[copy_of[r]]
 
-    jobs = [r for i in sorted(rows_of) for r in rows_of[i]]  # rows with a crop, in bag order of their images
+    return CropPlan(path, image_topic, rec, images, k, cam_rot, image_of, boxes, why, copy_of, rows_of,
+                    {"person_height": person_height, "person_radius": person_radius,
+                     "min_box_height": min_box_height, "max_offset": max_offset})
+
+
+def _image_stream(plan: CropPlan, wanted: set[int]) -> Iterator[tuple[int, Callable[[], np.ndarray]]]:
+    """``(bag index, load)`` of the ``wanted`` images of the plan's topic, in bag order; ``load()`` decodes
+    it (a DataFormatError naming the image for one that cannot be read)."""
+    with _any_reader()([plan.path]) as reader:
+        conns = [c for c in reader.connections if c.topic == plan.image_topic]
+        for b, (con, _, raw) in enumerate(reader.messages(connections=conns)):
+            if b not in wanted:
+                continue
+
+            def load(raw: bytes = raw, b: int = b, msgtype: str = con.msgtype) -> np.ndarray:
+                try:
+                    return decode_image(reader.deserialize(raw, msgtype), msgtype)
+                except ValueError as e:
+                    raise DataFormatError(f"topic {plan.image_topic}, image {b}: {e}", path=plan.path) from None
+
+            yield b, load
+
+
+def preview_crops(plan: CropPlan, out: str | Path, count: int = 6, found: np.ndarray | None = None) -> list[Path]:
+    """``count`` of the bag's images, evenly spread over those with a crop (else over those with people
+    near their stamp), with each person's box drawn: a crop (with ``found`` ``[N]``: whether a pose was
+    found), occluded, too small, or partly out of view; the title counts the people behind the camera or
+    out of its view. To check the camera and /tf before a long run: the boxes should sit on the people.
+    PNGs ``out/image-<bag index>.png``; returns them."""
+    from ..viz import plot_image_boxes
+
+    with_crop = sorted(b for b, rows in plan.rows_of.items() if rows)
+    pool = with_crop or sorted(plan.rows_of) or sorted(set(plan.image_of[plan.image_of >= 0].tolist()))
+    if not pool or count <= 0:
+        return []
+    picked = sorted({pool[int(round(j))] for j in np.linspace(0, len(pool) - 1, min(count, len(pool)))})
+    df = plan.rec.tracks
+    ids = df["agent_id"].to_numpy()
+    t0 = float(plan.images.stamps.min())
+    written = []
+    for b, load in _image_stream(plan, set(picked)):
+        rows = np.flatnonzero((plan.image_of == b) & (plan.copy_of == np.arange(len(df))))
+        drawn = []
+        for r in rows:
+            if not np.isfinite(plan.boxes[r]).all() or plan.why[r] in ("behind", "no tf"):
+                continue
+            kind = plan.why[r] or "crop"
+            if kind == "crop" and found is not None:
+                kind = "pose" if found[r] else "no pose"
+            drawn.append((plan.boxes[r], str(ids[r]), kind))
+        counts = pd.Series(plan.why[rows]).replace("", "cropped").value_counts()
+        said = ", ".join(f"{n} {k}" for k, n in counts.items())
+        title = (f"{plan.image_topic} image {b}, {plan.images.stamps[b] - t0:.2f} s: {len(rows)} "
+                 f"{'person' if len(rows) == 1 else 'people'} ({said})")
+        written.append(plot_image_boxes(load(), drawn, Path(out) / f"image-{b:06d}.png", title))
+    return written
+
+
+def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None = None, frame: str | None = None,
+                           robot_frame: str | None = None, marker_ns: str | None = None,
+                           camera_info_topic: str | None = None, camera: str | Path | None = None,
+                           min_confidence: float = 0.5, box_margin: float = 0.1, person_height: float = 1.8,
+                           person_radius: float = 0.3, min_box_height: float = 40.0, max_offset: float = 0.1,
+                           dt: float | None = None, progress: bool = True, resume: str | Path | None = None,
+                           estimator: Any = None, plan: CropPlan | None = None) -> Recording:
+    """The bag's people (as :func:`hstorch.data.rosbag.read_rosbag` reads them) with keypoints and head yaw
+    estimated from the images on ``image_topic`` (see the module docstring).
+
+    ``camera_info_topic``: default the image topic's sibling ``camera_info``; ``camera``: a camera JSON
+    whose ``intrinsics`` stand in for (or override) it. ``max_offset``: seconds between a row's stamp and
+    its image at most. ``dt`` as :func:`~hstorch.data.rosbag.read_rosbag` has it. ``resume`` and
+    ``estimator`` as :func:`hstorch.pose.tracks.run_pose` has them; ``plan``: :func:`plan_crops`' answer
+    for the same arguments, made already (then the bag's people and boxes are not worked out again).
+    ``meta["pose"]`` counts the rows with a crop, a pose, and without a crop by reason."""
+    if not 0 <= box_margin <= 1:
+        raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
+    if plan is None:
+        plan = plan_crops(path, image_topic, topic, frame, robot_frame, marker_ns, camera_info_topic, camera,
+                          person_height, person_radius, min_box_height, max_offset, dt)
+    path, rec, boxes, rows_of, k = plan.path, plan.rec, plan.boxes, plan.rows_of, plan.intrinsics
+    df = rec.tracks
+    n = len(df)
+    jobs = plan.jobs
     job_of = {r: j for j, r in enumerate(jobs)}
-    fingerprint = hashlib.sha256(json.dumps([str(path.resolve()), image_topic, jobs, np.round(boxes[jobs], 3).tolist(),
-                                             k.tolist(), min_confidence, box_margin]).encode()).hexdigest()
+    fingerprint = hashlib.sha256(json.dumps([str(path.resolve()), plan.image_topic, jobs,
+                                             np.round(boxes[jobs], 3).tolist(), k.tolist(), min_confidence,
+                                             box_margin]).encode()).hexdigest()
 
     def frames() -> Iterator[PoseFrame]:
-        with AnyReader([path]) as reader:
-            conns = [c for c in reader.connections if c.topic == image_topic]
-            for b, (con, _, raw) in enumerate(reader.messages(connections=conns)):
-                rows = rows_of.get(b)
-                if not rows:
-                    continue
-
-                def load(raw: bytes = raw, b: int = b, msgtype: str = con.msgtype) -> np.ndarray:
-                    try:
-                        return decode_image(reader.deserialize(raw, msgtype), msgtype)
-                    except ValueError as e:
-                        raise DataFormatError(f"topic {image_topic}, image {b}: {e}", path=path) from None
-
+        for b, load in _image_stream(plan, set(rows_of)):
+            rows = rows_of[b]
+            if rows:
                 yield PoseFrame(jobs=[job_of[r] for r in rows], boxes=[boxes[r] for r in rows], load=load,
-                                to_world=cam_rot[b], intrinsics=k)
+                                to_world=plan.cam_rot[b], intrinsics=k)
 
     kp = np.full((n, 33, 3), np.nan, np.float32)
     sent = np.zeros(0, bool)
@@ -319,15 +408,14 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None
                                 box_margin=box_margin, resume=Path(resume) if resume is not None else None,
                                 progress=progress, estimator=estimator)
         kp[jobs] = job_kp
-        kp = kp[copy_of]
+        kp = kp[plan.copy_of]
     found = np.isfinite(kp[:, 0, 0])
     out = df.drop(columns=[c for c in (*KEYPOINT_COLUMNS, "head_yaw") if c in df.columns]).reset_index(drop=True)
     out["head_yaw"] = head_yaw_from_keypoints(kp).astype(np.float64)
     out = pd.concat([out, pd.DataFrame(kp.reshape(n, -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
-    skipped = {r: int((why == r).sum()) for r in ("no image", "no tf", "behind", "outside", "small", "occluded")}
-    meta = {**rec.meta, "pose": {"image_topic": image_topic, "images": len(used), "crops": int(sent.sum()),
-                                 "rows": n, "found": int(found.sum()), "without_crop": skipped,
-                                 "min_confidence": min_confidence, "max_offset": max_offset, "tf_reach": TF_REACH}}
+    meta = {**rec.meta, "pose": {"image_topic": plan.image_topic, "images": len(rows_of), "crops": int(sent.sum()),
+                                 "rows": n, "found": int(found.sum()), "without_crop": plan.without_crop(),
+                                 "min_confidence": min_confidence, **plan.settings, "tf_reach": TF_REACH}}
     return Recording(out, dt=rec.dt, name=rec.name, source=str(path), meta=meta)
 
 
