@@ -45,10 +45,15 @@ def rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def camera(t: float) -> tuple[np.ndarray, np.ndarray]:
+REAR = (-0.2, 0.0, 1.3)  # a second camera, looking back
+
+
+def camera(t: float, rear: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The optical frame's rotation and origin in odom at ``t``, from the robot's true path."""
     x, y, yaw = robot(t)
     r_base = rot_z(yaw)
+    if rear:
+        return r_base @ rot_z(math.pi) @ rot_y(PITCH) @ OPTICAL, np.array([x, y, 0.0]) + r_base @ np.array(REAR)
     return r_base @ rot_y(PITCH) @ OPTICAL, np.array([x, y, 0.0]) + r_base @ np.array(MOUNT)
 
 
@@ -58,14 +63,14 @@ def people(t: float) -> dict[int, tuple[float, float]]:
     _, c = camera(t)
     p1 = np.array([5.0 + 0.3 * t, 1.2 - 0.2 * t])
     p2 = c[:2] + 1.6 * (p1 - c[:2])
-    return {1: tuple(p1), 2: tuple(p2), 3: (0.5 * t - 3.0, 0.3), 4: (0.5 * t + 2.0, 6.0), 5: (45.0, -1.0),
+    return {1: tuple(p1), 2: tuple(p2), 3: (0.5 * t - 3.0, 0.3), 4: (0.5 * t + 1.0, 6.0), 5: (45.0, -1.0),
             6: (6.0 + 0.2 * t, -1.4)}
 
 
-def draw(t: float) -> np.ndarray:
+def draw(t: float, rear: bool = False, k: np.ndarray = K) -> np.ndarray:
     """The camera's image at ``t``: far people first, so a nearer one covers them."""
     img = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
-    r, c = camera(t)
+    r, c = camera(t, rear)
     ps = people(t)
     for i in sorted(ps, key=lambda i: -np.hypot(*(np.array(ps[i]) - c[:2]))):
         x, y = ps[i]
@@ -73,8 +78,8 @@ def draw(t: float) -> np.ndarray:
         cam = (pts - c) @ r
         if (cam[:, 2] < 0.5).any():
             continue
-        uv = cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
-        half = 0.15 * K[0, 0] / cam[:, 2].mean()
+        uv = cam[:, :2] / cam[:, 2:] @ k[:2, :2].T + k[:2, 2]
+        half = 0.15 * k[0, 0] / cam[:, 2].mean()
         u0, u1 = int(max(uv[:, 0].mean() - half, 0)), int(min(uv[:, 0].mean() + half, SIZE[0]))
         v0, v1 = int(max(uv[:, 1].min(), 0)), int(min(uv[:, 1].max(), SIZE[1]))
         if u1 > u0 and v1 > v0:
@@ -125,8 +130,9 @@ def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str |
     bag.close()
 
 
-def check(rec: Recording, est: StandIn) -> pd.DataFrame:
-    """Every pose found is the row's own person's, facing the camera; returns the rows with their result."""
+def check(rec: Recording, est: StandIn, rear: tuple = ()) -> pd.DataFrame:
+    """Every pose found is the row's own person's, facing the camera (the rear one for the ids ``rear``);
+    returns the rows with their result."""
     df = rec.tracks.copy()
     kp = df[list(KEYPOINT_COLUMNS)].to_numpy(np.float64).reshape(len(df), 33, 3)
     df["found"] = np.isfinite(kp).all((1, 2))
@@ -135,8 +141,8 @@ def check(rec: Recording, est: StandIn) -> pd.DataFrame:
     np.testing.assert_allclose(ident[f], df["agent_id"].to_numpy(np.float64)[f], atol=1e-6)
     # the head yaw points from the person back at the camera (the camera at the row's stamp)
     t = df["timestamp"].to_numpy() - T0
-    towards = np.array([math.atan2(*(camera(s)[1][:2] - (x, y))[::-1])
-                        for s, x, y in zip(t, df["x"], df["y"], strict=True)])
+    towards = np.array([math.atan2(*(camera(s, i in rear)[1][:2] - (x, y))[::-1])
+                        for s, x, y, i in zip(t, df["x"], df["y"], df["agent_id"], strict=True)])
     err = np.angle(np.exp(1j * (df["head_yaw"].to_numpy() - towards)))
     assert np.abs(err[f]).max() < math.radians(3)
     assert np.isnan(df["head_yaw"].to_numpy()[~f]).all()
@@ -162,6 +168,55 @@ def test_people_get_their_own_pose_from_a_moving_camera(tmp_path, ros1, encoding
     assert why["behind"] >= 50 and why["outside"] >= 50 and why["small"] >= 50 and why["occluded"] >= 50
     assert rec.meta["pose"]["crops"] == len(est.seen) == df["found"].sum()
     assert rec.meta["frame"] == "odom" and len(rec.meta["robot"]["x"]) > 0
+
+
+def test_several_cameras_each_row_takes_its_best_view(tmp_path):
+    """A front camera, a rear one and a wide-angle one beside the front (half the focal length: the same
+    people at half the size): the person behind the robot gets a pose from the rear camera, the people
+    ahead from the front camera (their larger boxes), and the rows say which."""
+    wide_k = K * np.array([[0.5], [0.5], [1.0]]) + np.array([[0, 0, 160], [0, 0, 120], [0, 0, 0]])
+    path = tmp_path / "three.bag"
+    write_bag(path, images_until=3.0)
+    bag = Bag(tmp_path / "more.bag", True)  # the rear and wide cameras, in a second bag read with the first
+    bag.transform(T0, "base_footprint", "rear_link", REAR, rot_z(math.pi) @ rot_y(PITCH), static=True)
+    bag.transform(T0, "rear_link", "rear_optical", (0.0, 0.0, 0.0), OPTICAL, static=True)
+    bag.transform(T0, "base_footprint", "wide_link", MOUNT, rot_y(PITCH), static=True)
+    bag.transform(T0, "wide_link", "wide_optical", (0.0, 0.0, 0.0), OPTICAL, static=True)
+    for j in range(45):
+        t = j / 15 + 0.02
+        bag.camera_info("/rear/camera_info", T0 + t, "rear_optical", K, SIZE)
+        bag.image("/rear/image_raw", T0 + t, "rear_optical", draw(t, rear=True))
+        bag.camera_info("/wide/camera_info", T0 + t, "wide_optical", wide_k, SIZE)
+        bag.image("/wide/image_raw", T0 + t, "wide_optical", draw(t, k=wide_k))
+    bag.close()
+    merged = tmp_path / "merged.bag"
+    _merge(path, tmp_path / "more.bag", merged)
+    est = StandIn()
+    topics = ["/camera/color/image_raw", "/rear/image_raw", "/wide/image_raw"]
+    rec = add_keypoints_from_bag(merged, topics, progress=False, estimator=est)
+    df = check(rec, est, rear=(3,))
+    cams = rec.meta["pose"]["cameras"]
+    ahead = int(df[df.agent_id.isin([1, 6])]["found"].sum())
+    assert ahead > 50 and cams["/camera/color/image_raw"]["rows"] == ahead
+    assert cams["/rear/image_raw"]["rows"] == df[df.agent_id == 3]["found"].sum() > 20
+    assert cams["/wide/image_raw"]["rows"] == 0 and cams["/wide/image_raw"]["crops"] == 0
+    with pytest.raises(ValueError, match="one camera-info topic per image topic"):
+        add_keypoints_from_bag(merged, topics, camera_info_topic=["/rear/camera_info"], estimator=est)
+
+
+def _merge(a, b, out) -> None:
+    """One ROS 1 bag of two (their connections and messages), with rosbags."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+
+    with AnyReader([a, b]) as reader, Writer(out) as w:
+        conns = {}
+        for con in reader.connections:
+            key = (con.topic, con.msgtype)
+            if key not in conns:
+                conns[key] = w.add_connection(con.topic, con.msgtype, msgdef=con.msgdef.data, md5sum=con.digest)
+        for con, t, raw in reader.messages():
+            w.write(conns[(con.topic, con.msgtype)], t, raw)
 
 
 def test_a_slower_camera_gives_its_crop_to_the_rows_near_it(tmp_path):
@@ -211,7 +266,7 @@ def test_hst_pose_bag_preview_draws_the_boxes_without_the_pose_extra(tmp_path, c
     args = ["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw", "--preview", str(tmp_path / "p")]
     assert main([*args, "--preview-count", "4"]) == 0
     text = capsys.readouterr().out
-    pics = sorted((tmp_path / "p").glob("image-*.png"))
+    pics = sorted((tmp_path / "p").glob("*.png"))
     assert len(pics) == 4 and "4 pictures of the boxes" in text and "Add --out" in text
     assert "122 crops of 61 images" in text and "61 occluded by a nearer person" in text
     with Image.open(pics[0]) as im:
@@ -225,7 +280,7 @@ def test_hst_pose_bag_preview_draws_the_boxes_without_the_pose_extra(tmp_path, c
         assert main([*args, "--out", str(tmp_path / "o.parquet"), "--preview", str(tmp_path / "q")]) == 0
     finally:
         mp.undo()
-    assert len(list((tmp_path / "q").glob("image-*.png"))) == 6 and "6 pictures" in capsys.readouterr().out
+    assert len(list((tmp_path / "q").glob("*.png"))) == 6 and "6 pictures" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--out .* or --preview"):
         main(["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw"])
 

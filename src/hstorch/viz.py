@@ -279,13 +279,13 @@ def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 110) -> Path:
 
 
 BOX_STYLES = {"crop": ("lime", "-"), "pose": ("lime", "-"), "no pose": ("red", "-"), "occluded": ("orange", "--"),
-              "small": ("deepskyblue", ":"), "outside": ("0.6", "--")}
+              "small": ("deepskyblue", ":"), "outside": ("0.6", "--"), "other camera": ("violet", "-.")}
 
 
 def plot_image_boxes(image: np.ndarray, boxes: list[tuple[np.ndarray, str, str]], path: str | Path,
                      title: str = "") -> Path:
     """An RGB image with boxes ``(u0, v0, u1, v1)``, each labelled and styled by its kind (``BOX_STYLES``:
-    a crop, a pose found or not, occluded, too small, partly out of view)."""
+    a crop, a pose found or not, occluded, too small, partly out of view, posed from another camera)."""
     h, w = image.shape[:2]
     fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / max(w, 1) + 0.6))
     ax.imshow(image)

@@ -95,10 +95,13 @@ def _pose_bag(args: argparse.Namespace) -> int:
             "occluded": "occluded by a nearer person"}
     parts = [f"{n} {said[k]}" for k, n in plan.without_crop().items() if n]
     no_crop = f"; no crop: {', '.join(parts)}" if parts else ""
+    jobs = plan.jobs
+    cams = [(c.topic, sum(1 for k, _, _ in jobs if k == i), len({b for k, b, _ in jobs if k == i}))
+            for i, c in enumerate(plan.cameras)]
+    on = ", ".join(f"{n} crops of {m} images on {t}" for t, n, m in cams)
     if args.out is None:
         pics = preview_crops(plan, args.preview, count=args.preview_count)
-        print(f"{args.bag}: {len(plan.jobs)} crops of {sum(1 for r in plan.rows_of.values() if r)} images on "
-              f"{args.image_topic} for {plan.rec.num_rows} rows{no_crop}; {len(pics)} pictures of the boxes in "
+        print(f"{args.bag}: {on} for {plan.rec.num_rows} rows{no_crop}; {len(pics)} pictures of the boxes in "
               f"{args.preview}/ (green: a crop; they should sit on the people). Add --out OUT.parquet to estimate")
         return 0
     done = _estimate(args, lambda partial: add_keypoints_from_bag(
@@ -113,8 +116,7 @@ def _pose_bag(args: argparse.Namespace) -> int:
         found = rec.tracks[list(KEYPOINT_COLUMNS[:1])].notna().to_numpy()[:, 0]
         n = len(preview_crops(plan, args.preview, count=args.preview_count, found=found))
         pics = f"; {n} pictures of the boxes in {args.preview}/"
-    print(f"{args.bag}: keypoints at {info['found']} of {info['rows']} rows from {info['crops']} crops of "
-          f"{info['images']} images on {info['image_topic']}{no_crop} -> {out}{pics}")
+    print(f"{args.bag}: keypoints at {info['found']} of {info['rows']} rows from {on}{no_crop} -> {out}{pics}")
     return 0
 
 
@@ -135,8 +137,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                          "0.1 with --bag)")
     po.add_argument("--dt", type=positive(float), help="seconds per step (default: inferred)")
     bag = po.add_argument_group("ROS bags (--bag)")
-    bag.add_argument("--image-topic", help="the camera's sensor_msgs/Image or CompressedImage topic")
-    bag.add_argument("--camera-info-topic", help="its CameraInfo (default: the image topic's sibling camera_info)")
+    bag.add_argument("--image-topic", nargs="+", metavar="TOPIC",
+                     help="the camera's sensor_msgs/Image or CompressedImage topic; several cameras' topics: each "
+                          "row takes the one where the person's box is largest")
+    bag.add_argument("--camera-info-topic", nargs="+", metavar="TOPIC",
+                     help="their CameraInfo, one per image topic (default: each image topic's sibling camera_info)")
     bag.add_argument("--topic", help="the tracked people (default: the one topic whose messages hold people)")
     bag.add_argument("--frame", help="the fixed frame (default: as hst data convert)")
     bag.add_argument("--robot-frame", help="the robot's frame (default: base_footprint or base_link)")

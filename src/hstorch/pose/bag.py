@@ -28,7 +28,7 @@ import hashlib
 import io
 import json
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..data.rosbag import TF_REACH, _any_reader, _frame, _progress, _stamp, read_rosbag_tf
+from ..data.rosbag import TF_REACH, TfTree, _any_reader, _frame, _progress, _stamp, read_rosbag_tf
 from ..data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording
 from .skeleton import head_yaw_from_keypoints
 from .tracks import PoseFrame, read_camera, run_pose
@@ -198,65 +198,70 @@ def _intrinsics(reader: Any, path: Path, topic: str | None, image_topic: str) ->
     return first
 
 
-@dataclass
-class CropPlan:
-    """Where each row of a bag's people is cropped: :func:`plan_crops`' answer, before any pose is run."""
+REASONS = ("occluded", "small", "outside", "behind", "no tf", "no image")
+"""Why a row has no crop, the nearest miss first: with several cameras a row is told the first that one of
+them gives."""
 
-    path: Path
-    image_topic: str
-    rec: Recording  # the bag's people
+
+@dataclass
+class CameraPlan:
+    """One camera's view of the bag's people: each row's image and box there."""
+
+    topic: str
     images: _Images
     intrinsics: np.ndarray  # [3, 3]
     cam_rot: np.ndarray  # [I, 3, 3] the optical frame in the fixed frame at each image (NaN: unused or no tf)
     image_of: np.ndarray  # [N] bag index of each row's image (-1: none within max_offset)
-    boxes: np.ndarray  # [N, 4] u0, v0, u1, v1 clipped to the image (NaN: none)
-    why: np.ndarray  # [N] "" for a row with a crop (or sharing one), else why not
-    copy_of: np.ndarray  # [N] the row whose crop a row shares (itself for most)
-    rows_of: dict[int, list[int]]  # bag index of an image -> the rows cropped from it
+    boxes: np.ndarray  # [N, 4] u0, v0, u1, v1 clipped to the image (NaN: none; a row that shares a crop has none)
+    why: np.ndarray  # [N] "" for a row with a crop here (or sharing one), else one of REASONS
+    copy_of: np.ndarray  # [N] the row whose crop in the same image a row shares (itself for most)
+
+    def area(self) -> np.ndarray:
+        """[N] the pixels of the crop each row would take here (0 for none)."""
+        b = self.boxes[self.copy_of]
+        a = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+        return np.where(self.why == "", np.nan_to_num(a, nan=0.0), 0.0)
+
+
+@dataclass
+class CropPlan:
+    """Where each row of a bag's people is cropped: :func:`plan_crops`' answer, before any pose is run. With
+    several cameras a row takes the one where the person's box is largest (the nearest, best seen view)."""
+
+    path: Path
+    rec: Recording  # the bag's people
+    cameras: list[CameraPlan]
+    camera_of: np.ndarray  # [N] the camera a row's pose comes from (-1: none)
+    source: np.ndarray  # [N] the row whose crop (in that camera's image) it takes
+    why: np.ndarray  # [N] "" for a row with a crop, else the nearest miss over the cameras (REASONS)
     settings: dict[str, float]
 
     @property
-    def jobs(self) -> list[int]:
-        """The rows with a crop, in the bag order of their images."""
-        return [r for i in sorted(self.rows_of) for r in self.rows_of[i]]
+    def jobs(self) -> list[tuple[int, int, int]]:
+        """The crops to estimate: ``(camera, bag index of its image, row)``, camera by camera in bag order."""
+        pairs = {(int(c), int(s)) for c, s in zip(self.camera_of, self.source, strict=True) if c >= 0}
+        return sorted((c, int(self.cameras[c].image_of[s]), s) for c, s in pairs)
 
     def without_crop(self) -> dict[str, int]:
-        return {r: int((self.why == r).sum()) for r in ("no image", "no tf", "behind", "outside", "small", "occluded")}
+        return {r: int((self.why == r).sum()) for r in reversed(REASONS)}
 
 
-def plan_crops(path: str | Path, image_topic: str, topic: str | None = None, frame: str | None = None,
-               robot_frame: str | None = None, marker_ns: str | None = None, camera_info_topic: str | None = None,
-               camera: str | Path | None = None, person_height: float = 1.8, person_radius: float = 0.3,
-               min_box_height: float = 40.0, max_offset: float = 0.1, dt: float | None = None) -> CropPlan:
-    """Each row's image and box (steps 1 to 3 of the module docstring); the arguments as
-    :func:`add_keypoints_from_bag` has them. Needs only the ros extra."""
-    path = Path(path)
-    if max_offset <= 0 or person_height <= 0 or person_radius <= 0:
-        raise ValueError("max_offset, person_height and person_radius must be positive")
-    own_k = None
-    if camera is not None:
-        own_k, to_world = read_camera(camera)
-        if to_world is not None:
-            raise DataFormatError("for a bag the camera's pose comes from /tf: give only 'intrinsics'", path=camera,
-                                  column="camera_to_world")
-    rec, tree = read_rosbag_tf(path, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns, dt=dt)
+def _plan_camera(reader: Any, path: Path, topic: str, info: str | None, own_k: np.ndarray | None, rec: Recording,
+                 tree: TfTree, settings: dict[str, float]) -> CameraPlan:
     fixed = rec.meta["frame"]
-    AnyReader = _any_reader()
-    with AnyReader([path]) as reader:
-        images = _image_index(reader, path, image_topic)
-        k = own_k if own_k is not None else _intrinsics(reader, path, camera_info_topic, image_topic)
+    images = _image_index(reader, path, topic)
+    k = own_k if own_k is not None else _intrinsics(reader, path, info, topic)
     if k is None:
-        raise DataFormatError(f"no camera matrix for {image_topic}: the bag has no CameraInfo on "
-                              f"{camera_info_topic or info_topic(image_topic)}; name its topic "
-                              "(--camera-info-topic) or give one: --camera camera.json with 'intrinsics'", path=path)
+        raise DataFormatError(f"no camera matrix for {topic}: the bag has no CameraInfo on "
+                              f"{info or info_topic(topic)}; name its topic (--camera-info-topic) or give one: "
+                              "--camera camera.json with 'intrinsics'", path=path)
     if not len(images.stamps):
-        raise DataFormatError(f"topic {image_topic} holds no images", path=path)
+        raise DataFormatError(f"topic {topic} holds no images", path=path)
     cam_frames = sorted(set(images.frames))
     for f in cam_frames:
         if f != fixed and f not in tree:
-            raise DataFormatError(f"the images of {image_topic} are in frame {f!r}, which the bag's /tf does not "
-                                  f"know: the camera's pose in {fixed!r} is needed (record /tf_static too)", path=path)
-
+            raise DataFormatError(f"the images of {topic} are in frame {f!r}, which the bag's /tf does not know: "
+                                  f"the camera's pose in {fixed!r} is needed (record /tf_static too)", path=path)
     df = rec.tracks
     n = len(df)
     t_row = df["timestamp"].to_numpy(np.float64)
@@ -267,7 +272,7 @@ def plan_crops(path: str | Path, image_topic: str, topic: str | None = None, fra
     lo = hi - 1 if len(sorted_t) > 1 else np.zeros_like(hi)
     hi = np.minimum(hi, len(sorted_t) - 1)
     nearest = np.where(np.abs(sorted_t[hi] - t_row) < np.abs(sorted_t[lo] - t_row), hi, lo)
-    image_of = np.where(np.abs(sorted_t[nearest] - t_row) <= max_offset, order[nearest], -1)  # [N] bag index
+    image_of = np.where(np.abs(sorted_t[nearest] - t_row) <= settings["max_offset"], order[nearest], -1)  # [N]
 
     # the camera's pose at each used image's stamp, in the fixed frame
     used = np.unique(image_of[image_of >= 0])
@@ -287,35 +292,73 @@ def plan_crops(path: str | Path, image_topic: str, topic: str | None = None, fra
     why[image_of < 0] = "no image"
     boxes = np.full((n, 4), np.nan)
     copy_of = np.arange(n)  # a row whose person already has a crop in that image takes its pose
-    rows_of: dict[int, list[int]] = {}
+    agents = df["agent_id"].to_numpy()
     for i in used:
         rows = np.flatnonzero(image_of == i)
         if not np.isfinite(cam_rot[i]).all():
             why[rows] = "no tf"
             continue
         # one crop per person per image: the row nearest the image's stamp
-        ids = df["agent_id"].to_numpy()[rows]
-        best = pd.Series(np.abs(t_row[rows] - images.stamps[i])).groupby(ids).idxmin().to_numpy()
-        keep = rows[best]
-        for r in rows:
-            copy_of[r] = keep[np.flatnonzero(ids[best] == df["agent_id"].iat[r])[0]]
-        b, reason = person_boxes(xy_row[keep], ground[i], cam_rot[i], cam_pos[i], k, images.sizes[i], person_height,
-                                 person_radius, min_box_height)
+        ids = agents[rows]
+        best = pd.Series(np.abs(t_row[rows] - images.stamps[i])).groupby(ids).idxmin()
+        keep = rows[best.to_numpy()]
+        copy_of[rows] = rows[best.loc[ids].to_numpy()]
+        b, reason = person_boxes(xy_row[keep], ground[i], cam_rot[i], cam_pos[i], k, images.sizes[i],
+                                 settings["person_height"], settings["person_radius"], settings["min_box_height"])
         boxes[keep], why[keep] = b, reason
-        rows_of[int(i)] = [int(r) for r in keep[reason == ""]]
-    for r in np.flatnonzero(copy_of != np.arange(n)):
-        why[r] = why[copy_of[r]]
-
-    return CropPlan(path, image_topic, rec, images, k, cam_rot, image_of, boxes, why, copy_of, rows_of,
-                    {"person_height": person_height, "person_radius": person_radius,
-                     "min_box_height": min_box_height, "max_offset": max_offset})
+    shared = copy_of != np.arange(n)
+    why[shared] = why[copy_of[shared]]
+    return CameraPlan(topic, images, k, cam_rot, image_of, boxes, why, copy_of)
 
 
-def _image_stream(plan: CropPlan, wanted: set[int]) -> Iterator[tuple[int, Callable[[], np.ndarray]]]:
-    """``(bag index, load)`` of the ``wanted`` images of the plan's topic, in bag order; ``load()`` decodes
+def plan_crops(path: str | Path, image_topic: str | Sequence[str], topic: str | None = None,
+               frame: str | None = None, robot_frame: str | None = None, marker_ns: str | None = None,
+               camera_info_topic: str | Sequence[str | None] | None = None, camera: str | Path | None = None,
+               person_height: float = 1.8, person_radius: float = 0.3, min_box_height: float = 40.0,
+               max_offset: float = 0.1, dt: float | None = None) -> CropPlan:
+    """Each row's camera, image and box (steps 1 to 3 of the module docstring); the arguments as
+    :func:`add_keypoints_from_bag` has them. Needs only the ros extra."""
+    path = Path(path)
+    if max_offset <= 0 or person_height <= 0 or person_radius <= 0:
+        raise ValueError("max_offset, person_height and person_radius must be positive")
+    topics = [image_topic] if isinstance(image_topic, str) else list(image_topic)
+    if not topics or len(set(topics)) != len(topics):
+        raise ValueError(f"name each image topic once, at least one: got {topics}")
+    infos = ([camera_info_topic] if camera_info_topic is None or isinstance(camera_info_topic, str)
+             else list(camera_info_topic))
+    if len(infos) == 1 and infos[0] is None:
+        infos = infos * len(topics)
+    if len(infos) != len(topics):
+        raise ValueError(f"one camera-info topic per image topic: {len(infos)} for {len(topics)}")
+    own_k = None
+    if camera is not None:
+        own_k, to_world = read_camera(camera)
+        if to_world is not None:
+            raise DataFormatError("for a bag the camera's pose comes from /tf: give only 'intrinsics'", path=camera,
+                                  column="camera_to_world")
+    settings = {"person_height": person_height, "person_radius": person_radius, "min_box_height": min_box_height,
+                "max_offset": max_offset}
+    rec, tree = read_rosbag_tf(path, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns, dt=dt)
+    with _any_reader()([path]) as reader:
+        cams = [_plan_camera(reader, path, t, info, own_k, rec, tree, settings)
+                for t, info in zip(topics, infos, strict=True)]
+    n = rec.num_rows
+    area = np.stack([c.area() for c in cams])  # [C, N]
+    camera_of = np.where(area.max(0) > 0, area.argmax(0), -1)
+    source = np.array([cams[c].copy_of[r] if c >= 0 else r for r, c in enumerate(camera_of)], np.int64)
+    why = np.full(n, "", object)
+    rank = np.array([[REASONS.index(w) if w else -1 for w in c.why] for c in cams])  # [C, N]
+    missed = camera_of < 0
+    why[missed] = np.asarray(REASONS, object)[rank[:, missed].min(0)] if missed.any() else why[missed]
+    return CropPlan(path, rec, cams, camera_of, source, why, settings)
+
+
+def _image_stream(plan: CropPlan, camera: int, wanted: set[int]) -> Iterator[tuple[int, Callable[[], np.ndarray]]]:
+    """``(bag index, load)`` of the ``wanted`` images of a camera's topic, in bag order; ``load()`` decodes
     it (a DataFormatError naming the image for one that cannot be read)."""
+    topic = plan.cameras[camera].topic
     with _any_reader()([plan.path]) as reader:
-        conns = [c for c in reader.connections if c.topic == plan.image_topic]
+        conns = [c for c in reader.connections if c.topic == topic]
         for b, (con, _, raw) in enumerate(reader.messages(connections=conns)):
             if b not in wanted:
                 continue
@@ -324,7 +367,7 @@ def _image_stream(plan: CropPlan, wanted: set[int]) -> Iterator[tuple[int, Calla
                 try:
                     return decode_image(reader.deserialize(raw, msgtype), msgtype)
                 except ValueError as e:
-                    raise DataFormatError(f"topic {plan.image_topic}, image {b}: {e}", path=plan.path) from None
+                    raise DataFormatError(f"topic {topic}, image {b}: {e}", path=plan.path) from None
 
             yield b, load
 
@@ -332,98 +375,116 @@ def _image_stream(plan: CropPlan, wanted: set[int]) -> Iterator[tuple[int, Calla
 def preview_crops(plan: CropPlan, out: str | Path, count: int = 6, found: np.ndarray | None = None) -> list[Path]:
     """``count`` of the bag's images, evenly spread over those with a crop (else over those with people
     near their stamp), with each person's box drawn: a crop (with ``found`` ``[N]``: whether a pose was
-    found), occluded, too small, or partly out of view; the title counts the people behind the camera or
-    out of its view. To check the camera and /tf before a long run: the boxes should sit on the people.
-    PNGs ``out/image-<bag index>.png``; returns them."""
+    found), occluded, too small, or partly out of view (with several cameras, "other camera" where the
+    row's pose comes from another's view); the title counts the people behind the camera or out of its
+    view. To check the cameras and /tf before a long run: the boxes should sit on the people. PNGs
+    ``out/<topic>-<bag index>.png``; returns them."""
     from ..viz import plot_image_boxes
 
-    with_crop = sorted(b for b, rows in plan.rows_of.items() if rows)
-    pool = with_crop or sorted(plan.rows_of) or sorted(set(plan.image_of[plan.image_of >= 0].tolist()))
+    jobs = plan.jobs
+    pool = sorted({(c, b) for c, b, _ in jobs}) or sorted(
+        {(c, int(b)) for c, cam in enumerate(plan.cameras) for b in cam.image_of[cam.image_of >= 0]})
     if not pool or count <= 0:
         return []
     picked = sorted({pool[int(round(j))] for j in np.linspace(0, len(pool) - 1, min(count, len(pool)))})
     df = plan.rec.tracks
+    n = len(df)
     ids = df["agent_id"].to_numpy()
-    t0 = float(plan.images.stamps.min())
+    cropped = {(c, s) for c, _, s in jobs}
+    found_at = {} if found is None else {(int(plan.camera_of[r]), int(plan.source[r])): bool(found[r])
+                                         for r in range(n) if plan.camera_of[r] >= 0}
+    t0 = min(float(c.images.stamps.min()) for c in plan.cameras)
     written = []
-    for b, load in _image_stream(plan, set(picked)):
-        rows = np.flatnonzero((plan.image_of == b) & (plan.copy_of == np.arange(len(df))))
-        drawn = []
-        for r in rows:
-            if not np.isfinite(plan.boxes[r]).all() or plan.why[r] in ("behind", "no tf"):
-                continue
-            kind = plan.why[r] or "crop"
-            if kind == "crop" and found is not None:
-                kind = "pose" if found[r] else "no pose"
-            drawn.append((plan.boxes[r], str(ids[r]), kind))
-        counts = pd.Series(plan.why[rows]).replace("", "cropped").value_counts()
-        said = ", ".join(f"{n} {k}" for k, n in counts.items())
-        title = (f"{plan.image_topic} image {b}, {plan.images.stamps[b] - t0:.2f} s: {len(rows)} "
-                 f"{'person' if len(rows) == 1 else 'people'} ({said})")
-        written.append(plot_image_boxes(load(), drawn, Path(out) / f"image-{b:06d}.png", title))
+    for c, cam in enumerate(plan.cameras):
+        wanted = {b for cc, b in picked if cc == c}
+        if not wanted:
+            continue
+        name = cam.topic.strip("/").replace("/", "_") or "image"
+        for b, load in _image_stream(plan, c, wanted):
+            rows = np.flatnonzero((cam.image_of == b) & (cam.copy_of == np.arange(n)))
+            drawn = []
+            for r in rows:
+                if not np.isfinite(cam.boxes[r]).all() or cam.why[r] in ("behind", "no tf"):
+                    continue
+                kind = cam.why[r] or ("crop" if (c, r) in cropped else "other camera")
+                if kind == "crop" and found is not None:
+                    kind = "pose" if found_at.get((c, int(r))) else "no pose"
+                drawn.append((cam.boxes[r], str(ids[r]), kind))
+            counts = pd.Series(cam.why[rows]).replace("", "in view").value_counts()
+            said = ", ".join(f"{k} {w}" for w, k in counts.items())
+            title = (f"{cam.topic} image {b}, {cam.images.stamps[b] - t0:.2f} s: {len(rows)} "
+                     f"{'person' if len(rows) == 1 else 'people'} ({said})")
+            written.append(plot_image_boxes(load(), drawn, Path(out) / f"{name}-{b:06d}.png", title))
     return written
 
 
-def add_keypoints_from_bag(path: str | Path, image_topic: str, topic: str | None = None, frame: str | None = None,
-                           robot_frame: str | None = None, marker_ns: str | None = None,
-                           camera_info_topic: str | None = None, camera: str | Path | None = None,
-                           min_confidence: float = 0.5, box_margin: float = 0.1, person_height: float = 1.8,
-                           person_radius: float = 0.3, min_box_height: float = 40.0, max_offset: float = 0.1,
-                           dt: float | None = None, progress: bool = True, resume: str | Path | None = None,
-                           estimator: Any = None, plan: CropPlan | None = None) -> Recording:
+def add_keypoints_from_bag(path: str | Path, image_topic: str | Sequence[str], topic: str | None = None,
+                           frame: str | None = None, robot_frame: str | None = None, marker_ns: str | None = None,
+                           camera_info_topic: str | Sequence[str | None] | None = None,
+                           camera: str | Path | None = None, min_confidence: float = 0.5, box_margin: float = 0.1,
+                           person_height: float = 1.8, person_radius: float = 0.3, min_box_height: float = 40.0,
+                           max_offset: float = 0.1, dt: float | None = None, progress: bool = True,
+                           resume: str | Path | None = None, estimator: Any = None,
+                           plan: CropPlan | None = None) -> Recording:
     """The bag's people (as :func:`hstorch.data.rosbag.read_rosbag` reads them) with keypoints and head yaw
-    estimated from the images on ``image_topic`` (see the module docstring).
+    estimated from the images on ``image_topic`` (one topic, or several cameras': a row takes the camera
+    where the person's box is largest; see the module docstring).
 
-    ``camera_info_topic``: default the image topic's sibling ``camera_info``; ``camera``: a camera JSON
-    whose ``intrinsics`` stand in for (or override) it. ``max_offset``: seconds between a row's stamp and
-    its image at most. ``dt`` as :func:`~hstorch.data.rosbag.read_rosbag` has it. ``resume`` and
-    ``estimator`` as :func:`hstorch.pose.tracks.run_pose` has them; ``plan``: :func:`plan_crops`' answer
-    for the same arguments, made already (then the bag's people and boxes are not worked out again).
+    ``camera_info_topic``: default each image topic's sibling ``camera_info`` (one per image topic when
+    given); ``camera``: a camera JSON whose ``intrinsics`` stand in for (or override) every camera's.
+    ``max_offset``: seconds between a row's stamp and its image at most. ``dt`` as
+    :func:`~hstorch.data.rosbag.read_rosbag` has it. ``resume`` and ``estimator`` as
+    :func:`hstorch.pose.tracks.run_pose` has them; ``plan``: :func:`plan_crops`' answer for the same
+    arguments, made already (then the bag's people and boxes are not worked out again).
     ``meta["pose"]`` counts the rows with a crop, a pose, and without a crop by reason."""
     if not 0 <= box_margin <= 1:
         raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
     if plan is None:
         plan = plan_crops(path, image_topic, topic, frame, robot_frame, marker_ns, camera_info_topic, camera,
                           person_height, person_radius, min_box_height, max_offset, dt)
-    path, rec, boxes, rows_of, k = plan.path, plan.rec, plan.boxes, plan.rows_of, plan.intrinsics
-    df = rec.tracks
-    n = len(df)
+    path, rec = plan.path, plan.rec
+    n = rec.num_rows
     jobs = plan.jobs
-    job_of = {r: j for j, r in enumerate(jobs)}
-    fingerprint = hashlib.sha256(json.dumps([str(path.resolve()), plan.image_topic, jobs,
-                                             np.round(boxes[jobs], 3).tolist(), k.tolist(), min_confidence,
-                                             box_margin]).encode()).hexdigest()
+    job_of = {(c, s): j for j, (c, _, s) in enumerate(jobs)}
+    fingerprint = hashlib.sha256(json.dumps(
+        [str(path.resolve()), [c.topic for c in plan.cameras], jobs,
+         [np.round(plan.cameras[c].boxes[s], 3).tolist() for c, _, s in jobs],
+         [c.intrinsics.tolist() for c in plan.cameras], min_confidence, box_margin]).encode()).hexdigest()
 
     def frames() -> Iterator[PoseFrame]:
-        for b, load in _image_stream(plan, set(rows_of)):
-            rows = rows_of[b]
-            if rows:
-                yield PoseFrame(jobs=[job_of[r] for r in rows], boxes=[boxes[r] for r in rows], load=load,
-                                to_world=plan.cam_rot[b], intrinsics=k)
+        for c, cam in enumerate(plan.cameras):
+            per_image: dict[int, list[int]] = {}
+            for cc, b, s in jobs:
+                if cc == c:
+                    per_image.setdefault(b, []).append(s)
+            for b, load in _image_stream(plan, c, set(per_image)):
+                rows = per_image[b]
+                yield PoseFrame(jobs=[job_of[(c, s)] for s in rows], boxes=[cam.boxes[s] for s in rows], load=load,
+                                to_world=cam.cam_rot[b], intrinsics=cam.intrinsics)
 
     kp = np.full((n, 33, 3), np.nan, np.float32)
-    sent = np.zeros(0, bool)
+    sent = np.zeros(len(jobs), bool)
     if jobs:
         job_kp, sent = run_pose(frames(), len(jobs), fingerprint, min_confidence=min_confidence,
                                 box_margin=box_margin, resume=Path(resume) if resume is not None else None,
                                 progress=progress, estimator=estimator)
-        kp[jobs] = job_kp
-        kp = kp[plan.copy_of]
+        has = plan.camera_of >= 0
+        kp[has] = job_kp[[job_of[(int(c), int(s))] for c, s in zip(plan.camera_of[has], plan.source[has],
+                                                                     strict=True)]]
     found = np.isfinite(kp[:, 0, 0])
+    df = rec.tracks
     out = df.drop(columns=[c for c in (*KEYPOINT_COLUMNS, "head_yaw") if c in df.columns]).reset_index(drop=True)
     out["head_yaw"] = head_yaw_from_keypoints(kp).astype(np.float64)
     out = pd.concat([out, pd.DataFrame(kp.reshape(n, -1), columns=list(KEYPOINT_COLUMNS))], axis=1)
-    meta = {**rec.meta, "pose": {"image_topic": plan.image_topic, "images": len(rows_of), "crops": int(sent.sum()),
-                                 "rows": n, "found": int(found.sum()), "without_crop": plan.without_crop(),
+    per_camera = {cam.topic: {"crops": int(sum(sent[j] for j, (c, _, _) in enumerate(jobs) if c == k)),
+                              "images": len({b for c, b, _ in jobs if c == k}),
+                              "rows": int((plan.camera_of == k).sum())} for k, cam in enumerate(plan.cameras)}
+    meta = {**rec.meta, "pose": {"image_topics": [c.topic for c in plan.cameras], "cameras": per_camera,
+                                 "images": len({(c, b) for c, b, _ in jobs}), "crops": int(sent.sum()), "rows": n,
+                                 "found": int(found.sum()), "without_crop": plan.without_crop(),
                                  "min_confidence": min_confidence, **plan.settings, "tf_reach": TF_REACH}}
     return Recording(out, dt=rec.dt, name=rec.name, source=str(path), meta=meta)
 
 
-def image_topics(path: str | Path) -> list[tuple[str, str, int]]:
-    """``(topic, type, messages)`` of the bag's image topics."""
-    AnyReader = _any_reader()
-    with AnyReader([Path(path)]) as reader:
-        return sorted((c.topic, c.msgtype, c.msgcount) for c in reader.connections if c.msgtype in IMAGE_TYPES)
-
-
-__all__ = ["add_keypoints_from_bag", "camera_matrix", "decode_image", "image_topics", "info_topic", "person_boxes"]
+__all__ = ["CropPlan", "add_keypoints_from_bag", "camera_matrix", "decode_image", "info_topic", "person_boxes",
+           "plan_crops", "preview_crops"]
