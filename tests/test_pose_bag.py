@@ -110,7 +110,8 @@ class StandIn(PoseEstimator):
 
 
 def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str | None = None,
-              images_until: float = 6.0, info: bool = True, camera_hz: float = 15.0) -> None:
+              images_until: float = 6.0, info: bool = True, camera_hz: float = 15.0,
+              image_frame: str = "camera_color_optical_frame") -> None:
     bag = Bag(path, ros1)
     bag.transform(T0, "base_footprint", "camera_link", MOUNT, rot_y(PITCH), static=True)
     bag.transform(T0, "camera_link", "camera_color_optical_frame", (0.0, 0.0, 0.0), OPTICAL, static=True)
@@ -125,8 +126,8 @@ def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str |
         t = k / camera_hz + 0.011
         if info:
             bag.camera_info("/camera/color/camera_info", T0 + t, "camera_color_optical_frame", K, SIZE)
-        bag.image("/camera/color/image_raw" + ("/compressed" if compressed else ""), T0 + t,
-                  "camera_color_optical_frame", draw(t), encoding=encoding, compressed=compressed)
+        bag.image("/camera/color/image_raw" + ("/compressed" if compressed else ""), T0 + t, image_frame, draw(t),
+                  encoding=encoding, compressed=compressed)
     bag.close()
 
 
@@ -309,6 +310,34 @@ def test_missing_camera_info_or_tf_is_named(tmp_path):
     bag.close()
     with pytest.raises(DataFormatError, match="frame 'cam'.*record /tf_static"):
         add_keypoints_from_bag(tmp_path / "notf.bag", "/cam/image_raw", estimator=StandIn())
+
+
+def test_images_stamped_with_the_camera_link_not_its_optical_frame(tmp_path, caplog):
+    """A driver that stamps its images with ``camera_link`` (x forward): a warning names the optical child
+    frame, and --camera-frame puts the boxes back on the people."""
+    path = tmp_path / "link.bag"
+    write_bag(path, images_until=2.0, image_frame="camera_link")
+    with caplog.at_level("WARNING"):
+        wrong = add_keypoints_from_bag(path, "/camera/color/image_raw", progress=False, estimator=StandIn())
+    assert "--camera-frame camera_color_optical_frame" in caplog.text
+    assert wrong.meta["pose"]["found"] == 0  # the camera taken as looking up: nobody in view
+    est = StandIn()
+    right = add_keypoints_from_bag(path, "/camera/color/image_raw", camera_frame="camera_color_optical_frame",
+                                   progress=False, estimator=est)
+    check(right, est)
+    assert right.meta["pose"]["found"] == 2 * right.meta["pose"]["images"] > 0
+
+
+def test_a_depth_topic_is_refused_before_any_pose_is_run(tmp_path):
+    bag = Bag(tmp_path / "depth.bag", True)
+    bag.people("/people", T0, "odom", [(1, (3.0, 0.0))])
+    T = bag.T
+    msg = T("sensor_msgs/msg/Image")(header=bag.header(T0, "cam"), height=4, width=4, encoding="16UC1",
+                                     is_bigendian=0, step=8, data=np.zeros(32, np.uint8))
+    bag.write("/camera/depth/image_raw", "sensor_msgs/msg/Image", msg, T0)
+    bag.close()
+    with pytest.raises(DataFormatError, match="topic /camera/depth/image_raw: image encoding '16UC1'.*depth"):
+        add_keypoints_from_bag(tmp_path / "depth.bag", "/camera/depth/image_raw", estimator=StandIn())
 
 
 def test_decode_image_reads_encodings_and_padded_rows():

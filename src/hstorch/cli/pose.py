@@ -32,7 +32,7 @@ def cmd_pose(args: argparse.Namespace) -> int:
         if args.out is None:
             raise SystemExit("hst pose: --out missing: the recording to write (.parquet)")
         stray = [f for f, v in (("--image-topic", args.image_topic), ("--camera-info-topic", args.camera_info_topic),
-                                ("--preview", args.preview),
+                                ("--preview", args.preview), ("--camera-frame", args.camera_frame),
                                 ("--topic", args.topic), ("--frame", args.frame), ("--robot-frame", args.robot_frame),
                                 ("--marker-ns", args.marker_ns)) if v is not None]
         if stray:
@@ -89,7 +89,8 @@ def _pose_bag(args: argparse.Namespace) -> int:
 
     plan = plan_crops(args.bag, args.image_topic, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
                       marker_ns=args.marker_ns, camera_info_topic=args.camera_info_topic, camera=args.camera,
-                      person_height=args.person_height, max_offset=args.max_offset, dt=args.dt)
+                      person_height=args.person_height, max_offset=args.max_offset, dt=args.dt,
+                      camera_frame=args.camera_frame)
     said = {"no image": f"no image within {args.max_offset:g} s", "no tf": "no camera pose in /tf",
             "behind": "behind the camera", "outside": "out of its view", "small": "too far (box under 40 px)",
             "occluded": "occluded by a nearer person"}
@@ -142,6 +143,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           "row takes the one where the person's box is largest")
     bag.add_argument("--camera-info-topic", nargs="+", metavar="TOPIC",
                      help="their CameraInfo, one per image topic (default: each image topic's sibling camera_info)")
+    bag.add_argument("--camera-frame", nargs="+", metavar="FRAME",
+                     help="the optical frame (x right, y down, z forward) of each image topic, for images "
+                          "stamped with another frame_id (default: their frame_id)")
     bag.add_argument("--topic", help="the tracked people (default: the one topic whose messages hold people)")
     bag.add_argument("--frame", help="the fixed frame (default: as hst data convert)")
     bag.add_argument("--robot-frame", help="the robot's frame (default: base_footprint or base_link)")

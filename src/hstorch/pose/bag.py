@@ -158,7 +158,7 @@ def _image_index(reader: Any, path: Path, topic: str) -> _Images:
     if msgtype not in IMAGE_TYPES:
         raise DataFormatError(f"topic {topic} holds {msgtype}, not images ({' or '.join(IMAGE_TYPES)})", path=path)
     stamps, frames, sizes = [], [], []
-    for con, t_ns, raw in _progress(reader.messages(connections=conns), conns, path, "images"):
+    for k, (con, t_ns, raw) in enumerate(_progress(reader.messages(connections=conns), conns, path, "images")):
         msg = reader.deserialize(raw, con.msgtype)
         stamps.append(_stamp(msg.header) or t_ns * 1e-9)
         frames.append(_frame(msg.header))
@@ -168,9 +168,18 @@ def _image_index(reader: Any, path: Path, topic: str) -> _Images:
             try:
                 with Image.open(io.BytesIO(bytes(msg.data))) as im:
                     sizes.append(im.size)
+                    mode = im.mode
             except (OSError, ValueError):
                 sizes.append((0, 0))  # said when it is decoded
+                mode = ""
+            if k == 0 and ("depth" in str(msg.format).lower() or mode in ("I", "I;16", "F")):
+                raise DataFormatError(f"topic {topic} holds depth or 16-bit images ({msg.format!r}); name the "
+                                      "colour camera's topic", path=path)
         else:
+            if k == 0 and str(msg.encoding).lower() not in CHANNELS:
+                raise DataFormatError(f"topic {topic}: image encoding {msg.encoding!r} is not read (a depth or "
+                                      "16-bit image? name the colour topic); encodings read: "
+                                      f"{', '.join(sorted(CHANNELS))}, and compressed images", path=path)
             sizes.append((int(msg.width), int(msg.height)))
     return _Images(msgtype, np.asarray(stamps, np.float64), frames, sizes)
 
@@ -247,9 +256,18 @@ class CropPlan:
 
 
 def _plan_camera(reader: Any, path: Path, topic: str, info: str | None, own_k: np.ndarray | None, rec: Recording,
-                 tree: TfTree, settings: dict[str, float]) -> CameraPlan:
+                 tree: TfTree, settings: dict[str, float], camera_frame: str | None = None) -> CameraPlan:
     fixed = rec.meta["frame"]
     images = _image_index(reader, path, topic)
+    if camera_frame is not None:
+        images.frames = [camera_frame.lstrip("/")] * len(images.frames)
+    else:
+        for f in sorted(set(images.frames)):
+            optical = [c for c, e in tree.edges.items() if e.parent == f and "optical" in c]
+            if "optical" not in f and optical:
+                log.warning("%s: the images of %s are in frame %s, but its child %s looks like the optical frame "
+                            "(x right, y down, z forward) the projection needs: if the boxes miss the people "
+                            "(--preview), name it, --camera-frame %s", path, topic, f, optical[0], optical[0])
     k = own_k if own_k is not None else _intrinsics(reader, path, info, topic)
     if k is None:
         raise DataFormatError(f"no camera matrix for {topic}: the bag has no CameraInfo on "
@@ -315,9 +333,11 @@ def plan_crops(path: str | Path, image_topic: str | Sequence[str], topic: str | 
                frame: str | None = None, robot_frame: str | None = None, marker_ns: str | None = None,
                camera_info_topic: str | Sequence[str | None] | None = None, camera: str | Path | None = None,
                person_height: float = 1.8, person_radius: float = 0.3, min_box_height: float = 40.0,
-               max_offset: float = 0.1, dt: float | None = None) -> CropPlan:
+               max_offset: float = 0.1, dt: float | None = None,
+               camera_frame: str | Sequence[str | None] | None = None) -> CropPlan:
     """Each row's camera, image and box (steps 1 to 3 of the module docstring); the arguments as
-    :func:`add_keypoints_from_bag` has them. Needs only the ros extra."""
+    :func:`add_keypoints_from_bag` has them. ``camera_frame``: the optical frame of each image topic, for
+    images whose ``frame_id`` is not it (default: their ``frame_id``). Needs only the ros extra."""
     path = Path(path)
     if max_offset <= 0 or person_height <= 0 or person_radius <= 0:
         raise ValueError("max_offset, person_height and person_radius must be positive")
@@ -330,6 +350,10 @@ def plan_crops(path: str | Path, image_topic: str | Sequence[str], topic: str | 
         infos = infos * len(topics)
     if len(infos) != len(topics):
         raise ValueError(f"one camera-info topic per image topic: {len(infos)} for {len(topics)}")
+    optical = ([camera_frame] * len(topics) if camera_frame is None or isinstance(camera_frame, str)
+               else list(camera_frame))
+    if len(optical) != len(topics):
+        raise ValueError(f"one camera frame per image topic: {len(optical)} for {len(topics)}")
     own_k = None
     if camera is not None:
         own_k, to_world = read_camera(camera)
@@ -340,8 +364,8 @@ def plan_crops(path: str | Path, image_topic: str | Sequence[str], topic: str | 
                 "max_offset": max_offset}
     rec, tree = read_rosbag_tf(path, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns, dt=dt)
     with _any_reader()([path]) as reader:
-        cams = [_plan_camera(reader, path, t, info, own_k, rec, tree, settings)
-                for t, info in zip(topics, infos, strict=True)]
+        cams = [_plan_camera(reader, path, t, info, own_k, rec, tree, settings, f)
+                for t, info, f in zip(topics, infos, optical, strict=True)]
     n = rec.num_rows
     area = np.stack([c.area() for c in cams])  # [C, N]
     camera_of = np.where(area.max(0) > 0, area.argmax(0), -1)
@@ -425,6 +449,7 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str | Sequence[str], t
                            person_height: float = 1.8, person_radius: float = 0.3, min_box_height: float = 40.0,
                            max_offset: float = 0.1, dt: float | None = None, progress: bool = True,
                            resume: str | Path | None = None, estimator: Any = None,
+                           camera_frame: str | Sequence[str | None] | None = None,
                            plan: CropPlan | None = None) -> Recording:
     """The bag's people (as :func:`hstorch.data.rosbag.read_rosbag` reads them) with keypoints and head yaw
     estimated from the images on ``image_topic`` (one topic, or several cameras': a row takes the camera
@@ -433,7 +458,8 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str | Sequence[str], t
     ``camera_info_topic``: default each image topic's sibling ``camera_info`` (one per image topic when
     given); ``camera``: a camera JSON whose ``intrinsics`` stand in for (or override) every camera's.
     ``max_offset``: seconds between a row's stamp and its image at most. ``dt`` as
-    :func:`~hstorch.data.rosbag.read_rosbag` has it. ``resume`` and ``estimator`` as
+    :func:`~hstorch.data.rosbag.read_rosbag` has it; ``camera_frame`` as :func:`plan_crops` has it.
+    ``resume`` and ``estimator`` as
     :func:`hstorch.pose.tracks.run_pose` has them; ``plan``: :func:`plan_crops`' answer for the same
     arguments, made already (then the bag's people and boxes are not worked out again).
     ``meta["pose"]`` counts the rows with a crop, a pose, and without a crop by reason."""
@@ -441,7 +467,7 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str | Sequence[str], t
         raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
     if plan is None:
         plan = plan_crops(path, image_topic, topic, frame, robot_frame, marker_ns, camera_info_topic, camera,
-                          person_height, person_radius, min_box_height, max_offset, dt)
+                          person_height, person_radius, min_box_height, max_offset, dt, camera_frame)
     path, rec = plan.path, plan.rec
     n = rec.num_rows
     jobs = plan.jobs
