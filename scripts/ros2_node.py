@@ -13,8 +13,8 @@ at each message's stamp, so that people published in the robot's frame are predi
 published as markers). Publishes ``~/markers`` (visualization_msgs/MarkerArray).
 
 The conversions (message -> detections -> Predictor -> markers) are hstorch.deploy.ros.RosBridge, tested
-without ROS (tests/test_ros_bridge.py); this file is only the rclpy wiring, which CI cannot run (no ROS
-there): docs/deploy.md.
+without ROS (tests/test_ros_bridge.py); this file is only the rclpy wiring, run in tests/test_ros2_node.py
+against stand-ins for rclpy, tf2_ros and the message packages (no ROS on CI): docs/deploy.md.
 """
 
 from __future__ import annotations

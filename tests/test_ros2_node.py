@@ -1,0 +1,152 @@
+"""scripts/ros2_node.py, the rclpy wiring, run against stand-ins for rclpy, tf2_ros and the message
+packages (CI has no ROS): its parameters, its tf lookup at each message's stamp (tf2's meaning: the pose
+of the people's frame in the fixed frame), the markers it publishes, and what it does with a frame it
+cannot place or a bad one."""
+
+import importlib.util
+import math
+import sys
+import types
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+
+from bag_writer import T0, typestore  # noqa: E402
+from test_ros_bridge import TYPES, marker, people  # noqa: E402
+
+from hstorch import Predictor  # noqa: E402
+from hstorch.deploy.ros import SPHERE, RosBridge  # noqa: E402
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ros2_node.py"
+
+
+def robot(t: float) -> tuple[float, float, float]:
+    return (0.3 * t, 0.1 * t, 0.2 * t)
+
+
+def walker(i: int, t: float) -> tuple[float, float]:
+    return (-2.0 + i + 0.9 * t, 1.5 * i - 0.2 * t)
+
+
+class TransformException(Exception):  # noqa: N818 - tf2_ros's name
+    pass
+
+
+class Buffer:
+    """tf2_ros.Buffer: ``lookup_transform(target, source, time)`` is the pose of ``source`` in ``target``;
+    here base_link in odom along ``robot``, for stamps up to ``Buffer.until``."""
+
+    until = math.inf
+    calls: list = []
+
+    def lookup_transform(self, target, source, time, timeout=None):  # noqa: ANN001, ANN201
+        Buffer.calls.append((target, source, time))
+        t = time - T0
+        if (target, source) != ("odom", "base_link") or t > Buffer.until:
+            raise TransformException(f"no {source} -> {target} at {t:.2f}")
+        x, y, yaw = robot(t)
+        return SimpleNamespace(transform=SimpleNamespace(
+            translation=SimpleNamespace(x=x, y=y, z=0.0),
+            rotation=SimpleNamespace(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))))
+
+
+class Node:
+    """rclpy.node.Node: parameters from ``Node.overrides``, publishers that keep what they publish."""
+
+    overrides: dict = {}
+
+    def __init__(self, name: str) -> None:
+        self.name, self.published, self.subscriptions, self.logged = name, [], [], []
+
+    def declare_parameter(self, name, default):  # noqa: ANN001, ANN201
+        return SimpleNamespace(value=Node.overrides.get(name, default))
+
+    def create_publisher(self, typ, topic, qos):  # noqa: ANN001, ANN201
+        return SimpleNamespace(publish=self.published.append, topic=topic)
+
+    def create_subscription(self, typ, topic, callback, qos):  # noqa: ANN001, ANN201
+        self.subscriptions.append((typ, topic, callback))
+
+    def get_logger(self):  # noqa: ANN201
+        return SimpleNamespace(info=lambda m, **k: self.logged.append(("info", m)),
+                               warning=lambda m, **k: self.logged.append(("warning", m)))
+
+
+def stand_ins() -> dict[str, types.ModuleType]:
+    def module(name: str, **attrs) -> types.ModuleType:  # noqa: ANN003
+        m = types.ModuleType(name)
+        m.__dict__.update(attrs)
+        return m
+
+    return {
+        "rclpy": module("rclpy", init=lambda: None, spin=lambda node: None, try_shutdown=lambda: None),
+        "rclpy.node": module("rclpy.node", Node=Node),
+        "rclpy.duration": module("rclpy.duration", Duration=lambda seconds: seconds),
+        "rclpy.time": module("rclpy.time", Time=SimpleNamespace(
+            from_msg=lambda stamp: stamp.sec + stamp.nanosec * 1e-9)),
+        "rosidl_runtime_py": module("rosidl_runtime_py"),
+        "rosidl_runtime_py.utilities": module("rosidl_runtime_py.utilities", get_message=lambda name: name),
+        "tf2_ros": module("tf2_ros", Buffer=Buffer, TransformException=TransformException,
+                          TransformListener=lambda buffer, node: None),
+        "geometry_msgs": module("geometry_msgs"),
+        "geometry_msgs.msg": module("geometry_msgs.msg", Point=TYPES.Point),
+        "visualization_msgs": module("visualization_msgs"),
+        "visualization_msgs.msg": module("visualization_msgs.msg", Marker=marker, MarkerArray=TYPES.MarkerArray),
+    }
+
+
+@pytest.fixture
+def node_module(monkeypatch):  # noqa: ANN001, ANN201
+    for name, mod in stand_ins().items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    spec = importlib.util.spec_from_file_location("ros2_node", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    Buffer.calls, Buffer.until = [], math.inf
+    return mod
+
+
+def test_the_node_predicts_people_of_the_robots_frame_in_the_fixed_frame(node_module):
+    """People published in base_link by a robot that drives and turns: the node looks up base_link in odom
+    at each stamp and publishes the forecast a Predictor gives for the same people published in odom."""
+    Node.overrides = {"fixed_frame": "odom", "people_topic": "/tracked", "modes": 2}
+    node = node_module.HSTNode()
+    ((typ, topic, callback),) = node.subscriptions
+    assert (typ, topic) == ("people_msgs/msg/People", "/tracked")
+    reference = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"), modes=2)
+    ts = typestore(True)
+    for k in range(8):
+        t = 0.4 * k
+        x0, y0, yaw = robot(t)
+        c, s = math.cos(yaw), math.sin(yaw)
+        world = {i: walker(i, t) for i in range(3)}
+        seen = {i: (c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for i, (x, y) in world.items()}
+        callback(people(ts, T0 + t, "base_link", seen))
+        reference.on_people(people(ts, T0 + t, "odom", world))
+    assert len(node.published) == 8 and all(c[:2] == ("odom", "base_link") for c in Buffer.calls)
+    np.testing.assert_allclose([c[2] - T0 for c in Buffer.calls], 0.4 * np.arange(8), atol=1e-6)
+    last = node.published[-1]
+    assert all(m.header.frame_id == "odom" for m in last.markers)
+    spheres = {m.id: (m.pose.position.x, m.pose.position.y) for m in last.markers if m.type == SPHERE}
+    want = reference.predictor.predict().most_likely[:, -1]
+    np.testing.assert_allclose([spheres[a] for a in range(3)], want, atol=1e-4)
+    assert sum(m.type == 4 for m in last.markers) == 3 * 2  # a line strip per drawn mode
+
+
+def test_a_frame_it_cannot_place_or_a_bad_one_is_skipped_with_a_warning(node_module):
+    Node.overrides = {"fixed_frame": "odom"}
+    node = node_module.HSTNode()
+    callback = node.subscriptions[0][2]
+    ts = typestore(True)
+    callback(people(ts, T0, "base_link", {1: (2.0, 0.0)}))
+    Buffer.until = 0.2  # tf stops: the next frame cannot be put in odom
+    callback(people(ts, T0 + 0.4, "base_link", {1: (2.4, 0.0)}))
+    callback(people(ts, T0 - 0.1, "odom", {1: (1.9, 0.0)}))  # already in odom, but back in time
+    warnings = [m for kind, m in node.logged if kind == "warning"]
+    assert len(node.published) == 1 and len(warnings) == 2
+    assert "no transform base_link -> odom" in warnings[0] and "frame skipped" in warnings[1]
+    assert len(Buffer.calls) == 2  # a message already in the fixed frame needs no lookup
