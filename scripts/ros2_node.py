@@ -12,6 +12,12 @@ at each message's stamp, so that people published in the robot's frame are predi
 (leave it empty for people already in one); ``modes`` (drawn per person); ``marker_ns`` (for people
 published as markers). Publishes ``~/markers`` (visualization_msgs/MarkerArray).
 
+For a model that reads keypoints (``--config jrdb`` and the like): ``image_topic`` (a camera,
+``image_type`` sensor_msgs/msg/Image or CompressedImage; its CameraInfo on ``camera_info_topic``, by
+default the sibling camera_info) poses ``pose_people`` of the people in view, the nearest, on
+``pose_hz`` images a second (hstorch.pose.online.CameraKeypoints; needs the pose extra and fixed_frame),
+and those keypoints go with the next people message.
+
 The conversions (message -> detections -> Predictor -> markers) are hstorch.deploy.ros.RosBridge, tested
 without ROS (tests/test_ros_bridge.py); this file is only the rclpy wiring, run in tests/test_ros2_node.py
 against stand-ins for rclpy, tf2_ros and the message packages (no ROS on CI): docs/deploy.md.
@@ -31,7 +37,7 @@ from tf2_ros import Buffer, TransformException, TransformListener
 from visualization_msgs.msg import Marker, MarkerArray
 
 from hstorch import Predictor
-from hstorch.deploy.ros import MessageTypes, RosBridge, yaw_of
+from hstorch.deploy.ros import MessageTypes, RosBridge, rotation_of, yaw_of
 
 
 class HSTNode(Node):
@@ -39,7 +45,9 @@ class HSTNode(Node):
         super().__init__("hst")
         p = {name: self.declare_parameter(name, default).value for name, default in (
             ("pretrained", "eth_ucy-zara1"), ("checkpoint", ""), ("people_topic", "/people"),
-            ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""))}
+            ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
+            ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
+            ("pose_people", 3), ("pose_hz", 2.0))}
         predictor = (Predictor.from_checkpoint(p["checkpoint"]) if p["checkpoint"]
                      else Predictor.from_pretrained(p["pretrained"]))
         gc.collect()
@@ -54,6 +62,48 @@ class HSTNode(Node):
         self.pub = self.create_publisher(MarkerArray, "~/markers", 1)
         self.create_subscription(get_message(p["people_type"]), p["people_topic"], self.on_people, 10)
         self.get_logger().info(f"hst: {p['people_topic']} -> ~/markers ({p['checkpoint'] or p['pretrained']})")
+        self.poser = None
+        if p["image_topic"]:
+            self.camera(p, predictor)
+
+    def camera(self, p: dict, predictor: Predictor) -> None:
+        """Keypoints from a camera for a model that reads them: pose_people people per image, pose_hz
+        images a second (BlazePose takes 33 to 48 ms a crop on two CPU cores)."""
+        if not predictor.wants_keypoints:
+            self.get_logger().warning("hst: the model reads no keypoints; image_topic is not used")
+            return
+        if not self.fixed:
+            self.get_logger().warning("hst: image_topic needs fixed_frame (the camera's pose in it, from tf)")
+            return
+        from hstorch.pose.bag import camera_matrix, info_topic
+        from hstorch.pose.extract import PoseEstimator
+        from hstorch.pose.online import CameraKeypoints
+
+        self.camera_matrix, self.k = camera_matrix, None
+        self.poser = CameraKeypoints(max_people=int(p["pose_people"]), estimator=PoseEstimator())
+        self.pose_every, self.posed_at = 1.0 / float(p["pose_hz"]), -float("inf")
+        info = p["camera_info_topic"] or info_topic(p["image_topic"])
+        self.create_subscription(get_message("sensor_msgs/msg/CameraInfo"), info, self.on_info, 1)
+        self.create_subscription(get_message(p["image_type"]), p["image_topic"], self.on_image, 1)
+        self.get_logger().info(f"hst: keypoints from {p['image_topic']} ({info})")
+
+    def on_info(self, msg) -> None:  # noqa: ANN001
+        self.k = self.camera_matrix(msg)
+
+    def on_image(self, msg) -> None:  # noqa: ANN001
+        stamp = Time.from_msg(msg.header.stamp)
+        seconds = stamp.nanoseconds * 1e-9 if hasattr(stamp, "nanoseconds") else float(stamp)
+        if self.k is None or seconds - self.posed_at < 0.9 * self.pose_every:  # (a tenth for the stamps' jitter)
+            return
+        try:  # the camera's optical frame in the fixed frame when the image was taken
+            tf = self.tf.lookup_transform(self.fixed, msg.header.frame_id, stamp, timeout=Duration(seconds=0.05))
+        except TransformException as e:
+            self.get_logger().warning(f"hst: no transform {msg.header.frame_id} -> {self.fixed}: {e}",
+                                      throttle_duration_sec=5.0)
+            return
+        t = tf.transform.translation
+        self.bridge.on_image(msg, self.k, rotation_of(tf.transform.rotation), (t.x, t.y, t.z), self.poser)
+        self.posed_at = seconds
 
     def on_people(self, msg) -> None:  # noqa: ANN001
         pose = None

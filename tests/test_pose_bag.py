@@ -9,6 +9,7 @@ must point back at the camera. No pose extra needed.
 
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -394,3 +395,62 @@ def test_hst_pose_says_which_inputs_go_together(tmp_path):
             main(["pose", *extra, "--out", str(tmp_path / "o.parquet")])
     with pytest.raises(SystemExit, match="--out missing"):
         main(["pose", "--tracks", "t.csv", "--images", "."])
+
+
+def test_online_the_bridge_gives_a_keypoint_model_the_cameras_poses():
+    """RosBridge.on_image with CameraKeypoints: people published in base_link by the driving robot, its
+    camera's images between the messages. A model that reads keypoints gets each person in view posed (their
+    own skeleton, in the fixed frame's axes, facing the camera), the two nearest only with max_people=2, and
+    no keypoints for those hidden, behind, out of view or too far."""
+    import torch
+    from bag_writer import typestore
+    from test_ros_bridge import people as people_msg
+
+    from hstorch import Predictor
+    from hstorch.deploy.ros import RosBridge
+    from hstorch.models.hst import HumanSceneTransformer
+    from hstorch.models.hst.config import PRESETS
+    from hstorch.pose.online import CameraKeypoints
+    from hstorch.pose.skeleton import head_yaw_from_keypoints
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0,
+                                     features=["position", "keypoints", "head_yaw"])
+    bridge = RosBridge(Predictor(HumanSceneTransformer(cfg).eval(), dt=0.4))
+    poser = CameraKeypoints(max_people=2, estimator=StandIn())
+    ts = typestore(True)
+    posed = []
+    for k in range(48):  # people at 10 Hz, an image after every fourth message
+        t = 0.1 * k + 0.003
+        x0, y0, yaw = robot(t)
+        c, s = math.cos(yaw), math.sin(yaw)
+        seen = {i: (c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for i, (x, y) in people(t).items()}
+        bridge.on_people(people_msg(ts, T0 + t, "base_link", seen), robot_pose=(x0, y0, yaw))
+        if k % 4:
+            continue
+        ti = t + 0.02
+        img = draw(ti)
+        sec = math.floor(T0 + ti)
+        stamp = SimpleNamespace(sec=sec, nanosec=round((T0 + ti - sec) * 1e9))
+        msg = SimpleNamespace(header=SimpleNamespace(stamp=stamp, frame_id="camera_color_optical_frame"),
+                              height=img.shape[0], width=img.shape[1], encoding="rgb8", step=img.shape[1] * 3,
+                              data=img.reshape(-1))
+        posed.append(bridge.on_image(msg, K, *camera(ti), poser=poser))
+    assert posed[0] == 2 and min(posed) == 2  # 1 and 6, the two in view (2 hidden behind 1)
+    ids, xy, kp, yaw = bridge.predictor.history()
+    assert kp is not None
+    for a, track in enumerate(ids):
+        have = np.isfinite(kp[a, -1]).all()
+        assert have == (track in ("1", "6")), track
+        if have:
+            assert (np.linalg.norm(kp[a, -1, 32]) - 0.5) / 0.05 == pytest.approx(int(track), abs=1e-4)
+            cam = camera(0.1 * 45 + 0.003)[1]
+            towards = math.atan2(cam[1] - xy[a, -1, 1], cam[0] - xy[a, -1, 0])
+            assert abs(np.angle(np.exp(1j * (yaw[a, -1, 0] - towards)))) < math.radians(4)
+            from_kp = float(head_yaw_from_keypoints(kp[a, -1][None])[0])  # the skeleton's axes: the fixed frame's
+            assert abs(np.angle(np.exp(1j * (from_kp - towards)))) < math.radians(4)
+    # max_people=1: only the nearer of the two
+    one = CameraKeypoints(max_people=1, estimator=StandIn())
+    got = one.estimate(draw(1.0), K, *camera(1.0), {i: p for i, p in people(1.0).items()})
+    near = min((1, 6), key=lambda i: np.hypot(*(np.array(people(1.0)[i]) - camera(1.0)[1][:2])))
+    assert list(got) == [near]

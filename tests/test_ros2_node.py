@@ -15,7 +15,7 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
 
-from bag_writer import T0, typestore  # noqa: E402
+from bag_writer import T0, quaternion, typestore  # noqa: E402
 from test_ros_bridge import TYPES, marker, people  # noqa: E402
 
 from hstorch import Predictor  # noqa: E402
@@ -26,6 +26,11 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ros2_node.py"
 
 def robot(t: float) -> tuple[float, float, float]:
     return (0.3 * t, 0.1 * t, 0.2 * t)
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def walker(i: int, t: float) -> tuple[float, float]:
@@ -42,16 +47,18 @@ class Buffer:
 
     until = math.inf
     calls: list = []
+    frames: dict = {}  # frame -> (rotation, origin) in odom at t (the fixture sets base_link's)
 
     def lookup_transform(self, target, source, time, timeout=None):  # noqa: ANN001, ANN201
         Buffer.calls.append((target, source, time))
         t = time - T0
-        if (target, source) != ("odom", "base_link") or t > Buffer.until:
+        if target != "odom" or t > Buffer.until or source not in Buffer.frames:
             raise TransformException(f"no {source} -> {target} at {t:.2f}")
-        x, y, yaw = robot(t)
+        rot, pos = Buffer.frames[source](t)
+        q = quaternion(rot)
         return SimpleNamespace(transform=SimpleNamespace(
-            translation=SimpleNamespace(x=x, y=y, z=0.0),
-            rotation=SimpleNamespace(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))))
+            translation=SimpleNamespace(x=pos[0], y=pos[1], z=pos[2]),
+            rotation=SimpleNamespace(x=q[0], y=q[1], z=q[2], w=q[3])))
 
 
 class Node:
@@ -107,6 +114,7 @@ def node_module(monkeypatch):  # noqa: ANN001, ANN201
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     Buffer.calls, Buffer.until = [], math.inf
+    Buffer.frames = {"base_link": lambda t: (rot_z(robot(t)[2]), (*robot(t)[:2], 0.0))}
     return mod
 
 
@@ -150,3 +158,56 @@ def test_a_frame_it_cannot_place_or_a_bad_one_is_skipped_with_a_warning(node_mod
     assert len(node.published) == 1 and len(warnings) == 2
     assert "no transform base_link -> odom" in warnings[0] and "frame skipped" in warnings[1]
     assert len(Buffer.calls) == 2  # a message already in the fixed frame needs no lookup
+
+
+def test_the_node_poses_the_people_its_camera_sees_for_a_keypoint_model(node_module, tmp_path, monkeypatch):
+    """With image_topic and a model that reads keypoints: CameraInfo and images (the scene of
+    tests/test_pose_bag.py, its camera looked up in tf at each image's stamp) give the people in view
+    keypoints (a stand-in for BlazePose); the shipped position-only model leaves the camera unused."""
+    import test_pose_bag as scene
+    import torch
+
+    import hstorch.pose.extract
+    from hstorch.models.hst import HumanSceneTransformer
+    from hstorch.models.hst.config import PRESETS
+    from hstorch.train.checkpoint import save_model_file
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0,
+                                     features=["position", "keypoints", "head_yaw"])
+    save_model_file(HumanSceneTransformer(cfg).eval(), tmp_path / "kp.safetensors", extra={"dt": 0.4})
+    monkeypatch.setattr(hstorch.pose.extract, "PoseEstimator", scene.StandIn)
+    Buffer.frames = {"base_link": lambda t: (rot_z(scene.robot(t)[2]), (*scene.robot(t)[:2], 0.0)),
+                     "camera_color_optical_frame": scene.camera}
+    Node.overrides = {"fixed_frame": "odom", "checkpoint": str(tmp_path / "kp.safetensors"),
+                      "image_topic": "/camera/color/image_raw", "pose_hz": 5.0}
+    node = node_module.HSTNode()
+    subs = {topic: callback for _, topic, callback in node.subscriptions}
+    assert set(subs) == {"/people", "/camera/color/camera_info", "/camera/color/image_raw"}
+    ts = typestore(True)
+    info = SimpleNamespace(k=scene.K.reshape(-1))
+    subs["/camera/color/camera_info"](info)
+    for k in range(40):  # people at 10 Hz in base_link; the camera at 10 Hz, posed at most 5 times a second
+        t = 0.1 * k + 0.003
+        x0, y0, yaw = scene.robot(t)
+        c, s = math.cos(yaw), math.sin(yaw)
+        seen = {i: (c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for i, (x, y) in scene.people(t).items()}
+        subs["/people"](people(ts, T0 + t, "base_link", seen))
+        ti = t + 0.02
+        img = scene.draw(ti)
+        sec = math.floor(T0 + ti)
+        stamp = SimpleNamespace(sec=sec, nanosec=round((T0 + ti - sec) * 1e9))
+        subs["/camera/color/image_raw"](SimpleNamespace(
+            header=SimpleNamespace(stamp=stamp, frame_id="camera_color_optical_frame"), height=img.shape[0],
+            width=img.shape[1], encoding="rgb8", step=img.shape[1] * 3, data=img.reshape(-1)))
+    assert len(node.published) == 40
+    ids, _, kp, _ = node.bridge.predictor.history()
+    assert kp is not None
+    have = {track for a, track in enumerate(ids) if np.isfinite(kp[a, -1]).all()}
+    assert have == {"1", "6"}  # in view; 2 hidden behind 1, 3 behind the robot, 4 beside, 5 too far
+    cams = [c for c in Buffer.calls if c[1] == "camera_color_optical_frame"]
+    assert 18 <= len(cams) <= 21  # 5 a second over 4 s
+    # the shipped model reads positions only: the camera is left alone
+    Node.overrides = {"fixed_frame": "odom", "image_topic": "/camera/color/image_raw"}
+    plain = node_module.HSTNode()
+    assert len(plain.subscriptions) == 1 and any("reads no keypoints" in m for _, m in plain.logged)

@@ -123,6 +123,38 @@ class _Detections:
     skipped: int = 0  # deletions and occluded tracks
 
 
+CHANNELS = {"rgb8": (3, [0, 1, 2]), "bgr8": (3, [2, 1, 0]), "rgba8": (4, [0, 1, 2]), "bgra8": (4, [2, 1, 0]),
+            "8uc3": (3, [2, 1, 0]), "8uc4": (4, [2, 1, 0]), "mono8": (1, [0, 0, 0]), "8uc1": (1, [0, 0, 0])}
+"""Raw encodings read: channels per pixel and which make R, G, B (8UCn as OpenCV writes them: BGR)."""
+
+
+def decode_image(msg: Any, msgtype: str) -> np.ndarray:
+    """A ``sensor_msgs/Image`` (8-bit colour or mono) or ``CompressedImage`` (JPEG, PNG) as RGB uint8
+    ``[H, W, 3]``; ValueError for what it is not (depth, 16-bit, Bayer, YUV)."""
+    if msgtype.endswith("CompressedImage"):
+        import io
+
+        from PIL import Image
+
+        try:
+            with Image.open(io.BytesIO(bytes(msg.data))) as im:
+                return np.asarray(im.convert("RGB"))
+        except (OSError, ValueError) as e:
+            raise ValueError(f"a compressed image ({msg.format!r}) PIL cannot read: {e}") from None
+    enc = str(msg.encoding).lower()
+    if enc not in CHANNELS:
+        raise ValueError(f"image encoding {msg.encoding!r} is not read (a depth or 16-bit image? name the colour "
+                         f"topic); encodings read: {', '.join(sorted(CHANNELS))}, and compressed images")
+    c, order = CHANNELS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, np.uint8)
+    if step < w * c or data.size < h * step:
+        raise ValueError(f"a {w} x {h} {enc} image needs {h} rows of at least {w * c} bytes; it has step {step} "
+                         f"and {data.size} bytes")
+    pixels = data[:h * step].reshape(h, step)[:, :w * c].reshape(h, w, c)
+    return np.ascontiguousarray(pixels[:, :, order])
+
+
 # ------------------------------------------------------------------------------------------------ transforms
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """``[N, 3, 3]`` rotation matrices of unit quaternions ``[N, 4]`` (x, y, z, w)."""

@@ -14,10 +14,15 @@ import math
 import zlib
 from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..data.rosbag import _frame, _person, _stamp, people_list
+import numpy as np
+
+from ..data.rosbag import _frame, _person, _stamp, decode_image, people_list
 from .predictor import Forecast, Predictor
+
+if TYPE_CHECKING:
+    from ..pose.online import CameraKeypoints
 
 LINE_STRIP, SPHERE, ADD, DELETEALL = 4, 2, 0, 3  # visualization_msgs/Marker constants
 
@@ -42,10 +47,13 @@ class RosBridge:
     """
 
     def __init__(self, predictor: Predictor, marker_ns: str | None = None, modes: int = 3,
-                 frame_id: str | None = None) -> None:
+                 frame_id: str | None = None, max_offset: float = 0.1) -> None:
         if modes < 1:
             raise ValueError(f"modes must be at least 1, got {modes}")
         self.predictor, self.marker_ns, self.modes, self.frame_id = predictor, marker_ns, modes, frame_id
+        self.max_offset = max_offset
+        self._seen: tuple[float, dict[Hashable, tuple[float, float]]] | None = None  # last people, fixed frame
+        self._posed: tuple[float, dict[Hashable, tuple[np.ndarray, float]]] | None = None  # from the camera
 
     def detections(self, msg: Any) -> tuple[float, str, dict[Hashable, tuple[float, float]]]:
         """``(stamp in seconds, frame_id, {id: (x, y)})`` of one people message (deletion markers,
@@ -74,10 +82,41 @@ class RosBridge:
         stamp, frame, people = self.detections(msg)
         if not stamp:
             raise ValueError("the people message has no header stamp: hst needs the time each frame was seen")
-        self.predictor.update(stamp, people, robot_pose=robot_pose)
+        frames: dict[Hashable, Any] = dict(people)
+        c = s = 1.0
+        if robot_pose is not None:
+            c, s = math.cos(robot_pose[2]), math.sin(robot_pose[2])
+        if self._posed is not None and abs(self._posed[0] - stamp) <= self.max_offset:
+            for track, (kp, yaw) in self._posed[1].items():  # the camera's keypoints, in the message's frame
+                if track in frames:
+                    if robot_pose is not None:  # fixed-frame axes into the robot's: turned by -yaw
+                        kp = kp @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)
+                        yaw = yaw - robot_pose[2]
+                    frames[track] = {"position": frames[track], "keypoints": kp, "head_yaw": yaw}
+        self.predictor.update(stamp, frames, robot_pose=robot_pose)
         if self.frame_id is None:
             self.frame_id = fixed_frame if robot_pose is not None and fixed_frame else frame
+        if robot_pose is not None:  # where the camera will look for them: the fixed frame
+            x0, y0 = robot_pose[0], robot_pose[1]
+            people = {i: (x0 + c * x - s * y, y0 + s * x + c * y) for i, (x, y) in people.items()}
+        self._seen = (stamp, people)
         return stamp
+
+    def on_image(self, msg: Any, intrinsics: np.ndarray, cam_rot: np.ndarray, cam_pos: np.ndarray,
+                 poser: CameraKeypoints, ground: float = 0.0) -> int:
+        """Keypoints from one camera image (``sensor_msgs/Image`` or ``CompressedImage``) for the people of
+        the last people message, put with the next people messages within ``max_offset`` seconds of the
+        image's stamp (a model that reads keypoints then sees them). ``cam_rot``, ``cam_pos``: the pose of
+        the image's optical frame in the frame the people are predicted in (the fixed frame), at the
+        image's stamp; ``intrinsics``: its camera matrix; ``ground``: the floor's z there. Returns how
+        many people were posed."""
+        stamp = _stamp(getattr(msg, "header", None))
+        if self._seen is None or not stamp:
+            return 0
+        kind = "sensor_msgs/msg/CompressedImage" if hasattr(msg, "format") else "sensor_msgs/msg/Image"
+        posed = poser.estimate(decode_image(msg, kind), intrinsics, cam_rot, cam_pos, self._seen[1], ground=ground)
+        self._posed = (stamp, posed)
+        return len(posed)
 
     def markers(self, forecast: Forecast, types: MessageTypes, stamp: Any = None, width: float = 0.05) -> Any:
         """A ``MarkerArray``: a DELETEALL first (tracks gone since the last one vanish), then per track a
@@ -131,6 +170,13 @@ def _point(types: MessageTypes, x: float, y: float) -> Any:
 def _colour(track: Hashable) -> tuple[float, float, float]:
     """A colour of its own for each track id, the same on every frame."""
     return colorsys.hsv_to_rgb((zlib.crc32(str(track).encode()) % 360) / 360.0, 0.85, 1.0)
+
+
+def rotation_of(q: Any) -> np.ndarray:
+    """The 3 x 3 rotation matrix of a quaternion message (x, y, z, w)."""
+    from ..data.rosbag import _quat_to_matrix
+
+    return _quat_to_matrix(np.array([[q.x, q.y, q.z, q.w]], np.float64))[0]
 
 
 def yaw_of(q: Any) -> float:

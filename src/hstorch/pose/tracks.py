@@ -76,6 +76,18 @@ def _crop(img: np.ndarray, box: np.ndarray | None, margin: float = 0.0
     return img[v0:v1, u0:u1], np.array([u0, v0, u1, v1], np.float64)
 
 
+def crop_and_rotation(image: np.ndarray, box: np.ndarray | None, margin: float, intrinsics: np.ndarray | None,
+                      to_world: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The crop of ``box`` (see :func:`_crop`) and the rotation that takes the estimator's landmarks of it
+    into the world: ``to_world`` (the optical frame's rotation; None: a level camera) after the turn onto
+    the crop's viewing ray (with ``intrinsics`` and a box). None when too little of the box is left."""
+    cut = _crop(image, box, margin)
+    if cut is None:
+        return None
+    ray = np.eye(3) if cut[1] is None or intrinsics is None else ray_rotation(cut[1], intrinsics)
+    return cut[0], (LEVEL_CAMERA_TO_WORLD if to_world is None else to_world) @ ray
+
+
 def _fingerprint(jobs: list, settings: list[float], intrinsics: np.ndarray | None,
                  to_world: np.ndarray | None) -> str:
     """What a run estimates (its crops, their order and the settings): a resume file is used only for the
@@ -161,15 +173,12 @@ def run_pose(frames: Iterable[PoseFrame], num_jobs: int, fingerprint: str, min_c
                 if not todo:
                     continue
                 image = fr.load()
-                to_world = LEVEL_CAMERA_TO_WORLD if fr.to_world is None else fr.to_world
                 for k in todo:
-                    cut = _crop(image, fr.boxes[k], box_margin)
+                    cut = crop_and_rotation(image, fr.boxes[k], box_margin, fr.intrinsics, fr.to_world)
                     if cut is not None:
                         picked.append(fr.jobs[k])
                         crops.append(cut[0])
-                        ray = np.eye(3) if cut[1] is None or fr.intrinsics is None else ray_rotation(cut[1],
-                                                                                                     fr.intrinsics)
-                        rotations.append(to_world @ ray)
+                        rotations.append(cut[1])
                     pending.append(fr.jobs[k])
                 if len(pending) >= CHUNK:
                     flush()
