@@ -18,7 +18,8 @@ to find each tracked person in an image:
 4. BlazePose runs on the crops (:mod:`hstorch.pose.extract`), each turned onto its viewing ray and into
    the fixed frame with the camera's rotation at that image's stamp.
 
-The projection uses the camera matrix alone (no lens distortion: boxes of a raw, distorted image are a
+With several image topics (cameras), each row takes the one where its person's box is largest, the
+nearest and best-seen view. The projection uses the camera matrix alone (no lens distortion: boxes of a raw, distorted image are a
 few pixels off at its edges, which the box margin covers).
 """
 
