@@ -287,6 +287,33 @@ def test_hst_pose_bag_preview_draws_the_boxes_without_the_pose_extra(tmp_path, c
         main(["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw"])
 
 
+def test_hst_pose_bag_on_a_folder_of_bags(tmp_path, monkeypatch, capsys):
+    """A folder of bags (ROS 1 files, a ROS 2 folder): one output file each under --out, at the bag's
+    place; a bag without the camera is reported, and the others are still posed."""
+    import hstorch.pose.tracks as tracks
+
+    monkeypatch.setattr(tracks, "PoseEstimator", StandIn)
+    logs = tmp_path / "logs"
+    (logs / "day2").mkdir(parents=True)
+    write_bag(logs / "a.bag", images_until=1.0)
+    write_bag(logs / "day2" / "b", ros1=False, images_until=1.0)
+    bag = Bag(logs / "nocam.bag", True)
+    bag.people("/people", T0, "odom", [(1, (3.0, 0.0))])
+    bag.close()
+    args = ["pose", "--bag", str(logs), "--image-topic", "/camera/color/image_raw"]
+    with pytest.raises(SystemExit, match="2 of 3 bags done; 1 could not be.*nocam.bag"):
+        main([*args, "--out", str(tmp_path / "poses"), "--preview", str(tmp_path / "pics")])
+    err = capsys.readouterr().err
+    assert "no topic /camera/color/image_raw" in err
+    for name in ("a.parquet", "day2/b.parquet"):
+        rec = Recording.from_parquet(tmp_path / "poses" / name)
+        assert rec.meta["pose"]["found"] > 0
+    assert sorted(p.name for p in (tmp_path / "pics").iterdir()) == ["a", "day2"]
+    assert list((tmp_path / "pics" / "day2" / "b").glob("*.png"))
+    with pytest.raises(SystemExit, match="folder their Parquet files go to"):
+        main([*args, "--out", str(tmp_path / "one.parquet")])
+
+
 def test_missing_camera_info_or_tf_is_named(tmp_path):
     path = tmp_path / "noinfo.bag"
     write_bag(path, info=False, images_until=1.0)

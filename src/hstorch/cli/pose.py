@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from ..data.schema import KEYPOINT_COLUMNS, Recording
+from ..data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording
 from ._common import not_over_input, positive
 
 
@@ -51,7 +51,7 @@ def cmd_pose(args: argparse.Namespace) -> int:
     from ..pose.tracks import add_keypoints
 
     try:
-        done = _estimate(args, lambda partial: add_keypoints(
+        done = _estimate(args.out, lambda partial: add_keypoints(
             args.tracks, args.images, camera=args.camera, min_confidence=args.min_confidence, dt=args.dt,
             resume=partial, box_margin=args.box_margin or 0.0))
     except PoseUnavailableError as e:
@@ -67,10 +67,10 @@ def cmd_pose(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estimate(args: argparse.Namespace, run: Callable[[Path], Recording]) -> tuple[Recording, Path] | None:
-    """``run(partial)`` written to ``--out``, with ``OUT.partial.npz`` for what a run stopped part way
+def _estimate(out: str | Path, run: Callable[[Path], Recording]) -> tuple[Recording, Path] | None:
+    """``run(partial)`` written to ``out``, with ``OUT.partial.npz`` for what a run stopped part way
     estimated (the next run goes on from it; removed once the output is written). None on Ctrl-C."""
-    partial = Path(f"{args.out}.partial.npz")
+    partial = Path(f"{out}.partial.npz")
     try:
         rec = run(partial)
     except KeyboardInterrupt:
@@ -78,16 +78,58 @@ def _estimate(args: argparse.Namespace, run: Callable[[Path], Recording]) -> tup
             print(f"\nhst pose: stopped; the crops estimated so far are kept in {partial}: the same command "
                   "goes on from there", file=sys.stderr)
         return None
-    out = rec.to_parquet(args.out)
+    written = rec.to_parquet(out)
     partial.unlink(missing_ok=True)
-    return rec, out
+    return rec, written
 
 
 def _pose_bag(args: argparse.Namespace) -> int:
-    """``hst pose --bag``: plan the crops, draw the preview, run the estimator (with --out)."""
+    """``hst pose --bag``: a bag, or every bag under a folder (one output file per bag, under --out)."""
+    from ..data.readers import recording_files
+    from ..data.rosbag import is_rosbag
+
+    src = Path(args.bag)
+    if not src.exists():
+        raise SystemExit(f"hst pose: --bag {src}: no such file or folder")
+    if is_rosbag(src):
+        targets = [(src, None if args.out is None else Path(args.out),
+                    None if args.preview is None else Path(args.preview))]
+    else:
+        if not src.is_dir():
+            raise SystemExit(f"hst pose: --bag {src} is not a ROS bag (a .bag file or a ROS 2 bag folder) nor a "
+                             "folder of them")
+        if args.out is not None and Path(args.out).suffix == ".parquet":
+            raise SystemExit(f"hst pose: --bag {src} is a folder of bags; --out names the folder their Parquet "
+                             "files go to")
+        try:
+            bags = recording_files([src], "rosbag")
+        except FileNotFoundError as e:
+            raise SystemExit(f"hst pose: {e}") from None
+        rel = [b.relative_to(src) for b in bags]
+        targets = [(b, None if args.out is None else Path(args.out) / r.with_name(f"{r.stem}.parquet"),
+                    None if args.preview is None else Path(args.preview) / r.with_name(r.stem))
+                   for b, r in zip(bags, rel, strict=True)]
+    failed = []
+    for bag, out, preview in targets:
+        try:
+            if _pose_one_bag(args, bag, out, preview) == 130:
+                return 130
+        except (DataFormatError, ValueError) as e:  # one bad bag of a folder: the others are still posed
+            if len(targets) == 1:
+                raise
+            print(f"hst pose: error: {e}", file=sys.stderr)
+            failed.append(bag)
+    if failed:
+        raise SystemExit(f"hst pose: {len(targets) - len(failed)} of {len(targets)} bags done; {len(failed)} could "
+                         "not be (the errors above), nothing written for them: " + ", ".join(map(str, failed)))
+    return 0
+
+
+def _pose_one_bag(args: argparse.Namespace, bag: Path, out: Path | None, preview: Path | None) -> int:
+    """One bag: plan the crops, draw the preview, run the estimator (with an output file)."""
     from ..pose.bag import add_keypoints_from_bag, plan_crops, preview_crops
 
-    plan = plan_crops(args.bag, args.image_topic, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
+    plan = plan_crops(bag, args.image_topic, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
                       marker_ns=args.marker_ns, camera_info_topic=args.camera_info_topic, camera=args.camera,
                       person_height=args.person_height, max_offset=args.max_offset, dt=args.dt,
                       camera_frame=args.camera_frame)
@@ -100,24 +142,24 @@ def _pose_bag(args: argparse.Namespace) -> int:
     cams = [(c.topic, sum(1 for k, _, _ in jobs if k == i), len({b for k, b, _ in jobs if k == i}))
             for i, c in enumerate(plan.cameras)]
     on = ", ".join(f"{n} crops of {m} images on {t}" for t, n, m in cams)
-    if args.out is None:
-        pics = preview_crops(plan, args.preview, count=args.preview_count)
-        print(f"{args.bag}: {on} for {plan.rec.num_rows} rows{no_crop}; {len(pics)} pictures of the boxes in "
-              f"{args.preview}/ (green: a crop; they should sit on the people). Add --out OUT.parquet to estimate")
+    if out is None:
+        pics = preview_crops(plan, preview, count=args.preview_count)
+        print(f"{bag}: {on} for {plan.rec.num_rows} rows{no_crop}; {len(pics)} pictures of the boxes in "
+              f"{preview}/ (green: a crop; they should sit on the people). Add --out OUT.parquet to estimate")
         return 0
-    done = _estimate(args, lambda partial: add_keypoints_from_bag(
-        args.bag, args.image_topic, min_confidence=args.min_confidence,
+    done = _estimate(out, lambda partial: add_keypoints_from_bag(
+        bag, args.image_topic, min_confidence=args.min_confidence,
         box_margin=0.1 if args.box_margin is None else args.box_margin, resume=partial, plan=plan))
     if done is None:
         return 130
-    rec, out = done
+    rec, written = done
     info = rec.meta["pose"]
     pics = ""
-    if args.preview is not None:
+    if preview is not None:
         found = rec.tracks[list(KEYPOINT_COLUMNS[:1])].notna().to_numpy()[:, 0]
-        n = len(preview_crops(plan, args.preview, count=args.preview_count, found=found))
-        pics = f"; {n} pictures of the boxes in {args.preview}/"
-    print(f"{args.bag}: keypoints at {info['found']} of {info['rows']} rows from {on}{no_crop} -> {out}{pics}")
+        n = len(preview_crops(plan, preview, count=args.preview_count, found=found))
+        pics = f"; {n} pictures of the boxes in {preview}/"
+    print(f"{bag}: keypoints at {info['found']} of {info['rows']} rows from {on}{no_crop} -> {written}{pics}")
     return 0
 
 
@@ -128,7 +170,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     po.add_argument("--images", help="folder the table's 'image' column is relative to")
     po.add_argument("--tracks", help="track table (.csv/.parquet) with image and box columns")
     po.add_argument("--bag", help="a ROS bag (ROS 1 .bag or ROS 2 folder; the ros extra too): its tracked people, "
-                                  "found in its camera images through /tf (docs/pose.md)")
+                                  "found in its camera images through /tf (docs/pose.md); a folder of bags: "
+                                  "one output file each, under --out")
     po.add_argument("--out", help="the canonical recording to write (.parquet)")
     po.add_argument("--camera", help="JSON with intrinsics and camera_to_world (3 x 3 each); with --bag, "
                                      "intrinsics only (for a bag without CameraInfo)")

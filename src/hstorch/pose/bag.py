@@ -19,8 +19,8 @@ to find each tracked person in an image:
    the fixed frame with the camera's rotation at that image's stamp.
 
 With several image topics (cameras), each row takes the one where its person's box is largest, the
-nearest and best-seen view. The projection uses the camera matrix alone (no lens distortion: boxes of a raw, distorted image are a
-few pixels off at its edges, which the box margin covers).
+nearest and best-seen view. The projection uses the camera matrix alone (no lens distortion: boxes of a
+raw, distorted image are a few pixels off at its edges, which the box margin covers).
 """
 
 from __future__ import annotations
