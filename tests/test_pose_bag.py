@@ -250,7 +250,10 @@ def test_hst_pose_bag_writes_the_recording_and_says_what_it_skipped(tmp_path, mo
     check(rec, StandIn())
     # `hst data info` names the command, with the camera's topic
     assert main(["data", "info", str(path)]) == 0
-    assert f"hst pose --bag {path} --image-topic /camera/color/image_raw --out" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"hst pose --bag {path} --image-topic /camera/color/image_raw --out" in out
+    assert ("camera: frame camera_color_optical_frame (in /tf), CameraInfo on /camera/color/camera_info"
+            in out)
     # the same rows and positions as the bag's reader gives
     from hstorch.data.rosbag import read_rosbag
 
@@ -314,7 +317,7 @@ def test_hst_pose_bag_on_a_folder_of_bags(tmp_path, monkeypatch, capsys):
         main([*args, "--out", str(tmp_path / "one.parquet")])
 
 
-def test_missing_camera_info_or_tf_is_named(tmp_path):
+def test_missing_camera_info_or_tf_is_named(tmp_path, capsys):
     path = tmp_path / "noinfo.bag"
     write_bag(path, info=False, images_until=1.0)
     with pytest.raises(DataFormatError, match="camera-info-topic"):
@@ -338,6 +341,8 @@ def test_missing_camera_info_or_tf_is_named(tmp_path):
     bag.close()
     with pytest.raises(DataFormatError, match="frame 'cam'.*record /tf_static"):
         add_keypoints_from_bag(tmp_path / "notf.bag", "/cam/image_raw", estimator=StandIn())
+    assert main(["data", "info", str(tmp_path / "notf.bag")]) == 0
+    assert "camera: frame cam (not in /tf: hst pose --bag cannot place it)" in capsys.readouterr().out
 
 
 def test_images_stamped_with_the_camera_link_not_its_optical_frame(tmp_path, caplog):

@@ -150,7 +150,12 @@ def _print_bag(info: dict) -> None:
         rate = f"{t['rate_hz']:7.2f} Hz" if t["rate_hz"] is not None else "      - Hz"
         people = (f"  people: {t['people_per_message']:.1f} a message, in {', '.join(t['frames']) or '(no frame)'}"
                   if "frames" in t else "")
-        print(f"  {t['topic']:<{width}}  {t['messages']:>7}  {rate}  {t['type']}{people}")
+        camera = ""
+        if "camera_frame" in t:
+            where = "in /tf" if t["camera_in_tf"] else "not in /tf: hst pose --bag cannot place it"
+            k = f"CameraInfo on {t['camera_info']}" if t["camera_info"] else "no CameraInfo beside it"
+            camera = f"  camera: frame {t['camera_frame'] or '(none)'} ({where}), {k}"
+        print(f"  {t['topic']:<{width}}  {t['messages']:>7}  {rate}  {t['type']}{people}{camera}")
     if info["tf"]:
         print("  tf:")
         for e in info["tf"]:

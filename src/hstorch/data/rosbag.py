@@ -316,8 +316,18 @@ def describe_bag(path: str | Path) -> dict[str, Any]:
                         break
                 row["people_per_message"] = float(np.mean(counts)) if counts else 0.0
                 row["frames"] = sorted(frames)
+            if con.msgtype in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
+                first = next(reader.messages(connections=[con]), None)
+                msg = reader.deserialize(first[2], con.msgtype) if first is not None else None
+                row["camera_frame"] = _frame(getattr(msg, "header", None)) if msg is not None else ""
+                base = con.topic.rstrip("/").removesuffix("/compressed")
+                info = base.rsplit("/", 1)[0] + "/camera_info"
+                row["camera_info"] = info if any(c.topic == info for c in reader.connections) else None
             topics.append(row)
         tree = _tf_messages(reader, path)
+    for row in topics:  # whether /tf can place each camera
+        if "camera_frame" in row:
+            row["camera_in_tf"] = row["camera_frame"] in tree
     tf = [{"frame": child, "parent": e.parent, "moving": not e.static,
            "rate_hz": (len(e.times) - 1) / (max(e.times) - min(e.times)) if len(e.times) > 1 and max(e.times) > min(
                e.times) else None} for child, e in sorted(tree.edges.items())]
