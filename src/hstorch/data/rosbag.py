@@ -155,6 +155,15 @@ def decode_image(msg: Any, msgtype: str) -> np.ndarray:
     return np.ascontiguousarray(pixels[:, :, order])
 
 
+def info_topic(image_topic: str) -> str:
+    """Where a driver puts an image topic's ``CameraInfo``: ``/cam/color/image_raw[/compressed]`` ->
+    ``/cam/color/camera_info``."""
+    base = image_topic.rstrip("/")
+    if base.endswith("/compressed"):
+        base = base[: -len("/compressed")]
+    return base.rsplit("/", 1)[0] + "/camera_info"
+
+
 # ------------------------------------------------------------------------------------------------ transforms
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """``[N, 3, 3]`` rotation matrices of unit quaternions ``[N, 4]`` (x, y, z, w)."""
@@ -320,8 +329,7 @@ def describe_bag(path: str | Path) -> dict[str, Any]:
                 first = next(reader.messages(connections=[con]), None)
                 msg = reader.deserialize(first[2], con.msgtype) if first is not None else None
                 row["camera_frame"] = _frame(getattr(msg, "header", None)) if msg is not None else ""
-                base = con.topic.rstrip("/").removesuffix("/compressed")
-                info = base.rsplit("/", 1)[0] + "/camera_info"
+                info = info_topic(con.topic)
                 row["camera_info"] = info if any(c.topic == info for c in reader.connections) else None
             topics.append(row)
         tree = _tf_messages(reader, path)

@@ -46,6 +46,7 @@ from ..data.rosbag import (
     _progress,
     _stamp,
     decode_image,
+    info_topic,
     read_rosbag_tf,
 )
 from ..data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording
@@ -69,15 +70,6 @@ def camera_matrix(info: Any) -> np.ndarray | None:
         return None
     k = np.asarray(k, np.float64).reshape(3, 3)
     return k if k[0, 0] > 0 and k[1, 1] > 0 and np.isfinite(k).all() else None
-
-
-def info_topic(image_topic: str) -> str:
-    """Where a driver puts an image topic's ``CameraInfo``: ``/cam/color/image_raw[/compressed]`` ->
-    ``/cam/color/camera_info``."""
-    base = image_topic.rstrip("/")
-    if base.endswith("/compressed"):
-        base = base[: -len("/compressed")]
-    return base.rsplit("/", 1)[0] + "/camera_info"
 
 
 def person_boxes(xy: np.ndarray, ground: float, cam_rot: np.ndarray, cam_pos: np.ndarray, intrinsics: np.ndarray,
