@@ -43,7 +43,8 @@ class RosBridge:
     ``marker_ns``: for people published as markers, the namespace of those that are the people (others
     are ignored). ``modes``: the likeliest modes drawn for each person. ``frame_id``: the frame the
     markers are in (that of the people messages by default; with ``robot_pose`` given to
-    :meth:`on_people`, the fixed frame the pose is in).
+    :meth:`on_people`, the fixed frame the pose is in). ``max_offset``: seconds between a camera image
+    (:meth:`on_image`) and the people message its keypoints go with, at most.
     """
 
     def __init__(self, predictor: Predictor, marker_ns: str | None = None, modes: int = 3,
@@ -52,7 +53,7 @@ class RosBridge:
             raise ValueError(f"modes must be at least 1, got {modes}")
         self.predictor, self.marker_ns, self.modes, self.frame_id = predictor, marker_ns, modes, frame_id
         self.max_offset = max_offset
-        self._seen: tuple[float, dict[Hashable, tuple[float, float]]] | None = None  # last people, fixed frame
+        self._seen: dict[Hashable, tuple[float, float]] | None = None  # the last people, in the fixed frame
         self._posed: tuple[float, dict[Hashable, tuple[np.ndarray, float]]] | None = None  # from the camera
 
     def detections(self, msg: Any) -> tuple[float, str, dict[Hashable, tuple[float, float]]]:
@@ -83,7 +84,7 @@ class RosBridge:
         if not stamp:
             raise ValueError("the people message has no header stamp: hst needs the time each frame was seen")
         frames: dict[Hashable, Any] = dict(people)
-        c = s = 1.0
+        c, s = 1.0, 0.0
         if robot_pose is not None:
             c, s = math.cos(robot_pose[2]), math.sin(robot_pose[2])
         if self._posed is not None and abs(self._posed[0] - stamp) <= self.max_offset:
@@ -99,7 +100,7 @@ class RosBridge:
         if robot_pose is not None:  # where the camera will look for them: the fixed frame
             x0, y0 = robot_pose[0], robot_pose[1]
             people = {i: (x0 + c * x - s * y, y0 + s * x + c * y) for i, (x, y) in people.items()}
-        self._seen = (stamp, people)
+        self._seen = people
         return stamp
 
     def on_image(self, msg: Any, intrinsics: np.ndarray, cam_rot: np.ndarray, cam_pos: np.ndarray,
@@ -114,7 +115,7 @@ class RosBridge:
         if self._seen is None or not stamp:
             return 0
         kind = "sensor_msgs/msg/CompressedImage" if hasattr(msg, "format") else "sensor_msgs/msg/Image"
-        posed = poser.estimate(decode_image(msg, kind), intrinsics, cam_rot, cam_pos, self._seen[1], ground=ground)
+        posed = poser.estimate(decode_image(msg, kind), intrinsics, cam_rot, cam_pos, self._seen, ground=ground)
         self._posed = (stamp, posed)
         return len(posed)
 

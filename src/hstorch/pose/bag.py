@@ -439,8 +439,10 @@ def add_keypoints_from_bag(path: str | Path, image_topic: str | Sequence[str], t
     if not 0 <= box_margin <= 1:
         raise ValueError(f"box_margin is a fraction of the box, 0 to 1; got {box_margin!r}")
     if plan is None:
-        plan = plan_crops(path, image_topic, topic, frame, robot_frame, marker_ns, camera_info_topic, camera,
-                          person_height, person_radius, min_box_height, max_offset, dt, camera_frame)
+        plan = plan_crops(path, image_topic, topic=topic, frame=frame, robot_frame=robot_frame, marker_ns=marker_ns,
+                          camera_info_topic=camera_info_topic, camera=camera, person_height=person_height,
+                          person_radius=person_radius, min_box_height=min_box_height, max_offset=max_offset, dt=dt,
+                          camera_frame=camera_frame)
     path, rec = plan.path, plan.rec
     n = rec.num_rows
     jobs = plan.jobs

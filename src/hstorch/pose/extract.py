@@ -117,9 +117,8 @@ class PoseEstimator:
     def estimate(self, crops: Iterable[np.ndarray], boxes: Sequence[Sequence[float]] | None = None,
                  intrinsics: np.ndarray | None = None, camera_to_world: np.ndarray | None = None,
                  progress: bool = False) -> PoseResult:
-        """Keypoints for each crop, in the world axes (see the module docstring). ``intrinsics`` and
-        ``camera_to_world`` are one ``[3, 3]`` matrix for all crops or one per crop ``[N, 3, 3]`` (crops
-        from a moving camera)."""
+        """Keypoints for each crop, in the world axes (see the module docstring). ``camera_to_world`` is
+        one ``[3, 3]`` rotation for all crops or one per crop ``[N, 3, 3]`` (crops from a moving camera)."""
         from tqdm import tqdm
 
         crops = list(crops)
@@ -128,14 +127,17 @@ class PoseEstimator:
             raise ValueError(f"{len(boxes)} boxes for {n} crops")
         if (boxes is None) != (intrinsics is None):
             raise ValueError("pass boxes and intrinsics together (the crop's place in the image sets its ray)")
-        to_world = _per_crop(LEVEL_CAMERA_TO_WORLD if camera_to_world is None else camera_to_world, n,
-                             "camera_to_world")
-        cams = _per_crop(intrinsics, n, "intrinsics") if intrinsics is not None else None
+        to_world = np.asarray(LEVEL_CAMERA_TO_WORLD if camera_to_world is None else camera_to_world, np.float64)
+        if to_world.shape == (3, 3):
+            to_world = np.broadcast_to(to_world, (n, 3, 3))
+        if to_world.shape != (n, 3, 3):
+            raise ValueError(f"camera_to_world must be a 3x3 rotation or one per crop [{n}, 3, 3], got shape "
+                             f"{to_world.shape}")
         kp = np.full((n, NUM_LANDMARKS, 3), np.nan)
         vis = np.full((n, NUM_LANDMARKS), np.nan)
         for i, crop in enumerate(tqdm(crops, desc="pose", unit="crop", disable=not progress)):
             pts, v = self.estimate_one(crop)
-            rot = to_world[i] @ (ray_rotation(boxes[i], cams[i]) if cams is not None else np.eye(3))
+            rot = to_world[i] @ (ray_rotation(boxes[i], intrinsics) if boxes is not None else np.eye(3))
             kp[i], vis[i] = pts @ rot.T, v
         conf = np.nan_to_num(vis[:, list(CONFIDENCE_LANDMARKS)].mean(1), nan=0.0) if n else np.zeros(0)
         kp[conf < self.min_confidence] = np.nan
@@ -143,12 +145,3 @@ class PoseEstimator:
         kp[beyond_reach(kp).any(-1)] = np.nan
         return PoseResult(kp.astype(np.float32), vis, conf)
 
-
-def _per_crop(m: np.ndarray, n: int, name: str) -> np.ndarray:
-    """``[n, 3, 3]`` from one ``[3, 3]`` matrix or ``n`` of them."""
-    m = np.asarray(m, np.float64)
-    if m.shape == (3, 3):
-        return np.broadcast_to(m, (n, 3, 3))
-    if m.shape != (n, 3, 3):
-        raise ValueError(f"{name} must be a 3x3 matrix or one per crop [{n}, 3, 3], got shape {m.shape}")
-    return m
