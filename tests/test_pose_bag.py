@@ -254,6 +254,7 @@ def test_hst_pose_bag_writes_the_recording_and_says_what_it_skipped(tmp_path, mo
     assert f"hst pose --bag {path} --image-topic /camera/color/image_raw --out" in out
     assert ("camera: frame camera_color_optical_frame (in /tf), CameraInfo on /camera/color/camera_info"
             in out)
+    assert "15.00 Hz  sensor_msgs/msg/Image" in out  # its own rate, though it stops 2 s before the bag ends
     # the same rows and positions as the bag's reader gives
     from hstorch.data.rosbag import read_rosbag
 

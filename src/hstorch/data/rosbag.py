@@ -26,6 +26,7 @@ import logging
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -300,9 +301,10 @@ def people_topics(reader: Any) -> list[tuple[str, str]]:
 
 
 def describe_bag(path: str | Path) -> dict[str, Any]:
-    """What a bag holds, to choose ``--topic`` and ``--frame``: its span, each topic (type, messages, rate,
-    whether it holds people: their frame and the mean count per message of its first 50 messages) and the
-    tf tree (each frame's parent, moving or static, and its transforms' rate)."""
+    """What a bag holds, to choose ``--topic`` and ``--frame``: its span, each topic (type, messages, rate
+    over its first 51 messages, whether it holds people: their frame and the mean count per message of its
+    first 50 messages; for a camera, its frame and CameraInfo) and the tf tree (each frame's parent,
+    moving or static, and its transforms' rate)."""
     path = Path(path)
     if not is_rosbag(path):
         raise DataFormatError("not a ROS bag: a ROS 1 .bag file or a ROS 2 bag folder (with metadata.yaml)",
@@ -313,8 +315,12 @@ def describe_bag(path: str | Path) -> dict[str, Any]:
         topics = []
         people = dict(people_topics(reader))
         for con in sorted(reader.connections, key=lambda c: c.topic):
+            # the rate over the topic's own first messages (a camera logged for a minute of an hour's bag,
+            # /tf_static's one message): not its count over the bag's span
+            times = [t for _, t, _ in islice(reader.messages(connections=[con]), 51)]
+            gap = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
             row: dict[str, Any] = {"topic": con.topic, "type": con.msgtype, "messages": con.msgcount,
-                                   "rate_hz": con.msgcount / span if span > 0 else None}
+                                   "rate_hz": (len(times) - 1) / gap if gap > 0 else None}
             if con.topic in people:
                 counts, frames = [], set()
                 for k, (_, _, raw) in enumerate(reader.messages(connections=[con])):
