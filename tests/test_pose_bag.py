@@ -487,3 +487,37 @@ def test_online_the_bridge_gives_a_keypoint_model_the_cameras_poses():
     got = one.estimate(draw(1.0), K, *camera(1.0), {i: p for i, p in people(1.0).items()})
     near = min((1, 6), key=lambda i: np.hypot(*(np.array(people(1.0)[i]) - camera(1.0)[1][:2])))
     assert list(got) == [near]
+
+
+def test_hst_pose_bag_stopped_part_way_goes_on_where_it_stopped(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during `hst pose --bag` keeps the crops estimated so far (OUT.partial.npz); the same command
+    then estimates only the others and writes what an uninterrupted run writes."""
+    import hstorch.pose.tracks as tracks
+
+    class Stops(StandIn):
+        after: int | None = None
+        calls = 0
+
+        def estimate_one(self, image):  # noqa: ANN001, ANN201
+            Stops.calls += 1
+            if Stops.after is not None and Stops.calls > Stops.after:
+                raise KeyboardInterrupt
+            return super().estimate_one(image)
+
+    path = tmp_path / "drive.bag"
+    write_bag(path, images_until=3.0)
+    monkeypatch.setattr(tracks, "PoseEstimator", Stops)
+    monkeypatch.setattr(tracks, "CHUNK", 8)
+    args = ["pose", "--bag", str(path), "--image-topic", "/camera/color/image_raw"]
+    assert main([*args, "--out", str(tmp_path / "whole.parquet")]) == 0
+    total = Stops.calls
+    out = tmp_path / "o.parquet"
+    Stops.calls, Stops.after = 0, 20
+    assert main([*args, "--out", str(out)]) == 130
+    assert (tmp_path / "o.parquet.partial.npz").is_file() and "goes on from there" in capsys.readouterr().err
+    Stops.calls, Stops.after = 0, None
+    assert main([*args, "--out", str(out)]) == 0
+    assert Stops.calls == total - 16 and "resuming: 16 of" in capsys.readouterr().out  # two whole chunks kept
+    pd.testing.assert_frame_equal(Recording.from_parquet(out).tracks,
+                                  Recording.from_parquet(tmp_path / "whole.parquet").tracks)
+    assert not (tmp_path / "o.parquet.partial.npz").exists()
