@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from .._summary import count
 from ..data.schema import KEYPOINT_COLUMNS, DataFormatError, Recording
 from ._common import not_over_input, positive
 
@@ -141,10 +142,10 @@ def _pose_one_bag(args: argparse.Namespace, bag: Path, out: Path | None, preview
     jobs = plan.jobs
     cams = [(c.topic, sum(1 for k, _, _ in jobs if k == i), len({b for k, b, _ in jobs if k == i}))
             for i, c in enumerate(plan.cameras)]
-    on = ", ".join(f"{n} crops of {m} images on {t}" for t, n, m in cams)
+    on = ", ".join(f"{count(n, 'crop')} of {count(m, 'image')} on {t}" for t, n, m in cams)
     if out is None:
         pics = preview_crops(plan, preview, count=args.preview_count)
-        print(f"{bag}: {on} for {plan.rec.num_rows} rows{no_crop}; {len(pics)} pictures of the boxes in "
+        print(f"{bag}: {on} for {plan.rec.num_rows} rows{no_crop}; {count(len(pics), 'picture')} of the boxes in "
               f"{preview}/ (green: a crop; they should sit on the people). Add --out OUT.parquet to estimate")
         return 0
     done = _estimate(out, lambda partial: add_keypoints_from_bag(
@@ -158,7 +159,7 @@ def _pose_one_bag(args: argparse.Namespace, bag: Path, out: Path | None, preview
     if preview is not None:
         found = rec.tracks[list(KEYPOINT_COLUMNS[:1])].notna().to_numpy()[:, 0]
         n = len(preview_crops(plan, preview, count=args.preview_count, found=found))
-        pics = f"; {n} pictures of the boxes in {preview}/"
+        pics = f"; {count(n, 'picture')} of the boxes in {preview}/"
     print(f"{bag}: keypoints at {info['found']} of {info['rows']} rows from {on}{no_crop} -> {written}{pics}")
     return 0
 
