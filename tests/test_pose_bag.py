@@ -112,8 +112,8 @@ class StandIn(PoseEstimator):
 
 def write_bag(path, ros1: bool = True, encoding: str = "rgb8", compressed: str | None = None,
               images_until: float = 6.0, info: bool = True, camera_hz: float = 15.0,
-              image_frame: str = "camera_color_optical_frame") -> None:
-    bag = Bag(path, ros1)
+              image_frame: str = "camera_color_optical_frame", mcap: bool = False) -> None:
+    bag = Bag(path, ros1, mcap=mcap)
     bag.transform(T0, "base_footprint", "camera_link", MOUNT, rot_y(PITCH), static=True)
     bag.transform(T0, "camera_link", "camera_color_optical_frame", (0.0, 0.0, 0.0), OPTICAL, static=True)
     for k in range(0, 8 * 50 + 1):  # /tf at 50 Hz
@@ -152,11 +152,14 @@ def check(rec: Recording, est: StandIn, rear: tuple = ()) -> pd.DataFrame:
     return df
 
 
-@pytest.mark.parametrize(("ros1", "encoding", "compressed"), [(True, "rgb8", None), (False, "bgr8", None),
-                                                              (False, "rgb8", "png")])
-def test_people_get_their_own_pose_from_a_moving_camera(tmp_path, ros1, encoding, compressed):
+@pytest.mark.parametrize(("ros1", "encoding", "compressed", "mcap"),
+                         [(True, "rgb8", None, False), (False, "bgr8", None, False), (False, "rgb8", "png", False),
+                          (False, "rgb8", "jpeg", True)])
+def test_people_get_their_own_pose_from_a_moving_camera(tmp_path, ros1, encoding, compressed, mcap):
+    """ROS 1 and ROS 2 (sqlite3, MCAP), raw and compressed images (PNG; JPEG, whose grey levels are near
+    enough to tell the ids)."""
     path = tmp_path / ("drive.bag" if ros1 else "drive")
-    write_bag(path, ros1, encoding, compressed)
+    write_bag(path, ros1, encoding, compressed, mcap=mcap)
     est = StandIn()
     topic = "/camera/color/image_raw" + ("/compressed" if compressed else "")
     rec = add_keypoints_from_bag(path, topic, progress=False, estimator=est)
