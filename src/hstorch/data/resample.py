@@ -50,11 +50,11 @@ def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recordi
             cols[c] = np.where(ok, v[j] + w * (v[j2] - v[j]), np.nan)
         if has_yaw:
             a = g["head_yaw"].to_numpy(np.float64)
-            cols["head_yaw"] = _nearest_within(t, a, np.isfinite(a), tn, dt / 2)
+            cols["head_yaw"] = nearest_within(t, a, np.isfinite(a), tn, dt / 2)
         frame = pd.DataFrame(cols)[ok]
         if has_kp:
             k = g[list(KEYPOINT_COLUMNS)].to_numpy(np.float32)
-            kp = _nearest_within(t, k, np.isfinite(k).any(1), tn, dt / 2)
+            kp = nearest_within(t, k, np.isfinite(k).any(1), tn, dt / 2)
             frame = pd.concat([frame.reset_index(drop=True),
                                pd.DataFrame(kp[ok], columns=list(KEYPOINT_COLUMNS))], axis=1)
         out.append(frame)
@@ -65,8 +65,8 @@ def resample(rec: Recording, dt: float, max_gap: float | None = None) -> Recordi
     return Recording(table, dt=dt, name=rec.name, source=rec.source, meta=meta)
 
 
-def _nearest_within(t: np.ndarray, values: np.ndarray, valid: np.ndarray, tn: np.ndarray, reach: float
-                    ) -> np.ndarray:
+def nearest_within(t: np.ndarray, values: np.ndarray, valid: np.ndarray, tn: np.ndarray, reach: float
+                   ) -> np.ndarray:
     """``values`` (rows at sorted times ``t``) at the valid row nearest each time ``tn``, NaN where none
     lies within ``reach`` seconds (the earlier row on a tie)."""
     out = np.full((len(tn), *values.shape[1:]), np.nan, values.dtype)

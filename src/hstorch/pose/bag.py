@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..data.resample import nearest_within
 from ..data.rosbag import (
     CHANNELS,
     TF_REACH,
@@ -258,12 +259,9 @@ def _plan_camera(reader: Any, path: Path, topic: str, info: str | None, own_k: n
     t_row = df["timestamp"].to_numpy(np.float64)
     xy_row = df[["x", "y"]].to_numpy(np.float64)
     order = np.argsort(images.stamps, kind="stable")
-    sorted_t = images.stamps[order]
-    hi = np.clip(np.searchsorted(sorted_t, t_row), 1, max(len(sorted_t) - 1, 1))
-    lo = hi - 1 if len(sorted_t) > 1 else np.zeros_like(hi)
-    hi = np.minimum(hi, len(sorted_t) - 1)
-    nearest = np.where(np.abs(sorted_t[hi] - t_row) < np.abs(sorted_t[lo] - t_row), hi, lo)
-    image_of = np.where(np.abs(sorted_t[nearest] - t_row) <= settings["max_offset"], order[nearest], -1)  # [N]
+    nearest = nearest_within(images.stamps[order], order.astype(np.float64), np.ones(len(order), bool), t_row,
+                             settings["max_offset"])  # [N] bag index of the image nearest each row, NaN: none near
+    image_of = np.nan_to_num(nearest, nan=-1.0).astype(np.int64)
 
     # the camera's pose at each used image's stamp, in the fixed frame
     used = np.unique(image_of[image_of >= 0])
