@@ -1,5 +1,9 @@
 """The AOTInductor package (``hst export --format aoti``): one build of a tiny model, checked against eager."""
 
+import io
+import math
+import subprocess
+
 import numpy as np
 import pytest
 import torch
@@ -117,3 +121,103 @@ def test_aoti_export_refuses_an_example_count_it_cannot_trace(tmp_path):
         with pytest.raises(ValueError, match="example_agents"):
             export_aoti(tiny(TINY_KP), tmp_path / "x.pt2", max_agents=limit, example_agents=n)
     assert not (tmp_path / "x.pt2").exists()
+
+
+@pytest.fixture(scope="module")
+def cpp_forecast(tmp_path_factory):
+    """examples/cpp built with its CMakeLists against this environment's libtorch (about 15 s)."""
+    import shutil
+    from pathlib import Path
+
+    if shutil.which("cmake") is None:
+        pytest.skip("no cmake on this machine: the C++ example is not built")
+    source = Path(__file__).parents[1] / "examples" / "cpp"
+    build = tmp_path_factory.mktemp("cpp")
+    prefix = f"-DCMAKE_PREFIX_PATH={torch.utils.cmake_prefix_path}"
+    subprocess.run(["cmake", "-S", str(source), "-B", str(build), prefix], check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(build)], check=True, capture_output=True)
+    return build / "forecast"
+
+
+def _history_csv(path, history, keypoints, head_yaw, names, older_row=True):
+    """The example's input: a row per agent and step (0 = now), empty where a position is missing."""
+    H = history.shape[2]
+    header = ["agent", "step", "x", "y", "head_yaw", *[f"k{k}" for k in range(99)]]
+    lines = [",".join(header)]
+    for a, name in enumerate(names):
+        for s in range(H):
+            if a == 1 and s == 2:
+                continue  # a step without a row: missing too
+            x, y = history[0, a, s].tolist()
+            kp = keypoints[0, a, s].reshape(-1).tolist()
+            fields = ["" if math.isnan(x) else repr(x), "" if math.isnan(y) else repr(y),
+                      repr(head_yaw[0, a, s, 0].item()), *["nan" if math.isnan(v) else repr(v) for v in kp]]
+            lines.append(",".join([name, str(s - H + 1), *fields]))
+    if older_row:
+        lines.append(",".join([names[0], str(-H), "9.0", "9.0", "0.0", *["0.0"] * 99]))  # before the history
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_cpp_example_forecasts_as_pytorch(aoti_package, cpp_forecast, tmp_path):
+    """examples/cpp/forecast (hst_forecaster.hpp) on the package: the same means, covariances and mode
+    weights as the model in PyTorch (1e-4), keypoints and head yaw passed in their places."""
+    import pandas as pd
+
+    model, path = aoti_package
+    wrapper = TensorForecaster(model)
+    history, keypoints, head_yaw = inputs(wrapper, 1, 4, seed=5)
+    history[0, 1, 2] = keypoints[0, 1, 2] = head_yaw[0, 1, 2] = math.nan  # the step the file has no row for
+    names = ["ann", "bob", "7", "cy"]
+    _history_csv(tmp_path / "h.csv", history, keypoints, head_yaw, names)
+    run = subprocess.run([str(cpp_forecast), str(path), str(tmp_path / "h.csv")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "left out 1 rows older than step -7" in run.stderr
+    got = pd.read_csv(io.StringIO(run.stdout), dtype={"agent": str})
+    means, tril, logits = reference(wrapper, (history, keypoints, head_yaw))
+    A, F, M = 4, model.cfg.num_future, model.cfg.num_modes
+    assert len(got) == A * M * F and list(got["agent"].unique()) == names
+    got = got.sort_values(["agent", "mode", "step"], key=lambda c: c.map(names.index) if c.name == "agent" else c)
+    cpp_means = got[["x", "y"]].to_numpy().reshape(A, M, F, 2).transpose(0, 2, 1, 3)
+    np.testing.assert_allclose(cpp_means, means[0], atol=1e-4)
+    cov = tril[0] @ np.swapaxes(tril[0], -1, -2)  # [A, F, M, 2, 2]
+    cpp_cov = got[["sxx", "sxy", "syy"]].to_numpy().reshape(A, M, F, 3).transpose(0, 2, 1, 3)
+    want = np.stack([cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]], -1)
+    assert np.abs(want[..., 1]).min() > 1e-4  # the covariances' sizes: a swapped term shows
+    np.testing.assert_allclose(cpp_cov, want, atol=1e-6, rtol=1e-3)
+    weights = np.exp(logits[0] - logits[0].max())
+    np.testing.assert_allclose(got.groupby("mode")["weight"].first().to_numpy(), weights / weights.sum(), atol=1e-6)
+
+    # without the keypoint and head-yaw columns: both unseen, as NaN in PyTorch
+    _history_csv(tmp_path / "p.csv", history, keypoints, head_yaw, names, older_row=False)
+    table = pd.read_csv(tmp_path / "p.csv", dtype={"agent": str})[["agent", "step", "x", "y"]]
+    table.to_csv(tmp_path / "p.csv", index=False)
+    run = subprocess.run([str(cpp_forecast), str(path), str(tmp_path / "p.csv")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    got = pd.read_csv(io.StringIO(run.stdout), dtype={"agent": str})
+    unseen = reference(wrapper, (history, torch.full_like(keypoints, math.nan), torch.full_like(head_yaw, math.nan)))
+    first = got[(got["agent"] == "ann") & (got["mode"] == 0)][["x", "y"]].to_numpy()
+    np.testing.assert_allclose(first, unseen[0][0, 0, :, 0], atol=1e-4)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("agent,step,x\na,0,1\n", "h.csv:1: no column 'y' in the header"),
+    ("agent,step,x,y\na,0,1,2\na,-1,1,zz\n", "h.csv:3: y: 'zz' is not a number"),
+    ("agent,step,x,y\na,0,1,2\na,0,1,2\n", "h.csv:3: a second row for agent a at step 0"),
+    ("agent,step,x,y\na,1,1,2\n", "h.csv:2: step: '1' is not a whole number <= 0"),
+    ("agent,step,x,y\na,0,1\n", "h.csv:2: 3 fields, the header has 4"),
+    ("agent,step,x,y\na,0,1,\n", "h.csv:2: x and y must both be given or both missing"),
+    ("agent,step,x,y\na,-30,1,2\n", "no rows within the model's 8 history steps"),
+])
+def test_cpp_example_names_the_line_and_column_of_bad_input(aoti_package, cpp_forecast, tmp_path, text, message):
+    (tmp_path / "h.csv").write_text(text)
+    run = subprocess.run([str(cpp_forecast), str(aoti_package[1]), str(tmp_path / "h.csv")], capture_output=True,
+                         text=True)
+    assert run.returncode == 2 and message in run.stderr and not run.stdout
+
+
+def test_cpp_example_refuses_a_file_that_is_no_package(cpp_forecast, tmp_path):
+    (tmp_path / "junk.pt2").write_bytes(b"not a package")
+    (tmp_path / "h.csv").write_text("agent,step,x,y\na,0,1,2\n")
+    run = subprocess.run([str(cpp_forecast), str(tmp_path / "junk.pt2"), str(tmp_path / "h.csv")],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and "junk.pt2: not a loadable hstorch AOTInductor package" in run.stderr

@@ -116,6 +116,8 @@ def test_onnx_runtime_matches_pytorch_within_1e4(cfg, tmp_path):
     meta = session.get_modelmeta().custom_metadata_map  # the model config and inputs travel in the file
     assert from_dict(json.loads(meta["hstorch_config"])) == cfg and meta["hstorch_max_agents"] == "1024"
     assert meta["hstorch_inputs"] == ",".join(wrapper.input_names) and "hstorch_dt" not in meta  # no dt given
+    sizes = [meta[f"hstorch_num_{k}"] for k in ("hist", "future", "modes")]  # for callers without a JSON parser
+    assert sizes == [str(cfg.num_hist), str(cfg.num_future), str(cfg.num_modes)]
     extra = [f for f in cfg.features if f in ("keypoints", "head_yaw")]  # velocity and track come from the history
     assert [i.name for i in session.get_inputs()] == ["history", *extra]
     assert [o.name for o in session.get_outputs()] == ["means", "scale_tril", "logits"]

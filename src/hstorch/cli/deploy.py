@@ -41,7 +41,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     inputs = ", ".join(["history [B, A, H, 2]"] + [f for f in ("keypoints", "head_yaw") if f in model.cfg.features])
     steps = f"H = {model.cfg.num_hist} steps" + (f" of {dt:g} s" if dt else " (the model's step is not recorded)")
     print(f"{fmt}: {path} ({path.stat().st_size / 1e6:.1f} MB); inputs {inputs} ({steps}, the last one now, NaN "
-          f"= missing); outputs means, scale_tril, logits of {model.cfg.num_future} steps (docs/deploy.md)")
+          f"= missing); outputs means, scale_tril, logits of {model.cfg.num_future} steps (docs/deploy.md"
+          + ("; from C++: examples/cpp)" if fmt == "aoti" else ")"))
     return 0
 
 

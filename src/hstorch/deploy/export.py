@@ -65,10 +65,14 @@ class TensorForecaster(nn.Module):
 
 def export_metadata(model: HumanSceneTransformer, dt: float | None = None,
                     max_agents: int | None = None) -> dict[str, str]:
-    """What every export records beside its graph: the model config, the input names, the model's step
-    ``dt`` (seconds; when known) and, where there is one, the agent limit."""
+    """What every export records beside its graph: the model config, the input names, the sizes a caller
+    in another language needs (``hstorch_num_hist``, ``hstorch_num_future``, ``hstorch_num_modes``), the
+    model's step ``dt`` (seconds; when known) and, where there is one, the agent limit."""
     wrapper = TensorForecaster(model)
-    meta = {"hstorch_config": json.dumps(to_dict(model.cfg)), "hstorch_inputs": ",".join(wrapper.input_names)}
+    cfg = model.cfg
+    meta = {"hstorch_config": json.dumps(to_dict(cfg)), "hstorch_inputs": ",".join(wrapper.input_names),
+            "hstorch_num_hist": str(cfg.num_hist), "hstorch_num_future": str(cfg.num_future),
+            "hstorch_num_modes": str(cfg.num_modes)}
     if max_agents is not None:
         meta["hstorch_max_agents"] = str(int(max_agents))
     if dt is not None:
