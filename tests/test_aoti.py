@@ -198,6 +198,12 @@ def test_cpp_example_forecasts_as_pytorch(aoti_package, cpp_forecast, tmp_path):
     first = got[(got["agent"] == "ann") & (got["mode"] == 0)][["x", "y"]].to_numpy()
     np.testing.assert_allclose(first, unseen[0][0, 0, :, 0], atol=1e-4)
 
+    # the same file as a spreadsheet on Windows may save it: a byte order mark, \r\n, spaces after commas
+    text = (tmp_path / "p.csv").read_text().replace(",", ", ").replace("\n", "\r\n")
+    (tmp_path / "w.csv").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    again = subprocess.run([str(cpp_forecast), str(path), str(tmp_path / "w.csv")], capture_output=True, text=True)
+    assert again.returncode == 0 and again.stdout == run.stdout, again.stderr
+
 
 @pytest.mark.parametrize("text, message", [
     ("agent,step,x\na,0,1\n", "h.csv:1: no column 'y' in the header"),

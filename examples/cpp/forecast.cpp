@@ -26,12 +26,19 @@
 
 namespace {
 
-std::vector<std::string> split(const std::string& line) {
+std::string trim(const std::string& s) {
+  const size_t a = s.find_first_not_of(" \t\r"), b = s.find_last_not_of(" \t\r");
+  return a == std::string::npos ? std::string() : s.substr(a, b - a + 1);
+}
+
+// The fields of a line, each without the spaces around it (and a Windows line end's \r).
+std::vector<std::string> split(std::string line) {
+  if (!line.empty() && line.back() == '\r') line.pop_back();
   std::vector<std::string> out;
   std::stringstream ss(line);
   std::string field;
-  while (std::getline(ss, field, ',')) out.push_back(field);
-  if (!line.empty() && line.back() == ',') out.emplace_back();
+  while (std::getline(ss, field, ',')) out.push_back(trim(field));
+  if (!line.empty() && line.back() == ',') out.emplace_back();  // getline drops a last, empty field
   return out;
 }
 
@@ -75,6 +82,7 @@ int main(int argc, char** argv) {
 
   std::string line;
   if (!std::getline(file, line)) fail(csv, "empty file (a header is expected: agent,step,x,y)");
+  if (line.rfind("\xEF\xBB\xBF", 0) == 0) line.erase(0, 3);  // a UTF-8 byte order mark
   const std::vector<std::string> header = split(line);
   std::map<std::string, int> column;
   for (size_t i = 0; i < header.size(); ++i) column[header[i]] = static_cast<int>(i);
@@ -91,7 +99,7 @@ int main(int argc, char** argv) {
   int lineno = 1, older = 0;
   while (std::getline(file, line)) {
     ++lineno;
-    if (line.empty()) continue;
+    if (trim(line).empty()) continue;
     const std::vector<std::string> f = split(line);
     const std::string where = csv + ":" + std::to_string(lineno);
     if (f.size() != header.size())
