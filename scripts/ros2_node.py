@@ -25,8 +25,6 @@ against stand-ins for rclpy, tf2_ros and the message packages (no ROS on CI): do
 
 from __future__ import annotations
 
-import gc
-
 import rclpy
 from geometry_msgs.msg import Point
 from rclpy.duration import Duration
@@ -36,8 +34,7 @@ from rosidl_runtime_py.utilities import get_message
 from tf2_ros import Buffer, TransformException, TransformListener
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch import Predictor
-from hstorch.deploy.ros import MessageTypes, RosBridge, rotation_of, yaw_of
+from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_of, yaw_of
 
 
 class HSTNode(Node):
@@ -48,12 +45,7 @@ class HSTNode(Node):
             ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
             ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
             ("pose_people", 3), ("pose_hz", 2.0))}
-        predictor = (Predictor.from_checkpoint(p["checkpoint"]) if p["checkpoint"]
-                     else Predictor.from_pretrained(p["pretrained"]))
-        gc.collect()
-        gc.freeze()  # after loading: no collector pauses mid-frame (docs/deploy.md)
-        self.bridge = RosBridge(predictor, marker_ns=p["marker_ns"] or None, modes=int(p["modes"]),
-                                frame_id=p["fixed_frame"] or None)
+        self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)
         if self.fixed:
@@ -64,25 +56,19 @@ class HSTNode(Node):
         self.get_logger().info(f"hst: {p['people_topic']} -> ~/markers ({p['checkpoint'] or p['pretrained']})")
         self.poser = None
         if p["image_topic"]:
-            self.camera(p, predictor)
+            self.camera(p)
 
-    def camera(self, p: dict, predictor: Predictor) -> None:
+    def camera(self, p: dict) -> None:
         """Keypoints from a camera for a model that reads them: pose_people people per image, pose_hz
         images a second (BlazePose takes 33 to 48 ms a crop on two CPU cores)."""
-        if not predictor.wants_keypoints:
-            self.get_logger().warning("hst: the model reads no keypoints; image_topic is not used")
+        camera = node_camera(p, self.bridge)
+        if isinstance(camera, str):
+            self.get_logger().warning(camera)
             return
-        if not self.fixed:
-            self.get_logger().warning("hst: image_topic needs fixed_frame (the camera's pose in it, from tf)")
-            return
-        from hstorch.pose.bag import camera_matrix, info_topic
-        from hstorch.pose.extract import PoseEstimator
-        from hstorch.pose.online import CameraKeypoints
+        from hstorch.pose.bag import camera_matrix
 
-        self.camera_matrix, self.k = camera_matrix, None
-        self.poser = CameraKeypoints(max_people=int(p["pose_people"]), estimator=PoseEstimator())
+        (self.poser, info), self.camera_matrix, self.k = camera, camera_matrix, None
         self.pose_every, self.posed_at = 1.0 / float(p["pose_hz"]), -float("inf")
-        info = p["camera_info_topic"] or info_topic(p["image_topic"])
         self.create_subscription(get_message("sensor_msgs/msg/CameraInfo"), info, self.on_info, 1)
         self.create_subscription(get_message(p["image_type"]), p["image_topic"], self.on_image, 1)
         self.get_logger().info(f"hst: keypoints from {p['image_topic']} ({info})")
@@ -107,23 +93,28 @@ class HSTNode(Node):
 
     def on_people(self, msg) -> None:  # noqa: ANN001
         pose = None
-        if self.fixed and msg.header.frame_id and msg.header.frame_id != self.fixed:
+        header = self.bridge.header(msg)  # (a MarkerArray's is its markers')
+        if header is None:
+            self.get_logger().warning(f"hst: a {type(msg).__name__} without a header: frame skipped",
+                                      throttle_duration_sec=5.0)
+            return
+        if self.fixed and header.frame_id and header.frame_id != self.fixed:
             try:  # the pose of the people's frame in the fixed frame when they were seen
-                tf = self.tf.lookup_transform(self.fixed, msg.header.frame_id, Time.from_msg(msg.header.stamp),
+                tf = self.tf.lookup_transform(self.fixed, header.frame_id, Time.from_msg(header.stamp),
                                               timeout=Duration(seconds=0.05))
             except TransformException as e:
-                self.get_logger().warning(f"hst: no transform {msg.header.frame_id} -> {self.fixed}: {e}",
+                self.get_logger().warning(f"hst: no transform {header.frame_id} -> {self.fixed}: {e}",
                                           throttle_duration_sec=5.0)
                 return
             t, q = tf.transform.translation, tf.transform.rotation
             pose = (t.x, t.y, yaw_of(q))
         try:
-            self.bridge.on_people(msg, robot_pose=pose, fixed_frame=self.fixed or None)
+            markers = self.bridge.forecast_markers(msg, self.types, robot_pose=pose, fixed_frame=self.fixed or None,
+                                                   stamp=header.stamp)
         except ValueError as e:  # a bad detection (NaN position, duplicate id, time going backwards)
             self.get_logger().warning(f"hst: frame skipped: {e}", throttle_duration_sec=5.0)
             return
-        forecast = self.bridge.predictor.predict()
-        self.pub.publish(self.bridge.markers(forecast, self.types, stamp=msg.header.stamp))
+        self.pub.publish(markers)
 
 
 def main() -> None:

@@ -402,6 +402,12 @@ def test_decode_image_reads_encodings_and_padded_rows():
     short.data = short.data[:-10]
     with pytest.raises(ValueError, match="bytes"):
         decode_image(short, "sensor_msgs/msg/Image")
+    import array
+
+    for kind in (bytes, array.array):  # a live rospy message's data, a live rclpy message's
+        live = msg(rgb[..., ::-1], "bgr8")
+        live.data = bytes(live.data) if kind is bytes else array.array("B", live.data.tobytes())
+        assert np.array_equal(decode_image(live, "sensor_msgs/msg/Image"), rgb)
 
 
 def test_person_boxes_geometry():

@@ -28,6 +28,13 @@ def robot(t: float) -> tuple[float, float, float]:
     return (0.3 * t, 0.1 * t, 0.2 * t)
 
 
+def in_base_link(pose: tuple[float, float, float], world: dict) -> dict:
+    """Fixed-frame positions as a robot at ``pose`` (x, y, yaw) sees them, in its own frame."""
+    x0, y0, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return {i: (c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for i, (x, y) in world.items()}
+
+
 def rot_z(a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -129,11 +136,8 @@ def test_the_node_predicts_people_of_the_robots_frame_in_the_fixed_frame(node_mo
     ts = typestore(True)
     for k in range(8):
         t = 0.4 * k
-        x0, y0, yaw = robot(t)
-        c, s = math.cos(yaw), math.sin(yaw)
         world = {i: walker(i, t) for i in range(3)}
-        seen = {i: (c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for i, (x, y) in world.items()}
-        callback(people(ts, T0 + t, "base_link", seen))
+        callback(people(ts, T0 + t, "base_link", in_base_link(robot(t), world)))
         reference.on_people(people(ts, T0 + t, "odom", world))
     assert len(node.published) == 8 and all(c[:2] == ("odom", "base_link") for c in Buffer.calls)
     np.testing.assert_allclose([c[2] - T0 for c in Buffer.calls], 0.4 * np.arange(8), atol=1e-6)
@@ -189,10 +193,7 @@ def test_the_node_poses_the_people_its_camera_sees_for_a_keypoint_model(node_mod
     subs["/camera/color/camera_info"](info)
     for k in range(40):  # people at 10 Hz in base_link; the camera at 10 Hz, posed at most 5 times a second
         t = 0.1 * k + 0.003
-        x0, y0, yaw = scene.robot(t)
-        c, s = math.cos(yaw), math.sin(yaw)
-        seen = {i: (c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for i, (x, y) in scene.people(t).items()}
-        subs["/people"](people(ts, T0 + t, "base_link", seen))
+        subs["/people"](people(ts, T0 + t, "base_link", in_base_link(scene.robot(t), scene.people(t))))
         ti = t + 0.02
         img = scene.draw(ti)
         sec = math.floor(T0 + ti)
@@ -211,3 +212,32 @@ def test_the_node_poses_the_people_its_camera_sees_for_a_keypoint_model(node_mod
     Node.overrides = {"fixed_frame": "odom", "image_topic": "/camera/color/image_raw"}
     plain = node_module.HSTNode()
     assert len(plain.subscriptions) == 1 and any("reads no keypoints" in m for _, m in plain.logged)
+
+
+def test_people_published_as_markers_take_their_markers_header(node_module):
+    """A MarkerArray (a tracker that publishes its people for RViz) has no header of its own: the node
+    looks up tf at its markers' stamp and frame, and forecasts them as the same people in odom."""
+    Node.overrides = {"fixed_frame": "odom", "people_topic": "/tracked", "people_type":
+                      "visualization_msgs/msg/MarkerArray", "marker_ns": "people"}
+    node = node_module.HSTNode()
+    callback = node.subscriptions[0][2]
+    reference = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"))
+    ts = typestore(True)
+    for k in range(6):
+        t = 0.4 * k
+        world = {i: walker(i, t) for i in range(2)}
+        array = SimpleNamespace(markers=[])
+        for i, (x, y) in in_base_link(robot(t), world).items():
+            m = marker()
+            sec = math.floor(T0 + t)
+            m.header.frame_id = "base_link"
+            m.header.stamp = SimpleNamespace(sec=sec, nanosec=round((T0 + t - sec) * 1e9))
+            m.ns, m.id = "people", i
+            m.pose.position.x, m.pose.position.y = x, y
+            array.markers.append(m)
+        callback(array)
+        reference.on_people(people(ts, T0 + t, "odom", {str(i): p for i, p in world.items()}))
+    assert len(node.published) == 6 and all(c[:2] == ("odom", "base_link") for c in Buffer.calls)
+    spheres = {m.id: (m.pose.position.x, m.pose.position.y) for m in node.published[-1].markers if m.type == SPHERE}
+    np.testing.assert_allclose([spheres[a] for a in range(2)], reference.predictor.predict().most_likely[:, -1],
+                               atol=1e-4)

@@ -86,6 +86,20 @@ def test_people_in_the_robot_frame_come_out_in_the_fixed_frame():
     assert local.frame_id == "odom"
 
 
+def test_ros1_stamps_read_as_ros2_ones():
+    """A live rospy message's stamp has ``secs`` and ``nsecs`` (ROS 2's and the bag reader's: ``sec`` and
+    ``nanosec``): both give the same seconds, and a MarkerArray's header is its first marker's."""
+    from hstorch.data.rosbag import _stamp
+
+    ros1 = Msg(stamp=Msg(secs=12, nsecs=250_000_000), frame_id="odom")
+    ros2 = Msg(stamp=Msg(sec=12, nanosec=250_000_000), frame_id="odom")
+    assert _stamp(ros1) == _stamp(ros2) == 12.25 and _stamp(None) == 0.0
+    m = marker()
+    m.header = ros1
+    assert RosBridge.header(Msg(markers=[m])) is ros1
+    assert RosBridge.header(Msg(markers=[])) is None
+
+
 def test_bad_messages_are_refused():
     ts = typestore(True)
     bridge = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"))

@@ -72,9 +72,14 @@ def _get(obj: Any, path: tuple[str, ...]) -> Any:
 
 
 def _stamp(header: Any) -> float:
-    """Seconds of a header's stamp (0 when unset or absent)."""
+    """Seconds of a header's stamp (0 when unset or absent): ROS 2's and the bag reader's ``sec`` and
+    ``nanosec``, or ROS 1's ``secs`` and ``nsecs`` (a live rospy message)."""
     stamp = getattr(header, "stamp", None)
-    return 0.0 if stamp is None else float(stamp.sec) + float(stamp.nanosec) * 1e-9
+    if stamp is None:
+        return 0.0
+    if hasattr(stamp, "sec"):
+        return float(stamp.sec) + float(stamp.nanosec) * 1e-9
+    return float(getattr(stamp, "secs", 0)) + float(getattr(stamp, "nsecs", 0)) * 1e-9
 
 
 def _frame(header: Any) -> str:
@@ -148,7 +153,8 @@ def decode_image(msg: Any, msgtype: str) -> np.ndarray:
                          f"topic); encodings read: {', '.join(sorted(CHANNELS))}, and compressed images")
     c, order = CHANNELS[enc]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    data = np.asarray(msg.data, np.uint8)
+    raw = msg.data  # a numpy array (bag reader), array('B') (rclpy) or bytes (rospy)
+    data = np.frombuffer(raw, np.uint8) if isinstance(raw, bytes | bytearray) else np.asarray(raw, np.uint8)
     if step < w * c or data.size < h * step:
         raise ValueError(f"a {w} x {h} {enc} image needs {h} rows of at least {w * c} bytes; it has step {step} "
                          f"and {data.size} bytes")

@@ -3,16 +3,18 @@
 :class:`RosBridge` holds no ROS dependency: it reads any people message by its field names (the types
 ``hst data convert`` reads from bags: ``people_msgs/People``, spencer's ``TrackedPersons``, a
 ``MarkerArray``, ...; ``hstorch.data.rosbag``) and builds ``visualization_msgs/MarkerArray`` from the
-message classes it is given, so that one piece of code serves an rclpy node (``examples/ros2_node.py``)
-and the tests, which run it on messages of the `rosbags` library.
+message classes it is given, so that one piece of code serves the rclpy node (``scripts/ros2_node.py``),
+the rospy node (``scripts/ros1_node.py``) and the tests, which run it on messages of the `rosbags`
+library and, where ROS 1 is installed, on live rospy messages.
 """
 
 from __future__ import annotations
 
 import colorsys
+import gc
 import math
 import zlib
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -75,6 +77,19 @@ class RosBridge:
             out[person[0]] = person[2][:2]
         return stamp, frame, out
 
+    @staticmethod
+    def header(msg: Any) -> Any:
+        """The header a people message was stamped with: its own, or its first person's where it has no
+        stamped one (a ``MarkerArray`` has no header of its own, its markers have); None without either."""
+        own = getattr(msg, "header", None)
+        if own is not None and _stamp(own):
+            return own
+        for item in people_list(msg) or []:
+            inner = getattr(item, "header", None)
+            if inner is not None and _stamp(inner):
+                return inner
+        return own
+
     def on_people(self, msg: Any, robot_pose: tuple[float, float, float] | None = None,
                   fixed_frame: str | None = None) -> float:
         """Feed one people message to the predictor; returns its stamp. ``robot_pose`` ``(x, y, yaw)``: the
@@ -102,6 +117,14 @@ class RosBridge:
             people = {i: (x0 + c * x - s * y, y0 + s * x + c * y) for i, (x, y) in people.items()}
         self._seen = people
         return stamp
+
+    def forecast_markers(self, msg: Any, types: MessageTypes, robot_pose: tuple[float, float, float] | None = None,
+                         fixed_frame: str | None = None, stamp: Any = None) -> Any:
+        """What a node does with one people message: :meth:`on_people`, then the forecast as :meth:`markers`
+        stamped ``stamp``. Raises ValueError for a bad frame (no stamp, a NaN position, a duplicate id,
+        time going backwards): the predictor is left as it was, and the node logs it and goes on."""
+        self.on_people(msg, robot_pose=robot_pose, fixed_frame=fixed_frame)
+        return self.markers(self.predictor.predict(), types, stamp=stamp)
 
     def on_image(self, msg: Any, intrinsics: np.ndarray, cam_rot: np.ndarray, cam_pos: np.ndarray,
                  poser: CameraKeypoints, ground: float = 0.0) -> int:
@@ -160,6 +183,34 @@ class RosBridge:
         marker.header.frame_id = self.frame_id or ""
         if stamp is not None:
             marker.header.stamp = stamp
+
+
+def node_bridge(params: Mapping[str, Any]) -> RosBridge:
+    """What a node (scripts/ros2_node.py, scripts/ros1_node.py) builds from its parameters: the Predictor
+    of ``checkpoint`` or ``pretrained``, then the bridge (``marker_ns``, ``modes``, ``fixed_frame``). The
+    garbage collector's objects so far are frozen: no collector pauses mid-frame for them (docs/deploy.md)."""
+    predictor = (Predictor.from_checkpoint(params["checkpoint"]) if params["checkpoint"]
+                 else Predictor.from_pretrained(params["pretrained"]))
+    gc.collect()
+    gc.freeze()
+    return RosBridge(predictor, marker_ns=params["marker_ns"] or None, modes=int(params["modes"]),
+                     frame_id=params["fixed_frame"] or None)
+
+
+def node_camera(params: Mapping[str, Any], bridge: RosBridge) -> tuple[CameraKeypoints, str] | str:
+    """A node's camera (``image_topic``): the poser of ``pose_people`` people and the CameraInfo topic
+    (``camera_info_topic``, by default the image's sibling), or why the camera goes unused (a warning to log:
+    a model that reads no keypoints, or no ``fixed_frame`` to put the camera in)."""
+    if not bridge.predictor.wants_keypoints:
+        return "hst: the model reads no keypoints; image_topic is not used"
+    if not params["fixed_frame"]:
+        return "hst: image_topic needs fixed_frame (the camera's pose in it, from tf)"
+    from ..pose import extract  # (the pose extra; looked up here, so that tests can stand in for BlazePose)
+    from ..pose.bag import info_topic
+    from ..pose.online import CameraKeypoints
+
+    poser = CameraKeypoints(max_people=int(params["pose_people"]), estimator=extract.PoseEstimator())
+    return poser, params["camera_info_topic"] or info_topic(params["image_topic"])
 
 
 def _point(types: MessageTypes, x: float, y: float) -> Any:

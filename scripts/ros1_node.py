@@ -1,0 +1,131 @@
+"""A rospy node (ROS 1): tracked people in, HST forecasts out as a MarkerArray (RViz), at the tracker's rate.
+
+Run it where ROS 1 is set up (a sourced Noetic workspace, or Debian's packages: ``apt install
+python3-rospy python3-tf2-ros python3-visualization-msgs``), with hstorch installed in the same Python:
+
+    python3 scripts/ros1_node.py _people_topic:=/people _people_type:=people_msgs/People \
+        _fixed_frame:=odom _pretrained:=eth_ucy-zara1
+
+Private parameters (``_name:=value`` on the command line, or ``~name`` from a launch file), as the ROS 2
+node's (scripts/ros2_node.py): ``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safetensors
+file); ``people_topic`` and ``people_type`` (``package/Type``: any type ``hst data convert`` reads from
+bags, a list of people each with an id and a position; its package must be importable); ``fixed_frame``:
+when set, the pose of the people's frame in it is looked up in tf at each message's stamp, so that people
+published in the robot's frame are predicted in the fixed frame (leave it empty for people already in
+one); ``modes`` (drawn per person); ``marker_ns`` (for people published as markers). Publishes
+``~markers`` (visualization_msgs/MarkerArray).
+
+For a model that reads keypoints: ``image_topic`` (``image_type`` sensor_msgs/Image or
+sensor_msgs/CompressedImage; its CameraInfo on ``camera_info_topic``, by default the sibling camera_info),
+``pose_people`` and ``pose_hz``, as in the ROS 2 node (needs the pose extra and fixed_frame).
+
+The conversions are hstorch.deploy.ros.RosBridge, shared with the ROS 2 node; tests/test_ros1_node.py runs
+this node against a real ROS 1 master, tf2 and rospy messages where they are installed (docs/deploy.md).
+"""
+
+from __future__ import annotations
+
+import roslib.message
+import rospy
+import tf2_ros
+from geometry_msgs.msg import Point
+from visualization_msgs.msg import Marker, MarkerArray
+
+from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_of, yaw_of
+
+DEFAULTS = {"pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
+            "people_type": "people_msgs/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
+            "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0}
+
+
+def message_class(name: str) -> type:
+    """The rospy class of ``package/Type`` (ROS 2's ``package/msg/Type`` read the same way)."""
+    cls = roslib.message.get_message_class(name.replace("/msg/", "/"))
+    if cls is None:
+        raise SystemExit(f"hst: no message type {name!r} here (is its package installed and importable?)")
+    return cls
+
+
+class HSTNode:
+    def __init__(self) -> None:
+        p = {name: rospy.get_param(f"~{name}", default) for name, default in DEFAULTS.items()}
+        self.bridge = node_bridge(p)
+        self.fixed = p["fixed_frame"]
+        self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)
+        if self.fixed:
+            self.tf = tf2_ros.Buffer()
+            self.listener = tf2_ros.TransformListener(self.tf)
+        self.pub = rospy.Publisher("~markers", MarkerArray, queue_size=1)
+        self.poser = None
+        if p["image_topic"]:
+            self.camera(p)
+        rospy.Subscriber(p["people_topic"], message_class(p["people_type"]), self.on_people, queue_size=10)
+        rospy.loginfo(f"hst: {p['people_topic']} -> ~markers ({p['checkpoint'] or p['pretrained']})")
+
+    def camera(self, p: dict) -> None:
+        """Keypoints from a camera for a model that reads them: pose_people people per image, pose_hz
+        images a second (BlazePose takes 33 to 48 ms a crop on two CPU cores)."""
+        camera = node_camera(p, self.bridge)
+        if isinstance(camera, str):
+            rospy.logwarn(camera)
+            return
+        from hstorch.pose.bag import camera_matrix
+
+        (self.poser, info), self.camera_matrix, self.k = camera, camera_matrix, None
+        self.pose_every, self.posed_at = 1.0 / float(p["pose_hz"]), -float("inf")
+        rospy.Subscriber(info, message_class("sensor_msgs/CameraInfo"), self.on_info, queue_size=1)
+        rospy.Subscriber(p["image_topic"], message_class(p["image_type"]), self.on_image, queue_size=1)
+        rospy.loginfo(f"hst: keypoints from {p['image_topic']} ({info})")
+
+    def on_info(self, msg) -> None:  # noqa: ANN001
+        self.k = self.camera_matrix(msg)
+
+    def on_image(self, msg) -> None:  # noqa: ANN001
+        seconds = msg.header.stamp.to_sec()
+        if self.k is None or seconds - self.posed_at < 0.9 * self.pose_every:  # (a tenth for the stamps' jitter)
+            return
+        tf = self.lookup(msg.header.frame_id, msg.header.stamp)  # the camera's optical frame, at the image
+        if tf is None:
+            return
+        t = tf.transform.translation
+        self.bridge.on_image(msg, self.k, rotation_of(tf.transform.rotation), (t.x, t.y, t.z), self.poser)
+        self.posed_at = seconds
+
+    def lookup(self, frame: str, stamp: rospy.Time):  # noqa: ANN201
+        """The pose of ``frame`` in the fixed frame at ``stamp``; None (and a warning) where tf has none."""
+        try:
+            return self.tf.lookup_transform(self.fixed, frame, stamp, rospy.Duration(0.05))
+        except (tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException) as e:
+            rospy.logwarn_throttle(5.0, f"hst: no transform {frame} -> {self.fixed}: {e}")
+            return None
+
+    def on_people(self, msg) -> None:  # noqa: ANN001
+        pose = None
+        header = self.bridge.header(msg)  # (a MarkerArray's is its markers')
+        if header is None:
+            rospy.logwarn_throttle(5.0, f"hst: a {type(msg).__name__} without a header: frame skipped")
+            return
+        frame = header.frame_id.lstrip("/")
+        if self.fixed and frame and frame != self.fixed:
+            tf = self.lookup(frame, header.stamp)  # the people's frame when they were seen
+            if tf is None:
+                return
+            t, q = tf.transform.translation, tf.transform.rotation
+            pose = (t.x, t.y, yaw_of(q))
+        try:
+            markers = self.bridge.forecast_markers(msg, self.types, robot_pose=pose, fixed_frame=self.fixed or None,
+                                                   stamp=header.stamp)
+        except ValueError as e:  # a bad detection (NaN position, duplicate id, time going backwards)
+            rospy.logwarn_throttle(5.0, f"hst: frame skipped: {e}")
+            return
+        self.pub.publish(markers)
+
+
+def main() -> None:
+    rospy.init_node("hst")
+    HSTNode()
+    rospy.spin()
+
+
+if __name__ == "__main__":
+    main()
