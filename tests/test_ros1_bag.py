@@ -1,0 +1,53 @@
+"""Bags written by ROS 1's own rosbag library (as `rosbag record` writes them; uncompressed, bz2 and lz4
+chunks) read by `hst data convert`'s reader: the people put in the fixed frame through /tf, the robot's
+path, the stamps. Needs the system's ROS 1 rosbag (Debian: ``apt install python3-rosbag python3-roslz4
+python3-tf2-msgs python3-visualization-msgs``; ``scripts/test-ros1.sh`` installs them where it may)."""
+
+import math
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+
+ROOT = Path(__file__).resolve().parents[1]
+SYSTEM_PYTHON = "/usr/bin/python3"
+T0 = 1700000000.0  # tests/ros1_bag_writer.py's
+
+
+def _has_rosbag() -> bool:
+    probe = "import rosbag, roslz4, tf2_msgs.msg, visualization_msgs.msg"
+    return Path(SYSTEM_PYTHON).exists() and subprocess.run([SYSTEM_PYTHON, "-c", probe],
+                                                           capture_output=True).returncode == 0
+
+
+if not _has_rosbag():
+    if os.environ.get("HSTORCH_REQUIRE_ROS1"):
+        pytest.fail("HSTORCH_REQUIRE_ROS1 is set, but the system Python has no ROS 1 rosbag (and roslz4)")
+    pytest.skip("no ROS 1 rosbag library here (the system Python's rosbag, roslz4); `bash scripts/test-ros1.sh` "
+                "installs it on Debian and runs these tests", allow_module_level=True)
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
+def test_a_bag_rosbag_wrote_reads_into_the_fixed_frame(tmp_path, compression):
+    from hstorch.data.rosbag import read_rosbag
+
+    bag = tmp_path / f"robot-{compression}.bag"
+    subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_bag_writer.py"), str(bag), compression, "6"],
+                   check=True, capture_output=True)
+    rec = read_rosbag(bag, marker_ns="people")
+    df = rec.tracks
+    assert sorted(df.agent_id.unique()) == [0, 1, 2] and len(df) == 3 * 61  # 10 Hz for 6 s, the labels left out
+    t = df.timestamp.to_numpy() - df.timestamp.min()
+    np.testing.assert_allclose(np.unique(np.round(t, 6)), np.arange(61) / 10, atol=1e-6)  # the stamps, not log times
+    for i, track in df.groupby("agent_id"):
+        s = track.timestamp.to_numpy() - T0
+        want = np.stack([-2.0 + i + 0.9 * s, 1.5 * i - 0.2 * s], 1)  # where they walked, in odom
+        np.testing.assert_allclose(track[["x", "y"]].to_numpy(), want, atol=1e-6)
+    robot = rec.meta["robot"]
+    s = np.asarray(robot["timestamp"]) - T0
+    np.testing.assert_allclose(np.stack([robot["x"], robot["y"]], 1), np.stack([0.3 * s, 0.1 * s], 1), atol=1e-6)
+    assert math.isclose(float(df.timestamp.min()), T0, abs_tol=1e-6)
