@@ -51,3 +51,22 @@ def test_a_bag_rosbag_wrote_reads_into_the_fixed_frame(tmp_path, compression):
     s = np.asarray(robot["timestamp"]) - T0
     np.testing.assert_allclose(np.stack([robot["x"], robot["y"]], 1), np.stack([0.3 * s, 0.1 * s], 1), atol=1e-6)
     assert math.isclose(float(df.timestamp.min()), T0, abs_tol=1e-6)
+
+
+def test_hst_data_info_names_the_markers_frame_and_the_command(tmp_path, capsys):
+    """`hst data info` on the rosbag-written bag: the people's frame from the markers (a MarkerArray has no
+    header), their namespaces, and a convert command that works as printed."""
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+
+    bag = tmp_path / "robot.bag"
+    subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_bag_writer.py"), str(bag), "lz4", "2"], check=True,
+                   capture_output=True)
+    assert main(["data", "info", str(bag)]) == 0
+    out = capsys.readouterr().out
+    assert "people: 6.0 a message, in base_link (markers of 2 namespaces: labels, people" in out
+    line = next(s for s in out.splitlines() if "convert: hst data convert" in s)
+    args = line.split("convert: hst ")[1].split("   (")[0].replace("DIR", str(tmp_path / "out")).split()
+    assert main(args) == 0
+    rec = Recording.from_parquet(next((tmp_path / "out").glob("*.parquet")))
+    assert rec.meta["frame"] == "odom" and sorted(rec.tracks.agent_id.unique()) == [0, 1, 2]

@@ -123,9 +123,12 @@ def test_errors_name_the_bag_and_what_to_pass(tmp_path):
         path.unlink()
 
 
-def test_markers_of_several_namespaces_need_one_named(tmp_path):
+def test_markers_of_several_namespaces_need_one_named(tmp_path, capsys):
     """A tracker's MarkerArray with a sphere and a text label per person: the namespaces are named in the
-    error, and --marker-ns picks the one; deletions are skipped."""
+    error and by hst data info (with the frame of the markers, the array having no header), and
+    --marker-ns picks the one; deletions are skipped."""
+    from hstorch.cli import main
+
     path = tmp_path / "markers"
     bag = Bag(path, False)
     ts = bag.ts
@@ -157,6 +160,10 @@ def test_markers_of_several_namespaces_need_one_named(tmp_path):
     rec = read_rosbag(path, marker_ns="people")
     assert rec.num_rows == 12 and sorted(set(rec.tracks.agent_id)) == [0, 1]
     np.testing.assert_allclose(rec.tracks.y, rec.tracks.agent_id.astype(float))
+    assert main(["data", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "in odom (markers of 2 namespaces: labels, people; --marker-ns NS)" in out
+    assert f"hst data convert {path} --marker-ns people --out DIR" in out
 
 
 def test_convert_writes_parquet_with_the_robot_path(tmp_path, capsys):

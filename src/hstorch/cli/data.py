@@ -150,6 +150,8 @@ def _print_bag(info: dict) -> None:
         rate = f"{t['rate_hz']:7.2f} Hz" if t["rate_hz"] is not None else "      - Hz"
         people = (f"  people: {t['people_per_message']:.1f} a message, in {', '.join(t['frames']) or '(no frame)'}"
                   if "frames" in t else "")
+        if len(t.get("marker_ns", ())) > 1:  # a sphere and a label per person: --marker-ns picks the people
+            people += f" (markers of {len(t['marker_ns'])} namespaces: {', '.join(t['marker_ns'])}; --marker-ns NS)"
         camera = ""
         if "camera_frame" in t:
             where = "in /tf" if t["camera_in_tf"] else "not in /tf: hst pose --bag cannot place it"
@@ -167,8 +169,10 @@ def _print_bag(info: dict) -> None:
         print("  no topic holds a list of people (docs/data.md, \"ROS bags\")")
     else:
         topic = "" if len(found) == 1 else f" --topic {found[0]['topic']}"
-        print(f"  convert: hst data convert {info['path']}{topic} --out DIR   (the people in the tf tree's fixed "
-              "frame; --frame F to choose)")
+        spaces = found[0].get("marker_ns", [])
+        ns = f" --marker-ns {'people' if 'people' in spaces else 'NS'}" if len(spaces) > 1 else ""
+        print(f"  convert: hst data convert {info['path']}{topic}{ns} --out DIR   (the people in the tf tree's "
+              "fixed frame; --frame F to choose)")
         cameras = [t["topic"] for t in info["topics"] if t["type"] in ("sensor_msgs/msg/Image",
                                                                          "sensor_msgs/msg/CompressedImage")]
         if cameras:

@@ -95,6 +95,19 @@ def people_list(msg: Any) -> list | None:
     return None
 
 
+def message_header(msg: Any) -> Any:
+    """The header a people message was stamped with: its own, or its first person's where it has no
+    stamped one (a ``MarkerArray`` has no header of its own, its markers have); None without either."""
+    own = getattr(msg, "header", None)
+    if own is not None and _stamp(own):
+        return own
+    for item in people_list(msg) or []:
+        inner = getattr(item, "header", None)
+        if inner is not None and _stamp(inner):
+            return inner
+    return own
+
+
 def _person(item: Any) -> tuple[str | int, str | None, tuple[float, float, float]] | None:
     """``(id, marker namespace or None, (x, y, z))`` of one element of the list; None for a marker that is
     not an ADD (a deletion) and for a track the tracker marks occluded (``is_occluded``: where it was not
@@ -328,15 +341,19 @@ def describe_bag(path: str | Path) -> dict[str, Any]:
             row: dict[str, Any] = {"topic": con.topic, "type": con.msgtype, "messages": con.msgcount,
                                    "rate_hz": (len(times) - 1) / gap if gap > 0 else None}
             if con.topic in people:
-                counts, frames = [], set()
+                counts, frames, spaces = [], set(), set()
                 for k, (_, _, raw) in enumerate(reader.messages(connections=[con])):
                     msg = reader.deserialize(raw, con.msgtype)
-                    counts.append(len(people_list(msg) or []))
-                    frames.add(_frame(getattr(msg, "header", None)))
+                    items = people_list(msg) or []
+                    counts.append(len(items))
+                    frames.add(_frame(message_header(msg)))  # (a MarkerArray's: its markers')
+                    spaces.update(str(m.ns) for m in items if hasattr(m, "ns") and hasattr(m, "action"))
                     if k >= 49:
                         break
                 row["people_per_message"] = float(np.mean(counts)) if counts else 0.0
                 row["frames"] = sorted(frames)
+                if spaces:
+                    row["marker_ns"] = sorted(spaces)
             if con.msgtype in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
                 first = next(reader.messages(connections=[con]), None)
                 msg = reader.deserialize(first[2], con.msgtype) if first is not None else None

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..data.rosbag import _frame, _person, _stamp, decode_image, people_list
+from ..data.rosbag import _frame, _person, _stamp, decode_image, message_header, people_list
 from .predictor import Forecast, Predictor
 
 if TYPE_CHECKING:
@@ -77,18 +77,7 @@ class RosBridge:
             out[person[0]] = person[2][:2]
         return stamp, frame, out
 
-    @staticmethod
-    def header(msg: Any) -> Any:
-        """The header a people message was stamped with: its own, or its first person's where it has no
-        stamped one (a ``MarkerArray`` has no header of its own, its markers have); None without either."""
-        own = getattr(msg, "header", None)
-        if own is not None and _stamp(own):
-            return own
-        for item in people_list(msg) or []:
-            inner = getattr(item, "header", None)
-            if inner is not None and _stamp(inner):
-                return inner
-        return own
+    header = staticmethod(message_header)  # a people message's header (a MarkerArray's: its markers')
 
     def on_people(self, msg: Any, robot_pose: tuple[float, float, float] | None = None,
                   fixed_frame: str | None = None) -> float:
