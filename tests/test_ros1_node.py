@@ -104,3 +104,13 @@ def test_the_ros1_node_predicts_the_robots_people_in_the_fixed_frame(ros_env, tm
                 np.testing.assert_allclose(lines[a * 2 + j], forecast.means[a, :, m], atol=1e-4)
     text = log.read_text()
     assert "no transform nowhere -> odom" in text and "frame skipped" in text
+
+
+def test_a_people_type_not_installed_is_named(ros_env, tmp_path):
+    """A people type whose package is not installed (as the default people_msgs/People is not among
+    Debian's ROS 1 packages): the node stops and says so."""
+    env, running = ros_env
+    log = tmp_path / "node.log"
+    node = start_node(env, running, log, people_type="no_such_msgs/People")
+    assert node.wait(120) != 0
+    assert "no message type 'no_such_msgs/People' here (is its package installed and importable?)" in log.read_text()
