@@ -29,6 +29,9 @@ def walker(i, t):
 
 def people(stamp, frame, where):
     msg = MarkerArray()
+    clear = Marker()  # as trackers lead their arrays: a DELETEALL, stamped, in no frame
+    clear.header.stamp, clear.action = stamp, Marker.DELETEALL
+    msg.markers.append(clear)
     for i, (x, y) in where.items():
         m = Marker()
         m.header.stamp, m.header.frame_id = stamp, frame

@@ -95,9 +95,18 @@ def test_ros1_stamps_read_as_ros2_ones():
     ros2 = Msg(stamp=Msg(sec=12, nanosec=250_000_000), frame_id="odom")
     assert _stamp(ros1) == _stamp(ros2) == 12.25 and _stamp(None) == 0.0
     m = marker()
-    m.header = ros1
-    assert RosBridge.header(Msg(markers=[m])) is ros1
-    assert RosBridge.header(Msg(markers=[])) is None
+    m.header, m.ns = ros1, "people"
+    bridge = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"), marker_ns="people")
+    assert bridge.header(Msg(markers=[m])) is ros1 and bridge.header(Msg(markers=[])) is None
+    # a tracker's array led by a DELETEALL (its own stamp, no frame) and a label: the people's header
+    clear, label, person = marker(), marker(), marker()
+    clear.action, clear.header = DELETEALL, Msg(stamp=Msg(sec=12, nanosec=0), frame_id="")
+    label.ns, label.header = "labels", Msg(stamp=Msg(sec=12, nanosec=0), frame_id="map")
+    person.ns, person.header = "people", ros2
+    array = Msg(markers=[clear, label, person])
+    assert bridge.header(array) is ros2 and bridge.detections(array)[:2] == (12.25, "odom")
+    plain = RosBridge(bridge.predictor)  # no marker_ns: the DELETEALL is still not the people's header
+    assert plain.header(Msg(markers=[clear, person])) is ros2
 
 
 def test_bad_messages_are_refused():

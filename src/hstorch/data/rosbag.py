@@ -95,13 +95,17 @@ def people_list(msg: Any) -> list | None:
     return None
 
 
-def message_header(msg: Any) -> Any:
+def message_header(msg: Any, marker_ns: str | None = None) -> Any:
     """The header a people message was stamped with: its own, or its first person's where it has no
-    stamped one (a ``MarkerArray`` has no header of its own, its markers have); None without either."""
+    stamped one (a ``MarkerArray`` has no header of its own, its markers have: the first ADD marker's, of
+    ``marker_ns`` when given, not a DELETEALL's that leads the array); None without either."""
     own = getattr(msg, "header", None)
     if own is not None and _stamp(own):
         return own
     for item in people_list(msg) or []:
+        if hasattr(item, "ns") and hasattr(item, "action") and (
+                item.action != 0 or (marker_ns is not None and item.ns != marker_ns)):
+            continue  # a deletion, or a marker of another namespace
         inner = getattr(item, "header", None)
         if inner is not None and _stamp(inner):
             return inner

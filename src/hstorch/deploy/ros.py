@@ -64,20 +64,20 @@ class RosBridge:
         items = people_list(msg)
         if items is None:
             raise ValueError(f"a {type(msg).__name__} holds no list of people (hstorch.data.rosbag.LIST_FIELDS)")
-        header = getattr(msg, "header", None)
+        header = self.header(msg)
         stamp, frame = _stamp(header), _frame(header)
         out: dict[Hashable, tuple[float, float]] = {}
         for item in items:
             person = _person(item)
             if person is None or (person[1] is not None and self.marker_ns is not None and person[1] != self.marker_ns):
                 continue
-            if not stamp:
-                stamp = _stamp(getattr(item, "header", None))
-            frame = frame or _frame(getattr(item, "header", None))
             out[person[0]] = person[2][:2]
         return stamp, frame, out
 
-    header = staticmethod(message_header)  # a people message's header (a MarkerArray's: its markers')
+    def header(self, msg: Any) -> Any:
+        """The header a people message was stamped with (a MarkerArray's: its first person marker's, of
+        ``marker_ns``); None without one (``hstorch.data.rosbag.message_header``)."""
+        return message_header(msg, self.marker_ns)
 
     def on_people(self, msg: Any, robot_pose: tuple[float, float, float] | None = None,
                   fixed_frame: str | None = None) -> float:
