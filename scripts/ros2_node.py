@@ -20,21 +20,32 @@ and those keypoints go with the next people message.
 
 The conversions (message -> detections -> Predictor -> markers) are hstorch.deploy.ros.RosBridge, tested
 without ROS (tests/test_ros_bridge.py); this file is only the rclpy wiring, run in tests/test_ros2_node.py
-against stand-ins for rclpy, tf2_ros and the message packages (no ROS on CI): docs/deploy.md.
+against stand-ins for rclpy, tf2_ros and the message packages, and in tests/test_ros2_live.py on a real
+rclpy (the ROS 2 wheels on PyPI, without tf2_ros: people in the fixed frame): docs/deploy.md.
 """
 
 from __future__ import annotations
+
+import importlib
 
 import rclpy
 from geometry_msgs.msg import Point
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
-from rosidl_runtime_py.utilities import get_message
-from tf2_ros import Buffer, TransformException, TransformListener
 from visualization_msgs.msg import Marker, MarkerArray
 
 from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_of, yaw_of
+
+
+def message_class(name: str) -> type:
+    """The class of ``package/msg/Type`` (what rosidl_runtime_py's get_message gives, without needing it:
+    rclpy from pip wheels comes without)."""
+    package, _, kind = name.replace("/msg/", "/").partition("/")
+    try:
+        return getattr(importlib.import_module(f"{package}.msg"), kind)
+    except (ImportError, AttributeError):
+        raise SystemExit(f"hst: no message type {name!r} here (is its package installed and importable?)") from None
 
 
 class HSTNode(Node):
@@ -48,11 +59,13 @@ class HSTNode(Node):
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)
-        if self.fixed:
-            self.tf = Buffer()
-            self.listener = TransformListener(self.tf, self)
+        if self.fixed:  # (tf2_ros only then: people already in a fixed frame need none)
+            import tf2_ros
+
+            self.tf, self.tf_error = tf2_ros.Buffer(), tf2_ros.TransformException
+            self.listener = tf2_ros.TransformListener(self.tf, self)
         self.pub = self.create_publisher(MarkerArray, "~/markers", 1)
-        self.create_subscription(get_message(p["people_type"]), p["people_topic"], self.on_people, 10)
+        self.create_subscription(message_class(p["people_type"]), p["people_topic"], self.on_people, 10)
         self.get_logger().info(f"hst: {p['people_topic']} -> ~/markers ({p['checkpoint'] or p['pretrained']})")
         self.poser = None
         if p["image_topic"]:
@@ -69,8 +82,8 @@ class HSTNode(Node):
 
         (self.poser, info), self.camera_matrix, self.k = camera, camera_matrix, None
         self.pose_every, self.posed_at = 1.0 / float(p["pose_hz"]), -float("inf")
-        self.create_subscription(get_message("sensor_msgs/msg/CameraInfo"), info, self.on_info, 1)
-        self.create_subscription(get_message(p["image_type"]), p["image_topic"], self.on_image, 1)
+        self.create_subscription(message_class("sensor_msgs/msg/CameraInfo"), info, self.on_info, 1)
+        self.create_subscription(message_class(p["image_type"]), p["image_topic"], self.on_image, 1)
         self.get_logger().info(f"hst: keypoints from {p['image_topic']} ({info})")
 
     def on_info(self, msg) -> None:  # noqa: ANN001
@@ -83,7 +96,7 @@ class HSTNode(Node):
             return
         try:  # the camera's optical frame in the fixed frame when the image was taken
             tf = self.tf.lookup_transform(self.fixed, msg.header.frame_id, stamp, timeout=Duration(seconds=0.05))
-        except TransformException as e:
+        except self.tf_error as e:
             self.get_logger().warning(f"hst: no transform {msg.header.frame_id} -> {self.fixed}: {e}",
                                       throttle_duration_sec=5.0)
             return
@@ -102,7 +115,7 @@ class HSTNode(Node):
             try:  # the pose of the people's frame in the fixed frame when they were seen
                 tf = self.tf.lookup_transform(self.fixed, header.frame_id, Time.from_msg(header.stamp),
                                               timeout=Duration(seconds=0.05))
-            except TransformException as e:
+            except self.tf_error as e:
                 self.get_logger().warning(f"hst: no transform {header.frame_id} -> {self.fixed}: {e}",
                                           throttle_duration_sec=5.0)
                 return

@@ -102,8 +102,10 @@ def stand_ins() -> dict[str, types.ModuleType]:
         "rclpy.duration": module("rclpy.duration", Duration=lambda seconds: seconds),
         "rclpy.time": module("rclpy.time", Time=SimpleNamespace(
             from_msg=lambda stamp: stamp.sec + stamp.nanosec * 1e-9)),
-        "rosidl_runtime_py": module("rosidl_runtime_py"),
-        "rosidl_runtime_py.utilities": module("rosidl_runtime_py.utilities", get_message=lambda name: name),
+        "people_msgs": module("people_msgs"),
+        "people_msgs.msg": module("people_msgs.msg", People=type("People", (), {})),
+        "sensor_msgs": module("sensor_msgs"),
+        "sensor_msgs.msg": module("sensor_msgs.msg", **{n: type(n, (), {}) for n in ("Image", "CameraInfo")}),
         "tf2_ros": module("tf2_ros", Buffer=Buffer, TransformException=TransformException,
                           TransformListener=lambda buffer, node: None),
         "geometry_msgs": module("geometry_msgs"),
@@ -131,7 +133,7 @@ def test_the_node_predicts_people_of_the_robots_frame_in_the_fixed_frame(node_mo
     Node.overrides = {"fixed_frame": "odom", "people_topic": "/tracked", "modes": 2}
     node = node_module.HSTNode()
     ((typ, topic, callback),) = node.subscriptions
-    assert (typ, topic) == ("people_msgs/msg/People", "/tracked")
+    assert (typ, topic) == (sys.modules["people_msgs.msg"].People, "/tracked")
     reference = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"), modes=2)
     ts = typestore(True)
     for k in range(8):

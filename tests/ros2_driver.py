@@ -1,0 +1,82 @@
+"""The other side of tests/test_ros2_live.py, run with a Python that has rclpy: three people walking,
+published in odom as a MarkerArray led by a DELETEALL (one frame every 0.4 s of ROS time), the node's
+~/markers kept; then a stamp back in time. Writes what it sent and got as JSON.
+
+    python tests/ros2_driver.py OUT.json STEPS
+"""
+
+import json
+import sys
+import time
+
+import rclpy
+from builtin_interfaces.msg import Time
+from rclpy.node import Node
+from visualization_msgs.msg import Marker, MarkerArray
+
+T0 = 1000.0  # seconds: the stamps' origin (ROS time, not the wall clock)
+
+
+def walker(i, t):
+    return (-2.0 + i + 0.9 * t, 1.5 * i - 0.2 * t)
+
+
+def stamp(seconds):
+    sec = int(seconds)
+    return Time(sec=sec, nanosec=round((seconds - sec) * 1e9))
+
+
+def people(seconds, where):
+    msg = MarkerArray()
+    clear = Marker()  # as trackers lead their arrays: a DELETEALL, stamped, in no frame
+    clear.header.stamp, clear.action = stamp(seconds), Marker.DELETEALL
+    msg.markers.append(clear)
+    for i, (x, y) in where.items():
+        m = Marker()
+        m.header.stamp, m.header.frame_id = stamp(seconds), "odom"
+        m.ns, m.id, m.type, m.action = "people", i, Marker.CYLINDER, Marker.ADD
+        m.pose.position.x, m.pose.position.y = x, y
+        m.pose.orientation.w = 1.0
+        msg.markers.append(m)
+    return msg
+
+
+def main():
+    out, steps = sys.argv[1], int(sys.argv[2])
+    rclpy.init()
+    node = Node("driver")
+    got = []
+    pub = node.create_publisher(MarkerArray, "/tracked", 10)
+    node.create_subscription(MarkerArray, "/hst/markers", got.append, 10)
+
+    def wait(what, until, seconds):
+        deadline = time.time() + seconds
+        while not until():
+            if time.time() > deadline:
+                raise SystemExit(f"ros2_driver: no {what} in {seconds} s")
+            rclpy.spin_once(node, timeout_sec=0.02)
+
+    wait("node", lambda: pub.get_subscription_count() and node.count_publishers("/hst/markers"), 120)
+    time.sleep(0.5)  # (discovery both ways: the node's publisher matched to our subscription)
+    sent = []
+    for k in range(steps):
+        t = T0 + 0.4 * k
+        world = {i: walker(i, 0.4 * k) for i in range(3)}
+        pub.publish(people(t, world))
+        sent.append({"t": t, "world": {str(i): list(p) for i, p in world.items()}})
+        wait(f"markers for step {k}", lambda k=k: len(got) > k, 30)
+    pub.publish(people(T0 - 1.0, {0: (1.0, 1.0)}))  # back in time: skipped, nothing published
+    end = time.time() + 1.5
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    arrays = [[{"ns": m.ns, "id": m.id, "action": m.action, "frame": m.header.frame_id,
+                "stamp": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, "points": [[p.x, p.y] for p in m.points],
+                "position": [m.pose.position.x, m.pose.position.y]} for m in a.markers] for a in got]
+    with open(out, "w") as f:
+        json.dump({"sent": sent, "markers": arrays}, f)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()

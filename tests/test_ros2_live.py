@@ -1,0 +1,65 @@
+"""scripts/ros2_node.py on a real rclpy (the ROS 2 wheels on PyPI: ``pip install ros-rclpy
+ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs``; ``scripts/test-ros2.sh`` makes an
+environment with them): real DDS topics, message classes, parameters and stamps. Those wheels have no
+tf2_ros, so the people are published in the fixed frame; the tf lookups are tested against stand-ins
+(tests/test_ros2_node.py) and, through the same bridge, against a real ROS 1 (tests/test_ros1_node.py)."""
+
+import json
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+try:
+    import rclpy  # noqa: F401
+    import visualization_msgs.msg  # noqa: F401
+except ImportError as e:
+    if os.environ.get("HSTORCH_REQUIRE_ROS2"):
+        pytest.fail(f"HSTORCH_REQUIRE_ROS2 is set, but rclpy or visualization_msgs is missing ({e})")
+    pytest.skip(f"no rclpy here ({e}); `bash scripts/test-ros2.sh` makes an environment with the ROS 2 wheels "
+                "and runs these tests", allow_module_level=True)
+
+
+def test_the_ros2_node_on_real_rclpy_publishes_the_forecast(tmp_path):
+    """Three people in odom as a MarkerArray: at every frame the node's markers are the forecast a
+    Predictor gives for them; a stamp back in time publishes nothing and logs a warning."""
+    from hstorch import Predictor
+
+    env = {**os.environ, "ROS_DOMAIN_ID": str(random.randrange(1, 100)), "ROS_LOG_DIR": str(tmp_path),
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_LOCALHOST_ONLY": "1"}
+    log = (tmp_path / "node.log").open("w")
+    node = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "ros2_node.py"), "--ros-args", "-p",
+                             "people_topic:=/tracked", "-p", "people_type:=visualization_msgs/msg/MarkerArray",
+                             "-p", "marker_ns:=people", "-p", "modes:=2"], env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+    try:
+        steps = 8
+        driver = subprocess.run([sys.executable, str(ROOT / "tests" / "ros2_driver.py"), str(tmp_path / "out.json"),
+                                 str(steps)], env=env, capture_output=True, text=True, timeout=240)
+    finally:
+        node.terminate()
+        node.wait(20)
+        log.close()
+    text = (tmp_path / "node.log").read_text()
+    assert driver.returncode == 0, driver.stderr + text
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert len(out["markers"]) == steps  # none for the frame back in time
+    reference = Predictor.from_pretrained("eth_ucy-zara1")
+    for sent, array in zip(out["sent"], out["markers"], strict=True):
+        reference.update(sent["t"], {int(i): tuple(p) for i, p in sent["world"].items()})
+        forecast = reference.predict()
+        assert array[0]["action"] == 3 and {m["frame"] for m in array} == {"odom"}  # DELETEALL first
+        np.testing.assert_allclose([m["stamp"] for m in array], sent["t"], atol=1e-6)
+        spheres = {m["id"]: m["position"] for m in array if m["ns"] == "hst_most_likely"}
+        np.testing.assert_allclose([spheres[a] for a in range(3)], forecast.most_likely[:, -1], atol=1e-4)
+        lines = {m["id"]: m["points"] for m in array if m["ns"] == "hst_modes"}
+        for a in range(3):
+            for j, m in enumerate(forecast.likeliest_modes(2)):
+                np.testing.assert_allclose(lines[a * 2 + j], forecast.means[a, :, m], atol=1e-4)
+    assert "frame skipped" in text
