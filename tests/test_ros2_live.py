@@ -1,6 +1,6 @@
 """scripts/ros2_node.py on a real rclpy (the ROS 2 wheels on PyPI: ``pip install ros-rclpy
-ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs``; ``scripts/test-ros2.sh`` makes an
-environment with them): real DDS topics, message classes, parameters and stamps. Those wheels have no
+ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs``; ``scripts/test-ros2.sh`` installs them
+and runs this): real DDS topics, message classes, parameters and stamps. Those wheels have no
 tf2_ros, so the people are published in the fixed frame; the tf lookups are tested against stand-ins
 (tests/test_ros2_node.py) and, through the same bridge, against a real ROS 1 (tests/test_ros1_node.py)."""
 
@@ -22,7 +22,7 @@ try:
 except ImportError as e:
     if os.environ.get("HSTORCH_REQUIRE_ROS2"):
         pytest.fail(f"HSTORCH_REQUIRE_ROS2 is set, but rclpy or visualization_msgs is missing ({e})")
-    pytest.skip(f"no rclpy here ({e}); `bash scripts/test-ros2.sh` makes an environment with the ROS 2 wheels "
+    pytest.skip(f"no rclpy here ({e}); `bash scripts/test-ros2.sh` installs the ROS 2 wheels "
                 "and runs these tests", allow_module_level=True)
 
 
