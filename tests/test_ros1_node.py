@@ -12,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+from live_markers import assert_markers_are_the_forecast
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM_PYTHON = "/usr/bin/python3"
@@ -74,8 +74,6 @@ def test_the_ros1_node_predicts_the_robots_people_in_the_fixed_frame(ros_env, tm
     """People in base_link of a robot that drives and turns, tf from odom: the node's markers are, at every
     frame, the forecast a Predictor gives for the same people in odom; a frame tf cannot place and a stamp
     back in time are skipped with a warning and publish nothing."""
-    from hstorch import Predictor
-
     env, running = ros_env
     log = tmp_path / "node.log"
     start_node(env, running, log, people_topic="/tracked", people_type="visualization_msgs/MarkerArray",
@@ -88,20 +86,7 @@ def test_the_ros1_node_predicts_the_robots_people_in_the_fixed_frame(ros_env, tm
     out = json.loads((tmp_path / "out.json").read_text())
     assert len(out["markers"]) == steps  # one array a frame; none for the two bad frames
 
-    reference = Predictor.from_pretrained("eth_ucy-zara1")
-    for sent, array in zip(out["sent"], out["markers"], strict=True):
-        reference.update(sent["t"], {int(i): tuple(p) for i, p in sent["world"].items()})
-        forecast = reference.predict()
-        assert array[0]["action"] == 3  # DELETEALL first
-        assert {m["frame"] for m in array} == {"odom"}
-        np.testing.assert_allclose([m["stamp"] for m in array], sent["t"], atol=1e-6)  # the people's stamp
-        spheres = {m["id"]: m["position"] for m in array if m["ns"] == "hst_most_likely"}
-        np.testing.assert_allclose([spheres[a] for a in range(3)], forecast.most_likely[:, -1], atol=1e-4)
-        lines = {m["id"]: m["points"] for m in array if m["ns"] == "hst_modes"}
-        modes = forecast.likeliest_modes(2)
-        for a in range(3):
-            for j, m in enumerate(modes):
-                np.testing.assert_allclose(lines[a * 2 + j], forecast.means[a, :, m], atol=1e-4)
+    assert_markers_are_the_forecast(out, modes=2)
     text = log.read_text()
     assert "no transform nowhere -> odom" in text and "frame skipped" in text
 

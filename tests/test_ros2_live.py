@@ -11,8 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
+from live_markers import assert_markers_are_the_forecast
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,8 +29,6 @@ except ImportError as e:
 def test_the_ros2_node_on_real_rclpy_publishes_the_forecast(tmp_path):
     """Three people in odom as a MarkerArray: at every frame the node's markers are the forecast a
     Predictor gives for them; a stamp back in time publishes nothing and logs a warning."""
-    from hstorch import Predictor
-
     env = {**os.environ, "ROS_DOMAIN_ID": str(random.randrange(1, 100)), "ROS_LOG_DIR": str(tmp_path),
            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_LOCALHOST_ONLY": "1"}
     log = (tmp_path / "node.log").open("w")
@@ -50,16 +48,5 @@ def test_the_ros2_node_on_real_rclpy_publishes_the_forecast(tmp_path):
     assert driver.returncode == 0, driver.stderr + text
     out = json.loads((tmp_path / "out.json").read_text())
     assert len(out["markers"]) == steps  # none for the frame back in time
-    reference = Predictor.from_pretrained("eth_ucy-zara1")
-    for sent, array in zip(out["sent"], out["markers"], strict=True):
-        reference.update(sent["t"], {int(i): tuple(p) for i, p in sent["world"].items()})
-        forecast = reference.predict()
-        assert array[0]["action"] == 3 and {m["frame"] for m in array} == {"odom"}  # DELETEALL first
-        np.testing.assert_allclose([m["stamp"] for m in array], sent["t"], atol=1e-6)
-        spheres = {m["id"]: m["position"] for m in array if m["ns"] == "hst_most_likely"}
-        np.testing.assert_allclose([spheres[a] for a in range(3)], forecast.most_likely[:, -1], atol=1e-4)
-        lines = {m["id"]: m["points"] for m in array if m["ns"] == "hst_modes"}
-        for a in range(3):
-            for j, m in enumerate(forecast.likeliest_modes(2)):
-                np.testing.assert_allclose(lines[a * 2 + j], forecast.means[a, :, m], atol=1e-4)
+    assert_markers_are_the_forecast(out, modes=2)
     assert "frame skipped" in text
