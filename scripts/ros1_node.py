@@ -1,7 +1,8 @@
 """A rospy node (ROS 1): tracked people in, HST forecasts out as a MarkerArray (RViz), at the tracker's rate.
 
 Run it where ROS 1 is set up (a sourced Noetic workspace, or Debian's packages: ``apt install
-python3-rospy python3-tf2-ros python3-visualization-msgs``), with hstorch installed in the same Python:
+python3-rospy python3-tf2-ros python3-visualization-msgs``, and ``python3-sensor-msgs`` for a camera), with
+hstorch installed in the same Python:
 
     python3 scripts/ros1_node.py _people_topic:=/people _people_type:=people_msgs/People \
         _fixed_frame:=odom _pretrained:=eth_ucy-zara1
@@ -20,7 +21,8 @@ sensor_msgs/CompressedImage; its CameraInfo on ``camera_info_topic``, by default
 ``pose_people`` and ``pose_hz``, as in the ROS 2 node (needs the pose extra and fixed_frame).
 
 The conversions are hstorch.deploy.ros.RosBridge, shared with the ROS 2 node; tests/test_ros1_node.py runs
-this node against a real ROS 1 master, tf2 and rospy messages where they are installed (docs/deploy.md).
+this node, its camera path included, against a real ROS 1 master, tf2 and rospy messages where they are
+installed (docs/deploy.md).
 """
 
 from __future__ import annotations

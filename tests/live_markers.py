@@ -4,24 +4,32 @@ at every frame a driver sent, the forecast a Predictor gives for the same people
 import numpy as np
 
 from hstorch import Predictor
+from hstorch.deploy.predictor import Forecast
 
 
 def assert_markers_are_the_forecast(out: dict, modes: int, frame: str = "odom") -> None:
     """``out``: a driver's JSON, ``sent`` (``t`` and ``world``, the people's fixed-frame positions) and
-    ``markers`` (each array the node published, in order). Each array leads with a DELETEALL, lies in
-    ``frame`` at the people's stamp, and draws the forecast (1e-4 m): a line strip through the means of
-    each of the ``modes`` likeliest modes and a sphere at the most likely end, per person."""
+    ``markers`` (each array the node published, in order). Each array is the forecast of a Predictor
+    given the same people (:func:`assert_array_draws`)."""
     reference = Predictor.from_pretrained("eth_ucy-zara1")
     assert len(out["markers"]) == len(out["sent"])
     for sent, array in zip(out["sent"], out["markers"], strict=True):
         reference.update(sent["t"], {int(i): tuple(p) for i, p in sent["world"].items()})
-        forecast = reference.predict()
-        people = len(sent["world"])
-        assert array[0]["action"] == 3 and {m["frame"] for m in array} == {frame}  # DELETEALL first
-        np.testing.assert_allclose([m["stamp"] for m in array], sent["t"], atol=1e-6)  # the people's stamp
-        spheres = {m["id"]: m["position"] for m in array if m["ns"] == "hst_most_likely"}
-        np.testing.assert_allclose([spheres[a] for a in range(people)], forecast.most_likely[:, -1], atol=1e-4)
-        lines = {m["id"]: m["points"] for m in array if m["ns"] == "hst_modes"}
-        for a in range(people):
-            for j, m in enumerate(forecast.likeliest_modes(modes)):
-                np.testing.assert_allclose(lines[a * modes + j], forecast.means[a, :, m], atol=1e-4)
+        assert_array_draws(array, reference.predict(), sent["t"], modes, frame)
+
+
+def assert_array_draws(array: list[dict], forecast: Forecast, stamp: float, modes: int, frame: str = "odom") -> None:
+    """One published array (its markers as a driver writes them: ns, id, action, frame, stamp, points,
+    position) leads with a DELETEALL, lies in ``frame`` at ``stamp``, and draws ``forecast`` (1e-4 m): a
+    line strip through the means of each of the ``modes`` likeliest modes and a sphere at the most likely
+    end, per person."""
+    people = len(forecast.track_ids)
+    assert array[0]["action"] == 3 and {m["frame"] for m in array} == {frame}  # DELETEALL first
+    np.testing.assert_allclose([m["stamp"] for m in array], stamp, atol=1e-6)  # the people's stamp
+    spheres = {m["id"]: m["position"] for m in array if m["ns"] == "hst_most_likely"}
+    assert sorted(spheres) == list(range(people))
+    np.testing.assert_allclose([spheres[a] for a in range(people)], forecast.most_likely[:, -1], atol=1e-4)
+    lines = {m["id"]: m["points"] for m in array if m["ns"] == "hst_modes"}
+    for a in range(people):
+        for j, m in enumerate(forecast.likeliest_modes(modes)):
+            np.testing.assert_allclose(lines[a * modes + j], forecast.means[a, :, m], atol=1e-4)

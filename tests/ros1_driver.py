@@ -4,6 +4,12 @@ node's ~markers kept; then a frame tf cannot place and a stamp back in time. Wri
 as JSON.
 
     python3 tests/ros1_driver.py OUT.json STEPS
+
+With ``--camera``, it plays a plan the test made (no numpy here): after the camera's CameraInfo, per
+frame the /tf transforms, a camera image (sensor_msgs/Image or CompressedImage, its bytes read from
+IMAGES at the plan's offsets) and the people (in base_link); it keeps the node's markers.
+
+    python3 tests/ros1_driver.py --camera PLAN.json IMAGES OUT.json
 """
 
 import json
@@ -13,6 +19,7 @@ import time
 
 import rospy
 from geometry_msgs.msg import TransformStamped
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -59,7 +66,62 @@ def wait(what, until, seconds):
         time.sleep(0.02)
 
 
+def as_json(arrays):
+    """The node's MarkerArrays as the test reads them."""
+    return [[{"ns": m.ns, "id": m.id, "type": m.type, "action": m.action, "frame": m.header.frame_id,
+              "stamp": m.header.stamp.to_sec(), "points": [[p.x, p.y] for p in m.points],
+              "position": [m.pose.position.x, m.pose.position.y]} for m in a.markers] for a in arrays]
+
+
+def camera(plan_file, images_file, out):
+    with open(plan_file) as f:
+        plan = json.load(f)
+    with open(images_file, "rb") as f:
+        images = f.read()
+    rospy.init_node("driver", disable_signals=True)
+    got = []
+    tf_pub = rospy.Publisher("/tf", TFMessage, queue_size=10)
+    pub = rospy.Publisher("/tracked", MarkerArray, queue_size=10)
+    compressed = plan["image_type"].endswith("CompressedImage")
+    image_pub = rospy.Publisher(plan["image_topic"], CompressedImage if compressed else Image, queue_size=10)
+    info_pub = rospy.Publisher(plan["info_topic"], CameraInfo, queue_size=1, latch=True)
+    sub = rospy.Subscriber("/hst/markers", MarkerArray, got.append)
+    pubs = (tf_pub, pub, image_pub, info_pub)
+    wait("node", lambda: all(p.get_num_connections() for p in pubs) and sub.get_num_connections(), 120)
+    cam = plan["info"]
+    info = CameraInfo(width=cam["width"], height=cam["height"], K=cam["K"])
+    info.header.frame_id = cam["frame"]
+    info_pub.publish(info)
+    time.sleep(0.5)  # the node has the camera matrix before the first image
+    for k, frame in enumerate(plan["frames"]):
+        tfs = []
+        for parent, child, stamp, x, y, z, qx, qy, qz, qw in frame["tf"]:
+            tf = TransformStamped()
+            tf.header.stamp, tf.header.frame_id, tf.child_frame_id = rospy.Time.from_sec(stamp), parent, child
+            tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = x, y, z
+            r = tf.transform.rotation
+            r.x, r.y, r.z, r.w = qx, qy, qz, qw
+            tfs.append(tf)
+        tf_pub.publish(TFMessage(transforms=tfs))
+        time.sleep(0.05)  # the node's tf listener has them before the image and the people come
+        im = frame["image"]
+        data = images[im["offset"]:im["offset"] + im["size"]]
+        msg = CompressedImage(format=im["format"], data=data) if compressed else Image(
+            height=im["height"], width=im["width"], encoding=im["encoding"], step=im["step"], data=data)
+        msg.header.stamp, msg.header.frame_id = rospy.Time.from_sec(im["stamp"]), cam["frame"]
+        image_pub.publish(msg)
+        time.sleep(0.25)  # posed (or passed over) before the people come
+        pub.publish(people(rospy.Time.from_sec(frame["t"]), "base_link",
+                           {int(i): p for i, p in frame["people"].items()}))
+        wait(f"markers for frame {k}", lambda k=k: len(got) > k, 30)
+    time.sleep(0.5)
+    with open(out, "w") as f:
+        json.dump({"markers": as_json(got)}, f)
+
+
 def main():
+    if sys.argv[1] == "--camera":
+        return camera(*sys.argv[2:5])
     out, steps = sys.argv[1], int(sys.argv[2])
     rospy.init_node("driver", disable_signals=True)
     got = []
@@ -84,11 +146,8 @@ def main():
     pub.publish(people(rospy.Time.from_sec(T0 + t), "nowhere", {0: (1.0, 1.0)}))
     pub.publish(people(rospy.Time.from_sec(T0 - 1.0), "odom", {0: (1.0, 1.0)}))
     time.sleep(1.5)
-    arrays = [[{"ns": m.ns, "id": m.id, "type": m.type, "action": m.action, "frame": m.header.frame_id,
-                "stamp": m.header.stamp.to_sec(), "points": [[p.x, p.y] for p in m.points],
-                "position": [m.pose.position.x, m.pose.position.y]} for m in a.markers] for a in got]
     with open(out, "w") as f:
-        json.dump({"sent": sent, "markers": arrays}, f)
+        json.dump({"sent": sent, "markers": as_json(got)}, f)
 
 
 if __name__ == "__main__":

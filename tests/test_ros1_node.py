@@ -1,19 +1,23 @@
 """scripts/ros1_node.py against a real ROS 1: a rosmaster, tf2 and rospy messages (Debian's packages:
-``apt install python3-rospy python3-rosmaster python3-tf2-ros python3-visualization-msgs``;
+``apt install python3-rospy python3-rosmaster python3-tf2-ros python3-visualization-msgs python3-sensor-msgs``;
 ``scripts/test-ros1.sh`` installs them where it may). The node runs in this environment's Python with
 the system's ROS packages after its own; tests/ros1_driver.py, in the system's Python, plays the robot."""
 
+import io
 import json
+import math
 import os
 import shutil
 import socket
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
+import numpy as np
 import pytest
-from live_markers import assert_markers_are_the_forecast
+from live_markers import assert_array_draws, assert_markers_are_the_forecast
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM_PYTHON = "/usr/bin/python3"
@@ -31,8 +35,8 @@ def ros_packages() -> str | None:
 PACKAGES = ros_packages()
 if PACKAGES is None:
     if os.environ.get("HSTORCH_REQUIRE_ROS1"):
-        pytest.fail("HSTORCH_REQUIRE_ROS1 is set, but there is no ROS 1 here (rosmaster, rospy, tf2_ros)")
-    pytest.skip("no ROS 1 here (rosmaster and the system Python's rospy, tf2_ros, visualization_msgs); "
+        pytest.fail("HSTORCH_REQUIRE_ROS1 is set, but there is no ROS 1 here (rosmaster, rospy, tf2_ros, sensor_msgs)")
+    pytest.skip("no ROS 1 here (rosmaster and the system Python's rospy, tf2_ros, visualization_msgs, sensor_msgs); "
                 "`bash scripts/test-ros1.sh` installs them on Debian and runs these tests", allow_module_level=True)
 
 
@@ -59,10 +63,11 @@ def ros_env(tmp_path):
             p.kill()
 
 
-def start_node(env: dict, running: list, log: Path, **params: object) -> subprocess.Popen:
-    """The node in this Python (hstorch), the system's ROS packages after this environment's own."""
-    code = (f"import sys, runpy; sys.path.append({PACKAGES!r}); "
-            f"runpy.run_path({str(ROOT / 'scripts' / 'ros1_node.py')!r}, run_name='__main__')")
+def start_node(env: dict, running: list, log: Path, prelude: str = "", **params: object) -> subprocess.Popen:
+    """The node in this Python (hstorch), the system's ROS packages after this environment's own;
+    ``prelude``: code run first."""
+    run = f"runpy.run_path({str(ROOT / 'scripts' / 'ros1_node.py')!r}, run_name='__main__')"
+    code = "; ".join(c for c in ("import sys, runpy", f"sys.path.append({PACKAGES!r})", prelude, run) if c)
     args = [f"_{k}:={v}" for k, v in params.items()]
     node = subprocess.Popen([sys.executable, "-c", code, *args], env=env, stdout=log.open("w"),
                             stderr=subprocess.STDOUT)
@@ -99,3 +104,96 @@ def test_a_people_type_not_installed_is_named(ros_env, tmp_path):
     node = start_node(env, running, log, people_type="no_such_msgs/People")
     assert node.wait(120) != 0
     assert "no message type 'no_such_msgs/People' here (is its package installed and importable?)" in log.read_text()
+
+
+@pytest.mark.parametrize("image_type", ["sensor_msgs/Image", "sensor_msgs/CompressedImage"])
+def test_the_ros1_node_poses_the_people_its_camera_sees(ros_env, tmp_path, image_type):
+    """A model that reads keypoints, a camera on the robot (tests/test_pose_bag.py's scene: its CameraInfo,
+    its images, raw or PNG, and its optical frame in tf at each image's stamp) and people in base_link
+    every 0.4 s, each frame 30 ms after an image: the node poses the people of the last frame in view (a
+    stand-in for BlazePose) on at most 1.5 images a second (every other one: the steps without keypoints
+    tell), and at every frame its markers are the forecast of the same messages put through a RosBridge
+    here with the same poser. A bridge without the camera forecasts otherwise."""
+    pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+    import test_pose_bag as scene
+    from bag_writer import T0, quaternion, typestore
+    from PIL import Image
+    from test_ros2_node import in_base_link, keypoint_model
+    from test_ros_bridge import people
+
+    from hstorch import Predictor
+    from hstorch.deploy.ros import RosBridge, rotation_of, yaw_of
+    from hstorch.pose.online import CameraKeypoints
+
+    env, running = ros_env
+    model = keypoint_model(tmp_path / "kp.safetensors")
+    compressed = image_type.endswith("CompressedImage")
+    topic = "/camera/color/image_raw" + ("/compressed" if compressed else "")
+    optical = "camera_color_optical_frame"
+    frames, blobs, offset = [], [], 0
+    for k in range(12):  # people every 0.4 s (the model's dt), each 30 ms after an image
+        t, ti = 0.4 * k + 0.003, 0.4 * k - 0.027
+        x, y, yaw = scene.robot(t)
+        rot, pos = scene.camera(ti)
+        img = scene.draw(ti)
+        if compressed:
+            buffer = io.BytesIO()
+            Image.fromarray(img).save(buffer, format="PNG")
+            blob = buffer.getvalue()
+        else:
+            blob = img.tobytes()
+        image = {"stamp": T0 + ti, "offset": offset, "size": len(blob), "format": "png", "encoding": "rgb8",
+                 "height": img.shape[0], "width": img.shape[1], "step": img.shape[1] * 3}
+        blobs.append(blob)
+        offset += len(blob)
+        frames.append({"t": T0 + t, "people": {str(i): list(p) for i, p in in_base_link((x, y, yaw),
+                                                                                       scene.people(t)).items()},
+                       "tf": [["odom", "base_link", T0 + t, x, y, 0.0, *quaternion(scene.rot_z(yaw))],
+                              ["odom", optical, T0 + ti, *map(float, pos), *quaternion(rot)]], "image": image})
+    plan = {"image_type": image_type, "image_topic": topic, "info_topic": "/camera/color/camera_info",
+            "info": {"K": scene.K.reshape(-1).tolist(), "width": scene.SIZE[0], "height": scene.SIZE[1],
+                     "frame": optical}, "frames": frames}
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    (tmp_path / "images.bin").write_bytes(b"".join(blobs))
+
+    log = tmp_path / "node.log"
+    stand_in = (f"sys.path.insert(0, {str(ROOT / 'tests')!r}); import test_pose_bag, hstorch.pose.extract; "
+                "hstorch.pose.extract.PoseEstimator = test_pose_bag.StandIn")
+    start_node(env, running, log, prelude=stand_in, people_topic="/tracked",
+               people_type="visualization_msgs/MarkerArray", marker_ns="people", fixed_frame="odom", modes=2,
+               checkpoint=model, image_topic=topic, image_type=image_type, pose_hz=1.5)
+    driver = subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_driver.py"), "--camera",
+                             str(tmp_path / "plan.json"), str(tmp_path / "images.bin"), str(tmp_path / "out.json")],
+                            env=env, capture_output=True, text=True, timeout=240)
+    assert driver.returncode == 0, driver.stderr + log.read_text()
+    arrays = json.loads((tmp_path / "out.json").read_text())["markers"]
+    assert f"keypoints from {topic}" in log.read_text()
+
+    ts = typestore(True)
+    bridge, plain = (RosBridge(Predictor.from_checkpoint(model), modes=2, frame_id="odom") for _ in range(2))
+    poser, posed_at, posed = CameraKeypoints(max_people=3, estimator=scene.StandIn()), -math.inf, 0
+    assert len(arrays) == len(frames)
+    for frame, array in zip(frames, arrays, strict=True):
+        q = frame["tf"][0][6:]
+        pose = (frame["tf"][0][3], frame["tf"][0][4], yaw_of(types.SimpleNamespace(x=q[0], y=q[1], z=q[2], w=q[3])))
+        im, cam = frame["image"], frame["tf"][1]
+        if im["stamp"] - posed_at >= 0.9 / 1.5:  # the node's pose_hz rule
+            sec = math.floor(im["stamp"])
+            stamp = types.SimpleNamespace(sec=sec, nanosec=round((im["stamp"] - sec) * 1e9))
+            header = types.SimpleNamespace(stamp=stamp)
+            blob = (tmp_path / "images.bin").read_bytes()[im["offset"]:im["offset"] + im["size"]]
+            fields = {"format": "png"} if compressed else {k: im[k] for k in ("height", "width", "encoding", "step")}
+            r = types.SimpleNamespace(x=cam[6], y=cam[7], z=cam[8], w=cam[9])
+            posed += bridge.on_image(types.SimpleNamespace(header=header, data=blob, **fields), scene.K,
+                                     rotation_of(r), cam[3:6], poser) > 0
+            posed_at = im["stamp"]
+        msg = people(ts, frame["t"], "base_link", frame["people"])
+        bridge.on_people(msg, robot_pose=pose, fixed_frame="odom")
+        plain.on_people(msg, robot_pose=pose, fixed_frame="odom")
+        assert_array_draws(array, bridge.predictor.predict(), frame["t"], modes=2)
+    assert posed == 5  # images 0, 2, .., 10; the first before anyone was seen
+    ids, _, kp, _ = bridge.predictor.history()
+    assert {track for a, track in enumerate(ids) if np.isfinite(kp[a, -2]).all()} == {"1", "6"}  # in view
+    assert np.isnan(kp[:, -1]).all()  # the last image was passed over
+    last = np.array([m["position"] for m in arrays[-1] if m["ns"] == "hst_most_likely"])
+    assert np.abs(last - plain.predictor.predict().most_likely[:, -1]).max() > 1e-3  # the keypoints count

@@ -44,6 +44,21 @@ def walker(i: int, t: float) -> tuple[float, float]:
     return (-2.0 + i + 0.9 * t, 1.5 * i - 0.2 * t)
 
 
+def keypoint_model(path: Path) -> Path:
+    """A small untrained model that reads keypoints and head yaw (3 modes), saved at ``path``."""
+    import torch
+
+    from hstorch.models.hst import HumanSceneTransformer
+    from hstorch.models.hst.config import PRESETS
+    from hstorch.train.checkpoint import save_model_file
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0,
+                                     features=["position", "keypoints", "head_yaw"])
+    save_model_file(HumanSceneTransformer(cfg).eval(), path, extra={"dt": 0.4})
+    return path
+
+
 class TransformException(Exception):  # noqa: N818 - tf2_ros's name
     pass
 
@@ -171,17 +186,10 @@ def test_the_node_poses_the_people_its_camera_sees_for_a_keypoint_model(node_mod
     tests/test_pose_bag.py, its camera looked up in tf at each image's stamp) give the people in view
     keypoints (a stand-in for BlazePose); the shipped position-only model leaves the camera unused."""
     import test_pose_bag as scene
-    import torch
 
     import hstorch.pose.extract
-    from hstorch.models.hst import HumanSceneTransformer
-    from hstorch.models.hst.config import PRESETS
-    from hstorch.train.checkpoint import save_model_file
 
-    torch.manual_seed(0)
-    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0,
-                                     features=["position", "keypoints", "head_yaw"])
-    save_model_file(HumanSceneTransformer(cfg).eval(), tmp_path / "kp.safetensors", extra={"dt": 0.4})
+    keypoint_model(tmp_path / "kp.safetensors")
     monkeypatch.setattr(hstorch.pose.extract, "PoseEstimator", scene.StandIn)
     Buffer.frames = {"base_link": lambda t: (rot_z(scene.robot(t)[2]), (*scene.robot(t)[:2], 0.0)),
                      "camera_color_optical_frame": scene.camera}
