@@ -27,7 +27,7 @@ def ros_packages() -> str | None:
     """The folder the system's Python finds rospy in, or None without ROS 1."""
     if not Path(SYSTEM_PYTHON).exists() or shutil.which("rosmaster") is None:
         return None
-    found = subprocess.run([SYSTEM_PYTHON, "-c", "import os, rospy, tf2_ros, visualization_msgs.msg; "
+    found = subprocess.run([SYSTEM_PYTHON, "-c", "import os, rospy, tf2_ros, visualization_msgs.msg, sensor_msgs.msg; "
                             "print(os.path.dirname(os.path.dirname(rospy.__file__)))"], capture_output=True, text=True)
     return found.stdout.strip() if found.returncode == 0 else None
 
