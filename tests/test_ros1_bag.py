@@ -70,3 +70,33 @@ def test_hst_data_info_names_the_markers_frame_and_the_command(tmp_path, capsys)
     assert main(args) == 0
     rec = Recording.from_parquet(next((tmp_path / "out").glob("*.parquet")))
     assert rec.meta["frame"] == "odom" and sorted(rec.tracks.agent_id.unique()) == [0, 1, 2]
+
+
+def test_a_replays_bag_reads_in_ros1s_rosbag(tmp_path):
+    """`hst replay --bag ros1` read by ROS 1's own rosbag: its MarkerArray is the system's type (md5sum),
+    and every message reads into rospy's MarkerArray with the markers rosbags reads."""
+    import json
+
+    from test_markerbag import flat, read_bag, replay_bag
+
+    _, res = replay_bag(tmp_path / "r", ros1=True)
+    code = """if True:
+        import json, sys
+        import rosbag
+        from visualization_msgs.msg import MarkerArray
+        bag = rosbag.Bag(sys.argv[1])
+        ns = lambda t: t.secs * 10**9 + t.nsecs
+        out = {"md5": bag.get_type_and_topic_info().msg_types, "ours": MarkerArray._md5sum, "messages": [
+            [topic, t.to_nsec(), [[m.ns, m.id, m.type, m.action, m.header.frame_id, ns(m.header.stamp),
+                                   [m.pose.position.x, m.pose.position.y, m.pose.position.z],
+                                   [m.scale.x, m.scale.y, m.scale.z], m.color.a, [[q.x, q.y] for q in m.points],
+                                   m.text] for m in msg.markers]] for topic, msg, t in bag.read_messages()]}
+        print(json.dumps(out))
+    """
+    read = subprocess.run([SYSTEM_PYTHON, "-c", code, str(res.bag)], capture_output=True, text=True)
+    assert read.returncode == 0, read.stderr
+    got = json.loads(read.stdout)
+    assert got["md5"] == {"visualization_msgs/MarkerArray": got["ours"]}
+    ours = read_bag(res.bag, ros1=True)
+    want = sorted([topic, t, flat(msg)] for topic, msgs in ours.items() for t, msg in msgs)
+    assert len(want) > 20 and sorted(got["messages"]) == json.loads(json.dumps(want))

@@ -50,3 +50,19 @@ def test_the_ros2_node_on_real_rclpy_publishes_the_forecast(tmp_path):
     assert len(out["markers"]) == steps  # none for the frame back in time
     assert_markers_are_the_forecast(out, modes=2)
     assert "frame skipped" in text
+
+
+def test_a_replays_bag_reads_into_rclpys_messages(tmp_path):
+    """`hst replay --bag ros2`: every message of its MCAP deserializes into rclpy's own MarkerArray (the
+    CDR layout of the ROS 2 wheels) with the markers rosbags reads."""
+    pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+    from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
+    from test_markerbag import flat, read_bag, replay_bag
+    from visualization_msgs.msg import MarkerArray
+
+    _, res = replay_bag(tmp_path / "r", ros1=False)
+    with Reader(res.bag) as r:
+        got = sorted([c.topic, t, flat(deserialize_message(raw, MarkerArray))] for c, t, raw in r.messages())
+    want = sorted([topic, t, flat(msg)] for topic, msgs in read_bag(res.bag, ros1=False).items() for t, msg in msgs)
+    assert len(want) > 20 and got == want

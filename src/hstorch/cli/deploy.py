@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -119,6 +120,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if args.period is not None and args.every != 1:  # before loading anything
         raise SystemExit("hst replay: pass --every or --period, not both")
+    if args.bag is not None and importlib.util.find_spec("rosbags") is None:
+        raise SystemExit('hst replay: --bag needs the ros extra: pip install "hstorch[ros]"')
     predictor = _predictor(args, "replay")
     import gc
 
@@ -126,7 +129,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     gc.freeze()  # as a robot process would (docs/deploy.md): no collection walking torch's objects mid-frame
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
-                 period=args.period, modes=args.modes,
+                 period=args.period, modes=args.modes, bag=args.bag, frame_id=args.frame_id,
                  model_name=str(args.pretrained or args.checkpoint or args.aoti))
     import numpy as np
 
@@ -139,7 +142,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
           + (f"; online covariance scale at the end {_steps_range(predictor.calibration.scale)} (from "
              f"{predictor.calibration.points.sum():.0f} scored positions)" if predictor.calibration else ""))
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else "")
-          + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else ""))
+          + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else "")
+          + (f", {res.bag} (/hst/forecast, /hst/people)" if res.bag else ""))
     return 0
 
 
@@ -188,6 +192,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="scale the covariances at each future step by the factor that fitted that step of the "
                         "replay's own earlier forecasts best (Predictor(online_cov_scale=True)); summary.json "
                         "records the factors at the end, cov_scales.csv and cov_scales.png each prediction's")
+    r.add_argument("--bag", choices=["ros2", "ros1"],
+                   help="also write the forecasts (/hst/forecast) and the tracked people (/hst/people) as "
+                        "visualization_msgs/MarkerArray on the recording's clock, for RViz or Foxglove: ros2, "
+                        "a rosbag2 folder OUT/markers with MCAP storage; ros1, OUT/markers.bag (the ros extra)")
+    r.add_argument("--frame-id", metavar="FRAME",
+                   help="the frame the bag's markers are in (default: the recording's, as a bag converted by "
+                        "hst data convert names it, else map)")
     r.set_defaults(func=cmd_replay)
 
     v = sub.add_parser("serve", help="the online Predictor for a robot stack in any language: a JSON object per "

@@ -4,6 +4,7 @@ every prediction: a Parquet table, a JSON summary (with the measured predict lat
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,7 @@ class ReplayResult:
     predict_ms: np.ndarray  # [frames] wall time of each predict() call
     cov_scales: Path | None = None  # CSV: the online covariance scale of each future step at each prediction
     cov_scale_plot: Path | None = None  # PNG: those scales over the replay
+    bag: Path | None = None  # the forecasts and people as MarkerArrays (a rosbag2 folder or a ROS 1 .bag)
 
 
 def frames_of(recording: Recording) -> list[tuple[float, dict]]:
@@ -81,14 +83,21 @@ def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = 
 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
            progress: bool = True, occupancy: float | None = None, period: float | None = None,
-           modes: int | None = None, model_name: str | None = None) -> ReplayResult:
+           modes: int | None = None, model_name: str | None = None, bag: str | None = None,
+           frame_id: str | None = None) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, with the robot's position where the
     recording carries its path, a prediction every ``every`` frames, or every ``period`` seconds:
     :func:`prediction_frames`) and write ``out/predictions.parquet``,
     ``out/summary.json`` and ``out/replay.gif`` (``gif_frames`` evenly spaced predictions; 0: no GIF;
     ``occupancy``: a cell size in metres, to draw the predicted people per square metre beneath them;
     ``modes``: the table keeps the rows of each prediction's ``modes`` most likely modes only, a smaller
-    file; the GIF and the summary still see every mode; ``model_name``: what the summary says ran)."""
+    file; the GIF and the summary still see every mode; ``model_name``: what the summary says ran).
+
+    ``bag``: ``"ros2"`` (``out/markers``, a rosbag2 folder with MCAP storage) or ``"ros1"``
+    (``out/markers.bag``): every forecast on ``/hst/forecast`` and the tracked people at every frame on
+    ``/hst/people`` as MarkerArrays (:class:`hstorch.deploy.markerbag.MarkerBag`; ``modes`` of them per
+    person, default 3), in ``frame_id`` (default: the recording's frame where it names one, else
+    ``map``), for RViz or Foxglove."""
     if every < 1:
         raise ValueError("every must be >= 1")
     if period is not None and (not period > 0 or every != 1):
@@ -98,6 +107,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         raise ValueError(f"modes must be >= 1 (or None: all), got {modes!r}")
     if occupancy is not None and occupancy <= 0:  # before the replay, not after it
         raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
+    if bag not in (None, "ros1", "ros2"):
+        raise ValueError(f"bag is 'ros2' or 'ros1' (or None), got {bag!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictor.reset()
@@ -133,16 +144,29 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         held = 0
 
     shown, ms, tracks = [], [], []
+    bag_path = {"ros2": out / "markers", "ros1": out / "markers.bag"}
+    markers = None
+    if bag is not None:
+        from .markerbag import MarkerBag
+
+        meta = recording.meta if isinstance(recording.meta, dict) else {}
+        markers = MarkerBag(bag_path[bag], ros1=bag == "ros1", frame_id=frame_id or meta.get("frame") or "map",
+                            modes=modes or 3)
     scale_log: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, scales [F], positions [F]) a prediction
     try:
         for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
             predictor.update(t, dets, robot_position=None if robot is None else robot[k])
+            if markers is not None:
+                ids, positions, _, _ = predictor.history()
+                markers.people(t, ids, positions)
             i = order.get(k)
             if i is None:
                 continue
             t0 = time.perf_counter()
             f = predictor.predict()
             ms.append((time.perf_counter() - t0) * 1000)
+            if markers is not None:
+                markers.forecast(t, f)
             tracks.append(len(f))
             if predictor.calibration is not None:  # the scales this prediction was served
                 scale_log.append((t, predictor.calibration.scale.copy(), predictor.calibration.points.copy()))
@@ -159,12 +183,18 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         if writer is not None:
             writer.close()
         tmp.unlink(missing_ok=True)  # no half-written table left behind
+        if markers is not None:
+            markers.abort()
         raise
     if writer is None:  # nobody was ever predicted
         pd.DataFrame().to_parquet(tmp, index=False)
     else:
         writer.close()
     tmp.replace(pred_path)
+    written = markers.close() if markers is not None else None
+    for kind, path in bag_path.items():  # an earlier replay's bag of another kind, or when none is asked for
+        if kind != bag and path.exists():
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
     predict_ms = np.asarray(ms)
     gif = None
     if gif_frames:
@@ -182,6 +212,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             (out / name).unlink(missing_ok=True)
     summary = {
         "recording": recording.name, "model": model_name, "frames": len(stream), "predictions": len(ms),
+        "bag": None if written is None else {"path": written.name, "frame_id": markers.frame_id,
+                                             "topics": ["/hst/forecast", "/hst/people"]},
         "dt_model": predictor.dt, "dt_recording": recording.dt,
         "tracks_per_prediction": {"mean": float(np.mean(tracks)), "max": int(max(tracks))},
         "predict_ms": {"median": float(np.median(predict_ms)), "p95": float(np.percentile(predict_ms, 95)),
@@ -194,7 +226,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
-    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png)
+    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png, written)
 
 
 def _write_scales(log: list[tuple[float, np.ndarray, np.ndarray]], out: Path, dt: float) -> tuple[Path, Path]:

@@ -26,7 +26,7 @@ from .predictor import Forecast, Predictor
 if TYPE_CHECKING:
     from ..pose.online import CameraKeypoints
 
-LINE_STRIP, SPHERE, ADD, DELETEALL = 4, 2, 0, 3  # visualization_msgs/Marker constants
+LINE_STRIP, SPHERE, CYLINDER, TEXT_VIEW_FACING, ADD, DELETEALL = 4, 2, 3, 9, 0, 3  # visualization_msgs/Marker
 
 
 @dataclass(frozen=True)
@@ -132,46 +132,82 @@ class RosBridge:
         return len(posed)
 
     def markers(self, forecast: Forecast, types: MessageTypes, stamp: Any = None, width: float = 0.05) -> Any:
-        """A ``MarkerArray``: a DELETEALL first (tracks gone since the last one vanish), then per track a
-        line strip per drawn mode through the mode's means, its alpha the mode's weight, and a
-        sphere at the most likely mode's end. Marker ids are stable per track and mode.
-        ``stamp``: the header stamp to put on them (a ``builtin_interfaces/Time``; default left as built)."""
-        out = types.MarkerArray()
-        out.markers = []
-        clear = types.Marker()
-        clear.action = DELETEALL
-        self._header(clear, stamp)
-        out.markers.append(clear)
-        modes = forecast.likeliest_modes(self.modes)
-        weights = forecast.weights[modes] / max(float(forecast.weights[modes].max()), 1e-12)
-        for a, track in enumerate(forecast.track_ids):
-            colour = _colour(track)
-            for j, (m, w) in enumerate(zip(modes, weights, strict=True)):
-                line = types.Marker()
-                self._header(line, stamp)
-                line.ns, line.id, line.type, line.action = "hst_modes", a * len(modes) + j, LINE_STRIP, ADD
-                line.scale.x = width
-                line.color.r, line.color.g, line.color.b = colour
-                line.color.a = float(0.25 + 0.75 * w)
-                line.points = [_point(types, x, y) for x, y in forecast.means[a, :, m]]  # [F, 2]
-                line.pose.orientation.w = 1.0
-                out.markers.append(line)
-            end = types.Marker()
-            self._header(end, stamp)
-            end.ns, end.id, end.type, end.action = "hst_most_likely", a, SPHERE, ADD
-            end.scale.x = end.scale.y = end.scale.z = 0.3
-            end.color.r, end.color.g, end.color.b = colour
-            end.color.a = 1.0
-            x, y = forecast.most_likely[a, -1]
-            end.pose.position.x, end.pose.position.y = float(x), float(y)
-            end.pose.orientation.w = 1.0
-            out.markers.append(end)
-        return out
+        """:func:`forecast_marker_array` of ``forecast`` in the bridge's frame, its ``modes`` likeliest modes."""
+        return forecast_marker_array(forecast, types, self.frame_id or "", modes=self.modes, stamp=stamp, width=width)
 
-    def _header(self, marker: Any, stamp: Any) -> None:
-        marker.header.frame_id = self.frame_id or ""
-        if stamp is not None:
-            marker.header.stamp = stamp
+
+def forecast_marker_array(forecast: Forecast, types: MessageTypes, frame_id: str, modes: int = 3, stamp: Any = None,
+                          width: float = 0.05) -> Any:
+    """A ``MarkerArray`` in ``frame_id``: a DELETEALL first (tracks gone since the last one vanish), then
+    per track a line strip (ns ``hst_modes``) per drawn mode through the mode's means, its alpha the
+    mode's weight, and a sphere (ns ``hst_most_likely``) at the most likely mode's end. Marker ids are
+    stable per track and mode. ``stamp``: the header stamp to put on them (a ``builtin_interfaces/Time``;
+    default left as built)."""
+    out = types.MarkerArray()
+    out.markers = [_marker(types, frame_id, stamp, action=DELETEALL)]
+    drawn = forecast.likeliest_modes(modes)
+    weights = forecast.weights[drawn] / max(float(forecast.weights[drawn].max()), 1e-12)
+    for a, track in enumerate(forecast.track_ids):
+        colour = _colour(track)
+        for j, (m, w) in enumerate(zip(drawn, weights, strict=True)):
+            line = _marker(types, frame_id, stamp, "hst_modes", a * len(drawn) + j, LINE_STRIP, colour,
+                           float(0.25 + 0.75 * w))
+            line.scale.x = width
+            line.points = [_point(types, x, y) for x, y in forecast.means[a, :, m]]  # [F, 2]
+            out.markers.append(line)
+        end = _marker(types, frame_id, stamp, "hst_most_likely", a, SPHERE, colour, 1.0)
+        end.scale.x = end.scale.y = end.scale.z = 0.3
+        x, y = forecast.most_likely[a, -1]
+        end.pose.position.x, end.pose.position.y = float(x), float(y)
+        out.markers.append(end)
+    return out
+
+
+def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: MessageTypes, frame_id: str,
+                        stamp: Any = None, width: float = 0.03) -> Any:
+    """The tracked people as a ``MarkerArray`` (``Predictor.history()``'s ``ids`` and ``positions`` ``[A, H,
+    2]``, NaN = missing): a DELETEALL, then per track its observed path as a line strip (ns
+    ``hst_history``) and, for those seen at the last step, a cylinder where they are (ns ``hst_people``)
+    and their id as text (ns ``hst_ids``), in the track's colour of :func:`forecast_marker_array`."""
+    out = types.MarkerArray()
+    out.markers = [_marker(types, frame_id, stamp, action=DELETEALL)]
+    for a, track in enumerate(ids):
+        finite = np.isfinite(positions[a]).all(-1)  # [H]
+        seen = positions[a][finite]  # [<=H, 2]
+        colour = _colour(track)
+        if len(seen) > 1:
+            line = _marker(types, frame_id, stamp, "hst_history", a, LINE_STRIP, colour, 0.8)
+            line.scale.x = width
+            line.points = [_point(types, x, y) for x, y in seen]
+            out.markers.append(line)
+        if not finite[-1]:  # not seen now: its path only
+            continue
+        x, y = float(seen[-1, 0]), float(seen[-1, 1])
+        body = _marker(types, frame_id, stamp, "hst_people", a, CYLINDER, colour, 0.6)
+        body.scale.x, body.scale.y, body.scale.z = 0.4, 0.4, 1.7
+        body.pose.position.x, body.pose.position.y, body.pose.position.z = x, y, 0.85
+        out.markers.append(body)
+        text = _marker(types, frame_id, stamp, "hst_ids", a, TEXT_VIEW_FACING, colour, 1.0)
+        text.scale.z = 0.4
+        text.text = str(track)
+        text.pose.position.x, text.pose.position.y, text.pose.position.z = x, y, 2.0
+        out.markers.append(text)
+    return out
+
+
+def _marker(types: MessageTypes, frame_id: str, stamp: Any, ns: str = "", ident: int = 0, kind: int = 0,
+            colour: tuple[float, float, float] = (0.0, 0.0, 0.0), alpha: float = 0.0, action: int = ADD) -> Any:
+    marker = types.Marker()
+    marker.header.frame_id = frame_id
+    if stamp is not None:
+        marker.header.stamp = stamp
+    marker.action = action
+    if action == ADD:
+        marker.ns, marker.id, marker.type = ns, ident, kind
+        marker.color.r, marker.color.g, marker.color.b = colour
+        marker.color.a = alpha
+        marker.pose.orientation.w = 1.0
+    return marker
 
 
 def node_bridge(params: Mapping[str, Any]) -> RosBridge:
