@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from pathlib import Path
 from typing import Any
 
@@ -29,23 +29,34 @@ NUMPY = {"byte": "uint8", "char": "uint8", "octet": "uint8"}  # ROS base types n
 def default_message(typestore: Any, name: str) -> Any:
     """A message of type ``name`` of ``typestore`` (rosbags) with every field at ROS's default: zeros,
     empty strings and sequences, nested messages likewise."""
+    return message_factory(typestore, name)()
+
+
+def message_factory(typestore: Any, name: str) -> Callable[[], Any]:
+    """What makes :func:`default_message`'s messages, the field walk done once (a forecast is hundreds
+    of messages)."""
     from rosbags.interfaces import Nodetype  # (the ros extra)
 
-    def value(kind: tuple) -> Any:
+    def maker(kind: tuple) -> Callable[[], Any]:
         node, detail = kind
         if node == Nodetype.NAME:
-            return default_message(typestore, detail)
+            return message_factory(typestore, detail)
         if node == Nodetype.BASE:
             base = detail[0]
-            return "" if base == "string" else False if base == "bool" else 0.0 if base.startswith("float") else 0
+            value = "" if base == "string" else False if base == "bool" else 0.0 if base.startswith("float") else 0
+            return lambda: value
         inner, size = detail
-        numbers = inner[0] == Nodetype.BASE and inner[1][0] not in ("string", "bool")  # (a numpy array)
+        if inner[0] == Nodetype.BASE and inner[1][0] not in ("string", "bool"):  # numbers: a numpy array
+            dtype = np.dtype(NUMPY.get(inner[1][0], inner[1][0]))
+            return lambda: np.zeros(size if node == Nodetype.ARRAY else 0, dtype)
         if node == Nodetype.ARRAY:
-            return np.zeros(size, NUMPY.get(*inner[1][:1] * 2)) if numbers else [value(inner) for _ in range(size)]
-        return np.zeros(0, NUMPY.get(*inner[1][:1] * 2)) if numbers else []  # a sequence
+            each = maker(inner)
+            return lambda: [each() for _ in range(size)]
+        return list  # a sequence
 
-    _, fields = typestore.fielddefs[name]
-    return typestore.types[name](**{field: value(kind) for field, kind in fields})
+    cls = typestore.types[name]
+    makers = [(field, maker(kind)) for field, kind in typestore.fielddefs[name][1]]
+    return lambda: cls(**{field: make() for field, make in makers})
 
 
 class MarkerBag:
@@ -66,7 +77,7 @@ class MarkerBag:
             raise ValueError(f"modes must be at least 1, got {modes}")
         self.path, self.ros1, self.frame_id, self.modes = Path(path), ros1, frame_id, modes
         self.ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-        self.types = MessageTypes(*(lambda n=n: default_message(self.ts, n) for n in (
+        self.types = MessageTypes(*(message_factory(self.ts, n) for n in (
             "visualization_msgs/msg/Marker", MARKER_ARRAY, "geometry_msgs/msg/Point")))
         self._staging = self.path.with_name(f".{self.path.name}.partial")  # (a rosbag2 names its file after
         _remove(self._staging)                                                 # its folder: the folder inside)
