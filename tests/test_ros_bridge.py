@@ -12,7 +12,7 @@ pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed"
 from test_rosbag import T0, typestore, walker  # noqa: E402
 
 from hstorch import Predictor  # noqa: E402
-from hstorch.deploy.ros import DELETEALL, LINE_STRIP, SPHERE, MessageTypes, RosBridge, yaw_of  # noqa: E402
+from hstorch.deploy.ros import CYLINDER, DELETEALL, LINE_STRIP, SPHERE, MessageTypes, RosBridge, yaw_of  # noqa: E402
 
 
 class Msg(SimpleNamespace):
@@ -65,6 +65,17 @@ def test_people_messages_in_forecast_markers_out():
     np.testing.assert_allclose([spheres[a] for a in range(3)], forecast.most_likely[:, -1], atol=1e-6)
     again = bridge.markers(forecast, TYPES)
     assert [(m.ns, m.id) for m in again.markers] == [(m.ns, m.id) for m in arr.markers]
+    # the most likely mode's 1-sigma ellipse at each step: the covariance again from the disc
+    best = int(np.argmax(forecast.weights))
+    discs = {m.id: m for m in arr.markers if m.ns == "hst_uncertainty"}
+    assert sorted(discs) == list(range(3 * 12)) and all(m.type == CYLINDER for m in discs.values())
+    for (a, step), m in zip(np.ndindex(3, 12), (discs[i] for i in range(36)), strict=True):
+        yaw = 2 * math.atan2(m.pose.orientation.z, m.pose.orientation.w)
+        turn = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        cov = turn @ np.diag([(m.scale.x / 2) ** 2, (m.scale.y / 2) ** 2]) @ turn.T
+        np.testing.assert_allclose(cov, forecast.covariances[a, step, best], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose([m.pose.position.x, m.pose.position.y], forecast.most_likely[a, step], atol=1e-9)
+        assert m.scale.x >= m.scale.y > 0 and m.scale.z < 0.05
 
 
 def test_people_in_the_robot_frame_come_out_in_the_fixed_frame():

@@ -140,12 +140,15 @@ def forecast_marker_array(forecast: Forecast, types: MessageTypes, frame_id: str
                           width: float = 0.05) -> Any:
     """A ``MarkerArray`` in ``frame_id``: a DELETEALL first (tracks gone since the last one vanish), then
     per track a line strip (ns ``hst_modes``) per drawn mode through the mode's means, its alpha the
-    mode's weight, and a sphere (ns ``hst_most_likely``) at the most likely mode's end. Marker ids are
-    stable per track and mode. ``stamp``: the header stamp to put on them (a ``builtin_interfaces/Time``;
-    default left as built)."""
+    mode's weight, a sphere (ns ``hst_most_likely``) at the most likely mode's end, and the most likely
+    mode's 1-sigma ellipse at each future step (ns ``hst_uncertainty``: a flat cylinder, its diameters
+    twice the standard deviations along the covariance's axes, turned to the major one; id ``a * F +
+    step``). Marker ids are stable per track and mode. ``stamp``: the header stamp to put on them (a
+    ``builtin_interfaces/Time``; default left as built)."""
     out = types.MarkerArray()
     out.markers = [_marker(types, frame_id, stamp, action=DELETEALL)]
     drawn = forecast.likeliest_modes(modes)
+    best = int(np.argmax(forecast.weights))  # the most likely mode (the weights are the scene's)
     weights = forecast.weights[drawn] / max(float(forecast.weights[drawn].max()), 1e-12)
     for a, track in enumerate(forecast.track_ids):
         colour = _colour(track)
@@ -160,7 +163,24 @@ def forecast_marker_array(forecast: Forecast, types: MessageTypes, frame_id: str
         x, y = forecast.most_likely[a, -1]
         end.pose.position.x, end.pose.position.y = float(x), float(y)
         out.markers.append(end)
+        F = forecast.most_likely.shape[1]
+        for step, (mean, (major, minor), yaw) in enumerate(zip(forecast.most_likely[a], *_ellipses(
+                forecast.covariances[a, :, best]), strict=True)):  # [2], ([2]), []
+            disc = _marker(types, frame_id, stamp, "hst_uncertainty", a * F + step, CYLINDER, colour, 0.15)
+            disc.scale.x, disc.scale.y, disc.scale.z = 2.0 * major, 2.0 * minor, 0.02
+            disc.pose.position.x, disc.pose.position.y = float(mean[0]), float(mean[1])
+            disc.pose.orientation.z, disc.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+            out.markers.append(disc)
     return out
+
+
+def _ellipses(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The standard deviations along the axes ``[N, 2]`` (major, minor) and the major axis' angle ``[N]``
+    of covariances ``[N, 2, 2]``."""
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    half, r = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+    sd = np.sqrt(np.maximum(np.stack([half + r, half - r], -1), 0.0))  # [N, 2]
+    return sd, 0.5 * np.arctan2(2.0 * b, a - c)
 
 
 def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: MessageTypes, frame_id: str,
