@@ -65,17 +65,29 @@ def test_people_messages_in_forecast_markers_out():
     np.testing.assert_allclose([spheres[a] for a in range(3)], forecast.most_likely[:, -1], atol=1e-6)
     again = bridge.markers(forecast, TYPES)
     assert [(m.ns, m.id) for m in again.markers] == [(m.ns, m.id) for m in arr.markers]
-    # the most likely mode's 1-sigma ellipse at each step: the covariance again from the disc
+    # the most likely mode's 1-sigma ellipse at every third step (1.2, 2.4, 3.6, 4.8 s): the covariance
+    # again from the disc
     best = int(np.argmax(forecast.weights))
     discs = {m.id: m for m in arr.markers if m.ns == "hst_uncertainty"}
-    assert sorted(discs) == list(range(3 * 12)) and all(m.type == CYLINDER for m in discs.values())
-    for (a, step), m in zip(np.ndindex(3, 12), (discs[i] for i in range(36)), strict=True):
+    assert sorted(discs) == [a * 12 + step for a in range(3) for step in (2, 5, 8, 11)]
+    assert all(m.type == CYLINDER for m in discs.values())
+    for i, m in discs.items():
+        a, step = divmod(i, 12)
         yaw = 2 * math.atan2(m.pose.orientation.z, m.pose.orientation.w)
         turn = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
         cov = turn @ np.diag([(m.scale.x / 2) ** 2, (m.scale.y / 2) ** 2]) @ turn.T
         np.testing.assert_allclose(cov, forecast.covariances[a, step, best], rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose([m.pose.position.x, m.pose.position.y], forecast.most_likely[a, step], atol=1e-9)
         assert m.scale.x >= m.scale.y > 0 and m.scale.z < 0.05
+    every = bridge.markers(forecast, TYPES).markers
+    assert len(every) == len(arr.markers)
+    from hstorch.deploy.ros import forecast_marker_array
+
+    steps = {m.id for m in forecast_marker_array(forecast, TYPES, "odom", ellipse_every=1).markers
+             if m.ns == "hst_uncertainty"}
+    assert steps == set(range(36))
+    assert not [m for m in forecast_marker_array(forecast, TYPES, "odom", ellipse_every=0).markers
+                if m.ns == "hst_uncertainty"]
 
 
 def test_people_in_the_robot_frame_come_out_in_the_fixed_frame():

@@ -137,14 +137,16 @@ class RosBridge:
 
 
 def forecast_marker_array(forecast: Forecast, types: MessageTypes, frame_id: str, modes: int = 3, stamp: Any = None,
-                          width: float = 0.05) -> Any:
+                          width: float = 0.05, ellipse_every: int = 3) -> Any:
     """A ``MarkerArray`` in ``frame_id``: a DELETEALL first (tracks gone since the last one vanish), then
     per track a line strip (ns ``hst_modes``) per drawn mode through the mode's means, its alpha the
     mode's weight, a sphere (ns ``hst_most_likely``) at the most likely mode's end, and the most likely
-    mode's 1-sigma ellipse at each future step (ns ``hst_uncertainty``: a flat cylinder, its diameters
-    twice the standard deviations along the covariance's axes, turned to the major one; id ``a * F +
-    step``). Marker ids are stable per track and mode. ``stamp``: the header stamp to put on them (a
-    ``builtin_interfaces/Time``; default left as built)."""
+    mode's 1-sigma ellipse at every ``ellipse_every``-th future step, the last included (ns
+    ``hst_uncertainty``: a flat cylinder, its diameters twice the standard deviations along the
+    covariance's axes, turned to the major one; id ``a * F + step``, 0-based; ``ellipse_every`` 0: none;
+    the default, 3, is each 1.2 s of the ETH/UCY models' 12 steps, and keeps the array small: rclpy
+    takes 30 to 60 us a marker). Marker ids are stable per track and mode. ``stamp``:
+    the header stamp to put on them (a ``builtin_interfaces/Time``; default left as built)."""
     out = types.MarkerArray()
     out.markers = [_marker(types, frame_id, stamp, action=DELETEALL)]
     drawn = forecast.likeliest_modes(modes)
@@ -164,8 +166,10 @@ def forecast_marker_array(forecast: Forecast, types: MessageTypes, frame_id: str
         end.pose.position.x, end.pose.position.y = float(x), float(y)
         out.markers.append(end)
         F = forecast.most_likely.shape[1]
-        for step, (mean, (major, minor), yaw) in enumerate(zip(forecast.most_likely[a], *_ellipses(
-                forecast.covariances[a, :, best]), strict=True)):  # [2], ([2]), []
+        steps = np.arange(F - 1, -1, -ellipse_every)[::-1] if ellipse_every > 0 else np.zeros(0, int)
+        sd, yaws = _ellipses(forecast.covariances[a, steps, best])  # [S, 2], [S]
+        for step, mean, (major, minor), yaw in zip(steps.tolist(), forecast.most_likely[a, steps], sd, yaws,
+                                                   strict=True):
             disc = _marker(types, frame_id, stamp, "hst_uncertainty", a * F + step, CYLINDER, colour, 0.15)
             disc.scale.x, disc.scale.y, disc.scale.z = 2.0 * major, 2.0 * minor, 0.02
             disc.pose.position.x, disc.pose.position.y = float(mean[0]), float(mean[1])
