@@ -175,3 +175,46 @@ def test_default_messages_have_every_field():
         k = getattr(info, "K", None) if store == Stores.ROS1_NOETIC else info.k
         assert k.shape == (9,) and k.dtype == np.float64
         ts.serialize_cdr(m, "visualization_msgs/msg/Marker")  # whole enough to serialize
+
+
+@pytest.mark.filterwarnings("ignore:this model reads position, velocity")  # (the shipped model: no keypoints)
+def test_people_seen_with_a_pose_show_their_skeleton_and_head(tmp_path):
+    """A recording with keypoints and head yaw for some rows: at each frame those people's bones stand on
+    the ground where they are (the keypoints about the mid-hip point, moved there), and an arrow at head
+    height points along the head yaw; the others get neither."""
+    from hstorch.data.schema import KEYPOINT_COLUMNS
+    from hstorch.pose import BONES, walking_skeleton
+
+    rec = make_demo_recording(num_agents=3, num_steps=10, seed=4)
+    df = rec.tracks.copy()
+    posed = (df.agent_id != df.agent_id.min()).to_numpy() & np.isfinite(df.x.to_numpy())  # one never posed
+    yaw = np.linspace(-3.0, 3.0, len(df))
+    kp = walking_skeleton(yaw, yaw + 0.2, np.arange(len(df)) * 0.7, 1.2)  # [N, 33, 3]
+    kp[~posed] = np.nan
+    kp[:, 15] = np.nan  # a wrist never found: its bones are left out
+    df = pd.concat([df, pd.DataFrame(kp.reshape(len(df), -1), columns=list(KEYPOINT_COLUMNS), index=df.index)], axis=1)
+    df["head_yaw"] = np.where(posed, yaw + 0.2, np.nan)
+    rec = Recording(df, dt=rec.dt, name="posed")
+    res = replay(rec, Predictor.from_pretrained("eth_ucy-zara1"), tmp_path / "r", gif_frames=0, progress=False,
+                 bag="ros2")
+    bones = [(i, j) for i, j in BONES if 15 not in (i, j)]
+    checked = 0
+    for t, array in read_bag(res.bag, ros1=False)["/hst/people"]:
+        now = df[np.isclose(df.timestamp, t * 1e-9) & np.isfinite(df.x)]
+        labels = {m.id: m.text for m in array.markers if m.ns == "hst_ids"}
+        skeletons = {labels[m.id]: m for m in array.markers if m.ns == "hst_skeleton"}
+        heads = {labels[m.id]: m for m in array.markers if m.ns == "hst_head"}
+        assert set(skeletons) == set(heads) == {str(i) for i in now.agent_id[posed[now.index]]}
+        for _, row in now[posed[now.index]].iterrows():
+            track = str(int(row.agent_id))
+            body = row[list(KEYPOINT_COLUMNS)].to_numpy(float).reshape(33, 3)
+            want = body + [row.x, row.y, -np.nanmin(body[:, 2])]
+            got = np.array([[p.x, p.y, p.z] for p in skeletons[track].points])
+            np.testing.assert_allclose(got, want[[k for pair in bones for k in pair]], atol=1e-6)  # (float32)
+            assert skeletons[track].type == 5 and abs(got[:, 2].min()) < 1e-6  # on the ground
+            tail, tip = ([p.x, p.y, p.z] for p in heads[track].points)
+            np.testing.assert_allclose(tail, [row.x, row.y, 1.7], atol=1e-9)
+            np.testing.assert_allclose(np.subtract(tip, tail), [0.6 * np.cos(row.head_yaw), 0.6 * np.sin(row.head_yaw),
+                                                                0.0], atol=1e-6)
+            checked += 1
+    assert checked > 10

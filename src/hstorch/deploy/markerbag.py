@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -97,10 +97,13 @@ class MarkerBag:
         self._write(FORECAST_TOPIC, t, forecast_marker_array(forecast, self.types, self.frame_id, self.modes,
                                                                stamp=stamp))
 
-    def people(self, t: float, ids: list[Hashable], positions: np.ndarray) -> None:
-        """The tracked people at ``t`` (``Predictor.history()``'s ids and positions) on ``/hst/people``."""
+    def people(self, t: float, ids: list[Hashable], positions: np.ndarray,
+               poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None) -> None:
+        """The tracked people at ``t`` (``Predictor.history()``'s ids and positions; ``poses``: the keypoints
+        and head yaw of those seen with them then) on ``/hst/people``
+        (:func:`hstorch.deploy.ros.people_marker_array`)."""
         self._write(PEOPLE_TOPIC, t, people_marker_array(ids, positions, self.types, self.frame_id,
-                                                         stamp=self._stamp(t)))
+                                                         stamp=self._stamp(t), poses=poses))
 
     def close(self) -> Path:
         """Finish the bag and put it at ``path``; returns ``path``."""

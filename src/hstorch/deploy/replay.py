@@ -158,7 +158,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             predictor.update(t, dets, robot_position=None if robot is None else robot[k])
             if markers is not None:
                 ids, positions, _, _ = predictor.history()
-                markers.people(t, ids, positions)
+                markers.people(t, ids, positions, poses={agent: (d["keypoints"], d["head_yaw"]) for agent, d in
+                                                         dets.items() if isinstance(d, dict)})
             i = order.get(k)
             if i is None:
                 continue

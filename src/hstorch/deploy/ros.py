@@ -21,12 +21,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..data.rosbag import _frame, _person, _stamp, decode_image, message_header, people_list
+from ..pose.skeleton import BONES
 from .predictor import Forecast, Predictor
 
 if TYPE_CHECKING:
     from ..pose.online import CameraKeypoints
 
-LINE_STRIP, SPHERE, CYLINDER, TEXT_VIEW_FACING, ADD, DELETEALL = 4, 2, 3, 9, 0, 3  # visualization_msgs/Marker
+ARROW, SPHERE, CYLINDER, LINE_STRIP, LINE_LIST, TEXT_VIEW_FACING = 0, 2, 3, 4, 5, 9  # visualization_msgs/Marker
+ADD, DELETEALL = 0, 3
 
 
 @dataclass(frozen=True)
@@ -188,11 +190,16 @@ def _ellipses(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: MessageTypes, frame_id: str,
-                        stamp: Any = None, width: float = 0.03) -> Any:
+                        stamp: Any = None, width: float = 0.03,
+                        poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None) -> Any:
     """The tracked people as a ``MarkerArray`` (``Predictor.history()``'s ``ids`` and ``positions`` ``[A, H,
     2]``, NaN = missing): a DELETEALL, then per track its observed path as a line strip (ns
     ``hst_history``) and, for those seen at the last step, a cylinder where they are (ns ``hst_people``)
-    and their id as text (ns ``hst_ids``), in the track's colour of :func:`forecast_marker_array`."""
+    and their id as text (ns ``hst_ids``), in the track's colour of :func:`forecast_marker_array`.
+    ``poses``: ``{track: (keypoints [33, 3] or None, head yaw or None)}`` seen now (hstorch's keypoints:
+    metres about the mid-hip point, the frame's axes): the skeleton's bones as a line list standing on
+    the ground (ns ``hst_skeleton``) and the head's direction as a 0.6 m arrow at head height (ns
+    ``hst_head``)."""
     out = types.MarkerArray()
     out.markers = [_marker(types, frame_id, stamp, action=DELETEALL)]
     for a, track in enumerate(ids):
@@ -216,6 +223,21 @@ def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: Messa
         text.text = str(track)
         text.pose.position.x, text.pose.position.y, text.pose.position.z = x, y, 2.0
         out.markers.append(text)
+        kp, yaw = (poses or {}).get(track, (None, None))
+        if kp is not None and np.isfinite(kp).any():
+            kp = np.asarray(kp, np.float64)
+            body = kp + [x, y, -np.nanmin(kp[:, 2])]  # [33, 3] its lowest keypoint on the ground
+            bones = [(i, j) for i, j in BONES if np.isfinite(body[[i, j]]).all()]
+            bone = _marker(types, frame_id, stamp, "hst_skeleton", a, LINE_LIST, colour, 1.0)
+            bone.scale.x = width
+            bone.points = [_point(types, *body[k]) for pair in bones for k in pair]
+            out.markers.append(bone)
+        if yaw is not None and math.isfinite(yaw):
+            head = _marker(types, frame_id, stamp, "hst_head", a, ARROW, colour, 1.0)
+            head.scale.x, head.scale.y, head.scale.z = 0.05, 0.1, 0.1  # shaft and head diameters, head length
+            tip = (x + 0.6 * math.cos(yaw), y + 0.6 * math.sin(yaw))
+            head.points = [_point(types, x, y, 1.7), _point(types, *tip, 1.7)]
+            out.markers.append(head)
     return out
 
 
@@ -262,9 +284,9 @@ def node_camera(params: Mapping[str, Any], bridge: RosBridge) -> tuple[CameraKey
     return poser, params["camera_info_topic"] or info_topic(params["image_topic"])
 
 
-def _point(types: MessageTypes, x: float, y: float) -> Any:
+def _point(types: MessageTypes, x: float, y: float, z: float = 0.0) -> Any:
     p = types.Point()
-    p.x, p.y, p.z = float(x), float(y), 0.0
+    p.x, p.y, p.z = float(x), float(y), float(z)
     return p
 
 
