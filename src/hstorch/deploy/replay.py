@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ..data.schema import KEYPOINT_COLUMNS, Recording
+from .markerbag import FORECAST_TOPIC, PEOPLE_TOPIC, MarkerBag
 from .predictor import Predictor
 
 CHUNK_ROWS = 1 << 20  # prediction rows held before they go to disk as one row group (about 80 MB)
@@ -146,9 +147,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     shown, ms, tracks = [], [], []
     bag_path = {"ros2": out / "markers", "ros1": out / "markers.bag"}
     markers = None
-    if bag is not None:
-        from .markerbag import MarkerBag
-
+    if bag is not None:  # (rosbags, the ros extra, is imported then)
         meta = recording.meta if isinstance(recording.meta, dict) else {}
         markers = MarkerBag(bag_path[bag], ros1=bag == "ros1", frame_id=frame_id or meta.get("frame") or "map",
                             modes=modes or 3)
@@ -214,7 +213,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     summary = {
         "recording": recording.name, "model": model_name, "frames": len(stream), "predictions": len(ms),
         "bag": None if written is None else {"path": written.name, "frame_id": markers.frame_id,
-                                             "topics": ["/hst/forecast", "/hst/people"]},
+                                             "topics": [FORECAST_TOPIC, PEOPLE_TOPIC]},
         "dt_model": predictor.dt, "dt_recording": recording.dt,
         "tracks_per_prediction": {"mean": float(np.mean(tracks)), "max": int(max(tracks))},
         "predict_ms": {"median": float(np.median(predict_ms)), "p95": float(np.percentile(predict_ms, 95)),
