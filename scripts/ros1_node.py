@@ -14,7 +14,8 @@ bags, a list of people each with an id and a position; its package must be impor
 when set, the pose of the people's frame in it is looked up in tf at each message's stamp, so that people
 published in the robot's frame are predicted in the fixed frame (leave it empty for people already in
 one); ``modes`` (drawn per person); ``marker_ns`` (for people published as markers). Publishes
-``~markers`` (visualization_msgs/MarkerArray).
+``~markers`` (visualization_msgs/MarkerArray) and, with ``publish_people`` true, ``~people`` (the people
+with the camera's skeletons, as the ROS 2 node).
 
 For a model that reads keypoints: ``image_topic`` (``image_type`` sensor_msgs/Image or
 sensor_msgs/CompressedImage; its CameraInfo on ``camera_info_topic``, by default the sibling camera_info),
@@ -37,7 +38,8 @@ from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_
 
 DEFAULTS = {"pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
             "people_type": "people_msgs/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
-            "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0}
+            "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
+            "publish_people": False}
 
 
 def message_class(name: str) -> type:
@@ -58,6 +60,7 @@ class HSTNode:
             self.tf = tf2_ros.Buffer()
             self.listener = tf2_ros.TransformListener(self.tf)
         self.pub = rospy.Publisher("~markers", MarkerArray, queue_size=1)
+        self.people_pub = rospy.Publisher("~people", MarkerArray, queue_size=1) if p["publish_people"] else None
         self.poser = None
         if p["image_topic"]:
             self.camera(p)
@@ -121,6 +124,8 @@ class HSTNode:
             rospy.logwarn_throttle(5.0, f"hst: frame skipped: {e}")
             return
         self.pub.publish(markers)
+        if self.people_pub is not None:
+            self.people_pub.publish(self.bridge.people_markers(self.types, stamp=header.stamp))
 
 
 def main() -> None:

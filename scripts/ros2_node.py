@@ -10,7 +10,9 @@ Parameters: ``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safete
 each with an id and a position); ``fixed_frame``: when set, the robot's pose in it is looked up in tf
 at each message's stamp, so that people published in the robot's frame are predicted in the fixed frame
 (leave it empty for people already in one); ``modes`` (drawn per person); ``marker_ns`` (for people
-published as markers). Publishes ``~/markers`` (visualization_msgs/MarkerArray).
+published as markers). Publishes ``~/markers`` (visualization_msgs/MarkerArray) and, with
+``publish_people`` true, ``~/people``: the people as the Predictor holds them, with the camera's
+skeletons and head yaw (hstorch.deploy.ros.people_marker_array).
 
 For a model that reads keypoints (``--config jrdb`` and the like): ``image_topic`` (a camera,
 ``image_type`` sensor_msgs/msg/Image or CompressedImage; its CameraInfo on ``camera_info_topic``, by
@@ -55,7 +57,7 @@ class HSTNode(Node):
             ("pretrained", "eth_ucy-zara1"), ("checkpoint", ""), ("people_topic", "/people"),
             ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
             ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
-            ("pose_people", 3), ("pose_hz", 2.0))}
+            ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False))}
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)
@@ -65,6 +67,7 @@ class HSTNode(Node):
             self.tf, self.tf_error = tf2_ros.Buffer(), tf2_ros.TransformException
             self.listener = tf2_ros.TransformListener(self.tf, self)
         self.pub = self.create_publisher(MarkerArray, "~/markers", 1)
+        self.people_pub = self.create_publisher(MarkerArray, "~/people", 1) if p["publish_people"] else None
         self.create_subscription(message_class(p["people_type"]), p["people_topic"], self.on_people, 10)
         self.get_logger().info(f"hst: {p['people_topic']} -> ~/markers ({p['checkpoint'] or p['pretrained']})")
         self.poser = None
@@ -128,6 +131,8 @@ class HSTNode(Node):
             self.get_logger().warning(f"hst: frame skipped: {e}", throttle_duration_sec=5.0)
             return
         self.pub.publish(markers)
+        if self.people_pub is not None:
+            self.people_pub.publish(self.bridge.people_markers(self.types, stamp=header.stamp))
 
 
 def main() -> None:

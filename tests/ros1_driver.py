@@ -7,7 +7,7 @@ as JSON.
 
 With ``--camera``, it plays a plan the test made (no numpy here): after the camera's CameraInfo, per
 frame the /tf transforms, a camera image (sensor_msgs/Image or CompressedImage, its bytes read from
-IMAGES at the plan's offsets) and the people (in base_link); it keeps the node's markers.
+IMAGES at the plan's offsets) and the people (in base_link); it keeps the node's markers and people.
 
     python3 tests/ros1_driver.py --camera PLAN.json IMAGES OUT.json
 """
@@ -70,7 +70,7 @@ def as_json(arrays):
     """The node's MarkerArrays as the test reads them."""
     return [[{"ns": m.ns, "id": m.id, "type": m.type, "action": m.action, "frame": m.header.frame_id,
               "stamp": m.header.stamp.to_sec(), "points": [[p.x, p.y] for p in m.points],
-              "position": [m.pose.position.x, m.pose.position.y]} for m in a.markers] for a in arrays]
+              "position": [m.pose.position.x, m.pose.position.y], "text": m.text} for m in a.markers] for a in arrays]
 
 
 def camera(plan_file, images_file, out):
@@ -86,6 +86,8 @@ def camera(plan_file, images_file, out):
     image_pub = rospy.Publisher(plan["image_topic"], CompressedImage if compressed else Image, queue_size=10)
     info_pub = rospy.Publisher(plan["info_topic"], CameraInfo, queue_size=1, latch=True)
     sub = rospy.Subscriber("/hst/markers", MarkerArray, got.append)
+    seen = []
+    rospy.Subscriber("/hst/people", MarkerArray, seen.append)
     pubs = (tf_pub, pub, image_pub, info_pub)
     wait("node", lambda: all(p.get_num_connections() for p in pubs) and sub.get_num_connections(), 120)
     cam = plan["info"]
@@ -116,7 +118,7 @@ def camera(plan_file, images_file, out):
         wait(f"markers for frame {k}", lambda k=k: len(got) > k, 30)
     time.sleep(0.5)
     with open(out, "w") as f:
-        json.dump({"markers": as_json(got)}, f)
+        json.dump({"markers": as_json(got), "people": as_json(seen)}, f)
 
 
 def main():

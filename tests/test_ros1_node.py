@@ -119,7 +119,7 @@ def test_the_ros1_node_poses_the_people_its_camera_sees(ros_env, tmp_path, image
     from bag_writer import T0, quaternion, typestore
     from PIL import Image
     from test_ros2_node import in_base_link, keypoint_model
-    from test_ros_bridge import people
+    from test_ros_bridge import TYPES, people
 
     from hstorch import Predictor
     from hstorch.deploy.ros import RosBridge, rotation_of, yaw_of
@@ -161,19 +161,21 @@ def test_the_ros1_node_poses_the_people_its_camera_sees(ros_env, tmp_path, image
                 "hstorch.pose.extract.PoseEstimator = test_pose_bag.StandIn")
     start_node(env, running, log, prelude=stand_in, people_topic="/tracked",
                people_type="visualization_msgs/MarkerArray", marker_ns="people", fixed_frame="odom", modes=2,
-               checkpoint=model, image_topic=topic, image_type=image_type, pose_hz=1.5)
+               checkpoint=model, image_topic=topic, image_type=image_type, pose_hz=1.5, publish_people="true")
     driver = subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_driver.py"), "--camera",
                              str(tmp_path / "plan.json"), str(tmp_path / "images.bin"), str(tmp_path / "out.json")],
                             env=env, capture_output=True, text=True, timeout=240)
     assert driver.returncode == 0, driver.stderr + log.read_text()
-    arrays = json.loads((tmp_path / "out.json").read_text())["markers"]
+    out = json.loads((tmp_path / "out.json").read_text())
+    arrays, people_arrays = out["markers"], out["people"]
     assert f"keypoints from {topic}" in log.read_text()
 
     ts = typestore(True)
     bridge, plain = (RosBridge(Predictor.from_checkpoint(model), modes=2, frame_id="odom") for _ in range(2))
     poser, posed_at, posed = CameraKeypoints(max_people=3, estimator=scene.StandIn()), -math.inf, 0
-    assert len(arrays) == len(frames)
-    for frame, array in zip(frames, arrays, strict=True):
+    assert len(arrays) == len(people_arrays) == len(frames)
+    skeletons = 0
+    for frame, array, seen in zip(frames, arrays, people_arrays, strict=True):
         q = frame["tf"][0][6:]
         pose = (frame["tf"][0][3], frame["tf"][0][4], yaw_of(types.SimpleNamespace(x=q[0], y=q[1], z=q[2], w=q[3])))
         im, cam = frame["image"], frame["tf"][1]
@@ -191,6 +193,14 @@ def test_the_ros1_node_poses_the_people_its_camera_sees(ros_env, tmp_path, image
         bridge.on_people(msg, robot_pose=pose, fixed_frame="odom")
         plain.on_people(msg, robot_pose=pose, fixed_frame="odom")
         assert_array_draws(array, bridge.predictor.predict(), frame["t"], modes=2)
+        want = [(m.ns, m.id, m.type, m.text if m.ns == "hst_ids" else "") for m in bridge.people_markers(TYPES).markers]
+        assert [(m["ns"], m["id"], m["type"], m["text"] if m["ns"] == "hst_ids" else "") for m in seen] == want
+        for m, w in zip(seen, bridge.people_markers(TYPES).markers, strict=True):  # ~people: the bridge's
+            np.testing.assert_allclose(m["position"], [w.pose.position.x, w.pose.position.y], atol=1e-6)
+            np.testing.assert_allclose(np.reshape(m["points"], (-1, 2)), np.reshape([(q.x, q.y) for q in w.points],
+                                                                                    (-1, 2)), atol=1e-5)
+        skeletons += sum(m["ns"] == "hst_skeleton" for m in seen)
+    assert skeletons == 2 * 5  # 1 and 6 on each frame after a posed image
     assert posed == 5  # images 0, 2, .., 10; the first before anyone was seen
     ids, _, kp, _ = bridge.predictor.history()
     assert {track for a, track in enumerate(ids) if np.isfinite(kp[a, -2]).all()} == {"1", "6"}  # in view

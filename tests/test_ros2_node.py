@@ -90,12 +90,14 @@ class Node:
 
     def __init__(self, name: str) -> None:
         self.name, self.published, self.subscriptions, self.logged = name, [], [], []
+        self.topics: dict[str, list] = {}  # what each publisher published; ~/markers' is self.published
 
     def declare_parameter(self, name, default):  # noqa: ANN001, ANN201
         return SimpleNamespace(value=Node.overrides.get(name, default))
 
     def create_publisher(self, typ, topic, qos):  # noqa: ANN001, ANN201
-        return SimpleNamespace(publish=self.published.append, topic=topic)
+        self.topics[topic] = self.published if topic == "~/markers" else []
+        return SimpleNamespace(publish=self.topics[topic].append, topic=topic)
 
     def create_subscription(self, typ, topic, callback, qos):  # noqa: ANN001, ANN201
         self.subscriptions.append((typ, topic, callback))
@@ -194,7 +196,7 @@ def test_the_node_poses_the_people_its_camera_sees_for_a_keypoint_model(node_mod
     Buffer.frames = {"base_link": lambda t: (rot_z(scene.robot(t)[2]), (*scene.robot(t)[:2], 0.0)),
                      "camera_color_optical_frame": scene.camera}
     Node.overrides = {"fixed_frame": "odom", "checkpoint": str(tmp_path / "kp.safetensors"),
-                      "image_topic": "/camera/color/image_raw", "pose_hz": 5.0}
+                      "image_topic": "/camera/color/image_raw", "pose_hz": 5.0, "publish_people": True}
     node = node_module.HSTNode()
     subs = {topic: callback for _, topic, callback in node.subscriptions}
     assert set(subs) == {"/people", "/camera/color/camera_info", "/camera/color/image_raw"}
@@ -218,10 +220,28 @@ def test_the_node_poses_the_people_its_camera_sees_for_a_keypoint_model(node_mod
     assert have == {"1", "6"}  # in view; 2 hidden behind 1, 3 behind the robot, 4 beside, 5 too far
     cams = [c for c in Buffer.calls if c[1] == "camera_color_optical_frame"]
     assert 18 <= len(cams) <= 21  # 5 a second over 4 s
+    # ~/people (publish_people): the people in odom, the posed ones with their skeleton where they stand
+    people_arrays = node.topics["~/people"]
+    assert len(people_arrays) == 40
+    skeletons = 0
+    for k, array in enumerate(people_arrays):
+        world = scene.people(0.1 * k + 0.003)
+        names = {m.id: m.text for m in array.markers if m.ns == "hst_ids"}
+        bodies = {names[m.id]: (m.pose.position.x, m.pose.position.y) for m in array.markers if m.ns == "hst_people"}
+        assert set(bodies) == {str(i) for i in world}
+        np.testing.assert_allclose([bodies[str(i)] for i in world], list(world.values()), atol=1e-6)
+        for m in array.markers:
+            if m.ns == "hst_skeleton":
+                assert names[m.id] in {"1", "6"}
+                hips = np.array([(p.x, p.y) for p in m.points]).mean(0)
+                assert np.hypot(*(hips - world[int(names[m.id])])) < 0.3  # its bones about where it stands
+                skeletons += 1
+    assert skeletons == 40  # two people on each of the 20 frames after a posed image
     # the shipped model reads positions only: the camera is left alone
     Node.overrides = {"fixed_frame": "odom", "image_topic": "/camera/color/image_raw"}
     plain = node_module.HSTNode()
     assert len(plain.subscriptions) == 1 and any("reads no keypoints" in m for _, m in plain.logged)
+    assert set(plain.topics) == {"~/markers"}  # no ~/people unless asked for
 
 
 def test_people_published_as_markers_take_their_markers_header(node_module):

@@ -59,6 +59,7 @@ class RosBridge:
         self.max_offset = max_offset
         self._seen: dict[Hashable, tuple[float, float]] | None = None  # the last people, in the fixed frame
         self._posed: tuple[float, dict[Hashable, tuple[np.ndarray, float]]] | None = None  # from the camera
+        self._poses: dict[Hashable, tuple[np.ndarray, float]] = {}  # those the last people message got
 
     def detections(self, msg: Any) -> tuple[float, str, dict[Hashable, tuple[float, float]]]:
         """``(stamp in seconds, frame_id, {id: (x, y)})`` of one people message (deletion markers,
@@ -93,9 +94,11 @@ class RosBridge:
         c, s = 1.0, 0.0
         if robot_pose is not None:
             c, s = math.cos(robot_pose[2]), math.sin(robot_pose[2])
+        self._poses = {}
         if self._posed is not None and abs(self._posed[0] - stamp) <= self.max_offset:
             for track, (kp, yaw) in self._posed[1].items():  # the camera's keypoints, in the message's frame
                 if track in frames:
+                    self._poses[track] = (kp, yaw)  # (the fixed frame's axes, as people_markers draws them)
                     if robot_pose is not None:  # fixed-frame axes into the robot's: turned by -yaw
                         kp = kp @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)
                         yaw = yaw - robot_pose[2]
@@ -116,6 +119,12 @@ class RosBridge:
         time going backwards): the predictor is left as it was, and the node logs it and goes on."""
         self.on_people(msg, robot_pose=robot_pose, fixed_frame=fixed_frame)
         return self.markers(self.predictor.predict(), types, stamp=stamp)
+
+    def people_markers(self, types: MessageTypes, stamp: Any = None) -> Any:
+        """The people as the predictor holds them (:func:`people_marker_array`: paths, where they are, ids)
+        with the keypoints and head yaw the camera gave the last people message, in the bridge's frame."""
+        ids, positions, _, _ = self.predictor.history()
+        return people_marker_array(ids, positions, types, self.frame_id or "", stamp=stamp, poses=self._poses)
 
     def on_image(self, msg: Any, intrinsics: np.ndarray, cam_rot: np.ndarray, cam_pos: np.ndarray,
                  poser: CameraKeypoints, ground: float = 0.0) -> int:
