@@ -235,11 +235,11 @@ def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: Messa
         kp, yaw = (poses or {}).get(track, (None, None))
         if kp is not None and np.isfinite(kp).any():
             kp = np.asarray(kp, np.float64)
-            body = kp + [x, y, -np.nanmin(kp[:, 2])]  # [33, 3] its lowest keypoint on the ground
-            bones = [(i, j) for i, j in BONES if np.isfinite(body[[i, j]]).all()]
+            joints = kp + [x, y, -np.nanmin(kp[:, 2])]  # [33, 3] its lowest keypoint on the ground
+            bones = [(i, j) for i, j in BONES if np.isfinite(joints[[i, j]]).all()]
             bone = _marker(types, frame_id, stamp, "hst_skeleton", a, LINE_LIST, colour, 1.0)
             bone.scale.x = width
-            bone.points = [_point(types, *body[k]) for pair in bones for k in pair]
+            bone.points = [_point(types, *joints[k]) for pair in bones for k in pair]
             out.markers.append(bone)
         if yaw is not None and math.isfinite(yaw):
             head = _marker(types, frame_id, stamp, "hst_head", a, ARROW, colour, 1.0)
