@@ -80,7 +80,7 @@ class MarkerBag:
         self.types = MessageTypes(*(message_factory(self.ts, n) for n in (
             "visualization_msgs/msg/Marker", MARKER_ARRAY, "geometry_msgs/msg/Point")))
         self._staging = self.path.with_name(f".{self.path.name}.partial")  # (a rosbag2 names its file after
-        _remove(self._staging)                                                 # its folder: the folder inside)
+        remove_bag(self._staging)                                                 # its folder: the folder inside)
         self._tmp = self._staging if ros1 else self._staging / self.path.name
         if not ros1:
             self._staging.mkdir(parents=True)
@@ -108,9 +108,9 @@ class MarkerBag:
     def close(self) -> Path:
         """Finish the bag and put it at ``path``; returns ``path``."""
         self._writer.close()
-        _remove(self.path)
+        remove_bag(self.path)
         self._tmp.replace(self.path)
-        _remove(self._staging)
+        remove_bag(self._staging)
         return self.path
 
     def abort(self) -> None:
@@ -118,7 +118,7 @@ class MarkerBag:
         try:
             self._writer.close()
         finally:
-            _remove(self._staging)
+            remove_bag(self._staging)
 
     def _stamp(self, t: float) -> Any:
         if not (math.isfinite(t) and t >= 0):
@@ -133,7 +133,8 @@ class MarkerBag:
         self.messages += 1
 
 
-def _remove(path: Path) -> None:
+def remove_bag(path: Path) -> None:
+    """Delete a bag at ``path``: a rosbag2 folder or a ROS 1 file (nothing there: nothing done)."""
     if path.is_dir():
         shutil.rmtree(path)
     else:

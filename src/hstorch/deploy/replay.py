@@ -4,7 +4,6 @@ every prediction: a Parquet table, a JSON summary (with the measured predict lat
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ..data.schema import KEYPOINT_COLUMNS, Recording
-from .markerbag import FORECAST_TOPIC, PEOPLE_TOPIC, MarkerBag
+from .markerbag import FORECAST_TOPIC, PEOPLE_TOPIC, MarkerBag, remove_bag
 from .predictor import Predictor
 
 CHUNK_ROWS = 1 << 20  # prediction rows held before they go to disk as one row group (about 80 MB)
@@ -193,8 +192,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     tmp.replace(pred_path)
     written = markers.close() if markers is not None else None
     for kind, path in bag_path.items():  # an earlier replay's bag of another kind, or when none is asked for
-        if kind != bag and path.exists():
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        if kind != bag:
+            remove_bag(path)
     predict_ms = np.asarray(ms)
     gif = None
     if gif_frames:
