@@ -65,6 +65,7 @@ def test_the_bag_holds_every_forecast_and_the_people_at_every_frame(tmp_path, ro
     bag = read_bag(res.bag, ros1)
     frames = np.sort(rec.tracks["timestamp"].unique())
     assert sorted(bag) == ["/hst/forecast", "/hst/people"]
+    assert not [m for _, a in bag["/hst/people"] for m in a.markers if m.ns == "hst_robot"]  # no path, no robot
     assert [t for t, _ in bag["/hst/people"]] == [round(t * 1e9) for t in frames]
     assert [t for t, _ in bag["/hst/forecast"]] == [round(t * 1e9) for t in frames[::2]]
     table = pd.read_parquet(res.predictions)
@@ -103,7 +104,8 @@ def test_the_frame_is_the_recordings_and_a_failed_replay_leaves_the_last_bag(tmp
     from hstorch.cli import main
 
     rec = make_demo_recording(num_agents=3, num_steps=10, seed=2)
-    rec = Recording(rec.tracks, dt=rec.dt, name="robot", meta={"frame": "odom"})
+    path = {"timestamp": [0.0, 3.6], "x": [1.0, 4.6], "y": [-2.0, -2.0]}  # the robot drives 1 m/s along x
+    rec = Recording(rec.tracks, dt=rec.dt, name="robot", meta={"frame": "odom", "robot": path})
     rec.to_parquet(tmp_path / "robot.parquet")
     base = ["replay", "--recording", str(tmp_path / "robot.parquet"), "--pretrained", "eth_ucy-zara1",
             "--gif-frames", "0", "--out", str(tmp_path / "r")]
@@ -112,6 +114,11 @@ def test_the_frame_is_the_recordings_and_a_failed_replay_leaves_the_last_bag(tmp
     frames = {m.header.frame_id for _, a in read_bag(tmp_path / "r" / "markers", False)["/hst/people"]
               for m in a.markers}
     assert frames == {"odom"}
+    for t, array in read_bag(tmp_path / "r" / "markers", False)["/hst/people"]:  # the robot where it was
+        box = [m for m in array.markers if m.ns == "hst_robot"]
+        assert len(box) == 1 and box[0].type == 1
+        np.testing.assert_allclose([box[0].pose.position.x, box[0].pose.position.y], [1.0 + t * 1e-9, -2.0],
+                                   atol=1e-9)
     assert main([*base, "--bag", "ros2", "--frame-id", "map"]) == 0
     before = (tmp_path / "r" / "markers" / "markers.mcap").read_bytes()
     frames = {m.header.frame_id for _, a in read_bag(tmp_path / "r" / "markers", False)["/hst/forecast"]

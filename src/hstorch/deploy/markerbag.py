@@ -98,12 +98,13 @@ class MarkerBag:
                                                                stamp=stamp))
 
     def people(self, t: float, ids: list[Hashable], positions: np.ndarray,
-               poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None) -> None:
+               poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None,
+               robot: tuple[float, float] | None = None) -> None:
         """The tracked people at ``t`` (``Predictor.history()``'s ids and positions; ``poses``: the keypoints
-        and head yaw of those seen with them then) on ``/hst/people``
+        and head yaw of those seen with them then; ``robot``: where it was) on ``/hst/people``
         (:func:`hstorch.deploy.ros.people_marker_array`)."""
         self._write(PEOPLE_TOPIC, t, people_marker_array(ids, positions, self.types, self.frame_id,
-                                                         stamp=self._stamp(t), poses=poses))
+                                                         stamp=self._stamp(t), poses=poses, robot=robot))
 
     def close(self) -> Path:
         """Finish the bag and put it at ``path``; returns ``path``."""

@@ -157,7 +157,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             if markers is not None:
                 ids, positions, _, _ = predictor.history()
                 markers.people(t, ids, positions, poses={agent: (d["keypoints"], d["head_yaw"]) for agent, d in
-                                                         dets.items() if isinstance(d, dict)})
+                                                         dets.items() if isinstance(d, dict)},
+                               robot=None if robot is None else robot[k])
             i = order.get(k)
             if i is None:
                 continue

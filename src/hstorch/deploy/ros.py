@@ -27,7 +27,7 @@ from .predictor import Forecast, Predictor
 if TYPE_CHECKING:
     from ..pose.online import CameraKeypoints
 
-ARROW, SPHERE, CYLINDER, LINE_STRIP, LINE_LIST, TEXT_VIEW_FACING = 0, 2, 3, 4, 5, 9  # visualization_msgs/Marker
+ARROW, CUBE, SPHERE, CYLINDER, LINE_STRIP, LINE_LIST, TEXT_VIEW_FACING = 0, 1, 2, 3, 4, 5, 9  # Marker types
 ADD, DELETEALL = 0, 3
 
 
@@ -200,7 +200,8 @@ def _ellipses(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: MessageTypes, frame_id: str,
                         stamp: Any = None, width: float = 0.03,
-                        poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None) -> Any:
+                        poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None,
+                        robot: tuple[float, float] | None = None) -> Any:
     """The tracked people as a ``MarkerArray`` (``Predictor.history()``'s ``ids`` and ``positions`` ``[A, H,
     2]``, NaN = missing): a DELETEALL, then per track its observed path as a line strip (ns
     ``hst_history``) and, for those seen at the last step, a cylinder where they are (ns ``hst_people``)
@@ -208,9 +209,14 @@ def people_marker_array(ids: list[Hashable], positions: np.ndarray, types: Messa
     ``poses``: ``{track: (keypoints [33, 3] or None, head yaw or None)}`` seen now (hstorch's keypoints:
     metres about the mid-hip point, the frame's axes): the skeleton's bones as a line list standing on
     the ground (ns ``hst_skeleton``) and the head's direction as a 0.6 m arrow at head height (ns
-    ``hst_head``)."""
+    ``hst_head``). ``robot``: its ``(x, y)``, a grey box (ns ``hst_robot``)."""
     out = types.MarkerArray()
     out.markers = [_marker(types, frame_id, stamp, action=DELETEALL)]
+    if robot is not None and np.isfinite(robot).all():
+        box = _marker(types, frame_id, stamp, "hst_robot", 0, CUBE, (0.5, 0.5, 0.5), 0.9)
+        box.scale.x, box.scale.y, box.scale.z = 0.5, 0.5, 0.4
+        box.pose.position.x, box.pose.position.y, box.pose.position.z = float(robot[0]), float(robot[1]), 0.2
+        out.markers.append(box)
     for a, track in enumerate(ids):
         finite = np.isfinite(positions[a]).all(-1)  # [H]
         seen = positions[a][finite]  # [<=H, 2]
