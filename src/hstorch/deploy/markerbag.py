@@ -89,13 +89,11 @@ class MarkerBag:
         self._writer.open()
         self._conns: dict[str, Any] = {}
         self._serialize = self.ts.serialize_ros1 if ros1 else self.ts.serialize_cdr
-        self.messages = 0
 
     def forecast(self, t: float, forecast: Forecast) -> None:
         """``forecast``, made at ``t`` (seconds), on ``/hst/forecast``."""
-        stamp = self._stamp(t)
         self._write(FORECAST_TOPIC, t, forecast_marker_array(forecast, self.types, self.frame_id, self.modes,
-                                                               stamp=stamp))
+                                                               stamp=self._stamp(t)))
 
     def people(self, t: float, ids: list[Hashable], positions: np.ndarray,
                poses: Mapping[Hashable, tuple[np.ndarray | None, float | None]] | None = None,
@@ -131,7 +129,6 @@ class MarkerBag:
         if topic not in self._conns:
             self._conns[topic] = self._writer.add_connection(topic, MARKER_ARRAY, typestore=self.ts)
         self._writer.write(self._conns[topic], round(t * 1e9), self._serialize(msg, MARKER_ARRAY))
-        self.messages += 1
 
 
 def remove_bag(path: Path) -> None:
