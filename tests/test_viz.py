@@ -1,3 +1,4 @@
+import contextlib
 import math
 
 import numpy as np
@@ -94,7 +95,10 @@ def test_a_prediction_plot_is_written(tmp_path):
 
 def test_a_forecast_plot_holds_its_histories_and_modes(monkeypatch, tmp_path):
     """plot_forecast: the axes hold every track's history and every mode (UTM-sized coordinates too);
-    one line per history, per mode and per most likely trajectory."""
+    one line per history and per most likely trajectory, a collection per track of its modes' means, and
+    one of the most likely mode's ellipses."""
+    from matplotlib.collections import LineCollection, PatchCollection
+
     from hstorch import Predictor, create_model
 
     p = Predictor(create_model("constant-velocity-sampled"), dt=0.4, num_hist=8, num_future=12)
@@ -110,8 +114,16 @@ def test_a_forecast_plot_holds_its_histories_and_modes(monkeypatch, tmp_path):
     _, hist, _, _ = p.history()
     for xy in (f.means.reshape(-1, 2), hist.reshape(-1, 2)):
         assert x0 <= xy[:, 0].min() and xy[:, 0].max() <= x1 and y0 <= xy[:, 1].min() and xy[:, 1].max() <= y1
-    M = len(f.weights)
-    assert len(ax.lines) == 2 * (1 + 1 + M + 1)  # per track: history, its last point, M modes, most likely
+    assert len(f.weights) == 20  # constant-velocity-sampled's modes, each drawn
+    assert len(ax.lines) == 2 * (1 + 1 + 1)  # per track: history, its last point, most likely
+    modes = [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(modes) == 2
+    for a, c in enumerate(modes):  # every mode's means, the likeliest first, opacity by weight
+        order = np.argsort(-f.weights)
+        np.testing.assert_allclose(np.stack(c.get_segments()), f.means[a][:, order].transpose(1, 0, 2))
+        np.testing.assert_allclose(c.get_colors()[:, 3], 0.15 + 0.6 * f.weights[order] / f.weights.max())
+    (ellipses,) = [c for c in ax.collections if isinstance(c, PatchCollection)]
+    assert len(ellipses.get_paths()) == 2 * 4  # per track: steps 3, 6, 9 and 12
     assert len(ax.images) == 1  # the occupancy
     viz.plt.close(fig)
     monkeypatch.undo()
@@ -152,27 +164,40 @@ def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_pa
     for k in range(4):
         p.update(0.4 * k, {1: (0.0, 1.0), 2: (3.0, 1.0)})
         forecasts.append(p.predict())
-    seen = []
+    seen, held = [], []
 
-    class Frames:  # draws every frame and notes the robot's marker, instead of writing a GIF
-        def __init__(self, fig, draw, frames):
-            self.fig, self.draw, self.frames = fig, draw, frames
+    class Frames:  # notes the robot's marker and what the axes hold at each frame, instead of writing a GIF
+        def __init__(self, fps=None):
+            pass
 
-        def save(self, path, writer=None, dpi=None):
-            for k in range(self.frames):
-                self.draw(k)
-                marks = [line for line in self.fig.axes[0].lines if line.get_label() == "robot"]
-                seen.append((float(marks[0].get_xdata()[0]), float(marks[0].get_ydata()[0])) if marks else None)
-                if marks:
-                    (x0, x1) = self.fig.axes[0].get_xlim()
-                    assert x0 <= -5.0 and 7.0 <= x1  # its whole path in view
+        @contextlib.contextmanager
+        def saving(self, fig, path, dpi):
+            self.fig = fig
+            yield
 
-    monkeypatch.setattr(matplotlib.animation, "FuncAnimation", Frames)
-    viz.animate_forecasts(rec, forecasts, tmp_path / "a.gif")
-    assert seen == [(-5.0, 0.0), (-1.0, 0.0), (3.0, 0.0), (7.0, 0.0)]  # 10 m/s along its path
-    seen.clear()
-    viz.animate_forecasts(Recording(rec.tracks, dt=0.4, name="r"), forecasts, tmp_path / "b.gif")
-    assert seen == [None] * 4  # no path, no robot
+        def grab_frame(self):
+            ax = self.fig.axes[0]
+            marks = [line for line in ax.lines if line.get_label() == "robot"]
+            seen.append((float(marks[0].get_xdata()[0]), float(marks[0].get_ydata()[0])) if marks else None)
+            if marks:
+                (x0, x1) = ax.get_xlim()
+                assert x0 <= -5.0 and 7.0 <= x1  # its whole path in view
+            held.append((len(ax.lines), len(ax.collections), ax.get_legend() is not None))
+
+    with monkeypatch.context() as m:
+        m.setattr(matplotlib.animation, "PillowWriter", Frames)
+        viz.animate_forecasts(rec, forecasts, tmp_path / "a.gif")
+        assert seen == [(-5.0, 0.0), (-1.0, 0.0), (3.0, 0.0), (7.0, 0.0)]  # 10 m/s along its path
+        # each frame holds its own forecast's artists only, none of the frames' before it
+        assert held == [(2 * 4 + 1, 2 + 1, True)] * 4  # per track: history, last point, future, most likely
+        seen.clear()
+        viz.animate_forecasts(Recording(rec.tracks, dt=0.4, name="r"), forecasts, tmp_path / "b.gif")
+        assert seen == [None] * 4  # no path, no robot
+    out = viz.animate_forecasts(rec, forecasts, tmp_path / "c.gif", progress=True)
+    from PIL import Image
+
+    with Image.open(out) as gif:  # a real GIF: a frame per forecast
+        assert gif.format == "GIF" and gif.n_frames == 4
 
 
 @pytest.mark.parametrize("far", [(0.0, 300.0), (300.0, 0.0), (2.0, 1.0)])

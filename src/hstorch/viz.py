@@ -10,8 +10,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from matplotlib.colors import PowerNorm  # noqa: E402
+from matplotlib.collections import LineCollection, PatchCollection  # noqa: E402
+from matplotlib.colors import PowerNorm, to_rgba  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from ._summary import count  # noqa: E402
 from .data.dataset import SceneBatch  # noqa: E402
@@ -333,6 +335,10 @@ def _draw_forecast(ax: plt.Axes, f: Forecast, paths: dict, color_of: dict, lim: 
                   interpolation="bilinear")
     order = np.argsort(-f.weights)[:max_modes]
     best = int(np.argmax(f.weights)) if len(f.weights) else 0
+    alphas = 0.15 + 0.6 * f.weights[order] / f.weights.max() if len(order) else order
+    ellipses = []
+    # one collection per track for its modes and one for all the ellipses, not an artist each: a busy frame
+    # holds hundreds of modes, and making and drawing an artist apiece was most of a replay GIF's time
     for a, track_id in enumerate(f.track_ids):
         c = color_of.get(track_id, colors[a % 10])
         past, future = paths.get(track_id, (None, None))
@@ -341,12 +347,15 @@ def _draw_forecast(ax: plt.Axes, f: Forecast, paths: dict, color_of: dict, lim: 
             ax.plot(past[-1, 0], past[-1, 1], "o", color=c, ms=5)
         if future is not None:
             ax.plot(future[:, 0], future[:, 1], "--", color="0.4", lw=1)
-        for m in order:
-            ax.plot(f.means[a, :, m, 0], f.means[a, :, m, 1], "-", color=c, lw=0.7,
-                    alpha=0.15 + 0.6 * f.weights[m] / f.weights.max())
+        rgba = np.tile(to_rgba(c), (len(order), 1))
+        rgba[:, 3] = alphas
+        ax.add_collection(LineCollection(f.means[a][:, order].transpose(1, 0, 2), colors=rgba, linewidths=0.7,
+                                         zorder=2), autolim=False)  # [M, F, 2] segments
         ax.plot(f.most_likely[a, :, 0], f.most_likely[a, :, 1], "-", color=c, lw=2.5)
-        for step in range(2, len(f.times), 3):
-            ax.add_patch(_ellipse(f.means[a, step, best], f.covariances[a, step, best], c, 0.12))
+        ellipses += [_ellipse(f.means[a, step, best], f.covariances[a, step, best], c, 0.12)
+                     for step in range(2, len(f.times), 3)]
+    if ellipses:
+        ax.add_collection(PatchCollection(ellipses, match_original=True, zorder=1), autolim=False)
     ax.set_xlim(*lim[0])
     ax.set_ylim(*lim[1])
     ax.set_aspect("equal")
@@ -385,14 +394,15 @@ def plot_forecast(forecast: Forecast, path: str | Path, history: tuple | dict | 
 
 
 def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str | Path, num_hist: int = 8,
-                      dt: float = 0.4, fps: float = 4.0, max_modes: int = 20, occupancy: float | None = None) -> Path:
+                      dt: float = 0.4, fps: float = 4.0, max_modes: int = 20, occupancy: float | None = None,
+                      progress: bool = False) -> Path:
     """A GIF with one frame per forecast: each track's recent history (solid), what it really did next
     (dashed grey), the predicted modes (thin, opacity by weight), the most likely one (thick) and its
     1-sigma ellipses every few steps, and the robot (a black square) where the recording carries its path
     (``meta["robot"]``). ``occupancy``: a cell size in metres, to draw beneath them the
     people per square metre over the whole horizon (``Forecast.occupancy`` averaged over the future
-    steps), the cost map a planner would read."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    steps), the cost map a planner would read. ``progress``: a progress bar over the frames."""
+    from matplotlib.animation import PillowWriter
 
     df = recording.tracks[np.isfinite(recording.tracks["x"]) & np.isfinite(recording.tracks["y"])]
     by_agent = {a: g.sort_values("timestamp")[["timestamp", "x", "y"]].to_numpy()
@@ -418,7 +428,11 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
         raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
 
     def draw(k: int) -> None:
-        ax.clear()
+        # the last frame's artists go, the axes stay: clearing them re-made every tick, a third of a frame's time
+        for artist in [*ax.lines, *ax.collections, *ax.patches, *ax.images]:
+            artist.remove()
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
         f = forecasts[k]
         paths = {}
         for track_id in f.track_ids:
@@ -435,9 +449,14 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
                      "history (solid), what happened (dashed), modes (thin), most likely (thick, 1-sigma)"
                      + ("\ngrey: people per m^2 over the horizon" if occupancy else ""), fontsize=9)
 
-    anim = FuncAnimation(fig, draw, frames=len(forecasts))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(path), writer=PillowWriter(fps=fps), dpi=80)
-    plt.close(fig)
+    writer = PillowWriter(fps=fps)  # each frame drawn once (FuncAnimation drew each twice, and the first thrice)
+    try:
+        with writer.saving(fig, str(path), dpi=80):
+            for k in tqdm(range(len(forecasts)), desc=path.name, unit="frame", disable=not progress):
+                draw(k)
+                writer.grab_frame()
+    finally:
+        plt.close(fig)
     return path

@@ -201,7 +201,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         from ..viz import animate_forecasts
 
         gif = animate_forecasts(recording, shown, out / "replay.gif", num_hist=predictor.num_hist,
-                                dt=predictor.dt, occupancy=occupancy)
+                                dt=predictor.dt, occupancy=occupancy, progress=progress)
     else:  # no GIF this time: an earlier replay's in the same folder would pass for this one's
         (out / "replay.gif").unlink(missing_ok=True)
     scales_csv = scales_png = None
