@@ -43,6 +43,7 @@ from hstorch.data.readers import read_eth_ucy_file
 from hstorch.eval.calibrate import (
     cov_scan,
     cov_step_scan,
+    forecast_rows,
     held_out_part_gains,
     median_ratio,
     per_step_scales,
@@ -99,10 +100,8 @@ def place_recordings(place: str) -> tuple[list, list[str]]:
     return [read_eth_ucy_file(root / holders[0] / "val" / n) for n in names], names
 
 
-def scan(model, ds, values):  # noqa: ANN001, ANN201
-    if args.scan == "cov":
-        return cov_scan(model, ds, values, batch_size=args.batch_size)
-    return spread_scan(model, ds, values, batch_size=args.batch_size)
+def scan(model, fc, values):  # noqa: ANN001, ANN201
+    return (cov_scan if args.scan == "cov" else spread_scan)(model, fc, values)
 
 
 curves, files = {}, {}
@@ -120,8 +119,11 @@ for place in eth_ucy.SCENES:
               f"steps {grid[int(c)]:.3f}, per step {' '.join(f'{grid[k]:.2f}' for k in b)}")
         continue
 
-    def scan_fn(rs, model=model, ds=ds, base=base):  # noqa: ANN001, ANN202
-        out = scan(model, ds, [r * base for r in rs])
+    with torch.inference_mode():  # the model runs once; a widened scan rescales the same forecasts
+        fc = forecast_rows(model, ds, args.batch_size)
+
+    def scan_fn(rs, model=model, fc=fc, base=base):  # noqa: ANN001, ANN202
+        out = scan(model, fc, [r * base for r in rs])
         return {float(r): out[float(r * base)] for r in rs}
 
     with torch.inference_mode():

@@ -24,7 +24,7 @@ from hstorch.eval.calibrate import (
 )
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst import HumanSceneTransformer
-from hstorch.models.hst.config import PRESETS
+from hstorch.models.hst.config import PRESETS, cov_level
 from hstorch.train.checkpoint import (
     held_out_scene,
     load_model,
@@ -539,3 +539,61 @@ def test_cli_calibrate_pretrained_on_eth_ucy_val(eth_ucy_root, capsys):
     assert main(["calibrate", "--pretrained", "eth_ucy-eth", "--data-root", str(eth_ucy_root),
                  "--grid", "1.0", "--every", "20"]) == 0
     assert "eth_ucy/eth/val, stretched x1.667 in time, one window in 20" in capsys.readouterr().out
+
+
+def test_forecasts_rescaled_are_the_forecasts_of_the_model_built_with_those_settings():
+    """One forward pass serves every scan: the forecasts at another spread and other covariance scales
+    per step are those of the model built with them, and a scan of them is the scan of the dataset."""
+    from hstorch.eval.calibrate import Forecasts, forecast_rows
+
+    torch.manual_seed(0)
+    m = HumanSceneTransformer(TINY.replace(cov_scale=1.2, mode_spread=0.8)).eval()
+    ds = WindowDataset([recording(0), recording(3)], WindowSpec(8, 12, stride=2, score="future"))
+    fc = forecast_rows(m, ds, batch_size=4, progress=False)  # several batches, agents of several windows
+    assert len(fc) == sum(int(ds[i].score_mask.sum()) for i in range(len(ds)))
+    steps = tuple(0.5 + 0.1 * f for f in range(12))
+    built = HumanSceneTransformer(TINY.replace(cov_scale=steps, mode_spread=1.4)).eval()
+    built.load_state_dict(m.state_dict())
+    other = forecast_rows(built, ds, batch_size=64, progress=False)  # other batches: the same rows, in order
+    torch.testing.assert_close(fc.means_at(1.4), other.means, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(fc.at_cov_scales(steps).scale_tril, other.scale_tril, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(fc.means_at(1.4), fc.means, atol=1e-3)
+    torch.testing.assert_close(fc.future, other.future, equal_nan=True)
+    for a, b in ((spread_scan(None, fc, [0.7, 1.4]), spread_scan(m, ds, [0.7, 1.4], progress=False)),
+                 (cov_scan(m, fc, [0.8, 1.6], spread=1.4), cov_scan(m, ds, [0.8, 1.6], spread=1.4, progress=False))):
+        assert a.keys() == b.keys() and all(a[k] == pytest.approx(b[k], rel=1e-7) for k in a)  # batches of 4, 64
+    own = cov_level(built.cfg)  # the level of its scales per step
+    assert cov_scan(None, other, [own])[own]["nll"] == pytest.approx(evaluate(built, ds, progress=False)["nll"],
+                                                                     rel=1e-5)
+    twice, once = spread_scan(None, Forecasts.cat([fc, fc]), [1.0])[1.0], spread_scan(None, fc, [1.0])[1.0]
+    assert twice["num_agents_scored"] == 2 * once["num_agents_scored"]
+    assert twice["min_ade"] == pytest.approx(once["min_ade"]) and twice["min_fde"] == pytest.approx(once["min_fde"])
+    with pytest.raises(ValueError, match="other spreads"):
+        Forecasts.cat([fc, other])
+    with pytest.raises(ValueError, match="needs the model"):
+        spread_scan(None, ds, [1.0])
+
+
+def test_cli_calibrate_runs_the_model_once_over_the_windows(tmp_path, monkeypatch, capsys):
+    """hst calibrate --cov-per-step with the default grid (widened at its edge): every window goes through
+    the model once, for the spread scan, the covariance level, the scales per step, their held-out check
+    in two halves by recording and the NLL at the chosen scales."""
+    torch.manual_seed(0)
+    src = tmp_path / "m.safetensors"
+    save_model_file(HumanSceneTransformer(TINY.replace(mode_spread=0.3)).eval(), src)
+    files = []
+    for seed in (1, 2):
+        files.append(tmp_path / f"val{seed}.parquet")
+        recording(seed).to_parquet(files[-1])
+    ds = WindowDataset([recording(1), recording(2)], WindowSpec(8, 12, stride=1, score="future"))  # the CLI's
+    seen = []
+    forecast = HumanSceneTransformer.forecast
+    monkeypatch.setattr(HumanSceneTransformer, "forecast",
+                        lambda self, batch: seen.append(batch.positions.shape[0]) or forecast(self, batch))
+    js = tmp_path / "scan.json"
+    assert main(["calibrate", "--checkpoint", str(src), "--files", *map(str, files), "--cov-per-step",
+                 "--output-json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "held out: the ratios chosen on half the recordings" in out
+    assert sum(seen) == len(ds)
+    assert len(json.loads(js.read_text())["cov_steps"]["scales"]) == 12

@@ -20,54 +20,132 @@ from __future__ import annotations
 import math
 import statistics
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
 from torch.utils.data import Subset
 from tqdm import tqdm
 
-from ..data.dataset import SceneBatch, WindowDataset
+from ..data.dataset import WindowDataset
 from ..models.hst import HumanSceneTransformer
-from ..models.hst.config import cov_level
-from ..prediction import Prediction
-from .metrics import ade_per_mode, best_of, fde_per_mode, gmm_nll
+from ..models.hst.config import cov_scales
+from .metrics import ade_per_mode, best_of, fde_per_mode
 from .online import MIN_POINTS, SCALES, scale_log_likelihood
 from .runner import bucketed_loader
 
 DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
 
 
+CHUNK = 8192  # rows or positions scored at a time: a large validation split stays within a few hundred MB
+
+
+@dataclass(frozen=True)
+class Forecasts:
+    """A model's forecasts of a dataset's windows, made once and scanned many times: a row per scored agent.
+    Every scan below is exact from them, since a mode spread only rescales the means' deviations from the
+    anchor and a covariance scale only the Cholesky factors (``hst calibrate`` runs the model once, where
+    each scan used to run it again)."""
+
+    means: torch.Tensor  # [N, F, M, 2] at the model's own mode spread
+    anchor: torch.Tensor | None  # [N, F, 2] what a spread scales the deviations from; None: anchor='origin'
+    scale_tril: torch.Tensor  # [N, F, M, 2, 2] at the model's own covariance scales
+    log_weights: torch.Tensor  # [N, M] float64, the scene's mode weights, log-normalised
+    future: torch.Tensor  # [N, F, 2] the ground truth (NaN where unknown)
+    mask: torch.Tensor  # [N, F] bool: the steps that count (a known position)
+    spread: float  # the model's mode spread
+    cov_scales: tuple[float, ...]  # the model's covariance scale at each future step
+
+    def __len__(self) -> int:
+        return len(self.means)
+
+    @staticmethod
+    def cat(parts: Sequence[Forecasts]) -> Forecasts:
+        """Several datasets' forecasts of one model as one."""
+        first = parts[0]
+        if any((p.spread, p.cov_scales) != (first.spread, first.cov_scales) for p in parts):
+            raise ValueError("Forecasts.cat: the parts come from models with other spreads or covariance scales")
+        joined = {f.name: (None if getattr(first, f.name) is None else torch.cat([getattr(p, f.name) for p in parts]))
+                  for f in fields(Forecasts) if f.name not in ("spread", "cov_scales")}
+        return Forecasts(**joined, spread=first.spread, cov_scales=first.cov_scales)
+
+    def means_at(self, spread: float | None, rows: slice = slice(None)) -> torch.Tensor:
+        """``[n, F, M, 2]`` the means of ``rows`` with their deviations from the anchor at mode spread ``spread``
+        (None: the model's own)."""
+        if spread is None or spread == self.spread:
+            return self.means[rows]
+        if not spread > 0:
+            raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
+        if self.anchor is None:
+            raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
+        anchor = self.anchor[rows, :, None]  # [n, F, 1, 2]
+        return anchor + (self.means[rows] - anchor) * (spread / self.spread)
+
+    def at_cov_scales(self, scales: Sequence[float]) -> Forecasts:
+        """The same forecasts with the model's covariance scale of each future step set to ``scales``."""
+        ratio = torch.tensor([n / o for n, o in zip(scales, self.cov_scales, strict=True)], dtype=self.scale_tril.dtype)
+        return replace(self, scale_tril=self.scale_tril * ratio.view(-1, 1, 1, 1), cov_scales=tuple(map(float, scales)))
+
+
 @torch.no_grad()
-def spread_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid: Sequence[float] = DEFAULT_GRID,
-                batch_size: int = 64, progress: bool = True) -> dict[float, dict[str, float]]:
-    """minADE / minFDE over all modes (mean over scored agents) on ``dataset`` for each mode spread in
-    ``grid``: the model's mode means with their deviations from its anchor rescaled to that spread (the
-    model's own spread included, so the entry for ``model.cfg.mode_spread`` is its plain prediction)."""
-    if model.cfg.anchor == "origin":
+def forecast_rows(model: HumanSceneTransformer, dataset: WindowDataset | Subset, batch_size: int = 64,
+                  progress: bool = True, desc: str = "forecasts") -> Forecasts:
+    """``model``'s :class:`Forecasts` of ``dataset``'s scored agents, one forward pass per batch."""
+    if len(dataset) == 0:
+        raise ValueError("the dataset has no windows to calibrate on")
+    parts = []
+    for batch in tqdm(bucketed_loader(dataset, batch_size), desc=desc, unit="batch", disable=not progress,
+                      leave=False):
+        sel = batch.score_mask  # [B, A]
+        if not sel.any():
+            continue
+        pred = model.forecast(batch)
+        b, a = sel.nonzero(as_tuple=True)
+        anchor = None if model.cfg.anchor == "origin" else \
+            model.anchor(batch)[:, :, :pred.means.shape[2]].float()[b, a]  # [n, F, 2]
+        parts.append(Forecasts(pred.means[b, a], anchor, pred.scale_tril[b, a],
+                               torch.log_softmax(pred.logits.double(), -1)[b], batch.future()[b, a],
+                               batch.future_mask()[b, a], float(model.cfg.mode_spread), cov_scales(model.cfg)))
+    if not parts:
+        raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
+    return Forecasts.cat(parts)
+
+
+def _rows(model: HumanSceneTransformer | None, data: WindowDataset | Subset | Forecasts, batch_size: int,
+          progress: bool, desc: str) -> Forecasts:
+    """``data`` itself, or the model's forecasts of it."""
+    if isinstance(data, Forecasts):
+        return data
+    if model is None:
+        raise ValueError("a dataset to scan needs the model that forecasts it")
+    return forecast_rows(model, data, batch_size, progress, desc)
+
+
+def _chunks(n: int, size: int = CHUNK) -> Iterator[slice]:
+    return (slice(i, min(i + size, n)) for i in range(0, n, size))
+
+
+@torch.no_grad()
+def spread_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Subset | Forecasts,
+                grid: Sequence[float] = DEFAULT_GRID, batch_size: int = 64, progress: bool = True
+                ) -> dict[float, dict[str, float]]:
+    """minADE / minFDE over all modes (mean over scored agents) on ``dataset`` (or the model's
+    :class:`Forecasts` of it, ``model`` then unused) for each mode spread in ``grid``: the model's mode means
+    with their deviations from its anchor rescaled to that spread (the model's own spread included, so the
+    entry for ``model.cfg.mode_spread`` is its plain prediction)."""
+    if model is not None and model.cfg.anchor == "origin" or isinstance(dataset, Forecasts) and dataset.anchor is None:
         raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the spreads must be positive numbers, got {list(grid)}")
-    if len(dataset) == 0:
-        raise ValueError("the dataset has no windows to calibrate on")
-    loader = bucketed_loader(dataset, batch_size)
+    fc = _rows(model, dataset, batch_size, progress, "spread")
     sums = {float(s): torch.zeros(2, dtype=torch.float64) for s in grid}
-    scored, with_last = 0, 0  # agents scored; those with the last step (minFDE's count)
-    for batch in tqdm(loader, desc="spread", unit="batch", disable=not progress, leave=False):
-        if not batch.score_mask.any():
-            continue
-        pred = model.forecast(batch)
-        F = pred.means.shape[2]
-        anchor = model.anchor(batch)[:, :, :F, None].float()  # [B, A, F, 1, 2]
-        unit = (pred.means - anchor) / model.cfg.mode_spread  # [B, A, F, M, 2] deviations at spread 1
-        gt, mask, sel = batch.future(), batch.future_mask(), batch.score_mask
+    for rows in _chunks(len(fc)):
+        gt, mask = fc.future[rows, None], fc.mask[rows, None]  # [n, 1, F, 2], [n, 1, F]: agents as scenes of one
         for s, acc in sums.items():
-            means = anchor + s * unit
-            acc[0] += best_of(ade_per_mode(means, gt, mask))[sel].double().sum()
-            acc[1] += best_of(fde_per_mode(means, gt, mask))[sel].nan_to_num().double().sum()
-        scored += int(sel.sum())
-        with_last += int((sel & mask[:, :, -1]).sum())
-    if scored == 0:
-        raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
+            means = fc.means_at(s, rows)[:, None]  # [n, 1, F, M, 2]
+            acc[0] += best_of(ade_per_mode(means, gt, mask)).double().sum()
+            acc[1] += best_of(fde_per_mode(means, gt, mask)).nan_to_num().double().sum()
+    scored, with_last = len(fc), int(fc.mask[:, -1].sum())  # agents scored; those with the last step (minFDE's)
     return {s: {"min_ade": float(a[0]) / scored, "min_fde": float(a[1]) / max(with_last, 1),
                 "num_agents_scored": scored}
             for s, a in sums.items()}
@@ -106,73 +184,60 @@ def choose_spread(scan: dict[float, dict[str, float]], keep: float = 1.0, tolera
     return best
 
 
-def _at_spread(model: HumanSceneTransformer, dataset: WindowDataset | Subset, spread: float | None,
-               batch_size: int, progress: bool, desc: str) -> Iterator[tuple[SceneBatch, Prediction, torch.Tensor]]:
-    """The batches of ``dataset`` with an agent scored, the model's prediction for each, and its means
-    ``[B, A, F, M, 2]`` with their deviations from the anchor at mode spread ``spread`` (None: the model's
-    own); the arguments checked first."""
-    if spread is not None and spread <= 0:
-        raise ValueError(f"the mode spread must be a positive number, got {spread!r}")
-    if spread not in (None, model.cfg.mode_spread) and model.cfg.anchor == "origin":
-        raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
-    if len(dataset) == 0:
-        raise ValueError("the dataset has no windows to calibrate on")
-    for batch in tqdm(bucketed_loader(dataset, batch_size), desc=desc, unit="batch", disable=not progress,
-                      leave=False):
-        if not batch.score_mask.any():
+def _position_log_likelihood(fc: Forecasts, spread: float | None, factors: Sequence[float]
+                             ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """For each chunk of the scored positions: their future steps ``[n]`` and their log-likelihood ``[n, S]``
+    under the mixture with every Cholesky factor times each of ``factors`` (float64; the means at mode
+    spread ``spread``)."""
+    for rows in _chunks(len(fc), max(CHUNK // fc.mask.shape[1], 1)):
+        r, f = fc.mask[rows].nonzero(as_tuple=True)  # positions: rows of the chunk, future steps
+        if not len(r):
             continue
-        pred = model.forecast(batch)
-        means = pred.means
-        if spread not in (None, model.cfg.mode_spread):
-            anchor = model.anchor(batch)[:, :, :means.shape[2], None].float()  # [B, A, F, 1, 2]
-            means = anchor + (means - anchor) * (spread / model.cfg.mode_spread)  # [B, A, F, M, 2]
-        yield batch, pred, means
+        means = fc.means_at(spread, rows)[r, f].double()  # [n, M, 2]
+        yield f, scale_log_likelihood(fc.future[rows][r, f].double(), means, fc.scale_tril[rows][r, f].double(),
+                                      fc.log_weights[rows][r], factors)
 
 
 @torch.no_grad()
-def cov_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, grid: Sequence[float] = DEFAULT_GRID,
-             spread: float | None = None, batch_size: int = 64, progress: bool = True) -> dict[float, dict[str, float]]:
-    """NLL on ``dataset`` (mean over the scored agents' known future steps, as :func:`~.runner.evaluate`
-    averages it) for each covariance scale in ``grid``: every mode's Cholesky factor rescaled to that
-    ``cov_scale``, with the means at mode spread ``spread`` (None: the model's own). With the model's own
-    spread, the entry at the model's own scale is its plain NLL. For a model with a scale per future step
-    the grid holds levels (:func:`~hstorch.models.hst.config.cov_level`): each keeps the steps' ratios,
-    its scales the model's own times the level over theirs."""
+def cov_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Subset | Forecasts,
+             grid: Sequence[float] = DEFAULT_GRID, spread: float | None = None, batch_size: int = 64,
+             progress: bool = True) -> dict[float, dict[str, float]]:
+    """NLL on ``dataset`` (or the model's :class:`Forecasts` of it; mean over the scored agents' known future
+    steps, as :func:`~.runner.evaluate` averages it) for each covariance scale in ``grid``: every mode's
+    Cholesky factor rescaled to that ``cov_scale``, with the means at mode spread ``spread`` (None: the
+    model's own). With the model's own spread, the entry at the model's own scale is its plain NLL. For a
+    model with a scale per future step the grid holds levels (:func:`~hstorch.models.hst.config.cov_level`):
+    each keeps the steps' ratios, its scales the model's own times the level over theirs."""
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the covariance scales must be positive numbers, got {list(grid)}")
-    to_unit = 1 / cov_level(model.cfg)  # the model's covariances, their level taken out (their ratios kept)
-    sums = {float(s): torch.zeros((), dtype=torch.float64) for s in grid}
-    steps = 0
-    for batch, pred, means in _at_spread(model, dataset, spread, batch_size, progress, "covariance"):
-        unit = pred.scale_tril * to_unit  # [B, A, F, M, 2, 2] at level 1
-        gt, mask = batch.future(), batch.future_mask()
-        for s, acc in sums.items():
-            acc += gmm_nll(Prediction(means, unit * s, pred.logits), gt, mask)[mask].double().sum()
-        steps += int(mask.sum())
+    fc = _rows(model, dataset, batch_size, progress, "covariance")
+    grid = [float(s) for s in grid]
+    level = math.exp(float(np.log(fc.cov_scales).mean()))  # cov_level: the model's, its steps' ratios kept
+    total, steps = torch.zeros(len(grid), dtype=torch.float64), 0
+    for _, ll in _position_log_likelihood(fc, spread, [s / level for s in grid]):
+        total -= ll.sum(0)
+        steps += len(ll)
     if steps == 0:
         raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
-    return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in sums.items()}
+    return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in zip(grid, total, strict=True)}
 
 
 @torch.no_grad()
-def cov_step_scan(model: HumanSceneTransformer, dataset: WindowDataset | Subset, factors: Sequence[float] = SCALES,
-                  spread: float | None = None, batch_size: int = 64, progress: bool = True
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def cov_step_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Subset | Forecasts,
+                  factors: Sequence[float] = SCALES, spread: float | None = None, batch_size: int = 64,
+                  progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Per future step, the log-likelihood of the scored agents' known positions under the mixture with
-    every mode's Cholesky factors times each of ``factors`` (on the model's own scales), the means at mode
-    spread ``spread`` (None: the model's own). Returns the sums ``[F, len(factors)]`` and the positions
-    counted at each step ``[F]``: the NLL at factor 1 over all steps, ``-sums[:, k1].sum() / counts.sum()``,
-    is :func:`cov_scan`'s at the model's own scale."""
+    every mode's Cholesky factors times each of ``factors`` (on the model's own scales), on ``dataset`` (or
+    the model's :class:`Forecasts` of it), the means at mode spread ``spread`` (None: the model's own).
+    Returns the sums ``[F, len(factors)]`` and the positions counted at each step ``[F]``: the NLL at
+    factor 1 over all steps, ``-sums[:, k1].sum() / counts.sum()``, is :func:`cov_scan`'s at the model's
+    own scale."""
     if not factors or min(factors) <= 0:
         raise ValueError(f"the covariance factors must be positive numbers, got {list(factors)}")
-    F = model.cfg.num_future
+    fc = _rows(model, dataset, batch_size, progress, "covariance per step")
+    F = fc.mask.shape[1]
     sums, counts = np.zeros((F, len(factors))), np.zeros(F, dtype=np.int64)
-    for batch, pred, means in _at_spread(model, dataset, spread, batch_size, progress, "covariance per step"):
-        mask = batch.future_mask()  # [B, A, F]
-        b, a, f = mask.nonzero(as_tuple=True)
-        log_w = torch.log_softmax(pred.logits.double(), -1)[b]  # [N, M]
-        ll = scale_log_likelihood(batch.future()[b, a, f].double(), means[b, a, f].double(),
-                                  pred.scale_tril[b, a, f].double(), log_w, factors)  # [N, S]
+    for f, ll in _position_log_likelihood(fc, spread, factors):
         np.add.at(sums, f.numpy(), ll.numpy())
         counts += np.bincount(f.numpy(), minlength=F)
     if counts.sum() == 0:
