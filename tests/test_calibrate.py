@@ -577,7 +577,8 @@ def test_forecasts_rescaled_are_the_forecasts_of_the_model_built_with_those_sett
 def test_cli_calibrate_runs_the_model_once_over_the_windows(tmp_path, monkeypatch, capsys):
     """hst calibrate --cov-per-step with the default grid (widened at its edge): every window goes through
     the model once, for the spread scan, the covariance level, the scales per step, their held-out check
-    in two halves by recording and the NLL at the chosen scales."""
+    in two halves by recording and the NLL at the chosen scales. A split too large to hold (HOLD_BYTES) is
+    forecast again for each scan, to the same result."""
     torch.manual_seed(0)
     src = tmp_path / "m.safetensors"
     save_model_file(HumanSceneTransformer(TINY.replace(mode_spread=0.3)).eval(), src)
@@ -596,4 +597,20 @@ def test_cli_calibrate_runs_the_model_once_over_the_windows(tmp_path, monkeypatc
     out = capsys.readouterr().out
     assert "held out: the ratios chosen on half the recordings" in out
     assert sum(seen) == len(ds)
-    assert len(json.loads(js.read_text())["cov_steps"]["scales"]) == 12
+    held = json.loads(js.read_text())
+    assert len(held["cov_steps"]["scales"]) == 12 and not 0.5 <= held["chosen"] <= 1.5  # widened
+    # a split too large to hold: the model runs again for each scan, with the same choices and figures
+    import hstorch.eval.calibrate as calibration
+
+    monkeypatch.setattr(calibration, "HOLD_BYTES", 0)
+    seen.clear()
+    assert main(["calibrate", "--checkpoint", str(src), "--files", *map(str, files), "--cov-per-step",
+                 "--output-json", str(js)]) == 0
+    assert "the model runs again for each scan" in capsys.readouterr().out and sum(seen) > 3 * len(ds)
+    again = json.loads(js.read_text())
+    assert again["chosen"] == held["chosen"] and again["cov_chosen"] == held["cov_chosen"]
+    assert again["cov_steps"]["scales"] == pytest.approx(held["cov_steps"]["scales"], rel=1e-6)
+    for key in ("scan", "cov_scan"):
+        assert again[key].keys() == held[key].keys()
+        assert all(again[key][k] == pytest.approx(held[key][k], rel=1e-6) for k in held[key])
+    assert again["cov_steps"]["held_out_gain"] == pytest.approx(held["cov_steps"]["held_out_gain"], rel=1e-6)

@@ -49,9 +49,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from ..data.resample import stretch_time
     from ..eval.calibrate import (
         DEFAULT_GRID,
+        HOLD_BYTES,
         Forecasts,
         choose_spread,
         cov_scan,
+        forecast_bytes,
         forecast_rows,
         recording_halves,
         spread_scan,
@@ -129,16 +131,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                          "per future step: it needs --cov-per-step")
     keep, keep_cov = model.cfg.mode_spread, cov_level(model.cfg)  # a scale per step: their geometric mean
     # the model runs once: every spread and covariance scale below rescales these forecasts (exact). With
-    # --cov-per-step, in two halves by recording, for the held-out check of the steps' ratios
+    # --cov-per-step, in two halves by recording, for the held-out check of the steps' ratios. A split
+    # whose forecasts would not fit in HOLD_BYTES is forecast again for each scan instead
     halves = recording_halves(ds) if args.cov_per_step else None
-    try:
-        parts = [forecast_rows(model, h, args.batch_size, desc=f"forecasts {k + 1}/{len(halves or [ds])}")
-                 for k, h in enumerate(halves or [ds])]
-    except ValueError:  # a half without a scored agent: no held-out check, the whole set at once
-        if halves is None:
-            raise
-        halves, parts = None, [forecast_rows(model, ds, args.batch_size)]
-    fc = Forecasts.cat(parts)
+    size = forecast_bytes(model, ds)
+    if size > HOLD_BYTES:
+        print(f"the forecasts of {where} would take up to {size / 2**30:.1f} GB: the model runs again for each "
+              "scan (--every N scores one window in N)")
+        fc, parts = ds, halves
+    else:
+        try:
+            parts = [forecast_rows(model, h, args.batch_size, desc=f"forecasts {k + 1}/{len(halves or [ds])}")
+                     for k, h in enumerate(halves or [ds])]
+        except ValueError:  # a half without a scored agent: no held-out check, the whole set at once
+            if halves is None:
+                raise
+            parts = [forecast_rows(model, ds, args.batch_size)]
+        fc, parts = Forecasts.cat(parts), parts if len(parts) == 2 else None
     if model.cfg.anchor == "origin":  # its means are no offsets from an anchor: nothing for a spread to scale
         if args.grid:
             raise SystemExit("hst calibrate: --grid scans the mode spread, which scales the modes' offsets from "
@@ -148,7 +157,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         scan, best = {}, keep
     else:
         scan, best = calibrate(
-            lambda g: spread_scan(model, fc, g), args.grid, keep, args.tolerance,
+            lambda g: spread_scan(model, fc, g, batch_size=args.batch_size), args.grid, keep, args.tolerance,
             "min_ade", lambda r: f"mode spread of {src} on {where} ({r['num_agents_scored']} agents scored; the "
                                  f"model's own spread: {keep:g})", "spread", {"minADE": "min_ade", "minFDE": "min_fde"})
     # then the covariances, by the NLL, with the means at the chosen spread: their level (one scale for all
@@ -160,7 +169,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"covariance level kept: {keep_cov:g} (--cov-keep-level)")
     else:
         cscan, cbest = calibrate(
-            lambda g: cov_scan(model, fc, g, spread=best), args.cov_grid, keep_cov,
+            lambda g: cov_scan(model, fc, g, spread=best, batch_size=args.batch_size), args.cov_grid, keep_cov,
             args.cov_tolerance, "nll",
             lambda r: f"covariance {'level' if stepped else 'scale'} at spread {best:g} ({r['num_steps_scored']} "
                       f"agent-steps scored; the model's own: {keep_cov:g}"
@@ -170,7 +179,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         tuple(cbest * s / keep_cov for s in own_scales) if stepped else cbest)
     steps_json = None
     if args.cov_per_step:
-        chosen_cov, steps_json = _calibrate_per_step(fc, parts if halves else None, best, cbest, own_scales)
+        chosen_cov, steps_json = _calibrate_per_step(model, fc, parts, best, cbest, own_scales, args.batch_size)
     if args.output_json:
         Path(args.output_json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.output_json).write_text(json.dumps(
@@ -261,24 +270,25 @@ def _cov_text(cov: float | tuple[float, ...]) -> str:
     return f"{cov:g}" if not isinstance(cov, tuple) else "per step " + " ".join(f"{s:.3g}" for s in cov)
 
 
-def _calibrate_per_step(fc, halves, spread: float, level: float, own: tuple[float, ...],  # noqa: ANN001
-                        ) -> tuple[tuple[float, ...], dict]:
+def _calibrate_per_step(model, fc, halves, spread: float, level: float, own: tuple[float, ...],  # noqa: ANN001
+                        batch_size: int) -> tuple[tuple[float, ...], dict]:
     """``hst calibrate --cov-per-step``: each future step's covariance scale by the NLL at that step, at the
-    covariance level ``level``, from the model's :class:`~hstorch.eval.calibrate.Forecasts` ``fc`` (and
-    ``halves``, fc in two halves by recording, or None); prints each step's, with the NLL before and after
-    (at the chosen scales, exact). Returns the scales and the JSON record."""
+    covariance level ``level``, from the model's :class:`~hstorch.eval.calibrate.Forecasts` ``fc`` (or the
+    dataset, forecast again), and ``halves`` (the same in two halves by recording, or None); prints each
+    step's, with the NLL before and after (at the chosen scales, exact). Returns the scales and the JSON
+    record."""
     import numpy as np
 
     from ..eval.calibrate import cov_step_scan, held_out_step_gain, per_step_scales
     from ..eval.online import MIN_POINTS, SCALES
 
-    parts = [cov_step_scan(None, h, SCALES, spread=spread) for h in (halves or [fc])]
+    parts = [cov_step_scan(model, h, SCALES, spread=spread, batch_size=batch_size) for h in (halves or [fc])]
     sums, counts = sum(p[0] for p in parts), sum(p[1] for p in parts)
     gain = held_out_step_gain(parts) if len(parts) == 2 and all(p[1].sum() for p in parts) else None
     scales, b, c = per_step_scales(sums, own, level, SCALES, counts)
     k1 = int(np.argmin(np.abs(np.log(SCALES))))
     nll_own = -sums[:, k1] / np.maximum(counts, 1)
-    after, _ = cov_step_scan(None, fc.at_cov_scales(scales), (1.0,), spread=spread)  # the model at the new scales
+    after, _ = cov_step_scan(model, fc, (1.0,), spread=spread, batch_size=batch_size, step_scales=scales)
     nll_new = -after[:, 0] / np.maximum(counts, 1)
     print(f"covariance scale per future step at spread {spread:g}: {level:g} times the step's factor of least NLL "
           f"over the one factor of least NLL for all steps ({SCALES[int(c)]:.3g}), on the model's own scales")

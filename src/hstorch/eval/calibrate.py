@@ -38,6 +38,7 @@ DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
 
 
 CHUNK = 8192  # rows or positions scored at a time: a large validation split stays within a few hundred MB
+HOLD_BYTES = 2 << 30  # hst calibrate holds the forecasts of a split up to this size, else runs the model per scan
 
 
 @dataclass(frozen=True)
@@ -88,12 +89,11 @@ class Forecasts:
 
 
 @torch.no_grad()
-def forecast_rows(model: HumanSceneTransformer, dataset: WindowDataset | Subset, batch_size: int = 64,
-                  progress: bool = True, desc: str = "forecasts") -> Forecasts:
-    """``model``'s :class:`Forecasts` of ``dataset``'s scored agents, one forward pass per batch."""
+def forecast_batches(model: HumanSceneTransformer, dataset: WindowDataset | Subset, batch_size: int = 64,
+                     progress: bool = True, desc: str = "forecasts") -> Iterator[Forecasts]:
+    """``model``'s :class:`Forecasts` of ``dataset``'s scored agents, a batch at a time."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to calibrate on")
-    parts = []
     for batch in tqdm(bucketed_loader(dataset, batch_size), desc=desc, unit="batch", disable=not progress,
                       leave=False):
         sel = batch.score_mask  # [B, A]
@@ -103,22 +103,36 @@ def forecast_rows(model: HumanSceneTransformer, dataset: WindowDataset | Subset,
         b, a = sel.nonzero(as_tuple=True)
         anchor = None if model.cfg.anchor == "origin" else \
             model.anchor(batch)[:, :, :pred.means.shape[2]].float()[b, a]  # [n, F, 2]
-        parts.append(Forecasts(pred.means[b, a], anchor, pred.scale_tril[b, a],
-                               torch.log_softmax(pred.logits.double(), -1)[b], batch.future()[b, a],
-                               batch.future_mask()[b, a], float(model.cfg.mode_spread), cov_scales(model.cfg)))
+        yield Forecasts(pred.means[b, a], anchor, pred.scale_tril[b, a], torch.log_softmax(pred.logits.double(), -1)[b],
+                        batch.future()[b, a], batch.future_mask()[b, a], float(model.cfg.mode_spread),
+                        cov_scales(model.cfg))
+
+
+def forecast_rows(model: HumanSceneTransformer, dataset: WindowDataset | Subset, batch_size: int = 64,
+                  progress: bool = True, desc: str = "forecasts") -> Forecasts:
+    """``model``'s :class:`Forecasts` of ``dataset``'s scored agents, one forward pass per batch, held."""
+    parts = list(forecast_batches(model, dataset, batch_size, progress, desc))
     if not parts:
         raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
     return Forecasts.cat(parts)
 
 
-def _rows(model: HumanSceneTransformer | None, data: WindowDataset | Subset | Forecasts, batch_size: int,
-          progress: bool, desc: str) -> Forecasts:
-    """``data`` itself, or the model's forecasts of it."""
+def forecast_bytes(model: HumanSceneTransformer, dataset: WindowDataset | Subset) -> int:
+    """At most what :func:`forecast_rows` of ``dataset`` holds (every agent of every window counted)."""
+    counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
+        dataset.dataset.agent_counts()[dataset.indices]
+    F, M = model.cfg.num_future, model.cfg.num_modes
+    return int(np.sum(counts)) * (4 * F * (6 * M + 5) + 8 * M)
+
+
+def _parts(model: HumanSceneTransformer | None, data: WindowDataset | Subset | Forecasts, batch_size: int,
+           progress: bool, desc: str) -> Iterable[Forecasts]:
+    """``data`` itself, or the model's forecasts of it a batch at a time (run for this scan alone)."""
     if isinstance(data, Forecasts):
-        return data
+        return [data]
     if model is None:
         raise ValueError("a dataset to scan needs the model that forecasts it")
-    return forecast_rows(model, data, batch_size, progress, desc)
+    return forecast_batches(model, data, batch_size, progress, desc)
 
 
 def _chunks(n: int, size: int = CHUNK) -> Iterator[slice]:
@@ -137,15 +151,18 @@ def spread_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Su
         raise ValueError("the mode spread scales deviations from an anchor: this model has anchor='origin'")
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the spreads must be positive numbers, got {list(grid)}")
-    fc = _rows(model, dataset, batch_size, progress, "spread")
     sums = {float(s): torch.zeros(2, dtype=torch.float64) for s in grid}
-    for rows in _chunks(len(fc)):
-        gt, mask = fc.future[rows, None], fc.mask[rows, None]  # [n, 1, F, 2], [n, 1, F]: agents as scenes of one
-        for s, acc in sums.items():
-            means = fc.means_at(s, rows)[:, None]  # [n, 1, F, M, 2]
-            acc[0] += best_of(ade_per_mode(means, gt, mask)).double().sum()
-            acc[1] += best_of(fde_per_mode(means, gt, mask)).nan_to_num().double().sum()
-    scored, with_last = len(fc), int(fc.mask[:, -1].sum())  # agents scored; those with the last step (minFDE's)
+    scored, with_last = 0, 0  # agents scored; those with the last step (minFDE's count)
+    for fc in _parts(model, dataset, batch_size, progress, "spread"):
+        for rows in _chunks(len(fc)):
+            gt, mask = fc.future[rows, None], fc.mask[rows, None]  # [n, 1, F, 2], [n, 1, F]: agents as scenes
+            for s, acc in sums.items():
+                means = fc.means_at(s, rows)[:, None]  # [n, 1, F, M, 2]
+                acc[0] += best_of(ade_per_mode(means, gt, mask)).double().sum()
+                acc[1] += best_of(fde_per_mode(means, gt, mask)).nan_to_num().double().sum()
+        scored, with_last = scored + len(fc), with_last + int(fc.mask[:, -1].sum())
+    if scored == 0:
+        raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
     return {s: {"min_ade": float(a[0]) / scored, "min_fde": float(a[1]) / max(with_last, 1),
                 "num_agents_scored": scored}
             for s, a in sums.items()}
@@ -210,13 +227,13 @@ def cov_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Subse
     each keeps the steps' ratios, its scales the model's own times the level over theirs."""
     if any(s <= 0 for s in grid) or not grid:
         raise ValueError(f"the covariance scales must be positive numbers, got {list(grid)}")
-    fc = _rows(model, dataset, batch_size, progress, "covariance")
     grid = [float(s) for s in grid]
-    level = math.exp(float(np.log(fc.cov_scales).mean()))  # cov_level: the model's, its steps' ratios kept
     total, steps = torch.zeros(len(grid), dtype=torch.float64), 0
-    for _, ll in _position_log_likelihood(fc, spread, [s / level for s in grid]):
-        total -= ll.sum(0)
-        steps += len(ll)
+    for fc in _parts(model, dataset, batch_size, progress, "covariance"):
+        level = math.exp(float(np.log(fc.cov_scales).mean()))  # cov_level: the model's, its steps' ratios kept
+        for _, ll in _position_log_likelihood(fc, spread, [s / level for s in grid]):
+            total -= ll.sum(0)
+            steps += len(ll)
     if steps == 0:
         raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
     return {s: {"nll": float(a) / steps, "num_steps_scored": steps} for s, a in zip(grid, total, strict=True)}
@@ -225,22 +242,25 @@ def cov_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Subse
 @torch.no_grad()
 def cov_step_scan(model: HumanSceneTransformer | None, dataset: WindowDataset | Subset | Forecasts,
                   factors: Sequence[float] = SCALES, spread: float | None = None, batch_size: int = 64,
-                  progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  progress: bool = True, step_scales: Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per future step, the log-likelihood of the scored agents' known positions under the mixture with
     every mode's Cholesky factors times each of ``factors`` (on the model's own scales), on ``dataset`` (or
     the model's :class:`Forecasts` of it), the means at mode spread ``spread`` (None: the model's own).
     Returns the sums ``[F, len(factors)]`` and the positions counted at each step ``[F]``: the NLL at
     factor 1 over all steps, ``-sums[:, k1].sum() / counts.sum()``, is :func:`cov_scan`'s at the model's
-    own scale."""
+    own scale. ``step_scales``: the model's covariance scale per future step set to these first."""
     if not factors or min(factors) <= 0:
         raise ValueError(f"the covariance factors must be positive numbers, got {list(factors)}")
-    fc = _rows(model, dataset, batch_size, progress, "covariance per step")
-    F = fc.mask.shape[1]
-    sums, counts = np.zeros((F, len(factors))), np.zeros(F, dtype=np.int64)
-    for f, ll in _position_log_likelihood(fc, spread, factors):
-        np.add.at(sums, f.numpy(), ll.numpy())
-        counts += np.bincount(f.numpy(), minlength=F)
-    if counts.sum() == 0:
+    sums = counts = None
+    for fc in _parts(model, dataset, batch_size, progress, "covariance per step"):
+        fc = fc if step_scales is None else fc.at_cov_scales(step_scales)
+        F = fc.mask.shape[1]
+        if sums is None:
+            sums, counts = np.zeros((F, len(factors))), np.zeros(F, dtype=np.int64)
+        for f, ll in _position_log_likelihood(fc, spread, factors):
+            np.add.at(sums, f.numpy(), ll.numpy())
+            counts += np.bincount(f.numpy(), minlength=F)
+    if sums is None or counts.sum() == 0:
         raise ValueError("no agent of the dataset is scored: nothing to calibrate on")
     return sums, counts
 
