@@ -130,6 +130,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     rec = read_recording(args.recording, dt=args.dt)
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
                  period=args.period, modes=args.modes, bag=args.bag, frame_id=args.frame_id,
+                 html_frames=args.html_frames if args.html else 0,
                  model_name=str(args.pretrained or args.checkpoint or args.aoti))
     import numpy as np
 
@@ -143,7 +144,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
              f"{predictor.calibration.points.sum():.0f} scored positions)" if predictor.calibration else ""))
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else "")
           + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else "")
-          + (f", {res.bag} (/hst/forecast, /hst/people)" if res.bag else ""))
+          + (f", {res.bag} (/hst/forecast, /hst/people)" if res.bag else "")
+          + (f", {res.page} (open it in a browser)" if res.page else ""))
     return 0
 
 
@@ -182,6 +184,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="predict at most every S seconds instead (a robot's planning cycle; for logs stamped "
                         "detection by detection, where every distinct timestamp is a frame)")
     r.add_argument("--gif-frames", type=whole_number, default=60, help="frames in the GIF (0: none)")
+    r.add_argument("--html", action="store_true",
+                   help="also write OUT/replay.html: every prediction (up to --html-frames of them, evenly spaced) "
+                        "to scrub through, play, pan and zoom in a browser; self-contained, nothing fetched")
+    r.add_argument("--html-frames", type=positive(int), default=1000, metavar="N",
+                   help="predictions on the --html page at most (default 1000; each holds the --modes K likeliest "
+                        "modes, default 5)")
     r.add_argument("--occupancy", type=float, metavar="CELL_M",
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")

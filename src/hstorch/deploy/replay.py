@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ..data.schema import KEYPOINT_COLUMNS, Recording
+from ..viz_html import frame_record, write_replay_html
 from .markerbag import FORECAST_TOPIC, PEOPLE_TOPIC, MarkerBag, remove_bag
 from .predictor import Predictor
 
@@ -31,6 +32,7 @@ class ReplayResult:
     cov_scales: Path | None = None  # CSV: the online covariance scale of each future step at each prediction
     cov_scale_plot: Path | None = None  # PNG: those scales over the replay
     bag: Path | None = None  # the forecasts and people as MarkerArrays (a rosbag2 folder or a ROS 1 .bag)
+    page: Path | None = None  # HTML: every prediction (or html_frames of them), to scrub through in a browser
 
 
 def frames_of(recording: Recording) -> list[tuple[float, dict]]:
@@ -84,7 +86,7 @@ def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
            progress: bool = True, occupancy: float | None = None, period: float | None = None,
            modes: int | None = None, model_name: str | None = None, bag: str | None = None,
-           frame_id: str | None = None) -> ReplayResult:
+           frame_id: str | None = None, html_frames: int = 0) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, with the robot's position where the
     recording carries its path, a prediction every ``every`` frames, or every ``period`` seconds:
     :func:`prediction_frames`) and write ``out/predictions.parquet``,
@@ -97,7 +99,11 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     (``out/markers.bag``): every forecast on ``/hst/forecast`` and the tracked people at every frame on
     ``/hst/people`` as MarkerArrays (:class:`hstorch.deploy.markerbag.MarkerBag`; ``modes`` of them per
     person, default 3), in ``frame_id`` (default: the recording's frame where it names one, else
-    ``map``), for RViz or Foxglove."""
+    ``map``), for RViz or Foxglove.
+
+    ``html_frames``: also ``out/replay.html``, a page of that many evenly spaced predictions (all when there
+    are fewer) to scrub through, play, pan and zoom in a browser (:mod:`hstorch.viz_html`; ``modes`` of
+    each, default 5); 0: none."""
     if every < 1:
         raise ValueError("every must be >= 1")
     if period is not None and (not period > 0 or every != 1):
@@ -107,6 +113,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         raise ValueError(f"modes must be >= 1 (or None: all), got {modes!r}")
     if occupancy is not None and occupancy <= 0:  # before the replay, not after it
         raise ValueError(f"occupancy is a cell size in metres, > 0; got {occupancy!r}")
+    if html_frames < 0:
+        raise ValueError(f"html_frames must be >= 0 (0: no page), got {html_frames!r}")
     if bag not in (None, "ros1", "ros2"):
         raise ValueError(f"bag is 'ros2' or 'ros1' (or None), got {bag!r}")
     out = Path(out)
@@ -120,6 +128,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     robot = robot_positions(recording, times)  # who is closest, as on the robot, when a path comes with it
     n_pred = len(predict_at)
     pick = set(np.linspace(0, n_pred - 1, min(gif_frames, n_pred)).astype(int).tolist()) if gif_frames else set()
+    page_pick = set(np.linspace(0, n_pred - 1, min(html_frames, n_pred)).astype(int).tolist()) if html_frames else set()
+    page_frames: list[dict] = []
     order = {k: i for i, k in enumerate(predict_at.tolist())}  # frame -> its prediction's index
     pred_path = out / "predictions.parquet"
     tmp = pred_path.with_name(pred_path.name + ".tmp")
@@ -172,6 +182,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
                 scale_log.append((t, predictor.calibration.scale.copy(), predictor.calibration.points.copy()))
             if i in pick:
                 shown.append(f)
+            if i in page_pick:
+                page_frames.append(frame_record(f, modes or 5, None if robot is None else robot[k]))
             rows = f.to_frame(modes)
             if len(rows):
                 pending.append(rows)
@@ -204,6 +216,12 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
                                 dt=predictor.dt, occupancy=occupancy, progress=progress)
     else:  # no GIF this time: an earlier replay's in the same folder would pass for this one's
         (out / "replay.gif").unlink(missing_ok=True)
+    page = None
+    if html_frames:
+        page = write_replay_html(recording, page_frames, out / "replay.html", num_hist=predictor.num_hist,
+                                 dt=predictor.dt, horizon=predictor.num_future * predictor.dt)
+    else:  # likewise an earlier replay's page
+        (out / "replay.html").unlink(missing_ok=True)
     scales_csv = scales_png = None
     if scale_log:
         scales_csv, scales_png = _write_scales(scale_log, out, predictor.dt)
@@ -226,7 +244,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
-    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png, written)
+    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png, written, page)
 
 
 def _write_scales(log: list[tuple[float, np.ndarray, np.ndarray]], out: Path, dt: float) -> tuple[Path, Path]:
