@@ -126,6 +126,12 @@ for (let k = 0; k < R.D.frames.length; k++) {
                     label: elements.label.textContent });
 }
 out.screen = R.toScreen([R.view.cx, R.view.cy]);
+out.hover = R.D.frames.map((f, k) => f.ids.map((id) => {  // a pointer 3 px off each person drawn, and far off
+  const track = R.D.tracks[id], past = track.p.filter((p) => p[0] <= f.t + 1e-6 && p[0] >= f.t - 2.8 - 1e-6);
+  if (!past.length) return null;
+  const [x, y] = R.toScreen([past[past.length - 1][1], past[past.length - 1][2]]);
+  return [id, R.trackAt(k, x + 3, y - 2), R.trackAt(k, x + 300, y + 300)];
+}));
 console.log(JSON.stringify(out));
 """
 
@@ -164,5 +170,13 @@ def test_the_pages_script_draws_each_prediction(replayed, tmp_path):
         assert not any(s["kind"] == "ellipse" or s.get("dash") or s.get("width") == 0.7 for s in got["bare"])
         assert got["strokes"] >= len(lines) and got["fills"] >= len(ellipses) + 1
         assert f"{len(f['ids'])} track(s)" in got["label"] and f"{f['t']:.2f} s" in got["label"]
+    for f, hovers in zip(data["frames"], drawn["hover"], strict=True):  # a pointer on a person names them
+        for agent, near, far in filter(None, hovers):
+            p = np.asarray(data["tracks"][agent]["p"])
+            seen = p[p[:, 0] <= f["t"] + 1e-6]
+            if near["id"] == agent:  # (or another drawn within 3 px of them)
+                assert near["ago"] == pytest.approx(f["t"] - seen[-1, 0], abs=1e-6) and near["mode"] == f["modes"][0]
+            assert far is None
+        assert any(near["id"] == agent for agent, near, _ in filter(None, hovers))
     assert "prediction 3 / 5" in drawn["opened"]  # #3 in the address
     assert drawn["addresses"] == ["#3", "#1", "#2", "#3", "#4", "#5"]  # the address follows the slider

@@ -81,6 +81,8 @@ body { font: 13px sans-serif; margin: 0; display: flex; flex-direction: column; 
 #slider { flex: 1; min-width: 200px; }
 #map { display: block; width: 100%; flex: 1; min-height: 0; cursor: grab; }
 #key { color: #555; }
+#tip { position: fixed; display: none; background: #fffffe; border: 1px solid #999; padding: 3px 6px;
+       pointer-events: none; font-size: 12px; }
 </style></head>
 <body>
 <div id="bar">
@@ -93,9 +95,11 @@ body { font: 13px sans-serif; margin: 0; display: flex; flex-direction: column; 
   <label><input id="truth" type="checkbox" checked> what happened</label>
   <button id="fit">fit</button>
   <span id="key">solid: history; dashed grey: what happened; thin: modes (opacity by weight); thick: most likely.
-  Arrows step, space plays, wheel zooms, drag pans; #N in the address opens prediction N.</span>
+  Arrows step, space plays, wheel zooms, drag pans, a pointer on a person names them; #N in the address
+  opens prediction N.</span>
 </div>
 <canvas id="map"></canvas>
+<div id="tip"></div>
 <script id="data" type="application/json">{data}</script>
 <script>
 "use strict";
@@ -135,6 +139,23 @@ function frameShapes(k, opts) {  // what frame k shows, in metres
   });
   if (f.r) shapes.push({ kind: "robot", pts: [f.r], color: "#000000", alpha: 1 });
   return shapes;
+}
+
+function trackAt(k, sx, sy, radius = 12) {  // the person drawn nearest the screen point sx, sy, if that near
+  const f = D.frames[k], eps = 1e-6;
+  let best = null, nearest = radius;
+  f.ids.forEach((id, a) => {
+    const track = D.tracks[id];
+    const past = track ? pathAt(track, f.t - (D.num_hist - 1) * D.dt - eps, f.t + eps) : [];
+    const seen = track ? track.p.filter((p) => p[0] <= f.t + eps) : [];
+    const at = past.length ? past[past.length - 1] : f.m[a][0][0];
+    const [x, y] = toScreen(at), d = Math.hypot(x - sx, y - sy);
+    if (d < nearest) {
+      nearest = d;
+      best = { id, ago: seen.length ? f.t - seen[seen.length - 1][0] : null, mode: f.modes[0], weight: f.w[0] };
+    }
+  });
+  return best;
 }
 
 function toScreen(p) {
@@ -246,6 +267,14 @@ function init() {
   let drag = null;
   canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
   window.addEventListener("mouseup", () => { drag = null; });
+  canvas.addEventListener("mousemove", (e) => {  // who is under the pointer
+    const who = drag ? null : trackAt(frame, e.offsetX, e.offsetY), tip = el("tip");
+    tip.style.display = who ? "block" : "none";
+    if (!who) return;
+    tip.style.left = `${e.clientX + 12}px`; tip.style.top = `${e.clientY + 12}px`;
+    tip.textContent = `track ${who.id}: ` + (who.ago === null ? "not seen yet" : who.ago < 1e-6 ? "seen now" :
+      `last seen ${who.ago.toFixed(1)} s ago`) + `; most likely mode ${who.mode} (weight ${who.weight.toFixed(2)})`;
+  });
   window.addEventListener("mousemove", (e) => {
     if (!drag) return;
     view.cx -= (e.clientX - drag[0]) / view.s; view.cy += (e.clientY - drag[1]) / view.s;
@@ -255,7 +284,7 @@ function init() {
   if (D.frames.length) show(asked ? Number(asked[1]) - 1 : 0);
 }
 
-globalThis.hstReplay = { D, frameShapes, draw, show, toScreen, view };
+globalThis.hstReplay = { D, frameShapes, draw, show, toScreen, trackAt, view };
 init();
 </script>
 </body></html>
