@@ -309,3 +309,54 @@ def test_plot_of_the_online_scales_refuses_mismatched_shapes(tmp_path):
     for t, s in ((times[:4], scales), (times, scales[:, 0]), (times[:0], scales[:0])):
         with pytest.raises(ValueError, match=r"need scales \[P, F\]"):
             plot_cov_scales(t, s, tmp_path / "bad.png")
+
+
+@pytest.mark.parametrize("files", [1, 2])
+def test_hst_eval_online_runs_the_model_once_to_the_figures_of_two_passes(tmp_path, monkeypatch, files):
+    """hst eval --online-cov-scale: each window goes through the model once, and the figures (per recording
+    and pooled), the per-agent rows and the online figures are those of evaluate() and online_nll() run
+    apart, as they were."""
+    import json
+
+    import pandas as pd
+
+    from hstorch.cli import main
+    from hstorch.data.dataset import WindowDataset
+    from hstorch.data.synthetic import make_demo_recording
+    from hstorch.data.windows import WindowSpec
+    from hstorch.eval.runner import evaluate
+    from hstorch.models.baselines import SampledConstantVelocity
+
+    recs, paths = [], []
+    for seed in range(1, files + 1):
+        recs.append(make_demo_recording(num_agents=6, num_steps=40, seed=seed))
+        paths.append(tmp_path / f"rec{seed}.parquet")
+        recs[-1].to_parquet(paths[-1])
+    seen = []
+    forecast = SampledConstantVelocity.forecast
+    monkeypatch.setattr(SampledConstantVelocity, "forecast",
+                        lambda self, batch: seen.append(batch.positions.shape[0]) or forecast(self, batch))
+    out = tmp_path / "e.json"
+    assert main(["eval", "--model", "constant-velocity-sampled", "--files", *map(str, paths), "--online-cov-scale",
+                 "--coverage", "--per-agent", str(tmp_path / "rows.csv"), "--output-json", str(out)]) == 0
+    spec = WindowSpec(8, 12, stride=1, score="future")
+    parts = [WindowDataset([r], spec) for r in recs]
+    assert sum(seen) == sum(len(p) for p in parts)  # once per window
+    got = json.loads(out.read_text())
+    model = SampledConstantVelocity()
+    for name, part in zip([f"rec{s}" for s in range(1, files + 1)], parts, strict=True):
+        mine = got["files"][name] if files > 1 else got
+        plain = evaluate(model, part, [1.2, 2.4, 3.6, 4.8], progress=False, coverage=(0.05, 0.5, 0.9))
+        online = online_nll(model, part, progress=False, coverage=(0.5, 0.9))
+        for key in ("min_ade", "min_fde", "ml_ade", "nll", "coverage_50", "min_ade@2.4s", "num_agents_scored"):
+            assert mine[key] == pytest.approx(plain[key], rel=1e-9), key
+        for key in ("nll_online", "coverage_50_online", "coverage_90_online", "cov_scale_online"):
+            assert mine[key] == pytest.approx(online[key], rel=1e-9), key
+    rows = pd.read_csv(tmp_path / "rows.csv")
+    assert len(rows) == sum(got["files"][f]["num_agents_scored"] for f in got["files"]) if files > 1 else \
+        len(rows) == got["num_agents_scored"]
+    assert not rows.duplicated(["recording", "timestamp", "agent_id"]).any()
+    if files > 1:  # pooled: every scored agent once
+        both = evaluate(model, WindowDataset(recs, spec), [1.2, 2.4, 3.6, 4.8], progress=False)
+        assert got["min_ade"] == pytest.approx(both["min_ade"], rel=1e-9)
+        assert got["num_agents_scored"] == both["num_agents_scored"]

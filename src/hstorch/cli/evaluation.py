@@ -14,6 +14,7 @@ from ..data.dataset import WindowDataset
 from ..data.readers import read_on_grid, recording_files
 from ..data.windows import WindowSpec
 from ..eval.metrics import COVERAGE_LEVELS
+from ..eval.online import evaluate_online
 from ..eval.runner import average_results, evaluate, evaluate_parts, model_spec
 from ._common import (
     ETH_UCY_HORIZONS,
@@ -83,6 +84,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     def rows_of(scene: str) -> list | None:
         return per_agent.setdefault(scene, []) if args.per_agent else None
+
+    def scored(forecaster, ds, horizons, desc: str, rows: str) -> dict:  # noqa: ANN001
+        """evaluate(); with --online-cov-scale the online figures too, from the same forward passes."""
+        if not args.online_cov_scale:
+            return evaluate(forecaster, ds, horizons, k=args.k, batch_size=args.batch_size, desc=desc,
+                            coverage=coverage, per_agent=rows_of(rows))
+        res, online = evaluate_online(forecaster, ds, horizons, k=args.k, batch_size=args.batch_size, desc=desc,
+                                      coverage=coverage, per_agent=rows_of(rows))
+        return {**res, **_online_figures(online)}
     if args.dataset == "table":
         if not args.files:
             raise SystemExit("hst eval: --dataset table needs --files")
@@ -113,24 +123,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
             from torch.utils.data import Subset
 
             names = unique_names(recs, recording_files(args.files))
-            per_file, results["table"] = evaluate_parts(
-                model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
-                horizons, k=args.k, batch_size=args.batch_size, coverage=coverage, per_agent=rows_of("table"))
             if args.online_cov_scale:  # each recording a robot's own, then pooled over scored positions
-                online = {n: _online(args, model, WindowDataset([rec], ds.spec), n)
-                          for rec, n in zip(recs, names, strict=True) if n in per_file}
-                for n, o in online.items():
-                    per_file[n].update(o)
-                results["table"].update(_pooled_online(list(online.values())))
+                per_file, results["table"] = _online_parts(args, model, recs, names, ds.spec, horizons, coverage,
+                                                           rows_of("table"))
+            else:
+                per_file, results["table"] = evaluate_parts(
+                    model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
+                    horizons, k=args.k, batch_size=args.batch_size, coverage=coverage, per_agent=rows_of("table"))
             if len(per_file) < len(recs):
                 print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "
                       + ", ".join(n for n in names if n not in per_file))
         else:
             per_file = {}
-            results["table"] = evaluate(model, ds, horizons, k=args.k, batch_size=args.batch_size, desc="table",
-                                        coverage=coverage, per_agent=rows_of("table"))
-            if args.online_cov_scale:
-                results["table"].update(_online(args, model, ds, "table"))
+            results["table"] = scored(model, ds, horizons, "table", "table")
         scenes: tuple[str, ...] = ("table",)
         protocol = f"{spec.num_hist} observed -> {spec.num_future} predicted steps, dt={dt:.4g} s, score={spec.score}"
     elif args.dataset in ("jrdb", "crowd"):
@@ -139,10 +144,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         spec = replace(jp.PROTOCOL, score=args.score or jp.PROTOCOL.score)
         ds = near_robot_split("eval", args, model, spec, {args.model: model_dt})
         name = f"{args.dataset}-keypoint-subset" if args.keypoint_subset else args.dataset
-        results[name] = evaluate(model, ds, jp.HORIZONS_S, k=args.k, batch_size=args.batch_size, desc=name,
-                                 coverage=coverage, per_agent=rows_of(name))
-        if args.online_cov_scale:
-            results[name].update(_online(args, model, ds, name))
+        results[name] = scored(model, ds, jp.HORIZONS_S, name, name)
         scenes = (name,)
         protocol = "7 observed -> 12 predicted steps, dt=1/3 s, agents within 7 m of the robot" + (
             f", score={spec.score}" if spec.score != jp.PROTOCOL.score else "")
@@ -163,11 +165,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             ds = WindowDataset(recs, model_spec(per_scene_models.get(scene, model), spec))
             same_step("eval", {args.model: model_dt}, ds.dt,
                        f"eth_ucy/{scene}/{args.split}")
-            results[scene] = evaluate(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, k=args.k,
-                                      batch_size=args.batch_size, desc=f"{scene}/{args.split}", coverage=coverage,
-                                      per_agent=rows_of(scene))
-            if args.online_cov_scale:
-                results[scene].update(_online(args, per_scene_models.get(scene, model), ds, f"{scene}/{args.split}"))
+            results[scene] = scored(per_scene_models.get(scene, model), ds, ETH_UCY_HORIZONS, f"{scene}/{args.split}",
+                                    scene)
         protocol = (f"{eth_ucy.PROTOCOL.num_hist} observed -> {eth_ucy.PROTOCOL.num_future} predicted steps, "
                     "dt=0.4 s" + (f", stretched x{args.time_scale:g} in time" if args.time_scale != 1.0 else "")
                     + (f", score={args.score}" if args.score not in (None, eth_ucy.PROTOCOL.score) else ""))
@@ -233,13 +232,32 @@ def _write_per_agent(path: str, parts: dict[str, list]) -> None:
     print(f"wrote {out} ({len(table)} rows, one per scored agent and window)")
 
 
-def _online(args: argparse.Namespace, model: object, ds: WindowDataset, desc: str) -> dict[str, float]:
-    """``hst eval --online-cov-scale``: the NLL with the online covariance scale (``hstorch.eval.online``)."""
-    from ..eval.online import online_nll
-
-    coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
-    res = online_nll(model, ds, batch_size=args.batch_size, desc=f"{desc} (online)", coverage=coverage)
+def _online_figures(res: dict) -> dict:
+    """``online_nll``'s figures for the table (its ``nll`` is ``evaluate``'s)."""
     return {k: v for k, v in res.items() if k != "nll"}
+
+
+def _online_parts(args: argparse.Namespace, model: object, recs: list, names: list[str], spec: object,
+                  horizons: list[float], coverage: tuple, rows: list | None) -> tuple[dict, dict]:
+    """``hst eval --files A B ... --online-cov-scale``: each recording's figures and online figures (each a
+    robot's own log), and all of them pooled: the metrics over every scored agent, the online NLL over every
+    scored position; one forward pass per window."""
+    from ..eval.runner import MetricAccumulator, _result
+
+    per_file, online, total, agents, windows = {}, {}, MetricAccumulator(), 0, 0
+    for rec, name in zip(recs, names, strict=True):
+        part = WindowDataset([rec], spec)
+        if not len(part):
+            continue
+        acc = MetricAccumulator()
+        res, online[name] = evaluate_online(model, part, horizons, k=args.k, batch_size=args.batch_size, desc=name,
+                                            coverage=coverage, per_agent=rows, acc=acc)
+        per_file[name] = {**res, **_online_figures(online[name])}
+        total.merge(acc)
+        agents, windows = agents + res["num_agents_scored"], windows + len(part)
+    if not per_file:
+        raise ValueError("the dataset has no windows to evaluate")
+    return per_file, {**_result(total, agents, windows, model, args.k), **_pooled_online(list(online.values()))}
 
 
 def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:

@@ -19,7 +19,7 @@ time t gets was learnt from positions seen before t.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 from .metrics import coverage_key, hdr_level
-from .runner import BucketBatchSampler, checked_prediction
+from .runner import BucketBatchSampler, MetricAccumulator, _result, checked_prediction, score_batch
 
 SCALES: tuple[float, ...] = tuple(float(s) for s in np.exp(np.linspace(math.log(0.25), math.log(4.0), 49)))
 """The scales tried: 0.25 to 4, 49 of them evenly spaced in log (about 6% apart); 1 is among them."""
@@ -171,7 +171,8 @@ def served_scales(calib: OnlineCovScale, log_likelihood: np.ndarray, points: np.
 def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, agent_budget: int | None = 256,
                progress: bool = True, desc: str = "online", scales: Sequence[float] = SCALES,
                min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE,
-               coverage: Sequence[float] = ()) -> dict:
+               coverage: Sequence[float] = (), on_batch: Callable[[list, SceneBatch, Prediction], None] | None = None
+               ) -> dict:
     """The NLL of ``model`` over ``dataset`` (per scored agent-step, as ``evaluate``'s ``nll``) with the
     covariance scales :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
     the window whose current step is k gets the scales learnt from the windows whose futures ended by
@@ -180,7 +181,9 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
     geometric mean over recordings) and ``cov_scale_online`` (their geometric mean over the steps); for
     each level P of ``coverage``, ``coverage_<100 P>_online``: how often the truth lies inside the P
     highest-density region of the mixture at the scales served (once a recording's scales are known, from
-    its predictions kept in memory: one recording's at a time)."""
+    its predictions kept in memory: one recording's at a time). ``on_batch(keys, batch, prediction)`` sees
+    every batch's checked prediction, with its windows' ``(recording, timestamp, agent_ids)``
+    (:func:`evaluate_online` scores them as ``evaluate`` would)."""
     H, T, F = dataset.spec.num_hist, dataset.spec.num_steps, dataset.spec.num_future
     dt = float(dataset.dt or 1.0)
     one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
@@ -195,7 +198,9 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         n = np.zeros((len(windows), F))  # [W, F]
         batches = BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget)
         kept: list[tuple[list[int], torch.Tensor, torch.Tensor, Prediction]] = []  # for the coverage, below
-        for idx, batch, pred in _predictions(model, dataset, windows, batches, bar):
+        for idx, keys, batch, pred in _predictions(model, dataset, windows, batches, bar):
+            if on_batch is not None:
+                on_batch(keys, batch, pred)
             future, mask = batch.future(), batch.future_mask()
             if coverage:
                 kept.append((idx, future, mask, pred))
@@ -229,11 +234,32 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
 
 
 def _predictions(model: Forecaster, dataset: WindowDataset, windows: range, batches: BucketBatchSampler,
-                 bar: tqdm) -> Iterator[tuple[list[int], SceneBatch, Prediction]]:
-    """Each batch of ``windows`` (their indices among them, the batch, the model's checked prediction),
-    those with nobody to score left out."""
+                 bar: tqdm) -> Iterator[tuple[list[int], list, SceneBatch, Prediction]]:
+    """Each batch of ``windows`` (their indices among them, their ``(recording, timestamp, agent_ids)``, the
+    batch, the model's checked prediction), those with nobody to score left out."""
     for idx in batches:
-        batch = collate_scenes([dataset[windows[i]] for i in idx])
+        scenes = [dataset[windows[i]] for i in idx]
+        batch = collate_scenes(scenes)
         bar.update(len(idx))
         if batch.score_mask.any():
-            yield idx, batch, checked_prediction(model.forecast(batch), batch, model)
+            keys = [(sc.recording, sc.timestamp, sc.agent_ids) for sc in scenes]
+            yield idx, keys, batch, checked_prediction(model.forecast(batch), batch, model)
+
+
+def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Sequence[float] = (),
+                    k: int | None = None, batch_size: int = 64, progress: bool = True, desc: str = "eval",
+                    agent_budget: int | None = 256, coverage: Sequence[float] = (),
+                    per_agent: list | None = None, acc: MetricAccumulator | None = None) -> tuple[dict, dict]:
+    """``evaluate(model, dataset, ...)`` and :func:`online_nll` of it from one forward pass per window (``hst
+    eval --online-cov-scale``; the two ran the model once each). ``acc``: the accumulator the figures go
+    into (to pool several datasets' after). Returns both results."""
+    acc = MetricAccumulator() if acc is None else acc
+    scored = 0
+
+    def take(keys: list, batch: SceneBatch, pred: Prediction) -> None:
+        nonlocal scored
+        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent,
+                              keys if per_agent is not None else None)
+
+    online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take)
+    return _result(acc, scored, len(dataset), model, k), online

@@ -122,13 +122,21 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
         if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
             continue
         pred = checked_prediction(model.forecast(batch), batch, model)
-        mask = batch.future_mask()
-        metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage)
-        acc.update(metrics)
-        if per_agent is not None:
-            per_agent.append(agent_rows(keys, batch, mask, metrics))
-        scored += int(batch.score_mask.sum())
+        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys)
     return scored
+
+
+def score_batch(acc: MetricAccumulator, batch: SceneBatch, pred: Prediction, horizons_s: Sequence[float] = (),
+                k: int | None = None, coverage: Sequence[float] = (), per_agent: list[pd.DataFrame] | None = None,
+                keys: Sequence[tuple[str, float, np.ndarray]] | None = None) -> int:
+    """Add the metrics of one batch's (checked) prediction to ``acc`` (and its scored agents' rows to
+    ``per_agent``, with the windows' ``keys``); the number of agents scored."""
+    mask = batch.future_mask()
+    metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage)
+    acc.update(metrics)
+    if per_agent is not None:
+        per_agent.append(agent_rows(keys, batch, mask, metrics))
+    return int(batch.score_mask.sum())
 
 
 AGENT_KEYS = ("min_ade", "min_fde", "ml_ade", "ml_fde", "joint_min_ade", "joint_min_fde")
