@@ -22,6 +22,10 @@ def test_demo_writes_plot_metrics_and_recording(tmp_path, capsys):
     assert metrics["constant-velocity-sampled"]["min_ade"] < metrics["constant-velocity"]["min_ade"]
     assert metrics["hst (eth_ucy-zara1)"]["min_ade"] < metrics["constant-velocity-sampled"]["min_ade"]
     assert Recording.from_parquet(tmp_path / "demo_recording.parquet").num_rows > 100
+    page = (tmp_path / "replay" / "replay.html").read_text()  # the scene as a robot would see it, every frame
+    assert "replay.html" in out and page.startswith("<!doctype html>")
+    summary = json.loads((tmp_path / "replay" / "summary.json").read_text())
+    assert summary["model"] == "eth_ucy-zara1" and page.count('"t":') == summary["predictions"] > 50
 
 
 def test_eval_json(eth_ucy_root, tmp_path, capsys):

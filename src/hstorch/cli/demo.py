@@ -37,7 +37,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                  "modes thin, most likely mode thick)")
     rec.to_parquet(out / "demo_recording.parquet")
     (out / "demo_metrics.json").write_text(json.dumps(results, indent=2) + "\n")
+    # the scene streamed frame by frame through the online Predictor, as a robot would run the model
+    from ..deploy.predictor import Predictor
+    from ..deploy.replay import replay
+
+    page = replay(rec, Predictor.from_pretrained(args.pretrained), out / "replay", gif_frames=0, progress=False,
+                  html_frames=1000, model_name=args.pretrained).page
     print(f"wrote {png}, {out / 'demo_metrics.json'} and {out / 'demo_recording.parquet'}")
+    print(f"and {page}: the scene replayed through the online Predictor, every prediction; open it in a browser")
     return 0
 
 
