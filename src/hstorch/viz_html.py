@@ -53,12 +53,11 @@ def write_replay_html(recording: Recording, frames: Sequence[dict], path: str | 
     for k, (agent, g) in enumerate(df.groupby("agent_id", sort=False)):
         rows = g.sort_values("timestamp")[["timestamp", "x", "y"]].to_numpy()
         tracks[str(agent)] = {"c": PALETTE[k % 10], "p": np.round(rows, 3).tolist()}
-    pts = [df[["x", "y"]].to_numpy()] if len(df) else []
-    for f in frames:
-        pts += [np.asarray(m, float).reshape(-1, 2) for m in f["m"] if len(m)]
-        if f["r"] is not None:
-            pts.append(np.asarray(f["r"], float).reshape(1, 2))
-    pts = np.concatenate(pts) if pts else np.zeros((1, 2))
+    # the view opens on where people were (and the robot): a forecast of someone long unseen can run far off
+    pts = [df[["x", "y"]].to_numpy()] + [np.asarray(f["r"], float).reshape(1, 2) for f in frames if f["r"] is not None]
+    if not len(df):  # nobody seen: the forecasts, if any
+        pts += [np.asarray(m, float).reshape(-1, 2) for f in frames for m in f["m"] if len(m)]
+    pts = np.concatenate(pts) if sum(map(len, pts)) else np.zeros((1, 2))
     data = {"name": recording.name, "dt": float(dt), "num_hist": int(num_hist), "horizon": float(horizon),
             "bounds": [float(pts[:, 0].min()), float(pts[:, 0].max()), float(pts[:, 1].min()), float(pts[:, 1].max())],
             "tracks": tracks, "frames": list(frames)}
