@@ -17,9 +17,6 @@ if TYPE_CHECKING:
     from .data.schema import Recording
     from .deploy.predictor import Forecast
 
-PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
-           "#17becf")  # matplotlib's tab10, as the GIF colours its tracks
-
 
 def ellipse_axes(cov: np.ndarray) -> np.ndarray:
     """``[..., 3]``: the 1-sigma ellipse of each 2-D covariance ``[..., 2, 2]`` as its semi-axes (major, minor)
@@ -48,11 +45,15 @@ def write_replay_html(recording: Recording, frames: Sequence[dict], path: str | 
                       dt: float = 0.4, horizon: float = 4.8) -> Path:
     """The page of ``frames`` (:func:`frame_record` of each prediction shown) over ``recording``'s tracks (their
     history over ``num_hist`` steps of ``dt`` seconds, and what they did over the ``horizon`` in seconds)."""
+    from matplotlib import colormaps  # (here: a replay without a page, or a robot's process, need not load it)
+    from matplotlib.colors import to_hex
+
+    palette = [to_hex(c) for c in colormaps["tab10"].colors]  # the GIF's colours for the tracks
     df = recording.tracks[np.isfinite(recording.tracks["x"]) & np.isfinite(recording.tracks["y"])]
     tracks = {}
     for k, (agent, g) in enumerate(df.groupby("agent_id", sort=False)):
         rows = g.sort_values("timestamp")[["timestamp", "x", "y"]].to_numpy()
-        tracks[str(agent)] = {"c": PALETTE[k % 10], "p": np.round(rows, 3).tolist()}
+        tracks[str(agent)] = {"c": palette[k % 10], "p": np.round(rows, 3).tolist()}
     # the view opens on where people were (and the robot): a forecast of someone long unseen can run far off
     pts = [df[["x", "y"]].to_numpy()] + [np.asarray(f["r"], float).reshape(1, 2) for f in frames if f["r"] is not None]
     if not len(df):  # nobody seen: the forecasts, if any

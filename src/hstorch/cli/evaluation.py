@@ -242,7 +242,7 @@ def _online_parts(args: argparse.Namespace, model: object, recs: list, names: li
     """``hst eval --files A B ... --online-cov-scale``: each recording's figures and online figures (each a
     robot's own log), and all of them pooled: the metrics over every scored agent, the online NLL over every
     scored position; one forward pass per window."""
-    from ..eval.runner import MetricAccumulator, _result
+    from ..eval.runner import MetricAccumulator, metrics_result
 
     per_file, online, total, agents, windows = {}, {}, MetricAccumulator(), 0, 0
     for rec, name in zip(recs, names, strict=True):
@@ -257,7 +257,7 @@ def _online_parts(args: argparse.Namespace, model: object, recs: list, names: li
         agents, windows = agents + res["num_agents_scored"], windows + len(part)
     if not per_file:
         raise ValueError("the dataset has no windows to evaluate")
-    return per_file, {**_result(total, agents, windows, model, args.k), **_pooled_online(list(online.values()))}
+    return per_file, {**metrics_result(total, agents, windows, model, args.k), **_pooled_online(list(online.values()))}
 
 
 def _pooled_online(parts: list[dict[str, float]]) -> dict[str, float]:

@@ -29,7 +29,7 @@ from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 from .metrics import coverage_key, hdr_level
-from .runner import BucketBatchSampler, MetricAccumulator, _result, checked_prediction, score_batch
+from .runner import BucketBatchSampler, MetricAccumulator, checked_prediction, metrics_result, score_batch
 
 SCALES: tuple[float, ...] = tuple(float(s) for s in np.exp(np.linspace(math.log(0.25), math.log(4.0), 49)))
 """The scales tried: 0.25 to 4, 49 of them evenly spaced in log (about 6% apart); 1 is among them."""
@@ -262,4 +262,4 @@ def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Seque
                               keys if per_agent is not None else None)
 
     online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take)
-    return _result(acc, scored, len(dataset), model, k), online
+    return metrics_result(acc, scored, len(dataset), model, k), online

@@ -84,7 +84,7 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     acc = MetricAccumulator()
     scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage,
                          per_agent)
-    return _result(acc, scored, len(dataset), model, k)
+    return metrics_result(acc, scored, len(dataset), model, k)
 
 
 def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], horizons_s: Sequence[float] = (),
@@ -102,10 +102,10 @@ def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], 
         acc = MetricAccumulator()
         scored = _accumulate(acc, model, ds, horizons_s, k, batch_size, progress, name, agent_budget, coverage,
                              per_agent)
-        per[name] = _result(acc, scored, len(ds), model, k)
+        per[name] = metrics_result(acc, scored, len(ds), model, k)
         total.merge(acc)
         scored_all += scored
-    return per, _result(total, scored_all, sum(len(ds) for ds in parts.values()), model, k)
+    return per, metrics_result(total, scored_all, sum(len(ds) for ds in parts.values()), model, k)
 
 
 def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDataset | Subset,
@@ -202,7 +202,10 @@ def checked_prediction(pred: Prediction, batch: SceneBatch, model: Forecaster) -
                       torch.where(keep[..., None, None], pred.scale_tril, eye), pred.logits)
 
 
-def _result(acc: MetricAccumulator, scored: int, windows: int, model: Forecaster, k: int | None) -> dict[str, float]:
+def metrics_result(acc: MetricAccumulator, scored: int, windows: int, model: Forecaster, k: int | None
+                   ) -> dict[str, float]:
+    """The figures of ``acc``, with the counts of agents scored (and of those seen at the last step), of
+    windows, and the ``k`` of best-of-k."""
     res = acc.result()
     res["num_agents_scored"] = scored
     # those of them seen at the last predicted step: the only ones min_fde and ml_fde count (score="future"
