@@ -178,12 +178,12 @@ function drawGrid() {  // a line every 1, 2, 5, 10, ... m: about 80 pixels apart
   for (let x = Math.ceil(x0 / step) * step; x <= x1; x += step) {
     const [sx] = toScreen([x, 0]);
     ctx.beginPath(); ctx.moveTo(sx, 0); ctx.lineTo(sx, canvas.height); ctx.stroke();
-    ctx.fillText(x.toFixed(step < 1 ? 1 : 0) + " m", sx + 2, canvas.height - 4);
+    if (sx > 40) ctx.fillText(x.toFixed(step < 1 ? 1 : 0) + " m", sx + 2, canvas.height - 4);  // clear of y's
   }
   for (let y = Math.ceil(y0 / step) * step; y <= y1; y += step) {
     const [, sy] = toScreen([0, y]);
     ctx.beginPath(); ctx.moveTo(0, sy); ctx.lineTo(canvas.width, sy); ctx.stroke();
-    ctx.fillText(y.toFixed(step < 1 ? 1 : 0) + " m", 2, sy - 2);
+    if (sy < canvas.height - 16) ctx.fillText(y.toFixed(step < 1 ? 1 : 0) + " m", 2, sy - 2);  // clear of x's
   }
 }
 
