@@ -258,8 +258,7 @@ def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Seque
 
     def take(keys: list, batch: SceneBatch, pred: Prediction) -> None:
         nonlocal scored
-        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent,
-                              keys if per_agent is not None else None)
+        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys)
 
     online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take)
     return metrics_result(acc, scored, len(dataset), model, k), online
