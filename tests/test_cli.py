@@ -28,6 +28,22 @@ def test_demo_writes_plot_metrics_and_recording(tmp_path, capsys):
     assert summary["model"] == "eth_ucy-zara1" and page.count('"t":') == summary["predictions"] > 50
 
 
+def test_demo_of_a_crowd_model_runs_it_on_the_crowd_with_pose(tmp_path, capsys):
+    """A shipped model of the synthetic crowd reads keypoints at 1/3 s steps: its demo is a minute of the
+    crowd under the JRDB protocol, replayed with the people's keypoints through the Predictor."""
+    assert main(["demo", "--out", str(tmp_path), "--pretrained", "crowd-pose"]) == 0
+    out = capsys.readouterr().out
+    assert "(7 observed -> 12 predicted steps, dt=0.333 s)" in out
+    metrics = json.loads((tmp_path / "demo_metrics.json").read_text())
+    assert metrics["hst (crowd-pose)"]["min_ade"] < metrics["constant-velocity-sampled"]["min_ade"]
+    assert metrics["hst (crowd-pose)"]["num_agents_scored"] == metrics["constant-velocity"]["num_agents_scored"] > 50
+    assert f"{metrics['constant-velocity']['num_agents_scored']} scored agent-windows" in out  # the 7 m rule's
+    rec = Recording.from_parquet(tmp_path / "demo_recording.parquet")
+    assert np.isfinite(rec.keypoints()).all((-1, -2)).any()  # the demo's people carry keypoints
+    summary = json.loads((tmp_path / "replay" / "summary.json").read_text())
+    assert summary["model"] == "crowd-pose" and summary["predictions"] > 50
+
+
 def test_eval_json(eth_ucy_root, tmp_path, capsys):
     out = tmp_path / "cv.json"
     assert main(["eval", "--model", "constant-velocity", "--dataset", "eth_ucy", "--scene", "eth",
@@ -741,11 +757,13 @@ def test_models_lists_the_registry_and_every_shipped_model(capsys):
     assert main(["models"]) == 0
     out = capsys.readouterr().out
     assert "constant-velocity, constant-velocity-sampled, hst" in out
-    rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith("  eth_ucy-")}
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith(("  eth_ucy-", "  crowd-"))}
     assert sorted(rows) == list_pretrained()
     for name, row in rows.items():
         info = pretrained_info(name)
-        assert row[1:6] == [info["dataset"], info["scene"], "0.4", "8->12", "20"]
+        want = ([info["dataset"], info["scene"], "0.4", "8->12", "20"] if info["dataset"] == "eth_ucy" else
+                [info["dataset"], "-", "0.333", "7->12", "6"])  # the synthetic crowd: no held-out scene
+        assert row[1:6] == want
         cal = info["calibration"]  # the shipped weights on the whole validation split
         assert row[8] == f"{cal['min_ade']['chosen']:.3f}/{cal['min_fde']['chosen']:.3f}"
 

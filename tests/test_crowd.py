@@ -194,7 +194,7 @@ def test_synth_train_study_cli(tmp_path, capsys):
     assert main(["study", "modes", "--data-root", str(data), "--model", f"hst={run}", "--observed", "1",
                  "--out", str(tmp_path / "modes.png")]) == 0
     assert (tmp_path / "modes.png").stat().st_size > 10_000
-    assert main(["eval", "--dataset", "crowd", "--data-root", str(data), "--checkpoint", str(run)]) == 0
+    assert main(["eval", "--data-root", str(data), "--checkpoint", str(run)]) == 0  # the run's dataset: crowd
     assert "crowd" in capsys.readouterr().out
     # calibrate on the run's own validation split (dataset and data root from the run), as eval scores it
     assert main(["eval", "--dataset", "crowd", "--data-root", str(data), "--checkpoint", str(run), "--split", "val",

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -7,19 +8,28 @@ from torch.utils.data import Subset
 from hstorch import create_model
 from hstorch.data import eth_ucy
 from hstorch.data.dataset import WindowDataset
+from hstorch.data.schema import KEYPOINT_COLUMNS
 from hstorch.eval.runner import evaluate
 from hstorch.models.hst.pretrained import list_pretrained, pretrained_info, pretrained_path
+
+CROWD_FEATURES = {"crowd-position": ("position",), "crowd-head_yaw": ("position", "head_yaw"),
+                  "crowd-keypoints": ("position", "keypoints"), "crowd-pose": ("position", "keypoints", "head_yaw")}
 
 
 def test_shipped_models_load_and_are_small():
     names = list_pretrained()
-    assert "eth_ucy-zara1" in names
+    assert {"eth_ucy-zara1", *CROWD_FEATURES} <= set(names)
     for name in names:
         assert pretrained_path(name).stat().st_size < 5 * 2**20
         m = create_model("hst", pretrained=name)
-        assert m.cfg.num_modes == 20 and not m.training
         info = pretrained_info(name)
-        assert info["scene"] == name.split("-", 1)[1] and info["step"] > 0
+        assert not m.training and info["step"] > 0
+        if name.startswith("eth_ucy-"):  # the authors' ETH/UCY preset, one model per held-out scene
+            assert m.cfg.num_modes == 20 and info["scene"] == name.split("-", 1)[1] and m.dt == 0.4
+        else:  # the synthetic crowd: the JRDB preset, and the inputs the name says
+            assert info["dataset"] == "crowd" and info["scene"] is None
+            assert m.cfg.num_modes == 6 and tuple(m.cfg.features) == CROWD_FEATURES[name]
+            assert m.dt == pytest.approx(1 / 3) and (m.cfg.num_hist, m.cfg.num_future) == (7, 12)
     with pytest.raises(ValueError, match="unknown pretrained"):
         pretrained_info("eth_ucy-mars")
 
@@ -32,6 +42,39 @@ def test_shipped_model_beats_sampled_cv_on_validation(eth_ucy_root, name):
     hst = evaluate(create_model("hst", pretrained=name), sub, progress=False)
     cv = evaluate(create_model("constant-velocity-sampled"), sub, progress=False)
     assert hst["min_ade"] < cv["min_ade"] and hst["min_fde"] < cv["min_fde"]
+
+
+@pytest.fixture(scope="module")
+def unseen_crowd():
+    """A minute of the synthetic crowd from a seed outside the benchmark's (``hst data synth`` draws its
+    recordings' seeds from ``--seed``): people none of the crowd models was trained or chosen on."""
+    from hstorch.data import crowd
+
+    return [crowd.make_crowd_recording(2026, crowd.CrowdConfig(duration_s=60.0))]
+
+
+def test_shipped_crowd_models_read_pose_where_a_track_has_just_begun(unseen_crowd):
+    """The paper's claim, from the shipped weights: with one observed step, keypoints or head yaw point the
+    modes where a person will walk; with the whole history every model beats constant velocity."""
+    from hstorch.data import jrdb_protocol as jp
+    from hstorch.eval.studies import history_study
+
+    models = {n: create_model("hst", pretrained=n) for n in CROWD_FEATURES} | {
+        "cv": create_model("constant-velocity")}
+    res = history_study(models, unseen_crowd, jp.PROTOCOL, jp.eval_transform(), steps=[1], every=2,
+                        progress=False)
+    one = {n: r["1"]["min_ade"] for n, r in res.items()}
+    assert res["crowd-position"]["1"]["num_agents_scored"] > 300
+    for name in ("crowd-head_yaw", "crowd-keypoints", "crowd-pose"):
+        assert one[name] < one["crowd-position"], one
+    assert all(res[n]["all"]["min_ade"] < res["cv"]["all"]["min_ade"] for n in CROWD_FEATURES), res
+    # the same model and people with their pose hidden: it is the pose that helps, not the weights
+    rec = unseen_crowd[0]
+    blind = dataclasses.replace(rec, tracks=rec.tracks.assign(**{c: np.nan for c in ("head_yaw", *KEYPOINT_COLUMNS)}))
+    unposed = history_study({"crowd-pose": models["crowd-pose"]}, [blind], jp.PROTOCOL, jp.eval_transform(), steps=[1],
+                            every=2, progress=False)["crowd-pose"]
+    assert unposed["1"]["num_agents_scored"] == res["crowd-pose"]["1"]["num_agents_scored"]
+    assert one["crowd-pose"] < unposed["1"]["min_ade"], (one, unposed["1"]["min_ade"])
 
 
 def _same(a, b) -> bool:  # JSON lists against config tuples

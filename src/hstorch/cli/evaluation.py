@@ -45,14 +45,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     per_scene_models: dict[str, object] = {}
     if args.pretrained and args.checkpoint:
         raise SystemExit("hst eval: pass --checkpoint or --pretrained, not both")
-    args.dataset = args.dataset or ("table" if args.files else "eth_ucy")
+    from ..train.checkpoint import held_out_scene, trained_dataset
+
+    single = args.checkpoint or (args.pretrained if args.pretrained != "eth_ucy" else None)  # one model's weights
+    if args.dataset is None:  # recordings named: a table; else the benchmark one model was trained on
+        trained_on = trained_dataset(single) if single else None
+        args.dataset = "table" if args.files else trained_on if trained_on in ("crowd", "jrdb") else "eth_ucy"
     if args.pretrained == "eth_ucy" and args.dataset != "eth_ucy":
         raise SystemExit(f"hst eval: --pretrained eth_ucy is five models, one per held-out ETH/UCY scene; on "
                          f"--dataset {args.dataset} name one of them, e.g. --pretrained eth_ucy-zara1 (`hst models`)")
     if args.scene is None:  # one model's own held-out scene; every scene for baselines and the five shipped
-        from ..train.checkpoint import held_out_scene
-
-        single = args.checkpoint or (args.pretrained if args.pretrained != "eth_ucy" else None)
         args.scene = (held_out_scene(single) if single and args.dataset == "eth_ucy" else None) or "all"
     if args.pretrained:
         if args.pretrained == "eth_ucy":  # one shipped model per held-out scene
@@ -279,7 +281,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
     e.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
-                   help="default: table with --files, else eth_ucy")
+                   help="default: table with --files, else the benchmark the model was trained on (crowd, "
+                        "jrdb), else eth_ucy")
     e.add_argument("--keypoint-subset", action="store_true",
                    help="--dataset jrdb: score only agents with > 5 keypoint frames that moved > 0.5 m")
     e.add_argument("--scene", choices=[*eth_ucy.SCENES, "all"],

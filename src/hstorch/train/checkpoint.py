@@ -163,10 +163,21 @@ def held_out_scene(spec: str | Path) -> str | None:
     """The ETH/UCY scene the weights of ``spec`` (a pretrained name or a checkpoint) were trained without
     (leave-one-out: every other scene's recordings are among their training data); None for weights of
     another dataset, or when unknown."""
+    info = _weights_info(spec)
+    return info.get("scene") if info.get("dataset") == "eth_ucy" else None
+
+
+def trained_dataset(spec: str | Path) -> str | None:
+    """The dataset (``eth_ucy``, ``crowd``, ``jrdb``, ``table``) the weights of ``spec`` (a pretrained name or a
+    checkpoint) were trained on, as their training recorded; None when unknown."""
+    return _weights_info(spec).get("dataset")
+
+
+def _weights_info(spec: str | Path) -> dict[str, Any]:
+    """A shipped model's index entry, or what a checkpoint's training recorded (:func:`recorded_info`)."""
     from ..models.hst.pretrained import list_pretrained, pretrained_info
 
-    info = pretrained_info(str(spec)) if str(spec) in list_pretrained() else recorded_info(resolve_weights(spec))
-    return info.get("scene") if info.get("dataset") == "eth_ucy" else None
+    return pretrained_info(str(spec)) if str(spec) in list_pretrained() else recorded_info(resolve_weights(spec))
 
 
 def load_initial_weights(model: torch.nn.Module, spec: str | Path) -> Path:

@@ -1,7 +1,10 @@
 """Pretrained HST weights that ship inside the package (no download at run time).
 
 Names: ``eth_ucy-<scene>`` for the five ETH/UCY leave-one-out splits (``eth_ucy`` with ``--scene all`` in
-``hst eval`` picks the right one per scene). ``hstorch/pretrained/index.json`` records how each was trained.
+``hst eval`` picks the right one per scene), and ``crowd-<inputs>`` for the synthetic crowd of ``hst data
+synth`` (the JRDB preset and protocol; ``crowd-position``, ``crowd-head_yaw``, ``crowd-keypoints`` and
+``crowd-pose``, keypoints and head yaw: models that read pose, for the studies and the keypoint path of a
+robot stack; docs/crowd.md). ``hstorch/pretrained/index.json`` records how each was trained.
 """
 
 from __future__ import annotations
