@@ -232,8 +232,8 @@ def test_a_misspelt_pretrained_name_is_refused_with_the_names_and_a_suggestion(t
     from hstorch.train.checkpoint import resolve_weights
 
     monkeypatch.chdir(tmp_path)  # no run folder of that name here
-    with pytest.raises(FileNotFoundError, match=r"nor is 'eth_ucy-zar1' a pretrained name \(eth_ucy-eth, .*\); "
-                                                r"did you mean 'eth_ucy-zara1'"):
+    with pytest.raises(FileNotFoundError, match=r"nor is 'eth_ucy-zar1' a pretrained name "
+                                                r"\(crowd-.*, eth_ucy-eth, .*\); did you mean 'eth_ucy-zara1'"):
         resolve_weights("eth_ucy-zar1")
     with pytest.raises(FileNotFoundError) as e:
         resolve_weights("xyzzy")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import warnings
 from pathlib import Path
 
 from .. import create_model, list_models
@@ -61,8 +62,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from ..deploy.predictor import Predictor
     from ..deploy.replay import replay
 
-    page = replay(rec, Predictor.from_pretrained(args.pretrained), out / "replay", gif_frames=0, progress=False,
-                  html_frames=1000, model_name=args.pretrained).page
+    with warnings.catch_warnings():  # the crowd's people carry keypoints and head yaw, read or not
+        warnings.filterwarnings("ignore", message="this model reads", category=UserWarning)
+        page = replay(rec, Predictor.from_pretrained(args.pretrained), out / "replay", gif_frames=0,
+                      progress=False, html_frames=1000, model_name=args.pretrained).page
     print(f"wrote {png}, {out / 'demo_metrics.json'} and {out / 'demo_recording.parquet'}")
     print(f"and {page}: the scene replayed through the online Predictor, every prediction; open it in a browser")
     return 0
