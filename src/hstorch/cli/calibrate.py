@@ -317,7 +317,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cal = sub.add_parser("calibrate", help="choose an HST's mode spread (by minADE) and covariance scale (by NLL) "
                                            "on a validation split")
     cal.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
-    cal.add_argument("--pretrained", help="a shipped model, eth_ucy-<scene>")
+    cal.add_argument("--pretrained", help="a shipped model (`hst models`): eth_ucy-<scene>, crowd-<inputs>")
     cal.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
                      help="default: the run's (a run of hst train also gives its --data-root, or its validation "
                           "files for --files), else eth_ucy; jrdb and crowd under the JRDB protocol")

@@ -279,7 +279,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("eval", help="evaluate a model with a benchmark protocol")
     e.add_argument("--model", default="constant-velocity", choices=list_models())
     e.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
-    e.add_argument("--pretrained", help="a shipped model: eth_ucy-<scene>, or eth_ucy for one per scene")
+    e.add_argument("--pretrained", help="a shipped model (`hst models`): eth_ucy-<scene>, or eth_ucy for one per "
+                        "scene; crowd-<inputs> for the synthetic crowd")
     e.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
                    help="default: table with --files, else the benchmark the model was trained on (crowd, "
                         "jrdb), else eth_ucy")
