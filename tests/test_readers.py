@@ -202,6 +202,17 @@ def test_partial_keypoint_columns_rejected(tmp_path):
         read_table_file(p)
 
 
+def test_scene_points_come_from_the_meta_and_bad_ones_name_the_file(tmp_path):
+    df = pd.DataFrame({"timestamp": [0.0], "frame": [0], "agent_id": [1], "x": [0.0], "y": [0.0]})
+    rec = Recording(df, dt=0.5, name="r", meta={"scene_points": {"x": [1.0, 2.0], "y": [3.0, 4.0]}})
+    back = Recording.from_parquet(rec.to_parquet(tmp_path / "r.parquet"))
+    np.testing.assert_array_equal(back.scene_points(), [[1.0, 3.0], [2.0, 4.0]])
+    assert Recording(df, dt=0.5).scene_points() is None
+    for bad in ({"x": [1.0, 2.0], "y": [3.0]}, {"x": [1.0]}, [1.0, 2.0], {"x": ["a"], "y": [1.0]}):
+        with pytest.raises(DataFormatError, match="walls.parquet.*meta.scene_points"):
+            Recording(df, dt=0.5, source="walls.parquet", meta={"scene_points": bad}).scene_points()
+
+
 def test_parquet_roundtrip_keeps_metadata_and_keypoints(tmp_path):
     rng = np.random.default_rng(0)
     df = pd.DataFrame({"timestamp": [0.0, 0.0, 0.5], "frame": [0, 0, 1], "agent_id": [3, 4, 3],

@@ -87,6 +87,26 @@ def test_the_panels_share_one_scale_that_holds_every_models_predictions(monkeypa
     viz.plt.close(fig)
 
 
+def test_the_panels_draw_the_scenes_points_without_widening_the_view(monkeypatch, tmp_path):
+    from dataclasses import replace
+
+    batch = scene()
+    near = torch.tensor([[2.0, -1.0], [3.0, -1.0], [float("nan")] * 2])  # two wall points and padding
+    walled = replace(batch, scene_points=torch.cat([near, torch.tensor([[300.0, 300.0]])])[None])
+    figures = []
+    monkeypatch.setattr(viz, "save_figure", lambda fig, path: figures.append(fig) or path)
+    viz.plot_predictions(batch, {"a": prediction(batch, 0.0, 2)}, tmp_path / "p.png")
+    viz.plot_predictions(walled, {"a": prediction(walled, 0.0, 2)}, tmp_path / "q.png")
+    (bare,), (ax,) = figures[0].axes, figures[1].axes
+    grey = [line for line in ax.lines if line.get_zorder() == 0]
+    assert len(grey) == 1 and not [line for line in bare.lines if line.get_zorder() == 0]
+    np.testing.assert_allclose(np.stack([grey[0].get_xdata(), grey[0].get_ydata()], -1),
+                               [[2.0, -1.0], [3.0, -1.0], [300.0, 300.0]])
+    assert ax.get_xlim() == bare.get_xlim() and ax.get_ylim() == bare.get_ylim()  # the far point leaves it as it was
+    for fig in figures:
+        viz.plt.close(fig)
+
+
 def test_a_prediction_plot_is_written(tmp_path):
     batch = scene()
     out = viz.plot_predictions(batch, {"hst": prediction(batch, 0.5, 4)}, tmp_path / "sub" / "p.png")
@@ -198,6 +218,74 @@ def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_pa
 
     with Image.open(out) as gif:  # a real GIF: a frame per forecast
         assert gif.format == "GIF" and gif.n_frames == 4
+
+
+def test_the_replay_animation_draws_the_static_scene_once_beneath_every_frame(monkeypatch, tmp_path):
+    import matplotlib.animation
+    import pandas as pd
+
+    from hstorch import Predictor, create_model
+    from hstorch.data.schema import Recording
+
+    wall = np.arange(-1.5, 4.5, 0.25)
+    rec = Recording(pd.DataFrame({"timestamp": np.repeat(0.4 * np.arange(3), 2), "frame": np.repeat(np.arange(3), 2),
+                                  "agent_id": np.tile([1, 2], 3), "x": np.tile([0.0, 3.0], 3), "y": 1.0}),
+                    dt=0.4, name="r", meta={"scene_points": {"x": [*wall, 900.0], "y": [0.0] * len(wall) + [0.0]}})
+    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    forecasts = []
+    for k in range(3):
+        p.update(0.4 * k, {1: (0.0, 1.0), 2: (3.0, 1.0)})
+        forecasts.append(p.predict())
+    drawn = []
+
+    class Frames:  # notes the grey points each frame holds, instead of writing a GIF
+        def __init__(self, fps=None):
+            pass
+
+        @contextlib.contextmanager
+        def saving(self, fig, path, dpi):
+            self.fig = fig
+            yield
+
+        def grab_frame(self):
+            ax = self.fig.axes[0]
+            walls = [c for c in ax.collections if c.get_zorder() == 0]
+            drawn.append([c.get_offsets().data.copy() for c in walls])
+            (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+            assert x1 - x0 < 100 and y1 - y0 < 100  # the point 900 m off does not stretch the view
+
+    with monkeypatch.context() as m:
+        m.setattr(matplotlib.animation, "PillowWriter", Frames)
+        viz.animate_forecasts(rec, forecasts, tmp_path / "a.gif")
+        assert len(drawn) == 3 and all(len(d) == 1 for d in drawn)  # one set of points, kept from frame to frame
+        np.testing.assert_allclose(drawn[0][0], np.stack([wall, np.zeros(len(wall))], -1), atol=1e-9)
+        drawn.clear()
+        viz.animate_forecasts(Recording(rec.tracks, dt=0.4, name="r"), forecasts, tmp_path / "b.gif")
+        assert drawn == [[]] * 3  # none carried, none drawn
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), min_size=1, max_size=300),
+       st.floats(0.01, 1.0), st.integers(1, 400))
+def test_the_scene_points_shown_stand_for_every_point_in_view(points, cell, most):
+    import pandas as pd
+
+    from hstorch.data.schema import Recording
+
+    pts = np.asarray(points)
+    rec = Recording(pd.DataFrame({"timestamp": [0.0], "frame": [0], "agent_id": [1], "x": [0.0], "y": [0.0]}), dt=0.4,
+                    meta={"scene_points": {"x": pts[:, 0].tolist(), "y": pts[:, 1].tolist()}})
+    lim = ((-10.0, 10.0), (-5.0, 5.0))
+    shown = viz.scene_points_shown(rec, lim, margin=2.0, cell=cell, most=most)
+    inside = pts[(np.abs(pts[:, 0]) <= 12.0) & (np.abs(pts[:, 1]) <= 7.0)]  # lim with its margin of 2 m
+    if not len(inside):
+        assert shown is None
+        return
+    assert shown is not None and 1 <= len(shown) <= most and len(shown) == len(np.unique(shown, axis=0))
+    gap = np.linalg.norm(shown[:, None] - inside[None], axis=-1)  # [S, P]
+    assert gap.min(1).max() <= cell * 0.71 + 1e-9  # each shown point is on a cell of a real one
+    if len(np.unique(np.round(inside / cell), axis=0)) <= most:  # none thinned out: every real one has its cell
+        assert gap.min(0).max() <= cell * 0.71 + 1e-9
 
 
 @pytest.mark.parametrize("far", [(0.0, 300.0), (300.0, 0.0), (2.0, 1.0)])

@@ -36,7 +36,8 @@ def test_an_ellipse_gives_back_its_covariance(major, minor, angle):
 
 @pytest.fixture(scope="module")
 def replayed(tmp_path_factory):
-    """A replay of a small scene with the robot's path, its page of at most 5 predictions of 3 modes."""
+    """A replay of a small scene with the robot's path and walls (one along y = 3 m, a point 500 m off), its page of
+    at most 5 predictions of 3 modes."""
     from hstorch.cli import main
     from hstorch.data.synthetic import make_demo_recording
 
@@ -44,7 +45,8 @@ def replayed(tmp_path_factory):
     rec = make_demo_recording(num_agents=4, num_steps=14, seed=1)
     t = rec.tracks["timestamp"]
     rec.meta = {**(rec.meta or {}), "robot": {"timestamp": [float(t.min()), float(t.max())], "x": [-3.0, 5.0],
-                                             "y": [1.0, 1.0]}}
+                                             "y": [1.0, 1.0]},
+                "scene_points": {"x": [*np.arange(-1.0, 15.0, 0.25).tolist(), 500.0], "y": [3.0] * 64 + [500.0]}}
     rec.to_parquet(tmp / "rec.parquet")
     out = tmp / "replay"
     assert main(["replay", "--recording", str(tmp / "rec.parquet"), "--pretrained", "eth_ucy-zara1", "--out",
@@ -83,6 +85,19 @@ def test_the_page_holds_the_predictions_of_the_replay(replayed):
         assert f["r"] == pytest.approx([robot, 1.0], abs=1e-3)
 
 
+def test_the_page_holds_the_walls_near_the_people(replayed, tmp_path):
+    """The static scene near where people were goes on the page (a point 500 m off does not); a recording
+    without one gives none."""
+    from hstorch.viz_html import write_replay_html
+
+    rec, out = replayed
+    data = page_data(out / "replay.html")
+    walls = np.asarray(data["walls"])
+    np.testing.assert_allclose(walls, np.stack([np.arange(-1.0, 15.0, 0.25), np.full(64, 3.0)], -1), atol=0.03)
+    bare = rec.__class__(rec.tracks, rec.dt, name="bare")
+    assert page_data(write_replay_html(bare, data["frames"], tmp_path / "bare.html"))["walls"] == []
+
+
 def test_a_replay_without_html_removes_an_earlier_page(replayed, tmp_path):
     from hstorch.cli import main
 
@@ -106,7 +121,7 @@ const ctx = new Proxy({}, { get: (t, k) => (k in t ? t[k] : (...a) => calls.push
 const elements = {};
 const element = (id) => elements[id] || (elements[id] = {
   id, textContent: id === "data" ? data : "", value: "1", checked: true, max: "", clientWidth: 800, clientHeight: 600,
-  width: 0, height: 0, addEventListener: () => {}, getContext: () => ctx });
+  width: 0, height: 0, style: {}, addEventListener: () => {}, getContext: () => ctx });
 const addresses = [];
 const sandbox = { document: { getElementById: element }, window: { addEventListener: () => {} }, setTimeout,
                   clearTimeout, console, location: { hash: "#3" },
@@ -126,6 +141,12 @@ for (let k = 0; k < R.D.frames.length; k++) {
                     label: elements.label.textContent });
 }
 out.screen = R.toScreen([R.view.cx, R.view.cy]);
+out.view = { cx: R.view.cx, cy: R.view.cy, s: R.view.s };
+calls.length = 0;
+out.walls = [R.drawWalls(), calls.filter((c) => c[0] === "fillRect").map((c) => c.slice(1))];
+elements.walls.checked = false;
+calls.length = 0;
+out.wallsOff = [R.drawWalls(), calls.filter((c) => c[0] === "fillRect").length];
 out.hover = R.D.frames.map((f, k) => f.ids.map((id) => {  // a pointer 3 px off each person drawn, and far off
   const track = R.D.tracks[id], past = track.p.filter((p) => p[0] <= f.t + 1e-6 && p[0] >= f.t - 2.8 - 1e-6);
   if (!past.length) return null;
@@ -178,5 +199,14 @@ def test_the_pages_script_draws_each_prediction(replayed, tmp_path):
                 assert near["ago"] == pytest.approx(f["t"] - seen[-1, 0], abs=1e-6) and near["mode"] == f["modes"][0]
             assert far is None
         assert any(near["id"] == agent for agent, near, _ in filter(None, hovers))
+    # the walls: a grey square at each point on the canvas (800 x 600), none with the box unchecked
+    v, walls = drawn["view"], np.asarray(data["walls"])
+    sx, sy = 400 + (walls[:, 0] - v["cx"]) * v["s"], 300 - (walls[:, 1] - v["cy"]) * v["s"]
+    side = max(1.0, 0.05 * v["s"])
+    seen = (sx >= -side) & (sy >= -side) & (sx <= 800 + side) & (sy <= 600 + side)
+    count, rects = drawn["walls"]
+    assert count == len(walls) and 0 < seen.sum() == len(rects)
+    np.testing.assert_allclose(np.asarray(rects)[:, :2] + side / 2, np.stack([sx, sy], -1)[seen], atol=1e-6)
+    assert drawn["wallsOff"] == [0, 0]
     assert "prediction 3 / 5" in drawn["opened"]  # #3 in the address
     assert drawn["addresses"] == ["#3", "#1", "#2", "#3", "#4", "#5"]  # the address follows the slider

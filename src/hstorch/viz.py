@@ -33,7 +33,8 @@ def _ellipse(mean: np.ndarray, cov: np.ndarray, color: str, alpha: float) -> Ell
 def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path: str | Path,
                      index: int = 0, max_modes: int = 20, title: str = "", agent: int | None = None) -> Path:
     """One panel per model for scene ``index`` of ``batch``: history (solid), ground truth (dashed),
-    modes (thin, opacity by weight), the most likely mode (thick) and 1-sigma ellipses at the last step.
+    modes (thin, opacity by weight), the most likely mode (thick) and 1-sigma ellipses at the last step, over
+    the batch's scene points (grey: walls, or a scene memory) where it has them.
 
     ``agent`` (an agent's row in the scene) draws that agent's modes only, the others as grey context, zooms
     onto it and names its minADE / minFDE in each panel's title."""
@@ -48,6 +49,8 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
                              sharey=True)
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     zoom = []  # with ``agent``: the points the panels must show
+    walls = None if batch.scene_points is None else batch.scene_points[index].numpy()  # [P, 2], NaN = padding
+    walls = None if walls is None else walls[np.isfinite(walls).all(-1)]
     for ax, (name, pred) in zip(axes[0], predictions.items(), strict=True):
         means = pred.means[index].numpy()  # [A, F, M, 2]
         cov = pred.covariance[index].numpy()  # [A, F, M, 2, 2]
@@ -81,6 +84,12 @@ def plot_predictions(batch: SceneBatch, predictions: dict[str, Prediction], path
         ax.set_ylabel("y [m]")
         ax.grid(alpha=0.3)
         ax.yaxis.set_tick_params(labelleft=True)
+    if walls is not None and len(walls):  # beneath the rest, leaving the view as the people set it
+        (x0, x1), (y0, y1) = axes[0, 0].get_xlim(), axes[0, 0].get_ylim()
+        for ax in axes[0]:
+            ax.plot(walls[:, 0], walls[:, 1], "s", color="0.65", ms=1.5, zorder=0)
+        axes[0, 0].set_xlim(x0, x1)
+        axes[0, 0].set_ylim(y0, y1)
     if zoom:  # the agent, its truth and its modes, with a margin
         pts = np.concatenate(zoom)
         pts = pts[np.isfinite(pts).all(-1)]
@@ -393,13 +402,32 @@ def plot_forecast(forecast: Forecast, path: str | Path, history: tuple | dict | 
     return save_figure(fig, path)
 
 
+def scene_points_shown(recording: Recording, lim: tuple | None = None, margin: float = 1.0, cell: float = 0.05,
+                       most: int = 50_000) -> np.ndarray | None:
+    """``[P, 2]``: the recording's static scene points (:meth:`Recording.scene_points`) to draw, one per
+    ``cell``-metre square (a lidar map holds far more than a plot can show), within ``lim`` ((x0, x1), (y0, y1))
+    and ``margin`` metres beyond, at most ``most`` of them (evenly taken); None without any."""
+    pts = recording.scene_points()
+    if pts is None:
+        return None
+    pts = pts[np.isfinite(pts).all(-1)]
+    if lim is not None:
+        (x0, x1), (y0, y1), m = *lim, margin
+        pts = pts[(pts[:, 0] >= x0 - m) & (pts[:, 0] <= x1 + m) & (pts[:, 1] >= y0 - m) & (pts[:, 1] <= y1 + m)]
+    pts = np.unique(np.round(pts / cell), axis=0) * cell if len(pts) else pts
+    if len(pts) > most:
+        pts = pts[np.linspace(0, len(pts) - 1, most).astype(np.int64)]
+    return pts if len(pts) else None
+
+
 def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str | Path, num_hist: int = 8,
                       dt: float = 0.4, fps: float = 4.0, max_modes: int = 20, occupancy: float | None = None,
                       progress: bool = False) -> Path:
     """A GIF with one frame per forecast: each track's recent history (solid), what it really did next
     (dashed grey), the predicted modes (thin, opacity by weight), the most likely one (thick) and its
-    1-sigma ellipses every few steps, and the robot (a black square) where the recording carries its path
-    (``meta["robot"]``). ``occupancy``: a cell size in metres, to draw beneath them the
+    1-sigma ellipses every few steps, the robot (a black square) where the recording carries its path
+    (``meta["robot"]``), and the static scene (grey dots: walls, a lidar map) where it carries one
+    (``meta["scene_points"]``). ``occupancy``: a cell size in metres, to draw beneath them the
     people per square metre over the whole horizon (``Forecast.occupancy`` averaged over the future
     steps), the cost map a planner would read. ``progress``: a progress bar over the frames."""
     from matplotlib.animation import PillowWriter
@@ -421,6 +449,9 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
         ys += [robot[:, 1].min(), robot[:, 1].max()]
     lim = _fit_aspect((min(xs), max(xs)), (min(ys), max(ys)))
     fig, ax = plt.subplots(figsize=_map_size(lim))
+    walls = scene_points_shown(recording, lim)  # (beyond the map's limits a point is not seen)
+    if walls is not None:  # drawn once, beneath the rest, and kept from frame to frame
+        walls = ax.scatter(walls[:, 0], walls[:, 1], s=2, c="0.6", marker="s", linewidths=0, zorder=0)
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     color_of = {a: colors[i % 10] for i, a in enumerate(by_agent)}  # stable across runs
     horizon = len(forecasts[0].times) * dt if forecasts else 0.0
@@ -430,7 +461,8 @@ def animate_forecasts(recording: Recording, forecasts: list[Forecast], path: str
     def draw(k: int) -> None:
         # the last frame's artists go, the axes stay: clearing them re-made every tick, a third of a frame's time
         for artist in [*ax.lines, *ax.collections, *ax.patches, *ax.images]:
-            artist.remove()
+            if artist is not walls:
+                artist.remove()
         if ax.get_legend() is not None:
             ax.get_legend().remove()
         f = forecasts[k]

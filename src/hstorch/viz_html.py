@@ -1,8 +1,8 @@
 """A replay as one HTML page: every prediction of ``hst replay --html``, to scrub through, play, pan and zoom in
 a browser. The page is self-contained (the data inline, nothing fetched, no server), so it can be mailed or
 opened from a robot's disk. It draws what the replay GIF draws (history, what happened, the likeliest modes with
-opacity by weight, the most likely one thick with its 1-sigma ellipses, the robot), at every prediction
-instead of 60 of them."""
+opacity by weight, the most likely one thick with its 1-sigma ellipses, the robot, the static scene), at every
+prediction instead of 60 of them."""
 
 from __future__ import annotations
 
@@ -59,9 +59,15 @@ def write_replay_html(recording: Recording, frames: Sequence[dict], path: str | 
     if not len(df):  # nobody seen: the forecasts, if any
         pts += [np.asarray(m, float).reshape(-1, 2) for f in frames for m in f["m"] if len(m)]
     pts = np.concatenate(pts) if sum(map(len, pts)) else np.zeros((1, 2))
+    from .viz import scene_points_shown
+
+    (x0, y0), (x1, y1) = pts.min(0), pts.max(0)
+    # the walls around where people were, and as far again beyond (at least 5 m) for a view zoomed out
+    walls = scene_points_shown(recording, ((x0, x1), (y0, y1)), margin=max(5.0, x1 - x0, y1 - y0))
     data = {"name": recording.name, "dt": float(dt), "num_hist": int(num_hist), "horizon": float(horizon),
-            "bounds": [float(pts[:, 0].min()), float(pts[:, 0].max()), float(pts[:, 1].min()), float(pts[:, 1].max())],
-            "tracks": tracks, "frames": list(frames)}
+            "bounds": [float(x0), float(x1), float(y0), float(y1)],
+            "tracks": tracks, "frames": list(frames),
+            "walls": [] if walls is None else np.round(walls, 2).tolist()}  # [P, 2] the static scene
     text = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -93,6 +99,7 @@ body { font: 13px sans-serif; margin: 0; display: flex; flex-direction: column; 
   <label><input id="modes" type="checkbox" checked> modes</label>
   <label><input id="ellipses" type="checkbox" checked> 1-sigma</label>
   <label><input id="truth" type="checkbox" checked> what happened</label>
+  <label id="walls-box"><input id="walls" type="checkbox" checked> walls</label>
   <button id="fit">fit</button>
   <span id="key">solid: history; dashed grey: what happened; thin: modes (opacity by weight); thick: most likely.
   Arrows step, space plays, wheel zooms, drag pans, a pointer on a person names them; #N in the address
@@ -187,9 +194,23 @@ function drawGrid() {  // a line every 1, 2, 5, 10, ... m: about 80 pixels apart
   }
 }
 
+function drawWalls() {  // the static scene: a grey square per point, at least a pixel
+  if (!el("walls").checked) return 0;
+  const side = Math.max(1, 0.05 * view.s);
+  ctx.globalAlpha = 1; ctx.fillStyle = "#a8a8a8";
+  for (const p of D.walls) {
+    const [x, y] = toScreen(p);
+    if (x >= -side && y >= -side && x <= canvas.width + side && y <= canvas.height + side) {
+      ctx.fillRect(x - side / 2, y - side / 2, side, side);
+    }
+  }
+  return D.walls.length;
+}
+
 function draw() {
   ctx.clearRect(0, 0, canvas.width, canvas.height);
   drawGrid();
+  drawWalls();
   const opts = { modes: el("modes").checked, ellipses: el("ellipses").checked, truth: el("truth").checked };
   const shapes = frameShapes(frame, opts);
   for (const sh of shapes) {
@@ -248,7 +269,8 @@ function init() {
   el("slider").addEventListener("input", (e) => show(Number(e.target.value)));
   el("play").addEventListener("click", play);
   el("fit").addEventListener("click", () => { fit(); draw(); });
-  for (const id of ["modes", "ellipses", "truth"]) el(id).addEventListener("change", draw);
+  for (const id of ["modes", "ellipses", "truth", "walls"]) el(id).addEventListener("change", draw);
+  if (!D.walls.length) el("walls-box").style.display = "none";  // no static scene: no box for it
   window.addEventListener("resize", () => { resize(); draw(); });
   window.addEventListener("keydown", (e) => {
     if (e.key === "ArrowRight") show(frame + 1);
@@ -284,7 +306,7 @@ function init() {
   if (D.frames.length) show(asked ? Number(asked[1]) - 1 : 0);
 }
 
-globalThis.hstReplay = { D, frameShapes, draw, show, toScreen, trackAt, view };
+globalThis.hstReplay = { D, frameShapes, draw, drawWalls, show, toScreen, trackAt, view };
 init();
 </script>
 </body></html>

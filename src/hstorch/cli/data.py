@@ -201,8 +201,8 @@ def _print_recording(src: Path, rec) -> None:  # noqa: ANN001
         print(f"  from topic {meta.get('topic')}, in frame {meta.get('frame')}")
     if meta.get("robot"):
         print(f"  the robot's path: {count(len(meta['robot']['timestamp']), 'position')}")
-    if meta.get("scene_points"):
-        print(f"  static scene points: {len(meta['scene_points']['x'])}")
+    if (points := rec.scene_points()) is not None:
+        print(f"  static scene points: {len(points)}")
 
 
 def cmd_synth(args: argparse.Namespace) -> int:

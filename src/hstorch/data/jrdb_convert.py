@@ -272,9 +272,9 @@ def write_fixture(recording: Recording, root: str | Path, scene: str = "fixture-
 
 
 def _fixture_walls(recording: Recording, df: pd.DataFrame) -> np.ndarray:
-    points = recording.meta.get("scene_points") if isinstance(recording.meta, dict) else None
-    if points:
-        return np.stack([np.asarray(points["x"], float), np.asarray(points["y"], float)], -1)
+    points = recording.scene_points()
+    if points is not None:
+        return points
     lo, hi = df[["x", "y"]].min().to_numpy() - 1.0, df[["x", "y"]].max().to_numpy() + 1.0
     edges = []
     for a, b in (((lo[0], lo[1]), (hi[0], lo[1])), ((hi[0], lo[1]), (hi[0], hi[1])),

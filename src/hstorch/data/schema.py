@@ -141,6 +141,23 @@ class Recording:
             return None
         return self.tracks[list(KEYPOINT_COLUMNS)].to_numpy(np.float32).reshape(-1, NUM_KEYPOINTS, 3)
 
+    def scene_points(self) -> np.ndarray | None:
+        """The static scene (walls, a lidar map) the recording carries in ``meta["scene_points"]`` (``x`` and
+        ``y`` lists, metres, the tracks' frame) as ``[P, 2]`` float64, or None without one."""
+        points = self.meta.get("scene_points") if isinstance(self.meta, dict) else None
+        if not points:
+            return None
+        where = self.source or self.name
+        try:
+            x, y = (np.asarray(points[c], np.float64).reshape(-1) for c in ("x", "y"))
+        except (KeyError, TypeError, ValueError):
+            raise DataFormatError("meta scene_points must be {'x': [...], 'y': [...]} in metres",
+                                  path=where, column="meta.scene_points") from None
+        if len(x) != len(y):
+            raise DataFormatError(f"meta scene_points has {len(x)} x and {len(y)} y values",
+                                  path=where, column="meta.scene_points")
+        return np.stack([x, y], -1)
+
     # -- storage -------------------------------------------------------------------------------------
     def to_parquet(self, path: str | Path) -> Path:
         path = Path(path)

@@ -166,10 +166,8 @@ class WindowIndex:
             ok = (k >= 0) & (k < n_steps)
             self._robot = np.full((n_steps, 2), np.nan, np.float32)
             self._robot[k[ok]] = np.stack([np.asarray(robot["x"]), np.asarray(robot["y"])], -1)[ok] - self.offset
-        points = rec.meta.get("scene_points") if isinstance(rec.meta, dict) else None
-        self._points = None if not points else (np.stack(  # [P, 2] static scene points (walls)
-            [np.asarray(points["x"], np.float64), np.asarray(points["y"], np.float64)], -1) - self.offset
-        ).astype(np.float32)
+        points = rec.scene_points()  # [P, 2] static scene points (walls)
+        self._points = None if points is None else (points - self.offset).astype(np.float32)
 
         self._memory = None  # ([C] first step each memory cell was visited, sorted; [C, 2] its centre)
         if spec.memory_cell > 0 and not spec.memory_flow and n_rows:  # a flow field replaces the plain memory
