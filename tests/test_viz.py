@@ -169,24 +169,29 @@ def test_forecast_titles_show_epoch_timestamps_as_utc_dates(t, label, monkeypatc
     viz.plt.close(fig)
 
 
-def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_path(monkeypatch, tmp_path):
-    import matplotlib.animation
+def two_standing(steps: int, meta: dict):
+    """A recording of two people standing 3 m apart for ``steps`` steps of 0.4 s (``meta`` its meta), and the
+    constant-velocity Predictor's forecast at each step."""
     import pandas as pd
 
     from hstorch import Predictor, create_model
     from hstorch.data.schema import Recording
 
-    rec = Recording(pd.DataFrame({"timestamp": np.repeat(0.4 * np.arange(4), 2), "frame": np.repeat(np.arange(4), 2),
-                                  "agent_id": np.tile([1, 2], 4), "x": np.tile([0.0, 3.0], 4), "y": 1.0}),
-                    dt=0.4, name="r", meta={"robot": {"timestamp": [0.0, 1.2], "x": [-5.0, 7.0], "y": [0.0, 0.0]}})
+    rec = Recording(pd.DataFrame({"timestamp": np.repeat(0.4 * np.arange(steps), 2),
+                                  "frame": np.repeat(np.arange(steps), 2), "agent_id": np.tile([1, 2], steps),
+                                  "x": np.tile([0.0, 3.0], steps), "y": 1.0}), dt=0.4, name="r", meta=meta)
     p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
     forecasts = []
-    for k in range(4):
+    for k in range(steps):
         p.update(0.4 * k, {1: (0.0, 1.0), 2: (3.0, 1.0)})
         forecasts.append(p.predict())
-    seen, held = [], []
+    return rec, forecasts
 
-    class Frames:  # notes the robot's marker and what the axes hold at each frame, instead of writing a GIF
+
+def frames_writer(on_frame):
+    """A stand-in for matplotlib's PillowWriter that calls ``on_frame(axes)`` at each frame instead of writing."""
+
+    class Frames:
         def __init__(self, fps=None):
             pass
 
@@ -196,16 +201,29 @@ def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_pa
             yield
 
         def grab_frame(self):
-            ax = self.fig.axes[0]
-            marks = [line for line in ax.lines if line.get_label() == "robot"]
-            seen.append((float(marks[0].get_xdata()[0]), float(marks[0].get_ydata()[0])) if marks else None)
-            if marks:
-                (x0, x1) = ax.get_xlim()
-                assert x0 <= -5.0 and 7.0 <= x1  # its whole path in view
-            held.append((len(ax.lines), len(ax.collections), ax.get_legend() is not None))
+            on_frame(self.fig.axes[0])
+
+    return Frames
+
+
+def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_path(monkeypatch, tmp_path):
+    import matplotlib.animation
+
+    from hstorch.data.schema import Recording
+
+    rec, forecasts = two_standing(4, {"robot": {"timestamp": [0.0, 1.2], "x": [-5.0, 7.0], "y": [0.0, 0.0]}})
+    seen, held = [], []
+
+    def note(ax):  # the robot's marker and what the axes hold at each frame
+        marks = [line for line in ax.lines if line.get_label() == "robot"]
+        seen.append((float(marks[0].get_xdata()[0]), float(marks[0].get_ydata()[0])) if marks else None)
+        if marks:
+            (x0, x1) = ax.get_xlim()
+            assert x0 <= -5.0 and 7.0 <= x1  # its whole path in view
+        held.append((len(ax.lines), len(ax.collections), ax.get_legend() is not None))
 
     with monkeypatch.context() as m:
-        m.setattr(matplotlib.animation, "PillowWriter", Frames)
+        m.setattr(matplotlib.animation, "PillowWriter", frames_writer(note))
         viz.animate_forecasts(rec, forecasts, tmp_path / "a.gif")
         assert seen == [(-5.0, 0.0), (-1.0, 0.0), (3.0, 0.0), (7.0, 0.0)]  # 10 m/s along its path
         # each frame holds its own forecast's artists only, none of the frames' before it
@@ -222,40 +240,21 @@ def test_the_replay_animation_shows_the_robot_where_the_recording_carries_its_pa
 
 def test_the_replay_animation_draws_the_static_scene_once_beneath_every_frame(monkeypatch, tmp_path):
     import matplotlib.animation
-    import pandas as pd
 
-    from hstorch import Predictor, create_model
     from hstorch.data.schema import Recording
 
     wall = np.arange(-1.5, 4.5, 0.25)
-    rec = Recording(pd.DataFrame({"timestamp": np.repeat(0.4 * np.arange(3), 2), "frame": np.repeat(np.arange(3), 2),
-                                  "agent_id": np.tile([1, 2], 3), "x": np.tile([0.0, 3.0], 3), "y": 1.0}),
-                    dt=0.4, name="r", meta={"scene_points": {"x": [*wall, 900.0], "y": [0.0] * len(wall) + [0.0]}})
-    p = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
-    forecasts = []
-    for k in range(3):
-        p.update(0.4 * k, {1: (0.0, 1.0), 2: (3.0, 1.0)})
-        forecasts.append(p.predict())
+    rec, forecasts = two_standing(3, {"scene_points": {"x": [*wall, 900.0], "y": [0.0] * len(wall) + [0.0]}})
     drawn = []
 
-    class Frames:  # notes the grey points each frame holds, instead of writing a GIF
-        def __init__(self, fps=None):
-            pass
-
-        @contextlib.contextmanager
-        def saving(self, fig, path, dpi):
-            self.fig = fig
-            yield
-
-        def grab_frame(self):
-            ax = self.fig.axes[0]
-            walls = [c for c in ax.collections if c.get_zorder() == 0]
-            drawn.append([c.get_offsets().data.copy() for c in walls])
-            (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
-            assert x1 - x0 < 100 and y1 - y0 < 100  # the point 900 m off does not stretch the view
+    def note(ax):  # the grey points each frame holds
+        walls = [c for c in ax.collections if c.get_zorder() == 0]
+        drawn.append([c.get_offsets().data.copy() for c in walls])
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        assert x1 - x0 < 100 and y1 - y0 < 100  # the point 900 m off does not stretch the view
 
     with monkeypatch.context() as m:
-        m.setattr(matplotlib.animation, "PillowWriter", Frames)
+        m.setattr(matplotlib.animation, "PillowWriter", frames_writer(note))
         viz.animate_forecasts(rec, forecasts, tmp_path / "a.gif")
         assert len(drawn) == 3 and all(len(d) == 1 for d in drawn)  # one set of points, kept from frame to frame
         np.testing.assert_allclose(drawn[0][0], np.stack([wall, np.zeros(len(wall))], -1), atol=1e-9)
