@@ -9,6 +9,7 @@ from hstorch.data.transforms import (
     Compose,
     FocusAgents,
     HistoryNoise,
+    PoseDropout,
     RandomHistoryTruncation,
     RandomMirror,
     RandomRotation,
@@ -251,6 +252,42 @@ def test_history_noise_moves_observed_history_only(seed, std):
     assert 0.4 * std < d.std() < 1.8 * std and abs(d.mean()) < 5 * std / math.sqrt(d.size) + 1e-6
     assert out.keypoints is s.keypoints and out.head_yaw is s.head_yaw
     assert np.array_equal(out.score_mask, s.score_mask)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), p=st.floats(0.05, 1.0))
+def test_pose_dropout_hides_whole_agents_pose_and_nothing_else(seed, p):
+    """pose_dropout: an agent's keypoints and head yaw go together over the whole window, for about a share p
+    of the agents; positions, the score mask and the other agents' pose stay as they were."""
+    s = make_scene(seed % 7, A=400, T=4, H=2)
+    out = PoseDropout(p)(s, np.random.default_rng(seed))
+    hidden = np.isnan(out.keypoints).all((1, 2, 3))  # [A]
+    assert np.array_equal(hidden, np.isnan(out.head_yaw).all((1, 2)))  # the two together
+    np.testing.assert_array_equal(out.keypoints[~hidden], s.keypoints[~hidden])
+    np.testing.assert_array_equal(out.head_yaw[~hidden], s.head_yaw[~hidden])
+    assert not np.isnan(out.keypoints[~hidden]).any()  # nobody half-hidden
+    assert abs(hidden.mean() - p) < 5 * math.sqrt(p * (1 - p) / 400) + 1e-9
+    assert out.positions is s.positions and np.array_equal(out.score_mask, s.score_mask)
+    assert not np.isnan(s.keypoints).any()  # the input untouched
+
+
+def test_pose_dropout_is_off_by_default_checked_and_leaves_a_scene_without_pose_alone():
+    from dataclasses import replace
+
+    from hstorch.train.data import augmentation
+    from hstorch.train.trainer import TrainConfig
+
+    assert "PoseDropout" not in [type(t).__name__ for t in augmentation(TrainConfig()).transforms]
+    on = augmentation(TrainConfig(pose_dropout=0.3)).transforms
+    assert [t.p for t in on if isinstance(t, PoseDropout)] == [0.3]
+    bare = replace(make_scene(0), keypoints=None, head_yaw=None)
+    assert PoseDropout(1.0)(bare, np.random.default_rng(0)) is bare
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="p must be in"):
+            PoseDropout(bad)
+    for bad in (-0.1, 2, True, "0.3"):
+        with pytest.raises(ValueError, match="pose_dropout"):
+            TrainConfig(pose_dropout=bad)
 
 
 def test_history_noise_is_off_by_default_and_checked():

@@ -204,6 +204,30 @@ class HistoryNoise:
         return jitter_history(scene, self.std, rng)
 
 
+class PoseDropout:
+    """Hide each agent's keypoints and head yaw for the whole window with probability ``p`` (ours): a model
+    that reads pose then also learns to predict without it, as on a robot whose camera misses people, and
+    cannot lean on pose alone where the position history tells as much."""
+
+    def __init__(self, p: float) -> None:
+        if not 0.0 < p <= 1.0:
+            raise ValueError(f"p must be in (0, 1], got {p}")
+        self.p = p
+
+    def __call__(self, scene: Scene, rng: np.random.Generator) -> Scene:
+        if scene.keypoints is None and scene.head_yaw is None:
+            return scene
+        hide = rng.random(scene.num_agents) < self.p  # [A]
+        kp, yaw = scene.keypoints, scene.head_yaw
+        if kp is not None:
+            kp = kp.copy()
+            kp[hide] = np.nan
+        if yaw is not None:
+            yaw = yaw.copy()
+            yaw[hide] = np.nan
+        return replace(scene, keypoints=kp, head_yaw=yaw)
+
+
 class RandomHistoryTruncation:
     """Hide the first k history steps, k ~ U{0, ..., H - min_keep}; with probability ``p_one`` (ours, 0 for the
     authors) keep only the current step instead: more practice for people who have just come into view."""
@@ -280,10 +304,12 @@ class Compose:
 
 def training_transforms(max_agents: int | None = None, rotation: bool = True, translation: float = 10.0,
                         truncation: bool = True, scale_range: Sequence[float] | None = None,
-                        one_step_share: float = 0.0, mirror: bool = False, history_noise: float = 0.0) -> Compose:
+                        one_step_share: float = 0.0, mirror: bool = False, history_noise: float = 0.0,
+                        pose_dropout: float = 0.0) -> Compose:
     """The authors' training augmentation: focus agents, rotation, translation, history truncation; and
-    optionally (ours) a random stretch by U(*scale_range), a mirror image half of the time and Gaussian
-    noise of ``history_noise`` metres on the observed history positions."""
+    optionally (ours) a random stretch by U(*scale_range), a mirror image half of the time, Gaussian
+    noise of ``history_noise`` metres on the observed history positions and each agent's pose hidden
+    with probability ``pose_dropout`` (:class:`PoseDropout`)."""
     ts: list[Transform] = []
     if max_agents:
         ts.append(FocusAgents(max_agents))
@@ -299,4 +325,6 @@ def training_transforms(max_agents: int | None = None, rotation: bool = True, tr
         ts.append(RandomHistoryTruncation(p_one=one_step_share))
     if history_noise:
         ts.append(HistoryNoise(history_noise))
+    if pose_dropout:
+        ts.append(PoseDropout(pose_dropout))
     return Compose(ts)

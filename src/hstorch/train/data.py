@@ -19,7 +19,7 @@ from .trainer import TrainConfig
 def augmentation(cfg: TrainConfig) -> Transform:
     """The training transforms a :class:`TrainConfig` asks for."""
     return training_transforms(cfg.max_agents, cfg.rotation, cfg.translation, cfg.truncation, cfg.scale_range,
-                               cfg.one_step_share, cfg.mirror, cfg.history_noise)
+                               cfg.one_step_share, cfg.mirror, cfg.history_noise, cfg.pose_dropout)
 
 
 def stretched(recs: list[Recording], cfg: TrainConfig, split: str) -> list[Recording]:

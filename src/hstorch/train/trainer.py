@@ -85,6 +85,9 @@ class TrainConfig:
     history_noise: float = 0.0
     """Gaussian noise of this many metres on every observed history position of a training window (ours; 0:
     off, the authors'); the future the loss scores stays as recorded."""
+    pose_dropout: float = 0.0
+    """The share of training agents whose keypoints and head yaw are hidden for the whole window (ours; 0:
+    off, the authors'). See data.transforms.PoseDropout."""
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
@@ -187,6 +190,9 @@ class TrainConfig:
         if not 0 <= self.one_step_share <= 1 or not 0 <= self.min_lr_ratio <= 1:
             raise ValueError("one_step_share and min_lr_ratio are shares in [0, 1], got "
                              f"{self.one_step_share!r} and {self.min_lr_ratio!r}")
+        if not (isinstance(self.pose_dropout, int | float) and not isinstance(self.pose_dropout, bool)
+                and 0 <= self.pose_dropout <= 1):
+            raise ValueError(f"pose_dropout is a share of agents in [0, 1], got {self.pose_dropout!r}")
 
 
 def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
