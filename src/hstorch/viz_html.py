@@ -101,7 +101,8 @@ body { font: 13px sans-serif; margin: 0; display: flex; flex-direction: column; 
   <label><input id="truth" type="checkbox" checked> what happened</label>
   <label id="walls-box"><input id="walls" type="checkbox" checked> walls</label>
   <button id="fit">fit</button>
-  <span id="key">solid: history; dashed grey: what happened; thin: modes (opacity by weight); thick: most likely.
+  <span id="key">solid: history; dashed grey: what happened; thin: modes (opacity by weight); thick: most likely<span
+  id="walls-key">; grey squares: walls</span>.
   Arrows step, space plays, wheel zooms, drag pans, a pointer on a person names them; #N in the address
   opens prediction N.</span>
 </div>
@@ -270,7 +271,10 @@ function init() {
   el("play").addEventListener("click", play);
   el("fit").addEventListener("click", () => { fit(); draw(); });
   for (const id of ["modes", "ellipses", "truth", "walls"]) el(id).addEventListener("change", draw);
-  if (!D.walls.length) el("walls-box").style.display = "none";  // no static scene: no box for it
+  if (!D.walls.length) {  // no static scene: no box or key for it
+    el("walls-box").style.display = "none";
+    el("walls-key").style.display = "none";
+  }
   window.addEventListener("resize", () => { resize(); draw(); });
   window.addEventListener("keydown", (e) => {
     if (e.key === "ArrowRight") show(frame + 1);
