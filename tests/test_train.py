@@ -682,27 +682,59 @@ def test_validation_files_of_another_rate_are_cut_on_the_training_step(files, tm
     assert len(val_set) == len(same)
 
 
-def test_a_model_that_reads_keypoints_warns_when_the_training_data_hold_none(files, tmp_path, caplog):
-    """Its keypoint layers stay as initialised; keypoints given to it later (a robot's hst pose) fed it noise."""
+def with_keypoints(src: str, dest: Path, every: int = 3) -> str:
+    """The log ``src`` with keypoints (each of them 0.1 m off the origin) at every ``every``-th row."""
     import numpy as np
 
     from hstorch.data.schema import KEYPOINT_COLUMNS, Recording
 
+    rec = Recording.from_parquet(src)
+    kp = np.where(np.arange(len(rec.tracks)) % every == 0, 0.1, np.nan).astype(np.float32)
+    tracks = pd.concat([rec.tracks.drop(columns=[c for c in KEYPOINT_COLUMNS if c in rec.tracks]),
+                        pd.DataFrame({c: kp for c in KEYPOINT_COLUMNS}, index=rec.tracks.index)], axis=1)
+    Recording(tracks, dt=rec.dt).to_parquet(dest)
+    return str(dest)
+
+
+def test_a_model_that_reads_keypoints_warns_when_the_training_data_hold_none(files, tmp_path, caplog):
+    """Its keypoint layers stay as initialised; keypoints given to it later (a robot's hst pose) fed it noise."""
     kp_args = ["--set", 'features=["position","keypoints"]']
     with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
         assert main(train_args(files, tmp_path / "run", 1) + kp_args) == 0
     assert "reads keypoints (features ['position', 'keypoints']) but the training recordings hold none" in caplog.text
     assert """--set 'features=["position"]'""" in caplog.text
     caplog.clear()
-    rec = Recording.from_parquet(files["train"][0])  # the same log with keypoints at some rows
-    some = np.arange(len(rec.tracks)) % 3 == 0
-    kp = np.where(some, 0.1, np.nan).astype(np.float32)
-    tracks = pd.concat([rec.tracks.drop(columns=[c for c in KEYPOINT_COLUMNS if c in rec.tracks]),
-                        pd.DataFrame({c: kp for c in KEYPOINT_COLUMNS}, index=rec.tracks.index)], axis=1)
-    with_kp = tmp_path / "kp.parquet"
-    Recording(tracks, dt=rec.dt).to_parquet(with_kp)
-    args = train_args({**files, "train": [str(with_kp), files["train"][1]]}, tmp_path / "run2", 1) + kp_args
+    with_kp = with_keypoints(files["train"][0], tmp_path / "kp.parquet")
+    args = train_args({**files, "train": [with_kp, files["train"][1]]}, tmp_path / "run2", 1) + kp_args
     with caplog.at_level("WARNING", logger="hstorch.train.trainer"):
         assert main(args) == 0
         assert main(train_args(files, tmp_path / "run3", 1)) == 0  # positions only: nothing to say
     assert "training recordings hold none" not in caplog.text
+
+
+def test_pose_after_steps_trains_on_positions_alone_first(files, tmp_path):
+    """Before step K the keypoints never reach the loss: the keypoint layers stay as initialised while the
+    rest learns; from step K on they learn too. Bad values are refused, naming the field."""
+    with_kp = with_keypoints(files["train"][0], tmp_path / "kp.parquet", every=1)
+
+    def trained(after: int) -> tuple[dict, dict]:
+        run = tmp_path / f"after{after}"
+        assert main(train_args({**files, "train": [with_kp]}, run, 2) + [
+            "--set", 'features=["position","keypoints"]', "--set", f"pose_after_steps={after}"]) == 0
+        f = resolve_checkpoint(run / "checkpoints" / "latest")
+        torch.manual_seed(TrainConfig().seed)  # the trainer's initialisation
+        start = HumanSceneTransformer(read_model_config(f)).state_dict()
+        return load_file(str(f)), start
+
+    def changed(now: dict, start: dict, part: str) -> bool:
+        keys = [k for k in now if part in k]
+        assert keys, part
+        return any(not torch.equal(now[k], start[k]) for k in keys)
+
+    now, start = trained(2)
+    assert not changed(now, start, "features.keypoints.") and changed(now, start, "features.position.")
+    now, start = trained(1)  # the second step reads the keypoints
+    assert changed(now, start, "features.keypoints.")
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="pose_after_steps"):
+            TrainConfig(pose_after_steps=bad)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from numbers import Integral, Real
 
 import numpy as np
@@ -100,6 +100,10 @@ class SceneBatch:
     def future_mask(self) -> torch.Tensor:
         """[B, A, F] bool: future steps that count in a metric (scored agent and ground truth present)."""
         return torch.isfinite(self.future()).all(-1) & self.score_mask[..., None]
+
+    def without_pose(self) -> SceneBatch:
+        """The same scenes with no keypoints or head yaw (a model that reads them sees them missing everywhere)."""
+        return replace(self, keypoints=None, head_yaw=None)
 
     def to(self, device: torch.device | str) -> SceneBatch:
         moved = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -88,6 +88,11 @@ class TrainConfig:
     pose_dropout: float = 0.0
     """The share of training agents whose keypoints and head yaw are hidden for the whole window (ours; 0:
     off, the authors'). See data.transforms.PoseDropout."""
+    pose_after_steps: int = 0
+    """Train on positions alone for this many steps first: every training batch's keypoints and head yaw
+    hidden before that step (ours; 0: off, the authors'). Pose then comes in on a network that already
+    reads the tracks, where from the start it competes with the positions for the feature attention
+    (docs/crowd.md, "Runs that read keypoints can stall")."""
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
@@ -193,6 +198,9 @@ class TrainConfig:
         if not (isinstance(self.pose_dropout, int | float) and not isinstance(self.pose_dropout, bool)
                 and 0 <= self.pose_dropout <= 1):
             raise ValueError(f"pose_dropout is a share of agents in [0, 1], got {self.pose_dropout!r}")
+        if not isinstance(self.pose_after_steps, int) or isinstance(self.pose_after_steps, bool) \
+                or self.pose_after_steps < 0:
+            raise ValueError(f"pose_after_steps is a step count >= 0, got {self.pose_after_steps!r}")
 
 
 def train_config_from_dict(d: dict[str, Any]) -> TrainConfig:
@@ -596,6 +604,8 @@ def _train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val
         for batch in loader:
             if not batch.score_mask.any() and dist_info.world == 1:  # nothing to learn from (all filtered out)
                 continue
+            if step < cfg.pose_after_steps:
+                batch = batch.without_pose()
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
