@@ -91,8 +91,9 @@ class TrainConfig:
     pose_after_steps: int = 0
     """Train on positions alone for this many steps first: every training batch's keypoints and head yaw
     hidden before that step (ours; 0: off, the authors'). Pose then comes in on a network that already
-    reads the tracks. On the synthetic crowd it is no cure for the runs that stall (docs/crowd.md: they
-    stall whatever the network reads)."""
+    reads the tracks. Validation shows pose throughout, so a checkpoint from before step K (its pose layers
+    as initialised) is kept only if it scores best with pose. On the synthetic crowd it is no cure for the
+    runs that stall (docs/crowd.md: they stall whatever the network reads)."""
     time_scales: tuple[float, ...] | None = None
     """Train on each recording resampled to steps of s * dt for every s listed, e.g. [1, 1.67] (ours;
     None: only as recorded): faster walking and sharper turns per step. See data.resample.stretch_time."""
