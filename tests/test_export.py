@@ -38,6 +38,8 @@ def inputs(wrapper: TensorForecaster, B: int, A: int, seed: int) -> tuple[torch.
     history[:, 0, :4] = math.nan
     if A > 2:
         history[:, -1] = math.nan
+    if A > 3:
+        history[:, 2, :-1] = math.nan  # just come into view: one observed position, keypoints at it
     out = [history]
     if "keypoints" in wrapper.input_names:
         kp = torch.randn(B, A, H, 33, 3, generator=g) * 0.2
@@ -55,14 +57,17 @@ def reference(wrapper: TensorForecaster, x: tuple[torch.Tensor, ...]) -> list[np
 
 @pytest.mark.parametrize("cfg", [TINY, TINY_KP, TINY.replace(features=["position", "keypoints"]), TINY_HEADING,
                                  TINY.replace(future_only_modes=True), TINY_HEADING.replace(features=DERIVED),
-                                 TINY_HEADING.replace(mode_anchors=True), TINY.replace(norm_first=True),
+                                 TINY_HEADING.replace(mode_anchors=True),
+                                 TINY_HEADING.replace(features=TINY_KP.features, heading_fallback="pose"),
+                                 TINY.replace(norm_first=True),
                                  TINY.replace(distance_bias=True),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4),
                                  TINY_HEADING.replace(motion_prior=True, prior_width=32, prior_neighbours=4,
                                                       prior_neighbours_max_seen=4, cov_scale=STEP_SCALES)],
                          ids=["positions", "keypoints+yaw", "keypoints (the JRDB preset's features)", "heading frame",
-                              "future-only modes", "derived", "mode anchors", "pre-ln", "distance bias",
+                              "future-only modes", "derived", "mode anchors", "heading from the pose", "pre-ln",
+                              "distance bias",
                               "motion prior", "motion prior with neighbours",
                               "motion prior with neighbours for short histories, a covariance scale per step"])
 def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
@@ -82,9 +87,10 @@ def test_torchscript_matches_eager_at_any_agent_count(cfg, tmp_path):
 # Each ONNX export takes about a minute on a CI core, so the options are grouped into three models (each
 # option on its own is checked against eager by the TorchScript test above, which is quick).
 ONNX_CASES = {
-    "heading frame, derived features, keypoints+yaw, pre-ln, distance bias, motion prior with neighbours "
-    "for short histories, a covariance scale per step":
+    "heading frame (from the pose where unknown), derived features, keypoints+yaw, pre-ln, distance bias, "
+    "motion prior with neighbours for short histories, a covariance scale per step":
         TINY_HEADING.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=10, norm_first=True,
+                             heading_fallback="pose",
                              distance_bias=True, motion_prior=True, prior_width=32, prior_neighbours=4,
                              prior_neighbours_max_seen=4, cov_scale=STEP_SCALES),
     "the JRDB preset's features, mode anchors": TINY_HEADING.replace(features=["position", "keypoints"],

@@ -93,9 +93,10 @@ def assert_same(p: Prediction, q: Prediction, agents=slice(None)):
                                  TINY_KP.replace(interaction=False), TINY_KP.replace(future_only_modes=True),
                                  TINY_KP.replace(features=[*DERIVED, "keypoints", "head_yaw"], feature_id_dim=9),
                                  TINY_KP.replace(**ANCHORED), TINY_KP.replace(norm_first=True),
-                                 TINY_KP.replace(distance_bias=True), TINY_KP.replace(**PRIOR)],
+                                 TINY_KP.replace(distance_bias=True), TINY_KP.replace(**PRIOR),
+                                 TINY_KP.replace(**ANCHORED, heading_fallback="pose")],
                          ids=["full", "factorized", "alone", "future-only-modes", "derived", "mode-anchors",
-                              "pre-ln", "distance-bias", "motion-prior"])
+                              "pre-ln", "distance-bias", "motion-prior", "heading-from-pose"])
 def test_hidden_and_missing_values_do_not_matter(cfg):
     m = model(cfg)
     b = make_batch(keypoints=True)
@@ -493,6 +494,10 @@ SCENE_LAYERS = ("fsa", "scene", "mi", "fsa", "mode")
     ({"distance_bias": True, "attention": "factorized"}, "distance_bias biases the full self-attention"),
     ({"features": ("position",), "feature_id_dim": 2}, r"feature_id_dim \(2\) is too small"),
     ({"min_std": 0.0}, "need 0 < min_std < max_std"),
+    ({"heading_fallback": "gaze", "head_frame": "heading", "anchor": "velocity"}, "heading_fallback must be one of"),
+    ({"heading_fallback": "body"}, "heading_fallback sets the heading frame .* needs head_frame='heading'"),
+    ({"heading_fallback": "pose", "head_frame": "heading", "anchor": "velocity"},
+     "heading_fallback='pose' reads the head_yaw of the history: add 'head_yaw' to features"),
 ])
 def test_config_refuses_what_it_cannot_build(fields, message):
     """Every check of a config names the field and what it got (the JRDB preset's other fields)."""
@@ -644,6 +649,58 @@ def test_heading_frame_rotates_the_head_output_by_each_agents_direction():
     torch.testing.assert_close(ph.means[0, 2], ps.means[0, 2])  # the standing agent keeps the scene frame
     torch.testing.assert_close(ph.logits, ps.logits)
     assert not torch.allclose(ph.means[real], ps.means[real], atol=1e-3)  # the others did turn
+
+
+@pytest.mark.parametrize("cue", ["body", "head_yaw", "pose"])
+def test_heading_fallback_turns_agents_without_a_velocity_by_their_last_seen_pose(cue):
+    """Same weights, heading_fallback ``cue`` vs 'none': an agent seen at one step, or standing still, is
+    turned by the facing of its last keypoint set in the history ('body'), its last head yaw ('head_yaw'),
+    or the body where seen and the head else ('pose'); a moving agent keeps its velocity's heading, an agent
+    without the cue the scene frame; the future's pose changes nothing."""
+    from hstorch.pose.skeleton import walking_skeleton
+
+    H = TINY.num_hist
+    b = make_batch(A=6, keypoints=True, padding=False)
+    b.keypoints[:] = math.nan
+    b.head_yaw[:] = math.nan
+
+    def skeleton(yaw: float) -> torch.Tensor:
+        one = np.array([yaw])
+        return torch.tensor(walking_skeleton(one, one + 0.5, one * 0, one * 0 + 1.2, one * 0 + 1.75)[0],
+                            dtype=torch.float32)
+
+    body, head = {0: 2.0, 2: -2.5, 3: 1.0}, {0: 0.3, 2: 1.5, 4: -1.0}  # agent -> yaw of its last seen cue
+    b.positions[:, 0, :H - 1] = math.nan  # agent 0: one observed position, body and head seen there
+    b.keypoints[:, 0, H - 1], b.head_yaw[:, 0, H - 1] = skeleton(body[0]), head[0]
+    b.keypoints[:, 1, H - 1], b.head_yaw[:, 1, H - 1] = skeleton(-1.0), -1.0  # agent 1 moves: its velocity
+    b.positions[:, 2, 4:H] = b.positions[:, 2, 3:4]  # agent 2 stands still; seen earlier, then a later future
+    b.keypoints[:, 2, 2], b.head_yaw[:, 2, 3] = skeleton(0.0), 0.0
+    b.keypoints[:, 2, 5], b.head_yaw[:, 2, 6] = skeleton(body[2]), head[2]
+    b.keypoints[:, 2, H:], b.head_yaw[:, 2, H:] = skeleton(0.7), 0.7
+    b.positions[:, 3, :H - 1] = math.nan  # agent 3: its body only; agent 4: its head only
+    b.keypoints[:, 3, H - 1] = skeleton(body[3])
+    b.positions[:, 4, :H - 1] = math.nan
+    b.head_yaw[:, 4, H - 1] = head[4]
+    b.positions[:, 5, :H - 1] = math.nan  # agent 5: one observed position and no cue
+    cfg = TINY_KP.replace(anchor="velocity", head_frame="heading")
+    plain, turned = model(cfg), model(cfg.replace(heading_fallback=cue))
+    want = {"body": body, "head_yaw": head, "pose": {**head, **body}}[cue]
+    step = b.history()[:, 1, -1] - b.history()[:, 1, -2]
+    direction = turned.heading(b)  # [B, A, 2]
+    torch.testing.assert_close(direction[:, 1], step / step.norm(dim=-1, keepdim=True))
+    for a in (0, 2, 3, 4, 5):
+        yaw = torch.tensor(want.get(a, 0.0))
+        expect = torch.stack([yaw.cos(), yaw.sin()]).expand(2, 2)
+        torch.testing.assert_close(direction[:, a], expect, atol=2e-3, rtol=0)  # the skeleton's arms swing
+    torch.testing.assert_close(plain.heading(b)[:, [0, 2, 3, 4, 5]], torch.tensor([1.0, 0.0]).expand(2, 5, 2))
+    pp, pt = plain.forecast(b), turned.forecast(b)
+    anchor = plain.anchor(b)[:, :, :, None]  # [B, A, F, 1, 2]
+    d0 = plain.heading(b)
+    turn = torch.atan2(direction[..., 1], direction[..., 0]) - torch.atan2(d0[..., 1], d0[..., 0])  # [B, A]
+    R = _rotation(turn)[:, :, None, None]  # [B, A, 1, 1, 2, 2]
+    torch.testing.assert_close(pt.means, (R @ (pp.means - anchor)[..., None])[..., 0] + anchor, atol=1e-5, rtol=0)
+    assert not torch.allclose(pt.means[:, 0], pp.means[:, 0], atol=1e-3)  # the agent that came into view turned
+    torch.testing.assert_close(pt.logits, pp.logits)
 
 
 @pytest.mark.parametrize("head_frame", ["scene", "heading"])

@@ -107,6 +107,14 @@ class HSTConfig:
     scene frame after the head. The modes then name deviations relative to the direction of travel
     ("veer left", "slow down") that every heading shares, where in the scene frame the network must learn
     to turn them with the agent."""
+    heading_fallback: str = "none"
+    """With ``head_frame='heading'``: the heading of an agent whose velocity is unknown (one observed
+    position) or under 1e-4 m per step. 'none': the scene's x axis (1, 0). 'body': the facing of its last
+    observed keypoint set in the history (the ground-plane normal of the left-to-right lines of the
+    shoulders and of the hips, summed; needs the keypoints feature); 'head_yaw': its last observed head
+    yaw (needs the head_yaw feature); 'pose': the body's facing where keypoints were seen, else the head
+    yaw (needs both). Either way (1, 0) where the cue was never seen. A person who has just come into
+    view then has modes turned with the body instead of pointing along x. Not the paper's model."""
     mode_anchors: bool = False
     """False (the authors): the modes differ only by their learned identifiers. True: mode k's mean is
     also offset by a fixed trajectory of its own (a buffer ``[F, M, 2]`` in the heading frame, in metres
@@ -213,6 +221,14 @@ def validate(c: HSTConfig) -> None:
             "and no scene encoder")
     if c.head_frame not in ("scene", "heading"):
         bad(f"head_frame must be 'scene' or 'heading', got {c.head_frame!r}")
+    cues = {"none": (), "body": ("keypoints",), "head_yaw": ("head_yaw",), "pose": ("keypoints", "head_yaw")}
+    if c.heading_fallback not in cues:
+        bad(f"heading_fallback must be one of {sorted(cues)}, got {c.heading_fallback!r}")
+    elif c.heading_fallback != "none" and c.head_frame != "heading":
+        bad("heading_fallback sets the heading frame of agents that have not moved: it needs head_frame='heading'")
+    elif missing := [f for f in cues[c.heading_fallback] if f not in c.features]:
+        bad(f"heading_fallback={c.heading_fallback!r} reads the {' and '.join(missing)} of the history: add "
+            f"{' and '.join(repr(f) for f in missing)} to features")
     if c.mode_anchors and (c.head_frame != "heading" or c.anchor == "origin"):
         bad("mode_anchors are deviations from an anchor in the heading frame: they need head_frame='heading' "
             "and anchor='last' or 'velocity'")

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from ...data.dataset import SceneBatch
+from ...pose.skeleton import HIPS, SHOULDERS
 from ...prediction import Prediction
 from ..baselines import velocity_state
 from ..registry import register_model
@@ -226,11 +227,22 @@ class HumanSceneTransformer(nn.Module):
     def heading(self, batch: SceneBatch, unit: bool = True,
                 motion: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """[B, A, 2] each agent's direction of travel (cos, sin): its last observed velocity, normalised;
-        (1, 0) where it is under 1e-4 m per step or unknown. ``unit=False``: the velocity itself (0 where
-        unknown). ``motion``: :meth:`motion`'s result, computed here when not given."""
+        where that is under 1e-4 m per step or unknown, the pose cue of ``cfg.heading_fallback`` seen last in
+        the history, else (1, 0). ``unit=False``: the velocity itself (0 where unknown). ``motion``:
+        :meth:`motion`'s result, computed here when not given."""
         vel = (motion if motion is not None else self.motion(batch))[1].float()  # [B, A, 2]
         vel = torch.nan_to_num(vel)
-        return unit_or_east(vel) if unit else vel
+        if not unit:
+            return vel
+        direction = unit_or_east(vel)  # [B, A, 2]
+        if self.cfg.heading_fallback != "none":
+            start, stop = max(batch.num_hist - self.cfg.num_hist, 0), batch.num_hist  # the model's history only
+            kp = batch.keypoints[:, :, start:stop] if batch.keypoints is not None else None
+            yaw = batch.head_yaw[:, :, start:stop] if batch.head_yaw is not None else None
+            cue, seen = pose_heading(kp, yaw, self.cfg.heading_fallback, vel)  # [B, A, 2], [B, A]
+            still = torch.linalg.vector_norm(vel, dim=-1) <= 1e-4  # [B, A] the velocity tells no direction
+            direction = torch.where((still & seen)[..., None], cue, direction)
+        return direction
 
     def encode_scene(self, batch: SceneBatch, origin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dtype = self.dtype
@@ -320,6 +332,40 @@ def cov_factor(cfg: HSTConfig, tril: torch.Tensor) -> float | torch.Tensor:
     if not isinstance(cfg.cov_scale, tuple):
         return cfg.cov_scale
     return tril.new_tensor(cfg.cov_scale).view(-1, 1, 1, 1)
+
+
+def pose_heading(keypoints: torch.Tensor | None, head_yaw: torch.Tensor | None, cue: str,
+                 like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The direction (cos, sin) ``[B, A, 2]`` a pose cue gives at the last step it was seen in ``keypoints``
+    ``[B, A, H, 33, 3]`` / ``head_yaw`` ``[B, A, H, 1]`` (either may be None: never seen), and where it was
+    seen ``[B, A]`` (float32, on the device of ``like`` ``[B, A, 2]``). ``cue``: 'body' (the facing of the
+    shoulders and hips: the ground-plane normal of their left-to-right lines, summed), 'head_yaw', or 'pose'
+    (body, else head yaw). A keypoint set counts as seen only where all of it is, as for the keypoints
+    feature."""
+    dirs: list[tuple[torch.Tensor, torch.Tensor]] = []  # per cue in order of preference: [B, A, H, 2], [B, A, H]
+    if cue in ("body", "pose") and keypoints is not None:
+        whole = torch.isfinite(keypoints).flatten(-2).all(-1)  # [B, A, H]
+        kp = torch.nan_to_num(keypoints[..., :2].float())  # [B, A, H, 33, 2]
+        across = (kp[..., SHOULDERS[0], :] - kp[..., SHOULDERS[1], :]
+                  + kp[..., HIPS[0], :] - kp[..., HIPS[1], :])  # [B, A, H, 2] left minus right
+        facing = torch.stack([across[..., 1], -across[..., 0]], -1)  # turned -90 degrees: forward
+        norm = torch.linalg.vector_norm(facing, dim=-1, keepdim=True)  # [B, A, H, 1]
+        dirs.append((facing / norm.clamp(min=1e-4), whole & (norm[..., 0] > 1e-4)))
+    if cue in ("head_yaw", "pose") and head_yaw is not None:
+        yaw = head_yaw.float()  # [B, A, H, 1]
+        seen = torch.isfinite(yaw[..., 0])  # [B, A, H]
+        yaw = torch.nan_to_num(yaw)
+        dirs.append((torch.cat([yaw.cos(), yaw.sin()], -1), seen))
+    out = torch.zeros_like(like, dtype=torch.float32)  # [B, A, 2]
+    found = torch.zeros(like.shape[:2], dtype=torch.bool, device=like.device)  # [B, A]
+    for d, seen in reversed(dirs):  # the preferred cue last, so it wins where seen
+        H = seen.shape[2]
+        t = torch.arange(H, device=seen.device).expand_as(seen)
+        last = torch.where(seen, t, -1).max(-1).values  # [B, A] the last step it was seen, -1 never
+        at = d.gather(2, last.clamp(min=0)[..., None, None].expand(*last.shape, 1, 2)).squeeze(2)  # [B, A, 2]
+        out = torch.where((last >= 0)[..., None], at, out)
+        found = found | (last >= 0)
+    return out, found
 
 
 def unit_or_east(v: torch.Tensor) -> torch.Tensor:
