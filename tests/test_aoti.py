@@ -57,7 +57,8 @@ def test_aoti_forecaster_and_predictor_equal_the_model(aoti_package):
     for x, y in ((a.means, b.means), (a.scale_tril, b.scale_tril), (a.logits, b.logits)):
         torch.testing.assert_close(y, x, atol=1e-4, rtol=1e-4)
 
-    eager, fast = Predictor(model, dt=0.4), Predictor.from_aoti(path)
+    eager, fast = Predictor(model, dt=0.4), Predictor(path)  # the constructor takes a .pt2 path as from_aoti
+    assert isinstance(fast.model, AOTIForecaster)
     for k in range(6):
         dets = {i: {"position": (0.3 * k + i, 0.1 * k * i)} for i in range(3 if k < 4 else 2)}
         eager.update(0.4 * k, dets)

@@ -445,6 +445,31 @@ def test_from_pretrained_and_from_checkpoint(tmp_path):
     assert Predictor(model, dt=0.4, num_future=6).num_future == 6
 
 
+def test_the_constructor_loads_what_a_name_or_path_names(tmp_path):
+    from hstorch.train.checkpoint import save_checkpoint
+
+    frames = [(0.4 * k, {i: walk(k, i) for i in range(3)}) for k in range(8)]
+
+    def forecast(p: Predictor) -> np.ndarray:
+        for t, people in frames:
+            p.update(t, people)
+        return p.predict().means
+
+    by_name = Predictor("eth_ucy-zara1")  # a pretrained name, as from_pretrained takes it
+    assert by_name.dt == 0.4 and by_name.num_hist == 8
+    np.testing.assert_array_equal(forecast(by_name), forecast(Predictor.from_pretrained("eth_ucy-zara1")))
+    model = tiny()
+    save_checkpoint(tmp_path / "ck", model, {"dt": 0.5})
+    for spec in (tmp_path / "ck", str(tmp_path / "ck"), tmp_path / "ck" / "model.safetensors"):
+        assert Predictor(spec).dt == 0.5  # a run folder or a model file, as a Path or a str
+    with pytest.raises(ValueError, match="trained on steps of 0.4 s"):
+        Predictor("eth_ucy-zara1", dt=0.1)
+    with pytest.raises(FileNotFoundError, match="nor is 'eth_ucy-zar1' a pretrained name.*eth_ucy-zara1"):
+        Predictor("eth_ucy-zar1")
+    with pytest.raises(ValueError, match="'eth_ucy-zar1' is not a pretrained name.*eth_ucy-zara1"):
+        Predictor.from_pretrained("eth_ucy-zar1")
+
+
 def test_bf16_predictions_stay_close_to_float32():
     preds = []
     for bf16 in (False, True):

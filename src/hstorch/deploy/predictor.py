@@ -321,6 +321,24 @@ def _model_step(dt: float | None, recorded: float | None, what: str) -> float:
     return float(dt)
 
 
+def _load_forecaster(spec: str | Path, dt: float | None) -> tuple[Forecaster, float]:
+    """The model ``spec`` names and its step: a pretrained name, a ``.pt2`` package, or a checkpoint (a run
+    folder, a checkpoint folder or a model file); ``dt`` may only repeat the step it records."""
+    from ..models.hst.pretrained import list_pretrained, load_pretrained, pretrained_dt
+
+    if isinstance(spec, str) and spec in list_pretrained():
+        return load_pretrained(spec), _model_step(dt, pretrained_dt(spec), f"pretrained '{spec}'")
+    if Path(spec).suffix == ".pt2":
+        from .export import AOTIForecaster
+
+        model = AOTIForecaster(spec)
+        return model, _model_step(dt, model.dt, str(spec))
+    from ..train.checkpoint import load_model, recorded_dt, resolve_weights
+
+    file = resolve_weights(spec)  # a missing path names the pretrained names too
+    return load_model(file), _model_step(dt, recorded_dt(file), str(file))
+
+
 def _refuse_far_apart(t: float, ids: list, xy: np.ndarray) -> None:
     """Refuse a frame with a detection more than ``FAR_APART`` metres from the median of the frame's
     detections: a tracker's placeholder for a lost track (1e9), or another unit. The model works in
@@ -359,7 +377,9 @@ class Predictor:
     """A stateful wrapper of any :class:`~hstorch.Forecaster` for streaming use.
 
     Args:
-        model: an HST (or any forecaster).
+        model: an HST (or any forecaster), or where to load one from: a pretrained name
+            (:meth:`from_pretrained`), a run folder, checkpoint folder or ``.safetensors`` file
+            (:meth:`from_checkpoint`), or a ``.pt2`` package (:meth:`from_aoti`).
         dt: the model's step in seconds (the pretrained ETH/UCY models: 0.4); default: the one a loaded
             model records (``model.dt``), which dt may only repeat.
         num_hist: observed steps the model reads; default: the model's ``cfg.num_hist``.
@@ -386,10 +406,12 @@ class Predictor:
             for a few (docs/performance.md has the measured speed and accuracy).
     """
 
-    def __init__(self, model: Forecaster, dt: float | None = None, *, num_hist: int | None = None,
+    def __init__(self, model: Forecaster | str | Path, dt: float | None = None, *, num_hist: int | None = None,
                  num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
                  restart_on_jump: bool = True, online_cov_scale: bool | OnlineCovScale = False,
                  device: str | torch.device = "cpu", bf16: bool = False) -> None:
+        if isinstance(model, (str, Path)):
+            model, dt = _load_forecaster(model, dt)
         cfg = getattr(model, "cfg", None)
         self.num_hist = int(num_hist or getattr(cfg, "num_hist", 0) or 8)
         self.num_future = int(num_future or getattr(cfg, "num_future", 0) or 12)
@@ -443,20 +465,22 @@ class Predictor:
     @classmethod
     def from_pretrained(cls, name: str, **kwargs: Any) -> Predictor:
         """A predictor around a shipped model (``hstorch.models.hst.list_pretrained()``)."""
-        from ..models.hst.pretrained import load_pretrained, pretrained_dt
+        from ..models.hst.pretrained import list_pretrained
 
-        own = pretrained_dt(name)
-        kwargs["dt"] = _model_step(kwargs.get("dt"), own, f"pretrained '{name}'")
-        return cls(load_pretrained(name), **kwargs)
+        if name not in list_pretrained():
+            from .._summary import did_you_mean
+
+            raise ValueError(f"'{name}' is not a pretrained name ({', '.join(list_pretrained())})"
+                             f"{did_you_mean([name], list_pretrained())}")
+        return cls(name, **kwargs)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, dt: float | None = None, **kwargs: Any) -> Predictor:
         """A predictor around a trained checkpoint (a run folder, a checkpoint folder or a .safetensors
         file). ``dt`` defaults to the one the run recorded."""
-        from ..train.checkpoint import load_model, recorded_dt, resolve_checkpoint
+        from ..train.checkpoint import resolve_checkpoint
 
-        file = resolve_checkpoint(path)
-        return cls(load_model(file), dt=_model_step(dt, recorded_dt(file), str(file)), **kwargs)
+        return cls(resolve_checkpoint(path), dt, **kwargs)
 
     @classmethod
     def from_aoti(cls, path: str | Path, dt: float | None = None, *, crowd_path: str | Path | None = None,
