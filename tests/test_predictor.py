@@ -713,6 +713,93 @@ def test_scene_memory_matches_the_windows_the_model_was_trained_on():
     assert p.memory(np.zeros(2)).shape == (0, 2) and np.isfinite(p.predict().means).all()  # nothing remembered yet
 
 
+WALLS = np.stack([np.linspace(-2.0, 8.0, 21), np.full(21, 3.0)], 1)  # [21, 2] a wall along y = 3 m
+
+
+@pytest.mark.parametrize("memory", [0.0, 0.5])
+def test_static_scene_points_reach_the_model_as_in_the_training_windows(memory):
+    """A model with a point-cloud scene encoder: the Predictor given the recording's static points (and,
+    with a scene memory, remembering the cells) predicts what the model predicts on the same window."""
+    from hstorch.data.dataset import collate_scenes
+    from hstorch.data.schema import Recording
+    from hstorch.data.windows import WindowIndex
+    from hstorch.eval.runner import model_spec
+
+    cfg = TINY.replace(anchor="velocity", scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"),
+                       scene_memory=memory, scene_memory_points=16)
+    model = tiny(cfg)
+    n, K = 3, 24
+    rows = [(0.4 * k, k * 10, i, *walk(k, i)) for k in range(K) for i in range(n)]
+    rec = Recording(pd.DataFrame(rows, columns=["timestamp", "frame", "agent_id", "x", "y"]), dt=0.4,
+                    meta={"scene_points": {"x": WALLS[:, 0].tolist(), "y": WALLS[:, 1].tolist()}})
+    index = WindowIndex(rec, model_spec(model, eth_ucy.PROTOCOL))
+    p = Predictor(model, dt=0.4, scene_points=rec.scene_points())
+    for c in range(K - 12):
+        p.update(0.4 * c, {i: walk(c, i) for i in range(n)})
+    scene = index.scene(c - 7)  # the window whose current step is c
+    assert len(scene.scene_points) == 21 + (len(p.memory(np.array(walk(c, 1)))) if memory else 0)  # walls, memory
+    assert not memory or len(scene.scene_points) > 21
+    out = p.predict()
+    ref = model.forecast(collate_scenes([scene]))
+    np.testing.assert_allclose(out.means, ref.means[0].double().numpy(), atol=1e-4)
+    np.testing.assert_allclose(out.weights, ref.probs[0].double().numpy(), atol=1e-5)
+    # the points matter: the wall a metre further off changes the forecast; reset() keeps the points
+    p.set_scene_points(WALLS + [0.0, 1.0])
+    assert np.abs(p.predict().means - out.means).max() > 1e-4
+    p.reset()
+    np.testing.assert_array_equal(p.scene_points, WALLS + [0.0, 1.0])
+
+
+def test_scene_points_are_checked_and_needed():
+    cfg = TINY.replace(anchor="velocity", scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    p = Predictor(tiny(cfg), dt=0.4)
+    p.update(0.0, {1: (0.0, 0.0)})
+    with pytest.raises(RuntimeError, match="reads static scene points.*set_scene_points"):
+        p.predict()
+    for bad, match in ((np.zeros((4, 3)), r"\[P, 2\].*shape \(4, 3\)"), (np.zeros((0, 2)), "P >= 1"),
+                       ([["a", 0]], "numbers"), ([[0, 0], [1, np.nan], [2, np.inf]], r"row 1 is not finite.*2 rows")):
+        with pytest.raises(ValueError, match=match):
+            p.set_scene_points(bad)
+    assert p.scene_points is None  # a refused set changes nothing
+    p.set_scene_points(WALLS)
+    assert np.isfinite(p.predict().means).all()
+    p.set_scene_points(None)
+    with pytest.raises(RuntimeError, match="reads static scene points"):
+        p.predict()
+    with pytest.raises(ValueError, match="reads no scene points"):
+        Predictor(tiny(), dt=0.4, scene_points=WALLS)
+    grid = TINY.replace(scene_encoder="grid", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    with pytest.raises(ValueError, match="scene encoder of kind 'grid'"):
+        Predictor(tiny(grid), dt=0.4)
+
+
+def test_replay_hands_a_scene_model_the_recordings_points(tmp_path):
+    """hst replay's library call: a model that reads scene points gets the recording's (its first forecast
+    equals a Predictor given them by hand); a recording without points is refused before anything is
+    written."""
+    from hstorch.data.schema import Recording
+    from hstorch.deploy.replay import replay
+
+    cfg = TINY.replace(anchor="velocity", scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    model = tiny(cfg)
+    rows = [(0.4 * k, k * 10, i, *walk(k, i)) for k in range(10) for i in range(2)]
+    table = pd.DataFrame(rows, columns=["timestamp", "frame", "agent_id", "x", "y"])
+    walls = {"scene_points": {"x": WALLS[:, 0].tolist(), "y": WALLS[:, 1].tolist()}}
+    res = replay(Recording(table, dt=0.4, meta=walls, name="hall"), Predictor(model, dt=0.4), tmp_path / "r",
+                 gif_frames=0, progress=False)
+    got = pd.read_parquet(res.predictions)
+    by_hand = Predictor(model, dt=0.4, scene_points=WALLS)
+    by_hand.update(0.0, {i: walk(0, i) for i in range(2)})
+    first = got[got["timestamp"] == got["timestamp"].min()]
+    assert np.isfinite(got.filter(like="mean").to_numpy()).all()
+    want = by_hand.predict().means  # [A, F, M, 2]
+    row = first[(first["agent_id"] == 0) & (first["mode"] == 0)].sort_values("step")
+    np.testing.assert_allclose(row[["mean_x", "mean_y"]].to_numpy(), want[0, :, 0], atol=1e-4)
+    with pytest.raises(ValueError, match="'bare' holds no static scene points"):
+        replay(Recording(table, dt=0.4, name="bare"), Predictor(model, dt=0.4), tmp_path / "r2", progress=False)
+    assert not (tmp_path / "r2").exists()
+
+
 def test_a_flow_field_memory_model_is_refused_with_a_reason():
     cfg = TINY.replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"), scene_memory=0.5,
                        scene_memory_flow=1.0)

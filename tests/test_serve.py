@@ -234,3 +234,30 @@ def test_hst_serve_on_a_port():
         p.terminate()
         p.wait(timeout=30)
         p.stderr.close()
+
+
+def test_scene_points_lines_set_a_scene_models_walls():
+    """A model that reads static scene points: a frame before them is answered with what is missing, a
+    scene_points line sets them (answered with their number), the forecasts then equal a Predictor given
+    them directly; bad points, or points on a frame's line, are errors that change nothing."""
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity",
+                                     scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    model = HumanSceneTransformer(cfg).eval()
+    walls = [[x, 3.0] for x in np.linspace(-2, 8, 11).tolist()]
+    served, direct = Predictor(model, dt=0.4), Predictor(model, dt=0.4, scene_points=walls)
+    f = [json.dumps(x) for x in frames(3)]
+    both = json.dumps({"scene_points": walls, **frames(4)[3]})  # points and a frame on one line
+    got = answers(served, [f[0], json.dumps({"scene_points": walls}), f[1], json.dumps({"scene_points": [[0, 0, 1]]}),
+                           both, f[2]])
+    assert "reads static scene points" in got[0]["error"]
+    assert got[1] == {"line": 2, "scene_points": 11}
+    assert "[P, 2]" in got[3]["error"] and "holds no frame" in got[4]["error"]
+    for k in range(3):
+        direct.update(0.4 * k, {"7": (0.5 * k, 0.0), "8": (3.0, 1.0 + 0.3 * k)})
+    want = direct.predict()
+    np.testing.assert_allclose(got[5]["tracks"]["7"]["means"], want.means[want.track_ids.index("7")], atol=1e-4)
+    assert answers(served, [json.dumps({"scene_points": None})]) == [{"line": 1, "scene_points": 0}]
+    assert "reads no scene points" in answers(predictor(), [json.dumps({"scene_points": walls})])[0]["error"]

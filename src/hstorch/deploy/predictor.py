@@ -399,6 +399,9 @@ class Predictor:
             after it get the scales of highest likelihood so far. The means and weights stay as
             predicted. ``calibration`` holds it; ``reset()`` keeps it (a new place calls for a new one:
             ``calibration.reset()``).
+        scene_points: ``[P, 2]`` static scene points in the caller's frame (walls, a map's occupied cells: what
+            the model's recordings held as ``meta["scene_points"]``), for a model with a point-cloud scene
+            encoder (``HSTConfig.scene_encoder='points'``), which needs them; ``set_scene_points`` changes them.
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -409,7 +412,7 @@ class Predictor:
     def __init__(self, model: Forecaster | str | Path, dt: float | None = None, *, num_hist: int | None = None,
                  num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
                  restart_on_jump: bool = True, online_cov_scale: bool | OnlineCovScale = False,
-                 device: str | torch.device = "cpu", bf16: bool = False) -> None:
+                 scene_points: Any = None, device: str | torch.device = "cpu", bf16: bool = False) -> None:
         if isinstance(model, (str, Path)):
             model, dt = _load_forecaster(model, dt)
         cfg = getattr(model, "cfg", None)
@@ -450,6 +453,14 @@ class Predictor:
         if getattr(cfg, "scene_memory_flow", 0.0):
             raise ValueError("the Predictor does not keep a flow-field memory (HSTConfig.scene_memory_flow) yet: "
                              "evaluate such a model with `hst eval`, which builds it from the recordings")
+        encoder = getattr(cfg, "scene_encoder", None)
+        if encoder not in (None, "points"):
+            raise ValueError(f"the Predictor does not feed a scene encoder of kind {encoder!r} (occupancy grids) "
+                             "yet, only scene_encoder='points'")
+        self.wants_scene_points = encoder == "points"
+        self._scene_points: np.ndarray | None = None  # [P, 2] float64, the caller's frame
+        if scene_points is not None:
+            self.set_scene_points(scene_points)
         self.robot_position = np.zeros(2)
         self._unread_told: set[str] = set()  # inputs given that the model does not read, warned about once
         self.reset()
@@ -497,6 +508,31 @@ class Predictor:
         return cls(model, dt=_model_step(dt, model.dt, str(path)), **kwargs)
 
     # ------------------------------------------------------------------------------------------------
+    def set_scene_points(self, points: Any) -> None:
+        """The static scene points ``[P, 2]`` (metres, the caller's frame) every prediction gets from now
+        on, for a model with a point-cloud scene encoder; ``reset()`` keeps them. ``None`` clears them."""
+        if points is None:
+            self._scene_points = None
+            return
+        if not self.wants_scene_points:
+            raise ValueError("this model reads no scene points (its HSTConfig.scene_encoder is not 'points')")
+        try:
+            pts = np.asarray(points, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError("scene_points must be numbers, [P, 2] metres") from None
+        if pts.ndim != 2 or pts.shape[1] != 2 or not len(pts):
+            raise ValueError(f"scene_points must be [P, 2] metres with P >= 1, got shape {pts.shape}")
+        bad = np.flatnonzero(~np.isfinite(pts).all(1))
+        if len(bad):
+            raise ValueError(f"scene_points row {int(bad[0])} is not finite ({pts[bad[0]].tolist()}); "
+                             f"{count(len(bad), 'row')} in all: leave out what is not there")
+        self._scene_points = pts.copy()
+
+    @property
+    def scene_points(self) -> np.ndarray | None:
+        """The static scene points ``[P, 2]`` predictions get (a copy), or None."""
+        return None if self._scene_points is None else self._scene_points.copy()
+
     def reset(self) -> None:
         """Forget every track."""
         S, L = 16, self.buffer
@@ -893,10 +929,17 @@ class Predictor:
             return torch.from_numpy(full).to(self.device)
 
         points = None
-        if self.memory_cell:  # the scene memory around the agents' mean last observed position
-            mem = self.memory(centre_of(pos, H)) - ref
-            points = torch.full((1, max(len(mem), 1), 2), float("nan"), device=self.device)
-            points[0, :len(mem)] = torch.from_numpy(mem.astype(np.float32))
+        if self.wants_scene_points:  # the static points first, then the scene memory (as the training windows)
+            if self._scene_points is None and not self.memory_cell:
+                raise RuntimeError("this model reads static scene points (HSTConfig.scene_encoder='points'): give "
+                                   "them in your frame, Predictor(..., scene_points=[P, 2]) or "
+                                   "set_scene_points(...), as its training recordings held them (walls, a map)")
+            parts = [] if self._scene_points is None else [self._scene_points - ref]
+            if self.memory_cell:  # the scene memory around the agents' mean last observed position
+                parts.append(self.memory(centre_of(pos, H)) - ref)
+            pts = np.concatenate(parts) if parts else np.zeros((0, 2))
+            points = torch.full((1, max(len(pts), 1), 2), float("nan"), device=self.device)
+            points[0, :len(pts)] = torch.from_numpy(pts.astype(np.float32))
         batch = SceneBatch(tensor(pos - ref, (2,)), torch.ones(1, A, dtype=torch.bool, device=self.device),
                            num_hist=H, dt=self.dt,
                            keypoints=tensor(kp, (33, 3)) if kp is not None and self.wants_keypoints else None,

@@ -103,7 +103,10 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
 
     ``html_frames``: also ``out/replay.html``, a page of that many evenly spaced predictions (all when there
     are fewer) to scrub through, play, pan and zoom in a browser (:mod:`hstorch.viz_html`; ``modes`` of
-    each, default 5); 0: none."""
+    each, default 5); 0: none.
+
+    A model with a point-cloud scene encoder gets the recording's static scene points
+    (``meta["scene_points"]``; without them, those the predictor already holds)."""
     if every < 1:
         raise ValueError("every must be >= 1")
     if period is not None and (not period > 0 or every != 1):
@@ -117,6 +120,13 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         raise ValueError(f"html_frames must be >= 0 (0: no page), got {html_frames!r}")
     if bag not in (None, "ros1", "ros2"):
         raise ValueError(f"bag is 'ros2' or 'ros1' (or None), got {bag!r}")
+    if getattr(predictor, "wants_scene_points", False):  # a model that sees the scene: the recording's points
+        points = recording.scene_points()
+        if points is not None:
+            predictor.set_scene_points(points)
+        elif predictor.scene_points is None and not predictor.memory_cell:
+            raise ValueError(f"recording '{recording.name}' holds no static scene points (meta scene_points), "
+                             "and this model reads them: set them first, predictor.set_scene_points([P, 2])")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictor.reset()

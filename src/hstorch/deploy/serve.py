@@ -10,7 +10,9 @@ In, one line per frame::
 optionally ``keypoints`` (33 x 3, BlazePose order, null where unseen) and ``head_yaw`` (radians);
 ``robot_pose`` (detections in the robot's frame, the pose in a fixed one) or ``robot_position`` (detections
 in a fixed frame) are optional, as in :meth:`Predictor.update`; ``"predict": false`` adds the frame without
-a forecast. ``{"reset": true}`` forgets every track.
+a forecast. ``{"reset": true}`` forgets every track. ``{"scene_points": [[x, y], ...]}`` (alone on its
+line) sets the static scene points of a model with a point-cloud scene encoder
+(:meth:`Predictor.set_scene_points`; ``null`` clears them), answered with their number.
 
 Out, one line per line in::
 
@@ -133,11 +135,21 @@ def handle_line(predictor: Predictor, line: str, number: int, modes: int | None 
     if msg.get("reset"):
         predictor.reset()
         return {**answer, "reset": True}
+    if "scene_points" in msg:
+        if set(msg) - {"scene_points", "timestamp"}:
+            return {**answer, "error": "a scene_points line sets the static scene points and holds no frame: "
+                                       "send the detections on a line of their own"}
+        try:
+            predictor.set_scene_points(msg["scene_points"])
+        except ValueError as e:
+            return {**answer, "error": str(e)}
+        held = predictor.scene_points
+        return {**answer, "scene_points": 0 if held is None else len(held)}
     unknown = set(msg) - {"timestamp", "detections", "robot_pose", "robot_position", "predict"}
     try:
         if unknown:
             raise ValueError(f"unknown field(s) {', '.join(sorted(map(repr, unknown)))} (known: timestamp, "
-                             "detections, robot_pose, robot_position, predict, reset)")
+                             "detections, robot_pose, robot_position, predict, reset, scene_points)")
         if stamp is None:
             raise ValueError("no 'timestamp' (seconds)")
         if not isinstance(stamp, int | float) or isinstance(stamp, bool):
