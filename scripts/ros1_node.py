@@ -13,7 +13,9 @@ file); ``people_topic`` and ``people_type`` (``package/Type``: any type ``hst da
 bags, a list of people each with an id and a position; its package must be importable); ``fixed_frame``:
 when set, the pose of the people's frame in it is looked up in tf at each message's stamp, so that people
 published in the robot's frame are predicted in the fixed frame (leave it empty for people already in
-one); ``modes`` (drawn per person); ``marker_ns`` (for people published as markers). Publishes
+one); ``modes`` (drawn per person); ``marker_ns`` (for people published as markers); ``scene_points``:
+for a model that reads static scene points, a file of them in the fixed frame (a table with x and y
+columns, or a .npy [P, 2]). Publishes
 ``~markers`` (visualization_msgs/MarkerArray) and, with ``publish_people`` true, ``~people`` (the people
 with the camera's skeletons, as the ROS 2 node).
 
@@ -39,7 +41,7 @@ from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_
 DEFAULTS = {"pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
             "people_type": "people_msgs/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
             "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
-            "publish_people": False}
+            "publish_people": False, "scene_points": ""}
 
 
 def message_class(name: str) -> type:

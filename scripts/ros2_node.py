@@ -10,7 +10,9 @@ Parameters: ``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safete
 each with an id and a position); ``fixed_frame``: when set, the robot's pose in it is looked up in tf
 at each message's stamp, so that people published in the robot's frame are predicted in the fixed frame
 (leave it empty for people already in one); ``modes`` (drawn per person); ``marker_ns`` (for people
-published as markers). Publishes ``~/markers`` (visualization_msgs/MarkerArray) and, with
+published as markers); ``scene_points``: for a model that reads
+static scene points, a file of them in the fixed frame (a table with x and y columns, or a .npy [P, 2]).
+Publishes ``~/markers`` (visualization_msgs/MarkerArray) and, with
 ``publish_people`` true, ``~/people``: the people as the Predictor holds them, with the camera's
 skeletons and head yaw (hstorch.deploy.ros.people_marker_array).
 
@@ -57,7 +59,7 @@ class HSTNode(Node):
             ("pretrained", "eth_ucy-zara1"), ("checkpoint", ""), ("people_topic", "/people"),
             ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
             ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
-            ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False))}
+            ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False), ("scene_points", ""))}
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)

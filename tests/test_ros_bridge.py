@@ -144,3 +144,40 @@ def test_bad_messages_are_refused():
         RosBridge(bridge.predictor, modes=0)
     q = ts.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(0.35), w=math.cos(0.35))
     assert yaw_of(q) == pytest.approx(0.7)
+
+
+def test_a_node_gives_a_scene_model_the_points_of_its_scene_points_file(tmp_path):
+    """The nodes' scene_points parameter: a table with x and y (CSV or Parquet) or a .npy array reaches
+    the Predictor of a model that reads static scene points; a bad file is refused, naming it."""
+    import pandas as pd
+    import torch
+
+    from hstorch.deploy.ros import node_bridge
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+    from hstorch.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity",
+                                     scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    save_checkpoint(tmp_path / "ck", HumanSceneTransformer(cfg).eval(), {"dt": 0.4})
+    walls = np.stack([np.linspace(-2.0, 8.0, 11), np.full(11, 3.0)], 1)
+    table = pd.DataFrame({"x": walls[:, 0], "y": walls[:, 1], "kind": "wall"})
+    table.to_csv(tmp_path / "walls.csv", index=False)
+    table.to_parquet(tmp_path / "walls.parquet")
+    np.save(tmp_path / "walls.npy", walls)
+    params = {"checkpoint": str(tmp_path / "ck"), "pretrained": "", "marker_ns": "", "modes": 2, "fixed_frame": ""}
+    assert node_bridge(params).predictor.scene_points is None  # none given: predict() will say what is missing
+    for name in ("walls.csv", "walls.parquet", "walls.npy"):
+        bridge = node_bridge({**params, "scene_points": str(tmp_path / name)})
+        np.testing.assert_allclose(bridge.predictor.scene_points, walls)
+    pd.DataFrame({"a": [0.0], "b": [1.0]}).to_csv(tmp_path / "ab.csv", index=False)
+    table.assign(y=[3.0] * 4 + [np.nan] + [3.0] * 6).to_csv(tmp_path / "gap.csv", index=False)
+    for name, match in (("ab.csv", "ab.csv: needs columns x and y.*has a, b"),
+                        ("gap.csv", "gap.csv: scene_points row 4 is not finite")):
+        with pytest.raises(ValueError, match=match):
+            node_bridge({**params, "scene_points": str(tmp_path / name)})
+    with pytest.raises(FileNotFoundError, match="nowhere.csv: no such file"):
+        node_bridge({**params, "scene_points": str(tmp_path / "nowhere.csv")})
+    with pytest.raises(ValueError, match="reads no scene points"):
+        node_bridge({**params, "checkpoint": "", "pretrained": "eth_ucy-zara1",
+                     "scene_points": str(tmp_path / "walls.csv")})

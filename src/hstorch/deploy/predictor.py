@@ -339,6 +339,41 @@ def _load_forecaster(spec: str | Path, dt: float | None) -> tuple[Forecaster, fl
     return load_model(file), _model_step(dt, recorded_dt(file), str(file))
 
 
+def read_scene_points(path: str | Path) -> np.ndarray:
+    """Static scene points ``[P, 2]`` from a file: a table (CSV, or Parquet for a ``.parquet`` name) with
+    columns ``x`` and ``y`` in metres (others ignored), or a ``.npy`` array ``[P, 2]``; checked as
+    :meth:`Predictor.set_scene_points` checks them, the errors naming the file."""
+    f = Path(path)
+    if not f.is_file():
+        raise FileNotFoundError(f"{f}: no such file (scene points: a table with x and y columns, or a .npy [P, 2])")
+    try:
+        if f.suffix == ".npy":
+            pts = np.load(f, allow_pickle=False)
+        else:
+            table = pd.read_parquet(f) if f.suffix == ".parquet" else pd.read_csv(f)
+            if not {"x", "y"} <= set(table.columns):
+                raise ValueError(f"needs columns x and y (metres), has {', '.join(map(str, table.columns))}")
+            pts = table[["x", "y"]].to_numpy()
+        return _checked_points(pts)
+    except ValueError as e:
+        raise ValueError(f"{f}: {e}") from None
+
+
+def _checked_points(points: Any) -> np.ndarray:
+    """``points`` as a float64 ``[P, 2]`` array of finite metres, P >= 1, or a ValueError saying what is wrong."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError("scene_points must be numbers, [P, 2] metres") from None
+    if pts.ndim != 2 or pts.shape[1] != 2 or not len(pts):
+        raise ValueError(f"scene_points must be [P, 2] metres with P >= 1, got shape {pts.shape}")
+    bad = np.flatnonzero(~np.isfinite(pts).all(1))
+    if len(bad):
+        raise ValueError(f"scene_points row {int(bad[0])} is not finite ({pts[bad[0]].tolist()}); "
+                         f"{count(len(bad), 'row')} in all: leave out what is not there")
+    return pts
+
+
 def _refuse_far_apart(t: float, ids: list, xy: np.ndarray) -> None:
     """Refuse a frame with a detection more than ``FAR_APART`` metres from the median of the frame's
     detections: a tracker's placeholder for a lost track (1e9), or another unit. The model works in
@@ -516,17 +551,7 @@ class Predictor:
             return
         if not self.wants_scene_points:
             raise ValueError("this model reads no scene points (its HSTConfig.scene_encoder is not 'points')")
-        try:
-            pts = np.asarray(points, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError("scene_points must be numbers, [P, 2] metres") from None
-        if pts.ndim != 2 or pts.shape[1] != 2 or not len(pts):
-            raise ValueError(f"scene_points must be [P, 2] metres with P >= 1, got shape {pts.shape}")
-        bad = np.flatnonzero(~np.isfinite(pts).all(1))
-        if len(bad):
-            raise ValueError(f"scene_points row {int(bad[0])} is not finite ({pts[bad[0]].tolist()}); "
-                             f"{count(len(bad), 'row')} in all: leave out what is not there")
-        self._scene_points = pts.copy()
+        self._scene_points = _checked_points(points).copy()
 
     @property
     def scene_points(self) -> np.ndarray | None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..data.rosbag import _frame, _person, _stamp, decode_image, message_header, people_list
 from ..pose.skeleton import BONES
-from .predictor import Forecast, Predictor
+from .predictor import Forecast, Predictor, read_scene_points
 
 if TYPE_CHECKING:
     from ..pose.online import CameraKeypoints
@@ -273,10 +273,14 @@ def _marker(types: MessageTypes, frame_id: str, stamp: Any, ns: str = "", ident:
 
 def node_bridge(params: Mapping[str, Any]) -> RosBridge:
     """What a node (scripts/ros2_node.py, scripts/ros1_node.py) builds from its parameters: the Predictor
-    of ``checkpoint`` or ``pretrained``, then the bridge (``marker_ns``, ``modes``, ``fixed_frame``). The
-    garbage collector's objects so far are frozen: no collector pauses mid-frame for them (docs/deploy.md)."""
+    of ``checkpoint`` or ``pretrained`` (with ``scene_points``, a file of static scene points in
+    ``fixed_frame``, for a model that reads them: :func:`~hstorch.deploy.predictor.read_scene_points`), then
+    the bridge (``marker_ns``, ``modes``, ``fixed_frame``). The garbage collector's objects so far are
+    frozen: no collector pauses mid-frame for them (docs/deploy.md)."""
     predictor = (Predictor.from_checkpoint(params["checkpoint"]) if params["checkpoint"]
                  else Predictor.from_pretrained(params["pretrained"]))
+    if params.get("scene_points"):
+        predictor.set_scene_points(read_scene_points(params["scene_points"]))
     gc.collect()
     gc.freeze()
     return RosBridge(predictor, marker_ns=params["marker_ns"] or None, modes=int(params["modes"]),
