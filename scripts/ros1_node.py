@@ -1,8 +1,8 @@
 """A rospy node (ROS 1): tracked people in, HST forecasts out as a MarkerArray (RViz), at the tracker's rate.
 
 Run it where ROS 1 is set up (a sourced Noetic workspace, or Debian's packages: ``apt install
-python3-rospy python3-tf2-ros python3-visualization-msgs``, and ``python3-sensor-msgs`` for a camera), with
-hstorch installed in the same Python:
+python3-rospy python3-tf2-ros python3-visualization-msgs``, and ``python3-sensor-msgs`` for a camera,
+``python3-nav-msgs`` for a map), with hstorch installed in the same Python:
 
     python3 scripts/ros1_node.py _people_topic:=/people _people_type:=people_msgs/People \
         _fixed_frame:=odom _pretrained:=eth_ucy-zara1
@@ -15,7 +15,9 @@ when set, the pose of the people's frame in it is looked up in tf at each messag
 published in the robot's frame are predicted in the fixed frame (leave it empty for people already in
 one); ``modes`` (drawn per person); ``marker_ns`` (for people published as markers); ``scene_points``:
 for a model that reads static scene points, a file of them in the fixed frame (a table with x and y
-columns, or a .npy [P, 2]). Publishes
+columns, a .npy [P, 2], or a map's .yaml), or ``map_topic`` (nav_msgs/OccupancyGrid, with
+``map_occupied``, ``map_spacing``; put in the fixed frame by tf) and ``scene_radius``, as the ROS 2
+node's. Publishes
 ``~markers`` (visualization_msgs/MarkerArray) and, with ``publish_people`` true, ``~people`` (the people
 with the camera's skeletons, as the ROS 2 node).
 
@@ -36,12 +38,13 @@ import tf2_ros
 from geometry_msgs.msg import Point
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_of, yaw_of
+from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, pose_of, rotation_of
 
 DEFAULTS = {"pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
             "people_type": "people_msgs/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
             "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
-            "publish_people": False, "scene_points": ""}
+            "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": 0.65, "map_spacing": 0.25,
+            "scene_radius": 15.0}
 
 
 def message_class(name: str) -> type:
@@ -66,6 +69,11 @@ class HSTNode:
         self.poser = None
         if p["image_topic"]:
             self.camera(p)
+        self.map, self.map_args = None, {"occupied": float(p["map_occupied"]), "spacing": float(p["map_spacing"])}
+        if p["map_topic"] and not self.bridge.predictor.wants_scene_points:
+            rospy.logwarn("hst: the model reads no scene points; map_topic is not used")
+        elif p["map_topic"]:  # (a latched topic: a map server's map comes to each new subscriber)
+            rospy.Subscriber(p["map_topic"], message_class("nav_msgs/OccupancyGrid"), self.on_map, queue_size=1)
         rospy.Subscriber(p["people_topic"], message_class(p["people_type"]), self.on_people, queue_size=10)
         rospy.loginfo(f"hst: {p['people_topic']} -> ~markers ({p['checkpoint'] or p['pretrained']})")
 
@@ -98,15 +106,35 @@ class HSTNode:
         self.bridge.on_image(msg, self.k, rotation_of(tf.transform.rotation), (t.x, t.y, t.z), self.poser)
         self.posed_at = seconds
 
-    def lookup(self, frame: str, stamp: rospy.Time):  # noqa: ANN201
+    def on_map(self, msg) -> None:  # noqa: ANN001
+        """A map: the predictor's static scene points from now on, put in the fixed frame by tf (the latest
+        transform); where tf has none yet, it waits for the next people message."""
+        self.map = msg
+        frame, pose = msg.header.frame_id.lstrip("/"), None
+        if self.fixed and frame and frame != self.fixed:
+            tf = self.lookup(frame, rospy.Time(0), "the map waits")
+            if tf is None:
+                return
+            pose = pose_of(tf)
+        self.map = None
+        try:
+            n = self.bridge.on_map(msg, pose, **self.map_args)
+        except ValueError as e:
+            rospy.logwarn(f"hst: map not used: {e}")
+            return
+        rospy.loginfo(f"hst: {n} scene points from the map ({frame or 'no frame'})")
+
+    def lookup(self, frame: str, stamp: rospy.Time, then: str = ""):  # noqa: ANN201
         """The pose of ``frame`` in the fixed frame at ``stamp``; None (and a warning) where tf has none."""
         try:
             return self.tf.lookup_transform(self.fixed, frame, stamp, rospy.Duration(0.05))
         except (tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException) as e:
-            rospy.logwarn_throttle(5.0, f"hst: no transform {frame} -> {self.fixed}: {e}")
+            rospy.logwarn_throttle(5.0, f"hst: no transform {frame} -> {self.fixed}{', ' + then if then else ''}: {e}")
             return None
 
     def on_people(self, msg) -> None:  # noqa: ANN001
+        if self.map is not None:  # a map that tf could not place yet
+            self.on_map(self.map)
         pose = None
         header = self.bridge.header(msg)  # (a MarkerArray's is its markers')
         if header is None:
@@ -117,12 +145,12 @@ class HSTNode:
             tf = self.lookup(frame, header.stamp)  # the people's frame when they were seen
             if tf is None:
                 return
-            t, q = tf.transform.translation, tf.transform.rotation
-            pose = (t.x, t.y, yaw_of(q))
+            pose = pose_of(tf)
         try:
             markers = self.bridge.forecast_markers(msg, self.types, robot_pose=pose, fixed_frame=self.fixed or None,
                                                    stamp=header.stamp)
-        except ValueError as e:  # a bad detection (NaN position, duplicate id, time going backwards)
+        except (ValueError, RuntimeError) as e:  # a bad detection (NaN position, duplicate id, time going
+            # backwards), people in another frame than the map's, or no map yet
             rospy.logwarn_throttle(5.0, f"hst: frame skipped: {e}")
             return
         self.pub.publish(markers)

@@ -11,7 +11,11 @@ each with an id and a position); ``fixed_frame``: when set, the robot's pose in 
 at each message's stamp, so that people published in the robot's frame are predicted in the fixed frame
 (leave it empty for people already in one); ``modes`` (drawn per person); ``marker_ns`` (for people
 published as markers); ``scene_points``: for a model that reads
-static scene points, a file of them in the fixed frame (a table with x and y columns, or a .npy [P, 2]).
+static scene points, a file of them in the fixed frame (a table with x and y columns, a .npy [P, 2], or a
+map's .yaml as map_saver writes it); or ``map_topic``, a nav_msgs/msg/OccupancyGrid topic (a map
+server's, latched): its cells occupied above ``map_occupied`` (0.65), a point per ``map_spacing`` metres
+(0.25), put in the fixed frame by tf; ``scene_radius`` (15.0; 0.0 for all): only the points that near
+the people go to the model.
 Publishes ``~/markers`` (visualization_msgs/MarkerArray) and, with
 ``publish_people`` true, ``~/people``: the people as the Predictor holds them, with the camera's
 skeletons and head yaw (hstorch.deploy.ros.people_marker_array).
@@ -39,7 +43,7 @@ from rclpy.node import Node
 from rclpy.time import Time
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, rotation_of, yaw_of
+from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, pose_of, rotation_of
 
 
 def message_class(name: str) -> type:
@@ -59,7 +63,8 @@ class HSTNode(Node):
             ("pretrained", "eth_ucy-zara1"), ("checkpoint", ""), ("people_topic", "/people"),
             ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
             ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
-            ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False), ("scene_points", ""))}
+            ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False), ("scene_points", ""),
+            ("map_topic", ""), ("map_occupied", 0.65), ("map_spacing", 0.25), ("scene_radius", 15.0))}
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)
@@ -75,6 +80,36 @@ class HSTNode(Node):
         self.poser = None
         if p["image_topic"]:
             self.camera(p)
+        self.map, self.map_args = None, {"occupied": float(p["map_occupied"]), "spacing": float(p["map_spacing"])}
+        if p["map_topic"] and not self.bridge.predictor.wants_scene_points:
+            self.get_logger().warning("hst: the model reads no scene points; map_topic is not used")
+        elif p["map_topic"]:  # a map server's: latched (transient local), sent once to each new subscriber
+            from rclpy.qos import DurabilityPolicy, QoSProfile
+
+            latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.create_subscription(message_class("nav_msgs/msg/OccupancyGrid"), p["map_topic"], self.on_map,
+                                     latched)
+
+    def on_map(self, msg) -> None:  # noqa: ANN001
+        """A map: the predictor's static scene points from now on, put in the fixed frame by tf (the latest
+        transform); where tf has none yet, it waits for the next people message."""
+        self.map = msg
+        frame, pose = msg.header.frame_id.lstrip("/"), None
+        if self.fixed and frame and frame != self.fixed:
+            try:
+                tf = self.tf.lookup_transform(self.fixed, frame, Time())
+            except self.tf_error as e:
+                self.get_logger().warning(f"hst: no transform {frame} -> {self.fixed} yet, the map waits: {e}",
+                                          throttle_duration_sec=5.0)
+                return
+            pose = pose_of(tf)
+        self.map = None
+        try:
+            n = self.bridge.on_map(msg, pose, **self.map_args)
+        except ValueError as e:
+            self.get_logger().warning(f"hst: map not used: {e}")
+            return
+        self.get_logger().info(f"hst: {n} scene points from the map ({frame or 'no frame'})")
 
     def camera(self, p: dict) -> None:
         """Keypoints from a camera for a model that reads them: pose_people people per image, pose_hz
@@ -110,6 +145,8 @@ class HSTNode(Node):
         self.posed_at = seconds
 
     def on_people(self, msg) -> None:  # noqa: ANN001
+        if self.map is not None:  # a map that tf could not place yet
+            self.on_map(self.map)
         pose = None
         header = self.bridge.header(msg)  # (a MarkerArray's is its markers')
         if header is None:
@@ -124,12 +161,12 @@ class HSTNode(Node):
                 self.get_logger().warning(f"hst: no transform {header.frame_id} -> {self.fixed}: {e}",
                                           throttle_duration_sec=5.0)
                 return
-            t, q = tf.transform.translation, tf.transform.rotation
-            pose = (t.x, t.y, yaw_of(q))
+            pose = pose_of(tf)
         try:
             markers = self.bridge.forecast_markers(msg, self.types, robot_pose=pose, fixed_frame=self.fixed or None,
                                                    stamp=header.stamp)
-        except ValueError as e:  # a bad detection (NaN position, duplicate id, time going backwards)
+        except (ValueError, RuntimeError) as e:  # a bad detection (NaN position, duplicate id, time going
+            # backwards), people in another frame than the map's, or no map yet
             self.get_logger().warning(f"hst: frame skipped: {e}", throttle_duration_sec=5.0)
             return
         self.pub.publish(markers)

@@ -7,7 +7,7 @@
 # a failure.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-WHEELS=(ros-rclpy ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs)
+WHEELS=(ros-rclpy ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs ros-nav-msgs)
 MAIN=$(python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")  # the active environment's
 python3 -m venv .venv-ros2
 OWN=$(.venv-ros2/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")

@@ -7,11 +7,12 @@ from hstorch import Predictor
 from hstorch.deploy.predictor import Forecast
 
 
-def assert_markers_are_the_forecast(out: dict, modes: int, frame: str = "odom") -> None:
+def assert_markers_are_the_forecast(out: dict, modes: int, frame: str = "odom",
+                                    reference: Predictor | None = None) -> None:
     """``out``: a driver's JSON, ``sent`` (``t`` and ``world``, the people's fixed-frame positions) and
     ``markers`` (each array the node published, in order). Each array is the forecast of a Predictor
-    given the same people (:func:`assert_array_draws`)."""
-    reference = Predictor.from_pretrained("eth_ucy-zara1")
+    (``reference``, the node's default model's by default) given the same people (:func:`assert_array_draws`)."""
+    reference = reference or Predictor.from_pretrained("eth_ucy-zara1")
     assert len(out["markers"]) == len(out["sent"])
     for sent, array in zip(out["sent"], out["markers"], strict=True):
         reference.update(sent["t"], {int(i): tuple(p) for i, p in sent["world"].items()})

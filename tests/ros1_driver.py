@@ -3,7 +3,10 @@ that drives and turns (tf odom -> base_link), people it publishes in base_link a
 node's ~markers kept; then a frame tf cannot place and a stamp back in time. Writes what it sent and got
 as JSON.
 
-    python3 tests/ros1_driver.py OUT.json STEPS
+    python3 tests/ros1_driver.py OUT.json STEPS [--map]
+
+With ``--map``, first a map server's latched OccupancyGrid on /map in the frame map (walls along y = 4 m
+and x = 6 m) and the map frame's pose in odom on /tf_static (x 2, y -1, yaw 0.5).
 
 With ``--camera``, it plays a plan the test made (no numpy here): after the camera's CameraInfo, per
 frame the /tf transforms, a camera image (sensor_msgs/Image or CompressedImage, its bytes read from
@@ -55,6 +58,26 @@ def transform(stamp, t):
     tf.header.stamp, tf.header.frame_id, tf.child_frame_id = stamp, "odom", "base_link"
     tf.transform.translation.x, tf.transform.translation.y = x, y
     tf.transform.rotation.z, tf.transform.rotation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+    return TFMessage(transforms=[tf])
+
+
+def occupancy_grid():
+    from nav_msgs.msg import OccupancyGrid
+
+    msg = OccupancyGrid()
+    msg.header.stamp, msg.header.frame_id = rospy.Time.from_sec(T0), "map"
+    msg.info.resolution, msg.info.width, msg.info.height = 0.1, 100, 60
+    msg.info.origin.position.x, msg.info.origin.position.y = -3.0, -2.0
+    msg.info.origin.orientation.w = 1.0
+    msg.data = [100 if row == 59 or col == 90 else 0 for row in range(60) for col in range(100)]  # row 0: lowest y
+    return msg
+
+
+def map_in_odom():
+    tf = TransformStamped()
+    tf.header.stamp, tf.header.frame_id, tf.child_frame_id = rospy.Time.from_sec(T0), "odom", "map"
+    tf.transform.translation.x, tf.transform.translation.y = 2.0, -1.0
+    tf.transform.rotation.z, tf.transform.rotation.w = math.sin(0.25), math.cos(0.25)
     return TFMessage(transforms=[tf])
 
 
@@ -130,7 +153,18 @@ def main():
     tf_pub = rospy.Publisher("/tf", TFMessage, queue_size=10)
     pub = rospy.Publisher("/tracked", MarkerArray, queue_size=10)
     sub = rospy.Subscriber("/hst/markers", MarkerArray, got.append)
+    grid = None
+    if sys.argv[3:] == ["--map"]:  # published before the node subscribes: it gets them latched
+        from nav_msgs.msg import OccupancyGrid
+
+        grid, static = occupancy_grid(), rospy.Publisher("/tf_static", TFMessage, queue_size=1, latch=True)
+        map_pub = rospy.Publisher("/map", OccupancyGrid, queue_size=1, latch=True)
+        static.publish(map_in_odom())
+        map_pub.publish(grid)
     wait("node", lambda: pub.get_num_connections() and tf_pub.get_num_connections() and sub.get_num_connections(), 120)
+    if grid is not None:
+        wait("map subscriber", lambda: map_pub.get_num_connections() and static.get_num_connections(), 60)
+        time.sleep(1.0)  # the node has the map and its pose before the first people come
     sent = []
     for k in range(steps):
         t = 0.4 * k
@@ -149,7 +183,9 @@ def main():
     pub.publish(people(rospy.Time.from_sec(T0 - 1.0), "odom", {0: (1.0, 1.0)}))
     time.sleep(1.5)
     with open(out, "w") as f:
-        json.dump({"sent": sent, "markers": as_json(got)}, f)
+        json.dump({"sent": sent, "markers": as_json(got), **({} if grid is None else {"map": {
+            "cells": list(grid.data), "width": grid.info.width, "height": grid.info.height,
+            "resolution": grid.info.resolution, "origin": [-3.0, -2.0, 0.0], "pose": [2.0, -1.0, 0.5]}})}, f)
 
 
 if __name__ == "__main__":

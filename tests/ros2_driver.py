@@ -1,8 +1,10 @@
 """The other side of tests/test_ros2_live.py, run with a Python that has rclpy: three people walking,
 published in odom as a MarkerArray led by a DELETEALL (one frame every 0.4 s of ROS time), the node's
-~/markers kept; then a stamp back in time. Writes what it sent and got as JSON.
+~/markers kept; then a stamp back in time. Writes what it sent and got as JSON. With ``map``, first a map
+server's latched OccupancyGrid on /map (transient local, in odom: walls along y = 4 m and x = 6 m) for a
+node that starts after it.
 
-    python tests/ros2_driver.py OUT.json STEPS
+    python tests/ros2_driver.py OUT.json STEPS [map]
 """
 
 import json
@@ -41,11 +43,33 @@ def people(seconds, where):
     return msg
 
 
+def occupancy_grid():
+    from nav_msgs.msg import OccupancyGrid
+
+    msg = OccupancyGrid()
+    msg.header.stamp, msg.header.frame_id = stamp(T0), "odom"
+    msg.info.resolution, msg.info.width, msg.info.height = 0.1, 100, 60
+    msg.info.origin.position.x, msg.info.origin.position.y = -3.0, -2.0
+    msg.info.origin.orientation.w = 1.0
+    msg.data = [100 if row == 59 or col == 90 else 0 for row in range(60) for col in range(100)]  # row 0: lowest y
+    return msg
+
+
 def main():
     out, steps = sys.argv[1], int(sys.argv[2])
     rclpy.init()
     node = Node("driver")
     got = []
+    grid = None
+    if sys.argv[3:] == ["map"]:
+        from nav_msgs.msg import OccupancyGrid
+        from rclpy.qos import DurabilityPolicy, QoSProfile
+
+        grid = occupancy_grid()
+        map_pub = node.create_publisher(OccupancyGrid, "/map", QoSProfile(
+            depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        map_pub.publish(grid)
+        print("map published", flush=True)  # (the test starts the node now: the map reaches it latched)
     pub = node.create_publisher(MarkerArray, "/tracked", 10)
     node.create_subscription(MarkerArray, "/hst/markers", got.append, 10)
 
@@ -56,7 +80,8 @@ def main():
                 raise SystemExit(f"ros2_driver: no {what} in {seconds} s")
             rclpy.spin_once(node, timeout_sec=0.02)
 
-    wait("node", lambda: pub.get_subscription_count() and node.count_publishers("/hst/markers"), 120)
+    wait("node", lambda: pub.get_subscription_count() and node.count_publishers("/hst/markers")
+         and (grid is None or map_pub.get_subscription_count()), 120)
     time.sleep(0.5)  # (discovery both ways: the node's publisher matched to our subscription)
     sent = []
     for k in range(steps):
@@ -73,7 +98,9 @@ def main():
                 "stamp": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, "points": [[p.x, p.y] for p in m.points],
                 "position": [m.pose.position.x, m.pose.position.y]} for m in a.markers] for a in got]
     with open(out, "w") as f:
-        json.dump({"sent": sent, "markers": arrays}, f)
+        json.dump({"sent": sent, "markers": arrays, **({} if grid is None else {"map": {
+            "cells": list(grid.data), "width": grid.info.width, "height": grid.info.height,
+            "resolution": grid.info.resolution, "origin": [-3.0, -2.0, 0.0]}})}, f)
     node.destroy_node()
     rclpy.shutdown()
 

@@ -773,6 +773,33 @@ def test_scene_points_are_checked_and_needed():
         Predictor(tiny(grid), dt=0.4)
 
 
+def test_scene_radius_hands_the_model_only_the_points_near_the_people():
+    """With scene_radius the model gets the static points within that many metres of the box around the
+    people's observed positions: a far-off second room changes nothing, and the forecast is that of a
+    Predictor given only the near points; without it every point counts."""
+    cfg = TINY.replace(anchor="velocity", scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    model = tiny(cfg)
+    far = WALLS + [60.0, 40.0]
+    both = np.concatenate([far[:5], WALLS, far[5:]])
+
+    def forecast(points, radius=None):  # noqa: ANN001, ANN202
+        p = Predictor(model, dt=0.4, scene_points=points, scene_radius=radius)
+        for k in range(6):
+            p.update(0.4 * k, {i: walk(k, i) for i in range(3)})
+        return p.predict().means
+
+    seen = np.array([walk(k, i) for k in range(6) for i in range(3)])  # the box: x 0 to 3.2, y 0.8 to 2
+    near = WALLS[(WALLS[:, 0] >= seen[:, 0].min() - 2.0) & (WALLS[:, 0] <= seen[:, 0].max() + 2.0)]
+    assert 0 < len(near) < len(WALLS)
+    np.testing.assert_allclose(forecast(both, 2.0), forecast(near), atol=1e-6)
+    np.testing.assert_allclose(forecast(both, 30.0), forecast(WALLS), atol=1e-6)
+    assert np.abs(forecast(both) - forecast(WALLS)).max() > 1e-4  # (the far room does count without a radius)
+    assert np.isfinite(forecast(far, 5.0)).all()  # no point that near: the model sees none
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="scene_radius must be a number of metres >= 0"):
+            Predictor(model, dt=0.4, scene_radius=bad)
+
+
 def test_replay_hands_a_scene_model_the_recordings_points(tmp_path):
     """hst replay's library call: a model that reads scene points gets the recording's (its first forecast
     equals a Predictor given them by hand); a recording without points is refused before anything is

@@ -1,5 +1,6 @@
 """scripts/ros1_node.py against a real ROS 1: a rosmaster, tf2 and rospy messages (Debian's packages:
-``apt install python3-rospy python3-rosmaster python3-tf2-ros python3-visualization-msgs python3-sensor-msgs``;
+``apt install python3-rospy python3-rosmaster python3-tf2-ros python3-visualization-msgs python3-sensor-msgs
+python3-nav-msgs``;
 ``scripts/test-ros1.sh`` installs them where it may). The node runs in this environment's Python with
 the system's ROS packages after its own; tests/ros1_driver.py, in the system's Python, plays the robot."""
 
@@ -27,16 +28,19 @@ def ros_packages() -> str | None:
     """The folder the system's Python finds rospy in, or None without ROS 1."""
     if not Path(SYSTEM_PYTHON).exists() or shutil.which("rosmaster") is None:
         return None
-    found = subprocess.run([SYSTEM_PYTHON, "-c", "import os, rospy, tf2_ros, visualization_msgs.msg, sensor_msgs.msg; "
-                            "print(os.path.dirname(os.path.dirname(rospy.__file__)))"], capture_output=True, text=True)
+    found = subprocess.run([SYSTEM_PYTHON, "-c", "import os, rospy, tf2_ros, visualization_msgs.msg, sensor_msgs.msg, "
+                            "nav_msgs.msg; print(os.path.dirname(os.path.dirname(rospy.__file__)))"],
+                           capture_output=True, text=True)
     return found.stdout.strip() if found.returncode == 0 else None
 
 
 PACKAGES = ros_packages()
 if PACKAGES is None:
     if os.environ.get("HSTORCH_REQUIRE_ROS1"):
-        pytest.fail("HSTORCH_REQUIRE_ROS1 is set, but there is no ROS 1 here (rosmaster, rospy, tf2_ros, sensor_msgs)")
-    pytest.skip("no ROS 1 here (rosmaster and the system Python's rospy, tf2_ros, visualization_msgs, sensor_msgs); "
+        pytest.fail("HSTORCH_REQUIRE_ROS1 is set, but there is no ROS 1 here (rosmaster, rospy, tf2_ros, sensor_msgs, "
+                    "nav_msgs)")
+    pytest.skip("no ROS 1 here (rosmaster and the system Python's rospy, tf2_ros, visualization_msgs, sensor_msgs, "
+                "nav_msgs); "
                 "`bash scripts/test-ros1.sh` installs them on Debian and runs these tests", allow_module_level=True)
 
 
@@ -94,6 +98,38 @@ def test_the_ros1_node_predicts_the_robots_people_in_the_fixed_frame(ros_env, tm
     assert_markers_are_the_forecast(out, modes=2)
     text = log.read_text()
     assert "no transform nowhere -> odom" in text and "frame skipped" in text
+
+
+def test_the_ros1_node_puts_a_latched_map_in_the_fixed_frame(ros_env, tmp_path):
+    """map_topic: a map server's latched OccupancyGrid in the frame map and the map's pose in odom on
+    /tf_static, both published before the node subscribes: the markers of a model that reads scene
+    points are, at every frame, the forecast of a Predictor given the map's occupied cells moved into odom."""
+    pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+    from test_ros_bridge import scene_model
+
+    from hstorch import Predictor
+    from hstorch.data.maps import occupied_points
+
+    env, running = ros_env
+    log = tmp_path / "node.log"
+    ck = scene_model(tmp_path)
+    start_node(env, running, log, people_topic="/tracked", people_type="visualization_msgs/MarkerArray",
+               fixed_frame="odom", modes=2, marker_ns="people", checkpoint=ck, map_topic="/map")
+    steps = 6
+    driver = subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_driver.py"), str(tmp_path / "out.json"),
+                             str(steps), "--map"], env=env, capture_output=True, text=True, timeout=240)
+    assert driver.returncode == 0, driver.stderr + log.read_text()
+    time.sleep(0.5)
+    out = json.loads((tmp_path / "out.json").read_text())
+    grid = out["map"]
+    cells = np.array(grid["cells"]).reshape(grid["height"], grid["width"])
+    local = occupied_points(cells > 65, grid["resolution"], grid["origin"], 0.25)
+    x0, y0, yaw = grid["pose"]
+    c, s = math.cos(yaw), math.sin(yaw)
+    walls = np.stack([x0 + c * local[:, 0] - s * local[:, 1], y0 + s * local[:, 0] + c * local[:, 1]], 1)
+    assert f"{len(walls)} scene points from the map (map)" in log.read_text()
+    assert len(out["markers"]) == steps
+    assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls, scene_radius=15.0))
 
 
 def test_a_people_type_not_installed_is_named(ros_env, tmp_path):

@@ -1,5 +1,5 @@
 """scripts/ros2_node.py on a real rclpy (the ROS 2 wheels on PyPI: ``pip install ros-rclpy
-ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs``; ``scripts/test-ros2.sh`` installs them
+ros-rmw-fastrtps-cpp ros-visualization-msgs ros-geometry-msgs ros-nav-msgs``; ``scripts/test-ros2.sh`` installs them
 and runs this): real DDS topics, message classes, parameters and stamps. Those wheels have no
 tf2_ros, so the people are published in the fixed frame; the tf lookups are tested against stand-ins
 (tests/test_ros2_node.py) and, through the same bridge, against a real ROS 1 (tests/test_ros1_node.py)."""
@@ -50,6 +50,49 @@ def test_the_ros2_node_on_real_rclpy_publishes_the_forecast(tmp_path):
     assert len(out["markers"]) == steps  # none for the frame back in time
     assert_markers_are_the_forecast(out, modes=2)
     assert "frame skipped" in text
+
+
+def test_the_ros2_node_takes_a_latched_map_for_a_scene_model(tmp_path):
+    """map_topic: a map server's OccupancyGrid, published (transient local) before the node starts, reaches
+    it: the markers of a model that reads scene points are, at every frame, the forecast of a Predictor
+    given the map's occupied cells."""
+    pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+    import numpy as np
+    from test_ros_bridge import scene_model
+
+    from hstorch import Predictor
+    from hstorch.data.maps import occupied_points
+
+    ck = scene_model(tmp_path)
+    env = {**os.environ, "ROS_DOMAIN_ID": str(random.randrange(1, 100)), "ROS_LOG_DIR": str(tmp_path),
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_LOCALHOST_ONLY": "1"}
+    steps = 6
+    driver = subprocess.Popen([sys.executable, str(ROOT / "tests" / "ros2_driver.py"), str(tmp_path / "out.json"),
+                               str(steps), "map"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = (tmp_path / "node.log").open("w")
+    node = None
+    try:
+        assert driver.stdout.readline().strip() == "map published", driver.stderr.read()
+        node = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "ros2_node.py"), "--ros-args", "-p",
+                                 "people_topic:=/tracked", "-p", "people_type:=visualization_msgs/msg/MarkerArray",
+                                 "-p", "marker_ns:=people", "-p", "modes:=2", "-p", f"checkpoint:={ck}", "-p",
+                                 "map_topic:=/map"], env=env, stdout=log, stderr=subprocess.STDOUT)
+        _, err = driver.communicate(timeout=240)
+    finally:
+        driver.kill()
+        if node is not None:
+            node.terminate()
+            node.wait(20)
+        log.close()
+    text = (tmp_path / "node.log").read_text()
+    assert driver.returncode == 0, err + text
+    out = json.loads((tmp_path / "out.json").read_text())
+    grid = out["map"]
+    cells = np.array(grid["cells"]).reshape(grid["height"], grid["width"])
+    walls = occupied_points(cells > 65, grid["resolution"], grid["origin"], 0.25)
+    assert f"{len(walls)} scene points from the map (odom)" in text
+    assert len(out["markers"]) == steps
+    assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls, scene_radius=15.0))
 
 
 def test_a_replays_bag_reads_into_rclpys_messages(tmp_path):

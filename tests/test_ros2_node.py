@@ -90,6 +90,7 @@ class Node:
 
     def __init__(self, name: str) -> None:
         self.name, self.published, self.subscriptions, self.logged = name, [], [], []
+        self.qos: dict[str, object] = {}  # each subscription's QoS, by topic
         self.topics: dict[str, list] = {}  # what each publisher published; ~/markers' is self.published
 
     def declare_parameter(self, name, default):  # noqa: ANN001, ANN201
@@ -101,10 +102,22 @@ class Node:
 
     def create_subscription(self, typ, topic, callback, qos):  # noqa: ANN001, ANN201
         self.subscriptions.append((typ, topic, callback))
+        self.qos[topic] = qos
 
     def get_logger(self):  # noqa: ANN201
         return SimpleNamespace(info=lambda m, **k: self.logged.append(("info", m)),
                                warning=lambda m, **k: self.logged.append(("warning", m)))
+
+
+class Time:
+    """rclpy.time.Time as seconds: ``Time()`` (tf's latest) is 0, ``Time.from_msg(stamp)`` the stamp's."""
+
+    def __new__(cls, seconds: float = 0.0) -> float:  # type: ignore[misc]
+        return float(seconds)
+
+    @staticmethod
+    def from_msg(stamp) -> float:  # noqa: ANN001
+        return stamp.sec + stamp.nanosec * 1e-9
 
 
 def stand_ins() -> dict[str, types.ModuleType]:
@@ -117,8 +130,11 @@ def stand_ins() -> dict[str, types.ModuleType]:
         "rclpy": module("rclpy", init=lambda: None, spin=lambda node: None, try_shutdown=lambda: None),
         "rclpy.node": module("rclpy.node", Node=Node),
         "rclpy.duration": module("rclpy.duration", Duration=lambda seconds: seconds),
-        "rclpy.time": module("rclpy.time", Time=SimpleNamespace(
-            from_msg=lambda stamp: stamp.sec + stamp.nanosec * 1e-9)),
+        "rclpy.time": module("rclpy.time", Time=Time),
+        "rclpy.qos": module("rclpy.qos", QoSProfile=lambda **kw: SimpleNamespace(**kw),
+                            DurabilityPolicy=SimpleNamespace(TRANSIENT_LOCAL="transient_local")),
+        "nav_msgs": module("nav_msgs"),
+        "nav_msgs.msg": module("nav_msgs.msg", OccupancyGrid=type("OccupancyGrid", (), {})),
         "people_msgs": module("people_msgs"),
         "people_msgs.msg": module("people_msgs.msg", People=type("People", (), {})),
         "sensor_msgs": module("sensor_msgs"),
@@ -271,3 +287,39 @@ def test_people_published_as_markers_take_their_markers_header(node_module):
     spheres = {m.id: (m.pose.position.x, m.pose.position.y) for m in node.published[-1].markers if m.type == SPHERE}
     np.testing.assert_allclose([spheres[a] for a in range(2)], reference.predictor.predict().most_likely[:, -1],
                                atol=1e-4)
+
+
+def test_a_map_topic_gives_a_scene_model_its_walls_in_the_fixed_frame(node_module, tmp_path):
+    """map_topic, a map server's latched OccupancyGrid in the map frame: the node subscribes with transient
+    local durability; while tf has no map -> odom the map waits and the people are skipped (the model has no
+    scene yet), then the next people message places it with tf's latest transform and the forecasts come;
+    the shipped position-only model leaves the topic alone."""
+    from test_ros_bridge import a_hall, occupancy_grid, scene_model
+
+    from hstorch.deploy.ros import map_points
+
+    Node.overrides = {"fixed_frame": "odom", "checkpoint": str(scene_model(tmp_path)), "map_topic": "/map"}
+    node = node_module.HSTNode()
+    subs = {topic: callback for _, topic, callback in node.subscriptions}
+    assert set(subs) == {"/people", "/map"} and node.qos["/map"].durability == "transient_local"
+    ts = typestore(True)
+    msg = occupancy_grid(ts, "map", a_hall(), origin=(-3.0, 1.0, 0.0))
+    subs["/map"](msg)
+    subs["/people"](people(ts, T0, "odom", {1: (2.0, 0.0)}))
+    warnings = [m for kind, m in node.logged if kind == "warning"]
+    assert node.bridge.predictor.scene_points is None and not node.published
+    assert any("no transform map -> odom yet, the map waits" in m for m in warnings)
+    assert any("frame skipped" in m and "reads static scene points" in m for m in warnings)
+    Buffer.frames["map"] = lambda t: (rot_z(0.5), (2.0, -1.0, 0.0))  # tf now has the map in odom
+    for k in range(1, 4):
+        subs["/people"](people(ts, T0 + 0.4 * k, "odom", {1: (2.0 + 0.4 * k, 0.0)}))
+    assert len(node.published) == 3
+    assert ("odom", "map", 0.0) in Buffer.calls  # the latest transform
+    local = map_points(msg)
+    c, s = math.cos(0.5), math.sin(0.5)
+    np.testing.assert_allclose(node.bridge.predictor.scene_points, np.stack(
+        [2.0 + c * local[:, 0] - s * local[:, 1], -1.0 + s * local[:, 0] + c * local[:, 1]], 1), atol=1e-6)
+    assert any("scene points from the map (map)" in m for kind, m in node.logged if kind == "info")
+    Node.overrides = {"fixed_frame": "odom", "map_topic": "/map"}
+    plain = node_module.HSTNode()
+    assert len(plain.subscriptions) == 1 and any("reads no scene points" in m for _, m in plain.logged)

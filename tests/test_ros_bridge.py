@@ -28,10 +28,14 @@ def marker() -> Msg:
 TYPES = MessageTypes(Marker=marker, MarkerArray=lambda: Msg(markers=None), Point=lambda: Msg(x=0.0, y=0.0, z=0.0))
 
 
+def ros1_store(ts) -> bool:  # noqa: ANN001
+    return any(name == "seq" for name, _ in ts.fielddefs["std_msgs/msg/Header"][1])
+
+
 def people(ts, t: float, frame: str, positions: dict):  # noqa: ANN001, ANN201
     T = ts.types
     sec = math.floor(t)
-    header = T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](
+    header = T["std_msgs/msg/Header"](**({"seq": 0} if ros1_store(ts) else {}), stamp=T["builtin_interfaces/msg/Time"](
         sec=sec, nanosec=round((t - sec) * 1e9)), frame_id=frame)
     Point = T["geometry_msgs/msg/Point"]
     return T["people_msgs/msg/People"](header=header, people=[
@@ -166,7 +170,6 @@ def test_a_node_gives_a_scene_model_the_points_of_its_scene_points_file(tmp_path
     table.to_parquet(tmp_path / "walls.parquet")
     np.save(tmp_path / "walls.npy", walls)
     params = {"checkpoint": str(tmp_path / "ck"), "pretrained": "", "marker_ns": "", "modes": 2, "fixed_frame": ""}
-    assert node_bridge(params).predictor.scene_points is None  # none given: predict() will say what is missing
     for name in ("walls.csv", "walls.parquet", "walls.npy"):
         bridge = node_bridge({**params, "scene_points": str(tmp_path / name)})
         np.testing.assert_allclose(bridge.predictor.scene_points, walls)
@@ -181,3 +184,116 @@ def test_a_node_gives_a_scene_model_the_points_of_its_scene_points_file(tmp_path
     with pytest.raises(ValueError, match="reads no scene points"):
         node_bridge({**params, "checkpoint": "", "pretrained": "eth_ucy-zara1",
                      "scene_points": str(tmp_path / "walls.csv")})
+
+
+def occupancy_grid(ts, frame: str, cells: np.ndarray, resolution: float = 0.1,  # noqa: ANN001, ANN201
+                   origin: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+    """A nav_msgs/OccupancyGrid of rosbags: ``cells`` [H, W] in percent (-1 unknown), row 0 the lowest y."""
+    T = ts.types
+    h, w = cells.shape
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=origin[0], y=origin[1], z=0.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(origin[2] / 2),
+                                                      w=math.cos(origin[2] / 2)))
+    stamp = T["builtin_interfaces/msg/Time"](sec=int(T0), nanosec=0)
+    return T["nav_msgs/msg/OccupancyGrid"](
+        header=T["std_msgs/msg/Header"](**({"seq": 0} if ros1_store(ts) else {}), stamp=stamp, frame_id=frame),
+        info=T["nav_msgs/msg/MapMetaData"](map_load_time=stamp, resolution=resolution, width=w, height=h, origin=pose),
+        data=cells.astype(np.int8).reshape(-1))
+
+
+def a_hall() -> np.ndarray:
+    """[30, 80] cells of 0.1 m: a wall along y = 2.55 m (row 25), one at x = 7.05 m (column 70), unknown
+    cells below them and a cell of 50% (below map_server's 65% threshold)."""
+    cells = np.zeros((30, 80), np.int16)
+    cells[25, :] = 100
+    cells[:, 70] = 100
+    cells[:5, :5] = -1
+    cells[10, 10] = 50
+    return cells
+
+
+def scene_model(tmp_path):  # noqa: ANN001, ANN201
+    """A small untrained model with a point-cloud scene encoder, saved as a checkpoint folder."""
+    import torch
+
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+    from hstorch.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity",
+                                     scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    save_checkpoint(tmp_path / "ck", HumanSceneTransformer(cfg).eval(), {"dt": 0.4})
+    return tmp_path / "ck"
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_a_map_message_becomes_the_scene_points_in_the_fixed_frame(tmp_path, ros1):
+    """An OccupancyGrid's occupied cells (above 65%) become the predictor's scene points, a point per
+    0.25 m square; with the map frame's pose in the fixed frame they are moved into it; a map in another
+    frame without a pose, people in another frame than the map's, an empty map and a model that reads no
+    points are refused."""
+    from hstorch.data.maps import occupied_points
+    from hstorch.deploy.ros import map_points
+
+    ts = typestore(ros1)
+    cells = a_hall()
+    msg = occupancy_grid(ts, "map", cells, origin=(-3.0, 1.0, 0.0))
+    want = occupied_points(cells > 65, np.float32(0.1), (-3.0, 1.0, 0.0), 0.25)
+    np.testing.assert_allclose(map_points(msg), want, atol=1e-6)
+    assert len(map_points(msg, spacing=0.0)) == 80 + 30 - 1  # every wall cell; not the unknown or the 50% ones
+    assert len(map_points(msg, occupied=0.4, spacing=0.0)) == 80 + 30  # the 50% cell too
+    turned = occupancy_grid(ts, "map", cells, origin=(-3.0, 1.0, 0.3))  # the origin's orientation: a yaw
+    np.testing.assert_allclose(map_points(turned), occupied_points(cells > 65, np.float32(0.1), (-3.0, 1.0, 0.3)),
+                               atol=1e-6)
+
+    bridge = RosBridge(Predictor.from_checkpoint(scene_model(tmp_path)))
+    assert bridge.on_map(msg) == len(want)
+    np.testing.assert_allclose(bridge.predictor.scene_points, want, atol=1e-6)
+    with pytest.raises(ValueError, match="people in 'odom', the map in 'map': set the node's fixed_frame"):
+        bridge.on_people(people(ts, T0, "odom", {0: (0.0, 0.0)}))
+    for k in range(4):  # people in the map's frame
+        bridge.on_people(people(ts, T0 + 0.4 * k, "map", {i: walker(i, 0.4 * k) for i in range(2)}))
+    assert np.isfinite(bridge.predictor.predict().means).all()
+
+    fixed = RosBridge(bridge.predictor, frame_id="odom")
+    with pytest.raises(ValueError, match="the map is in 'map', the people are predicted in 'odom'"):
+        fixed.on_map(msg)
+    pose = (2.0, -1.0, 0.5)  # the map frame in odom
+    fixed.on_map(msg, pose=pose)
+    c, s = math.cos(0.5), math.sin(0.5)
+    np.testing.assert_allclose(fixed.predictor.scene_points,
+                               np.stack([2.0 + c * want[:, 0] - s * want[:, 1], -1.0 + s * want[:, 0] + c * want[:, 1]],
+                                        1), atol=1e-6)
+    with pytest.raises(ValueError, match="has no cell occupied above 0.65"):
+        fixed.on_map(occupancy_grid(ts, "map", np.zeros((4, 4), np.int16)), pose=pose)
+    short = occupancy_grid(ts, "map", cells)
+    short.data = short.data[:-3]
+    with pytest.raises(ValueError, match="data holds 2397 cells, its info 80 x 30 = 2400"):
+        fixed.on_map(short, pose=pose)
+    with pytest.raises(ValueError, match="reads no scene points"):
+        RosBridge(Predictor.from_pretrained("eth_ucy-zara1")).on_map(msg)
+
+
+def test_a_node_needs_the_scene_points_a_scene_model_reads(tmp_path):
+    """node_bridge: a scene model with neither scene_points nor map_topic is refused at start; a map's YAML
+    is a scene_points file, read a point per map_spacing metres; scene_radius reaches the Predictor."""
+    from PIL import Image
+
+    from hstorch.deploy.ros import node_bridge
+
+    params = {"checkpoint": str(scene_model(tmp_path)), "pretrained": "", "marker_ns": "", "modes": 2,
+              "fixed_frame": ""}
+    with pytest.raises(ValueError, match="give the node scene_points .* or map_topic"):
+        node_bridge(params)
+    bridge = node_bridge({**params, "map_topic": "/map", "scene_radius": 15.0})
+    assert bridge.predictor.scene_points is None and bridge.predictor.scene_radius == 15.0
+    assert node_bridge({**params, "map_topic": "/map", "scene_radius": 0.0}).predictor.scene_radius is None
+    img = np.full((20, 40), 254, np.uint8)
+    img[0, :] = 0
+    Image.fromarray(img, mode="L").save(tmp_path / "map.pgm")
+    (tmp_path / "map.yaml").write_text("image: map.pgm\nresolution: 0.05\norigin: [-1.0, 0.0, 0.0]\n")
+    for spacing, n in ((0.25, 8), (0.0, 40)):
+        got = node_bridge({**params, "scene_points": str(tmp_path / "map.yaml"), "map_spacing": spacing})
+        assert got.predictor.scene_points.shape == (n, 2)
+        np.testing.assert_allclose(got.predictor.scene_points[:, 1], 0.975)  # the top row of pixels: y 0.95..1

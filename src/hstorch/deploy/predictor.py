@@ -32,6 +32,7 @@ import torch
 
 from .._summary import count
 from ..data.dataset import SceneBatch
+from ..data.maps import SPACING, read_map_yaml
 from ..data.readers import canonical_column
 from ..data.schema import (
     FAR_APART,
@@ -339,15 +340,23 @@ def _load_forecaster(spec: str | Path, dt: float | None) -> tuple[Forecaster, fl
     return load_model(file), _model_step(dt, recorded_dt(file), str(file))
 
 
-def read_scene_points(path: str | Path) -> np.ndarray:
+def read_scene_points(path: str | Path, spacing: float = SPACING) -> np.ndarray:
     """Static scene points ``[P, 2]`` from a file: a table (CSV, or Parquet for a ``.parquet`` name) with
-    columns ``x`` and ``y`` in metres (others ignored), or a ``.npy`` array ``[P, 2]``; checked as
-    :meth:`Predictor.set_scene_points` checks them, the errors naming the file."""
+    columns ``x`` and ``y`` in metres (others ignored), a ``.npy`` array ``[P, 2]``, or a robot's map, the
+    ``.yaml`` ROS's map_saver writes beside its image (its occupied cells, a point per ``spacing`` metres:
+    :func:`hstorch.data.maps.read_map_yaml`); checked as :meth:`Predictor.set_scene_points` checks them,
+    the errors naming the file."""
     f = Path(path)
     if not f.is_file():
-        raise FileNotFoundError(f"{f}: no such file (scene points: a table with x and y columns, or a .npy [P, 2])")
+        raise FileNotFoundError(f"{f}: no such file (scene points: a table with x and y columns, a .npy [P, 2] "
+                                "or a map's .yaml)")
+    map_points = read_map_yaml(f, spacing) if f.suffix in (".yaml", ".yml") else None  # (its errors name it)
     try:
-        if f.suffix == ".npy":
+        if map_points is not None:
+            pts = map_points
+            if not len(pts):
+                raise ValueError("the map has no occupied cell")
+        elif f.suffix == ".npy":
             pts = np.load(f, allow_pickle=False)
         else:
             table = pd.read_parquet(f) if f.suffix == ".parquet" else pd.read_csv(f)
@@ -437,6 +446,9 @@ class Predictor:
         scene_points: ``[P, 2]`` static scene points in the caller's frame (walls, a map's occupied cells: what
             the model's recordings held as ``meta["scene_points"]``), for a model with a point-cloud scene
             encoder (``HSTConfig.scene_encoder='points'``), which needs them; ``set_scene_points`` changes them.
+        scene_radius: hand the model only the static scene points within this many metres of the box around
+            the people it predicts (their observed positions), not all of a large map: the attention to the
+            scene costs time in proportion to the points (a crowd's room: 300 points, 20 x 14 m). None: all.
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -447,7 +459,8 @@ class Predictor:
     def __init__(self, model: Forecaster | str | Path, dt: float | None = None, *, num_hist: int | None = None,
                  num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
                  restart_on_jump: bool = True, online_cov_scale: bool | OnlineCovScale = False,
-                 scene_points: Any = None, device: str | torch.device = "cpu", bf16: bool = False) -> None:
+                 scene_points: Any = None, scene_radius: float | None = None, device: str | torch.device = "cpu",
+                 bf16: bool = False) -> None:
         if isinstance(model, (str, Path)):
             model, dt = _load_forecaster(model, dt)
         cfg = getattr(model, "cfg", None)
@@ -494,6 +507,9 @@ class Predictor:
                              "yet, only scene_encoder='points'")
         self.wants_scene_points = encoder == "points"
         self._scene_points: np.ndarray | None = None  # [P, 2] float64, the caller's frame
+        if scene_radius is not None and not (scene_radius >= 0 and math.isfinite(scene_radius)):
+            raise ValueError(f"scene_radius must be a number of metres >= 0 (or None: every point), got {scene_radius}")
+        self.scene_radius = None if scene_radius is None else float(scene_radius)
         if scene_points is not None:
             self.set_scene_points(scene_points)
         self.robot_position = np.zeros(2)
@@ -959,7 +975,7 @@ class Predictor:
                 raise RuntimeError("this model reads static scene points (HSTConfig.scene_encoder='points'): give "
                                    "them in your frame, Predictor(..., scene_points=[P, 2]) or "
                                    "set_scene_points(...), as its training recordings held them (walls, a map)")
-            parts = [] if self._scene_points is None else [self._scene_points - ref]
+            parts = [] if self._scene_points is None else [self._near(self._scene_points, pos) - ref]
             if self.memory_cell:  # the scene memory around the agents' mean last observed position
                 parts.append(self.memory(centre_of(pos, H)) - ref)
             pts = np.concatenate(parts) if parts else np.zeros((0, 2))
@@ -993,6 +1009,15 @@ class Predictor:
         best = int(weights.argmax())
         last_seen = self._times[self._last_slots, -1]
         return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen)
+
+    def _near(self, points: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """``points`` [P, 2] within ``scene_radius`` of the box around the positions ``pos`` [A, H, 2]."""
+        if self.scene_radius is None:
+            return points
+        flat = pos.reshape(-1, 2)
+        flat = flat[np.isfinite(flat[:, 0])]
+        lo, hi = flat.min(0) - self.scene_radius, flat.max(0) + self.scene_radius
+        return points[((points >= lo) & (points <= hi)).all(1)]
 
     def _keep(self, times: np.ndarray, means: np.ndarray, tril: np.ndarray, logits: np.ndarray) -> None:
         """Keep this forecast (unscaled) to score it when its steps are past, and score the kept ones' steps

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..data.maps import SPACING, occupied_points
 from ..data.rosbag import _frame, _person, _stamp, decode_image, message_header, people_list
 from ..pose.skeleton import BONES
 from .predictor import Forecast, Predictor, read_scene_points
@@ -60,6 +61,7 @@ class RosBridge:
         self._seen: dict[Hashable, tuple[float, float]] | None = None  # the last people, in the fixed frame
         self._posed: tuple[float, dict[Hashable, tuple[np.ndarray, float]]] | None = None  # from the camera
         self._poses: dict[Hashable, tuple[np.ndarray, float]] = {}  # those the last people message got
+        self._map_frame: str | None = None  # the frame of the map on_map placed as it came (no pose)
 
     def detections(self, msg: Any) -> tuple[float, str, dict[Hashable, tuple[float, float]]]:
         """``(stamp in seconds, frame_id, {id: (x, y)})`` of one people message (deletion markers,
@@ -90,6 +92,9 @@ class RosBridge:
         stamp, frame, people = self.detections(msg)
         if not stamp:
             raise ValueError("the people message has no header stamp: hst needs the time each frame was seen")
+        if robot_pose is None and frame and self._map_frame and frame != self._map_frame:
+            raise ValueError(f"people in {frame!r}, the map in {self._map_frame!r}: set the node's fixed_frame, "
+                             "so that tf puts both in it")
         frames: dict[Hashable, Any] = dict(people)
         c, s = 1.0, 0.0
         if robot_pose is not None:
@@ -141,6 +146,30 @@ class RosBridge:
         posed = poser.estimate(decode_image(msg, kind), intrinsics, cam_rot, cam_pos, self._seen, ground=ground)
         self._posed = (stamp, posed)
         return len(posed)
+
+    def on_map(self, msg: Any, pose: tuple[float, float, float] | None = None, occupied: float = 0.65,
+               spacing: float = SPACING) -> int:
+        """A ``nav_msgs/OccupancyGrid`` (a map) as the predictor's static scene points (:func:`map_points`),
+        for a model that reads them; returns how many. ``pose`` ``(x, y, yaw)``: the pose of the map's frame
+        in the frame the people are predicted in (the fixed frame; a tf lookup in the node), for a map in
+        another frame. Raises ValueError for a map in another frame than the bridge's without a pose, for a
+        map with no occupied cell and for a model that reads no scene points."""
+        if not self.predictor.wants_scene_points:
+            raise ValueError("this model reads no scene points (its HSTConfig.scene_encoder is not 'points')")
+        frame = _frame(getattr(msg, "header", None))
+        if pose is None and frame and self.frame_id and frame != self.frame_id:
+            raise ValueError(f"the map is in {frame!r}, the people are predicted in {self.frame_id!r}: the map's "
+                             "pose in that frame is needed (the node's fixed_frame and tf)")
+        pts = map_points(msg, occupied=occupied, spacing=spacing)
+        if not len(pts):
+            raise ValueError(f"the map ({msg.info.width} x {msg.info.height} cells) has no cell occupied "
+                             f"above {occupied:g}")
+        if pose is not None:
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            pts = np.stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]], 1)
+        self.predictor.set_scene_points(pts)
+        self._map_frame = frame if pose is None else None
+        return len(pts)
 
     def markers(self, forecast: Forecast, types: MessageTypes, stamp: Any = None, width: float = 0.05) -> Any:
         """:func:`forecast_marker_array` of ``forecast`` in the bridge's frame, its ``modes`` likeliest modes."""
@@ -271,16 +300,37 @@ def _marker(types: MessageTypes, frame_id: str, stamp: Any, ns: str = "", ident:
     return marker
 
 
+def map_points(msg: Any, occupied: float = 0.65, spacing: float = SPACING) -> np.ndarray:
+    """``[P, 2]`` points (metres, the map's frame) of a ``nav_msgs/OccupancyGrid``'s cells occupied above
+    ``occupied`` (a probability: its values are percent, -1 unknown), a point per ``spacing``-metre
+    square (:func:`hstorch.data.maps.occupied_points`); read by field names (rclpy, rospy or rosbags)."""
+    info = msg.info
+    w, h = int(info.width), int(info.height)
+    data = np.asarray(msg.data, dtype=np.int16)
+    if data.size != w * h:
+        raise ValueError(f"the map's data holds {data.size} cells, its info {w} x {h} = {w * h}")
+    o = info.origin
+    return occupied_points(data.reshape(h, w) > 100 * occupied, float(info.resolution),
+                           (o.position.x, o.position.y, yaw_of(o.orientation)), spacing)
+
+
 def node_bridge(params: Mapping[str, Any]) -> RosBridge:
     """What a node (scripts/ros2_node.py, scripts/ros1_node.py) builds from its parameters: the Predictor
-    of ``checkpoint`` or ``pretrained`` (with ``scene_points``, a file of static scene points in
-    ``fixed_frame``, for a model that reads them: :func:`~hstorch.deploy.predictor.read_scene_points`), then
-    the bridge (``marker_ns``, ``modes``, ``fixed_frame``). The garbage collector's objects so far are
-    frozen: no collector pauses mid-frame for them (docs/deploy.md)."""
-    predictor = (Predictor.from_checkpoint(params["checkpoint"]) if params["checkpoint"]
-                 else Predictor.from_pretrained(params["pretrained"]))
+    of ``checkpoint`` or ``pretrained`` (for a model that reads static scene points: ``scene_points``, a file
+    of them in ``fixed_frame``, :func:`~hstorch.deploy.predictor.read_scene_points`, a map's YAML read a
+    point per ``map_spacing`` metres; or ``map_topic``, for the node to give :meth:`RosBridge.on_map`; and
+    ``scene_radius``, the Predictor's, 0 for every point), then the bridge (``marker_ns``, ``modes``,
+    ``fixed_frame``). The garbage collector's objects so far are frozen: no collector pauses mid-frame for
+    them (docs/deploy.md)."""
+    radius = float(params.get("scene_radius") or 0.0) or None
+    predictor = (Predictor.from_checkpoint(params["checkpoint"], scene_radius=radius) if params["checkpoint"]
+                 else Predictor.from_pretrained(params["pretrained"], scene_radius=radius))
     if params.get("scene_points"):
-        predictor.set_scene_points(read_scene_points(params["scene_points"]))
+        spacing = float(params.get("map_spacing", SPACING))
+        predictor.set_scene_points(read_scene_points(params["scene_points"], spacing))
+    elif predictor.wants_scene_points and not predictor.memory_cell and not params.get("map_topic"):
+        raise ValueError("this model reads static scene points (walls, a map): give the node scene_points (a file "
+                         "of them in the fixed frame) or map_topic (a nav_msgs/OccupancyGrid topic)")
     gc.collect()
     gc.freeze()
     return RosBridge(predictor, marker_ns=params["marker_ns"] or None, modes=int(params["modes"]),
@@ -319,6 +369,12 @@ def rotation_of(q: Any) -> np.ndarray:
     from ..data.rosbag import _quat_to_matrix
 
     return _quat_to_matrix(np.array([[q.x, q.y, q.z, q.w]], np.float64))[0]
+
+
+def pose_of(tf: Any) -> tuple[float, float, float]:
+    """``(x, y, yaw)`` of a ``geometry_msgs/TransformStamped`` (a tf lookup's answer)."""
+    t = tf.transform.translation
+    return (t.x, t.y, yaw_of(tf.transform.rotation))
 
 
 def yaw_of(q: Any) -> float:
