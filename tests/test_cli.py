@@ -937,3 +937,51 @@ def test_per_agent_rows_name_the_agents_a_transform_left_in_their_order():
     evaluate(create_model("constant-velocity"), WindowDataset([rec], ds.spec, transform=ObservedSteps(1)),
              progress=False, per_agent=once)
     assert pd.concat(once)["speed"].isna().all() and (pd.concat(once)["observed"] == 1).all()
+
+
+def test_convert_gives_every_recording_the_scene_points_of_a_map(tmp_path, capsys):
+    """--scene-points: a robot's map (map_saver's YAML and image) or a table becomes each converted
+    recording's static scene (meta scene_points, what a scene model's windows read); points nowhere near
+    the tracks are warned about, a bad file stops the command before anything is written."""
+    from PIL import Image
+
+    from hstorch.data.maps import read_map_yaml
+
+    img = np.full((40, 80), 254, np.uint8)
+    img[0, :] = 0  # a wall along the top: y 1.95 to 2 m
+    Image.fromarray(img, mode="L").save(tmp_path / "map.pgm")
+    (tmp_path / "map.yaml").write_text("image: map.pgm\nresolution: 0.05\norigin: [-1.0, 0.0, 0.0]\n")
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for name in ("a", "b"):
+        pd.DataFrame({"timestamp": np.arange(10) * 0.4, "agent_id": 1, "x": np.linspace(0, 2, 10),
+                      "y": 1.0}).to_csv(logs / f"{name}.csv", index=False)
+    assert main(["data", "convert", str(logs), "--out", str(tmp_path / "o"), "--scene-points",
+                 str(tmp_path / "map.yaml")]) == 0
+    out = capsys.readouterr()
+    assert out.out.count("16 scene points from") == 2 and "warning" not in out.err
+    want = read_map_yaml(tmp_path / "map.yaml")
+    for name in ("a", "b"):
+        rec = Recording.from_parquet(tmp_path / "o" / f"{name}.parquet")
+        np.testing.assert_allclose(rec.scene_points(), want, atol=1e-6)
+    # a table of points a kilometre off: written, with a warning that they lie in another frame
+    pd.DataFrame({"x": [1000.0, 1001.0], "y": [0.0, 0.0]}).to_csv(tmp_path / "far.csv", index=False)
+    assert main(["data", "convert", str(logs / "a.csv"), "--out", str(tmp_path / "far.parquet"), "--scene-points",
+                 str(tmp_path / "far.csv")]) == 0
+    out = capsys.readouterr()
+    assert "2 scene points from" in out.out and "no scene point of" in out.err and "another frame" in out.err
+    # converting the converted recording again: its points are replaced, and said so
+    assert main(["data", "convert", str(tmp_path / "far.parquet"), "--out", str(tmp_path / "again.parquet"),
+                 "--scene-points", str(tmp_path / "map.yaml")]) == 0
+    again = capsys.readouterr().out
+    assert "16 scene points from" in again and "(in place of its own 2)" in again
+    np.testing.assert_allclose(Recording.from_parquet(tmp_path / "again.parquet").scene_points(), want, atol=1e-6)
+    # a bad file: nothing written
+    (tmp_path / "bad.yaml").write_text("image: map.pgm\norigin: [0, 0, 0]\n")
+    with pytest.raises(SystemExit, match="--scene-points .*bad.yaml: field 'resolution' is missing"):
+        main(["data", "convert", str(logs), "--out", str(tmp_path / "none"), "--scene-points",
+              str(tmp_path / "bad.yaml")])
+    with pytest.raises(SystemExit, match="--scene-points .*nowhere.csv: no such file"):
+        main(["data", "convert", str(logs), "--out", str(tmp_path / "none"), "--scene-points",
+              str(tmp_path / "nowhere.csv")])
+    assert not (tmp_path / "none").exists()

@@ -261,3 +261,51 @@ def test_scene_points_lines_set_a_scene_models_walls():
     np.testing.assert_allclose(got[5]["tracks"]["7"]["means"], want.means[want.track_ids.index("7")], atol=1e-4)
     assert answers(served, [json.dumps({"scene_points": None})]) == [{"line": 1, "scene_points": 0}]
     assert "reads no scene points" in answers(predictor(), [json.dumps({"scene_points": walls})])[0]["error"]
+
+
+def test_hst_serve_and_replay_take_a_scene_points_file(tmp_path, monkeypatch, capsys):
+    """--scene-points (a table or a map's YAML) and --scene-radius: hst serve answers with the forecast of
+    a Predictor given those points; hst replay hands them to the model in place of the recording's own;
+    a model that reads none is refused."""
+    import pandas as pd
+
+    from hstorch.data.schema import Recording
+    from hstorch.deploy.replay import replay
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+    from hstorch.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = PRESETS["eth_ucy"].replace(hidden=32, ff=32, num_modes=3, dropout=0.0, anchor="velocity",
+                                     scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    model = HumanSceneTransformer(cfg).eval()
+    save_checkpoint(tmp_path / "ck", model, {"dt": 0.4})
+    walls = np.stack([np.linspace(-2.0, 8.0, 11), np.full(11, 3.0)], 1)
+    far = walls + [80.0, 0.0]
+    pd.DataFrame({"x": np.r_[walls[:, 0], far[:, 0]], "y": np.r_[walls[:, 1], far[:, 1]]}).to_csv(
+        tmp_path / "walls.csv", index=False)
+    lines = [json.dumps(f) for f in frames(4)]
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
+    assert main(["serve", "--checkpoint", str(tmp_path / "ck"), "--scene-points", str(tmp_path / "walls.csv"),
+                 "--scene-radius", "20"]) == 0
+    got = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    want = answers(Predictor(model, dt=0.4, scene_points=walls), lines)  # the far ones beyond 20 m
+    assert got[-1]["tracks"] == want[-1]["tracks"]
+    assert got[-1]["tracks"] != answers(Predictor(model, dt=0.4, scene_points=walls + [0.0, 1.0]), lines)[-1]["tracks"]
+    with pytest.raises(SystemExit, match="--scene-points: this model reads no scene points"):
+        main(["serve", "--pretrained", "eth_ucy-zara1", "--scene-points", str(tmp_path / "walls.csv")])
+    with pytest.raises(SystemExit, match="hst serve: --scene-points .*none.csv: no such file"):
+        main(["serve", "--checkpoint", str(tmp_path / "ck"), "--scene-points", str(tmp_path / "none.csv")])
+    # replay: the file's points in place of the recording's
+    rows = [(0.4 * k, k, i, 0.5 * i + 0.4 * k, 1.0 - 0.1 * i * k) for k in range(8) for i in range(2)]
+    table = pd.DataFrame(rows, columns=["timestamp", "frame", "agent_id", "x", "y"])
+    Recording(table, dt=0.4, name="hall", meta={"scene_points": {"x": [0.0], "y": [9.0]}}).to_parquet(
+        tmp_path / "hall.parquet")
+    assert main(["replay", "--recording", str(tmp_path / "hall.parquet"), "--checkpoint", str(tmp_path / "ck"),
+                 "--scene-points", str(tmp_path / "walls.csv"), "--out", str(tmp_path / "r"), "--gif-frames",
+                 "0"]) == 0
+    assert "22 scene points from" in capsys.readouterr().out
+    walled = Recording(table, dt=0.4, name="hall", meta={"scene_points": {"x": list(np.r_[walls[:, 0], far[:, 0]]),
+                                                                          "y": list(np.r_[walls[:, 1], far[:, 1]])}})
+    by_hand = replay(walled, Predictor(model, dt=0.4), tmp_path / "r2", gif_frames=0, progress=False)
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "r" / "predictions.parquet"),
+                                  pd.read_parquet(by_hand.predictions))

@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
+from .._summary import count
 from ..data.dataset import WindowDataset
 from ..data.windows import WindowSpec
 from ..eval.runner import model_spec
@@ -184,3 +189,47 @@ def eth_ucy_root(data_root: str | None, command: str) -> Path:
         raise SystemExit(f"hst {command}: --data-root {data_root or 'DIR'} {what}. Get the data with "
                          "`hst data download eth_ucy --to DIR`, then pass --data-root DIR")
     return root
+
+
+def scene_points_flags(p: argparse.ArgumentParser, what: str) -> None:
+    """``--scene-points FILE`` (``what`` they are for) and ``--map-spacing``."""
+    p.add_argument("--scene-points", metavar="FILE",
+                   help=f"{what}: a table with x and y (CSV or Parquet), a .npy [P, 2], or a robot's map (the "
+                        ".yaml ROS's map_saver writes: its occupied cells)")
+    p.add_argument("--map-spacing", type=positive(float), default=0.25, metavar="M",
+                   help="--scene-points of a map: metres between its points (default 0.25, as the crowd's walls)")
+
+
+def scene_points_file(command: str, path: str, spacing: float) -> np.ndarray:
+    """The ``--scene-points`` file's ``[P, 2]`` points, or a SystemExit naming the file and what is wrong."""
+    from ..deploy.predictor import read_scene_points
+
+    try:
+        return read_scene_points(path, spacing)
+    except (FileNotFoundError, ValueError) as e:  # (the message names the file)
+        raise SystemExit(f"hst {command}: --scene-points {e}") from None
+
+
+def with_scene_points(command: str, rec, points: np.ndarray, source: str):  # noqa: ANN001, ANN201
+    """``rec`` carrying ``points`` as its static scene (``meta["scene_points"]``), and what to report: how
+    many, whose they replace, and a warning on stderr for points nowhere near the tracks (another frame)."""
+    meta = dict(rec.meta) if isinstance(rec.meta, dict) else {}
+    old = rec.scene_points()
+    meta["scene_points"] = {"x": points[:, 0].tolist(), "y": points[:, 1].tolist()}
+    xy = rec.tracks[["x", "y"]].to_numpy(np.float64)
+    xy = xy[np.isfinite(xy).all(1)]
+    if len(xy):
+        lo, hi = xy.min(0) - NEAR_TRACKS, xy.max(0) + NEAR_TRACKS
+        if not ((points >= lo) & (points <= hi)).all(1).any():
+            print(f"hst {command}: warning: no scene point of {source} lies within {NEAR_TRACKS:g} m of "
+                  f"{rec.name or 'the recording'}'s tracks (x {xy[:, 0].min():.1f} to {xy[:, 0].max():.1f}, "
+                  f"y {xy[:, 1].min():.1f} to {xy[:, 1].max():.1f}; the points x {points[:, 0].min():.1f} to "
+                  f"{points[:, 0].max():.1f}, y {points[:, 1].min():.1f} to {points[:, 1].max():.1f}): are they in "
+                  "another frame? (ROS bags: hst data convert --frame puts the people in the map's)", file=sys.stderr)
+    note = f"; {count(len(points), 'scene point')} from {source}"
+    if old is not None:
+        note += f" (in place of its own {len(old)})"
+    return replace(rec, meta=meta), note
+
+
+NEAR_TRACKS = 20.0  # metres: scene points further than this from every track are another frame's

@@ -12,7 +12,7 @@ from ..data import eth_ucy
 from ..data.readers import READERS, quiet_jump_warning, read_recording, recording_files
 from ..data.rosbag import is_rosbag, read_rosbag
 from ..data.schema import DataFormatError, split_at_jumps
-from ._common import positive, whole_number
+from ._common import positive, scene_points_file, scene_points_flags, whole_number, with_scene_points
 
 
 def cmd_convert_jrdb(args: argparse.Namespace) -> int:
@@ -76,6 +76,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
             raise SystemExit(f"hst data convert: {sources[dest.resolve()]} and {path} would both be written to "
                              f"{dest}; convert them to separate --out folders")
         sources[dest.resolve()] = path
+    # read before anything is written: a bad file stops the command
+    points = scene_points_file("data convert", args.scene_points, args.map_spacing) if args.scene_points else None
     failed: list[Path] = []
     for path, dest in targets:
         try:
@@ -100,10 +102,14 @@ def cmd_convert(args: argparse.Namespace) -> int:
             print(f"hst data convert: error: {e}", file=sys.stderr)
             failed.append(path)
             continue
+        note = ""
+        if points is not None:
+            rec, note = with_scene_points("data convert", rec, points, args.scene_points)
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {count(rec.num_rows, 'row')}, {count(rec.tracks['agent_id'].nunique(), 'agent')}, "
               f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})"
-              + (f"; cut {count(cuts, 'jump')} (a track's rows from its k-th jump on: id <id>~k)" if cuts else ""))
+              + (f"; cut {count(cuts, 'jump')} (a track's rows from its k-th jump on: id <id>~k)" if cuts else "")
+              + note)
     if failed:
         raise SystemExit(f"hst data convert: converted {len(targets) - len(failed)} of {count(len(targets), 'file')}; "
                          f"{len(failed)} could not be read (the errors above), nothing written for them: "
@@ -280,6 +286,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--split-jumps", action="store_true",
                    help="cut a track where it jumps (over 1.5 m at over 10 m/s between two observations: a "
                         "tracker's id switch); the rows after the k-th jump get the id <id>~k")
+    scene_points_flags(c, "static scene points every recording carries (meta scene_points, for a model with "
+                          "scene_encoder='points'), in the recordings' frame")
     c.set_defaults(func=cmd_convert)
 
     i = data.add_parser("info", help="what recordings and ROS bags hold (for a bag: its topics, which hold "

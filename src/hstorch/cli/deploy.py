@@ -10,7 +10,14 @@ from typing import TYPE_CHECKING
 
 from .._summary import count
 from ..data.readers import read_recording
-from ._common import not_over_input, positive, whole_number
+from ._common import (
+    not_over_input,
+    positive,
+    scene_points_file,
+    scene_points_flags,
+    whole_number,
+    with_scene_points,
+)
 
 if TYPE_CHECKING:
     from ..deploy.predictor import Predictor
@@ -59,15 +66,21 @@ def _predictor(args: argparse.Namespace, cmd: str) -> Predictor:
 
     if sum(map(bool, (args.pretrained, args.checkpoint, args.aoti))) != 1:
         raise SystemExit(f"hst {cmd}: pass exactly one of --checkpoint, --pretrained or --aoti")
-    kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale}
+    kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale,
+          "scene_radius": args.scene_radius}
     if args.aoti:  # what the robot runs: the compiled package
         try:
-            return Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
+            predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
         except (FileNotFoundError, ValueError, RuntimeError) as e:
             raise SystemExit(f"hst {cmd} --aoti: {e}") from None
-    if args.pretrained:
-        return Predictor.from_pretrained(args.pretrained, **kw)
-    return Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+    elif args.pretrained:
+        predictor = Predictor.from_pretrained(args.pretrained, **kw)
+    else:
+        predictor = Predictor.from_checkpoint(args.checkpoint, dt=args.model_dt, **kw)
+    if args.scene_points and not predictor.wants_scene_points:
+        raise SystemExit(f"hst {cmd}: --scene-points: this model reads no scene points (its HSTConfig.scene_encoder "
+                         "is not 'points')")
+    return predictor
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -77,6 +90,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from ..deploy.serve import serve_lines, tcp_server
 
     predictor = _predictor(args, "serve")  # loaded once: a bad model fails here, before any line is read
+    points = scene_points_file("serve", args.scene_points, args.map_spacing) if args.scene_points else None
+    if points is not None:
+        predictor.set_scene_points(points)
     import gc
 
     gc.collect()  # what is garbage now is not kept for good
@@ -100,7 +116,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     def fresh() -> Predictor:  # the first connection takes the one loaded, each later one its own (a copy of
         with lock:             # the model too: connections in threads of their own share nothing)
-            return first.pop() if first else _predictor(args, "serve")
+            if first:
+                return first.pop()
+            own = _predictor(args, "serve")
+            if points is not None:
+                own.set_scene_points(points)
+            return own
 
     server = tcp_server(fresh, args.host, args.port, modes=args.modes, covariances=not args.no_cov)
     host, port = server.server_address[:2]
@@ -128,6 +149,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     gc.collect()  # what is garbage now is not kept for good
     gc.freeze()  # as a robot process would (docs/deploy.md): no collection walking torch's objects mid-frame
     rec = read_recording(args.recording, dt=args.dt)
+    if args.scene_points:  # in place of the recording's own: handed to the model and drawn
+        points = scene_points_file("replay", args.scene_points, args.map_spacing)
+        rec, note = with_scene_points("replay", rec, points, args.scene_points)
+        print(f"{rec.name}: {note[2:]}")
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
                  period=args.period, modes=args.modes, bag=args.bag, frame_id=args.frame_id,
                  html_frames=args.html_frames if args.html else 0,
@@ -159,6 +184,11 @@ def _model_flags(p: argparse.ArgumentParser, aoti_use: str) -> None:
     p.add_argument("--max-agents", type=positive(int), default=64, help="tracks per prediction, the closest first")
     p.add_argument("--max-gap", type=positive(float), metavar="S",
                    help="interpolate a track's positions across gaps of at most S seconds (default: 2 model steps)")
+    scene_points_flags(p, "for a model that reads static scene points, its walls or map in the tracks' frame "
+                          "(replay: in place of the recording's own)")
+    p.add_argument("--scene-radius", type=positive(float), metavar="M",
+                   help="hand the model only the scene points within M metres of the box around the people "
+                        "(default: all)")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
