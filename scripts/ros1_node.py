@@ -44,7 +44,7 @@ DEFAULTS = {"pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/p
             "people_type": "people_msgs/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
             "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
             "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": 0.65, "map_spacing": 0.25,
-            "scene_radius": 15.0}
+            "scene_radius": 0.0}
 
 
 def message_class(name: str) -> type:

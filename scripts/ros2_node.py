@@ -14,8 +14,8 @@ published as markers); ``scene_points``: for a model that reads
 static scene points, a file of them in the fixed frame (a table with x and y columns, a .npy [P, 2], or a
 map's .yaml as map_saver writes it); or ``map_topic``, a nav_msgs/msg/OccupancyGrid topic (a map
 server's, latched): its cells occupied above ``map_occupied`` (0.65), a point per ``map_spacing`` metres
-(0.25), put in the fixed frame by tf; ``scene_radius`` (15.0; 0.0 for all): only the points that near
-the people go to the model.
+(0.25), put in the fixed frame by tf; ``scene_radius`` (metres; 0.0, the default: the model's own, all
+points where it has none): only the points that near the people go to the model.
 Publishes ``~/markers`` (visualization_msgs/MarkerArray) and, with
 ``publish_people`` true, ``~/people``: the people as the Predictor holds them, with the camera's
 skeletons and head yaw (hstorch.deploy.ros.people_marker_array).
@@ -64,7 +64,7 @@ class HSTNode(Node):
             ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
             ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
             ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False), ("scene_points", ""),
-            ("map_topic", ""), ("map_occupied", 0.65), ("map_spacing", 0.25), ("scene_radius", 15.0))}
+            ("map_topic", ""), ("map_occupied", 0.65), ("map_spacing", 0.25), ("scene_radius", 0.0))}
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)

@@ -716,17 +716,18 @@ def test_scene_memory_matches_the_windows_the_model_was_trained_on():
 WALLS = np.stack([np.linspace(-2.0, 8.0, 21), np.full(21, 3.0)], 1)  # [21, 2] a wall along y = 3 m
 
 
-@pytest.mark.parametrize("memory", [0.0, 0.5])
-def test_static_scene_points_reach_the_model_as_in_the_training_windows(memory):
+@pytest.mark.parametrize(("memory", "radius"), [(0.0, 0.0), (0.5, 0.0), (0.0, 1.0), (0.5, 1.0)])
+def test_static_scene_points_reach_the_model_as_in_the_training_windows(memory, radius):
     """A model with a point-cloud scene encoder: the Predictor given the recording's static points (and,
-    with a scene memory, remembering the cells) predicts what the model predicts on the same window."""
+    with a scene memory, remembering the cells; with HSTConfig.scene_radius, keeping those near the people,
+    as the windows do) predicts what the model predicts on the same window."""
     from hstorch.data.dataset import collate_scenes
     from hstorch.data.schema import Recording
     from hstorch.data.windows import WindowIndex
     from hstorch.eval.runner import model_spec
 
     cfg = TINY.replace(anchor="velocity", scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"),
-                       scene_memory=memory, scene_memory_points=16)
+                       scene_memory=memory, scene_memory_points=16, scene_radius=radius)
     model = tiny(cfg)
     n, K = 3, 24
     rows = [(0.4 * k, k * 10, i, *walk(k, i)) for k in range(K) for i in range(n)]
@@ -737,8 +738,13 @@ def test_static_scene_points_reach_the_model_as_in_the_training_windows(memory):
     for c in range(K - 12):
         p.update(0.4 * c, {i: walk(c, i) for i in range(n)})
     scene = index.scene(c - 7)  # the window whose current step is c
-    assert len(scene.scene_points) == 21 + (len(p.memory(np.array(walk(c, 1)))) if memory else 0)  # walls, memory
-    assert not memory or len(scene.scene_points) > 21
+    seen = np.array([walk(k, i) for k in range(c - 7, c + 1) for i in range(n)])  # the window's history
+    near = ((WALLS >= seen.min(0) - radius) & (WALLS <= seen.max(0) + radius)).all(1)  # y up to 3 m: the wall
+    walls = 21 if not radius else int(near.sum())
+    assert radius == 0 or 0 < walls < 21
+    assert p.scene_radius == (radius or None)  # the model's own
+    assert len(scene.scene_points) == walls + (len(p.memory(np.array(walk(c, 1)))) if memory else 0)  # walls, memory
+    assert not memory or len(scene.scene_points) > walls
     out = p.predict()
     ref = model.forecast(collate_scenes([scene]))
     np.testing.assert_allclose(out.means, ref.means[0].double().numpy(), atol=1e-4)

@@ -129,7 +129,7 @@ def test_the_ros1_node_puts_a_latched_map_in_the_fixed_frame(ros_env, tmp_path):
     walls = np.stack([x0 + c * local[:, 0] - s * local[:, 1], y0 + s * local[:, 0] + c * local[:, 1]], 1)
     assert f"{len(walls)} scene points from the map (map)" in log.read_text()
     assert len(out["markers"]) == steps
-    assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls, scene_radius=15.0))
+    assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls))
 
 
 def test_a_people_type_not_installed_is_named(ros_env, tmp_path):

@@ -92,7 +92,7 @@ def test_the_ros2_node_takes_a_latched_map_for_a_scene_model(tmp_path):
     walls = occupied_points(cells > 65, grid["resolution"], grid["origin"], 0.25)
     assert f"{len(walls)} scene points from the map (odom)" in text
     assert len(out["markers"]) == steps
-    assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls, scene_radius=15.0))
+    assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls))
 
 
 def test_a_replays_bag_reads_into_rclpys_messages(tmp_path):

@@ -288,7 +288,8 @@ def test_a_node_needs_the_scene_points_a_scene_model_reads(tmp_path):
         node_bridge(params)
     bridge = node_bridge({**params, "map_topic": "/map", "scene_radius": 15.0})
     assert bridge.predictor.scene_points is None and bridge.predictor.scene_radius == 15.0
-    assert node_bridge({**params, "map_topic": "/map", "scene_radius": 0.0}).predictor.scene_radius is None
+    default = node_bridge({**params, "map_topic": "/map", "scene_radius": 0.0})  # the model's own: none
+    assert default.predictor.scene_radius is None
     img = np.full((20, 40), 254, np.uint8)
     img[0, :] = 0
     Image.fromarray(img, mode="L").save(tmp_path / "map.pgm")

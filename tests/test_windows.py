@@ -364,3 +364,46 @@ def test_a_long_log_with_many_track_ids_indexes_in_little_memory():
     assert ix.num_scored == n_ids * (life - 1) - 7 - 11
     s = ix.scene(len(ix) // 2)
     assert s.positions.shape[1] == 20 and s.num_agents == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(radius=st.sampled_from([0.5, 2.5, 5.0]), speed=st.floats(0.2, 2.0), start=st.integers(0, 10))
+def test_scene_radius_keeps_the_static_points_near_the_observed_history_only(radius, speed, start):
+    """WindowSpec.scene_radius: each window's static points are those within the radius of the box
+    around its agents' history positions, whatever lies near where they will walk (the future is not
+    looked at); model_spec takes it from HSTConfig.scene_radius."""
+    from hstorch.data.windows import within_box
+    from hstorch.eval.runner import model_spec
+    from hstorch.models.hst import PRESETS
+
+    K = 30
+    rows = [(0.4 * k, k, i, speed * 0.4 * k, 1.0 * i) for k in range(K) for i in range(2)]
+    wall = np.stack([np.arange(-5.0, 40.0, 0.25), np.full(180, 3.0)], 1)  # along y = 3 m, beyond the future
+    rec = Recording(pd.DataFrame(rows, columns=["timestamp", "frame", "agent_id", "x", "y"]), dt=0.4,
+                    meta={"scene_points": {"x": wall[:, 0].tolist(), "y": wall[:, 1].tolist()}})
+    index = WindowIndex(rec, WindowSpec(8, 12, scene_radius=radius))
+    scene = index.scene(start)
+    hist = scene.positions[:, :8] + index.offset  # [A, 8, 2] the recording's frame
+    x0, x1 = hist[..., 0].min() - radius, hist[..., 0].max() + radius
+    want = wall[(wall[:, 0] >= x0 - 1e-6) & (wall[:, 0] <= x1 + 1e-6)] if 1.0 + radius >= 3.0 else wall[:0]
+    got = scene.scene_points + index.offset
+    np.testing.assert_allclose(np.sort(got[:, 0]), want[:, 0], atol=1e-4)
+    future = scene.positions[:, 8:] + index.offset
+    assert future[..., 0].max() > hist[..., 0].max()  # they walk on, past the points kept
+    np.testing.assert_allclose(within_box(wall, hist, radius), want, atol=1e-4)
+    whole = WindowIndex(rec, WindowSpec(8, 12)).scene(start).scene_points
+    assert len(whole) == len(wall)
+    cfg = PRESETS["eth_ucy"].replace(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"),
+                                     scene_radius=radius)
+    assert model_spec(cfg, WindowSpec(8, 12)).scene_radius == radius
+    assert model_spec(cfg.replace(scene_radius=0.0), WindowSpec(8, 12)).scene_radius == 0.0
+
+
+def test_scene_radius_is_checked():
+    from hstorch.models.hst import PRESETS
+
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="scene_radius must be a number of metres >= 0"):
+            WindowSpec(8, 12, scene_radius=bad)
+        with pytest.raises(ValueError, match="scene_radius must be a number of metres >= 0"):
+            PRESETS["eth_ucy"].replace(scene_radius=bad)

@@ -9,6 +9,7 @@ with the rows, not with agents x steps), no Python loop over agents or frames.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -44,6 +45,9 @@ class WindowSpec:
         and after them the same centres moved by their mean velocity times ``memory_flow`` (arrow heads),
         both halves padded with NaN to ``P`` rows, so every transform of the points turns, moves, mirrors
         or stretches the arrows with the scene.
+    scene_radius: 0 (every point), or metres: of the recording's static scene points (a map's), each window
+        keeps those within ``scene_radius`` of the box around its agents' observed history positions
+        (:func:`within_box`; the future is not looked at), as the Predictor does with the same radius.
     """
 
     num_hist: int = 8
@@ -53,6 +57,7 @@ class WindowSpec:
     memory_cell: float = 0.0
     memory_points: int = 256
     memory_flow: float = 0.0
+    scene_radius: float = 0.0
 
     def __post_init__(self) -> None:
         if self.num_hist < 1 or self.num_future < 1 or self.stride < 1:
@@ -63,6 +68,8 @@ class WindowSpec:
             raise ValueError(f"memory_cell must be >= 0 and memory_points >= 1, got {self}")
         if self.memory_flow < 0 or (self.memory_flow and not self.memory_cell):
             raise ValueError(f"memory_flow must be >= 0 and needs memory_cell > 0, got {self}")
+        if not (self.scene_radius >= 0 and math.isfinite(self.scene_radius)):
+            raise ValueError(f"scene_radius must be a number of metres >= 0 (0: every point), got {self.scene_radius}")
 
     def with_memory(self, cell: float, points: int, flow: float = 0.0) -> WindowSpec:
         """The same spec with a scene memory of ``cell``-metre cells, the ``points`` nearest (0: none), as a
@@ -238,7 +245,9 @@ class WindowIndex:
         s = int(self.starts[i])
         rows = self._row_windows[self._cell0[agents] + s]  # [A, T]
         positions = self._xy[rows]
-        points = None if self._points is None else self._points.copy()
+        points = None if self._points is None else (
+            within_box(self._points, positions[:, :self.spec.num_hist], self.spec.scene_radius)
+            if self.spec.scene_radius else self._points.copy())
         if self._flow is not None:
             if points is not None:
                 raise ValueError(f"{self.rec.name}: a flow-field memory (memory_flow) cannot be combined with "
@@ -287,6 +296,17 @@ def centre_of(positions: np.ndarray, num_hist: int) -> np.ndarray:
     if not np.isfinite(last).any():
         return np.zeros(2, positions.dtype)
     return np.nanmean(last, axis=0)
+
+
+def within_box(points: np.ndarray, positions: np.ndarray, radius: float) -> np.ndarray:
+    """The ``points`` ``[P, 2]`` within ``radius`` metres (along x and along y) of the box around the finite
+    ``positions`` ``[..., 2]`` (none where no position is finite)."""
+    flat = positions.reshape(-1, 2)
+    flat = flat[np.isfinite(flat).all(1)]
+    if not len(flat):
+        return points[:0].copy()
+    lo, hi = flat.min(0) - radius, flat.max(0) + radius
+    return points[((points >= lo) & (points <= hi)).all(1)]
 
 
 def nearest_order(points: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:

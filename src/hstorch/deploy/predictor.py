@@ -42,7 +42,7 @@ from ..data.schema import (
     keypoint_reach_message,
     keypoints_out_of_reach,
 )
-from ..data.windows import centre_of, nearest_first
+from ..data.windows import centre_of, nearest_first, within_box
 from ..eval.online import OnlineCovScale
 from ..models.registry import Forecaster
 from ..prediction import Prediction
@@ -448,7 +448,9 @@ class Predictor:
             encoder (``HSTConfig.scene_encoder='points'``), which needs them; ``set_scene_points`` changes them.
         scene_radius: hand the model only the static scene points within this many metres of the box around
             the people it predicts (their observed positions), not all of a large map: the attention to the
-            scene costs time in proportion to the points (a crowd's room: 300 points, 20 x 14 m). None: all.
+            scene costs time in proportion to the points (a crowd's room: 300 points, 20 x 14 m;
+            docs/performance.md). None: the model's own (``HSTConfig.scene_radius``, as its training windows
+            had them), every point where it has none; 0: every point.
         device: where the model runs.
         bf16: run the forward pass in bfloat16: an HST gets a copy with bf16 weights
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
@@ -509,7 +511,9 @@ class Predictor:
         self._scene_points: np.ndarray | None = None  # [P, 2] float64, the caller's frame
         if scene_radius is not None and not (scene_radius >= 0 and math.isfinite(scene_radius)):
             raise ValueError(f"scene_radius must be a number of metres >= 0 (or None: every point), got {scene_radius}")
-        self.scene_radius = None if scene_radius is None else float(scene_radius)
+        if scene_radius is None:
+            scene_radius = getattr(cfg, "scene_radius", 0.0) or 0.0
+        self.scene_radius = float(scene_radius) or None  # None: every point
         if scene_points is not None:
             self.set_scene_points(scene_points)
         self.robot_position = np.zeros(2)
@@ -1012,12 +1016,7 @@ class Predictor:
 
     def _near(self, points: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """``points`` [P, 2] within ``scene_radius`` of the box around the positions ``pos`` [A, H, 2]."""
-        if self.scene_radius is None:
-            return points
-        flat = pos.reshape(-1, 2)
-        flat = flat[np.isfinite(flat[:, 0])]
-        lo, hi = flat.min(0) - self.scene_radius, flat.max(0) + self.scene_radius
-        return points[((points >= lo) & (points <= hi)).all(1)]
+        return points if self.scene_radius is None else within_box(points, pos, self.scene_radius)
 
     def _keep(self, times: np.ndarray, means: np.ndarray, tril: np.ndarray, logits: np.ndarray) -> None:
         """Keep this forecast (unscaled) to score it when its steps are past, and score the kept ones' steps

@@ -319,7 +319,7 @@ def node_bridge(params: Mapping[str, Any]) -> RosBridge:
     of ``checkpoint`` or ``pretrained`` (for a model that reads static scene points: ``scene_points``, a file
     of them in ``fixed_frame``, :func:`~hstorch.deploy.predictor.read_scene_points`, a map's YAML read a
     point per ``map_spacing`` metres; or ``map_topic``, for the node to give :meth:`RosBridge.on_map`; and
-    ``scene_radius``, the Predictor's, 0 for every point), then the bridge (``marker_ns``, ``modes``,
+    ``scene_radius``, the Predictor's, 0 for the model's own), then the bridge (``marker_ns``, ``modes``,
     ``fixed_frame``). The garbage collector's objects so far are frozen: no collector pauses mid-frame for
     them (docs/deploy.md)."""
     radius = float(params.get("scene_radius") or 0.0) or None

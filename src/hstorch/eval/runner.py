@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -48,10 +49,14 @@ class BucketBatchSampler(Sampler[list[int]]):
 
 def model_spec(model: object, spec: WindowSpec) -> WindowSpec:
     """``spec`` as ``model`` (a forecaster, or an HST's config) needs its windows cut: with its scene memory
-    (``HSTConfig.scene_memory``, as a flow field with ``scene_memory_flow``), if any."""
+    (``HSTConfig.scene_memory``, as a flow field with ``scene_memory_flow``), if any, and the static scene
+    points near its agents only (``HSTConfig.scene_radius``), if set."""
     cfg = getattr(model, "cfg", model)
     cell = getattr(cfg, "scene_memory", 0.0)
-    return spec.with_memory(cell, cfg.scene_memory_points, getattr(cfg, "scene_memory_flow", 0.0)) if cell else spec
+    if cell:
+        spec = spec.with_memory(cell, cfg.scene_memory_points, getattr(cfg, "scene_memory_flow", 0.0))
+    radius = float(getattr(cfg, "scene_radius", 0.0) or 0.0)
+    return replace(spec, scene_radius=radius) if radius else spec
 
 
 def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256,

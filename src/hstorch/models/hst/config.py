@@ -72,6 +72,10 @@ class HSTConfig:
     """False: every agent attends only to itself (the paper's no-interaction ablation)."""
     scene_encoder: str | None = None
     """None, 'points' (a point cloud, sinusoidally embedded) or 'grid' (an occupancy grid, conv encoder)."""
+    scene_radius: float = 0.0
+    """0: every static scene point. Metres: only the recording's static scene points (a map's) within this
+    distance of the box around the agents' observed positions reach the model (``WindowSpec.scene_radius``;
+    the Predictor's default ``scene_radius``), so that a building's map costs what a room's does."""
     scene_memory: float = 0.0
     """0: off. A cell size (m): the scene points are a memory of where people were seen before each window
     (``WindowSpec.memory_cell``; the datasets of training and evaluation are cut with it), for
@@ -253,6 +257,8 @@ def validate(c: HSTConfig) -> None:
             f"one per future step; got {c.cov_scale!r}")
     if c.mode_spread != 1 and c.anchor == "origin":
         bad("mode_spread scales deviations from an anchor: it needs anchor='last' or 'velocity'")
+    if not (isinstance(c.scene_radius, int | float) and math.isfinite(c.scene_radius) and c.scene_radius >= 0):
+        bad(f"scene_radius must be a number of metres >= 0 (0: every scene point), got {c.scene_radius!r}")
     if c.scene_memory < 0 or c.scene_memory_points < 1:
         bad("scene_memory must be >= 0 (0: off) and scene_memory_points >= 1")
     if c.scene_memory and c.scene_encoder != "points":
