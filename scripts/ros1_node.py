@@ -108,9 +108,10 @@ class HSTNode:
 
     def on_map(self, msg) -> None:  # noqa: ANN001
         """A map: the predictor's static scene points from now on, put in the fixed frame by tf (the latest
-        transform); where tf has none yet, it waits for the next people message."""
+        transform, followed at each people message); where tf has none yet, it waits for the next one."""
         self.map = msg
         frame, pose = msg.header.frame_id.lstrip("/"), None
+        self.map_frame = frame
         if self.fixed and frame and frame != self.fixed:
             tf = self.lookup(frame, rospy.Time(0), "the map waits")
             if tf is None:
@@ -135,6 +136,10 @@ class HSTNode:
     def on_people(self, msg) -> None:  # noqa: ANN001
         if self.map is not None:  # a map that tf could not place yet
             self.on_map(self.map)
+        elif self.bridge.map_needs_tf:  # the map frame as tf has it now (localisation corrects map -> odom)
+            tf = self.lookup(self.map_frame, rospy.Time(0), "the map stays where it was")
+            if tf is not None:
+                self.bridge.move_map(pose_of(tf))
         pose = None
         header = self.bridge.header(msg)  # (a MarkerArray's is its markers')
         if header is None:

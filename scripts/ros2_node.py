@@ -92,9 +92,10 @@ class HSTNode(Node):
 
     def on_map(self, msg) -> None:  # noqa: ANN001
         """A map: the predictor's static scene points from now on, put in the fixed frame by tf (the latest
-        transform); where tf has none yet, it waits for the next people message."""
+        transform, followed at each people message); where tf has none yet, it waits for the next one."""
         self.map = msg
         frame, pose = msg.header.frame_id.lstrip("/"), None
+        self.map_frame = frame
         if self.fixed and frame and frame != self.fixed:
             try:
                 tf = self.tf.lookup_transform(self.fixed, frame, Time())
@@ -147,6 +148,11 @@ class HSTNode(Node):
     def on_people(self, msg) -> None:  # noqa: ANN001
         if self.map is not None:  # a map that tf could not place yet
             self.on_map(self.map)
+        elif self.bridge.map_needs_tf:  # the map frame as tf has it now (localisation corrects map -> odom)
+            try:
+                self.bridge.move_map(pose_of(self.tf.lookup_transform(self.fixed, self.map_frame, Time())))
+            except self.tf_error:
+                pass  # (the map stays where it was)
         pose = None
         header = self.bridge.header(msg)  # (a MarkerArray's is its markers')
         if header is None:

@@ -320,6 +320,13 @@ def test_a_map_topic_gives_a_scene_model_its_walls_in_the_fixed_frame(node_modul
     np.testing.assert_allclose(node.bridge.predictor.scene_points, np.stack(
         [2.0 + c * local[:, 0] - s * local[:, 1], -1.0 + s * local[:, 0] + c * local[:, 1]], 1), atol=1e-6)
     assert any("scene points from the map (map)" in m for kind, m in node.logged if kind == "info")
+    # localisation corrects map -> odom: the next people message moves the walls with it
+    Buffer.frames["map"] = lambda t: (rot_z(0.6), (2.5, -1.0, 0.0))
+    subs["/people"](people(ts, T0 + 1.6, "odom", {1: (3.6, 0.0)}))
+    c, s = math.cos(0.6), math.sin(0.6)
+    np.testing.assert_allclose(node.bridge.predictor.scene_points, np.stack(
+        [2.5 + c * local[:, 0] - s * local[:, 1], -1.0 + s * local[:, 0] + c * local[:, 1]], 1), atol=1e-6)
+    assert len(node.published) == 4
     Node.overrides = {"fixed_frame": "odom", "map_topic": "/map"}
     plain = node_module.HSTNode()
     assert len(plain.subscriptions) == 1 and any("reads no scene points" in m for _, m in plain.logged)

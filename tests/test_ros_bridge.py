@@ -265,6 +265,17 @@ def test_a_map_message_becomes_the_scene_points_in_the_fixed_frame(tmp_path, ros
     np.testing.assert_allclose(fixed.predictor.scene_points,
                                np.stack([2.0 + c * want[:, 0] - s * want[:, 1], -1.0 + s * want[:, 0] + c * want[:, 1]],
                                         1), atol=1e-6)
+    # tf's correction of the map frame: moved from 1 cm or 1 mrad, the points with it
+    assert fixed.map_needs_tf and not bridge.map_needs_tf
+    placed = fixed.predictor.scene_points
+    assert not fixed.move_map((2.005, -1.0, 0.5 + 5e-4))  # under both: left where it was
+    np.testing.assert_array_equal(fixed.predictor.scene_points, placed)
+    assert fixed.move_map((2.0, -1.0, 0.5 + 2 * math.pi + 0.01))  # 10 mrad (a full turn is no turn)
+    c, s = math.cos(0.51), math.sin(0.51)
+    np.testing.assert_allclose(fixed.predictor.scene_points,
+                               np.stack([2.0 + c * want[:, 0] - s * want[:, 1], -1.0 + s * want[:, 0] + c * want[:, 1]],
+                                        1), atol=1e-6)
+    assert fixed.move_map((2.0, -0.98, 0.51)) and not bridge.move_map((1.0, 1.0, 0.0))  # 2 cm; one placed as it came
     with pytest.raises(ValueError, match="has no cell occupied above 0.65"):
         fixed.on_map(occupancy_grid(ts, "map", np.zeros((4, 4), np.int16)), pose=pose)
     short = occupancy_grid(ts, "map", cells)

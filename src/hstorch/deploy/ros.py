@@ -62,6 +62,8 @@ class RosBridge:
         self._posed: tuple[float, dict[Hashable, tuple[np.ndarray, float]]] | None = None  # from the camera
         self._poses: dict[Hashable, tuple[np.ndarray, float]] = {}  # those the last people message got
         self._map_frame: str | None = None  # the frame of the map on_map placed as it came (no pose)
+        self._map: np.ndarray | None = None  # [P, 2] the last map's points in its own frame
+        self._map_pose: tuple[float, float, float] | None = None  # where they were put (None: as they came)
 
     def detections(self, msg: Any) -> tuple[float, str, dict[Hashable, tuple[float, float]]]:
         """``(stamp in seconds, frame_id, {id: (x, y)})`` of one people message (deletion markers,
@@ -164,12 +166,35 @@ class RosBridge:
         if not len(pts):
             raise ValueError(f"the map ({msg.info.width} x {msg.info.height} cells) has no cell occupied "
                              f"above {occupied:g}")
+        self._map, self._map_frame = pts, frame if pose is None else None
+        self._place_map(pose)
+        return len(pts)
+
+    def move_map(self, pose: tuple[float, float, float]) -> bool:
+        """Put the last map (placed with a pose) at ``pose`` now: its frame in the fixed frame as tf has it
+        after localisation corrected it (map -> odom). True where it moved (1 cm or 1 mrad or more) and
+        the predictor's scene points were moved with it."""
+        if self._map is None or self._map_pose is None:
+            return False
+        dx, dy = pose[0] - self._map_pose[0], pose[1] - self._map_pose[1]
+        turn = abs(math.remainder(pose[2] - self._map_pose[2], math.tau))
+        if math.hypot(dx, dy) < 0.01 and turn < 1e-3:
+            return False
+        self._place_map(pose)
+        return True
+
+    def _place_map(self, pose: tuple[float, float, float] | None) -> None:
+        pts = self._map
         if pose is not None:
             c, s = math.cos(pose[2]), math.sin(pose[2])
             pts = np.stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]], 1)
         self.predictor.set_scene_points(pts)
-        self._map_frame = frame if pose is None else None
-        return len(pts)
+        self._map_pose = None if pose is None else tuple(map(float, pose))
+
+    @property
+    def map_needs_tf(self) -> bool:
+        """Whether the map now held was put in the fixed frame with a pose (one to follow in tf)."""
+        return self._map is not None and self._map_pose is not None
 
     def markers(self, forecast: Forecast, types: MessageTypes, stamp: Any = None, width: float = 0.05) -> Any:
         """:func:`forecast_marker_array` of ``forecast`` in the bridge's frame, its ``modes`` likeliest modes."""
