@@ -985,3 +985,6 @@ def test_convert_gives_every_recording_the_scene_points_of_a_map(tmp_path, capsy
         main(["data", "convert", str(logs), "--out", str(tmp_path / "none"), "--scene-points",
               str(tmp_path / "nowhere.csv")])
     assert not (tmp_path / "none").exists()
+    with pytest.raises(SystemExit, match="--scene-points is for your own logs.*--pointclouds"):
+        main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path), "--out", str(tmp_path / "none"),
+              "--scene-points", str(tmp_path / "map.yaml")])

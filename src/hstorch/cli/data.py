@@ -42,6 +42,9 @@ def cmd_convert_jrdb(args: argparse.Namespace) -> int:
 
 def cmd_convert(args: argparse.Namespace) -> int:
     if args.format == "jrdb":
+        if args.scene_points:
+            raise SystemExit("hst data convert --format jrdb: --scene-points is for your own logs; a JRDB scene's "
+                             "static points come from its lidar scans (--pointclouds)")
         return cmd_convert_jrdb(args)
     if not args.input:
         raise SystemExit("hst data convert: name the files or folders to convert")
