@@ -13,7 +13,8 @@ from hstorch.eval.runner import evaluate
 from hstorch.models.hst.pretrained import list_pretrained, pretrained_info, pretrained_path
 
 CROWD_FEATURES = {"crowd-position": ("position",), "crowd-head_yaw": ("position", "head_yaw"),
-                  "crowd-keypoints": ("position", "keypoints"), "crowd-pose": ("position", "keypoints", "head_yaw")}
+                  "crowd-keypoints": ("position", "keypoints"), "crowd-pose": ("position", "keypoints", "head_yaw"),
+                  "crowd-position-walls": ("position",)}
 
 
 def test_shipped_models_load_and_are_small():
@@ -30,6 +31,7 @@ def test_shipped_models_load_and_are_small():
             assert info["dataset"] == "crowd" and info["scene"] is None
             assert m.cfg.num_modes == 6 and tuple(m.cfg.features) == CROWD_FEATURES[name]
             assert m.dt == pytest.approx(1 / 3) and (m.cfg.num_hist, m.cfg.num_future) == (7, 12)
+            assert (m.cfg.scene_encoder == "points") == name.endswith("-walls")  # the hall's walls as points
     with pytest.raises(ValueError, match="unknown pretrained"):
         pretrained_info("eth_ucy-mars")
 
@@ -75,6 +77,29 @@ def test_shipped_crowd_models_read_pose_where_a_track_has_just_begun(unseen_crow
                             every=2, progress=False)["crowd-pose"]
     assert unposed["1"]["num_agents_scored"] == res["crowd-pose"]["1"]["num_agents_scored"]
     assert one["crowd-pose"] < unposed["1"]["min_ade"], (one, unposed["1"]["min_ade"])
+
+
+def test_the_walls_model_reads_the_walls_it_is_given(unseen_crowd):
+    """crowd-position-walls forecasts from the hall's walls (the recording's scene points): moved 200 m away
+    they change its forecasts, and without them it is refused; a model without a scene encoder ignores them."""
+    from hstorch.data import jrdb_protocol as jp
+    from hstorch.data.dataset import collate_scenes
+
+    rec = unseen_crowd[0]
+    walls = rec.meta["scene_points"]
+    away = dataclasses.replace(rec, meta=rec.meta | {"scene_points": {"x": [x + 200.0 for x in walls["x"]],
+                                                                      "y": list(walls["y"])}})
+    bare = dataclasses.replace(rec, meta={k: v for k, v in rec.meta.items() if k != "scene_points"})
+    windows = [WindowDataset([r], jp.PROTOCOL, transform=jp.eval_transform()) for r in (rec, away, bare)]
+    idx = [0, len(windows[0]) // 2, len(windows[0]) - 1]
+    for name, reads in (("crowd-position-walls", True), ("crowd-position", False)):
+        model = create_model("hst", pretrained=name)
+        here, there = (model.forecast(collate_scenes([w[i] for i in idx])).means for w in windows[:2])
+        moved = (here - there).abs().nan_to_num().amax().item()
+        assert (moved > 1e-3) == reads, (name, moved)
+        if reads:
+            with pytest.raises(ValueError, match="scene_points"):
+                model.forecast(collate_scenes([windows[2][i] for i in idx]))
 
 
 def _same(a, b) -> bool:  # JSON lists against config tuples

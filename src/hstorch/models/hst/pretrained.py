@@ -4,7 +4,8 @@ Names: ``eth_ucy-<scene>`` for the five ETH/UCY leave-one-out splits (``eth_ucy`
 ``hst eval`` picks the right one per scene), and ``crowd-<inputs>`` for the synthetic crowd of ``hst data
 synth`` (the JRDB preset and protocol; ``crowd-position``, ``crowd-head_yaw``, ``crowd-keypoints`` and
 ``crowd-pose``, keypoints and head yaw: models that read pose, for the studies and the keypoint path of a
-robot stack; docs/crowd.md). ``hstorch/pretrained/index.json`` records how each was trained.
+robot stack; ``crowd-position-walls``, which reads the hall's walls as static scene points, for a robot's map;
+docs/crowd.md). ``hstorch/pretrained/index.json`` records how each was trained.
 """
 
 from __future__ import annotations
