@@ -7,8 +7,9 @@ python3-rospy python3-tf2-ros python3-visualization-msgs``, and ``python3-sensor
     python3 scripts/ros1_node.py _people_topic:=/people _people_type:=people_msgs/People \
         _fixed_frame:=odom _pretrained:=eth_ucy-zara1
 
-Private parameters (``_name:=value`` on the command line, or ``~name`` from a launch file), as the ROS 2
-node's (scripts/ros2_node.py): ``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safetensors
+Private parameters (``_name:=value`` on the command line, or ``~name`` from a launch file: the mapping of
+examples/ros/hst_params.yaml in the node's ``<rosparam>``), as the ROS 2 node's (scripts/ros2_node.py):
+``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safetensors
 file); ``people_topic`` and ``people_type`` (``package/Type``: any type ``hst data convert`` reads from
 bags, a list of people each with an id and a position; its package must be importable); ``fixed_frame``:
 when set, the pose of the people's frame in it is looked up in tf at each message's stamp, so that people
@@ -38,13 +39,7 @@ import tf2_ros
 from geometry_msgs.msg import Point
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, pose_of, rotation_of
-
-DEFAULTS = {"pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
-            "people_type": "people_msgs/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
-            "image_type": "sensor_msgs/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
-            "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": 0.65, "map_spacing": 0.25,
-            "scene_radius": 0.0}
+from hstorch.deploy.ros import NODE_PARAMETERS, MessageTypes, node_bridge, node_camera, pose_of, rotation_of
 
 
 def message_class(name: str) -> type:
@@ -57,7 +52,7 @@ def message_class(name: str) -> type:
 
 class HSTNode:
     def __init__(self) -> None:
-        p = {name: rospy.get_param(f"~{name}", default) for name, default in DEFAULTS.items()}
+        p = {name: rospy.get_param(f"~{name}", default) for name, default in NODE_PARAMETERS.items()}
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)

@@ -4,8 +4,10 @@ Run it in a sourced ROS 2 environment, with hstorch installed in the same Python
 
     python3 scripts/ros2_node.py --ros-args -p people_topic:=/people -p people_type:=people_msgs/msg/People \
         -p fixed_frame:=odom -p pretrained:=eth_ucy-zara1
+    python3 scripts/ros2_node.py --ros-args --params-file examples/ros/hst_params.yaml   # every one, edited
 
-Parameters: ``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safetensors file);
+Parameters (hstorch.deploy.ros.NODE_PARAMETERS, commented in examples/ros/hst_params.yaml):
+``pretrained`` (a shipped model) or ``checkpoint`` (a run or .safetensors file);
 ``people_topic`` and ``people_type`` (any type ``hst data convert`` reads from bags: a list of people,
 each with an id and a position); ``fixed_frame``: when set, the robot's pose in it is looked up in tf
 at each message's stamp, so that people published in the robot's frame are predicted in the fixed frame
@@ -43,7 +45,7 @@ from rclpy.node import Node
 from rclpy.time import Time
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch.deploy.ros import MessageTypes, node_bridge, node_camera, pose_of, rotation_of
+from hstorch.deploy.ros import NODE_PARAMETERS, MessageTypes, node_bridge, node_camera, pose_of, rotation_of
 
 
 def message_class(name: str) -> type:
@@ -59,12 +61,7 @@ def message_class(name: str) -> type:
 class HSTNode(Node):
     def __init__(self) -> None:
         super().__init__("hst")
-        p = {name: self.declare_parameter(name, default).value for name, default in (
-            ("pretrained", "eth_ucy-zara1"), ("checkpoint", ""), ("people_topic", "/people"),
-            ("people_type", "people_msgs/msg/People"), ("fixed_frame", ""), ("modes", 3), ("marker_ns", ""),
-            ("image_topic", ""), ("image_type", "sensor_msgs/msg/Image"), ("camera_info_topic", ""),
-            ("pose_people", 3), ("pose_hz", 2.0), ("publish_people", False), ("scene_points", ""),
-            ("map_topic", ""), ("map_occupied", 0.65), ("map_spacing", 0.25), ("scene_radius", 0.0))}
+        p = {name: self.declare_parameter(name, default).value for name, default in NODE_PARAMETERS.items()}
         self.bridge = node_bridge(p)
         self.fixed = p["fixed_frame"]
         self.types = MessageTypes(Marker=Marker, MarkerArray=MarkerArray, Point=Point)

@@ -1,10 +1,23 @@
 """What the live node tests (tests/test_ros1_node.py, tests/test_ros2_live.py) check of a node's markers:
 at every frame a driver sent, the forecast a Predictor gives for the same people in the fixed frame."""
 
+from pathlib import Path
+
 import numpy as np
+import yaml
 
 from hstorch import Predictor
 from hstorch.deploy.predictor import Forecast
+
+EXAMPLE_PARAMS = Path(__file__).resolve().parents[1] / "examples" / "ros" / "hst_params.yaml"
+
+
+def example_params(**changes: object) -> dict:
+    """The nodes' parameters as examples/ros/hst_params.yaml gives them (its mapping under ros__parameters),
+    with ``changes``; a name the file lacks is an error."""
+    params = yaml.safe_load(EXAMPLE_PARAMS.read_text())["/**"]["ros__parameters"]
+    assert set(changes) <= set(params), set(changes) - set(params)
+    return params | changes
 
 
 def assert_markers_are_the_forecast(out: dict, modes: int, frame: str = "odom",

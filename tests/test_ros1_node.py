@@ -14,11 +14,12 @@ import subprocess
 import sys
 import time
 import types
+import xmlrpc.client
 from pathlib import Path
 
 import numpy as np
 import pytest
-from live_markers import assert_array_draws, assert_markers_are_the_forecast
+from live_markers import assert_array_draws, assert_markers_are_the_forecast, example_params
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM_PYTHON = "/usr/bin/python3"
@@ -79,14 +80,32 @@ def start_node(env: dict, running: list, log: Path, prelude: str = "", **params:
     return node
 
 
+def upload_params(env: dict, node: str, params: dict) -> None:
+    """``params`` as the node's private parameters on the master, as a launch file's ``<rosparam>`` puts them."""
+    master = xmlrpc.client.ServerProxy(env["ROS_MASTER_URI"])
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            code, message, _ = master.setParam("/hst_test", f"/{node}", params)
+            assert code == 1, message
+            return
+        except ConnectionRefusedError:  # the master is still starting
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def test_the_ros1_node_predicts_the_robots_people_in_the_fixed_frame(ros_env, tmp_path):
-    """People in base_link of a robot that drives and turns, tf from odom: the node's markers are, at every
-    frame, the forecast a Predictor gives for the same people in odom; a frame tf cannot place and a stamp
-    back in time are skipped with a warning and publish nothing."""
+    """People in base_link of a robot that drives and turns, tf from odom, the node's parameters those of
+    examples/ros/hst_params.yaml on the master (its ROS 2 message type names, which ROS 1 reads the same):
+    the node's markers are, at every frame, the forecast a Predictor gives for the same people in odom, as
+    many modes as the parameters say; a frame tf cannot place and a stamp back in time are skipped with a
+    warning and publish nothing."""
     env, running = ros_env
     log = tmp_path / "node.log"
-    start_node(env, running, log, people_topic="/tracked", people_type="visualization_msgs/MarkerArray",
-               fixed_frame="odom", modes=2, marker_ns="people")
+    upload_params(env, "hst", example_params(people_topic="/tracked", people_type="visualization_msgs/msg/MarkerArray",
+                                             fixed_frame="odom", modes=2, marker_ns="people"))
+    start_node(env, running, log)
     steps = 8
     driver = subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_driver.py"), str(tmp_path / "out.json"),
                              str(steps)], env=env, capture_output=True, text=True, timeout=240)

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from live_markers import assert_markers_are_the_forecast
+from live_markers import assert_markers_are_the_forecast, example_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,15 +27,20 @@ except ImportError as e:
 
 
 def test_the_ros2_node_on_real_rclpy_publishes_the_forecast(tmp_path):
-    """Three people in odom as a MarkerArray: at every frame the node's markers are the forecast a
-    Predictor gives for them; a stamp back in time publishes nothing and logs a warning."""
+    """Three people in odom as a MarkerArray, the node's parameters from a copy of
+    examples/ros/hst_params.yaml (``--params-file``, read by rcl's own parser): at every frame the node's
+    markers are the forecast a Predictor gives for them, as many modes as the file says; a stamp back in
+    time publishes nothing and logs a warning."""
+    import yaml
+
     env = {**os.environ, "ROS_DOMAIN_ID": str(random.randrange(1, 100)), "ROS_LOG_DIR": str(tmp_path),
            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_LOCALHOST_ONLY": "1"}
+    params = example_params(people_topic="/tracked", people_type="visualization_msgs/msg/MarkerArray",
+                            marker_ns="people", modes=2)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
     log = (tmp_path / "node.log").open("w")
-    node = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "ros2_node.py"), "--ros-args", "-p",
-                             "people_topic:=/tracked", "-p", "people_type:=visualization_msgs/msg/MarkerArray",
-                             "-p", "marker_ns:=people", "-p", "modes:=2"], env=env, stdout=log,
-                            stderr=subprocess.STDOUT)
+    node = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "ros2_node.py"), "--ros-args", "--params-file",
+                             str(tmp_path / "params.yaml")], env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
         steps = 8
         driver = subprocess.run([sys.executable, str(ROOT / "tests" / "ros2_driver.py"), str(tmp_path / "out.json"),

@@ -339,6 +339,17 @@ def map_points(msg: Any, occupied: float = 0.65, spacing: float = SPACING) -> np
                            (o.position.x, o.position.y, yaw_of(o.orientation)), spacing)
 
 
+NODE_PARAMETERS: dict[str, Any] = {
+    "pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
+    "people_type": "people_msgs/msg/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
+    "image_type": "sensor_msgs/msg/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
+    "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": 0.65, "map_spacing": 0.25,
+    "scene_radius": 0.0}
+"""The ROS nodes' parameters (scripts/ros2_node.py, scripts/ros1_node.py) and their defaults, whose types
+ROS 2 holds them to (a float's value needs its decimal point); every one, commented, in
+examples/ros/hst_params.yaml."""
+
+
 def node_bridge(params: Mapping[str, Any]) -> RosBridge:
     """What a node (scripts/ros2_node.py, scripts/ros1_node.py) builds from its parameters: the Predictor
     of ``checkpoint`` or ``pretrained`` (for a model that reads static scene points: ``scene_points``, a file
