@@ -69,6 +69,31 @@ def test_a_window_is_found_by_its_recording_and_the_time_of_its_current_step():
         ds.find("demo-seed2", 0.1)
 
 
+def test_a_model_that_reads_scene_points_is_refused_recordings_without_them():
+    """require_scene_points names the recordings whose windows hold no scene points, for a scene-points model
+    only, and only those whose windows are used (a Subset); a scene memory counts as points."""
+    import dataclasses
+
+    from torch.utils.data import Subset
+
+    from hstorch.data.dataset import require_scene_points
+    from hstorch.models.hst import HSTConfig
+
+    walls = {"x": [0.0, 1.0, 2.0], "y": [5.0, 5.0, 5.0]}
+    with_walls = dataclasses.replace(make_demo_recording(seed=1), meta={"scene_points": walls})
+    bare = make_demo_recording(seed=2)
+    ds = WindowDataset([with_walls, bare], WindowSpec(8, 12))
+    reads = HSTConfig(scene_encoder="points", layers=("fsa", "scene", "mi", "fsa", "mode"))
+    named = r"hold none \(meta scene_points\): demo-seed2 \(hstorch.data.synthetic\)\. Give each"
+    with pytest.raises(ValueError, match=named):
+        require_scene_points(reads, ds)
+    with pytest.raises(ValueError, match="demo-seed2"):
+        require_scene_points(reads, None, Subset(ds, [0, len(ds) - 1]))  # the last window is bare's
+    require_scene_points(reads, Subset(ds, list(ds.windows_of(0))))  # with_walls' windows alone
+    require_scene_points(HSTConfig(), ds)  # a model without a scene encoder reads none
+    require_scene_points(reads, WindowDataset([bare], WindowSpec(8, 12, memory_cell=1.0)))  # a scene memory's
+
+
 def test_dataset_rejects_mixed_dt():
     df = make_demo_recording().tracks
     with pytest.raises(ValueError, match="one dt"):

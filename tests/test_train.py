@@ -583,6 +583,19 @@ def test_two_process_ddp(files, tmp_path):
     assert p.stdout.count(f"next: hst calibrate --checkpoint {out} --cov-per-step") == 1  # once, as done
 
 
+def test_a_scene_points_model_on_recordings_without_them_is_refused_before_the_run_starts(files, tmp_path, capsys):
+    """A model that reads static scene points, on tables that hold none: hst train says which recordings and
+    how to give them their points, before the run's folder is made."""
+    out = tmp_path / "walls"
+    args = ["train", "--dataset", "table", "--train-files", *files["train"], "--val-files", *files["val"],
+            "--out", str(out), "--max-steps", "1", "--set", "scene_encoder=points",
+            "--set", 'layers=["fsa","scene","mi","fsa","mode"]']
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "reads static scene points" in err and "--scene-points FILE" in err
+    assert all(Path(f).stem in err for f in (*files["train"], *files["val"])) and not out.exists()
+
+
 def test_bad_configs_are_refused(files, tmp_path, capsys):
     bad = Path(tmp_path / "bad.json")
     bad.write_text(json.dumps({"preset": "eth_ucy", "hidden_size": 64}))

@@ -9,7 +9,7 @@ from numbers import Integral, Real
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Subset
 
 from .._summary import count, shapes_repr
 from .schema import NUM_KEYPOINTS, Recording
@@ -152,6 +152,32 @@ def collate_scenes(scenes: Sequence[Scene]) -> SceneBatch:
             [s.scene_points if s.scene_points is not None else np.zeros((0, 2), np.float32) for s in scenes],
             P, np.nan)),
     )
+
+
+def require_scene_points(cfg: object, *datasets: WindowDataset | Subset | None) -> None:
+    """For a model config that reads scene points (``scene_encoder='points'``): ValueError naming the
+    recordings of ``datasets`` (a :class:`WindowDataset` or a ``Subset`` of one) whose windows hold none,
+    neither static points (``meta["scene_points"]``) nor a scene memory's. A batch of such windows alone has no
+    ``scene_points`` for the model to read, so training or scoring would stop at it, or run on without the
+    walls elsewhere."""
+    if getattr(cfg, "scene_encoder", None) != "points":
+        return
+    missing: set[str] = set()
+    for ds in datasets:
+        base = ds.dataset if isinstance(ds, Subset) else ds
+        if not isinstance(base, WindowDataset):
+            continue
+        used = range(len(base.indices)) if not isinstance(ds, Subset) else np.unique(
+            np.searchsorted(base._cum, np.asarray(ds.indices, dtype=np.int64), side="right") - 1)
+        recs = [base.indices[r].rec for r in used if len(base.indices[r]) and not base.indices[r].has_scene_points]
+        missing |= {r.name if not r.source or str(r.source) == r.name else f"{r.name} ({r.source})" for r in recs}
+    if missing:
+        names = sorted(missing)
+        shown = ", ".join(names[:5]) + (f", ... ({len(names)} in all)" if len(names) > 5 else "")
+        raise ValueError(f"this model reads static scene points (HSTConfig.scene_encoder='points'), and these "
+                         f"recordings hold none (meta scene_points): {shown}. Give each its walls or map "
+                         "(hst data convert LOGS --out DIR --scene-points FILE), or use a model without a scene "
+                         "encoder")
 
 
 class WindowDataset(Dataset):

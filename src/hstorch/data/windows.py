@@ -239,6 +239,11 @@ class WindowIndex:
         """Context agents of each window (for bucketing by size)."""
         return np.diff(self._offsets)
 
+    @property
+    def has_scene_points(self) -> bool:
+        """Whether its windows hold scene points: the recording's static ones or a scene memory's."""
+        return self._points is not None or self._memory is not None or self._flow is not None
+
     def scene(self, i: int) -> Scene:
         lo, hi = self._offsets[i], self._offsets[i + 1]
         agents = self._agents[lo:hi]

@@ -11,7 +11,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
-from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
+from ..data.dataset import SceneBatch, WindowDataset, collate_scenes, require_scene_points
 from ..data.windows import Scene, WindowSpec
 from ..models.baselines import last_two_observed
 from ..models.registry import Forecaster
@@ -86,6 +86,7 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     (:func:`agent_rows`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
+    require_scene_points(getattr(model, "cfg", None), dataset)
     acc = MetricAccumulator()
     scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage,
                          per_agent)

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from .._summary import did_you_mean
-from ..data.dataset import WindowDataset, collate_scenes
+from ..data.dataset import WindowDataset, collate_scenes, require_scene_points
 from ..data.schema import KEYPOINT_COLUMNS
 from ..eval.metrics import MEANS_ONLY_KEYS, METRIC_KEYS
 from ..eval.runner import evaluate
@@ -414,6 +414,7 @@ def train(model_cfg: HSTConfig, cfg: TrainConfig, train_set: WindowDataset, val_
     """Train an HST on ``train_set``; checkpoints under ``out/checkpoints/{latest,best}``. Ctrl-C or SIGTERM
     during the steps stops the run after the step it is in, checkpointed (:func:`stop_requests`); a second
     run on the same folder while one is going is refused (:func:`run_lock`)."""
+    require_scene_points(model_cfg, train_set, val_set)  # before the run's folder is made
     with run_lock(Path(out)), stop_requests() as stops, logging_redirect_tqdm():  # warnings above the bar
         return _train(model_cfg, cfg, train_set, val_set, Path(out), resume, info, progress, stops)
 
