@@ -287,10 +287,17 @@ def test_hst_serve_and_replay_take_a_scene_points_file(tmp_path, monkeypatch, ca
     monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
     assert main(["serve", "--checkpoint", str(tmp_path / "ck"), "--scene-points", str(tmp_path / "walls.csv"),
                  "--scene-radius", "20"]) == 0
-    got = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    out = capsys.readouterr()
+    got = [json.loads(line) for line in out.out.splitlines()]
+    assert "reads static scene points" not in out.err
     want = answers(Predictor(model, dt=0.4, scene_points=walls), lines)  # the far ones beyond 20 m
     assert got[-1]["tracks"] == want[-1]["tracks"]
     assert got[-1]["tracks"] != answers(Predictor(model, dt=0.4, scene_points=walls + [0.0, 1.0]), lines)[-1]["tracks"]
+    monkeypatch.setattr("sys.stdin", io.StringIO(lines[0] + "\n"))  # no points yet: said at the start
+    assert main(["serve", "--checkpoint", str(tmp_path / "ck")]) == 0
+    out = capsys.readouterr()
+    assert "give --scene-points FILE, or send a {\"scene_points\"" in out.err
+    assert "reads static scene points" in json.loads(out.out)["error"]
     with pytest.raises(SystemExit, match="--scene-points: this model reads no scene points"):
         main(["serve", "--pretrained", "eth_ucy-zara1", "--scene-points", str(tmp_path / "walls.csv")])
     with pytest.raises(SystemExit, match="hst serve: --scene-points .*none.csv: no such file"):

@@ -93,6 +93,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     points = scene_points_file("serve", args.scene_points, args.map_spacing) if args.scene_points else None
     if points is not None:
         predictor.set_scene_points(points)
+    elif predictor.wants_scene_points and not predictor.memory_cell:
+        print("hst serve: note: this model reads static scene points (walls, a map): give --scene-points FILE, or "
+              'send a {"scene_points": [[x, y], ...]} line before the first frame; frames are answered with an '
+              "error until then", file=sys.stderr)
     import gc
 
     gc.collect()  # what is garbage now is not kept for good
