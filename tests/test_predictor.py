@@ -828,7 +828,7 @@ def test_replay_hands_a_scene_model_the_recordings_points(tmp_path):
     want = by_hand.predict().means  # [A, F, M, 2]
     row = first[(first["agent_id"] == 0) & (first["mode"] == 0)].sort_values("step")
     np.testing.assert_allclose(row[["mean_x", "mean_y"]].to_numpy(), want[0, :, 0], atol=1e-4)
-    with pytest.raises(ValueError, match="'bare' holds no static scene points"):
+    with pytest.raises(ValueError, match="'bare' holds no static scene points .*hst replay --scene-points FILE"):
         replay(Recording(table, dt=0.4, name="bare"), Predictor(model, dt=0.4), tmp_path / "r2", progress=False)
     assert not (tmp_path / "r2").exists()
 
