@@ -120,6 +120,21 @@ class Bag:
                                 p.reshape(-1)), strict=True)), binning_x=0, binning_y=0, roi=roi)
         self.write(topic, "sensor_msgs/msg/CameraInfo", msg, t)
 
+    def occupancy(self, topic: str, t: float, frame: str, cells: np.ndarray, resolution: float,
+                  origin: tuple[float, float, float]) -> None:
+        """A nav_msgs/OccupancyGrid: ``cells`` [H, W] in percent (-1 unknown), row 0 the lowest y; ``origin``
+        (x, y, yaw) the pose of cell (0, 0)'s corner in ``frame``."""
+        h, w = cells.shape
+        pose = self.T("geometry_msgs/msg/Pose")(
+            position=self.T("geometry_msgs/msg/Point")(x=origin[0], y=origin[1], z=0.0),
+            orientation=self.T("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.sin(origin[2] / 2),
+                                                               w=math.cos(origin[2] / 2)))
+        header = self.header(t, frame)
+        info = self.T("nav_msgs/msg/MapMetaData")(map_load_time=header.stamp, resolution=resolution, width=w,
+                                                  height=h, origin=pose)
+        self.write(topic, "nav_msgs/msg/OccupancyGrid", self.T("nav_msgs/msg/OccupancyGrid")(
+            header=header, info=info, data=np.asarray(cells).astype(np.int8).reshape(-1)), t)
+
     def close(self) -> None:
         self.w.close()
 

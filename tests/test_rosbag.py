@@ -354,3 +354,94 @@ def test_old_ros1_tf_messages_are_read_too(tmp_path):
     assert rec.meta["frame"] == "odom" and len(rec.meta["robot"]["x"]) == 5
     want = [walker(0, s - T0) for s in rec.tracks.timestamp]
     np.testing.assert_allclose(rec.tracks[["x", "y"]].to_numpy(), want, atol=1e-6)
+
+
+def map_bag(path, ros1: bool, moving: bool = False) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """People in base_link of a robot driving in odom, odom's pose in map on /tf_static (or, ``moving``,
+    drifting on /tf as localisation corrects it), and two maps on /map in map: an early one and the
+    last, fuller one. Returns the last map's cells and the pose of odom in map (at the start)."""
+    odom_in_map = (2.0, -1.0, 0.3)
+    early, last = np.zeros((40, 60), np.int16), np.zeros((40, 60), np.int16)
+    early[30, :20] = 100
+    last[30, :] = 100  # a wall along y = 3.05 m of the map's grid
+    last[:, 50] = 100
+    last[:4, :4] = -1
+    bag = Bag(path, ros1)
+    for k in range(40):
+        t = 0.1 * k
+        if moving:
+            bag.tf(T0 + t, "map", "odom", (odom_in_map[0] + 0.05 * t, odom_in_map[1], odom_in_map[2]))
+        elif k == 0:
+            bag.tf(T0, "map", "odom", odom_in_map, static=True)
+        bag.tf(T0 + t, "odom", "base_link", robot_pose(t))
+        bag.people("/people", T0 + t, "base_link", [(i, in_frame(walker(i, t), robot_pose(t))) for i in range(2)])
+        if k in (3, 30):
+            bag.occupancy("/map", T0 + t, "map", early if k == 3 else last, 0.1, (-1.0, 0.5, 0.2))
+    bag.close()
+    return last, odom_in_map
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_a_bags_map_becomes_the_recordings_scene_points_in_its_frame(tmp_path, ros1):
+    """read_rosbag(map_topic=): the last map's occupied cells, a point per 0.25 m square, in the recording's
+    frame: as they are in the map's frame, and moved through /tf into odom."""
+    from hstorch.data.maps import occupied_points
+
+    path = tmp_path / ("log.bag" if ros1 else "log")
+    cells, (ox, oy, oyaw) = map_bag(path, ros1)
+    in_map = occupied_points(cells > 65, 0.1, (-1.0, 0.5, 0.2), 0.25)
+    rec = read_rosbag(path, frame="map", map_topic="/map")
+    assert rec.meta["frame"] == "map" and rec.meta["map_topic"] == "/map"
+    np.testing.assert_allclose(rec.scene_points(), in_map, atol=1e-5)
+    odom = read_rosbag(path, frame="odom", map_topic="/map")
+    c, s = math.cos(oyaw), math.sin(oyaw)  # map -> odom: the inverse of odom's pose in map
+    d = in_map - [ox, oy]
+    np.testing.assert_allclose(odom.scene_points(), np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]],
+                                                             1), atol=1e-5)
+    assert "scene_points" not in read_rosbag(path, frame="odom").meta  # only when asked for
+    sparse = read_rosbag(path, frame="map", map_topic="/map", map_spacing=1.0, map_occupied=0.99)
+    assert 0 < len(sparse.scene_points()) < len(in_map)
+
+
+def test_a_bags_map_errors_name_the_topic_and_the_fix(tmp_path, caplog):
+    path = tmp_path / "log.bag"
+    map_bag(path, True, moving=True)
+    with pytest.raises(DataFormatError, match=r"--map-topic /grid: no such topic in the bag \(its OccupancyGrid "
+                                              r"topics: /map\)"):
+        read_rosbag(path, map_topic="/grid")
+    with pytest.raises(DataFormatError, match="--map-topic /people: a people_msgs/msg/People, not a nav_msgs"):
+        read_rosbag(path, map_topic="/people")
+    with pytest.raises(DataFormatError, match="no cell occupied above 1.5"):
+        read_rosbag(path, map_topic="/map", map_occupied=1.5)
+    with caplog.at_level("WARNING"):  # the map's frame drifts in odom: put there as at the middle, with a warning
+        read_rosbag(path, frame="odom", map_topic="/map")
+    assert "moves in odom during the recording" in caplog.text and "--frame map" in caplog.text
+    lost = tmp_path / "lost.bag"
+    bag = Bag(lost, True)
+    for k in range(20):
+        bag.people("/people", T0 + 0.1 * k, "odom", [(0, walker(0, 0.1 * k))])
+    bag.occupancy("/map", T0, "world", np.full((4, 4), 100), 0.5, (0.0, 0.0, 0.0))
+    bag.close()
+    with pytest.raises(DataFormatError, match=r"in frame 'world', which the bag's /tf does not know; cannot put it "
+                                              r"in 'odom' \(convert the people into the map's frame"):
+        read_rosbag(lost, map_topic="/map")
+
+
+def test_convert_takes_the_bags_map(tmp_path, capsys):
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+
+    path = tmp_path / "drive.bag"
+    map_bag(path, True)
+    assert main(["data", "convert", str(path), "--out", str(tmp_path / "out"), "--frame", "map", "--map-topic",
+                 "/map"]) == 0
+    assert "scene points from the bag's /map" in capsys.readouterr().out
+    rec = Recording.from_parquet(tmp_path / "out" / "drive.parquet")  # resampled onto its grid, the map kept
+    np.testing.assert_allclose(rec.scene_points(), read_rosbag(path, frame="map", map_topic="/map").scene_points())
+    with pytest.raises(SystemExit, match="--map-topic .* or --scene-points FILE, not both"):
+        main(["data", "convert", str(path), "--out", str(tmp_path / "x"), "--map-topic", "/map", "--scene-points",
+              str(tmp_path / "walls.csv")])
+    table = tmp_path / "t.csv"
+    pd.DataFrame({"timestamp": [0.0, 0.1], "agent_id": [1, 1], "x": [0.0, 0.1], "y": [0.0, 0.0]}).to_csv(table)
+    with pytest.raises(SystemExit, match="--map-topic reads a ROS bag's map; .*t.csv is no bag"):
+        main(["data", "convert", str(table), "--out", str(tmp_path / "y"), "--map-topic", "/map"])

@@ -48,6 +48,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
         return cmd_convert_jrdb(args)
     if not args.input:
         raise SystemExit("hst data convert: name the files or folders to convert")
+    if args.map_topic and args.scene_points:
+        raise SystemExit("hst data convert: --map-topic (the bag's map) or --scene-points FILE, not both")
     out = Path(args.out)
     if out.is_file() and out.suffix != ".parquet":
         raise SystemExit(f"hst data convert: --out {out} is a file; name a folder, or a .parquet file for one input")
@@ -71,6 +73,10 @@ def cmd_convert(args: argparse.Namespace) -> int:
             targets.append((src, out if out.suffix == ".parquet" else out / f"{src.stem}.parquet"))
         else:
             raise SystemExit(f"hst data convert: {src}: no such file or folder")
+    if args.map_topic and (tables := [str(p) for p, _ in targets if not is_rosbag(p)]):
+        raise SystemExit(f"hst data convert: --map-topic reads a ROS bag's map; {', '.join(tables[:3])} "
+                         f"{'is no bag' if len(tables) == 1 else f'({len(tables)} files) are no bags'} (give a map "
+                         "file with --scene-points FILE)")
     sources: dict[Path, Path] = {}
     for path, dest in targets:  # before anything is written: no input overwritten, no output written twice
         if dest.resolve() == path.resolve():
@@ -108,6 +114,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
         note = ""
         if points is not None:
             rec, note = with_scene_points("data convert", rec, points, args.scene_points)
+        elif args.map_topic:
+            note = f"; {count(len(rec.meta['scene_points']['x']), 'scene point')} from the bag's {args.map_topic}"
         rec.to_parquet(dest)
         print(f"{path} -> {dest}: {count(rec.num_rows, 'row')}, {count(rec.tracks['agent_id'].nunique(), 'agent')}, "
               f"dt={f'{rec.dt:.6g}' if rec.dt else 'unknown'} s ({rec.meta.get('dt_source', '')})"
@@ -124,7 +132,9 @@ def _read(path: Path, args: argparse.Namespace, format: str = "auto", **kwargs):
     """One recording; a ROS bag with the command's --topic, --frame, --robot-frame and --marker-ns."""
     if format == "rosbag" or (format == "auto" and is_rosbag(path)):
         return read_rosbag(path, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
-                           marker_ns=args.marker_ns, dt=kwargs.get("dt"))
+                           marker_ns=args.marker_ns, dt=kwargs.get("dt"), map_topic=getattr(args, "map_topic", None),
+                           map_occupied=getattr(args, "map_occupied", 0.65),
+                           map_spacing=getattr(args, "map_spacing", 0.25))
     return read_recording(path, format=format, **kwargs)
 
 
@@ -291,6 +301,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "tracker's id switch); the rows after the k-th jump get the id <id>~k")
     scene_points_flags(c, "static scene points every recording carries (meta scene_points, for a model with "
                           "scene_encoder='points'), in the recordings' frame")
+    c.add_argument("--map-topic", metavar="TOPIC",
+                   help="ROS bags: a nav_msgs/OccupancyGrid topic of the bag (/map): its last map's occupied cells, "
+                        "a point per --map-spacing metres, become the recording's static scene points, put in its "
+                        "frame through /tf (--frame the map's frame keeps them still)")
+    c.add_argument("--map-occupied", type=positive(float), default=0.65, metavar="P",
+                   help="--map-topic: cells occupied above this probability are walls (default 0.65, map_server's)")
     c.set_defaults(func=cmd_convert)
 
     i = data.add_parser("info", help="what recordings and ROS bags hold (for a bag: its topics, which hold "

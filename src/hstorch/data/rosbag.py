@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .maps import SPACING, occupied_points
 from .schema import DataFormatError, Recording
 
 log = logging.getLogger(__name__)
@@ -198,6 +199,25 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
     ], -2)
+
+
+def yaw_of(q: Any) -> float:
+    """The yaw (about +z) of a quaternion message (x, y, z, w)."""
+    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+
+
+def map_points(msg: Any, occupied: float = 0.65, spacing: float = SPACING) -> np.ndarray:
+    """``[P, 2]`` points (metres, the map's frame) of a ``nav_msgs/OccupancyGrid``'s cells occupied above
+    ``occupied`` (a probability: its values are percent, -1 unknown), a point per ``spacing``-metre
+    square (:func:`hstorch.data.maps.occupied_points`); read by field names (rclpy, rospy or rosbags)."""
+    info = msg.info
+    w, h = int(info.width), int(info.height)
+    data = np.asarray(msg.data, dtype=np.int16)
+    if data.size != w * h:
+        raise ValueError(f"the map's data holds {data.size} cells, its info {w} x {h} = {w * h}")
+    o = info.origin
+    return occupied_points(data.reshape(h, w) > 100 * occupied, float(info.resolution),
+                           (o.position.x, o.position.y, yaw_of(o.orientation)), spacing)
 
 
 @dataclass
@@ -415,7 +435,8 @@ def _progress(messages: Iterable, conns: list, path: Path, what: str = "") -> It
 
 def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = None,
                 robot_frame: str | None = None, marker_ns: str | None = None, dt: float | None = None,
-                name: str | None = None) -> Recording:
+                name: str | None = None, map_topic: str | None = None, map_occupied: float = 0.65,
+                map_spacing: float = SPACING) -> Recording:
     """The people on ``topic`` of the bag at ``path`` as a canonical recording (see the module docstring).
 
     ``topic``: by default the one topic whose messages hold a list of people (an error names them when
@@ -425,14 +446,20 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
     ``marker_ns``: for a ``MarkerArray`` whose markers come in several namespaces (a sphere and a label
     per person), the one whose markers are the people (an error names them when not given).
     ``dt``: as the table reader's (default: inferred from the stamps; a tracker's stamps lie on no grid,
-    so resample before cutting windows: ``hst data convert`` does).
+    so resample before cutting windows: ``hst data convert`` does). ``map_topic``: a
+    ``nav_msgs/OccupancyGrid`` topic of the bag (a map server's or a SLAM node's): its last map's cells
+    occupied above ``map_occupied``, a point per ``map_spacing`` metres (:func:`map_points`), become the
+    recording's static scene points (``meta["scene_points"]``), put in ``frame`` through /tf at the middle
+    of the recording (a warning where the map's frame moves in ``frame``: convert into the map's frame).
     """
-    return read_rosbag_tf(path, topic, frame, robot_frame, marker_ns, dt, name)[0]
+    return read_rosbag_tf(path, topic, frame, robot_frame, marker_ns, dt, name, map_topic, map_occupied,
+                          map_spacing)[0]
 
 
 def read_rosbag_tf(path: str | Path, topic: str | None = None, frame: str | None = None,
                    robot_frame: str | None = None, marker_ns: str | None = None, dt: float | None = None,
-                   name: str | None = None) -> tuple[Recording, TfTree]:
+                   name: str | None = None, map_topic: str | None = None, map_occupied: float = 0.65,
+                   map_spacing: float = SPACING) -> tuple[Recording, TfTree]:
     """:func:`read_rosbag`'s recording and the bag's tf tree (to put other sensors, a camera, in its frame)."""
     from .readers import recording_from_table
 
@@ -462,6 +489,7 @@ def read_rosbag_tf(path: str | Path, topic: str | None = None, frame: str | None
             raise DataFormatError(f"no topic {topic} in the bag; its topics: {topics}", path=path)
         det = _read_people(reader, path, topic)
         tree = _tf_messages(reader, path)
+        grid = None if map_topic is None else _last_map(reader, path, map_topic)
     finally:
         reader_cm.__exit__(None, None, None)
     if not det.time:
@@ -548,7 +576,55 @@ def read_rosbag_tf(path: str | Path, topic: str | None = None, frame: str | None
         else:
             meta["robot"] = {"timestamp": stamps[good].tolist(), "x": p[good, 0].tolist(),
                              "y": p[good, 1].tolist()}
+    if grid is not None:
+        meta["scene_points"] = _map_in(grid, map_topic, frame, tree, times[ok], map_occupied, map_spacing, path)
+        meta["map_topic"] = map_topic
     return Recording(rec.tracks, dt=rec.dt, name=rec.name, source=str(path), meta=meta), tree
+
+
+def _last_map(reader: Any, path: Path, topic: str) -> Any:
+    """The last ``nav_msgs/OccupancyGrid`` on ``topic`` (a SLAM node's grows: the last is the fullest)."""
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        grids = ", ".join(sorted({c.topic for c in reader.connections if c.msgtype.endswith("OccupancyGrid")}))
+        raise DataFormatError(f"--map-topic {topic}: no such topic in the bag (its OccupancyGrid topics: "
+                              f"{grids or 'none'})", path=path)
+    if not all(c.msgtype.endswith("OccupancyGrid") for c in conns):
+        raise DataFormatError(f"--map-topic {topic}: a {conns[0].msgtype}, not a nav_msgs/OccupancyGrid", path=path)
+    last = None
+    for con, _, raw in _progress(reader.messages(connections=conns), conns, path, "map"):
+        last = (con, raw)  # deserialised once, the last one only
+    if last is None:
+        raise DataFormatError(f"--map-topic {topic}: no message", path=path)
+    return reader.deserialize(last[1], last[0].msgtype)
+
+
+def _map_in(grid: Any, topic: str, frame: str, tree: TfTree, times: np.ndarray, occupied: float, spacing: float,
+            path: Path) -> dict[str, list[float]]:
+    """``meta["scene_points"]`` of a map message, put in ``frame`` at the middle of ``times``."""
+    pts = map_points(grid, occupied, spacing)
+    if not len(pts):
+        raise DataFormatError(f"--map-topic {topic}: the map ({grid.info.width} x {grid.info.height} cells) has no "
+                              f"cell occupied above {occupied:g}", path=path)
+    own = _frame(getattr(grid, "header", None)) or frame
+    if own != frame:
+        fix = f"convert the people into the map's frame: hst data convert BAG --frame {own}"
+        if own not in tree:
+            raise DataFormatError(f"the map on {topic} is in frame {own!r}, which the bag's /tf does not know; "
+                                  f"cannot put it in {frame!r} ({fix})", path=path)
+        ends = np.array([np.median(times), times.min(), times.max()])
+        try:
+            R, p, good = tree.transform(own, frame, ends)
+        except ValueError as e:
+            raise DataFormatError(f"the map on {topic}: {e} ({fix})", path=path) from None
+        if not good[0]:
+            raise DataFormatError(f"the map on {topic}: no transform from {own!r} to {frame!r} within {TF_REACH:g} s "
+                                  f"of the recording's middle ({fix})", path=path)
+        if good[1:].all() and (np.abs(p[1] - p[2]).max() > 0.05 or np.abs(R[1] - R[2]).max() > 0.01):
+            log.warning("%s: the map's frame %s moves in %s during the recording: its points are put there as at "
+                        "the recording's middle; %s", path, own, frame, fix)
+        pts = pts @ R[0, :2, :2].T + p[0, :2]
+    return {"x": pts[:, 0].tolist(), "y": pts[:, 1].tolist()}
 
 
 # ------------------------------------------------------------------------------------------------ writing

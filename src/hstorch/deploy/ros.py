@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..data.maps import SPACING, occupied_points
-from ..data.rosbag import _frame, _person, _stamp, decode_image, message_header, people_list
+from ..data.maps import SPACING
+from ..data.rosbag import _frame, _person, _stamp, decode_image, map_points, message_header, people_list, yaw_of
 from ..pose.skeleton import BONES
 from .predictor import Forecast, Predictor, read_scene_points
 
@@ -325,20 +325,6 @@ def _marker(types: MessageTypes, frame_id: str, stamp: Any, ns: str = "", ident:
     return marker
 
 
-def map_points(msg: Any, occupied: float = 0.65, spacing: float = SPACING) -> np.ndarray:
-    """``[P, 2]`` points (metres, the map's frame) of a ``nav_msgs/OccupancyGrid``'s cells occupied above
-    ``occupied`` (a probability: its values are percent, -1 unknown), a point per ``spacing``-metre
-    square (:func:`hstorch.data.maps.occupied_points`); read by field names (rclpy, rospy or rosbags)."""
-    info = msg.info
-    w, h = int(info.width), int(info.height)
-    data = np.asarray(msg.data, dtype=np.int16)
-    if data.size != w * h:
-        raise ValueError(f"the map's data holds {data.size} cells, its info {w} x {h} = {w * h}")
-    o = info.origin
-    return occupied_points(data.reshape(h, w) > 100 * occupied, float(info.resolution),
-                           (o.position.x, o.position.y, yaw_of(o.orientation)), spacing)
-
-
 NODE_PARAMETERS: dict[str, Any] = {
     "pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
     "people_type": "people_msgs/msg/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
@@ -411,8 +397,3 @@ def pose_of(tf: Any) -> tuple[float, float, float]:
     """``(x, y, yaw)`` of a ``geometry_msgs/TransformStamped`` (a tf lookup's answer)."""
     t = tf.transform.translation
     return (t.x, t.y, yaw_of(tf.transform.rotation))
-
-
-def yaw_of(q: Any) -> float:
-    """The yaw (about +z) of a quaternion message (x, y, z, w)."""
-    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
