@@ -283,7 +283,11 @@ def test_info_lists_topics_people_and_the_tf_tree(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "/people" in out and "people_msgs/msg/People  people: 3.0 a message, in laser" in out
     assert "odom -> base_link (moving, 10.0 Hz)" in out and "base_link -> laser (static)" in out
-    assert f"hst data convert {path} --out DIR" in out
+    assert f"hst data convert {path} --out DIR" in out and "--map-topic" not in out
+    mapped = tmp_path / "mapped.bag"
+    map_bag(mapped, True)
+    assert main(["data", "info", str(mapped)]) == 0
+    assert "map: add --map-topic /map to convert" in capsys.readouterr().out
     assert main(["data", "info", str(path), "--read"]) == 0
     out = capsys.readouterr().out
     assert "60 rows, 3 agents" in out and "in frame odom" in out and "the robot's path: 20 positions" in out
@@ -311,6 +315,20 @@ def test_a_recording_written_as_a_bag_reads_back(tmp_path, ros1):
     np.testing.assert_allclose(np.stack([robot["x"], robot["y"]], -1), want, atol=1e-6)
     with pytest.raises(FileExistsError):
         write_rosbag(rec, path)
+    # the hall's walls as a map server's OccupancyGrid on /map: read back as walls where they were
+    assert "scene_points" not in back.meta
+    walls = rec.scene_points()
+    got = read_rosbag(path, map_topic="/map", map_spacing=0.0).scene_points()  # every occupied cell's centre
+    near = np.linalg.norm(got[:, None] - walls[None], axis=-1)  # [cells, walls]
+    assert near.min(1).max() < 0.05 * 2**0.5 / 2 + 1e-6  # each occupied cell holds a wall point
+    lo = np.floor((walls.min(0) - 1.0) / 0.05) * 0.05  # the grid's corner: a metre out from the walls
+    assert len(got) == len(np.unique(np.floor((walls - lo) / 0.05).astype(int), axis=0))  # a cell per wall cell
+    spaced = read_rosbag(path, map_topic="/map").scene_points()  # a point per 0.25 m square, as the walls had
+    assert 0.8 * len(walls) < len(spaced) < 1.3 * len(walls)
+    assert np.linalg.norm(spaced[:, None] - walls[None], axis=-1).min(1).max() < 0.25
+    bare = write_rosbag(rec, tmp_path / ("b.bag" if ros1 else "b"), ros1=ros1, map_topic=None)
+    with pytest.raises(DataFormatError, match="no such topic"):
+        read_rosbag(bare, map_topic="/map")
 
 
 def test_synth_writes_bags_too(tmp_path, capsys):
@@ -321,6 +339,7 @@ def test_synth_writes_bags_too(tmp_path, capsys):
     assert "as ROS 1 bags" in capsys.readouterr().out
     bag = tmp_path / "bags" / "train" / "train-00.bag"
     assert read_rosbag(bag).meta["frame"] == "odom"
+    assert len(read_rosbag(bag, map_topic="/map").scene_points()) > 100  # the hall's walls on /map
 
 
 def test_a_robot_frame_in_another_tree_leaves_the_people_as_they_are(tmp_path, caplog):

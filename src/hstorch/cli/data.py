@@ -197,6 +197,10 @@ def _print_bag(info: dict) -> None:
         if cameras:
             print(f"  keypoints: hst pose --bag {info['path']}{topic} --image-topic {cameras[0]} --out OUT.parquet   "
                   "(the people found in the camera's images; the pose extra, docs/pose.md)")
+        maps = [t["topic"] for t in info["topics"] if t["type"].endswith("OccupancyGrid")]
+        if maps:
+            print(f"  map: add --map-topic {maps[0]} to convert for its walls as the recordings' static scene points "
+                  "(for a model that reads them: crowd-position-walls)")
 
 
 def _print_recording(src: Path, rec) -> None:  # noqa: ANN001
@@ -326,7 +330,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sy.add_argument("--val", type=whole_number, help="validation recordings (default 3)")
     sy.add_argument("--test", type=whole_number, help="test recordings (default 3)")
     sy.add_argument("--rosbag", metavar="DIR", help="also write each recording as a ROS 1 bag under DIR/<split>/, "
-                                                    "as a robot would log it (the ros extra)")
+                                                    "as a robot would log it, the hall's walls as a map on /map "
+                                                    "(the ros extra)")
     sy.set_defaults(func=cmd_synth)
 
     dl = data.add_parser("download", help="fetch a public benchmark")

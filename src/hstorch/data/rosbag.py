@@ -661,14 +661,33 @@ def _robot_poses(rec: Recording, times: np.ndarray) -> np.ndarray | None:
     return np.stack([np.interp(times, rt, v) for v in (rx, ry, yaw)], -1)
 
 
+def _grid_message(T: Any, points: np.ndarray, resolution: float, header: Any) -> Any:
+    """A ``nav_msgs/OccupancyGrid`` (rosbags' types ``T``) whose ``resolution``-metre cells holding one of
+    ``points`` ``[P, 2]`` are occupied, with a metre of free cells around them."""
+    lo = np.floor((points.min(0) - 1.0) / resolution) * resolution
+    size = np.ceil((points.max(0) + 1.0 - lo) / resolution).astype(int)  # [W, H]
+    cells = np.zeros((size[1], size[0]), np.int8)
+    col, row = np.floor((points - lo) / resolution).astype(int).T
+    cells[row, col] = 100
+    origin = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(lo[0]), y=float(lo[1]), z=0.0),
+                                         orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+    info = T["nav_msgs/msg/MapMetaData"](map_load_time=header.stamp, resolution=float(resolution),
+                                         width=int(size[0]), height=int(size[1]), origin=origin)
+    return T["nav_msgs/msg/OccupancyGrid"](header=header, info=info, data=cells.reshape(-1))
+
+
 def write_rosbag(rec: Recording, path: str | Path, topic: str = "/people", fixed_frame: str = "odom",
-                 robot_frame: str = "base_link", ros1: bool = True) -> Path:
+                 robot_frame: str = "base_link", ros1: bool = True, map_topic: str | None = "/map",
+                 map_resolution: float = 0.05) -> Path:
     """``rec`` as a bag of ``people_msgs/People`` on ``topic``, one message per timestamp, as a robot
     logs them: with a robot path (``meta["robot"]``), the people in ``robot_frame`` and ``/tf``
     ``fixed_frame -> robot_frame`` at each stamp (its heading the direction of its motion); without one,
-    the people in ``fixed_frame``. Positions only (people_msgs has no keypoints). A ROS 1 ``.bag`` file
-    by default, else a ROS 2 bag folder. :func:`read_rosbag` reads it back into ``rec``'s positions and
-    robot path."""
+    the people in ``fixed_frame``. Positions only (people_msgs has no keypoints). A recording's static
+    scene points (``meta["scene_points"]``: the crowd's walls) go on ``map_topic`` as one
+    ``nav_msgs/OccupancyGrid`` in ``fixed_frame`` at the first stamp, as a map server latches it: the cells
+    of ``map_resolution`` metres that hold a point occupied (100), the others free (0), a metre of free
+    cells around them. A ROS 1 ``.bag`` file by default, else a ROS 2 bag folder. :func:`read_rosbag`
+    reads it back into ``rec``'s positions and robot path (and, with ``map_topic``, the walls' cells)."""
     try:
         from rosbags.rosbag1 import Writer as Writer1
         from rosbags.rosbag2 import Writer as Writer2
@@ -701,8 +720,13 @@ def write_rosbag(rec: Recording, path: str | Path, topic: str = "/people", fixed
                                         frame_id=frame_id, **extra)
 
     zero = T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0)
+    walls = rec.scene_points() if map_topic else None
     writer = Writer1(path) if ros1 else Writer2(path, version=9)
     with writer as w:
+        if walls is not None and len(walls) and len(times):
+            grid_msg = _grid_message(T, walls, map_resolution, header(float(times[0]), fixed_frame))
+            w.write(w.add_connection(map_topic, "nav_msgs/msg/OccupancyGrid", typestore=ts), round(times[0] * 1e9),
+                    serialize(grid_msg, "nav_msgs/msg/OccupancyGrid"))
         people = w.add_connection(topic, "people_msgs/msg/People", typestore=ts)
         tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts) if poses is not None else None
         groups = tracks.groupby("timestamp", sort=True)
