@@ -251,8 +251,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
                     write_rosbag(Recording.from_parquet(f), Path(args.rosbag) / split / f"{f.stem}.bag")
                 except (ImportError, FileExistsError) as e:
                     raise SystemExit(f"hst data synth --rosbag: {e}") from None
-        print(f"and as ROS 1 bags (people_msgs/People in base_link, /tf odom -> base_link) in {args.rosbag}/"
-              "<split>/: try `hst data info` and `hst data convert` on them")
+        print("and as ROS 1 bags (people_msgs/People in base_link, /tf odom -> base_link, the walls on /map) in "
+              f"{args.rosbag}/<split>/: try `hst data info` and `hst data convert` on them")
     print(f"train on it with `hst train --config jrdb --dataset crowd --data-root {args.out} --out RUN "
           "--max-steps 1600 --max-minutes 40` (docs/crowd.md has the settings of its results)")
     return 0
