@@ -464,3 +464,34 @@ def test_convert_takes_the_bags_map(tmp_path, capsys):
     pd.DataFrame({"timestamp": [0.0, 0.1], "agent_id": [1, 1], "x": [0.0, 0.1], "y": [0.0, 0.0]}).to_csv(table)
     with pytest.raises(SystemExit, match="--map-topic reads a ROS bag's map; .*t.csv is no bag"):
         main(["data", "convert", str(table), "--out", str(tmp_path / "y"), "--map-topic", "/map"])
+
+
+def test_replay_takes_the_bags_map(tmp_path, capsys):
+    """hst replay --recording BAG --map-topic /map: a model that reads scene points gets the bag's map, as
+    replay() of the recording read with that map; refused with --scene-points or for a file that is no bag."""
+    from test_ros_bridge import scene_model
+
+    from hstorch import Predictor
+    from hstorch.cli import main
+    from hstorch.deploy.replay import replay
+
+    path = tmp_path / "drive.bag"
+    map_bag(path, True)
+    ck = scene_model(tmp_path)
+    assert main(["replay", "--recording", str(path), "--checkpoint", str(ck), "--map-topic", "/map", "--out",
+                 str(tmp_path / "r"), "--gif-frames", "0"]) == 0
+    assert "scene points from the bag's /map" in capsys.readouterr().out
+    rec = read_rosbag(path, map_topic="/map")
+    by_hand = replay(rec, Predictor(ck), tmp_path / "r2", gif_frames=0, progress=False)
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "r" / "predictions.parquet"),
+                                  pd.read_parquet(by_hand.predictions))
+    with pytest.raises(ValueError, match="--map-topic TOPIC for a bag's map"):  # without it: what to pass
+        replay(read_rosbag(path), Predictor(ck), tmp_path / "r3", gif_frames=0, progress=False)
+    with pytest.raises(SystemExit, match="in place of --scene-points: pass one of them"):
+        main(["replay", "--recording", str(path), "--checkpoint", str(ck), "--map-topic", "/map", "--scene-points",
+              str(tmp_path / "w.csv"), "--out", str(tmp_path / "r4")])
+    table = tmp_path / "t.csv"
+    pd.DataFrame({"timestamp": [0.0, 0.4], "agent_id": [1, 1], "x": [0.0, 0.1], "y": [0.0, 0.0]}).to_csv(table)
+    with pytest.raises(SystemExit, match="t.csv is no bag"):
+        main(["replay", "--recording", str(table), "--checkpoint", str(ck), "--map-topic", "/map", "--out",
+              str(tmp_path / "r5")])

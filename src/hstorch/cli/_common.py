@@ -200,6 +200,17 @@ def scene_points_flags(p: argparse.ArgumentParser, what: str) -> None:
                    help="--scene-points of a map: metres between its points (default 0.25, as the crowd's walls)")
 
 
+def map_topic_flags(p: argparse.ArgumentParser, note: str = "") -> None:
+    """``--map-topic`` (a bag's map as the static scene points) and ``--map-occupied``, beside
+    :func:`scene_points_flags`."""
+    p.add_argument("--map-topic", metavar="TOPIC",
+                   help="ROS bags: a nav_msgs/OccupancyGrid topic of the bag (/map): its last map's occupied cells, "
+                        "a point per --map-spacing metres, become the recording's static scene points, put in its "
+                        f"frame through /tf{note}")
+    p.add_argument("--map-occupied", type=positive(float), default=0.65, metavar="P",
+                   help="--map-topic: cells occupied above this probability are walls (default 0.65, map_server's)")
+
+
 def scene_points_file(command: str, path: str, spacing: float) -> np.ndarray:
     """The ``--scene-points`` file's ``[P, 2]`` points, or a SystemExit naming the file and what is wrong."""
     from ..deploy.predictor import read_scene_points

@@ -12,7 +12,7 @@ from ..data import eth_ucy
 from ..data.readers import READERS, quiet_jump_warning, read_recording, recording_files
 from ..data.rosbag import is_rosbag, read_rosbag
 from ..data.schema import DataFormatError, split_at_jumps
-from ._common import positive, scene_points_file, scene_points_flags, whole_number, with_scene_points
+from ._common import map_topic_flags, positive, scene_points_file, scene_points_flags, whole_number, with_scene_points
 
 
 def cmd_convert_jrdb(args: argparse.Namespace) -> int:
@@ -305,12 +305,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "tracker's id switch); the rows after the k-th jump get the id <id>~k")
     scene_points_flags(c, "static scene points every recording carries (meta scene_points, for a model with "
                           "scene_encoder='points'), in the recordings' frame")
-    c.add_argument("--map-topic", metavar="TOPIC",
-                   help="ROS bags: a nav_msgs/OccupancyGrid topic of the bag (/map): its last map's occupied cells, "
-                        "a point per --map-spacing metres, become the recording's static scene points, put in its "
-                        "frame through /tf (--frame the map's frame keeps them still)")
-    c.add_argument("--map-occupied", type=positive(float), default=0.65, metavar="P",
-                   help="--map-topic: cells occupied above this probability are walls (default 0.65, map_server's)")
+    map_topic_flags(c, " (--frame the map's frame keeps them still)")
     c.set_defaults(func=cmd_convert)
 
     i = data.add_parser("info", help="what recordings and ROS bags hold (for a bag: its topics, which hold "

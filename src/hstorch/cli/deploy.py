@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from .._summary import count
 from ..data.readers import read_recording
 from ._common import (
+    map_topic_flags,
     not_over_input,
     positive,
     scene_points_file,
@@ -152,7 +153,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     gc.collect()  # what is garbage now is not kept for good
     gc.freeze()  # as a robot process would (docs/deploy.md): no collection walking torch's objects mid-frame
-    rec = read_recording(args.recording, dt=args.dt)
+    if args.map_topic:  # a bag's own map as the scene points
+        from ..data.rosbag import is_rosbag, read_rosbag
+
+        if args.scene_points or not is_rosbag(args.recording):
+            raise SystemExit("hst replay: --map-topic reads the map of a ROS bag's --recording"
+                             + (", in place of --scene-points: pass one of them" if args.scene_points else
+                                f"; {args.recording} is no bag (give a map file with --scene-points FILE)"))
+        rec = read_rosbag(args.recording, dt=args.dt, map_topic=args.map_topic, map_occupied=args.map_occupied,
+                          map_spacing=args.map_spacing)
+        print(f"{rec.name}: {count(len(rec.meta['scene_points']['x']), 'scene point')} from the bag's {args.map_topic}")
+    else:
+        rec = read_recording(args.recording, dt=args.dt)
     if args.scene_points:  # in place of the recording's own: handed to the model and drawn
         points = scene_points_file("replay", args.scene_points, args.map_spacing)
         rec, note = with_scene_points("replay", rec, points, args.scene_points)
@@ -211,6 +223,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("replay", help="stream a recording frame by frame through the online Predictor")
     r.add_argument("--recording", required=True, help="a recording in any supported format")
     _model_flags(r, "replay what the robot runs, with its latency")
+    map_topic_flags(r, ", in place of --scene-points")
     r.add_argument("--dt", type=positive(float), help="seconds per step of the recording (default: inferred)")
     r.add_argument("--out", required=True, help="output folder: predictions.parquet, summary.json, replay.gif")
     r.add_argument("--every", type=positive(int), default=1, help="predict every N frames (default 1)")

@@ -126,8 +126,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             predictor.set_scene_points(points)
         elif predictor.scene_points is None and not predictor.memory_cell:
             raise ValueError(f"recording '{recording.name}' holds no static scene points (meta scene_points), "
-                             "and this model reads them: give them (hst replay --scene-points FILE, or "
-                             "predictor.set_scene_points([P, 2]) before replay())")
+                             "and this model reads them: give them (hst replay --scene-points FILE, --map-topic "
+                             "TOPIC for a bag's map, or predictor.set_scene_points([P, 2]) before replay())")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictor.reset()
