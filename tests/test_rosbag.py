@@ -455,6 +455,8 @@ def test_convert_takes_the_bags_map(tmp_path, capsys):
     assert main(["data", "convert", str(path), "--out", str(tmp_path / "out"), "--frame", "map", "--map-topic",
                  "/map"]) == 0
     assert "scene points from the bag's /map" in capsys.readouterr().out
+    assert main(["data", "info", str(tmp_path / "out" / "drive.parquet")]) == 0
+    assert "static scene points: " in (said := capsys.readouterr().out) and "(the bag's map on /map)" in said
     rec = Recording.from_parquet(tmp_path / "out" / "drive.parquet")  # resampled onto its grid, the map kept
     np.testing.assert_allclose(rec.scene_points(), read_rosbag(path, frame="map", map_topic="/map").scene_points())
     with pytest.raises(SystemExit, match="--map-topic .* or --scene-points FILE, not both"):

@@ -227,6 +227,7 @@ def with_scene_points(command: str, rec, points: np.ndarray, source: str):  # no
     meta = dict(rec.meta) if isinstance(rec.meta, dict) else {}
     old = rec.scene_points()
     meta["scene_points"] = {"x": points[:, 0].tolist(), "y": points[:, 1].tolist()}
+    meta.pop("map_topic", None)  # (a bag's map they replace)
     xy = rec.tracks[["x", "y"]].to_numpy(np.float64)
     xy = xy[np.isfinite(xy).all(1)]
     if len(xy):

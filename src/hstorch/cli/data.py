@@ -225,7 +225,8 @@ def _print_recording(src: Path, rec) -> None:  # noqa: ANN001
     if meta.get("robot"):
         print(f"  the robot's path: {count(len(meta['robot']['timestamp']), 'position')}")
     if (points := rec.scene_points()) is not None:
-        print(f"  static scene points: {len(points)}")
+        source = rec.meta.get("map_topic") if isinstance(rec.meta, dict) else None
+        print(f"  static scene points: {len(points)}" + (f" (the bag's map on {source})" if source else ""))
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
