@@ -459,6 +459,12 @@ def test_convert_takes_the_bags_map(tmp_path, capsys):
     assert "static scene points: " in (said := capsys.readouterr().out) and "(the bag's map on /map)" in said
     rec = Recording.from_parquet(tmp_path / "out" / "drive.parquet")  # resampled onto its grid, the map kept
     np.testing.assert_allclose(rec.scene_points(), read_rosbag(path, frame="map", map_topic="/map").scene_points())
+    pd.DataFrame({"x": [0.0, 1.0], "y": [3.0, 3.0]}).to_csv(tmp_path / "walls.csv", index=False)
+    assert main(["data", "convert", str(tmp_path / "out" / "drive.parquet"), "--out", str(tmp_path / "again"),
+                 "--scene-points", str(tmp_path / "walls.csv")]) == 0  # a file's points in place of the map's
+    again = Recording.from_parquet(tmp_path / "again" / "drive.parquet")
+    assert len(again.scene_points()) == 2 and "map_topic" not in again.meta
+    capsys.readouterr()
     with pytest.raises(SystemExit, match="--map-topic .* or --scene-points FILE, not both"):
         main(["data", "convert", str(path), "--out", str(tmp_path / "x"), "--map-topic", "/map", "--scene-points",
               str(tmp_path / "walls.csv")])
