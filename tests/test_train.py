@@ -594,6 +594,17 @@ def test_a_scene_points_model_on_recordings_without_them_is_refused_before_the_r
     err = capsys.readouterr().err
     assert "reads static scene points" in err and "--scene-points FILE" in err
     assert all(Path(f).stem in err for f in (*files["train"], *files["val"])) and not out.exists()
+    # scoring such a model on them: hst eval (with the online scales too) and hst calibrate say the same
+    from hstorch.models.hst import PRESETS, HumanSceneTransformer
+    from hstorch.train.checkpoint import save_checkpoint
+
+    cfg = PRESETS["eth_ucy"].replace(hidden=16, ff=16, num_modes=2, anchor="velocity", scene_encoder="points",
+                                     layers=("fsa", "scene", "mi", "fsa", "mode"))
+    save_checkpoint(tmp_path / "ck", HumanSceneTransformer(cfg).eval(), {"dt": 0.4})
+    for command in (["eval"], ["eval", "--online-cov-scale"], ["calibrate"]):
+        assert main([*command, "--checkpoint", str(tmp_path / "ck"), "--dataset", "table", "--files",
+                     *files["val"]]) == 2, command
+        assert "reads static scene points" in capsys.readouterr().err, command
 
 
 def test_bad_configs_are_refused(files, tmp_path, capsys):

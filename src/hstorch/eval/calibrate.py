@@ -27,7 +27,7 @@ import torch
 from torch.utils.data import Subset
 from tqdm import tqdm
 
-from ..data.dataset import WindowDataset
+from ..data.dataset import WindowDataset, require_scene_points
 from ..models.hst import HumanSceneTransformer
 from ..models.hst.config import cov_scales
 from .metrics import ade_per_mode, best_of, fde_per_mode
@@ -94,6 +94,7 @@ def forecast_batches(model: HumanSceneTransformer, dataset: WindowDataset | Subs
     """``model``'s :class:`Forecasts` of ``dataset``'s scored agents, a batch at a time."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to calibrate on")
+    require_scene_points(model.cfg, dataset)
     for batch in tqdm(bucketed_loader(dataset, batch_size), desc=desc, unit="batch", disable=not progress,
                       leave=False):
         sel = batch.score_mask  # [B, A]

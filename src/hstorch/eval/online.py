@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..data.dataset import SceneBatch, WindowDataset, collate_scenes
+from ..data.dataset import SceneBatch, WindowDataset, collate_scenes, require_scene_points
 from ..models.registry import Forecaster
 from ..prediction import Prediction
 from .metrics import coverage_key, hdr_level
@@ -237,6 +237,7 @@ def _predictions(model: Forecaster, dataset: WindowDataset, windows: range, batc
                  bar: tqdm) -> Iterator[tuple[list[int], list, SceneBatch, Prediction]]:
     """Each batch of ``windows`` (their indices among them, their ``(recording, timestamp, agent_ids)``, the
     batch, the model's checked prediction), those with nobody to score left out."""
+    require_scene_points(getattr(model, "cfg", None), dataset)
     for idx in batches:
         scenes = [dataset[windows[i]] for i in idx]
         batch = collate_scenes(scenes)

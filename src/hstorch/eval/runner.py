@@ -86,7 +86,6 @@ def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Seq
     (:func:`agent_rows`)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
-    require_scene_points(getattr(model, "cfg", None), dataset)
     acc = MetricAccumulator()
     scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage,
                          per_agent)
@@ -120,6 +119,7 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
                 ) -> int:
     """Add the metrics of every window of ``dataset`` to ``acc`` (and a table of its scored agents to
     ``per_agent``); the number of agents scored."""
+    require_scene_points(getattr(model, "cfg", None), dataset)
     scored = 0
     for item in tqdm(bucketed_loader(dataset, batch_size, agent_budget, with_keys=per_agent is not None),
                      desc=desc, unit="batch", disable=not progress, leave=False):
