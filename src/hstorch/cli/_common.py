@@ -13,6 +13,7 @@ import numpy as np
 
 from .._summary import count
 from ..data.dataset import WindowDataset
+from ..data.maps import OCCUPIED, SPACING
 from ..data.windows import WindowSpec
 from ..eval.runner import model_spec
 
@@ -196,7 +197,7 @@ def scene_points_flags(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--scene-points", metavar="FILE",
                    help=f"{what}: a table with x and y (CSV or Parquet), a .npy [P, 2], or a robot's map (the "
                         ".yaml ROS's map_saver writes: its occupied cells)")
-    p.add_argument("--map-spacing", type=positive(float), default=0.25, metavar="M",
+    p.add_argument("--map-spacing", type=positive(float), default=SPACING, metavar="M",
                    help="--scene-points of a map: metres between its points (default 0.25, as the crowd's walls)")
 
 
@@ -207,7 +208,7 @@ def map_topic_flags(p: argparse.ArgumentParser, note: str = "") -> None:
                    help="ROS bags: a nav_msgs/OccupancyGrid topic of the bag (/map): its last map's occupied cells, "
                         "a point per --map-spacing metres, become the recording's static scene points, put in its "
                         f"frame through /tf{note}")
-    p.add_argument("--map-occupied", type=positive(float), default=0.65, metavar="P",
+    p.add_argument("--map-occupied", type=positive(float), default=OCCUPIED, metavar="P",
                    help="--map-topic: cells occupied above this probability are walls (default 0.65, map_server's)")
 
 

@@ -129,12 +129,13 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _read(path: Path, args: argparse.Namespace, format: str = "auto", **kwargs):  # noqa: ANN202, A002
-    """One recording; a ROS bag with the command's --topic, --frame, --robot-frame and --marker-ns."""
+    """One recording; a ROS bag with the command's --topic, --frame, --robot-frame, --marker-ns and (convert)
+    --map-topic."""
     if format == "rosbag" or (format == "auto" and is_rosbag(path)):
+        maps = ({"map_topic": args.map_topic, "map_occupied": args.map_occupied, "map_spacing": args.map_spacing}
+                if getattr(args, "map_topic", None) else {})
         return read_rosbag(path, topic=args.topic, frame=args.frame, robot_frame=args.robot_frame,
-                           marker_ns=args.marker_ns, dt=kwargs.get("dt"), map_topic=getattr(args, "map_topic", None),
-                           map_occupied=getattr(args, "map_occupied", 0.65),
-                           map_spacing=getattr(args, "map_spacing", 0.25))
+                           marker_ns=args.marker_ns, dt=kwargs.get("dt"), **maps)
     return read_recording(path, format=format, **kwargs)
 
 

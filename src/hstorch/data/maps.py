@@ -18,6 +18,7 @@ import numpy as np
 from .schema import DataFormatError
 
 SPACING = 0.25  # metres between scene points, as the crowd's walls (hstorch.data.crowd)
+OCCUPIED = 0.65  # a cell is a wall above this probability: map_server's default occupied_thresh
 
 
 def occupied_points(occupied: np.ndarray, resolution: float, origin: Sequence[float] = (0.0, 0.0, 0.0),
@@ -93,7 +94,7 @@ def read_map_yaml(path: str | Path, spacing: float = SPACING) -> np.ndarray:
     if not isinstance(origin, list) or len(origin) not in (2, 3):
         raise DataFormatError(f"{f}: field 'origin' must be [x, y, yaw], got {origin!r}")
     origin = [number("origin", v) for v in origin] + [0.0] * (3 - len(origin))
-    thresh = number("occupied_thresh", field("occupied_thresh", 0.65))
+    thresh = number("occupied_thresh", field("occupied_thresh", OCCUPIED))
     negate = field("negate", 0)
     if negate not in (0, 1, True, False):
         raise DataFormatError(f"{f}: field 'negate' must be 0 or 1, got {negate!r}")

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .maps import SPACING, occupied_points
+from .maps import OCCUPIED, SPACING, occupied_points
 from .schema import DataFormatError, Recording
 
 log = logging.getLogger(__name__)
@@ -206,7 +206,7 @@ def yaw_of(q: Any) -> float:
     return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
 
 
-def map_points(msg: Any, occupied: float = 0.65, spacing: float = SPACING) -> np.ndarray:
+def map_points(msg: Any, occupied: float = OCCUPIED, spacing: float = SPACING) -> np.ndarray:
     """``[P, 2]`` points (metres, the map's frame) of a ``nav_msgs/OccupancyGrid``'s cells occupied above
     ``occupied`` (a probability: its values are percent, -1 unknown), a point per ``spacing``-metre
     square (:func:`hstorch.data.maps.occupied_points`); read by field names (rclpy, rospy or rosbags)."""
@@ -435,7 +435,7 @@ def _progress(messages: Iterable, conns: list, path: Path, what: str = "") -> It
 
 def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = None,
                 robot_frame: str | None = None, marker_ns: str | None = None, dt: float | None = None,
-                name: str | None = None, map_topic: str | None = None, map_occupied: float = 0.65,
+                name: str | None = None, map_topic: str | None = None, map_occupied: float = OCCUPIED,
                 map_spacing: float = SPACING) -> Recording:
     """The people on ``topic`` of the bag at ``path`` as a canonical recording (see the module docstring).
 
@@ -458,7 +458,7 @@ def read_rosbag(path: str | Path, topic: str | None = None, frame: str | None = 
 
 def read_rosbag_tf(path: str | Path, topic: str | None = None, frame: str | None = None,
                    robot_frame: str | None = None, marker_ns: str | None = None, dt: float | None = None,
-                   name: str | None = None, map_topic: str | None = None, map_occupied: float = 0.65,
+                   name: str | None = None, map_topic: str | None = None, map_occupied: float = OCCUPIED,
                    map_spacing: float = SPACING) -> tuple[Recording, TfTree]:
     """:func:`read_rosbag`'s recording and the bag's tf tree (to put other sensors, a camera, in its frame)."""
     from .readers import recording_from_table

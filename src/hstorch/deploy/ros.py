@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..data.maps import SPACING
+from ..data.maps import OCCUPIED, SPACING
 from ..data.rosbag import _frame, _person, _stamp, decode_image, map_points, message_header, people_list, yaw_of
 from ..pose.skeleton import BONES
 from .predictor import Forecast, Predictor, read_scene_points
@@ -149,7 +149,7 @@ class RosBridge:
         self._posed = (stamp, posed)
         return len(posed)
 
-    def on_map(self, msg: Any, pose: tuple[float, float, float] | None = None, occupied: float = 0.65,
+    def on_map(self, msg: Any, pose: tuple[float, float, float] | None = None, occupied: float = OCCUPIED,
                spacing: float = SPACING) -> int:
         """A ``nav_msgs/OccupancyGrid`` (a map) as the predictor's static scene points (:func:`map_points`),
         for a model that reads them; returns how many. ``pose`` ``(x, y, yaw)``: the pose of the map's frame
@@ -329,7 +329,7 @@ NODE_PARAMETERS: dict[str, Any] = {
     "pretrained": "eth_ucy-zara1", "checkpoint": "", "people_topic": "/people",
     "people_type": "people_msgs/msg/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
     "image_type": "sensor_msgs/msg/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
-    "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": 0.65, "map_spacing": 0.25,
+    "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": OCCUPIED, "map_spacing": SPACING,
     "scene_radius": 0.0}
 """The ROS nodes' parameters (scripts/ros2_node.py, scripts/ros1_node.py) and their defaults, whose types
 ROS 2 holds them to (a float's value needs its decimal point); every one, commented, in
