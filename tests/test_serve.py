@@ -83,6 +83,41 @@ def test_bad_lines_are_answered_with_their_error_and_change_nothing():
     assert got[-1]["tracks"] == answers(predictor(), good)[-1]["tracks"]
 
 
+def test_a_plan_is_scored_against_the_frames_forecast_and_a_bad_one_changes_nothing():
+    lines = [json.dumps(f) for f in frames(3)]  # at 0.8 s: person 7 at (1, 0) walking +x at 1.25 m/s
+    path = [[2.0, 0.0]] * 12  # standing in 7's way
+    last = {**frames(3)[-1], "plan": {"path": path, "radius": 0.5}}
+    got = answers(predictor(), lines[:2] + [json.dumps(last)], modes=3, covariances=False)[-1]
+    ref = predictor()
+    for f in frames(3):
+        ref.update(f["timestamp"], {k: v if isinstance(v, list) else v["position"] for k, v in f["detections"].items()})
+    want = ref.predict().collision_probability(np.asarray(path), 0.5)  # every mode, whatever --modes
+    c = got["collision"]
+    assert c["radius"] == 0.5 and set(c["tracks"]) == {"7", "8"}
+    np.testing.assert_allclose(c["anyone"], want.anyone, atol=1e-6)
+    np.testing.assert_allclose(c["tracks"]["7"], want.per_track[0], atol=1e-6)
+    assert c["worst"] == pytest.approx(want.worst, abs=1e-6) and c["worst"] > 0.5
+    # candidates at the planner's own times, the second plan ending before the forecast does: nulls there
+    plans = {"path": [[[2.0, 0.0], [2.0, 0.0]], [[2.0, 5.0], [2.0, 5.0]]], "radius": 0.5, "times": [0.8, 2.0]}
+    two = answers(predictor(), lines[:2] + [json.dumps({**frames(3)[-1], "plan": plans})])[-1]["collision"]
+    assert len(two["anyone"]) == 2 and len(two["tracks"]["7"]) == 2 and len(two["worst"]) == 2
+    assert two["anyone"][0][:3] == pytest.approx(c["anyone"][:3], abs=1e-6) and two["anyone"][0][3] is None
+    assert two["worst"][1] < 1e-3 < two["worst"][0]
+    bad = [{"path": path}, {"path": path, "radius": -1}, {"path": path, "radius": 0.5, "speed": 1},
+           {"path": [[0.0, 0.0]] * 5, "radius": 0.5}, {"path": [[0, 0], [1, 0]], "radius": 0.5, "times": [2, 1]},
+           [1, 2]]
+    said = [a.get("error", "") for a in answers(predictor(), lines[:2] + [json.dumps({**frames(3)[-1], "plan": b})
+                                                                          for b in bad] + lines[2:])[2:-1]]
+    for i, match in enumerate(["plan: no 'radius'", "'radius' must be a positive number", "unknown field(s) 'speed'",
+                               "[12, 2]", "increasing", "'plan' must be an object"]):
+        assert match in said[i], (match, said[i])
+    # none of the bad lines added its frame: the good frame at the same time is taken after them
+    assert "error" not in answers(predictor(), lines[:2] + [json.dumps({**frames(3)[-1], "plan": bad[0]})]
+                                  + lines[2:])[-1]
+    assert "error" in answers(predictor(), lines[:2] + [json.dumps({**frames(3)[-1], "plan": {"path": path, "radius":
+                              0.5}, "predict": False})])[-1]
+
+
 def test_a_forecast_json_cannot_hold_is_an_error_not_a_null():
     """A model that predicts NaN: the line is answered with an error (orjson would write NaN as null)."""
     cv = create_model("constant-velocity")

@@ -3,6 +3,7 @@ compilation (AOTInductor)."""
 
 from .export import AOTIForecaster, SizeSwitch, TensorForecaster, export_aoti, export_onnx, export_torchscript
 from .predictor import Detection, DetectionError, Forecast, Predictor, TrackForecast
+from .risk import CollisionRisk, disc_probability
 
-__all__ = ["AOTIForecaster", "Detection", "DetectionError", "Forecast", "Predictor", "SizeSwitch", "TensorForecaster",
-           "TrackForecast", "export_aoti", "export_onnx", "export_torchscript"]
+__all__ = ["AOTIForecaster", "CollisionRisk", "Detection", "DetectionError", "Forecast", "Predictor", "SizeSwitch",
+           "TensorForecaster", "TrackForecast", "disc_probability", "export_aoti", "export_onnx", "export_torchscript"]

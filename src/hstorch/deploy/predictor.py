@@ -46,6 +46,7 @@ from ..data.windows import centre_of, nearest_first, within_box
 from ..eval.online import OnlineCovScale
 from ..models.registry import Forecaster
 from ..prediction import Prediction
+from .risk import CollisionRisk, collision_risk
 
 
 class DetectionError(ValueError):
@@ -246,6 +247,18 @@ class Forecast(Mapping[Hashable, TrackForecast]):
             "cov_xx": cov[:, 0, 0].astype(np.float32), "cov_xy": cov[:, 0, 1].astype(np.float32),
             "cov_yy": cov[:, 1, 1].astype(np.float32),
         })
+
+    def collision_probability(self, robot: np.ndarray, radius: float, times: np.ndarray | None = None
+                              ) -> CollisionRisk:
+        """The chance that each person, and anyone, is within ``radius`` metres (the robot's radius plus a
+        person's) of the robot at each future step: for a planner to score a path, or ``N`` candidate paths
+        at once. ``robot``: the robot's position ``[2]`` (standing still), ``[F, 2]`` at the forecast's
+        ``times``, or ``[N, F, 2]``; with ``times`` ``[T]``, positions ``[T, 2]`` or ``[N, T, 2]`` at those
+        times (a planner's own steps), interpolated onto the forecast's (NaN at steps outside them). The
+        caller's frame, as the forecast's. :class:`~hstorch.deploy.risk.CollisionRisk` holds ``per_track``
+        ``[N, A, F]``, ``anyone`` ``[N, F]`` and ``worst`` ``[N]`` (without the ``N`` for one path)."""
+        return collision_risk(self.times, self.track_ids, self.means, self.covariances, self.weights, robot,
+                              radius, times)
 
     def occupancy(self, xs: np.ndarray, ys: np.ndarray, cells: bool = True,
                   steps: Sequence[int] | None = None) -> np.ndarray:

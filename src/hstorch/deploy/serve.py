@@ -10,7 +10,11 @@ In, one line per frame::
 optionally ``keypoints`` (33 x 3, BlazePose order, null where unseen) and ``head_yaw`` (radians);
 ``robot_pose`` (detections in the robot's frame, the pose in a fixed one) or ``robot_position`` (detections
 in a fixed frame) are optional, as in :meth:`Predictor.update`; ``"predict": false`` adds the frame without
-a forecast. ``{"reset": true}`` forgets every track. ``{"scene_points": [[x, y], ...]}`` (alone on its
+a forecast. ``"plan": {"path": [[x, y], ...], "radius": 0.6}`` adds the chance of each person, and of
+anyone, coming within ``radius`` of the robot on that path at each future step
+(:meth:`Forecast.collision_probability`; ``path`` at the forecast's steps, ``[x, y]`` for a robot standing
+still, a list of such paths for candidates, or positions at the plan's own ``"times"``).
+``{"reset": true}`` forgets every track. ``{"scene_points": [[x, y], ...]}`` (alone on its
 line) sets the static scene points of a model with a point-cloud scene encoder
 (:meth:`Predictor.set_scene_points`; ``null`` clears them), answered with their number.
 
@@ -20,7 +24,10 @@ Out, one line per line in::
      "means": [[[x, y], ... per mode], ... per step], "cov": [[[xx, xy, yy], ... per mode], ... per step],
      "last_seen": 12.3}}, "ms": 3.1}
 
-``weights`` are the mixture's (shared by the scene), in the order of the modes of ``means`` and ``cov``;
+With a plan, also ``"collision": {"radius": 0.6, "anyone": [...], "worst": 0.03, "tracks": {"7": [...]}}``
+(per future step; a list per path for several; null at steps the plan does not reach; all the modes count,
+whatever ``modes``). ``weights`` are the mixture's (shared by the scene), in the order of the modes of
+``means`` and ``cov``;
 with ``modes`` set, the K most likely only (their weights as predicted, not renormalised). A line that
 cannot be used gets ``{"line": N, "error": "..."}`` (and its ``timestamp`` where it has one); the
 predictor's state is as it was before that line, and the next line is read.
@@ -39,6 +46,7 @@ import numpy as np
 import orjson
 
 from .predictor import Forecast, Predictor
+from .risk import check_radius, robot_paths
 
 DIGITS = 4
 """Decimals of the numbers written (0.1 mm, 0.1 ms)."""
@@ -69,6 +77,49 @@ def forecast_message(forecast: Forecast, modes: int | None = None, covariances: 
                                  **({"cov": cov[a]} if cov is not None else {})}
     return {"timestamp": forecast.timestamp, "times": _round(forecast.times),
             "weights": _round(forecast.weights[keep]), "tracks": tracks}
+
+
+PROBABILITY_DIGITS = 6
+"""Decimals of the collision probabilities written (one in a million)."""
+
+
+def read_plan(plan: object, predictor: Predictor, stamp: float) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """A line's ``plan`` (``path``, ``radius``, optionally ``times``) as arrays, checked against the
+    forecast the frame at ``stamp`` will get before that frame is added (a bad plan changes nothing)."""
+    if not isinstance(plan, dict):
+        raise ValueError(f"'plan' must be an object {{\"path\": [[x, y], ...], \"radius\": metres}}, got "
+                         f"{type(plan).__name__}")
+    unknown = set(plan) - {"path", "radius", "times"}
+    if unknown:
+        raise ValueError(f"plan: unknown field(s) {', '.join(sorted(map(repr, unknown)))} (known: path, radius, "
+                         "times)")
+    for key in ("path", "radius"):
+        if key not in plan:
+            raise ValueError(f"plan: no '{key}'")
+    try:
+        check_radius(plan["radius"])
+    except ValueError:
+        raise ValueError(f"plan: 'radius' must be a positive number of metres, got {json.dumps(plan['radius'])}"
+                         ) from None
+    path = _numbers(plan["path"], "plan: path")
+    times = _numbers(plan["times"], "plan: times") if plan.get("times") is not None else None
+    steps = stamp + predictor.dt * np.arange(1, predictor.num_future + 1)
+    try:
+        robot_paths(steps, path, times)
+    except ValueError as e:
+        raise ValueError(f"plan: {e}") from None
+    return path, float(plan["radius"]), times
+
+
+def collision_message(forecast: Forecast, path: np.ndarray, radius: float, times: np.ndarray | None
+                      ) -> dict[str, Any]:
+    """The ``collision`` field of a line out: ``path`` scored against ``forecast`` (NaN, a step the plan
+    does not reach, written as null)."""
+    risk = forecast.collision_probability(path, radius, times)
+    r = PROBABILITY_DIGITS
+    per_track = np.round(np.moveaxis(risk.per_track, -2, 0), r)  # [A, (N,) F]
+    return {"radius": risk.radius, "anyone": np.round(risk.anyone, r), "worst": np.round(risk.worst, r),
+            "tracks": {str(i): per_track[a] for a, i in enumerate(risk.track_ids)}}
 
 
 def _detections(raw: object) -> dict[str, Any]:
@@ -145,21 +196,27 @@ def handle_line(predictor: Predictor, line: str, number: int, modes: int | None 
             return {**answer, "error": str(e)}
         held = predictor.scene_points
         return {**answer, "scene_points": 0 if held is None else len(held)}
-    unknown = set(msg) - {"timestamp", "detections", "robot_pose", "robot_position", "predict"}
+    unknown = set(msg) - {"timestamp", "detections", "robot_pose", "robot_position", "predict", "plan"}
     try:
         if unknown:
             raise ValueError(f"unknown field(s) {', '.join(sorted(map(repr, unknown)))} (known: timestamp, "
-                             "detections, robot_pose, robot_position, predict, reset, scene_points)")
+                             "detections, robot_pose, robot_position, predict, plan, reset, scene_points)")
+        if "plan" in msg and msg.get("predict", True) is False:
+            raise ValueError("a plan is scored against the frame's forecast: leave out \"predict\": false")
         if stamp is None:
             raise ValueError("no 'timestamp' (seconds)")
         if not isinstance(stamp, int | float) or isinstance(stamp, bool):
             raise ValueError(f"'timestamp' must be a number of seconds, got {json.dumps(stamp)}")
+        plan = read_plan(msg["plan"], predictor, float(stamp)) if "plan" in msg else None
         start = time.perf_counter()
         predictor.update(float(stamp), _detections(msg.get("detections", {})),
                          robot_position=msg.get("robot_position"), robot_pose=msg.get("robot_pose"))
         if msg.get("predict", True) is False:
             return {**answer, "ok": True}
-        out = forecast_message(predictor.predict(), modes, covariances)
+        forecast = predictor.predict()
+        out = forecast_message(forecast, modes, covariances)
+        if plan is not None:
+            out["collision"] = collision_message(forecast, *plan)
         out["ms"] = round((time.perf_counter() - start) * 1e3, 1)
         return {"line": number, **out}
     except (ValueError, TypeError, RuntimeError) as e:  # DetectionError is a ValueError

@@ -1,0 +1,152 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.integrate import dblquad
+from scipy.stats import ncx2
+
+from hstorch import Predictor
+from hstorch.deploy import CollisionRisk, Forecast, disc_probability
+
+
+def disc_mass_by_quadrature(mu, cov, centre, r):
+    """The reference: the Gaussian's density integrated over the disc in polar coordinates about its centre."""
+    inv, det = np.linalg.inv(cov), np.linalg.det(cov)
+
+    def density(rho, theta):
+        x = centre + rho * np.array([math.cos(theta), math.sin(theta)]) - mu
+        return rho * math.exp(-0.5 * x @ inv @ x) / (2 * math.pi * math.sqrt(det))
+
+    return dblquad(density, 0, 2 * math.pi, 0, r, epsabs=1e-11, epsrel=1e-10)[0]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1e-4, 100), st.floats(0, 5), st.floats(0, 2 * math.pi), st.floats(0.01, 3))
+def test_a_round_gaussian_has_the_non_central_chi_square_mass(sigma, dist, angle, r):
+    mu = dist * np.array([math.cos(angle), math.sin(angle)]) + np.array([3.0, -2.0])
+    p = disc_probability(mu, np.eye(2) * sigma**2, np.array([3.0, -2.0]), r)
+    assert p == pytest.approx(ncx2.cdf(r**2 / sigma**2, 2, dist**2 / sigma**2), abs=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.03, 1.0), st.floats(0.1, 1.5))
+def test_any_gaussian_has_the_mass_its_density_integrates_to(seed, scale, r):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(2, 2)) * scale
+    cov = a @ a.T + np.eye(2) * (0.05 * scale) ** 2
+    mu, centre = rng.normal(size=2), rng.normal(size=2)
+    assert disc_probability(mu, cov, centre, r) == pytest.approx(disc_mass_by_quadrature(mu, cov, centre, r),
+                                                                 abs=1e-7)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0, 2 * math.pi), st.floats(-1e3, 1e3), st.floats(-1e3, 1e3))
+def test_the_mass_is_the_same_in_any_frame_and_grows_with_the_radius(seed, turn, tx, ty):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(4, 2, 2)) * rng.uniform(0.001, 1, (4, 1, 1))
+    cov, mu, centre = a @ a.transpose(0, 2, 1), rng.normal(size=(4, 2)), rng.normal(size=(4, 2))
+    rot = np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]])
+    p = disc_probability(mu, cov, centre, 0.7)
+    moved = disc_probability(mu @ rot.T + (tx, ty), rot @ cov @ rot.T, centre @ rot.T + (tx, ty), 0.7)
+    np.testing.assert_allclose(moved, p, atol=1e-7)
+    wider = disc_probability(mu, cov, centre, 0.9)
+    assert ((0 <= p) & (p <= wider + 1e-12) & (wider <= 1)).all()
+
+
+def test_a_point_mass_is_inside_or_outside_and_missing_values_stay_missing():
+    mu = np.array([[0.5, 0.0], [0.0, 1.5], [np.nan, 0.0]])
+    np.testing.assert_array_equal(disc_probability(mu, np.zeros((2, 2)), np.zeros(2), 1.0)[:2], [1.0, 0.0])
+    assert np.isnan(disc_probability(mu, np.zeros((2, 2)), np.zeros(2), 1.0)[2])
+    line = np.array([[1.0, 0.0], [0.0, 0.0]])  # a degenerate Gaussian along x, through the disc's centre
+    assert disc_probability([0.0, 0.0], line, [0.0, 0.0], 0.5) == pytest.approx(math.erf(0.5 / math.sqrt(2)))
+    assert np.isnan(disc_probability([0.0, 0.0], np.full((2, 2), np.nan), [0.0, 0.0], 1.0))
+    with pytest.raises(ValueError, match="radius"):
+        disc_probability([0.0, 0.0], np.eye(2), [0.0, 0.0], 0.0)
+    with pytest.raises(ValueError, match="not positive semi-definite"):
+        disc_probability([0.0, 0.0], np.array([[1.0, 2.0], [2.0, 1.0]]), [0.0, 0.0], 1.0)
+    with pytest.raises(ValueError, match=r"\[\.\.\., 2\]"):
+        disc_probability([0.0, 0.0, 0.0], np.eye(2), [0.0, 0.0], 1.0)
+
+
+def forecast(seed: int = 0, tracks: int = 3, steps: int = 4, modes: int = 3) -> Forecast:
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(tracks, steps, modes, 2, 2)) * 0.3
+    w = rng.uniform(0.2, 1, modes)
+    return Forecast(timestamp=10.0, times=10.0 + 0.4 * np.arange(1, steps + 1), track_ids=[f"p{i}" for i in
+                    range(tracks)], means=rng.normal(size=(tracks, steps, modes, 2)),
+                    covariances=a @ np.swapaxes(a, -1, -2) + np.eye(2) * 0.01, weights=w / w.sum(),
+                    most_likely=np.zeros((tracks, steps, 2)), last_seen=np.full(tracks, 10.0))
+
+
+def test_each_persons_chance_is_its_mixtures_and_anyones_that_of_the_joint_distribution():
+    f = forecast()
+    robot = np.array([[0.0, 0.0], [0.3, 0.1], [0.6, 0.2], [0.9, 0.3]])
+    risk = f.collision_probability(robot, 0.5)
+    p = np.array([[[disc_probability(f.means[a, t, m], f.covariances[a, t, m], robot[t], 0.5)
+                    for m in range(3)] for t in range(4)] for a in range(3)])  # [A, F, M]
+    np.testing.assert_allclose(risk.per_track, p @ f.weights, atol=1e-12)
+    # anyone, against samples of the joint: a mode for the scene, then every person from its Gaussian
+    rng = np.random.default_rng(1)
+    n = 400_000
+    mode = rng.choice(3, size=n, p=f.weights)
+    for t in range(4):
+        hit = np.zeros(n, bool)
+        for a in range(3):
+            chol = np.linalg.cholesky(f.covariances[a, t])  # [M, 2, 2]
+            x = f.means[a, t, mode] + np.einsum("nij,nj->ni", chol[mode], rng.normal(size=(n, 2)))
+            hit |= np.hypot(*(x - robot[t]).T) <= 0.5
+        sd = math.sqrt(hit.mean() * (1 - hit.mean()) / n)
+        assert abs(risk.anyone[t] - hit.mean()) < 4 * sd + 1e-4, (t, risk.anyone[t], hit.mean())
+    assert risk.worst == pytest.approx(risk.anyone.max())
+    assert (risk.anyone >= risk.per_track.max(0) - 1e-12).all()
+
+
+def test_paths_may_stand_still_come_as_candidates_or_at_the_planners_own_times():
+    f = forecast(seed=2)
+    still = f.collision_probability([0.2, -0.1], 0.4)
+    np.testing.assert_array_equal(still.anyone, f.collision_probability(np.tile([0.2, -0.1], (4, 1)), 0.4).anyone)
+    paths = np.random.default_rng(0).normal(size=(5, 4, 2))
+    many = f.collision_probability(paths, 0.4)
+    assert many.per_track.shape == (5, 3, 4) and many.anyone.shape == (5, 4) and many.worst.shape == (5,)
+    for i in range(5):
+        np.testing.assert_allclose(many.anyone[i], f.collision_probability(paths[i], 0.4).anyone, atol=1e-12)
+    # a plan at its own steps, 0.2 s apart, ending before the forecast does: interpolated, NaN after its end
+    times = 10.2 + 0.2 * np.arange(7)  # 10.2 .. 11.4
+    plan = np.stack([np.linspace(0, 1.2, 7), np.zeros(7)], -1)
+    risk = f.collision_probability(plan, 0.4, times=times)
+    at_steps = np.array([[0.2, 0.0], [0.6, 0.0], [1.0, 0.0]])  # at 10.4, 10.8, 11.2
+    np.testing.assert_allclose(risk.anyone[:3], f.collision_probability(
+        np.vstack([at_steps, [[0.0, 0.0]]]), 0.4).anyone[:3], atol=1e-12)
+    assert np.isnan(risk.anyone[3]) and np.isnan(risk.per_track[:, 3]).all()
+    assert risk.worst == pytest.approx(np.nanmax(risk.anyone))
+    assert "4 steps" in repr(risk) and "3 tracks" in repr(risk)
+
+
+def test_bad_paths_are_refused_with_the_shapes_expected():
+    f = forecast()
+    with pytest.raises(ValueError, match=r"\[4, 2\]"):
+        f.collision_probability(np.zeros((3, 2)), 0.5)
+    with pytest.raises(ValueError, match="increasing"):
+        f.collision_probability(np.zeros((2, 2)), 0.5, times=[11.0, 10.0])
+    with pytest.raises(ValueError, match=r"\[2, 2\]"):
+        f.collision_probability(np.zeros((3, 2)), 0.5, times=[10.0, 11.0])
+    with pytest.raises(ValueError, match="finite"):
+        f.collision_probability([np.inf, 0.0], 0.5)
+    with pytest.raises(ValueError, match="radius"):
+        f.collision_probability([0.0, 0.0], -1.0)
+
+
+def test_a_robot_in_a_walkers_way_is_at_risk_and_one_beside_it_is_not():
+    predictor = Predictor.from_pretrained("eth_ucy-zara1")
+    for k in range(8):  # walking along x at 1 m/s; another person far off
+        predictor.update(0.4 * k, {"walker": (0.4 * k, 0.0), "far": (20.0, 20.0)})
+    f = predictor.predict()
+    ahead = f.collision_probability([4.4, 0.0], 0.5)  # where the walker is 1.6 s from now
+    beside = f.collision_probability([4.4, 3.0], 0.5)
+    assert isinstance(ahead, CollisionRisk)
+    walker = f.track_ids.index("walker")
+    assert ahead.per_track[walker].max() > 0.5 and beside.worst < 0.01
+    assert np.argmax(ahead.per_track[walker]) in (3, 4)  # 1.6 s ahead: the 4th step, give or take one
+    np.testing.assert_array_less(ahead.per_track[f.track_ids.index("far")], 1e-9)
