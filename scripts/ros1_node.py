@@ -20,7 +20,8 @@ columns, a .npy [P, 2], or a map's .yaml), or ``map_topic`` (nav_msgs/OccupancyG
 ``map_occupied``, ``map_spacing``; put in the fixed frame by tf) and ``scene_radius``, as the ROS 2
 node's. Publishes
 ``~markers`` (visualization_msgs/MarkerArray) and, with ``publish_people`` true, ``~people`` (the people
-with the camera's skeletons, as the ROS 2 node).
+with the camera's skeletons, as the ROS 2 node); with ``plan_topic`` (nav_msgs/Path, ``plan_speed``,
+``collision_radius``), ``~collision_risk`` and ``~collision_steps`` as the ROS 2 node (``python3-std-msgs``).
 
 For a model that reads keypoints: ``image_topic`` (``image_type`` sensor_msgs/Image or
 sensor_msgs/CompressedImage; its CameraInfo on ``camera_info_topic``, by default the sibling camera_info),
@@ -39,7 +40,7 @@ import tf2_ros
 from geometry_msgs.msg import Point
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch.deploy.ros import NODE_PARAMETERS, MessageTypes, node_bridge, node_camera, pose_of, rotation_of
+from hstorch.deploy.ros import NODE_PARAMETERS, MessageTypes, node_bridge, node_camera, node_plan, pose_of, rotation_of
 
 
 def message_class(name: str) -> type:
@@ -69,6 +70,14 @@ class HSTNode:
             rospy.logwarn("hst: the model reads no scene points; map_topic is not used")
         elif p["map_topic"]:  # (a latched topic: a map server's map comes to each new subscriber)
             rospy.Subscriber(p["map_topic"], message_class("nav_msgs/OccupancyGrid"), self.on_map, queue_size=1)
+        self.plan = node_plan(p)
+        if self.plan is not None:  # the chance of a collision on the robot's plan, at each forecast
+            from std_msgs.msg import Float32, Float32MultiArray
+
+            self.Float32, self.Float32MultiArray = Float32, Float32MultiArray
+            self.risk_pub = rospy.Publisher("~collision_risk", Float32, queue_size=1)
+            self.steps_pub = rospy.Publisher("~collision_steps", Float32MultiArray, queue_size=1)
+            rospy.Subscriber(self.plan[0], message_class("nav_msgs/Path"), self.on_plan, queue_size=1)
         rospy.Subscriber(p["people_topic"], message_class(p["people_type"]), self.on_people, queue_size=10)
         rospy.loginfo(f"hst: {p['people_topic']} -> ~markers ({p['checkpoint'] or p['pretrained']})")
 
@@ -120,6 +129,20 @@ class HSTNode:
             return
         rospy.loginfo(f"hst: {n} scene points from the map ({frame or 'no frame'})")
 
+    def on_plan(self, msg) -> None:  # noqa: ANN001
+        """A planner's path for the robot: scored against each forecast from now on, put in the fixed
+        frame by tf at its stamp."""
+        frame, pose = msg.header.frame_id.lstrip("/"), None
+        if self.fixed and frame and frame != self.fixed and msg.poses:
+            tf = self.lookup(frame, msg.header.stamp, "plan not used")
+            if tf is None:
+                return
+            pose = pose_of(tf)
+        try:
+            self.bridge.on_plan(msg, pose, speed=self.plan[1])
+        except ValueError as e:
+            rospy.logwarn_throttle(5.0, f"hst: plan not used: {e}")
+
     def lookup(self, frame: str, stamp: rospy.Time, then: str = ""):  # noqa: ANN201
         """The pose of ``frame`` in the fixed frame at ``stamp``; None (and a warning) where tf has none."""
         try:
@@ -156,6 +179,10 @@ class HSTNode:
         self.pub.publish(markers)
         if self.people_pub is not None:
             self.people_pub.publish(self.bridge.people_markers(self.types, stamp=header.stamp))
+        risk = self.bridge.collision(self.plan[2]) if self.plan is not None else None
+        if risk is not None:
+            self.risk_pub.publish(self.Float32(data=float(risk.worst)))
+            self.steps_pub.publish(self.Float32MultiArray(data=[float(x) for x in risk.anyone]))
 
 
 def main() -> None:

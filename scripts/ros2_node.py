@@ -20,7 +20,12 @@ server's, latched): its cells occupied above ``map_occupied`` (0.65), a point pe
 points where it has none): only the points that near the people go to the model.
 Publishes ``~/markers`` (visualization_msgs/MarkerArray) and, with
 ``publish_people`` true, ``~/people``: the people as the Predictor holds them, with the camera's
-skeletons and head yaw (hstorch.deploy.ros.people_marker_array).
+skeletons and head yaw (hstorch.deploy.ros.people_marker_array). With ``plan_topic`` (a nav_msgs/msg/Path,
+the planner's plan for the robot, put in the fixed frame by tf), at each forecast ``~/collision_risk``
+(std_msgs/msg/Float32: the largest over the future steps of the chance that anyone is within
+``collision_radius``, 0.6 m, of the robot on the plan) and ``~/collision_steps`` (Float32MultiArray: that
+chance at each step, NaN past the plan's end); the plan's poses' stamps time it where they increase,
+else ``plan_speed`` (0.5 m/s) along it from its stamp (Forecast.collision_probability).
 
 For a model that reads keypoints (``--config jrdb`` and the like): ``image_topic`` (a camera,
 ``image_type`` sensor_msgs/msg/Image or CompressedImage; its CameraInfo on ``camera_info_topic``, by
@@ -45,7 +50,7 @@ from rclpy.node import Node
 from rclpy.time import Time
 from visualization_msgs.msg import Marker, MarkerArray
 
-from hstorch.deploy.ros import NODE_PARAMETERS, MessageTypes, node_bridge, node_camera, pose_of, rotation_of
+from hstorch.deploy.ros import NODE_PARAMETERS, MessageTypes, node_bridge, node_camera, node_plan, pose_of, rotation_of
 
 
 def message_class(name: str) -> type:
@@ -86,6 +91,28 @@ class HSTNode(Node):
             latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
             self.create_subscription(message_class("nav_msgs/msg/OccupancyGrid"), p["map_topic"], self.on_map,
                                      latched)
+        self.plan = node_plan(p)
+        if self.plan is not None:  # the chance of a collision on the robot's plan, at each forecast
+            from std_msgs.msg import Float32, Float32MultiArray
+
+            self.Float32, self.Float32MultiArray = Float32, Float32MultiArray
+            self.risk_pub = self.create_publisher(Float32, "~/collision_risk", 1)
+            self.steps_pub = self.create_publisher(Float32MultiArray, "~/collision_steps", 1)
+            self.create_subscription(message_class("nav_msgs/msg/Path"), self.plan[0], self.on_plan, 1)
+
+    def on_plan(self, msg) -> None:  # noqa: ANN001
+        """A planner's path for the robot: scored against each forecast from now on, put in the fixed
+        frame by tf at its stamp."""
+        frame, pose = msg.header.frame_id.lstrip("/"), None
+        if self.fixed and frame and frame != self.fixed and msg.poses:
+            tf = self.lookup(frame, msg.header.stamp, "plan not used")
+            if tf is None:
+                return
+            pose = pose_of(tf)
+        try:
+            self.bridge.on_plan(msg, pose, speed=self.plan[1])
+        except ValueError as e:
+            self.get_logger().warning(f"hst: plan not used: {e}", throttle_duration_sec=5.0)
 
     def on_map(self, msg) -> None:  # noqa: ANN001
         """A map: the predictor's static scene points from now on, put in the fixed frame by tf (the latest
@@ -132,15 +159,22 @@ class HSTNode(Node):
         seconds = stamp.nanoseconds * 1e-9 if hasattr(stamp, "nanoseconds") else float(stamp)
         if self.k is None or seconds - self.posed_at < 0.9 * self.pose_every:  # (a tenth for the stamps' jitter)
             return
-        try:  # the camera's optical frame in the fixed frame when the image was taken
-            tf = self.tf.lookup_transform(self.fixed, msg.header.frame_id, stamp, timeout=Duration(seconds=0.05))
-        except self.tf_error as e:
-            self.get_logger().warning(f"hst: no transform {msg.header.frame_id} -> {self.fixed}: {e}",
-                                      throttle_duration_sec=5.0)
+        tf = self.lookup(msg.header.frame_id, msg.header.stamp)  # the camera's optical frame, at the image
+        if tf is None:
             return
         t = tf.transform.translation
         self.bridge.on_image(msg, self.k, rotation_of(tf.transform.rotation), (t.x, t.y, t.z), self.poser)
         self.posed_at = seconds
+
+    def lookup(self, frame: str, stamp, then: str = ""):  # noqa: ANN001, ANN201
+        """The pose of ``frame`` in the fixed frame at ``stamp`` (a message's); None (and a warning) where tf
+        has none."""
+        try:
+            return self.tf.lookup_transform(self.fixed, frame, Time.from_msg(stamp), timeout=Duration(seconds=0.05))
+        except self.tf_error as e:
+            self.get_logger().warning(f"hst: no transform {frame} -> {self.fixed}{', ' + then if then else ''}: {e}",
+                                      throttle_duration_sec=5.0)
+            return None
 
     def on_people(self, msg) -> None:  # noqa: ANN001
         if self.map is not None:  # a map that tf could not place yet
@@ -157,12 +191,8 @@ class HSTNode(Node):
                                       throttle_duration_sec=5.0)
             return
         if self.fixed and header.frame_id and header.frame_id != self.fixed:
-            try:  # the pose of the people's frame in the fixed frame when they were seen
-                tf = self.tf.lookup_transform(self.fixed, header.frame_id, Time.from_msg(header.stamp),
-                                              timeout=Duration(seconds=0.05))
-            except self.tf_error as e:
-                self.get_logger().warning(f"hst: no transform {header.frame_id} -> {self.fixed}: {e}",
-                                          throttle_duration_sec=5.0)
+            tf = self.lookup(header.frame_id, header.stamp)  # the people's frame when they were seen
+            if tf is None:
                 return
             pose = pose_of(tf)
         try:
@@ -175,6 +205,10 @@ class HSTNode(Node):
         self.pub.publish(markers)
         if self.people_pub is not None:
             self.people_pub.publish(self.bridge.people_markers(self.types, stamp=header.stamp))
+        risk = self.bridge.collision(self.plan[2]) if self.plan is not None else None
+        if risk is not None:
+            self.risk_pub.publish(self.Float32(data=float(risk.worst)))
+            self.steps_pub.publish(self.Float32MultiArray(data=[float(x) for x in risk.anyone]))
 
 
 def main() -> None:

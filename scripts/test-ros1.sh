@@ -6,9 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PACKAGES=(python3-rospy python3-rosmaster python3-tf2-ros python3-visualization-msgs python3-geometry-msgs
-          python3-sensor-msgs python3-nav-msgs python3-rosbag python3-roslz4)
+          python3-sensor-msgs python3-nav-msgs python3-std-msgs python3-rosbag python3-roslz4)
 have_ros1() { command -v rosmaster >/dev/null &&
-              /usr/bin/python3 -c "import rospy, rosbag, roslz4, tf2_ros, visualization_msgs.msg, sensor_msgs.msg, nav_msgs.msg" 2>/dev/null; }
+              /usr/bin/python3 -c "import rospy, rosbag, roslz4, tf2_ros, visualization_msgs.msg, sensor_msgs.msg, nav_msgs.msg, std_msgs.msg" 2>/dev/null; }
 if ! have_ros1; then
   if [ "${HSTORCH_INSTALL_ROS1:-}" = 1 ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     install() { DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "${PACKAGES[@]}" >/dev/null 2>&1; }

@@ -47,3 +47,25 @@ def assert_array_draws(array: list[dict], forecast: Forecast, stamp: float, mode
     for a in range(people):
         for j, m in enumerate(forecast.likeliest_modes(modes)):
             np.testing.assert_allclose(lines[a * modes + j], forecast.means[a, :, m], atol=1e-4)
+
+
+def assert_collisions_are_the_plans(out: dict, speed: float, radius: float, ros1: bool) -> None:
+    """``out``: a driver's JSON with ``plan`` (the path it published in odom, its poses not stamped, the
+    path stamped at the first frame) and the node's ``risk`` and ``collision_steps`` at each frame: those
+    of a bridge given the same people and plan (std_msgs' Float32: 1e-6), and not all near nothing."""
+    from test_ros_bridge import TYPES, nav_path, people
+    from test_rosbag import typestore
+
+    from hstorch.deploy.ros import RosBridge
+
+    assert len(out["risk"]) == len(out["collision_steps"]) == len(out["sent"])
+    reference = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"))
+    ts = typestore(ros1)
+    reference.on_plan(nav_path(ts, "odom", out["plan"], t=out["sent"][0]["t"]), speed=speed)
+    for sent, risk, per_step in zip(out["sent"], out["risk"], out["collision_steps"], strict=True):
+        reference.forecast_markers(people(ts, sent["t"], "odom", {int(i): p for i, p in sent["world"].items()}),
+                                   TYPES)
+        want = reference.collision(radius)
+        assert abs(risk - want.worst) < 1e-6, (risk, want.worst)
+        np.testing.assert_allclose(per_step, want.anyone, atol=1e-6)
+    assert max(out["risk"]) > 0.01

@@ -3,10 +3,13 @@ that drives and turns (tf odom -> base_link), people it publishes in base_link a
 node's ~markers kept; then a frame tf cannot place and a stamp back in time. Writes what it sent and got
 as JSON.
 
-    python3 tests/ros1_driver.py OUT.json STEPS [--map]
+    python3 tests/ros1_driver.py OUT.json STEPS [--map | --plan]
 
 With ``--map``, first a map server's latched OccupancyGrid on /map in the frame map (walls along y = 4 m
 and x = 6 m) and the map frame's pose in odom on /tf_static (x 2, y -1, yaw 0.5).
+
+With ``--plan``, first a planner's latched nav_msgs/Path on /plan in odom (along x = 4 m, its poses not
+stamped, the path stamped at the first frame), and the node's ~collision_risk and ~collision_steps kept.
 
 With ``--camera``, it plays a plan the test made (no numpy here): after the camera's CameraInfo, per
 frame the /tf transforms, a camera image (sensor_msgs/Image or CompressedImage, its bytes read from
@@ -161,6 +164,25 @@ def main():
         map_pub = rospy.Publisher("/map", OccupancyGrid, queue_size=1, latch=True)
         static.publish(map_in_odom())
         map_pub.publish(grid)
+    risks, steps_got, plan = [], [], None
+    if sys.argv[3:] == ["--plan"]:
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path
+        from std_msgs.msg import Float32, Float32MultiArray
+
+        plan = Path()
+        plan.header.stamp, plan.header.frame_id = rospy.Time.from_sec(T0), "odom"
+        for k in range(10):
+            pose = PoseStamped()
+            pose.pose.position.x, pose.pose.position.y, pose.pose.orientation.w = 4.0, -1.0 + 0.5 * k, 1.0
+            plan.poses.append(pose)
+        plan_pub = rospy.Publisher("/plan", Path, queue_size=1, latch=True)
+        plan_pub.publish(plan)
+        subs = [rospy.Subscriber("/hst/collision_risk", Float32, lambda m: risks.append(m.data)),
+                rospy.Subscriber("/hst/collision_steps", Float32MultiArray, lambda m: steps_got.append(list(m.data)))]
+        wait("plan subscriber", lambda: plan_pub.get_num_connections() and all(s.get_num_connections() for s in subs),
+             120)
+        time.sleep(1.0)  # the node has the plan before the first people come
     wait("node", lambda: pub.get_num_connections() and tf_pub.get_num_connections() and sub.get_num_connections(), 120)
     if grid is not None:
         wait("map subscriber", lambda: map_pub.get_num_connections() and static.get_num_connections(), 60)
@@ -178,6 +200,8 @@ def main():
         pub.publish(people(stamp, "base_link", seen))
         sent.append({"t": T0 + t, "world": {str(i): list(p) for i, p in world.items()}})
         wait(f"markers for step {k}", lambda k=k: len(got) > k, 30)
+        if plan is not None:
+            wait(f"collision steps for step {k}", lambda k=k: len(steps_got) > k and len(risks) > k, 30)
     t = 0.4 * steps  # a frame tf has no transform for, then people already in odom but back in time
     pub.publish(people(rospy.Time.from_sec(T0 + t), "nowhere", {0: (1.0, 1.0)}))
     pub.publish(people(rospy.Time.from_sec(T0 - 1.0), "odom", {0: (1.0, 1.0)}))
@@ -185,7 +209,9 @@ def main():
     with open(out, "w") as f:
         json.dump({"sent": sent, "markers": as_json(got), **({} if grid is None else {"map": {
             "cells": list(grid.data), "width": grid.info.width, "height": grid.info.height,
-            "resolution": grid.info.resolution, "origin": [-3.0, -2.0, 0.0], "pose": [2.0, -1.0, 0.5]}})}, f)
+            "resolution": grid.info.resolution, "origin": [-3.0, -2.0, 0.0], "pose": [2.0, -1.0, 0.5]}}),
+            **({} if plan is None else {"plan": [[p.pose.position.x, p.pose.position.y] for p in plan.poses],
+                                        "risk": risks, "collision_steps": steps_got})}, f)
 
 
 if __name__ == "__main__":

@@ -2,9 +2,11 @@
 published in odom as a MarkerArray led by a DELETEALL (one frame every 0.4 s of ROS time), the node's
 ~/markers kept; then a stamp back in time. Writes what it sent and got as JSON. With ``map``, first a map
 server's latched OccupancyGrid on /map (transient local, in odom: walls along y = 4 m and x = 6 m) for a
-node that starts after it.
+node that starts after it. With ``plan``, first a planner's nav_msgs/Path on /plan in odom (along x = 4 m,
+its poses not stamped, the path stamped at the first frame), and the node's ~/collision_risk and
+~/collision_steps kept.
 
-    python tests/ros2_driver.py OUT.json STEPS [map]
+    python tests/ros2_driver.py OUT.json STEPS [map | plan]
 """
 
 import json
@@ -83,6 +85,29 @@ def main():
     wait("node", lambda: pub.get_subscription_count() and node.count_publishers("/hst/markers")
          and (grid is None or map_pub.get_subscription_count()), 120)
     time.sleep(0.5)  # (discovery both ways: the node's publisher matched to our subscription)
+    risks, steps_got, plan = [], [], None
+    if sys.argv[3:] == ["plan"]:
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path
+        from std_msgs.msg import Float32, Float32MultiArray
+
+        plan = Path()
+        plan.header.stamp, plan.header.frame_id = stamp(T0), "odom"
+        for k in range(10):
+            pose = PoseStamped()
+            pose.pose.position.x, pose.pose.position.y, pose.pose.orientation.w = 4.0, -1.0 + 0.5 * k, 1.0
+            plan.poses.append(pose)
+        plan_pub = node.create_publisher(Path, "/plan", 1)
+        node.create_subscription(Float32, "/hst/collision_risk", lambda m: risks.append(m.data), 10)
+        node.create_subscription(Float32MultiArray, "/hst/collision_steps", lambda m: steps_got.append(list(m.data)),
+                                 10)
+        wait("plan subscriber", lambda: plan_pub.get_subscription_count() and node.count_publishers(
+            "/hst/collision_risk") and node.count_publishers("/hst/collision_steps"), 60)
+        time.sleep(0.5)
+        plan_pub.publish(plan)
+        end = time.time() + 1.0
+        while time.time() < end:  # the node has the plan before the first people come
+            rclpy.spin_once(node, timeout_sec=0.05)
     sent = []
     for k in range(steps):
         t = T0 + 0.4 * k
@@ -90,6 +115,8 @@ def main():
         pub.publish(people(t, world))
         sent.append({"t": t, "world": {str(i): list(p) for i, p in world.items()}})
         wait(f"markers for step {k}", lambda k=k: len(got) > k, 30)
+        if plan is not None:
+            wait(f"collision steps for step {k}", lambda k=k: len(steps_got) > k and len(risks) > k, 30)
     pub.publish(people(T0 - 1.0, {0: (1.0, 1.0)}))  # back in time: skipped, nothing published
     end = time.time() + 1.5
     while time.time() < end:
@@ -100,7 +127,9 @@ def main():
     with open(out, "w") as f:
         json.dump({"sent": sent, "markers": arrays, **({} if grid is None else {"map": {
             "cells": list(grid.data), "width": grid.info.width, "height": grid.info.height,
-            "resolution": grid.info.resolution, "origin": [-3.0, -2.0, 0.0]}})}, f)
+            "resolution": grid.info.resolution, "origin": [-3.0, -2.0, 0.0]}}),
+            **({} if plan is None else {"plan": [[p.pose.position.x, p.pose.position.y] for p in plan.poses],
+                                        "risk": risks, "collision_steps": steps_got})}, f)
     node.destroy_node()
     rclpy.shutdown()
 

@@ -19,7 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_markers import assert_array_draws, assert_markers_are_the_forecast, example_params
+from live_markers import (
+    assert_array_draws,
+    assert_collisions_are_the_plans,
+    assert_markers_are_the_forecast,
+    example_params,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM_PYTHON = "/usr/bin/python3"
@@ -149,6 +154,23 @@ def test_the_ros1_node_puts_a_latched_map_in_the_fixed_frame(ros_env, tmp_path):
     assert f"{len(walls)} scene points from the map (map)" in log.read_text()
     assert len(out["markers"]) == steps
     assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls))
+
+
+def test_the_ros1_node_publishes_the_chance_of_a_collision_on_the_plan(ros_env, tmp_path):
+    """plan_topic: a planner's latched nav_msgs/Path in odom; at every forecast, ~collision_risk and
+    ~collision_steps are what a bridge given the same people and path says (std_msgs' Float32: 1e-6)."""
+    env, running = ros_env
+    log = tmp_path / "node.log"
+    upload_params(env, "hst", example_params(people_topic="/tracked", people_type="visualization_msgs/msg/MarkerArray",
+                                             fixed_frame="odom", marker_ns="people", plan_topic="/plan",
+                                             plan_speed=0.8, collision_radius=0.5))
+    start_node(env, running, log)
+    steps = 6
+    driver = subprocess.run([SYSTEM_PYTHON, str(ROOT / "tests" / "ros1_driver.py"), str(tmp_path / "out.json"),
+                             str(steps), "--plan"], env=env, capture_output=True, text=True, timeout=240)
+    assert driver.returncode == 0, driver.stderr + log.read_text()
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert_collisions_are_the_plans(out, speed=0.8, radius=0.5, ros1=True)
 
 
 def test_a_people_type_not_installed_is_named(ros_env, tmp_path):

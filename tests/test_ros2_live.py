@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from live_markers import assert_markers_are_the_forecast, example_params
+from live_markers import assert_collisions_are_the_plans, assert_markers_are_the_forecast, example_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,6 +98,31 @@ def test_the_ros2_node_takes_a_latched_map_for_a_scene_model(tmp_path):
     assert f"{len(walls)} scene points from the map (odom)" in text
     assert len(out["markers"]) == steps
     assert_markers_are_the_forecast(out, modes=2, reference=Predictor(ck, scene_points=walls))
+
+
+def test_the_ros2_node_publishes_the_chance_of_a_collision_on_the_plan(tmp_path):
+    """plan_topic: a planner's nav_msgs/Path in odom; at every forecast, ~/collision_risk and
+    ~/collision_steps (std_msgs' Float32 and Float32MultiArray) are what a bridge given the same people and
+    path says."""
+    pytest.importorskip("rosbags", reason="the ros extra (rosbags) is not installed")
+    env = {**os.environ, "ROS_DOMAIN_ID": str(random.randrange(1, 100)), "ROS_LOG_DIR": str(tmp_path),
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_LOCALHOST_ONLY": "1"}
+    log = (tmp_path / "node.log").open("w")
+    node = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "ros2_node.py"), "--ros-args", "-p",
+                             "people_topic:=/tracked", "-p", "people_type:=visualization_msgs/msg/MarkerArray",
+                             "-p", "marker_ns:=people", "-p", "plan_topic:=/plan", "-p", "plan_speed:=0.8", "-p",
+                             "collision_radius:=0.5"], env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        steps = 6
+        driver = subprocess.run([sys.executable, str(ROOT / "tests" / "ros2_driver.py"), str(tmp_path / "out.json"),
+                                 str(steps), "plan"], env=env, capture_output=True, text=True, timeout=240)
+    finally:
+        node.terminate()
+        node.wait(20)
+        log.close()
+    assert driver.returncode == 0, driver.stderr + (tmp_path / "node.log").read_text()
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert_collisions_are_the_plans(out, speed=0.8, radius=0.5, ros1=False)
 
 
 def test_a_replays_bag_reads_into_rclpys_messages(tmp_path):

@@ -134,7 +134,10 @@ def stand_ins() -> dict[str, types.ModuleType]:
         "rclpy.qos": module("rclpy.qos", QoSProfile=lambda **kw: SimpleNamespace(**kw),
                             DurabilityPolicy=SimpleNamespace(TRANSIENT_LOCAL="transient_local")),
         "nav_msgs": module("nav_msgs"),
-        "nav_msgs.msg": module("nav_msgs.msg", OccupancyGrid=type("OccupancyGrid", (), {})),
+        "nav_msgs.msg": module("nav_msgs.msg", OccupancyGrid=type("OccupancyGrid", (), {}), Path=type("Path", (), {})),
+        "std_msgs": module("std_msgs"),
+        "std_msgs.msg": module("std_msgs.msg", Float32=lambda data: SimpleNamespace(data=data),
+                               Float32MultiArray=lambda data: SimpleNamespace(data=data)),
         "people_msgs": module("people_msgs"),
         "people_msgs.msg": module("people_msgs.msg", People=type("People", (), {})),
         "sensor_msgs": module("sensor_msgs"),
@@ -330,3 +333,42 @@ def test_a_map_topic_gives_a_scene_model_its_walls_in_the_fixed_frame(node_modul
     Node.overrides = {"fixed_frame": "odom", "map_topic": "/map"}
     plain = node_module.HSTNode()
     assert len(plain.subscriptions) == 1 and any("reads no scene points" in m for _, m in plain.logged)
+
+
+def test_a_plan_topic_gives_the_chance_of_a_collision_on_the_robots_path(node_module):
+    """plan_topic: a planner's nav_msgs/Path in base_link, put in odom by tf at its stamp; at each forecast
+    after it, ~/collision_risk and ~/collision_steps are what a bridge given the same path in odom says;
+    a plan tf cannot place is not used, with a warning; a bad plan_speed stops the node at its start."""
+    from test_ros_bridge import nav_path
+
+    Node.overrides = {"fixed_frame": "odom", "plan_topic": "/plan", "plan_speed": 0.8, "collision_radius": 0.5}
+    node = node_module.HSTNode()
+    subs = {topic: callback for _, topic, callback in node.subscriptions}
+    assert set(subs) == {"/people", "/plan"} and {"~/collision_risk", "~/collision_steps"} <= set(node.topics)
+    reference = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"))
+    ts = typestore(True)
+    world_path = [(4.0, -1.0 + 0.5 * k) for k in range(10)]  # along x = 4 m, where the walkers cross
+    x0, y0, yaw = robot(2.0)
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = [(c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0)) for x, y in world_path]
+    for k in range(8):
+        t = 0.4 * k
+        world = {i: walker(i, t) for i in range(3)}
+        if k == 5:  # the plan comes at 2.0 s, in base_link
+            subs["/plan"](nav_path(ts, "base_link", local, t=T0 + 2.0))
+            reference.on_plan(nav_path(ts, "odom", world_path, t=T0 + 2.0), speed=0.8)
+        subs["/people"](people(ts, T0 + t, "odom", world))
+        reference.forecast_markers(people(ts, T0 + t, "odom", world), TYPES)
+        if k >= 5:
+            want = reference.collision(0.5)
+            assert node.topics["~/collision_risk"][-1].data == pytest.approx(want.worst, abs=1e-6)
+            np.testing.assert_allclose(node.topics["~/collision_steps"][-1].data, want.anyone, atol=1e-6)
+    assert len(node.topics["~/collision_risk"]) == 3 and node.topics["~/collision_risk"][-1].data > 0.01
+    assert ("odom", "base_link", pytest.approx(T0 + 2.0)) in Buffer.calls
+    Buffer.until = 2.5  # tf stops: a later plan in base_link cannot be placed, the last one stays
+    subs["/plan"](nav_path(ts, "base_link", local[:3], t=T0 + 3.0))
+    assert any("plan not used" in m for kind, m in node.logged if kind == "warning")
+    assert len(node.bridge._plan[0]) == 10
+    Node.overrides = {"plan_topic": "/plan", "plan_speed": -1.0}
+    with pytest.raises(ValueError, match="plan_speed must be a positive number"):
+        node_module.HSTNode()

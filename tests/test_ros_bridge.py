@@ -32,11 +32,16 @@ def ros1_store(ts) -> bool:  # noqa: ANN001
     return any(name == "seq" for name, _ in ts.fielddefs["std_msgs/msg/Header"][1])
 
 
+def stamped(ts, t: float, frame: str):  # noqa: ANN001, ANN201
+    """A std_msgs/Header of rosbags at ``t`` seconds in ``frame``."""
+    sec = math.floor(t)
+    return ts.types["std_msgs/msg/Header"](**({"seq": 0} if ros1_store(ts) else {}), stamp=ts.types[
+        "builtin_interfaces/msg/Time"](sec=sec, nanosec=round((t - sec) * 1e9)), frame_id=frame)
+
+
 def people(ts, t: float, frame: str, positions: dict):  # noqa: ANN001, ANN201
     T = ts.types
-    sec = math.floor(t)
-    header = T["std_msgs/msg/Header"](**({"seq": 0} if ros1_store(ts) else {}), stamp=T["builtin_interfaces/msg/Time"](
-        sec=sec, nanosec=round((t - sec) * 1e9)), frame_id=frame)
+    header = stamped(ts, t, frame)
     Point = T["geometry_msgs/msg/Point"]
     return T["people_msgs/msg/People"](header=header, people=[
         T["people_msgs/msg/Person"](name=str(i), position=Point(x=x, y=y, z=0.0), velocity=Point(x=0.0, y=0.0, z=0.0),
@@ -309,3 +314,51 @@ def test_a_node_needs_the_scene_points_a_scene_model_reads(tmp_path):
         got = node_bridge({**params, "scene_points": str(tmp_path / "map.yaml"), "map_spacing": spacing})
         assert got.predictor.scene_points.shape == (n, 2)
         np.testing.assert_allclose(got.predictor.scene_points[:, 1], 0.975)  # the top row of pixels: y 0.95..1
+
+
+def nav_path(ts, frame: str, xy: list, t: float = T0, stamps: list | None = None):  # noqa: ANN001, ANN201
+    """A nav_msgs/Path of rosbags through ``xy``, its poses stamped ``stamps`` (0 without: a planner's
+    path with no timing), the path itself stamped ``t``."""
+    T = ts.types
+    poses = [T["geometry_msgs/msg/PoseStamped"](header=stamped(ts, 0.0 if stamps is None else stamps[k], frame), pose=T[
+        "geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
+                                  orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+             for k, (x, y) in enumerate(xy)]
+    return T["nav_msgs/msg/Path"](header=stamped(ts, t, frame), poses=poses)
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_a_plan_is_scored_against_every_forecast_as_the_predictor_scores_it(ros1):
+    """A nav_msgs/Path: without stamps on its poses, the robot follows it at plan_speed from the path's
+    stamp; with increasing stamps, at them; in another frame, put in the people's by the pose given; an
+    empty path clears it."""
+    ts = typestore(ros1)
+    bridge = RosBridge(Predictor.from_pretrained("eth_ucy-zara1"))
+    assert bridge.collision(0.6) is None  # no forecast, no plan
+    for k in range(8):  # a walker coming along x towards where the plan goes
+        bridge.forecast_markers(people(ts, T0 + 0.4 * k, "odom", {1: (0.4 * k, 0.0), 2: (9.0, 9.0)}), TYPES)
+    f = bridge.last_forecast
+    assert bridge.collision(0.6) is None  # no plan yet
+    xy = [(6.0, -2.0), (6.0, -1.0), (6.0, 0.0), (6.0, 1.0)]  # 1 m apart: at 0.5 m/s, 2 s each
+    assert bridge.on_plan(nav_path(ts, "odom", xy, t=T0 + 2.8), speed=0.5) == 4
+    risk = bridge.collision(0.6)
+    want = f.collision_probability(np.array(xy), 0.6, times=T0 + 2.8 + np.array([0.0, 2.0, 4.0, 6.0]))
+    np.testing.assert_allclose(risk.anyone, want.anyone, atol=1e-12)
+    assert np.isfinite(risk.anyone).all() and risk.worst > 0.05  # the walker reaches x = 6 m as the robot does
+    # timed poses: a trajectory, its own times
+    stamps = [T0 + 3.0, T0 + 4.0, T0 + 5.0, T0 + 6.0]
+    bridge.on_plan(nav_path(ts, "odom", xy, stamps=stamps))
+    want = f.collision_probability(np.array(xy), 0.6, times=np.array(stamps))
+    np.testing.assert_allclose(bridge.collision(0.6).anyone, want.anyone, atol=1e-12, equal_nan=True)
+    assert np.isnan(bridge.collision(0.6).anyone[-1])  # 8 s ahead: past the trajectory's end
+    # in the robot's frame, at (1, 2) turned a quarter: the same path in odom
+    c, s = math.cos(math.pi / 2), math.sin(math.pi / 2)
+    inv = [(c * (x - 1.0) + s * (y - 2.0), -s * (x - 1.0) + c * (y - 2.0)) for x, y in xy]
+    bridge.on_plan(nav_path(ts, "base_link", inv, t=T0 + 2.8), pose=(1.0, 2.0, math.pi / 2), speed=0.5)
+    want = f.collision_probability(np.array(xy), 0.6, times=T0 + 2.8 + np.array([0.0, 2.0, 4.0, 6.0]))
+    np.testing.assert_allclose(bridge.collision(0.6).anyone, want.anyone, atol=1e-9)
+    with pytest.raises(ValueError, match="the plan is in 'base_link'"):
+        bridge.on_plan(nav_path(ts, "base_link", inv))
+    with pytest.raises(ValueError, match="plan_speed"):
+        bridge.on_plan(nav_path(ts, "odom", xy), speed=0.0)
+    assert bridge.on_plan(nav_path(ts, "odom", [])) == 0 and bridge.collision(0.6) is None

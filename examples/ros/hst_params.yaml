@@ -36,3 +36,9 @@
     map_occupied: 0.65                # cells occupied above this probability are walls
     map_spacing: 0.25                 # metres between scene points (a point per square of this side)
     scene_radius: 0.0                 # metres around the people whose points reach the model; 0.0: the model's own
+    # The chance of a collision on the robot's plan, published on ~/collision_risk (std_msgs/msg/Float32: the
+    # largest over the future steps of the chance that anyone is within collision_radius) and
+    # ~/collision_steps (std_msgs/msg/Float32MultiArray: that chance at each future step, NaN past the plan).
+    plan_topic: ""                    # a nav_msgs/msg/Path (a planner's plan; in fixed_frame or found in tf)
+    plan_speed: 0.5                   # m/s along a plan whose poses carry no increasing stamps
+    collision_radius: 0.6             # metres between the robot's centre and a person's: a collision

@@ -24,6 +24,7 @@ from ..data.maps import OCCUPIED, SPACING
 from ..data.rosbag import _frame, _person, _stamp, decode_image, map_points, message_header, people_list, yaw_of
 from ..pose.skeleton import BONES
 from .predictor import Forecast, Predictor, read_scene_points
+from .risk import CollisionRisk
 
 if TYPE_CHECKING:
     from ..pose.online import CameraKeypoints
@@ -64,6 +65,8 @@ class RosBridge:
         self._map_frame: str | None = None  # the frame of the map on_map placed as it came (no pose)
         self._map: np.ndarray | None = None  # [P, 2] the last map's points in its own frame
         self._map_pose: tuple[float, float, float] | None = None  # where they were put (None: as they came)
+        self._plan: tuple[np.ndarray, np.ndarray | None, float, float] | None = None  # see on_plan
+        self.last_forecast: Forecast | None = None  # the forecast of the last people message
 
     def detections(self, msg: Any) -> tuple[float, str, dict[Hashable, tuple[float, float]]]:
         """``(stamp in seconds, frame_id, {id: (x, y)})`` of one people message (deletion markers,
@@ -125,7 +128,8 @@ class RosBridge:
         stamped ``stamp``. Raises ValueError for a bad frame (no stamp, a NaN position, a duplicate id,
         time going backwards): the predictor is left as it was, and the node logs it and goes on."""
         self.on_people(msg, robot_pose=robot_pose, fixed_frame=fixed_frame)
-        return self.markers(self.predictor.predict(), types, stamp=stamp)
+        self.last_forecast = self.predictor.predict()
+        return self.markers(self.last_forecast, types, stamp=stamp)
 
     def people_markers(self, types: MessageTypes, stamp: Any = None) -> Any:
         """The people as the predictor holds them (:func:`people_marker_array`: paths, where they are, ids)
@@ -190,6 +194,47 @@ class RosBridge:
             pts = np.stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]], 1)
         self.predictor.set_scene_points(pts)
         self._map_pose = None if pose is None else tuple(map(float, pose))
+
+    def on_plan(self, msg: Any, pose: tuple[float, float, float] | None = None, speed: float = 0.5) -> int:
+        """A ``nav_msgs/Path`` (a planner's plan for the robot) as the path :meth:`collision` scores the
+        forecasts against, until the next one; an empty path clears it. Returns its number of poses.
+        ``pose`` ``(x, y, yaw)``: the pose of the path's frame in the fixed frame (a tf lookup in the node),
+        for a path in another frame. The path's times: its poses' stamps where they all have one and they
+        increase (a trajectory); else the robot is taken to follow it at ``speed`` m/s from its first pose at
+        the path's stamp (or, without one, at the forecast's time)."""
+        poses = list(getattr(msg, "poses", None) or [])
+        if not poses:
+            self._plan = None
+            return 0
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"plan_speed must be a positive number of m/s, got {speed!r}")
+        frame = _frame(getattr(msg, "header", None))
+        if pose is None and frame and self.frame_id and frame != self.frame_id:
+            raise ValueError(f"the plan is in {frame!r}, the people are predicted in {self.frame_id!r}: the plan's "
+                             "pose in that frame is needed (the node's fixed_frame and tf)")
+        xy = np.array([(p.pose.position.x, p.pose.position.y) for p in poses], dtype=np.float64)  # [T, 2]
+        if not np.isfinite(xy).all():
+            raise ValueError("the plan holds a position that is not finite")
+        if pose is not None:
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            xy = np.stack([pose[0] + c * xy[:, 0] - s * xy[:, 1], pose[1] + s * xy[:, 0] + c * xy[:, 1]], 1)
+        stamps = np.array([_stamp(getattr(p, "header", None)) for p in poses])
+        timed = bool((stamps > 0).all() and (np.diff(stamps) > 0).all())
+        self._plan = (xy, stamps if timed else None, _stamp(getattr(msg, "header", None)), float(speed))
+        return len(xy)
+
+    def collision(self, radius: float, forecast: Forecast | None = None) -> CollisionRisk | None:
+        """:meth:`Forecast.collision_probability` of ``forecast`` (the last one by default) for the robot on
+        the plan :meth:`on_plan` holds, within ``radius`` metres; None without a plan or a forecast."""
+        forecast = self.last_forecast if forecast is None else forecast
+        if self._plan is None or forecast is None:
+            return None
+        xy, times, start, speed = self._plan
+        if times is None:  # along the path at the robot's speed
+            along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+            keep = np.concatenate([[True], np.diff(along) > 0])  # (repeated poses: one time each)
+            xy, times = xy[keep], (start or forecast.timestamp) + along[keep] / speed
+        return forecast.collision_probability(xy, radius, times=times)
 
     @property
     def map_needs_tf(self) -> bool:
@@ -330,7 +375,7 @@ NODE_PARAMETERS: dict[str, Any] = {
     "people_type": "people_msgs/msg/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
     "image_type": "sensor_msgs/msg/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
     "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": OCCUPIED, "map_spacing": SPACING,
-    "scene_radius": 0.0}
+    "scene_radius": 0.0, "plan_topic": "", "plan_speed": 0.5, "collision_radius": 0.6}
 """The ROS nodes' parameters (scripts/ros2_node.py, scripts/ros1_node.py) and their defaults, whose types
 ROS 2 holds them to (a float's value needs its decimal point); every one, commented, in
 examples/ros/hst_params.yaml."""
@@ -357,6 +402,18 @@ def node_bridge(params: Mapping[str, Any]) -> RosBridge:
     gc.freeze()
     return RosBridge(predictor, marker_ns=params["marker_ns"] or None, modes=int(params["modes"]),
                      frame_id=params["fixed_frame"] or None)
+
+
+def node_plan(params: Mapping[str, Any]) -> tuple[str, float, float] | None:
+    """A node's ``plan_topic``, ``plan_speed`` and ``collision_radius`` (None without a plan topic), checked:
+    the plan it scores each forecast against (:meth:`RosBridge.on_plan`, :meth:`RosBridge.collision`)."""
+    if not params.get("plan_topic"):
+        return None
+    speed, radius = float(params["plan_speed"]), float(params["collision_radius"])
+    for name, value in (("plan_speed", speed), ("collision_radius", radius)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {params[name]!r}")
+    return str(params["plan_topic"]), speed, radius
 
 
 def node_camera(params: Mapping[str, Any], bridge: RosBridge) -> tuple[CameraKeypoints, str] | str:
