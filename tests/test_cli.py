@@ -302,6 +302,27 @@ def test_eval_reliability_plot_and_coverage(tmp_path, capsys):
     assert not any(k.startswith("coverage") for k in json.loads((tmp_path / "plain.json").read_text()))
 
 
+def test_eval_scores_the_chance_of_a_collision_and_plots_it(tmp_path, capsys):
+    """--collision-radius: a second table of the chance of a collision against what happened, its figures in
+    the JSON (counts included; the bins' pairs add up to all of them); --collision-plot writes the
+    reliability diagram, and is refused without a radius before anything is evaluated."""
+    rec = tmp_path / "walk.parquet"
+    recording(3, agents=6, frames=50).to_parquet(rec)
+    base = ["eval", "--model", "constant-velocity-sampled", "--dataset", "table", "--files", str(rec)]
+    plot, js = tmp_path / "collisions.png", tmp_path / "c.json"
+    assert main([*base, "--collision-radius", "1.5", "--collision-plot", str(plot), "--output-json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "chance of a collision within 1.5 m" in out and "collision_anyone_skill" in out
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = json.loads(js.read_text())
+    assert res["collision_radius"] == 1.5 and res["collision_pairs"] > 0 and res["collision_robot_steps"] > 0
+    assert sum(res[f"collision_bin{i}_n"] for i in range(6)) == res["collision_pairs"]
+    assert 0 <= res["collision_predicted"] <= 1 and 0 < res["collision_observed"] < 1
+    assert res["collision_skill"] <= 1
+    with pytest.raises(SystemExit, match="--collision-radius"):
+        main([*base, "--collision-plot", str(tmp_path / "no.png")])
+
+
 def test_eval_k_above_the_models_modes_says_it_scores_all_of_them(tmp_path, capsys):
     """`--k 50` on a 20-mode model is best-of-20: said on stderr, and the JSON's k is 20; a k within the
     modes says nothing."""

@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import dblquad
@@ -9,6 +10,7 @@ from scipy.stats import ncx2
 
 from hstorch import Predictor
 from hstorch.deploy import CollisionRisk, Forecast, disc_probability
+from hstorch.eval.collision import collision_metrics
 
 
 def disc_mass_by_quadrature(mu, cov, centre, r):
@@ -150,3 +152,57 @@ def test_a_robot_in_a_walkers_way_is_at_risk_and_one_beside_it_is_not():
     assert ahead.per_track[walker].max() > 0.5 and beside.worst < 0.01
     assert np.argmax(ahead.per_track[walker]) in (3, 4)  # 1.6 s ahead: the 4th step, give or take one
     np.testing.assert_array_less(ahead.per_track[f.track_ids.index("far")], 1e-9)
+
+
+def scene_of_windows(seed: int, B: int = 2, A: int = 4, F: int = 3, M: int = 2):  # noqa: ANN201
+    """Random forecasts ``[B, A, F, M]`` of people near each other, and a truth ``[B, A, F, 2]``."""
+    g = torch.Generator().manual_seed(seed)
+    truth = torch.randn(B, A, F, 2, generator=g, dtype=torch.float64)
+    means = truth[:, :, :, None] + 0.3 * torch.randn(B, A, F, M, 2, generator=g, dtype=torch.float64)
+    tril = torch.tril(0.3 * torch.randn(B, A, F, M, 2, 2, generator=g, dtype=torch.float64))
+    tril.diagonal(dim1=-2, dim2=-1).copy_(0.1 + tril.diagonal(dim1=-2, dim2=-1).abs())
+    probs = torch.softmax(torch.randn(B, M, generator=g, dtype=torch.float64), -1)
+    return means, tril, probs, truth
+
+
+def test_the_calibration_of_collisions_takes_each_scored_agent_for_a_robot_on_its_true_path():
+    means, tril, probs, truth = scene_of_windows(0)
+    mask = torch.ones(truth.shape[:3], dtype=torch.bool)
+    mask[:, 3] = False  # agent 3: context, never a robot, always someone else
+    got = collision_metrics(means, tril, probs, truth, mask, 0.8)
+    pairs, anyone, hits, any_hits = [], [], [], []
+    for b in range(2):
+        for r in range(3):
+            others = [a for a in range(4) if a != r]
+            f = Forecast(timestamp=0.0, times=np.arange(1.0, 4.0), track_ids=others,
+                         means=means[b, others].numpy(), covariances=(tril @ tril.transpose(-1, -2))[b, others].numpy(),
+                         weights=probs[b].numpy(), most_likely=np.zeros((3, 3, 2)), last_seen=np.zeros(3))
+            risk = f.collision_probability(truth[b, r].numpy(), 0.8)
+            pairs += risk.per_track.ravel().tolist()
+            anyone += risk.anyone.tolist()
+            near = np.linalg.norm((truth[b, others] - truth[b, r]).numpy(), axis=-1) <= 0.8  # [3, F]
+            hits += near.ravel().tolist()
+            any_hits += near.any(0).tolist()
+    np.testing.assert_allclose(np.sort(got["collision_predicted"].numpy()), np.sort(pairs), atol=1e-12)
+    np.testing.assert_allclose(np.sort(got["collision_anyone_predicted"].numpy()), np.sort(anyone), atol=1e-12)
+    assert got["collision_observed"].sum() == sum(hits) and got["collision_anyone_observed"].sum() == sum(any_hits)
+    np.testing.assert_allclose(got["collision_brier"], (got["collision_predicted"] - got["collision_observed"]) ** 2)
+    binned = sum(torch.isfinite(got[f"collision_bin{i}_predicted"]).sum() for i in range(6))
+    assert binned == len(pairs) == 2 * 3 * 3 * 3
+
+
+def test_only_what_is_known_counts_and_a_perfect_forecast_is_perfect():
+    means, tril, probs, truth = scene_of_windows(1)
+    mask = torch.ones(truth.shape[:3], dtype=torch.bool)
+    truth[0, 1, 2] = torch.nan  # agent 1 of window 0 unseen at the last step: not a robot, and not counted there
+    mask[0, 1, 2] = False
+    got = collision_metrics(means, tril, probs, truth, mask, 0.8)
+    # window 0: robots 0, 2, 3 with 3 others at 3 steps, less agent 1's last step for each; window 1: 4 x 3 x 3
+    assert len(got["collision_predicted"]) == (3 * 9 - 3) + 4 * 9
+    assert len(got["collision_anyone_predicted"]) == 3 * 3 + 4 * 3  # someone else is known at every step
+    exact = truth[:, :, :, None].expand_as(means).clone()
+    exact[0, 1, 2] = 0.0  # (the prediction of an unseen step: anything)
+    tiny = torch.eye(2, dtype=torch.float64).expand_as(tril) * 1e-6
+    perfect = collision_metrics(exact, tiny, probs, truth, mask, 0.8)
+    np.testing.assert_allclose(perfect["collision_predicted"], perfect["collision_observed"], atol=1e-9)
+    np.testing.assert_allclose(perfect["collision_anyone_predicted"], perfect["collision_anyone_observed"], atol=1e-9)

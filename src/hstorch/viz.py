@@ -19,6 +19,7 @@ from ._summary import count  # noqa: E402
 from .data.dataset import SceneBatch  # noqa: E402
 from .data.schema import Recording  # noqa: E402
 from .deploy.predictor import Forecast  # noqa: E402
+from .eval.collision import BINS as COLLISION_BINS  # noqa: E402
 from .prediction import Prediction  # noqa: E402
 
 
@@ -142,6 +143,42 @@ def plot_reliability(rows: dict[str, dict[str, float]], path: str | Path, title:
         head = title or "calibration of the predicted uncertainty"
         ax.set_title(head if len(panels) == 1 else f"{head}\n{label}", fontsize=9)
         ax.text(98, 2, "below the diagonal: over-confident", ha="right", va="bottom", fontsize=7, color="0.4")
+    return save_figure(fig, path)
+
+
+def plot_collision_reliability(rows: dict[str, dict[str, float]], path: str | Path, title: str = "") -> Path:
+    """The chance of a collision predicted against how often it happened, one line per entry of ``rows``
+    (``hst eval --collision-radius``'s results: the pairs grouped by predicted chance, each bin's mean
+    chance against the share of its pairs that came that close; a bin of fewer than 30 pairs is left
+    out); log axes, from a thousandth up. On the diagonal the chances are calibrated; below it they are
+    too high, above it too low."""
+    lines = {}
+    for name, r in rows.items():
+        pts = [(r.get(f"collision_bin{i}_predicted"), r.get(f"collision_bin{i}_observed"),
+                r.get(f"collision_bin{i}_n")) for i in range(len(COLLISION_BINS) - 1)]
+        pts = [(x, y) for x, y, n in pts if x is not None and y is not None and np.isfinite([x, y]).all()
+               and (n is None or n >= 30)]
+        if pts:
+            lines[name] = pts
+    if not lines:
+        raise ValueError("no collision_bin* figures to plot: evaluate with hst eval --collision-radius")
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    lo = 1e-4
+    ax.plot([lo, 1], [lo, 1], ":", color="k", lw=1, label="calibrated")
+    for name, pts in lines.items():
+        x, y = zip(*pts, strict=True)
+        ax.plot(np.maximum(x, lo), np.maximum(y, lo), "--" if name == "average" else "-o", ms=3, lw=1.5, label=name)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(lo, 1)
+    ax.set_ylim(lo, 1)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3, which="both")
+    ax.set_xlabel("predicted chance that the other person comes within the radius")
+    ax.set_ylabel("share of those pairs that did")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title or "calibration of the chance of a collision", fontsize=9)
+    ax.text(0.95, 2e-4, "below the diagonal: too high", ha="right", va="bottom", fontsize=7, color="0.4")
     return save_figure(fig, path)
 
 

@@ -35,7 +35,8 @@ from ._common import (
 )
 
 ONLINE_KEYS = ("nll_online", "cov_scale_online")
-
+COLLISION_KEYS = ("collision_predicted", "collision_observed", "collision_skill", "collision_anyone_predicted",
+                  "collision_anyone_observed", "collision_anyone_skill")
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from ..data.resample import stretch_time
@@ -80,6 +81,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     coverage = COVERAGE_LEVELS if args.coverage or args.reliability_plot else ()
     if args.reliability_plot:  # a bad image path refused now, not after the evaluation
         args.reliability_plot = image_out("eval --reliability-plot", args.reliability_plot)
+    if args.collision_plot:
+        if not args.collision_radius:
+            raise SystemExit("hst eval: --collision-plot plots the chance of a collision within --collision-radius "
+                             "M metres: pass that too (0.5, say)")
+        args.collision_plot = image_out("eval --collision-plot", args.collision_plot)
     model_dt = spec_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}
     per_agent: dict[str, list] = {}  # --per-agent: each scene's tables of scored agents
@@ -91,9 +97,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         """evaluate(); with --online-cov-scale the online figures too, from the same forward passes."""
         if not args.online_cov_scale:
             return evaluate(forecaster, ds, horizons, k=args.k, batch_size=args.batch_size, desc=desc,
-                            coverage=coverage, per_agent=rows_of(rows))
+                            coverage=coverage, per_agent=rows_of(rows), collision_radius=args.collision_radius)
         res, online = evaluate_online(forecaster, ds, horizons, k=args.k, batch_size=args.batch_size, desc=desc,
-                                      coverage=coverage, per_agent=rows_of(rows))
+                                      coverage=coverage, per_agent=rows_of(rows),
+                                      collision_radius=args.collision_radius)
         return {**res, **_online_figures(online)}
     if args.dataset == "table":
         if not args.files:
@@ -131,7 +138,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             else:
                 per_file, results["table"] = evaluate_parts(
                     model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
-                    horizons, k=args.k, batch_size=args.batch_size, coverage=coverage, per_agent=rows_of("table"))
+                    horizons, k=args.k, batch_size=args.batch_size, coverage=coverage, per_agent=rows_of("table"),
+                    collision_radius=args.collision_radius)
             if len(per_file) < len(recs):
                 print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "
                       + ", ".join(n for n in names if n not in per_file))
@@ -190,6 +198,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
               "order: each window gets what the futures over by its current step told; not the benchmark's\n"
               "protocol); cov_scale_online: those factors at the recording's end, their geometric mean (the\n"
               "JSON has each step's); Predictor(..., online_cov_scale=True) serves them on a robot")
+    if args.collision_radius:
+        print(f"\nthe chance of a collision within {args.collision_radius:g} m of each scored agent with a whole "
+              "future, taken\nfor a robot on its true path (per other agent and step where both are known, and of "
+              "anyone):")
+        print(format_table(rows, COLLISION_KEYS))
+        print("predicted: the mean chance; observed: how often it happened; skill: the Brier score's gain over "
+              "always\npredicting the rate observed (1 perfect, 0 none)")
+        if args.collision_plot:
+            from ..viz import plot_collision_reliability
+
+            plot_collision_reliability(rows, args.collision_plot, title=f"{args.model} on {where}, "
+                                       f"within {args.collision_radius:g} m")
+            print(f"wrote {args.collision_plot}")
     if args.reliability_plot:
         from ..viz import plot_reliability
 
@@ -207,7 +228,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                       {"paths": [str(p) for p in recording_files(args.files)]} if args.dataset == "table" else
                       {"split": args.split})  # a table has neither scene nor split
         meta = {"model": args.model, "dataset": args.dataset, **where_from, "score": spec.score,
-                "time_scale": args.time_scale, "horizons_s": horizons_s}
+                "time_scale": args.time_scale, "horizons_s": horizons_s,
+                **({"collision_radius": args.collision_radius} if args.collision_radius else {})}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
@@ -253,7 +275,8 @@ def _online_parts(args: argparse.Namespace, model: object, recs: list, names: li
             continue
         acc = MetricAccumulator()
         res, online[name] = evaluate_online(model, part, horizons, k=args.k, batch_size=args.batch_size, desc=name,
-                                            coverage=coverage, per_agent=rows, acc=acc)
+                                            coverage=coverage, per_agent=rows, acc=acc,
+                                            collision_radius=args.collision_radius)
         per_file[name] = {**res, **_online_figures(online[name])}
         total.merge(acc)
         agents, windows = agents + res["num_agents_scored"], windows + len(part)
@@ -323,6 +346,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "regions (coverage_5 .. coverage_95; calibrated: coverage_P = P%%)")
     e.add_argument("--reliability-plot", metavar="PNG",
                    help="plot that coverage against the regions' mass, one line per scene (implies --coverage)")
+    e.add_argument("--collision-radius", type=positive(float), metavar="M",
+                   help="also score the chance of a collision (Forecast.collision_probability): each scored agent "
+                        "with a whole future stands in for a robot on its true path; the chance that each other "
+                        "agent, and anyone, is within M metres of it at each step against what happened "
+                        "(collision_predicted / _observed / _brier / _skill, and collision_anyone_*)")
+    e.add_argument("--collision-plot", metavar="PNG",
+                   help="plot that chance against how often it happened, the pairs by predicted chance, one line "
+                        "per scene (needs --collision-radius)")
     e.add_argument("--k", type=positive(int), help="best-of-k over the k most likely modes (default: all modes)")
     e.add_argument("--num-modes", type=positive(int), default=20, help="modes of constant-velocity-sampled")
     e.add_argument("--seed", type=int, default=0)

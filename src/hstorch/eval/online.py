@@ -250,7 +250,8 @@ def _predictions(model: Forecaster, dataset: WindowDataset, windows: range, batc
 def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Sequence[float] = (),
                     k: int | None = None, batch_size: int = 64, progress: bool = True, desc: str = "eval",
                     agent_budget: int | None = 256, coverage: Sequence[float] = (),
-                    per_agent: list | None = None, acc: MetricAccumulator | None = None) -> tuple[dict, dict]:
+                    per_agent: list | None = None, acc: MetricAccumulator | None = None,
+                    collision_radius: float | None = None) -> tuple[dict, dict]:
     """``evaluate(model, dataset, ...)`` and :func:`online_nll` of it from one forward pass per window (``hst
     eval --online-cov-scale``; the two ran the model once each). ``acc``: the accumulator the figures go
     into (to pool several datasets' after). Returns both results."""
@@ -259,7 +260,7 @@ def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Seque
 
     def take(keys: list, batch: SceneBatch, pred: Prediction) -> None:
         nonlocal scored
-        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys)
+        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys, collision_radius)
 
     online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take)
     return metrics_result(acc, scored, len(dataset), model, k), online

@@ -1,0 +1,171 @@
+"""The chance that a person comes within a distance of a point, from a forecast's mixtures: what a planner
+needs to score its candidate paths (:meth:`hstorch.deploy.Forecast.collision_probability`), and how well
+it is calibrated on a benchmark (:func:`collision_metrics`, ``hst eval --collision-radius``).
+
+One person's position at one future step, under one mode, is a 2-D Gaussian; the chance it lies within
+``radius`` of the robot's position is the Gaussian's mass on that disc, which has no closed form unless the
+Gaussian is round. :func:`disc_probability` computes it as a one-dimensional integral: in the Gaussian's
+own axes, the coordinate along its narrow axis is integrated numerically, and for each value of it the mass
+along the wide axis inside the disc's chord is a difference of two normal CDFs. Where the chord holds all
+of that mass (to 8.5 standard deviations), the integral is itself a difference of CDFs; only the two bands
+where the chord's ends cross the wide axis's mass are left to Gauss-Legendre quadrature (48 nodes each,
+after a sine substitution that smooths the square root at the disc's edge). Against the exact mass of a
+round Gaussian (a non-central chi-square CDF) the error is below 1e-7 from 0.1 mm to 100 m of spread."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+NODES = 48  # Gauss-Legendre nodes per band
+REACH = 8.5  # standard deviations beyond which a Gaussian's mass is taken as none (below 1e-16)
+CHUNK = 1 << 14  # Gaussians per pass of the quadrature: [CHUNK, NODES] arrays (6 MiB each)
+_X, _W = np.polynomial.legendre.leggauss(NODES)
+_THETA, _WEIGHT = _X * np.pi / 2, _W * np.pi / 2  # nodes on (-pi/2, pi/2) for the sine substitution
+_SIN = torch.from_numpy(np.sin(_THETA))
+_WEIGHT_COS = torch.from_numpy(_WEIGHT * np.cos(_THETA) / np.sqrt(2 * np.pi))  # with the normal density's constant
+
+
+def disc_probability(means: np.ndarray, covariances: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
+    """``[...]``: the probability that ``X ~ N(mean, covariance)`` lies within ``radius`` metres of
+    ``centre``, for ``means`` ``[..., 2]``, ``covariances`` ``[..., 2, 2]`` and ``centres`` ``[..., 2]``
+    broadcast against each other. NaN where a mean, a covariance or a centre is NaN."""
+    check_radius(radius)
+    mu, cov, c = (np.asarray(v, dtype=np.float64) for v in (means, covariances, centres))
+    if mu.shape[-1:] != (2,) or c.shape[-1:] != (2,) or cov.shape[-2:] != (2, 2):
+        raise ValueError(f"means and centres must be [..., 2] and covariances [..., 2, 2], got {mu.shape}, "
+                         f"{c.shape} and {cov.shape}")
+    shape = np.broadcast_shapes(mu.shape[:-1], c.shape[:-1], cov.shape[:-2])
+    d = np.broadcast_to(mu - c, (*shape, 2)).reshape(-1, 2)  # the person's offset from the centre
+    cov = np.broadcast_to(cov, (*shape, 2, 2)).reshape(-1, 2, 2)
+    a, b, cc = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    known = np.isfinite(d).all(1) & np.isfinite(cov).all((1, 2))
+    if (bad := known & ~((a >= 0) & (cc >= 0) & (a * cc - b * b >= -1e-12 * (a * cc + 1e-300)))).any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"covariance {cov[i].tolist()} is not positive semi-definite")
+    # the Gaussian's axes: wide (the larger variance) and narrow
+    half, diff = (a + cc) / 2, np.hypot((a - cc) / 2, b)
+    wide, narrow = np.sqrt(np.maximum(half + diff, 1e-18)), np.sqrt(np.maximum(half - diff, 1e-18))
+    angle = 0.5 * np.arctan2(2 * b, a - cc)
+    co, si = np.cos(angle), np.sin(angle)
+    dw = np.abs(d[:, 0] * co + d[:, 1] * si)  # offset along the wide axis (its sign does not matter)
+    dn = -d[:, 0] * si + d[:, 1] * co  # and along the narrow one
+    out = np.where(known, 0.0, np.nan)
+    # the disc lies in the half-plane within ``radius`` of its centre towards the mean, whose mass is
+    # Phi((radius - |d|) / s) with ``s`` the spread along d: beyond REACH of those, none
+    dist = np.hypot(d[:, 0], d[:, 1])
+    along = np.sqrt(np.maximum(a * d[:, 0] ** 2 + 2 * b * d[:, 0] * d[:, 1] + cc * d[:, 1] ** 2, 0)) / np.maximum(
+        dist, 1e-300)
+    near = np.flatnonzero(known & ~(dist - radius > REACH * np.maximum(along, 1e-9)))
+    for start in range(0, len(near), CHUNK):
+        k = near[start:start + CHUNK]
+        out[k] = _near(dw[k], dn[k], wide[k], narrow[k], radius)
+    return np.clip(out, 0.0, 1.0).reshape(shape)
+
+
+def _near(dw: np.ndarray, dn: np.ndarray, sw: np.ndarray, sn: np.ndarray, r: float) -> np.ndarray:
+    """The disc's mass for Gaussians of standard deviations ``sw`` >= ``sn`` along their axes, whose means
+    lie ``dw`` >= 0 and ``dn`` from the disc's centre along them. Along the narrow axis, at ``u`` from the
+    centre, the disc's chord is ``|v| <= s = sqrt(r^2 - u^2)``: it holds all the wide axis's mass for ``|u|
+    < ua``, none of it for ``|u| > ub``, and part of it in the bands between. (torch's normal CDF, float64:
+    4x scipy's on this CPU.)"""
+    dw, dn, sw, sn = (torch.from_numpy(np.ascontiguousarray(v)) for v in (dw, dn, sw, sn))
+    ua = (r * r - (dw + REACH * sw) ** 2).clamp(min=0).sqrt()
+    ub = (r * r - (dw - REACH * sw).clamp(min=0) ** 2).clamp(min=0).sqrt()
+    ndtr = torch.special.ndtr
+    total = torch.where(ua > 0, ndtr((ua - dn) / sn) - ndtr((-ua - dn) / sn), 0.0)  # the chords holding it all
+    dw, dn, sw, sn = dw[:, None], dn[:, None], sw[:, None], sn[:, None]
+    for u0, u1 in ((ua, ub), (-ub, -ua)):  # the two bands, in the narrow axis's standard units
+        lo = ((u0[:, None] - dn) / sn).clamp(-REACH, REACH)
+        hi = ((u1[:, None] - dn) / sn).clamp(-REACH, REACH)
+        half = (hi - lo) / 2
+        z = (lo + hi) / 2 + half * _SIN  # [n, NODES]
+        u = dn + sn * z
+        s = (r * r - u * u).clamp(min=0).sqrt()
+        chord = ndtr((s - dw) / sw) - ndtr((-s - dw) / sw)
+        total = total + ((-0.5 * z * z).exp() * chord) @ _WEIGHT_COS * half[:, 0]
+    return total.numpy()
+
+
+def check_radius(radius: object) -> None:
+    if isinstance(radius, bool) or not isinstance(radius, int | float | np.floating | np.integer) \
+            or not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a positive number of metres, got {radius!r}")
+
+
+def anyone_within(p: np.ndarray, weights: np.ndarray, axis: int) -> np.ndarray:
+    """The chance that at least one person is within reach, from each person's chance ``p`` under each mode
+    (the modes last, ``[..., M]``; the people along ``axis``) and the scene's mode ``weights`` ``[M]``: the
+    modes weighted, the people independent within a mode (the joint distribution of a model whose mode
+    weights are the scene's)."""
+    return (1.0 - np.prod(1.0 - p, axis=axis)) @ np.asarray(weights, dtype=np.float64)
+
+
+ROBOTS_AT_ONCE = 64  # robots whose pairs are scored in one pass of collision_metrics
+BINS = (0.0, 0.001, 0.01, 0.05, 0.2, 0.5, 1.0)
+"""The bins of predicted chance the pairs are grouped by (``collision_bin<i>_*``: a reliability table)."""
+
+
+def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torch.Tensor, gt: torch.Tensor,
+                      mask: torch.Tensor, radius: float) -> dict[str, torch.Tensor]:
+    """How well calibrated the chance of a collision is, on a benchmark's windows: each scored agent whose
+    whole future is known (``mask`` ``[B, A, F]`` all true) stands in for a robot, its true path the plan.
+    For every other agent of its window and future step where that agent's true position (``gt`` ``[B, A,
+    F, 2]``, NaN unknown) is known: the chance its mixture (``means`` ``[B, A, F, M, 2]``, ``scale_tril``,
+    the scene's ``probs`` ``[B, M]``) gives of it being within ``radius`` of the robot, and whether it was;
+    for every robot and step with anyone known, the chance of anyone (:func:`anyone_within`) and whether
+    anyone was. Flat float64 tensors, one value per pair-step (``collision_predicted``,
+    ``collision_observed``, ``collision_brier``: the squared difference) and per robot-step (the same
+    with ``collision_anyone_``); and for each bin ``i`` of :data:`BINS`, ``collision_bin<i>_predicted``
+    and ``_observed``: the pairs' values where the chance falls in it, NaN elsewhere."""
+    check_radius(radius)
+    F = means.shape[2]
+    g = gt[:, :, :F].double().numpy()  # [B, A, F, 2]
+    mu = means.double().numpy()  # [B, A, F, M, 2]
+    cov = (scale_tril.double() @ scale_tril.double().transpose(-1, -2)).numpy()  # [B, A, F, M, 2, 2]
+    w = probs.double().numpy()  # [B, M]
+    robots = torch.nonzero(mask[:, :, :F].all(-1)).numpy()  # [R, 2]: (window, agent)
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("p", "o", "pa", "oa")}
+    for start in range(0, len(robots), ROBOTS_AT_ONCE):
+        b, r = robots[start:start + ROBOTS_AT_ONCE].T  # [n] each
+        known = np.isfinite(g[b]).all(-1)  # [n, A, F] the others' true positions known
+        known[np.arange(len(b)), r] = False  # (not the robot itself)
+        centre = g[b, r]  # [n, F, 2] the robot's true path
+        others = np.where(known[..., None, None], mu[b], np.nan)  # [n, A, F, M, 2] (unknown: skipped)
+        p = np.nan_to_num(disc_probability(others, cov[b], centre[:, None, :, None], radius))  # [n, A, F, M]
+        hit = known & (np.linalg.norm(np.nan_to_num(g[b] - centre[:, None], nan=np.inf), axis=-1) <= radius)
+        pair = np.einsum("naFm,nm->naF", p, w[b])  # [n, A, F]
+        out["p"].append(pair[known])
+        out["o"].append(hit[known])
+        steps = known.any(1)  # [n, F]: someone else known there
+        anyone = 1.0 - np.prod(1.0 - p, axis=1)  # [n, F, M]
+        out["pa"].append(np.einsum("nFm,nm->nF", anyone, w[b])[steps])
+        out["oa"].append(hit.any(1)[steps])
+    flat = {k: torch.from_numpy(np.concatenate(v).astype(np.float64)) if v else torch.zeros(0, dtype=torch.float64)
+            for k, v in out.items()}
+    res = {"collision_predicted": flat["p"], "collision_observed": flat["o"],
+           "collision_brier": (flat["p"] - flat["o"]) ** 2, "collision_anyone_predicted": flat["pa"],
+           "collision_anyone_observed": flat["oa"], "collision_anyone_brier": (flat["pa"] - flat["oa"]) ** 2}
+    for i, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:], strict=True)):
+        inside = (flat["p"] >= lo) & ((flat["p"] < hi) if hi < 1 else (flat["p"] <= hi))
+        res[f"collision_bin{i}_predicted"] = torch.where(inside, flat["p"], torch.nan)
+        res[f"collision_bin{i}_observed"] = torch.where(inside, flat["o"], torch.nan)
+    return res
+
+
+def collision_skill(res: dict[str, float], counts: dict[str, int]) -> dict[str, float]:
+    """``collision_skill`` and ``collision_anyone_skill`` of a result with :func:`collision_metrics`' means
+    (the Brier score's skill over always predicting the rate observed: 1 perfect, 0 no better, below 0
+    worse), ``collision_pairs`` and ``collision_robot_steps`` (how many values each mean is of) and each
+    bin's ``collision_bin<i>_n`` (``counts``: the values behind each mean)."""
+    out: dict[str, float] = {}
+    if "collision_predicted" in counts:
+        out["collision_pairs"] = counts["collision_predicted"]
+        out["collision_robot_steps"] = counts["collision_anyone_predicted"]
+        out.update({f"collision_bin{i}_n": counts.get(f"collision_bin{i}_predicted", 0) for i in range(len(BINS) - 1)})
+    for kind in ("", "anyone_"):
+        obs, brier = res.get(f"collision_{kind}observed"), res.get(f"collision_{kind}brier")
+        if obs is not None and brier is not None:
+            ref = obs * (1 - obs)
+            out[f"collision_{kind}skill"] = 1 - brier / ref if ref > 0 else float("nan")
+    return out
