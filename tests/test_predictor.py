@@ -591,6 +591,55 @@ def test_replay_keeps_those_closest_to_the_robot_on_the_path_the_recording_carri
             assert set(rows["agent_id"]) == set(np.argsort(np.abs(np.arange(n) - robot_x))[:3]), ts
 
 
+def test_replay_scores_the_chance_of_a_collision_on_the_robots_own_path(tmp_path, capsys):
+    """--collision-radius on a log with the robot's path: a person walking at 1 m/s straight through where the
+    robot stands, another 5 m off. Each forecast's chance of anyone within the radius at each step is the
+    Forecast's own (collision_probability, every track known); what happened is the truth's distance; the
+    steps after the robot's path ends are NaN; a log without a path is refused."""
+    import json
+
+    import pandas as pd
+
+    from hstorch.cli import main
+    from hstorch.data.schema import Recording
+    from hstorch.deploy.replay import replay
+
+    steps = 25
+    t = 0.4 * np.arange(steps)
+    tracks = pd.concat([pd.DataFrame({"timestamp": t, "agent_id": 1, "x": -5.0 + 0.4 * np.arange(steps), "y": 0.0}),
+                        pd.DataFrame({"timestamp": t, "agent_id": 2, "x": -5.0 + 0.4 * np.arange(steps), "y": 5.0})])
+    tracks["frame"] = np.rint(tracks["timestamp"] / 0.4).astype(int)
+    rec = Recording(tracks.sort_values(["timestamp", "agent_id"]).reset_index(drop=True), dt=0.4, name="cross",
+                    meta={"robot": {"timestamp": [0.0, 8.0], "x": [0.0, 0.0], "y": [0.0, 0.0]}})
+    pred = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    res = replay(rec, pred, tmp_path / "r", gif_frames=0, progress=False, collision_radius=0.5)
+    table = pd.read_csv(res.collisions)
+    assert len(table) == steps * 12
+    # at 4.0 s (after 10 frames) the walker is 1 m short of the robot: the forecast as a Predictor gives it
+    check = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
+    for k in range(11):
+        check.update(0.4 * k, {1: (-5.0 + 0.4 * k, 0.0), 2: (-5.0 + 0.4 * k, 5.0)})
+    want = check.predict().collision_probability([0.0, 0.0], 0.5).anyone
+    rows = table[np.isclose(table["timestamp"], 4.0)].sort_values("step")
+    np.testing.assert_allclose(rows["chance"][:10], want[:10], atol=1e-9)  # (8.4 and 8.8 s: past the path)
+    assert rows["happened"].tolist()[:10] == [0, 1, 1, 0, 0, 0, 0, 0, 0, 0]  # 0.2 m off at 4.8 and 5.2 s
+    np.testing.assert_allclose(rows["nearest"][:10], np.abs(-1.0 + 0.4 * np.arange(1, 11)), atol=1e-9)
+    assert rows["chance"].iloc[1] > 0.5 and rows["chance"].iloc[8:10].max() < 0.01
+    past = table["future_time"] > 8.0 + 1e-9  # the robot's path ends at 8 s: nothing known after
+    assert table.loc[past, "chance"].isna().all() and table.loc[~past, "chance"].notna().all()
+    summary = json.loads(res.summary.read_text())["collision"]
+    assert summary["radius"] == 0.5 and summary["steps"] == int((~past).sum())
+    assert summary["observed"] == pytest.approx(table.loc[~past, "happened"].mean())
+    assert summary["skill"] > 0.3
+    rec.to_parquet(tmp_path / "cross.parquet")
+    assert main(["replay", "--recording", str(tmp_path / "cross.parquet"), "--pretrained", "eth_ucy-zara1",
+                 "--gif-frames", "0", "--out", str(tmp_path / "cli"), "--collision-radius", "0.5"]) == 0
+    assert "within 0.5 m of the robot on its own path" in capsys.readouterr().out
+    bare = Recording(rec.tracks, dt=0.4, name="bare")
+    with pytest.raises(ValueError, match="carries no robot path"):
+        replay(bare, pred, tmp_path / "b", gif_frames=0, progress=False, collision_radius=0.5)
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(0, 20), min_size=1, max_size=60), st.floats(0.05, 2.0))
 def test_prediction_frames_follow_the_period(times, period):

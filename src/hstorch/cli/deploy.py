@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -172,7 +173,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     res = replay(rec, predictor, args.out, every=args.every, gif_frames=args.gif_frames, occupancy=args.occupancy,
                  period=args.period, modes=args.modes, bag=args.bag, frame_id=args.frame_id,
                  html_frames=args.html_frames if args.html else 0,
-                 model_name=str(args.pretrained or args.checkpoint or args.aoti))
+                 model_name=str(args.pretrained or args.checkpoint or args.aoti),
+                 collision_radius=args.collision_radius)
     import numpy as np
 
     ms = res.predict_ms
@@ -186,8 +188,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"wrote {res.predictions}, {res.summary}" + (f", {res.animation}" if res.animation else "")
           + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else "")
           + (f", {res.bag} (/hst/forecast, /hst/people)" if res.bag else "")
-          + (f", {res.page} (open it in a browser)" if res.page else ""))
+          + (f", {res.page} (open it in a browser)" if res.page else "")
+          + (f", {res.collisions}" if res.collisions else ""))
+    if res.collisions:
+        c = json.loads(res.summary.read_text())["collision"]
+        print(f"the chance that anyone forecast comes within {c['radius']:g} m of the robot on its own path, over "
+              f"{c['steps']} prediction steps: mean {_number(c['predicted'])}, happened {_number(c['observed'])} "
+              f"of the time; Brier skill {_number(c['skill'])} (1 perfect, 0 no better than that rate)")
     return 0
+
+
+def _number(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def _model_flags(p: argparse.ArgumentParser, aoti_use: str) -> None:
@@ -237,6 +249,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--html-frames", type=positive(int), default=1000, metavar="N",
                    help="predictions on the --html page at most (default 1000; each holds the --modes K likeliest "
                         "modes, default 5)")
+    r.add_argument("--collision-radius", type=positive(float), metavar="M",
+                   help="for a recording with the robot's path: score each forecast's chance that anyone comes "
+                        "within M metres of the robot on the path it then took, against what happened "
+                        "(OUT/collisions.csv, the summary's collision)")
     r.add_argument("--occupancy", type=float, metavar="CELL_M",
                    help="draw the predicted people per square metre (a planner's cost map) beneath the tracks, "
                         "on cells of this size in metres (0.25, say)")

@@ -33,6 +33,7 @@ class ReplayResult:
     cov_scale_plot: Path | None = None  # PNG: those scales over the replay
     bag: Path | None = None  # the forecasts and people as MarkerArrays (a rosbag2 folder or a ROS 1 .bag)
     page: Path | None = None  # HTML: every prediction (or html_frames of them), to scrub through in a browser
+    collisions: Path | None = None  # CSV: the chance of a collision on the robot's own path, and what happened
 
 
 def frames_of(recording: Recording) -> list[tuple[float, dict]]:
@@ -69,6 +70,60 @@ def robot_positions(recording: Recording, times: np.ndarray) -> np.ndarray | Non
     return np.stack([np.interp(times, rt[order], np.asarray(robot[c], np.float64)[order]) for c in ("x", "y")], -1)
 
 
+def robot_path_at(recording: Recording, times: np.ndarray) -> np.ndarray | None:
+    """:func:`robot_positions` at ``times``, NaN outside the path's own time span (not held at its ends)."""
+    at = robot_positions(recording, times)
+    if at is None:
+        return None
+    rt = np.asarray(recording.meta["robot"]["timestamp"], np.float64)
+    at[(times < rt.min() - 1e-9) | (times > rt.max() + 1e-9)] = np.nan
+    return at
+
+
+class TrackTruth:
+    """Every track's true position at any time: interpolated between its observations at most ``max_gap``
+    seconds apart, NaN elsewhere (what a replay scores its forecasts' collisions against)."""
+
+    def __init__(self, recording: Recording, max_gap: float) -> None:
+        df = recording.tracks
+        df = df[np.isfinite(df["x"].to_numpy()) & np.isfinite(df["y"].to_numpy())].sort_values("timestamp")
+        self.max_gap = max_gap
+        self.tracks = {a: (g["timestamp"].to_numpy(np.float64), g[["x", "y"]].to_numpy(np.float64))
+                       for a, g in df.groupby("agent_id", sort=False)}
+
+    def at(self, track_ids: list, times: np.ndarray) -> np.ndarray:
+        """``[len(track_ids), len(times), 2]``."""
+        out = np.full((len(track_ids), len(times), 2), np.nan)
+        for i, a in enumerate(track_ids):
+            if a not in self.tracks:
+                continue
+            t, xy = self.tracks[a]
+            j = np.searchsorted(t, times)  # the observation at or after each time
+            lo, hi = np.clip(j - 1, 0, len(t) - 1), np.clip(j, 0, len(t) - 1)
+            exact = (hi < len(t)) & (np.abs(t[hi] - times) < 1e-9)
+            ok = exact | ((j > 0) & (j < len(t)) & (t[hi] - t[lo] <= self.max_gap + 1e-9))
+            out[i, ok] = np.stack([np.interp(times[ok], t, xy[:, c]) for c in range(2)], -1)
+        return out
+
+
+def collision_rows(forecast: object, robot: np.ndarray, truth: np.ndarray, radius: float) -> dict[str, np.ndarray]:
+    """One prediction of a replay: at each future step, the chance that anyone whose true position is then
+    known (``truth`` ``[A, F, 2]``) is within ``radius`` of the robot's own position (``robot`` ``[F, 2]``,
+    NaN where the log's path ends), their modes weighted as the scene's (:func:`hstorch.eval.collision.
+    anyone_within`); whether anyone was; the nearest of them; how many were known."""
+    from ..eval.collision import anyone_within, disc_probability
+
+    known = np.isfinite(truth).all(-1)  # [A, F]
+    means = np.where(known[..., None, None], forecast.means, np.nan)  # unknown: no chance to count
+    p = np.nan_to_num(disc_probability(means, forecast.covariances, robot[None, :, None], radius))  # [A, F, M]
+    dist = np.where(known, np.linalg.norm(np.nan_to_num(truth - robot[None], nan=np.inf), axis=-1), np.inf)  # [A, F]
+    chance = anyone_within(p, forecast.weights, axis=0) if len(p) else np.zeros(len(robot))  # [F]
+    nearest = dist.min(0) if len(dist) else np.full(len(robot), np.inf)
+    unknown = ~np.isfinite(robot).all(-1)
+    return {"chance": np.where(unknown, np.nan, chance), "happened": np.where(unknown, np.nan, nearest <= radius),
+            "nearest": np.where(np.isfinite(nearest) & ~unknown, nearest, np.nan), "tracks_known": known.sum(0)}
+
+
 def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = None) -> np.ndarray:
     """Indices of the frames (at sorted ``times``) to predict at: every ``every``-th frame, or, with
     ``period``, the first frame and then the first one at least ``period`` seconds after the last
@@ -86,7 +141,7 @@ def prediction_frames(times: np.ndarray, every: int = 1, period: float | None = 
 def replay(recording: Recording, predictor: Predictor, out: str | Path, every: int = 1, gif_frames: int = 60,
            progress: bool = True, occupancy: float | None = None, period: float | None = None,
            modes: int | None = None, model_name: str | None = None, bag: str | None = None,
-           frame_id: str | None = None, html_frames: int = 0) -> ReplayResult:
+           frame_id: str | None = None, html_frames: int = 0, collision_radius: float | None = None) -> ReplayResult:
     """Stream ``recording`` through ``predictor`` (an update per frame, with the robot's position where the
     recording carries its path, a prediction every ``every`` frames, or every ``period`` seconds:
     :func:`prediction_frames`) and write ``out/predictions.parquet``,
@@ -106,7 +161,14 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     each, default 5); 0: none.
 
     A model with a point-cloud scene encoder gets the recording's static scene points
-    (``meta["scene_points"]``; without them, those the predictor already holds)."""
+    (``meta["scene_points"]``; without them, those the predictor already holds).
+
+    ``collision_radius`` (metres; for a recording that carries the robot's path): ``out/collisions.csv``,
+    a row per prediction and future step: ``timestamp``, ``step``, ``future_time``, ``chance`` (that anyone
+    whose true position is then known comes within the radius of the robot's own position then, from the
+    forecast: :func:`collision_rows`), ``happened`` (whether anyone did), ``nearest`` (metres) and
+    ``tracks_known``; the summary's ``collision`` holds their means, the Brier score and its skill over
+    always predicting the rate observed: how far the forecast's chances held on this robot's log."""
     if every < 1:
         raise ValueError("every must be >= 1")
     if period is not None and (not period > 0 or every != 1):
@@ -120,6 +182,14 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         raise ValueError(f"html_frames must be >= 0 (0: no page), got {html_frames!r}")
     if bag not in (None, "ros1", "ros2"):
         raise ValueError(f"bag is 'ros2' or 'ros1' (or None), got {bag!r}")
+    if collision_radius is not None:
+        from ..eval.collision import check_radius
+
+        check_radius(collision_radius)
+        if robot_positions(recording, np.zeros(1)) is None:
+            raise ValueError(f"recording '{recording.name}' carries no robot path (meta robot), which the chance of "
+                             "a collision is scored on: a ROS bag converted with --robot-frame, a JRDB scene or "
+                             "hst data synth's crowd carry one")
     if getattr(predictor, "wants_scene_points", False):  # a model that sees the scene: the recording's points
         points = recording.scene_points()
         if points is not None:
@@ -172,6 +242,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         markers = MarkerBag(bag_path[bag], ros1=bag == "ros1", frame_id=frame_id or meta.get("frame") or "map",
                             modes=modes or 3)
     scale_log: list[tuple[float, np.ndarray, np.ndarray]] = []  # (time, scales [F], positions [F]) a prediction
+    truth = TrackTruth(recording, predictor.max_gap) if collision_radius is not None else None
+    collided: list[pd.DataFrame] = []
     try:
         for k, (t, dets) in enumerate(tqdm(stream, desc="replay", unit="frame", disable=not progress)):
             predictor.update(t, dets, robot_position=None if robot is None else robot[k])
@@ -191,6 +263,11 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
             tracks.append(len(f))
             if predictor.calibration is not None:  # the scales this prediction was served
                 scale_log.append((t, predictor.calibration.scale.copy(), predictor.calibration.points.copy()))
+            if truth is not None:
+                rows = collision_rows(f, robot_path_at(recording, f.times), truth.at(f.track_ids, f.times),
+                                      collision_radius)
+                collided.append(pd.DataFrame({"timestamp": t, "step": np.arange(1, len(f.times) + 1),
+                                              "future_time": f.times, **rows}))
             if i in pick:
                 shown.append(f)
             if i in page_pick:
@@ -239,6 +316,11 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     else:  # likewise an earlier replay's scales
         for name in ("cov_scales.csv", "cov_scales.png"):
             (out / name).unlink(missing_ok=True)
+    collisions_csv, collision = None, None
+    if truth is not None:
+        collisions_csv, collision = _write_collisions(collided, out, collision_radius)
+    else:  # likewise an earlier replay's
+        (out / "collisions.csv").unlink(missing_ok=True)
     summary = {
         "recording": recording.name, "model": model_name, "frames": len(stream), "predictions": len(ms),
         "bag": None if written is None else {"path": written.name, "frame_id": markers.frame_id,
@@ -252,10 +334,29 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         "cov_scale_online": None if predictor.calibration is None else predictor.calibration.scale.tolist(),
         # all it learnt (OnlineCovScale.load_state_dict picks it up; hst calibrate --from-online bakes it in)
         "cov_scale_online_state": None if predictor.calibration is None else predictor.calibration.state_dict(),
+        "collision": collision,
     }
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
-    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png, written, page)
+    return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png, written, page,
+                        collisions_csv)
+
+
+def _write_collisions(parts: list[pd.DataFrame], out: Path, radius: float) -> tuple[Path, dict]:
+    """``out/collisions.csv`` and the summary's ``collision``: over the rows where the robot's path is
+    known, the mean chance, the rate it happened, the Brier score and its skill."""
+    table = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
+        columns=["timestamp", "step", "future_time", "chance", "happened", "nearest", "tracks_known"])
+    path = out / "collisions.csv"
+    table.to_csv(path, index=False)
+    scored = table.dropna(subset=["chance"])
+    p, o = scored["chance"].to_numpy(np.float64), scored["happened"].to_numpy(np.float64)
+    rate = float(o.mean()) if len(o) else float("nan")
+    brier = float(np.mean((p - o) ** 2)) if len(o) else float("nan")
+    ref = rate * (1 - rate)
+    figures = {"predicted": float(p.mean()) if len(p) else None, "observed": rate if len(o) else None,
+               "brier": brier if len(o) else None, "skill": 1 - brier / ref if len(o) and ref > 0 else None}
+    return path, {"radius": float(radius), "steps": int(len(o)), **figures}  # (None, not NaN: JSON holds no NaN)
 
 
 def _write_scales(log: list[tuple[float, np.ndarray, np.ndarray]], out: Path, dt: float) -> tuple[Path, Path]:
