@@ -575,7 +575,8 @@ def test_a_table_written_track_by_track_is_sorted_by_time(tmp_path):
         pd.testing.assert_frame_equal(canon(rec.tracks), canon(ref.tracks))
         assert extra["image"].tolist() == ["b", "a", "d", "c", "e"]  # stable: within a time, file order
     blocks.iloc[[0, 1, 2, 3, 3]].drop(columns="image").to_parquet(tmp_path / "dup.parquet", index=False)
-    with pytest.raises(DataFormatError, match=r"duplicate row for frame 0, agent 1 \(first at row 3\) \(row 4\)"):
+    with pytest.raises(DataFormatError, match=r"duplicate row for timestamp 0 \(frame 0\), agent 1 "
+                                              r"\(first at row 3\) \(row 4\)"):
         read_table_file(tmp_path / "dup.parquet")
 
 

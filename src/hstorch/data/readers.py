@@ -269,7 +269,8 @@ def _check_order_and_duplicates(df: pd.DataFrame, path: Path, where: _Where) -> 
         f, a = df["frame"].iloc[i], df["agent_id"].iloc[i]
         same = rows[(df["frame"].to_numpy()[rows] == f) & (df["agent_id"].to_numpy()[rows] == a)]
         j = int(same[1])
-        raise DataFormatError(f"duplicate row for frame {f}, agent {a} (first at {where.name(i)})"
+        at = f"timestamp {df['timestamp'].iloc[j]:.15g} (frame {f})"  # (a file of timestamps has no frames)
+        raise DataFormatError(f"duplicate row for {at}, agent {a} (first at {where.name(i)})"
                               f"{where.suffix(j)}", path=path, column="agent_id", **where.kw(j))
 
 
