@@ -134,6 +134,21 @@ def test_online_nll_finds_the_scale_a_misplaced_spread_calls_for_and_scores_the_
     assert res["num_positions"] == ds.num_scored * 12
 
 
+def test_the_chance_of_a_collision_at_the_scales_served_is_the_plain_one_until_a_scale_is_learnt():
+    """collision_radius: the *_online figures are the plain ones while every scale served is 1 (too few
+    positions to learn one), and move once the 3x too narrow spread is widened."""
+    ds = WindowDataset([walkers(n=6, steps=200)], WindowSpec(8, 12, stride=1, score="full"))
+    model = NoisyOracle(true_std=0.3, model_std=0.1)
+    plain = evaluate(model, ds, progress=False, collision_radius=1.2)
+    never = online_nll(model, ds, progress=False, min_points=math.inf, collision_radius=1.2)
+    for key in ("collision_predicted", "collision_observed", "collision_skill", "collision_anyone_predicted",
+                "collision_anyone_brier"):  # (here someone is always within reach: no anyone skill)
+        assert never[f"{key}_online"] == pytest.approx(plain[key], abs=1e-9), key
+    learnt = online_nll(model, ds, progress=False, min_points=50, collision_radius=1.2)
+    assert learnt["collision_observed_online"] == pytest.approx(plain["collision_observed"], abs=1e-12)
+    assert learnt["collision_predicted_online"] != pytest.approx(plain["collision_predicted"], abs=1e-4)
+
+
 class StandStill:
     """Predicts each person stays where last seen, with a spread of 0.1 m (one mode)."""
 

@@ -205,6 +205,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(format_table(rows, COLLISION_KEYS))
         print("predicted: the mean chance; observed: how often it happened; skill: the Brier score's gain over "
               "always\npredicting the rate observed (1 perfect, 0 none)")
+        if args.online_cov_scale:
+            print("\nthe same at the covariance scales learnt online (each recording's own, as served):")
+            print(format_table(rows, tuple(f"{k}_online" for k in COLLISION_KEYS if "observed" not in k)))
         if args.collision_plot:
             from ..viz import plot_collision_reliability
 

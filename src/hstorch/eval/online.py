@@ -28,6 +28,7 @@ from tqdm import tqdm
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes, require_scene_points
 from ..models.registry import Forecaster
 from ..prediction import Prediction
+from .collision import collision_metrics, collision_skill
 from .metrics import coverage_key, hdr_level
 from .runner import BucketBatchSampler, MetricAccumulator, checked_prediction, metrics_result, score_batch
 
@@ -171,8 +172,8 @@ def served_scales(calib: OnlineCovScale, log_likelihood: np.ndarray, points: np.
 def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, agent_budget: int | None = 256,
                progress: bool = True, desc: str = "online", scales: Sequence[float] = SCALES,
                min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE,
-               coverage: Sequence[float] = (), on_batch: Callable[[list, SceneBatch, Prediction], None] | None = None
-               ) -> dict:
+               coverage: Sequence[float] = (), on_batch: Callable[[list, SceneBatch, Prediction], None] | None = None,
+               collision_radius: float | None = None) -> dict:
     """The NLL of ``model`` over ``dataset`` (per scored agent-step, as ``evaluate``'s ``nll``) with the
     covariance scales :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
     the window whose current step is k gets the scales learnt from the windows whose futures ended by
@@ -183,12 +184,15 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
     highest-density region of the mixture at the scales served (once a recording's scales are known, from
     its predictions kept in memory: one recording's at a time). ``on_batch(keys, batch, prediction)`` sees
     every batch's checked prediction, with its windows' ``(recording, timestamp, agent_ids)``
-    (:func:`evaluate_online` scores them as ``evaluate`` would)."""
+    (:func:`evaluate_online` scores them as ``evaluate`` would). ``collision_radius``: also the
+    calibration of the chance of a collision at the scales served (:func:`~.collision.collision_metrics`'
+    figures with ``_online`` after them: ``collision_predicted_online``, ...)."""
     H, T, F = dataset.spec.num_hist, dataset.spec.num_steps, dataset.spec.num_future
     dt = float(dataset.dt or 1.0)
     one = int(np.argmin(np.abs(np.log(np.asarray(scales)))))
     total, total_one, count, finals = 0.0, 0.0, 0, []
     inside = np.zeros(len(coverage))  # [P] scored positions inside each region
+    collisions = MetricAccumulator()  # at the scales served (collision_radius)
     bar = tqdm(total=len(dataset), desc=desc, unit="window", disable=not progress, leave=False)
     for r, index in enumerate(dataset.indices):
         windows = dataset.windows_of(r)
@@ -202,7 +206,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
             if on_batch is not None:
                 on_batch(keys, batch, pred)
             future, mask = batch.future(), batch.future_mask()
-            if coverage:
+            if coverage or collision_radius is not None:
                 kept.append((idx, future, mask, pred))
             b, a, f = torch.nonzero(mask, as_tuple=True)  # scored and seen
             curve = scale_log_likelihood(future[b, a, f].double(), pred.means[b, a, f].double(),
@@ -222,13 +226,23 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         for idx, future, mask, pred in kept:  # each step's Cholesky factors times the scale it was served
             factor = torch.as_tensor(calib.scales[k[idx]], dtype=pred.scale_tril.dtype)  # [B, F]
             scaled = Prediction(pred.means, pred.scale_tril * factor[:, None, :, None, None, None], pred.logits)
-            level = hdr_level(scaled, future, mask)[mask]  # [K]
-            inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
+            if coverage:
+                level = hdr_level(scaled, future, mask)[mask]  # [K]
+                inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
+            if collision_radius is not None:
+                collisions.update(collision_metrics(scaled.means, scaled.scale_tril, scaled.probs, future, mask,
+                                                    collision_radius))
     bar.close()
     if not count:
         raise ValueError("the dataset has no scored future positions")
     steps = np.exp(np.mean(np.log(finals), 0))  # [F]
-    return {"nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
+    online_collisions = {}
+    if collision_radius is not None:
+        figures = collisions.result()
+        figures.update(collision_skill(figures, collisions.counts))
+        online_collisions = {f"{key}_online": v for key, v in figures.items()
+                             if not key.startswith(("collision_bin", "collision_pairs", "collision_robot"))}
+    return {**online_collisions, "nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
             "cov_scale_online_steps": steps.tolist(), "cov_scale_online": float(np.exp(np.mean(np.log(steps)))),
             **{f"{coverage_key(c)}_online": float(i / count) for c, i in zip(coverage, inside, strict=True)}}
 
@@ -262,5 +276,6 @@ def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Seque
         nonlocal scored
         scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys, collision_radius)
 
-    online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take)
+    online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take,
+                        collision_radius=collision_radius)
     return metrics_result(acc, scored, len(dataset), model, k), online
