@@ -35,9 +35,11 @@ def test_a_round_gaussian_has_the_non_central_chi_square_mass(sigma, dist, angle
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.floats(0.03, 1.0), st.floats(0.1, 1.5))
 def test_any_gaussian_has_the_mass_its_density_integrates_to(seed, scale, r):
+    """Against the density integrated by scipy's dblquad, which misses the mass of a Gaussian far narrower
+    than the disc: every Gaussian here is at least r / 20 wide (the round ones test spreads down to 0.1 mm)."""
     rng = np.random.default_rng(seed)
     a = rng.normal(size=(2, 2)) * scale
-    cov = a @ a.T + np.eye(2) * (0.05 * scale) ** 2
+    cov = a @ a.T + np.eye(2) * (0.05 * r) ** 2
     mu, centre = rng.normal(size=2), rng.normal(size=2)
     assert disc_probability(mu, cov, centre, r) == pytest.approx(disc_mass_by_quadrature(mu, cov, centre, r),
                                                                  abs=1e-7)

@@ -45,8 +45,9 @@ from typing import Any
 import numpy as np
 import orjson
 
+from ..eval.collision import check_radius
 from .predictor import Forecast, Predictor
-from .risk import check_radius, robot_paths
+from .risk import robot_paths
 
 DIGITS = 4
 """Decimals of the numbers written (0.1 mm, 0.1 ms)."""

@@ -95,10 +95,10 @@ def check_radius(radius: object) -> None:
 
 def anyone_within(p: np.ndarray, weights: np.ndarray, axis: int) -> np.ndarray:
     """The chance that at least one person is within reach, from each person's chance ``p`` under each mode
-    (the modes last, ``[..., M]``; the people along ``axis``) and the scene's mode ``weights`` ``[M]``: the
-    modes weighted, the people independent within a mode (the joint distribution of a model whose mode
-    weights are the scene's)."""
-    return (1.0 - np.prod(1.0 - p, axis=axis)) @ np.asarray(weights, dtype=np.float64)
+    (the modes last, ``[..., M]``; the people along ``axis``) and the scene's mode ``weights`` (``[M]``, or
+    any shape that broadcasts against ``p`` without its people, modes last): the modes weighted, the people
+    independent within a mode (the joint distribution of a model whose mode weights are the scene's)."""
+    return ((1.0 - np.prod(1.0 - p, axis=axis)) * np.asarray(weights, dtype=np.float64)).sum(-1)
 
 
 ROBOTS_AT_ONCE = 64  # robots whose pairs are scored in one pass of collision_metrics
@@ -138,8 +138,7 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
         out["p"].append(pair[known])
         out["o"].append(hit[known])
         steps = known.any(1)  # [n, F]: someone else known there
-        anyone = 1.0 - np.prod(1.0 - p, axis=1)  # [n, F, M]
-        out["pa"].append(np.einsum("nFm,nm->nF", anyone, w[b])[steps])
+        out["pa"].append(anyone_within(p, w[b][:, None], axis=1)[steps])  # [n, F] -> the known steps
         out["oa"].append(hit.any(1)[steps])
     flat = {k: torch.from_numpy(np.concatenate(v).astype(np.float64)) if v else torch.zeros(0, dtype=torch.float64)
             for k, v in out.items()}
