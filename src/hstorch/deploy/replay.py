@@ -111,12 +111,9 @@ def collision_rows(forecast: object, robot: np.ndarray, truth: np.ndarray, radiu
     known (``truth`` ``[A, F, 2]``) is within ``radius`` of the robot's own position (``robot`` ``[F, 2]``,
     NaN where the log's path ends), their modes weighted as the scene's (:func:`hstorch.eval.collision.
     anyone_within`); whether anyone was; the nearest of them; how many were known."""
-    from ..eval.collision import anyone_within, disc_probability
+    from ..eval.collision import anyone_within, chances_around
 
-    known = np.isfinite(truth).all(-1)  # [A, F]
-    means = np.where(known[..., None, None], forecast.means, np.nan)  # unknown: no chance to count
-    p = np.nan_to_num(disc_probability(means, forecast.covariances, robot[None, :, None], radius))  # [A, F, M]
-    dist = np.where(known, np.linalg.norm(np.nan_to_num(truth - robot[None], nan=np.inf), axis=-1), np.inf)  # [A, F]
+    p, dist, known = chances_around(forecast.means, forecast.covariances, truth, robot, radius)  # [A, F, M], [A, F]
     chance = anyone_within(p, forecast.weights, axis=0) if len(p) else np.zeros(len(robot))  # [F]
     nearest = dist.min(0) if len(dist) else np.full(len(robot), np.inf)
     unknown = ~np.isfinite(robot).all(-1)
@@ -351,11 +348,12 @@ def _write_collisions(parts: list[pd.DataFrame], out: Path, radius: float) -> tu
     table.to_csv(path, index=False)
     scored = table.dropna(subset=["chance"])
     p, o = scored["chance"].to_numpy(np.float64), scored["happened"].to_numpy(np.float64)
-    rate = float(o.mean()) if len(o) else float("nan")
-    brier = float(np.mean((p - o) ** 2)) if len(o) else float("nan")
-    ref = rate * (1 - rate)
-    figures = {"predicted": float(p.mean()) if len(p) else None, "observed": rate if len(o) else None,
-               "brier": brier if len(o) else None, "skill": 1 - brier / ref if len(o) and ref > 0 else None}
+    from ..eval.collision import brier_skill
+
+    figures = {"predicted": None, "observed": None, "brier": None, "skill": None}
+    if len(o):
+        rate, brier = float(o.mean()), float(np.mean((p - o) ** 2))
+        figures = {"predicted": float(p.mean()), "observed": rate, "brier": brier, "skill": brier_skill(rate, brier)}
     return path, {"radius": float(radius), "steps": int(len(o)), **figures}  # (None, not NaN: JSON holds no NaN)
 
 

@@ -101,6 +101,27 @@ def anyone_within(p: np.ndarray, weights: np.ndarray, axis: int) -> np.ndarray:
     return ((1.0 - np.prod(1.0 - p, axis=axis)) * np.asarray(weights, dtype=np.float64)).sum(-1)
 
 
+def chances_around(means: np.ndarray, covariances: np.ndarray, truth: np.ndarray, centre: np.ndarray,
+                   radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each person's chance under each mode of being within ``radius`` of ``centre`` at each step, and how
+    far they truly were: ``means`` ``[..., A, F, M, 2]``, ``covariances`` ``[..., A, F, M, 2, 2]``,
+    ``truth`` ``[..., A, F, 2]`` (NaN unknown: left out, chance 0), ``centre`` ``[..., F, 2]`` (NaN: chance 0).
+    Returns the chances ``[..., A, F, M]``, the distances ``[..., A, F]`` (inf where unknown) and which
+    true positions are known ``[..., A, F]``."""
+    known = np.isfinite(truth).all(-1)
+    mu = np.where(known[..., None, None], means, np.nan)  # (disc_probability skips NaN means)
+    p = np.nan_to_num(disc_probability(mu, covariances, centre[..., None, :, None, :], radius))
+    dist = np.linalg.norm(np.nan_to_num(truth - centre[..., None, :, :], nan=np.inf), axis=-1)
+    return p, np.where(known, dist, np.inf), known
+
+
+def brier_skill(observed: float, brier: float) -> float | None:
+    """The Brier score's skill over always predicting the rate ``observed`` (1 perfect, 0 no better, below 0
+    worse); None where that rate is 0 or 1 (nothing to beat)."""
+    ref = observed * (1 - observed)
+    return 1 - brier / ref if ref > 0 else None
+
+
 ROBOTS_AT_ONCE = 64  # robots whose pairs are scored in one pass of collision_metrics
 BINS = (0.0, 0.001, 0.01, 0.05, 0.2, 0.5, 1.0)
 """The bins of predicted chance the pairs are grouped by (``collision_bin<i>_*``: a reliability table)."""
@@ -128,12 +149,10 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("p", "o", "pa", "oa")}
     for start in range(0, len(robots), ROBOTS_AT_ONCE):
         b, r = robots[start:start + ROBOTS_AT_ONCE].T  # [n] each
-        known = np.isfinite(g[b]).all(-1)  # [n, A, F] the others' true positions known
-        known[np.arange(len(b)), r] = False  # (not the robot itself)
-        centre = g[b, r]  # [n, F, 2] the robot's true path
-        others = np.where(known[..., None, None], mu[b], np.nan)  # [n, A, F, M, 2] (unknown: skipped)
-        p = np.nan_to_num(disc_probability(others, cov[b], centre[:, None, :, None], radius))  # [n, A, F, M]
-        hit = known & (np.linalg.norm(np.nan_to_num(g[b] - centre[:, None], nan=np.inf), axis=-1) <= radius)
+        others = g[b]  # [n, A, F, 2] the others' true positions
+        others[np.arange(len(b)), r] = np.nan  # (not the robot itself)
+        p, dist, known = chances_around(mu[b], cov[b], others, g[b, r], radius)  # [n, A, F, M], [n, A, F] x 2
+        hit = dist <= radius
         pair = np.einsum("naFm,nm->naF", p, w[b])  # [n, A, F]
         out["p"].append(pair[known])
         out["o"].append(hit[known])
@@ -165,6 +184,6 @@ def collision_skill(res: dict[str, float], counts: dict[str, int]) -> dict[str, 
     for kind in ("", "anyone_"):
         obs, brier = res.get(f"collision_{kind}observed"), res.get(f"collision_{kind}brier")
         if obs is not None and brier is not None:
-            ref = obs * (1 - obs)
-            out[f"collision_{kind}skill"] = 1 - brier / ref if ref > 0 else float("nan")
+            skill = brier_skill(obs, brier)
+            out[f"collision_{kind}skill"] = float("nan") if skill is None else skill
     return out
