@@ -151,6 +151,80 @@ def test_write_benchmark_and_load_split(tmp_path):
         crowd.load_split(tmp_path / "nothing", "val")
 
 
+# --- halls of other shapes -----------------------------------------------------------------------------------
+def test_the_benchmark_hall_is_the_one_its_data_were_made_in():
+    """The outline with its three door gaps (0.8 m half widths) and the two partitions, segment by segment."""
+    expected = [((0, 0), (20, 0)), ((20, 0), (20, 2.2)), ((20, 3.8), (20, 14)), ((20, 14), (5.8, 14)),
+                ((4.2, 14), (0, 14)), ((0, 14), (0, 7.8)), ((0, 6.2), (0, 0)), ((7, 0), (7, 5)), ((13, 14), (13, 8.5))]
+    np.testing.assert_allclose(crowd.HALL.wall_array, np.array(expected, float), atol=1e-12)
+    # path nodes only off the partitions' free ends, 0.6 m out and to each side
+    np.testing.assert_allclose(crowd.HALL.nodes, [[6.4, 5.6], [7.6, 5.6], [13.6, 7.9], [12.4, 7.9]], atol=1e-12)
+    assert crowd.HALL.unreachable() == []
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.integers(0, 2**31))
+def test_random_halls_are_usable(seed):
+    hall = crowd.random_hall(np.random.default_rng(seed))
+    assert hall == crowd.random_hall(np.random.default_rng(seed))  # deterministic by seed
+    assert 12 <= hall.width <= 28 and 10 <= hall.height <= 18 and 2 <= len(hall.doors) <= 4
+    assert hall.unreachable() == []  # every stop from every door and hidden spawn, every door from every stop
+    for d in hall.doors:  # a gap in the outline, its normal into the hall
+        c, n = np.array(d.centre), np.array(d.normal)
+        assert hall.on_outline(c) and 0 < c[0] + n[0] < hall.width + 1e-9 and 0 < c[1] + n[1] < hall.height + 1e-9
+        assert not hall.crosses(c - 0.5 * n, c + 0.5 * n)[0]  # walkable through
+    places = np.array([*hall.stops, *hall.robot_stations, *hall.hidden_spawns])
+    assert (places > 0).all() and (places[:, 0] < hall.width).all() and (places[:, 1] < hall.height).all()
+    assert hall.clearance(places).min() > 1.0
+    for spawn in hall.hidden_spawns:  # out of every station's sight
+        assert hall.crosses(np.array(hall.robot_stations), np.repeat(np.array(spawn)[None], 3, 0)).all()
+    parts = np.array(hall.partitions).reshape(-1, 2, 2)
+    for i in range(len(parts)):  # partitions neither cross nor end within 2 m of another
+        others = np.delete(parts, i, 0)
+        assert not crowd.segments_intersect(parts[i, :1], parts[i, 1:], others).any()
+        for a, b in others:
+            t = np.clip((parts[i] - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)  # [2] each end's nearest point
+            assert np.linalg.norm(parts[i] - (a + t[:, None] * (b - a)), axis=1).min() >= 2.0
+
+
+@pytest.fixture(scope="module")
+def random_rec() -> Recording:
+    return crowd.make_crowd_recording(23, crowd.CrowdConfig(duration_s=60.0, random_hall=True))  # one is pushed out
+
+
+def test_a_random_hall_recording_keeps_to_its_own_hall(random_rec):
+    hall = crowd.Hall.from_meta(random_rec.meta["hall"])
+    assert hall == crowd.random_hall(np.random.default_rng([23, 1]))
+    assert hall != crowd.HALL and hall != crowd.Hall.from_meta(
+        crowd.make_crowd_recording(6, crowd.CrowdConfig(duration_s=1.0, random_hall=True)).meta["hall"])
+    pts = np.stack([random_rec.meta["scene_points"]["x"], random_rec.meta["scene_points"]["y"]], 1)
+    np.testing.assert_array_equal(pts, hall.wall_points())  # the model's scene points are this hall's walls
+    robot = (random_rec.meta["robot"]["x"][0], random_rec.meta["robot"]["y"][0])
+    assert robot in hall.robot_stations
+    t = pd.DataFrame(random_rec.meta["truth"]).sort_values(["agent_id", "frame"])
+    same = t.agent_id.to_numpy()[1:] == t.agent_id.to_numpy()[:-1]
+    xy = t[["x", "y"]].to_numpy()
+    assert same.sum() > 1000
+    assert not hall.crosses(xy[:-1][same], xy[1:][same]).any()  # nobody walks through its walls
+    assert not crowd.segments_intersect(xy[:-1][same], xy[1:][same], hall.wall_array).any()
+    assert (xy > -0.5).all() and (xy[:, 0] < hall.width + 0.5).all() and (xy[:, 1] < hall.height + 0.5).all()
+    seen = t[t.visible].to_numpy()  # the robot sees nobody through a wall
+    robot_xy = np.repeat(np.array(robot)[None], len(seen), 0)
+    assert len(seen) > 100 and not hall.crosses(robot_xy, seen[:, 2:4].astype(float)).any()
+
+
+def test_synth_writes_random_halls(tmp_path, capsys):
+    main(["data", "synth", "--out", str(tmp_path), "--halls", "random", "--train", "2", "--val", "0",
+          "--test", "0", "--minutes", "0.2"])
+    assert "random shape" in capsys.readouterr().out
+    recs = crowd.load_split(tmp_path, "train")
+    halls = [crowd.Hall.from_meta(r.meta["hall"]) for r in recs]
+    assert halls[0] != halls[1] and crowd.HALL not in halls
+    main(["data", "synth", "--out", str(tmp_path / "b"), "--train", "1", "--val", "0", "--test", "0",
+          "--minutes", "0.2"])
+    assert crowd.Hall.from_meta(crowd.load_split(tmp_path / "b", "train")[0].meta["hall"]) == crowd.HALL
+
+
 # --- studies ------------------------------------------------------------------------------------------------
 def test_observed_steps_leaves_exactly_k(rec):
     ds = WindowDataset([rec], jp.PROTOCOL)

@@ -239,10 +239,12 @@ def cmd_synth(args: argparse.Namespace) -> int:
             splits[name] = n
     if not sum(splits.values()):
         raise SystemExit("hst data synth: --train, --val and --test are all 0: nothing to write")
-    cfg = CrowdConfig(duration_s=args.minutes * 60.0)
+    cfg = CrowdConfig(duration_s=args.minutes * 60.0, random_hall=args.halls == "random")
     written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
     for split, files in written.items():
-        print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}")
+        print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}"
+              + (", each in a hall of its own random shape (meta hall, its walls as scene_points)"
+                 if args.halls == "random" else ""))
     if args.rosbag:  # the same recordings as a robot logs them, to try the bag workflow (docs/data.md)
         from ..data.rosbag import write_rosbag
         from ..data.schema import Recording
@@ -326,6 +328,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sy.add_argument("--train", type=whole_number, help="training recordings (default 10)")
     sy.add_argument("--val", type=whole_number, help="validation recordings (default 3)")
     sy.add_argument("--test", type=whole_number, help="test recordings (default 3)")
+    sy.add_argument("--halls", choices=["benchmark", "random"], default="benchmark",
+                    help="benchmark: every recording in the benchmark's 20 m x 14 m hall (default); random: "
+                         "each in a hall of its own random shape (12-28 m by 10-18 m, 2-4 doors, 1-3 partitions, "
+                         "drawn from its seed), for models that read walls to learn walls, not one hall")
     sy.add_argument("--rosbag", metavar="DIR", help="also write each recording as a ROS 1 bag under DIR/<split>/, "
                                                     "as a robot would log it, the hall's walls as a map on /map "
                                                     "(the ros extra)")

@@ -4,7 +4,9 @@ People walk through a hall, seen by a robot that stands in it. Every assumption 
 
 * **Layout.** A 20 m x 14 m hall (walls as line segments) with three doors in its outer walls and two
   partition walls. The partitions make blind corners: people who walk round them come into view close
-  to the robot. The robot stands still at one of a few stations (chosen per recording).
+  to the robot. The robot stands still at one of a few stations (chosen per recording). With
+  ``CrowdConfig(random_hall=True)`` (``hst data synth --halls random``) every recording has a hall of its
+  own random shape instead (:func:`random_hall`: size, doors, partitions, stops, stations).
 * **Motion** (simulated at 15 Hz, written at ``dt``). Each person enters through a door or from behind a
   partition, walks a shortest path round the walls (a visibility graph over the wall corners) to a stop
   point, waits there 1-6 s, and then walks to an exit door. Walking is a social-force model: a pull to
@@ -35,6 +37,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -45,42 +48,308 @@ from .schema import KEYPOINT_COLUMNS, Recording
 from .transforms import wrap_angle
 
 Segment = tuple[tuple[float, float], tuple[float, float]]
+Point = tuple[float, float]
 
-HALL_W, HALL_H = 20.0, 14.0
-DOORS = {  # door centre, inward normal, half width
-    "west": ((0.0, 7.0), (1.0, 0.0), 0.8),
-    "north": ((5.0, 14.0), (0.0, -1.0), 0.8),
-    "east": ((20.0, 3.0), (-1.0, 0.0), 0.8),
-}
-PARTITIONS: tuple[Segment, ...] = (((7.0, 0.0), (7.0, 5.0)), ((13.0, 14.0), (13.0, 8.5)))
-# spawn points behind the partitions (blind corners) and where people stop
-HIDDEN_SPAWNS = ((4.0, 1.5), (16.5, 12.0))
-STOPS = ((3.0, 11.5), (10.0, 12.5), (17.5, 8.0), (11.0, 2.0), (4.5, 4.0), (16.0, 5.0))
-ROBOT_STATIONS = ((10.0, 6.5), (9.0, 4.0), (11.5, 8.0))
 LOOK_BEFORE_GO_S = 0.6  # a standing person looks where they will go this long before setting off
 
 
-def _outer_walls() -> list[Segment]:
-    """The hall's outline with the door gaps cut out."""
-    corners = [(0.0, 0.0), (HALL_W, 0.0), (HALL_W, HALL_H), (0.0, HALL_H)]
-    walls: list[Segment] = []
-    for i in range(4):
-        a, b = np.array(corners[i]), np.array(corners[(i + 1) % 4])
-        cuts = []
-        for (c, _n, hw) in DOORS.values():
-            c = np.array(c)
+# --- geometry -----------------------------------------------------------------------------------------
+def _segments_array(segments: tuple[Segment, ...] | list[Segment]) -> np.ndarray:
+    return np.asarray(segments, np.float64).reshape(-1, 2, 2)  # [S, 2, 2]
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _crossings(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """Whether segment p[i] -> q[i] ([N, 2] each) crosses wall j ([S, 2, 2]): ``[N, S]`` bool."""
+    p, q = np.atleast_2d(p)[:, None], np.atleast_2d(q)[:, None]  # [N, 1, 2]
+    a, b = walls[None, :, 0], walls[None, :, 1]  # [1, S, 2]
+    d1, d2 = _cross(b - a, p - a), _cross(b - a, q - a)
+    d3, d4 = _cross(q - p, a - p), _cross(q - p, b - p)
+    return (d1 * d2 < 0) & (d3 * d4 < 0)
+
+
+def _closest_on_walls(p: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For points [N, 2]: the vector from the nearest wall point to each point [N, S, 2] and its length."""
+    a, b = walls[None, :, 0], walls[None, :, 1]
+    d = b - a
+    t = np.clip(((p[:, None] - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
+    diff = p[:, None] - (a + t[..., None] * d)
+    return diff, np.linalg.norm(diff, axis=-1)
+
+
+@dataclass(frozen=True)
+class Door:
+    """A gap in the hall's outline: its centre, the unit normal pointing into the hall, its half width."""
+
+    centre: Point
+    normal: Point
+    half_width: float = 0.8
+
+
+@dataclass(frozen=True)
+class Hall:
+    """A rectangular hall from (0, 0) to (width, height): doors in its outline, partition walls inside (as
+    segments; an end that does not touch the outline is free, and people walk round it), and the points
+    where people appear out of the robot's sight, where they stop, and where the robot may stand."""
+
+    width: float
+    height: float
+    doors: tuple[Door, ...]
+    partitions: tuple[Segment, ...]
+    hidden_spawns: tuple[Point, ...]
+    stops: tuple[Point, ...]
+    robot_stations: tuple[Point, ...]
+
+    def outline(self) -> list[Segment]:
+        """The hall's outline with the door gaps cut out."""
+        corners = [(0.0, 0.0), (self.width, 0.0), (self.width, self.height), (0.0, self.height)]
+        walls: list[Segment] = []
+        for i in range(4):
+            a, b = np.array(corners[i]), np.array(corners[(i + 1) % 4])
             d = b - a
-            t = float(np.dot(c - a, d) / np.dot(d, d))
-            if 0 < t < 1 and np.linalg.norm(a + t * d - c) < 1e-9:
-                half = hw / np.linalg.norm(d)
-                cuts.append((t - half, t + half))
-        ts = [0.0] + [x for cut in sorted(cuts) for x in cut] + [1.0]
-        for t0, t1 in zip(ts[::2], ts[1::2], strict=True):
-            walls.append((tuple(a + t0 * (b - a)), tuple(a + t1 * (b - a))))
-    return walls
+            cuts = []
+            for door in self.doors:
+                c = np.array(door.centre)
+                t = float(np.dot(c - a, d) / np.dot(d, d))
+                if 0 < t < 1 and np.linalg.norm(a + t * d - c) < 1e-9:
+                    half = door.half_width / np.linalg.norm(d)
+                    cuts.append((t - half, t + half))
+            ts = [0.0] + [x for cut in sorted(cuts) for x in cut] + [1.0]
+            for t0, t1 in zip(ts[::2], ts[1::2], strict=True):
+                walls.append((tuple(a + t0 * d), tuple(a + t1 * d)))
+        return walls
+
+    @cached_property
+    def walls(self) -> tuple[Segment, ...]:
+        return (*self.outline(), *self.partitions)
+
+    @cached_property
+    def wall_array(self) -> np.ndarray:
+        return _segments_array(self.walls)  # [S, 2, 2]
+
+    def on_outline(self, p: np.ndarray, tol: float = 1e-6) -> bool:
+        x, y = float(p[0]), float(p[1])
+        return min(abs(x), abs(y), abs(x - self.width), abs(y - self.height)) < tol
+
+    @cached_property
+    def nodes(self) -> np.ndarray:
+        """Path nodes ``[K, 2]``: points just off the free ends of the partitions (0.6 m out and to each side)."""
+        nodes = []
+        for (a, b) in self.partitions:
+            a, b = np.array(a, float), np.array(b, float)
+            for end, other in ((b, a), (a, b)):
+                if self.on_outline(end):
+                    continue
+                u = (end - other) / np.linalg.norm(end - other)
+                n = np.array([-u[1], u[0]])
+                nodes += [end + 0.6 * u + 0.6 * n, end + 0.6 * u - 0.6 * n]
+        return np.array(nodes).reshape(-1, 2)
+
+    def crosses(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Whether each segment p[i] -> q[i] ([N, 2] each) crosses a wall: ``[N]`` bool."""
+        return _crossings(p, q, self.wall_array).any(-1)
+
+    def clearance(self, p: np.ndarray) -> np.ndarray:
+        """The distance of each point [N, 2] to the nearest wall: ``[N]``."""
+        return _closest_on_walls(np.atleast_2d(p), self.wall_array)[1].min(-1)
+
+    def clear(self, p: np.ndarray, q: np.ndarray, margin: float = 0.35) -> bool:
+        """A walkable straight line from p to q: it crosses no wall, nor passes closer than ``margin`` to one."""
+        if self.crosses(p[None], q[None])[0]:
+            return False
+        k = int(np.linalg.norm(q - p) / 0.2)
+        if k < 2:
+            return True
+        inner = p + np.linspace(0, 1, k + 1)[1:-1, None] * (q - p)
+        return bool(self.clearance(inner).min() > margin)
+
+    def shortest_path(self, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray] | None:
+        """Corners to walk through from ``start`` to ``goal`` (goal included), on the visibility graph over
+        :attr:`nodes`; None where the goal cannot be reached."""
+        pts = [np.asarray(start, float), np.asarray(goal, float), *self.nodes]
+        n = len(pts)
+        dist = [math.inf] * n
+        prev = [-1] * n
+        dist[0] = 0.0
+        heap = [(0.0, 0)]
+        while heap:
+            d, i = heapq.heappop(heap)
+            if d > dist[i]:
+                continue
+            if i == 1:
+                break
+            for j in range(1, n):
+                if j != i and self.clear(pts[i], pts[j]):
+                    nd = d + float(np.linalg.norm(pts[j] - pts[i]))
+                    if nd < dist[j]:
+                        dist[j], prev[j] = nd, i
+                        heapq.heappush(heap, (nd, j))
+        if prev[1] < 0:
+            return None
+        path, j = [], 1
+        while j > 0:
+            path.append(pts[j])
+            j = prev[j]
+        return path[::-1]
+
+    def wall_points(self, spacing: float = 0.25) -> np.ndarray:
+        """The walls as a point cloud ``[P, 2]``."""
+        out = []
+        for (a, b) in self.walls:
+            a, b = np.array(a), np.array(b)
+            k = max(int(np.ceil(np.linalg.norm(b - a) / spacing)), 1)
+            out.append(a + np.linspace(0, 1, k + 1)[:, None] * (b - a))
+        return np.unique(np.round(np.concatenate(out), 6), axis=0).astype(np.float32)
+
+    def entry(self, door: Door) -> np.ndarray:
+        return np.array(door.centre) + 0.3 * np.array(door.normal)
+
+    def exit_point(self, door: Door) -> np.ndarray:
+        return np.array(door.centre) - 0.4 * np.array(door.normal)  # just outside
+
+    def unreachable(self) -> list[str]:
+        """What people could not walk to: every stop from every door and hidden spawn, every door from every stop
+        (an empty list for a hall people can use)."""
+        bad = []
+        starts = [(f"door {i}", self.entry(d)) for i, d in enumerate(self.doors)]
+        starts += [(f"hidden spawn {i}", np.array(s)) for i, s in enumerate(self.hidden_spawns)]
+        for k, stop in enumerate(self.stops):
+            stop = np.array(stop)
+            bad += [f"stop {k} from {name}" for name, s in starts if self.shortest_path(s, stop) is None]
+            bad += [f"door {i} from stop {k}" for i, d in enumerate(self.doors)
+                    if self.shortest_path(stop, self.exit_point(d)) is None]
+        return bad
+
+    def to_meta(self) -> dict:
+        return {"width": self.width, "height": self.height,
+                "doors": [[*d.centre, *d.normal, d.half_width] for d in self.doors],
+                "partitions": [[*a, *b] for a, b in self.partitions],
+                "hidden_spawns": [list(p) for p in self.hidden_spawns], "stops": [list(p) for p in self.stops],
+                "robot_stations": [list(p) for p in self.robot_stations]}
+
+    @classmethod
+    def from_meta(cls, m: dict) -> Hall:
+        return cls(float(m["width"]), float(m["height"]),
+                   tuple(Door((d[0], d[1]), (d[2], d[3]), d[4]) for d in m["doors"]),
+                   tuple(((p[0], p[1]), (p[2], p[3])) for p in m["partitions"]),
+                   tuple((p[0], p[1]) for p in m["hidden_spawns"]), tuple((p[0], p[1]) for p in m["stops"]),
+                   tuple((p[0], p[1]) for p in m["robot_stations"]))
 
 
-WALLS: tuple[Segment, ...] = (*_outer_walls(), *PARTITIONS)
+HALL = Hall(  # the benchmark's hall: 20 m x 14 m, three doors, two partitions with blind corners
+    width=20.0, height=14.0,
+    doors=(Door((0.0, 7.0), (1.0, 0.0)), Door((5.0, 14.0), (0.0, -1.0)), Door((20.0, 3.0), (-1.0, 0.0))),
+    partitions=(((7.0, 0.0), (7.0, 5.0)), ((13.0, 14.0), (13.0, 8.5))),
+    hidden_spawns=((4.0, 1.5), (16.5, 12.0)),  # behind the partitions
+    stops=((3.0, 11.5), (10.0, 12.5), (17.5, 8.0), (11.0, 2.0), (4.5, 4.0), (16.0, 5.0)),
+    robot_stations=((10.0, 6.5), (9.0, 4.0), (11.5, 8.0)),
+)
+WALLS = HALL.walls
+
+
+def _draw_hall(rng: np.random.Generator) -> Hall | None:
+    """One try of :func:`random_hall`: a hall, or None where the draw is unusable."""
+    w, h = float(rng.uniform(12, 28)), float(rng.uniform(10, 18))
+    sides = [((0.0, 0.0), (w, 0.0), (0.0, 1.0)), ((w, 0.0), (w, h), (-1.0, 0.0)),
+             ((w, h), (0.0, h), (0.0, -1.0)), ((0.0, h), (0.0, 0.0), (1.0, 0.0))]  # start, end, inward normal
+    on_side: list[list[float]] = [[] for _ in sides]  # where doors and partitions meet each side (metres along)
+
+    def place(side: int, gap: float) -> float | None:
+        (a, b, _n) = sides[side]
+        length = float(np.hypot(b[0] - a[0], b[1] - a[1]))
+        for _ in range(20):
+            s = float(rng.uniform(1.5, length - 1.5))
+            if all(abs(s - o) > gap for o in on_side[side]):
+                on_side[side].append(s)
+                return s
+        return None
+
+    def at(side: int, s: float) -> np.ndarray:
+        (a, b, _n) = sides[side]
+        a, b = np.array(a), np.array(b)
+        return a + (b - a) * s / np.linalg.norm(b - a)
+
+    doors = []
+    for side in rng.choice(4, size=int(rng.integers(2, 5)), replace=True):
+        if (s := place(int(side), 3.0)) is not None:
+            doors.append(Door(tuple(float(v) for v in at(int(side), s)), sides[int(side)][2],
+                              float(rng.uniform(0.6, 1.0))))
+    if len(doors) < 2:
+        return None
+    partitions: list[Segment] = []
+    for _ in range(int(rng.integers(1, 4))):
+        side = int(rng.integers(4))
+        if (s := place(side, 3.0)) is None:
+            continue
+        a, n = at(side, s), np.array(sides[side][2])
+        across = w if n[0] != 0 else h
+        b = a + n * across * float(rng.uniform(1 / 3, 2 / 3))
+        partitions.append((tuple(float(v) for v in a), tuple(float(v) for v in b)))
+    if rng.random() < 0.5:  # a free-standing wall (a counter, a row of shelves)
+        c = np.array([rng.uniform(0.3 * w, 0.7 * w), rng.uniform(0.3 * h, 0.7 * h)])
+        half = float(rng.uniform(1.0, 2.5)) * (np.array([1.0, 0.0]) if rng.random() < 0.5 else np.array([0.0, 1.0]))
+        ends = np.stack([c - half, c + half])
+        if min(ends.min(), (w - ends[:, 0]).min(), (h - ends[:, 1]).min()) >= 2.0:  # room to walk round it
+            partitions.append((tuple(float(v) for v in ends[0]), tuple(float(v) for v in ends[1])))
+    segs = _segments_array(partitions)
+    if len(partitions) > 1 and any(_crossings(segs[i, 0], segs[i, 1], np.delete(segs, i, 0)).any()
+                                   or _closest_on_walls(segs[i], np.delete(segs, i, 0))[1].min() < 2.0
+                                   for i in range(len(partitions))):
+        return None  # walls that cross or leave less than 2 m to walk between them
+    draft = Hall(w, h, tuple(doors), tuple(partitions), (), (), ())
+
+    door_centres = np.array([d.centre for d in doors])
+
+    def free_points(k: int, clearance: float, ok=lambda p: True) -> list[Point]:
+        """Up to k points at least ``clearance`` from the walls, 3 m from the doors and 2 m from each other."""
+        pts: list[Point] = []
+        for _ in range(400):
+            p = np.array([rng.uniform(0.5, w - 0.5), rng.uniform(0.5, h - 0.5)])
+            if (draft.clearance(p)[0] > clearance and np.hypot(*(door_centres - p).T).min() > 3.0 and ok(p)
+                    and all(np.hypot(*(p - q)) > 2.0 for q in pts)):
+                pts.append((float(p[0]), float(p[1])))
+                if len(pts) == k:
+                    break
+        return pts
+
+    stations = free_points(3, 1.5, lambda p: 0.25 * w < p[0] < 0.75 * w and 0.25 * h < p[1] < 0.75 * h)
+    stops = free_points(6, 1.0)
+    if len(stations) < 3 or len(stops) < 6:
+        return None
+    hidden = free_points(2, 1.0, lambda p: bool(draft.crosses(np.array(stations), np.repeat(p[None], 3, 0)).all()))
+    hall = Hall(w, h, tuple(doors), tuple(partitions), tuple(hidden), tuple(stops), tuple(stations))
+    return None if hall.unreachable() else hall
+
+
+def random_hall(rng: np.random.Generator, max_tries: int = 200) -> Hall:
+    """A hall of random shape: 12-28 m by 10-18 m, 2-4 doors, 1-3 partitions that reach in from the outline
+    (a third of the way to two thirds across), at most one free-standing wall, six stops, three robot
+    stations and up to two hidden spawns (points no station sees), drawn again until every stop and door
+    can be walked to (:meth:`Hall.unreachable`)."""
+    for _ in range(max_tries):
+        if (hall := _draw_hall(rng)) is not None:
+            return hall
+    raise RuntimeError(f"random_hall: no usable hall in {max_tries} tries")
+
+
+def segments_intersect(p: np.ndarray, q: np.ndarray, walls: np.ndarray | None = None) -> np.ndarray:
+    """Whether each segment p[i] -> q[i] ([N, 2] each) crosses any wall (``[S, 2, 2]``; the benchmark hall's
+    by default): ``[N]`` bool."""
+    return _crossings(p, q, HALL.wall_array if walls is None else walls).any(-1)
+
+
+def shortest_path(start: np.ndarray, goal: np.ndarray, hall: Hall = HALL) -> list[np.ndarray]:
+    """Corners to walk through from ``start`` to ``goal`` in ``hall`` (goal included; the goal alone where
+    it cannot be reached)."""
+    return hall.shortest_path(start, goal) or [np.asarray(goal, float)]
+
+
+def wall_points(spacing: float = 0.25, hall: Hall = HALL) -> np.ndarray:
+    """The walls of ``hall`` as a point cloud ``[P, 2]``."""
+    return hall.wall_points(spacing)
 
 
 @dataclass(frozen=True)
@@ -110,6 +379,9 @@ class CrowdConfig:
     """Random stops per second of walking."""
     head_lookahead_s: float = 1.5
     occluder_radius: float = 0.25
+    random_hall: bool = False
+    """Each recording in a hall of its own random shape (:func:`random_hall`, drawn from the recording's seed)
+    instead of the benchmark's hall."""
 
 
 @dataclass
@@ -128,100 +400,6 @@ class _Person:
     done: bool = False
 
 
-# --- geometry -----------------------------------------------------------------------------------------
-def _segments_array(segments: tuple[Segment, ...] | list[Segment]) -> np.ndarray:
-    return np.asarray(segments, np.float64)  # [S, 2, 2]
-
-
-_WALL_ARR = _segments_array(WALLS)
-
-
-def segments_intersect(p: np.ndarray, q: np.ndarray, walls: np.ndarray = _WALL_ARR) -> np.ndarray:
-    """Whether each segment p[i] -> q[i] ([N, 2] each) crosses any wall ([S, 2, 2]): ``[N]`` bool."""
-    p, q = np.atleast_2d(p)[:, None], np.atleast_2d(q)[:, None]  # [N, 1, 2]
-    a, b = walls[None, :, 0], walls[None, :, 1]  # [1, S, 2]
-
-    def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-    d1, d2 = cross(b - a, p - a), cross(b - a, q - a)
-    d3, d4 = cross(q - p, a - p), cross(q - p, b - p)
-    return ((d1 * d2 < 0) & (d3 * d4 < 0)).any(-1)
-
-
-def _closest_on_walls(p: np.ndarray, walls: np.ndarray = _WALL_ARR) -> tuple[np.ndarray, np.ndarray]:
-    """For points [N, 2]: the vector from the nearest wall point to each point [N, S, 2] and its length."""
-    a, b = walls[None, :, 0], walls[None, :, 1]
-    d = b - a
-    t = np.clip(((p[:, None] - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
-    diff = p[:, None] - (a + t[..., None] * d)
-    return diff, np.linalg.norm(diff, axis=-1)
-
-
-def _corner_nodes(clearance: float = 0.6) -> np.ndarray:
-    """Path nodes: points just off the free ends of the partitions."""
-    nodes = []
-    for (a, b) in PARTITIONS:
-        a, b = np.array(a), np.array(b)
-        u = (b - a) / np.linalg.norm(b - a)
-        n = np.array([-u[1], u[0]])
-        nodes += [b + clearance * u + clearance * n, b + clearance * u - clearance * n]
-    return np.array(nodes)
-
-
-_NODES = _corner_nodes()
-
-
-def _clear(p: np.ndarray, q: np.ndarray, margin: float = 0.35) -> bool:
-    """A walkable straight line from p to q: it crosses no wall, nor passes closer than ``margin`` to one."""
-    if segments_intersect(p[None], q[None])[0]:
-        return False
-    k = int(np.linalg.norm(q - p) / 0.2)
-    if k < 2:
-        return True
-    inner = p + np.linspace(0, 1, k + 1)[1:-1, None] * (q - p)
-    return bool(_closest_on_walls(inner)[1].min() > margin)
-
-
-def shortest_path(start: np.ndarray, goal: np.ndarray) -> list[np.ndarray]:
-    """Corners to walk through from ``start`` to ``goal`` (goal included), on the visibility graph."""
-    pts = [np.asarray(start, float), np.asarray(goal, float), *_NODES]
-    n = len(pts)
-    dist = [math.inf] * n
-    prev = [-1] * n
-    dist[0] = 0.0
-    heap = [(0.0, 0)]
-    while heap:
-        d, i = heapq.heappop(heap)
-        if d > dist[i]:
-            continue
-        if i == 1:
-            break
-        for j in range(1, n):
-            if j != i and _clear(pts[i], pts[j]):
-                nd = d + float(np.linalg.norm(pts[j] - pts[i]))
-                if nd < dist[j]:
-                    dist[j], prev[j] = nd, i
-                    heapq.heappush(heap, (nd, j))
-    if prev[1] < 0:
-        return [pts[1]]
-    path, j = [], 1
-    while j > 0:
-        path.append(pts[j])
-        j = prev[j]
-    return path[::-1]
-
-
-def wall_points(spacing: float = 0.25) -> np.ndarray:
-    """The walls as a point cloud ``[P, 2]``."""
-    out = []
-    for (a, b) in WALLS:
-        a, b = np.array(a), np.array(b)
-        k = max(int(np.ceil(np.linalg.norm(b - a) / spacing)), 1)
-        out.append(a + np.linspace(0, 1, k + 1)[:, None] * (b - a))
-    return np.unique(np.round(np.concatenate(out), 6), axis=0).astype(np.float32)
-
-
 # --- simulation -----------------------------------------------------------------------------------------
 class CrowdSimulator:
     """One recording's worth of people; :meth:`run` returns a :class:`~hstorch.data.schema.Recording`."""
@@ -229,30 +407,37 @@ class CrowdSimulator:
     def __init__(self, cfg: CrowdConfig, seed: int) -> None:
         self.cfg, self.seed = cfg, seed
         self.rng = np.random.default_rng(seed)
-        self.robot = np.array(ROBOT_STATIONS[int(self.rng.integers(len(ROBOT_STATIONS)))], float)
+        self.hall = random_hall(np.random.default_rng([seed, 1])) if cfg.random_hall else HALL
+        stations = self.hall.robot_stations
+        self.robot = np.array(stations[int(self.rng.integers(len(stations)))], float)
         self.people: list[_Person] = []
         self.next_id = 0
 
     # spawning and planning
     def _spawn(self) -> None:
         rng = self.rng
-        doors = list(DOORS.values())
-        if rng.random() < self.cfg.hidden_spawn_share:
-            start = np.array(HIDDEN_SPAWNS[int(rng.integers(len(HIDDEN_SPAWNS)))]) + rng.normal(0, 0.3, 2)
+        hall = self.hall
+        doors = hall.doors
+        spawns = hall.hidden_spawns
+        if spawns and rng.random() < self.cfg.hidden_spawn_share:
+            start = np.array(spawns[int(rng.integers(len(spawns)))]) + rng.normal(0, 0.3, 2)
             entry = None
         else:
             entry = int(rng.integers(len(doors)))
-            (c, n, hw) = doors[entry]
-            along = np.array([-n[1], n[0]])
-            start = np.array(c) + 0.3 * np.array(n) + rng.uniform(-0.6, 0.6) * hw * along
-        stop = np.array(STOPS[int(rng.integers(len(STOPS)))]) + rng.normal(0, 0.4, 2)
+            door = doors[entry]
+            along = np.array([-door.normal[1], door.normal[0]])
+            start = hall.entry(door) + rng.uniform(-0.6, 0.6) * door.half_width * along
+        planned = np.array(hall.stops[int(rng.integers(len(hall.stops)))])
+        stop = planned + rng.normal(0, 0.4, 2)
         exits = [i for i in range(len(doors)) if i != entry]
-        (c, n, _hw) = doors[exits[int(rng.integers(len(exits)))]]
-        exit_pt = np.array(c) - 0.4 * np.array(n)  # just outside
-        path = shortest_path(start, stop)
+        exit_pt = hall.exit_point(doors[exits[int(rng.integers(len(exits)))]])
+        path = hall.shortest_path(start, stop)
+        if path is None:  # the stop's jitter took it too near a wall: the stop itself (reachable by construction)
+            stop = planned
+            path = shortest_path(start, stop, hall)
         p = _Person(self.next_id, start, path, speed_pref=float(rng.uniform(0.8, 1.6)),
                     height=float(rng.uniform(1.55, 1.95)), phase=float(rng.uniform(0, 2 * np.pi)))
-        p.exit_path = shortest_path(stop, exit_pt)
+        p.exit_path = shortest_path(stop, exit_pt, hall)
         first = path[0] - start
         p.body_yaw = float(np.arctan2(first[1], first[0]))
         p.vel = 0.6 * p.speed_pref * np.array([np.cos(p.body_yaw), np.sin(p.body_yaw)])
@@ -315,7 +500,7 @@ class CrowdSimulator:
         ahead = 0.5 + 0.5 * np.clip(-(n * heading[:, None]).sum(-1), 0, 1)
         force += ((2.0 * np.exp((0.6 - r) / 0.3) * ahead)[..., None] * n).sum(1)
         # walls
-        diff, dist = _closest_on_walls(pos)  # [N, S, 2], [N, S]
+        diff, dist = _closest_on_walls(pos, self.hall.wall_array)  # [N, S, 2], [N, S]
         force += ((3.0 * np.exp((0.3 - dist) / 0.15))[..., None] * diff / np.maximum(dist, 1e-9)[..., None]).sum(1)
         vel = vel + h * force
         spd = np.linalg.norm(vel, axis=-1)
@@ -332,8 +517,21 @@ class CrowdSimulator:
                 p.body_yaw = float(wrap_angle(p.body_yaw + wrap_angle(want - p.body_yaw) * min(1.0, h / 0.3)))
                 stride = 0.7 + 0.45 * spd[i]  # metres per gait cycle (two steps)
                 p.phase = float((p.phase + 2 * np.pi * spd[i] * h / stride) % (2 * np.pi))
-            if not (-1.0 <= p.pos[0] <= HALL_W + 1.0 and -1.0 <= p.pos[1] <= HALL_H + 1.0):
+            if not (-1.0 <= p.pos[0] <= self.hall.width + 1.0 and -1.0 <= p.pos[1] <= self.hall.height + 1.0):
                 p.done = True
+            elif self.cfg.random_hall and self._pushed_out(p):
+                p.done = True
+
+    def _pushed_out(self, p: _Person, margin: float = 0.2) -> bool:
+        """Outside the hall while the next corner is inside it: pushed out through a door by the crowd (they
+        would slide along the outside of the wall), so they leave. Random halls only: the benchmark's hall
+        keeps the rule its data were made with (out of sight and done 1 m outside), so they stay the same."""
+        h = self.hall
+        x, y = p.pos
+        if -margin <= x <= h.width + margin and -margin <= y <= h.height + margin:
+            return False
+        gx, gy = p.path[0] if p.path else p.pos
+        return bool(0 <= gx <= h.width and 0 <= gy <= h.height)
 
     def _head_yaw(self, p: _Person) -> float:
         tgt = self._look_target(p) - p.pos
@@ -348,7 +546,7 @@ class CrowdSimulator:
         cfg = self.cfg
         rel = pos - self.robot
         rng_m = np.linalg.norm(rel, axis=1)
-        seen = (rng_m <= cfg.sensor_range) & ~segments_intersect(np.repeat(self.robot[None], len(pos), 0), pos)
+        seen = (rng_m <= cfg.sensor_range) & ~self.hall.crosses(np.repeat(self.robot[None], len(pos), 0), pos)
         # occlusion by other people: someone nearer to the robot lies within the occluder radius of the ray
         u = rel / np.maximum(rng_m, 1e-9)[:, None]
         along = rel @ u.T  # [occluder j, target i] projection of j onto the ray to i
@@ -406,12 +604,13 @@ class CrowdSimulator:
                           axis=1).sort_values(["frame", "agent_id"], kind="stable").reset_index(drop=True)
         t = np.arange(n_frames) * cfg.dt
         tr = np.array(truth, dtype=object) if truth else np.zeros((0, 9), object)
-        pts = wall_points()
+        pts = self.hall.wall_points()
         meta = {
             "generator": "hstorch.data.crowd", "seed": self.seed, "config": asdict(self.cfg),
             "robot": {"timestamp": t.tolist(), "x": [float(self.robot[0])] * n_frames,
                       "y": [float(self.robot[1])] * n_frames},
             "scene_points": {"x": pts[:, 0].tolist(), "y": pts[:, 1].tolist()},
+            "hall": self.hall.to_meta(),
             "truth": {key: tr[:, i].astype(dtype).tolist() for i, (key, dtype) in enumerate(
                 [("frame", int), ("agent_id", int), ("x", float), ("y", float), ("body_yaw", float),
                  ("head_yaw", float), ("speed", float), ("standing", bool), ("visible", bool)])},
