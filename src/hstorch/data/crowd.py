@@ -247,7 +247,6 @@ HALL = Hall(  # the benchmark's hall: 20 m x 14 m, three doors, two partitions w
     stops=((3.0, 11.5), (10.0, 12.5), (17.5, 8.0), (11.0, 2.0), (4.5, 4.0), (16.0, 5.0)),
     robot_stations=((10.0, 6.5), (9.0, 4.0), (11.5, 8.0)),
 )
-WALLS = HALL.walls
 
 
 def _draw_hall(rng: np.random.Generator) -> Hall | None:
@@ -345,11 +344,6 @@ def shortest_path(start: np.ndarray, goal: np.ndarray, hall: Hall = HALL) -> lis
     """Corners to walk through from ``start`` to ``goal`` in ``hall`` (goal included; the goal alone where
     it cannot be reached)."""
     return hall.shortest_path(start, goal) or [np.asarray(goal, float)]
-
-
-def wall_points(spacing: float = 0.25, hall: Hall = HALL) -> np.ndarray:
-    """The walls of ``hall`` as a point cloud ``[P, 2]``."""
-    return hall.wall_points(spacing)
 
 
 @dataclass(frozen=True)
