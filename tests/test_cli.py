@@ -319,6 +319,9 @@ def test_eval_scores_the_chance_of_a_collision_and_plots_it(tmp_path, capsys):
     assert sum(res[f"collision_bin{i}_n"] for i in range(6)) == res["collision_pairs"]
     assert 0 <= res["collision_predicted"] <= 1 and 0 < res["collision_observed"] < 1
     assert res["collision_skill"] <= 1
+    assert "pairs of strangers only" in out and "for the companions" in out
+    assert res["collision_strangers_pairs"] + res["collision_companions_pairs"] == res["collision_pairs"]
+    assert res["collision_strangers_pairs"] > 0
     with pytest.raises(SystemExit, match="--collision-radius"):
         main([*base, "--collision-plot", str(tmp_path / "no.png")])
 

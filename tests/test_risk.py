@@ -10,7 +10,7 @@ from scipy.stats import ncx2
 
 from hstorch import Predictor
 from hstorch.deploy import CollisionRisk, Forecast, disc_probability
-from hstorch.eval.collision import collision_metrics
+from hstorch.eval.collision import collision_metrics, companions
 
 
 def disc_mass_by_quadrature(mu, cov, centre, r):
@@ -208,3 +208,55 @@ def test_only_what_is_known_counts_and_a_perfect_forecast_is_perfect():
     perfect = collision_metrics(exact, tiny, probs, truth, mask, 0.8)
     np.testing.assert_allclose(perfect["collision_predicted"], perfect["collision_observed"], atol=1e-9)
     np.testing.assert_allclose(perfect["collision_anyone_predicted"], perfect["collision_anyone_observed"], atol=1e-9)
+
+
+def test_companions_walked_within_reach_at_every_step_both_were_seen():
+    """Two people side by side (0.7 m) are companions, however the walk turns and wherever one of them was
+    unseen; 1.6 m apart at one step, seen together at the current step only, or one unseen there: strangers."""
+    t = np.linspace(0, 1, 8)[:, None]
+    robot = np.concatenate([2 * t, np.sin(3 * t)], -1)  # [H, 2]
+    side = robot + [0.0, 0.7]
+    apart = side.copy()
+    apart[3] += [0.0, 0.9]  # 1.6 m once
+    gone_before = side.copy()
+    gone_before[:5] = np.nan  # seen at the last 3 steps only: still companions
+    only_now = side.copy()
+    only_now[:-1] = np.nan
+    gone_now = side.copy()
+    gone_now[-1] = np.nan
+    far = robot + 5.0
+    people = np.stack([side, apart, gone_before, only_now, gone_now, far])  # [A, H, 2]
+    assert companions(people, robot).tolist() == [True, False, True, False, False, False]
+    assert companions(people[None].repeat(3, 0), robot[None].repeat(3, 0)).shape == (3, 6)
+
+
+def test_strangers_and_companions_split_the_pairs_and_anyone_counts_strangers_only():
+    """With the history: the pairs' chances split between strangers and companions (every pair in one of
+    them, none in both); the chance of any stranger is that of Forecast.collision_probability over the
+    strangers alone; without the history, no split."""
+    means, tril, probs, truth = scene_of_windows(3)
+    B, A, F = truth.shape[:3]
+    mask = torch.ones(B, A, F, dtype=torch.bool)
+    history = torch.zeros(B, A, 4, 2, dtype=torch.float64)
+    history[:, :, :, 0] = 3.0 * torch.arange(A, dtype=torch.float64)[None, :, None]  # 3 m apart: strangers
+    history[0, 1] = history[0, 0] + 0.5  # window 0: agents 0 and 1 walked together
+    got = collision_metrics(means, tril, probs, truth, mask, 0.8, history)
+    s, c = got["collision_strangers_predicted"], got["collision_companions_predicted"]
+    assert (torch.isfinite(s) ^ torch.isfinite(c)).all()
+    assert int(torch.isfinite(c).sum()) == 2 * F  # robot 0 with agent 1, robot 1 with agent 0
+    np.testing.assert_allclose(torch.where(torch.isfinite(s), s, c), got["collision_predicted"], atol=0)
+    np.testing.assert_allclose(torch.where(torch.isfinite(s), got["collision_strangers_observed"],
+                                           got["collision_companions_observed"]), got["collision_observed"], atol=0)
+    cov = (tril @ tril.transpose(-1, -2)).numpy()
+    want = []
+    for b in range(B):
+        for r in range(A):
+            others = [a for a in range(A) if a != r and not (b == 0 and {a, r} == {0, 1})]
+            f = Forecast(timestamp=0.0, times=np.arange(1.0, F + 1.0), track_ids=others, means=means[b, others].numpy(),
+                         covariances=cov[b, others], weights=probs[b].numpy(),
+                         most_likely=np.zeros((len(others), F, 2)), last_seen=np.zeros(len(others)))
+            want += f.collision_probability(truth[b, r].numpy(), 0.8).anyone.tolist()
+    np.testing.assert_allclose(np.sort(got["collision_strangers_anyone_predicted"].numpy()), np.sort(want), atol=1e-12)
+    plain = collision_metrics(means, tril, probs, truth, mask, 0.8)
+    assert not any("strangers" in k or "companions" in k for k in plain)
+    np.testing.assert_allclose(plain["collision_anyone_predicted"], got["collision_anyone_predicted"], atol=0)

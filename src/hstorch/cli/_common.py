@@ -29,16 +29,17 @@ def model_kwargs(args: argparse.Namespace) -> dict:
     return kw
 
 
-def format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> str:
+def format_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS, strip: str = "", digits: int = 3) -> str:
     """The metrics table; where some scored agents are not seen at the last predicted step (tracks that
-    end early under score=future), an "at end" column says how many the FDEs count, and a line says why."""
+    end early under score=future), an "at end" column says how many the FDEs count, and a line says why.
+    ``strip``: a prefix the column heads go without; ``digits``: after the point."""
     final = any(r.get("num_agents_final", r["num_agents_scored"]) != r["num_agents_scored"] for r in rows.values())
-    head = ["", "agents", *(["at end"] if final else []), *keys]
+    head = ["", "agents", *(["at end"] if final else []), *(k.removeprefix(strip) for k in keys)]
     lines = [head]
     for name, r in rows.items():
         lines.append([name, str(r["num_agents_scored"]),
                       *([str(r.get("num_agents_final", r["num_agents_scored"]))] if final else []),
-                      *(f"{r[k]:.3f}" if isinstance(r.get(k), float) and math.isfinite(r[k]) else "-"
+                      *(f"{r[k]:.{digits}f}" if isinstance(r.get(k), float) and math.isfinite(r[k]) else "-"
                         for k in keys)])
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
     table = "\n".join("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(

@@ -13,6 +13,7 @@ from ..data import eth_ucy
 from ..data.dataset import WindowDataset
 from ..data.readers import read_on_grid, recording_files
 from ..data.windows import WindowSpec
+from ..eval.collision import COMPANION_DISTANCE
 from ..eval.metrics import COVERAGE_LEVELS
 from ..eval.online import evaluate_online
 from ..eval.runner import average_results, evaluate, evaluate_parts, model_spec
@@ -37,6 +38,8 @@ from ._common import (
 ONLINE_KEYS = ("nll_online", "cov_scale_online")
 COLLISION_KEYS = ("collision_predicted", "collision_observed", "collision_skill", "collision_anyone_predicted",
                   "collision_anyone_observed", "collision_anyone_skill")
+STRANGER_KEYS = tuple(f"collision_strangers_{kind}{key}" for kind in ("", "anyone_")
+                      for key in ("predicted", "observed", "skill"))
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from ..data.resample import stretch_time
@@ -202,12 +205,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"\nthe chance of a collision within {args.collision_radius:g} m of each scored agent with a whole "
               "future, taken\nfor a robot on its true path (per other agent and step where both are known, and of "
               "anyone):")
-        print(format_table(rows, COLLISION_KEYS))
+        print(format_table(rows, COLLISION_KEYS, digits=4))
         print("predicted: the mean chance; observed: how often it happened; skill: the Brier score's gain over "
               "always\npredicting the rate observed (1 perfect, 0 none)")
+        print("\nthe same for the pairs of strangers only (a robot walks with nobody; anyone: any stranger):")
+        print(format_table(rows, STRANGER_KEYS, strip="collision_strangers_", digits=4))
+        print(f"and for the companions (within {COMPANION_DISTANCE:g} m of the one taken for the robot at every "
+              "step of the history\nwhere both were seen, two or more, the current one among them):")
+        print(format_table(rows, tuple(f"collision_companions_{k}" for k in ("predicted", "observed", "skill")),
+                           strip="collision_companions_", digits=4))
         if args.online_cov_scale:
             print("\nthe same at the covariance scales learnt online (each recording's own, as served):")
-            print(format_table(rows, tuple(f"{k}_online" for k in COLLISION_KEYS if "observed" not in k)))
+            print(format_table(rows, tuple(f"{k}_online" for k in COLLISION_KEYS if "observed" not in k), digits=4))
         if args.collision_plot:
             from ..viz import plot_collision_reliability
 

@@ -122,13 +122,29 @@ def brier_skill(observed: float, brier: float) -> float | None:
     return 1 - brier / ref if ref > 0 else None
 
 
+COMPANION_DISTANCE = 1.5
+"""Metres: two people this close at every step of the history where both were seen (at least two, the
+current one among them) walked together: companions; any other pair are strangers (a robot walks with
+nobody, so the strangers are the robot's case)."""
+
+
+def companions(history: np.ndarray, centre: np.ndarray, distance: float = COMPANION_DISTANCE) -> np.ndarray:
+    """``[..., A]`` bool: which of the people whose ``history`` is ``[..., A, H, 2]`` (NaN unseen; the
+    current step last) walked with the one whose history is ``centre`` ``[..., H, 2]``: within ``distance``
+    metres of them at every step where both were seen, two steps or more, the current one among them."""
+    d = np.linalg.norm(history - centre[..., None, :, :], axis=-1)  # [..., A, H] NaN where either unseen
+    both = np.isfinite(d)
+    return both[..., -1] & (both.sum(-1) >= 2) & np.where(both, d <= distance, True).all(-1)
+
+
 ROBOTS_AT_ONCE = 64  # robots whose pairs are scored in one pass of collision_metrics
 BINS = (0.0, 0.001, 0.01, 0.05, 0.2, 0.5, 1.0)
 """The bins of predicted chance the pairs are grouped by (``collision_bin<i>_*``: a reliability table)."""
 
 
 def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torch.Tensor, gt: torch.Tensor,
-                      mask: torch.Tensor, radius: float) -> dict[str, torch.Tensor]:
+                      mask: torch.Tensor, radius: float,
+                      history: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """How well calibrated the chance of a collision is, on a benchmark's windows: each scored agent whose
     whole future is known (``mask`` ``[B, A, F]`` all true) stands in for a robot, its true path the plan.
     For every other agent of its window and future step where that agent's true position (``gt`` ``[B, A,
@@ -138,15 +154,20 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
     anyone was. Flat float64 tensors, one value per pair-step (``collision_predicted``,
     ``collision_observed``, ``collision_brier``: the squared difference) and per robot-step (the same
     with ``collision_anyone_``); and for each bin ``i`` of :data:`BINS`, ``collision_bin<i>_predicted``
-    and ``_observed``: the pairs' values where the chance falls in it, NaN elsewhere."""
+    and ``_observed``: the pairs' values where the chance falls in it, NaN elsewhere. With the agents'
+    ``history`` (``[B, A, H, 2]``, the current step last), the same split by :func:`companions`:
+    ``collision_strangers_*`` (the pairs' values where the two are strangers, NaN at companions'),
+    ``collision_strangers_anyone_*`` (the chance of any stranger, at the robot-steps with one known) and
+    ``collision_companions_*`` (the companions' pairs)."""
     check_radius(radius)
     F = means.shape[2]
     g = gt[:, :, :F].double().numpy()  # [B, A, F, 2]
     mu = means.double().numpy()  # [B, A, F, M, 2]
     cov = (scale_tril.double() @ scale_tril.double().transpose(-1, -2)).numpy()  # [B, A, F, M, 2, 2]
     w = probs.double().numpy()  # [B, M]
+    h = history.double().numpy() if history is not None else None  # [B, A, H, 2]
     robots = torch.nonzero(mask[:, :, :F].all(-1)).numpy()  # [R, 2]: (window, agent)
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("p", "o", "pa", "oa")}
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("p", "o", "pa", "oa", "s", "sa", "osa")}
     for start in range(0, len(robots), ROBOTS_AT_ONCE):
         b, r = robots[start:start + ROBOTS_AT_ONCE].T  # [n] each
         others = g[b]  # [n, A, F, 2] the others' true positions
@@ -159,11 +180,26 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
         steps = known.any(1)  # [n, F]: someone else known there
         out["pa"].append(anyone_within(p, w[b][:, None], axis=1)[steps])  # [n, F] -> the known steps
         out["oa"].append(hit.any(1)[steps])
+        if h is not None:
+            stranger = ~companions(h[b], h[b, r])  # [n, A] (the robot itself: a companion, and unknown anyway)
+            out["s"].append(np.broadcast_to(stranger[..., None], known.shape)[known])
+            near = known & stranger[..., None]  # [n, A, F]
+            steps = near.any(1)  # [n, F]: a stranger known there
+            out["sa"].append(anyone_within(p * near[..., None], w[b][:, None], axis=1)[steps])
+            out["osa"].append((hit & near).any(1)[steps])
     flat = {k: torch.from_numpy(np.concatenate(v).astype(np.float64)) if v else torch.zeros(0, dtype=torch.float64)
             for k, v in out.items()}
     res = {"collision_predicted": flat["p"], "collision_observed": flat["o"],
            "collision_brier": (flat["p"] - flat["o"]) ** 2, "collision_anyone_predicted": flat["pa"],
            "collision_anyone_observed": flat["oa"], "collision_anyone_brier": (flat["pa"] - flat["oa"]) ** 2}
+    if history is not None:
+        stranger = flat["s"].bool()
+        for kind, keep in (("strangers_", stranger), ("companions_", ~stranger)):
+            for key in ("predicted", "observed", "brier"):
+                res[f"collision_{kind}{key}"] = torch.where(keep, res[f"collision_{key}"], torch.nan)
+        res["collision_strangers_anyone_predicted"] = flat["sa"]
+        res["collision_strangers_anyone_observed"] = flat["osa"]
+        res["collision_strangers_anyone_brier"] = (flat["sa"] - flat["osa"]) ** 2
     for i, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:], strict=True)):
         inside = (flat["p"] >= lo) & ((flat["p"] < hi) if hi < 1 else (flat["p"] <= hi))
         res[f"collision_bin{i}_predicted"] = torch.where(inside, flat["p"], torch.nan)
@@ -181,7 +217,10 @@ def collision_skill(res: dict[str, float], counts: dict[str, int]) -> dict[str, 
         out["collision_pairs"] = counts["collision_predicted"]
         out["collision_robot_steps"] = counts["collision_anyone_predicted"]
         out.update({f"collision_bin{i}_n": counts.get(f"collision_bin{i}_predicted", 0) for i in range(len(BINS) - 1)})
-    for kind in ("", "anyone_"):
+        for kind in ("strangers", "companions"):
+            if f"collision_{kind}_predicted" in counts:
+                out[f"collision_{kind}_pairs"] = counts[f"collision_{kind}_predicted"]
+    for kind in ("", "anyone_", "strangers_", "strangers_anyone_", "companions_"):
         obs, brier = res.get(f"collision_{kind}observed"), res.get(f"collision_{kind}brier")
         if obs is not None and brier is not None:
             skill = brier_skill(obs, brier)

@@ -161,7 +161,8 @@ MEANS_ONLY_KEYS = METRIC_KEYS[:4]
 
 def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: float,
                     horizons_s: Sequence[float] = (), k: int | None = None, coverage: Sequence[float] = (),
-                    collision_radius: float | None = None) -> dict[str, torch.Tensor]:
+                    collision_radius: float | None = None, history: torch.Tensor | None = None
+                    ) -> dict[str, torch.Tensor]:
     """Per-agent ``[B, A]`` metrics (NaN: no value) and per-step ``[B, A, F]`` NLL (key ``nll``).
 
     Keys: ``min_ade``, ``min_fde``, ``ml_ade``, ``ml_fde``, ``joint_min_ade``, ``joint_min_fde``,
@@ -169,7 +170,8 @@ def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: 
     P of ``coverage`` (in (0, 1)), ``coverage_<100 P>``: per step, 1 where the truth lies inside the
     mixture's P highest-density region (:func:`hdr_level`), else 0. With ``collision_radius``, the
     chance of a collision of each scored agent taken for a robot on its true path, and what happened
-    (:func:`hstorch.eval.collision.collision_metrics`: flat, a value per pair-step and per robot-step).
+    (:func:`hstorch.eval.collision.collision_metrics`: flat, a value per pair-step and per robot-step;
+    with the agents' ``history`` ``[B, A, H, 2]``, split into strangers and companions as well).
     """
     F = gt.shape[2]
     ml = pred.most_likely_mode()
@@ -197,7 +199,8 @@ def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: 
     if collision_radius is not None:
         from .collision import collision_metrics
 
-        out.update(collision_metrics(pred.means, pred.scale_tril, pred.probs, gt, mask, collision_radius))
+        out.update(collision_metrics(pred.means, pred.scale_tril, pred.probs, gt, mask, collision_radius,
+                                      history))
     return out
 
 

@@ -201,13 +201,13 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         ll = np.zeros((len(windows), F, len(scales)))  # [W, F, S] summed over each window's scored agents
         n = np.zeros((len(windows), F))  # [W, F]
         batches = BucketBatchSampler(np.asarray(index.agent_counts()), batch_size, agent_budget)
-        kept: list[tuple[list[int], torch.Tensor, torch.Tensor, Prediction]] = []  # for the coverage, below
+        kept: list[tuple[list[int], torch.Tensor, torch.Tensor, torch.Tensor, Prediction]] = []  # for below
         for idx, keys, batch, pred in _predictions(model, dataset, windows, batches, bar):
             if on_batch is not None:
                 on_batch(keys, batch, pred)
             future, mask = batch.future(), batch.future_mask()
             if coverage or collision_radius is not None:
-                kept.append((idx, future, mask, pred))
+                kept.append((idx, batch.history(), future, mask, pred))
             b, a, f = torch.nonzero(mask, as_tuple=True)  # scored and seen
             curve = scale_log_likelihood(future[b, a, f].double(), pred.means[b, a, f].double(),
                                          pred.scale_tril[b, a, f].double(),
@@ -223,7 +223,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         total_one += float(ll[..., one].sum())
         count += int(n.sum())
         finals.append(calib.scale)
-        for idx, future, mask, pred in kept:  # each step's Cholesky factors times the scale it was served
+        for idx, history, future, mask, pred in kept:  # each step's Cholesky factors times the scale it was served
             factor = torch.as_tensor(calib.scales[k[idx]], dtype=pred.scale_tril.dtype)  # [B, F]
             scaled = Prediction(pred.means, pred.scale_tril * factor[:, None, :, None, None, None], pred.logits)
             if coverage:
@@ -231,7 +231,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
                 inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
             if collision_radius is not None:
                 collisions.update(collision_metrics(scaled.means, scaled.scale_tril, scaled.probs, future, mask,
-                                                    collision_radius))
+                                                    collision_radius, history))
     bar.close()
     if not count:
         raise ValueError("the dataset has no scored future positions")
@@ -241,7 +241,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         figures = collisions.result()
         figures.update(collision_skill(figures, collisions.counts))
         online_collisions = {f"{key}_online": v for key, v in figures.items()
-                             if not key.startswith(("collision_bin", "collision_pairs", "collision_robot"))}
+                             if not key.startswith("collision_bin") and not key.endswith(("_pairs", "_steps"))}
     return {**online_collisions, "nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
             "cov_scale_online_steps": steps.tolist(), "cov_scale_online": float(np.exp(np.mean(np.log(steps)))),
             **{f"{coverage_key(c)}_online": float(i / count) for c, i in zip(coverage, inside, strict=True)}}

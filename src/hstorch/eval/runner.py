@@ -141,7 +141,8 @@ def score_batch(acc: MetricAccumulator, batch: SceneBatch, pred: Prediction, hor
     """Add the metrics of one batch's (checked) prediction to ``acc`` (and its scored agents' rows to
     ``per_agent``, with the windows' ``keys``); the number of agents scored."""
     mask = batch.future_mask()
-    metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage, collision_radius)
+    metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage, collision_radius,
+                              batch.history())
     acc.update(metrics)
     if per_agent is not None:
         per_agent.append(agent_rows(keys, batch, mask, metrics))
