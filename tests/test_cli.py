@@ -322,6 +322,7 @@ def test_eval_scores_the_chance_of_a_collision_and_plots_it(tmp_path, capsys):
     assert "pairs of strangers only" in out and "for the companions" in out
     assert res["collision_strangers_pairs"] + res["collision_companions_pairs"] == res["collision_pairs"]
     assert res["collision_strangers_pairs"] > 0
+    assert sum(res[f"collision_strangers_bin{i}_n"] for i in range(6)) == res["collision_strangers_pairs"]
     with pytest.raises(SystemExit, match="--collision-radius"):
         main([*base, "--collision-plot", str(tmp_path / "no.png")])
 

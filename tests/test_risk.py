@@ -244,6 +244,8 @@ def test_strangers_and_companions_split_the_pairs_and_anyone_counts_strangers_on
     s, c = got["collision_strangers_predicted"], got["collision_companions_predicted"]
     assert (torch.isfinite(s) ^ torch.isfinite(c)).all()
     assert int(torch.isfinite(c).sum()) == 2 * F  # robot 0 with agent 1, robot 1 with agent 0
+    binned = sum(torch.isfinite(got[f"collision_strangers_bin{i}_predicted"]) for i in range(6))
+    assert torch.equal(binned.bool(), torch.isfinite(s)) and int(binned.max()) == 1  # each stranger in one bin
     np.testing.assert_allclose(torch.where(torch.isfinite(s), s, c), got["collision_predicted"], atol=0)
     np.testing.assert_allclose(torch.where(torch.isfinite(s), got["collision_strangers_observed"],
                                            got["collision_companions_observed"]), got["collision_observed"], atol=0)

@@ -333,3 +333,23 @@ def test_commands_refuse_a_bad_image_path_before_the_work(tmp_path, capsys):
     with pytest.raises(SystemExit, match=r"study modes --out: .*writes no '\.txt' images"):
         main(["study", "modes", "--model", "cv=constant-velocity", "--dataset", "eth_ucy", "--data-root",
               str(tmp_path / "none"), "--out", str(tmp_path / "m.txt")])
+
+
+def test_the_collision_reliability_plot_gets_a_strangers_panel_when_the_rows_have_their_bins(tmp_path):
+    """One panel for all pairs; a second for the strangers when their bins are there; bins of fewer than 30
+    pairs left out, and nothing to plot refused."""
+    from PIL import Image
+
+    row = {"collision_bin1_predicted": 0.005, "collision_bin1_observed": 0.004, "collision_bin1_n": 500,
+           "collision_bin2_predicted": 0.02, "collision_bin2_observed": 0.03, "collision_bin2_n": 10}
+    one = viz.plot_collision_reliability({"eth": row}, tmp_path / "one.png")
+    both = viz.plot_collision_reliability({"eth": {**row, "collision_strangers_bin1_predicted": 0.004,
+                                                   "collision_strangers_bin1_observed": 0.001,
+                                                   "collision_strangers_bin1_n": 400}}, tmp_path / "two.png")
+    w1, h1 = Image.open(one).size
+    w2, h2 = Image.open(both).size
+    assert h1 == h2 and w2 == pytest.approx(2 * w1, rel=0.05)
+    assert viz._reliability_lines({"eth": row}, "collision_bin") == {"eth": [(0.005, 0.004)]}
+    with pytest.raises(ValueError, match="collision_bin"):
+        viz.plot_collision_reliability({"eth": {"collision_bin2_predicted": 0.02, "collision_bin2_observed": 0.0,
+                                                "collision_bin2_n": 5}}, tmp_path / "none.png")

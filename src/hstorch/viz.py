@@ -151,18 +151,34 @@ def plot_collision_reliability(rows: dict[str, dict[str, float]], path: str | Pa
     (``hst eval --collision-radius``'s results: the pairs grouped by predicted chance, each bin's mean
     chance against the share of its pairs that came that close; a bin of fewer than 30 pairs is left
     out); log axes, from a thousandth up. On the diagonal the chances are calibrated; below it they are
-    too high, above it too low."""
+    too high, above it too low. Where the rows have the strangers' bins (``collision_strangers_bin*``), a
+    second panel draws the pairs of strangers alone."""
+    panels = {"all pairs": _reliability_lines(rows, "collision_bin"),
+              "strangers only (a robot's case)": _reliability_lines(rows, "collision_strangers_bin")}
+    panels = {k: v for k, v in panels.items() if v}
+    if not panels:
+        raise ValueError("no collision_bin* figures to plot: evaluate with hst eval --collision-radius")
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 5.5), squeeze=False)
+    for ax, (label, lines) in zip(axes[0], panels.items(), strict=True):
+        _reliability_panel(ax, lines, f"{title or 'calibration of the chance of a collision'}: {label}")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _reliability_lines(rows: dict[str, dict[str, float]], prefix: str) -> dict[str, list[tuple[float, float]]]:
+    """Each row's bins ``<prefix><i>_predicted`` / ``_observed`` as points, bins of fewer than 30 pairs out."""
     lines = {}
     for name, r in rows.items():
-        pts = [(r.get(f"collision_bin{i}_predicted"), r.get(f"collision_bin{i}_observed"),
-                r.get(f"collision_bin{i}_n")) for i in range(len(COLLISION_BINS) - 1)]
+        pts = [(r.get(f"{prefix}{i}_predicted"), r.get(f"{prefix}{i}_observed"), r.get(f"{prefix}{i}_n"))
+               for i in range(len(COLLISION_BINS) - 1)]
         pts = [(x, y) for x, y, n in pts if x is not None and y is not None and np.isfinite([x, y]).all()
                and (n is None or n >= 30)]
         if pts:
             lines[name] = pts
-    if not lines:
-        raise ValueError("no collision_bin* figures to plot: evaluate with hst eval --collision-radius")
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    return lines
+
+
+def _reliability_panel(ax: plt.Axes, lines: dict[str, list[tuple[float, float]]], title: str) -> None:
     lo = 1e-4
     ax.plot([lo, 1], [lo, 1], ":", color="k", lw=1, label="calibrated")
     for name, pts in lines.items():
@@ -177,9 +193,8 @@ def plot_collision_reliability(rows: dict[str, dict[str, float]], path: str | Pa
     ax.set_xlabel("predicted chance that the other person comes within the radius")
     ax.set_ylabel("share of those pairs that did")
     ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(title or "calibration of the chance of a collision", fontsize=9)
+    ax.set_title(title, fontsize=9)
     ax.text(0.95, 2e-4, "below the diagonal: too high", ha="right", va="bottom", fontsize=7, color="0.4")
-    return save_figure(fig, path)
 
 
 def plot_paired_difference(results: dict[str, dict[str, float]], path: str | Path, metric: str,

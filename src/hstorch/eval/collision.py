@@ -157,8 +157,9 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
     and ``_observed``: the pairs' values where the chance falls in it, NaN elsewhere. With the agents'
     ``history`` (``[B, A, H, 2]``, the current step last), the same split by :func:`companions`:
     ``collision_strangers_*`` (the pairs' values where the two are strangers, NaN at companions'),
-    ``collision_strangers_anyone_*`` (the chance of any stranger, at the robot-steps with one known) and
-    ``collision_companions_*`` (the companions' pairs)."""
+    ``collision_strangers_anyone_*`` (the chance of any stranger, at the robot-steps with one known),
+    ``collision_companions_*`` (the companions' pairs) and ``collision_strangers_bin<i>_*`` (the strangers'
+    pairs by bin)."""
     check_radius(radius)
     F = means.shape[2]
     g = gt[:, :, :F].double().numpy()  # [B, A, F, 2]
@@ -204,6 +205,9 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
         inside = (flat["p"] >= lo) & ((flat["p"] < hi) if hi < 1 else (flat["p"] <= hi))
         res[f"collision_bin{i}_predicted"] = torch.where(inside, flat["p"], torch.nan)
         res[f"collision_bin{i}_observed"] = torch.where(inside, flat["o"], torch.nan)
+        if history is not None:
+            for key, v in (("predicted", flat["p"]), ("observed", flat["o"])):
+                res[f"collision_strangers_bin{i}_{key}"] = torch.where(inside & stranger, v, torch.nan)
     return res
 
 
@@ -220,6 +224,9 @@ def collision_skill(res: dict[str, float], counts: dict[str, int]) -> dict[str, 
         for kind in ("strangers", "companions"):
             if f"collision_{kind}_predicted" in counts:
                 out[f"collision_{kind}_pairs"] = counts[f"collision_{kind}_predicted"]
+        if "collision_strangers_predicted" in counts:
+            out.update({f"collision_strangers_bin{i}_n": counts.get(f"collision_strangers_bin{i}_predicted", 0)
+                        for i in range(len(BINS) - 1)})
     for kind in ("", "anyone_", "strangers_", "strangers_anyone_", "companions_"):
         obs, brier = res.get(f"collision_{kind}observed"), res.get(f"collision_{kind}brier")
         if obs is not None and brier is not None:

@@ -241,7 +241,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
         figures = collisions.result()
         figures.update(collision_skill(figures, collisions.counts))
         online_collisions = {f"{key}_online": v for key, v in figures.items()
-                             if not key.startswith("collision_bin") and not key.endswith(("_pairs", "_steps"))}
+                             if "_bin" not in key and not key.endswith(("_pairs", "_steps"))}
     return {**online_collisions, "nll": -total_one / count, "nll_online": -total / count, "num_positions": count,
             "cov_scale_online_steps": steps.tolist(), "cov_scale_online": float(np.exp(np.mean(np.log(steps)))),
             **{f"{coverage_key(c)}_online": float(i / count) for c, i in zip(coverage, inside, strict=True)}}
