@@ -159,8 +159,11 @@ def plot_collision_reliability(rows: dict[str, dict[str, float]], path: str | Pa
     if not panels:
         raise ValueError("no collision_bin* figures to plot: evaluate with hst eval --collision-radius")
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 5.5), squeeze=False)
+    title = title or "calibration of the chance of a collision"
     for ax, (label, lines) in zip(axes[0], panels.items(), strict=True):
-        _reliability_panel(ax, lines, f"{title or 'calibration of the chance of a collision'}: {label}")
+        _reliability_panel(ax, lines, label if len(panels) > 1 else title)
+    if len(panels) > 1:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
 

@@ -256,7 +256,12 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         ``times``, or ``[N, F, 2]``; with ``times`` ``[T]``, positions ``[T, 2]`` or ``[N, T, 2]`` at those
         times (a planner's own steps), interpolated onto the forecast's (NaN at steps outside them). The
         caller's frame, as the forecast's. :class:`~hstorch.deploy.risk.CollisionRisk` holds ``per_track``
-        ``[N, A, F]``, ``anyone`` ``[N, F]`` and ``worst`` ``[N]`` (without the ``N`` for one path)."""
+        ``[N, A, F]``, ``anyone`` ``[N, F]`` and ``worst`` ``[N]`` (without the ``N`` for one path).
+
+        The chances are the mixtures' own: each person's forecast knows nothing of keeping out of a
+        stranger's way, and on the ETH/UCY test scenes the shipped models' chances for strangers run 1.9x
+        to 34x what happened within 0.5 m, 1.1x to 1.9x within 1 m (docs/deploy.md); ``hst replay
+        --collision-radius`` measures them on a robot's own logs."""
         return collision_risk(self.times, self.track_ids, self.means, self.covariances, self.weights, robot,
                               radius, times)
 
