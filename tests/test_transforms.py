@@ -247,7 +247,8 @@ def test_history_noise_moves_observed_history_only(seed, std):
     assert np.array_equal(np.isnan(out.positions), np.isnan(s.positions))  # missing stays missing
     np.testing.assert_array_equal(out.positions[:, H:], s.positions[:, H:])
     d = (out.positions[:, :H] - s.positions[:, :H])[np.isfinite(s.positions[:, :H])]
-    assert d.size and (d != 0).all()
+    # every one moved, but for a draw below float32's spacing at the position (seed 4827: one of 94)
+    assert d.size and (d == 0).sum() <= max(1, d.size // 50)
     # 5 standard errors: a 3-sigma bound fails by chance in one example of 370, so in about one run of 15
     assert 0.4 * std < d.std() < 1.8 * std and abs(d.mean()) < 5 * std / math.sqrt(d.size) + 1e-6
     assert out.keypoints is s.keypoints and out.head_yaw is s.head_yaw
