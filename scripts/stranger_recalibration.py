@@ -92,7 +92,8 @@ for scene in eth_ucy.SCENES:
             ab = fit(*halves[1 - i])
             folds.append({"a": ab[0], "b": ab[1], **figures(*halves[i], ab)})
         chance, hit = (np.concatenate(x) for x in zip(*halves, strict=True))
-        rows = {k: sum(f[k] * f["pair_steps"] for f in folds) / len(hit) for k in folds[0] if k != "pair_steps"}
+        rows = {k: sum(f[k] * f["pair_steps"] for f in folds) / len(hit) for k in folds[0]
+                if k not in ("a", "b", "pair_steps")}  # the two halves' figures pooled
         out[scene] = {"folds": folds, "held_out": {**rows, "pair_steps": len(hit)}}
         r = out[scene]["held_out"]
     else:
