@@ -21,7 +21,8 @@ columns, a .npy [P, 2], or a map's .yaml), or ``map_topic`` (nav_msgs/OccupancyG
 node's. Publishes
 ``~markers`` (visualization_msgs/MarkerArray) and, with ``publish_people`` true, ``~people`` (the people
 with the camera's skeletons, as the ROS 2 node); with ``plan_topic`` (nav_msgs/Path, ``plan_speed``,
-``collision_radius``), ``~collision_risk`` and ``~collision_steps`` as the ROS 2 node (``python3-std-msgs``).
+``collision_radius``, ``collision_map``), ``~collision_risk`` and ``~collision_steps`` as the ROS 2 node
+(``python3-std-msgs``).
 
 For a model that reads keypoints: ``image_topic`` (``image_type`` sensor_msgs/Image or
 sensor_msgs/CompressedImage; its CameraInfo on ``camera_info_topic``, by default the sibling camera_info),

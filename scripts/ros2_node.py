@@ -25,7 +25,8 @@ the planner's plan for the robot, put in the fixed frame by tf), at each forecas
 (std_msgs/msg/Float32: the largest over the future steps of the chance that anyone is within
 ``collision_radius``, 0.6 m, of the robot on the plan) and ``~/collision_steps`` (Float32MultiArray: that
 chance at each step, NaN past the plan's end); the plan's poses' stamps time it where they increase,
-else ``plan_speed`` (0.5 m/s) along it from its stamp (Forecast.collision_probability).
+else ``plan_speed`` (0.5 m/s) along it from its stamp (Forecast.collision_probability); ``collision_map``
+(``hst calibrate --collision-map``'s JSON) maps those chances.
 
 For a model that reads keypoints (``--config jrdb`` and the like): ``image_topic`` (a camera,
 ``image_type`` sensor_msgs/msg/Image or CompressedImage; its CameraInfo on ``camera_info_topic``, by

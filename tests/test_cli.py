@@ -1013,3 +1013,41 @@ def test_convert_gives_every_recording_the_scene_points_of_a_map(tmp_path, capsy
     with pytest.raises(SystemExit, match="--scene-points is for your own logs.*--pointclouds"):
         main(["data", "convert", "--format", "jrdb", "--root", str(tmp_path), "--out", str(tmp_path / "none"),
               "--scene-points", str(tmp_path / "map.yaml")])
+
+
+def test_a_collision_map_is_fitted_on_recordings_and_scored_on_others(tmp_path, capsys):
+    """hst calibrate --collision-map fits the strangers' map (with its held-out check by recording halves);
+    hst eval --collision-map scores the mapped chances, refusing a radius the map was not fitted for."""
+    files = []
+    for i in range(5):
+        files.append(str(tmp_path / f"r{i}.parquet"))
+        recording(10 + i, agents=10, frames=50).to_parquet(files[-1])
+    out = tmp_path / "maps" / "map.json"
+    with pytest.raises(SystemExit, match="--collision-radii are the radii of --collision-map"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-radii", "1"])
+    with pytest.raises(SystemExit, match="drop --write"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-map", str(out),
+              "--write", str(tmp_path / "m.safetensors")])
+    capsys.readouterr()
+    assert main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files[:4], "--collision-map", str(out),
+                 "--collision-radii", "1.5", "1"]) == 0
+    said = capsys.readouterr().out
+    assert "held out: each half's map scored on the other half" in said and f"wrote {out}" in said
+    from hstorch.deploy import CollisionMap
+
+    cmap = CollisionMap.load(out)
+    assert cmap.radii == (1.0, 1.5) and cmap.fitted_on == "eth_ucy-zara1 on 4 recording(s)"
+    assert all(n > 1000 for n in cmap.pair_steps) and all(0 < h < 0.05 for h in cmap.happened)
+    base = ["eval", "--pretrained", "eth_ucy-zara1", "--files", files[4]]
+    with pytest.raises(SystemExit, match="pass that too"):
+        main([*base, "--collision-map", str(out)])
+    with pytest.raises(SystemExit, match="fitted for radii of 1 to 1.5 m; 0.5 m is outside"):
+        main([*base, "--collision-radius", "0.5", "--collision-map", str(out)])
+    raw, mapped = tmp_path / "raw.json", tmp_path / "mapped.json"
+    assert main([*base, "--collision-radius", "1.2", "--output-json", str(raw)]) == 0
+    assert main([*base, "--collision-radius", "1.2", "--collision-map", str(out), "--output-json", str(mapped)]) == 0
+    assert "mapped through" in capsys.readouterr().out
+    r, m = json.loads(raw.read_text()), json.loads(mapped.read_text())
+    assert m["collision_map"] == str(out) and "collision_map" not in r
+    assert m["collision_observed"] == r["collision_observed"] and m["min_ade"] == r["min_ade"]
+    assert m["collision_predicted"] != pytest.approx(r["collision_predicted"], rel=1e-3)  # the map moved them

@@ -42,3 +42,5 @@
     plan_topic: ""                    # a nav_msgs/msg/Path (a planner's plan; in fixed_frame or found in tf)
     plan_speed: 0.5                   # m/s along a plan whose poses carry no increasing stamps
     collision_radius: 0.6             # metres between the robot's centre and a person's: a collision
+    collision_map: ""                 # hst calibrate --collision-map's JSON, fitted on recordings of the place: the
+                                      # chances mapped through it ("": the mixtures' own)

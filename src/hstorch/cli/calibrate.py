@@ -72,6 +72,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         info = src.parent / CONFIG_FILE
         record = json.loads(info.read_text()) if info.is_file() else {}
     train_cfg = record.get("train") or {}
+    if args.collision_radii and not args.collision_map:
+        raise SystemExit("hst calibrate: --collision-radii are the radii of --collision-map FILE: pass it too")
+    if args.collision_map:
+        other = [f for f in ("write", "grid", "cov_grid", "cov_per_step", "cov_keep_level", "from_online",
+                             "output_json") if getattr(args, f)]
+        if other:
+            raise SystemExit(f"hst calibrate --collision-map fits the chance of a collision and chooses no spread or "
+                             f"covariance scale: drop {', '.join('--' + f.replace('_', '-') for f in other)} (fit the "
+                             f"map on the model file that --write wrote, in a second run)")
     if args.from_online:
         return _bake_online_scales(args, src, record)
     _run_data_defaults(args, record)
@@ -126,6 +135,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if len(ds) == 0:
         raise SystemExit(f"hst calibrate: no window of {model.cfg.num_hist + model.cfg.num_future} steps to "
                          f"calibrate on in {where}{': ' + ', '.join(map(str, args.files)) if args.files else ''}")
+    if args.collision_map:
+        return _fit_collision_map(args, model, ds, f"{args.pretrained or src} on {where}")
     if args.cov_keep_level and not args.cov_per_step:
         raise SystemExit("hst calibrate: --cov-keep-level keeps the covariances' level and changes their shape "
                          "per future step: it needs --cov-per-step")
@@ -197,6 +208,72 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:  # the scan alone changes nothing: say how to use what it chose
         print(f"chosen: {said}. Nothing was written: pass --write FILE for a "
               "model file with them (for hst eval --checkpoint FILE, hst export and the Predictor)")
+    return 0
+
+
+def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int:  # noqa: ANN001
+    """``hst calibrate --collision-map FILE``: a :class:`~hstorch.eval.collision.CollisionMap` of the
+    strangers' chance of a collision at each of ``--collision-radii``, fitted on ``ds``; with two recordings
+    or more, first a held-out check: fitted on half the recordings (even, odd), scored on the other half."""
+    import numpy as np
+
+    from ..eval.calibrate import recording_halves, stranger_pairs
+    from ..eval.collision import MAP_RADII, fit_collision_map
+
+    radii = sorted({float(r) for r in (args.collision_radii or MAP_RADII)})
+    halves = recording_halves(ds)
+    parts = [stranger_pairs(model, h, radii, args.batch_size, desc=f"pairs {k + 1}/{len(halves or [ds])}")
+             for k, h in enumerate(halves or [ds])]
+    pairs = {r: tuple(np.concatenate([p[r][i] for p in parts]) for i in (0, 1)) for r in radii}
+
+    try:
+        cmap = fit_collision_map(pairs, where, drop_empty=True)
+    except ValueError as e:
+        raise SystemExit(f"hst calibrate --collision-map: {e}") from None
+    if dropped := [f"{r:g} m" for r in radii if r not in cmap.radii]:
+        print(f"nobody came within {', '.join(dropped)} of anyone: the map leaves "
+              f"{'it' if len(dropped) == 1 else 'them'} out (more recordings would give one)")
+        radii = list(cmap.radii)
+    held: dict[float, tuple[float, float, float, float, int]] = {}  # radius: happened, chance, mapped, Brier x2
+    empty = [r for r in radii if halves is not None and not all(p[r][1].any() for p in parts)]
+    if halves is not None:
+        for r in (r for r in radii if r not in empty):
+            sums = np.zeros(5)
+            for k in (0, 1):
+                m = fit_collision_map({r: parts[1 - k][r]})
+                chance, hit = parts[k][r]
+                after = m(chance, r)
+                sums += [hit.sum(), chance.sum(), after.sum(), ((chance - hit) ** 2).sum(), ((after - hit) ** 2).sum()]
+            n = sum(len(p[r][1]) for p in parts)
+            held[r] = (*(sums / n), n)
+    print(f"the chance of a collision for the pairs of strangers on {where} (each scored agent with a whole "
+          "future taken for a robot on its true path)")
+    print(f"{'radius':>7}  {'pair-steps':>10}  {'happened':>8}  {'chance':>8}  {'mapped':>8}  {'a':>6}  {'b':>5}"
+          + ("  held out: chance  mapped  Brier gain" if held else ""))
+    for i, r in enumerate(cmap.radii):
+        chance, hit = pairs[r]
+        line = (f"{r:6.3g}m  {len(hit):10,d}  {hit.mean():8.4f}  {chance.mean():8.4f}  {cmap(chance, r).mean():8.4f}"
+                f"  {cmap.a[i]:+6.2f}  {cmap.b[i]:5.2f}")
+        if r in held:
+            h = held[r]
+            line += f"  {h[1]:16.4f}  {h[2]:6.4f}  {(h[3] - h[4]) / h[3] if h[3] else 0.0:+10.1%}"
+        print(line)
+    if held:
+        worse = [f"{r:g} m" for r, h in held.items() if h[4] >= h[3]]
+        print("held out: each half's map scored on the other half of the recordings (even, odd)"
+              + (f"; it does not help at {', '.join(worse)}: the map does not carry between your recordings there"
+                 if worse else ""))
+    if halves is None:
+        print("held out: one recording, so no check on recordings the map was not fitted on")
+    elif empty:
+        print(f"held out: in one half of the recordings (even, odd) nobody came within "
+              f"{', '.join(f'{r:g}' for r in empty)} m, so no check there on recordings the map was not fitted on "
+              "(more recordings would give one)")
+    out = Path(args.collision_map)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmap.save(out)
+    print(f"wrote {out}: pass it as Predictor(collision_map=...), hst serve / hst replay --collision-map, the ROS "
+          "nodes' collision_map parameter, or hst eval --collision-map to score it on other recordings")
     return 0
 
 
@@ -353,6 +430,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="no scan: multiply the model's covariance scales by the factors a Predictor learnt "
                           "online (hst replay --online-cov-scale's summary.json, or OnlineCovScale.state_dict() "
                           "as JSON) and --write the result, for an export that carries them")
+    cal.add_argument("--collision-map", metavar="JSON",
+                     help="no scan: fit a map of the strangers' chance of a collision within each of "
+                          "--collision-radii (logit(p') = a + b logit(p)) on the split's recordings and write it "
+                          "here, for Predictor(collision_map=...), hst serve, hst replay and hst eval")
+    cal.add_argument("--collision-radii", type=positive(float), nargs="+", metavar="M",
+                     help="with --collision-map: the radii to fit it at (default: 0.3 0.5 1 1.5; radii between "
+                          "two of them are interpolated, others refused)")
     cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
     cal.add_argument("--every", type=positive(int), default=1,

@@ -70,6 +70,15 @@ def _predictor(args: argparse.Namespace, cmd: str) -> Predictor:
         raise SystemExit(f"hst {cmd}: pass exactly one of --checkpoint, --pretrained or --aoti")
     kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale,
           "scene_radius": args.scene_radius}
+    if args.collision_map:
+        from ..eval.collision import CollisionMap
+
+        try:
+            kw["collision_map"] = CollisionMap.load(args.collision_map)
+            if getattr(args, "collision_radius", None):
+                kw["collision_map"].coefficients(args.collision_radius)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"hst {cmd} --collision-map: {e}") from None
     if args.aoti:  # what the robot runs: the compiled package
         try:
             predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)
@@ -149,6 +158,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SystemExit("hst replay: pass --every or --period, not both")
     if args.bag is not None and importlib.util.find_spec("rosbags") is None:
         raise SystemExit('hst replay: --bag needs the ros extra: pip install "hstorch[ros]"')
+    if args.collision_map and not args.collision_radius:
+        raise SystemExit("hst replay: --collision-map maps the chance of a collision of --collision-radius M: pass "
+                         "that too")
     predictor = _predictor(args, "replay")
     import gc
 
@@ -217,6 +229,9 @@ def _model_flags(p: argparse.ArgumentParser, aoti_use: str) -> None:
     p.add_argument("--scene-radius", type=positive(float), metavar="M",
                    help="hand the model only the scene points within M metres of the box around the people "
                         "(default: all)")
+    p.add_argument("--collision-map", metavar="JSON",
+                   help="map the chances of a collision through this map (hst calibrate --collision-map, fitted on "
+                        "recordings of the place; default: the mixtures' own chances)")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -89,6 +89,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit("hst eval: --collision-plot plots the chance of a collision within --collision-radius "
                              "M metres: pass that too (0.5, say)")
         args.collision_plot = image_out("eval --collision-plot", args.collision_plot)
+    cmap = None
+    if args.collision_map:
+        from ..eval.collision import CollisionMap
+
+        if not args.collision_radius:
+            raise SystemExit("hst eval: --collision-map maps the chance of a collision within --collision-radius M "
+                             "metres: pass that too")
+        if len(per_scene_models) > 1:
+            raise SystemExit("hst eval: a collision map is fitted for one model; --pretrained eth_ucy is five: name "
+                             "one, e.g. --pretrained eth_ucy-zara1 --scene zara1")
+        try:
+            cmap = CollisionMap.load(args.collision_map)
+            cmap.coefficients(args.collision_radius)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"hst eval --collision-map: {e}") from None
     model_dt = spec_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}
     per_agent: dict[str, list] = {}  # --per-agent: each scene's tables of scored agents
@@ -100,10 +115,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         """evaluate(); with --online-cov-scale the online figures too, from the same forward passes."""
         if not args.online_cov_scale:
             return evaluate(forecaster, ds, horizons, k=args.k, batch_size=args.batch_size, desc=desc,
-                            coverage=coverage, per_agent=rows_of(rows), collision_radius=args.collision_radius)
+                            coverage=coverage, per_agent=rows_of(rows), collision_radius=args.collision_radius,
+                            collision_map=cmap)
         res, online = evaluate_online(forecaster, ds, horizons, k=args.k, batch_size=args.batch_size, desc=desc,
                                       coverage=coverage, per_agent=rows_of(rows),
-                                      collision_radius=args.collision_radius)
+                                      collision_radius=args.collision_radius, collision_map=cmap)
         return {**res, **_online_figures(online)}
     if args.dataset == "table":
         if not args.files:
@@ -137,12 +153,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
             names = unique_names(recs, recording_files(args.files))
             if args.online_cov_scale:  # each recording a robot's own, then pooled over scored positions
                 per_file, results["table"] = _online_parts(args, model, recs, names, ds.spec, horizons, coverage,
-                                                           rows_of("table"))
+                                                           rows_of("table"), cmap)
             else:
                 per_file, results["table"] = evaluate_parts(
                     model, {n: Subset(ds, ds.windows_of(r)) for r, n in enumerate(names)},
                     horizons, k=args.k, batch_size=args.batch_size, coverage=coverage, per_agent=rows_of("table"),
-                    collision_radius=args.collision_radius)
+                    collision_radius=args.collision_radius, collision_map=cmap)
             if len(per_file) < len(recs):
                 print(f"no window to score in {len(recs) - len(per_file)} of the {len(recs)} recordings: "
                       + ", ".join(n for n in names if n not in per_file))
@@ -204,7 +220,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.collision_radius:
         print(f"\nthe chance of a collision within {args.collision_radius:g} m of each scored agent with a whole "
               "future, taken\nfor a robot on its true path (per other agent and step where both are known, and of "
-              "anyone):")
+              "anyone)" + (f", mapped through {args.collision_map}:" if cmap else ":"))
         print(format_table(rows, COLLISION_KEYS, digits=4))
         print("predicted: the mean chance; observed: how often it happened; skill: the Brier score's gain over "
               "always\npredicting the rate observed (1 perfect, 0 none)")
@@ -241,7 +257,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                       {"split": args.split})  # a table has neither scene nor split
         meta = {"model": args.model, "dataset": args.dataset, **where_from, "score": spec.score,
                 "time_scale": args.time_scale, "horizons_s": horizons_s,
-                **({"collision_radius": args.collision_radius} if args.collision_radius else {})}
+                **({"collision_radius": args.collision_radius} if args.collision_radius else {}),
+                **({"collision_map": str(args.collision_map)} if cmap else {})}
         path = Path(args.output_json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**meta, **out}, indent=2) + "\n")
@@ -274,7 +291,8 @@ def _online_figures(res: dict) -> dict:
 
 
 def _online_parts(args: argparse.Namespace, model: object, recs: list, names: list[str], spec: object,
-                  horizons: list[float], coverage: tuple, rows: list | None) -> tuple[dict, dict]:
+                  horizons: list[float], coverage: tuple, rows: list | None, cmap: object = None
+                  ) -> tuple[dict, dict]:
     """``hst eval --files A B ... --online-cov-scale``: each recording's figures and online figures (each a
     robot's own log), and all of them pooled: the metrics over every scored agent, the online NLL over every
     scored position; one forward pass per window."""
@@ -288,7 +306,7 @@ def _online_parts(args: argparse.Namespace, model: object, recs: list, names: li
         acc = MetricAccumulator()
         res, online[name] = evaluate_online(model, part, horizons, k=args.k, batch_size=args.batch_size, desc=name,
                                             coverage=coverage, per_agent=rows, acc=acc,
-                                            collision_radius=args.collision_radius)
+                                            collision_radius=args.collision_radius, collision_map=cmap)
         per_file[name] = {**res, **_online_figures(online[name])}
         total.merge(acc)
         agents, windows = agents + res["num_agents_scored"], windows + len(part)
@@ -363,6 +381,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "with a whole future stands in for a robot on its true path; the chance that each other "
                         "agent, and anyone, is within M metres of it at each step against what happened "
                         "(collision_predicted / _observed / _brier / _skill, and collision_anyone_*)")
+    e.add_argument("--collision-map", metavar="JSON",
+                   help="score the chances of --collision-radius mapped through this map (hst calibrate "
+                        "--collision-map): to check one on recordings it was not fitted on")
     e.add_argument("--collision-plot", metavar="PNG",
                    help="plot that chance against how often it happened, the pairs by predicted chance, one line "
                         "per scene (needs --collision-radius)")

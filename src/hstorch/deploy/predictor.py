@@ -43,6 +43,7 @@ from ..data.schema import (
     keypoints_out_of_reach,
 )
 from ..data.windows import centre_of, nearest_first, within_box
+from ..eval.collision import CollisionMap, as_collision_map
 from ..eval.online import OnlineCovScale
 from ..models.registry import Forecaster
 from ..prediction import Prediction
@@ -194,6 +195,7 @@ class Forecast(Mapping[Hashable, TrackForecast]):
     weights: np.ndarray  # [M]
     most_likely: np.ndarray  # [A, F, 2]
     last_seen: np.ndarray  # [A]
+    collision_map: CollisionMap | None = None  # what collision_probability maps its chances through
 
     def __len__(self) -> int:
         return len(self.track_ids)
@@ -248,8 +250,8 @@ class Forecast(Mapping[Hashable, TrackForecast]):
             "cov_yy": cov[:, 1, 1].astype(np.float32),
         })
 
-    def collision_probability(self, robot: np.ndarray, radius: float, times: np.ndarray | None = None
-                              ) -> CollisionRisk:
+    def collision_probability(self, robot: np.ndarray, radius: float, times: np.ndarray | None = None, *,
+                              raw: bool = False) -> CollisionRisk:
         """The chance that each person, and anyone, is within ``radius`` metres (the robot's radius plus a
         person's) of the robot at each future step: for a planner to score a path, or ``N`` candidate paths
         at once. ``robot``: the robot's position ``[2]`` (standing still), ``[F, 2]`` at the forecast's
@@ -261,9 +263,12 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         The chances are the mixtures' own: each person's forecast knows nothing of keeping out of a
         stranger's way, and on the ETH/UCY test scenes the shipped models' chances for strangers run 1.9x
         to 34x what happened within 0.5 m, 1.1x to 1.9x within 1 m (docs/deploy.md); ``hst replay
-        --collision-radius`` measures them on a robot's own logs."""
+        --collision-radius`` measures them on a robot's own logs. A predictor given a ``collision_map``
+        (:class:`~hstorch.eval.collision.CollisionMap`, ``hst calibrate --collision-map``, fitted on
+        recordings of the place) maps them through it, and refuses a radius it was not fitted for; ``raw``:
+        the mixtures' own chances all the same."""
         return collision_risk(self.times, self.track_ids, self.means, self.covariances, self.weights, robot,
-                              radius, times)
+                              radius, times, None if raw else self.collision_map)
 
     def occupancy(self, xs: np.ndarray, ys: np.ndarray, cells: bool = True,
                   steps: Sequence[int] | None = None) -> np.ndarray:
@@ -474,13 +479,16 @@ class Predictor:
             (``to_bfloat16``; the head, positions and sinusoids stay float32), any other forecaster runs
             under bf16 autocast. Faster on CPUs with bf16 matrix units from about ten people on, slower
             for a few (docs/performance.md has the measured speed and accuracy).
+        collision_map: a :class:`~hstorch.eval.collision.CollisionMap` or its JSON file (``hst calibrate
+            --collision-map``): the forecasts' ``collision_probability`` maps the chances through it. None:
+            the mixtures' own chances.
     """
 
     def __init__(self, model: Forecaster | str | Path, dt: float | None = None, *, num_hist: int | None = None,
                  num_future: int | None = None, max_agents: int = 64, max_gap: float | None = None, buffer: int = 128,
                  restart_on_jump: bool = True, online_cov_scale: bool | OnlineCovScale = False,
                  scene_points: Any = None, scene_radius: float | None = None, device: str | torch.device = "cpu",
-                 bf16: bool = False) -> None:
+                 bf16: bool = False, collision_map: CollisionMap | str | Path | None = None) -> None:
         if isinstance(model, (str, Path)):
             model, dt = _load_forecaster(model, dt)
         cfg = getattr(model, "cfg", None)
@@ -534,6 +542,7 @@ class Predictor:
         self.scene_radius = float(scene_radius) or None  # None: every point
         if scene_points is not None:
             self.set_scene_points(scene_points)
+        self.collision_map = as_collision_map(collision_map)
         self.robot_position = np.zeros(2)
         self._unread_told: set[str] = set()  # inputs given that the model does not read, warned about once
         self.reset()
@@ -979,7 +988,7 @@ class Predictor:
         M = getattr(self.model, "num_modes", 1)
         if not ids:
             return Forecast(self.timestamp, times, [], np.zeros((0, F, M, 2)), np.zeros((0, F, M, 2, 2)),
-                            np.full(M, 1.0 / M), np.zeros((0, F, 2)), np.zeros(0))
+                            np.full(M, 1.0 / M), np.zeros((0, F, 2)), np.zeros(0), self.collision_map)
         # work relative to a reference point in float64, so that large world coordinates keep their precision
         seen = np.isfinite(pos[:, -1, 0])  # [A] positions are finite in both coordinates or neither
         n_seen = int(seen.sum())
@@ -1030,7 +1039,8 @@ class Predictor:
         weights /= weights.sum()  # [M]
         best = int(weights.argmax())
         last_seen = self._times[self._last_slots, -1]
-        return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen)
+        return Forecast(self.timestamp, times, ids, means, cov, weights, means[:, :, best], last_seen,
+                        self.collision_map)
 
     def _near(self, points: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """``points`` [P, 2] within ``scene_radius`` of the box around the positions ``pos`` [A, H, 2]."""

@@ -110,10 +110,13 @@ def collision_rows(forecast: object, robot: np.ndarray, truth: np.ndarray, radiu
     """One prediction of a replay: at each future step, the chance that anyone whose true position is then
     known (``truth`` ``[A, F, 2]``) is within ``radius`` of the robot's own position (``robot`` ``[F, 2]``,
     NaN where the log's path ends), their modes weighted as the scene's (:func:`hstorch.eval.collision.
-    anyone_within`); whether anyone was; the nearest of them; how many were known."""
+    anyone_within`; mapped through the forecast's ``collision_map`` where it has one); whether anyone was; the
+    nearest of them; how many were known."""
     from ..eval.collision import anyone_within, chances_around
 
     p, dist, known = chances_around(forecast.means, forecast.covariances, truth, robot, radius)  # [A, F, M], [A, F]
+    if getattr(forecast, "collision_map", None) is not None:
+        p = forecast.collision_map.per_mode(p, forecast.weights, radius)
     chance = anyone_within(p, forecast.weights, axis=0) if len(p) else np.zeros(len(robot))  # [F]
     nearest = dist.min(0) if len(dist) else np.full(len(robot), np.inf)
     unknown = ~np.isfinite(robot).all(-1)
@@ -183,6 +186,8 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
         from ..eval.collision import check_radius
 
         check_radius(collision_radius)
+        if getattr(predictor, "collision_map", None) is not None:
+            predictor.collision_map.coefficients(collision_radius)  # (a radius it was not fitted for: refused now)
         if robot_positions(recording, np.zeros(1)) is None:
             raise ValueError(f"recording '{recording.name}' carries no robot path (meta robot), which the chance of "
                              "a collision is scored on: a ROS bag converted with --robot-frame, a JRDB scene or "
@@ -316,6 +321,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     collisions_csv, collision = None, None
     if truth is not None:
         collisions_csv, collision = _write_collisions(collided, out, collision_radius)
+        collision["mapped"] = getattr(predictor, "collision_map", None) is not None
     else:  # likewise an earlier replay's
         (out / "collisions.csv").unlink(missing_ok=True)
     summary = {

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..eval.collision import anyone_within, check_radius, disc_probability
+from ..eval.collision import CollisionMap, anyone_within, check_radius, disc_probability
 
 
 @dataclass(frozen=True, eq=False)
@@ -23,6 +23,7 @@ class CollisionRisk:
     per_track: np.ndarray  # [N, A, F] each person's chance (its mixture, the modes weighted)
     anyone: np.ndarray  # [N, F] the chance of at least one person: the scene's modes weighted, people
     # independent within a mode (the joint distribution of a model whose mode weights are the scene's)
+    mapped: bool = False  # the chances went through a CollisionMap (hst calibrate --collision-map)
 
     @property
     def worst(self) -> np.ndarray:
@@ -38,24 +39,29 @@ class CollisionRisk:
         paths = f"{len(worst)} paths, worst {np.nanmin(worst):.3g} to {np.nanmax(worst):.3g}" \
             if self.anyone.ndim > 1 else f"worst {worst[0]:.3g}"
         return (f"CollisionRisk(radius {self.radius:g} m, {len(self.track_ids)} tracks, "
-                f"{len(self.times)} steps, {paths})")
+                f"{len(self.times)} steps, {paths}{', mapped' if self.mapped else ''})")
 
 
 def collision_risk(times: np.ndarray, track_ids: list[Hashable], means: np.ndarray, covariances: np.ndarray,
-                   weights: np.ndarray, robot: np.ndarray, radius: float, robot_times: np.ndarray | None = None
-                   ) -> CollisionRisk:
+                   weights: np.ndarray, robot: np.ndarray, radius: float, robot_times: np.ndarray | None = None,
+                   collision_map: CollisionMap | None = None) -> CollisionRisk:
     """:class:`CollisionRisk` of a forecast (``times`` ``[F]``, ``means`` ``[A, F, M, 2]``, ``covariances``
     ``[A, F, M, 2, 2]``, ``weights`` ``[M]``) for the robot at ``robot``: ``[2]`` (standing), ``[F, 2]``
     (at the forecast's steps) or ``[N, F, 2]`` (N candidate paths); with ``robot_times`` ``[T]``, the
     positions are ``[T, 2]`` or ``[N, T, 2]`` at those times, interpolated linearly onto the forecast's
-    steps (NaN at steps outside them: a plan shorter than the forecast)."""
+    steps (NaN at steps outside them: a plan shorter than the forecast). With a ``collision_map``, each
+    person's chances go through it (:meth:`~hstorch.eval.collision.CollisionMap.per_mode`)."""
     times = np.asarray(times, dtype=np.float64)
     check_radius(radius)
+    if collision_map is not None:
+        collision_map.coefficients(radius)  # (a radius it was not fitted for is refused here)
     paths, one = robot_paths(times, robot, robot_times)  # [N, F, 2]
     mu = np.asarray(means, dtype=np.float64)  # [A, F, M, 2]
     w = np.asarray(weights, dtype=np.float64)  # [M]
     A = mu.shape[0]
     p = disc_probability(mu[None], np.asarray(covariances)[None], paths[:, None, :, None], radius)  # [N, A, F, M]
+    if collision_map is not None:
+        p = collision_map.per_mode(p, w, radius)
     per_track = p @ w  # [N, A, F]
     anyone = anyone_within(p, w, axis=1) if A else np.zeros(paths.shape[:2])  # [N, F]
     unknown = np.isnan(paths).any(-1)  # [N, F]
@@ -63,7 +69,7 @@ def collision_risk(times: np.ndarray, track_ids: list[Hashable], means: np.ndarr
     anyone[unknown] = np.nan
     if one:
         per_track, anyone = per_track[0], anyone[0]
-    return CollisionRisk(float(radius), times, list(track_ids), per_track, anyone)
+    return CollisionRisk(float(radius), times, list(track_ids), per_track, anyone, collision_map is not None)
 
 
 def robot_paths(times: np.ndarray, robot: np.ndarray, robot_times: np.ndarray | None = None

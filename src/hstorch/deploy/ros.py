@@ -22,6 +22,7 @@ import numpy as np
 
 from ..data.maps import OCCUPIED, SPACING
 from ..data.rosbag import _frame, _person, _stamp, decode_image, map_points, message_header, people_list, yaw_of
+from ..eval.collision import as_collision_map
 from ..pose.skeleton import BONES
 from .predictor import Forecast, Predictor, read_scene_points
 from .risk import CollisionRisk
@@ -375,7 +376,7 @@ NODE_PARAMETERS: dict[str, Any] = {
     "people_type": "people_msgs/msg/People", "fixed_frame": "", "modes": 3, "marker_ns": "", "image_topic": "",
     "image_type": "sensor_msgs/msg/Image", "camera_info_topic": "", "pose_people": 3, "pose_hz": 2.0,
     "publish_people": False, "scene_points": "", "map_topic": "", "map_occupied": OCCUPIED, "map_spacing": SPACING,
-    "scene_radius": 0.0, "plan_topic": "", "plan_speed": 0.5, "collision_radius": 0.6}
+    "scene_radius": 0.0, "plan_topic": "", "plan_speed": 0.5, "collision_radius": 0.6, "collision_map": ""}
 """The ROS nodes' parameters (scripts/ros2_node.py, scripts/ros1_node.py) and their defaults, whose types
 ROS 2 holds them to (a float's value needs its decimal point); every one, commented, in
 examples/ros/hst_params.yaml."""
@@ -386,12 +387,17 @@ def node_bridge(params: Mapping[str, Any]) -> RosBridge:
     of ``checkpoint`` or ``pretrained`` (for a model that reads static scene points: ``scene_points``, a file
     of them in ``fixed_frame``, :func:`~hstorch.deploy.predictor.read_scene_points`, a map's YAML read a
     point per ``map_spacing`` metres; or ``map_topic``, for the node to give :meth:`RosBridge.on_map`; and
-    ``scene_radius``, the Predictor's, 0 for the model's own), then the bridge (``marker_ns``, ``modes``,
-    ``fixed_frame``). The garbage collector's objects so far are frozen: no collector pauses mid-frame for
-    them (docs/deploy.md)."""
+    ``scene_radius``, the Predictor's, 0 for the model's own; ``collision_map``, a map of the chance of a
+    collision, ``hst calibrate --collision-map``'s, which must cover ``collision_radius``), then the bridge
+    (``marker_ns``, ``modes``, ``fixed_frame``). The garbage collector's objects so far are frozen: no
+    collector pauses mid-frame for them (docs/deploy.md)."""
     radius = float(params.get("scene_radius") or 0.0) or None
-    predictor = (Predictor.from_checkpoint(params["checkpoint"], scene_radius=radius) if params["checkpoint"]
-                 else Predictor.from_pretrained(params["pretrained"], scene_radius=radius))
+    cmap = as_collision_map(params.get("collision_map") or None)
+    if cmap is not None:
+        cmap.coefficients(float(params.get("collision_radius", NODE_PARAMETERS["collision_radius"])))
+    predictor = (Predictor.from_checkpoint(params["checkpoint"], scene_radius=radius, collision_map=cmap)
+                 if params["checkpoint"] else
+                 Predictor.from_pretrained(params["pretrained"], scene_radius=radius, collision_map=cmap))
     if params.get("scene_points"):
         spacing = float(params.get("map_spacing", SPACING))
         predictor.set_scene_points(read_scene_points(params["scene_points"], spacing))

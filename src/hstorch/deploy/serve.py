@@ -26,11 +26,11 @@ Out, one line per line in::
 
 With a plan, also ``"collision": {"radius": 0.6, "anyone": [...], "worst": 0.03, "tracks": {"7": [...]}}``
 (per future step; a list per path for several; null at steps the plan does not reach; all the modes count,
-whatever ``modes``). ``weights`` are the mixture's (shared by the scene), in the order of the modes of
-``means`` and ``cov``;
-with ``modes`` set, the K most likely only (their weights as predicted, not renormalised). A line that
-cannot be used gets ``{"line": N, "error": "..."}`` (and its ``timestamp`` where it has one); the
-predictor's state is as it was before that line, and the next line is read.
+whatever ``modes``; ``"mapped": true`` where ``hst serve --collision-map`` maps them). ``weights`` are the
+mixture's (shared by the scene), in the order of the modes of ``means`` and ``cov``; with ``modes`` set, the K
+most likely only (their weights as predicted, not renormalised). A line that cannot be used gets ``{"line": N,
+"error": "..."}`` (and its ``timestamp`` where it has one); the predictor's state is as it was before that
+line, and the next line is read.
 """
 
 from __future__ import annotations
@@ -102,6 +102,11 @@ def read_plan(plan: object, predictor: Predictor, stamp: float) -> tuple[np.ndar
     except ValueError:
         raise ValueError(f"plan: 'radius' must be a positive number of metres, got {json.dumps(plan['radius'])}"
                          ) from None
+    if predictor.collision_map is not None:
+        try:
+            predictor.collision_map.coefficients(float(plan["radius"]))
+        except ValueError as e:
+            raise ValueError(f"plan: {e}") from None
     path = _numbers(plan["path"], "plan: path")
     times = _numbers(plan["times"], "plan: times") if plan.get("times") is not None else None
     steps = stamp + predictor.dt * np.arange(1, predictor.num_future + 1)
@@ -120,7 +125,8 @@ def collision_message(forecast: Forecast, path: np.ndarray, radius: float, times
     r = PROBABILITY_DIGITS
     per_track = np.round(np.moveaxis(risk.per_track, -2, 0), r)  # [A, (N,) F]
     return {"radius": risk.radius, "anyone": np.round(risk.anyone, r), "worst": np.round(risk.worst, r),
-            "tracks": {str(i): per_track[a] for a, i in enumerate(risk.track_ids)}}
+            "tracks": {str(i): per_track[a] for a, i in enumerate(risk.track_ids)},
+            **({"mapped": True} if risk.mapped else {})}
 
 
 def _detections(raw: object) -> dict[str, Any]:

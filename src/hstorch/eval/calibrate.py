@@ -30,9 +30,10 @@ from tqdm import tqdm
 from ..data.dataset import WindowDataset, require_scene_points
 from ..models.hst import HumanSceneTransformer
 from ..models.hst.config import cov_scales
+from ..models.registry import Forecaster
 from .metrics import ade_per_mode, best_of, fde_per_mode
 from .online import MIN_POINTS, SCALES, scale_log_likelihood
-from .runner import bucketed_loader
+from .runner import bucketed_loader, checked_prediction
 
 DEFAULT_GRID = tuple(round(0.5 + 0.05 * i, 2) for i in range(21))  # 0.5 .. 1.5
 
@@ -285,6 +286,37 @@ def per_step_scales(sums: np.ndarray, cfg_scales: Sequence[float], level: float,
     own = np.asarray(cfg_scales, dtype=float)
     own_level = math.exp(np.log(own).mean())
     return tuple(float(x) for x in level * (own / own_level) * ratio), best, np.asarray(one)
+
+
+def stranger_pairs(model: Forecaster, dataset: WindowDataset | Subset, radii: Sequence[float],
+                   batch_size: int = 64, progress: bool = True, desc: str = "pairs"
+                   ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
+    """``{radius: (chances, came_within)}``: the chance each pair of strangers is within ``radius`` at each
+    known future step (each scored agent whose whole future is known taken for a robot on its true path,
+    as ``hst eval --collision-radius`` scores them: :func:`~.collision.collision_metrics`) and whether they
+    were, over every window of ``dataset``, in one pass of the model: what :func:`~.collision.fit_collision_map`
+    fits a :class:`~.collision.CollisionMap` on."""
+    from .collision import check_radius, collision_metrics
+
+    for r in radii:
+        check_radius(r)
+    require_scene_points(getattr(model, "cfg", None), dataset)
+    got: dict[float, tuple[list, list]] = {float(r): ([], []) for r in radii}
+    for batch in tqdm(bucketed_loader(dataset, batch_size), desc=desc, unit="batch", disable=not progress,
+                      leave=False):
+        if not batch.score_mask.any():
+            continue
+        with torch.inference_mode():
+            pred = checked_prediction(model.forecast(batch), batch, model)
+        F = pred.means.shape[2]
+        for r, (chance, hit) in got.items():
+            res = collision_metrics(pred.means, pred.scale_tril, pred.probs, batch.future()[:, :, :F],
+                                    batch.future_mask()[:, :, :F], r, batch.history())
+            keep = torch.isfinite(res["collision_strangers_predicted"])
+            chance.append(res["collision_strangers_predicted"][keep].numpy())
+            hit.append(res["collision_strangers_observed"][keep].numpy().astype(bool))
+    return {r: (np.concatenate(c) if c else np.zeros(0), np.concatenate(h) if h else np.zeros(0, bool))
+            for r, (c, h) in got.items()}
 
 
 def recording_halves(dataset: WindowDataset | Subset) -> tuple[Subset, Subset] | None:

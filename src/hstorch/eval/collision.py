@@ -14,6 +14,10 @@ round Gaussian (a non-central chi-square CDF) the error is below 1e-7 from 0.1 m
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -115,6 +119,164 @@ def chances_around(means: np.ndarray, covariances: np.ndarray, truth: np.ndarray
     return p, np.where(known, dist, np.inf), known
 
 
+MAP_RADII = (0.3, 0.5, 1.0, 1.5)
+"""Metres: the radii ``hst calibrate --collision-map`` fits a :class:`CollisionMap` at by default."""
+MAP_CLIP = 1e-6  # chances clipped to MAP_CLIP .. 1 - MAP_CLIP in the fit's log-loss (not where a map is applied)
+MAP_VERSION = 1
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.log(p) - np.log1p(-p)
+
+
+@dataclass(frozen=True)
+class CollisionMap:
+    """A recalibration of the chance of a collision, ``logit(p') = a + b logit(p)``, fitted on the pairs of
+    strangers of a robot's own recordings (or a benchmark's validation split) at each of ``radii``; between
+    two fitted radii ``a`` and ``b`` are interpolated linearly, and other radii are refused (the map is
+    known only where it was fitted). A chance of 0 or 1 stays so. ``hst calibrate --collision-map`` fits
+    one (:func:`fit_collision_map`); :meth:`hstorch.deploy.Forecast.collision_probability`, ``hst eval``,
+    ``hst serve``, ``hst replay`` and the ROS nodes apply it where they are given one. Place-dependent: a
+    map fitted in one place can be wrong in another (docs/deploy.md)."""
+
+    radii: tuple[float, ...]
+    a: tuple[float, ...]
+    b: tuple[float, ...]
+    pair_steps: tuple[int, ...] = ()  # the pair-steps each radius was fitted on
+    happened: tuple[float, ...] = ()  # how often they came within the radius
+    fitted_on: str = ""  # what it was fitted on, in words (the model, the recordings)
+
+    def __post_init__(self) -> None:
+        r, a, b = (np.asarray(v, dtype=np.float64) for v in (self.radii, self.a, self.b))
+        if r.ndim != 1 or not len(r) or r.shape != a.shape or r.shape != b.shape:
+            raise ValueError(f"a collision map needs one a and one b per radius, got {len(r)} radii, "
+                             f"{a.size} a and {b.size} b")
+        if not (np.isfinite(r).all() and np.isfinite(a).all() and np.isfinite(b).all()):
+            raise ValueError("a collision map's radii, a and b must be finite numbers")
+        if (r <= 0).any() or (np.diff(r) <= 0).any():
+            raise ValueError(f"a collision map's radii must be positive and increasing, got {r.tolist()}")
+        if (b <= 0).any():
+            raise ValueError(f"a collision map's b must be positive (a larger chance stays larger), got {b.tolist()}")
+
+    def coefficients(self, radius: float) -> tuple[float, float]:
+        """``(a, b)`` at ``radius``: the fitted ones, or interpolated between the two fitted radii around it."""
+        check_radius(radius)
+        r = np.asarray(self.radii)
+        tol = 1e-9 * max(1.0, float(radius))
+        if radius < r[0] - tol or radius > r[-1] + tol:
+            fitted = f"{r[0]:g} m" if len(r) == 1 else f"{r[0]:g} to {r[-1]:g} m"
+            raise ValueError(f"this collision map was fitted for radii of {fitted}; {radius:g} m is outside them "
+                             f"(fit one that covers it: hst calibrate --collision-map --collision-radii ...)")
+        x = float(np.clip(radius, r[0], r[-1]))
+        return float(np.interp(x, r, self.a)), float(np.interp(x, r, self.b))
+
+    def __call__(self, p: np.ndarray, radius: float) -> np.ndarray:
+        """The mapped chances of ``p`` (any shape; NaN stays NaN) within ``radius``."""
+        a, b = self.coefficients(radius)
+        p = np.asarray(p, dtype=np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            out = 1.0 / (1.0 + np.exp(-(a + b * _logit(p))))
+        return np.where((p <= 0) | (p >= 1), np.clip(p, 0.0, 1.0), out)
+
+    def per_mode(self, p: np.ndarray, weights: np.ndarray, radius: float) -> np.ndarray:
+        """Each person's chances under each mode (``p`` ``[..., M]``, the scene's mode ``weights``
+        broadcasting against it) scaled by ``map(P) / P``, ``P`` the person's mixture chance, so that the
+        mapped mixture chance is ``map(P)`` (a mode's chance capped at 1). What the chance of anyone is
+        computed from (:func:`anyone_within`)."""
+        p = np.asarray(p, dtype=np.float64)
+        mix = (p * weights).sum(-1, keepdims=True)  # [..., 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(mix > 0, self(mix, radius) / mix, 1.0)
+        return np.clip(p * scale, 0.0, 1.0)
+
+    def to_dict(self) -> dict:
+        return {"format": "hstorch.collision_map", "version": MAP_VERSION, "radii": list(self.radii),
+                "a": list(self.a), "b": list(self.b), "pair_steps": list(self.pair_steps),
+                "happened": list(self.happened), "fitted_on": self.fitted_on}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "a collision map") -> CollisionMap:
+        if not isinstance(d, dict) or d.get("format") != "hstorch.collision_map":
+            raise ValueError(f"{where}: not a collision map (hst calibrate --collision-map writes one)")
+        if d.get("version") != MAP_VERSION:
+            raise ValueError(f"{where}: collision map version {d.get('version')!r}; this hstorch reads "
+                             f"version {MAP_VERSION}")
+        missing = [k for k in ("radii", "a", "b") if k not in d]
+        if missing:
+            raise ValueError(f"{where}: the field(s) {', '.join(missing)} are missing")
+        try:
+            return cls(tuple(map(float, d["radii"])), tuple(map(float, d["a"])), tuple(map(float, d["b"])),
+                       tuple(map(int, d.get("pair_steps", ()))), tuple(map(float, d.get("happened", ()))),
+                       str(d.get("fitted_on", "")))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {e}") from None
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> CollisionMap:
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: no such collision map") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}, line {e.lineno}: not JSON ({e.msg})") from None
+        return cls.from_dict(d, str(path))
+
+    def __repr__(self) -> str:
+        coef = ", ".join(f"{r:g} m: a {a:+.2f} b {b:.2f}" for r, a, b in zip(self.radii, self.a, self.b, strict=True))
+        return f"CollisionMap({coef})"
+
+
+def as_collision_map(spec: CollisionMap | str | Path | None) -> CollisionMap | None:
+    """A :class:`CollisionMap`, the path of one's JSON file, or None (no map)."""
+    return spec if spec is None or isinstance(spec, CollisionMap) else CollisionMap.load(spec)
+
+
+def fit_map_coefficients(chance: np.ndarray, hit: np.ndarray) -> tuple[float, float]:
+    """``(a, b)`` of ``logit(p') = a + b logit(p)`` by log-loss on pairs whose chance was ``chance`` and
+    which did or did not come within the radius (``hit``), the chances clipped to :data:`MAP_CLIP`."""
+    from scipy.optimize import minimize
+
+    chance, hit = np.asarray(chance, dtype=np.float64), np.asarray(hit, dtype=np.float64)
+    if len(chance) != len(hit) or not len(chance):
+        raise ValueError(f"a map needs pairs to fit on: {len(chance)} chances and {len(hit)} outcomes")
+    if not hit.any():
+        raise ValueError(f"none of the {len(hit):,} pair-steps came within the radius: nothing to fit a map on "
+                         f"(more recordings, or a larger radius)")
+    x = _logit(np.clip(chance, MAP_CLIP, 1 - MAP_CLIP))
+
+    def loss(ab: np.ndarray) -> tuple[float, np.ndarray]:
+        z = ab[0] + ab[1] * x
+        q = 1.0 / (1.0 + np.exp(-z))
+        g = q - hit
+        return float(np.mean(np.logaddexp(0.0, z) - hit * z)), np.array([g.mean(), (g * x).mean()])
+
+    res = minimize(loss, np.array([0.0, 1.0]), jac=True, method="L-BFGS-B",
+                   bounds=[(None, None), (1e-3, None)], options={"ftol": 1e-14, "gtol": 1e-10, "maxiter": 500})
+    return float(res.x[0]), float(res.x[1])
+
+
+def fit_collision_map(pairs: dict[float, tuple[np.ndarray, np.ndarray]], fitted_on: str = "",
+                      drop_empty: bool = False) -> CollisionMap:
+    """A :class:`CollisionMap` from the strangers' pair-steps at each radius: ``{radius: (chances,
+    came_within)}`` (:func:`~hstorch.eval.calibrate.stranger_pairs`). A radius nobody came within is
+    refused, or with ``drop_empty`` left out of the map (so long as one radius is left)."""
+    radii = sorted(r for r in pairs if not drop_empty or np.any(pairs[r][1]))
+    if not radii:
+        raise ValueError(f"nobody came within {max(pairs):g} m of anyone in the {len(pairs[max(pairs)][1]):,} "
+                         "pair-steps: nothing to fit a map on (more recordings, or a larger radius)")
+    coef = [fit_map_coefficients(*pairs[r]) for r in radii]
+    return CollisionMap(tuple(float(r) for r in radii), tuple(c[0] for c in coef), tuple(c[1] for c in coef),
+                        tuple(len(pairs[r][1]) for r in radii),
+                        tuple(float(np.mean(pairs[r][1])) for r in radii), fitted_on)
+
+
 def brier_skill(observed: float, brier: float) -> float | None:
     """The Brier score's skill over always predicting the rate ``observed`` (1 perfect, 0 no better, below 0
     worse); None where that rate is 0 or 1 (nothing to beat)."""
@@ -143,8 +305,8 @@ BINS = (0.0, 0.001, 0.01, 0.05, 0.2, 0.5, 1.0)
 
 
 def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torch.Tensor, gt: torch.Tensor,
-                      mask: torch.Tensor, radius: float,
-                      history: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                      mask: torch.Tensor, radius: float, history: torch.Tensor | None = None,
+                      collision_map: CollisionMap | None = None) -> dict[str, torch.Tensor]:
     """How well calibrated the chance of a collision is, on a benchmark's windows: each scored agent whose
     whole future is known (``mask`` ``[B, A, F]`` all true) stands in for a robot, its true path the plan.
     For every other agent of its window and future step where that agent's true position (``gt`` ``[B, A,
@@ -159,8 +321,11 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
     ``collision_strangers_*`` (the pairs' values where the two are strangers, NaN at companions'),
     ``collision_strangers_anyone_*`` (the chance of any stranger, at the robot-steps with one known),
     ``collision_companions_*`` (the companions' pairs) and ``collision_strangers_bin<i>_*`` (the strangers'
-    pairs by bin)."""
+    pairs by bin). With a ``collision_map``, the chances are its (:meth:`CollisionMap.per_mode`: every
+    pair's, a robot having no companions)."""
     check_radius(radius)
+    if collision_map is not None:
+        collision_map.coefficients(radius)  # (refuses a radius it was not fitted for, before any work)
     F = means.shape[2]
     g = gt[:, :, :F].double().numpy()  # [B, A, F, 2]
     mu = means.double().numpy()  # [B, A, F, M, 2]
@@ -174,6 +339,8 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
         others = g[b]  # [n, A, F, 2] the others' true positions
         others[np.arange(len(b)), r] = np.nan  # (not the robot itself)
         p, dist, known = chances_around(mu[b], cov[b], others, g[b, r], radius)  # [n, A, F, M], [n, A, F] x 2
+        if collision_map is not None:
+            p = collision_map.per_mode(p, w[b][:, None, None], radius)
         hit = dist <= radius
         pair = np.einsum("naFm,nm->naF", p, w[b])  # [n, A, F]
         out["p"].append(pair[known])

@@ -21,10 +21,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import torch
 
 from ..prediction import Prediction
+
+if TYPE_CHECKING:
+    from .collision import CollisionMap
 
 
 def horizon_steps(horizon_s: float, dt: float, num_future: int | None = None) -> int:
@@ -161,8 +165,8 @@ MEANS_ONLY_KEYS = METRIC_KEYS[:4]
 
 def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: float,
                     horizons_s: Sequence[float] = (), k: int | None = None, coverage: Sequence[float] = (),
-                    collision_radius: float | None = None, history: torch.Tensor | None = None
-                    ) -> dict[str, torch.Tensor]:
+                    collision_radius: float | None = None, history: torch.Tensor | None = None,
+                    collision_map: CollisionMap | None = None) -> dict[str, torch.Tensor]:
     """Per-agent ``[B, A]`` metrics (NaN: no value) and per-step ``[B, A, F]`` NLL (key ``nll``).
 
     Keys: ``min_ade``, ``min_fde``, ``ml_ade``, ``ml_fde``, ``joint_min_ade``, ``joint_min_fde``,
@@ -171,7 +175,8 @@ def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: 
     mixture's P highest-density region (:func:`hdr_level`), else 0. With ``collision_radius``, the
     chance of a collision of each scored agent taken for a robot on its true path, and what happened
     (:func:`hstorch.eval.collision.collision_metrics`: flat, a value per pair-step and per robot-step;
-    with the agents' ``history`` ``[B, A, H, 2]``, split into strangers and companions as well).
+    with the agents' ``history`` ``[B, A, H, 2]``, split into strangers and companions as well; with a
+    ``collision_map``, its chances).
     """
     F = gt.shape[2]
     ml = pred.most_likely_mode()
@@ -200,7 +205,7 @@ def compute_metrics(pred: Prediction, gt: torch.Tensor, mask: torch.Tensor, dt: 
         from .collision import collision_metrics
 
         out.update(collision_metrics(pred.means, pred.scale_tril, pred.probs, gt, mask, collision_radius,
-                                      history))
+                                      history, collision_map))
     return out
 
 

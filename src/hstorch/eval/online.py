@@ -28,7 +28,7 @@ from tqdm import tqdm
 from ..data.dataset import SceneBatch, WindowDataset, collate_scenes, require_scene_points
 from ..models.registry import Forecaster
 from ..prediction import Prediction
-from .collision import collision_metrics, collision_skill
+from .collision import CollisionMap, collision_metrics, collision_skill
 from .metrics import coverage_key, hdr_level
 from .runner import BucketBatchSampler, MetricAccumulator, checked_prediction, metrics_result, score_batch
 
@@ -173,7 +173,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
                progress: bool = True, desc: str = "online", scales: Sequence[float] = SCALES,
                min_points: float = MIN_POINTS, half_life: float | None = HALF_LIFE,
                coverage: Sequence[float] = (), on_batch: Callable[[list, SceneBatch, Prediction], None] | None = None,
-               collision_radius: float | None = None) -> dict:
+               collision_radius: float | None = None, collision_map: CollisionMap | None = None) -> dict:
     """The NLL of ``model`` over ``dataset`` (per scored agent-step, as ``evaluate``'s ``nll``) with the
     covariance scales :class:`OnlineCovScale` serves, one calibration per recording replayed in time order:
     the window whose current step is k gets the scales learnt from the windows whose futures ended by
@@ -231,7 +231,7 @@ def online_nll(model: Forecaster, dataset: WindowDataset, batch_size: int = 64, 
                 inside += (level[None] <= torch.as_tensor(coverage)[:, None]).sum(1).numpy()
             if collision_radius is not None:
                 collisions.update(collision_metrics(scaled.means, scaled.scale_tril, scaled.probs, future, mask,
-                                                    collision_radius, history))
+                                                    collision_radius, history, collision_map))
     bar.close()
     if not count:
         raise ValueError("the dataset has no scored future positions")
@@ -265,7 +265,8 @@ def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Seque
                     k: int | None = None, batch_size: int = 64, progress: bool = True, desc: str = "eval",
                     agent_budget: int | None = 256, coverage: Sequence[float] = (),
                     per_agent: list | None = None, acc: MetricAccumulator | None = None,
-                    collision_radius: float | None = None) -> tuple[dict, dict]:
+                    collision_radius: float | None = None, collision_map: CollisionMap | None = None
+                    ) -> tuple[dict, dict]:
     """``evaluate(model, dataset, ...)`` and :func:`online_nll` of it from one forward pass per window (``hst
     eval --online-cov-scale``; the two ran the model once each). ``acc``: the accumulator the figures go
     into (to pool several datasets' after). Returns both results."""
@@ -274,8 +275,9 @@ def evaluate_online(model: Forecaster, dataset: WindowDataset, horizons_s: Seque
 
     def take(keys: list, batch: SceneBatch, pred: Prediction) -> None:
         nonlocal scored
-        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys, collision_radius)
+        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys, collision_radius,
+                              collision_map)
 
     online = online_nll(model, dataset, batch_size, agent_budget, progress, desc, coverage=coverage, on_batch=take,
-                        collision_radius=collision_radius)
+                        collision_radius=collision_radius, collision_map=collision_map)
     return metrics_result(acc, scored, len(dataset), model, k), online

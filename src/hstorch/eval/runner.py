@@ -16,7 +16,7 @@ from ..data.windows import Scene, WindowSpec
 from ..models.baselines import last_two_observed
 from ..models.registry import Forecaster
 from ..prediction import Prediction
-from .collision import collision_skill
+from .collision import CollisionMap, collision_skill
 from .metrics import MetricAccumulator, compute_metrics
 
 
@@ -79,25 +79,27 @@ def _collate_with_keys(scenes: Sequence[Scene]) -> tuple[SceneBatch, list[tuple[
 def evaluate(model: Forecaster, dataset: WindowDataset | Subset, horizons_s: Sequence[float] = (),
              k: int | None = None, batch_size: int = 64, progress: bool = True,
              desc: str = "eval", agent_budget: int | None = 256, coverage: Sequence[float] = (),
-             per_agent: list[pd.DataFrame] | None = None, collision_radius: float | None = None) -> dict[str, float]:
+             per_agent: list[pd.DataFrame] | None = None, collision_radius: float | None = None,
+             collision_map: CollisionMap | None = None) -> dict[str, float]:
     """Aggregate metrics of ``model`` over every window of ``dataset`` (see :mod:`.metrics`; ``coverage``:
     the levels of the highest-density regions to report coverage for). Batches hold at most
     ``batch_size`` windows and ``agent_budget`` padded agent rows (:class:`BucketBatchSampler`). With a
     list ``per_agent``, a table of every scored agent's own figures is appended to it per batch
     (:func:`agent_rows`). ``collision_radius``: also the calibration of the chance of a collision
-    (:func:`hstorch.eval.collision.collision_metrics`)."""
+    (:func:`hstorch.eval.collision.collision_metrics`; with a ``collision_map``, of its chances)."""
     if len(dataset) == 0:
         raise ValueError("the dataset has no windows to evaluate")
     acc = MetricAccumulator()
     scored = _accumulate(acc, model, dataset, horizons_s, k, batch_size, progress, desc, agent_budget, coverage,
-                         per_agent, collision_radius)
+                         per_agent, collision_radius, collision_map)
     return metrics_result(acc, scored, len(dataset), model, k)
 
 
 def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], horizons_s: Sequence[float] = (),
                    k: int | None = None, batch_size: int = 64, progress: bool = True, agent_budget: int | None = 256,
                    coverage: Sequence[float] = (), per_agent: list[pd.DataFrame] | None = None,
-                   collision_radius: float | None = None) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+                   collision_radius: float | None = None, collision_map: CollisionMap | None = None
+                   ) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
     """:func:`evaluate` of each part (a recording, say) and of all of them pooled (every scored agent counts
     once, as one :func:`evaluate` of all their windows would count it), in one pass over the windows.
     Parts without windows are left out. ``per_agent``, ``collision_radius``: as :func:`evaluate`'s."""
@@ -108,7 +110,7 @@ def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], 
     for name, ds in parts.items():
         acc = MetricAccumulator()
         scored = _accumulate(acc, model, ds, horizons_s, k, batch_size, progress, name, agent_budget, coverage,
-                             per_agent, collision_radius)
+                             per_agent, collision_radius, collision_map)
         per[name] = metrics_result(acc, scored, len(ds), model, k)
         total.merge(acc)
         scored_all += scored
@@ -118,7 +120,7 @@ def evaluate_parts(model: Forecaster, parts: dict[str, WindowDataset | Subset], 
 def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDataset | Subset,
                 horizons_s: Sequence[float], k: int | None, batch_size: int, progress: bool, desc: str,
                 agent_budget: int | None, coverage: Sequence[float], per_agent: list[pd.DataFrame] | None = None,
-                collision_radius: float | None = None) -> int:
+                collision_radius: float | None = None, collision_map: CollisionMap | None = None) -> int:
     """Add the metrics of every window of ``dataset`` to ``acc`` (and a table of its scored agents to
     ``per_agent``); the number of agents scored."""
     require_scene_points(getattr(model, "cfg", None), dataset)
@@ -130,19 +132,20 @@ def _accumulate(acc: MetricAccumulator, model: Forecaster, dataset: WindowDatase
         if not batch.score_mask.any():  # e.g. every agent filtered out (the 7 m rule): nothing to score
             continue
         pred = checked_prediction(model.forecast(batch), batch, model)
-        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys, collision_radius)
+        scored += score_batch(acc, batch, pred, horizons_s, k, coverage, per_agent, keys, collision_radius,
+                              collision_map)
     return scored
 
 
 def score_batch(acc: MetricAccumulator, batch: SceneBatch, pred: Prediction, horizons_s: Sequence[float] = (),
                 k: int | None = None, coverage: Sequence[float] = (), per_agent: list[pd.DataFrame] | None = None,
                 keys: Sequence[tuple[str, float, np.ndarray]] | None = None,
-                collision_radius: float | None = None) -> int:
+                collision_radius: float | None = None, collision_map: CollisionMap | None = None) -> int:
     """Add the metrics of one batch's (checked) prediction to ``acc`` (and its scored agents' rows to
     ``per_agent``, with the windows' ``keys``); the number of agents scored."""
     mask = batch.future_mask()
     metrics = compute_metrics(pred, batch.future(), mask, batch.dt, horizons_s, k, coverage, collision_radius,
-                              batch.history())
+                              batch.history(), collision_map)
     acc.update(metrics)
     if per_agent is not None:
         per_agent.append(agent_rows(keys, batch, mask, metrics))
