@@ -1041,11 +1041,11 @@ def test_a_collision_map_is_fitted_on_recordings_and_scored_on_others(tmp_path, 
     base = ["eval", "--pretrained", "eth_ucy-zara1", "--files", files[4]]
     with pytest.raises(SystemExit, match="pass that too"):
         main([*base, "--collision-map", str(out)])
-    with pytest.raises(SystemExit, match="fitted for radii of 1 to 1.5 m; 0.5 m is outside"):
-        main([*base, "--collision-radius", "0.5", "--collision-map", str(out)])
+    with pytest.raises(SystemExit, match="fitted at 1, 1.5 m, not at 1.2 m"):
+        main([*base, "--collision-radius", "1.2", "--collision-map", str(out)])
     raw, mapped = tmp_path / "raw.json", tmp_path / "mapped.json"
-    assert main([*base, "--collision-radius", "1.2", "--output-json", str(raw)]) == 0
-    assert main([*base, "--collision-radius", "1.2", "--collision-map", str(out), "--output-json", str(mapped)]) == 0
+    assert main([*base, "--collision-radius", "1.5", "--output-json", str(raw)]) == 0
+    assert main([*base, "--collision-radius", "1.5", "--collision-map", str(out), "--output-json", str(mapped)]) == 0
     assert "mapped through" in capsys.readouterr().out
     r, m = json.loads(raw.read_text()), json.loads(mapped.read_text())
     assert m["collision_map"] == str(out) and "collision_map" not in r

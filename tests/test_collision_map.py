@@ -31,15 +31,14 @@ def test_a_map_moves_each_chance_on_the_logit_scale_and_keeps_certainty_and_what
     assert (np.diff(got[:6]) > 0).all()  # a larger chance stays larger
 
 
-def test_between_fitted_radii_the_coefficients_are_interpolated_and_outside_them_refused():
+def test_a_map_holds_at_the_radii_it_was_fitted_at_and_refuses_any_other():
     m = CollisionMap((0.3, 0.5, 1.0), (-3.0, -2.0, -0.5), (1.2, 1.0, 0.8))
-    assert m.coefficients(0.5) == (-2.0, 1.0)
-    assert m.coefficients(0.75) == pytest.approx((-1.25, 0.9))
+    assert m.coefficients(0.5) == (-2.0, 1.0) and m.coefficients(0.5 + 1e-9) == (-2.0, 1.0)
     assert m.coefficients(0.3) == (-3.0, 1.2) and m.coefficients(1.0) == (-0.5, 0.8)
-    for r in (0.29, 1.01, 3.0):
-        with pytest.raises(ValueError, match=r"fitted for radii of 0\.3 to 1 m"):
+    for r in (0.29, 0.75, 1.01, 3.0):
+        with pytest.raises(ValueError, match=rf"fitted at 0\.3, 0\.5, 1 m, not at {r:g} m .*--collision-radii {r:g}"):
             m.coefficients(r)
-    with pytest.raises(ValueError, match="fitted for radii of 0.5 m"):
+    with pytest.raises(ValueError, match="fitted at 0.5 m, not at 0.6 m"):
         CollisionMap((0.5,), (0.0,), (1.0,))(0.2, 0.6)
     for bad, match in ((((0.5, 0.3), (0, 0), (1, 1)), "increasing"), (((0.5,), (0, 0), (1,)), "one a and one b"),
                        (((0.5,), (0,), (-1,)), "positive"), (((0.5,), (math.nan,), (1,)), "finite")):
@@ -65,7 +64,7 @@ def test_mapping_each_mode_makes_the_mixtures_chance_the_mapped_one(seed, a, b):
 
 def test_a_forecast_with_a_map_gives_the_mapped_chances_and_raw_the_mixtures_own():
     f = forecast(2)
-    m = CollisionMap((0.3, 1.0), (-1.5, -0.5), (0.9, 1.0))
+    m = CollisionMap((0.3, 0.6), (-1.5, -0.5), (0.9, 1.0))
     mapped = Forecast(**{**f.__dict__, "collision_map": m})
     robot = np.array([[0.0, 0.0], [0.2, 0.1], [0.4, 0.2], [0.6, 0.3]])
     raw, got = f.collision_probability(robot, 0.6), mapped.collision_probability(robot, 0.6)
@@ -78,20 +77,20 @@ def test_a_forecast_with_a_map_gives_the_mapped_chances_and_raw_the_mixtures_own
     assert (got.anyone < raw.anyone).all()  # a map that lowers every chance lowers the chance of anyone
     again = mapped.collision_probability(robot, 0.6, raw=True)
     np.testing.assert_array_equal(again.per_track, raw.per_track)
-    with pytest.raises(ValueError, match="fitted for radii"):
+    with pytest.raises(ValueError, match="not at 1.5 m"):
         mapped.collision_probability(robot, 1.5)
 
 
 def test_the_benchmarks_scoring_scores_the_mapped_chances_pair_by_pair():
     means, tril, probs, truth = scene_of_windows(4)
     mask = torch.ones(truth.shape[:3], dtype=torch.bool)
-    m = CollisionMap((0.5, 1.0), (-2.0, -1.0), (1.1, 0.95))
+    m = CollisionMap((0.5, 0.8), (-2.0, -1.0), (1.1, 0.95))
     raw = collision_metrics(means, tril, probs, truth, mask, 0.8)
     got = collision_metrics(means, tril, probs, truth, mask, 0.8, collision_map=m)
     np.testing.assert_allclose(got["collision_predicted"], m(raw["collision_predicted"].numpy(), 0.8), rtol=1e-9)
     np.testing.assert_array_equal(got["collision_observed"], raw["collision_observed"])
     assert (got["collision_anyone_predicted"] <= raw["collision_anyone_predicted"] + 1e-12).all()
-    with pytest.raises(ValueError, match="fitted for radii"):
+    with pytest.raises(ValueError, match="not at 0.3 m"):
         collision_metrics(means, tril, probs, truth, mask, 0.3, collision_map=m)
 
 
@@ -131,7 +130,7 @@ def test_a_map_is_saved_and_loaded_and_a_bad_file_is_named(tmp_path):
 
 
 def test_a_predictor_given_a_map_hands_it_to_its_forecasts(tmp_path):
-    path = CollisionMap((0.2, 2.0), (-1.0, -1.0), (1.0, 1.0)).save(tmp_path / "map.json")
+    path = CollisionMap((1.0,), (-1.0,), (1.0,)).save(tmp_path / "map.json")
     plain = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12)
     mapped = Predictor(create_model("constant-velocity"), dt=0.4, num_hist=8, num_future=12, collision_map=path)
     for t in range(8):
@@ -147,7 +146,7 @@ def test_a_predictor_given_a_map_hands_it_to_its_forecasts(tmp_path):
 def test_hst_serve_maps_a_plans_chances_and_refuses_a_radius_the_map_does_not_cover(tmp_path):
     from test_serve import answers, frames, predictor
 
-    cmap = CollisionMap((0.3, 0.6), (-1.0, -2.0), (1.0, 0.9))
+    cmap = CollisionMap((0.3, 0.5), (-1.0, -2.0), (1.0, 0.9))
     lines = [json.dumps(f) for f in frames(3)]
     plan = {"path": [[2.0, 0.0]] * 12, "radius": 0.5}
     raw = answers(predictor(), lines[:2] + [json.dumps({**frames(3)[-1], "plan": plan})])[-1]["collision"]
@@ -162,7 +161,7 @@ def test_hst_serve_maps_a_plans_chances_and_refuses_a_radius_the_map_does_not_co
     assert got["worst"] < raw["worst"]
     far = {**frames(3)[-1], "plan": {**plan, "radius": 1.0}}
     said = answers(mapped_predictor(), lines[:2] + [json.dumps(far)] + lines[2:])
-    assert "plan: this collision map was fitted for radii of 0.3 to 0.6 m" in said[2]["error"]
+    assert "plan: this collision map was fitted at 0.3, 0.5 m, not at 1 m" in said[2]["error"]
     assert "error" not in said[3]  # the refused line added no frame: the same frame is taken after it
 
 
@@ -180,7 +179,7 @@ def test_hst_replay_and_the_ros_nodes_take_a_map_and_refuse_one_that_misses_thei
     rec = Recording(tracks, dt=0.4, name="cross", meta={"robot": {"timestamp": [0.0, 8.0], "x": [0.0, 0.0],
                                                                   "y": [0.0, 0.0]}})
     rec.to_parquet(tmp_path / "cross.parquet")
-    path = CollisionMap((0.3, 0.6), (-3.0, -3.0), (1.0, 1.0)).save(tmp_path / "map.json")
+    path = CollisionMap((0.5, 0.6), (-3.0, -3.0), (1.0, 1.0)).save(tmp_path / "map.json")
     base = ["replay", "--recording", str(tmp_path / "cross.parquet"), "--pretrained", "eth_ucy-zara1",
             "--gif-frames", "0"]
     summaries = []
@@ -190,12 +189,12 @@ def test_hst_replay_and_the_ros_nodes_take_a_map_and_refuse_one_that_misses_thei
     raw, mapped = summaries
     assert mapped["mapped"] and not raw["mapped"] and mapped["observed"] == raw["observed"] > 0
     assert mapped["predicted"] < raw["predicted"]
-    with pytest.raises(SystemExit, match="fitted for radii of 0.3 to 0.6 m; 1 m is outside"):
+    with pytest.raises(SystemExit, match="fitted at 0.5, 0.6 m, not at 1 m"):
         main([*base, "--out", str(tmp_path / "far"), "--collision-radius", "1", "--collision-map", str(path)])
     with pytest.raises(SystemExit, match="pass that too"):
         main([*base, "--out", str(tmp_path / "none"), "--collision-map", str(path)])
     assert not (tmp_path / "far").exists() and not (tmp_path / "none").exists()
     params = {**NODE_PARAMETERS, "collision_map": str(path)}
     assert node_bridge({**params, "collision_radius": 0.5}).predictor.collision_map == CollisionMap.load(path)
-    with pytest.raises(ValueError, match="fitted for radii of 0.3 to 0.6 m; 0.8 m is outside"):
+    with pytest.raises(ValueError, match="fitted at 0.5, 0.6 m, not at 0.8 m"):
         node_bridge({**params, "collision_radius": 0.8})

@@ -435,8 +435,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           "--collision-radii (logit(p') = a + b logit(p)) on the split's recordings and write it "
                           "here, for Predictor(collision_map=...), hst serve, hst replay and hst eval")
     cal.add_argument("--collision-radii", type=positive(float), nargs="+", metavar="M",
-                     help="with --collision-map: the radii to fit it at (default: 0.3 0.5 1 1.5; radii between "
-                          "two of them are interpolated, others refused)")
+                     help="with --collision-map: the radii to fit it at, your robot's among them (the robot's "
+                          "radius plus a person's; default: 0.5 0.6 1); a map refuses any other radius")
     cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
     cal.add_argument("--every", type=positive(int), default=1,

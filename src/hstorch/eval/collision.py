@@ -119,8 +119,9 @@ def chances_around(means: np.ndarray, covariances: np.ndarray, truth: np.ndarray
     return p, np.where(known, dist, np.inf), known
 
 
-MAP_RADII = (0.3, 0.5, 1.0, 1.5)
-"""Metres: the radii ``hst calibrate --collision-map`` fits a :class:`CollisionMap` at by default."""
+MAP_RADII = (0.5, 0.6, 1.0)
+"""Metres: the radii ``hst calibrate --collision-map`` fits a :class:`CollisionMap` at by default (0.6: the ROS
+nodes' ``collision_radius``; 0.5 and 1: those docs/deploy.md measures)."""
 MAP_CLIP = 1e-6  # chances clipped to MAP_CLIP .. 1 - MAP_CLIP in the fit's log-loss (not where a map is applied)
 MAP_VERSION = 1
 
@@ -133,9 +134,10 @@ def _logit(p: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class CollisionMap:
     """A recalibration of the chance of a collision, ``logit(p') = a + b logit(p)``, fitted on the pairs of
-    strangers of a robot's own recordings (or a benchmark's validation split) at each of ``radii``; between
-    two fitted radii ``a`` and ``b`` are interpolated linearly, and other radii are refused (the map is
-    known only where it was fitted). A chance of 0 or 1 stays so. ``hst calibrate --collision-map`` fits
+    strangers of a robot's own recordings (or a benchmark's validation split) at each of ``radii``; other
+    radii are refused: a map does not carry from one radius to another (``a`` interpolated linearly between
+    0.5 and 1 m made the Brier score worse at 0.75 m on 2 of the 5 ETH/UCY validation splits, docs/deploy.md),
+    so fit one at the robot's own. A chance of 0 or 1 stays so. ``hst calibrate --collision-map`` fits
     one (:func:`fit_collision_map`); :meth:`hstorch.deploy.Forecast.collision_probability`, ``hst eval``,
     ``hst serve``, ``hst replay`` and the ROS nodes apply it where they are given one. Place-dependent: a
     map fitted in one place can be wrong in another (docs/deploy.md)."""
@@ -160,16 +162,16 @@ class CollisionMap:
             raise ValueError(f"a collision map's b must be positive (a larger chance stays larger), got {b.tolist()}")
 
     def coefficients(self, radius: float) -> tuple[float, float]:
-        """``(a, b)`` at ``radius``: the fitted ones, or interpolated between the two fitted radii around it."""
+        """``(a, b)`` fitted at ``radius`` (one of :attr:`radii`, to a part in a million)."""
         check_radius(radius)
         r = np.asarray(self.radii)
-        tol = 1e-9 * max(1.0, float(radius))
-        if radius < r[0] - tol or radius > r[-1] + tol:
-            fitted = f"{r[0]:g} m" if len(r) == 1 else f"{r[0]:g} to {r[-1]:g} m"
-            raise ValueError(f"this collision map was fitted for radii of {fitted}; {radius:g} m is outside them "
-                             f"(fit one that covers it: hst calibrate --collision-map --collision-radii ...)")
-        x = float(np.clip(radius, r[0], r[-1]))
-        return float(np.interp(x, r, self.a)), float(np.interp(x, r, self.b))
+        near = np.flatnonzero(np.abs(r - radius) <= 1e-6 * max(1.0, float(radius)))
+        if not len(near):
+            fitted = ", ".join(f"{x:g}" for x in r)
+            raise ValueError(f"this collision map was fitted at {fitted} m, not at {radius:g} m (a map does not "
+                             f"carry between radii: fit one at it, hst calibrate --collision-map FILE "
+                             f"--collision-radii {radius:g})")
+        return float(self.a[near[0]]), float(self.b[near[0]])
 
     def __call__(self, p: np.ndarray, radius: float) -> np.ndarray:
         """The mapped chances of ``p`` (any shape; NaN stays NaN) within ``radius``."""
