@@ -1,18 +1,19 @@
 """Would a map fitted on validation bring the strangers' chance of a collision down to what happens?
 
-    python scripts/stranger_recalibration.py --data-root ../shared/data/eth_ucy [--radii 0.3,0.5,1,1.5]
-        [--check 0.5,0.75] [--split val] [--output-json F]
+    python scripts/stranger_recalibration.py --data-root ../shared/data/eth_ucy [--radii 0.5,0.6,1]
+        [--check 0.5,0.6,1] [--split val] [--output-json F]
 
 For each shipped ETH/UCY model, its split's recordings (``--split``, validation by default) are dealt
 alternately into two halves. On the stranger pair-steps of each half (``hst eval --collision-radius``'s
-``collision_strangers_*``: ``hstorch.eval.calibrate.stranger_pairs``), a ``CollisionMap``
-(``logit(p') = a + b logit(p)`` by log-loss at each of ``--radii``, interpolated between them:
-``hstorch.eval.collision``, what ``hst calibrate --collision-map`` fits) is fitted, and scored on the other
-half at each of ``--check``: the mean chance and the Brier score before and after, against what happened.
-The rule that it is worth offering (written before the run, docs/deploy.md): on the held-out halves the
-Brier score improves on 4 of the 5 splits, and the mean chance moves toward what happened on 4 of 5, at
-each checked radius. ``--split test`` reads the test splits with the maps fitted on the whole validation
-split (to report, once, after the rule has decided).
+``collision_strangers_*``: ``hstorch.eval.calibrate.stranger_pairs``), a ``CollisionMap`` (``logit(p') = a +
+b logit(p)`` by log-loss at each of ``--radii``: ``hstorch.eval.collision``, what ``hst calibrate
+--collision-map`` fits) is fitted, and scored on the other half at each of ``--check`` (radii it was fitted
+at: a map refuses others): the mean chance and the Brier score before and after, against what happened. The
+rule that it is worth offering (written before the run, docs/deploy.md): on the held-out halves the Brier
+score improves on 4 of the 5 splits, and the mean chance moves toward what happened on 4 of 5, at each
+checked radius. (At 997b8b1 a map interpolated between its radii; at 0.75 m, between 0.5 and 1, it failed
+that rule, so maps now hold at their own radii only.) ``--split test`` reads the test splits with the maps
+fitted on the whole validation split (to report, once, after the rule has decided).
 """
 
 import argparse
@@ -23,7 +24,7 @@ import numpy as np
 from hstorch.data import eth_ucy
 from hstorch.data.dataset import WindowDataset
 from hstorch.eval.calibrate import stranger_pairs
-from hstorch.eval.collision import CollisionMap, fit_collision_map
+from hstorch.eval.collision import MAP_RADII, CollisionMap, fit_collision_map
 from hstorch.eval.runner import model_spec
 from hstorch.models.hst.pretrained import load_pretrained
 
@@ -35,10 +36,13 @@ def radii(text: str) -> list[float]:
 p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 p.add_argument("--data-root", required=True)
 p.add_argument("--split", choices=("val", "test"), default="val")
-p.add_argument("--radii", type=radii, default=[0.3, 0.5, 1.0, 1.5], help="the radii the maps are fitted at")
-p.add_argument("--check", type=radii, default=[0.5, 0.75], help="the radii they are scored at")
+p.add_argument("--radii", type=radii, default=list(MAP_RADII), help="the radii the maps are fitted at")
+p.add_argument("--check", type=radii, help="the radii they are scored at, among --radii (default: all of them)")
 p.add_argument("--output-json")
 args = p.parse_args()
+args.check = args.check or args.radii
+if set(args.check) - set(args.radii):
+    p.error("--check: a map holds at the radii it was fitted at only; name radii of --radii")
 every = sorted(set(args.radii) | set(args.check))
 
 
