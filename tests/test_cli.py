@@ -1023,7 +1023,7 @@ def test_a_collision_map_is_fitted_on_recordings_and_scored_on_others(tmp_path, 
         files.append(str(tmp_path / f"r{i}.parquet"))
         recording(10 + i, agents=10, frames=50).to_parquet(files[-1])
     out = tmp_path / "maps" / "map.json"
-    with pytest.raises(SystemExit, match="--collision-radii are the radii of --collision-map"):
+    with pytest.raises(SystemExit, match="--collision-radii and --collision-pairs are --collision-map FILE.s"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-radii", "1"])
     with pytest.raises(SystemExit, match="drop --write"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-map", str(out),

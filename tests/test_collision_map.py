@@ -198,3 +198,73 @@ def test_hst_replay_and_the_ros_nodes_take_a_map_and_refuse_one_that_misses_thei
     assert node_bridge({**params, "collision_radius": 0.5}).predictor.collision_map == CollisionMap.load(path)
     with pytest.raises(ValueError, match="fitted at 0.5, 0.6 m, not at 0.8 m"):
         node_bridge({**params, "collision_radius": 0.8})
+
+
+def robot_recording(seed: int, with_path: bool = True):
+    """Walkers that curve, and a robot creeping up from (3, 3), every step of its path known."""
+    from test_calibrate import recording
+
+    rec = recording(seed, agents=8, frames=40)
+    if with_path:
+        t = np.unique(rec.tracks["timestamp"].to_numpy())
+        rec.meta["robot"] = {"timestamp": t.tolist(), "x": [3.0] * len(t),
+                             "y": (3.0 + 0.02 * np.arange(len(t))).tolist()}
+    return rec
+
+
+def test_the_robots_pairs_are_each_persons_chance_of_coming_near_the_robot_on_its_recorded_path():
+    """robot_pairs against Forecast.collision_probability of each window's prediction at the robot's
+    future positions; a recording without a robot path is named."""
+    from hstorch.data.dataset import WindowDataset, collate_scenes
+    from hstorch.data.windows import WindowSpec
+    from hstorch.eval.calibrate import robot_pairs
+
+    model = create_model("constant-velocity")
+    ds = WindowDataset([robot_recording(1), robot_recording(2)], WindowSpec(8, 12, stride=4, score="future"))
+    got = robot_pairs(model, ds, [1.0], progress=False)[1.0]
+    chances, hits = [], []
+    for i in range(len(ds)):
+        sc = ds[i]
+        batch = collate_scenes([sc])
+        pred = model.forecast(batch)
+        truth = batch.future()[0].double().numpy()  # [A, F, 2]
+        tril = pred.scale_tril[0].double()
+        f = Forecast(0.0, np.arange(1.0, 13.0), list(range(sc.num_agents)), pred.means[0].double().numpy(),
+                     (tril @ tril.transpose(-1, -2)).numpy(), pred.probs[0].double().numpy(),
+                     np.zeros((sc.num_agents, 12, 2)), np.zeros(sc.num_agents))
+        robot = sc.robot[8:].astype(np.float64)  # [F, 2]
+        risk = f.collision_probability(robot, 1.0).per_track  # [A, F]
+        known = np.isfinite(truth).all(-1)
+        chances += risk[known].tolist()
+        hits += (np.linalg.norm(truth - robot, axis=-1) <= 1.0)[known].tolist()
+    assert len(got[0]) == len(chances) > 1000 and 0 < np.mean(hits) < 0.5
+    assert got[1].sum() == sum(hits)
+    np.testing.assert_allclose(np.sort(got[0]), np.sort(chances), atol=1e-9)
+    bare = WindowDataset([robot_recording(1), robot_recording(3, with_path=False)], ds.spec)
+    with pytest.raises(ValueError, match="1 recording.s. carry no robot path .*: curves3"):
+        robot_pairs(model, bare, [1.0], progress=False)
+
+
+def test_hst_calibrate_fits_on_the_robots_own_pairs_where_the_recordings_carry_its_path(tmp_path, capsys):
+    from hstorch.cli import main
+
+    files = []
+    for i in range(4):
+        files.append(str(tmp_path / f"r{i}.parquet"))
+        robot_recording(20 + i).to_parquet(files[-1])
+    bare = str(tmp_path / "bare.parquet")
+    robot_recording(30, with_path=False).to_parquet(bare)
+    out = tmp_path / "robot.json"
+    capsys.readouterr()
+    assert main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-map", str(out),
+                 "--collision-radii", "1.5"]) == 0
+    assert "the robot on its recorded path and each person" in capsys.readouterr().out
+    robot = CollisionMap.load(out)
+    assert robot.pairs == "robot" and "the robot's pairs" in repr(robot)
+    assert main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-map", str(out),
+                 "--collision-radii", "1.5", "--collision-pairs", "strangers"]) == 0
+    strangers = CollisionMap.load(out)
+    assert strangers.pairs == "strangers" and strangers.pair_steps != robot.pair_steps
+    with pytest.raises(SystemExit, match="--collision-pairs robot: bare carries no robot path"):
+        main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", files[0], bare, "--collision-map", str(out),
+              "--collision-pairs", "robot"])

@@ -72,8 +72,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         info = src.parent / CONFIG_FILE
         record = json.loads(info.read_text()) if info.is_file() else {}
     train_cfg = record.get("train") or {}
-    if args.collision_radii and not args.collision_map:
-        raise SystemExit("hst calibrate: --collision-radii are the radii of --collision-map FILE: pass it too")
+    if (args.collision_radii or args.collision_pairs) and not args.collision_map:
+        raise SystemExit("hst calibrate: --collision-radii and --collision-pairs are --collision-map FILE's: pass it "
+                         "too")
     if args.collision_map:
         other = [f for f in ("write", "grid", "cov_grid", "cov_per_step", "cov_keep_level", "from_online",
                              "output_json") if getattr(args, f)]
@@ -213,21 +214,33 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int:  # noqa: ANN001
     """``hst calibrate --collision-map FILE``: a :class:`~hstorch.eval.collision.CollisionMap` of the
-    strangers' chance of a collision at each of ``--collision-radii``, fitted on ``ds``; with two recordings
-    or more, first a held-out check: fitted on half the recordings (even, odd), scored on the other half."""
+    chance of a collision at each of ``--collision-radii``, fitted on ``ds``: the robot's own pairs with
+    the people, where every recording carries its path, else the strangers' (``--collision-pairs``); with
+    two recordings or more, first a held-out check: fitted on half the recordings (even, odd), scored on
+    the other half."""
     import numpy as np
 
-    from ..eval.calibrate import recording_halves, stranger_pairs
+    from ..eval.calibrate import recording_halves, robot_pairs, stranger_pairs
     from ..eval.collision import MAP_RADII, fit_collision_map
 
+    base = ds.dataset if hasattr(ds, "dataset") else ds
+    with_path = all(ix.has_robot for ix in base.indices)
+    kind = args.collision_pairs or ("robot" if with_path else "strangers")
+    if kind == "robot" and not with_path:
+        bare = [ix.rec.name for ix in base.indices if not ix.has_robot]
+        raise SystemExit(f"hst calibrate --collision-pairs robot: {', '.join(bare)} "
+                         f"carr{'y' if len(bare) > 1 else 'ies'} no robot path (meta robot: a ROS bag converted "
+                         "with --robot-frame, a JRDB scene, hst data synth's crowd); --collision-pairs strangers "
+                         "takes people for the robot")
+    pairs_of = robot_pairs if kind == "robot" else stranger_pairs
     radii = sorted({float(r) for r in (args.collision_radii or MAP_RADII)})
     halves = recording_halves(ds)
-    parts = [stranger_pairs(model, h, radii, args.batch_size, desc=f"pairs {k + 1}/{len(halves or [ds])}")
+    parts = [pairs_of(model, h, radii, args.batch_size, desc=f"pairs {k + 1}/{len(halves or [ds])}")
              for k, h in enumerate(halves or [ds])]
     pairs = {r: tuple(np.concatenate([p[r][i] for p in parts]) for i in (0, 1)) for r in radii}
 
     try:
-        cmap = fit_collision_map(pairs, where, drop_empty=True)
+        cmap = fit_collision_map(pairs, where, drop_empty=True, kind=kind)
     except ValueError as e:
         raise SystemExit(f"hst calibrate --collision-map: {e}") from None
     if dropped := [f"{r:g} m" for r in radii if r not in cmap.radii]:
@@ -240,14 +253,15 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
         for r in (r for r in radii if r not in empty):
             sums = np.zeros(5)
             for k in (0, 1):
-                m = fit_collision_map({r: parts[1 - k][r]})
+                m = fit_collision_map({r: parts[1 - k][r]}, kind=kind)
                 chance, hit = parts[k][r]
                 after = m(chance, r)
                 sums += [hit.sum(), chance.sum(), after.sum(), ((chance - hit) ** 2).sum(), ((after - hit) ** 2).sum()]
             n = sum(len(p[r][1]) for p in parts)
             held[r] = (*(sums / n), n)
-    print(f"the chance of a collision for the pairs of strangers on {where} (each scored agent with a whole "
-          "future taken for a robot on its true path)")
+    print(f"the chance of a collision on {where}, " + (
+        "the robot on its recorded path and each person" if kind == "robot" else
+        "the pairs of strangers (each scored agent with a whole future taken for a robot on its true path)"))
     print(f"{'radius':>7}  {'pair-steps':>10}  {'happened':>8}  {'chance':>8}  {'mapped':>8}  {'a':>6}  {'b':>5}"
           + ("  held out: chance  mapped  Brier gain" if held else ""))
     for i, r in enumerate(cmap.radii):
@@ -434,6 +448,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="no scan: fit a map of the strangers' chance of a collision within each of "
                           "--collision-radii (logit(p') = a + b logit(p)) on the split's recordings and write it "
                           "here, for Predictor(collision_map=...), hst serve, hst replay and hst eval")
+    cal.add_argument("--collision-pairs", choices=["robot", "strangers"],
+                     help="with --collision-map: fit it on the robot's own pairs with the people, on the path its "
+                          "recordings carry (the default where every one does), or on the pairs of strangers, "
+                          "people taken for the robot (the default otherwise: ETH/UCY)")
     cal.add_argument("--collision-radii", type=positive(float), nargs="+", metavar="M",
                      help="with --collision-map: the radii to fit it at, your robot's among them (the robot's "
                           "radius plus a person's; default: 0.5 0.6 1); a map refuses any other radius")

@@ -240,6 +240,11 @@ class WindowIndex:
         return np.diff(self._offsets)
 
     @property
+    def has_robot(self) -> bool:
+        """Whether the recording carries the robot's path (``meta["robot"]``): each scene's ``robot``."""
+        return self._robot is not None
+
+    @property
     def has_scene_points(self) -> bool:
         """Whether its windows hold scene points: the recording's static ones or a scene memory's."""
         return self._points is not None or self._memory is not None or self._flow is not None

@@ -27,7 +27,7 @@ import torch
 from torch.utils.data import Subset
 from tqdm import tqdm
 
-from ..data.dataset import WindowDataset, require_scene_points
+from ..data.dataset import WindowDataset, collate_scenes, require_scene_points
 from ..models.hst import HumanSceneTransformer
 from ..models.hst.config import cov_scales
 from ..models.registry import Forecaster
@@ -315,6 +315,51 @@ def stranger_pairs(model: Forecaster, dataset: WindowDataset | Subset, radii: Se
             keep = torch.isfinite(res["collision_strangers_predicted"])
             chance.append(res["collision_strangers_predicted"][keep].numpy())
             hit.append(res["collision_strangers_observed"][keep].numpy().astype(bool))
+    return {r: (np.concatenate(c) if c else np.zeros(0), np.concatenate(h) if h else np.zeros(0, bool))
+            for r, (c, h) in got.items()}
+
+
+def robot_pairs(model: Forecaster, dataset: WindowDataset | Subset, radii: Sequence[float],
+                batch_size: int = 64, progress: bool = True, desc: str = "pairs"
+                ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
+    """As :func:`stranger_pairs`, for the robot itself: the chance each person is within ``radius`` of the
+    robot on the path its recording carries (``meta["robot"]``, :attr:`~hstorch.data.windows.Scene.robot`)
+    at each future step where both are known, and whether they were: a robot's own case, where people
+    may keep out of its way (or not) as they do not of each other's. ValueError naming a recording of
+    ``dataset`` that carries no robot path."""
+    from torch.utils.data import DataLoader
+
+    from .collision import chances_around, check_radius
+    from .runner import BucketBatchSampler
+
+    for r in radii:
+        check_radius(r)
+    base = dataset.dataset if isinstance(dataset, Subset) else dataset
+    if missing := [ix.rec.name for ix in base.indices if not ix.has_robot]:
+        raise ValueError(f"{len(missing)} recording(s) carry no robot path (meta robot), which the robot's pairs "
+                         f"are scored on: {', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}")
+    require_scene_points(getattr(model, "cfg", None), dataset)
+    counts = base.agent_counts() if not isinstance(dataset, Subset) else base.agent_counts()[dataset.indices]
+
+    def collate(scenes: Sequence) -> tuple:
+        return collate_scenes(scenes), np.stack([sc.robot for sc in scenes]).astype(np.float64)  # [B, T, 2]
+
+    got: dict[float, tuple[list, list]] = {float(r): ([], []) for r in radii}
+    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, 256), collate_fn=collate)
+    for batch, robot in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
+        with torch.inference_mode():
+            pred = checked_prediction(model.forecast(batch), batch, model)
+        F, H = pred.means.shape[2], batch.num_hist
+        mu, tril = pred.means.double(), pred.scale_tril.double()
+        cov = (tril @ tril.transpose(-1, -2)).numpy()  # [B, A, F, M, 2, 2]
+        w = pred.probs.double().numpy()  # [B, M]
+        truth = batch.future()[:, :, :F].double().numpy()  # [B, A, F, 2]
+        centre = robot[:, H:H + F]  # [B, F, 2] the robot at the future steps (NaN: not known there)
+        for r, (chance, hit) in got.items():
+            p, dist, known = chances_around(mu.numpy(), cov, truth, centre, r)  # [B, A, F, M], [B, A, F] x 2
+            ok = known & np.isfinite(centre).all(-1)[:, None]  # [B, A, F]
+            chance.append(np.einsum("baFm,bm->baF", p, w)[ok])
+            hit.append((dist <= r)[ok])
     return {r: (np.concatenate(c) if c else np.zeros(0), np.concatenate(h) if h else np.zeros(0, bool))
             for r, (c, h) in got.items()}
 

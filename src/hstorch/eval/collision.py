@@ -124,6 +124,7 @@ MAP_RADII = (0.5, 0.6, 1.0)
 nodes' ``collision_radius``; 0.5 and 1: those docs/deploy.md measures)."""
 MAP_CLIP = 1e-6  # chances clipped to MAP_CLIP .. 1 - MAP_CLIP in the fit's log-loss (not where a map is applied)
 MAP_VERSION = 1
+PAIRS = ("strangers", "robot")  # whose chances a map is fitted on
 
 
 def _logit(p: np.ndarray) -> np.ndarray:
@@ -148,6 +149,7 @@ class CollisionMap:
     pair_steps: tuple[int, ...] = ()  # the pair-steps each radius was fitted on
     happened: tuple[float, ...] = ()  # how often they came within the radius
     fitted_on: str = ""  # what it was fitted on, in words (the model, the recordings)
+    pairs: str = "strangers"  # whose chances: "strangers" (people taken for a robot) or "robot" (the robot's own)
 
     def __post_init__(self) -> None:
         r, a, b = (np.asarray(v, dtype=np.float64) for v in (self.radii, self.a, self.b))
@@ -160,6 +162,8 @@ class CollisionMap:
             raise ValueError(f"a collision map's radii must be positive and increasing, got {r.tolist()}")
         if (b <= 0).any():
             raise ValueError(f"a collision map's b must be positive (a larger chance stays larger), got {b.tolist()}")
+        if self.pairs not in PAIRS:
+            raise ValueError(f"a collision map's pairs are {' or '.join(map(repr, PAIRS))}, got {self.pairs!r}")
 
     def coefficients(self, radius: float) -> tuple[float, float]:
         """``(a, b)`` fitted at ``radius`` (one of :attr:`radii`, to a part in a million)."""
@@ -195,7 +199,7 @@ class CollisionMap:
     def to_dict(self) -> dict:
         return {"format": "hstorch.collision_map", "version": MAP_VERSION, "radii": list(self.radii),
                 "a": list(self.a), "b": list(self.b), "pair_steps": list(self.pair_steps),
-                "happened": list(self.happened), "fitted_on": self.fitted_on}
+                "happened": list(self.happened), "fitted_on": self.fitted_on, "pairs": self.pairs}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "a collision map") -> CollisionMap:
@@ -210,7 +214,7 @@ class CollisionMap:
         try:
             return cls(tuple(map(float, d["radii"])), tuple(map(float, d["a"])), tuple(map(float, d["b"])),
                        tuple(map(int, d.get("pair_steps", ()))), tuple(map(float, d.get("happened", ()))),
-                       str(d.get("fitted_on", "")))
+                       str(d.get("fitted_on", "")), str(d.get("pairs", "strangers")))
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: {e}") from None
 
@@ -232,7 +236,8 @@ class CollisionMap:
 
     def __repr__(self) -> str:
         coef = ", ".join(f"{r:g} m: a {a:+.2f} b {b:.2f}" for r, a, b in zip(self.radii, self.a, self.b, strict=True))
-        return f"CollisionMap({coef})"
+        return f"CollisionMap({coef}; {self.pairs}' pairs)" if self.pairs == "strangers" else \
+            f"CollisionMap({coef}; the robot's pairs)"
 
 
 def as_collision_map(spec: CollisionMap | str | Path | None) -> CollisionMap | None:
@@ -265,10 +270,11 @@ def fit_map_coefficients(chance: np.ndarray, hit: np.ndarray) -> tuple[float, fl
 
 
 def fit_collision_map(pairs: dict[float, tuple[np.ndarray, np.ndarray]], fitted_on: str = "",
-                      drop_empty: bool = False) -> CollisionMap:
+                      drop_empty: bool = False, kind: str = "strangers") -> CollisionMap:
     """A :class:`CollisionMap` from the strangers' pair-steps at each radius: ``{radius: (chances,
-    came_within)}`` (:func:`~hstorch.eval.calibrate.stranger_pairs`). A radius nobody came within is
-    refused, or with ``drop_empty`` left out of the map (so long as one radius is left)."""
+    came_within)}`` (:func:`~hstorch.eval.calibrate.stranger_pairs`, or ``kind`` "robot":
+    :func:`~hstorch.eval.calibrate.robot_pairs`). A radius nobody came within is refused, or with
+    ``drop_empty`` left out of the map (so long as one radius is left)."""
     radii = sorted(r for r in pairs if not drop_empty or np.any(pairs[r][1]))
     if not radii:
         raise ValueError(f"nobody came within {max(pairs):g} m of anyone in the {len(pairs[max(pairs)][1]):,} "
@@ -276,7 +282,7 @@ def fit_collision_map(pairs: dict[float, tuple[np.ndarray, np.ndarray]], fitted_
     coef = [fit_map_coefficients(*pairs[r]) for r in radii]
     return CollisionMap(tuple(float(r) for r in radii), tuple(c[0] for c in coef), tuple(c[1] for c in coef),
                         tuple(len(pairs[r][1]) for r in radii),
-                        tuple(float(np.mean(pairs[r][1])) for r in radii), fitted_on)
+                        tuple(float(np.mean(pairs[r][1])) for r in radii), fitted_on, kind)
 
 
 def brier_skill(observed: float, brier: float) -> float | None:
