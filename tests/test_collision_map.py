@@ -187,6 +187,7 @@ def test_hst_replay_and_the_ros_nodes_take_a_map_and_refuse_one_that_misses_thei
         assert main([*base, "--out", str(tmp_path / name), "--collision-radius", "0.5", *extra]) == 0
         summaries.append(json.loads((tmp_path / name / "summary.json").read_text())["collision"])
     raw, mapped = summaries
+    assert f"of the robot on its own path (mapped through {path})" in capsys.readouterr().out
     assert mapped["mapped"] and not raw["mapped"] and mapped["observed"] == raw["observed"] > 0
     assert mapped["predicted"] < raw["predicted"]
     with pytest.raises(SystemExit, match="fitted at 0.5, 0.6 m, not at 1 m"):

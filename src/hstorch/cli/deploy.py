@@ -204,7 +204,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
           + (f", {res.collisions}" if res.collisions else ""))
     if res.collisions:
         c = json.loads(res.summary.read_text())["collision"]
-        print(f"the chance that anyone forecast comes within {c['radius']:g} m of the robot on its own path, over "
+        print(f"the chance that anyone forecast comes within {c['radius']:g} m of the robot on its own path"
+              + (f" (mapped through {args.collision_map})" if c.get("mapped") else "") + f", over "
               f"{c['steps']} prediction steps: mean {_number(c['predicted'])}, happened {_number(c['observed'])} "
               f"of the time; Brier skill {_number(c['skill'])} (1 perfect, 0 no better than that rate)")
     return 0
