@@ -20,12 +20,14 @@ import argparse
 import json
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from hstorch.data import eth_ucy
 from hstorch.data.dataset import WindowDataset
 from hstorch.eval.calibrate import stranger_pairs
-from hstorch.eval.collision import MAP_RADII, CollisionMap, fit_collision_map
-from hstorch.eval.runner import model_spec
+from hstorch.eval.collision import MAP_RADII, CollisionMap, collision_metrics, fit_collision_map
+from hstorch.eval.runner import bucketed_loader, model_spec
 from hstorch.models.hst.pretrained import load_pretrained
 
 
@@ -38,6 +40,9 @@ p.add_argument("--data-root", required=True)
 p.add_argument("--split", choices=("val", "test"), default="val")
 p.add_argument("--radii", type=radii, default=list(MAP_RADII), help="the radii the maps are fitted at")
 p.add_argument("--check", type=radii, help="the radii they are scored at, among --radii (default: all of them)")
+p.add_argument("--anyone", action="store_true",
+               help="also score the chance of any stranger on each held-out half, before and after its map (each "
+                    "mode's chance mapped, as Forecast.collision_probability maps them; a second pass of the model)")
 p.add_argument("--output-json")
 args = p.parse_args()
 args.check = args.check or args.radii
@@ -71,6 +76,27 @@ def pooled(folds: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, floa
     return out
 
 
+def anyone(model, recordings, cmap: CollisionMap, desc: str) -> dict[str, dict[str, float]]:  # noqa: ANN001
+    """The chance of any stranger within each checked radius of each robot-step, before and after ``cmap``."""
+    ds = WindowDataset(recordings, model_spec(model, eth_ucy.PROTOCOL))
+    sums = {r: np.zeros(6) for r in args.check}  # robot-steps, happened, chance, mapped, Brier, Brier mapped
+    for batch in tqdm(bucketed_loader(ds, 64, 256), desc=desc, unit="batch", leave=False):
+        with torch.inference_mode():
+            pred = model.forecast(batch)
+        F = pred.means.shape[2]
+        inputs = (pred.means, pred.scale_tril, pred.probs, batch.future()[:, :, :F], batch.future_mask()[:, :, :F])
+        for r in args.check:
+            raw = collision_metrics(*inputs, r, batch.history())
+            got = collision_metrics(*inputs, r, batch.history(), collision_map=cmap)
+            o = raw["collision_strangers_anyone_observed"].numpy()
+            c = raw["collision_strangers_anyone_predicted"].numpy()
+            m = got["collision_strangers_anyone_predicted"].numpy()
+            sums[r] += [len(o), o.sum(), c.sum(), m.sum(), ((c - o) ** 2).sum(), ((m - o) ** 2).sum()]
+    return {f"{r:g}": {"robot_steps": int(v[0]), "happened": v[1] / v[0], "chance": v[2] / v[0],
+                       "chance_mapped": v[3] / v[0], "brier": v[4] / v[0], "brier_mapped": v[5] / v[0]}
+            for r, v in sums.items()}
+
+
 def fit(got: dict[float, tuple[np.ndarray, np.ndarray]]) -> CollisionMap:
     cmap = fit_collision_map({r: got[r] for r in args.radii}, drop_empty=True)
     if len(cmap.radii) < len(args.radii):
@@ -89,6 +115,16 @@ for scene in eth_ucy.SCENES:
         folds = [figures(halves[i], maps[i]) for i in (0, 1)]
         out[scene] = {"maps": [m.to_dict() for m in maps], "folds": folds, "held_out": pooled(folds)}
         rows = out[scene]["held_out"]
+        if args.anyone:
+            anyone_folds = [anyone(model, val[i::2], maps[i], f"{scene} anyone, half {i}") for i in (0, 1)]
+            for f in anyone_folds:
+                for v in f.values():
+                    v["pair_steps"] = v["robot_steps"]  # (pooled() weighs by this)
+            out[scene]["anyone"] = pooled(anyone_folds)
+            for r, f in out[scene]["anyone"].items():
+                print(f"{scene:6s} {args.split} {r} m, any stranger: {f['pair_steps']:,} robot-steps, happened "
+                      f"{f['happened']:.4f}; chance {f['chance']:.4f} -> {f['chance_mapped']:.4f}; Brier "
+                      f"{f['brier']:.6f} -> {f['brier_mapped']:.6f}", flush=True)
     else:
         cmap = fit(pairs(model, val, f"{scene} val"))
         rows = figures(pairs(model, eth_ucy.load_split(args.data_root, scene, "test"), f"{scene} test"), cmap)

@@ -266,6 +266,12 @@ def test_hst_calibrate_fits_on_the_robots_own_pairs_where_the_recordings_carry_i
                  "--collision-radii", "1.5", "--collision-pairs", "strangers"]) == 0
     strangers = CollisionMap.load(out)
     assert strangers.pairs == "strangers" and strangers.pair_steps != robot.pair_steps
+    assert strangers.model == robot.model == "eth_ucy-zara1"
+    capsys.readouterr()
+    assert main(["eval", "--pretrained", "eth_ucy-hotel", "--files", files[0], "--collision-radius", "1.5",
+                 "--collision-map", str(out)]) == 0
+    assert f"note: {out} was fitted for eth_ucy-zara1; here it maps the chances of eth_ucy-hotel" in \
+        capsys.readouterr().err
     with pytest.raises(SystemExit, match="--collision-pairs robot: bare carries no robot path"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", files[0], bare, "--collision-map", str(out),
               "--collision-pairs", "robot"])

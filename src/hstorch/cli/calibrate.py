@@ -240,7 +240,8 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
     pairs = {r: tuple(np.concatenate([p[r][i] for p in parts]) for i in (0, 1)) for r in radii}
 
     try:
-        cmap = fit_collision_map(pairs, where, drop_empty=True, kind=kind)
+        cmap = fit_collision_map(pairs, where, drop_empty=True, kind=kind,
+                                 model=str(args.pretrained or args.checkpoint))
     except ValueError as e:
         raise SystemExit(f"hst calibrate --collision-map: {e}") from None
     if dropped := [f"{r:g} m" for r in radii if r not in cmap.radii]:

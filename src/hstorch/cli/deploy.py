@@ -71,7 +71,7 @@ def _predictor(args: argparse.Namespace, cmd: str) -> Predictor:
     kw = {"max_agents": args.max_agents, "max_gap": args.max_gap, "online_cov_scale": args.online_cov_scale,
           "scene_radius": args.scene_radius}
     if args.collision_map:
-        from ..eval.collision import CollisionMap
+        from ..eval.collision import CollisionMap, model_note
 
         try:
             kw["collision_map"] = CollisionMap.load(args.collision_map)
@@ -79,6 +79,9 @@ def _predictor(args: argparse.Namespace, cmd: str) -> Predictor:
                 kw["collision_map"].coefficients(args.collision_radius)
         except (OSError, ValueError) as e:
             raise SystemExit(f"hst {cmd} --collision-map: {e}") from None
+        if note := model_note(kw["collision_map"], args.collision_map, str(args.pretrained or args.checkpoint
+                                                                           or args.aoti)):
+            print(f"hst {cmd}: {note}", file=sys.stderr)
     if args.aoti:  # what the robot runs: the compiled package
         try:
             predictor = Predictor.from_aoti(args.aoti, dt=args.model_dt, **kw)

@@ -91,7 +91,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.collision_plot = image_out("eval --collision-plot", args.collision_plot)
     cmap = None
     if args.collision_map:
-        from ..eval.collision import CollisionMap
+        from ..eval.collision import CollisionMap, model_note
 
         if not args.collision_radius:
             raise SystemExit("hst eval: --collision-map maps the chance of a collision within --collision-radius M "
@@ -104,6 +104,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             cmap.coefficients(args.collision_radius)
         except (OSError, ValueError) as e:
             raise SystemExit(f"hst eval --collision-map: {e}") from None
+        if note := model_note(cmap, args.collision_map, str(args.pretrained or args.checkpoint or args.model)):
+            print(f"hst eval: {note}", file=sys.stderr)
     model_dt = spec_dt(args.pretrained or args.checkpoint)  # seconds per step the weights were trained on
     results = {}
     per_agent: dict[str, list] = {}  # --per-agent: each scene's tables of scored agents

@@ -150,6 +150,7 @@ class CollisionMap:
     happened: tuple[float, ...] = ()  # how often they came within the radius
     fitted_on: str = ""  # what it was fitted on, in words (the model, the recordings)
     pairs: str = "strangers"  # whose chances: "strangers" (people taken for a robot) or "robot" (the robot's own)
+    model: str = ""  # the model it was fitted for, as named to hst calibrate (a pretrained name, a file)
 
     def __post_init__(self) -> None:
         r, a, b = (np.asarray(v, dtype=np.float64) for v in (self.radii, self.a, self.b))
@@ -199,7 +200,8 @@ class CollisionMap:
     def to_dict(self) -> dict:
         return {"format": "hstorch.collision_map", "version": MAP_VERSION, "radii": list(self.radii),
                 "a": list(self.a), "b": list(self.b), "pair_steps": list(self.pair_steps),
-                "happened": list(self.happened), "fitted_on": self.fitted_on, "pairs": self.pairs}
+                "happened": list(self.happened), "fitted_on": self.fitted_on, "pairs": self.pairs,
+                "model": self.model}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "a collision map") -> CollisionMap:
@@ -214,7 +216,7 @@ class CollisionMap:
         try:
             return cls(tuple(map(float, d["radii"])), tuple(map(float, d["a"])), tuple(map(float, d["b"])),
                        tuple(map(int, d.get("pair_steps", ()))), tuple(map(float, d.get("happened", ()))),
-                       str(d.get("fitted_on", "")), str(d.get("pairs", "strangers")))
+                       str(d.get("fitted_on", "")), str(d.get("pairs", "strangers")), str(d.get("model", "")))
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: {e}") from None
 
@@ -238,6 +240,14 @@ class CollisionMap:
         coef = ", ".join(f"{r:g} m: a {a:+.2f} b {b:.2f}" for r, a, b in zip(self.radii, self.a, self.b, strict=True))
         return f"CollisionMap({coef}; {self.pairs}' pairs)" if self.pairs == "strangers" else \
             f"CollisionMap({coef}; the robot's pairs)"
+
+
+def model_note(cmap: CollisionMap, where: str, model: str) -> str | None:
+    """A note where the map ``where`` was fitted for another model than ``model`` (as named), else None."""
+    if cmap.model and model and cmap.model != model:
+        return (f"note: {where} was fitted for {cmap.model}; here it maps the chances of {model} (a map fits the "
+                "model it was fitted on: an export of the same model is fine)")
+    return None
 
 
 def as_collision_map(spec: CollisionMap | str | Path | None) -> CollisionMap | None:
@@ -270,7 +280,7 @@ def fit_map_coefficients(chance: np.ndarray, hit: np.ndarray) -> tuple[float, fl
 
 
 def fit_collision_map(pairs: dict[float, tuple[np.ndarray, np.ndarray]], fitted_on: str = "",
-                      drop_empty: bool = False, kind: str = "strangers") -> CollisionMap:
+                      drop_empty: bool = False, kind: str = "strangers", model: str = "") -> CollisionMap:
     """A :class:`CollisionMap` from the strangers' pair-steps at each radius: ``{radius: (chances,
     came_within)}`` (:func:`~hstorch.eval.calibrate.stranger_pairs`, or ``kind`` "robot":
     :func:`~hstorch.eval.calibrate.robot_pairs`). A radius nobody came within is refused, or with
@@ -282,7 +292,7 @@ def fit_collision_map(pairs: dict[float, tuple[np.ndarray, np.ndarray]], fitted_
     coef = [fit_map_coefficients(*pairs[r]) for r in radii]
     return CollisionMap(tuple(float(r) for r in radii), tuple(c[0] for c in coef), tuple(c[1] for c in coef),
                         tuple(len(pairs[r][1]) for r in radii),
-                        tuple(float(np.mean(pairs[r][1])) for r in radii), fitted_on, kind)
+                        tuple(float(np.mean(pairs[r][1])) for r in radii), fitted_on, kind, model)
 
 
 def brier_skill(observed: float, brier: float) -> float | None:
