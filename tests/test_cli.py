@@ -1023,16 +1023,18 @@ def test_a_collision_map_is_fitted_on_recordings_and_scored_on_others(tmp_path, 
         files.append(str(tmp_path / f"r{i}.parquet"))
         recording(10 + i, agents=10, frames=50).to_parquet(files[-1])
     out = tmp_path / "maps" / "map.json"
-    with pytest.raises(SystemExit, match="--collision-radii and --collision-pairs are --collision-map FILE.s"):
+    with pytest.raises(SystemExit, match="--collision-pairs and --collision-plot are --collision-map FILE.s"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-radii", "1"])
     with pytest.raises(SystemExit, match="drop --write"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files, "--collision-map", str(out),
               "--write", str(tmp_path / "m.safetensors")])
     capsys.readouterr()
+    plot = tmp_path / "map.png"
     assert main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", *files[:4], "--collision-map", str(out),
-                 "--collision-radii", "1.5", "1"]) == 0
+                 "--collision-radii", "1.5", "1", "--collision-plot", str(plot)]) == 0
     said = capsys.readouterr().out
     assert "held out: each half's map scored on the other half" in said and f"wrote {out}" in said
+    assert f"wrote {plot}" in said and plot.stat().st_size > 10_000
     from hstorch.deploy import CollisionMap
 
     cmap = CollisionMap.load(out)

@@ -275,3 +275,38 @@ def test_hst_calibrate_fits_on_the_robots_own_pairs_where_the_recordings_carry_i
     with pytest.raises(SystemExit, match="--collision-pairs robot: bare carries no robot path"):
         main(["calibrate", "--pretrained", "eth_ucy-zara1", "--files", files[0], bare, "--collision-map", str(out),
               "--collision-pairs", "robot"])
+
+
+def test_the_reliability_table_of_pairs_is_the_benchmarks_own(tmp_path):
+    """binned() of the pairs' chances and outcomes holds, per bin, the means hst eval's collision_bin*
+    figures average to; plot_collision_map draws them, a panel per radius."""
+    from hstorch import viz
+    from hstorch.eval.collision import BINS, binned
+
+    means, tril, probs, truth = scene_of_windows(5, B=6, A=6)
+    got = collision_metrics(means, tril, probs, truth, torch.ones(truth.shape[:3], dtype=torch.bool), 1.0)
+    table = binned(got["collision_predicted"].numpy(), got["collision_observed"].numpy())
+    assert sum(table[f"collision_bin{i}_n"] for i in range(len(BINS) - 1)) == len(got["collision_predicted"])
+    for i in range(len(BINS) - 1):
+        p, o = got[f"collision_bin{i}_predicted"], got[f"collision_bin{i}_observed"]
+        keep = torch.isfinite(p)
+        assert table[f"collision_bin{i}_n"] == int(keep.sum())
+        if keep.any():
+            assert table[f"collision_bin{i}_predicted"] == pytest.approx(float(p[keep].mean()))
+            assert table[f"collision_bin{i}_observed"] == pytest.approx(float(o[keep].mean()))
+        else:
+            assert f"collision_bin{i}_predicted" not in table
+    rng = np.random.default_rng(0)
+    chance = rng.uniform(0, 0.3, 5000)
+    hit = rng.uniform(size=5000) < chance / 2
+    m = CollisionMap((0.5,), (-0.7,), (1.0,))
+    panel = {"as forecast": binned(chance, hit), "mapped": binned(m(chance, 0.5), hit)}
+    lines = viz._reliability_lines(panel, "collision_bin")
+    assert set(lines) == {"as forecast", "mapped"} and len(lines["mapped"]) >= 3
+    one = viz.plot_collision_map({"within 0.5 m": panel}, tmp_path / "one.png")
+    two = viz.plot_collision_map({"within 0.5 m": panel, "within 1 m": panel}, tmp_path / "two.png")
+    from PIL import Image
+
+    assert Image.open(two).size[0] == pytest.approx(2 * Image.open(one).size[0], rel=0.05)
+    with pytest.raises(ValueError, match="no bin of 30 pairs"):
+        viz.plot_collision_map({"within 0.5 m": {"few": binned(chance[:20], hit[:20])}}, tmp_path / "none.png")

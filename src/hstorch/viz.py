@@ -168,6 +168,22 @@ def plot_collision_reliability(rows: dict[str, dict[str, float]], path: str | Pa
     return save_figure(fig, path)
 
 
+def plot_collision_map(panels: dict[str, dict[str, dict[str, float]]], path: str | Path, title: str = "") -> Path:
+    """``hst calibrate --collision-plot``: a panel per radius (``panels``: its title -> {line name: a
+    reliability table, :func:`hstorch.eval.collision.binned`}), the chances as forecast and as mapped against
+    how often the pairs came that close; as :func:`plot_collision_reliability` draws them."""
+    drawn = {k: _reliability_lines(rows, "collision_bin") for k, rows in panels.items()}
+    drawn = {k: v for k, v in drawn.items() if v}
+    if not drawn:
+        raise ValueError("no bin of 30 pairs or more to plot")
+    fig, axes = plt.subplots(1, len(drawn), figsize=(5.0 * len(drawn), 5.2), squeeze=False)
+    for ax, (label, lines) in zip(axes[0], drawn.items(), strict=True):
+        _reliability_panel(ax, lines, label)
+    fig.suptitle(title or "the chance of a collision, as forecast and as mapped", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def _reliability_lines(rows: dict[str, dict[str, float]], prefix: str) -> dict[str, list[tuple[float, float]]]:
     """Each row's bins ``<prefix><i>_predicted`` / ``_observed`` as points, bins of fewer than 30 pairs out."""
     lines = {}

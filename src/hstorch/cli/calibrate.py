@@ -13,6 +13,7 @@ from ..data.windows import WindowSpec
 from ..eval.runner import model_spec
 from ._common import (
     eth_ucy_root,
+    image_out,
     near_robot_split,
     positive,
     same_scene,
@@ -72,9 +73,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         info = src.parent / CONFIG_FILE
         record = json.loads(info.read_text()) if info.is_file() else {}
     train_cfg = record.get("train") or {}
-    if (args.collision_radii or args.collision_pairs) and not args.collision_map:
-        raise SystemExit("hst calibrate: --collision-radii and --collision-pairs are --collision-map FILE's: pass it "
-                         "too")
+    if (args.collision_radii or args.collision_pairs or args.collision_plot) and not args.collision_map:
+        raise SystemExit("hst calibrate: --collision-radii, --collision-pairs and --collision-plot are --collision-map "
+                         "FILE's: pass it too")
+    if args.collision_plot:
+        args.collision_plot = image_out("calibrate --collision-plot", args.collision_plot)
     if args.collision_map:
         other = [f for f in ("write", "grid", "cov_grid", "cov_per_step", "cov_keep_level", "from_online",
                              "output_json") if getattr(args, f)]
@@ -248,21 +251,16 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
         print(f"nobody came within {', '.join(dropped)} of anyone: the map leaves "
               f"{'it' if len(dropped) == 1 else 'them'} out (more recordings would give one)")
         radii = list(cmap.radii)
-    held: dict[float, tuple[float, float, float, float, int]] = {}  # radius: happened, chance, mapped, Brier x2
+    held: dict[float, tuple[np.ndarray, ...]] = {}  # radius: chances, the other half's map of them, came within
     empty = [r for r in radii if halves is not None and not all(p[r][1].any() for p in parts)]
     if halves is not None:
         for r in (r for r in radii if r not in empty):
-            sums = np.zeros(5)
-            for k in (0, 1):
-                m = fit_collision_map({r: parts[1 - k][r]}, kind=kind)
-                chance, hit = parts[k][r]
-                after = m(chance, r)
-                sums += [hit.sum(), chance.sum(), after.sum(), ((chance - hit) ** 2).sum(), ((after - hit) ** 2).sum()]
-            n = sum(len(p[r][1]) for p in parts)
-            held[r] = (*(sums / n), n)
-    print(f"the chance of a collision on {where}, " + (
-        "the robot on its recorded path and each person" if kind == "robot" else
-        "the pairs of strangers (each scored agent with a whole future taken for a robot on its true path)"))
+            got = [(c, fit_collision_map({r: parts[1 - k][r]}, kind=kind)(c, r), h)
+                   for k, (c, h) in enumerate(p[r] for p in parts)]
+            held[r] = tuple(np.concatenate(x) for x in zip(*got, strict=True))
+    whose = "the robot on its recorded path and each person" if kind == "robot" else "the pairs of strangers"
+    print(f"the chance of a collision on {where}, {whose}" + (
+        "" if kind == "robot" else " (each scored agent with a whole future taken for a robot on its true path)"))
     print(f"{'radius':>7}  {'pair-steps':>10}  {'happened':>8}  {'chance':>8}  {'mapped':>8}  {'a':>6}  {'b':>5}"
           + ("  held out: chance  mapped  Brier gain" if held else ""))
     for i, r in enumerate(cmap.radii):
@@ -270,11 +268,12 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
         line = (f"{r:6.3g}m  {len(hit):10,d}  {hit.mean():8.4f}  {chance.mean():8.4f}  {cmap(chance, r).mean():8.4f}"
                 f"  {cmap.a[i]:+6.2f}  {cmap.b[i]:5.2f}")
         if r in held:
-            h = held[r]
-            line += f"  {h[1]:16.4f}  {h[2]:6.4f}  {(h[3] - h[4]) / h[3] if h[3] else 0.0:+10.1%}"
+            c, after, h = held[r]
+            before, now = np.mean((c - h) ** 2), np.mean((after - h) ** 2)
+            line += f"  {c.mean():16.4f}  {after.mean():6.4f}  {(before - now) / before if before else 0.0:+10.1%}"
         print(line)
     if held:
-        worse = [f"{r:g} m" for r, h in held.items() if h[4] >= h[3]]
+        worse = [f"{r:g} m" for r, (c, after, h) in held.items() if np.mean((after - h) ** 2) >= np.mean((c - h) ** 2)]
         print("held out: each half's map scored on the other half of the recordings (even, odd)"
               + (f"; it does not help at {', '.join(worse)}: the map does not carry between your recordings there"
                  if worse else ""))
@@ -289,6 +288,19 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
     cmap.save(out)
     print(f"wrote {out}: pass it as Predictor(collision_map=...), hst serve / hst replay --collision-map, the ROS "
           "nodes' collision_map parameter, or hst eval --collision-map to score it on other recordings")
+    if args.collision_plot:
+        from ..eval.collision import binned
+        from ..viz import plot_collision_map
+
+        panels = {}
+        for r in cmap.radii:
+            c, after, h = held[r] if r in held else (pairs[r][0], cmap(pairs[r][0], r), pairs[r][1])
+            panels[f"within {r:g} m" + (", held out" if r in held else "")] = {
+                "as forecast": binned(c, h), "mapped" if r in held else "mapped (fitted on these)": binned(after, h)}
+        try:
+            print(f"wrote {plot_collision_map(panels, args.collision_plot, title=f'{where}, ' + whose)}")
+        except ValueError as e:
+            print(f"no --collision-plot: {e}")
     return 0
 
 
@@ -456,6 +468,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--collision-radii", type=positive(float), nargs="+", metavar="M",
                      help="with --collision-map: the radii to fit it at, your robot's among them (the robot's "
                           "radius plus a person's; default: 0.5 0.6 1); a map refuses any other radius")
+    cal.add_argument("--collision-plot", metavar="PNG",
+                     help="with --collision-map: a panel per radius, the chances as forecast and as mapped against "
+                          "how often the pairs came that close (held out where the recordings allow)")
     cal.add_argument("--write", help="write the model file with the chosen spread and covariance scale here")
     cal.add_argument("--output-json", help="write the scan to this JSON file")
     cal.add_argument("--every", type=positive(int), default=1,

@@ -386,14 +386,33 @@ def collision_metrics(means: torch.Tensor, scale_tril: torch.Tensor, probs: torc
         res["collision_strangers_anyone_predicted"] = flat["sa"]
         res["collision_strangers_anyone_observed"] = flat["osa"]
         res["collision_strangers_anyone_brier"] = (flat["sa"] - flat["osa"]) ** 2
-    for i, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:], strict=True)):
-        inside = (flat["p"] >= lo) & ((flat["p"] < hi) if hi < 1 else (flat["p"] <= hi))
+    for i, inside in enumerate(in_bins(flat["p"])):
         res[f"collision_bin{i}_predicted"] = torch.where(inside, flat["p"], torch.nan)
         res[f"collision_bin{i}_observed"] = torch.where(inside, flat["o"], torch.nan)
         if history is not None:
             for key, v in (("predicted", flat["p"]), ("observed", flat["o"])):
                 res[f"collision_strangers_bin{i}_{key}"] = torch.where(inside & stranger, v, torch.nan)
     return res
+
+
+def in_bins(p: torch.Tensor | np.ndarray) -> list:
+    """For each bin of :data:`BINS`, which of the chances ``p`` fall in it (the last bin holds 1)."""
+    return [(p >= lo) & ((p < hi) if hi < 1 else (p <= hi)) for lo, hi in zip(BINS[:-1], BINS[1:], strict=True)]
+
+
+def binned(chance: np.ndarray, hit: np.ndarray) -> dict[str, float]:
+    """A reliability table of pairs whose chance was ``chance`` and which did or did not come within the
+    radius (``hit``), as :func:`collision_skill` gives it for ``hst eval``: each bin's ``collision_bin<i>_n``,
+    and where it holds any, its mean chance ``_predicted`` and the share that came that close ``_observed``
+    (:func:`hstorch.viz.plot_collision_reliability` and :func:`hstorch.viz.plot_collision_map` draw them)."""
+    chance, hit = np.asarray(chance, dtype=np.float64), np.asarray(hit, dtype=np.float64)
+    out: dict[str, float] = {}
+    for i, inside in enumerate(in_bins(chance)):
+        out[f"collision_bin{i}_n"] = int(inside.sum())
+        if inside.any():
+            out[f"collision_bin{i}_predicted"] = float(chance[inside].mean())
+            out[f"collision_bin{i}_observed"] = float(hit[inside].mean())
+    return out
 
 
 def collision_skill(res: dict[str, float], counts: dict[str, int]) -> dict[str, float]:
