@@ -458,9 +458,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           "online (hst replay --online-cov-scale's summary.json, or OnlineCovScale.state_dict() "
                           "as JSON) and --write the result, for an export that carries them")
     cal.add_argument("--collision-map", metavar="JSON",
-                     help="no scan: fit a map of the strangers' chance of a collision within each of "
-                          "--collision-radii (logit(p') = a + b logit(p)) on the split's recordings and write it "
-                          "here, for Predictor(collision_map=...), hst serve, hst replay and hst eval")
+                     help="no scan: fit a map of the chance of a collision within each of --collision-radii "
+                          "(logit(p') = a + b logit(p)) on the split's recordings (the robot's pairs or the "
+                          "strangers', --collision-pairs) and write it here, for Predictor(collision_map=...), hst "
+                          "serve, hst replay, the ROS nodes and hst eval")
     cal.add_argument("--collision-pairs", choices=["robot", "strangers"],
                      help="with --collision-map: fit it on the robot's own pairs with the people, on the path its "
                           "recordings carry (the default where every one does), or on the pairs of strangers, "
