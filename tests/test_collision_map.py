@@ -139,6 +139,7 @@ def test_a_predictor_given_a_map_hands_it_to_its_forecasts(tmp_path):
     raw, got = (p.predict().collision_probability([5.0, 0.0], 1.0) for p in (plain, mapped))
     assert ((raw.per_track > 0.01) & (raw.per_track < 0.99)).any()
     assert got.mapped and mapped.predict().collision_map == CollisionMap.load(path)
+    assert repr(mapped).endswith("collision map at 1 m)") and "collision map" not in repr(plain)
     np.testing.assert_allclose(got.per_track, CollisionMap.load(path)(raw.per_track, 1.0), rtol=1e-9)
 
 

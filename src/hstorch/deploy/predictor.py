@@ -481,7 +481,9 @@ class Predictor:
             for a few (docs/performance.md has the measured speed and accuracy).
         collision_map: a :class:`~hstorch.eval.collision.CollisionMap` or its JSON file (``hst calibrate
             --collision-map``): the forecasts' ``collision_probability`` maps the chances through it. None:
-            the mixtures' own chances.
+            the mixtures' own chances. A map is fitted on the model's forecasts as they come, at the model's
+            own covariance scales: with ``online_cov_scale`` the chances move with the scales learnt, which
+            the map knows nothing of.
     """
 
     def __init__(self, model: Forecaster | str | Path, dt: float | None = None, *, num_hist: int | None = None,
@@ -550,9 +552,11 @@ class Predictor:
     def __repr__(self) -> str:
         features = "+".join(getattr(getattr(self.model, "cfg", None), "features", ()) or ("position",))
         at = "no update yet" if self.timestamp is None else f"last update at {self.timestamp:g} s"
+        mapped = "" if self.collision_map is None else \
+            f", collision map at {', '.join(f'{r:g}' for r in self.collision_map.radii)} m"
         return (f"Predictor({type(self.model).__name__}, dt {self.dt:g} s, {self.num_hist} observed -> "
                 f"{self.num_future} predicted, features {features}, {count(len(self._slot_of), 'track')} "
-                f"{_ids(list(self._slot_of))}, {at})")
+                f"{_ids(list(self._slot_of))}, {at}{mapped})")
 
     # ------------------------------------------------------------------------------------------------
     @classmethod
