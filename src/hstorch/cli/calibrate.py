@@ -226,7 +226,9 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
     from ..eval.calibrate import recording_halves, robot_pairs, stranger_pairs
     from ..eval.collision import MAP_RADII, fit_collision_map
 
-    base = ds.dataset if hasattr(ds, "dataset") else ds
+    from torch.utils.data import Subset
+
+    base = ds.dataset if isinstance(ds, Subset) else ds  # (--every: a Subset of the split's windows)
     with_path = all(ix.has_robot for ix in base.indices)
     kind = args.collision_pairs or ("robot" if with_path else "strangers")
     if kind == "robot" and not with_path:

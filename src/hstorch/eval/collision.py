@@ -134,8 +134,9 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CollisionMap:
-    """A recalibration of the chance of a collision, ``logit(p') = a + b logit(p)``, fitted on the pairs of
-    strangers of a robot's own recordings (or a benchmark's validation split) at each of ``radii``; other
+    """A recalibration of the chance of a collision, ``logit(p') = a + b logit(p)``, fitted at each of
+    ``radii`` on a robot's own recordings (or a benchmark's validation split): on the robot's own pairs with
+    the people where they carry its path, else on the pairs of strangers (``pairs``); other
     radii are refused: a map does not carry from one radius to another (``a`` interpolated linearly between
     0.5 and 1 m made the Brier score worse at 0.75 m on 2 of the 5 ETH/UCY validation splits, docs/deploy.md),
     so fit one at the robot's own. A chance of 0 or 1 stays so. ``hst calibrate --collision-map`` fits
@@ -238,8 +239,8 @@ class CollisionMap:
 
     def __repr__(self) -> str:
         coef = ", ".join(f"{r:g} m: a {a:+.2f} b {b:.2f}" for r, a, b in zip(self.radii, self.a, self.b, strict=True))
-        return f"CollisionMap({coef}; {self.pairs}' pairs)" if self.pairs == "strangers" else \
-            f"CollisionMap({coef}; the robot's pairs)"
+        whose = "strangers'" if self.pairs == "strangers" else "the robot's"
+        return f"CollisionMap({coef}; {whose} pairs)"
 
 
 def model_note(cmap: CollisionMap, where: str, model: str) -> str | None:
