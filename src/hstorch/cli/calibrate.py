@@ -222,11 +222,10 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
     two recordings or more, first a held-out check: fitted on half the recordings (even, odd), scored on
     the other half."""
     import numpy as np
+    from torch.utils.data import Subset
 
     from ..eval.calibrate import recording_halves, robot_pairs, stranger_pairs
     from ..eval.collision import MAP_RADII, fit_collision_map
-
-    from torch.utils.data import Subset
 
     base = ds.dataset if isinstance(ds, Subset) else ds  # (--every: a Subset of the split's windows)
     with_path = all(ix.has_robot for ix in base.indices)
