@@ -629,6 +629,7 @@ def test_replay_scores_the_chance_of_a_collision_on_the_robots_own_path(tmp_path
     assert table.loc[past, "chance"].isna().all() and table.loc[~past, "chance"].notna().all()
     summary = json.loads(res.summary.read_text())["collision"]
     assert summary["radius"] == 0.5 and summary["steps"] == int((~past).sum())
+    assert res.collision_plot == tmp_path / "r" / "collisions.png" and res.collision_plot.stat().st_size > 10_000
     assert summary["observed"] == pytest.approx(table.loc[~past, "happened"].mean())
     assert summary["skill"] > 0.3
     rec.to_parquet(tmp_path / "cross.parquet")

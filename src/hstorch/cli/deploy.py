@@ -204,7 +204,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
           + (f", {res.cov_scales}, {res.cov_scale_plot}" if res.cov_scales else "")
           + (f", {res.bag} (/hst/forecast, /hst/people)" if res.bag else "")
           + (f", {res.page} (open it in a browser)" if res.page else "")
-          + (f", {res.collisions}" if res.collisions else ""))
+          + (f", {res.collisions}" if res.collisions else "")
+          + (f", {res.collision_plot}" if res.collision_plot else ""))
     if res.collisions:
         c = json.loads(res.summary.read_text())["collision"]
         print(f"the chance that anyone forecast comes within {c['radius']:g} m of the robot on its own path"

@@ -34,6 +34,7 @@ class ReplayResult:
     bag: Path | None = None  # the forecasts and people as MarkerArrays (a rosbag2 folder or a ROS 1 .bag)
     page: Path | None = None  # HTML: every prediction (or html_frames of them), to scrub through in a browser
     collisions: Path | None = None  # CSV: the chance of a collision on the robot's own path, and what happened
+    collision_plot: Path | None = None  # PNG: that chance against how often it happened (a reliability diagram)
 
 
 def frames_of(recording: Recording) -> list[tuple[float, dict]]:
@@ -318,10 +319,13 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     else:  # likewise an earlier replay's scales
         for name in ("cov_scales.csv", "cov_scales.png"):
             (out / name).unlink(missing_ok=True)
-    collisions_csv, collision = None, None
+    collisions_csv, collision, collision_png = None, None, None
+    (out / "collisions.png").unlink(missing_ok=True)  # (an earlier replay's: this one draws its own, or none)
     if truth is not None:
         collisions_csv, collision = _write_collisions(collided, out, collision_radius)
         collision["mapped"] = getattr(predictor, "collision_map", None) is not None
+        collision_png = _plot_collisions(collisions_csv, out / "collisions.png", collision_radius, recording.name,
+                                         collision["mapped"])
     else:  # likewise an earlier replay's
         (out / "collisions.csv").unlink(missing_ok=True)
     summary = {
@@ -342,7 +346,7 @@ def replay(recording: Recording, predictor: Predictor, out: str | Path, every: i
     sum_path = out / "summary.json"
     sum_path.write_text(json.dumps(summary, indent=2) + "\n")
     return ReplayResult(pred_path, sum_path, gif, len(stream), predict_ms, scales_csv, scales_png, written, page,
-                        collisions_csv)
+                        collisions_csv, collision_png)
 
 
 def _write_collisions(parts: list[pd.DataFrame], out: Path, radius: float) -> tuple[Path, dict]:
@@ -361,6 +365,21 @@ def _write_collisions(parts: list[pd.DataFrame], out: Path, radius: float) -> tu
         rate, brier = float(o.mean()), float(np.mean((p - o) ** 2))
         figures = {"predicted": float(p.mean()), "observed": rate, "brier": brier, "skill": brier_skill(rate, brier)}
     return path, {"radius": float(radius), "steps": int(len(o)), **figures}  # (None, not NaN: JSON holds no NaN)
+
+
+def _plot_collisions(table_path: Path, path: Path, radius: float, name: str, mapped: bool) -> Path | None:
+    """``out/collisions.png``: the chance of anyone within ``radius`` of the robot, by bins of it, against
+    how often anyone was (:func:`hstorch.viz.plot_collision_map`); None where no bin holds 30 steps."""
+    from ..eval.collision import binned
+    from ..viz import plot_collision_map
+
+    table = pd.read_csv(table_path).dropna(subset=["chance"])
+    rows = {"mapped" if mapped else "as forecast": binned(table["chance"].to_numpy(), table["happened"].to_numpy())}
+    try:
+        return plot_collision_map({f"within {radius:g} m": rows}, path, title=f"{name}: the robot on its own path",
+                                  who="anyone")
+    except ValueError:  # too few steps for a bin of 30
+        return None
 
 
 def _write_scales(log: list[tuple[float, np.ndarray, np.ndarray]], out: Path, dt: float) -> tuple[Path, Path]:
