@@ -115,6 +115,21 @@ def test_nobody_walks_through_a_wall(truth):
     assert not crossed.any()
 
 
+def test_people_keep_out_of_the_robots_way_only_when_told_to(truth):
+    """robot_repulsion: with the people's own strength, nobody comes within 0.3 m of the robot's centre, as
+    people of the same seed's crowd that ignores it (the benchmark's) do; 0 leaves the crowd as it was."""
+    def near(t: pd.DataFrame, rec: Recording, r: float) -> float:
+        robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])
+        return float((np.hypot(t.x - robot[0], t.y - robot[1]) < r).mean())
+
+    avoid = crowd.make_crowd_recording(5, crowd.CrowdConfig(duration_s=90.0, robot_repulsion=2.0))
+    plain = crowd.make_crowd_recording(5, crowd.CrowdConfig(duration_s=90.0))
+    ta, tp = pd.DataFrame(avoid.meta["truth"]), pd.DataFrame(plain.meta["truth"])
+    assert near(ta, avoid, 0.3) == 0 < near(tp, plain, 0.3)
+    same = crowd.make_crowd_recording(5, crowd.CrowdConfig(duration_s=90.0, robot_repulsion=0.0))
+    pd.testing.assert_frame_equal(same.tracks, plain.tracks)
+
+
 def test_people_appear_close_to_the_robot_and_stop(rec, truth):
     robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])
     first = rec.tracks.sort_values("frame").groupby("agent_id").first()

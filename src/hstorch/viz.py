@@ -212,7 +212,8 @@ def _reliability_panel(ax: plt.Axes, lines: dict[str, list[tuple[float, float]]]
     ax.set_ylim(lo, 1)
     ax.set_aspect("equal")
     ax.grid(alpha=0.3, which="both")
-    ax.set_xlabel(f"predicted chance that {who} comes within the radius")
+    ax.set_xlabel(f"predicted chance that {who} comes within the radius"
+                  + (" of the robot" if who == "the person" else ""))
     ax.set_ylabel("share of those pairs that did" if who == "the other person" else "share of those that did")
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(title, fontsize=9)

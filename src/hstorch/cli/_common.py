@@ -75,6 +75,17 @@ def whole_number(text: str) -> int:
     return value
 
 
+def non_negative(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
+    return value
+
+
 def positive(kind: type) -> Callable[[str], int | float]:
     """An argparse type: a number of ``kind`` above zero."""
     def parse(text: str) -> int | float:

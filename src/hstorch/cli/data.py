@@ -12,7 +12,15 @@ from ..data import eth_ucy
 from ..data.readers import READERS, quiet_jump_warning, read_recording, recording_files
 from ..data.rosbag import is_rosbag, read_rosbag
 from ..data.schema import DataFormatError, split_at_jumps
-from ._common import map_topic_flags, positive, scene_points_file, scene_points_flags, whole_number, with_scene_points
+from ._common import (
+    map_topic_flags,
+    non_negative,
+    positive,
+    scene_points_file,
+    scene_points_flags,
+    whole_number,
+    with_scene_points,
+)
 
 
 def cmd_convert_jrdb(args: argparse.Namespace) -> int:
@@ -239,7 +247,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
             splits[name] = n
     if not sum(splits.values()):
         raise SystemExit("hst data synth: --train, --val and --test are all 0: nothing to write")
-    cfg = CrowdConfig(duration_s=args.minutes * 60.0, random_hall=args.halls == "random")
+    cfg = CrowdConfig(duration_s=args.minutes * 60.0, random_hall=args.halls == "random",
+                      robot_repulsion=args.robot_repulsion)
     written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
     for split, files in written.items():
         print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}"
@@ -332,6 +341,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="benchmark: every recording in the benchmark's 20 m x 14 m hall (default); random: "
                          "each in a hall of its own random shape (12-28 m by 10-18 m, 2-4 doors, 1-3 partitions, "
                          "drawn from its seed), for models that read walls to learn walls, not one hall")
+    sy.add_argument("--robot-repulsion", type=non_negative, default=0.0, metavar="S",
+                    help="how strongly people keep out of the robot's way (its repulsion, as a person's is 2; "
+                         "default 0: they walk as if it were not there, the benchmark)")
     sy.add_argument("--rosbag", metavar="DIR", help="also write each recording as a ROS 1 bag under DIR/<split>/, "
                                                     "as a robot would log it, the hall's walls as a map on /map "
                                                     "(the ros extra)")

@@ -11,8 +11,9 @@ People walk through a hall, seen by a robot that stands in it. Every assumption 
   partition, walks a shortest path round the walls (a visibility graph over the wall corners) to a stop
   point, waits there 1-6 s, and then walks to an exit door. Walking is a social-force model: a pull to
   the personal preferred speed (0.8-1.6 m/s) towards the next path corner with a relaxation time of 0.5 s,
-  exponential repulsion from other people and from walls. People also stop at random (1-4 s, about once
-  every 50 s) and start again.
+  exponential repulsion from other people and from walls (not from the robot, unless
+  ``CrowdConfig.robot_repulsion``). People also stop at random (1-4 s, about once every 50 s) and start
+  again.
 * **Intent shows in the body.** The body turns towards the walking direction with a lag of about 0.3 s.
   The head looks at a point about 1.5 s ahead on the person's path, so it turns before the body does at
   corners and before setting off after a stop (people look, wait about 0.6 s, then go). The skeleton
@@ -376,6 +377,10 @@ class CrowdConfig:
     random_hall: bool = False
     """Each recording in a hall of its own random shape (:func:`random_hall`, drawn from the recording's seed)
     instead of the benchmark's hall."""
+    robot_repulsion: float = 0.0
+    """How strongly people keep out of the standing robot's way: the strength of its exponential repulsion,
+    of the same form as a person's (2.0, the people's own: the robot taken for one more person to walk
+    round; 0, the benchmark's: they walk as if it were not there)."""
 
 
 @dataclass
@@ -493,6 +498,12 @@ class CrowdSimulator:
         heading = vel / np.maximum(np.linalg.norm(vel, axis=-1, keepdims=True), 1e-6)
         ahead = 0.5 + 0.5 * np.clip(-(n * heading[:, None]).sum(-1), 0, 1)
         force += ((2.0 * np.exp((0.6 - r) / 0.3) * ahead)[..., None] * n).sum(1)
+        if cfg.robot_repulsion:  # the robot, where people keep out of its way as they do of each other's
+            dr = pos - self.robot  # [N, 2]
+            rr = np.linalg.norm(dr, axis=-1)
+            nr = dr / np.maximum(rr, 1e-9)[:, None]
+            ahead_r = 0.5 + 0.5 * np.clip(-(nr * heading).sum(-1), 0, 1)
+            force += (cfg.robot_repulsion * np.exp((0.6 - rr) / 0.3) * ahead_r)[:, None] * nr
         # walls
         diff, dist = _closest_on_walls(pos, self.hall.wall_array)  # [N, S, 2], [N, S]
         force += ((3.0 * np.exp((0.3 - dist) / 0.15))[..., None] * diff / np.maximum(dist, 1e-9)[..., None]).sum(1)
