@@ -1,4 +1,5 @@
-"""``hst calibrate``: an HST's mode spread and covariance scales chosen on a validation split."""
+"""``hst calibrate``: an HST's mode spread and covariance scales chosen on a validation split; with
+``--collision-map``, a map of its chance of a collision fitted there instead."""
 
 from __future__ import annotations
 
@@ -422,7 +423,8 @@ def _calibrate_per_step(model, fc, halves, spread: float, level: float, own: tup
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """The command's arguments, on the ``hst`` parser's subcommands ``sub``."""
     cal = sub.add_parser("calibrate", help="choose an HST's mode spread (by minADE) and covariance scale (by NLL) "
-                                           "on a validation split")
+                                           "on a validation split, or fit a map of its chance of a collision "
+                                           "(--collision-map)")
     cal.add_argument("--checkpoint", help="an HST run folder, checkpoint folder or model.safetensors")
     cal.add_argument("--pretrained", help="a shipped model (`hst models`): eth_ucy-<scene>, crowd-<inputs>")
     cal.add_argument("--dataset", choices=["eth_ucy", "table", "jrdb", "crowd"],
