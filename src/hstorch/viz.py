@@ -158,30 +158,36 @@ def plot_collision_reliability(rows: dict[str, dict[str, float]], path: str | Pa
     panels = {k: v for k, v in panels.items() if v}
     if not panels:
         raise ValueError("no collision_bin* figures to plot: evaluate with hst eval --collision-radius")
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 5.5), squeeze=False)
     title = title or "calibration of the chance of a collision"
-    for ax, (label, lines) in zip(axes[0], panels.items(), strict=True):
-        _reliability_panel(ax, lines, label if len(panels) > 1 else title)
-    if len(panels) > 1:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return save_figure(fig, path)
+    if len(panels) == 1:  # the one panel under the title
+        return _reliability_figure({title: next(iter(panels.values()))}, path)
+    return _reliability_figure(panels, path, title)
 
 
 def plot_collision_map(panels: dict[str, dict[str, dict[str, float]]], path: str | Path, title: str = "",
-                       who: str = "the other person") -> Path:
+                       xlabel: str = "predicted chance that the other person comes within the radius",
+                       ylabel: str = "share of those pairs that did") -> Path:
     """``hst calibrate --collision-plot``: a panel per radius (``panels``: its title -> {line name: a
     reliability table, :func:`hstorch.eval.collision.binned`}), the chances as forecast and as mapped against
-    how often the pairs came that close; as :func:`plot_collision_reliability` draws them (``who``: whose
-    chance, in the axis label; ``hst replay``'s is anyone's)."""
+    how often the pairs came that close; as :func:`plot_collision_reliability` draws them (``xlabel``,
+    ``ylabel``: whose chance it is, the robot's pairs' or ``hst replay``'s chance of anyone)."""
     drawn = {k: _reliability_lines(rows, "collision_bin") for k, rows in panels.items()}
     drawn = {k: v for k, v in drawn.items() if v}
     if not drawn:
         raise ValueError("no bin of 30 pairs or more to plot")
-    fig, axes = plt.subplots(1, len(drawn), figsize=(5.0 * len(drawn), 5.2), squeeze=False)
-    for ax, (label, lines) in zip(axes[0], drawn.items(), strict=True):
-        _reliability_panel(ax, lines, label, who)
-    fig.suptitle(title or "the chance of a collision, as forecast and as mapped", fontsize=10)
+    return _reliability_figure(drawn, path, title or "the chance of a collision, as forecast and as mapped",
+                               xlabel, ylabel)
+
+
+def _reliability_figure(panels: dict[str, dict[str, list[tuple[float, float]]]], path: str | Path,
+                        title: str = "", xlabel: str = "predicted chance that the other person comes within the "
+                        "radius", ylabel: str = "share of those pairs that did") -> Path:
+    """A reliability panel per entry of ``panels`` (its title -> lines), side by side, ``title`` over them."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 5.5), squeeze=False)
+    for ax, (label, lines) in zip(axes[0], panels.items(), strict=True):
+        _reliability_panel(ax, lines, label, xlabel, ylabel)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -199,8 +205,8 @@ def _reliability_lines(rows: dict[str, dict[str, float]], prefix: str) -> dict[s
     return lines
 
 
-def _reliability_panel(ax: plt.Axes, lines: dict[str, list[tuple[float, float]]], title: str,
-                       who: str = "the other person") -> None:
+def _reliability_panel(ax: plt.Axes, lines: dict[str, list[tuple[float, float]]], title: str, xlabel: str,
+                       ylabel: str) -> None:
     lo = 1e-4
     ax.plot([lo, 1], [lo, 1], ":", color="k", lw=1, label="calibrated")
     for name, pts in lines.items():
@@ -212,9 +218,8 @@ def _reliability_panel(ax: plt.Axes, lines: dict[str, list[tuple[float, float]]]
     ax.set_ylim(lo, 1)
     ax.set_aspect("equal")
     ax.grid(alpha=0.3, which="both")
-    ax.set_xlabel(f"predicted chance that {who} comes within the radius"
-                  + (" of the robot" if who == "the person" else ""))
-    ax.set_ylabel("share of those pairs that did" if who == "the other person" else "share of those that did")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(title, fontsize=9)
     ax.text(0.95, 2e-4, "below the diagonal: too high", ha="right", va="bottom", fontsize=7, color="0.4")

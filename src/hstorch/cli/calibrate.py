@@ -300,8 +300,10 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
             panels[f"within {r:g} m" + (", held out" if r in held else "")] = {
                 "as forecast": binned(c, h), "mapped" if r in held else "mapped (fitted on these)": binned(after, h)}
         try:
+            whom = "the person comes within the radius of the robot" if kind == "robot" else \
+                "the other person comes within the radius"
             drawn = plot_collision_map(panels, args.collision_plot, title=f"{where}, {whose}",
-                                       who="the person" if kind == "robot" else "the other person")
+                                       xlabel=f"predicted chance that {whom}")
             print(f"wrote {drawn}")
         except ValueError as e:
             print(f"no --collision-plot: {e}")

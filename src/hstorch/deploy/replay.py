@@ -377,7 +377,8 @@ def _plot_collisions(table_path: Path, path: Path, radius: float, name: str, map
     rows = {"mapped" if mapped else "as forecast": binned(table["chance"].to_numpy(), table["happened"].to_numpy())}
     try:
         return plot_collision_map({f"within {radius:g} m": rows}, path, title=f"{name}: the robot on its own path",
-                                  who="anyone")
+                                  xlabel="predicted chance that anyone comes within the radius of the robot",
+                                  ylabel="share of those prediction steps where anyone did")
     except ValueError:  # too few steps for a bin of 30
         return None
 

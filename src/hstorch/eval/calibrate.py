@@ -327,10 +327,7 @@ def robot_pairs(model: Forecaster, dataset: WindowDataset | Subset, radii: Seque
     at each future step where both are known, and whether they were: a robot's own case, where people
     may keep out of its way (or not) as they do not of each other's. ValueError naming a recording of
     ``dataset`` that carries no robot path."""
-    from torch.utils.data import DataLoader
-
     from .collision import chances_around, check_radius
-    from .runner import BucketBatchSampler
 
     for r in radii:
         check_radius(r)
@@ -339,14 +336,13 @@ def robot_pairs(model: Forecaster, dataset: WindowDataset | Subset, radii: Seque
         raise ValueError(f"{len(missing)} recording(s) carry no robot path (meta robot), which the robot's pairs "
                          f"are scored on: {', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}")
     require_scene_points(getattr(model, "cfg", None), dataset)
-    counts = base.agent_counts() if not isinstance(dataset, Subset) else base.agent_counts()[dataset.indices]
 
     def collate(scenes: Sequence) -> tuple:
         return collate_scenes(scenes), np.stack([sc.robot for sc in scenes]).astype(np.float64)  # [B, T, 2]
 
     got: dict[float, tuple[list, list]] = {float(r): ([], []) for r in radii}
-    loader = DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, 256), collate_fn=collate)
-    for batch, robot in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
+    for batch, robot in tqdm(bucketed_loader(dataset, batch_size, collate=collate), desc=desc, unit="batch",
+                             disable=not progress, leave=False):
         with torch.inference_mode():
             pred = checked_prediction(model.forecast(batch), batch, model)
         F, H = pred.means.shape[2], batch.num_hist

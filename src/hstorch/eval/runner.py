@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -61,13 +61,15 @@ def model_spec(model: object, spec: WindowSpec) -> WindowSpec:
 
 
 def bucketed_loader(dataset: WindowDataset | Subset, batch_size: int = 64, agent_budget: int | None = 256,
-                    with_keys: bool = False) -> DataLoader:
+                    with_keys: bool = False, collate: Callable[[Sequence[Scene]], object] | None = None
+                    ) -> DataLoader:
     """Batches of windows with similar agent counts (:class:`BucketBatchSampler`), in a fixed order; with
-    ``with_keys``, each batch with its windows' ``(recording, timestamp, agent_ids)``, in batch order."""
+    ``with_keys``, each batch with its windows' ``(recording, timestamp, agent_ids)``, in batch order;
+    ``collate``: what makes a batch of the scenes instead (:func:`collate_scenes`)."""
     counts = dataset.agent_counts() if isinstance(dataset, WindowDataset) else \
         dataset.dataset.agent_counts()[dataset.indices]
     return DataLoader(dataset, batch_sampler=BucketBatchSampler(counts, batch_size, agent_budget),
-                      collate_fn=_collate_with_keys if with_keys else collate_scenes,
+                      collate_fn=collate or (_collate_with_keys if with_keys else collate_scenes),
                       generator=torch.Generator().manual_seed(0))
 
 
