@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from hstorch.data import eth_ucy
 from hstorch.data.dataset import WindowDataset
-from hstorch.eval.calibrate import stranger_pairs
+from hstorch.eval.calibrate import held_out_maps, stranger_pairs
 from hstorch.eval.collision import MAP_RADII, CollisionMap, collision_metrics, fit_collision_map
 from hstorch.eval.runner import bucketed_loader, model_spec
 from hstorch.models.hst.pretrained import load_pretrained
@@ -55,24 +55,19 @@ def pairs(model, recordings, desc: str) -> dict[float, tuple[np.ndarray, np.ndar
     return stranger_pairs(model, WindowDataset(recordings, model_spec(model, eth_ucy.PROTOCOL)), every, desc=desc)
 
 
-def figures(got: dict[float, tuple[np.ndarray, np.ndarray]], cmap: CollisionMap) -> dict[str, dict[str, float]]:
-    out = {}
-    for r in args.check:
-        chance, hit = got[r]
-        after = cmap(chance, r)
-        out[f"{r:g}"] = {"pair_steps": int(len(hit)), "happened": float(hit.mean()), "chance": float(chance.mean()),
-                         "chance_mapped": float(after.mean()), "brier": float(np.mean((chance - hit) ** 2)),
-                         "brier_mapped": float(np.mean((after - hit) ** 2))}
-    return out
+def figures(chance: np.ndarray, after: np.ndarray, hit: np.ndarray) -> dict[str, float]:
+    return {"pair_steps": int(len(hit)), "happened": float(hit.mean()), "chance": float(chance.mean()),
+            "chance_mapped": float(after.mean()), "brier": float(np.mean((chance - hit) ** 2)),
+            "brier_mapped": float(np.mean((after - hit) ** 2))}
 
 
 def pooled(folds: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
-    """The two held-out halves' figures, pooled over their pair-steps."""
+    """The two held-out halves' figures, pooled over their robot-steps."""
     out = {}
     for r in folds[0]:
-        n = sum(f[r]["pair_steps"] for f in folds)
-        out[r] = {k: sum(f[r][k] * f[r]["pair_steps"] for f in folds) / n for k in folds[0][r] if k != "pair_steps"}
-        out[r]["pair_steps"] = n
+        n = sum(f[r]["robot_steps"] for f in folds)
+        out[r] = {k: sum(f[r][k] * f[r]["robot_steps"] for f in folds) / n for k in folds[0][r] if k != "robot_steps"}
+        out[r]["robot_steps"] = n
     return out
 
 
@@ -97,37 +92,28 @@ def anyone(model, recordings, cmap: CollisionMap, desc: str) -> dict[str, dict[s
             for r, v in sums.items()}
 
 
-def fit(got: dict[float, tuple[np.ndarray, np.ndarray]]) -> CollisionMap:
-    cmap = fit_collision_map({r: got[r] for r in args.radii}, drop_empty=True)
-    if len(cmap.radii) < len(args.radii):
-        print(f"(nobody came within {', '.join(f'{r:g}' for r in args.radii if r not in cmap.radii)} m here: the map "
-              "leaves it out)")
-    return cmap
-
 
 out = {}
 for scene in eth_ucy.SCENES:
     model = load_pretrained(f"eth_ucy-{scene}").eval()
     val = eth_ucy.load_split(args.data_root, scene, "val")
     if args.split == "val":
-        halves = [pairs(model, val[i::2], f"{scene} val half {i}") for i in (0, 1)]
-        maps = [fit(halves[1 - i]) for i in (0, 1)]
-        folds = [figures(halves[i], maps[i]) for i in (0, 1)]
-        out[scene] = {"maps": [m.to_dict() for m in maps], "folds": folds, "held_out": pooled(folds)}
-        rows = out[scene]["held_out"]
-        if args.anyone:
-            anyone_folds = [anyone(model, val[i::2], maps[i], f"{scene} anyone, half {i}") for i in (0, 1)]
-            for f in anyone_folds:
-                for v in f.values():
-                    v["pair_steps"] = v["robot_steps"]  # (pooled() weighs by this)
-            out[scene]["anyone"] = pooled(anyone_folds)
+        held, maps = held_out_maps([pairs(model, val[i::2], f"{scene} val half {i}") for i in (0, 1)], args.radii)
+        if missing := [f"{r:g}" for r in args.check if r not in held]:
+            print(f"({scene}: in a half nobody came within {', '.join(missing)} m: no held-out figures there)")
+        rows = {f"{r:g}": figures(*held[r]) for r in args.check if r in held}
+        out[scene] = {"maps": [m.to_dict() for m in maps], "held_out": rows}
+        if args.anyone and maps:
+            out[scene]["anyone"] = pooled([anyone(model, val[i::2], maps[i], f"{scene} anyone, half {i}")
+                                           for i in (0, 1)])
             for r, f in out[scene]["anyone"].items():
-                print(f"{scene:6s} {args.split} {r} m, any stranger: {f['pair_steps']:,} robot-steps, happened "
+                print(f"{scene:6s} {args.split} {r} m, any stranger: {f['robot_steps']:,} robot-steps, happened "
                       f"{f['happened']:.4f}; chance {f['chance']:.4f} -> {f['chance_mapped']:.4f}; Brier "
                       f"{f['brier']:.6f} -> {f['brier_mapped']:.6f}", flush=True)
     else:
-        cmap = fit(pairs(model, val, f"{scene} val"))
-        rows = figures(pairs(model, eth_ucy.load_split(args.data_root, scene, "test"), f"{scene} test"), cmap)
+        cmap = fit_collision_map(pairs(model, val, f"{scene} val"), drop_empty=True)
+        test = pairs(model, eth_ucy.load_split(args.data_root, scene, "test"), f"{scene} test")
+        rows = {f"{r:g}": figures(test[r][0], cmap(test[r][0], r), test[r][1]) for r in args.check if r in cmap.radii}
         out[scene] = {"map": cmap.to_dict(), **rows}
     for r, f in rows.items():
         print(f"{scene:6s} {args.split} {r} m: {f['pair_steps']:,} stranger pair-steps, happened {f['happened']:.4f}; "
@@ -135,7 +121,7 @@ for scene in eth_ucy.SCENES:
               f"{f['brier_mapped']:.6f}", flush=True)
 if args.split == "val":
     for r in args.check:
-        held = [out[s]["held_out"][f"{r:g}"] for s in out]
+        held = [out[s]["held_out"][f"{r:g}"] for s in out if f"{r:g}" in out[s]["held_out"]]
         better = sum(f["brier_mapped"] < f["brier"] for f in held)
         toward = sum(abs(f["chance_mapped"] - f["happened"]) < abs(f["chance"] - f["happened"]) for f in held)
         print(f"held out, {r:g} m: Brier better on {better} of 5, the mean chance nearer what happened on {toward} "

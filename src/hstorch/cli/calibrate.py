@@ -225,7 +225,7 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
     import numpy as np
     from torch.utils.data import Subset
 
-    from ..eval.calibrate import recording_halves, robot_pairs, stranger_pairs
+    from ..eval.calibrate import held_out_maps, recording_halves, robot_pairs, stranger_pairs
     from ..eval.collision import MAP_RADII, fit_collision_map
 
     base = ds.dataset if isinstance(ds, Subset) else ds  # (--every: a Subset of the split's windows)
@@ -253,13 +253,9 @@ def _fit_collision_map(args: argparse.Namespace, model, ds, where: str) -> int: 
         print(f"nobody came within {', '.join(dropped)} of anyone: the map leaves "
               f"{'it' if len(dropped) == 1 else 'them'} out (more recordings would give one)")
         radii = list(cmap.radii)
-    held: dict[float, tuple[np.ndarray, ...]] = {}  # radius: chances, the other half's map of them, came within
-    empty = [r for r in radii if halves is not None and not all(p[r][1].any() for p in parts)]
-    if halves is not None:
-        for r in (r for r in radii if r not in empty):
-            got = [(c, fit_collision_map({r: parts[1 - k][r]}, kind=kind)(c, r), h)
-                   for k, (c, h) in enumerate(p[r] for p in parts)]
-            held[r] = tuple(np.concatenate(x) for x in zip(*got, strict=True))
+    # radius: chances, the other half's map of them, came within
+    held = held_out_maps(parts, radii, kind)[0] if halves is not None else {}
+    empty = [r for r in radii if halves is not None and r not in held]
     whose = "the robot on its recorded path and each person" if kind == "robot" else "the pairs of strangers"
     print(f"the chance of a collision on {where}, {whose}" + (
         "" if kind == "robot" else " (each scored agent with a whole future taken for a robot on its true path)"))

@@ -360,6 +360,24 @@ def robot_pairs(model: Forecaster, dataset: WindowDataset | Subset, radii: Seque
             for r, (c, h) in got.items()}
 
 
+def held_out_maps(parts: Sequence[dict[float, tuple[np.ndarray, np.ndarray]]], radii: Sequence[float],
+                  kind: str = "strangers") -> tuple[dict[float, tuple[np.ndarray, ...]], list]:
+    """The held-out check of a :class:`~.collision.CollisionMap` on two halves of a dataset's pairs
+    (``parts``: :func:`stranger_pairs` or :func:`robot_pairs` of each half): each half's chances mapped by
+    the map fitted on the other half, the halves pooled, ``{radius: (chances, mapped, came_within)}``, at
+    the ``radii`` where someone came that close in both halves; and the two maps (the first scores half 0,
+    fitted on half 1). Empty, and no maps, where no radius has both."""
+    from .collision import fit_collision_map
+
+    both = [r for r in radii if all(p[r][1].any() for p in parts)]
+    if not both:
+        return {}, []
+    maps = [fit_collision_map({r: parts[1 - k][r] for r in both}, kind=kind) for k in (0, 1)]
+    held = {r: tuple(np.concatenate(x) for x in zip(*[(parts[k][r][0], maps[k](parts[k][r][0], r), parts[k][r][1])
+                                                      for k in (0, 1)], strict=True)) for r in both}
+    return held, maps
+
+
 def recording_halves(dataset: WindowDataset | Subset) -> tuple[Subset, Subset] | None:
     """The windows of ``dataset`` in two halves by recording (even and odd in its order), for a held-out
     check; None unless both halves have windows."""
