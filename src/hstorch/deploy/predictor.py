@@ -266,8 +266,9 @@ class Forecast(Mapping[Hashable, TrackForecast]):
         --collision-radius`` measures them on a robot's own logs. A predictor given a ``collision_map``
         (:class:`~hstorch.eval.collision.CollisionMap`, ``hst calibrate --collision-map``, fitted on
         recordings of the place) maps them through it, and refuses a radius it was not fitted for; ``raw``:
-        the mixtures' own chances all the same. Through a map the chance of anyone ran low wherever it was
-        measured (3% to 19% on the ETH/UCY validation strangers): keep a margin where that matters."""
+        the mixtures' own chances all the same. Through a map the chance of anyone ran 3% to 19% low on the
+        ETH/UCY validation strangers, held out (within 4% low to 7% high on crowds that keep out of the
+        robot's way): keep a margin where that matters."""
         return collision_risk(self.times, self.track_ids, self.means, self.covariances, self.weights, robot,
                               radius, times, None if raw else self.collision_map)
 
