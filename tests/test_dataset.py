@@ -87,7 +87,7 @@ def test_a_model_that_reads_scene_points_is_refused_recordings_without_them():
     named = r"hold none \(meta scene_points\): demo-seed2 \(hstorch.data.synthetic\)\. Give each"
     with pytest.raises(ValueError, match=named):
         require_scene_points(reads, ds)
-    with pytest.raises(ValueError, match="demo-seed2"):
+    with pytest.raises(ValueError, match="demo-seed2.*--map-topic /map"):  # (and how a bag's map gives them)
         require_scene_points(reads, None, Subset(ds, [0, len(ds) - 1]))  # the last window is bare's
     require_scene_points(reads, Subset(ds, list(ds.windows_of(0))))  # with_walls' windows alone
     require_scene_points(HSTConfig(), ds)  # a model without a scene encoder reads none

@@ -176,7 +176,8 @@ def require_scene_points(cfg: object, *datasets: WindowDataset | Subset | None) 
         shown = ", ".join(names[:5]) + (f", ... ({len(names)} in all)" if len(names) > 5 else "")
         raise ValueError(f"this model reads static scene points (HSTConfig.scene_encoder='points'), and these "
                          f"recordings hold none (meta scene_points): {shown}. Give each its walls or map "
-                         "(hst data convert LOGS --out DIR --scene-points FILE), or use a model without a scene "
+                         "(hst data convert LOGS --out DIR --scene-points FILE; for ROS bags that recorded the map, "
+                         "--map-topic /map: hst data info BAG names its topic), or use a model without a scene "
                          "encoder")
 
 
