@@ -1,7 +1,8 @@
-"""Six recordings of ``hst data synth --halls random``: each hall's walls, stops, hidden spawns, the robot and
-the true paths of its people (docs/crowd.md, "Halls of other shapes").
+"""Six recordings of ``hst data synth --halls random`` (or ``cluttered``): each hall's walls, stops, hidden
+spawns, the robot and the true paths of its people (docs/crowd.md, "Halls of other shapes").
 
     python scripts/plot_halls.py --out docs/img/crowd-halls.png
+    python scripts/plot_halls.py --clutter --out docs/img/crowd-halls-cluttered.png
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def main() -> None:
     ap.add_argument("--out", default="crowd-halls.png")
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(6)))
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each recording")
+    ap.add_argument("--clutter", action="store_true", help="pillars and furniture in the halls (--halls cluttered)")
     args = ap.parse_args()
     cols = 3
     rows = -(-len(args.seeds) // cols)
@@ -31,7 +33,8 @@ def main() -> None:
     for ax in axes.flat[len(args.seeds):]:
         ax.axis("off")
     for ax, seed in zip(axes.flat, args.seeds, strict=False):
-        rec = crowd.make_crowd_recording(seed, crowd.CrowdConfig(duration_s=args.seconds, random_hall=True))
+        cfg = crowd.CrowdConfig(duration_s=args.seconds, random_hall=True, clutter=args.clutter)
+        rec = crowd.make_crowd_recording(seed, cfg)
         hall = crowd.Hall.from_meta(rec.meta["hall"])
         for _, g in pd.DataFrame(rec.meta["truth"]).groupby("agent_id"):
             ax.plot(g.x, g.y, lw=0.6, alpha=0.6)
@@ -43,7 +46,8 @@ def main() -> None:
         ax.plot(rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0], "r*", ms=13, label="robot")
         ax.set_aspect("equal")
         ax.set_title(f"seed {seed}: {hall.width:.1f} x {hall.height:.1f} m, {len(hall.doors)} doors, "
-                     f"{rec.tracks.agent_id.nunique()} people seen", fontsize=9)
+                     + (f"{len(hall.obstacles)} obstacles, " if hall.obstacles else "")
+                     + f"{rec.tracks.agent_id.nunique()} people seen", fontsize=9)
     axes.flat[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(args.out, dpi=80)

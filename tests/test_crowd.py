@@ -202,6 +202,76 @@ def test_random_halls_are_usable(seed):
             assert np.linalg.norm(parts[i] - (a + t[:, None] * (b - a)), axis=1).min() >= 2.0
 
 
+def _inside(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Which of ``points`` [N, 2] lie inside the convex polygon ``poly`` [K, 2] (its corners in order)."""
+    edge = np.roll(poly, -1, 0) - poly  # [K, 2]
+    side = edge[None, :, 0] * (points[:, None, 1] - poly[None, :, 1]) - edge[None, :, 1] * (points[:, None, 0]
+                                                                                          - poly[None, :, 0])
+    return (side > 0).all(1) | (side < 0).all(1)
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.integers(0, 2**31))
+def test_cluttered_halls_are_usable_and_their_obstacles_stand_clear(seed):
+    hall = crowd.random_hall(np.random.default_rng(seed), clutter=True)
+    assert hall == crowd.random_hall(np.random.default_rng(seed), clutter=True)
+    assert not crowd.random_hall(np.random.default_rng(seed)).obstacles  # (the random halls have none)
+    assert hall.unreachable() == [] and 1 <= len(hall.obstacles) <= 8
+    places = np.array([*hall.stops, *hall.robot_stations, *hall.hidden_spawns])
+    assert hall.clearance(places).min() > 1.0
+    doors = np.array([d.centre for d in hall.doors])
+    outline_and_partitions = crowd._segments_array([*hall.outline(), *hall.partitions])
+    edges = {len(poly) for poly in hall.obstacles}
+    assert edges <= {4, 8}  # tables and octagonal pillars
+    for k, poly in enumerate(hall.obstacles):
+        corners = np.array(poly)
+        u, v = np.roll(corners, -1, 0) - corners, np.roll(corners, -2, 0) - np.roll(corners, -1, 0)
+        turn = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+        assert (turn > 0).all() or (turn < 0).all()  # convex, corners in order
+        assert not _inside(places, corners).any()
+        assert np.linalg.norm(doors[:, None] - corners[None], axis=-1).min() >= 2.5
+        assert crowd._closest_on_walls(corners, outline_and_partitions)[1].min() >= 1.2
+        for other in hall.obstacles[k + 1:]:  # 1.2 m between any two, to walk between them
+            o = np.array(other)
+            seg = crowd._segments_array([(tuple(o[i]), tuple(o[(i + 1) % len(o)])) for i in range(len(o))])
+            assert crowd._closest_on_walls(corners, seg)[1].min() >= 1.2 - 1e-9
+    # their edges are walls (the people's repulsion, the robot's sight, the scene points) and their corners
+    # path nodes; a path is the same from a fresh hall as from one whose lines between nodes are known
+    assert len(hall.walls) == len(hall.outline()) + len(hall.partitions) + sum(len(p) for p in hall.obstacles)
+    fresh = crowd.Hall.from_meta(hall.to_meta())
+    assert fresh == hall
+    for stop in hall.stops[::-1]:
+        a, b = hall.shortest_path(hall.entry(hall.doors[0]), np.array(stop)), fresh.shortest_path(
+            hall.entry(hall.doors[0]), np.array(stop))
+        np.testing.assert_array_equal(np.array(a), np.array(b))
+    assert not crowd.HALL.obstacles and "obstacles" not in crowd.HALL.to_meta()
+
+
+def test_clutter_is_for_random_halls():
+    with pytest.raises(ValueError, match="random halls"):
+        crowd.make_crowd_recording(0, crowd.CrowdConfig(duration_s=1.0, clutter=True))
+
+
+def test_people_keep_out_of_the_pillars_and_tables():
+    rec = crowd.make_crowd_recording(5, crowd.CrowdConfig(duration_s=60.0, random_hall=True, clutter=True))
+    hall = crowd.Hall.from_meta(rec.meta["hall"])
+    assert hall.obstacles and hall == crowd.random_hall(np.random.default_rng([5, 1]), clutter=True)
+    t = pd.DataFrame(rec.meta["truth"]).sort_values(["agent_id", "frame"])
+    same = t.agent_id.to_numpy()[1:] == t.agent_id.to_numpy()[:-1]
+    xy = t[["x", "y"]].to_numpy()
+    assert same.sum() > 1000 and not hall.crosses(xy[:-1][same], xy[1:][same]).any()
+    assert not any(_inside(xy, np.array(p)).any() for p in hall.obstacles)
+    near = min(crowd._closest_on_walls(xy, crowd._segments_array(
+        [(p[i], p[(i + 1) % len(p)]) for i in range(len(p))]))[1].min() for p in hall.obstacles)
+    assert near < 1.0  # people do walk past them
+    seen = t[t.visible].to_numpy()  # a pillar hides a person as a wall does
+    robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])
+    assert len(seen) > 100 and not hall.crosses(np.repeat(robot[None], len(seen), 0), seen[:, 2:4].astype(float)).any()
+    pts = np.stack([rec.meta["scene_points"]["x"], rec.meta["scene_points"]["y"]], 1)
+    np.testing.assert_array_equal(pts, hall.wall_points())  # the pillars and tables among the scene points
+    assert len(pts) > len(crowd.Hall.from_meta({**hall.to_meta(), "obstacles": []}).wall_points())
+
+
 @pytest.fixture(scope="module")
 def random_rec() -> Recording:
     return crowd.make_crowd_recording(23, crowd.CrowdConfig(duration_s=60.0, random_hall=True))  # one is pushed out
@@ -238,6 +308,10 @@ def test_synth_writes_random_halls(tmp_path, capsys):
     main(["data", "synth", "--out", str(tmp_path / "b"), "--train", "1", "--val", "0", "--test", "0",
           "--minutes", "0.2"])
     assert crowd.Hall.from_meta(crowd.load_split(tmp_path / "b", "train")[0].meta["hall"]) == crowd.HALL
+    main(["data", "synth", "--out", str(tmp_path / "c"), "--halls", "cluttered", "--train", "1", "--val", "0",
+          "--test", "0", "--minutes", "0.2"])
+    assert "pillars and furniture" in capsys.readouterr().out
+    assert crowd.Hall.from_meta(crowd.load_split(tmp_path / "c", "train")[0].meta["hall"]).obstacles
 
 
 # --- studies ------------------------------------------------------------------------------------------------

@@ -247,13 +247,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
             splits[name] = n
     if not sum(splits.values()):
         raise SystemExit("hst data synth: --train, --val and --test are all 0: nothing to write")
-    cfg = CrowdConfig(duration_s=args.minutes * 60.0, random_hall=args.halls == "random",
-                      robot_repulsion=args.robot_repulsion)
+    cfg = CrowdConfig(duration_s=args.minutes * 60.0, random_hall=args.halls in ("random", "cluttered"),
+                      clutter=args.halls == "cluttered", robot_repulsion=args.robot_repulsion)
     written = write_benchmark(args.out, seed=args.seed, cfg=cfg, splits=splits)
     for split, files in written.items():
         print(f"{split}: {len(files)} recording(s) of {args.minutes:g} min in {Path(args.out) / split}"
-              + (", each in a hall of its own random shape (meta hall, its walls as scene_points)"
-                 if args.halls == "random" else ""))
+              + (f", each in a hall of its own random shape{', pillars and furniture in it' if cfg.clutter else ''} "
+                 "(meta hall, its walls as scene_points)" if cfg.random_hall else ""))
     if args.rosbag:  # the same recordings as a robot logs them, to try the bag workflow (docs/data.md)
         from ..data.rosbag import write_rosbag
         from ..data.schema import Recording
@@ -337,10 +337,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sy.add_argument("--train", type=whole_number, help="training recordings (default 10)")
     sy.add_argument("--val", type=whole_number, help="validation recordings (default 3)")
     sy.add_argument("--test", type=whole_number, help="test recordings (default 3)")
-    sy.add_argument("--halls", choices=["benchmark", "random"], default="benchmark",
+    sy.add_argument("--halls", choices=["benchmark", "random", "cluttered"], default="benchmark",
                     help="benchmark: every recording in the benchmark's 20 m x 14 m hall (default); random: "
                          "each in a hall of its own random shape (12-28 m by 10-18 m, 2-4 doors, 1-3 partitions, "
-                         "drawn from its seed), for models that read walls to learn walls, not one hall")
+                         "drawn from its seed), for models that read walls to learn walls, not one hall; "
+                         "cluttered: random halls with 2-5 round pillars and 1-3 tables at any angle standing "
+                         "in them, walls of shapes the benchmark's straight ones are not")
     sy.add_argument("--robot-repulsion", type=non_negative, default=0.0, metavar="S",
                     help="how strongly people keep out of the robot's way (its repulsion, as a person's is 2; "
                          "default 0: they walk as if it were not there, the benchmark)")

@@ -94,7 +94,8 @@ class Door:
 class Hall:
     """A rectangular hall from (0, 0) to (width, height): doors in its outline, partition walls inside (as
     segments; an end that does not touch the outline is free, and people walk round it), and the points
-    where people appear out of the robot's sight, where they stop, and where the robot may stand."""
+    where people appear out of the robot's sight, where they stop, and where the robot may stand; and
+    ``obstacles``, closed convex polygons standing free in it (pillars, furniture: ``--halls cluttered``)."""
 
     width: float
     height: float
@@ -103,6 +104,7 @@ class Hall:
     hidden_spawns: tuple[Point, ...]
     stops: tuple[Point, ...]
     robot_stations: tuple[Point, ...]
+    obstacles: tuple[tuple[Point, ...], ...] = ()  # each a convex polygon's corners, in order
 
     def outline(self) -> list[Segment]:
         """The hall's outline with the door gaps cut out."""
@@ -125,7 +127,9 @@ class Hall:
 
     @cached_property
     def walls(self) -> tuple[Segment, ...]:
-        return (*self.outline(), *self.partitions)
+        edges = [(tuple(poly[i]), tuple(poly[(i + 1) % len(poly)])) for poly in self.obstacles
+                 for i in range(len(poly))]
+        return (*self.outline(), *self.partitions, *edges)
 
     @cached_property
     def wall_array(self) -> np.ndarray:
@@ -137,8 +141,14 @@ class Hall:
 
     @cached_property
     def nodes(self) -> np.ndarray:
-        """Path nodes ``[K, 2]``: points just off the free ends of the partitions (0.6 m out and to each side)."""
+        """Path nodes ``[K, 2]``: points just off the free ends of the partitions (0.6 m out and to each side)
+        and off each obstacle's corners (0.6 m out from its centre: a straight line between two neighbouring
+        ones keeps clear of a convex obstacle's edge)."""
         nodes = []
+        for poly in self.obstacles:
+            corners = np.array(poly, float)
+            out = corners - corners.mean(0)
+            nodes += list(corners + 0.6 * out / np.linalg.norm(out, axis=1, keepdims=True))
         for (a, b) in self.partitions:
             a, b = np.array(a, float), np.array(b, float)
             for end, other in ((b, a), (a, b)):
@@ -167,11 +177,26 @@ class Hall:
         inner = p + np.linspace(0, 1, k + 1)[1:-1, None] * (q - p)
         return bool(self.clearance(inner).min() > margin)
 
+    @cached_property
+    def _node_lines(self) -> dict[tuple[int, int], bool]:
+        """Which straight lines between two of :attr:`nodes` are :meth:`clear` (indices as in
+        :meth:`shortest_path`'s points), filled as paths ask: the graph between the nodes is the hall's own."""
+        return {}
+
     def shortest_path(self, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray] | None:
         """Corners to walk through from ``start`` to ``goal`` (goal included), on the visibility graph over
         :attr:`nodes`; None where the goal cannot be reached."""
         pts = [np.asarray(start, float), np.asarray(goal, float), *self.nodes]
         n = len(pts)
+        known = self._node_lines  # (node, node): clear, the same for every path through this hall
+
+        def clear(i: int, j: int) -> bool:
+            if i < 2 or j < 2:
+                return self.clear(pts[i], pts[j])
+            if (i, j) not in known:
+                known[i, j] = self.clear(pts[i], pts[j])
+            return known[i, j]
+
         dist = [math.inf] * n
         prev = [-1] * n
         dist[0] = 0.0
@@ -183,7 +208,7 @@ class Hall:
             if i == 1:
                 break
             for j in range(1, n):
-                if j != i and self.clear(pts[i], pts[j]):
+                if j != i and clear(i, j):
                     nd = d + float(np.linalg.norm(pts[j] - pts[i]))
                     if nd < dist[j]:
                         dist[j], prev[j] = nd, i
@@ -225,11 +250,14 @@ class Hall:
         return bad
 
     def to_meta(self) -> dict:
-        return {"width": self.width, "height": self.height,
+        meta = {"width": self.width, "height": self.height,
                 "doors": [[*d.centre, *d.normal, d.half_width] for d in self.doors],
                 "partitions": [[*a, *b] for a, b in self.partitions],
                 "hidden_spawns": [list(p) for p in self.hidden_spawns], "stops": [list(p) for p in self.stops],
                 "robot_stations": [list(p) for p in self.robot_stations]}
+        if self.obstacles:  # (only where there are: the halls written before them stay the same to the bit)
+            meta["obstacles"] = [[list(c) for c in poly] for poly in self.obstacles]
+        return meta
 
     @classmethod
     def from_meta(cls, m: dict) -> Hall:
@@ -237,7 +265,8 @@ class Hall:
                    tuple(Door((d[0], d[1]), (d[2], d[3]), d[4]) for d in m["doors"]),
                    tuple(((p[0], p[1]), (p[2], p[3])) for p in m["partitions"]),
                    tuple((p[0], p[1]) for p in m["hidden_spawns"]), tuple((p[0], p[1]) for p in m["stops"]),
-                   tuple((p[0], p[1]) for p in m["robot_stations"]))
+                   tuple((p[0], p[1]) for p in m["robot_stations"]),
+                   tuple(tuple((c[0], c[1]) for c in poly) for poly in m.get("obstacles", ())))
 
 
 HALL = Hall(  # the benchmark's hall: 20 m x 14 m, three doors, two partitions with blind corners
@@ -250,7 +279,42 @@ HALL = Hall(  # the benchmark's hall: 20 m x 14 m, three doors, two partitions w
 )
 
 
-def _draw_hall(rng: np.random.Generator) -> Hall | None:
+def _draw_obstacles(rng: np.random.Generator, w: float, h: float, walls: list[Segment],
+                    doors: list[Door]) -> list[tuple[Point, ...]]:
+    """Pillars and furniture for a cluttered hall: 2-5 round pillars (octagons of 0.25-0.5 m radius) and 1-3
+    tables or shelves (rectangles 1-2.5 m by 0.6-1.2 m, at any angle), each 1.2 m or more from every wall,
+    from each other and from the outline, and 2.5 m from the doors, so that people walk between them; a
+    draw that finds no room is left out. Narrower than 2 m, none holds a point 1 m from its edges, so no
+    stop, station or hidden spawn (:func:`_draw_hall`) falls inside one."""
+    kinds = ["pillar"] * int(rng.integers(2, 6)) + ["table"] * int(rng.integers(1, 4))
+    placed: list[tuple[Point, ...]] = []
+    door_centres = np.array([d.centre for d in doors])
+    for kind in kinds:
+        for _ in range(30):
+            c = np.array([rng.uniform(2.0, w - 2.0), rng.uniform(2.0, h - 2.0)])
+            if kind == "pillar":
+                r = float(rng.uniform(0.25, 0.5))
+                ang = np.arange(8) * np.pi / 4 + np.pi / 8
+                corners = c + r * np.stack([np.cos(ang), np.sin(ang)], 1)
+            else:
+                half = np.array([rng.uniform(0.5, 1.25), rng.uniform(0.3, 0.6)])
+                a = float(rng.uniform(0, np.pi))
+                rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+                corners = c + (np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half) @ rot.T
+            edges = _segments_array([(tuple(corners[i]), tuple(corners[(i + 1) % len(corners)]))
+                                     for i in range(len(corners))])
+            others = _segments_array([*walls, *[(tuple(q[i]), tuple(q[(i + 1) % len(q)])) for q in placed
+                                                for i in range(len(q))]])
+            inside = corners.min() >= 1.2 and (w - corners[:, 0]).min() >= 1.2 and (h - corners[:, 1]).min() >= 1.2
+            if (inside and np.hypot(*(door_centres[:, None] - corners[None]).transpose(2, 0, 1)).min() >= 2.5
+                    and (not len(others) or min(_closest_on_walls(corners, others)[1].min(),
+                                                _closest_on_walls(others.reshape(-1, 2), edges)[1].min()) >= 1.2)):
+                placed.append(tuple((float(x), float(y)) for x, y in corners))
+                break
+    return placed
+
+
+def _draw_hall(rng: np.random.Generator, clutter: bool = False) -> Hall | None:
     """One try of :func:`random_hall`: a hall, or None where the draw is unusable."""
     w, h = float(rng.uniform(12, 28)), float(rng.uniform(10, 18))
     sides = [((0.0, 0.0), (w, 0.0), (0.0, 1.0)), ((w, 0.0), (w, h), (-1.0, 0.0)),
@@ -299,7 +363,8 @@ def _draw_hall(rng: np.random.Generator) -> Hall | None:
                                    or _closest_on_walls(segs[i], np.delete(segs, i, 0))[1].min() < 2.0
                                    for i in range(len(partitions))):
         return None  # walls that cross or leave less than 2 m to walk between them
-    draft = Hall(w, h, tuple(doors), tuple(partitions), (), (), ())
+    obstacles = tuple(_draw_obstacles(rng, w, h, partitions, doors)) if clutter else ()
+    draft = Hall(w, h, tuple(doors), tuple(partitions), (), (), (), obstacles)
 
     door_centres = np.array([d.centre for d in doors])
 
@@ -320,17 +385,18 @@ def _draw_hall(rng: np.random.Generator) -> Hall | None:
     if len(stations) < 3 or len(stops) < 6:
         return None
     hidden = free_points(2, 1.0, lambda p: bool(draft.crosses(np.array(stations), np.repeat(p[None], 3, 0)).all()))
-    hall = Hall(w, h, tuple(doors), tuple(partitions), tuple(hidden), tuple(stops), tuple(stations))
+    hall = Hall(w, h, tuple(doors), tuple(partitions), tuple(hidden), tuple(stops), tuple(stations), obstacles)
     return None if hall.unreachable() else hall
 
 
-def random_hall(rng: np.random.Generator, max_tries: int = 200) -> Hall:
+def random_hall(rng: np.random.Generator, max_tries: int = 200, clutter: bool = False) -> Hall:
     """A hall of random shape: 12-28 m by 10-18 m, 2-4 doors, 1-3 partitions that reach in from the outline
     (a third of the way to two thirds across), at most one free-standing wall, six stops, three robot
     stations and up to two hidden spawns (points no station sees), drawn again until every stop and door
-    can be walked to (:meth:`Hall.unreachable`)."""
+    can be walked to (:meth:`Hall.unreachable`); with ``clutter``, pillars and furniture too
+    (:func:`_draw_obstacles`; without, the draws are those of the halls written before it)."""
     for _ in range(max_tries):
-        if (hall := _draw_hall(rng)) is not None:
+        if (hall := _draw_hall(rng, clutter)) is not None:
             return hall
     raise RuntimeError(f"random_hall: no usable hall in {max_tries} tries")
 
@@ -377,6 +443,9 @@ class CrowdConfig:
     random_hall: bool = False
     """Each recording in a hall of its own random shape (:func:`random_hall`, drawn from the recording's seed)
     instead of the benchmark's hall."""
+    clutter: bool = False
+    """With ``random_hall``: pillars and furniture stand in each hall too (``hst data synth --halls
+    cluttered``): round and slanted walls, where the benchmark's are straight and axis-aligned."""
     robot_repulsion: float = 0.0
     """How strongly people keep out of the standing robot's way: the strength of its exponential repulsion,
     of the same form as a person's (2.0, the people's own: the robot taken for one more person to walk
@@ -406,7 +475,10 @@ class CrowdSimulator:
     def __init__(self, cfg: CrowdConfig, seed: int) -> None:
         self.cfg, self.seed = cfg, seed
         self.rng = np.random.default_rng(seed)
-        self.hall = random_hall(np.random.default_rng([seed, 1])) if cfg.random_hall else HALL
+        if cfg.clutter and not cfg.random_hall:
+            raise ValueError("CrowdConfig.clutter is for random halls (random_hall=True): the benchmark's hall "
+                             "stays as its data were made")
+        self.hall = random_hall(np.random.default_rng([seed, 1]), clutter=cfg.clutter) if cfg.random_hall else HALL
         stations = self.hall.robot_stations
         self.robot = np.array(stations[int(self.rng.integers(len(stations)))], float)
         self.people: list[_Person] = []
