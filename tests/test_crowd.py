@@ -232,9 +232,7 @@ def test_cluttered_halls_are_usable_and_their_obstacles_stand_clear(seed):
         assert np.linalg.norm(doors[:, None] - corners[None], axis=-1).min() >= 2.5
         assert crowd._closest_on_walls(corners, outline_and_partitions)[1].min() >= 1.2
         for other in hall.obstacles[k + 1:]:  # 1.2 m between any two, to walk between them
-            o = np.array(other)
-            seg = crowd._segments_array([(tuple(o[i]), tuple(o[(i + 1) % len(o)])) for i in range(len(o))])
-            assert crowd._closest_on_walls(corners, seg)[1].min() >= 1.2 - 1e-9
+            assert crowd._closest_on_walls(corners, crowd._segments_array(crowd._edges(other)))[1].min() >= 1.2 - 1e-9
     # their edges are walls (the people's repulsion, the robot's sight, the scene points) and their corners
     # path nodes; a path is the same from a fresh hall as from one whose lines between nodes are known
     assert len(hall.walls) == len(hall.outline()) + len(hall.partitions) + sum(len(p) for p in hall.obstacles)
@@ -261,8 +259,7 @@ def test_people_keep_out_of_the_pillars_and_tables():
     xy = t[["x", "y"]].to_numpy()
     assert same.sum() > 1000 and not hall.crosses(xy[:-1][same], xy[1:][same]).any()
     assert not any(_inside(xy, np.array(p)).any() for p in hall.obstacles)
-    near = min(crowd._closest_on_walls(xy, crowd._segments_array(
-        [(p[i], p[(i + 1) % len(p)]) for i in range(len(p))]))[1].min() for p in hall.obstacles)
+    near = min(crowd._closest_on_walls(xy, crowd._segments_array(crowd._edges(p)))[1].min() for p in hall.obstacles)
     assert near < 1.0  # people do walk past them
     seen = t[t.visible].to_numpy()  # a pillar hides a person as a wall does
     robot = np.array([rec.meta["robot"]["x"][0], rec.meta["robot"]["y"][0]])

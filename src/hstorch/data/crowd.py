@@ -72,6 +72,12 @@ def _crossings(p: np.ndarray, q: np.ndarray, walls: np.ndarray) -> np.ndarray:
     return (d1 * d2 < 0) & (d3 * d4 < 0)
 
 
+def _edges(polygon: tuple[Point, ...] | np.ndarray) -> list[Segment]:
+    """A closed polygon's edges, its corners in order."""
+    k = len(polygon)
+    return [(tuple(map(float, polygon[i])), tuple(map(float, polygon[(i + 1) % k]))) for i in range(k)]
+
+
 def _closest_on_walls(p: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For points [N, 2]: the vector from the nearest wall point to each point [N, S, 2] and its length."""
     a, b = walls[None, :, 0], walls[None, :, 1]
@@ -127,9 +133,7 @@ class Hall:
 
     @cached_property
     def walls(self) -> tuple[Segment, ...]:
-        edges = [(tuple(poly[i]), tuple(poly[(i + 1) % len(poly)])) for poly in self.obstacles
-                 for i in range(len(poly))]
-        return (*self.outline(), *self.partitions, *edges)
+        return (*self.outline(), *self.partitions, *(e for poly in self.obstacles for e in _edges(poly)))
 
     @cached_property
     def wall_array(self) -> np.ndarray:
@@ -301,14 +305,14 @@ def _draw_obstacles(rng: np.random.Generator, w: float, h: float, walls: list[Se
                 a = float(rng.uniform(0, np.pi))
                 rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
                 corners = c + (np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half) @ rot.T
-            edges = _segments_array([(tuple(corners[i]), tuple(corners[(i + 1) % len(corners)]))
-                                     for i in range(len(corners))])
-            others = _segments_array([*walls, *[(tuple(q[i]), tuple(q[(i + 1) % len(q)])) for q in placed
-                                                for i in range(len(q))]])
+            edges = _segments_array(_edges(corners))
+            others = _segments_array([*walls, *(e for q in placed for e in _edges(q))])
             inside = corners.min() >= 1.2 and (w - corners[:, 0]).min() >= 1.2 and (h - corners[:, 1]).min() >= 1.2
+            # 1.2 m from everything else: segments that do not cross are nearest at an end of one of them
             if (inside and np.hypot(*(door_centres[:, None] - corners[None]).transpose(2, 0, 1)).min() >= 2.5
-                    and (not len(others) or min(_closest_on_walls(corners, others)[1].min(),
-                                                _closest_on_walls(others.reshape(-1, 2), edges)[1].min()) >= 1.2)):
+                    and (not len(others) or (not _crossings(edges[:, 0], edges[:, 1], others).any() and min(
+                        _closest_on_walls(corners, others)[1].min(),
+                        _closest_on_walls(others.reshape(-1, 2), edges)[1].min()) >= 1.2))):
                 placed.append(tuple((float(x), float(y)) for x, y in corners))
                 break
     return placed
