@@ -375,7 +375,15 @@ def test_init_from_starts_a_new_schedule_on_given_weights(files, tmp_path, capsy
     assert all(torch.allclose(after[k], start[k], atol=1e-6) for k in start)  # lr ~ 0: the source weights
     fresh = HumanSceneTransformer(read_model_config(resolve_checkpoint(src))).state_dict()
     assert not all(torch.allclose(fresh[k], start[k]) for k in start)  # ...which are not a fresh init
-    capsys.readouterr()
+    assert "fine-tuning" not in capsys.readouterr().out  # (the command named its schedule)
+    # a schedule not named: the short one, not the authors' 100,000 steps (a day on a CPU)
+    for extra, steps, lr, said in (([], 400, 2e-4, "400 steps at a peak learning rate of 0.0002"),
+                                   (["--lr", "1e-3"], 400, 1e-3, "400 steps (the short schedule")):
+        short = tmp_path / f"short{len(extra)}"
+        assert main([*base, "--init-from", str(src), "--out", str(short), "--max-minutes", "0.001", *extra]) == 0
+        assert f"fine-tuning {src}: {said}" in capsys.readouterr().out
+        run = json.loads((short / "run.json").read_text())
+        assert (run["train"]["max_steps"], run["train"]["lr"]) == (steps, lr)
     assert main([*base, "--init-from", str(src), "--config", "eth_ucy", "--out", str(tmp_path / "m")]) == 2
     assert "do not fit this model config" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="pretrained name"):

@@ -107,6 +107,11 @@ def _clear_run(out: Path, names: list[str]) -> None:
 
 TABLE_RECIPE = "eth_ucy-zara1"
 """How ``hst train --train-files`` trains when no model is named (no --config, --recipe or --init-from)."""
+FINE_TUNE = {"max_steps": 400, "lr": 2e-4}
+"""``hst train --init-from``'s schedule where the command names none (no ``--max-steps``, ``--lr``, nor a
+``--config`` file's): from the shipped crowd models on the cluttered halls it made every run of 3 seeds
+better on validation than its start, in 6 to 8 minutes on one thread (docs/crowd.md, "Fine-tuned on
+cluttered halls"), where the authors' 100,000 steps would take about a day."""
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -234,6 +239,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             model_cfg = load_config(args.config or "eth_ucy", ablation=args.ablation, **model_overrides)
         if args.dataset in ("jrdb", "crowd"):
             file_train.setdefault("max_agents", 8)  # the authors' JRDB cap
+        if args.init_from:  # a fine-tune: a short schedule unless one is named, not the authors' 100,000 steps
+            short = {k: v for k, v in FINE_TUNE.items() if k not in file_train and k not in train_overrides}
+            file_train.update(short)
+            if short:
+                said = {"max_steps": f"{short.get('max_steps', 0)} steps",
+                        "lr": f"a peak learning rate of {short.get('lr', 0):g}"}
+                say(f"fine-tuning {args.init_from}: {' at '.join(said[k] for k in short)} (the short schedule "
+                    "of docs/training.md; --max-steps and --lr change it)")
         cfg = train_config_from_dict({**file_train, **train_overrides})
     if args.dataset == "eth_ucy":
         train_set, val_set = eth_ucy_datasets(args.data_root, args.scene, model_cfg, cfg)
