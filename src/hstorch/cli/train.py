@@ -243,10 +243,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             short = {k: v for k, v in FINE_TUNE.items() if k not in file_train and k not in train_overrides}
             file_train.update(short)
             if short:
-                said = {"max_steps": f"{short.get('max_steps', 0)} steps",
-                        "lr": f"a peak learning rate of {short.get('lr', 0):g}"}
-                say(f"fine-tuning {args.init_from}: {' at '.join(said[k] for k in short)} (the short schedule "
-                    "of docs/training.md; --max-steps and --lr change it)")
+                said = {"max_steps": "{:g} steps", "lr": "a peak learning rate of {:g}"}
+                say(f"fine-tuning {args.init_from}: {' at '.join(said[k].format(v) for k, v in short.items())} "
+                    "(the short schedule of docs/training.md; --max-steps and --lr change it)")
         cfg = train_config_from_dict({**file_train, **train_overrides})
     if args.dataset == "eth_ucy":
         train_set, val_set = eth_ucy_datasets(args.data_root, args.scene, model_cfg, cfg)
